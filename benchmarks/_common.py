@@ -1,0 +1,71 @@
+"""Shared benchmark plumbing: thread pinning, timing, machine facts, RESULTS.md sections.
+
+Each benchmark script owns one section of ``benchmarks/RESULTS.md``, delimited
+by ``<!-- BEGIN name -->`` / ``<!-- END name -->``, and rewrites only that.
+Import this module FIRST in a script: it pins BLAS threads to 1 before numpy
+loads (timings of small dense algebra are dominated by thread overhead else).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import platform  # noqa: E402
+import re  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+RESULTS = Path(__file__).with_name("RESULTS.md")
+
+
+def median_time(fn: Callable[[], object], *, repeat: int = 7, min_time: float = 0.05) -> float:
+    """Median seconds per call of ``fn`` over ``repeat`` batches of >= ``min_time`` s each."""
+    fn()  # warm-up: imports, caches
+    start = time.perf_counter()
+    fn()
+    once = max(time.perf_counter() - start, 1e-7)
+    number = max(1, int(min_time / once))
+    samples = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        for _ in range(number):
+            fn()
+        samples.append((time.perf_counter() - start) / number)
+    return statistics.median(samples)
+
+
+def fitted_exponent(sizes: list[int], times: list[float]) -> float:
+    """Least-squares slope of log(time) against log(size)."""
+    slope, _ = np.polyfit(np.log(sizes), np.log(times), 1)
+    return float(slope)
+
+
+def machine() -> str:
+    """One line of machine facts for the record."""
+    try:
+        from threadpoolctl import threadpool_info
+
+        blas = ", ".join(f"{i.get('internal_api')} {i.get('version')} x{i.get('num_threads')}"
+                         for i in threadpool_info())
+    except ImportError:
+        blas = "threadpoolctl not installed"
+    return (f"{platform.node()} | {platform.machine()} | {os.cpu_count()} cores | "
+            f"Python {platform.python_version()} | numpy {np.__version__} | BLAS: {blas}")
+
+
+def write_section(name: str, markdown: str) -> None:
+    """Replace (or append) this benchmark's section of RESULTS.md."""
+    text = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
+    block = f"<!-- BEGIN {name} -->\n{markdown.strip()}\n<!-- END {name} -->"
+    pattern = re.compile(rf"<!-- BEGIN {re.escape(name)} -->.*?<!-- END {re.escape(name)} -->",
+                         re.S)
+    text = pattern.sub(lambda _: block, text) if pattern.search(text) else \
+        text.rstrip() + "\n\n" + block + "\n"
+    RESULTS.write_text(text)

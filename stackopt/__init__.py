@@ -1,0 +1,27 @@
+"""stackopt: dynamic Stackelberg games under follower-intention (belief) updates."""
+
+from .backends import available_backends
+from .exceptions import BackendError, BackendNotFound, GameError, StackoptError
+from .game import LQGame, QuadraticCost
+from .result import Result, SimulationResult, SolverStats, Status
+from .simulate import simulate, simulate_belief_update
+from .solving import solve
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BackendError",
+    "BackendNotFound",
+    "GameError",
+    "LQGame",
+    "QuadraticCost",
+    "Result",
+    "SimulationResult",
+    "SolverStats",
+    "StackoptError",
+    "Status",
+    "available_backends",
+    "simulate",
+    "simulate_belief_update",
+    "solve",
+]

@@ -1,0 +1,587 @@
+r"""Closed-form LQ backend: OL and FB Stackelberg equilibria with numpy/scipy.
+
+Open loop (paper App. A/B and NOTES.md).  The follower's first-order
+conditions are a costate recursion; the leader minimizes its cost subject to
+the dynamics and that recursion.  Its optimality conditions form a two-point
+boundary value problem (TPBVP) on the augmented state
+:math:`z_t = [x_t; \mu_t]` and costates :math:`q_t = [\lambda_t; p_t]`:
+
+.. math::
+
+    z_{t+1} = A_c z_t - S_c q_{t+1}, \quad q_t = Q_c z_t + A_c^\top q_{t+1},
+    \quad q_T = P_T z_T, \quad \mu_0 = 0,
+
+with :math:`S_i = B^i (R^i)^{-1} B^{i\top}`, :math:`A_c = \mathrm{blkdiag}(A, A)`,
+:math:`S_c = [[S_L, S_F], [S_F, 0]]`, :math:`Q_c = [[Q^L, Q^F], [Q^F, 0]]`,
+:math:`P_T = [[Q^L_T, Q^F_T], [Q^F_T, 0]]`.  The sweep :math:`q_t = P_t z_t`,
+
+.. math::
+
+    P_t = Q_c + A_c^\top P_{t+1} (I + S_c P_{t+1})^{-1} A_c, \qquad
+    z_{t+1} = (I + S_c P_{t+1})^{-1} A_c z_t,
+
+solves it in :math:`O(T)`; :math:`u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}`.
+The same TPBVP is also solved as one sparse block system (the fallback), and
+the paper's batch formula is kept as an independent cross-check.
+
+Feedback (App. A/C).  The FSE backward recursion with the corrected leader
+value recursion :math:`V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t`
+(the paper prints :math:`K^F`; NOTES.md), and the follower's FB best
+response to announced leader gains.
+
+Every map is linear in the initial state, so the OL functions accept a
+matrix of initial states (one per column) and the FB gains do not depend on
+it at all.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+import scipy.sparse.linalg
+from numpy.typing import ArrayLike, NDArray
+
+from ..exceptions import GameError
+from ..game import LQGame, QuadraticCost
+from ..result import Result, SolverStats, Status
+
+FloatArray = NDArray[np.float64]
+
+OPEN_LOOP = "open_loop"
+FEEDBACK = "feedback"
+INFOS = (OPEN_LOOP, FEEDBACK)
+OL_METHODS = ("recursion", "sparse", "batch")
+
+#: Relative TPBVP residual above which the O(T) recursion is deemed
+#: ill-conditioned and the sparse solve takes over (with a warning).
+RECURSION_RTOL = 1e-9
+
+
+class ConditioningWarning(UserWarning):
+    """The O(T) recursion was ill-conditioned; a fallback was used."""
+
+
+# --------------------------------------------------------------------------
+# Trajectory helpers
+# --------------------------------------------------------------------------
+
+def rollout(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, x0: FloatArray,
+            u_leader: FloatArray, u_follower: FloatArray) -> FloatArray:
+    """States of :math:`x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t`, shape (T+1, n)."""
+    T = u_leader.shape[0]
+    x = np.empty((T + 1, A.shape[0]))
+    x[0] = x0
+    drive = u_leader @ B_leader.T + u_follower @ B_follower.T
+    for t in range(T):
+        x[t + 1] = A @ x[t] + drive[t]
+    return x
+
+
+def follower_gradient(A: FloatArray, B_follower: FloatArray, cost: QuadraticCost,
+                      x: FloatArray, u_follower: FloatArray) -> FloatArray:
+    r"""Gradient of :math:`J^F` in the follower's OL controls, by the adjoint.
+
+    .. math::
+
+        \partial J^F / \partial u^F_t = 2 (R^F u^F_t + B^{F\top} p_{t+1}),\quad
+        p_t = Q^F x_t + A^\top p_{t+1},\ p_T = Q^F_T x_T.
+    """
+    T = u_follower.shape[0]
+    p = cost.Q_terminal @ x[T]
+    grad = np.empty_like(u_follower)
+    for t in range(T - 1, -1, -1):
+        grad[t] = 2.0 * (cost.R @ u_follower[t] + B_follower.T @ p)
+        p = cost.Q @ x[t] + A.T @ p
+    return grad
+
+
+# --------------------------------------------------------------------------
+# Open loop: the follower's best response
+# --------------------------------------------------------------------------
+
+def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                                cost: QuadraticCost, u_leader: FloatArray,
+                                x0: FloatArray) -> FloatArray:
+    r"""The follower's OL best response to a whole announced leader plan.
+
+    Riccati recursion with the known drive :math:`d_t = B^L u^L_t`:
+
+    .. math::
+
+        K_t = M_t^{-1} B^\top P_{t+1} A,\ k_t = M_t^{-1} B^\top (P_{t+1} d_t + s_{t+1}),
+        \ M_t = R + B^\top P_{t+1} B, \\
+        P_t = Q + A^\top P_{t+1} (A - B K_t),\
+        s_t = (A - B K_t)^\top (P_{t+1} d_t + s_{t+1}),
+
+    with :math:`P_T = Q_T`, :math:`s_T = 0` and :math:`u^F_t = -K_t x_t - k_t`.
+
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Dynamics.
+    cost : QuadraticCost
+        The follower cost that responds (the TRUE one, or a belief).
+    u_leader : ndarray, shape (T, m_L)
+        The announced leader plan.
+    x0 : ndarray, shape (n,)
+        Initial state.
+
+    Returns
+    -------
+    ndarray, shape (T, m_F)
+        The unique minimizer of :math:`J^F` (strictly convex: :math:`R^F \succ 0`).
+    """
+    T = u_leader.shape[0]
+    B = B_follower
+    drive = u_leader @ B_leader.T
+    P = cost.Q_terminal
+    s = np.zeros(A.shape[0])
+    K = np.empty((T, B.shape[1], A.shape[0]))
+    k = np.empty((T, B.shape[1]))
+    for t in range(T - 1, -1, -1):
+        M = cost.R + B.T @ P @ B
+        w = P @ drive[t] + s
+        sol = np.linalg.solve(M, np.column_stack([B.T @ P @ A, B.T @ w]))
+        K[t], k[t] = sol[:, :-1], sol[:, -1]
+        Acl = A - B @ K[t]
+        s = Acl.T @ w
+        P = cost.Q + A.T @ P @ Acl
+        P = 0.5 * (P + P.T)
+    u = np.empty((T, B.shape[1]))
+    x = np.asarray(x0, dtype=float)
+    for t in range(T):
+        u[t] = -K[t] @ x - k[t]
+        x = A @ x + drive[t] + B @ u[t]
+    return u
+
+
+def prediction_matrices(A: FloatArray, B: FloatArray, T: int) -> tuple[FloatArray, FloatArray]:
+    """The paper's :math:`H` (n(T+1) x n) and :math:`G` (n(T+1) x mT) of eq. (H_G_matrix)."""
+    n, m = B.shape
+    powers = [np.eye(n)]
+    for _ in range(T):
+        powers.append(A @ powers[-1])
+    H = np.vstack(powers)
+    G = np.zeros((n * (T + 1), m * T))
+    for i in range(1, T + 1):
+        for j in range(i):
+            G[i * n:(i + 1) * n, j * m:(j + 1) * m] = powers[i - 1 - j] @ B
+    return H, G
+
+
+def _stacked_weights(cost: QuadraticCost, T: int) -> tuple[FloatArray, FloatArray]:
+    r""":math:`\\bar Q = \\mathrm{blkdiag}(Q, ..., Q, Q_T)` and :math:`\\bar R`."""
+    Qbar = scipy.linalg.block_diag(*([cost.Q] * T + [cost.Q_terminal]))
+    Rbar = scipy.linalg.block_diag(*([cost.R] * T))
+    return Qbar, Rbar
+
+
+def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                          cost: QuadraticCost, T: int) -> tuple[FloatArray, FloatArray]:
+    r"""The affine BR map :math:`b(u^L) = \hat G u^L + \hat H x_0` (paper eq. br_ol_lq).
+
+    .. math::
+
+        \hat G = -(G^{F\top} \bar Q^F G^F + \bar R^F)^{-1} G^{F\top} \bar Q^F G^L,\quad
+        \hat H = -(G^{F\top} \bar Q^F G^F + \bar R^F)^{-1} G^{F\top} \bar Q^F H.
+
+    Returns
+    -------
+    G_hat : ndarray, shape (m_F T, m_L T)
+    H_hat : ndarray, shape (m_F T, n)
+    """
+    H, GL = prediction_matrices(A, B_leader, T)
+    _, GF = prediction_matrices(A, B_follower, T)
+    Qbar, Rbar = _stacked_weights(cost, T)
+    lhs = GF.T @ Qbar @ GF + Rbar
+    sol = -np.linalg.solve(lhs, GF.T @ Qbar @ np.hstack([GL, H]))
+    return sol[:, :GL.shape[1]], sol[:, GL.shape[1]:]
+
+
+# --------------------------------------------------------------------------
+# Open loop: the leader's OLSE under a belief
+# --------------------------------------------------------------------------
+
+@dataclass
+class OLSEMaps:
+    r"""OLSE controls as linear maps of the initial state.
+
+    ``u_leader[t] = L[t] @ x0`` and the belief-follower's equilibrium response
+    ``u_follower[t] = F[t] @ x0``.
+
+    Attributes
+    ----------
+    L : ndarray, shape (T, m_L, n)
+    F : ndarray, shape (T, m_F, n)
+    method : str
+        ``"recursion"``, ``"sparse"`` or ``"batch"``.
+    residual : float
+        Relative TPBVP residual of the solution (NaN for ``"batch"``).
+    """
+
+    L: FloatArray
+    F: FloatArray
+    method: str
+    residual: float
+
+
+def _tpbvp_blocks(game: LQGame, belief: QuadraticCost) -> tuple[FloatArray, ...]:
+    n = game.n
+    SL = game.B_leader @ np.linalg.solve(game.leader.R, game.B_leader.T)
+    SF = game.B_follower @ np.linalg.solve(belief.R, game.B_follower.T)
+    Z = np.zeros((n, n))
+    Ac = np.block([[game.A, Z], [Z, game.A]])
+    Sc = np.block([[SL, SF], [SF, Z]])
+    Qc = np.block([[game.leader.Q, belief.Q], [belief.Q, Z]])
+    PT = np.block([[game.leader.Q_terminal, belief.Q_terminal], [belief.Q_terminal, Z]])
+    return Ac, Sc, Qc, PT
+
+
+def _controls_from_costates(game: LQGame, belief: QuadraticCost,
+                            q_next: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """u^L_t, u^F_t from q_{t+1} = [lambda; p], for a stack (T, 2n, k)."""
+    n = game.n
+    lam, p = q_next[:, :n], q_next[:, n:]
+    KL = np.linalg.solve(game.leader.R, game.B_leader.T)
+    KF = np.linalg.solve(belief.R, game.B_follower.T)
+    return -np.einsum("mi,tik->tmk", KL, lam), -np.einsum("mi,tik->tmk", KF, p)
+
+
+def _tpbvp_residual(blocks: tuple[FloatArray, ...], z: FloatArray, q: FloatArray) -> float:
+    """Relative residual of the TPBVP at stacks z, q of shape (T+1, 2n, k) (q[0] unused)."""
+    Ac, Sc, Qc, PT = blocks
+    r1 = z[1:] - np.einsum("ij,tjk->tik", Ac, z[:-1]) + np.einsum("ij,tjk->tik", Sc, q[1:])
+    r2 = q[1:-1] - np.einsum("ij,tjk->tik", Qc, z[1:-1]) - np.einsum("ji,tjk->tik", Ac, q[2:])
+    r3 = q[-1] - PT @ z[-1]
+    worst = max(np.max(np.abs(r1)), np.max(np.abs(r2)) if r2.size else 0.0, np.max(np.abs(r3)))
+    scale = max(np.max(np.abs(z)), np.max(np.abs(q[1:])), 1e-300)
+    mat_scale = max(1.0, *(float(np.max(np.abs(b))) for b in blocks))
+    return float(worst / (scale * mat_scale))
+
+
+def _olse_recursion(game: LQGame, belief: QuadraticCost, Z0: FloatArray,
+                    blocks: tuple[FloatArray, ...]) -> tuple[FloatArray, FloatArray]:
+    """Riccati-like sweep of NOTES.md; returns stacks z, q of shape (T+1, 2n, k)."""
+    Ac, Sc, Qc, PT = blocks
+    T, dim = game.horizon, Ac.shape[0]
+    eye = np.eye(dim)
+    P = np.empty((T + 1, dim, dim))
+    F = np.empty((T, dim, dim))
+    P[T] = PT
+    for t in range(T - 1, -1, -1):
+        F[t] = np.linalg.solve(eye + Sc @ P[t + 1], Ac)
+        Pt = Qc + Ac.T @ P[t + 1] @ F[t]
+        P[t] = 0.5 * (Pt + Pt.T)
+    z = np.empty((T + 1, dim, Z0.shape[1]))
+    z[0] = Z0
+    for t in range(T):
+        z[t + 1] = F[t] @ z[t]
+    q = np.einsum("tij,tjk->tik", P, z)
+    return z, q
+
+
+def _olse_sparse(game: LQGame, Z0: FloatArray,
+                 blocks: tuple[FloatArray, ...]) -> tuple[FloatArray, FloatArray]:
+    """The same TPBVP as one sparse block system in w = [z_1, q_1, ..., z_T, q_T]."""
+    Ac, Sc, Qc, PT = blocks
+    T, d = game.horizon, Ac.shape[0]
+    eye = scipy.sparse.identity(d, format="csr")
+    rows: list[list[Any]] = [[None] * (2 * T) for _ in range(2 * T)]
+
+    def zi(t: int) -> int:  # column block of z_t, t = 1..T
+        return 2 * (t - 1)
+
+    def qi(t: int) -> int:  # column block of q_t
+        return 2 * (t - 1) + 1
+
+    for t in range(T):  # dynamics rows: z_{t+1} + Sc q_{t+1} - Ac z_t = 0
+        r = 2 * t
+        rows[r][zi(t + 1)] = eye
+        rows[r][qi(t + 1)] = scipy.sparse.csr_matrix(Sc)
+        if t >= 1:
+            rows[r][zi(t)] = scipy.sparse.csr_matrix(-Ac)
+    for t in range(1, T):  # costate rows: q_t - Qc z_t - Ac^T q_{t+1} = 0
+        r = 2 * t - 1
+        rows[r][qi(t)] = eye
+        rows[r][zi(t)] = scipy.sparse.csr_matrix(-Qc)
+        rows[r][qi(t + 1)] = scipy.sparse.csr_matrix(-Ac.T)
+    r = 2 * T - 1  # terminal: q_T - P_T z_T = 0
+    rows[r][qi(T)] = eye
+    rows[r][zi(T)] = scipy.sparse.csr_matrix(-PT)
+    K = scipy.sparse.bmat(rows, format="csc")
+    rhs = np.zeros((2 * T * d, Z0.shape[1]))
+    rhs[:d] = Ac @ Z0
+    w = scipy.sparse.linalg.splu(K).solve(rhs).reshape(T, 2, d, Z0.shape[1])
+    z = np.concatenate([Z0[None], w[:, 0]])
+    q = np.concatenate([np.zeros_like(Z0)[None], w[:, 1]])
+    return z, q
+
+
+def olse_batch_maps(game: LQGame, belief: QuadraticCost) -> OLSEMaps:
+    r"""OLSE by the paper's batch formula (App. A), an independent cross-check.
+
+    .. math::
+
+        u^L = -\left[(G^F \hat G + G^L)^\top \bar Q^L (G^F \hat G + G^L) + \bar R^L\right]^{-1}
+        (G^F \hat G + G^L)^\top \bar Q^L (H + G^F \hat H) x_0.
+
+    It squares condition numbers and costs :math:`O(n T^3)`: with an unstable
+    ``A`` it drifts already at moderate T.  Use it to check, not to solve.
+    """
+    T, n = game.horizon, game.n
+    H, GL = prediction_matrices(game.A, game.B_leader, T)
+    _, GF = prediction_matrices(game.A, game.B_follower, T)
+    G_hat, H_hat = follower_response_map(game.A, game.B_leader, game.B_follower, belief, T)
+    QL, RL = _stacked_weights(game.leader, T)
+    Geff = GF @ G_hat + GL
+    L = -np.linalg.solve(Geff.T @ QL @ Geff + RL, Geff.T @ QL @ (H + GF @ H_hat))
+    F = G_hat @ L + H_hat
+    return OLSEMaps(L.reshape(T, game.m_leader, n), F.reshape(T, game.m_follower, n),
+                    "batch", float("nan"))
+
+
+def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
+              method: str = "recursion", Z0: FloatArray | None = None) -> OLSEMaps:
+    r"""The leader's OLSE under ``belief`` as linear maps of :math:`x_0`.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game (its ``follower`` is ignored here: the leader optimizes
+        against ``belief``).
+    belief : QuadraticCost, optional
+        The follower model the leader optimizes against; default the true follower.
+    method : {"recursion", "sparse", "batch"}
+        ``"recursion"`` (default) is the :math:`O(T)` sweep; when its TPBVP
+        residual exceeds :data:`RECURSION_RTOL` it falls back to ``"sparse"``
+        with a :class:`ConditioningWarning`.  ``"batch"`` is the paper's formula.
+
+    Returns
+    -------
+    OLSEMaps
+        ``L[t] @ x0`` is :math:`u^L_t`; ``F[t] @ x0`` the belief-follower's response.
+    """
+    belief = game.check_belief(belief)
+    if method not in OL_METHODS:
+        raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
+    if method == "batch":
+        return olse_batch_maps(game, belief)
+    n = game.n
+    blocks = _tpbvp_blocks(game, belief)
+    if Z0 is None:
+        Z0 = np.vstack([np.eye(n), np.zeros((n, n))])
+    if method == "recursion":
+        with np.errstate(all="ignore"):
+            z, q = _olse_recursion(game, belief, Z0, blocks)
+            residual = _tpbvp_residual(blocks, z, q) if np.all(np.isfinite(q)) else np.inf
+        if not residual <= RECURSION_RTOL:
+            warnings.warn(
+                f"OLSE recursion is ill-conditioned (relative TPBVP residual {residual:.2g} "
+                f"> {RECURSION_RTOL:g}); falling back to the sparse solve",
+                ConditioningWarning, stacklevel=2)
+            method = "sparse"
+    if method == "sparse":
+        z, q = _olse_sparse(game, Z0, blocks)
+        residual = _tpbvp_residual(blocks, z, q)
+    uL, uF = _controls_from_costates(game, belief, q[1:])
+    return OLSEMaps(uL, uF, method, residual)
+
+
+# --------------------------------------------------------------------------
+# Feedback
+# --------------------------------------------------------------------------
+
+def _follower_gain(B_follower: FloatArray, cost: QuadraticCost, VF: FloatArray) -> FloatArray:
+    r""":math:`K^F_t = (R^F + B^{F\\top} V^F_{t+1} B^F)^{-1} B^{F\\top} V^F_{t+1}`."""
+    return np.linalg.solve(cost.R + B_follower.T @ VF @ B_follower, B_follower.T @ VF)
+
+
+def _value_step(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                cost: QuadraticCost, own_gain: FloatArray, V: FloatArray,
+                KL: FloatArray, KF: FloatArray) -> FloatArray:
+    r""":math:`V_t = Q + P_t^\\top V_{t+1} P_t + G^\\top R G` with the player's own gain G."""
+    Acl = A - B_leader @ KL
+    P = (np.eye(A.shape[0]) - B_follower @ KF) @ Acl
+    Vt = cost.Q + P.T @ V @ P + own_gain.T @ cost.R @ own_gain
+    return 0.5 * (Vt + Vt.T)
+
+
+def fse_gains(game: LQGame, belief: QuadraticCost | None = None) -> tuple[FloatArray, FloatArray]:
+    r"""The feedback Stackelberg equilibrium under ``belief`` (paper App. A).
+
+    .. math::
+
+        K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1},\quad
+        E_t = I - B^F K^F_t, \\
+        K^L_t = (B^{L\top} E_t^\top V^L_{t+1} E_t B^L + R^L)^{-1}
+                 B^{L\top} E_t^\top V^L_{t+1} E_t A, \\
+        V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t,\quad
+        V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t,
+
+    with :math:`P_t = E_t (A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`.
+
+    Returns
+    -------
+    K_leader : ndarray, shape (T, m_L, n)
+    K_follower : ndarray, shape (T, m_F, n)
+        The belief-follower's equilibrium gains.
+    """
+    belief = game.check_belief(belief)
+    A, BL, BF, T = game.A, game.B_leader, game.B_follower, game.horizon
+    KL = np.empty((T, game.m_leader, game.n))
+    KF = np.empty((T, game.m_follower, game.n))
+    VL, VF = game.leader.Q_terminal, belief.Q_terminal
+    eye = np.eye(game.n)
+    for t in range(T - 1, -1, -1):
+        KF[t] = _follower_gain(BF, belief, VF)
+        EB = (eye - BF @ KF[t]) @ BL
+        W = EB.T @ VL @ (eye - BF @ KF[t])
+        KL[t] = np.linalg.solve(W @ BL + game.leader.R, W @ A)
+        U = KF[t] @ (A - BL @ KL[t])
+        VL, VF = (_value_step(A, BL, BF, game.leader, KL[t], VL, KL[t], KF[t]),
+                  _value_step(A, BL, BF, belief, U, VF, KL[t], KF[t]))
+    return KL, KF
+
+
+def follower_response_feedback(game: LQGame, K_leader: ArrayLike,
+                               cost: QuadraticCost | None = None) -> FloatArray:
+    r"""The follower's FB best response to an announced leader gain sequence.
+
+    Its own backward recursion with its cost (the TRUE one by default),
+    :math:`V^F_T = Q^F_T`, :math:`K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1}
+    B^{F\top} V^F_{t+1}`, :math:`V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t`.
+    The follower sees the leader's action: :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`.
+
+    Parameters
+    ----------
+    game : LQGame
+    K_leader : array_like, shape (T', m_L, n)
+        Announced gains over the remaining horizon T' (<= T).
+    cost : QuadraticCost, optional
+        Follower cost; default ``game.follower``.
+
+    Returns
+    -------
+    ndarray, shape (T', m_F, n)
+    """
+    cost = game.check_belief(cost, "cost")
+    KL = np.asarray(K_leader, dtype=float)
+    if KL.ndim != 3 or KL.shape[1:] != (game.m_leader, game.n):
+        raise GameError(f"K_leader has shape {KL.shape}, expected (T, {game.m_leader}, {game.n})")
+    A, BL, BF = game.A, game.B_leader, game.B_follower
+    T = KL.shape[0]
+    KF = np.empty((T, game.m_follower, game.n))
+    VF = cost.Q_terminal
+    for t in range(T - 1, -1, -1):
+        KF[t] = _follower_gain(BF, cost, VF)
+        U = KF[t] @ (A - BL @ KL[t])
+        VF = _value_step(A, BL, BF, cost, U, VF, KL[t], KF[t])
+    return KF
+
+
+def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
+                     K_follower: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""Play gains from ``x0``: :math:`x_{t+1} = (I - B^F K^F_t)(A - B^L K^L_t) x_t`."""
+    A, BL, BF = game.A, game.B_leader, game.B_follower
+    T = K_leader.shape[0]
+    x = np.empty((T + 1, game.n))
+    uL = np.empty((T, game.m_leader))
+    uF = np.empty((T, game.m_follower))
+    x[0] = x0
+    for t in range(T):
+        uL[t] = -K_leader[t] @ x[t]
+        pre = A @ x[t] + BL @ uL[t]
+        uF[t] = -K_follower[t] @ pre
+        x[t + 1] = pre + BF @ uF[t]
+    return x, uL, uF
+
+
+# --------------------------------------------------------------------------
+# The backend
+# --------------------------------------------------------------------------
+
+def _finish(game: LQGame, x: FloatArray, uL: FloatArray, uF: FloatArray, info: str,
+            stats: SolverStats, residuals: dict[str, float], KL: FloatArray | None = None,
+            KF: FloatArray | None = None) -> Result:
+    finite = all(np.all(np.isfinite(a)) for a in (x, uL, uF))
+    status = Status.OPTIMAL if finite else Status.SOLVER_ERROR
+    if not finite:
+        warnings.warn("LQ solve produced non-finite numbers; status solver_error",
+                      RuntimeWarning, stacklevel=3)
+        x, uL, uF = (np.full_like(a, np.nan) for a in (x, uL, uF))
+    return Result(x=x, u_leader=uL, u_follower=uF,
+                  leader_cost=game.leader.total(x, uL) if finite else float("nan"),
+                  follower_cost=game.follower.total(x, uF) if finite else float("nan"),
+                  status=status, info=info, K_leader=KL, K_follower=KF,
+                  residuals=residuals, stats=stats)
+
+
+def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
+             belief: QuadraticCost | None = None, method: str = "recursion") -> Result:
+    """Solve an LQ game in closed form; the follower plays its TRUE best response.
+
+    Parameters
+    ----------
+    game : LQGame
+    x0 : array_like, shape (n,)
+    info : {"open_loop", "feedback"}
+    belief : QuadraticCost, optional
+        Follower model the leader optimizes against (default: the truth).
+    method : {"recursion", "sparse", "batch"}
+        OL only: how the OLSE is computed (see :func:`olse_maps`).
+
+    Returns
+    -------
+    Result
+        Residuals: ``follower_stationarity`` (max-abs gradient of the TRUE
+        follower cost in its OL controls, OL only), ``tpbvp`` (relative
+        residual of the leader's optimality system, OL), ``dynamics``.
+    """
+    if info not in INFOS:
+        raise GameError(f"info must be one of {INFOS}, got {info!r}")
+    x0v = game.check_x0(x0)
+    belief = game.check_belief(belief)
+    start = time.perf_counter()
+    if info == OPEN_LOOP:
+        maps = olse_maps(game, belief, method=method)
+        uL = np.einsum("tmn,n->tm", maps.L, x0v)
+        uF = follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
+                                         uL, x0v)
+        x = rollout(game.A, game.B_leader, game.B_follower, x0v, uL, uF)
+        grad = follower_gradient(game.A, game.B_follower, game.follower, x, uF)
+        stats = SolverStats("lq", method=maps.method, raw_status="closed_form",
+                            solve_time=time.perf_counter() - start)
+        res = {"follower_stationarity": float(np.max(np.abs(grad))), "tpbvp": maps.residual,
+               "dynamics": 0.0}
+        return _finish(game, x, uL, uF, info, stats, res)
+    KL, _ = fse_gains(game, belief)
+    KF = follower_response_feedback(game, KL)
+    x, uL, uF = feedback_rollout(game, x0v, KL, KF)
+    stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form",
+                        solve_time=time.perf_counter() - start)
+    return _finish(game, x, uL, uF, info, stats, {"dynamics": 0.0}, KL, KF)
+
+
+class LQBackend:
+    """Closed-form backend for :class:`~stackopt.LQGame` (OL and FB)."""
+
+    name = "lq"
+    required_modules: tuple[str, ...] = ()
+    extra = ""
+
+    def accepts(self, game: Any, info: str) -> bool:
+        """LQ games under either information structure."""
+        return isinstance(game, LQGame) and info in INFOS
+
+    def solve(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
+              **options: Any) -> Result:
+        """See :func:`solve_lq`; ``options`` may hold ``method``."""
+        if not isinstance(game, LQGame):
+            raise GameError(f"the lq backend needs an LQGame, got {type(game).__name__}")
+        return solve_lq(game, x0, info=info, belief=belief, **options)

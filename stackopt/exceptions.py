@@ -1,0 +1,19 @@
+"""Exception hierarchy of stackopt (qpsolvers-style: one base, few leaves)."""
+
+from __future__ import annotations
+
+
+class StackoptError(Exception):
+    """Base class of every error raised by stackopt."""
+
+
+class GameError(StackoptError, ValueError):
+    """A game, cost or argument is malformed; the message names the culprit."""
+
+
+class BackendNotFound(StackoptError, LookupError):
+    """An unknown backend was requested, or its optional package is missing."""
+
+
+class BackendError(StackoptError, RuntimeError):
+    """A backend raised an exception of its own; wrapped with its context."""

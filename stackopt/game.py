@@ -1,0 +1,302 @@
+"""Game definitions: linear dynamics, quadratic costs, LQ games (no solving).
+
+Validation follows one rule: every fault raises :class:`~stackopt.GameError`
+(a ``ValueError``) whose message names the argument and the fault, e.g.
+``"follower.R is not positive definite (smallest eigenvalue -0.3)"``.
+"""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .exceptions import GameError
+
+FloatArray = NDArray[np.float64]
+
+# Relative tolerance of the symmetry and semidefiniteness checks: a matrix
+# that is PSD up to round-off (e.g. built as L L^T) must be accepted.
+_SYM_RTOL = 1e-10
+_PSD_RTOL = 1e-10
+
+
+def as_matrix(value: ArrayLike, name: str, *, column: bool = False) -> FloatArray:
+    """Convert a scalar, list or array to a finite 2-D float array.
+
+    Parameters
+    ----------
+    value : array_like
+        A scalar (read as 1x1), a 1-D sequence (read as a column when
+        ``column`` is true, else as a row), or a 2-D array.
+    name : str
+        The argument's name, used in error messages.
+    column : bool
+        Read a 1-D input as a column vector (input matrices ``B``).
+
+    Returns
+    -------
+    ndarray
+        A new float64 2-D array.
+    """
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise GameError(f"{name} must be numeric ({exc})") from None
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1:
+        arr = arr.reshape(-1, 1) if column else arr.reshape(1, -1)
+    elif arr.ndim != 2:
+        raise GameError(f"{name} must be a matrix, got an array with {arr.ndim} dimensions")
+    if arr.size == 0:
+        raise GameError(f"{name} is empty")
+    if not np.all(np.isfinite(arr)):
+        raise GameError(f"{name} has non-finite entries (NaN or inf)")
+    return arr
+
+
+def as_vector(value: ArrayLike, name: str, size: int | None = None) -> FloatArray:
+    """Convert a scalar or sequence to a finite 1-D float array of ``size``."""
+    try:
+        arr = np.array(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise GameError(f"{name} must be numeric ({exc})") from None
+    if size is not None and arr.shape != (size,):
+        raise GameError(f"{name} has {arr.size} entries, expected {size}")
+    if not np.all(np.isfinite(arr)):
+        raise GameError(f"{name} has non-finite entries (NaN or inf)")
+    return arr
+
+
+def check_square(mat: FloatArray, name: str, size: int) -> None:
+    """Raise unless ``mat`` is ``size`` x ``size``."""
+    if mat.shape != (size, size):
+        raise GameError(f"{name} has shape {mat.shape}, expected ({size}, {size})")
+
+
+def check_symmetric(mat: FloatArray, name: str) -> None:
+    """Raise unless ``mat`` is symmetric up to round-off."""
+    scale = max(1.0, float(np.max(np.abs(mat))))
+    asym = float(np.max(np.abs(mat - mat.T)))
+    if asym > _SYM_RTOL * scale:
+        raise GameError(f"{name} is not symmetric (max |M - M^T| = {asym:.3g})")
+
+
+def smallest_eigenvalue(mat: FloatArray) -> float:
+    """Smallest eigenvalue of the symmetric part of ``mat``."""
+    return float(np.linalg.eigvalsh(0.5 * (mat + mat.T))[0])
+
+
+def check_definite(mat: FloatArray, name: str, *, strict: bool) -> None:
+    """Raise unless ``mat`` is positive (semi)definite."""
+    lam = smallest_eigenvalue(mat)
+    scale = max(1.0, float(np.max(np.abs(mat))))
+    if strict and lam <= 0.0:
+        raise GameError(f"{name} is not positive definite (smallest eigenvalue {lam:.3g})")
+    if not strict and lam < -_PSD_RTOL * scale:
+        raise GameError(f"{name} is not positive semidefinite (smallest eigenvalue {lam:.3g})")
+
+
+@dataclass(frozen=True, eq=False)
+class QuadraticCost:
+    r"""A player's quadratic cost (paper App. A).
+
+    .. math::
+
+        J_{0:T} = x_T^\top Q_T x_T + \sum_{t=0}^{T-1} x_t^\top Q x_t + u_t^\top R u_t
+
+    A player's cost holds its own control only.
+
+    Parameters
+    ----------
+    Q : array_like, shape (n, n)
+        Stage state weight, symmetric positive semidefinite.
+    R : array_like, shape (m, m)
+        Control weight, symmetric positive definite (strict convexity,
+        the paper's Assumption 1).
+    Q_terminal : array_like, shape (n, n), optional
+        Terminal weight :math:`Q_T`; defaults to ``Q`` as in the paper.
+
+    Notes
+    -----
+    Scalars and lists are accepted where a 1x1 or vector is meant.  At
+    construction the entries are converted and checked for finiteness;
+    the checks against a game (shapes, symmetry, definiteness) run when the
+    cost is attached to one (:class:`LQGame` for ``leader``/``follower``,
+    :func:`stackopt.solve` for a ``belief``), so that the messages name the
+    cost's role, e.g. ``"follower.R is not positive definite"``.
+    """
+
+    Q: FloatArray
+    R: FloatArray
+    Q_terminal: FloatArray = field(default=None)  # type: ignore[arg-type]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "Q", as_matrix(self.Q, "Q"))
+        object.__setattr__(self, "R", as_matrix(self.R, "R"))
+        qt = self.Q if self.Q_terminal is None else as_matrix(self.Q_terminal, "Q_terminal")
+        object.__setattr__(self, "Q_terminal", qt)
+
+    def validate(self, name: str, n: int, m: int) -> None:
+        """Check shapes and definiteness against state size ``n`` and control size ``m``.
+
+        Parameters
+        ----------
+        name : str
+            The cost's role, the prefix of every message (``"follower"``).
+        n, m : int
+            State and control dimensions.
+
+        Raises
+        ------
+        GameError
+            Naming ``name.Q``, ``name.R`` or ``name.Q_terminal`` and the fault.
+        """
+        for attr, size, strict in (("Q", n, False), ("Q_terminal", n, False), ("R", m, True)):
+            mat = getattr(self, attr)
+            check_square(mat, f"{name}.{attr}", size)
+            check_symmetric(mat, f"{name}.{attr}")
+            check_definite(mat, f"{name}.{attr}", strict=strict)
+
+    def segment(self, x: ArrayLike, u: ArrayLike, start: int = 0,
+                stop: int | None = None) -> float:
+        r"""Segment cost :math:`J_{a:b}` along a trajectory.
+
+        Sums the stages ``start .. stop-1`` and adds the terminal term
+        :math:`x_T^\top Q_T x_T` iff ``stop == T`` (the paper's
+        :math:`J_{\tau:T}`); ``J_{0:\tau-1}`` is ``segment(x, u, 0, tau)``.
+
+        Parameters
+        ----------
+        x : array_like, shape (T+1, n)
+            State trajectory.
+        u : array_like, shape (T, m)
+            This player's controls.
+        start, stop : int
+            Segment bounds, ``0 <= start <= stop <= T``; ``stop`` defaults to T.
+        """
+        xa = np.asarray(x, dtype=float)
+        ua = np.asarray(u, dtype=float).reshape(xa.shape[0] - 1, -1)
+        T = ua.shape[0]
+        stop = T if stop is None else stop
+        if not 0 <= start <= stop <= T:
+            raise GameError(f"segment bounds must satisfy 0 <= start <= stop <= {T}, got "
+                            f"start={start}, stop={stop}")
+        xs, us = xa[start:stop], ua[start:stop]
+        total = float(np.einsum("ti,ij,tj->", xs, self.Q, xs))
+        total += float(np.einsum("ti,ij,tj->", us, self.R, us))
+        if stop == T:
+            total += float(xa[T] @ self.Q_terminal @ xa[T])
+        return total
+
+    def total(self, x: ArrayLike, u: ArrayLike) -> float:
+        """Total cost :math:`J_{0:T}` along a trajectory."""
+        return self.segment(x, u)
+
+
+def _check_horizon(horizon: Any) -> int:
+    if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral):
+        raise GameError(f"horizon must be an integer >= 1, got {horizon!r}")
+    if int(horizon) < 1:
+        raise GameError(f"horizon must be an integer >= 1, got {horizon}")
+    return int(horizon)
+
+
+@dataclass(frozen=True, eq=False)
+class LQGame:
+    r"""A two-player LQ Stackelberg game with time-invariant linear dynamics.
+
+    .. math::
+
+        x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t, \qquad t = 0, \dots, T-1.
+
+    Parameters
+    ----------
+    A : array_like, shape (n, n)
+        State matrix (may be unstable).
+    B_leader, B_follower : array_like, shape (n, m_L) and (n, m_F)
+        Input matrices; a 1-D sequence is read as a column.
+    leader : QuadraticCost
+        The leader's cost.
+    follower : QuadraticCost
+        The follower's TRUE cost: the follower always plays its best
+        response with it, whatever the leader believes.
+    horizon : int
+        :math:`T \ge 1`.
+
+    Raises
+    ------
+    GameError
+        On any malformed argument, naming it and the fault.
+    """
+
+    A: FloatArray
+    B_leader: FloatArray
+    B_follower: FloatArray
+    leader: QuadraticCost
+    follower: QuadraticCost
+    horizon: int
+
+    def __post_init__(self) -> None:
+        A = as_matrix(self.A, "A")
+        if A.shape[0] != A.shape[1]:
+            raise GameError(f"A must be square, got shape {A.shape}")
+        n = A.shape[0]
+        object.__setattr__(self, "A", A)
+        for attr in ("B_leader", "B_follower"):
+            B = as_matrix(getattr(self, attr), attr, column=True)
+            if B.shape[0] != n:
+                raise GameError(f"{attr} has {B.shape[0]} rows, expected n = {n} (rows of A)")
+            object.__setattr__(self, attr, B)
+        for role, m in (("leader", self.m_leader), ("follower", self.m_follower)):
+            cost = getattr(self, role)
+            if not isinstance(cost, QuadraticCost):
+                raise GameError(f"{role} must be a QuadraticCost, got {type(cost).__name__}")
+            cost.validate(role, n, m)
+        object.__setattr__(self, "horizon", _check_horizon(self.horizon))
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return int(self.A.shape[0])
+
+    @property
+    def m_leader(self) -> int:
+        """Leader control dimension."""
+        return int(self.B_leader.shape[1])
+
+    @property
+    def m_follower(self) -> int:
+        """Follower control dimension."""
+        return int(self.B_follower.shape[1])
+
+    def with_horizon(self, horizon: int) -> LQGame:
+        """The same game over another horizon (e.g. the remainder after an update)."""
+        return LQGame(self.A, self.B_leader, self.B_follower, self.leader, self.follower, horizon)
+
+    def remaining(self, start: int) -> LQGame:
+        """The game on the remaining horizon ``[start, T]`` (re-planning at ``start``)."""
+        if not 0 <= start < self.horizon:
+            raise GameError(f"start must be in 0..{self.horizon - 1}, got {start}")
+        return self.with_horizon(self.horizon - start)
+
+    def with_follower(self, follower: QuadraticCost) -> LQGame:
+        """The same game with another follower cost (e.g. a belief taken as truth)."""
+        return LQGame(self.A, self.B_leader, self.B_follower, self.leader, follower, self.horizon)
+
+    def check_belief(self, belief: QuadraticCost | None, name: str = "belief") -> QuadraticCost:
+        """Return ``belief`` (default: the true follower) after checking it fits the game."""
+        if belief is None:
+            return self.follower
+        if not isinstance(belief, QuadraticCost):
+            raise GameError(f"{name} must be a QuadraticCost, got {type(belief).__name__}")
+        belief.validate(name, self.n, self.m_follower)
+        return belief
+
+    def check_x0(self, x0: ArrayLike) -> FloatArray:
+        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
+        return as_vector(x0, "x0", self.n)

@@ -1,0 +1,160 @@
+"""Result containers: status codes, solver statistics and trajectories."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class Status(str, enum.Enum):
+    """Outcome of a solve, on cvxpy's vocabulary.
+
+    A backend maps its own raw codes onto these through one ``STATUS_MAP``
+    with ``solver_error`` as the fallback; the raw code is kept in
+    :attr:`SolverStats.raw_status`.
+    """
+
+    OPTIMAL = "optimal"
+    OPTIMAL_INACCURATE = "optimal_inaccurate"
+    INFEASIBLE = "infeasible"
+    UNBOUNDED = "unbounded"
+    USER_LIMIT = "user_limit"
+    SOLVER_ERROR = "solver_error"
+
+    @property
+    def ok(self) -> bool:
+        """Whether the numbers of the result can be used."""
+        return self in (Status.OPTIMAL, Status.OPTIMAL_INACCURATE)
+
+
+@dataclass
+class SolverStats:
+    """What the numerical solver reported.
+
+    Attributes
+    ----------
+    backend : str
+        Name of the backend that produced the result.
+    method : str
+        The formulation or algorithm inside the backend (e.g. ``"recursion"``).
+    raw_status : str
+        The solver's own status code or message, unchanged.
+    iterations : int or None
+        Iterations of the underlying solver, where it has any.
+    solve_time : float
+        Wall-clock seconds of the solve.
+    extra : dict
+        Anything else the backend reports.
+    """
+
+    backend: str
+    method: str = ""
+    raw_status: str = ""
+    iterations: int | None = None
+    solve_time: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Result:
+    """A realized play of the game.
+
+    The leader announces a strategy computed under its belief; the follower
+    plays its TRUE best response to it.  ``x``, ``u_leader`` and
+    ``u_follower`` are what really happens.
+
+    Attributes
+    ----------
+    x : ndarray, shape (T+1, n)
+        State trajectory.
+    u_leader, u_follower : ndarray, shape (T, m_L) and (T, m_F)
+        Realized controls.
+    leader_cost, follower_cost : float
+        Total costs :math:`J^i_{0:T}` (including the constant :math:`x_0`
+        stage term), each with the player's TRUE cost.
+    status : Status
+        Outcome of the solve; the numbers are NaN unless ``status.ok``.
+    info : str
+        ``"open_loop"`` or ``"feedback"``.
+    K_leader, K_follower : ndarray or None, shape (T, m_L, n) and (T, m_F, n)
+        Feedback gains (feedback information only):
+        :math:`u^L_t = -K^L_t x_t`, :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`.
+    residuals : dict
+        Backend-independent optimality residuals (max-abs), see each backend.
+    stats : SolverStats
+        Solver report.
+    """
+
+    x: FloatArray
+    u_leader: FloatArray
+    u_follower: FloatArray
+    leader_cost: float
+    follower_cost: float
+    status: Status
+    info: str
+    K_leader: FloatArray | None = None
+    K_follower: FloatArray | None = None
+    residuals: dict[str, float] = field(default_factory=dict)
+    stats: SolverStats = field(default_factory=lambda: SolverStats(backend=""))
+
+    def __repr__(self) -> str:
+        T = self.u_leader.shape[0]
+        return (
+            f"Result(info={self.info!r}, status={self.status.value!r}, T={T}, "
+            f"leader_cost={self.leader_cost:.6g}, follower_cost={self.follower_cost:.6g}, "
+            f"backend={self.stats.backend!r})"
+        )
+
+
+@dataclass
+class SimulationResult:
+    """A play with belief updates (paper Sec. III-B).
+
+    Attributes
+    ----------
+    x, u_leader, u_follower : ndarray
+        The composite realized trajectory and controls.
+    leader_cost, follower_cost : float
+        Total costs over :math:`[0, T]` with the TRUE costs.
+    segment_costs : ndarray, shape (K,)
+        Leader cost of each segment between updates; the last holds the
+        terminal term.  They add up to ``leader_cost``.
+    beliefs : list
+        The follower model assumed on each segment.
+    update_times : ndarray of int, shape (K,)
+        Start of each segment (``update_times[0] == 0``).
+    status : Status
+        Worst status over the segment solves.
+    info : str
+        ``"open_loop"`` or ``"feedback"``.
+    K_leader, K_follower : ndarray or None
+        Realized gains (feedback only), shapes (T, m_L, n) and (T, m_F, n).
+    segments : list of Result
+        The per-update solves (each over its remaining horizon).
+    """
+
+    x: FloatArray
+    u_leader: FloatArray
+    u_follower: FloatArray
+    leader_cost: float
+    follower_cost: float
+    segment_costs: FloatArray
+    beliefs: list[Any]
+    update_times: NDArray[np.int_]
+    status: Status
+    info: str
+    K_leader: FloatArray | None = None
+    K_follower: FloatArray | None = None
+    segments: list[Result] = field(default_factory=list)
+
+    def __repr__(self) -> str:
+        return (
+            f"SimulationResult(info={self.info!r}, status={self.status.value!r}, "
+            f"update_times={self.update_times.tolist()}, leader_cost={self.leader_cost:.6g})"
+        )

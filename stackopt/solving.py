@@ -1,0 +1,66 @@
+"""The unified entry point: :func:`solve` over every registered backend."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from numpy.typing import ArrayLike
+
+from .backends import Backend, available_backends, get_backend
+from .exceptions import GameError
+from .result import Result
+
+INFOS = ("open_loop", "feedback")
+
+
+def solve(game: Any, x0: ArrayLike, info: str = "open_loop", backend: str | Backend = "lq",
+          belief: Any = None, **options: Any) -> Result:
+    """Solve a Stackelberg game: the leader plans under ``belief``, the follower plays its BR.
+
+    Parameters
+    ----------
+    game : LQGame or ConvexGame
+        The game; its ``follower`` is the follower's TRUE cost.
+    x0 : array_like, shape (n,)
+        Initial state.
+    info : {"open_loop", "feedback"}
+        Information structure: OLSE (controls announced at t = 0) or FSE
+        (gains :math:`u^L_t = -K^L_t x_t`).
+    backend : str or Backend
+        A registry name (see :func:`available_backends`) or a backend instance.
+    belief : optional
+        The follower model the leader optimizes against, of the same kind as
+        ``game.follower``; default: the true follower.
+    **options
+        Passed to the backend unchanged (e.g. ``method="sparse"`` for ``"lq"``).
+
+    Returns
+    -------
+    Result
+        ``x`` (T+1, n), ``u_leader`` (T, m_L), ``u_follower`` (T, m_F),
+        ``leader_cost``, ``follower_cost``, ``status``; FB results also carry
+        ``K_leader`` and ``K_follower``.  A failed solve returns its status
+        (with a warning); only a malformed game or a missing backend raises.
+
+    Examples
+    --------
+    >>> import stackopt as so
+    >>> game = so.LQGame(A=1.7, B_leader=1.4, B_follower=0.5,
+    ...                  leader=so.QuadraticCost(16, 17), follower=so.QuadraticCost(7, 19),
+    ...                  horizon=5)
+    >>> res = so.solve(game, x0=7.6)
+    >>> round(float(res.u_leader[0, 0]), 2)
+    -4.6
+    """
+    if info not in INFOS:
+        raise GameError(f"info must be one of {INFOS}, got {info!r}")
+    impl = get_backend(backend)
+    if not impl.accepts(game, info):
+        hint = ""
+        if info == "feedback":
+            hint = "; feedback information is solved in closed form for LQGame: backend='lq'"
+        raise GameError(
+            f"backend {impl.name!r} cannot solve a {type(game).__name__} with info={info!r}"
+            f"{hint} (installed backends: {', '.join(available_backends())})"
+        )
+    return impl.solve(game, x0, info=info, belief=belief, **options)
