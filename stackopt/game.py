@@ -7,6 +7,7 @@ Validation follows one rule: every fault raises :class:`~stackopt.GameError`
 
 from __future__ import annotations
 
+import functools
 import numbers
 from dataclasses import dataclass, field
 from typing import Any
@@ -140,6 +141,9 @@ class QuadraticCost:
         object.__setattr__(self, "R", as_matrix(self.R, "R"))
         qt = self.Q if self.Q_terminal is None else as_matrix(self.Q_terminal, "Q_terminal")
         object.__setattr__(self, "Q_terminal", qt)
+        for mat in (self.Q, self.R, self.Q_terminal):
+            mat.flags.writeable = False  # frozen for real: validation results are cached
+        object.__setattr__(self, "_validated", set())
 
     def validate(self, name: str, n: int, m: int) -> None:
         """Check shapes and definiteness against state size ``n`` and control size ``m``.
@@ -156,11 +160,22 @@ class QuadraticCost:
         GameError
             Naming ``name.Q``, ``name.R`` or ``name.Q_terminal`` and the fault.
         """
+        validated: set[tuple[int, int]] = self._validated  # type: ignore[attr-defined]
+        if (n, m) in validated:  # the arrays are read-only, so a passed check stays passed
+            return
         for attr, size, strict in (("Q", n, False), ("Q_terminal", n, False), ("R", m, True)):
             mat = getattr(self, attr)
             check_square(mat, f"{name}.{attr}", size)
             check_symmetric(mat, f"{name}.{attr}")
             check_definite(mat, f"{name}.{attr}", strict=strict)
+        validated.add((n, m))
+
+    @functools.cached_property
+    def R_inverse(self) -> FloatArray:
+        """:math:`R^{-1}` (cached: the arrays are read-only)."""
+        inv = np.asarray(np.linalg.inv(self.R), dtype=np.float64)
+        inv.flags.writeable = False
+        return inv
 
     def segment(self, x: ArrayLike, u: ArrayLike, start: int = 0,
                 stop: int | None = None) -> float:
@@ -287,6 +302,16 @@ class LQGame:
     def with_follower(self, follower: QuadraticCost) -> LQGame:
         """The same game with another follower cost (e.g. a belief taken as truth)."""
         return LQGame(self.A, self.B_leader, self.B_follower, self.leader, follower, self.horizon)
+
+    def leader_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
+                    start: int = 0, stop: int | None = None) -> float:
+        """Leader segment cost :math:`J^L_{start:stop}` (``u_follower`` unused)."""
+        return self.leader.segment(x, u_leader, start, stop)
+
+    def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
+                      start: int = 0, stop: int | None = None) -> float:
+        """TRUE follower segment cost :math:`J^F_{start:stop}` (``u_leader`` unused)."""
+        return self.follower.segment(x, u_follower, start, stop)
 
     def check_belief(self, belief: QuadraticCost | None, name: str = "belief") -> QuadraticCost:
         """Return ``belief`` (default: the true follower) after checking it fits the game."""

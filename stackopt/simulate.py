@@ -102,12 +102,12 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
             KF[start:stop] = seg.K_follower[:steps]
         x_now = x[stop]
     done = status.ok
-    seg_costs = np.array([game.leader.segment(x, uL, a, b) if done else np.nan
+    seg_costs = np.array([game.leader_cost(x, uL, uF, a, b) if done else np.nan
                           for a, b in zip(bounds[:-1], bounds[1:])])
     return SimulationResult(
         x=x, u_leader=uL, u_follower=uF,
         leader_cost=float(seg_costs.sum()),
-        follower_cost=game.follower.total(x, uF) if done else float("nan"),
+        follower_cost=game.follower_cost(x, uL, uF) if done else float("nan"),
         segment_costs=seg_costs, beliefs=beliefs, update_times=times, status=status,
         info=info, K_leader=KL, K_follower=KF, segments=segments)
 

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.lapack
 import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
@@ -61,6 +62,9 @@ OL_METHODS = ("recursion", "sparse", "batch")
 #: Relative TPBVP residual above which the O(T) recursion is deemed
 #: ill-conditioned and the sparse solve takes over (with a warning).
 RECURSION_RTOL = 1e-9
+
+
+_gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
 
 
 class ConditioningWarning(UserWarning):
@@ -231,15 +235,25 @@ class OLSEMaps:
     residual: float
 
 
+def _inv_R_Bt(cost: QuadraticCost, B: FloatArray) -> FloatArray:
+    r""":math:`R^{-1} B^\top` from the cost's cached inverse."""
+    return cost.R_inverse @ B.T
+
+
 def _tpbvp_blocks(game: LQGame, belief: QuadraticCost) -> tuple[FloatArray, ...]:
+    """The TPBVP blocks (A_c, S_c, Q_c, P_T) of the module docstring."""
     n = game.n
-    SL = game.B_leader @ np.linalg.solve(game.leader.R, game.B_leader.T)
-    SF = game.B_follower @ np.linalg.solve(belief.R, game.B_follower.T)
-    Z = np.zeros((n, n))
-    Ac = np.block([[game.A, Z], [Z, game.A]])
-    Sc = np.block([[SL, SF], [SF, Z]])
-    Qc = np.block([[game.leader.Q, belief.Q], [belief.Q, Z]])
-    PT = np.block([[game.leader.Q_terminal, belief.Q_terminal], [belief.Q_terminal, Z]])
+    SL = game.B_leader @ _inv_R_Bt(game.leader, game.B_leader)
+    SF = game.B_follower @ _inv_R_Bt(belief, game.B_follower)
+    Ac = np.zeros((2 * n, 2 * n))
+    Ac[:n, :n] = Ac[n:, n:] = game.A
+    Sc = np.zeros((2 * n, 2 * n))
+    Sc[:n, :n], Sc[:n, n:], Sc[n:, :n] = SL, SF, SF
+    Qc = np.zeros((2 * n, 2 * n))
+    Qc[:n, :n], Qc[:n, n:], Qc[n:, :n] = game.leader.Q, belief.Q, belief.Q
+    PT = np.zeros((2 * n, 2 * n))
+    PT[:n, :n], PT[:n, n:], PT[n:, :n] = game.leader.Q_terminal, belief.Q_terminal, \
+        belief.Q_terminal
     return Ac, Sc, Qc, PT
 
 
@@ -247,21 +261,24 @@ def _controls_from_costates(game: LQGame, belief: QuadraticCost,
                             q_next: FloatArray) -> tuple[FloatArray, FloatArray]:
     """u^L_t, u^F_t from q_{t+1} = [lambda; p], for a stack (T, 2n, k)."""
     n = game.n
-    lam, p = q_next[:, :n], q_next[:, n:]
-    KL = np.linalg.solve(game.leader.R, game.B_leader.T)
-    KF = np.linalg.solve(belief.R, game.B_follower.T)
-    return -np.einsum("mi,tik->tmk", KL, lam), -np.einsum("mi,tik->tmk", KF, p)
+    KL = _inv_R_Bt(game.leader, game.B_leader)
+    KF = _inv_R_Bt(belief, game.B_follower)
+    return -(KL @ q_next[:, :n]), -(KF @ q_next[:, n:])
 
 
 def _tpbvp_residual(blocks: tuple[FloatArray, ...], z: FloatArray, q: FloatArray) -> float:
-    """Relative residual of the TPBVP at stacks z, q of shape (T+1, 2n, k) (q[0] unused)."""
+    """Relative residual of the TPBVP at stacks z, q of shape (T+1, 2n, k) (q[0] unused).
+
+    This is the recursion's conditioning check: a backward-stable solve of a
+    well-conditioned system leaves a residual near machine precision.
+    """
     Ac, Sc, Qc, PT = blocks
-    r1 = z[1:] - np.einsum("ij,tjk->tik", Ac, z[:-1]) + np.einsum("ij,tjk->tik", Sc, q[1:])
-    r2 = q[1:-1] - np.einsum("ij,tjk->tik", Qc, z[1:-1]) - np.einsum("ji,tjk->tik", Ac, q[2:])
+    r1 = z[1:] - Ac @ z[:-1] + Sc @ q[1:]
+    r2 = q[1:-1] - Qc @ z[1:-1] - Ac.T @ q[2:]
     r3 = q[-1] - PT @ z[-1]
-    worst = max(np.max(np.abs(r1)), np.max(np.abs(r2)) if r2.size else 0.0, np.max(np.abs(r3)))
-    scale = max(np.max(np.abs(z)), np.max(np.abs(q[1:])), 1e-300)
-    mat_scale = max(1.0, *(float(np.max(np.abs(b))) for b in blocks))
+    worst = max(np.abs(r1).max(), np.abs(r2).max() if r2.size else 0.0, np.abs(r3).max())
+    scale = max(np.abs(z).max(), np.abs(q[1:]).max(), 1e-300)
+    mat_scale = max(1.0, np.abs(Ac).max(), np.abs(Sc).max(), np.abs(Qc).max(), np.abs(PT).max())
     return float(worst / (scale * mat_scale))
 
 
@@ -271,18 +288,28 @@ def _olse_recursion(game: LQGame, belief: QuadraticCost, Z0: FloatArray,
     Ac, Sc, Qc, PT = blocks
     T, dim = game.horizon, Ac.shape[0]
     eye = np.eye(dim)
+    AcT = Ac.T.copy()
     P = np.empty((T + 1, dim, dim))
     F = np.empty((T, dim, dim))
     P[T] = PT
+    # LAPACK gesv directly: at n = 8, numpy.linalg.solve's overhead would double
+    # the cost of the 2n x 2n solve.  P_t is symmetric in exact arithmetic; it
+    # is not re-symmetrized (the TPBVP residual below checks the outcome).
     for t in range(T - 1, -1, -1):
-        F[t] = np.linalg.solve(eye + Sc @ P[t + 1], Ac)
-        Pt = Qc + Ac.T @ P[t + 1] @ F[t]
-        P[t] = 0.5 * (Pt + Pt.T)
+        M = Sc @ P[t + 1]
+        M += eye
+        _, _, Ft, info = _gesv(M, Ac)
+        if info != 0:  # exactly singular: the residual check sends us to the fallback
+            Ft = np.full_like(Ac, np.nan)
+        F[t] = Ft
+        Pt = AcT @ (P[t + 1] @ Ft)
+        Pt += Qc
+        P[t] = Pt
     z = np.empty((T + 1, dim, Z0.shape[1]))
     z[0] = Z0
     for t in range(T):
         z[t + 1] = F[t] @ z[t]
-    q = np.einsum("tij,tjk->tik", P, z)
+    q = P @ z
     return z, q
 
 
@@ -362,10 +389,15 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
         residual exceeds :data:`RECURSION_RTOL` it falls back to ``"sparse"``
         with a :class:`ConditioningWarning`.  ``"batch"`` is the paper's formula.
 
+    Z0 : ndarray, shape (2n, k), optional
+        Initial augmented states :math:`[x_0; \\mu_0 = 0]`, one per column;
+        default :math:`[I; 0]`, which yields the maps themselves.
+
     Returns
     -------
     OLSEMaps
-        ``L[t] @ x0`` is :math:`u^L_t`; ``F[t] @ x0`` the belief-follower's response.
+        ``L[t] @ x0`` is :math:`u^L_t`; ``F[t] @ x0`` the belief-follower's
+        response (with ``Z0`` given: one column per initial state instead).
     """
     belief = game.check_belief(belief)
     if method not in OL_METHODS:
@@ -391,6 +423,27 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
         residual = _tpbvp_residual(blocks, z, q)
     uL, uF = _controls_from_costates(game, belief, q[1:])
     return OLSEMaps(uL, uF, method, residual)
+
+
+def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = None, *,
+                  method: str = "recursion") -> tuple[FloatArray, OLSEMaps]:
+    """The OLSE leader plan from one initial state (cheaper than the full maps).
+
+    Returns
+    -------
+    u_leader : ndarray, shape (T, m_L)
+    maps : OLSEMaps
+        With ``L`` and ``F`` of shape (T, m, 1): the plan and the
+        belief-follower's response for this ``x0`` (method and residual as in
+        :func:`olse_maps`).
+    """
+    x0v = game.check_x0(x0)
+    if method == "batch":
+        maps = olse_maps(game, belief, method="batch")
+        return np.einsum("tmn,n->tm", maps.L, x0v), maps
+    Z0 = np.concatenate([x0v, np.zeros(game.n)])[:, None]
+    maps = olse_maps(game, belief, method=method, Z0=Z0)
+    return maps.L[:, :, 0], maps
 
 
 # --------------------------------------------------------------------------
@@ -549,8 +602,7 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
     belief = game.check_belief(belief)
     start = time.perf_counter()
     if info == OPEN_LOOP:
-        maps = olse_maps(game, belief, method=method)
-        uL = np.einsum("tmn,n->tm", maps.L, x0v)
+        uL, maps = olse_controls(game, x0v, belief, method=method)
         uF = follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
                                          uL, x0v)
         x = rollout(game.A, game.B_leader, game.B_follower, x0v, uL, uF)

@@ -1,0 +1,711 @@
+r"""General convex games: linear (time-varying) dynamics, convex costs, constraints.
+
+A :class:`ConvexGame` is the open-loop Stackelberg game
+
+.. math::
+
+    x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t, \qquad t = 0, \dots, T-1,
+
+    J^i = \phi^i(x_T) + \sum_{t=0}^{T-1} \ell^i_t(x_t, u^L_t, u^F_t),
+
+where each player ``i`` has a :class:`PlayerModel`: a stage cost
+:math:`\ell^i_t` and a terminal cost :math:`\phi^i` written as Python
+functions of CasADi symbols, and optional constraints on its OWN control
+at every stage :math:`t = 0, \dots, T-1`:
+
+.. math::
+
+    \underline u^i \le u^i_t \le \overline u^i, \qquad
+    C_x x_t + C_u u^i_t \le d \ (\text{or} = d), \qquad
+    g^i(x_t, u^i_t, t) \le 0 \ (\text{convex}), \qquad
+    h^i(x_t, u^i_t, t) = 0 \ (\text{affine}).
+
+The follower minimizes :math:`J^F` over its controls given the leader's
+whole announced plan; the leader minimizes :math:`J^L` anticipating that
+best response (computed under a *belief*: another :class:`PlayerModel`
+of the same kind as the true follower).
+
+This module only defines and validates games; it never imports a solver.
+Numeric cost evaluation of a non-quadratic model calls its functions with
+:class:`casadi.DM` arguments (casadi is imported lazily, only then).
+"""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .exceptions import GameError
+from .game import LQGame, QuadraticCost, as_matrix, as_vector
+
+FloatArray = NDArray[np.float64]
+
+#: ``stage_cost(x_t, u_leader_t, u_follower_t, t) -> scalar``.
+StageCost = Callable[[Any, Any, Any, int], Any]
+#: ``terminal_cost(x_T) -> scalar``.
+TerminalCost = Callable[[Any], Any]
+#: ``g(x_t, u_own_t, t) -> vector`` (``<= 0``) or ``h(...) -> vector`` (``== 0``).
+ConstraintFunction = Callable[[Any, Any, int], Any]
+
+ROLES = ("leader", "follower")
+
+
+def _check_int(value: Any, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise GameError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _bound_vector(value: ArrayLike | None, name: str, sign: float) -> FloatArray | None:
+    """A bound vector: ``sign * inf`` entries mean "no bound"; NaN, ``-sign * inf`` are faults."""
+    if value is None:
+        return None
+    try:
+        arr = np.array(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise GameError(f"{name} must be numeric ({exc})") from None
+    if np.any(np.isnan(arr)):
+        raise GameError(f"{name} has NaN entries")
+    if np.any(arr == -sign * np.inf):
+        side = "lower" if sign < 0 else "upper"
+        raise GameError(f"{name} has {'+' if sign < 0 else '-'}inf entries (an infeasible "
+                        f"{side} bound); use {'-' if sign < 0 else '+'}inf for 'no bound'")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class LinearConstraint:
+    r"""Affine stage constraint on a player's own control, at every stage.
+
+    .. math::
+
+        C_x x_t + C_u u_t \le d \quad (\text{or } = d \text{ when } \mathtt{equality}),
+        \qquad t = 0, \dots, T-1.
+
+    Parameters
+    ----------
+    C_u : array_like, shape (p, m_own)
+        Coefficients of the player's own control (a 1-D sequence is one row).
+    d : array_like, shape (p,)
+        Right-hand side.
+    C_x : array_like, shape (p, n), optional
+        Coefficients of the state (default: none).
+    equality : bool
+        Equality rows instead of inequalities.
+    """
+
+    C_u: FloatArray
+    d: FloatArray
+    C_x: FloatArray | None = None
+    equality: bool = False
+
+    def __post_init__(self) -> None:
+        C_u = as_matrix(self.C_u, "C_u")
+        object.__setattr__(self, "C_u", C_u)
+        object.__setattr__(self, "d", as_vector(self.d, "d", C_u.shape[0]))
+        if self.C_x is not None:
+            object.__setattr__(self, "C_x", as_matrix(self.C_x, "C_x"))
+        if not isinstance(self.equality, (bool, np.bool_)):
+            raise GameError(f"equality must be a bool, got {self.equality!r}")
+        object.__setattr__(self, "equality", bool(self.equality))
+
+    @property
+    def rows(self) -> int:
+        """Number of rows p."""
+        return int(self.C_u.shape[0])
+
+    def validate(self, name: str, n: int, m: int) -> None:
+        """Check the shapes against state size ``n`` and own control size ``m``."""
+        if self.C_u.shape[1] != m:
+            raise GameError(f"{name}.C_u has shape {self.C_u.shape}, expected ({self.rows}, {m})")
+        if self.C_x is not None and self.C_x.shape != (self.rows, n):
+            raise GameError(f"{name}.C_x has shape {self.C_x.shape}, expected ({self.rows}, {n})")
+
+    def state_matrix(self, n: int) -> FloatArray:
+        """``C_x``, or zeros (p, n) when the constraint has no state term."""
+        return np.zeros((self.rows, n)) if self.C_x is None else self.C_x
+
+    def residual(self, x: FloatArray, u: FloatArray) -> FloatArray:
+        r"""Stage-wise :math:`C_x x_t + C_u u_t - d`, shape (T, p), for x (>= T, n), u (T, m)."""
+        T = u.shape[0]
+        return x[:T] @ self.state_matrix(x.shape[1]).T + u @ self.C_u.T - self.d
+
+
+def _quadratic_stage(cost: QuadraticCost, role: str) -> StageCost:
+    """Stage cost :math:`x^T Q x + u^T R u` of the player's own control, CasADi or numeric."""
+    own = 1 if role == "leader" else 2
+
+    def stage(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
+        import casadi as ca  # lazily: `import stackopt` never imports casadi
+
+        u = (x, u_leader, u_follower)[own]
+        return ca.bilin(cost.Q, x, x) + ca.bilin(cost.R, u, u)
+
+    return stage
+
+
+def _quadratic_terminal(cost: QuadraticCost) -> TerminalCost:
+    def terminal(x: Any) -> Any:
+        import casadi as ca
+
+        return ca.bilin(cost.Q_terminal, x, x)
+
+    return terminal
+
+
+@dataclass(frozen=True, eq=False)
+class PlayerModel:
+    r"""One player's cost and constraints (a true player or a belief about the follower).
+
+    .. math::
+
+        J = \phi(x_T) + \sum_{t=0}^{T-1} \ell_t(x_t, u^L_t, u^F_t)
+
+    subject to, at every stage :math:`t = 0, \dots, T-1` and with :math:`u_t`
+    the player's OWN control,
+
+    .. math::
+
+        \underline u \le u_t \le \overline u, \quad
+        C_x x_t + C_u u_t \le d \ (= d), \quad g(x_t, u_t, t) \le 0, \quad h(x_t, u_t, t) = 0.
+
+    Parameters
+    ----------
+    stage_cost : callable
+        ``stage_cost(x, u_leader, u_follower, t)``: a scalar CasADi
+        expression of the symbols ``x`` (n,), ``u_leader`` (m_L,),
+        ``u_follower`` (m_F,); ``t`` is the absolute stage index (an int,
+        ``ConvexGame.time_offset`` included) for time-varying costs.
+        A follower's stage cost must be convex in (x, u_follower).
+    terminal_cost : callable
+        ``terminal_cost(x_T)``, a scalar CasADi expression.
+    u_lower, u_upper : array_like, shape (m_own,), optional
+        Bounds on the player's own control; ``-inf`` / ``+inf`` entries mean no bound.
+    linear_constraints : sequence of LinearConstraint
+        Affine stage constraints.
+    inequalities : callable, optional
+        ``g(x, u_own, t)`` returning a vector; the constraint is ``g <= 0``,
+        and ``g`` must be convex (for a follower).
+    equalities : callable, optional
+        ``h(x, u_own, t)`` returning a vector; the constraint is ``h == 0``,
+        and ``h`` must be affine (checked by the casadi backend).
+    quadratic : QuadraticCost, optional
+        Set when the cost is EXACTLY :math:`x^\top Q x + u^\top R u` of the own
+        control (terminal :math:`x^\top Q_T x`).  Backends then use its matrices
+        directly (and as re-solve parameters of a belief).  Build such a model
+        with :meth:`from_quadratic`.
+    role : {"leader", "follower"}, optional
+        Whose control is "own" in ``quadratic``; set by :meth:`from_quadratic`
+        and checked when the model is attached to a game.  ``None`` for a
+        general model (its functions receive both controls anyway).
+
+    Notes
+    -----
+    Entries are converted and checked for finiteness at construction; the
+    shape checks run when the model is attached to a game (:class:`ConvexGame`
+    for ``leader``/``follower``, ``check_belief`` for a belief), so that the
+    messages name the role.  Whether a cost really returns a scalar is checked
+    when a backend first builds its problem.
+    """
+
+    stage_cost: StageCost
+    terminal_cost: TerminalCost
+    u_lower: FloatArray | None = None
+    u_upper: FloatArray | None = None
+    linear_constraints: tuple[LinearConstraint, ...] = ()
+    inequalities: ConstraintFunction | None = None
+    equalities: ConstraintFunction | None = None
+    quadratic: QuadraticCost | None = None
+    role: str | None = None
+
+    def __post_init__(self) -> None:
+        for attr in ("stage_cost", "terminal_cost"):
+            if not callable(getattr(self, attr)):
+                kind = type(getattr(self, attr)).__name__
+                raise GameError(f"{attr} must be callable, got {kind}")
+        for attr in ("inequalities", "equalities"):
+            fn = getattr(self, attr)
+            if fn is not None and not callable(fn):
+                raise GameError(f"{attr} must be callable or None, got {type(fn).__name__}")
+        lo = _bound_vector(self.u_lower, "u_lower", -1.0)
+        hi = _bound_vector(self.u_upper, "u_upper", +1.0)
+        object.__setattr__(self, "u_lower", lo)
+        object.__setattr__(self, "u_upper", hi)
+        if lo is not None and hi is not None and lo.shape == hi.shape and np.any(lo > hi):
+            i = int(np.argmax(lo > hi))
+            raise GameError(f"u_lower[{i}] = {lo[i]:g} > u_upper[{i}] = {hi[i]:g}")
+        cons = self.linear_constraints
+        if isinstance(cons, LinearConstraint):
+            cons = (cons,)
+        try:
+            cons = tuple(cons)
+        except TypeError:
+            raise GameError("linear_constraints must be a sequence of LinearConstraint") from None
+        for k, con in enumerate(cons):
+            if not isinstance(con, LinearConstraint):
+                raise GameError(f"linear_constraints[{k}] must be a LinearConstraint, got "
+                                f"{type(con).__name__}")
+        object.__setattr__(self, "linear_constraints", cons)
+        if self.quadratic is not None and not isinstance(self.quadratic, QuadraticCost):
+            raise GameError(f"quadratic must be a QuadraticCost, got "
+                            f"{type(self.quadratic).__name__}")
+        if self.role is not None and self.role not in ROLES:
+            raise GameError(f"role must be one of {ROLES} or None, got {self.role!r}")
+        if self.quadratic is not None and self.role is None:
+            raise GameError("a model with `quadratic` needs role='leader' or 'follower' "
+                            "(whose control the cost holds); use PlayerModel.from_quadratic")
+
+    @classmethod
+    def from_quadratic(cls, cost: QuadraticCost, role: str, **constraints: Any) -> PlayerModel:
+        r"""The model of the quadratic cost :math:`x^\top Q x + u^\top R u`, own control only.
+
+        Parameters
+        ----------
+        cost : QuadraticCost
+        role : {"leader", "follower"}
+            Whose control ``u`` is.
+        **constraints
+            ``u_lower``, ``u_upper``, ``linear_constraints``, ``inequalities``,
+            ``equalities`` (see the class).
+        """
+        if not isinstance(cost, QuadraticCost):
+            raise GameError(f"cost must be a QuadraticCost, got {type(cost).__name__}")
+        if role not in ROLES:
+            raise GameError(f"role must be one of {ROLES}, got {role!r}")
+        allowed = {"u_lower", "u_upper", "linear_constraints", "inequalities", "equalities"}
+        unknown = set(constraints) - allowed
+        if unknown:
+            raise GameError(f"unknown constraint argument(s) {sorted(unknown)}; "
+                            f"allowed: {sorted(allowed)}")
+        return cls(stage_cost=_quadratic_stage(cost, role),
+                   terminal_cost=_quadratic_terminal(cost), quadratic=cost, role=role,
+                   **constraints)
+
+    def with_quadratic(self, cost: QuadraticCost) -> PlayerModel:
+        """The same constraints with another quadratic cost (e.g. a belief about the follower)."""
+        if self.role is None:
+            raise GameError("with_quadratic needs a model with a role (from_quadratic)")
+        return PlayerModel.from_quadratic(cost, self.role, **self.constraint_kwargs())
+
+    def with_constraints(self, **constraints: Any) -> PlayerModel:
+        """The same cost with other constraints (keyword arguments as in the class)."""
+        return replace(self, **constraints)
+
+    def constraint_kwargs(self) -> dict[str, Any]:
+        """The constraint fields, as keyword arguments for the constructor."""
+        return {"u_lower": self.u_lower, "u_upper": self.u_upper,
+                "linear_constraints": self.linear_constraints,
+                "inequalities": self.inequalities, "equalities": self.equalities}
+
+    # -- structure -----------------------------------------------------------
+
+    def lower(self, m: int) -> FloatArray:
+        """The lower bound as a length-``m`` vector (``-inf`` where unbounded)."""
+        return np.full(m, -np.inf) if self.u_lower is None else self.u_lower
+
+    def upper(self, m: int) -> FloatArray:
+        """The upper bound as a length-``m`` vector (``+inf`` where unbounded)."""
+        return np.full(m, np.inf) if self.u_upper is None else self.u_upper
+
+    @property
+    def has_bounds(self) -> bool:
+        """Whether some control bound is finite."""
+        return any(b is not None and bool(np.any(np.isfinite(b)))
+                   for b in (self.u_lower, self.u_upper))
+
+    @property
+    def has_inequalities(self) -> bool:
+        """Whether the model has any inequality (finite bound, inequality row, callable ``g``)."""
+        return (self.has_bounds or self.inequalities is not None
+                or any(not c.equality for c in self.linear_constraints))
+
+    @property
+    def has_equalities(self) -> bool:
+        """Whether the model has any equality constraint."""
+        return self.equalities is not None or any(c.equality for c in self.linear_constraints)
+
+    @property
+    def has_constraints(self) -> bool:
+        """Whether the model has any constraint at all."""
+        return self.has_inequalities or self.has_equalities
+
+    @property
+    def is_quadratic(self) -> bool:
+        """Whether the cost is exactly the quadratic ``self.quadratic``."""
+        return self.quadratic is not None
+
+    @property
+    def has_only_linear_constraints(self) -> bool:
+        """Whether every constraint is a bound or a :class:`LinearConstraint` (no callables)."""
+        return self.inequalities is None and self.equalities is None
+
+    def validate(self, name: str, n: int, m: int, role: str | None = None) -> None:
+        """Check shapes against the game (state ``n``, own control ``m``) and the role.
+
+        Raises
+        ------
+        GameError
+            Naming ``name.<field>`` and the fault.
+        """
+        if role is not None and self.role is not None and self.role != role:
+            raise GameError(f"{name} was built for the {self.role}'s control "
+                            f"(role={self.role!r}) but is used as the {role}")
+        for attr in ("u_lower", "u_upper"):
+            b = getattr(self, attr)
+            if b is not None and b.shape != (m,):
+                raise GameError(f"{name}.{attr} has {b.size} entries, expected {m}")
+        for k, con in enumerate(self.linear_constraints):
+            con.validate(f"{name}.linear_constraints[{k}]", n, m)
+        if self.quadratic is not None:
+            self.quadratic.validate(f"{name}.quadratic", n, m)
+
+    # -- numeric costs ---------------------------------------------------------
+
+    def stage_value(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
+                    t: int) -> float:
+        r"""Numeric stage cost :math:`\ell_t` at one stage (``t`` absolute)."""
+        if self.quadratic is not None:
+            u = u_leader if self.role == "leader" else u_follower
+            return float(x @ self.quadratic.Q @ x + u @ self.quadratic.R @ u)
+        import casadi as ca  # a general model is written in CasADi
+
+        value = self.stage_cost(ca.DM(x), ca.DM(u_leader), ca.DM(u_follower), t)
+        return _as_float(value, "stage_cost")
+
+    def terminal_value(self, x: FloatArray) -> float:
+        r"""Numeric terminal cost :math:`\phi(x_T)`."""
+        if self.quadratic is not None:
+            return float(x @ self.quadratic.Q_terminal @ x)
+        import casadi as ca
+
+        return _as_float(self.terminal_cost(ca.DM(x)), "terminal_cost")
+
+    def segment(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
+                start: int = 0, stop: int | None = None, time_offset: int = 0) -> float:
+        r"""Segment cost :math:`J_{a:b}`: stages ``start..stop-1``, terminal iff ``stop == T``.
+
+        Parameters
+        ----------
+        x : array_like, shape (T+1, n)
+        u_leader, u_follower : array_like, shape (T, m_L) and (T, m_F)
+        start, stop : int
+            ``0 <= start <= stop <= T``; ``stop`` defaults to T.
+        time_offset : int
+            Added to the stage index passed to ``stage_cost``.
+        """
+        xa = np.asarray(x, dtype=float)
+        T = xa.shape[0] - 1
+        uL = np.asarray(u_leader, dtype=float).reshape(T, -1)
+        uF = np.asarray(u_follower, dtype=float).reshape(T, -1)
+        stop = T if stop is None else stop
+        if not 0 <= start <= stop <= T:
+            raise GameError(f"segment bounds must satisfy 0 <= start <= stop <= {T}, got "
+                            f"start={start}, stop={stop}")
+        if self.quadratic is not None:
+            own = uL if self.role == "leader" else uF
+            return self.quadratic.segment(xa, own, start, stop)
+        total = sum(self.stage_value(xa[t], uL[t], uF[t], t + time_offset)
+                    for t in range(start, stop))
+        if stop == T:
+            total += self.terminal_value(xa[T])
+        return float(total)
+
+    def violation(self, x: FloatArray, u_own: FloatArray, time_offset: int = 0) -> float:
+        """Largest constraint violation (max over bounds, rows and callables; 0 if feasible)."""
+        T = u_own.shape[0]
+        worst = 0.0
+        m = u_own.shape[1]
+        worst = max(worst, float(np.max(self.lower(m) - u_own, initial=0.0)),
+                    float(np.max(u_own - self.upper(m), initial=0.0)))
+        for con in self.linear_constraints:
+            r = con.residual(x, u_own)
+            worst = max(worst, float(np.max(np.abs(r) if con.equality else r, initial=0.0)))
+        if self.inequalities is not None or self.equalities is not None:
+            import casadi as ca
+
+            for t in range(T):
+                if self.inequalities is not None:
+                    g = np.asarray(ca.DM(self.inequalities(ca.DM(x[t]), ca.DM(u_own[t]),
+                                                           t + time_offset))).ravel()
+                    worst = max(worst, float(np.max(g, initial=0.0)))
+                if self.equalities is not None:
+                    h = np.asarray(ca.DM(self.equalities(ca.DM(x[t]), ca.DM(u_own[t]),
+                                                         t + time_offset))).ravel()
+                    worst = max(worst, float(np.max(np.abs(h), initial=0.0)))
+        return worst
+
+
+def _as_float(value: Any, what: str) -> float:
+    arr = np.asarray(value, dtype=float)
+    if arr.size != 1:
+        raise GameError(f"{what} must return a scalar, got shape {arr.shape}")
+    return float(arr.reshape(()))
+
+
+def _dynamics_matrix(value: ArrayLike, name: str, rows: int | None, horizon: int,
+                     column: bool) -> FloatArray:
+    """A (r, c) or time-varying (T, r, c) matrix, finite, with ``rows`` rows when given."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise GameError(f"{name} must be numeric ({exc})") from None
+    if arr.ndim == 3:
+        if arr.shape[0] != horizon:
+            raise GameError(f"{name} is time-varying with {arr.shape[0]} matrices, expected "
+                            f"one per step (horizon T = {horizon})")
+        if arr.size == 0:
+            raise GameError(f"{name} is empty")
+        if not np.all(np.isfinite(arr)):
+            t = int(np.argmax(~np.all(np.isfinite(arr), axis=(1, 2))))
+            raise GameError(f"{name}[{t}] has non-finite entries (NaN or inf)")
+    elif arr.ndim <= 2:
+        arr = as_matrix(arr, name, column=column)
+    else:
+        raise GameError(f"{name} must be a matrix or a (T, rows, cols) stack, got "
+                        f"{arr.ndim} dimensions")
+    if rows is not None and arr.shape[-2] != rows:
+        raise GameError(f"{name} has {arr.shape[-2]} rows, expected n = {rows} (rows of A)")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class ConvexGame:
+    r"""A two-player open-loop Stackelberg game with linear dynamics and convex players.
+
+    .. math::
+
+        x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t, \qquad t = 0, \dots, T-1,
+
+    with costs and constraints of the two :class:`PlayerModel`.  The stage
+    index passed to the players' functions is ``t + time_offset`` (so that
+    :meth:`remaining` keeps time-varying costs aligned).
+
+    Parameters
+    ----------
+    A : array_like, shape (n, n) or (T, n, n)
+        State matrix, time-invariant or one per step.
+    B_leader, B_follower : array_like, shape (n, m) or (T, n, m)
+        Input matrices (a 1-D sequence is a column).
+    leader : PlayerModel
+        The leader.
+    follower : PlayerModel
+        The follower's TRUE model: it always plays its best response with it.
+    horizon : int
+        :math:`T \ge 1`.
+    time_offset : int
+        Absolute index of stage 0 (default 0).
+
+    Raises
+    ------
+    GameError
+        On any malformed argument, naming it and the fault.
+
+    See Also
+    --------
+    ConvexGame.from_lq : the exact conversion of an :class:`~stackopt.LQGame`.
+    """
+
+    A: FloatArray
+    B_leader: FloatArray
+    B_follower: FloatArray
+    leader: PlayerModel
+    follower: PlayerModel
+    horizon: int
+    time_offset: int = 0
+
+    def __post_init__(self) -> None:
+        T = _check_int(self.horizon, "horizon", 1)
+        object.__setattr__(self, "horizon", T)
+        object.__setattr__(self, "time_offset", _check_int(self.time_offset, "time_offset", 0))
+        A = _dynamics_matrix(self.A, "A", None, T, column=False)
+        if A.shape[-1] != A.shape[-2]:
+            raise GameError(f"A must be square, got shape {A.shape}")
+        object.__setattr__(self, "A", A)
+        for attr in ("B_leader", "B_follower"):
+            object.__setattr__(self, attr, _dynamics_matrix(getattr(self, attr), attr,
+                                                            A.shape[-1], T, column=True))
+        for role, m in (("leader", self.m_leader), ("follower", self.m_follower)):
+            model = getattr(self, role)
+            if not isinstance(model, PlayerModel):
+                raise GameError(f"{role} must be a PlayerModel, got {type(model).__name__}")
+            model.validate(role, self.n, m, role)
+
+    # -- sizes and matrices ----------------------------------------------------
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return int(self.A.shape[-1])
+
+    @property
+    def m_leader(self) -> int:
+        """Leader control dimension."""
+        return int(self.B_leader.shape[-1])
+
+    @property
+    def m_follower(self) -> int:
+        """Follower control dimension."""
+        return int(self.B_follower.shape[-1])
+
+    @property
+    def time_varying(self) -> bool:
+        """Whether some dynamics matrix is given per step."""
+        return any(M.ndim == 3 for M in (self.A, self.B_leader, self.B_follower))
+
+    def A_at(self, t: int) -> FloatArray:
+        """:math:`A_t` (local stage index ``t = 0..T-1``)."""
+        return self.A[t] if self.A.ndim == 3 else self.A
+
+    def B_leader_at(self, t: int) -> FloatArray:
+        """:math:`B^L_t`."""
+        return self.B_leader[t] if self.B_leader.ndim == 3 else self.B_leader
+
+    def B_follower_at(self, t: int) -> FloatArray:
+        """:math:`B^F_t`."""
+        return self.B_follower[t] if self.B_follower.ndim == 3 else self.B_follower
+
+    # -- derived games -----------------------------------------------------------
+
+    def remaining(self, start: int) -> ConvexGame:
+        """The game on the remaining horizon ``[start, T]`` (re-planning at ``start``)."""
+        if isinstance(start, bool) or not isinstance(start, numbers.Integral) \
+                or not 0 <= start < self.horizon:
+            raise GameError(f"start must be in 0..{self.horizon - 1}, got {start!r}")
+        start = int(start)
+
+        def tail(M: FloatArray) -> FloatArray:
+            return M[start:] if M.ndim == 3 else M
+
+        return ConvexGame(tail(self.A), tail(self.B_leader), tail(self.B_follower), self.leader,
+                          self.follower, self.horizon - start, self.time_offset + start)
+
+    def with_follower(self, follower: PlayerModel) -> ConvexGame:
+        """The same game with another follower model (e.g. a belief taken as truth)."""
+        return replace(self, follower=follower)
+
+    def with_leader(self, leader: PlayerModel) -> ConvexGame:
+        """The same game with another leader model."""
+        return replace(self, leader=leader)
+
+    def check_belief(self, belief: PlayerModel | None, name: str = "belief") -> PlayerModel:
+        """Return ``belief`` (default: the true follower) after checking it fits the game."""
+        if belief is None:
+            return self.follower
+        if not isinstance(belief, PlayerModel):
+            hint = ""
+            if isinstance(belief, QuadraticCost):
+                hint = ("; wrap it: game.follower.with_quadratic(cost) keeps the follower's "
+                        "constraints, PlayerModel.from_quadratic(cost, 'follower') drops them")
+            raise GameError(f"{name} must be a PlayerModel, got {type(belief).__name__}{hint}")
+        belief.validate(name, self.n, self.m_follower, "follower")
+        return belief
+
+    def check_x0(self, x0: ArrayLike) -> FloatArray:
+        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
+        return as_vector(x0, "x0", self.n)
+
+    # -- numeric costs and trajectories ------------------------------------------
+
+    def rollout(self, x0: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike) -> FloatArray:
+        """States of the dynamics from ``x0`` under both plans, shape (T+1, n)."""
+        T = self.horizon
+        uL = np.asarray(u_leader, dtype=float).reshape(T, self.m_leader)
+        uF = np.asarray(u_follower, dtype=float).reshape(T, self.m_follower)
+        x = np.empty((T + 1, self.n))
+        x[0] = self.check_x0(x0)
+        for t in range(T):
+            x[t + 1] = (self.A_at(t) @ x[t] + self.B_leader_at(t) @ uL[t]
+                        + self.B_follower_at(t) @ uF[t])
+        return x
+
+    def dynamics_residual(self, x: FloatArray, u_leader: FloatArray,
+                          u_follower: FloatArray) -> float:
+        """Max-abs residual of :math:`x_{t+1} - A_t x_t - B^L_t u^L_t - B^F_t u^F_t`."""
+        worst = 0.0
+        for t in range(self.horizon):
+            r = (x[t + 1] - self.A_at(t) @ x[t] - self.B_leader_at(t) @ u_leader[t]
+                 - self.B_follower_at(t) @ u_follower[t])
+            worst = max(worst, float(np.max(np.abs(r))))
+        return worst
+
+    def leader_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
+                    start: int = 0, stop: int | None = None) -> float:
+        """Leader segment cost :math:`J^L_{start:stop}` (terminal term iff ``stop == T``)."""
+        return self.leader.segment(x, u_leader, u_follower, start, stop, self.time_offset)
+
+    def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
+                      start: int = 0, stop: int | None = None) -> float:
+        """TRUE follower segment cost :math:`J^F_{start:stop}`."""
+        return self.follower.segment(x, u_leader, u_follower, start, stop, self.time_offset)
+
+    # -- conversions -----------------------------------------------------------------
+
+    @classmethod
+    def from_lq(cls, game: LQGame, *, leader: dict[str, Any] | None = None,
+                follower: dict[str, Any] | None = None) -> ConvexGame:
+        """The exact :class:`ConvexGame` of an :class:`~stackopt.LQGame`, optionally constrained.
+
+        Parameters
+        ----------
+        game : LQGame
+        leader, follower : dict, optional
+            Constraint keyword arguments for each player (``u_lower``,
+            ``u_upper``, ``linear_constraints``, ``inequalities``, ``equalities``).
+
+        Examples
+        --------
+        >>> import stackopt as so
+        >>> from stackopt.convex import ConvexGame
+        >>> lq = so.LQGame(A=1.7, B_leader=1.4, B_follower=0.5, leader=so.QuadraticCost(16, 17),
+        ...                follower=so.QuadraticCost(7, 19), horizon=5)
+        >>> game = ConvexGame.from_lq(lq, follower=dict(u_lower=[-1.0], u_upper=[1.0]))
+        >>> game.follower.has_inequalities, game.leader.is_quadratic
+        (True, True)
+        """
+        if not isinstance(game, LQGame):
+            raise GameError(f"game must be an LQGame, got {type(game).__name__}")
+        return cls(game.A, game.B_leader, game.B_follower,
+                   PlayerModel.from_quadratic(game.leader, "leader", **(leader or {})),
+                   PlayerModel.from_quadratic(game.follower, "follower", **(follower or {})),
+                   game.horizon)
+
+    @property
+    def is_lq(self) -> bool:
+        """Whether the game is an unconstrained time-invariant LQ game (see :meth:`to_lq`)."""
+        return (not self.time_varying
+                and all(p.quadratic is not None and not p.has_constraints
+                        for p in (self.leader, self.follower)))
+
+    def to_lq(self) -> LQGame:
+        """The equivalent :class:`~stackopt.LQGame`; raises unless :attr:`is_lq`."""
+        if not self.is_lq:
+            raise GameError("to_lq needs time-invariant dynamics and unconstrained quadratic "
+                            "players (PlayerModel.from_quadratic without constraints)")
+        assert self.leader.quadratic is not None and self.follower.quadratic is not None
+        return LQGame(self.A, self.B_leader, self.B_follower, self.leader.quadratic,
+                      self.follower.quadratic, self.horizon)
+
+
+def as_convex(game: LQGame | ConvexGame, belief: Any = None,
+              name: str = "belief") -> tuple[ConvexGame, PlayerModel]:
+    """A :class:`ConvexGame` and a checked belief model from either kind of game.
+
+    An :class:`~stackopt.LQGame` belief (a :class:`~stackopt.QuadraticCost`)
+    becomes an unconstrained quadratic follower model.
+    """
+    if isinstance(game, LQGame):
+        if belief is not None:
+            belief = game.check_belief(belief, name)
+            belief = PlayerModel.from_quadratic(belief, "follower")
+        game = ConvexGame.from_lq(game)
+    if not isinstance(game, ConvexGame):
+        raise GameError(f"game must be an LQGame or a ConvexGame, got {type(game).__name__}")
+    return game, game.check_belief(belief, name)
+
+
+__all__ = ["ConvexGame", "LinearConstraint", "PlayerModel", "as_convex"]

@@ -1,0 +1,44 @@
+"""Hypothesis strategies for random LQ games (unstable ones included)."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import strategies as st
+
+import stackopt as so
+
+
+def _psd(rng: np.random.Generator, n: int, rank: int) -> np.ndarray:
+    M = rng.standard_normal((n, rank))
+    return M @ M.T
+
+
+def _pd(rng: np.random.Generator, m: int) -> np.ndarray:
+    return _psd(rng, m, m) + 0.2 * np.eye(m)
+
+
+def random_cost(rng: np.random.Generator, n: int, m: int) -> so.QuadraticCost:
+    """A random cost: Q PSD of random rank (possibly singular), R PD, its own Q_T."""
+    return so.QuadraticCost(_psd(rng, n, int(rng.integers(1, n + 1))), _pd(rng, m),
+                            Q_terminal=_psd(rng, n, int(rng.integers(1, n + 1))))
+
+
+def random_game(seed: int, n: int, m_leader: int, m_follower: int, horizon: int,
+                radius: float) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
+    """A game with spectral radius ``radius`` (> 1: unstable), a belief != truth, and x0."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, n))
+    A *= radius / max(np.max(np.abs(np.linalg.eigvals(A))), 1e-9)
+    game = so.LQGame(A, rng.standard_normal((n, m_leader)), rng.standard_normal((n, m_follower)),
+                     random_cost(rng, n, m_leader), random_cost(rng, n, m_follower), horizon)
+    return game, random_cost(rng, n, m_follower), rng.standard_normal(n)
+
+
+@st.composite
+def games(draw: st.DrawFn, max_n: int = 6, max_T: int = 15, min_radius: float = 0.3,
+          max_radius: float = 1.4) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
+    """Random (game, belief, x0): n <= max_n, T <= max_T, 2-D controls included."""
+    return random_game(draw(st.integers(0, 2**32 - 1)), draw(st.integers(1, max_n)),
+                       draw(st.integers(1, 2)), draw(st.integers(1, 2)),
+                       draw(st.integers(1, max_T)),
+                       draw(st.floats(min_radius, max_radius)))
