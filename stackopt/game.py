@@ -261,11 +261,13 @@ class LQGame:
         if A.shape[0] != A.shape[1]:
             raise GameError(f"A must be square, got shape {A.shape}")
         n = A.shape[0]
+        A.flags.writeable = False
         object.__setattr__(self, "A", A)
         for attr in ("B_leader", "B_follower"):
             B = as_matrix(getattr(self, attr), attr, column=True)
             if B.shape[0] != n:
                 raise GameError(f"{attr} has {B.shape[0]} rows, expected n = {n} (rows of A)")
+            B.flags.writeable = False
             object.__setattr__(self, attr, B)
         for role, m in (("leader", self.m_leader), ("follower", self.m_follower)):
             cost = getattr(self, role)

@@ -287,7 +287,6 @@ def _olse_recursion(game: LQGame, belief: QuadraticCost, Z0: FloatArray,
     """Riccati-like sweep of NOTES.md; returns stacks z, q of shape (T+1, 2n, k)."""
     Ac, Sc, Qc, PT = blocks
     T, dim = game.horizon, Ac.shape[0]
-    eye = np.eye(dim)
     AcT = Ac.T.copy()
     P = np.empty((T + 1, dim, dim))
     F = np.empty((T, dim, dim))
@@ -295,20 +294,23 @@ def _olse_recursion(game: LQGame, belief: QuadraticCost, Z0: FloatArray,
     # LAPACK gesv directly: at n = 8, numpy.linalg.solve's overhead would double
     # the cost of the 2n x 2n solve.  P_t is symmetric in exact arithmetic; it
     # is not re-symmetrized (the TPBVP residual below checks the outcome).
+    M = np.empty((dim, dim))
+    PF = np.empty((dim, dim))
+    diag = np.arange(dim)
     for t in range(T - 1, -1, -1):
-        M = Sc @ P[t + 1]
-        M += eye
-        _, _, Ft, info = _gesv(M, Ac)
+        np.matmul(Sc, P[t + 1], out=M)
+        M[diag, diag] += 1.0
+        _, _, Ft, info = _gesv(M, Ac, overwrite_a=1)
         if info != 0:  # exactly singular: the residual check sends us to the fallback
             Ft = np.full_like(Ac, np.nan)
         F[t] = Ft
-        Pt = AcT @ (P[t + 1] @ Ft)
-        Pt += Qc
-        P[t] = Pt
+        np.matmul(P[t + 1], Ft, out=PF)
+        np.matmul(AcT, PF, out=P[t])
+        P[t] += Qc
     z = np.empty((T + 1, dim, Z0.shape[1]))
     z[0] = Z0
     for t in range(T):
-        z[t + 1] = F[t] @ z[t]
+        np.matmul(F[t], z[t], out=z[t + 1])
     q = P @ z
     return z, q
 
