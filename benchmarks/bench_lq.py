@@ -8,9 +8,9 @@ the fitted exponent in T and the machine.  Run: ``python benchmarks/bench_lq.py`
 
 from __future__ import annotations
 
-import _common  # noqa: F401  (pins BLAS threads before numpy loads)
 import time
 
+import _common  # noqa: F401  (pins BLAS threads before numpy loads)
 import numpy as np
 
 import stackopt as so
