@@ -50,6 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--scheduler", default=None,
                      help="dask scheduler address (default: a LocalCluster)")
     rep.add_argument("--workers", type=int, default=None, help="worker processes")
+    rep.add_argument("--chunk-size", type=int, default=None,
+                     help="runs per chunk (default: about 10 chunks, at most 100 runs; "
+                          "a resumed folder keeps its own)")
+    rep.add_argument("--taus", type=int, nargs="+", default=None,
+                     help="re-planning periods, each in 1..T (default 1 2 5 10 20)")
+    rep.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     srch = sub.add_parser("search", help="search belief pairs (b1, b2) that beat the true BR")
     srch.add_argument("problem", help="registered problem name or path to a .py file")

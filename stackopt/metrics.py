@@ -16,6 +16,7 @@ the first; the helpers :func:`winners`, :func:`lowest_cost_share` and
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -182,7 +183,7 @@ def summarize(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence[in
 
 
 def _fmt(x: float) -> str:
-    return f"{x:.2f}"
+    return f"{x:.4g}"
 
 
 def check_claims(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence[int],
@@ -207,7 +208,7 @@ def check_claims(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence
        The other truths are reported alongside.
     5. *The true belief is closest to the minimum on average*: for every info and
        truth, the true belief's mean excess (Fig. 6) is the smallest of all policies,
-       the adaptive one included.
+       the adaptive one included (a difference below ``100 * rtol`` points is a tie).
     6. *Ad is near-optimal on average*: for every info and truth, the adaptive
        policy's mean excess at tau_ref is at most ``near_optimal_pct`` %.
 
@@ -267,7 +268,8 @@ def check_claims(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence
             + "/".join(map(str, taus)) + ": "
             + "; ".join(f"truth {t}{' (Fig. 3)' if t == key else ''}: "
                         + "/".join(_fmt(v) for v in vals)
-                        + ("" if decreasing(vals) else " [not decreasing]")
+                        + ("" if decreasing(vals) else
+                           " [never beaten]" if max(vals) == 0 else " [not decreasing]")
                         for t, vals in rows.items()))
 
     closest = []
@@ -277,9 +279,12 @@ def check_claims(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence
             others = {p: v for p, v in ex.items() if p != t}
             closest.append((info, t, ex[t], min(others, key=others.__getitem__),
                             min(others.values())))
+    # Mean excesses within 100 rtol points are ties (costs tied within rtol give at most
+    # that): an Ad that settles on the truth at once equals it up to rounding.
     add("The true belief is closest to the minimum on average",
-        all(v <= w for _, _, v, _, w in closest),
+        all(v <= w + 100.0 * rtol for _, _, v, _, w in closest),
         "; ".join(f"{info} truth {t}: {_fmt(v)} % vs best other {q} {_fmt(w)} %"
+                  + (" (a tie)" if abs(v - w) <= 100.0 * rtol else "")
                   for info, t, v, q, w in closest) + f" (mean excess, tau = {ref})")
 
     if adaptive in policies:
@@ -290,3 +295,66 @@ def check_claims(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence
             "; ".join(f"{info} truth {t}: {_fmt(v)} %" for info, t, v in ad)
             + f" (tau = {ref})")
     return claims
+
+
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return lines + [""]
+
+
+def report_markdown(summary: dict[str, Any], claims: Sequence[dict[str, Any]], *,
+                    figures: Sequence[str] = ()) -> str:
+    """report.md: the claim checks (holds / does not hold, with the numbers) and the tables.
+
+    Parameters
+    ----------
+    summary : dict
+        :func:`summarize` output with ``"config"`` (the study configuration) added.
+    claims : sequence of dict
+        :func:`check_claims` output.
+    figures : sequence of str
+        PNG file names to link.
+    """
+    cfg = summary.get("config", {})
+    ref = summary["reference_tau"]
+    infos = [k for k in ("open_loop", "feedback") if k in summary]
+    some = summary[infos[0]]
+    truths = list(some["lowest_cost_share"])
+    policies = list(some["lowest_cost_share"][truths[0]])
+    taus = list(some["update_time"])
+    lines = ["# Monte Carlo study of the paper's Sec. V, reproduced", "",
+             f"{summary['runs']} runs, seed {cfg.get('seed')}, horizon T = "
+             f"{cfg.get('horizon')}, re-planning periods tau = {', '.join(taus)}; "
+             f"configuration: `{json.dumps(cfg, sort_keys=True)}`.", "",
+             f"A policy *wins* a run when its leader cost is within {summary['tie_rtol']:g} "
+             "(relative) of the run's lowest cost; a tie counts for every tied policy, so a "
+             "row of shares can add up to more than 100 %.", "",
+             "## The claims of Sec. V-D", ""]
+    lines += [f"- **{'holds' if c['holds'] else 'does not hold'}**: {c['claim']}. "
+              f"{c['evidence']}." for c in claims]
+    lines.append("")
+    for info in infos:
+        block = summary[info]
+        title = "Open loop (OLSE)" if info == "open_loop" else "Feedback (FSE)"
+        ties = block["ties"][str(ref)]
+        lines += [f"## {title}", "",
+                  f"### % of runs with the lowest cost, tau = {ref} (Fig. "
+                  f"{2 if info == 'open_loop' else 4})", ""]
+        lines += _md_table(["truth \\ policy", *policies, "ties"],
+                           [[t, *(f"{block['lowest_cost_share'][t][p]:.1f}" for p in policies),
+                             str(ties[t])] for t in truths])
+        lines += [f"### % of runs with the lowest cost for each tau (Fig. "
+                  f"{3 if info == 'open_loop' else 5})", ""]
+        lines += _md_table(["truth", "tau", *policies, "true belief beaten", "ties"],
+                           [[t, k, *(f"{block['update_time'][k][t][p]:.1f}" for p in policies),
+                             f"{block['outperformed_pct'][k].get(t, float('nan')):.1f}",
+                             str(block["ties"][k][t])] for t in truths for k in taus])
+        lines += [f"### Mean % by which each policy's cost exceeds the run's minimum, tau = "
+                  f"{ref} (Fig. 6)", ""]
+        lines += _md_table(["truth \\ policy", *policies],
+                           [[t, *(f"{block['excess_cost_pct'][t][p]:.3f}" for p in policies)]
+                            for t in truths])
+    if figures:
+        lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
+    return "\n".join(lines)

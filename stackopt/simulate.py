@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -131,3 +132,195 @@ def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any
     if tau == T:
         return simulate(game, x0, info, [b1], [0], backend=backend, **options)
     return simulate(game, x0, info, [b1, b2], [0, int(tau)], backend=backend, **options)
+
+
+# --------------------------------------------------------------------------
+# Periodic re-planning with a fixed belief or an intention estimator (Sec. V)
+# --------------------------------------------------------------------------
+
+@dataclass(repr=False)
+class PeriodicSimulationResult(SimulationResult):
+    r"""A :class:`SimulationResult` of :func:`simulate_periodic`, with the estimator's record.
+
+    Attributes
+    ----------
+    belief_names : list of str
+        The model name used at each update (``"truth"`` / ``"fixed"`` for a
+        fixed policy).
+    model_names : tuple of str
+        The estimator's models in order (empty for a fixed policy).
+    probabilities : ndarray or None, shape (T+1, M)
+        The estimator's probabilities after observing :math:`x_0, \dots, x_T`
+        (row 0 is the prior); None for a fixed policy.
+    residuals : ndarray or None, shape (T, M)
+        The residual norms :math:`\|e_t(b)\|` of each observation.
+    """
+
+    belief_names: list[str] = field(default_factory=list)
+    model_names: tuple[str, ...] = ()
+    probabilities: np.ndarray | None = None
+    residuals: np.ndarray | None = None
+
+
+def _check_tau(tau: Any, T: int) -> int:
+    if isinstance(tau, bool) or not isinstance(tau, (int, np.integer)) or not 1 <= tau <= T:
+        raise GameError(f"tau must be an integer in 1..{T} (the re-planning period), got "
+                        f"{tau!r}")
+    return int(tau)
+
+
+def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
+                     models: Sequence[Any]) -> np.ndarray:
+    """Each model's response to the announced remainder: OL sequences or FB gains, stacked."""
+    from .backends import lq
+
+    if info == "open_loop":
+        return np.array([lq.follower_response_open_loop(game.A, game.B_leader, game.B_follower,
+                                                        m, seg.u_leader, x_start)
+                         for m in models])
+    if seg.K_leader is None:
+        raise GameError("a feedback solve returned no leader gains")
+    return np.array([lq.follower_response_feedback(game, seg.K_leader, cost=m) for m in models])
+
+
+def _predictions(game: Any, info: str, responses: np.ndarray, k: int, x_prev: np.ndarray,
+                 u_leader: np.ndarray) -> np.ndarray:
+    r"""One-step predictions :math:`\hat x_t(b)` of every model, shape (M, n)."""
+    pre = game.A @ x_prev + game.B_leader @ u_leader
+    if info == "open_loop":
+        u_f = responses[:, k]                                   # (M, m_F)
+    else:
+        u_f = -np.einsum("mij,j->mi", responses[:, k], pre)     # -K^F(b) (A x + B^L u^L)
+    return np.asarray(pre[None, :] + u_f @ game.B_follower.T)
+
+
+def _record_segment(seg: Result, start: int, stop: int, x: np.ndarray, uL: np.ndarray,
+                    uF: np.ndarray, KL: np.ndarray | None, KF: np.ndarray | None) -> int:
+    """Copy the first ``stop - start`` steps of a segment solve into the full arrays."""
+    steps = stop - start
+    x[start + 1:stop + 1] = seg.x[1:steps + 1]
+    uL[start:stop] = seg.u_leader[:steps]
+    uF[start:stop] = seg.u_follower[:steps]
+    if KL is not None and KF is not None and seg.K_leader is not None \
+            and seg.K_follower is not None:
+        KL[start:stop] = seg.K_leader[:steps]
+        KF[start:stop] = seg.K_follower[:steps]
+    return steps
+
+
+def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any = None, *,
+                      models: Any = None, temperature: float | None = None,
+                      backend: str | Backend = "lq", **options: Any) -> PeriodicSimulationResult:
+    r"""Play the game with re-planning every ``tau`` steps under a belief policy (Sec. V).
+
+    Update times are :math:`0, \tau, 2\tau, \dots < T`.  At each, the leader
+    solves the remaining game on :math:`[t_k, T]` from the current state under
+    its current belief and announces the plan (OL) or gains (FB); the follower
+    plays its TRUE best response to the announced remainder.  With an
+    estimator, the belief at an update is the estimator's current argmax
+    (:class:`~stackopt.estimation.MMAE`), and the estimator observes every
+    step :math:`x_1, \dots, x_T` against each model's response to the
+    strategy announced at the last update.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game with the TRUE follower.
+    x0 : array_like, shape (n,)
+    info : {"open_loop", "feedback"}
+    tau : int
+        Re-planning period in ``1..T``; ``tau == T`` never re-plans.
+    policy : None, QuadraticCost, MMAE or "adaptive"
+        ``None``: the truth; a QuadraticCost: that fixed belief at every
+        update; an :class:`~stackopt.estimation.MMAE`: it is reset to its
+        prior and drives the belief (its ``history`` then holds this run);
+        ``"adaptive"``: a new MMAE over ``models``.
+    models : mapping of str to QuadraticCost, optional
+        The candidate models for ``policy="adaptive"``.
+    temperature : float, optional
+        Softmin temperature for ``policy="adaptive"`` (default
+        :data:`~stackopt.estimation.DEFAULT_TEMPERATURE`).
+    backend : str or Backend
+        Passed to :func:`stackopt.solve` (the estimator needs the LQ model
+        responses, so it requires an :class:`~stackopt.LQGame`).
+    **options
+        Passed to the backend unchanged (e.g. ``method="batch"``).
+
+    Returns
+    -------
+    PeriodicSimulationResult
+        The realized play, ``belief_names`` per update and, with an
+        estimator, its probability and residual history.
+    """
+    from .estimation import DEFAULT_TEMPERATURE, MMAE
+    from .game import LQGame, QuadraticCost
+
+    if info not in INFOS:
+        raise GameError(f"info must be one of {INFOS}, got {info!r}")
+    T = game.horizon
+    tau = _check_tau(tau, T)
+    estimator: MMAE | None = None
+    if isinstance(policy, str):
+        if policy != "adaptive":
+            raise GameError(f"policy must be None, a QuadraticCost, an MMAE or 'adaptive', got "
+                            f"{policy!r}")
+        if models is None:
+            raise GameError("policy='adaptive' needs models (a mapping name -> QuadraticCost)")
+        estimator = MMAE(models, DEFAULT_TEMPERATURE if temperature is None else temperature)
+    elif isinstance(policy, MMAE):
+        estimator = policy
+        estimator.reset()
+    elif policy is not None and not isinstance(policy, QuadraticCost):
+        raise GameError(f"policy must be None, a QuadraticCost, an MMAE or 'adaptive', got "
+                        f"{type(policy).__name__}")
+    if not isinstance(policy, str) and (models is not None or temperature is not None):
+        raise GameError("models and temperature apply only to policy='adaptive' (an MMAE "
+                        "instance carries its own)")
+    if estimator is not None and not isinstance(game, LQGame):
+        raise GameError("an estimator policy needs an LQGame (the models' responses are LQ)")
+    times = np.arange(0, T, tau)
+    bounds = [*times.tolist(), T]
+    x_now = game.check_x0(x0)
+    n, mL, mF = game.n, game.m_leader, game.m_follower
+    x = np.full((T + 1, n), np.nan)
+    uL = np.full((T, mL), np.nan)
+    uF = np.full((T, mF), np.nan)
+    KL = np.full((T, mL, n), np.nan) if info == "feedback" else None
+    KF = np.full((T, mF, n), np.nan) if info == "feedback" else None
+    x[0] = x_now
+    segments: list[Result] = []
+    beliefs: list[Any] = []
+    names: list[str] = []
+    status = Status.OPTIMAL
+    for start, stop in zip(bounds[:-1], bounds[1:]):
+        if estimator is not None:
+            belief, label = estimator.belief_model, estimator.belief
+        else:
+            belief, label = policy, ("truth" if policy is None else "fixed")
+        beliefs.append(belief)
+        names.append(label)
+        remaining = game.remaining(start)
+        seg = solve(remaining, x_now, info=info, backend=backend, belief=belief, **options)
+        segments.append(seg)
+        status = max(status, seg.status, key=_STATUS_RANK.__getitem__)
+        if not seg.status.ok:
+            break
+        steps = _record_segment(seg, start, stop, x, uL, uF, KL, KF)
+        if estimator is not None:
+            responses = _model_responses(remaining, info, seg, x_now,
+                                         list(estimator.models.values()))
+            for k in range(steps):
+                t = start + k
+                estimator.update(x[t + 1], _predictions(game, info, responses, k, x[t], uL[t]))
+        x_now = x[stop]
+    done = status.ok
+    seg_costs = np.array([game.leader_cost(x, uL, uF, a, b) if done else np.nan
+                          for a, b in zip(bounds[:-1], bounds[1:])])
+    return PeriodicSimulationResult(
+        x=x, u_leader=uL, u_follower=uF, leader_cost=float(seg_costs.sum()),
+        follower_cost=game.follower_cost(x, uL, uF) if done else float("nan"),
+        segment_costs=seg_costs, beliefs=beliefs, update_times=times, status=status,
+        info=info, K_leader=KL, K_follower=KF, segments=segments, belief_names=names,
+        model_names=estimator.names if estimator is not None else (),
+        probabilities=estimator.history if estimator is not None else None,
+        residuals=estimator.residual_history if estimator is not None else None)

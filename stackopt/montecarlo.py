@@ -1,0 +1,679 @@
+r"""The paper's Monte Carlo study (Sec. V): the study definition and its computational kernel.
+
+One *run* draws :math:`\sigma \sim U(0, 1]` and :math:`x_0 \sim U[-b, b]^8`
+from its own random stream ``np.random.default_rng([seed, run])`` and plays
+the collision-avoidance game (:mod:`stackopt.problems.collision_avoidance`)
+for every combination of
+
+* information structure ``INFOS`` = open loop, feedback,
+* re-planning period :math:`\tau` in ``config.taus`` (updates at
+  :math:`0, \tau, 2\tau, \dots < T`),
+* true follower intention ``TRUTHS`` = T, I, A,
+* leader policy ``POLICIES`` = a fixed belief T, I, A, or Ad (the MMAE of
+  :mod:`stackopt.estimation`, its argmax used at every update; at
+  :math:`t = 0` the uniform prior ties and the documented tie-break, the
+  first model in the order T, I, A, makes Ad start with T),
+
+recording the leader's total cost :math:`J^L_{0:T}`.  The follower always
+plays its TRUE best response to the announced remainder.
+
+Two code paths compute the same numbers:
+
+* :func:`compute_chunk_naive`: :func:`stackopt.simulate.simulate_periodic`
+  per run x info x tau x truth x policy, every re-plan solved from scratch
+  (OL with the paper's batch formula).
+* :func:`compute_chunk`: the fast kernel (see its docstring), batched over
+  runs with stacked per-item operations only, so a run's numbers never
+  depend on which other runs share its chunk (bit-reproducible sweeps).
+"""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .estimation import (
+    DEFAULT_TEMPERATURE,
+    MMAE,
+    bayes_update,
+    check_temperature,
+)
+from .exceptions import GameError, StackoptError
+
+FloatArray = NDArray[np.float64]
+
+TRUTHS = ("T", "I", "A")
+POLICIES = ("T", "I", "A", "Ad")
+TAUS = (1, 2, 5, 10, 20)
+INFOS = ("open_loop", "feedback")
+STATE_DIM = 8
+_BLOCK = 200  # runs per internal block of the fast kernel
+
+
+def _check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise GameError(f"{name} must be an integer, got {value!r}")
+    value = int(value)
+    if value < low or (high is not None and value > high):
+        bound = f">= {low}" if high is None else f"in {low}..{high}"
+        raise GameError(f"{name} must be {bound}, got {value}")
+    return value
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    r"""The Monte Carlo study's settings (paper Sec. V-A defaults).
+
+    Parameters
+    ----------
+    runs : int
+        Number of runs N >= 1 (paper: 1000).
+    seed : int
+        Base seed >= 0; run ``i`` uses ``np.random.default_rng([seed, i])``.
+    horizon : int
+        T >= 1 (paper: 20).
+    taus : tuple of int
+        Re-planning periods, each in 1..T, distinct.
+    x0_bound : float
+        :math:`x_0 \sim U[-b, b]^8`, b > 0 (paper: 20).
+    temperature : float
+        The MMAE's softmin temperature :math:`\theta > 0`; default
+        :data:`stackopt.estimation.DEFAULT_TEMPERATURE` = 1.0 (state units:
+        a residual norm of 1 costs a model a factor e in likelihood).
+
+    Raises
+    ------
+    GameError
+        One line naming the argument, e.g. ``"runs must be >= 1, got 0"``,
+        ``"tau 25 is outside 1..20"``.
+    """
+
+    runs: int = 1000
+    seed: int = 0
+    horizon: int = 20
+    taus: tuple[int, ...] = TAUS
+    x0_bound: float = 20.0
+    temperature: float = DEFAULT_TEMPERATURE
+
+    def __post_init__(self) -> None:
+        _check_int(self.runs, "runs", 1)
+        _check_int(self.seed, "seed", 0)
+        T = _check_int(self.horizon, "horizon", 1)
+        try:
+            taus = tuple(self.taus)
+        except TypeError:
+            raise GameError(f"taus must be a sequence of integers, got {self.taus!r}") from None
+        if not taus:
+            raise GameError("taus must hold at least one re-planning period")
+        for tau in taus:
+            if isinstance(tau, bool) or not isinstance(tau, numbers.Integral):
+                raise GameError(f"tau {tau!r} is not an integer")
+            if not 1 <= tau <= T:
+                raise GameError(f"tau {tau} is outside 1..{T}")
+        if len(set(taus)) != len(taus):
+            raise GameError(f"taus must be distinct, got {list(taus)}")
+        object.__setattr__(self, "taus", tuple(int(t) for t in taus))
+        try:
+            bound = float(self.x0_bound)
+        except (TypeError, ValueError):
+            raise GameError(f"x0_bound must be a number > 0, got {self.x0_bound!r}") from None
+        if not (np.isfinite(bound) and bound > 0.0):
+            raise GameError(f"x0_bound must be a finite number > 0, got {self.x0_bound!r}")
+        object.__setattr__(self, "x0_bound", bound)
+        object.__setattr__(self, "temperature", check_temperature(self.temperature))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe settings (the sweep's configuration fingerprint)."""
+        d = asdict(self)
+        d["taus"] = list(self.taus)
+        return d
+
+
+def sample_run(config: StudyConfig, run: int) -> tuple[float, FloatArray]:
+    """Draw ``(sigma, x0)``: sigma ~ U(0, 1], x0 ~ U[-b, b]^8 from ``default_rng([seed, run])``.
+
+    ``1 - U[0, 1)`` gives the half-open interval (0, 1] of the paper.
+    """
+    run = _check_int(run, "run", 0)
+    rng = np.random.default_rng([config.seed, run])
+    sigma = 1.0 - float(rng.random())
+    x0 = rng.uniform(-config.x0_bound, config.x0_bound, STATE_DIM)
+    return sigma, x0
+
+
+@dataclass
+class ChunkResult:
+    """The leader's costs of a set of runs.
+
+    Attributes
+    ----------
+    run : ndarray of int, shape (R,)
+    sigma : ndarray, shape (R,)
+    x0 : ndarray, shape (R, 8)
+    leader_cost : ndarray, shape (R, len(INFOS), len(config.taus), len(TRUTHS), len(POLICIES))
+    """
+
+    run: NDArray[np.int_]
+    sigma: FloatArray
+    x0: FloatArray
+    leader_cost: FloatArray
+
+
+def _check_runs(config: StudyConfig, runs: Sequence[int]) -> NDArray[np.int_]:
+    arr = [_check_int(r, "run", 0) for r in runs]
+    if not arr:
+        raise GameError("runs must hold at least one run index")
+    bad = [r for r in arr if r >= config.runs]
+    if bad:
+        raise GameError(f"run {bad[0]} is outside 0..{config.runs - 1} (config.runs = "
+                        f"{config.runs})")
+    return np.array(arr, dtype=np.int64)
+
+
+def _samples(config: StudyConfig, runs: NDArray[np.int_]) -> tuple[FloatArray, FloatArray]:
+    pairs = [sample_run(config, int(r)) for r in runs]
+    return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+
+def compute_chunk_naive(config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
+    """The straightforward path: one :func:`~stackopt.simulate.simulate_periodic` per cell.
+
+    Every re-plan is solved from scratch through :func:`stackopt.solve` (OL with
+    ``method="batch"``, the paper's formula); the adaptive policy is a fresh
+    :class:`~stackopt.estimation.MMAE` per cell.  Slow (minutes for the full
+    sweep); it is the reference the fast kernel is checked against.
+    """
+    from .problems import collision_avoidance as ca
+    from .simulate import simulate_periodic
+
+    idx = _check_runs(config, runs)
+    sigma, x0 = _samples(config, idx)
+    models = ca.follower_models()
+    out = np.empty((idx.size, len(INFOS), len(config.taus), len(TRUTHS), len(POLICIES)))
+    for r in range(idx.size):
+        for c, truth in enumerate(TRUTHS):
+            game = ca.game(sigma[r], truth, config.horizon)
+            for i, info in enumerate(INFOS):
+                for k, tau in enumerate(config.taus):
+                    for p, name in enumerate(POLICIES):
+                        policy: Any = (MMAE(models, config.temperature) if name == "Ad"
+                                       else models[name])
+                        res = simulate_periodic(game, x0[r], info, tau, policy, method="batch")
+                        out[r, i, k, c, p] = res.leader_cost
+    return ChunkResult(run=idx, sigma=sigma, x0=x0, leader_cost=out)
+
+
+# --------------------------------------------------------------------------
+# The fast kernel
+# --------------------------------------------------------------------------
+# Bit-reproducibility: every operation below is elementwise, a gather, or a
+# np.matmul / np.linalg.solve on stacks whose last two axes hold ONE run's
+# matrices (columns: that run's (truth, tau) trajectories), so each run's
+# numbers come out of the same per-item kernel calls whatever the chunk
+# holds.  Sums over rows and models run one term at a time in a fixed order
+# (_colsum, estimation.log_normalize), never through a shape-dependent reduction.
+
+def _sym(M: FloatArray) -> FloatArray:
+    return 0.5 * (M + np.swapaxes(M, -1, -2))
+
+
+def _T(M: FloatArray) -> FloatArray:
+    return np.ascontiguousarray(np.swapaxes(M, -1, -2))
+
+
+@dataclass
+class _Maps:
+    """Per-run maps indexed by time-to-go j = 1..T (array index j - 1)."""
+
+    A: FloatArray        # (R, n, n)
+    F: FloatArray        # (T, R, B, d, d)   OLSE forward map under belief b
+    ell: FloatArray      # (T, R, B, mL, d)  u^L = ell z (OL plan generator)
+    K: FloatArray        # (T, R, M, mF, n)  follower model m's OL feedback part
+    kappa: FloatArray    # (T, R, B, M, mF, d)  model m's affine part vs belief b's plan
+    KL: FloatArray       # (T, R, B, mL, n)  FSE leader gains under belief b
+    KF: FloatArray       # (T, R, B, M, mF, n)  model m's FB response to b's gains
+
+
+def _solve(M: FloatArray, B: FloatArray) -> FloatArray:
+    """Stacked ``M^{-1} B``; a division when M is 1x1 (every control here is scalar)."""
+    if M.shape[-1] == 1:
+        return np.asarray(B / M)
+    return np.asarray(np.linalg.solve(M, B))
+
+
+def _build_maps(A: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
+                models: Sequence[Any], T: int) -> _Maps:
+    r"""Every map of the study for a stack of dynamics ``A`` (R, n, n).
+
+    OL (NOTES.md, the O(T) OLSE recursion): with time-to-go :math:`j`,
+    :math:`P^{(0)} = P_T`, :math:`F^{(j)} = (I + S_c P^{(j-1)})^{-1} A_c`,
+    :math:`P^{(j)} = Q_c + A_c^\top P^{(j-1)} F^{(j)}`.  :math:`S_c = G H G^\top`
+    has rank :math:`m_L + 2 m_F` (:math:`G = [[B^L, B^F, 0], [0, 0, B^F]]`,
+    :math:`H = [[R_L^{-1}, 0, 0], [0, 0, R_F^{-1}], [0, R_F^{-1}, 0]]`), so by
+    Woodbury :math:`F^{(j)} = A_c - G (H^{-1} + G^\top P G)^{-1} G^\top P A_c`:
+    a 3x3 solve instead of a 16x16 one.  A plan announced at :math:`s` from
+    :math:`z_s = [x_s; 0]` is generated by :math:`z_{t+1} = F^{(T-t)} z_t`,
+    :math:`u^L_t = \ell^{(T-t)} z_t` with
+    :math:`\ell^{(j)} = -(R^L)^{-1} B^{L\top} [P^{(j-1)} F^{(j)}]_{\lambda}`.
+
+    A follower model's OL best response to that plan is
+    :math:`u^F_t = -K^{(j)} x_t - \kappa^{(j)} z_t` (its Riccati feedback part
+    plus the affine part of the drive :math:`B^L u^L`, which is linear in
+    :math:`z`): with :math:`M^{(j)} = R^F + B^{F\top} P^{F(j-1)} B^F`,
+    :math:`\Omega^{(j)} = P^{F(j-1)} B^L \ell^{(j)} + N^{(j-1)} F^{(j)}`,
+    :math:`\kappa^{(j)} = (M^{(j)})^{-1} B^{F\top} \Omega^{(j)}`,
+    :math:`N^{(j)} = (A - B^F K^{(j)})^\top \Omega^{(j)}`, :math:`N^{(0)} = 0`
+    (the recursion of ``lq.follower_response_open_loop`` with
+    :math:`s_t = N^{(T-t)} z_t`).
+
+    FB: the FSE gains under each belief (``lq.fse_gains``) and every model's
+    FB best response to them (``lq.follower_response_feedback``), both
+    depending on the time-to-go only.
+    """
+    R, n, _ = A.shape
+    nb = len(models)
+    d = 2 * n
+    mL, mF = BL.shape[1], BF.shape[1]
+    eye_n = np.eye(n)
+    Z = np.zeros((n, n))
+    Qm = np.array([m.Q for m in models])
+    QmT = np.array([m.Q_terminal for m in models])
+    Rm = np.array([m.R for m in models])
+    QL, QLT, RL = leader.Q, leader.Q_terminal, leader.R
+    BLT, BFT = np.ascontiguousarray(BL.T), np.ascontiguousarray(BF.T)
+    # ---- OL: the leader's sweep under each belief, (R, B, d, d) ----
+    Qc = np.array([np.block([[QL, q], [q, Z]]) for q in Qm])
+    PT = np.array([np.block([[QLT, q], [q, Z]]) for q in QmT])
+    G = np.zeros((d, mL + 2 * mF))
+    G[:n, :mL], G[:n, mL:mL + mF], G[n:, mL + mF:] = BL, BF, BF
+    GT = np.ascontiguousarray(G.T)
+    Hinv = np.zeros((nb, mL + 2 * mF, mL + 2 * mF))
+    Hinv[:, :mL, :mL] = RL
+    Hinv[:, mL:mL + mF, mL + mF:] = Rm
+    Hinv[:, mL + mF:, mL:mL + mF] = Rm
+    Ac = np.zeros((R, 1, d, d))
+    Ac[:, 0, :n, :n] = A
+    Ac[:, 0, n:, n:] = A
+    AcT = _T(Ac)
+    gain_L = -np.linalg.solve(RL, BLT)                               # (mL, n)
+    P = np.ascontiguousarray(np.broadcast_to(PT, (R, nb, d, d)))
+    F = np.empty((T, R, nb, d, d))
+    ell = np.empty((T, R, nb, mL, d))
+    for j in range(1, T + 1):
+        GtP = np.matmul(GT, P)                                       # (R, B, k, d)
+        inner = Hinv + np.matmul(GtP, G)
+        Fj = Ac - np.matmul(G, np.linalg.solve(inner, np.matmul(GtP, Ac)))
+        F[j - 1] = Fj
+        PF_ = np.matmul(P, Fj)
+        ell[j - 1] = np.matmul(gain_L, PF_[..., :n, :])
+        P = _sym(Qc + np.matmul(AcT, PF_))
+    # ---- OL: each follower model's Riccati feedback part, (R, M, ...) ----
+    A1 = A[:, None]
+    A1T = _T(A1)
+    PF = np.ascontiguousarray(np.broadcast_to(QmT, (R, nb, n, n)))
+    K = np.empty((T, R, nb, mF, n))
+    Mj = np.empty((T, R, nb, mF, mF))
+    Acl = np.empty((T, R, nb, n, n))
+    PFB = np.empty((T, R, nb, n, mL))                                # P^{F(j-1)} B^L
+    for j in range(1, T + 1):
+        PFB[j - 1] = np.matmul(PF, BL)
+        Mj[j - 1] = Rm + np.matmul(BFT, np.matmul(PF, BF))
+        K[j - 1] = _solve(Mj[j - 1], np.matmul(BFT, np.matmul(PF, A1)))
+        Acl[j - 1] = A1 - np.matmul(BF, K[j - 1])
+        PF = _sym(Qm + np.matmul(A1T, np.matmul(PF, Acl[j - 1])))
+    # ---- OL: affine part of model m's response to belief b's plan, (R, B, M, ...) ----
+    N = np.zeros((R, nb, nb * n, d))                                 # rows (m, i)
+    kappa = np.empty((T, R, nb, nb, mF, d))
+    for j in range(1, T + 1):
+        drive = np.matmul(PFB[j - 1][:, None], ell[j - 1][:, :, None])  # (R, B, M, n, d)
+        Om = drive + np.matmul(N, F[j - 1]).reshape(R, nb, nb, n, d)
+        kappa[j - 1] = _solve(Mj[j - 1][:, None], np.matmul(BFT, Om))
+        N = np.matmul(_T(Acl[j - 1])[:, None], Om).reshape(R, nb, nb * n, d)
+    # ---- FB: FSE gains under each belief, (R, B, ...) ----
+    VL = np.ascontiguousarray(np.broadcast_to(QLT, (R, nb, n, n)))
+    VF = np.ascontiguousarray(np.broadcast_to(QmT, (R, nb, n, n)))
+    KL = np.empty((T, R, nb, mL, n))
+    for j in range(1, T + 1):
+        KFb = _solve(Rm + np.matmul(BFT, np.matmul(VF, BF)), np.matmul(BFT, VF))
+        E = eye_n - np.matmul(BF, KFb)
+        W = np.matmul(_T(np.matmul(E, BL)), np.matmul(VL, E))
+        KL[j - 1] = _solve(np.matmul(W, BL) + RL, np.matmul(W, A1))
+        Acl_L = A1 - np.matmul(BL, KL[j - 1])
+        Pj = np.matmul(E, Acl_L)
+        U = np.matmul(KFb, Acl_L)
+        PjT = _T(Pj)
+        VL = _sym(QL + np.matmul(PjT, np.matmul(VL, Pj))
+                  + np.matmul(_T(KL[j - 1]), np.matmul(RL, KL[j - 1])))
+        VF = _sym(Qm + np.matmul(PjT, np.matmul(VF, Pj)) + np.matmul(_T(U), np.matmul(Rm, U)))
+    # ---- FB: every model's best response to every belief's gains, (R, B, M, ...) ----
+    A2 = A[:, None, None]
+    VF = np.ascontiguousarray(np.broadcast_to(QmT, (R, nb, nb, n, n)))
+    KFr = np.empty((T, R, nb, nb, mF, n))
+    for j in range(1, T + 1):
+        KFr[j - 1] = _solve(Rm + np.matmul(BFT, np.matmul(VF, BF)), np.matmul(BFT, VF))
+        Acl_L = A2 - np.matmul(BL, KL[j - 1][:, :, None])
+        U = np.matmul(KFr[j - 1], Acl_L)
+        Pj = np.matmul(eye_n - np.matmul(BF, KFr[j - 1]), Acl_L)
+        VF = _sym(Qm + np.matmul(_T(Pj), np.matmul(VF, Pj)) + np.matmul(_T(U), np.matmul(Rm, U)))
+    return _Maps(A=A, F=F, ell=ell, K=K, kappa=kappa, KL=KL, KF=KFr)
+
+
+def _replan_masks(taus: Sequence[int], T: int) -> NDArray[np.bool_]:
+    """``mask[t, k]``: t is an update time (0, tau, 2 tau, ...) of ``taus[k]``."""
+    return np.array([[t % tau == 0 for tau in taus] for t in range(T)])
+
+
+# The forward passes keep one run's trajectories as the COLUMNS of a matrix
+# (columns = (truth, tau) pairs or truths), so one small matmul per run
+# advances all of them.  The column count is fixed by the configuration, not
+# by the chunk, so the per-run kernel calls are the same in every chunk.
+
+def _colsum(a: FloatArray) -> FloatArray:
+    """Sum over axis -2, row by row in a fixed order (no shape-dependent reduction)."""
+    total = a[..., 0, :]
+    for i in range(1, a.shape[-2]):
+        total = total + a[..., i, :]
+    return total
+
+
+def _stage_cost(leader: Any, x: FloatArray, uL: FloatArray) -> FloatArray:
+    r"""Column-wise :math:`x^\top Q^L x + u^{L\top} R^L u^L`, x (..., n, k), uL (..., mL, k)."""
+    return _colsum(x * np.matmul(leader.Q, x)) + _colsum(uL * np.matmul(leader.R, uL))
+
+
+def _terminal_cost(leader: Any, x: FloatArray) -> FloatArray:
+    return _colsum(x * np.matmul(leader.Q_terminal, x))
+
+
+def _columns(nb: int, NT: int) -> tuple[NDArray[np.int_], NDArray[np.int_], NDArray[np.int_]]:
+    """Column layout (truth-major): truth index, tau index and position of each column."""
+    ncol = nb * NT
+    return np.repeat(np.arange(nb), NT), np.tile(np.arange(NT), nb), np.arange(ncol)
+
+
+def _pick(stack: FloatArray, index: NDArray[np.int_], axis: int) -> FloatArray:
+    """``stack`` indexed per (run, column) along ``axis`` (index has the run and column axes)."""
+    return np.ascontiguousarray(np.take_along_axis(stack, index, axis=axis))
+
+
+def _ol_fixed(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
+              masks: NDArray[np.bool_]) -> FloatArray:
+    r"""OL, fixed belief b, every truth c and tau at once: leader costs (R, B, C, NT).
+
+    State :math:`(x_t, z_t)`; at an update :math:`z_t \leftarrow [x_t; 0]` (the
+    new plan starts from the current state with :math:`\mu = 0`); in between
+    :math:`u^L_t = \ell^{(j)}_b z_t`, :math:`u^F_t = -K^{(j)}_c x_t - \kappa^{(j)}_{bc} z_t`,
+    :math:`z_{t+1} = F^{(j)}_b z_t`, :math:`j = T - t`.
+    """
+    T, R, nb = maps.F.shape[:3]
+    NT = masks.shape[1]
+    n = maps.A.shape[1]
+    mF = maps.K.shape[-2]
+    c_col, k_col, cols = _columns(nb, NT)
+    A = maps.A[:, None]
+    x = np.ascontiguousarray(np.broadcast_to(x0[:, None, :, None], (R, nb, n, cols.size)))
+    z = np.zeros((R, nb, 2 * n, cols.size))
+    cost = np.zeros((R, nb, cols.size))
+    for t in range(T):
+        j = T - t - 1                              # array index of time-to-go T - t
+        z = np.where(masks[t][k_col], np.concatenate([x, np.zeros_like(x)], axis=-2), z)
+        uL = np.matmul(maps.ell[j], z)                                    # (R, B, mL, k)
+        Kx = np.matmul(maps.K[j].reshape(R, 1, nb * mF, n), x)            # rows (c', f)
+        kz = np.matmul(maps.kappa[j].reshape(R, nb, nb * mF, 2 * n), z)
+        rows = (c_col[:, None] * mF + np.arange(mF)[None, :]).T          # (mF, k)
+        uF = -(Kx[..., rows, cols] + kz[..., rows, cols])                 # (R, B, mF, k)
+        cost = cost + _stage_cost(leader, x, uL)
+        x = np.matmul(A, x) + np.matmul(BL, uL) + np.matmul(BF, uF)
+        z = np.matmul(maps.F[j], z)
+    cost = cost + _terminal_cost(leader, x)
+    return cost.reshape(R, nb, nb, NT)
+
+
+def _adaptive_start(x0: FloatArray, nb: int,
+                    ncol: int) -> tuple[FloatArray, FloatArray, NDArray[np.int64], FloatArray]:
+    """Initial (x, log-probabilities, belief index, cost) of the MMAE branch, per column.
+
+    Every column starts at its run's x0 with the uniform prior, whose argmax
+    ties; ``np.argmax`` takes the first model (the documented tie-break).
+    """
+    R, n = x0.shape
+    x = np.ascontiguousarray(np.broadcast_to(x0[:, :, None], (R, n, ncol)))
+    log_p = np.full((R, ncol, nb), np.log(1.0 / nb))
+    belief: NDArray[np.int64] = np.zeros((R, ncol), dtype=np.int64)
+    return x, log_p, belief, np.zeros((R, ncol))
+
+
+def _ol_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
+                 masks: NDArray[np.bool_], temperature: float) -> FloatArray:
+    r"""OL, MMAE policy, every truth c and tau: leader costs (R, C, NT).
+
+    Besides :math:`(x_t, z_t)` it carries each model's own predicted trajectory
+    :math:`\tilde x^m_t` since the last update (model m's OL best response is
+    a control sequence computed along it); the one-step prediction is
+    :math:`\hat x_{t+1}(m) = A x_t + B^L u^L_t - B^F (K^{(j)}_m \tilde x^m_t
+    + \kappa^{(j)}_{bm} z_t)`.  The products are taken for every belief and
+    the current one is picked per column (beliefs differ between columns).
+    """
+    T, R, nb = maps.F.shape[:3]
+    NT = masks.shape[1]
+    n = maps.A.shape[1]
+    mF = maps.K.shape[-2]
+    c_col, k_col, cols = _columns(nb, NT)
+    ncol = cols.size
+    A = maps.A[:, None]
+    x, log_p, belief, cost = _adaptive_start(x0, nb, ncol)
+    xm = np.ascontiguousarray(np.broadcast_to(x[:, None], (R, nb, n, ncol)))
+    z = np.zeros((R, 2 * n, ncol))
+    model_rows = np.arange(nb)[None, :, None]
+    for t in range(T):
+        j = T - t - 1
+        reset = masks[t][k_col]
+        belief = np.where(reset, np.argmax(log_p, axis=-1), belief)
+        z = np.where(reset, np.concatenate([x, np.zeros_like(x)], axis=-2), z)
+        xm = np.where(reset, x[:, None], xm)
+        b_idx = belief[:, None, None, :]
+        uL = _pick(np.matmul(maps.ell[j], z[:, None]), b_idx, axis=1)[:, 0]   # (R, mL, k)
+        kz = np.matmul(maps.kappa[j].reshape(R, nb * nb, mF, 2 * n), z[:, None])
+        kz_m = _pick(kz, (belief[:, None, :] * nb + model_rows)[..., None, :], axis=1)
+        Kxm = np.matmul(maps.K[j], xm)                                  # (R, M, mF, k)
+        u_model = -(Kxm + kz_m)                                         # (R, M, mF, k)
+        Kx = np.matmul(maps.K[j], x[:, None])                           # (R, M, mF, k)
+        uF = -(Kx[:, c_col, :, cols] + kz_m[:, c_col, :, cols])         # (k, R, mF)
+        uF = np.ascontiguousarray(np.moveaxis(uF, 0, -1))               # (R, mF, k)
+        cost = cost + _stage_cost(leader, x, uL)
+        drive = np.matmul(A[:, 0], x) + np.matmul(BL, uL)
+        x_next = drive + np.matmul(BF, uF)
+        pred = drive[:, None] + np.matmul(BF, u_model)                  # (R, M, n, k)
+        xm = np.matmul(A, xm) + np.matmul(BL, uL)[:, None] + np.matmul(BF, u_model)
+        e = x_next[:, None] - pred
+        norms = np.sqrt(_colsum(e * e))                                 # (R, M, k)
+        log_p = bayes_update(log_p, np.ascontiguousarray(np.swapaxes(norms, 1, 2)),
+                             temperature)
+        z = _pick(np.matmul(maps.F[j], z[:, None]), b_idx, axis=1)[:, 0]
+        x = x_next
+    cost = cost + _terminal_cost(leader, x)
+    return cost.reshape(R, nb, NT)
+
+
+def _fb_fixed(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray,
+              leader: Any) -> FloatArray:
+    r"""FB, fixed belief b, every truth c: leader costs (R, B, C), the same for every tau.
+
+    FB under a fixed belief is time-consistent (NOTES.md): a re-solve at any
+    update reproduces the remaining gains, and the true follower's response
+    at t depends only on the gains announced for t..T-1, so one rollout of
+    :math:`x_{t+1} = (I - B^F K^F_{bc,t})(A - B^L K^L_{b,t}) x_t` serves every tau.
+    """
+    T, R, nb = maps.KL.shape[:3]
+    n = maps.A.shape[1]
+    mF = maps.KF.shape[-2]
+    cols = np.arange(nb)
+    rows = (cols[:, None] * mF + np.arange(mF)[None, :]).T              # (mF, C)
+    A = maps.A[:, None]
+    x = np.ascontiguousarray(np.broadcast_to(x0[:, None, :, None], (R, nb, n, nb)))
+    cost = np.zeros((R, nb, nb))
+    for t in range(T):
+        j = T - t - 1
+        uL = -np.matmul(maps.KL[j], x)                                  # (R, B, mL, C)
+        pre = np.matmul(A, x) + np.matmul(BL, uL)
+        KFp = np.matmul(maps.KF[j].reshape(R, nb, nb * mF, n), pre)     # rows (c', f)
+        uF = -KFp[..., rows, cols]                                      # (R, B, mF, C)
+        cost = cost + _stage_cost(leader, x, uL)
+        x = pre + np.matmul(BF, uF)
+    return cost + _terminal_cost(leader, x)
+
+
+def _fb_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
+                 masks: NDArray[np.bool_], temperature: float) -> FloatArray:
+    r"""FB, MMAE policy, every truth c and tau: leader costs (R, C, NT).
+
+    At an update the belief becomes the argmax; until the next one the
+    leader plays :math:`K^L_b` and model m's prediction is
+    :math:`\hat x_{t+1}(m) = (I - B^F K^F_{bm,t})(A x_t + B^L u^L_t)`.
+    """
+    T, R, nb = maps.KL.shape[:3]
+    NT = masks.shape[1]
+    n = maps.A.shape[1]
+    mF = maps.KF.shape[-2]
+    c_col, k_col, cols = _columns(nb, NT)
+    ncol = cols.size
+    A = maps.A
+    x, log_p, belief, cost = _adaptive_start(x0, nb, ncol)
+    model_rows = np.arange(nb)[None, :, None]
+    for t in range(T):
+        j = T - t - 1
+        belief = np.where(masks[t][k_col], np.argmax(log_p, axis=-1), belief)
+        uL = -_pick(np.matmul(maps.KL[j], x[:, None]), belief[:, None, None, :], axis=1)[:, 0]
+        cost = cost + _stage_cost(leader, x, uL)
+        pre = np.matmul(A, x) + np.matmul(BL, uL)                       # (R, n, k)
+        KFp = np.matmul(maps.KF[j].reshape(R, nb * nb, mF, n), pre[:, None])
+        u_model = -_pick(KFp, (belief[:, None, :] * nb + model_rows)[..., None, :], axis=1)
+        pred = pre[:, None] + np.matmul(BF, u_model)                    # (R, M, n, k)
+        x_next = np.ascontiguousarray(np.moveaxis(pred[:, c_col, :, cols], 0, -1))
+        e = x_next[:, None] - pred
+        norms = np.sqrt(_colsum(e * e))
+        log_p = bayes_update(log_p, np.ascontiguousarray(np.swapaxes(norms, 1, 2)),
+                             temperature)
+        x = x_next
+    cost = cost + _terminal_cost(leader, x)
+    return cost.reshape(R, nb, NT)
+
+
+def compute_chunk(config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
+    r"""The fast kernel: the same numbers as :func:`compute_chunk_naive`, batched over runs.
+
+    The maps depend only on (sigma, model, time-to-go) and are linear in the
+    state (:func:`_build_maps`): one backward sweep per run gives every
+    remaining horizon, because every re-plan ends at the same T.  Then
+
+    * OL, fixed belief: one forward pass per (belief, truth) for all taus
+      at once, the plan generator :math:`z` restarting at each update;
+    * FB, fixed belief: one rollout per (belief, truth), shared by every tau
+      (time-consistent, no re-solves);
+    * Ad (both infos): the only state-dependent branch; the MMAE runs
+      vectorized over (run, truth, tau), picking the maps of its argmax.
+
+    Within a run, the trajectories of all (truth, tau) pairs are the columns
+    of one small matrix, so a single stacked matmul per run advances them;
+    the column layout is fixed by the configuration, never by the chunk.
+    Runs are processed in internal blocks of ``_BLOCK`` (cache locality).
+
+    Raises
+    ------
+    GameError
+        For a run index outside ``0..config.runs - 1``.
+    StackoptError
+        If a map overflows or turns NaN (an ill-conditioned game; not seen for
+        :math:`\sigma \in (0, 1]`), instead of returning silent numbers.
+
+    Every operation acts per run (stacked matmul / solve on C-contiguous
+    stacks, elementwise ops, gathers), so a run's numbers do not depend on
+    which other runs share its chunk.
+    """
+    from .problems import collision_avoidance as ca
+
+    idx = _check_runs(config, runs)
+    sigma, x0 = _samples(config, idx)
+    T = config.horizon
+    A = np.array([ca.dynamics(s)[0] for s in sigma])
+    _, BL, BF = ca.dynamics(1.0)
+    leader = ca.leader_cost()
+    models = [ca.follower_models()[name] for name in TRUTHS]
+    masks = _replan_masks(config.taus, T)
+    NT = len(config.taus)
+    temp = config.temperature
+    ol_fixed = np.empty((idx.size, len(TRUTHS), len(TRUTHS), NT))
+    ol_ad = np.empty((idx.size, len(TRUTHS), NT))
+    fb_fixed = np.empty((idx.size, len(TRUTHS), len(TRUTHS)))
+    fb_ad = np.empty((idx.size, len(TRUTHS), NT))
+    # Blocks of runs keep the working set in cache (about 2x faster than one
+    # big block); the results do not depend on the blocking (per-run kernels).
+    # Overflow or NaN would mean an ill-conditioned map (never seen for sigma in (0, 1]):
+    # fail loudly rather than return silent numbers.  Underflow is harmless (the
+    # MMAE's exp of very negative log-probabilities) and stays quiet.
+    try:
+        with np.errstate(over="raise", invalid="raise", divide="raise", under="ignore"):
+            for lo in range(0, idx.size, _BLOCK):
+                blk = slice(lo, lo + _BLOCK)
+                maps = _build_maps(A[blk], BL, BF, leader, models, T)
+                ol_fixed[blk] = _ol_fixed(maps, x0[blk], BL, BF, leader, masks)
+                ol_ad[blk] = _ol_adaptive(maps, x0[blk], BL, BF, leader, masks, temp)
+                fb_fixed[blk] = _fb_fixed(maps, x0[blk], BL, BF, leader)
+                fb_ad[blk] = _fb_adaptive(maps, x0[blk], BL, BF, leader, masks, temp)
+    except FloatingPointError as exc:
+        raise StackoptError(f"the fast kernel hit a floating-point fault ({exc}) in runs "
+                            f"{idx.tolist()[:5]}...; compute_chunk_naive handles "
+                            "ill-conditioned cases") from None
+    out = np.empty((idx.size, len(INFOS), NT, len(TRUTHS), len(POLICIES)))
+    out[:, 0, :, :, :3] = np.transpose(ol_fixed, (0, 3, 2, 1))
+    out[:, 0, :, :, 3] = np.transpose(ol_ad, (0, 2, 1))
+    out[:, 1, :, :, :3] = np.transpose(fb_fixed, (0, 2, 1))[:, None]
+    out[:, 1, :, :, 3] = np.transpose(fb_ad, (0, 2, 1))
+    return ChunkResult(run=idx, sigma=sigma, x0=x0, leader_cost=out)
+
+
+def _matrix(a: FloatArray) -> list[list[float]]:
+    out: list[list[float]] = np.asarray(a, dtype=float).tolist()
+    return out
+
+
+def problem_description(config: StudyConfig) -> dict[str, Any]:
+    """JSON-safe: the dynamics blocks, every cost matrix by name, the estimator settings."""
+    from .problems import collision_avoidance as ca
+
+    leader = ca.leader_cost()
+    models = ca.follower_models()
+    A1, BL, BF = ca.dynamics(1.0)
+    return {
+        "problem": "collision_avoidance",
+        "study": config.to_dict(),
+        "infos": list(INFOS), "truths": list(TRUTHS), "policies": list(POLICIES),
+        "dynamics": {
+            "state": ["p_L", "v_L", "p_F", "v_F", "rp_L", "rv_L", "rp_F", "rv_F"],
+            "A": "blkdiag(D, D, sigma I_2, sigma I_2), sigma ~ U(0, 1] per run",
+            "D": _matrix(A1[:2, :2]),
+            "B_leader": _matrix(BL), "B_follower": _matrix(BF),
+            "x0": f"U[-{config.x0_bound:g}, {config.x0_bound:g}]^8 per run",
+            "horizon": config.horizon,
+        },
+        "leader": {"Q": _matrix(leader.Q), "R": _matrix(leader.R),
+                   "Q_terminal": _matrix(leader.Q_terminal),
+                   "blocks": {k: _matrix(v) for k, v in ca.leader_blocks().items()}},
+        "followers": {name: {"Q": _matrix(m.Q), "R": _matrix(m.R),
+                             "Q_terminal": _matrix(m.Q_terminal),
+                             "blocks": {k: _matrix(v)
+                                        for k, v in ca.follower_blocks(name).items()}}
+                      for name, m in models.items()},
+        "estimator": MMAE(models, config.temperature).settings(),
+        "replanning": "updates at t = 0, tau, 2 tau, ... < T; the follower plays its TRUE "
+                      "best response to the announced remainder",
+    }
+
+
+__all__ = ["INFOS", "POLICIES", "TAUS", "TRUTHS", "ChunkResult", "StudyConfig",
+           "compute_chunk", "compute_chunk_naive", "problem_description", "sample_run"]

@@ -1,0 +1,573 @@
+"""The Monte Carlo sweep of Sec. V: chunked, resumable, on serial / processes / dask executors.
+
+A sweep of ``N`` runs is cut into chunks ``[0, c), [c, 2c), ...`` whose
+boundaries depend only on ``(N, c)``. Each chunk is computed by the kernel
+:func:`stackopt.montecarlo.compute_chunk` (per-run independent: a run's numbers do
+not depend on which runs share its chunk) and written to ``DIR/chunks/`` as soon
+as it completes, atomically (temporary file, fsync, rename). ``DIR/manifest.json``
+holds the configuration fingerprint (:meth:`StudyConfig.to_dict`), a digest of
+the problem definition (:func:`~stackopt.montecarlo.problem_description`: the
+dynamics, every cost matrix, the estimator settings) and the chunk size, so that
+
+* an interrupted sweep (Ctrl-C, a killed process) re-run with the same command
+  recomputes only the missing chunks, and loses or duplicates no run (the full
+  arrays are assembled by run index, and only the driver writes chunks);
+* a killed worker does not stop the sweep: dask reschedules its tasks, the
+  processes executor resubmits the unfinished chunks to a fresh pool;
+* a resume asked with another chunk size keeps the manifest's chunk size (the
+  chunk boundaries of a folder never change; a warning says so);
+* a folder that holds a different configuration or problem definition, or
+  files that are not a sweep, is never overwritten: a one-line
+  :class:`~stackopt.GameError`.
+
+One sweep writes to a folder at a time.
+
+When every chunk is present the outputs are (re)written: ``runs.csv``,
+``problem.json``, ``summary.json``, the figures (``fig*.png``) and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from . import metrics, montecarlo
+from .exceptions import GameError, StackoptError
+from .montecarlo import INFOS, POLICIES, TRUTHS, ChunkResult, StudyConfig
+
+EXECUTORS = ("serial", "processes", "dask")
+#: Seconds to wait for a dask scheduler before giving up.
+SCHEDULER_TIMEOUT = 5.0
+#: Largest default chunk (runs); the default aims at about 10 chunks a sweep.
+MAX_DEFAULT_CHUNK = 100
+MANIFEST = "manifest.json"
+CHUNK_DIR = "chunks"
+_FORMAT = 1
+
+Kernel = Callable[[StudyConfig, Sequence[int]], ChunkResult]
+
+
+def default_chunk_size(runs: int) -> int:
+    """About ten chunks a sweep, at most :data:`MAX_DEFAULT_CHUNK` runs each."""
+    return max(1, min(MAX_DEFAULT_CHUNK, -(-runs // 10)))
+
+
+def chunk_bounds(runs: int, chunk_size: int) -> list[tuple[int, int]]:
+    """The chunks ``[start, stop)`` of a sweep: a function of ``(runs, chunk_size)`` only."""
+    if runs < 1:
+        raise GameError(f"runs must be >= 1, got {runs}")
+    if chunk_size < 1:
+        raise GameError(f"chunk_size must be >= 1, got {chunk_size}")
+    return [(a, min(a + chunk_size, runs)) for a in range(0, runs, chunk_size)]
+
+
+def chunk_path(out: Path, start: int, stop: int) -> Path:
+    """Where chunk ``[start, stop)`` lives in the output folder."""
+    return out / CHUNK_DIR / f"chunk_{start:07d}_{stop:07d}.npz"
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: Path, write: Callable[[IO[bytes]], object]) -> None:
+    """Write ``path`` all or nothing: a temporary file, fsync, rename, fsync the folder."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    _fsync_dir(path.parent)
+
+
+def _write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda fh: fh.write(text.encode()))
+
+
+def _json_safe(obj: Any) -> Any:
+    """Round-trip through JSON so tuples and lists compare equal."""
+    return json.loads(json.dumps(obj))
+
+
+def save_chunk(out: Path, start: int, stop: int, res: ChunkResult) -> None:
+    """Write one computed chunk atomically."""
+    def write(fh: IO[bytes]) -> None:
+        np.savez(fh, run=res.run, sigma=res.sigma, x0=res.x0, leader_cost=res.leader_cost)
+
+    atomic_write(chunk_path(out, start, stop), write)
+
+
+def load_chunk(out: Path, start: int, stop: int, config: StudyConfig) -> ChunkResult:
+    """Read chunk ``[start, stop)`` back and check it is the chunk it claims to be."""
+    path = chunk_path(out, start, stop)
+    try:
+        with np.load(path) as data:
+            res = ChunkResult(run=data["run"], sigma=data["sigma"], x0=data["x0"],
+                              leader_cost=data["leader_cost"])
+    except Exception as exc:  # zipfile.BadZipFile, KeyError, ValueError, OSError
+        raise StackoptError(f"{path} is unreadable ({exc.__class__.__name__}); delete it to "
+                            f"recompute that chunk") from None
+    _check_chunk(res, start, stop, config, str(path))
+    return res
+
+
+def _check_chunk(res: ChunkResult, start: int, stop: int, config: StudyConfig,
+                 where: str) -> None:
+    shape = (stop - start, len(INFOS), len(config.taus), len(TRUTHS), len(POLICIES))
+    if (not np.array_equal(res.run, np.arange(start, stop)) or res.leader_cost.shape != shape
+            or res.sigma.shape != (stop - start,) or res.x0.shape[0] != stop - start):
+        raise StackoptError(f"{where} does not hold runs {start}..{stop - 1} with cost shape "
+                            f"{shape}; delete it to recompute that chunk")
+
+
+# --------------------------------------------------------------------------- output folder
+
+
+def _describe_difference(old: dict[str, Any], new: dict[str, Any]) -> str:
+    keys = sorted(set(old) | set(new))
+    diff = [f"{k}: {old.get(k)!r} there, {new.get(k)!r} asked" for k in keys
+            if old.get(k) != new.get(k)]
+    return "; ".join(diff) if diff else "format differs"
+
+
+def prepare_folder(out: Path, config: StudyConfig,
+                   chunk_size: int | None) -> tuple[int, bool]:
+    """Check ``out`` can hold this sweep; return ``(chunk_size, manifest_exists)``.
+
+    Reads only; nothing is written (an unreachable scheduler must not leave a folder).
+
+    Raises
+    ------
+    GameError
+        ``out`` is a file, holds a different configuration, or is a non-empty folder
+        that is not a sweep.
+    """
+    fingerprint = _json_safe(config.to_dict())
+    if out.exists() and not out.is_dir():
+        raise GameError(f"output folder {str(out)!r} is an existing file")
+    manifest = out / MANIFEST
+    if manifest.exists():
+        try:
+            stored = json.loads(manifest.read_text())
+            old_config, old_chunk = stored["config"], int(stored["chunk_size"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise GameError(f"output folder {str(out)!r} has an unreadable {MANIFEST} "
+                            f"({exc.__class__.__name__}); use another --out") from None
+        if old_config != fingerprint:
+            raise GameError(f"output folder {str(out)!r} holds a different configuration ("
+                            f"{_describe_difference(old_config, fingerprint)}); use another "
+                            f"--out or delete the folder")
+        if stored.get("problem_sha256") != problem_digest(config):
+            raise GameError(f"output folder {str(out)!r} holds results of another problem "
+                            f"definition (cost matrices or estimator settings changed since); "
+                            f"use another --out or delete the folder")
+        if chunk_size is not None and chunk_size != old_chunk:
+            warnings.warn(f"{out} was started with chunk_size {old_chunk}; resuming with it "
+                          f"(not {chunk_size}) so that no chunk is recomputed", stacklevel=3)
+        return old_chunk, True
+    if out.exists() and any(out.iterdir()):
+        raise GameError(f"output folder {str(out)!r} is not empty and holds no sweep "
+                        f"{MANIFEST}; use a new or empty folder")
+    size = default_chunk_size(config.runs) if chunk_size is None else chunk_size
+    chunk_bounds(config.runs, size)  # validates chunk_size
+    return size, False
+
+
+def problem_digest(config: StudyConfig) -> str:
+    """SHA-256 of the problem definition as JSON (what the costs depend on besides config)."""
+    import hashlib
+
+    text = json.dumps(montecarlo.problem_description(config), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _write_manifest(out: Path, config: StudyConfig, chunk_size: int) -> None:
+    # The manifest first: a folder never holds sweep files without one.
+    out.mkdir(parents=True, exist_ok=True)
+    _write_text(out / MANIFEST, json.dumps(
+        {"stackopt_sweep": _FORMAT, "config": config.to_dict(), "chunk_size": chunk_size,
+         "problem_sha256": problem_digest(config)}, indent=2) + "\n")
+    (out / CHUNK_DIR).mkdir(exist_ok=True)
+
+
+def _log(out: Path, message: str) -> None:
+    """Append one line to DIR/sweep.log (what was computed when; not an output)."""
+    stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime())
+    with open(out / "sweep.log", "a") as fh:
+        fh.write(f"{stamp} pid {os.getpid()} {message}\n")
+
+
+# --------------------------------------------------------------------------- executors
+
+
+def run_chunk(kernel: Kernel | None, config: StudyConfig, start: int, stop: int) -> ChunkResult:
+    """Compute runs ``start .. stop-1`` (the task every executor runs)."""
+    compute = montecarlo.compute_chunk if kernel is None else kernel
+    return compute(config, list(range(start, stop)))
+
+
+ChunkIter = Iterator[tuple[int, int, ChunkResult]]
+
+
+class SerialExecutor:
+    """In-process: one chunk after the other, the vectorized kernel."""
+
+    name = "serial"
+
+    def __enter__(self) -> SerialExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def map(self, kernel: Kernel | None, config: StudyConfig,
+            tasks: Sequence[tuple[int, int]]) -> ChunkIter:
+        """Yield ``(start, stop, result)`` per chunk, as each completes."""
+        for start, stop in tasks:
+            yield start, stop, run_chunk(kernel, config, start, stop)
+
+
+def _ignore_sigint() -> None:
+    """Worker initializer: Ctrl-C is the parent's to handle (it stops the pool)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class ProcessExecutor:
+    """Local worker processes (``concurrent.futures.ProcessPoolExecutor``, spawn).
+
+    A worker that dies (killed, out of memory) breaks a ProcessPoolExecutor; the
+    chunks it had not finished are then resubmitted to a fresh pool, at most
+    :attr:`restarts` times, as dask reschedules the tasks of a lost worker.
+    """
+
+    name = "processes"
+    restarts = 3
+
+    def __init__(self, workers: int | None) -> None:
+        self.workers = workers or os.cpu_count() or 1
+        self.pool = self._new_pool()
+
+    def _new_pool(self) -> Any:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # spawn: the parent may run threads (tqdm, dask), which fork does not copy safely.
+        return ProcessPoolExecutor(max_workers=self.workers, initializer=_ignore_sigint,
+                                   mp_context=multiprocessing.get_context("spawn"))
+
+    def __enter__(self) -> ProcessExecutor:
+        return self
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        # On an error or Ctrl-C drop the queued chunks instead of finishing them.
+        self.pool.shutdown(wait=exc_type is None, cancel_futures=True)
+
+    def map(self, kernel: Kernel | None, config: StudyConfig,
+            tasks: Sequence[tuple[int, int]]) -> ChunkIter:
+        """Yield ``(start, stop, result)`` per chunk, in completion order."""
+        from concurrent.futures import as_completed
+        from concurrent.futures.process import BrokenProcessPool
+
+        pending = list(tasks)
+        for attempt in range(self.restarts + 1):
+            futures = {self.pool.submit(run_chunk, kernel, config, a, b): (a, b)
+                       for a, b in pending}
+            try:
+                for fut in as_completed(futures):
+                    yield (*futures[fut], fut.result())
+                    pending.remove(futures[fut])
+                return
+            except BrokenProcessPool:
+                # Collect what finished before the break, then retry the rest.
+                for fut, ab in futures.items():
+                    if ab in pending and fut.done() and fut.exception() is None:
+                        yield (*ab, fut.result())
+                        pending.remove(ab)
+                self.pool.shutdown(wait=True, cancel_futures=True)
+                if attempt == self.restarts:
+                    break
+                warnings.warn(f"a worker process died; resubmitting {len(pending)} chunks to "
+                              f"a new pool", stacklevel=2)
+                self.pool = self._new_pool()
+        raise StackoptError(f"worker processes died {self.restarts + 1} times; the chunks "
+                            f"already written are kept, re-run the same command to resume")
+
+
+class DaskExecutor:
+    """Chunks as tasks on a dask.distributed cluster; a LocalCluster without an address.
+
+    The LocalCluster uses worker processes (``processes=True``, one thread each), so a
+    worker can die and the scheduler re-runs its tasks elsewhere.
+    """
+
+    name = "dask"
+
+    def __init__(self, scheduler: str | None, workers: int | None,
+                 timeout: float = SCHEDULER_TIMEOUT) -> None:
+        import logging
+
+        from distributed import Client, LocalCluster
+
+        self.cluster: Any = None
+        if scheduler is None:
+            self.cluster = LocalCluster(n_workers=workers or min(os.cpu_count() or 1, 4),
+                                        threads_per_worker=1, processes=True,
+                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.client = Client(self.cluster)
+            return
+        try:
+            self.client = Client(scheduler, timeout=timeout)
+        except Exception as exc:  # OSError, TimeoutError, ValueError: all mean "not reached"
+            raise StackoptError(f"cannot reach the dask scheduler at {scheduler!r} within "
+                                f"{timeout:g} s ({exc.__class__.__name__})") from None
+
+    def __enter__(self) -> DaskExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+    def map(self, kernel: Kernel | None, config: StudyConfig,
+            tasks: Sequence[tuple[int, int]]) -> ChunkIter:
+        """Yield ``(start, stop, result)`` per chunk, in completion order."""
+        from distributed import as_completed
+
+        tag = f"{config.seed}-{config.runs}-{os.getpid()}-{time.monotonic_ns()}"
+        futures = {self.client.submit(run_chunk, kernel, config, a, b, pure=False,
+                                      key=f"stackopt-chunk-{a}-{b}-{tag}"): (a, b)
+                   for a, b in tasks}
+        try:
+            for fut in as_completed(list(futures)):
+                a, b = futures[fut]
+                yield a, b, fut.result()
+        finally:
+            self.client.cancel(list(futures))
+
+
+Executor = SerialExecutor | ProcessExecutor | DaskExecutor
+
+
+def check_executor(executor: str, scheduler: str | None, workers: int | None) -> None:
+    """Validate the executor options (before anything is started or written)."""
+    if executor not in EXECUTORS:
+        raise GameError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if workers is not None and workers < 1:
+        raise GameError(f"workers must be >= 1, got {workers}")
+    if scheduler is not None and executor != "dask":
+        raise GameError(f"scheduler is only used by the dask executor, got executor "
+                        f"{executor!r}")
+    if executor == "dask":
+        import importlib.util
+
+        missing = [m for m in ("dask", "distributed") if importlib.util.find_spec(m) is None]
+        if missing:
+            raise StackoptError(f"executor 'dask' needs {', '.join(missing)} "
+                                f"(pip install 'stackopt[dask]')")
+
+
+def make_executor(executor: str, scheduler: str | None, workers: int | None) -> Executor:
+    """Start the executor (connects to / starts the dask cluster)."""
+    check_executor(executor, scheduler, workers)
+    if executor == "processes":
+        return ProcessExecutor(workers)
+    if executor == "dask":
+        return DaskExecutor(scheduler, workers)
+    return SerialExecutor()
+
+
+# --------------------------------------------------------------------------- the sweep
+
+
+def _progress_bar(total: int, initial: int, enabled: bool) -> Any:
+    if not (enabled and sys.stderr.isatty()):
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # tqdm is the optional "progress" extra
+        return None
+    return tqdm(total=total, initial=initial, unit="run", desc="stackopt reproduce")
+
+
+def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str = "serial",
+              scheduler: str | None = None, workers: int | None = None,
+              chunk_size: int | None = None, progress: bool = True,
+              kernel: Kernel | None = None) -> tuple[ChunkResult, dict[str, Any]]:
+    """Compute every chunk of the sweep not yet in ``out``; return the full result.
+
+    Parameters
+    ----------
+    config : StudyConfig
+    out : path
+        Output folder (created; resumed when it holds the same configuration).
+    executor : {"serial", "processes", "dask"}
+    scheduler : str, optional
+        dask scheduler address; without it a LocalCluster of ``workers`` processes.
+    workers : int, optional
+        Worker processes (processes, LocalCluster). Default: the CPU count (dask: <= 4).
+        Not used by serial, nor with a scheduler (that cluster has its own workers).
+    chunk_size : int, optional
+        Runs a chunk; default :func:`default_chunk_size`. A resumed folder keeps its own.
+    progress : bool
+        Show a tqdm bar (only on a terminal).
+    kernel : callable, optional
+        ``kernel(config, runs) -> ChunkResult``; default
+        :func:`stackopt.montecarlo.compute_chunk`. Must be picklable for processes/dask.
+
+    Returns
+    -------
+    result : ChunkResult
+        All runs, in run order.
+    stats : dict
+        ``chunks``, ``reused``, ``computed``, ``chunk_size``, ``executor``, ``seconds``.
+    """
+    check_executor(executor, scheduler, workers)
+    path = Path(out)
+    size, resumed = prepare_folder(path, config, chunk_size)
+    bounds = chunk_bounds(config.runs, size)
+    if resumed:
+        # Left by a process killed mid-write; never a chunk (one sweep per folder at a time).
+        for stale in (path / CHUNK_DIR).glob(".*.tmp"):
+            stale.unlink()
+    todo = [(a, b) for a, b in bounds if not (resumed and chunk_path(path, a, b).exists())]
+    tic = time.perf_counter()
+    if todo:
+        with make_executor(executor, scheduler, workers) as ex:
+            _write_manifest(path, config, size)
+            _log(path, f"{executor}: {len(todo)} of {len(bounds)} chunks to compute")
+            bar = _progress_bar(config.runs, config.runs - sum(b - a for a, b in todo),
+                                progress)
+            try:
+                for a, b, res in ex.map(kernel, config, todo):
+                    _check_chunk(res, a, b, config, f"kernel result for runs {a}..{b - 1}")
+                    save_chunk(path, a, b, res)
+                    _log(path, f"wrote chunk {a}-{b}")
+                    if bar is not None:
+                        bar.update(b - a)
+            finally:
+                if bar is not None:
+                    bar.close()
+    parts = [load_chunk(path, a, b, config) for a, b in bounds]
+    full = ChunkResult(run=np.concatenate([p.run for p in parts]),
+                       sigma=np.concatenate([p.sigma for p in parts]),
+                       x0=np.concatenate([p.x0 for p in parts]),
+                       leader_cost=np.concatenate([p.leader_cost for p in parts]))
+    stats = {"chunks": len(bounds), "reused": len(bounds) - len(todo), "computed": len(todo),
+             "chunk_size": size, "executor": executor,
+             "seconds": time.perf_counter() - tic}
+    return full, stats
+
+
+def runs_csv(config: StudyConfig, res: ChunkResult) -> str:
+    """runs.csv: one row per run x info x tau x truth x policy, floats as exact ``repr``."""
+    n = res.x0.shape[1]
+    header = ",".join(["run", "sigma", *(f"x0_{j}" for j in range(n)), "info", "tau", "truth",
+                       "policy", "leader_cost"])
+    labels = [f"{info},{tau},{truth},{policy}," for info in INFOS for tau in config.taus
+              for truth in TRUTHS for policy in POLICIES]
+    lines = [header]
+    sigma, x0 = res.sigma.tolist(), res.x0.tolist()
+    costs = res.leader_cost.reshape(len(res.run), -1).tolist()
+    for r, run in enumerate(res.run.tolist()):
+        prefix = ",".join([str(run), repr(sigma[r]), *map(repr, x0[r])]) + ","
+        lines.extend(prefix + lab + repr(c) for lab, c in zip(labels, costs[r]))
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(config: StudyConfig, res: ChunkResult, out: str | os.PathLike[str],
+                  *, figures: bool = True) -> dict[str, Any]:
+    """Write runs.csv, problem.json, summary.json, the figures and report.md; return summary."""
+    path = Path(out)
+    axes: dict[str, Any] = {"infos": INFOS, "taus": config.taus, "truths": TRUTHS,
+                            "policies": POLICIES}
+    summary = metrics.summarize(res.leader_cost, **axes)
+    claims = metrics.check_claims(res.leader_cost, **axes)
+    summary = {"config": config.to_dict(), **summary, "claims": claims}
+    _write_text(path / "runs.csv", runs_csv(config, res))
+    problem = montecarlo.problem_description(config)
+    _write_text(path / "problem.json", json.dumps(problem, indent=2) + "\n")
+    _write_text(path / "summary.json", json.dumps(summary, indent=2) + "\n")
+    pngs: list[str] = []
+    if figures:
+        from . import plotting
+
+        pngs = plotting.save_figures(summary, path)
+    report = metrics.report_markdown(summary, claims, figures=pngs)
+    _write_text(path / "report.md", report)
+    return summary
+
+
+def reproduce(out: str | os.PathLike[str], runs: int = 1000, seed: int = 0,
+              executor: str = "serial", scheduler: str | None = None,
+              workers: int | None = None, chunk_size: int | None = None,
+              progress: bool = True, *, taus: Sequence[int] | None = None,
+              kernel: Kernel | None = None, figures: bool = True) -> dict[str, Any]:
+    """Reproduce the paper's Sec. V into ``out`` (the Python API of ``stackopt reproduce``).
+
+    Parameters
+    ----------
+    out : path
+        Output folder; an interrupted call re-run with the same arguments resumes.
+    runs, seed : int
+        Monte Carlo runs (>= 1) and seed; run ``r`` draws from ``default_rng([seed, r])``.
+    executor, scheduler, workers, chunk_size, progress, kernel
+        See :func:`run_sweep`.
+    taus : sequence of int, optional
+        Re-planning periods (each in 1..T); default the paper's (1, 2, 5, 10, 20).
+    figures : bool
+        Draw the PNGs (needs matplotlib); report.md links those drawn.
+
+    Returns
+    -------
+    dict
+        The content of summary.json plus ``"sweep"`` (chunk statistics of this call).
+    """
+    check_executor(executor, scheduler, workers)
+    config = (StudyConfig(runs=runs, seed=seed) if taus is None
+              else StudyConfig(runs=runs, seed=seed, taus=tuple(taus)))
+    res, stats = run_sweep(config, out, executor=executor, scheduler=scheduler,
+                           workers=workers, chunk_size=chunk_size, progress=progress,
+                           kernel=kernel)
+    summary = write_outputs(config, res, out, figures=figures)
+    _log(Path(out), f"outputs written ({stats['computed']} chunks computed, "
+                    f"{stats['reused']} reused)")
+    return {**summary, "sweep": stats}
+
+
+def reproduce_cli(args: argparse.Namespace) -> None:
+    """``stackopt reproduce``: run :func:`reproduce` from the parsed arguments; print a line."""
+    summary = reproduce(args.out, runs=args.runs, seed=args.seed, executor=args.executor,
+                        scheduler=args.scheduler, workers=args.workers,
+                        chunk_size=getattr(args, "chunk_size", None),
+                        progress=not getattr(args, "no_progress", False),
+                        taus=getattr(args, "taus", None))
+    stats = summary["sweep"]
+    held = sum(c["holds"] for c in summary["claims"])
+    print(f"stackopt reproduce: {summary['runs']} runs in {args.out} ({stats['computed']} of "
+          f"{stats['chunks']} chunks computed, {stats['reused']} reused, "
+          f"{stats['seconds']:.2f} s); {held} of {len(summary['claims'])} Sec. V-D claims "
+          f"hold, see {Path(args.out) / 'report.md'}")
