@@ -1,6 +1,7 @@
 """stackopt: dynamic Stackelberg games under follower-intention (belief) updates."""
 
 from .backends import available_backends
+from .convex import ConvexGame, LinearConstraint, PlayerModel
 from .exceptions import BackendError, BackendNotFound, GameError, StackoptError
 from .game import LQGame, QuadraticCost
 from .result import Result, SimulationResult, SolverStats, Status
@@ -12,8 +13,11 @@ __version__ = "0.1.0"
 __all__ = [
     "BackendError",
     "BackendNotFound",
+    "ConvexGame",
     "GameError",
     "LQGame",
+    "LinearConstraint",
+    "PlayerModel",
     "QuadraticCost",
     "Result",
     "SimulationResult",

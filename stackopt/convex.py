@@ -55,6 +55,12 @@ ConstraintFunction = Callable[[Any, Any, int], Any]
 ROLES = ("leader", "follower")
 
 
+def _frozen(arr: FloatArray) -> FloatArray:
+    """``arr`` made read-only: a frozen game's data must not change under a cached solver."""
+    arr.flags.writeable = False
+    return arr
+
+
 def _check_int(value: Any, name: str, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
         raise GameError(f"{name} must be an integer >= {minimum}, got {value!r}")
@@ -75,7 +81,7 @@ def _bound_vector(value: ArrayLike | None, name: str, sign: float) -> FloatArray
         side = "lower" if sign < 0 else "upper"
         raise GameError(f"{name} has {'+' if sign < 0 else '-'}inf entries (an infeasible "
                         f"{side} bound); use {'-' if sign < 0 else '+'}inf for 'no bound'")
-    return arr
+    return _frozen(arr)
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,11 +111,11 @@ class LinearConstraint:
     equality: bool = False
 
     def __post_init__(self) -> None:
-        C_u = as_matrix(self.C_u, "C_u")
+        C_u = _frozen(as_matrix(self.C_u, "C_u"))
         object.__setattr__(self, "C_u", C_u)
-        object.__setattr__(self, "d", as_vector(self.d, "d", C_u.shape[0]))
+        object.__setattr__(self, "d", _frozen(as_vector(self.d, "d", C_u.shape[0])))
         if self.C_x is not None:
-            object.__setattr__(self, "C_x", as_matrix(self.C_x, "C_x"))
+            object.__setattr__(self, "C_x", _frozen(as_matrix(self.C_x, "C_x")))
         if not isinstance(self.equality, (bool, np.bool_)):
             raise GameError(f"equality must be a bool, got {self.equality!r}")
         object.__setattr__(self, "equality", bool(self.equality))
@@ -416,27 +422,35 @@ class PlayerModel:
         return float(total)
 
     def violation(self, x: FloatArray, u_own: FloatArray, time_offset: int = 0) -> float:
-        """Largest constraint violation (max over bounds, rows and callables; 0 if feasible)."""
-        T = u_own.shape[0]
-        worst = 0.0
-        m = u_own.shape[1]
-        worst = max(worst, float(np.max(self.lower(m) - u_own, initial=0.0)),
+        """Largest constraint violation over the stages (0 when feasible).
+
+        Parameters
+        ----------
+        x : ndarray, shape (T+1, n) (or (T, n))
+            States; stage ``t`` uses ``x[t]``.
+        u_own : ndarray, shape (T, m)
+            The player's own controls.
+        time_offset : int
+            Added to the stage index passed to the constraint functions.
+        """
+        T, m = u_own.shape
+        worst = max(float(np.max(self.lower(m) - u_own, initial=0.0)),
                     float(np.max(u_own - self.upper(m), initial=0.0)))
         for con in self.linear_constraints:
             r = con.residual(x, u_own)
             worst = max(worst, float(np.max(np.abs(r) if con.equality else r, initial=0.0)))
-        if self.inequalities is not None or self.equalities is not None:
-            import casadi as ca
+        if self.inequalities is None and self.equalities is None:
+            return worst
+        import casadi as ca  # callables are written in CasADi
 
-            for t in range(T):
-                if self.inequalities is not None:
-                    g = np.asarray(ca.DM(self.inequalities(ca.DM(x[t]), ca.DM(u_own[t]),
-                                                           t + time_offset))).ravel()
-                    worst = max(worst, float(np.max(g, initial=0.0)))
-                if self.equalities is not None:
-                    h = np.asarray(ca.DM(self.equalities(ca.DM(x[t]), ca.DM(u_own[t]),
-                                                         t + time_offset))).ravel()
-                    worst = max(worst, float(np.max(np.abs(h), initial=0.0)))
+        for t in range(T):
+            args = (ca.DM(x[t]), ca.DM(u_own[t]), t + time_offset)
+            if self.inequalities is not None:
+                g = np.asarray(ca.DM(self.inequalities(*args))).ravel()
+                worst = max(worst, float(np.max(g, initial=0.0)))
+            if self.equalities is not None:
+                h = np.asarray(ca.DM(self.equalities(*args))).ravel()
+                worst = max(worst, float(np.max(np.abs(h), initial=0.0)))
         return worst
 
 
@@ -470,7 +484,7 @@ def _dynamics_matrix(value: ArrayLike, name: str, rows: int | None, horizon: int
                         f"{arr.ndim} dimensions")
     if rows is not None and arr.shape[-2] != rows:
         raise GameError(f"{name} has {arr.shape[-2]} rows, expected n = {rows} (rows of A)")
-    return arr
+    return _frozen(arr)
 
 
 @dataclass(frozen=True, eq=False)

@@ -10,12 +10,15 @@ from __future__ import annotations
 import functools
 import numbers
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .exceptions import GameError
+
+if TYPE_CHECKING:
+    from .convex import ConvexGame
 
 FloatArray = NDArray[np.float64]
 
@@ -300,6 +303,12 @@ class LQGame:
         if not 0 <= start < self.horizon:
             raise GameError(f"start must be in 0..{self.horizon - 1}, got {start}")
         return self.with_horizon(self.horizon - start)
+
+    def to_convex(self, **constraints: Any) -> ConvexGame:
+        """The exact :class:`~stackopt.ConvexGame` (``leader=``/``follower=`` constraint dicts)."""
+        from .convex import ConvexGame
+
+        return ConvexGame.from_lq(self, **constraints)
 
     def with_follower(self, follower: QuadraticCost) -> LQGame:
         """The same game with another follower cost (e.g. a belief taken as truth)."""

@@ -15,3 +15,39 @@ PAPER = {
     "J_first_segment_abs": 0.1,
     "J_abs": 0.01,
 }
+
+#: cvxpy/Clarabel QP backend (Clarabel run at 1e-12 gap/feasibility tolerances).
+QP = {
+    "vs_lq_rel": 1e-6,  # u_leader, u_follower, leader_cost against the closed form
+    "vs_independent_rel": 1e-6,  # against scipy's bounded least squares / a numpy KKT solve
+    "follower_vs_lq_rel": 1e-7,  # follower_response_qp with inactive limits vs the Riccati BR
+    "kkt_rel": 1e-6,  # stationarity / complementarity, relative to the gradient's scale
+    "feasibility_abs": 1e-7,
+}
+
+#: CasADi KKT backend (IPOPT at tol 1e-12, no bound relaxation).
+CASADI = {
+    "vs_lq_rel": 1e-6,  # u_leader, u_follower, leader_cost against the closed form
+    "vs_qp_rel": 1e-6,  # leader constraints active: against the QP backend
+    "follower_br_rel": 1e-5,  # u_follower against the follower's QP/convex program in cvxpy
+    "kkt_rel": 1e-7,  # follower stationarity / complementarity, relative to the cost scale
+    "feasibility_abs": 1e-8,
+    "perturbation_rel": 1e-8,  # a perturbed leader plan may not be cheaper by more than this
+}
+
+#: Belief search (stackopt.search): certificate, bound vs cvxpy, gradients, inverse.
+SEARCH = {
+    "certificate": 1e-8,         # the issue's agreement of the two code paths
+    "bound_vs_cvxpy": 1e-6,      # clarabel's default accuracy on a small QP
+    "bound_resimulated": 1e-9,   # QP value vs the plan re-played through solve()
+    "gradient_vs_fd": 1e-5,      # CasADi AD vs central differences (step 1e-6)
+    "inverse_rel": 1e-6,         # target reproduced by a belief of the family
+    "nlp_abs": 1e-6,             # IPOPT optimum re-evaluated by numpy
+}
+
+#: Monte Carlo study (issue 4): fast kernel vs naive path, estimator residuals.
+MONTECARLO = {
+    "fast_vs_naive": 1e-9,      # the issue's agreement target (relative)
+    "true_residual_abs": 1e-9,  # true model's one-step residual (0 in exact arithmetic)
+    "theory_rel": 1e-9,         # optimality inequalities (true belief lowest where theory says so)
+}

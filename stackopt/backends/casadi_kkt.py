@@ -1,0 +1,850 @@
+r"""CasADi backend: the open-loop Stackelberg game with the follower replaced by its KKT system.
+
+Formulation (multiple shooting).  The decision variables are the states
+:math:`x_1, \dots, x_T`, both players' controls, and the follower's
+multipliers: costates :math:`p_{t+1}` of the dynamics, :math:`\lambda_t \ge 0`
+of its inequalities :math:`g_t(x_t, u^F_t) \le 0` (control bounds, affine rows,
+convex callables) and :math:`\nu_t` of its affine equalities :math:`h_t = 0`.
+With the follower's Lagrangian
+
+.. math::
+
+    \mathcal L^F = \phi^F(x_T) + \sum_{t=0}^{T-1} \Big[\ell^F_t(x_t, u^L_t, u^F_t)
+    + p_{t+1}^\top (A_t x_t + B^L_t u^L_t + B^F_t u^F_t - x_{t+1})
+    + \lambda_t^\top g_t + \nu_t^\top h_t\Big],
+
+the leader solves
+
+.. math::
+
+    \min\ J^L \quad \text{s.t.}\quad \text{dynamics},\quad
+    \nabla_{u^F_t} \mathcal L^F = 0,\ \nabla_{x_{t}} \mathcal L^F = 0\ (t = 1..T),\quad
+    g_t \le 0,\ h_t = 0,\ \lambda_t \ge 0,\ \lambda_{t,i}\, g_{t,i} \ge -\varepsilon,
+
+plus its own constraints.  Without follower inequalities this is a smooth
+NLP (one IPOPT solve; for LQ data a convex equality-constrained QP).  With
+them it is an MPCC, solved by Scholtes' relaxation: IPOPT solves it for a
+decreasing schedule of :math:`\varepsilon` (default :data:`DEFAULT_SCHEDULE`, from
+:math:`10^{-1}` to :math:`10^{-8}`), each solve warm-started from the previous one.
+
+The KKT conditions characterize the follower's best response only when its
+problem is convex.  The check is exact for a quadratic follower with affine
+constraints (:math:`Q^F, Q^F_T \succeq 0`, :math:`R^F \succ 0`: Assumption 1
+of the paper, validated with the model); otherwise the Hessian of the
+follower's Lagrangian in each stage's :math:`(x_t, u^F_t)` is checked at the
+solution (PSD, and PD in :math:`u^F_t`).  A non-convex follower raises
+:class:`~stackopt.GameError` unless ``check_convexity=False``.
+
+Caching.  The NLP (and the IPOPT instance) is built once per game structure
+(dynamics, horizon, the leader, the belief's constraint pattern) and re-solved
+with :math:`x_0` and, for a quadratic belief, its :math:`Q, R, Q_T` as CasADi
+parameters.  A general (non-quadratic) belief is cached per model object.
+
+The follower in the result.  When the belief is the true follower, the
+follower part of the KKT solution IS its best response.  Otherwise the leader's
+plan is computed against the belief, and the TRUE follower's response to that
+plan is its own convex problem at fixed :math:`u^L`, solved as a plain NLP by
+IPOPT (also built once and cached); the result reports what really happens.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..convex import ConvexGame, PlayerModel, as_convex
+from ..exceptions import BackendError, GameError
+from ..game import LQGame
+from ..result import Result, SolverStats, Status
+
+FloatArray = NDArray[np.float64]
+
+OPEN_LOOP = "open_loop"
+
+#: IPOPT ``return_status`` -> stackopt status (fallback: solver_error).
+STATUS_MAP: dict[str, Status] = {
+    "Solve_Succeeded": Status.OPTIMAL,
+    "Solved_To_Acceptable_Level": Status.OPTIMAL_INACCURATE,
+    "Feasible_Point_Found": Status.OPTIMAL_INACCURATE,
+    "Infeasible_Problem_Detected": Status.INFEASIBLE,
+    "Diverging_Iterates": Status.UNBOUNDED,
+    "Maximum_Iterations_Exceeded": Status.USER_LIMIT,
+    "Maximum_CpuTime_Exceeded": Status.USER_LIMIT,
+    "Maximum_WallTime_Exceeded": Status.USER_LIMIT,
+    "User_Requested_Stop": Status.USER_LIMIT,
+}
+
+#: Default Scholtes relaxation schedule (eps of lambda_i g_i >= -eps).  Five warm-started
+#: steps reach the same solutions as eight decades (1e-1, ..., 1e-8) in ~25% fewer IPOPT
+#: iterations on random limited-follower LQ games; pass ``schedule=`` for a gentler one.
+DEFAULT_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8)
+
+#: IPOPT defaults: silent, and tight enough for 1e-6 agreement with the closed form and
+#: the QP backend.  IPOPT relaxes every bound by ``bound_relax_factor`` (1e-8) by default,
+#: which leaves active constraints violated at that level: switched off.
+IPOPT_DEFAULTS: dict[str, Any] = {"print_level": 0, "sb": "yes", "tol": 1e-12,
+                                  "max_iter": 1000, "bound_relax_factor": 0.0}
+
+#: Relative tolerance of the Lagrangian-Hessian convexity check.
+CONVEXITY_RTOL = 1e-8
+
+_CACHE_SIZE = 32
+_STATUS_RANK = {s: i for i, s in enumerate(Status)}
+
+
+def map_status(raw: str) -> Status:
+    """IPOPT's ``return_status`` through :data:`STATUS_MAP` (solver_error fallback)."""
+    return STATUS_MAP.get(raw, Status.SOLVER_ERROR)
+
+
+def _worst(*statuses: Status) -> Status:
+    return max(statuses, key=lambda s: _STATUS_RANK[s])
+
+
+# --------------------------------------------------------------------------
+# Symbolic pieces
+# --------------------------------------------------------------------------
+
+def _as_sx(ca: Any, value: Any, what: str, kind: str) -> Any:
+    """``value`` (an expression or a number) as an SX, or a GameError naming ``what``."""
+    try:
+        return ca.SX(value)
+    except (TypeError, NotImplementedError, RuntimeError):
+        raise GameError(f"{what} must return a {kind} CasADi expression, got "
+                        f"{type(value).__name__}") from None
+
+
+def _scalar(ca: Any, value: Any, what: str) -> Any:
+    """``value`` as a 1x1 SX, or a GameError naming the function that returned it."""
+    expr = _as_sx(ca, value, what, "scalar")
+    if expr.shape != (1, 1):
+        raise GameError(f"{what} must return a scalar, got shape {expr.shape}")
+    return expr
+
+
+def _column(ca: Any, value: Any, what: str) -> Any:
+    """``value`` as an SX column (a row is transposed), or a GameError naming ``what``."""
+    expr = _as_sx(ca, value, what, "vector")
+    if expr.size2() != 1 and expr.size1() == 1:
+        expr = expr.T
+    if expr.size2() != 1:
+        raise GameError(f"{what} must return a vector, got shape {expr.shape}")
+    return expr
+
+
+def _call(fn: Any, what: str, *args: Any) -> Any:
+    """Call a user function on CasADi symbols; wrap its failure in a GameError."""
+    try:
+        return fn(*args)
+    except GameError:
+        raise
+    except Exception as exc:  # a user function failing on symbols is a game fault
+        raise GameError(f"{what} failed on CasADi symbols: {type(exc).__name__}: {exc}") from exc
+
+
+@dataclass
+class _Params:
+    """Symbolic quadratic cost parameters of a belief (None when not parametric)."""
+
+    Q: Any = None
+    R: Any = None
+    QT: Any = None
+
+    def vector(self, ca: Any) -> Any:
+        if self.Q is None:
+            return ca.SX(0, 1)
+        return ca.vertcat(ca.vec(self.Q), ca.vec(self.R), ca.vec(self.QT))
+
+
+def _param_values(model: PlayerModel, parametric: bool) -> FloatArray:
+    if not parametric:
+        return np.zeros(0)
+    cost = model.quadratic
+    assert cost is not None
+    return np.concatenate([cost.Q.ravel(order="F"), cost.R.ravel(order="F"),
+                           cost.Q_terminal.ravel(order="F")])
+
+
+def _stage_constraints(ca: Any, model: PlayerModel, name: str, x: Any, u: Any, t: int,
+                       n: int, m: int, *, bounds: bool) -> tuple[Any, Any]:
+    """Stacked ``g <= 0`` and ``h == 0`` of one stage (bounds as rows iff ``bounds``)."""
+    g: list[Any] = []
+    h: list[Any] = []
+    if bounds:
+        lo, hi = model.lower(m), model.upper(m)
+        for i in np.flatnonzero(np.isfinite(hi)):
+            g.append(u[int(i)] - hi[i])
+        for i in np.flatnonzero(np.isfinite(lo)):
+            g.append(lo[i] - u[int(i)])
+    for con in model.linear_constraints:
+        rows = ca.mtimes(con.state_matrix(n), x) + ca.mtimes(con.C_u, u) - con.d
+        (h if con.equality else g).append(rows)
+    if model.inequalities is not None:
+        g.append(_column(ca, _call(model.inequalities, f"{name}.inequalities", x, u, t),
+                         f"{name}.inequalities (stage t={t})"))
+    if model.equalities is not None:
+        what = f"{name}.equalities (stage t={t})"
+        hh = _column(ca, _call(model.equalities, f"{name}.equalities", x, u, t), what)
+        if hh.numel() and not ca.is_linear(hh, ca.vertcat(x, u)):
+            raise GameError(f"{what} must be affine in (x, u) for the KKT substitution")
+        h.append(hh)
+    return (ca.vertcat(*g) if g else ca.SX(0, 1)), (ca.vertcat(*h) if h else ca.SX(0, 1))
+
+
+def _stack_stages(ca: Any, stages: Sequence[Any], what: str) -> tuple[Any, int]:
+    """Stack per-stage vectors as columns; every stage must have the same length."""
+    sizes = {int(s.numel()) for s in stages}
+    if len(sizes) > 1:
+        raise GameError(f"{what} returns vectors of different lengths over the stages: "
+                        f"{sorted(sizes)}")
+    size = sizes.pop() if sizes else 0
+    return (ca.horzcat(*stages) if size else ca.SX(0, len(stages))), size
+
+
+@dataclass
+class _FollowerSystem:
+    """The follower's problem in symbols: cost, constraints, Lagrangian gradient, Hessians."""
+
+    cost: Any
+    g: Any  # (ng, T)
+    h: Any  # (nh, T)
+    P: Any  # (n, T) costates p_1..p_T
+    LAM: Any  # (ng, T)
+    NU: Any  # (nh, T)
+    grad: Any  # gradient of the Lagrangian in [vec(UF); vec(X)]
+    dyn: Any  # (n, T): A x_t + B^L u^L_t + B^F u^F_t - x_{t+1}
+    hessians: list[Any] = field(default_factory=list)  # per-stage Lagrangian Hessians
+    u_blocks: list[tuple[int, int]] = field(default_factory=list)  # u^F rows in each block
+
+    @property
+    def ng(self) -> int:
+        return int(self.g.size1())
+
+    @property
+    def nh(self) -> int:
+        return int(self.h.size1())
+
+
+def _player_cost(ca: Any, game: ConvexGame, model: PlayerModel, name: str, xs: list[Any],
+                 UL: Any, UF: Any, params: _Params | None, own: str) -> Any:
+    r""":math:`J = \phi(x_T) + \sum_t \ell_t` in symbols (parametric quadratic if asked)."""
+    T = game.horizon
+    total = ca.SX(0)
+    if params is not None and params.Q is not None:
+        U = UL if own == "leader" else UF
+        for t in range(T):
+            total += ca.bilin(params.Q, xs[t], xs[t]) + ca.bilin(params.R, U[:, t], U[:, t])
+        return total + ca.bilin(params.QT, xs[T], xs[T])
+    for t in range(T):
+        tt = t + game.time_offset
+        value = _call(model.stage_cost, f"{name}.stage_cost", xs[t], UL[:, t], UF[:, t], tt)
+        total += _scalar(ca, value, f"{name}.stage_cost (stage t={tt})")
+    value = _call(model.terminal_cost, f"{name}.terminal_cost", xs[T])
+    return total + _scalar(ca, value, f"{name}.terminal_cost")
+
+
+@dataclass
+class _Symbols:
+    """The decision symbols of one horizon: x_0 (a parameter), states, controls, cost data."""
+
+    x0: Any
+    X: Any  # (n, T): x_1 .. x_T
+    UL: Any  # (m_L, T)
+    UF: Any  # (m_F, T)
+    params: _Params
+
+    @property
+    def xs(self) -> list[Any]:
+        """[x_0, x_1, ..., x_T] as columns."""
+        return [self.x0] + [self.X[:, t] for t in range(self.X.size2())]
+
+    @classmethod
+    def of(cls, ca: Any, game: ConvexGame, parametric: bool) -> _Symbols:
+        T, n, mF = game.horizon, game.n, game.m_follower
+        params = _Params()
+        if parametric:  # the belief's Q, R, Q_T are NLP parameters, not constants
+            params = _Params(ca.SX.sym("Q", n, n), ca.SX.sym("R", mF, mF), ca.SX.sym("QT", n, n))
+        return cls(ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", game.m_leader, T),
+                   ca.SX.sym("UF", mF, T), params)
+
+
+def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
+                     sym: _Symbols, hessians: bool) -> _FollowerSystem:
+    T, n, mF = game.horizon, game.n, game.m_follower
+    xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params
+    cost = _player_cost(ca, game, model, name, xs, UL, UF, params, "follower")
+    gs, hs = [], []
+    for t in range(T):
+        g_t, h_t = _stage_constraints(ca, model, name, xs[t], UF[:, t], t + game.time_offset,
+                                      n, mF, bounds=True)
+        gs.append(g_t)
+        hs.append(h_t)
+    g, ng = _stack_stages(ca, gs, f"{name}.inequalities")
+    h, nh = _stack_stages(ca, hs, f"{name}.equalities")
+    P = ca.SX.sym("P", n, T)
+    LAM = ca.SX.sym("LAM", ng, T)
+    NU = ca.SX.sym("NU", nh, T)
+    dyn = ca.horzcat(*[ca.mtimes(game.A_at(t), xs[t]) + ca.mtimes(game.B_leader_at(t), UL[:, t])
+                       + ca.mtimes(game.B_follower_at(t), UF[:, t]) - xs[t + 1]
+                       for t in range(T)])
+    lag = cost + ca.dot(P, dyn)
+    if ng:
+        lag += ca.dot(LAM, g)
+    if nh:
+        lag += ca.dot(NU, h)
+    grad = ca.gradient(lag, ca.vertcat(ca.vec(UF), ca.vec(X)))
+    system = _FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn)
+    if hessians:
+        # The Lagrangian is separable in the stage blocks (x_t, u^F_t) (dynamics are
+        # affine), so its Hessian in (u^F, x) is block diagonal: check block by block.
+        for t in range(T + 1):
+            if t < T:
+                blk = UF[:, t] if t == 0 else ca.vertcat(xs[t], UF[:, t])
+                u_rows = (0, mF) if t == 0 else (n, n + mF)
+            else:
+                blk, u_rows = xs[T], (0, 0)
+            part = ca.hessian(lag, blk)[0]
+            system.hessians.append(part)
+            system.u_blocks.append(u_rows)
+    return system
+
+
+# --------------------------------------------------------------------------
+# Built problems (cached)
+# --------------------------------------------------------------------------
+
+def _nlpsol(ca: Any, name: str, nlp: dict[str, Any], solver_options: dict[str, Any],
+            warm: bool) -> Any:
+    ipopt = dict(IPOPT_DEFAULTS)
+    if warm:
+        # A warm start from the previous homotopy solution: keep its multipliers and
+        # start with a small barrier parameter so IPOPT does not walk away from it.
+        ipopt.update(warm_start_init_point="yes", mu_init=1e-4, warm_start_bound_push=1e-9,
+                     warm_start_mult_bound_push=1e-9, warm_start_slack_bound_push=1e-9)
+    ipopt.update(solver_options)
+    return ca.nlpsol(name, "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
+                                          "error_on_fail": False})
+
+
+@dataclass
+class _Layout:
+    """Offsets of the blocks of a decision vector, in column-major (time-major) order."""
+
+    sizes: dict[str, tuple[int, int]]
+
+    def slices(self) -> dict[str, slice]:
+        out, k = {}, 0
+        for key, (rows, cols) in self.sizes.items():
+            out[key] = slice(k, k + rows * cols)
+            k += rows * cols
+        return out
+
+    def unpack(self, w: FloatArray) -> dict[str, FloatArray]:
+        """Blocks as (T, rows) arrays (the transpose of the CasADi (rows, T) matrices)."""
+        sl = self.slices()
+        return {key: np.asarray(w[sl[key]]).reshape(cols, rows)
+                for key, (rows, cols) in self.sizes.items()}
+
+    @property
+    def total(self) -> int:
+        return sum(r * c for r, c in self.sizes.values())
+
+
+class _LeaderProblem:
+    """The leader's NLP with the belief follower's KKT conditions, built once."""
+
+    def __init__(self, game: ConvexGame, belief: PlayerModel, name: str, parametric: bool,
+                 check_hessian: bool, solver_options: dict[str, Any]) -> None:
+        import casadi as ca
+
+        start = time.perf_counter()
+        T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
+        self.models = (game.leader, belief)  # keep the cached objects (and their ids) alive
+        sym = _Symbols.of(ca, game, parametric)
+        x0, X, UL, UF, xs, params = sym.x0, sym.X, sym.UL, sym.UF, sym.xs, sym.params
+        fs = _follower_system(ca, game, belief, name, sym, check_hessian)
+        self.ng, self.nh = fs.ng, fs.nh
+        leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
+        gl, hl = [], []
+        for t in range(T):
+            g_t, h_t = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
+                                          t + game.time_offset, n, mL, bounds=False)
+            gl.append(g_t)
+            hl.append(h_t)
+        GL, self.ngl = _stack_stages(ca, gl, "leader.inequalities")
+        HL, self.nhl = _stack_stages(ca, hl, "leader.equalities")
+        self.layout = _Layout({"X": (n, T), "UL": (mL, T), "UF": (mF, T), "P": (n, T),
+                               "LAM": (self.ng, T), "NU": (self.nh, T)})
+        w = ca.vertcat(ca.vec(X), ca.vec(UL), ca.vec(UF), ca.vec(fs.P), ca.vec(fs.LAM),
+                       ca.vec(fs.NU))
+        p = ca.vertcat(x0, params.vector(ca))
+        comp = fs.LAM * fs.g
+        blocks = [("dyn", ca.vec(fs.dyn)), ("stat", fs.grad), ("h", ca.vec(fs.h)),
+                  ("g", ca.vec(fs.g)), ("comp", ca.vec(comp)), ("gl", ca.vec(GL)),
+                  ("hl", ca.vec(HL))]
+        self.gslices: dict[str, slice] = {}
+        k = 0
+        for key, expr in blocks:
+            self.gslices[key] = slice(k, k + int(expr.numel()))
+            k += int(expr.numel())
+        g_all = ca.vertcat(*[expr for _, expr in blocks])
+        self.ncon = k
+        nlp = {"x": w, "p": p, "f": leader_cost, "g": g_all}
+        self.mpcc = self.ng > 0
+        self.solver = _nlpsol(ca, "stackopt_kkt", nlp, solver_options, warm=False)
+        self.warm_solver = (_nlpsol(ca, "stackopt_kkt_warm", nlp, solver_options, warm=True)
+                            if self.mpcc else None)
+        self.constraints = ca.Function("kkt_residuals", [w, p], [g_all])
+        self.hessians = (ca.Function("follower_hessians", [w, p], fs.hessians)
+                         if check_hessian else None)
+        self.u_blocks = fs.u_blocks
+        # Variable bounds: multipliers of inequalities >= 0, leader control bounds.
+        sl = self.layout.slices()
+        self.lbx = np.full(self.layout.total, -np.inf)
+        self.ubx = np.full(self.layout.total, np.inf)
+        self.lbx[sl["LAM"]] = 0.0
+        self.lbx[sl["UL"]] = np.tile(game.leader.lower(mL), T)
+        self.ubx[sl["UL"]] = np.tile(game.leader.upper(mL), T)
+        self.lbg = np.zeros(self.ncon)
+        self.ubg = np.zeros(self.ncon)
+        for key in ("g", "gl"):
+            self.lbg[self.gslices[key]] = -np.inf
+        self.ubg[self.gslices["comp"]] = np.inf  # lbg of comp is -eps, set per solve
+        self.build_time = time.perf_counter() - start
+
+
+class _ResponseProblem:
+    r"""The TRUE follower's own problem at a fixed leader plan, as a plain NLP (built once).
+
+    .. math::
+
+        \min_{u^F, x}\ J^F \quad \text{s.t.}\quad
+        A_t x_t + B^L_t u^L_t + B^F_t u^F_t - x_{t+1} = 0,\ g_t \le 0,\ h_t = 0.
+
+    IPOPT's multipliers of these rows are exactly :math:`p_{t+1}`,
+    :math:`\lambda_t` and :math:`\nu_t` of the follower's Lagrangian.
+    """
+
+    def __init__(self, game: ConvexGame, follower: PlayerModel, parametric: bool,
+                 check_hessian: bool, solver_options: dict[str, Any]) -> None:
+        import casadi as ca
+
+        start = time.perf_counter()
+        T, n, mF = game.horizon, game.n, game.m_follower
+        self.models = (follower,)
+        sym = _Symbols.of(ca, game, parametric)
+        x0, X, UL, UF, params = sym.x0, sym.X, sym.UL, sym.UF, sym.params
+        fs = _follower_system(ca, game, follower, "follower", sym, check_hessian)
+        self.ng, self.nh = fs.ng, fs.nh
+        self.layout = _Layout({"X": (n, T), "UF": (mF, T)})
+        w = ca.vertcat(ca.vec(X), ca.vec(UF))
+        p = ca.vertcat(x0, ca.vec(UL), params.vector(ca))
+        g_all = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
+        self.nd = n * T
+        self.solver = _nlpsol(ca, "stackopt_follower", {"x": w, "p": p, "f": fs.cost,
+                                                         "g": g_all}, solver_options, warm=False)
+        mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
+        self.kkt = ca.Function("follower_kkt", [w, p, mult], [fs.grad, ca.vec(fs.g),
+                                                               ca.vec(fs.h)])
+        self.hessians = (ca.Function("follower_hessians", [w, p, mult], fs.hessians)
+                         if check_hessian else None)
+        self.u_blocks = fs.u_blocks
+        self.lbg = np.concatenate([np.zeros(self.nd), np.full(self.ng * T, -np.inf),
+                                   np.zeros(self.nh * T)])
+        self.ubg = np.zeros(self.lbg.size)
+        self.build_time = time.perf_counter() - start
+
+
+def _array_key(a: FloatArray | None) -> tuple[Any, ...]:
+    if a is None:
+        return (None,)
+    return (a.shape, a.tobytes())
+
+
+def _model_key(model: PlayerModel, parametric: bool) -> tuple[Any, ...]:
+    """What the built NLP depends on: the constraint pattern and (unless parametric) the cost."""
+    cons = tuple((_array_key(c.C_u), _array_key(c.d), _array_key(c.C_x), c.equality)
+                 for c in model.linear_constraints)
+    callables = (id(model.inequalities) if model.inequalities is not None else None,
+                 id(model.equalities) if model.equalities is not None else None)
+    if model.quadratic is not None:
+        cost: tuple[Any, ...] = ("quadratic", model.role)
+        if not parametric:
+            q = model.quadratic
+            cost += (_array_key(q.Q), _array_key(q.R), _array_key(q.Q_terminal))
+    else:
+        cost = ("general", id(model.stage_cost), id(model.terminal_cost))
+    return (cost, _array_key(model.u_lower), _array_key(model.u_upper), cons, callables)
+
+
+def _game_key(game: ConvexGame, *models: PlayerModel) -> tuple[Any, ...]:
+    # The stage index only matters to user functions; quadratic models ignore it.
+    timed = any(m.quadratic is None or not m.has_only_linear_constraints for m in models)
+    return (_array_key(game.A), _array_key(game.B_leader), _array_key(game.B_follower),
+            game.horizon, game.time_offset if timed else None)
+
+
+def _options_key(options: dict[str, Any]) -> tuple[Any, ...]:
+    return tuple(sorted((k, repr(v)) for k, v in options.items()))
+
+
+# --------------------------------------------------------------------------
+# Convexity checks
+# --------------------------------------------------------------------------
+
+def _exact_convexity(model: PlayerModel) -> bool:
+    """Quadratic cost with affine constraints: convexity was checked exactly on the data."""
+    return model.quadratic is not None and model.inequalities is None
+
+
+def _check_hessians(blocks: Sequence[Any], u_blocks: Sequence[tuple[int, int]],
+                    name: str, time_offset: int) -> None:
+    """Raise unless every stage Hessian is PSD and PD in the follower's control."""
+    for t, (H, (a, b)) in enumerate(zip(blocks, u_blocks)):
+        Hn = np.asarray(H, dtype=float)
+        if Hn.size == 0:
+            continue
+        Hn = 0.5 * (Hn + Hn.T)
+        scale = max(1.0, float(np.max(np.abs(Hn))))
+        lam = float(np.linalg.eigvalsh(Hn)[0])
+        stage = "terminal" if t == len(blocks) - 1 else f"stage t={t + time_offset}"
+        if lam < -CONVEXITY_RTOL * scale:
+            raise GameError(
+                f"{name} is not convex: the Hessian of its Lagrangian in (x_t, u_follower_t) "
+                f"at the solution ({stage}) has eigenvalue {lam:.3g} < 0; the KKT "
+                f"substitution would be wrong (pass check_convexity=False to skip this check)")
+        if b > a:
+            lam_u = float(np.linalg.eigvalsh(Hn[a:b, a:b])[0])
+            if lam_u <= CONVEXITY_RTOL * scale:
+                raise GameError(
+                    f"{name} is not strictly convex in u_follower at the solution ({stage}: "
+                    f"smallest curvature {lam_u:.3g}); its best response may not be unique "
+                    f"(pass check_convexity=False to skip this check)")
+
+
+# --------------------------------------------------------------------------
+# The backend
+# --------------------------------------------------------------------------
+
+def _nan_result(game: ConvexGame, status: Status, stats: SolverStats,
+                residuals: dict[str, float]) -> Result:
+    T = game.horizon
+    warnings.warn(f"casadi backend: solve failed with status {status.value} "
+                  f"(IPOPT: {stats.raw_status})", RuntimeWarning, stacklevel=4)
+    nan = float("nan")
+    return Result(x=np.full((T + 1, game.n), nan), u_leader=np.full((T, game.m_leader), nan),
+                  u_follower=np.full((T, game.m_follower), nan), leader_cost=nan,
+                  follower_cost=nan, status=status, info=OPEN_LOOP, residuals=residuals,
+                  stats=stats)
+
+
+def _max_abs(a: Any) -> float:
+    arr = np.asarray(a, dtype=float).ravel()
+    return float(np.max(np.abs(arr))) if arr.size else 0.0
+
+
+def _kkt_residuals(stat: Any, g: Any, h: Any, lam: Any) -> dict[str, float]:
+    """Max-abs follower KKT residuals from the stationarity, constraints and multipliers."""
+    g = np.asarray(g, dtype=float).ravel()
+    lam = np.asarray(lam, dtype=float).ravel()
+    return {
+        "follower_stationarity": _max_abs(stat),
+        "complementarity": _max_abs(lam * g) if g.size else 0.0,
+        "follower_feasibility": max(float(np.max(g, initial=0.0)), _max_abs(h)),
+        "dual_feasibility": float(np.max(-lam, initial=0.0)),
+    }
+
+
+class CasadiKKTBackend:
+    """Open-loop Stackelberg games by KKT substitution of a convex follower (CasADi + IPOPT).
+
+    Accepts :class:`~stackopt.convex.ConvexGame` and :class:`~stackopt.LQGame`
+    (converted exactly) under open-loop information.  See the module docstring
+    for the formulation; :meth:`solve` for the options.
+    """
+
+    name = "casadi"
+    required_modules: tuple[str, ...] = ("casadi",)
+    extra = "casadi"
+
+    def __init__(self) -> None:
+        self._leader_cache: OrderedDict[tuple[Any, ...], _LeaderProblem] = OrderedDict()
+        self._response_cache: OrderedDict[tuple[Any, ...], _ResponseProblem] = OrderedDict()
+
+    def accepts(self, game: Any, info: str) -> bool:
+        """Open-loop information on an LQGame or a ConvexGame (feedback: use ``"lq"``)."""
+        return isinstance(game, (LQGame, ConvexGame)) and info == OPEN_LOOP
+
+    def clear_cache(self) -> None:
+        """Forget every built NLP."""
+        self._leader_cache.clear()
+        self._response_cache.clear()
+
+    @property
+    def cache_size(self) -> int:
+        """Number of built NLPs held (leader problems and follower responses)."""
+        return len(self._leader_cache) + len(self._response_cache)
+
+    @staticmethod
+    def _lookup(cache: OrderedDict[tuple[Any, ...], Any], key: tuple[Any, ...],
+                build: Any) -> tuple[Any, bool]:
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key], True
+        cache[key] = build()
+        if len(cache) > _CACHE_SIZE:
+            cache.popitem(last=False)
+        return cache[key], False
+
+    def leader_problem(self, game: ConvexGame, belief: PlayerModel, name: str = "belief",
+                       check_convexity: bool = True,
+                       solver_options: dict[str, Any] | None = None
+                       ) -> tuple[_LeaderProblem, bool]:
+        """The built (cached) leader NLP of ``game`` against ``belief``, and whether cached."""
+        opts = dict(solver_options or {})
+        parametric = belief.quadratic is not None
+        check_hessian = check_convexity and not _exact_convexity(belief)
+        key = (_game_key(game, game.leader, belief), _model_key(game.leader, False),
+               _model_key(belief, parametric),
+               check_hessian, _options_key(opts))
+        return self._lookup(self._leader_cache, key, lambda: _LeaderProblem(
+            game, belief, name, parametric, check_hessian, opts))
+
+    def response_problem(self, game: ConvexGame, follower: PlayerModel,
+                         check_convexity: bool = True,
+                         solver_options: dict[str, Any] | None = None
+                         ) -> tuple[_ResponseProblem, bool]:
+        """The built (cached) NLP of the follower's best response to a leader plan."""
+        opts = dict(solver_options or {})
+        parametric = follower.quadratic is not None
+        check_hessian = check_convexity and not _exact_convexity(follower)
+        key = (_game_key(game, follower), _model_key(follower, parametric), check_hessian,
+               _options_key(opts))
+        return self._lookup(self._response_cache, key, lambda: _ResponseProblem(
+            game, follower, parametric, check_hessian, opts))
+
+    def follower_response(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
+                          follower: PlayerModel | None = None, *, check_convexity: bool = True,
+                          solver_options: dict[str, Any] | None = None
+                          ) -> tuple[FloatArray, Status, dict[str, Any]]:
+        r"""The follower's best response to a whole leader plan (its own convex NLP).
+
+        Parameters
+        ----------
+        game : ConvexGame
+        u_leader : array_like, shape (T, m_L)
+            The announced plan.
+        x0 : array_like, shape (n,)
+        follower : PlayerModel, optional
+            The responding model; default the TRUE follower ``game.follower``.
+        check_convexity : bool
+            Check the Lagrangian Hessian at the solution for a non-quadratic follower.
+        solver_options : dict, optional
+            IPOPT options.
+
+        Returns
+        -------
+        u_follower : ndarray, shape (T, m_F)
+            NaN unless the status is ok.
+        status : Status
+        report : dict
+            ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``
+            and the KKT residuals (``follower_stationarity``, ``complementarity``,
+            ``follower_feasibility``, ``dual_feasibility``), with IPOPT's multipliers.
+        """
+        follower = game.check_belief(follower, "follower")
+        x0v = game.check_x0(x0)
+        T, mL, mF = game.horizon, game.m_leader, game.m_follower
+        uL = np.asarray(u_leader, dtype=float)
+        if uL.shape != (T, mL) or not np.all(np.isfinite(uL)):
+            raise GameError(f"u_leader must be a finite array of shape ({T}, {mL}), got "
+                            f"shape {uL.shape}")
+        prob, cached = self.response_problem(game, follower, check_convexity, solver_options)
+        pval = np.concatenate([x0v, uL.ravel(), _param_values(follower,
+                                                             follower.quadratic is not None)])
+        start = time.perf_counter()
+        try:
+            sol = prob.solver(x0=np.zeros(prob.layout.total), p=pval, lbg=prob.lbg,
+                              ubg=prob.ubg)
+        except RuntimeError as exc:
+            raise BackendError(f"IPOPT failed on the follower's response: {exc}") from exc
+        stats = prob.solver.stats()
+        raw = str(stats.get("return_status", "unknown"))
+        status = map_status(raw)
+        report: dict[str, Any] = {"raw_status": raw, "iterations": stats.get("iter_count"),
+                                  "build_time": prob.build_time, "cached": cached,
+                                  "solve_time": time.perf_counter() - start}
+        if not status.ok:
+            return np.full((T, mF), np.nan), status, report
+        w = np.asarray(sol["x"]).ravel()
+        mult = np.asarray(sol["lam_g"]).ravel()
+        stat, g, h = prob.kkt(w, pval, mult)
+        lam = mult[prob.nd:prob.nd + prob.ng * T]
+        report.update(_kkt_residuals(stat, g, h, lam))
+        if prob.hessians is not None:
+            _check_hessians(prob.hessians(w, pval, mult), prob.u_blocks, "follower",
+                            game.time_offset)
+        return prob.layout.unpack(w)["UF"], status, report
+
+    def solve(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
+              check_convexity: bool = True, schedule: Sequence[float] | None = None,
+              solver_options: dict[str, Any] | None = None, **options: Any) -> Result:
+        r"""Solve the open-loop game; the follower plays its TRUE best response.
+
+        Parameters
+        ----------
+        game : ConvexGame or LQGame
+        x0 : array_like, shape (n,)
+        info : {"open_loop"}
+            Feedback information is not handled here: it is solved in closed
+            form for LQ games by ``backend="lq"``.
+        belief : PlayerModel, optional
+            The follower model the leader optimizes against (a
+            :class:`~stackopt.QuadraticCost` for an LQGame); default the truth.
+        check_convexity : bool
+            Refuse a non-convex follower (see the module docstring).
+        schedule : sequence of float, optional
+            Scholtes relaxation parameters :math:`\varepsilon`, decreasing
+            (default :data:`DEFAULT_SCHEDULE`); used only when the belief has
+            inequality constraints.
+        solver_options : dict, optional
+            IPOPT options, passed through (defaults :data:`IPOPT_DEFAULTS`).
+
+        Returns
+        -------
+        Result
+            Residuals (max-abs): ``follower_stationarity``,
+            ``complementarity``, ``follower_feasibility``, ``dual_feasibility``
+            (of the TRUE follower's KKT system at the realized play),
+            ``primal_feasibility`` (both players' constraints at the realized
+            play) and ``dynamics`` (of the leader NLP's shooting states).
+            ``stats.extra`` holds ``build_time``, ``cached``, the homotopy
+            log, the belief's KKT residuals inside the leader problem and the
+            follower-response report.
+        """
+        if options:
+            raise GameError(f"unknown option(s) for the casadi backend: {sorted(options)}; "
+                            f"known: check_convexity, schedule, solver_options")
+        if info != OPEN_LOOP:
+            raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
+                            f"feedback information is solved in closed form for LQGame: "
+                            f"backend='lq'")
+        truth_given = belief is None
+        cgame, bmodel = as_convex(game, belief)
+        truth = truth_given or bmodel is cgame.follower
+        name = "follower" if truth else "belief"
+        x0v = cgame.check_x0(x0)
+        eps_list = self._schedule(schedule)
+        opts = dict(solver_options or {})
+        prob, cached = self.leader_problem(cgame, bmodel, name, check_convexity, opts)
+        pval = np.concatenate([x0v, _param_values(bmodel, bmodel.quadratic is not None)])
+        T = cgame.horizon
+
+        start = time.perf_counter()
+        w0 = np.zeros(prob.layout.total)
+        lam_x0 = np.zeros(prob.layout.total)
+        lam_g0 = np.zeros(prob.ncon)
+        homotopy: list[dict[str, Any]] = []
+        iterations = 0
+        status = Status.SOLVER_ERROR
+        raw = "not_run"
+        sol: dict[str, Any] = {}
+        for k, eps in enumerate(eps_list if prob.mpcc else [0.0]):
+            lbg = prob.lbg.copy()
+            lbg[prob.gslices["comp"]] = -eps
+            solver = prob.solver if k == 0 or prob.warm_solver is None else prob.warm_solver
+            try:
+                sol = solver(x0=w0, p=pval, lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=prob.ubg,
+                             lam_x0=lam_x0, lam_g0=lam_g0)
+            except RuntimeError as exc:
+                raise BackendError(f"IPOPT failed on the leader problem: {exc}") from exc
+            st = solver.stats()
+            raw = str(st.get("return_status", "unknown"))
+            status = map_status(raw)
+            iterations += int(st.get("iter_count", 0))
+            homotopy.append({"eps": eps, "raw_status": raw, "iterations": st.get("iter_count")})
+            if not status.ok:
+                if k > 0:
+                    # The previous relaxation was solved: keep it, flagged as inaccurate
+                    # (the reported follower is re-solved exactly below anyway).
+                    warnings.warn(f"casadi backend: the Scholtes step eps={eps:g} failed "
+                                  f"({raw}); keeping eps={eps_list[k - 1]:g}, status "
+                                  f"optimal_inaccurate", RuntimeWarning, stacklevel=3)
+                    status = Status.OPTIMAL_INACCURATE
+                    raw = f"{homotopy[-2]['raw_status']} (eps={eps_list[k - 1]:g}); {raw}"
+                break
+            w0 = np.asarray(sol["x"]).ravel()
+            lam_x0 = np.asarray(sol["lam_x"]).ravel()
+            lam_g0 = np.asarray(sol["lam_g"]).ravel()
+        elapsed = time.perf_counter() - start
+        method = "kkt_mpcc_scholtes" if prob.mpcc else "kkt_nlp"
+        extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
+                                 "homotopy": homotopy, "belief_is_truth": truth}
+        stats = SolverStats("casadi", method=method, raw_status=raw, iterations=iterations,
+                            solve_time=elapsed, extra=extra)
+        if not status.ok:
+            return _nan_result(cgame, status, stats, {})
+
+        w = w0
+        blocks = prob.layout.unpack(w)
+        g_all = np.asarray(prob.constraints(w, pval)).ravel()
+        gs = prob.gslices
+        belief_res = _kkt_residuals(g_all[gs["stat"]], g_all[gs["g"]], g_all[gs["h"]],
+                                    blocks["LAM"])
+        extra["belief_kkt"] = belief_res
+        if prob.hessians is not None:
+            _check_hessians(prob.hessians(w, pval), prob.u_blocks, name, cgame.time_offset)
+        uL = blocks["UL"]
+        dynamics = _max_abs(g_all[gs["dyn"]])
+        if truth and not prob.mpcc:
+            # Smooth case: the KKT system of a convex follower IS its best response.
+            uF = blocks["UF"]
+            residuals = dict(belief_res)
+        else:
+            # A belief != truth, or a relaxed MPCC (complementarity only ~eps): the reported
+            # follower plays its own problem at the leader's plan, solved to full accuracy.
+            uF, rstatus, report = self.follower_response(
+                cgame, uL, x0v, check_convexity=check_convexity, solver_options=opts)
+            extra["follower_response"] = report
+            stats.solve_time += float(report["solve_time"])
+            status = _worst(status, rstatus)
+            if not rstatus.ok:
+                stats.raw_status = f"{raw}; follower response: {report['raw_status']}"
+                return _nan_result(cgame, status, stats, {})
+            residuals = {k: float(report[k]) for k in belief_res}
+        x = cgame.rollout(x0v, uL, uF)
+        residuals["primal_feasibility"] = max(
+            cgame.leader.violation(x, uL, cgame.time_offset),
+            cgame.follower.violation(x, uF, cgame.time_offset))
+        residuals["dynamics"] = dynamics
+        assert x.shape == (T + 1, cgame.n)
+        return Result(x=x, u_leader=uL, u_follower=uF,
+                      leader_cost=cgame.leader_cost(x, uL, uF),
+                      follower_cost=cgame.follower_cost(x, uL, uF), status=status,
+                      info=OPEN_LOOP, residuals=residuals, stats=stats)
+
+    @staticmethod
+    def _schedule(schedule: Sequence[float] | None) -> list[float]:
+        if schedule is None:
+            return list(DEFAULT_SCHEDULE)
+        try:
+            eps = [float(e) for e in schedule]
+        except (TypeError, ValueError):
+            raise GameError(f"schedule must be a sequence of positive numbers, got "
+                            f"{schedule!r}") from None
+        if not eps or any(not np.isfinite(e) or e < 0 for e in eps):
+            raise GameError(f"schedule must be a non-empty sequence of finite numbers >= 0, "
+                            f"got {eps}")
+        if any(b > a for a, b in zip(eps, eps[1:])):
+            raise GameError(f"schedule must be non-increasing, got {eps}")
+        return eps
+
+
+__all__ = ["DEFAULT_SCHEDULE", "IPOPT_DEFAULTS", "STATUS_MAP", "CasadiKKTBackend", "map_status"]

@@ -1,0 +1,450 @@
+"""The CasADi KKT backend: constrained and non-quadratic games checked independently.
+
+Independent checks: the follower's own convex program solved by cvxpy/Clarabel
+at the leader's plan reproduces ``u_follower``, and no feasible perturbation
+of ``u_leader`` (the follower re-solving by cvxpy) lowers the leader's cost.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from strategies import random_game
+from tolerances import CASADI
+
+import stackopt as so
+from stackopt.backends import lq as lqb
+from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
+
+ca = pytest.importorskip("casadi")
+pytestmark = pytest.mark.casadi
+
+from stackopt.backends.casadi_kkt import (  # noqa: E402
+    DEFAULT_SCHEDULE,
+    STATUS_MAP,
+    CasadiKKTBackend,
+    map_status,
+)
+
+
+def rel_err(a: Any, b: Any) -> float:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-300))
+
+
+def psd_root(M: np.ndarray) -> np.ndarray:
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    return (V * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+
+
+# -- an independent follower: its own convex program in cvxpy ---------------------------
+
+def follower_cvxpy(game: ConvexGame, uL: np.ndarray, x0: np.ndarray,
+                   model: PlayerModel | None = None,
+                   cost: Callable[[Any, Any, Any], Any] | None = None,
+                   extra: Callable[[Any, Any], list] | None = None) -> np.ndarray:
+    """The follower's best response by cvxpy: quadratic ``model`` or a cvxpy ``cost(x, u, uL)``."""
+    import cvxpy as cp
+
+    model = game.follower if model is None else model
+    T, n, mF = game.horizon, game.n, game.m_follower
+    x, u = cp.Variable((T + 1, n)), cp.Variable((T, mF))
+    cons = [x[0] == x0]
+    for t in range(T):
+        cons.append(x[t + 1] == game.A_at(t) @ x[t] + game.B_leader_at(t) @ uL[t]
+                    + game.B_follower_at(t) @ u[t])
+    lo, hi = model.lower(mF), model.upper(mF)
+    for i in range(mF):
+        if np.isfinite(lo[i]):
+            cons.append(u[:, i] >= lo[i])
+        if np.isfinite(hi[i]):
+            cons.append(u[:, i] <= hi[i])
+    for con in model.linear_constraints:
+        for t in range(T):
+            row = con.state_matrix(n) @ x[t] + con.C_u @ u[t]
+            cons.append(row == con.d if con.equality else row <= con.d)
+    if extra is not None:
+        cons += extra(x, u)
+    if cost is None:
+        q = model.quadratic
+        assert q is not None
+        SQ, SR, ST = psd_root(q.Q), psd_root(q.R), psd_root(q.Q_terminal)
+        obj = sum(cp.sum_squares(SQ @ x[t]) + cp.sum_squares(SR @ u[t]) for t in range(T))
+        obj += cp.sum_squares(ST @ x[T])
+    else:
+        obj = cost(x, u, uL)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    # Tight first; at a degenerate (weakly active) bound Clarabel may stop "inaccurate" there,
+    # then its 1e-10 run is the reference.
+    for tol in (1e-12, 1e-10):
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "Solution may be inaccurate", UserWarning)
+            prob.solve(solver="CLARABEL", tol_gap_abs=tol, tol_gap_rel=tol, tol_feas=tol)
+        if prob.status == "optimal":
+            break
+    assert prob.status == "optimal", prob.status
+    return np.asarray(u.value)
+
+
+def assert_no_cheaper_plan(game: ConvexGame, res: so.Result, x0: np.ndarray,
+                           br: Callable[[np.ndarray], np.ndarray], seed: int = 0,
+                           directions: int = 4) -> None:
+    """No random feasible perturbation of u_leader, the follower re-solving, is cheaper."""
+    rng = np.random.default_rng(seed)
+    mL = game.m_leader
+    lo, hi = game.leader.lower(mL), game.leader.upper(mL)
+
+    def leader_cost(uL: np.ndarray) -> float:
+        uF = br(uL)
+        return game.leader_cost(game.rollout(x0, uL, uF), uL, uF)
+
+    base = leader_cost(res.u_leader)
+    assert base == pytest.approx(res.leader_cost, rel=1e-6)
+    scale = max(1.0, float(np.max(np.abs(res.u_leader))))
+    for size in (1e-2, 1e-3):
+        for _ in range(directions):
+            d = rng.standard_normal(res.u_leader.shape)
+            uL = np.clip(res.u_leader + size * scale * d / np.max(np.abs(d)), lo, hi)
+            assert leader_cost(uL) >= base - CASADI["perturbation_rel"] * max(1.0, abs(base))
+
+
+def assert_kkt_residuals(res: so.Result, scale: float) -> None:
+    r = res.residuals
+    assert r["follower_stationarity"] <= CASADI["kkt_rel"] * scale
+    assert r["complementarity"] <= CASADI["kkt_rel"] * scale
+    assert r["primal_feasibility"] <= CASADI["feasibility_abs"]
+    assert r["dual_feasibility"] <= CASADI["feasibility_abs"]
+    assert r["dynamics"] <= 1e-10 * max(1.0, float(np.max(np.abs(res.x))))
+
+
+def limited_game(seed: int, frac: float = 0.5, **follower: Any) -> tuple[ConvexGame, Any,
+                                                                         np.ndarray]:
+    """An LQ game whose follower has input limits at ``frac`` of its free maximum (binding)."""
+    lq, belief, x0 = random_game(seed, 3, 1, 2, 8, 1.1)
+    free = so.solve(lq, x0)
+    x0 = x0 / float(np.max(np.abs(free.u_follower)))  # free follower: max |u| = 1
+    game = ConvexGame.from_lq(lq, follower=dict(u_lower=[-frac] * 2, u_upper=[frac] * 2,
+                                                **follower))
+    return game, belief, x0
+
+
+# -- follower constraints active ----------------------------------------------------------
+
+@pytest.mark.qp
+@pytest.mark.parametrize("seed", range(3))
+def test_follower_limits_active_verified_by_cvxpy(seed: int) -> None:
+    game, belief, x0 = limited_game(seed)
+    res = so.solve(game, x0, backend="casadi")
+    assert res.status.ok and res.stats.method == "kkt_mpcc_scholtes"
+    assert np.any(np.isclose(np.abs(res.u_follower), 0.5, atol=1e-7))  # binding
+    uF = follower_cvxpy(game, res.u_leader, x0)
+    assert rel_err(res.u_follower, uF) <= CASADI["follower_br_rel"]
+    assert_kkt_residuals(res, max(1.0, abs(res.follower_cost)))
+    assert_no_cheaper_plan(game, res, x0, lambda uL: follower_cvxpy(game, uL, x0), seed)
+    # A belief != truth: the reported follower is the TRUE follower's response to the plan.
+    bres = so.solve(game, x0, backend="casadi", belief=game.follower.with_quadratic(belief))
+    assert bres.status.ok and not bres.stats.extra["belief_is_truth"]
+    assert rel_err(bres.u_follower, follower_cvxpy(game, bres.u_leader, x0)) \
+        <= CASADI["follower_br_rel"]
+    # and the leader's plan is optimal against the belief's (constrained) response
+    bmodel = game.follower.with_quadratic(belief)
+    planned = so.solve(game.with_follower(bmodel), x0, backend="casadi")
+    assert rel_err(bres.u_leader, planned.u_leader) <= 1e-9
+
+
+@pytest.mark.qp
+def test_follower_state_equality_and_nonlinear_constraints_verified_by_cvxpy() -> None:
+    import cvxpy as cp
+
+    lq, _, x0 = random_game(7, 3, 1, 2, 8, 1.1)
+    x0 = 3 * x0
+    # a state constraint on the follower's stage rows, an equality row, and a disc g(u) <= 0
+    state_row = LinearConstraint(C_u=[[0.0, 0.0]], C_x=[[1.0, 0.0, 0.0]], d=[1.0])
+    free = so.solve(lq, x0)
+    r2 = 0.5 * float(np.max(np.sum(free.u_follower ** 2, axis=1)))
+    game = ConvexGame.from_lq(lq, follower=dict(
+        linear_constraints=(LinearConstraint(C_u=[[1.0, -1.0]], d=[0.1], equality=True),),
+        inequalities=lambda x, u, t: ca.sumsqr(u) - r2))
+    res = so.solve(game, x0, backend="casadi")
+    assert res.status.ok
+    assert np.max(np.sum(res.u_follower ** 2, axis=1)) == pytest.approx(r2, rel=1e-6)
+    np.testing.assert_allclose(res.u_follower @ [1.0, -1.0], 0.1, atol=1e-9)
+
+    def disc(x: Any, u: Any) -> list:
+        return [cp.sum_squares(u[t]) <= r2 for t in range(game.horizon)]
+
+    uF = follower_cvxpy(game, res.u_leader, x0, extra=disc)
+    assert rel_err(res.u_follower, uF) <= CASADI["follower_br_rel"]
+    assert_no_cheaper_plan(game, res, x0, lambda uL: follower_cvxpy(game, uL, x0, extra=disc),
+                           directions=3)
+    # the state row: the follower keeps x_t[0] <= 1 where it can (t >= 1; x_0 is given)
+    x0s = x0.copy()
+    x0s[0] = min(x0s[0], 0.5)
+    sgame = ConvexGame.from_lq(lq, follower=dict(linear_constraints=(state_row,)))
+    sres = so.solve(sgame, x0s, backend="casadi")
+    assert sres.status.ok
+    assert np.all(sres.x[:-1, 0] <= 1.0 + 1e-8)
+    assert rel_err(sres.u_follower, follower_cvxpy(sgame, sres.u_leader, x0s)) \
+        <= CASADI["follower_br_rel"]
+
+
+# -- a non-quadratic convex game ------------------------------------------------------------
+
+def _pseudo_huber(z: Any, delta: float = 0.5) -> Any:
+    return ca.sum1(delta ** 2 * (ca.sqrt(1 + (z / delta) ** 2) - 1))
+
+
+def _lse(*terms: Any) -> Any:
+    return ca.log(sum(ca.exp(t) for t in terms))
+
+
+def nonquadratic_game() -> ConvexGame:
+    """Pseudo-Huber tracking leader; log-sum-exp follower coupled to u_leader, input limits."""
+    A = np.array([[1.0, 0.3], [0.0, 1.0]])
+
+    def ref(t: int) -> np.ndarray:
+        return np.array([np.sin(0.5 * t), 0.0])
+
+    leader = PlayerModel(
+        stage_cost=lambda x, uL, uF, t: _pseudo_huber(x - ref(t)) + 0.5 * ca.sumsqr(uL),
+        terminal_cost=lambda x: 5 * _pseudo_huber(x))
+    follower = PlayerModel(
+        stage_cost=lambda x, uL, uF, t: (_lse(x[0] - 1, -x[0] - 1, 0) + 2 * ca.sumsqr(uF)
+                                         + 0.5 * ca.sumsqr(uF - 0.5 * uL)),
+        terminal_cost=lambda x: _lse(x[1], -x[1]),
+        u_lower=[-0.15], u_upper=[0.15])
+    return ConvexGame(A, [[0.05], [0.3]], [[0.3], [0.1]], leader, follower, horizon=10)
+
+
+def follower_cvxpy_nonquadratic(game: ConvexGame, uL: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    import cvxpy as cp
+
+    def cost(x: Any, u: Any, uL: np.ndarray) -> Any:
+        T = game.horizon
+        total = sum(cp.log_sum_exp(cp.hstack([x[t, 0] - 1, -x[t, 0] - 1, 0]))
+                    + 2 * cp.sum_squares(u[t]) + 0.5 * cp.sum_squares(u[t] - 0.5 * uL[t])
+                    for t in range(T))
+        return total + cp.log_sum_exp(cp.hstack([x[T, 1], -x[T, 1]]))
+
+    return follower_cvxpy(game, uL, x0, cost=cost)
+
+
+@pytest.mark.qp
+def test_nonquadratic_game_residuals_and_perturbations() -> None:
+    game = nonquadratic_game()
+    x0 = np.array([2.0, -1.0])
+    res = so.solve(game, x0, backend="casadi")
+    assert res.status.ok
+    assert np.any(np.isclose(np.abs(res.u_follower), 0.15, atol=1e-7))  # limits bind
+    assert_kkt_residuals(res, max(1.0, abs(res.follower_cost)))
+    uF = follower_cvxpy_nonquadratic(game, res.u_leader, x0)
+    assert rel_err(res.u_follower, uF) <= CASADI["follower_br_rel"]
+    assert_no_cheaper_plan(game, res, x0,
+                           lambda uL: follower_cvxpy_nonquadratic(game, uL, x0), directions=3)
+    # numeric costs of the result are the game's own functions along the realized play
+    assert res.leader_cost == pytest.approx(game.leader_cost(res.x, res.u_leader,
+                                                             res.u_follower), rel=1e-12)
+
+
+# -- bad input: a clear answer ----------------------------------------------------------------
+
+_INFEASIBLE = (LinearConstraint(C_u=[[1.0], [-1.0]], d=[-1.0, -1.0]),)  # u <= -1 and u >= 1
+
+
+@pytest.mark.parametrize("role", ["leader", "follower"])
+def test_infeasible_constraints_give_status_infeasible(role: str) -> None:
+    lq, _, x0 = random_game(0, 2, 1, 1, 6, 1.1)
+    game = ConvexGame.from_lq(lq, **{role: dict(linear_constraints=_INFEASIBLE)})
+    with pytest.warns(RuntimeWarning, match="infeasible"):
+        res = so.solve(game, x0, backend="casadi")
+    assert res.status is so.Status.INFEASIBLE and not res.status.ok
+    assert res.stats.raw_status == "Infeasible_Problem_Detected"
+    assert np.all(np.isnan(res.u_leader)) and np.isnan(res.leader_cost)
+
+
+def _general(stage: Callable[..., Any], terminal: Callable[..., Any] = ca.sumsqr,
+             **kw: Any) -> PlayerModel:
+    return PlayerModel(stage_cost=stage, terminal_cost=terminal, **kw)
+
+
+@pytest.mark.parametrize(("role", "model", "match"), [
+    ("leader", _general(lambda x, uL, uF, t: ca.vertcat(uL, uL)),
+     r"leader.stage_cost \(stage t=0\) must return a scalar, got shape \(2, 1\)"),
+    ("follower", _general(lambda x, uL, uF, t: ca.sumsqr(uF), lambda x: x),
+     r"follower.terminal_cost must return a scalar, got shape \(2, 1\)"),
+    ("follower", _general(lambda x, uL, uF, t: "cost"),
+     r"follower.stage_cost \(stage t=0\) must return a scalar CasADi expression, got str"),
+    ("follower", _general(lambda x, uL, uF, t: x @ np.ones((3, 3)) @ x),
+     "follower.stage_cost failed on CasADi symbols"),
+    ("follower", _general(lambda x, uL, uF, t: -ca.sumsqr(x) + ca.sumsqr(uF)),
+     r"follower is not convex: the Hessian of its Lagrangian .* \(stage t=1\)"),
+    ("follower", _general(lambda x, uL, uF, t: ca.sumsqr(x) + uF[0]),
+     "follower is not strictly convex in u_follower"),
+    ("follower", _general(lambda x, uL, uF, t: ca.sumsqr(uF),
+                          equalities=lambda x, u, t: u[0] ** 2 - 0.1),
+     r"follower.equalities \(stage t=0\) must be affine"),
+    ("follower", _general(lambda x, uL, uF, t: ca.sumsqr(uF),
+                          inequalities=lambda x, u, t: ca.vertcat(*([u[0]] * (1 + t % 2)))),
+     "follower.inequalities returns vectors of different lengths"),
+])
+def test_bad_games_raise_naming_the_culprit(role: str, model: PlayerModel, match: str) -> None:
+    lq, _, x0 = random_game(1, 2, 1, 1, 5, 1.1)
+    game = ConvexGame.from_lq(lq)
+    game = game.with_leader(model) if role == "leader" else game.with_follower(model)
+    with pytest.raises(so.GameError, match=match):
+        so.solve(game, x0, backend="casadi")
+
+
+def test_nonconvex_belief_is_named_and_opt_out_solves() -> None:
+    lq, _, x0 = random_game(1, 2, 1, 1, 5, 1.1)
+    game = ConvexGame.from_lq(lq)
+    concave = _general(lambda x, uL, uF, t: -ca.sumsqr(x) + 10 * ca.sumsqr(uF))
+    with pytest.raises(so.GameError, match="belief is not convex"):
+        so.solve(game, x0, backend="casadi", belief=concave)
+    res = so.solve(game, x0, backend="casadi", belief=concave, check_convexity=False)
+    assert res.status.ok  # the true (quadratic) follower still best-responds
+    uF = lqb.follower_response_open_loop(lq.A, lq.B_leader, lq.B_follower,
+                                                    lq.follower, res.u_leader, x0)
+    assert rel_err(res.u_follower, uF) <= 1e-8
+
+
+def test_options_and_information_are_checked() -> None:
+    lq, _, x0 = random_game(1, 2, 1, 1, 5, 1.1)
+    with pytest.raises(so.GameError, match="feedback.*backend='lq'"):
+        so.solve(lq, x0, info="feedback", backend="casadi")
+    with pytest.raises(so.GameError, match="feedback.*backend='lq'"):
+        CasadiKKTBackend().solve(lq, x0, info="feedback")
+    with pytest.raises(so.GameError, match="unknown option"):
+        so.solve(lq, x0, backend="casadi", method="sparse")
+    with pytest.raises(so.GameError, match="schedule must be non-increasing"):
+        so.solve(lq, x0, backend="casadi", schedule=[1e-3, 1e-1])
+    with pytest.raises(so.GameError, match="x0 has 3 entries, expected 2"):
+        so.solve(lq, np.ones(3), backend="casadi")
+    with pytest.raises(so.GameError, match="x0 has non-finite"):
+        so.solve(lq, [np.nan, 0.0], backend="casadi")
+    with pytest.raises(so.GameError, match="belief.R is not positive definite"):
+        so.solve(lq, x0, backend="casadi", belief=so.QuadraticCost(np.eye(2), -1.0))
+
+
+# -- status mapping, homotopy, caching -----------------------------------------------------
+
+def test_status_map() -> None:
+    assert map_status("Solve_Succeeded") is so.Status.OPTIMAL
+    assert map_status("Solved_To_Acceptable_Level") is so.Status.OPTIMAL_INACCURATE
+    assert map_status("Infeasible_Problem_Detected") is so.Status.INFEASIBLE
+    assert map_status("Maximum_Iterations_Exceeded") is so.Status.USER_LIMIT
+    assert map_status("Maximum_CpuTime_Exceeded") is so.Status.USER_LIMIT
+    assert map_status("Invalid_Number_Detected") is so.Status.SOLVER_ERROR  # fallback
+    assert set(STATUS_MAP.values()) <= set(so.Status)
+
+
+def test_iteration_limit_is_user_limit_not_silent_numbers() -> None:
+    game, _, x0 = limited_game(0)
+    with pytest.warns(RuntimeWarning, match="user_limit"):
+        res = so.solve(game, x0, backend="casadi", solver_options={"max_iter": 2})
+    assert res.status is so.Status.USER_LIMIT
+    assert res.stats.raw_status == "Maximum_Iterations_Exceeded"
+    assert np.all(np.isnan(res.u_follower))
+
+
+def test_homotopy_schedule_is_an_option() -> None:
+    game, _, x0 = limited_game(1)
+    res = so.solve(game, x0, backend="casadi", schedule=[1e-1, 1e-4, 1e-8])
+    assert res.status.ok
+    assert [h["eps"] for h in res.stats.extra["homotopy"]] == [1e-1, 1e-4, 1e-8]
+    ref = so.solve(game, x0, backend="casadi")
+    assert [h["eps"] for h in ref.stats.extra["homotopy"]] == list(DEFAULT_SCHEDULE)
+    assert rel_err(res.u_leader, ref.u_leader) <= 1e-6
+    # a smooth problem (no follower inequalities) is one NLP solve
+    smooth = so.solve(game.with_follower(game.follower.with_constraints(
+        u_lower=None, u_upper=None)), x0, backend="casadi")
+    assert smooth.stats.method == "kkt_nlp" and len(smooth.stats.extra["homotopy"]) == 1
+
+
+def test_built_once_and_resolved_with_parameters() -> None:
+    backend = CasadiKKTBackend()
+    lq, belief, x0 = random_game(4, 3, 1, 1, 10, 1.2)
+    first = backend.solve(lq, x0)
+    assert first.stats.extra["cached"] is False
+    prob, _ = backend.leader_problem(*as_convex(lq))
+    size = backend.cache_size
+    rng = np.random.default_rng(0)
+    for b in (belief, so.QuadraticCost(np.eye(3), 0.5), None):
+        x0k = rng.standard_normal(3)
+        res = backend.solve(lq, x0k, belief=b)
+        assert res.stats.extra["cached"] is True
+        ref = so.solve(lq, x0k, belief=b)
+        assert rel_err(res.u_leader, ref.u_leader) <= CASADI["vs_lq_rel"]
+    assert backend.leader_problem(*as_convex(lq))[0] is prob
+    # the true-follower response NLP was built once for both beliefs != truth
+    assert backend.cache_size == size + 1
+    # a general belief: cached per (structure, belief object)
+    general = _general(lambda x, uL, uF, t: ca.sumsqr(x) + 2 * ca.sumsqr(uF))
+    game = ConvexGame.from_lq(lq)
+    assert backend.solve(game, x0, belief=general).stats.extra["cached"] is False
+    assert backend.solve(game, 2 * x0, belief=general).stats.extra["cached"] is True
+    # the key is the model's functions: the same functions in a new model share the NLP,
+    # new functions get their own
+    same = _general(general.stage_cost, general.terminal_cost)
+    assert backend.solve(game, x0, belief=same).stats.extra["cached"] is True
+    other = _general(lambda x, uL, uF, t: ca.sumsqr(x) + 3 * ca.sumsqr(uF))
+    res = backend.solve(game, x0, belief=other)
+    assert res.stats.extra["cached"] is False
+    ref = so.solve(lq, x0, belief=so.QuadraticCost(np.eye(3), 3.0))
+    assert rel_err(res.u_leader, ref.u_leader) <= CASADI["vs_lq_rel"]
+
+
+# -- simulate with a constrained true follower ---------------------------------------------
+
+@pytest.mark.qp
+def test_simulate_with_constrained_true_follower() -> None:
+    game, belief, x0 = limited_game(2)
+    b1 = game.follower.with_quadratic(belief)
+    beliefs, times = [b1, None], [0, 4]
+    sim = so.simulate(game, x0, "open_loop", beliefs, times, backend="casadi")
+    assert sim.status.ok
+    T = game.horizon
+    np.testing.assert_allclose(sim.x, game.rollout(x0, sim.u_leader, sim.u_follower),
+                               atol=1e-10)
+    assert sim.leader_cost == pytest.approx(float(sim.segment_costs.sum()), rel=1e-12)
+    assert sim.leader_cost == pytest.approx(game.leader_cost(sim.x, sim.u_leader,
+                                                             sim.u_follower), rel=1e-12)
+    for seg, start, stop in zip(sim.segments, times, [*times[1:], T]):
+        # each segment: the TRUE follower (limits included) best-responds, by cvxpy, to the
+        # remainder of the plan announced at `start` from the state reached then
+        tail = game.remaining(start)
+        uF = follower_cvxpy(tail, seg.u_leader, sim.x[start])
+        assert rel_err(seg.u_follower, uF) <= CASADI["follower_br_rel"]
+        np.testing.assert_allclose(sim.u_follower[start:stop], seg.u_follower[:stop - start])
+    assert np.all(np.abs(sim.u_follower) <= 0.5 + 1e-9)
+    # with limits that never bind, the same simulation is the closed form's
+    lq, lq_belief, lx0 = random_game(2, 3, 1, 2, 8, 1.1)
+    loose = ConvexGame.from_lq(lq, follower=dict(u_lower=[-1e3] * 2, u_upper=[1e3] * 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", lqb.ConditioningWarning)
+        ref = so.simulate(lq, lx0, "open_loop", [lq_belief, None], times)
+    got = so.simulate(loose, lx0, "open_loop", [loose.follower.with_quadratic(lq_belief), None],
+                      times, backend="casadi")
+    assert rel_err(got.u_leader, ref.u_leader) <= CASADI["vs_lq_rel"]
+    assert rel_err(got.u_follower, ref.u_follower) <= CASADI["vs_lq_rel"]
+    assert got.leader_cost == pytest.approx(ref.leader_cost, rel=CASADI["vs_lq_rel"])
+
+
+def test_time_dependent_costs_are_cached_per_time_offset() -> None:
+    """A general cost sees the absolute stage index: the tail of a game is not its head."""
+    game = nonquadratic_game()
+    x0 = np.array([0.5, 0.2])
+    head = ConvexGame(game.A, game.B_leader, game.B_follower, game.leader, game.follower, 5)
+    tail = game.remaining(5)  # same structure and horizon, time_offset 5
+    backend = CasadiKKTBackend()
+    r_head, r_tail = backend.solve(head, x0), backend.solve(tail, x0)
+    assert not r_tail.stats.extra["cached"]
+    assert rel_err(r_head.u_leader, r_tail.u_leader) > 1e-3  # the references differ
+    fresh = CasadiKKTBackend().solve(tail, x0)
+    np.testing.assert_allclose(r_tail.u_leader, fresh.u_leader, rtol=1e-10, atol=1e-12)
+    assert r_tail.leader_cost == pytest.approx(
+        game.leader.segment(r_tail.x, r_tail.u_leader, r_tail.u_follower, time_offset=5))
