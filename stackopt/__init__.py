@@ -2,10 +2,11 @@
 
 from .backends import available_backends
 from .convex import ConvexGame, LinearConstraint, PlayerModel
+from .estimation import MMAE
 from .exceptions import BackendError, BackendNotFound, GameError, StackoptError
 from .game import LQGame, QuadraticCost
 from .result import Result, SimulationResult, SolverStats, Status
-from .simulate import simulate, simulate_belief_update
+from .simulate import simulate, simulate_belief_update, simulate_periodic
 from .solving import solve
 
 __version__ = "0.1.0"
@@ -17,6 +18,7 @@ __all__ = [
     "GameError",
     "LQGame",
     "LinearConstraint",
+    "MMAE",
     "PlayerModel",
     "QuadraticCost",
     "Result",
@@ -27,5 +29,6 @@ __all__ = [
     "available_backends",
     "simulate",
     "simulate_belief_update",
+    "simulate_periodic",
     "solve",
 ]

@@ -218,12 +218,49 @@ def compute_chunk_naive(config: StudyConfig, runs: Sequence[int]) -> ChunkResult
 # holds.  Sums over rows and models run one term at a time in a fixed order
 # (_colsum, estimation.log_normalize), never through a shape-dependent reduction.
 
-def _sym(M: FloatArray) -> FloatArray:
-    return 0.5 * (M + np.swapaxes(M, -1, -2))
-
-
 def _T(M: FloatArray) -> FloatArray:
     return np.ascontiguousarray(np.swapaxes(M, -1, -2))
+
+
+# Products with the constant input matrices B^L, B^F (n x 1 here, two nonzeros
+# each) as sums over their nonzero entries: exact, per item, and much cheaper
+# than a stacked matmul whose items are rank-one.
+
+def _tB(B: FloatArray, X: FloatArray) -> FloatArray:
+    """``B^T X`` for a constant (n, m) B and a stack X (..., n, k)."""
+    rows = []
+    for c in range(B.shape[1]):
+        acc = None
+        for i in np.flatnonzero(B[:, c]):
+            term = B[i, c] * X[..., i, :]
+            acc = term if acc is None else acc + term
+        rows.append(np.zeros(X.shape[:-2] + X.shape[-1:]) if acc is None else acc)
+    return np.stack(rows, axis=-2)
+
+
+def _Xb(X: FloatArray, B: FloatArray) -> FloatArray:
+    """``X B`` for a stack X (..., p, n) and a constant (n, m) B."""
+    return np.swapaxes(_tB(B, np.swapaxes(X, -1, -2)), -1, -2)
+
+
+def _outer(X: FloatArray, Y: FloatArray) -> FloatArray:
+    """``X Y`` for stacks X (..., p, m), Y (..., m, k) with a small m, as m outer products."""
+    acc = X[..., :, 0:1] * Y[..., 0:1, :]
+    for c in range(1, X.shape[-1]):
+        acc = acc + X[..., :, c:c + 1] * Y[..., c:c + 1, :]
+    return acc
+
+
+def _Bu(B: FloatArray, U: FloatArray) -> FloatArray:
+    """``B U`` for a constant (n, m) B and a stack U (..., m, k): only B's nonzero rows."""
+    out = np.zeros(U.shape[:-2] + (B.shape[0], U.shape[-1]))
+    for i in np.flatnonzero(np.any(B != 0, axis=1)):
+        acc = None
+        for c in np.flatnonzero(B[i]):
+            term = B[i, c] * U[..., c, :]
+            acc = term if acc is None else acc + term
+        out[..., i, :] = acc
+    return out
 
 
 @dataclass
@@ -240,9 +277,26 @@ class _Maps:
 
 
 def _solve(M: FloatArray, B: FloatArray) -> FloatArray:
-    """Stacked ``M^{-1} B``; a division when M is 1x1 (every control here is scalar)."""
-    if M.shape[-1] == 1:
+    r"""Stacked ``M^{-1} B`` for small M: a division (1x1) or the adjugate (3x3), else LAPACK.
+
+    The closed forms are elementwise (no per-item LAPACK call), which matters
+    for thousands of tiny systems; the 3x3 one is the Woodbury inner matrix of
+    the OLSE step, well conditioned here (the fast-vs-naive test checks it).
+    """
+    k = M.shape[-1]
+    if k == 1:
         return np.asarray(B / M)
+    if k == 3:
+        m = [[M[..., i, j] for j in range(3)] for i in range(3)]
+        adj = np.empty(M.shape)
+        for i in range(3):
+            for j in range(3):
+                r0, r1 = [r for r in range(3) if r != j]
+                c0, c1 = [c for c in range(3) if c != i]
+                sign = 1.0 if (i + j) % 2 == 0 else -1.0
+                adj[..., i, j] = sign * (m[r0][c0] * m[r1][c1] - m[r0][c1] * m[r1][c0])
+        det = m[0][0] * adj[..., 0, 0] + m[0][1] * adj[..., 1, 0] + m[0][2] * adj[..., 2, 0]
+        return np.asarray(np.matmul(adj, B) / det[..., None, None])
     return np.asarray(np.linalg.solve(M, B))
 
 
@@ -273,7 +327,13 @@ def _build_maps(A: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
 
     FB: the FSE gains under each belief (``lq.fse_gains``) and every model's
     FB best response to them (``lq.follower_response_feedback``), both
-    depending on the time-to-go only.
+    depending on the time-to-go only.  The follower value recursions use the
+    equivalent minimized form
+    :math:`V_t = Q + \bar A^\top (V - V B^F M^{-1} B^{F\top} V) \bar A`
+    (:math:`\bar A = A - B^L K^L_t`; it equals
+    :math:`Q + P_t^\top V P_t + U_t^\top R U_t`), and no explicit
+    symmetrization is applied: the fast-vs-naive agreement (about 1e-13) is
+    the check that none of this costs accuracy.
     """
     R, n, _ = A.shape
     nb = len(models)
@@ -285,13 +345,12 @@ def _build_maps(A: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
     QmT = np.array([m.Q_terminal for m in models])
     Rm = np.array([m.R for m in models])
     QL, QLT, RL = leader.Q, leader.Q_terminal, leader.R
-    BLT, BFT = np.ascontiguousarray(BL.T), np.ascontiguousarray(BF.T)
+    BLT = np.ascontiguousarray(BL.T)
     # ---- OL: the leader's sweep under each belief, (R, B, d, d) ----
     Qc = np.array([np.block([[QL, q], [q, Z]]) for q in Qm])
     PT = np.array([np.block([[QLT, q], [q, Z]]) for q in QmT])
     G = np.zeros((d, mL + 2 * mF))
     G[:n, :mL], G[:n, mL:mL + mF], G[n:, mL + mF:] = BL, BF, BF
-    GT = np.ascontiguousarray(G.T)
     Hinv = np.zeros((nb, mL + 2 * mF, mL + 2 * mF))
     Hinv[:, :mL, :mL] = RL
     Hinv[:, mL:mL + mF, mL + mF:] = Rm
@@ -305,13 +364,13 @@ def _build_maps(A: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
     F = np.empty((T, R, nb, d, d))
     ell = np.empty((T, R, nb, mL, d))
     for j in range(1, T + 1):
-        GtP = np.matmul(GT, P)                                       # (R, B, k, d)
-        inner = Hinv + np.matmul(GtP, G)
-        Fj = Ac - np.matmul(G, np.linalg.solve(inner, np.matmul(GtP, Ac)))
+        GtP = _tB(G, P)                                              # (R, B, k, d)
+        inner = Hinv + _Xb(GtP, G)
+        Fj = Ac - _Bu(G, _solve(inner, np.matmul(GtP, Ac)))
         F[j - 1] = Fj
         PF_ = np.matmul(P, Fj)
-        ell[j - 1] = np.matmul(gain_L, PF_[..., :n, :])
-        P = _sym(Qc + np.matmul(AcT, PF_))
+        ell[j - 1] = _tB(gain_L.T, PF_[..., :n, :])
+        P = Qc + np.matmul(AcT, PF_)
     # ---- OL: each follower model's Riccati feedback part, (R, M, ...) ----
     A1 = A[:, None]
     A1T = _T(A1)
@@ -321,45 +380,47 @@ def _build_maps(A: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
     Acl = np.empty((T, R, nb, n, n))
     PFB = np.empty((T, R, nb, n, mL))                                # P^{F(j-1)} B^L
     for j in range(1, T + 1):
-        PFB[j - 1] = np.matmul(PF, BL)
-        Mj[j - 1] = Rm + np.matmul(BFT, np.matmul(PF, BF))
-        K[j - 1] = _solve(Mj[j - 1], np.matmul(BFT, np.matmul(PF, A1)))
-        Acl[j - 1] = A1 - np.matmul(BF, K[j - 1])
-        PF = _sym(Qm + np.matmul(A1T, np.matmul(PF, Acl[j - 1])))
+        PFB[j - 1] = _Xb(PF, BL)
+        PB = _Xb(PF, BF)                                             # P B^F (P symmetric)
+        Mj[j - 1] = Rm + _tB(BF, PB)
+        K[j - 1] = _solve(Mj[j - 1], np.matmul(_T(PB), A1))
+        Acl[j - 1] = A1 - _Bu(BF, K[j - 1])
+        PF = Qm + np.matmul(A1T, np.matmul(PF, Acl[j - 1]))
     # ---- OL: affine part of model m's response to belief b's plan, (R, B, M, ...) ----
     N = np.zeros((R, nb, nb * n, d))                                 # rows (m, i)
     kappa = np.empty((T, R, nb, nb, mF, d))
     for j in range(1, T + 1):
-        drive = np.matmul(PFB[j - 1][:, None], ell[j - 1][:, :, None])  # (R, B, M, n, d)
+        drive = _outer(PFB[j - 1][:, None], ell[j - 1][:, :, None])  # (R, B, M, n, d)
         Om = drive + np.matmul(N, F[j - 1]).reshape(R, nb, nb, n, d)
-        kappa[j - 1] = _solve(Mj[j - 1][:, None], np.matmul(BFT, Om))
+        kappa[j - 1] = _solve(Mj[j - 1][:, None], _tB(BF, Om))
         N = np.matmul(_T(Acl[j - 1])[:, None], Om).reshape(R, nb, nb * n, d)
     # ---- FB: FSE gains under each belief, (R, B, ...) ----
     VL = np.ascontiguousarray(np.broadcast_to(QLT, (R, nb, n, n)))
     VF = np.ascontiguousarray(np.broadcast_to(QmT, (R, nb, n, n)))
     KL = np.empty((T, R, nb, mL, n))
     for j in range(1, T + 1):
-        KFb = _solve(Rm + np.matmul(BFT, np.matmul(VF, BF)), np.matmul(BFT, VF))
-        E = eye_n - np.matmul(BF, KFb)
-        W = np.matmul(_T(np.matmul(E, BL)), np.matmul(VL, E))
-        KL[j - 1] = _solve(np.matmul(W, BL) + RL, np.matmul(W, A1))
-        Acl_L = A1 - np.matmul(BL, KL[j - 1])
+        VB = _Xb(VF, BF)
+        MF = Rm + _tB(BF, VB)
+        KFb = _solve(MF, _T(VB))
+        E = eye_n - _Bu(BF, KFb)
+        W = np.matmul(_T(_Xb(E, BL)), np.matmul(VL, E))
+        KL[j - 1] = _solve(_Xb(W, BL) + RL, np.matmul(W, A1))
+        Acl_L = A1 - _Bu(BL, KL[j - 1])
         Pj = np.matmul(E, Acl_L)
-        U = np.matmul(KFb, Acl_L)
-        PjT = _T(Pj)
-        VL = _sym(QL + np.matmul(PjT, np.matmul(VL, Pj))
-                  + np.matmul(_T(KL[j - 1]), np.matmul(RL, KL[j - 1])))
-        VF = _sym(Qm + np.matmul(PjT, np.matmul(VF, Pj)) + np.matmul(_T(U), np.matmul(Rm, U)))
+        VL = QL + np.matmul(_T(Pj), np.matmul(VL, Pj)) \
+            + np.matmul(_T(KL[j - 1]), np.matmul(RL, KL[j - 1]))
+        # the belief-follower's value: min over u^F of its stage, i.e.
+        # V = Q + Acl' (V - V B^F M^{-1} B^F' V) Acl (= Q + P'VP + U'RU)
+        VF = Qm + np.matmul(_T(Acl_L), np.matmul(VF - np.matmul(VB, KFb), Acl_L))
     # ---- FB: every model's best response to every belief's gains, (R, B, M, ...) ----
     A2 = A[:, None, None]
     VF = np.ascontiguousarray(np.broadcast_to(QmT, (R, nb, nb, n, n)))
     KFr = np.empty((T, R, nb, nb, mF, n))
     for j in range(1, T + 1):
-        KFr[j - 1] = _solve(Rm + np.matmul(BFT, np.matmul(VF, BF)), np.matmul(BFT, VF))
-        Acl_L = A2 - np.matmul(BL, KL[j - 1][:, :, None])
-        U = np.matmul(KFr[j - 1], Acl_L)
-        Pj = np.matmul(eye_n - np.matmul(BF, KFr[j - 1]), Acl_L)
-        VF = _sym(Qm + np.matmul(_T(Pj), np.matmul(VF, Pj)) + np.matmul(_T(U), np.matmul(Rm, U)))
+        VB = _Xb(VF, BF)
+        KFr[j - 1] = _solve(Rm + _tB(BF, VB), _T(VB))
+        Acl_L = A2 - _Bu(BL, KL[j - 1][:, :, None])
+        VF = Qm + np.matmul(_T(Acl_L), np.matmul(VF - np.matmul(VB, KFr[j - 1]), Acl_L))
     return _Maps(A=A, F=F, ell=ell, K=K, kappa=kappa, KL=KL, KF=KFr)
 
 
@@ -383,7 +444,7 @@ def _colsum(a: FloatArray) -> FloatArray:
 
 def _stage_cost(leader: Any, x: FloatArray, uL: FloatArray) -> FloatArray:
     r"""Column-wise :math:`x^\top Q^L x + u^{L\top} R^L u^L`, x (..., n, k), uL (..., mL, k)."""
-    return _colsum(x * np.matmul(leader.Q, x)) + _colsum(uL * np.matmul(leader.R, uL))
+    return _colsum(x * np.matmul(leader.Q, x)) + _colsum(uL * _Bu(leader.R, uL))
 
 
 def _terminal_cost(leader: Any, x: FloatArray) -> FloatArray:
@@ -428,7 +489,7 @@ def _ol_fixed(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leade
         rows = (c_col[:, None] * mF + np.arange(mF)[None, :]).T          # (mF, k)
         uF = -(Kx[..., rows, cols] + kz[..., rows, cols])                 # (R, B, mF, k)
         cost = cost + _stage_cost(leader, x, uL)
-        x = np.matmul(A, x) + np.matmul(BL, uL) + np.matmul(BF, uF)
+        x = np.matmul(A, x) + _Bu(BL, uL) + _Bu(BF, uF)
         z = np.matmul(maps.F[j], z)
     cost = cost + _terminal_cost(leader, x)
     return cost.reshape(R, nb, nb, NT)
@@ -486,10 +547,10 @@ def _ol_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, le
         uF = -(Kx[:, c_col, :, cols] + kz_m[:, c_col, :, cols])         # (k, R, mF)
         uF = np.ascontiguousarray(np.moveaxis(uF, 0, -1))               # (R, mF, k)
         cost = cost + _stage_cost(leader, x, uL)
-        drive = np.matmul(A[:, 0], x) + np.matmul(BL, uL)
-        x_next = drive + np.matmul(BF, uF)
-        pred = drive[:, None] + np.matmul(BF, u_model)                  # (R, M, n, k)
-        xm = np.matmul(A, xm) + np.matmul(BL, uL)[:, None] + np.matmul(BF, u_model)
+        drive = np.matmul(A[:, 0], x) + _Bu(BL, uL)
+        x_next = drive + _Bu(BF, uF)
+        pred = drive[:, None] + _Bu(BF, u_model)                        # (R, M, n, k)
+        xm = np.matmul(A, xm) + _Bu(BL, uL)[:, None] + _Bu(BF, u_model)
         e = x_next[:, None] - pred
         norms = np.sqrt(_colsum(e * e))                                 # (R, M, k)
         log_p = bayes_update(log_p, np.ascontiguousarray(np.swapaxes(norms, 1, 2)),
@@ -520,11 +581,11 @@ def _fb_fixed(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray,
     for t in range(T):
         j = T - t - 1
         uL = -np.matmul(maps.KL[j], x)                                  # (R, B, mL, C)
-        pre = np.matmul(A, x) + np.matmul(BL, uL)
+        pre = np.matmul(A, x) + _Bu(BL, uL)
         KFp = np.matmul(maps.KF[j].reshape(R, nb, nb * mF, n), pre)     # rows (c', f)
         uF = -KFp[..., rows, cols]                                      # (R, B, mF, C)
         cost = cost + _stage_cost(leader, x, uL)
-        x = pre + np.matmul(BF, uF)
+        x = pre + _Bu(BF, uF)
     return cost + _terminal_cost(leader, x)
 
 
@@ -550,10 +611,10 @@ def _fb_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, le
         belief = np.where(masks[t][k_col], np.argmax(log_p, axis=-1), belief)
         uL = -_pick(np.matmul(maps.KL[j], x[:, None]), belief[:, None, None, :], axis=1)[:, 0]
         cost = cost + _stage_cost(leader, x, uL)
-        pre = np.matmul(A, x) + np.matmul(BL, uL)                       # (R, n, k)
+        pre = np.matmul(A, x) + _Bu(BL, uL)                             # (R, n, k)
         KFp = np.matmul(maps.KF[j].reshape(R, nb * nb, mF, n), pre[:, None])
         u_model = -_pick(KFp, (belief[:, None, :] * nb + model_rows)[..., None, :], axis=1)
-        pred = pre[:, None] + np.matmul(BF, u_model)                    # (R, M, n, k)
+        pred = pre[:, None] + _Bu(BF, u_model)                          # (R, M, n, k)
         x_next = np.ascontiguousarray(np.moveaxis(pred[:, c_col, :, cols], 0, -1))
         e = x_next[:, None] - pred
         norms = np.sqrt(_colsum(e * e))

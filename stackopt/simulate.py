@@ -93,14 +93,7 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
             status = seg.status
         if not seg.status.ok:
             break
-        steps = stop - start
-        x[start + 1:stop + 1] = seg.x[1:steps + 1]
-        uL[start:stop] = seg.u_leader[:steps]
-        uF[start:stop] = seg.u_follower[:steps]
-        if KL is not None and KF is not None and seg.K_leader is not None \
-                and seg.K_follower is not None:
-            KL[start:stop] = seg.K_leader[:steps]
-            KF[start:stop] = seg.K_follower[:steps]
+        _record_segment(seg, start, stop, x, uL, uF, KL, KF)
         x_now = x[stop]
     done = status.ok
     seg_costs = np.array([game.leader_cost(x, uL, uF, a, b) if done else np.nan
