@@ -51,3 +51,12 @@ MONTECARLO = {
     "true_residual_abs": 1e-9,  # true model's one-step residual (0 in exact arithmetic)
     "theory_rel": 1e-9,         # optimality inequalities (true belief lowest where theory says so)
 }
+
+#: Exact derivatives of convex-game belief updates (stackopt.sensitivity).
+SENSITIVITY = {
+    "fd_step": 1e-5,             # central-difference step of the reference gradient
+    "exact_vs_fd": 1e-5,         # the brief's agreement (relative to max(1, |fd|_inf))
+    "exact_vs_lq": 1e-7,         # implicit differentiation vs AD of the LQ closed form
+    "value_vs_lq": 1e-9,
+    "value_vs_simulate": 1e-10,  # the same IPOPT solves as simulate_belief_update
+}

@@ -1,0 +1,500 @@
+"""Counterexample-belief search (issue 5): targets, bounds, certificate, inverse, CLI."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from stackopt.problems import get
+from strategies import random_game
+from tolerances import SEARCH
+
+import stackopt as so
+from stackopt.backends import lq
+
+pytestmark = pytest.mark.casadi
+
+#: The paper's b' totals (App. B printed 1390.6, NOTES.md 1390.579; App. C 299.426):
+#: the issue's thresholds.
+APP_B_TARGET = 1390.58
+APP_C_TARGET = 299.43
+
+
+def _search():  # imported lazily: the module needs casadi only when a search runs
+    from stackopt import search
+
+    return search
+
+
+@pytest.fixture(scope="module")
+def app_b_result():
+    p = get("appendix_b")
+    return p, _search().search(p.game, p.x0, "open_loop", 3, "diagonal", seed=0)
+
+
+@pytest.fixture(scope="module")
+def app_c_result():
+    p = get("appendix_c")
+    return p, _search().search(p.game, p.x0, "feedback", 3, "diagonal", seed=0)
+
+
+# --------------------------------------------------------------------------
+# The issue's targets on the appendix examples
+# --------------------------------------------------------------------------
+
+def test_app_b_search_beats_paper_pair(app_b_result) -> None:
+    p, res = app_b_result
+    assert res.best_cost <= APP_B_TARGET
+    assert res.certificate.passed and res.certificate.rel_diff <= SEARCH["certificate"]
+    # The reported pair really has this cost (numpy path, default recursion).
+    sim = so.simulate_belief_update(p.game, p.x0, "open_loop", res.b1, res.b2, 3)
+    assert sim.leader_cost == pytest.approx(res.best_cost, rel=SEARCH["certificate"])
+    assert sum(res.best_segments) == pytest.approx(res.best_cost, rel=1e-12)
+    truth = so.simulate_belief_update(p.game, p.x0, "open_loop", None, None, 3)
+    assert res.true_cost == pytest.approx(truth.leader_cost, rel=1e-12)
+    assert res.improvement_pct == pytest.approx(
+        100 * (truth.leader_cost - res.best_cost) / truth.leader_cost)
+
+
+def test_app_c_search_beats_paper_pair(app_c_result) -> None:
+    p, res = app_c_result
+    assert res.best_cost <= APP_C_TARGET
+    assert res.certificate.passed
+    sim = so.simulate_belief_update(p.game, p.x0, "feedback", res.b1, res.b2, 3)
+    assert sim.leader_cost == pytest.approx(res.best_cost, rel=SEARCH["certificate"])
+    assert res.lower_bound is None
+
+
+def test_search_is_deterministic_under_seed() -> None:
+    p = get("appendix_b")
+    s = _search()
+    a = s.search(p.game, p.x0, "open_loop", 3, seed=3, n_starts=3, bounds=False)
+    b = s.search(p.game, p.x0, "open_loop", 3, seed=3, n_starts=3, bounds=False)
+    assert a.best_cost == b.best_cost
+    np.testing.assert_array_equal(a.theta1, b.theta1)
+    assert len(a.evaluations) == len(b.evaluations)
+
+
+# --------------------------------------------------------------------------
+# Lower bound (OL): bound <= found <= J(b*, b*), and the QP against cvxpy
+# --------------------------------------------------------------------------
+
+def test_app_b_bound_and_gap(app_b_result) -> None:
+    p, res = app_b_result
+    lb = res.lower_bound
+    assert lb is not None
+    assert lb.value <= res.best_cost <= res.true_cost
+    assert lb.resimulated == pytest.approx(lb.value, rel=SEARCH["bound_resimulated"])
+    assert res.gap_closed == pytest.approx(
+        (res.true_cost - res.best_cost) / (res.true_cost - lb.value))
+
+
+def test_bound_without_update_is_the_olse_cost() -> None:
+    """tau = T: the best plan announced at 0 IS the OLSE under b* (its definition)."""
+    game, _, x0 = random_game(21, 3, 1, 2, 6, 1.1)
+    lb = _search().ol_lower_bound(game, x0, game.horizon)
+    truth = so.solve(game, x0, info="open_loop")
+    assert lb.value == pytest.approx(truth.leader_cost, rel=1e-9)
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 2), T=st.integers(3, 5),
+       info=st.sampled_from(["open_loop", "feedback"]), data=st.data())
+def test_bound_le_found_le_truth_random(seed: int, n: int, T: int, info: str,
+                                        data: st.DataObject) -> None:
+    game, _, x0 = random_game(seed, n, 1, 1, T, 1.2)
+    tau = data.draw(st.integers(1, T - 1))
+    s = _search()
+    res = s.search(game, x0, info, tau, "diagonal", seed=0, n_starts=2, maxiter=60,
+                   bounds=info == "open_loop", inverse=False)
+    slack = 1e-9 * max(1.0, res.true_cost)
+    assert res.certificate.passed
+    assert res.best_cost <= res.true_cost + slack
+    if info == "open_loop":
+        assert res.lower_bound is not None
+        assert res.lower_bound.value <= res.best_cost + slack
+        assert res.lower_bound.resimulated == pytest.approx(
+            res.lower_bound.value, rel=SEARCH["bound_resimulated"], abs=1e-9)
+
+
+def _cvxpy_bound(game: so.LQGame, x0: np.ndarray, tau: int) -> float:
+    """The same bound as one QP over both phases, written with dynamics and KKT constraints.
+
+    The true follower's best response is imposed by its first-order conditions
+    (costates p): R^F u^F_t + B^F' p_{t+1} = 0, p_t = Q^F x_t + A' p_{t+1},
+    p_T = Q^F_T x_T -- for the plan v announced at 0 over [0, T] and for the
+    plan w announced at tau over [tau, T].  Jointly minimizing over (v, w) is
+    the bound: w only acts after tau, and min over w is the OLSE from x_tau.
+    """
+    import cvxpy as cp
+
+    A, BL, BF = game.A, game.B_leader, game.B_follower
+    L, F = game.leader, game.follower
+    T, n = game.horizon, game.n
+
+    def phase(horizon: int, x_start):
+        v = cp.Variable((horizon, game.m_leader))
+        uf = cp.Variable((horizon, game.m_follower))
+        x = cp.Variable((horizon + 1, n))
+        p = cp.Variable((horizon + 1, n))
+        cons = [x[0] == x_start, p[horizon] == F.Q_terminal @ x[horizon]]
+        for t in range(horizon):
+            cons += [x[t + 1] == A @ x[t] + BL @ v[t] + BF @ uf[t],
+                     F.R @ uf[t] + BF.T @ p[t + 1] == 0,
+                     p[t] == F.Q @ x[t] + A.T @ p[t + 1]]
+        return v, x, cons
+
+    v, x1, cons1 = phase(T, x0)
+    w, x2, cons2 = phase(T - tau, x1[tau])
+    cost = sum(cp.quad_form(x1[t], L.Q) + cp.quad_form(v[t], L.R) for t in range(tau))
+    cost += sum(cp.quad_form(x2[t], L.Q) + cp.quad_form(w[t], L.R) for t in range(T - tau))
+    cost += cp.quad_form(x2[T - tau], L.Q_terminal)
+    prob = cp.Problem(cp.Minimize(cost), cons1 + cons2)
+    prob.solve(solver=cp.CLARABEL)
+    assert prob.status == cp.OPTIMAL
+    return float(prob.value)
+
+
+@pytest.mark.qp
+@pytest.mark.parametrize("case", ["appendix_b", "random1", "random2"])
+def test_ol_bound_equals_cvxpy(case: str) -> None:
+    if case == "appendix_b":
+        p = get("appendix_b")
+        game, x0, tau = p.game, p.x0, 3
+    else:
+        game, _, x0 = random_game(11 if case == "random1" else 12, 3, 2, 1, 6, 0.9)
+        tau = 2 if case == "random1" else 4
+    lb = _search().ol_lower_bound(game, x0, tau)
+    assert lb.value == pytest.approx(_cvxpy_bound(game, x0, tau), rel=SEARCH["bound_vs_cvxpy"])
+
+
+# --------------------------------------------------------------------------
+# Finite family: equals an enumeration written here
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name,info,tau", [("appendix_b", "open_loop", 3),
+                                           ("appendix_c", "feedback", 3),
+                                           ("collision_avoidance", "open_loop", 1)])
+def test_finite_family_equals_enumeration(name: str, info: str, tau: int) -> None:
+    p = get(name)
+    models = dict(p.extras.get("models") or {"truth": p.game.follower,
+                                             "alternative": p.alternative})
+    if name == "appendix_b":  # a third model so the best pair is not the paper's
+        models["third"] = so.QuadraticCost(3.0, 2.0)
+    keys = list(models)
+    table = {}
+    for i, j in itertools.product(range(len(keys)), repeat=2):
+        sim = so.simulate_belief_update(p.game, p.x0, info, models[keys[i]], models[keys[j]], tau)
+        table[i, j] = sim.leader_cost
+    best = min(table, key=table.get)
+    res = _search().search(p.game, p.x0, info, tau, "finite", models=models, bounds=False)
+    assert (res.theta1, res.theta2) == best
+    assert res.best_cost == pytest.approx(table[best], rel=1e-12)
+    assert res.b1 is models[keys[best[0]]] and res.b2 is models[keys[best[1]]]
+    assert [(e.b1, e.b2) for e in res.evaluations] == list(table)
+    np.testing.assert_allclose([e.cost for e in res.evaluations], list(table.values()),
+                               rtol=1e-12)
+    assert res.certificate.passed
+
+
+# --------------------------------------------------------------------------
+# The certificate can fail
+# --------------------------------------------------------------------------
+
+def test_corrupted_second_path_fails_certificate() -> None:
+    p = get("appendix_b")
+    s = _search()
+
+    def corrupted(b1: so.QuadraticCost, b2: so.QuadraticCost) -> float:
+        return s.simulated_cost(p.game, p.x0, "open_loop", b1, b2, 3) * (1 + 1e-6)
+
+    with pytest.warns(RuntimeWarning, match="certificate failed"):
+        res = s.search(p.game, p.x0, "open_loop", 3, n_starts=2, bounds=False,
+                       second_path=corrupted)
+    assert not res.certificate.passed
+    assert res.certificate.rel_diff > SEARCH["certificate"]
+    assert res.status == so.Status.SOLVER_ERROR
+
+
+def test_corrupted_sparse_solver_fails_certificate(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Corrupt the real second path (the sparse TPBVP solve inside simulate): the check fails."""
+    p = get("appendix_b")
+    s = _search()
+    real = lq._olse_sparse
+
+    def broken(game, Z0, blocks):
+        z, q = real(game, Z0, blocks)
+        return z, q * (1 + 1e-5)
+
+    monkeypatch.setattr(lq, "_olse_sparse", broken)
+    with pytest.warns(RuntimeWarning, match="certificate failed"):
+        res = s.search(p.game, p.x0, "open_loop", 3, n_starts=1, bounds=False)
+    assert not res.certificate.passed
+
+
+def test_certify_rejects_nan() -> None:
+    cert = _search().certify(1.0, float("nan"), "a", "b")
+    assert not cert.passed
+
+
+# --------------------------------------------------------------------------
+# Exact gradients, families
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("info,name", [("open_loop", "appendix_b"), ("feedback", "appendix_c")])
+@pytest.mark.parametrize("family", ["diagonal", "cholesky"])
+def test_exact_gradient_matches_finite_differences_of_numpy_path(info: str, name: str,
+                                                                 family: str) -> None:
+    s = _search()
+    p = get(name)
+    fam = s.make_family(family, p.game.follower)
+    obj = s._Objective(s._Realized(p.game, p.x0, info, 3), fam)
+    rng = np.random.default_rng(5)
+    z = 0.3 * rng.standard_normal(2 * fam.dim)
+    _, grad = obj(z)
+
+    def numpy_cost(zz: np.ndarray) -> float:
+        t1, t2 = zz[:fam.dim], zz[fam.dim:]
+        return s.simulated_cost(p.game, p.x0, info, fam.belief(t1), fam.belief(t2), 3)
+
+    h = 1e-6
+    fd = np.array([(numpy_cost(z + h * e) - numpy_cost(z - h * e)) / (2 * h)
+                   for e in np.eye(z.size)])
+    np.testing.assert_allclose(grad, fd, rtol=SEARCH["gradient_vs_fd"],
+                               atol=SEARCH["gradient_vs_fd"] * np.max(np.abs(fd)))
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(["diagonal", "cholesky"]))
+def test_families_are_psd_by_construction(seed: int, family: str) -> None:
+    rng = np.random.default_rng(seed)
+    s = _search()
+    M = rng.standard_normal((3, 2))
+    base = so.QuadraticCost(M @ M.T, np.eye(2) + 0.1, Q_terminal=np.diag([1.0, 0.0, 2.0]))
+    fam = s.make_family(family, base)
+    b0 = fam.belief(np.zeros(fam.dim))
+    for got, want in ((b0.Q, base.Q), (b0.R, base.R), (b0.Q_terminal, base.Q_terminal)):
+        np.testing.assert_allclose(got, want, atol=1e-12)
+    theta = np.clip(rng.normal(0, 3, fam.dim), fam.lower, fam.upper)
+    b = fam.belief(theta)
+    b.validate("belief", 3, 2)  # raises unless symmetric, Q PSD, R PD
+    assert np.linalg.eigvalsh(b.R)[0] > 0
+
+
+def test_user_defined_family_in_search() -> None:
+    import casadi as ca
+
+    s = _search()
+    p = get("appendix_b")
+    fam = s.ParametricFamily(2, lambda th: (ca.exp(th[0]), ca.exp(th[1])),
+                             lower=[-6, -6], upper=[6, 6], names=["logQ", "logR"])
+    res = s.search(p.game, p.x0, "open_loop", 3, fam, n_starts=4, bounds=False)
+    assert res.best_cost <= APP_B_TARGET and res.certificate.passed
+    assert res.b1.Q[0, 0] == pytest.approx(np.exp(res.theta1[0]))
+
+
+# --------------------------------------------------------------------------
+# FB: best-known gains and Markov perfectness
+# --------------------------------------------------------------------------
+
+def _numpy_fb_cost(game: so.LQGame, x0: np.ndarray, K1: np.ndarray, K2, tau: int) -> float:
+    """Realized FB cost of announced gains by the numpy BR and rollout (independent of CasADi)."""
+    KF1 = lq.follower_response_feedback(game, K1)
+    x, uL, _ = lq.feedback_rollout(game, x0, K1, KF1)
+    if K2 is None:
+        return game.leader.total(x, uL)
+    first = game.leader.segment(x, uL, 0, tau)
+    rest = game.remaining(tau)
+    KF2 = lq.follower_response_feedback(rest, K2)
+    x2, uL2, _ = lq.feedback_rollout(rest, x[tau], K2, KF2)
+    return first + rest.leader.total(x2, uL2)
+
+
+def test_app_c_best_known_and_markov(app_c_result) -> None:
+    p, res = app_c_result
+    bk, mk = res.best_known, res.markov
+    assert bk is not None and mk is not None
+    # Started from the found pair's gains: never worse than it.
+    assert bk.cost <= res.best_cost + SEARCH["nlp_abs"]
+    assert _numpy_fb_cost(p.game, p.x0, bk.K_first, bk.K_second, 3) == pytest.approx(
+        bk.cost, abs=SEARCH["nlp_abs"])
+    # Def. 3 fails: a gain sequence beats the FSE under b* from x0 (re-checked by numpy).
+    truth = so.simulate_belief_update(p.game, p.x0, "feedback", None, None, 3)
+    assert mk.fse_cost == pytest.approx(truth.leader_cost, rel=1e-12)
+    assert not mk.markov_perfect and mk.miss > 1.0
+    assert _numpy_fb_cost(p.game, p.x0, mk.gains.K_first, None, 3) == pytest.approx(
+        mk.best_cost, abs=SEARCH["nlp_abs"])
+    # x0' Q^L x0 is a lower bound of every FB play: the NLP cannot beat it.
+    assert mk.best_cost >= float(p.x0 @ p.game.leader.Q @ p.x0) - SEARCH["nlp_abs"]
+
+
+# --------------------------------------------------------------------------
+# Inverse construction
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("info,name", [("open_loop", "appendix_b"), ("feedback", "appendix_c")])
+def test_inverse_recovers_a_reachable_target(info: str, name: str) -> None:
+    s = _search()
+    p = get(name)
+    fam = s.DiagonalFamily(p.game.follower)
+    if info == "open_loop":
+        target = np.einsum("tmn,n->tm", lq.olse_maps(p.game, p.alternative).L, p.x0)
+    else:
+        target = lq.fse_gains(p.game, p.alternative)[0]
+    inv = s.inverse_belief(p.game, p.x0, info, target, fam, seed=0)
+    assert inv.relative_residual <= SEARCH["inverse_rel"]
+    np.testing.assert_allclose(inv.reproduced, target, rtol=1e-5, atol=1e-8)
+
+
+def test_inverse_of_bound_plan_reports_residual(app_b_result) -> None:
+    p, res = app_b_result
+    inv = res.inverse
+    assert inv is not None and res.lower_bound is not None
+    got = np.einsum("tmn,n->tm", lq.olse_maps(p.game, inv.belief).L, p.x0)
+    assert inv.residual == pytest.approx(float(np.linalg.norm(got - res.lower_bound.plan)),
+                                         rel=1e-9)
+    # No belief does better than the least-squares optimum's start (the truth).
+    truth_plan = np.einsum("tmn,n->tm", lq.olse_maps(p.game).L, p.x0)
+    assert inv.residual <= np.linalg.norm(truth_plan - res.lower_bound.plan) + 1e-12
+
+
+# --------------------------------------------------------------------------
+# Errors and the CLI
+# --------------------------------------------------------------------------
+
+def test_bad_arguments_raise_named_errors() -> None:
+    s = _search()
+    p = get("appendix_b")
+    with pytest.raises(so.GameError, match="tau"):
+        s.search(p.game, p.x0, "open_loop", 0)
+    with pytest.raises(so.GameError, match="family"):
+        s.search(p.game, p.x0, "open_loop", 3, "spectral")
+    with pytest.raises(so.GameError, match="gradient"):
+        s.search(p.game, p.x0, "open_loop", 3, gradient="magic")
+    with pytest.raises(so.GameError, match="models"):
+        s.search(p.game, p.x0, "open_loop", 3, "finite")
+    with pytest.raises(so.GameError, match="target"):
+        s.inverse_belief(p.game, p.x0, "open_loop", np.zeros((9, 1)), s.DiagonalFamily(
+            p.game.follower))
+
+
+@pytest.mark.parametrize("argv,target,has_bound", [
+    (["appendix_b", "--info", "open_loop", "--tau", "3"], APP_B_TARGET, True),
+    (["appendix_c", "--info", "feedback", "--tau", "3"], APP_C_TARGET, False),
+])
+def test_cli_json(argv: list[str], target: float, has_bound: bool,
+                  capsys: pytest.CaptureFixture[str]) -> None:
+    from stackopt.cli import main
+
+    assert main(["search", *argv, "--json"]) == 0
+    out = capsys.readouterr().out
+    data = json.loads(out)  # exactly one JSON object on stdout
+    for key in ("true_cost", "best_cost", "lower_bound", "improvement_pct", "b1", "b2"):
+        assert key in data
+    assert data["best_cost"] <= target
+    assert (data["lower_bound"] is not None) == has_bound
+    for b in ("b1", "b2"):
+        assert set(data[b]) >= {"Q", "R"}
+    assert data["certificate"]["passed"]
+
+
+def _problem_file(folder: Path, *body: str) -> Path:
+    """A user problem file: the imports, then ``def problem():`` with ``body`` as its lines."""
+    path = folder / "user_problem.py"
+    head = ["import stackopt as so", "from stackopt.convex import ConvexGame",
+            "from stackopt.problems import Problem, get", "def problem():"]
+    path.write_text("\n".join(head + [f"    {line}" for line in body]) + "\n")
+    return path
+
+
+def test_cli_table_and_problem_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from stackopt.cli import main
+
+    path = _problem_file(
+        tmp_path, "g = so.LQGame(1.1, 1, 0.5, so.QuadraticCost(2, 1), so.QuadraticCost(1, 3), 4)",
+        "return Problem('mine', g, [2.0], 'open_loop', 2, so.QuadraticCost(4, 1))")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main(["search", str(path), "--info", "open_loop", "--tau", "2",
+                     "--family", "finite"]) == 0
+    out = capsys.readouterr().out
+    assert "true pair" in out and "lower bound" in out and "certificate" in out
+
+
+# --------------------------------------------------------------------------
+# Convex games (OL) through the casadi backend
+# --------------------------------------------------------------------------
+
+@pytest.mark.qp
+def test_convex_search_with_leader_bounds_is_certified_by_qp() -> None:
+    from stackopt.convex import ConvexGame
+
+    p = get("appendix_b")
+    game = ConvexGame.from_lq(p.game, leader=dict(u_lower=[-3.0], u_upper=[3.0]))
+    s = _search()
+    res = s.search_convex(game, p.x0, 3, "diagonal", n_starts=2, maxiter=15)
+    assert res.certificate.passed and "qp" in res.certificate.second_path
+    # The truth is evaluated, so the search never does worse; re-check the pair's cost.
+    sim = so.simulate_belief_update(game, p.x0, "open_loop", game.follower.with_quadratic(res.b1),
+                                    game.follower.with_quadratic(res.b2), 3, backend="qp")
+    assert sim.leader_cost == pytest.approx(res.best_cost, rel=1e-7)
+    assert res.best_cost <= res.true_cost
+    paper = so.simulate_belief_update(game, p.x0, "open_loop",
+                                      game.follower.with_quadratic(p.alternative),
+                                      game.follower.with_quadratic(p.alternative), 3,
+                                      backend="qp").leader_cost
+    assert res.best_cost <= paper
+
+
+@pytest.mark.qp
+def test_convex_search_of_an_lq_game_matches_the_lq_search(app_b_result) -> None:
+    from stackopt.convex import ConvexGame
+
+    p, lq_res = app_b_result
+    res = _search().search_convex(ConvexGame.from_lq(p.game), p.x0, 3, "diagonal", n_starts=1,
+                                  maxiter=20)
+    assert res.true_cost == pytest.approx(lq_res.true_cost, rel=1e-9)
+    assert res.best_cost == pytest.approx(lq_res.best_cost, rel=1e-6)
+
+
+def test_convex_finite_search_with_constrained_follower() -> None:
+    """A belief with input bounds is an MPCC: no independent QP path, the status says so."""
+    from stackopt.convex import ConvexGame
+
+    p = get("appendix_b")
+    game = ConvexGame.from_lq(p.game, follower=dict(u_lower=[-5.0], u_upper=[5.0]))
+    models = {"truth": p.game.follower, "alt": p.alternative}
+    with pytest.warns(RuntimeWarning, match="certificate did not pass"):
+        res = _search().search_convex(game, p.x0, 3, "finite", models=models)
+    table = {}
+    for i, j in itertools.product(range(2), repeat=2):
+        b = [game.follower.with_quadratic(models[k]) for k in models]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            table[i, j] = so.simulate_belief_update(game, p.x0, "open_loop", b[i], b[j], 3,
+                                                    backend="casadi").leader_cost
+    assert (res.theta1, res.theta2) == min(table, key=table.get)
+    assert not res.certificate.passed and res.status == so.Status.OPTIMAL_INACCURATE
+
+
+@pytest.mark.qp
+def test_cli_convex_problem_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from stackopt.cli import main
+
+    path = _problem_file(
+        tmp_path, "p = get('appendix_b')",
+        "g = ConvexGame.from_lq(p.game, leader=dict(u_lower=[-3.0], u_upper=[3.0]))",
+        "return Problem('cvx', g, p.x0, 'open_loop', 3, p.alternative)")
+    assert main(["search", str(path), "--info", "open_loop", "--tau", "3", "--family", "finite",
+                 "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["certificate"]["passed"] and data["lower_bound"] is None
+    assert data["best_cost"] <= data["true_cost"]
+    assert main(["search", str(path), "--info", "feedback", "--tau", "3"]) == 2
+    assert "open loop only" in capsys.readouterr().err
