@@ -289,28 +289,34 @@ def _olse_recursion(game: LQGame, belief: QuadraticCost, Z0: FloatArray,
     T, dim = game.horizon, Ac.shape[0]
     AcT = Ac.T.copy()
     P = np.empty((T + 1, dim, dim))
-    F = np.empty((T, dim, dim))
     P[T] = PT
     # LAPACK gesv directly: at n = 8, numpy.linalg.solve's overhead would double
     # the cost of the 2n x 2n solve.  P_t is symmetric in exact arithmetic; it
     # is not re-symmetrized (the TPBVP residual below checks the outcome).
-    M = np.empty((dim, dim))
+    # Both gesv operands are handed over in Fortran order so that f2py copies
+    # nothing: M^T = P^T Sc is formed in C order (S_c is symmetric).
+    eye = np.eye(dim)
+    AcF = np.asfortranarray(Ac)
+    matmul, add, gesv = np.matmul, np.add, _gesv
+    MT = np.empty((dim, dim))
     PF = np.empty((dim, dim))
-    diag = np.arange(dim)
+    Fs: list[FloatArray] = [Ac] * T
+    P_next = PT
     for t in range(T - 1, -1, -1):
-        np.matmul(Sc, P[t + 1], out=M)
-        M[diag, diag] += 1.0
-        _, _, Ft, info = _gesv(M, Ac, overwrite_a=1)
+        matmul(P_next.T, Sc, out=MT)
+        add(MT, eye, out=MT)
+        _, _, Ft, info = gesv(MT.T, AcF, overwrite_a=1)
         if info != 0:  # exactly singular: the residual check sends us to the fallback
             Ft = np.full_like(Ac, np.nan)
-        F[t] = Ft
-        np.matmul(P[t + 1], Ft, out=PF)
-        np.matmul(AcT, PF, out=P[t])
-        P[t] += Qc
+        Fs[t] = Ft
+        matmul(P_next, Ft, out=PF)
+        P_next = P[t]
+        matmul(AcT, PF, out=P_next)
+        add(P_next, Qc, out=P_next)
     z = np.empty((T + 1, dim, Z0.shape[1]))
     z[0] = Z0
     for t in range(T):
-        np.matmul(F[t], z[t], out=z[t + 1])
+        matmul(Fs[t], z[t], out=z[t + 1])
     q = P @ z
     return z, q
 
