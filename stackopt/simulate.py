@@ -75,13 +75,7 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
     if len(beliefs) != times.size:
         raise GameError(f"beliefs has {len(beliefs)} entries but update_times has {times.size}")
     x_now = game.check_x0(x0)
-    n, mL, mF = game.n, game.m_leader, game.m_follower
-    x = np.full((T + 1, n), np.nan)
-    uL = np.full((T, mL), np.nan)
-    uF = np.full((T, mF), np.nan)
-    KL = np.full((T, mL, n), np.nan) if info == "feedback" else None
-    KF = np.full((T, mF, n), np.nan) if info == "feedback" else None
-    x[0] = x_now
+    x, uL, uF, KL, KF = _empty_play(game, info, x_now)
     bounds = list(times) + [T]
     segments: list[Result] = []
     status = Status.OPTIMAL
@@ -187,6 +181,22 @@ def _predictions(game: Any, info: str, responses: np.ndarray, k: int, x_prev: np
     return np.asarray(pre[None, :] + u_f @ game.B_follower.T)
 
 
+def _empty_play(game: Any, info: str, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                 np.ndarray, np.ndarray | None,
+                                                                 np.ndarray | None]:
+    """NaN-filled x, u_leader, u_follower (and FB gains) for a play of ``game`` from ``x0``.
+
+    NaN, not zeros: a segment that fails leaves the rest of the play visibly unknown.
+    """
+    T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
+    x = np.full((T + 1, n), np.nan)
+    x[0] = x0
+    feedback = info == "feedback"
+    return (x, np.full((T, mL), np.nan), np.full((T, mF), np.nan),
+            np.full((T, mL, n), np.nan) if feedback else None,
+            np.full((T, mF, n), np.nan) if feedback else None)
+
+
 def _record_segment(seg: Result, start: int, stop: int, x: np.ndarray, uL: np.ndarray,
                     uF: np.ndarray, KL: np.ndarray | None, KF: np.ndarray | None) -> int:
     """Copy the first ``stop - start`` steps of a segment solve into the full arrays."""
@@ -274,13 +284,7 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     times = np.arange(0, T, tau)
     bounds = [*times.tolist(), T]
     x_now = game.check_x0(x0)
-    n, mL, mF = game.n, game.m_leader, game.m_follower
-    x = np.full((T + 1, n), np.nan)
-    uL = np.full((T, mL), np.nan)
-    uF = np.full((T, mF), np.nan)
-    KL = np.full((T, mL, n), np.nan) if info == "feedback" else None
-    KF = np.full((T, mF, n), np.nan) if info == "feedback" else None
-    x[0] = x_now
+    x, uL, uF, KL, KF = _empty_play(game, info, x_now)
     segments: list[Result] = []
     beliefs: list[Any] = []
     names: list[str] = []
