@@ -10,6 +10,12 @@ finite-difference baselines, side by side in this one process, same starts:
 
 Records wall time of the whole search (same seed, same starts, same iteration
 cap), objective evaluations, evaluations per second and the best cost found.
+
+A second table: the same game as a :class:`~stackopt.convex.ConvexGame` with
+leader input bounds (active), searched by :func:`stackopt.search.search_convex`
+through the casadi backend with exact gradients (implicit differentiation of
+the backend's NLP solutions, :mod:`stackopt.sensitivity`) against scipy's
+2-point differences of the realized cost (``gradient="fd"``), side by side.
 Run: ``python benchmarks/bench_search.py``.
 """
 
@@ -28,6 +34,10 @@ from stackopt import search as S
 N_STARTS = 4
 MAXITER = 100
 TAU = 5
+#: The convex-game search (each evaluation is four IPOPT solves): fewer starts/iterations.
+CONVEX_STARTS = 2
+CONVEX_MAXITER = 30
+CONVEX_BOUND = 0.5
 
 
 def fd_numpy_search(problem, family: S.ParametricFamily,  # type: ignore[no-untyped-def]
@@ -55,6 +65,83 @@ def fd_numpy_search(problem, family: S.ParametricFamily,  # type: ignore[no-unty
         best = min(best, float(res.fun))
         nit += int(res.nit)
     return best, count, nit
+
+
+def convex_lines() -> list[str]:
+    """Exact vs finite-difference gradients in the convex-game search (casadi backend)."""
+    import warnings
+
+    from stackopt.convex import ConvexGame
+    from stackopt.sensitivity import RealizedCostSensitivity
+
+    problem = get("collision_avoidance")
+    game = ConvexGame.from_lq(problem.game, leader=dict(u_lower=[-CONVEX_BOUND],
+                                                        u_upper=[CONVEX_BOUND]))
+    x0 = problem.x0
+    family = S.DiagonalFamily(problem.game.follower)
+    d = family.dim
+    rows = []
+    for label, gradient in (("exact (implicit differentiation of the NLP solutions)", "exact"),
+                            ("fd (scipy 2-point FD of simulate_belief_update)", "fd")):
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            res = S.search_convex(game, x0, TAU, family, seed=0, n_starts=CONVEX_STARTS,
+                                  maxiter=CONVEX_MAXITER, gradient=gradient)
+        wall = time.perf_counter() - start
+        nit = sum(int(s["nit"]) for s in res.starts)
+        rows.append((label, wall, nit, len(res.evaluations), res.best_cost,
+                     res.gradient_fallbacks, res.certificate.passed))
+    # Per call, and the gradient's agreement with central differences at a random point.
+    sens = RealizedCostSensitivity(game, x0, TAU)
+    obj = S._ConvexObjective(family, lambda b1, b2: float("nan"), sens, float("inf"))
+    z = 0.3 * np.random.default_rng(0).standard_normal(2 * d)
+    b1, b2 = family.belief(z[:d]), family.belief(z[d:])
+    raw = sens.evaluate(b1, b2)
+    _, grad = obj(z)
+    fd = np.zeros(2 * d)
+    for i in range(2 * d):
+        e = np.zeros(2 * d)
+        e[i] = 1e-5
+        fd[i] = (obj._value(z + e) - obj._value(z - e)) / 2e-5
+    agreement = float(np.max(np.abs(grad - fd)) / max(1.0, float(np.max(np.abs(fd)))))
+    t_grad = _common.median_time(lambda: sens.evaluate(b1, b2))
+    t_val = _common.median_time(lambda: sens.evaluate(b1, b2, gradient=False))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        t_sim = _common.median_time(lambda: so.simulate_belief_update(
+            game, x0, "open_loop", game.follower.with_quadratic(b1),
+            game.follower.with_quadratic(b2), TAU, backend="casadi"))
+    exact_wall = rows[0][1]
+    lines = [
+        "",
+        "### Convex game through the casadi backend (`search_convex`)",
+        "",
+        f"The same game as a ConvexGame with leader bounds |u^L| <= {CONVEX_BOUND} (active), "
+        f"tau = {TAU}, diagonal family ({2 * d} parameters), {CONVEX_STARTS} starts (seed 0), "
+        f"L-BFGS-B, at most {CONVEX_MAXITER} iterations per start; every evaluation is four "
+        "IPOPT solves (leader plan, true follower response, twice).",
+        "",
+        "| gradient | search wall (s) | L-BFGS-B iterations | objective evaluations | "
+        "best cost | FD fallbacks | certificate (qp) | wall / exact |",
+        "|---|---:|---:|---:|---:|---:|---|---:|",
+    ]
+    for label, wall, nit, evals, best, fallbacks, passed in rows:
+        shown = "n/a" if label.startswith("fd") else str(fallbacks)
+        lines.append(f"| {label} | {wall:.2f} | {nit} | {evals} | {best:.6f} | {shown} | "
+                     f"{'passed' if passed else 'FAILED'} | {wall / exact_wall:.1f}x |")
+    lines += [
+        "",
+        f"Per call: value + exact gradient {1e3 * t_grad:.1f} ms, value only "
+        f"{1e3 * t_val:.1f} ms, simulate_belief_update(backend='casadi') {1e3 * t_sim:.1f} ms "
+        f"(an FD gradient costs {2 * d + 1} values). Exact gradient vs central differences "
+        f"(step 1e-5) at a random point with {raw.active_inequalities} active bounds: max "
+        f"relative difference {agreement:.1e}. FD fallbacks: points where a bound was "
+        "neither clearly active nor inactive (no strict complementarity; near the optimum, "
+        "where a bound is about to (de)activate), differentiated by central differences "
+        f"({4 * d} values each) and counted.",
+    ]
+    return lines
 
 
 def main() -> None:
@@ -115,6 +202,7 @@ def main() -> None:
         f"{'passed' if rows[0][5] else 'FAILED'}. An exact evaluation is value AND "
         "gradient; an FD evaluation is one value.",
     ]
+    lines += convex_lines()
     text = "\n".join(lines)
     print(text)
     _common.write_section("search", text)

@@ -26,7 +26,8 @@ an exact convex QP over ALL leader plans with an update at :math:`\tau`; FB:
 Markov-perfectness check :func:`markov_perfect_check` of Def. 3), and the
 inverse construction of Prop. 2 (:func:`inverse_belief`).  Open-loop convex
 games (:class:`~stackopt.convex.ConvexGame`) are searched through a backend by
-:func:`search_convex` (finite-difference gradients there, see its notes).
+:func:`search_convex`, with exact gradients by implicit differentiation of the
+backend's NLP solutions (:mod:`stackopt.sensitivity`).
 
 CasADi is imported lazily: ``import stackopt`` never loads it.
 """
@@ -586,11 +587,21 @@ class _Realized:
 
 @dataclass
 class Evaluation:
-    """One evaluated pair: indices (finite) or parameters (continuous), and its cost."""
+    """One evaluated pair: indices (finite) or parameters (continuous), and its cost.
+
+    ``gradient`` says how the search differentiated at this point: ``"exact"``
+    (algorithmic / implicit differentiation), ``"fd"`` (a value of the
+    finite-difference mode: scipy differences such values), ``"<reason>/fd"``
+    (the exact mode found no exact gradient there, e.g. ``"degenerate/fd"``,
+    and used central differences instead, counted in
+    :attr:`SearchResult.gradient_fallbacks`), ``"failed"`` (a solve failed);
+    empty for a finite family (no gradient).
+    """
 
     b1: Any
     b2: Any
     cost: float
+    gradient: str = ""
 
 
 @dataclass
@@ -772,6 +783,13 @@ class SearchResult:
     at_bounds : int
         Coordinates of the best :math:`(\theta^1, \theta^2)` on the family's
         box bounds (then the family's infimum may lie beyond them).
+    gradient : str
+        The gradient mode of a continuous search (``"exact"``,
+        ``"finite_difference"`` / ``"fd"``); empty for a finite family.
+    gradient_fallbacks : int
+        Points where the exact mode had no exact gradient (a degenerate active
+        set, a singular KKT matrix, an MPCC belief) and used central finite
+        differences instead; each such :class:`Evaluation` says so.
     """
 
     info: str
@@ -796,6 +814,8 @@ class SearchResult:
     status: Status = Status.OPTIMAL
     starts: list[dict[str, Any]] = field(default_factory=list)
     at_bounds: int = 0
+    gradient: str = ""
+    gradient_fallbacks: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (every evaluation is counted, not listed)."""
@@ -821,6 +841,7 @@ class SearchResult:
                             "first_path": self.certificate.first_path,
                             "second_path": self.certificate.second_path},
             "status": self.status.value,
+            "gradient": self.gradient, "gradient_fallbacks": self.gradient_fallbacks,
         }
         if self.markov is not None:
             out["markov"] = {"fse_cost": self.markov.fse_cost,
@@ -908,7 +929,7 @@ class _Objective:
         cost = float(J)
         g = np.array(grad, dtype=float).reshape(-1)
         t1, t2 = self.split(z)
-        self.evaluations.append(Evaluation(t1, t2, cost))
+        self.evaluations.append(Evaluation(t1, t2, cost, "exact"))
         if not (np.isfinite(cost) and np.all(np.isfinite(g))):
             # An ill-posed belief (singular TPBVP): a large finite value makes
             # the line search back off instead of aborting the start.
@@ -919,7 +940,7 @@ class _Objective:
         """The objective without its gradient (for the finite-difference baseline)."""
         cost = float(self.value(z))
         t1, t2 = self.split(z)
-        self.evaluations.append(Evaluation(t1, t2, cost))
+        self.evaluations.append(Evaluation(t1, t2, cost, "fd"))
         return cost if np.isfinite(cost) else self.penalty
 
 
@@ -1086,7 +1107,8 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
         true_cost=true_cost, improvement=improvement,
         improvement_pct=100.0 * improvement / true_cost if true_cost else float("nan"),
         evaluations=evals, certificate=cert, starts=starts, at_bounds=at_bounds,
-        status=Status.OPTIMAL if cert.passed else Status.SOLVER_ERROR)
+        status=Status.OPTIMAL if cert.passed else Status.SOLVER_ERROR,
+        gradient=gradient if isinstance(fam, ParametricFamily) else "")
     if not cert.passed:
         warnings.warn(f"search certificate failed: {cert.first_path} gives {cert.first_cost!r}, "
                       f"{cert.second_path} gives {cert.second_cost!r} (relative difference "
@@ -1114,31 +1136,127 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
 # Convex games (open loop) through a NLP backend
 # --------------------------------------------------------------------------
 
+def _belief_jacobian(family: ParametricFamily) -> Any:
+    r"""CasADi :math:`\theta \mapsto \partial\beta/\partial\theta` (:math:`\beta`: belief data).
+
+    :math:`\beta = (\mathrm{vec}\,Q, \mathrm{vec}\,R, \mathrm{vec}\,Q_T)`
+    (column-major) of the SYMMETRIZED matrices, as :meth:`ParametricFamily.belief`
+    builds them: the casadi backend's parameter vector of a quadratic belief.
+    """
+    ca = _casadi()
+    th = ca.SX.sym("theta", family.dim)
+    mats = [0.5 * (M + M.T) for M in family.function(th)]
+    beta = ca.vertcat(*[ca.vec(M) for M in mats])
+    return ca.Function("dbeta_dtheta", [th], [ca.jacobian(beta, th)])
+
+
+class _ConvexObjective:
+    r"""The realized cost of a convex game and its gradient in :math:`(\theta^1, \theta^2)`.
+
+    The value and the exact gradient by implicit differentiation of the
+    backend's NLP solutions
+    (:class:`~stackopt.sensitivity.RealizedCostSensitivity`), chained with
+    :math:`\partial\beta/\partial\theta` of the family by CasADi AD.  Where no
+    exact gradient exists (degenerate active set, singular KKT matrix) or the
+    beliefs make the leader's problem an MPCC, the gradient is central finite
+    differences of the realized cost, and the point is recorded and counted.
+    """
+
+    #: Central-difference step of the fallback (relative to max(1, |theta_i|)): smooth-NLP
+    #: values are accurate to ~1e-12 relative; MPCC values only to the Scholtes eps (1e-8).
+    FD_STEP = 1e-6
+    MPCC_FD_STEP = 1e-4
+
+    def __init__(self, family: ParametricFamily, realized: Callable[[Any, Any], float],
+                 sensitivity: Any, penalty: float) -> None:
+        self.family, self.realized, self.sens = family, realized, sensitivity
+        self.d = family.dim
+        self.jac = _belief_jacobian(family)
+        self.penalty = penalty
+        self.evaluations: list[Evaluation] = []
+        self.fallbacks = 0
+
+    def _value(self, z: FloatArray) -> float:
+        b1, b2 = self.family.belief(z[:self.d]), self.family.belief(z[self.d:])
+        if self.sens.smooth:
+            return float(self.sens.evaluate(b1, b2, gradient=False).cost)
+        return self.realized(b1, b2)
+
+    def _central(self, z: FloatArray) -> FloatArray:
+        g = np.zeros(z.size)
+        step = self.FD_STEP if self.sens.smooth else self.MPCC_FD_STEP
+        for i in range(z.size):
+            h = step * max(1.0, abs(float(z[i])))
+            e = np.zeros(z.size)
+            e[i] = h
+            g[i] = (self._value(z + e) - self._value(z - e)) / (2 * h)
+        return g
+
+    def __call__(self, z: FloatArray) -> tuple[float, FloatArray]:
+        d = self.d
+        t1, t2 = z[:d].copy(), z[d:].copy()
+        b1, b2 = self.family.belief(t1), self.family.belief(t2)
+        grad: FloatArray | None = None
+        if self.sens.smooth:
+            out = self.sens.evaluate(b1, b2)
+            cost, reason = float(out.cost), out.reason
+            if out.grad_beta1 is not None and out.grad_beta2 is not None:
+                grad = np.concatenate([np.asarray(self.jac(t1)).T @ out.grad_beta1,
+                                       np.asarray(self.jac(t2)).T @ out.grad_beta2])
+        else:
+            cost, reason = self.realized(b1, b2), "mpcc"
+        if not np.isfinite(cost):
+            self.evaluations.append(Evaluation(t1, t2, cost, "failed"))
+            return self.penalty, np.zeros_like(z)
+        label = "exact"
+        if grad is None:
+            key = reason.split(" ")[0]
+            label = f"{key}/fd"
+            self.fallbacks += 1
+            # A failed solve at a probe point leaves that coordinate without a slope.
+            grad = np.nan_to_num(self._central(z), nan=0.0, posinf=0.0, neginf=0.0)
+        self.evaluations.append(Evaluation(t1, t2, cost, label))
+        return cost, grad
+
+
 def search_convex(game: Any, x0: ArrayLike, tau: int,
                   family: str | FiniteFamily | ParametricFamily = "diagonal", *,
                   models: Mapping[str, Any] | Sequence[Any] | None = None, seed: int = 0,
-                  n_starts: int = 3, maxiter: int = 30, backend: str = "casadi",
+                  n_starts: int = 3, maxiter: int = 30, gradient: str = "exact",
+                  belief_model: Any = None, backend: str = "casadi",
                   certificate_backend: str = "qp", rtol: float = CERTIFICATE_RTOL,
                   solver_options: dict[str, Any] | None = None,
                   progress: Progress | None = None) -> SearchResult:
     r"""The belief search for an OL :class:`~stackopt.convex.ConvexGame`, through a backend.
 
-    Every pair is evaluated by the public :func:`stackopt.simulate_belief_update`
-    with ``backend`` (default the CasADi KKT backend): the leader plans against
-    the belief's KKT system, the TRUE follower (with its constraints) responds.
-    A belief of a family is the true follower's model with the family's
-    quadratic cost (:meth:`PlayerModel.with_quadratic`: same constraints).
+    Every pair is evaluated as :func:`stackopt.simulate_belief_update` with
+    ``backend`` (default the CasADi KKT backend) plays it: the leader plans
+    against the belief's KKT system, the TRUE follower (with its constraints)
+    responds.  A belief of a family is ``belief_model`` (default the true
+    follower: same constraints) with the family's quadratic cost
+    (:meth:`PlayerModel.with_quadratic`).
 
     Parameters
     ----------
     game : ConvexGame
         With a quadratic true follower (``game.follower.quadratic``) for the
-        continuous families.
+        continuous families (the family is built around it).
     x0, tau, family, models, seed, n_starts
         As in :func:`search`; a finite family may hold
         :class:`~stackopt.convex.PlayerModel` or QuadraticCost entries.
     maxiter : int
         L-BFGS-B iterations per start.
+    gradient : {"exact", "fd"}
+        Continuous families.  ``"exact"`` (default, needs ``backend="casadi"``):
+        implicit differentiation of the backend's NLP solutions (see Notes).
+        ``"fd"`` (alias ``"finite_difference"``): scipy's 2-point differences
+        of the realized cost through :func:`stackopt.simulate_belief_update`
+        (the baseline).
+    belief_model : PlayerModel, optional
+        The follower model whose constraints the beliefs keep (default the
+        true follower).  ``PlayerModel.from_quadratic(cost, "follower")`` gives
+        unconstrained beliefs: then the leader's problem is a smooth NLP even
+        when the true follower has input limits.
     backend : str
         The evaluating backend.
     certificate_backend : str
@@ -1154,18 +1272,28 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     Returns
     -------
     SearchResult
-        No lower bound or FB checks (those are LQ results).
+        No lower bound or FB checks (those are LQ results).  ``gradient`` and
+        ``gradient_fallbacks`` say how the gradients were obtained.
 
     Notes
     -----
-    The derivatives here are NOT exact: differentiating through the KKT
-    solution map of a constrained NLP needs parametric sensitivities that
-    change with the active set.  The continuous search uses scipy's
-    finite-difference gradients of the realized cost; for LQ games use
-    :func:`search`, which differentiates exactly.
+    The exact gradient (:mod:`stackopt.sensitivity`): the realized cost is a
+    chain of four NLP solutions (leader plan under :math:`b^1`, true follower
+    response, leader plan under :math:`b^2` from :math:`x_\tau`, response);
+    each is differentiated by the implicit-function theorem on its KKT system
+    restricted to the active set, with every Jacobian from CasADi AD, and the
+    chain is swept in reverse.  The derivative exists where the active sets
+    are locally constant; at a point where a constraint sits at its bound
+    with a zero multiplier (strict complementarity fails) it does not, and
+    the search uses central differences there: the :class:`Evaluation` is
+    labelled ``"degenerate/fd"`` and ``gradient_fallbacks`` counts it.
+    Beliefs with follower inequalities make the leader's problem an MPCC
+    (Scholtes homotopy): no exact gradient, every gradient is a counted
+    fallback (``"mpcc/fd"``) and a warning says so.
     """
     from .backends import get_backend
-    from .convex import ConvexGame
+    from .convex import ConvexGame, PlayerModel
+    from .sensitivity import RealizedCostSensitivity
 
     if not isinstance(game, ConvexGame):
         raise GameError(f"game must be a ConvexGame, got {type(game).__name__}; LQGame: "
@@ -1174,12 +1302,22 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     T = game.horizon
     if isinstance(tau, bool) or not isinstance(tau, (int, np.integer)) or not 1 <= tau <= T:
         raise GameError(f"tau must be an integer in 1..{T} (T = no update), got {tau!r}")
-    truth = game.follower
+    gradient = "fd" if gradient == "finite_difference" else gradient
+    if gradient not in ("exact", "fd"):
+        raise GameError(f"gradient must be 'exact' or 'fd', got {gradient!r}")
+    if isinstance(n_starts, bool) or not isinstance(n_starts, int) or n_starts < 1:
+        raise GameError(f"n_starts must be an integer >= 1, got {n_starts!r}")
+    if belief_model is not None and not isinstance(belief_model, PlayerModel):
+        raise GameError(f"belief_model must be a PlayerModel, got {type(belief_model).__name__}")
+    template = game.check_belief(belief_model, "belief_model")
+    if template.role != "follower":
+        raise GameError("belief_model needs role='follower' (build it with "
+                        "PlayerModel.from_quadratic(cost, 'follower', ...))")
 
     def model(b: Any) -> Any:
-        return truth.with_quadratic(b) if isinstance(b, QuadraticCost) else b
+        return template.with_quadratic(b) if isinstance(b, QuadraticCost) else b
 
-    base = truth.quadratic
+    base = game.follower.quadratic
     if isinstance(family, str):
         if family != "finite" and base is None:
             raise GameError("continuous families need a quadratic true follower "
@@ -1192,6 +1330,12 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
             fam = make_family(family, base)  # type: ignore[arg-type]
     else:
         fam = family
+    if not isinstance(fam, (FiniteFamily, ParametricFamily)):
+        raise GameError(f"family must be a name or a family object, got {type(fam).__name__}")
+    exact = gradient == "exact" and isinstance(fam, ParametricFamily)
+    if exact and backend != "casadi":
+        raise GameError(f"gradient='exact' differentiates the casadi backend's NLPs; got "
+                        f"backend={backend!r} (use gradient='fd' with other backends)")
     opts = {} if solver_options is None else {"solver_options": solver_options}
 
     def play(b1: Any, b2: Any, name: str = backend) -> Any:
@@ -1209,6 +1353,7 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     true_cost = realized(None, None)
     evals: list[Evaluation] = []
     at_bounds = 0
+    fallbacks = 0
     starts: list[dict[str, Any]] = []
     if isinstance(fam, FiniteFamily):
         best_ij, best_cost = (0, 0), math.inf
@@ -1226,16 +1371,33 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     else:
         d = fam.dim
         penalty = 1e6 * (1.0 + abs(true_cost))
-
-        def objective(z: FloatArray) -> float:
-            c = realized(fam.belief(z[:d]), fam.belief(z[d:]))
-            evals.append(Evaluation(z[:d].copy(), z[d:].copy(), c))
-            return c if np.isfinite(c) else penalty
-
         bounds = list(zip(np.tile(fam.lower, 2), np.tile(fam.upper, 2)))
-        best_z, best, starts = _multistart(objective, _start_points(fam, 2, n_starts, seed),
-                                           bounds, maxiter, progress, jac=False)
-        if best_z is None or not best < true_cost:
+        start_points = _start_points(fam, 2, n_starts, seed)
+        if exact:
+            sens = RealizedCostSensitivity(game, x0v, int(tau), template,
+                                           backend=get_backend(backend),
+                                           solver_options=solver_options)
+            if not sens.smooth:
+                warnings.warn("search_convex: the beliefs carry follower inequalities, so the "
+                              "leader's problem is an MPCC and has no exact gradient; using "
+                              "central finite differences at every point (counted in "
+                              "gradient_fallbacks; belief_model=PlayerModel.from_quadratic("
+                              "..., 'follower') gives smooth beliefs)", RuntimeWarning,
+                              stacklevel=2)
+            cobj = _ConvexObjective(fam, realized, sens, penalty)
+            best_z, best, starts = _multistart(cobj, start_points, bounds, maxiter, progress,
+                                               jac=True)
+            evals, fallbacks = cobj.evaluations, cobj.fallbacks
+        else:
+            def objective(z: FloatArray) -> float:
+                c = realized(fam.belief(z[:d]), fam.belief(z[d:]))
+                evals.append(Evaluation(z[:d].copy(), z[d:].copy(), c, "fd"))
+                return c if np.isfinite(c) else penalty
+
+            best_z, best, starts = _multistart(objective, start_points, bounds, maxiter,
+                                               progress, jac=False)
+        if best_z is None or (not best < true_cost and template is game.follower):
+            # theta = 0 is the truth when the beliefs keep its constraints: never worse.
             best_z = np.zeros(2 * d)
         theta1, theta2 = best_z[:d], best_z[d:]
         b1, b2 = fam.belief(theta1), fam.belief(theta2)
@@ -1268,7 +1430,8 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         true_cost=true_cost, improvement=improvement,
         improvement_pct=100.0 * improvement / true_cost if true_cost else float("nan"),
         evaluations=evals, certificate=cert, status=status, starts=starts,
-        at_bounds=at_bounds)
+        at_bounds=at_bounds, gradient=gradient if isinstance(fam, ParametricFamily) else "",
+        gradient_fallbacks=fallbacks)
 
 
 def _finite_of_models(models: Mapping[str, Any] | Sequence[Any]) -> FiniteFamily:
@@ -1659,6 +1822,8 @@ def format_table(res: SearchResult) -> str:
             ("improvement", f"{res.improvement:.6f} ({res.improvement_pct:.3f} %)"),
             ("pairs evaluated", str(len(res.evaluations))),
             ("parameters on a box bound", str(res.at_bounds)),
+            *([("gradient", f"{res.gradient} ({res.gradient_fallbacks} finite-difference "
+                            f"fallbacks)")] if res.gradient else []),
             ("certificate", f"{'passed' if res.certificate.passed else 'FAILED'} "
                             f"(rel diff {res.certificate.rel_diff:.2e}, "
                             f"{res.certificate.second_path})")]

@@ -59,4 +59,6 @@ SENSITIVITY = {
     "exact_vs_lq": 1e-7,         # implicit differentiation vs AD of the LQ closed form
     "value_vs_lq": 1e-9,
     "value_vs_simulate": 1e-10,  # the same IPOPT solves as simulate_belief_update
+    "closed_form": 1e-9,         # NLP derivatives against hand-derived ones (IPOPT tol 1e-12)
+    "search_exact_vs_fd": 1e-6,  # best costs of the two gradient modes from the same starts
 }
