@@ -20,7 +20,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy stackopt
 
 pytest: $(STAMP)
-	MPLBACKEND=Agg OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest
+	STACKOPT_REQUIRE_ALL=1 MPLBACKEND=Agg OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest
 
 test: lint typecheck pytest
 

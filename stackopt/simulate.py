@@ -22,6 +22,8 @@ def check_update_times(update_times: ArrayLike, horizon: int) -> np.ndarray:
     times = np.asarray(update_times)
     if times.ndim != 1 or times.size == 0:
         raise GameError("update_times must be a non-empty 1-D sequence of integers")
+    if times.dtype == bool:
+        raise GameError(f"update_times must be integers, got booleans {times.tolist()}")
     if not np.issubdtype(times.dtype, np.integer):
         if not np.all(np.equal(np.mod(times, 1), 0)):
             raise GameError(f"update_times must be integers, got {times.tolist()}")

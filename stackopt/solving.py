@@ -56,11 +56,16 @@ def solve(game: Any, x0: ArrayLike, info: str = "open_loop", backend: str | Back
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
     impl = get_backend(backend)
     if not impl.accepts(game, info):
-        hint = ""
-        if info == "feedback":
-            hint = "; feedback information is solved in closed form for LQGame: backend='lq'"
+        able = [name for name in available_backends() if get_backend(name).accepts(game, info)]
+        if able:
+            hint = f"; backends that can: {', '.join(able)} (backend={able[0]!r})"
+        elif info == "feedback":
+            hint = "; feedback information is solved in closed form for an LQGame: backend='lq'"
+        else:
+            installed = ", ".join(available_backends())
+            hint = f"; no installed backend accepts it (installed: {installed})"
         raise GameError(
-            f"backend {impl.name!r} cannot solve a {type(game).__name__} with info={info!r}"
-            f"{hint} (installed backends: {', '.join(available_backends())})"
+            f"backend {impl.name!r} cannot solve this {type(game).__name__} with "
+            f"info={info!r}{hint}"
         )
     return impl.solve(game, x0, info=info, belief=belief, **options)

@@ -1,8 +1,13 @@
-"""Markers and skips: a test is skipped only when its optional package is missing."""
+"""Markers and skips: a test is skipped only when its optional package is missing.
+
+``make test`` sets ``STACKOPT_REQUIRE_ALL=1``: there every optional package must
+be installed, and a missing one fails the run instead of skipping tests.
+"""
 
 from __future__ import annotations
 
 import importlib.util
+import os
 
 import pytest
 
@@ -12,6 +17,15 @@ _NEEDS = {
     "dask": ("dask", "distributed"),
     "plot": ("matplotlib",),
 }
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if os.environ.get("STACKOPT_REQUIRE_ALL") == "1":
+        missing = sorted({m for mods in _NEEDS.values() for m in mods
+                          if importlib.util.find_spec(m) is None})
+        if missing:
+            raise pytest.UsageError(
+                f"STACKOPT_REQUIRE_ALL=1 but optional packages are missing: {', '.join(missing)}")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

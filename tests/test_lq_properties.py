@@ -179,3 +179,31 @@ def test_unstable_long_horizon_recursion_needs_no_fallback() -> None:
         res = so.solve(game, x0, belief=belief)
     assert res.status is so.Status.OPTIMAL
     assert res.residuals["tpbvp"] < 1e-12
+
+
+@pytest.mark.parametrize("a, T", [(1.5, 120), (3.0, 60), (50.0, 200)])
+def test_strongly_unstable_open_loop_is_accurate(a: float, T: int) -> None:
+    """|A|^T up to 1e340: the realized play must stay accurate (closed-loop states).
+
+    Independent checks: the sparse solve of the TPBVP, and optimality against the
+    plan u^L = 0 (the follower best-responding to it in its own closed-loop form).
+    """
+    game = so.LQGame(a, 1.0, 0.5, so.QuadraticCost(1.0, 1.0), so.QuadraticCost(2.0, 1.0), T)
+    res = so.solve(game, [1.0])
+    sparse = so.solve(game, [1.0], method="sparse")
+    assert res.status is so.Status.OPTIMAL and sparse.status is so.Status.OPTIMAL
+    assert max(res.residuals.values()) < 1e-10
+    np.testing.assert_allclose(res.u_leader, sparse.u_leader, rtol=1e-9, atol=1e-12)
+    idle = np.zeros((T, 1))
+    play = lq.follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
+                                      idle, np.array([1.0]))
+    assert res.leader_cost <= game.leader.total(play.x, idle) * (1 + 1e-12)
+
+
+def test_overflow_gives_solver_error_not_numbers() -> None:
+    game = so.LQGame(1.0, 1.0, 1.0, so.QuadraticCost(1.0, 1.0), so.QuadraticCost(1.0, 1.0), 3)
+    for info in ("open_loop", "feedback"):
+        with pytest.warns(RuntimeWarning, match="solver_error"):
+            res = so.solve(game, [1e200], info=info)
+        assert res.status is so.Status.SOLVER_ERROR
+        assert np.isnan(res.leader_cost) and np.all(np.isnan(res.x))

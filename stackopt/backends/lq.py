@@ -109,9 +109,48 @@ def follower_gradient(A: FloatArray, B_follower: FloatArray, cost: QuadraticCost
 # Open loop: the follower's best response
 # --------------------------------------------------------------------------
 
-def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                                cost: QuadraticCost, u_leader: FloatArray,
-                                x0: FloatArray) -> FloatArray:
+@dataclass
+class FollowerPlay:
+    r"""The follower's OL best response to a plan, in closed-loop form.
+
+    Attributes
+    ----------
+    u : ndarray, shape (T, m_F)
+        :math:`u^F_t = -K_t x_t - k_t`.
+    x : ndarray, shape (T+1, n)
+        States propagated under that law (numerically stable where the plan
+        alone, re-rolled open loop, would amplify rounding by :math:`|A|^T`).
+    p : ndarray, shape (T+1, n)
+        Costates :math:`p_t = P_t x_t + s_t` (half the value gradient).
+    """
+
+    u: FloatArray
+    x: FloatArray
+    p: FloatArray
+
+    def kkt_residuals(self, A: FloatArray, B_follower: FloatArray,
+                      cost: QuadraticCost) -> dict[str, float]:
+        r"""Local (per-stage) KKT residuals of the follower's problem, relative.
+
+        .. math::
+
+            r^u_t = R u_t + B^\top p_{t+1}, \quad
+            r^p_t = p_t - Q x_t - A^\top p_{t+1}, \quad r^p_T = p_T - Q_T x_T,
+
+        each divided by the size of its terms, so that ~1e-15 means exact.
+        """
+        Ru, Bp = self.u @ cost.R.T, self.p[1:] @ B_follower
+        Qx, Ap = self.x[:-1] @ cost.Q.T, self.p[1:] @ A
+        stat = np.abs(Ru + Bp).max() / max(np.abs(Ru).max(), np.abs(Bp).max(), 1e-300)
+        terminal = self.p[-1] - cost.Q_terminal @ self.x[-1]
+        costate = max(np.abs(self.p[:-1] - Qx - Ap).max(), np.abs(terminal).max()) / max(
+            np.abs(self.p).max(), np.abs(Qx).max(), np.abs(Ap).max(), 1e-300)
+        return {"follower_stationarity": float(stat), "follower_costate": float(costate)}
+
+
+def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                            cost: QuadraticCost, u_leader: FloatArray,
+                            x0: FloatArray) -> FollowerPlay:
     r"""The follower's OL best response to a whole announced leader plan.
 
     Riccati recursion with the known drive :math:`d_t = B^L u^L_t`:
@@ -138,31 +177,55 @@ def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower:
 
     Returns
     -------
-    ndarray, shape (T, m_F)
-        The unique minimizer of :math:`J^F` (strictly convex: :math:`R^F \succ 0`).
+    FollowerPlay
+        Controls, states and costates; the unique minimizer of :math:`J^F`
+        (strictly convex: :math:`R^F \succ 0`).
     """
     T = u_leader.shape[0]
     B = B_follower
+    n, m = B.shape
     drive = u_leader @ B_leader.T
-    P = cost.Q_terminal
-    s = np.zeros(A.shape[0])
-    K = np.empty((T, B.shape[1], A.shape[0]))
-    k = np.empty((T, B.shape[1]))
+    P = np.empty((T + 1, n, n))
+    s = np.zeros((T + 1, n))
+    P[T] = cost.Q_terminal
+    K = np.empty((T, m, n))
+    k = np.empty((T, m))
     for t in range(T - 1, -1, -1):
-        M = cost.R + B.T @ P @ B
-        w = P @ drive[t] + s
-        sol = np.linalg.solve(M, np.column_stack([B.T @ P @ A, B.T @ w]))
+        M = cost.R + B.T @ P[t + 1] @ B
+        w = P[t + 1] @ drive[t] + s[t + 1]
+        sol = np.linalg.solve(M, np.column_stack([B.T @ P[t + 1] @ A, B.T @ w]))
         K[t], k[t] = sol[:, :-1], sol[:, -1]
         Acl = A - B @ K[t]
-        s = Acl.T @ w
-        P = cost.Q + A.T @ P @ Acl
-        P = 0.5 * (P + P.T)
-    u = np.empty((T, B.shape[1]))
-    x = np.asarray(x0, dtype=float)
+        s[t] = Acl.T @ w
+        Pt = cost.Q + A.T @ P[t + 1] @ Acl
+        P[t] = 0.5 * (Pt + Pt.T)
+    u = np.empty((T, m))
+    x = np.empty((T + 1, n))
+    x[0] = x0
     for t in range(T):
-        u[t] = -K[t] @ x - k[t]
-        x = A @ x + drive[t] + B @ u[t]
-    return u
+        u[t] = -K[t] @ x[t] - k[t]
+        x[t + 1] = A @ x[t] + drive[t] + B @ u[t]
+    p = np.einsum("tij,tj->ti", P, x) + s
+    return FollowerPlay(u, x, p)
+
+
+def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                                cost: QuadraticCost, u_leader: FloatArray,
+                                x0: FloatArray) -> FloatArray:
+    """The follower's OL best-response controls (see :func:`follower_play_open_loop`).
+
+    Returns
+    -------
+    ndarray, shape (T, m_F)
+    """
+    return follower_play_open_loop(A, B_leader, B_follower, cost, u_leader, x0).u
+
+
+def dynamics_residual(game: LQGame, x: FloatArray, u_leader: FloatArray,
+                      u_follower: FloatArray) -> float:
+    r"""Relative residual of :math:`x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t` along a play."""
+    rhs = x[:-1] @ game.A.T + u_leader @ game.B_leader.T + u_follower @ game.B_follower.T
+    return float(np.abs(x[1:] - rhs).max() / max(np.abs(x).max(), np.abs(rhs).max(), 1e-300))
 
 
 def prediction_matrices(A: FloatArray, B: FloatArray, T: int) -> tuple[FloatArray, FloatArray]:
@@ -567,20 +630,39 @@ def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
 # The backend
 # --------------------------------------------------------------------------
 
+#: Relative residual above which a closed-form result is reported optimal_inaccurate.
+RESIDUAL_RTOL = 1e-8
+
+
 def _finish(game: LQGame, x: FloatArray, uL: FloatArray, uF: FloatArray, info: str,
             stats: SolverStats, residuals: dict[str, float], KL: FloatArray | None = None,
             KF: FloatArray | None = None) -> Result:
-    finite = all(np.all(np.isfinite(a)) for a in (x, uL, uF))
-    status = Status.OPTIMAL if finite else Status.SOLVER_ERROR
-    if not finite:
-        warnings.warn("LQ solve produced non-finite numbers; status solver_error",
+    """Costs and status: never a silent success.
+
+    Non-finite numbers give ``solver_error`` (and NaN numbers); a relative
+    residual above :data:`RESIDUAL_RTOL` gives ``optimal_inaccurate``; both warn.
+    """
+    with np.errstate(all="ignore"):
+        residuals["dynamics"] = dynamics_residual(game, x, uL, uF)
+        costs = (game.leader.total(x, uL), game.follower.total(x, uF))
+    finite = all(np.all(np.isfinite(a)) for a in (x, uL, uF, costs))
+    worst = max((v for v in residuals.values() if np.isfinite(v)), default=0.0)
+    if not finite or not all(np.isfinite(v) for v in residuals.values()):
+        status = Status.SOLVER_ERROR
+        warnings.warn("LQ solve produced non-finite numbers (overflow?); status solver_error",
                       RuntimeWarning, stacklevel=3)
         x, uL, uF = (np.full_like(a, np.nan) for a in (x, uL, uF))
-    return Result(x=x, u_leader=uL, u_follower=uF,
-                  leader_cost=game.leader.total(x, uL) if finite else float("nan"),
-                  follower_cost=game.follower.total(x, uF) if finite else float("nan"),
-                  status=status, info=info, K_leader=KL, K_follower=KF,
-                  residuals=residuals, stats=stats)
+        costs = (float("nan"), float("nan"))
+    elif worst > RESIDUAL_RTOL:
+        status = Status.OPTIMAL_INACCURATE
+        warnings.warn(f"LQ solve is inaccurate: relative residuals {residuals} exceed "
+                      f"{RESIDUAL_RTOL:g}; status optimal_inaccurate", RuntimeWarning,
+                      stacklevel=3)
+    else:
+        status = Status.OPTIMAL
+    return Result(x=x, u_leader=uL, u_follower=uF, leader_cost=float(costs[0]),
+                  follower_cost=float(costs[1]), status=status, info=info, K_leader=KL,
+                  K_follower=KF, residuals=residuals, stats=stats)
 
 
 def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
@@ -600,9 +682,12 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
     Returns
     -------
     Result
-        Residuals: ``follower_stationarity`` (max-abs gradient of the TRUE
-        follower cost in its OL controls, OL only), ``tpbvp`` (relative
-        residual of the leader's optimality system, OL), ``dynamics``.
+        Residuals, all relative (~1e-15 means exact): OL ``tpbvp`` (the
+        leader's optimality system), ``follower_stationarity`` and
+        ``follower_costate`` (the TRUE follower's local KKT conditions at the
+        realized play), and ``dynamics`` (OL and FB).  The OL states are those
+        of the follower's closed-loop law, not a re-roll of the open-loop
+        plans (which would amplify rounding by :math:`|A|^T` on unstable games).
     """
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
@@ -610,22 +695,24 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
     belief = game.check_belief(belief)
     start = time.perf_counter()
     if info == OPEN_LOOP:
-        uL, maps = olse_controls(game, x0v, belief, method=method)
-        uF = follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                         uL, x0v)
-        x = rollout(game.A, game.B_leader, game.B_follower, x0v, uL, uF)
-        grad = follower_gradient(game.A, game.B_follower, game.follower, x, uF)
+        with np.errstate(all="ignore"):
+            uL, maps = olse_controls(game, x0v, belief, method=method)
+            play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
+                                           game.follower, uL, x0v)
+            res = {"tpbvp": maps.residual,
+                   **play.kkt_residuals(game.A, game.B_follower, game.follower)}
+        if method == "batch":
+            res.pop("tpbvp")  # the batch formula solves no TPBVP
         stats = SolverStats("lq", method=maps.method, raw_status="closed_form",
                             solve_time=time.perf_counter() - start)
-        res = {"follower_stationarity": float(np.max(np.abs(grad))), "tpbvp": maps.residual,
-               "dynamics": 0.0}
-        return _finish(game, x, uL, uF, info, stats, res)
-    KL, _ = fse_gains(game, belief)
-    KF = follower_response_feedback(game, KL)
-    x, uL, uF = feedback_rollout(game, x0v, KL, KF)
+        return _finish(game, play.x, uL, play.u, info, stats, res)
+    with np.errstate(all="ignore"):
+        KL, _ = fse_gains(game, belief)
+        KF = follower_response_feedback(game, KL)
+        x, uL, uF = feedback_rollout(game, x0v, KL, KF)
     stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form",
                         solve_time=time.perf_counter() - start)
-    return _finish(game, x, uL, uF, info, stats, {"dynamics": 0.0}, KL, KF)
+    return _finish(game, x, uL, uF, info, stats, {}, KL, KF)
 
 
 class LQBackend:
