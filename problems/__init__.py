@@ -58,10 +58,22 @@ class Problem:
 def get(name_or_path: str) -> Problem:
     """A registered problem by name, or the ``problem()`` of a Python file at a path.
 
+    Parameters
+    ----------
+    name_or_path : str
+        A name in :data:`NAMES`, or the path of a ``.py`` file that defines
+        ``problem() -> Problem`` (the file is imported as a module).
+
+    Returns
+    -------
+    Problem
+        What the module's ``problem()`` returns.
+
     Raises
     ------
     GameError
-        For an unknown name or a file that defines no ``problem()``.
+        For an unknown name (that is no ``.py`` file either), a file that
+        cannot be imported, or a file that defines no ``problem()``.
     """
     if name_or_path in NAMES:
         module = importlib.import_module(f"{__name__}.{name_or_path}")

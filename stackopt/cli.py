@@ -68,7 +68,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code."""
+    """Entry point; returns the process exit code.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The arguments after the program name; default None: ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        0 on success, 2 when stackopt raised a :class:`~stackopt.StackoptError`
+        (its message is printed to stderr), 130 on a keyboard interrupt.
+        Invalid arguments exit through argparse (``SystemExit`` with code 2).
+    """
     args = build_parser().parse_args(argv)
     try:
         if args.command == "appendix":

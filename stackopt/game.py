@@ -38,13 +38,20 @@ def as_matrix(value: ArrayLike, name: str, *, column: bool = False) -> FloatArra
         ``column`` is true, else as a row), or a 2-D array.
     name : str
         The argument's name, used in error messages.
-    column : bool
-        Read a 1-D input as a column vector (input matrices ``B``).
+    column : bool, optional
+        Read a 1-D input as a column vector (input matrices ``B``); default
+        False (a row).
 
     Returns
     -------
     ndarray
         A new float64 2-D array.
+
+    Raises
+    ------
+    GameError
+        If ``value`` is not numeric, has more than 2 dimensions, is empty or
+        has non-finite entries; the message names ``name``.
     """
     try:
         arr = np.array(value, dtype=float)
@@ -64,7 +71,28 @@ def as_matrix(value: ArrayLike, name: str, *, column: bool = False) -> FloatArra
 
 
 def as_vector(value: ArrayLike, name: str, size: int | None = None) -> FloatArray:
-    """Convert a scalar or sequence to a finite 1-D float array of ``size``."""
+    """Convert a scalar or sequence to a finite 1-D float array of ``size``.
+
+    Parameters
+    ----------
+    value : array_like
+        A scalar or an array of any shape; it is flattened.
+    name : str
+        The argument's name, used in error messages.
+    size : int, optional
+        The required number of entries; default None (any size).
+
+    Returns
+    -------
+    ndarray, shape (size,)
+        A new float64 1-D array.
+
+    Raises
+    ------
+    GameError
+        If ``value`` is not numeric, has another number of entries than
+        ``size`` or has non-finite entries; the message names ``name``.
+    """
     try:
         arr = np.array(value, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:
@@ -77,13 +105,45 @@ def as_vector(value: ArrayLike, name: str, size: int | None = None) -> FloatArra
 
 
 def check_square(mat: FloatArray, name: str, size: int) -> None:
-    """Raise unless ``mat`` is ``size`` x ``size``."""
+    """Raise unless ``mat`` is ``size`` x ``size``.
+
+    Parameters
+    ----------
+    mat : ndarray
+        The matrix to check.
+    name : str
+        Its name in the error message (e.g. ``"follower.Q"``).
+    size : int
+        The required number of rows and columns.
+
+    Raises
+    ------
+    GameError
+        If ``mat.shape != (size, size)``.
+    """
     if mat.shape != (size, size):
         raise GameError(f"{name} has shape {mat.shape}, expected ({size}, {size})")
 
 
 def check_symmetric(mat: FloatArray, name: str) -> None:
-    """Raise unless ``mat`` is symmetric up to round-off."""
+    r"""Raise unless ``mat`` is symmetric up to round-off.
+
+    .. math::
+
+        \max_{ij} |M_{ij} - M_{ji}| \le 10^{-10} \max(1, \max_{ij} |M_{ij}|).
+
+    Parameters
+    ----------
+    mat : ndarray, shape (k, k)
+        The matrix to check.
+    name : str
+        Its name in the error message.
+
+    Raises
+    ------
+    GameError
+        If the asymmetry exceeds the relative tolerance above.
+    """
     scale = max(1.0, float(np.max(np.abs(mat))))
     asym = float(np.max(np.abs(mat - mat.T)))
     if asym > _SYM_RTOL * scale:
@@ -91,12 +151,47 @@ def check_symmetric(mat: FloatArray, name: str) -> None:
 
 
 def smallest_eigenvalue(mat: FloatArray) -> float:
-    """Smallest eigenvalue of the symmetric part of ``mat``."""
+    r"""Smallest eigenvalue of the symmetric part of ``mat``.
+
+    .. math::
+
+        \lambda_{\min}\left(\tfrac12 (M + M^\top)\right).
+
+    Parameters
+    ----------
+    mat : ndarray, shape (k, k)
+        A square matrix.
+
+    Returns
+    -------
+    float
+        The smallest eigenvalue of :math:`(M + M^\top)/2`.
+    """
     return float(np.linalg.eigvalsh(0.5 * (mat + mat.T))[0])
 
 
 def check_definite(mat: FloatArray, name: str, *, strict: bool) -> None:
-    """Raise unless ``mat`` is positive (semi)definite."""
+    r"""Raise unless ``mat`` is positive (semi)definite.
+
+    With :math:`\lambda = \lambda_{\min}((M + M^\top)/2)` (see
+    :func:`smallest_eigenvalue`), definite means :math:`\lambda > 0` and
+    semidefinite :math:`\lambda \ge -10^{-10} \max(1, \max_{ij} |M_{ij}|)`, so
+    that a matrix PSD up to round-off passes.
+
+    Parameters
+    ----------
+    mat : ndarray, shape (k, k)
+        The matrix to check (assumed symmetric, see :func:`check_symmetric`).
+    name : str
+        Its name in the error message.
+    strict : bool
+        True: require positive definite; False: positive semidefinite.
+
+    Raises
+    ------
+    GameError
+        If the test fails; the message gives the smallest eigenvalue.
+    """
     lam = smallest_eigenvalue(mat)
     scale = max(1.0, float(np.max(np.abs(mat))))
     if strict and lam <= 0.0:
@@ -188,14 +283,31 @@ class QuadraticCost:
         :math:`x_T^\top Q_T x_T` iff ``stop == T`` (the paper's
         :math:`J_{\tau:T}`); ``J_{0:\tau-1}`` is ``segment(x, u, 0, tau)``.
 
+        .. math::
+
+            J_{a:b} = \sum_{t=a}^{b-1} \left(x_t^\top Q x_t + u_t^\top R u_t\right)
+                      + [b = T]\, x_T^\top Q_T x_T.
+
         Parameters
         ----------
         x : array_like, shape (T+1, n)
             State trajectory.
         u : array_like, shape (T, m)
-            This player's controls.
-        start, stop : int
-            Segment bounds, ``0 <= start <= stop <= T``; ``stop`` defaults to T.
+            This player's controls (T is read from ``x``: ``u`` is reshaped to
+            ``len(x) - 1`` rows).
+        start, stop : int, optional
+            Segment bounds :math:`a, b`, ``0 <= start <= stop <= T``; ``start``
+            defaults to 0 and ``stop`` to T.
+
+        Returns
+        -------
+        float
+            :math:`J_{start:stop}`; ``start == stop < T`` gives 0.
+
+        Raises
+        ------
+        GameError
+            If the bounds violate ``0 <= start <= stop <= T``.
         """
         xa = np.asarray(x, dtype=float)
         ua = np.asarray(u, dtype=float).reshape(xa.shape[0] - 1, -1)
@@ -212,7 +324,25 @@ class QuadraticCost:
         return total
 
     def total(self, x: ArrayLike, u: ArrayLike) -> float:
-        """Total cost :math:`J_{0:T}` along a trajectory."""
+        r"""Total cost :math:`J_{0:T}` along a trajectory.
+
+        .. math::
+
+            J_{0:T} = x_T^\top Q_T x_T + \sum_{t=0}^{T-1} x_t^\top Q x_t + u_t^\top R u_t.
+
+        Parameters
+        ----------
+        x : array_like, shape (T+1, n)
+            State trajectory.
+        u : array_like, shape (T, m)
+            This player's controls.
+
+        Returns
+        -------
+        float
+            :math:`J_{0:T}`, the :math:`x_0` stage term included; equals
+            ``segment(x, u)``.
+        """
         return self.segment(x, u)
 
 
@@ -295,37 +425,175 @@ class LQGame:
         return int(self.B_follower.shape[1])
 
     def with_horizon(self, horizon: int) -> LQGame:
-        """The same game over another horizon (e.g. the remainder after an update)."""
+        """The same game over another horizon (e.g. the remainder after an update).
+
+        Parameters
+        ----------
+        horizon : int
+            The new horizon, an integer >= 1.
+
+        Returns
+        -------
+        LQGame
+            A new game with the same dynamics and costs.
+
+        Raises
+        ------
+        GameError
+            If ``horizon`` is not an integer >= 1.
+        """
         return LQGame(self.A, self.B_leader, self.B_follower, self.leader, self.follower, horizon)
 
     def remaining(self, start: int) -> LQGame:
-        """The game on the remaining horizon ``[start, T]`` (re-planning at ``start``)."""
+        """The game on the remaining horizon ``[start, T]`` (re-planning at ``start``).
+
+        Parameters
+        ----------
+        start : int
+            The re-planning time, ``0 <= start < T``.
+
+        Returns
+        -------
+        LQGame
+            The same game over the horizon ``T - start``; its time 0 is the
+            original time ``start`` (the game is time-invariant).
+
+        Raises
+        ------
+        GameError
+            If ``start`` is not in ``0..T-1``.
+        """
         if not 0 <= start < self.horizon:
             raise GameError(f"start must be in 0..{self.horizon - 1}, got {start}")
         return self.with_horizon(self.horizon - start)
 
     def to_convex(self, **constraints: Any) -> ConvexGame:
-        """The exact :class:`~stackopt.ConvexGame` (``leader=``/``follower=`` constraint dicts)."""
+        """The exact :class:`~stackopt.ConvexGame` (``leader=``/``follower=`` constraint dicts).
+
+        Parameters
+        ----------
+        **constraints
+            ``leader`` and/or ``follower``: a dict of constraint keyword
+            arguments for that player (``u_lower``, ``u_upper``,
+            ``linear_constraints``, ``inequalities``, ``equalities``); none
+            given: the unconstrained, exactly equivalent game.  Passed to
+            :meth:`~stackopt.ConvexGame.from_lq` unchanged.
+
+        Returns
+        -------
+        ConvexGame
+            The same dynamics, costs and horizon as a convex game.
+        """
         from .convex import ConvexGame
 
         return ConvexGame.from_lq(self, **constraints)
 
     def with_follower(self, follower: QuadraticCost) -> LQGame:
-        """The same game with another follower cost (e.g. a belief taken as truth)."""
+        """The same game with another follower cost (e.g. a belief taken as truth).
+
+        Parameters
+        ----------
+        follower : QuadraticCost
+            The new TRUE follower cost.
+
+        Returns
+        -------
+        LQGame
+            A new game; dynamics, leader cost and horizon unchanged.
+
+        Raises
+        ------
+        GameError
+            If ``follower`` is not a QuadraticCost or does not fit the game.
+        """
         return LQGame(self.A, self.B_leader, self.B_follower, self.leader, follower, self.horizon)
 
     def leader_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
                     start: int = 0, stop: int | None = None) -> float:
-        """Leader segment cost :math:`J^L_{start:stop}` (``u_follower`` unused)."""
+        r"""Leader segment cost :math:`J^L_{start:stop}` (``u_follower`` unused).
+
+        .. math::
+
+            J^L_{a:b} = \sum_{t=a}^{b-1} \left(x_t^\top Q^L x_t + u^{L\top}_t R^L u^L_t\right)
+                        + [b = T]\, x_T^\top Q^L_T x_T.
+
+        Parameters
+        ----------
+        x : array_like, shape (T+1, n)
+            State trajectory.
+        u_leader : array_like, shape (T, m_L)
+            Leader controls.
+        u_follower : array_like, shape (T, m_F)
+            Follower controls; unused (a player's cost holds its own control
+            only), kept so that both cost methods share one signature.
+        start, stop : int, optional
+            Segment bounds, ``0 <= start <= stop <= T``; default 0 and T.
+
+        Returns
+        -------
+        float
+            :math:`J^L_{start:stop}`, see :meth:`QuadraticCost.segment`.
+
+        Raises
+        ------
+        GameError
+            If the bounds are out of range.
+        """
         return self.leader.segment(x, u_leader, start, stop)
 
     def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
                       start: int = 0, stop: int | None = None) -> float:
-        """TRUE follower segment cost :math:`J^F_{start:stop}` (``u_leader`` unused)."""
+        r"""TRUE follower segment cost :math:`J^F_{start:stop}` (``u_leader`` unused).
+
+        .. math::
+
+            J^F_{a:b} = \sum_{t=a}^{b-1} \left(x_t^\top Q^F x_t + u^{F\top}_t R^F u^F_t\right)
+                        + [b = T]\, x_T^\top Q^F_T x_T.
+
+        Parameters
+        ----------
+        x : array_like, shape (T+1, n)
+            State trajectory.
+        u_leader : array_like, shape (T, m_L)
+            Leader controls; unused (a player's cost holds its own control only).
+        u_follower : array_like, shape (T, m_F)
+            Follower controls.
+        start, stop : int, optional
+            Segment bounds, ``0 <= start <= stop <= T``; default 0 and T.
+
+        Returns
+        -------
+        float
+            :math:`J^F_{start:stop}` with the game's (TRUE) follower cost.
+
+        Raises
+        ------
+        GameError
+            If the bounds are out of range.
+        """
         return self.follower.segment(x, u_follower, start, stop)
 
     def check_belief(self, belief: QuadraticCost | None, name: str = "belief") -> QuadraticCost:
-        """Return ``belief`` (default: the true follower) after checking it fits the game."""
+        """Return ``belief`` (default: the true follower) after checking it fits the game.
+
+        Parameters
+        ----------
+        belief : QuadraticCost or None
+            A follower model; None stands for the true follower ``self.follower``.
+        name : str, optional
+            The argument's name in error messages; default ``"belief"``.
+
+        Returns
+        -------
+        QuadraticCost
+            ``belief``, or ``self.follower`` when it is None.
+
+        Raises
+        ------
+        GameError
+            If ``belief`` is not a QuadraticCost, or its shapes or
+            definiteness do not fit the game (n, m_F); the message names ``name``.
+        """
         if belief is None:
             return self.follower
         if not isinstance(belief, QuadraticCost):
@@ -334,5 +602,22 @@ class LQGame:
         return belief
 
     def check_x0(self, x0: ArrayLike) -> FloatArray:
-        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
+        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            Initial state; a scalar is accepted when n = 1.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            A new float64 vector.
+
+        Raises
+        ------
+        GameError
+            If ``x0`` is not numeric, has another number of entries than n, or
+            has non-finite entries.
+        """
         return as_vector(x0, "x0", self.n)

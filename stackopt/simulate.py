@@ -18,7 +18,27 @@ _STATUS_RANK = {s: i for i, s in enumerate(Status)}
 
 
 def check_update_times(update_times: ArrayLike, horizon: int) -> np.ndarray:
-    """Validate update times: starts at 0, strictly increasing integers, all < T."""
+    """Validate update times: starts at 0, strictly increasing integers, all < T.
+
+    Parameters
+    ----------
+    update_times : array_like of int, shape (K,)
+        The candidate update times; integral floats (``3.0``) are accepted,
+        booleans are not.
+    horizon : int
+        The horizon T.
+
+    Returns
+    -------
+    ndarray of int, shape (K,)
+        The times as an integer array.
+
+    Raises
+    ------
+    GameError
+        If ``update_times`` is empty or not 1-D, not integral, does not start
+        at 0, is not strictly increasing or reaches T.
+    """
     times = np.asarray(update_times)
     if times.ndim != 1 or times.size == 0:
         raise GameError("update_times must be a non-empty 1-D sequence of integers")
@@ -50,14 +70,17 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
     Parameters
     ----------
     game : LQGame or ConvexGame
+        The game; its ``follower`` is the TRUE follower cost.
     x0 : array_like, shape (n,)
+        Initial state.
     info : {"open_loop", "feedback"}
+        Information structure of every segment solve.
     beliefs : sequence
         One follower model per update (``None`` means the true follower).
     update_times : sequence of int
         ``update_times[0] == 0``, strictly increasing, all < T.
     backend : str or Backend
-        Passed to :func:`stackopt.solve` for every segment.
+        Passed to :func:`stackopt.solve` for every segment; default ``"lq"``.
     **options
         Passed to the backend unchanged.
 
@@ -67,7 +90,17 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
         ``segment_costs[k]`` is :math:`J^L_{t_k:t_{k+1}-1}` (the last one
         :math:`J^L_{t_K:T}`, with the terminal term); they add up to
         ``leader_cost``.  If a segment solve fails, the status says so and
-        the rest of the trajectory is NaN.
+        the rest of the trajectory is NaN.  ``status`` is the worst segment
+        status; the costs are NaN unless it is ok.
+
+    Raises
+    ------
+    GameError
+        If ``info``, ``x0`` or ``update_times`` is malformed, ``beliefs`` and
+        ``update_times`` differ in length, or a segment solve rejects its
+        arguments (see :func:`stackopt.solve`).
+    BackendNotFound
+        If ``backend`` is unknown or not installed.
     """
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
@@ -104,12 +137,40 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
 
 def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any, tau: int,
                            backend: str | Backend = "lq", **options: Any) -> SimulationResult:
-    r"""The paper's two-belief case: ``b1`` on :math:`[0, \\tau)`, ``b2`` from ``tau`` on.
+    r"""The paper's two-belief case: ``b1`` on :math:`[0, \tau)`, ``b2`` from ``tau`` on.
+
+    ``simulate(game, x0, info, [b1, b2], [0, tau], ...)``, or
+    ``simulate(game, x0, info, [b1], [0], ...)`` when ``tau == T``.
 
     Parameters
     ----------
+    game : LQGame or ConvexGame
+        The game; its ``follower`` is the TRUE follower cost.
+    x0 : array_like, shape (n,)
+        Initial state.
+    info : {"open_loop", "feedback"}
+        Information structure.
+    b1, b2 : follower model or None
+        The beliefs before and from ``tau`` on (None: the true follower).
     tau : int
         Update time in ``1..T``; ``tau == T`` means no update (``b2`` unused).
+    backend : str or Backend
+        Passed to :func:`stackopt.solve`; default ``"lq"``.
+    **options
+        Passed to the backend unchanged.
+
+    Returns
+    -------
+    SimulationResult
+        With ``segment_costs`` :math:`[J^L_{0:\tau-1}, J^L_{\tau:T}]` (one
+        entry, :math:`J^L_{0:T}`, when ``tau == T``).
+
+    Raises
+    ------
+    GameError
+        If ``tau`` is not an integer in ``1..T``, or as :func:`simulate`.
+    BackendNotFound
+        If ``backend`` is unknown or not installed.
 
     See Also
     --------
@@ -232,22 +293,24 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     game : LQGame
         The game with the TRUE follower.
     x0 : array_like, shape (n,)
+        Initial state.
     info : {"open_loop", "feedback"}
+        Information structure of every segment solve.
     tau : int
         Re-planning period in ``1..T``; ``tau == T`` never re-plans.
     policy : None, QuadraticCost, MMAE or "adaptive"
         ``None``: the truth; a QuadraticCost: that fixed belief at every
         update; an :class:`~stackopt.estimation.MMAE`: it is reset to its
         prior and drives the belief (its ``history`` then holds this run);
-        ``"adaptive"``: a new MMAE over ``models``.
+        ``"adaptive"``: a new MMAE over ``models``.  Default None.
     models : mapping of str to QuadraticCost, optional
         The candidate models for ``policy="adaptive"``.
     temperature : float, optional
         Softmin temperature for ``policy="adaptive"`` (default
         :data:`~stackopt.estimation.DEFAULT_TEMPERATURE`).
     backend : str or Backend
-        Passed to :func:`stackopt.solve` (the estimator needs the LQ model
-        responses, so it requires an :class:`~stackopt.LQGame`).
+        Passed to :func:`stackopt.solve`; default ``"lq"`` (the estimator needs
+        the LQ model responses, so it requires an :class:`~stackopt.LQGame`).
     **options
         Passed to the backend unchanged (e.g. ``method="batch"``).
 
@@ -255,7 +318,20 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     -------
     PeriodicSimulationResult
         The realized play, ``belief_names`` per update and, with an
-        estimator, its probability and residual history.
+        estimator, its probability and residual history.  ``update_times``
+        is :math:`0, \tau, 2\tau, \dots < T`; as in :func:`simulate`, a
+        failed segment solve leaves the rest NaN and the costs NaN.
+
+    Raises
+    ------
+    GameError
+        If ``info``, ``tau``, ``x0`` or ``policy`` is malformed, ``models`` or
+        ``temperature`` is given without ``policy="adaptive"``,
+        ``policy="adaptive"`` lacks ``models``, an estimator is used with a
+        game that is not an :class:`~stackopt.LQGame`, or a segment solve
+        rejects its arguments.
+    BackendNotFound
+        If ``backend`` is unknown or not installed.
     """
     from .estimation import DEFAULT_TEMPERATURE, MMAE
     from .game import LQGame, QuadraticCost

@@ -25,12 +25,14 @@ def solve(game: Any, x0: ArrayLike, info: str = "open_loop", backend: str | Back
         Initial state.
     info : {"open_loop", "feedback"}
         Information structure: OLSE (controls announced at t = 0) or FSE
-        (gains :math:`u^L_t = -K^L_t x_t`).
+        (gains :math:`u^L_t = -K^L_t x_t`, the follower seeing the leader's
+        action: :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`); default ``"open_loop"``.
     backend : str or Backend
-        A registry name (see :func:`available_backends`) or a backend instance.
+        A registry name (see :func:`available_backends`) or a backend instance;
+        default ``"lq"``.
     belief : optional
         The follower model the leader optimizes against, of the same kind as
-        ``game.follower``; default: the true follower.
+        ``game.follower``; default None: the true follower.
     **options
         Passed to the backend unchanged (e.g. ``method="sparse"`` for ``"lq"``).
 
@@ -41,6 +43,16 @@ def solve(game: Any, x0: ArrayLike, info: str = "open_loop", backend: str | Back
         ``leader_cost``, ``follower_cost``, ``status``; FB results also carry
         ``K_leader`` and ``K_follower``.  A failed solve returns its status
         (with a warning); only a malformed game or a missing backend raises.
+
+    Raises
+    ------
+    GameError
+        If ``info`` is unknown, the backend does not accept this game under
+        ``info`` (the message names the backends that do), or the backend
+        rejects ``game``, ``x0``, ``belief`` or an option.
+    BackendNotFound
+        If ``backend`` is an unknown name, names a backend whose package is
+        missing, or is neither a name nor a Backend instance.
 
     Examples
     --------

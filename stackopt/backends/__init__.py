@@ -53,11 +53,25 @@ def available_backends() -> list[str]:
 def get_backend(backend: str | Backend) -> Backend:
     """Resolve a backend name (or pass an instance through).
 
+    Instances loaded from the registry are cached: one per name.
+
+    Parameters
+    ----------
+    backend : str or Backend
+        A registry name (a key of :data:`REGISTRY`) or a backend instance,
+        which is returned unchanged.
+
+    Returns
+    -------
+    Backend
+        The backend instance.
+
     Raises
     ------
     BackendNotFound
         For an unknown name, or a known one whose package is missing; the
         message lists the installed backends and the pip extra to install.
+        Also for an argument that is neither a name nor a Backend instance.
     """
     if not isinstance(backend, str):
         if isinstance(backend, Backend):
@@ -84,7 +98,25 @@ def get_backend(backend: str | Backend) -> Backend:
 
 
 def backend_info(name: str) -> dict[str, Any]:
-    """Registry facts of one backend (for error messages and docs)."""
+    """Registry facts of one backend (for error messages and docs).
+
+    Parameters
+    ----------
+    name : str
+        A registry name (a key of :data:`REGISTRY`).
+
+    Returns
+    -------
+    dict
+        ``"module"`` (str, where the backend class lives), ``"requires"``
+        (tuple of str, its required modules), ``"extra"`` (str, the pip
+        extra) and ``"installed"`` (bool, whether the modules are importable).
+
+    Raises
+    ------
+    KeyError
+        For a name that is not in the registry.
+    """
     entry = REGISTRY[name]
     return {"module": entry.module, "requires": entry.required_modules, "extra": entry.extra,
             "installed": entry.installed()}

@@ -77,7 +77,24 @@ class ConditioningWarning(UserWarning):
 
 def rollout(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, x0: FloatArray,
             u_leader: FloatArray, u_follower: FloatArray) -> FloatArray:
-    """States of :math:`x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t`, shape (T+1, n)."""
+    r"""States of :math:`x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t`, shape (T+1, n).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        State matrix.
+    B_leader, B_follower : ndarray, shapes (n, m_L) and (n, m_F)
+        Input matrices.
+    x0 : ndarray, shape (n,)
+        Initial state.
+    u_leader, u_follower : ndarray, shapes (T, m_L) and (T, m_F)
+        Open-loop controls; T is read from ``u_leader``.
+
+    Returns
+    -------
+    ndarray, shape (T+1, n)
+        The states :math:`x_0, \dots, x_T`, row ``t`` is :math:`x_t`.
+    """
     T = u_leader.shape[0]
     x = np.empty((T + 1, A.shape[0]))
     x[0] = x0
@@ -95,6 +112,25 @@ def follower_gradient(A: FloatArray, B_follower: FloatArray, cost: QuadraticCost
 
         \partial J^F / \partial u^F_t = 2 (R^F u^F_t + B^{F\top} p_{t+1}),\quad
         p_t = Q^F x_t + A^\top p_{t+1},\ p_T = Q^F_T x_T.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        State matrix.
+    B_follower : ndarray, shape (n, m_F)
+        Follower input matrix.
+    cost : QuadraticCost
+        The follower cost :math:`(Q^F, R^F, Q^F_T)` to differentiate.
+    x : ndarray, shape (T+1, n)
+        The states produced by ``u_follower`` (and the leader's controls)
+        under the dynamics; the gradient is that of :math:`J^F` along them.
+    u_follower : ndarray, shape (T, m_F)
+        The follower's controls; T is read from it.
+
+    Returns
+    -------
+    ndarray, shape (T, m_F)
+        Row ``t`` is :math:`\partial J^F / \partial u^F_t`.
     """
     T = u_follower.shape[0]
     p = cost.Q_terminal @ x[T]
@@ -138,6 +174,23 @@ class FollowerPlay:
             r^p_t = p_t - Q x_t - A^\top p_{t+1}, \quad r^p_T = p_T - Q_T x_T,
 
         each divided by the size of its terms, so that ~1e-15 means exact.
+
+        Parameters
+        ----------
+        A : ndarray, shape (n, n)
+            State matrix.
+        B_follower : ndarray, shape (n, m_F)
+            Follower input matrix :math:`B`.
+        cost : QuadraticCost
+            The follower cost :math:`(Q, R, Q_T)` the conditions are checked
+            against (normally the TRUE one).
+
+        Returns
+        -------
+        dict of str to float
+            ``"follower_stationarity"``: :math:`\max |r^u|` over
+            :math:`\max(|R u|, |B^\top p|)`; ``"follower_costate"``:
+            :math:`\max(|r^p|)` over :math:`\max(|p|, |Q x|, |A^\top p|)`.
         """
         Ru, Bp = self.u @ cost.R.T, self.p[1:] @ B_follower
         Qx, Ap = self.x[:-1] @ cost.Q.T, self.p[1:] @ A
@@ -167,11 +220,11 @@ def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: Flo
     Parameters
     ----------
     A, B_leader, B_follower : ndarray
-        Dynamics.
+        Dynamics, shapes (n, n), (n, m_L) and (n, m_F).
     cost : QuadraticCost
         The follower cost that responds (the TRUE one, or a belief).
     u_leader : ndarray, shape (T, m_L)
-        The announced leader plan.
+        The announced leader plan; T is read from it.
     x0 : ndarray, shape (n,)
         Initial state.
 
@@ -214,22 +267,81 @@ def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower:
                                 x0: FloatArray) -> FloatArray:
     """The follower's OL best-response controls (see :func:`follower_play_open_loop`).
 
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Dynamics, shapes (n, n), (n, m_L) and (n, m_F).
+    cost : QuadraticCost
+        The follower cost that responds (the TRUE one, or a belief).
+    u_leader : ndarray, shape (T, m_L)
+        The announced leader plan; T is read from it.
+    x0 : ndarray, shape (n,)
+        Initial state.
+
     Returns
     -------
     ndarray, shape (T, m_F)
+        The unique minimizer :math:`u^F` of :math:`J^F` given ``u_leader``
+        (``follower_play_open_loop(...).u``).
     """
     return follower_play_open_loop(A, B_leader, B_follower, cost, u_leader, x0).u
 
 
 def dynamics_residual(game: LQGame, x: FloatArray, u_leader: FloatArray,
                       u_follower: FloatArray) -> float:
-    r"""Relative residual of :math:`x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t` along a play."""
+    r"""Relative residual of :math:`x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t` along a play.
+
+    .. math::
+
+        \frac{\max_t |x_{t+1} - (A x_t + B^L u^L_t + B^F u^F_t)|_\infty}
+             {\max(\max_t |x_t|_\infty, \max_t |A x_t + B^L u^L_t + B^F u^F_t|_\infty)}.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game whose dynamics are checked.
+    x : ndarray, shape (T+1, n)
+        State trajectory.
+    u_leader, u_follower : ndarray, shapes (T, m_L) and (T, m_F)
+        The controls played.
+
+    Returns
+    -------
+    float
+        The relative residual; ~1e-15 means the play satisfies the dynamics exactly.
+    """
     rhs = x[:-1] @ game.A.T + u_leader @ game.B_leader.T + u_follower @ game.B_follower.T
     return float(np.abs(x[1:] - rhs).max() / max(np.abs(x).max(), np.abs(rhs).max(), 1e-300))
 
 
 def prediction_matrices(A: FloatArray, B: FloatArray, T: int) -> tuple[FloatArray, FloatArray]:
-    """The paper's :math:`H` (n(T+1) x n) and :math:`G` (n(T+1) x mT) of eq. (H_G_matrix)."""
+    r"""The paper's :math:`H` (n(T+1) x n) and :math:`G` (n(T+1) x mT) of eq. (H_G_matrix).
+
+    The stacked states :math:`\mathbf{x} = [x_0; \dots; x_T]` of
+    :math:`x_{t+1} = A x_t + B u_t` are :math:`\mathbf{x} = H x_0 + G \mathbf{u}` with
+    :math:`\mathbf{u} = [u_0; \dots; u_{T-1}]`:
+
+    .. math::
+
+        H = \begin{bmatrix} I \\ A \\ \vdots \\ A^T \end{bmatrix}, \qquad
+        G_{ij} = A^{i-1-j} B \ (j < i), \quad G_{ij} = 0 \ (j \ge i),
+
+    block rows :math:`i = 0..T`, block columns :math:`j = 0..T-1`.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        State matrix.
+    B : ndarray, shape (n, m)
+        One player's input matrix.
+    T : int
+        Horizon.
+
+    Returns
+    -------
+    H : ndarray, shape (n(T+1), n)
+    G : ndarray, shape (n(T+1), mT)
+    """
     n, m = B.shape
     powers = [np.eye(n)]
     for _ in range(T):
@@ -243,7 +355,7 @@ def prediction_matrices(A: FloatArray, B: FloatArray, T: int) -> tuple[FloatArra
 
 
 def _stacked_weights(cost: QuadraticCost, T: int) -> tuple[FloatArray, FloatArray]:
-    r""":math:`\\bar Q = \\mathrm{blkdiag}(Q, ..., Q, Q_T)` and :math:`\\bar R`."""
+    r""":math:`\bar Q = \mathrm{blkdiag}(Q, ..., Q, Q_T)` and :math:`\bar R`."""
     Qbar = scipy.linalg.block_diag(*([cost.Q] * T + [cost.Q_terminal]))
     Rbar = scipy.linalg.block_diag(*([cost.R] * T))
     return Qbar, Rbar
@@ -256,7 +368,21 @@ def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: Float
     .. math::
 
         \hat G = -(G^{F\top} \bar Q^F G^F + \bar R^F)^{-1} G^{F\top} \bar Q^F G^L,\quad
-        \hat H = -(G^{F\top} \bar Q^F G^F + \bar R^F)^{-1} G^{F\top} \bar Q^F H.
+        \hat H = -(G^{F\top} \bar Q^F G^F + \bar R^F)^{-1} G^{F\top} \bar Q^F H,
+
+    with :math:`H, G^L, G^F` of :func:`prediction_matrices`,
+    :math:`\bar Q^F = \mathrm{blkdiag}(Q^F, \dots, Q^F, Q^F_T)` (T+1 blocks) and
+    :math:`\bar R^F = \mathrm{blkdiag}(R^F, \dots, R^F)` (T blocks); the controls
+    are stacked in time, :math:`u = [u_0; \dots; u_{T-1}]`.
+
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Dynamics, shapes (n, n), (n, m_L) and (n, m_F).
+    cost : QuadraticCost
+        The follower cost that responds (the TRUE one, or a belief).
+    T : int
+        Horizon.
 
     Returns
     -------
@@ -392,10 +518,34 @@ def _olse_sparse(game: LQGame, Z0: FloatArray,
     eye = scipy.sparse.identity(d, format="csr")
     rows: list[list[Any]] = [[None] * (2 * T) for _ in range(2 * T)]
 
-    def zi(t: int) -> int:  # column block of z_t, t = 1..T
+    def zi(t: int) -> int:
+        """Column block of :math:`z_t`.
+
+        Parameters
+        ----------
+        t : int
+            Time, ``1..T``.
+
+        Returns
+        -------
+        int
+            The block index ``2 (t - 1)``.
+        """
         return 2 * (t - 1)
 
-    def qi(t: int) -> int:  # column block of q_t
+    def qi(t: int) -> int:
+        """Column block of :math:`q_t`.
+
+        Parameters
+        ----------
+        t : int
+            Time, ``1..T``.
+
+        Returns
+        -------
+        int
+            The block index ``2 (t - 1) + 1``.
+        """
         return 2 * (t - 1) + 1
 
     for t in range(T):  # dynamics rows: z_{t+1} + Sc q_{t+1} - Ac z_t = 0
@@ -431,6 +581,21 @@ def olse_batch_maps(game: LQGame, belief: QuadraticCost) -> OLSEMaps:
 
     It squares condition numbers and costs :math:`O(n T^3)`: with an unstable
     ``A`` it drifts already at moderate T.  Use it to check, not to solve.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game (its ``follower`` is ignored: the leader optimizes against
+        ``belief``).
+    belief : QuadraticCost
+        The follower model; required and not validated here (:func:`olse_maps`
+        with ``method="batch"`` validates it, and None there means the truth).
+
+    Returns
+    -------
+    OLSEMaps
+        ``L`` of shape (T, m_L, n), ``F`` of shape (T, m_F, n)
+        (:math:`u^F = \hat G u^L + \hat H x_0`), method ``"batch"``, residual NaN.
     """
     T, n = game.horizon, game.n
     H, GL = prediction_matrices(game.A, game.B_leader, T)
@@ -448,6 +613,15 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
               method: str = "recursion", Z0: FloatArray | None = None) -> OLSEMaps:
     r"""The leader's OLSE under ``belief`` as linear maps of :math:`x_0`.
 
+    Solves the TPBVP of the module docstring (with :math:`(Q^F, R^F, Q^F_T)` of
+    ``belief``) and reads the controls off the costates
+    :math:`q_{t+1} = [\lambda_{t+1}; p_{t+1}]`:
+
+    .. math::
+
+        u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}, \qquad
+        u^F_t = -(R^F)^{-1} B^{F\top} p_{t+1}.
+
     Parameters
     ----------
     game : LQGame
@@ -459,16 +633,29 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
         ``"recursion"`` (default) is the :math:`O(T)` sweep; when its TPBVP
         residual exceeds :data:`RECURSION_RTOL` it falls back to ``"sparse"``
         with a :class:`ConditioningWarning`.  ``"batch"`` is the paper's formula.
-
     Z0 : ndarray, shape (2n, k), optional
-        Initial augmented states :math:`[x_0; \\mu_0 = 0]`, one per column;
-        default :math:`[I; 0]`, which yields the maps themselves.
+        Initial augmented states :math:`[x_0; \mu_0 = 0]`, one per column;
+        default :math:`[I; 0]`, which yields the maps themselves.  Ignored by
+        ``method="batch"`` (which always returns the maps).
 
     Returns
     -------
     OLSEMaps
         ``L[t] @ x0`` is :math:`u^L_t`; ``F[t] @ x0`` the belief-follower's
         response (with ``Z0`` given: one column per initial state instead).
+        ``L`` has shape (T, m_L, n), or (T, m_L, k) with ``Z0``; ``F`` likewise
+        with m_F.  ``method`` is the one actually used (``"sparse"`` after a
+        fallback).
+
+    Raises
+    ------
+    GameError
+        If ``method`` is unknown or ``belief`` does not fit the game.
+
+    Warns
+    -----
+    ConditioningWarning
+        When the recursion is ill-conditioned and the sparse solve is used.
     """
     belief = game.check_belief(belief)
     if method not in OL_METHODS:
@@ -498,7 +685,22 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
 
 def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = None, *,
                   method: str = "recursion") -> tuple[FloatArray, OLSEMaps]:
-    """The OLSE leader plan from one initial state (cheaper than the full maps).
+    r"""The OLSE leader plan from one initial state (cheaper than the full maps).
+
+    :math:`u^L_t = L_t x_0` with :math:`L` of :func:`olse_maps`, computed by
+    passing :math:`Z_0 = [x_0; 0]` instead of forming the maps.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game (its ``follower`` is ignored: the leader optimizes against
+        ``belief``).
+    x0 : array_like, shape (n,)
+        Initial state.
+    belief : QuadraticCost, optional
+        The follower model the leader optimizes against; default the true follower.
+    method : {"recursion", "sparse", "batch"}
+        As in :func:`olse_maps`; default ``"recursion"``.
 
     Returns
     -------
@@ -506,7 +708,18 @@ def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = No
     maps : OLSEMaps
         With ``L`` and ``F`` of shape (T, m, 1): the plan and the
         belief-follower's response for this ``x0`` (method and residual as in
-        :func:`olse_maps`).
+        :func:`olse_maps`).  With ``method="batch"``: the full maps, shape
+        (T, m, n).
+
+    Raises
+    ------
+    GameError
+        If ``x0``, ``belief`` or ``method`` is malformed.
+
+    Warns
+    -----
+    ConditioningWarning
+        As in :func:`olse_maps`.
     """
     x0v = game.check_x0(x0)
     if method == "batch":
@@ -522,14 +735,14 @@ def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = No
 # --------------------------------------------------------------------------
 
 def _follower_gain(B_follower: FloatArray, cost: QuadraticCost, VF: FloatArray) -> FloatArray:
-    r""":math:`K^F_t = (R^F + B^{F\\top} V^F_{t+1} B^F)^{-1} B^{F\\top} V^F_{t+1}`."""
+    r""":math:`K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1}`."""
     return np.linalg.solve(cost.R + B_follower.T @ VF @ B_follower, B_follower.T @ VF)
 
 
 def _value_step(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
                 cost: QuadraticCost, own_gain: FloatArray, V: FloatArray,
                 KL: FloatArray, KF: FloatArray) -> FloatArray:
-    r""":math:`V_t = Q + P_t^\\top V_{t+1} P_t + G^\\top R G` with the player's own gain G."""
+    r""":math:`V_t = Q + P_t^\top V_{t+1} P_t + G^\top R G` with the player's own gain G."""
     Acl = A - B_leader @ KL
     P = (np.eye(A.shape[0]) - B_follower @ KF) @ Acl
     Vt = cost.Q + P.T @ V @ P + own_gain.T @ cost.R @ own_gain
@@ -548,13 +761,29 @@ def fse_gains(game: LQGame, belief: QuadraticCost | None = None) -> tuple[FloatA
         V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t,\quad
         V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t,
 
-    with :math:`P_t = E_t (A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`.
+    with :math:`P_t = E_t (A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`,
+    :math:`V^L_T = Q^L_T`, :math:`V^F_T = Q^F_T`; :math:`(Q^F, R^F, Q^F_T)` are the
+    belief's.  Convention: :math:`u^L_t = -K^L_t x_t`,
+    :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game (its ``follower`` is ignored: the equilibrium is computed
+        against ``belief``).
+    belief : QuadraticCost, optional
+        The follower model the leader optimizes against; default the true follower.
 
     Returns
     -------
     K_leader : ndarray, shape (T, m_L, n)
     K_follower : ndarray, shape (T, m_F, n)
         The belief-follower's equilibrium gains.
+
+    Raises
+    ------
+    GameError
+        If ``belief`` does not fit the game.
     """
     belief = game.check_belief(belief)
     A, BL, BF, T = game.A, game.B_leader, game.B_follower, game.horizon
@@ -581,10 +810,16 @@ def follower_response_feedback(game: LQGame, K_leader: ArrayLike,
     :math:`V^F_T = Q^F_T`, :math:`K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1}
     B^{F\top} V^F_{t+1}`, :math:`V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t`.
     The follower sees the leader's action: :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`.
+    Here
+
+    .. math::
+
+        P_t = (I - B^F K^F_t)(A - B^L K^L_t), \qquad U_t = K^F_t (A - B^L K^L_t).
 
     Parameters
     ----------
     game : LQGame
+        The dynamics (and, by default, the follower cost).
     K_leader : array_like, shape (T', m_L, n)
         Announced gains over the remaining horizon T' (<= T).
     cost : QuadraticCost, optional
@@ -593,6 +828,12 @@ def follower_response_feedback(game: LQGame, K_leader: ArrayLike,
     Returns
     -------
     ndarray, shape (T', m_F, n)
+        The follower's gains :math:`K^F_0, \dots, K^F_{T'-1}`.
+
+    Raises
+    ------
+    GameError
+        If ``cost`` does not fit the game or ``K_leader`` has the wrong shape.
     """
     cost = game.check_belief(cost, "cost")
     KL = np.asarray(K_leader, dtype=float)
@@ -611,7 +852,31 @@ def follower_response_feedback(game: LQGame, K_leader: ArrayLike,
 
 def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
                      K_follower: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    r"""Play gains from ``x0``: :math:`x_{t+1} = (I - B^F K^F_t)(A - B^L K^L_t) x_t`."""
+    r"""Play gains from ``x0``: :math:`x_{t+1} = (I - B^F K^F_t)(A - B^L K^L_t) x_t`.
+
+    .. math::
+
+        u^L_t = -K^L_t x_t, \qquad u^F_t = -K^F_t (A x_t + B^L u^L_t), \qquad
+        x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t.
+
+    Parameters
+    ----------
+    game : LQGame
+        The dynamics.
+    x0 : ndarray, shape (n,)
+        Initial state (not validated here).
+    K_leader : ndarray, shape (T, m_L, n)
+        Leader gains; T is read from them.
+    K_follower : ndarray, shape (T, m_F, n)
+        Follower gains, applied to the post-leader state :math:`A x_t + B^L u^L_t`.
+
+    Returns
+    -------
+    x : ndarray, shape (T+1, n)
+        States.
+    u_leader : ndarray, shape (T, m_L)
+    u_follower : ndarray, shape (T, m_F)
+    """
     A, BL, BF = game.A, game.B_leader, game.B_follower
     T = K_leader.shape[0]
     x = np.empty((T + 1, game.n))
@@ -669,15 +934,25 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
              belief: QuadraticCost | None = None, method: str = "recursion") -> Result:
     """Solve an LQ game in closed form; the follower plays its TRUE best response.
 
+    OL: the leader announces the OLSE plan of :func:`olse_controls` under
+    ``belief``; the TRUE follower plays :func:`follower_play_open_loop` to it.
+    FB: the leader announces the gains ``K_leader`` of :func:`fse_gains` under
+    ``belief``; the TRUE follower plays :func:`follower_response_feedback` to
+    them (``u^L_t = -K^L_t x_t``, ``u^F_t = -K^F_t (A x_t + B^L u^L_t)``).
+
     Parameters
     ----------
     game : LQGame
+        The game; its ``follower`` is the TRUE follower cost.
     x0 : array_like, shape (n,)
+        Initial state.
     info : {"open_loop", "feedback"}
+        Information structure; default ``"open_loop"``.
     belief : QuadraticCost, optional
         Follower model the leader optimizes against (default: the truth).
     method : {"recursion", "sparse", "batch"}
-        OL only: how the OLSE is computed (see :func:`olse_maps`).
+        OL only: how the OLSE is computed (see :func:`olse_maps`); default
+        ``"recursion"``; ignored under ``"feedback"``.
 
     Returns
     -------
@@ -688,6 +963,21 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         realized play), and ``dynamics`` (OL and FB).  The OL states are those
         of the follower's closed-loop law, not a re-roll of the open-loop
         plans (which would amplify rounding by :math:`|A|^T` on unstable games).
+        FB results carry ``K_leader`` and ``K_follower`` (the TRUE follower's).
+        Non-finite numbers give status ``solver_error`` (NaN numbers), a
+        residual above :data:`RESIDUAL_RTOL` ``optimal_inaccurate``; both warn.
+
+    Raises
+    ------
+    GameError
+        If ``info``, ``x0``, ``belief`` or (OL) ``method`` is malformed.
+
+    Warns
+    -----
+    RuntimeWarning
+        With a non-ok or inaccurate status (see Returns).
+    ConditioningWarning
+        OL, when the recursion falls back to the sparse solve.
     """
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
@@ -723,12 +1013,51 @@ class LQBackend:
     extra = ""
 
     def accepts(self, game: Any, info: str) -> bool:
-        """LQ games under either information structure."""
+        """LQ games under either information structure.
+
+        Parameters
+        ----------
+        game : object
+            The game to solve.
+        info : str
+            The information structure.
+
+        Returns
+        -------
+        bool
+            True iff ``game`` is an :class:`~stackopt.LQGame` and ``info`` is
+            ``"open_loop"`` or ``"feedback"``.
+        """
         return isinstance(game, LQGame) and info in INFOS
 
     def solve(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
               **options: Any) -> Result:
-        """See :func:`solve_lq`; ``options`` may hold ``method``."""
+        """See :func:`solve_lq`; ``options`` may hold ``method``.
+
+        Parameters
+        ----------
+        game : LQGame
+            The game; its ``follower`` is the TRUE follower cost.
+        x0 : array_like, shape (n,)
+            Initial state.
+        info : {"open_loop", "feedback"}
+            Information structure; default ``"open_loop"``.
+        belief : QuadraticCost, optional
+            Follower model the leader optimizes against; default None (the truth).
+        **options
+            ``method`` (OL: ``"recursion"``, ``"sparse"`` or ``"batch"``); any
+            other keyword is a ``TypeError``.
+
+        Returns
+        -------
+        Result
+            As :func:`solve_lq`.
+
+        Raises
+        ------
+        GameError
+            If ``game`` is not an :class:`~stackopt.LQGame`, or as :func:`solve_lq`.
+        """
         if not isinstance(game, LQGame):
             raise GameError(f"the lq backend needs an LQGame, got {type(game).__name__}")
         return solve_lq(game, x0, info=info, belief=belief, **options)
