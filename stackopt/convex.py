@@ -20,6 +20,12 @@ at every stage :math:`t = 0, \dots, T-1`:
     g^i(x_t, u^i_t, t) \le 0 \ (\text{convex}), \qquad
     h^i(x_t, u^i_t, t) = 0 \ (\text{affine}).
 
+Constraints are stage constraints only: they hold at :math:`t = 0, \dots, T-1`
+on :math:`(x_t, u^i_t)`.  There is no terminal state constraint on :math:`x_T`
+(penalize :math:`x_T` in the terminal cost :math:`\phi^i` instead), and a row with
+a state term at :math:`t = 0` involves the GIVEN :math:`x_0`: a row that no
+:math:`u^i_0` can satisfy at that :math:`x_0` makes the game infeasible.
+
 The follower minimizes :math:`J^F` over its controls given the leader's
 whole announced plan; the leader minimizes :math:`J^L` anticipating that
 best response (computed under a *belief*: another :class:`PlayerModel`
@@ -92,6 +98,10 @@ class LinearConstraint:
 
         C_x x_t + C_u u_t \le d \quad (\text{or } = d \text{ when } \mathtt{equality}),
         \qquad t = 0, \dots, T-1.
+
+    The rows never constrain the terminal state :math:`x_T` (stage constraints
+    only, see :mod:`stackopt.convex`); at :math:`t = 0` they involve the given
+    :math:`x_0`.
 
     Parameters
     ----------
@@ -212,6 +222,11 @@ class PlayerModel:
 
     Notes
     -----
+    Every constraint is a stage constraint, imposed at :math:`t = 0, \dots, T-1`
+    only (``inequalities`` and ``equalities`` are called with ``x_t`` for those
+    stages, never with :math:`x_T`): there is no terminal state constraint, and
+    :math:`x_T` enters only ``terminal_cost``.
+
     Entries are converted and checked for finiteness at construction; the
     shape checks run when the model is attached to a game (:class:`ConvexGame`
     for ``leader``/``follower``, ``check_belief`` for a belief), so that the
@@ -497,7 +512,9 @@ class ConvexGame:
 
     with costs and constraints of the two :class:`PlayerModel`.  The stage
     index passed to the players' functions is ``t + time_offset`` (so that
-    :meth:`remaining` keeps time-varying costs aligned).
+    :meth:`remaining` keeps time-varying costs aligned).  Constraints hold at
+    the stages :math:`t = 0, \dots, T-1`; the terminal state :math:`x_T` is
+    unconstrained (it enters only the terminal costs).
 
     Parameters
     ----------

@@ -1,11 +1,15 @@
 """Cross-backend agreement, parametrized from the backend registry itself.
 
-Every installed backend other than the closed form ("lq") that accepts the
+Every registered backend other than the closed form ("lq") that accepts the
 game must (a) agree with the closed form on random LQ games (beliefs != truth,
 unstable A included) and (b) pass backend-independent checks computed here:
 the TRUE follower's stationarity (numpy adjoint) and the dynamics at the
 realized play.  Where no closed form exists (leader constraints, time-varying
 dynamics), the backends that accept the game must agree with each other.
+
+A backend that does not accept a kind of game by design is left out of that
+test's parametrization up front (its ``accepts`` decides, on a sample game of
+the kind); a test is skipped only when a backend's optional package is missing.
 """
 
 from __future__ import annotations
@@ -20,16 +24,44 @@ from strategies import games, random_game
 from tolerances import CASADI, QP
 
 import stackopt as so
-from stackopt.backends import get_backend, lq
+from stackopt.backends import REGISTRY, get_backend, lq
 from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel
 
 OL = "open_loop"
 _MARKS = {"casadi": (pytest.mark.casadi,), "qp": (pytest.mark.qp,)}
 _TOL = {"casadi": CASADI["vs_lq_rel"], "qp": QP["vs_lq_rel"]}
-#: Every installed non-closed-form backend, each with the marker of its extra.
-BACKENDS = [pytest.param(name, marks=_MARKS.get(name, ()), id=name)
-            for name in so.available_backends() if name != "lq"]
 AGREEMENT = settings(max_examples=15, deadline=None)
+
+
+def _sample_games() -> dict[str, list[Any]]:
+    """One game of each kind the tests below draw (the backends' ``accepts`` sees these)."""
+    game = random_game(0, 2, 1, 1, 3, 1.1)[0]
+    conv = ConvexGame.from_lq(game)
+    T = game.horizon
+    stacked = ConvexGame(np.stack([game.A] * T), np.stack([game.B_leader] * T),
+                         np.stack([game.B_follower] * T), conv.leader, conv.follower, T)
+    return {"lq": [game], "convex": [conv, stacked]}
+
+
+def backends_accepting(kind: str) -> list[Any]:
+    """Registry backends except the closed form that accept every sample game of ``kind``.
+
+    Each carries the marker of its extra, so a backend whose package is missing is
+    collected and skipped visibly (``-ra``) rather than dropped; an installed backend
+    that refuses this kind of game by design is not parametrized at all.
+    """
+    params = []
+    for name, entry in REGISTRY.items():
+        if name == "lq":
+            continue
+        if entry.installed() and not all(get_backend(name).accepts(g, OL)
+                                         for g in _sample_games()[kind]):
+            continue
+        missing = pytest.mark.skipif(not entry.installed(), reason=(
+            f"optional package missing: {', '.join(entry.required_modules)} "
+            f"(pip install 'stackopt[{entry.extra}]')"))
+        params.append(pytest.param(name, marks=(*_MARKS.get(name, ()), missing), id=name))
+    return params
 
 
 def rel_err(a: Any, b: Any) -> float:
@@ -44,9 +76,8 @@ def closed_form(game: so.LQGame, x0: np.ndarray, belief: Any) -> so.Result:
 
 
 def solve_with(name: str, game: Any, x0: np.ndarray, belief: Any = None) -> so.Result:
-    impl = get_backend(name)
-    if not impl.accepts(game, OL):
-        pytest.skip(f"backend {name!r} does not accept a {type(game).__name__} (by design)")
+    # The parametrization was filtered on a sample game of this kind: this one must pass too.
+    assert get_backend(name).accepts(game, OL), (name, type(game).__name__)
     return so.solve(game, x0, backend=name, belief=belief)
 
 
@@ -61,7 +92,7 @@ def assert_independent_checks(game: so.LQGame, res: so.Result) -> None:
     assert float(np.max(np.abs(grad))) <= 10 * CASADI["kkt_rel"] * scale
 
 
-@pytest.mark.parametrize("name", BACKENDS)
+@pytest.mark.parametrize("name", backends_accepting("lq"))
 @AGREEMENT
 @given(case=games())
 def test_random_lq_games_agree_with_closed_form(name: str, case: tuple) -> None:
@@ -77,7 +108,7 @@ def test_random_lq_games_agree_with_closed_form(name: str, case: tuple) -> None:
         assert_independent_checks(game, res)
 
 
-@pytest.mark.parametrize("name", BACKENDS)
+@pytest.mark.parametrize("name", backends_accepting("convex"))
 @pytest.mark.parametrize("seed", range(3))
 def test_convex_form_and_time_varying_stack_agree_with_closed_form(name: str, seed: int) -> None:
     """The same LQ game as a ConvexGame (belief a PlayerModel), also with A, B given per step."""
@@ -105,8 +136,7 @@ def _accepting(game: Any, x0: np.ndarray, belief: Any) -> dict[str, so.Result]:
 
 
 def _assert_pairwise(results: dict[str, so.Result], tol: float) -> float:
-    if len(results) < 2:
-        pytest.skip(f"only {sorted(results)} accept this game: nothing to compare")
+    assert len(results) >= 2, f"only {sorted(results)} accept this game: nothing to compare"
     names = sorted(results)
     worst = 0.0
     for other in names[1:]:

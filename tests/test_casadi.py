@@ -25,8 +25,11 @@ pytestmark = pytest.mark.casadi
 
 from stackopt.backends.casadi_kkt import (  # noqa: E402
     DEFAULT_SCHEDULE,
+    KKT_GROSS_TOL,
+    KKT_TOL,
     STATUS_MAP,
     CasadiKKTBackend,
+    _accuracy,
     map_status,
 )
 
@@ -363,6 +366,101 @@ def test_homotopy_schedule_is_an_option() -> None:
     smooth = so.solve(game.with_follower(game.follower.with_constraints(
         u_lower=None, u_upper=None)), x0, backend="casadi")
     assert smooth.stats.method == "kkt_nlp" and len(smooth.stats.extra["homotopy"]) == 1
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_truncated_schedule_is_not_a_silent_success(seed: int) -> None:
+    """Stopping the homotopy at eps = 0.1 leaves the belief's complementarity at 0.1: flagged."""
+    game, _, x0 = limited_game(seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the full schedule: optimal, no warning
+        full = so.solve(game, x0, backend="casadi")
+    assert full.status is so.Status.OPTIMAL
+    assert full.stats.extra["belief_kkt"]["complementarity"] <= KKT_TOL
+    with pytest.warns(RuntimeWarning, match=r"optimal_inaccurate.*complementarity.*eps = 0.1"):
+        short = so.solve(game, x0, backend="casadi", schedule=[1e-1])
+    assert short.status is so.Status.OPTIMAL_INACCURATE and short.status.ok
+    # Scholtes at eps: the leader uses the slack, lambda_i g_i = -eps on some row
+    assert short.stats.extra["belief_kkt"]["complementarity"] == pytest.approx(0.1, rel=1e-6)
+    # the flagged plan is really worse for the leader (the TRUE follower re-solves it exactly)
+    assert short.leader_cost > full.leader_cost * (1 + 1e-6)
+    uF = follower_cvxpy(game, short.u_leader, x0)
+    assert rel_err(short.u_follower, uF) <= CASADI["follower_br_rel"]
+    # the tolerance is an option: a loose kkt_tol accepts the relaxed plan as optimal
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loose = so.solve(game, x0, backend="casadi", schedule=[1e-1], kkt_tol=1.0)
+    assert loose.status is so.Status.OPTIMAL
+    np.testing.assert_allclose(loose.u_leader, short.u_leader, rtol=1e-10, atol=1e-12)
+    for bad in (0.0, -1e-6, np.nan, "1e-6", True):
+        with pytest.raises(so.GameError, match="kkt_tol must be a finite number > 0"):
+            so.solve(game, x0, backend="casadi", kkt_tol=bad)
+
+
+def test_grossly_violated_kkt_system_is_solver_error() -> None:
+    """IPOPT told to stop early "succeeds", but the KKT residuals are far off: solver_error."""
+    game, _, x0 = limited_game(0)
+    loose = dict(tol=1e2, constr_viol_tol=1e2, dual_inf_tol=1e5, compl_inf_tol=1e2, max_iter=3)
+    with pytest.warns(RuntimeWarning, match="solver_error.*grossly off"):
+        res = so.solve(game, x0, backend="casadi", solver_options=loose)
+    assert res.status is so.Status.SOLVER_ERROR
+    assert res.stats.raw_status.startswith("Solve_Succeeded; KKT residuals grossly off")
+    assert np.all(np.isnan(res.u_leader)) and np.isnan(res.leader_cost)
+
+
+def test_accuracy_grading() -> None:
+    ok = {"follower_stationarity": 1e-9, "complementarity": 1e-9,
+          "follower_feasibility": 0.0, "dual_feasibility": 0.0}
+    assert _accuracy([("plan", ok, 1.0, 1e-8)], KKT_TOL).status is so.Status.OPTIMAL
+    # residuals are relative to max(1, |J|)
+    big = dict(ok, follower_stationarity=1e-4)
+    assert _accuracy([("plan", big, 1e3, 0.0)], KKT_TOL).status is so.Status.OPTIMAL
+    assert _accuracy([("plan", big, 1.0, 0.0)], KKT_TOL).status is so.Status.OPTIMAL_INACCURATE
+    gross = dict(ok, follower_stationarity=10 * KKT_GROSS_TOL)
+    verdict = _accuracy([("plan", ok, 1.0, 0.0), ("response", gross, 1.0, 0.0)], KKT_TOL)
+    assert verdict.status is so.Status.SOLVER_ERROR and "response: follower_stationarity" \
+        in verdict.message
+    # complementarity up to the last eps (+ the gross tolerance) is inaccurate, beyond: error
+    comp = dict(ok, complementarity=0.1)
+    assert _accuracy([("plan", comp, 1.0, 0.1)], KKT_TOL).status is so.Status.OPTIMAL_INACCURATE
+    assert _accuracy([("plan", comp, 1.0, 1e-8)], KKT_TOL).status is so.Status.SOLVER_ERROR
+    nan = dict(ok, dual_feasibility=float("nan"))
+    assert _accuracy([("plan", nan, 1.0, 0.0)], KKT_TOL).status is so.Status.SOLVER_ERROR
+
+
+@pytest.mark.parametrize(("options", "match"), [
+    ({"ipopt.max_iter": 2}, r"No such IPOPT option.*no 'ipopt\.' prefix"),
+    ({"max_iter": "two"}, "solver_options=\\{'max_iter': 'two'\\}"),
+    ({"no_such_option": 1}, "No such IPOPT option: no_such_option"),
+])
+def test_bad_solver_options_raise_backend_error(options: dict, match: str) -> None:
+    lq, _, x0 = random_game(0, 2, 1, 1, 5, 1.1)
+    game, _, gx0 = limited_game(0)
+    for g, y0 in ((lq, x0), (game, gx0)):  # smooth NLP, and MPCC (two solvers) + response
+        with pytest.raises(so.BackendError, match=match) as info:
+            so.solve(g, y0, backend="casadi", solver_options=options)
+        assert isinstance(info.value.__cause__, RuntimeError)  # casadi's own, kept
+    # the response NLP of a belief != truth is built with the same options
+    backend = CasadiKKTBackend()
+    with pytest.raises(so.BackendError, match=match):
+        backend.follower_response(game, np.zeros((game.horizon, 1)), gx0,
+                                  solver_options=options)
+    assert backend.cache_size == 0  # nothing half-built is cached
+
+
+def test_solver_exceptions_are_wrapped(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An exception raised by a built solver's call is a BackendError, with the cause kept."""
+    backend = CasadiKKTBackend()
+    lq, _, x0 = random_game(0, 2, 1, 1, 5, 1.1)
+    prob, _ = backend.leader_problem(*as_convex(lq))
+
+    def broken(**kwargs: Any) -> Any:
+        raise RuntimeError("simulated casadi failure")
+
+    monkeypatch.setattr(prob, "solver", broken)
+    with pytest.raises(so.BackendError, match="leader problem.*simulated casadi failure") as info:
+        backend.solve(lq, x0)
+    assert str(info.value.__cause__) == "simulated casadi failure"
 
 
 def test_built_once_and_resolved_with_parameters() -> None:

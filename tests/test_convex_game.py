@@ -213,6 +213,37 @@ def test_general_model_violation() -> None:
     assert model.violation(x, np.array([[0.0], [1.0]])) == pytest.approx(0.0)
 
 
+def test_constraints_are_stage_constraints_without_terminal_state(lq: so.LQGame) -> None:
+    """Rows hold at t = 0..T-1 on (x_t, u_t), x_0 included; x_T is never constrained."""
+    row = LinearConstraint(C_u=[[0.0]], C_x=[[1.0, 0.0, 0.0]], d=[1.0])  # x_t[0] <= 1
+    model = PlayerModel.from_quadratic(lq.follower, "follower", linear_constraints=(row,))
+    T = lq.horizon
+    x, u = np.zeros((T + 1, 3)), np.zeros((T, 1))
+    x[T, 0] = 5.0  # the terminal state breaks the row: not a constraint
+    assert model.violation(x, u) == 0.0
+    x[0, 0] = 3.0  # the given x_0 is stage 0: it counts
+    assert model.violation(x, u) == pytest.approx(2.0)
+    assert row.residual(x, u).shape == (T, 1)
+
+
+@pytest.mark.casadi
+def test_constraint_callables_see_the_stages_only(lq: so.LQGame) -> None:
+    import casadi as ca
+
+    seen: list[int] = []
+
+    def g(x: ca.SX, u: ca.SX, t: int) -> ca.SX:
+        seen.append(t)
+        return u - 10.0
+
+    game = ConvexGame.from_lq(lq, follower=dict(inequalities=g)).remaining(2)
+    res = so.solve(game, np.ones(3), backend="casadi")
+    assert res.status.ok
+    T = game.horizon
+    # absolute stage indices 2..T+1 of the tail (time_offset 2): T stages, no x_T call
+    assert sorted(set(seen)) == list(range(2, 2 + T))
+
+
 def test_game_data_is_read_only_copies(lq: so.LQGame) -> None:
     A = np.array(lq.A)
     upper = np.array([2.0])

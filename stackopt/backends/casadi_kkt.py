@@ -27,6 +27,15 @@ them it is an MPCC, solved by Scholtes' relaxation: IPOPT solves it for a
 decreasing schedule of :math:`\varepsilon` (default :data:`DEFAULT_SCHEDULE`, from
 :math:`10^{-1}` to :math:`10^{-8}`), each solve warm-started from the previous one.
 
+Status.  IPOPT's ``return_status`` goes through :data:`STATUS_MAP`; a success is
+then re-graded on the KKT residuals (:data:`KKT_TOL`, option ``kkt_tol``): the
+belief's system inside the leader problem (a schedule stopping at a large
+:math:`\varepsilon` leaves its complementarity at about that :math:`\varepsilon`)
+and the reported follower's.  Beyond the tolerance the result is
+``optimal_inaccurate`` with a warning, grossly beyond (:data:`KKT_GROSS_TOL`)
+``solver_error`` with NaN values.  Exceptions raised by casadi (a misspelled
+IPOPT option, say) are re-raised as :class:`~stackopt.BackendError`.
+
 The KKT conditions characterize the follower's best response only when its
 problem is convex.  The check is exact for a quadratic follower with affine
 constraints (:math:`Q^F, Q^F_T \succeq 0`, :math:`R^F \succ 0`: Assumption 1
@@ -94,6 +103,20 @@ IPOPT_DEFAULTS: dict[str, Any] = {"print_level": 0, "sb": "yes", "tol": 1e-12,
 
 #: Relative tolerance of the Lagrangian-Hessian convexity check.
 CONVEXITY_RTOL = 1e-8
+
+#: Accuracy a result must reach to be reported ``optimal`` (default of the ``kkt_tol``
+#: option): every KKT residual of the belief inside the leader problem (the leader's plan)
+#: and of the reported follower (``follower_stationarity``, ``complementarity``,
+#: ``follower_feasibility``, ``dual_feasibility``) at most ``kkt_tol * max(1, |J^F|)``.
+#: The Scholtes relaxation leaves the belief's complementarity at up to the last ``eps`` of
+#: the schedule, and the leader uses that slack (a multiplier ``lambda = eps / |g|`` on even
+#: a far-from-active bound bends the belief's stationarity), so a schedule stopping above
+#: this tolerance normally gives ``optimal_inaccurate``.
+KKT_TOL = 1e-6
+
+#: Beyond this (relative, as :data:`KKT_TOL`; for complementarity: beyond the last ``eps``
+#: plus this) the KKT system was not solved at all: status ``solver_error``, NaN values.
+KKT_GROSS_TOL = 1e-3
 
 _CACHE_SIZE = 32
 _STATUS_RANK = {s: i for i, s in enumerate(Status)}
@@ -329,8 +352,29 @@ def _nlpsol(ca: Any, name: str, nlp: dict[str, Any], solver_options: dict[str, A
         ipopt.update(warm_start_init_point="yes", mu_init=1e-4, warm_start_bound_push=1e-9,
                      warm_start_mult_bound_push=1e-9, warm_start_slack_bound_push=1e-9)
     ipopt.update(solver_options)
-    return ca.nlpsol(name, "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
-                                          "error_on_fail": False})
+    try:
+        return ca.nlpsol(name, "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
+                                              "error_on_fail": False})
+    except Exception as exc:  # casadi reports bad options as RuntimeError/TypeError/...
+        raise BackendError(
+            f"casadi could not create the IPOPT solver {name!r} with solver_options="
+            f"{solver_options!r}: {type(exc).__name__}: {_first_lines(exc)}. solver_options "
+            f"are IPOPT options under their IPOPT names and types (e.g. {{'max_iter': 100, "
+            f"'tol': 1e-10}}, no 'ipopt.' prefix)") from exc
+
+
+def _first_lines(exc: BaseException, lines: int = 3) -> str:
+    """The start of a (possibly long, multi-line) casadi error message, on one line."""
+    return " | ".join(str(exc).strip().splitlines()[:lines])
+
+
+def _run_solver(solver: Any, what: str, **args: Any) -> Any:
+    """Call a casadi ``nlpsol``; wrap any exception it raises in a BackendError."""
+    try:
+        return solver(**args)
+    except Exception as exc:
+        raise BackendError(f"IPOPT (via casadi) raised an exception on {what}: "
+                           f"{type(exc).__name__}: {_first_lines(exc)}") from exc
 
 
 @dataclass
@@ -402,6 +446,7 @@ class _LeaderProblem:
         self.warm_solver = (_nlpsol(ca, "stackopt_kkt_warm", nlp, solver_options, warm=True)
                             if self.mpcc else None)
         self.constraints = ca.Function("kkt_residuals", [w, p], [g_all])
+        self.belief_cost = ca.Function("belief_cost", [w, p], [fs.cost])  # residual scale
         self.hessians = (ca.Function("follower_hessians", [w, p], fs.hessians)
                          if check_hessian else None)
         self.u_blocks = fs.u_blocks
@@ -550,6 +595,50 @@ def _max_abs(a: Any) -> float:
     return float(np.max(np.abs(arr))) if arr.size else 0.0
 
 
+#: The residuals of :func:`_kkt_residuals`, checked against :data:`KKT_TOL`.
+KKT_RESIDUALS = ("follower_stationarity", "complementarity", "follower_feasibility",
+                 "dual_feasibility")
+
+
+@dataclass
+class _Accuracy:
+    """The KKT-residual verdict of a solve (see :data:`KKT_TOL`, :data:`KKT_GROSS_TOL`)."""
+
+    status: Status
+    message: str = ""
+
+
+def _accuracy(checks: Sequence[tuple[str, dict[str, float], float, float]],
+              tol: float) -> _Accuracy:
+    r"""Grade KKT residuals: optimal, optimal_inaccurate or (grossly off) solver_error.
+
+    Each check is ``(what, residuals, scale, eps)``: residual :math:`r` passes when
+    :math:`r \le \mathtt{tol}\cdot\mathtt{scale}`, and is gross when
+    :math:`r > \mathtt{KKT\_GROSS\_TOL}\cdot\mathtt{scale}` (+ ``eps`` for the
+    complementarity, which a Scholtes relaxation leaves at up to ``eps``).
+    """
+    inaccurate: list[str] = []
+    gross: list[str] = []
+    for what, residuals, scale, eps in checks:
+        for key in KKT_RESIDUALS:
+            value = float(residuals.get(key, 0.0))
+            if not np.isfinite(value):
+                gross.append(f"{what}: {key} = {value}")
+                continue
+            if value <= tol * scale:
+                continue
+            allowed = KKT_GROSS_TOL * scale + (eps if key == "complementarity" else 0.0)
+            text = f"{what}: {key} = {value:.3g} > {tol:g} * {scale:.3g}"
+            if key == "complementarity" and eps > 0.0:
+                text += f" (last Scholtes eps = {eps:g})"
+            (gross if value > allowed else inaccurate).append(text)
+    if gross:
+        return _Accuracy(Status.SOLVER_ERROR, "; ".join(gross + inaccurate))
+    if inaccurate:
+        return _Accuracy(Status.OPTIMAL_INACCURATE, "; ".join(inaccurate))
+    return _Accuracy(Status.OPTIMAL)
+
+
 def _kkt_residuals(stat: Any, g: Any, h: Any, lam: Any) -> dict[str, float]:
     """Max-abs follower KKT residuals from the stationarity, constraints and multipliers."""
     g = np.asarray(g, dtype=float).ravel()
@@ -670,11 +759,8 @@ class CasadiKKTBackend:
         pval = np.concatenate([x0v, uL.ravel(), _param_values(follower,
                                                              follower.quadratic is not None)])
         start = time.perf_counter()
-        try:
-            sol = prob.solver(x0=np.zeros(prob.layout.total), p=pval, lbg=prob.lbg,
-                              ubg=prob.ubg)
-        except RuntimeError as exc:
-            raise BackendError(f"IPOPT failed on the follower's response: {exc}") from exc
+        sol = _run_solver(prob.solver, "the follower's response", x0=np.zeros(prob.layout.total),
+                          p=pval, lbg=prob.lbg, ubg=prob.ubg)
         stats = prob.solver.stats()
         raw = str(stats.get("return_status", "unknown"))
         status = map_status(raw)
@@ -695,7 +781,8 @@ class CasadiKKTBackend:
 
     def solve(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
               check_convexity: bool = True, schedule: Sequence[float] | None = None,
-              solver_options: dict[str, Any] | None = None, **options: Any) -> Result:
+              solver_options: dict[str, Any] | None = None, kkt_tol: float = KKT_TOL,
+              **options: Any) -> Result:
         r"""Solve the open-loop game; the follower plays its TRUE best response.
 
         Parameters
@@ -715,7 +802,18 @@ class CasadiKKTBackend:
             (default :data:`DEFAULT_SCHEDULE`); used only when the belief has
             inequality constraints.
         solver_options : dict, optional
-            IPOPT options, passed through (defaults :data:`IPOPT_DEFAULTS`).
+            IPOPT options under their IPOPT names, passed through (defaults
+            :data:`IPOPT_DEFAULTS`).  Options casadi or IPOPT reject raise
+            :class:`~stackopt.BackendError` (the casadi exception as ``__cause__``).
+        kkt_tol : float
+            Relative KKT accuracy required for status ``optimal`` (default
+            :data:`KKT_TOL`): the belief's KKT residuals inside the leader
+            problem, with the scale :math:`\max(1, |J^F_{\text{belief}}|)`, and
+            the reported follower's, with :math:`\max(1, |J^F|)`.  A solve that
+            IPOPT calls successful but that misses it (e.g. a ``schedule`` stopping
+            at a large ``eps`` while the relaxation is active) is returned as
+            ``optimal_inaccurate`` with a RuntimeWarning; residuals beyond
+            :data:`KKT_GROSS_TOL` give ``solver_error`` (NaN values).
 
         Returns
         -------
@@ -731,7 +829,10 @@ class CasadiKKTBackend:
         """
         if options:
             raise GameError(f"unknown option(s) for the casadi backend: {sorted(options)}; "
-                            f"known: check_convexity, schedule, solver_options")
+                            f"known: check_convexity, schedule, solver_options, kkt_tol")
+        if isinstance(kkt_tol, bool) or not isinstance(kkt_tol, (int, float)) \
+                or not np.isfinite(kkt_tol) or kkt_tol <= 0:
+            raise GameError(f"kkt_tol must be a finite number > 0, got {kkt_tol!r}")
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
                             f"feedback information is solved in closed form for LQGame: "
@@ -756,15 +857,14 @@ class CasadiKKTBackend:
         status = Status.SOLVER_ERROR
         raw = "not_run"
         sol: dict[str, Any] = {}
+        eps_done = 0.0  # eps of the last solved relaxation (0: the smooth NLP)
         for k, eps in enumerate(eps_list if prob.mpcc else [0.0]):
             lbg = prob.lbg.copy()
             lbg[prob.gslices["comp"]] = -eps
             solver = prob.solver if k == 0 or prob.warm_solver is None else prob.warm_solver
-            try:
-                sol = solver(x0=w0, p=pval, lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=prob.ubg,
-                             lam_x0=lam_x0, lam_g0=lam_g0)
-            except RuntimeError as exc:
-                raise BackendError(f"IPOPT failed on the leader problem: {exc}") from exc
+            sol = _run_solver(solver, f"the leader problem (eps={eps:g})", x0=w0, p=pval,
+                              lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=prob.ubg,
+                              lam_x0=lam_x0, lam_g0=lam_g0)
             st = solver.stats()
             raw = str(st.get("return_status", "unknown"))
             status = map_status(raw)
@@ -780,6 +880,7 @@ class CasadiKKTBackend:
                     status = Status.OPTIMAL_INACCURATE
                     raw = f"{homotopy[-2]['raw_status']} (eps={eps_list[k - 1]:g}); {raw}"
                 break
+            eps_done = eps
             w0 = np.asarray(sol["x"]).ravel()
             lam_x0 = np.asarray(sol["lam_x"]).ravel()
             lam_g0 = np.asarray(sol["lam_g"]).ravel()
@@ -799,6 +900,14 @@ class CasadiKKTBackend:
         belief_res = _kkt_residuals(g_all[gs["stat"]], g_all[gs["g"]], g_all[gs["h"]],
                                     blocks["LAM"])
         extra["belief_kkt"] = belief_res
+        # The leader's plan is only as good as the belief's KKT system it was optimized
+        # against: IPOPT's success does not say how far the relaxation left it.
+        # (The scale max(1, |J^F|) only matters beyond kkt_tol: skip its evaluation before.)
+        scale = 1.0
+        if max(belief_res[k] for k in KKT_RESIDUALS) > kkt_tol:
+            scale = max(1.0, abs(float(prob.belief_cost(w, pval))))
+        checks = [("the leader's plan (belief KKT in the leader problem)", belief_res, scale,
+                   eps_done)]
         if prob.hessians is not None:
             _check_hessians(prob.hessians(w, pval), prob.u_blocks, name, cgame.time_offset)
         uL = blocks["UL"]
@@ -820,6 +929,21 @@ class CasadiKKTBackend:
                 return _nan_result(cgame, status, stats, {})
             residuals = {k: float(report[k]) for k in belief_res}
         x = cgame.rollout(x0v, uL, uF)
+        follower_cost = cgame.follower_cost(x, uL, uF)
+        if not (truth and not prob.mpcc):
+            checks.append(("the follower's response", residuals,
+                           max(1.0, abs(follower_cost)), 0.0))
+        verdict = _accuracy(checks, float(kkt_tol))
+        extra["accuracy"] = verdict.message or "ok"
+        if verdict.status is Status.SOLVER_ERROR:
+            stats.raw_status = f"{raw}; KKT residuals grossly off: {verdict.message}"
+            return _nan_result(cgame, Status.SOLVER_ERROR, stats, residuals)
+        if verdict.status is Status.OPTIMAL_INACCURATE:
+            warnings.warn(f"casadi backend: status optimal_inaccurate: {verdict.message} "
+                          f"(kkt_tol; a schedule down to 1e-8 and IPOPT's default "
+                          f"tolerances reach it)",
+                          RuntimeWarning, stacklevel=3)
+            status = _worst(status, verdict.status)
         residuals["primal_feasibility"] = max(
             cgame.leader.violation(x, uL, cgame.time_offset),
             cgame.follower.violation(x, uF, cgame.time_offset))
@@ -827,7 +951,7 @@ class CasadiKKTBackend:
         assert x.shape == (T + 1, cgame.n)
         return Result(x=x, u_leader=uL, u_follower=uF,
                       leader_cost=cgame.leader_cost(x, uL, uF),
-                      follower_cost=cgame.follower_cost(x, uL, uF), status=status,
+                      follower_cost=follower_cost, status=status,
                       info=OPEN_LOOP, residuals=residuals, stats=stats)
 
     @staticmethod
@@ -847,4 +971,5 @@ class CasadiKKTBackend:
         return eps
 
 
-__all__ = ["DEFAULT_SCHEDULE", "IPOPT_DEFAULTS", "STATUS_MAP", "CasadiKKTBackend", "map_status"]
+__all__ = ["DEFAULT_SCHEDULE", "IPOPT_DEFAULTS", "KKT_GROSS_TOL", "KKT_TOL", "STATUS_MAP",
+           "CasadiKKTBackend", "map_status"]
