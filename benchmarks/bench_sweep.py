@@ -22,6 +22,7 @@ import statistics  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from stackopt.problems.collision_avoidance import study_problem  # noqa: E402
 
 from stackopt.montecarlo import StudyConfig, compute_chunk, compute_chunk_naive  # noqa: E402
 
@@ -38,27 +39,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=5, help="timed repeats of the full sweep")
     args = parser.parse_args(argv)
     config = StudyConfig()
+    problem = study_problem()
     runs = list(range(config.runs))
-    compute_chunk(config, runs[:50])  # warm-up: imports, allocator
+    compute_chunk(config, runs[:50], problem)  # warm-up: imports, allocator
     wall, cpu = [], []
     fast = None
     for _ in range(args.repeat):
         t0, c0 = time.perf_counter(), time.process_time()
-        fast = compute_chunk(config, runs)
+        fast = compute_chunk(config, runs, problem)
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     assert fast is not None
     fast_wall, fast_cpu = statistics.median(wall), statistics.median(cpu)
     subset = np.unique(np.linspace(0, config.runs - 1, args.naive_runs).astype(int)).tolist()
     t0, c0 = time.perf_counter(), time.process_time()
-    naive = compute_chunk_naive(config, subset)
+    naive = compute_chunk_naive(config, subset, problem)
     naive_wall = time.perf_counter() - t0
     naive_cpu = time.process_time() - c0
     naive_full = naive_wall / len(subset) * config.runs
     naive_full_cpu = naive_cpu / len(subset) * config.runs
     ref = naive.leader_cost
     rel = float(np.max(np.abs(fast.leader_cost[subset] - ref) / np.abs(ref)))
-    again = compute_chunk(config, subset).leader_cost
+    again = compute_chunk(config, subset, problem).leader_cost
     identical = bool(np.array_equal(again, fast.leader_cost[subset]))
     ratio = naive_full / fast_wall
     ratio_cpu = naive_full_cpu / fast_cpu

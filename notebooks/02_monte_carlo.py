@@ -102,11 +102,14 @@ print("beliefs at the re-plans:", "".join(ad.belief_names))
 # ## 3. The fast kernel against the straightforward one
 # `compute_chunk` batches the study over runs (maps computed once per sigma,
 # model and time-to-go); `compute_chunk_naive` re-solves every re-plan from
-# scratch with `simulate_periodic`. They agree to rounding:
+# scratch with `simulate_periodic`. Both are handed the game as a
+# `StudyProblem` (the kernel module never imports a problem definition);
+# `reproduce` uses this one by default. They agree to rounding:
 
 # %%
-fast = mc.compute_chunk(config, [0])
-naive = mc.compute_chunk_naive(config, [0])
+problem = ca.study_problem()
+fast = mc.compute_chunk(config, [0], problem)
+naive = mc.compute_chunk_naive(config, [0], problem)
 rel = np.max(np.abs(fast.leader_cost - naive.leader_cost) / np.abs(naive.leader_cost))
 print(f"largest relative difference over {fast.leader_cost.size} cells: {rel:.1e}")
 assert rel < 1e-9

@@ -60,6 +60,8 @@ TPBVP residual stays near 1e-15, and the batch formula agrees to about
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -67,6 +69,9 @@ from stackopt import LQGame, QuadraticCost
 from stackopt.exceptions import GameError
 
 from . import Problem
+
+if TYPE_CHECKING:  # imported lazily: the game definition does not need the study kernel
+    from stackopt.montecarlo import StudyProblem
 
 FloatArray = NDArray[np.float64]
 
@@ -96,6 +101,17 @@ def _blocks(rows: list[list[FloatArray]]) -> FloatArray:
 def dynamics(sigma: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     r"""``(A, B_leader, B_follower)`` for the reference decay ``sigma`` in (0, 1].
 
+    Parameters
+    ----------
+    sigma : float
+        The references' decay :math:`r_{t+1} = \sigma r_t`.
+
+    Returns
+    -------
+    A : ndarray, shape (8, 8)
+    B_leader, B_follower : ndarray, shape (8, 1)
+        Independent of ``sigma``.
+
     Raises
     ------
     GameError
@@ -112,13 +128,32 @@ def dynamics(sigma: float) -> tuple[FloatArray, FloatArray, FloatArray]:
 
 
 def leader_blocks() -> dict[str, FloatArray]:
-    """The named 2x2 blocks of :math:`Q^L` (``Q_L1`` ... ``Q_L4``, ``eps``)."""
+    """The named 2x2 blocks of :math:`Q^L` (``Q_L1`` ... ``Q_L4``, ``eps``).
+
+    Returns
+    -------
+    dict of str to ndarray
+    """
     return {"Q_L1": W + C_LEADER @ C_LEADER / EPSILON + DELTA_LEADER, "Q_L2": C_LEADER,
             "Q_L3": -W, "Q_L4": W, "eps": EPSILON * _I2}
 
 
 def follower_blocks(name: str) -> dict[str, FloatArray]:
-    """The named nonzero 2x2 blocks of :math:`Q^F(name)` for ``name`` in T, I, A."""
+    """The named nonzero 2x2 blocks of :math:`Q^F(name)` for ``name`` in T, I, A.
+
+    Parameters
+    ----------
+    name : {"T", "I", "A"}
+
+    Returns
+    -------
+    dict of str to ndarray
+
+    Raises
+    ------
+    GameError
+        For another name.
+    """
     if name == "T":
         return {"Q_F1": W, "Q_F2": W, "Q_F3": -W}
     if name == "I":
@@ -130,7 +165,12 @@ def follower_blocks(name: str) -> dict[str, FloatArray]:
 
 
 def leader_cost() -> QuadraticCost:
-    """The leader's cost :math:`(Q^L, R^L)` of the paper's block pattern."""
+    """The leader's cost :math:`(Q^L, R^L)` of the paper's block pattern.
+
+    Returns
+    -------
+    QuadraticCost
+    """
     b = leader_blocks()
     QL = _blocks([[b["Q_L1"], b["Q_L2"], b["Q_L3"], _Z], [b["Q_L2"].T, b["eps"], _Z, _Z],
                   [b["Q_L3"].T, _Z, b["Q_L4"], _Z], [_Z, _Z, _Z, _Z]])
@@ -138,7 +178,16 @@ def leader_cost() -> QuadraticCost:
 
 
 def follower_cost(name: str) -> QuadraticCost:
-    """The follower model :math:`(Q^F(name), R^F)` for ``name`` in ``MODEL_NAMES``."""
+    """The follower model :math:`(Q^F(name), R^F)` for ``name`` in ``MODEL_NAMES``.
+
+    Parameters
+    ----------
+    name : {"T", "I", "A"}
+
+    Returns
+    -------
+    QuadraticCost
+    """
     b = follower_blocks(name)
     g = {key: b.get(key, _Z) for key in ("alpha", "Q_F1", "Q_F2", "Q_F3", "Q_F4", "Q_F5")}
     top_left = g["alpha"] if name == "A" else g["Q_F1"]
@@ -148,14 +197,53 @@ def follower_cost(name: str) -> QuadraticCost:
 
 
 def follower_models() -> dict[str, QuadraticCost]:
-    """The three follower intentions ``{"T": ..., "I": ..., "A": ...}`` in the paper's order."""
+    """The three follower intentions ``{"T": ..., "I": ..., "A": ...}`` in the paper's order.
+
+    Returns
+    -------
+    dict of str to QuadraticCost
+    """
     return {name: follower_cost(name) for name in MODEL_NAMES}
 
 
 def game(sigma: float, truth: str = "A", horizon: int = HORIZON) -> LQGame:
-    """The collision-avoidance game for ``sigma`` with the TRUE follower ``truth``."""
+    """The collision-avoidance game for ``sigma`` with the TRUE follower ``truth``.
+
+    Parameters
+    ----------
+    sigma : float
+        In (0, 1].
+    truth : {"T", "I", "A"}
+    horizon : int
+
+    Returns
+    -------
+    LQGame
+    """
     A, BL, BF = dynamics(sigma)
     return LQGame(A, BL, BF, leader_cost(), follower_cost(truth), horizon)
+
+
+def study_problem() -> StudyProblem:
+    """The Sec. V Monte Carlo study's game, for :mod:`stackopt.montecarlo` and the sweep.
+
+    Returns
+    -------
+    StudyProblem
+        The dynamics :func:`dynamics`, the leader's cost, the three follower
+        models in the order T, I, A, and the blocks and state names that
+        problem.json records.
+    """
+    from stackopt.montecarlo import StudyProblem
+
+    return StudyProblem(
+        name="collision_avoidance", dynamics=dynamics, leader=leader_cost(),
+        models=follower_models(),
+        dynamics_info={"state": ["p_L", "v_L", "p_F", "v_F", "rp_L", "rv_L", "rp_F", "rv_F"],
+                       "A": "blkdiag(D, D, sigma I_2, sigma I_2), sigma ~ U(0, 1] per run",
+                       "D": _D.copy()},
+        leader_blocks=leader_blocks(),
+        model_blocks={name: follower_blocks(name) for name in MODEL_NAMES})
 
 
 def problem(sigma: float = 0.5, truth: str = "A") -> Problem:
@@ -165,6 +253,17 @@ def problem(sigma: float = 0.5, truth: str = "A") -> Problem:
     the leader and the follower on the same side, references on the other.
     ``alternative`` is the tracking model (T), the paper's usual winner against
     an avoiding truth.
+
+    Parameters
+    ----------
+    sigma : float
+        In (0, 1].
+    truth : {"T", "I", "A"}
+        The true follower.
+
+    Returns
+    -------
+    Problem
     """
     models = follower_models()
     x0 = np.array([10.0, 0.0, 5.0, 0.0, -10.0, 0.0, -5.0, 0.0])

@@ -58,7 +58,22 @@ DEFAULT_TEMPERATURE = 1.0
 
 
 def check_temperature(temperature: Any) -> float:
-    """Return ``temperature`` as a float, or raise GameError unless it is finite and > 0."""
+    r"""Return ``temperature`` as a float, or raise GameError unless it is finite and > 0.
+
+    Parameters
+    ----------
+    temperature : float
+        The softmin temperature :math:`\theta`.
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    GameError
+        If it is not a number, not finite or not > 0.
+    """
     try:
         value = float(temperature)
     except (TypeError, ValueError):
@@ -74,6 +89,16 @@ def log_normalize(log_p: FloatArray) -> FloatArray:
     The sum runs model by model in a fixed order, so the result for one
     item of a stack never depends on the other items (bit-reproducible
     batching).
+
+    Parameters
+    ----------
+    log_p : ndarray, shape (..., M)
+        Unnormalized log-probabilities.
+
+    Returns
+    -------
+    ndarray, shape (..., M)
+        Log-probabilities whose exponentials sum to 1 along the last axis.
     """
     top = np.max(log_p, axis=-1, keepdims=True)
     shifted = np.exp(log_p - top)
@@ -90,12 +115,38 @@ def bayes_update(log_p: FloatArray, residual_norms: FloatArray, temperature: flo
 
         \log P_t(b) = \log P_{t-1}(b) - \|e_t(b)\| / \theta
         - \log \sum_\beta \exp\big(\log P_{t-1}(\beta) - \|e_t(\beta)\| / \theta\big).
+
+    Parameters
+    ----------
+    log_p : ndarray, shape (..., M)
+        :math:`\log P_{t-1}(b)`.
+    residual_norms : ndarray, shape (..., M)
+        :math:`\|e_t(b)\|`.
+    temperature : float
+        :math:`\theta > 0`.
+
+    Returns
+    -------
+    ndarray, shape (..., M)
+        :math:`\log P_t(b)`.
     """
     return log_normalize(log_p - residual_norms / temperature)
 
 
 def residual_norms(x: FloatArray, predictions: FloatArray) -> FloatArray:
-    r""":math:`\|x - \hat x(b)\|_2` for predictions stacked as ``(..., M, n)``, x ``(..., n)``."""
+    r""":math:`\|x - \hat x(b)\|_2` for predictions stacked as ``(..., M, n)``, x ``(..., n)``.
+
+    Parameters
+    ----------
+    x : ndarray, shape (..., n)
+        The observed state.
+    predictions : ndarray, shape (..., M, n)
+        Each model's one-step prediction.
+
+    Returns
+    -------
+    ndarray, shape (..., M)
+    """
     e = x[..., None, :] - predictions
     return np.asarray(np.sqrt(np.matmul(e[..., None, :], e[..., :, None])[..., 0, 0]))
 
@@ -243,7 +294,13 @@ class MMAE:
         return self.probabilities
 
     def settings(self) -> dict[str, Any]:
-        """JSON-safe description: models in order, temperature, prior, tie-break."""
+        """JSON-safe description: models in order, temperature, prior, tie-break.
+
+        Returns
+        -------
+        dict
+            ``estimator, models, temperature, prior, likelihood, tie_break``.
+        """
         return {"estimator": "MMAE", "models": list(self.names),
                 "temperature": self.temperature, "prior": self.prior.tolist(),
                 "likelihood": "softmin of ||x_t - xhat_t(b)||_2 / temperature",

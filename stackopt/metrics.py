@@ -68,6 +68,12 @@ def winners(costs: ArrayLike, rtol: float = TIE_RTOL) -> np.ndarray:
 def tie_count(costs: ArrayLike, rtol: float = TIE_RTOL) -> np.ndarray:
     """Number of runs in which two or more policies tie for the lowest cost.
 
+    Parameters
+    ----------
+    costs : array_like, shape (runs, ..., policies)
+    rtol : float
+        Relative tie tolerance of :func:`winners`.
+
     Returns
     -------
     ndarray of int, shape ``costs.shape[1:-1]``
@@ -84,6 +90,12 @@ def lowest_cost_share(costs: ArrayLike, rtol: float = TIE_RTOL) -> np.ndarray:
 
     A tie counts for every tied policy, so a row can sum to more than 100.
 
+    Parameters
+    ----------
+    costs : array_like, shape (runs, ..., policies)
+    rtol : float
+        Relative tie tolerance of :func:`winners`.
+
     Returns
     -------
     ndarray, shape ``costs.shape[1:]``
@@ -97,6 +109,10 @@ def excess_cost_pct(costs: ArrayLike) -> np.ndarray:
     .. math::
 
         E_p = \frac{100}{N} \sum_{r=1}^{N} \frac{J_p(r) - \min_q J_q(r)}{\min_q J_q(r)}
+
+    Parameters
+    ----------
+    costs : array_like, shape (runs, ..., policies)
 
     Raises
     ------
@@ -117,6 +133,14 @@ def excess_cost_pct(costs: ArrayLike) -> np.ndarray:
 
 def outperformed_pct(costs: ArrayLike, true_index: int, rtol: float = TIE_RTOL) -> np.ndarray:
     """Percentage of runs in which some other policy beats policy ``true_index`` beyond ties.
+
+    Parameters
+    ----------
+    costs : array_like, shape (runs, ..., policies)
+    true_index : int
+        The policy (index on the last axis) that is beaten or not.
+    rtol : float
+        Relative tie tolerance of :func:`winners`.
 
     Returns
     -------
@@ -197,7 +221,8 @@ def check_claims(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence
     1. *An alternative belief sometimes wins* (truths T and A, both infos): the true
        belief's lowest-cost share at tau_ref is below 100 %.
     2. *The true belief always wins when the follower is indifferent*: share of I under
-       truth I at tau_ref is 100 % (ties count as wins), both infos.
+       truth I is 100 % (ties count as wins) at EVERY tau, both infos; the evidence
+       lists the share per tau and names any tau where it fails.
     3. *Under FB the fixed-belief results do not depend on tau*: every fixed-belief FB
        cost is the same for every tau, relative spread <= ``rtol``; then the fixed-belief
        lowest-cost shares (among the fixed beliefs) are the same for every tau.
@@ -207,10 +232,30 @@ def check_claims(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence
        not increase with tau and is larger at the smallest tau than at the largest.
        The other truths are reported alongside.
     5. *The true belief is closest to the minimum on average*: for every info and
-       truth, the true belief's mean excess (Fig. 6) is the smallest of all policies,
-       the adaptive one included (a difference below ``100 * rtol`` points is a tie).
+       truth, the true belief's mean excess (Fig. 6) at tau_ref is <= that of every
+       other policy, the adaptive one included.  The one exception to the numeric
+       comparison is a *tie*: a policy whose cost equals the true belief's within
+       ``rtol`` (relative, as in :func:`winners`) in EVERY run has the same mean
+       excess up to rounding, and is not counted as beating it.  Each tie is stated
+       in the evidence with its run count and, for the adaptive policy under the
+       first truth (the MMAE's tie-break model), why: at :math:`t = 0` the uniform
+       prior ties and the documented tie-break picks that model, which is then the
+       truth, so its residual is zero and the estimator never leaves it.
     6. *Ad is near-optimal on average*: for every info and truth, the adaptive
        policy's mean excess at tau_ref is at most ``near_optimal_pct`` %.
+
+    Parameters
+    ----------
+    leader_cost : array_like, shape (runs, infos, taus, truths, policies)
+    infos, taus, truths, policies : sequence
+        Axis labels (as for :func:`summarize`); the true belief of truth ``s`` is the
+        policy named ``s``.
+    rtol : float
+        Tie tolerance of :func:`winners`.
+    near_optimal_pct : float
+        Claim 6's bound on the adaptive policy's mean excess, in %.
+    adaptive : str
+        The adaptive policy's name.
 
     Returns
     -------
@@ -233,11 +278,16 @@ def check_claims(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence
         "; ".join(f"{info} truth {t}: true belief lowest in {_fmt(v)} %"
                   for info, t, v in sometimes) + f" (tau = {ref})")
 
-    indiff = [(info, s[info]["lowest_cost_share"]["I"]["I"]) for info in infos]
-    add("The true belief always wins when the follower is indifferent",
-        all(v == 100.0 for _, v in indiff),
-        "; ".join(f"{info}: I lowest in {_fmt(v)} % of runs under truth I" for info, v in indiff)
-        + f" (tau = {ref}, ties count as wins)")
+    if "I" in truths and "I" in policies:
+        indiff = {info: [s[info]["update_time"][str(k)]["I"]["I"] for k in taus]
+                  for info in infos}
+        add("The true belief always wins when the follower is indifferent",
+            all(v == 100.0 for vals in indiff.values() for v in vals),
+            "; ".join(f"{info}: I lowest in " + "/".join(_fmt(v) for v in vals)
+                      + " % of runs under truth I"
+                      + "".join(f" [not at tau = {k}]" for k, v in zip(taus, vals) if v != 100)
+                      for info, vals in indiff.items())
+            + " (tau = " + "/".join(map(str, taus)) + ", ties count as wins)")
 
     if "feedback" in infos:
         fb = cost[:, list(infos).index("feedback")][..., [list(policies).index(p) for p in fixed]]
@@ -272,20 +322,43 @@ def check_claims(leader_cost: ArrayLike, *, infos: Sequence[str], taus: Sequence
                            " [never beaten]" if max(vals) == 0 else " [not decreasing]")
                         for t, vals in rows.items()))
 
-    closest = []
-    for info in infos:
-        for t in truths:
+    k_ref = list(taus).index(int(ref))
+    runs = cost.shape[0]
+    closest_holds, closest_text = True, []
+    tied: dict[tuple[str, str], list[str]] = {}  # (tied policy, truth) -> infos
+    for i, info in enumerate(infos):
+        for j, t in enumerate(truths):
+            if t not in policies:
+                continue
             ex = s[info]["excess_cost_pct"][t]
+            mine = cost[:, i, k_ref, j, list(policies).index(t)]
+            ties, beaten_by = [], []
+            for p, w in ex.items():
+                if p == t:
+                    continue
+                theirs = cost[:, i, k_ref, j, list(policies).index(p)]
+                if np.all(np.abs(theirs - mine)
+                          <= rtol * np.minimum(np.abs(theirs), np.abs(mine))):
+                    ties.append(p)
+                    tied.setdefault((p, t), []).append(info)
+                elif not ex[t] <= w:
+                    beaten_by.append(p)
+            closest_holds = closest_holds and not beaten_by
             others = {p: v for p, v in ex.items() if p != t}
-            closest.append((info, t, ex[t], min(others, key=others.__getitem__),
-                            min(others.values())))
-    # Mean excesses within 100 rtol points are ties (costs tied within rtol give at most
-    # that): an Ad that settles on the truth at once equals it up to rounding.
-    add("The true belief is closest to the minimum on average",
-        all(v <= w + 100.0 * rtol for _, _, v, _, w in closest),
-        "; ".join(f"{info} truth {t}: {_fmt(v)} % vs best other {q} {_fmt(w)} %"
-                  + (" (a tie)" if abs(v - w) <= 100.0 * rtol else "")
-                  for info, t, v, q, w in closest) + f" (mean excess, tau = {ref})")
+            best = min(others, key=others.__getitem__)
+            closest_text.append(
+                f"{info} truth {t}: {_fmt(ex[t])} % vs best other {best} {_fmt(others[best])} %"
+                + "".join(f" (a TIE with {p})" for p in ties)
+                + (f" [beaten by {', '.join(beaten_by)}]" if beaten_by else ""))
+    evidence = "; ".join(closest_text) + f" (mean excess, tau = {ref})"
+    for (p, t), where in tied.items():
+        why = (f", because {p}'s documented tie-break picks {t} at t = 0 (uniform prior) and, "
+               f"{t} being the truth, its residual is zero, so {p} never leaves it"
+               if p == adaptive and t == truths[0] else "")
+        evidence += (f". A TIE is not a win: {p}'s cost equals {t}'s within {rtol:g} in all "
+                     f"{runs} runs under truth {t} ({', '.join(where)}){why}; there the claim "
+                     f"holds only as a tie")
+    add("The true belief is closest to the minimum on average", closest_holds, evidence)
 
     if adaptive in policies:
         ad = [(info, t, s[info]["excess_cost_pct"][t][adaptive]) for info in infos
@@ -315,6 +388,11 @@ def report_markdown(summary: dict[str, Any], claims: Sequence[dict[str, Any]], *
         :func:`check_claims` output.
     figures : sequence of str
         PNG file names to link.
+
+    Returns
+    -------
+    str
+        The Markdown text.
     """
     cfg = summary.get("config", {})
     ref = summary["reference_tau"]

@@ -2,8 +2,10 @@ r"""The paper's Monte Carlo study (Sec. V): the study definition and its computa
 
 One *run* draws :math:`\sigma \sim U(0, 1]` and :math:`x_0 \sim U[-b, b]^8`
 from its own random stream ``np.random.default_rng([seed, run])`` and plays
-the collision-avoidance game (:mod:`stackopt.problems.collision_avoidance`)
-for every combination of
+the study's game, a :class:`StudyProblem` passed in by the caller (the
+paper's is ``stackopt.problems.collision_avoidance.study_problem()``, which
+:mod:`stackopt.sweep` uses by default: this module never imports a problem
+definition, so data flows one way), for every combination of
 
 * information structure ``INFOS`` = open loop, feedback,
 * re-planning period :math:`\tau` in ``config.taus`` (updates at
@@ -17,7 +19,7 @@ for every combination of
 recording the leader's total cost :math:`J^L_{0:T}`.  The follower always
 plays its TRUE best response to the announced remainder.
 
-Two code paths compute the same numbers:
+Two code paths compute the same numbers (both take ``(config, runs, problem)``):
 
 * :func:`compute_chunk_naive`: :func:`stackopt.simulate.simulate_periodic`
   per run x info x tau x truth x policy, every re-plan solved from scratch
@@ -30,9 +32,9 @@ Two code paths compute the same numbers:
 from __future__ import annotations
 
 import numbers
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,6 +46,7 @@ from .estimation import (
     check_temperature,
 )
 from .exceptions import GameError, StackoptError
+from .game import LQGame, QuadraticCost
 
 FloatArray = NDArray[np.float64]
 
@@ -128,16 +131,105 @@ class StudyConfig:
         object.__setattr__(self, "temperature", check_temperature(self.temperature))
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-safe settings (the sweep's configuration fingerprint)."""
+        """JSON-safe settings (the sweep's configuration fingerprint).
+
+        Returns
+        -------
+        dict
+            The fields by name, ``taus`` as a list.
+        """
         d = asdict(self)
         d["taus"] = list(self.taus)
         return d
+
+
+Dynamics = Callable[[float], tuple[FloatArray, FloatArray, FloatArray]]
+
+
+@dataclass(frozen=True, eq=False)
+class StudyProblem:
+    r"""The game a study plays: what the kernels need of a problem definition.
+
+    A run with reference decay :math:`\sigma` plays the LQ game
+    ``LQGame(*dynamics(sigma), leader, models[truth], T)``.  Passing this in
+    (instead of the kernel importing ``stackopt.problems``) keeps the data
+    flow one way: problems -> library.  Every field is picklable (``dynamics``
+    is a module-level function, pickled by reference), so it travels to
+    worker processes and dask workers with the chunk.
+
+    Parameters
+    ----------
+    name : str
+        The problem's name (problem.json ``"problem"``).
+    dynamics : callable
+        ``dynamics(sigma) -> (A, B_leader, B_follower)`` for :math:`\sigma \in (0, 1]`;
+        the input matrices must not depend on :math:`\sigma` (the kernel takes
+        them from ``dynamics(1.0)``).
+    leader : QuadraticCost
+        The leader's cost :math:`(Q^L, R^L)`.
+    models : mapping of str to QuadraticCost
+        The follower models, keys exactly ``TRUTHS`` in that order (the MMAE's
+        tie-break order).
+    dynamics_info : mapping
+        JSON-safe description of the dynamics for problem.json (placed before
+        the input matrices), e.g. the state names and the block structure of A.
+    leader_blocks, model_blocks : mapping
+        The named blocks of the leader's and each model's :math:`Q` (problem.json).
+
+    Raises
+    ------
+    GameError
+        If ``models`` is not keyed by ``TRUTHS`` in order.
+    """
+
+    name: str
+    dynamics: Dynamics
+    leader: QuadraticCost
+    models: Mapping[str, QuadraticCost]
+    dynamics_info: Mapping[str, Any] = field(default_factory=dict)
+    leader_blocks: Mapping[str, FloatArray] = field(default_factory=dict)
+    model_blocks: Mapping[str, Mapping[str, FloatArray]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if tuple(self.models) != TRUTHS:
+            raise GameError(f"models must be keyed by {', '.join(TRUTHS)} in that order, got "
+                            f"{', '.join(map(str, self.models))}")
+
+    def game(self, sigma: float, truth: str, horizon: int) -> LQGame:
+        """The game of one run.
+
+        Parameters
+        ----------
+        sigma : float
+            The run's reference decay.
+        truth : str
+            The TRUE follower model, one of ``TRUTHS``.
+        horizon : int
+            T.
+
+        Returns
+        -------
+        LQGame
+        """
+        A, BL, BF = self.dynamics(sigma)
+        return LQGame(A, BL, BF, self.leader, self.models[truth], horizon)
 
 
 def sample_run(config: StudyConfig, run: int) -> tuple[float, FloatArray]:
     """Draw ``(sigma, x0)``: sigma ~ U(0, 1], x0 ~ U[-b, b]^8 from ``default_rng([seed, run])``.
 
     ``1 - U[0, 1)`` gives the half-open interval (0, 1] of the paper.
+
+    Parameters
+    ----------
+    config : StudyConfig
+    run : int
+        Run index >= 0.
+
+    Returns
+    -------
+    sigma : float
+    x0 : ndarray, shape (8,)
     """
     run = _check_int(run, "run", 0)
     rng = np.random.default_rng([config.seed, run])
@@ -180,24 +272,37 @@ def _samples(config: StudyConfig, runs: NDArray[np.int_]) -> tuple[FloatArray, F
     return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
 
 
-def compute_chunk_naive(config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
+def compute_chunk_naive(config: StudyConfig, runs: Sequence[int],
+                        problem: StudyProblem) -> ChunkResult:
     """The straightforward path: one :func:`~stackopt.simulate.simulate_periodic` per cell.
 
     Every re-plan is solved from scratch through :func:`stackopt.solve` (OL with
     ``method="batch"``, the paper's formula); the adaptive policy is a fresh
     :class:`~stackopt.estimation.MMAE` per cell.  Slow (minutes for the full
     sweep); it is the reference the fast kernel is checked against.
+
+    Parameters
+    ----------
+    config : StudyConfig
+    runs : sequence of int
+        Run indices in ``0..config.runs - 1``.
+    problem : StudyProblem
+        The game played.
+
+    Returns
+    -------
+    ChunkResult
+        The runs in the order given.
     """
-    from .problems import collision_avoidance as ca
     from .simulate import simulate_periodic
 
     idx = _check_runs(config, runs)
     sigma, x0 = _samples(config, idx)
-    models = ca.follower_models()
+    models = problem.models
     out = np.empty((idx.size, len(INFOS), len(config.taus), len(TRUTHS), len(POLICIES)))
     for r in range(idx.size):
         for c, truth in enumerate(TRUTHS):
-            game = ca.game(sigma[r], truth, config.horizon)
+            game = problem.game(sigma[r], truth, config.horizon)
             for i, info in enumerate(INFOS):
                 for k, tau in enumerate(config.taus):
                     for p, name in enumerate(POLICIES):
@@ -451,10 +556,27 @@ def _terminal_cost(leader: Any, x: FloatArray) -> FloatArray:
     return _colsum(x * np.matmul(leader.Q_terminal, x))
 
 
-def _columns(nb: int, NT: int) -> tuple[NDArray[np.int_], NDArray[np.int_], NDArray[np.int_]]:
-    """Column layout (truth-major): truth index, tau index and position of each column."""
-    ncol = nb * NT
-    return np.repeat(np.arange(nb), NT), np.tile(np.arange(NT), nb), np.arange(ncol)
+class _Layout(NamedTuple):
+    """The sizes of a forward pass and its column layout (truth-major (truth, tau) pairs)."""
+
+    T: int                   # horizon
+    R: int                   # runs in the block
+    nb: int                  # beliefs = models = truths
+    NT: int                  # taus
+    n: int                   # state dimension
+    mF: int                  # follower inputs
+    c_col: NDArray[np.int_]  # truth index of each column
+    k_col: NDArray[np.int_]  # tau index of each column
+    cols: NDArray[np.int_]   # position of each column
+
+
+def _layout(maps: _Maps, masks: NDArray[np.bool_]) -> _Layout:
+    """The layout shared by the forward passes (the OL and FB maps have the same leading axes)."""
+    T, R, nb = maps.F.shape[:3]
+    NT = masks.shape[1]
+    return _Layout(T=T, R=R, nb=nb, NT=NT, n=maps.A.shape[1], mF=maps.K.shape[-2],
+                   c_col=np.repeat(np.arange(nb), NT), k_col=np.tile(np.arange(NT), nb),
+                   cols=np.arange(nb * NT))
 
 
 def _pick(stack: FloatArray, index: NDArray[np.int_], axis: int) -> FloatArray:
@@ -471,11 +593,7 @@ def _ol_fixed(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leade
     :math:`u^L_t = \ell^{(j)}_b z_t`, :math:`u^F_t = -K^{(j)}_c x_t - \kappa^{(j)}_{bc} z_t`,
     :math:`z_{t+1} = F^{(j)}_b z_t`, :math:`j = T - t`.
     """
-    T, R, nb = maps.F.shape[:3]
-    NT = masks.shape[1]
-    n = maps.A.shape[1]
-    mF = maps.K.shape[-2]
-    c_col, k_col, cols = _columns(nb, NT)
+    T, R, nb, NT, n, mF, c_col, k_col, cols = _layout(maps, masks)
     A = maps.A[:, None]
     x = np.ascontiguousarray(np.broadcast_to(x0[:, None, :, None], (R, nb, n, cols.size)))
     z = np.zeros((R, nb, 2 * n, cols.size))
@@ -495,18 +613,33 @@ def _ol_fixed(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leade
     return cost.reshape(R, nb, nb, NT)
 
 
-def _adaptive_start(x0: FloatArray, nb: int,
-                    ncol: int) -> tuple[FloatArray, FloatArray, NDArray[np.int64], FloatArray]:
+def _adaptive_start(x0: FloatArray, lay: _Layout
+                    ) -> tuple[FloatArray, FloatArray, NDArray[np.int64], FloatArray]:
     """Initial (x, log-probabilities, belief index, cost) of the MMAE branch, per column.
 
     Every column starts at its run's x0 with the uniform prior, whose argmax
     ties; ``np.argmax`` takes the first model (the documented tie-break).
     """
     R, n = x0.shape
+    ncol = lay.cols.size
     x = np.ascontiguousarray(np.broadcast_to(x0[:, :, None], (R, n, ncol)))
-    log_p = np.full((R, ncol, nb), np.log(1.0 / nb))
+    log_p = np.full((R, ncol, lay.nb), np.log(1.0 / lay.nb))
     belief: NDArray[np.int64] = np.zeros((R, ncol), dtype=np.int64)
     return x, log_p, belief, np.zeros((R, ncol))
+
+
+def _pick_pairs(stack: FloatArray, belief: NDArray[np.int64], nb: int) -> FloatArray:
+    """Rows ``(belief b, model m)`` of ``stack`` (R, B * M, ..., k), every m, b per column."""
+    model_rows = np.arange(nb)[None, :, None]
+    return _pick(stack, (belief[:, None, :] * nb + model_rows)[..., None, :], axis=1)
+
+
+def _mmae_step(log_p: FloatArray, x_next: FloatArray, pred: FloatArray,
+               temperature: float) -> FloatArray:
+    """Bayes update from each model's residual ``x_next - pred[:, m]`` (R, M, n, k)."""
+    e = x_next[:, None] - pred
+    norms = np.sqrt(_colsum(e * e))                                     # (R, M, k)
+    return bayes_update(log_p, np.ascontiguousarray(np.swapaxes(norms, 1, 2)), temperature)
 
 
 def _ol_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
@@ -520,17 +653,12 @@ def _ol_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, le
     + \kappa^{(j)}_{bm} z_t)`.  The products are taken for every belief and
     the current one is picked per column (beliefs differ between columns).
     """
-    T, R, nb = maps.F.shape[:3]
-    NT = masks.shape[1]
-    n = maps.A.shape[1]
-    mF = maps.K.shape[-2]
-    c_col, k_col, cols = _columns(nb, NT)
-    ncol = cols.size
+    lay = _layout(maps, masks)
+    T, R, nb, NT, n, mF, c_col, k_col, cols = lay
     A = maps.A[:, None]
-    x, log_p, belief, cost = _adaptive_start(x0, nb, ncol)
-    xm = np.ascontiguousarray(np.broadcast_to(x[:, None], (R, nb, n, ncol)))
-    z = np.zeros((R, 2 * n, ncol))
-    model_rows = np.arange(nb)[None, :, None]
+    x, log_p, belief, cost = _adaptive_start(x0, lay)
+    xm = np.ascontiguousarray(np.broadcast_to(x[:, None], (R, nb, n, cols.size)))
+    z = np.zeros((R, 2 * n, cols.size))
     for t in range(T):
         j = T - t - 1
         reset = masks[t][k_col]
@@ -540,7 +668,7 @@ def _ol_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, le
         b_idx = belief[:, None, None, :]
         uL = _pick(np.matmul(maps.ell[j], z[:, None]), b_idx, axis=1)[:, 0]   # (R, mL, k)
         kz = np.matmul(maps.kappa[j].reshape(R, nb * nb, mF, 2 * n), z[:, None])
-        kz_m = _pick(kz, (belief[:, None, :] * nb + model_rows)[..., None, :], axis=1)
+        kz_m = _pick_pairs(kz, belief, nb)
         Kxm = np.matmul(maps.K[j], xm)                                  # (R, M, mF, k)
         u_model = -(Kxm + kz_m)                                         # (R, M, mF, k)
         Kx = np.matmul(maps.K[j], x[:, None])                           # (R, M, mF, k)
@@ -551,10 +679,7 @@ def _ol_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, le
         x_next = drive + _Bu(BF, uF)
         pred = drive[:, None] + _Bu(BF, u_model)                        # (R, M, n, k)
         xm = np.matmul(A, xm) + _Bu(BL, uL)[:, None] + _Bu(BF, u_model)
-        e = x_next[:, None] - pred
-        norms = np.sqrt(_colsum(e * e))                                 # (R, M, k)
-        log_p = bayes_update(log_p, np.ascontiguousarray(np.swapaxes(norms, 1, 2)),
-                             temperature)
+        log_p = _mmae_step(log_p, x_next, pred, temperature)
         z = _pick(np.matmul(maps.F[j], z[:, None]), b_idx, axis=1)[:, 0]
         x = x_next
     cost = cost + _terminal_cost(leader, x)
@@ -597,15 +722,10 @@ def _fb_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, le
     leader plays :math:`K^L_b` and model m's prediction is
     :math:`\hat x_{t+1}(m) = (I - B^F K^F_{bm,t})(A x_t + B^L u^L_t)`.
     """
-    T, R, nb = maps.KL.shape[:3]
-    NT = masks.shape[1]
-    n = maps.A.shape[1]
-    mF = maps.KF.shape[-2]
-    c_col, k_col, cols = _columns(nb, NT)
-    ncol = cols.size
+    lay = _layout(maps, masks)
+    T, R, nb, NT, n, mF, c_col, k_col, cols = lay
     A = maps.A
-    x, log_p, belief, cost = _adaptive_start(x0, nb, ncol)
-    model_rows = np.arange(nb)[None, :, None]
+    x, log_p, belief, cost = _adaptive_start(x0, lay)
     for t in range(T):
         j = T - t - 1
         belief = np.where(masks[t][k_col], np.argmax(log_p, axis=-1), belief)
@@ -613,19 +733,16 @@ def _fb_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, le
         cost = cost + _stage_cost(leader, x, uL)
         pre = np.matmul(A, x) + _Bu(BL, uL)                             # (R, n, k)
         KFp = np.matmul(maps.KF[j].reshape(R, nb * nb, mF, n), pre[:, None])
-        u_model = -_pick(KFp, (belief[:, None, :] * nb + model_rows)[..., None, :], axis=1)
+        u_model = -_pick_pairs(KFp, belief, nb)
         pred = pre[:, None] + _Bu(BF, u_model)                          # (R, M, n, k)
         x_next = np.ascontiguousarray(np.moveaxis(pred[:, c_col, :, cols], 0, -1))
-        e = x_next[:, None] - pred
-        norms = np.sqrt(_colsum(e * e))
-        log_p = bayes_update(log_p, np.ascontiguousarray(np.swapaxes(norms, 1, 2)),
-                             temperature)
+        log_p = _mmae_step(log_p, x_next, pred, temperature)
         x = x_next
     cost = cost + _terminal_cost(leader, x)
     return cost.reshape(R, nb, NT)
 
 
-def compute_chunk(config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
+def compute_chunk(config: StudyConfig, runs: Sequence[int], problem: StudyProblem) -> ChunkResult:
     r"""The fast kernel: the same numbers as :func:`compute_chunk_naive`, batched over runs.
 
     The maps depend only on (sigma, model, time-to-go) and are linear in the
@@ -644,6 +761,19 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
     the column layout is fixed by the configuration, never by the chunk.
     Runs are processed in internal blocks of ``_BLOCK`` (cache locality).
 
+    Parameters
+    ----------
+    config : StudyConfig
+    runs : sequence of int
+        Run indices in ``0..config.runs - 1``, any order.
+    problem : StudyProblem
+        The game played (e.g. ``stackopt.problems.collision_avoidance.study_problem()``).
+
+    Returns
+    -------
+    ChunkResult
+        The runs in the order given; ``leader_cost[r, info, tau, truth, policy]``.
+
     Raises
     ------
     GameError
@@ -656,15 +786,13 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
     stacks, elementwise ops, gathers), so a run's numbers do not depend on
     which other runs share its chunk.
     """
-    from .problems import collision_avoidance as ca
-
     idx = _check_runs(config, runs)
     sigma, x0 = _samples(config, idx)
     T = config.horizon
-    A = np.array([ca.dynamics(s)[0] for s in sigma])
-    _, BL, BF = ca.dynamics(1.0)
-    leader = ca.leader_cost()
-    models = [ca.follower_models()[name] for name in TRUTHS]
+    A = np.array([problem.dynamics(s)[0] for s in sigma])
+    _, BL, BF = problem.dynamics(1.0)
+    leader = problem.leader
+    models = [problem.models[name] for name in TRUTHS]
     masks = _replan_masks(config.taus, T)
     NT = len(config.taus)
     temp = config.temperature
@@ -703,32 +831,47 @@ def _matrix(a: FloatArray) -> list[list[float]]:
     return out
 
 
-def problem_description(config: StudyConfig) -> dict[str, Any]:
-    """JSON-safe: the dynamics blocks, every cost matrix by name, the estimator settings."""
-    from .problems import collision_avoidance as ca
+def _json(value: Any) -> Any:
+    """Arrays (also inside mappings) as nested lists, the rest unchanged."""
+    if isinstance(value, Mapping):
+        return {k: _json(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return _matrix(value)
+    return value
 
-    leader = ca.leader_cost()
-    models = ca.follower_models()
-    A1, BL, BF = ca.dynamics(1.0)
+
+def problem_description(config: StudyConfig, problem: StudyProblem) -> dict[str, Any]:
+    """JSON-safe: the dynamics blocks, every cost matrix by name, the estimator settings.
+
+    Parameters
+    ----------
+    config : StudyConfig
+    problem : StudyProblem
+
+    Returns
+    -------
+    dict
+        The content of problem.json (its SHA-256 is the sweep's problem fingerprint).
+    """
+    leader = problem.leader
+    models = problem.models
+    _, BL, BF = problem.dynamics(1.0)
     return {
-        "problem": "collision_avoidance",
+        "problem": problem.name,
         "study": config.to_dict(),
         "infos": list(INFOS), "truths": list(TRUTHS), "policies": list(POLICIES),
         "dynamics": {
-            "state": ["p_L", "v_L", "p_F", "v_F", "rp_L", "rv_L", "rp_F", "rv_F"],
-            "A": "blkdiag(D, D, sigma I_2, sigma I_2), sigma ~ U(0, 1] per run",
-            "D": _matrix(A1[:2, :2]),
+            **_json(problem.dynamics_info),
             "B_leader": _matrix(BL), "B_follower": _matrix(BF),
             "x0": f"U[-{config.x0_bound:g}, {config.x0_bound:g}]^8 per run",
             "horizon": config.horizon,
         },
         "leader": {"Q": _matrix(leader.Q), "R": _matrix(leader.R),
                    "Q_terminal": _matrix(leader.Q_terminal),
-                   "blocks": {k: _matrix(v) for k, v in ca.leader_blocks().items()}},
+                   "blocks": _json(problem.leader_blocks)},
         "followers": {name: {"Q": _matrix(m.Q), "R": _matrix(m.R),
                              "Q_terminal": _matrix(m.Q_terminal),
-                             "blocks": {k: _matrix(v)
-                                        for k, v in ca.follower_blocks(name).items()}}
+                             "blocks": _json(problem.model_blocks.get(name, {}))}
                       for name, m in models.items()},
         "estimator": MMAE(models, config.temperature).settings(),
         "replanning": "updates at t = 0, tau, 2 tau, ... < T; the follower plays its TRUE "
@@ -736,5 +879,5 @@ def problem_description(config: StudyConfig) -> dict[str, Any]:
     }
 
 
-__all__ = ["INFOS", "POLICIES", "TAUS", "TRUTHS", "ChunkResult", "StudyConfig",
+__all__ = ["INFOS", "POLICIES", "TAUS", "TRUTHS", "ChunkResult", "StudyConfig", "StudyProblem",
            "compute_chunk", "compute_chunk_naive", "problem_description", "sample_run"]

@@ -52,7 +52,19 @@ def _annotated_matrix(ax: Axes, values: np.ndarray, truths: list[str], policies:
 
 
 def lowest_cost_matrix(summary: dict[str, Any], info: str) -> Figure:
-    """Figs. 2 (OL) and 4 (FB): % of runs in which each belief has the lowest cost."""
+    """Figs. 2 (OL) and 4 (FB): % of runs in which each belief has the lowest cost.
+
+    Parameters
+    ----------
+    summary : dict
+        :func:`stackopt.metrics.summarize` output (summary.json).
+    info : {"open_loop", "feedback"}
+
+    Returns
+    -------
+    Figure
+        The truth x policy matrix at the reference tau, cells annotated.
+    """
     truths, policies, _ = _labels(summary)
     table = summary[info]["lowest_cost_share"]
     values = np.array([[table[t][p] for p in policies] for t in truths])
@@ -90,7 +102,17 @@ def update_time_bars(summary: dict[str, Any], info: str,
                      truths: list[str] | None = None) -> Figure:
     """Figs. 3 (OL) and 5 (FB): grouped bars of the lowest-cost share over tau.
 
-    ``truths=None`` draws truth A alone, as the paper does; a list draws one panel each.
+    Parameters
+    ----------
+    summary : dict
+        :func:`stackopt.metrics.summarize` output (summary.json).
+    info : {"open_loop", "feedback"}
+    truths : list of str, optional
+        ``None`` draws truth A alone, as the paper does; a list draws one panel each.
+
+    Returns
+    -------
+    Figure
     """
     all_truths, policies, taus = _labels(summary)
     chosen = ["A" if "A" in all_truths else all_truths[0]] if truths is None else truths
@@ -110,6 +132,16 @@ def excess_cost_matrices(summary: dict[str, Any]) -> Figure:
 
     The colour is :math:`\log_{10}(1 + E)`, as the excess spans orders of magnitude;
     the cells print :math:`E` itself.
+
+    Parameters
+    ----------
+    summary : dict
+        :func:`stackopt.metrics.summarize` output (summary.json).
+
+    Returns
+    -------
+    Figure
+        One panel per information structure in the summary.
     """
     truths, policies, _ = _labels(summary)
     infos = [i for i in ("open_loop", "feedback") if i in summary]
@@ -129,7 +161,18 @@ def excess_cost_matrices(summary: dict[str, Any]) -> Figure:
 
 
 def figures(summary: dict[str, Any]) -> dict[str, Figure]:
-    """Every figure of Sec. V by its PNG file name."""
+    """Every figure of Sec. V by its PNG file name.
+
+    Parameters
+    ----------
+    summary : dict
+        As for :func:`lowest_cost_matrix`.
+
+    Returns
+    -------
+    dict of str to Figure
+        ``fig2_ol_lowest_cost.png`` ... ``fig6_cost_excess.png``.
+    """
     truths, _, _ = _labels(summary)
     figs: dict[str, Figure] = {}
     for info, (matrix, bars) in (("open_loop", (2, 3)), ("feedback", (4, 5))):
@@ -146,7 +189,22 @@ def figures(summary: dict[str, Any]) -> dict[str, Figure]:
 
 def save_figures(summary: dict[str, Any], out: str | os.PathLike[str],
                  dpi: int = 130) -> list[str]:
-    """Write every figure as PNG into ``out``; return the file names."""
+    """Write every figure as PNG into ``out`` (each atomically).
+
+    Parameters
+    ----------
+    summary : dict
+        :func:`stackopt.metrics.summarize` output (summary.json).
+    out : path
+        An existing folder.
+    dpi : int
+        Resolution.
+
+    Returns
+    -------
+    list of str
+        The file names written, in the order of :func:`figures`.
+    """
     names = []
     for name, fig in figures(summary).items():
         tmp = Path(out) / f".{name}.tmp.png"

@@ -7,7 +7,10 @@ not depend on which runs share its chunk) and written to ``DIR/chunks/`` as soon
 as it completes, atomically (temporary file, fsync, rename). ``DIR/manifest.json``
 holds the configuration fingerprint (:meth:`StudyConfig.to_dict`), a digest of
 the problem definition (:func:`~stackopt.montecarlo.problem_description`: the
-dynamics, every cost matrix, the estimator settings) and the chunk size, so that
+dynamics, every cost matrix, the estimator settings), the code version that
+computed the chunks (:func:`code_version`: ``stackopt.__version__`` and a
+SHA-256 of the source of the modules that determine the numbers) and the
+chunk size, so that
 
 * an interrupted sweep (Ctrl-C, a killed process) re-run with the same command
   recomputes only the missing chunks, and loses or duplicates no run (the full
@@ -16,9 +19,14 @@ dynamics, every cost matrix, the estimator settings) and the chunk size, so that
   processes executor resubmits the unfinished chunks to a fresh pool;
 * a resume asked with another chunk size keeps the manifest's chunk size (the
   chunk boundaries of a folder never change; a warning says so);
-* a folder that holds a different configuration or problem definition, or
-  files that are not a sweep, is never overwritten: a one-line
-  :class:`~stackopt.GameError`.
+* a folder that holds a different configuration or problem definition, chunks
+  computed by other code (a changed kernel, estimator or problem module: its
+  chunks would be stale), or files that are not a sweep, is never overwritten
+  nor resumed: a one-line :class:`~stackopt.GameError` naming the folder.
+
+The game is a :class:`~stackopt.montecarlo.StudyProblem`; by default the
+paper's (:func:`default_problem`), resolved here so that the kernel module
+never imports a problem definition.
 
 One sweep writes to a folder at a time.
 
@@ -42,7 +50,7 @@ import numpy as np
 
 from . import metrics, montecarlo
 from .exceptions import GameError, StackoptError
-from .montecarlo import INFOS, POLICIES, TRUTHS, ChunkResult, StudyConfig
+from .montecarlo import INFOS, POLICIES, TRUTHS, ChunkResult, StudyConfig, StudyProblem
 
 EXECUTORS = ("serial", "processes", "dask")
 #: Seconds to wait for a dask scheduler before giving up.
@@ -52,17 +60,110 @@ MAX_DEFAULT_CHUNK = 100
 MANIFEST = "manifest.json"
 CHUNK_DIR = "chunks"
 _FORMAT = 1
+#: Modules whose source determines a chunk's numbers, besides the problem's own module
+#: (the module of ``problem.dynamics``): the kernel, the estimator, the LQ closed form.
+CODE_MODULES = ("stackopt.montecarlo", "stackopt.estimation", "stackopt.backends.lq")
 
-Kernel = Callable[[StudyConfig, Sequence[int]], ChunkResult]
+Kernel = Callable[[StudyConfig, Sequence[int], StudyProblem], ChunkResult]
+
+
+def default_problem() -> StudyProblem:
+    """The paper's Sec. V game.
+
+    Returns
+    -------
+    StudyProblem
+        ``stackopt.problems.collision_avoidance.study_problem()``.
+    """
+    from .problems.collision_avoidance import study_problem
+
+    return study_problem()
+
+
+#: SHA-256 of each fingerprinted module's source file, taken once per process: for the
+#: library modules when this module is imported (they are loaded by then), for a problem's
+#: module at its first sweep. So the fingerprint describes the code this process RUNS,
+#: even if a file is edited afterwards (an interactive session that has not reloaded it).
+_DIGESTS: dict[str, str] = {}
+
+
+def _source_digest(name: str) -> str:
+    import hashlib
+    import importlib
+
+    if name not in _DIGESTS:
+        source = getattr(importlib.import_module(name), "__file__", None)
+        if source is None:
+            raise StackoptError(f"cannot fingerprint the code of a sweep: module {name} has "
+                                "no source file")
+        _DIGESTS[name] = hashlib.sha256(Path(source).read_bytes()).hexdigest()
+    return _DIGESTS[name]
+
+
+for _name in CODE_MODULES:
+    _source_digest(_name)
+
+
+def code_version(problem: StudyProblem) -> dict[str, Any]:
+    """The version of the code that computes a sweep's numbers (stored in the manifest).
+
+    Parameters
+    ----------
+    problem : StudyProblem
+        Its ``dynamics``' module is fingerprinted with :data:`CODE_MODULES`.
+
+    Returns
+    -------
+    dict
+        ``{"stackopt": __version__, "modules": [...], "sources_sha256": hex}``: one
+        SHA-256 over each module's name and the digest of its source file, in order.
+
+    Raises
+    ------
+    StackoptError
+        If a module has no source file to fingerprint.
+    """
+    import hashlib
+
+    import stackopt
+
+    names = [*CODE_MODULES, problem.dynamics.__module__]
+    text = "\n".join(f"{name} {_source_digest(name)}" for name in names)
+    return {"stackopt": stackopt.__version__, "modules": names,
+            "sources_sha256": hashlib.sha256(text.encode()).hexdigest()}
 
 
 def default_chunk_size(runs: int) -> int:
-    """About ten chunks a sweep, at most :data:`MAX_DEFAULT_CHUNK` runs each."""
+    """About ten chunks a sweep, at most :data:`MAX_DEFAULT_CHUNK` runs each.
+
+    Parameters
+    ----------
+    runs : int
+
+    Returns
+    -------
+    int
+    """
     return max(1, min(MAX_DEFAULT_CHUNK, -(-runs // 10)))
 
 
 def chunk_bounds(runs: int, chunk_size: int) -> list[tuple[int, int]]:
-    """The chunks ``[start, stop)`` of a sweep: a function of ``(runs, chunk_size)`` only."""
+    """The chunks ``[start, stop)`` of a sweep: a function of ``(runs, chunk_size)`` only.
+
+    Parameters
+    ----------
+    runs, chunk_size : int
+        Both >= 1.
+
+    Returns
+    -------
+    list of (int, int)
+
+    Raises
+    ------
+    GameError
+        If ``runs`` or ``chunk_size`` is below 1.
+    """
     if runs < 1:
         raise GameError(f"runs must be >= 1, got {runs}")
     if chunk_size < 1:
@@ -71,7 +172,19 @@ def chunk_bounds(runs: int, chunk_size: int) -> list[tuple[int, int]]:
 
 
 def chunk_path(out: Path, start: int, stop: int) -> Path:
-    """Where chunk ``[start, stop)`` lives in the output folder."""
+    """Where chunk ``[start, stop)`` lives in the output folder.
+
+    Parameters
+    ----------
+    out : Path
+        The output folder.
+    start, stop : int
+        The chunk's runs ``start .. stop - 1``.
+
+    Returns
+    -------
+    Path
+    """
     return out / CHUNK_DIR / f"chunk_{start:07d}_{stop:07d}.npz"
 
 
@@ -87,7 +200,14 @@ def _fsync_dir(path: Path) -> None:
 
 
 def atomic_write(path: Path, write: Callable[[IO[bytes]], object]) -> None:
-    """Write ``path`` all or nothing: a temporary file, fsync, rename, fsync the folder."""
+    """Write ``path`` all or nothing: a temporary file, fsync, rename, fsync the folder.
+
+    Parameters
+    ----------
+    path : Path
+    write : callable
+        ``write(fh)`` writes the content to the open binary file ``fh``.
+    """
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as fh:
@@ -111,7 +231,15 @@ def _json_safe(obj: Any) -> Any:
 
 
 def save_chunk(out: Path, start: int, stop: int, res: ChunkResult) -> None:
-    """Write one computed chunk atomically."""
+    """Write one computed chunk atomically.
+
+    Parameters
+    ----------
+    out, start, stop
+        As for :func:`chunk_path`.
+    res : ChunkResult
+        Its runs must be ``start .. stop - 1``.
+    """
     def write(fh: IO[bytes]) -> None:
         np.savez(fh, run=res.run, sigma=res.sigma, x0=res.x0, leader_cost=res.leader_cost)
 
@@ -119,7 +247,25 @@ def save_chunk(out: Path, start: int, stop: int, res: ChunkResult) -> None:
 
 
 def load_chunk(out: Path, start: int, stop: int, config: StudyConfig) -> ChunkResult:
-    """Read chunk ``[start, stop)`` back and check it is the chunk it claims to be."""
+    """Read chunk ``[start, stop)`` back and check it is the chunk it claims to be.
+
+    Parameters
+    ----------
+    out, start, stop
+        As for :func:`chunk_path`.
+    config : StudyConfig
+        Gives the expected cost shape.
+
+    Returns
+    -------
+    ChunkResult
+
+    Raises
+    ------
+    StackoptError
+        If the file is unreadable or holds other runs or another shape (one line, saying to
+        delete it).
+    """
     path = chunk_path(out, start, stop)
     try:
         with np.load(path) as data:
@@ -151,18 +297,44 @@ def _describe_difference(old: dict[str, Any], new: dict[str, Any]) -> str:
     return "; ".join(diff) if diff else "format differs"
 
 
-def prepare_folder(out: Path, config: StudyConfig,
-                   chunk_size: int | None) -> tuple[int, bool]:
+def _describe_code(old: Any, new: dict[str, Any]) -> str:
+    if not isinstance(old, dict):
+        return "no code version recorded there"
+    return (f"stackopt {old.get('stackopt')} there, {new['stackopt']} now; sources sha256 "
+            f"{str(old.get('sources_sha256'))[:12]} there, {new['sources_sha256'][:12]} now, "
+            f"of {', '.join(new['modules'])}")
+
+
+def prepare_folder(out: Path, config: StudyConfig, chunk_size: int | None,
+                   problem: StudyProblem | None = None) -> tuple[int, bool]:
     """Check ``out`` can hold this sweep; return ``(chunk_size, manifest_exists)``.
 
     Reads only; nothing is written (an unreachable scheduler must not leave a folder).
 
+    Parameters
+    ----------
+    out : Path
+        The output folder.
+    config : StudyConfig
+    chunk_size : int or None
+        The chunk size asked (None: the default, or the folder's own on a resume).
+    problem : StudyProblem, optional
+        Default :func:`default_problem`.
+
+    Returns
+    -------
+    chunk_size : int
+        The one to use (a resumed folder keeps its own, with a warning if another was asked).
+    manifest_exists : bool
+        True when resuming.
+
     Raises
     ------
     GameError
-        ``out`` is a file, holds a different configuration, or is a non-empty folder
-        that is not a sweep.
+        ``out`` is a file, holds a different configuration, problem definition or code
+        version, or is a non-empty folder that is not a sweep.
     """
+    problem = default_problem() if problem is None else problem
     fingerprint = _json_safe(config.to_dict())
     if out.exists() and not out.is_dir():
         raise GameError(f"output folder {str(out)!r} is an existing file")
@@ -178,10 +350,16 @@ def prepare_folder(out: Path, config: StudyConfig,
             raise GameError(f"output folder {str(out)!r} holds a different configuration ("
                             f"{_describe_difference(old_config, fingerprint)}); use another "
                             f"--out or delete the folder")
-        if stored.get("problem_sha256") != problem_digest(config):
+        if stored.get("problem_sha256") != problem_digest(config, problem):
             raise GameError(f"output folder {str(out)!r} holds results of another problem "
                             f"definition (cost matrices or estimator settings changed since); "
                             f"use another --out or delete the folder")
+        code = _json_safe(code_version(problem))
+        if stored.get("code_version") != code:
+            raise GameError(f"output folder {str(out)!r} holds chunks computed by other code "
+                            f"({_describe_code(stored.get('code_version'), code)}), which "
+                            f"would be stale; use another --out or delete the folder to "
+                            f"recompute")
         if chunk_size is not None and chunk_size != old_chunk:
             warnings.warn(f"{out} was started with chunk_size {old_chunk}; resuming with it "
                           f"(not {chunk_size}) so that no chunk is recomputed", stacklevel=3)
@@ -194,20 +372,35 @@ def prepare_folder(out: Path, config: StudyConfig,
     return size, False
 
 
-def problem_digest(config: StudyConfig) -> str:
-    """SHA-256 of the problem definition as JSON (what the costs depend on besides config)."""
+def problem_digest(config: StudyConfig, problem: StudyProblem) -> str:
+    """SHA-256 of the problem definition as JSON (what the costs depend on besides config).
+
+    Parameters
+    ----------
+    config : StudyConfig
+        The study settings (part of the description).
+    problem : StudyProblem
+        The game whose matrices are described.
+
+    Returns
+    -------
+    str
+        Hex digest of :func:`~stackopt.montecarlo.problem_description` (sorted keys).
+    """
     import hashlib
 
-    text = json.dumps(montecarlo.problem_description(config), sort_keys=True)
+    text = json.dumps(montecarlo.problem_description(config, problem), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _write_manifest(out: Path, config: StudyConfig, chunk_size: int) -> None:
+def _write_manifest(out: Path, config: StudyConfig, chunk_size: int,
+                    problem: StudyProblem) -> None:
     # The manifest first: a folder never holds sweep files without one.
     out.mkdir(parents=True, exist_ok=True)
     _write_text(out / MANIFEST, json.dumps(
         {"stackopt_sweep": _FORMAT, "config": config.to_dict(), "chunk_size": chunk_size,
-         "problem_sha256": problem_digest(config)}, indent=2) + "\n")
+         "problem_sha256": problem_digest(config, problem),
+         "code_version": code_version(problem)}, indent=2) + "\n")
     (out / CHUNK_DIR).mkdir(exist_ok=True)
 
 
@@ -221,10 +414,25 @@ def _log(out: Path, message: str) -> None:
 # --------------------------------------------------------------------------- executors
 
 
-def run_chunk(kernel: Kernel | None, config: StudyConfig, start: int, stop: int) -> ChunkResult:
-    """Compute runs ``start .. stop-1`` (the task every executor runs)."""
+def run_chunk(kernel: Kernel | None, config: StudyConfig, problem: StudyProblem, start: int,
+              stop: int) -> ChunkResult:
+    """Compute runs ``start .. stop-1`` (the task every executor runs).
+
+    Parameters
+    ----------
+    kernel : callable or None
+        ``kernel(config, runs, problem)``; None: :func:`stackopt.montecarlo.compute_chunk`
+        (looked up at call time).
+    config : StudyConfig
+    problem : StudyProblem
+    start, stop : int
+
+    Returns
+    -------
+    ChunkResult
+    """
     compute = montecarlo.compute_chunk if kernel is None else kernel
-    return compute(config, list(range(start, stop)))
+    return compute(config, list(range(start, stop)), problem)
 
 
 ChunkIter = Iterator[tuple[int, int, ChunkResult]]
@@ -241,11 +449,23 @@ class SerialExecutor:
     def __exit__(self, *exc: object) -> None:
         return None
 
-    def map(self, kernel: Kernel | None, config: StudyConfig,
+    def map(self, kernel: Kernel | None, config: StudyConfig, problem: StudyProblem,
             tasks: Sequence[tuple[int, int]]) -> ChunkIter:
-        """Yield ``(start, stop, result)`` per chunk, as each completes."""
+        """Yield ``(start, stop, result)`` per chunk, as each completes.
+
+        Parameters
+        ----------
+        kernel, config, problem
+            As for :func:`run_chunk`.
+        tasks : sequence of (int, int)
+            The chunks ``(start, stop)`` to compute.
+
+        Yields
+        ------
+        (int, int, ChunkResult)
+        """
         for start, stop in tasks:
-            yield start, stop, run_chunk(kernel, config, start, stop)
+            yield start, stop, run_chunk(kernel, config, problem, start, stop)
 
 
 def _ignore_sigint() -> None:
@@ -285,15 +505,30 @@ class ProcessExecutor:
         # On an error or Ctrl-C drop the queued chunks instead of finishing them.
         self.pool.shutdown(wait=exc_type is None, cancel_futures=True)
 
-    def map(self, kernel: Kernel | None, config: StudyConfig,
+    def map(self, kernel: Kernel | None, config: StudyConfig, problem: StudyProblem,
             tasks: Sequence[tuple[int, int]]) -> ChunkIter:
-        """Yield ``(start, stop, result)`` per chunk, in completion order."""
+        """Yield ``(start, stop, result)`` per chunk, in completion order.
+
+        Parameters
+        ----------
+        kernel, config, problem, tasks
+            As for :meth:`SerialExecutor.map`; they must pickle (spawned workers).
+
+        Yields
+        ------
+        (int, int, ChunkResult)
+
+        Raises
+        ------
+        StackoptError
+            If the workers died more than :attr:`restarts` times.
+        """
         from concurrent.futures import as_completed
         from concurrent.futures.process import BrokenProcessPool
 
         pending = list(tasks)
         for attempt in range(self.restarts + 1):
-            futures = {self.pool.submit(run_chunk, kernel, config, a, b): (a, b)
+            futures = {self.pool.submit(run_chunk, kernel, config, problem, a, b): (a, b)
                        for a, b in pending}
             try:
                 for fut in as_completed(futures):
@@ -352,13 +587,24 @@ class DaskExecutor:
         if self.cluster is not None:
             self.cluster.close()
 
-    def map(self, kernel: Kernel | None, config: StudyConfig,
+    def map(self, kernel: Kernel | None, config: StudyConfig, problem: StudyProblem,
             tasks: Sequence[tuple[int, int]]) -> ChunkIter:
-        """Yield ``(start, stop, result)`` per chunk, in completion order."""
+        """Yield ``(start, stop, result)`` per chunk as the cluster completes them.
+
+        Parameters
+        ----------
+        kernel, config, problem, tasks
+            As for :meth:`SerialExecutor.map`; sent to the workers, so they must pickle.
+
+        Yields
+        ------
+        (int, int, ChunkResult)
+            A lost worker's chunks come from wherever the scheduler re-ran them.
+        """
         from distributed import as_completed
 
         tag = f"{config.seed}-{config.runs}-{os.getpid()}-{time.monotonic_ns()}"
-        futures = {self.client.submit(run_chunk, kernel, config, a, b, pure=False,
+        futures = {self.client.submit(run_chunk, kernel, config, problem, a, b, pure=False,
                                       key=f"stackopt-chunk-{a}-{b}-{tag}"): (a, b)
                    for a, b in tasks}
         try:
@@ -373,7 +619,28 @@ Executor = SerialExecutor | ProcessExecutor | DaskExecutor
 
 
 def check_executor(executor: str, scheduler: str | None, workers: int | None) -> None:
-    """Validate the executor options (before anything is started or written)."""
+    """Validate the executor options (before anything is started or written).
+
+    An option the chosen executor would not use is an error, never silently dropped:
+    ``scheduler`` needs ``dask``; ``workers`` needs ``processes`` or a dask LocalCluster
+    (a scheduler's cluster has its own workers).
+
+    Parameters
+    ----------
+    executor : str
+        One of :data:`EXECUTORS`.
+    scheduler : str or None
+        A dask scheduler address.
+    workers : int or None
+        Worker processes.
+
+    Raises
+    ------
+    GameError
+        One line naming the option and the fault.
+    StackoptError
+        If ``dask`` is asked and dask.distributed is not installed.
+    """
     if executor not in EXECUTORS:
         raise GameError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if workers is not None and workers < 1:
@@ -381,6 +648,12 @@ def check_executor(executor: str, scheduler: str | None, workers: int | None) ->
     if scheduler is not None and executor != "dask":
         raise GameError(f"scheduler is only used by the dask executor, got executor "
                         f"{executor!r}")
+    if workers is not None and executor == "serial":
+        raise GameError("workers is only used by the processes and dask executors, got "
+                        "executor 'serial'")
+    if workers is not None and scheduler is not None:
+        raise GameError("workers sizes a dask LocalCluster and is not used with a scheduler "
+                        "(its cluster has its own workers)")
     if executor == "dask":
         import importlib.util
 
@@ -391,7 +664,18 @@ def check_executor(executor: str, scheduler: str | None, workers: int | None) ->
 
 
 def make_executor(executor: str, scheduler: str | None, workers: int | None) -> Executor:
-    """Start the executor (connects to / starts the dask cluster)."""
+    """Start the executor (connects to / starts the dask cluster).
+
+    Parameters
+    ----------
+    executor, scheduler, workers
+        As for :func:`check_executor`.
+
+    Returns
+    -------
+    SerialExecutor, ProcessExecutor or DaskExecutor
+        A context manager with ``map(kernel, config, problem, tasks)``.
+    """
     check_executor(executor, scheduler, workers)
     if executor == "processes":
         return ProcessExecutor(workers)
@@ -416,7 +700,8 @@ def _progress_bar(total: int, initial: int, enabled: bool) -> Any:
 def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str = "serial",
               scheduler: str | None = None, workers: int | None = None,
               chunk_size: int | None = None, progress: bool = True,
-              kernel: Kernel | None = None) -> tuple[ChunkResult, dict[str, Any]]:
+              kernel: Kernel | None = None,
+              problem: StudyProblem | None = None) -> tuple[ChunkResult, dict[str, Any]]:
     """Compute every chunk of the sweep not yet in ``out``; return the full result.
 
     Parameters
@@ -429,14 +714,16 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
         dask scheduler address; without it a LocalCluster of ``workers`` processes.
     workers : int, optional
         Worker processes (processes, LocalCluster). Default: the CPU count (dask: <= 4).
-        Not used by serial, nor with a scheduler (that cluster has its own workers).
+        An error with serial or with a scheduler (that cluster has its own workers).
     chunk_size : int, optional
         Runs a chunk; default :func:`default_chunk_size`. A resumed folder keeps its own.
     progress : bool
         Show a tqdm bar (only on a terminal).
     kernel : callable, optional
-        ``kernel(config, runs) -> ChunkResult``; default
+        ``kernel(config, runs, problem) -> ChunkResult``; default
         :func:`stackopt.montecarlo.compute_chunk`. Must be picklable for processes/dask.
+    problem : StudyProblem, optional
+        The game; default :func:`default_problem` (the paper's).
 
     Returns
     -------
@@ -446,8 +733,9 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
         ``chunks``, ``reused``, ``computed``, ``chunk_size``, ``executor``, ``seconds``.
     """
     check_executor(executor, scheduler, workers)
+    problem = default_problem() if problem is None else problem
     path = Path(out)
-    size, resumed = prepare_folder(path, config, chunk_size)
+    size, resumed = prepare_folder(path, config, chunk_size, problem)
     bounds = chunk_bounds(config.runs, size)
     if resumed:
         # Left by a process killed mid-write; never a chunk (one sweep per folder at a time).
@@ -457,12 +745,12 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
     tic = time.perf_counter()
     if todo:
         with make_executor(executor, scheduler, workers) as ex:
-            _write_manifest(path, config, size)
+            _write_manifest(path, config, size, problem)
             _log(path, f"{executor}: {len(todo)} of {len(bounds)} chunks to compute")
             bar = _progress_bar(config.runs, config.runs - sum(b - a for a, b in todo),
                                 progress)
             try:
-                for a, b, res in ex.map(kernel, config, todo):
+                for a, b, res in ex.map(kernel, config, problem, todo):
                     _check_chunk(res, a, b, config, f"kernel result for runs {a}..{b - 1}")
                     save_chunk(path, a, b, res)
                     _log(path, f"wrote chunk {a}-{b}")
@@ -483,7 +771,19 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
 
 
 def runs_csv(config: StudyConfig, res: ChunkResult) -> str:
-    """runs.csv: one row per run x info x tau x truth x policy, floats as exact ``repr``."""
+    """runs.csv: one row per run x info x tau x truth x policy, floats as exact ``repr``.
+
+    Parameters
+    ----------
+    config : StudyConfig
+    res : ChunkResult
+        The runs, in run order.
+
+    Returns
+    -------
+    str
+        Columns ``run, sigma, x0_0 .. x0_7, info, tau, truth, policy, leader_cost``.
+    """
     n = res.x0.shape[1]
     header = ",".join(["run", "sigma", *(f"x0_{j}" for j in range(n)), "info", "tau", "truth",
                        "policy", "leader_cost"])
@@ -499,8 +799,27 @@ def runs_csv(config: StudyConfig, res: ChunkResult) -> str:
 
 
 def write_outputs(config: StudyConfig, res: ChunkResult, out: str | os.PathLike[str],
-                  *, figures: bool = True) -> dict[str, Any]:
-    """Write runs.csv, problem.json, summary.json, the figures and report.md; return summary."""
+                  *, figures: bool = True, problem: StudyProblem | None = None) -> dict[str, Any]:
+    """Write runs.csv, problem.json, summary.json, the figures and report.md.
+
+    Parameters
+    ----------
+    config : StudyConfig
+    res : ChunkResult
+        Every run, in run order.
+    out : path
+        The output folder.
+    figures : bool
+        Draw the PNGs (needs matplotlib).
+    problem : StudyProblem, optional
+        For problem.json; default :func:`default_problem`.
+
+    Returns
+    -------
+    dict
+        The content of summary.json.
+    """
+    problem = default_problem() if problem is None else problem
     path = Path(out)
     axes: dict[str, Any] = {"infos": INFOS, "taus": config.taus, "truths": TRUTHS,
                             "policies": POLICIES}
@@ -508,8 +827,8 @@ def write_outputs(config: StudyConfig, res: ChunkResult, out: str | os.PathLike[
     claims = metrics.check_claims(res.leader_cost, **axes)
     summary = {"config": config.to_dict(), **summary, "claims": claims}
     _write_text(path / "runs.csv", runs_csv(config, res))
-    problem = montecarlo.problem_description(config)
-    _write_text(path / "problem.json", json.dumps(problem, indent=2) + "\n")
+    description = montecarlo.problem_description(config, problem)
+    _write_text(path / "problem.json", json.dumps(description, indent=2) + "\n")
     _write_text(path / "summary.json", json.dumps(summary, indent=2) + "\n")
     pngs: list[str] = []
     if figures:
@@ -525,7 +844,8 @@ def reproduce(out: str | os.PathLike[str], runs: int = 1000, seed: int = 0,
               executor: str = "serial", scheduler: str | None = None,
               workers: int | None = None, chunk_size: int | None = None,
               progress: bool = True, *, taus: Sequence[int] | None = None,
-              kernel: Kernel | None = None, figures: bool = True) -> dict[str, Any]:
+              kernel: Kernel | None = None, figures: bool = True,
+              problem: StudyProblem | None = None) -> dict[str, Any]:
     """Reproduce the paper's Sec. V into ``out`` (the Python API of ``stackopt reproduce``).
 
     Parameters
@@ -534,7 +854,7 @@ def reproduce(out: str | os.PathLike[str], runs: int = 1000, seed: int = 0,
         Output folder; an interrupted call re-run with the same arguments resumes.
     runs, seed : int
         Monte Carlo runs (>= 1) and seed; run ``r`` draws from ``default_rng([seed, r])``.
-    executor, scheduler, workers, chunk_size, progress, kernel
+    executor, scheduler, workers, chunk_size, progress, kernel, problem
         See :func:`run_sweep`.
     taus : sequence of int, optional
         Re-planning periods (each in 1..T); default the paper's (1, 2, 5, 10, 20).
@@ -547,19 +867,27 @@ def reproduce(out: str | os.PathLike[str], runs: int = 1000, seed: int = 0,
         The content of summary.json plus ``"sweep"`` (chunk statistics of this call).
     """
     check_executor(executor, scheduler, workers)
+    problem = default_problem() if problem is None else problem
     config = (StudyConfig(runs=runs, seed=seed) if taus is None
               else StudyConfig(runs=runs, seed=seed, taus=tuple(taus)))
     res, stats = run_sweep(config, out, executor=executor, scheduler=scheduler,
                            workers=workers, chunk_size=chunk_size, progress=progress,
-                           kernel=kernel)
-    summary = write_outputs(config, res, out, figures=figures)
+                           kernel=kernel, problem=problem)
+    summary = write_outputs(config, res, out, figures=figures, problem=problem)
     _log(Path(out), f"outputs written ({stats['computed']} chunks computed, "
                     f"{stats['reused']} reused)")
     return {**summary, "sweep": stats}
 
 
 def reproduce_cli(args: argparse.Namespace) -> None:
-    """``stackopt reproduce``: run :func:`reproduce` from the parsed arguments; print a line."""
+    """``stackopt reproduce``: run :func:`reproduce` from the parsed arguments; print a line.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``out, runs, seed, executor, scheduler, workers`` and optionally ``chunk_size``,
+        ``no_progress``, ``taus``.
+    """
     summary = reproduce(args.out, runs=args.runs, seed=args.seed, executor=args.executor,
                         scheduler=args.scheduler, workers=args.workers,
                         chunk_size=getattr(args, "chunk_size", None),

@@ -176,13 +176,71 @@ def test_each_claim_can_fail(breaker: Callable[[np.ndarray], None], index: int) 
     assert sum(result) >= 4  # the breaker targets its claim, not everything
 
 
-def test_closest_to_minimum_counts_rounding_as_a_tie() -> None:
+def closest(c: np.ndarray) -> dict:
+    return check_claims(c, **AXES)[4]
+
+
+def test_closest_to_minimum_states_a_tie_and_why() -> None:
     c = study()
-    # truth T, OL, tau = 1: Ad equals the true belief up to rounding in every run
+    # truth T, OL, tau = 1: Ad equals the true belief up to rounding in every run (as when
+    # the MMAE's tie-break picks T at t = 0 and never leaves it), so Ad's mean excess is 0
+    # and T's about 1e-13 %: numerically T > Ad, yet no run separates them.
     c[:, 0, 0, 0, 3] = c[:, 0, 0, 0, 0] * (1 - 1e-15)
-    assert verdicts(c)[4]
-    c[:, 0, 0, 0, 3] = c[:, 0, 0, 0, 0] * (1 - 1e-6)  # a real difference
-    assert not verdicts(c)[4]
+    excess = summarize(c, **AXES)["open_loop"]["excess_cost_pct"]["T"]
+    assert excess["Ad"] == 0.0 and 0.0 < excess["T"] < 1e-12
+    claim = closest(c)
+    assert claim["holds"]
+    ev = claim["evidence"]
+    assert f"open_loop truth T: {excess['T']:.4g} % vs best other Ad 0 % (a TIE with Ad)" in ev
+    assert f"Ad's cost equals T's within {TIE_RTOL:g} in all {RUNS} runs under truth T " \
+           "(open_loop)" in ev
+    assert "tie-break picks T at t = 0" in ev and "holds only as a tie" in ev
+    assert ev.count("TIE with") == 1  # the other cells are wins, not ties
+
+
+def test_closest_to_minimum_wins_are_not_called_ties() -> None:
+    ev = closest(study())["evidence"]
+    assert "TIE" not in ev
+    # truth T, OL: T exceeds in 4 runs by 1/0.99 - 1, Ad in the other 6 by 2 %
+    assert f"open_loop truth T: {100 * 4 * (1 / 0.99 - 1) / 10:.4g} % vs best other Ad " \
+           f"{100 * 6 * 0.02 / 10:.4g} %" in ev
+
+
+@pytest.mark.parametrize("factor", [1 - 1e-6, 1 - 1e-12])
+def test_closest_to_minimum_is_strict_beyond_ties(factor: float) -> None:
+    # Ad tied with the true belief in every run but run 3, where it is below it by a real
+    # amount (1e-6 relative, beyond the 1e-9 tie tolerance) or by 1e-12 (within it).
+    c = study()
+    c[:, 0, 0, 0, 3] = c[:, 0, 0, 0, 0] * (1 - 1e-15)   # tied everywhere ...
+    c[3, 0, 0, 0, 3] = c[3, 0, 0, 0, 0] * factor        # ... but in run 3
+    claim = closest(c)
+    if factor < 1 - TIE_RTOL:  # a real win of Ad in one run: T's mean excess is larger
+        assert not claim["holds"]
+        assert "[beaten by Ad]" in claim["evidence"] and "TIE" not in claim["evidence"]
+    else:                      # still within the tie tolerance in every run
+        assert claim["holds"] and "(a TIE with Ad)" in claim["evidence"]
+
+
+def test_a_tie_with_a_fixed_belief_is_stated_without_the_estimator_reason() -> None:
+    c = study()
+    c[:, 1, 0, 2, 1] = 1.0  # FB, truth A: belief I costs exactly what A costs, every run
+    claim = closest(c)
+    assert claim["holds"]
+    assert "feedback truth A: 0 % vs best other I 0 % (a TIE with I)" in claim["evidence"]
+    assert "tie-break" not in claim["evidence"]
+
+
+def test_indifferent_claim_is_checked_at_every_tau() -> None:
+    c = study()
+    c[3, 0, 2, 1, 0] = 0.5  # OL, tau = 5 (not the reference tau): T beats I in run 3
+    claim = check_claims(c, **AXES)[1]
+    assert not claim["holds"]
+    assert "open_loop: I lowest in 100/100/90/100/100 % of runs under truth I " \
+           "[not at tau = 5]" in claim["evidence"]
+    assert "feedback: I lowest in 100/100/100/100/100 %" in claim["evidence"]
+    # a tie with I still counts as I winning
+    c[3, 0, 2, 1, 0] = 1.0
+    assert check_claims(c, **AXES)[1]["holds"]
 
 
 def test_fb_spread_uses_tie_tolerance() -> None:

@@ -16,6 +16,7 @@ from stackopt.estimation import MMAE
 from stackopt.simulate import simulate_periodic
 
 REL = MONTECARLO["fast_vs_naive"]
+PROBLEM = ca.study_problem()
 
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
@@ -123,7 +124,7 @@ def test_config_dict_and_description() -> None:
     d = cfg.to_dict()
     assert json.loads(json.dumps(d)) == d
     assert mc.StudyConfig(**{**d, "taus": tuple(d["taus"])}) == cfg
-    desc = mc.problem_description(cfg)
+    desc = mc.problem_description(cfg, PROBLEM)
     text = json.dumps(desc)
     assert json.loads(text)["study"] == d
     assert set(desc["followers"]) == {"T", "I", "A"}
@@ -149,14 +150,14 @@ def test_sample_run_streams() -> None:
 def short_pair() -> tuple:
     cfg = mc.StudyConfig(runs=6, seed=2, horizon=6, taus=(1, 2, 3, 6))
     runs = list(range(6))
-    return cfg, mc.compute_chunk(cfg, runs), mc.compute_chunk_naive(cfg, runs)
+    return cfg, mc.compute_chunk(cfg, runs, PROBLEM), mc.compute_chunk_naive(cfg, runs, PROBLEM)
 
 
 def test_fast_equals_naive_default_config() -> None:
     # The second code path: simulate_periodic + stackopt.solve with the batch formula.
     cfg = mc.StudyConfig()
-    fast = mc.compute_chunk(cfg, [0, 123])
-    naive = mc.compute_chunk_naive(cfg, [0, 123])
+    fast = mc.compute_chunk(cfg, [0, 123], PROBLEM)
+    naive = mc.compute_chunk_naive(cfg, [0, 123], PROBLEM)
     assert fast.leader_cost.shape == (2, 2, 5, 3, 4)
     np.testing.assert_array_equal(fast.sigma, naive.sigma)
     np.testing.assert_array_equal(fast.x0, naive.x0)
@@ -170,15 +171,15 @@ def test_fast_equals_naive_short_horizon(short_pair: tuple) -> None:
 
 def test_bit_identical_across_chunkings(monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = mc.StudyConfig(runs=10)
-    ten = mc.compute_chunk(cfg, range(10)).leader_cost
-    pair = mc.compute_chunk(cfg, [3, 7]).leader_cost
+    ten = mc.compute_chunk(cfg, range(10), PROBLEM).leader_cost
+    pair = mc.compute_chunk(cfg, [3, 7], PROBLEM).leader_cost
     assert np.array_equal(pair, ten[[3, 7]])
     for r in range(10):
-        assert np.array_equal(mc.compute_chunk(cfg, [r]).leader_cost[0], ten[r])
+        assert np.array_equal(mc.compute_chunk(cfg, [r], PROBLEM).leader_cost[0], ten[r])
     monkeypatch.setattr(mc, "_BLOCK", 3)            # internal blocks split the chunk too
-    assert np.array_equal(mc.compute_chunk(cfg, range(10)).leader_cost, ten)
+    assert np.array_equal(mc.compute_chunk(cfg, range(10), PROBLEM).leader_cost, ten)
     shuffled = [7, 2, 9, 0]
-    assert np.array_equal(mc.compute_chunk(cfg, shuffled).leader_cost, ten[shuffled])
+    assert np.array_equal(mc.compute_chunk(cfg, shuffled, PROBLEM).leader_cost, ten[shuffled])
 
 
 def test_theory_checks_on_the_kernel() -> None:
@@ -188,7 +189,7 @@ def test_theory_checks_on_the_kernel() -> None:
     # problem and the true belief is optimal under both infos and every tau; (3) FB fixed
     # beliefs are time-consistent: identical over tau.
     cfg = mc.StudyConfig(runs=40)
-    cost = mc.compute_chunk(cfg, range(40)).leader_cost
+    cost = mc.compute_chunk(cfg, range(40), PROBLEM).leader_cost
     tol = 1 + MONTECARLO["theory_rel"]
     last = cfg.taus.index(cfg.horizon)
     for c in range(3):
@@ -214,21 +215,48 @@ def test_naive_fb_fixed_is_tau_independent(short_pair: tuple) -> None:
 def test_bad_runs() -> None:
     cfg = mc.StudyConfig(runs=3)
     with pytest.raises(so.GameError, match="run must be >= 0"):
-        mc.compute_chunk(cfg, [-1])
+        mc.compute_chunk(cfg, [-1], PROBLEM)
     with pytest.raises(so.GameError, match="at least one run"):
-        mc.compute_chunk(cfg, [])
+        mc.compute_chunk(cfg, [], PROBLEM)
     with pytest.raises(so.GameError, match=r"run 3 is outside 0..2"):
-        mc.compute_chunk_naive(cfg, [0, 3])
+        mc.compute_chunk_naive(cfg, [0, 3], PROBLEM)
 
 
 def test_problem_registered_for_the_study() -> None:
     assert get("collision_avoidance").extras["horizon"] == mc.StudyConfig().horizon
 
 
+def test_study_problem_plays_the_registered_game() -> None:
+    # The kernel's game (passed in) is the registered problem's, matrix for matrix.
+    ref = get("collision_avoidance").game
+    g = PROBLEM.game(0.5, "A", ref.horizon)
+    for name in ("A", "B_leader", "B_follower"):
+        np.testing.assert_array_equal(getattr(g, name), getattr(ref, name))
+    np.testing.assert_array_equal(g.leader.Q, ref.leader.Q)
+    np.testing.assert_array_equal(g.follower.Q, ref.follower.Q)
+    assert tuple(PROBLEM.models) == mc.TRUTHS
+
+
+def test_study_problem_needs_the_truths_in_order() -> None:
+    import dataclasses
+
+    swapped = {k: PROBLEM.models[k] for k in ("I", "T", "A")}
+    with pytest.raises(so.GameError, match="models must be keyed by T, I, A in that order"):
+        dataclasses.replace(PROBLEM, models=swapped)
+
+
+def test_the_kernel_module_imports_no_problem_definition() -> None:
+    # STYLE's one-way data flow: problems -> library, never the reverse.
+    import inspect
+
+    source = inspect.getsource(mc)
+    assert "import collision_avoidance" not in source and "from .problems" not in source
+
+
 def test_sharp_estimator_underflow_is_harmless() -> None:
     # A tiny temperature drives the wrong models' probabilities below the smallest
     # double: the log-space update keeps ranking them, and the two paths still agree.
     cfg = mc.StudyConfig(runs=3, horizon=6, taus=(1, 3, 6), temperature=1e-3)
-    fast = mc.compute_chunk(cfg, range(3))
-    naive = mc.compute_chunk_naive(cfg, range(3))
+    fast = mc.compute_chunk(cfg, range(3), PROBLEM)
+    naive = mc.compute_chunk_naive(cfg, range(3), PROBLEM)
     assert rel_err(fast.leader_cost, naive.leader_cost) <= REL

@@ -26,9 +26,9 @@ SLOW_CLI = """
 import sys, time
 from stackopt import montecarlo
 real = montecarlo.compute_chunk
-def slow(config, runs):
+def slow(config, runs, problem):
     time.sleep(0.3)
-    return real(config, runs)
+    return real(config, runs, problem)
 montecarlo.compute_chunk = slow
 from stackopt import plotting
 from stackopt.cli import main
@@ -87,10 +87,15 @@ def resume_and_compare(out: Path, before: dict[str, tuple[int, int]],
     after = chunks(out)
     assert len(after) == 8
     assert {k: after[k] for k in before} == before  # the written chunks were not recomputed
-    # the log of both processes: every chunk written exactly once
+    # the log of both processes: no chunk written twice, and the resume wrote every chunk
+    # the interrupted process had not (an interrupt between a chunk's rename and its log
+    # line can drop that one line: the inode check above covers those chunks)
     written = [line.split()[-1] for line in (out / "sweep.log").read_text().splitlines()
                if "wrote chunk" in line]
-    assert sorted(written) == sorted({w for w in written}) and len(written) == 8
+    assert len(written) == len(set(written))
+    missing = {"-".join(str(int(v)) for v in name[6:-4].split("_")) for name in after
+               if name not in before}
+    assert missing <= set(written) and len(missing) == 8 - len(before)
     assert (out / "runs.csv").read_bytes() == uninterrupted
 
 
@@ -130,6 +135,10 @@ def test_reproduce_writes_every_file(tmp_path: Path, uninterrupted: bytes,
     (["--runs", "-3"], "runs must be >= 1, got -3"),
     (["--executor", "spark"], "executor must be one of serial, processes, dask, got 'spark'"),
     (["--workers", "0"], "workers must be >= 1, got 0"),
+    (["--workers", "2"], "workers is only used by the processes and dask executors, got "
+                         "executor 'serial'"),
+    (["--executor", "serial", "--scheduler", "tcp://127.0.0.1:1"],
+     "scheduler is only used by the dask executor, got executor 'serial'"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path: Path, argv: list[str], message: str,
                                          capsys: pytest.CaptureFixture[str]) -> None:
@@ -162,6 +171,24 @@ def test_a_folder_with_another_configuration_exits_2(tmp_path: Path, uninterrupt
     err = capsys.readouterr().err
     assert err.count("\n") == 1
     assert "holds a different configuration (runs: 3 there, 4 asked)" in err
+    assert (out / "runs.csv").read_bytes() == csv
+
+
+def test_a_folder_of_other_code_exits_2(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    # `make run` after an edit of the kernel: the folder's chunks are stale, refuse to reuse
+    out = tmp_path / "stale"
+    assert main(["reproduce", "--out", str(out), "--runs", "3"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["code_version"]["sources_sha256"] = "0" * 64  # computed by other code
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    csv = (out / "runs.csv").read_bytes()
+    capsys.readouterr()
+    assert main(["reproduce", "--out", str(out), "--runs", "3"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and repr(str(out)) in err
+    assert "holds chunks computed by other code" in err and "sources sha256 000000000000" in err
+    assert "use another --out or delete the folder to recompute" in err
     assert (out / "runs.csv").read_bytes() == csv
 
 

@@ -15,15 +15,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stackopt import montecarlo
+import stackopt
+from stackopt import montecarlo, sweep
 from stackopt.exceptions import GameError, StackoptError
-from stackopt.montecarlo import ChunkResult, StudyConfig
+from stackopt.montecarlo import ChunkResult, StudyConfig, StudyProblem
 from stackopt.sweep import (
     CHUNK_DIR,
+    CODE_MODULES,
     _progress_bar,
     chunk_bounds,
     chunk_path,
     default_chunk_size,
+    default_problem,
     reproduce,
     run_sweep,
     runs_csv,
@@ -34,7 +37,8 @@ RUNS = 6
 QUIET = {"progress": False, "figures": False}
 
 
-def fake_kernel(config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
+def fake_kernel(config: StudyConfig, runs: Sequence[int],
+                problem: StudyProblem | None = None) -> ChunkResult:
     """Stand-in kernel: the real sampler, deterministic made-up costs (same signature)."""
     idx = np.asarray(runs, dtype=int)
     draws = [montecarlo.sample_run(config, int(r)) for r in idx]
@@ -47,10 +51,10 @@ def fake_kernel(config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
     return ChunkResult(run=idx, sigma=sigma, x0=x0, leader_cost=cost)
 
 
-def slow_kernel(config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
+def slow_kernel(config: StudyConfig, runs: Sequence[int], problem: StudyProblem) -> ChunkResult:
     """The real kernel, slowed down so that a test can interrupt a sweep mid-way."""
     time.sleep(0.4)
-    return montecarlo.compute_chunk(config, runs)
+    return montecarlo.compute_chunk(config, runs, problem)
 
 
 class Interrupt:
@@ -59,11 +63,12 @@ class Interrupt:
     def __init__(self, after: int) -> None:
         self.after, self.calls = after, 0
 
-    def __call__(self, config: StudyConfig, runs: Sequence[int]) -> ChunkResult:
+    def __call__(self, config: StudyConfig, runs: Sequence[int],
+                 problem: StudyProblem) -> ChunkResult:
         if self.calls == self.after:
             raise KeyboardInterrupt
         self.calls += 1
-        return montecarlo.compute_chunk(config, runs)
+        return montecarlo.compute_chunk(config, runs, problem)
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +120,7 @@ def test_runs_csv_layout_and_exact_floats(tmp_path: Path) -> None:
 def test_serial_matches_the_kernel_and_chunking(tmp_path: Path, serial_csv: bytes) -> None:
     config = StudyConfig(runs=RUNS)
     res, stats = run_sweep(config, tmp_path / "a", chunk_size=5, progress=False)
-    direct = montecarlo.compute_chunk(config, list(range(RUNS)))
+    direct = montecarlo.compute_chunk(config, list(range(RUNS)), default_problem())
     np.testing.assert_array_equal(res.leader_cost, direct.leader_cost)
     np.testing.assert_array_equal(res.run, np.arange(RUNS))
     assert stats["chunks"] == 2 and stats["computed"] == 2
@@ -315,11 +320,78 @@ def test_a_changed_problem_definition_is_refused(tmp_path: Path,
     reproduce(out, runs=2, kernel=fake_kernel, **QUIET)
     real = montecarlo.problem_description
 
-    def changed(config: StudyConfig) -> dict:
-        return {**real(config), "estimator": {"temperature": 2.0}}
+    def changed(config: StudyConfig, problem: StudyProblem) -> dict:
+        return {**real(config, problem), "estimator": {"temperature": 2.0}}
 
     monkeypatch.setattr(montecarlo, "problem_description", changed)
     with pytest.raises(GameError, match="holds results of another problem definition"):
+        reproduce(out, runs=2, kernel=fake_kernel, **QUIET)
+
+
+PROBLEM_MODULE = """
+from stackopt.problems.collision_avoidance import dynamics as _dynamics
+
+
+def dynamics(sigma):
+    return _dynamics(sigma)
+"""
+
+
+def test_chunks_of_other_code_are_refused(tmp_path: Path,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    # A problem whose dynamics live in a module of our own, so that the test can change
+    # the source of a module the numbers depend on, as an edit of the kernel would.
+    import dataclasses
+    import importlib
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    source = tmp_path / "stackopt_test_problem_mod.py"
+    source.write_text(PROBLEM_MODULE)
+    module = importlib.import_module("stackopt_test_problem_mod")
+    problem = dataclasses.replace(default_problem(), dynamics=module.dynamics)
+    out = tmp_path / "cv"
+    reproduce(out, runs=4, chunk_size=2, kernel=fake_kernel, problem=problem, **QUIET)
+    stored = json.loads((out / "manifest.json").read_text())["code_version"]
+    assert stored["modules"] == [*CODE_MODULES, "stackopt_test_problem_mod"]
+    assert stored["stackopt"] == stackopt.__version__
+    # the same code resumes (nothing to recompute)
+    s = reproduce(out, runs=4, kernel=fake_kernel, problem=problem, **QUIET)
+    assert s["sweep"]["computed"] == 0
+    manifest = (out / "manifest.json").read_bytes()
+    csv = (out / "runs.csv").read_bytes()
+    source.write_text(PROBLEM_MODULE + "# a changed line\n")
+    # this process still runs the code it imported: its fingerprint has not changed
+    assert reproduce(out, runs=4, kernel=fake_kernel, problem=problem,
+                     **QUIET)["sweep"]["reused"] == 2
+    # the next process (a fingerprint is taken once per process, of the code it runs)
+    monkeypatch.delitem(sweep._DIGESTS, "stackopt_test_problem_mod")
+    with pytest.raises(GameError) as err:
+        reproduce(out, runs=4, kernel=fake_kernel, problem=problem, **QUIET)
+    message = str(err.value)
+    assert "\n" not in message and repr(str(out)) in message
+    assert "computed by other code" in message and "stackopt_test_problem_mod" in message
+    assert "use another --out or delete the folder" in message
+    assert (out / "manifest.json").read_bytes() == manifest  # nothing touched
+    assert (out / "runs.csv").read_bytes() == csv
+    source.write_text(PROBLEM_MODULE)  # the code it was computed with: resumes again
+    monkeypatch.delitem(sweep._DIGESTS, "stackopt_test_problem_mod")
+    assert reproduce(out, runs=4, kernel=fake_kernel, problem=problem,
+                     **QUIET)["sweep"]["reused"] == 2
+
+
+def test_another_version_or_an_unversioned_folder_is_refused(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "v"
+    reproduce(out, runs=2, kernel=fake_kernel, **QUIET)
+    monkeypatch.setattr(stackopt, "__version__", "99.0")
+    with pytest.raises(GameError, match=r"other code \(stackopt 0\.1\.0 there, 99\.0 now"):
+        reproduce(out, runs=2, kernel=fake_kernel, **QUIET)
+    monkeypatch.undo()
+    # a folder written before code versions were recorded: its chunks' code is unknown
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["code_version"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(GameError, match="no code version recorded there"):
         reproduce(out, runs=2, kernel=fake_kernel, **QUIET)
 
 
@@ -346,6 +418,10 @@ def test_a_folder_that_is_not_a_sweep_is_refused(tmp_path: Path) -> None:
     ({"workers": 0}, "workers must be >= 1, got 0"),
     ({"chunk_size": 0}, "chunk_size must be >= 1, got 0"),
     ({"scheduler": "tcp://127.0.0.1:1"}, "scheduler is only used by the dask executor"),
+    ({"workers": 2}, "workers is only used by the processes and dask executors, got executor "
+                     "'serial'"),
+    ({"executor": "dask", "scheduler": "tcp://127.0.0.1:1", "workers": 2},
+     "workers sizes a dask LocalCluster and is not used with a scheduler"),
 ])
 def test_bad_input_is_one_clear_line(tmp_path: Path, kwargs: dict, message: str) -> None:
     args = {"runs": 3, "progress": False, "kernel": fake_kernel, **kwargs}
