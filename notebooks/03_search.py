@@ -204,3 +204,20 @@ ax.set_xlabel(r"offset of one $\theta$ of $b^1$ from the best pair")
 ax.set_ylabel("J - J(best)")
 ax.legend(fontsize=7, ncol=2)
 ax.set_title("collision avoidance, OL: cost along each belief parameter");
+
+# %% [markdown]
+# ## A strongly unstable game
+#
+# Scalar $A = 3$, $T = 45$, $\tau = 3$, $Q = R = 1$: re-rolling a fixed plan
+# through $x_{t+1} = A x_t + \dots$ would multiply rounding by
+# $3^{45} \approx 3 \cdot 10^{21}$.  The search's objective propagates every
+# state by a stable closed-loop map (the OLSE forward map, the true
+# follower's Riccati feedback), so the value, the gradient and the
+# certificate stay accurate; the found pair never costs more than the truth.
+
+# %%
+unstable = so.LQGame(3.0, 1.0, 1.0, so.QuadraticCost(1.0, 1.0), so.QuadraticCost(1.0, 1.0), 45)
+res_u = S.search(unstable, [2.0], "open_loop", 3, "diagonal", seed=0, n_starts=N_STARTS,
+                 inverse=False)
+print(S.format_table(res_u))
+assert res_u.certificate.passed and res_u.improvement >= 0.0

@@ -159,7 +159,23 @@ class NLPSensitivity:
 
     def active_set(self, w: FloatArray, p: FloatArray, lam_g: FloatArray, lam_x: FloatArray,
                    bounds: tuple[FloatArray, FloatArray, FloatArray, FloatArray]) -> ActiveSet:
-        """Classify constraints and bounds at a solution (see the module docstring)."""
+        """Classify constraints and bounds at a solution (see the module docstring).
+
+        Parameters
+        ----------
+        w, p : ndarray
+            Primal solution and parameters.
+        lam_g, lam_x : ndarray
+            Multipliers of the constraints and of the variable bounds.
+        bounds : tuple of ndarray
+            ``(lbx, ubx, lbg, ubg)``.
+
+        Returns
+        -------
+        ActiveSet
+            Active rows and fixed variables, the degenerate count, and the
+            number of inequalities.
+        """
         lbx, ubx, lbg, ubg = bounds
         _, _, _, _, grad_dm, g_dm = self.blocks(w, p, lam_g)
         grad_f = np.asarray(grad_dm, dtype=float).ravel()
@@ -177,6 +193,22 @@ class NLPSensitivity:
     def vjp(self, w: FloatArray, p: FloatArray, lam_g: FloatArray, active: ActiveSet,
             bar_w: FloatArray) -> FloatArray:
         r""":math:`\bar p = (\partial w / \partial p)^\top \bar w` on the active set ``active``.
+
+        Parameters
+        ----------
+        w, p : ndarray
+            Primal solution and parameters.
+        lam_g : ndarray
+            Constraint multipliers (those of inactive rows are dropped).
+        active : ActiveSet
+            From :meth:`active_set`.
+        bar_w : ndarray, shape (nw,)
+            The adjoint seed :math:`\bar w`.
+
+        Returns
+        -------
+        ndarray, shape (np,)
+            :math:`\bar p`.
 
         Raises
         ------
@@ -420,6 +452,18 @@ class RealizedCostSensitivity:
         r"""The realized cost of ``(b1, b2)`` and (``gradient``) its exact gradient in ``beta``.
 
         ``b2`` is unused when ``tau == T`` (its gradient is then zero).
+
+        Parameters
+        ----------
+        b1, b2 : QuadraticCost
+            The beliefs before and from :math:`\tau`.
+        gradient : bool
+            Also compute the exact gradients in the belief data.
+
+        Returns
+        -------
+        Realized
+            The cost, the gradients (None where none exists, with a reason) and the status.
         """
         if not self.smooth:
             raise GameError("belief_model has follower inequalities: the leader's problem is an "

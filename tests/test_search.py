@@ -18,8 +18,6 @@ from tolerances import SEARCH
 import stackopt as so
 from stackopt.backends import lq
 
-pytestmark = pytest.mark.casadi
-
 #: The paper's b' totals (App. B printed 1390.6, NOTES.md 1390.579; App. C 299.426):
 #: the issue's thresholds.
 APP_B_TARGET = 1390.58
@@ -48,6 +46,7 @@ def app_c_result():
 # The issue's targets on the appendix examples
 # --------------------------------------------------------------------------
 
+@pytest.mark.casadi
 def test_app_b_search_beats_paper_pair(app_b_result) -> None:
     p, res = app_b_result
     assert res.best_cost <= APP_B_TARGET
@@ -62,6 +61,7 @@ def test_app_b_search_beats_paper_pair(app_b_result) -> None:
         100 * (truth.leader_cost - res.best_cost) / truth.leader_cost)
 
 
+@pytest.mark.casadi
 def test_app_c_search_beats_paper_pair(app_c_result) -> None:
     p, res = app_c_result
     assert res.best_cost <= APP_C_TARGET
@@ -71,6 +71,7 @@ def test_app_c_search_beats_paper_pair(app_c_result) -> None:
     assert res.lower_bound is None
 
 
+@pytest.mark.casadi
 def test_search_is_deterministic_under_seed() -> None:
     p = get("appendix_b")
     s = _search()
@@ -85,6 +86,7 @@ def test_search_is_deterministic_under_seed() -> None:
 # Lower bound (OL): bound <= found <= J(b*, b*), and the QP against cvxpy
 # --------------------------------------------------------------------------
 
+@pytest.mark.casadi
 def test_app_b_bound_and_gap(app_b_result) -> None:
     p, res = app_b_result
     lb = res.lower_bound
@@ -95,6 +97,7 @@ def test_app_b_bound_and_gap(app_b_result) -> None:
         (res.true_cost - res.best_cost) / (res.true_cost - lb.value))
 
 
+@pytest.mark.casadi
 def test_bound_without_update_is_the_olse_cost() -> None:
     """tau = T: the best plan announced at 0 IS the OLSE under b* (its definition)."""
     game, _, x0 = random_game(21, 3, 1, 2, 6, 1.1)
@@ -103,12 +106,15 @@ def test_bound_without_update_is_the_olse_cost() -> None:
     assert lb.value == pytest.approx(truth.leader_cost, rel=1e-9)
 
 
+@pytest.mark.casadi
 @settings(max_examples=12, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 2), T=st.integers(3, 5),
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 4), T=st.integers(3, 5),
+       radius=st.sampled_from([0.8, 1.5, 3.0]),
        info=st.sampled_from(["open_loop", "feedback"]), data=st.data())
-def test_bound_le_found_le_truth_random(seed: int, n: int, T: int, info: str,
+def test_bound_le_found_le_truth_random(seed: int, n: int, T: int, radius: float, info: str,
                                         data: st.DataObject) -> None:
-    game, _, x0 = random_game(seed, n, 1, 1, T, 1.2)
+    """n <= 4, stable and unstable A (spectral radius up to 3)."""
+    game, _, x0 = random_game(seed, n, 1, 1, T, radius)
     tau = data.draw(st.integers(1, T - 1))
     s = _search()
     res = s.search(game, x0, info, tau, "diagonal", seed=0, n_starts=2, maxiter=60,
@@ -161,6 +167,7 @@ def _cvxpy_bound(game: so.LQGame, x0: np.ndarray, tau: int) -> float:
     return float(prob.value)
 
 
+@pytest.mark.casadi
 @pytest.mark.qp
 @pytest.mark.parametrize("case", ["appendix_b", "random1", "random2"])
 def test_ol_bound_equals_cvxpy(case: str) -> None:
@@ -203,11 +210,65 @@ def test_finite_family_equals_enumeration(name: str, info: str, tau: int) -> Non
     assert res.certificate.passed
 
 
+def _without_casadi(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make ``import casadi`` fail (None in sys.modules) for this test."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "casadi", None)
+    with pytest.raises(ImportError):
+        import casadi  # noqa: F401
+
+
+@pytest.mark.parametrize("name,info", [("appendix_b", "open_loop"), ("appendix_c", "feedback")])
+def test_finite_search_needs_no_casadi(name: str, info: str,
+                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    _without_casadi(monkeypatch)
+    p = get(name)
+    models = {"truth": p.game.follower, "alt": p.alternative}
+    res = _search().search(p.game, p.x0, info, 3, "finite", models=models)
+    assert res.certificate.passed and res.status == so.Status.OPTIMAL
+    assert "casadi" not in res.certificate.first_path + res.certificate.second_path
+    assert res.certificate.first_path != res.certificate.second_path
+    # The paper's pair (alt, alt) is in the family: the best pair is at most as costly.
+    paper = so.simulate_belief_update(p.game, p.x0, info, p.alternative, p.alternative, 3)
+    assert res.best_cost <= paper.leader_cost * (1 + 1e-12)
+    if info == "open_loop":
+        assert res.lower_bound is not None and res.lower_bound.value <= res.best_cost
+    else:
+        assert res.best_known is None and any("need casadi" in n for n in res.notes)
+
+
+def test_finite_second_path_agrees_and_is_independent() -> None:
+    """The numpy FB second path (App. A form) against simulate_belief_update, several pairs."""
+    p = get("appendix_c")
+    s = _search()
+    for b1, b2 in itertools.product([None, p.alternative, so.QuadraticCost(3.0, 2.0)],
+                                    repeat=2):
+        cost, path = s.finite_second_cost(p.game, p.x0, "feedback", b1, b2, 3)
+        sim = so.simulate_belief_update(p.game, p.x0, "feedback", b1, b2, 3)
+        assert cost == pytest.approx(sim.leader_cost, rel=SEARCH["certificate"])
+        assert "App. A" in path
+
+
+def test_cli_finite_without_casadi(monkeypatch: pytest.MonkeyPatch,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    _without_casadi(monkeypatch)
+    from stackopt.cli import main
+
+    assert main(["search", "appendix_b", "--info", "open_loop", "--tau", "3", "--family",
+                 "finite", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["certificate"]["passed"] and data["lower_bound"] is not None
+    assert data["best_cost"] <= data["true_cost"]
+
+
 # --------------------------------------------------------------------------
 # The certificate can fail
 # --------------------------------------------------------------------------
 
+@pytest.mark.casadi
 def test_corrupted_second_path_fails_certificate() -> None:
+    """Every pair fails: the truth pair is reported (never a failed candidate), status error."""
     p = get("appendix_b")
     s = _search()
 
@@ -220,8 +281,93 @@ def test_corrupted_second_path_fails_certificate() -> None:
     assert not res.certificate.passed
     assert res.certificate.rel_diff > SEARCH["certificate"]
     assert res.status == so.Status.SOLVER_ERROR
+    assert res.b1 is p.game.follower and res.b2 is p.game.follower
+    assert res.best_cost == res.true_cost and res.improvement == 0.0
+    assert any("truth pair is reported" in note for note in res.notes)
 
 
+@pytest.mark.casadi
+def test_failed_candidate_falls_back_to_next_certified_pair() -> None:
+    """The best candidate's second path disagrees: the next certified pair is reported."""
+    p = get("appendix_b")
+    s = _search()
+    calls: list[tuple[so.QuadraticCost, so.QuadraticCost]] = []
+
+    def first_call_corrupted(b1: so.QuadraticCost, b2: so.QuadraticCost) -> float:
+        calls.append((b1, b2))
+        cost = s.simulated_cost(p.game, p.x0, "open_loop", b1, b2, 3)
+        return cost * (1 + 1e-3) if len(calls) == 1 else cost
+
+    with pytest.warns(RuntimeWarning, match="certificate failed for 1 candidate"):
+        res = s.search(p.game, p.x0, "open_loop", 3, n_starts=2, bounds=False,
+                       second_path=first_call_corrupted)
+    rejected = calls[0]
+    assert res.certificate.passed and res.status == so.Status.OPTIMAL
+    assert not (np.array_equal(res.b1.Q, rejected[0].Q) and np.array_equal(res.b2.Q,
+                                                                            rejected[1].Q))
+    # The reported pair is certified, costs what it says, and is the cheapest evaluation
+    # once the rejected one is left out.
+    sim = so.simulate_belief_update(p.game, p.x0, "open_loop", res.b1, res.b2, 3)
+    assert sim.leader_cost == pytest.approx(res.best_cost, rel=SEARCH["certificate"])
+    assert res.best_cost < res.true_cost
+    assert any("best certified pair" in note for note in res.notes)
+
+
+@pytest.mark.casadi
+def test_unstable_game_is_finite_certified_and_improves() -> None:
+    """A = 3, T = 45 (|A|^T ~ 3e21): the closed-loop objective stays accurate."""
+    game = so.LQGame(3.0, 1.0, 1.0, so.QuadraticCost(1.0, 1.0), so.QuadraticCost(1.0, 1.0), 45)
+    x0 = np.array([2.0])
+    res = _search().search(game, x0, "open_loop", 3, "diagonal", seed=0, n_starts=4,
+                           inverse=False)
+    assert np.isfinite(res.best_cost) and np.isfinite(res.true_cost)
+    assert res.certificate.passed and res.status == so.Status.OPTIMAL
+    assert res.improvement >= 0.0
+    # Independent re-checks: the numpy recursion path, and the bound below everything.
+    sim = so.simulate_belief_update(game, x0, "open_loop", res.b1, res.b2, 3)
+    assert sim.leader_cost == pytest.approx(res.best_cost, rel=SEARCH["certificate"])
+    lb = res.lower_bound
+    assert lb is not None and np.isfinite(lb.value)
+    assert lb.value <= res.best_cost + 1e-9 * res.true_cost
+    assert lb.resimulated == pytest.approx(lb.value, rel=SEARCH["bound_resimulated"])
+    # The state never leaves the order of x0: nothing like |A|^T survives.
+    assert res.true_cost < 10 * float(x0 @ x0) * 45
+
+
+@pytest.mark.casadi
+@pytest.mark.parametrize("info", ["open_loop", "feedback"])
+def test_unstable_game_value_and_gradient_match_numpy(info: str) -> None:
+    """A = 3, T = 45: the CasADi value and AD gradient against the numpy path and its FD."""
+    s = _search()
+    game = so.LQGame(3.0, 1.0, 1.0, so.QuadraticCost(1.0, 1.0), so.QuadraticCost(1.0, 1.0), 45)
+    x0 = np.array([2.0])
+    fam = s.DiagonalFamily(game.follower)
+    obj = s._Objective(s._Realized(game, x0, info, 3), fam)
+
+    def numpy_cost(zz: np.ndarray) -> float:
+        return s.simulated_cost(game, x0, info, fam.belief(zz[:2]), fam.belief(zz[2:]), 3)
+
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        z = rng.normal(0.0, 1.5, 4)
+        value, grad = obj(z)
+        assert value == pytest.approx(numpy_cost(z), rel=SEARCH["certificate"])
+        h = 1e-6
+        fd = np.array([(numpy_cost(z + h * e) - numpy_cost(z - h * e)) / (2 * h)
+                       for e in np.eye(4)])
+        np.testing.assert_allclose(grad, fd, rtol=SEARCH["gradient_vs_fd"],
+                                   atol=SEARCH["gradient_vs_fd"] * max(1.0, np.max(np.abs(fd))))
+
+
+@pytest.mark.casadi
+def test_unstable_feedback_game_is_certified() -> None:
+    game = so.LQGame(3.0, 1.0, 1.0, so.QuadraticCost(1.0, 1.0), so.QuadraticCost(1.0, 1.0), 45)
+    res = _search().search(game, [2.0], "feedback", 3, "diagonal", seed=0, n_starts=3,
+                           bounds=False)
+    assert np.isfinite(res.best_cost) and res.certificate.passed and res.improvement >= 0.0
+
+
+@pytest.mark.casadi
 def test_corrupted_sparse_solver_fails_certificate(monkeypatch: pytest.MonkeyPatch) -> None:
     """Corrupt the real second path (the sparse TPBVP solve inside simulate): the check fails."""
     p = get("appendix_b")
@@ -247,6 +393,7 @@ def test_certify_rejects_nan() -> None:
 # Exact gradients, families
 # --------------------------------------------------------------------------
 
+@pytest.mark.casadi
 @pytest.mark.parametrize("info,name", [("open_loop", "appendix_b"), ("feedback", "appendix_c")])
 @pytest.mark.parametrize("family", ["diagonal", "cholesky"])
 def test_exact_gradient_matches_finite_differences_of_numpy_path(info: str, name: str,
@@ -270,6 +417,7 @@ def test_exact_gradient_matches_finite_differences_of_numpy_path(info: str, name
                                atol=SEARCH["gradient_vs_fd"] * np.max(np.abs(fd)))
 
 
+@pytest.mark.casadi
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(["diagonal", "cholesky"]))
 def test_families_are_psd_by_construction(seed: int, family: str) -> None:
@@ -287,6 +435,7 @@ def test_families_are_psd_by_construction(seed: int, family: str) -> None:
     assert np.linalg.eigvalsh(b.R)[0] > 0
 
 
+@pytest.mark.casadi
 def test_user_defined_family_in_search() -> None:
     import casadi as ca
 
@@ -316,6 +465,7 @@ def _numpy_fb_cost(game: so.LQGame, x0: np.ndarray, K1: np.ndarray, K2, tau: int
     return first + rest.leader.total(x2, uL2)
 
 
+@pytest.mark.casadi
 def test_app_c_best_known_and_markov(app_c_result) -> None:
     p, res = app_c_result
     bk, mk = res.best_known, res.markov
@@ -338,6 +488,7 @@ def test_app_c_best_known_and_markov(app_c_result) -> None:
 # Inverse construction
 # --------------------------------------------------------------------------
 
+@pytest.mark.casadi
 @pytest.mark.parametrize("info,name", [("open_loop", "appendix_b"), ("feedback", "appendix_c")])
 def test_inverse_recovers_a_reachable_target(info: str, name: str) -> None:
     s = _search()
@@ -352,6 +503,7 @@ def test_inverse_recovers_a_reachable_target(info: str, name: str) -> None:
     np.testing.assert_allclose(inv.reproduced, target, rtol=1e-5, atol=1e-8)
 
 
+@pytest.mark.casadi
 def test_inverse_of_bound_plan_reports_residual(app_b_result) -> None:
     p, res = app_b_result
     inv = res.inverse
@@ -368,6 +520,7 @@ def test_inverse_of_bound_plan_reports_residual(app_b_result) -> None:
 # Errors and the CLI
 # --------------------------------------------------------------------------
 
+@pytest.mark.casadi
 def test_bad_arguments_raise_named_errors() -> None:
     s = _search()
     p = get("appendix_b")
@@ -384,6 +537,7 @@ def test_bad_arguments_raise_named_errors() -> None:
             p.game.follower))
 
 
+@pytest.mark.casadi
 @pytest.mark.parametrize("argv,target,has_bound", [
     (["appendix_b", "--info", "open_loop", "--tau", "3"], APP_B_TARGET, True),
     (["appendix_c", "--info", "feedback", "--tau", "3"], APP_C_TARGET, False),
@@ -431,6 +585,7 @@ def test_cli_table_and_problem_file(tmp_path: Path, capsys: pytest.CaptureFixtur
 # Convex games (OL) through the casadi backend
 # --------------------------------------------------------------------------
 
+@pytest.mark.casadi
 @pytest.mark.qp
 def test_convex_search_with_leader_bounds_is_certified_by_qp() -> None:
     from stackopt.convex import ConvexGame
@@ -452,6 +607,7 @@ def test_convex_search_with_leader_bounds_is_certified_by_qp() -> None:
     assert res.best_cost <= paper
 
 
+@pytest.mark.casadi
 @pytest.mark.qp
 def test_convex_search_of_an_lq_game_matches_the_lq_search(app_b_result) -> None:
     from stackopt.convex import ConvexGame
@@ -463,6 +619,7 @@ def test_convex_search_of_an_lq_game_matches_the_lq_search(app_b_result) -> None
     assert res.best_cost == pytest.approx(lq_res.best_cost, rel=1e-6)
 
 
+@pytest.mark.casadi
 def test_convex_finite_search_with_constrained_follower() -> None:
     """A belief with input bounds is an MPCC: no independent QP path, the status says so."""
     from stackopt.convex import ConvexGame
@@ -483,6 +640,7 @@ def test_convex_finite_search_with_constrained_follower() -> None:
     assert not res.certificate.passed and res.status == so.Status.OPTIMAL_INACCURATE
 
 
+@pytest.mark.casadi
 @pytest.mark.qp
 def test_cli_convex_problem_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from stackopt.cli import main
@@ -498,3 +656,66 @@ def test_cli_convex_problem_file(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert data["best_cost"] <= data["true_cost"]
     assert main(["search", str(path), "--info", "feedback", "--tau", "3"]) == 2
     assert "open loop only" in capsys.readouterr().err
+
+
+def test_cli_rejects_bad_tau_before_the_progress_bar(capsys: pytest.CaptureFixture[str]) -> None:
+    from stackopt.cli import main
+
+    assert main(["search", "appendix_b", "--info", "open_loop", "--tau", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "tau must be an integer in 1..5" in err
+    assert "search appendix_b" not in err  # the bar's label: it never started
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_matrices_print_on_one_line() -> None:
+    from stackopt.search.report import _fmt_matrix
+
+    s = _search()
+    assert s._fmt_cost(so.QuadraticCost(2.5, 1.0)) == "Q=2.5, R=1"
+    assert _fmt_matrix(np.diag([1.0, 2.0, 0.5])) == "diag(1, 2, 0.5)"
+    full = np.array([[2.0, 0.5], [0.5, 1.25]])
+    text = _fmt_matrix(full)
+    assert "\n" not in text and np.array_equal(np.array(json.loads(text)), full)
+    p = get("collision_avoidance")
+    res = s.search(p.game, p.x0, "open_loop", 1, "finite", models={"truth": p.game.follower},
+                   bounds=False)
+    table = s.format_table(res)
+    b1 = [line for line in table.splitlines() if line.lstrip().startswith("b1 ")]
+    assert len(b1) == 1 and "Q=" in b1[0] and "R=" in b1[0]
+    # Every line of the table is a key and a value: nothing wrapped onto its own line.
+    keys = ("search:", "true pair", "best pair", "J_0", "b1", "b2", "improvement", "pairs",
+            "parameters", "certificate", "note")
+    assert all(line.lstrip().startswith(keys) for line in table.splitlines())
+
+
+@pytest.mark.casadi
+def test_best_pair_on_the_box_is_flagged(capsys: pytest.CaptureFixture[str]) -> None:
+    import casadi as ca
+
+    s = _search()
+    p = get("appendix_b")
+    # A narrow box around the truth: the paper's b' (Q^F = 2, vs 1) lies outside it.
+    fam = s.ParametricFamily(2, lambda th: (ca.exp(th[0]), ca.exp(th[1])),
+                             lower=[-0.05, -0.05], upper=[0.05, 0.05])
+    res = s.search(p.game, p.x0, "open_loop", 3, fam, n_starts=2, bounds=False)
+    assert res.at_bounds > 0
+    assert any("search box" in note for note in res.notes)
+    assert any("search box" in note for note in res.to_dict()["notes"])
+    assert "a wider box may go lower" in s.format_table(res)
+
+
+@pytest.mark.casadi
+def test_uninformative_inverse_is_said_in_words(app_b_result) -> None:
+    import dataclasses
+
+    p, res = app_b_result
+    s = _search()
+    inv = res.inverse
+    assert inv is not None
+    flat = dataclasses.replace(inv, relative_residual=1.0)
+    assert flat.uninformative
+    assert not dataclasses.replace(inv, relative_residual=1e-3).uninformative
+    table = s.format_table(dataclasses.replace(res, inverse=flat))
+    assert "uninformative" in table and "relative 1.000e+00" not in table
+    assert s.format_table(res).count("uninformative") == int(inv.uninformative)

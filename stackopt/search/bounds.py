@@ -1,0 +1,336 @@
+r"""OL lower bound (an exact QP), FB best-known gains (IPOPT) and the Markov check."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..backends.lq import (
+    FEEDBACK,
+    OPEN_LOOP,
+    fse_gains,
+)
+from ..exceptions import GameError
+from ..game import LQGame, QuadraticCost
+from .certificate import simulated_cost
+from .objective import _Realized
+from .results import GainSearch, LowerBound, MarkovCheck
+
+FloatArray = NDArray[np.float64]
+
+# --------------------------------------------------------------------------
+# Lower bound (OL): an exact convex QP
+# --------------------------------------------------------------------------
+
+def ol_bound_qp(game: LQGame, x0: ArrayLike, tau: int
+                ) -> tuple[FloatArray, FloatArray, float, FloatArray, FloatArray]:
+    r"""The OL bound's QP :math:`\min_v v^\top H v + 2 g^\top v + c` and the map to :math:`x_\tau`.
+
+    With the TRUE follower's response :math:`u^F = \hat G v + \hat H x_0` to the
+    whole plan :math:`v` (paper eq. br_ol_lq) the states are affine,
+    :math:`x = a + M v`; after :math:`\tau` the OLSE under :math:`b^\star` from
+    :math:`x_\tau` is optimal (Prop. 1) and its realized cost is a quadratic
+    form :math:`x_\tau^\top W x_\tau`:
+
+    .. math::
+
+        f(v) = \sum_{t<\tau} (a_t + M_t v)^\top Q^L (a_t + M_t v) + v_t^\top R^L v_t
+               + (a_\tau + M_\tau v)^\top W (a_\tau + M_\tau v).
+
+    Parameters
+    ----------
+    game : LQGame
+        The game with the TRUE follower.
+    x0 : array_like, shape (n,)
+        Initial state.
+    tau : int
+        Update time in ``1..T``.
+
+    Returns
+    -------
+    H : ndarray, shape (T m_L, T m_L)
+        The (PSD) Hessian.
+    g : ndarray, shape (T m_L,)
+        The linear term.
+    c : float
+        The constant.
+    a_tau : ndarray, shape (n,)
+        ``x_tau`` under the zero plan.
+    M_tau : ndarray, shape (n, T m_L)
+        ``x_tau = a_tau + M_tau @ v``.
+    """
+    x0v = game.check_x0(x0)
+    T, n, mL = game.horizon, game.n, game.m_leader
+    if isinstance(tau, bool) or not isinstance(tau, (int, np.integer)) or not 1 <= tau <= T:
+        raise GameError(f"tau must be an integer in 1..{T} (T = no update), got {tau!r}")
+    Xa, M = _true_state_maps(game, T)
+    a = Xa @ x0v
+    QL, RL = game.leader.Q, game.leader.R
+    H = np.zeros((mL * T, mL * T))
+    g = np.zeros(mL * T)
+    c = 0.0
+    for t in range(tau):
+        Mt, at = M[t * n:(t + 1) * n], a[t * n:(t + 1) * n]
+        H += Mt.T @ QL @ Mt
+        g += Mt.T @ QL @ at
+        c += float(at @ QL @ at)
+        H[t * mL:(t + 1) * mL, t * mL:(t + 1) * mL] += RL
+    W = game.leader.Q_terminal if tau == T else _olse_cost_form(game.remaining(tau))
+    Mt, at = M[tau * n:(tau + 1) * n], a[tau * n:(tau + 1) * n]
+    H += Mt.T @ W @ Mt
+    g += Mt.T @ W @ at
+    c += float(at @ W @ at)
+    return 0.5 * (H + H.T), g, c, at, Mt
+
+
+def _true_state_maps(game: LQGame, T: int) -> tuple[FloatArray, FloatArray]:
+    r"""States of the TRUE follower's OL response as affine maps: :math:`x = X_a x_0 + M v`.
+
+    The play is linear in ``(x0, v)``: the columns are plays of unit inputs by
+    :func:`~stackopt.backends.lq.follower_play_open_loop`, whose states are
+    propagated under the follower's closed-loop Riccati law (stable), not by
+    re-rolling the plan through :math:`A` (prediction matrices carry
+    :math:`A^t` and lose everything to rounding on an unstable game).
+
+    Returns
+    -------
+    X_a : ndarray, shape (n (T+1), n)
+    M : ndarray, shape (n (T+1), m_L T)
+    """
+    from ..backends.lq import follower_play_open_loop
+
+    n, mL = game.n, game.m_leader
+    args = (game.A, game.B_leader, game.B_follower, game.follower)
+    M = np.empty((n * (T + 1), mL * T))
+    Xa = np.empty((n * (T + 1), n))
+    zero_x, zero_u = np.zeros(n), np.zeros((T, mL))
+    for k in range(mL * T):
+        u = np.zeros(mL * T)
+        u[k] = 1.0
+        M[:, k] = follower_play_open_loop(*args, u.reshape(T, mL), zero_x).x.reshape(-1)
+    for k in range(n):
+        Xa[:, k] = follower_play_open_loop(*args, zero_u, np.eye(n)[k]).x.reshape(-1)
+    return Xa, M
+
+
+def _olse_cost_form(game: LQGame) -> FloatArray:
+    r""":math:`W` with realized :math:`J^L_{0:T}(b^\star, x) = x^\top W x` (OLSE vs true BR).
+
+    Linear in :math:`x`: :math:`W = \sum_t X_t^\top Q^L X_t + U_t^\top R^L U_t
+    + X_T^\top Q^L_T X_T` from the plays of the unit initial states by
+    :func:`~stackopt.backends.lq.solve_lq` (closed-loop states).
+    """
+    from ..backends.lq import solve_lq
+
+    n = game.n
+    W = np.zeros((n, n))
+    X, U = [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for k in range(n):
+            r = solve_lq(game, np.eye(n)[k], info=OPEN_LOOP)
+            X.append(r.x)
+            U.append(r.u_leader)
+    Xs, Us = np.stack(X, axis=-1), np.stack(U, axis=-1)  # (T+1, n, n), (T, mL, n)
+    for t in range(game.horizon):
+        W += Xs[t].T @ game.leader.Q @ Xs[t] + Us[t].T @ game.leader.R @ Us[t]
+    W += Xs[-1].T @ game.leader.Q_terminal @ Xs[-1]
+    return 0.5 * (W + W.T)
+
+
+def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
+    r"""The least realized leader cost of ANY OL strategy with an update at :math:`\tau`.
+
+    Any plan :math:`v` announced at 0 (the true follower responds to all of
+    it), then the OLSE under :math:`b^\star` from :math:`x_\tau` (optimal there
+    by Prop. 1).  Every belief pair is such a strategy, so the value bounds the
+    search from below.  The QP of :func:`ol_bound_qp` is convex (its Hessian is
+    a sum of PSD terms); it is solved exactly by least squares (the tail of the
+    plan may leave free directions: the minimum-norm minimizer is returned).
+
+    Parameters
+    ----------
+    game, x0
+        As in :func:`ol_bound_qp`.
+    tau : int
+        Update time in ``1..T`` (``T``: the bound is the OLSE cost under :math:`b^\star`).
+
+    Returns
+    -------
+    LowerBound
+        The value, the optimal first plan, the state it leads to at :math:`\tau`,
+        the value re-played through independent numpy pieces, and the Hessian rank.
+    """
+    from ..solving import solve
+
+    x0v = game.check_x0(x0)
+    H, g, c, a_tau, M_tau = ol_bound_qp(game, x0v, tau)
+    v, *_ = np.linalg.lstsq(H, -g, rcond=None)
+    value = float(v @ H @ v + 2.0 * g @ v + c)
+    rank = int(np.linalg.matrix_rank(H))
+    T, mL = game.horizon, game.m_leader
+    plan: FloatArray = np.asarray(v, dtype=float).reshape(T, mL)
+    x_tau = a_tau + M_tau @ v
+    # Re-play with the independent numpy pieces: the Riccati BR (closed-loop states), solve().
+    from ..backends.lq import follower_play_open_loop
+
+    x = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower, plan,
+                                x0v).x
+    first = game.leader.segment(x, plan, 0, tau)
+    if tau == game.horizon:
+        resim = first
+    else:
+        second = solve(game.remaining(tau), x[tau], info=OPEN_LOOP)
+        resim = first + second.leader_cost
+    return LowerBound(value=value, plan=plan, x_tau=x_tau, resimulated=float(resim),
+                      hessian_rank=rank)
+
+
+# --------------------------------------------------------------------------
+# FB: best-known gains (IPOPT) and the Markov-perfectness check
+# --------------------------------------------------------------------------
+
+def _gain_nlp(realized: _Realized, split: bool, starts: list[FloatArray]
+              ) -> tuple[float, FloatArray, list[str]]:
+    """Minimize the realized FB cost over gains with IPOPT from several starts."""
+    ca, g = realized.ca, realized.game
+    T, tau, mL, n = g.horizon, realized.tau, g.m_leader, g.n
+    k1 = T * mL * n
+    k2 = (T - tau) * mL * n if split else 0
+    z = ca.SX.sym("K", k1 + k2)
+
+    def gains(vec: Any, count: int) -> list[Any]:
+        return [ca.reshape(vec[t * mL * n:(t + 1) * mL * n], mL, n) for t in range(count)]
+
+    K1 = gains(z[:k1], T)
+    if split:
+        K2 = gains(z[k1:], T - tau)
+        first, second = realized.play(K1, lambda _x: K2)
+        J = first + second
+    else:
+        J, _ = realized.segment(K1, ca.DM(realized.x0), T)
+    solver = ca.nlpsol("gains", "ipopt", {"x": z, "f": J},
+                       {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                        "ipopt.max_iter": 500, "ipopt.tol": 1e-10})
+    value = ca.Function("J", [z], [J])
+    best_cost, best_z, statuses = math.inf, starts[0], []
+    for z0 in starts:
+        sol = solver(x0=z0)
+        statuses.append(str(solver.stats()["return_status"]))
+        zs = np.array(sol["x"], dtype=float).reshape(-1)
+        cost = float(value(zs))
+        if np.isfinite(cost) and cost < best_cost:
+            best_cost, best_z = cost, zs
+    return best_cost, best_z, statuses
+
+
+def _gain_vector(K: FloatArray) -> FloatArray:
+    # CasADi reshapes column-major: store each gain (m_L x n) column-major.
+    return np.concatenate([k.reshape(-1, order="F") for k in K] + [np.zeros(0)])
+
+
+def _gain_array(vec: FloatArray, count: int, mL: int, n: int) -> FloatArray:
+    return np.stack([vec[t * mL * n:(t + 1) * mL * n].reshape(mL, n, order="F")
+                     for t in range(count)])
+
+
+def _perturbed(rng: np.random.Generator, vec: FloatArray) -> FloatArray:
+    return vec + rng.normal(0.0, 1.0, vec.shape) * (0.3 * np.abs(vec) + 0.05)
+
+
+def fb_best_gains(game: LQGame, x0: ArrayLike, tau: int, *, seed: int = 0, n_starts: int = 4,
+                  extra_starts: Sequence[tuple[QuadraticCost, QuadraticCost]] = ()
+                  ) -> GainSearch:
+    r"""Best-known FB leader gains with an update at :math:`\tau` (local NLP, NOT a bound).
+
+    Decision variables: the gains :math:`K^1_{0:T-1}` announced at 0 (the true
+    follower responds to all of them, so the never-played tail matters) and
+    :math:`K^2_{\tau:T-1}` announced at :math:`\tau`; objective: the realized
+    :math:`J^L_{0:\tau-1} + J^L_{\tau:T}`.  IPOPT from the FSE under
+    :math:`b^\star`, from the FSE gains of every pair in ``extra_starts`` (so
+    the result is never worse than a belief pair found by :func:`search`), and
+    from seeded random perturbations.
+
+    Parameters
+    ----------
+    game, x0, tau
+        As in :func:`ol_bound_qp`.
+    seed : int
+        Seed of the random perturbation starts.
+    n_starts : int
+        Starts: the FSE under :math:`b^\star` and ``n_starts - 1`` perturbations
+        (plus one per ``extra_starts`` pair).
+    extra_starts : sequence of (QuadraticCost, QuadraticCost)
+        Belief pairs whose FSE gains are also starts.
+
+    Returns
+    -------
+    GainSearch
+        The best realized cost found, its two gain sequences and the IPOPT statuses.
+    """
+    realized = _Realized(game, np.asarray(x0, dtype=float).reshape(-1), FEEDBACK, tau)
+    T, mL, n = game.horizon, game.m_leader, game.n
+    rng = np.random.default_rng(seed)
+
+    def start_of(b1: QuadraticCost | None, b2: QuadraticCost | None) -> FloatArray:
+        K1, _ = fse_gains(game, b1)
+        K2, _ = fse_gains(game.remaining(tau), b2) if tau < T else (np.zeros((0, mL, n)), None)
+        return np.concatenate([_gain_vector(K1), _gain_vector(K2)])
+
+    base = start_of(None, None)
+    starts = [base] + [start_of(p, q) for p, q in extra_starts]
+    starts += [_perturbed(rng, base) for _ in range(max(0, n_starts - 1))]
+    cost, z, statuses = _gain_nlp(realized, tau < T, starts)
+    k1 = T * mL * n
+    return GainSearch(cost=cost, K_first=_gain_array(z[:k1], T, mL, n),
+                      K_second=_gain_array(z[k1:], T - tau, mL, n) if tau < T else None,
+                      starts=len(starts), statuses=statuses)
+
+
+def markov_perfect_check(game: LQGame, x0: ArrayLike, *, seed: int = 0, n_starts: int = 4,
+                         rtol: float = 1e-8) -> MarkovCheck:
+    r"""Def. 3 at :math:`t = 0`: the FSE under :math:`b^\star` against all gain sequences.
+
+    .. math::
+
+        \text{miss} = J^L_{0:T}(K^{L\star}, b^\star(K^{L\star}))
+          - \min_{K^L_{0:T-1}} J^L_{0:T}(K^L, b^\star(K^L)),
+
+    the minimum by IPOPT (multi-start, local): a positive miss proves the FSE
+    is not Markov perfect (a gain sequence that does better is exhibited);
+    a zero miss is evidence, not proof, of Markov perfectness.
+
+    Parameters
+    ----------
+    game, x0
+        As in :func:`ol_bound_qp`.
+    seed : int
+        Seed of the perturbed starts.
+    n_starts : int
+        IPOPT starts (the FSE gains and ``n_starts - 1`` perturbations).
+    rtol : float
+        Relative miss below which the FSE counts as Markov perfect.
+
+    Returns
+    -------
+    MarkovCheck
+        The FSE cost, the best cost found, the miss and the verdict.
+    """
+    T, mL, n = game.horizon, game.m_leader, game.n
+    realized = _Realized(game, np.asarray(x0, dtype=float).reshape(-1), FEEDBACK, T)
+    rng = np.random.default_rng(seed)
+    base = _gain_vector(fse_gains(game)[0])
+    starts = [base] + [_perturbed(rng, base) for _ in range(max(0, n_starts - 1))]
+    best, z, statuses = _gain_nlp(realized, False, starts)
+    fse_cost = simulated_cost(game, realized.x0, FEEDBACK, None, None, T)
+    miss = fse_cost - best
+    gains = GainSearch(cost=best, K_first=_gain_array(z, T, mL, n), K_second=None,
+                       starts=len(starts), statuses=statuses)
+    return MarkovCheck(fse_cost=fse_cost, best_cost=best, miss=miss,
+                       markov_perfect=bool(miss <= rtol * max(1.0, abs(fse_cost))),
+                       gains=gains)
