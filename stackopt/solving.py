@@ -77,7 +77,7 @@ def solve(game: Any, x0: ArrayLike, info: str = "open_loop", backend: str | Back
             installed = ", ".join(available_backends())
             hint = f"; no installed backend accepts it (installed: {installed})"
         raise GameError(
-            f"backend {impl.name!r} cannot solve a {type(game).__name__} with "
+            f"backend {impl.name!r} cannot solve this {type(game).__name__} with "
             f"info={info!r}{hint}"
         )
     return impl.solve(game, x0, info=info, belief=belief, **options)
