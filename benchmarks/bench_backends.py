@@ -37,7 +37,7 @@ from stackopt.convex import ConvexGame, PlayerModel
 SIZES = (2, 8)
 HORIZONS = (20, 100)
 RADIUS = 1.02
-COLD_REPEATS = 3
+COLD_REPEATS = 5  # medians of 5: a 2-core machine shared with other jobs is noisy
 
 
 def make_case(n: int, T: int, constrained: bool) -> tuple[Any, Any, so.LQGame, list[np.ndarray]]:

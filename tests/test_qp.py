@@ -198,6 +198,107 @@ def test_tiny_controls_at_active_bounds_are_exact() -> None:
     assert rel_err(res.u_leader, ref) <= QP["vs_independent_rel"]
 
 
+# --------------------------------------------------------------------------
+# Re-solve speed-ups: screening pass, Schur-complement polish, skipped assignments
+# --------------------------------------------------------------------------
+
+def bounded_case(seed: int, n: int = 4, T: int = 12) -> tuple[Any, ...]:
+    """(game, belief, x0, lim, the game with binding leader bounds |u^L| <= lim)."""
+    game, belief, x0 = random_game(seed, n, 1, 1, T, 1.1)
+    lim = 0.5 * float(np.max(np.abs(so.solve(game, x0, belief=belief).u_leader)))
+    return game, belief, x0, lim, ConvexGame.from_lq(game, leader=dict(u_lower=[-lim],
+                                                                       u_upper=[lim]))
+
+
+def test_resolves_of_bounded_games_stay_exact_through_the_schur_polish() -> None:
+    # Two games of one structure (the cached problem gets all-new data), each
+    # re-solved from several x0: the later polishes go through the Schur
+    # complement; every plan must match scipy's BVLS on the condensed problem.
+    qp.clear_cache()
+    for seed in (3, 4):
+        game, belief, x0, lim, limited = bounded_case(seed)
+        bel = PlayerModel.from_quadratic(belief, "follower")
+        rng = np.random.default_rng(seed)
+        for k, x in enumerate([x0] + [x0 + 0.8 * rng.standard_normal(x0.size)
+                                      for _ in range(5)]):
+            res = so.solve(limited, x, backend="qp", belief=bel)
+            assert res.status.ok and res.stats.extra["polished"]
+            assert res.stats.extra["cached"] == (seed == 4 or k > 0)
+            assert not res.stats.extra["screening_fallback"]
+            assert np.max(np.abs(res.u_leader)) <= lim * (1 + 1e-9)
+            ref = leader_box_plan(game, belief, x, -lim, lim)
+            assert rel_err(res.u_leader, ref) <= QP["vs_independent_rel"]
+    schurs = [s.schur.get("polish") for s in qp._SYSTEMS.values()]
+    assert len(schurs) == 2 and all(isinstance(s, qp.SchurPolish) for s in schurs)
+
+
+def test_schur_polish_equals_a_dense_kkt_solve() -> None:
+    game, belief, x0, lim, limited = bounded_case(5, n=3, T=6)
+    bel = PlayerModel.from_quadratic(belief, "follower")
+    system = qp.leader_system(qp.Dynamics.of(limited), limited.leader, bel, x0)
+    schur = qp.SchurPolish.of(system)
+    assert schur is not None
+    P, E, G = (M.toarray() for M in (system.P, system.E, system.G))
+    nz, nE = P.shape[0], E.shape[0]
+    rng = np.random.default_rng(0)
+    # Rows 2t and 2t+1 are the lower and upper bound of u^L_t: pick at most one per step.
+    for _ in range(6):
+        active = np.zeros(G.shape[0], dtype=bool)
+        steps = np.flatnonzero(rng.random(6) < 0.5)
+        active[2 * steps + rng.integers(0, 2, steps.size)] = True
+        GA = G[active]
+        K = np.block([[P, E.T, GA.T], [E, np.zeros((nE, nE + GA.shape[0]))],
+                      [GA, np.zeros((GA.shape[0], nE + GA.shape[0]))]])
+        ref = np.linalg.solve(K, np.concatenate([np.zeros(nz), system.e, system.h[active]]))
+        solved = schur.solve(qp.QPSystem(system.P, system.E, system.e, system.G, system.h,
+                                         system.offsets), active)
+        assert solved is not None
+        z, mu = solved
+        assert rel_err(z, ref[:nz]) <= 1e-9
+        if mu.size:
+            assert rel_err(mu, ref[nz + nE:]) <= 1e-9
+    both = np.zeros(G.shape[0], dtype=bool)
+    both[[0, 1]] = True  # both bounds of u^L_0: dependent rows, left to the direct LU
+    assert schur.solve(system, both) is None
+
+
+def test_screening_pass_is_loose_and_a_failed_polish_falls_back_to_full_tolerances() -> None:
+    game, belief, x0, lim, limited = bounded_case(6)
+    bel = PlayerModel.from_quadratic(belief, "follower")
+    ref = leader_box_plan(game, belief, x0, -lim, lim)
+    qp.clear_cache()
+    calls: list[dict[str, Any]] = []
+    solve = cp.Problem.solve
+
+    def spy(problem: Any, *args: Any, **kwargs: Any) -> Any:
+        calls.append(kwargs)
+        return solve(problem, *args, **kwargs)
+
+    real_polish = qp.polish_system
+    refused: list[int] = []
+
+    def refuse_once(system: Any, z: np.ndarray) -> np.ndarray | None:
+        if not refused:
+            refused.append(1)
+            return None
+        return real_polish(system, z)
+
+    with mock.patch.object(cp.Problem, "solve", autospec=True, side_effect=spy):
+        plain = so.solve(limited, x0, backend="qp", belief=bel)
+        assert [c.get("iterative_refinement_enable", True) for c in calls] == [False]
+        assert calls[0]["tol_feas"] == qp.SCREENING_SOLVER_OPTIONS["tol_feas"]
+        with mock.patch.object(qp, "polish_system", refuse_once):
+            fallback = so.solve(limited, x0, backend="qp", belief=bel)
+    assert not plain.stats.extra["screening_fallback"]
+    # The second solve: screening, its polish refused, then the full settings.
+    assert [c.get("iterative_refinement_enable", True) for c in calls[1:]] == [False, True]
+    assert calls[2]["tol_feas"] == qp.DEFAULT_SOLVER_OPTIONS["tol_feas"]
+    assert fallback.stats.extra["screening_fallback"] and fallback.stats.extra["polished"]
+    for res in (plain, fallback):
+        assert res.status.ok
+        assert rel_err(res.u_leader, ref) <= QP["vs_independent_rel"]
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_leader_state_rows_active_satisfy_kkt(seed: int) -> None:
     # C_x x_t + C_u u^L_t <= d binding: KKT of the condensed QP checked in numpy.  The
@@ -527,7 +628,7 @@ def test_bad_input_raises_game_error_naming_the_culprit() -> None:
     general = PlayerModel(stage_cost=lambda x, uL, uF, t: 0.0, terminal_cost=lambda x: 0.0)
     nonquad = convex.with_leader(general)
     assert not backend.accepts(nonquad, "open_loop")
-    with pytest.raises(so.GameError, match="cannot solve a ConvexGame"):
+    with pytest.raises(so.GameError, match="cannot solve this ConvexGame"):
         so.solve(nonquad, x0, backend="qp")
     with pytest.raises(so.GameError, match="quadratic players"):
         backend.solve(nonquad, x0, info="open_loop")

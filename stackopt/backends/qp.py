@@ -42,7 +42,12 @@ set (:func:`polish_system`: a sparse KKT solve, with a few active-set
 corrections if needed, kept only if feasible, with multipliers of the right
 sign and not worse), which makes active bounds exact even when the controls
 are tiny at the scale of the states (where an interior-point method with
-absolute tolerances cannot resolve them).
+absolute tolerances cannot resolve them).  Since the polish then decides the
+answer, such QPs are first solved by a cheaper screening pass
+(:data:`SCREENING_SOLVER_OPTIONS`) that only has to find the active set; the
+full-tolerance solve runs only when that pass or its polish fails.  Re-solves
+of the same system polish by a Schur complement on a factorization kept
+across calls (:class:`SchurPolish`) instead of one sparse LU per active set.
 
 The reported ``u_follower`` is the TRUE follower's best response to the
 leader's plan: the closed-form Riccati response for an unconstrained
@@ -103,6 +108,21 @@ DEFAULT_SOLVER_OPTIONS: dict[str, Any] = {
     "static_regularization_constant": 1e-7,
 }
 
+#: Clarabel settings of the screening pass, used on top of
+#: :data:`DEFAULT_SOLVER_OPTIONS` when the exact active-set polish follows (a
+#: constrained QP with ``polish=True``): the interior-point method then only has
+#: to identify the active set, so its default 1e-8 tolerances without iterative
+#: refinement of the KKT solves suffice; this about halves Clarabel's time.  The
+#: polish is verified (feasible, multipliers of the right sign, not worse); if the
+#: screening status is not ``optimal`` or the polish does not verify, the QP is
+#: solved again at the full settings, so accuracy never depends on the looser pass.
+SCREENING_SOLVER_OPTIONS: dict[str, Any] = {
+    "tol_gap_abs": 1e-8,
+    "tol_gap_rel": 1e-8,
+    "tol_feas": 1e-8,
+    "iterative_refinement_enable": False,
+}
+
 #: How many compiled problems are kept (least recently used dropped first).
 CACHE_SIZE = 32
 
@@ -111,6 +131,17 @@ CACHE_SIZE = 32
 #: horizon take megabytes.
 SYSTEM_CACHE_SIZE = 8
 FACTORS_PER_SYSTEM = 2
+
+#: Polish of a re-used system by the Schur complement on its active rows (see
+#: :class:`SchurPolish`) only while the cached columns
+#: :math:`K_0^{-1} [G^\top; 0]` (restricted to z) have at most this many entries
+#: (8 MB; at most SYSTEM_CACHE_SIZE systems are kept); larger systems keep one
+#: sparse LU per active set.
+SCHUR_MAX_ENTRIES = 2**20
+
+#: Below this ratio of Cholesky pivots of the Schur complement (condition about
+#: 1e12 or worse) the active set is solved by the direct LU instead.
+SCHUR_MIN_PIVOT = 1e-6
 
 #: A row counts as active in the follower's KKT check when its slack is below
 #: this, relative to the scale of the row's data.
@@ -356,6 +387,11 @@ class QPSystem:
     factors : dict
         Sparse LU factors of the KKT matrices already met, by active set
         (re-solves of the same system reuse them).
+    schur : dict
+        ``"polish"``: the :class:`SchurPolish` of a re-used system (or None when
+        it does not apply), shared like ``factors``.
+    base_solution : ndarray or None
+        :math:`z` of the equality-only QP for this right-hand side (per instance).
     """
 
     P: Any
@@ -365,12 +401,15 @@ class QPSystem:
     h: FloatArray
     offsets: dict[str, slice]
     factors: dict[bytes, Any] = field(default_factory=dict)
+    schur: dict[str, Any] = field(default_factory=dict)
+    base_solution: FloatArray | None = None
 
     def with_x0(self, x0: FloatArray) -> QPSystem:
         """The same system from another initial state (factors shared)."""
         e = self.e.copy()
         e[:x0.size] = x0
-        return QPSystem(self.P, self.E, e, self.G, self.h, self.offsets, self.factors)
+        return QPSystem(self.P, self.E, e, self.G, self.h, self.offsets, self.factors,
+                        self.schur)
 
 
 class _Triplets:
@@ -534,6 +573,103 @@ def follower_system(dyn: Dynamics, follower: PlayerModel, u_leader: FloatArray,
                           offsets)
 
 
+class SchurPolish:
+    r"""Equality-constrained solves of one system by a Schur complement on the active rows.
+
+    With :math:`K_0 = [[P, E^\top], [E, 0]]` (factorized once) and
+    :math:`\hat G = [G, 0]`, the KKT system of the active set :math:`\mathcal A`,
+    :math:`[[K_0, \hat G_{\mathcal A}^\top], [\hat G_{\mathcal A}, 0]]`, is solved as
+
+    .. math::
+
+        w_0 = K_0^{-1} [0; e],\quad W = K_0^{-1} \hat G^\top,\quad
+        (\hat G_{\mathcal A} W_{\mathcal A})\, \mu = \hat G_{\mathcal A} w_0 - h_{\mathcal A},
+        \quad z = w_0 - W_{\mathcal A} \mu,
+
+    a dense :math:`|\mathcal A| \times |\mathcal A|` solve (the Schur
+    complement is symmetric positive definite for independent active rows).
+    The columns of W (their z part) are computed on first use and kept, so a
+    re-solve from a new :math:`x_0` with a new active set costs one
+    back-substitution plus the columns of rows never active before, instead of a
+    new sparse LU of the whole KKT matrix.  Exact linear algebra: the same
+    solution as the direct LU of :func:`_equality_qp` up to rounding.
+    """
+
+    def __init__(self, system: QPSystem, lu: Any) -> None:
+        self.lu = lu
+        self.nz = system.P.shape[0]
+        self.size = self.nz + system.E.shape[0]
+        self.G = system.G.tocsr()
+        self.columns = np.empty((self.nz, self.G.shape[0]))
+        self.known = np.zeros(self.G.shape[0], dtype=bool)
+
+    @classmethod
+    def of(cls, system: QPSystem) -> SchurPolish | None:
+        """Factorize :math:`K_0` of ``system``; None if too large or singular."""
+        import scipy.sparse
+        import scipy.sparse.linalg
+
+        if system.P.shape[0] * system.G.shape[0] > SCHUR_MAX_ENTRIES:
+            return None
+        K0 = scipy.sparse.bmat([[system.P, system.E.T], [system.E, None]], format="csc")
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", scipy.sparse.linalg.MatrixRankWarning)
+                return cls(system, scipy.sparse.linalg.splu(K0))
+        except RuntimeError:  # singular K0 (dependent equality rows): keep the direct LU
+            return None
+
+    def solve(self, system: QPSystem, active: NDArray[np.bool_]
+              ) -> tuple[FloatArray, FloatArray] | None:
+        """(z, multipliers of the active rows), or None for a doubtful Schur complement.
+
+        None when it is singular or ill-conditioned (Cholesky pivot ratio below
+        :data:`SCHUR_MIN_PIVOT`); the caller then factorizes the KKT matrix directly.
+        """
+        import scipy.linalg
+
+        if system.base_solution is None:
+            w0 = self.lu.solve(np.concatenate([np.zeros(self.nz), system.e]))
+            system.base_solution = w0[:self.nz]
+        z0 = system.base_solution
+        rows = np.flatnonzero(active)
+        if rows.size == 0:
+            return z0.copy(), np.zeros(0)
+        new = rows[~self.known[rows]]
+        if new.size:
+            rhs = np.zeros((self.size, new.size))
+            rhs[:self.nz] = self.G[new].T.toarray()
+            self.columns[:, new] = self.lu.solve(rhs)[:self.nz]
+            self.known[new] = True
+        W = self.columns[:, rows]
+        GA = self.G[rows]
+        S = GA @ W
+        try:
+            factor = scipy.linalg.cho_factor(0.5 * (S + S.T))
+        except np.linalg.LinAlgError:  # dependent active rows: a degenerate active set
+            return None
+        pivots = np.abs(np.diag(factor[0]))
+        if pivots.min() <= SCHUR_MIN_PIVOT * pivots.max():
+            return None  # nearly dependent rows: leave it to the direct LU
+        mu = scipy.linalg.cho_solve(factor, GA @ z0 - system.h[rows])
+        z = z0 - W @ mu
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(mu))):
+            return None
+        return z, mu
+
+
+def _schur_polish(system: QPSystem) -> SchurPolish | None:
+    """The system's :class:`SchurPolish`, built once it is re-used (one LU met before).
+
+    A system polished only once keeps the single direct LU of its active set
+    (what a first solve costs); from the second active set on, factorizing
+    :math:`K_0` once is cheaper than one LU per active set.
+    """
+    if "polish" not in system.schur and system.factors:
+        system.schur["polish"] = SchurPolish.of(system)
+    return system.schur.get("polish")
+
+
 def _equality_qp(system: QPSystem, active: NDArray[np.bool_]
                  ) -> tuple[FloatArray, FloatArray] | None:
     """Solve the QP with the rows ``active`` of G as equalities: (z, their multipliers)."""
@@ -543,6 +679,11 @@ def _equality_qp(system: QPSystem, active: NDArray[np.bool_]
     nE, nz = system.E.shape[0], system.P.shape[0]
     key = np.packbits(active).tobytes() + active.size.to_bytes(8, "little")
     if key not in system.factors:
+        schur = _schur_polish(system)
+        solved = None if schur is None else schur.solve(system, active)
+        if solved is not None:
+            return solved
+        # The direct LU: a system's first active set, or a doubtful Schur complement.
         GA = system.G[np.flatnonzero(active)]
         K = scipy.sparse.bmat([[system.P, system.E.T, GA.T], [system.E, None, None],
                                [GA, None, None]], format="csc")
@@ -565,8 +706,11 @@ def _equality_qp(system: QPSystem, active: NDArray[np.bool_]
 
 
 def _active_set_loop(system: QPSystem, active: NDArray[np.bool_],
-                     tol: float) -> FloatArray | None:
-    """Primal active-set corrections from ``active``: the verified solution, or None."""
+                     tol: FloatArray) -> FloatArray | None:
+    r"""Primal active-set corrections from ``active``: the verified solution, or None.
+
+    ``tol``: the violation each row of :math:`G z \le h` may show, per row.
+    """
     for _ in range(POLISH_ITERATIONS):
         solved = _equality_qp(system, active)
         if solved is None:
@@ -640,13 +784,19 @@ def polish_system(system: QPSystem, z: FloatArray) -> FloatArray | None:
     """
     if system.G.shape[0] == 0:
         return None
-    scale = 1.0 + np.abs(system.h) + abs(system.G) @ np.abs(z)
+    row_scale = np.abs(system.h) + abs(system.G) @ np.abs(z)
+    scale = 1.0 + row_scale
     tol = 1e-9 * float(scale.max())
+    # Violations are judged per row, relative to the row's own size (with a
+    # floor of 1e-15 of the largest): one absolute tolerance would accept a
+    # point outside a box much smaller than it (bounds ~1e-10 on the controls of
+    # a unit-scale state).
+    row_tol = 1e-9 * row_scale + 1e-15 * float(scale.max())
     guess = system.h - system.G @ z <= POLISH_ACTIVE_RTOL * scale
     # From the slack-based guess, else (a degenerate guess, e.g. both sides of a
     # tiny box) from the empty set.
     for start in (guess, np.zeros_like(guess)):
-        found = _active_set_loop(system, start, tol)
+        found = _active_set_loop(system, start, row_tol)
         if found is not None:
             break
     else:
@@ -675,6 +825,8 @@ class CompiledQP:
         How many times it has been solved (0: the next solve compiles).
     lock : threading.Lock
         Serializes parameter assignment and solve (threaded executors).
+    assigned : dict of str to ndarray
+        The values last assigned (copies), so that unchanged ones are skipped.
     """
 
     problem: Any
@@ -682,11 +834,21 @@ class CompiledQP:
     variables: dict[str, Any]
     solves: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
+    assigned: dict[str, FloatArray] = field(default_factory=dict)
 
     def set(self, **values: ArrayLike) -> None:
-        """Assign parameter values by name."""
+        """Assign parameter values by name, skipping those equal to the last assignment.
+
+        cvxpy validates every assigned value (a noticeable share of a small
+        re-solve); a re-solve usually changes only a few (e.g. ``x0``).
+        """
         for key, value in values.items():
-            self.params[key].value = np.asarray(value, dtype=float)
+            array = np.asarray(value, dtype=float)
+            last = self.assigned.get(key)
+            if last is not None and last.shape == array.shape and np.array_equal(last, array):
+                continue
+            self.params[key].value = array
+            self.assigned[key] = array.copy()
 
 
 _CACHE: OrderedDict[tuple[Any, ...], CompiledQP] = OrderedDict()
@@ -901,18 +1063,111 @@ def _build_follower(n: int, mF: int, T: int, time_varying: bool,
     return CompiledQP(problem, params, {"x": X, "u_follower": UF})
 
 
-def _run(compiled: CompiledQP, options: dict[str, Any]) -> tuple[Status, str, dict[str, Any]]:
-    """Solve in place with Clarabel; map the status; wrap exceptions that have no status."""
+@functools.cache
+def _clarabel() -> Any:
+    """The cvxpy Clarabel interface, updating only the changed data of its cached solver.
+
+    cvxpy re-solves a compiled problem by ``DefaultSolver.update(P, q, A, b)``,
+    which copies and rescales the whole constraint matrix (a noticeable share of
+    a re-solve) even when, as for a new :math:`x_0`, only ``q`` and ``b``
+    changed.  This subclass (a cvxpy custom solver: a distinct name, one
+    instance, so the compiled problem's cache keeps hitting) compares P and A
+    with the data of the previous solve and passes only what changed; the
+    solver and its data are otherwise exactly cvxpy's.
+    """
+    import scipy.sparse
+    from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import (
+        CLARABEL,
+        dims_to_solver_cones,
+    )
+    from cvxpy.reductions.solvers.conic_solvers.conic_solver import ConicSolver
+
+    def snapshot(M: Any) -> tuple[Any, ...]:
+        return M.shape, M.data.copy(), M.indices.copy(), M.indptr.copy()
+
+    def same_pattern(M: Any, snap: tuple[Any, ...]) -> bool:
+        return bool(M.shape == snap[0] and np.array_equal(M.indices, snap[2])
+                    and np.array_equal(M.indptr, snap[3]))
+
+    class IncrementalClarabel(CLARABEL):
+        def name(self) -> str:
+            return "STACKOPT_CLARABEL"
+
+        def solve_via_data(self, data: dict[str, Any], warm_start: bool, verbose: bool,
+                           solver_opts: dict[str, Any], solver_cache: Any = None) -> Any:
+            import clarabel
+
+            q, b = data["c"], data["b"]
+            A = data["A"].tocsc()
+            P = scipy.sparse.triu(data["P"] if "P" in data else
+                                  scipy.sparse.csc_array((q.size, q.size))).tocsc()
+            key = self.name()
+            cached = None if solver_cache is None or not warm_start else \
+                solver_cache.get(key)
+            solver = None
+            if cached is not None:
+                solver, (snap_A, snap_P) = cached
+                if not (solver.is_data_update_allowed() and same_pattern(A, snap_A)
+                        and same_pattern(P, snap_P)):
+                    solver = None  # another pattern: a new solver
+                else:
+                    changes: dict[str, Any] = {"q": q, "b": b}
+                    if not np.array_equal(A.data, snap_A[1]):
+                        changes["A"] = A
+                    if not np.array_equal(P.data, snap_P[1]):
+                        changes["P"] = P
+                    settings = self.parse_solver_opts(verbose, solver_opts,
+                                                      solver.get_settings())
+                    try:
+                        solver.update(**changes, settings=settings)
+                    except Exception:  # a changed sparsity pattern: build anew
+                        solver = None
+            if solver is None:
+                cones = dims_to_solver_cones(data[ConicSolver.DIMS])
+                solver = clarabel.DefaultSolver(P, q, A, b, cones,
+                                                self.parse_solver_opts(verbose, solver_opts))
+            results = solver.solve()
+            if solver_cache is not None:
+                solver_cache[key] = (solver, (snapshot(A), snapshot(P)))
+            return results
+
+    return IncrementalClarabel()
+
+
+@functools.cache
+def _clarabel_solver() -> Any:
+    """The incremental Clarabel interface, or cvxpy's own where its internals differ.
+
+    :func:`_clarabel` leans on cvxpy internals (``clarabel_conif``); should a
+    cvxpy release move them, the plain ``"CLARABEL"`` solver gives the same
+    answers, only with slower re-solves, and a warning says so.
+    """
+    try:
+        return _clarabel()
+    except (ImportError, AttributeError, TypeError) as exc:
+        warnings.warn(f"incremental Clarabel interface unavailable ({exc}); using cvxpy's "
+                      "CLARABEL (slower re-solves)", RuntimeWarning, stacklevel=2)
+        return "CLARABEL"
+
+
+def _run(compiled: CompiledQP, options: dict[str, Any],
+         screening: bool = False) -> tuple[Status, str, dict[str, Any]]:
+    """Solve in place with Clarabel; map the status; wrap exceptions that have no status.
+
+    ``screening``: the looser :data:`SCREENING_SOLVER_OPTIONS` (under the caller's
+    ``options``) and no warning for an inaccurate status (the caller re-solves).
+    """
     import cvxpy as cp
 
-    opts = {**DEFAULT_SOLVER_OPTIONS, **options}
+    opts = {**DEFAULT_SOLVER_OPTIONS, **(SCREENING_SOLVER_OPTIONS if screening else {}),
+            **options}
     start = time.perf_counter()
     try:
         with warnings.catch_warnings():
             # cvxpy's generic "Solution may be inaccurate" warning: we map the
             # status ourselves and warn with the backend's context instead.
             warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-            compiled.problem.solve(solver=cp.CLARABEL, **opts)
+            compiled.problem.solve(solver=_clarabel_solver(), **opts)
         raw = str(compiled.problem.status)
     except cp.error.SolverError as exc:
         # The solver failed numerically: a status, not a malformed game.
@@ -922,7 +1177,7 @@ def _run(compiled: CompiledQP, options: dict[str, Any]) -> tuple[Status, str, di
     except Exception as exc:  # cvxpy/Clarabel internals (bad option, ...): no status
         raise BackendError(f"cvxpy/Clarabel raised {type(exc).__name__}: {exc}") from exc
     compiled.solves += 1
-    if raw == "optimal_inaccurate":
+    if raw == "optimal_inaccurate" and not screening:
         warnings.warn("qp backend: Clarabel stopped at its reduced tolerances (status "
                       "optimal_inaccurate); the result is usable but less accurate",
                       RuntimeWarning, stacklevel=4)
@@ -931,6 +1186,47 @@ def _run(compiled: CompiledQP, options: dict[str, Any]) -> tuple[Status, str, di
             "iterations": None if stats is None else stats.num_iters,
             "compilation_time": getattr(compiled.problem, "_compilation_time", None)}
     return map_status(raw), raw, info
+
+
+@dataclass
+class _Solved:
+    """What :func:`_run_polished` found: status, variable values, the polished z."""
+
+    status: Status
+    raw: str
+    info: dict[str, Any]
+    values: dict[str, Any]
+    polished: FloatArray | None
+
+
+def _run_polished(compiled: CompiledQP, options: dict[str, Any],
+                  refine: Callable[[dict[str, Any]], FloatArray | None] | None) -> _Solved:
+    """Solve (the caller holds the lock), then polish with ``refine`` when given.
+
+    With ``refine`` the first pass is a screening solve
+    (:data:`SCREENING_SOLVER_OPTIONS`): kept when its status is ``optimal`` and
+    ``refine`` verifies an active set from it; otherwise the QP is solved again
+    at the full settings and polished from there (``info["screening_fallback"]``).
+    ``info`` sums the passes' solve times and iterations.
+    """
+    passes = (True, False) if refine is not None else (False,)
+    total: dict[str, Any] = {"solve_time": 0.0, "iterations": 0}
+    for screening in passes:
+        status, raw, info = _run(compiled, options, screening=screening)
+        values = {k: v.value for k, v in compiled.variables.items()}
+        total["solve_time"] += info["solve_time"]
+        total["iterations"] = None if info.get("iterations") is None or \
+            total["iterations"] is None else total["iterations"] + info["iterations"]
+        total["compilation_time"] = info.get("compilation_time")
+        solved = status.ok and all(v is not None for v in values.values())
+        better = refine(values) if refine is not None and solved else None
+        if better is not None or not screening:
+            if refine is not None:
+                total["screening_fallback"] = not screening
+            return _Solved(status, raw, total, values, better)
+        if raw != "optimal" or not solved:
+            continue  # screening failed: solve again at the full settings
+    raise AssertionError("unreachable: the last pass always returns")  # pragma: no cover
 
 
 # --------------------------------------------------------------------------
@@ -969,22 +1265,26 @@ def _solve_follower(game: ConvexGame, dyn: Dynamics, model: PlayerModel, uL: Flo
     compiled, _ = _cached(("follower", n, mF, T, dyn.time_varying, pattern),
                           lambda: _build_follower(n, mF, T, dyn.time_varying, pattern))
     drive = np.einsum("tij,tj->it", dyn.B_leader, uL)
+    refine = None
+    if polish and model.has_inequalities:
+        system = follower_system(dyn, model, uL, x0)
+
+        def refine(values: dict[str, Any]) -> FloatArray | None:
+            return polish_system(system, np.concatenate(
+                [np.asarray(values[k], dtype=float).T.ravel() for k in ("x", "u_follower")]))
+
     with compiled.lock:
         compiled.set(x0=x0, drive=drive, **_dynamics_values(dyn, {"BF": dyn.B_follower}),
                      **_cost_values(cost), **_own_values(model, mF, T, "F"))
-        status, raw, _ = _run(compiled, options)
-        value = compiled.variables["u_follower"].value
-        compiled_x = compiled.variables["x"].value
-    if not status.ok or value is None:
-        return np.full((T, mF), np.nan), status if not status.ok else Status.SOLVER_ERROR, raw
+        out = _run_polished(compiled, options, refine)
+    value = out.values["u_follower"]
+    if not out.status.ok or value is None:
+        return (np.full((T, mF), np.nan),
+                out.status if not out.status.ok else Status.SOLVER_ERROR, out.raw)
     uF = np.asarray(value, dtype=float).T.copy()
-    if polish and model.has_inequalities:
-        system = follower_system(dyn, model, uL, x0)
-        better = polish_system(system, np.concatenate([np.asarray(compiled_x).T.ravel(),
-                                                       uF.ravel()]))
-        if better is not None:
-            uF = better[system.offsets["u_follower"]].reshape(T, mF)
-    return uF, status, raw
+    if out.polished is not None:
+        uF = out.polished[system.offsets["u_follower"]].reshape(T, mF)
+    return uF, out.status, out.raw
 
 
 def follower_response_qp(game: LQGame | ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
@@ -1161,8 +1461,11 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         ``dynamics`` (of the QP's own state trajectory) and
         ``realized_leader_violation`` (the leader's rows at the realized
         states: state-dependent rows can be violated when the belief is wrong).
-        ``stats.extra`` holds ``cached`` (no compilation), ``compilation_time``
-        and the method of the true response.
+        ``stats.extra`` holds ``cached`` (no compilation), ``compilation_time``,
+        the method of the true response, ``polished`` and, for a polished
+        (constrained) QP, ``screening_fallback`` (the screening pass did not
+        verify and the full-tolerance solve ran; ``iterations`` and
+        ``solve_time`` then sum both passes).
     """
     convex, model = as_convex(game, belief)
     leader_cost_q = _quadratic_of(convex.leader, "leader")
@@ -1177,32 +1480,36 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
     compiled, cached = _cached(
         ("leader", n, mL, mF, T, dyn.time_varying, pattern, bpattern),
         lambda: _build_leader(n, mL, mF, T, dyn.time_varying, pattern, bpattern))
+    refine = None
+    if polish and convex.leader.has_inequalities:
+        system = cached_leader_system(dyn, convex.leader, model, x0v)
+
+        def refine(values: dict[str, Any]) -> FloatArray | None:
+            nus = [np.asarray(values[f"nu{k}"]) for k in range(len(bpattern))]
+            return polish_system(system, np.concatenate(
+                [np.asarray(values[k]).T.ravel() for k in ("x", "u_leader", "u_follower", "lam")]
+                + ([np.vstack(nus).T.ravel()] if nus else [])))
+
     with compiled.lock:
         compiled.set(x0=x0v, **_dynamics_values(dyn, {"BL": dyn.B_leader, "BF": dyn.B_follower}),
                      **_belief_values(model, T), **_cost_values(leader_cost_q),
                      **_own_values(convex.leader, mL, T, "L"))
-        status, raw, info = _run(compiled, options)
-        values = {k: v.value for k, v in compiled.variables.items()}
+        out = _run_polished(compiled, options, refine)
+    status, raw, values = out.status, out.raw, out.values
     stats = SolverStats("qp", method="belief_kkt_qp", raw_status=raw,
-                        iterations=info.get("iterations"), extra={"cached": cached, **info})
+                        iterations=out.info.get("iterations"),
+                        extra={"cached": cached, **out.info})
     if not status.ok or any(v is None for v in values.values()):
         stats.solve_time = time.perf_counter() - start
         return _failed(convex, status if not status.ok else Status.SOLVER_ERROR, stats,
                        f"leader QP status {raw!r}")
     uL = np.asarray(values["u_leader"], dtype=float).T.copy()
     qp_dynamics = dyn.residual(np.asarray(values["x"]).T, uL, np.asarray(values["u_follower"]).T)
-    polished = False
+    polished = out.polished is not None
     x_pred = np.asarray(values["x"], dtype=float).T  # the states the leader plans on
-    if polish and convex.leader.has_inequalities:
-        system = cached_leader_system(dyn, convex.leader, model, x0v)
-        nus = [np.asarray(values[f"nu{k}"]) for k in range(len(bpattern))]
-        z = np.concatenate([np.asarray(values[k]).T.ravel() for k in
-                            ("x", "u_leader", "u_follower", "lam")]
-                           + ([np.vstack(nus).T.ravel()] if nus else []))
-        better = polish_system(system, z)
-        if better is not None:
-            uL, polished = better[system.offsets["u_leader"]].reshape(T, mL), True
-            x_pred = better[system.offsets["x"]].reshape(T + 1, n)
+    if out.polished is not None:
+        uL = out.polished[system.offsets["u_leader"]].reshape(T, mL)
+        x_pred = out.polished[system.offsets["x"]].reshape(T + 1, n)
     uF, f_status, f_raw, f_method = _true_response(convex, dyn, uL, x0v, options, polish)
     stats.extra.update(true_response=f_method, true_response_status=f_raw, polished=polished)
     if not f_status.ok:
