@@ -379,9 +379,13 @@ def test_corrupted_sparse_solver_fails_certificate(monkeypatch: pytest.MonkeyPat
         return z, q * (1 + 1e-5)
 
     monkeypatch.setattr(lq, "_olse_sparse", broken)
-    with pytest.warns(RuntimeWarning, match="certificate failed"):
+    with pytest.warns(RuntimeWarning) as record:
         res = s.search(p.game, p.x0, "open_loop", 3, n_starts=1, bounds=False)
     assert not res.certificate.passed
+    messages = [str(w.message) for w in record]
+    assert any("certificate failed" in m for m in messages)
+    # the corrupted solves are flagged by the LQ backend too, never silently "optimal"
+    assert any("LQ solve is inaccurate" in m for m in messages)
 
 
 def test_certify_rejects_nan() -> None:
