@@ -69,7 +69,8 @@ def main() -> None:
         game, belief, x0 = make_game(T)
         ref, _ = lq.olse_controls(game, x0, belief)
         sparse, _ = lq.olse_controls(game, x0, belief, method="sparse")
-        t_rec = _common.median_time(lambda: lq.olse_controls(game, x0, belief))
+        t_rec = _common.median_time(lambda: lq.olse_controls(game, x0, belief), repeat=15,
+                                    min_time=0.1)
         t_sparse = _common.median_time(lambda: lq.olse_controls(game, x0, belief,
                                                                  method="sparse"), repeat=5)
         heavy = T >= 500  # seconds per call: time once instead of a median of batches
