@@ -110,7 +110,10 @@ def main() -> None:
         "## Closed-form LQ solvers (`benchmarks/bench_lq.py`)",
         "",
         f"n = {N}, m_L = m_F = 1, spectral radius 1.02, one x0; medians of repeated batches "
-        "(T >= 500: batch and dense port timed once). BLAS threads pinned to 1.",
+        "(T >= 500: batch and dense port timed once). BLAS threads pinned to 1. "
+        "'recursion', 'sparse' and 'batch' time `lq.olse_controls` (the leader's OLSE plan "
+        "from one x0, TPBVP residual check included); a whole `stackopt.solve` adds the true "
+        "follower's response, residuals and costs.",
         f"Machine: {_common.machine()}",
         f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
         "",

@@ -55,6 +55,14 @@ class Problem:
     extras: dict[str, Any] = field(default_factory=dict)
 
 
+def _checked(prob: Any, source: str) -> Problem:
+    """``prob`` if it is a :class:`Problem`, else a GameError naming the source."""
+    if not isinstance(prob, Problem):
+        raise GameError(f"problem {source}: problem() must return stackopt.problems.Problem, "
+                        f"got {type(prob).__name__}")
+    return prob
+
+
 def get(name_or_path: str) -> Problem:
     """A registered problem by name, or the ``problem()`` of a Python file at a path.
 
@@ -77,7 +85,7 @@ def get(name_or_path: str) -> Problem:
     """
     if name_or_path in NAMES:
         module = importlib.import_module(f"{__name__}.{name_or_path}")
-        return module.problem()  # type: ignore[no-any-return]
+        return _checked(module.problem(), name_or_path)
     path = Path(name_or_path)
     if path.suffix == ".py" and path.is_file():
         spec = importlib.util.spec_from_file_location(f"_stackopt_user_{path.stem}", path)
@@ -88,7 +96,7 @@ def get(name_or_path: str) -> Problem:
         spec.loader.exec_module(module)
         if not callable(getattr(module, "problem", None)):
             raise GameError(f"problem file {path} defines no function problem()")
-        return module.problem()  # type: ignore[no-any-return]
+        return _checked(module.problem(), str(path))
     raise GameError(f"unknown problem {name_or_path!r}: use one of {', '.join(NAMES)} "
                     "or the path of a .py file that defines problem()")
 

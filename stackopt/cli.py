@@ -27,10 +27,10 @@ def appendix_table() -> str:
     return "\n".join(lines)
 
 
-def _positive_int(text: str) -> int:
+def _nonnegative_int(text: str) -> int:
     value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
     return value
 
 
@@ -62,7 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     srch.add_argument("--info", required=True, choices=["open_loop", "feedback"])
     srch.add_argument("--tau", required=True, type=int, help="update time, 1..T")
     srch.add_argument("--family", default="diagonal", choices=["finite", "diagonal", "cholesky"])
-    srch.add_argument("--seed", type=int, default=0)
+    srch.add_argument("--seed", type=_nonnegative_int, default=0,
+                      help="random seed of the multi-start (default 0)")
     srch.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 

@@ -259,7 +259,9 @@ class PlayerModel:
         object.__setattr__(self, "u_upper", hi)
         if lo is not None and hi is not None and lo.shape == hi.shape and np.any(lo > hi):
             i = int(np.argmax(lo > hi))
-            raise GameError(f"u_lower[{i}] = {lo[i]:g} > u_upper[{i}] = {hi[i]:g}")
+            who = f"{self.role}." if self.role else ""
+            raise GameError(f"{who}u_lower[{i}] = {lo[i]:g} > u_upper[{i}] = {hi[i]:g}: "
+                            "the bounds admit no control")
         cons = self.linear_constraints
         if isinstance(cons, LinearConstraint):
             cons = (cons,)

@@ -53,6 +53,8 @@ def as_matrix(value: ArrayLike, name: str, *, column: bool = False) -> FloatArra
         If ``value`` is not numeric, has more than 2 dimensions, is empty or
         has non-finite entries; the message names ``name``.
     """
+    if np.iscomplexobj(value):
+        raise GameError(f"{name} must be real, got complex entries")
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -93,6 +95,8 @@ def as_vector(value: ArrayLike, name: str, size: int | None = None) -> FloatArra
         If ``value`` is not numeric, has another number of entries than
         ``size`` or has non-finite entries; the message names ``name``.
     """
+    if np.iscomplexobj(value):
+        raise GameError(f"{name} must be real, got complex entries")
     try:
         arr = np.array(value, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:

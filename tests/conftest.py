@@ -10,12 +10,19 @@ import importlib.util
 import os
 
 import pytest
+from hypothesis import settings
+
+# CI and `make test` run the property tests derandomized: the same examples every
+# run, so a green run is reproducible (HYPOTHESIS_PROFILE=dev draws new ones).
+settings.register_profile("ci", derandomize=True, deadline=None)
+settings.register_profile("dev", deadline=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 _NEEDS = {
     "casadi": ("casadi",),
     "qp": ("cvxpy", "clarabel"),
     "dask": ("dask", "distributed"),
-    "plot": ("matplotlib",),
+    "plot": ("matplotlib", "jupytext", "nbclient"),
 }
 
 

@@ -91,3 +91,34 @@ def test_bad_simulate_arguments() -> None:
         so.simulate_belief_update(game, x0, "feedback", None, None, 0)
     with pytest.raises(so.GameError, match="segment bounds"):
         game.leader.segment(np.zeros((5, 2)), np.zeros((4, 1)), 3, 2)
+
+
+def test_complex_entries_are_refused() -> None:
+    with pytest.raises(so.GameError, match="A must be real, got complex entries"):
+        make(A=1j * np.eye(2))
+    with pytest.raises(so.GameError, match="x0 must be real"):
+        so.solve(make(), [1j, 0.0])
+
+
+def test_problem_file_must_return_a_problem(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from stackopt.problems import get
+
+    path = tmp_path / "mine.py"
+    path.write_text("import stackopt as so\n"
+                    "def problem():\n"
+                    "    return so.LQGame(1.0, 1.0, 1.0, so.QuadraticCost(1, 1),"
+                    " so.QuadraticCost(1, 1), 3)\n")
+    with pytest.raises(so.GameError, match="problem\\(\\) must return stackopt.problems.Problem, "
+                                           "got LQGame"):
+        get(str(path))
+    with pytest.raises(so.GameError, match="unknown problem 'nope'"):
+        get("nope")
+
+
+def test_search_cli_refuses_a_negative_seed(capsys: pytest.CaptureFixture[str]) -> None:
+    from stackopt.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["search", "appendix_b", "--info", "open_loop", "--tau", "3", "--seed", "-1"])
+    assert exc.value.code == 2
+    assert "--seed: must be an integer >= 0, got -1" in capsys.readouterr().err

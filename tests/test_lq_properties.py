@@ -158,8 +158,22 @@ def test_feedback_br_is_optimal_among_all_follower_sequences(case: tuple) -> Non
         H += Gam[t].T @ Q @ Gam[t]
         b += Gam[t].T @ Q @ Phi[t] @ x0
     u_opt = -np.linalg.solve(H, b).reshape(T, mF)
-    np.testing.assert_allclose(res.u_follower, u_opt, rtol=1e-6,
-                               atol=1e-7 * max(1.0, np.max(np.abs(u_opt))))
+
+    def follower_cost(u: np.ndarray) -> float:  # the follower's J^F against the leader's law
+        x = np.empty((T + 1, n))
+        x[0] = x0
+        for t in range(T):
+            x[t + 1] = Acl[t] @ x[t] + game.B_follower @ u[t]
+        return F.total(x, u)
+
+    # Optimality is the claim: no sequence (the dense optimum included) does better.
+    J_lib, J_ref = follower_cost(res.u_follower), follower_cost(u_opt)
+    assert J_lib <= J_ref + 1e-9 * max(1.0, abs(J_ref))
+    # The controls themselves are compared where the dense reference is well
+    # conditioned (the closed-loop leader can make cond(H) reach 1e13).
+    if np.linalg.cond(H) < 1e8:
+        np.testing.assert_allclose(res.u_follower, u_opt, rtol=1e-6,
+                                   atol=1e-7 * max(1.0, np.max(np.abs(u_opt))))
 
 
 def test_recursion_falls_back_to_sparse_with_warning(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -5,7 +5,6 @@ Notebooks read ``STACKOPT_NOTEBOOK_SMALL=1`` to run on small sizes.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
@@ -27,4 +26,3 @@ def test_notebook_executes(path: Path, tmp_path: Path, monkeypatch: pytest.Monke
     errors = [out for cell in notebook.cells for out in cell.get("outputs", [])
               if out.get("output_type") == "error"]
     assert not errors
-    assert os.environ["STACKOPT_NOTEBOOK_SMALL"] == "1"
