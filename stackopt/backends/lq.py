@@ -265,18 +265,12 @@ def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: Flo
 def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
                                 cost: QuadraticCost, u_leader: FloatArray,
                                 x0: FloatArray) -> FloatArray:
-    """The follower's OL best-response controls (see :func:`follower_play_open_loop`).
+    """The follower's OL best-response controls.
 
     Parameters
     ----------
-    A, B_leader, B_follower : ndarray
-        Dynamics, shapes (n, n), (n, m_L) and (n, m_F).
-    cost : QuadraticCost
-        The follower cost that responds (the TRUE one, or a belief).
-    u_leader : ndarray, shape (T, m_L)
-        The announced leader plan; T is read from it.
-    x0 : ndarray, shape (n,)
-        Initial state.
+    A, B_leader, B_follower, cost, u_leader, x0
+        As in :func:`follower_play_open_loop`.
 
     Returns
     -------
