@@ -512,34 +512,11 @@ def _olse_sparse(game: LQGame, Z0: FloatArray,
     eye = scipy.sparse.identity(d, format="csr")
     rows: list[list[Any]] = [[None] * (2 * T) for _ in range(2 * T)]
 
+    # Unknowns w = [z_1, q_1, ..., z_T, q_T]: z_t is block 2(t-1), q_t block 2(t-1)+1.
     def zi(t: int) -> int:
-        """Column block of :math:`z_t`.
-
-        Parameters
-        ----------
-        t : int
-            Time, ``1..T``.
-
-        Returns
-        -------
-        int
-            The block index ``2 (t - 1)``.
-        """
         return 2 * (t - 1)
 
     def qi(t: int) -> int:
-        """Column block of :math:`q_t`.
-
-        Parameters
-        ----------
-        t : int
-            Time, ``1..T``.
-
-        Returns
-        -------
-        int
-            The block index ``2 (t - 1) + 1``.
-        """
         return 2 * (t - 1) + 1
 
     for t in range(T):  # dynamics rows: z_{t+1} + Sc q_{t+1} - Ac z_t = 0

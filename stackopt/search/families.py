@@ -2,6 +2,7 @@ r"""Belief families: finite sets of follower models and PSD-by-construction para
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Callable, Mapping, Sequence
 from functools import cached_property
@@ -204,8 +205,12 @@ class _Block:
         self.label, self.base, self.strict = label, base, strict
 
 
-class _StructuredFamily(ParametricFamily):
-    """Families built matrix by matrix around a base model (Q, R, and Q_T if it differs)."""
+class _StructuredFamily(ParametricFamily, abc.ABC):
+    """Families built matrix by matrix around a base model (Q, R, and Q_T if it differs).
+
+    Subclasses say how one matrix is parameterized: :meth:`_layout` (names and
+    box of its parameters) and :meth:`_matrix` (the matrix from them).
+    """
 
     def __init__(self, base: QuadraticCost, name: str, start_scale: float) -> None:
         if not isinstance(base, QuadraticCost):
@@ -229,11 +234,13 @@ class _StructuredFamily(ParametricFamily):
         super().__init__(len(names), self._build, lower=lower, upper=upper,
                          start_scale=start_scale, names=names, name=name)
 
+    @abc.abstractmethod
     def _layout(self, block: _Block) -> tuple[list[str], list[float], list[float]]:
-        raise NotImplementedError
+        """Parameter names, lower and upper bounds of one matrix."""
 
+    @abc.abstractmethod
     def _matrix(self, block: _Block, theta: Any) -> Any:
-        raise NotImplementedError
+        """The matrix of ``block`` from its parameters ``theta`` (numbers or CasADi symbols)."""
 
     def _build(self, theta: Any) -> tuple[Any, Any, Any]:
         mats = [self._matrix(b, theta[s]) for b, s in zip(self.blocks, self.slices)]
