@@ -222,7 +222,7 @@ def _check_tau(tau: Any, T: int) -> int:
 def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
                      models: Sequence[Any]) -> np.ndarray:
     """Each model's response to the announced remainder: OL sequences or FB gains, stacked."""
-    from .backends import lq
+    from . import lqcore as lq
 
     if info == "open_loop":
         return np.array([lq.follower_response_open_loop(game.A, game.B_leader, game.B_follower,

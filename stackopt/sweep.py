@@ -62,7 +62,7 @@ CHUNK_DIR = "chunks"
 _FORMAT = 1
 #: Modules whose source determines a chunk's numbers, besides the problem's own module
 #: (the module of ``problem.dynamics``): the kernel, the estimator, the LQ closed form.
-CODE_MODULES = ("stackopt.montecarlo", "stackopt.estimation", "stackopt.backends.lq")
+CODE_MODULES = ("stackopt.montecarlo", "stackopt.estimation", "stackopt.lqcore")
 
 Kernel = Callable[[StudyConfig, Sequence[int], StudyProblem], ChunkResult]
 

@@ -24,7 +24,8 @@ from strategies import games, random_game
 from tolerances import CASADI, QP
 
 import stackopt as so
-from stackopt.backends import REGISTRY, get_backend, lq
+from stackopt import lqcore as lq
+from stackopt.backends import REGISTRY, get_backend
 from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel
 
 OL = "open_loop"

@@ -17,7 +17,7 @@ from strategies import random_game
 from tolerances import CASADI
 
 import stackopt as so
-from stackopt.backends import lq as lqb
+from stackopt import lqcore as lqb
 from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
 
 ca = pytest.importorskip("casadi")

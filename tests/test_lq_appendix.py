@@ -14,7 +14,7 @@ from stackopt.problems import get
 from tolerances import PAPER
 
 import stackopt as so
-from stackopt.backends import lq
+from stackopt import lqcore as lq
 
 TWO_DEC = PAPER["two_decimals_abs"]
 

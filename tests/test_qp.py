@@ -21,7 +21,7 @@ from strategies import games, random_game
 from tolerances import QP
 
 import stackopt as so
-from stackopt.backends import lq
+from stackopt import lqcore as lq
 from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel
 
 cp = pytest.importorskip("cvxpy")

@@ -16,7 +16,7 @@ from strategies import random_game
 from tolerances import SEARCH
 
 import stackopt as so
-from stackopt.backends import lq
+from stackopt import lqcore as lq
 
 #: The paper's b' totals (App. B printed 1390.6, NOTES.md 1390.579; App. C 299.426):
 #: the issue's thresholds.

@@ -10,13 +10,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..backends.lq import (
+from ..exceptions import GameError
+from ..game import LQGame, QuadraticCost
+from ..lqcore import (
     FEEDBACK,
     OPEN_LOOP,
     fse_gains,
 )
-from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
 from .certificate import simulated_cost
 from .objective import _Realized
 from .results import GainSearch, LowerBound, MarkovCheck
@@ -102,7 +102,7 @@ def _true_state_maps(game: LQGame, T: int) -> tuple[FloatArray, FloatArray]:
     X_a : ndarray, shape (n (T+1), n)
     M : ndarray, shape (n (T+1), m_L T)
     """
-    from ..backends.lq import follower_play_open_loop
+    from ..lqcore import follower_play_open_loop
 
     n, mL = game.n, game.m_leader
     args = (game.A, game.B_leader, game.B_follower, game.follower)
@@ -177,7 +177,7 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
     plan: FloatArray = np.asarray(v, dtype=float).reshape(T, mL)
     x_tau = a_tau + M_tau @ v
     # Re-play with the independent numpy pieces: the Riccati BR (closed-loop states), solve().
-    from ..backends.lq import follower_play_open_loop
+    from ..lqcore import follower_play_open_loop
 
     x = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower, plan,
                                 x0v).x

@@ -11,8 +11,8 @@ import warnings
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..backends.lq import FEEDBACK, OPEN_LOOP, ConditioningWarning
 from ..game import LQGame, QuadraticCost
+from ..lqcore import FEEDBACK, OPEN_LOOP, ConditioningWarning
 from ..simulate import simulate_belief_update
 from .results import Certificate
 

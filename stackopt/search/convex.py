@@ -10,11 +10,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..backends.lq import (
-    OPEN_LOOP,
-)
 from ..exceptions import GameError, StackoptError
 from ..game import QuadraticCost
+from ..lqcore import (
+    OPEN_LOOP,
+)
 from ..result import Status
 from ..simulate import simulate_belief_update
 from .certificate import CERTIFICATE_RTOL, certify

@@ -12,13 +12,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..backends.lq import (
+from ..exceptions import GameError
+from ..game import LQGame, QuadraticCost
+from ..lqcore import (
     FEEDBACK,
     INFOS,
     OPEN_LOOP,
 )
-from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
 from ..result import Status
 from ..simulate import simulate_belief_update
 from .bounds import fb_best_gains, markov_perfect_check, ol_lower_bound

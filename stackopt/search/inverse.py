@@ -7,14 +7,14 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..backends.lq import (
+from ..exceptions import GameError
+from ..game import LQGame, QuadraticCost
+from ..lqcore import (
     INFOS,
     OPEN_LOOP,
     fse_gains,
     olse_maps,
 )
-from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
 from .bounds import _gain_vector
 from .families import FiniteFamily, ParametricFamily
 from .objective import _Realized

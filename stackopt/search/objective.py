@@ -11,12 +11,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..backends.lq import (
+from ..exceptions import GameError
+from ..game import LQGame, QuadraticCost
+from ..lqcore import (
     INFOS,
     OPEN_LOOP,
 )
-from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
 from .families import Matrices, ParametricFamily, _casadi
 from .results import Evaluation
 

@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..backends.lq import (
-    OPEN_LOOP,
-)
 from ..exceptions import GameError
 from ..game import LQGame, QuadraticCost
+from ..lqcore import (
+    OPEN_LOOP,
+)
 from .convex import search_convex
 from .core import check_info_tau, search
 from .families import FiniteFamily
