@@ -413,12 +413,18 @@ class OLSEMaps:
         ``"recursion"``, ``"sparse"`` or ``"batch"``.
     residual : float
         Relative TPBVP residual of the solution (NaN for ``"batch"``).
+    z, q : ndarray or None, shape (T+1, 2n, k)
+        The TPBVP solution: augmented states :math:`z_t = [x_t; \mu_t]` and
+        costates :math:`q_t = [\lambda_t; p_t]` (``q[0]`` unused), one column
+        per initial state; None for ``"batch"``.
     """
 
     L: FloatArray
     F: FloatArray
     method: str
     residual: float
+    z: FloatArray | None = None
+    q: FloatArray | None = None
 
 
 def _inv_R_Bt(cost: QuadraticCost, B: FloatArray) -> FloatArray:
@@ -654,7 +660,7 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
         z, q = _olse_sparse(game, Z0, blocks)
         residual = _tpbvp_residual(blocks, z, q)
     uL, uF = _controls_from_costates(game, belief, q[1:])
-    return OLSEMaps(uL, uF, method, residual)
+    return OLSEMaps(uL, uF, method, residual, z, q)
 
 
 def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = None, *,
@@ -759,21 +765,68 @@ def fse_gains(game: LQGame, belief: QuadraticCost | None = None) -> tuple[FloatA
     GameError
         If ``belief`` does not fit the game.
     """
+    sol = fse(game, belief)
+    return sol.K_leader, sol.K_follower
+
+
+@dataclass
+class FSESolution:
+    r"""The FSE gains and both players' value matrices (:func:`fse`).
+
+    Attributes
+    ----------
+    K_leader : ndarray, shape (T, m_L, n)
+    K_follower : ndarray, shape (T, m_F, n)
+        The (believed) follower's equilibrium gains.
+    V_leader, V_follower : ndarray, shape (T+1, n, n)
+        :math:`V^L_t, V^F_t` of the recursion (``V[T]`` the terminal weights):
+        the cost-to-go of each player is :math:`x_t^\top V_t x_t`.
+    """
+
+    K_leader: FloatArray
+    K_follower: FloatArray
+    V_leader: FloatArray
+    V_follower: FloatArray
+
+
+def fse(game: LQGame, belief: QuadraticCost | None = None) -> FSESolution:
+    r"""The FSE recursion of :func:`fse_gains`, keeping the value matrices.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game (its ``follower`` is ignored: the equilibrium is computed
+        against ``belief``).
+    belief : QuadraticCost, optional
+        The follower model the leader optimizes against; default the true follower.
+
+    Returns
+    -------
+    FSESolution
+        Gains and value matrices; the follower's are the belief's.
+
+    Raises
+    ------
+    GameError
+        If ``belief`` does not fit the game.
+    """
     belief = game.check_belief(belief)
-    A, BL, BF, T = game.A, game.B_leader, game.B_follower, game.horizon
-    KL = np.empty((T, game.m_leader, game.n))
-    KF = np.empty((T, game.m_follower, game.n))
-    VL, VF = game.leader.Q_terminal, belief.Q_terminal
-    eye = np.eye(game.n)
+    A, BL, BF, T, n = game.A, game.B_leader, game.B_follower, game.horizon, game.n
+    KL = np.empty((T, game.m_leader, n))
+    KF = np.empty((T, game.m_follower, n))
+    VL = np.empty((T + 1, n, n))
+    VF = np.empty((T + 1, n, n))
+    VL[T], VF[T] = game.leader.Q_terminal, belief.Q_terminal
+    eye = np.eye(n)
     for t in range(T - 1, -1, -1):
-        KF[t] = _follower_gain(BF, belief, VF)
+        KF[t] = _follower_gain(BF, belief, VF[t + 1])
         EB = (eye - BF @ KF[t]) @ BL
-        W = EB.T @ VL @ (eye - BF @ KF[t])
+        W = EB.T @ VL[t + 1] @ (eye - BF @ KF[t])
         KL[t] = np.linalg.solve(W @ BL + game.leader.R, W @ A)
         U = KF[t] @ (A - BL @ KL[t])
-        VL, VF = (_value_step(A, BL, BF, game.leader, KL[t], VL, KL[t], KF[t]),
-                  _value_step(A, BL, BF, belief, U, VF, KL[t], KF[t]))
-    return KL, KF
+        VL[t] = _value_step(A, BL, BF, game.leader, KL[t], VL[t + 1], KL[t], KF[t])
+        VF[t] = _value_step(A, BL, BF, belief, U, VF[t + 1], KL[t], KF[t])
+    return FSESolution(KL, KF, VL, VF)
 
 
 def follower_response_feedback(game: LQGame, K_leader: ArrayLike,
@@ -809,19 +862,43 @@ def follower_response_feedback(game: LQGame, K_leader: ArrayLike,
     GameError
         If ``cost`` does not fit the game or ``K_leader`` has the wrong shape.
     """
+    return follower_feedback(game, K_leader, cost)[0]
+
+
+def follower_feedback(game: LQGame, K_leader: ArrayLike,
+                      cost: QuadraticCost | None = None) -> tuple[FloatArray, FloatArray]:
+    r"""The recursion of :func:`follower_response_feedback`, keeping the value matrices.
+
+    Parameters
+    ----------
+    game, K_leader, cost
+        As in :func:`follower_response_feedback`.
+
+    Returns
+    -------
+    K_follower : ndarray, shape (T', m_F, n)
+    V_follower : ndarray, shape (T'+1, n, n)
+        :math:`V^F_t` under the played gains (``V[T']`` the terminal weight).
+
+    Raises
+    ------
+    GameError
+        As :func:`follower_response_feedback`.
+    """
     cost = game.check_belief(cost, "cost")
     KL = np.asarray(K_leader, dtype=float)
     if KL.ndim != 3 or KL.shape[1:] != (game.m_leader, game.n):
         raise GameError(f"K_leader has shape {KL.shape}, expected (T, {game.m_leader}, {game.n})")
-    A, BL, BF = game.A, game.B_leader, game.B_follower
+    A, BL, BF, n = game.A, game.B_leader, game.B_follower, game.n
     T = KL.shape[0]
-    KF = np.empty((T, game.m_follower, game.n))
-    VF = cost.Q_terminal
+    KF = np.empty((T, game.m_follower, n))
+    VF = np.empty((T + 1, n, n))
+    VF[T] = cost.Q_terminal
     for t in range(T - 1, -1, -1):
-        KF[t] = _follower_gain(BF, cost, VF)
+        KF[t] = _follower_gain(BF, cost, VF[t + 1])
         U = KF[t] @ (A - BL @ KL[t])
-        VF = _value_step(A, BL, BF, cost, U, VF, KL[t], KF[t])
-    return KF
+        VF[t] = _value_step(A, BL, BF, cost, U, VF[t + 1], KL[t], KF[t])
+    return KF, VF
 
 
 def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
