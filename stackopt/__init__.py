@@ -3,7 +3,14 @@
 from .backends import available_backends
 from .convex import ConvexGame, LinearConstraint, PlayerModel
 from .estimation import MMAE
-from .exceptions import BackendError, BackendNotFound, GameError, StackoptError
+from .exceptions import (
+    BackendError,
+    BackendNotFound,
+    GameError,
+    InaccurateSolutionWarning,
+    StackoptError,
+    StackoptWarning,
+)
 from .game import LQGame, QuadraticCost
 from .result import Result, SimulationResult, SolverStats, Status
 from .simulate import simulate, simulate_belief_update, simulate_periodic
@@ -16,6 +23,7 @@ __all__ = [
     "BackendNotFound",
     "ConvexGame",
     "GameError",
+    "InaccurateSolutionWarning",
     "LQGame",
     "LinearConstraint",
     "MMAE",
@@ -25,6 +33,7 @@ __all__ = [
     "SimulationResult",
     "SolverStats",
     "StackoptError",
+    "StackoptWarning",
     "Status",
     "available_backends",
     "simulate",

@@ -17,3 +17,15 @@ class BackendNotFound(StackoptError, LookupError):
 
 class BackendError(StackoptError, RuntimeError):
     """A backend raised an exception of its own; wrapped with its context."""
+
+
+class StackoptWarning(UserWarning):
+    """Base class of every warning stackopt issues."""
+
+
+class InaccurateSolutionWarning(StackoptWarning, RuntimeWarning):
+    """A result is not ``optimal``: the message names the residual that failed and its value.
+
+    Also a ``RuntimeWarning``, so that filters on numerical runtime warnings
+    catch it.
+    """

@@ -85,10 +85,20 @@ class Result:
     K_leader, K_follower : ndarray or None, shape (T, m_L, n) and (T, m_F, n)
         Feedback gains (feedback information only):
         :math:`u^L_t = -K^L_t x_t`, :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`.
-    residuals : dict
-        Backend-independent optimality residuals (max-abs), see each backend.
+    residuals : dict of str to float
+        The checks of the shared pipeline (:mod:`stackopt.play`), each a
+        relative residual: the leader's conditions against its belief
+        (``leader_*``, ``tpbvp``), the TRUE follower's optimality at the
+        realized play (``follower_*``), constraint violations
+        (``leader_feasibility``, ``follower_feasibility``) and ``dynamics``.
     stats : SolverStats
-        Solver report.
+        Solver report; ``stats.extra["accuracy"]`` says which residual failed.
+    follower_unique : bool or None
+        Whether the follower's best response to the announced strategy is
+        unique; when it is not, the reported one is the response the leader
+        planned for (the optimistic convention).  None: not determined.
+    tol : float
+        The tolerance the residuals were graded against.
     """
 
     x: FloatArray
@@ -102,6 +112,56 @@ class Result:
     K_follower: FloatArray | None = None
     residuals: dict[str, float] = field(default_factory=dict)
     stats: SolverStats = field(default_factory=lambda: SolverStats(backend=""))
+    follower_unique: bool | None = True
+    tol: float = float("nan")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result as JSON-serializable data (arrays as nested lists, NaN as None).
+
+        Returns
+        -------
+        dict
+            Every field; ``stats`` as a dict with only its JSON-serializable
+            ``extra`` entries.
+        """
+        data: dict[str, Any] = {
+            "status": self.status.value, "info": self.info,
+            "leader_cost": self.leader_cost, "follower_cost": self.follower_cost,
+            "x": self.x, "u_leader": self.u_leader, "u_follower": self.u_follower,
+            "K_leader": self.K_leader, "K_follower": self.K_follower,
+            "residuals": self.residuals, "follower_unique": self.follower_unique,
+            "tol": self.tol,
+            "stats": {"backend": self.stats.backend, "method": self.stats.method,
+                      "raw_status": self.stats.raw_status,
+                      "iterations": self.stats.iterations,
+                      "solve_time": self.stats.solve_time, "extra": self.stats.extra},
+        }
+        return _jsonable(data)
+
+    def summary(self) -> str:
+        """A short human-readable report: status, costs, sizes and the residuals.
+
+        Returns
+        -------
+        str
+            Several lines, e.g. for ``print(result.summary())``.
+        """
+        T, n = self.u_leader.shape[0], self.x.shape[1]
+        unique = {True: "unique", False: "not unique", None: "uniqueness unknown"}
+        lines = [f"stackopt result ({self.stats.backend}, {self.info}, "
+                 f"method {self.stats.method or '-'})",
+                 f"  status          {self.status.value}"
+                 + (f" ({self.stats.extra.get('accuracy')})"
+                    if self.status.value != "optimal" else ""),
+                 f"  horizon, states T = {T}, n = {n}",
+                 f"  leader cost     {self.leader_cost:.10g}",
+                 f"  follower cost   {self.follower_cost:.10g}",
+                 f"  follower BR     {unique[self.follower_unique]}",
+                 f"  solve time      {self.stats.solve_time * 1e3:.3g} ms"]
+        if self.residuals:
+            lines.append(f"  residuals (relative, tol {self.tol:g}):")
+            lines += [f"    {k:<24} {v:.2e}" for k, v in self.residuals.items()]
+        return "\n".join(lines)
 
     def __repr__(self) -> str:
         T = self.u_leader.shape[0]
@@ -110,6 +170,31 @@ class Result:
             f"leader_cost={self.leader_cost:.6g}, follower_cost={self.follower_cost:.6g}, "
             f"backend={self.stats.backend!r})"
         )
+
+
+def _jsonable(value: Any) -> Any:
+    """``value`` with arrays as lists, numpy scalars as Python ones, non-finite floats as None."""
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, dict):
+        items = ((str(k), _jsonable(v)) for k, v in value.items())
+        return {k: v for k, v in items if v is not _SKIP}
+    if isinstance(value, (list, tuple)):
+        return [v for v in map(_jsonable, value) if v is not _SKIP]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if value is None or isinstance(value, str):
+        return value
+    return _SKIP
+
+
+_SKIP = object()
 
 
 @dataclass

@@ -58,7 +58,7 @@ def check_update_times(update_times: ArrayLike, horizon: int) -> np.ndarray:
 
 
 def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
-             update_times: ArrayLike, backend: str | Backend = "lq",
+             update_times: ArrayLike, backend: str | Backend | None = None,
              **options: Any) -> SimulationResult:
     r"""Play the game with belief updates at ``update_times``.
 
@@ -79,8 +79,9 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
         One follower model per update (``None`` means the true follower).
     update_times : sequence of int
         ``update_times[0] == 0``, strictly increasing, all < T.
-    backend : str or Backend
-        Passed to :func:`stackopt.solve` for every segment; default ``"lq"``.
+    backend : str or Backend, optional
+        Passed to :func:`stackopt.solve` for every segment; default None (the
+        first installed backend that accepts the game).
     **options
         Passed to the backend unchanged.
 
@@ -136,7 +137,8 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
 
 
 def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any, tau: int,
-                           backend: str | Backend = "lq", **options: Any) -> SimulationResult:
+                           backend: str | Backend | None = None,
+                           **options: Any) -> SimulationResult:
     r"""The paper's two-belief case: ``b1`` on :math:`[0, \tau)`, ``b2`` from ``tau`` on.
 
     ``simulate(game, x0, info, [b1, b2], [0, tau], ...)``, or
@@ -155,7 +157,8 @@ def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any
     tau : int
         Update time in ``1..T``; ``tau == T`` means no update (``b2`` unused).
     backend : str or Backend
-        Passed to :func:`stackopt.solve`; default ``"lq"``.
+        Passed to :func:`stackopt.solve`; default None (the first installed
+        backend that accepts the game).
     **options
         Passed to the backend unchanged.
 
@@ -276,7 +279,8 @@ def _record_segment(seg: Result, start: int, stop: int, x: np.ndarray, uL: np.nd
 
 def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any = None, *,
                       models: Any = None, temperature: float | None = None,
-                      backend: str | Backend = "lq", **options: Any) -> PeriodicSimulationResult:
+                      backend: str | Backend | None = None,
+                      **options: Any) -> PeriodicSimulationResult:
     r"""Play the game with re-planning every ``tau`` steps under a belief policy (Sec. V).
 
     Update times are :math:`0, \tau, 2\tau, \dots < T`.  At each, the leader
@@ -309,8 +313,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         Softmin temperature for ``policy="adaptive"`` (default
         :data:`~stackopt.estimation.DEFAULT_TEMPERATURE`).
     backend : str or Backend
-        Passed to :func:`stackopt.solve`; default ``"lq"`` (the estimator needs
-        the LQ model responses, so it requires an :class:`~stackopt.LQGame`).
+        Passed to :func:`stackopt.solve`; default None (the first installed
+        backend that accepts the game; the estimator needs the LQ model
+        responses, so it requires an :class:`~stackopt.LQGame`).
     **options
         Passed to the backend unchanged (e.g. ``method="batch"``).
 

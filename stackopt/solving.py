@@ -13,8 +13,8 @@ from .result import Result
 INFOS = ("open_loop", "feedback")
 
 
-def solve(game: Any, x0: ArrayLike, info: str = "open_loop", backend: str | Backend = "lq",
-          belief: Any = None, **options: Any) -> Result:
+def solve(game: Any, x0: ArrayLike, info: str = "open_loop",
+          backend: str | Backend | None = None, belief: Any = None, **options: Any) -> Result:
     """Solve a Stackelberg game: the leader plans under ``belief``, the follower plays its BR.
 
     Parameters
@@ -27,14 +27,21 @@ def solve(game: Any, x0: ArrayLike, info: str = "open_loop", backend: str | Back
         Information structure: OLSE (controls announced at t = 0) or FSE
         (gains :math:`u^L_t = -K^L_t x_t`, the follower seeing the leader's
         action: :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`); default ``"open_loop"``.
-    backend : str or Backend
+    backend : str or Backend, optional
         A registry name (see :func:`available_backends`) or a backend instance;
-        default ``"lq"``.
+        default None: the first installed backend, in registry order
+        (``lq``, ``casadi``, ``qp``), that accepts the game under ``info``.
     belief : optional
         The follower model the leader optimizes against, of the same kind as
         ``game.follower``; default None: the true follower.
     **options
-        Passed to the backend unchanged (e.g. ``method="sparse"`` for ``"lq"``).
+        Options every backend accepts: ``tol`` (the largest relative residual
+        of an ``optimal`` result, default :data:`stackopt.play.DEFAULT_TOL`),
+        ``max_iter`` (iterations of an iterative solver), ``verbose`` (print
+        the solver's log and :meth:`Result.summary`), ``warm_start`` (a
+        previous :class:`Result` of the same game to start from).  Backend
+        options are flat keywords (e.g. ``method="sparse"`` for ``"lq"``); an
+        unknown one raises a GameError that lists the backend's options.
 
     Returns
     -------
@@ -66,6 +73,12 @@ def solve(game: Any, x0: ArrayLike, info: str = "open_loop", backend: str | Back
     """
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
+    if backend is None:
+        able = [name for name in available_backends() if get_backend(name).accepts(game, info)]
+        if not able:
+            raise GameError(f"no installed backend can solve this {type(game).__name__} with "
+                            f"info={info!r} (installed: {', '.join(available_backends())})")
+        backend = able[0]
     impl = get_backend(backend)
     if not impl.accepts(game, info):
         able = [name for name in available_backends() if get_backend(name).accepts(game, info)]

@@ -217,7 +217,7 @@ def test_strongly_unstable_open_loop_is_accurate(a: float, T: int) -> None:
 def test_overflow_gives_solver_error_not_numbers() -> None:
     game = so.LQGame(1.0, 1.0, 1.0, so.QuadraticCost(1.0, 1.0), so.QuadraticCost(1.0, 1.0), 3)
     for info in ("open_loop", "feedback"):
-        with pytest.warns(RuntimeWarning, match="solver_error"):
+        with pytest.warns(so.InaccurateSolutionWarning, match="solver_error"):
             res = so.solve(game, [1e200], info=info)
         assert res.status is so.Status.SOLVER_ERROR
         assert np.isnan(res.leader_cost) and np.all(np.isnan(res.x))

@@ -385,7 +385,7 @@ def test_corrupted_sparse_solver_fails_certificate(monkeypatch: pytest.MonkeyPat
     messages = [str(w.message) for w in record]
     assert any("certificate failed" in m for m in messages)
     # the corrupted solves are flagged by the LQ backend too, never silently "optimal"
-    assert any("LQ solve is inaccurate" in m for m in messages)
+    assert any("lq backend: status optimal_inaccurate" in m for m in messages)
 
 
 def test_certify_rejects_nan() -> None:

@@ -76,3 +76,74 @@ class Backend(Protocol):
             For a malformed game, ``x0``, ``belief`` or option.
         """
         ...
+
+
+#: Options every backend accepts (:func:`stackopt.solve`).
+COMMON_OPTIONS = ("tol", "max_iter", "verbose", "warm_start")
+
+
+def check_options(backend: str, options: dict[str, Any], known: tuple[str, ...]) -> None:
+    """Raise a GameError naming the backend's known options if ``options`` has others.
+
+    Parameters
+    ----------
+    backend : str
+        The backend's name, for the message.
+    options : dict
+        The backend-specific keyword arguments received.
+    known : tuple of str
+        The backend-specific options it understands.
+
+    Raises
+    ------
+    GameError
+        For any key of ``options`` not in ``known``.
+    """
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        from ..exceptions import GameError
+
+        raise GameError(
+            f"unknown option(s) {', '.join(map(repr, unknown))} for the {backend!r} backend; "
+            f"its options: {', '.join(COMMON_OPTIONS + known)}")
+
+
+def check_warm_start(warm_start: Any, game: Any, info: str) -> Result | None:
+    """Return ``warm_start`` (a Result of the same game and ``info``) or raise a GameError.
+
+    Parameters
+    ----------
+    warm_start : Result or None
+        A previous result to start from.
+    game : object
+        The game being solved (its horizon and sizes must match).
+    info : str
+        The information structure being solved.
+
+    Returns
+    -------
+    Result or None
+        ``warm_start`` when it is usable: an ok result of matching shapes;
+        None when it is None or not ok (nothing to start from).
+
+    Raises
+    ------
+    GameError
+        If ``warm_start`` is not a Result, or its shapes or ``info`` differ.
+    """
+    if warm_start is None:
+        return None
+    from ..exceptions import GameError
+
+    if not isinstance(warm_start, Result):
+        raise GameError(f"warm_start must be a Result of a previous solve of this game, got "
+                        f"{type(warm_start).__name__}")
+    expected = (game.horizon, game.m_leader)
+    if warm_start.u_leader.shape != expected or warm_start.x.shape[1] != game.n \
+            or warm_start.u_follower.shape[1] != game.m_follower:
+        raise GameError(f"warm_start has u_leader of shape {warm_start.u_leader.shape} and "
+                        f"{warm_start.x.shape[1]} states, expected {expected} and {game.n}: "
+                        f"not a result of this game")
+    if warm_start.info != info:
+        raise GameError(f"warm_start was solved with info={warm_start.info!r}, not {info!r}")
+    return warm_start if warm_start.status.ok else None

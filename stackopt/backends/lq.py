@@ -7,7 +7,6 @@ around them.
 from __future__ import annotations
 
 import time
-import warnings
 from typing import Any
 
 import numpy as np
@@ -16,16 +15,23 @@ from numpy.typing import ArrayLike, NDArray
 from ..exceptions import GameError
 from ..game import LQGame, QuadraticCost
 from ..lqcore import (
+    FEEDBACK,
     INFOS,
+    OL_METHODS,
     OPEN_LOOP,
-    dynamics_residual,
-    feedback_rollout,
-    follower_play_open_loop,
-    follower_response_feedback,
-    fse_gains,
+    fse,
     olse_controls,
 )
-from ..result import Result, SolverStats, Status
+from ..play import (
+    DEFAULT_TOL,
+    Strategy,
+    check_tol,
+    leader_feedback_residuals,
+    realize_lq,
+    relative,
+)
+from ..result import Result, SolverStats
+from .base import COMMON_OPTIONS, check_options
 
 FloatArray = NDArray[np.float64]
 
@@ -34,49 +40,78 @@ FloatArray = NDArray[np.float64]
 # --------------------------------------------------------------------------
 
 #: Relative residual above which a closed-form result is reported optimal_inaccurate.
-RESIDUAL_RTOL = 1e-8
+def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
+                method: str = "recursion") -> Strategy:
+    """The leader's closed-form strategy under ``belief``, with what it anticipated.
 
+    OL: the OLSE plan of :func:`~stackopt.lqcore.olse_controls`; the
+    anticipated play is the TPBVP solution itself (states of its stable
+    forward map, the belief-follower's controls and costates), and the
+    leader's condition is the relative TPBVP residual ``tpbvp``.  For
+    ``method="batch"`` there is no TPBVP solution: nothing is anticipated, and
+    the leader's check ``leader_plan`` is the plan's relative distance to the
+    TPBVP's (:func:`_batch_leader_residual`).  FB: the FSE gains of
+    :func:`~stackopt.lqcore.fse` with the believed follower's gains and value
+    matrices, checked by :func:`~stackopt.play.leader_feedback_residuals`.
 
-def _finish(game: LQGame, x: FloatArray, uL: FloatArray, uF: FloatArray, info: str,
-            stats: SolverStats, residuals: dict[str, float], KL: FloatArray | None = None,
-            KF: FloatArray | None = None) -> Result:
-    """Costs and status: never a silent success.
+    Parameters
+    ----------
+    game : LQGame
+    x0 : ndarray, shape (n,)
+    info : {"open_loop", "feedback"}
+    belief : QuadraticCost
+        The (checked) follower model the leader optimizes against.
+    method : {"recursion", "sparse", "batch"}
+        OL only, see :func:`~stackopt.lqcore.olse_maps`.
 
-    Non-finite numbers give ``solver_error`` (and NaN numbers); a relative
-    residual above :data:`RESIDUAL_RTOL` gives ``optimal_inaccurate``; both warn.
+    Returns
+    -------
+    Strategy
     """
+    start = time.perf_counter()
     with np.errstate(all="ignore"):
-        residuals["dynamics"] = dynamics_residual(game, x, uL, uF)
-        costs = (game.leader.total(x, uL), game.follower.total(x, uF))
-    finite = all(np.all(np.isfinite(a)) for a in (x, uL, uF, costs))
-    worst = max((v for v in residuals.values() if np.isfinite(v)), default=0.0)
-    if not finite or not all(np.isfinite(v) for v in residuals.values()):
-        status = Status.SOLVER_ERROR
-        warnings.warn("LQ solve produced non-finite numbers (overflow?); status solver_error",
-                      RuntimeWarning, stacklevel=3)
-        x, uL, uF = (np.full_like(a, np.nan) for a in (x, uL, uF))
-        costs = (float("nan"), float("nan"))
-    elif worst > RESIDUAL_RTOL:
-        status = Status.OPTIMAL_INACCURATE
-        warnings.warn(f"LQ solve is inaccurate: relative residuals {residuals} exceed "
-                      f"{RESIDUAL_RTOL:g}; status optimal_inaccurate", RuntimeWarning,
-                      stacklevel=3)
-    else:
-        status = Status.OPTIMAL
-    return Result(x=x, u_leader=uL, u_follower=uF, leader_cost=float(costs[0]),
-                  follower_cost=float(costs[1]), status=status, info=info, K_leader=KL,
-                  K_follower=KF, residuals=residuals, stats=stats)
+        if info == OPEN_LOOP:
+            uL, maps = olse_controls(game, x0, belief, method=method)
+            stats = SolverStats("lq", method=maps.method, raw_status="closed_form")
+            if maps.z is None or maps.q is None:
+                res = {"leader_plan": _batch_leader_residual(game, belief, x0, uL)}
+                strategy = Strategy(OPEN_LOOP, stats, u_leader=uL, leader_residuals=res)
+            else:
+                n = game.n
+                strategy = Strategy(OPEN_LOOP, stats, u_leader=uL, x=maps.z[:, :n, 0],
+                                    u_follower=maps.F[:, :, 0], costate=maps.q[:, n:, 0],
+                                    leader_residuals={"tpbvp": maps.residual})
+        else:
+            sol = fse(game, belief)
+            stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
+            strategy = Strategy(FEEDBACK, stats, K_leader=sol.K_leader,
+                                K_follower=sol.K_follower, V_follower=sol.V_follower,
+                                leader_residuals=leader_feedback_residuals(
+                                    game, sol.K_leader, sol.K_follower, sol.V_leader))
+    stats.solve_time = time.perf_counter() - start
+    return strategy
+
+
+def _batch_leader_residual(game: LQGame, belief: QuadraticCost, x0: FloatArray,
+                           u_leader: FloatArray) -> float:
+    r"""The batch plan's distance to the TPBVP plan, :math:`\max|u - u^\star| / \max|u^\star|`.
+
+    The batch formula returns a plan without multipliers, so its leader
+    conditions are checked against the sparse TPBVP solve (a stable solve of
+    the same conditions): the batch formula squares condition numbers and
+    drifts on unstable games, which this exposes.
+    """
+    exact, _ = olse_controls(game, x0, belief, method="sparse")
+    return relative(u_leader - exact, exact)
 
 
 def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
-             belief: QuadraticCost | None = None, method: str = "recursion") -> Result:
+             belief: QuadraticCost | None = None, method: str = "recursion",
+             tol: float = DEFAULT_TOL) -> Result:
     """Solve an LQ game in closed form; the follower plays its TRUE best response.
 
-    OL: the leader announces the OLSE plan of :func:`olse_controls` under
-    ``belief``; the TRUE follower plays :func:`follower_play_open_loop` to it.
-    FB: the leader announces the gains ``K_leader`` of :func:`fse_gains` under
-    ``belief``; the TRUE follower plays :func:`follower_response_feedback` to
-    them (``u^L_t = -K^L_t x_t``, ``u^F_t = -K^F_t (A x_t + B^L u^L_t)``).
+    The strategy is :func:`lq_strategy`; the shared pipeline
+    (:func:`stackopt.play.realize_lq`) realizes, checks and grades it.
 
     Parameters
     ----------
@@ -89,58 +124,48 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
     belief : QuadraticCost, optional
         Follower model the leader optimizes against (default: the truth).
     method : {"recursion", "sparse", "batch"}
-        OL only: how the OLSE is computed (see :func:`olse_maps`); default
-        ``"recursion"``; ignored under ``"feedback"``.
+        OL only: how the OLSE is computed (see :func:`~stackopt.lqcore.olse_maps`);
+        default ``"recursion"``; ignored under ``"feedback"``.
+    tol : float
+        Largest relative residual of an ``optimal`` result (default
+        :data:`~stackopt.play.DEFAULT_TOL`).
 
     Returns
     -------
     Result
-        Residuals, all relative (~1e-15 means exact): OL ``tpbvp`` (the
+        Residuals, all relative (see :mod:`stackopt.play`): OL ``tpbvp`` (the
         leader's optimality system), ``follower_stationarity`` and
-        ``follower_costate`` (the TRUE follower's local KKT conditions at the
-        realized play), and ``dynamics`` (OL and FB).  The OL states are those
-        of the follower's closed-loop law, not a re-roll of the open-loop
-        plans (which would amplify rounding by :math:`|A|^T` on unstable games).
+        ``follower_costate`` (the TRUE follower's KKT conditions at the
+        realized play); FB ``leader_stationarity``, ``leader_value``,
+        ``follower_stationarity``, ``follower_value``; both ``dynamics``.
         FB results carry ``K_leader`` and ``K_follower`` (the TRUE follower's).
-        Non-finite numbers give status ``solver_error`` (NaN numbers), a
-        residual above :data:`RESIDUAL_RTOL` ``optimal_inaccurate``; both warn.
 
     Raises
     ------
     GameError
-        If ``info``, ``x0``, ``belief`` or (OL) ``method`` is malformed.
+        If ``info``, ``x0``, ``belief``, ``method`` or ``tol`` is malformed.
 
     Warns
     -----
-    RuntimeWarning
-        With a non-ok or inaccurate status (see Returns).
+    InaccurateSolutionWarning
+        With a status other than optimal (naming the failed residual).
     ConditioningWarning
         OL, when the recursion falls back to the sparse solve.
     """
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
+    if method not in OL_METHODS:
+        raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
+    tol = check_tol(tol)
     x0v = game.check_x0(x0)
+    given = belief
     belief = game.check_belief(belief)
+    strategy = lq_strategy(game, x0v, info, belief, method)
+    truth = given is None or given is game.follower
     start = time.perf_counter()
-    if info == OPEN_LOOP:
-        with np.errstate(all="ignore"):
-            uL, maps = olse_controls(game, x0v, belief, method=method)
-            play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
-                                           game.follower, uL, x0v)
-            res = {"tpbvp": maps.residual,
-                   **play.kkt_residuals(game.A, game.B_follower, game.follower)}
-        if method == "batch":
-            res.pop("tpbvp")  # the batch formula solves no TPBVP
-        stats = SolverStats("lq", method=maps.method, raw_status="closed_form",
-                            solve_time=time.perf_counter() - start)
-        return _finish(game, play.x, uL, play.u, info, stats, res)
-    with np.errstate(all="ignore"):
-        KL, _ = fse_gains(game, belief)
-        KF = follower_response_feedback(game, KL)
-        x, uL, uF = feedback_rollout(game, x0v, KL, KF)
-    stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form",
-                        solve_time=time.perf_counter() - start)
-    return _finish(game, x, uL, uF, info, stats, {}, KL, KF)
+    result = realize_lq(game, x0v, strategy, belief_is_truth=truth, tol=tol)
+    result.stats.solve_time += time.perf_counter() - start
+    return result
 
 
 class LQBackend:
@@ -183,8 +208,10 @@ class LQBackend:
         belief : QuadraticCost, optional
             Follower model the leader optimizes against; default None (the truth).
         **options
-            ``method`` (OL: ``"recursion"``, ``"sparse"`` or ``"batch"``); any
-            other keyword is a ``TypeError``.
+            ``tol``, ``verbose`` (print :meth:`~stackopt.Result.summary`),
+            ``max_iter`` and ``warm_start`` (accepted and unused: a closed form
+            has neither), ``method`` (OL: ``"recursion"``, ``"sparse"`` or
+            ``"batch"``); any other keyword raises a GameError.
 
         Returns
         -------
@@ -198,4 +225,14 @@ class LQBackend:
         """
         if not isinstance(game, LQGame):
             raise GameError(f"the lq backend needs an LQGame, got {type(game).__name__}")
-        return solve_lq(game, x0, info=info, belief=belief, **options)
+        known = ("method",)
+        check_options(self.name, {k: v for k, v in options.items()
+                                  if k not in COMMON_OPTIONS}, known)
+        # A closed form has no iterations and no starting point to use.
+        options.pop("max_iter", None)
+        options.pop("warm_start", None)
+        verbose = options.pop("verbose", False)
+        result = solve_lq(game, x0, info=info, belief=belief, **options)
+        if verbose:
+            print(result.summary())
+        return result

@@ -1,0 +1,499 @@
+r"""Realize a leader strategy, check it and grade it: the pipeline every backend shares.
+
+A backend computes the leader's strategy only (:class:`Strategy`): an
+open-loop plan or feedback gains, the follower response it anticipated (under
+its belief) and the residuals of the leader's own optimality conditions
+against that belief.  :func:`realize` turns it into the :class:`~stackopt.Result`
+the same way for every backend:
+
+1. **The play.**  The TRUE follower's response to the announced strategy,
+   the states and both costs, in a numerically stable form: the follower's
+   Riccati closed-loop law for a quadratic follower (never an open-loop
+   re-roll of the plans, which multiplies rounding by :math:`|A|^T` on
+   unstable dynamics), the shooting states of a convex solve otherwise.
+2. **The checks**, one set of residuals with one scaling (:func:`relative`):
+
+   .. math::
+
+       r = \frac{\max_i |e_i|}{\max(\max_j \max_i |a^{(j)}_i|,\ \mathrm{tiny})}
+
+   for an equation :math:`e = \sum_j a^{(j)}` whose terms are :math:`a^{(j)}`
+   (maxima over all stages), so that :math:`r \approx 10^{-16}` means exact to
+   rounding, whatever the units.  They are the leader's conditions against
+   its belief (from the backend), the TRUE follower's optimality at the
+   realized play, every player's constraint violation and the dynamics.
+3. **The grade** (:func:`grade`): ``optimal`` iff every residual is at most
+   ``tol`` (:data:`DEFAULT_TOL`, the ``tol`` option of every backend);
+   a residual above ``tol`` gives ``optimal_inaccurate``, above
+   :data:`GROSS_TOL` ``infeasible`` (a constraint) or ``solver_error``
+   (anything else); each with an :class:`~stackopt.InaccurateSolutionWarning`
+   naming the residual and its value.  Non-finite numbers are
+   ``solver_error``.  Only ``ok`` results carry numbers; the others carry NaN
+   (the rejected play is kept in ``stats.extra["rejected"]``).
+
+Non-unique follower responses follow the optimistic convention of bilevel
+programming: among its optimal responses the follower plays the one the
+leader planned for.  So when the anticipated response is optimal for the TRUE
+follower (feasible, and as good as its best response to tolerance) it is the
+reported play, and ``Result.follower_unique`` says whether another optimal
+response exists (with a warning when it does).  The reported ``leader_cost``
+is always the cost of the reported play.
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .exceptions import GameError, InaccurateSolutionWarning
+from .game import LQGame, QuadraticCost
+from .result import Result, SolverStats, Status
+
+FloatArray = NDArray[np.float64]
+
+OPEN_LOOP = "open_loop"
+FEEDBACK = "feedback"
+
+#: Default of the ``tol`` option: the largest relative residual of an ``optimal`` result.
+DEFAULT_TOL = 1e-7
+
+#: A relative residual beyond this is not an inaccuracy but a failed solve.
+GROSS_TOL = 1e-3
+
+_TINY = float(np.finfo(float).tiny)
+_RANK = {s: i for i, s in enumerate(Status)}
+
+#: Residual names that measure constraint violation (graded ``infeasible`` when gross).
+FEASIBILITY = ("leader_feasibility", "follower_feasibility")
+
+
+def relative(error: Any, *terms: Any) -> float:
+    r"""The shared residual scaling: :math:`\max|e| / \max(\max_j \max|a^{(j)}|, \mathrm{tiny})`.
+
+    Parameters
+    ----------
+    error : array_like
+        The equation's residual :math:`e` (any shape; all stages at once).
+    *terms : array_like
+        The terms :math:`a^{(j)}` the equation sums (any shapes).
+
+    Returns
+    -------
+    float
+        The relative residual; ``inf`` if anything is non-finite, 0 for an
+        empty ``error``.
+    """
+    err = np.asarray(error, dtype=float)
+    if err.size == 0:
+        return 0.0
+    worst = float(np.max(np.abs(err)))
+    scale = max((float(np.max(np.abs(a))) for a in map(np.asarray, terms) if a.size),
+                default=0.0)
+    if not (np.isfinite(worst) and np.isfinite(scale)):
+        return float("inf")
+    return worst / max(scale, _TINY)
+
+
+def check_tol(tol: Any) -> float:
+    """Return ``tol`` as a float in (0, 1), or raise a GameError naming it."""
+    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) \
+            or not np.isfinite(tol) or not 0 < tol < 1:
+        raise GameError(f"tol (the largest relative residual of an optimal result) must be "
+                        f"a number in (0, 1), got {tol!r}")
+    return float(tol)
+
+
+@dataclass
+class Strategy:
+    r"""What a backend computes: the leader's announced strategy and what it anticipated.
+
+    Attributes
+    ----------
+    info : {"open_loop", "feedback"}
+    u_leader : ndarray or None, shape (T, m_L)
+        The announced open-loop plan.
+    K_leader : ndarray or None, shape (T, m_L, n)
+        The announced feedback gains, :math:`u^L_t = -K^L_t x_t`.
+    x, u_follower : ndarray or None, shapes (T+1, n) and (T, m_F)
+        The play the leader planned on: its belief's response (states from the
+        backend's stable solve, e.g. its shooting states).
+    costate : ndarray or None, shape (T+1, n)
+        The anticipated follower's costates :math:`p_t` (quadratic followers:
+        :math:`R u^F_t + B^{F\top} p_{t+1} = 0`), when the backend has them.
+    K_follower, V_follower : ndarray or None
+        Feedback: the believed follower's gains (T, m_F, n) and value matrices
+        (T+1, n, n).
+    leader_residuals : dict of str to float
+        The leader's optimality conditions against its belief, each scaled by
+        :func:`relative`.
+    status : Status
+        The numerical solver's own outcome (through the backend's
+        ``STATUS_MAP``); :func:`realize` grades on top of it.
+    stats : SolverStats
+        The solver report.
+    """
+
+    info: str
+    stats: SolverStats
+    u_leader: FloatArray | None = None
+    K_leader: FloatArray | None = None
+    x: FloatArray | None = None
+    u_follower: FloatArray | None = None
+    costate: FloatArray | None = None
+    K_follower: FloatArray | None = None
+    V_follower: FloatArray | None = None
+    leader_residuals: dict[str, float] = field(default_factory=dict)
+    status: Status = Status.OPTIMAL
+
+
+# --------------------------------------------------------------------------
+# Residuals of LQ optimality conditions (batched over the stages)
+# --------------------------------------------------------------------------
+
+def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: QuadraticCost,
+                                 x: FloatArray, u_follower: FloatArray,
+                                 costate: FloatArray) -> dict[str, float]:
+    r"""The OL follower's KKT conditions (strictly convex: they certify its BR).
+
+    .. math::
+
+        R u_t + B^\top p_{t+1} = 0 \ (t = 0..T-1), \quad
+        p_t = Q x_t + A^\top p_{t+1} \ (t = 1..T-1), \quad p_T = Q_T x_T.
+
+    Parameters
+    ----------
+    A, B_follower : ndarray
+        Dynamics, shapes (n, n) and (n, m_F).
+    cost : QuadraticCost
+        The follower cost checked (the TRUE one).
+    x : ndarray, shape (T+1, n)
+    u_follower : ndarray, shape (T, m_F)
+    costate : ndarray, shape (T+1, n)
+        :math:`p_t` (``costate[0]`` is not used).
+
+    Returns
+    -------
+    dict
+        ``follower_stationarity`` and ``follower_costate``, each :func:`relative`.
+    """
+    Ru = u_follower @ cost.R.T
+    Bp = costate[1:] @ B_follower
+    Qx = x[1:-1] @ cost.Q.T
+    Ap = costate[2:] @ A
+    QTx = cost.Q_terminal @ x[-1]
+    costate_err = np.concatenate([(costate[1:-1] - Qx - Ap).ravel(),
+                                  costate[-1] - QTx])
+    return {"follower_stationarity": relative(Ru + Bp, Ru, Bp),
+            "follower_costate": relative(costate_err, costate[1:], Qx, Ap, QTx)}
+
+
+def _closed_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                 K_leader: FloatArray, K_follower: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r""":math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)` and :math:`U_t = K^F_t (A - B^L K^L_t)`."""
+    Acl = A - np.matmul(B_leader, K_leader)
+    U = np.matmul(K_follower, Acl)
+    return Acl - np.matmul(B_follower, U), U
+
+
+def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: FloatArray,
+                                K_follower: FloatArray, V: FloatArray) -> dict[str, float]:
+    r"""The FB follower's optimality (its dynamic-programming equations) under given gains.
+
+    .. math::
+
+        (R + B^{F\top} V_{t+1} B^F) K^F_t = B^{F\top} V_{t+1}, \quad
+        V_t = Q + P_t^\top V_{t+1} P_t + U_t^\top R U_t, \quad V_T = Q_T,
+
+    with :math:`P_t, U_t` of the played gains.  The first is the stage-wise
+    minimization of the follower's cost-to-go (strictly convex), the second
+    says :math:`V` is that cost-to-go: together they certify the gains as its
+    best response to ``K_leader``.
+
+    Parameters
+    ----------
+    game : LQGame
+        The dynamics.
+    cost : QuadraticCost
+        The follower cost checked.
+    K_leader, K_follower : ndarray, shapes (T, m_L, n) and (T, m_F, n)
+    V : ndarray, shape (T+1, n, n)
+
+    Returns
+    -------
+    dict
+        ``follower_stationarity`` and ``follower_value``, each :func:`relative`.
+    """
+    BF = game.B_follower
+    BtV = np.matmul(BF.T, V[1:])
+    M = cost.R + np.matmul(BtV, BF)
+    MK = np.matmul(M, K_follower)
+    P, U = _closed_loop(game.A, game.B_leader, BF, K_leader, K_follower)
+    PVP = np.matmul(np.swapaxes(P, 1, 2), np.matmul(V[1:], P))
+    URU = np.matmul(np.swapaxes(U, 1, 2), np.matmul(cost.R, U))
+    value_err = np.concatenate([(V[:-1] - cost.Q - PVP - URU).ravel(),
+                                (V[-1] - cost.Q_terminal).ravel()])
+    return {"follower_stationarity": relative(MK - BtV, MK, BtV),
+            "follower_value": relative(value_err, V, cost.Q, PVP, URU)}
+
+
+def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: FloatArray,
+                              V: FloatArray) -> dict[str, float]:
+    r"""The FSE leader's conditions against the believed follower's gains.
+
+    .. math::
+
+        (W_t B^L + R^L) K^L_t = W_t A, \quad W_t = B^{L\top} E_t^\top V^L_{t+1} E_t,
+        \quad E_t = I - B^F K^F_t, \\
+        V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t, \quad V^L_T = Q^L_T.
+
+    Parameters
+    ----------
+    game : LQGame
+    K_leader : ndarray, shape (T, m_L, n)
+    K_follower : ndarray, shape (T, m_F, n)
+        The BELIEVED follower's gains (the ones the leader optimized against).
+    V : ndarray, shape (T+1, n, n)
+        The leader's value matrices.
+
+    Returns
+    -------
+    dict
+        ``leader_stationarity`` and ``leader_value``, each :func:`relative`.
+    """
+    A, BL, BF, L = game.A, game.B_leader, game.B_follower, game.leader
+    E = np.eye(game.n) - np.matmul(BF, K_follower)
+    W = np.matmul(np.swapaxes(np.matmul(E, BL), 1, 2), np.matmul(V[1:], E))
+    lhs = np.matmul(np.matmul(W, BL) + L.R, K_leader)
+    WA = np.matmul(W, A)
+    P, _ = _closed_loop(A, BL, BF, K_leader, K_follower)
+    PVP = np.matmul(np.swapaxes(P, 1, 2), np.matmul(V[1:], P))
+    KRK = np.matmul(np.swapaxes(K_leader, 1, 2), np.matmul(L.R, K_leader))
+    value_err = np.concatenate([(V[:-1] - L.Q - PVP - KRK).ravel(),
+                                (V[-1] - L.Q_terminal).ravel()])
+    return {"leader_stationarity": relative(lhs - WA, lhs, WA),
+            "leader_value": relative(value_err, V, L.Q, PVP, KRK)}
+
+
+def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                      x: FloatArray, u_leader: FloatArray, u_follower: FloatArray) -> float:
+    r"""Relative residual of :math:`x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t`.
+
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Time-invariant (2-D) or per-step (T, rows, cols) matrices.
+    x : ndarray, shape (T+1, n)
+    u_leader, u_follower : ndarray, shapes (T, m_L) and (T, m_F)
+
+    Returns
+    -------
+    float
+        :func:`relative` of the equation over all stages.
+    """
+    Ax = np.einsum("...ij,tj->ti", A, x[:-1]) if A.ndim == 3 else x[:-1] @ A.T
+    BLu = (np.einsum("tij,tj->ti", B_leader, u_leader) if B_leader.ndim == 3
+           else u_leader @ B_leader.T)
+    BFu = (np.einsum("tij,tj->ti", B_follower, u_follower) if B_follower.ndim == 3
+           else u_follower @ B_follower.T)
+    return relative(x[1:] - Ax - BLu - BFu, x[1:], Ax, BLu, BFu)
+
+
+# --------------------------------------------------------------------------
+# Grading
+# --------------------------------------------------------------------------
+
+def warn(message: str, category: type[Warning] = InaccurateSolutionWarning) -> None:
+    """Warn with the location of the first caller outside stackopt (the user's call)."""
+    level, frame = 1, sys._getframe(1)
+    while frame is not None and frame.f_globals.get("__name__", "").startswith("stackopt"):
+        frame = frame.f_back  # type: ignore[assignment]
+        level += 1
+    warnings.warn(message, category, stacklevel=level)
+
+
+def worst(*statuses: Status) -> Status:
+    """The worst of some statuses, in :class:`~stackopt.Status` order."""
+    return max(statuses, key=lambda s: _RANK[s])
+
+
+def grade(residuals: Mapping[str, float], tol: float,
+          claimed: Status = Status.OPTIMAL) -> tuple[Status, str]:
+    """Map residuals to a status: the one grading function of every backend.
+
+    Parameters
+    ----------
+    residuals : mapping of str to float
+        Relative residuals (:func:`relative`).
+    tol : float
+        The largest residual of an ``optimal`` result.
+    claimed : Status
+        The solver's own outcome.  A non-ok one stands; an ok one is replaced
+        by what the residuals say (the checks are what "optimal" promises).
+
+    Returns
+    -------
+    status : Status
+    message : str
+        Which residuals failed and by how much ("" when optimal).
+    """
+    if not claimed.ok:
+        return claimed, f"the solver reported {claimed.value}"
+    bad = {k: v for k, v in residuals.items() if not v <= tol}
+    if not bad:
+        return Status.OPTIMAL, ""
+    status = Status.OPTIMAL_INACCURATE
+    for key, value in bad.items():
+        if not value <= GROSS_TOL:
+            status = worst(status, Status.INFEASIBLE if key in FEASIBILITY
+                           else Status.SOLVER_ERROR)
+    text = ", ".join(f"{k} = {v:.3g}" for k, v in sorted(bad.items(), key=lambda kv: -kv[1]))
+    return status, f"{text} > tol = {tol:g}"
+
+
+def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: FloatArray,
+           u_follower: FloatArray, residuals: dict[str, float], tol: float, *,
+           K_leader: FloatArray | None = None, K_follower: FloatArray | None = None,
+           follower_unique: bool | None = True) -> Result:
+    """Costs, grade and the Result of a realized play (numbers NaN unless ok).
+
+    Parameters
+    ----------
+    game : LQGame or ConvexGame
+        Provides ``leader_cost`` and ``follower_cost`` (TRUE costs).
+    info : str
+    strategy : Strategy
+        Its ``status`` is the solver's claim and its ``stats`` the report.
+    x, u_leader, u_follower : ndarray
+        The realized play.
+    residuals : dict
+        Every check but the costs' finiteness (added here).
+    tol : float
+    K_leader, K_follower : ndarray, optional
+        Feedback gains (the TRUE follower's).
+    follower_unique : bool or None
+        Whether the follower's best response is unique (None: unknown).
+
+    Returns
+    -------
+    Result
+    """
+    with np.errstate(all="ignore"):
+        try:
+            costs = (float(game.leader_cost(x, u_leader, u_follower)),
+                     float(game.follower_cost(x, u_leader, u_follower)))
+        except (FloatingPointError, OverflowError):
+            costs = (float("inf"), float("inf"))
+    finite = bool(np.all(np.isfinite(costs)) and np.all(np.isfinite(x))
+                  and np.all(np.isfinite(u_leader)) and np.all(np.isfinite(u_follower)))
+    status, message = grade(residuals, tol, strategy.status)
+    if not finite and status.ok:
+        status, message = Status.SOLVER_ERROR, "the play has non-finite numbers (overflow)"
+    stats = strategy.stats
+    stats.extra["accuracy"] = message or "ok"
+    if follower_unique is False and status.ok:
+        warn(f"{stats.backend} backend: the follower's best response is not unique; "
+             "reporting the one the leader planned for (optimistic convention)")
+    if status is not Status.OPTIMAL:
+        warn(f"{stats.backend} backend: status {status.value}: {message}")
+    if not status.ok:
+        stats.extra["rejected"] = {"x": x, "u_leader": u_leader, "u_follower": u_follower,
+                                   "K_leader": K_leader, "K_follower": K_follower}
+        x, u_leader, u_follower = (np.full_like(a, np.nan) for a in (x, u_leader, u_follower))
+        K_leader = None if K_leader is None else np.full_like(K_leader, np.nan)
+        K_follower = None if K_follower is None else np.full_like(K_follower, np.nan)
+        costs = (float("nan"), float("nan"))
+    return Result(x=x, u_leader=u_leader, u_follower=u_follower, leader_cost=costs[0],
+                  follower_cost=costs[1], status=status, info=info, K_leader=K_leader,
+                  K_follower=K_follower, residuals=residuals, stats=stats,
+                  follower_unique=follower_unique, tol=tol)
+
+
+def failed(game: Any, info: str, strategy: Strategy, why: str) -> Result:
+    """The Result of a strategy the backend could not compute (status non-ok, NaN numbers)."""
+    status = strategy.status if not strategy.status.ok else Status.SOLVER_ERROR
+    warn(f"{strategy.stats.backend} backend: status {status.value}: {why}")
+    T, n = game.horizon, game.n
+    nan = float("nan")
+    strategy.stats.extra["accuracy"] = why
+    K = np.full((T, game.m_leader, n), nan) if info == FEEDBACK else None
+    KF = np.full((T, game.m_follower, n), nan) if info == FEEDBACK else None
+    return Result(x=np.full((T + 1, n), nan), u_leader=np.full((T, game.m_leader), nan),
+                  u_follower=np.full((T, game.m_follower), nan), leader_cost=nan,
+                  follower_cost=nan, status=status, info=info, K_leader=K, K_follower=KF,
+                  stats=strategy.stats, follower_unique=None)
+
+
+# --------------------------------------------------------------------------
+# LQ games: the play in closed-loop form
+# --------------------------------------------------------------------------
+
+def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_truth: bool,
+               tol: float = DEFAULT_TOL) -> Result:
+    """Realize a strategy on an :class:`~stackopt.LQGame` (the TRUE follower responds).
+
+    Open loop: when the leader planned against the truth and the anticipated
+    play passes the TRUE follower's KKT check, it is the play (it IS the
+    unique best response); otherwise the follower's Riccati closed-loop law
+    (:func:`stackopt.lqcore.follower_play_open_loop`) gives the response and
+    the states.  Feedback: the same with the follower's DP equations and
+    :func:`stackopt.lqcore.follower_feedback`, rolled out in closed loop.
+
+    Parameters
+    ----------
+    game : LQGame
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+    belief_is_truth : bool
+        Whether the leader planned against the TRUE follower.
+    tol : float
+
+    Returns
+    -------
+    Result
+    """
+    from . import lqcore
+
+    A, BL, BF, truth = game.A, game.B_leader, game.B_follower, game.follower
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        if strategy.info == OPEN_LOOP:
+            uL = strategy.u_leader
+            assert uL is not None
+            x, uF, p = strategy.x, strategy.u_follower, strategy.costate
+            checked: dict[str, float] = {}
+            if belief_is_truth and x is not None and uF is not None and p is not None:
+                checked = follower_open_loop_residuals(A, BF, truth, x, uF, p)
+            if not checked or not max(checked.values()) <= tol:
+                play = lqcore.follower_play_open_loop(A, BL, BF, truth, uL, x0)
+                x, uF = play.x, play.u
+                checked = follower_open_loop_residuals(A, BF, truth, x, uF, play.p)
+            assert x is not None and uF is not None
+            residuals.update(checked)
+            residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
+            return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol)
+        KL = strategy.K_leader
+        assert KL is not None
+        KF, V = strategy.K_follower, strategy.V_follower
+        checked = {}
+        if belief_is_truth and KF is not None and V is not None:
+            checked = follower_feedback_residuals(game, truth, KL, KF, V)
+        if not checked or not max(checked.values()) <= tol:
+            KF, V = lqcore.follower_feedback(game, KL)
+            checked = follower_feedback_residuals(game, truth, KL, KF, V)
+        assert KF is not None
+        residuals.update(checked)
+        x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF)
+        residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
+    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
+                  K_follower=KF)
+
+
+__all__ = ["DEFAULT_TOL", "GROSS_TOL", "Strategy", "check_tol", "dynamics_residual", "failed",
+           "finish", "follower_feedback_residuals", "follower_open_loop_residuals", "grade",
+           "leader_feedback_residuals", "realize_lq", "relative", "worst"]
