@@ -38,7 +38,6 @@ Numeric cost evaluation of a non-quadratic model calls its functions with
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -47,7 +46,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .exceptions import GameError
-from .game import LQGame, QuadraticCost, as_matrix, as_vector
+from .game import (
+    LQGame,
+    QuadraticCost,
+    as_array,
+    as_matrix,
+    as_vector,
+    check_int,
+    check_magnitude,
+    check_start,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -67,20 +75,11 @@ def _frozen(arr: FloatArray) -> FloatArray:
     return arr
 
 
-def _check_int(value: Any, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise GameError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _bound_vector(value: ArrayLike | None, name: str, sign: float) -> FloatArray | None:
     """A bound vector: ``sign * inf`` entries mean "no bound"; NaN, ``-sign * inf`` are faults."""
     if value is None:
         return None
-    try:
-        arr = np.array(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise GameError(f"{name} must be numeric ({exc})") from None
+    arr = as_array(value, name).reshape(-1)
     if np.any(np.isnan(arr)):
         raise GameError(f"{name} has NaN entries")
     if np.any(arr == -sign * np.inf):
@@ -121,13 +120,15 @@ class LinearConstraint:
     equality: bool = False
 
     def __post_init__(self) -> None:
-        C_u = _frozen(as_matrix(self.C_u, "C_u"))
+        # The owner (leader.linear_constraints[k], ...) is not known yet: the class names it.
+        C_u = _frozen(as_matrix(self.C_u, "LinearConstraint.C_u"))
         object.__setattr__(self, "C_u", C_u)
-        object.__setattr__(self, "d", _frozen(as_vector(self.d, "d", C_u.shape[0])))
+        object.__setattr__(self, "d", _frozen(as_vector(self.d, "LinearConstraint.d",
+                                                        C_u.shape[0])))
         if self.C_x is not None:
-            object.__setattr__(self, "C_x", _frozen(as_matrix(self.C_x, "C_x")))
+            object.__setattr__(self, "C_x", _frozen(as_matrix(self.C_x, "LinearConstraint.C_x")))
         if not isinstance(self.equality, (bool, np.bool_)):
-            raise GameError(f"equality must be a bool, got {self.equality!r}")
+            raise GameError(f"LinearConstraint.equality must be a bool, got {self.equality!r}")
         object.__setattr__(self, "equality", bool(self.equality))
 
     @property
@@ -136,11 +137,14 @@ class LinearConstraint:
         return int(self.C_u.shape[0])
 
     def validate(self, name: str, n: int, m: int) -> None:
-        """Check the shapes against state size ``n`` and own control size ``m``."""
+        """Check the shapes against state ``n`` and own control ``m``, and the magnitudes."""
         if self.C_u.shape[1] != m:
             raise GameError(f"{name}.C_u has shape {self.C_u.shape}, expected ({self.rows}, {m})")
         if self.C_x is not None and self.C_x.shape != (self.rows, n):
             raise GameError(f"{name}.C_x has shape {self.C_x.shape}, expected ({self.rows}, {n})")
+        for attr in ("C_u", "C_x", "d"):
+            if getattr(self, attr) is not None:
+                check_magnitude(getattr(self, attr), f"{name}.{attr}")
 
     def state_matrix(self, n: int) -> FloatArray:
         """``C_x``, or zeros (p, n) when the constraint has no state term."""
@@ -245,21 +249,24 @@ class PlayerModel:
     role: str | None = None
 
     def __post_init__(self) -> None:
+        if self.role is not None and (not isinstance(self.role, str) or self.role not in ROLES):
+            raise GameError(f"PlayerModel.role must be one of {ROLES} or None, got {self.role!r}")
+        # A model built for a role (from_quadratic) names it; a general one, the class.
+        who = f"{self.role}." if self.role else "PlayerModel."
         for attr in ("stage_cost", "terminal_cost"):
             if not callable(getattr(self, attr)):
                 kind = type(getattr(self, attr)).__name__
-                raise GameError(f"{attr} must be callable, got {kind}")
+                raise GameError(f"{who}{attr} must be callable, got {kind}")
         for attr in ("inequalities", "equalities"):
             fn = getattr(self, attr)
             if fn is not None and not callable(fn):
-                raise GameError(f"{attr} must be callable or None, got {type(fn).__name__}")
-        lo = _bound_vector(self.u_lower, "u_lower", -1.0)
-        hi = _bound_vector(self.u_upper, "u_upper", +1.0)
+                raise GameError(f"{who}{attr} must be callable or None, got {type(fn).__name__}")
+        lo = _bound_vector(self.u_lower, f"{who}u_lower", -1.0)
+        hi = _bound_vector(self.u_upper, f"{who}u_upper", +1.0)
         object.__setattr__(self, "u_lower", lo)
         object.__setattr__(self, "u_upper", hi)
         if lo is not None and hi is not None and lo.shape == hi.shape and np.any(lo > hi):
             i = int(np.argmax(lo > hi))
-            who = f"{self.role}." if self.role else ""
             raise GameError(f"{who}u_lower[{i}] = {lo[i]:g} > u_upper[{i}] = {hi[i]:g}: "
                             "the bounds admit no control")
         cons = self.linear_constraints
@@ -268,17 +275,16 @@ class PlayerModel:
         try:
             cons = tuple(cons)
         except TypeError:
-            raise GameError("linear_constraints must be a sequence of LinearConstraint") from None
+            raise GameError(f"{who}linear_constraints must be a sequence of LinearConstraint, "
+                            f"got {type(cons).__name__}") from None
         for k, con in enumerate(cons):
             if not isinstance(con, LinearConstraint):
-                raise GameError(f"linear_constraints[{k}] must be a LinearConstraint, got "
+                raise GameError(f"{who}linear_constraints[{k}] must be a LinearConstraint, got "
                                 f"{type(con).__name__}")
         object.__setattr__(self, "linear_constraints", cons)
         if self.quadratic is not None and not isinstance(self.quadratic, QuadraticCost):
-            raise GameError(f"quadratic must be a QuadraticCost, got "
+            raise GameError(f"{who}quadratic must be a QuadraticCost, got "
                             f"{type(self.quadratic).__name__}")
-        if self.role is not None and self.role not in ROLES:
-            raise GameError(f"role must be one of {ROLES} or None, got {self.role!r}")
         if self.quadratic is not None and self.role is None:
             raise GameError("a model with `quadratic` needs role='leader' or 'follower' "
                             "(whose control the cost holds); use PlayerModel.from_quadratic")
@@ -382,6 +388,8 @@ class PlayerModel:
             b = getattr(self, attr)
             if b is not None and b.shape != (m,):
                 raise GameError(f"{name}.{attr} has {b.size} entries, expected {m}")
+            if b is not None:
+                check_magnitude(b, f"{name}.{attr}")
         for k, con in enumerate(self.linear_constraints):
             con.validate(f"{name}.linear_constraints[{k}]", n, m)
         if self.quadratic is not None:
@@ -480,11 +488,8 @@ def _as_float(value: Any, what: str) -> float:
 
 def _dynamics_matrix(value: ArrayLike, name: str, rows: int | None, horizon: int,
                      column: bool) -> FloatArray:
-    """A (r, c) or time-varying (T, r, c) matrix, finite, with ``rows`` rows when given."""
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise GameError(f"{name} must be numeric ({exc})") from None
+    """A (r, c) or (T, r, c) matrix, finite, at most ``MAX_ENTRY``, with ``rows`` rows if given."""
+    arr = as_array(value, name)
     if arr.ndim == 3:
         if arr.shape[0] != horizon:
             raise GameError(f"{name} is time-varying with {arr.shape[0]} matrices, expected "
@@ -501,7 +506,7 @@ def _dynamics_matrix(value: ArrayLike, name: str, rows: int | None, horizon: int
                         f"{arr.ndim} dimensions")
     if rows is not None and arr.shape[-2] != rows:
         raise GameError(f"{name} has {arr.shape[-2]} rows, expected n = {rows} (rows of A)")
-    return _frozen(arr)
+    return _frozen(check_magnitude(arr, name))
 
 
 @dataclass(frozen=True, eq=False)
@@ -552,9 +557,9 @@ class ConvexGame:
     time_offset: int = 0
 
     def __post_init__(self) -> None:
-        T = _check_int(self.horizon, "horizon", 1)
+        T = check_int(self.horizon, "horizon", 1)
         object.__setattr__(self, "horizon", T)
-        object.__setattr__(self, "time_offset", _check_int(self.time_offset, "time_offset", 0))
+        object.__setattr__(self, "time_offset", check_int(self.time_offset, "time_offset", 0))
         A = _dynamics_matrix(self.A, "A", None, T, column=False)
         if A.shape[-1] != A.shape[-2]:
             raise GameError(f"A must be square, got shape {A.shape}")
@@ -606,10 +611,7 @@ class ConvexGame:
 
     def remaining(self, start: int) -> ConvexGame:
         """The game on the remaining horizon ``[start, T]`` (re-planning at ``start``)."""
-        if isinstance(start, bool) or not isinstance(start, numbers.Integral) \
-                or not 0 <= start < self.horizon:
-            raise GameError(f"start must be in 0..{self.horizon - 1}, got {start!r}")
-        start = int(start)
+        start = check_start(start, self.horizon)
 
         def tail(M: FloatArray) -> FloatArray:
             return M[start:] if M.ndim == 3 else M
@@ -639,8 +641,8 @@ class ConvexGame:
         return belief
 
     def check_x0(self, x0: ArrayLike) -> FloatArray:
-        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
-        return as_vector(x0, "x0", self.n)
+        """Return ``x0`` as a finite vector of length n (entries at most ``MAX_ENTRY``)."""
+        return check_magnitude(as_vector(x0, "x0", self.n), "x0")
 
     # -- numeric costs and trajectories ------------------------------------------
 

@@ -28,6 +28,82 @@ _SYM_RTOL = 1e-10
 _PSD_RTOL = 1e-10
 
 
+#: Largest magnitude of a finite entry of game data (A, B, Q, R, constraints, x0).
+#: The solvers multiply entries pairwise (A^T Q A, B R^{-1} B^T, x^T Q x): at most
+#: 1e150 keeps such a product at most 1e300, below the largest double (1.8e308),
+#: whereas two entries of 1e155 already overflow to inf and end in a failed
+#: factorization.  Larger but representable data (e.g. 1e50) is accepted: how
+#: well it is solved is the backend's status to report.
+MAX_ENTRY = 1e150
+
+
+def as_array(value: ArrayLike, name: str) -> FloatArray:
+    """Convert real numeric data of any shape to a new float64 array, or raise naming ``name``.
+
+    Parameters
+    ----------
+    value : array_like
+        A real number or a (nested) sequence or array of them.
+    name : str
+        The argument's name, used in error messages.
+
+    Returns
+    -------
+    ndarray
+        A new float64 array of the shape of ``value`` (not checked for finiteness).
+
+    Raises
+    ------
+    GameError
+        If ``value`` is None, ragged, complex, or holds bools, strings or
+        other non-numbers (numpy would read ``True`` and ``"1.5"`` as numbers).
+    """
+    try:
+        raw = np.asarray(value)
+    except ValueError:  # numpy refuses nested sequences of unequal lengths
+        raise GameError(f"{name} must be rectangular numeric data "
+                        "(rows of different lengths)") from None
+    kind = raw.dtype.kind
+    if kind == "c":
+        raise GameError(f"{name} must be real, got complex entries")
+    if kind == "O":
+        for entry in raw.flat:
+            if isinstance(entry, (bool, np.bool_)) or not isinstance(entry, numbers.Real):
+                what = "None" if entry is None else f"an entry of type {type(entry).__name__}"
+                raise GameError(f"{name} must be numeric, got {what}")
+    elif kind not in "iuf":
+        what = {"b": "bool", "U": "str", "S": "bytes"}.get(kind, f"dtype {raw.dtype}")
+        raise GameError(f"{name} must be numeric, got {what} entries")
+    return np.array(raw, dtype=float)
+
+
+def check_magnitude(arr: FloatArray, name: str) -> FloatArray:
+    """Return ``arr`` unless a finite entry exceeds :data:`MAX_ENTRY` in magnitude.
+
+    Parameters
+    ----------
+    arr : ndarray
+        Game data; infinite entries (``inf`` for "no bound") are not checked.
+    name : str
+        Its name in the error message (e.g. ``"follower.Q"``).
+
+    Returns
+    -------
+    ndarray
+        ``arr`` itself.
+
+    Raises
+    ------
+    GameError
+        Giving the largest such entry and the limit.
+    """
+    big = np.abs(arr[np.isfinite(arr)])
+    if big.size and float(big.max()) > MAX_ENTRY:
+        raise GameError(f"{name} has an entry of magnitude {float(big.max()):.3g}, above the "
+                        f"limit {MAX_ENTRY:.0e} (products of two entries overflow)")
+    return arr
+
+
 def as_matrix(value: ArrayLike, name: str, *, column: bool = False) -> FloatArray:
     """Convert a scalar, list or array to a finite 2-D float array.
 
@@ -50,15 +126,11 @@ def as_matrix(value: ArrayLike, name: str, *, column: bool = False) -> FloatArra
     Raises
     ------
     GameError
-        If ``value`` is not numeric, has more than 2 dimensions, is empty or
-        has non-finite entries; the message names ``name``.
+        If ``value`` is not real numeric data (see :func:`as_array`), has more
+        than 2 dimensions, is empty or has non-finite entries; the message
+        names ``name``.
     """
-    if np.iscomplexobj(value):
-        raise GameError(f"{name} must be real, got complex entries")
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise GameError(f"{name} must be numeric ({exc})") from None
+    arr = as_array(value, name)
     if arr.ndim == 0:
         arr = arr.reshape(1, 1)
     elif arr.ndim == 1:
@@ -92,20 +164,42 @@ def as_vector(value: ArrayLike, name: str, size: int | None = None) -> FloatArra
     Raises
     ------
     GameError
-        If ``value`` is not numeric, has another number of entries than
-        ``size`` or has non-finite entries; the message names ``name``.
+        If ``value`` is not real numeric data (see :func:`as_array`), has
+        another number of entries than ``size`` or has non-finite entries;
+        the message names ``name``.
     """
-    if np.iscomplexobj(value):
-        raise GameError(f"{name} must be real, got complex entries")
-    try:
-        arr = np.array(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise GameError(f"{name} must be numeric ({exc})") from None
+    arr = as_array(value, name).reshape(-1)
     if size is not None and arr.shape != (size,):
         raise GameError(f"{name} has {arr.size} entries, expected {size}")
     if not np.all(np.isfinite(arr)):
         raise GameError(f"{name} has non-finite entries (NaN or inf)")
     return arr
+
+
+def check_int(value: Any, name: str, minimum: int) -> int:
+    """Return ``value`` as an int, or raise unless it is an integer >= ``minimum``.
+
+    Parameters
+    ----------
+    value : int
+        A Python or numpy integer; bools and integral floats (``3.0``) are refused.
+    name : str
+        Its name in the error message.
+    minimum : int
+        The smallest value accepted.
+
+    Returns
+    -------
+    int
+
+    Raises
+    ------
+    GameError
+        If ``value`` is not an integer >= ``minimum``.
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise GameError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
 
 
 def check_square(mat: FloatArray, name: str, size: int) -> None:
@@ -204,6 +298,14 @@ def check_definite(mat: FloatArray, name: str, *, strict: bool) -> None:
         raise GameError(f"{name} is not positive semidefinite (smallest eigenvalue {lam:.3g})")
 
 
+def check_start(start: Any, horizon: int) -> int:
+    """Return the re-planning time ``start`` as an int, or raise unless it is in ``0..T-1``."""
+    if isinstance(start, bool) or not isinstance(start, numbers.Integral) \
+            or not 0 <= int(start) < horizon:
+        raise GameError(f"start must be in 0..{horizon - 1}, got {start!r}")
+    return int(start)
+
+
 @dataclass(frozen=True, eq=False)
 class QuadraticCost:
     r"""A player's quadratic cost (paper App. A).
@@ -227,11 +329,13 @@ class QuadraticCost:
     Notes
     -----
     Scalars and lists are accepted where a 1x1 or vector is meant.  At
-    construction the entries are converted and checked for finiteness;
-    the checks against a game (shapes, symmetry, definiteness) run when the
-    cost is attached to one (:class:`LQGame` for ``leader``/``follower``,
-    :func:`stackopt.solve` for a ``belief``), so that the messages name the
-    cost's role, e.g. ``"follower.R is not positive definite"``.
+    construction the entries are converted and checked for finiteness
+    (messages name ``QuadraticCost.Q``: the role is not known yet); the
+    checks against a game (shapes, magnitude at most :data:`MAX_ENTRY`,
+    symmetry, definiteness) run when the cost is attached to one
+    (:class:`LQGame` for ``leader``/``follower``, :func:`stackopt.solve` for
+    a ``belief``), so that the messages name the cost's role, e.g.
+    ``"follower.R is not positive definite"``.
     """
 
     Q: FloatArray
@@ -239,9 +343,11 @@ class QuadraticCost:
     Q_terminal: FloatArray = field(default=None)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "Q", as_matrix(self.Q, "Q"))
-        object.__setattr__(self, "R", as_matrix(self.R, "R"))
-        qt = self.Q if self.Q_terminal is None else as_matrix(self.Q_terminal, "Q_terminal")
+        # The role (leader, follower, belief) is not known yet: the class names the field.
+        object.__setattr__(self, "Q", as_matrix(self.Q, "QuadraticCost.Q"))
+        object.__setattr__(self, "R", as_matrix(self.R, "QuadraticCost.R"))
+        qt = (self.Q if self.Q_terminal is None
+              else as_matrix(self.Q_terminal, "QuadraticCost.Q_terminal"))
         object.__setattr__(self, "Q_terminal", qt)
         for mat in (self.Q, self.R, self.Q_terminal):
             mat.flags.writeable = False  # frozen for real: validation results are cached
@@ -260,7 +366,8 @@ class QuadraticCost:
         Raises
         ------
         GameError
-            Naming ``name.Q``, ``name.R`` or ``name.Q_terminal`` and the fault.
+            Naming ``name.Q``, ``name.R`` or ``name.Q_terminal`` and the fault
+            (shape, an entry above :data:`MAX_ENTRY`, asymmetry, definiteness).
         """
         validated: set[tuple[int, int]] = self._validated  # type: ignore[attr-defined]
         if (n, m) in validated:  # the arrays are read-only, so a passed check stays passed
@@ -268,6 +375,7 @@ class QuadraticCost:
         for attr, size, strict in (("Q", n, False), ("Q_terminal", n, False), ("R", m, True)):
             mat = getattr(self, attr)
             check_square(mat, f"{name}.{attr}", size)
+            check_magnitude(mat, f"{name}.{attr}")  # before the eigenvalues, which would overflow
             check_symmetric(mat, f"{name}.{attr}")
             check_definite(mat, f"{name}.{attr}", strict=strict)
         validated.add((n, m))
@@ -350,14 +458,6 @@ class QuadraticCost:
         return self.segment(x, u)
 
 
-def _check_horizon(horizon: Any) -> int:
-    if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral):
-        raise GameError(f"horizon must be an integer >= 1, got {horizon!r}")
-    if int(horizon) < 1:
-        raise GameError(f"horizon must be an integer >= 1, got {horizon}")
-    return int(horizon)
-
-
 @dataclass(frozen=True, eq=False)
 class LQGame:
     r"""A two-player LQ Stackelberg game with time-invariant linear dynamics.
@@ -371,7 +471,8 @@ class LQGame:
     A : array_like, shape (n, n)
         State matrix (may be unstable).
     B_leader, B_follower : array_like, shape (n, m_L) and (n, m_F)
-        Input matrices; a 1-D sequence is read as a column.
+        Input matrices; a 1-D sequence is read as a column.  Entries of ``A``
+        and ``B`` are finite reals of magnitude at most :data:`MAX_ENTRY`.
     leader : QuadraticCost
         The leader's cost.
     follower : QuadraticCost
@@ -394,14 +495,14 @@ class LQGame:
     horizon: int
 
     def __post_init__(self) -> None:
-        A = as_matrix(self.A, "A")
+        A = check_magnitude(as_matrix(self.A, "A"), "A")
         if A.shape[0] != A.shape[1]:
             raise GameError(f"A must be square, got shape {A.shape}")
         n = A.shape[0]
         A.flags.writeable = False
         object.__setattr__(self, "A", A)
         for attr in ("B_leader", "B_follower"):
-            B = as_matrix(getattr(self, attr), attr, column=True)
+            B = check_magnitude(as_matrix(getattr(self, attr), attr, column=True), attr)
             if B.shape[0] != n:
                 raise GameError(f"{attr} has {B.shape[0]} rows, expected n = {n} (rows of A)")
             B.flags.writeable = False
@@ -411,7 +512,7 @@ class LQGame:
             if not isinstance(cost, QuadraticCost):
                 raise GameError(f"{role} must be a QuadraticCost, got {type(cost).__name__}")
             cost.validate(role, n, m)
-        object.__setattr__(self, "horizon", _check_horizon(self.horizon))
+        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
 
     @property
     def n(self) -> int:
@@ -467,9 +568,7 @@ class LQGame:
         GameError
             If ``start`` is not in ``0..T-1``.
         """
-        if not 0 <= start < self.horizon:
-            raise GameError(f"start must be in 0..{self.horizon - 1}, got {start}")
-        return self.with_horizon(self.horizon - start)
+        return self.with_horizon(self.horizon - check_start(start, self.horizon))
 
     def to_convex(self, **constraints: Any) -> ConvexGame:
         """The exact :class:`~stackopt.ConvexGame` (``leader=``/``follower=`` constraint dicts).
@@ -622,6 +721,6 @@ class LQGame:
         ------
         GameError
             If ``x0`` is not numeric, has another number of entries than n, or
-            has non-finite entries.
+            has non-finite entries or one above :data:`MAX_ENTRY`.
         """
-        return as_vector(x0, "x0", self.n)
+        return check_magnitude(as_vector(x0, "x0", self.n), "x0")
