@@ -38,7 +38,7 @@ Numeric cost evaluation of a non-quadratic model calls its functions with
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -67,6 +67,21 @@ TerminalCost = Callable[[Any], Any]
 ConstraintFunction = Callable[[Any, Any, int], Any]
 
 ROLES = ("leader", "follower")
+_CONSTRAINT_ARGS = ("u_lower", "u_upper", "linear_constraints", "inequalities", "equalities")
+
+
+def _constraint_args(constraints: Any, name: str) -> dict[str, Any]:
+    """``constraints`` as PlayerModel constraint keyword arguments, or raise naming ``name``."""
+    if constraints is None:
+        return {}
+    if not isinstance(constraints, Mapping):
+        raise GameError(f"{name} must be a dict of constraint arguments, got "
+                        f"{type(constraints).__name__}")
+    unknown = sorted(str(k) for k in constraints if k not in _CONSTRAINT_ARGS)
+    if unknown:
+        raise GameError(f"{name} has unknown constraint argument(s) {unknown}; "
+                        f"allowed: {sorted(_CONSTRAINT_ARGS)}")
+    return dict(constraints)
 
 
 def _frozen(arr: FloatArray) -> FloatArray:
@@ -126,7 +141,11 @@ class LinearConstraint:
         object.__setattr__(self, "d", _frozen(as_vector(self.d, "LinearConstraint.d",
                                                         C_u.shape[0])))
         if self.C_x is not None:
-            object.__setattr__(self, "C_x", _frozen(as_matrix(self.C_x, "LinearConstraint.C_x")))
+            C_x = _frozen(as_matrix(self.C_x, "LinearConstraint.C_x"))
+            if C_x.shape[0] != C_u.shape[0]:  # residual() would broadcast them silently
+                raise GameError(f"LinearConstraint.C_x has {C_x.shape[0]} rows, expected "
+                                f"p = {C_u.shape[0]} (rows of C_u)")
+            object.__setattr__(self, "C_x", C_x)
         if not isinstance(self.equality, (bool, np.bool_)):
             raise GameError(f"LinearConstraint.equality must be a bool, got {self.equality!r}")
         object.__setattr__(self, "equality", bool(self.equality))
@@ -304,16 +323,11 @@ class PlayerModel:
         """
         if not isinstance(cost, QuadraticCost):
             raise GameError(f"cost must be a QuadraticCost, got {type(cost).__name__}")
-        if role not in ROLES:
+        if not isinstance(role, str) or role not in ROLES:
             raise GameError(f"role must be one of {ROLES}, got {role!r}")
-        allowed = {"u_lower", "u_upper", "linear_constraints", "inequalities", "equalities"}
-        unknown = set(constraints) - allowed
-        if unknown:
-            raise GameError(f"unknown constraint argument(s) {sorted(unknown)}; "
-                            f"allowed: {sorted(allowed)}")
         return cls(stage_cost=_quadratic_stage(cost, role),
                    terminal_cost=_quadratic_terminal(cost), quadratic=cost, role=role,
-                   **constraints)
+                   **_constraint_args(constraints, role))
 
     def with_quadratic(self, cost: QuadraticCost) -> PlayerModel:
         """The same constraints with another quadratic cost (e.g. a belief about the follower)."""
@@ -323,7 +337,7 @@ class PlayerModel:
 
     def with_constraints(self, **constraints: Any) -> PlayerModel:
         """The same cost with other constraints (keyword arguments as in the class)."""
-        return replace(self, **constraints)
+        return replace(self, **_constraint_args(constraints, self.role or "PlayerModel"))
 
     def constraint_kwargs(self) -> dict[str, Any]:
         """The constraint fields, as keyword arguments for the constructor."""
@@ -705,8 +719,10 @@ class ConvexGame:
         if not isinstance(game, LQGame):
             raise GameError(f"game must be an LQGame, got {type(game).__name__}")
         return cls(game.A, game.B_leader, game.B_follower,
-                   PlayerModel.from_quadratic(game.leader, "leader", **(leader or {})),
-                   PlayerModel.from_quadratic(game.follower, "follower", **(follower or {})),
+                   PlayerModel.from_quadratic(game.leader, "leader",
+                                              **_constraint_args(leader, "leader")),
+                   PlayerModel.from_quadratic(game.follower, "follower",
+                                              **_constraint_args(follower, "follower")),
                    game.horizon)
 
     @property

@@ -55,8 +55,9 @@ def as_array(value: ArrayLike, name: str) -> FloatArray:
     Raises
     ------
     GameError
-        If ``value`` is None, ragged, complex, or holds bools, strings or
-        other non-numbers (numpy would read ``True`` and ``"1.5"`` as numbers).
+        If ``value`` is None, ragged, complex, holds bools, strings or other
+        non-numbers (numpy would read ``True`` and ``"1.5"`` as numbers) or an
+        integer too large for a float.
     """
     try:
         raw = np.asarray(value)
@@ -74,7 +75,10 @@ def as_array(value: ArrayLike, name: str) -> FloatArray:
     elif kind not in "iuf":
         what = {"b": "bool", "U": "str", "S": "bytes"}.get(kind, f"dtype {raw.dtype}")
         raise GameError(f"{name} must be numeric, got {what} entries")
-    return np.array(raw, dtype=float)
+    try:
+        return np.array(raw, dtype=float)
+    except OverflowError:  # a Python int beyond the largest double
+        raise GameError(f"{name} has an entry too large for a float") from None
 
 
 def check_magnitude(arr: FloatArray, name: str) -> FloatArray:
