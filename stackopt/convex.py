@@ -655,8 +655,8 @@ class ConvexGame:
         return belief
 
     def check_x0(self, x0: ArrayLike) -> FloatArray:
-        """Return ``x0`` as a finite vector of length n (entries at most ``MAX_ENTRY``)."""
-        return check_magnitude(as_vector(x0, "x0", self.n), "x0")
+        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
+        return as_vector(x0, "x0", self.n)
 
     # -- numeric costs and trajectories ------------------------------------------
 

@@ -1,8 +1,10 @@
 """Game definitions: linear dynamics, quadratic costs, LQ games (no solving).
 
 Validation follows one rule: every fault raises :class:`~stackopt.GameError`
-(a ``ValueError``) whose message names the argument and the fault, e.g.
-``"follower.R is not positive definite (smallest eigenvalue -0.3)"``.
+(a ``ValueError``) with a one-line message that names the argument, its role
+once the role is known, and the fault, e.g.
+``"follower.R is not positive definite (smallest eigenvalue -0.3)"``.  Game
+data is real, rectangular, finite and of magnitude at most :data:`MAX_ENTRY`.
 """
 
 from __future__ import annotations
@@ -28,12 +30,13 @@ _SYM_RTOL = 1e-10
 _PSD_RTOL = 1e-10
 
 
-#: Largest magnitude of a finite entry of game data (A, B, Q, R, constraints, x0).
-#: The solvers multiply entries pairwise (A^T Q A, B R^{-1} B^T, x^T Q x): at most
+#: Largest magnitude of a finite entry of game data (A, B, Q, R, constraints, bounds).
+#: The solvers multiply entries pairwise (A^T Q A, B R^{-1} B^T, ...): at most
 #: 1e150 keeps such a product at most 1e300, below the largest double (1.8e308),
 #: whereas two entries of 1e155 already overflow to inf and end in a failed
 #: factorization.  Larger but representable data (e.g. 1e50) is accepted: how
-#: well it is solved is the backend's status to report.
+#: well it is solved is the backend's status to report, as it is for an ``x0`` so
+#: large that the costs overflow (a solve argument, not game data).
 MAX_ENTRY = 1e150
 
 
@@ -725,6 +728,6 @@ class LQGame:
         ------
         GameError
             If ``x0`` is not numeric, has another number of entries than n, or
-            has non-finite entries or one above :data:`MAX_ENTRY`.
+            has non-finite entries.
         """
-        return check_magnitude(as_vector(x0, "x0", self.n), "x0")
+        return as_vector(x0, "x0", self.n)

@@ -114,7 +114,6 @@ MALFORMED = [
     (lambda: make(follower=cost(R=-1e200)), "follower.R", BIG),
     (lambda: make(leader=cost(Q_terminal=1e200 * np.eye(2))), "leader.Q_terminal", BIG),
     (lambda: make().check_belief(cost(Q=1e200 * np.eye(2)), "b1"), "b1.Q", BIG),
-    (lambda: so.solve(make(), [1e200, 0.0]), "x0", BIG),
     (lambda: convex(A=np.stack([np.eye(2)] * 3 + [1e200 * np.eye(2)])), "A", BIG),
     (lambda: convex(follower=PlayerModel.from_quadratic(cost(R=1e200), "follower")),
      "follower.quadratic.R", BIG),
