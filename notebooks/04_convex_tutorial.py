@@ -209,8 +209,8 @@ assert full.leader_cost <= naive.leader_cost + 1e-9
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     short = so.solve(game, x0, backend="casadi", schedule=[1e-1])
-print(short.status, f"J^L {short.leader_cost:.4f};", caught[0].message if caught else "")
-assert short.status is so.Status.OPTIMAL_INACCURATE
+print(short.status, caught[0].message if caught else "")
+assert short.status is not so.Status.OPTIMAL
 
 # %% [markdown]
 # ## 5. A non-quadratic game (casadi only)
@@ -247,7 +247,7 @@ nonquad = so.solve(game_d, x0, backend="casadi")
 print(nonquad.status, {k: f"{v:.1e}" for k, v in nonquad.residuals.items()})
 assert nonquad.status is so.Status.OPTIMAL
 assert max(nonquad.residuals[k] for k in ("follower_stationarity", "complementarity",
-                                          "primal_feasibility")) <= 1e-7
+                                          "follower_feasibility", "leader_feasibility")) <= 1e-7
 
 # Independent check: the follower's own convex program in cvxpy at the leader's plan
 # (log cosh(v) = logsumexp(v, -v) - log 2).

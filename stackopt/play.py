@@ -26,7 +26,7 @@ the same way for every backend:
    ``tol`` (:data:`DEFAULT_TOL`, the ``tol`` option of every backend);
    a residual above ``tol`` gives ``optimal_inaccurate``, above
    :data:`GROSS_TOL` ``infeasible`` (a constraint) or ``solver_error``
-   (anything else); each with an :class:`~stackopt.InaccurateSolutionWarning`
+   (anything else but the :data:`OUTCOMES`); each with an :class:`~stackopt.InaccurateSolutionWarning`
    naming the residual and its value.  Non-finite numbers are
    ``solver_error``.  Only ``ok`` results carry numbers; the others carry NaN
    (the rejected play is kept in ``stats.extra["rejected"]``).
@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import sys
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -71,6 +71,11 @@ _RANK = {s: i for i, s in enumerate(Status)}
 
 #: Residual names that measure constraint violation (graded ``infeasible`` when gross).
 FEASIBILITY = ("leader_feasibility", "follower_feasibility")
+
+#: Residuals that measure an outcome of the game rather than the solve (the leader's
+#: constraints on the REALIZED play, which a wrong belief can break): at worst
+#: ``optimal_inaccurate``, so that the play is reported.
+OUTCOMES = ("leader_realized_feasibility",)
 
 
 def relative(error: Any, *terms: Any) -> float:
@@ -296,7 +301,7 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
     float
         :func:`relative` of the equation over all stages.
     """
-    Ax = np.einsum("...ij,tj->ti", A, x[:-1]) if A.ndim == 3 else x[:-1] @ A.T
+    Ax = np.einsum("tij,tj->ti", A, x[:-1]) if A.ndim == 3 else x[:-1] @ A.T
     BLu = (np.einsum("tij,tj->ti", B_leader, u_leader) if B_leader.ndim == 3
            else u_leader @ B_leader.T)
     BFu = (np.einsum("tij,tj->ti", B_follower, u_follower) if B_follower.ndim == 3
@@ -310,7 +315,7 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
 
 def warn(message: str, category: type[Warning] = InaccurateSolutionWarning) -> None:
     """Warn with the location of the first caller outside stackopt (the user's call)."""
-    level, frame = 1, sys._getframe(1)
+    level, frame = 2, sys._getframe(1)
     while frame is not None and frame.f_globals.get("__name__", "").startswith("stackopt"):
         frame = frame.f_back  # type: ignore[assignment]
         level += 1
@@ -349,7 +354,7 @@ def grade(residuals: Mapping[str, float], tol: float,
         return Status.OPTIMAL, ""
     status = Status.OPTIMAL_INACCURATE
     for key, value in bad.items():
-        if not value <= GROSS_TOL:
+        if key not in OUTCOMES and not value <= GROSS_TOL:
             status = worst(status, Status.INFEASIBLE if key in FEASIBILITY
                            else Status.SOLVER_ERROR)
     text = ", ".join(f"{k} = {v:.3g}" for k, v in sorted(bad.items(), key=lambda kv: -kv[1]))
@@ -494,6 +499,133 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
                   K_follower=KF)
 
 
+# --------------------------------------------------------------------------
+# Convex games: the TRUE follower's response, the optimistic convention
+# --------------------------------------------------------------------------
+
+#: ``respond(u_leader, x0, initial_guess) -> (x, u_follower, status, residuals, report)``:
+#: a backend's convex solve of the TRUE follower's problem at a fixed plan.
+Responder = Callable[[FloatArray, FloatArray, "FloatArray | None"],
+                     tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]]
+
+
+def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0) -> float:
+    r"""A player's constraint violation relative to :math:`\max(1, |x|, |u|)`.
+
+    Constraints are in the user's units, so their violation is measured
+    against the size of the play with a floor of 1 (an absolute violation for
+    plays of size below 1).
+    """
+    scale = max(1.0, float(np.max(np.abs(x))), float(np.max(np.abs(u_own), initial=0.0)))
+    return float(model.violation(x, u_own, time_offset)) / scale
+
+
+def lq_reducible(game: Any, belief: Any) -> bool:
+    """Whether the leader's problem against ``belief`` is an unconstrained LQ OLSE."""
+    return (not game.time_varying and game.leader.quadratic is not None
+            and not game.leader.has_constraints and belief.quadratic is not None
+            and not belief.has_constraints)
+
+
+def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
+                   respond: Responder, tol: float = DEFAULT_TOL) -> Result:
+    r"""Realize an open-loop plan on a :class:`~stackopt.ConvexGame` (the TRUE follower responds).
+
+    The TRUE follower's response: for an unconstrained quadratic follower on
+    time-invariant dynamics, its Riccati closed-loop law (stable, exact);
+    otherwise ``respond``, the backend's convex solve of the follower's own
+    problem (its shooting states are the play).  A quadratic follower's
+    response is unique (:math:`R^F \succ 0`).  For any other follower the
+    optimistic convention applies: when the anticipated response is feasible
+    for the TRUE follower and its TRUE cost is within ``tol`` of the solved
+    response's, the anticipated one is played; ``follower_unique`` is False
+    when the two differ (and None when they agree: not determined).
+
+    Checks added to the backend's leader residuals: ``leader_plan`` (when the
+    leader's problem is an unconstrained LQ OLSE: the plan's distance to the
+    sparse TPBVP solve), the follower's optimality (its KKT residuals, and
+    ``follower_optimality_gap`` when the anticipated response is played),
+    ``leader_feasibility`` (the plan on the anticipated states),
+    ``leader_realized_feasibility`` (on the realized states; see
+    :data:`OUTCOMES`), ``follower_feasibility`` (:func:`violation`) and
+    ``dynamics``.
+
+    Parameters
+    ----------
+    game : ConvexGame
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+        Open-loop, with the anticipated play when the backend has it.
+    belief : PlayerModel
+        The follower model the leader planned against.
+    respond : Responder
+        The TRUE follower's convex solve, for followers that are not
+        unconstrained quadratic.
+    tol : float
+
+    Returns
+    -------
+    Result
+    """
+    from . import lqcore
+    from .game import LQGame
+
+    uL = strategy.u_leader
+    assert uL is not None
+    truth = game.follower
+    residuals = dict(strategy.leader_residuals)
+    unique: bool | None = True
+    with np.errstate(all="ignore"):
+        if lq_reducible(game, belief):
+            lqg = LQGame(game.A, game.B_leader, game.B_follower, game.leader.quadratic,
+                         belief.quadratic, game.horizon)
+            exact, _ = lqcore.olse_controls(lqg, x0, method="sparse")
+            residuals["leader_plan"] = relative(uL - exact, exact)
+        if truth.quadratic is not None and not truth.has_constraints and not game.time_varying:
+            play = lqcore.follower_play_open_loop(game.A, game.B_leader, game.B_follower,
+                                                  truth.quadratic, uL, x0)
+            x, uF = play.x, play.u
+            residuals.update(follower_open_loop_residuals(game.A, game.B_follower,
+                                                          truth.quadratic, x, uF, play.p))
+        else:
+            guess = strategy.u_follower
+            x, uF, status, checked, report = respond(uL, x0, guess)
+            strategy.stats.extra["follower_response"] = report
+            if not status.ok:
+                strategy.status = worst(strategy.status, status)
+                return failed(game, OPEN_LOOP, strategy,
+                              f"the TRUE follower's response failed ({report.get('raw_status')})")
+            residuals.update(checked)
+            # A quadratic follower (R positive definite) has one best response: it is
+            # played.  Otherwise the anticipated response is played when it is optimal too.
+            strict = truth.quadratic is not None
+            unique = True if strict else None
+            xa, ua = strategy.x, strategy.u_follower
+            if not strict and xa is not None and ua is not None:
+                Ja = float(game.follower_cost(xa, uL, ua))
+                Jr = float(game.follower_cost(x, uL, uF))
+                gap = (Ja - Jr) / max(abs(Ja), abs(Jr), tol)
+                if violation(truth, xa, ua, game.time_offset) <= tol and gap <= tol:
+                    if relative(ua - uF, ua, uF) > np.sqrt(tol):
+                        unique = False
+                    x, uF = xa, ua
+                    residuals["follower_optimality_gap"] = max(gap, 0.0)
+        xa = strategy.x if strategy.x is not None else x
+        residuals["leader_feasibility"] = violation(game.leader, xa, uL, game.time_offset)
+        if xa is not x:
+            # The plan can hold on the anticipated states and fail on the real ones when
+            # the belief is wrong: a real outcome of the game, not a failed solve.
+            residuals["leader_realized_feasibility"] = violation(game.leader, x, uL,
+                                                                 game.time_offset)
+        residuals["follower_feasibility"] = max(
+            residuals.get("follower_feasibility", 0.0),
+            violation(truth, x, uF, game.time_offset))
+        residuals["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower,
+                                                  x, uL, uF)
+    return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, follower_unique=unique)
+
+
 __all__ = ["DEFAULT_TOL", "GROSS_TOL", "Strategy", "check_tol", "dynamics_residual", "failed",
            "finish", "follower_feedback_residuals", "follower_open_loop_residuals", "grade",
-           "leader_feedback_residuals", "realize_lq", "relative", "worst"]
+           "leader_feedback_residuals", "lq_reducible", "realize_convex", "realize_lq",
+           "relative", "violation", "worst"]

@@ -25,11 +25,8 @@ pytestmark = pytest.mark.casadi
 
 from stackopt.backends.casadi_kkt import (  # noqa: E402
     DEFAULT_SCHEDULE,
-    KKT_GROSS_TOL,
-    KKT_TOL,
     STATUS_MAP,
     CasadiKKTBackend,
-    _accuracy,
     map_status,
 )
 
@@ -119,7 +116,7 @@ def assert_kkt_residuals(res: so.Result, scale: float) -> None:
     r = res.residuals
     assert r["follower_stationarity"] <= CASADI["kkt_rel"] * scale
     assert r["complementarity"] <= CASADI["kkt_rel"] * scale
-    assert r["primal_feasibility"] <= CASADI["feasibility_abs"]
+    assert max(r["leader_feasibility"], r["follower_feasibility"]) <= CASADI["feasibility_abs"]
     assert r["dual_feasibility"] <= CASADI["feasibility_abs"]
     assert r["dynamics"] <= 1e-10 * max(1.0, float(np.max(np.abs(res.x))))
 
@@ -376,61 +373,43 @@ def test_truncated_schedule_is_not_a_silent_success(seed: int) -> None:
         warnings.simplefilter("error")  # the full schedule: optimal, no warning
         full = so.solve(game, x0, backend="casadi")
     assert full.status is so.Status.OPTIMAL
-    assert full.stats.extra["belief_kkt"]["complementarity"] <= KKT_TOL
-    with pytest.warns(RuntimeWarning, match=r"optimal_inaccurate.*complementarity.*eps = 0.1"):
+    assert full.residuals["belief_complementarity"] <= full.tol
+    with pytest.warns(so.InaccurateSolutionWarning, match=r"belief_complementarity = "):
         short = so.solve(game, x0, backend="casadi", schedule=[1e-1])
-    assert short.status is so.Status.OPTIMAL_INACCURATE and short.status.ok
-    # Scholtes at eps: the leader uses the slack, lambda_i g_i = -eps on some row
-    assert short.stats.extra["belief_kkt"]["complementarity"] == pytest.approx(0.1, rel=1e-6)
-    # the flagged plan is really worse for the leader (the TRUE follower re-solves it exactly)
-    assert short.leader_cost > full.leader_cost * (1 + 1e-6)
-    uF = follower_cvxpy(game, short.u_leader, x0)
-    assert rel_err(short.u_follower, uF) <= CASADI["follower_br_rel"]
-    # the tolerance is an option: a loose kkt_tol accepts the relaxed plan as optimal
+    assert short.status is not so.Status.OPTIMAL
+    assert short.residuals["belief_complementarity"] > short.tol
+    # the rejected play is the TRUE follower's exact response to the relaxed plan, and
+    # really worse for the leader
+    play = short.stats.extra["rejected"]
+    uF = follower_cvxpy(game, play["u_leader"], x0)
+    assert rel_err(play["u_follower"], uF) <= CASADI["follower_br_rel"]
+    worse = game.leader_cost(play["x"], play["u_leader"], play["u_follower"])
+    assert worse > full.leader_cost * (1 + 1e-6)
+    # the tolerance is an option: a loose tol accepts the relaxed plan as optimal
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        loose = so.solve(game, x0, backend="casadi", schedule=[1e-1], kkt_tol=1.0)
+        loose = so.solve(game, x0, backend="casadi", schedule=[1e-1], tol=0.5)
     assert loose.status is so.Status.OPTIMAL
-    np.testing.assert_allclose(loose.u_leader, short.u_leader, rtol=1e-10, atol=1e-12)
-    for bad in (0.0, -1e-6, np.nan, "1e-6", True):
-        with pytest.raises(so.GameError, match="kkt_tol must be a finite number > 0"):
-            so.solve(game, x0, backend="casadi", kkt_tol=bad)
+    for bad in (0.0, -1e-6, np.nan, "1e-6", True, 1.0):
+        with pytest.raises(so.GameError, match="tol .* must be a number in"):
+            so.solve(game, x0, backend="casadi", tol=bad)
 
 
 def test_grossly_violated_kkt_system_is_solver_error() -> None:
     """IPOPT told to stop early "succeeds", but the KKT residuals are far off: solver_error."""
     game, _, x0 = limited_game(0)
     loose = dict(tol=1e2, constr_viol_tol=1e2, dual_inf_tol=1e5, compl_inf_tol=1e2, max_iter=3)
-    with pytest.warns(RuntimeWarning, match="solver_error.*grossly off"):
+    with pytest.warns(so.InaccurateSolutionWarning, match="solver_error: leader_"):
         res = so.solve(game, x0, backend="casadi", solver_options=loose)
     assert res.status is so.Status.SOLVER_ERROR
-    assert res.stats.raw_status.startswith("Solve_Succeeded; KKT residuals grossly off")
+    assert res.stats.raw_status.startswith("Solve_Succeeded")
     assert np.all(np.isnan(res.u_leader)) and np.isnan(res.leader_cost)
-
-
-def test_accuracy_grading() -> None:
-    ok = {"follower_stationarity": 1e-9, "complementarity": 1e-9,
-          "follower_feasibility": 0.0, "dual_feasibility": 0.0}
-    assert _accuracy([("plan", ok, 1.0, 1e-8)], KKT_TOL).status is so.Status.OPTIMAL
-    # residuals are relative to max(1, |J|)
-    big = dict(ok, follower_stationarity=1e-4)
-    assert _accuracy([("plan", big, 1e3, 0.0)], KKT_TOL).status is so.Status.OPTIMAL
-    assert _accuracy([("plan", big, 1.0, 0.0)], KKT_TOL).status is so.Status.OPTIMAL_INACCURATE
-    gross = dict(ok, follower_stationarity=10 * KKT_GROSS_TOL)
-    verdict = _accuracy([("plan", ok, 1.0, 0.0), ("response", gross, 1.0, 0.0)], KKT_TOL)
-    assert verdict.status is so.Status.SOLVER_ERROR and "response: follower_stationarity" \
-        in verdict.message
-    # complementarity up to the last eps (+ the gross tolerance) is inaccurate, beyond: error
-    comp = dict(ok, complementarity=0.1)
-    assert _accuracy([("plan", comp, 1.0, 0.1)], KKT_TOL).status is so.Status.OPTIMAL_INACCURATE
-    assert _accuracy([("plan", comp, 1.0, 1e-8)], KKT_TOL).status is so.Status.SOLVER_ERROR
-    nan = dict(ok, dual_feasibility=float("nan"))
-    assert _accuracy([("plan", nan, 1.0, 0.0)], KKT_TOL).status is so.Status.SOLVER_ERROR
+    assert "u_leader" in res.stats.extra["rejected"]  # the rejected numbers are kept
 
 
 @pytest.mark.parametrize(("options", "match"), [
     ({"ipopt.max_iter": 2}, r"No such IPOPT option.*no 'ipopt\.' prefix"),
-    ({"max_iter": "two"}, "solver_options=\\{'max_iter': 'two'\\}"),
+    ({"max_iter": "two"}, "'max_iter': 'two'"),
     ({"no_such_option": 1}, "No such IPOPT option: no_such_option"),
 ])
 def test_bad_solver_options_raise_backend_error(options: dict, match: str) -> None:
@@ -478,8 +457,8 @@ def test_built_once_and_resolved_with_parameters() -> None:
         ref = so.solve(lq, x0k, belief=b)
         assert rel_err(res.u_leader, ref.u_leader) <= CASADI["vs_lq_rel"]
     assert backend.leader_problem(*as_convex(lq))[0] is prob
-    # the true-follower response NLP was built once for both beliefs != truth
-    assert backend.cache_size == size + 1
+    # an unconstrained quadratic TRUE follower responds in closed form: no response NLP
+    assert backend.cache_size == size
     # a general belief: cached per (structure, belief object)
     general = _general(lambda x, uL, uF, t: ca.sumsqr(x) + 2 * ca.sumsqr(uF))
     game = ConvexGame.from_lq(lq)

@@ -177,7 +177,7 @@ def test_leader_bounds_active_match_bounded_least_squares(case: tuple) -> None:
     assert np.any(np.isclose(np.abs(res.u_leader), lim, rtol=1e-7))  # some bound binds
     ref = leader_box_plan(game, belief, x0, -lim, lim)
     assert rel_err(res.u_leader, ref) <= QP["vs_independent_rel"]
-    assert res.residuals["primal_feasibility"] <= QP["feasibility_abs"]
+    assert res.residuals["leader_feasibility"] <= QP["feasibility_abs"]
 
 
 def test_tiny_controls_at_active_bounds_are_exact() -> None:
@@ -465,7 +465,7 @@ def test_equality_constrained_belief_matches_a_numpy_kkt_solve() -> None:
     G_t, f_t = eq_br_map(game.follower)
     assert rel_err(res.u_follower.ravel(), G_t @ res.u_leader.ravel() + f_t) \
         <= QP["vs_independent_rel"]
-    assert res.residuals["primal_feasibility"] <= QP["feasibility_abs"]
+    assert res.residuals["leader_feasibility"] <= QP["feasibility_abs"]
     # Redundant rows (the same row twice over) change nothing; conflicting ones are
     # infeasible for the belief: a status, no exception.
     twice = LinearConstraint(C_u=[[1.0, -0.5], [2.0, -1.0]], d=[0.2, 0.4],
@@ -581,7 +581,7 @@ def test_infeasible_constraints_give_status_infeasible_without_exception() -> No
             res = so.solve(bad, x0, backend="qp", belief=bel)
         assert res.status is so.Status.INFEASIBLE
         if role == "follower":  # the leader's QP solved; the true follower's QP did not
-            assert res.stats.extra["true_response_status"] == "infeasible"
+            assert res.stats.extra["follower_response"]["raw_status"] == "infeasible"
         assert np.all(np.isnan(res.u_leader)) and np.isnan(res.leader_cost)
     with pytest.warns(RuntimeWarning, match="infeasible"):
         uF, status = qp.follower_response_qp(bad, np.zeros((game.horizon, 1)), x0)

@@ -27,14 +27,15 @@ them it is an MPCC, solved by Scholtes' relaxation: IPOPT solves it for a
 decreasing schedule of :math:`\varepsilon` (default :data:`DEFAULT_SCHEDULE`, from
 :math:`10^{-1}` to :math:`10^{-8}`), each solve warm-started from the previous one.
 
-Status.  IPOPT's ``return_status`` goes through :data:`STATUS_MAP`; a success is
-then re-graded on the KKT residuals (:data:`KKT_TOL`, option ``kkt_tol``): the
-belief's system inside the leader problem (a schedule stopping at a large
-:math:`\varepsilon` leaves its complementarity at about that :math:`\varepsilon`)
-and the reported follower's.  Beyond the tolerance the result is
-``optimal_inaccurate`` with a warning, grossly beyond (:data:`KKT_GROSS_TOL`)
-``solver_error`` with NaN values.  Exceptions raised by casadi (a misspelled
-IPOPT option, say) are re-raised as :class:`~stackopt.BackendError`.
+Status.  IPOPT's ``return_status`` goes through :data:`STATUS_MAP` (the claim);
+the backend returns the leader's plan with the leader NLP's KKT residuals
+(:meth:`CasadiKKTBackend.solve`), and the shared pipeline
+(:func:`stackopt.play.realize_convex`) plays, checks and grades it with the
+``tol`` option, as for every backend.  A schedule stopping at a large
+:math:`\varepsilon` leaves the belief's complementarity at about that
+:math:`\varepsilon`: graded, never a silent success.  Exceptions raised by
+casadi (a misspelled IPOPT option, say) are re-raised as
+:class:`~stackopt.BackendError`.
 
 The KKT conditions characterize the follower's best response only when its
 problem is convex.  The check is exact for a quadratic follower with affine
@@ -49,17 +50,17 @@ Caching.  The NLP (and the IPOPT instance) is built once per game structure
 with :math:`x_0` and, for a quadratic belief, its :math:`Q, R, Q_T` as CasADi
 parameters.  A general (non-quadratic) belief is cached per model object.
 
-The follower in the result.  When the belief is the true follower, the
-follower part of the KKT solution IS its best response.  Otherwise the leader's
-plan is computed against the belief, and the TRUE follower's response to that
-plan is its own convex problem at fixed :math:`u^L`, solved as a plain NLP by
-IPOPT (also built once and cached); the result reports what really happens.
+The follower in the result.  The TRUE follower's response to the plan is its
+own convex problem at fixed :math:`u^L`, solved as a plain NLP by IPOPT (built
+once and cached; :meth:`CasadiKKTBackend.responder`), or in closed form for an
+unconstrained quadratic follower; the anticipated response is played when it
+is optimal for the TRUE follower too (the optimistic convention, see
+:mod:`stackopt.play`).
 """
 
 from __future__ import annotations
 
 import time
-import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -71,23 +72,39 @@ from numpy.typing import ArrayLike, NDArray
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
 from ..game import LQGame
+from ..play import DEFAULT_TOL, Responder, Strategy, check_tol, failed, realize_convex, relative
 from ..result import Result, SolverStats, Status
+from .base import check_options, check_warm_start
 
 FloatArray = NDArray[np.float64]
 
 OPEN_LOOP = "open_loop"
 
-#: IPOPT ``return_status`` -> stackopt status (fallback: solver_error).
+#: Every IPOPT ``return_status`` -> the status the solver claims (fallback: solver_error).
+#: A claimed ``optimal`` or ``optimal_inaccurate`` is then graded by the shared checks
+#: (:func:`stackopt.play.grade`): a point IPOPT stopped at for lack of progress
+#: (``Search_Direction_Becomes_Too_Small``) is kept when its residuals hold.
 STATUS_MAP: dict[str, Status] = {
     "Solve_Succeeded": Status.OPTIMAL,
     "Solved_To_Acceptable_Level": Status.OPTIMAL_INACCURATE,
     "Feasible_Point_Found": Status.OPTIMAL_INACCURATE,
+    "Search_Direction_Becomes_Too_Small": Status.OPTIMAL_INACCURATE,
     "Infeasible_Problem_Detected": Status.INFEASIBLE,
     "Diverging_Iterates": Status.UNBOUNDED,
     "Maximum_Iterations_Exceeded": Status.USER_LIMIT,
     "Maximum_CpuTime_Exceeded": Status.USER_LIMIT,
     "Maximum_WallTime_Exceeded": Status.USER_LIMIT,
     "User_Requested_Stop": Status.USER_LIMIT,
+    "Restoration_Failed": Status.SOLVER_ERROR,
+    "Error_In_Step_Computation": Status.SOLVER_ERROR,
+    "Not_Enough_Degrees_Of_Freedom": Status.SOLVER_ERROR,
+    "Invalid_Problem_Definition": Status.SOLVER_ERROR,
+    "Invalid_Option": Status.SOLVER_ERROR,
+    "Invalid_Number_Detected": Status.SOLVER_ERROR,
+    "Unrecoverable_Exception": Status.SOLVER_ERROR,
+    "NonIpopt_Exception_Thrown": Status.SOLVER_ERROR,
+    "Insufficient_Memory": Status.SOLVER_ERROR,
+    "Internal_Error": Status.SOLVER_ERROR,
 }
 
 #: Default Scholtes relaxation schedule (eps of lambda_i g_i >= -eps).  Five warm-started
@@ -104,31 +121,12 @@ IPOPT_DEFAULTS: dict[str, Any] = {"print_level": 0, "sb": "yes", "tol": 1e-12,
 #: Relative tolerance of the Lagrangian-Hessian convexity check.
 CONVEXITY_RTOL = 1e-8
 
-#: Accuracy a result must reach to be reported ``optimal`` (default of the ``kkt_tol``
-#: option): every KKT residual of the belief inside the leader problem (the leader's plan)
-#: and of the reported follower (``follower_stationarity``, ``complementarity``,
-#: ``follower_feasibility``, ``dual_feasibility``) at most ``kkt_tol * max(1, |J^F|)``.
-#: The Scholtes relaxation leaves the belief's complementarity at up to the last ``eps`` of
-#: the schedule, and the leader uses that slack (a multiplier ``lambda = eps / |g|`` on even
-#: a far-from-active bound bends the belief's stationarity), so a schedule stopping above
-#: this tolerance normally gives ``optimal_inaccurate``.
-KKT_TOL = 1e-6
-
-#: Beyond this (relative, as :data:`KKT_TOL`; for complementarity: beyond the last ``eps``
-#: plus this) the KKT system was not solved at all: status ``solver_error``, NaN values.
-KKT_GROSS_TOL = 1e-3
-
 _CACHE_SIZE = 32
-_STATUS_RANK = {s: i for i, s in enumerate(Status)}
 
 
 def map_status(raw: str) -> Status:
     """IPOPT's ``return_status`` through :data:`STATUS_MAP` (solver_error fallback)."""
     return STATUS_MAP.get(raw, Status.SOLVER_ERROR)
-
-
-def _worst(*statuses: Status) -> Status:
-    return max(statuses, key=lambda s: _STATUS_RANK[s])
 
 
 # --------------------------------------------------------------------------
@@ -446,7 +444,11 @@ class _LeaderProblem:
         self.warm_solver = (_nlpsol(ca, "stackopt_kkt_warm", nlp, solver_options, warm=True)
                             if self.mpcc else None)
         self.constraints = ca.Function("kkt_residuals", [w, p], [g_all])
-        self.belief_cost = ca.Function("belief_cost", [w, p], [fs.cost])  # residual scale
+        # The leader NLP's Lagrangian gradient, term by term (the leader's KKT check).
+        lam_g, lam_x = ca.SX.sym("lam_g", self.ncon), ca.SX.sym("lam_x", w.numel())
+        self.lagrangian = ca.Function(
+            "leader_lagrangian", [w, p, lam_g, lam_x],
+            [ca.gradient(leader_cost, w), ca.mtimes(ca.jacobian(g_all, w).T, lam_g), lam_x])
         self.hessians = (ca.Function("follower_hessians", [w, p], fs.hessians)
                          if check_hessian else None)
         self.u_blocks = fs.u_blocks
@@ -578,65 +580,14 @@ def _check_hessians(blocks: Sequence[Any], u_blocks: Sequence[tuple[int, int]],
 # The backend
 # --------------------------------------------------------------------------
 
-def _nan_result(game: ConvexGame, status: Status, stats: SolverStats,
-                residuals: dict[str, float]) -> Result:
-    T = game.horizon
-    warnings.warn(f"casadi backend: solve failed with status {status.value} "
-                  f"(IPOPT: {stats.raw_status})", RuntimeWarning, stacklevel=4)
-    nan = float("nan")
-    return Result(x=np.full((T + 1, game.n), nan), u_leader=np.full((T, game.m_leader), nan),
-                  u_follower=np.full((T, game.m_follower), nan), leader_cost=nan,
-                  follower_cost=nan, status=status, info=OPEN_LOOP, residuals=residuals,
-                  stats=stats)
-
-
 def _max_abs(a: Any) -> float:
     arr = np.asarray(a, dtype=float).ravel()
     return float(np.max(np.abs(arr))) if arr.size else 0.0
 
 
-#: The residuals of :func:`_kkt_residuals`, checked against :data:`KKT_TOL`.
+#: The follower KKT residuals of :func:`_kkt_residuals`.
 KKT_RESIDUALS = ("follower_stationarity", "complementarity", "follower_feasibility",
                  "dual_feasibility")
-
-
-@dataclass
-class _Accuracy:
-    """The KKT-residual verdict of a solve (see :data:`KKT_TOL`, :data:`KKT_GROSS_TOL`)."""
-
-    status: Status
-    message: str = ""
-
-
-def _accuracy(checks: Sequence[tuple[str, dict[str, float], float, float]],
-              tol: float) -> _Accuracy:
-    r"""Grade KKT residuals: optimal, optimal_inaccurate or (grossly off) solver_error.
-
-    Each check is ``(what, residuals, scale, eps)``: residual :math:`r` passes when
-    :math:`r \le \mathtt{tol}\cdot\mathtt{scale}`, and is gross when
-    :math:`r > \mathtt{KKT\_GROSS\_TOL}\cdot\mathtt{scale}` (+ ``eps`` for the
-    complementarity, which a Scholtes relaxation leaves at up to ``eps``).
-    """
-    inaccurate: list[str] = []
-    gross: list[str] = []
-    for what, residuals, scale, eps in checks:
-        for key in KKT_RESIDUALS:
-            value = float(residuals.get(key, 0.0))
-            if not np.isfinite(value):
-                gross.append(f"{what}: {key} = {value}")
-                continue
-            if value <= tol * scale:
-                continue
-            allowed = KKT_GROSS_TOL * scale + (eps if key == "complementarity" else 0.0)
-            text = f"{what}: {key} = {value:.3g} > {tol:g} * {scale:.3g}"
-            if key == "complementarity" and eps > 0.0:
-                text += f" (last Scholtes eps = {eps:g})"
-            (gross if value > allowed else inaccurate).append(text)
-    if gross:
-        return _Accuracy(Status.SOLVER_ERROR, "; ".join(gross + inaccurate))
-    if inaccurate:
-        return _Accuracy(Status.OPTIMAL_INACCURATE, "; ".join(inaccurate))
-    return _Accuracy(Status.OPTIMAL)
 
 
 def _kkt_residuals(stat: Any, g: Any, h: Any, lam: Any) -> dict[str, float]:
@@ -721,7 +672,8 @@ class CasadiKKTBackend:
 
     def follower_response(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
-                          solver_options: dict[str, Any] | None = None
+                          solver_options: dict[str, Any] | None = None,
+                          initial_guess: ArrayLike | None = None
                           ) -> tuple[FloatArray, Status, dict[str, Any]]:
         r"""The follower's best response to a whole leader plan (its own convex NLP).
 
@@ -737,6 +689,8 @@ class CasadiKKTBackend:
             Check the Lagrangian Hessian at the solution for a non-quadratic follower.
         solver_options : dict, optional
             IPOPT options.
+        initial_guess : array_like, shape (T, m_F), optional
+            Where IPOPT starts (its states rolled out from it); default zeros.
 
         Returns
         -------
@@ -744,9 +698,10 @@ class CasadiKKTBackend:
             NaN unless the status is ok.
         status : Status
         report : dict
-            ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``
-            and the KKT residuals (``follower_stationarity``, ``complementarity``,
-            ``follower_feasibility``, ``dual_feasibility``), with IPOPT's multipliers.
+            ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``,
+            ``x`` (the NLP's states, (T+1, n)), ``cost`` and the KKT residuals
+            (``follower_stationarity``, ``complementarity``,
+            ``follower_feasibility``, ``dual_feasibility``), max-abs.
         """
         follower = game.check_belief(follower, "follower")
         x0v = game.check_x0(x0)
@@ -758,8 +713,16 @@ class CasadiKKTBackend:
         prob, cached = self.response_problem(game, follower, check_convexity, solver_options)
         pval = np.concatenate([x0v, uL.ravel(), _param_values(follower,
                                                              follower.quadratic is not None)])
+        w_init = np.zeros(prob.layout.total)
+        if initial_guess is not None:
+            guess = np.asarray(initial_guess, dtype=float).reshape(T, mF)
+            if np.all(np.isfinite(guess)):
+                with np.errstate(all="ignore"):
+                    xs = game.rollout(x0v, uL, guess)[1:]
+                if np.all(np.isfinite(xs)):
+                    w_init = np.concatenate([xs.ravel(), guess.ravel()])
         start = time.perf_counter()
-        sol = _run_solver(prob.solver, "the follower's response", x0=np.zeros(prob.layout.total),
+        sol = _run_solver(prob.solver, "the follower's response", x0=w_init,
                           p=pval, lbg=prob.lbg, ubg=prob.ubg)
         stats = prob.solver.stats()
         raw = str(stats.get("return_status", "unknown"))
@@ -774,16 +737,43 @@ class CasadiKKTBackend:
         stat, g, h = prob.kkt(w, pval, mult)
         lam = mult[prob.nd:prob.nd + prob.ng * T]
         report.update(_kkt_residuals(stat, g, h, lam))
+        report["cost"] = float(sol["f"])
         if prob.hessians is not None:
             _check_hessians(prob.hessians(w, pval, mult), prob.u_blocks, "follower",
                             game.time_offset)
-        return prob.layout.unpack(w)["UF"], status, report
+        blocks = prob.layout.unpack(w)
+        report["x"] = np.vstack([x0v, blocks["X"]])
+        return blocks["UF"], status, report
+
+    def responder(self, game: ConvexGame, check_convexity: bool,
+                  solver_options: dict[str, Any]) -> Responder:
+        r"""The TRUE follower's convex solve for :func:`~stackopt.play.realize_convex`.
+
+        Its KKT residuals are reported relative to :math:`\max(1, |J^F|)`.
+        """
+        def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
+                    ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
+            uF, status, report = self.follower_response(
+                game, u_leader, x0, check_convexity=check_convexity,
+                solver_options=solver_options, initial_guess=guess)
+            if not status.ok:
+                return np.zeros(0), uF, status, {}, report
+            scale = max(1.0, abs(float(report["cost"])))
+            checked = {k: float(report[k]) / scale for k in KKT_RESIDUALS}
+            return report.pop("x"), uF, status, checked, report
+
+        return respond
 
     def solve(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
-              check_convexity: bool = True, schedule: Sequence[float] | None = None,
-              solver_options: dict[str, Any] | None = None, kkt_tol: float = KKT_TOL,
-              **options: Any) -> Result:
+              tol: float = DEFAULT_TOL, max_iter: int | None = None, verbose: bool = False,
+              warm_start: Result | None = None, check_convexity: bool = True,
+              schedule: Sequence[float] | None = None,
+              solver_options: dict[str, Any] | None = None, **options: Any) -> Result:
         r"""Solve the open-loop game; the follower plays its TRUE best response.
+
+        The leader's plan comes from the KKT-substituted NLP; the shared
+        pipeline (:func:`stackopt.play.realize_convex`) realizes, checks and
+        grades it.
 
         Parameters
         ----------
@@ -795,6 +785,17 @@ class CasadiKKTBackend:
         belief : PlayerModel, optional
             The follower model the leader optimizes against (a
             :class:`~stackopt.QuadraticCost` for an LQGame); default the truth.
+        tol : float
+            The largest relative residual of an ``optimal`` result (default
+            :data:`~stackopt.play.DEFAULT_TOL`).  IPOPT's own convergence
+            tolerances are in :data:`IPOPT_DEFAULTS` (``solver_options``).
+        max_iter : int, optional
+            IPOPT's iteration limit (default 1000), per homotopy step.
+        verbose : bool
+            IPOPT's log (print_level 5) and the result's summary.
+        warm_start : Result, optional
+            A previous result of this game: its plan, states and follower
+            controls start IPOPT (multipliers from zero).
         check_convexity : bool
             Refuse a non-convex follower (see the module docstring).
         schedule : sequence of float, optional
@@ -802,37 +803,26 @@ class CasadiKKTBackend:
             (default :data:`DEFAULT_SCHEDULE`); used only when the belief has
             inequality constraints.
         solver_options : dict, optional
-            IPOPT options under their IPOPT names, passed through (defaults
+            IPOPT options under their IPOPT names, passed through (over
             :data:`IPOPT_DEFAULTS`).  Options casadi or IPOPT reject raise
             :class:`~stackopt.BackendError` (the casadi exception as ``__cause__``).
-        kkt_tol : float
-            Relative KKT accuracy required for status ``optimal`` (default
-            :data:`KKT_TOL`): the belief's KKT residuals inside the leader
-            problem, with the scale :math:`\max(1, |J^F_{\text{belief}}|)`, and
-            the reported follower's, with :math:`\max(1, |J^F|)`.  A solve that
-            IPOPT calls successful but that misses it (e.g. a ``schedule`` stopping
-            at a large ``eps`` while the relaxation is active) is returned as
-            ``optimal_inaccurate`` with a RuntimeWarning; residuals beyond
-            :data:`KKT_GROSS_TOL` give ``solver_error`` (NaN values).
 
         Returns
         -------
         Result
-            Residuals (max-abs): ``follower_stationarity``,
-            ``complementarity``, ``follower_feasibility``, ``dual_feasibility``
-            (of the TRUE follower's KKT system at the realized play),
-            ``primal_feasibility`` (both players' constraints at the realized
-            play) and ``dynamics`` (of the leader NLP's shooting states).
-            ``stats.extra`` holds ``build_time``, ``cached``, the homotopy
-            log, the belief's KKT residuals inside the leader problem and the
+            The leader's checks: ``leader_stationarity`` (the gradient of the
+            leader NLP's Lagrangian), ``leader_constraints`` (the NLP's
+            constraints: dynamics, the belief's KKT system, the leader's rows,
+            relative to :math:`\max(1, |w|)`) and ``belief_complementarity``
+            (:math:`\max_i \max(0, -\lambda_i g_i)` relative to
+            :math:`\max(1, |\lambda| |g|)`: what a Scholtes schedule stopping at
+            :math:`\varepsilon > 0` leaves), plus the pipeline's (see
+            :func:`~stackopt.play.realize_convex`).  ``stats.extra`` holds
+            ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
         """
-        if options:
-            raise GameError(f"unknown option(s) for the casadi backend: {sorted(options)}; "
-                            f"known: check_convexity, schedule, solver_options, kkt_tol")
-        if isinstance(kkt_tol, bool) or not isinstance(kkt_tol, (int, float)) \
-                or not np.isfinite(kkt_tol) or kkt_tol <= 0:
-            raise GameError(f"kkt_tol must be a finite number > 0, got {kkt_tol!r}")
+        check_options(self.name, options, ("check_convexity", "schedule", "solver_options"))
+        tol = check_tol(tol)
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
                             f"feedback information is solved in closed form for LQGame: "
@@ -843,13 +833,26 @@ class CasadiKKTBackend:
         name = "follower" if truth else "belief"
         x0v = cgame.check_x0(x0)
         eps_list = self._schedule(schedule)
-        opts = dict(solver_options or {})
+        opts: dict[str, Any] = {}
+        if max_iter is not None:
+            if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
+                    or max_iter < 1:
+                raise GameError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+            opts["max_iter"] = int(max_iter)
+        if verbose:
+            opts.update(print_level=5, sb="no")
+        opts.update(solver_options or {})
+        warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
         prob, cached = self.leader_problem(cgame, bmodel, name, check_convexity, opts)
         pval = np.concatenate([x0v, _param_values(bmodel, bmodel.quadratic is not None)])
-        T = cgame.horizon
 
         start = time.perf_counter()
         w0 = np.zeros(prob.layout.total)
+        if warm is not None:
+            sl = prob.layout.slices()
+            w0[sl["X"]] = warm.x[1:].ravel()
+            w0[sl["UL"]] = warm.u_leader.ravel()
+            w0[sl["UF"]] = warm.u_follower.ravel()
         lam_x0 = np.zeros(prob.layout.total)
         lam_g0 = np.zeros(prob.ncon)
         homotopy: list[dict[str, Any]] = []
@@ -857,102 +860,74 @@ class CasadiKKTBackend:
         status = Status.SOLVER_ERROR
         raw = "not_run"
         sol: dict[str, Any] = {}
-        eps_done = 0.0  # eps of the last solved relaxation (0: the smooth NLP)
         for k, eps in enumerate(eps_list if prob.mpcc else [0.0]):
             lbg = prob.lbg.copy()
             lbg[prob.gslices["comp"]] = -eps
             solver = prob.solver if k == 0 or prob.warm_solver is None else prob.warm_solver
-            sol = _run_solver(solver, f"the leader problem (eps={eps:g})", x0=w0, p=pval,
-                              lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=prob.ubg,
-                              lam_x0=lam_x0, lam_g0=lam_g0)
+            step = _run_solver(solver, f"the leader problem (eps={eps:g})", x0=w0, p=pval,
+                               lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=prob.ubg,
+                               lam_x0=lam_x0, lam_g0=lam_g0)
             st = solver.stats()
-            raw = str(st.get("return_status", "unknown"))
-            status = map_status(raw)
+            step_raw = str(st.get("return_status", "unknown"))
+            step_status = map_status(step_raw)
             iterations += int(st.get("iter_count", 0))
-            homotopy.append({"eps": eps, "raw_status": raw, "iterations": st.get("iter_count")})
-            if not status.ok:
-                if k > 0:
-                    # The previous relaxation was solved: keep it, flagged as inaccurate
-                    # (the reported follower is re-solved exactly below anyway).
-                    warnings.warn(f"casadi backend: the Scholtes step eps={eps:g} failed "
-                                  f"({raw}); keeping eps={eps_list[k - 1]:g}, status "
-                                  f"optimal_inaccurate", RuntimeWarning, stacklevel=3)
-                    status = Status.OPTIMAL_INACCURATE
-                    raw = f"{homotopy[-2]['raw_status']} (eps={eps_list[k - 1]:g}); {raw}"
+            homotopy.append({"eps": eps, "raw_status": step_raw,
+                             "iterations": st.get("iter_count")})
+            if not step_status.ok:
+                if k == 0:
+                    status, raw = step_status, step_raw
+                else:
+                    # The previous relaxation was solved: keep it; the checks grade it.
+                    raw = f"{raw}; eps={eps:g}: {step_raw}"
                 break
-            eps_done = eps
-            w0 = np.asarray(sol["x"]).ravel()
-            lam_x0 = np.asarray(sol["lam_x"]).ravel()
-            lam_g0 = np.asarray(sol["lam_g"]).ravel()
-        elapsed = time.perf_counter() - start
+            status, raw, sol = step_status, step_raw, step
+            w0 = np.asarray(step["x"]).ravel()
+            lam_x0 = np.asarray(step["lam_x"]).ravel()
+            lam_g0 = np.asarray(step["lam_g"]).ravel()
         method = "kkt_mpcc_scholtes" if prob.mpcc else "kkt_nlp"
         extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
                                  "homotopy": homotopy, "belief_is_truth": truth}
         stats = SolverStats("casadi", method=method, raw_status=raw, iterations=iterations,
-                            solve_time=elapsed, extra=extra)
-        if not status.ok:
-            return _nan_result(cgame, status, stats, {})
-
+                            solve_time=time.perf_counter() - start, extra=extra)
+        strategy = Strategy(OPEN_LOOP, stats, status=status)
+        if not sol:
+            return failed(cgame, OPEN_LOOP, strategy, f"IPOPT: {raw}")
         w = w0
         blocks = prob.layout.unpack(w)
-        g_all = np.asarray(prob.constraints(w, pval)).ravel()
-        gs = prob.gslices
-        belief_res = _kkt_residuals(g_all[gs["stat"]], g_all[gs["g"]], g_all[gs["h"]],
-                                    blocks["LAM"])
-        extra["belief_kkt"] = belief_res
-        # The leader's plan is only as good as the belief's KKT system it was optimized
-        # against: IPOPT's success does not say how far the relaxation left it.
-        # (The scale max(1, |J^F|) only matters beyond kkt_tol: skip its evaluation before.)
-        scale = 1.0
-        if max(belief_res[k] for k in KKT_RESIDUALS) > kkt_tol:
-            scale = max(1.0, abs(float(prob.belief_cost(w, pval))))
-        checks = [("the leader's plan (belief KKT in the leader problem)", belief_res, scale,
-                   eps_done)]
         if prob.hessians is not None:
             _check_hessians(prob.hessians(w, pval), prob.u_blocks, name, cgame.time_offset)
-        uL = blocks["UL"]
-        dynamics = _max_abs(g_all[gs["dyn"]])
-        if truth and not prob.mpcc:
-            # Smooth case: the KKT system of a convex follower IS its best response.
-            uF = blocks["UF"]
-            residuals = dict(belief_res)
-        else:
-            # A belief != truth, or a relaxed MPCC (complementarity only ~eps): the reported
-            # follower plays its own problem at the leader's plan, solved to full accuracy.
-            uF, rstatus, report = self.follower_response(
-                cgame, uL, x0v, check_convexity=check_convexity, solver_options=opts)
-            extra["follower_response"] = report
-            stats.solve_time += float(report["solve_time"])
-            status = _worst(status, rstatus)
-            if not rstatus.ok:
-                stats.raw_status = f"{raw}; follower response: {report['raw_status']}"
-                return _nan_result(cgame, status, stats, {})
-            residuals = {k: float(report[k]) for k in belief_res}
-        x = cgame.rollout(x0v, uL, uF)
-        follower_cost = cgame.follower_cost(x, uL, uF)
-        if not (truth and not prob.mpcc):
-            checks.append(("the follower's response", residuals,
-                           max(1.0, abs(follower_cost)), 0.0))
-        verdict = _accuracy(checks, float(kkt_tol))
-        extra["accuracy"] = verdict.message or "ok"
-        if verdict.status is Status.SOLVER_ERROR:
-            stats.raw_status = f"{raw}; KKT residuals grossly off: {verdict.message}"
-            return _nan_result(cgame, Status.SOLVER_ERROR, stats, residuals)
-        if verdict.status is Status.OPTIMAL_INACCURATE:
-            warnings.warn(f"casadi backend: status optimal_inaccurate: {verdict.message} "
-                          f"(kkt_tol; a schedule down to 1e-8 and IPOPT's default "
-                          f"tolerances reach it)",
-                          RuntimeWarning, stacklevel=3)
-            status = _worst(status, verdict.status)
-        residuals["primal_feasibility"] = max(
-            cgame.leader.violation(x, uL, cgame.time_offset),
-            cgame.follower.violation(x, uF, cgame.time_offset))
-        residuals["dynamics"] = dynamics
-        assert x.shape == (T + 1, cgame.n)
-        return Result(x=x, u_leader=uL, u_follower=uF,
-                      leader_cost=cgame.leader_cost(x, uL, uF),
-                      follower_cost=follower_cost, status=status,
-                      info=OPEN_LOOP, residuals=residuals, stats=stats)
+        strategy.u_leader = blocks["UL"]
+        strategy.x = np.vstack([x0v, blocks["X"]])
+        strategy.u_follower = blocks["UF"]
+        strategy.leader_residuals = self._leader_residuals(prob, w, pval, lam_g0, lam_x0)
+        respond = self.responder(cgame, check_convexity, opts)
+        result = realize_convex(cgame, x0v, strategy, bmodel, respond, tol)
+        result.stats.solve_time = time.perf_counter() - start
+        if verbose:
+            print(result.summary())
+        return result
+
+    @staticmethod
+    def _leader_residuals(prob: _LeaderProblem, w: FloatArray, pval: FloatArray,
+                          lam_g: FloatArray, lam_x: FloatArray) -> dict[str, float]:
+        """The leader NLP's KKT residuals: Lagrangian gradient, and constraints at eps = 0."""
+        df, jl, lx = (np.asarray(v, dtype=float).ravel()
+                      for v in prob.lagrangian(w, pval, lam_g, lam_x))
+        g_all = np.asarray(prob.constraints(w, pval), dtype=float).ravel()
+        comp = prob.gslices["comp"]
+        excess = np.maximum(np.maximum(prob.lbg - g_all, g_all - prob.ubg), 0.0)
+        excess[comp] = 0.0
+        bounds = np.maximum(np.maximum(prob.lbx - w, w - prob.ubx), 0.0)
+        scale = max(1.0, float(np.max(np.abs(w), initial=0.0)))
+        lam = w[prob.layout.slices()["LAM"]]
+        g = g_all[prob.gslices["g"]]
+        product = max(float(np.max(np.abs(lam), initial=0.0))
+                      * float(np.max(np.abs(g), initial=0.0)), 1.0)
+        return {"leader_stationarity": relative(df + jl + lx, df, jl, lx),
+                "leader_constraints": max(float(np.max(excess, initial=0.0)),
+                                          float(np.max(bounds, initial=0.0))) / scale,
+                "belief_complementarity": float(np.max(np.maximum(-g_all[comp], 0.0),
+                                                       initial=0.0)) / product}
 
     @staticmethod
     def _schedule(schedule: Sequence[float] | None) -> list[float]:
@@ -971,5 +946,5 @@ class CasadiKKTBackend:
         return eps
 
 
-__all__ = ["DEFAULT_SCHEDULE", "IPOPT_DEFAULTS", "KKT_GROSS_TOL", "KKT_TOL", "STATUS_MAP",
+__all__ = ["DEFAULT_SCHEDULE", "IPOPT_DEFAULTS", "STATUS_MAP",
            "CasadiKKTBackend", "map_status"]

@@ -74,7 +74,9 @@ from numpy.typing import ArrayLike, NDArray
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
 from ..game import LQGame, QuadraticCost
+from ..play import DEFAULT_TOL, Strategy, check_tol, realize_convex
 from ..result import Result, SolverStats, Status
+from .base import COMMON_OPTIONS, check_options
 
 FloatArray = NDArray[np.float64]
 
@@ -1433,7 +1435,7 @@ def _failed(game: ConvexGame, status: Status, stats: SolverStats, why: str) -> R
 
 
 def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
-             polish: bool = True, **options: Any) -> Result:
+             polish: bool = True, tol: float = DEFAULT_TOL, **options: Any) -> Result:
     r"""Solve the open-loop game: the leader's QP with the belief's BR conditions substituted.
 
     Parameters
@@ -1454,13 +1456,12 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
     Returns
     -------
     Result
-        Residuals: ``follower_stationarity`` (of the TRUE follower at the
-        realized play, KKT with bounded least-squares multipliers),
-        ``primal_feasibility`` (the leader's constraints on the states it
-        predicts under the belief, the true follower's at the realized play),
-        ``dynamics`` (of the QP's own state trajectory) and
-        ``realized_leader_violation`` (the leader's rows at the realized
-        states: state-dependent rows can be violated when the belief is wrong).
+        Realized, checked and graded by the shared pipeline
+        (:func:`stackopt.play.realize_convex`, with ``tol``): the leader's
+        plan is graded on Clarabel's status and, where the leader's problem is
+        an unconstrained LQ OLSE, on ``leader_plan``; the TRUE follower's
+        ``follower_stationarity`` is its KKT residual with bounded
+        least-squares multipliers, relative to :math:`\max(1, |J^F|)`.
         ``stats.extra`` holds ``cached`` (no compilation), ``compilation_time``,
         the method of the true response, ``polished`` and, for a polished
         (constrained) QP, ``screening_fallback`` (the screening pass did not
@@ -1504,29 +1505,34 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         return _failed(convex, status if not status.ok else Status.SOLVER_ERROR, stats,
                        f"leader QP status {raw!r}")
     uL = np.asarray(values["u_leader"], dtype=float).T.copy()
-    qp_dynamics = dyn.residual(np.asarray(values["x"]).T, uL, np.asarray(values["u_follower"]).T)
-    polished = out.polished is not None
     x_pred = np.asarray(values["x"], dtype=float).T  # the states the leader plans on
+    uF_pred = np.asarray(values["u_follower"], dtype=float).T.copy()
+    polished = out.polished is not None
     if out.polished is not None:
         uL = out.polished[system.offsets["u_leader"]].reshape(T, mL)
         x_pred = out.polished[system.offsets["x"]].reshape(T + 1, n)
-    uF, f_status, f_raw, f_method = _true_response(convex, dyn, uL, x0v, options, polish)
-    stats.extra.update(true_response=f_method, true_response_status=f_raw, polished=polished)
-    if not f_status.ok:
-        stats.solve_time = time.perf_counter() - start
-        return _failed(convex, f_status, stats, f"true follower's QP status {f_raw!r}")
-    x = dyn.rollout(x0v, uL, uF)
-    stationarity, f_feas = follower_kkt_residual(dyn, convex.follower, x0v, uL, uF)
+        uF_pred = out.polished[system.offsets["u_follower"]].reshape(T, mF)
+    stats.extra.update(polished=polished)
     stats.solve_time = time.perf_counter() - start
-    residuals = {"follower_stationarity": stationarity,
-                 "primal_feasibility": max(f_feas, convex.leader.violation(x_pred, uL)),
-                 "dynamics": qp_dynamics,
-                 "realized_leader_violation": convex.leader.violation(x, uL)}
-    worst = Status.OPTIMAL_INACCURATE if Status.OPTIMAL_INACCURATE in (status, f_status) \
-        else Status.OPTIMAL
-    return Result(x=x, u_leader=uL, u_follower=uF, leader_cost=convex.leader_cost(x, uL, uF),
-                  follower_cost=convex.follower_cost(x, uL, uF), status=worst, info=OPEN_LOOP,
-                  residuals=residuals, stats=stats)
+    strategy = Strategy(OPEN_LOOP, stats, u_leader=uL, x=x_pred, u_follower=uF_pred,
+                        status=status)
+
+    def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
+                ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
+        uF, f_status, f_raw, f_method = _true_response(convex, dyn, u_leader, x0, options,
+                                                       polish)
+        report: dict[str, Any] = {"raw_status": f_raw, "method": f_method}
+        if not f_status.ok:
+            return np.zeros(0), uF, f_status, {}, report
+        with np.errstate(all="ignore"):
+            x = dyn.rollout(x0, u_leader, uF)
+            stationarity, _ = follower_kkt_residual(dyn, convex.follower, x0, u_leader, uF)
+            cost = abs(convex.follower_cost(x, u_leader, uF))
+        return x, uF, f_status, {"follower_stationarity": stationarity / max(1.0, cost)}, report
+
+    result = realize_convex(convex, x0v, strategy, model, respond, tol)
+    result.stats.solve_time = time.perf_counter() - start
+    return result
 
 
 class QPBackend:
@@ -1562,7 +1568,21 @@ class QPBackend:
                 f"bounds / LinearConstraint rows; got a {type(game).__name__} with "
                 f"info={info!r} (use backend='casadi' for general convex games, "
                 f"backend='lq' for feedback)")
-        return solve_qp(game, x0, belief=belief, **options)
+        import clarabel
+
+        settings = tuple(k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_"))
+        check_options(self.name, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
+                      ("polish", *settings))
+        # Clarabel has no warm start; max_iter and verbose are Clarabel settings too.
+        options.pop("warm_start", None)
+        tol = check_tol(options.pop("tol", DEFAULT_TOL))
+        if options.get("max_iter") is None:
+            options.pop("max_iter", None)
+        verbose = bool(options.get("verbose", False))
+        result = solve_qp(game, x0, belief=belief, tol=tol, **options)
+        if verbose:
+            print(result.summary())
+        return result
 
 
 __all__ = ["STATUS_MAP", "CompiledQP", "Dynamics", "QPBackend", "QPSystem", "StageRows",
