@@ -26,8 +26,8 @@ the same way for every backend:
    ``tol`` (:data:`DEFAULT_TOL`, the ``tol`` option of every backend);
    a residual above ``tol`` gives ``optimal_inaccurate``, above
    :data:`GROSS_TOL` ``infeasible`` (a constraint) or ``solver_error``
-   (anything else but the :data:`OUTCOMES`); each with an :class:`~stackopt.InaccurateSolutionWarning`
-   naming the residual and its value.  Non-finite numbers are
+   (anything else but the :data:`OUTCOMES`); each with an
+   :class:`~stackopt.InaccurateSolutionWarning` naming the residual and its value.  Non-finite numbers are
    ``solver_error``.  Only ``ok`` results carry numbers; the others carry NaN
    (the rejected play is kept in ``stats.extra["rejected"]``).
 
