@@ -27,8 +27,8 @@ the same way for every backend:
    a residual above ``tol`` gives ``optimal_inaccurate``, above
    :data:`GROSS_TOL` ``infeasible`` (a constraint) or ``solver_error``
    (anything else but the :data:`OUTCOMES`); each with an
-   :class:`~stackopt.InaccurateSolutionWarning` naming the residual and its value.  Non-finite numbers are
-   ``solver_error``.  Only ``ok`` results carry numbers; the others carry NaN
+   :class:`~stackopt.InaccurateSolutionWarning` naming the residual and its
+   value.  Non-finite numbers are ``solver_error``.  Only ``ok`` results carry numbers; the others carry NaN
    (the rejected play is kept in ``stats.extra["rejected"]``).
 
 Non-unique follower responses follow the optimistic convention of bilevel
