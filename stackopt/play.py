@@ -28,8 +28,9 @@ the same way for every backend:
    :data:`GROSS_TOL` ``infeasible`` (a constraint) or ``solver_error``
    (anything else but the :data:`OUTCOMES`); each with an
    :class:`~stackopt.InaccurateSolutionWarning` naming the residual and its
-   value.  Non-finite numbers are ``solver_error``.  Only ``ok`` results carry numbers; the others carry NaN
-   (the rejected play is kept in ``stats.extra["rejected"]``).
+   value.  Non-finite numbers are ``solver_error``.  Only ``ok`` results
+   carry numbers; the others carry NaN (the rejected play is kept in
+   ``stats.extra["rejected"]``).
 
 Non-unique follower responses follow the optimistic convention of bilevel
 programming: among its optimal responses the follower plays the one the
