@@ -528,6 +528,39 @@ def lq_reducible(game: Any, belief: Any) -> bool:
             and not belief.has_constraints)
 
 
+#: Extra starts of the TRUE follower's solve that check a non-quadratic follower's
+#: response (its convexity is checked only at sampled points).
+VERIFY_STARTS = 6
+
+
+def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatArray,
+                x: FloatArray, u_follower: FloatArray) -> float:
+    r"""How much better than the reported response the follower does from other starts.
+
+    The follower's problem is re-solved from :data:`VERIFY_STARTS` seeded
+    starting points spread over scales :math:`10^{0..3} \max(1, |u^F|)` (inside
+    finite bounds); the gap is :math:`(J^F - \min_k J^F_k)^+ / \max(|J^F|, 1)`.
+    A convex follower has gap 0 up to the solver's accuracy; a non-convex one
+    whose reported response is only a local minimum has a positive gap.
+    """
+    rng = np.random.default_rng(0)
+    m = game.m_follower
+    lo, hi = game.follower.lower(m), game.follower.upper(m)
+    J = float(game.follower_cost(x, u_leader, u_follower))
+    best = J
+    base = max(1.0, float(np.max(np.abs(u_follower))))
+    for k in range(VERIFY_STARTS):
+        spread = base * 10.0 ** (3.0 * k / max(VERIFY_STARTS - 1, 1))
+        guess = u_follower + spread * rng.standard_normal(u_follower.shape)
+        finite = np.isfinite(lo) & np.isfinite(hi)
+        box = lo + (hi - lo) * rng.uniform(size=u_follower.shape)
+        guess = np.where(finite, box, np.clip(guess, lo, hi))
+        xk, uk, status, _, _ = respond(u_leader, x0, guess)
+        if status.ok:
+            best = min(best, float(game.follower_cost(xk, u_leader, uk)))
+    return max(J - best, 0.0) / max(abs(J), 1.0)
+
+
 def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
                    respond: Responder, tol: float = DEFAULT_TOL) -> Result:
     r"""Realize an open-loop plan on a :class:`~stackopt.ConvexGame` (the TRUE follower responds).
@@ -545,7 +578,9 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
     Checks added to the backend's leader residuals: ``leader_plan`` (when the
     leader's problem is an unconstrained LQ OLSE: the plan's distance to the
     sparse TPBVP solve), the follower's optimality (its KKT residuals, and
-    ``follower_optimality_gap`` when the anticipated response is played),
+    ``follower_optimality_gap`` when the anticipated response is played,
+    ``follower_global_gap`` for a non-quadratic follower: see
+    :func:`_global_gap`),
     ``leader_feasibility`` (the plan on the anticipated states),
     ``leader_realized_feasibility`` (on the realized states; see
     :data:`OUTCOMES`), ``follower_feasibility`` (:func:`violation`) and
@@ -597,6 +632,8 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
                 return failed(game, OPEN_LOOP, strategy,
                               f"the TRUE follower's response failed ({report.get('raw_status')})")
             residuals.update(checked)
+            if truth.quadratic is None:
+                residuals["follower_global_gap"] = _global_gap(game, respond, uL, x0, x, uF)
             # A quadratic follower (R positive definite) has one best response: it is
             # played.  Otherwise the anticipated response is played when it is optimal too.
             strict = truth.quadratic is not None
@@ -605,7 +642,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
             if not strict and xa is not None and ua is not None:
                 Ja = float(game.follower_cost(xa, uL, ua))
                 Jr = float(game.follower_cost(x, uL, uF))
-                gap = (Ja - Jr) / max(abs(Ja), abs(Jr), tol)
+                gap = (Ja - Jr) / max(1.0, abs(Jr))
                 if violation(truth, xa, ua, game.time_offset) <= tol and gap <= tol:
                     if relative(ua - uF, ua, uF) > np.sqrt(tol):
                         unique = False

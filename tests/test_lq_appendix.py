@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from stackopt.problems import get
-from tolerances import PAPER
+from tolerances import PAPER, PIPELINE
 
 import stackopt as so
 from stackopt import lqcore as lq
@@ -114,3 +114,34 @@ def test_appendix_table_cli(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["appendix"]) == 0
     out = capsys.readouterr().out
     assert "1390.579" in out and "299.426" in out  # NOTES.md's exact totals
+
+
+# NOTES.md's exact values, recomputed there by an independent implementation.
+EXACT_B = {"first": (1443.226, 1227.696), "rest": (50.715, 162.883),
+           "total": (1493.941, 1390.579), "x3": (1.2230, 2.1323)}
+EXACT_C = (347.205, 299.426)
+
+
+def test_appendix_costs_at_their_exact_digits(app_b: tuple, app_c: tuple) -> None:
+    _, star_b, alt_b = app_b
+    _, star_c, alt_c = app_c
+    tol = PIPELINE["appendix_exact_abs"]
+    for k, sim in enumerate((star_b, alt_b)):
+        assert sim.segment_costs[0] == pytest.approx(EXACT_B["first"][k], abs=tol)
+        assert sim.segment_costs[1] == pytest.approx(EXACT_B["rest"][k], abs=tol)
+        assert sim.leader_cost == pytest.approx(EXACT_B["total"][k], abs=tol)
+        assert sim.x[3, 0] == pytest.approx(EXACT_B["x3"][k], abs=PIPELINE["appendix_state_abs"])
+    for k, sim in enumerate((star_c, alt_c)):
+        assert sim.leader_cost == pytest.approx(EXACT_C[k], abs=tol)
+
+
+def test_appendix_costs_round_to_the_printed_digits(app_b: tuple, app_c: tuple) -> None:
+    # The paper's printed digits (App. B, C); J_{0:2} is printed from rounded inputs
+    # (NOTES.md), so it is the one value that does not round to its print.
+    _, star_b, alt_b = app_b
+    _, star_c, alt_c = app_c
+    assert [round(s.segment_costs[1], 2) for s in (star_b, alt_b)] == [50.72, 162.88]
+    assert [round(s.leader_cost, 1) for s in (star_b, alt_b)] == [1493.9, 1390.6]
+    assert [round(float(s.x[3, 0]), 2) for s in (star_b, alt_b)] == [1.22, 2.13]
+    assert [round(s.leader_cost, 1) for s in (star_c, alt_c)] == [347.2, 299.4]
+    assert [round(s.segment_costs[0], 2) for s in (star_b, alt_b)] != [1443.18, 1227.72]

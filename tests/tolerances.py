@@ -62,3 +62,11 @@ SENSITIVITY = {
     "closed_form": 1e-9,         # NLP derivatives against hand-derived ones (IPOPT tol 1e-12)
     "search_exact_vs_fd": 1e-6,  # best costs of the two gradient modes from the same starts
 }
+
+#: The shared play-and-check pipeline (stackopt.play): any backend, graded optimal.
+PIPELINE = {
+    "optimal_vs_reference": 1e-6,  # an optimal result against the independent sparse KKT solve
+    "appendix_exact_abs": 5e-4,    # the appendix costs at their exact digits
+    "appendix_state_abs": 5e-5,    # x_3 of App. B
+    "fse_perturbation_rel": 1e-10,  # a perturbed FSE leader gain may not be cheaper than this
+}

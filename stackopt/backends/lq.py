@@ -31,7 +31,7 @@ from ..play import (
     relative,
 )
 from ..result import Result, SolverStats
-from .base import COMMON_OPTIONS, check_options
+from .base import COMMON_OPTIONS, check_options, check_warm_start
 
 FloatArray = NDArray[np.float64]
 
@@ -230,7 +230,7 @@ class LQBackend:
                                   if k not in COMMON_OPTIONS}, known)
         # A closed form has no iterations and no starting point to use.
         options.pop("max_iter", None)
-        options.pop("warm_start", None)
+        check_warm_start(options.pop("warm_start", None), game, info)
         verbose = options.pop("verbose", False)
         result = solve_lq(game, x0, info=info, belief=belief, **options)
         if verbose:

@@ -76,7 +76,7 @@ from ..exceptions import BackendError, GameError
 from ..game import LQGame, QuadraticCost
 from ..play import DEFAULT_TOL, Strategy, check_tol, realize_convex
 from ..result import Result, SolverStats, Status
-from .base import COMMON_OPTIONS, check_options
+from .base import COMMON_OPTIONS, check_options, check_warm_start
 
 FloatArray = NDArray[np.float64]
 
@@ -1573,8 +1573,9 @@ class QPBackend:
         settings = tuple(k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_"))
         check_options(self.name, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
                       ("polish", *settings))
-        # Clarabel has no warm start; max_iter and verbose are Clarabel settings too.
-        options.pop("warm_start", None)
+        # Clarabel has no warm start (checked, then unused); max_iter and verbose are
+        # Clarabel settings too.
+        check_warm_start(options.pop("warm_start", None), as_convex(game)[0], info)
         tol = check_tol(options.pop("tol", DEFAULT_TOL))
         if options.get("max_iter") is None:
             options.pop("max_iter", None)

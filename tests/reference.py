@@ -1,0 +1,116 @@
+"""An independent reference for LQ open-loop plays: sparse KKT solves written here.
+
+It shares no code with stackopt's numerics (no recursion, no TPBVP blocks):
+both problems are equality-constrained QPs in multiple-shooting form, whose
+KKT systems are assembled from the game's matrices and solved by one sparse LU
+factorization.  Multiple shooting keeps every state a variable, so unstable
+dynamics do not amplify rounding the way an open-loop re-roll would.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+import stackopt as so
+
+
+class _Index:
+    """Offsets of named blocks of one stacked variable vector."""
+
+    def __init__(self, **sizes: int) -> None:
+        self.offsets: dict[str, int] = {}
+        self.size = 0
+        for name, size in sizes.items():
+            self.offsets[name] = self.size
+            self.size += size
+
+    def __call__(self, name: str, t: int, width: int) -> slice:
+        start = self.offsets[name] + t * width
+        return slice(start, start + width)
+
+
+def _solve_eqp(H: sp.spmatrix, c: np.ndarray, E: sp.spmatrix, b: np.ndarray) -> np.ndarray:
+    """argmin 1/2 w'Hw + c'w s.t. E w = b, by the KKT system [[H, E'], [E, 0]]."""
+    K = sp.bmat([[H, E.T], [E, None]], format="csc")
+    rhs = np.concatenate([-c, b])
+    return spla.splu(K).solve(rhs)[:H.shape[0]]
+
+
+def follower_response(game: so.LQGame, cost: so.QuadraticCost, u_leader: np.ndarray,
+                      x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The follower's OL best response to a plan: (x (T+1, n), u_follower (T, m_F))."""
+    T, n, mF = game.horizon, game.n, game.m_follower
+    idx = _Index(x=n * T, u=mF * T)
+    H = sp.lil_matrix((idx.size, idx.size))
+    for t in range(T):
+        if t >= 1:
+            H[idx("x", t - 1, n), idx("x", t - 1, n)] = 2 * cost.Q
+        H[idx("u", t, mF), idx("u", t, mF)] = 2 * cost.R
+    H[idx("x", T - 1, n), idx("x", T - 1, n)] = 2 * cost.Q_terminal
+    E = sp.lil_matrix((n * T, idx.size))
+    b = np.zeros(n * T)
+    for t in range(T):  # x_{t+1} - A x_t - B^F u_t = B^L u^L_t
+        rows = slice(t * n, (t + 1) * n)
+        E[rows, idx("x", t, n)] = np.eye(n)
+        if t >= 1:
+            E[rows, idx("x", t - 1, n)] = -game.A
+        E[rows, idx("u", t, mF)] = -game.B_follower
+        b[rows] = game.B_leader @ u_leader[t] + (game.A @ x0 if t == 0 else 0.0)
+    w = _solve_eqp(H.tocsc(), np.zeros(idx.size), E.tocsc(), b)
+    x = np.vstack([x0, w[:n * T].reshape(T, n)])
+    return x, w[n * T:].reshape(T, mF)
+
+
+def olse(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarray) -> np.ndarray:
+    """The leader's OLSE plan against ``belief``: its QP with the belief's KKT conditions.
+
+    Variables x_1..x_T, u^L, u^F, p_1..p_T; constraints: the dynamics, the
+    belief's stationarity R u^F_t + B^F' p_{t+1} = 0, costates
+    p_t = Q x_t + A' p_{t+1} (t = 1..T-1) and p_T = Q_T x_T.
+    """
+    T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
+    idx = _Index(x=n * T, uL=mL * T, uF=mF * T, p=n * T)
+    L = game.leader
+    H = sp.lil_matrix((idx.size, idx.size))
+    for t in range(1, T):
+        H[idx("x", t - 1, n), idx("x", t - 1, n)] = 2 * L.Q
+    H[idx("x", T - 1, n), idx("x", T - 1, n)] = 2 * L.Q_terminal
+    for t in range(T):
+        H[idx("uL", t, mL), idx("uL", t, mL)] = 2 * L.R
+    rows = n * T + mF * T + n * T
+    E = sp.lil_matrix((rows, idx.size))
+    b = np.zeros(rows)
+    r = 0
+    for t in range(T):  # dynamics
+        E[r:r + n, idx("x", t, n)] = np.eye(n)
+        if t >= 1:
+            E[r:r + n, idx("x", t - 1, n)] = -game.A
+        else:
+            b[r:r + n] = game.A @ x0
+        E[r:r + n, idx("uL", t, mL)] = -game.B_leader
+        E[r:r + n, idx("uF", t, mF)] = -game.B_follower
+        r += n
+    for t in range(T):  # R u_t + B' p_{t+1} = 0 (p_{t+1} is block t)
+        E[r:r + mF, idx("uF", t, mF)] = belief.R
+        E[r:r + mF, idx("p", t, n)] = game.B_follower.T
+        r += mF
+    for t in range(1, T):  # p_t - Q x_t - A' p_{t+1} = 0
+        E[r:r + n, idx("p", t - 1, n)] = np.eye(n)
+        E[r:r + n, idx("x", t - 1, n)] = -belief.Q
+        E[r:r + n, idx("p", t, n)] = -game.A.T
+        r += n
+    E[r:r + n, idx("p", T - 1, n)] = np.eye(n)  # p_T - Q_T x_T = 0
+    E[r:r + n, idx("x", T - 1, n)] = -belief.Q_terminal
+    w = _solve_eqp(H.tocsc(), np.zeros(idx.size), E.tocsc(), b)
+    start = idx.offsets["uL"]
+    return w[start:start + mL * T].reshape(T, mL)
+
+
+def realized_leader_cost(game: so.LQGame, belief: so.QuadraticCost | None,
+                         x0: np.ndarray) -> float:
+    """The leader's cost when it plans against ``belief`` and the TRUE follower responds."""
+    plan = olse(game, game.follower if belief is None else belief, x0)
+    x, _ = follower_response(game, game.follower, plan, x0)
+    return game.leader.total(x, plan)
