@@ -436,8 +436,7 @@ class QuadraticCost:
             raise GameError(f"segment bounds must satisfy 0 <= start <= stop <= {T}, got "
                             f"start={start}, stop={stop}")
         xs, us = xa[start:stop], ua[start:stop]
-        total = float(np.einsum("ti,ij,tj->", xs, self.Q, xs))
-        total += float(np.einsum("ti,ij,tj->", us, self.R, us))
+        total = float(np.vdot(xs @ self.Q, xs)) + float(np.vdot(us @ self.R, us))
         if stop == T:
             total += float(xa[T] @ self.Q_terminal @ xa[T])
         return total

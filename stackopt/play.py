@@ -43,6 +43,7 @@ is always the cost of the reported play.
 
 from __future__ import annotations
 
+import math
 import sys
 import warnings
 from collections.abc import Callable, Mapping
@@ -98,12 +99,20 @@ def relative(error: Any, *terms: Any) -> float:
     err = np.asarray(error, dtype=float)
     if err.size == 0:
         return 0.0
-    worst = float(np.max(np.abs(err)))
-    scale = max((float(np.max(np.abs(a))) for a in map(np.asarray, terms) if a.size),
-                default=0.0)
-    if not (np.isfinite(worst) and np.isfinite(scale)):
+    worst = _max_abs(err)
+    scale = 0.0
+    for term in terms:
+        a = np.asarray(term)
+        if a.size:
+            scale = max(scale, _max_abs(a))
+    if not (math.isfinite(worst) and math.isfinite(scale)):
         return float("inf")
     return worst / max(scale, _TINY)
+
+
+def _max_abs(a: FloatArray) -> float:
+    """:math:`\max |a|` (NaN-propagating), by two reductions: cheap on small arrays."""
+    return max(float(a.max()), -float(a.min()))
 
 
 def check_tol(tol: Any) -> float:
@@ -190,13 +199,14 @@ def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: Qu
     """
     Ru = u_follower @ cost.R.T
     Bp = costate[1:] @ B_follower
-    Qx = x[1:-1] @ cost.Q.T
+    # Q x_t + A' p_{t+1} for t = 1..T-1, and Q_T x_T as the row t = T (p_{T+1} = 0)
+    rhs = np.empty_like(costate[1:])
+    np.matmul(x[1:-1], cost.Q.T, out=rhs[:-1])
     Ap = costate[2:] @ A
-    QTx = cost.Q_terminal @ x[-1]
-    costate_err = np.concatenate([(costate[1:-1] - Qx - Ap).ravel(),
-                                  costate[-1] - QTx])
+    rhs[:-1] += Ap
+    rhs[-1] = cost.Q_terminal @ x[-1]
     return {"follower_stationarity": relative(Ru + Bp, Ru, Bp),
-            "follower_costate": relative(costate_err, costate[1:], Qx, Ap, QTx)}
+            "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs, Ap)}
 
 
 def _closed_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
@@ -290,6 +300,9 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
                       x: FloatArray, u_leader: FloatArray, u_follower: FloatArray) -> float:
     r"""Relative residual of :math:`x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t`.
 
+    Its terms are :math:`x_{t+1}`, :math:`A_t x_t` and the drive
+    :math:`B^L_t u^L_t + B^F_t u^F_t`.
+
     Parameters
     ----------
     A, B_leader, B_follower : ndarray
@@ -302,12 +315,15 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
     float
         :func:`relative` of the equation over all stages.
     """
-    Ax = np.einsum("tij,tj->ti", A, x[:-1]) if A.ndim == 3 else x[:-1] @ A.T
-    BLu = (np.einsum("tij,tj->ti", B_leader, u_leader) if B_leader.ndim == 3
-           else u_leader @ B_leader.T)
-    BFu = (np.einsum("tij,tj->ti", B_follower, u_follower) if B_follower.ndim == 3
-           else u_follower @ B_follower.T)
-    return relative(x[1:] - Ax - BLu - BFu, x[1:], Ax, BLu, BFu)
+    def times(M: FloatArray, v: FloatArray) -> FloatArray:
+        return np.einsum("tij,tj->ti", M, v) if M.ndim == 3 else v @ M.T
+
+    Ax = times(A, x[:-1])
+    drive = times(B_leader, u_leader)
+    drive += times(B_follower, u_follower)
+    err = x[1:] - Ax
+    err -= drive
+    return relative(err, x[1:], Ax, drive)
 
 
 # --------------------------------------------------------------------------
@@ -395,8 +411,9 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
                      float(game.follower_cost(x, u_leader, u_follower)))
         except (FloatingPointError, OverflowError):
             costs = (float("inf"), float("inf"))
-    finite = bool(np.all(np.isfinite(costs)) and np.all(np.isfinite(x))
-                  and np.all(np.isfinite(u_leader)) and np.all(np.isfinite(u_follower)))
+    # A non-finite play makes the dynamics residual non-finite, which grade() rejects;
+    # the costs can still overflow on their own.
+    finite = math.isfinite(costs[0]) and math.isfinite(costs[1])
     status, message = grade(residuals, tol, strategy.status)
     if not finite and status.ok:
         status, message = Status.SOLVER_ERROR, "the play has non-finite numbers (overflow)"

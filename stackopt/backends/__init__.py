@@ -6,6 +6,7 @@ casadi or cvxpy; availability is checked with :func:`importlib.util.find_spec`.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 from dataclasses import dataclass
@@ -25,14 +26,20 @@ class BackendEntry:
     extra: str
 
     def installed(self) -> bool:
-        """Whether every required module can be imported."""
-        return all(importlib.util.find_spec(mod) is not None for mod in self.required_modules)
+        """Whether every required module can be imported (looked up once per process)."""
+        return all(_found(mod) for mod in self.required_modules)
 
     def load(self) -> Backend:
         """Import the backend's module and return a fresh instance."""
         module = importlib.import_module(self.module)
         backend: Backend = getattr(module, self.cls)()
         return backend
+
+
+@functools.cache
+def _found(module: str) -> bool:
+    """Whether ``module`` can be imported; cached, since ``solve`` asks on every call."""
+    return importlib.util.find_spec(module) is not None
 
 
 REGISTRY: dict[str, BackendEntry] = {
@@ -79,6 +86,8 @@ def get_backend(backend: str | Backend) -> Backend:
         raise BackendNotFound(
             f"backend must be a name or a Backend instance, got {type(backend).__name__}"
         )
+    if backend in _INSTANCES:
+        return _INSTANCES[backend]
     installed = ", ".join(available_backends())
     entry = REGISTRY.get(backend)
     if entry is None:
