@@ -111,7 +111,7 @@ def relative(error: Any, *terms: Any) -> float:
 
 
 def _max_abs(a: FloatArray) -> float:
-    """:math:`\max |a|` (NaN-propagating), by two reductions: cheap on small arrays."""
+    r""":math:`\max |a|` (NaN-propagating), by two reductions: cheap on small arrays."""
     return max(float(a.max()), -float(a.min()))
 
 
@@ -583,7 +583,9 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
     r"""Realize an open-loop plan on a :class:`~stackopt.ConvexGame` (the TRUE follower responds).
 
     The TRUE follower's response: for an unconstrained quadratic follower on
-    time-invariant dynamics, its Riccati closed-loop law (stable, exact);
+    time-invariant dynamics, the anticipated play when the leader planned
+    against the truth and that play passes the follower's KKT check (it is
+    then THE best response), else its Riccati closed-loop law (stable, exact);
     otherwise ``respond``, the backend's convex solve of the follower's own
     problem (its shooting states are the play).  A quadratic follower's
     response is unique (:math:`R^F \succ 0`).  For any other follower the
@@ -594,7 +596,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
 
     Checks added to the backend's leader residuals: ``leader_plan`` (when the
     leader's problem is an unconstrained LQ OLSE: the plan's distance to the
-    sparse TPBVP solve), the follower's optimality (its KKT residuals, and
+    closed form of :func:`stackopt.lqcore.olse_controls`), the follower's optimality (its KKT residuals, and
     ``follower_optimality_gap`` when the anticipated response is played,
     ``follower_global_gap`` for a non-quadratic follower: see
     :func:`_global_gap`),
@@ -632,14 +634,24 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
         if lq_reducible(game, belief):
             lqg = LQGame(game.A, game.B_leader, game.B_follower, game.leader.quadratic,
                          belief.quadratic, game.horizon)
-            exact, _ = lqcore.olse_controls(lqg, x0, method="sparse")
+            with warnings.catch_warnings():  # an internal check: its fallback is silent
+                warnings.simplefilter("ignore", lqcore.ConditioningWarning)
+                exact, _ = lqcore.olse_controls(lqg, x0)
             residuals["leader_plan"] = relative(uL - exact, exact)
         if truth.quadratic is not None and not truth.has_constraints and not game.time_varying:
-            play = lqcore.follower_play_open_loop(game.A, game.B_leader, game.B_follower,
-                                                  truth.quadratic, uL, x0)
-            x, uF = play.x, play.u
-            residuals.update(follower_open_loop_residuals(game.A, game.B_follower,
-                                                          truth.quadratic, x, uF, play.p))
+            checked: dict[str, float] = {}
+            x, uF, p = strategy.x, strategy.u_follower, strategy.costate
+            if belief is truth and x is not None and uF is not None and p is not None:
+                checked = follower_open_loop_residuals(game.A, game.B_follower,
+                                                       truth.quadratic, x, uF, p)
+            if not checked or not max(checked.values()) <= tol:
+                play = lqcore.follower_play_open_loop(game.A, game.B_leader, game.B_follower,
+                                                      truth.quadratic, uL, x0)
+                x, uF = play.x, play.u
+                checked = follower_open_loop_residuals(game.A, game.B_follower,
+                                                       truth.quadratic, x, uF, play.p)
+            assert x is not None and uF is not None
+            residuals.update(checked)
         else:
             guess = strategy.u_follower
             x, uF, status, checked, report = respond(uL, x0, guess)

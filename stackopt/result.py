@@ -115,6 +115,29 @@ class Result:
     follower_unique: bool | None = True
     tol: float = float("nan")
 
+    def tail(self, start: int) -> Result:
+        """The same play from stage ``start`` on: a warm start for re-planning there.
+
+        Parameters
+        ----------
+        start : int
+            A stage ``0 <= start < T``.
+
+        Returns
+        -------
+        Result
+            States ``x[start:]``, controls and gains from ``start``; the same
+            status, info, tolerance and solver report.
+        """
+        def cut(a: FloatArray | None) -> FloatArray | None:
+            return None if a is None else a[start:]
+
+        return Result(x=self.x[start:], u_leader=self.u_leader[start:],
+                      u_follower=self.u_follower[start:], leader_cost=float("nan"),
+                      follower_cost=float("nan"), status=self.status, info=self.info,
+                      K_leader=cut(self.K_leader), K_follower=cut(self.K_follower),
+                      stats=self.stats, follower_unique=self.follower_unique, tol=self.tol)
+
     def to_dict(self) -> dict[str, Any]:
         """The result as JSON-serializable data (arrays as nested lists, NaN as None).
 

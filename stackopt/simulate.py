@@ -317,7 +317,10 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         backend that accepts the game; the estimator needs the LQ model
         responses, so it requires an :class:`~stackopt.LQGame`).
     **options
-        Passed to the backend unchanged (e.g. ``method="batch"``).
+        Passed to the backend unchanged (e.g. ``method="batch"``).  Each
+        re-plan is warm-started from the tail of the previous one
+        (``warm_start``, see :meth:`~stackopt.Result.tail`) unless
+        ``warm_start`` is given.
 
     Returns
     -------
@@ -372,6 +375,7 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     beliefs: list[Any] = []
     names: list[str] = []
     status = Status.OPTIMAL
+    previous = 0
     for start, stop in zip(bounds[:-1], bounds[1:]):
         if estimator is not None:
             belief, label = estimator.belief_model, estimator.belief
@@ -380,7 +384,12 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         beliefs.append(belief)
         names.append(label)
         remaining = game.remaining(start)
-        seg = solve(remaining, x_now, info=info, backend=backend, belief=belief, **options)
+        if segments and "warm_start" not in options:  # from the previous plan's tail
+            seg = solve(remaining, x_now, info=info, backend=backend, belief=belief,
+                        warm_start=segments[-1].tail(start - previous), **options)
+        else:
+            seg = solve(remaining, x_now, info=info, backend=backend, belief=belief, **options)
+        previous = start
         segments.append(seg)
         status = max(status, seg.status, key=_STATUS_RANK.__getitem__)
         if not seg.status.ok:

@@ -362,7 +362,9 @@ def test_homotopy_schedule_is_an_option() -> None:
     # a smooth problem (no follower inequalities) is one NLP solve
     smooth = so.solve(game.with_follower(game.follower.with_constraints(
         u_lower=None, u_upper=None)), x0, backend="casadi")
-    assert smooth.stats.method == "kkt_nlp" and len(smooth.stats.extra["homotopy"]) == 1
+    # (an LQ-like smooth problem is an equality QP: one exact KKT solve)
+    assert smooth.stats.method in ("kkt_nlp", "kkt_equality_qp")
+    assert len(smooth.stats.extra["homotopy"]) == 1
 
 
 @pytest.mark.parametrize("seed", range(2))
@@ -430,15 +432,15 @@ def test_bad_solver_options_raise_backend_error(options: dict, match: str) -> No
 def test_solver_exceptions_are_wrapped(monkeypatch: pytest.MonkeyPatch) -> None:
     """An exception raised by a built solver's call is a BackendError, with the cause kept."""
     backend = CasadiKKTBackend()
-    lq, _, x0 = random_game(0, 2, 1, 1, 5, 1.1)
-    prob, _ = backend.leader_problem(*as_convex(lq))
+    game, _, x0 = limited_game(0)  # follower limits: IPOPT runs (no equality-QP path)
+    prob, _ = backend.leader_problem(*as_convex(game))
 
     def broken(**kwargs: Any) -> Any:
         raise RuntimeError("simulated casadi failure")
 
     monkeypatch.setattr(prob, "solver", broken)
     with pytest.raises(so.BackendError, match="leader problem.*simulated casadi failure") as info:
-        backend.solve(lq, x0)
+        backend.solve(game, x0)
     assert str(info.value.__cause__) == "simulated casadi failure"
 
 
@@ -525,3 +527,21 @@ def test_time_dependent_costs_are_cached_per_time_offset() -> None:
     np.testing.assert_allclose(r_tail.u_leader, fresh.u_leader, rtol=1e-10, atol=1e-12)
     assert r_tail.leader_cost == pytest.approx(
         game.leader.segment(r_tail.x, r_tail.u_leader, r_tail.u_follower, time_offset=5))
+
+
+def test_equality_qp_path_matches_ipopt_and_the_closed_form() -> None:
+    """The exact KKT solve of an equality QP against IPOPT on the same NLP (forced)."""
+    lq, belief, x0 = random_game(3, 3, 1, 2, 12, 1.4)
+    backend = CasadiKKTBackend()
+    for b in (None, belief):
+        fast = backend.solve(lq, x0, belief=b)
+        assert fast.stats.method == "kkt_equality_qp" and fast.status is so.Status.OPTIMAL
+        prob, _ = backend.leader_problem(*as_convex(lq, b))
+        saved, prob.equality_qp = prob.equality_qp, None
+        try:
+            slow = backend.solve(lq, x0, belief=b)
+        finally:
+            prob.equality_qp = saved
+        assert slow.stats.method == "kkt_nlp"
+        assert rel_err(fast.u_leader, slow.u_leader) <= CASADI["vs_lq_rel"]
+        assert rel_err(fast.u_leader, so.solve(lq, x0, belief=b).u_leader) <= CASADI["vs_lq_rel"]

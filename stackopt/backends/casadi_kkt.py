@@ -464,7 +464,88 @@ class _LeaderProblem:
         for key in ("g", "gl"):
             self.lbg[self.gslices[key]] = -np.inf
         self.ubg[self.gslices["comp"]] = np.inf  # lbg of comp is -eps, set per solve
+        self.equality_qp = _EqualityQP.of(ca, w, p, leader_cost, g_all, self)
         self.build_time = time.perf_counter() - start
+
+
+class _EqualityQP:
+    r"""The leader NLP when it is an equality-constrained QP, solved by its KKT system.
+
+    Without inequalities (no follower inequalities, no leader rows or bounds)
+    and with a quadratic objective and affine constraints, one Newton step is
+    exact: with :math:`H = \nabla^2 f`, :math:`J = \partial g / \partial w`,
+
+    .. math::
+
+        \begin{bmatrix} H & J^\top \\ J & 0 \end{bmatrix}
+        \begin{bmatrix} w \\ \lambda \end{bmatrix}
+        = -\begin{bmatrix} \nabla f(0) \\ g(0) \end{bmatrix}.
+
+    :math:`H` and :math:`J` depend on the belief's parameters but not on
+    :math:`x_0`, so their LU factorization is kept per parameter value and a
+    re-solve from another initial state is one back-substitution.  A singular
+    system falls back to IPOPT.
+    """
+
+    def __init__(self, matrices: Any, rhs: Any, n: int) -> None:
+        self.matrices = matrices  # p -> (H, J)
+        self.rhs = rhs            # p -> (grad f(0), g(0))
+        self.n = n                # leading entries of p that are x0
+        self._lu: OrderedDict[bytes, Any] = OrderedDict()
+
+    @classmethod
+    def of(cls, ca: Any, w: Any, p: Any, f: Any, g: Any,
+           prob: _LeaderProblem) -> _EqualityQP | None:
+        """The fast path of ``prob``, or None when its NLP is not an equality QP."""
+        equalities = np.all(prob.lbg == prob.ubg) and not prob.mpcc
+        free = not (np.any(np.isfinite(prob.lbx)) or np.any(np.isfinite(prob.ubx)))
+        if not (equalities and free and ca.is_quadratic(f, w) and ca.is_linear(g, w)):
+            return None
+        zero = ca.DM.zeros(w.shape)
+        H = ca.hessian(f, w)[0]
+        J = ca.jacobian(g, w)
+        grad0 = ca.substitute(ca.gradient(f, w), w, zero)
+        g0 = ca.substitute(g, w, zero)
+        return cls(ca.Function("eqp_matrices", [p], [H, J]),
+                   ca.Function("eqp_rhs", [p], [grad0, g0]), int(prob.layout.sizes["X"][0]))
+
+    def solve(self, pval: FloatArray
+              ) -> tuple[FloatArray, FloatArray, dict[str, float]] | None:
+        """Primal ``w``, multipliers ``lam_g`` (casadi's sign) and the KKT residuals.
+
+        The residuals are those of :meth:`CasadiKKTBackend._leader_residuals`,
+        read off the linear system: ``leader_stationarity`` is
+        :math:`H w + \nabla f(0) + J^\top \lambda` relative to its terms,
+        ``leader_constraints`` :math:`J w + g(0)` relative to :math:`\max(1, |w|)`.
+        None when the system is singular.
+        """
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
+        key = pval[self.n:].tobytes()
+        hit = self._lu.get(key)
+        if hit is None:
+            H, J = (m.sparse() for m in self.matrices(pval))
+            K = sp.bmat([[H, J.T], [J, None]], format="csc")
+            try:
+                hit = (spla.splu(K), H.tocsr(), J.tocsr(), J.T.tocsr())
+            except RuntimeError:  # exactly singular
+                return None
+            self._lu[key] = hit
+            if len(self._lu) > _CACHE_SIZE:
+                self._lu.popitem(last=False)
+        lu, H, J, Jt = hit
+        grad0, g0 = (np.asarray(v, dtype=float).ravel() for v in self.rhs(pval))
+        sol = lu.solve(-np.concatenate([grad0, g0]))
+        if not np.all(np.isfinite(sol)):
+            return None
+        w, lam = sol[:grad0.size], sol[grad0.size:]
+        Hw, Jl, Jw = H @ w, Jt @ lam, J @ w
+        scale = max(1.0, float(np.max(np.abs(w), initial=0.0)))
+        return w, lam, {"leader_stationarity": relative(Hw + grad0 + Jl, Hw, grad0, Jl),
+                        "leader_constraints": float(np.max(np.abs(Jw + g0), initial=0.0))
+                        / scale,
+                        "belief_complementarity": 0.0}
 
 
 class _ResponseProblem:
@@ -860,7 +941,13 @@ class CasadiKKTBackend:
         status = Status.SOLVER_ERROR
         raw = "not_run"
         sol: dict[str, Any] = {}
-        for k, eps in enumerate(eps_list if prob.mpcc else [0.0]):
+        exact = prob.equality_qp.solve(pval) if prob.equality_qp is not None else None
+        if exact is not None:  # one exact Newton step, graded by its KKT residuals
+            w0, lam_g0, leader_residuals = exact
+            status, raw, sol = Status.OPTIMAL, "equality_qp_kkt_solve", {"x": w0}
+            homotopy.append({"eps": 0.0, "raw_status": raw, "iterations": 1})
+        for k, eps in enumerate([] if exact is not None else
+                                eps_list if prob.mpcc else [0.0]):
             lbg = prob.lbg.copy()
             lbg[prob.gslices["comp"]] = -eps
             solver = prob.solver if k == 0 or prob.warm_solver is None else prob.warm_solver
@@ -884,7 +971,8 @@ class CasadiKKTBackend:
             w0 = np.asarray(step["x"]).ravel()
             lam_x0 = np.asarray(step["lam_x"]).ravel()
             lam_g0 = np.asarray(step["lam_g"]).ravel()
-        method = "kkt_mpcc_scholtes" if prob.mpcc else "kkt_nlp"
+        method = ("kkt_mpcc_scholtes" if prob.mpcc else
+                  "kkt_equality_qp" if exact is not None else "kkt_nlp")
         extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
                                  "homotopy": homotopy, "belief_is_truth": truth}
         stats = SolverStats("casadi", method=method, raw_status=raw, iterations=iterations,
@@ -899,7 +987,12 @@ class CasadiKKTBackend:
         strategy.u_leader = blocks["UL"]
         strategy.x = np.vstack([x0v, blocks["X"]])
         strategy.u_follower = blocks["UF"]
-        strategy.leader_residuals = self._leader_residuals(prob, w, pval, lam_g0, lam_x0)
+        if bmodel.quadratic is not None:
+            # The belief's Lagrangian multipliers p_{t+1} of its dynamics are twice the
+            # costates of the convention R u + B' p = 0 (the cost is not halved).
+            strategy.costate = np.vstack([np.zeros(cgame.n), 0.5 * blocks["P"]])
+        strategy.leader_residuals = (leader_residuals if exact is not None else
+                                     self._leader_residuals(prob, w, pval, lam_g0, lam_x0))
         respond = self.responder(cgame, check_convexity, opts)
         result = realize_convex(cgame, x0v, strategy, bmodel, respond, tol)
         result.stats.solve_time = time.perf_counter() - start
