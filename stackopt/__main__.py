@@ -1,0 +1,7 @@
+"""``python -m stackopt``: the ``stackopt`` command."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
