@@ -1,13 +1,17 @@
-"""The figures of the paper's Sec. V (Figs. 2-6) from a sweep summary (matplotlib, lazily).
+"""Figures: solved games and the paper's Sec. V study (matplotlib, imported lazily).
 
-Every function takes the summary of :func:`stackopt.metrics.summarize` (the content
-of summary.json) and returns a :class:`matplotlib.figure.Figure` built without
-pyplot, so no GUI backend is touched; :func:`save_figures` writes them all as PNG.
+:func:`plot_trajectory` and :func:`plot_costs` draw one or several results of
+:func:`~stackopt.solve` and :func:`~stackopt.simulate`; the study's figures
+(Figs. 2-6) take the summary of :func:`stackopt.metrics.summarize` (the content
+of summary.json), and :func:`save_figures` writes them all as PNG.  Every
+function returns a :class:`matplotlib.figure.Figure` built without pyplot, so
+no GUI backend is touched; in Jupyter the figure shows as the cell's value.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -16,6 +20,10 @@ import numpy as np
 if TYPE_CHECKING:  # matplotlib is the optional "plot" extra: imported only when drawing
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+
+    from .result import Result, SimulationResult
+
+    AnyResult = Result | SimulationResult
 
 _TITLES = {"open_loop": "OL", "feedback": "FB"}
 _NAMES = {"T": "tracking (T)", "I": "indifferent (I)", "A": "avoiding (A)",
@@ -28,6 +36,155 @@ def _figure(width: float, height: float) -> Figure:
     from matplotlib.figure import Figure
 
     return Figure(figsize=(width, height), layout="constrained")
+
+
+def _named(results: Any) -> dict[str, Any]:
+    """One result or a mapping label -> result, as a dict (a single result is unlabelled)."""
+    return dict(results) if isinstance(results, Mapping) else {"": results}
+
+
+def _mark_updates(axes: Sequence[Axes], runs: dict[str, Any]) -> None:
+    """Dotted vertical lines at the belief-update times of the simulation results."""
+    times = sorted({int(t) for res in runs.values()
+                    for t in getattr(res, "update_times", [])[1:]})
+    for ax in axes:
+        for k, t in enumerate(times):
+            ax.axvline(t, color="gray", ls=":", lw=1, label="belief update" if k == 0 else None)
+
+
+def plot_trajectory(results: AnyResult | Mapping[str, AnyResult], *,
+                    state_labels: Sequence[str] | None = None,
+                    states: Sequence[int] | None = None,
+                    positions: Mapping[str, tuple[int, int]] | None = None,
+                    title: str | None = None) -> Figure:
+    """States and both players' controls over time; belief updates and 2-D positions.
+
+    Parameters
+    ----------
+    results : Result or SimulationResult, or a mapping of label to one
+        What :func:`~stackopt.solve`, :func:`~stackopt.simulate` (and its
+        variants) return; several results are drawn over each other, labelled.
+    state_labels : sequence of str, optional
+        A name for each state component; default ``x[0]``, ``x[1]``, ...
+    states : sequence of int, optional
+        The state components drawn; default all.
+    positions : mapping of str to (int, int), optional
+        For a game whose state holds planar positions: a name (e.g. ``"leader"``)
+        to the indices of its two coordinates in ``x``.  Adds a panel with each
+        path in the plane, its start marked by a circle.
+    title : str, optional
+        The figure's title.
+
+    Returns
+    -------
+    Figure
+        Panels: the states, the leader's and the follower's controls (drawn as
+        steps, :math:`u_t` held over :math:`[t, t+1)`), then the positions if
+        asked.  A simulation result's belief-update times are dotted lines.
+
+    Examples
+    --------
+    >>> import stackopt as so
+    >>> from stackopt.problems import get
+    >>> prob = get("appendix_b")
+    >>> sim = so.simulate_belief_update(prob.game, prob.x0, "open_loop", None, None, tau=3)
+    >>> fig = plot_trajectory(sim)
+    >>> [ax.get_title() for ax in fig.axes]
+    ['state $x_t$', 'leader control $u^L_t$', 'follower control $u^F_t$']
+    """
+    runs = _named(results)
+    first = next(iter(runs.values()))
+    n = first.x.shape[1]
+    shown = list(range(n)) if states is None else [int(i) for i in states]
+    names = list(state_labels) if state_labels is not None else [f"x[{i}]" for i in range(n)]
+    if len(names) != n:
+        raise ValueError(f"state_labels has {len(names)} names for {n} states")
+    fig = _figure(4.0 * (3 + (positions is not None)), 3.4)
+    axes = fig.subplots(1, 3 + (positions is not None), squeeze=False)[0]
+    for label, res in runs.items():
+        t_x, t_u = np.arange(res.x.shape[0]), np.arange(res.u_leader.shape[0])
+        prefix = f"{label}: " if label else ""
+        for i in shown:
+            axes[0].plot(t_x, res.x[:, i], marker=".", label=f"{prefix}{names[i]}")
+        for ax, u, who in ((axes[1], res.u_leader, "u^L"), (axes[2], res.u_follower, "u^F")):
+            for j in range(u.shape[1]):
+                part = f"[{j}]" if u.shape[1] > 1 else ""
+                ax.step(t_u, u[:, j], where="post", label=f"{prefix}${who}{part}$")
+        for who, (i, j) in (positions or {}).items():
+            line, = axes[3].plot(res.x[:, i], res.x[:, j], label=f"{prefix}{who}")
+            axes[3].plot(res.x[0, i], res.x[0, j], "o", color=line.get_color())
+    _mark_updates(axes[:3], runs)
+    for ax, name in zip(axes, ("state $x_t$", "leader control $u^L_t$",
+                               "follower control $u^F_t$")):
+        ax.set_title(name)
+        ax.set_xlabel("t")
+    if positions is not None:
+        axes[3].set_title("positions")
+        axes[3].set_aspect("equal", adjustable="datalim")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def plot_costs(results: AnyResult | Mapping[str, AnyResult], *,
+               title: str | None = None) -> Figure:
+    r"""The leader's cost of each result, split into its segments between belief updates.
+
+    Parameters
+    ----------
+    results : Result or SimulationResult, or a mapping of label to one
+        A :class:`~stackopt.SimulationResult` is drawn as a stack of its
+        ``segment_costs`` (segment :math:`k` from ``update_times[k]`` to the next
+        update, the last one with the terminal term); a :class:`~stackopt.Result`
+        as one bar of its ``leader_cost``.
+    title : str, optional
+        The figure's title; default "leader cost by segment".
+
+    Returns
+    -------
+    Figure
+        One stacked bar per result, its total printed on top.
+
+    Examples
+    --------
+    >>> import stackopt as so
+    >>> from stackopt.problems import get
+    >>> prob = get("appendix_b")
+    >>> runs = {b: so.simulate_belief_update(prob.game, prob.x0, "open_loop", m, m, tau=3)
+    ...         for b, m in (("b*", None), ("b'", prob.alternative))}
+    >>> fig = plot_costs(runs)
+    >>> [t.get_text() for t in fig.axes[0].get_xticklabels()]
+    ['b*', "b'"]
+    """
+    runs = _named(results)
+    fig = _figure(1.6 + 1.3 * len(runs), 3.4)
+    ax = fig.add_subplot()
+    colors = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]
+    labelled: set[str] = set()
+    for x, res in enumerate(runs.values()):
+        segments = np.atleast_1d(getattr(res, "segment_costs", [res.leader_cost]))
+        times = list(getattr(res, "update_times", [0]))
+        horizon = res.u_leader.shape[0]
+        bottom = 0.0
+        for k, cost in enumerate(segments):
+            # the paper's J_{0:tau-1}, J_{tau:T}: the last segment holds the terminal term
+            stop = times[k + 1] - 1 if k + 1 < len(times) else horizon
+            name = f"$J_{{{times[k]}:{stop}}}$"
+            ax.bar(x, cost, 0.6, bottom=bottom, color=colors[k % len(colors)],
+                   edgecolor="white", label=None if name in labelled else name)
+            labelled.add(name)
+            bottom += float(cost)
+        ax.text(x, bottom, f"{res.leader_cost:.3f}", ha="center", va="bottom", fontsize=9)
+    ax.set_xticks(range(len(runs)), list(runs))
+    ax.set_xlim(-0.6, len(runs) - 0.4)
+    ax.set_ylabel("leader cost")
+    ax.set_title(title or "leader cost by segment")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(title="segment", fontsize=8, loc="lower right")
+    return fig
 
 
 def _labels(summary: dict[str, Any]) -> tuple[list[str], list[str], list[str]]:
