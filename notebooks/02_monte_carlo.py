@@ -26,6 +26,7 @@
 # instead of the paper's 1000.
 
 # %%
+# %matplotlib inline
 import json
 import os
 import tempfile

@@ -21,6 +21,7 @@
 # Set `STACKOPT_NOTEBOOK_SMALL=1` for a quick run (fewer starts, coarser grids).
 
 # %%
+# %matplotlib inline
 import os
 
 import matplotlib.pyplot as plt

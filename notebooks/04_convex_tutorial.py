@@ -23,22 +23,24 @@
 # 3. solves the full game (the leader anticipates the follower's limits) and a
 #    non-quadratic variant with `casadi` only, and checks the results
 #    independently,
-# 4. plots the states and both controls with their limits.
+# 4. plots the states and both controls with their limits
+#    (`stackopt.plotting.plot_trajectory`).
 #
 # With `STACKOPT_NOTEBOOK_SMALL=1` (the test suite) the horizon is shorter.
 
 # %%
+# %matplotlib inline
 import os
 import warnings
 
 import casadi as ca
 import cvxpy as cp
-import matplotlib.pyplot as plt
 import numpy as np
 
 import stackopt as so
 from stackopt.backends import get_backend
 from stackopt.convex import ConvexGame, PlayerModel
+from stackopt.plotting import plot_trajectory
 
 SMALL = os.environ.get("STACKOPT_NOTEBOOK_SMALL") == "1"
 T = 20 if SMALL else 40
@@ -272,21 +274,11 @@ assert rel_err(nonquad.u_follower, u.value) <= 1e-5
 # %%
 runs = {"(a) limited leader": solved["(a) limited leader"], "(b) naive leader": naive,
         "(c) anticipating": full, "(d) non-quadratic": nonquad}
-fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
-t_x, t_u = np.arange(T + 1), np.arange(T)
-for label, res in runs.items():
-    axes[0, 0].plot(t_x, res.x[:, 0], label=label)
-    axes[0, 1].plot(t_x, res.x[:, 1], label=label)
-    axes[1, 0].step(t_u, res.u_leader[:, 0], where="post", label=label)
-    axes[1, 1].step(t_u, res.u_follower[:, 0], where="post", label=label)
-axes[0, 0].plot(t_x, [target(t) for t in t_x], "k:", lw=1, label="target (d)")
-for ax, lim in ((axes[1, 0], U_LEADER), (axes[1, 1], U_FOLLOWER)):
+fig = plot_trajectory(runs, states=[0], state_labels=["$p_t$", "$v_t$"])
+fig.axes[0].plot(np.arange(T + 1), [target(t) for t in range(T + 1)], "k:", lw=1,
+                 label="target (d)")
+for ax, lim in ((fig.axes[1], U_LEADER), (fig.axes[2], U_FOLLOWER)):
     for sign in (-1, 1):
         ax.axhline(sign * lim, color="gray", ls="--", lw=1)
-for ax, title in zip(axes.flat, ("position $p_t$", "velocity $v_t$",
-                                 "leader control $u^L_t$", "follower control $u^F_t$")):
-    ax.set_title(title)
-for ax in axes[1]:
-    ax.set_xlabel("t")
-axes[0, 0].legend(fontsize=8)
-fig.tight_layout()
+fig.axes[0].legend(fontsize=7)
+fig
