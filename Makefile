@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test run lint typecheck pytest bench clean
+.PHONY: test run lint typecheck pytest docs bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,7 +22,15 @@ typecheck: $(STAMP)
 pytest: $(STAMP)
 	STACKOPT_REQUIRE_ALL=1 MPLBACKEND=Agg OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest
 
-test: lint typecheck pytest
+# The site, warnings as errors; the notebooks are executed by myst-nb (their
+# figures come from the inline backend, hence no MPLBACKEND here).
+docs: $(STAMP)
+	rm -rf docs/_build docs/generated docs/jupyter_execute
+	env -u MPLBACKEND OPENBLAS_NUM_THREADS=1 $(BIN)/python -m sphinx -W --keep-going -b html \
+		-d docs/_build/doctrees docs docs/_build/html
+	@echo "docs: open docs/_build/html/index.html"
+
+test: lint typecheck pytest docs
 
 run: $(STAMP)
 	$(BIN)/stackopt reproduce --out results
@@ -34,4 +42,5 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_search.py
 
 clean:
-	rm -rf $(VENV) results .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) results .pytest_cache .mypy_cache .ruff_cache docs/_build docs/generated \
+		docs/jupyter_execute docs/examples/*.ipynb
