@@ -13,3 +13,15 @@ def test_readme_usage_example_runs() -> None:
     assert blocks, "README has no python example"
     for code in blocks:
         exec(compile(code, str(README), "exec"), {})
+
+
+def test_readme_links_the_docs_notebooks_and_backends() -> None:
+    text = README.read_text()
+    links = re.findall(r"\]\(([^)]+)\)", text)
+    root = README.parent
+    for link in links:
+        assert (root / link).exists(), link
+    notebooks = sorted(p.relative_to(root).as_posix() for p in (root / "notebooks").glob("*.py"))
+    assert set(notebooks) <= set(links)
+    assert "docs/user_guide/backends.md" in links and "make docs" in text
+    assert "PlayerModel(" in text and "stage_cost=lambda x, u_leader, u_follower, t" in text
