@@ -160,7 +160,7 @@ def plot_costs(results: AnyResult | Mapping[str, AnyResult], *,
     ['b*', "b'"]
     """
     runs = _named(results)
-    fig = _figure(1.6 + 1.3 * len(runs), 3.4)
+    fig = _figure(2.6 + 1.3 * len(runs), 3.4)
     ax = fig.add_subplot()
     colors = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]
     labelled: set[str] = set()
@@ -178,12 +178,15 @@ def plot_costs(results: AnyResult | Mapping[str, AnyResult], *,
             labelled.add(name)
             bottom += float(cost)
         ax.text(x, bottom, f"{res.leader_cost:.3f}", ha="center", va="bottom", fontsize=9)
+    tops = [float(res.leader_cost) for res in runs.values()]
     ax.set_xticks(range(len(runs)), list(runs))
     ax.set_xlim(-0.6, len(runs) - 0.4)
+    if all(np.isfinite(tops)) and min(tops) >= 0.0:  # room for the totals above the bars
+        ax.set_ylim(0.0, 1.12 * max(tops) or 1.0)
     ax.set_ylabel("leader cost")
     ax.set_title(title or "leader cost by segment")
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(title="segment", fontsize=8, loc="lower right")
+    ax.legend(title="segment", fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     return fig
 
 
