@@ -208,7 +208,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{prefix}error: {str(where)!r}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"{prefix}interrupted; re-run the same command to resume", file=sys.stderr)
+        # only reproduce keeps its finished work (the chunks) to resume from
+        hint = "; re-run the same command to resume" if args.command == "reproduce" else ""
+        print(f"{prefix}interrupted{hint}", file=sys.stderr)
         return 130
     except Exception as exc:
         # A user's problem file that fails to import is a fault of the input, not of

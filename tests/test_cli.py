@@ -148,3 +148,15 @@ def test_a_bug_keeps_its_traceback(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(cli, "appendix_table", broken)
     with pytest.raises(RuntimeError, match="bug"):
         main(["appendix"])
+
+
+def test_an_interrupted_search_says_so_without_a_resume_hint(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    import stackopt.search as search
+
+    def interrupted(args: argparse.Namespace) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(search, "search_cli", interrupted)
+    assert main(["search", "appendix_b", "--info", "open_loop", "--tau", "3"]) == 130
+    assert capsys.readouterr().err == "stackopt search: interrupted\n"
