@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import os
 import sys
 import textwrap
@@ -137,23 +138,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 @contextlib.contextmanager
 def _progress_bars(enabled: bool) -> Iterator[None]:
-    """Turn tqdm bars off (``TQDM_DISABLE``) unless enabled and stderr is a terminal.
+    """Turn tqdm bars off for the command unless enabled and stderr is a terminal.
 
-    The search draws its bar with tqdm's defaults; tqdm reads ``TQDM_*`` variables
-    as defaults of its arguments, so this needs no switch in each caller.
+    ``stackopt.search`` draws its bar with ``from tqdm import tqdm`` at call time
+    and no switch of its own, so ``tqdm.tqdm`` is swapped for a disabled one while
+    the command runs (``TQDM_DISABLE`` would not do: tqdm reads it once, at import).
     """
-    if enabled and sys.stderr.isatty():
+    try:
+        import tqdm
+    except ImportError:  # tqdm is the optional "progress" extra: without it no bar at all
+        tqdm = None
+    if tqdm is None or (enabled and sys.stderr.isatty()):
         yield
         return
-    old = os.environ.get("TQDM_DISABLE")
-    os.environ["TQDM_DISABLE"] = "1"
+    original = tqdm.tqdm
+    tqdm.tqdm = functools.partial(original, disable=True)
     try:
         yield
     finally:
-        if old is None:
-            del os.environ["TQDM_DISABLE"]
-        else:
-            os.environ["TQDM_DISABLE"] = old
+        tqdm.tqdm = original
 
 
 def _raised_in_file(exc: BaseException, path: str) -> bool:

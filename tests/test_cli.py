@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import os
+import io
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import tqdm
 
 import stackopt
 from stackopt import cli, sweep
 from stackopt.cli import build_parser, main
+
+REAL_TQDM = tqdm.tqdm
 
 
 def subcommands() -> dict[str, argparse.ArgumentParser]:
@@ -77,15 +80,23 @@ def test_search_progress_bar_stays_out_of_a_file(capsys: pytest.CaptureFixture[s
                  "--family", "finite"]) == 0
     captured = capsys.readouterr()
     assert captured.err == "" and "best pair" in captured.out
-    assert "TQDM_DISABLE" not in os.environ  # restored after the command
+    assert tqdm.tqdm is REAL_TQDM  # restored after the command
 
 
-def test_search_no_progress_on_a_terminal(monkeypatch: pytest.MonkeyPatch,
-                                          capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+class Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("flags, drawn", [([], True), (["--no-progress"], False)])
+def test_search_on_a_terminal_draws_a_bar_unless_no_progress(
+        flags: list[str], drawn: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    term = Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
     assert main(["search", "appendix_b", "--info", "open_loop", "--tau", "3",
-                 "--family", "finite", "--no-progress"]) == 0
-    assert capsys.readouterr().err == ""
+                 "--family", "finite", *flags]) == 0
+    assert ("search appendix_b" in term.getvalue()) is drawn
+    assert tqdm.tqdm is REAL_TQDM
 
 
 @pytest.mark.parametrize("source, kind", [
