@@ -511,7 +511,7 @@ class _EqualityQP:
 
     def solve(self, pval: FloatArray
               ) -> tuple[FloatArray, FloatArray, dict[str, float]] | None:
-        """Primal ``w``, multipliers ``lam_g`` (casadi's sign) and the KKT residuals.
+        r"""Primal ``w``, multipliers ``lam_g`` (casadi's sign) and the KKT residuals.
 
         The residuals are those of :meth:`CasadiKKTBackend._leader_residuals`,
         read off the linear system: ``leader_stationarity`` is
