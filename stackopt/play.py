@@ -596,7 +596,8 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
 
     Checks added to the backend's leader residuals: ``leader_plan`` (when the
     leader's problem is an unconstrained LQ OLSE: the plan's distance to the
-    closed form of :func:`stackopt.lqcore.olse_controls`), the follower's optimality (its KKT residuals, and
+    closed form of :func:`stackopt.lqcore.olse_controls`), the follower's
+    optimality (its KKT residuals, and
     ``follower_optimality_gap`` when the anticipated response is played,
     ``follower_global_gap`` for a non-quadratic follower: see
     :func:`_global_gap`),
