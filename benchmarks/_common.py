@@ -41,6 +41,27 @@ def median_time(fn: Callable[[], object], *, repeat: int = 7, min_time: float = 
     return statistics.median(samples)
 
 
+def paired_times(first: Callable[[], object], second: Callable[[], object], *,
+                 rounds: int = 201, min_time: float = 0.01) -> tuple[float, float]:
+    """Median seconds per call of two functions timed in alternation (drift-robust ratios).
+
+    Each round times a batch of ``first`` then a batch of ``second`` (batches of
+    at least ``min_time`` s), so a load change on a shared machine hits both alike.
+    """
+    first(), second()
+    start = time.perf_counter()
+    first()
+    number = max(1, int(min_time / max(time.perf_counter() - start, 1e-7)))
+    a, b = [], []
+    for _ in range(rounds):
+        for fn, out in ((first, a), (second, b)):
+            start = time.perf_counter()
+            for _ in range(number):
+                fn()
+            out.append((time.perf_counter() - start) / number)
+    return statistics.median(a), statistics.median(b)
+
+
 def fitted_exponent(sizes: list[int], times: list[float]) -> float:
     """Least-squares slope of log(time) against log(size)."""
     slope, _ = np.polyfit(np.log(sizes), np.log(times), 1)

@@ -39,8 +39,7 @@ def main() -> None:
                 return so.solve(game, x0, info=info, backend="lq")
 
             assert full().status is so.Status.OPTIMAL
-            t_bare = _common.median_time(bare, repeat=15)
-            t_full = _common.median_time(full, repeat=15)
+            t_bare, t_full = _common.paired_times(bare, full, rounds=101 if T < 100 else 31)
             rows.append((f"lq {info}", T, t_bare, t_full))
     game, _, x0 = make_game(20)
     casadi = so.solve(game, x0, backend="casadi")
@@ -54,11 +53,12 @@ def main() -> None:
             warnings.simplefilter("ignore")
             return so.solve(game, 0.9 * x0, backend="casadi", warm_start=casadi)
 
-    rows.append(("casadi warm re-solve vs lq solve()", 20, _common.median_time(closed),
-                 _common.median_time(resolve)))
+    rows.append(("casadi warm re-solve vs lq solve()", 20,
+                 *_common.paired_times(closed, resolve, rounds=51)))
     lines = ["## solve() end to end vs the bare closed form (bench_pipeline)", "",
-             f"n = {N}, scalar controls, medians; the ratio is the pipeline's overhead "
-             "(target: at most 1.3 for lq, 3 for the casadi re-solve).", "",
+             f"n = {N}, scalar controls; medians of batches timed in alternation; the "
+             "ratio is the pipeline's overhead (target: at most 1.3 for lq, 3 for the "
+             "casadi re-solve).", "",
              "| what | T | baseline | solve() | ratio |", "|---|---|---|---|---|"]
     for what, T, base, full in rows:
         lines.append(f"| {what} | {T} | {base * 1e3:.3f} ms | {full * 1e3:.3f} ms "

@@ -930,13 +930,16 @@ def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
     """
     A, BL, BF = game.A, game.B_leader, game.B_follower
     T = K_leader.shape[0]
+    # The closed-loop maps of all stages at once; the only sequential part is
+    # x_{t+1} = Phi_t x_t, then the controls follow from the states in one go.
+    pre_map = A - BL @ K_leader                              # (T, n, n)
+    Phi = pre_map - BF @ (K_follower @ pre_map)
     x = np.empty((T + 1, game.n))
-    uL = np.empty((T, game.m_leader))
-    uF = np.empty((T, game.m_follower))
     x[0] = x0
+    matmul = np.matmul
     for t in range(T):
-        uL[t] = -K_leader[t] @ x[t]
-        pre = A @ x[t] + BL @ uL[t]
-        uF[t] = -K_follower[t] @ pre
-        x[t + 1] = pre + BF @ uF[t]
+        matmul(Phi[t], x[t], out=x[t + 1])
+    xs = x[:-1, :, None]
+    uL = -matmul(K_leader, xs)[..., 0]
+    uF = -matmul(K_follower, matmul(pre_map, xs))[..., 0]
     return x, uL, uF
