@@ -794,11 +794,8 @@ def fse(game: LQGame, belief: QuadraticCost | None = None) -> FSESolution:
 
     Parameters
     ----------
-    game : LQGame
-        The game (its ``follower`` is ignored: the equilibrium is computed
-        against ``belief``).
-    belief : QuadraticCost, optional
-        The follower model the leader optimizes against; default the true follower.
+    game, belief
+        As in :func:`fse_gains`.
 
     Returns
     -------

@@ -250,12 +250,23 @@ def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: Flo
     M = cost.R + np.matmul(BtV, BF)
     MK = np.matmul(M, K_follower)
     P, U = _closed_loop(game.A, game.B_leader, BF, K_leader, K_follower)
-    PVP = np.matmul(np.swapaxes(P, 1, 2), np.matmul(V[1:], P))
-    URU = np.matmul(np.swapaxes(U, 1, 2), np.matmul(cost.R, U))
-    value_err = np.concatenate([(V[:-1] - cost.Q - PVP - URU).ravel(),
-                                (V[-1] - cost.Q_terminal).ravel()])
     return {"follower_stationarity": relative(MK - BtV, MK, BtV),
-            "follower_value": relative(value_err, V, cost.Q, PVP, URU)}
+            "follower_value": _value_residual(V, cost, P, U)}
+
+
+def _value_residual(V: FloatArray, cost: QuadraticCost, P: FloatArray,
+                    G: FloatArray) -> float:
+    r"""Relative residual of the value recursion of a player under played gains.
+
+    :math:`V_t = Q + P_t^\top V_{t+1} P_t + G_t^\top R G_t`, :math:`V_T = Q_T`;
+    ``G`` is the player's own gain (:math:`U_t` for the follower, :math:`K^L_t`
+    for the leader).
+    """
+    PVP = np.matmul(np.swapaxes(P, 1, 2), np.matmul(V[1:], P))
+    GRG = np.matmul(np.swapaxes(G, 1, 2), np.matmul(cost.R, G))
+    error = np.concatenate([(V[:-1] - cost.Q - PVP - GRG).ravel(),
+                            (V[-1] - cost.Q_terminal).ravel()])
+    return relative(error, V, cost.Q, PVP, GRG)
 
 
 def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: FloatArray,
@@ -288,12 +299,8 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     lhs = np.matmul(np.matmul(W, BL) + L.R, K_leader)
     WA = np.matmul(W, A)
     P, _ = _closed_loop(A, BL, BF, K_leader, K_follower)
-    PVP = np.matmul(np.swapaxes(P, 1, 2), np.matmul(V[1:], P))
-    KRK = np.matmul(np.swapaxes(K_leader, 1, 2), np.matmul(L.R, K_leader))
-    value_err = np.concatenate([(V[:-1] - L.Q - PVP - KRK).ravel(),
-                                (V[-1] - L.Q_terminal).ravel()])
     return {"leader_stationarity": relative(lhs - WA, lhs, WA),
-            "leader_value": relative(value_err, V, L.Q, PVP, KRK)}
+            "leader_value": _value_residual(V, L, P, K_leader)}
 
 
 def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
