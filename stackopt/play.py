@@ -388,7 +388,8 @@ def grade(residuals: Mapping[str, float], tol: float,
 def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: FloatArray,
            u_follower: FloatArray, residuals: dict[str, float], tol: float, *,
            K_leader: FloatArray | None = None, K_follower: FloatArray | None = None,
-           follower_unique: bool | None = True) -> Result:
+           follower_unique: bool | None = True,
+           policy_dynamics: tuple[FloatArray, FloatArray] | None = None) -> Result:
     """Costs, grade and the Result of a realized play (numbers NaN unless ok).
 
     Parameters
@@ -407,6 +408,9 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
         Feedback gains (the TRUE follower's).
     follower_unique : bool or None
         Whether the follower's best response is unique (None: unknown).
+    policy_dynamics : tuple of ndarray, optional
+        Feedback: :math:`(A_t, B^L_t)`, the map of the follower's policy
+        (:meth:`~stackopt.Result.follower_policy`).
 
     Returns
     -------
@@ -441,7 +445,8 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
     return Result(x=x, u_leader=u_leader, u_follower=u_follower, leader_cost=costs[0],
                   follower_cost=costs[1], status=status, info=info, K_leader=K_leader,
                   K_follower=K_follower, residuals=residuals, stats=stats,
-                  follower_unique=follower_unique, tol=tol)
+                  follower_unique=follower_unique, tol=tol,
+                  policy_dynamics=policy_dynamics if status.ok else None)
 
 
 def failed(game: Any, info: str, strategy: Strategy, why: str) -> Result:
@@ -521,7 +526,7 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
         x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF)
         residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
     return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
-                  K_follower=KF)
+                  K_follower=KF, policy_dynamics=(A, BL))
 
 
 # --------------------------------------------------------------------------

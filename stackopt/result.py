@@ -114,6 +114,83 @@ class Result:
     stats: SolverStats = field(default_factory=lambda: SolverStats(backend=""))
     follower_unique: bool | None = True
     tol: float = float("nan")
+    k_leader: FloatArray | None = None
+    k_follower: FloatArray | None = None
+    policy_dynamics: tuple[FloatArray, FloatArray] | None = None
+
+    def leader_policy(self, t: int, x: Any) -> FloatArray:
+        r"""The leader's feedback policy at stage ``t``: :math:`u^L_t = k^L_t - K^L_t x`.
+
+        Parameters
+        ----------
+        t : int
+            Stage, ``0 <= t < T``.
+        x : array_like, shape (n,)
+            Any state (not only the nominal one).
+
+        Returns
+        -------
+        ndarray, shape (m_L,)
+            :math:`-K^L_t x` on an LQ game (:math:`k^L_t = 0`).
+
+        Raises
+        ------
+        GameError
+            For a result without feedback gains, or a bad ``t`` or ``x``.
+        """
+        K = self._gain(self.K_leader, t, "leader_policy")
+        u = -(K @ self._vector(x, K.shape[1], "x"))
+        return u if self.k_leader is None else u + self.k_leader[t]
+
+    def follower_policy(self, t: int, x: Any, u_leader: Any) -> FloatArray:
+        r"""The follower's policy at ``t``: :math:`u^F_t = k^F_t - K^F_t (A_t x + B^L_t u^L)`.
+
+        The follower sees the leader's action of the stage (the paper's
+        feedback information pattern).
+
+        Parameters
+        ----------
+        t : int
+            Stage, ``0 <= t < T``.
+        x : array_like, shape (n,)
+            Any state.
+        u_leader : array_like, shape (m_L,)
+            Any leader action.
+
+        Returns
+        -------
+        ndarray, shape (m_F,)
+            :math:`-K^F_t (A x + B^L u^L)` on an LQ game.
+
+        Raises
+        ------
+        GameError
+            For a result without feedback gains, or a bad ``t``, ``x`` or ``u_leader``.
+        """
+        K = self._gain(self.K_follower, t, "follower_policy")
+        assert self.policy_dynamics is not None
+        A, BL = (M[t] if M.ndim == 3 else M for M in self.policy_dynamics)
+        pre = A @ self._vector(x, A.shape[1], "x") \
+            + BL @ self._vector(u_leader, BL.shape[1], "u_leader")
+        u = -(K @ pre)
+        return u if self.k_follower is None else u + self.k_follower[t]
+
+    def _gain(self, K: FloatArray | None, t: Any, what: str) -> FloatArray:
+        from .exceptions import GameError
+
+        if K is None or self.policy_dynamics is None:
+            raise GameError(f"{what} needs a feedback result (info='feedback'), this one is "
+                            f"{self.info!r}")
+        T = K.shape[0]
+        if isinstance(t, bool) or not isinstance(t, (int, np.integer)) or not 0 <= t < T:
+            raise GameError(f"t must be an integer stage in 0..{T - 1}, got {t!r}")
+        return K[int(t)]
+
+    @staticmethod
+    def _vector(value: Any, size: int, name: str) -> FloatArray:
+        from .game import as_vector
+
+        return as_vector(value, name, size)
 
     def tail(self, start: int) -> Result:
         """The same play from stage ``start`` on: a warm start for re-planning there.
@@ -132,11 +209,17 @@ class Result:
         def cut(a: FloatArray | None) -> FloatArray | None:
             return None if a is None else a[start:]
 
+        dynamics = self.policy_dynamics
+        if dynamics is not None:
+            dynamics = (dynamics[0][start:] if dynamics[0].ndim == 3 else dynamics[0],
+                        dynamics[1][start:] if dynamics[1].ndim == 3 else dynamics[1])
         return Result(x=self.x[start:], u_leader=self.u_leader[start:],
                       u_follower=self.u_follower[start:], leader_cost=float("nan"),
                       follower_cost=float("nan"), status=self.status, info=self.info,
                       K_leader=cut(self.K_leader), K_follower=cut(self.K_follower),
-                      stats=self.stats, follower_unique=self.follower_unique, tol=self.tol)
+                      stats=self.stats, follower_unique=self.follower_unique, tol=self.tol,
+                      k_leader=cut(self.k_leader), k_follower=cut(self.k_follower),
+                      policy_dynamics=dynamics)
 
     def to_dict(self) -> dict[str, Any]:
         """The result as JSON-serializable data (arrays as nested lists, NaN as None).

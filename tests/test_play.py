@@ -336,3 +336,43 @@ def test_warnings_form_a_hierarchy() -> None:
 def test_default_tolerance_is_documented() -> None:
     game, x0 = _lq()
     assert so.solve(game, x0).tol == DEFAULT_TOL
+
+
+@settings(max_examples=15)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 4), T=st.integers(1, 30),
+       radius=st.floats(0.3, 3.5), with_belief=st.booleans())
+def test_feedback_policies_are_the_gains_anywhere(seed: int, n: int, T: int, radius: float,
+                                                  with_belief: bool) -> None:
+    game, belief, x0 = random_game(seed, n, 1, 1, T, radius)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = so.solve(game, x0, info="feedback", belief=belief if with_belief else None)
+    if not res.status.ok:
+        return
+    rng = np.random.default_rng(seed % 1000)
+    for t in range(T):
+        x, u = rng.standard_normal(n), rng.standard_normal(1)
+        np.testing.assert_allclose(res.leader_policy(t, x), -res.K_leader[t] @ x, rtol=0,
+                                   atol=0)
+        expected = -res.K_follower[t] @ (game.A @ x + game.B_leader @ u)
+        np.testing.assert_allclose(res.follower_policy(t, x, u), expected, rtol=1e-14,
+                                   atol=1e-14 * max(1.0, float(np.max(np.abs(expected)))))
+    # the policies replay the reported trajectory
+    for t in range(T):
+        assert np.allclose(res.leader_policy(t, res.x[t]), res.u_leader[t], rtol=1e-10,
+                           atol=1e-12 * max(1.0, float(np.max(np.abs(res.x)))))
+
+
+def test_policies_need_a_feedback_result_and_a_valid_stage() -> None:
+    game, x0 = _lq()
+    ol = so.solve(game, x0)
+    with pytest.raises(so.GameError, match="feedback result"):
+        ol.leader_policy(0, x0)
+    fb = so.solve(game, x0, info="feedback")
+    for bad in (-1, game.horizon, 1.5, True):
+        with pytest.raises(so.GameError, match="t must be an integer stage"):
+            fb.leader_policy(bad, x0)
+    with pytest.raises(so.GameError, match="x has 1 entries, expected 2"):
+        fb.follower_policy(0, [1.0], [0.0])
+    tail = fb.tail(3)
+    np.testing.assert_array_equal(tail.leader_policy(0, x0), fb.leader_policy(3, x0))
