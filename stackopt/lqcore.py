@@ -657,8 +657,13 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
                 ConditioningWarning, stacklevel=2)
             method = "sparse"
     if method == "sparse":
-        z, q = _olse_sparse(game, Z0, blocks)
-        residual = _tpbvp_residual(blocks, z, q)
+        with np.errstate(all="ignore"):
+            try:
+                z, q = _olse_sparse(game, Z0, blocks)
+                residual = _tpbvp_residual(blocks, z, q)
+            except RuntimeError:  # SuperLU: exactly singular (overflowing data)
+                z = np.full((game.horizon + 1, 2 * n, Z0.shape[1]), np.nan)
+                q, residual = z.copy(), float("inf")
     uL, uF = _controls_from_costates(game, belief, q[1:])
     return OLSEMaps(uL, uF, method, residual, z, q)
 

@@ -376,3 +376,26 @@ def test_policies_need_a_feedback_result_and_a_valid_stage() -> None:
         fb.follower_policy(0, [1.0], [0.0])
     tail = fb.tail(3)
     np.testing.assert_array_equal(tail.leader_policy(0, x0), fb.leader_policy(3, x0))
+
+
+@pytest.mark.casadi
+@pytest.mark.qp
+@pytest.mark.parametrize("scale", [(1e120, 1.0), (1.0, 1e140), (1e149, 1e149), (1e60, 1e60),
+                                   (1e-200, 1.0), (1.0, 1e-150)])
+def test_extreme_but_valid_data_gives_a_status_never_a_traceback(scale: tuple) -> None:
+    a, b = scale
+    game = so.LQGame(A=[[a, 0.0], [0.0, 1.0]], B_leader=[b, 1.0], B_follower=[0.0, 1.0],
+                     leader=so.QuadraticCost(np.eye(2), 1.0),
+                     follower=so.QuadraticCost(np.eye(2), 1.0), horizon=10)
+    for backend, info in (("lq", "open_loop"), ("lq", "feedback"), ("casadi", "open_loop"),
+                          ("qp", "open_loop")):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = so.solve(game, [1.0, 1.0], backend=backend, info=info)
+        assert isinstance(res.status, Status)
+        if res.status.ok:
+            assert np.isfinite(res.leader_cost)
+            assert res.leader_cost == pytest.approx(
+                game.leader_cost(res.x, res.u_leader, res.u_follower), rel=1e-12)
+        else:
+            assert np.isnan(res.leader_cost)
