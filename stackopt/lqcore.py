@@ -2,8 +2,9 @@ r"""The LQ numerical core: OLSE and FSE recursions, follower best responses, rol
 
 Every LQ computation of stackopt (the ``lq`` backend, the shared play-and-check
 pipeline, the Monte Carlo kernel, the belief search, the QP backend) calls
-these functions; the sparse TPBVP solve is the one deliberately independent
-second path.
+these functions; :mod:`stackopt.lqreference` holds the one deliberately
+independent second path (the sparse TPBVP solve, the follower's sparse KKT
+solve, the FB equilibrium from forward rollouts).
 
 Open loop (paper App. A/B and NOTES.md).  The follower's first-order
 conditions are a costate recursion; the leader minimizes its cost subject to
@@ -34,24 +35,33 @@ value recursion :math:`V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^
 (the paper prints :math:`K^F`; NOTES.md), and the follower's FB best
 response to announced leader gains.
 
-Every map is linear in the initial state, so the OL functions accept a
-matrix of initial states (one per column) and the FB gains do not depend on
-it at all.
+Shapes.  The recursions (:func:`olse_sweep`, :func:`follower_riccati`,
+:func:`follower_feedforward`, :func:`follower_open_loop`, :func:`fse_sweep`,
+:func:`follower_feedback_sweep`, :func:`rollout`) take matrices with leading
+*batch* axes, ``(..., n, n)``, broadcast against each other, and return
+stacks with the time axis first, ``(T, ..., ...)``; an empty batch shape is
+the single game.  With ``time_varying=True`` the dynamics carry one more
+leading axis, the step: ``A`` of shape ``(T, ..., n, n)``.  Every map is
+linear in the initial state, so states are carried as matrices of columns
+(one per initial state or unit input), and the FB gains do not depend on it
+at all.  Each item of a stack is computed by its own kernel calls (stacked
+matmul / solve, elementwise operations), so an item's numbers never depend on
+what else shares its stack (the Monte Carlo kernel's bit-reproducibility).
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
-import scipy.sparse
-import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 
+from . import lqreference
 from .exceptions import GameError
 from .game import LQGame, QuadraticCost
 
@@ -66,6 +76,9 @@ OL_METHODS = ("recursion", "sparse", "batch")
 #: ill-conditioned and the sparse solve takes over (with a warning).
 RECURSION_RTOL = 1e-9
 
+#: Products with a constant input matrix of at most this many nonzeros are
+#: taken as sums over its nonzero entries when the other factor is a stack.
+_SPARSE_TERMS = 16
 
 _gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
 
@@ -74,74 +87,365 @@ class ConditioningWarning(UserWarning):
     """The O(T) recursion was ill-conditioned; a fallback was used."""
 
 
+class Cost(Protocol):
+    """What the recursions read of a cost: its (possibly stacked) matrices."""
+
+    @property
+    def Q(self) -> FloatArray: ...  # noqa: D102
+
+    @property
+    def R(self) -> FloatArray: ...  # noqa: D102
+
+    @property
+    def Q_terminal(self) -> FloatArray: ...  # noqa: D102
+
+
+class Weights(NamedTuple):
+    """A stack of quadratic costs: ``Q`` (..., n, n), ``R`` (..., m, m), ``Q_terminal``.
+
+    :class:`~stackopt.game.QuadraticCost` is the single (validated) cost; this
+    is the stacked one the batched recursions also accept (not validated).
+    """
+
+    Q: FloatArray
+    R: FloatArray
+    Q_terminal: FloatArray
+
+
 # --------------------------------------------------------------------------
-# Trajectory helpers
+# Stacked algebra
+# --------------------------------------------------------------------------
+# Products with a constant input matrix (B^L, B^F: a few nonzeros in the
+# paper's games) are sums over its nonzero entries when the other factor is
+# a stack: exact, elementwise per item, and much cheaper than a stacked
+# matmul of thousands of rank-one items.  A single game takes np.matmul.
+
+def _mT(M: FloatArray) -> FloatArray:
+    return np.swapaxes(M, -1, -2)
+
+
+def _at(M: FloatArray, t: int, time_varying: bool) -> FloatArray:
+    """Step ``t`` of a per-step stack, or the time-invariant matrix itself."""
+    return M[t] if time_varying else M
+
+
+def _sparse_terms(B: FloatArray, X: FloatArray) -> bool:
+    return bool(B.ndim == 2 and X.ndim > 2 and np.count_nonzero(B) <= _SPARSE_TERMS)
+
+
+def _tB(B: FloatArray, X: FloatArray) -> FloatArray:
+    """``B^T X`` for an (n, m) B and X (..., n, k)."""
+    if not _sparse_terms(B, X):
+        return np.matmul(_mT(B), X)
+    rows = []
+    for c in range(B.shape[1]):
+        acc = None
+        for i in np.flatnonzero(B[:, c]):
+            term = B[i, c] * X[..., i, :]
+            acc = term if acc is None else acc + term
+        rows.append(np.zeros(X.shape[:-2] + X.shape[-1:]) if acc is None else acc)
+    return rows[0][..., None, :] if len(rows) == 1 else np.stack(rows, axis=-2)
+
+
+def _Xb(X: FloatArray, B: FloatArray) -> FloatArray:
+    """``X B`` for X (..., p, n) and an (n, m) B."""
+    if not _sparse_terms(B, X):
+        return np.matmul(X, B)
+    return _mT(_tB(B, _mT(X)))
+
+
+def _Bu(B: FloatArray, U: FloatArray) -> FloatArray:
+    """``B U`` for an (n, m) B and U (..., m, k): only B's nonzero rows."""
+    if not _sparse_terms(B, U):
+        return np.matmul(B, U)
+    out = np.zeros(U.shape[:-2] + (B.shape[0], U.shape[-1]))
+    for i in np.flatnonzero(np.any(B != 0, axis=1)):
+        acc = None
+        for c in np.flatnonzero(B[i]):
+            term = B[i, c] * U[..., c, :]
+            acc = term if acc is None else acc + term
+        out[..., i, :] = acc
+    return out
+
+
+def _mm(X: FloatArray, Y: FloatArray) -> FloatArray:
+    """``X Y`` for X (..., p, m), Y (..., m, k); stacks with m <= 2 as m outer products."""
+    if X.shape[-1] > 2 or (X.ndim <= 2 and Y.ndim <= 2):
+        return np.matmul(X, Y)
+    acc = X[..., :, 0:1] * Y[..., 0:1, :]
+    for c in range(1, X.shape[-1]):
+        acc = acc + X[..., :, c:c + 1] * Y[..., c:c + 1, :]
+    return acc
+
+
+def _mm_fold(X: FloatArray, Y: FloatArray) -> FloatArray:
+    """``X Y`` where Y is shared along X's last batch axis: that axis folded into rows.
+
+    One stacked product of (M p) x k items instead of M of p x k (Y (..., 1, k, l)).
+    """
+    if X.ndim < 4 or Y.ndim != X.ndim or Y.shape[-3] != 1 or X.shape[-3] == 1:
+        return np.matmul(X, Y)
+    lead = np.broadcast_shapes(X.shape[:-3], Y.shape[:-3])
+    Xs = np.broadcast_to(X, lead + X.shape[-3:])
+    M, p, k = X.shape[-3:]
+    out = np.matmul(np.reshape(Xs, lead + (M * p, k)), Y[..., 0, :, :])
+    return out.reshape(lead + (M, p, Y.shape[-1]))
+
+
+def _solve(M: FloatArray, Y: FloatArray, *, adjugate: bool = False) -> FloatArray:
+    r"""``M^{-1} Y``: a division (1x1), the 3x3 adjugate (stacks, with ``adjugate``), else LU.
+
+    The closed forms are elementwise (no per-item LAPACK call), which matters
+    for thousands of tiny systems.  The 3x3 one is used only for the OLSE's
+    Woodbury inner matrix, whose accuracy the TPBVP residual measures.  A
+    single system goes to LAPACK ``gesv`` directly (numpy.linalg.solve's
+    overhead is several times the work at these sizes).
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If a single ``M`` is exactly singular.
+    """
+    k = M.shape[-1]
+    if k == 1:
+        return np.asarray(Y / M)
+    if M.ndim > 2 and k == 3 and adjugate:
+        m = [[M[..., i, j] for j in range(3)] for i in range(3)]
+        adj = np.empty(M.shape)
+        for i in range(3):
+            for j in range(3):
+                r0, r1 = [r for r in range(3) if r != j]
+                c0, c1 = [c for c in range(3) if c != i]
+                sign = 1.0 if (i + j) % 2 == 0 else -1.0
+                adj[..., i, j] = sign * (m[r0][c0] * m[r1][c1] - m[r0][c1] * m[r1][c0])
+        det = m[0][0] * adj[..., 0, 0] + m[0][1] * adj[..., 1, 0] + m[0][2] * adj[..., 2, 0]
+        return np.asarray(np.matmul(adj, Y) / det[..., None, None])
+    if M.ndim == 2 and Y.ndim == 2:
+        _, _, x, info = _gesv(M, Y)
+        if info > 0:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return np.asarray(x)
+    if M.ndim == 2:
+        M = np.broadcast_to(M, Y.shape[:-2] + M.shape)
+    return np.asarray(np.linalg.solve(M, Y))
+
+
+def _sym(M: FloatArray) -> FloatArray:
+    return 0.5 * (M + _mT(M))
+
+
+class _Steps:
+    """A stack over time filled backwards step by step, allocated when first written.
+
+    The batch shape is known only then, and may still grow once (the steps
+    next to a terminal weight with fewer batch axes than the recursion makes
+    of it); ``array(terminal)`` writes the terminal item, broadcast, at the end.
+    """
+
+    def __init__(self, count: int) -> None:
+        self.count = count
+        self.data: FloatArray | None = None
+
+    def __setitem__(self, t: int, value: FloatArray) -> None:
+        if self.data is None:
+            self.data = np.empty((self.count,) + value.shape)
+        elif value.shape != self.data.shape[1:]:  # the batch grew (first steps: terminal's)
+            grown = np.empty((self.count,) + np.broadcast_shapes(value.shape,
+                                                                 self.data.shape[1:]))
+            grown[t + 1:] = self.data[t + 1:]
+            self.data = grown
+        self.data[t] = value
+
+    def array(self, terminal: FloatArray | None = None, *,
+              empty: tuple[int, ...] = (0,)) -> FloatArray:
+        """The stack; ``terminal`` goes into the last slot (allocated from it if alone)."""
+        if self.data is None:
+            if terminal is None:
+                return np.zeros(empty)
+            self.data = np.empty((self.count,) + terminal.shape)
+        if terminal is not None:
+            self.data[-1] = terminal
+        return self.data
+
+
+def _stack(items: list[FloatArray]) -> FloatArray:
+    """Stack along a new first axis, broadcasting the items (a terminal weight) first."""
+    shape = np.broadcast_shapes(items[0].shape, items[-1].shape)
+    return np.stack([a if a.shape == shape else np.broadcast_to(a, shape) for a in items])
+
+
+def _mv(M: FloatArray, v: FloatArray) -> FloatArray:
+    """``M v`` for matrices (..., a, b) and vectors (..., b)."""
+    if M.ndim == 2:
+        return M @ v if v.ndim == 1 else v @ M.T
+    return np.matmul(M, v[..., None])[..., 0]
+
+
+def _coupled(upper: FloatArray, lower: FloatArray) -> FloatArray:
+    """The TPBVP block :math:`[[U, L], [L, 0]]` for stacks U, L (..., n, n)."""
+    shape = np.broadcast_shapes(upper.shape, lower.shape)
+    n = shape[-1]
+    out = np.zeros(shape[:-2] + (2 * n, 2 * n))
+    out[..., :n, :n] = upper
+    out[..., :n, n:] = lower
+    out[..., n:, :n] = lower
+    return out
+
+
+def _blkdiag2(A: FloatArray) -> FloatArray:
+    r""":math:`\mathrm{blkdiag}(A, A)` for a stack A (..., n, n)."""
+    n = A.shape[-1]
+    out = np.zeros(A.shape[:-2] + (2 * n, 2 * n))
+    out[..., :n, :n] = A
+    out[..., n:, n:] = A
+    return out
+
+
+# --------------------------------------------------------------------------
+# Trajectories
 # --------------------------------------------------------------------------
 
 def rollout(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, x0: FloatArray,
-            u_leader: FloatArray, u_follower: FloatArray) -> FloatArray:
-    r"""States of :math:`x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t`, shape (T+1, n).
+            u_leader: FloatArray, u_follower: FloatArray, *,
+            time_varying: bool = False) -> FloatArray:
+    r"""States of :math:`x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t`, shape (T+1, ..., n).
 
     Parameters
     ----------
-    A : ndarray, shape (n, n)
+    A : ndarray, shape (..., n, n), or (T, ..., n, n) with ``time_varying``
         State matrix.
-    B_leader, B_follower : ndarray, shapes (n, m_L) and (n, m_F)
-        Input matrices.
-    x0 : ndarray, shape (n,)
-        Initial state.
-    u_leader, u_follower : ndarray, shapes (T, m_L) and (T, m_F)
+    B_leader, B_follower : ndarray, shapes (..., n, m_L) and (..., n, m_F)
+        Input matrices (per step with ``time_varying``).
+    x0 : ndarray, shape (..., n)
+        Initial state(s).
+    u_leader, u_follower : ndarray, shapes (T, ..., m_L) and (T, ..., m_F)
         Open-loop controls; T is read from ``u_leader``.
+    time_varying : bool
+        Whether the matrices carry a leading step axis.
 
     Returns
     -------
-    ndarray, shape (T+1, n)
-        The states :math:`x_0, \dots, x_T`, row ``t`` is :math:`x_t`.
+    ndarray, shape (T+1, ..., n)
+        The states :math:`x_0, \dots, x_T`; ``[t]`` is :math:`x_t`.
     """
     T = u_leader.shape[0]
-    x = np.empty((T + 1, A.shape[0]))
-    x[0] = x0
-    drive = u_leader @ B_leader.T + u_follower @ B_follower.T
+    drive = _mv(B_leader, u_leader) + _mv(B_follower, u_follower)
+    xs = [np.asarray(x0, dtype=float)]
     for t in range(T):
-        x[t + 1] = A @ x[t] + drive[t]
-    return x
+        xs.append(_mv(_at(A, t, time_varying), xs[t]) + drive[t])
+    return _stack(xs)
 
 
-def follower_gradient(A: FloatArray, B_follower: FloatArray, cost: QuadraticCost,
-                      x: FloatArray, u_follower: FloatArray) -> FloatArray:
+def follower_gradient(A: FloatArray, B_follower: FloatArray, cost: Cost, x: FloatArray,
+                      u_follower: FloatArray, *, time_varying: bool = False) -> FloatArray:
     r"""Gradient of :math:`J^F` in the follower's OL controls, by the adjoint.
 
     .. math::
 
-        \partial J^F / \partial u^F_t = 2 (R^F u^F_t + B^{F\top} p_{t+1}),\quad
-        p_t = Q^F x_t + A^\top p_{t+1},\ p_T = Q^F_T x_T.
+        \partial J^F / \partial u^F_t = 2 (R^F u^F_t + B^{F\top}_t p_{t+1}),\quad
+        p_t = Q^F x_t + A_t^\top p_{t+1},\ p_T = Q^F_T x_T.
 
     Parameters
     ----------
-    A : ndarray, shape (n, n)
+    A : ndarray, shape (n, n), or (T, n, n) with ``time_varying``
         State matrix.
-    B_follower : ndarray, shape (n, m_F)
+    B_follower : ndarray, shape (n, m_F), or (T, n, m_F) with ``time_varying``
         Follower input matrix.
     cost : QuadraticCost
         The follower cost :math:`(Q^F, R^F, Q^F_T)` to differentiate.
-    x : ndarray, shape (T+1, n)
+    x : ndarray, shape (T+1, ..., n)
         The states produced by ``u_follower`` (and the leader's controls)
         under the dynamics; the gradient is that of :math:`J^F` along them.
-    u_follower : ndarray, shape (T, m_F)
+    u_follower : ndarray, shape (T, ..., m_F)
         The follower's controls; T is read from it.
+    time_varying : bool
+        Whether the matrices carry a leading step axis.
 
     Returns
     -------
-    ndarray, shape (T, m_F)
-        Row ``t`` is :math:`\partial J^F / \partial u^F_t`.
+    ndarray, shape (T, ..., m_F)
+        ``[t]`` is :math:`\partial J^F / \partial u^F_t`.
     """
     T = u_follower.shape[0]
-    p = cost.Q_terminal @ x[T]
-    grad = np.empty_like(u_follower)
+    p = _mv(cost.Q_terminal, x[T])
+    grad = np.empty(np.broadcast_shapes(u_follower.shape, (T,) + p.shape[:-1]
+                                        + u_follower.shape[-1:]))
     for t in range(T - 1, -1, -1):
-        grad[t] = 2.0 * (cost.R @ u_follower[t] + B_follower.T @ p)
-        p = cost.Q @ x[t] + A.T @ p
+        grad[t] = 2.0 * (_mv(cost.R, u_follower[t])
+                         + _mv(_mT(_at(B_follower, t, time_varying)), p))
+        p = _mv(cost.Q, x[t]) + _mv(_mT(_at(A, t, time_varying)), p)
     return grad
+
+
+def dynamics_residual(game: LQGame, x: FloatArray, u_leader: FloatArray,
+                      u_follower: FloatArray) -> float:
+    r"""Relative residual of :math:`x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t` along a play.
+
+    .. math::
+
+        \frac{\max_t |x_{t+1} - (A x_t + B^L u^L_t + B^F u^F_t)|_\infty}
+             {\max(\max_t |x_t|_\infty, \max_t |A x_t + B^L u^L_t + B^F u^F_t|_\infty)}.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game whose dynamics are checked.
+    x : ndarray, shape (T+1, n)
+        State trajectory.
+    u_leader, u_follower : ndarray, shapes (T, m_L) and (T, m_F)
+        The controls played.
+
+    Returns
+    -------
+    float
+        The relative residual; ~1e-15 means the play satisfies the dynamics exactly.
+    """
+    rhs = x[:-1] @ game.A.T + u_leader @ game.B_leader.T + u_follower @ game.B_follower.T
+    return float(np.abs(x[1:] - rhs).max() / max(np.abs(x).max(), np.abs(rhs).max(), 1e-300))
+
+
+def prediction_matrices(A: FloatArray, B: FloatArray, T: int, *,
+                        time_varying: bool = False) -> tuple[FloatArray, FloatArray]:
+    r"""The paper's :math:`H` (n(T+1) x n) and :math:`G` (n(T+1) x mT) of eq. (H_G_matrix).
+
+    The stacked states :math:`\mathbf{x} = [x_0; \dots; x_T]` of
+    :math:`x_{t+1} = A_t x_t + B_t u_t` are :math:`\mathbf{x} = H x_0 + G \mathbf{u}`
+    with :math:`\mathbf{u} = [u_0; \dots; u_{T-1}]`; block row by block row,
+
+    .. math::
+
+        H_0 = I,\ H_{t+1} = A_t H_t, \qquad G_0 = 0,\
+        G_{t+1} = A_t G_t + B_t E_t,
+
+    with :math:`E_t` the selector of :math:`u_t`: for constant matrices
+    :math:`H_i = A^i` and :math:`G_{ij} = A^{i-1-j} B` (:math:`j < i`, else 0).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n), or (T, n, n) with ``time_varying``
+        State matrix.
+    B : ndarray, shape (n, m), or (T, n, m) with ``time_varying``
+        One player's input matrix.
+    T : int
+        Horizon.
+    time_varying : bool
+        Whether the matrices carry a leading step axis.
+
+    Returns
+    -------
+    H : ndarray, shape (n(T+1), n)
+    G : ndarray, shape (n(T+1), mT)
+    """
+    n, m = B.shape[-2:]
+    H = np.empty((T + 1, n, n))
+    G = np.zeros((T + 1, n, m * T))
+    H[0] = np.eye(n)
+    for t in range(T):
+        A_t = _at(A, t, time_varying)
+        H[t + 1] = A_t @ H[t]
+        G[t + 1, :, :t * m] = A_t @ G[t, :, :t * m]
+        G[t + 1, :, t * m:(t + 1) * m] = _at(B, t, time_varying)
+    return H.reshape(n * (T + 1), n), G.reshape(n * (T + 1), m * T)
 
 
 # --------------------------------------------------------------------------
@@ -204,12 +508,197 @@ class FollowerPlay:
         return {"follower_stationarity": float(stat), "follower_costate": float(costate)}
 
 
+class FollowerRiccati(NamedTuple):
+    r"""The plan-independent part of the follower's OL best response (:func:`follower_riccati`).
+
+    Attributes
+    ----------
+    P : ndarray, shape (T+1, ..., n, n)
+        :math:`P_t` (``P[T]`` the terminal weight).
+    K : ndarray, shape (T, ..., m_F, n)
+        Feedback gains :math:`K_t = M_t^{-1} B^\top_t P_{t+1} A_t`.
+    M : ndarray, shape (T, ..., m_F, m_F)
+        :math:`M_t = R + B_t^\top P_{t+1} B_t`.
+    A_cl : ndarray, shape (T, ..., n, n)
+        :math:`A_t - B_t K_t`.
+    """
+
+    P: FloatArray
+    K: FloatArray
+    M: FloatArray
+    A_cl: FloatArray
+
+
+def follower_riccati(A: FloatArray, B_follower: FloatArray, cost: Cost, T: int, *,
+                     time_varying: bool = False) -> FollowerRiccati:
+    r"""The follower's OL Riccati recursion (the feedback part of its best response).
+
+    .. math::
+
+        M_t = R + B_t^\top P_{t+1} B_t, \quad K_t = M_t^{-1} B_t^\top P_{t+1} A_t, \quad
+        P_t = Q + A_t^\top P_{t+1} (A_t - B_t K_t), \quad P_T = Q_T,
+
+    :math:`P_t` re-symmetrized at every step.
+
+    Parameters
+    ----------
+    A : ndarray, shape (..., n, n), or (T, ..., n, n) with ``time_varying``
+        State matrix.
+    B_follower : ndarray, shape (..., n, m_F), or per step
+        Follower input matrix :math:`B`.
+    cost : QuadraticCost or Weights
+        The responding follower cost, possibly stacked (..., n, n).
+    T : int
+        Horizon.
+    time_varying : bool
+        Whether ``A`` and ``B_follower`` carry a leading step axis.
+
+    Returns
+    -------
+    FollowerRiccati
+        :math:`P, K, M, A - B K` as stacks over time (batch axes broadcast).
+    """
+    P_T = np.asarray(cost.Q_terminal, dtype=float)
+    P, K, M, Acl = _Steps(T + 1), _Steps(T), _Steps(T), _Steps(T)
+    P_next = P_T
+    for t in range(T - 1, -1, -1):
+        A_t, B_t = _at(A, t, time_varying), _at(B_follower, t, time_varying)
+        BtP = _tB(B_t, P_next)
+        M_t = cost.R + _Xb(BtP, B_t)
+        K_t = _solve(M_t, np.matmul(BtP, A_t))
+        Acl_t = A_t - _Bu(B_t, K_t)
+        P_next = _sym(cost.Q + np.matmul(np.matmul(_mT(A_t), P_next), Acl_t))
+        P[t], K[t], M[t], Acl[t] = P_next, K_t, M_t, Acl_t
+    m, n = B_follower.shape[-1], P_T.shape[-1]
+    return FollowerRiccati(P.array(P_T), K.array(empty=(0, m, n)), M.array(empty=(0, m, m)),
+                           Acl.array(empty=(0, n, n)))
+
+
+def follower_feedforward(riccati: FollowerRiccati, B_leader: FloatArray,
+                         B_follower: FloatArray, U: FloatArray, *,
+                         generator: FloatArray | None = None, time_varying: bool = False,
+                         costates: bool = False) -> tuple[FloatArray, FloatArray | None]:
+    r"""The affine part of the follower's OL best response to a plan linear in :math:`y`.
+
+    The leader's plan is :math:`u^L_t = U_t y_t` with :math:`y_{t+1} = \Phi_t y_t`
+    (``generator``; :math:`\Phi_t = I` if None: one plan per column of ``U``).
+    With the drive :math:`d_t = B^L_t u^L_t`, the response
+    :math:`u^F_t = -K_t x_t - \kappa_t y_t` and :math:`s_t = N_t y_t` follow from
+
+    .. math::
+
+        \Omega_t = P_{t+1} B^L_t U_t + N_{t+1} \Phi_t, \quad
+        \kappa_t = M_t^{-1} B_t^\top \Omega_t, \quad
+        N_t = (A_t - B_t K_t)^\top \Omega_t, \quad N_T = 0
+
+    (:math:`s_t = (A_t - B_t K_t)^\top (P_{t+1} d_t + s_{t+1})`, the costate
+    :math:`p_t = P_t x_t + s_t`).
+
+    Parameters
+    ----------
+    riccati : FollowerRiccati
+        The follower's recursion (:func:`follower_riccati`); its batch axes
+        broadcast against the plan's.
+    B_leader, B_follower : ndarray, shapes (..., n, m_L), (..., n, m_F), or per step
+        Input matrices.
+    U : ndarray, shape (T, ..., m_L, k)
+        The plan's maps :math:`U_t`.
+    generator : ndarray, shape (T, ..., k, k), optional
+        :math:`\Phi_t`; a stack whose next-to-last batch axis is 1 is shared by
+        every item along that axis of the recursion (e.g. every follower
+        model responding to one plan).
+    time_varying : bool
+        Whether the input matrices carry a leading step axis.
+    costates : bool
+        Whether to keep the stack of :math:`N_t` (else None is returned for it).
+
+    Returns
+    -------
+    kappa : ndarray, shape (T, ..., m_F, k)
+    N : ndarray, shape (T+1, ..., n, k), or None
+        ``N[T]`` is zero.
+    """
+    T = U.shape[0]
+    kappa, N = _Steps(T), _Steps(T + 1)
+    N_next: FloatArray | None = None
+    for t in range(T - 1, -1, -1):
+        Om = _mm(_Xb(riccati.P[t + 1], _at(B_leader, t, time_varying)), U[t])
+        if N_next is not None:
+            Om = Om + (N_next if generator is None else _mm_fold(N_next, generator[t]))
+        kappa[t] = _solve(riccati.M[t], _tB(_at(B_follower, t, time_varying), Om))
+        N_next = np.matmul(_mT(riccati.A_cl[t]), Om)
+        if costates:
+            N[t] = N_next
+    n, m, k = riccati.P.shape[-1], B_follower.shape[-1], U.shape[-1]
+    stack = N.array(np.zeros(N_next.shape if N_next is not None else (n, k))) if costates \
+        else None
+    return kappa.array(empty=(0, m, k)), stack
+
+
+def follower_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                       cost: Cost, U: FloatArray, X0: FloatArray, *,
+                       time_varying: bool = False) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""The follower's OL best response to plans :math:`u^L_t = U_t` (one per column).
+
+    :func:`follower_riccati` and :func:`follower_feedforward` (:math:`\Phi = I`),
+    then the states under the closed-loop law
+
+    .. math::
+
+        u^F_t = -K_t x_t - \kappa_t, \quad x_{t+1} = A_t x_t + B^L_t U_t + B^F_t u^F_t,
+        \quad p_t = P_t x_t + N_t.
+
+    Everything is linear in (plan, initial state): unit columns give the
+    response as a matrix (:func:`follower_response_map`'s columns, qp's
+    ``response_map``).
+
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Dynamics, shapes (..., n, n), (..., n, m_L), (..., n, m_F), or per step.
+    cost : QuadraticCost or Weights
+        The responding follower cost.
+    U : ndarray, shape (T, ..., m_L, k)
+        Leader plans, column j the plan of column j.
+    X0 : ndarray, shape (..., n, k)
+        Initial states, one per column.
+    time_varying : bool
+        Whether the dynamics carry a leading step axis.
+
+    Returns
+    -------
+    u : ndarray, shape (T, ..., m_F, k)
+        The follower's controls.
+    x : ndarray, shape (T+1, ..., n, k)
+        States under the closed-loop law (stable where re-rolling the plans
+        through :math:`A` would amplify rounding by :math:`|A|^T`).
+    p : ndarray, shape (T+1, ..., n, k)
+        Costates (half the value gradient).
+    """
+    T = U.shape[0]
+    ric = follower_riccati(A, B_follower, cost, T, time_varying=time_varying)
+    kappa, N = follower_feedforward(ric, B_leader, B_follower, U, time_varying=time_varying,
+                                    costates=True)
+    assert N is not None
+    xs = [np.asarray(X0, dtype=float)]
+    us: list[FloatArray] = []
+    for t in range(T):
+        us.append(-np.matmul(ric.K[t], xs[t]) - kappa[t])
+        xs.append(np.matmul(_at(A, t, time_varying), xs[t])
+                  + _Bu(_at(B_leader, t, time_varying), U[t])
+                  + _Bu(_at(B_follower, t, time_varying), us[t]))
+    x = _stack(xs)
+    u = _stack(us) if us else np.zeros((0,) + kappa.shape[1:])
+    return u, x, np.matmul(ric.P, x) + N
+
+
 def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
                             cost: QuadraticCost, u_leader: FloatArray,
-                            x0: FloatArray) -> FollowerPlay:
+                            x0: FloatArray, *, time_varying: bool = False) -> FollowerPlay:
     r"""The follower's OL best response to a whole announced leader plan.
 
-    Riccati recursion with the known drive :math:`d_t = B^L u^L_t`:
+    Riccati recursion with the known drive :math:`d_t = B^L u^L_t`
+    (:func:`follower_open_loop` with one column):
 
     .. math::
 
@@ -223,13 +712,16 @@ def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: Flo
     Parameters
     ----------
     A, B_leader, B_follower : ndarray
-        Dynamics, shapes (n, n), (n, m_L) and (n, m_F).
+        Dynamics, shapes (n, n), (n, m_L) and (n, m_F) (per step, (T, ...),
+        with ``time_varying``).
     cost : QuadraticCost
         The follower cost that responds (the TRUE one, or a belief).
     u_leader : ndarray, shape (T, m_L)
         The announced leader plan; T is read from it.
     x0 : ndarray, shape (n,)
         Initial state.
+    time_varying : bool
+        Whether the dynamics carry a leading step axis.
 
     Returns
     -------
@@ -237,32 +729,11 @@ def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: Flo
         Controls, states and costates; the unique minimizer of :math:`J^F`
         (strictly convex: :math:`R^F \succ 0`).
     """
-    T = u_leader.shape[0]
-    B = B_follower
-    n, m = B.shape
-    drive = u_leader @ B_leader.T
-    P = np.empty((T + 1, n, n))
-    s = np.zeros((T + 1, n))
-    P[T] = cost.Q_terminal
-    K = np.empty((T, m, n))
-    k = np.empty((T, m))
-    for t in range(T - 1, -1, -1):
-        M = cost.R + B.T @ P[t + 1] @ B
-        w = P[t + 1] @ drive[t] + s[t + 1]
-        sol = np.linalg.solve(M, np.column_stack([B.T @ P[t + 1] @ A, B.T @ w]))
-        K[t], k[t] = sol[:, :-1], sol[:, -1]
-        Acl = A - B @ K[t]
-        s[t] = Acl.T @ w
-        Pt = cost.Q + A.T @ P[t + 1] @ Acl
-        P[t] = 0.5 * (Pt + Pt.T)
-    u = np.empty((T, m))
-    x = np.empty((T + 1, n))
-    x[0] = x0
-    for t in range(T):
-        u[t] = -K[t] @ x[t] - k[t]
-        x[t + 1] = A @ x[t] + drive[t] + B @ u[t]
-    p = np.einsum("tij,tj->ti", P, x) + s
-    return FollowerPlay(u, x, p)
+    u, x, p = follower_open_loop(A, B_leader, B_follower, cost,
+                                 np.asarray(u_leader, dtype=float)[..., None],
+                                 np.asarray(x0, dtype=float)[:, None],
+                                 time_varying=time_varying)
+    return FollowerPlay(u[..., 0], x[..., 0], p[..., 0])
 
 
 def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
@@ -284,80 +755,6 @@ def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower:
     return follower_play_open_loop(A, B_leader, B_follower, cost, u_leader, x0).u
 
 
-def dynamics_residual(game: LQGame, x: FloatArray, u_leader: FloatArray,
-                      u_follower: FloatArray) -> float:
-    r"""Relative residual of :math:`x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t` along a play.
-
-    .. math::
-
-        \frac{\max_t |x_{t+1} - (A x_t + B^L u^L_t + B^F u^F_t)|_\infty}
-             {\max(\max_t |x_t|_\infty, \max_t |A x_t + B^L u^L_t + B^F u^F_t|_\infty)}.
-
-    Parameters
-    ----------
-    game : LQGame
-        The game whose dynamics are checked.
-    x : ndarray, shape (T+1, n)
-        State trajectory.
-    u_leader, u_follower : ndarray, shapes (T, m_L) and (T, m_F)
-        The controls played.
-
-    Returns
-    -------
-    float
-        The relative residual; ~1e-15 means the play satisfies the dynamics exactly.
-    """
-    rhs = x[:-1] @ game.A.T + u_leader @ game.B_leader.T + u_follower @ game.B_follower.T
-    return float(np.abs(x[1:] - rhs).max() / max(np.abs(x).max(), np.abs(rhs).max(), 1e-300))
-
-
-def prediction_matrices(A: FloatArray, B: FloatArray, T: int) -> tuple[FloatArray, FloatArray]:
-    r"""The paper's :math:`H` (n(T+1) x n) and :math:`G` (n(T+1) x mT) of eq. (H_G_matrix).
-
-    The stacked states :math:`\mathbf{x} = [x_0; \dots; x_T]` of
-    :math:`x_{t+1} = A x_t + B u_t` are :math:`\mathbf{x} = H x_0 + G \mathbf{u}` with
-    :math:`\mathbf{u} = [u_0; \dots; u_{T-1}]`:
-
-    .. math::
-
-        H = \begin{bmatrix} I \\ A \\ \vdots \\ A^T \end{bmatrix}, \qquad
-        G_{ij} = A^{i-1-j} B \ (j < i), \quad G_{ij} = 0 \ (j \ge i),
-
-    block rows :math:`i = 0..T`, block columns :math:`j = 0..T-1`.
-
-    Parameters
-    ----------
-    A : ndarray, shape (n, n)
-        State matrix.
-    B : ndarray, shape (n, m)
-        One player's input matrix.
-    T : int
-        Horizon.
-
-    Returns
-    -------
-    H : ndarray, shape (n(T+1), n)
-    G : ndarray, shape (n(T+1), mT)
-    """
-    n, m = B.shape
-    powers = [np.eye(n)]
-    for _ in range(T):
-        powers.append(A @ powers[-1])
-    H = np.vstack(powers)
-    G = np.zeros((n * (T + 1), m * T))
-    for i in range(1, T + 1):
-        for j in range(i):
-            G[i * n:(i + 1) * n, j * m:(j + 1) * m] = powers[i - 1 - j] @ B
-    return H, G
-
-
-def _stacked_weights(cost: QuadraticCost, T: int) -> tuple[FloatArray, FloatArray]:
-    r""":math:`\bar Q = \mathrm{blkdiag}(Q, ..., Q, Q_T)` and :math:`\bar R`."""
-    Qbar = scipy.linalg.block_diag(*([cost.Q] * T + [cost.Q_terminal]))
-    Rbar = scipy.linalg.block_diag(*([cost.R] * T))
-    return Qbar, Rbar
-
-
 def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
                           cost: QuadraticCost, T: int) -> tuple[FloatArray, FloatArray]:
     r"""The affine BR map :math:`b(u^L) = \hat G u^L + \hat H x_0` (paper eq. br_ol_lq).
@@ -370,7 +767,9 @@ def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: Float
     with :math:`H, G^L, G^F` of :func:`prediction_matrices`,
     :math:`\bar Q^F = \mathrm{blkdiag}(Q^F, \dots, Q^F, Q^F_T)` (T+1 blocks) and
     :math:`\bar R^F = \mathrm{blkdiag}(R^F, \dots, R^F)` (T blocks); the controls
-    are stacked in time, :math:`u = [u_0; \dots; u_{T-1}]`.
+    are stacked in time, :math:`u = [u_0; \dots; u_{T-1}]`.  This is the paper's
+    dense formula (the batch cross-check's building block); the same map by
+    the :math:`O(T)` recursion is :func:`follower_open_loop` on unit columns.
 
     Parameters
     ----------
@@ -392,6 +791,13 @@ def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: Float
     lhs = GF.T @ Qbar @ GF + Rbar
     sol = -np.linalg.solve(lhs, GF.T @ Qbar @ np.hstack([GL, H]))
     return sol[:, :GL.shape[1]], sol[:, GL.shape[1]:]
+
+
+def _stacked_weights(cost: QuadraticCost, T: int) -> tuple[FloatArray, FloatArray]:
+    r""":math:`\bar Q = \mathrm{blkdiag}(Q, ..., Q, Q_T)` and :math:`\bar R`."""
+    Qbar = scipy.linalg.block_diag(*([cost.Q] * T + [cost.Q_terminal]))
+    Rbar = scipy.linalg.block_diag(*([cost.R] * T))
+    return Qbar, Rbar
 
 
 # --------------------------------------------------------------------------
@@ -427,26 +833,20 @@ class OLSEMaps:
     q: FloatArray | None = None
 
 
-def _inv_R_Bt(cost: QuadraticCost, B: FloatArray) -> FloatArray:
-    r""":math:`R^{-1} B^\top` from the cost's cached inverse."""
-    return cost.R_inverse @ B.T
+def _inv_R_Bt(cost: Cost, B: FloatArray) -> FloatArray:
+    r""":math:`R^{-1} B^\top` (from the cost's cached inverse when it has one)."""
+    inv = getattr(cost, "R_inverse", None)
+    if inv is not None:
+        return np.asarray(inv @ _mT(B))
+    return _solve(cost.R, _mT(B))
 
 
 def _tpbvp_blocks(game: LQGame, belief: QuadraticCost) -> tuple[FloatArray, ...]:
     """The TPBVP blocks (A_c, S_c, Q_c, P_T) of the module docstring."""
-    n = game.n
     SL = game.B_leader @ _inv_R_Bt(game.leader, game.B_leader)
     SF = game.B_follower @ _inv_R_Bt(belief, game.B_follower)
-    Ac = np.zeros((2 * n, 2 * n))
-    Ac[:n, :n] = Ac[n:, n:] = game.A
-    Sc = np.zeros((2 * n, 2 * n))
-    Sc[:n, :n], Sc[:n, n:], Sc[n:, :n] = SL, SF, SF
-    Qc = np.zeros((2 * n, 2 * n))
-    Qc[:n, :n], Qc[:n, n:], Qc[n:, :n] = game.leader.Q, belief.Q, belief.Q
-    PT = np.zeros((2 * n, 2 * n))
-    PT[:n, :n], PT[:n, n:], PT[n:, :n] = game.leader.Q_terminal, belief.Q_terminal, \
-        belief.Q_terminal
-    return Ac, Sc, Qc, PT
+    return (_blkdiag2(game.A), _coupled(SL, SF), _coupled(game.leader.Q, belief.Q),
+            _coupled(game.leader.Q_terminal, belief.Q_terminal))
 
 
 def _controls_from_costates(game: LQGame, belief: QuadraticCost,
@@ -474,81 +874,203 @@ def _tpbvp_residual(blocks: tuple[FloatArray, ...], z: FloatArray, q: FloatArray
     return float(worst / (scale * mat_scale))
 
 
-def _olse_recursion(game: LQGame, belief: QuadraticCost, Z0: FloatArray,
-                    blocks: tuple[FloatArray, ...]) -> tuple[FloatArray, FloatArray]:
-    """Riccati-like sweep of NOTES.md; returns stacks z, q of shape (T+1, 2n, k)."""
-    Ac, Sc, Qc, PT = blocks
-    T, dim = game.horizon, Ac.shape[0]
-    AcT = Ac.T.copy()
-    P = np.empty((T + 1, dim, dim))
+class OLSESweep(NamedTuple):
+    r"""The OLSE sweep of :func:`olse_sweep`: :math:`q_t = P_t z_t`, :math:`z_{t+1} = F_t z_t`.
+
+    Attributes
+    ----------
+    P : ndarray, shape (T+1, ..., 2n, 2n)
+        :math:`P_t` (``P[T]`` is :math:`P_T`).
+    F : ndarray, shape (T, ..., 2n, 2n)
+        :math:`F_t = (I + S_c P_{t+1})^{-1} A_c`.
+    """
+
+    P: FloatArray
+    F: FloatArray
+
+
+def _input_coupling(B_leader: FloatArray, B_follower: FloatArray) -> FloatArray:
+    r""":math:`G = [[B^L, B^F, 0], [0, 0, B^F]]`, the factor of :math:`S_c = G H G^\top`."""
+    n, mL = B_leader.shape[-2:]
+    mF = B_follower.shape[-1]
+    lead = np.broadcast_shapes(B_leader.shape[:-2], B_follower.shape[:-2])
+    G = np.zeros(lead + (2 * n, mL + 2 * mF))
+    G[..., :n, :mL] = B_leader
+    G[..., :n, mL:mL + mF] = B_follower
+    G[..., n:, mL + mF:] = B_follower
+    return G
+
+
+def olse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leader: Cost,
+               belief: Cost, T: int, *, time_varying: bool = False) -> OLSESweep:
+    r"""The :math:`O(T)` OLSE sweep of the module docstring, for stacks of games.
+
+    .. math::
+
+        F_t = (I + S_c P_{t+1})^{-1} A_c, \qquad P_t = Q_c + A_c^\top P_{t+1} F_t,
+        \qquad P_T = [[Q^L_T, Q^F_T], [Q^F_T, 0]].
+
+    A single game solves :math:`(I + S_c P_{t+1}) F_t = A_c` by LAPACK ``gesv``.
+    A stack uses the low rank of :math:`S_c = G H G^\top`
+    (:math:`G = [[B^L, B^F, 0], [0, 0, B^F]]`,
+    :math:`H = [[R_L^{-1}, 0, 0], [0, 0, R_F^{-1}], [0, R_F^{-1}, 0]]`): by Woodbury
+
+    .. math::
+
+        F_t = A_c - G (H^{-1} + G^\top P_{t+1} G)^{-1} G^\top P_{t+1} A_c,
+
+    an :math:`(m_L + 2 m_F)`-sized solve per item instead of a :math:`2n` one
+    (both invertible together).  :math:`P_t` is not re-symmetrized; the
+    callers' TPBVP residual (:func:`olse_maps`) checks the outcome.
+
+    Parameters
+    ----------
+    A : ndarray, shape (..., n, n), or (T, ..., n, n) with ``time_varying``
+        State matrix.
+    B_leader, B_follower : ndarray, shapes (..., n, m_L) and (..., n, m_F), or per step
+        Input matrices.
+    leader, belief : QuadraticCost or Weights
+        The leader's cost and the follower model it optimizes against,
+        possibly stacked.
+    T : int
+        Horizon.
+    time_varying : bool
+        Whether the dynamics carry a leading step axis.
+
+    Returns
+    -------
+    OLSESweep
+        :math:`P_t` and :math:`F_t` as stacks over time (batch axes broadcast).
+    """
+    Ac = _blkdiag2(np.asarray(A, dtype=float))
+    Qc = _coupled(leader.Q, belief.Q)
+    PT = _coupled(leader.Q_terminal, belief.Q_terminal)
+    single = not time_varying and all(np.ndim(M) == 2 for M in (
+        A, B_leader, B_follower, leader.Q, leader.R, leader.Q_terminal, belief.Q, belief.R,
+        belief.Q_terminal))
+    if single:
+        Sc = _coupled(B_leader @ _inv_R_Bt(leader, B_leader),
+                      B_follower @ _inv_R_Bt(belief, B_follower))
+        return _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, T, False)
+    step = _woodbury_step(Ac, np.asarray(B_leader, dtype=float),
+                          np.asarray(B_follower, dtype=float), leader.R, belief.R, time_varying)
+    return _sweep(step, Ac, Qc, PT, T, time_varying)
+
+
+class _Step(NamedTuple):
+    """How to get :math:`F_t` from :math:`P_{t+1}`: ``solve(P_next, t, out)`` writes it."""
+
+    solve: Callable[[FloatArray, int, FloatArray], None]
+    shape: tuple[int, ...]      # of one step's F_t (batch axes included)
+    fortran: bool               # whether F_t is written in Fortran order
+
+
+def _gesv_step(Ac: FloatArray, Sc: FloatArray) -> _Step:
+    r"""A single game's :math:`F_t = (I + S_c P_{t+1})^{-1} A_c` by LAPACK ``gesv``.
+
+    At n = 8, numpy.linalg.solve's overhead would double the cost of the
+    2n x 2n solve.  Both operands are handed over in Fortran order so that
+    f2py copies nothing and the solution lands in ``out`` itself:
+    :math:`M^\top = P^\top S_c` is formed in C order (:math:`S_c` is symmetric).
+    """
+    eye, AcF, MT = np.eye(Ac.shape[0]), np.asfortranarray(Ac), np.empty(Ac.shape)
+
+    def solve(P_next: FloatArray, t: int, out: FloatArray) -> None:
+        np.matmul(P_next.T, Sc, out=MT)
+        np.add(MT, eye, out=MT)
+        out[...] = AcF
+        *_, info = _gesv(MT.T, out, overwrite_a=1, overwrite_b=1)
+        if info != 0:  # exactly singular: the residual check sends olse_maps to the fallback
+            out[...] = np.nan
+
+    return _Step(solve, Ac.shape, True)
+
+
+def _woodbury_step(Ac: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                   R_leader: FloatArray, R_belief: FloatArray, time_varying: bool) -> _Step:
+    r"""A stack's :math:`F_t = A_c - G (H^{-1} + G^\top P_{t+1} G)^{-1} G^\top P_{t+1} A_c`."""
+    G = _input_coupling(B_leader, B_follower)
+    mL, mF = B_leader.shape[-1], B_follower.shape[-1]
+    lead = np.broadcast_shapes(np.shape(R_leader)[:-2], np.shape(R_belief)[:-2])
+    Hinv = np.zeros(lead + (mL + 2 * mF, mL + 2 * mF))
+    Hinv[..., :mL, :mL] = R_leader
+    Hinv[..., mL:mL + mF, mL + mF:] = R_belief
+    Hinv[..., mL + mF:, mL:mL + mF] = R_belief
+
+    def solve(P_next: FloatArray, t: int, out: FloatArray) -> None:
+        G_t, Ac_t = _at(G, t, time_varying), _at(Ac, t, time_varying)
+        GtP = _tB(G_t, P_next)
+        inner = Hinv + _Xb(GtP, G_t)
+        np.subtract(Ac_t, _Bu(G_t, _solve(inner, np.matmul(GtP, Ac_t), adjugate=True)),
+                    out=out)
+
+    d = Ac.shape[-1]
+    step_lead = Ac.shape[1 if time_varying else 0:-2]
+    shape = np.broadcast_shapes(step_lead + (d, d), lead + (d, d),
+                                G.shape[1 if time_varying else 0:-2] + (d, d))
+    return _Step(solve, shape, False)
+
+
+def _sweep(step: _Step, Ac: FloatArray, Qc: FloatArray, PT: FloatArray, T: int,
+           time_varying: bool) -> OLSESweep:
+    """The backward recursion itself; ``step`` gives :math:`F_t` from :math:`P_{t+1}`."""
+    AcT = np.ascontiguousarray(_mT(Ac))
+    shape = np.broadcast_shapes(step.shape, Qc.shape, PT.shape)
+    P = np.empty((T + 1,) + shape)
     P[T] = PT
-    # LAPACK gesv directly: at n = 8, numpy.linalg.solve's overhead would double
-    # the cost of the 2n x 2n solve.  P_t is symmetric in exact arithmetic; it
-    # is not re-symmetrized (the TPBVP residual below checks the outcome).
-    # Both gesv operands are handed over in Fortran order so that f2py copies
-    # nothing: M^T = P^T Sc is formed in C order (S_c is symmetric).
-    eye = np.eye(dim)
-    AcF = np.asfortranarray(Ac)
-    matmul, add, gesv = np.matmul, np.add, _gesv
-    MT = np.empty((dim, dim))
-    PF = np.empty((dim, dim))
-    Fs: list[FloatArray] = [Ac] * T
-    P_next = PT
+    F = np.empty((T,) + shape)
+    if step.fortran:
+        F = np.swapaxes(np.empty((T,) + shape), -1, -2)
+    buf = np.empty(shape)
+    matmul, add, solve = np.matmul, np.add, step.solve
+    P_next = P[T]
     for t in range(T - 1, -1, -1):
-        matmul(P_next.T, Sc, out=MT)
-        add(MT, eye, out=MT)
-        _, _, Ft, info = gesv(MT.T, AcF, overwrite_a=1)
-        if info != 0:  # exactly singular: the residual check sends us to the fallback
-            Ft = np.full_like(Ac, np.nan)
-        Fs[t] = Ft
-        matmul(P_next, Ft, out=PF)
-        P_next = P[t]
-        matmul(AcT, PF, out=P_next)
-        add(P_next, Qc, out=P_next)
-    z = np.empty((T + 1, dim, Z0.shape[1]))
+        Ft, Pt = F[t], P[t]
+        solve(P_next, t, Ft)
+        matmul(P_next, Ft, out=buf)
+        matmul(AcT[t] if time_varying else AcT, buf, out=Pt)
+        add(Pt, Qc, out=Pt)
+        P_next = Pt
+    return OLSESweep(P, F)
+
+
+def olse_plan_generator(sweep: OLSESweep, B_leader: FloatArray, leader: Cost) -> FloatArray:
+    r"""The OLSE plan as a map of the augmented state: :math:`u^L_t = \ell_t z_t`.
+
+    .. math::
+
+        \ell_t = -(R^L)^{-1} B^{L\top} [P_{t+1} F_t]_{\lambda},
+
+    the :math:`\lambda` (first n) rows; a plan announced at :math:`s` from
+    :math:`z_s = [x_s; 0]` is then generated by :math:`z_{t+1} = F_t z_t`.
+
+    Parameters
+    ----------
+    sweep : OLSESweep
+        :func:`olse_sweep`'s result.
+    B_leader : ndarray, shape (n, m_L)
+        Leader input matrix (time-invariant).
+    leader : QuadraticCost
+        The leader's cost (its :math:`R^L`).
+
+    Returns
+    -------
+    ndarray, shape (T, ..., m_L, 2n)
+        :math:`\ell_t`.
+    """
+    n = B_leader.shape[0]
+    lam_rows = _tB(-_mT(_inv_R_Bt(leader, B_leader)), sweep.P[1:, ..., :n, :])
+    return np.matmul(lam_rows, sweep.F)
+
+
+def _olse_states(F: FloatArray, Z0: FloatArray) -> FloatArray:
+    """:math:`z_{t+1} = F_t z_t` from ``Z0`` (2n, k): the stack (T+1, 2n, k)."""
+    z = np.empty((F.shape[0] + 1,) + Z0.shape)
     z[0] = Z0
-    for t in range(T):
-        matmul(Fs[t], z[t], out=z[t + 1])
-    q = P @ z
-    return z, q
-
-
-def _olse_sparse(game: LQGame, Z0: FloatArray,
-                 blocks: tuple[FloatArray, ...]) -> tuple[FloatArray, FloatArray]:
-    """The same TPBVP as one sparse block system in w = [z_1, q_1, ..., z_T, q_T]."""
-    Ac, Sc, Qc, PT = blocks
-    T, d = game.horizon, Ac.shape[0]
-    eye = scipy.sparse.identity(d, format="csr")
-    rows: list[list[Any]] = [[None] * (2 * T) for _ in range(2 * T)]
-
-    # Unknowns w = [z_1, q_1, ..., z_T, q_T]: z_t is block 2(t-1), q_t block 2(t-1)+1.
-    def zi(t: int) -> int:
-        return 2 * (t - 1)
-
-    def qi(t: int) -> int:
-        return 2 * (t - 1) + 1
-
-    for t in range(T):  # dynamics rows: z_{t+1} + Sc q_{t+1} - Ac z_t = 0
-        r = 2 * t
-        rows[r][zi(t + 1)] = eye
-        rows[r][qi(t + 1)] = scipy.sparse.csr_matrix(Sc)
-        if t >= 1:
-            rows[r][zi(t)] = scipy.sparse.csr_matrix(-Ac)
-    for t in range(1, T):  # costate rows: q_t - Qc z_t - Ac^T q_{t+1} = 0
-        r = 2 * t - 1
-        rows[r][qi(t)] = eye
-        rows[r][zi(t)] = scipy.sparse.csr_matrix(-Qc)
-        rows[r][qi(t + 1)] = scipy.sparse.csr_matrix(-Ac.T)
-    r = 2 * T - 1  # terminal: q_T - P_T z_T = 0
-    rows[r][qi(T)] = eye
-    rows[r][zi(T)] = scipy.sparse.csr_matrix(-PT)
-    K = scipy.sparse.bmat(rows, format="csc")
-    rhs = np.zeros((2 * T * d, Z0.shape[1]))
-    rhs[:d] = Ac @ Z0
-    w = scipy.sparse.linalg.splu(K).solve(rhs).reshape(T, 2, d, Z0.shape[1])
-    z = np.concatenate([Z0[None], w[:, 0]])
-    q = np.concatenate([np.zeros_like(Z0)[None], w[:, 1]])
-    return z, q
+    zs, Fs, matmul = list(z), list(F), np.matmul
+    for t in range(len(Fs)):
+        matmul(Fs[t], zs[t], out=zs[t + 1])
+    return z
 
 
 def olse_batch_maps(game: LQGame, belief: QuadraticCost) -> OLSEMaps:
@@ -648,7 +1170,10 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
         Z0 = np.vstack([np.eye(n), np.zeros((n, n))])
     if method == "recursion":
         with np.errstate(all="ignore"):
-            z, q = _olse_recursion(game, belief, Z0, blocks)
+            Ac, Sc, Qc, PT = blocks
+            sweep = _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, game.horizon, False)
+            z = _olse_states(sweep.F, Z0)
+            q = sweep.P @ z
             residual = _tpbvp_residual(blocks, z, q) if np.all(np.isfinite(q)) else np.inf
         if not residual <= RECURSION_RTOL:
             warnings.warn(
@@ -657,7 +1182,7 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
                 ConditioningWarning, stacklevel=2)
             method = "sparse"
     if method == "sparse":
-        z, q = _olse_sparse(game, Z0, blocks)
+        z, q = lqreference.tpbvp_sparse(blocks, game.horizon, Z0)
         residual = _tpbvp_residual(blocks, z, q)
     uL, uF = _controls_from_costates(game, belief, q[1:])
     return OLSEMaps(uL, uF, method, residual, z, q)
@@ -714,19 +1239,123 @@ def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = No
 # Feedback
 # --------------------------------------------------------------------------
 
-def _follower_gain(B_follower: FloatArray, cost: QuadraticCost, VF: FloatArray) -> FloatArray:
+def _follower_gain(B_follower: FloatArray, R: FloatArray, V: FloatArray) -> FloatArray:
     r""":math:`K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1}`."""
-    return np.linalg.solve(cost.R + B_follower.T @ VF @ B_follower, B_follower.T @ VF)
+    BtV = _tB(B_follower, V)
+    return _solve(R + _Xb(BtV, B_follower), BtV)
 
 
-def _value_step(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                cost: QuadraticCost, own_gain: FloatArray, V: FloatArray,
-                KL: FloatArray, KF: FloatArray) -> FloatArray:
+def _value_step(Q: FloatArray, R: FloatArray, own_gain: FloatArray, V: FloatArray,
+                P: FloatArray) -> FloatArray:
     r""":math:`V_t = Q + P_t^\top V_{t+1} P_t + G^\top R G` with the player's own gain G."""
-    Acl = A - B_leader @ KL
-    P = (np.eye(A.shape[0]) - B_follower @ KF) @ Acl
-    Vt = cost.Q + P.T @ V @ P + own_gain.T @ cost.R @ own_gain
-    return 0.5 * (Vt + Vt.T)
+    return _sym(Q + np.matmul(_mT(P), np.matmul(V, P)) + _mm(_mT(own_gain), _mm(R, own_gain)))
+
+
+def _closed_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, KL: FloatArray,
+                 KF: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r""":math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)` and :math:`U_t = K^F_t (A - B^L K^L_t)`."""
+    Acl = A - _Bu(B_leader, KL)
+    U = np.matmul(KF, Acl)
+    return Acl - _Bu(B_follower, U), U
+
+
+def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leader: Cost,
+              belief: Cost, T: int, *, time_varying: bool = False) -> FSESolution:
+    r"""The FSE recursion of :func:`fse_gains` for stacks of games.
+
+    .. math::
+
+        K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1},\quad
+        E_t = I - B^F K^F_t, \\
+        K^L_t = (B^{L\top} E_t^\top V^L_{t+1} E_t B^L + R^L)^{-1}
+                 B^{L\top} E_t^\top V^L_{t+1} E_t A, \\
+        V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t,\quad
+        V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t,
+
+    :math:`P_t = E_t (A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`,
+    both values re-symmetrized at every step.
+
+    Parameters
+    ----------
+    A : ndarray, shape (..., n, n), or (T, ..., n, n) with ``time_varying``
+        State matrix.
+    B_leader, B_follower : ndarray, shapes (..., n, m_L) and (..., n, m_F), or per step
+        Input matrices.
+    leader, belief : QuadraticCost or Weights
+        The leader's cost and the follower model, possibly stacked.
+    T : int
+        Horizon.
+    time_varying : bool
+        Whether the dynamics carry a leading step axis.
+
+    Returns
+    -------
+    FSESolution
+        Stacks over time (batch axes broadcast).
+    """
+    VL_T = np.asarray(leader.Q_terminal, dtype=float)
+    VF_T = np.asarray(belief.Q_terminal, dtype=float)
+    KL, KF, VL, VF = _Steps(T), _Steps(T), _Steps(T + 1), _Steps(T + 1)
+    VL_next, VF_next = VL_T, VF_T
+    for t in range(T - 1, -1, -1):
+        A_t = _at(A, t, time_varying)
+        BL, BF = _at(B_leader, t, time_varying), _at(B_follower, t, time_varying)
+        KF_t = _follower_gain(BF, belief.R, VF_next)
+        EB = BL - _Bu(BF, _Xb(KF_t, BL))                        # E_t B^L
+        VE = VL_next - _mm(_Xb(VL_next, BF), KF_t)              # V^L_{t+1} E_t
+        W = np.matmul(_mT(EB), VE)
+        KL_t = _solve(_Xb(W, BL) + leader.R, np.matmul(W, A_t))
+        P, U = _closed_loop(A_t, BL, BF, KL_t, KF_t)
+        VL_next = _value_step(leader.Q, leader.R, KL_t, VL_next, P)
+        VF_next = _value_step(belief.Q, belief.R, U, VF_next, P)
+        KL[t], KF[t], VL[t], VF[t] = KL_t, KF_t, VL_next, VF_next
+    n, mL, mF = VL_T.shape[-1], B_leader.shape[-1], B_follower.shape[-1]
+    return FSESolution(KL.array(empty=(0, mL, n)), KF.array(empty=(0, mF, n)),
+                       VL.array(VL_T), VF.array(VF_T))
+
+
+def follower_feedback_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                            K_leader: FloatArray, cost: Cost, *,
+                            time_varying: bool = False) -> tuple[FloatArray, FloatArray]:
+    r"""The follower's FB best response (:func:`follower_response_feedback`) for stacks.
+
+    .. math::
+
+        K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1},\quad
+        V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t,\quad V^F_T = Q^F_T,
+
+    :math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`.
+
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Dynamics as in :func:`fse_sweep`.
+    K_leader : ndarray, shape (T, ..., m_L, n)
+        The announced leader gains.
+    cost : QuadraticCost or Weights
+        The responding follower cost, possibly stacked.
+    time_varying : bool
+        Whether the dynamics carry a leading step axis.
+
+    Returns
+    -------
+    K_follower : ndarray, shape (T, ..., m_F, n)
+    V_follower : ndarray, shape (T+1, ..., n, n)
+    """
+    T = K_leader.shape[0]
+    VF_T = np.asarray(cost.Q_terminal, dtype=float)
+    KF, VF = _Steps(T), _Steps(T + 1)
+    VF_next = VF_T
+    for t in range(T - 1, -1, -1):
+        BF = _at(B_follower, t, time_varying)
+        KF_t = _follower_gain(BF, cost.R, VF_next)
+        P, U = _closed_loop(_at(A, t, time_varying), _at(B_leader, t, time_varying),
+                            BF, K_leader[t], KF_t)
+        VF_next = _value_step(cost.Q, cost.R, U, VF_next, P)
+        KF[t], VF[t] = KF_t, VF_next
+    return (KF.array(empty=(0,) + K_leader.shape[1:-2] + (B_follower.shape[-1],
+                                                          K_leader.shape[-1])),
+            VF.array(VF_T))
 
 
 def fse_gains(game: LQGame, belief: QuadraticCost | None = None) -> tuple[FloatArray, FloatArray]:
@@ -811,22 +1440,8 @@ def fse(game: LQGame, belief: QuadraticCost | None = None) -> FSESolution:
         If ``belief`` does not fit the game.
     """
     belief = game.check_belief(belief)
-    A, BL, BF, T, n = game.A, game.B_leader, game.B_follower, game.horizon, game.n
-    KL = np.empty((T, game.m_leader, n))
-    KF = np.empty((T, game.m_follower, n))
-    VL = np.empty((T + 1, n, n))
-    VF = np.empty((T + 1, n, n))
-    VL[T], VF[T] = game.leader.Q_terminal, belief.Q_terminal
-    eye = np.eye(n)
-    for t in range(T - 1, -1, -1):
-        KF[t] = _follower_gain(BF, belief, VF[t + 1])
-        EB = (eye - BF @ KF[t]) @ BL
-        W = EB.T @ VL[t + 1] @ (eye - BF @ KF[t])
-        KL[t] = np.linalg.solve(W @ BL + game.leader.R, W @ A)
-        U = KF[t] @ (A - BL @ KL[t])
-        VL[t] = _value_step(A, BL, BF, game.leader, KL[t], VL[t + 1], KL[t], KF[t])
-        VF[t] = _value_step(A, BL, BF, belief, U, VF[t + 1], KL[t], KF[t])
-    return FSESolution(KL, KF, VL, VF)
+    return fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief,
+                     game.horizon)
 
 
 def follower_response_feedback(game: LQGame, K_leader: ArrayLike,
@@ -889,16 +1504,7 @@ def follower_feedback(game: LQGame, K_leader: ArrayLike,
     KL = np.asarray(K_leader, dtype=float)
     if KL.ndim != 3 or KL.shape[1:] != (game.m_leader, game.n):
         raise GameError(f"K_leader has shape {KL.shape}, expected (T, {game.m_leader}, {game.n})")
-    A, BL, BF, n = game.A, game.B_leader, game.B_follower, game.n
-    T = KL.shape[0]
-    KF = np.empty((T, game.m_follower, n))
-    VF = np.empty((T + 1, n, n))
-    VF[T] = cost.Q_terminal
-    for t in range(T - 1, -1, -1):
-        KF[t] = _follower_gain(BF, cost, VF[t + 1])
-        U = KF[t] @ (A - BL @ KL[t])
-        VF[t] = _value_step(A, BL, BF, cost, U, VF[t + 1], KL[t], KF[t])
-    return KF, VF
+    return follower_feedback_sweep(game.A, game.B_leader, game.B_follower, KL, cost)
 
 
 def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
@@ -914,8 +1520,8 @@ def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
     ----------
     game : LQGame
         The dynamics.
-    x0 : ndarray, shape (n,)
-        Initial state (not validated here).
+    x0 : ndarray, shape (n,) or (n, k)
+        Initial state (not validated here), or k of them as columns.
     K_leader : ndarray, shape (T, m_L, n)
         Leader gains; T is read from them.
     K_follower : ndarray, shape (T, m_F, n)
@@ -923,16 +1529,16 @@ def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
 
     Returns
     -------
-    x : ndarray, shape (T+1, n)
+    x : ndarray, shape (T+1, n) or (T+1, n, k)
         States.
-    u_leader : ndarray, shape (T, m_L)
-    u_follower : ndarray, shape (T, m_F)
+    u_leader : ndarray, shape (T, m_L) or (T, m_L, k)
+    u_follower : ndarray, shape (T, m_F) or (T, m_F, k)
     """
     A, BL, BF = game.A, game.B_leader, game.B_follower
     T = K_leader.shape[0]
-    x = np.empty((T + 1, game.n))
-    uL = np.empty((T, game.m_leader))
-    uF = np.empty((T, game.m_follower))
+    x = np.empty((T + 1,) + x0.shape)
+    uL = np.empty((T, game.m_leader) + x0.shape[1:])
+    uF = np.empty((T, game.m_follower) + x0.shape[1:])
     x[0] = x0
     for t in range(T):
         uL[t] = -K_leader[t] @ x[t]

@@ -17,6 +17,7 @@ from tolerances import SEARCH
 
 import stackopt as so
 from stackopt import lqcore as lq
+from stackopt import lqreference
 
 #: The paper's b' totals (App. B printed 1390.6, NOTES.md 1390.579; App. C 299.426):
 #: the issue's thresholds.
@@ -372,13 +373,13 @@ def test_corrupted_sparse_solver_fails_certificate(monkeypatch: pytest.MonkeyPat
     """Corrupt the real second path (the sparse TPBVP solve inside simulate): the check fails."""
     p = get("appendix_b")
     s = _search()
-    real = lq._olse_sparse
+    real = lqreference.tpbvp_sparse
 
-    def broken(game, Z0, blocks):
-        z, q = real(game, Z0, blocks)
+    def broken(blocks, T, Z0):
+        z, q = real(blocks, T, Z0)
         return z, q * (1 + 1e-5)
 
-    monkeypatch.setattr(lq, "_olse_sparse", broken)
+    monkeypatch.setattr(lqreference, "tpbvp_sparse", broken)
     with pytest.warns(RuntimeWarning) as record:
         res = s.search(p.game, p.x0, "open_loop", 3, n_starts=1, bounds=False)
     assert not res.certificate.passed
