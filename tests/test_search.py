@@ -240,7 +240,7 @@ def test_finite_search_needs_no_casadi(name: str, info: str,
 
 
 def test_finite_second_path_agrees_and_is_independent() -> None:
-    """The numpy FB second path (App. A form) against simulate_belief_update, several pairs."""
+    """The FB second path (lqreference: rollout values) against simulate_belief_update."""
     p = get("appendix_c")
     s = _search()
     for b1, b2 in itertools.product([None, p.alternative, so.QuadraticCost(3.0, 2.0)],
@@ -248,7 +248,7 @@ def test_finite_second_path_agrees_and_is_independent() -> None:
         cost, path = s.finite_second_cost(p.game, p.x0, "feedback", b1, b2, 3)
         sim = so.simulate_belief_update(p.game, p.x0, "feedback", b1, b2, 3)
         assert cost == pytest.approx(sim.leader_cost, rel=SEARCH["certificate"])
-        assert "App. A" in path
+        assert "lqreference" in path
 
 
 def test_cli_finite_without_casadi(monkeypatch: pytest.MonkeyPatch,

@@ -74,6 +74,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
 from ..game import LQGame, QuadraticCost
+from ..lqcore import follower_gradient, follower_open_loop, prediction_matrices, rollout
 from ..result import Result, SolverStats, Status
 
 FloatArray = NDArray[np.float64]
@@ -195,14 +196,9 @@ class Dynamics:
 
     def rollout(self, x0: FloatArray, u_leader: FloatArray,
                 u_follower: FloatArray) -> FloatArray:
-        """States (T+1, n) from ``x0`` under both plans (T, m)."""
-        x = np.empty((self.horizon + 1, self.A.shape[1]))
-        x[0] = x0
-        drive = (np.einsum("tij,tj->ti", self.B_leader, u_leader)
-                 + np.einsum("tij,tj->ti", self.B_follower, u_follower))
-        for t in range(self.horizon):
-            x[t + 1] = self.A[t] @ x[t] + drive[t]
-        return x
+        """States (T+1, n) from ``x0`` under both plans (T, m), by lqcore's rollout."""
+        return rollout(self.A, self.B_leader, self.B_follower, x0, u_leader, u_follower,
+                       time_varying=True)
 
     def residual(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray) -> float:
         r"""Max-abs of :math:`x_{t+1} - A_t x_t - B^L_t u^L_t - B^F_t u^F_t`, x (T+1, n)."""
@@ -213,20 +209,15 @@ class Dynamics:
 
     def follower_gradient(self, cost: QuadraticCost, x: FloatArray,
                           u_follower: FloatArray) -> FloatArray:
-        r"""Gradient of :math:`J^F` in the follower's controls, by the adjoint.
+        r"""Gradient of :math:`J^F` in the follower's controls, by the adjoint (lqcore).
 
         .. math::
 
             \partial J / \partial u^F_t = 2 (R u^F_t + B^{F\top}_t p_{t+1}),\quad
             p_t = Q x_t + A_t^\top p_{t+1},\ p_T = Q_T x_T.
         """
-        T = self.horizon
-        p = cost.Q_terminal @ x[T]
-        grad = np.empty_like(u_follower)
-        for t in range(T - 1, -1, -1):
-            grad[t] = 2.0 * (cost.R @ u_follower[t] + self.B_follower[t].T @ p)
-            p = cost.Q @ x[t] + self.A[t].T @ p
-        return grad
+        return follower_gradient(self.A, self.B_follower, cost, x, u_follower,
+                                 time_varying=True)
 
     @functools.cached_property
     def prediction(self) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -237,21 +228,10 @@ class Dynamics:
         H : ndarray, shape (n(T+1), n)
         G_leader, G_follower : ndarray, shapes (n(T+1), m_L T) and (n(T+1), m_F T)
         """
-        T, n = self.horizon, self.A.shape[1]
-        mats = []
-        for B in (None, self.B_leader, self.B_follower):
-            cols = n if B is None else B.shape[2] * T
-            G = np.zeros((n * (T + 1), cols))
-            if B is None:
-                G[:n] = np.eye(n)
-            for t in range(T):
-                rows, nxt = slice(t * n, (t + 1) * n), slice((t + 1) * n, (t + 2) * n)
-                G[nxt] = self.A[t] @ G[rows]
-                if B is not None:
-                    m = B.shape[2]
-                    G[nxt, t * m:(t + 1) * m] += B[t]
-            mats.append(G)
-        return mats[0], mats[1], mats[2]
+        T = self.horizon
+        H, GL = prediction_matrices(self.A, self.B_leader, T, time_varying=True)
+        _, GF = prediction_matrices(self.A, self.B_follower, T, time_varying=True)
+        return H, GL, GF
 
 
 def psd_sqrt(M: FloatArray) -> FloatArray:
@@ -1357,20 +1337,12 @@ def _true_response(game: ConvexGame, dyn: Dynamics, uL: FloatArray, x0: FloatArr
 def response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     r"""The unconstrained follower's BR as one matrix: :math:`\mathbf u^F = M [\mathbf u^L; x_0]`.
 
-    The Riccati recursion of :func:`stackopt.backends.lq.follower_response_open_loop`
-    (time-varying here) run on all of :math:`w = [\mathbf u^L; x_0]` at once: with
-    the drive :math:`d_t = B^L_t u^L_t = D_t w` and :math:`s_t`, :math:`k_t` now
-    matrices acting on :math:`w`,
-
-    .. math::
-
-        K_t = M_t^{-1} B_t^\top P_{t+1} A_t,\ M_t = R + B_t^\top P_{t+1} B_t,\
-        k_t = M_t^{-1} B_t^\top (P_{t+1} D_t + s_{t+1}),\
-        s_t = (A_t - B_t K_t)^\top (P_{t+1} D_t + s_{t+1}),
-
-    :math:`P_t = Q + A_t^\top P_{t+1} (A_t - B_t K_t)`, :math:`P_T = Q_T`,
-    :math:`s_T = 0`, and :math:`u^F_t = -K_t x_t - k_t`.  Costs one backward
-    and one forward pass; re-solves then need one matrix-vector product.
+    :func:`stackopt.lqcore.follower_open_loop` (time-varying) run on the unit
+    columns of :math:`w = [\mathbf u^L; x_0]` all at once: the plan of column
+    :math:`j \le m_L T` is the j-th unit leader input with :math:`x_0 = 0`,
+    the last n columns are the unit initial states with a zero plan.  Costs
+    one backward and one forward pass; re-solves then need one matrix-vector
+    product.
 
     Returns
     -------
@@ -1378,29 +1350,14 @@ def response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     """
     T, n = dyn.horizon, dyn.A.shape[1]
     mL, mF = dyn.B_leader.shape[2], dyn.B_follower.shape[2]
-    N = mL * T + n
-    D = np.zeros((T, n, N))
+    k = mL * T
+    U = np.zeros((T, mL, k + n))
     for t in range(T):
-        D[t, :, t * mL:(t + 1) * mL] = dyn.B_leader[t]
-    P, s = cost.Q_terminal, np.zeros((n, N))
-    K = np.empty((T, mF, n))
-    k = np.empty((T, mF, N))
-    for t in range(T - 1, -1, -1):
-        A, B = dyn.A[t], dyn.B_follower[t]
-        w = P @ D[t] + s
-        sol = np.linalg.solve(cost.R + B.T @ P @ B, np.hstack([B.T @ P @ A, B.T @ w]))
-        K[t], k[t] = sol[:, :n], sol[:, n:]
-        closed = A - B @ K[t]
-        s = closed.T @ w
-        P = cost.Q + A.T @ P @ closed
-        P = 0.5 * (P + P.T)
-    out = np.empty((T, mF, N))
-    x = np.zeros((n, N))
-    x[:, mL * T:] = np.eye(n)
-    for t in range(T):
-        out[t] = -K[t] @ x - k[t]
-        x = dyn.A[t] @ x + D[t] + dyn.B_follower[t] @ out[t]
-    return out.reshape(T * mF, N)
+        U[t, :, t * mL:(t + 1) * mL] = np.eye(mL)
+    X0 = np.hstack([np.zeros((n, k)), np.eye(n)])
+    u, _, _ = follower_open_loop(dyn.A, dyn.B_leader, dyn.B_follower, cost, U, X0,
+                                 time_varying=True)
+    return u.reshape(T * mF, k + n)
 
 
 _RESPONSE_MAPS: OrderedDict[bytes, FloatArray] = OrderedDict()

@@ -15,6 +15,7 @@ from ..game import LQGame, QuadraticCost
 from ..lqcore import (
     FEEDBACK,
     OPEN_LOOP,
+    follower_open_loop,
     fse_gains,
 )
 from .certificate import simulated_cost
@@ -92,7 +93,7 @@ def _true_state_maps(game: LQGame, T: int) -> tuple[FloatArray, FloatArray]:
     r"""States of the TRUE follower's OL response as affine maps: :math:`x = X_a x_0 + M v`.
 
     The play is linear in ``(x0, v)``: the columns are plays of unit inputs by
-    :func:`~stackopt.backends.lq.follower_play_open_loop`, whose states are
+    :func:`~stackopt.lqcore.follower_open_loop` (all at once), whose states are
     propagated under the follower's closed-loop Riccati law (stable), not by
     re-rolling the plan through :math:`A` (prediction matrices carry
     :math:`A^t` and lose everything to rounding on an unstable game).
@@ -102,20 +103,15 @@ def _true_state_maps(game: LQGame, T: int) -> tuple[FloatArray, FloatArray]:
     X_a : ndarray, shape (n (T+1), n)
     M : ndarray, shape (n (T+1), m_L T)
     """
-    from ..lqcore import follower_play_open_loop
-
     n, mL = game.n, game.m_leader
-    args = (game.A, game.B_leader, game.B_follower, game.follower)
-    M = np.empty((n * (T + 1), mL * T))
-    Xa = np.empty((n * (T + 1), n))
-    zero_x, zero_u = np.zeros(n), np.zeros((T, mL))
-    for k in range(mL * T):
-        u = np.zeros(mL * T)
-        u[k] = 1.0
-        M[:, k] = follower_play_open_loop(*args, u.reshape(T, mL), zero_x).x.reshape(-1)
-    for k in range(n):
-        Xa[:, k] = follower_play_open_loop(*args, zero_u, np.eye(n)[k]).x.reshape(-1)
-    return Xa, M
+    k = mL * T
+    U = np.zeros((T, mL, k + n))
+    for t in range(T):
+        U[t, :, t * mL:(t + 1) * mL] = np.eye(mL)
+    X0 = np.hstack([np.zeros((n, k)), np.eye(n)])
+    _, x, _ = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower, U, X0)
+    states = x.reshape(n * (T + 1), k + n)
+    return states[:, k:], states[:, :k]
 
 
 def _olse_cost_form(game: LQGame) -> FloatArray:

@@ -12,7 +12,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..game import LQGame, QuadraticCost
-from ..lqcore import FEEDBACK, OPEN_LOOP, ConditioningWarning
+from ..lqcore import FEEDBACK, OPEN_LOOP, ConditioningWarning, feedback_rollout
+from ..lqreference import follower_feedback_reference, fse_reference
 from ..simulate import simulate_belief_update
 from .results import Certificate
 
@@ -82,58 +83,15 @@ def certify(first_cost: float, second_cost: float, first_path: str, second_path:
                        float(diff) if np.isfinite(diff) else float("inf"), rtol, passed)
 
 
-def _fse_gains_numpy(game: LQGame, belief: QuadraticCost, horizon: int) -> list[FloatArray]:
-    r"""FSE leader gains under ``belief`` (App. A), the recursion of :class:`._Realized` in numpy.
+def _fb_segment_reference(game: LQGame, gains: FloatArray, x_start: FloatArray,
+                          steps: int) -> tuple[float, FloatArray]:
+    """Leader cost of ``steps`` stages of announced gains against the TRUE follower, and x_steps.
 
-    .. math::
-
-        K^F_t = (R^b + B^{F\top} V^F B^F)^{-1} B^{F\top} V^F, \quad E = I - B^F K^F_t,
-        \quad K^L_t = (W B^L + R^L)^{-1} W A, \quad W = B^{L\top} E^\top V^L E,
-
-    with the leader and belief value matrices propagated under the closed loop.
+    The follower's response by :func:`stackopt.lqreference.follower_feedback_reference`.
     """
-    A, BL, BF = game.A, game.B_leader, game.B_follower
-    QL, RL = game.leader.Q, game.leader.R
-    VL, VF = game.leader.Q_terminal, belief.Q_terminal
-    eye = np.eye(game.n)
-    gains: list[FloatArray] = [np.zeros(0)] * horizon
-    for t in range(horizon - 1, -1, -1):
-        KF = np.linalg.solve(belief.R + BF.T @ VF @ BF, BF.T @ VF)
-        E = eye - BF @ KF
-        W = BL.T @ E.T @ VL @ E
-        KL = np.linalg.solve(W @ BL + RL, W @ A)
-        P = E @ (A - BL @ KL)
-        U = KF @ (A - BL @ KL)
-        VL = QL + P.T @ VL @ P + KL.T @ RL @ KL
-        VF = belief.Q + P.T @ VF @ P + U.T @ belief.R @ U
-        VL, VF = 0.5 * (VL + VL.T), 0.5 * (VF + VF.T)
-        gains[t] = KL
-    return gains
-
-
-def _fb_segment_numpy(game: LQGame, gains: list[FloatArray], x_start: FloatArray,
-                      steps: int) -> tuple[float, FloatArray]:
-    """Realized leader cost of ``steps`` stages of announced gains against the TRUE follower."""
-    A, BL, BF = game.A, game.B_leader, game.B_follower
-    f = game.follower
-    VF = f.Q_terminal
-    KF: list[FloatArray] = [np.zeros(0)] * len(gains)
-    for t in range(len(gains) - 1, -1, -1):
-        KF[t] = np.linalg.solve(f.R + BF.T @ VF @ BF, BF.T @ VF)
-        Acl = A - BL @ gains[t]
-        P = (np.eye(game.n) - BF @ KF[t]) @ Acl
-        U = KF[t] @ Acl
-        VF = f.Q + P.T @ VF @ P + U.T @ f.R @ U
-        VF = 0.5 * (VF + VF.T)
-    x, cost = x_start, 0.0
-    for t in range(steps):
-        u = -gains[t] @ x
-        pre = A @ x + BL @ u
-        cost += float(x @ game.leader.Q @ x + u @ game.leader.R @ u)
-        x = pre - BF @ KF[t] @ pre
-    if steps == len(gains):
-        cost += float(x @ game.leader.Q_terminal @ x)
-    return cost, x
+    KF, _ = follower_feedback_reference(game, gains)
+    x, uL, _ = feedback_rollout(game, x_start, gains, KF)
+    return game.leader.segment(x, uL, 0, steps), x[steps]
 
 
 def finite_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: QuadraticCost | None,
@@ -144,8 +102,10 @@ def finite_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: QuadraticCost
     recursion (:func:`simulated_cost` uses the sparse TPBVP solve); if the
     recursion falls back to the sparse solve (ill-conditioned), the paper's
     batch formula is used instead so that the two paths stay different.  FB:
-    the FSE and true-BR recursions written here in their App. A form
-    (:func:`_fse_gains_numpy`), not those of :mod:`stackopt.backends.lq`.
+    the independent path of :mod:`stackopt.lqreference` (the FSE and the true
+    follower's response by backward induction on rollout values with
+    least-squares stage problems), which shares no recursion with the
+    :mod:`stackopt.lqcore` FSE that :func:`simulated_cost` uses.
 
     Parameters
     ----------
@@ -164,12 +124,12 @@ def finite_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: QuadraticCost
     T = game.horizon
     if info == FEEDBACK:
         with np.errstate(all="ignore"):
-            first, x_tau = _fb_segment_numpy(game, _fse_gains_numpy(game, b1c, T), x0v, tau)
+            first, x_tau = _fb_segment_reference(game, fse_reference(game, b1c)[0], x0v, tau)
             if tau < T:
-                second, _ = _fb_segment_numpy(game, _fse_gains_numpy(game, b2c, T - tau),
-                                              x_tau, T - tau)
+                K2 = fse_reference(game.remaining(tau), b2c)[0]
+                second, _ = _fb_segment_reference(game, K2, x_tau, T - tau)
                 first += second
-        return first, "numpy App. A FSE recursion"
+        return first, "lqreference FSE and true FB response (rollout values, least squares)"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         warnings.simplefilter("error", ConditioningWarning)

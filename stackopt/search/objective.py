@@ -16,6 +16,7 @@ from ..game import LQGame, QuadraticCost
 from ..lqcore import (
     INFOS,
     OPEN_LOOP,
+    follower_riccati,
 )
 from .families import Matrices, ParametricFamily, _casadi
 from .results import Evaluation
@@ -28,7 +29,7 @@ FloatArray = NDArray[np.float64]
 
 @dataclass
 class _RiccatiMaps:
-    r"""The TRUE follower's OL Riccati recursion on one horizon (numpy, plan-independent).
+    r"""The TRUE follower's OL Riccati recursion on one horizon (plan-independent numbers).
 
     :math:`u^F_t = -K_t x_t - k_t` with :math:`k_t = N_t (P_{t+1} d_t + s_{t+1})`,
     :math:`N_t = M_t^{-1} B^{F\top}`, :math:`M_t = R^F + B^{F\top} P_{t+1} B^F`,
@@ -78,20 +79,12 @@ class _Realized:
         self._maps: dict[int, _RiccatiMaps] = {}
 
     def riccati(self, horizon: int) -> _RiccatiMaps:
-        """The true follower's OL Riccati recursion on ``horizon`` (cached)."""
+        """The true follower's OL Riccati recursion on ``horizon`` (cached; lqcore)."""
         if horizon not in self._maps:
             g = self.game
-            f, A, B = g.follower, g.A, g.B_follower
-            P = f.Q_terminal
-            P_next: list[FloatArray] = [np.zeros(0)] * horizon
-            N: list[FloatArray] = [np.zeros(0)] * horizon
-            A_cl: list[FloatArray] = [np.zeros(0)] * horizon
-            for t in range(horizon - 1, -1, -1):
-                Nt = np.linalg.solve(f.R + B.T @ P @ B, B.T)
-                P_next[t], N[t], A_cl[t] = P, Nt, A - B @ Nt @ P @ A
-                Pt = f.Q + A.T @ P @ A_cl[t]
-                P = 0.5 * (Pt + Pt.T)
-            self._maps[horizon] = _RiccatiMaps(P_next, N, A_cl)
+            ric = follower_riccati(g.A, g.B_follower, g.follower, horizon)
+            N = [np.linalg.solve(ric.M[t], g.B_follower.T) for t in range(horizon)]
+            self._maps[horizon] = _RiccatiMaps(list(ric.P[1:]), N, list(ric.A_cl))
         return self._maps[horizon]
 
     # -- strategies from beliefs ------------------------------------------------
