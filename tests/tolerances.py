@@ -62,3 +62,11 @@ SENSITIVITY = {
     "closed_form": 1e-9,         # NLP derivatives against hand-derived ones (IPOPT tol 1e-12)
     "search_exact_vs_fd": 1e-6,  # best costs of the two gradient modes from the same starts
 }
+
+#: The LQ core (stackopt.lqcore) against itself and against stackopt.lqreference.
+LQCORE = {
+    "same_operations": 1e-14,     # time-varying / batched calls doing the very same operations
+    "batched_vs_single": 1e-9,    # stacks (Woodbury OLSE step) vs single games (gesv step)
+    "core_vs_reference": 1e-9,    # recursions vs the sparse TPBVP / KKT solves
+    "fb_vs_reference": 1e-8,      # FB recursions vs rollout values and least squares
+}
