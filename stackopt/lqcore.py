@@ -230,10 +230,6 @@ def _solve(M: FloatArray, Y: FloatArray, *, adjugate: bool = False) -> FloatArra
     return np.asarray(np.linalg.solve(M, Y))
 
 
-def _sym(M: FloatArray) -> FloatArray:
-    return 0.5 * (M + _mT(M))
-
-
 class _Steps:
     """A stack over time filled backwards step by step, allocated when first written.
 
@@ -242,23 +238,44 @@ class _Steps:
     of it); ``array(terminal)`` writes the terminal item, broadcast, at the end.
     """
 
-    def __init__(self, count: int) -> None:
+    def __init__(self, count: int, history: bool = True) -> None:
         self.count = count
+        self.history = history      # False: two alternating slots, step 0's kept
         self.data: FloatArray | None = None
 
-    def __setitem__(self, t: int, value: FloatArray) -> None:
+    def _slot(self, t: int, shape: tuple[int, ...]) -> FloatArray:
+        size = self.count if self.history else 2
+        i = t if self.history else t % 2
         if self.data is None:
-            self.data = np.empty((self.count,) + value.shape)
-        elif value.shape != self.data.shape[1:]:  # the batch grew (first steps: terminal's)
-            grown = np.empty((self.count,) + np.broadcast_shapes(value.shape,
-                                                                 self.data.shape[1:]))
-            grown[t + 1:] = self.data[t + 1:]
+            self.data = np.empty((size,) + shape)
+        elif shape != self.data.shape[1:]:  # the batch grew (first steps: terminal's)
+            grown = np.empty((size,) + np.broadcast_shapes(shape, self.data.shape[1:]))
+            if self.history:
+                grown[t + 1:] = self.data[t + 1:]
             self.data = grown
-        self.data[t] = value
+        return self.data[i]
+
+    def __setitem__(self, t: int, value: FloatArray) -> None:
+        self._slot(t, value.shape)[...] = value
+
+    def put_sym(self, t: int, S: FloatArray) -> FloatArray:
+        r"""Write :math:`(S + S^\top) / 2` into step ``t`` directly; return that slot."""
+        slot = self._slot(t, S.shape)
+        np.add(S, _mT(S), out=slot)
+        np.multiply(slot, 0.5, out=slot)
+        return slot
 
     def array(self, terminal: FloatArray | None = None, *,
               empty: tuple[int, ...] = (0,)) -> FloatArray:
-        """The stack; ``terminal`` goes into the last slot (allocated from it if alone)."""
+        """The stack; ``terminal`` goes into the last slot (allocated from it if alone).
+
+        Without history: step 0 only, shape (1, ...) (the terminal item if
+        there was no other step).
+        """
+        if not self.history:
+            if self.data is None or self.count == 1:
+                return np.zeros(empty) if terminal is None else np.asarray(terminal)[None]
+            return self.data[:1].copy()
         if self.data is None:
             if terminal is None:
                 return np.zeros(empty)
@@ -567,8 +584,8 @@ def follower_riccati(A: FloatArray, B_follower: FloatArray, cost: Cost, T: int, 
         M_t = cost.R + _Xb(BtP, B_t)
         K_t = _solve(M_t, np.matmul(BtP, A_t))
         Acl_t = A_t - _Bu(B_t, K_t)
-        P_next = _sym(cost.Q + np.matmul(np.matmul(_mT(A_t), P_next), Acl_t))
-        P[t], K[t], M[t], Acl[t] = P_next, K_t, M_t, Acl_t
+        P_next = P.put_sym(t, cost.Q + np.matmul(np.matmul(_mT(A_t), P_next), Acl_t))
+        K[t], M[t], Acl[t] = K_t, M_t, Acl_t
     m, n = B_follower.shape[-1], P_T.shape[-1]
     return FollowerRiccati(P.array(P_T), K.array(empty=(0, m, n)), M.array(empty=(0, m, m)),
                            Acl.array(empty=(0, n, n)))
@@ -883,10 +900,16 @@ class OLSESweep(NamedTuple):
         :math:`P_t` (``P[T]`` is :math:`P_T`).
     F : ndarray, shape (T, ..., 2n, 2n)
         :math:`F_t = (I + S_c P_{t+1})^{-1} A_c`.
+    ell : ndarray, shape (T, ..., m_L, 2n), or None
+        The plan generator :math:`\ell_t = -(R^L)^{-1} B^{L\top} [P_{t+1} F_t]_{\lambda}`
+        (the :math:`\lambda` rows, the first n), when asked for: a plan
+        announced at :math:`s` from :math:`z_s = [x_s; 0]` is
+        :math:`u^L_t = \ell_t z_t`, :math:`z_{t+1} = F_t z_t`.
     """
 
     P: FloatArray
     F: FloatArray
+    ell: FloatArray | None = None
 
 
 def _input_coupling(B_leader: FloatArray, B_follower: FloatArray) -> FloatArray:
@@ -902,7 +925,8 @@ def _input_coupling(B_leader: FloatArray, B_follower: FloatArray) -> FloatArray:
 
 
 def olse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leader: Cost,
-               belief: Cost, T: int, *, time_varying: bool = False) -> OLSESweep:
+               belief: Cost, T: int, *, time_varying: bool = False,
+               generator: bool = False, history: bool = True) -> OLSESweep:
     r"""The :math:`O(T)` OLSE sweep of the module docstring, for stacks of games.
 
     .. math::
@@ -936,11 +960,18 @@ def olse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, lead
         Horizon.
     time_varying : bool
         Whether the dynamics carry a leading step axis.
+    generator : bool
+        Whether to also form the plan generator :math:`\ell_t` (from the
+        products :math:`P_{t+1} F_t` the sweep forms anyway).
+    history : bool
+        Whether to keep every :math:`P_t`; False keeps :math:`P_0` only (``P``
+        of shape (1, ...)), sparing the memory when only :math:`F` is needed.
 
     Returns
     -------
     OLSESweep
-        :math:`P_t` and :math:`F_t` as stacks over time (batch axes broadcast).
+        :math:`P_t`, :math:`F_t` (and :math:`\ell_t`) as stacks over time
+        (batch axes broadcast).
     """
     Ac = _blkdiag2(np.asarray(A, dtype=float))
     Qc = _coupled(leader.Q, belief.Q)
@@ -948,13 +979,14 @@ def olse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, lead
     single = not time_varying and all(np.ndim(M) == 2 for M in (
         A, B_leader, B_follower, leader.Q, leader.R, leader.Q_terminal, belief.Q, belief.R,
         belief.Q_terminal))
+    lam_gain = -_mT(_inv_R_Bt(leader, B_leader)) if generator else None   # (..., n, m_L)
     if single:
         Sc = _coupled(B_leader @ _inv_R_Bt(leader, B_leader),
                       B_follower @ _inv_R_Bt(belief, B_follower))
-        return _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, T, False)
+        return _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, T, False, lam_gain, history)
     step = _woodbury_step(Ac, np.asarray(B_leader, dtype=float),
                           np.asarray(B_follower, dtype=float), leader.R, belief.R, time_varying)
-    return _sweep(step, Ac, Qc, PT, T, time_varying)
+    return _sweep(step, Ac, Qc, PT, T, time_varying, lam_gain, history)
 
 
 class _Step(NamedTuple):
@@ -1012,55 +1044,37 @@ def _woodbury_step(Ac: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
 
 
 def _sweep(step: _Step, Ac: FloatArray, Qc: FloatArray, PT: FloatArray, T: int,
-           time_varying: bool) -> OLSESweep:
-    """The backward recursion itself; ``step`` gives :math:`F_t` from :math:`P_{t+1}`."""
+           time_varying: bool, lam_gain: FloatArray | None = None,
+           history: bool = True) -> OLSESweep:
+    r"""The backward recursion itself; ``step`` gives :math:`F_t` from :math:`P_{t+1}`.
+
+    With ``lam_gain`` :math:`= -(B^L (R^L)^{-1})`, also the plan generator
+    :math:`\ell_t` = ``lam_gain``:math:`^\top [P_{t+1} F_t]_{\lambda}`.
+    """
     AcT = np.ascontiguousarray(_mT(Ac))
     shape = np.broadcast_shapes(step.shape, Qc.shape, PT.shape)
-    P = np.empty((T + 1,) + shape)
-    P[T] = PT
+    # Without history two alternating slots hold P_{t+1} and P_t.
+    P = np.empty((T + 1 if history else 2,) + shape)
+    P[T if history else T % 2] = PT
     F = np.empty((T,) + shape)
     if step.fortran:
         F = np.swapaxes(np.empty((T,) + shape), -1, -2)
     buf = np.empty(shape)
     matmul, add, solve = np.matmul, np.add, step.solve
-    P_next = P[T]
+    n = shape[-1] // 2
+    ell = _Steps(T) if lam_gain is not None else None
+    P_next = P[T if history else T % 2]
     for t in range(T - 1, -1, -1):
-        Ft, Pt = F[t], P[t]
+        Ft, Pt = F[t], P[t if history else t % 2]
         solve(P_next, t, Ft)
         matmul(P_next, Ft, out=buf)
+        if ell is not None and lam_gain is not None:
+            ell[t] = _tB(_at(lam_gain, t, time_varying), buf[..., :n, :])
         matmul(AcT[t] if time_varying else AcT, buf, out=Pt)
         add(Pt, Qc, out=Pt)
         P_next = Pt
-    return OLSESweep(P, F)
-
-
-def olse_plan_generator(sweep: OLSESweep, B_leader: FloatArray, leader: Cost) -> FloatArray:
-    r"""The OLSE plan as a map of the augmented state: :math:`u^L_t = \ell_t z_t`.
-
-    .. math::
-
-        \ell_t = -(R^L)^{-1} B^{L\top} [P_{t+1} F_t]_{\lambda},
-
-    the :math:`\lambda` (first n) rows; a plan announced at :math:`s` from
-    :math:`z_s = [x_s; 0]` is then generated by :math:`z_{t+1} = F_t z_t`.
-
-    Parameters
-    ----------
-    sweep : OLSESweep
-        :func:`olse_sweep`'s result.
-    B_leader : ndarray, shape (n, m_L)
-        Leader input matrix (time-invariant).
-    leader : QuadraticCost
-        The leader's cost (its :math:`R^L`).
-
-    Returns
-    -------
-    ndarray, shape (T, ..., m_L, 2n)
-        :math:`\ell_t`.
-    """
-    n = B_leader.shape[0]
-    lam_rows = _tB(-_mT(_inv_R_Bt(leader, B_leader)), sweep.P[1:, ..., :n, :])
-    return np.matmul(lam_rows, sweep.F)
+    return OLSESweep(P if history else P[:1].copy(), F,
+                     None if ell is None else ell.array(empty=(0, 1, 2 * n)))
 
 
 def _olse_states(F: FloatArray, Z0: FloatArray) -> FloatArray:
@@ -1239,28 +1253,29 @@ def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = No
 # Feedback
 # --------------------------------------------------------------------------
 
-def _follower_gain(B_follower: FloatArray, R: FloatArray, V: FloatArray) -> FloatArray:
-    r""":math:`K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1}`."""
+def _follower_gain(B_follower: FloatArray, R: FloatArray,
+                   V: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r""":math:`K^F_t = (R^F + B^{F\top} V B^F)^{-1} B^{F\top} V` and :math:`B^{F\top} V`, V = V^F_{t+1}."""
     BtV = _tB(B_follower, V)
-    return _solve(R + _Xb(BtV, B_follower), BtV)
+    return _solve(R + _Xb(BtV, B_follower), BtV), BtV
 
 
-def _value_step(Q: FloatArray, R: FloatArray, own_gain: FloatArray, V: FloatArray,
-                P: FloatArray) -> FloatArray:
-    r""":math:`V_t = Q + P_t^\top V_{t+1} P_t + G^\top R G` with the player's own gain G."""
-    return _sym(Q + np.matmul(_mT(P), np.matmul(V, P)) + _mm(_mT(own_gain), _mm(R, own_gain)))
+def _follower_value(Q: FloatArray, V: FloatArray, BtV: FloatArray, KF: FloatArray,
+                    Acl: FloatArray) -> FloatArray:
+    r"""The follower's :math:`V_t = Q + \bar A^\top (V - V B^F K^F_t) \bar A`, unsymmetrized.
 
-
-def _closed_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, KL: FloatArray,
-                 KF: FloatArray) -> tuple[FloatArray, FloatArray]:
-    r""":math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)` and :math:`U_t = K^F_t (A - B^L K^L_t)`."""
-    Acl = A - _Bu(B_leader, KL)
-    U = np.matmul(KF, Acl)
-    return Acl - _Bu(B_follower, U), U
+    :math:`\bar A = A - B^L K^L_t`.  With :math:`K^F_t` its minimizing gain this
+    equals :math:`Q + P_t^\top V P_t + U_t^\top R U_t` of the module docstring
+    (:math:`P_t = (I - B^F K^F_t) \bar A`, :math:`U_t = K^F_t \bar A`) at two
+    products fewer; :math:`V` is exactly symmetric, so :math:`V B^F = (B^{F\top} V)^\top`.
+    """
+    inner = V - _mm(_mT(BtV), KF)
+    return np.asarray(Q + np.matmul(np.ascontiguousarray(_mT(Acl)), _mm_fold(inner, Acl)))
 
 
 def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leader: Cost,
-              belief: Cost, T: int, *, time_varying: bool = False) -> FSESolution:
+              belief: Cost, T: int, *, time_varying: bool = False,
+              history: bool = True) -> FSESolution:
     r"""The FSE recursion of :func:`fse_gains` for stacks of games.
 
     .. math::
@@ -1287,6 +1302,9 @@ def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leade
         Horizon.
     time_varying : bool
         Whether the dynamics carry a leading step axis.
+    history : bool
+        Whether to keep every value matrix; False keeps :math:`V_0` only
+        (shape (1, ...)), sparing the memory when only the gains are needed.
 
     Returns
     -------
@@ -1295,28 +1313,30 @@ def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leade
     """
     VL_T = np.asarray(leader.Q_terminal, dtype=float)
     VF_T = np.asarray(belief.Q_terminal, dtype=float)
-    KL, KF, VL, VF = _Steps(T), _Steps(T), _Steps(T + 1), _Steps(T + 1)
+    KL, KF, VL, VF = _Steps(T), _Steps(T), _Steps(T + 1, history), _Steps(T + 1, history)
     VL_next, VF_next = VL_T, VF_T
     for t in range(T - 1, -1, -1):
         A_t = _at(A, t, time_varying)
         BL, BF = _at(B_leader, t, time_varying), _at(B_follower, t, time_varying)
-        KF_t = _follower_gain(BF, belief.R, VF_next)
+        KF_t, BtV = _follower_gain(BF, belief.R, VF_next)
         EB = BL - _Bu(BF, _Xb(KF_t, BL))                        # E_t B^L
         VE = VL_next - _mm(_Xb(VL_next, BF), KF_t)              # V^L_{t+1} E_t
         W = np.matmul(_mT(EB), VE)
         KL_t = _solve(_Xb(W, BL) + leader.R, np.matmul(W, A_t))
-        P, U = _closed_loop(A_t, BL, BF, KL_t, KF_t)
-        VL_next = _value_step(leader.Q, leader.R, KL_t, VL_next, P)
-        VF_next = _value_step(belief.Q, belief.R, U, VF_next, P)
-        KL[t], KF[t], VL[t], VF[t] = KL_t, KF_t, VL_next, VF_next
+        Acl = A_t - _Bu(BL, KL_t)
+        P = Acl - _Bu(BF, np.matmul(KF_t, Acl))                 # (I - B^F K^F_t) Acl
+        PVP = np.matmul(_mT(P), np.matmul(VL_next, P))
+        VL_next = VL.put_sym(t, leader.Q + PVP + _mm(_mT(KL_t), _mm(leader.R, KL_t)))
+        VF_next = VF.put_sym(t, _follower_value(belief.Q, VF_next, BtV, KF_t, Acl))
+        KL[t], KF[t] = KL_t, KF_t
     n, mL, mF = VL_T.shape[-1], B_leader.shape[-1], B_follower.shape[-1]
     return FSESolution(KL.array(empty=(0, mL, n)), KF.array(empty=(0, mF, n)),
                        VL.array(VL_T), VF.array(VF_T))
 
 
 def follower_feedback_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                            K_leader: FloatArray, cost: Cost, *,
-                            time_varying: bool = False) -> tuple[FloatArray, FloatArray]:
+                            K_leader: FloatArray, cost: Cost, *, time_varying: bool = False,
+                            history: bool = True) -> tuple[FloatArray, FloatArray]:
     r"""The follower's FB best response (:func:`follower_response_feedback`) for stacks.
 
     .. math::
@@ -1336,23 +1356,24 @@ def follower_feedback_sweep(A: FloatArray, B_leader: FloatArray, B_follower: Flo
         The responding follower cost, possibly stacked.
     time_varying : bool
         Whether the dynamics carry a leading step axis.
+    history : bool
+        As in :func:`fse_sweep`.
 
     Returns
     -------
     K_follower : ndarray, shape (T, ..., m_F, n)
-    V_follower : ndarray, shape (T+1, ..., n, n)
+    V_follower : ndarray, shape (T+1, ..., n, n), or (1, ..., n, n) without history
     """
     T = K_leader.shape[0]
     VF_T = np.asarray(cost.Q_terminal, dtype=float)
-    KF, VF = _Steps(T), _Steps(T + 1)
+    KF, VF = _Steps(T), _Steps(T + 1, history)
     VF_next = VF_T
     for t in range(T - 1, -1, -1):
         BF = _at(B_follower, t, time_varying)
-        KF_t = _follower_gain(BF, cost.R, VF_next)
-        P, U = _closed_loop(_at(A, t, time_varying), _at(B_leader, t, time_varying),
-                            BF, K_leader[t], KF_t)
-        VF_next = _value_step(cost.Q, cost.R, U, VF_next, P)
-        KF[t], VF[t] = KF_t, VF_next
+        KF_t, BtV = _follower_gain(BF, cost.R, VF_next)
+        Acl = _at(A, t, time_varying) - _Bu(_at(B_leader, t, time_varying), K_leader[t])
+        VF_next = VF.put_sym(t, _follower_value(cost.Q, VF_next, BtV, KF_t, Acl))
+        KF[t] = KF_t
     return (KF.array(empty=(0,) + K_leader.shape[1:-2] + (B_follower.shape[-1],
                                                           K_leader.shape[-1])),
             VF.array(VF_T))
