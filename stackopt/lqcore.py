@@ -1255,7 +1255,7 @@ def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = No
 
 def _follower_gain(B_follower: FloatArray, R: FloatArray,
                    V: FloatArray) -> tuple[FloatArray, FloatArray]:
-    r""":math:`K^F_t = (R^F + B^{F\top} V B^F)^{-1} B^{F\top} V` and :math:`B^{F\top} V`, V = V^F_{t+1}."""
+    r""":math:`K = (R + B^\top V B)^{-1} B^\top V` and :math:`B^\top V`, for V = V^F_{t+1}."""
     BtV = _tB(B_follower, V)
     return _solve(R + _Xb(BtV, B_follower), BtV), BtV
 
