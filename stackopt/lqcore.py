@@ -124,6 +124,13 @@ def _mT(M: FloatArray) -> FloatArray:
     return np.swapaxes(M, -1, -2)
 
 
+def _mul(X: FloatArray, Y: FloatArray) -> FloatArray:
+    """``X Y``: np.dot for two single matrices (the same BLAS call, half the overhead)."""
+    if X.ndim == 2 and Y.ndim == 2:
+        return np.asarray(np.dot(X, Y))
+    return np.asarray(np.matmul(X, Y))
+
+
 def _at(M: FloatArray, t: int, time_varying: bool) -> FloatArray:
     """Step ``t`` of a per-step stack, or the time-invariant matrix itself."""
     return M[t] if time_varying else M
@@ -136,7 +143,7 @@ def _sparse_terms(B: FloatArray, X: FloatArray) -> bool:
 def _tB(B: FloatArray, X: FloatArray) -> FloatArray:
     """``B^T X`` for an (n, m) B and X (..., n, k)."""
     if not _sparse_terms(B, X):
-        return np.matmul(_mT(B), X)
+        return _mul(_mT(B), X)
     rows = []
     for c in range(B.shape[1]):
         acc = None
@@ -150,14 +157,14 @@ def _tB(B: FloatArray, X: FloatArray) -> FloatArray:
 def _Xb(X: FloatArray, B: FloatArray) -> FloatArray:
     """``X B`` for X (..., p, n) and an (n, m) B."""
     if not _sparse_terms(B, X):
-        return np.matmul(X, B)
+        return _mul(X, B)
     return _mT(_tB(B, _mT(X)))
 
 
 def _Bu(B: FloatArray, U: FloatArray) -> FloatArray:
     """``B U`` for an (n, m) B and U (..., m, k): only B's nonzero rows."""
     if not _sparse_terms(B, U):
-        return np.matmul(B, U)
+        return _mul(B, U)
     out = np.zeros(U.shape[:-2] + (B.shape[0], U.shape[-1]))
     for i in np.flatnonzero(np.any(B != 0, axis=1)):
         acc = None
@@ -171,7 +178,7 @@ def _Bu(B: FloatArray, U: FloatArray) -> FloatArray:
 def _mm(X: FloatArray, Y: FloatArray) -> FloatArray:
     """``X Y`` for X (..., p, m), Y (..., m, k); stacks with m <= 2 as m outer products."""
     if X.shape[-1] > 2 or (X.ndim <= 2 and Y.ndim <= 2):
-        return np.matmul(X, Y)
+        return _mul(X, Y)
     acc = X[..., :, 0:1] * Y[..., 0:1, :]
     for c in range(1, X.shape[-1]):
         acc = acc + X[..., :, c:c + 1] * Y[..., c:c + 1, :]
@@ -184,7 +191,7 @@ def _mm_fold(X: FloatArray, Y: FloatArray) -> FloatArray:
     One stacked product of (M p) x k items instead of M of p x k (Y (..., 1, k, l)).
     """
     if X.ndim < 4 or Y.ndim != X.ndim or Y.shape[-3] != 1 or X.shape[-3] == 1:
-        return np.matmul(X, Y)
+        return _mul(X, Y)
     lead = np.broadcast_shapes(X.shape[:-3], Y.shape[:-3])
     Xs = np.broadcast_to(X, lead + X.shape[-3:])
     M, p, k = X.shape[-3:]
@@ -582,9 +589,9 @@ def follower_riccati(A: FloatArray, B_follower: FloatArray, cost: Cost, T: int, 
         A_t, B_t = _at(A, t, time_varying), _at(B_follower, t, time_varying)
         BtP = _tB(B_t, P_next)
         M_t = cost.R + _Xb(BtP, B_t)
-        K_t = _solve(M_t, np.matmul(BtP, A_t))
+        K_t = _solve(M_t, _mul(BtP, A_t))
         Acl_t = A_t - _Bu(B_t, K_t)
-        P_next = P.put_sym(t, cost.Q + np.matmul(np.matmul(_mT(A_t), P_next), Acl_t))
+        P_next = P.put_sym(t, cost.Q + _mul(_mul(_mT(A_t), P_next), Acl_t))
         K[t], M[t], Acl[t] = K_t, M_t, Acl_t
     m, n = B_follower.shape[-1], P_T.shape[-1]
     return FollowerRiccati(P.array(P_T), K.array(empty=(0, m, n)), M.array(empty=(0, m, m)),
@@ -643,7 +650,7 @@ def follower_feedforward(riccati: FollowerRiccati, B_leader: FloatArray,
         if N_next is not None:
             Om = Om + (N_next if generator is None else _mm_fold(N_next, generator[t]))
         kappa[t] = _solve(riccati.M[t], _tB(_at(B_follower, t, time_varying), Om))
-        N_next = np.matmul(_mT(riccati.A_cl[t]), Om)
+        N_next = _mul(_mT(riccati.A_cl[t]), Om)
         if costates:
             N[t] = N_next
     n, m, k = riccati.P.shape[-1], B_follower.shape[-1], U.shape[-1]
@@ -700,8 +707,8 @@ def follower_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArr
     xs = [np.asarray(X0, dtype=float)]
     us: list[FloatArray] = []
     for t in range(T):
-        us.append(-np.matmul(ric.K[t], xs[t]) - kappa[t])
-        xs.append(np.matmul(_at(A, t, time_varying), xs[t])
+        us.append(-_mul(ric.K[t], xs[t]) - kappa[t])
+        xs.append(_mul(_at(A, t, time_varying), xs[t])
                   + _Bu(_at(B_leader, t, time_varying), U[t])
                   + _Bu(_at(B_follower, t, time_varying), us[t]))
     x = _stack(xs)
@@ -990,11 +997,16 @@ def olse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, lead
 
 
 class _Step(NamedTuple):
-    """How to get :math:`F_t` from :math:`P_{t+1}`: ``solve(P_next, t, out)`` writes it."""
+    """How to get :math:`F_t` from :math:`P_{t+1}`.
 
-    solve: Callable[[FloatArray, int, FloatArray], None]
+    A single game: ``Sc`` given, LAPACK ``gesv`` on :math:`(I + S_c P_{t+1})`,
+    inline in :func:`_sweep` (a call per step would cost 10% at n = 8).  A
+    stack: ``solve(P_next, t, out)`` writes :math:`F_t`.
+    """
+
+    solve: Callable[[FloatArray, int, FloatArray], None] | None
     shape: tuple[int, ...]      # of one step's F_t (batch axes included)
-    fortran: bool               # whether F_t is written in Fortran order
+    Sc: FloatArray | None = None
 
 
 def _gesv_step(Ac: FloatArray, Sc: FloatArray) -> _Step:
@@ -1002,20 +1014,10 @@ def _gesv_step(Ac: FloatArray, Sc: FloatArray) -> _Step:
 
     At n = 8, numpy.linalg.solve's overhead would double the cost of the
     2n x 2n solve.  Both operands are handed over in Fortran order so that
-    f2py copies nothing and the solution lands in ``out`` itself:
+    f2py copies nothing and the solution lands in :math:`F_t` itself:
     :math:`M^\top = P^\top S_c` is formed in C order (:math:`S_c` is symmetric).
     """
-    eye, AcF, MT = np.eye(Ac.shape[0]), np.asfortranarray(Ac), np.empty(Ac.shape)
-
-    def solve(P_next: FloatArray, t: int, out: FloatArray) -> None:
-        np.matmul(P_next.T, Sc, out=MT)
-        np.add(MT, eye, out=MT)
-        out[...] = AcF
-        *_, info = _gesv(MT.T, out, overwrite_a=1, overwrite_b=1)
-        if info != 0:  # exactly singular: the residual check sends olse_maps to the fallback
-            out[...] = np.nan
-
-    return _Step(solve, Ac.shape, True)
+    return _Step(None, Ac.shape, Sc)
 
 
 def _woodbury_step(Ac: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
@@ -1040,7 +1042,7 @@ def _woodbury_step(Ac: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
     step_lead = Ac.shape[1 if time_varying else 0:-2]
     shape = np.broadcast_shapes(step_lead + (d, d), lead + (d, d),
                                 G.shape[1 if time_varying else 0:-2] + (d, d))
-    return _Step(solve, shape, False)
+    return _Step(solve, shape)
 
 
 def _sweep(step: _Step, Ac: FloatArray, Qc: FloatArray, PT: FloatArray, T: int,
@@ -1056,21 +1058,39 @@ def _sweep(step: _Step, Ac: FloatArray, Qc: FloatArray, PT: FloatArray, T: int,
     # Without history two alternating slots hold P_{t+1} and P_t.
     P = np.empty((T + 1 if history else 2,) + shape)
     P[T if history else T % 2] = PT
-    F = np.empty((T,) + shape)
-    if step.fortran:
-        F = np.swapaxes(np.empty((T,) + shape), -1, -2)
+    Sc, solve = step.Sc, step.solve
+    if Sc is not None:
+        # F_t in Fortran order, preset to the right-hand side A_c: gesv solves in place.
+        raw = np.empty((T,) + shape)
+        raw[...] = np.ascontiguousarray(_mT(Ac))
+        F = np.swapaxes(raw, -1, -2)
+        eye, MT = np.eye(shape[-1]), np.empty(shape)
+    else:
+        F = np.empty((T,) + shape)
     buf = np.empty(shape)
-    matmul, add, solve = np.matmul, np.add, step.solve
+    # np.dot: the same BLAS gemm as np.matmul on single matrices, at half the call overhead.
+    matmul = np.dot if Sc is not None else np.matmul
+    add, gesv = np.add, _gesv
     n = shape[-1] // 2
     ell = _Steps(T) if lam_gain is not None else None
-    P_next = P[T if history else T % 2]
+    # Views made once: at n = 8 the per-step indexing is a visible share of the work.
+    Fs = list(F)
+    Ps = list(P) if history else [P[t % 2] for t in range(T + 1)]
+    AcTs = list(AcT) if time_varying else [AcT] * T
+    P_next = Ps[T]
     for t in range(T - 1, -1, -1):
-        Ft, Pt = F[t], P[t if history else t % 2]
-        solve(P_next, t, Ft)
+        Ft, Pt = Fs[t], Ps[t]
+        if Sc is not None:
+            matmul(P_next.T, Sc, out=MT)
+            add(MT, eye, out=MT)
+            if gesv(MT.T, Ft, 1, 1)[3] != 0:
+                Ft[...] = np.nan  # exactly singular: olse_maps' residual check falls back
+        elif solve is not None:
+            solve(P_next, t, Ft)
         matmul(P_next, Ft, out=buf)
         if ell is not None and lam_gain is not None:
             ell[t] = _tB(_at(lam_gain, t, time_varying), buf[..., :n, :])
-        matmul(AcT[t] if time_varying else AcT, buf, out=Pt)
+        matmul(AcTs[t], buf, out=Pt)
         add(Pt, Qc, out=Pt)
         P_next = Pt
     return OLSESweep(P if history else P[:1].copy(), F,
@@ -1081,9 +1101,9 @@ def _olse_states(F: FloatArray, Z0: FloatArray) -> FloatArray:
     """:math:`z_{t+1} = F_t z_t` from ``Z0`` (2n, k): the stack (T+1, 2n, k)."""
     z = np.empty((F.shape[0] + 1,) + Z0.shape)
     z[0] = Z0
-    zs, Fs, matmul = list(z), list(F), np.matmul
+    zs, Fs, dot = list(z), list(F), np.dot    # single matrices: np.dot's lower call overhead
     for t in range(len(Fs)):
-        matmul(Fs[t], zs[t], out=zs[t + 1])
+        dot(Fs[t], zs[t], out=zs[t + 1])
     return z
 
 
@@ -1270,7 +1290,7 @@ def _follower_value(Q: FloatArray, V: FloatArray, BtV: FloatArray, KF: FloatArra
     products fewer; :math:`V` is exactly symmetric, so :math:`V B^F = (B^{F\top} V)^\top`.
     """
     inner = V - _mm(_mT(BtV), KF)
-    return np.asarray(Q + np.matmul(np.ascontiguousarray(_mT(Acl)), _mm_fold(inner, Acl)))
+    return np.asarray(Q + _mul(np.ascontiguousarray(_mT(Acl)), _mm_fold(inner, Acl)))
 
 
 def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leader: Cost,
@@ -1280,28 +1300,19 @@ def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leade
 
     .. math::
 
-        K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1},\quad
-        E_t = I - B^F K^F_t, \\
-        K^L_t = (B^{L\top} E_t^\top V^L_{t+1} E_t B^L + R^L)^{-1}
-                 B^{L\top} E_t^\top V^L_{t+1} E_t A, \\
-        V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t,\quad
-        V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t,
+        K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1}, \quad
+        K^L_t = (W_t B^L + R^L)^{-1} W_t A, \quad
+        W_t = B^{L\top} E_t^\top V^L_{t+1} E_t,\ E_t = I - B^F K^F_t,
 
-    :math:`P_t = E_t (A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`,
-    both values re-symmetrized at every step.
+    with the value recursions of :func:`fse_gains`.  The (believed) follower's is formed as
+    :math:`V^F_t = Q^F + \bar A_t^\top (V^F_{t+1} - V^F_{t+1} B^F K^F_t) \bar A_t`,
+    :math:`\bar A_t = A - B^L K^L_t`, equal to the form there because
+    :math:`K^F_t` minimizes; both values are re-symmetrized at every step.
 
     Parameters
     ----------
-    A : ndarray, shape (..., n, n), or (T, ..., n, n) with ``time_varying``
-        State matrix.
-    B_leader, B_follower : ndarray, shapes (..., n, m_L) and (..., n, m_F), or per step
-        Input matrices.
-    leader, belief : QuadraticCost or Weights
-        The leader's cost and the follower model, possibly stacked.
-    T : int
-        Horizon.
-    time_varying : bool
-        Whether the dynamics carry a leading step axis.
+    A, B_leader, B_follower, leader, belief, T, time_varying
+        As in :func:`olse_sweep`.
     history : bool
         Whether to keep every value matrix; False keeps :math:`V_0` only
         (shape (1, ...)), sparing the memory when only the gains are needed.
@@ -1321,11 +1332,11 @@ def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leade
         KF_t, BtV = _follower_gain(BF, belief.R, VF_next)
         EB = BL - _Bu(BF, _Xb(KF_t, BL))                        # E_t B^L
         VE = VL_next - _mm(_Xb(VL_next, BF), KF_t)              # V^L_{t+1} E_t
-        W = np.matmul(_mT(EB), VE)
-        KL_t = _solve(_Xb(W, BL) + leader.R, np.matmul(W, A_t))
+        W = _mul(_mT(EB), VE)
+        KL_t = _solve(_Xb(W, BL) + leader.R, _mul(W, A_t))
         Acl = A_t - _Bu(BL, KL_t)
-        P = Acl - _Bu(BF, np.matmul(KF_t, Acl))                 # (I - B^F K^F_t) Acl
-        PVP = np.matmul(_mT(P), np.matmul(VL_next, P))
+        P = Acl - _Bu(BF, _mul(KF_t, Acl))                 # (I - B^F K^F_t) Acl
+        PVP = _mul(_mT(P), _mul(VL_next, P))
         VL_next = VL.put_sym(t, leader.Q + PVP + _mm(_mT(KL_t), _mm(leader.R, KL_t)))
         VF_next = VF.put_sym(t, _follower_value(belief.Q, VF_next, BtV, KF_t, Acl))
         KL[t], KF[t] = KL_t, KF_t
@@ -1344,7 +1355,8 @@ def follower_feedback_sweep(A: FloatArray, B_leader: FloatArray, B_follower: Flo
         K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1},\quad
         V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t,\quad V^F_T = Q^F_T,
 
-    :math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`.
+    :math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`,
+    the value formed in the equal minimized form of :func:`fse_sweep`.
 
     Parameters
     ----------
