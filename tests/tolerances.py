@@ -70,3 +70,11 @@ PIPELINE = {
     "appendix_state_abs": 5e-5,    # x_3 of App. B
     "fse_perturbation_rel": 1e-10,  # a perturbed FSE leader gain may not be cheaper than this
 }
+
+#: The LQ core (stackopt.lqcore) against itself and against stackopt.lqreference.
+LQCORE = {
+    "same_operations": 1e-14,     # time-varying / batched calls doing the very same operations
+    "batched_vs_single": 1e-9,    # stacks (Woodbury OLSE step) vs single games (gesv step)
+    "core_vs_reference": 1e-9,    # recursions vs the sparse TPBVP / KKT solves
+    "fb_vs_reference": 1e-8,      # FB recursions vs rollout values and least squares
+}
