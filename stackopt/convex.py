@@ -17,8 +17,16 @@ at every stage :math:`t = 0, \dots, T-1`:
 
     \underline u^i \le u^i_t \le \overline u^i, \qquad
     C_x x_t + C_u u^i_t \le d \ (\text{or} = d), \qquad
-    g^i(x_t, u^i_t, t) \le 0 \ (\text{convex}), \qquad
-    h^i(x_t, u^i_t, t) = 0 \ (\text{affine}).
+    g^i(x_t, u^i_t, t) \le 0, \qquad
+    h^i(x_t, u^i_t, t) = 0,
+
+and joint stage constraints :math:`g^i(x_t, u^L_t, u^F_t, t) \le 0`,
+:math:`h^i(\cdot) = 0` that see both controls of the stage (a leader's may
+involve the follower's response; a follower's are parametrized by the
+leader's control).  The follower's problem must be convex in its OWN
+decision for the given :math:`x_0` and leader plan: its cost and
+inequalities convex, its equalities affine in :math:`u^F` (the states it
+moves included); it need not be strictly convex.
 
 Constraints are stage constraints only: they hold at :math:`t = 0, \dots, T-1`
 on :math:`(x_t, u^i_t)`.  There is no terminal state constraint on :math:`x_T`
@@ -65,9 +73,12 @@ StageCost = Callable[[Any, Any, Any, int], Any]
 TerminalCost = Callable[[Any], Any]
 #: ``g(x_t, u_own_t, t) -> vector`` (``<= 0``) or ``h(...) -> vector`` (``== 0``).
 ConstraintFunction = Callable[[Any, Any, int], Any]
+#: ``g(x_t, u_leader_t, u_follower_t, t) -> vector``: a stage constraint seeing both controls.
+JointConstraintFunction = Callable[[Any, Any, Any, int], Any]
 
 ROLES = ("leader", "follower")
-_CONSTRAINT_ARGS = ("u_lower", "u_upper", "linear_constraints", "inequalities", "equalities")
+_CONSTRAINT_ARGS = ("u_lower", "u_upper", "linear_constraints", "inequalities", "equalities",
+                    "joint_inequalities", "joint_equalities")
 
 
 def _constraint_args(constraints: Any, name: str) -> dict[str, Any]:
@@ -231,8 +242,19 @@ class PlayerModel:
         ``g(x, u_own, t)`` returning a vector; the constraint is ``g <= 0``,
         and ``g`` must be convex (for a follower).
     equalities : callable, optional
-        ``h(x, u_own, t)`` returning a vector; the constraint is ``h == 0``,
-        and ``h`` must be affine (checked by the casadi backend).
+        ``h(x, u_own, t)`` returning a vector; the constraint is ``h == 0``.
+        A follower's ``h`` must be affine in its own controls for the fixed
+        initial state and leader plan (checked by the casadi backend): it may
+        be nonlinear in the leader's control and in the states the follower
+        cannot move.
+    joint_inequalities, joint_equalities : callable, optional
+        ``g(x, u_leader, u_follower, t)``: stage constraints that see BOTH
+        controls of stage ``t`` (``<= 0`` and ``== 0``).  A leader's may
+        involve the follower's response at the same stage (they are imposed
+        on the play the leader anticipates and checked on the realized one);
+        a follower's are parametrized by the leader's control, with the same
+        convexity (inequalities) and affinity (equalities) requirement in the
+        follower's own controls as ``inequalities`` and ``equalities``.
     quadratic : QuadraticCost, optional
         Set when the cost is EXACTLY :math:`x^\top Q x + u^\top R u` of the own
         control (terminal :math:`x^\top Q_T x`).  Backends then use its matrices
@@ -266,6 +288,8 @@ class PlayerModel:
     equalities: ConstraintFunction | None = None
     quadratic: QuadraticCost | None = None
     role: str | None = None
+    joint_inequalities: JointConstraintFunction | None = None
+    joint_equalities: JointConstraintFunction | None = None
 
     def __post_init__(self) -> None:
         if self.role is not None and (not isinstance(self.role, str) or self.role not in ROLES):
@@ -276,7 +300,7 @@ class PlayerModel:
             if not callable(getattr(self, attr)):
                 kind = type(getattr(self, attr)).__name__
                 raise GameError(f"{who}{attr} must be callable, got {kind}")
-        for attr in ("inequalities", "equalities"):
+        for attr in ("inequalities", "equalities", "joint_inequalities", "joint_equalities"):
             fn = getattr(self, attr)
             if fn is not None and not callable(fn):
                 raise GameError(f"{who}{attr} must be callable or None, got {type(fn).__name__}")
@@ -343,7 +367,9 @@ class PlayerModel:
         """The constraint fields, as keyword arguments for the constructor."""
         return {"u_lower": self.u_lower, "u_upper": self.u_upper,
                 "linear_constraints": self.linear_constraints,
-                "inequalities": self.inequalities, "equalities": self.equalities}
+                "inequalities": self.inequalities, "equalities": self.equalities,
+                "joint_inequalities": self.joint_inequalities,
+                "joint_equalities": self.joint_equalities}
 
     # -- structure -----------------------------------------------------------
 
@@ -365,12 +391,14 @@ class PlayerModel:
     def has_inequalities(self) -> bool:
         """Whether the model has any inequality (finite bound, inequality row, callable ``g``)."""
         return (self.has_bounds or self.inequalities is not None
+                or self.joint_inequalities is not None
                 or any(not c.equality for c in self.linear_constraints))
 
     @property
     def has_equalities(self) -> bool:
         """Whether the model has any equality constraint."""
-        return self.equalities is not None or any(c.equality for c in self.linear_constraints)
+        return (self.equalities is not None or self.joint_equalities is not None
+                or any(c.equality for c in self.linear_constraints))
 
     @property
     def has_constraints(self) -> bool:
@@ -385,7 +413,8 @@ class PlayerModel:
     @property
     def has_only_linear_constraints(self) -> bool:
         """Whether every constraint is a bound or a :class:`LinearConstraint` (no callables)."""
-        return self.inequalities is None and self.equalities is None
+        return all(fn is None for fn in (self.inequalities, self.equalities,
+                                         self.joint_inequalities, self.joint_equalities))
 
     def validate(self, name: str, n: int, m: int, role: str | None = None) -> None:
         """Check shapes against the game (state ``n``, own control ``m``) and the role.
@@ -460,7 +489,9 @@ class PlayerModel:
             total += self.terminal_value(xa[T])
         return float(total)
 
-    def violation(self, x: FloatArray, u_own: FloatArray, time_offset: int = 0) -> float:
+    def violation(self, x: FloatArray, u_own: FloatArray, time_offset: int = 0, *,
+                  u_leader: FloatArray | None = None,
+                  u_follower: FloatArray | None = None) -> float:
         """Largest constraint violation over the stages (0 when feasible).
 
         Parameters
@@ -471,6 +502,9 @@ class PlayerModel:
             The player's own controls.
         time_offset : int
             Added to the stage index passed to the constraint functions.
+        u_leader, u_follower : ndarray, optional
+            Both players' controls, needed by ``joint_inequalities`` and
+            ``joint_equalities`` (a GameError when those exist and these are missing).
         """
         T, m = u_own.shape
         worst = max(float(np.max(self.lower(m) - u_own, initial=0.0)),
@@ -478,18 +512,30 @@ class PlayerModel:
         for con in self.linear_constraints:
             r = con.residual(x, u_own)
             worst = max(worst, float(np.max(np.abs(r) if con.equality else r, initial=0.0)))
-        if self.inequalities is None and self.equalities is None:
+        joint = self.joint_inequalities is not None or self.joint_equalities is not None
+        if self.inequalities is None and self.equalities is None and not joint:
             return worst
+        if joint and (u_leader is None or u_follower is None):
+            raise GameError("the violation of joint constraints needs u_leader and u_follower")
         import casadi as ca  # callables are written in CasADi
+
+        def worst_of(fn: Any, args: tuple[Any, ...], equality: bool) -> float:
+            v = np.asarray(ca.DM(fn(*args)), dtype=float).ravel()
+            return float(np.max(np.abs(v) if equality else v, initial=0.0))
 
         for t in range(T):
             args = (ca.DM(x[t]), ca.DM(u_own[t]), t + time_offset)
             if self.inequalities is not None:
-                g = np.asarray(ca.DM(self.inequalities(*args))).ravel()
-                worst = max(worst, float(np.max(g, initial=0.0)))
+                worst = max(worst, worst_of(self.inequalities, args, False))
             if self.equalities is not None:
-                h = np.asarray(ca.DM(self.equalities(*args))).ravel()
-                worst = max(worst, float(np.max(np.abs(h), initial=0.0)))
+                worst = max(worst, worst_of(self.equalities, args, True))
+            if joint:
+                assert u_leader is not None and u_follower is not None
+                both = (ca.DM(x[t]), ca.DM(u_leader[t]), ca.DM(u_follower[t]), t + time_offset)
+                if self.joint_inequalities is not None:
+                    worst = max(worst, worst_of(self.joint_inequalities, both, False))
+                if self.joint_equalities is not None:
+                    worst = max(worst, worst_of(self.joint_equalities, both, True))
         return worst
 
 

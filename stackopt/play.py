@@ -510,15 +510,18 @@ Responder = Callable[[FloatArray, FloatArray, "FloatArray | None"],
                      tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]]
 
 
-def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0) -> float:
+def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0, *,
+              u_leader: FloatArray | None = None, u_follower: FloatArray | None = None) -> float:
     r"""A player's constraint violation relative to :math:`\max(1, |x|, |u|)`.
 
     Constraints are in the user's units, so their violation is measured
     against the size of the play with a floor of 1 (an absolute violation for
-    plays of size below 1).
+    plays of size below 1).  ``u_leader`` and ``u_follower`` (the whole play)
+    are needed by a model with joint constraints.
     """
     scale = max(1.0, float(np.max(np.abs(x))), float(np.max(np.abs(u_own), initial=0.0)))
-    return float(model.violation(x, u_own, time_offset)) / scale
+    return float(model.violation(x, u_own, time_offset, u_leader=u_leader,
+                                 u_follower=u_follower)) / scale
 
 
 def lq_reducible(game: Any, belief: Any) -> bool:
@@ -606,21 +609,24 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
                 Ja = float(game.follower_cost(xa, uL, ua))
                 Jr = float(game.follower_cost(x, uL, uF))
                 gap = (Ja - Jr) / max(abs(Ja), abs(Jr), tol)
-                if violation(truth, xa, ua, game.time_offset) <= tol and gap <= tol:
+                if violation(truth, xa, ua, game.time_offset, u_leader=uL,
+                             u_follower=ua) <= tol and gap <= tol:
                     if relative(ua - uF, ua, uF) > np.sqrt(tol):
                         unique = False
                     x, uF = xa, ua
                     residuals["follower_optimality_gap"] = max(gap, 0.0)
         xa = strategy.x if strategy.x is not None else x
-        residuals["leader_feasibility"] = violation(game.leader, xa, uL, game.time_offset)
-        if xa is not x:
-            # The plan can hold on the anticipated states and fail on the real ones when
+        ua = strategy.u_follower if strategy.u_follower is not None else uF
+        residuals["leader_feasibility"] = violation(game.leader, xa, uL, game.time_offset,
+                                                    u_leader=uL, u_follower=ua)
+        if xa is not x or ua is not uF:
+            # The plan can hold on the anticipated play and fail on the real one when
             # the belief is wrong: a real outcome of the game, not a failed solve.
-            residuals["leader_realized_feasibility"] = violation(game.leader, x, uL,
-                                                                 game.time_offset)
+            residuals["leader_realized_feasibility"] = violation(
+                game.leader, x, uL, game.time_offset, u_leader=uL, u_follower=uF)
         residuals["follower_feasibility"] = max(
             residuals.get("follower_feasibility", 0.0),
-            violation(truth, x, uF, game.time_offset))
+            violation(truth, x, uF, game.time_offset, u_leader=uL, u_follower=uF))
         residuals["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower,
                                                   x, uL, uF)
     return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, follower_unique=unique)

@@ -424,7 +424,7 @@ class RealizedCostSensitivity:
     def _response(self, game: ConvexGame, uL: FloatArray, x_start: FloatArray,
                   want: bool) -> tuple[FloatArray, Status, _Solved | None]:
         """The TRUE follower's response to the whole plan ``uL`` (the backend's own NLP)."""
-        from .backends.casadi_kkt import _check_hessians, _param_values, map_status
+        from .backends.casadi_kkt import _param_values, map_status
 
         follower = game.follower
         prob, _ = self.backend.response_problem(game, follower, self.check_convexity,
@@ -435,9 +435,8 @@ class RealizedCostSensitivity:
         status = map_status(str(prob.solver.stats().get("return_status", "unknown")))
         w = np.asarray(sol["x"]).ravel()
         lam_g = np.asarray(sol["lam_g"]).ravel()
-        if status.ok and prob.hessians is not None:
-            _check_hessians(prob.hessians(w, pval, lam_g), prob.u_blocks, "follower",
-                            game.time_offset)
+        if status.ok:
+            prob.check_convexity(w, pval)
         uF = prob.layout.unpack(w)["UF"]
         if not status.ok or not want:
             return uF, status, None

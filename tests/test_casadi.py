@@ -281,9 +281,16 @@ def _general(stage: Callable[..., Any], terminal: Callable[..., Any] = ca.sumsqr
     ("follower", _general(lambda x, uL, uF, t: x @ np.ones((3, 3)) @ x),
      "follower.stage_cost failed on CasADi symbols"),
     ("follower", _general(lambda x, uL, uF, t: -ca.sumsqr(x) + ca.sumsqr(uF)),
-     r"follower is not convex: the Hessian of its Lagrangian .* \(stage t=1\)"),
-    ("follower", _general(lambda x, uL, uF, t: ca.sumsqr(x) + uF[0]),
-     "follower is not strictly convex in u_follower"),
+     r"follower.stage_cost is not convex in the follower's own controls at a sampled play"),
+    ("follower", _general(lambda x, uL, uF, t: -ca.cos(3 * uF[0]) + 0.5 * uF[0]
+                          + 0.02 * uF[0] ** 2 + ca.sumsqr(x)),
+     r"follower.stage_cost is not convex .* eigenvalue"),
+    ("follower", _general(lambda x, uL, uF, t: ca.sumsqr(uF),
+                          inequalities=lambda x, u, t: 1 - u[0] ** 2),
+     r"follower.inequalities \(stage t=0, row 0\) is not convex in the follower's own"),
+    ("follower", _general(lambda x, uL, uF, t: ca.sumsqr(uF),
+                          equalities=lambda x, u, t: x[0] * x[1] + u[0]),
+     r"follower.equalities \(stage t=1, row 0\) is not affine in the follower's own"),
     ("follower", _general(lambda x, uL, uF, t: ca.sumsqr(uF),
                           equalities=lambda x, u, t: u[0] ** 2 - 0.1),
      r"follower.equalities \(stage t=0\) must be affine"),
@@ -302,8 +309,9 @@ def test_bad_games_raise_naming_the_culprit(role: str, model: PlayerModel, match
 def test_nonconvex_belief_is_named_and_opt_out_solves() -> None:
     lq, _, x0 = random_game(1, 2, 1, 1, 5, 1.1)
     game = ConvexGame.from_lq(lq)
-    concave = _general(lambda x, uL, uF, t: -ca.sumsqr(x) + 10 * ca.sumsqr(uF))
-    with pytest.raises(so.GameError, match="belief is not convex"):
+    # Convex in the state it moves but not in its own control: the check is in u_follower.
+    concave = _general(lambda x, uL, uF, t: ca.sumsqr(x) - ca.cos(3 * uF[0]) + 0.02 * uF[0] ** 2)
+    with pytest.raises(so.GameError, match="belief.stage_cost is not convex"):
         so.solve(game, x0, backend="casadi", belief=concave)
     res = so.solve(game, x0, backend="casadi", belief=concave, check_convexity=False)
     assert res.status.ok  # the true (quadratic) follower still best-responds

@@ -37,13 +37,18 @@ the backend returns the leader's plan with the leader NLP's KKT residuals
 casadi (a misspelled IPOPT option, say) are re-raised as
 :class:`~stackopt.BackendError`.
 
-The KKT conditions characterize the follower's best response only when its
-problem is convex.  The check is exact for a quadratic follower with affine
-constraints (:math:`Q^F, Q^F_T \succeq 0`, :math:`R^F \succ 0`: Assumption 1
-of the paper, validated with the model); otherwise the Hessian of the
-follower's Lagrangian in each stage's :math:`(x_t, u^F_t)` is checked at the
-solution (PSD, and PD in :math:`u^F_t`).  A non-convex follower raises
-:class:`~stackopt.GameError` unless ``check_convexity=False``.
+The KKT conditions characterize the follower's best response exactly when
+its problem is convex in its OWN decision :math:`u^F` (for the given
+:math:`x_0` and leader plan; strict convexity is not needed: an LP follower's
+KKT conditions are necessary and sufficient too, and a non-unique response
+follows the optimistic convention of :mod:`stackopt.play`).  The check is
+exact for a quadratic follower with affine constraints (:math:`Q^F, Q^F_T
+\succeq 0`, :math:`R^F \succ 0`: Assumption 1 of the paper, validated with
+the model); otherwise the Hessians of its cost and nonlinear constraint rows,
+composed with the affine map from :math:`u^F` to the states, are checked at
+the solution and at seeded points around it (:class:`_Convexity`).  A
+non-convex follower raises :class:`~stackopt.GameError` naming the function
+and the point, unless ``check_convexity=False``.
 
 Caching.  The NLP (and the IPOPT instance) is built once per game structure
 (dynamics, horizon, the leader, the belief's constraint pattern) and re-solved
@@ -63,7 +68,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -118,8 +123,11 @@ DEFAULT_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8)
 IPOPT_DEFAULTS: dict[str, Any] = {"print_level": 0, "sb": "yes", "tol": 1e-12,
                                   "max_iter": 1000, "bound_relax_factor": 0.0}
 
-#: Relative tolerance of the Lagrangian-Hessian convexity check.
+#: Relative tolerance of the convexity check (:class:`_Convexity`).
 CONVEXITY_RTOL = 1e-8
+
+#: Seeded points around the first solution where the follower's convexity is checked.
+CONVEXITY_SAMPLES = 16
 
 _CACHE_SIZE = 32
 
@@ -194,29 +202,52 @@ def _param_values(model: PlayerModel, parametric: bool) -> FloatArray:
 
 
 def _stage_constraints(ca: Any, model: PlayerModel, name: str, x: Any, u: Any, t: int,
-                       n: int, m: int, *, bounds: bool) -> tuple[Any, Any]:
-    """Stacked ``g <= 0`` and ``h == 0`` of one stage (bounds as rows iff ``bounds``)."""
+                       n: int, m: int, *, bounds: bool, u_leader: Any = None,
+                       u_follower: Any = None, affine_in: Any = None
+                       ) -> tuple[Any, Any, list[str], list[str]]:
+    """Stacked ``g <= 0`` and ``h == 0`` of one stage, and the function each row comes from.
+
+    Bounds are rows iff ``bounds``; joint constraints see ``u_leader`` and
+    ``u_follower``.  With ``affine_in`` (a follower's own control of the
+    stage), an equality must be affine in it (its affinity along the states
+    the follower moves is checked numerically with the convexity).
+    """
     g: list[Any] = []
     h: list[Any] = []
+    g_src: list[str] = []
+    h_src: list[str] = []
+
+    def add(rows: Any, equality: bool, source: str) -> None:
+        (h if equality else g).append(rows)
+        (h_src if equality else g_src).extend([source] * int(rows.numel()))
+
     if bounds:
         lo, hi = model.lower(m), model.upper(m)
         for i in np.flatnonzero(np.isfinite(hi)):
-            g.append(u[int(i)] - hi[i])
+            add(u[int(i)] - hi[i], False, f"{name}.u_upper")
         for i in np.flatnonzero(np.isfinite(lo)):
-            g.append(lo[i] - u[int(i)])
-    for con in model.linear_constraints:
+            add(lo[i] - u[int(i)], False, f"{name}.u_lower")
+    for k, con in enumerate(model.linear_constraints):
         rows = ca.mtimes(con.state_matrix(n), x) + ca.mtimes(con.C_u, u) - con.d
-        (h if con.equality else g).append(rows)
-    if model.inequalities is not None:
-        g.append(_column(ca, _call(model.inequalities, f"{name}.inequalities", x, u, t),
-                         f"{name}.inequalities (stage t={t})"))
-    if model.equalities is not None:
-        what = f"{name}.equalities (stage t={t})"
-        hh = _column(ca, _call(model.equalities, f"{name}.equalities", x, u, t), what)
-        if hh.numel() and not ca.is_linear(hh, ca.vertcat(x, u)):
-            raise GameError(f"{what} must be affine in (x, u) for the KKT substitution")
-        h.append(hh)
-    return (ca.vertcat(*g) if g else ca.SX(0, 1)), (ca.vertcat(*h) if h else ca.SX(0, 1))
+        add(rows, con.equality, f"{name}.linear_constraints[{k}]")
+    own_args = (x, u, t)
+    joint_args = (x, u_leader, u_follower, t)
+    for attr, args, equality in (("inequalities", own_args, False),
+                                 ("equalities", own_args, True),
+                                 ("joint_inequalities", joint_args, False),
+                                 ("joint_equalities", joint_args, True)):
+        fn = getattr(model, attr)
+        if fn is None:
+            continue
+        what = f"{name}.{attr} (stage t={t})"
+        rows = _column(ca, _call(fn, f"{name}.{attr}", *args), what)
+        if equality and affine_in is not None and rows.numel() \
+                and not ca.is_linear(rows, affine_in):
+            raise GameError(f"{what} must be affine in the follower's own control for the "
+                            f"KKT substitution")
+        add(rows, equality, f"{name}.{attr}")
+    return ((ca.vertcat(*g) if g else ca.SX(0, 1)), (ca.vertcat(*h) if h else ca.SX(0, 1)),
+            g_src, h_src)
 
 
 def _stack_stages(ca: Any, stages: Sequence[Any], what: str) -> tuple[Any, int]:
@@ -241,8 +272,7 @@ class _FollowerSystem:
     NU: Any  # (nh, T)
     grad: Any  # gradient of the Lagrangian in [vec(UF); vec(X)]
     dyn: Any  # (n, T): A x_t + B^L u^L_t + B^F u^F_t - x_{t+1}
-    hessians: list[Any] = field(default_factory=list)  # per-stage Lagrangian Hessians
-    u_blocks: list[tuple[int, int]] = field(default_factory=list)  # u^F rows in each block
+    convexity: _Convexity | None = None
 
     @property
     def ng(self) -> int:
@@ -302,9 +332,12 @@ def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
     xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params
     cost = _player_cost(ca, game, model, name, xs, UL, UF, params, "follower")
     gs, hs = [], []
+    g_src: list[str] = []
+    h_src: list[str] = []
     for t in range(T):
-        g_t, h_t = _stage_constraints(ca, model, name, xs[t], UF[:, t], t + game.time_offset,
-                                      n, mF, bounds=True)
+        g_t, h_t, g_src, h_src = _stage_constraints(
+            ca, model, name, xs[t], UF[:, t], t + game.time_offset, n, mF, bounds=True,
+            u_leader=UL[:, t], u_follower=UF[:, t], affine_in=UF[:, t])
         gs.append(g_t)
         hs.append(h_t)
     g, ng = _stack_stages(ca, gs, f"{name}.inequalities")
@@ -323,18 +356,147 @@ def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
     grad = ca.gradient(lag, ca.vertcat(ca.vec(UF), ca.vec(X)))
     system = _FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn)
     if hessians:
-        # The Lagrangian is separable in the stage blocks (x_t, u^F_t) (dynamics are
-        # affine), so its Hessian in (u^F, x) is block diagonal: check block by block.
-        for t in range(T + 1):
-            if t < T:
-                blk = UF[:, t] if t == 0 else ca.vertcat(xs[t], UF[:, t])
-                u_rows = (0, mF) if t == 0 else (n, n + mF)
-            else:
-                blk, u_rows = xs[T], (0, 0)
-            part = ca.hessian(lag, blk)[0]
-            system.hessians.append(part)
-            system.u_blocks.append(u_rows)
+        system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src)
     return system
+
+
+class _Convexity:
+    r"""The follower's convexity in its OWN decision, for a fixed :math:`x_0` and leader plan.
+
+    The follower chooses :math:`u^F = (u^F_0, \dots, u^F_{T-1})`; the states
+    follow affinely, :math:`x_t = \bar x_t + S_t u^F`, so each stage function
+    :math:`f(x_t, u^F_t)` is a function of :math:`u^F` through the linear map
+    :math:`M_t = [S_t; E_t]` and its Hessian in :math:`u^F` is
+    :math:`M_t^\top \nabla^2 f\, M_t`.  The check: the cost's Hessian
+    :math:`\sum_t M_t^\top \nabla^2 \ell_t M_t + S_T^\top \nabla^2 \phi S_T`
+    is PSD, every nonlinear inequality row is convex and every equality row
+    affine on the range of its :math:`M_t`; a not strictly convex follower
+    (an LP, a cost flat in some direction) passes.  State terms the follower
+    cannot move (outside the range of :math:`S_t`) may be anything, and so may
+    the dependence on the leader's control.  The Hessians are evaluated at the
+    solution and at :data:`CONVEXITY_SAMPLES` seeded points around it (within
+    the bounds where both are finite), since convexity is a property of the
+    functions, not of one point.
+    """
+
+    def __init__(self, ca: Any, game: ConvexGame, model: PlayerModel, name: str,
+                 sym: _Symbols, cost: Any, g: Any, h: Any, g_src: list[str],
+                 h_src: list[str]) -> None:
+        T, n, mF = game.horizon, game.n, game.m_follower
+        xs, UF = sym.xs, sym.UF
+        self.name, self.time_offset = name, game.time_offset
+        self.lower = (np.tile(game.leader.lower(game.m_leader), (T, 1)),
+                      np.tile(model.lower(mF), (T, 1)))
+        self.upper = (np.tile(game.leader.upper(game.m_leader), (T, 1)),
+                      np.tile(model.upper(mF), (T, 1)))
+        blocks = [ca.vertcat(xs[t], UF[:, t]) for t in range(T)] + [xs[T]]
+        # S_t = d x_t / d u^F (x_0 and the leader's plan fixed); M_t maps u^F to block t.
+        S = np.zeros((n, T * mF))
+        self.maps: list[FloatArray] = []
+        for t in range(T):
+            E = np.zeros((mF, T * mF))
+            E[:, t * mF:(t + 1) * mF] = np.eye(mF)
+            self.maps.append(np.vstack([S, E]))
+            S = game.A_at(t) @ S + game.B_follower_at(t) @ E
+        self.maps.append(S)
+        outputs = [ca.densify(ca.hessian(cost, blk)[0]) for blk in blocks]
+        self.rows: list[tuple[str, int, int, bool]] = []  # (function, stage, row, equality)
+        for mat, src, equality in ((g, g_src, False), (h, h_src, True)):
+            for t in range(T):
+                for i in range(int(mat.size1())):
+                    if not ca.is_linear(mat[i, t], blocks[t]):
+                        outputs.append(ca.densify(ca.hessian(mat[i, t], blocks[t])[0]))
+                        self.rows.append((src[i], t, i, equality))
+        self.ranges = [_range_basis(M) for M in self.maps]
+        self.fn = ca.Function("follower_convexity", [sym.x0, ca.vec(sym.X), ca.vec(sym.UL),
+                                                     ca.vec(UF), sym.params.vector(ca)],
+                              outputs)
+        self.sampled = False
+
+    def check(self, x0: FloatArray, X: FloatArray, UL: FloatArray, UF: FloatArray,
+              params: FloatArray, samples: int | None = None) -> None:
+        """Raise a GameError naming the function and the point where convexity fails.
+
+        ``X``, ``UL``, ``UF`` are the solution, (T, .) arrays.  The first check of a
+        built problem samples around it; later ones check the solution only.
+        """
+        count = (0 if self.sampled else CONVEXITY_SAMPLES) if samples is None else samples
+        self.sampled = True
+        rng = np.random.default_rng(0)
+        points = [(X, UL, UF)]
+        for _ in range(count):
+            points.append((X + _spread(X) * rng.standard_normal(X.shape),
+                           _sample(rng, UL, self.lower[0], self.upper[0]),
+                           _sample(rng, UF, self.lower[1], self.upper[1])))
+        for Xk, ULk, UFk in points:
+            values = [np.asarray(v, dtype=float) for v in
+                      self.fn(x0, Xk.ravel(), ULk.ravel(), UFk.ravel(), params)]
+            T = len(self.maps) - 1
+            H = sum(M.T @ Hb @ M for M, Hb in zip(self.maps, values[:T + 1]))
+            lam = _min_eig(H)
+            if lam < -CONVEXITY_RTOL * max(1.0, float(np.max(np.abs(H), initial=0.0))):
+                raise GameError(
+                    f"{self.name}.stage_cost is not convex in the follower's own controls "
+                    f"{_where(ULk, UFk)}: the Hessian of its cost in u_follower has eigenvalue "
+                    f"{lam:.3g} < 0; the KKT substitution would be wrong (pass "
+                    f"check_convexity=False to skip this check)")
+            for (src, t, i, equality), Hr in zip(self.rows, values[T + 1:]):
+                B = self.ranges[t]
+                R = B.T @ (0.5 * (Hr + Hr.T)) @ B
+                scale = max(1.0, float(np.max(np.abs(Hr), initial=0.0)))
+                if equality and float(np.max(np.abs(R), initial=0.0)) > CONVEXITY_RTOL * scale:
+                    raise GameError(
+                        f"{src} (stage t={t + self.time_offset}, row {i}) is not affine in "
+                        f"the follower's own controls {_where(ULk, UFk)}: the KKT "
+                        f"substitution needs affine follower equalities")
+                lam = _min_eig(R)
+                if not equality and lam < -CONVEXITY_RTOL * scale:
+                    raise GameError(
+                        f"{src} (stage t={t + self.time_offset}, row {i}) is not convex in "
+                        f"the follower's own controls {_where(ULk, UFk)}: its Hessian has "
+                        f"eigenvalue {lam:.3g} < 0; the KKT substitution would be wrong (pass "
+                        f"check_convexity=False to skip this check)")
+
+
+def _range_basis(M: FloatArray) -> FloatArray:
+    """An orthonormal basis of the column space of ``M``."""
+    if M.size == 0:
+        return np.zeros((M.shape[0], 0))
+    U, sv, _ = np.linalg.svd(M, full_matrices=False)
+    keep = sv > 1e-12 * max(1.0, float(sv[0]) if sv.size else 0.0)
+    return np.asarray(U[:, keep])
+
+
+def _min_eig(H: Any) -> float:
+    Hn = np.asarray(H, dtype=float)
+    if Hn.size == 0:
+        return 0.0
+    return float(np.linalg.eigvalsh(0.5 * (Hn + Hn.T))[0])
+
+
+def _spread(values: FloatArray) -> float:
+    """The half-width of the sampling box around a solution: its size, at least 1."""
+    return max(1.0, float(np.max(np.abs(values), initial=0.0)))
+
+
+def _sample(rng: np.random.Generator, center: FloatArray, lower: FloatArray,
+            upper: FloatArray) -> FloatArray:
+    """Uniform in the bounds where both are finite, around ``center`` (clipped) elsewhere."""
+    boxed = np.isfinite(lower) & np.isfinite(upper)
+    wide = np.clip(center + _spread(center) * rng.standard_normal(center.shape), lower, upper)
+    u = rng.random(center.shape)
+    lo, hi = np.where(boxed, lower, 0.0), np.where(boxed, upper, 0.0)
+    return np.where(boxed, lo + (hi - lo) * u, wide)
+
+
+def _where(UL: FloatArray, UF: FloatArray) -> str:
+    """A sampled point, short: the stage-0 controls (all of them for a one-stage problem)."""
+    fmt = {"float_kind": lambda v: f"{v:.4g}"}
+    if UL.shape[0] == 1:
+        return (f"at u_leader = {np.array2string(UL[0], formatter=fmt)}, u_follower = "
+                f"{np.array2string(UF[0], formatter=fmt)}")
+    return (f"at a sampled play with u_leader_0 = {np.array2string(UL[0], formatter=fmt)}, "
+            f"u_follower_0 = {np.array2string(UF[0], formatter=fmt)}")
 
 
 # --------------------------------------------------------------------------
@@ -416,8 +578,9 @@ class _LeaderProblem:
         leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
         gl, hl = [], []
         for t in range(T):
-            g_t, h_t = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
-                                          t + game.time_offset, n, mL, bounds=False)
+            g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
+                                                t + game.time_offset, n, mL, bounds=False,
+                                                u_leader=UL[:, t], u_follower=UF[:, t])
             gl.append(g_t)
             hl.append(h_t)
         GL, self.ngl = _stack_stages(ca, gl, "leader.inequalities")
@@ -449,9 +612,7 @@ class _LeaderProblem:
         self.lagrangian = ca.Function(
             "leader_lagrangian", [w, p, lam_g, lam_x],
             [ca.gradient(leader_cost, w), ca.mtimes(ca.jacobian(g_all, w).T, lam_g), lam_x])
-        self.hessians = (ca.Function("follower_hessians", [w, p], fs.hessians)
-                         if check_hessian else None)
-        self.u_blocks = fs.u_blocks
+        self.convexity = fs.convexity
         # Variable bounds: multipliers of inequalities >= 0, leader control bounds.
         sl = self.layout.slices()
         self.lbx = np.full(self.layout.total, -np.inf)
@@ -464,7 +625,14 @@ class _LeaderProblem:
         for key in ("g", "gl"):
             self.lbg[self.gslices[key]] = -np.inf
         self.ubg[self.gslices["comp"]] = np.inf  # lbg of comp is -eps, set per solve
+        self.n = n
         self.build_time = time.perf_counter() - start
+
+    def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
+        """Check the belief's convexity around the solution ``w`` (no-op when exact)."""
+        if self.convexity is not None:
+            b = self.layout.unpack(w)
+            self.convexity.check(pval[:self.n], b["X"], b["UL"], b["UF"], pval[self.n:])
 
 
 class _ResponseProblem:
@@ -500,13 +668,21 @@ class _ResponseProblem:
         mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
         self.kkt = ca.Function("follower_kkt", [w, p, mult], [fs.grad, ca.vec(fs.g),
                                                                ca.vec(fs.h)])
-        self.hessians = (ca.Function("follower_hessians", [w, p, mult], fs.hessians)
-                         if check_hessian else None)
-        self.u_blocks = fs.u_blocks
+        self.convexity = fs.convexity
         self.lbg = np.concatenate([np.zeros(self.nd), np.full(self.ng * T, -np.inf),
                                    np.zeros(self.nh * T)])
         self.ubg = np.zeros(self.lbg.size)
+        self.n, self.mL = n, game.m_leader
         self.build_time = time.perf_counter() - start
+
+    def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
+        """Check the follower's convexity around the solution ``w`` (no-op when exact)."""
+        if self.convexity is not None:
+            b = self.layout.unpack(w)
+            T = b["UF"].shape[0]
+            k = self.n + T * self.mL
+            self.convexity.check(pval[:self.n], b["X"], pval[self.n:k].reshape(T, self.mL),
+                                 b["UF"], pval[k:])
 
 
 def _array_key(a: FloatArray | None) -> tuple[Any, ...]:
@@ -519,8 +695,8 @@ def _model_key(model: PlayerModel, parametric: bool) -> tuple[Any, ...]:
     """What the built NLP depends on: the constraint pattern and (unless parametric) the cost."""
     cons = tuple((_array_key(c.C_u), _array_key(c.d), _array_key(c.C_x), c.equality)
                  for c in model.linear_constraints)
-    callables = (id(model.inequalities) if model.inequalities is not None else None,
-                 id(model.equalities) if model.equalities is not None else None)
+    callables = tuple(None if fn is None else id(fn) for fn in (
+        model.inequalities, model.equalities, model.joint_inequalities, model.joint_equalities))
     if model.quadratic is not None:
         cost: tuple[Any, ...] = ("quadratic", model.role)
         if not parametric:
@@ -548,32 +724,7 @@ def _options_key(options: dict[str, Any]) -> tuple[Any, ...]:
 
 def _exact_convexity(model: PlayerModel) -> bool:
     """Quadratic cost with affine constraints: convexity was checked exactly on the data."""
-    return model.quadratic is not None and model.inequalities is None
-
-
-def _check_hessians(blocks: Sequence[Any], u_blocks: Sequence[tuple[int, int]],
-                    name: str, time_offset: int) -> None:
-    """Raise unless every stage Hessian is PSD and PD in the follower's control."""
-    for t, (H, (a, b)) in enumerate(zip(blocks, u_blocks)):
-        Hn = np.asarray(H, dtype=float)
-        if Hn.size == 0:
-            continue
-        Hn = 0.5 * (Hn + Hn.T)
-        scale = max(1.0, float(np.max(np.abs(Hn))))
-        lam = float(np.linalg.eigvalsh(Hn)[0])
-        stage = "terminal" if t == len(blocks) - 1 else f"stage t={t + time_offset}"
-        if lam < -CONVEXITY_RTOL * scale:
-            raise GameError(
-                f"{name} is not convex: the Hessian of its Lagrangian in (x_t, u_follower_t) "
-                f"at the solution ({stage}) has eigenvalue {lam:.3g} < 0; the KKT "
-                f"substitution would be wrong (pass check_convexity=False to skip this check)")
-        if b > a:
-            lam_u = float(np.linalg.eigvalsh(Hn[a:b, a:b])[0])
-            if lam_u <= CONVEXITY_RTOL * scale:
-                raise GameError(
-                    f"{name} is not strictly convex in u_follower at the solution ({stage}: "
-                    f"smallest curvature {lam_u:.3g}); its best response may not be unique "
-                    f"(pass check_convexity=False to skip this check)")
+    return model.quadratic is not None and model.has_only_linear_constraints
 
 
 # --------------------------------------------------------------------------
@@ -738,9 +889,7 @@ class CasadiKKTBackend:
         lam = mult[prob.nd:prob.nd + prob.ng * T]
         report.update(_kkt_residuals(stat, g, h, lam))
         report["cost"] = float(sol["f"])
-        if prob.hessians is not None:
-            _check_hessians(prob.hessians(w, pval, mult), prob.u_blocks, "follower",
-                            game.time_offset)
+        prob.check_convexity(w, pval)
         blocks = prob.layout.unpack(w)
         report["x"] = np.vstack([x0v, blocks["X"]])
         return blocks["UF"], status, report
@@ -894,8 +1043,7 @@ class CasadiKKTBackend:
             return failed(cgame, OPEN_LOOP, strategy, f"IPOPT: {raw}")
         w = w0
         blocks = prob.layout.unpack(w)
-        if prob.hessians is not None:
-            _check_hessians(prob.hessians(w, pval), prob.u_blocks, name, cgame.time_offset)
+        prob.check_convexity(w, pval)
         strategy.u_leader = blocks["UL"]
         strategy.x = np.vstack([x0v, blocks["X"]])
         strategy.u_follower = blocks["UF"]
