@@ -1,6 +1,7 @@
 """stackopt: dynamic Stackelberg games under follower-intention (belief) updates."""
 
 from .backends import available_backends
+from .bilevel import Bilevel
 from .convex import ConvexGame, LinearConstraint, PlayerModel
 from .estimation import MMAE
 from .exceptions import (
@@ -21,6 +22,7 @@ __version__ = "0.1.0"
 __all__ = [
     "BackendError",
     "BackendNotFound",
+    "Bilevel",
     "ConvexGame",
     "GameError",
     "InaccurateSolutionWarning",

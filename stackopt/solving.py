@@ -13,16 +13,18 @@ from .result import Result
 INFOS = ("open_loop", "feedback")
 
 
-def solve(game: Any, x0: ArrayLike, info: str = "open_loop",
+def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
           backend: str | Backend | None = None, belief: Any = None, **options: Any) -> Result:
     """Solve a Stackelberg game: the leader plans under ``belief``, the follower plays its BR.
 
     Parameters
     ----------
-    game : LQGame or ConvexGame
-        The game; its ``follower`` is the follower's TRUE cost.
+    game : LQGame, ConvexGame or Bilevel
+        The game; its ``follower`` is the follower's TRUE cost.  A static
+        :class:`~stackopt.Bilevel` problem is solved as its one-stage game,
+        without ``x0`` and ``belief``, into a :class:`~stackopt.bilevel.BilevelResult`.
     x0 : array_like, shape (n,)
-        Initial state.
+        Initial state (required for a game, None for a Bilevel problem).
     info : {"open_loop", "feedback"}
         Information structure: OLSE (controls announced at t = 0) or FSE
         (gains :math:`u^L_t = -K^L_t x_t`, the follower seeing the leader's
@@ -39,7 +41,10 @@ def solve(game: Any, x0: ArrayLike, info: str = "open_loop",
         of an ``optimal`` result, default :data:`stackopt.play.DEFAULT_TOL`),
         ``max_iter`` (iterations of an iterative solver), ``verbose`` (print
         the solver's log and :meth:`Result.summary`), ``warm_start`` (a
-        previous :class:`Result` of the same game to start from).  Backend
+        previous :class:`Result` of the same game to start from).  The casadi
+        backend (and so a Bilevel problem) also takes ``initial_guess``,
+        ``starts`` (multistart from that many seeded points, the best
+        ``optimal`` result kept) and ``seed``.  Backend
         options are flat keywords (e.g. ``method="sparse"`` for ``"lq"``); an
         unknown one raises a GameError that lists the backend's options.
 
@@ -73,6 +78,17 @@ def solve(game: Any, x0: ArrayLike, info: str = "open_loop",
     """
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
+    from .bilevel import Bilevel
+
+    if isinstance(game, Bilevel):
+        if x0 is not None:
+            raise GameError("a Bilevel problem has no x0: call solve(problem, ...) (pass "
+                            "initial_guess= to start from a point)")
+        if belief is not None:
+            raise GameError("a Bilevel problem has no belief: its follower is the one given")
+    elif x0 is None:
+        raise GameError(f"x0 (the initial state) is required to solve a "
+                        f"{type(game).__name__}")
     if backend is None:
         able = [name for name in available_backends() if get_backend(name).accepts(game, info)]
         if not able:

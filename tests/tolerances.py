@@ -62,3 +62,11 @@ SENSITIVITY = {
     "closed_form": 1e-9,         # NLP derivatives against hand-derived ones (IPOPT tol 1e-12)
     "search_exact_vs_fd": 1e-6,  # best costs of the two gradient modes from the same starts
 }
+
+#: Static bilevel problems (stackopt.Bilevel) against published best-known values.
+BILEVEL = {
+    "best_rel": 1e-3,            # the "reaches the best-known value" (relative, floor 1)
+    "reach_fraction": 0.9,       # of the published set, with starts=8
+    "feasibility_abs": 1e-6,     # constraints at the returned point, relative to max(1, |v|)
+    "follower_gap_rel": 1e-6,    # f(x, y) above the independent follower optimum
+}

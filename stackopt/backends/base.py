@@ -45,7 +45,8 @@ class Backend(Protocol):
         ...
 
     def solve(
-        self, game: Any, x0: ArrayLike, *, info: str, belief: Any = None, **options: Any
+        self, game: Any, x0: ArrayLike | None, *, info: str, belief: Any = None,
+        **options: Any
     ) -> Result:
         """Solve the game from ``x0``; the follower plays its true BR.
 
@@ -54,8 +55,8 @@ class Backend(Protocol):
         game : object
             A game this backend :meth:`accepts`; its ``follower`` is the TRUE
             follower cost.
-        x0 : array_like, shape (n,)
-            Initial state.
+        x0 : array_like, shape (n,), or None
+            Initial state (None for a static :class:`~stackopt.Bilevel` problem).
         info : str
             The information structure, ``"open_loop"`` or ``"feedback"``.
         belief : object, optional

@@ -66,6 +66,7 @@ is optimal for the TRUE follower too (the optimistic convention, see
 from __future__ import annotations
 
 import time
+import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -74,10 +75,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..bilevel import Bilevel, BilevelResult, bilevel_result, rename
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
-from ..game import LQGame
-from ..play import DEFAULT_TOL, Responder, Strategy, check_tol, failed, realize_convex, relative
+from ..game import LQGame, check_int
+from ..play import (
+    DEFAULT_TOL,
+    Responder,
+    Strategy,
+    check_tol,
+    failed,
+    realize_convex,
+    relative,
+    warn,
+)
 from ..result import Result, SolverStats, Status
 from .base import check_options, check_warm_start
 
@@ -130,6 +141,56 @@ CONVEXITY_RTOL = 1e-8
 CONVEXITY_SAMPLES = 16
 
 _CACHE_SIZE = 32
+
+
+#: Multistart boxes around the guess where a variable is not bounded on both sides:
+#: half-width ``START_RADIUS * max(1, |guess|)``.
+START_RADIUS = 10.0
+
+
+@dataclass
+class _Start:
+    """A multistart point: a plan, the believed follower's response and its multipliers."""
+
+    u_leader: FloatArray
+    u_follower: FloatArray
+    multipliers: FloatArray
+
+
+def _plans(game: ConvexGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
+    """An initial guess as (u_leader (T, m_L), u_follower (T, m_F) or None), or a GameError."""
+    T, mL, mF = game.horizon, game.m_leader, game.m_follower
+    uF: Any = None
+    uL = guess
+    if isinstance(guess, tuple):
+        if len(guess) != 2:
+            raise GameError(f"initial_guess must be a plan or a pair (u_leader, u_follower), "
+                            f"got a tuple of length {len(guess)}")
+        uL, uF = guess
+    try:
+        a = np.asarray(uL, dtype=float)
+        b = None if uF is None else np.asarray(uF, dtype=float)
+    except (TypeError, ValueError):
+        raise GameError("initial_guess must be numeric arrays") from None
+    if a.size != T * mL or not np.all(np.isfinite(a)):
+        raise GameError(f"initial_guess (u_leader) must be {T * mL} finite numbers (shape "
+                        f"({T}, {mL})), got shape {a.shape}")
+    if b is not None and (b.size != T * mF or not np.all(np.isfinite(b))):
+        raise GameError(f"initial_guess (u_follower) must be {T * mF} finite numbers (shape "
+                        f"({T}, {mF})), got shape {b.shape}")
+    return a.reshape(T, mL), None if b is None else b.reshape(T, mF)
+
+
+def _start_sample(rng: np.random.Generator, center: FloatArray, lower: FloatArray,
+                  upper: FloatArray) -> FloatArray:
+    """A multistart point: uniform in the bounds, or in the box around ``center`` they cut."""
+    c = np.clip(center, lower, upper)
+    radius = START_RADIUS * max(1.0, float(np.max(np.abs(c), initial=0.0)))
+    boxed = np.isfinite(lower) & np.isfinite(upper)
+    lo = np.where(boxed, lower, np.maximum(lower, c - radius))
+    hi = np.where(boxed, upper, np.minimum(upper, c + radius))
+    lo, hi = np.where(np.isfinite(lo), lo, c), np.where(np.isfinite(hi), hi, c)
+    return np.asarray(lo + (hi - lo) * rng.random(c.shape))
 
 
 def map_status(raw: str) -> Status:
@@ -218,8 +279,10 @@ def _stage_constraints(ca: Any, model: PlayerModel, name: str, x: Any, u: Any, t
     h_src: list[str] = []
 
     def add(rows: Any, equality: bool, source: str) -> None:
+        # Each row is labelled with its function and its row within what it returned.
         (h if equality else g).append(rows)
-        (h_src if equality else g_src).extend([source] * int(rows.numel()))
+        (h_src if equality else g_src).extend(f"{source}, row {i}"
+                                              for i in range(int(rows.numel())))
 
     if bounds:
         lo, hi = model.lower(m), model.upper(m)
@@ -446,16 +509,23 @@ class _Convexity:
                 scale = max(1.0, float(np.max(np.abs(Hr), initial=0.0)))
                 if equality and float(np.max(np.abs(R), initial=0.0)) > CONVEXITY_RTOL * scale:
                     raise GameError(
-                        f"{src} (stage t={t + self.time_offset}, row {i}) is not affine in "
+                        f"{src.split(', row')[0]} (stage t={t + self.time_offset}"
+                        f"{_row(src)}) is not affine in "
                         f"the follower's own controls {_where(ULk, UFk)}: the KKT "
                         f"substitution needs affine follower equalities")
                 lam = _min_eig(R)
                 if not equality and lam < -CONVEXITY_RTOL * scale:
                     raise GameError(
-                        f"{src} (stage t={t + self.time_offset}, row {i}) is not convex in "
+                        f"{src.split(', row')[0]} (stage t={t + self.time_offset}"
+                        f"{_row(src)}) is not convex in "
                         f"the follower's own controls {_where(ULk, UFk)}: its Hessian has "
                         f"eigenvalue {lam:.3g} < 0; the KKT substitution would be wrong (pass "
                         f"check_convexity=False to skip this check)")
+
+
+def _row(source: str) -> str:
+    """", row i" of a row label (the row within the function that returned it)."""
+    return source[source.index(", row"):] if ", row" in source else ""
 
 
 def _range_basis(M: FloatArray) -> FloatArray:
@@ -491,12 +561,14 @@ def _sample(rng: np.random.Generator, center: FloatArray, lower: FloatArray,
 
 def _where(UL: FloatArray, UF: FloatArray) -> str:
     """A sampled point, short: the stage-0 controls (all of them for a one-stage problem)."""
-    fmt = {"float_kind": lambda v: f"{v:.4g}"}
     if UL.shape[0] == 1:
-        return (f"at u_leader = {np.array2string(UL[0], formatter=fmt)}, u_follower = "
-                f"{np.array2string(UF[0], formatter=fmt)}")
-    return (f"at a sampled play with u_leader_0 = {np.array2string(UL[0], formatter=fmt)}, "
-            f"u_follower_0 = {np.array2string(UF[0], formatter=fmt)}")
+        return f"at u_leader = {_short(UL[0])}, u_follower = {_short(UF[0])}"
+    return (f"at a sampled play with u_leader_0 = {_short(UL[0])}, "
+            f"u_follower_0 = {_short(UF[0])}")
+
+
+def _short(v: FloatArray) -> str:
+    return "[" + ", ".join(f"{float(e):.4g}" for e in np.ravel(v)) + "]"
 
 
 # --------------------------------------------------------------------------
@@ -770,8 +842,8 @@ class CasadiKKTBackend:
         self._response_cache: OrderedDict[tuple[Any, ...], _ResponseProblem] = OrderedDict()
 
     def accepts(self, game: Any, info: str) -> bool:
-        """Open-loop information on an LQGame or a ConvexGame (feedback: use ``"lq"``)."""
-        return isinstance(game, (LQGame, ConvexGame)) and info == OPEN_LOOP
+        """Open-loop information on an LQGame, a ConvexGame or a Bilevel (feedback: ``"lq"``)."""
+        return isinstance(game, (LQGame, ConvexGame, Bilevel)) and info == OPEN_LOOP
 
     def clear_cache(self) -> None:
         """Forget every built NLP."""
@@ -850,7 +922,8 @@ class CasadiKKTBackend:
         status : Status
         report : dict
             ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``,
-            ``x`` (the NLP's states, (T+1, n)), ``cost`` and the KKT residuals
+            ``x`` (the NLP's states, (T+1, n)), ``multipliers`` (IPOPT's, of the
+            dynamics, inequality and equality rows), ``cost`` and the KKT residuals
             (``follower_stationarity``, ``complementarity``,
             ``follower_feasibility``, ``dual_feasibility``), max-abs.
         """
@@ -892,6 +965,9 @@ class CasadiKKTBackend:
         prob.check_convexity(w, pval)
         blocks = prob.layout.unpack(w)
         report["x"] = np.vstack([x0v, blocks["X"]])
+        # The multipliers of the dynamics, inequality and equality rows: the costates
+        # p_1..p_T, lambda and nu of the follower's Lagrangian (time-major).
+        report["multipliers"] = mult
         return blocks["UF"], status, report
 
     def responder(self, game: ConvexGame, check_convexity: bool,
@@ -917,7 +993,8 @@ class CasadiKKTBackend:
               tol: float = DEFAULT_TOL, max_iter: int | None = None, verbose: bool = False,
               warm_start: Result | None = None, check_convexity: bool = True,
               schedule: Sequence[float] | None = None,
-              solver_options: dict[str, Any] | None = None, **options: Any) -> Result:
+              solver_options: dict[str, Any] | None = None, initial_guess: Any = None,
+              starts: int = 1, seed: int = 0, **options: Any) -> Result:
         r"""Solve the open-loop game; the follower plays its TRUE best response.
 
         The leader's plan comes from the KKT-substituted NLP; the shared
@@ -955,6 +1032,20 @@ class CasadiKKTBackend:
             IPOPT options under their IPOPT names, passed through (over
             :data:`IPOPT_DEFAULTS`).  Options casadi or IPOPT reject raise
             :class:`~stackopt.BackendError` (the casadi exception as ``__cause__``).
+        initial_guess : array_like or (array_like, array_like), optional
+            Where IPOPT starts: the leader's plan (T, m_L), or a pair (plan,
+            anticipated follower controls (T, m_F)); the states are rolled out
+            from it.  Default zeros (or ``warm_start``).
+        starts : int
+            Multistart: solve from this many points (the first one is
+            ``initial_guess``, the others seeded random points: uniform within
+            the bounds where both are finite, in a box of half-width
+            :data:`START_RADIUS` ``* max(1, |guess|)`` around the guess
+            elsewhere) and keep the ``optimal`` result of lowest leader cost
+            (or the best ``ok`` one when none is optimal).
+            ``stats.extra["starts"]`` says how many succeeded.
+        seed : int
+            Seed of the multistart points.
 
         Returns
         -------
@@ -970,7 +1061,20 @@ class CasadiKKTBackend:
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
         """
-        check_options(self.name, options, ("check_convexity", "schedule", "solver_options"))
+        check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
+                                           "initial_guess", "starts", "seed"))
+        if isinstance(game, Bilevel):
+            return self._solve_bilevel(game, x0, belief, dict(
+                info=info, tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
+                check_convexity=check_convexity, schedule=schedule,
+                solver_options=solver_options, initial_guess=initial_guess, starts=starts,
+                seed=seed))
+        starts = check_int(starts, "starts", 1)
+        if starts > 1:
+            return self._multistart(game, x0, starts, seed, initial_guess, dict(
+                info=info, belief=belief, tol=tol, max_iter=max_iter, verbose=verbose,
+                warm_start=warm_start, check_convexity=check_convexity, schedule=schedule,
+                solver_options=solver_options))
         tol = check_tol(tol)
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
@@ -996,12 +1100,7 @@ class CasadiKKTBackend:
         pval = np.concatenate([x0v, _param_values(bmodel, bmodel.quadratic is not None)])
 
         start = time.perf_counter()
-        w0 = np.zeros(prob.layout.total)
-        if warm is not None:
-            sl = prob.layout.slices()
-            w0[sl["X"]] = warm.x[1:].ravel()
-            w0[sl["UL"]] = warm.u_leader.ravel()
-            w0[sl["UF"]] = warm.u_follower.ravel()
+        w0 = self._initial_point(prob, cgame, x0v, warm, initial_guess)
         lam_x0 = np.zeros(prob.layout.total)
         lam_g0 = np.zeros(prob.ncon)
         homotopy: list[dict[str, Any]] = []
@@ -1054,6 +1153,96 @@ class CasadiKKTBackend:
         if verbose:
             print(result.summary())
         return result
+
+    @staticmethod
+    def _initial_point(prob: _LeaderProblem, game: ConvexGame, x0: FloatArray,
+                       warm: Result | None, guess: Any) -> FloatArray:
+        """IPOPT's start: the guess (plans, states rolled out), else the warm start, else 0."""
+        w0 = np.zeros(prob.layout.total)
+        sl = prob.layout.slices()
+        if isinstance(guess, _Start):
+            # The multipliers are the follower's own at (u_leader, u_follower): the start
+            # satisfies the believed follower's KKT system.
+            nd, nm = sl["P"].stop - sl["P"].start, guess.multipliers.size
+            w0[sl["P"]] = guess.multipliers[:nd]
+            w0[sl["P"].stop:sl["P"].stop + nm - nd] = guess.multipliers[nd:]
+            guess = (guess.u_leader, guess.u_follower)
+        if guess is not None:
+            uL, uF = _plans(game, guess)
+            with np.errstate(all="ignore"):
+                xs = game.rollout(x0, uL, np.zeros((game.horizon, game.m_follower))
+                                  if uF is None else uF)
+            w0[sl["UL"]] = uL.ravel()
+            if uF is not None:
+                w0[sl["UF"]] = uF.ravel()
+            if np.all(np.isfinite(xs)):
+                w0[sl["X"]] = xs[1:].ravel()
+        elif warm is not None:
+            w0[sl["X"]] = warm.x[1:].ravel()
+            w0[sl["UL"]] = warm.u_leader.ravel()
+            w0[sl["UF"]] = warm.u_follower.ravel()
+        return w0
+
+    def _multistart(self, game: Any, x0: ArrayLike, starts: int, seed: Any, guess: Any,
+                    options: dict[str, Any]) -> Result:
+        """Solve from ``starts`` points and keep the best (see :meth:`solve`)."""
+        cgame, bmodel = as_convex(game, options.get("belief"))
+        seed = check_int(seed, "seed", 0)
+        rng = np.random.default_rng(seed)
+        uL0, uF0 = _plans(cgame, guess) if guess is not None else (
+            np.zeros((cgame.horizon, cgame.m_leader)), None)
+        uF_center = np.zeros((cgame.horizon, cgame.m_follower)) if uF0 is None else uF0
+        T = cgame.horizon
+        boxes = ((uL0, np.tile(cgame.leader.lower(cgame.m_leader), (T, 1)),
+                  np.tile(cgame.leader.upper(cgame.m_leader), (T, 1))),
+                 (uF_center, np.tile(cgame.follower.lower(cgame.m_follower), (T, 1)),
+                  np.tile(cgame.follower.upper(cgame.m_follower), (T, 1))))
+        x0v = cgame.check_x0(x0)
+        points: list[Any] = [guess]
+        for _ in range(starts - 1):
+            uL, uF = (_start_sample(rng, *box) for box in boxes)
+            # Start on the believed follower's best response to the sampled plan: a point
+            # the leader's problem can move from (a random u_follower mostly lands in the
+            # basin of the same local solution, whatever the plan).
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                br, status, report = self.follower_response(
+                    cgame, uL, x0v, bmodel, check_convexity=False,
+                    solver_options=options.get("solver_options"))
+            points.append(_Start(uL, br, report["multipliers"]) if status.ok else (uL, uF))
+        results: list[tuple[Result, list[warnings.WarningMessage]]] = []
+        for point in points:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                res = self.solve(game, x0, initial_guess=point, **options)
+            results.append((res, list(caught)))
+        ok = [k for k, (r, _) in enumerate(results) if r.status.ok]
+        optimal = [k for k in ok if results[k][0].status is Status.OPTIMAL]
+        pool = optimal or ok
+        best = min(pool, key=lambda k: results[k][0].leader_cost) if pool else 0
+        result, caught = results[best]
+        for w in caught:
+            warn(str(w.message), w.category)
+        result.stats.extra["starts"] = {
+            "tried": starts, "succeeded": len(ok), "optimal": len(optimal), "best": best,
+            "seed": seed, "leader_costs": [r.leader_cost for r, _ in results],
+            "statuses": [r.status.value for r, _ in results]}
+        return result
+
+    def _solve_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
+                       options: dict[str, Any]) -> BilevelResult:
+        """A :class:`~stackopt.Bilevel` problem: its one-stage game, in the problem's names."""
+        if x0 is not None:
+            raise GameError("a Bilevel problem has no x0 (pass initial_guess= to start "
+                            "from a point)")
+        if belief is not None:
+            raise GameError("a Bilevel problem has no belief: its follower is the one given")
+        try:
+            options["initial_guess"] = problem.guess(options["initial_guess"])
+            result = self.solve(problem.game, problem.x0, **options)
+        except GameError as exc:
+            raise GameError(rename(str(exc))) from None
+        return bilevel_result(result)
 
     @staticmethod
     def _leader_residuals(prob: _LeaderProblem, w: FloatArray, pval: FloatArray,
