@@ -143,20 +143,18 @@ class Bilevel:
 
     Examples
     --------
-    Bard's linear bilevel program (Bard 1998, ex. 5.1.1; optimum F = -49 at
-    x = 4, y = 4):
+    The linear bilevel program of Liu and Hart (1994), best known F = -16 at
+    x = y = 4:
 
     >>> import stackopt as so
     >>> prob = so.Bilevel(
-    ...     1, 1, lambda x, y: -x[0] - 10 * y[0], lambda x, y: y[0],
-    ...     follower_constraints=lambda x, y: [-25 * x[0] + 20 * y[0] - 30,
-    ...                                        x[0] + 2 * y[0] - 10,
-    ...                                        2 * x[0] - y[0] - 15,
-    ...                                        -2 * x[0] - 10 * y[0] + 15],
+    ...     1, 1, lambda x, y: -x[0] - 3 * y[0], lambda x, y: y[0],
+    ...     follower_constraints=lambda x, y: [-x[0] + y[0] - 3, x[0] + 2 * y[0] - 12,
+    ...                                        4 * x[0] - y[0] - 12],
     ...     leader_bounds=([0], [float("inf")]), follower_bounds=([0], [float("inf")]))
-    >>> res = so.solve(prob, starts=4)
-    >>> res.status.value, round(res.leader_cost, 6)
-    ('optimal', -49.0)
+    >>> res = so.solve(prob, starts=8)
+    >>> res.status.value, round(res.leader_cost, 6), res.u_leader.round(6).tolist()
+    ('optimal', -16.0, [4.0])
     """
 
     n_leader: int

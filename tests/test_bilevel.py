@@ -150,6 +150,14 @@ def test_optimistic_convention_for_an_indifferent_follower() -> None:
     assert res.follower_unique is False
 
 
+def test_the_docstring_example_runs() -> None:
+    import doctest
+
+    from stackopt import bilevel
+
+    assert doctest.testmod(bilevel).failed == 0
+
+
 def test_result_reads_in_the_problems_names() -> None:
     res = solve_quietly(by_name("lh_1994_01").build(), starts=2)
     assert res.u_leader.shape == (1,) and res.u_follower.shape == (1,)
