@@ -50,7 +50,7 @@ def follower_optimum(problem: so.Bilevel, x: np.ndarray) -> float:
     lo, hi = problem.bounds("follower")
     solver = ca.nlpsol("check", "ipopt", {"x": y, "f": problem.follower_objective(xd, y),
                                           "g": ca.vertcat(*g)},
-                       {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-12,
+                       {"ipopt": {"print_level": 0, "sb": "yes", "tol": BILEVEL["ipopt"],
                                  "bound_relax_factor": 0.0},
                         "print_time": False})
     start = np.clip(np.zeros(problem.n_follower), lo, hi)
@@ -129,14 +129,15 @@ def test_multistart_keeps_the_best_optimal_start() -> None:
     one = solve_quietly(problem)
     many = solve_quietly(problem, starts=8, seed=3)
     starts = many.stats.extra["starts"]
-    assert many.leader_cost <= one.leader_cost + 1e-9
+    assert many.leader_cost <= one.leader_cost + BILEVEL["not_worse_abs"]
     costs = [c for c, s in zip(starts["leader_costs"], starts["statuses"]) if s == "optimal"]
     assert many.leader_cost == min(costs) and starts["seed"] == 3
 
 
 def test_initial_guess_for_x_or_for_x_and_y() -> None:
     problem = by_name("cw_1990_02").build()
-    assert abs(solve_quietly(problem, initial_guess=([1.0], [3.0])).leader_cost - 5) < 1e-6
+    guessed = solve_quietly(problem, initial_guess=([1.0], [3.0]))
+    assert abs(guessed.leader_cost - 5) < BILEVEL["value_abs"]
     assert solve_quietly(problem, initial_guess=[3.0]).status.ok
     with pytest.raises(so.GameError, match=r"initial_guess \(x\) must be 1 finite numbers"):
         so.solve(problem, initial_guess=[1.0, 2.0])
@@ -146,7 +147,7 @@ def test_optimistic_convention_for_an_indifferent_follower() -> None:
     # At x = 1 every y in [0, 1] is optimal for the follower; the leader's y = 0 is played.
     p = by_name("lmp_1987_01")
     res = solve_quietly(p.build(), initial_guess=([1.0], [0.0]))
-    assert res.status is so.Status.OPTIMAL and abs(res.leader_cost) < 1e-6
+    assert res.status is so.Status.OPTIMAL and abs(res.leader_cost) < BILEVEL["value_abs"]
     assert res.follower_unique is False
 
 
@@ -202,7 +203,7 @@ def test_equality_nonlinear_in_x_affine_in_y() -> None:
                          follower_equalities=lambda x, y: x[0] * y[0] - 1,
                          leader_bounds=([0.5], [3]))
     res = solve_quietly(problem, initial_guess=[2.0])
-    assert res.status is so.Status.OPTIMAL and abs(res.leader_cost - 2) < 1e-6
+    assert res.status is so.Status.OPTIMAL and abs(res.leader_cost - 2) < BILEVEL["value_abs"]
 
 
 # -- malformed problems ----------------------------------------------------------------------
@@ -289,7 +290,8 @@ def test_game_leader_constraint_on_the_followers_control_at_the_same_stage() -> 
                          joint_inequalities=lambda x, uL, uF, t: uF[0] - 0.2)
     res = solve_quietly(_two_state_game(follower, leader), x0=[1.0, 2.0], backend="casadi")
     assert res.status is so.Status.OPTIMAL
-    assert np.all(res.u_follower <= 0.2 + 1e-7) and np.max(res.u_follower) > 0.2 - 1e-6
+    assert np.all(res.u_follower <= 0.2 + BILEVEL["feasibility_abs"])
+    assert np.max(res.u_follower) > 0.2 - BILEVEL["plan_abs"]
 
 
 def test_game_multistart_and_initial_guess() -> None:
@@ -300,7 +302,7 @@ def test_game_multistart_and_initial_guess() -> None:
     many = solve_quietly(game, x0=[1.0, 2.0], backend="casadi", starts=3,
                          initial_guess=one.u_leader)
     assert many.stats.extra["starts"]["tried"] == 3
-    assert many.leader_cost <= one.leader_cost + 1e-9
+    assert many.leader_cost <= one.leader_cost + BILEVEL["not_worse_abs"]
     with pytest.raises(so.GameError, match=r"initial_guess \(u_leader\) must be 4 finite"):
         so.solve(game, [1.0, 2.0], backend="casadi", initial_guess=np.zeros(3))
 
@@ -309,4 +311,46 @@ def test_linear_constraint_still_binds_the_game() -> None:
     follower = PlayerModel(lambda x, uL, uF, t: (uF[0] - 1) ** 2, lambda x: 0.0,
                            linear_constraints=[LinearConstraint([[1.0]], [0.3])])
     res = solve_quietly(_two_state_game(follower), x0=[1.0, 2.0], backend="casadi")
-    assert res.status is so.Status.OPTIMAL and np.all(res.u_follower <= 0.3 + 1e-8)
+    assert res.status is so.Status.OPTIMAL
+    assert np.all(res.u_follower <= 0.3 + BILEVEL["feasibility_abs"])
+
+
+# -- the qp backend: equality-only QP lower levels --------------------------------------------
+
+def _equality_qp(case: str) -> so.Bilevel:
+    # A unique affine response y(x); the leader's row binds, or an equality fixes x.
+    return so.Bilevel(
+        1, 2, lambda x, y: (x[0] - 1) ** 2 + y[0] ** 2 + y[1] + x[0] * y[0],
+        lambda x, y: (y[0] - x[0]) ** 2 + y[1] ** 2 + x[0] * y[1],
+        leader_constraints=lambda x, y: [x[0] + y[0] - (0.2 if case == "binding" else 3)],
+        leader_equalities=(lambda x, y: x[0] + y[1] - 0.1) if case == "equality" else None,
+        follower_equalities=lambda x, y: y[0] + y[1] - x[0], leader_bounds=([-5], [5]))
+
+
+@pytest.mark.qp
+@pytest.mark.parametrize("case", ["free", "binding", "equality"])
+def test_qp_and_casadi_agree_on_an_equality_qp_lower_level(case: str) -> None:
+    problem = _equality_qp(case)
+    assert so.backends.get_backend("qp").accepts(problem, "open_loop")
+    qp = solve_quietly(problem, backend="qp")
+    kkt = solve_quietly(problem, backend="casadi")
+    assert qp.status is so.Status.OPTIMAL and kkt.status is so.Status.OPTIMAL
+    assert qp.stats.backend == "qp" and qp.follower_unique is True
+    scale = max(1.0, abs(kkt.leader_cost))
+    assert abs(qp.leader_cost - kkt.leader_cost) <= BILEVEL["qp_vs_casadi_rel"] * scale
+    assert np.max(np.abs(qp.u_leader - kkt.u_leader)) <= BILEVEL["plan_abs"]
+    assert bilevel_feasible(problem, qp)
+
+
+@pytest.mark.qp
+def test_qp_backend_refuses_what_is_not_an_equality_qp() -> None:
+    qp = so.backends.get_backend("qp")
+    for name in ("lh_1994_01", "cw_1990_02", "a_1999_01"):  # inequalities in the lower level
+        assert not qp.accepts(by_name(name).build(), "open_loop")
+    lp = so.Bilevel(1, 1, lambda x, y: x[0] ** 2 + y[0] ** 2, lambda x, y: x[0] * y[0],
+                    follower_equalities=lambda x, y: y[0] - x[0])  # unique: y = x
+    flat = so.Bilevel(1, 2, lambda x, y: x[0] ** 2 + y[0] ** 2, lambda x, y: y[0],
+                      follower_equalities=lambda x, y: y[0] + y[1] - x[0])  # unbounded
+    assert qp.accepts(lp, "open_loop") and not qp.accepts(flat, "open_loop")
+    with pytest.raises(so.GameError, match="backend 'qp' cannot solve this Bilevel"):
+        so.solve(by_name("lh_1994_01").build(), backend="qp")

@@ -69,4 +69,9 @@ BILEVEL = {
     "reach_fraction": 0.9,       # of the published set, with starts=8
     "feasibility_abs": 1e-6,     # constraints at the returned point, relative to max(1, |v|)
     "follower_gap_rel": 1e-6,    # f(x, y) above the independent follower optimum
+    "value_abs": 1e-6,           # a hand-derived optimum (IPOPT at 1e-12, Scholtes to 1e-8)
+    "not_worse_abs": 1e-9,       # multistart keeps a start no worse than the first
+    "qp_vs_casadi_rel": 1e-7,    # leader cost of the two backends (affine response, KKT)
+    "plan_abs": 1e-6,            # x or u_leader of the two backends, or on an active bound
+    "ipopt": 1e-12,              # the independent follower solve's IPOPT tolerance
 }

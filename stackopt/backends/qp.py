@@ -59,9 +59,11 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import importlib.util
 import threading
 import time
 import warnings
+import weakref
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -71,6 +73,7 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
+from ..bilevel import Bilevel
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
 from ..game import LQGame, QuadraticCost
@@ -1549,19 +1552,42 @@ class QPBackend:
         rows, no callables.  The leader plans against the belief's affine BR, so
         a belief with inequality constraints is refused at solve time
         (GameError), while a TRUE follower with input limits is fine (its
-        response is a QP).
+        response is a QP).  A :class:`~stackopt.Bilevel` problem is accepted
+        when its lower level is a QP with equality constraints only and a
+        unique response, and its upper level a convex QP with linear
+        constraints (:mod:`stackopt.backends.qp_bilevel`).
         """
         if info != OPEN_LOOP:
             return False
         if isinstance(game, LQGame):
             return True
+        if isinstance(game, Bilevel):
+            return self._bilevel_structure(game) is not None
         return isinstance(game, ConvexGame) and all(
             p.quadratic is not None and p.has_only_linear_constraints
             for p in (game.leader, game.follower))
 
-    def solve(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
-              **options: Any) -> Result:
-        """See :func:`solve_qp`; ``options``: ``polish`` and Clarabel settings."""
+    def __init__(self) -> None:
+        self._structures: weakref.WeakKeyDictionary[Bilevel, Any] = weakref.WeakKeyDictionary()
+
+    def _bilevel_structure(self, problem: Bilevel) -> Any:
+        """The substituted QP of a Bilevel problem (None outside the class), cached."""
+        if problem not in self._structures:
+            from . import qp_bilevel
+
+            self._structures[problem] = (qp_bilevel.quadratic_structure(problem)
+                                         if importlib.util.find_spec("casadi") else None)
+        return self._structures[problem]
+
+    def solve(self, game: Any, x0: ArrayLike | None, *, info: str = OPEN_LOOP,
+              belief: Any = None, **options: Any) -> Result:
+        """See :func:`solve_qp`; ``options``: ``polish`` and Clarabel settings.
+
+        A :class:`~stackopt.Bilevel` problem is one convex QP: ``initial_guess``,
+        ``starts`` and ``seed`` are accepted and have nothing to do.
+        """
+        if isinstance(game, Bilevel) and self.accepts(game, info):
+            return self._solve_bilevel(game, x0, belief, options)
         if not self.accepts(game, info):
             raise GameError(
                 f"the qp backend solves open-loop games with quadratic players and only "
@@ -1579,7 +1605,35 @@ class QPBackend:
         if options.get("max_iter") is None:
             options.pop("max_iter", None)
         verbose = bool(options.get("verbose", False))
+        if x0 is None:
+            raise GameError(f"x0 (the initial state) is required to solve a "
+                            f"{type(game).__name__}")
         result = solve_qp(game, x0, belief=belief, tol=tol, **options)
+        if verbose:
+            print(result.summary())
+        return result
+
+    def _solve_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
+                       options: dict[str, Any]) -> Result:
+        from . import qp_bilevel
+
+        if x0 is not None or belief is not None:
+            raise GameError("a Bilevel problem has no x0 and no belief")
+        import clarabel
+
+        settings = tuple(k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_"))
+        known = ("initial_guess", "starts", "seed", *settings)
+        check_options(self.name, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
+                      known)
+        tol = check_tol(options.pop("tol", DEFAULT_TOL))
+        verbose = bool(options.pop("verbose", False))
+        if options.get("max_iter") is None:
+            options.pop("max_iter", None)
+        clarabel_opts = {k: v for k, v in options.items() if k in settings}
+        if verbose:
+            clarabel_opts["verbose"] = True
+        result = qp_bilevel.solve_bilevel_qp(problem, self._bilevel_structure(problem), tol,
+                                             clarabel_opts)
         if verbose:
             print(result.summary())
         return result
