@@ -101,18 +101,54 @@ def _frozen(arr: FloatArray) -> FloatArray:
     return arr
 
 
-def _bound_vector(value: ArrayLike | None, name: str, sign: float) -> FloatArray | None:
-    """A bound vector: ``sign * inf`` entries mean "no bound"; NaN, ``-sign * inf`` are faults."""
-    if value is None:
-        return None
-    arr = as_array(value, name).reshape(-1)
+def _bound_vector(value: Any, name: str, sign: float) -> Any:
+    """A bound: a vector, a (T, m) per-stage array or a function of t.
+
+    ``sign * inf`` entries mean "no bound"; NaN and ``-sign * inf`` are faults.
+    A function is checked when its model is attached to a game (it needs the stages).
+    """
+    if value is None or callable(value):
+        return value
+    arr = as_array(value, name)
+    if arr.ndim > 2:
+        raise GameError(f"{name} must be a vector, a (T, m) per-stage array or a function "
+                        f"of t, got {arr.ndim} dimensions")
+    arr = arr.reshape(-1) if arr.ndim < 2 else arr
+    _check_bound_entries(arr, name, sign)
+    return _frozen(arr)
+
+
+def _check_bound_entries(arr: FloatArray, name: str, sign: float) -> None:
     if np.any(np.isnan(arr)):
         raise GameError(f"{name} has NaN entries")
     if np.any(arr == -sign * np.inf):
         side = "lower" if sign < 0 else "upper"
         raise GameError(f"{name} has {'+' if sign < 0 else '-'}inf entries (an infeasible "
                         f"{side} bound); use {'-' if sign < 0 else '+'}inf for 'no bound'")
-    return _frozen(arr)
+
+
+def _per_stage(value: Any, name: str, size: int, T: int, offset: int) -> FloatArray:
+    """A constant, per-stage (indexed by absolute t) or callable datum as a (T, size) array."""
+    if callable(value):
+        rows = []
+        for t in range(offset, offset + T):
+            try:
+                v = as_array(value(t), f"{name}({t})").reshape(-1)
+            except GameError:
+                raise
+            except Exception as exc:  # a user function failing is a game fault
+                raise GameError(f"{name}({t}) failed: {type(exc).__name__}: {exc}") from exc
+            if v.size != size:
+                raise GameError(f"{name}({t}) has {v.size} entries, expected {size}")
+            rows.append(v)
+        return np.array(rows)
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 2:
+        if arr.shape[0] < offset + T or arr.shape[1] != size:
+            raise GameError(f"{name} has shape {arr.shape}, expected ({offset + T}, {size}): "
+                            f"one row per stage t = 0..{offset + T - 1}")
+        return np.asarray(arr[offset:offset + T])
+    return np.tile(arr, (T, 1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -132,8 +168,10 @@ class LinearConstraint:
     ----------
     C_u : array_like, shape (p, m_own)
         Coefficients of the player's own control (a 1-D sequence is one row).
-    d : array_like, shape (p,)
-        Right-hand side.
+    d : array_like or callable
+        Right-hand side: (p,) at every stage, or per stage a (T, p) array
+        (row t for the absolute stage t) or a function ``t -> (p,)``; a
+        ``+inf`` entry of an inequality row means no row at that stage.
     C_x : array_like, shape (p, n), optional
         Coefficients of the state (default: none).
     equality : bool
@@ -149,8 +187,20 @@ class LinearConstraint:
         # The owner (leader.linear_constraints[k], ...) is not known yet: the class names it.
         C_u = _frozen(as_matrix(self.C_u, "LinearConstraint.C_u"))
         object.__setattr__(self, "C_u", C_u)
-        object.__setattr__(self, "d", _frozen(as_vector(self.d, "LinearConstraint.d",
-                                                        C_u.shape[0])))
+        d = self.d
+        if not callable(d):
+            arr = as_array(d, "LinearConstraint.d")
+            if arr.ndim == 2:  # one right-hand side per stage
+                if arr.shape[1] != C_u.shape[0]:
+                    raise GameError(f"LinearConstraint.d has shape {arr.shape}, expected "
+                                    f"(T, {C_u.shape[0]}) (one row per stage)")
+                if np.any(np.isnan(arr)) or np.any(arr == -np.inf):
+                    raise GameError("LinearConstraint.d has NaN or -inf entries (+inf: no row "
+                                    "at that stage)")
+                d = _frozen(arr)
+            else:
+                d = _frozen(as_vector(d, "LinearConstraint.d", C_u.shape[0]))
+        object.__setattr__(self, "d", d)
         if self.C_x is not None:
             C_x = _frozen(as_matrix(self.C_x, "LinearConstraint.C_x"))
             if C_x.shape[0] != C_u.shape[0]:  # residual() would broadcast them silently
@@ -160,6 +210,25 @@ class LinearConstraint:
         if not isinstance(self.equality, (bool, np.bool_)):
             raise GameError(f"LinearConstraint.equality must be a bool, got {self.equality!r}")
         object.__setattr__(self, "equality", bool(self.equality))
+        if self.equality and isinstance(self.d, np.ndarray) and np.any(np.isinf(self.d)):
+            raise GameError("LinearConstraint.d has inf entries in equality rows")
+
+    @property
+    def stage_varying(self) -> bool:
+        """Whether the right-hand side is given per stage (an array or a function of t)."""
+        return callable(self.d) or np.ndim(self.d) == 2
+
+    def rhs_over(self, T: int, offset: int = 0) -> FloatArray:
+        """The right-hand sides of the stages ``offset..offset+T-1``, shape (T, p).
+
+        ``+inf`` means that the row does not hold at that stage.
+        """
+        d = _per_stage(self.d, "LinearConstraint.d", self.rows, T, offset)
+        if np.any(np.isnan(d)) or np.any(d == -np.inf) or (self.equality
+                                                           and np.any(np.isinf(d))):
+            raise GameError("LinearConstraint.d has NaN, -inf (or, in equality rows, inf) "
+                            "entries")
+        return d
 
     @property
     def rows(self) -> int:
@@ -173,17 +242,22 @@ class LinearConstraint:
         if self.C_x is not None and self.C_x.shape != (self.rows, n):
             raise GameError(f"{name}.C_x has shape {self.C_x.shape}, expected ({self.rows}, {n})")
         for attr in ("C_u", "C_x", "d"):
-            if getattr(self, attr) is not None:
-                check_magnitude(getattr(self, attr), f"{name}.{attr}")
+            value = getattr(self, attr)
+            if value is not None and not callable(value):
+                check_magnitude(value, f"{name}.{attr}")
 
     def state_matrix(self, n: int) -> FloatArray:
         """``C_x``, or zeros (p, n) when the constraint has no state term."""
         return np.zeros((self.rows, n)) if self.C_x is None else self.C_x
 
-    def residual(self, x: FloatArray, u: FloatArray) -> FloatArray:
-        r"""Stage-wise :math:`C_x x_t + C_u u_t - d`, shape (T, p), for x (>= T, n), u (T, m)."""
+    def residual(self, x: FloatArray, u: FloatArray, offset: int = 0) -> FloatArray:
+        r"""Stage-wise :math:`C_x x_t + C_u u_t - d_t`, shape (T, p), for x (>= T, n), u (T, m).
+
+        ``offset`` is the absolute index of stage 0 (for per-stage right-hand
+        sides); a row absent at a stage (``d_t = +inf``) has residual ``-inf``.
+        """
         T = u.shape[0]
-        return x[:T] @ self.state_matrix(x.shape[1]).T + u @ self.C_u.T - self.d
+        return x[:T] @ self.state_matrix(x.shape[1]).T + u @ self.C_u.T - self.rhs_over(T, offset)
 
 
 def _quadratic_stage(cost: QuadraticCost, role: str) -> StageCost:
@@ -234,8 +308,11 @@ class PlayerModel:
         A follower's stage cost must be convex in (x, u_follower).
     terminal_cost : callable
         ``terminal_cost(x_T)``, a scalar CasADi expression.
-    u_lower, u_upper : array_like, shape (m_own,), optional
-        Bounds on the player's own control; ``-inf`` / ``+inf`` entries mean no bound.
+    u_lower, u_upper : array_like or callable, optional
+        Bounds on the player's own control; ``-inf`` / ``+inf`` entries mean
+        no bound.  A vector (m_own,) holds at every stage; a (T, m_own) array
+        (row t for the absolute stage t) or a function ``t -> (m_own,)`` gives
+        one bound per stage.
     linear_constraints : sequence of LinearConstraint
         Affine stage constraints.
     inequalities : callable, optional
@@ -308,7 +385,8 @@ class PlayerModel:
         hi = _bound_vector(self.u_upper, f"{who}u_upper", +1.0)
         object.__setattr__(self, "u_lower", lo)
         object.__setattr__(self, "u_upper", hi)
-        if lo is not None and hi is not None and lo.shape == hi.shape and np.any(lo > hi):
+        if isinstance(lo, np.ndarray) and isinstance(hi, np.ndarray) and lo.ndim == 1 \
+                and lo.shape == hi.shape and np.any(lo > hi):
             i = int(np.argmax(lo > hi))
             raise GameError(f"{who}u_lower[{i}] = {lo[i]:g} > u_upper[{i}] = {hi[i]:g}: "
                             "the bounds admit no control")
@@ -374,17 +452,54 @@ class PlayerModel:
     # -- structure -----------------------------------------------------------
 
     def lower(self, m: int) -> FloatArray:
-        """The lower bound as a length-``m`` vector (``-inf`` where unbounded)."""
+        """The lower bound as a length-``m`` vector (``-inf`` where unbounded).
+
+        Per-stage bounds have no single vector: use :meth:`bounds_over`.
+        """
+        if self.bounds_vary:
+            raise GameError("the bounds are given per stage: use bounds_over(m, T, offset)")
         return np.full(m, -np.inf) if self.u_lower is None else self.u_lower
 
     def upper(self, m: int) -> FloatArray:
         """The upper bound as a length-``m`` vector (``+inf`` where unbounded)."""
+        if self.bounds_vary:
+            raise GameError("the bounds are given per stage: use bounds_over(m, T, offset)")
         return np.full(m, np.inf) if self.u_upper is None else self.u_upper
+
+    def bounds_over(self, m: int, T: int, offset: int = 0) -> tuple[FloatArray, FloatArray]:
+        """Lower and upper bounds of the stages ``offset..offset+T-1``, each (T, m)."""
+        who = f"{self.role}." if self.role else ""
+        out = []
+        for attr, sign in (("u_lower", -1.0), ("u_upper", 1.0)):
+            value = getattr(self, attr)
+            if value is None:
+                out.append(np.full((T, m), sign * np.inf))
+                continue
+            arr = _per_stage(value, f"{who}{attr}", m, T, offset)
+            _check_bound_entries(arr, f"{who}{attr}", sign)
+            out.append(arr)
+        lo, hi = out
+        if np.any(lo > hi):
+            t, i = (int(v) for v in np.argwhere(lo > hi)[0])
+            raise GameError(f"{who}u_lower > u_upper at stage t={t + offset}, entry {i}: the "
+                            "bounds admit no control")
+        return lo, hi
+
+    @property
+    def bounds_vary(self) -> bool:
+        """Whether a bound is given per stage (a (T, m) array or a function of t)."""
+        return any(callable(b) or np.ndim(b) == 2 for b in (self.u_lower, self.u_upper)
+                   if b is not None)
+
+    @property
+    def stage_varying(self) -> bool:
+        """Whether a bound or a row's right-hand side is given per stage."""
+        return self.bounds_vary or any(c.stage_varying for c in self.linear_constraints)
 
     @property
     def has_bounds(self) -> bool:
-        """Whether some control bound is finite."""
-        return any(b is not None and bool(np.any(np.isfinite(b)))
+        """Whether some control bound is finite (a function of t counts as one)."""
+        return any(b is not None and (callable(b) or bool(np.any(np.isfinite(b))))
                    for b in (self.u_lower, self.u_upper))
 
     @property
@@ -429,14 +544,28 @@ class PlayerModel:
                             f"(role={self.role!r}) but is used as the {role}")
         for attr in ("u_lower", "u_upper"):
             b = getattr(self, attr)
-            if b is not None and b.shape != (m,):
+            if b is None or callable(b):
+                continue
+            if b.ndim == 1 and b.shape != (m,):
                 raise GameError(f"{name}.{attr} has {b.size} entries, expected {m}")
-            if b is not None:
-                check_magnitude(b, f"{name}.{attr}")
+            if b.ndim == 2 and b.shape[1] != m:
+                raise GameError(f"{name}.{attr} has shape {b.shape}, expected (T, {m}) (one "
+                                f"row per stage)")
+            check_magnitude(b, f"{name}.{attr}")
         for k, con in enumerate(self.linear_constraints):
             con.validate(f"{name}.linear_constraints[{k}]", n, m)
         if self.quadratic is not None:
             self.quadratic.validate(f"{name}.quadratic", n, m)
+
+    def check_stages(self, name: str, m: int, T: int, offset: int = 0) -> None:
+        """Check per-stage bounds and rows cover the stages ``offset..offset+T-1``."""
+        if self.stage_varying:
+            try:
+                self.bounds_over(m, T, offset)
+                for con in self.linear_constraints:
+                    con.rhs_over(T, offset)
+            except GameError as exc:
+                raise GameError(f"{name}: {exc}") from None
 
     # -- numeric costs ---------------------------------------------------------
 
@@ -507,10 +636,11 @@ class PlayerModel:
             ``joint_equalities`` (a GameError when those exist and these are missing).
         """
         T, m = u_own.shape
-        worst = max(float(np.max(self.lower(m) - u_own, initial=0.0)),
-                    float(np.max(u_own - self.upper(m), initial=0.0)))
+        lo, hi = self.bounds_over(m, T, time_offset)
+        worst = max(float(np.max(lo - u_own, initial=0.0)),
+                    float(np.max(u_own - hi, initial=0.0)))
         for con in self.linear_constraints:
-            r = con.residual(x, u_own)
+            r = con.residual(x, u_own, time_offset)
             worst = max(worst, float(np.max(np.abs(r) if con.equality else r, initial=0.0)))
         joint = self.joint_inequalities is not None or self.joint_equalities is not None
         if self.inequalities is None and self.equalities is None and not joint:
@@ -632,6 +762,7 @@ class ConvexGame:
             if not isinstance(model, PlayerModel):
                 raise GameError(f"{role} must be a PlayerModel, got {type(model).__name__}")
             model.validate(role, self.n, m, role)
+            model.check_stages(role, m, T, self.time_offset)
 
     # -- sizes and matrices ----------------------------------------------------
 

@@ -87,8 +87,8 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         if belief is not None:
             raise GameError("a Bilevel problem has no belief: its follower is the one given")
     elif x0 is None:
-        raise GameError(f"x0 (the initial state) is required to solve a "
-                        f"{type(game).__name__}")
+        raise GameError(f"x0 must be numeric, got None (the initial state is required to "
+                        f"solve a {type(game).__name__})")
     if backend is None:
         able = [name for name in available_backends() if get_backend(name).accepts(game, info)]
         if not able:

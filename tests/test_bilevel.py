@@ -252,7 +252,7 @@ def test_solve_arguments_are_checked() -> None:
     with pytest.raises(so.GameError, match="starts must be an integer >= 1"):
         so.solve(problem, starts=0)
     game = so.LQGame(1.0, 1.0, 1.0, so.QuadraticCost(1, 1), so.QuadraticCost(1, 1), 3)
-    with pytest.raises(so.GameError, match="x0 .* is required"):
+    with pytest.raises(so.GameError, match="x0 must be numeric, got None .* required"):
         so.solve(game)
 
 
@@ -354,3 +354,55 @@ def test_qp_backend_refuses_what_is_not_an_equality_qp() -> None:
     assert qp.accepts(lp, "open_loop") and not qp.accepts(flat, "open_loop")
     with pytest.raises(so.GameError, match="backend 'qp' cannot solve this Bilevel"):
         so.solve(by_name("lh_1994_01").build(), backend="qp")
+
+
+# -- per-stage bounds and rows -----------------------------------------------------------------
+
+def _tracking_follower(**constraints: Any) -> PlayerModel:
+    # Unconstrained, the follower plays u_follower = 1 at every stage.
+    return PlayerModel(lambda x, uL, uF, t: (uF[0] - 1) ** 2, lambda x: 0.0, **constraints)
+
+
+def test_per_stage_bounds_hold_at_their_stages_only() -> None:
+    upper = np.array([[0.2], [INF], [0.5], [INF]])  # row t: the bound at stage t
+    game = _two_state_game(_tracking_follower(u_upper=upper))
+    res = solve_quietly(game, x0=[1.0, 2.0], backend="casadi")
+    assert res.status is so.Status.OPTIMAL
+    expected = np.array([0.2, 1.0, 0.5, 1.0])
+    assert np.max(np.abs(res.u_follower[:, 0] - expected)) <= BILEVEL["plan_abs"]
+
+
+def test_bounds_as_functions_of_t_and_rows_at_some_stages() -> None:
+    # The leader's bound tightens over time; the follower's row holds only at t >= 2.
+    leader = PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x) + 0.01 * ca.sumsqr(uL),
+                         lambda x: ca.sumsqr(x),
+                         u_lower=lambda t: [-1.0 / (1 + t)], u_upper=lambda t: [1.0 / (1 + t)])
+    row = LinearConstraint([[1.0]], np.array([[INF], [INF], [0.1], [0.1]]))
+    game = _two_state_game(_tracking_follower(linear_constraints=[row]), leader)
+    res = solve_quietly(game, x0=[1.0, 2.0], backend="casadi")
+    assert res.status is so.Status.OPTIMAL
+    bound = 1.0 / (1 + np.arange(4))
+    assert np.all(np.abs(res.u_leader[:, 0]) <= bound + BILEVEL["feasibility_abs"])
+    expected = np.array([1.0, 1.0, 0.1, 0.1])
+    assert np.max(np.abs(res.u_follower[:, 0] - expected)) <= BILEVEL["plan_abs"]
+    assert not so.backends.get_backend("qp").accepts(
+        ConvexGame.from_lq(so.LQGame(1.0, 1.0, 1.0, so.QuadraticCost(1, 1),
+                                     so.QuadraticCost(1, 1), 4),
+                           follower=dict(u_upper=np.ones((4, 1)))), "open_loop")
+
+
+@pytest.mark.parametrize(("constraints", "match"), [
+    (dict(u_upper=np.ones((3, 1))), r"follower: follower.u_upper has shape \(3, 1\), "
+                                    r"expected \(4, 1\)"),
+    (dict(u_upper=np.ones((4, 2))), r"u_upper has shape \(4, 2\), expected \(T, 1\)"),
+    (dict(u_lower=lambda t: [0.0, 0.0]), r"u_lower\(0\) has 2 entries, expected 1"),
+    (dict(u_lower=np.zeros((4, 1)), u_upper=np.array([[1.0], [1.0], [-1.0], [1.0]])),
+     "u_lower > u_upper at stage t=2"),
+    (dict(linear_constraints=[LinearConstraint([[1.0]], np.ones((2, 1)))]),
+     r"LinearConstraint.d has shape \(2, 1\), expected \(4, 1\)"),
+])
+def test_malformed_per_stage_data_is_named(constraints: dict[str, Any], match: str) -> None:
+    follower = PlayerModel.from_quadratic(so.QuadraticCost(np.eye(2), 1.0), "follower",
+                                          **constraints)
+    with pytest.raises(so.GameError, match=match):
+        _two_state_game(follower)

@@ -263,15 +263,18 @@ def _param_values(model: PlayerModel, parametric: bool) -> FloatArray:
 
 
 def _stage_constraints(ca: Any, model: PlayerModel, name: str, x: Any, u: Any, t: int,
-                       n: int, m: int, *, bounds: bool, u_leader: Any = None,
+                       n: int, m: int, *, bounds: StageBounds | None, u_leader: Any = None,
                        u_follower: Any = None, affine_in: Any = None
                        ) -> tuple[Any, Any, list[str], list[str]]:
     """Stacked ``g <= 0`` and ``h == 0`` of one stage, and the function each row comes from.
 
-    Bounds are rows iff ``bounds``; joint constraints see ``u_leader`` and
-    ``u_follower``.  With ``affine_in`` (a follower's own control of the
-    stage), an equality must be affine in it (its affinity along the states
-    the follower moves is checked numerically with the convexity).
+    Bounds are rows when given (:class:`StageBounds`); joint constraints see
+    ``u_leader`` and ``u_follower``.  With ``affine_in`` (a follower's own
+    control of the stage), an equality must be affine in it (its affinity
+    along the states the follower moves is checked numerically with the
+    convexity).  A per-stage bound or row absent at this stage (infinite)
+    but present at others is the inactive row ``-1 <= 0``, so that every
+    stage has the same rows (its multiplier is driven to 0 by complementarity).
     """
     g: list[Any] = []
     h: list[Any] = []
@@ -284,14 +287,18 @@ def _stage_constraints(ca: Any, model: PlayerModel, name: str, x: Any, u: Any, t
         (h_src if equality else g_src).extend(f"{source}, row {i}"
                                               for i in range(int(rows.numel())))
 
-    if bounds:
-        lo, hi = model.lower(m), model.upper(m)
-        for i in np.flatnonzero(np.isfinite(hi)):
-            add(u[int(i)] - hi[i], False, f"{name}.u_upper")
-        for i in np.flatnonzero(np.isfinite(lo)):
-            add(lo[i] - u[int(i)], False, f"{name}.u_lower")
+    if bounds is not None:
+        for i in np.flatnonzero(bounds.upper_rows):
+            hi = bounds.upper[i]
+            add(u[int(i)] - hi if np.isfinite(hi) else ca.SX(-1.0), False, f"{name}.u_upper")
+        for i in np.flatnonzero(bounds.lower_rows):
+            lo = bounds.lower[i]
+            add(lo - u[int(i)] if np.isfinite(lo) else ca.SX(-1.0), False, f"{name}.u_lower")
     for k, con in enumerate(model.linear_constraints):
-        rows = ca.mtimes(con.state_matrix(n), x) + ca.mtimes(con.C_u, u) - con.d
+        d = con.rhs_over(1, t)[0]
+        lhs = ca.mtimes(con.state_matrix(n), x) + ca.mtimes(con.C_u, u)
+        rows = ca.vertcat(*[lhs[i] - d[i] if np.isfinite(d[i]) else ca.SX(-1.0)
+                            for i in range(con.rows)])
         add(rows, con.equality, f"{name}.linear_constraints[{k}]")
     own_args = (x, u, t)
     joint_args = (x, u_leader, u_follower, t)
@@ -311,6 +318,23 @@ def _stage_constraints(ca: Any, model: PlayerModel, name: str, x: Any, u: Any, t
         add(rows, equality, f"{name}.{attr}")
     return ((ca.vertcat(*g) if g else ca.SX(0, 1)), (ca.vertcat(*h) if h else ca.SX(0, 1)),
             g_src, h_src)
+
+
+@dataclass
+class StageBounds:
+    """A player's bounds at one stage, and which bound rows exist at any stage."""
+
+    lower: FloatArray
+    upper: FloatArray
+    lower_rows: NDArray[np.bool_]
+    upper_rows: NDArray[np.bool_]
+
+    @classmethod
+    def over(cls, model: PlayerModel, m: int, T: int, offset: int) -> list[StageBounds]:
+        lo, hi = model.bounds_over(m, T, offset)
+        lo_rows = np.asarray(np.isfinite(lo).any(axis=0), dtype=bool)
+        hi_rows = np.asarray(np.isfinite(hi).any(axis=0), dtype=bool)
+        return [cls(lo[t], hi[t], lo_rows, hi_rows) for t in range(T)]
 
 
 def _stack_stages(ca: Any, stages: Sequence[Any], what: str) -> tuple[Any, int]:
@@ -397,10 +421,11 @@ def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
     gs, hs = [], []
     g_src: list[str] = []
     h_src: list[str] = []
+    stage_bounds = StageBounds.over(model, mF, T, game.time_offset)
     for t in range(T):
         g_t, h_t, g_src, h_src = _stage_constraints(
-            ca, model, name, xs[t], UF[:, t], t + game.time_offset, n, mF, bounds=True,
-            u_leader=UL[:, t], u_follower=UF[:, t], affine_in=UF[:, t])
+            ca, model, name, xs[t], UF[:, t], t + game.time_offset, n, mF,
+            bounds=stage_bounds[t], u_leader=UL[:, t], u_follower=UF[:, t], affine_in=UF[:, t])
         gs.append(g_t)
         hs.append(h_t)
     g, ng = _stack_stages(ca, gs, f"{name}.inequalities")
@@ -448,10 +473,9 @@ class _Convexity:
         T, n, mF = game.horizon, game.n, game.m_follower
         xs, UF = sym.xs, sym.UF
         self.name, self.time_offset = name, game.time_offset
-        self.lower = (np.tile(game.leader.lower(game.m_leader), (T, 1)),
-                      np.tile(model.lower(mF), (T, 1)))
-        self.upper = (np.tile(game.leader.upper(game.m_leader), (T, 1)),
-                      np.tile(model.upper(mF), (T, 1)))
+        (lo_l, hi_l), (lo_f, hi_f) = (game.leader.bounds_over(game.m_leader, T, self.time_offset),
+                                      model.bounds_over(mF, T, self.time_offset))
+        self.lower, self.upper = (lo_l, lo_f), (hi_l, hi_f)
         blocks = [ca.vertcat(xs[t], UF[:, t]) for t in range(T)] + [xs[T]]
         # S_t = d x_t / d u^F (x_0 and the leader's plan fixed); M_t maps u^F to block t.
         S = np.zeros((n, T * mF))
@@ -651,7 +675,7 @@ class _LeaderProblem:
         gl, hl = [], []
         for t in range(T):
             g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
-                                                t + game.time_offset, n, mL, bounds=False,
+                                                t + game.time_offset, n, mL, bounds=None,
                                                 u_leader=UL[:, t], u_follower=UF[:, t])
             gl.append(g_t)
             hl.append(h_t)
@@ -690,8 +714,9 @@ class _LeaderProblem:
         self.lbx = np.full(self.layout.total, -np.inf)
         self.ubx = np.full(self.layout.total, np.inf)
         self.lbx[sl["LAM"]] = 0.0
-        self.lbx[sl["UL"]] = np.tile(game.leader.lower(mL), T)
-        self.ubx[sl["UL"]] = np.tile(game.leader.upper(mL), T)
+        lo, hi = game.leader.bounds_over(mL, T, game.time_offset)
+        self.lbx[sl["UL"]] = lo.ravel()
+        self.ubx[sl["UL"]] = hi.ravel()
         self.lbg = np.zeros(self.ncon)
         self.ubg = np.zeros(self.ncon)
         for key in ("g", "gl"):
@@ -757,9 +782,11 @@ class _ResponseProblem:
                                  b["UF"], pval[k:])
 
 
-def _array_key(a: FloatArray | None) -> tuple[Any, ...]:
+def _array_key(a: Any) -> tuple[Any, ...]:
     if a is None:
         return (None,)
+    if callable(a):  # a per-stage bound or right-hand side given as a function of t
+        return ("function", id(a))
     return (a.shape, a.tobytes())
 
 
@@ -1193,10 +1220,9 @@ class CasadiKKTBackend:
             np.zeros((cgame.horizon, cgame.m_leader)), None)
         uF_center = np.zeros((cgame.horizon, cgame.m_follower)) if uF0 is None else uF0
         T = cgame.horizon
-        boxes = ((uL0, np.tile(cgame.leader.lower(cgame.m_leader), (T, 1)),
-                  np.tile(cgame.leader.upper(cgame.m_leader), (T, 1))),
-                 (uF_center, np.tile(cgame.follower.lower(cgame.m_follower), (T, 1)),
-                  np.tile(cgame.follower.upper(cgame.m_follower), (T, 1))))
+        off = cgame.time_offset
+        boxes = ((uL0, *cgame.leader.bounds_over(cgame.m_leader, T, off)),
+                 (uF_center, *cgame.follower.bounds_over(cgame.m_follower, T, off)))
         x0v = cgame.check_x0(x0)
         points: list[Any] = [guess]
         for _ in range(starts - 1):

@@ -1564,7 +1564,7 @@ class QPBackend:
         if isinstance(game, Bilevel):
             return self._bilevel_structure(game) is not None
         return isinstance(game, ConvexGame) and all(
-            p.quadratic is not None and p.has_only_linear_constraints
+            p.quadratic is not None and p.has_only_linear_constraints and not p.stage_varying
             for p in (game.leader, game.follower))
 
     def __init__(self) -> None:
@@ -1606,8 +1606,8 @@ class QPBackend:
             options.pop("max_iter", None)
         verbose = bool(options.get("verbose", False))
         if x0 is None:
-            raise GameError(f"x0 (the initial state) is required to solve a "
-                            f"{type(game).__name__}")
+            raise GameError(f"x0 must be numeric, got None (the initial state is required "
+                            f"to solve a {type(game).__name__})")
         result = solve_qp(game, x0, belief=belief, tol=tol, **options)
         if verbose:
             print(result.summary())
