@@ -26,7 +26,8 @@ ca = pytest.importorskip("casadi")
 
 
 def _modules() -> tuple[Any, Any, Any]:
-    from stackopt import convex, search, sensitivity
+    from stackopt import convex, search
+    from stackopt.backends import casadi_sensitivity as sensitivity
 
     return convex, search, sensitivity
 

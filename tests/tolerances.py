@@ -52,7 +52,7 @@ MONTECARLO = {
     "theory_rel": 1e-9,         # optimality inequalities (true belief lowest where theory says so)
 }
 
-#: Exact derivatives of convex-game belief updates (stackopt.sensitivity).
+#: Exact derivatives of convex-game belief updates (stackopt.backends.casadi_sensitivity).
 SENSITIVITY = {
     "fd_step": 1e-5,             # central-difference step of the reference gradient
     "exact_vs_fd": 1e-5,         # the brief's agreement (relative to max(1, |fd|_inf))

@@ -765,6 +765,8 @@ class _ResponseProblem:
         mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
         self.kkt = ca.Function("follower_kkt", [w, p, mult], [fs.grad, ca.vec(fs.g),
                                                                ca.vec(fs.h)])
+        self.cost = ca.Function("follower_cost", [w, p], [fs.cost])
+        self.last_run: dict[str, Any] = {}
         self.convexity = fs.convexity
         self.lbg = np.concatenate([np.zeros(self.nd), np.full(self.ng * T, -np.inf),
                                    np.zeros(self.nh * T)])
@@ -920,39 +922,23 @@ class CasadiKKTBackend:
         return self._lookup(self._response_cache, key, lambda: _ResponseProblem(
             game, follower, parametric, check_hessian, opts))
 
-    def follower_response(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
+    def response_solution(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
                           solver_options: dict[str, Any] | None = None,
                           initial_guess: ArrayLike | None = None
-                          ) -> tuple[FloatArray, Status, dict[str, Any]]:
-        r"""The follower's best response to a whole leader plan (its own convex NLP).
+                          ) -> tuple[_ResponseProblem, FloatArray, FloatArray, FloatArray,
+                                     FloatArray, Status]:
+        r"""The follower's NLP at a fixed plan, solved: the one solve of every response.
 
-        Parameters
-        ----------
-        game : ConvexGame
-        u_leader : array_like, shape (T, m_L)
-            The announced plan.
-        x0 : array_like, shape (n,)
-        follower : PlayerModel, optional
-            The responding model; default the TRUE follower ``game.follower``.
-        check_convexity : bool
-            Check the Lagrangian Hessian at the solution for a non-quadratic follower.
-        solver_options : dict, optional
-            IPOPT options.
-        initial_guess : array_like, shape (T, m_F), optional
-            Where IPOPT starts (its states rolled out from it); default zeros.
+        :meth:`follower_response` and the sensitivities
+        (:mod:`stackopt.backends.casadi_sensitivity`) both call it.
 
         Returns
         -------
-        u_follower : ndarray, shape (T, m_F)
-            NaN unless the status is ok.
+        problem : the built (cached) response NLP
+        w, p, lam_g, lam_x : ndarray
+            IPOPT's solution, the parameter vector and the multipliers.
         status : Status
-        report : dict
-            ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``,
-            ``x`` (the NLP's states, (T+1, n)), ``multipliers`` (IPOPT's, of the
-            dynamics, inequality and equality rows), ``cost`` and the KKT residuals
-            (``follower_stationarity``, ``complementarity``,
-            ``follower_feasibility``, ``dual_feasibility``), max-abs.
         """
         follower = game.check_belief(follower, "follower")
         x0v = game.check_x0(x0)
@@ -976,26 +962,124 @@ class CasadiKKTBackend:
         sol = _run_solver(prob.solver, "the follower's response", x0=w_init,
                           p=pval, lbg=prob.lbg, ubg=prob.ubg)
         stats = prob.solver.stats()
-        raw = str(stats.get("return_status", "unknown"))
-        status = map_status(raw)
-        report: dict[str, Any] = {"raw_status": raw, "iterations": stats.get("iter_count"),
-                                  "build_time": prob.build_time, "cached": cached,
-                                  "solve_time": time.perf_counter() - start}
+        prob.last_run = {"raw_status": str(stats.get("return_status", "unknown")),
+                         "iterations": stats.get("iter_count"), "build_time": prob.build_time,
+                         "cached": cached, "solve_time": time.perf_counter() - start}
+        status = map_status(prob.last_run["raw_status"])
+        w = np.asarray(sol["x"]).ravel()
+        if status.ok:
+            prob.check_convexity(w, pval)
+        return (prob, w, pval, np.asarray(sol["lam_g"]).ravel(),
+                np.asarray(sol["lam_x"]).ravel(), status)
+
+    def follower_response(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
+                          follower: PlayerModel | None = None, *, check_convexity: bool = True,
+                          solver_options: dict[str, Any] | None = None,
+                          initial_guess: ArrayLike | None = None
+                          ) -> tuple[FloatArray, Status, dict[str, Any]]:
+        r"""The follower's best response to a whole leader plan (its own convex NLP).
+
+        Parameters
+        ----------
+        game : ConvexGame
+        u_leader : array_like, shape (T, m_L)
+            The announced plan.
+        x0 : array_like, shape (n,)
+        follower : PlayerModel, optional
+            The responding model; default the TRUE follower ``game.follower``.
+        check_convexity : bool
+            Check the follower's convexity in its own controls (non-quadratic followers).
+        solver_options : dict, optional
+            IPOPT options.
+        initial_guess : array_like, shape (T, m_F), optional
+            Where IPOPT starts (its states rolled out from it); default zeros.
+
+        Returns
+        -------
+        u_follower : ndarray, shape (T, m_F)
+            NaN unless the status is ok.
+        status : Status
+        report : dict
+            ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``,
+            ``x`` (the NLP's states, (T+1, n)), ``multipliers`` (IPOPT's, of the
+            dynamics, inequality and equality rows), ``cost`` and the KKT residuals
+            (``follower_stationarity``, ``complementarity``,
+            ``follower_feasibility``, ``dual_feasibility``), max-abs.
+        """
+        prob, w, pval, mult, _, status = self.response_solution(
+            game, u_leader, x0, follower, check_convexity=check_convexity,
+            solver_options=solver_options, initial_guess=initial_guess)
+        T, mF = game.horizon, game.m_follower
+        report: dict[str, Any] = dict(prob.last_run)
         if not status.ok:
             return np.full((T, mF), np.nan), status, report
-        w = np.asarray(sol["x"]).ravel()
-        mult = np.asarray(sol["lam_g"]).ravel()
         stat, g, h = prob.kkt(w, pval, mult)
         lam = mult[prob.nd:prob.nd + prob.ng * T]
         report.update(_kkt_residuals(stat, g, h, lam))
-        report["cost"] = float(sol["f"])
-        prob.check_convexity(w, pval)
+        report["cost"] = float(np.asarray(prob.cost(w, pval)).reshape(()))
         blocks = prob.layout.unpack(w)
-        report["x"] = np.vstack([x0v, blocks["X"]])
+        report["x"] = np.vstack([pval[:game.n], blocks["X"]])
         # The multipliers of the dynamics, inequality and equality rows: the costates
         # p_1..p_T, lambda and nu of the follower's Lagrangian (time-major).
         report["multipliers"] = mult
         return blocks["UF"], status, report
+
+    def leader_solution(self, game: ConvexGame, belief: PlayerModel, x0: ArrayLike, *,
+                        check_convexity: bool = True,
+                        solver_options: dict[str, Any] | None = None
+                        ) -> tuple[_LeaderProblem, FloatArray, FloatArray, FloatArray,
+                                   FloatArray, Status]:
+        r"""The leader's KKT-substituted NLP against ``belief``, one IPOPT solve from zero.
+
+        The smooth case of :meth:`solve` (a belief without inequalities: no
+        homotopy), used by the sensitivities; returns the built problem,
+        IPOPT's solution ``w``, the parameters ``p``, the multipliers and the status.
+        """
+        prob, _ = self.leader_problem(game, belief, "belief", check_convexity, solver_options)
+        pval = np.concatenate([game.check_x0(x0),
+                               _param_values(belief, belief.quadratic is not None)])
+        zeros_w, zeros_g = np.zeros(prob.layout.total), np.zeros(prob.ncon)
+        sol = _run_solver(prob.solver, "the leader problem", x0=zeros_w, p=pval, lbx=prob.lbx,
+                          ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg, lam_x0=zeros_w,
+                          lam_g0=zeros_g)
+        status = map_status(str(prob.solver.stats().get("return_status", "unknown")))
+        return (prob, np.asarray(sol["x"]).ravel(), pval, np.asarray(sol["lam_g"]).ravel(),
+                np.asarray(sol["lam_x"]).ravel(), status)
+
+    def realized_cost_sensitivity(self, game: ConvexGame, x0: ArrayLike, tau: int,
+                                  belief_model: PlayerModel | None = None, *,
+                                  check_convexity: bool = True,
+                                  solver_options: dict[str, Any] | None = None) -> Any:
+        r"""The realized cost of an OL belief update at :math:`\tau`, with its exact gradient.
+
+        :math:`J(b^1, b^2)` of :func:`stackopt.simulate_belief_update` on a
+        :class:`~stackopt.ConvexGame` with this backend, as a function of the
+        two quadratic beliefs' data, differentiated exactly through this
+        backend's NLP solutions (implicit differentiation,
+        :mod:`stackopt.backends.casadi_sensitivity`).
+
+        Parameters
+        ----------
+        game : ConvexGame
+        x0 : array_like, shape (n,)
+        tau : int
+            Update time in ``1..T`` (``T``: no update).
+        belief_model : PlayerModel, optional
+            Whose constraints the beliefs keep (default: the true follower).
+        check_convexity : bool
+        solver_options : dict, optional
+            IPOPT options.
+
+        Returns
+        -------
+        RealizedCostSensitivity
+            ``evaluate(b1, b2, gradient=True)`` gives the cost and its gradient.
+        """
+        from .casadi_sensitivity import RealizedCostSensitivity
+
+        return RealizedCostSensitivity(game, x0, tau, belief_model, backend=self,
+                                       check_convexity=check_convexity,
+                                       solver_options=solver_options)
 
     def responder(self, game: ConvexGame, check_convexity: bool,
                   solver_options: dict[str, Any]) -> Responder:

@@ -27,7 +27,7 @@ Markov-perfectness check :func:`markov_perfect_check` of Def. 3), and the
 inverse construction of Prop. 2 (:func:`inverse_belief`).  Open-loop convex
 games (:class:`~stackopt.convex.ConvexGame`) are searched through a backend by
 :func:`search_convex`, with exact gradients by implicit differentiation of the
-backend's NLP solutions (:mod:`stackopt.sensitivity`).
+backend's NLP solutions (:mod:`stackopt.backends.casadi_sensitivity`).
 
 Modules (one concern each): :mod:`.families` (belief families),
 :mod:`.objective` (the CasADi realized-cost maps), :mod:`.results` (result

@@ -47,7 +47,7 @@ class _ConvexObjective:
 
     The value and the exact gradient by implicit differentiation of the
     backend's NLP solutions
-    (:class:`~stackopt.sensitivity.RealizedCostSensitivity`), chained with
+    (:class:`~stackopt.backends.casadi_sensitivity.RealizedCostSensitivity`), chained with
     :math:`\partial\beta/\partial\theta` of the family by CasADi AD.  Where no
     exact gradient exists (degenerate active set, singular KKT matrix) or the
     beliefs make the leader's problem an MPCC, the gradient is central finite
@@ -169,7 +169,8 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
 
     Notes
     -----
-    The exact gradient (:mod:`stackopt.sensitivity`): the realized cost is a
+    The exact gradient (the casadi backend's ``realized_cost_sensitivity``,
+    :mod:`stackopt.backends.casadi_sensitivity`): the realized cost is a
     chain of four NLP solutions (leader plan under :math:`b^1`, true follower
     response, leader plan under :math:`b^2` from :math:`x_\tau`, response);
     each is differentiated by the implicit-function theorem on its KKT system
@@ -185,7 +186,6 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     """
     from ..backends import get_backend
     from ..convex import ConvexGame, PlayerModel
-    from ..sensitivity import RealizedCostSensitivity
 
     if not isinstance(game, ConvexGame):
         raise GameError(f"game must be a ConvexGame, got {type(game).__name__}; LQGame: "
@@ -266,9 +266,8 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         bounds = list(zip(np.tile(fam.lower, 2), np.tile(fam.upper, 2)))
         start_points = _start_points(fam, 2, n_starts, seed)
         if exact:
-            sens = RealizedCostSensitivity(game, x0v, int(tau), template,
-                                           backend=get_backend(backend),
-                                           solver_options=solver_options)
+            sens = get_backend(backend).realized_cost_sensitivity(  # type: ignore[attr-defined]
+                game, x0v, int(tau), template, solver_options=solver_options)
             if not sens.smooth:
                 warnings.warn("search_convex: the beliefs carry follower inequalities, so the "
                               "leader's problem is an MPCC and has no exact gradient; using "

@@ -1,4 +1,9 @@
-r"""Exact derivatives of NLP solutions and of the realized cost of an OL belief update.
+r"""The casadi backend's sensitivities: exact derivatives of its NLP solutions.
+
+:meth:`~stackopt.backends.casadi_kkt.CasadiKKTBackend.realized_cost_sensitivity`
+is the public entry point; the NLPs differentiated here are the backend's own,
+solved by its own methods (:meth:`~stackopt.backends.casadi_kkt.CasadiKKTBackend.leader_solution`,
+:meth:`~stackopt.backends.casadi_kkt.CasadiKKTBackend.response_solution`).
 
 Implicit differentiation at a solution.  For a parametric NLP
 
@@ -67,10 +72,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .convex import ConvexGame, PlayerModel
-from .exceptions import GameError
-from .game import QuadraticCost
-from .result import Status
+from ..convex import ConvexGame, PlayerModel
+from ..exceptions import GameError
+from ..game import QuadraticCost
+from ..result import Status
 
 FloatArray = NDArray[np.float64]
 
@@ -306,7 +311,7 @@ class _Solved:
 
 def _segment_function(ca: Any, game: ConvexGame, stop: int) -> Any:
     r"""CasADi ``(x_start, vec U^L, vec U^F) -> (J^L_{0:stop}, x_{stop})`` and its derivatives."""
-    from .backends.casadi_kkt import _call, _scalar  # the backend's checked user calls
+    from .casadi_kkt import _call, _scalar  # the backend's checked user calls
 
     T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
     x0 = ca.SX.sym("x0", n)
@@ -366,7 +371,7 @@ class RealizedCostSensitivity:
                  solver_options: dict[str, Any] | None = None) -> None:
         import casadi as ca
 
-        from .backends import get_backend
+        from . import get_backend
 
         if not isinstance(game, ConvexGame):
             raise GameError(f"game must be a ConvexGame, got {type(game).__name__}")
@@ -402,46 +407,27 @@ class RealizedCostSensitivity:
 
     def _leader(self, game: ConvexGame, belief: PlayerModel, x_start: FloatArray,
                 want: bool) -> tuple[FloatArray, Status, _Solved | None]:
-        """The leader's plan against ``belief`` (the backend's smooth-NLP branch)."""
-        from .backends.casadi_kkt import _param_values, map_status
-
-        prob, _ = self.backend.leader_problem(game, belief, "belief", self.check_convexity,
-                                              self.options)
-        pval = np.concatenate([x_start, _param_values(belief, True)])
-        zeros_w, zeros_g = np.zeros(prob.layout.total), np.zeros(prob.ncon)
-        sol = prob.solver(x0=zeros_w, p=pval, lbx=prob.lbx, ubx=prob.ubx, lbg=prob.lbg,
-                          ubg=prob.ubg, lam_x0=zeros_w, lam_g0=zeros_g)
-        status = map_status(str(prob.solver.stats().get("return_status", "unknown")))
-        w = np.asarray(sol["x"]).ravel()
+        """The leader's plan against ``belief`` (the backend's smooth-NLP solve)."""
+        prob, w, pval, lam_g, lam_x, status = self.backend.leader_solution(
+            game, belief, x_start, check_convexity=self.check_convexity,
+            solver_options=self.options)
         uL = prob.layout.unpack(w)["UL"]
         if not status.ok or not want:
             return uL, status, None
         sens = self._sensitivity(prob)
-        lam_g, lam_x = np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()
         active = sens.active_set(w, pval, lam_g, lam_x, (prob.lbx, prob.ubx, prob.lbg, prob.ubg))
         return uL, status, _Solved(sens, w, pval, lam_g, active, prob.layout.slices()["UL"])
 
     def _response(self, game: ConvexGame, uL: FloatArray, x_start: FloatArray,
                   want: bool) -> tuple[FloatArray, Status, _Solved | None]:
         """The TRUE follower's response to the whole plan ``uL`` (the backend's own NLP)."""
-        from .backends.casadi_kkt import _param_values, map_status
-
-        follower = game.follower
-        prob, _ = self.backend.response_problem(game, follower, self.check_convexity,
-                                                self.options)
-        pval = np.concatenate([x_start, uL.ravel(),
-                               _param_values(follower, follower.quadratic is not None)])
-        sol = prob.solver(x0=np.zeros(prob.layout.total), p=pval, lbg=prob.lbg, ubg=prob.ubg)
-        status = map_status(str(prob.solver.stats().get("return_status", "unknown")))
-        w = np.asarray(sol["x"]).ravel()
-        lam_g = np.asarray(sol["lam_g"]).ravel()
-        if status.ok:
-            prob.check_convexity(w, pval)
+        prob, w, pval, lam_g, lam_x, status = self.backend.response_solution(
+            game, uL, x_start, check_convexity=self.check_convexity,
+            solver_options=self.options)
         uF = prob.layout.unpack(w)["UF"]
         if not status.ok or not want:
             return uF, status, None
         sens = self._sensitivity(prob)
-        lam_x = np.asarray(sol["lam_x"]).ravel()
         nw = prob.layout.total
         bounds = (np.full(nw, -np.inf), np.full(nw, np.inf), prob.lbg, prob.ubg)
         active = sens.active_set(w, pval, lam_g, lam_x, bounds)
