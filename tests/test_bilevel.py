@@ -406,3 +406,17 @@ def test_malformed_per_stage_data_is_named(constraints: dict[str, Any], match: s
                                           **constraints)
     with pytest.raises(so.GameError, match=match):
         _two_state_game(follower)
+
+
+def test_a_follower_undefined_outside_its_domain() -> None:
+    # f = -log(y) + x y: convex in y on y > 0; the response is y = 1/x, the optimum
+    # solves (x - 2) + (1/x - 1) / x^2 = 0.  Sampled points outside the log's domain
+    # are skipped by the convexity check.
+    problem = so.Bilevel(1, 1, lambda x, y: (x[0] - 2) ** 2 + (y[0] - 1) ** 2,
+                         lambda x, y: -ca.log(y[0]) + x[0] * y[0],
+                         follower_constraints=lambda x, y: 0.1 - y[0],
+                         leader_bounds=([0.2], [5]))
+    res = solve_quietly(problem, starts=4)
+    x = float(res.u_leader[0])
+    assert res.status is so.Status.OPTIMAL and bilevel_feasible(problem, res)
+    assert abs((x - 2) + (1 / x - 1) / x ** 2) <= BILEVEL["plan_abs"]

@@ -515,9 +515,12 @@ class _Convexity:
             points.append((X + _spread(X) * rng.standard_normal(X.shape),
                            _sample(rng, UL, self.lower[0], self.upper[0]),
                            _sample(rng, UF, self.lower[1], self.upper[1])))
-        for Xk, ULk, UFk in points:
-            values = [np.asarray(v, dtype=float) for v in
-                      self.fn(x0, Xk.ravel(), ULk.ravel(), UFk.ravel(), params)]
+        for k, (Xk, ULk, UFk) in enumerate(points):
+            with np.errstate(all="ignore"):
+                values = [np.asarray(v, dtype=float) for v in
+                          self.fn(x0, Xk.ravel(), ULk.ravel(), UFk.ravel(), params)]
+            if k and not all(np.all(np.isfinite(v)) for v in values):
+                continue  # a sampled point outside the functions' domain (log, sqrt, ...)
             T = len(self.maps) - 1
             H = sum(M.T @ Hb @ M for M, Hb in zip(self.maps, values[:T + 1]))
             lam = _min_eig(H)
@@ -609,8 +612,11 @@ def _nlpsol(ca: Any, name: str, nlp: dict[str, Any], solver_options: dict[str, A
                      warm_start_mult_bound_push=1e-9, warm_start_slack_bound_push=1e-9)
     ipopt.update(solver_options)
     try:
+        # Evaluation errors (log of 0 at a start, say) are IPOPT's to handle by
+        # backtracking; casadi's per-evaluation warnings would only be noise.
         return ca.nlpsol(name, "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
-                                              "error_on_fail": False})
+                                              "error_on_fail": False,
+                                              "show_eval_warnings": False})
     except Exception as exc:  # casadi reports bad options as RuntimeError/TypeError/...
         raise BackendError(
             f"casadi could not create the IPOPT solver {name!r} with solver_options="
