@@ -32,8 +32,11 @@ def _vector(value: Any) -> np.ndarray:
     return np.asarray(ca.DM(value), dtype=float).ravel()
 
 
-def follower_optimum(problem: so.Bilevel, x: np.ndarray) -> float:
-    """The follower's optimal value at ``x``: its convex problem by a fresh IPOPT."""
+def follower_optimum(problem: so.Bilevel, x: np.ndarray, start: np.ndarray) -> float:
+    """The follower's optimal value at ``x``: its convex problem by a fresh IPOPT.
+
+    Convex: any start gives the optimum; ``start`` (inside the functions' domain) is one.
+    """
     y = ca.SX.sym("y", problem.n_follower)
     xd = ca.DM(x)
     g = [ca.SX(0, 1)]
@@ -53,8 +56,7 @@ def follower_optimum(problem: so.Bilevel, x: np.ndarray) -> float:
                        {"ipopt": {"print_level": 0, "sb": "yes", "tol": BILEVEL["ipopt"],
                                  "bound_relax_factor": 0.0},
                         "print_time": False})
-    start = np.clip(np.zeros(problem.n_follower), lo, hi)
-    sol = solver(x0=start, lbx=lo, ubx=hi, lbg=lbg, ubg=ubg)
+    sol = solver(x0=np.clip(start, lo, hi), lbx=lo, ubx=hi, lbg=lbg, ubg=ubg)
     assert solver.stats()["success"]
     return float(sol["f"])
 
@@ -78,7 +80,7 @@ def bilevel_feasible(problem: so.Bilevel, res: Any) -> bool:
     """The independent check: y optimal for the follower at x, every constraint holds."""
     x, y = res.u_leader, res.u_follower
     f = float(np.asarray(ca.DM(problem.follower_objective(ca.DM(x), ca.DM(y)))).reshape(()))
-    best = follower_optimum(problem, x)
+    best = follower_optimum(problem, x, y + 0.5)
     gap = (f - best) / max(1.0, abs(best))
     return bool(gap <= BILEVEL["follower_gap_rel"]
                 and bilevel_violation(problem, x, y) <= BILEVEL["feasibility_abs"])
@@ -410,7 +412,7 @@ def test_malformed_per_stage_data_is_named(constraints: dict[str, Any], match: s
 
 def test_a_follower_undefined_outside_its_domain() -> None:
     # f = -log(y) + x y: convex in y on y > 0; the response is y = 1/x, the optimum
-    # solves (x - 2) + (1/x - 1) / x^2 = 0.  Sampled points outside the log's domain
+    # solves (x - 2) - (1/x - 1) / x^2 = 0.  Sampled points outside the log's domain
     # are skipped by the convexity check.
     problem = so.Bilevel(1, 1, lambda x, y: (x[0] - 2) ** 2 + (y[0] - 1) ** 2,
                          lambda x, y: -ca.log(y[0]) + x[0] * y[0],
@@ -419,4 +421,4 @@ def test_a_follower_undefined_outside_its_domain() -> None:
     res = solve_quietly(problem, starts=4)
     x = float(res.u_leader[0])
     assert res.status is so.Status.OPTIMAL and bilevel_feasible(problem, res)
-    assert abs((x - 2) + (1 / x - 1) / x ** 2) <= BILEVEL["plan_abs"]
+    assert abs((x - 2) - (1 / x - 1) / x ** 2) <= BILEVEL["plan_abs"]
