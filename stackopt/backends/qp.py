@@ -1068,93 +1068,6 @@ def _build_follower(n: int, mF: int, T: int, time_varying: bool,
     return CompiledQP(problem, params, {"x": X, "u_follower": UF})
 
 
-@functools.cache
-def _clarabel() -> Any:
-    """The cvxpy Clarabel interface, updating only the changed data of its cached solver.
-
-    cvxpy re-solves a compiled problem by ``DefaultSolver.update(P, q, A, b)``,
-    which copies and rescales the whole constraint matrix (a noticeable share of
-    a re-solve) even when, as for a new :math:`x_0`, only ``q`` and ``b``
-    changed.  This subclass (a cvxpy custom solver: a distinct name, one
-    instance, so the compiled problem's cache keeps hitting) compares P and A
-    with the data of the previous solve and passes only what changed; the
-    solver and its data are otherwise exactly cvxpy's.
-    """
-    import scipy.sparse
-    from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import (
-        CLARABEL,
-        dims_to_solver_cones,
-    )
-    from cvxpy.reductions.solvers.conic_solvers.conic_solver import ConicSolver
-
-    def snapshot(M: Any) -> tuple[Any, ...]:
-        return M.shape, M.data.copy(), M.indices.copy(), M.indptr.copy()
-
-    def same_pattern(M: Any, snap: tuple[Any, ...]) -> bool:
-        return bool(M.shape == snap[0] and np.array_equal(M.indices, snap[2])
-                    and np.array_equal(M.indptr, snap[3]))
-
-    class IncrementalClarabel(CLARABEL):
-        def name(self) -> str:
-            return "STACKOPT_CLARABEL"
-
-        def solve_via_data(self, data: dict[str, Any], warm_start: bool, verbose: bool,
-                           solver_opts: dict[str, Any], solver_cache: Any = None) -> Any:
-            import clarabel
-
-            q, b = data["c"], data["b"]
-            A = data["A"].tocsc()
-            P = scipy.sparse.triu(data["P"] if "P" in data else
-                                  scipy.sparse.csc_array((q.size, q.size))).tocsc()
-            key = self.name()
-            cached = None if solver_cache is None or not warm_start else \
-                solver_cache.get(key)
-            solver = None
-            if cached is not None:
-                solver, (snap_A, snap_P) = cached
-                if not (solver.is_data_update_allowed() and same_pattern(A, snap_A)
-                        and same_pattern(P, snap_P)):
-                    solver = None  # another pattern: a new solver
-                else:
-                    changes: dict[str, Any] = {"q": q, "b": b}
-                    if not np.array_equal(A.data, snap_A[1]):
-                        changes["A"] = A
-                    if not np.array_equal(P.data, snap_P[1]):
-                        changes["P"] = P
-                    settings = self.parse_solver_opts(verbose, solver_opts,
-                                                      solver.get_settings())
-                    try:
-                        solver.update(**changes, settings=settings)
-                    except Exception:  # a changed sparsity pattern: build anew
-                        solver = None
-            if solver is None:
-                cones = dims_to_solver_cones(data[ConicSolver.DIMS])
-                solver = clarabel.DefaultSolver(P, q, A, b, cones,
-                                                self.parse_solver_opts(verbose, solver_opts))
-            results = solver.solve()
-            if solver_cache is not None:
-                solver_cache[key] = (solver, (snapshot(A), snapshot(P)))
-            return results
-
-    return IncrementalClarabel()
-
-
-@functools.cache
-def _clarabel_solver() -> Any:
-    """The incremental Clarabel interface, or cvxpy's own where its internals differ.
-
-    :func:`_clarabel` leans on cvxpy internals (``clarabel_conif``); should a
-    cvxpy release move them, the plain ``"CLARABEL"`` solver gives the same
-    answers, only with slower re-solves, and a warning says so.
-    """
-    try:
-        return _clarabel()
-    except (ImportError, AttributeError, TypeError) as exc:
-        warnings.warn(f"incremental Clarabel interface unavailable ({exc}); using cvxpy's "
-                      "CLARABEL (slower re-solves)", RuntimeWarning, stacklevel=2)
-        return "CLARABEL"
-
-
 def _run(compiled: CompiledQP, options: dict[str, Any],
          screening: bool = False) -> tuple[Status, str, dict[str, Any]]:
     """Solve in place with Clarabel; map the status; wrap exceptions that have no status.
@@ -1172,7 +1085,7 @@ def _run(compiled: CompiledQP, options: dict[str, Any],
             # cvxpy's generic "Solution may be inaccurate" warning: we map the
             # status ourselves and warn with the backend's context instead.
             warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-            compiled.problem.solve(solver=_clarabel_solver(), **opts)
+            compiled.problem.solve(solver=cp.CLARABEL, **opts)
         raw = str(compiled.problem.status)
     except cp.error.SolverError as exc:
         # The solver failed numerically: a status, not a malformed game.
