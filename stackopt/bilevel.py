@@ -60,6 +60,8 @@ GAME_NAMES = {
     "follower.joint_equalities": "follower_equalities",
     "leader.joint_inequalities": "leader_constraints",
     "leader.joint_equalities": "leader_equalities",
+    "initial_guess (u_leader)": "initial_guess (x)",
+    "initial_guess (u_follower)": "initial_guess (y)",
     "u_leader": "x", "u_follower": "y", " (stage t=0, row": " (row", " (stage t=0)": "",
     "follower's own controls": "follower's decision y",
     "follower's own control": "follower's decision y",
@@ -270,33 +272,29 @@ class Bilevel:
             return np.full(n, -np.inf), np.full(n, np.inf)
         return np.asarray(pair[0], dtype=float), np.asarray(pair[1], dtype=float)
 
-    def guess(self, initial_guess: Any) -> tuple[FloatArray, FloatArray | None] | None:
-        """``initial_guess`` (x, or a pair (x, y)) as the game's (1, n) plans, or a GameError."""
+    def guess(self, initial_guess: Any) -> Any:
+        """``initial_guess`` (x, or a pair (x, y)) as the game's stage-0 plans (1, n).
+
+        The backend checks their sizes (its messages, renamed by :func:`rename`).
+        """
         if initial_guess is None:
             return None
+
+        def plan(value: Any) -> FloatArray:
+            try:
+                return np.asarray(value, dtype=float).reshape(1, -1)
+            except (TypeError, ValueError):
+                raise GameError("initial_guess must be numbers: x, or a pair (x, y)") from None
+
         if isinstance(initial_guess, tuple):
-            if len(initial_guess) != 2:
-                raise GameError(f"initial_guess must be x or a pair (x, y), got a tuple of "
-                                f"length {len(initial_guess)}")
-            xg, yg = initial_guess
-        else:
-            xg, yg = initial_guess, None
-        x = _guess_vector(xg, "initial_guess (x)", self.n_leader)
-        y = None if yg is None else _guess_vector(yg, "initial_guess (y)", self.n_follower)
-        return x.reshape(1, -1), None if y is None else y.reshape(1, -1)
+            return tuple(plan(v) for v in initial_guess)
+        return plan(initial_guess)
 
     def __repr__(self) -> str:
         parts = [f"n_leader={self.n_leader}", f"n_follower={self.n_follower}"]
         parts += [f.name for f in fields(self)
                   if f.name in _FUNCTIONS[2:] and getattr(self, f.name) is not None]
         return f"Bilevel({', '.join(parts)})"
-
-
-def _guess_vector(value: Any, name: str, size: int) -> FloatArray:
-    arr = as_array(value, name).reshape(-1)
-    if arr.size != size or not np.all(np.isfinite(arr)):
-        raise GameError(f"{name} must be {size} finite numbers, got {arr.size} entries")
-    return arr
 
 
 @dataclass(repr=False)
