@@ -6,8 +6,8 @@
    single start and with ``starts=8``, per lower-level class, and how many
    reach the best-known value.
 2. The dynamic games of ``bench_backends.py`` (LQ games, n in {2, 8}, T in
-   {20, 100}, with and without leader bounds): the casadi backend's cached
-   re-solve, timed on this tree and on the tree before the Bilevel layer
+   {20, 100}, with and without leader bounds): the casadi and qp backends'
+   cached re-solves, timed on this tree and on the tree before the Bilevel layer
    (``--before PATH``: a source tree of commit a698957, e.g. from
    ``git archive a698957``), each in its own process, the two interleaved for
    :data:`ROUNDS` rounds and the fastest round kept (the machine is shared:
@@ -67,17 +67,21 @@ def static_rows() -> list[dict[str, Any]]:
     return rows
 
 
+BACKENDS = ("casadi", "qp")
+
+
 def dynamic_times() -> dict[str, float]:
-    """The casadi cached re-solve (s) on the games of bench_backends.py, in this process."""
+    """Cached re-solves (s) of each backend on the games of bench_backends.py, in this process."""
     warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
-    bench_backends.warm_up(["casadi"])
+    bench_backends.warm_up(list(BACKENDS))
     out = {}
-    for constrained in (False, True):
-        for n in bench_backends.SIZES:
-            for T in bench_backends.HORIZONS:
-                game, belief, _, x0s = bench_backends.make_case(n, T, constrained)
-                out[f"{n},{T},{constrained}"] = bench_backends.resolve("casadi", game, belief,
-                                                                        x0s)
+    for name in BACKENDS:
+        for constrained in (False, True):
+            for n in bench_backends.SIZES:
+                for T in bench_backends.HORIZONS:
+                    game, belief, _, x0s = bench_backends.make_case(n, T, constrained)
+                    out[f"{name},{n},{T},{constrained}"] = bench_backends.resolve(
+                        name, game, belief, x0s)
     return out
 
 
@@ -99,8 +103,9 @@ def dynamic_rows(before: Path) -> list[dict[str, Any]]:
                 best[label][key] = min(value, best[label].get(key, float("inf")))
     rows = []
     for key in best["after"]:
-        n, T, constrained = key.split(",")
-        rows.append({"n": int(n), "T": int(T), "constrained": constrained == "True",
+        name, n, T, constrained = key.split(",")
+        rows.append({"backend": name, "n": int(n), "T": int(T),
+                     "constrained": constrained == "True",
                      "before": best["before"][key], "after": best["after"][key]})
         print(rows[-1], flush=True)
     return rows
@@ -132,21 +137,22 @@ def main() -> None:
                      f"{sum(r['hit1'] for r in sel)}/{len(sel)} | "
                      f"{statistics.median(r['t8'] for r in sel) * 1e3:.1f} | "
                      f"{sum(r['hit8'] for r in sel)}/{len(sel)} |")
-    lines += ["", "Dynamic games of `bench_backends.py`: casadi cached re-solve (ms), on the "
-              "tree before the Bilevel layer (a698957) and now, each in its own process, "
-              f"interleaved for {ROUNDS} rounds, the fastest round kept.", "",
-              "| n | T | leader bounds | before (ms) | now (ms) | now / before |",
-              "|---:|---:|:---|---:|---:|---:|"]
-    checks = []
+    lines += ["", "Dynamic games of `bench_backends.py`: cached re-solves (ms) of each "
+              "backend, on the tree before the Bilevel layer (a698957) and now, each in its own "
+              f"process, interleaved for {ROUNDS} rounds, the fastest round kept.", "",
+              "| backend | n | T | leader bounds | before (ms) | now (ms) | now / before |",
+              "|:---|---:|---:|:---|---:|---:|---:|"]
     for r in dynamic:
-        ratio = r["after"] / r["before"]
-        lines.append(f"| {r['n']} | {r['T']} | {'yes' if r['constrained'] else 'no'} | "
-                     f"{r['before'] * 1e3:.2f} | {r['after'] * 1e3:.2f} | {ratio:.2f} |")
-        checks.append(ratio)
-    worst = max(checks)
-    median = statistics.median(checks)
-    lines += ["", f"- {'PASS' if median <= 1.1 else 'FAIL'}: median now / before = "
-              f"{median:.2f} (target <= 1.10); worst configuration {worst:.2f}."]
+        r["ratio"] = r["after"] / r["before"]
+        lines.append(f"| {r['backend']} | {r['n']} | {r['T']} | "
+                     f"{'yes' if r['constrained'] else 'no'} | {r['before'] * 1e3:.2f} | "
+                     f"{r['after'] * 1e3:.2f} | {r['ratio']:.2f} |")
+    lines.append("")
+    for name in BACKENDS:
+        ratios = [r["ratio"] for r in dynamic if r["backend"] == name]
+        median = statistics.median(ratios)
+        lines.append(f"- {'PASS' if median <= 1.1 else 'FAIL'}: {name}, median now / before "
+                     f"= {median:.2f} (target <= 1.10); worst configuration {max(ratios):.2f}.")
     md = "\n".join(lines)
     _common.write_section("bilevel", md)
     print(md)
