@@ -232,6 +232,25 @@ def test_resolves_of_bounded_games_stay_exact_through_the_schur_polish() -> None
     assert len(schurs) == 2 and all(isinstance(s, qp.SchurPolish) for s in schurs)
 
 
+def test_resolves_start_from_the_previous_active_set_and_match_clarabel() -> None:
+    # A re-solve from a nearby x0 keeps the verified active set: no interior point,
+    # the same plan as a cold solve (cache cleared) to the QP tolerance.
+    game, belief, x0, lim, limited = bounded_case(7)
+    bel = PlayerModel.from_quadratic(belief, "follower")
+    qp.clear_cache()
+    first = so.solve(limited, x0, backend="qp", belief=bel)
+    assert not first.stats.extra.get("warm_active_set", False)
+    x1 = x0 * (1 + 1e-3)
+    warm = so.solve(limited, x1, backend="qp", belief=bel)
+    assert warm.stats.extra["warm_active_set"] and warm.status is so.Status.OPTIMAL
+    qp.clear_cache()
+    cold = so.solve(limited, x1, backend="qp", belief=bel)
+    assert not cold.stats.extra.get("warm_active_set", False)
+    assert rel_err(warm.u_leader, cold.u_leader) <= QP["vs_independent_rel"]
+    ref = leader_box_plan(game, belief, x1, -lim, lim)
+    assert rel_err(warm.u_leader, ref) <= QP["vs_independent_rel"]
+
+
 def test_schur_polish_equals_a_dense_kkt_solve() -> None:
     game, belief, x0, lim, limited = bounded_case(5, n=3, T=6)
     bel = PlayerModel.from_quadratic(belief, "follower")
@@ -287,7 +306,9 @@ def test_screening_pass_is_loose_and_a_failed_polish_falls_back_to_full_toleranc
         plain = so.solve(limited, x0, backend="qp", belief=bel)
         assert [c.get("iterative_refinement_enable", True) for c in calls] == [False]
         assert calls[0]["tol_feas"] == qp.SCREENING_SOLVER_OPTIONS["tol_feas"]
-        with mock.patch.object(qp, "polish_system", refuse_once):
+        # No warm start from the first solve's active set: Clarabel must run.
+        with mock.patch.object(qp, "polish_system", refuse_once), \
+                mock.patch.object(qp, "warm_polish", lambda system: None):
             fallback = so.solve(limited, x0, backend="qp", belief=bel)
     assert not plain.stats.extra["screening_fallback"]
     # The second solve: screening, its polish refused, then the full settings.

@@ -45,7 +45,11 @@ are tiny at the scale of the states (where an interior-point method with
 absolute tolerances cannot resolve them).  Since the polish then decides the
 answer, such QPs are first solved by a cheaper screening pass
 (:data:`SCREENING_SOLVER_OPTIONS`) that only has to find the active set; the
-full-tolerance solve runs only when that pass or its polish fails.  Re-solves
+full-tolerance solve runs only when that pass or its polish fails.  A
+re-solve of the same system (another :math:`x_0`) first tries the active set
+of its previous verified polish without any interior-point pass
+(:func:`~stackopt.backends.qp_system.warm_polish`: kept only when feasible with
+multipliers of the right sign, i.e. at the QP's KKT point).  Re-solves
 of the same system polish by a Schur complement on a factorization kept
 across calls (:class:`SchurPolish`) instead of one sparse LU per active set.
 
@@ -97,6 +101,7 @@ from .qp_compile import (
     _own_values,
     _pattern,
     _run_polished,
+    _Solved,
     map_status,
 )
 from .qp_system import (
@@ -115,6 +120,7 @@ from .qp_system import (
     follower_system,
     leader_system,
     polish_system,
+    warm_polish,
 )
 
 FloatArray = NDArray[np.float64]
@@ -365,7 +371,10 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         the method of the true response, ``polished`` and, for a polished
         (constrained) QP, ``screening_fallback`` (the screening pass did not
         verify and the full-tolerance solve ran; ``iterations`` and
-        ``solve_time`` then sum both passes).
+        ``solve_time`` then sum both passes) and ``warm_active_set`` (the
+        active set of the previous solve of this system verified for this
+        :math:`x_0`: the QP solved without Clarabel, see
+        :func:`~stackopt.backends.qp_system.warm_polish`).
     """
     convex, model = as_convex(game, belief)
     leader_cost_q = _quadratic_of(convex.leader, "leader")
@@ -390,11 +399,21 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
                 [np.asarray(values[k]).T.ravel() for k in ("x", "u_leader", "u_follower", "lam")]
                 + ([np.vstack(nus).T.ravel()] if nus else [])))
 
-    with compiled.lock:
-        compiled.set(x0=x0v, **_dynamics_values(dyn, {"BL": dyn.B_leader, "BF": dyn.B_follower}),
-                     **_belief_values(model, T), **_cost_values(leader_cost_q),
-                     **_own_values(convex.leader, mL, T, "L"))
-        out = _run_polished(compiled, options, refine)
+    with compiled.lock:  # the system's factor caches are shared, as in the polish
+        warm = warm_polish(system) if refine is not None and not options else None
+        if warm is not None:
+            # The previous solve's active set verified for this x0: the QP's KKT point.
+            shapes = {"x": (T + 1, n), "u_leader": (T, mL), "u_follower": (T, mF)}
+            plan = {k: warm[system.offsets[k]].reshape(shape).T for k, shape in shapes.items()}
+            out = _Solved(Status.OPTIMAL, "optimal (verified active set of the previous solve)",
+                          {"solve_time": 0.0, "iterations": 0, "warm_active_set": True,
+                           "screening_fallback": False}, plan, warm)
+        else:
+            compiled.set(x0=x0v, **_dynamics_values(dyn, {"BL": dyn.B_leader,
+                                                          "BF": dyn.B_follower}),
+                         **_belief_values(model, T), **_cost_values(leader_cost_q),
+                         **_own_values(convex.leader, mL, T, "L"))
+            out = _run_polished(compiled, options, refine)
     status, raw, values = out.status, out.raw, out.values
     stats = SolverStats("qp", method="belief_kkt_qp", raw_status=raw,
                         iterations=out.info.get("iterations"),

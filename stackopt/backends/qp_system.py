@@ -287,6 +287,9 @@ class QPSystem:
         it does not apply), shared like ``factors``.
     base_solution : ndarray or None
         :math:`z` of the equality-only QP for this right-hand side (per instance).
+    warm : dict
+        ``"active"``: the active set of the last verified polish of this system
+        (shared like ``factors``), where :func:`warm_polish` starts.
     """
 
     P: Any
@@ -298,13 +301,14 @@ class QPSystem:
     factors: dict[bytes, Any] = field(default_factory=dict)
     schur: dict[str, Any] = field(default_factory=dict)
     base_solution: FloatArray | None = None
+    warm: dict[str, Any] = field(default_factory=dict)
 
     def with_x0(self, x0: FloatArray) -> QPSystem:
         """The same system from another initial state (factors shared)."""
         e = self.e.copy()
         e[:x0.size] = x0
         return QPSystem(self.P, self.E, e, self.G, self.h, self.offsets, self.factors,
-                        self.schur)
+                        self.schur, warm=self.warm)
 
 
 class _Triplets:
@@ -702,10 +706,41 @@ def polish_system(system: QPSystem, z: FloatArray) -> FloatArray | None:
     if np.max(np.abs(system.E @ zp - system.e), initial=0.0) > tol:
         return None
     before, after = float(z @ (system.P @ z)), float(zp @ (system.P @ zp))
-    return zp if after <= before * (1.0 + 1e-9) + 1e-12 * tol else None
+    if after > before * (1.0 + 1e-9) + 1e-12 * tol:
+        return None
+    system.warm["active"] = system.h - system.G @ zp <= POLISH_ACTIVE_RTOL * scale
+    return zp
 
 
-__all__ = ["ACTIVE_RTOL", "Dynamics", "FACTORS_PER_SYSTEM", "POLISH_ACTIVE_RTOL",
+def warm_polish(system: QPSystem) -> FloatArray | None:
+    r"""The QP solved from the active set of the system's last verified polish, no interior point.
+
+    A re-solve (another :math:`x_0`) mostly keeps the active set.  From it,
+    the same primal active-set corrections as :func:`polish_system`; the
+    result is kept only if it is feasible (:math:`E z = e`, :math:`G z \le h`
+    per row) with multipliers :math:`\ge 0` on the active rows: the KKT
+    conditions of the convex QP, so it is its solution.  None when there is
+    no previous active set or it does not verify (the caller then runs
+    Clarabel and :func:`polish_system`).
+    """
+    active = system.warm.get("active")
+    if active is None or system.G.shape[0] == 0:
+        return None
+    first = _equality_qp(system, active)
+    if first is None:
+        return None
+    row_scale = np.abs(system.h) + abs(system.G) @ np.abs(first[0])
+    scale = 1.0 + row_scale
+    row_tol = 1e-9 * row_scale + 1e-15 * float(scale.max())
+    zp = _active_set_loop(system, active, row_tol)
+    if zp is None or np.max(np.abs(system.E @ zp - system.e), initial=0.0) \
+            > 1e-9 * float(scale.max()):
+        return None
+    system.warm["active"] = system.h - system.G @ zp <= POLISH_ACTIVE_RTOL * scale
+    return zp
+
+
+__all__ = ["ACTIVE_RTOL", "warm_polish", "Dynamics", "FACTORS_PER_SYSTEM", "POLISH_ACTIVE_RTOL",
            "POLISH_ITERATIONS", "QPSystem", "SCHUR_MAX_ENTRIES", "SCHUR_MIN_PIVOT",
            "SYSTEM_CACHE_SIZE", "SchurPolish", "StageRows", "cached_leader_system",
            "follower_kkt_residual", "follower_system", "leader_system", "polish_system",
