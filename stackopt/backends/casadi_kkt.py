@@ -37,13 +37,18 @@ the backend returns the leader's plan with the leader NLP's KKT residuals
 casadi (a misspelled IPOPT option, say) are re-raised as
 :class:`~stackopt.BackendError`.
 
-The KKT conditions characterize the follower's best response only when its
-problem is convex.  The check is exact for a quadratic follower with affine
-constraints (:math:`Q^F, Q^F_T \succeq 0`, :math:`R^F \succ 0`: Assumption 1
-of the paper, validated with the model); otherwise the Hessian of the
-follower's Lagrangian in each stage's :math:`(x_t, u^F_t)` is checked at the
-solution (PSD, and PD in :math:`u^F_t`).  A non-convex follower raises
-:class:`~stackopt.GameError` unless ``check_convexity=False``.
+The KKT conditions characterize the follower's best response exactly when
+its problem is convex in its OWN decision :math:`u^F` (for the given
+:math:`x_0` and leader plan; strict convexity is not needed: an LP follower's
+KKT conditions are necessary and sufficient too, and a non-unique response
+follows the optimistic convention of :mod:`stackopt.play`).  The check is
+exact for a quadratic follower with affine constraints (:math:`Q^F, Q^F_T
+\succeq 0`, :math:`R^F \succ 0`: Assumption 1 of the paper, validated with
+the model); otherwise the Hessians of its cost and nonlinear constraint rows,
+composed with the affine map from :math:`u^F` to the states, are checked at
+the solution and at seeded points around it (:class:`_Convexity`).  A
+non-convex follower raises :class:`~stackopt.GameError` naming the function
+and the point, unless ``check_convexity=False``.
 
 Caching.  The NLP (and the IPOPT instance) is built once per game structure
 (dynamics, horizon, the leader, the belief's constraint pattern) and re-solved
@@ -61,18 +66,29 @@ is optimal for the TRUE follower too (the optimistic convention, see
 from __future__ import annotations
 
 import time
+import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..bilevel import Bilevel, BilevelResult, bilevel_result, rename
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
-from ..game import LQGame
-from ..play import DEFAULT_TOL, Responder, Strategy, check_tol, failed, realize_convex, relative
+from ..game import LQGame, check_int
+from ..play import (
+    DEFAULT_TOL,
+    Responder,
+    Strategy,
+    check_tol,
+    failed,
+    realize_convex,
+    relative,
+    warn,
+)
 from ..result import Result, SolverStats, Status
 from .base import check_options, check_warm_start
 
@@ -118,10 +134,63 @@ DEFAULT_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8)
 IPOPT_DEFAULTS: dict[str, Any] = {"print_level": 0, "sb": "yes", "tol": 1e-12,
                                   "max_iter": 1000, "bound_relax_factor": 0.0}
 
-#: Relative tolerance of the Lagrangian-Hessian convexity check.
+#: Relative tolerance of the convexity check (:class:`_Convexity`).
 CONVEXITY_RTOL = 1e-8
 
+#: Seeded points around the first solution where the follower's convexity is checked.
+CONVEXITY_SAMPLES = 16
+
 _CACHE_SIZE = 32
+
+
+#: Multistart boxes around the guess where a variable is not bounded on both sides:
+#: half-width ``START_RADIUS * max(1, |guess|)``.
+START_RADIUS = 10.0
+
+
+@dataclass
+class _Start:
+    """A multistart point: a plan, the believed follower's response and its multipliers."""
+
+    u_leader: FloatArray
+    u_follower: FloatArray
+    multipliers: FloatArray
+
+
+def _plans(game: ConvexGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
+    """An initial guess as (u_leader (T, m_L), u_follower (T, m_F) or None), or a GameError."""
+    T, mL, mF = game.horizon, game.m_leader, game.m_follower
+    uF: Any = None
+    uL = guess
+    if isinstance(guess, tuple):
+        if len(guess) != 2:
+            raise GameError(f"initial_guess must be a plan or a pair (u_leader, u_follower), "
+                            f"got a tuple of length {len(guess)}")
+        uL, uF = guess
+    try:
+        a = np.asarray(uL, dtype=float)
+        b = None if uF is None else np.asarray(uF, dtype=float)
+    except (TypeError, ValueError):
+        raise GameError("initial_guess must be numeric arrays") from None
+    if a.size != T * mL or not np.all(np.isfinite(a)):
+        raise GameError(f"initial_guess (u_leader) must be {T * mL} finite numbers (shape "
+                        f"({T}, {mL})), got shape {a.shape}")
+    if b is not None and (b.size != T * mF or not np.all(np.isfinite(b))):
+        raise GameError(f"initial_guess (u_follower) must be {T * mF} finite numbers (shape "
+                        f"({T}, {mF})), got shape {b.shape}")
+    return a.reshape(T, mL), None if b is None else b.reshape(T, mF)
+
+
+def _start_sample(rng: np.random.Generator, center: FloatArray, lower: FloatArray,
+                  upper: FloatArray) -> FloatArray:
+    """A multistart point: uniform in the bounds, or in the box around ``center`` they cut."""
+    c = np.clip(center, lower, upper)
+    radius = START_RADIUS * max(1.0, float(np.max(np.abs(c), initial=0.0)))
+    boxed = np.isfinite(lower) & np.isfinite(upper)
+    lo = np.where(boxed, lower, np.maximum(lower, c - radius))
+    hi = np.where(boxed, upper, np.minimum(upper, c + radius))
+    lo, hi = np.where(np.isfinite(lo), lo, c), np.where(np.isfinite(hi), hi, c)
+    return np.asarray(lo + (hi - lo) * rng.random(c.shape))
 
 
 def map_status(raw: str) -> Status:
@@ -194,29 +263,78 @@ def _param_values(model: PlayerModel, parametric: bool) -> FloatArray:
 
 
 def _stage_constraints(ca: Any, model: PlayerModel, name: str, x: Any, u: Any, t: int,
-                       n: int, m: int, *, bounds: bool) -> tuple[Any, Any]:
-    """Stacked ``g <= 0`` and ``h == 0`` of one stage (bounds as rows iff ``bounds``)."""
+                       n: int, m: int, *, bounds: StageBounds | None, u_leader: Any = None,
+                       u_follower: Any = None, affine_in: Any = None
+                       ) -> tuple[Any, Any, list[str], list[str]]:
+    """Stacked ``g <= 0`` and ``h == 0`` of one stage, and the function each row comes from.
+
+    Bounds are rows when given (:class:`StageBounds`); joint constraints see
+    ``u_leader`` and ``u_follower``.  With ``affine_in`` (a follower's own
+    control of the stage), an equality must be affine in it (its affinity
+    along the states the follower moves is checked numerically with the
+    convexity).  A per-stage bound or row absent at this stage (infinite)
+    but present at others is the inactive row ``-1 <= 0``, so that every
+    stage has the same rows (its multiplier is driven to 0 by complementarity).
+    """
     g: list[Any] = []
     h: list[Any] = []
-    if bounds:
-        lo, hi = model.lower(m), model.upper(m)
-        for i in np.flatnonzero(np.isfinite(hi)):
-            g.append(u[int(i)] - hi[i])
-        for i in np.flatnonzero(np.isfinite(lo)):
-            g.append(lo[i] - u[int(i)])
-    for con in model.linear_constraints:
-        rows = ca.mtimes(con.state_matrix(n), x) + ca.mtimes(con.C_u, u) - con.d
-        (h if con.equality else g).append(rows)
-    if model.inequalities is not None:
-        g.append(_column(ca, _call(model.inequalities, f"{name}.inequalities", x, u, t),
-                         f"{name}.inequalities (stage t={t})"))
-    if model.equalities is not None:
-        what = f"{name}.equalities (stage t={t})"
-        hh = _column(ca, _call(model.equalities, f"{name}.equalities", x, u, t), what)
-        if hh.numel() and not ca.is_linear(hh, ca.vertcat(x, u)):
-            raise GameError(f"{what} must be affine in (x, u) for the KKT substitution")
-        h.append(hh)
-    return (ca.vertcat(*g) if g else ca.SX(0, 1)), (ca.vertcat(*h) if h else ca.SX(0, 1))
+    g_src: list[str] = []
+    h_src: list[str] = []
+
+    def add(rows: Any, equality: bool, source: str) -> None:
+        # Each row is labelled with its function and its row within what it returned.
+        (h if equality else g).append(rows)
+        (h_src if equality else g_src).extend(f"{source}, row {i}"
+                                              for i in range(int(rows.numel())))
+
+    if bounds is not None:
+        for i in np.flatnonzero(bounds.upper_rows):
+            hi = bounds.upper[i]
+            add(u[int(i)] - hi if np.isfinite(hi) else ca.SX(-1.0), False, f"{name}.u_upper")
+        for i in np.flatnonzero(bounds.lower_rows):
+            lo = bounds.lower[i]
+            add(lo - u[int(i)] if np.isfinite(lo) else ca.SX(-1.0), False, f"{name}.u_lower")
+    for k, con in enumerate(model.linear_constraints):
+        d = con.rhs_over(1, t)[0]
+        lhs = ca.mtimes(con.state_matrix(n), x) + ca.mtimes(con.C_u, u)
+        rows = ca.vertcat(*[lhs[i] - d[i] if np.isfinite(d[i]) else ca.SX(-1.0)
+                            for i in range(con.rows)])
+        add(rows, con.equality, f"{name}.linear_constraints[{k}]")
+    own_args = (x, u, t)
+    joint_args = (x, u_leader, u_follower, t)
+    for attr, args, equality in (("inequalities", own_args, False),
+                                 ("equalities", own_args, True),
+                                 ("joint_inequalities", joint_args, False),
+                                 ("joint_equalities", joint_args, True)):
+        fn = getattr(model, attr)
+        if fn is None:
+            continue
+        what = f"{name}.{attr} (stage t={t})"
+        rows = _column(ca, _call(fn, f"{name}.{attr}", *args), what)
+        if equality and affine_in is not None and rows.numel() \
+                and not ca.is_linear(rows, affine_in):
+            raise GameError(f"{what} must be affine in the follower's own control for the "
+                            f"KKT substitution")
+        add(rows, equality, f"{name}.{attr}")
+    return ((ca.vertcat(*g) if g else ca.SX(0, 1)), (ca.vertcat(*h) if h else ca.SX(0, 1)),
+            g_src, h_src)
+
+
+@dataclass
+class StageBounds:
+    """A player's bounds at one stage, and which bound rows exist at any stage."""
+
+    lower: FloatArray
+    upper: FloatArray
+    lower_rows: NDArray[np.bool_]
+    upper_rows: NDArray[np.bool_]
+
+    @classmethod
+    def over(cls, model: PlayerModel, m: int, T: int, offset: int) -> list[StageBounds]:
+        lo, hi = model.bounds_over(m, T, offset)
+        lo_rows = np.asarray(np.isfinite(lo).any(axis=0), dtype=bool)
+        hi_rows = np.asarray(np.isfinite(hi).any(axis=0), dtype=bool)
+        return [cls(lo[t], hi[t], lo_rows, hi_rows) for t in range(T)]
 
 
 def _stack_stages(ca: Any, stages: Sequence[Any], what: str) -> tuple[Any, int]:
@@ -241,8 +359,7 @@ class _FollowerSystem:
     NU: Any  # (nh, T)
     grad: Any  # gradient of the Lagrangian in [vec(UF); vec(X)]
     dyn: Any  # (n, T): A x_t + B^L u^L_t + B^F u^F_t - x_{t+1}
-    hessians: list[Any] = field(default_factory=list)  # per-stage Lagrangian Hessians
-    u_blocks: list[tuple[int, int]] = field(default_factory=list)  # u^F rows in each block
+    convexity: _Convexity | None = None
 
     @property
     def ng(self) -> int:
@@ -302,9 +419,13 @@ def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
     xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params
     cost = _player_cost(ca, game, model, name, xs, UL, UF, params, "follower")
     gs, hs = [], []
+    g_src: list[str] = []
+    h_src: list[str] = []
+    stage_bounds = StageBounds.over(model, mF, T, game.time_offset)
     for t in range(T):
-        g_t, h_t = _stage_constraints(ca, model, name, xs[t], UF[:, t], t + game.time_offset,
-                                      n, mF, bounds=True)
+        g_t, h_t, g_src, h_src = _stage_constraints(
+            ca, model, name, xs[t], UF[:, t], t + game.time_offset, n, mF,
+            bounds=stage_bounds[t], u_leader=UL[:, t], u_follower=UF[:, t], affine_in=UF[:, t])
         gs.append(g_t)
         hs.append(h_t)
     g, ng = _stack_stages(ca, gs, f"{name}.inequalities")
@@ -323,18 +444,158 @@ def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
     grad = ca.gradient(lag, ca.vertcat(ca.vec(UF), ca.vec(X)))
     system = _FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn)
     if hessians:
-        # The Lagrangian is separable in the stage blocks (x_t, u^F_t) (dynamics are
-        # affine), so its Hessian in (u^F, x) is block diagonal: check block by block.
-        for t in range(T + 1):
-            if t < T:
-                blk = UF[:, t] if t == 0 else ca.vertcat(xs[t], UF[:, t])
-                u_rows = (0, mF) if t == 0 else (n, n + mF)
-            else:
-                blk, u_rows = xs[T], (0, 0)
-            part = ca.hessian(lag, blk)[0]
-            system.hessians.append(part)
-            system.u_blocks.append(u_rows)
+        system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src)
     return system
+
+
+class _Convexity:
+    r"""The follower's convexity in its OWN decision, for a fixed :math:`x_0` and leader plan.
+
+    The follower chooses :math:`u^F = (u^F_0, \dots, u^F_{T-1})`; the states
+    follow affinely, :math:`x_t = \bar x_t + S_t u^F`, so each stage function
+    :math:`f(x_t, u^F_t)` is a function of :math:`u^F` through the linear map
+    :math:`M_t = [S_t; E_t]` and its Hessian in :math:`u^F` is
+    :math:`M_t^\top \nabla^2 f\, M_t`.  The check: the cost's Hessian
+    :math:`\sum_t M_t^\top \nabla^2 \ell_t M_t + S_T^\top \nabla^2 \phi S_T`
+    is PSD, every nonlinear inequality row is convex and every equality row
+    affine on the range of its :math:`M_t`; a not strictly convex follower
+    (an LP, a cost flat in some direction) passes.  State terms the follower
+    cannot move (outside the range of :math:`S_t`) may be anything, and so may
+    the dependence on the leader's control.  The Hessians are evaluated at the
+    solution and at :data:`CONVEXITY_SAMPLES` seeded points around it (within
+    the bounds where both are finite), since convexity is a property of the
+    functions, not of one point.
+    """
+
+    def __init__(self, ca: Any, game: ConvexGame, model: PlayerModel, name: str,
+                 sym: _Symbols, cost: Any, g: Any, h: Any, g_src: list[str],
+                 h_src: list[str]) -> None:
+        T, n, mF = game.horizon, game.n, game.m_follower
+        xs, UF = sym.xs, sym.UF
+        self.name, self.time_offset = name, game.time_offset
+        (lo_l, hi_l), (lo_f, hi_f) = (game.leader.bounds_over(game.m_leader, T, self.time_offset),
+                                      model.bounds_over(mF, T, self.time_offset))
+        self.lower, self.upper = (lo_l, lo_f), (hi_l, hi_f)
+        blocks = [ca.vertcat(xs[t], UF[:, t]) for t in range(T)] + [xs[T]]
+        # S_t = d x_t / d u^F (x_0 and the leader's plan fixed); M_t maps u^F to block t.
+        S = np.zeros((n, T * mF))
+        self.maps: list[FloatArray] = []
+        for t in range(T):
+            E = np.zeros((mF, T * mF))
+            E[:, t * mF:(t + 1) * mF] = np.eye(mF)
+            self.maps.append(np.vstack([S, E]))
+            S = game.A_at(t) @ S + game.B_follower_at(t) @ E
+        self.maps.append(S)
+        outputs = [ca.densify(ca.hessian(cost, blk)[0]) for blk in blocks]
+        self.rows: list[tuple[str, int, int, bool]] = []  # (function, stage, row, equality)
+        for mat, src, equality in ((g, g_src, False), (h, h_src, True)):
+            for t in range(T):
+                for i in range(int(mat.size1())):
+                    if not ca.is_linear(mat[i, t], blocks[t]):
+                        outputs.append(ca.densify(ca.hessian(mat[i, t], blocks[t])[0]))
+                        self.rows.append((src[i], t, i, equality))
+        self.ranges = [_range_basis(M) for M in self.maps]
+        self.fn = ca.Function("follower_convexity", [sym.x0, ca.vec(sym.X), ca.vec(sym.UL),
+                                                     ca.vec(UF), sym.params.vector(ca)],
+                              outputs)
+        self.sampled = False
+
+    def check(self, x0: FloatArray, X: FloatArray, UL: FloatArray, UF: FloatArray,
+              params: FloatArray, samples: int | None = None) -> None:
+        """Raise a GameError naming the function and the point where convexity fails.
+
+        ``X``, ``UL``, ``UF`` are the solution, (T, .) arrays.  The first check of a
+        built problem samples around it; later ones check the solution only.
+        """
+        count = (0 if self.sampled else CONVEXITY_SAMPLES) if samples is None else samples
+        self.sampled = True
+        rng = np.random.default_rng(0)
+        points = [(X, UL, UF)]
+        for _ in range(count):
+            points.append((X + _spread(X) * rng.standard_normal(X.shape),
+                           _sample(rng, UL, self.lower[0], self.upper[0]),
+                           _sample(rng, UF, self.lower[1], self.upper[1])))
+        for k, (Xk, ULk, UFk) in enumerate(points):
+            with np.errstate(all="ignore"):
+                values = [np.asarray(v, dtype=float) for v in
+                          self.fn(x0, Xk.ravel(), ULk.ravel(), UFk.ravel(), params)]
+            if k and not all(np.all(np.isfinite(v)) for v in values):
+                continue  # a sampled point outside the functions' domain (log, sqrt, ...)
+            T = len(self.maps) - 1
+            H = sum(M.T @ Hb @ M for M, Hb in zip(self.maps, values[:T + 1]))
+            lam = _min_eig(H)
+            if lam < -CONVEXITY_RTOL * max(1.0, float(np.max(np.abs(H), initial=0.0))):
+                raise GameError(
+                    f"{self.name}.stage_cost is not convex in the follower's own controls "
+                    f"{_where(ULk, UFk)}: the Hessian of its cost in u_follower has eigenvalue "
+                    f"{lam:.3g} < 0; the KKT substitution would be wrong (pass "
+                    f"check_convexity=False to skip this check)")
+            for (src, t, i, equality), Hr in zip(self.rows, values[T + 1:]):
+                B = self.ranges[t]
+                R = B.T @ (0.5 * (Hr + Hr.T)) @ B
+                scale = max(1.0, float(np.max(np.abs(Hr), initial=0.0)))
+                if equality and float(np.max(np.abs(R), initial=0.0)) > CONVEXITY_RTOL * scale:
+                    raise GameError(
+                        f"{src.split(', row')[0]} (stage t={t + self.time_offset}"
+                        f"{_row(src)}) is not affine in "
+                        f"the follower's own controls {_where(ULk, UFk)}: the KKT "
+                        f"substitution needs affine follower equalities")
+                lam = _min_eig(R)
+                if not equality and lam < -CONVEXITY_RTOL * scale:
+                    raise GameError(
+                        f"{src.split(', row')[0]} (stage t={t + self.time_offset}"
+                        f"{_row(src)}) is not convex in "
+                        f"the follower's own controls {_where(ULk, UFk)}: its Hessian has "
+                        f"eigenvalue {lam:.3g} < 0; the KKT substitution would be wrong (pass "
+                        f"check_convexity=False to skip this check)")
+
+
+def _row(source: str) -> str:
+    """", row i" of a row label (the row within the function that returned it)."""
+    return source[source.index(", row"):] if ", row" in source else ""
+
+
+def _range_basis(M: FloatArray) -> FloatArray:
+    """An orthonormal basis of the column space of ``M``."""
+    if M.size == 0:
+        return np.zeros((M.shape[0], 0))
+    U, sv, _ = np.linalg.svd(M, full_matrices=False)
+    keep = sv > 1e-12 * max(1.0, float(sv[0]) if sv.size else 0.0)
+    return np.asarray(U[:, keep])
+
+
+def _min_eig(H: Any) -> float:
+    Hn = np.asarray(H, dtype=float)
+    if Hn.size == 0:
+        return 0.0
+    return float(np.linalg.eigvalsh(0.5 * (Hn + Hn.T))[0])
+
+
+def _spread(values: FloatArray) -> float:
+    """The half-width of the sampling box around a solution: its size, at least 1."""
+    return max(1.0, float(np.max(np.abs(values), initial=0.0)))
+
+
+def _sample(rng: np.random.Generator, center: FloatArray, lower: FloatArray,
+            upper: FloatArray) -> FloatArray:
+    """Uniform in the bounds where both are finite, around ``center`` (clipped) elsewhere."""
+    boxed = np.isfinite(lower) & np.isfinite(upper)
+    wide = np.clip(center + _spread(center) * rng.standard_normal(center.shape), lower, upper)
+    u = rng.random(center.shape)
+    lo, hi = np.where(boxed, lower, 0.0), np.where(boxed, upper, 0.0)
+    return np.where(boxed, lo + (hi - lo) * u, wide)
+
+
+def _where(UL: FloatArray, UF: FloatArray) -> str:
+    """A sampled point, short: the stage-0 controls (all of them for a one-stage problem)."""
+    if UL.shape[0] == 1:
+        return f"at u_leader = {_short(UL[0])}, u_follower = {_short(UF[0])}"
+    return (f"at a sampled play with u_leader_0 = {_short(UL[0])}, "
+            f"u_follower_0 = {_short(UF[0])}")
+
+
+def _short(v: FloatArray) -> str:
+    return "[" + ", ".join(f"{float(e):.4g}" for e in np.ravel(v)) + "]"
 
 
 # --------------------------------------------------------------------------
@@ -351,8 +612,11 @@ def _nlpsol(ca: Any, name: str, nlp: dict[str, Any], solver_options: dict[str, A
                      warm_start_mult_bound_push=1e-9, warm_start_slack_bound_push=1e-9)
     ipopt.update(solver_options)
     try:
+        # Evaluation errors (log of 0 at a start, say) are IPOPT's to handle by
+        # backtracking; casadi's per-evaluation warnings would only be noise.
         return ca.nlpsol(name, "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
-                                              "error_on_fail": False})
+                                              "error_on_fail": False,
+                                              "show_eval_warnings": False})
     except Exception as exc:  # casadi reports bad options as RuntimeError/TypeError/...
         raise BackendError(
             f"casadi could not create the IPOPT solver {name!r} with solver_options="
@@ -416,8 +680,9 @@ class _LeaderProblem:
         leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
         gl, hl = [], []
         for t in range(T):
-            g_t, h_t = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
-                                          t + game.time_offset, n, mL, bounds=False)
+            g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
+                                                t + game.time_offset, n, mL, bounds=None,
+                                                u_leader=UL[:, t], u_follower=UF[:, t])
             gl.append(g_t)
             hl.append(h_t)
         GL, self.ngl = _stack_stages(ca, gl, "leader.inequalities")
@@ -449,23 +714,29 @@ class _LeaderProblem:
         self.lagrangian = ca.Function(
             "leader_lagrangian", [w, p, lam_g, lam_x],
             [ca.gradient(leader_cost, w), ca.mtimes(ca.jacobian(g_all, w).T, lam_g), lam_x])
-        self.hessians = (ca.Function("follower_hessians", [w, p], fs.hessians)
-                         if check_hessian else None)
-        self.u_blocks = fs.u_blocks
+        self.convexity = fs.convexity
         # Variable bounds: multipliers of inequalities >= 0, leader control bounds.
         sl = self.layout.slices()
         self.lbx = np.full(self.layout.total, -np.inf)
         self.ubx = np.full(self.layout.total, np.inf)
         self.lbx[sl["LAM"]] = 0.0
-        self.lbx[sl["UL"]] = np.tile(game.leader.lower(mL), T)
-        self.ubx[sl["UL"]] = np.tile(game.leader.upper(mL), T)
+        lo, hi = game.leader.bounds_over(mL, T, game.time_offset)
+        self.lbx[sl["UL"]] = lo.ravel()
+        self.ubx[sl["UL"]] = hi.ravel()
         self.lbg = np.zeros(self.ncon)
         self.ubg = np.zeros(self.ncon)
         for key in ("g", "gl"):
             self.lbg[self.gslices[key]] = -np.inf
         self.ubg[self.gslices["comp"]] = np.inf  # lbg of comp is -eps, set per solve
         self.equality_qp = _EqualityQP.of(ca, w, p, leader_cost, g_all, self)
+        self.n = n
         self.build_time = time.perf_counter() - start
+
+    def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
+        """Check the belief's convexity around the solution ``w`` (no-op when exact)."""
+        if self.convexity is not None:
+            b = self.layout.unpack(w)
+            self.convexity.check(pval[:self.n], b["X"], b["UL"], b["UF"], pval[self.n:])
 
 
 class _EqualityQP:
@@ -491,7 +762,28 @@ class _EqualityQP:
         self.matrices = matrices  # p -> (H, J)
         self.rhs = rhs            # p -> (grad f(0), g(0))
         self.n = n                # leading entries of p that are x0
-        self._lu: OrderedDict[bytes, Any] = OrderedDict()
+        self._lu: OrderedDict[bytes, tuple[Any, Any, Any, Any] | None] = OrderedDict()
+
+    def _factor(self, pval: FloatArray) -> tuple[Any, Any, Any, Any] | None:
+        r"""The KKT factorization, or None: singular, or a non-convex objective.
+
+        A KKT point of a QP whose objective is not convex may be a saddle: only a
+        convex one (:math:`H \succeq 0`, checked densely once per belief) takes
+        this path.
+        """
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
+        H, J = (m.sparse() for m in self.matrices(pval))
+        dense = H.toarray()
+        scale = max(1.0, float(np.max(np.abs(dense), initial=0.0)))
+        if dense.size and np.linalg.eigvalsh(0.5 * (dense + dense.T))[0] < -1e-12 * scale:
+            return None
+        K = sp.bmat([[H, J.T], [J, None]], format="csc")
+        try:
+            return spla.splu(K), H.tocsr(), J.tocsr(), J.T.tocsr()
+        except RuntimeError:  # exactly singular
+            return None
 
     @classmethod
     def of(cls, ca: Any, w: Any, p: Any, f: Any, g: Any,
@@ -519,21 +811,14 @@ class _EqualityQP:
         ``leader_constraints`` :math:`J w + g(0)` relative to :math:`\max(1, |w|)`.
         None when the system is singular.
         """
-        import scipy.sparse as sp
-        import scipy.sparse.linalg as spla
-
         key = pval[self.n:].tobytes()
-        hit = self._lu.get(key)
-        if hit is None:
-            H, J = (m.sparse() for m in self.matrices(pval))
-            K = sp.bmat([[H, J.T], [J, None]], format="csc")
-            try:
-                hit = (spla.splu(K), H.tocsr(), J.tocsr(), J.T.tocsr())
-            except RuntimeError:  # exactly singular
-                return None
-            self._lu[key] = hit
+        if key not in self._lu:
+            self._lu[key] = self._factor(pval)
             if len(self._lu) > _CACHE_SIZE:
                 self._lu.popitem(last=False)
+        hit = self._lu[key]
+        if hit is None:
+            return None
         lu, H, J, Jt = hit
         grad0, g0 = (np.asarray(v, dtype=float).ravel() for v in self.rhs(pval))
         sol = lu.solve(-np.concatenate([grad0, g0]))
@@ -581,18 +866,30 @@ class _ResponseProblem:
         mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
         self.kkt = ca.Function("follower_kkt", [w, p, mult], [fs.grad, ca.vec(fs.g),
                                                                ca.vec(fs.h)])
-        self.hessians = (ca.Function("follower_hessians", [w, p, mult], fs.hessians)
-                         if check_hessian else None)
-        self.u_blocks = fs.u_blocks
+        self.cost = ca.Function("follower_cost", [w, p], [fs.cost])
+        self.last_run: dict[str, Any] = {}
+        self.convexity = fs.convexity
         self.lbg = np.concatenate([np.zeros(self.nd), np.full(self.ng * T, -np.inf),
                                    np.zeros(self.nh * T)])
         self.ubg = np.zeros(self.lbg.size)
+        self.n, self.mL = n, game.m_leader
         self.build_time = time.perf_counter() - start
 
+    def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
+        """Check the follower's convexity around the solution ``w`` (no-op when exact)."""
+        if self.convexity is not None:
+            b = self.layout.unpack(w)
+            T = b["UF"].shape[0]
+            k = self.n + T * self.mL
+            self.convexity.check(pval[:self.n], b["X"], pval[self.n:k].reshape(T, self.mL),
+                                 b["UF"], pval[k:])
 
-def _array_key(a: FloatArray | None) -> tuple[Any, ...]:
+
+def _array_key(a: Any) -> tuple[Any, ...]:
     if a is None:
         return (None,)
+    if callable(a):  # a per-stage bound or right-hand side given as a function of t
+        return ("function", id(a))
     return (a.shape, a.tobytes())
 
 
@@ -600,8 +897,8 @@ def _model_key(model: PlayerModel, parametric: bool) -> tuple[Any, ...]:
     """What the built NLP depends on: the constraint pattern and (unless parametric) the cost."""
     cons = tuple((_array_key(c.C_u), _array_key(c.d), _array_key(c.C_x), c.equality)
                  for c in model.linear_constraints)
-    callables = (id(model.inequalities) if model.inequalities is not None else None,
-                 id(model.equalities) if model.equalities is not None else None)
+    callables = tuple(None if fn is None else id(fn) for fn in (
+        model.inequalities, model.equalities, model.joint_inequalities, model.joint_equalities))
     if model.quadratic is not None:
         cost: tuple[Any, ...] = ("quadratic", model.role)
         if not parametric:
@@ -629,32 +926,7 @@ def _options_key(options: dict[str, Any]) -> tuple[Any, ...]:
 
 def _exact_convexity(model: PlayerModel) -> bool:
     """Quadratic cost with affine constraints: convexity was checked exactly on the data."""
-    return model.quadratic is not None and model.inequalities is None
-
-
-def _check_hessians(blocks: Sequence[Any], u_blocks: Sequence[tuple[int, int]],
-                    name: str, time_offset: int) -> None:
-    """Raise unless every stage Hessian is PSD and PD in the follower's control."""
-    for t, (H, (a, b)) in enumerate(zip(blocks, u_blocks)):
-        Hn = np.asarray(H, dtype=float)
-        if Hn.size == 0:
-            continue
-        Hn = 0.5 * (Hn + Hn.T)
-        scale = max(1.0, float(np.max(np.abs(Hn))))
-        lam = float(np.linalg.eigvalsh(Hn)[0])
-        stage = "terminal" if t == len(blocks) - 1 else f"stage t={t + time_offset}"
-        if lam < -CONVEXITY_RTOL * scale:
-            raise GameError(
-                f"{name} is not convex: the Hessian of its Lagrangian in (x_t, u_follower_t) "
-                f"at the solution ({stage}) has eigenvalue {lam:.3g} < 0; the KKT "
-                f"substitution would be wrong (pass check_convexity=False to skip this check)")
-        if b > a:
-            lam_u = float(np.linalg.eigvalsh(Hn[a:b, a:b])[0])
-            if lam_u <= CONVEXITY_RTOL * scale:
-                raise GameError(
-                    f"{name} is not strictly convex in u_follower at the solution ({stage}: "
-                    f"smallest curvature {lam_u:.3g}); its best response may not be unique "
-                    f"(pass check_convexity=False to skip this check)")
+    return model.quadratic is not None and model.has_only_linear_constraints
 
 
 # --------------------------------------------------------------------------
@@ -700,8 +972,8 @@ class CasadiKKTBackend:
         self._response_cache: OrderedDict[tuple[Any, ...], _ResponseProblem] = OrderedDict()
 
     def accepts(self, game: Any, info: str) -> bool:
-        """Open-loop information on an LQGame or a ConvexGame (feedback: use ``"lq"``)."""
-        return isinstance(game, (LQGame, ConvexGame)) and info == OPEN_LOOP
+        """Open-loop information on an LQGame, a ConvexGame or a Bilevel (feedback: ``"lq"``)."""
+        return isinstance(game, (LQGame, ConvexGame, Bilevel)) and info == OPEN_LOOP
 
     def clear_cache(self) -> None:
         """Forget every built NLP."""
@@ -751,38 +1023,23 @@ class CasadiKKTBackend:
         return self._lookup(self._response_cache, key, lambda: _ResponseProblem(
             game, follower, parametric, check_hessian, opts))
 
-    def follower_response(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
+    def response_solution(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
                           solver_options: dict[str, Any] | None = None,
                           initial_guess: ArrayLike | None = None
-                          ) -> tuple[FloatArray, Status, dict[str, Any]]:
-        r"""The follower's best response to a whole leader plan (its own convex NLP).
+                          ) -> tuple[_ResponseProblem, FloatArray, FloatArray, FloatArray,
+                                     FloatArray, Status]:
+        r"""The follower's NLP at a fixed plan, solved: the one solve of every response.
 
-        Parameters
-        ----------
-        game : ConvexGame
-        u_leader : array_like, shape (T, m_L)
-            The announced plan.
-        x0 : array_like, shape (n,)
-        follower : PlayerModel, optional
-            The responding model; default the TRUE follower ``game.follower``.
-        check_convexity : bool
-            Check the Lagrangian Hessian at the solution for a non-quadratic follower.
-        solver_options : dict, optional
-            IPOPT options.
-        initial_guess : array_like, shape (T, m_F), optional
-            Where IPOPT starts (its states rolled out from it); default zeros.
+        :meth:`follower_response` and the sensitivities
+        (:mod:`stackopt.backends.casadi_sensitivity`) both call it.
 
         Returns
         -------
-        u_follower : ndarray, shape (T, m_F)
-            NaN unless the status is ok.
+        problem : the built (cached) response NLP
+        w, p, lam_g, lam_x : ndarray
+            IPOPT's solution, the parameter vector and the multipliers.
         status : Status
-        report : dict
-            ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``,
-            ``x`` (the NLP's states, (T+1, n)), ``cost`` and the KKT residuals
-            (``follower_stationarity``, ``complementarity``,
-            ``follower_feasibility``, ``dual_feasibility``), max-abs.
         """
         follower = game.check_belief(follower, "follower")
         x0v = game.check_x0(x0)
@@ -806,25 +1063,124 @@ class CasadiKKTBackend:
         sol = _run_solver(prob.solver, "the follower's response", x0=w_init,
                           p=pval, lbg=prob.lbg, ubg=prob.ubg)
         stats = prob.solver.stats()
-        raw = str(stats.get("return_status", "unknown"))
-        status = map_status(raw)
-        report: dict[str, Any] = {"raw_status": raw, "iterations": stats.get("iter_count"),
-                                  "build_time": prob.build_time, "cached": cached,
-                                  "solve_time": time.perf_counter() - start}
+        prob.last_run = {"raw_status": str(stats.get("return_status", "unknown")),
+                         "iterations": stats.get("iter_count"), "build_time": prob.build_time,
+                         "cached": cached, "solve_time": time.perf_counter() - start}
+        status = map_status(prob.last_run["raw_status"])
+        w = np.asarray(sol["x"]).ravel()
+        if status.ok:
+            prob.check_convexity(w, pval)
+        return (prob, w, pval, np.asarray(sol["lam_g"]).ravel(),
+                np.asarray(sol["lam_x"]).ravel(), status)
+
+    def follower_response(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
+                          follower: PlayerModel | None = None, *, check_convexity: bool = True,
+                          solver_options: dict[str, Any] | None = None,
+                          initial_guess: ArrayLike | None = None
+                          ) -> tuple[FloatArray, Status, dict[str, Any]]:
+        r"""The follower's best response to a whole leader plan (its own convex NLP).
+
+        Parameters
+        ----------
+        game : ConvexGame
+        u_leader : array_like, shape (T, m_L)
+            The announced plan.
+        x0 : array_like, shape (n,)
+        follower : PlayerModel, optional
+            The responding model; default the TRUE follower ``game.follower``.
+        check_convexity : bool
+            Check the follower's convexity in its own controls (non-quadratic followers).
+        solver_options : dict, optional
+            IPOPT options.
+        initial_guess : array_like, shape (T, m_F), optional
+            Where IPOPT starts (its states rolled out from it); default zeros.
+
+        Returns
+        -------
+        u_follower : ndarray, shape (T, m_F)
+            NaN unless the status is ok.
+        status : Status
+        report : dict
+            ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``,
+            ``x`` (the NLP's states, (T+1, n)), ``multipliers`` (IPOPT's, of the
+            dynamics, inequality and equality rows), ``cost`` and the KKT residuals
+            (``follower_stationarity``, ``complementarity``,
+            ``follower_feasibility``, ``dual_feasibility``), max-abs.
+        """
+        prob, w, pval, mult, _, status = self.response_solution(
+            game, u_leader, x0, follower, check_convexity=check_convexity,
+            solver_options=solver_options, initial_guess=initial_guess)
+        T, mF = game.horizon, game.m_follower
+        report: dict[str, Any] = dict(prob.last_run)
         if not status.ok:
             return np.full((T, mF), np.nan), status, report
-        w = np.asarray(sol["x"]).ravel()
-        mult = np.asarray(sol["lam_g"]).ravel()
         stat, g, h = prob.kkt(w, pval, mult)
         lam = mult[prob.nd:prob.nd + prob.ng * T]
         report.update(_kkt_residuals(stat, g, h, lam))
-        report["cost"] = float(sol["f"])
-        if prob.hessians is not None:
-            _check_hessians(prob.hessians(w, pval, mult), prob.u_blocks, "follower",
-                            game.time_offset)
+        report["cost"] = float(np.asarray(prob.cost(w, pval)).reshape(()))
         blocks = prob.layout.unpack(w)
-        report["x"] = np.vstack([x0v, blocks["X"]])
+        report["x"] = np.vstack([pval[:game.n], blocks["X"]])
+        # The multipliers of the dynamics, inequality and equality rows: the costates
+        # p_1..p_T, lambda and nu of the follower's Lagrangian (time-major).
+        report["multipliers"] = mult
         return blocks["UF"], status, report
+
+    def leader_solution(self, game: ConvexGame, belief: PlayerModel, x0: ArrayLike, *,
+                        check_convexity: bool = True,
+                        solver_options: dict[str, Any] | None = None
+                        ) -> tuple[_LeaderProblem, FloatArray, FloatArray, FloatArray,
+                                   FloatArray, Status]:
+        r"""The leader's KKT-substituted NLP against ``belief``, one IPOPT solve from zero.
+
+        The smooth case of :meth:`solve` (a belief without inequalities: no
+        homotopy), used by the sensitivities; returns the built problem,
+        IPOPT's solution ``w``, the parameters ``p``, the multipliers and the status.
+        """
+        prob, _ = self.leader_problem(game, belief, "belief", check_convexity, solver_options)
+        pval = np.concatenate([game.check_x0(x0),
+                               _param_values(belief, belief.quadratic is not None)])
+        zeros_w, zeros_g = np.zeros(prob.layout.total), np.zeros(prob.ncon)
+        sol = _run_solver(prob.solver, "the leader problem", x0=zeros_w, p=pval, lbx=prob.lbx,
+                          ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg, lam_x0=zeros_w,
+                          lam_g0=zeros_g)
+        status = map_status(str(prob.solver.stats().get("return_status", "unknown")))
+        return (prob, np.asarray(sol["x"]).ravel(), pval, np.asarray(sol["lam_g"]).ravel(),
+                np.asarray(sol["lam_x"]).ravel(), status)
+
+    def realized_cost_sensitivity(self, game: ConvexGame, x0: ArrayLike, tau: int,
+                                  belief_model: PlayerModel | None = None, *,
+                                  check_convexity: bool = True,
+                                  solver_options: dict[str, Any] | None = None) -> Any:
+        r"""The realized cost of an OL belief update at :math:`\tau`, with its exact gradient.
+
+        :math:`J(b^1, b^2)` of :func:`stackopt.simulate_belief_update` on a
+        :class:`~stackopt.ConvexGame` with this backend, as a function of the
+        two quadratic beliefs' data, differentiated exactly through this
+        backend's NLP solutions (implicit differentiation,
+        :mod:`stackopt.backends.casadi_sensitivity`).
+
+        Parameters
+        ----------
+        game : ConvexGame
+        x0 : array_like, shape (n,)
+        tau : int
+            Update time in ``1..T`` (``T``: no update).
+        belief_model : PlayerModel, optional
+            Whose constraints the beliefs keep (default: the true follower).
+        check_convexity : bool
+        solver_options : dict, optional
+            IPOPT options.
+
+        Returns
+        -------
+        RealizedCostSensitivity
+            ``evaluate(b1, b2, gradient=True)`` gives the cost and its gradient.
+        """
+        from .casadi_sensitivity import RealizedCostSensitivity
+
+        return RealizedCostSensitivity(game, x0, tau, belief_model, backend=self,
+                                       check_convexity=check_convexity,
+                                       solver_options=solver_options)
 
     def responder(self, game: ConvexGame, check_convexity: bool,
                   solver_options: dict[str, Any]) -> Responder:
@@ -849,7 +1205,8 @@ class CasadiKKTBackend:
               tol: float = DEFAULT_TOL, max_iter: int | None = None, verbose: bool = False,
               warm_start: Result | None = None, check_convexity: bool = True,
               schedule: Sequence[float] | None = None,
-              solver_options: dict[str, Any] | None = None, **options: Any) -> Result:
+              solver_options: dict[str, Any] | None = None, initial_guess: Any = None,
+              starts: int = 1, seed: int = 0, **options: Any) -> Result:
         r"""Solve the open-loop game; the follower plays its TRUE best response.
 
         The leader's plan comes from the KKT-substituted NLP; the shared
@@ -887,6 +1244,20 @@ class CasadiKKTBackend:
             IPOPT options under their IPOPT names, passed through (over
             :data:`IPOPT_DEFAULTS`).  Options casadi or IPOPT reject raise
             :class:`~stackopt.BackendError` (the casadi exception as ``__cause__``).
+        initial_guess : array_like or (array_like, array_like), optional
+            Where IPOPT starts: the leader's plan (T, m_L), or a pair (plan,
+            anticipated follower controls (T, m_F)); the states are rolled out
+            from it.  Default zeros (or ``warm_start``).
+        starts : int
+            Multistart: solve from this many points (the first one is
+            ``initial_guess``, the others seeded random points: uniform within
+            the bounds where both are finite, in a box of half-width
+            :data:`START_RADIUS` ``* max(1, |guess|)`` around the guess
+            elsewhere) and keep the ``optimal`` result of lowest leader cost
+            (or the best ``ok`` one when none is optimal).
+            ``stats.extra["starts"]`` says how many succeeded.
+        seed : int
+            Seed of the multistart points.
 
         Returns
         -------
@@ -902,7 +1273,20 @@ class CasadiKKTBackend:
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
         """
-        check_options(self.name, options, ("check_convexity", "schedule", "solver_options"))
+        check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
+                                           "initial_guess", "starts", "seed"))
+        if isinstance(game, Bilevel):
+            return self._solve_bilevel(game, x0, belief, dict(
+                info=info, tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
+                check_convexity=check_convexity, schedule=schedule,
+                solver_options=solver_options, initial_guess=initial_guess, starts=starts,
+                seed=seed))
+        starts = check_int(starts, "starts", 1)
+        if starts > 1:
+            return self._multistart(game, x0, starts, seed, initial_guess, dict(
+                info=info, belief=belief, tol=tol, max_iter=max_iter, verbose=verbose,
+                warm_start=warm_start, check_convexity=check_convexity, schedule=schedule,
+                solver_options=solver_options))
         tol = check_tol(tol)
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
@@ -928,12 +1312,7 @@ class CasadiKKTBackend:
         pval = np.concatenate([x0v, _param_values(bmodel, bmodel.quadratic is not None)])
 
         start = time.perf_counter()
-        w0 = np.zeros(prob.layout.total)
-        if warm is not None:
-            sl = prob.layout.slices()
-            w0[sl["X"]] = warm.x[1:].ravel()
-            w0[sl["UL"]] = warm.u_leader.ravel()
-            w0[sl["UF"]] = warm.u_follower.ravel()
+        w0 = self._initial_point(prob, cgame, x0v, warm, initial_guess)
         lam_x0 = np.zeros(prob.layout.total)
         lam_g0 = np.zeros(prob.ncon)
         homotopy: list[dict[str, Any]] = []
@@ -982,8 +1361,7 @@ class CasadiKKTBackend:
             return failed(cgame, OPEN_LOOP, strategy, f"IPOPT: {raw}")
         w = w0
         blocks = prob.layout.unpack(w)
-        if prob.hessians is not None:
-            _check_hessians(prob.hessians(w, pval), prob.u_blocks, name, cgame.time_offset)
+        prob.check_convexity(w, pval)
         strategy.u_leader = blocks["UL"]
         strategy.x = np.vstack([x0v, blocks["X"]])
         strategy.u_follower = blocks["UF"]
@@ -999,6 +1377,95 @@ class CasadiKKTBackend:
         if verbose:
             print(result.summary())
         return result
+
+    @staticmethod
+    def _initial_point(prob: _LeaderProblem, game: ConvexGame, x0: FloatArray,
+                       warm: Result | None, guess: Any) -> FloatArray:
+        """IPOPT's start: the guess (plans, states rolled out), else the warm start, else 0."""
+        w0 = np.zeros(prob.layout.total)
+        sl = prob.layout.slices()
+        if isinstance(guess, _Start):
+            # The multipliers are the follower's own at (u_leader, u_follower): the start
+            # satisfies the believed follower's KKT system.
+            nd, nm = sl["P"].stop - sl["P"].start, guess.multipliers.size
+            w0[sl["P"]] = guess.multipliers[:nd]
+            w0[sl["P"].stop:sl["P"].stop + nm - nd] = guess.multipliers[nd:]
+            guess = (guess.u_leader, guess.u_follower)
+        if guess is not None:
+            uL, uF = _plans(game, guess)
+            with np.errstate(all="ignore"):
+                xs = game.rollout(x0, uL, np.zeros((game.horizon, game.m_follower))
+                                  if uF is None else uF)
+            w0[sl["UL"]] = uL.ravel()
+            if uF is not None:
+                w0[sl["UF"]] = uF.ravel()
+            if np.all(np.isfinite(xs)):
+                w0[sl["X"]] = xs[1:].ravel()
+        elif warm is not None:
+            w0[sl["X"]] = warm.x[1:].ravel()
+            w0[sl["UL"]] = warm.u_leader.ravel()
+            w0[sl["UF"]] = warm.u_follower.ravel()
+        return w0
+
+    def _multistart(self, game: Any, x0: ArrayLike, starts: int, seed: Any, guess: Any,
+                    options: dict[str, Any]) -> Result:
+        """Solve from ``starts`` points and keep the best (see :meth:`solve`)."""
+        cgame, bmodel = as_convex(game, options.get("belief"))
+        seed = check_int(seed, "seed", 0)
+        rng = np.random.default_rng(seed)
+        uL0, uF0 = _plans(cgame, guess) if guess is not None else (
+            np.zeros((cgame.horizon, cgame.m_leader)), None)
+        uF_center = np.zeros((cgame.horizon, cgame.m_follower)) if uF0 is None else uF0
+        T = cgame.horizon
+        off = cgame.time_offset
+        boxes = ((uL0, *cgame.leader.bounds_over(cgame.m_leader, T, off)),
+                 (uF_center, *cgame.follower.bounds_over(cgame.m_follower, T, off)))
+        x0v = cgame.check_x0(x0)
+        points: list[Any] = [guess]
+        for _ in range(starts - 1):
+            uL, uF = (_start_sample(rng, *box) for box in boxes)
+            # Start on the believed follower's best response to the sampled plan: a point
+            # the leader's problem can move from (a random u_follower mostly lands in the
+            # basin of the same local solution, whatever the plan).
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                br, status, report = self.follower_response(
+                    cgame, uL, x0v, bmodel, check_convexity=False,
+                    solver_options=options.get("solver_options"))
+            points.append(_Start(uL, br, report["multipliers"]) if status.ok else (uL, uF))
+        results: list[tuple[Result, list[warnings.WarningMessage]]] = []
+        for point in points:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                res = self.solve(game, x0, initial_guess=point, **options)
+            results.append((res, list(caught)))
+        ok = [k for k, (r, _) in enumerate(results) if r.status.ok]
+        optimal = [k for k in ok if results[k][0].status is Status.OPTIMAL]
+        pool = optimal or ok
+        best = min(pool, key=lambda k: results[k][0].leader_cost) if pool else 0
+        result, caught = results[best]
+        for w in caught:
+            warn(str(w.message), w.category)
+        result.stats.extra["starts"] = {
+            "tried": starts, "succeeded": len(ok), "optimal": len(optimal), "best": best,
+            "seed": seed, "leader_costs": [r.leader_cost for r, _ in results],
+            "statuses": [r.status.value for r, _ in results]}
+        return result
+
+    def _solve_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
+                       options: dict[str, Any]) -> BilevelResult:
+        """A :class:`~stackopt.Bilevel` problem: its one-stage game, in the problem's names."""
+        if x0 is not None:
+            raise GameError("a Bilevel problem has no x0 (pass initial_guess= to start "
+                            "from a point)")
+        if belief is not None:
+            raise GameError("a Bilevel problem has no belief: its follower is the one given")
+        try:
+            options["initial_guess"] = problem.guess(options["initial_guess"])
+            result = self.solve(problem.game, problem.x0, **options)
+        except GameError as exc:
+            raise GameError(rename(str(exc))) from None
+        return bilevel_result(result)
 
     @staticmethod
     def _leader_residuals(prob: _LeaderProblem, w: FloatArray, pval: FloatArray,
