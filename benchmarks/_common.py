@@ -43,22 +43,26 @@ def median_time(fn: Callable[[], object], *, repeat: int = 7, min_time: float = 
 
 def paired_times(first: Callable[[], object], second: Callable[[], object], *,
                  rounds: int = 201, min_time: float = 0.01) -> tuple[float, float]:
-    """Median seconds per call of two functions timed in alternation (drift-robust ratios).
+    """Median CPU seconds per call of two functions timed in alternation (robust ratios).
 
     Each round times a batch of ``first`` then a batch of ``second`` (batches of
-    at least ``min_time`` s), so a load change on a shared machine hits both alike.
+    at least ``min_time`` s), so a load change on a shared machine hits both
+    alike; the process's CPU time (not wall time) leaves out the time other
+    processes take the core away.
     """
+    clock = time.process_time
     first(), second()
-    start = time.perf_counter()
-    first()
-    number = max(1, int(min_time / max(time.perf_counter() - start, 1e-7)))
+    start = clock()
+    for _ in range(10):
+        first()
+    number = max(1, int(10 * min_time / max(clock() - start, 1e-7)))
     a, b = [], []
     for _ in range(rounds):
         for fn, out in ((first, a), (second, b)):
-            start = time.perf_counter()
+            start = clock()
             for _ in range(number):
                 fn()
-            out.append((time.perf_counter() - start) / number)
+            out.append((clock() - start) / number)
     return statistics.median(a), statistics.median(b)
 
 

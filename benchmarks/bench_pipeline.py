@@ -56,7 +56,7 @@ def main() -> None:
     rows.append(("casadi warm re-solve vs lq solve()", 20,
                  *_common.paired_times(closed, resolve, rounds=51)))
     lines = ["## solve() end to end vs the bare closed form (bench_pipeline)", "",
-             f"n = {N}, scalar controls; medians of batches timed in alternation; the "
+             f"n = {N}, scalar controls; median CPU times of batches timed in alternation; the "
              "ratio is the pipeline's overhead (target: at most 1.3 for lq, 3 for the "
              "casadi re-solve).", "",
              "| what | T | baseline | solve() | ratio |", "|---|---|---|---|---|"]

@@ -461,7 +461,11 @@ class QuadraticCost:
             :math:`J_{0:T}`, the :math:`x_0` stage term included; equals
             ``segment(x, u)``.
         """
-        return self.segment(x, u)
+        xa = np.asarray(x, dtype=float)
+        ua = np.asarray(u, dtype=float).reshape(xa.shape[0] - 1, -1)
+        xs = xa[:-1]
+        return (float(np.vdot(xs @ self.Q, xs)) + float(np.vdot(ua @ self.R, ua))
+                + float(xa[-1] @ self.Q_terminal @ xa[-1]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -648,6 +652,8 @@ class LQGame:
         GameError
             If the bounds are out of range.
         """
+        if start == 0 and stop is None:
+            return self.leader.total(x, u_leader)
         return self.leader.segment(x, u_leader, start, stop)
 
     def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
@@ -680,6 +686,8 @@ class LQGame:
         GameError
             If the bounds are out of range.
         """
+        if start == 0 and stop is None:
+            return self.follower.total(x, u_follower)
         return self.follower.segment(x, u_follower, start, stop)
 
     def check_belief(self, belief: QuadraticCost | None, name: str = "belief") -> QuadraticCost:

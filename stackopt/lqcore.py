@@ -1542,8 +1542,36 @@ def follower_feedback(game: LQGame, K_leader: ArrayLike,
     return follower_feedback_sweep(game.A, game.B_leader, game.B_follower, KL, cost)
 
 
+def closed_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                K_leader: FloatArray, K_follower: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r"""The feedback closed loop of every stage: :math:`P_t` and :math:`U_t`.
+
+    .. math::
+
+        P_t = (I - B^F K^F_t)(A - B^L K^L_t), \qquad U_t = K^F_t (A - B^L K^L_t),
+
+    so that :math:`x_{t+1} = P_t x_t` and :math:`u^F_t = -U_t x_t`.
+
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Dynamics, shapes (n, n), (n, m_L) and (n, m_F).
+    K_leader, K_follower : ndarray, shapes (T, m_L, n) and (T, m_F, n)
+
+    Returns
+    -------
+    P : ndarray, shape (T, n, n)
+    U : ndarray, shape (T, m_F, n)
+    """
+    pre = A - np.matmul(B_leader, K_leader)
+    U = np.matmul(K_follower, pre)
+    return pre - np.matmul(B_follower, U), U
+
+
 def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
-                     K_follower: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+                     K_follower: FloatArray,
+                     maps: tuple[FloatArray, FloatArray] | None = None
+                     ) -> tuple[FloatArray, FloatArray, FloatArray]:
     r"""Play gains from ``x0``: :math:`x_{t+1} = (I - B^F K^F_t)(A - B^L K^L_t) x_t`.
 
     .. math::
@@ -1561,6 +1589,8 @@ def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
         Leader gains; T is read from them.
     K_follower : ndarray, shape (T, m_F, n)
         Follower gains, applied to the post-leader state :math:`A x_t + B^L u^L_t`.
+    maps : tuple of ndarray, optional
+        :func:`closed_loop` of these gains, when the caller has it already.
 
     Returns
     -------
@@ -1569,19 +1599,18 @@ def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
     u_leader : ndarray, shape (T, m_L) or (T, m_L, k)
     u_follower : ndarray, shape (T, m_F) or (T, m_F, k)
     """
-    A, BL, BF = game.A, game.B_leader, game.B_follower
     T = K_leader.shape[0]
     # The closed-loop maps of all stages at once; the only sequential part is
-    # x_{t+1} = Phi_t x_t, then the controls follow from the states in one go.
-    pre_map = A - BL @ K_leader                              # (T, n, n)
-    Phi = pre_map - BF @ (K_follower @ pre_map)
+    # x_{t+1} = P_t x_t, then the controls follow from the states in one go.
+    P, U = maps if maps is not None else closed_loop(game.A, game.B_leader, game.B_follower,
+                                                       K_leader, K_follower)
     columns = x0.ndim == 2
     x = np.empty((T + 1,) + x0.shape)
     x[0] = x0
     matmul = np.matmul
     for t in range(T):
-        matmul(Phi[t], x[t], out=x[t + 1])
+        matmul(P[t], x[t], out=x[t + 1])
     xs = x[:-1] if columns else x[:-1, :, None]
     uL = -matmul(K_leader, xs)
-    uF = -matmul(K_follower, matmul(pre_map, xs))
+    uF = -matmul(U, xs)
     return (x, uL, uF) if columns else (x, uL[..., 0], uF[..., 0])

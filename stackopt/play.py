@@ -55,6 +55,7 @@ from numpy.typing import NDArray
 
 from .exceptions import GameError, InaccurateSolutionWarning
 from .game import LQGame, QuadraticCost
+from .lqcore import closed_loop
 from .result import Result, SolverStats, Status
 
 FloatArray = NDArray[np.float64]
@@ -96,23 +97,15 @@ def relative(error: Any, *terms: Any) -> float:
         The relative residual; ``inf`` if anything is non-finite, 0 for an
         empty ``error``.
     """
-    err = np.asarray(error, dtype=float)
+    err = error if isinstance(error, np.ndarray) else np.asarray(error, dtype=float)
     if err.size == 0:
         return 0.0
-    worst = _max_abs(err)
-    scale = 0.0
-    for term in terms:
-        a = np.asarray(term)
-        if a.size:
-            scale = max(scale, _max_abs(a))
+    worst = float(np.abs(err).max())
+    scale = max([float(np.abs(a).max()) for a in map(np.asarray, terms) if a.size],
+                default=0.0)
     if not (math.isfinite(worst) and math.isfinite(scale)):
         return float("inf")
     return worst / max(scale, _TINY)
-
-
-def _max_abs(a: FloatArray) -> float:
-    r""":math:`\max |a|` (NaN-propagating), by two reductions: cheap on small arrays."""
-    return max(float(a.max()), -float(a.min()))
 
 
 def check_tol(tol: Any) -> float:
@@ -144,6 +137,9 @@ class Strategy:
     K_follower, V_follower : ndarray or None
         Feedback: the believed follower's gains (T, m_F, n) and value matrices
         (T+1, n, n).
+    closed_loop : tuple of ndarray or None
+        Feedback: :func:`~stackopt.lqcore.closed_loop` of ``K_leader`` and
+        ``K_follower``, when the backend has it.
     leader_residuals : dict of str to float
         The leader's optimality conditions against its belief, each scaled by
         :func:`relative`.
@@ -163,6 +159,7 @@ class Strategy:
     costate: FloatArray | None = None
     K_follower: FloatArray | None = None
     V_follower: FloatArray | None = None
+    closed_loop: tuple[FloatArray, FloatArray] | None = None
     leader_residuals: dict[str, float] = field(default_factory=dict)
     status: Status = Status.OPTIMAL
 
@@ -209,16 +206,10 @@ def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: Qu
             "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs, Ap)}
 
 
-def _closed_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                 K_leader: FloatArray, K_follower: FloatArray) -> tuple[FloatArray, FloatArray]:
-    r""":math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)` and :math:`U_t = K^F_t (A - B^L K^L_t)`."""
-    Acl = A - np.matmul(B_leader, K_leader)
-    U = np.matmul(K_follower, Acl)
-    return Acl - np.matmul(B_follower, U), U
-
-
 def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: FloatArray,
-                                K_follower: FloatArray, V: FloatArray) -> dict[str, float]:
+                                K_follower: FloatArray, V: FloatArray,
+                                maps: tuple[FloatArray, FloatArray] | None = None
+                                ) -> dict[str, float]:
     r"""The FB follower's optimality (its dynamic-programming equations) under given gains.
 
     .. math::
@@ -239,6 +230,8 @@ def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: Flo
         The follower cost checked.
     K_leader, K_follower : ndarray, shapes (T, m_L, n) and (T, m_F, n)
     V : ndarray, shape (T+1, n, n)
+    maps : tuple of ndarray, optional
+        :func:`~stackopt.lqcore.closed_loop` of the gains, when the caller has it.
 
     Returns
     -------
@@ -249,7 +242,8 @@ def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: Flo
     BtV = np.matmul(BF.T, V[1:])
     M = cost.R + np.matmul(BtV, BF)
     MK = np.matmul(M, K_follower)
-    P, U = _closed_loop(game.A, game.B_leader, BF, K_leader, K_follower)
+    P, U = maps if maps is not None else closed_loop(game.A, game.B_leader, BF, K_leader,
+                                                       K_follower)
     return {"follower_stationarity": relative(MK - BtV, MK, BtV),
             "follower_value": _value_residual(V, cost, P, U)}
 
@@ -270,7 +264,9 @@ def _value_residual(V: FloatArray, cost: QuadraticCost, P: FloatArray,
 
 
 def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: FloatArray,
-                              V: FloatArray) -> dict[str, float]:
+                              V: FloatArray,
+                              maps: tuple[FloatArray, FloatArray] | None = None
+                              ) -> dict[str, float]:
     r"""The FSE leader's conditions against the believed follower's gains.
 
     .. math::
@@ -287,6 +283,8 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
         The BELIEVED follower's gains (the ones the leader optimized against).
     V : ndarray, shape (T+1, n, n)
         The leader's value matrices.
+    maps : tuple of ndarray, optional
+        :func:`~stackopt.lqcore.closed_loop` of the gains, when the caller has it.
 
     Returns
     -------
@@ -298,7 +296,7 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     W = np.matmul(np.swapaxes(np.matmul(E, BL), 1, 2), np.matmul(V[1:], E))
     lhs = np.matmul(np.matmul(W, BL) + L.R, K_leader)
     WA = np.matmul(W, A)
-    P, _ = _closed_loop(A, BL, BF, K_leader, K_follower)
+    P, _ = maps if maps is not None else closed_loop(A, BL, BF, K_leader, K_follower)
     return {"leader_stationarity": relative(lhs - WA, lhs, WA),
             "leader_value": _value_residual(V, L, P, K_leader)}
 
@@ -516,14 +514,16 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
         assert KL is not None
         KF, V = strategy.K_follower, strategy.V_follower
         checked = {}
+        maps = strategy.closed_loop
         if belief_is_truth and KF is not None and V is not None:
-            checked = follower_feedback_residuals(game, truth, KL, KF, V)
+            checked = follower_feedback_residuals(game, truth, KL, KF, V, maps)
         if not checked or not max(checked.values()) <= tol:
             KF, V = lqcore.follower_feedback(game, KL)
-            checked = follower_feedback_residuals(game, truth, KL, KF, V)
+            maps = closed_loop(A, BL, BF, KL, KF)
+            checked = follower_feedback_residuals(game, truth, KL, KF, V, maps)
         assert KF is not None
         residuals.update(checked)
-        x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF)
+        x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF, maps)
         residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
     return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
                   K_follower=KF, policy_dynamics=(A, BL))

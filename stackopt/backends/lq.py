@@ -19,6 +19,7 @@ from ..lqcore import (
     INFOS,
     OL_METHODS,
     OPEN_LOOP,
+    closed_loop,
     fse,
     olse_controls,
 )
@@ -84,10 +85,13 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
         else:
             sol = fse(game, belief)
             stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
+            loop = closed_loop(game.A, game.B_leader, game.B_follower, sol.K_leader,
+                               sol.K_follower)
             strategy = Strategy(FEEDBACK, stats, K_leader=sol.K_leader,
                                 K_follower=sol.K_follower, V_follower=sol.V_follower,
+                                closed_loop=loop,
                                 leader_residuals=leader_feedback_residuals(
-                                    game, sol.K_leader, sol.K_follower, sol.V_leader))
+                                    game, sol.K_leader, sol.K_follower, sol.V_leader, loop))
     stats.solve_time = time.perf_counter() - start
     return strategy
 
