@@ -203,7 +203,7 @@ def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: Qu
     rhs[:-1] += Ap
     rhs[-1] = cost.Q_terminal @ x[-1]
     return {"follower_stationarity": relative(Ru + Bp, Ru, Bp),
-            "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs, Ap)}
+            "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs)}
 
 
 def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: FloatArray,
@@ -305,8 +305,8 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
                       x: FloatArray, u_leader: FloatArray, u_follower: FloatArray) -> float:
     r"""Relative residual of :math:`x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t`.
 
-    Its terms are :math:`x_{t+1}`, :math:`A_t x_t` and the drive
-    :math:`B^L_t u^L_t + B^F_t u^F_t`.
+    Its terms are the two sides, :math:`x_{t+1}` and
+    :math:`A_t x_t + B^L_t u^L_t + B^F_t u^F_t`.
 
     Parameters
     ----------
@@ -326,9 +326,9 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
     Ax = times(A, x[:-1])
     drive = times(B_leader, u_leader)
     drive += times(B_follower, u_follower)
-    err = x[1:] - Ax
-    err -= drive
-    return relative(err, x[1:], Ax, drive)
+    rhs = Ax
+    rhs += drive
+    return relative(x[1:] - rhs, x[1:], rhs)
 
 
 # --------------------------------------------------------------------------
