@@ -462,10 +462,12 @@ class QuadraticCost:
             ``segment(x, u)``.
         """
         xa = np.asarray(x, dtype=float)
-        ua = np.asarray(u, dtype=float).reshape(xa.shape[0] - 1, -1)
-        xs = xa[:-1]
-        return (float(np.vdot(xs @ self.Q, xs)) + float(np.vdot(ua @ self.R, ua))
-                + float(xa[-1] @ self.Q_terminal @ xa[-1]))
+        ua = np.asarray(u, dtype=float)
+        if ua.ndim != 2:
+            ua = ua.reshape(xa.shape[0] - 1, -1)
+        xs, xT = xa[:-1], xa[-1]
+        return float(np.vdot(xs @ self.Q, xs) + np.vdot(ua @ self.R, ua)
+                     + xT @ self.Q_terminal @ xT)
 
 
 @dataclass(frozen=True, eq=False)

@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from . import lqcore
 from .exceptions import GameError, InaccurateSolutionWarning
 from .game import LQGame, QuadraticCost
 from .lqcore import closed_loop
@@ -490,8 +491,6 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
     -------
     Result
     """
-    from . import lqcore
-
     A, BL, BF, truth = game.A, game.B_leader, game.B_follower, game.follower
     residuals = dict(strategy.leader_residuals)
     with np.errstate(all="ignore"):
@@ -638,9 +637,6 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
     -------
     Result
     """
-    from . import lqcore
-    from .game import LQGame
-
     uL = strategy.u_leader
     assert uL is not None
     truth = game.follower
