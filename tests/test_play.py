@@ -399,3 +399,42 @@ def test_extreme_but_valid_data_gives_a_status_never_a_traceback(scale: tuple) -
                 game.leader_cost(res.x, res.u_leader, res.u_follower), rel=1e-12)
         else:
             assert np.isnan(res.leader_cost)
+
+
+@pytest.mark.casadi
+def test_a_converged_point_ipopt_stopped_at_is_kept_when_its_checks_hold(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """IPOPT's "search direction too small" at a solved point: graded on the residuals."""
+    from stackopt.backends import get_backend
+    from stackopt.backends.casadi_kkt import STATUS_MAP
+    from stackopt.convex import as_convex
+
+    for code in ("Search_Direction_Becomes_Too_Small", "Solved_To_Acceptable_Level",
+                 "Restoration_Failed", "Error_In_Step_Computation", "Invalid_Number_Detected",
+                 "Not_Enough_Degrees_Of_Freedom", "Infeasible_Problem_Detected"):
+        assert code in STATUS_MAP
+    game, _, x0 = random_game(11, 2, 1, 1, 8, 1.3)
+    free = so.solve(game, x0)
+    bound = 0.5 * float(np.max(np.abs(free.u_follower)))
+    limited = game.to_convex(follower=dict(u_lower=[-bound], u_upper=[bound]))
+    backend = get_backend("casadi")
+    reference = backend.solve(limited, x0)
+    assert reference.status is Status.OPTIMAL
+    prob, _ = backend.leader_problem(*as_convex(limited))
+
+    class TooSmall:
+        def __init__(self, real: Any) -> None:
+            self.real = real
+
+        def __call__(self, **kwargs: Any) -> Any:
+            return self.real(**kwargs)
+
+        def stats(self) -> dict[str, Any]:
+            return dict(self.real.stats(), return_status="Search_Direction_Becomes_Too_Small")
+
+    monkeypatch.setattr(prob, "solver", TooSmall(prob.solver))
+    monkeypatch.setattr(prob, "warm_solver", TooSmall(prob.warm_solver))
+    res = backend.solve(limited, x0)
+    assert res.status is Status.OPTIMAL  # the point passes every check: kept, not thrown away
+    assert "Search_Direction_Becomes_Too_Small" in res.stats.raw_status
+    assert res.leader_cost == pytest.approx(reference.leader_cost, rel=1e-12)
