@@ -12,6 +12,7 @@ from .exceptions import (
     StackoptWarning,
 )
 from .game import LQGame, QuadraticCost
+from .nonlinear import NonlinearGame
 from .result import Result, SimulationResult, SolverStats, Status
 from .simulate import simulate, simulate_belief_update, simulate_periodic
 from .solving import solve
@@ -27,6 +28,7 @@ __all__ = [
     "LQGame",
     "LinearConstraint",
     "MMAE",
+    "NonlinearGame",
     "PlayerModel",
     "QuadraticCost",
     "Result",

@@ -389,7 +389,9 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
            u_follower: FloatArray, residuals: dict[str, float], tol: float, *,
            K_leader: FloatArray | None = None, K_follower: FloatArray | None = None,
            follower_unique: bool | None = True,
-           policy_dynamics: tuple[FloatArray, FloatArray] | None = None) -> Result:
+           policy_dynamics: tuple[FloatArray, FloatArray] | None = None,
+           k_leader: FloatArray | None = None, k_follower: FloatArray | None = None,
+           follower_cross: tuple[FloatArray, FloatArray] | None = None) -> Result:
     """Costs, grade and the Result of a realized play (numbers NaN unless ok).
 
     Parameters
@@ -411,6 +413,10 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
     policy_dynamics : tuple of ndarray, optional
         Feedback: :math:`(A_t, B^L_t)`, the map of the follower's policy
         (:meth:`~stackopt.Result.follower_policy`).
+    k_leader, k_follower, follower_cross : ndarray, optional
+        Feedback policies of a general game: the affine offsets and the
+        follower's direct reaction :math:`(D^x_t, D^L_t)` (see
+        :class:`AffinePolicies`).
 
     Returns
     -------
@@ -446,7 +452,10 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
                   follower_cost=costs[1], status=status, info=info, K_leader=K_leader,
                   K_follower=K_follower, residuals=residuals, stats=stats,
                   follower_unique=follower_unique, tol=tol,
-                  policy_dynamics=policy_dynamics if status.ok else None)
+                  policy_dynamics=policy_dynamics if status.ok else None,
+                  k_leader=k_leader if status.ok else None,
+                  k_follower=k_follower if status.ok else None,
+                  follower_cross=follower_cross if status.ok else None)
 
 
 def failed(game: Any, info: str, strategy: Strategy, why: str) -> Result:
@@ -705,7 +714,181 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
     return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, follower_unique=unique)
 
 
-__all__ = ["DEFAULT_TOL", "GROSS_TOL", "Strategy", "check_tol", "dynamics_residual", "failed",
-           "finish", "follower_feedback_residuals", "follower_open_loop_residuals", "grade",
-           "leader_feedback_residuals", "lq_reducible", "realize_convex", "realize_lq",
-           "relative", "violation", "worst"]
+# --------------------------------------------------------------------------
+# General games under feedback information: affine policies, fixed-point checks
+# --------------------------------------------------------------------------
+
+@dataclass
+class AffinePolicies:
+    r"""Feedback policies of a general game, in absolute form.
+
+    .. math::
+
+        u^L_t = k^L_t - K^L_t x, \qquad
+        u^F_t = k^F_t - K^F_t (A_t x + B^L_t u^L) - D^x_t x - D^L_t u^L,
+
+    with :math:`(A_t, B^L_t)` the dynamics' linearization at the nominal
+    trajectory: :math:`K^F_t` acts on the post-leader state as in the paper,
+    :math:`D` is the direct reaction to cross terms of the follower's stage
+    cost (zero on the paper's games), and the offsets absorb the nominal point.
+
+    Attributes
+    ----------
+    K_leader, k_leader : ndarray, shapes (T, m_L, n) and (T, m_L)
+    K_follower, D_state, D_leader, k_follower : ndarray
+        Shapes (T, m_F, n), (T, m_F, n), (T, m_F, m_L), (T, m_F).
+    A, B_leader : ndarray, shapes (T, n, n) and (T, n, m_L)
+    """
+
+    K_leader: FloatArray
+    k_leader: FloatArray
+    K_follower: FloatArray
+    D_state: FloatArray
+    D_leader: FloatArray
+    k_follower: FloatArray
+    A: FloatArray
+    B_leader: FloatArray
+
+
+#: ``approximate(x, u_leader, u_follower, which)``: the LQ approximation of the
+#: game around a trajectory, with the believed follower (``which="belief"``) or the
+#: TRUE one (``"truth"``), constraints entered as the solver's augmented Lagrangian.
+Approximator = Callable[[FloatArray, FloatArray, FloatArray, str], Any]
+
+#: ``respond(policies) -> (x, u_leader, u_follower, follower policies, status, report)``:
+#: the TRUE follower's feedback best response to the announced leader policy, rolled out.
+FeedbackResponder = Callable[[AffinePolicies], tuple[Any, ...]]
+
+
+def _times(M: FloatArray, v: FloatArray) -> FloatArray:
+    return np.einsum("tij,tj->ti", M, v)
+
+
+def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
+                          u_follower: FloatArray, policies: AffinePolicies, *,
+                          leader: bool) -> dict[str, float]:
+    r"""How far policies are from the LQ feedback Stackelberg solution around a trajectory.
+
+    The LQ game ``approx`` (of :mod:`stackopt.lqaffine`, around
+    :math:`(x, u^L, u^F)`) is solved without regularization: its FSE when
+    ``leader`` (``leader_fixed_point``), else the follower's best response
+    to ``policies``' leader part (``follower_fixed_point``).  Its policies in
+    absolute form (offsets :math:`\bar u + K \bar x + k`) are compared with
+    ``policies``, gains and offsets each by :func:`relative`.  A stage
+    problem that is not strictly convex gives ``inf``.
+
+    Returns
+    -------
+    dict
+        ``leader_fixed_point`` or ``follower_fixed_point``.
+    """
+    from .lqaffine import NotConvexError, fse_affine
+
+    xs = x[:-1]
+    key = "leader_fixed_point" if leader else "follower_fixed_point"
+    try:
+        if leader:
+            sol = fse_affine(approx)
+        else:
+            K = policies.K_leader
+            sol = fse_affine(approx, K_leader=K,
+                             k_leader=policies.k_leader - _times(K, xs) - u_leader)
+    except NotConvexError:
+        return {key: float("inf")}
+    if leader:
+        KLx = _times(sol.K_leader, xs)
+        offset = u_leader + sol.k_leader + KLx
+        return {key: max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
+                         relative(policies.k_leader - offset, offset, u_leader, KLx))}
+    reaction = _times(sol.P_state, xs) + _times(sol.P_leader, u_leader)
+    offset = u_follower + sol.k_follower + reaction
+    return {key: max(relative(policies.K_follower - sol.K_follower, sol.K_follower),
+                     relative(policies.D_state - sol.D_state, sol.D_state, sol.K_follower),
+                     relative(policies.D_leader - sol.D_leader, sol.D_leader, sol.K_follower),
+                     relative(policies.k_follower - offset, offset, u_follower, reaction))}
+
+
+def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
+                     policies: AffinePolicies | None, belief: Any, approximate: Approximator,
+                     respond: FeedbackResponder, *, belief_is_truth: bool,
+                     tol: float = DEFAULT_TOL) -> Result:
+    r"""Realize affine feedback policies on a general game (the TRUE follower responds).
+
+    The leader's policy was computed against ``belief`` around the
+    anticipated play (``strategy.x``, ``u_leader``, ``u_follower``).  When
+    ``belief_is_truth`` the anticipated play and follower policy are the
+    realized ones; otherwise ``respond`` computes the TRUE follower's
+    feedback best response to the announced leader policy and its play.
+
+    Checks: ``leader_fixed_point`` (the leader's policy against the LQ FSE
+    of the belief game's approximation around the anticipated play),
+    ``follower_fixed_point`` (the follower's policy against the TRUE
+    follower's LQ best response to the leader's policy around the realized
+    play; see :func:`fixed_point_residuals`), ``leader_feasibility`` (on
+    the anticipated play), ``leader_realized_feasibility`` (on the realized
+    one, when they differ), ``follower_feasibility`` (:func:`violation`) and
+    ``dynamics`` (:math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)`).
+
+    Parameters
+    ----------
+    game : NonlinearGame
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+        With the anticipated play; its status is the iteration's outcome.
+    policies : AffinePolicies or None
+        The leader's policy and the believed follower's (None: none computed).
+    belief : PlayerModel
+    approximate : Approximator
+    respond : FeedbackResponder
+    belief_is_truth : bool
+    tol : float
+
+    Returns
+    -------
+    Result
+    """
+    xa, uLa, uFa = strategy.x, strategy.u_leader, strategy.u_follower
+    if policies is None or xa is None or uLa is None or uFa is None:
+        return failed(game, FEEDBACK, strategy, "the solver computed no policy")
+    if not strategy.status.ok:
+        return failed(game, FEEDBACK, strategy,
+                      f"the iteration ended with {strategy.stats.raw_status}")
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        residuals.update(fixed_point_residuals(approximate(xa, uLa, uFa, "belief"), xa, uLa,
+                                               uFa, policies, leader=True))
+        x, uL, uF, follower = xa, uLa, uFa, policies
+        if not belief_is_truth:
+            x, uL, uF, response, status, report = respond(policies)
+            strategy.stats.extra["follower_response"] = report
+            if not status.ok or response is None:
+                strategy.status = worst(strategy.status, status)
+                return failed(game, FEEDBACK, strategy,
+                              f"the TRUE follower's response failed ({report.get('raw_status')})")
+            follower = response
+        residuals.update(fixed_point_residuals(approximate(x, uL, uF, "truth"), x, uL, uF,
+                                               AffinePolicies(
+                                                   policies.K_leader, policies.k_leader,
+                                                   follower.K_follower, follower.D_state,
+                                                   follower.D_leader, follower.k_follower,
+                                                   follower.A, follower.B_leader),
+                                               leader=False))
+        offset = game.time_offset
+        residuals["leader_feasibility"] = violation(game.leader, xa, uLa, offset)
+        if x is not xa:
+            residuals["leader_realized_feasibility"] = violation(game.leader, x, uL, offset)
+        residuals["follower_feasibility"] = violation(game.follower, x, uF, offset)
+        f = np.array([game.step(x[t], uL[t], uF[t], t) for t in range(game.horizon)])
+        residuals["dynamics"] = relative(x[1:] - f, x[1:], f)
+    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol,
+                  K_leader=policies.K_leader, K_follower=follower.K_follower,
+                  policy_dynamics=(follower.A, follower.B_leader), k_leader=policies.k_leader,
+                  k_follower=follower.k_follower,
+                  follower_cross=(follower.D_state, follower.D_leader))
+
+
+__all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol",
+           "dynamics_residual", "failed", "finish", "fixed_point_residuals",
+           "follower_feedback_residuals", "follower_open_loop_residuals", "grade",
+           "leader_feedback_residuals", "lq_reducible", "realize_convex", "realize_feedback",
+           "realize_lq", "relative", "violation", "worst"]

@@ -117,6 +117,7 @@ class Result:
     k_leader: FloatArray | None = None
     k_follower: FloatArray | None = None
     policy_dynamics: tuple[FloatArray, FloatArray] | None = None
+    follower_cross: tuple[FloatArray, FloatArray] | None = None
 
     def leader_policy(self, t: int, x: Any) -> FloatArray:
         r"""The leader's feedback policy at stage ``t``: :math:`u^L_t = k^L_t - K^L_t x`.
@@ -173,6 +174,12 @@ class Result:
         pre = A @ self._vector(x, A.shape[1], "x") \
             + BL @ self._vector(u_leader, BL.shape[1], "u_leader")
         u = -(K @ pre)
+        if self.follower_cross is not None:
+            # a general game's follower also reacts directly to (x, u^L) through its
+            # stage cost's cross terms: u^F = k^F - K^F (A x + B^L u^L) - D^x x - D^L u^L
+            Dx, DL = self.follower_cross
+            u -= Dx[t] @ self._vector(x, Dx.shape[2], "x") \
+                + DL[t] @ self._vector(u_leader, DL.shape[2], "u_leader")
         return u if self.k_follower is None else u + self.k_follower[t]
 
     def _gain(self, K: FloatArray | None, t: Any, what: str) -> FloatArray:
@@ -219,7 +226,9 @@ class Result:
                       K_leader=cut(self.K_leader), K_follower=cut(self.K_follower),
                       stats=self.stats, follower_unique=self.follower_unique, tol=self.tol,
                       k_leader=cut(self.k_leader), k_follower=cut(self.k_follower),
-                      policy_dynamics=dynamics)
+                      policy_dynamics=dynamics,
+                      follower_cross=None if self.follower_cross is None else (
+                          self.follower_cross[0][start:], self.follower_cross[1][start:]))
 
     def to_dict(self) -> dict[str, Any]:
         """The result as JSON-serializable data (arrays as nested lists, NaN as None).

@@ -269,8 +269,9 @@ def test_backend_none_picks_the_first_backend_that_accepts_the_game() -> None:
     assert so.solve(game, x0, info="feedback").stats.backend == "lq"
     limited = game.to_convex(leader=dict(u_lower=[-0.1], u_upper=[0.1]))
     assert so.solve(limited, x0).stats.backend == "casadi"
+    assert so.solve(limited, x0, info="feedback").stats.backend == "ilq"
     with pytest.raises(so.GameError, match="no installed backend can solve"):
-        so.solve(limited, x0, info="feedback")
+        so.solve(object(), x0, info="feedback")
 
 
 @pytest.mark.casadi

@@ -1,0 +1,668 @@
+r"""Iterated-LQ backend: feedback Stackelberg equilibria of convex and nonlinear games.
+
+The algorithm (iterative LQ games, in the feedback Stackelberg pattern of the
+paper): around the current trajectory :math:`(\bar x, \bar u^L, \bar u^F)`
+
+1. linearize the dynamics (first order: their second derivatives are not
+   used) and quadratize both players' costs (the full Hessian in
+   :math:`(x, u^L, u^F)`, cross terms included) -- by CasADi, once per game;
+2. solve the LQ feedback Stackelberg game of that approximation with affine
+   terms (:func:`stackopt.lqaffine.fse_affine`, the leader anticipating the
+   follower's affine response);
+3. roll the new policies out through the true dynamics, the feedforward
+   terms scaled by a step :math:`\alpha \in \{1, 1/2, \dots\}` (a backtracking
+   line search on the fixed-point measure below);
+4. repeat until the fixed-point measure -- the feedforward terms
+   :math:`\max(|k^L|, |k^F|) / \max(1, |\bar u|)` of the LQ solution around
+   the current trajectory, i.e. how far that trajectory is from the rollout
+   of its own LQ equilibrium -- is below ``tol / 10``.
+
+A Levenberg-Marquardt term on the two inverted stage Hessians is used only
+when an approximation is not strictly convex; an iterate with a non-zero
+term is never returned as converged.  Constraints (input bounds, affine and
+convex stage constraints of either player) enter each player's cost as an
+augmented Lagrangian (PHR): an outer loop updates the multipliers and the
+penalty until the violation is below ``tol``; the returned policies are the
+fixed point of the game augmented with the final multipliers.
+
+The backend computes the leader's strategy against the belief; the shared
+pipeline (:func:`stackopt.play.realize_feedback`) realizes the TRUE
+follower's response -- its own iterated-LQ feedback best response to the
+announced affine leader policy -- and checks the fixed point independently.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..convex import PlayerModel
+from ..exceptions import GameError
+from ..lqaffine import AffineFSE, LQApproximation, NotConvexError, QuadraticModel, fse_affine
+from ..nonlinear import NonlinearGame, as_nonlinear
+from ..play import (
+    DEFAULT_TOL,
+    FEEDBACK,
+    AffinePolicies,
+    Strategy,
+    check_tol,
+    realize_feedback,
+)
+from ..result import Result, SolverStats, Status
+from .base import COMMON_OPTIONS, check_options, check_warm_start
+
+FloatArray = NDArray[np.float64]
+
+#: Raw outcomes of the iteration -> Status.
+STATUS_MAP = {"converged": Status.OPTIMAL, "max_iter": Status.USER_LIMIT,
+              "stalled": Status.SOLVER_ERROR, "diverged": Status.SOLVER_ERROR,
+              "not_convex": Status.SOLVER_ERROR}
+
+#: Iterations without a 10% decrease of the best fixed-point measure before giving up:
+#: the iteration is a fixed-point iteration, not a descent method, and its fixed point
+#: can repel (e.g. where a penalty's curvature changes fast along the leader's choices).
+STALL_ITERATIONS = 25
+
+DEFAULT_MAX_ITER = 200
+#: Step halvings of the line search before the smallest step is taken anyway.
+LINE_SEARCH_STEPS = 12
+#: Augmented-Lagrangian penalty: initial value, growth, largest value.
+PENALTY = (10.0, 10.0, 1e8)
+_CACHE_SIZE = 32
+SMOOTHING = 1.0
+
+
+def _smooth_max(s: Any, eps: Any) -> Any:
+    r""":math:`(s + \sqrt{s^2 + \epsilon^2}) / 2`, a smooth :math:`\max(0, s)`."""
+    return (s + (s * s + eps * eps) ** 0.5) / 2
+
+
+# --------------------------------------------------------------------------
+# Derivatives: CasADi functions of all stages at once, built once per game
+# --------------------------------------------------------------------------
+
+def _constraint_rows(model: PlayerModel, x: Any, u: Any, t: int,
+                     m: int) -> tuple[list[Any], list[Any]]:
+    """The player's stage constraints as CasADi rows ``g <= 0`` and ``h == 0``."""
+    import casadi as ca
+
+    ineq: list[Any] = []
+    eq: list[Any] = []
+    lo, hi = model.lower(m), model.upper(m)
+    for i in range(m):
+        if np.isfinite(lo[i]):
+            ineq.append(lo[i] - u[i])
+        if np.isfinite(hi[i]):
+            ineq.append(u[i] - hi[i])
+    n = x.shape[0]
+    for con in model.linear_constraints:
+        rows = ca.mtimes(ca.DM(con.state_matrix(n)), x) + ca.mtimes(ca.DM(con.C_u), u) \
+            - ca.DM(con.d)
+        (eq if con.equality else ineq).extend(ca.vertsplit(rows))
+    if model.inequalities is not None:
+        ineq.extend(ca.vertsplit(ca.vec(ca.SX(model.inequalities(x, u, t)))))
+    if model.equalities is not None:
+        eq.extend(ca.vertsplit(ca.vec(ca.SX(model.equalities(x, u, t)))))
+    return ineq, eq
+
+
+class _PlayerDerivatives:
+    r"""A player's augmented stage costs, quadratized at all stages by one CasADi call.
+
+    The augmented Lagrangian of the player's own constraints at multipliers
+    :math:`(\lambda, \nu)` and penalty :math:`\rho` is added to its cost:
+    :math:`\frac{1}{2\rho} \sum (\max(0, \lambda + \rho g)^2 - \lambda^2)
+    + \nu^\top h + \frac\rho2 |h|^2`.
+    """
+
+    def __init__(self, game: NonlinearGame, model: PlayerModel, role: str) -> None:
+        import casadi as ca
+
+        n, mL, mF, T = game.n, game.m_leader, game.m_follower, game.horizon
+        m = mL if role == "leader" else mF
+        self.quadratic = model.quadratic if not model.has_constraints else None
+        self.role = role
+        X = ca.SX.sym("X", n, T + 1)
+        UL = ca.SX.sym("UL", mL, T)
+        UF = ca.SX.sym("UF", mF, T)
+        rho = ca.SX.sym("rho")
+        eps = ca.SX.sym("eps")
+        rows = []
+        for t in range(T):
+            u = UL[:, t] if role == "leader" else UF[:, t]
+            rows.append(_constraint_rows(model, X[:, t], u, t + game.time_offset, m))
+        self.p = len(rows[0][0]) if rows else 0
+        self.q = len(rows[0][1]) if rows else 0
+        if any(len(g) != self.p or len(h) != self.q for g, h in rows):
+            raise GameError(f"{role}'s constraints must have the same number of rows at "
+                            "every stage")
+        LAM = ca.SX.sym("lam", self.p, T)
+        NU = ca.SX.sym("nu", self.q, T)
+        Hs, gs, G, Hc = [], [], [], []
+        for t in range(T):
+            z = ca.vertcat(X[:, t], UL[:, t], UF[:, t])
+            cost = ca.SX(model.stage_cost(X[:, t], UL[:, t], UF[:, t], t + game.time_offset))
+            if cost.numel() != 1:
+                raise GameError(f"{role}.stage_cost must return a scalar, got shape "
+                                f"{cost.shape}")
+            g_rows, h_rows = rows[t]
+            if self.p:
+                gv = ca.vertcat(*g_rows)
+                cost += ca.sumsqr(_smooth_max(LAM[:, t] + rho * gv, eps)) / (2 * rho) \
+                    - ca.sumsqr(LAM[:, t]) / (2 * rho)
+                G.append(gv)
+            if self.q:
+                hv = ca.vertcat(*h_rows)
+                cost += ca.dot(NU[:, t], hv) + rho / 2 * ca.sumsqr(hv)
+                Hc.append(hv)
+            H, g = ca.hessian(cost, z)
+            Hs.append(H)
+            gs.append(g)
+        xT = X[:, T]
+        terminal = ca.SX(model.terminal_cost(xT))
+        if terminal.numel() != 1:
+            raise GameError(f"{role}.terminal_cost must return a scalar, got shape "
+                            f"{terminal.shape}")
+        HT, gT = ca.hessian(terminal, xT)
+        outs = [ca.horzcat(*Hs), ca.horzcat(*gs), HT, gT]
+        self.quad_fn = ca.Function("quad", [X, UL, UF, LAM, NU, rho, eps], outs)
+        self.cons_fn = ca.Function("cons", [X, UL, UF],
+                                   [ca.horzcat(*G) if G else ca.DM(0, T),
+                                    ca.horzcat(*Hc) if Hc else ca.DM(0, T)])
+        self.sizes = (n, mL, mF, T)
+
+    def quadratize(self, x: FloatArray, uL: FloatArray, uF: FloatArray,
+                   mult: Multipliers) -> QuadraticModel:
+        """The quadratic model at a trajectory (z-gradient and Hessian at every stage)."""
+        n, mL, mF, T = self.sizes
+        N = n + mL + mF
+        if self.quadratic is not None:  # exact and cheap: no CasADi call
+            c = self.quadratic
+            own = slice(n, n + mL) if self.role == "leader" else slice(n + mL, N)
+            H = np.zeros((N, N))
+            H[:n, :n] = c.Q + c.Q.T
+            H[own, own] = c.R + c.R.T
+            z = np.concatenate([x[:-1], uL, uF], axis=1)
+            return QuadraticModel(np.broadcast_to(H, (T, N, N)), z @ H.T,
+                                  c.Q_terminal + c.Q_terminal.T,
+                                  (c.Q_terminal + c.Q_terminal.T) @ x[-1])
+        H, g, HT, gT = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
+                                    mult.eps)
+        H = np.asarray(H).reshape(N, T, N).transpose(1, 0, 2)
+        return QuadraticModel(H, np.asarray(g).T, np.asarray(HT), np.asarray(gT).ravel())
+
+    def constraints(self, x: FloatArray, uL: FloatArray,
+                    uF: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Constraint values ``g`` (p, T) and ``h`` (q, T) at a trajectory."""
+        T = self.sizes[3]
+        if not (self.p or self.q):
+            return np.zeros((0, T)), np.zeros((0, T))
+        g, h = self.cons_fn(x.T, uL.T, uF.T)
+        return np.asarray(g).reshape(self.p, T), np.asarray(h).reshape(self.q, T)
+
+
+@dataclass
+class Multipliers:
+    """Augmented-Lagrangian state of one player: multipliers and penalty."""
+
+    lam: FloatArray
+    nu: FloatArray
+    rho: float
+    eps: float = 1.0
+
+    @classmethod
+    def zero(cls, d: _PlayerDerivatives) -> Multipliers:
+        """No multipliers yet, the initial penalty and smoothing."""
+        T = d.sizes[3]
+        return cls(np.zeros((d.p, T)), np.zeros((d.q, T)), PENALTY[0], SMOOTHING)
+
+    def update(self, g: FloatArray, h: FloatArray) -> Multipliers:
+        """The PHR multiplier step; the penalty grows and the smoothing shrinks with it."""
+        return Multipliers(_smooth_max(self.lam + self.rho * g, self.eps), self.nu + self.rho * h,
+                           min(self.rho * PENALTY[1], PENALTY[2]),
+                           max(self.eps / PENALTY[1], 1e-14))
+
+
+class _DynamicsDerivatives:
+    """The dynamics and their Jacobians at all stages (matrices of linear games as given)."""
+
+    def __init__(self, game: NonlinearGame) -> None:
+        self.game = game
+        n, mL, mF, T = game.n, game.m_leader, game.m_follower, game.horizon
+        self.sizes = (n, mL, mF, T)
+        self.fn = None
+        if game.linear is not None:
+            return
+        import casadi as ca
+
+        X = ca.SX.sym("X", n, T)
+        UL = ca.SX.sym("UL", mL, T)
+        UF = ca.SX.sym("UF", mF, T)
+        F, J = [], []
+        for t in range(T):
+            z = ca.vertcat(X[:, t], UL[:, t], UF[:, t])
+            f = ca.vec(ca.SX(game.dynamics(X[:, t], UL[:, t], UF[:, t], t + game.time_offset)))
+            F.append(f)
+            J.append(ca.jacobian(f, z))
+        self.fn = ca.Function("lin", [X, UL, UF], [ca.horzcat(*F), ca.horzcat(*J)])
+
+    def linearize(self, x: FloatArray, uL: FloatArray,
+                  uF: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        r"""``A, B_leader, B_follower`` (stacked per stage) and :math:`f_t(\bar z_t)` (T, n)."""
+        n, mL, mF, T = self.sizes
+        if self.fn is None:
+            assert self.game.linear is not None
+            A, BL, BF = (np.broadcast_to(M, (T, *M.shape)) if M.ndim == 2 else M
+                         for M in self.game.linear)
+            f = (np.einsum("tij,tj->ti", A, x[:-1]) + np.einsum("tij,tj->ti", BL, uL)
+                 + np.einsum("tij,tj->ti", BF, uF))
+            return A, BL, BF, f
+        F, J = self.fn(x[:-1].T, uL.T, uF.T)
+        J = np.asarray(J).reshape(n, T, n + mL + mF).transpose(1, 0, 2)
+        return (np.ascontiguousarray(J[:, :, :n]), np.ascontiguousarray(J[:, :, n:n + mL]),
+                np.ascontiguousarray(J[:, :, n + mL:]), np.asarray(F).T)
+
+
+# --------------------------------------------------------------------------
+# The iteration
+# --------------------------------------------------------------------------
+
+@dataclass
+class Iterate:
+    """A trajectory, the LQ solution around it and its fixed-point measure."""
+
+    x: FloatArray
+    u_leader: FloatArray
+    u_follower: FloatArray
+    approx: LQApproximation
+    solution: AffineFSE
+    measure: float
+    regularization: float
+
+
+@dataclass
+class IterationReport:
+    """How an iteration ended: the last iterate, its raw outcome and counts."""
+
+    last: Iterate
+    outcome: str
+    iterations: int
+    multipliers: dict[str, Multipliers] = field(default_factory=dict)
+    violation: float = 0.0
+    history: list[float] = field(default_factory=list)
+
+
+class _Problem:
+    """One game with a leader model and a follower model: approximations and rollouts."""
+
+    def __init__(self, dynamics: _DynamicsDerivatives, leader: _PlayerDerivatives,
+                 follower: _PlayerDerivatives) -> None:
+        self.dyn = dynamics
+        self.players = {"leader": leader, "follower": follower}
+
+    def approximate(self, x: FloatArray, uL: FloatArray, uF: FloatArray,
+                    mults: dict[str, Multipliers]) -> LQApproximation:
+        """The LQ approximation of the (augmented) game around a trajectory."""
+        A, BL, BF, f = self.dyn.linearize(x, uL, uF)
+        quads = [self.players[r].quadratize(x, uL, uF, mults[r]) for r in ("leader", "follower")]
+        return LQApproximation(A, BL, BF, f - x[1:], quads[0], quads[1])
+
+    def complementarity(self, x: FloatArray, uL: FloatArray, uF: FloatArray, role: str,
+                        mult: Multipliers) -> float:
+        r"""The multipliers' complementarity :math:`\max |\lambda_i g_i|` (cost units, floor 1).
+
+        The smoothed multipliers of inactive constraints are small but not 0;
+        the outer loop runs until their bias on the costs is below tolerance.
+        """
+        g, _ = self.players[role].constraints(x, uL, uF)
+        lam = _smooth_max(mult.lam + mult.rho * g, mult.eps)
+        return float(np.max(np.abs(lam * g), initial=0.0))
+
+    def violation(self, x: FloatArray, uL: FloatArray, uF: FloatArray, role: str) -> float:
+        """Largest violation of a player's constraints on a trajectory."""
+        g, h = self.players[role].constraints(x, uL, uF)
+        return max(float(np.max(g, initial=0.0)), float(np.max(np.abs(h), initial=0.0)))
+
+
+def _solve_lq(approx: LQApproximation, leader: tuple[FloatArray, FloatArray] | None,
+              reg: float) -> tuple[AffineFSE, float]:
+    """:func:`fse_affine`, raising the regularization until the stage problems are convex."""
+    while True:
+        try:
+            if leader is None:
+                return fse_affine(approx, regularization=reg), reg
+            return fse_affine(approx, K_leader=leader[0], k_leader=leader[1],
+                              regularization=reg), reg
+        except NotConvexError:
+            reg = max(1e-6, 10.0 * reg)
+            if reg > 1e10:
+                raise
+
+
+def _measure(sol: AffineFSE, uL: FloatArray, uF: FloatArray, leader_fixed: bool) -> float:
+    """The fixed-point measure: the feedforward terms relative to the controls (floor 1)."""
+    scale = max(1.0, float(np.max(np.abs(uL), initial=0.0)),
+                float(np.max(np.abs(uF), initial=0.0)))
+    k = float(np.max(np.abs(sol.k_follower), initial=0.0))
+    if not leader_fixed:
+        k = max(k, float(np.max(np.abs(sol.k_leader), initial=0.0)))
+    return k / scale
+
+
+def _deviation_leader(policy: tuple[FloatArray, FloatArray], x: FloatArray,
+                      uL: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r"""An absolute leader policy :math:`u = k - K x` in deviations from a nominal."""
+    K, k = policy
+    return K, k - np.einsum("tij,tj->ti", K, x[:-1]) - uL
+
+
+def _rollout(game: NonlinearGame, x0: FloatArray, it: Iterate, alpha: float,
+             leader: tuple[FloatArray, FloatArray] | None
+             ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The policies of an iterate through the true dynamics, feedforward scaled by ``alpha``."""
+    sol = it.solution
+    T = game.horizon
+    x = np.empty_like(it.x)
+    uL = np.empty_like(it.u_leader)
+    uF = np.empty_like(it.u_follower)
+    x[0] = x0
+    for t in range(T):
+        dx = x[t] - it.x[t]
+        if leader is None:
+            uL[t] = it.u_leader[t] + alpha * sol.k_leader[t] - sol.K_leader[t] @ dx
+        else:  # the announced policy itself, not a step towards it
+            uL[t] = leader[1][t] - leader[0][t] @ x[t]
+        duL = uL[t] - it.u_leader[t]
+        uF[t] = it.u_follower[t] + alpha * sol.k_follower[t] - sol.P_state[t] @ dx \
+            - sol.P_leader[t] @ duL
+        x[t + 1] = game.step(x[t], uL[t], uF[t], t)
+    return x, uL, uF
+
+
+def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArray,
+            uL: FloatArray, uF: FloatArray, *, tol: float, max_iter: int,
+            leader: tuple[FloatArray, FloatArray] | None = None,
+            roles: tuple[str, ...] = ("leader", "follower")) -> IterationReport:
+    """Iterated LQ to the fixed point, inside an augmented-Lagrangian loop on the constraints.
+
+    Parameters
+    ----------
+    problem : _Problem
+    game : NonlinearGame
+    x0 : ndarray
+    x, uL, uF : ndarray
+        The initial trajectory (need not satisfy the dynamics: the first
+        approximation carries the defects).
+    tol : float
+        The pipeline's tolerance; the iteration stops at ``tol / 10``.
+    max_iter : int
+        Total LQ solves (iterations) over all outer loops.
+    leader : tuple of ndarray, optional
+        A fixed announced leader policy ``(K, k)`` (:math:`u^L = k - K x`):
+        then the iteration is the follower's feedback best response to it.
+    roles : tuple of str
+        Whose constraints are enforced (the follower's only for a best response).
+
+    Returns
+    -------
+    IterationReport
+    """
+    target = tol / 10
+    mults = {r: Multipliers.zero(problem.players[r]) for r in ("leader", "follower")}
+    active = [r for r in roles if problem.players[r].p or problem.players[r].q]
+    count, reg = 0, 0.0
+    history: list[float] = []
+    record, since = float("inf"), 0
+
+    def solve_at(x: FloatArray, uL: FloatArray, uF: FloatArray, reg: float) -> Iterate:
+        approx = problem.approximate(x, uL, uF, mults)
+        lead = None if leader is None else _deviation_leader(leader, x, uL)
+        sol, used = _solve_lq(approx, lead, reg)
+        return Iterate(x, uL, uF, approx, sol, _measure(sol, uL, uF, leader is not None), used)
+
+    try:
+        it = solve_at(x, uL, uF, reg)
+    except NotConvexError:
+        return IterationReport(_empty_iterate(x, uL, uF), "not_convex", 0)
+    violation = 0.0
+    while True:
+        # inner loop: the fixed point of the current (augmented) game
+        while True:
+            history.append(it.measure)
+            if it.regularization == 0.0 and it.measure <= target:
+                outcome = "converged"
+                break
+            if count >= max_iter:
+                return IterationReport(it, "max_iter", count, mults, violation, history)
+            if it.measure < 0.9 * record:
+                record, since = it.measure, 0
+            elif since >= STALL_ITERATIONS:
+                return IterationReport(it, "stalled", count, mults, violation, history)
+            since += 1
+            count += 1
+            alpha, best = 1.0, None
+            for _ in range(LINE_SEARCH_STEPS):
+                with np.errstate(all="ignore"):
+                    trial = _rollout(game, x0, it, alpha, leader)
+                if np.all(np.isfinite(trial[0])):
+                    try:
+                        cand = solve_at(*trial, max(0.0, it.regularization / 10)
+                                        if it.regularization > 1e-6 else 0.0)
+                    except NotConvexError:
+                        cand = None
+                    if cand is not None and np.isfinite(cand.measure):
+                        if best is None or cand.measure < best.measure:
+                            best = cand
+                        if cand.measure < it.measure * (1 - 1e-4 * alpha) or \
+                                cand.measure <= target:
+                            break
+                alpha /= 2
+            if best is None:
+                return IterationReport(it, "diverged", count, mults, violation, history)
+            it = best
+        if not active:
+            return IterationReport(it, outcome, count, mults, 0.0, history)
+        violation = max(problem.violation(it.x, it.u_leader, it.u_follower, r) for r in active)
+        slack = max(problem.complementarity(it.x, it.u_leader, it.u_follower, r, mults[r])
+                    for r in active)
+        scale = max(1.0, float(np.max(np.abs(it.x))),
+                    float(np.max(np.abs(it.u_leader), initial=0.0)),
+                    float(np.max(np.abs(it.u_follower), initial=0.0)))
+        if violation / scale <= target and slack <= target:
+            return IterationReport(it, "converged", count, mults, violation, history)
+        for r in active:
+            g, h = problem.players[r].constraints(it.x, it.u_leader, it.u_follower)
+            mults[r] = mults[r].update(g, h)
+        record, since = float("inf"), 0
+        if count >= max_iter:
+            return IterationReport(it, "max_iter", count, mults, violation, history)
+        try:
+            it = solve_at(it.x, it.u_leader, it.u_follower, 0.0)
+        except NotConvexError:
+            return IterationReport(it, "not_convex", count, mults, violation, history)
+
+
+def _empty_iterate(x: FloatArray, uL: FloatArray, uF: FloatArray) -> Iterate:
+    nan = float("nan")
+    T, n = uL.shape[0], x.shape[1]
+    z = np.zeros
+    sol = AffineFSE(z((T, uL.shape[1], n)), z(uL.shape), z((T, uF.shape[1], n)),
+                    z((T, uF.shape[1], n)), z((T, uF.shape[1], uL.shape[1])), z(uF.shape),
+                    z((T + 1, n, n)), z((T + 1, n)), z((T + 1, n, n)), z((T + 1, n)),
+                    z((T, uF.shape[1], n)), z((T, uF.shape[1], uL.shape[1])))
+    return Iterate(x, uL, uF, None, sol, nan, 0.0)  # type: ignore[arg-type]
+
+
+def policies_at(it: Iterate) -> AffinePolicies:
+    r"""The iterate's LQ-equilibrium policies in absolute form, around its trajectory.
+
+    :math:`u^L = \bar k^L - K^L x` with :math:`\bar k^L = \bar u^L + K^L \bar x`, and
+    :math:`u^F = \bar k^F - K^F (A x + B^L u^L) - D^x x - D^L u^L` with
+    :math:`\bar k^F = \bar u^F + P^x \bar x + P^L \bar u^L`: the offsets
+    absorb the nominal point, and the feedforward terms (below the
+    tolerance at a fixed point) are left out, so that the policies replay the
+    trajectory exactly.
+    """
+    sol, x = it.solution, it.x[:-1]
+    kL = it.u_leader + np.einsum("tij,tj->ti", sol.K_leader, x)
+    kF = it.u_follower + np.einsum("tij,tj->ti", sol.P_state, x) \
+        + np.einsum("tij,tj->ti", sol.P_leader, it.u_leader)
+    return AffinePolicies(K_leader=sol.K_leader, k_leader=kL, K_follower=sol.K_follower,
+                          D_state=sol.D_state, D_leader=sol.D_leader, k_follower=kF,
+                          A=it.approx.A, B_leader=it.approx.B_leader)
+
+
+# --------------------------------------------------------------------------
+# The backend
+# --------------------------------------------------------------------------
+
+class ILQBackend:
+    """Iterated LQ feedback Stackelberg solver for ConvexGame and NonlinearGame."""
+
+    name = "ilq"
+    required_modules: tuple[str, ...] = ("casadi",)
+    extra = "casadi"
+
+    def __init__(self) -> None:
+        self._cache: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
+
+    def clear_cache(self) -> None:
+        """Forget the CasADi functions built for previous games."""
+        self._cache.clear()
+
+    def _cached(self, key: tuple[Any, ...], build: Any) -> Any:
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        value = build()
+        self._cache[key] = value
+        if len(self._cache) > _CACHE_SIZE:
+            self._cache.popitem(last=False)
+        return value
+
+    def accepts(self, game: Any, info: str) -> bool:
+        """Feedback information on an LQGame, a ConvexGame or a NonlinearGame.
+
+        Parameters
+        ----------
+        game : object
+        info : str
+
+        Returns
+        -------
+        bool
+        """
+        from ..convex import ConvexGame
+        from ..game import LQGame
+
+        return info == FEEDBACK and isinstance(game, (LQGame, ConvexGame, NonlinearGame))
+
+    def problem(self, source: Any, game: NonlinearGame, belief: PlayerModel) -> _Problem:
+        """The derivative functions of ``game`` with the leader and ``belief`` (cached)."""
+        dyn = self._cached(("dyn", source), lambda: _DynamicsDerivatives(game))
+        lead = self._cached(("player", source, game.leader, "leader"),
+                            lambda: _PlayerDerivatives(game, game.leader, "leader"))
+        foll = self._cached(("player", source, belief, "follower"),
+                            lambda: _PlayerDerivatives(game, belief, "follower"))
+        return _Problem(dyn, lead, foll)
+
+    def solve(self, game: Any, x0: ArrayLike, *, info: str = FEEDBACK, belief: Any = None,
+              **options: Any) -> Result:
+        """Solve under feedback information by iterated LQ (module docstring).
+
+        Parameters
+        ----------
+        game : LQGame, ConvexGame or NonlinearGame
+            The game; its ``follower`` is the TRUE follower.
+        x0 : array_like, shape (n,)
+        info : {"feedback"}
+        belief : PlayerModel, optional
+            The follower model the leader optimizes against (a QuadraticCost
+            for an LQGame); default the truth.
+        **options
+            ``tol``, ``max_iter`` (LQ solves, default 200), ``verbose``,
+            ``warm_start`` (a previous feedback Result: its trajectory is the
+            first nominal).
+
+        Returns
+        -------
+        Result
+            Feedback policies (``leader_policy``, ``follower_policy``), the
+            realized play of the TRUE follower; ``stats.iterations`` the LQ
+            solves, ``stats.extra["measure"]`` the final fixed-point measure.
+        """
+        if not self.accepts(game, info):
+            raise GameError(f"the ilq backend solves feedback information on LQGame, "
+                            f"ConvexGame or NonlinearGame, got {type(game).__name__} with "
+                            f"info={info!r}")
+        check_options(self.name, {k: v for k, v in options.items()
+                                  if k not in COMMON_OPTIONS}, ())
+        tol = check_tol(options.get("tol", DEFAULT_TOL))
+        max_iter = options.get("max_iter")
+        max_iter = DEFAULT_MAX_ITER if max_iter is None else max_iter
+        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
+                or max_iter < 0:
+            raise GameError(f"max_iter must be a non-negative integer, got {max_iter!r}")
+        source = game
+        given = belief
+        nl, belief = as_nonlinear(game, belief)
+        x0v = nl.check_x0(x0)
+        warm = check_warm_start(options.get("warm_start"), nl, info)
+        start = time.perf_counter()
+        problem = self.problem(source, nl, belief)
+        T = nl.horizon
+        if warm is not None and np.all(np.isfinite(warm.x)):
+            x, uL, uF = warm.x.copy(), warm.u_leader.copy(), warm.u_follower.copy()
+            x[0] = x0v
+        else:  # hold the initial state: a consistent rollout can overflow on unstable games
+            x = np.tile(x0v, (T + 1, 1))
+            uL, uF = np.zeros((T, nl.m_leader)), np.zeros((T, nl.m_follower))
+        report = iterate(problem, nl, x0v, x, uL, uF, tol=tol, max_iter=int(max_iter))
+        it = report.last
+        stats = SolverStats(self.name, method="iterated_lq", raw_status=report.outcome,
+                            iterations=report.iterations)
+        stats.extra.update(measure=it.measure, history=report.history,
+                           violation=report.violation)
+        strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader,
+                            u_follower=it.u_follower,
+                            status=STATUS_MAP.get(report.outcome, Status.SOLVER_ERROR))
+        truth = given is None or given is nl.follower or (
+            isinstance(source, NonlinearGame) and given is source.follower)
+        policies = policies_at(it) if it.approx is not None else None
+        mults = report.multipliers
+
+        def approximate(x: FloatArray, uL: FloatArray, uF: FloatArray,
+                        which: str) -> LQApproximation:
+            if which == "belief":
+                return problem.approximate(x, uL, uF, mults)
+            return true_problem.approximate(x, uL, uF, true_mults[0])
+
+        true_problem = problem if truth else self.problem(source, nl, nl.follower)
+        true_mults: list[dict[str, Multipliers]] = [mults]
+
+        def respond(pol: AffinePolicies) -> tuple[Any, ...]:
+            rep = iterate(true_problem, nl, x0v, it.x, it.u_leader, it.u_follower, tol=tol,
+                          max_iter=int(max_iter), leader=(pol.K_leader, pol.k_leader),
+                          roles=("follower",))
+            true_mults[0] = rep.multipliers
+            status = STATUS_MAP.get(rep.outcome, Status.SOLVER_ERROR)
+            ok = rep.last.approx is not None
+            return (rep.last.x, rep.last.u_leader, rep.last.u_follower,
+                    policies_at(rep.last) if ok else None, status,
+                    {"raw_status": rep.outcome, "iterations": rep.iterations,
+                     "measure": rep.last.measure})
+
+        result = realize_feedback(nl, x0v, strategy, policies, belief, approximate, respond,
+                                  belief_is_truth=truth, tol=tol)
+        result.stats.solve_time = time.perf_counter() - start
+        if options.get("verbose"):
+            print(result.summary())
+        return result
+
+
+__all__ = ["ILQBackend", "Iterate", "IterationReport", "Multipliers", "iterate", "policies_at"]

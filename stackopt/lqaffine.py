@@ -1,0 +1,304 @@
+r"""The LQ feedback Stackelberg recursion with affine terms, cross terms and time-varying data.
+
+This is the general form of :func:`stackopt.lqcore.fse` that the iterated-LQ
+solver of general games (:mod:`stackopt.backends.ilq`) solves at every
+iteration; on time-invariant pure-quadratic data it is that recursion
+exactly (the tests check it).  It is kept in its own module, self-contained,
+so that it can be folded into the batched LQ core later.
+
+The LQ game (in deviations :math:`\delta x, \delta u^L, \delta u^F` from a
+nominal trajectory, :math:`z = (\delta x, \delta u^L, \delta u^F)`):
+
+.. math::
+
+    \delta x_{t+1} = A_t \delta x_t + B^L_t \delta u^L_t + B^F_t \delta u^F_t + c_t, \\
+    J^i = \tfrac12 \delta x_T^\top H^i_T \delta x_T + g^{i\top}_T \delta x_T
+          + \sum_t \tfrac12 z_t^\top H^i_t z_t + g^{i\top}_t z_t ,
+
+with the full Hessians :math:`H^i_t` (cross terms between the state and
+both controls included).  Feedback information (the paper's pattern): the
+leader's policy is affine in :math:`\delta x_t`, the follower's in
+:math:`(\delta x_t, \delta u^L_t)`.  With the player's value
+:math:`V^i_{t+1}(y) = \tfrac12 y^\top S^i_{t+1} y + s^{i\top}_{t+1} y`, the
+follower minimizes its stage Q-function over :math:`\delta u^F` for every
+:math:`(\delta x, \delta u^L)`:
+
+.. math::
+
+    M_t = H^F_{FF} + B^{F\top} S^F_{t+1} B^F, \qquad
+    \delta u^F = k^F_t - K^F_t (A_t \delta x + B^L_t \delta u^L)
+                 - D^x_t \delta x - D^L_t \delta u^L, \\
+    K^F_t = M_t^{-1} B^{F\top} S^F_{t+1}, \quad
+    D^x_t = M_t^{-1} H^F_{Fx}, \quad D^L_t = M_t^{-1} H^F_{FL}, \quad
+    k^F_t = -M_t^{-1} (g^F_F + B^{F\top} (S^F_{t+1} c_t + s^F_{t+1})).
+
+:math:`K^F_t` acts on the post-leader state as in the paper
+(:math:`u^F = -K^F (A x + B^L u^L)`); :math:`D` is the direct reaction to the
+stage cost's cross terms (zero on the paper's games).  The leader minimizes
+its own stage Q-function with that affine response substituted
+(:math:`w = (\delta x, \delta u^L)`, :math:`z = Z_t w + z^0_t`,
+:math:`\delta x_{t+1} = Y_t w + y^0_t`):
+
+.. math::
+
+    G^i_t = Z_t^\top H^i_t Z_t + Y_t^\top S^i_{t+1} Y_t, \quad
+    h^i_t = Z_t^\top (H^i_t z^0_t + g^i_t) + Y_t^\top (S^i_{t+1} y^0_t + s^i_{t+1}), \\
+    \delta u^L = k^L_t - K^L_t \delta x, \quad K^L_t = (G^L_{LL})^{-1} G^L_{Lx}, \quad
+    k^L_t = -(G^L_{LL})^{-1} h^L_L,
+
+and each player's value follows with both policies substituted
+(:math:`w = W_t \delta x + w^0_t`): :math:`S^i_t = W_t^\top G^i_t W_t`,
+:math:`s^i_t = W_t^\top (G^i_t w^0_t + h^i_t)`, from :math:`S^i_T = H^i_T`,
+:math:`s^i_T = g^i_T`.  Given a leader policy instead of the leader's
+minimization, the same recursion is the follower's feedback best response to it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class NotConvexError(ValueError):
+    """A stage minimization of the LQ approximation is not strictly convex."""
+
+    def __init__(self, who: str, t: int) -> None:
+        super().__init__(f"the {who}'s stage problem at t = {t} is not strictly convex")
+        self.who = who
+        self.t = t
+
+
+@dataclass
+class QuadraticModel:
+    r"""A player's quadratic cost model :math:`\tfrac12 z^\top H z + g^\top z` per stage.
+
+    Attributes
+    ----------
+    H : ndarray, shape (T, N, N)
+        Stage Hessians in :math:`z = (x, u^L, u^F)`, :math:`N = n + m_L + m_F`.
+    g : ndarray, shape (T, N)
+        Stage gradients.
+    H_terminal : ndarray, shape (n, n)
+    g_terminal : ndarray, shape (n,)
+    """
+
+    H: FloatArray
+    g: FloatArray
+    H_terminal: FloatArray
+    g_terminal: FloatArray
+
+
+@dataclass
+class LQApproximation:
+    r"""An LQ game with affine dynamics and quadratic-affine costs (module docstring).
+
+    Attributes
+    ----------
+    A : ndarray, shape (T, n, n)
+    B_leader : ndarray, shape (T, n, m_L)
+    B_follower : ndarray, shape (T, n, m_F)
+    c : ndarray, shape (T, n)
+        Dynamics offsets (the defects of a nominal that is not a rollout).
+    leader, follower : QuadraticModel
+        The follower model is the one the equilibrium is computed against.
+    """
+
+    A: FloatArray
+    B_leader: FloatArray
+    B_follower: FloatArray
+    c: FloatArray
+    leader: QuadraticModel
+    follower: QuadraticModel
+
+    @property
+    def horizon(self) -> int:
+        """T."""
+        return int(self.A.shape[0])
+
+
+@dataclass
+class AffineFSE:
+    r"""Policies and values of :func:`fse_affine` (module docstring for the symbols).
+
+    Attributes
+    ----------
+    K_leader : ndarray, shape (T, m_L, n)
+    k_leader : ndarray, shape (T, m_L)
+        :math:`\delta u^L_t = k^L_t - K^L_t \delta x_t`.
+    K_follower : ndarray, shape (T, m_F, n)
+        The gain on the post-leader state :math:`A_t \delta x + B^L_t \delta u^L`.
+    D_state, D_leader : ndarray, shapes (T, m_F, n) and (T, m_F, m_L)
+        The direct reaction to the follower cost's cross terms.
+    k_follower : ndarray, shape (T, m_F)
+    S_leader, S_follower : ndarray, shape (T+1, n, n)
+    s_leader, s_follower : ndarray, shape (T+1, n)
+        The players' value functions :math:`\tfrac12 x^\top S x + s^\top x` (+ const).
+    P_state, P_leader : ndarray, shapes (T, m_F, n) and (T, m_F, m_L)
+        The follower's total reaction :math:`\delta u^F = k^F - P^x \delta x - P^L \delta u^L`:
+        :math:`P^x = K^F A + D^x`, :math:`P^L = K^F B^L + D^L`.
+    """
+
+    K_leader: FloatArray
+    k_leader: FloatArray
+    K_follower: FloatArray
+    D_state: FloatArray
+    D_leader: FloatArray
+    k_follower: FloatArray
+    S_leader: FloatArray
+    s_leader: FloatArray
+    S_follower: FloatArray
+    s_follower: FloatArray
+
+    P_state: FloatArray
+    P_leader: FloatArray
+
+
+def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int) -> FloatArray:
+    """``M^{-1} rhs`` for a symmetric ``M`` that must be positive definite."""
+    try:
+        factor = scipy.linalg.cho_factor(M, check_finite=False)
+    except np.linalg.LinAlgError:
+        raise NotConvexError(who, t) from None
+    if not np.all(np.isfinite(factor[0])):
+        raise NotConvexError(who, t)
+    return np.asarray(scipy.linalg.cho_solve(factor, rhs, check_finite=False))
+
+
+def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
+               k_leader: FloatArray | None = None,
+               regularization: float = 0.0) -> AffineFSE:
+    r"""The feedback Stackelberg equilibrium of an affine LQ game (or the follower's BR).
+
+    Parameters
+    ----------
+    approx : LQApproximation
+    K_leader, k_leader : ndarray, optional
+        A given leader policy :math:`\delta u^L = k^L - K^L \delta x`: then the
+        leader does not optimize and the result is the follower's feedback
+        best response to it (and both players' values under the play).
+    regularization : float
+        Added to the diagonal of both stage Hessians that are inverted
+        (:math:`M_t` and :math:`G^L_{LL}`), Levenberg-Marquardt style; the
+        equilibrium of the approximation is the one with 0.
+
+    Returns
+    -------
+    AffineFSE
+
+    Raises
+    ------
+    NotConvexError
+        When a regularized stage Hessian is not positive definite.
+    """
+    A, BL, BF, c = approx.A, approx.B_leader, approx.B_follower, approx.c
+    T, n = A.shape[0], A.shape[1]
+    mL, mF = BL.shape[2], BF.shape[2]
+    N = n + mL + mF
+    iL, iF = slice(n, n + mL), slice(n + mL, N)
+    given = K_leader is not None
+    KL = np.empty((T, mL, n)) if K_leader is None else np.asarray(K_leader, dtype=float)
+    kL = np.empty((T, mL)) if k_leader is None else np.asarray(k_leader, dtype=float)
+    if given and k_leader is None:
+        kL = np.zeros((T, mL))
+    KF = np.empty((T, mF, n))
+    Dx = np.empty((T, mF, n))
+    DL = np.empty((T, mF, mL))
+    kF = np.empty((T, mF))
+    Px = np.empty((T, mF, n))
+    PL = np.empty((T, mF, mL))
+    S = {p: np.empty((T + 1, n, n)) for p in ("L", "F")}
+    s = {p: np.empty((T + 1, n)) for p in ("L", "F")}
+    models = {"L": approx.leader, "F": approx.follower}
+    for p, model in models.items():
+        S[p][T] = 0.5 * (model.H_terminal + model.H_terminal.T)
+        s[p][T] = model.g_terminal
+    eye_mF, eye_mL = np.eye(mF), np.eye(mL)
+    Z = np.zeros((N, n + mL))
+    Z[:n + mL] = np.eye(n + mL)
+    for t in range(T - 1, -1, -1):
+        At, BLt, BFt, ct = A[t], BL[t], BF[t], c[t]
+        HF, gF = approx.follower.H[t], approx.follower.g[t]
+        SF, sF = S["F"][t + 1], s["F"][t + 1]
+        BtS = BFt.T @ SF
+        M = HF[iF, iF] + BtS @ BFt + regularization * eye_mF
+        rhs = np.concatenate([BtS, HF[iF, :n], HF[iF, iL],
+                              -(gF[iF] + BtS @ ct + BFt.T @ sF)[:, None]], axis=1)
+        sol = _solve_pd(0.5 * (M + M.T), rhs, "follower", t)
+        KF[t], Dx[t], DL[t] = sol[:, :n], sol[:, n:2 * n], sol[:, 2 * n:2 * n + mL]
+        kF[t] = sol[:, -1]
+        Px[t] = KF[t] @ At + Dx[t]
+        PL[t] = KF[t] @ BLt + DL[t]
+        # z = Z w + z0 and x_{t+1} = Y w + y0 with the follower's response substituted
+        Z[iF, :n], Z[iF, n:] = -Px[t], -PL[t]
+        z0 = np.zeros(N)
+        z0[iF] = kF[t]
+        Y = np.concatenate([At - BFt @ Px[t], BLt - BFt @ PL[t]], axis=1)
+        y0 = BFt @ kF[t] + ct
+        G, h = {}, {}
+        for p, model in models.items():
+            H = model.H[t]
+            Sp, sp = S[p][t + 1], s[p][t + 1]
+            G[p] = Z.T @ H @ Z + Y.T @ Sp @ Y
+            h[p] = Z.T @ (H @ z0 + model.g[t]) + Y.T @ (Sp @ y0 + sp)
+        if not given:
+            GL = G["L"]
+            GLL = GL[n:, n:] + regularization * eye_mL
+            sol = _solve_pd(0.5 * (GLL + GLL.T),
+                            np.concatenate([GL[n:, :n], -h["L"][n:, None]], axis=1),
+                            "leader", t)
+            KL[t], kL[t] = sol[:, :n], sol[:, -1]
+        W = np.concatenate([np.eye(n), -KL[t]], axis=0)
+        w0 = np.concatenate([np.zeros(n), kL[t]])
+        for p in models:
+            St = W.T @ G[p] @ W
+            S[p][t] = 0.5 * (St + St.T)
+            s[p][t] = W.T @ (G[p] @ w0 + h[p])
+    return AffineFSE(KL, kL, KF, Dx, DL, kF, S["L"], s["L"], S["F"], s["F"], Px, PL)
+
+
+def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                               leader: tuple[FloatArray, FloatArray, FloatArray],
+                               follower: tuple[FloatArray, FloatArray, FloatArray],
+                               horizon: int) -> LQApproximation:
+    r"""The paper's LQ game as an :class:`LQApproximation` around zero.
+
+    Costs :math:`x^\top Q x + u^\top R u` of the own control are
+    :math:`\tfrac12 z^\top H z` with :math:`H = 2\,\mathrm{blkdiag}(Q, R)` on
+    the player's blocks; the value matrices are then twice the paper's.
+
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Time-invariant dynamics.
+    leader, follower : tuple of ndarray
+        ``(Q, R, Q_terminal)`` of each player.
+    horizon : int
+
+    Returns
+    -------
+    LQApproximation
+    """
+    T, n = horizon, A.shape[0]
+    mL, mF = B_leader.shape[1], B_follower.shape[1]
+    N = n + mL + mF
+
+    def model(Q: FloatArray, R: FloatArray, QT: FloatArray, own: slice) -> QuadraticModel:
+        H = np.zeros((N, N))
+        H[:n, :n] = 2 * Q
+        H[own, own] = 2 * R
+        return QuadraticModel(np.broadcast_to(H, (T, N, N)), np.zeros((T, N)), 2 * QT,
+                              np.zeros(n))
+
+    return LQApproximation(np.broadcast_to(A, (T, n, n)), np.broadcast_to(B_leader, (T, n, mL)),
+                           np.broadcast_to(B_follower, (T, n, mF)), np.zeros((T, n)),
+                           model(*leader, slice(n, n + mL)),
+                           model(*follower, slice(n + mL, N)))
+
+
+__all__ = ["AffineFSE", "LQApproximation", "NotConvexError", "QuadraticModel", "fse_affine",
+           "quadratic_lq_approximation"]

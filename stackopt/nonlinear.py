@@ -1,0 +1,256 @@
+r"""Games with nonlinear dynamics: :class:`NonlinearGame`.
+
+.. math::
+
+    x_{t+1} = f_t(x_t, u^L_t, u^F_t), \qquad t = 0, \dots, T-1,
+
+    J^i = \phi^i(x_T) + \sum_{t=0}^{T-1} \ell^i_t(x_t, u^L_t, u^F_t),
+
+with ``dynamics(x, u_leader, u_follower, t)`` written in CasADi symbols and
+each player a :class:`~stackopt.PlayerModel` (costs, bounds, constraints) as
+for a :class:`~stackopt.ConvexGame`.  :meth:`NonlinearGame.from_lq` and
+:meth:`NonlinearGame.from_convex` convert the other games exactly; such a
+game keeps its matrices (``linear``), so that its rollouts are plain matrix
+products.  Beliefs are follower :class:`~stackopt.PlayerModel`\ s.
+
+The definition only validates; CasADi is imported when the dynamics are first
+evaluated (at construction, once, to check the shape they return).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .convex import ConvexGame, PlayerModel
+from .exceptions import GameError
+from .game import LQGame, QuadraticCost, as_vector, check_int, check_start
+
+FloatArray = NDArray[np.float64]
+
+#: ``dynamics(x_t, u_leader_t, u_follower_t, t) -> x_{t+1}`` (CasADi expressions).
+Dynamics = Callable[[Any, Any, Any, int], Any]
+
+
+@dataclass(frozen=True, eq=False)
+class NonlinearGame:
+    r"""A two-player Stackelberg game with nonlinear dynamics (module docstring).
+
+    Parameters
+    ----------
+    dynamics : callable
+        ``dynamics(x, u_leader, u_follower, t)`` returns :math:`x_{t+1}`, a
+        CasADi expression of the symbols ``x`` (n,), ``u_leader`` (m_L,),
+        ``u_follower`` (m_F,); ``t`` is the absolute stage (``time_offset``
+        included).  Twice differentiable where the solvers use it.
+    n, m_leader, m_follower : int
+        State and control dimensions.
+    leader, follower : PlayerModel
+        The leader and the TRUE follower.
+    horizon : int
+        :math:`T \ge 1`.
+    time_offset : int
+        Absolute index of stage 0 (default 0; :meth:`remaining` shifts it).
+    linear : tuple of ndarray, optional
+        ``(A, B_leader, B_follower)`` (each (rows, cols) or (T, rows, cols))
+        when the dynamics are exactly linear (set by the conversions).
+
+    Raises
+    ------
+    GameError
+        On a malformed argument, naming it.
+    """
+
+    dynamics: Dynamics
+    n: int
+    m_leader: int
+    m_follower: int
+    leader: PlayerModel
+    follower: PlayerModel
+    horizon: int
+    time_offset: int = 0
+    linear: tuple[FloatArray, FloatArray, FloatArray] | None = None
+    _steps: dict[int, Any] = field(default_factory=dict, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for attr in ("n", "m_leader", "m_follower", "horizon"):
+            object.__setattr__(self, attr, check_int(getattr(self, attr), attr, 1))
+        object.__setattr__(self, "time_offset", check_int(self.time_offset, "time_offset", 0))
+        if not callable(self.dynamics):
+            raise GameError(f"dynamics must be callable, got {type(self.dynamics).__name__}")
+        for role, m in (("leader", self.m_leader), ("follower", self.m_follower)):
+            model = getattr(self, role)
+            if not isinstance(model, PlayerModel):
+                raise GameError(f"{role} must be a PlayerModel, got {type(model).__name__}")
+            model.validate(role, self.n, m, role)
+        if self.linear is None:
+            self._check_dynamics()
+
+    def _check_dynamics(self) -> None:
+        import casadi as ca
+
+        x, uL, uF = ca.SX.sym("x", self.n), ca.SX.sym("uL", self.m_leader), \
+            ca.SX.sym("uF", self.m_follower)
+        try:
+            out = ca.SX(self.dynamics(x, uL, uF, self.time_offset))
+        except Exception as exc:  # a user callable: say which argument failed
+            raise GameError(f"dynamics(x, u_leader, u_follower, t) failed on CasADi symbols: "
+                            f"{exc}") from exc
+        if out.shape not in ((self.n, 1), (1, self.n)):
+            raise GameError(f"dynamics must return a vector of n = {self.n} entries, got shape "
+                            f"{out.shape}")
+
+    # -- derived games -----------------------------------------------------------
+
+    def remaining(self, start: int) -> NonlinearGame:
+        """The game on the remaining horizon ``[start, T]`` (re-planning at ``start``)."""
+        start = check_start(start, self.horizon)
+        linear = self.linear
+        if linear is not None:
+            linear = tuple(M[start:] if M.ndim == 3 else M for M in linear)  # type: ignore
+        return NonlinearGame(self.dynamics, self.n, self.m_leader, self.m_follower, self.leader,
+                             self.follower, self.horizon - start, self.time_offset + start,
+                             linear)
+
+    def with_follower(self, follower: PlayerModel) -> NonlinearGame:
+        """The same game with another follower model (e.g. a belief taken as truth)."""
+        return replace(self, follower=follower)
+
+    def with_leader(self, leader: PlayerModel) -> NonlinearGame:
+        """The same game with another leader model."""
+        return replace(self, leader=leader)
+
+    def check_belief(self, belief: PlayerModel | None, name: str = "belief") -> PlayerModel:
+        """Return ``belief`` (default: the true follower) after checking it fits the game."""
+        if belief is None:
+            return self.follower
+        if not isinstance(belief, PlayerModel):
+            hint = ""
+            if isinstance(belief, QuadraticCost):
+                hint = "; wrap it: PlayerModel.from_quadratic(cost, 'follower')"
+            raise GameError(f"{name} must be a PlayerModel, got {type(belief).__name__}{hint}")
+        belief.validate(name, self.n, self.m_follower, "follower")
+        return belief
+
+    def check_x0(self, x0: ArrayLike) -> FloatArray:
+        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
+        return as_vector(x0, "x0", self.n)
+
+    # -- numeric dynamics and costs ------------------------------------------------
+
+    def step(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
+             t: int) -> FloatArray:
+        r""":math:`x_{t+1} = f_t(x, u^L, u^F)` numerically (``t`` the local stage)."""
+        if self.linear is not None:
+            A, BL, BF = (M[t] if M.ndim == 3 else M for M in self.linear)
+            return np.asarray(A @ x + BL @ u_leader + BF @ u_follower)
+        fn = self._steps.get(t)
+        if fn is None:
+            import casadi as ca
+
+            xs, uL, uF = ca.SX.sym("x", self.n), ca.SX.sym("uL", self.m_leader), \
+                ca.SX.sym("uF", self.m_follower)
+            fn = ca.Function("f", [xs, uL, uF],
+                             [ca.vec(self.dynamics(xs, uL, uF, t + self.time_offset))])
+            self._steps[t] = fn
+        return np.asarray(fn(x, u_leader, u_follower), dtype=float).ravel()
+
+    def rollout(self, x0: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike) -> FloatArray:
+        """States from ``x0`` under both open-loop plans, shape (T+1, n)."""
+        T = self.horizon
+        uL = np.asarray(u_leader, dtype=float).reshape(T, self.m_leader)
+        uF = np.asarray(u_follower, dtype=float).reshape(T, self.m_follower)
+        x = np.empty((T + 1, self.n))
+        x[0] = self.check_x0(x0)
+        for t in range(T):
+            x[t + 1] = self.step(x[t], uL[t], uF[t], t)
+        return x
+
+    def defects(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray) -> FloatArray:
+        r""":math:`x_{t+1} - f_t(x_t, u^L_t, u^F_t)` for every stage, shape (T, n)."""
+        return np.array([x[t + 1] - self.step(x[t], u_leader[t], u_follower[t], t)
+                         for t in range(self.horizon)])
+
+    def leader_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
+                    start: int = 0, stop: int | None = None) -> float:
+        """Leader segment cost :math:`J^L_{start:stop}` (terminal term iff ``stop == T``)."""
+        return self.leader.segment(x, u_leader, u_follower, start, stop, self.time_offset)
+
+    def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
+                      start: int = 0, stop: int | None = None) -> float:
+        """TRUE follower segment cost :math:`J^F_{start:stop}`."""
+        return self.follower.segment(x, u_leader, u_follower, start, stop, self.time_offset)
+
+    # -- conversions -------------------------------------------------------------------
+
+    @classmethod
+    def from_convex(cls, game: ConvexGame) -> NonlinearGame:
+        """The exact :class:`NonlinearGame` of a :class:`~stackopt.ConvexGame`."""
+        if not isinstance(game, ConvexGame):
+            raise GameError(f"game must be a ConvexGame, got {type(game).__name__}")
+        A, BL, BF = game.A, game.B_leader, game.B_follower
+        offset = game.time_offset
+
+        def dynamics(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
+            import casadi as ca
+
+            k = t - offset
+            return (ca.mtimes(ca.DM(game.A_at(k)), x)
+                    + ca.mtimes(ca.DM(game.B_leader_at(k)), u_leader)
+                    + ca.mtimes(ca.DM(game.B_follower_at(k)), u_follower))
+
+        return cls(dynamics, game.n, game.m_leader, game.m_follower, game.leader, game.follower,
+                   game.horizon, offset, (A, BL, BF))
+
+    @classmethod
+    def from_lq(cls, game: LQGame, **constraints: Any) -> NonlinearGame:
+        """The exact :class:`NonlinearGame` of an :class:`~stackopt.LQGame`.
+
+        ``constraints`` (``leader=dict(...)``, ``follower=dict(...)``) as in
+        :meth:`~stackopt.ConvexGame.from_lq`.
+        """
+        return cls.from_convex(ConvexGame.from_lq(game, **constraints))
+
+    @property
+    def is_lq(self) -> bool:
+        """Whether the game is an unconstrained time-invariant LQ game (see :meth:`to_lq`)."""
+        return (self.linear is not None and all(M.ndim == 2 for M in self.linear)
+                and all(p.quadratic is not None and not p.has_constraints
+                        for p in (self.leader, self.follower)))
+
+    def to_lq(self) -> LQGame:
+        """The equivalent :class:`~stackopt.LQGame`; raises unless :attr:`is_lq`."""
+        if not self.is_lq:
+            raise GameError("to_lq needs time-invariant linear dynamics and unconstrained "
+                            "quadratic players")
+        assert self.linear is not None
+        assert self.leader.quadratic is not None and self.follower.quadratic is not None
+        return LQGame(*self.linear, self.leader.quadratic, self.follower.quadratic,
+                      self.horizon)
+
+
+def as_nonlinear(game: Any, belief: Any = None,
+                 name: str = "belief") -> tuple[NonlinearGame, PlayerModel]:
+    """A :class:`NonlinearGame` and a checked belief model from any kind of game.
+
+    An :class:`~stackopt.LQGame` belief (a :class:`~stackopt.QuadraticCost`)
+    becomes an unconstrained quadratic follower model.
+    """
+    if isinstance(game, LQGame):
+        if belief is not None:
+            belief = PlayerModel.from_quadratic(game.check_belief(belief, name), "follower")
+        game = NonlinearGame.from_lq(game)
+    elif isinstance(game, ConvexGame):
+        belief = game.check_belief(belief, name)
+        game = NonlinearGame.from_convex(game)
+    if not isinstance(game, NonlinearGame):
+        raise GameError(f"game must be an LQGame, a ConvexGame or a NonlinearGame, got "
+                        f"{type(game).__name__}")
+    return game, game.check_belief(belief, name)
+
+
+__all__ = ["NonlinearGame", "as_nonlinear"]
