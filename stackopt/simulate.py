@@ -226,7 +226,10 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
                      models: Sequence[Any]) -> np.ndarray:
     """Each model's response to the announced remainder: OL sequences or FB gains, stacked."""
     from . import lqcore as lq
+    from .game import LQGame
 
+    if not isinstance(game, LQGame):
+        return _general_responses(game, seg, x_start, models)
     if info == "open_loop":
         return np.array([lq.follower_response_open_loop(game.A, game.B_leader, game.B_follower,
                                                         m, seg.u_leader, x_start)
@@ -236,9 +239,52 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     return np.array([lq.follower_response_feedback(game, seg.K_leader, cost=m) for m in models])
 
 
-def _predictions(game: Any, info: str, responses: np.ndarray, k: int, x_prev: np.ndarray,
+def _general_responses(game: Any, seg: Result, x_start: np.ndarray,
+                       models: Sequence[Any]) -> list[Any]:
+    """Each model's feedback best response to the announced policy of a general game.
+
+    Each model's iterated-LQ best response
+    (:meth:`~stackopt.backends.ilq.ILQBackend.response`); a model whose
+    response does not converge predicts NaN (it then explains nothing).
+    """
+    from .backends import get_backend
+
+    ilq: Any = get_backend("ilq")
+    return [ilq.response(game, x_start, seg, _as_model(game, m)) for m in models]
+
+
+def _as_model(game: Any, belief: Any) -> Any:
+    """A QuadraticCost belief of a general game as a follower PlayerModel (no constraints)."""
+    from .convex import PlayerModel
+    from .game import LQGame, QuadraticCost
+
+    if isinstance(belief, QuadraticCost) and not isinstance(game, LQGame):
+        return PlayerModel.from_quadratic(belief, "follower")
+    return belief
+
+
+def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.ndarray,
+                         u_leader: np.ndarray) -> np.ndarray:
+    r"""One-step predictions of general-game models from their feedback policies."""
+    from .nonlinear import NonlinearGame, as_nonlinear
+
+    nl = game if isinstance(game, NonlinearGame) else as_nonlinear(game)[0]
+    out = np.full((len(responses), x_prev.shape[0]), np.nan)
+    for i, pol in enumerate(responses):
+        if pol is None:
+            continue
+        u_f = pol.k_follower[t] - pol.K_follower[t] @ (pol.A[t] @ x_prev + pol.B_leader[t]
+                                                       @ u_leader) \
+            - pol.D_state[t] @ x_prev - pol.D_leader[t] @ u_leader
+        out[i] = nl.step(x_prev, u_leader, u_f, t)
+    return out
+
+
+def _predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarray,
                  u_leader: np.ndarray) -> np.ndarray:
     r"""One-step predictions :math:`\hat x_t(b)` of every model, shape (M, n)."""
+    if isinstance(responses, list):
+        return _general_predictions(game, responses, k, x_prev, u_leader)
     pre = game.A @ x_prev + game.B_leader @ u_leader
     if info == "open_loop":
         u_f = responses[:, k]                                   # (M, m_F)
@@ -294,7 +340,7 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
 
     Parameters
     ----------
-    game : LQGame
+    game : LQGame, ConvexGame or NonlinearGame
         The game with the TRUE follower.
     x0 : array_like, shape (n,)
         Initial state.
@@ -302,8 +348,10 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         Information structure of every segment solve.
     tau : int
         Re-planning period in ``1..T``; ``tau == T`` never re-plans.
-    policy : None, QuadraticCost, MMAE or "adaptive"
-        ``None``: the truth; a QuadraticCost: that fixed belief at every
+    policy : None, QuadraticCost, PlayerModel, MMAE or "adaptive"
+        ``None``: the truth; a QuadraticCost or PlayerModel (for a general
+        game a QuadraticCost is an unconstrained quadratic follower): that
+        fixed belief at every
         update; an :class:`~stackopt.estimation.MMAE`: it is reset to its
         prior and drives the belief (its ``history`` then holds this run);
         ``"adaptive"``: a new MMAE over ``models``.  Default None.
@@ -336,11 +384,12 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         If ``info``, ``tau``, ``x0`` or ``policy`` is malformed, ``models`` or
         ``temperature`` is given without ``policy="adaptive"``,
         ``policy="adaptive"`` lacks ``models``, an estimator is used with a
-        game that is not an :class:`~stackopt.LQGame`, or a segment solve
+        general game under open-loop information, or a segment solve
         rejects its arguments.
     BackendNotFound
         If ``backend`` is unknown or not installed.
     """
+    from .convex import PlayerModel
     from .estimation import DEFAULT_TEMPERATURE, MMAE
     from .game import LQGame, QuadraticCost
 
@@ -359,14 +408,15 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     elif isinstance(policy, MMAE):
         estimator = policy
         estimator.reset()
-    elif policy is not None and not isinstance(policy, QuadraticCost):
-        raise GameError(f"policy must be None, a QuadraticCost, an MMAE or 'adaptive', got "
-                        f"{type(policy).__name__}")
+    elif policy is not None and not isinstance(policy, (QuadraticCost, PlayerModel)):
+        raise GameError(f"policy must be None, a QuadraticCost, a PlayerModel, an MMAE or "
+                        f"'adaptive', got {type(policy).__name__}")
     if not isinstance(policy, str) and (models is not None or temperature is not None):
         raise GameError("models and temperature apply only to policy='adaptive' (an MMAE "
                         "instance carries its own)")
-    if estimator is not None and not isinstance(game, LQGame):
-        raise GameError("an estimator policy needs an LQGame (the models' responses are LQ)")
+    if estimator is not None and not isinstance(game, LQGame) and info != "feedback":
+        raise GameError("an estimator policy on a ConvexGame or NonlinearGame needs "
+                        "info='feedback' (the models' feedback best responses)")
     times = np.arange(0, T, tau)
     bounds = [*times.tolist(), T]
     x_now = game.check_x0(x0)
@@ -378,9 +428,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     previous = 0
     for start, stop in zip(bounds[:-1], bounds[1:]):
         if estimator is not None:
-            belief, label = estimator.belief_model, estimator.belief
+            belief, label = _as_model(game, estimator.belief_model), estimator.belief
         else:
-            belief, label = policy, ("truth" if policy is None else "fixed")
+            belief, label = _as_model(game, policy), ("truth" if policy is None else "fixed")
         beliefs.append(belief)
         names.append(label)
         remaining = game.remaining(start)
@@ -398,9 +448,11 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         if estimator is not None:
             responses = _model_responses(remaining, info, seg, x_now,
                                          list(estimator.models.values()))
+            stepper = game if isinstance(game, LQGame) else remaining
             for k in range(steps):
                 t = start + k
-                estimator.update(x[t + 1], _predictions(game, info, responses, k, x[t], uL[t]))
+                estimator.update(x[t + 1], _predictions(stepper, info, responses, k, x[t],
+                                                        uL[t]))
         x_now = x[stop]
     done = status.ok
     seg_costs = np.array([game.leader_cost(x, uL, uF, a, b) if done else np.nan

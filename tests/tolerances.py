@@ -70,3 +70,14 @@ PIPELINE = {
     "appendix_state_abs": 5e-5,    # x_3 of App. B
     "fse_perturbation_rel": 1e-10,  # a perturbed FSE leader gain may not be cheaper than this
 }
+
+#: Iterated-LQ feedback backend (ilq): exact on LQ data, fixed points on general games.
+ILQ = {
+    "vs_fse_rel": 1e-8,          # the agreement with the closed-form FSE (relative)
+    "affine_vs_lqcore_rel": 1e-10,  # the affine recursion on LQ data against lqcore.fse
+    "certificate_rel": 1e-6,     # policies vs the second code path's LQ-FSE of the
+                                 # approximation (the pipeline grades at tol = 1e-7)
+    "replay_rel": 1e-12,         # leader_policy / follower_policy replay the nominal play
+    "feasibility_abs": 1e-7,     # constraint violation on the returned play
+    "dp_gap_rel": 0.05,          # iterated-LQ fixed point vs DP on a grid (an approximation)
+}

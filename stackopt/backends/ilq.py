@@ -571,6 +571,39 @@ class ILQBackend:
                             lambda: _PlayerDerivatives(game, belief, "follower"))
         return _Problem(dyn, lead, foll)
 
+    def response(self, game: Any, x0: ArrayLike, result: Result, model: PlayerModel, *,
+                 tol: float = DEFAULT_TOL,
+                 max_iter: int = DEFAULT_MAX_ITER) -> AffinePolicies | None:
+        """A follower model's feedback best response to the leader policy of a result.
+
+        Parameters
+        ----------
+        game : ConvexGame or NonlinearGame
+            The game ``result`` was solved on.
+        x0 : array_like, shape (n,)
+        result : Result
+            An ok feedback result (its leader policy is the announced one; its
+            play is the first nominal).
+        model : PlayerModel
+            The follower model that responds.
+        tol, max_iter
+            As for :meth:`solve`.
+
+        Returns
+        -------
+        AffinePolicies or None
+            The model's policies (None when its iteration did not converge).
+        """
+        nl, model = as_nonlinear(game, model, "model")
+        if result.K_leader is None or not result.status.ok:
+            raise GameError("response needs an ok feedback result")
+        kL = result.k_leader if result.k_leader is not None else np.zeros(result.u_leader.shape)
+        x0v = nl.check_x0(x0)
+        problem = self.problem(game, nl, model)
+        rep = iterate(problem, nl, x0v, result.x, result.u_leader, result.u_follower, tol=tol,
+                      max_iter=max_iter, leader=(result.K_leader, kL), roles=("follower",))
+        return policies_at(rep.last) if rep.outcome == "converged" else None
+
     def solve(self, game: Any, x0: ArrayLike, *, info: str = FEEDBACK, belief: Any = None,
               **options: Any) -> Result:
         """Solve under feedback information by iterated LQ (module docstring).
