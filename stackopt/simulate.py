@@ -223,8 +223,11 @@ def _check_tau(tau: Any, T: int) -> int:
 
 
 def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
-                     models: Sequence[Any]) -> np.ndarray:
-    """Each model's response to the announced remainder: OL sequences or FB gains, stacked."""
+                     models: Sequence[Any]) -> Any:
+    """Each model's response to the announced remainder: OL sequences or FB gains, stacked.
+
+    For a general game: a list of each model's feedback policies.
+    """
     from . import lqcore as lq
     from .game import LQGame
 
