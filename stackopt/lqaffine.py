@@ -58,7 +58,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -85,12 +84,15 @@ class QuadraticModel:
         Stage gradients.
     H_terminal : ndarray, shape (n, n)
     g_terminal : ndarray, shape (n,)
+    value : float
+        The cost at the expansion point (NaN when not known).
     """
 
     H: FloatArray
     g: FloatArray
     H_terminal: FloatArray
     g_terminal: FloatArray
+    value: float = float("nan")
 
 
 @dataclass
@@ -160,13 +162,13 @@ class AffineFSE:
 
 def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int) -> FloatArray:
     """``M^{-1} rhs`` for a symmetric ``M`` that must be positive definite."""
-    try:
-        factor = scipy.linalg.cho_factor(M, check_finite=False)
-    except np.linalg.LinAlgError:
-        raise NotConvexError(who, t) from None
-    if not np.all(np.isfinite(factor[0])):
+    if not np.all(np.isfinite(M)):
         raise NotConvexError(who, t)
-    return np.asarray(scipy.linalg.cho_solve(factor, rhs, check_finite=False))
+    try:
+        np.linalg.cholesky(M)  # the definiteness test; the solve below is cheaper than two
+    except np.linalg.LinAlgError:  # triangular solves through scipy's wrappers at these sizes
+        raise NotConvexError(who, t) from None
+    return np.asarray(np.linalg.solve(M, rhs), dtype=float)
 
 
 def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,

@@ -52,6 +52,7 @@ from ..play import (
     Strategy,
     check_tol,
     realize_feedback,
+    relative,
 )
 from ..result import Result, SolverStats, Status
 from .base import COMMON_OPTIONS, check_options, check_warm_start
@@ -144,6 +145,7 @@ class _PlayerDerivatives:
         LAM = ca.SX.sym("lam", self.p, T)
         NU = ca.SX.sym("nu", self.q, T)
         Hs, gs, G, Hc = [], [], [], []
+        total = ca.SX(0)
         for t in range(T):
             z = ca.vertcat(X[:, t], UL[:, t], UF[:, t])
             cost = ca.SX(model.stage_cost(X[:, t], UL[:, t], UF[:, t], t + game.time_offset))
@@ -161,6 +163,7 @@ class _PlayerDerivatives:
                 cost += ca.dot(NU[:, t], hv) + rho / 2 * ca.sumsqr(hv)
                 Hc.append(hv)
             H, g = ca.hessian(cost, z)
+            total += cost
             Hs.append(H)
             gs.append(g)
         xT = X[:, T]
@@ -169,7 +172,7 @@ class _PlayerDerivatives:
             raise GameError(f"{role}.terminal_cost must return a scalar, got shape "
                             f"{terminal.shape}")
         HT, gT = ca.hessian(terminal, xT)
-        outs = [ca.horzcat(*Hs), ca.horzcat(*gs), HT, gT]
+        outs = [ca.horzcat(*Hs), ca.horzcat(*gs), HT, gT, total + terminal]
         self.quad_fn = ca.Function("quad", [X, UL, UF, LAM, NU, rho, eps], outs)
         self.cons_fn = ca.Function("cons", [X, UL, UF],
                                    [ca.horzcat(*G) if G else ca.DM(0, T),
@@ -188,13 +191,16 @@ class _PlayerDerivatives:
             H[:n, :n] = c.Q + c.Q.T
             H[own, own] = c.R + c.R.T
             z = np.concatenate([x[:-1], uL, uF], axis=1)
-            return QuadraticModel(np.broadcast_to(H, (T, N, N)), z @ H.T,
-                                  c.Q_terminal + c.Q_terminal.T,
-                                  (c.Q_terminal + c.Q_terminal.T) @ x[-1])
-        H, g, HT, gT = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
-                                    mult.eps)
+            g = z @ H.T
+            HT = c.Q_terminal + c.Q_terminal.T
+            gT = HT @ x[-1]
+            return QuadraticModel(np.broadcast_to(H, (T, N, N)), g, HT, gT,
+                                  0.5 * (float(np.sum(g * z)) + float(gT @ x[-1])))
+        H, g, HT, gT, value = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
+                                           mult.eps)
         H = np.asarray(H).reshape(N, T, N).transpose(1, 0, 2)
-        return QuadraticModel(H, np.asarray(g).T, np.asarray(HT), np.asarray(gT).ravel())
+        return QuadraticModel(H, np.asarray(g).T, np.asarray(HT), np.asarray(gT).ravel(),
+                              float(value))
 
     def constraints(self, x: FloatArray, uL: FloatArray,
                     uF: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -283,6 +289,7 @@ class Iterate:
     solution: AffineFSE
     measure: float
     regularization: float
+    consistent: bool = True
 
 
 @dataclass
@@ -352,6 +359,37 @@ def _measure(sol: AffineFSE, uL: FloatArray, uF: FloatArray, leader_fixed: bool)
     if not leader_fixed:
         k = max(k, float(np.max(np.abs(sol.k_leader), initial=0.0)))
     return k / scale
+
+
+#: Below this fixed-point measure the line search asks for a decrease of the measure
+#: itself; above, for a decrease of the players' summed costs.
+LOCAL_MEASURE = 1e-2
+#: Relative defect below which a starting trajectory counts as a rollout of the dynamics.
+CONSISTENT = 1e-13
+
+
+def _cost(it: Iterate, leader_fixed: bool) -> float:
+    """The merit far from the fixed point: the players' summed (augmented) costs."""
+    v = it.approx.follower.value
+    return v if leader_fixed else v + it.approx.leader.value
+
+
+def _accept(it: Iterate, cand: Iterate, alpha: float, target: float, leader_fixed: bool,
+            local: bool) -> bool:
+    r"""Whether the line search takes a trial step.
+
+    The iteration is a fixed-point iteration, not a descent method: no single
+    function decreases along it.  Far from the fixed point the summed costs
+    are the merit (the iterated-LQ step is a descent direction of each
+    player's own cost, and an equilibrium is not far from where both are
+    low); near it, the fixed-point measure (which the iteration contracts
+    there when the fixed point attracts).
+    """
+    if cand.measure <= target:
+        return True
+    if local:
+        return bool(cand.measure < it.measure * (1 - 1e-4 * alpha))
+    return _cost(cand, leader_fixed) < _cost(it, leader_fixed)
 
 
 def _deviation_leader(policy: tuple[FloatArray, FloatArray], x: FloatArray,
@@ -429,12 +467,16 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
         it = solve_at(x, uL, uF, reg)
     except NotConvexError:
         return IterationReport(_empty_iterate(x, uL, uF), "not_convex", 0)
+    # a warm start that is a rollout (to rounding) may be returned as it is
+    it.consistent = bool(np.array_equal(x[0], x0)) and \
+        relative(it.approx.c, x) <= CONSISTENT
     violation = 0.0
+    mixing = _Anderson()
     while True:
         # inner loop: the fixed point of the current (augmented) game
         while True:
             history.append(it.measure)
-            if it.regularization == 0.0 and it.measure <= target:
+            if it.regularization == 0.0 and it.measure <= target and it.consistent:
                 outcome = "converged"
                 break
             if count >= max_iter:
@@ -446,6 +488,13 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             since += 1
             count += 1
             alpha, best = 1.0, None
+            local = it.measure <= LOCAL_MEASURE and it.regularization == 0.0
+            if local:
+                step = _accelerated_step(game, x0, it, leader, mixing, solve_at)
+                if step is not None:
+                    it = step
+                    continue
+            mixing.reset()
             for _ in range(LINE_SEARCH_STEPS):
                 with np.errstate(all="ignore"):
                     trial = _rollout(game, x0, it, alpha, leader)
@@ -458,8 +507,7 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
                     if cand is not None and np.isfinite(cand.measure):
                         if best is None or cand.measure < best.measure:
                             best = cand
-                        if cand.measure < it.measure * (1 - 1e-4 * alpha) or \
-                                cand.measure <= target:
+                        if _accept(it, cand, alpha, target, leader is not None, local):
                             break
                 alpha /= 2
             if best is None:
@@ -479,12 +527,89 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             g, h = problem.players[r].constraints(it.x, it.u_leader, it.u_follower)
             mults[r] = mults[r].update(g, h)
         record, since = float("inf"), 0
+        mixing.reset()
         if count >= max_iter:
             return IterationReport(it, "max_iter", count, mults, violation, history)
         try:
             it = solve_at(it.x, it.u_leader, it.u_follower, 0.0)
         except NotConvexError:
             return IterationReport(it, "not_convex", count, mults, violation, history)
+
+
+class _Anderson:
+    r"""Anderson mixing of the fixed-point map :math:`\tau \mapsto \Phi(\tau)` on trajectories.
+
+    Near the fixed point the iterated-LQ map contracts only linearly (its LQ
+    approximations drop the dynamics' curvature), at rates near 1 on some
+    games; mixing the last few rollouts removes the slow modes.  The mixed
+    trajectory need not satisfy the dynamics (its LQ approximation carries
+    the defects); only rollouts are returned as converged.
+    """
+
+    depth = 5
+
+    def __init__(self) -> None:
+        self.values: list[FloatArray] = []
+        self.residuals: list[FloatArray] = []
+
+    def reset(self) -> None:
+        """Forget the history (after a line-search step or a multiplier update)."""
+        self.values.clear()
+        self.residuals.clear()
+
+    def mix(self, tau: FloatArray, image: FloatArray) -> FloatArray | None:
+        r"""Record :math:`\Phi(\tau)`; the mixed next point, or None without history."""
+        self.values.append(image)
+        self.residuals.append(image - tau)
+        if len(self.values) > self.depth + 1:
+            self.values.pop(0)
+            self.residuals.pop(0)
+        if len(self.values) < 2:
+            return None
+        dF = np.diff(np.array(self.residuals), axis=0).T
+        dG = np.diff(np.array(self.values), axis=0).T
+        gamma = np.linalg.lstsq(dF, self.residuals[-1], rcond=None)[0]
+        mixed = image - dG @ gamma
+        return mixed if np.all(np.isfinite(mixed)) else None
+
+
+def _pack(x: FloatArray, uL: FloatArray, uF: FloatArray) -> FloatArray:
+    return np.concatenate([x[1:].ravel(), uL.ravel(), uF.ravel()])
+
+
+def _unpack(v: FloatArray, like: Iterate) -> tuple[FloatArray, FloatArray, FloatArray]:
+    x = like.x.copy()
+    nx, nL = x[1:].size, like.u_leader.size
+    x[1:] = v[:nx].reshape(x[1:].shape)
+    return x, v[nx:nx + nL].reshape(like.u_leader.shape), \
+        v[nx + nL:].reshape(like.u_follower.shape)
+
+
+def _accelerated_step(game: NonlinearGame, x0: FloatArray, it: Iterate,
+                      leader: tuple[FloatArray, FloatArray] | None, mixing: _Anderson,
+                      solve_at: Any) -> Iterate | None:
+    """A full step, or the Anderson-mixed one when it is better; None if neither decreases."""
+    with np.errstate(all="ignore"):
+        trial = _rollout(game, x0, it, 1.0, leader)
+    if not np.all(np.isfinite(trial[0])):
+        return None
+    try:
+        plain = solve_at(*trial, 0.0)
+    except NotConvexError:
+        return None
+    best = plain
+    mixed = mixing.mix(_pack(it.x, it.u_leader, it.u_follower), _pack(*trial))
+    if mixed is not None:
+        try:
+            cand = solve_at(*_unpack(mixed, it), 0.0)
+            cand.consistent = False
+            if np.isfinite(cand.measure) and cand.measure < plain.measure:
+                best = cand
+        except NotConvexError:
+            pass
+    if not best.measure < it.measure * (1 - 1e-4):
+        return None
+    return best
 
 
 def _empty_iterate(x: FloatArray, uL: FloatArray, uF: FloatArray) -> Iterate:
