@@ -242,6 +242,7 @@ class _DynamicsDerivatives:
         n, mL, mF, T = game.n, game.m_leader, game.m_follower, game.horizon
         self.sizes = (n, mL, mF, T)
         self.fn = None
+        self.roller: Any = None
         if game.linear is not None:
             return
         import casadi as ca
@@ -256,6 +257,35 @@ class _DynamicsDerivatives:
             F.append(f)
             J.append(ca.jacobian(f, z))
         self.fn = ca.Function("lin", [X, UL, UF], [ca.horzcat(*F), ca.horzcat(*J)])
+        self.roller = self._roller(game)
+
+    @staticmethod
+    def _roller(game: NonlinearGame) -> Any:
+        """One CasADi function for the closed-loop rollout of affine policies (see _rollout)."""
+        import casadi as ca
+
+        n, mL, mF, T = game.n, game.m_leader, game.m_follower, game.horizon
+        x0 = ca.SX.sym("x0", n)
+        Xb, ULb, UFb, base = (ca.SX.sym(k, r, c) for k, r, c in
+                              (("Xb", n, T + 1), ("ULb", mL, T), ("UFb", mF, T),
+                               ("base", mL, T)))
+        KL, kL = ca.SX.sym("KL", mL * n, T), ca.SX.sym("kL", mL, T)
+        Px, PL = ca.SX.sym("Px", mF * n, T), ca.SX.sym("PL", mF * mL, T)
+        kF, alpha = ca.SX.sym("kF", mF, T), ca.SX.sym("alpha")
+        xs, uLs, uFs = [x0], [], []
+        for t in range(T):
+            dx = xs[-1] - Xb[:, t]
+            # the gains were flattened row-major by numpy: reshape(m, n) row by row
+            K = ca.reshape(KL[:, t], n, mL).T
+            uL = base[:, t] + alpha * kL[:, t] - ca.mtimes(K, dx)
+            duL = uL - ULb[:, t]
+            uF = UFb[:, t] + alpha * kF[:, t] - ca.mtimes(ca.reshape(Px[:, t], n, mF).T, dx) \
+                - ca.mtimes(ca.reshape(PL[:, t], mL, mF).T, duL)
+            xs.append(ca.vec(ca.SX(game.dynamics(xs[-1], uL, uF, t + game.time_offset))))
+            uLs.append(uL)
+            uFs.append(uF)
+        return ca.Function("rollout", [x0, Xb, ULb, UFb, base, KL, kL, Px, PL, kF, alpha],
+                           [ca.horzcat(*xs), ca.horzcat(*uLs), ca.horzcat(*uFs)])
 
     def linearize(self, x: FloatArray, uL: FloatArray,
                   uF: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -400,11 +430,22 @@ def _deviation_leader(policy: tuple[FloatArray, FloatArray], x: FloatArray,
 
 
 def _rollout(game: NonlinearGame, x0: FloatArray, it: Iterate, alpha: float,
-             leader: tuple[FloatArray, FloatArray] | None
+             leader: tuple[FloatArray, FloatArray] | None, roller: Any = None
              ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The policies of an iterate through the true dynamics, feedforward scaled by ``alpha``."""
     sol = it.solution
     T = game.horizon
+    if roller is not None:
+        if leader is None:
+            base, K, kL = it.u_leader, sol.K_leader, sol.k_leader
+        else:  # the announced policy u = k - K x, written around the nominal
+            K = leader[0]
+            base, kL = leader[1] - np.einsum("tij,tj->ti", K, it.x[:-1]), 0 * sol.k_leader
+        args = [x0, it.x.T, it.u_leader.T, it.u_follower.T, base.T, K.reshape(T, -1).T, kL.T,
+                sol.P_state.reshape(T, -1).T, sol.P_leader.reshape(T, -1).T, sol.k_follower.T,
+                alpha]
+        X, UL, UF = roller(*args)
+        return np.asarray(X).T, np.asarray(UL).T, np.asarray(UF).T
     x = np.empty_like(it.x)
     uL = np.empty_like(it.u_leader)
     uF = np.empty_like(it.u_follower)
@@ -490,14 +531,15 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             alpha, best = 1.0, None
             local = it.measure <= LOCAL_MEASURE and it.regularization == 0.0
             if local:
-                step = _accelerated_step(game, x0, it, leader, mixing, solve_at)
+                step = _accelerated_step(game, x0, it, leader, mixing, solve_at,
+                                         problem.dyn.roller, target)
                 if step is not None:
                     it = step
                     continue
             mixing.reset()
             for _ in range(LINE_SEARCH_STEPS):
                 with np.errstate(all="ignore"):
-                    trial = _rollout(game, x0, it, alpha, leader)
+                    trial = _rollout(game, x0, it, alpha, leader, problem.dyn.roller)
                 if np.all(np.isfinite(trial[0])):
                     try:
                         cand = solve_at(*trial, max(0.0, it.regularization / 10)
@@ -587,16 +629,18 @@ def _unpack(v: FloatArray, like: Iterate) -> tuple[FloatArray, FloatArray, Float
 
 def _accelerated_step(game: NonlinearGame, x0: FloatArray, it: Iterate,
                       leader: tuple[FloatArray, FloatArray] | None, mixing: _Anderson,
-                      solve_at: Any) -> Iterate | None:
+                      solve_at: Any, roller: Any, target: float) -> Iterate | None:
     """A full step, or the Anderson-mixed one when it is better; None if neither decreases."""
     with np.errstate(all="ignore"):
-        trial = _rollout(game, x0, it, 1.0, leader)
+        trial = _rollout(game, x0, it, 1.0, leader, roller)
     if not np.all(np.isfinite(trial[0])):
         return None
     try:
         plain = solve_at(*trial, 0.0)
     except NotConvexError:
         return None
+    if plain.measure <= target:
+        return plain  # a converged rollout: nothing to mix
     best = plain
     mixed = mixing.mix(_pack(it.x, it.u_leader, it.u_follower), _pack(*trial))
     if mixed is not None:
@@ -640,6 +684,24 @@ def policies_at(it: Iterate) -> AffinePolicies:
     return AffinePolicies(K_leader=sol.K_leader, k_leader=kL, K_follower=sol.K_follower,
                           D_state=sol.D_state, D_leader=sol.D_leader, k_follower=kF,
                           A=it.approx.A, B_leader=it.approx.B_leader)
+
+
+def _replay(game: NonlinearGame, x0: FloatArray,
+            warm: Result) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A warm start's trajectory: its policies played from ``x0`` (its plays, without them)."""
+    x, uL, uF = warm.x.copy(), warm.u_leader.copy(), warm.u_follower.copy()
+    x[0] = x0
+    if warm.K_leader is None or warm.K_follower is None or warm.policy_dynamics is None:
+        return x, uL, uF
+    with np.errstate(all="ignore"):
+        for t in range(game.horizon):
+            uL[t] = warm.leader_policy(t, x[t])
+            uF[t] = warm.follower_policy(t, x[t], uL[t])
+            x[t + 1] = game.step(x[t], uL[t], uF[t], t)
+    if not np.all(np.isfinite(x)):
+        x, uL, uF = warm.x.copy(), warm.u_leader.copy(), warm.u_follower.copy()
+        x[0] = x0
+    return x, uL, uF
 
 
 # --------------------------------------------------------------------------
@@ -775,8 +837,7 @@ class ILQBackend:
         problem = self.problem(source, nl, belief)
         T = nl.horizon
         if warm is not None and np.all(np.isfinite(warm.x)):
-            x, uL, uF = warm.x.copy(), warm.u_leader.copy(), warm.u_follower.copy()
-            x[0] = x0v
+            x, uL, uF = _replay(nl, x0v, warm)
         else:  # hold the initial state: a consistent rollout can overflow on unstable games
             x = np.tile(x0v, (T + 1, 1))
             uL, uF = np.zeros((T, nl.m_leader)), np.zeros((T, nl.m_follower))
