@@ -41,6 +41,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_backends.py
 	$(BIN)/python benchmarks/bench_search.py
 	$(BIN)/python benchmarks/bench_pipeline.py
+	$(BIN)/python benchmarks/bench_feedback.py
+	@echo "bench_bilevel compares with an earlier tree: python benchmarks/bench_bilevel.py --before DIR"
 
 clean:
 	rm -rf $(VENV) results .pytest_cache .mypy_cache .ruff_cache docs/_build docs/generated \
