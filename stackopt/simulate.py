@@ -117,7 +117,7 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
     status = Status.OPTIMAL
     for k, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
         seg = solve(game.remaining(start), x_now, info=info, backend=backend,
-                    belief=beliefs[k], **options)
+                    belief=_as_model(game, beliefs[k]), **options)
         segments.append(seg)
         if _STATUS_RANK[seg.status] > _STATUS_RANK[status]:
             status = seg.status
@@ -247,8 +247,8 @@ def _general_responses(game: Any, seg: Result, x_start: np.ndarray,
     """Each model's feedback best response to the announced policy of a general game.
 
     Each model's iterated-LQ best response
-    (:meth:`~stackopt.backends.ilq.ILQBackend.response`); a model whose
-    response does not converge predicts NaN (it then explains nothing).
+    (:meth:`~stackopt.backends.ilq.ILQBackend.response`); a model without
+    any response predicts no motion of the state (it then explains little).
     """
     from .backends import get_backend
 
@@ -272,7 +272,7 @@ def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.nda
     from .nonlinear import NonlinearGame, as_nonlinear
 
     nl = game if isinstance(game, NonlinearGame) else as_nonlinear(game)[0]
-    out = np.full((len(responses), x_prev.shape[0]), np.nan)
+    out = np.tile(x_prev, (len(responses), 1))
     for i, pol in enumerate(responses):
         if pol is None:
             continue

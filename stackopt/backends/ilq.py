@@ -404,21 +404,35 @@ def _cost(it: Iterate, leader_fixed: bool) -> float:
     return v if leader_fixed else v + it.approx.leader.value
 
 
+#: Iterations back over which the non-monotone line search compares the merit.
+NONMONOTONE = 5
+
+
+def _merit(it: Iterate) -> float:
+    sol = it.solution
+    scale = max(1.0, float(np.max(np.abs(it.u_leader), initial=0.0)),
+                float(np.max(np.abs(it.u_follower), initial=0.0)))
+    return float(np.sqrt(np.sum(sol.k_leader ** 2) + np.sum(sol.k_follower ** 2))) / scale
+
+
 def _accept(it: Iterate, cand: Iterate, alpha: float, target: float, leader_fixed: bool,
-            local: bool) -> bool:
+            local: bool, merits: list[float], merit: str) -> bool:
     r"""Whether the line search takes a trial step.
 
     The iteration is a fixed-point iteration, not a descent method: no single
-    function decreases along it.  Far from the fixed point the summed costs
-    are the merit (the iterated-LQ step is a descent direction of each
-    player's own cost, and an equilibrium is not far from where both are
-    low); near it, the fixed-point measure (which the iteration contracts
-    there when the fixed point attracts).
+    function decreases along it.  Far from the fixed point the merit is
+    ``"costs"``, the players' summed costs (the iterated-LQ step is a
+    descent direction of each player's own cost), or ``"steps"``, the
+    2-norm of the feedforward terms, non-monotone over the last
+    :data:`NONMONOTONE` iterations; near it, the fixed-point measure (which
+    the iteration contracts there when the fixed point attracts).
     """
     if cand.measure <= target:
         return True
     if local:
         return bool(cand.measure < it.measure * (1 - 1e-4 * alpha))
+    if merit == "steps":
+        return _merit(cand) < max(merits[-NONMONOTONE:]) * (1 - 1e-4 * alpha)
     return _cost(cand, leader_fixed) < _cost(it, leader_fixed)
 
 
@@ -466,7 +480,8 @@ def _rollout(game: NonlinearGame, x0: FloatArray, it: Iterate, alpha: float,
 def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArray,
             uL: FloatArray, uF: FloatArray, *, tol: float, max_iter: int,
             leader: tuple[FloatArray, FloatArray] | None = None,
-            roles: tuple[str, ...] = ("leader", "follower")) -> IterationReport:
+            roles: tuple[str, ...] = ("leader", "follower"),
+            merit: str = "costs") -> IterationReport:
     """Iterated LQ to the fixed point, inside an augmented-Lagrangian loop on the constraints.
 
     Parameters
@@ -486,6 +501,8 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
         then the iteration is the follower's feedback best response to it.
     roles : tuple of str
         Whose constraints are enforced (the follower's only for a best response).
+    merit : {"costs", "steps"}
+        The line search's merit far from the fixed point (see :func:`_accept`).
 
     Returns
     -------
@@ -513,6 +530,7 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
         relative(it.approx.c, x) <= CONSISTENT
     violation = 0.0
     mixing = _Anderson()
+    merits = [_merit(it)]
     while True:
         # inner loop: the fixed point of the current (augmented) game
         while True:
@@ -537,6 +555,7 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
                     it = step
                     continue
             mixing.reset()
+            accepted = None
             for _ in range(LINE_SEARCH_STEPS):
                 with np.errstate(all="ignore"):
                     trial = _rollout(game, x0, it, alpha, leader, problem.dyn.roller)
@@ -549,12 +568,15 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
                     if cand is not None and np.isfinite(cand.measure):
                         if best is None or cand.measure < best.measure:
                             best = cand
-                        if _accept(it, cand, alpha, target, leader is not None, local):
+                        if _accept(it, cand, alpha, target, leader is not None, local,
+                                   merits, merit):
+                            accepted = cand
                             break
                 alpha /= 2
             if best is None:
                 return IterationReport(it, "diverged", count, mults, violation, history)
-            it = best
+            it = accepted if accepted is not None else best
+            merits.append(_merit(it))
         if not active:
             return IterationReport(it, outcome, count, mults, 0.0, history)
         violation = max(problem.violation(it.x, it.u_leader, it.u_follower, r) for r in active)
@@ -570,6 +592,7 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             mults[r] = mults[r].update(g, h)
         record, since = float("inf"), 0
         mixing.reset()
+        count += 1  # a multiplier update counts as an iteration: the outer loop ends too
         if count >= max_iter:
             return IterationReport(it, "max_iter", count, mults, violation, history)
         try:
@@ -779,7 +802,8 @@ class ILQBackend:
         Returns
         -------
         AffinePolicies or None
-            The model's policies (None when its iteration did not converge).
+            The model's policies (those of its last iterate when its iteration
+            did not converge; None when there is none).
         """
         nl, model = as_nonlinear(game, model, "model")
         if result.K_leader is None or not result.status.ok:
@@ -789,7 +813,7 @@ class ILQBackend:
         problem = self.problem(game, nl, model)
         rep = iterate(problem, nl, x0v, result.x, result.u_leader, result.u_follower, tol=tol,
                       max_iter=max_iter, leader=(result.K_leader, kL), roles=("follower",))
-        return policies_at(rep.last) if rep.outcome == "converged" else None
+        return policies_at(rep.last) if rep.last.approx is not None else None
 
     def solve(self, game: Any, x0: ArrayLike, *, info: str = FEEDBACK, belief: Any = None,
               **options: Any) -> Result:
@@ -814,7 +838,9 @@ class ILQBackend:
         Result
             Feedback policies (``leader_policy``, ``follower_policy``), the
             realized play of the TRUE follower; ``stats.iterations`` the LQ
-            solves, ``stats.extra["measure"]`` the final fixed-point measure.
+            solves, ``stats.extra["measure"]`` the final fixed-point measure,
+            ``stats.extra["anticipated"]`` the play against the belief (the
+            trajectory the leader's policy is the LQ equilibrium around).
         """
         if not self.accepts(game, info):
             raise GameError(f"the ilq backend solves feedback information on LQGame, "
@@ -836,17 +862,36 @@ class ILQBackend:
         start = time.perf_counter()
         problem = self.problem(source, nl, belief)
         T = nl.horizon
+        zeros = np.zeros((T, nl.m_leader)), np.zeros((T, nl.m_follower))
+        # hold the initial state (a consistent rollout can overflow on unstable games);
+        # when that start does not lead to the fixed point, the rollout of zero controls
+        # (the fixed point of an iteration depends on where it starts: each start in turn,
+        # within the one budget of max_iter LQ solves)
+        hold = (np.tile(x0v, (T + 1, 1)), *zeros)
+        starts = [(hold, "costs")]
         if warm is not None and np.all(np.isfinite(warm.x)):
-            x, uL, uF = _replay(nl, x0v, warm)
-        else:  # hold the initial state: a consistent rollout can overflow on unstable games
-            x = np.tile(x0v, (T + 1, 1))
-            uL, uF = np.zeros((T, nl.m_leader)), np.zeros((T, nl.m_follower))
-        report = iterate(problem, nl, x0v, x, uL, uF, tol=tol, max_iter=int(max_iter))
+            starts.insert(0, (_replay(nl, x0v, warm), "costs"))
+        with np.errstate(all="ignore"):
+            rolled = nl.rollout(x0v, *zeros)
+        if np.all(np.isfinite(rolled)) and float(np.max(np.abs(rolled))) < 1e8:
+            starts.append(((rolled, *zeros), "costs"))
+        starts.append((hold, "steps"))
+        spent, tried = 0, []
+        for (x, uL, uF), merit in starts:
+            report = iterate(problem, nl, x0v, x, uL, uF, tol=tol,
+                             max_iter=int(max_iter) - spent, merit=merit)
+            spent += report.iterations
+            tried.append(report.outcome)
+            if report.outcome == "converged" or spent >= max_iter:
+                break
+        report.iterations = spent
         it = report.last
         stats = SolverStats(self.name, method="iterated_lq", raw_status=report.outcome,
                             iterations=report.iterations)
-        stats.extra.update(measure=it.measure, history=report.history,
-                           violation=report.violation)
+        stats.extra.update(measure=it.measure, history=report.history, starts=tried,
+                           violation=report.violation,
+                           anticipated={"x": it.x, "u_leader": it.u_leader,
+                                        "u_follower": it.u_follower})
         strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader,
                             u_follower=it.u_follower,
                             status=STATUS_MAP.get(report.outcome, Status.SOLVER_ERROR))
