@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .convex import ConvexGame, PlayerModel
 from .exceptions import GameError
-from .game import LQGame, QuadraticCost, as_vector, check_int, check_start
+from .game import LQGame, as_vector, check_int, check_start
 
 FloatArray = NDArray[np.float64]
 
@@ -126,15 +126,8 @@ class NonlinearGame:
 
     def check_belief(self, belief: PlayerModel | None, name: str = "belief") -> PlayerModel:
         """Return ``belief`` (default: the true follower) after checking it fits the game."""
-        if belief is None:
-            return self.follower
-        if not isinstance(belief, PlayerModel):
-            hint = ""
-            if isinstance(belief, QuadraticCost):
-                hint = "; wrap it: PlayerModel.from_quadratic(cost, 'follower')"
-            raise GameError(f"{name} must be a PlayerModel, got {type(belief).__name__}{hint}")
-        belief.validate(name, self.n, self.m_follower, "follower")
-        return belief
+        # the same check as a ConvexGame's: it reads only the follower and the sizes
+        return ConvexGame.check_belief(self, belief, name)  # type: ignore[arg-type]
 
     def check_x0(self, x0: ArrayLike) -> FloatArray:
         """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
