@@ -461,7 +461,13 @@ class QuadraticCost:
             :math:`J_{0:T}`, the :math:`x_0` stage term included; equals
             ``segment(x, u)``.
         """
-        return self.segment(x, u)
+        xa = np.asarray(x, dtype=float)
+        ua = np.asarray(u, dtype=float)
+        if ua.ndim != 2:
+            ua = ua.reshape(xa.shape[0] - 1, -1)
+        xs, xT = xa[:-1], xa[-1]
+        return float(np.vdot(xs @ self.Q, xs) + np.vdot(ua @ self.R, ua)
+                     + xT @ self.Q_terminal @ xT)
 
 
 @dataclass(frozen=True, eq=False)
@@ -648,6 +654,8 @@ class LQGame:
         GameError
             If the bounds are out of range.
         """
+        if start == 0 and stop is None:
+            return self.leader.total(x, u_leader)
         return self.leader.segment(x, u_leader, start, stop)
 
     def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
@@ -680,6 +688,8 @@ class LQGame:
         GameError
             If the bounds are out of range.
         """
+        if start == 0 and stop is None:
+            return self.follower.total(x, u_follower)
         return self.follower.segment(x, u_follower, start, stop)
 
     def check_belief(self, belief: QuadraticCost | None, name: str = "belief") -> QuadraticCost:

@@ -53,8 +53,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from . import lqcore
 from .exceptions import GameError, InaccurateSolutionWarning
 from .game import LQGame, QuadraticCost
+from .lqcore import closed_loop
 from .result import Result, SolverStats, Status
 
 FloatArray = NDArray[np.float64]
@@ -96,23 +98,15 @@ def relative(error: Any, *terms: Any) -> float:
         The relative residual; ``inf`` if anything is non-finite, 0 for an
         empty ``error``.
     """
-    err = np.asarray(error, dtype=float)
+    err = error if isinstance(error, np.ndarray) else np.asarray(error, dtype=float)
     if err.size == 0:
         return 0.0
-    worst = _max_abs(err)
-    scale = 0.0
-    for term in terms:
-        a = np.asarray(term)
-        if a.size:
-            scale = max(scale, _max_abs(a))
+    worst = float(np.abs(err).max())
+    scale = max([float(np.abs(a).max()) for a in map(np.asarray, terms) if a.size],
+                default=0.0)
     if not (math.isfinite(worst) and math.isfinite(scale)):
         return float("inf")
     return worst / max(scale, _TINY)
-
-
-def _max_abs(a: FloatArray) -> float:
-    r""":math:`\max |a|` (NaN-propagating), by two reductions: cheap on small arrays."""
-    return max(float(a.max()), -float(a.min()))
 
 
 def check_tol(tol: Any) -> float:
@@ -144,6 +138,9 @@ class Strategy:
     K_follower, V_follower : ndarray or None
         Feedback: the believed follower's gains (T, m_F, n) and value matrices
         (T+1, n, n).
+    closed_loop : tuple of ndarray or None
+        Feedback: :func:`~stackopt.lqcore.closed_loop` of ``K_leader`` and
+        ``K_follower``, when the backend has it.
     leader_residuals : dict of str to float
         The leader's optimality conditions against its belief, each scaled by
         :func:`relative`.
@@ -163,6 +160,7 @@ class Strategy:
     costate: FloatArray | None = None
     K_follower: FloatArray | None = None
     V_follower: FloatArray | None = None
+    closed_loop: tuple[FloatArray, FloatArray] | None = None
     leader_residuals: dict[str, float] = field(default_factory=dict)
     status: Status = Status.OPTIMAL
 
@@ -206,19 +204,13 @@ def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: Qu
     rhs[:-1] += Ap
     rhs[-1] = cost.Q_terminal @ x[-1]
     return {"follower_stationarity": relative(Ru + Bp, Ru, Bp),
-            "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs, Ap)}
-
-
-def _closed_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                 K_leader: FloatArray, K_follower: FloatArray) -> tuple[FloatArray, FloatArray]:
-    r""":math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)` and :math:`U_t = K^F_t (A - B^L K^L_t)`."""
-    Acl = A - np.matmul(B_leader, K_leader)
-    U = np.matmul(K_follower, Acl)
-    return Acl - np.matmul(B_follower, U), U
+            "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs)}
 
 
 def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: FloatArray,
-                                K_follower: FloatArray, V: FloatArray) -> dict[str, float]:
+                                K_follower: FloatArray, V: FloatArray,
+                                maps: tuple[FloatArray, FloatArray] | None = None
+                                ) -> dict[str, float]:
     r"""The FB follower's optimality (its dynamic-programming equations) under given gains.
 
     .. math::
@@ -239,6 +231,8 @@ def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: Flo
         The follower cost checked.
     K_leader, K_follower : ndarray, shapes (T, m_L, n) and (T, m_F, n)
     V : ndarray, shape (T+1, n, n)
+    maps : tuple of ndarray, optional
+        :func:`~stackopt.lqcore.closed_loop` of the gains, when the caller has it.
 
     Returns
     -------
@@ -249,7 +243,8 @@ def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: Flo
     BtV = np.matmul(BF.T, V[1:])
     M = cost.R + np.matmul(BtV, BF)
     MK = np.matmul(M, K_follower)
-    P, U = _closed_loop(game.A, game.B_leader, BF, K_leader, K_follower)
+    P, U = maps if maps is not None else closed_loop(game.A, game.B_leader, BF, K_leader,
+                                                       K_follower)
     return {"follower_stationarity": relative(MK - BtV, MK, BtV),
             "follower_value": _value_residual(V, cost, P, U)}
 
@@ -270,7 +265,9 @@ def _value_residual(V: FloatArray, cost: QuadraticCost, P: FloatArray,
 
 
 def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: FloatArray,
-                              V: FloatArray) -> dict[str, float]:
+                              V: FloatArray,
+                              maps: tuple[FloatArray, FloatArray] | None = None
+                              ) -> dict[str, float]:
     r"""The FSE leader's conditions against the believed follower's gains.
 
     .. math::
@@ -287,6 +284,8 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
         The BELIEVED follower's gains (the ones the leader optimized against).
     V : ndarray, shape (T+1, n, n)
         The leader's value matrices.
+    maps : tuple of ndarray, optional
+        :func:`~stackopt.lqcore.closed_loop` of the gains, when the caller has it.
 
     Returns
     -------
@@ -298,7 +297,7 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     W = np.matmul(np.swapaxes(np.matmul(E, BL), 1, 2), np.matmul(V[1:], E))
     lhs = np.matmul(np.matmul(W, BL) + L.R, K_leader)
     WA = np.matmul(W, A)
-    P, _ = _closed_loop(A, BL, BF, K_leader, K_follower)
+    P, _ = maps if maps is not None else closed_loop(A, BL, BF, K_leader, K_follower)
     return {"leader_stationarity": relative(lhs - WA, lhs, WA),
             "leader_value": _value_residual(V, L, P, K_leader)}
 
@@ -307,8 +306,8 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
                       x: FloatArray, u_leader: FloatArray, u_follower: FloatArray) -> float:
     r"""Relative residual of :math:`x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t`.
 
-    Its terms are :math:`x_{t+1}`, :math:`A_t x_t` and the drive
-    :math:`B^L_t u^L_t + B^F_t u^F_t`.
+    Its terms are the two sides, :math:`x_{t+1}` and
+    :math:`A_t x_t + B^L_t u^L_t + B^F_t u^F_t`.
 
     Parameters
     ----------
@@ -328,9 +327,9 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
     Ax = times(A, x[:-1])
     drive = times(B_leader, u_leader)
     drive += times(B_follower, u_follower)
-    err = x[1:] - Ax
-    err -= drive
-    return relative(err, x[1:], Ax, drive)
+    rhs = Ax
+    rhs += drive
+    return relative(x[1:] - rhs, x[1:], rhs)
 
 
 # --------------------------------------------------------------------------
@@ -501,8 +500,6 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
     -------
     Result
     """
-    from . import lqcore
-
     A, BL, BF, truth = game.A, game.B_leader, game.B_follower, game.follower
     residuals = dict(strategy.leader_residuals)
     with np.errstate(all="ignore"):
@@ -525,14 +522,16 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
         assert KL is not None
         KF, V = strategy.K_follower, strategy.V_follower
         checked = {}
+        maps = strategy.closed_loop
         if belief_is_truth and KF is not None and V is not None:
-            checked = follower_feedback_residuals(game, truth, KL, KF, V)
+            checked = follower_feedback_residuals(game, truth, KL, KF, V, maps)
         if not checked or not max(checked.values()) <= tol:
             KF, V = lqcore.follower_feedback(game, KL)
-            checked = follower_feedback_residuals(game, truth, KL, KF, V)
+            maps = closed_loop(A, BL, BF, KL, KF)
+            checked = follower_feedback_residuals(game, truth, KL, KF, V, maps)
         assert KF is not None
         residuals.update(checked)
-        x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF)
+        x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF, maps)
         residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
     return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
                   K_follower=KF, policy_dynamics=(A, BL))
@@ -548,15 +547,18 @@ Responder = Callable[[FloatArray, FloatArray, "FloatArray | None"],
                      tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]]
 
 
-def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0) -> float:
+def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0, *,
+              u_leader: FloatArray | None = None, u_follower: FloatArray | None = None) -> float:
     r"""A player's constraint violation relative to :math:`\max(1, |x|, |u|)`.
 
     Constraints are in the user's units, so their violation is measured
     against the size of the play with a floor of 1 (an absolute violation for
-    plays of size below 1).
+    plays of size below 1).  ``u_leader`` and ``u_follower`` (the whole play)
+    are needed by a model with joint constraints.
     """
     scale = max(1.0, float(np.max(np.abs(x))), float(np.max(np.abs(u_own), initial=0.0)))
-    return float(model.violation(x, u_own, time_offset)) / scale
+    return float(model.violation(x, u_own, time_offset, u_leader=u_leader,
+                                 u_follower=u_follower)) / scale
 
 
 def lq_reducible(game: Any, belief: Any) -> bool:
@@ -583,7 +585,7 @@ def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatAr
     """
     rng = np.random.default_rng(0)
     m = game.m_follower
-    lo, hi = game.follower.lower(m), game.follower.upper(m)
+    lo, hi = game.follower.bounds_over(m, game.horizon, game.time_offset)
     J = float(game.follower_cost(x, u_leader, u_follower))
     best = J
     base = max(1.0, float(np.max(np.abs(u_follower))))
@@ -644,9 +646,6 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
     -------
     Result
     """
-    from . import lqcore
-    from .game import LQGame
-
     uL = strategy.u_leader
     assert uL is not None
     truth = game.follower
@@ -694,21 +693,24 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
                 Ja = float(game.follower_cost(xa, uL, ua))
                 Jr = float(game.follower_cost(x, uL, uF))
                 gap = (Ja - Jr) / max(1.0, abs(Jr))
-                if violation(truth, xa, ua, game.time_offset) <= tol and gap <= tol:
+                if violation(truth, xa, ua, game.time_offset, u_leader=uL,
+                             u_follower=ua) <= tol and gap <= tol:
                     if relative(ua - uF, ua, uF) > np.sqrt(tol):
                         unique = False
                     x, uF = xa, ua
                     residuals["follower_optimality_gap"] = max(gap, 0.0)
         xa = strategy.x if strategy.x is not None else x
-        residuals["leader_feasibility"] = violation(game.leader, xa, uL, game.time_offset)
-        if xa is not x:
-            # The plan can hold on the anticipated states and fail on the real ones when
+        ua = strategy.u_follower if strategy.u_follower is not None else uF
+        residuals["leader_feasibility"] = violation(game.leader, xa, uL, game.time_offset,
+                                                    u_leader=uL, u_follower=ua)
+        if xa is not x or ua is not uF:
+            # The plan can hold on the anticipated play and fail on the real one when
             # the belief is wrong: a real outcome of the game, not a failed solve.
-            residuals["leader_realized_feasibility"] = violation(game.leader, x, uL,
-                                                                 game.time_offset)
+            residuals["leader_realized_feasibility"] = violation(
+                game.leader, x, uL, game.time_offset, u_leader=uL, u_follower=uF)
         residuals["follower_feasibility"] = max(
             residuals.get("follower_feasibility", 0.0),
-            violation(truth, x, uF, game.time_offset))
+            violation(truth, x, uF, game.time_offset, u_leader=uL, u_follower=uF))
         residuals["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower,
                                                   x, uL, uF)
     return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, follower_unique=unique)

@@ -377,3 +377,65 @@ def test_policies_need_a_feedback_result_and_a_valid_stage() -> None:
         fb.follower_policy(0, [1.0], [0.0])
     tail = fb.tail(3)
     np.testing.assert_array_equal(tail.leader_policy(0, x0), fb.leader_policy(3, x0))
+
+
+@pytest.mark.casadi
+@pytest.mark.qp
+@pytest.mark.parametrize("scale", [(1e120, 1.0), (1.0, 1e140), (1e149, 1e149), (1e60, 1e60),
+                                   (1e-200, 1.0), (1.0, 1e-150)])
+def test_extreme_but_valid_data_gives_a_status_never_a_traceback(scale: tuple) -> None:
+    a, b = scale
+    game = so.LQGame(A=[[a, 0.0], [0.0, 1.0]], B_leader=[b, 1.0], B_follower=[0.0, 1.0],
+                     leader=so.QuadraticCost(np.eye(2), 1.0),
+                     follower=so.QuadraticCost(np.eye(2), 1.0), horizon=10)
+    for backend, info in (("lq", "open_loop"), ("lq", "feedback"), ("casadi", "open_loop"),
+                          ("qp", "open_loop")):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = so.solve(game, [1.0, 1.0], backend=backend, info=info)
+        assert isinstance(res.status, Status)
+        if res.status.ok:
+            assert np.isfinite(res.leader_cost)
+            assert res.leader_cost == pytest.approx(
+                game.leader_cost(res.x, res.u_leader, res.u_follower), rel=1e-12)
+        else:
+            assert np.isnan(res.leader_cost)
+
+
+@pytest.mark.casadi
+def test_a_converged_point_ipopt_stopped_at_is_kept_when_its_checks_hold(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """IPOPT's "search direction too small" at a solved point: graded on the residuals."""
+    from stackopt.backends import get_backend
+    from stackopt.backends.casadi_kkt import STATUS_MAP
+    from stackopt.convex import as_convex
+
+    for code in ("Search_Direction_Becomes_Too_Small", "Solved_To_Acceptable_Level",
+                 "Restoration_Failed", "Error_In_Step_Computation", "Invalid_Number_Detected",
+                 "Not_Enough_Degrees_Of_Freedom", "Infeasible_Problem_Detected"):
+        assert code in STATUS_MAP
+    game, _, x0 = random_game(11, 2, 1, 1, 8, 1.3)
+    free = so.solve(game, x0)
+    bound = 0.5 * float(np.max(np.abs(free.u_follower)))
+    limited = game.to_convex(follower=dict(u_lower=[-bound], u_upper=[bound]))
+    backend = get_backend("casadi")
+    reference = backend.solve(limited, x0)
+    assert reference.status is Status.OPTIMAL
+    prob, _ = backend.leader_problem(*as_convex(limited))
+
+    class TooSmall:
+        def __init__(self, real: Any) -> None:
+            self.real = real
+
+        def __call__(self, **kwargs: Any) -> Any:
+            return self.real(**kwargs)
+
+        def stats(self) -> dict[str, Any]:
+            return dict(self.real.stats(), return_status="Search_Direction_Becomes_Too_Small")
+
+    monkeypatch.setattr(prob, "solver", TooSmall(prob.solver))
+    monkeypatch.setattr(prob, "warm_solver", TooSmall(prob.warm_solver))
+    res = backend.solve(limited, x0)
+    assert res.status is Status.OPTIMAL  # the point passes every check: kept, not thrown away
+    assert "Search_Direction_Becomes_Too_Small" in res.stats.raw_status
+    assert res.leader_cost == pytest.approx(reference.leader_cost, rel=1e-12)

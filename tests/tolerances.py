@@ -52,7 +52,7 @@ MONTECARLO = {
     "theory_rel": 1e-9,         # optimality inequalities (true belief lowest where theory says so)
 }
 
-#: Exact derivatives of convex-game belief updates (stackopt.sensitivity).
+#: Exact derivatives of convex-game belief updates (stackopt.backends.casadi_sensitivity).
 SENSITIVITY = {
     "fd_step": 1e-5,             # central-difference step of the reference gradient
     "exact_vs_fd": 1e-5,         # the brief's agreement (relative to max(1, |fd|_inf))
@@ -69,6 +69,27 @@ PIPELINE = {
     "appendix_exact_abs": 5e-4,    # the appendix costs at their exact digits
     "appendix_state_abs": 5e-5,    # x_3 of App. B
     "fse_perturbation_rel": 1e-10,  # a perturbed FSE leader gain may not be cheaper than this
+}
+
+#: The LQ core (stackopt.lqcore) against itself and against stackopt.lqreference.
+LQCORE = {
+    "same_operations": 1e-14,     # time-varying / batched calls doing the very same operations
+    "batched_vs_single": 1e-9,    # stacks (Woodbury OLSE step) vs single games (gesv step)
+    "core_vs_reference": 1e-9,    # recursions vs the sparse TPBVP / KKT solves
+    "fb_vs_reference": 1e-8,      # FB recursions vs rollout values and least squares
+}
+
+#: Static bilevel problems (stackopt.Bilevel) against published best-known values.
+BILEVEL = {
+    "best_rel": 1e-3,            # the "reaches the best-known value" (relative, floor 1)
+    "reach_fraction": 0.9,       # of the published set, with starts=8
+    "feasibility_abs": 1e-6,     # constraints at the returned point, relative to max(1, |v|)
+    "follower_gap_rel": 1e-6,    # f(x, y) above the independent follower optimum
+    "value_abs": 1e-6,           # a hand-derived optimum (IPOPT at 1e-12, Scholtes to 1e-8)
+    "not_worse_abs": 1e-9,       # multistart keeps a start no worse than the first
+    "qp_vs_casadi_rel": 1e-7,    # leader cost of the two backends (affine response, KKT)
+    "plan_abs": 1e-6,            # x or u_leader of the two backends, or on an active bound
+    "ipopt": 1e-12,              # the independent follower solve's IPOPT tolerance
 }
 
 #: Iterated-LQ feedback backend (ilq): exact on LQ data, fixed points on general games.
