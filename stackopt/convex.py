@@ -48,7 +48,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -699,8 +699,62 @@ def _dynamics_matrix(value: ArrayLike, name: str, rows: int | None, horizon: int
     return _frozen(check_magnitude(arr, name))
 
 
+class GameMethods:
+    """What every game made of :class:`PlayerModel` players shares (ConvexGame, NonlinearGame).
+
+    Needs the attributes ``leader``, ``follower``, ``n``, ``m_follower`` and
+    ``time_offset`` of a frozen dataclass.
+    """
+
+    leader: PlayerModel
+    follower: PlayerModel
+    time_offset: int
+
+    if TYPE_CHECKING:  # fields or properties of the games
+        @property
+        def n(self) -> int: ...
+
+        @property
+        def m_follower(self) -> int: ...
+
+    def with_follower(self, follower: PlayerModel) -> Any:
+        """The same game with another follower model (e.g. a belief taken as truth)."""
+        return replace(self, follower=follower)  # type: ignore[type-var]
+
+    def with_leader(self, leader: PlayerModel) -> Any:
+        """The same game with another leader model."""
+        return replace(self, leader=leader)  # type: ignore[type-var]
+
+    def check_belief(self, belief: PlayerModel | None, name: str = "belief") -> PlayerModel:
+        """Return ``belief`` (default: the true follower) after checking it fits the game."""
+        if belief is None:
+            return self.follower
+        if not isinstance(belief, PlayerModel):
+            hint = ""
+            if isinstance(belief, QuadraticCost):
+                hint = ("; wrap it: game.follower.with_quadratic(cost) keeps the follower's "
+                        "constraints, PlayerModel.from_quadratic(cost, 'follower') drops them")
+            raise GameError(f"{name} must be a PlayerModel, got {type(belief).__name__}{hint}")
+        belief.validate(name, self.n, self.m_follower, "follower")
+        return belief
+
+    def check_x0(self, x0: ArrayLike) -> FloatArray:
+        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
+        return as_vector(x0, "x0", self.n)
+
+    def leader_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
+                    start: int = 0, stop: int | None = None) -> float:
+        """Leader segment cost :math:`J^L_{start:stop}` (terminal term iff ``stop == T``)."""
+        return self.leader.segment(x, u_leader, u_follower, start, stop, self.time_offset)
+
+    def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
+                      start: int = 0, stop: int | None = None) -> float:
+        """TRUE follower segment cost :math:`J^F_{start:stop}`."""
+        return self.follower.segment(x, u_leader, u_follower, start, stop, self.time_offset)
+
+
 @dataclass(frozen=True, eq=False)
-class ConvexGame:
+class ConvexGame(GameMethods):
     r"""A two-player open-loop Stackelberg game with linear dynamics and convex players.
 
     .. math::
@@ -810,31 +864,6 @@ class ConvexGame:
         return ConvexGame(tail(self.A), tail(self.B_leader), tail(self.B_follower), self.leader,
                           self.follower, self.horizon - start, self.time_offset + start)
 
-    def with_follower(self, follower: PlayerModel) -> ConvexGame:
-        """The same game with another follower model (e.g. a belief taken as truth)."""
-        return replace(self, follower=follower)
-
-    def with_leader(self, leader: PlayerModel) -> ConvexGame:
-        """The same game with another leader model."""
-        return replace(self, leader=leader)
-
-    def check_belief(self, belief: PlayerModel | None, name: str = "belief") -> PlayerModel:
-        """Return ``belief`` (default: the true follower) after checking it fits the game."""
-        if belief is None:
-            return self.follower
-        if not isinstance(belief, PlayerModel):
-            hint = ""
-            if isinstance(belief, QuadraticCost):
-                hint = ("; wrap it: game.follower.with_quadratic(cost) keeps the follower's "
-                        "constraints, PlayerModel.from_quadratic(cost, 'follower') drops them")
-            raise GameError(f"{name} must be a PlayerModel, got {type(belief).__name__}{hint}")
-        belief.validate(name, self.n, self.m_follower, "follower")
-        return belief
-
-    def check_x0(self, x0: ArrayLike) -> FloatArray:
-        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
-        return as_vector(x0, "x0", self.n)
-
     # -- numeric costs and trajectories ------------------------------------------
 
     def rollout(self, x0: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike) -> FloatArray:
@@ -859,15 +888,6 @@ class ConvexGame:
             worst = max(worst, float(np.max(np.abs(r))))
         return worst
 
-    def leader_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
-                    start: int = 0, stop: int | None = None) -> float:
-        """Leader segment cost :math:`J^L_{start:stop}` (terminal term iff ``stop == T``)."""
-        return self.leader.segment(x, u_leader, u_follower, start, stop, self.time_offset)
-
-    def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
-                      start: int = 0, stop: int | None = None) -> float:
-        """TRUE follower segment cost :math:`J^F_{start:stop}`."""
-        return self.follower.segment(x, u_leader, u_follower, start, stop, self.time_offset)
 
     # -- conversions -----------------------------------------------------------------
 

@@ -20,15 +20,15 @@ evaluated (at construction, once, to check the shape they return).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .convex import ConvexGame, PlayerModel
+from .convex import ConvexGame, GameMethods, PlayerModel
 from .exceptions import GameError
-from .game import LQGame, as_vector, check_int, check_start
+from .game import LQGame, check_int, check_start
 
 FloatArray = NDArray[np.float64]
 
@@ -37,7 +37,7 @@ Dynamics = Callable[[Any, Any, Any, int], Any]
 
 
 @dataclass(frozen=True, eq=False)
-class NonlinearGame:
+class NonlinearGame(GameMethods):
     r"""A two-player Stackelberg game with nonlinear dynamics (module docstring).
 
     Parameters
@@ -116,23 +116,6 @@ class NonlinearGame:
                              self.follower, self.horizon - start, self.time_offset + start,
                              linear)
 
-    def with_follower(self, follower: PlayerModel) -> NonlinearGame:
-        """The same game with another follower model (e.g. a belief taken as truth)."""
-        return replace(self, follower=follower)
-
-    def with_leader(self, leader: PlayerModel) -> NonlinearGame:
-        """The same game with another leader model."""
-        return replace(self, leader=leader)
-
-    def check_belief(self, belief: PlayerModel | None, name: str = "belief") -> PlayerModel:
-        """Return ``belief`` (default: the true follower) after checking it fits the game."""
-        # the same check as a ConvexGame's: it reads only the follower and the sizes
-        return ConvexGame.check_belief(self, belief, name)  # type: ignore[arg-type]
-
-    def check_x0(self, x0: ArrayLike) -> FloatArray:
-        """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
-        return as_vector(x0, "x0", self.n)
-
     # -- numeric dynamics and costs ------------------------------------------------
 
     def step(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
@@ -167,16 +150,6 @@ class NonlinearGame:
         r""":math:`x_{t+1} - f_t(x_t, u^L_t, u^F_t)` for every stage, shape (T, n)."""
         return np.array([x[t + 1] - self.step(x[t], u_leader[t], u_follower[t], t)
                          for t in range(self.horizon)])
-
-    def leader_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
-                    start: int = 0, stop: int | None = None) -> float:
-        """Leader segment cost :math:`J^L_{start:stop}` (terminal term iff ``stop == T``)."""
-        return self.leader.segment(x, u_leader, u_follower, start, stop, self.time_offset)
-
-    def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
-                      start: int = 0, stop: int | None = None) -> float:
-        """TRUE follower segment cost :math:`J^F_{start:stop}`."""
-        return self.follower.segment(x, u_leader, u_follower, start, stop, self.time_offset)
 
     # -- conversions -------------------------------------------------------------------
 
