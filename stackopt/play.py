@@ -82,6 +82,9 @@ FEASIBILITY = ("leader_feasibility", "follower_feasibility")
 OUTCOMES = ("leader_realized_feasibility",)
 
 
+_MAX = np.maximum.reduce
+
+
 def relative(error: Any, *terms: Any) -> float:
     r"""The shared residual scaling: :math:`\max|e| / \max(\max_j \max|a^{(j)}|, \mathrm{tiny})`.
 
@@ -101,10 +104,18 @@ def relative(error: Any, *terms: Any) -> float:
     err = error if isinstance(error, np.ndarray) else np.asarray(error, dtype=float)
     if err.size == 0:
         return 0.0
-    worst = float(np.abs(err).max())
-    scale = max([float(np.abs(a).max()) for a in map(np.asarray, terms) if a.size],
-                default=0.0)
-    if not (math.isfinite(worst) and math.isfinite(scale)):
+    # The reductions are called directly: on the small arrays of a single game
+    # the wrappers of ndarray.max cost more than the arithmetic.
+    worst = float(_MAX(np.abs(err), axis=None))
+    scale = 0.0
+    for term in terms:
+        a = term if isinstance(term, np.ndarray) else np.asarray(term, dtype=float)
+        if a.size:
+            size = float(_MAX(np.abs(a), axis=None))
+            if not math.isfinite(size):
+                return float("inf")
+            scale = max(scale, size)
+    if not math.isfinite(worst):
         return float("inf")
     return worst / max(scale, _TINY)
 
