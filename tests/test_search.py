@@ -294,18 +294,22 @@ def test_failed_candidate_falls_back_to_next_certified_pair() -> None:
     s = _search()
     calls: list[tuple[so.QuadraticCost, so.QuadraticCost]] = []
 
+    def same(a: tuple[so.QuadraticCost, ...], b: tuple[so.QuadraticCost, ...]) -> bool:
+        return all(np.array_equal(x.Q, y.Q) and np.array_equal(x.R, y.R) for x, y in zip(a, b))
+
     def first_call_corrupted(b1: so.QuadraticCost, b2: so.QuadraticCost) -> float:
+        # The first pair checked is corrupted whenever it comes back (several starts can
+        # converge to the same pair), so the fallback has to reach a different one.
         calls.append((b1, b2))
         cost = s.simulated_cost(p.game, p.x0, "open_loop", b1, b2, 3)
-        return cost * (1 + 1e-3) if len(calls) == 1 else cost
+        return cost * (1 + 1e-3) if same(calls[0], (b1, b2)) else cost
 
-    with pytest.warns(RuntimeWarning, match="certificate failed for 1 candidate"):
-        res = s.search(p.game, p.x0, "open_loop", 3, n_starts=2, bounds=False,
+    with pytest.warns(RuntimeWarning, match="certificate failed for"):
+        res = s.search(p.game, p.x0, "open_loop", 3, n_starts=4, bounds=False,
                        second_path=first_call_corrupted)
     rejected = calls[0]
     assert res.certificate.passed and res.status == so.Status.OPTIMAL
-    assert not (np.array_equal(res.b1.Q, rejected[0].Q) and np.array_equal(res.b2.Q,
-                                                                            rejected[1].Q))
+    assert not same((res.b1, res.b2), rejected)
     # The reported pair is certified, costs what it says, and is the cheapest evaluation
     # once the rejected one is left out.
     sim = so.simulate_belief_update(p.game, p.x0, "open_loop", res.b1, res.b2, 3)
