@@ -31,7 +31,7 @@ Initial states (:func:`random_x0`): positions and goals uniform on
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,6 +39,9 @@ from numpy.typing import NDArray
 from stackopt import NonlinearGame, PlayerModel, QuadraticCost
 
 from . import Problem
+
+if TYPE_CHECKING:  # imported lazily: the game definition does not need the study kernel
+    from stackopt.study import GeneralStudyProblem
 
 FloatArray = NDArray[np.float64]
 
@@ -127,6 +130,42 @@ def random_x0(rng: np.random.Generator) -> FloatArray:
         x0[v] = rng.uniform(0, 1)
         x0[g] = rng.uniform(-5, 5, 2)
     return x0
+
+
+#: The study's defaults (``stackopt reproduce --problem collision_unicycle``): each cell is
+#: a simulation with T / tau iterated-LQ solves (about 4 runs in 3 minutes on 2 cores, see
+#: benchmarks/bench_study.py), so a shorter horizon and fewer runs than the LQ study.
+STUDY_RUNS = 4
+STUDY_HORIZON = 10
+STUDY_TAUS = (1, 2, 5, 10)
+
+
+def study_game(truth: str, horizon: int) -> NonlinearGame:
+    """The study's game of the TRUE follower ``truth`` (:func:`game`, positional)."""
+    return game(truth, horizon)
+
+
+def study_problem() -> GeneralStudyProblem:
+    """The Sec. V study on the unicycle game (:mod:`stackopt.study`).
+
+    Returns
+    -------
+    GeneralStudyProblem
+        The three intentions as beliefs, initial states from :func:`random_x0`,
+        :data:`STUDY_RUNS` runs at T = :data:`STUDY_HORIZON` by default.
+    """
+    from stackopt.study import GeneralStudyProblem
+
+    return GeneralStudyProblem(
+        name="collision_unicycle", game=study_game, models=follower_models(),
+        sample=random_x0, default_runs=STUDY_RUNS, default_horizon=STUDY_HORIZON,
+        default_taus=STUDY_TAUS,
+        description="Sec. V collision avoidance with unicycle agents (nonlinear dynamics)",
+        info={"state": ["px_L", "py_L", "theta_L", "v_L", "px_F", "py_F", "theta_F", "v_F",
+                        "gx_L", "gy_L", "gx_F", "gy_F"],
+              "inputs": "u = [turn rate, acceleration] per agent", "dt": DT,
+              "c_leader": C_LEADER, "c_follower": C_FOLLOWER, "speed_weight": SPEED_WEIGHT,
+              "terminal_factor": TERMINAL_FACTOR})
 
 
 def problem(truth: str = "A") -> Problem:

@@ -20,6 +20,8 @@ Dynamic Stackelberg games with follower-intention (belief) updates.
 
   stackopt appendix                        the paper's App. B and C, re-computed
   stackopt reproduce --out results         the Monte Carlo study of Sec. V
+  stackopt reproduce --problem collision_unicycle --out res
+                                           the same study on a nonlinear game
   stackopt search appendix_b --info open_loop --tau 3
                                            beliefs (b1, b2) that beat the true BR
 
@@ -93,10 +95,24 @@ def build_parser() -> argparse.ArgumentParser:
         sub, "reproduce", "reproduce the paper's Monte Carlo study (Sec. V)",
         "Writes runs.csv, problem.json, summary.json, the figures fig2-fig6 (PNG) and "
         "report.md into --out. An interrupted run resumes from the chunks already there; "
-        "a folder that holds another configuration is refused, never overwritten.")
+        "a folder that holds another configuration is refused, never overwritten. "
+        "--problem collision_unicycle runs the same study on the nonlinear unicycle game "
+        "(each cell a simulation, feedback information through the ilq backend, and open "
+        "loop when an installed backend solves it): its defaults, 4 runs at T = 10 with "
+        "taus 1 2 5 10, take a few minutes on 2 cores; larger runs belong on "
+        "--executor processes or dask.")
     rep.add_argument("--out", required=True, metavar="DIR",
                      help="output folder, created if missing (required)")
-    rep.add_argument("--runs", type=int, default=1000, help="Monte Carlo runs (default: 1000)")
+    rep.add_argument("--problem", default=None, metavar="NAME",
+                     help="a problem of stackopt.problems with a study: collision_avoidance "
+                          "(the paper's LQ game) or collision_unicycle (default: "
+                          "collision_avoidance)")
+    rep.add_argument("--runs", type=int, default=None,
+                     help="Monte Carlo runs (default: the problem's, 1000 for "
+                          "collision_avoidance, 4 for collision_unicycle)")
+    rep.add_argument("--horizon", type=int, default=None, metavar="T",
+                     help="horizon T (default: the problem's, 20 for collision_avoidance, "
+                          "10 for collision_unicycle)")
     rep.add_argument("--seed", type=int, default=0,
                      help="random seed; run r draws from default_rng([seed, r]) (default: 0)")
     rep.add_argument("--executor", default="serial", metavar="{serial,processes,dask}",
@@ -110,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="runs per chunk (default: about 10 chunks, at most 100 runs; "
                           "a resumed folder keeps its own)")
     rep.add_argument("--taus", type=int, nargs="+", default=None, metavar="TAU",
-                     help="re-planning periods, each in 1..T (default: 1 2 5 10 20)")
+                     help="re-planning periods, each in 1..T (default: the problem's, "
+                          "1 2 5 10 20 at T = 20; for another T those below T and T)")
     _add_progress_option(rep)
 
     srch = _subcommand(

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numbers
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -65,6 +65,10 @@ TAUS = (1, 2, 5, 10, 20)
 INFOS = ("open_loop", "feedback")
 STATE_DIM = 8
 _BLOCK = 200  # runs per internal block of the fast kernel
+#: Modules whose source determines the LQ study's numbers, besides the problem's own
+#: module (the module of ``StudyProblem.dynamics``): the kernel, the estimator, the LQ
+#: closed form.
+CODE_MODULES = ("stackopt.montecarlo", "stackopt.estimation", "stackopt.lqcore")
 
 
 def _check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
@@ -199,10 +203,55 @@ class StudyProblem:
     leader_blocks: Mapping[str, FloatArray] = field(default_factory=dict)
     model_blocks: Mapping[str, Mapping[str, FloatArray]] = field(default_factory=dict)
 
+    #: Both information structures (the closed form solves either).
+    infos: ClassVar[tuple[str, ...]] = INFOS
+    #: The run's scalar random parameter, a column of runs.csv.
+    parameter: ClassVar[str | None] = "sigma"
+    #: The paper's run count, horizon and re-planning periods (Sec. V-A).
+    default_runs: ClassVar[int] = 1000
+    default_horizon: ClassVar[int] = 20
+    default_taus: ClassVar[tuple[int, ...]] = TAUS
+
     def __post_init__(self) -> None:
         if tuple(self.models) != TRUTHS:
             raise GameError(f"models must be keyed by {', '.join(TRUTHS)} in that order, got "
                             f"{', '.join(map(str, self.models))}")
+
+    def config(self, runs: int | None = None, seed: int = 0, horizon: int | None = None,
+               taus: Sequence[int] | None = None) -> StudyConfig:
+        """The study settings, the paper's where an argument is None.
+
+        Parameters
+        ----------
+        runs, seed, horizon, taus
+            As for :class:`StudyConfig`.  Without ``taus``: the paper's periods
+            for T = 20, and for another horizon T those of them below T and T.
+
+        Returns
+        -------
+        StudyConfig
+        """
+        T = self.default_horizon if horizon is None else horizon
+        if taus is None:
+            taus = self.default_taus if T == self.default_horizon else \
+                sorted({t for t in self.default_taus if t < T} | {T})
+        return StudyConfig(runs=self.default_runs if runs is None else runs, seed=seed,
+                           horizon=T, taus=tuple(taus))
+
+    def kernel(self) -> Callable[[StudyConfig, Sequence[int], Any], ChunkResult]:
+        """The chunk kernel: :func:`compute_chunk`, looked up when called (it can be patched)."""
+        return compute_chunk
+
+    def code_modules(self) -> list[str]:
+        """The modules whose source determines the numbers (the sweep's code fingerprint).
+
+        The kernel, the estimator, the LQ closed form and the module of ``dynamics``.
+        """
+        return [*CODE_MODULES, self.dynamics.__module__]
+
+    def describe(self, config: StudyConfig) -> dict[str, Any]:
+        """problem.json: :func:`problem_description`."""
+        return problem_description(config, self)
 
     def game(self, sigma: float, truth: str, horizon: int) -> LQGame:
         """The game of one run.

@@ -1,13 +1,14 @@
 """The Monte Carlo sweep of Sec. V: chunked, resumable, on serial / processes / dask executors.
 
 A sweep of ``N`` runs is cut into chunks ``[0, c), [c, 2c), ...`` whose
-boundaries depend only on ``(N, c)``. Each chunk is computed by the kernel
-:func:`stackopt.montecarlo.compute_chunk` (per-run independent: a run's numbers do
-not depend on which runs share its chunk) and written to ``DIR/chunks/`` as soon
+boundaries depend only on ``(N, c)``. Each chunk is computed by the problem's
+kernel (:func:`stackopt.montecarlo.compute_chunk` for the LQ study; per-run
+independent: a run's numbers do not depend on which runs share its chunk) and
+written to ``DIR/chunks/`` as soon
 as it completes, atomically (temporary file, fsync, rename). ``DIR/manifest.json``
 holds the configuration fingerprint (:meth:`StudyConfig.to_dict`), a digest of
-the problem definition (:func:`~stackopt.montecarlo.problem_description`: the
-dynamics, every cost matrix, the estimator settings), the code version that
+the problem definition (its ``describe(config)``, problem.json: the
+dynamics, every cost matrix, the solvers, the estimator settings), the code version that
 computed the chunks (:func:`code_version`: ``stackopt.__version__`` and a
 SHA-256 of the source of the modules that determine the numbers) and the
 chunk size, so that
@@ -24,9 +25,12 @@ chunk size, so that
   chunks would be stale), or files that are not a sweep, is never overwritten
   nor resumed: a one-line :class:`~stackopt.GameError` naming the folder.
 
-The game is a :class:`~stackopt.montecarlo.StudyProblem`; by default the
-paper's (:func:`default_problem`), resolved here so that the kernel module
-never imports a problem definition.
+The game is a :class:`~stackopt.montecarlo.StudyProblem` (the LQ study, its
+batched closed-form kernel) or a :class:`~stackopt.study.GeneralStudyProblem`
+(any game, a :func:`~stackopt.simulate_periodic` per cell, the information
+structures its installed backends accept); by default the paper's
+(:func:`default_problem`), resolved here so that the kernel modules never
+import a problem definition; :func:`study_problem` finds one by name.
 
 One sweep writes to a folder at a time.
 
@@ -48,9 +52,19 @@ from typing import IO, Any
 
 import numpy as np
 
-from . import metrics, montecarlo
+from . import metrics
 from .exceptions import GameError, StackoptError
-from .montecarlo import INFOS, POLICIES, TRUTHS, ChunkResult, StudyConfig, StudyProblem
+from .montecarlo import (
+    CODE_MODULES,
+    INFOS,
+    POLICIES,
+    TRUTHS,
+    ChunkResult,
+    StudyConfig,
+    StudyProblem,
+)
+from .study import CODE_MODULES as GENERAL_CODE_MODULES
+from .study import GeneralStudyProblem
 
 EXECUTORS = ("serial", "processes", "dask")
 #: Seconds to wait for a dask scheduler before giving up.
@@ -60,11 +74,10 @@ MAX_DEFAULT_CHUNK = 100
 MANIFEST = "manifest.json"
 CHUNK_DIR = "chunks"
 _FORMAT = 1
-#: Modules whose source determines a chunk's numbers, besides the problem's own module
-#: (the module of ``problem.dynamics``): the kernel, the estimator, the LQ closed form.
-CODE_MODULES = ("stackopt.montecarlo", "stackopt.estimation", "stackopt.lqcore")
 
-Kernel = Callable[[StudyConfig, Sequence[int], StudyProblem], ChunkResult]
+#: A study problem: the LQ one (closed-form kernel) or a general game (simulations).
+AnyProblem = StudyProblem | GeneralStudyProblem
+Kernel = Callable[[StudyConfig, Sequence[int], Any], ChunkResult]
 
 
 def default_problem() -> StudyProblem:
@@ -100,17 +113,18 @@ def _source_digest(name: str) -> str:
     return _DIGESTS[name]
 
 
-for _name in CODE_MODULES:
+for _name in (*CODE_MODULES, *GENERAL_CODE_MODULES):
     _source_digest(_name)
 
 
-def code_version(problem: StudyProblem) -> dict[str, Any]:
+def code_version(problem: AnyProblem) -> dict[str, Any]:
     """The version of the code that computes a sweep's numbers (stored in the manifest).
 
     Parameters
     ----------
-    problem : StudyProblem
-        Its ``dynamics``' module is fingerprinted with :data:`CODE_MODULES`.
+    problem : StudyProblem or GeneralStudyProblem
+        Its :meth:`~stackopt.montecarlo.StudyProblem.code_modules` are fingerprinted
+        (for the LQ study :data:`CODE_MODULES` and the module of its dynamics).
 
     Returns
     -------
@@ -127,7 +141,7 @@ def code_version(problem: StudyProblem) -> dict[str, Any]:
 
     import stackopt
 
-    names = [*CODE_MODULES, problem.dynamics.__module__]
+    names = problem.code_modules()
     text = "\n".join(f"{name} {_source_digest(name)}" for name in names)
     return {"stackopt": stackopt.__version__, "modules": names,
             "sources_sha256": hashlib.sha256(text.encode()).hexdigest()}
@@ -246,7 +260,8 @@ def save_chunk(out: Path, start: int, stop: int, res: ChunkResult) -> None:
     atomic_write(chunk_path(out, start, stop), write)
 
 
-def load_chunk(out: Path, start: int, stop: int, config: StudyConfig) -> ChunkResult:
+def load_chunk(out: Path, start: int, stop: int, config: StudyConfig,
+               infos: Sequence[str] = INFOS) -> ChunkResult:
     """Read chunk ``[start, stop)`` back and check it is the chunk it claims to be.
 
     Parameters
@@ -254,7 +269,9 @@ def load_chunk(out: Path, start: int, stop: int, config: StudyConfig) -> ChunkRe
     out, start, stop
         As for :func:`chunk_path`.
     config : StudyConfig
-        Gives the expected cost shape.
+        Gives the expected cost shape, with ``infos``.
+    infos : sequence of str
+        The information structures of the problem (default both).
 
     Returns
     -------
@@ -274,13 +291,13 @@ def load_chunk(out: Path, start: int, stop: int, config: StudyConfig) -> ChunkRe
     except Exception as exc:  # zipfile.BadZipFile, KeyError, ValueError, OSError
         raise StackoptError(f"{path} is unreadable ({exc.__class__.__name__}); delete it to "
                             f"recompute that chunk") from None
-    _check_chunk(res, start, stop, config, str(path))
+    _check_chunk(res, start, stop, config, str(path), infos)
     return res
 
 
 def _check_chunk(res: ChunkResult, start: int, stop: int, config: StudyConfig,
-                 where: str) -> None:
-    shape = (stop - start, len(INFOS), len(config.taus), len(TRUTHS), len(POLICIES))
+                 where: str, infos: Sequence[str]) -> None:
+    shape = (stop - start, len(infos), len(config.taus), len(TRUTHS), len(POLICIES))
     if (not np.array_equal(res.run, np.arange(start, stop)) or res.leader_cost.shape != shape
             or res.sigma.shape != (stop - start,) or res.x0.shape[0] != stop - start):
         raise StackoptError(f"{where} does not hold runs {start}..{stop - 1} with cost shape "
@@ -306,7 +323,7 @@ def _describe_code(old: Any, new: dict[str, Any]) -> str:
 
 
 def prepare_folder(out: Path, config: StudyConfig, chunk_size: int | None,
-                   problem: StudyProblem | None = None) -> tuple[int, bool]:
+                   problem: AnyProblem | None = None) -> tuple[int, bool]:
     """Check ``out`` can hold this sweep; return ``(chunk_size, manifest_exists)``.
 
     Reads only; nothing is written (an unreachable scheduler must not leave a folder).
@@ -318,7 +335,7 @@ def prepare_folder(out: Path, config: StudyConfig, chunk_size: int | None,
     config : StudyConfig
     chunk_size : int or None
         The chunk size asked (None: the default, or the folder's own on a resume).
-    problem : StudyProblem, optional
+    problem : StudyProblem or GeneralStudyProblem, optional
         Default :func:`default_problem`.
 
     Returns
@@ -372,29 +389,29 @@ def prepare_folder(out: Path, config: StudyConfig, chunk_size: int | None,
     return size, False
 
 
-def problem_digest(config: StudyConfig, problem: StudyProblem) -> str:
+def problem_digest(config: StudyConfig, problem: AnyProblem) -> str:
     """SHA-256 of the problem definition as JSON (what the costs depend on besides config).
 
     Parameters
     ----------
     config : StudyConfig
         The study settings (part of the description).
-    problem : StudyProblem
+    problem : StudyProblem or GeneralStudyProblem
         The game whose matrices are described.
 
     Returns
     -------
     str
-        Hex digest of :func:`~stackopt.montecarlo.problem_description` (sorted keys).
+        Hex digest of the problem's ``describe(config)`` (problem.json, sorted keys).
     """
     import hashlib
 
-    text = json.dumps(montecarlo.problem_description(config, problem), sort_keys=True)
+    text = json.dumps(problem.describe(config), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _write_manifest(out: Path, config: StudyConfig, chunk_size: int,
-                    problem: StudyProblem) -> None:
+                    problem: AnyProblem) -> None:
     # The manifest first: a folder never holds sweep files without one.
     out.mkdir(parents=True, exist_ok=True)
     _write_text(out / MANIFEST, json.dumps(
@@ -414,24 +431,25 @@ def _log(out: Path, message: str) -> None:
 # --------------------------------------------------------------------------- executors
 
 
-def run_chunk(kernel: Kernel | None, config: StudyConfig, problem: StudyProblem, start: int,
+def run_chunk(kernel: Kernel | None, config: StudyConfig, problem: AnyProblem, start: int,
               stop: int) -> ChunkResult:
     """Compute runs ``start .. stop-1`` (the task every executor runs).
 
     Parameters
     ----------
     kernel : callable or None
-        ``kernel(config, runs, problem)``; None: :func:`stackopt.montecarlo.compute_chunk`
-        (looked up at call time).
+        ``kernel(config, runs, problem)``; None: the problem's own (``problem.kernel()``,
+        looked up at call time: :func:`stackopt.montecarlo.compute_chunk` for the LQ
+        study, :func:`stackopt.study.compute_chunk` for a general game).
     config : StudyConfig
-    problem : StudyProblem
+    problem : StudyProblem or GeneralStudyProblem
     start, stop : int
 
     Returns
     -------
     ChunkResult
     """
-    compute = montecarlo.compute_chunk if kernel is None else kernel
+    compute = problem.kernel() if kernel is None else kernel
     return compute(config, list(range(start, stop)), problem)
 
 
@@ -449,7 +467,7 @@ class SerialExecutor:
     def __exit__(self, *exc: object) -> None:
         return None
 
-    def map(self, kernel: Kernel | None, config: StudyConfig, problem: StudyProblem,
+    def map(self, kernel: Kernel | None, config: StudyConfig, problem: AnyProblem,
             tasks: Sequence[tuple[int, int]]) -> ChunkIter:
         """Yield ``(start, stop, result)`` per chunk, as each completes.
 
@@ -505,7 +523,7 @@ class ProcessExecutor:
         # On an error or Ctrl-C drop the queued chunks instead of finishing them.
         self.pool.shutdown(wait=exc_type is None, cancel_futures=True)
 
-    def map(self, kernel: Kernel | None, config: StudyConfig, problem: StudyProblem,
+    def map(self, kernel: Kernel | None, config: StudyConfig, problem: AnyProblem,
             tasks: Sequence[tuple[int, int]]) -> ChunkIter:
         """Yield ``(start, stop, result)`` per chunk, in completion order.
 
@@ -587,7 +605,7 @@ class DaskExecutor:
         if self.cluster is not None:
             self.cluster.close()
 
-    def map(self, kernel: Kernel | None, config: StudyConfig, problem: StudyProblem,
+    def map(self, kernel: Kernel | None, config: StudyConfig, problem: AnyProblem,
             tasks: Sequence[tuple[int, int]]) -> ChunkIter:
         """Yield ``(start, stop, result)`` per chunk as the cluster completes them.
 
@@ -701,7 +719,7 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
               scheduler: str | None = None, workers: int | None = None,
               chunk_size: int | None = None, progress: bool = True,
               kernel: Kernel | None = None,
-              problem: StudyProblem | None = None) -> tuple[ChunkResult, dict[str, Any]]:
+              problem: AnyProblem | None = None) -> tuple[ChunkResult, dict[str, Any]]:
     """Compute every chunk of the sweep not yet in ``out``; return the full result.
 
     Parameters
@@ -720,9 +738,9 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
     progress : bool
         Show a tqdm bar (only on a terminal).
     kernel : callable, optional
-        ``kernel(config, runs, problem) -> ChunkResult``; default
-        :func:`stackopt.montecarlo.compute_chunk`. Must be picklable for processes/dask.
-    problem : StudyProblem, optional
+        ``kernel(config, runs, problem) -> ChunkResult``; default the problem's own
+        (``problem.kernel()``). Must be picklable for processes/dask.
+    problem : StudyProblem or GeneralStudyProblem, optional
         The game; default :func:`default_problem` (the paper's).
 
     Returns
@@ -751,7 +769,8 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
                                 progress)
             try:
                 for a, b, res in ex.map(kernel, config, problem, todo):
-                    _check_chunk(res, a, b, config, f"kernel result for runs {a}..{b - 1}")
+                    _check_chunk(res, a, b, config, f"kernel result for runs {a}..{b - 1}",
+                                 problem.infos)
                     save_chunk(path, a, b, res)
                     _log(path, f"wrote chunk {a}-{b}")
                     if bar is not None:
@@ -759,7 +778,7 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
             finally:
                 if bar is not None:
                     bar.close()
-    parts = [load_chunk(path, a, b, config) for a, b in bounds]
+    parts = [load_chunk(path, a, b, config, problem.infos) for a, b in bounds]
     full = ChunkResult(run=np.concatenate([p.run for p in parts]),
                        sigma=np.concatenate([p.sigma for p in parts]),
                        x0=np.concatenate([p.x0 for p in parts]),
@@ -770,7 +789,8 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
     return full, stats
 
 
-def runs_csv(config: StudyConfig, res: ChunkResult) -> str:
+def runs_csv(config: StudyConfig, res: ChunkResult, infos: Sequence[str] = INFOS,
+             parameter: str | None = "sigma") -> str:
     """runs.csv: one row per run x info x tau x truth x policy, floats as exact ``repr``.
 
     Parameters
@@ -778,28 +798,34 @@ def runs_csv(config: StudyConfig, res: ChunkResult) -> str:
     config : StudyConfig
     res : ChunkResult
         The runs, in run order.
+    infos : sequence of str
+        The information structures of the cost axis (default both).
+    parameter : str or None
+        Name of the run's scalar parameter column (``res.sigma``); None: no such column.
 
     Returns
     -------
     str
-        Columns ``run, sigma, x0_0 .. x0_7, info, tau, truth, policy, leader_cost``.
+        Columns ``run, sigma, x0_0 .. x0_{n-1}, info, tau, truth, policy, leader_cost``
+        (without ``sigma`` when ``parameter`` is None).
     """
     n = res.x0.shape[1]
-    header = ",".join(["run", "sigma", *(f"x0_{j}" for j in range(n)), "info", "tau", "truth",
-                       "policy", "leader_cost"])
-    labels = [f"{info},{tau},{truth},{policy}," for info in INFOS for tau in config.taus
+    head = ["run", *([parameter] if parameter else []), *(f"x0_{j}" for j in range(n))]
+    header = ",".join([*head, "info", "tau", "truth", "policy", "leader_cost"])
+    labels = [f"{info},{tau},{truth},{policy}," for info in infos for tau in config.taus
               for truth in TRUTHS for policy in POLICIES]
     lines = [header]
     sigma, x0 = res.sigma.tolist(), res.x0.tolist()
     costs = res.leader_cost.reshape(len(res.run), -1).tolist()
     for r, run in enumerate(res.run.tolist()):
-        prefix = ",".join([str(run), repr(sigma[r]), *map(repr, x0[r])]) + ","
+        first = [str(run), *([repr(sigma[r])] if parameter else [])]
+        prefix = ",".join([*first, *map(repr, x0[r])]) + ","
         lines.extend(prefix + lab + repr(c) for lab, c in zip(labels, costs[r]))
     return "\n".join(lines) + "\n"
 
 
 def write_outputs(config: StudyConfig, res: ChunkResult, out: str | os.PathLike[str],
-                  *, figures: bool = True, problem: StudyProblem | None = None) -> dict[str, Any]:
+                  *, figures: bool = True, problem: AnyProblem | None = None) -> dict[str, Any]:
     """Write runs.csv, problem.json, summary.json, the figures and report.md.
 
     Parameters
@@ -811,8 +837,8 @@ def write_outputs(config: StudyConfig, res: ChunkResult, out: str | os.PathLike[
         The output folder.
     figures : bool
         Draw the PNGs (needs matplotlib).
-    problem : StudyProblem, optional
-        For problem.json; default :func:`default_problem`.
+    problem : StudyProblem or GeneralStudyProblem, optional
+        For problem.json and the information structures; default :func:`default_problem`.
 
     Returns
     -------
@@ -821,13 +847,24 @@ def write_outputs(config: StudyConfig, res: ChunkResult, out: str | os.PathLike[
     """
     problem = default_problem() if problem is None else problem
     path = Path(out)
-    axes: dict[str, Any] = {"infos": INFOS, "taus": config.taus, "truths": TRUTHS,
+    axes: dict[str, Any] = {"infos": problem.infos, "taus": config.taus, "truths": TRUTHS,
                             "policies": POLICIES}
-    summary = metrics.summarize(res.leader_cost, **axes)
-    claims = metrics.check_claims(res.leader_cost, **axes)
-    summary = {"config": config.to_dict(), **summary, "claims": claims}
-    _write_text(path / "runs.csv", runs_csv(config, res))
-    description = montecarlo.problem_description(config, problem)
+    # A general game's failed cells are NaN (stackopt.study.compute_chunk): the metrics
+    # compare the policies of a run with each other, so a run with any failed cell is
+    # left out whole, and the summary says which (the LQ study never has one).
+    complete = np.all(np.isfinite(res.leader_cost.reshape(len(res.run), -1)), axis=1)
+    if not np.any(complete):
+        raise StackoptError(f"every run of the sweep in {str(path)!r} has a failed "
+                            f"simulation (NaN cost in runs.csv): no summary to write")
+    costs = res.leader_cost[complete]
+    summary = metrics.summarize(costs, **axes)
+    claims = metrics.check_claims(costs, **axes)
+    failed = res.leader_cost.size - int(np.isfinite(res.leader_cost).sum())
+    summary = {"config": config.to_dict(), "problem": problem.name, **summary,
+               "failed_cells": failed,
+               "excluded_runs": res.run[~complete].tolist(), "claims": claims}
+    _write_text(path / "runs.csv", runs_csv(config, res, problem.infos, problem.parameter))
+    description = problem.describe(config)
     _write_text(path / "problem.json", json.dumps(description, indent=2) + "\n")
     _write_text(path / "summary.json", json.dumps(summary, indent=2) + "\n")
     pngs: list[str] = []
@@ -840,26 +877,73 @@ def write_outputs(config: StudyConfig, res: ChunkResult, out: str | os.PathLike[
     return summary
 
 
-def reproduce(out: str | os.PathLike[str], runs: int = 1000, seed: int = 0,
+def study_problem(problem: str | AnyProblem | None) -> AnyProblem:
+    """A study problem from a name in ``stackopt.problems`` (or the problem itself).
+
+    Parameters
+    ----------
+    problem : str, StudyProblem, GeneralStudyProblem or None
+        None: :func:`default_problem`; a name: the ``study_problem()`` of that
+        module of ``stackopt.problems``.
+
+    Returns
+    -------
+    StudyProblem or GeneralStudyProblem
+
+    Raises
+    ------
+    GameError
+        One line for a name that is no problem, or a problem without a study,
+        listing the problems that have one.
+    """
+    if problem is None:
+        return default_problem()
+    if not isinstance(problem, str):
+        return problem
+    import importlib
+
+    from .problems import NAMES
+
+    studied = [name for name in NAMES
+               if callable(getattr(importlib.import_module(f"stackopt.problems.{name}"),
+                                   "study_problem", None))]
+    if problem not in studied:
+        what = "defines no Sec. V study" if problem in NAMES else "is not a problem"
+        raise GameError(f"problem {problem!r} {what}; problems with a study: "
+                        f"{', '.join(studied)}")
+    built: AnyProblem = importlib.import_module(f"stackopt.problems.{problem}").study_problem()
+    return built
+
+
+def reproduce(out: str | os.PathLike[str], runs: int | None = None, seed: int = 0,
               executor: str = "serial", scheduler: str | None = None,
               workers: int | None = None, chunk_size: int | None = None,
               progress: bool = True, *, taus: Sequence[int] | None = None,
-              kernel: Kernel | None = None, figures: bool = True,
-              problem: StudyProblem | None = None) -> dict[str, Any]:
-    """Reproduce the paper's Sec. V into ``out`` (the Python API of ``stackopt reproduce``).
+              horizon: int | None = None, kernel: Kernel | None = None,
+              figures: bool = True,
+              problem: str | AnyProblem | None = None) -> dict[str, Any]:
+    """Run the Sec. V study into ``out`` (the Python API of ``stackopt reproduce``).
 
     Parameters
     ----------
     out : path
         Output folder; an interrupted call re-run with the same arguments resumes.
     runs, seed : int
-        Monte Carlo runs (>= 1) and seed; run ``r`` draws from ``default_rng([seed, r])``.
-    executor, scheduler, workers, chunk_size, progress, kernel, problem
+        Monte Carlo runs (>= 1; default the problem's: 1000 for the paper's LQ game,
+        fewer for a nonlinear one, see its ``study_problem()``) and seed; run ``r``
+        draws from ``default_rng([seed, r])``.
+    executor, scheduler, workers, chunk_size, progress, kernel
         See :func:`run_sweep`.
     taus : sequence of int, optional
-        Re-planning periods (each in 1..T); default the paper's (1, 2, 5, 10, 20).
+        Re-planning periods (each in 1..T); default the problem's (the paper's
+        1, 2, 5, 10, 20 for T = 20).
+    horizon : int, optional
+        T; default the problem's (20 for the paper's game).
     figures : bool
         Draw the PNGs (needs matplotlib); report.md links those drawn.
+    problem : str, StudyProblem or GeneralStudyProblem, optional
+        A name in ``stackopt.problems`` (:func:`study_problem`) or a study
+        problem; default the paper's (:func:`default_problem`).
 
     Returns
     -------
@@ -867,13 +951,12 @@ def reproduce(out: str | os.PathLike[str], runs: int = 1000, seed: int = 0,
         The content of summary.json plus ``"sweep"`` (chunk statistics of this call).
     """
     check_executor(executor, scheduler, workers)
-    problem = default_problem() if problem is None else problem
-    config = (StudyConfig(runs=runs, seed=seed) if taus is None
-              else StudyConfig(runs=runs, seed=seed, taus=tuple(taus)))
+    study = study_problem(problem)
+    config = study.config(runs=runs, seed=seed, horizon=horizon, taus=taus)
     res, stats = run_sweep(config, out, executor=executor, scheduler=scheduler,
                            workers=workers, chunk_size=chunk_size, progress=progress,
-                           kernel=kernel, problem=problem)
-    summary = write_outputs(config, res, out, figures=figures, problem=problem)
+                           kernel=kernel, problem=study)
+    summary = write_outputs(config, res, out, figures=figures, problem=study)
     _log(Path(out), f"outputs written ({stats['computed']} chunks computed, "
                     f"{stats['reused']} reused)")
     return {**summary, "sweep": stats}
@@ -886,16 +969,17 @@ def reproduce_cli(args: argparse.Namespace) -> None:
     ----------
     args : argparse.Namespace
         ``out, runs, seed, executor, scheduler, workers`` and optionally ``chunk_size``,
-        ``no_progress``, ``taus``.
+        ``no_progress``, ``taus``, ``horizon``, ``problem``.
     """
     summary = reproduce(args.out, runs=args.runs, seed=args.seed, executor=args.executor,
                         scheduler=args.scheduler, workers=args.workers,
                         chunk_size=getattr(args, "chunk_size", None),
                         progress=not getattr(args, "no_progress", False),
-                        taus=getattr(args, "taus", None))
+                        taus=getattr(args, "taus", None), horizon=getattr(args, "horizon", None),
+                        problem=getattr(args, "problem", None))
     stats = summary["sweep"]
     held = sum(c["holds"] for c in summary["claims"])
-    print(f"stackopt reproduce: {summary['runs']} runs in {args.out} ({stats['computed']} of "
-          f"{stats['chunks']} chunks computed, {stats['reused']} reused, "
-          f"{stats['seconds']:.2f} s); {held} of {len(summary['claims'])} Sec. V-D claims "
-          f"hold, see {Path(args.out) / 'report.md'}")
+    print(f"stackopt reproduce: {summary['problem']}, {summary['runs']} runs in {args.out} "
+          f"({stats['computed']} of {stats['chunks']} chunks computed, {stats['reused']} "
+          f"reused, {stats['seconds']:.2f} s); {held} of {len(summary['claims'])} Sec. V-D "
+          f"claims hold, see {Path(args.out) / 'report.md'}")
