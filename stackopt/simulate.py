@@ -226,12 +226,15 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
                      models: Sequence[Any]) -> Any:
     """Each model's response to the announced remainder: OL sequences or FB gains, stacked.
 
-    For a general game: a list of each model's feedback policies.
+    For a general game: a list of each model's feedback policies (FB), or an
+    array of each model's open-loop response (OL, NaN where it failed).
     """
     from . import lqcore as lq
     from .game import LQGame
 
     if not isinstance(game, LQGame):
+        if info == "open_loop":
+            return _general_open_loop_responses(game, seg, x_start, models)
         return _general_responses(game, seg, x_start, models)
     if info == "open_loop":
         return np.array([lq.follower_response_open_loop(game.A, game.B_leader, game.B_follower,
@@ -254,6 +257,48 @@ def _general_responses(game: Any, seg: Result, x_start: np.ndarray,
 
     ilq: Any = get_backend("ilq")
     return [ilq.response(game, x_start, seg, _as_model(game, m)) for m in models]
+
+
+def _open_loop_responder(game: Any, seg: Result) -> Any:
+    """The backend that gives the follower's OL best response to a plan on ``game``.
+
+    The segment's own backend when it has ``follower_response`` (the casadi
+    backend), else the first installed backend that accepts the game in open
+    loop and has one.
+    """
+    from .backends import REGISTRY, available_backends, get_backend
+
+    names = [seg.stats.backend, *available_backends()]
+    for name in names:
+        if name not in REGISTRY:  # a custom backend instance: not looked up by name
+            continue
+        impl: Any = get_backend(name)
+        if callable(getattr(impl, "follower_response", None)) and impl.accepts(game,
+                                                                               "open_loop"):
+            return impl
+    raise GameError(f"an estimator on a {type(game).__name__} under open-loop information "
+                    "needs a backend with the follower's open-loop best response "
+                    "(follower_response, the casadi backend); none installed accepts it")
+
+
+def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
+                                 models: Sequence[Any]) -> np.ndarray:
+    r"""Each model's OL best response to the announced plan of a general game, (M, T, m_F).
+
+    The plan ``seg.u_leader`` is announced over the remaining horizon; model
+    m answers with its own open-loop best response (a convex problem in its
+    own controls, solved by the backend's ``follower_response``), as the LQ
+    path does with :func:`~stackopt.lqcore.follower_response_open_loop`.  A
+    model whose response fails is NaN: it then predicts no motion of the state.
+    """
+    responder = _open_loop_responder(game, seg)
+    out = np.full((len(models), game.horizon, game.m_follower), np.nan)
+    for i, m in enumerate(models):
+        u_f, status, _ = responder.follower_response(game, seg.u_leader, x_start,
+                                                     _as_model(game, m))
+        if status.ok:
+            out[i] = u_f
+    return out
 
 
 def _as_model(game: Any, belief: Any) -> Any:
@@ -286,8 +331,16 @@ def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.nda
 def _predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarray,
                  u_leader: np.ndarray) -> np.ndarray:
     r"""One-step predictions :math:`\hat x_t(b)` of every model, shape (M, n)."""
+    from .game import LQGame
+
     if isinstance(responses, list):
         return _general_predictions(game, responses, k, x_prev, u_leader)
+    if not isinstance(game, LQGame):  # open-loop responses of a general game
+        from .nonlinear import NonlinearGame, as_nonlinear
+
+        nl = game if isinstance(game, NonlinearGame) else as_nonlinear(game)[0]
+        return np.array([x_prev if np.any(np.isnan(u_f[k])) else
+                         nl.step(x_prev, u_leader, u_f[k], k) for u_f in responses])
     pre = game.A @ x_prev + game.B_leader @ u_leader
     if info == "open_loop":
         u_f = responses[:, k]                                   # (M, m_F)
@@ -387,7 +440,8 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         If ``info``, ``tau``, ``x0`` or ``policy`` is malformed, ``models`` or
         ``temperature`` is given without ``policy="adaptive"``,
         ``policy="adaptive"`` lacks ``models``, an estimator is used with a
-        general game under open-loop information, or a segment solve
+        general game under open-loop information and no installed backend
+        gives the follower's open-loop response on it, or a segment solve
         rejects its arguments.
     BackendNotFound
         If ``backend`` is unknown or not installed.
@@ -417,9 +471,6 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     if not isinstance(policy, str) and (models is not None or temperature is not None):
         raise GameError("models and temperature apply only to policy='adaptive' (an MMAE "
                         "instance carries its own)")
-    if estimator is not None and not isinstance(game, LQGame) and info != "feedback":
-        raise GameError("an estimator policy on a ConvexGame or NonlinearGame needs "
-                        "info='feedback' (the models' feedback best responses)")
     times = np.arange(0, T, tau)
     bounds = [*times.tolist(), T]
     x_now = game.check_x0(x0)

@@ -99,6 +99,9 @@ ILQ = {
     "certificate_rel": 1e-6,     # policies vs the second code path's LQ-FSE of the
                                  # approximation (the pipeline grades at tol = 1e-7)
     "replay_rel": 1e-12,         # leader_policy / follower_policy replay the nominal play
+    "belief_copy_rel": 1e-6,     # a belief equal to the truth but another object: the TRUE
+                                 # follower's response is a second iteration, stopped at the
+                                 # backend's tolerance (residual 1e-7), not the same numbers
     "feasibility_abs": 1e-7,     # constraint violation on the returned play
     "dp_gap_rel": 0.35,          # iterated-LQ fixed point vs DP on a grid, along the DP play,
                                  # scalar game with 0.1 sin(x): measured 0.31 (largest at the
