@@ -659,8 +659,14 @@ def test_cli_convex_problem_file(tmp_path: Path, capsys: pytest.CaptureFixture[s
     data = json.loads(capsys.readouterr().out)
     assert data["certificate"]["passed"] and data["lower_bound"] is None
     assert data["best_cost"] <= data["true_cost"]
-    assert main(["search", str(path), "--info", "feedback", "--tau", "3"]) == 2
-    assert "open loop only" in capsys.readouterr().err
+    # feedback: the ilq backend, certified by the replay of the realized controls
+    fb = _problem_file(tmp_path, "p = get('appendix_c')", "g = ConvexGame.from_lq(p.game)",
+                       "return Problem('cvx_fb', g, p.x0, 'feedback', 3, p.alternative)")
+    assert main(["search", str(fb), "--info", "feedback", "--tau", "3", "--family", "finite",
+                 "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["info"] == "feedback" and data["certificate"]["passed"]
+    assert data["best_cost"] <= data["true_cost"] and data["lower_bound"] is None
 
 
 def test_cli_rejects_bad_tau_before_the_progress_bar(capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,4 +1,4 @@
-r"""The belief search of open-loop convex games through an NLP backend."""
+r"""The belief search of general games (ConvexGame, NonlinearGame, OL or FB) through a backend."""
 
 from __future__ import annotations
 
@@ -18,14 +18,14 @@ from ..lqcore import (
 from ..result import Status
 from ..simulate import simulate_belief_update
 from .certificate import CERTIFICATE_RTOL, certify
-from .core import Progress, _multistart, _on_bounds, _start_points
+from .core import Progress, _multistart, _on_bounds, _start_points, check_info_tau
 from .families import FiniteFamily, ParametricFamily, _casadi, make_family
 from .results import Evaluation, SearchResult
 
 FloatArray = NDArray[np.float64]
 
 # --------------------------------------------------------------------------
-# Convex games (open loop) through a NLP backend
+# General games through a backend (exact gradients: open-loop convex games)
 # --------------------------------------------------------------------------
 
 def _belief_jacobian(family: ParametricFamily) -> Any:
@@ -113,49 +113,66 @@ class _ConvexObjective:
 
 def search_convex(game: Any, x0: ArrayLike, tau: int,
                   family: str | FiniteFamily | ParametricFamily = "diagonal", *,
+                  info: str = OPEN_LOOP,
                   models: Mapping[str, Any] | Sequence[Any] | None = None, seed: int = 0,
-                  n_starts: int = 3, maxiter: int = 30, gradient: str = "exact",
-                  belief_model: Any = None, backend: str = "casadi",
-                  certificate_backend: str = "qp", rtol: float = CERTIFICATE_RTOL,
+                  n_starts: int = 3, maxiter: int = 30, gradient: str | None = None,
+                  belief_model: Any = None, backend: str | None = None,
+                  certificate_backend: str | None = None, rtol: float = CERTIFICATE_RTOL,
                   solver_options: dict[str, Any] | None = None,
                   progress: Progress | None = None) -> SearchResult:
-    r"""The belief search for an OL :class:`~stackopt.convex.ConvexGame`, through a backend.
+    r"""The belief search for a general game (ConvexGame, NonlinearGame), through a backend.
 
     Every pair is evaluated as :func:`stackopt.simulate_belief_update` with
-    ``backend`` (default the CasADi KKT backend) plays it: the leader plans
-    against the belief's KKT system, the TRUE follower (with its constraints)
-    responds.  A belief of a family is ``belief_model`` (default the true
-    follower: same constraints) with the family's quadratic cost
-    (:meth:`PlayerModel.with_quadratic`).
+    ``backend`` plays it under ``info``: open loop (default the CasADi KKT
+    backend) the leader plans against the belief's KKT system; feedback
+    (default the ``ilq`` backend) the leader's policy is the iterated-LQ
+    feedback equilibrium against the belief; the TRUE follower (with its
+    constraints) responds.  A belief of a family is a follower
+    :class:`~stackopt.convex.PlayerModel`: ``belief_model`` (default the
+    true follower: same constraints) with the family's quadratic cost
+    (:meth:`PlayerModel.with_quadratic`), for every game kind and
+    information structure.
 
     Parameters
     ----------
-    game : ConvexGame
+    game : ConvexGame or NonlinearGame
         With a quadratic true follower (``game.follower.quadratic``) for the
-        continuous families (the family is built around it).
+        continuous families (the family is built around it).  Open loop on a
+        NonlinearGame needs a backend that solves it (else a GameError from
+        :func:`stackopt.solve` names the backends).
     x0, tau, family, models, seed, n_starts
         As in :func:`search`; a finite family may hold
         :class:`~stackopt.convex.PlayerModel` or QuadraticCost entries.
+    info : {"open_loop", "feedback"}
+        The information structure (default open loop).
     maxiter : int
         L-BFGS-B iterations per start.
-    gradient : {"exact", "fd"}
-        Continuous families.  ``"exact"`` (default, needs ``backend="casadi"``):
-        implicit differentiation of the backend's NLP solutions (see Notes).
-        ``"fd"`` (alias ``"finite_difference"``): scipy's 2-point differences
-        of the realized cost through :func:`stackopt.simulate_belief_update`
-        (the baseline).
+    gradient : {"exact", "fd"}, optional
+        Continuous families.  ``"exact"`` (the default for an open-loop
+        ConvexGame, needs ``backend="casadi"``): implicit differentiation of
+        the backend's NLP solutions (see Notes).  ``"fd"`` (alias
+        ``"finite_difference"``; the default, and the only choice, for
+        feedback information and for a NonlinearGame, whose solutions have
+        no implicit derivative here): scipy's 2-point differences of the
+        realized cost through :func:`stackopt.simulate_belief_update`.
     belief_model : PlayerModel, optional
         The follower model whose constraints the beliefs keep (default the
         true follower).  ``PlayerModel.from_quadratic(cost, "follower")`` gives
         unconstrained beliefs: then the leader's problem is a smooth NLP even
         when the true follower has input limits.
-    backend : str
-        The evaluating backend.
-    certificate_backend : str
-        The second, independent path (default ``"qp"``: a cvxpy/Clarabel QP of
-        the same play).  If it refuses the game (e.g. a belief with inequality
-        constraints is an MPCC there), the certificate does not pass and the
-        status is ``optimal_inaccurate``.
+    backend : str, optional
+        The evaluating backend; default ``"casadi"`` in open loop, ``"ilq"``
+        in feedback.
+    certificate_backend : str, optional
+        The second path.  Open loop (default ``"qp"``): a cvxpy/Clarabel QP of
+        the same play, independent of ``backend``.  Feedback (default
+        ``"replay"``, the only one: no second feedback solver exists for a
+        general game): the reported play's controls re-rolled from ``x0``
+        through the game's own dynamics and the leader's cost recomputed on
+        that trajectory (it checks the play and its costs, not that the
+        policies are equilibria).  If the second path refuses the game (e.g.
+        a belief with inequality constraints is an MPCC in the QP), the
+        certificate does not pass and the status is ``optimal_inaccurate``.
     rtol : float
         Agreement demanded of the certificate.
     solver_options : dict, optional
@@ -186,17 +203,28 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     """
     from ..backends import get_backend
     from ..convex import ConvexGame, PlayerModel
+    from ..nonlinear import NonlinearGame
 
-    if not isinstance(game, ConvexGame):
-        raise GameError(f"game must be a ConvexGame, got {type(game).__name__}; LQGame: "
-                        "use search")
+    if not isinstance(game, (ConvexGame, NonlinearGame)):
+        raise GameError(f"game must be a ConvexGame or a NonlinearGame, got "
+                        f"{type(game).__name__}; LQGame: use search")
+    check_info_tau(game, info, tau)
     x0v = game.check_x0(x0)
     T = game.horizon
-    if isinstance(tau, bool) or not isinstance(tau, (int, np.integer)) or not 1 <= tau <= T:
-        raise GameError(f"tau must be an integer in 1..{T} (T = no update), got {tau!r}")
+    differentiable = info == OPEN_LOOP and isinstance(game, ConvexGame)
     gradient = "fd" if gradient == "finite_difference" else gradient
+    if gradient is None:
+        gradient = "exact" if differentiable else "fd"
     if gradient not in ("exact", "fd"):
         raise GameError(f"gradient must be 'exact' or 'fd', got {gradient!r}")
+    if gradient == "exact" and not differentiable:
+        raise GameError(f"gradient='exact' differentiates the casadi backend's open-loop "
+                        f"NLPs of a ConvexGame; a {type(game).__name__} with info={info!r} "
+                        f"is searched with gradient='fd'")
+    if backend is None:
+        backend = "casadi" if info == OPEN_LOOP else "ilq"
+    if certificate_backend is None:
+        certificate_backend = "qp" if info == OPEN_LOOP else "replay"
     if isinstance(n_starts, bool) or not isinstance(n_starts, int) or n_starts < 1:
         raise GameError(f"n_starts must be an integer >= 1, got {n_starts!r}")
     if belief_model is not None and not isinstance(belief_model, PlayerModel):
@@ -235,7 +263,7 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         with warnings.catch_warnings():
             # A failed solve is reported by its status (NaN cost), not by a warning per pair.
             warnings.simplefilter("ignore", RuntimeWarning)
-            return simulate_belief_update(game, x0v, OPEN_LOOP, model(b1), model(b2), int(tau),
+            return simulate_belief_update(game, x0v, info, model(b1), model(b2), int(tau),
                                           backend=name, **extra)
 
     def realized(b1: Any, b2: Any, name: str = backend) -> float:
@@ -298,9 +326,13 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     segs = tuple(float(c) for c in best_sim.segment_costs) if tau < T else (best_cost, 0.0)
     status = Status.OPTIMAL
     try:
-        accepts = get_backend(certificate_backend).accepts(game, OPEN_LOOP)
-        second = realized(b1, b2, certificate_backend) if accepts else float("nan")
-        label = f"simulate_belief_update backend={certificate_backend!r}"
+        if certificate_backend == "replay":
+            second = _replayed_cost(game, x0v, best_sim)
+            label = "the realized controls re-rolled through the dynamics (replay)"
+        else:
+            accepts = get_backend(certificate_backend).accepts(game, info)
+            second = realized(b1, b2, certificate_backend) if accepts else float("nan")
+            label = f"simulate_belief_update backend={certificate_backend!r}"
     except StackoptError as exc:
         second, label = float("nan"), f"{certificate_backend!r} refused the game ({exc})"
     cert = certify(best_cost, second, f"simulate_belief_update backend={backend!r}", label,
@@ -316,13 +348,30 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     if not isinstance(cost_b1, QuadraticCost) or not isinstance(cost_b2, QuadraticCost):
         raise GameError("the beliefs of a convex search must be quadratic models")
     return SearchResult(
-        info=OPEN_LOOP, tau=int(tau), family=fam.name, b1=cost_b1, b2=cost_b2, theta1=theta1,
+        info=info, tau=int(tau), family=fam.name, b1=cost_b1, b2=cost_b2, theta1=theta1,
         theta2=theta2, best_cost=best_cost, best_segments=(segs[0], segs[1]),
         true_cost=true_cost, improvement=improvement,
         improvement_pct=100.0 * improvement / true_cost if true_cost else float("nan"),
         evaluations=evals, certificate=cert, status=status, starts=starts,
         at_bounds=at_bounds, gradient=gradient if isinstance(fam, ParametricFamily) else "",
         gradient_fallbacks=fallbacks)
+
+
+def _replayed_cost(game: Any, x0: FloatArray, sim: Any) -> float:
+    r"""The leader's cost of a play's controls re-rolled from ``x0`` through the dynamics.
+
+    :math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)` by :meth:`NonlinearGame.rollout`
+    (matrix products for a linear game), then :math:`J^L` on that
+    trajectory: a check of the simulation's bookkeeping (segments joined at
+    the update, costs summed), with no solver in it.  NaN for a failed play.
+    """
+    from ..nonlinear import as_nonlinear
+
+    if not sim.status.ok:
+        return float("nan")
+    nl = as_nonlinear(game)[0]
+    x = nl.rollout(x0, sim.u_leader, sim.u_follower)
+    return float(game.leader_cost(x, sim.u_leader, sim.u_follower))
 
 
 def _finite_of_models(models: Mapping[str, Any] | Sequence[Any]) -> FiniteFamily:

@@ -11,11 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import GameError
 from ..game import LQGame, QuadraticCost
-from ..lqcore import (
-    OPEN_LOOP,
-)
 from .convex import search_convex
 from .core import check_info_tau, search
 from .families import FiniteFamily
@@ -153,11 +149,8 @@ def search_cli(args: Any) -> None:
             res = search(problem.game, problem.x0, args.info, args.tau, family, models=models,
                          seed=args.seed, n_starts=n_starts, progress=update)
         else:
-            if args.info != OPEN_LOOP:
-                raise GameError(f"{type(problem.game).__name__} problems are searched in "
-                                f"open loop only (the casadi backend), got --info {args.info}")
-            res = search_convex(problem.game, problem.x0, args.tau, family, models=models,
-                                seed=args.seed, progress=update)
+            res = search_convex(problem.game, problem.x0, args.tau, family, info=args.info,
+                                models=models, seed=args.seed, progress=update)
     finally:
         if bar is not None:
             bar.close()
