@@ -29,10 +29,13 @@ def rel(a: np.ndarray, b: np.ndarray) -> float:
                  / max(1.0, float(np.max(np.abs(b)))))
 
 
-@pytest.mark.parametrize("kind, info", [("convex", "open_loop"), ("convex", "feedback"),
-                                        ("nonlinear", "feedback")])
-def test_a_belief_update_is_two_solves_concatenated(kind: str, info: str) -> None:
-    lq, belief, x0 = random_game(3, 3, 1, 1, 8, 2.5)  # unstable: spectral radius 2.5
+@pytest.mark.parametrize("kind, info, radius, T", [
+    ("convex", "open_loop", 2.5, 8), ("convex", "feedback", 2.5, 8),
+    ("convex", "feedback", 3.5, 20),  # strongly unstable, the paper's horizon
+    ("nonlinear", "feedback", 0.0, 8)])
+def test_a_belief_update_is_two_solves_concatenated(kind: str, info: str, radius: float,
+                                                    T: int) -> None:
+    lq, belief, x0 = random_game(3, 3, 1, 1, T, radius)
     if kind == "convex":
         game: object = ConvexGame.from_lq(lq)
         tol = CASADI["vs_lq_rel"] if info == "open_loop" else ILQ["belief_copy_rel"]
@@ -53,7 +56,7 @@ def test_a_belief_update_is_two_solves_concatenated(kind: str, info: str) -> Non
     assert sim.segment_costs.sum() == pytest.approx(sim.leader_cost, rel=1e-12)
     # b1 == b2 == truth and tau = T: one solve
     once = so.solve(game, x0, info=info)
-    whole = so.simulate_belief_update(game, x0, info, None, None, 8)
+    whole = so.simulate_belief_update(game, x0, info, None, None, T)
     assert rel(whole.x, once.x) <= 1e-12
     assert whole.leader_cost == pytest.approx(once.leader_cost, rel=1e-12)
 
@@ -68,6 +71,8 @@ def test_open_loop_mmae_on_a_convex_game_is_the_lq_games() -> None:
         warnings.simplefilter("error", so.InaccurateSolutionWarning)
         ref = so.simulate_periodic(lq, x0, "open_loop", 2, MMAE(models, 0.5))
         res = so.simulate_periodic(conv, x0, "open_loop", 2, MMAE(models, 0.5))
+        fixed = [so.simulate_periodic(g, x0, "open_loop", 2, belief) for g in (lq, conv)]
+    assert fixed[1].status.ok and rel(fixed[1].x, fixed[0].x) <= CASADI["vs_lq_rel"]
     assert res.status.ok and res.belief_names == ref.belief_names
     assert rel(res.x, ref.x) <= CASADI["vs_lq_rel"]
     assert res.probabilities is not None and ref.probabilities is not None
