@@ -231,12 +231,7 @@ class StudyProblem:
         -------
         StudyConfig
         """
-        T = self.default_horizon if horizon is None else horizon
-        if taus is None:
-            taus = self.default_taus if T == self.default_horizon else \
-                sorted({t for t in self.default_taus if t < T} | {T})
-        return StudyConfig(runs=self.default_runs if runs is None else runs, seed=seed,
-                           horizon=T, taus=tuple(taus))
+        return study_config(self, runs, seed, horizon, taus)
 
     def kernel(self) -> Callable[[StudyConfig, Sequence[int], Any], ChunkResult]:
         """The chunk kernel: :func:`compute_chunk`, looked up when called (it can be patched)."""
@@ -271,6 +266,30 @@ class StudyProblem:
         """
         A, BL, BF = self.dynamics(sigma)
         return LQGame(A, BL, BF, self.leader, self.models[truth], horizon)
+
+
+def study_config(problem: Any, runs: int | None, seed: int, horizon: int | None,
+                 taus: Sequence[int] | None) -> StudyConfig:
+    """A study's settings: the arguments given, ``problem``'s defaults for those that are None.
+
+    Parameters
+    ----------
+    problem : StudyProblem or GeneralStudyProblem
+        Its ``default_runs``, ``default_horizon`` and ``default_taus``.
+    runs, seed, horizon, taus
+        As for :class:`StudyConfig`.  Without ``taus``: the default periods at
+        the default horizon; at another horizon T, those of them below T and T.
+
+    Returns
+    -------
+    StudyConfig
+    """
+    T = problem.default_horizon if horizon is None else horizon
+    if taus is None:
+        taus = problem.default_taus if T == problem.default_horizon else \
+            sorted({t for t in problem.default_taus if t < T} | {T})
+    return StudyConfig(runs=problem.default_runs if runs is None else runs, seed=seed,
+                       horizon=T, taus=tuple(taus))
 
 
 def sample_run(config: StudyConfig, run: int) -> tuple[float, FloatArray]:

@@ -49,6 +49,7 @@ from .montecarlo import (
     StudyConfig,
     _check_int,
     _check_runs,
+    study_config,
 )
 
 FloatArray = NDArray[np.float64]
@@ -178,12 +179,7 @@ class GeneralStudyProblem:
         -------
         StudyConfig
         """
-        T = self.default_horizon if horizon is None else horizon
-        if taus is None:
-            taus = self.default_taus if T == self.default_horizon else \
-                sorted({t for t in self.default_taus if t < T} | {T})
-        return StudyConfig(runs=self.default_runs if runs is None else runs, seed=seed,
-                           horizon=T, taus=tuple(taus))
+        return study_config(self, runs, seed, horizon, taus)
 
     def kernel(self) -> Callable[[StudyConfig, Sequence[int], Any], ChunkResult]:
         """The chunk kernel of this problem: :func:`compute_chunk`."""
