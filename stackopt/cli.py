@@ -136,8 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
         "looks for the pair with the lowest true leader cost and prints it with its "
         "certificate (a table, or one JSON object with --json).")
     srch.add_argument("problem", help="a registered problem (appendix_b, appendix_c, "
-                                      "collision_avoidance) or the path of a .py file that "
-                                      "defines problem()")
+                                      "collision_avoidance, collision_unicycle) or the path "
+                                      "of a .py file that defines problem()")
     srch.add_argument("--info", required=True, choices=["open_loop", "feedback"],
                       help="information structure (required)")
     srch.add_argument("--tau", required=True, type=int,

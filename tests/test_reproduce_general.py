@@ -126,3 +126,19 @@ def test_runs_with_a_failed_cell_are_left_out_of_the_summary(tmp_path: Path) -> 
     assert summary["runs"] == again["runs"] == 2
     assert summary["feedback"] == again["feedback"]
     assert summary["open_loop"] == again["open_loop"]
+
+
+def test_the_help_states_the_nonlinear_defaults_the_study_uses() -> None:
+    from stackopt.cli import build_parser
+
+    config = study_problem("collision_unicycle").config()
+    assert (config.runs, config.horizon, config.taus) == (cu.STUDY_RUNS, cu.STUDY_HORIZON,
+                                                          cu.STUDY_TAUS)
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    text = " ".join(sub.choices["reproduce"].format_help().split())  # type: ignore[attr-defined]
+    assert f"{cu.STUDY_RUNS} for collision_unicycle" in text
+    assert f"{cu.STUDY_HORIZON} for collision_unicycle" in text
+    assert (f"{cu.STUDY_RUNS} runs at T = {cu.STUDY_HORIZON} with taus "
+            f"{' '.join(map(str, cu.STUDY_TAUS))}") in text
+    # a horizon without --taus: the default periods below it and the horizon itself
+    assert study_problem("collision_unicycle").config(horizon=4).taus == (1, 2, 4)
