@@ -27,6 +27,9 @@ Two code paths compute the same numbers (both take ``(config, runs, problem)``):
 * :func:`compute_chunk`: the fast kernel (see its docstring), batched over
   runs with stacked per-item operations only, so a run's numbers never
   depend on which other runs share its chunk (bit-reproducible sweeps).
+
+The same study on a game without a closed form (nonlinear dynamics,
+constraints) is :mod:`stackopt.study`.
 """
 
 from __future__ import annotations
@@ -323,8 +326,10 @@ class ChunkResult:
     ----------
     run : ndarray of int, shape (R,)
     sigma : ndarray, shape (R,)
-    x0 : ndarray, shape (R, 8)
-    leader_cost : ndarray, shape (R, len(INFOS), len(config.taus), len(TRUTHS), len(POLICIES))
+        NaN for a general game (:mod:`stackopt.study`: no scalar parameter is drawn).
+    x0 : ndarray, shape (R, n)
+    leader_cost : ndarray, shape (R, len(infos), len(config.taus), len(TRUTHS), len(POLICIES))
+        ``infos`` the problem's (both for the LQ study).
     """
 
     run: NDArray[np.int_]
