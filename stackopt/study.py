@@ -189,8 +189,9 @@ class GeneralStudyProblem:
         """The modules whose source determines the numbers (the sweep's code fingerprint)."""
         from .backends import REGISTRY
 
-        return [*CODE_MODULES, *(REGISTRY[b].module for b in self.backends),
-                self.game.__module__, self.sample.__module__]
+        names = [*CODE_MODULES, *(REGISTRY[b].module for b in self.backends),
+                 self.game.__module__, self.sample.__module__]
+        return list(dict.fromkeys(names))  # each once, in order
 
     def describe(self, config: StudyConfig) -> dict[str, Any]:
         """JSON-safe: the game, the players' costs, the solvers, the estimator settings.
