@@ -69,14 +69,20 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
 
     Parameters
     ----------
-    game : LQGame or ConvexGame
-        The game; its ``follower`` is the TRUE follower cost.
+    game : LQGame, ConvexGame or NonlinearGame
+        The game; its ``follower`` is the TRUE follower cost.  Each segment
+        is solved by :func:`stackopt.solve` (by default the first installed
+        backend that accepts the game under ``info``: ``lq`` for an LQGame,
+        ``casadi`` in open loop and ``ilq`` in feedback for the others); a
+        combination no backend accepts raises the GameError of ``solve``.
     x0 : array_like, shape (n,)
         Initial state.
     info : {"open_loop", "feedback"}
         Information structure of every segment solve.
     beliefs : sequence
-        One follower model per update (``None`` means the true follower).
+        One follower model per update (``None`` means the true follower; a
+        QuadraticCost on a general game is the unconstrained follower model
+        of that cost).
     update_times : sequence of int
         ``update_times[0] == 0``, strictly increasing, all < T.
     backend : str or Backend, optional
@@ -146,8 +152,8 @@ def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any
 
     Parameters
     ----------
-    game : LQGame or ConvexGame
-        The game; its ``follower`` is the TRUE follower cost.
+    game : LQGame, ConvexGame or NonlinearGame
+        The game; its ``follower`` is the TRUE follower cost (see :func:`simulate`).
     x0 : array_like, shape (n,)
         Initial state.
     info : {"open_loop", "feedback"}
@@ -392,7 +398,10 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     estimator, the belief at an update is the estimator's current argmax
     (:class:`~stackopt.estimation.MMAE`), and the estimator observes every
     step :math:`x_1, \dots, x_T` against each model's response to the
-    strategy announced at the last update.
+    strategy announced at the last update: on a general game its
+    iterated-LQ feedback best response (FB, the ilq backend's ``response``)
+    or its open-loop best response to the plan (OL, a backend's
+    ``follower_response``), stepped through the game's dynamics.
 
     Parameters
     ----------
