@@ -90,9 +90,11 @@ def test_resume_does_no_work_and_a_second_sweep_is_identical(
     assert main(["reproduce", "--out", str(first), *ARGS]) == 0
     assert "(0 of 2 chunks computed, 2 reused" in capsys.readouterr().out
     assert chunks(first) == before and (first / "runs.csv").read_bytes() == csv
-    # the same seed in another folder, in one chunk instead of two: the same bytes
+    # the same seed in another folder, on two worker processes: the same bytes (the
+    # problem pickles to spawned workers, and a run's numbers do not depend on where it ran)
     other = tmp_path / "b"
-    assert main(["reproduce", "--out", str(other), *ARGS, "--chunk-size", "2"]) == 0
+    assert main(["reproduce", "--out", str(other), *ARGS, "--executor", "processes",
+                 "--workers", "2"]) == 0
     for name in ("runs.csv", "summary.json", "problem.json", "report.md"):
         assert (other / name).read_bytes() == (first / name).read_bytes(), name
 
