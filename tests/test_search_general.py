@@ -29,7 +29,8 @@ def test_feedback_search_of_a_converted_lq_game_is_the_lq_search() -> None:
         res = search_convex(ConvexGame.from_lq(prob.game), prob.x0, prob.tau, "finite",
                             info="feedback", models=models)
     assert res.info == "feedback" and res.status is so.Status.OPTIMAL
-    assert res.certificate.passed
+    # certified by the closed form of the equivalent LQ game, no iteration in it
+    assert res.certificate.passed and "LQGame" in res.certificate.second_path
     assert (res.theta1, res.theta2) == (ref.theta1, ref.theta2)
     assert res.best_cost == pytest.approx(ref.best_cost, rel=ILQ["vs_fse_rel"])
     assert res.true_cost == pytest.approx(ref.true_cost, rel=ILQ["vs_fse_rel"])
@@ -44,6 +45,7 @@ def test_feedback_search_of_a_nonlinear_game_picks_the_cheapest_pair() -> None:
               "other": so.QuadraticCost(np.diag([0.2, 1.0]), 0.5)}
     res = search_convex(game, x0, 2, "finite", info="feedback", models=models)
     assert res.status is so.Status.OPTIMAL and res.certificate.passed
+    assert "replay" in res.certificate.second_path  # no second feedback solver here
     costs = {}
     for i, b1 in enumerate(models.values()):
         for j, b2 in enumerate(models.values()):

@@ -165,12 +165,14 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         in feedback.
     certificate_backend : str, optional
         The second path.  Open loop (default ``"qp"``): a cvxpy/Clarabel QP of
-        the same play, independent of ``backend``.  Feedback (default
-        ``"replay"``, the only one: no second feedback solver exists for a
-        general game): the reported play's controls re-rolled from ``x0``
-        through the game's own dynamics and the leader's cost recomputed on
-        that trajectory (it checks the play and its costs, not that the
-        policies are equilibria).  If the second path refuses the game (e.g.
+        the same play, independent of ``backend``.  Feedback: ``"lq"`` (the
+        default when the game is exactly an LQ game and the beliefs carry no
+        constraints: the closed-form FSE of :meth:`NonlinearGame.to_lq`, no
+        iteration in it), else ``"replay"`` (no second feedback solver exists
+        for a general game): the reported play's controls re-rolled from
+        ``x0`` through the game's own dynamics and the leader's cost
+        recomputed on that trajectory (it checks the play and its costs, not
+        that the policies are equilibria).  If the second path refuses the game (e.g.
         a belief with inequality constraints is an MPCC in the QP), the
         certificate does not pass and the status is ``optimal_inaccurate``.
     rtol : float
@@ -223,8 +225,6 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
                         f"is searched with gradient='fd'")
     if backend is None:
         backend = "casadi" if info == OPEN_LOOP else "ilq"
-    if certificate_backend is None:
-        certificate_backend = "qp" if info == OPEN_LOOP else "replay"
     if isinstance(n_starts, bool) or not isinstance(n_starts, int) or n_starts < 1:
         raise GameError(f"n_starts must be an integer >= 1, got {n_starts!r}")
     if belief_model is not None and not isinstance(belief_model, PlayerModel):
@@ -236,6 +236,11 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
 
     def model(b: Any) -> Any:
         return template.with_quadratic(b) if isinstance(b, QuadraticCost) else b
+
+    lq_game = _exact_lq(game)
+    if certificate_backend is None:
+        certificate_backend = "qp" if info == OPEN_LOOP else \
+            "lq" if lq_game is not None and not template.has_constraints else "replay"
 
     base = game.follower.quadratic
     if isinstance(family, str):
@@ -329,6 +334,9 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         if certificate_backend == "replay":
             second = _replayed_cost(game, x0v, best_sim)
             label = "the realized controls re-rolled through the dynamics (replay)"
+        elif certificate_backend == "lq" and lq_game is not None:
+            second = _lq_cost(lq_game, x0v, info, b1, b2, int(tau))
+            label = "simulate_belief_update of the equivalent LQGame, backend='lq'"
         else:
             accepts = get_backend(certificate_backend).accepts(game, info)
             second = realized(b1, b2, certificate_backend) if accepts else float("nan")
@@ -355,6 +363,26 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         evaluations=evals, certificate=cert, status=status, starts=starts,
         at_bounds=at_bounds, gradient=gradient if isinstance(fam, ParametricFamily) else "",
         gradient_fallbacks=fallbacks)
+
+
+def _exact_lq(game: Any) -> Any:
+    """The :class:`~stackopt.LQGame` a general game is exactly, else None.
+
+    Exactly: time-invariant linear dynamics, unconstrained quadratic players.
+    """
+    from ..nonlinear import as_nonlinear
+
+    nl = as_nonlinear(game)[0]
+    return nl.to_lq() if nl.is_lq else None
+
+
+def _lq_cost(lq_game: Any, x0: FloatArray, info: str, b1: Any, b2: Any, tau: int) -> float:
+    """The pair's realized leader cost on the equivalent LQ game, by the closed form."""
+    costs = [b if isinstance(b, QuadraticCost) or b is None else b.quadratic for b in (b1, b2)]
+    if any(not isinstance(c, QuadraticCost) for c in costs):
+        return float("nan")
+    sim = simulate_belief_update(lq_game, x0, info, costs[0], costs[1], tau, backend="lq")
+    return float(sim.leader_cost) if sim.status.ok else float("nan")
 
 
 def _replayed_cost(game: Any, x0: FloatArray, sim: Any) -> float:
