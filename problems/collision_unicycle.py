@@ -133,8 +133,9 @@ def random_x0(rng: np.random.Generator) -> FloatArray:
 
 
 #: The study's defaults (``stackopt reproduce --problem collision_unicycle``): each cell is
-#: a simulation with T / tau iterated-LQ solves (about 4 runs in 3 minutes on 2 cores, see
-#: benchmarks/bench_study.py), so a shorter horizon and fewer runs than the LQ study.
+#: a simulation with T / tau iterated-LQ solves (about 50 s of CPU a run at T = 10; the 4
+#: runs took 6 minutes on 2 loaded cores, see benchmarks/bench_study.py), so a shorter
+#: horizon and fewer runs than the LQ study.
 STUDY_RUNS = 4
 STUDY_HORIZON = 10
 STUDY_TAUS = (1, 2, 5, 10)

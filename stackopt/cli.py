@@ -99,8 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--problem collision_unicycle runs the same study on the nonlinear unicycle game "
         "(each cell a simulation, feedback information through the ilq backend, and open "
         "loop when an installed backend solves it): its defaults, 4 runs at T = 10 with "
-        "taus 1 2 5 10, take about 2 minutes a run on one core, so about 4 minutes with "
-        "--executor processes --workers 2; larger runs belong on --executor dask.")
+        "taus 1 2 5 10, take about 50 s of CPU a run (6 minutes with --executor "
+        "processes --workers 2 on a loaded 2-core machine); larger runs belong on "
+        "--executor dask.")
     rep.add_argument("--out", required=True, metavar="DIR",
                      help="output folder, created if missing (required)")
     rep.add_argument("--problem", default=None, metavar="NAME",

@@ -405,6 +405,11 @@ def report_markdown(summary: dict[str, Any], claims: Sequence[dict[str, Any]], *
              f"{summary['runs']} runs, seed {cfg.get('seed')}, horizon T = "
              f"{cfg.get('horizon')}, re-planning periods tau = {', '.join(taus)}; "
              f"configuration: `{json.dumps(cfg, sort_keys=True)}`.", "",
+             *([f"{len(summary['excluded_runs'])} more runs had a failed simulation (a "
+                f"solve that did not converge: {summary.get('failed_cells')} NaN costs in "
+                f"runs.csv) and are left out: runs "
+                f"{', '.join(map(str, summary['excluded_runs']))}.", ""]
+               if summary.get("excluded_runs") else []),
              f"A policy *wins* a run when its leader cost is within {summary['tie_rtol']:g} "
              "(relative) of the run's lowest cost; a tie counts for every tied policy, so a "
              "row of shares can add up to more than 100 %.", "",

@@ -979,6 +979,11 @@ def reproduce_cli(args: argparse.Namespace) -> None:
                         problem=getattr(args, "problem", None))
     stats = summary["sweep"]
     held = sum(c["holds"] for c in summary["claims"])
+    left = summary["excluded_runs"]
+    if left:
+        print(f"stackopt reproduce: {len(left)} of {summary['runs'] + len(left)} runs had a "
+              f"failed simulation (NaN in runs.csv) and are left out of the summary: runs "
+              f"{', '.join(map(str, left[:10]))}{', ...' if len(left) > 10 else ''}")
     print(f"stackopt reproduce: {summary['problem']}, {summary['runs']} runs in {args.out} "
           f"({stats['computed']} of {stats['chunks']} chunks computed, {stats['reused']} "
           f"reused, {stats['seconds']:.2f} s); {held} of {len(summary['claims'])} Sec. V-D "

@@ -120,6 +120,7 @@ def test_runs_with_a_failed_cell_are_left_out_of_the_summary(tmp_path: Path) -> 
                       leader_cost=cost)
     summary = write_outputs(config, res, tmp_path, figures=False, problem=default_problem())
     assert summary["excluded_runs"] == [1] and summary["failed_cells"] == 1
+    assert "are left out: runs 1." in (tmp_path / "report.md").read_text()
     kept = ChunkResult(run=np.array([0, 2]), sigma=np.full(2, 0.5), x0=np.zeros((2, 8)),
                        leader_cost=cost[[0, 2]])
     (tmp_path / "kept").mkdir()
