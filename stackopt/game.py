@@ -472,31 +472,46 @@ class QuadraticCost:
 
 @dataclass(frozen=True, eq=False)
 class LQGame:
-    r"""A two-player LQ Stackelberg game with time-invariant linear dynamics.
+    r"""An LQ Stackelberg game (one leader, one or k followers), time-invariant dynamics.
 
     .. math::
 
-        x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t, \qquad t = 0, \dots, T-1.
+        x_{t+1} = A x_t + B^L u^L_t + \sum_{j=1}^{k} B^j u^j_t, \qquad t = 0, \dots, T-1.
+
+    With several followers (``B_follower`` and ``follower`` sequences, one
+    entry per follower) the followers play a Nash equilibrium among
+    themselves in response to the leader's announced strategy: over whole
+    control sequences under open loop, stage by stage under feedback (every
+    follower sees :math:`x_t` and :math:`u^L_t`, not the other followers'
+    controls of the stage).  Each follower's cost holds its own control only
+    and depends on the others' through the shared state.
 
     Parameters
     ----------
     A : array_like, shape (n, n)
         State matrix (may be unstable).
-    B_leader, B_follower : array_like, shape (n, m_L) and (n, m_F)
-        Input matrices; a 1-D sequence is read as a column.  Entries of ``A``
-        and ``B`` are finite reals of magnitude at most :data:`MAX_ENTRY`.
+    B_leader : array_like, shape (n, m_L)
+        Leader input matrix; a 1-D sequence is read as a column.  Entries of
+        ``A`` and ``B`` are finite reals of magnitude at most :data:`MAX_ENTRY`.
+    B_follower : array_like, shape (n, m_F), or a sequence of k of them
+        The follower's input matrix; with a sequence of followers, one input
+        matrix :math:`B^j` (n, m_j) per follower, in the order of ``follower``.
     leader : QuadraticCost
         The leader's cost.
-    follower : QuadraticCost
+    follower : QuadraticCost, or a sequence of k of them
         The follower's TRUE cost: the follower always plays its best
-        response with it, whatever the leader believes.
+        response with it, whatever the leader believes.  A list or tuple
+        makes a game with ``len(follower)`` followers (``B_follower`` must be
+        a sequence of the same length); it is stored as a tuple.  A single
+        cost (not a sequence) is the two-player game.
     horizon : int
         :math:`T \ge 1`.
 
     Raises
     ------
     GameError
-        On any malformed argument, naming it and the fault.
+        On any malformed argument, naming it (``follower[1].R``,
+        ``B_follower[0]``) and the fault.
     """
 
     A: FloatArray
@@ -513,18 +528,32 @@ class LQGame:
         n = A.shape[0]
         A.flags.writeable = False
         object.__setattr__(self, "A", A)
-        for attr in ("B_leader", "B_follower"):
-            B = check_magnitude(as_matrix(getattr(self, attr), attr, column=True), attr)
-            if B.shape[0] != n:
-                raise GameError(f"{attr} has {B.shape[0]} rows, expected n = {n} (rows of A)")
-            B.flags.writeable = False
-            object.__setattr__(self, attr, B)
-        for role, m in (("leader", self.m_leader), ("follower", self.m_follower)):
-            cost = getattr(self, role)
+        object.__setattr__(self, "B_leader", _input_matrix(self.B_leader, "B_leader", n))
+        followers = self.follower
+        if isinstance(followers, (list, tuple)):
+            # Several followers: one cost and one input matrix each.  The annotations
+            # keep the two-player types, which every single-follower caller relies on;
+            # code for k followers reads the tuples through `followers`/`B_followers`.
+            object.__setattr__(self, "follower", _follower_costs(followers))
+            object.__setattr__(self, "B_follower",
+                               _follower_inputs(self.B_follower, len(followers), n))
+            object.__setattr__(self, "_sequence", True)
+        else:
+            object.__setattr__(self, "B_follower",
+                               _input_matrix(self.B_follower, "B_follower", n))
+            object.__setattr__(self, "_sequence", False)
+        roles = [("leader", self.leader, self.m_leader)]
+        roles += [(self._follower_name(j), cost, B.shape[1])
+                  for j, (cost, B) in enumerate(zip(self.followers, self.B_followers))]
+        for role, cost, m in roles:
             if not isinstance(cost, QuadraticCost):
                 raise GameError(f"{role} must be a QuadraticCost, got {type(cost).__name__}")
             cost.validate(role, n, m)
         object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
+
+    def _follower_name(self, j: int) -> str:
+        """``"follower"`` for the single follower, ``"follower[j]"`` in a sequence."""
+        return f"follower[{j}]" if self.has_follower_sequence else "follower"
 
     @property
     def n(self) -> int:
@@ -538,8 +567,68 @@ class LQGame:
 
     @property
     def m_follower(self) -> int:
-        """Follower control dimension."""
+        """Follower control dimension (of the only follower).
+
+        Raises
+        ------
+        GameError
+            For a game with several followers (use :attr:`m_followers`).
+        """
+        if self.has_follower_sequence:
+            if self.n_followers > 1:
+                raise GameError(f"m_follower is ambiguous in a game with {self.n_followers} "
+                                "followers: use m_followers (one entry per follower)")
+            return int(self.B_followers[0].shape[1])
         return int(self.B_follower.shape[1])
+
+    @property
+    def has_follower_sequence(self) -> bool:
+        """Whether the followers were given as sequences (results then carry lists)."""
+        return bool(self._sequence)  # type: ignore[attr-defined]
+
+    @property
+    def n_followers(self) -> int:
+        """The number k of followers (1 for the two-player game)."""
+        return len(self.follower) if self.has_follower_sequence else 1  # type: ignore[arg-type]
+
+    @property
+    def followers(self) -> tuple[QuadraticCost, ...]:
+        """The TRUE followers' costs, one per follower (a 1-tuple for the two-player game)."""
+        if self.has_follower_sequence:
+            return tuple(self.follower)  # type: ignore[arg-type]
+        return (self.follower,)
+
+    @property
+    def B_followers(self) -> tuple[FloatArray, ...]:
+        """The followers' input matrices :math:`B^j`, one per follower."""
+        if self.has_follower_sequence:
+            return tuple(self.B_follower)  # type: ignore[arg-type]
+        return (self.B_follower,)
+
+    @property
+    def m_followers(self) -> tuple[int, ...]:
+        """The followers' control dimensions :math:`m_j`."""
+        return tuple(int(B.shape[1]) for B in self.B_followers)
+
+    def single_follower(self) -> LQGame:
+        """The two-player game of a one-element follower sequence (same numbers).
+
+        Returns
+        -------
+        LQGame
+            ``self`` with ``B_follower[0]`` and ``follower[0]`` given directly.
+
+        Raises
+        ------
+        GameError
+            If the game has more than one follower.
+        """
+        if self.n_followers != 1:
+            raise GameError(f"this game has {self.n_followers} followers, not one")
+        if not self.has_follower_sequence:
+            return self
+        return LQGame(self.A, self.B_leader, self.B_followers[0], self.leader,
+                      self.followers[0], self.horizon)
 
     def with_horizon(self, horizon: int) -> LQGame:
         """The same game over another horizon (e.g. the remainder after an update).
@@ -601,6 +690,7 @@ class LQGame:
         """
         from .convex import ConvexGame
 
+        require_single_follower(self, "to_convex")
         return ConvexGame.from_lq(self, **constraints)
 
     def with_follower(self, follower: QuadraticCost) -> LQGame:
@@ -680,17 +770,27 @@ class LQGame:
 
         Returns
         -------
-        float
-            :math:`J^F_{start:stop}` with the game's (TRUE) follower cost.
+        float, or list of float
+            :math:`J^F_{start:stop}` with the game's (TRUE) follower cost; with
+            a sequence of followers (``u_follower`` a sequence too) one cost per
+            follower, :math:`J^j_{start:stop}`.
 
         Raises
         ------
         GameError
             If the bounds are out of range.
         """
+        if self.has_follower_sequence:
+            return [self._segment(cost, x, u, start, stop)  # type: ignore[return-value]
+                    for cost, u in zip(self.followers, u_follower)]
+        return self._segment(self.follower, x, u_follower, start, stop)
+
+    @staticmethod
+    def _segment(cost: QuadraticCost, x: ArrayLike, u: ArrayLike, start: int,
+                 stop: int | None) -> float:
         if start == 0 and stop is None:
-            return self.follower.total(x, u_follower)
-        return self.follower.segment(x, u_follower, start, stop)
+            return cost.total(x, u)
+        return cost.segment(x, u, start, stop)
 
     def check_belief(self, belief: QuadraticCost | None, name: str = "belief") -> QuadraticCost:
         """Return ``belief`` (default: the true follower) after checking it fits the game.
@@ -713,12 +813,57 @@ class LQGame:
             If ``belief`` is not a QuadraticCost, or its shapes or
             definiteness do not fit the game (n, m_F); the message names ``name``.
         """
+        require_single_follower(self, "check_belief (use check_beliefs)")
         if belief is None:
             return self.follower
         if not isinstance(belief, QuadraticCost):
             raise GameError(f"{name} must be a QuadraticCost, got {type(belief).__name__}")
         belief.validate(name, self.n, self.m_follower)
         return belief
+
+    def check_beliefs(self, belief: Any) -> tuple[QuadraticCost, ...]:
+        """The followers' models the leader plans against, one per follower, checked.
+
+        Parameters
+        ----------
+        belief : sequence of (QuadraticCost or None), or None
+            One entry per follower, None standing for that TRUE follower;
+            None altogether: every follower's truth.  For the two-player game
+            a single QuadraticCost (or None) is accepted too.
+
+        Returns
+        -------
+        tuple of QuadraticCost
+            One per follower.
+
+        Raises
+        ------
+        GameError
+            If ``belief`` is not a sequence of k entries, or an entry does not
+            fit its follower; the message names ``belief[j]``.
+        """
+        if belief is None:
+            return self.followers
+        if not self.has_follower_sequence and not isinstance(belief, (list, tuple)):
+            return (self.check_belief(belief),)
+        if not isinstance(belief, (list, tuple)):
+            raise GameError(f"belief must be a sequence with one entry per follower "
+                            f"({self.n_followers}; None for a true follower), got "
+                            f"{type(belief).__name__}")
+        if len(belief) != self.n_followers:
+            raise GameError(f"belief has {len(belief)} entries, expected one per follower "
+                            f"({self.n_followers})")
+        checked = []
+        for j, (b, truth, m) in enumerate(zip(belief, self.followers, self.m_followers)):
+            if b is None:
+                checked.append(truth)
+                continue
+            if not isinstance(b, QuadraticCost):
+                raise GameError(f"belief[{j}] must be a QuadraticCost or None, got "
+                                f"{type(b).__name__}")
+            b.validate(f"belief[{j}]", self.n, m)
+            checked.append(b)
+        return tuple(checked)
 
     def check_x0(self, x0: ArrayLike) -> FloatArray:
         """Return ``x0`` as a finite vector of length n, or raise naming ``x0``.
@@ -740,3 +885,54 @@ class LQGame:
             has non-finite entries.
         """
         return as_vector(x0, "x0", self.n)
+
+
+def _input_matrix(value: Any, name: str, n: int) -> FloatArray:
+    """An input matrix of n rows (a 1-D sequence read as a column), read-only."""
+    B = check_magnitude(as_matrix(value, name, column=True), name)
+    if B.shape[0] != n:
+        raise GameError(f"{name} has {B.shape[0]} rows, expected n = {n} (rows of A)")
+    B.flags.writeable = False
+    return B
+
+
+def _follower_costs(followers: list[Any] | tuple[Any, ...]) -> tuple[QuadraticCost, ...]:
+    """The followers' costs as a tuple; at least one."""
+    if not followers:
+        raise GameError("follower is an empty sequence: a game needs at least one follower")
+    return tuple(followers)
+
+
+def _follower_inputs(value: Any, k: int, n: int) -> tuple[FloatArray, ...]:
+    """The followers' input matrices, one per follower, each of n rows."""
+    if not isinstance(value, (list, tuple)):
+        raise GameError(f"B_follower must be a sequence of {k} input matrices (one per "
+                        f"follower, as follower is a sequence), got {type(value).__name__}")
+    if len(value) != k:
+        raise GameError(f"B_follower has {len(value)} entries but follower has {k}: one input "
+                        "matrix per follower")
+    return tuple(_input_matrix(B, f"B_follower[{j}]", n) for j, B in enumerate(value))
+
+
+def require_single_follower(game: Any, what: str) -> None:
+    """Raise a GameError if ``game`` has its followers as a sequence of more than one.
+
+    Parameters
+    ----------
+    game : object
+        Any game; only :class:`LQGame` can have several followers.
+    what : str
+        The refusing function or backend, for the message.
+
+    Raises
+    ------
+    GameError
+        For a game given with a sequence of followers that ``what`` cannot take.
+    """
+    k = getattr(game, "n_followers", 1)
+    if getattr(game, "has_follower_sequence", False) and k > 1:
+        raise GameError(f"{what} does not take games with several followers yet (this game "
+                        f"has {k}): solve it with backend='lq'")
+    if getattr(game, "has_follower_sequence", False):
+        raise GameError(f"{what} takes the single follower directly: use "
+                        "game.single_follower(), or call stackopt.solve, which does")

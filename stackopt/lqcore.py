@@ -1202,10 +1202,42 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
     blocks = _tpbvp_blocks(game, belief)
     if Z0 is None:
         Z0 = np.vstack([np.eye(n), np.zeros((n, n))])
+    z, q, residual, method = solve_tpbvp(blocks, game.horizon, Z0, method)
+    uL, uF = _controls_from_costates(game, belief, q[1:])
+    return OLSEMaps(uL, uF, method, residual, z, q)
+
+
+def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
+                method: str = "recursion") -> tuple[FloatArray, FloatArray, float, str]:
+    r"""The OLSE's TPBVP from :math:`z_0` = ``Z0``: the sweep, or the sparse solve.
+
+    The blocks may be of any size d (2n for one follower, (k+1)n for k of
+    them, :mod:`stackopt.lqfollowers`).  ``"recursion"`` falls back to
+    ``"sparse"`` (with a :class:`ConditioningWarning`) when its relative
+    residual exceeds :data:`RECURSION_RTOL`.
+
+    Parameters
+    ----------
+    blocks : tuple of ndarray
+        :math:`(A_c, S_c, Q_c, P_T)`, each (d, d).
+    T : int
+        Horizon.
+    Z0 : ndarray, shape (d, k)
+        Initial augmented states, one per column.
+    method : {"recursion", "sparse"}
+
+    Returns
+    -------
+    z, q : ndarray, shape (T+1, d, k)
+    residual : float
+        Relative TPBVP residual (:func:`_tpbvp_residual`; inf if singular).
+    method : str
+        The method actually used.
+    """
     if method == "recursion":
         with np.errstate(all="ignore"):
             Ac, Sc, Qc, PT = blocks
-            sweep = _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, game.horizon, False)
+            sweep = _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, T, False)
             z = _olse_states(sweep.F, Z0)
             q = sweep.P @ z
             residual = _tpbvp_residual(blocks, z, q) if np.all(np.isfinite(q)) else np.inf
@@ -1213,18 +1245,17 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
             warnings.warn(
                 f"OLSE recursion is ill-conditioned (relative TPBVP residual {residual:.2g} "
                 f"> {RECURSION_RTOL:g}); falling back to the sparse solve",
-                ConditioningWarning, stacklevel=2)
+                ConditioningWarning, stacklevel=3)
             method = "sparse"
     if method == "sparse":
         with np.errstate(all="ignore"):
             try:
-                z, q = lqreference.tpbvp_sparse(blocks, game.horizon, Z0)
+                z, q = lqreference.tpbvp_sparse(blocks, T, Z0)
                 residual = _tpbvp_residual(blocks, z, q)
             except RuntimeError:  # SuperLU: exactly singular (overflowing data)
-                z = np.full((game.horizon + 1, 2 * n, Z0.shape[1]), np.nan)
+                z = np.full((T + 1,) + Z0.shape, np.nan)
                 q, residual = z.copy(), float("inf")
-    uL, uF = _controls_from_costates(game, belief, q[1:])
-    return OLSEMaps(uL, uF, method, residual, z, q)
+    return z, q, residual, method
 
 
 def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = None, *,

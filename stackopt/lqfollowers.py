@@ -1,0 +1,491 @@
+r"""LQ numerics with k followers in Nash among themselves: OLSE, FSE, the followers' responses.
+
+One leader, followers :math:`j = 1..k`:
+:math:`x_{t+1} = A x_t + B^L u^L_t + \sum_j B^j u^j_t`, follower j's cost
+:math:`x_T^\top Q^j_T x_T + \sum_t x_t^\top Q^j x_t + u^{j\top}_t R^j u^j_t`
+(its own control only; the others' controls act through the shared state).
+:math:`S_j = B^j (R^j)^{-1} B^{j\top}`.  The single follower's numbers stay
+in :mod:`stackopt.lqcore` (the two-player game keeps its code path); these
+are the same constructions with the followers stacked.
+
+Open loop, the followers' Nash response to a plan.  Each follower's
+conditions (necessary and sufficient: its problem is strictly convex) are
+:math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`,
+:math:`p^j_t = Q^j x_t + A^\top p^j_{t+1}`, :math:`p^j_T = Q^j_T x_T`: a
+coupled TPBVP.  With the stacked costate :math:`p = [p^1; \dots; p^k]`
+swept as :math:`p_t = \Pi_t x_t + s_t` (:math:`\Pi_t` of shape (kn, n), not
+symmetric: the open-loop Nash Riccati equation),
+
+.. math::
+
+    M_t = I + \sum_j S_j \Pi^j_{t+1}, \quad
+    \Pi^j_t = Q^j + A^\top \Pi^j_{t+1} M_t^{-1} A, \quad \Pi^j_T = Q^j_T, \\
+    x_{t+1} = M_t^{-1} (A x_t + d_t - \textstyle\sum_j S_j s^j_{t+1}), \quad
+    s^j_t = A^\top \left(\Pi^j_{t+1} M_t^{-1} (d_t - \textstyle\sum_i S_i s^i_{t+1})
+            + s^j_{t+1}\right),
+
+with :math:`d_t = B^L u^L_t`, :math:`s_T = 0`.  The sweep is a block
+elimination with pivots :math:`M_t`: when they are all invertible the Nash
+response is unique for every plan and from every stage.  A singular pivot
+:math:`M_t` means that the followers' response to some plan from some state
+at stage t is not unique (or does not exist), as for the game restarted
+there (a re-planning); such followers are refused with a
+:class:`NashNotUnique` error, also when the response from :math:`x_0` alone
+happens to be unique.  (The whole horizon's KKT system is no uniqueness
+test in floating point: with unstable dynamics its condition number grows
+like :math:`\rho(A)^{2T}` while the sweep stays accurate.)
+
+Open loop, the OLSE.  The leader's conditions against the followers' costate
+equations give the TPBVP of :mod:`stackopt.lqcore` on
+:math:`z = [x; \mu^1; \dots; \mu^k]`, :math:`q = [\lambda; p^1; \dots; p^k]`
+(:math:`\mu^j` the leader's multiplier on follower j's costate equation,
+:math:`\mu^j_0 = 0`), with "arrow" blocks of size (k+1)n:
+
+.. math::
+
+    A_c = \mathrm{blkdiag}(A, \dots, A), \quad
+    S_c = \begin{bmatrix} S_L & S_1 & \cdots & S_k \\ S_1 & 0 \\ \vdots & & \ddots \\
+          S_k & & & 0 \end{bmatrix}, \quad
+    Q_c = \begin{bmatrix} Q^L & Q^1 & \cdots & Q^k \\ Q^1 & 0 \\ \vdots & & \ddots \\
+          Q^k & & & 0 \end{bmatrix},
+
+:math:`P_T` as :math:`Q_c` with the terminal weights; it is solved by
+:func:`stackopt.lqcore.solve_tpbvp` (the same sweep, same sparse fallback).
+
+Feedback.  At stage t the followers see :math:`y = A x_t + B^L u^L_t` and
+play :math:`u^j_t = -K^j_t y` simultaneously; follower j's stage problem
+:math:`\min u^{j\top} R^j u^j + x_{t+1}^\top V^j_{t+1} x_{t+1}` gives the
+stacked stationarity system
+
+.. math::
+
+    H_t K^F_t = \begin{bmatrix} B^{1\top} V^1_{t+1} \\ \vdots \\ B^{k\top} V^k_{t+1}
+    \end{bmatrix}, \quad
+    (H_t)_{ji} = \delta_{ji} R^j + B^{j\top} V^j_{t+1} B^i,
+
+:math:`K^F_t = [K^1_t; \dots; K^k_t]`; :math:`H_t` singular means a
+non-unique stage Nash (refused).  With :math:`E_t = I - \sum_j B^j K^j_t`
+the leader's gain and values are those of the two-player FSE,
+:math:`K^L_t = (W_t B^L + R^L)^{-1} W_t A`, :math:`W_t = B^{L\top} E_t^\top
+V^L_{t+1} E_t`, :math:`P_t = E_t (A - B^L K^L_t)`,
+:math:`V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t`,
+:math:`V^j_t = Q^j + P_t^\top V^j_{t+1} P_t + U^{j\top}_t R^j U^j_t`,
+:math:`U^j_t = K^j_t (A - B^L K^L_t)`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg.lapack
+from numpy.typing import NDArray
+
+from .exceptions import GameError
+from .game import LQGame, QuadraticCost
+from .lqcore import solve_tpbvp
+
+FloatArray = NDArray[np.float64]
+
+#: Reciprocal condition number (1-norm, after row equilibration) below which
+#: the followers' stacked stationarity system is taken as singular: their Nash
+#: response is then not unique (or does not exist), and a solve refuses it.
+NASH_RCOND = 1e-11
+
+_getrf, _getrs, _gecon = scipy.linalg.lapack.get_lapack_funcs(
+    ("getrf", "getrs", "gecon"), dtype=np.float64)
+
+
+class NashNotUnique(GameError):
+    """The followers' Nash response is not unique: their stacked stationarity system is singular."""
+
+
+class _LU(NamedTuple):
+    """An LU factorization of a row-equilibrated matrix and its reciprocal condition."""
+
+    lu: FloatArray
+    piv: NDArray[np.int32]
+    scale: FloatArray
+    rcond: float
+
+    def solve(self, Y: FloatArray) -> FloatArray:
+        x, _ = _getrs(self.lu, self.piv, self.scale[:, None] * Y)
+        return np.asarray(x)
+
+
+def _factor(M: FloatArray) -> _LU:
+    """Row-equilibrate and LU-factor ``M``; its 1-norm reciprocal condition estimate.
+
+    Scaling the rows (one follower's conditions in its own units) changes
+    neither the solution nor the singularity, only the condition estimate.
+    """
+    rows = np.abs(M).max(axis=1)
+    scale = 1.0 / np.where(rows > 0, rows, 1.0)
+    Ms = scale[:, None] * M
+    lu, piv, info = _getrf(Ms)
+    if info != 0 or not np.all(np.isfinite(lu)):
+        return _LU(lu, piv, scale, 0.0)
+    rcond, _ = _gecon(lu, float(np.abs(Ms).sum(axis=0).max()), norm="1")
+    return _LU(lu, piv, scale, float(rcond))
+
+
+def _refuse(who: str, where: str, rcond: float) -> NashNotUnique:
+    return NashNotUnique(
+        f"the {who} followers' Nash response is not unique: their stacked stationarity "
+        f"system is singular {where} (reciprocal condition {rcond:.2g} < {NASH_RCOND:g})")
+
+
+def input_weights(Bs: tuple[FloatArray, ...],
+                  costs: tuple[QuadraticCost, ...]) -> tuple[FloatArray, ...]:
+    r""":math:`S_j = B^j (R^j)^{-1} B^{j\top}`, one per follower."""
+    return tuple(B @ cost.R_inverse @ B.T for B, cost in zip(Bs, costs))
+
+
+# --------------------------------------------------------------------------
+# Open loop: the followers' Nash response to a plan
+# --------------------------------------------------------------------------
+
+@dataclass
+class NashRiccati:
+    r"""The plan-independent part of the followers' OL Nash response (:func:`nash_riccati`).
+
+    Attributes
+    ----------
+    Pi : ndarray, shape (T+1, k, n, n)
+        :math:`\Pi^j_t` (``Pi[T]`` the terminal weights).
+    pivots : list of _LU
+        The factored :math:`M_t`, t = 0..T-1.
+    rcond : float
+        The smallest reciprocal condition of the pivots.
+    worst : int
+        The stage of that pivot.
+    """
+
+    Pi: FloatArray
+    pivots: list[_LU]
+    rcond: float
+    worst: int
+
+
+def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
+                 T: int) -> NashRiccati:
+    r"""The open-loop Nash Riccati sweep of the followers (module docstring).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+    Bs : tuple of ndarray
+        The followers' input matrices :math:`B^j` (n, m_j).
+    costs : tuple of QuadraticCost
+        The responding followers' costs.
+    T : int
+        Horizon.
+
+    Returns
+    -------
+    NashRiccati
+    """
+    n, k = A.shape[0], len(costs)
+    S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
+    Pi = np.empty((T + 1, k, n, n))
+    for j, cost in enumerate(costs):
+        Pi[T, j] = cost.Q_terminal
+    Q = np.stack([cost.Q for cost in costs])
+    pivots: list[_LU] = [None] * T  # type: ignore[list-item]
+    eye, AT = np.eye(n), np.ascontiguousarray(A.T)
+    with np.errstate(all="ignore"):
+        for t in range(T - 1, -1, -1):
+            lu = _factor(eye + S @ Pi[t + 1].reshape(k * n, n))
+            pivots[t] = lu
+            MA = lu.solve(A)                                      # M_t^{-1} A
+            Pi[t] = Q + np.matmul(AT, np.matmul(Pi[t + 1], MA))
+    worst = int(np.argmin([p.rcond for p in pivots])) if pivots else 0
+    return NashRiccati(Pi, pivots, pivots[worst].rcond if pivots else 1.0, worst)
+
+
+class FollowersPlay(NamedTuple):
+    """The followers' Nash response to a plan: controls and costates per follower, states.
+
+    Attributes
+    ----------
+    u : tuple of ndarray
+        Follower j's controls, shape (T, m_j).
+    x : ndarray, shape (T+1, n)
+    p : tuple of ndarray
+        Follower j's costates :math:`p^j_t`, shape (T+1, n) (``p[j][0]`` from
+        :math:`Q^j x_0 + A^\\top p^j_1`).
+    """
+
+    u: tuple[FloatArray, ...]
+    x: FloatArray
+    p: tuple[FloatArray, ...]
+
+
+def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
+                   costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray, *,
+                   riccati: NashRiccati | None = None, who: str = "TRUE") -> FollowersPlay:
+    r"""The followers' OL Nash response to a whole announced plan (module docstring).
+
+    Parameters
+    ----------
+    A, B_leader : ndarray, shapes (n, n) and (n, m_L)
+    Bs : tuple of ndarray
+        The followers' input matrices.
+    costs : tuple of QuadraticCost
+        The responding followers' costs (normally the TRUE ones).
+    u_leader : ndarray, shape (T, m_L)
+        The plan; T is read from it.
+    x0 : ndarray, shape (n,)
+    riccati : NashRiccati, optional
+        :func:`nash_riccati` of these followers, when the caller has it.
+    who : str
+        Which followers, for the refusal's message.
+
+    Returns
+    -------
+    FollowersPlay
+        The unique Nash response, states propagated by the sweep's stable
+        closed-loop map.
+
+    Raises
+    ------
+    NashNotUnique
+        If a pivot :math:`M_t` is singular (reciprocal condition below
+        :data:`NASH_RCOND`).
+    """
+    T, n, k = u_leader.shape[0], A.shape[0], len(costs)
+    ric = nash_riccati(A, Bs, costs, T) if riccati is None else riccati
+    if not ric.rcond >= NASH_RCOND:
+        raise _refuse(who, f"at stage {ric.worst} (open loop)", ric.rcond)
+    S = np.hstack(input_weights(Bs, costs))
+    d = u_leader @ B_leader.T                                     # (T, n)
+    s = np.zeros((T + 1, k, n))
+    v = np.empty((T, n))             # M_t^{-1} (d_t - S s_{t+1}), reused forwards
+    with np.errstate(all="ignore"):
+        for t in range(T - 1, -1, -1):
+            v[t] = ric.pivots[t].solve((d[t] - S @ s[t + 1].reshape(k * n))[:, None])[:, 0]
+            s[t] = (np.matmul(ric.Pi[t + 1], v[t]) + s[t + 1]) @ A   # A^T (.) per follower
+        x = np.empty((T + 1, n))
+        x[0] = x0
+        for t in range(T):
+            x[t + 1] = ric.pivots[t].solve((A @ x[t])[:, None])[:, 0] + v[t]
+        p = np.einsum("tjab,tb->tja", ric.Pi, x) + s              # (T+1, k, n)
+    us = tuple(-(p[1:, j] @ (cost.R_inverse @ B.T).T) for j, (B, cost) in
+               enumerate(zip(Bs, costs)))
+    return FollowersPlay(us, x, tuple(p[:, j] for j in range(k)))
+
+
+# --------------------------------------------------------------------------
+# Open loop: the leader's OLSE against k followers
+# --------------------------------------------------------------------------
+
+def _arrow(first: FloatArray, others: tuple[FloatArray, ...]) -> FloatArray:
+    """The (k+1)n block matrix with ``first`` at (0, 0), ``others[j]`` at (0, j+1) and (j+1, 0)."""
+    n, k = first.shape[0], len(others)
+    out = np.zeros(((k + 1) * n, (k + 1) * n))
+    out[:n, :n] = first
+    for j, M in enumerate(others):
+        out[:n, (j + 1) * n:(j + 2) * n] = M
+        out[(j + 1) * n:(j + 2) * n, :n] = M
+    return out
+
+
+def olse_blocks(game: LQGame, beliefs: tuple[QuadraticCost, ...]) -> tuple[FloatArray, ...]:
+    r"""The k-follower TPBVP blocks :math:`(A_c, S_c, Q_c, P_T)` of the module docstring."""
+    k = len(beliefs)
+    L = game.leader
+    SL = game.B_leader @ L.R_inverse @ game.B_leader.T
+    Ac = np.kron(np.eye(k + 1), game.A)
+    return (Ac, _arrow(SL, input_weights(game.B_followers, beliefs)),
+            _arrow(L.Q, tuple(b.Q for b in beliefs)),
+            _arrow(L.Q_terminal, tuple(b.Q_terminal for b in beliefs)))
+
+
+class FollowersOLSE(NamedTuple):
+    """The k-follower OLSE from one initial state (:func:`olse`).
+
+    Attributes
+    ----------
+    u_leader : ndarray, shape (T, m_L)
+    x : ndarray, shape (T+1, n)
+        The anticipated states.
+    u_followers, costates : tuple of ndarray
+        The believed followers' controls (T, m_j) and costates (T+1, n).
+    residual : float
+        Relative TPBVP residual.
+    method : str
+        ``"recursion"`` or ``"sparse"``.
+    """
+
+    u_leader: FloatArray
+    x: FloatArray
+    u_followers: tuple[FloatArray, ...]
+    costates: tuple[FloatArray, ...]
+    residual: float
+    method: str
+
+
+def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
+         method: str = "recursion") -> FollowersOLSE:
+    r"""The leader's OLSE against the (believed) followers' Nash response, from ``x0``.
+
+    The TPBVP of the module docstring, by :func:`stackopt.lqcore.solve_tpbvp`;
+    :math:`u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}`,
+    :math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`.
+
+    Parameters
+    ----------
+    game : LQGame
+        Its followers' costs are ignored: the leader plans against ``beliefs``.
+    x0 : ndarray, shape (n,)
+    beliefs : tuple of QuadraticCost
+        One (checked) model per follower.
+    method : {"recursion", "sparse"}
+
+    Returns
+    -------
+    FollowersOLSE
+
+    Raises
+    ------
+    NashNotUnique
+        If the believed followers' Nash response is not unique (their stacked
+        system singular): the leader's problem is then not defined.
+
+    Warns
+    -----
+    ConditioningWarning
+        When the sweep falls back to the sparse solve.
+    """
+    n, k, T = game.n, len(beliefs), game.horizon
+    ric = nash_riccati(game.A, game.B_followers, beliefs, T)
+    if not ric.rcond >= NASH_RCOND:
+        raise _refuse("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
+    blocks = olse_blocks(game, beliefs)
+    Z0 = np.zeros(((k + 1) * n, 1))
+    Z0[:n, 0] = x0
+    z, q, residual, used = solve_tpbvp(blocks, T, Z0, method)
+    z, q = z[..., 0], q[..., 0]
+    uL = -(q[1:, :n] @ (game.leader.R_inverse @ game.B_leader.T).T)
+    uF = tuple(-(q[1:, (j + 1) * n:(j + 2) * n] @ (b.R_inverse @ B.T).T)
+               for j, (B, b) in enumerate(zip(game.B_followers, beliefs)))
+    costates = tuple(q[:, (j + 1) * n:(j + 2) * n] for j in range(k))
+    return FollowersOLSE(uL, z[:, :n], uF, costates, residual, used)
+
+
+# --------------------------------------------------------------------------
+# Feedback: the FSE and the followers' stage-wise Nash response
+# --------------------------------------------------------------------------
+
+class FollowersFSE(NamedTuple):
+    r"""FB gains and values with k followers (:func:`feedback_sweep`).
+
+    Attributes
+    ----------
+    K_leader : ndarray, shape (T, m_L, n)
+    K_followers : ndarray, shape (T, sum m_j, n)
+        The stacked :math:`K^F_t = [K^1_t; \dots; K^k_t]`,
+        :math:`u^j_t = -K^j_t (A x_t + B^L u^L_t)`.
+    V_leader : ndarray or None, shape (T+1, n, n)
+        None for a given leader (the followers' response only).
+    V_followers : ndarray, shape (T+1, k, n, n)
+    rcond : float
+        The smallest reciprocal condition of the stage systems :math:`H_t`.
+    """
+
+    K_leader: FloatArray
+    K_followers: FloatArray
+    V_leader: FloatArray | None
+    V_followers: FloatArray
+    rcond: float
+
+
+def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
+                   leader: QuadraticCost, costs: tuple[QuadraticCost, ...], T: int, *,
+                   K_leader: FloatArray | None = None, who: str = "believed") -> FollowersFSE:
+    r"""The FSE with k followers, or (with ``K_leader``) the followers' FB Nash response.
+
+    The backward recursion of the module docstring; with ``K_leader`` given
+    the leader's step is skipped and its gains are the announced ones.
+
+    Parameters
+    ----------
+    A, B_leader : ndarray
+    Bs : tuple of ndarray
+        The followers' input matrices.
+    leader : QuadraticCost
+        The leader's cost (unused with ``K_leader``).
+    costs : tuple of QuadraticCost
+        The followers' costs (the believed ones for the FSE, the TRUE ones
+        for a response).
+    T : int
+        Horizon (the length of ``K_leader`` when given).
+    K_leader : ndarray, shape (T, m_L, n), optional
+        Announced leader gains.
+    who : str
+        Which followers, for the refusal's message.
+
+    Returns
+    -------
+    FollowersFSE
+
+    Raises
+    ------
+    NashNotUnique
+        If a stage's stacked stationarity system :math:`H_t` is singular.
+    """
+    n, k = A.shape[0], len(costs)
+    BF = np.hstack(Bs)
+    sizes = [B.shape[1] for B in Bs]
+    offsets = np.cumsum([0] + sizes)
+    mL = B_leader.shape[1]
+    given = K_leader is not None
+    KL = np.empty((T, mL, n)) if K_leader is None else np.asarray(K_leader, dtype=float)
+    KF = np.empty((T, int(offsets[-1]), n))
+    VF = np.empty((T + 1, k, n, n))
+    VL = None if given else np.empty((T + 1, n, n))
+    for j, cost in enumerate(costs):
+        VF[T, j] = cost.Q_terminal
+    if VL is not None:
+        VL[T] = leader.Q_terminal
+    Rblock = np.zeros((offsets[-1], offsets[-1]))
+    for j, cost in enumerate(costs):
+        Rblock[offsets[j]:offsets[j + 1], offsets[j]:offsets[j + 1]] = cost.R
+    eye = np.eye(n)
+    rcond = 1.0
+    with np.errstate(all="ignore"):
+        for t in range(T - 1, -1, -1):
+            # rows of follower j: B^j' V^j_{t+1} (the right-hand side) and B^j' V^j B^F
+            BtV = np.vstack([Bs[j].T @ VF[t + 1, j] for j in range(k)])
+            lu = _factor(Rblock + BtV @ BF)
+            if not lu.rcond >= NASH_RCOND:
+                raise _refuse(who, f"at stage {t} (feedback)", lu.rcond)
+            rcond = min(rcond, lu.rcond)
+            KF[t] = lu.solve(BtV)
+            E = eye - BF @ KF[t]
+            if VL is not None:
+                EB = E @ B_leader
+                W = EB.T @ VL[t + 1] @ E
+                KL[t] = np.linalg.solve(W @ B_leader + leader.R, W @ A)
+            Acl = A - B_leader @ KL[t]
+            P = E @ Acl
+            if VL is not None:
+                V = leader.Q + P.T @ VL[t + 1] @ P + KL[t].T @ leader.R @ KL[t]
+                VL[t] = 0.5 * (V + V.T)
+            for j, cost in enumerate(costs):
+                U = KF[t, offsets[j]:offsets[j + 1]] @ Acl
+                V = cost.Q + P.T @ VF[t + 1, j] @ P + U.T @ cost.R @ U
+                VF[t, j] = 0.5 * (V + V.T)
+    return FollowersFSE(KL, KF, VL, VF, rcond)
+
+
+def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
+               ) -> list[FloatArray]:
+    """Split a stack of followers' rows (gains (T, sum m_j, n), controls (T, sum m_j)) per follower."""
+    return np.split(stacked, np.cumsum(sizes)[:-1], axis=axis)
+
+
+__all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashNotUnique",
+           "NashRiccati", "feedback_sweep", "input_weights", "nash_open_loop", "nash_riccati",
+           "olse", "olse_blocks", "split_rows"]
