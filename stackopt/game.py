@@ -602,7 +602,7 @@ class LQGame:
     def B_followers(self) -> tuple[FloatArray, ...]:
         """The followers' input matrices :math:`B^j`, one per follower."""
         if self.has_follower_sequence:
-            return tuple(self.B_follower)  # type: ignore[arg-type]
+            return tuple(self.B_follower)
         return (self.B_follower,)
 
     @property
@@ -782,7 +782,7 @@ class LQGame:
         """
         if self.has_follower_sequence:
             return [self._segment(cost, x, u, start, stop)  # type: ignore[return-value]
-                    for cost, u in zip(self.followers, u_follower)]
+                    for cost, u in zip(self.followers, u_follower)]  # type: ignore[arg-type]
         return self._segment(self.follower, x, u_follower, start, stop)
 
     @staticmethod
@@ -934,5 +934,5 @@ def require_single_follower(game: Any, what: str) -> None:
         raise GameError(f"{what} does not take games with several followers yet (this game "
                         f"has {k}): solve it with backend='lq'")
     if getattr(game, "has_follower_sequence", False):
-        raise GameError(f"{what} takes the single follower directly: use "
-                        "game.single_follower(), or call stackopt.solve, which does")
+        raise GameError(f"{what} takes a single follower directly, not a one-element "
+                        "sequence: pass game.single_follower()")

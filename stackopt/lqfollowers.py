@@ -98,7 +98,7 @@ _getrf, _getrs, _gecon = scipy.linalg.lapack.get_lapack_funcs(
 
 
 class NashNotUnique(GameError):
-    """The followers' Nash response is not unique: their stacked stationarity system is singular."""
+    """The followers' Nash response is not unique: a stacked stationarity system is singular."""
 
 
 class _LU(NamedTuple):
@@ -205,7 +205,7 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
 
 
 class FollowersPlay(NamedTuple):
-    """The followers' Nash response to a plan: controls and costates per follower, states.
+    r"""The followers' Nash response to a plan: controls and costates per follower, states.
 
     Attributes
     ----------
@@ -214,7 +214,7 @@ class FollowersPlay(NamedTuple):
     x : ndarray, shape (T+1, n)
     p : tuple of ndarray
         Follower j's costates :math:`p^j_t`, shape (T+1, n) (``p[j][0]`` from
-        :math:`Q^j x_0 + A^\\top p^j_1`).
+        :math:`Q^j x_0 + A^\top p^j_1`).
     """
 
     u: tuple[FloatArray, ...]
@@ -296,7 +296,7 @@ def olse_blocks(game: LQGame, beliefs: tuple[QuadraticCost, ...]) -> tuple[Float
     k = len(beliefs)
     L = game.leader
     SL = game.B_leader @ L.R_inverse @ game.B_leader.T
-    Ac = np.kron(np.eye(k + 1), game.A)
+    Ac = np.asarray(np.kron(np.eye(k + 1), game.A), dtype=np.float64)
     return (Ac, _arrow(SL, input_weights(game.B_followers, beliefs)),
             _arrow(L.Q, tuple(b.Q for b in beliefs)),
             _arrow(L.Q_terminal, tuple(b.Q_terminal for b in beliefs)))
@@ -482,7 +482,7 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
 
 def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
                ) -> list[FloatArray]:
-    """Split a stack of followers' rows (gains (T, sum m_j, n), controls (T, sum m_j)) per follower."""
+    """Split stacked followers' rows (gains (T, sum m_j, n), controls) per follower."""
     return np.split(stacked, np.cumsum(sizes)[:-1], axis=axis)
 
 

@@ -514,7 +514,7 @@ def followers_olse_kkt(game: LQGame, beliefs: tuple[QuadraticCost, ...], x0: Flo
 
 def _followers_rollout(game: LQGame, X0: FloatArray, K_leader: FloatArray,
                        K_followers: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    r"""States and controls from the definition: :math:`u^L = -K^L x`, :math:`u^F = -K^F (A x + B^L u^L)`."""
+    r"""The play by definition: :math:`u^L = -K^L x`, :math:`u^F = -K^F (A x + B^L u^L)`."""
     BF = np.hstack(game.B_followers)
     xs, uLs, uFs = [X0], [], []
     for t in range(K_leader.shape[0]):
@@ -529,7 +529,7 @@ def _followers_rollout(game: LQGame, X0: FloatArray, K_leader: FloatArray,
 
 def _followers_values(game: LQGame, K_leader: FloatArray, K_followers: FloatArray,
                       costs: tuple[QuadraticCost, ...]) -> tuple[FloatArray, list[FloatArray]]:
-    """Every player's :math:`V` with :math:`J = x_0^\\top V x_0` under the gains, by rollouts."""
+    r"""Every player's :math:`V` with :math:`J = x_0^\top V x_0` under the gains, by rollouts."""
     n = game.n
     x, uL, uF = _followers_rollout(game, np.eye(n), K_leader, K_followers)
     offs = np.cumsum([0] + list(game.m_followers))

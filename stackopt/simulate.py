@@ -11,6 +11,7 @@ from numpy.typing import ArrayLike
 
 from .backends import Backend
 from .exceptions import GameError
+from .game import require_single_follower
 from .result import Result, SimulationResult, Status
 from .solving import INFOS, solve
 
@@ -103,6 +104,7 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
     BackendNotFound
         If ``backend`` is unknown or not installed.
     """
+    require_single_follower(game, "simulate")
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
     T = game.horizon
@@ -179,6 +181,7 @@ def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any
     --------
     simulate : the general case.
     """
+    require_single_follower(game, "simulate_belief_update")
     T = game.horizon
     if isinstance(tau, bool) or not isinstance(tau, (int, np.integer)) or not 1 <= tau <= T:
         raise GameError(f"tau must be an integer in 1..{T} (T = no update), got {tau!r}")
@@ -392,6 +395,7 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     BackendNotFound
         If ``backend`` is unknown or not installed.
     """
+    require_single_follower(game, "simulate_periodic")
     from .convex import PlayerModel
     from .estimation import DEFAULT_TEMPERATURE, MMAE
     from .game import LQGame, QuadraticCost

@@ -78,7 +78,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..bilevel import Bilevel, BilevelResult, bilevel_result, rename
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
-from ..game import LQGame, check_int
+from ..game import LQGame, check_int, require_single_follower
 from ..play import (
     DEFAULT_TOL,
     Responder,
@@ -973,7 +973,8 @@ class CasadiKKTBackend:
 
     def accepts(self, game: Any, info: str) -> bool:
         """Open-loop information on an LQGame, a ConvexGame or a Bilevel (feedback: ``"lq"``)."""
-        return isinstance(game, (LQGame, ConvexGame, Bilevel)) and info == OPEN_LOOP
+        return (isinstance(game, (LQGame, ConvexGame, Bilevel)) and info == OPEN_LOOP
+                and not getattr(game, "has_follower_sequence", False))
 
     def clear_cache(self) -> None:
         """Forget every built NLP."""
@@ -1275,6 +1276,7 @@ class CasadiKKTBackend:
         """
         check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
                                            "initial_guess", "starts", "seed"))
+        require_single_follower(game, "the casadi backend")
         if isinstance(game, Bilevel):
             return self._solve_bilevel(game, x0, belief, dict(
                 info=info, tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,

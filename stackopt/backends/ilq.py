@@ -43,6 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..convex import PlayerModel
 from ..exceptions import GameError
+from ..game import require_single_follower
 from ..lqaffine import AffineFSE, LQApproximation, NotConvexError, QuadraticModel, fse_affine
 from ..nonlinear import NonlinearGame, as_nonlinear
 from ..play import (
@@ -770,7 +771,8 @@ class ILQBackend:
         from ..convex import ConvexGame
         from ..game import LQGame
 
-        return info == FEEDBACK and isinstance(game, (LQGame, ConvexGame, NonlinearGame))
+        return (info == FEEDBACK and isinstance(game, (LQGame, ConvexGame, NonlinearGame))
+                and not getattr(game, "has_follower_sequence", False))
 
     def problem(self, source: Any, game: NonlinearGame, belief: PlayerModel) -> _Problem:
         """The derivative functions of ``game`` with the leader and ``belief`` (cached)."""
@@ -842,6 +844,7 @@ class ILQBackend:
             ``stats.extra["anticipated"]`` the play against the belief (the
             trajectory the leader's policy is the LQ equilibrium around).
         """
+        require_single_follower(game, "the ilq backend")
         if not self.accepts(game, info):
             raise GameError(f"the ilq backend solves feedback information on LQGame, "
                             f"ConvexGame or NonlinearGame, got {type(game).__name__} with "

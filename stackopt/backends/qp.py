@@ -81,7 +81,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..bilevel import Bilevel
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
+from ..game import LQGame, QuadraticCost, require_single_follower
 from ..lqcore import follower_open_loop
 from ..play import DEFAULT_TOL, Strategy, check_tol, realize_convex
 from ..result import Result, SolverStats, Status
@@ -453,7 +453,7 @@ class QPBackend:
         if info != OPEN_LOOP:
             return False
         if isinstance(game, LQGame):
-            return True
+            return not game.has_follower_sequence
         if isinstance(game, Bilevel):
             return self._bilevel_structure(game) is not None
         return isinstance(game, ConvexGame) and all(
@@ -479,6 +479,7 @@ class QPBackend:
         A :class:`~stackopt.Bilevel` problem is one convex QP: ``initial_guess``,
         ``starts`` and ``seed`` are accepted and have nothing to do.
         """
+        require_single_follower(game, "the qp backend")
         if isinstance(game, Bilevel) and self.accepts(game, info):
             return self._solve_bilevel(game, x0, belief, options)
         if not self.accepts(game, info):

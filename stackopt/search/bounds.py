@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
+from ..game import LQGame, QuadraticCost, require_single_follower
 from ..lqcore import (
     FEEDBACK,
     OPEN_LOOP,
@@ -65,6 +65,7 @@ def ol_bound_qp(game: LQGame, x0: ArrayLike, tau: int
     M_tau : ndarray, shape (n, T m_L)
         ``x_tau = a_tau + M_tau @ v``.
     """
+    require_single_follower(game, "ol_bound_qp")
     x0v = game.check_x0(x0)
     T, n, mL = game.horizon, game.n, game.m_leader
     if isinstance(tau, bool) or not isinstance(tau, (int, np.integer)) or not 1 <= tau <= T:
@@ -162,6 +163,7 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
         The value, the optimal first plan, the state it leads to at :math:`\tau`,
         the value re-played through independent numpy pieces, and the Hessian rank.
     """
+    require_single_follower(game, "ol_lower_bound")
     from ..solving import solve
 
     x0v = game.check_x0(x0)
@@ -269,6 +271,7 @@ def fb_best_gains(game: LQGame, x0: ArrayLike, tau: int, *, seed: int = 0, n_sta
     GainSearch
         The best realized cost found, its two gain sequences and the IPOPT statuses.
     """
+    require_single_follower(game, "fb_best_gains")
     realized = _Realized(game, np.asarray(x0, dtype=float).reshape(-1), FEEDBACK, tau)
     T, mL, n = game.horizon, game.m_leader, game.n
     rng = np.random.default_rng(seed)
@@ -317,6 +320,7 @@ def markov_perfect_check(game: LQGame, x0: ArrayLike, *, seed: int = 0, n_starts
     MarkovCheck
         The FSE cost, the best cost found, the miss and the verdict.
     """
+    require_single_follower(game, "markov_perfect_check")
     T, mL, n = game.horizon, game.m_leader, game.n
     realized = _Realized(game, np.asarray(x0, dtype=float).reshape(-1), FEEDBACK, T)
     rng = np.random.default_rng(seed)

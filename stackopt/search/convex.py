@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError, StackoptError
-from ..game import QuadraticCost
+from ..game import QuadraticCost, require_single_follower
 from ..lqcore import (
     OPEN_LOOP,
 )
@@ -184,6 +184,7 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     (Scholtes homotopy): no exact gradient, every gradient is a counted
     fallback (``"mpcc/fd"``) and a warning says so.
     """
+    require_single_follower(game, "search_convex")
     from ..backends import get_backend
     from ..convex import ConvexGame, PlayerModel
 

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
+from ..game import LQGame, QuadraticCost, require_single_follower
 from ..lqcore import (
     FEEDBACK,
     INFOS,
@@ -268,6 +268,7 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
         fails).  For the continuous families built around the truth,
         ``improvement >= 0``.
     """
+    require_single_follower(game, "search")
     if not isinstance(game, LQGame):
         raise GameError(f"game must be an LQGame, got {type(game).__name__}; convex games: "
                         "use search_convex")

@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
+from ..game import LQGame, QuadraticCost, require_single_follower
 from ..lqcore import (
     INFOS,
     OPEN_LOOP,
@@ -66,6 +66,7 @@ def inverse_belief(game: LQGame, x0: ArrayLike, info: str, target: ArrayLike,
         and the strategy it reproduces; ``uninformative`` when the relative
         residual is ~1 (the family cannot reproduce the target at all).
     """
+    require_single_follower(game, "inverse_belief")
     import scipy.optimize
 
     if info not in INFOS:
