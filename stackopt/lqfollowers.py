@@ -79,6 +79,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+import scipy.linalg
 import scipy.linalg.lapack
 from numpy.typing import NDArray
 
@@ -130,7 +131,8 @@ def _factor(M: FloatArray) -> _LU:
     return _LU(lu, piv, scale, float(rcond))
 
 
-def _refuse(who: str, where: str, rcond: float) -> NashNotUnique:
+def not_unique(who: str, where: str, rcond: float) -> NashNotUnique:
+    """The error refusing followers whose Nash response is not unique (``who``: which ones)."""
     return NashNotUnique(
         f"the {who} followers' Nash response is not unique: their stacked stationarity "
         f"system is singular {where} (reciprocal condition {rcond:.2g} < {NASH_RCOND:g})")
@@ -257,7 +259,7 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     T, n, k = u_leader.shape[0], A.shape[0], len(costs)
     ric = nash_riccati(A, Bs, costs, T) if riccati is None else riccati
     if not ric.rcond >= NASH_RCOND:
-        raise _refuse(who, f"at stage {ric.worst} (open loop)", ric.rcond)
+        raise not_unique(who, f"at stage {ric.worst} (open loop)", ric.rcond)
     S = np.hstack(input_weights(Bs, costs))
     d = u_leader @ B_leader.T                                     # (T, n)
     s = np.zeros((T + 1, k, n))
@@ -361,7 +363,7 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
     n, k, T = game.n, len(beliefs), game.horizon
     ric = nash_riccati(game.A, game.B_followers, beliefs, T)
     if not ric.rcond >= NASH_RCOND:
-        raise _refuse("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
+        raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
     blocks = olse_blocks(game, beliefs)
     Z0 = np.zeros(((k + 1) * n, 1))
     Z0[:n, 0] = x0
@@ -449,18 +451,14 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
         VF[T, j] = cost.Q_terminal
     if VL is not None:
         VL[T] = leader.Q_terminal
-    Rblock = np.zeros((offsets[-1], offsets[-1]))
-    for j, cost in enumerate(costs):
-        Rblock[offsets[j]:offsets[j + 1], offsets[j]:offsets[j + 1]] = cost.R
+    Rblock = _control_weights(costs)
     eye = np.eye(n)
     rcond = 1.0
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
-            # rows of follower j: B^j' V^j_{t+1} (the right-hand side) and B^j' V^j B^F
-            BtV = np.vstack([Bs[j].T @ VF[t + 1, j] for j in range(k)])
-            lu = _factor(Rblock + BtV @ BF)
+            lu, BtV = _stage_system(Bs, BF, Rblock, VF[t + 1])
             if not lu.rcond >= NASH_RCOND:
-                raise _refuse(who, f"at stage {t} (feedback)", lu.rcond)
+                raise not_unique(who, f"at stage {t} (feedback)", lu.rcond)
             rcond = min(rcond, lu.rcond)
             KF[t] = lu.solve(BtV)
             E = eye - BF @ KF[t]
@@ -480,6 +478,42 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     return FollowersFSE(KL, KF, VL, VF, rcond)
 
 
+def _control_weights(costs: tuple[QuadraticCost, ...]) -> FloatArray:
+    r""":math:`\mathrm{blkdiag}(R^1, \dots, R^k)`."""
+    return np.asarray(scipy.linalg.block_diag(*[cost.R for cost in costs]), dtype=np.float64)
+
+
+def _stage_system(Bs: tuple[FloatArray, ...], BF: FloatArray, Rblock: FloatArray,
+                  V_next: FloatArray) -> tuple[_LU, FloatArray]:
+    r"""The factored stage system :math:`H_t` and its right-hand side :math:`[B^{j\top} V^j]_j`."""
+    BtV = np.vstack([B.T @ V_next[j] for j, B in enumerate(Bs)])
+    return _factor(Rblock + BtV @ BF), BtV
+
+
+def stage_rcond(Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
+                V: FloatArray) -> tuple[float, int]:
+    r"""The smallest reciprocal condition of the FB stage systems :math:`H_t` and its stage.
+
+    Parameters
+    ----------
+    Bs : tuple of ndarray
+    costs : tuple of QuadraticCost
+    V : ndarray, shape (T+1, k, n, n)
+        The followers' value matrices.
+
+    Returns
+    -------
+    rcond : float
+    stage : int
+    """
+    BF, Rblock = np.hstack(Bs), _control_weights(costs)
+    values = [_stage_system(Bs, BF, Rblock, V[t + 1])[0].rcond for t in range(V.shape[0] - 1)]
+    if not values:
+        return 1.0, 0
+    worst = int(np.argmin(values))
+    return values[worst], worst
+
+
 def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
                ) -> list[FloatArray]:
     """Split stacked followers' rows (gains (T, sum m_j, n), controls) per follower."""
@@ -488,4 +522,4 @@ def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
 
 __all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashNotUnique",
            "NashRiccati", "feedback_sweep", "input_weights", "nash_open_loop", "nash_riccati",
-           "olse", "olse_blocks", "split_rows"]
+           "not_unique", "olse", "olse_blocks", "split_rows", "stage_rcond"]

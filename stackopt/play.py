@@ -266,8 +266,8 @@ def _value_residual(V: FloatArray, cost: QuadraticCost, P: FloatArray,
 
 def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: FloatArray,
                               V: FloatArray,
-                              maps: tuple[FloatArray, FloatArray] | None = None
-                              ) -> dict[str, float]:
+                              maps: tuple[FloatArray, FloatArray] | None = None, *,
+                              B_follower: FloatArray | None = None) -> dict[str, float]:
     r"""The FSE leader's conditions against the believed follower's gains.
 
     .. math::
@@ -286,13 +286,18 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
         The leader's value matrices.
     maps : tuple of ndarray, optional
         :func:`~stackopt.lqcore.closed_loop` of the gains, when the caller has it.
+    B_follower : ndarray, shape (n, sum m_j), optional
+        With k followers: their stacked input matrices :math:`[B^1, \dots, B^k]`
+        (``K_follower`` then stacks their gains, :math:`E_t = I - \sum_j B^j K^j_t`);
+        default ``game.B_follower``.
 
     Returns
     -------
     dict
         ``leader_stationarity`` and ``leader_value``, each :func:`relative`.
     """
-    A, BL, BF, L = game.A, game.B_leader, game.B_follower, game.leader
+    A, BL, L = game.A, game.B_leader, game.leader
+    BF = game.B_follower if B_follower is None else B_follower
     E = np.eye(game.n) - np.matmul(BF, K_follower)
     W = np.matmul(np.swapaxes(np.matmul(E, BL), 1, 2), np.matmul(V[1:], E))
     lhs = np.matmul(np.matmul(W, BL) + L.R, K_leader)
@@ -385,8 +390,9 @@ def grade(residuals: Mapping[str, float], tol: float,
 
 
 def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: FloatArray,
-           u_follower: FloatArray, residuals: dict[str, float], tol: float, *,
-           K_leader: FloatArray | None = None, K_follower: FloatArray | None = None,
+           u_follower: FloatArray | list[FloatArray], residuals: dict[str, float], tol: float,
+           *, K_leader: FloatArray | None = None,
+           K_follower: FloatArray | list[FloatArray] | None = None,
            follower_unique: bool | None = True,
            policy_dynamics: tuple[FloatArray, FloatArray] | None = None,
            k_leader: FloatArray | None = None, k_follower: FloatArray | None = None,
@@ -401,11 +407,12 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
     strategy : Strategy
         Its ``status`` is the solver's claim and its ``stats`` the report.
     x, u_leader, u_follower : ndarray
-        The realized play.
+        The realized play; with k followers ``u_follower`` is a list, one
+        array per follower (and so are the costs and ``K_follower``).
     residuals : dict
         Every check but the costs' finiteness (added here).
     tol : float
-    K_leader, K_follower : ndarray, optional
+    K_leader, K_follower : ndarray (or list of ndarray), optional
         Feedback gains (the TRUE follower's).
     follower_unique : bool or None
         Whether the follower's best response is unique (None: unknown).
@@ -421,15 +428,17 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
     -------
     Result
     """
+    many = isinstance(u_follower, (list, tuple))
     with np.errstate(all="ignore"):
         try:
+            follower = game.follower_cost(x, u_leader, u_follower)
             costs = (float(game.leader_cost(x, u_leader, u_follower)),
-                     float(game.follower_cost(x, u_leader, u_follower)))
+                     [float(c) for c in follower] if many else float(follower))
         except (FloatingPointError, OverflowError):
-            costs = (float("inf"), float("inf"))
+            costs = (float("inf"), [float("inf")] * len(u_follower) if many else float("inf"))
     # A non-finite play makes the dynamics residual non-finite, which grade() rejects;
     # the costs can still overflow on their own.
-    finite = math.isfinite(costs[0]) and math.isfinite(costs[1])
+    finite = math.isfinite(costs[0]) and all(map(math.isfinite, np.ravel(costs[1])))
     status, message = grade(residuals, tol, strategy.status)
     if not finite and status.ok:
         status, message = Status.SOLVER_ERROR, "the play has non-finite numbers (overflow)"
@@ -443,18 +452,28 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
     if not status.ok:
         stats.extra["rejected"] = {"x": x, "u_leader": u_leader, "u_follower": u_follower,
                                    "K_leader": K_leader, "K_follower": K_follower}
-        x, u_leader, u_follower = (np.full_like(a, np.nan) for a in (x, u_leader, u_follower))
-        K_leader = None if K_leader is None else np.full_like(K_leader, np.nan)
-        K_follower = None if K_follower is None else np.full_like(K_follower, np.nan)
-        costs = (float("nan"), float("nan"))
-    return Result(x=x, u_leader=u_leader, u_follower=u_follower, leader_cost=costs[0],
-                  follower_cost=costs[1], status=status, info=info, K_leader=K_leader,
-                  K_follower=K_follower, residuals=residuals, stats=stats,
+        x, u_leader, u_follower = (_nan_like(a) for a in (x, u_leader, u_follower))
+        K_leader, K_follower = _nan_like(K_leader), _nan_like(K_follower)
+        costs = (float("nan"), [float("nan")] * len(u_follower) if many else float("nan"))
+    return Result(x=x, u_leader=u_leader, u_follower=u_follower,  # type: ignore[arg-type]
+                  leader_cost=costs[0],
+                  follower_cost=costs[1], status=status, info=info,  # type: ignore[arg-type]
+                  K_leader=K_leader, K_follower=K_follower,  # type: ignore[arg-type]
+                  residuals=residuals, stats=stats,
                   follower_unique=follower_unique, tol=tol,
                   policy_dynamics=policy_dynamics if status.ok else None,
                   k_leader=k_leader if status.ok else None,
                   k_follower=k_follower if status.ok else None,
                   follower_cross=follower_cross if status.ok else None)
+
+
+def _nan_like(a: Any) -> Any:
+    """NaN arrays of the shapes of ``a`` (an array, a list of them, or None)."""
+    if a is None:
+        return None
+    if isinstance(a, (list, tuple)):
+        return [np.full_like(item, np.nan) for item in a]
+    return np.full_like(a, np.nan)
 
 
 def failed(game: Any, info: str, strategy: Strategy, why: str) -> Result:
@@ -465,6 +484,15 @@ def failed(game: Any, info: str, strategy: Strategy, why: str) -> Result:
     nan = float("nan")
     strategy.stats.extra["accuracy"] = why
     K = np.full((T, game.m_leader, n), nan) if info == FEEDBACK else None
+    if getattr(game, "has_follower_sequence", False):
+        ms = game.m_followers
+        KFs = [np.full((T, m, n), nan) for m in ms] if info == FEEDBACK else None
+        return Result(x=np.full((T + 1, n), nan), u_leader=np.full((T, game.m_leader), nan),
+                      u_follower=[np.full((T, m), nan) for m in ms],  # type: ignore[arg-type]
+                      leader_cost=nan, follower_cost=[nan] * len(ms),  # type: ignore[arg-type]
+                      status=status, info=info, K_leader=K,
+                      K_follower=KFs, stats=strategy.stats,  # type: ignore[arg-type]
+                      follower_unique=None)
     KF = np.full((T, game.m_follower, n), nan) if info == FEEDBACK else None
     return Result(x=np.full((T + 1, n), nan), u_leader=np.full((T, game.m_leader), nan),
                   u_follower=np.full((T, game.m_follower), nan), leader_cost=nan,
@@ -535,6 +563,187 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
         residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
     return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
                   K_follower=KF, policy_dynamics=(A, BL))
+
+
+# --------------------------------------------------------------------------
+# LQ games with k followers in Nash among themselves
+# --------------------------------------------------------------------------
+
+def follower_key(j: int, name: str) -> str:
+    """Follower j's residual name: ``follower_stationarity`` -> ``follower[j]_stationarity``."""
+    return name.replace("follower", f"follower[{j}]", 1)
+
+
+def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
+                                 K_followers: FloatArray, V: FloatArray,
+                                 maps: tuple[FloatArray, FloatArray]) -> dict[str, float]:
+    r"""Every follower's FB optimality against the others' gains (their stage-wise Nash).
+
+    .. math::
+
+        (R^j + B^{j\top} V^j_{t+1} B^j) K^j_t
+            = B^{j\top} V^j_{t+1} \Big(I - \sum_{i \ne j} B^i K^i_t\Big), \quad
+        V^j_t = Q^j + P_t^\top V^j_{t+1} P_t + U^{j\top}_t R^j U^j_t, \quad V^j_T = Q^j_T:
+
+    follower j's stage-wise minimization given the others' gains (strictly
+    convex) and its cost-to-go under the played gains.  Together, for every
+    j, they certify the gains as a stage-wise Nash response.
+
+    Parameters
+    ----------
+    game : LQGame
+        With a sequence of followers.
+    costs : tuple of QuadraticCost
+        The followers' costs checked (the TRUE ones).
+    K_followers : ndarray, shape (T, sum m_j, n)
+        The stacked gains.
+    V : ndarray, shape (T+1, k, n, n)
+        The followers' value matrices.
+    maps : tuple of ndarray
+        :func:`~stackopt.lqcore.closed_loop` with the stacked input matrices.
+
+    Returns
+    -------
+    dict
+        ``follower[j]_stationarity`` and ``follower[j]_value`` for every j.
+    """
+    from .lqfollowers import split_rows
+
+    Bs, n = game.B_followers, game.n
+    BF = np.hstack(Bs)
+    E = np.eye(n) - np.matmul(BF, K_followers)            # I - sum_i B^i K^i_t
+    P, U = maps
+    out: dict[str, float] = {}
+    for j, (B, cost, K, Uj) in enumerate(zip(Bs, costs, split_rows(K_followers, game.m_followers),
+                                              split_rows(U, game.m_followers))):
+        BtV = np.matmul(B.T, V[1:, j])
+        lhs = np.matmul(cost.R + np.matmul(BtV, B), K)
+        rhs = np.matmul(BtV, E + np.matmul(B, K))          # the others' part of E only
+        out[f"follower[{j}]_stationarity"] = relative(lhs - rhs, lhs, rhs)
+        out[f"follower[{j}]_value"] = _value_residual(V[:, j], cost, P, Uj)
+    return out
+
+
+def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
+                         belief_is_truth: bool, tol: float = DEFAULT_TOL) -> Result:
+    r"""Realize a strategy on an LQ game with k followers (the TRUE followers' Nash responds).
+
+    The strategy's follower fields stack the followers: ``u_follower``
+    (T, sum m_j), ``costate`` (T+1, k n), ``K_follower`` (T, sum m_j, n),
+    ``V_follower`` (T+1, k, n, n).  Open loop: when the leader planned
+    against the TRUE followers and the anticipated play passes every
+    follower's KKT check (:func:`follower_open_loop_residuals`, each
+    follower's problem given the others' controls), it is the play; otherwise
+    the TRUE followers' Nash response of
+    :func:`stackopt.lqfollowers.nash_open_loop`.  Feedback: the same with
+    :func:`followers_feedback_residuals` and
+    :func:`stackopt.lqfollowers.feedback_sweep` given the announced gains,
+    rolled out in closed loop.  Either way the TRUE followers' response is
+    checked to be unique (their stacked stationarity systems nonsingular).
+    Residuals are reported per follower (``follower[j]_stationarity``, ...).
+
+    Parameters
+    ----------
+    game : LQGame
+        With a sequence of followers.
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+    belief_is_truth : bool
+        Whether the leader planned against every TRUE follower.
+    tol : float
+
+    Returns
+    -------
+    Result
+        ``u_follower``, ``follower_cost`` and (feedback) ``K_follower`` are
+        lists, one entry per follower.
+
+    Raises
+    ------
+    stackopt.lqfollowers.NashNotUnique
+        If the TRUE followers' Nash response is not unique.
+    """
+    from . import lqfollowers
+
+    A, BL, Bs, truth = game.A, game.B_leader, game.B_followers, game.followers
+    BF, ms, n, k = np.hstack(Bs), game.m_followers, game.n, game.n_followers
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        if strategy.info == OPEN_LOOP:
+            uL = strategy.u_leader
+            assert uL is not None
+            ric = lqfollowers.nash_riccati(A, Bs, truth, uL.shape[0])
+            x, uF, p = strategy.x, strategy.u_follower, strategy.costate
+            checked: dict[str, float] = {}
+            us: list[FloatArray] = []
+            if belief_is_truth and x is not None and uF is not None and p is not None:
+                us = lqfollowers.split_rows(uF, ms, axis=1)
+                ps = [p[:, j * n:(j + 1) * n] for j in range(k)]
+                checked = _open_loop_checks(A, Bs, truth, x, us, ps)
+            if not checked or not max(checked.values()) <= tol:
+                play = lqfollowers.nash_open_loop(A, BL, Bs, truth, uL, x0, riccati=ric)
+                x, us = play.x, list(play.u)
+                checked = _open_loop_checks(A, Bs, truth, x, us, list(play.p))
+            elif not ric.rcond >= lqfollowers.NASH_RCOND:
+                raise lqfollowers.not_unique("TRUE", f"at stage {ric.worst} (open loop)",
+                                             ric.rcond)
+            assert x is not None
+            residuals.update(checked)
+            residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, np.hstack(us))
+            return finish(game, OPEN_LOOP, strategy, x, uL, us, residuals, tol)
+        KL = strategy.K_leader
+        assert KL is not None
+        KF, V = strategy.K_follower, strategy.V_follower
+        checked = {}
+        maps = strategy.closed_loop
+        if belief_is_truth and KF is not None and V is not None and maps is not None:
+            checked = followers_feedback_residuals(game, truth, KF, V, maps)
+            if max(checked.values()) <= tol:
+                rcond, stage = lqfollowers.stage_rcond(Bs, truth, V)
+                if not rcond >= lqfollowers.NASH_RCOND:
+                    raise lqfollowers.not_unique("TRUE", f"at stage {stage} (feedback)", rcond)
+        if not checked or not max(checked.values()) <= tol:
+            sol = lqfollowers.feedback_sweep(A, BL, Bs, game.leader, truth, KL.shape[0],
+                                             K_leader=KL, who="TRUE")
+            KF = sol.K_followers
+            maps = closed_loop(A, BL, BF, KL, KF)
+            checked = followers_feedback_residuals(game, truth, KF, sol.V_followers, maps)
+        assert KF is not None and maps is not None
+        residuals.update(checked)
+        x, uL, uFs = lqcore.feedback_rollout(game, x0, KL, KF, maps)
+        residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uFs)
+    return finish(game, FEEDBACK, strategy, x, uL, lqfollowers.split_rows(uFs, ms, axis=1),
+                  residuals, tol, K_leader=KL,
+                  K_follower=lqfollowers.split_rows(KF, ms),
+                  policy_dynamics=(A, BL))
+
+
+def _open_loop_checks(A: FloatArray, Bs: tuple[FloatArray, ...],
+                      costs: tuple[QuadraticCost, ...], x: FloatArray, us: list[FloatArray],
+                      ps: list[FloatArray]) -> dict[str, float]:
+    """Every follower's OL KKT residuals at a play, named per follower."""
+    out: dict[str, float] = {}
+    for j, (B, cost, u, p) in enumerate(zip(Bs, costs, us, ps)):
+        for name, value in follower_open_loop_residuals(A, B, cost, x, u, p).items():
+            out[follower_key(j, name)] = value
+    return out
+
+
+def follower_lists(result: Result) -> Result:
+    """The result of a two-player game as that of its one-element follower sequence.
+
+    ``u_follower``, ``follower_cost`` and ``K_follower`` become one-element
+    lists and the follower's residuals are named ``follower[0]_*``; every
+    number is the same.
+    """
+    residuals = {(follower_key(0, k) if k.startswith("follower") else k): v
+                 for k, v in result.residuals.items()}
+    result.u_follower = [result.u_follower]  # type: ignore[assignment]
+    result.follower_cost = [result.follower_cost]  # type: ignore[assignment]
+    if result.K_follower is not None:
+        result.K_follower = [result.K_follower]  # type: ignore[assignment]
+    result.residuals = residuals
+    return result
 
 
 # --------------------------------------------------------------------------
@@ -891,6 +1100,7 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
 
 __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol",
            "dynamics_residual", "failed", "finish", "fixed_point_residuals",
-           "follower_feedback_residuals", "follower_open_loop_residuals", "grade",
+           "follower_feedback_residuals", "follower_key", "follower_lists",
+           "follower_open_loop_residuals", "followers_feedback_residuals", "grade",
            "leader_feedback_residuals", "lq_reducible", "realize_convex", "realize_feedback",
-           "realize_lq", "relative", "violation", "worst"]
+           "realize_lq", "realize_lq_followers", "relative", "violation", "worst"]

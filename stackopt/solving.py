@@ -35,7 +35,9 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         (``lq``, ``casadi``, ``qp``), that accepts the game under ``info``.
     belief : optional
         The follower model the leader optimizes against, of the same kind as
-        ``game.follower``; default None: the true follower.
+        ``game.follower``; default None: the true follower.  For a game with
+        a sequence of followers, a sequence with one entry per follower (None
+        for a true follower).
     **options
         Options every backend accepts: ``tol`` (the largest relative residual
         of an ``optimal`` result, default :data:`stackopt.play.DEFAULT_TOL`),
@@ -79,6 +81,17 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
     from .bilevel import Bilevel
+    from .game import LQGame
+
+    if isinstance(game, LQGame) and game.has_follower_sequence and game.n_followers == 1:
+        # One follower given as a sequence: the two-player game for every backend, its
+        # result with list fields (the very same numbers).
+        from .play import follower_lists
+
+        game.check_beliefs(belief)
+        single = None if belief is None else belief[0]
+        return follower_lists(solve(game.single_follower(), x0, info, backend, single,
+                                    **options))
 
     if isinstance(game, Bilevel):
         if x0 is not None:
@@ -105,8 +118,10 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         else:
             installed = ", ".join(available_backends())
             hint = f"; no installed backend accepts it (installed: {installed})"
+        several = getattr(game, "n_followers", 1)
+        what = f" with {several} followers" if several > 1 else ""
         raise GameError(
-            f"backend {impl.name!r} cannot solve this {type(game).__name__} with "
+            f"backend {impl.name!r} cannot solve this {type(game).__name__}{what} with "
             f"info={info!r}{hint}"
         )
     return impl.solve(game, x0, info=info, belief=belief, **options)

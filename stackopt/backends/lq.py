@@ -23,12 +23,15 @@ from ..lqcore import (
     fse,
     olse_controls,
 )
+from ..lqfollowers import feedback_sweep, olse
 from ..play import (
     DEFAULT_TOL,
     Strategy,
     check_tol,
+    follower_lists,
     leader_feedback_residuals,
     realize_lq,
+    realize_lq_followers,
     relative,
 )
 from ..result import Result, SolverStats
@@ -96,6 +99,64 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     return strategy
 
 
+def followers_strategy(game: LQGame, x0: FloatArray, info: str,
+                       beliefs: tuple[QuadraticCost, ...], method: str = "recursion") -> Strategy:
+    """The leader's closed-form strategy against k believed followers in Nash.
+
+    OL: the OLSE of :func:`~stackopt.lqfollowers.olse`, anticipating the
+    believed followers' Nash play (states, stacked controls and costates),
+    checked by its relative TPBVP residual ``tpbvp``.  FB: the FSE of
+    :func:`~stackopt.lqfollowers.feedback_sweep`, the believed followers'
+    stacked gains and value matrices, the leader checked by
+    :func:`~stackopt.play.leader_feedback_residuals` with the stacked inputs.
+
+    Parameters
+    ----------
+    game : LQGame
+        With a sequence of followers.
+    x0 : ndarray, shape (n,)
+    info : {"open_loop", "feedback"}
+    beliefs : tuple of QuadraticCost
+        One (checked) model per follower.
+    method : {"recursion", "sparse"}
+        OL only.
+
+    Returns
+    -------
+    Strategy
+        Follower fields stacked (see :func:`~stackopt.play.realize_lq_followers`).
+
+    Raises
+    ------
+    stackopt.lqfollowers.NashNotUnique
+        If the believed followers' Nash response is not unique.
+    """
+    start = time.perf_counter()
+    with np.errstate(all="ignore"):
+        if info == OPEN_LOOP:
+            sol = olse(game, x0, beliefs, method=method)
+            stats = SolverStats("lq", method=sol.method, raw_status="closed_form")
+            strategy = Strategy(OPEN_LOOP, stats, u_leader=sol.u_leader, x=sol.x,
+                                u_follower=np.hstack(sol.u_followers),
+                                costate=np.hstack(sol.costates),
+                                leader_residuals={"tpbvp": sol.residual})
+        else:
+            Bs = game.B_followers
+            fb = feedback_sweep(game.A, game.B_leader, Bs, game.leader, beliefs, game.horizon)
+            assert fb.V_leader is not None
+            stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
+            BF = np.hstack(Bs)
+            loop = closed_loop(game.A, game.B_leader, BF, fb.K_leader, fb.K_followers)
+            strategy = Strategy(FEEDBACK, stats, K_leader=fb.K_leader,
+                                K_follower=fb.K_followers, V_follower=fb.V_followers,
+                                closed_loop=loop,
+                                leader_residuals=leader_feedback_residuals(
+                                    game, fb.K_leader, fb.K_followers, fb.V_leader, loop,
+                                    B_follower=BF))
+    stats.solve_time = time.perf_counter() - start
+    return strategy
+
+
 def _batch_leader_residual(game: LQGame, belief: QuadraticCost, x0: FloatArray,
                            u_leader: FloatArray) -> float:
     r"""The batch plan's distance to the TPBVP plan, :math:`\max|u - u^\star| / \max|u^\star|`.
@@ -127,9 +188,14 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         Information structure; default ``"open_loop"``.
     belief : QuadraticCost, optional
         Follower model the leader optimizes against (default: the truth).
+        With a sequence of followers: a sequence with one entry per follower
+        (None for a true follower), or None for all the truth; the leader
+        plans against the believed followers' Nash response, the TRUE
+        followers' Nash response is played.
     method : {"recursion", "sparse", "batch"}
         OL only: how the OLSE is computed (see :func:`~stackopt.lqcore.olse_maps`);
-        default ``"recursion"``; ignored under ``"feedback"``.
+        default ``"recursion"``; ignored under ``"feedback"``; ``"batch"``
+        is for one follower.
     tol : float
         Largest relative residual of an ``optimal`` result (default
         :data:`~stackopt.play.DEFAULT_TOL`).
@@ -143,11 +209,18 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         realized play); FB ``leader_stationarity``, ``leader_value``,
         ``follower_stationarity``, ``follower_value``; both ``dynamics``.
         FB results carry ``K_leader`` and ``K_follower`` (the TRUE follower's).
+        With a sequence of followers ``u_follower``, ``follower_cost`` and
+        ``K_follower`` are lists (one entry per follower, :math:`u^j_t =
+        -K^j_t (A x_t + B^L u^L_t)`) and the followers' residuals are named
+        ``follower[j]_stationarity``, ``follower[j]_costate`` (OL) or
+        ``follower[j]_value`` (FB) (:func:`~stackopt.play.realize_lq_followers`).
 
     Raises
     ------
     GameError
-        If ``info``, ``x0``, ``belief``, ``method`` or ``tol`` is malformed.
+        If ``info``, ``x0``, ``belief``, ``method`` or ``tol`` is malformed;
+        :class:`~stackopt.lqfollowers.NashNotUnique` (a GameError) if the
+        believed or the TRUE followers' Nash response is not unique.
 
     Warns
     -----
@@ -160,6 +233,8 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
     if method not in OL_METHODS:
         raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
+    if game.has_follower_sequence:
+        return _solve_followers(game, x0, info, belief, method, tol)
     tol = check_tol(tol)
     x0v = game.check_x0(x0)
     given = belief
@@ -168,6 +243,31 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
     truth = given is None or given is game.follower
     start = time.perf_counter()
     result = realize_lq(game, x0v, strategy, belief_is_truth=truth, tol=tol)
+    result.stats.solve_time += time.perf_counter() - start
+    return result
+
+
+def _solve_followers(game: LQGame, x0: ArrayLike, info: str, belief: Any, method: str,
+                     tol: float) -> Result:
+    """:func:`solve_lq` for a game with a sequence of followers (one per entry of ``belief``).
+
+    One follower: the two-player game's solve, its result with list fields
+    (:func:`~stackopt.play.follower_lists`), the very same numbers.
+    """
+    beliefs = game.check_beliefs(belief)
+    if game.n_followers == 1:
+        single = None if belief is None else belief[0]
+        return follower_lists(solve_lq(game.single_follower(), x0, info=info, belief=single,
+                                       method=method, tol=tol))
+    if method == "batch":
+        raise GameError("method 'batch' (the paper's formula) is for one follower; with "
+                        f"{game.n_followers} followers use 'recursion' or 'sparse'")
+    tol = check_tol(tol)
+    x0v = game.check_x0(x0)
+    strategy = followers_strategy(game, x0v, info, beliefs, method)
+    truth = all(b is t for b, t in zip(beliefs, game.followers))
+    start = time.perf_counter()
+    result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol)
     result.stats.solve_time += time.perf_counter() - start
     return result
 
