@@ -103,32 +103,37 @@ class NashNotUnique(GameError):
 
 
 class _LU(NamedTuple):
-    """An LU factorization of a row-equilibrated matrix and its reciprocal condition."""
+    """An LU factorization of a (row-scaled) matrix and its reciprocal condition."""
 
     lu: FloatArray
     piv: NDArray[np.int32]
-    scale: FloatArray
+    scale: FloatArray | None
     rcond: float
 
     def solve(self, Y: FloatArray) -> FloatArray:
-        x, _ = _getrs(self.lu, self.piv, self.scale[:, None] * Y)
+        rhs = Y if self.scale is None else self.scale[:, None] * Y
+        x, _ = _getrs(self.lu, self.piv, rhs)
         return np.asarray(x)
 
 
-def _factor(M: FloatArray) -> _LU:
-    """Row-equilibrate and LU-factor ``M``; its 1-norm reciprocal condition estimate.
+def _factor(M: FloatArray, *, equilibrate: bool = False) -> _LU:
+    r"""LU-factor ``M`` (rows scaled to unit maxima with ``equilibrate``); its rcond estimate.
 
-    Scaling the rows (one follower's conditions in its own units) changes
-    neither the solution nor the singularity, only the condition estimate.
+    The 1-norm reciprocal condition of LAPACK ``gecon``.  Scaling the rows
+    (one follower's conditions in its own units) changes neither the solution
+    nor the singularity, only the estimate; the OL pivots :math:`I + S \Pi`
+    need none.
     """
-    rows = np.abs(M).max(axis=1)
-    scale = 1.0 / np.where(rows > 0, rows, 1.0)
-    Ms = scale[:, None] * M
-    lu, piv, info = _getrf(Ms)
-    if info != 0 or not np.all(np.isfinite(lu)):
+    scale = None
+    if equilibrate:
+        rows = np.abs(M).max(axis=1)
+        scale = 1.0 / np.where(rows > 0, rows, 1.0)
+        M = scale[:, None] * M
+    lu, piv, info = _getrf(M)
+    if info != 0:
         return _LU(lu, piv, scale, 0.0)
-    rcond, _ = _gecon(lu, float(np.abs(Ms).sum(axis=0).max()), norm="1")
-    return _LU(lu, piv, scale, float(rcond))
+    rcond, _ = _gecon(lu, float(np.abs(M).sum(axis=0).max()), norm="1")
+    return _LU(lu, piv, scale, float(rcond) if np.isfinite(rcond) else 0.0)
 
 
 def not_unique(who: str, where: str, rcond: float) -> NashNotUnique:
@@ -190,20 +195,24 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
     """
     n, k = A.shape[0], len(costs)
     S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
-    Pi = np.empty((T + 1, k, n, n))
-    for j, cost in enumerate(costs):
-        Pi[T, j] = cost.Q_terminal
-    Q = np.stack([cost.Q for cost in costs])
+    # Pi_t stacked as (k n, n); A^T acts on every follower's block: I_k (x) A^T.
+    Pi = np.empty((T + 1, k * n, n))
+    Pi[T] = np.vstack([cost.Q_terminal for cost in costs])
+    Q = np.vstack([cost.Q for cost in costs])
+    AkT = np.kron(np.eye(k), A.T)
     pivots: list[_LU] = [None] * T  # type: ignore[list-item]
-    eye, AT = np.eye(n), np.ascontiguousarray(A.T)
+    eye, dot = np.eye(n), np.dot
+    rcond, worst = 1.0, 0
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
-            lu = _factor(eye + S @ Pi[t + 1].reshape(k * n, n))
+            M = dot(S, Pi[t + 1])
+            M += eye
+            lu = _factor(M)
             pivots[t] = lu
-            MA = lu.solve(A)                                      # M_t^{-1} A
-            Pi[t] = Q + np.matmul(AT, np.matmul(Pi[t + 1], MA))
-    worst = int(np.argmin([p.rcond for p in pivots])) if pivots else 0
-    return NashRiccati(Pi, pivots, pivots[worst].rcond if pivots else 1.0, worst)
+            if lu.rcond < rcond or not lu.rcond >= 0:
+                rcond, worst = lu.rcond, t
+            np.add(Q, dot(AkT, dot(Pi[t + 1], lu.solve(A))), out=Pi[t])   # M_t^{-1} A
+    return NashRiccati(Pi.reshape(T + 1, k, n, n), pivots, rcond, worst)
 
 
 class FollowersPlay(NamedTuple):
@@ -318,6 +327,8 @@ class FollowersOLSE(NamedTuple):
         Relative TPBVP residual.
     method : str
         ``"recursion"`` or ``"sparse"``.
+    nash_rcond : float
+        The believed followers' smallest pivot condition (:class:`NashRiccati`).
     """
 
     u_leader: FloatArray
@@ -326,6 +337,7 @@ class FollowersOLSE(NamedTuple):
     costates: tuple[FloatArray, ...]
     residual: float
     method: str
+    nash_rcond: float
 
 
 def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
@@ -373,7 +385,7 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
     uF = tuple(-(q[1:, (j + 1) * n:(j + 2) * n] @ (b.R_inverse @ B.T).T)
                for j, (B, b) in enumerate(zip(game.B_followers, beliefs)))
     costates = tuple(q[:, (j + 1) * n:(j + 2) * n] for j in range(k))
-    return FollowersOLSE(uL, z[:, :n], uF, costates, residual, used)
+    return FollowersOLSE(uL, z[:, :n], uF, costates, residual, used, ric.rcond)
 
 
 # --------------------------------------------------------------------------
@@ -487,7 +499,7 @@ def _stage_system(Bs: tuple[FloatArray, ...], BF: FloatArray, Rblock: FloatArray
                   V_next: FloatArray) -> tuple[_LU, FloatArray]:
     r"""The factored stage system :math:`H_t` and its right-hand side :math:`[B^{j\top} V^j]_j`."""
     BtV = np.vstack([B.T @ V_next[j] for j, B in enumerate(Bs)])
-    return _factor(Rblock + BtV @ BF), BtV
+    return _factor(Rblock + BtV @ BF, equilibrate=True), BtV
 
 
 def stage_rcond(Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],

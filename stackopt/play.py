@@ -625,7 +625,8 @@ def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
 
 
 def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
-                         belief_is_truth: bool, tol: float = DEFAULT_TOL) -> Result:
+                         belief_is_truth: bool, tol: float = DEFAULT_TOL,
+                         nash_rcond: float | None = None) -> Result:
     r"""Realize a strategy on an LQ game with k followers (the TRUE followers' Nash responds).
 
     The strategy's follower fields stack the followers: ``u_follower``
@@ -651,6 +652,11 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     belief_is_truth : bool
         Whether the leader planned against every TRUE follower.
     tol : float
+    nash_rcond : float, optional
+        With ``belief_is_truth``: the smallest reciprocal condition of the
+        followers' stacked systems the backend found while planning against
+        them (OL pivots of :func:`~stackopt.lqfollowers.nash_riccati`, FB
+        stage systems), which spares computing them again; None: computed here.
 
     Returns
     -------
@@ -672,7 +678,6 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         if strategy.info == OPEN_LOOP:
             uL = strategy.u_leader
             assert uL is not None
-            ric = lqfollowers.nash_riccati(A, Bs, truth, uL.shape[0])
             x, uF, p = strategy.x, strategy.u_follower, strategy.costate
             checked: dict[str, float] = {}
             us: list[FloatArray] = []
@@ -681,12 +686,14 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                 ps = [p[:, j * n:(j + 1) * n] for j in range(k)]
                 checked = _open_loop_checks(A, Bs, truth, x, us, ps)
             if not checked or not max(checked.values()) <= tol:
-                play = lqfollowers.nash_open_loop(A, BL, Bs, truth, uL, x0, riccati=ric)
+                play = lqfollowers.nash_open_loop(A, BL, Bs, truth, uL, x0)
                 x, us = play.x, list(play.u)
                 checked = _open_loop_checks(A, Bs, truth, x, us, list(play.p))
-            elif not ric.rcond >= lqfollowers.NASH_RCOND:
-                raise lqfollowers.not_unique("TRUE", f"at stage {ric.worst} (open loop)",
-                                             ric.rcond)
+            elif nash_rcond is None or not nash_rcond >= lqfollowers.NASH_RCOND:
+                ric = lqfollowers.nash_riccati(A, Bs, truth, uL.shape[0])
+                if not ric.rcond >= lqfollowers.NASH_RCOND:
+                    raise lqfollowers.not_unique("TRUE", f"at stage {ric.worst} (open loop)",
+                                                 ric.rcond)
             assert x is not None
             residuals.update(checked)
             residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, np.hstack(us))
@@ -698,7 +705,8 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         maps = strategy.closed_loop
         if belief_is_truth and KF is not None and V is not None and maps is not None:
             checked = followers_feedback_residuals(game, truth, KF, V, maps)
-            if max(checked.values()) <= tol:
+            if max(checked.values()) <= tol and (
+                    nash_rcond is None or not nash_rcond >= lqfollowers.NASH_RCOND):
                 rcond, stage = lqfollowers.stage_rcond(Bs, truth, V)
                 if not rcond >= lqfollowers.NASH_RCOND:
                     raise lqfollowers.not_unique("TRUE", f"at stage {stage} (feedback)", rcond)

@@ -74,17 +74,21 @@ class Result:
     x : ndarray, shape (T+1, n)
         State trajectory.
     u_leader, u_follower : ndarray, shape (T, m_L) and (T, m_F)
-        Realized controls.
+        Realized controls.  A game with a sequence of followers has
+        ``u_follower`` a list, one (T, m_j) array per follower.
     leader_cost, follower_cost : float
         Total costs :math:`J^i_{0:T}` (including the constant :math:`x_0`
-        stage term), each with the player's TRUE cost.
+        stage term), each with the player's TRUE cost; ``follower_cost`` a
+        list (one per follower) with a sequence of followers.
     status : Status
         Outcome of the solve; the numbers are NaN unless ``status.ok``.
     info : str
         ``"open_loop"`` or ``"feedback"``.
     K_leader, K_follower : ndarray or None, shape (T, m_L, n) and (T, m_F, n)
         Feedback gains (feedback information only):
-        :math:`u^L_t = -K^L_t x_t`, :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`.
+        :math:`u^L_t = -K^L_t x_t`, :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`;
+        with a sequence of followers ``K_follower`` is a list of (T, m_j, n)
+        arrays, :math:`u^j_t = -K^j_t (A x_t + B^L u^L_t)`.
     residuals : dict of str to float
         The checks of the shared pipeline (:mod:`stackopt.play`), each a
         relative residual: the leader's conditions against its belief
@@ -143,7 +147,8 @@ class Result:
         u = -(K @ self._vector(x, K.shape[1], "x"))
         return u if self.k_leader is None else u + self.k_leader[t]
 
-    def follower_policy(self, t: int, x: Any, u_leader: Any) -> FloatArray:
+    def follower_policy(self, t: int, x: Any, u_leader: Any,
+                        follower: int | None = None) -> FloatArray:
         r"""The follower's policy at ``t``: :math:`u^F_t = k^F_t - K^F_t (A_t x + B^L_t u^L)`.
 
         The follower sees the leader's action of the stage (the paper's
@@ -157,6 +162,8 @@ class Result:
             Any state.
         u_leader : array_like, shape (m_L,)
             Any leader action.
+        follower : int, optional
+            With a sequence of followers: which one (required then).
 
         Returns
         -------
@@ -166,9 +173,19 @@ class Result:
         Raises
         ------
         GameError
-            For a result without feedback gains, or a bad ``t``, ``x`` or ``u_leader``.
+            For a result without feedback gains, or a bad ``t``, ``x``,
+            ``u_leader`` or ``follower``.
         """
-        K = self._gain(self.K_follower, t, "follower_policy")
+        gains = self.K_follower
+        if isinstance(gains, list):
+            from .exceptions import GameError
+
+            if isinstance(follower, bool) or not isinstance(follower, (int, np.integer)) \
+                    or not 0 <= follower < len(gains):
+                raise GameError(f"follower must be an index in 0..{len(gains) - 1} (this "
+                                f"result has {len(gains)} followers), got {follower!r}")
+            gains = gains[int(follower)]
+        K = self._gain(gains, t, "follower_policy")
         assert self.policy_dynamics is not None
         A, BL = (M[t] if M.ndim == 3 else M for M in self.policy_dynamics)
         pre = A @ self._vector(x, A.shape[1], "x") \
@@ -213,7 +230,9 @@ class Result:
             States ``x[start:]``, controls and gains from ``start``; the same
             status, info, tolerance and solver report.
         """
-        def cut(a: FloatArray | None) -> FloatArray | None:
+        def cut(a: Any) -> Any:
+            if isinstance(a, list):
+                return [item[start:] for item in a]
             return None if a is None else a[start:]
 
         dynamics = self.policy_dynamics
@@ -221,8 +240,9 @@ class Result:
             dynamics = (dynamics[0][start:] if dynamics[0].ndim == 3 else dynamics[0],
                         dynamics[1][start:] if dynamics[1].ndim == 3 else dynamics[1])
         return Result(x=self.x[start:], u_leader=self.u_leader[start:],
-                      u_follower=self.u_follower[start:], leader_cost=float("nan"),
-                      follower_cost=float("nan"), status=self.status, info=self.info,
+                      u_follower=cut(self.u_follower), leader_cost=float("nan"),
+                      follower_cost=_nan_costs(self.follower_cost),
+                      status=self.status, info=self.info,
                       K_leader=cut(self.K_leader), K_follower=cut(self.K_follower),
                       stats=self.stats, follower_unique=self.follower_unique, tol=self.tol,
                       k_leader=cut(self.k_leader), k_follower=cut(self.k_follower),
@@ -270,7 +290,7 @@ class Result:
                     if self.status.value != "optimal" else ""),
                  f"  horizon, states T = {T}, n = {n}",
                  f"  leader cost     {self.leader_cost:.10g}",
-                 f"  follower cost   {self.follower_cost:.10g}",
+                 f"  follower cost   {_format_costs(self.follower_cost, '.10g')}",
                  f"  follower BR     {unique[self.follower_unique]}",
                  f"  solve time      {self.stats.solve_time * 1e3:.3g} ms"]
         if self.residuals:
@@ -282,9 +302,22 @@ class Result:
         T = self.u_leader.shape[0]
         return (
             f"Result(info={self.info!r}, status={self.status.value!r}, T={T}, "
-            f"leader_cost={self.leader_cost:.6g}, follower_cost={self.follower_cost:.6g}, "
+            f"leader_cost={self.leader_cost:.6g}, "
+            f"follower_cost={_format_costs(self.follower_cost, '.6g')}, "
             f"backend={self.stats.backend!r})"
         )
+
+
+def _format_costs(cost: Any, spec: str) -> str:
+    """A cost, or a list of them (one per follower), formatted with ``spec``."""
+    if isinstance(cost, list):
+        return "[" + ", ".join(format(c, spec) for c in cost) + "]"
+    return format(cost, spec)
+
+
+def _nan_costs(cost: Any) -> Any:
+    """NaN in the shape of a cost or a list of them (a tail's costs are not computed)."""
+    return [float("nan")] * len(cost) if isinstance(cost, list) else float("nan")
 
 
 def _jsonable(value: Any) -> Any:

@@ -124,7 +124,9 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
     Returns
     -------
     Strategy
-        Follower fields stacked (see :func:`~stackopt.play.realize_lq_followers`).
+        Follower fields stacked (see :func:`~stackopt.play.realize_lq_followers`);
+        ``stats.extra["nash_rcond"]`` the believed followers' smallest pivot
+        (OL) or stage-system (FB) reciprocal condition.
 
     Raises
     ------
@@ -140,6 +142,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
                                 u_follower=np.hstack(sol.u_followers),
                                 costate=np.hstack(sol.costates),
                                 leader_residuals={"tpbvp": sol.residual})
+            stats.extra["nash_rcond"] = sol.nash_rcond
         else:
             Bs = game.B_followers
             fb = feedback_sweep(game.A, game.B_leader, Bs, game.leader, beliefs, game.horizon)
@@ -153,6 +156,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
                                 leader_residuals=leader_feedback_residuals(
                                     game, fb.K_leader, fb.K_followers, fb.V_leader, loop,
                                     B_follower=BF))
+            stats.extra["nash_rcond"] = fb.rcond
     stats.solve_time = time.perf_counter() - start
     return strategy
 
@@ -267,7 +271,8 @@ def _solve_followers(game: LQGame, x0: ArrayLike, info: str, belief: Any, method
     strategy = followers_strategy(game, x0v, info, beliefs, method)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
     start = time.perf_counter()
-    result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol)
+    result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
+                                  nash_rcond=strategy.stats.extra["nash_rcond"])
     result.stats.solve_time += time.perf_counter() - start
     return result
 
