@@ -626,7 +626,8 @@ def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
 
 def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                          belief_is_truth: bool, tol: float = DEFAULT_TOL,
-                         nash_rcond: float | None = None) -> Result:
+                         nash_rcond: float | None = None,
+                         beliefs: tuple[QuadraticCost, ...] | None = None) -> Result:
     r"""Realize a strategy on an LQ game with k followers (the TRUE followers' Nash responds).
 
     The strategy's follower fields stack the followers: ``u_follower``
@@ -652,11 +653,14 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     belief_is_truth : bool
         Whether the leader planned against every TRUE follower.
     tol : float
+    beliefs : tuple of QuadraticCost, optional
+        Open loop: the followers the leader planned against; with them and
+        the anticipated controls, ``followers_anticipation`` is the anticipated
+        controls' relative distance to those followers' Nash response to the plan.
     nash_rcond : float, optional
-        With ``belief_is_truth``: the smallest reciprocal condition of the
-        followers' stacked systems the backend found while planning against
-        them (OL pivots of :func:`~stackopt.lqfollowers.nash_riccati`, FB
-        stage systems), which spares computing them again; None: computed here.
+        Feedback with ``belief_is_truth``: the smallest reciprocal condition
+        of the followers' stage systems the backend found while planning
+        against them, which spares computing them again; None: computed here.
 
     Returns
     -------
@@ -672,28 +676,34 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     from . import lqfollowers
 
     A, BL, Bs, truth = game.A, game.B_leader, game.B_followers, game.followers
-    BF, ms, n, k = np.hstack(Bs), game.m_followers, game.n, game.n_followers
+    BF, ms = np.hstack(Bs), game.m_followers
     residuals = dict(strategy.leader_residuals)
     with np.errstate(all="ignore"):
         if strategy.info == OPEN_LOOP:
             uL = strategy.u_leader
             assert uL is not None
-            x, uF, p = strategy.x, strategy.u_follower, strategy.costate
-            checked: dict[str, float] = {}
-            us: list[FloatArray] = []
-            if belief_is_truth and x is not None and uF is not None and p is not None:
-                us = lqfollowers.split_rows(uF, ms, axis=1)
-                ps = [p[:, j * n:(j + 1) * n] for j in range(k)]
-                checked = _open_loop_checks(A, Bs, truth, x, us, ps)
-            if not checked or not max(checked.values()) <= tol:
-                play = lqfollowers.nash_open_loop(A, BL, Bs, truth, uL, x0)
-                x, us = play.x, list(play.u)
-                checked = _open_loop_checks(A, Bs, truth, x, us, list(play.p))
-            elif nash_rcond is None or not nash_rcond >= lqfollowers.NASH_RCOND:
-                ric = lqfollowers.nash_riccati(A, Bs, truth, uL.shape[0])
-                if not ric.rcond >= lqfollowers.NASH_RCOND:
-                    raise lqfollowers.not_unique("TRUE", f"at stage {ric.worst} (open loop)",
-                                                 ric.rcond)
+            # Always the sweep's stable closed-loop response, never the anticipated play:
+            # with unstable dynamics the followers' whole-horizon KKT system is badly
+            # conditioned (rcond ~ rho^-2T), so an anticipated play can pass every KKT
+            # check to 1e-13 and still be off by 10% (seen with three followers, n = 5,
+            # rho = 2, T = 20), while the sweep, whose pivots are well conditioned, agrees
+            # with the sparse KKT solve.
+            ric = lqfollowers.nash_riccati(A, Bs, truth, uL.shape[0])
+            play = lqfollowers.nash_open_loop(A, BL, Bs, truth, uL, x0, riccati=ric)
+            x, us = play.x, list(play.u)
+            checked = _open_loop_checks(A, Bs, truth, x, us, list(play.p))
+            residuals["followers_sensitivity"] = _sensitivity(A, BL, Bs, truth, uL, x0, ric,
+                                                              np.hstack(us))
+            if strategy.u_follower is not None and beliefs is not None:
+                # The leader's plan against its belief, checked on the believed
+                # followers' own response to it: where that response map is badly
+                # conditioned (a gain of 1e13 seen, with pivots fine) a plan accurate
+                # to 1e-9 yields another play than the one planned for.
+                believed = play if belief_is_truth else lqfollowers.nash_open_loop(
+                    A, BL, Bs, beliefs, uL, x0, who="believed")
+                got = np.hstack(believed.u)
+                residuals["followers_anticipation"] = relative(got - strategy.u_follower,
+                                                               strategy.u_follower, got)
             assert x is not None
             residuals.update(checked)
             residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, np.hstack(us))
@@ -724,6 +734,34 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                   residuals, tol, K_leader=KL,
                   K_follower=lqfollowers.split_rows(KF, ms),
                   policy_dynamics=(A, BL))
+
+
+#: Relative size of the plan perturbation that measures the OL response's sensitivity.
+_PROBE = 1e-6
+
+
+def _sensitivity(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
+                 costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray,
+                 riccati: Any, u_followers: FloatArray) -> float:
+    r"""How far the followers' OL Nash play moves when the plan moves by a rounding error.
+
+    :math:`\kappa\,arepsilon` with :math:`\kappa` the relative gain of the
+    response map measured along one fixed perturbation :math:`\delta` of
+    relative size :data:`_PROBE` (the map is affine, so the difference is
+    exact up to rounding) and :math:`arepsilon` the unit roundoff.  With
+    k >= 2 followers and unstable dynamics the map can amplify by
+    :math:`10^{13}` to :math:`10^{54}` (each follower's costate is carried
+    backwards through directions it does not steer), and then no computed play
+    is determined to ``tol``: this residual says so.
+    """
+    from . import lqfollowers
+
+    scale = max(float(np.abs(u_leader).max(initial=0.0)), _TINY)
+    delta = _PROBE * scale * np.cos(np.arange(u_leader.size) + 0.5).reshape(u_leader.shape)
+    moved = np.hstack(lqfollowers.nash_open_loop(A, B_leader, Bs, costs, u_leader + delta, x0,
+                                                 riccati=riccati).u)
+    gain = relative(moved - u_followers, u_followers) / _PROBE
+    return gain * float(np.finfo(float).eps) if math.isfinite(gain) else float("inf")
 
 
 def _open_loop_checks(A: FloatArray, Bs: tuple[FloatArray, ...],

@@ -42,3 +42,16 @@ def games(draw: st.DrawFn, max_n: int = 6, max_T: int = 15, min_radius: float = 
                        draw(st.integers(1, 2)), draw(st.integers(1, 2)),
                        draw(st.integers(1, max_T)),
                        draw(st.floats(min_radius, max_radius)))
+
+
+def random_followers_game(seed: int, n: int, k: int, horizon: int, radius: float
+                          ) -> tuple[so.LQGame, list[so.QuadraticCost], np.ndarray]:
+    """A game with k followers (controls of size 1 or 2), spectral radius ``radius``,
+    one belief per follower (each != its truth) and x0."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, n))
+    A *= radius / max(np.max(np.abs(np.linalg.eigvals(A))), 1e-9)
+    ms = [int(rng.integers(1, 3)) for _ in range(k)]
+    game = so.LQGame(A, rng.standard_normal((n, 1)), [rng.standard_normal((n, m)) for m in ms],
+                     random_cost(rng, n, 1), [random_cost(rng, n, m) for m in ms], horizon)
+    return game, [random_cost(rng, n, m) for m in ms], rng.standard_normal(n)

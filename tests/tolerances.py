@@ -104,3 +104,14 @@ ILQ = {
                                  # scalar game with 0.1 sin(x): measured 0.31 (largest at the
                                  # first stages; 4e-3 at the last three; 1e-4 without the sine)
 }
+
+#: Several followers (stackopt.lqfollowers) against the sparse KKT / rollout second paths.
+FOLLOWERS = {
+    # the O(T) sweeps vs one sparse LU of the whole KKT system: both backward stable,
+    # but with rho(A) = 3.5 over T = 100 the KKT system's condition number reaches
+    # 1e50 and its solve keeps ~1e-10 of the plan's scale (measured 2.5e-10 at n = 8)
+    "ol_vs_kkt": 1e-8,
+    "fb_vs_reference": 1e-8,     # as LQCORE: rollout values and least squares
+    "k1_vs_lqcore": 1e-10,       # the k-follower code at k = 1 vs the two-player code
+    "nash_vs_best_response": 1e-9,  # each follower's play vs its own Riccati BR to the rest
+}

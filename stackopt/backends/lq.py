@@ -272,7 +272,8 @@ def _solve_followers(game: LQGame, x0: ArrayLike, info: str, belief: Any, method
     truth = all(b is t for b, t in zip(beliefs, game.followers))
     start = time.perf_counter()
     result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
-                                  nash_rcond=strategy.stats.extra["nash_rcond"])
+                                  nash_rcond=strategy.stats.extra["nash_rcond"],
+                                  beliefs=beliefs)
     result.stats.solve_time += time.perf_counter() - start
     return result
 
