@@ -73,9 +73,11 @@ def test_open_loop_is_the_leaders_kkt_solution_and_the_true_followers_nash(
         case: tuple[int, ...], which: str) -> None:
     game, _, x0 = random_followers_game(*case)
     belief = _beliefs(case, which)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", lqcore.ConditioningWarning)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         res = so.solve(game, x0, "open_loop", belief=belief)
+    warned = any(issubclass(w.category, so.InaccurateSolutionWarning) for w in caught)
+    assert warned == (res.status is not so.Status.OPTIMAL)
     planned = game.check_beliefs(belief)
     uL, uF_planned, _ = ref.followers_olse_kkt(game, planned, x0)
     if res.status is not so.Status.OPTIMAL:
