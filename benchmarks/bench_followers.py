@@ -1,0 +1,106 @@
+"""Time the lq backend on one leader and two followers (open loop, n = 8, T = 10 and 100).
+
+The issue's anchor: a Julia mixed-hierarchy solver reports 465 microseconds
+per solve of a three-player LQ chain at T = 10 after a 6.7 s build; the
+target is below that per solve with under 0.1 s of setup.  Setup is the
+game's construction plus the first solve in a process that has imported
+stackopt (nothing is compiled or cached: a closed form has no build).  A
+solve is a whole ``stackopt.solve`` (the OLSE sweep, the TRUE followers'
+Nash response, every residual and the grade).  Wall times are medians of
+batches; CPU times are timed in alternation with the two-player solve of
+the same game with the second follower removed, so that their ratio
+survives a loaded machine.  The last column is the largest relative
+difference of the plan to the leader's sparse KKT solve
+(:func:`stackopt.lqreference.followers_olse_kkt`).
+
+Run: ``python benchmarks/bench_followers.py`` (``--print-only``: do not
+rewrite its section of RESULTS.md).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import _common  # noqa: F401  (pins BLAS threads before numpy loads)
+import numpy as np
+
+import stackopt as so
+from stackopt import lqreference
+
+N = 8
+HORIZONS = (10, 100)
+TARGET_SOLVE = 465e-6
+TARGET_SETUP = 0.1
+
+
+def make_game(T: int) -> tuple[so.LQGame, so.LQGame, np.ndarray, float]:
+    """Two followers, spectral radius 1.02, scalar controls; the two-player game; x0; setup."""
+    rng = np.random.default_rng(42)
+    A = rng.standard_normal((N, N))
+    A *= 1.02 / np.max(np.abs(np.linalg.eigvals(A)))
+
+    def cost() -> so.QuadraticCost:
+        M = rng.standard_normal((N, N))
+        return so.QuadraticCost(M @ M.T / N, np.eye(1))
+
+    BL, B1, B2 = (rng.standard_normal((N, 1)) for _ in range(3))
+    leader, f1, f2 = cost(), cost(), cost()
+    x0 = rng.standard_normal(N)
+    start = time.perf_counter()
+    game = so.LQGame(A, BL, [B1, B2], leader, [f1, f2], T)
+    first = so.solve(game, x0)
+    setup = time.perf_counter() - start
+    assert first.status is so.Status.OPTIMAL, first.stats.extra["accuracy"]
+    return game, so.LQGame(A, BL, B1, leader, f1, T), x0, setup
+
+
+def main() -> None:
+    rows = []
+    for T in HORIZONS:
+        game, single, x0, setup = make_game(T)
+        wall = _common.median_time(lambda: so.solve(game, x0), repeat=15, min_time=0.1)
+        cpu, cpu_single = _common.paired_times(lambda: so.solve(game, x0),
+                                               lambda: so.solve(single, x0), rounds=51)
+        res = so.solve(game, x0)
+        uL, _, _ = lqreference.followers_olse_kkt(game, game.followers, x0)
+        diff = float(np.max(np.abs(res.u_leader - uL)) / np.max(np.abs(uL)))
+        rows.append((T, setup, wall, cpu, cpu_single, diff))
+        print(f"T={T:4d} setup {setup * 1e3:8.2f} ms  solve {wall * 1e6:9.1f} us (wall)  "
+              f"{cpu * 1e6:9.1f} us (cpu)  two-player {cpu_single * 1e6:9.1f} us (cpu)  "
+              f"diff {diff:.1e}", flush=True)
+    t10 = next(r for r in rows if r[0] == 10)
+    checks = [
+        (f"per solve at T = 10: {t10[2] * 1e6:.0f} us wall, {t10[3] * 1e6:.0f} us CPU "
+         f"(target < {TARGET_SOLVE * 1e6:.0f} us)", t10[3] < TARGET_SOLVE),
+        (f"setup at T = 10: {t10[1] * 1e3:.1f} ms (target < {TARGET_SETUP * 1e3:.0f} ms)",
+         t10[1] < TARGET_SETUP),
+    ]
+    table = ["| T | setup (ms) | solve, wall (us) | solve, CPU (us) | two-player solve, CPU (us) "
+             "| CPU ratio | rel. diff vs sparse KKT |",
+             "|---:|---:|---:|---:|---:|---:|---:|"]
+    for T, setup, wall, cpu, cpu_single, diff in rows:
+        table.append(f"| {T} | {setup * 1e3:.2f} | {wall * 1e6:.0f} | {cpu * 1e6:.0f} | "
+                     f"{cpu_single * 1e6:.0f} | {cpu / cpu_single:.2f}x | {diff:.1e} |")
+    md = "\n".join([
+        "## One leader, two followers (`benchmarks/bench_followers.py`)",
+        "",
+        f"LQ open loop, n = {N}, m_L = m_1 = m_2 = 1, spectral radius 1.02, one x0, the "
+        "lq backend through `stackopt.solve` (OLSE sweep, the TRUE followers' Nash "
+        "response, residuals, grade). Setup: game construction + first solve. CPU times "
+        "alternate with the two-player solve (second follower removed). BLAS threads "
+        "pinned to 1.",
+        f"Machine: {_common.machine()}",
+        f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+        "",
+        *table,
+        "",
+        *[f"- {'PASS' if ok else 'FAIL'}: {text}" for text, ok in checks],
+    ])
+    if "--print-only" not in sys.argv:
+        _common.write_section("followers", md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
