@@ -4,7 +4,9 @@ The issue's anchor: a Julia mixed-hierarchy solver reports 465 microseconds
 per solve of a three-player LQ chain at T = 10 after a 6.7 s build; the
 target is below that per solve with under 0.1 s of setup.  Setup is the
 game's construction plus the first solve in a process that has imported
-stackopt (nothing is compiled or cached: a closed form has no build).  A
+stackopt and solved once (nothing is compiled or cached: a closed form has
+no build; the process's very first solve, which imports what a solve loads
+lazily, is reported apart).  A
 solve is a whole ``stackopt.solve`` (the OLSE sweep, the TRUE followers'
 Nash response, every residual and the grade).  Wall times are medians of
 batches; CPU times are timed in alternation with the two-player solve of
@@ -56,6 +58,12 @@ def make_game(T: int) -> tuple[so.LQGame, so.LQGame, np.ndarray, float]:
 
 
 def main() -> None:
+    # The process's first solve also imports the modules a solve loads lazily
+    # (the backend registry, scipy's LAPACK wrappers): timed apart from the setup.
+    start = time.perf_counter()
+    make_game(2)
+    cold = time.perf_counter() - start
+    print(f"first solve of the process (lazy imports included): {cold * 1e3:.1f} ms")
     rows = []
     for T in HORIZONS:
         game, single, x0, setup = make_game(T)
@@ -87,7 +95,9 @@ def main() -> None:
         "",
         f"LQ open loop, n = {N}, m_L = m_1 = m_2 = 1, spectral radius 1.02, one x0, the "
         "lq backend through `stackopt.solve` (OLSE sweep, the TRUE followers' Nash "
-        "response, residuals, grade). Setup: game construction + first solve. CPU times "
+        "response, residuals, grade). Setup: game construction + first solve, in a process "
+        f"that has solved once (its very first solve, imports included: {cold * 1e3:.0f} ms). "
+        "CPU times "
         "alternate with the two-player solve (second follower removed). BLAS threads "
         "pinned to 1.",
         f"Machine: {_common.machine()}",

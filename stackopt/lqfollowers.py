@@ -167,12 +167,18 @@ class NashRiccati:
         The smallest reciprocal condition of the pivots.
     worst : int
         The stage of that pivot.
+    MA : ndarray, shape (T, n, n)
+        The closed-loop maps :math:`M_t^{-1} A`.
+    AkT : ndarray, shape (k n, k n)
+        :math:`I_k \otimes A^\top`.
     """
 
     Pi: FloatArray
     pivots: list[_LU]
     rcond: float
     worst: int
+    MA: FloatArray
+    AkT: FloatArray
 
 
 def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
@@ -199,8 +205,9 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
     Pi = np.empty((T + 1, k * n, n))
     Pi[T] = np.vstack([cost.Q_terminal for cost in costs])
     Q = np.vstack([cost.Q for cost in costs])
-    AkT = np.kron(np.eye(k), A.T)
+    AkT = _blocks_diagonal(A.T, k)
     pivots: list[_LU] = [None] * T  # type: ignore[list-item]
+    MA = np.empty((T, n, n))
     eye, dot = np.eye(n), np.dot
     rcond, worst = 1.0, 0
     with np.errstate(all="ignore"):
@@ -211,8 +218,18 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
             pivots[t] = lu
             if lu.rcond < rcond or not lu.rcond >= 0:
                 rcond, worst = lu.rcond, t
-            np.add(Q, dot(AkT, dot(Pi[t + 1], lu.solve(A))), out=Pi[t])   # M_t^{-1} A
-    return NashRiccati(Pi.reshape(T + 1, k, n, n), pivots, rcond, worst)
+            MA[t] = lu.solve(A)                                           # M_t^{-1} A
+            np.add(Q, dot(AkT, dot(Pi[t + 1], MA[t])), out=Pi[t])
+    return NashRiccati(Pi.reshape(T + 1, k, n, n), pivots, rcond, worst, MA, AkT)
+
+
+def _blocks_diagonal(M: FloatArray, count: int) -> FloatArray:
+    r""":math:`I_{count} \otimes M` (np.kron's general product costs more at these sizes)."""
+    r, c = M.shape
+    out = np.zeros((count * r, count * c))
+    for i in range(count):
+        out[i * r:(i + 1) * r, i * c:(i + 1) * c] = M
+    return out
 
 
 class FollowersPlay(NamedTuple):
@@ -245,9 +262,9 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
         The followers' input matrices.
     costs : tuple of QuadraticCost
         The responding followers' costs (normally the TRUE ones).
-    u_leader : ndarray, shape (T, m_L)
-        The plan; T is read from it.
-    x0 : ndarray, shape (n,)
+    u_leader : ndarray, shape (T, m_L), or (T, m_L, c)
+        The plan, or c plans as columns; T is read from it.
+    x0 : ndarray, shape (n,), or (n, c) with c plans
     riccati : NashRiccati, optional
         :func:`nash_riccati` of these followers, when the caller has it.
     who : str
@@ -256,8 +273,9 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     Returns
     -------
     FollowersPlay
-        The unique Nash response, states propagated by the sweep's stable
-        closed-loop map.
+        The unique Nash response, states propagated by the sweep's closed-loop
+        map :math:`M_t^{-1} A` (with c plans: one column each, ``u`` of
+        shapes (T, m_j, c), ``x`` and ``p`` (T+1, n, c)).
 
     Raises
     ------
@@ -269,21 +287,30 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     ric = nash_riccati(A, Bs, costs, T) if riccati is None else riccati
     if not ric.rcond >= NASH_RCOND:
         raise not_unique(who, f"at stage {ric.worst} (open loop)", ric.rcond)
+    columns = u_leader.ndim == 3        # several plans at once, one per column
+    U = u_leader if columns else u_leader[..., None]
+    X0 = x0 if columns else x0[:, None]
+    c = U.shape[-1]
     S = np.hstack(input_weights(Bs, costs))
-    d = u_leader @ B_leader.T                                     # (T, n)
-    s = np.zeros((T + 1, k, n))
-    v = np.empty((T, n))             # M_t^{-1} (d_t - S s_{t+1}), reused forwards
+    Pi = ric.Pi.reshape(T + 1, k * n, n)
+    d = np.matmul(B_leader, U)                                    # (T, n, c)
+    s = np.zeros((T + 1, k * n, c))
+    v = np.empty((T, n, c))          # M_t^{-1} (d_t - S s_{t+1}), reused forwards
+    dot = np.dot
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
-            v[t] = ric.pivots[t].solve((d[t] - S @ s[t + 1].reshape(k * n))[:, None])[:, 0]
-            s[t] = (np.matmul(ric.Pi[t + 1], v[t]) + s[t + 1]) @ A   # A^T (.) per follower
-        x = np.empty((T + 1, n))
-        x[0] = x0
+            v[t] = ric.pivots[t].solve(d[t] - dot(S, s[t + 1]))
+            s[t] = dot(ric.AkT, dot(Pi[t + 1], v[t]) + s[t + 1])  # A^T (.) per follower
+        x = np.empty((T + 1, n, c))
+        x[0] = X0
         for t in range(T):
-            x[t + 1] = ric.pivots[t].solve((A @ x[t])[:, None])[:, 0] + v[t]
-        p = np.einsum("tjab,tb->tja", ric.Pi, x) + s              # (T+1, k, n)
-    us = tuple(-(p[1:, j] @ (cost.R_inverse @ B.T).T) for j, (B, cost) in
+            x[t + 1] = dot(ric.MA[t], x[t]) + v[t]
+        p = (np.matmul(Pi, x) + s).reshape(T + 1, k, n, c)
+    us = tuple(-np.matmul(cost.R_inverse @ B.T, p[1:, j]) for j, (B, cost) in
                enumerate(zip(Bs, costs)))
+    if not columns:
+        return FollowersPlay(tuple(u[..., 0] for u in us), x[..., 0],
+                             tuple(p[:, j, :, 0] for j in range(k)))
     return FollowersPlay(us, x, tuple(p[:, j] for j in range(k)))
 
 
@@ -307,7 +334,7 @@ def olse_blocks(game: LQGame, beliefs: tuple[QuadraticCost, ...]) -> tuple[Float
     k = len(beliefs)
     L = game.leader
     SL = game.B_leader @ L.R_inverse @ game.B_leader.T
-    Ac = np.asarray(np.kron(np.eye(k + 1), game.A), dtype=np.float64)
+    Ac = _blocks_diagonal(game.A, k + 1)
     return (Ac, _arrow(SL, input_weights(game.B_followers, beliefs)),
             _arrow(L.Q, tuple(b.Q for b in beliefs)),
             _arrow(L.Q_terminal, tuple(b.Q_terminal for b in beliefs)))
@@ -327,8 +354,8 @@ class FollowersOLSE(NamedTuple):
         Relative TPBVP residual.
     method : str
         ``"recursion"`` or ``"sparse"``.
-    nash_rcond : float
-        The believed followers' smallest pivot condition (:class:`NashRiccati`).
+    riccati : NashRiccati
+        The believed followers' sweep (its ``rcond`` their smallest pivot condition).
     """
 
     u_leader: FloatArray
@@ -337,7 +364,7 @@ class FollowersOLSE(NamedTuple):
     costates: tuple[FloatArray, ...]
     residual: float
     method: str
-    nash_rcond: float
+    riccati: NashRiccati
 
 
 def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
@@ -385,7 +412,7 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
     uF = tuple(-(q[1:, (j + 1) * n:(j + 2) * n] @ (b.R_inverse @ B.T).T)
                for j, (B, b) in enumerate(zip(game.B_followers, beliefs)))
     costates = tuple(q[:, (j + 1) * n:(j + 2) * n] for j in range(k))
-    return FollowersOLSE(uL, z[:, :n], uF, costates, residual, used, ric.rcond)
+    return FollowersOLSE(uL, z[:, :n], uF, costates, residual, used, ric)
 
 
 # --------------------------------------------------------------------------

@@ -638,7 +638,8 @@ def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
 def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                          belief_is_truth: bool, tol: float = DEFAULT_TOL,
                          nash_rcond: float | None = None,
-                         beliefs: tuple[QuadraticCost, ...] | None = None) -> Result:
+                         beliefs: tuple[QuadraticCost, ...] | None = None,
+                         riccati: Any = None) -> Result:
     r"""Realize a strategy on an LQ game with k followers (the TRUE followers' Nash responds).
 
     The strategy's follower fields stack the followers: ``u_follower``
@@ -668,6 +669,9 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         Open loop: the followers the leader planned against; with them and
         the anticipated controls, ``followers_anticipation`` is the anticipated
         controls' relative distance to those followers' Nash response to the plan.
+    riccati : NashRiccati, optional
+        Open loop: :func:`~stackopt.lqfollowers.nash_riccati` of the TRUE
+        followers, when the caller has it (it planned against them).
     nash_rcond : float, optional
         Feedback with ``belief_is_truth``: the smallest reciprocal condition
         of the followers' stage systems the backend found while planning
@@ -699,12 +703,18 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
             # check to 1e-13 and still be off by 10% (seen with three followers, n = 5,
             # rho = 2, T = 20), while the sweep, whose pivots are well conditioned, agrees
             # with the sparse KKT solve.
-            ric = lqfollowers.nash_riccati(A, Bs, truth, uL.shape[0])
-            play = lqfollowers.nash_open_loop(A, BL, Bs, truth, uL, x0, riccati=ric)
+            ric = riccati if riccati is not None else lqfollowers.nash_riccati(
+                A, Bs, truth, uL.shape[0])
+            # the plan and a probe plan (see _sensitivity) as two columns of one solve
+            delta = _probe(uL)
+            both = lqfollowers.nash_open_loop(A, BL, Bs, truth, np.stack([uL, uL + delta], -1),
+                                              np.stack([x0, x0], -1), riccati=ric)
+            play = lqfollowers.FollowersPlay(tuple(u[..., 0] for u in both.u), both.x[..., 0],
+                                             tuple(p[..., 0] for p in both.p))
             x, us = play.x, list(play.u)
             checked = _open_loop_checks(A, Bs, truth, x, us, list(play.p))
-            residuals["followers_sensitivity"] = _sensitivity(A, BL, Bs, truth, uL, x0, ric,
-                                                              np.hstack(us))
+            residuals["followers_sensitivity"] = _sensitivity(
+                np.hstack([u[..., 1] for u in both.u]), np.hstack(us))
             if strategy.u_follower is not None and beliefs is not None:
                 # The leader's plan against its belief, checked on the believed
                 # followers' own response to it: where that response map is badly
@@ -751,26 +761,24 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
 _PROBE = 1e-6
 
 
-def _sensitivity(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
-                 costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray,
-                 riccati: Any, u_followers: FloatArray) -> float:
+def _probe(u_leader: FloatArray) -> FloatArray:
+    """A fixed plan perturbation of relative size :data:`_PROBE`."""
+    scale = max(float(np.abs(u_leader).max(initial=0.0)), _TINY)
+    return _PROBE * scale * np.cos(np.arange(u_leader.size) + 0.5).reshape(u_leader.shape)
+
+
+def _sensitivity(moved: FloatArray, u_followers: FloatArray) -> float:
     r"""How far the followers' OL Nash play moves when the plan moves by a rounding error.
 
-    :math:`\kappa\,arepsilon` with :math:`\kappa` the relative gain of the
-    response map measured along one fixed perturbation :math:`\delta` of
-    relative size :data:`_PROBE` (the map is affine, so the difference is
-    exact up to rounding) and :math:`arepsilon` the unit roundoff.  With
+    :math:`\kappa\,\varepsilon` with :math:`\kappa` the relative gain of the
+    response map measured along the perturbation :func:`_probe` (``moved`` is
+    the response to the perturbed plan; the map is affine, so the difference
+    is exact up to rounding) and :math:`\varepsilon` the unit roundoff.  With
     k >= 2 followers and unstable dynamics the map can amplify by
     :math:`10^{13}` to :math:`10^{54}` (each follower's costate is carried
     backwards through directions it does not steer), and then no computed play
     is determined to ``tol``: this residual says so.
     """
-    from . import lqfollowers
-
-    scale = max(float(np.abs(u_leader).max(initial=0.0)), _TINY)
-    delta = _PROBE * scale * np.cos(np.arange(u_leader.size) + 0.5).reshape(u_leader.shape)
-    moved = np.hstack(lqfollowers.nash_open_loop(A, B_leader, Bs, costs, u_leader + delta, x0,
-                                                 riccati=riccati).u)
     gain = relative(moved - u_followers, u_followers) / _PROBE
     return gain * float(np.finfo(float).eps) if math.isfinite(gain) else float("inf")
 

@@ -23,7 +23,7 @@ from ..lqcore import (
     fse,
     olse_controls,
 )
-from ..lqfollowers import feedback_sweep, olse
+from ..lqfollowers import NashRiccati, feedback_sweep, olse
 from ..play import (
     DEFAULT_TOL,
     Strategy,
@@ -100,7 +100,8 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
 
 
 def followers_strategy(game: LQGame, x0: FloatArray, info: str,
-                       beliefs: tuple[QuadraticCost, ...], method: str = "recursion") -> Strategy:
+                       beliefs: tuple[QuadraticCost, ...], method: str = "recursion"
+                       ) -> tuple[Strategy, NashRiccati | None]:
     """The leader's closed-form strategy against k believed followers in Nash.
 
     OL: the OLSE of :func:`~stackopt.lqfollowers.olse`, anticipating the
@@ -127,6 +128,8 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
         Follower fields stacked (see :func:`~stackopt.play.realize_lq_followers`);
         ``stats.extra["nash_rcond"]`` the believed followers' smallest pivot
         (OL) or stage-system (FB) reciprocal condition.
+    NashRiccati or None
+        OL: the believed followers' sweep (the TRUE one when they are the truth).
 
     Raises
     ------
@@ -134,6 +137,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
         If the believed followers' Nash response is not unique.
     """
     start = time.perf_counter()
+    riccati = None
     with np.errstate(all="ignore"):
         if info == OPEN_LOOP:
             sol = olse(game, x0, beliefs, method=method)
@@ -142,7 +146,8 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
                                 u_follower=np.hstack(sol.u_followers),
                                 costate=np.hstack(sol.costates),
                                 leader_residuals={"tpbvp": sol.residual})
-            stats.extra["nash_rcond"] = sol.nash_rcond
+            stats.extra["nash_rcond"] = sol.riccati.rcond
+            riccati = sol.riccati
         else:
             Bs = game.B_followers
             fb = feedback_sweep(game.A, game.B_leader, Bs, game.leader, beliefs, game.horizon)
@@ -158,7 +163,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
                                     B_follower=BF))
             stats.extra["nash_rcond"] = fb.rcond
     stats.solve_time = time.perf_counter() - start
-    return strategy
+    return strategy, riccati
 
 
 def _batch_leader_residual(game: LQGame, belief: QuadraticCost, x0: FloatArray,
@@ -268,12 +273,12 @@ def _solve_followers(game: LQGame, x0: ArrayLike, info: str, belief: Any, method
                         f"{game.n_followers} followers use 'recursion' or 'sparse'")
     tol = check_tol(tol)
     x0v = game.check_x0(x0)
-    strategy = followers_strategy(game, x0v, info, beliefs, method)
+    strategy, riccati = followers_strategy(game, x0v, info, beliefs, method)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
     start = time.perf_counter()
     result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
                                   nash_rcond=strategy.stats.extra["nash_rcond"],
-                                  beliefs=beliefs)
+                                  beliefs=beliefs, riccati=riccati if truth else None)
     result.stats.solve_time += time.perf_counter() - start
     return result
 
