@@ -549,6 +549,8 @@ class LQGame:
             if not isinstance(cost, QuadraticCost):
                 raise GameError(f"{role} must be a QuadraticCost, got {type(cost).__name__}")
             cost.validate(role, n, m)
+            if self.n_followers > 1:
+                _require_plain(cost, role)
         object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
 
     def _follower_name(self, j: int) -> str:
@@ -862,6 +864,8 @@ class LQGame:
                 raise GameError(f"belief[{j}] must be a QuadraticCost or None, got "
                                 f"{type(b).__name__}")
             b.validate(f"belief[{j}]", self.n, m)
+            if self.n_followers > 1:
+                _require_plain(b, f"belief[{j}]")
             checked.append(b)
         return tuple(checked)
 
@@ -894,6 +898,14 @@ def _input_matrix(value: Any, name: str, n: int) -> FloatArray:
         raise GameError(f"{name} has {B.shape[0]} rows, expected n = {n} (rows of A)")
     B.flags.writeable = False
     return B
+
+
+def _require_plain(cost: QuadraticCost, role: str) -> None:
+    """Refuse a cost with linear or cross terms in a game of several followers."""
+    # getattr: costs without such terms have no `is_plain` to ask.
+    if not getattr(cost, "is_plain", True):
+        raise GameError(f"{role} has linear or cross terms: a game with several followers "
+                        "takes costs with Q, R and Q_terminal only")
 
 
 def _follower_costs(followers: list[Any] | tuple[Any, ...]) -> tuple[QuadraticCost, ...]:

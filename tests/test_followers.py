@@ -317,3 +317,20 @@ def test_results_with_several_followers_print_cut_and_serialize() -> None:
     assert len(res.to_dict()["follower_cost"]) == 3
     with pytest.raises(so.GameError, match="follower must be an index in 0..2"):
         res.follower_policy(0, x0, res.u_leader[0])
+
+
+class _WithTerms(so.QuadraticCost):
+    """Stands for a cost with linear or cross terms (``is_plain`` False)."""
+
+    is_plain = False
+
+
+def test_costs_with_linear_or_cross_terms_are_refused_with_several_followers() -> None:
+    c = so.QuadraticCost(np.eye(2), 1.0)
+    with pytest.raises(so.GameError, match=r"follower\[0\] has linear or cross terms"):
+        so.LQGame(**_kwargs(follower=[_WithTerms(np.eye(2), 1.0), c]))  # type: ignore[arg-type]
+    with pytest.raises(so.GameError, match=r"leader has linear or cross terms"):
+        so.LQGame(**_kwargs(leader=_WithTerms(np.eye(2), 1.0)))  # type: ignore[arg-type]
+    game = so.LQGame(**_kwargs())  # type: ignore[arg-type]
+    with pytest.raises(so.GameError, match=r"belief\[1\] has linear or cross terms"):
+        so.solve(game, np.ones(2), belief=[None, _WithTerms(np.eye(2), 1.0)])
