@@ -148,7 +148,10 @@ class Strategy:
         :math:`R u^F_t + B^{F\top} p_{t+1} = 0`), when the backend has them.
     K_follower, V_follower : ndarray or None
         Feedback: the believed follower's gains (T, m_F, n) and value matrices
-        (T+1, n, n).
+        (T+1, n, n).  With k followers the follower fields stack them:
+        ``u_follower`` (T, sum m_j), ``costate`` (T+1, k n), ``K_follower``
+        (T, sum m_j, n), ``V_follower`` (T+1, k, n, n)
+        (:func:`realize_lq_followers`).
     closed_loop : tuple of ndarray or None
         Feedback: :func:`~stackopt.lqcore.closed_loop` of ``K_leader`` and
         ``K_follower``, when the backend has it.

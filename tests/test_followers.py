@@ -317,6 +317,8 @@ def test_results_with_several_followers_print_cut_and_serialize() -> None:
     assert len(res.to_dict()["follower_cost"]) == 3
     with pytest.raises(so.GameError, match="follower must be an index in 0..2"):
         res.follower_policy(0, x0, res.u_leader[0])
+    # a closed form has no starting point, but a warm start of this game is accepted
+    assert so.solve(game, x0, "feedback", warm_start=res).status is so.Status.OPTIMAL
 
 
 class _WithTerms(so.QuadraticCost):

@@ -140,8 +140,14 @@ def check_warm_start(warm_start: Any, game: Any, info: str) -> Result | None:
         raise GameError(f"warm_start must be a Result of a previous solve of this game, got "
                         f"{type(warm_start).__name__}")
     expected = (game.horizon, game.m_leader)
+    if getattr(game, "has_follower_sequence", False):
+        followers_fit = isinstance(warm_start.u_follower, list) and [
+            u.shape[1] for u in warm_start.u_follower] == list(game.m_followers)
+    else:
+        followers_fit = not isinstance(warm_start.u_follower, list) \
+            and warm_start.u_follower.shape[1] == game.m_follower
     if warm_start.u_leader.shape != expected or warm_start.x.shape[1] != game.n \
-            or warm_start.u_follower.shape[1] != game.m_follower:
+            or not followers_fit:
         raise GameError(f"warm_start has u_leader of shape {warm_start.u_leader.shape} and "
                         f"{warm_start.x.shape[1]} states, expected {expected} and {game.n}: "
                         f"not a result of this game")
