@@ -17,6 +17,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from strategies import random_followers_game
 from tolerances import FOLLOWERS
 
@@ -104,6 +106,41 @@ def test_open_loop_is_the_leaders_kkt_solution_and_the_true_followers_nash(
     assert rel_err(res.follower_cost, costs) <= FOLLOWERS["ol_vs_kkt"]
     assert set(res.residuals) >= {f"follower[{j}]_{r}" for j in range(game.n_followers)
                                   for r in ("stationarity", "costate")}
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 6), st.integers(2, 3),
+       st.one_of(st.tuples(st.floats(0.3, 3.5), st.integers(1, 30)),
+                 st.tuples(st.floats(0.3, 1.05), st.integers(30, 100))),
+       st.sampled_from(["open_loop", "feedback"]), st.booleans())
+def test_random_games_optimal_only_with_the_reference_numbers(
+        seed: int, n: int, k: int, shape: tuple[float, int], info: str, believe: bool) -> None:
+    radius, T = shape
+    game, beliefs, x0 = random_followers_game(seed, n, k, T, radius)
+    belief = list(beliefs) if believe else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
+        warnings.simplefilter("ignore", lqcore.ConditioningWarning)
+        try:
+            res = so.solve(game, x0, info, belief=belief)
+        except NashNotUnique:
+            return          # a random game can have a singular stage system; refused
+    if res.status is not so.Status.OPTIMAL:
+        assert info == "open_loop" and radius > 1.0   # feedback and stable OL always solve
+        return
+    planned = game.check_beliefs(belief)
+    if info == "open_loop":
+        uL, _, _ = ref.followers_olse_kkt(game, planned, x0)
+        assert rel_err(res.u_leader, uL) <= FOLLOWERS["ol_vs_kkt"]
+        us, *_ = ref.followers_open_loop_sparse(game.A, game.B_leader, game.B_followers,
+                                                game.followers, res.u_leader, x0)
+        assert rel_err(np.hstack(res.u_follower), np.hstack(us)) <= FOLLOWERS["ol_vs_kkt"]
+    elif T <= 40:       # the rollout reference costs O(T^2) rollouts
+        KL, _ = ref.followers_fse_reference(game, planned)
+        assert rel_err(res.K_leader, KL) <= FOLLOWERS["fb_vs_reference"]
+        _, KF = ref.followers_fse_reference(game, game.followers, K_leader=res.K_leader)
+        assert rel_err(np.concatenate(res.K_follower, axis=1), KF) \
+            <= FOLLOWERS["fb_vs_reference"]
 
 
 @pytest.mark.parametrize("case", [c for c in CASES if c[4] < 2.0])
