@@ -9,6 +9,7 @@ from .exceptions import (
     BackendNotFound,
     GameError,
     InaccurateSolutionWarning,
+    NashNotUnique,
     StackoptError,
     StackoptWarning,
 )
@@ -30,6 +31,7 @@ __all__ = [
     "LQGame",
     "LinearConstraint",
     "MMAE",
+    "NashNotUnique",
     "NonlinearGame",
     "PlayerModel",
     "QuadraticCost",

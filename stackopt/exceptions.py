@@ -11,6 +11,14 @@ class GameError(StackoptError, ValueError):
     """A game, cost or argument is malformed; the message names the culprit."""
 
 
+class NashNotUnique(GameError):
+    """The followers' Nash response is not unique: a stacked stationarity system is singular.
+
+    Raised for a game with several followers (:mod:`stackopt.lqfollowers`),
+    for the TRUE followers or the believed ones, naming which and where.
+    """
+
+
 class BackendNotFound(StackoptError, LookupError):
     """An unknown backend was requested, or its optional package is missing."""
 

@@ -30,7 +30,7 @@ response is unique for every plan and from every stage.  A singular pivot
 :math:`M_t` means that the followers' response to some plan from some state
 at stage t is not unique (or does not exist), as for the game restarted
 there (a re-planning); such followers are refused with a
-:class:`NashNotUnique` error, also when the response from :math:`x_0` alone
+:class:`~stackopt.NashNotUnique` error, also when the response from :math:`x_0` alone
 happens to be unique.  (The whole horizon's KKT system is no uniqueness
 test in floating point: with unstable dynamics its condition number grows
 like :math:`\rho(A)^{2T}` while the sweep stays accurate.)
@@ -83,7 +83,7 @@ import scipy.linalg
 import scipy.linalg.lapack
 from numpy.typing import NDArray
 
-from .exceptions import GameError
+from .exceptions import NashNotUnique
 from .game import LQGame, QuadraticCost
 from .lqcore import solve_tpbvp
 
@@ -96,10 +96,6 @@ NASH_RCOND = 1e-11
 
 _getrf, _getrs, _gecon = scipy.linalg.lapack.get_lapack_funcs(
     ("getrf", "getrs", "gecon"), dtype=np.float64)
-
-
-class NashNotUnique(GameError):
-    """The followers' Nash response is not unique: a stacked stationarity system is singular."""
 
 
 class _LU(NamedTuple):
@@ -559,6 +555,6 @@ def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
     return np.split(stacked, np.cumsum(sizes)[:-1], axis=axis)
 
 
-__all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashNotUnique",
-           "NashRiccati", "feedback_sweep", "input_weights", "nash_open_loop", "nash_riccati",
-           "not_unique", "olse", "olse_blocks", "split_rows", "stage_rcond"]
+__all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashRiccati",
+           "feedback_sweep", "input_weights", "nash_open_loop", "nash_riccati", "not_unique",
+           "olse", "olse_blocks", "split_rows", "stage_rcond"]

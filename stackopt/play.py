@@ -688,7 +688,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
 
     Raises
     ------
-    stackopt.lqfollowers.NashNotUnique
+    stackopt.NashNotUnique
         If the TRUE followers' Nash response is not unique.
     """
     from . import lqfollowers

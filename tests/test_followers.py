@@ -23,9 +23,8 @@ from strategies import random_followers_game
 from tolerances import FOLLOWERS
 
 import stackopt as so
-from stackopt import lqcore, lqfollowers
+from stackopt import NashNotUnique, lqcore, lqfollowers
 from stackopt import lqreference as ref
-from stackopt.lqfollowers import NashNotUnique
 
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:

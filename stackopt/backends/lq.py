@@ -133,7 +133,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
 
     Raises
     ------
-    stackopt.lqfollowers.NashNotUnique
+    stackopt.NashNotUnique
         If the believed followers' Nash response is not unique.
     """
     start = time.perf_counter()
@@ -228,7 +228,7 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
     ------
     GameError
         If ``info``, ``x0``, ``belief``, ``method`` or ``tol`` is malformed;
-        :class:`~stackopt.lqfollowers.NashNotUnique` (a GameError) if the
+        :class:`~stackopt.NashNotUnique` (a GameError) if the
         believed or the TRUE followers' Nash response is not unique.
 
     Warns
