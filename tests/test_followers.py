@@ -372,3 +372,21 @@ def test_costs_with_linear_or_cross_terms_are_refused_with_several_followers() -
     game = so.LQGame(**_kwargs())  # type: ignore[arg-type]
     with pytest.raises(so.GameError, match=r"belief\[1\] has linear or cross terms"):
         so.solve(game, np.ones(2), belief=[None, _WithTerms(np.eye(2), 1.0)])
+
+
+@pytest.mark.qp
+def test_one_element_sequence_through_another_backend_is_its_two_player_solve() -> None:
+    from stackopt.backends import qp
+
+    game, beliefs, x0 = random_followers_game(13, 3, 1, 8, 1.2)
+    qp.clear_cache()    # the second solve would start from the first one's active set
+    one = so.solve(game, x0, backend="qp", belief=[beliefs[0]])
+    qp.clear_cache()
+    two = so.solve(game.single_follower(), x0, backend="qp", belief=beliefs[0])
+    assert one.status is two.status is so.Status.OPTIMAL
+    assert np.array_equal(one.u_leader, two.u_leader)
+    assert isinstance(one.u_follower, list) and np.array_equal(one.u_follower[0], two.u_follower)
+    with pytest.raises(so.GameError, match="pass game.single_follower"):
+        from stackopt.backends import get_backend
+
+        get_backend("qp").solve(game, x0)
