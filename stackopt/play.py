@@ -717,7 +717,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
             x, us = play.x, list(play.u)
             checked = _open_loop_checks(A, Bs, truth, x, us, list(play.p))
             residuals["followers_sensitivity"] = _sensitivity(
-                np.hstack([u[..., 1] for u in both.u]), np.hstack(us))
+                both.x[..., 1], np.hstack([u[..., 1] for u in both.u]), x, np.hstack(us))
             if strategy.u_follower is not None and beliefs is not None:
                 # The leader's plan against its belief, checked on the believed
                 # followers' own response to it: where that response map is badly
@@ -726,8 +726,11 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                 believed = play if belief_is_truth else lqfollowers.nash_open_loop(
                     A, BL, Bs, beliefs, uL, x0, who="believed")
                 got = np.hstack(believed.u)
-                residuals["followers_anticipation"] = relative(got - strategy.u_follower,
-                                                               strategy.u_follower, got)
+                # scaled by the whole play (states too): followers that barely act
+                # would make a relative difference of their controls alone noise
+                residuals["followers_anticipation"] = relative(
+                    got - strategy.u_follower, strategy.u_follower, got,
+                    believed.x if strategy.x is None else strategy.x)
             assert x is not None
             residuals.update(checked)
             residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, np.hstack(us))
@@ -770,19 +773,23 @@ def _probe(u_leader: FloatArray) -> FloatArray:
     return _PROBE * scale * np.cos(np.arange(u_leader.size) + 0.5).reshape(u_leader.shape)
 
 
-def _sensitivity(moved: FloatArray, u_followers: FloatArray) -> float:
+def _sensitivity(x_moved: FloatArray, u_moved: FloatArray, x: FloatArray,
+                 u_followers: FloatArray) -> float:
     r"""How far the followers' OL Nash play moves when the plan moves by a rounding error.
 
     :math:`\kappa\,\varepsilon` with :math:`\kappa` the relative gain of the
-    response map measured along the perturbation :func:`_probe` (``moved`` is
-    the response to the perturbed plan; the map is affine, so the difference
-    is exact up to rounding) and :math:`\varepsilon` the unit roundoff.  With
+    response map measured along the perturbation :func:`_probe` (``x_moved``,
+    ``u_moved``: the play against the perturbed plan; the map is affine, so
+    the difference is exact up to rounding), the change of the states and
+    the followers' controls over the size of the play (:func:`relative`), and
+    :math:`\varepsilon` the unit roundoff.  With
     k >= 2 followers and unstable dynamics the map can amplify by
     :math:`10^{13}` to :math:`10^{54}` (each follower's costate is carried
     backwards through directions it does not steer), and then no computed play
     is determined to ``tol``: this residual says so.
     """
-    gain = relative(moved - u_followers, u_followers) / _PROBE
+    change = np.concatenate([(x_moved - x).ravel(), (u_moved - u_followers).ravel()])
+    gain = relative(change, x, u_followers) / _PROBE
     return gain * float(np.finfo(float).eps) if math.isfinite(gain) else float("inf")
 
 

@@ -111,7 +111,10 @@ FOLLOWERS = {
     # but with rho(A) = 3.5 over T = 100 the KKT system's condition number reaches
     # 1e50 and its solve keeps ~1e-10 of the plan's scale (measured 2.5e-10 at n = 8)
     "ol_vs_kkt": 1e-8,
-    "fb_vs_reference": 1e-8,     # as LQCORE: rollout values and least squares
+    # the reference's vec-form stage Nash and rollout-summed values drift on large gains:
+    # 7e-8 on gains of size 2e2 (n = 2, two followers, T = 6), where the reference's gains
+    # leave residuals of 1e-10 in the DP equations and the recursion's 1e-16
+    "fb_vs_reference": 1e-6,
     "k1_vs_lqcore": 1e-10,       # the k-follower code at k = 1 vs the two-player code
     "nash_vs_best_response": 1e-9,  # each follower's play vs its own Riccati BR to the rest
 }
