@@ -31,9 +31,13 @@ response is unique for every plan and from every stage.  A singular pivot
 at stage t is not unique (or does not exist), as for the game restarted
 there (a re-planning); such followers are refused with a
 :class:`~stackopt.NashNotUnique` error, also when the response from :math:`x_0` alone
-happens to be unique.  (The whole horizon's KKT system is no uniqueness
-test in floating point: with unstable dynamics its condition number grows
-like :math:`\rho(A)^{2T}` while the sweep stays accurate.)
+happens to be unique.  Well-conditioned pivots do not make the response
+well determined, though: the map from the plan to the followers' play can
+amplify by :math:`10^{10}` and more (seen with unstable dynamics, and once
+with :math:`\rho(A) = 0.5`), because each follower's costate is carried
+backwards through the directions the others steer; the pipeline measures
+that gain (``followers_sensitivity`` in
+:func:`stackopt.play.realize_lq_followers`).
 
 Open loop, the OLSE.  The leader's conditions against the followers' costate
 equations give the TPBVP of :mod:`stackopt.lqcore` on
