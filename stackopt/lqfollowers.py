@@ -34,9 +34,9 @@ there (a re-planning); such followers are refused with a
 happens to be unique.  Well-conditioned pivots do not make the response
 well determined, though: the map from the plan to the followers' play can
 amplify by :math:`10^{10}` and more (seen with unstable dynamics, and once
-with :math:`\rho(A) = 0.5`), because each follower's costate is carried
-backwards through the directions the others steer; the pipeline measures
-that gain (``followers_sensitivity`` in
+with :math:`\rho(A) = 0.5`; the gain is the game's, not the method's: the
+sparse KKT solve of :mod:`stackopt.lqreference` measures the same); the
+pipeline measures it (``followers_sensitivity`` in
 :func:`stackopt.play.realize_lq_followers`).
 
 Open loop, the OLSE.  The leader's conditions against the followers' costate

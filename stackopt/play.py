@@ -783,10 +783,10 @@ def _sensitivity(x_moved: FloatArray, u_moved: FloatArray, x: FloatArray,
     the difference is exact up to rounding), the change of the states and
     the followers' controls over the size of the play (:func:`relative`), and
     :math:`\varepsilon` the unit roundoff.  With
-    k >= 2 followers and unstable dynamics the map can amplify by
-    :math:`10^{13}` to :math:`10^{54}` (each follower's costate is carried
-    backwards through directions it does not steer), and then no computed play
-    is determined to ``tol``: this residual says so.
+    k >= 2 followers the map can amplify by :math:`10^{10}` to :math:`10^{54}`
+    (measured on random games, mostly unstable ones; the sparse KKT solve of
+    :mod:`stackopt.lqreference` sees the same gains), and then no computed
+    play is determined to ``tol``: this residual says so.
     """
     change = np.concatenate([(x_moved - x).ravel(), (u_moved - u_followers).ravel()])
     gain = relative(change, x, u_followers) / _PROBE
