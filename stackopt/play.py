@@ -646,20 +646,25 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
     -------
     Result
     """
+    from .nonlinear import NonlinearGame
+
     uL = strategy.u_leader
     assert uL is not None
     truth = game.follower
     residuals = dict(strategy.leader_residuals)
     unique: bool | None = True
+    # Nonlinear dynamics: the follower's problem is not convex, its response is local.
+    local = isinstance(game, NonlinearGame)
     with np.errstate(all="ignore"):
-        if lq_reducible(game, belief):
+        if not local and lq_reducible(game, belief):
             lqg = LQGame(game.A, game.B_leader, game.B_follower, game.leader.quadratic,
                          belief.quadratic, game.horizon)
             with warnings.catch_warnings():  # an internal check: its fallback is silent
                 warnings.simplefilter("ignore", lqcore.ConditioningWarning)
                 exact, _ = lqcore.olse_controls(lqg, x0)
             residuals["leader_plan"] = relative(uL - exact, exact)
-        if truth.quadratic is not None and not truth.has_constraints and not game.time_varying:
+        if not local and truth.quadratic is not None and not truth.has_constraints \
+                and not game.time_varying:
             checked: dict[str, float] = {}
             x, uF, p = strategy.x, strategy.u_follower, strategy.costate
             if belief is truth and x is not None and uF is not None and p is not None:
@@ -682,11 +687,11 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
                 return failed(game, OPEN_LOOP, strategy,
                               f"the TRUE follower's response failed ({report.get('raw_status')})")
             residuals.update(checked)
-            if truth.quadratic is None:
+            if truth.quadratic is None and not local:
                 residuals["follower_global_gap"] = _global_gap(game, respond, uL, x0, x, uF)
             # A quadratic follower (R positive definite) has one best response: it is
             # played.  Otherwise the anticipated response is played when it is optimal too.
-            strict = truth.quadratic is not None
+            strict = truth.quadratic is not None and not local
             unique = True if strict else None
             xa, ua = strategy.x, strategy.u_follower
             if not strict and xa is not None and ua is not None:
@@ -711,8 +716,9 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
         residuals["follower_feasibility"] = max(
             residuals.get("follower_feasibility", 0.0),
             violation(truth, x, uF, game.time_offset, u_leader=uL, u_follower=uF))
-        residuals["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower,
-                                                  x, uL, uF)
+        residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, uF) if local else
+                                 dynamics_residual(game.A, game.B_leader, game.B_follower,
+                                                   x, uL, uF))
     return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, follower_unique=unique)
 
 
@@ -760,6 +766,13 @@ Approximator = Callable[[FloatArray, FloatArray, FloatArray, str], Any]
 #: ``respond(policies) -> (x, u_leader, u_follower, follower policies, status, report)``:
 #: the TRUE follower's feedback best response to the announced leader policy, rolled out.
 FeedbackResponder = Callable[[AffinePolicies], tuple[Any, ...]]
+
+
+def nonlinear_dynamics_residual(game: Any, x: FloatArray, u_leader: FloatArray,
+                                u_follower: FloatArray) -> float:
+    r""":math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)` on a NonlinearGame's play (:func:`relative`)."""
+    f = np.array([game.step(x[t], u_leader[t], u_follower[t], t) for t in range(game.horizon)])
+    return relative(x[1:] - f, x[1:], f)
 
 
 def _times(M: FloatArray, v: FloatArray) -> FloatArray:
@@ -880,8 +893,7 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
         if x is not xa:
             residuals["leader_realized_feasibility"] = violation(game.leader, x, uL, offset)
         residuals["follower_feasibility"] = violation(game.follower, x, uF, offset)
-        f = np.array([game.step(x[t], uL[t], uF[t], t) for t in range(game.horizon)])
-        residuals["dynamics"] = relative(x[1:] - f, x[1:], f)
+        residuals["dynamics"] = nonlinear_dynamics_residual(game, x, uL, uF)
     return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol,
                   K_leader=policies.K_leader, K_follower=follower.K_follower,
                   policy_dynamics=(follower.A, follower.B_leader), k_leader=policies.k_leader,

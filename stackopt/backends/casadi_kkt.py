@@ -79,6 +79,7 @@ from ..bilevel import Bilevel, BilevelResult, bilevel_result, rename
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
 from ..game import LQGame, check_int
+from ..nonlinear import NonlinearGame, as_nonlinear
 from ..play import (
     DEFAULT_TOL,
     Responder,
@@ -95,6 +96,9 @@ from .base import check_options, check_warm_start
 FloatArray = NDArray[np.float64]
 
 OPEN_LOOP = "open_loop"
+
+#: The games whose open-loop problem this backend builds (others are converted).
+OLGame = ConvexGame | NonlinearGame
 
 #: Every IPOPT ``return_status`` -> the status the solver claims (fallback: solver_error).
 #: A claimed ``optimal`` or ``optimal_inaccurate`` is then graded by the shared checks
@@ -157,7 +161,7 @@ class _Start:
     multipliers: FloatArray
 
 
-def _plans(game: ConvexGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
+def _plans(game: OLGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
     """An initial guess as (u_leader (T, m_L), u_follower (T, m_F) or None), or a GameError."""
     T, mL, mF = game.horizon, game.m_leader, game.m_follower
     uF: Any = None
@@ -191,6 +195,13 @@ def _start_sample(rng: np.random.Generator, center: FloatArray, lower: FloatArra
     hi = np.where(boxed, upper, np.minimum(upper, c + radius))
     lo, hi = np.where(np.isfinite(lo), lo, c), np.where(np.isfinite(hi), hi, c)
     return np.asarray(lo + (hi - lo) * rng.random(c.shape))
+
+
+def _as_game(game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
+    """A NonlinearGame as it is, any other game as a ConvexGame; the checked belief."""
+    if isinstance(game, NonlinearGame):
+        return as_nonlinear(game, belief)
+    return as_convex(game, belief)
 
 
 def map_status(raw: str) -> Status:
@@ -358,8 +369,9 @@ class _FollowerSystem:
     LAM: Any  # (ng, T)
     NU: Any  # (nh, T)
     grad: Any  # gradient of the Lagrangian in [vec(UF); vec(X)]
-    dyn: Any  # (n, T): A x_t + B^L u^L_t + B^F u^F_t - x_{t+1}
+    dyn: Any  # (n, T): f_t(x_t, u^L_t, u^F_t) - x_{t+1}
     convexity: _Convexity | None = None
+    second_order: _SecondOrder | None = None
 
     @property
     def ng(self) -> int:
@@ -370,7 +382,7 @@ class _FollowerSystem:
         return int(self.h.size1())
 
 
-def _player_cost(ca: Any, game: ConvexGame, model: PlayerModel, name: str, xs: list[Any],
+def _player_cost(ca: Any, game: OLGame, model: PlayerModel, name: str, xs: list[Any],
                  UL: Any, UF: Any, params: _Params | None, own: str) -> Any:
     r""":math:`J = \phi(x_T) + \sum_t \ell_t` in symbols (parametric quadratic if asked)."""
     T = game.horizon
@@ -404,7 +416,7 @@ class _Symbols:
         return [self.x0] + [self.X[:, t] for t in range(self.X.size2())]
 
     @classmethod
-    def of(cls, ca: Any, game: ConvexGame, parametric: bool) -> _Symbols:
+    def of(cls, ca: Any, game: OLGame, parametric: bool) -> _Symbols:
         T, n, mF = game.horizon, game.n, game.m_follower
         params = _Params()
         if parametric:  # the belief's Q, R, Q_T are NLP parameters, not constants
@@ -413,7 +425,7 @@ class _Symbols:
                    ca.SX.sym("UF", mF, T), params)
 
 
-def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
+def _follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
                      sym: _Symbols, hessians: bool) -> _FollowerSystem:
     T, n, mF = game.horizon, game.n, game.m_follower
     xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params
@@ -433,19 +445,89 @@ def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
     P = ca.SX.sym("P", n, T)
     LAM = ca.SX.sym("LAM", ng, T)
     NU = ca.SX.sym("NU", nh, T)
-    dyn = ca.horzcat(*[ca.mtimes(game.A_at(t), xs[t]) + ca.mtimes(game.B_leader_at(t), UL[:, t])
-                       + ca.mtimes(game.B_follower_at(t), UF[:, t]) - xs[t + 1]
+    dyn = ca.horzcat(*[_next_state(ca, game, xs[t], UL[:, t], UF[:, t], t) - xs[t + 1]
                        for t in range(T)])
     lag = cost + ca.dot(P, dyn)
     if ng:
         lag += ca.dot(LAM, g)
     if nh:
         lag += ca.dot(NU, h)
-    grad = ca.gradient(lag, ca.vertcat(ca.vec(UF), ca.vec(X)))
+    own = ca.vertcat(ca.vec(UF), ca.vec(X))
+    grad = ca.gradient(lag, own)
     system = _FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn)
-    if hessians:
+    if isinstance(game, NonlinearGame):
+        system.second_order = _SecondOrder(ca, sym, system, own)
+    elif hessians:
         system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src)
     return system
+
+
+def _next_state(ca: Any, game: OLGame, x: Any, u_leader: Any,
+                u_follower: Any, t: int) -> Any:
+    r""":math:`x_{t+1}` in symbols: the game's own dynamics, or its matrices (``t`` local)."""
+    if isinstance(game, NonlinearGame):
+        return _column(ca, _call(game.dynamics, "dynamics", x, u_leader, u_follower,
+                                 t + game.time_offset), "dynamics")
+    return (ca.mtimes(game.A_at(t), x) + ca.mtimes(game.B_leader_at(t), u_leader)
+            + ca.mtimes(game.B_follower_at(t), u_follower))
+
+
+#: A follower inequality is strongly active in the second-order check when its
+#: multiplier exceeds this, relative to max(1, the largest multiplier).
+ACTIVE_MULTIPLIER = 1e-6
+
+
+class _SecondOrder:
+    r"""The second-order check of a follower's stationary response (nonlinear dynamics).
+
+    With nonlinear dynamics the follower's problem at a fixed leader plan is no
+    longer convex, and its KKT conditions only say that the response is
+    stationary.  It is a strict local minimum when the Hessian of the
+    follower's Lagrangian in its own variables :math:`w = (u^F, x_{1..T})`,
+    :math:`H = \nabla^2_{ww} \mathcal L^F`, is positive definite on the null
+    space :math:`Z` of the Jacobian of its equality rows (the dynamics, its
+    equalities) and of its strongly active inequalities (multiplier above
+    :data:`ACTIVE_MULTIPLIER`, relative): the second-order sufficient
+    condition (conservative at a degenerate active row, which it leaves out).
+    The residual
+
+    .. math::
+
+        r = \frac{\max(0, -\lambda_{\min}(Z^\top H Z))}
+                 {\max(\max_i |\lambda_i(Z^\top H Z)|,\ \mathrm{tiny})}
+
+    is 0 at a strict local minimum (and on a flat direction) and 1 at a
+    saddle or a maximum whose most negative curvature is the largest one.
+    """
+
+    def __init__(self, ca: Any, sym: _Symbols, fs: _FollowerSystem, own: Any) -> None:
+        eq = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.h))
+        self.fn = ca.Function(
+            "follower_second_order",
+            [sym.x0, ca.vec(sym.X), ca.vec(sym.UL), ca.vec(sym.UF), sym.params.vector(ca),
+             ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU)],
+            [ca.densify(ca.jacobian(fs.grad, own)), ca.densify(ca.jacobian(eq, own)),
+             ca.densify(ca.jacobian(ca.vec(fs.g), own))])
+
+    def evaluate(self, x0: FloatArray, X: FloatArray, UL: FloatArray, UF: FloatArray,
+                 params: FloatArray, P: FloatArray, LAM: FloatArray,
+                 NU: FloatArray) -> tuple[float, float]:
+        r"""The residual :math:`r` and :math:`\lambda_{\min}` at a point (arguments vec'ed)."""
+        import scipy.linalg as sla
+
+        H, Je, Jg = (np.asarray(v, dtype=float) for v in
+                     self.fn(x0, X, UL, UF, params, P, LAM, NU))
+        lam = np.asarray(LAM, dtype=float).ravel()
+        active = lam > ACTIVE_MULTIPLIER * max(1.0, float(np.max(np.abs(lam), initial=0.0)))
+        J = np.vstack([Je, Jg[active]]) if lam.size else Je
+        Z = sla.null_space(J) if J.shape[0] else np.eye(H.shape[0])
+        if Z.shape[1] == 0:  # no freedom left: the response is the only feasible point
+            return 0.0, float("inf")
+        eig = np.linalg.eigvalsh(Z.T @ (0.5 * (H + H.T)) @ Z)
+        if not np.all(np.isfinite(eig)):
+            return float("inf"), float("nan")
+        scale = max(float(np.max(np.abs(eig))), float(np.finfo(float).tiny))
+        return max(0.0, -float(eig[0])) / scale, float(eig[0])
 
 
 class _Convexity:
@@ -666,7 +748,7 @@ class _Layout:
 class _LeaderProblem:
     """The leader's NLP with the belief follower's KKT conditions, built once."""
 
-    def __init__(self, game: ConvexGame, belief: PlayerModel, name: str, parametric: bool,
+    def __init__(self, game: OLGame, belief: PlayerModel, name: str, parametric: bool,
                  check_hessian: bool, solver_options: dict[str, Any]) -> None:
         import casadi as ca
 
@@ -715,6 +797,7 @@ class _LeaderProblem:
             "leader_lagrangian", [w, p, lam_g, lam_x],
             [ca.gradient(leader_cost, w), ca.mtimes(ca.jacobian(g_all, w).T, lam_g), lam_x])
         self.convexity = fs.convexity
+        self.second_order = fs.second_order
         # Variable bounds: multipliers of inequalities >= 0, leader control bounds.
         sl = self.layout.slices()
         self.lbx = np.full(self.layout.total, -np.inf)
@@ -737,6 +820,15 @@ class _LeaderProblem:
         if self.convexity is not None:
             b = self.layout.unpack(w)
             self.convexity.check(pval[:self.n], b["X"], b["UL"], b["UF"], pval[self.n:])
+
+    def second_order_residual(self, w: FloatArray, pval: FloatArray) -> dict[str, float]:
+        """``belief_second_order`` of the anticipated response (nonlinear dynamics only)."""
+        if self.second_order is None:
+            return {}
+        sl = self.layout.slices()
+        r, _ = self.second_order.evaluate(pval[:self.n], w[sl["X"]], w[sl["UL"]], w[sl["UF"]],
+                                          pval[self.n:], w[sl["P"]], w[sl["LAM"]], w[sl["NU"]])
+        return {"belief_second_order": r}
 
 
 class _EqualityQP:
@@ -845,7 +937,7 @@ class _ResponseProblem:
     :math:`\lambda_t` and :math:`\nu_t` of the follower's Lagrangian.
     """
 
-    def __init__(self, game: ConvexGame, follower: PlayerModel, parametric: bool,
+    def __init__(self, game: OLGame, follower: PlayerModel, parametric: bool,
                  check_hessian: bool, solver_options: dict[str, Any]) -> None:
         import casadi as ca
 
@@ -869,10 +961,11 @@ class _ResponseProblem:
         self.cost = ca.Function("follower_cost", [w, p], [fs.cost])
         self.last_run: dict[str, Any] = {}
         self.convexity = fs.convexity
+        self.second_order = fs.second_order
         self.lbg = np.concatenate([np.zeros(self.nd), np.full(self.ng * T, -np.inf),
                                    np.zeros(self.nh * T)])
         self.ubg = np.zeros(self.lbg.size)
-        self.n, self.mL = n, game.m_leader
+        self.n, self.mL, self.T = n, game.m_leader, T
         self.build_time = time.perf_counter() - start
 
     def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
@@ -883,6 +976,22 @@ class _ResponseProblem:
             k = self.n + T * self.mL
             self.convexity.check(pval[:self.n], b["X"], pval[self.n:k].reshape(T, self.mL),
                                  b["UF"], pval[k:])
+
+    def second_order_residual(self, w: FloatArray, pval: FloatArray,
+                              mult: FloatArray) -> dict[str, float]:
+        r"""``follower_second_order`` of a response (nonlinear dynamics only).
+
+        See :class:`_SecondOrder`; :math:`\lambda_{\min}` is reported as
+        ``follower_min_curvature`` (in the response report, not graded).
+        """
+        if self.second_order is None:
+            return {}
+        sl = self.layout.slices()
+        k, ng = self.n + self.T * self.mL, self.ng * self.T
+        r, low = self.second_order.evaluate(
+            pval[:self.n], w[sl["X"]], pval[self.n:k], w[sl["UF"]], pval[k:],
+            mult[:self.nd], mult[self.nd:self.nd + ng], mult[self.nd + ng:])
+        return {"follower_second_order": r, "follower_min_curvature": low}
 
 
 def _array_key(a: Any) -> tuple[Any, ...]:
@@ -909,7 +1018,10 @@ def _model_key(model: PlayerModel, parametric: bool) -> tuple[Any, ...]:
     return (cost, _array_key(model.u_lower), _array_key(model.u_upper), cons, callables)
 
 
-def _game_key(game: ConvexGame, *models: PlayerModel) -> tuple[Any, ...]:
+def _game_key(game: OLGame, *models: PlayerModel) -> tuple[Any, ...]:
+    if isinstance(game, NonlinearGame):  # the dynamics are a function of the stage
+        return ("nonlinear", id(game.dynamics), game.n, game.m_leader, game.m_follower,
+                game.horizon, game.time_offset)
     # The stage index only matters to user functions; quadratic models ignore it.
     timed = any(m.quadratic is None or not m.has_only_linear_constraints for m in models)
     return (_array_key(game.A), _array_key(game.B_leader), _array_key(game.B_follower),
@@ -972,8 +1084,9 @@ class CasadiKKTBackend:
         self._response_cache: OrderedDict[tuple[Any, ...], _ResponseProblem] = OrderedDict()
 
     def accepts(self, game: Any, info: str) -> bool:
-        """Open-loop information on an LQGame, a ConvexGame or a Bilevel (feedback: ``"lq"``)."""
-        return isinstance(game, (LQGame, ConvexGame, Bilevel)) and info == OPEN_LOOP
+        """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel."""
+        return isinstance(game, (LQGame, ConvexGame, NonlinearGame, Bilevel)) \
+            and info == OPEN_LOOP
 
     def clear_cache(self) -> None:
         """Forget every built NLP."""
@@ -996,34 +1109,36 @@ class CasadiKKTBackend:
             cache.popitem(last=False)
         return cache[key], False
 
-    def leader_problem(self, game: ConvexGame, belief: PlayerModel, name: str = "belief",
+    def leader_problem(self, game: OLGame, belief: PlayerModel, name: str = "belief",
                        check_convexity: bool = True,
                        solver_options: dict[str, Any] | None = None
                        ) -> tuple[_LeaderProblem, bool]:
         """The built (cached) leader NLP of ``game`` against ``belief``, and whether cached."""
         opts = dict(solver_options or {})
         parametric = belief.quadratic is not None
-        check_hessian = check_convexity and not _exact_convexity(belief)
+        check_hessian = check_convexity and not _exact_convexity(belief) \
+            and not isinstance(game, NonlinearGame)
         key = (_game_key(game, game.leader, belief), _model_key(game.leader, False),
                _model_key(belief, parametric),
                check_hessian, _options_key(opts))
         return self._lookup(self._leader_cache, key, lambda: _LeaderProblem(
             game, belief, name, parametric, check_hessian, opts))
 
-    def response_problem(self, game: ConvexGame, follower: PlayerModel,
+    def response_problem(self, game: OLGame, follower: PlayerModel,
                          check_convexity: bool = True,
                          solver_options: dict[str, Any] | None = None
                          ) -> tuple[_ResponseProblem, bool]:
         """The built (cached) NLP of the follower's best response to a leader plan."""
         opts = dict(solver_options or {})
         parametric = follower.quadratic is not None
-        check_hessian = check_convexity and not _exact_convexity(follower)
+        check_hessian = check_convexity and not _exact_convexity(follower) \
+            and not isinstance(game, NonlinearGame)
         key = (_game_key(game, follower), _model_key(follower, parametric), check_hessian,
                _options_key(opts))
         return self._lookup(self._response_cache, key, lambda: _ResponseProblem(
             game, follower, parametric, check_hessian, opts))
 
-    def response_solution(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
+    def response_solution(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
                           solver_options: dict[str, Any] | None = None,
                           initial_guess: ArrayLike | None = None
@@ -1073,7 +1188,7 @@ class CasadiKKTBackend:
         return (prob, w, pval, np.asarray(sol["lam_g"]).ravel(),
                 np.asarray(sol["lam_x"]).ravel(), status)
 
-    def follower_response(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
+    def follower_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
                           solver_options: dict[str, Any] | None = None,
                           initial_guess: ArrayLike | None = None
@@ -1117,6 +1232,7 @@ class CasadiKKTBackend:
         stat, g, h = prob.kkt(w, pval, mult)
         lam = mult[prob.nd:prob.nd + prob.ng * T]
         report.update(_kkt_residuals(stat, g, h, lam))
+        report.update(prob.second_order_residual(w, pval, mult))
         report["cost"] = float(np.asarray(prob.cost(w, pval)).reshape(()))
         blocks = prob.layout.unpack(w)
         report["x"] = np.vstack([pval[:game.n], blocks["X"]])
@@ -1182,7 +1298,7 @@ class CasadiKKTBackend:
                                        check_convexity=check_convexity,
                                        solver_options=solver_options)
 
-    def responder(self, game: ConvexGame, check_convexity: bool,
+    def responder(self, game: OLGame, check_convexity: bool,
                   solver_options: dict[str, Any]) -> Responder:
         r"""The TRUE follower's convex solve for :func:`~stackopt.play.realize_convex`.
 
@@ -1197,6 +1313,8 @@ class CasadiKKTBackend:
                 return np.zeros(0), uF, status, {}, report
             scale = max(1.0, abs(float(report["cost"])))
             checked = {k: float(report[k]) / scale for k in KKT_RESIDUALS}
+            if "follower_second_order" in report:  # relative already (_SecondOrder)
+                checked["follower_second_order"] = float(report["follower_second_order"])
             return report.pop("x"), uF, status, checked, report
 
         return respond
@@ -1293,7 +1411,7 @@ class CasadiKKTBackend:
                             f"feedback information is solved in closed form for LQGame: "
                             f"backend='lq'")
         truth_given = belief is None
-        cgame, bmodel = as_convex(game, belief)
+        cgame, bmodel = _as_game(game, belief)
         truth = truth_given or bmodel is cgame.follower
         name = "follower" if truth else "belief"
         x0v = cgame.check_x0(x0)
@@ -1371,6 +1489,7 @@ class CasadiKKTBackend:
             strategy.costate = np.vstack([np.zeros(cgame.n), 0.5 * blocks["P"]])
         strategy.leader_residuals = (leader_residuals if exact is not None else
                                      self._leader_residuals(prob, w, pval, lam_g0, lam_x0))
+        strategy.leader_residuals.update(prob.second_order_residual(w, pval))
         respond = self.responder(cgame, check_convexity, opts)
         result = realize_convex(cgame, x0v, strategy, bmodel, respond, tol)
         result.stats.solve_time = time.perf_counter() - start
@@ -1379,7 +1498,7 @@ class CasadiKKTBackend:
         return result
 
     @staticmethod
-    def _initial_point(prob: _LeaderProblem, game: ConvexGame, x0: FloatArray,
+    def _initial_point(prob: _LeaderProblem, game: OLGame, x0: FloatArray,
                        warm: Result | None, guess: Any) -> FloatArray:
         """IPOPT's start: the guess (plans, states rolled out), else the warm start, else 0."""
         w0 = np.zeros(prob.layout.total)
@@ -1405,12 +1524,20 @@ class CasadiKKTBackend:
             w0[sl["X"]] = warm.x[1:].ravel()
             w0[sl["UL"]] = warm.u_leader.ravel()
             w0[sl["UF"]] = warm.u_follower.ravel()
+        elif isinstance(game, NonlinearGame):
+            # zero plans, and their states: a start on the dynamics' manifold (zero
+            # states can be a poor start, e.g. a unicycle's speed and heading)
+            with np.errstate(all="ignore"):
+                xs = game.rollout(x0, np.zeros((game.horizon, game.m_leader)),
+                                  np.zeros((game.horizon, game.m_follower)))
+            if np.all(np.isfinite(xs)):
+                w0[sl["X"]] = xs[1:].ravel()
         return w0
 
     def _multistart(self, game: Any, x0: ArrayLike, starts: int, seed: Any, guess: Any,
                     options: dict[str, Any]) -> Result:
         """Solve from ``starts`` points and keep the best (see :meth:`solve`)."""
-        cgame, bmodel = as_convex(game, options.get("belief"))
+        cgame, bmodel = _as_game(game, options.get("belief"))
         seed = check_int(seed, "seed", 0)
         rng = np.random.default_rng(seed)
         uL0, uF0 = _plans(cgame, guess) if guess is not None else (
