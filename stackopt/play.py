@@ -617,6 +617,12 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
     response's, the anticipated one is played; ``follower_unique`` is False
     when the two differ (and None when they agree: not determined).
 
+    On a :class:`~stackopt.NonlinearGame` the follower's problem is not convex:
+    ``respond`` (started from the anticipated response) finds a local minimum
+    and its second-order check (``follower_second_order``) is graded; the
+    response is not unique in general, so the optimistic convention applies,
+    and there is no global check.
+
     Checks added to the backend's leader residuals: ``leader_plan`` (when the
     leader's problem is an unconstrained LQ OLSE: the plan's distance to the
     closed form of :func:`stackopt.lqcore.olse_controls`), the follower's
@@ -631,7 +637,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
 
     Parameters
     ----------
-    game : ConvexGame
+    game : ConvexGame or NonlinearGame
     x0 : ndarray, shape (n,)
     strategy : Strategy
         Open-loop, with the anticipated play when the backend has it.
@@ -904,5 +910,5 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
 __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol",
            "dynamics_residual", "failed", "finish", "fixed_point_residuals",
            "follower_feedback_residuals", "follower_open_loop_residuals", "grade",
-           "leader_feedback_residuals", "lq_reducible", "realize_convex", "realize_feedback",
-           "realize_lq", "relative", "violation", "worst"]
+           "leader_feedback_residuals", "lq_reducible", "nonlinear_dynamics_residual",
+           "realize_convex", "realize_feedback", "realize_lq", "relative", "violation", "worst"]

@@ -19,7 +19,7 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
 
     Parameters
     ----------
-    game : LQGame, ConvexGame or Bilevel
+    game : LQGame, ConvexGame, NonlinearGame or Bilevel
         The game; its ``follower`` is the follower's TRUE cost.  A static
         :class:`~stackopt.Bilevel` problem is solved as its one-stage game,
         without ``x0`` and ``belief``, into a :class:`~stackopt.bilevel.BilevelResult`.

@@ -35,6 +35,16 @@ CASADI = {
     "perturbation_rel": 1e-8,  # a perturbed leader plan may not be cheaper by more than this
 }
 
+#: Open-loop NonlinearGame (casadi: follower KKT + second-order check, IPOPT at 1e-12).
+NONLINEAR_OL = {
+    "feasibility_abs": 1e-8,     # bounds on the returned play (no bound relaxation in IPOPT)
+    "rollout_abs": 1e-9,         # shooting states vs a rollout of the plans (defects ~ 1e-12)
+    "perturbation_rel": 1e-9,    # a feasible perturbation of the follower's response may not be
+                                 # cheaper by more than IPOPT's accuracy
+    "second_order_fails": 0.5,   # r = max(0, -lambda_min) / max|lambda| of a maximum: 1 when its
+                                 # negative curvature is the largest one
+}
+
 #: Belief search (stackopt.search): certificate, bound vs cvxpy, gradients, inverse.
 SEARCH = {
     "certificate": 1e-8,         # the agreement of the two code paths

@@ -55,6 +55,20 @@ Caching.  The NLP (and the IPOPT instance) is built once per game structure
 with :math:`x_0` and, for a quadratic belief, its :math:`Q, R, Q_T` as CasADi
 parameters.  A general (non-quadratic) belief is cached per model object.
 
+Nonlinear dynamics.  A :class:`~stackopt.NonlinearGame` is formulated the
+same way with its own dynamics :math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)` in
+place of :math:`A_t x_t + B^L_t u^L_t + B^F_t u^F_t` (in the Lagrangian and
+the dynamics rows).  Its follower's problem is not convex, so the KKT
+conditions only make the anticipated response stationary: the solution is a
+local Stackelberg equilibrium, and the convexity check is replaced by a
+second-order check of the follower's response (:class:`_SecondOrder`: the
+reduced Hessian of its Lagrangian positive definite on the null space of the
+dynamics and its active constraints), reported as ``belief_second_order``
+(the anticipated response) and ``follower_second_order`` (the TRUE
+follower's realized one) and graded with the other residuals.  The TRUE
+follower's response is its own NLP solved from the anticipated play (a local
+minimum near it; no global check).
+
 The follower in the result.  The TRUE follower's response to the plan is its
 own convex problem at fixed :math:`u^L`, solved as a plain NLP by IPOPT (built
 once and cached; :meth:`CasadiKKTBackend.responder`), or in closed form for an
@@ -1068,10 +1082,11 @@ def _kkt_residuals(stat: Any, g: Any, h: Any, lam: Any) -> dict[str, float]:
 
 
 class CasadiKKTBackend:
-    """Open-loop Stackelberg games by KKT substitution of a convex follower (CasADi + IPOPT).
+    """Open-loop Stackelberg games by KKT substitution of the follower (CasADi + IPOPT).
 
-    Accepts :class:`~stackopt.convex.ConvexGame` and :class:`~stackopt.LQGame`
-    (converted exactly) under open-loop information.  See the module docstring
+    Accepts :class:`~stackopt.convex.ConvexGame`, :class:`~stackopt.LQGame`
+    (converted exactly) and :class:`~stackopt.NonlinearGame` (a local
+    equilibrium, second-order checked) under open-loop information.  See the module docstring
     for the formulation; :meth:`solve` for the options.
     """
 
@@ -1333,7 +1348,7 @@ class CasadiKKTBackend:
 
         Parameters
         ----------
-        game : ConvexGame or LQGame
+        game : ConvexGame, LQGame or NonlinearGame
         x0 : array_like, shape (n,)
         info : {"open_loop"}
             Feedback information is not handled here: it is solved in closed
@@ -1386,7 +1401,8 @@ class CasadiKKTBackend:
             relative to :math:`\max(1, |w|)`) and ``belief_complementarity``
             (:math:`\max_i \max(0, -\lambda_i g_i)` relative to
             :math:`\max(1, |\lambda| |g|)`: what a Scholtes schedule stopping at
-            :math:`\varepsilon > 0` leaves), plus the pipeline's (see
+            :math:`\varepsilon > 0` leaves), ``belief_second_order`` on a
+            NonlinearGame (:class:`_SecondOrder`), plus the pipeline's (see
             :func:`~stackopt.play.realize_convex`).  ``stats.extra`` holds
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
