@@ -5,10 +5,12 @@ controls, the avoiding follower as truth) at T = 20 and T = 50, side by side
 in this one process: cold feedback solves from random initial states, the
 success rate over 100 of them (an ``optimal`` status within ``max_iter``),
 warm-started re-solves (the previous result as ``warm_start``, the initial
-state moved by 1e-2), and the throughput of the Sec. V run on this problem
-(a feedback play re-planned every 5 steps with the MMAE estimator over the
-three intentions) serially, on 2 local processes and on a dask LocalCluster
-of 2 workers.  Run: ``python benchmarks/bench_feedback.py [--runs N]``.
+state moved by 1e-2), cold open-loop solves by the casadi backend (the
+follower's KKT conditions with the second-order check), and the throughput
+of the Sec. V run on this problem (a feedback play re-planned every 5 steps
+with the MMAE estimator over the three intentions) serially, on 2 local
+processes and on a dask LocalCluster of 2 workers.
+Run: ``python benchmarks/bench_feedback.py [--runs N]``.
 """
 
 from __future__ import annotations
@@ -46,6 +48,26 @@ def _cold(T: int, runs: int) -> tuple[list[float], list[int], int, list[Any]]:
         ok += res.status is so.Status.OPTIMAL
         results.append((x0, res))
     return times, iters, ok, results
+
+
+def _open_loop(T: int, runs: int) -> tuple[list[float], list[int], int]:
+    """Cold open-loop solves (casadi: follower KKT + second-order check) from random x0."""
+    game = cu.game("A", T)
+    rng = np.random.default_rng(T)
+    times, iters, ok = [], [], 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        so.solve(game, cu.random_x0(rng), backend="casadi")  # builds the NLP once
+    for _ in range(runs):
+        x0 = cu.random_x0(rng)
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = so.solve(game, x0, backend="casadi")
+        times.append(time.perf_counter() - start)
+        iters.append(int(res.stats.iterations or 0))
+        ok += res.status is so.Status.OPTIMAL
+    return times, iters, ok
 
 
 def _warm(T: int, results: list[Any]) -> tuple[list[float], int]:
@@ -106,25 +128,30 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=100, help="random initial states per T")
     parser.add_argument("--study-runs", type=int, default=8, help="study runs per executor")
+    parser.add_argument("--open-loop-runs", type=int, default=20,
+                        help="random initial states per T of the open-loop casadi solve")
     args = parser.parse_args()
     lines = ["## Feedback solves of the nonlinear collision problem (bench_feedback)", "",
              f"`collision_unicycle` (n = 12, unicycle agents, follower A), ilq backend, "
              f"tol 1e-7, max_iter 200; {args.runs} random initial states per horizon; "
-             "warm: the previous result as warm_start, x0 moved by 1e-2.", "",
+             "warm: the previous result as warm_start, x0 moved by 1e-2; open loop: "
+             "casadi backend (follower KKT conditions, IPOPT; iterations are IPOPT's), "
+             f"{args.open_loop_runs} random initial states.", "",
              "| T | what | median | p90 | max | iterations (median) | success |",
              "|---|---|---|---|---|---|---|"]
     for T in HORIZONS:
         times, iters, ok, results = _cold(T, args.runs)
         wtimes, wok = _warm(T, results)
+        otimes, oiters, ook = _open_loop(T, args.open_loop_runs)
         for what, ts, its, good, total in (("cold solve", times, iters, ok, args.runs),
-                                           ("warm re-solve", wtimes, None, wok, len(wtimes))):
+                                           ("warm re-solve", wtimes, None, wok, len(wtimes)),
+                                           ("open-loop casadi solve (cold)", otimes, oiters,
+                                            ook, args.open_loop_runs)):
             q = np.quantile(ts, [0.5, 0.9]) if ts else [float("nan")] * 2
             lines.append(f"| {T} | {what} | {q[0] * 1e3:.0f} ms | {q[1] * 1e3:.0f} ms | "
                          f"{max(ts, default=float('nan')) * 1e3:.0f} ms | "
                          f"{statistics.median(its) if its else '-'} | "
                          f"{good}/{total} = {100 * good / max(total, 1):.0f} % |")
-        lines.append(f"| {T} | open-loop casadi solve | not available: the casadi backend "
-                     "does not accept a NonlinearGame yet | | | | |")
     lines += ["", f"Study throughput ({args.study_runs} runs of the feedback play re-planned "
               f"every {PERIOD} steps with the MMAE over T, I, A; T = {cu.HORIZON}):", "",
               "| executor | runs per second | finished runs |", "|---|---|---|"]

@@ -8,9 +8,11 @@ Independent checks:
   built here with CasADi, and a dense per-stage solve of the stage
   Q-functions :math:`\\tfrac12 z^\\top (H + J^\\top S J) z + \\dots`, not
   stackopt.lqaffine);
-* dynamic programming on a fine grid for a scalar nonlinear game (the
-  iterated-LQ fixed point approximates the exact feedback equilibrium: the
-  gap is bounded and printed, not required to vanish);
+* dynamic programming for a scalar nonlinear game whose nonlinearity is
+  scaled by eps: the iterated-LQ fixed point drops the dynamics' second
+  derivatives, so its gap to the exact feedback equilibrium must vanish at
+  least linearly in eps, and at eps = 0 be within the DP's own error (bounded
+  against the closed-form FSE and by two resolutions);
 * constraints hold on the returned play; contradictory ones give a non-ok status.
 """
 
@@ -207,105 +209,186 @@ def test_policies_replay_the_returned_play_and_the_dynamics_hold() -> None:
 
 
 # --------------------------------------------------------------------------
-# Dynamic programming on a grid (scalar game)
+# Dynamic programming (scalar game): the gap vanishes with the nonlinearity
 # --------------------------------------------------------------------------
 
-#: The scalar game's nonlinearity: mild enough that both players' stage problems stay
-#: convex on the grid (a stronger one gives the follower two local responses, and the
-#: iterated-LQ fixed point is then a local equilibrium that DP need not find).
-SINE = 0.2
+#: Nonlinearity scales of the scalar game x' = x + eps sin(x) + u^L + u^F / 2.
+EPSILONS = (0.2, 0.1, 0.05, 0.025)
+#: Chebyshev nodes of the value functions (the fine resolution is twice the coarse).
+NODES = 32
+#: The value functions live on [-DOMAIN, DOMAIN]; the play stays well inside.
+DOMAIN = 6.0
+#: The leader's control is searched in [-U_RANGE, U_RANGE] (golden section).
+U_RANGE = 4.0
 
 
-def scalar_dynamics(x: Any, uL: Any, uF: Any) -> Any:
-    """The scalar game's dynamics on numpy grids (the game writes the same in CasADi)."""
-    return x + SINE * np.sin(x) + uL + 0.5 * uF
+class _Value:
+    r"""A value function of x: a Chebyshev interpolant on the domain, extended beyond it
+    by its second-order Taylor polynomial at the boundary (values are near-quadratic)."""
+
+    def __init__(self, nodes: np.ndarray, values: np.ndarray) -> None:
+        from numpy.polynomial import chebyshev as C
+
+        self.chebval = C.chebval
+        c = C.chebfit(nodes / DOMAIN, values, nodes.size - 1)
+        # the value and its two derivatives in one Clenshaw pass (columns)
+        self.c = np.zeros((c.size, 3))
+        for k in range(3):
+            d = C.chebder(c, k) / DOMAIN ** k
+            self.c[:d.size, k] = d
+
+    def __call__(self, z: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The value and its first two derivatives at ``z``."""
+        s = np.clip(z, -DOMAIN, DOMAIN)
+        h = z - s
+        v, v1, v2 = self.chebval(s / DOMAIN, self.c)
+        return v + v1 * h + 0.5 * v2 * h * h, v1 + v2 * h, v2
 
 
-def _argmin_parabolic(values: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Minimizer and minimum along the last axis, refined by a parabola through 3 points."""
-    i = np.clip(np.argmin(values, axis=-1), 1, grid.size - 2)
-    take = np.take_along_axis
-    lo, mid, hi = (take(values, (i + d)[..., None], axis=-1)[..., 0] for d in (-1, 0, 1))
-    h = grid[1] - grid[0]
-    curv = lo - 2 * mid + hi
-    shift = np.where(curv > 0, 0.5 * (lo - hi) / np.where(curv > 0, curv, 1), 0.0)
-    shift = np.clip(shift, -1, 1)
-    return grid[i] + shift * h, mid - 0.125 * (lo - hi) * shift
+def _step(eps: float, x: Any, uL: Any, uF: Any) -> Any:
+    return x + eps * np.sin(x) + uL + 0.5 * uF
 
 
-def dp_fse(T: int, xs: np.ndarray, us: np.ndarray) -> tuple[list[Any], list[Any]]:
-    """Exact-up-to-grid FSE policies of the scalar game (module docstring of the test)."""
-    from scipy.interpolate import CubicSpline
+def _follower_reaction(eps: float, VF: _Value, x: Any, uL: Any, u: Any = 0.0,
+                       iterations: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""The follower's best response :math:`u^F(x, u^L)`, its slope in :math:`u^L`, and x'.
 
-    # cubic splines (exact on the quadratic terminal values), so that the stage
-    # objectives are smooth and the parabolic refinements of their minimizers accurate
-    lo, hi = xs[0], xs[-1]
+    Newton on the first-order condition :math:`2u + 0.3u^L + \tfrac12 V_F'(x') = 0`
+    (the stage problem is strictly convex); the slope by implicit differentiation,
+    :math:`-(0.3 + \tfrac12 V_F'') / (2 + \tfrac14 V_F'')`.
+    """
+    u = np.broadcast_to(np.asarray(u, dtype=float), np.broadcast(x, uL).shape).copy()
+    for _ in range(iterations):
+        _, d1, d2 = VF(_step(eps, x, uL, u))
+        u = u - (2 * u + 0.3 * uL + 0.5 * d1) / (2 + 0.25 * d2)
+    z = _step(eps, x, uL, u)
+    d2 = VF(z)[2]
+    return u, -(0.3 + 0.5 * d2) / (2 + 0.25 * d2), z
 
-    def table(values: np.ndarray) -> Any:
-        spline = CubicSpline(xs, values)
 
-        # beyond the grid: the boundary value plus a steep quadratic, never a spurious
-        # minimum of the spline's extrapolation
-        def value(z: Any, nu: int = 0) -> Any:
-            inside = np.clip(z, lo, hi)
-            out = z - inside
-            return spline(inside, nu) + 100 * (out ** 2 if nu == 0 else
-                                               2 * out if nu == 1 else 2.0 * (out != 0))
-        return value
+def dp_fse(eps: float, T: int, nodes: int) -> tuple[list[_Value], list[_Value]]:
+    r"""The exact feedback Stackelberg equilibrium of the scalar game, by DP on Chebyshev nodes.
 
-    VL = table(5 * xs ** 2)
-    VF = table(5 * (xs - 1) ** 2)
-    leader_pol, follower_pol = [], []
-    UL, UF = np.meshgrid(us, us, indexing="ij")
+    Backwards from :math:`V^L_T = 5x^2`, :math:`V^F_T = 5(x-1)^2`: at each node
+    the follower's reaction to a leader control is the root of its
+    first-order condition (:func:`_follower_reaction`), and the leader's
+    control the root of the derivative of its cost through that reaction,
+    :math:`2u^L + V_L'(x')(1 + \tfrac12\, du^F/du^L)`, by bisection on
+    :math:`[-4, 4]` (to rounding: a minimizer found from cost values alone is
+    only accurate to the square root of the rounding); both values are then
+    updated along the equilibrium.  Returns the leader's policy and the
+    follower's next value at each stage (its reaction at stage t is
+    :func:`_follower_reaction` with ``VF[t]``).
+    """
+    xs = DOMAIN * np.cos(np.pi * (np.arange(nodes) + 0.5) / nodes)[::-1]
+    VL, VF = _Value(xs, 5 * xs ** 2), _Value(xs, 5 * (xs - 1) ** 2)
+    leader_pol: list[_Value] = []
+    follower_next: list[_Value] = []
     for _ in range(T):
-        uF_star = np.empty((xs.size, us.size))                       # (x, uL)
-        for i, x in enumerate(xs):
-            nxt = scalar_dynamics(x, UL, UF)
-            qF = (x - 1) ** 2 + UF ** 2 + 0.3 * UL * UF + VF(nxt)
-            u = us[np.argmin(qF, axis=1)]
-            for _ in range(8):  # Newton on the spline from the grid's best point
-                z = scalar_dynamics(x, us, u)
-                u = u - (2 * u + 0.3 * us + 0.5 * VF(z, 1)) / (2 + 0.25 * VF(z, 2))
-            uF_star[i] = u
-        nxt = scalar_dynamics(xs[:, None], us[None, :], uF_star)
-        qL = xs[:, None] ** 2 + us[None, :] ** 2 + VL(nxt)
-        uL_star, _ = _argmin_parabolic(qL, us)                       # (x,)
-        uF_on = np.array([CubicSpline(us, row)(u) for u, row in zip(uL_star, uF_star)])
-        nxt = scalar_dynamics(xs, uL_star, uF_on)
-        VL = table(xs ** 2 + uL_star ** 2 + VL(nxt))
-        VF = table((xs - 1) ** 2 + uF_on ** 2 + 0.3 * uL_star * uF_on + VF(nxt))
-        leader_pol.insert(0, uL_star)
-        follower_pol.insert(0, uF_star)
-    return leader_pol, follower_pol
+        lo, hi = np.full(nodes, -U_RANGE), np.full(nodes, U_RANGE)
+        uF = np.zeros(nodes)
+        for _ in range(42):  # the bracket ends at 8 / 2^42 ~ 2e-12
+            mid = 0.5 * (lo + hi)
+            # Newton from the previous bisection step's reaction: quadratic, 4 steps
+            uF, slope, z = _follower_reaction(eps, VF, xs, mid, uF, 4)
+            rising = 2 * mid + VL(z)[1] * (1 + 0.5 * slope) > 0
+            lo, hi = np.where(rising, lo, mid), np.where(rising, mid, hi)
+        uL = 0.5 * (lo + hi)
+        uF, _, z = _follower_reaction(eps, VF, xs, uL, uF)
+        follower_next.insert(0, VF)
+        leader_pol.insert(0, _Value(xs, uL))
+        VL, VF = (_Value(xs, xs ** 2 + uL ** 2 + VL(z)[0]),
+                  _Value(xs, (xs - 1) ** 2 + uF ** 2 + 0.3 * uL * uF + VF(z)[0]))
+    return leader_pol, follower_next
 
 
-def test_scalar_nonlinear_game_against_dynamic_programming() -> None:
-    T = 5
+def scalar_game(eps: float, T: int = 5) -> NonlinearGame:
+    """The scalar game of :func:`dp_fse` (a cross term 0.3 u^L u^F in the follower's cost)."""
     leader = so.PlayerModel(stage_cost=lambda x, uL, uF, t: x[0] ** 2 + uL[0] ** 2,
                             terminal_cost=lambda x: 5 * x[0] ** 2)
     follower = so.PlayerModel(
         stage_cost=lambda x, uL, uF, t: (x[0] - 1) ** 2 + uF[0] ** 2 + 0.3 * uL[0] * uF[0],
         terminal_cost=lambda x: 5 * (x[0] - 1) ** 2)
-    game = NonlinearGame(lambda x, uL, uF, t: x + SINE * ca.sin(x) + uL + 0.5 * uF, 1, 1, 1,
+    return NonlinearGame(lambda x, uL, uF, t: x + eps * ca.sin(x) + uL + 0.5 * uF, 1, 1, 1,
                          leader, follower, T)
-    x0 = 1.5
-    res = so.solve(game, [x0], info="feedback")
-    assert res.status is so.Status.OPTIMAL
-    xs = np.linspace(-5, 5, 401)
-    us = np.linspace(-4, 4, 241)
-    leader_pol, follower_pol = dp_fse(T, xs, us)
-    x, gaps = x0, []
-    for t in range(T):
-        uL = float(np.interp(x, xs, leader_pol[t]))
-        uF = float(np.interp(uL, us, np.array([np.interp(x, xs, follower_pol[t][:, j])
-                                               for j in range(us.size)])))
-        gaps.append(abs(res.leader_policy(t, [x])[0] - uL) / max(1.0, abs(uL)))
-        gaps.append(abs(res.follower_policy(t, [x], [uL])[0] - uF) / max(1.0, abs(uF)))
-        x = float(scalar_dynamics(x, uL, uF))
-    gap = max(gaps)
-    print(f"iterated-LQ fixed point vs DP on a grid: largest policy gap {gap:.3e} "
-          "(relative to max(1, |u|), along the DP play)")
-    assert gap <= ILQ["dp_gap_rel"]
+
+
+def policies_along_dp_play(eps: float, dp: tuple[list[_Value], list[_Value]], x0: float,
+                           others: list[Any]) -> float:
+    r"""Largest gap between the DP policies and each of ``others`` along the DP play.
+
+    ``others`` are ``(leader(t, x), follower(t, x, u^L))`` callables; the gaps
+    are relative to :math:`\max(1, |u|)`.
+    """
+    leader_pol, follower_next = dp
+    x, gap = x0, 0.0
+    for t in range(len(leader_pol)):
+        assert abs(x) <= DOMAIN / 2  # the play is where the values are interpolated
+        uL = float(leader_pol[t](x)[0])
+        uF = float(_follower_reaction(eps, follower_next[t], x, uL)[0])
+        for lead, follow in others:
+            gap = max(gap, abs(lead(t, x) - uL) / max(1.0, abs(uL)),
+                      abs(follow(t, x, uL) - uF) / max(1.0, abs(uF)))
+        x = float(_step(eps, x, uL, uF))
+    return gap
+
+
+def dp_policies(eps: float, dp: tuple[list[_Value], list[_Value]]) -> tuple[Any, Any]:
+    leader_pol, follower_next = dp
+    return (lambda t, x: float(leader_pol[t](x)[0]),
+            lambda t, x, uL: float(_follower_reaction(eps, follower_next[t], x, uL)[0]))
+
+
+def ilq_policies(res: so.Result) -> tuple[Any, Any]:
+    return (lambda t, x: float(res.leader_policy(t, [x])[0]),
+            lambda t, x, uL: float(res.follower_policy(t, [x], [uL])[0]))
+
+
+def test_iterated_lq_gap_to_dynamic_programming_vanishes_with_the_nonlinearity() -> None:
+    # The iterated-LQ fixed point drops the dynamics' second derivative, eps sin(x) here,
+    # from the LQ approximations: its policies differ from the exact feedback equilibrium
+    # by O(eps).  The grid's own error is bounded first: on the linear game (eps = 0) DP at
+    # both resolutions against the closed-form FSE (dense_fse, the second code path), and
+    # at every eps the two resolutions against each other.
+    x0, T = 1.5, 5
+    lin = so.solve(scalar_game(0.0, T), [x0], info="feedback")
+    assert lin.status is so.Status.OPTIMAL
+    game = scalar_game(0.0, T)
+    exact = dense_fse(game, game.leader, game.follower, lin.x, lin.u_leader, lin.u_follower)
+
+    def closed_form_leader(t: int, x: float) -> float:
+        return float(lin.u_leader[t, 0] + exact["kL"][t, 0] - exact["KL"][t, 0, 0]
+                     * (x - lin.x[t, 0]))
+
+    def closed_form_follower(t: int, x: float, uL: float) -> float:
+        return float(lin.u_follower[t, 0] + exact["kF"][t, 0]
+                     - exact["Px"][t, 0, 0] * (x - lin.x[t, 0])
+                     - exact["PL"][t, 0, 0] * (uL - lin.u_leader[t, 0]))
+
+    grid_error = 0.0
+    linear = {nodes: dp_fse(0.0, T, nodes) for nodes in (NODES, 2 * NODES)}
+    for dp in linear.values():
+        grid_error = max(grid_error, policies_along_dp_play(
+            0.0, dp, x0, [(closed_form_leader, closed_form_follower)]))
+    fine = {}
+    for eps in EPSILONS:
+        fine[eps] = dp_fse(eps, T, 2 * NODES)
+        grid_error = max(grid_error, policies_along_dp_play(
+            eps, fine[eps], x0, [dp_policies(eps, dp_fse(eps, T, NODES))]))
+    gaps = []
+    for eps in EPSILONS:
+        res = so.solve(scalar_game(eps, T), [x0], info="feedback")
+        assert res.status is so.Status.OPTIMAL
+        gaps.append(policies_along_dp_play(eps, fine[eps], x0, [ilq_policies(res)]))
+    order = float(np.polyfit(np.log(EPSILONS), np.log(gaps), 1)[0])
+    gap0 = policies_along_dp_play(0.0, linear[2 * NODES], x0, [ilq_policies(lin)])
+    print(f"iterated-LQ vs DP: gaps {dict(zip(EPSILONS, np.round(gaps, 6)))}, fitted order "
+          f"{order:.2f}; eps = 0 gap {gap0:.1e}; grid error bound {grid_error:.1e}")
+    # the DP resolves the smallest gap: the fitted order is the solver's, not the grid's
+    assert grid_error <= ILQ["dp_grid_fraction"] * min(gaps)
+    assert order >= ILQ["dp_order_min"]
+    # and at eps = 0 the fixed point is the exact equilibrium, within the grid's error
+    assert gap0 <= grid_error + ILQ["vs_fse_rel"]
 
 
 # --------------------------------------------------------------------------

@@ -110,7 +110,9 @@ ILQ = {
                                  # approximation (the pipeline grades at tol = 1e-7)
     "replay_rel": 1e-12,         # leader_policy / follower_policy replay the nominal play
     "feasibility_abs": 1e-7,     # constraint violation on the returned play
-    "dp_gap_rel": 0.35,          # iterated-LQ fixed point vs DP on a grid, along the DP play,
-                                 # scalar game with 0.1 sin(x): measured 0.31 (largest at the
-                                 # first stages; 4e-3 at the last three; 1e-4 without the sine)
+    "dp_order_min": 0.8,         # the gap to DP is O(eps) (the LQ approximations drop the
+                                 # dynamics' second derivatives, of size eps): a fitted order of
+                                 # at least 0.8 over eps = 0.2 .. 0.025 (1 in theory)
+    "dp_grid_fraction": 0.01,    # DP's own error (closed form at eps = 0, two resolutions)
+                                 # below 1 % of the smallest gap: the fit measures the solver
 }
