@@ -119,21 +119,37 @@ def double_well(follower_cost: Any) -> NonlinearGame:
                          leader, follower, 4)
 
 
+def well_game() -> NonlinearGame:
+    # (u^2 - 1)^2 is stationary at u = 0 with curvature -4 there, minimal near u = +-1
+    return double_well(lambda x, uL, uF, t: (uF[0] ** 2 - 1) ** 2 + 0.1 * (x[0] - 1) ** 2)
+
+
 def test_a_stationary_follower_response_that_is_a_maximum_is_not_ok() -> None:
-    # (u^2 - 1)^2 is stationary at u = 0 with curvature -4 there: the leader's NLP finds
-    # that stationary point (it prefers u^F = 0), the second-order check rejects it
-    game = double_well(lambda x, uL, uF, t: (uF[0] ** 2 - 1) ** 2 + 0.1 * (x[0] - 1) ** 2)
+    # the leader's NLP finds the stationary point near u^F = 0 (it prefers it); without
+    # restarts the second-order check rejects it
+    game = well_game()
     with pytest.warns(so.InaccurateSolutionWarning, match="second_order"):
-        res = so.solve(game, [0.5])
+        res = so.solve(game, [0.5], second_order_restarts=0)
     assert not res.status.ok
     assert np.all(np.isnan(res.u_leader)) and np.isnan(res.leader_cost)
     assert res.residuals["belief_second_order"] > NONLINEAR_OL["second_order_fails"]
-    rejected = res.stats.extra["rejected"]["u_follower"]
-    # the stationary point near 0 the leader preferred, not one of the minima near +-1
-    assert np.max(np.abs(rejected)) <= 0.1
-    # the Hessian in u^F at u^F = 0 is -4 per stage, plus O(0.1^2) from the states
-    low = res.stats.extra["follower_response"]["follower_min_curvature"]
-    assert low == pytest.approx(-4.0, abs=0.05)
+    # the TRUE follower does not stay at the maximum: its re-solve leaves it along the
+    # negative curvature and plays in a well (|u| near 1, curvature about 8 there)
+    report = res.stats.extra["follower_response"]
+    assert report["escapes"] >= 1
+    assert np.min(np.abs(res.stats.extra["rejected"]["u_follower"])) >= 0.5
+    assert report["follower_min_curvature"] > 0
+    assert res.residuals["follower_second_order"] == 0.0
+
+
+def test_a_restart_from_the_follower_s_local_minimum_finds_a_local_equilibrium() -> None:
+    res = so.solve(well_game(), [0.5])
+    assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
+    assert res.stats.extra["second_order_restarts"] >= 1
+    # the follower now plays in a well (|u| near 1), where its curvature is about 8
+    assert np.min(np.abs(res.u_follower)) >= 0.5
+    assert res.stats.extra["follower_response"]["follower_min_curvature"] > 0
+    assert res.residuals["belief_second_order"] == 0.0
 
 
 def test_the_same_game_with_a_convex_follower_is_optimal() -> None:

@@ -161,6 +161,15 @@ CONVEXITY_SAMPLES = 16
 _CACHE_SIZE = 32
 
 
+#: A follower response whose second-order residual exceeds this is a saddle (or a
+#: maximum) to leave: the residual is exactly 0 at a strict local minimum, and of
+#: the order of rounding on a flat direction.
+SADDLE = 1e-8
+#: Escapes from a saddle of the follower's problem, and the step along its direction
+#: of negative curvature, relative to max(1, |u^F|) (see follower_response).
+ESCAPES = 3
+ESCAPE_STEP = 0.1
+
 #: Multistart boxes around the guess where a variable is not bounded on both sides:
 #: half-width ``START_RADIUS * max(1, |guess|)``.
 START_RADIUS = 10.0
@@ -525,8 +534,13 @@ class _SecondOrder:
 
     def evaluate(self, x0: FloatArray, X: FloatArray, UL: FloatArray, UF: FloatArray,
                  params: FloatArray, P: FloatArray, LAM: FloatArray,
-                 NU: FloatArray) -> tuple[float, float]:
-        r"""The residual :math:`r` and :math:`\lambda_{\min}` at a point (arguments vec'ed)."""
+                 NU: FloatArray) -> tuple[float, float, FloatArray]:
+        r"""The residual :math:`r`, :math:`\lambda_{\min}` and its direction in :math:`u^F`.
+
+        The arguments are vec'ed.  The direction is the :math:`u^F` part of
+        :math:`Z v` for the eigenvector :math:`v` of :math:`\lambda_{\min}` (the
+        way down from a saddle), in the layout of ``UF``.
+        """
         import scipy.linalg as sla
 
         H, Je, Jg = (np.asarray(v, dtype=float) for v in
@@ -535,13 +549,14 @@ class _SecondOrder:
         active = lam > ACTIVE_MULTIPLIER * max(1.0, float(np.max(np.abs(lam), initial=0.0)))
         J = np.vstack([Je, Jg[active]]) if lam.size else Je
         Z = sla.null_space(J) if J.shape[0] else np.eye(H.shape[0])
+        nu = np.asarray(UF).size
         if Z.shape[1] == 0:  # no freedom left: the response is the only feasible point
-            return 0.0, float("inf")
-        eig = np.linalg.eigvalsh(Z.T @ (0.5 * (H + H.T)) @ Z)
+            return 0.0, float("inf"), np.zeros(nu)
+        eig, vec = np.linalg.eigh(Z.T @ (0.5 * (H + H.T)) @ Z)
         if not np.all(np.isfinite(eig)):
-            return float("inf"), float("nan")
+            return float("inf"), float("nan"), np.zeros(nu)
         scale = max(float(np.max(np.abs(eig))), float(np.finfo(float).tiny))
-        return max(0.0, -float(eig[0])) / scale, float(eig[0])
+        return max(0.0, -float(eig[0])) / scale, float(eig[0]), (Z @ vec[:, 0])[:nu]
 
 
 class _Convexity:
@@ -840,8 +855,9 @@ class _LeaderProblem:
         if self.second_order is None:
             return {}
         sl = self.layout.slices()
-        r, _ = self.second_order.evaluate(pval[:self.n], w[sl["X"]], w[sl["UL"]], w[sl["UF"]],
-                                          pval[self.n:], w[sl["P"]], w[sl["LAM"]], w[sl["NU"]])
+        r, _, _ = self.second_order.evaluate(pval[:self.n], w[sl["X"]], w[sl["UL"]],
+                                             w[sl["UF"]], pval[self.n:], w[sl["P"]],
+                                             w[sl["LAM"]], w[sl["NU"]])
         return {"belief_second_order": r}
 
 
@@ -992,20 +1008,22 @@ class _ResponseProblem:
                                  b["UF"], pval[k:])
 
     def second_order_residual(self, w: FloatArray, pval: FloatArray,
-                              mult: FloatArray) -> dict[str, float]:
+                              mult: FloatArray) -> dict[str, Any]:
         r"""``follower_second_order`` of a response (nonlinear dynamics only).
 
         See :class:`_SecondOrder`; :math:`\lambda_{\min}` is reported as
-        ``follower_min_curvature`` (in the response report, not graded).
+        ``follower_min_curvature`` and its direction in :math:`u^F` as
+        ``follower_descent`` (in the response report, not graded).
         """
         if self.second_order is None:
             return {}
         sl = self.layout.slices()
         k, ng = self.n + self.T * self.mL, self.ng * self.T
-        r, low = self.second_order.evaluate(
+        r, low, down = self.second_order.evaluate(
             pval[:self.n], w[sl["X"]], pval[self.n:k], w[sl["UF"]], pval[k:],
             mult[:self.nd], mult[self.nd:self.nd + ng], mult[self.nd + ng:])
-        return {"follower_second_order": r, "follower_min_curvature": low}
+        return {"follower_second_order": r, "follower_min_curvature": low,
+                "follower_descent": down.reshape(self.T, -1)}
 
 
 def _array_key(a: Any) -> tuple[Any, ...]:
@@ -1235,8 +1253,44 @@ class CasadiKKTBackend:
             ``x`` (the NLP's states, (T+1, n)), ``multipliers`` (IPOPT's, of the
             dynamics, inequality and equality rows), ``cost`` and the KKT residuals
             (``follower_stationarity``, ``complementarity``,
-            ``follower_feasibility``, ``dual_feasibility``), max-abs.
+            ``follower_feasibility``, ``dual_feasibility``), max-abs.  On a
+            NonlinearGame also ``follower_second_order``, ``follower_min_curvature``
+            and ``escapes`` (see below).
+
+        Notes
+        -----
+        On a NonlinearGame a stationary point that is not a local minimum (a
+        solve started at a saddle ends there: its gradient vanishes) is left
+        along its direction of negative curvature, both ways, by a step of
+        :data:`ESCAPE_STEP` ``* max(1, |u^F|)``, and the follower's problem is
+        re-solved from there, at most :data:`ESCAPES` times; the cheapest
+        local minimum found is returned.
         """
+        uF, status, report = self._response_once(game, u_leader, x0, follower,
+                                                 check_convexity, solver_options, initial_guess)
+        escapes = 0
+        while status.ok and report.get("follower_second_order", 0.0) > SADDLE \
+                and escapes < ESCAPES:
+            escapes += 1
+            down = report["follower_descent"]
+            step = ESCAPE_STEP * max(1.0, float(np.max(np.abs(uF)))) \
+                / max(float(np.max(np.abs(down))), float(np.finfo(float).tiny))
+            tried = [self._response_once(game, u_leader, x0, follower, check_convexity,
+                                         solver_options, uF + sign * step * down)
+                     for sign in (1.0, -1.0)]
+            ok = [r for r in tried if r[1].ok]
+            if not ok:
+                break
+            uF, status, report = min(ok, key=lambda r: float(r[2]["cost"]))
+        report["escapes"] = escapes
+        return uF, status, report
+
+    def _response_once(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
+                       follower: PlayerModel | None, check_convexity: bool,
+                       solver_options: dict[str, Any] | None,
+                       initial_guess: ArrayLike | None
+                       ) -> tuple[FloatArray, Status, dict[str, Any]]:
+        """One solve of :meth:`follower_response` from ``initial_guess``."""
         prob, w, pval, mult, _, status = self.response_solution(
             game, u_leader, x0, follower, check_convexity=check_convexity,
             solver_options=solver_options, initial_guess=initial_guess)
@@ -1339,7 +1393,8 @@ class CasadiKKTBackend:
               warm_start: Result | None = None, check_convexity: bool = True,
               schedule: Sequence[float] | None = None,
               solver_options: dict[str, Any] | None = None, initial_guess: Any = None,
-              starts: int = 1, seed: int = 0, **options: Any) -> Result:
+              starts: int = 1, seed: int = 0, second_order_restarts: int = 2,
+              **options: Any) -> Result:
         r"""Solve the open-loop game; the follower plays its TRUE best response.
 
         The leader's plan comes from the KKT-substituted NLP; the shared
@@ -1391,6 +1446,14 @@ class CasadiKKTBackend:
             ``stats.extra["starts"]`` says how many succeeded.
         seed : int
             Seed of the multistart points.
+        second_order_restarts : int
+            NonlinearGame: when the anticipated response fails its second-order
+            check (the leader's NLP found a plan whose believed response is a
+            saddle), the leader's NLP is re-solved, at most this many times,
+            from the plan and the believed follower's local minimum near that
+            saddle (:meth:`follower_response`); the first restart that gives an
+            ok result is returned, else the original one, graded.
+            ``stats.extra["second_order_restarts"]`` says how many ran.
 
         Returns
         -------
@@ -1408,7 +1471,9 @@ class CasadiKKTBackend:
             follower-response report.
         """
         check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
-                                           "initial_guess", "starts", "seed"))
+                                           "initial_guess", "starts", "seed",
+                                           "second_order_restarts"))
+        restarts = check_int(second_order_restarts, "second_order_restarts", 0)
         if isinstance(game, Bilevel):
             return self._solve_bilevel(game, x0, belief, dict(
                 info=info, tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
@@ -1506,12 +1571,45 @@ class CasadiKKTBackend:
         strategy.leader_residuals = (leader_residuals if exact is not None else
                                      self._leader_residuals(prob, w, pval, lam_g0, lam_x0))
         strategy.leader_residuals.update(prob.second_order_residual(w, pval))
+        if restarts and not strategy.leader_residuals.get("belief_second_order", 0.0) <= tol:
+            again = self._second_order_restart(
+                game, x0, cgame, bmodel, strategy, restarts, opts, dict(
+                    info=info, belief=belief, tol=tol, max_iter=max_iter,
+                    check_convexity=check_convexity, schedule=schedule,
+                    solver_options=solver_options))
+            if again is not None:
+                return again
+            extra["second_order_restarts"] = restarts
         respond = self.responder(cgame, check_convexity, opts)
         result = realize_convex(cgame, x0v, strategy, bmodel, respond, tol)
         result.stats.solve_time = time.perf_counter() - start
         if verbose:
             print(result.summary())
         return result
+
+    def _second_order_restart(self, game: Any, x0: ArrayLike, cgame: OLGame,
+                              bmodel: PlayerModel, strategy: Strategy, restarts: int,
+                              opts: dict[str, Any], options: dict[str, Any]) -> Result | None:
+        """Re-solve from the believed follower's local minimum near a saddle (see solve)."""
+        uL, uF = strategy.u_leader, strategy.u_follower
+        assert uL is not None and uF is not None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            br, status, report = self.follower_response(
+                cgame, uL, cgame.check_x0(x0), bmodel, solver_options=opts, initial_guess=uF)
+        if not status.ok or not report.get("follower_second_order", 1.0) <= options["tol"]:
+            return None
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            again = self.solve(game, x0, initial_guess=_Start(uL, br, report["multipliers"]),
+                               second_order_restarts=restarts - 1, **options)
+        if not again.status.ok:
+            return None
+        for w in caught:
+            warn(str(w.message), w.category)
+        done = again.stats.extra.get("second_order_restarts", 0)
+        again.stats.extra["second_order_restarts"] = done + 1
+        return again
 
     @staticmethod
     def _initial_point(prob: _LeaderProblem, game: OLGame, x0: FloatArray,
