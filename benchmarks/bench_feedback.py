@@ -32,42 +32,26 @@ HORIZONS = (20, 50)
 PERIOD = 5
 
 
-def _cold(T: int, runs: int) -> tuple[list[float], list[int], int, list[Any]]:
+def _cold(T: int, runs: int, **solve: Any) -> tuple[list[float], list[int], int, list[Any]]:
+    """Cold solves from random initial states (``solve``: the options, feedback default)."""
+    solve = solve or {"info": "feedback"}
     game = cu.game("A", T)
     rng = np.random.default_rng(T)
     times, iters, ok, results = [], [], 0, []
-    so.solve(game, cu.random_x0(rng), info="feedback")  # builds the CasADi functions once
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        so.solve(game, cu.random_x0(rng), **solve)  # builds the CasADi functions once
     for _ in range(runs):
         x0 = cu.random_x0(rng)
         start = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = so.solve(game, x0, info="feedback")
+            res = so.solve(game, x0, **solve)
         times.append(time.perf_counter() - start)
         iters.append(int(res.stats.iterations or 0))
         ok += res.status is so.Status.OPTIMAL
         results.append((x0, res))
     return times, iters, ok, results
-
-
-def _open_loop(T: int, runs: int) -> tuple[list[float], list[int], int]:
-    """Cold open-loop solves (casadi: follower KKT + second-order check) from random x0."""
-    game = cu.game("A", T)
-    rng = np.random.default_rng(T)
-    times, iters, ok = [], [], 0
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        so.solve(game, cu.random_x0(rng), backend="casadi")  # builds the NLP once
-    for _ in range(runs):
-        x0 = cu.random_x0(rng)
-        start = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            res = so.solve(game, x0, backend="casadi")
-        times.append(time.perf_counter() - start)
-        iters.append(int(res.stats.iterations or 0))
-        ok += res.status is so.Status.OPTIMAL
-    return times, iters, ok
 
 
 def _warm(T: int, results: list[Any]) -> tuple[list[float], int]:
@@ -142,7 +126,8 @@ def main() -> None:
     for T in HORIZONS:
         times, iters, ok, results = _cold(T, args.runs)
         wtimes, wok = _warm(T, results)
-        otimes, oiters, ook = _open_loop(T, args.open_loop_runs)
+        # open loop: casadi (follower KKT + second-order check); iterations are IPOPT's
+        otimes, oiters, ook, _ = _cold(T, args.open_loop_runs, backend="casadi")
         for what, ts, its, good, total in (("cold solve", times, iters, ok, args.runs),
                                            ("warm re-solve", wtimes, None, wok, len(wtimes)),
                                            ("open-loop casadi solve (cold)", otimes, oiters,
