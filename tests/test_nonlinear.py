@@ -418,6 +418,27 @@ def test_inactive_follower_bounds_change_nothing() -> None:
     assert rel(res.u_leader, free.u_leader) <= 10 * so.play.DEFAULT_TOL
 
 
+@pytest.mark.parametrize("weight,draw", [(1.0, 1), (1.0, 8)])
+def test_binding_follower_bounds_converge_to_optimal(weight: float, draw: int) -> None:
+    # bounds at half the free follower's largest control: they bind at several stages,
+    # some with a vanishing multiplier (the leader places the follower on its bound)
+    game = pendulum(weight)
+    x0 = np.random.default_rng(1).uniform(-2, 2, (draw + 1, 2))[draw]
+    free = so.solve(game, x0, info="feedback")
+    lim = 0.5 * float(np.max(np.abs(free.u_follower)))
+    bounded = game.with_follower(game.follower.with_constraints(u_lower=[-lim], u_upper=[lim]))
+    res = so.solve(bounded, x0, info="feedback")
+    assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
+    assert np.max(np.abs(res.u_follower)) <= lim + ILQ["feasibility_abs"]
+    assert np.isclose(np.max(np.abs(res.u_follower)), lim, atol=1e-6)  # the bound binds
+    assert res.residuals["follower_feasibility"] <= ILQ["feasibility_abs"]
+    # the play is the policies' rollout through the dynamics
+    for t in range(game.horizon):
+        assert rel(res.follower_policy(t, res.x[t], res.u_leader[t]),
+                   res.u_follower[t]) <= ILQ["replay_rel"]
+    assert rel(bounded.rollout(x0, res.u_leader, res.u_follower), res.x) <= ILQ["replay_rel"]
+
+
 def test_contradictory_constraints_give_a_non_ok_status() -> None:
     game = pendulum(T=8)
     rows = (LinearConstraint(C_u=[[1.0]], d=[-1.0]), LinearConstraint(C_u=[[-1.0]], d=[-1.0]))

@@ -23,7 +23,15 @@ term is never returned as converged.  Constraints (input bounds, affine and
 convex stage constraints of either player) enter each player's cost as an
 augmented Lagrangian (PHR): an outer loop updates the multipliers and the
 penalty until the violation is below ``tol``; the returned policies are the
-fixed point of the game augmented with the final multipliers.
+fixed point of the game augmented with the final multipliers.  A bound the
+equilibrium sits exactly on, with a vanishing multiplier (the leader placing
+the follower at the switch of its response, common with binding follower
+bounds), is a kink of the penalty where the LQ models flip between the row
+on and off and the iteration cycles; when the iteration stalls, the rows at
+or beyond their bounds are held as equalities of the augmented Lagrangian
+(an active-set step, :func:`_clamped`), and a held row is released at a
+multiplier update when its multiplier turns negative (a held row with a
+negative multiplier is not converged).
 
 The backend computes the leader's strategy against the belief; the shared
 pipeline (:func:`stackopt.play.realize_feedback`) realizes the TRUE
@@ -35,7 +43,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -143,6 +151,7 @@ class _PlayerDerivatives:
             raise GameError(f"{role}'s constraints must have the same number of rows at "
                             "every stage")
         LAM = ca.SX.sym("lam", self.p, T)
+        CL = ca.SX.sym("clamp", self.p, T)
         NU = ca.SX.sym("nu", self.q, T)
         Hs, gs, G, Hc = [], [], [], []
         total = ca.SX(0)
@@ -155,8 +164,11 @@ class _PlayerDerivatives:
             g_rows, h_rows = rows[t]
             if self.p:
                 gv = ca.vertcat(*g_rows)
-                cost += ca.sumsqr(_smooth_max(LAM[:, t] + rho * gv, eps)) / (2 * rho) \
-                    - ca.sumsqr(LAM[:, t]) / (2 * rho)
+                lam, clamp = LAM[:, t], CL[:, t]
+                # a clamped row is an equality of the augmented Lagrangian (no kink)
+                free = (_smooth_max(lam + rho * gv, eps) ** 2 - lam ** 2) / (2 * rho)
+                fixed = lam * gv + rho / 2 * gv ** 2
+                cost += ca.sum1((1 - clamp) * free + clamp * fixed)
                 G.append(gv)
             if self.q:
                 hv = ca.vertcat(*h_rows)
@@ -173,7 +185,7 @@ class _PlayerDerivatives:
                             f"{terminal.shape}")
         HT, gT = ca.hessian(terminal, xT)
         outs = [ca.horzcat(*Hs), ca.horzcat(*gs), HT, gT, total + terminal]
-        self.quad_fn = ca.Function("quad", [X, UL, UF, LAM, NU, rho, eps], outs)
+        self.quad_fn = ca.Function("quad", [X, UL, UF, LAM, NU, rho, eps, CL], outs)
         self.cons_fn = ca.Function("cons", [X, UL, UF],
                                    [ca.horzcat(*G) if G else ca.DM(0, T),
                                     ca.horzcat(*Hc) if Hc else ca.DM(0, T)])
@@ -197,7 +209,7 @@ class _PlayerDerivatives:
             return QuadraticModel(np.broadcast_to(H, (T, N, N)), g, HT, gT,
                                   0.5 * (float(np.sum(g * z)) + float(gT @ x[-1])))
         H, g, HT, gT, value = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
-                                           mult.eps)
+                                           mult.eps, mult.clamp_mask)
         H = np.asarray(H).reshape(N, T, N).transpose(1, 0, 2)
         return QuadraticModel(H, np.asarray(g).T, np.asarray(HT), np.asarray(gT).ravel(),
                               float(value))
@@ -214,12 +226,29 @@ class _PlayerDerivatives:
 
 @dataclass
 class Multipliers:
-    """Augmented-Lagrangian state of one player: multipliers and penalty."""
+    """Augmented-Lagrangian state of one player: multipliers, penalty, held rows.
+
+    ``clamp`` (p, T), when set, marks the inequality rows held as equalities
+    (the active-set step of :func:`iterate`).
+    """
 
     lam: FloatArray
     nu: FloatArray
     rho: float
     eps: float = 1.0
+    clamp: NDArray[np.bool_] | None = None
+
+    @property
+    def clamp_mask(self) -> FloatArray:
+        """The clamped rows as 0/1 (p, T): held as equalities (see :func:`iterate`)."""
+        return np.zeros(self.lam.shape) if self.clamp is None else self.clamp.astype(float)
+
+    def estimate(self, g: FloatArray) -> FloatArray:
+        """The multipliers' next estimate: PHR, and the equality step on clamped rows."""
+        free = _smooth_max(self.lam + self.rho * g, self.eps)
+        if self.clamp is None:
+            return np.asarray(free)
+        return np.where(self.clamp, self.lam + self.rho * g, free)
 
     @classmethod
     def zero(cls, d: _PlayerDerivatives) -> Multipliers:
@@ -229,9 +258,9 @@ class Multipliers:
 
     def update(self, g: FloatArray, h: FloatArray) -> Multipliers:
         """The PHR multiplier step; the penalty grows and the smoothing shrinks with it."""
-        return Multipliers(_smooth_max(self.lam + self.rho * g, self.eps), self.nu + self.rho * h,
+        return Multipliers(self.estimate(g), self.nu + self.rho * h,
                            min(self.rho * PENALTY[1], PENALTY[2]),
-                           max(self.eps / PENALTY[1], 1e-14))
+                           max(self.eps / PENALTY[1], 1e-14), self.clamp)
 
 
 class _DynamicsDerivatives:
@@ -357,8 +386,10 @@ class _Problem:
         the outer loop runs until their bias on the costs is below tolerance.
         """
         g, _ = self.players[role].constraints(x, uL, uF)
-        lam = _smooth_max(mult.lam + mult.rho * g, mult.eps)
-        return float(np.max(np.abs(lam * g), initial=0.0))
+        lam = mult.estimate(g)
+        # a clamped row with a negative multiplier is not a KKT point: not converged
+        wrong = 0.0 if mult.clamp is None else float(np.max(-lam[mult.clamp], initial=0.0))
+        return max(float(np.max(np.abs(lam * g), initial=0.0)), wrong)
 
     def violation(self, x: FloatArray, uL: FloatArray, uF: FloatArray, role: str) -> float:
         """Largest violation of a player's constraints on a trajectory."""
@@ -511,7 +542,7 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
     target = tol / 10
     mults = {r: Multipliers.zero(problem.players[r]) for r in ("leader", "follower")}
     active = [r for r in roles if problem.players[r].p or problem.players[r].q]
-    count, reg = 0, 0.0
+    count, reg, clamps = 0, 0.0, 0
     history: list[float] = []
     record, since = float("inf"), 0
 
@@ -543,7 +574,23 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             if it.measure < 0.9 * record:
                 record, since = it.measure, 0
             elif since >= STALL_ITERATIONS:
-                return IterationReport(it, "stalled", count, mults, violation, history)
+                if not active or clamps >= CLAMPS:
+                    return IterationReport(it, "stalled", count, mults, violation, history)
+                # The fixed point sits at the kink of a penalty (a row at its bound with a
+                # vanishing multiplier: the leader places the follower at its regime switch),
+                # where the LQ models flip between the row on and off.  Active-set step: hold
+                # the rows at (or beyond) their bounds as equalities; a held row whose
+                # multiplier turns negative is released at the next multiplier update.
+                clamps += 1
+                for r in active:
+                    mults[r] = _clamped(problem, it, r, mults[r])
+                record, since = float("inf"), 0
+                mixing.reset()
+                try:
+                    it = solve_at(it.x, it.u_leader, it.u_follower, 0.0)
+                except NotConvexError:
+                    return IterationReport(it, "not_convex", count, mults, violation, history)
+                continue
             since += 1
             count += 1
             alpha, best = 1.0, None
@@ -590,6 +637,9 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
         for r in active:
             g, h = problem.players[r].constraints(it.x, it.u_leader, it.u_follower)
             mults[r] = mults[r].update(g, h)
+            held = mults[r].clamp
+            if held is not None:  # release held rows that pull the wrong way
+                mults[r] = replace(mults[r], clamp=held & (mults[r].lam >= -target))
         record, since = float("inf"), 0
         mixing.reset()
         count += 1  # a multiplier update counts as an iteration: the outer loop ends too
@@ -599,6 +649,26 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             it = solve_at(it.x, it.u_leader, it.u_follower, 0.0)
         except NotConvexError:
             return IterationReport(it, "not_convex", count, mults, violation, history)
+
+
+#: Active-set steps (rows held as equalities) an iteration may take after stalls.
+CLAMPS = 4
+#: A row within this of its bound (relative to max(1, |u|)) is held at a stall.
+CLAMP_NEAR = 1e-3
+
+
+def _clamped(problem: _Problem, it: Iterate, role: str, mult: Multipliers) -> Multipliers:
+    """``mult`` with the rows at (or near, or beyond) their bounds held as equalities.
+
+    Near: within :data:`CLAMP_NEAR` of the bound, or within 0.1 with a positive
+    multiplier (relative to max(1, |u|)).
+    """
+    g, _ = problem.players[role].constraints(it.x, it.u_leader, it.u_follower)
+    scale = max(1.0, float(np.max(np.abs(it.u_leader), initial=0.0)),
+                float(np.max(np.abs(it.u_follower), initial=0.0)))
+    near = (g > -CLAMP_NEAR * scale) | (mult.lam > 0) & (g > -0.1 * scale)
+    held = near if mult.clamp is None else np.asarray(mult.clamp | near)
+    return replace(mult, clamp=held, lam=np.maximum(mult.lam, 0.0))
 
 
 class _Anderson:
