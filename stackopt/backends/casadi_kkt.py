@@ -55,6 +55,20 @@ Caching.  The NLP (and the IPOPT instance) is built once per game structure
 with :math:`x_0` and, for a quadratic belief, its :math:`Q, R, Q_T` as CasADi
 parameters.  A general (non-quadratic) belief is cached per model object.
 
+Nonlinear dynamics.  A :class:`~stackopt.NonlinearGame` is formulated the
+same way with its own dynamics :math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)` in
+place of :math:`A_t x_t + B^L_t u^L_t + B^F_t u^F_t` (in the Lagrangian and
+the dynamics rows).  Its follower's problem is not convex, so the KKT
+conditions only make the anticipated response stationary: the solution is a
+local Stackelberg equilibrium, and the convexity check is replaced by a
+second-order check of the follower's response (:class:`_SecondOrder`: the
+reduced Hessian of its Lagrangian positive definite on the null space of the
+dynamics and its active constraints), reported as ``belief_second_order``
+(the anticipated response) and ``follower_second_order`` (the TRUE
+follower's realized one) and graded with the other residuals.  The TRUE
+follower's response is its own NLP solved from the anticipated play (a local
+minimum near it; no global check).
+
 The follower in the result.  The TRUE follower's response to the plan is its
 own convex problem at fixed :math:`u^L`, solved as a plain NLP by IPOPT (built
 once and cached; :meth:`CasadiKKTBackend.responder`), or in closed form for an
@@ -79,6 +93,7 @@ from ..bilevel import Bilevel, BilevelResult, bilevel_result, rename
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
 from ..game import LQGame, check_int, require_single_follower
+from ..nonlinear import NonlinearGame, as_nonlinear
 from ..play import (
     DEFAULT_TOL,
     Responder,
@@ -95,6 +110,9 @@ from .base import check_options, check_warm_start
 FloatArray = NDArray[np.float64]
 
 OPEN_LOOP = "open_loop"
+
+#: The games whose open-loop problem this backend builds (others are converted).
+OLGame = ConvexGame | NonlinearGame
 
 #: Every IPOPT ``return_status`` -> the status the solver claims (fallback: solver_error).
 #: A claimed ``optimal`` or ``optimal_inaccurate`` is then graded by the shared checks
@@ -143,6 +161,15 @@ CONVEXITY_SAMPLES = 16
 _CACHE_SIZE = 32
 
 
+#: A follower response whose second-order residual exceeds this is a saddle (or a
+#: maximum) to leave: the residual is exactly 0 at a strict local minimum, and of
+#: the order of rounding on a flat direction.
+SADDLE = 1e-8
+#: Escapes from a saddle of the follower's problem, and the step along its direction
+#: of negative curvature, relative to max(1, |u^F|) (see follower_response).
+ESCAPES = 3
+ESCAPE_STEP = 0.1
+
 #: Multistart boxes around the guess where a variable is not bounded on both sides:
 #: half-width ``START_RADIUS * max(1, |guess|)``.
 START_RADIUS = 10.0
@@ -157,7 +184,7 @@ class _Start:
     multipliers: FloatArray
 
 
-def _plans(game: ConvexGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
+def _plans(game: OLGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
     """An initial guess as (u_leader (T, m_L), u_follower (T, m_F) or None), or a GameError."""
     T, mL, mF = game.horizon, game.m_leader, game.m_follower
     uF: Any = None
@@ -191,6 +218,13 @@ def _start_sample(rng: np.random.Generator, center: FloatArray, lower: FloatArra
     hi = np.where(boxed, upper, np.minimum(upper, c + radius))
     lo, hi = np.where(np.isfinite(lo), lo, c), np.where(np.isfinite(hi), hi, c)
     return np.asarray(lo + (hi - lo) * rng.random(c.shape))
+
+
+def _as_game(game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
+    """A NonlinearGame as it is, any other game as a ConvexGame; the checked belief."""
+    if isinstance(game, NonlinearGame):
+        return as_nonlinear(game, belief)
+    return as_convex(game, belief)
 
 
 def map_status(raw: str) -> Status:
@@ -358,8 +392,9 @@ class _FollowerSystem:
     LAM: Any  # (ng, T)
     NU: Any  # (nh, T)
     grad: Any  # gradient of the Lagrangian in [vec(UF); vec(X)]
-    dyn: Any  # (n, T): A x_t + B^L u^L_t + B^F u^F_t - x_{t+1}
+    dyn: Any  # (n, T): f_t(x_t, u^L_t, u^F_t) - x_{t+1}
     convexity: _Convexity | None = None
+    second_order: _SecondOrder | None = None
 
     @property
     def ng(self) -> int:
@@ -370,7 +405,7 @@ class _FollowerSystem:
         return int(self.h.size1())
 
 
-def _player_cost(ca: Any, game: ConvexGame, model: PlayerModel, name: str, xs: list[Any],
+def _player_cost(ca: Any, game: OLGame, model: PlayerModel, name: str, xs: list[Any],
                  UL: Any, UF: Any, params: _Params | None, own: str) -> Any:
     r""":math:`J = \phi(x_T) + \sum_t \ell_t` in symbols (parametric quadratic if asked)."""
     T = game.horizon
@@ -404,7 +439,7 @@ class _Symbols:
         return [self.x0] + [self.X[:, t] for t in range(self.X.size2())]
 
     @classmethod
-    def of(cls, ca: Any, game: ConvexGame, parametric: bool) -> _Symbols:
+    def of(cls, ca: Any, game: OLGame, parametric: bool) -> _Symbols:
         T, n, mF = game.horizon, game.n, game.m_follower
         params = _Params()
         if parametric:  # the belief's Q, R, Q_T are NLP parameters, not constants
@@ -413,7 +448,7 @@ class _Symbols:
                    ca.SX.sym("UF", mF, T), params)
 
 
-def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
+def _follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
                      sym: _Symbols, hessians: bool) -> _FollowerSystem:
     T, n, mF = game.horizon, game.n, game.m_follower
     xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params
@@ -433,19 +468,95 @@ def _follower_system(ca: Any, game: ConvexGame, model: PlayerModel, name: str,
     P = ca.SX.sym("P", n, T)
     LAM = ca.SX.sym("LAM", ng, T)
     NU = ca.SX.sym("NU", nh, T)
-    dyn = ca.horzcat(*[ca.mtimes(game.A_at(t), xs[t]) + ca.mtimes(game.B_leader_at(t), UL[:, t])
-                       + ca.mtimes(game.B_follower_at(t), UF[:, t]) - xs[t + 1]
+    dyn = ca.horzcat(*[_next_state(ca, game, xs[t], UL[:, t], UF[:, t], t) - xs[t + 1]
                        for t in range(T)])
     lag = cost + ca.dot(P, dyn)
     if ng:
         lag += ca.dot(LAM, g)
     if nh:
         lag += ca.dot(NU, h)
-    grad = ca.gradient(lag, ca.vertcat(ca.vec(UF), ca.vec(X)))
+    own = ca.vertcat(ca.vec(UF), ca.vec(X))
+    grad = ca.gradient(lag, own)
     system = _FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn)
-    if hessians:
+    if isinstance(game, NonlinearGame):
+        system.second_order = _SecondOrder(ca, sym, system, own)
+    elif hessians:
         system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src)
     return system
+
+
+def _next_state(ca: Any, game: OLGame, x: Any, u_leader: Any,
+                u_follower: Any, t: int) -> Any:
+    r""":math:`x_{t+1}` in symbols: the game's own dynamics, or its matrices (``t`` local)."""
+    if isinstance(game, NonlinearGame):
+        return _column(ca, _call(game.dynamics, "dynamics", x, u_leader, u_follower,
+                                 t + game.time_offset), "dynamics")
+    return (ca.mtimes(game.A_at(t), x) + ca.mtimes(game.B_leader_at(t), u_leader)
+            + ca.mtimes(game.B_follower_at(t), u_follower))
+
+
+#: A follower inequality is strongly active in the second-order check when its
+#: multiplier exceeds this, relative to max(1, the largest multiplier).
+ACTIVE_MULTIPLIER = 1e-6
+
+
+class _SecondOrder:
+    r"""The second-order check of a follower's stationary response (nonlinear dynamics).
+
+    With nonlinear dynamics the follower's problem at a fixed leader plan is no
+    longer convex, and its KKT conditions only say that the response is
+    stationary.  It is a strict local minimum when the Hessian of the
+    follower's Lagrangian in its own variables :math:`w = (u^F, x_{1..T})`,
+    :math:`H = \nabla^2_{ww} \mathcal L^F`, is positive definite on the null
+    space :math:`Z` of the Jacobian of its equality rows (the dynamics, its
+    equalities) and of its strongly active inequalities (multiplier above
+    :data:`ACTIVE_MULTIPLIER`, relative): the second-order sufficient
+    condition (conservative at a degenerate active row, which it leaves out).
+    The residual
+
+    .. math::
+
+        r = \frac{\max(0, -\lambda_{\min}(Z^\top H Z))}
+                 {\max(\max_i |\lambda_i(Z^\top H Z)|,\ \mathrm{tiny})}
+
+    is 0 at a strict local minimum (and on a flat direction) and 1 at a
+    saddle or a maximum whose most negative curvature is the largest one.
+    """
+
+    def __init__(self, ca: Any, sym: _Symbols, fs: _FollowerSystem, own: Any) -> None:
+        eq = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.h))
+        self.fn = ca.Function(
+            "follower_second_order",
+            [sym.x0, ca.vec(sym.X), ca.vec(sym.UL), ca.vec(sym.UF), sym.params.vector(ca),
+             ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU)],
+            [ca.densify(ca.jacobian(fs.grad, own)), ca.densify(ca.jacobian(eq, own)),
+             ca.densify(ca.jacobian(ca.vec(fs.g), own))])
+
+    def evaluate(self, x0: FloatArray, X: FloatArray, UL: FloatArray, UF: FloatArray,
+                 params: FloatArray, P: FloatArray, LAM: FloatArray,
+                 NU: FloatArray) -> tuple[float, float, FloatArray]:
+        r"""The residual :math:`r`, :math:`\lambda_{\min}` and its direction in :math:`u^F`.
+
+        The arguments are vec'ed.  The direction is the :math:`u^F` part of
+        :math:`Z v` for the eigenvector :math:`v` of :math:`\lambda_{\min}` (the
+        way down from a saddle), in the layout of ``UF``.
+        """
+        import scipy.linalg as sla
+
+        H, Je, Jg = (np.asarray(v, dtype=float) for v in
+                     self.fn(x0, X, UL, UF, params, P, LAM, NU))
+        lam = np.asarray(LAM, dtype=float).ravel()
+        active = lam > ACTIVE_MULTIPLIER * max(1.0, float(np.max(np.abs(lam), initial=0.0)))
+        J = np.vstack([Je, Jg[active]]) if lam.size else Je
+        Z = sla.null_space(J) if J.shape[0] else np.eye(H.shape[0])
+        nu = np.asarray(UF).size
+        if Z.shape[1] == 0:  # no freedom left: the response is the only feasible point
+            return 0.0, float("inf"), np.zeros(nu)
+        eig, vec = np.linalg.eigh(Z.T @ (0.5 * (H + H.T)) @ Z)
+        if not np.all(np.isfinite(eig)):
+            return float("inf"), float("nan"), np.zeros(nu)
+        scale = max(float(np.max(np.abs(eig))), float(np.finfo(float).tiny))
+        return max(0.0, -float(eig[0])) / scale, float(eig[0]), (Z @ vec[:, 0])[:nu]
 
 
 class _Convexity:
@@ -666,7 +777,7 @@ class _Layout:
 class _LeaderProblem:
     """The leader's NLP with the belief follower's KKT conditions, built once."""
 
-    def __init__(self, game: ConvexGame, belief: PlayerModel, name: str, parametric: bool,
+    def __init__(self, game: OLGame, belief: PlayerModel, name: str, parametric: bool,
                  check_hessian: bool, solver_options: dict[str, Any]) -> None:
         import casadi as ca
 
@@ -715,6 +826,7 @@ class _LeaderProblem:
             "leader_lagrangian", [w, p, lam_g, lam_x],
             [ca.gradient(leader_cost, w), ca.mtimes(ca.jacobian(g_all, w).T, lam_g), lam_x])
         self.convexity = fs.convexity
+        self.second_order = fs.second_order
         # Variable bounds: multipliers of inequalities >= 0, leader control bounds.
         sl = self.layout.slices()
         self.lbx = np.full(self.layout.total, -np.inf)
@@ -737,6 +849,16 @@ class _LeaderProblem:
         if self.convexity is not None:
             b = self.layout.unpack(w)
             self.convexity.check(pval[:self.n], b["X"], b["UL"], b["UF"], pval[self.n:])
+
+    def second_order_residual(self, w: FloatArray, pval: FloatArray) -> dict[str, float]:
+        """``belief_second_order`` of the anticipated response (nonlinear dynamics only)."""
+        if self.second_order is None:
+            return {}
+        sl = self.layout.slices()
+        r, _, _ = self.second_order.evaluate(pval[:self.n], w[sl["X"]], w[sl["UL"]],
+                                             w[sl["UF"]], pval[self.n:], w[sl["P"]],
+                                             w[sl["LAM"]], w[sl["NU"]])
+        return {"belief_second_order": r}
 
 
 class _EqualityQP:
@@ -845,7 +967,7 @@ class _ResponseProblem:
     :math:`\lambda_t` and :math:`\nu_t` of the follower's Lagrangian.
     """
 
-    def __init__(self, game: ConvexGame, follower: PlayerModel, parametric: bool,
+    def __init__(self, game: OLGame, follower: PlayerModel, parametric: bool,
                  check_hessian: bool, solver_options: dict[str, Any]) -> None:
         import casadi as ca
 
@@ -869,10 +991,11 @@ class _ResponseProblem:
         self.cost = ca.Function("follower_cost", [w, p], [fs.cost])
         self.last_run: dict[str, Any] = {}
         self.convexity = fs.convexity
+        self.second_order = fs.second_order
         self.lbg = np.concatenate([np.zeros(self.nd), np.full(self.ng * T, -np.inf),
                                    np.zeros(self.nh * T)])
         self.ubg = np.zeros(self.lbg.size)
-        self.n, self.mL = n, game.m_leader
+        self.n, self.mL, self.T = n, game.m_leader, T
         self.build_time = time.perf_counter() - start
 
     def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
@@ -883,6 +1006,24 @@ class _ResponseProblem:
             k = self.n + T * self.mL
             self.convexity.check(pval[:self.n], b["X"], pval[self.n:k].reshape(T, self.mL),
                                  b["UF"], pval[k:])
+
+    def second_order_residual(self, w: FloatArray, pval: FloatArray,
+                              mult: FloatArray) -> dict[str, Any]:
+        r"""``follower_second_order`` of a response (nonlinear dynamics only).
+
+        See :class:`_SecondOrder`; :math:`\lambda_{\min}` is reported as
+        ``follower_min_curvature`` and its direction in :math:`u^F` as
+        ``follower_descent`` (in the response report, not graded).
+        """
+        if self.second_order is None:
+            return {}
+        sl = self.layout.slices()
+        k, ng = self.n + self.T * self.mL, self.ng * self.T
+        r, low, down = self.second_order.evaluate(
+            pval[:self.n], w[sl["X"]], pval[self.n:k], w[sl["UF"]], pval[k:],
+            mult[:self.nd], mult[self.nd:self.nd + ng], mult[self.nd + ng:])
+        return {"follower_second_order": r, "follower_min_curvature": low,
+                "follower_descent": down.reshape(self.T, -1)}
 
 
 def _array_key(a: Any) -> tuple[Any, ...]:
@@ -909,7 +1050,10 @@ def _model_key(model: PlayerModel, parametric: bool) -> tuple[Any, ...]:
     return (cost, _array_key(model.u_lower), _array_key(model.u_upper), cons, callables)
 
 
-def _game_key(game: ConvexGame, *models: PlayerModel) -> tuple[Any, ...]:
+def _game_key(game: OLGame, *models: PlayerModel) -> tuple[Any, ...]:
+    if isinstance(game, NonlinearGame):  # the dynamics are a function of the stage
+        return ("nonlinear", id(game.dynamics), game.n, game.m_leader, game.m_follower,
+                game.horizon, game.time_offset)
     # The stage index only matters to user functions; quadratic models ignore it.
     timed = any(m.quadratic is None or not m.has_only_linear_constraints for m in models)
     return (_array_key(game.A), _array_key(game.B_leader), _array_key(game.B_follower),
@@ -956,10 +1100,11 @@ def _kkt_residuals(stat: Any, g: Any, h: Any, lam: Any) -> dict[str, float]:
 
 
 class CasadiKKTBackend:
-    """Open-loop Stackelberg games by KKT substitution of a convex follower (CasADi + IPOPT).
+    """Open-loop Stackelberg games by KKT substitution of the follower (CasADi + IPOPT).
 
-    Accepts :class:`~stackopt.convex.ConvexGame` and :class:`~stackopt.LQGame`
-    (converted exactly) under open-loop information.  See the module docstring
+    Accepts :class:`~stackopt.convex.ConvexGame`, :class:`~stackopt.LQGame`
+    (converted exactly) and :class:`~stackopt.NonlinearGame` (a local
+    equilibrium, second-order checked) under open-loop information.  See the module docstring
     for the formulation; :meth:`solve` for the options.
     """
 
@@ -972,9 +1117,9 @@ class CasadiKKTBackend:
         self._response_cache: OrderedDict[tuple[Any, ...], _ResponseProblem] = OrderedDict()
 
     def accepts(self, game: Any, info: str) -> bool:
-        """Open-loop information on an LQGame, a ConvexGame or a Bilevel (feedback: ``"lq"``)."""
-        return (isinstance(game, (LQGame, ConvexGame, Bilevel)) and info == OPEN_LOOP
-                and not getattr(game, "has_follower_sequence", False))
+        """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel."""
+        return (isinstance(game, (LQGame, ConvexGame, NonlinearGame, Bilevel))
+                and info == OPEN_LOOP and not getattr(game, "has_follower_sequence", False))
 
     def clear_cache(self) -> None:
         """Forget every built NLP."""
@@ -997,34 +1142,36 @@ class CasadiKKTBackend:
             cache.popitem(last=False)
         return cache[key], False
 
-    def leader_problem(self, game: ConvexGame, belief: PlayerModel, name: str = "belief",
+    def leader_problem(self, game: OLGame, belief: PlayerModel, name: str = "belief",
                        check_convexity: bool = True,
                        solver_options: dict[str, Any] | None = None
                        ) -> tuple[_LeaderProblem, bool]:
         """The built (cached) leader NLP of ``game`` against ``belief``, and whether cached."""
         opts = dict(solver_options or {})
         parametric = belief.quadratic is not None
-        check_hessian = check_convexity and not _exact_convexity(belief)
+        check_hessian = check_convexity and not _exact_convexity(belief) \
+            and not isinstance(game, NonlinearGame)
         key = (_game_key(game, game.leader, belief), _model_key(game.leader, False),
                _model_key(belief, parametric),
                check_hessian, _options_key(opts))
         return self._lookup(self._leader_cache, key, lambda: _LeaderProblem(
             game, belief, name, parametric, check_hessian, opts))
 
-    def response_problem(self, game: ConvexGame, follower: PlayerModel,
+    def response_problem(self, game: OLGame, follower: PlayerModel,
                          check_convexity: bool = True,
                          solver_options: dict[str, Any] | None = None
                          ) -> tuple[_ResponseProblem, bool]:
         """The built (cached) NLP of the follower's best response to a leader plan."""
         opts = dict(solver_options or {})
         parametric = follower.quadratic is not None
-        check_hessian = check_convexity and not _exact_convexity(follower)
+        check_hessian = check_convexity and not _exact_convexity(follower) \
+            and not isinstance(game, NonlinearGame)
         key = (_game_key(game, follower), _model_key(follower, parametric), check_hessian,
                _options_key(opts))
         return self._lookup(self._response_cache, key, lambda: _ResponseProblem(
             game, follower, parametric, check_hessian, opts))
 
-    def response_solution(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
+    def response_solution(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
                           solver_options: dict[str, Any] | None = None,
                           initial_guess: ArrayLike | None = None
@@ -1074,7 +1221,7 @@ class CasadiKKTBackend:
         return (prob, w, pval, np.asarray(sol["lam_g"]).ravel(),
                 np.asarray(sol["lam_x"]).ravel(), status)
 
-    def follower_response(self, game: ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
+    def follower_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
                           solver_options: dict[str, Any] | None = None,
                           initial_guess: ArrayLike | None = None
@@ -1106,8 +1253,44 @@ class CasadiKKTBackend:
             ``x`` (the NLP's states, (T+1, n)), ``multipliers`` (IPOPT's, of the
             dynamics, inequality and equality rows), ``cost`` and the KKT residuals
             (``follower_stationarity``, ``complementarity``,
-            ``follower_feasibility``, ``dual_feasibility``), max-abs.
+            ``follower_feasibility``, ``dual_feasibility``), max-abs.  On a
+            NonlinearGame also ``follower_second_order``, ``follower_min_curvature``
+            and ``escapes`` (see below).
+
+        Notes
+        -----
+        On a NonlinearGame a stationary point that is not a local minimum (a
+        solve started at a saddle ends there: its gradient vanishes) is left
+        along its direction of negative curvature, both ways, by a step of
+        :data:`ESCAPE_STEP` ``* max(1, |u^F|)``, and the follower's problem is
+        re-solved from there, at most :data:`ESCAPES` times; the cheapest
+        local minimum found is returned.
         """
+        uF, status, report = self._response_once(game, u_leader, x0, follower,
+                                                 check_convexity, solver_options, initial_guess)
+        escapes = 0
+        while status.ok and report.get("follower_second_order", 0.0) > SADDLE \
+                and escapes < ESCAPES:
+            escapes += 1
+            down = report["follower_descent"]
+            step = ESCAPE_STEP * max(1.0, float(np.max(np.abs(uF)))) \
+                / max(float(np.max(np.abs(down))), float(np.finfo(float).tiny))
+            tried = [self._response_once(game, u_leader, x0, follower, check_convexity,
+                                         solver_options, uF + sign * step * down)
+                     for sign in (1.0, -1.0)]
+            ok = [r for r in tried if r[1].ok]
+            if not ok:
+                break
+            uF, status, report = min(ok, key=lambda r: float(r[2]["cost"]))
+        report["escapes"] = escapes
+        return uF, status, report
+
+    def _response_once(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
+                       follower: PlayerModel | None, check_convexity: bool,
+                       solver_options: dict[str, Any] | None,
+                       initial_guess: ArrayLike | None
+                       ) -> tuple[FloatArray, Status, dict[str, Any]]:
+        """One solve of :meth:`follower_response` from ``initial_guess``."""
         prob, w, pval, mult, _, status = self.response_solution(
             game, u_leader, x0, follower, check_convexity=check_convexity,
             solver_options=solver_options, initial_guess=initial_guess)
@@ -1118,6 +1301,7 @@ class CasadiKKTBackend:
         stat, g, h = prob.kkt(w, pval, mult)
         lam = mult[prob.nd:prob.nd + prob.ng * T]
         report.update(_kkt_residuals(stat, g, h, lam))
+        report.update(prob.second_order_residual(w, pval, mult))
         report["cost"] = float(np.asarray(prob.cost(w, pval)).reshape(()))
         blocks = prob.layout.unpack(w)
         report["x"] = np.vstack([pval[:game.n], blocks["X"]])
@@ -1183,7 +1367,7 @@ class CasadiKKTBackend:
                                        check_convexity=check_convexity,
                                        solver_options=solver_options)
 
-    def responder(self, game: ConvexGame, check_convexity: bool,
+    def responder(self, game: OLGame, check_convexity: bool,
                   solver_options: dict[str, Any]) -> Responder:
         r"""The TRUE follower's convex solve for :func:`~stackopt.play.realize_convex`.
 
@@ -1198,6 +1382,8 @@ class CasadiKKTBackend:
                 return np.zeros(0), uF, status, {}, report
             scale = max(1.0, abs(float(report["cost"])))
             checked = {k: float(report[k]) / scale for k in KKT_RESIDUALS}
+            if "follower_second_order" in report:  # relative already (_SecondOrder)
+                checked["follower_second_order"] = float(report["follower_second_order"])
             return report.pop("x"), uF, status, checked, report
 
         return respond
@@ -1207,7 +1393,8 @@ class CasadiKKTBackend:
               warm_start: Result | None = None, check_convexity: bool = True,
               schedule: Sequence[float] | None = None,
               solver_options: dict[str, Any] | None = None, initial_guess: Any = None,
-              starts: int = 1, seed: int = 0, **options: Any) -> Result:
+              starts: int = 1, seed: int = 0, second_order_restarts: int = 2,
+              **options: Any) -> Result:
         r"""Solve the open-loop game; the follower plays its TRUE best response.
 
         The leader's plan comes from the KKT-substituted NLP; the shared
@@ -1216,7 +1403,7 @@ class CasadiKKTBackend:
 
         Parameters
         ----------
-        game : ConvexGame or LQGame
+        game : ConvexGame, LQGame or NonlinearGame
         x0 : array_like, shape (n,)
         info : {"open_loop"}
             Feedback information is not handled here: it is solved in closed
@@ -1259,6 +1446,14 @@ class CasadiKKTBackend:
             ``stats.extra["starts"]`` says how many succeeded.
         seed : int
             Seed of the multistart points.
+        second_order_restarts : int
+            NonlinearGame: when the anticipated response fails its second-order
+            check (the leader's NLP found a plan whose believed response is a
+            saddle), the leader's NLP is re-solved, at most this many times,
+            from the plan and the believed follower's local minimum near that
+            saddle (:meth:`follower_response`); the first restart that gives an
+            ok result is returned, else the original one, graded.
+            ``stats.extra["second_order_restarts"]`` says how many ran.
 
         Returns
         -------
@@ -1269,14 +1464,17 @@ class CasadiKKTBackend:
             relative to :math:`\max(1, |w|)`) and ``belief_complementarity``
             (:math:`\max_i \max(0, -\lambda_i g_i)` relative to
             :math:`\max(1, |\lambda| |g|)`: what a Scholtes schedule stopping at
-            :math:`\varepsilon > 0` leaves), plus the pipeline's (see
+            :math:`\varepsilon > 0` leaves), ``belief_second_order`` on a
+            NonlinearGame (:class:`_SecondOrder`), plus the pipeline's (see
             :func:`~stackopt.play.realize_convex`).  ``stats.extra`` holds
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
         """
         check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
-                                           "initial_guess", "starts", "seed"))
+                                           "initial_guess", "starts", "seed",
+                                           "second_order_restarts"))
         require_single_follower(game, "the casadi backend")
+        restarts = check_int(second_order_restarts, "second_order_restarts", 0)
         if isinstance(game, Bilevel):
             return self._solve_bilevel(game, x0, belief, dict(
                 info=info, tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
@@ -1295,7 +1493,7 @@ class CasadiKKTBackend:
                             f"feedback information is solved in closed form for LQGame: "
                             f"backend='lq'")
         truth_given = belief is None
-        cgame, bmodel = as_convex(game, belief)
+        cgame, bmodel = _as_game(game, belief)
         truth = truth_given or bmodel is cgame.follower
         name = "follower" if truth else "belief"
         x0v = cgame.check_x0(x0)
@@ -1373,6 +1571,16 @@ class CasadiKKTBackend:
             strategy.costate = np.vstack([np.zeros(cgame.n), 0.5 * blocks["P"]])
         strategy.leader_residuals = (leader_residuals if exact is not None else
                                      self._leader_residuals(prob, w, pval, lam_g0, lam_x0))
+        strategy.leader_residuals.update(prob.second_order_residual(w, pval))
+        if restarts and not strategy.leader_residuals.get("belief_second_order", 0.0) <= tol:
+            again = self._second_order_restart(
+                game, x0, cgame, bmodel, strategy, restarts, opts, dict(
+                    info=info, belief=belief, tol=tol, max_iter=max_iter,
+                    check_convexity=check_convexity, schedule=schedule,
+                    solver_options=solver_options))
+            if again is not None:
+                return again
+            extra["second_order_restarts"] = restarts
         respond = self.responder(cgame, check_convexity, opts)
         result = realize_convex(cgame, x0v, strategy, bmodel, respond, tol)
         result.stats.solve_time = time.perf_counter() - start
@@ -1380,8 +1588,32 @@ class CasadiKKTBackend:
             print(result.summary())
         return result
 
+    def _second_order_restart(self, game: Any, x0: ArrayLike, cgame: OLGame,
+                              bmodel: PlayerModel, strategy: Strategy, restarts: int,
+                              opts: dict[str, Any], options: dict[str, Any]) -> Result | None:
+        """Re-solve from the believed follower's local minimum near a saddle (see solve)."""
+        uL, uF = strategy.u_leader, strategy.u_follower
+        assert uL is not None and uF is not None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            br, status, report = self.follower_response(
+                cgame, uL, cgame.check_x0(x0), bmodel, solver_options=opts, initial_guess=uF)
+        if not status.ok or not report.get("follower_second_order", 1.0) <= options["tol"]:
+            return None
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            again = self.solve(game, x0, initial_guess=_Start(uL, br, report["multipliers"]),
+                               second_order_restarts=restarts - 1, **options)
+        if not again.status.ok:
+            return None
+        for w in caught:
+            warn(str(w.message), w.category)
+        done = again.stats.extra.get("second_order_restarts", 0)
+        again.stats.extra["second_order_restarts"] = done + 1
+        return again
+
     @staticmethod
-    def _initial_point(prob: _LeaderProblem, game: ConvexGame, x0: FloatArray,
+    def _initial_point(prob: _LeaderProblem, game: OLGame, x0: FloatArray,
                        warm: Result | None, guess: Any) -> FloatArray:
         """IPOPT's start: the guess (plans, states rolled out), else the warm start, else 0."""
         w0 = np.zeros(prob.layout.total)
@@ -1407,12 +1639,20 @@ class CasadiKKTBackend:
             w0[sl["X"]] = warm.x[1:].ravel()
             w0[sl["UL"]] = warm.u_leader.ravel()
             w0[sl["UF"]] = warm.u_follower.ravel()
+        elif isinstance(game, NonlinearGame):
+            # zero plans, and their states: a start on the dynamics' manifold (zero
+            # states can be a poor start, e.g. a unicycle's speed and heading)
+            with np.errstate(all="ignore"):
+                xs = game.rollout(x0, np.zeros((game.horizon, game.m_leader)),
+                                  np.zeros((game.horizon, game.m_follower)))
+            if np.all(np.isfinite(xs)):
+                w0[sl["X"]] = xs[1:].ravel()
         return w0
 
     def _multistart(self, game: Any, x0: ArrayLike, starts: int, seed: Any, guess: Any,
                     options: dict[str, Any]) -> Result:
         """Solve from ``starts`` points and keep the best (see :meth:`solve`)."""
-        cgame, bmodel = as_convex(game, options.get("belief"))
+        cgame, bmodel = _as_game(game, options.get("belief"))
         seed = check_int(seed, "seed", 0)
         rng = np.random.default_rng(seed)
         uL0, uF0 = _plans(cgame, guess) if guess is not None else (
