@@ -55,12 +55,17 @@ minimization, the same recursion is the follower's feedback best response to it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 
 FloatArray = NDArray[np.float64]
+
+
+_POSV = lapack.dposv
 
 
 class NotConvexError(ValueError):
@@ -161,14 +166,19 @@ class AffineFSE:
 
 
 def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int) -> FloatArray:
-    """``M^{-1} rhs`` for a symmetric ``M`` that must be positive definite."""
-    if not np.all(np.isfinite(M)):
+    """``M^{-1} rhs`` for a symmetric ``M`` that must be positive definite.
+
+    One LAPACK ``posv`` call factors and solves: its ``info > 0`` is the
+    definiteness test.  numpy's ``cholesky`` + ``solve`` did the same work
+    twice, each behind an error-state context, which dominated the iterated
+    solver's stage loop at these sizes.
+    """
+    if not math.isfinite(float(M.sum())):  # inf - inf is nan: one reduction catches both
         raise NotConvexError(who, t)
-    try:
-        np.linalg.cholesky(M)  # the definiteness test; the solve below is cheaper than two
-    except np.linalg.LinAlgError:  # triangular solves through scipy's wrappers at these sizes
-        raise NotConvexError(who, t) from None
-    return np.asarray(np.linalg.solve(M, rhs), dtype=float)
+    _, sol, info = _POSV(M, rhs, lower=False, overwrite_a=False, overwrite_b=False)
+    if info != 0:
+        raise NotConvexError(who, t)
+    return np.asarray(sol, dtype=float)
 
 
 def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,

@@ -56,6 +56,19 @@ def test_affine_recursion_is_lqcore_fse_on_lq_data(case: tuple) -> None:
         assert rel(br.K_follower, KF) <= ILQ["affine_vs_lqcore_rel"]
 
 
+@pytest.mark.parametrize("bad", ["indefinite", "semidefinite", "nan", "inf"])
+def test_a_stage_hessian_that_is_not_positive_definite_is_refused(bad: str) -> None:
+    """The recursion's stage Hessians must be positive definite (strict convexity)."""
+    game, _, _ = random_game(0, 2, 1, 1, 5, 1.5)
+    R = {"indefinite": -1.0, "semidefinite": 0.0, "nan": np.nan, "inf": np.inf}[bad]
+    follower = (game.follower.Q, np.array([[R]]), game.follower.Q_terminal)
+    approx = lqaffine.quadratic_lq_approximation(
+        game.A, game.B_leader, np.zeros_like(game.B_follower),  # M_t = R exactly
+        (game.leader.Q, game.leader.R, game.leader.Q_terminal), follower, game.horizon)
+    with pytest.raises(lqaffine.NotConvexError):
+        lqaffine.fse_affine(approx)
+
+
 def _as_games(game: so.LQGame) -> list[Any]:
     T = game.horizon
     conv = ConvexGame.from_lq(game)
