@@ -752,7 +752,24 @@ def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: Flo
     FollowerPlay
         Controls, states and costates; the unique minimizer of :math:`J^F`
         (strictly convex: :math:`R^F \succ 0`).
+
+    Notes
+    -----
+    A cost with linear or cross terms responds in the lifted state
+    :math:`\hat x = [x; 1]` (:func:`lift_cost`): the same recursion with
+    :math:`\hat A - \hat B^F G` and the lifted weights gives
+    :math:`v = u^F + G \hat x`; its costates are the follower's own (the
+    first n coordinates).
     """
+    if not cost.is_plain and not time_varying:
+        n = A.shape[0]
+        Ah, BLh, BFh = lift_dynamics(A, B_leader, B_follower)
+        lifted = lift_cost(cost)
+        v, xh, ph = follower_open_loop(Ah - BFh @ lifted.G, BLh, BFh, lifted,
+                                       np.asarray(u_leader, dtype=float)[..., None],
+                                       np.append(np.asarray(x0, dtype=float), 1.0)[:, None])
+        xh, ph = xh[..., 0], ph[..., 0]
+        return FollowerPlay(v[..., 0] - xh[:-1] @ lifted.G.T, xh[:, :n], ph[:, :n])
     u, x, p = follower_open_loop(A, B_leader, B_follower, cost,
                                  np.asarray(u_leader, dtype=float)[..., None],
                                  np.asarray(x0, dtype=float)[:, None],
@@ -847,6 +864,12 @@ class OLSEMaps:
         The TPBVP solution: augmented states :math:`z_t = [x_t; \mu_t]` and
         costates :math:`q_t = [\lambda_t; p_t]` (``q[0]`` unused), one column
         per initial state; None for ``"batch"``.
+    L_offset, F_offset : ndarray or None, shapes (T, m_L) and (T, m_F)
+        Costs with linear or cross terms (:func:`affine_tpbvp`): the plans are
+        affine in :math:`x_0`, ``u_leader[t] = L[t] @ x0 + L_offset[t]``;
+        None for the paper's costs.
+    z_offset, q_offset : ndarray or None, shape (T+1, 2n)
+        The same offsets of the TPBVP solution.
     """
 
     L: FloatArray
@@ -855,6 +878,10 @@ class OLSEMaps:
     residual: float
     z: FloatArray | None = None
     q: FloatArray | None = None
+    L_offset: FloatArray | None = None
+    F_offset: FloatArray | None = None
+    z_offset: FloatArray | None = None
+    q_offset: FloatArray | None = None
 
 
 def _inv_R_Bt(cost: Cost, B: FloatArray) -> FloatArray:
@@ -1145,6 +1172,184 @@ def olse_batch_maps(game: LQGame, belief: QuadraticCost) -> OLSEMaps:
                     "batch", float("nan"))
 
 
+
+# --------------------------------------------------------------------------
+# Costs with linear and cross terms: the lifted, cross-term-free form
+# --------------------------------------------------------------------------
+# A cost x'Qx + u'Ru + 2x'Su + 2q'x + 2r'u is the paper's form in the lifted
+# state x^ = [x; 1] (a constant coordinate, A^ = blkdiag(A, 1), inputs with a
+# zero last row), once its cross term is removed by v = u + G x^,
+# G = R^{-1} [S; r']':  x^'(Q^ - S^ R^{-1} S^')x^ + v'Rv.  The recursions then
+# run unchanged on the lifted data; the offsets are the constant column.
+
+
+class LiftedCost(NamedTuple):
+    r"""A cost in the lifted state :math:`\hat x = [x; 1]`, cross terms removed (:func:`lift_cost`).
+
+    Attributes
+    ----------
+    Q : ndarray, shape (n+1, n+1)
+        :math:`\hat Q - \hat S R^{-1} \hat S^\top` with
+        :math:`\hat Q = [[Q, q], [q^\top, 0]]`, :math:`\hat S = [S; r^\top]`.
+    R : ndarray, shape (m, m)
+    Q_terminal : ndarray, shape (n+1, n+1)
+        :math:`[[Q_T, q_T], [q_T^\top, 0]]`.
+    G : ndarray, shape (m, n+1)
+        :math:`R^{-1} \hat S^\top`: the cost is :math:`\hat x^\top Q \hat x + v^\top R v`
+        in :math:`v = u + G \hat x`, up to a constant.
+    """
+
+    Q: FloatArray
+    R: FloatArray
+    Q_terminal: FloatArray
+    G: FloatArray
+
+
+def lift_cost(cost: QuadraticCost) -> LiftedCost:
+    r"""The lifted form of a cost with linear and cross terms (see :class:`LiftedCost`).
+
+    Parameters
+    ----------
+    cost : QuadraticCost
+
+    Returns
+    -------
+    LiftedCost
+    """
+    n = cost.Q.shape[0]
+    Qh = np.zeros((n + 1, n + 1))
+    Qh[:n, :n], Qh[:n, n], Qh[n, :n] = cost.Q, cost.q, cost.q
+    QTh = np.zeros((n + 1, n + 1))
+    QTh[:n, :n], QTh[:n, n], QTh[n, :n] = cost.Q_terminal, cost.q_terminal, cost.q_terminal
+    Sh = np.vstack([cost.S, cost.r[None, :]])
+    G = np.asarray(cost.R_inverse @ Sh.T)
+    Qr = Qh - Sh @ G
+    return LiftedCost(0.5 * (Qr + Qr.T), cost.R, QTh, G)
+
+
+def lift_dynamics(A: FloatArray, B_leader: FloatArray,
+                  B_follower: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r""":math:`\hat A = \mathrm{blkdiag}(A, 1)` and the inputs with a zero row appended."""
+    n = A.shape[0]
+    Ah = np.eye(n + 1)
+    Ah[:n, :n] = A
+    return (Ah, np.vstack([B_leader, np.zeros((1, B_leader.shape[1]))]),
+            np.vstack([B_follower, np.zeros((1, B_follower.shape[1]))]))
+
+
+def is_affine(*costs: QuadraticCost) -> bool:
+    """Whether any of the costs has linear or cross terms (the lifted code paths)."""
+    return any(not c.is_plain for c in costs)
+
+
+def affine_tpbvp(game: LQGame, belief: QuadraticCost
+                 ) -> tuple[tuple[FloatArray, ...], LiftedCost, LiftedCost]:
+    r"""The OLSE TPBVP of costs with linear and cross terms, in the lifted state.
+
+    With :math:`G^i` of :func:`lift_cost` and :math:`\tilde A^F = \hat A - \hat B^F G^F`,
+    :math:`\tilde A^L = \tilde A^F - \hat B^L G^L`, the conditions of the
+    module docstring hold with
+
+    .. math::
+
+        A_c = \mathrm{blkdiag}(\tilde A^L, \tilde A^F), \quad
+        Q_c = [[\tilde Q^L, \tilde Q^F], [\tilde Q^F, 0]], \quad
+        u^i_t = -(R^i)^{-1} \hat B^{i\top} \hat q^i_{t+1} - G^i \hat x_t
+
+    (:math:`\tilde Q^i` the lifted state weights, :math:`\hat q^L = \lambda`,
+    :math:`\hat q^F = p`): eliminating :math:`u^F_t` from the follower's
+    stationarity puts :math:`\tilde A^F` into its costate equation and the
+    dynamics, and :math:`u^L_t` then puts :math:`\tilde A^L` into the
+    dynamics and the leader's costate; the leader's multiplier of the
+    follower's costate equation is propagated by :math:`\tilde A^F`.  The
+    constant coordinate has :math:`\hat x_0 = 1`, :math:`\mu_0 = 0`.
+
+    Returns
+    -------
+    blocks : tuple of ndarray
+        :math:`(A_c, S_c, Q_c, P_T)`, each 2(n+1) square.
+    leader, belief : LiftedCost
+    """
+    A, BL, BF = lift_dynamics(game.A, game.B_leader, game.B_follower)
+    lead, foll = lift_cost(game.leader), lift_cost(belief)
+    AF = A - BF @ foll.G
+    AL = AF - BL @ lead.G
+    N = A.shape[0]
+    Ac = np.zeros((2 * N, 2 * N))
+    Ac[:N, :N], Ac[N:, N:] = AL, AF
+    Sc = _coupled(BL @ _inv_R_Bt(lead, BL), BF @ _inv_R_Bt(foll, BF))
+    return (Ac, Sc, _coupled(lead.Q, foll.Q), _coupled(lead.Q_terminal, foll.Q_terminal)), \
+        lead, foll
+
+
+def _lift_columns(Z0: FloatArray, n: int) -> FloatArray:
+    """[x0; mu0] columns (2n, k) -> lifted ones with constant 0, plus the offset column."""
+    k = Z0.shape[1]
+    Zh = np.zeros((2 * n + 2, k + 1))
+    Zh[:n, :k], Zh[n + 1:2 * n + 1, :k] = Z0[:n], Z0[n:]
+    Zh[n, k] = 1.0
+    return Zh
+
+
+def _drop_constant(w: FloatArray, n: int) -> FloatArray:
+    """Lifted stacks (..., 2n+2, k) -> the original coordinates (..., 2n, k)."""
+    return np.concatenate([w[..., :n, :], w[..., n + 1:2 * n + 1, :]], axis=-2)
+
+
+def _solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
+                 method: str) -> tuple[FloatArray, FloatArray, str, float]:
+    """The TPBVP by the sweep (falling back to the sparse solve) or the sparse solve."""
+    if method == "recursion":
+        with np.errstate(all="ignore"):
+            Ac, Sc, Qc, PT = blocks
+            sweep = _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, T, False)
+            z = _olse_states(sweep.F, Z0)
+            q = sweep.P @ z
+            residual = _tpbvp_residual(blocks, z, q) if np.all(np.isfinite(q)) else np.inf
+        if not residual <= RECURSION_RTOL:
+            warnings.warn(
+                f"OLSE recursion is ill-conditioned (relative TPBVP residual {residual:.2g} "
+                f"> {RECURSION_RTOL:g}); falling back to the sparse solve",
+                ConditioningWarning, stacklevel=3)
+            method = "sparse"
+    if method == "sparse":
+        with np.errstate(all="ignore"):
+            try:
+                z, q = lqreference.tpbvp_sparse(blocks, T, Z0)
+                residual = _tpbvp_residual(blocks, z, q)
+            except RuntimeError:  # SuperLU: exactly singular (overflowing data)
+                z = np.full((T + 1,) + Z0.shape, np.nan)
+                q, residual = z.copy(), float("inf")
+    return z, q, method, residual
+
+
+def _olse_maps_affine(game: LQGame, belief: QuadraticCost, method: str,
+                      Z0: FloatArray) -> OLSEMaps:
+    """:func:`olse_maps` for costs with linear or cross terms (:func:`affine_tpbvp`)."""
+    n, k = game.n, Z0.shape[1]
+    blocks, lead, foll = affine_tpbvp(game, belief)
+    z, q, method, residual = _solve_tpbvp(blocks, game.horizon, _lift_columns(Z0, n), method)
+    BL, BF = (np.vstack([B, np.zeros((1, B.shape[1]))])
+              for B in (game.B_leader, game.B_follower))
+    N = n + 1
+    uL = -(_inv_R_Bt(lead, BL) @ q[1:, :N]) - lead.G @ z[:-1, :N]
+    uF = -(_inv_R_Bt(foll, BF) @ q[1:, N:]) - foll.G @ z[:-1, :N]
+    zo, qo = _drop_constant(z, n), _drop_constant(q, n)
+    return OLSEMaps(uL[..., :k], uF[..., :k], method, residual, zo[..., :k], qo[..., :k],
+                    uL[..., k], uF[..., k], zo[..., k], qo[..., k])
+
+
+def _with_offsets(maps: OLSEMaps) -> OLSEMaps:
+    """The maps of given initial states with the offsets added to every column."""
+    if maps.L_offset is None:
+        return maps
+    assert maps.F_offset is not None
+    z = None if maps.z is None or maps.z_offset is None else maps.z + maps.z_offset[..., None]
+    q = None if maps.q is None or maps.q_offset is None else maps.q + maps.q_offset[..., None]
+    return OLSEMaps(maps.L + maps.L_offset[..., None], maps.F + maps.F_offset[..., None],
+                    maps.method, maps.residual, z, q)
+
+
 def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
               method: str = "recursion", Z0: FloatArray | None = None) -> OLSEMaps:
     r"""The leader's OLSE under ``belief`` as linear maps of :math:`x_0`.
@@ -1196,33 +1401,19 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
     belief = game.check_belief(belief)
     if method not in OL_METHODS:
         raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
+    affine = is_affine(game.leader, belief)
     if method == "batch":
+        if affine:
+            raise GameError("method='batch' (the paper's formula) needs costs without linear "
+                            "or cross terms; use 'recursion' or 'sparse'")
         return olse_batch_maps(game, belief)
     n = game.n
-    blocks = _tpbvp_blocks(game, belief)
     if Z0 is None:
         Z0 = np.vstack([np.eye(n), np.zeros((n, n))])
-    if method == "recursion":
-        with np.errstate(all="ignore"):
-            Ac, Sc, Qc, PT = blocks
-            sweep = _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, game.horizon, False)
-            z = _olse_states(sweep.F, Z0)
-            q = sweep.P @ z
-            residual = _tpbvp_residual(blocks, z, q) if np.all(np.isfinite(q)) else np.inf
-        if not residual <= RECURSION_RTOL:
-            warnings.warn(
-                f"OLSE recursion is ill-conditioned (relative TPBVP residual {residual:.2g} "
-                f"> {RECURSION_RTOL:g}); falling back to the sparse solve",
-                ConditioningWarning, stacklevel=2)
-            method = "sparse"
-    if method == "sparse":
-        with np.errstate(all="ignore"):
-            try:
-                z, q = lqreference.tpbvp_sparse(blocks, game.horizon, Z0)
-                residual = _tpbvp_residual(blocks, z, q)
-            except RuntimeError:  # SuperLU: exactly singular (overflowing data)
-                z = np.full((game.horizon + 1, 2 * n, Z0.shape[1]), np.nan)
-                q, residual = z.copy(), float("inf")
+    if affine:
+        return _olse_maps_affine(game, belief, method, Z0)
+    blocks = _tpbvp_blocks(game, belief)
+    z, q, method, residual = _solve_tpbvp(blocks, game.horizon, Z0, method)
     uL, uF = _controls_from_costates(game, belief, q[1:])
     return OLSEMaps(uL, uF, method, residual, z, q)
 
@@ -1270,7 +1461,7 @@ def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = No
         maps = olse_maps(game, belief, method="batch")
         return np.einsum("tmn,n->tm", maps.L, x0v), maps
     Z0 = np.concatenate([x0v, np.zeros(game.n)])[:, None]
-    maps = olse_maps(game, belief, method=method, Z0=Z0)
+    maps = _with_offsets(olse_maps(game, belief, method=method, Z0=Z0))
     return maps.L[:, :, 0], maps
 
 

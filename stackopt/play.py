@@ -176,8 +176,11 @@ def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: Qu
 
     .. math::
 
-        R u_t + B^\top p_{t+1} = 0 \ (t = 0..T-1), \quad
-        p_t = Q x_t + A^\top p_{t+1} \ (t = 1..T-1), \quad p_T = Q_T x_T.
+        R u_t + S^\top x_t + r + B^\top p_{t+1} = 0 \ (t = 0..T-1), \\
+        p_t = Q x_t + S u_t + q + A^\top p_{t+1} \ (t = 1..T-1), \quad
+        p_T = Q_T x_T + q_T
+
+    (:math:`S, q, r, q_T` the cost's linear and cross terms, zero for the paper's costs).
 
     Parameters
     ----------
@@ -203,8 +206,14 @@ def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: Qu
     Ap = costate[2:] @ A
     rhs[:-1] += Ap
     rhs[-1] = cost.Q_terminal @ x[-1]
-    return {"follower_stationarity": relative(Ru + Bp, Ru, Bp),
-            "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs)}
+    if cost.is_plain:
+        return {"follower_stationarity": relative(Ru + Bp, Ru, Bp),
+                "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs)}
+    Sx = x[:-1] @ cost.S + cost.r
+    Su = np.vstack([u_follower[1:] @ cost.S.T + cost.q, cost.q_terminal[None]])
+    rhs += Su
+    return {"follower_stationarity": relative(Ru + Sx + Bp, Ru, Sx, Bp),
+            "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs, Su)}
 
 
 def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: FloatArray,

@@ -38,6 +38,25 @@ def _solve_eqp(H: sp.spmatrix, c: np.ndarray, E: sp.spmatrix, b: np.ndarray) -> 
     return spla.splu(K).solve(rhs)[:H.shape[0]]
 
 
+def _linear_terms(H: sp.lil_matrix, idx: _Index, u: str, cost: so.QuadraticCost,
+                  x0: np.ndarray, T: int, n: int, m: int) -> np.ndarray:
+    """Add a cost's cross terms 2 x_t' S u_t to H (t >= 1); return its linear part c.
+
+    The objective is 1/2 w'Hw + c'w, so the cost's 2 q'x_t, 2 r'u_t, 2 q_T'x_T
+    and the cross term with the fixed x_0 (2 x_0' S u_0) enter c doubled.
+    """
+    c = np.zeros(idx.size)
+    for t in range(T):
+        if t >= 1:
+            H[idx("x", t - 1, n), idx(u, t, m)] = 2 * cost.S
+            H[idx(u, t, m), idx("x", t - 1, n)] = 2 * cost.S.T
+            c[idx("x", t - 1, n)] += 2 * cost.q
+        c[idx(u, t, m)] += 2 * cost.r
+    c[idx(u, 0, m)] += 2 * cost.S.T @ x0
+    c[idx("x", T - 1, n)] += 2 * cost.q_terminal
+    return c
+
+
 def follower_response(game: so.LQGame, cost: so.QuadraticCost, u_leader: np.ndarray,
                       x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The follower's OL best response to a plan: (x (T+1, n), u_follower (T, m_F))."""
@@ -49,6 +68,7 @@ def follower_response(game: so.LQGame, cost: so.QuadraticCost, u_leader: np.ndar
             H[idx("x", t - 1, n), idx("x", t - 1, n)] = 2 * cost.Q
         H[idx("u", t, mF), idx("u", t, mF)] = 2 * cost.R
     H[idx("x", T - 1, n), idx("x", T - 1, n)] = 2 * cost.Q_terminal
+    c = _linear_terms(H, idx, "u", cost, x0, T, n, mF)
     E = sp.lil_matrix((n * T, idx.size))
     b = np.zeros(n * T)
     for t in range(T):  # x_{t+1} - A x_t - B^F u_t = B^L u^L_t
@@ -58,7 +78,7 @@ def follower_response(game: so.LQGame, cost: so.QuadraticCost, u_leader: np.ndar
             E[rows, idx("x", t - 1, n)] = -game.A
         E[rows, idx("u", t, mF)] = -game.B_follower
         b[rows] = game.B_leader @ u_leader[t] + (game.A @ x0 if t == 0 else 0.0)
-    w = _solve_eqp(H.tocsc(), np.zeros(idx.size), E.tocsc(), b)
+    w = _solve_eqp(H.tocsc(), c, E.tocsc(), b)
     x = np.vstack([x0, w[:n * T].reshape(T, n)])
     return x, w[n * T:].reshape(T, mF)
 
@@ -67,8 +87,9 @@ def olse(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarray) -> np.ndarra
     """The leader's OLSE plan against ``belief``: its QP with the belief's KKT conditions.
 
     Variables x_1..x_T, u^L, u^F, p_1..p_T; constraints: the dynamics, the
-    belief's stationarity R u^F_t + B^F' p_{t+1} = 0, costates
-    p_t = Q x_t + A' p_{t+1} (t = 1..T-1) and p_T = Q_T x_T.
+    belief's stationarity R u^F_t + S' x_t + r + B^F' p_{t+1} = 0, costates
+    p_t = Q x_t + S u^F_t + q + A' p_{t+1} (t = 1..T-1) and p_T = Q_T x_T + q_T
+    (the terms S, q, r, q_T of the costs, zero for the paper's).
     """
     T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
     idx = _Index(x=n * T, uL=mL * T, uF=mF * T, p=n * T)
@@ -79,6 +100,7 @@ def olse(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarray) -> np.ndarra
     H[idx("x", T - 1, n), idx("x", T - 1, n)] = 2 * L.Q_terminal
     for t in range(T):
         H[idx("uL", t, mL), idx("uL", t, mL)] = 2 * L.R
+    c = _linear_terms(H, idx, "uL", L, x0, T, n, mL)
     rows = n * T + mF * T + n * T
     E = sp.lil_matrix((rows, idx.size))
     b = np.zeros(rows)
@@ -92,18 +114,26 @@ def olse(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarray) -> np.ndarra
         E[r:r + n, idx("uL", t, mL)] = -game.B_leader
         E[r:r + n, idx("uF", t, mF)] = -game.B_follower
         r += n
-    for t in range(T):  # R u_t + B' p_{t+1} = 0 (p_{t+1} is block t)
+    for t in range(T):  # R u_t + S' x_t + B' p_{t+1} = -r (p_{t+1} is block t)
         E[r:r + mF, idx("uF", t, mF)] = belief.R
         E[r:r + mF, idx("p", t, n)] = game.B_follower.T
+        if t >= 1:
+            E[r:r + mF, idx("x", t - 1, n)] = belief.S.T
+            b[r:r + mF] = -belief.r
+        else:
+            b[r:r + mF] = -belief.r - belief.S.T @ x0
         r += mF
-    for t in range(1, T):  # p_t - Q x_t - A' p_{t+1} = 0
+    for t in range(1, T):  # p_t - Q x_t - S u_t - A' p_{t+1} = q
         E[r:r + n, idx("p", t - 1, n)] = np.eye(n)
         E[r:r + n, idx("x", t - 1, n)] = -belief.Q
+        E[r:r + n, idx("uF", t, mF)] = -belief.S
         E[r:r + n, idx("p", t, n)] = -game.A.T
+        b[r:r + n] = belief.q
         r += n
-    E[r:r + n, idx("p", T - 1, n)] = np.eye(n)  # p_T - Q_T x_T = 0
+    E[r:r + n, idx("p", T - 1, n)] = np.eye(n)  # p_T - Q_T x_T = q_T
     E[r:r + n, idx("x", T - 1, n)] = -belief.Q_terminal
-    w = _solve_eqp(H.tocsc(), np.zeros(idx.size), E.tocsc(), b)
+    b[r:r + n] = belief.q_terminal
+    w = _solve_eqp(H.tocsc(), c, E.tocsc(), b)
     start = idx.offsets["uL"]
     return w[start:start + mL * T].reshape(T, mL)
 
