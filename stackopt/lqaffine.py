@@ -264,21 +264,24 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
 
 
 def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                               leader: tuple[FloatArray, FloatArray, FloatArray],
-                               follower: tuple[FloatArray, FloatArray, FloatArray],
+                               leader: tuple[FloatArray, ...],
+                               follower: tuple[FloatArray, ...],
                                horizon: int) -> LQApproximation:
     r"""The paper's LQ game as an :class:`LQApproximation` around zero.
 
-    Costs :math:`x^\top Q x + u^\top R u` of the own control are
-    :math:`\tfrac12 z^\top H z` with :math:`H = 2\,\mathrm{blkdiag}(Q, R)` on
-    the player's blocks; the value matrices are then twice the paper's.
+    Costs :math:`x^\top Q x + u^\top R u + 2 x^\top S u + 2 q^\top x + 2 r^\top u`
+    of the own control are :math:`\tfrac12 z^\top H z + g^\top z` with
+    :math:`H = 2 [[Q, S], [S^\top, R]]` on the player's blocks and
+    :math:`g = 2 (q, r)`; the value matrices (and linear terms) are then twice
+    the paper's.
 
     Parameters
     ----------
     A, B_leader, B_follower : ndarray
         Time-invariant dynamics.
     leader, follower : tuple of ndarray
-        ``(Q, R, Q_terminal)`` of each player.
+        ``(Q, R, Q_terminal)`` of each player, optionally followed by
+        ``(S, q, r, q_terminal)`` (:class:`~stackopt.QuadraticCost`'s terms).
     horizon : int
 
     Returns
@@ -289,17 +292,23 @@ def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: 
     mL, mF = B_leader.shape[1], B_follower.shape[1]
     N = n + mL + mF
 
-    def model(Q: FloatArray, R: FloatArray, QT: FloatArray, own: slice) -> QuadraticModel:
+    def model(cost: tuple[FloatArray, ...], own: slice) -> QuadraticModel:
+        Q, R, QT = cost[:3]
         H = np.zeros((N, N))
         H[:n, :n] = 2 * Q
         H[own, own] = 2 * R
-        return QuadraticModel(np.broadcast_to(H, (T, N, N)), np.zeros((T, N)), 2 * QT,
-                              np.zeros(n))
+        g, gT = np.zeros(N), np.zeros(n)
+        if len(cost) > 3:
+            S, q, r, qT = cost[3:]
+            H[:n, own], H[own, :n] = 2 * S, 2 * np.transpose(S)
+            g[:n], g[own], gT = 2 * q, 2 * r, 2 * qT
+        return QuadraticModel(np.broadcast_to(H, (T, N, N)), np.broadcast_to(g, (T, N)),
+                              2 * QT, gT)
 
     return LQApproximation(np.broadcast_to(A, (T, n, n)), np.broadcast_to(B_leader, (T, n, mL)),
                            np.broadcast_to(B_follower, (T, n, mF)), np.zeros((T, n)),
-                           model(*leader, slice(n, n + mL)),
-                           model(*follower, slice(n + mL, N)))
+                           model(leader, slice(n, n + mL)),
+                           model(follower, slice(n + mL, N)))
 
 
 __all__ = ["AffineFSE", "LQApproximation", "NotConvexError", "QuadraticModel", "fse_affine",

@@ -1639,12 +1639,51 @@ class FSESolution:
     V_leader, V_follower : ndarray, shape (T+1, n, n)
         :math:`V^L_t, V^F_t` of the recursion (``V[T]`` the terminal weights):
         the cost-to-go of each player is :math:`x_t^\top V_t x_t`.
+    k_leader, k_follower, D_follower : ndarray or None
+        Costs with linear or cross terms (None for the paper's): the policies
+        are affine, :math:`u^L_t = k^L_t - K^L_t x_t` and
+        :math:`u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t`
+        (:math:`D^F_t` the follower's direct reaction to its cross term),
+        shapes (T, m_L), (T, m_F), (T, m_F, n).
+    s_leader, s_follower : ndarray or None, shape (T+1, n)
+        The value functions' linear terms: the cost-to-go is
+        :math:`x^\top V_t x + 2 s_t^\top x` + const.
     """
 
     K_leader: FloatArray
     K_follower: FloatArray
     V_leader: FloatArray
     V_follower: FloatArray
+    k_leader: FloatArray | None = None
+    k_follower: FloatArray | None = None
+    D_follower: FloatArray | None = None
+    s_leader: FloatArray | None = None
+    s_follower: FloatArray | None = None
+
+
+def _cost_terms(cost: QuadraticCost) -> tuple[FloatArray, ...]:
+    return (cost.Q, cost.R, cost.Q_terminal, cost.S, cost.q, cost.r, cost.q_terminal)
+
+
+def _fse_affine(game: LQGame, belief: QuadraticCost, K_leader: FloatArray | None = None,
+                k_leader: FloatArray | None = None, T: int | None = None) -> FSESolution:
+    r"""FB with linear or cross terms: :func:`stackopt.lqaffine.fse_affine` on the game.
+
+    The affine FSE recursion (stage Q-functions with cross terms, affine
+    policies) is written once, in :mod:`stackopt.lqaffine`; its values are
+    twice the paper's (:math:`\tfrac12 x^\top S x + s^\top x`), halved here.
+    With ``K_leader`` (and ``k_leader``) given it is the follower's FB best
+    response to that leader policy.
+    """
+    from .lqaffine import fse_affine, quadratic_lq_approximation
+
+    horizon = game.horizon if T is None else T
+    approx = quadratic_lq_approximation(game.A, game.B_leader, game.B_follower,
+                                        _cost_terms(game.leader), _cost_terms(belief), horizon)
+    sol = fse_affine(approx, K_leader=K_leader, k_leader=k_leader)
+    return FSESolution(sol.K_leader, sol.K_follower, 0.5 * sol.S_leader, 0.5 * sol.S_follower,
+                       sol.k_leader, sol.k_follower, sol.D_state, 0.5 * sol.s_leader,
+                       0.5 * sol.s_follower)
 
 
 def fse(game: LQGame, belief: QuadraticCost | None = None) -> FSESolution:
@@ -1666,8 +1705,80 @@ def fse(game: LQGame, belief: QuadraticCost | None = None) -> FSESolution:
         If ``belief`` does not fit the game.
     """
     belief = game.check_belief(belief)
+    if is_affine(game.leader, belief):
+        return _fse_affine(game, belief)
     return fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief,
                      game.horizon)
+
+
+def follower_feedback_affine(game: LQGame, K_leader: ArrayLike, k_leader: ArrayLike | None,
+                             cost: QuadraticCost | None = None) -> FSESolution:
+    r"""The follower's FB best response to an affine leader policy :math:`k^L_t - K^L_t x`.
+
+    Costs with linear or cross terms (or a leader policy with offsets): the
+    response is affine, :math:`u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t`,
+    by :func:`stackopt.lqaffine.fse_affine` with the leader's policy given.
+
+    Parameters
+    ----------
+    game : LQGame
+        The dynamics (and, by default, the follower cost).
+    K_leader : array_like, shape (T', m_L, n)
+    k_leader : array_like, shape (T', m_L), or None (zero)
+    cost : QuadraticCost, optional
+        Follower cost; default ``game.follower``.
+
+    Returns
+    -------
+    FSESolution
+        The given leader policy, the follower's ``K_follower``, ``k_follower``,
+        ``D_follower``, ``V_follower`` and ``s_follower`` (and the leader's
+        values under the play).
+
+    Raises
+    ------
+    GameError
+        If ``cost`` does not fit the game or ``K_leader`` has the wrong shape.
+    """
+    cost = game.check_belief(cost, "cost")
+    KL = np.asarray(K_leader, dtype=float)
+    if KL.ndim != 3 or KL.shape[1:] != (game.m_leader, game.n):
+        raise GameError(f"K_leader has shape {KL.shape}, expected (T, {game.m_leader}, {game.n})")
+    kL = np.zeros(KL.shape[:2]) if k_leader is None else np.asarray(k_leader, dtype=float)
+    return _fse_affine(game, cost, KL, kL, KL.shape[0])
+
+
+def affine_feedback_rollout(game: LQGame, x0: FloatArray, sol: FSESolution
+                            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""Play affine FB policies from ``x0`` (:class:`FSESolution` with offsets).
+
+    .. math::
+
+        u^L_t = k^L_t - K^L_t x_t, \quad
+        u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t, \quad
+        x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t.
+
+    Returns
+    -------
+    x : ndarray, shape (T+1, n)
+    u_leader : ndarray, shape (T, m_L)
+    u_follower : ndarray, shape (T, m_F)
+    """
+    KL, KF = sol.K_leader, sol.K_follower
+    T = KL.shape[0]
+    kL = np.zeros(KL.shape[:2]) if sol.k_leader is None else sol.k_leader
+    kF = np.zeros(KF.shape[:2]) if sol.k_follower is None else sol.k_follower
+    D = np.zeros(KF.shape) if sol.D_follower is None else sol.D_follower
+    A, BL, BF = game.A, game.B_leader, game.B_follower
+    x = np.empty((T + 1, game.n))
+    uL, uF = np.empty((T, game.m_leader)), np.empty((T, game.m_follower))
+    x[0] = x0
+    for t in range(T):
+        uL[t] = kL[t] - KL[t] @ x[t]
+        y = A @ x[t] + BL @ uL[t]
+        uF[t] = kF[t] - KF[t] @ y - D[t] @ x[t]
+        x[t + 1] = y + BF @ uF[t]
+    return x, uL, uF
 
 
 def follower_response_feedback(game: LQGame, K_leader: ArrayLike,

@@ -144,6 +144,9 @@ class Strategy:
     leader_residuals : dict of str to float
         The leader's optimality conditions against its belief, each scaled by
         :func:`relative`.
+    affine : FSESolution or None
+        Feedback with linear or cross cost terms: the affine policies (the
+        leader's announced one and the believed follower's, with values).
     status : Status
         The numerical solver's own outcome (through the backend's
         ``STATUS_MAP``); :func:`realize` grades on top of it.
@@ -163,6 +166,7 @@ class Strategy:
     closed_loop: tuple[FloatArray, FloatArray] | None = None
     leader_residuals: dict[str, float] = field(default_factory=dict)
     status: Status = Status.OPTIMAL
+    affine: lqcore.FSESolution | None = None
 
 
 # --------------------------------------------------------------------------
@@ -309,6 +313,123 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     P, _ = maps if maps is not None else closed_loop(A, BL, BF, K_leader, K_follower)
     return {"leader_stationarity": relative(lhs - WA, lhs, WA),
             "leader_value": _value_residual(V, L, P, K_leader)}
+
+
+def _affine_loop(game: LQGame, sol: lqcore.FSESolution
+                 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    r"""Closed loop of affine FB policies: :math:`x_{t+1} = P_t x_t + c_t`, :math:`u^F_t = \bar u_t - U_t x_t`."""
+    A, BL, BF = game.A, game.B_leader, game.B_follower
+    KL, KF = sol.K_leader, sol.K_follower
+    kL, kF, D = sol.k_leader, sol.k_follower, sol.D_follower
+    assert kL is not None and kF is not None and D is not None
+    pre = A - np.matmul(BL, KL)
+    U = np.matmul(KF, pre) + D
+    ubar = kF - np.einsum("tmn,tn->tm", KF, kL @ BL.T)
+    return pre - np.matmul(BF, U), kL @ BL.T + ubar @ BF.T, U, ubar
+
+
+def _affine_value_residual(V: FloatArray, s: FloatArray, cost: QuadraticCost, P: FloatArray,
+                           c: FloatArray, G: FloatArray, g: FloatArray) -> float:
+    r"""The value recursion of a player whose own control is :math:`u_t = g_t - G_t x_t`.
+
+    .. math::
+
+        V_t = Q + G_t^\top R G_t - S G_t - G_t^\top S^\top + P_t^\top V_{t+1} P_t, \quad
+        V_T = Q_T, \\
+        s_t = q + S g_t - G_t^\top (R g_t + r) + P_t^\top (V_{t+1} c_t + s_{t+1}), \quad
+        s_T = q_T,
+
+    the quadratic and linear parts of the cost-to-go :math:`x^\top V x + 2 s^\top x`
+    under :math:`x_{t+1} = P_t x_t + c_t`.
+    """
+    GT = np.swapaxes(G, 1, 2)
+    SG = np.matmul(cost.S, G)
+    PVP = np.matmul(np.swapaxes(P, 1, 2), np.matmul(V[1:], P))
+    GRG = np.matmul(GT, np.matmul(cost.R, G))
+    V_error = V[:-1] - cost.Q - GRG + SG + np.swapaxes(SG, 1, 2) - PVP
+    own = np.einsum("tmn,tm->tn", G, g @ cost.R.T + cost.r)
+    ahead = np.einsum("tnk,tn->tk", P, np.einsum("tij,tj->ti", V[1:], c) + s[1:])
+    Sg = g @ cost.S.T
+    s_error = s[:-1] - cost.q - Sg + own - ahead
+    return max(relative(np.concatenate([V_error.ravel(), (V[-1] - cost.Q_terminal).ravel()]),
+                        V, cost.Q, GRG, SG, PVP),
+               relative(np.concatenate([s_error.ravel(), s[-1] - cost.q_terminal]),
+                        s, cost.q, Sg, own, ahead))
+
+
+def follower_feedback_residuals_affine(game: LQGame, cost: QuadraticCost,
+                                       sol: lqcore.FSESolution) -> dict[str, float]:
+    r"""The FB follower's DP equations with linear and cross terms, under affine policies.
+
+    With :math:`M_t = R + B^{F\top} V_{t+1} B^F`, the stage minimization over
+    :math:`u^F` for every :math:`(x, u^L)` holds iff
+
+    .. math::
+
+        M_t K^F_t = B^{F\top} V_{t+1}, \quad M_t D^F_t = S^\top, \quad
+        M_t k^F_t = -(r + B^{F\top} s_{t+1}),
+
+    and the values are the cost-to-go (:func:`_affine_value_residual`).
+
+    Returns
+    -------
+    dict
+        ``follower_stationarity`` and ``follower_value``, each :func:`relative`.
+    """
+    V, s = sol.V_follower, sol.s_follower
+    KF, kF, D = sol.K_follower, sol.k_follower, sol.D_follower
+    assert s is not None and kF is not None and D is not None
+    BF = game.B_follower
+    BtV = np.matmul(BF.T, V[1:])
+    M = cost.R + np.matmul(BtV, BF)
+    MK, MD = np.matmul(M, KF), np.matmul(M, D)
+    Mk = np.einsum("tij,tj->ti", M, kF)
+    Bs = s[1:] @ BF
+    P, c, U, ubar = _affine_loop(game, sol)
+    stat = max(relative(MK - BtV, MK, BtV), relative(MD - cost.S.T, MD, cost.S),
+               relative(Mk + cost.r + Bs, Mk, cost.r, Bs))
+    return {"follower_stationarity": stat,
+            "follower_value": _affine_value_residual(V, s, cost, P, c, U, ubar)}
+
+
+def leader_feedback_residuals_affine(game: LQGame, sol: lqcore.FSESolution
+                                     ) -> dict[str, float]:
+    r"""The FSE leader's conditions with linear and cross terms, against the believed follower.
+
+    With :math:`E_t = I - B^F K^F_t`, :math:`w_t = E_t B^L`,
+    :math:`\bar A_t = E_t A - B^F D^F_t`, :math:`N_t = R^L + w_t^\top V^L_{t+1} w_t`:
+
+    .. math::
+
+        N_t K^L_t = S^{L\top} + w_t^\top V^L_{t+1} \bar A_t, \quad
+        N_t k^L_t = -(r^L + w_t^\top (V^L_{t+1} B^F k^F_t + s^L_{t+1})),
+
+    and the leader's values are its cost-to-go (:func:`_affine_value_residual`).
+
+    Returns
+    -------
+    dict
+        ``leader_stationarity`` and ``leader_value``, each :func:`relative`.
+    """
+    A, BL, BF, L = game.A, game.B_leader, game.B_follower, game.leader
+    V, s = sol.V_leader, sol.s_leader
+    KL, kL, KF, kF, D = sol.K_leader, sol.k_leader, sol.K_follower, sol.k_follower, \
+        sol.D_follower
+    assert s is not None and kL is not None and kF is not None and D is not None
+    E = np.eye(game.n) - np.matmul(BF, KF)
+    w = np.matmul(E, BL)
+    wT = np.swapaxes(w, 1, 2)
+    wV = np.matmul(wT, V[1:])
+    N = L.R + np.matmul(wV, w)
+    NK = np.matmul(N, KL)
+    target = np.matmul(wV, np.matmul(E, A) - np.matmul(BF, D))
+    Nk = np.einsum("tij,tj->ti", N, kL)
+    ahead = np.einsum("tmn,tn->tm", wT, np.einsum("tij,tj->ti", V[1:], kF @ BF.T) + s[1:])
+    stat = max(relative(NK - L.S.T - target, NK, L.S, target),
+               relative(Nk + L.r + ahead, Nk, L.r, ahead))
+    P, c, _, _ = _affine_loop(game, sol)
+    return {"leader_stationarity": stat,
+            "leader_value": _affine_value_residual(V, s, L, P, c, KL, kL)}
 
 
 def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
@@ -529,6 +650,9 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
             return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol)
         KL = strategy.K_leader
         assert KL is not None
+        if strategy.affine is not None or not truth.is_plain:
+            return _realize_lq_feedback_affine(game, x0, strategy, residuals,
+                                               belief_is_truth, tol)
         KF, V = strategy.K_follower, strategy.V_follower
         checked = {}
         maps = strategy.closed_loop
@@ -544,6 +668,34 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
         residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
     return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
                   K_follower=KF, policy_dynamics=(A, BL))
+
+
+def _realize_lq_feedback_affine(game: LQGame, x0: FloatArray, strategy: Strategy,
+                                residuals: dict[str, float], belief_is_truth: bool,
+                                tol: float) -> Result:
+    """:func:`realize_lq` under feedback with affine policies (linear or cross cost terms)."""
+    truth = game.follower
+    KL = strategy.K_leader
+    assert KL is not None
+    sol = strategy.affine
+    checked: dict[str, float] = {}
+    with np.errstate(all="ignore"):
+        if belief_is_truth and sol is not None:
+            checked = follower_feedback_residuals_affine(game, truth, sol)
+        if not checked or not max(checked.values()) <= tol:
+            sol = lqcore.follower_feedback_affine(
+                game, KL, None if sol is None else sol.k_leader, truth)
+            checked = follower_feedback_residuals_affine(game, truth, sol)
+        residuals.update(checked)
+        x, uL, uF = lqcore.affine_feedback_rollout(game, x0, sol)
+        residuals["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower,
+                                                  x, uL, uF)
+    assert sol.D_follower is not None
+    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
+                  K_follower=sol.K_follower, policy_dynamics=(game.A, game.B_leader),
+                  k_leader=sol.k_leader, k_follower=sol.k_follower,
+                  follower_cross=(sol.D_follower,
+                                  np.zeros(sol.D_follower.shape[:2] + (game.m_leader,))))
 
 
 # --------------------------------------------------------------------------

@@ -21,6 +21,7 @@ from ..lqcore import (
     OPEN_LOOP,
     closed_loop,
     fse,
+    is_affine,
     olse_controls,
 )
 from ..play import (
@@ -28,6 +29,7 @@ from ..play import (
     Strategy,
     check_tol,
     leader_feedback_residuals,
+    leader_feedback_residuals_affine,
     realize_lq,
     relative,
 )
@@ -82,6 +84,13 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
                 strategy = Strategy(OPEN_LOOP, stats, u_leader=uL, x=maps.z[:, :n, 0],
                                     u_follower=maps.F[:, :, 0], costate=maps.q[:, n:, 0],
                                     leader_residuals={"tpbvp": maps.residual})
+        elif sol_affine := (fse(game, belief) if is_affine(game.leader, belief) else None):
+            stats = SolverStats("lq", method="fse_affine", raw_status="closed_form")
+            strategy = Strategy(FEEDBACK, stats, K_leader=sol_affine.K_leader,
+                                K_follower=sol_affine.K_follower,
+                                V_follower=sol_affine.V_follower, affine=sol_affine,
+                                leader_residuals=leader_feedback_residuals_affine(
+                                    game, sol_affine))
         else:
             sol = fse(game, belief)
             stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
