@@ -261,14 +261,17 @@ class LinearConstraint:
 
 
 def _quadratic_stage(cost: QuadraticCost, role: str) -> StageCost:
-    """Stage cost :math:`x^T Q x + u^T R u` of the player's own control, CasADi or numeric."""
+    """Stage cost :math:`x^T Q x + u^T R u + 2 x^T S u + 2 q^T x + 2 r^T u`, own control only."""
     own = 1 if role == "leader" else 2
 
     def stage(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
         import casadi as ca  # lazily: `import stackopt` never imports casadi
 
         u = (x, u_leader, u_follower)[own]
-        return ca.bilin(cost.Q, x, x) + ca.bilin(cost.R, u, u)
+        value = ca.bilin(cost.Q, x, x) + ca.bilin(cost.R, u, u)
+        if cost.is_plain:
+            return value
+        return value + 2 * (ca.bilin(cost.S, x, u) + ca.dot(cost.q, x) + ca.dot(cost.r, u))
 
     return stage
 
@@ -277,7 +280,8 @@ def _quadratic_terminal(cost: QuadraticCost) -> TerminalCost:
     def terminal(x: Any) -> Any:
         import casadi as ca
 
-        return ca.bilin(cost.Q_terminal, x, x)
+        value = ca.bilin(cost.Q_terminal, x, x)
+        return value if cost.is_plain else value + 2 * ca.dot(cost.q_terminal, x)
 
     return terminal
 
@@ -574,7 +578,9 @@ class PlayerModel:
         r"""Numeric stage cost :math:`\ell_t` at one stage (``t`` absolute)."""
         if self.quadratic is not None:
             u = u_leader if self.role == "leader" else u_follower
-            return float(x @ self.quadratic.Q @ x + u @ self.quadratic.R @ u)
+            c = self.quadratic
+            value = float(x @ c.Q @ x + u @ c.R @ u)
+            return value if c.is_plain else value + 2.0 * float(x @ c.S @ u + c.q @ x + c.r @ u)
         import casadi as ca  # a general model is written in CasADi
 
         value = self.stage_cost(ca.DM(x), ca.DM(u_leader), ca.DM(u_follower), t)
@@ -583,7 +589,9 @@ class PlayerModel:
     def terminal_value(self, x: FloatArray) -> float:
         r"""Numeric terminal cost :math:`\phi(x_T)`."""
         if self.quadratic is not None:
-            return float(x @ self.quadratic.Q_terminal @ x)
+            c = self.quadratic
+            return float(x @ c.Q_terminal @ x) + (0.0 if c.is_plain
+                                                  else 2.0 * float(c.q_terminal @ x))
         import casadi as ca
 
         return _as_float(self.terminal_cost(ca.DM(x)), "terminal_cost")

@@ -394,6 +394,16 @@ def follower_gradient(A: FloatArray, B_follower: FloatArray, cost: Cost, x: Floa
     p = _mv(cost.Q_terminal, x[T])
     grad = np.empty(np.broadcast_shapes(u_follower.shape, (T,) + p.shape[:-1]
                                         + u_follower.shape[-1:]))
+    if not getattr(cost, "is_plain", True):
+        # The terms of a QuadraticCost: 2(R u + S'x + r + B'p), p_t = Qx + Su + q + A'p.
+        assert isinstance(cost, QuadraticCost)
+        p = p + cost.q_terminal
+        for t in range(T - 1, -1, -1):
+            grad[t] = 2.0 * (_mv(cost.R, u_follower[t]) + _mv(cost.S.T, x[t]) + cost.r
+                             + _mv(_mT(_at(B_follower, t, time_varying)), p))
+            p = (_mv(cost.Q, x[t]) + _mv(cost.S, u_follower[t]) + cost.q
+                 + _mv(_mT(_at(A, t, time_varying)), p))
+        return grad
     for t in range(T - 1, -1, -1):
         grad[t] = 2.0 * (_mv(cost.R, u_follower[t])
                          + _mv(_mT(_at(B_follower, t, time_varying)), p))

@@ -253,6 +253,16 @@ class _Params:
         return ca.vertcat(ca.vec(self.Q), ca.vec(self.R), ca.vec(self.QT))
 
 
+def _parametric(model: PlayerModel) -> bool:
+    """Whether a model's cost data are NLP parameters: a quadratic cost of the paper's form.
+
+    One built NLP then serves every such belief.  A cost with linear or cross
+    terms is a constant of its NLP (keyed by all its arrays), through the
+    model's stage functions.
+    """
+    return model.quadratic is not None and model.quadratic.is_plain
+
+
 def _param_values(model: PlayerModel, parametric: bool) -> FloatArray:
     if not parametric:
         return np.zeros(0)
@@ -903,7 +913,9 @@ def _model_key(model: PlayerModel, parametric: bool) -> tuple[Any, ...]:
         cost: tuple[Any, ...] = ("quadratic", model.role)
         if not parametric:
             q = model.quadratic
-            cost += (_array_key(q.Q), _array_key(q.R), _array_key(q.Q_terminal))
+            cost += (_array_key(q.Q), _array_key(q.R), _array_key(q.Q_terminal),
+                     _array_key(q.S), _array_key(q.q), _array_key(q.r),
+                     _array_key(q.q_terminal))
     else:
         cost = ("general", id(model.stage_cost), id(model.terminal_cost))
     return (cost, _array_key(model.u_lower), _array_key(model.u_upper), cons, callables)
@@ -1002,7 +1014,7 @@ class CasadiKKTBackend:
                        ) -> tuple[_LeaderProblem, bool]:
         """The built (cached) leader NLP of ``game`` against ``belief``, and whether cached."""
         opts = dict(solver_options or {})
-        parametric = belief.quadratic is not None
+        parametric = _parametric(belief)
         check_hessian = check_convexity and not _exact_convexity(belief)
         key = (_game_key(game, game.leader, belief), _model_key(game.leader, False),
                _model_key(belief, parametric),
@@ -1016,7 +1028,7 @@ class CasadiKKTBackend:
                          ) -> tuple[_ResponseProblem, bool]:
         """The built (cached) NLP of the follower's best response to a leader plan."""
         opts = dict(solver_options or {})
-        parametric = follower.quadratic is not None
+        parametric = _parametric(follower)
         check_hessian = check_convexity and not _exact_convexity(follower)
         key = (_game_key(game, follower), _model_key(follower, parametric), check_hessian,
                _options_key(opts))
@@ -1049,8 +1061,7 @@ class CasadiKKTBackend:
             raise GameError(f"u_leader must be a finite array of shape ({T}, {mL}), got "
                             f"shape {uL.shape}")
         prob, cached = self.response_problem(game, follower, check_convexity, solver_options)
-        pval = np.concatenate([x0v, uL.ravel(), _param_values(follower,
-                                                             follower.quadratic is not None)])
+        pval = np.concatenate([x0v, uL.ravel(), _param_values(follower, _parametric(follower))])
         w_init = np.zeros(prob.layout.total)
         if initial_guess is not None:
             guess = np.asarray(initial_guess, dtype=float).reshape(T, mF)
@@ -1138,7 +1149,7 @@ class CasadiKKTBackend:
         """
         prob, _ = self.leader_problem(game, belief, "belief", check_convexity, solver_options)
         pval = np.concatenate([game.check_x0(x0),
-                               _param_values(belief, belief.quadratic is not None)])
+                               _param_values(belief, _parametric(belief))])
         zeros_w, zeros_g = np.zeros(prob.layout.total), np.zeros(prob.ncon)
         sol = _run_solver(prob.solver, "the leader problem", x0=zeros_w, p=pval, lbx=prob.lbx,
                           ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg, lam_x0=zeros_w,
@@ -1309,7 +1320,7 @@ class CasadiKKTBackend:
         opts.update(solver_options or {})
         warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
         prob, cached = self.leader_problem(cgame, bmodel, name, check_convexity, opts)
-        pval = np.concatenate([x0v, _param_values(bmodel, bmodel.quadratic is not None)])
+        pval = np.concatenate([x0v, _param_values(bmodel, _parametric(bmodel))])
 
         start = time.perf_counter()
         w0 = self._initial_point(prob, cgame, x0v, warm, initial_guess)

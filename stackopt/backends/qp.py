@@ -82,7 +82,7 @@ from ..bilevel import Bilevel
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import GameError
 from ..game import LQGame, QuadraticCost
-from ..lqcore import follower_open_loop
+from ..lqcore import follower_open_loop, follower_play_open_loop
 from ..play import DEFAULT_TOL, Strategy, check_tol, realize_convex
 from ..result import Result, SolverStats, Status
 from .base import COMMON_OPTIONS, check_options, check_warm_start
@@ -170,11 +170,14 @@ def _solve_follower(game: ConvexGame, dyn: Dynamics, model: PlayerModel, uL: Flo
     cost = _quadratic_of(model, "follower")
     n, mF, T = game.n, game.m_follower, game.horizon
     pattern = _pattern(model, mF)
-    compiled, _ = _cached(("follower", n, mF, T, dyn.time_varying, pattern),
-                          lambda: _build_follower(n, mF, T, dyn.time_varying, pattern))
+    affine = not cost.is_plain
+    compiled, _ = _cached(("follower", n, mF, T, dyn.time_varying, pattern, affine),
+                          lambda: _build_follower(n, mF, T, dyn.time_varying, pattern, affine))
     drive = np.einsum("tij,tj->it", dyn.B_leader, uL)
     refine = None
-    if polish and model.has_inequalities:
+    # The polish systems (qp_system) hold the paper's costs only: with linear or
+    # cross terms the interior-point solution at 1e-12 stands on its own.
+    if polish and model.has_inequalities and not affine:
         system = follower_system(dyn, model, uL, x0)
 
         def refine(values: dict[str, Any]) -> FloatArray | None:
@@ -183,7 +186,7 @@ def _solve_follower(game: ConvexGame, dyn: Dynamics, model: PlayerModel, uL: Flo
 
     with compiled.lock:
         compiled.set(x0=x0, drive=drive, **_dynamics_values(dyn, {"BF": dyn.B_follower}),
-                     **_cost_values(cost), **_own_values(model, mF, T, "F"))
+                     **_cost_values(cost, affine), **_own_values(model, mF, T, "F"))
         out = _run_polished(compiled, options, refine)
     value = out.values["u_follower"]
     if not out.status.ok or value is None:
@@ -253,8 +256,12 @@ def _true_response(game: ConvexGame, dyn: Dynamics, uL: FloatArray, x0: FloatArr
                    polish: bool) -> tuple[FloatArray, Status, str, str]:
     """The TRUE follower's BR to the plan: (u_follower, status, raw, method)."""
     model = game.follower
-    if not model.has_constraints:
-        assert model.quadratic is not None
+    if not model.has_constraints and model.quadratic is not None \
+            and not model.quadratic.is_plain and not dyn.time_varying:
+        play = follower_play_open_loop(dyn.A[0], dyn.B_leader[0], dyn.B_follower[0],
+                                       model.quadratic, uL, x0)
+        return play.u, Status.OPTIMAL, "closed_form", "riccati"
+    if not model.has_constraints and model.quadratic is not None and model.quadratic.is_plain:
         M = cached_response_map(dyn, model.quadratic)
         uF = (M @ np.concatenate([uL.reshape(-1), x0])).reshape(game.horizon, game.m_follower)
         return uF, Status.OPTIMAL, "closed_form", "riccati"
@@ -364,11 +371,14 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
     dyn = Dynamics.of(convex)
     n, mL, mF, T = convex.n, convex.m_leader, convex.m_follower, convex.horizon
     pattern, bpattern = _pattern(convex.leader, mL), _belief_pattern(model)
+    belief_cost = _quadratic_of(model, "belief")
+    affine = not (leader_cost_q.is_plain and belief_cost.is_plain)
     compiled, cached = _cached(
-        ("leader", n, mL, mF, T, dyn.time_varying, pattern, bpattern),
-        lambda: _build_leader(n, mL, mF, T, dyn.time_varying, pattern, bpattern))
+        ("leader", n, mL, mF, T, dyn.time_varying, pattern, bpattern, affine),
+        lambda: _build_leader(n, mL, mF, T, dyn.time_varying, pattern, bpattern, affine))
     refine = None
-    if polish and convex.leader.has_inequalities:
+    # The polish systems hold the paper's costs only (see _solve_follower).
+    if polish and convex.leader.has_inequalities and not affine:
         system = cached_leader_system(dyn, convex.leader, model, x0v)
 
         def refine(values: dict[str, Any]) -> FloatArray | None:
@@ -389,7 +399,8 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         else:
             compiled.set(x0=x0v, **_dynamics_values(dyn, {"BL": dyn.B_leader,
                                                           "BF": dyn.B_follower}),
-                         **_belief_values(model, T), **_cost_values(leader_cost_q),
+                         **_belief_values(model, T, affine),
+                         **_cost_values(leader_cost_q, affine),
                          **_own_values(convex.leader, mL, T, "L"))
             out = _run_polished(compiled, options, refine)
     status, raw, values = out.status, out.raw, out.values

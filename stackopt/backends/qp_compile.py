@@ -225,16 +225,36 @@ def _own_values(model: PlayerModel, m: int, T: int, prefix: str) -> dict[str, Fl
     return values
 
 
-def _cost_objective(cp: Any, params: dict[str, Any], X: Any, U: Any, T: int, n: int) -> Any:
-    r"""``sum_squares(S_Q X[:, :T]) + sum_squares(S_R U) + sum_squares(S_QT x_T)`` (DPP)."""
+def _cost_objective(cp: Any, params: dict[str, Any], X: Any, U: Any, T: int, n: int,
+                    affine: bool = False) -> Any:
+    r"""``sum_squares(S_Q X[:, :T]) + sum_squares(S_R U) + sum_squares(S_QT x_T)`` (DPP).
+
+    With ``affine`` (costs with linear or cross terms): the stage term is
+    ``sum_squares(S_Z [X[:, :T]; U])`` with :math:`S_Z^\top S_Z = [[Q, S], [S^\top, R]]`,
+    plus :math:`2 \sum_t (q^\top x_t + r^\top u_t) + 2 q_T^\top x_T`.
+    """
+    params["SQT"] = cp.Parameter((n, n), name="SQT")
+    terminal = cp.sum_squares(params["SQT"] @ X[:, T])
+    if affine:
+        m = U.shape[0]
+        params["SZ"] = cp.Parameter((n + m, n + m), name="SZ")
+        params["cq"] = cp.Parameter(n, name="cq")
+        params["cr"] = cp.Parameter(m, name="cr")
+        params["cqT"] = cp.Parameter(n, name="cqT")
+        stages = cp.sum_squares(params["SZ"] @ cp.vstack([X[:, :T], U]))
+        linear = 2.0 * (cp.sum(params["cq"] @ X[:, :T]) + cp.sum(params["cr"] @ U)
+                        + params["cqT"] @ X[:, T])
+        return stages + linear + terminal
     params["SQ"] = cp.Parameter((n, n), name="SQ")
     params["SR"] = cp.Parameter((U.shape[0], U.shape[0]), name="SR")
-    params["SQT"] = cp.Parameter((n, n), name="SQT")
-    return (cp.sum_squares(params["SQ"] @ X[:, :T]) + cp.sum_squares(params["SR"] @ U)
-            + cp.sum_squares(params["SQT"] @ X[:, T]))
+    return cp.sum_squares(params["SQ"] @ X[:, :T]) + cp.sum_squares(params["SR"] @ U) + terminal
 
 
-def _cost_values(cost: QuadraticCost) -> dict[str, FloatArray]:
+def _cost_values(cost: QuadraticCost, affine: bool = False) -> dict[str, FloatArray]:
+    if affine:
+        block = np.block([[cost.Q, cost.S], [cost.S.T, cost.R]])
+        return {"SZ": psd_sqrt(block), "cq": cost.q, "cr": cost.r, "cqT": cost.q_terminal,
+                "SQT": psd_sqrt(cost.Q_terminal)}
     return {"SQ": psd_sqrt(cost.Q), "SR": psd_sqrt(cost.R), "SQT": psd_sqrt(cost.Q_terminal)}
 
 
@@ -244,8 +264,14 @@ def _belief_pattern(model: PlayerModel) -> tuple[tuple[int, bool], ...]:
 
 
 def _build_leader(n: int, mL: int, mF: int, T: int, time_varying: bool,
-                  pattern: tuple[Any, ...], belief_pattern: tuple[Any, ...]) -> CompiledQP:
-    """The leader's QP with the belief's optimality conditions as constraints (module doc)."""
+                  pattern: tuple[Any, ...], belief_pattern: tuple[Any, ...],
+                  affine: bool = False) -> CompiledQP:
+    """The leader's QP with the belief's optimality conditions as constraints (module doc).
+
+    With ``affine`` the costs' linear and cross terms are Parameters too: the
+    belief's rows gain :math:`2 S^\top x_t + 2 r` (stationarity),
+    :math:`2 S u^F_t + 2 q` (costates) and :math:`2 q_T` (terminal).
+    """
     import cvxpy as cp
 
     X = cp.Variable((n, T + 1), name="x")
@@ -264,6 +290,18 @@ def _build_leader(n: int, mL: int, mF: int, T: int, time_varying: bool,
     # The belief's equality rows C_x x_t + C_u u^F_t = d and their multipliers.
     stat_u = 2.0 * params["Rb"] @ UF
     stat_x = 2.0 * params["Qb"] @ X[:, 1:T] - Lam[:, :T - 1] if T >= 2 else None
+    terminal = 2.0 * params["QTb"] @ X[:, T] - Lam[:, T - 1]
+    if affine:
+        # The constant terms as (rows, T) Parameters: a Parameter vector broadcast
+        # against a matrix expression is not DPP-affine in cvxpy's sense.
+        Sb = params["Sb"] = cp.Parameter((n, mF), name="Sb")
+        params["rb"] = cp.Parameter((mF, T), name="rb")
+        params["qTb"] = cp.Parameter(n, name="qTb")
+        stat_u = stat_u + 2.0 * Sb.T @ X[:, :T] + 2.0 * params["rb"]
+        if stat_x is not None:
+            params["qb"] = cp.Parameter((n, T - 1), name="qb")
+            stat_x = stat_x + 2.0 * Sb @ UF[:, 1:T] + 2.0 * params["qb"]
+        terminal = terminal + 2.0 * params["qTb"]
     for k, (p, has_cx) in enumerate(belief_pattern):
         Nu = variables[f"nu{k}"] = cp.Variable((p, T), name=f"nu{k}")
         Cu = params[f"bCu{k}"] = cp.Parameter((p, mF), name=f"bCu{k}")
@@ -288,17 +326,21 @@ def _build_leader(n: int, mL: int, mF: int, T: int, time_varying: bool,
         cons.append(stat_u + params["BF"].T @ Lam == 0)
         if stat_x is not None:
             cons.append(stat_x + params["A"].T @ Lam[:, 1:] == 0)
-    cons.append(2.0 * params["QTb"] @ X[:, T] - Lam[:, T - 1] == 0)
+    cons.append(terminal == 0)
     cons += _own_constraints(cp, params, X, UL, T, pattern, "L")
-    objective = _cost_objective(cp, params, X, UL, T, n)
+    objective = _cost_objective(cp, params, X, UL, T, n, affine)
     problem = cp.Problem(cp.Minimize(objective), cons)
     return CompiledQP(problem, params, variables)
 
 
-def _belief_values(model: PlayerModel, T: int) -> dict[str, FloatArray]:
+def _belief_values(model: PlayerModel, T: int, affine: bool = False) -> dict[str, FloatArray]:
     """Parameter values of the belief in :func:`_build_leader`."""
     cost = _quadratic_of(model, "belief")
     values = {"Qb": cost.Q, "Rb": cost.R, "QTb": cost.Q_terminal}
+    if affine:
+        values.update(Sb=cost.S, rb=np.repeat(cost.r[:, None], T, axis=1), qTb=cost.q_terminal)
+        if T >= 2:
+            values["qb"] = np.repeat(cost.q[:, None], T - 1, axis=1)
     eqs = [c for c in model.linear_constraints if c.equality]
     for k, con in enumerate(eqs):
         values[f"bCu{k}"] = con.C_u
@@ -309,7 +351,7 @@ def _belief_values(model: PlayerModel, T: int) -> dict[str, FloatArray]:
 
 
 def _build_follower(n: int, mF: int, T: int, time_varying: bool,
-                    pattern: tuple[Any, ...]) -> CompiledQP:
+                    pattern: tuple[Any, ...], affine: bool = False) -> CompiledQP:
     """The follower's constrained QP at a fixed leader plan (its drive a Parameter)."""
     import cvxpy as cp
 
@@ -323,7 +365,7 @@ def _build_follower(n: int, mF: int, T: int, time_varying: bool,
     cons += _dynamics_constraints(cp, params, X, T, n, time_varying, [("BF", UF)],
                                   drive=params["drive"])
     cons += _own_constraints(cp, params, X, UF, T, pattern, "F")
-    objective = _cost_objective(cp, params, X, UF, T, n)
+    objective = _cost_objective(cp, params, X, UF, T, n, affine)
     problem = cp.Problem(cp.Minimize(objective), cons)
     return CompiledQP(problem, params, {"x": X, "u_follower": UF})
 
