@@ -144,3 +144,47 @@ def realized_leader_cost(game: so.LQGame, belief: so.QuadraticCost | None,
     plan = olse(game, game.follower if belief is None else belief, x0)
     x, _ = follower_response(game, game.follower, plan, x0)
     return game.leader.total(x, plan)
+
+
+def feedback_stage_gradients(game: so.LQGame, leader_policy, follower_policy,
+                             follower: so.QuadraticCost, t: int, x: np.ndarray,
+                             u_leader: np.ndarray) -> tuple[float, float]:
+    """The FB Stackelberg conditions at stage t by simulation only (no recursion).
+
+    ``leader_policy(s, x)`` and ``follower_policy(s, x, uL)`` are played from
+    stage t on.  The follower's cost-to-go from (t, x) with the leader's action
+    ``u_leader`` fixed, as a function of its own action u^F_t, and the leader's
+    cost-to-go from (t, x) as a function of u^L_t (the follower reacting by its
+    policy), are quadratics; their gradients at the policies' actions are
+    central differences with unit steps, exact for quadratics up to rounding.
+    Returns both gradients' max-abs, each relative to the cost-to-go values.
+    """
+    T = game.horizon
+    A, BL, BF = game.A, game.B_leader, game.B_follower
+
+    def play(uL_t: np.ndarray, uF_t: np.ndarray | None) -> tuple[float, float]:
+        xs, uLs, uFs = [x], [uL_t], []
+        uFs.append(follower_policy(t, x, uL_t) if uF_t is None else uF_t)
+        for s in range(t, T):
+            if s > t:
+                uLs.append(leader_policy(s, xs[-1]))
+                uFs.append(follower_policy(s, xs[-1], uLs[-1]))
+            xs.append(A @ xs[-1] + BL @ uLs[-1] + BF @ uFs[-1])
+        X, UL, UF = np.array(xs), np.array(uLs), np.array(uFs)
+        return game.leader.total(X, UL), follower.total(X, UF)
+
+    def gradient(f, u: np.ndarray) -> tuple[float, float]:
+        g, scale = np.zeros(u.size), abs(f(u))
+        for i in range(u.size):
+            e = np.zeros(u.size)
+            e[i] = 1.0
+            hi, lo = f(u + e), f(u - e)
+            g[i] = 0.5 * (hi - lo)
+            scale = max(scale, abs(hi), abs(lo))
+        return float(np.abs(g).max()), scale
+
+    uF_t = follower_policy(t, x, u_leader)
+    gF, sF = gradient(lambda v: play(u_leader, v)[1], uF_t)
+    uL_t = leader_policy(t, x)
+    gL, sL = gradient(lambda v: play(v, None)[0], uL_t)
+    return gF / max(sF, 1e-300), gL / max(sL, 1e-300)

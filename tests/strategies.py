@@ -42,3 +42,25 @@ def games(draw: st.DrawFn, max_n: int = 6, max_T: int = 15, min_radius: float = 
                        draw(st.integers(1, 2)), draw(st.integers(1, 2)),
                        draw(st.integers(1, max_T)),
                        draw(st.floats(min_radius, max_radius)))
+
+
+def random_affine_cost(rng: np.random.Generator, n: int, m: int) -> so.QuadraticCost:
+    """A random cost with cross and linear terms: [[Q, S], [S', R]] PSD of random rank, R PD."""
+    H = _psd(rng, n + m, int(rng.integers(1, n + m + 1)))
+    H[n:, n:] += 0.2 * np.eye(m)
+    return so.QuadraticCost(H[:n, :n], H[n:, n:],
+                            Q_terminal=_psd(rng, n, int(rng.integers(1, n + 1))),
+                            S=H[:n, n:], q=rng.standard_normal(n), r=rng.standard_normal(m),
+                            q_terminal=rng.standard_normal(n))
+
+
+def random_affine_game(seed: int, n: int, m_leader: int, m_follower: int, horizon: int,
+                       radius: float) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
+    """:func:`random_game` with linear and cross terms in every cost (the belief's too)."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, n))
+    A *= radius / max(np.max(np.abs(np.linalg.eigvals(A))), 1e-9)
+    game = so.LQGame(A, rng.standard_normal((n, m_leader)), rng.standard_normal((n, m_follower)),
+                     random_affine_cost(rng, n, m_leader),
+                     random_affine_cost(rng, n, m_follower), horizon)
+    return game, random_affine_cost(rng, n, m_follower), rng.standard_normal(n)

@@ -104,3 +104,11 @@ ILQ = {
                                  # scalar game with 0.1 sin(x): measured 0.31 (largest at the
                                  # first stages; 4e-3 at the last three; 1e-4 without the sine)
 }
+
+#: Costs with linear and cross terms (tests/test_quadratic_terms.py).
+TERMS = {
+    "hand_abs": 1e-12,            # the one-stage game solved by hand: closed form, exact digits
+    "cost_rel": 1e-13,            # cost evaluation against the stage formula written out
+    "stage_gradient_rel": 1e-9,   # FB deviation gradients by unit central differences
+                                  # (exact for quadratics), relative to the cost-to-go values
+}
