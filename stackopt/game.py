@@ -423,7 +423,7 @@ class QuadraticCost:
         return not self.is_plain
 
     def validate(self, name: str, n: int, m: int) -> None:
-        """Check shapes, magnitude and convexity against state size ``n`` and control size ``m``.
+        r"""Check shapes, magnitude and convexity against state size ``n`` and control size ``m``.
 
         Parameters
         ----------
@@ -438,7 +438,7 @@ class QuadraticCost:
             Naming ``name.Q``, ``name.R``, ``name.Q_terminal``, ``name.S``,
             ``name.q``, ``name.r`` or ``name.q_terminal`` and the fault (shape,
             an entry above :data:`MAX_ENTRY`, asymmetry, definiteness), or
-            the stage block :math:`[[Q, S], [S^\\top, R]]` when it is not
+            the stage block :math:`[[Q, S], [S^\top, R]]` when it is not
             positive semidefinite (see the class notes).
         """
         validated: set[tuple[int, int]] = self._validated  # type: ignore[attr-defined]
@@ -568,6 +568,18 @@ class QuadraticCost:
         if self.is_plain:
             return value
         return value + self._affine_stages(xs, ua) + 2.0 * float(self.q_terminal @ xT)
+
+
+def require_plain(cost: QuadraticCost, name: str, what: str) -> None:
+    """Raise unless ``cost`` is the paper's form (no linear or cross terms).
+
+    For the parts of stackopt written for the paper's costs only (the Monte
+    Carlo kernel, the belief search), so that a cost with terms is refused by
+    name rather than solved without them.
+    """
+    if not cost.is_plain:
+        raise GameError(f"{name} has linear or cross terms (S, q, r, q_terminal); {what} "
+                        "supports costs x'Qx + u'Ru only")
 
 
 @dataclass(frozen=True, eq=False)

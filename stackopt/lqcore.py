@@ -1194,7 +1194,7 @@ def olse_batch_maps(game: LQGame, belief: QuadraticCost) -> OLSEMaps:
 
 
 class LiftedCost(NamedTuple):
-    r"""A cost in the lifted state :math:`\hat x = [x; 1]`, cross terms removed (:func:`lift_cost`).
+    r"""A cost in the lifted state :math:`\hat x = [x; 1]` without cross terms (:func:`lift_cost`).
 
     Attributes
     ----------

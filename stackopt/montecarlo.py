@@ -46,7 +46,7 @@ from .estimation import (
     check_temperature,
 )
 from .exceptions import GameError, StackoptError
-from .game import LQGame, QuadraticCost
+from .game import LQGame, QuadraticCost, require_plain
 from .lqcore import (
     Weights,
     _Bu,
@@ -203,6 +203,9 @@ class StudyProblem:
         if tuple(self.models) != TRUTHS:
             raise GameError(f"models must be keyed by {', '.join(TRUTHS)} in that order, got "
                             f"{', '.join(map(str, self.models))}")
+        require_plain(self.leader, "leader", "the Monte Carlo study")
+        for key, model in self.models.items():
+            require_plain(model, f"models[{key!r}]", "the Monte Carlo study")
 
     def game(self, sigma: float, truth: str, horizon: int) -> LQGame:
         """The game of one run.

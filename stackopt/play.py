@@ -317,7 +317,10 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
 
 def _affine_loop(game: LQGame, sol: lqcore.FSESolution
                  ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    r"""Closed loop of affine FB policies: :math:`x_{t+1} = P_t x_t + c_t`, :math:`u^F_t = \bar u_t - U_t x_t`."""
+    r"""Closed loop of affine FB policies: :math:`x_{t+1} = P_t x_t + c_t`.
+
+    The follower's control is :math:`u^F_t = \bar u_t - U_t x_t`; returns ``(P, c, U, ubar)``.
+    """
     A, BL, BF = game.A, game.B_leader, game.B_follower
     KL, KF = sol.K_leader, sol.K_follower
     kL, kF, D = sol.k_leader, sol.k_follower, sol.D_follower
@@ -677,14 +680,16 @@ def _realize_lq_feedback_affine(game: LQGame, x0: FloatArray, strategy: Strategy
     truth = game.follower
     KL = strategy.K_leader
     assert KL is not None
-    sol = strategy.affine
+    planned = strategy.affine
     checked: dict[str, float] = {}
     with np.errstate(all="ignore"):
-        if belief_is_truth and sol is not None:
-            checked = follower_feedback_residuals_affine(game, truth, sol)
-        if not checked or not max(checked.values()) <= tol:
+        if belief_is_truth and planned is not None:
+            checked = follower_feedback_residuals_affine(game, truth, planned)
+        if planned is not None and checked and max(checked.values()) <= tol:
+            sol = planned
+        else:
             sol = lqcore.follower_feedback_affine(
-                game, KL, None if sol is None else sol.k_leader, truth)
+                game, KL, None if planned is None else planned.k_leader, truth)
             checked = follower_feedback_residuals_affine(game, truth, sol)
         residuals.update(checked)
         x, uL, uF = lqcore.affine_feedback_rollout(game, x0, sol)

@@ -239,6 +239,10 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
                          for m in models])
     if seg.K_leader is None:
         raise GameError("a feedback solve returned no leader gains")
+    if seg.k_leader is not None or not all(m.is_plain for m in models):
+        # Predictions below are -K^F (A x + B^L u^L): the paper's costs' linear policies.
+        raise GameError("feedback belief updates support costs x'Qx + u'Ru only; a model or "
+                        "the game has linear or cross terms (S, q, r, q_terminal)")
     return np.array([lq.follower_response_feedback(game, seg.K_leader, cost=m) for m in models])
 
 

@@ -74,7 +74,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..convex import ConvexGame, PlayerModel
 from ..exceptions import GameError
-from ..game import QuadraticCost
+from ..game import QuadraticCost, require_plain
 from ..result import Status
 
 FloatArray = NDArray[np.float64]
@@ -450,6 +450,9 @@ class RealizedCostSensitivity:
         Realized
             The cost, the gradients (None where none exists, with a reason) and the status.
         """
+        # The derivatives are in the belief's (Q, R, Q_T), the NLP's parameters.
+        require_plain(b1, "b1", "the belief sensitivities")
+        require_plain(b2, "b2", "the belief sensitivities")
         if not self.smooth:
             raise GameError("belief_model has follower inequalities: the leader's problem is an "
                             "MPCC (Scholtes homotopy in the backend), not the smooth NLP this "

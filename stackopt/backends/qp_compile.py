@@ -266,7 +266,7 @@ def _belief_pattern(model: PlayerModel) -> tuple[tuple[int, bool], ...]:
 def _build_leader(n: int, mL: int, mF: int, T: int, time_varying: bool,
                   pattern: tuple[Any, ...], belief_pattern: tuple[Any, ...],
                   affine: bool = False) -> CompiledQP:
-    """The leader's QP with the belief's optimality conditions as constraints (module doc).
+    r"""The leader's QP with the belief's optimality conditions as constraints (module doc).
 
     With ``affine`` the costs' linear and cross terms are Parameters too: the
     belief's rows gain :math:`2 S^\top x_t + 2 r` (stationarity),

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
+from ..game import LQGame, QuadraticCost, require_plain
 from ..lqcore import (
     FEEDBACK,
     INFOS,
@@ -271,6 +271,8 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
     if not isinstance(game, LQGame):
         raise GameError(f"game must be an LQGame, got {type(game).__name__}; convex games: "
                         "use search_convex")
+    require_plain(game.leader, "game.leader", "the belief search")
+    require_plain(game.follower, "game.follower", "the belief search")
     if gradient not in ("exact", "finite_difference"):
         raise GameError(f"gradient must be 'exact' or 'finite_difference', got {gradient!r}")
     if isinstance(n_starts, bool) or not isinstance(n_starts, int) or n_starts < 1:
