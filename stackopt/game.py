@@ -742,7 +742,9 @@ class LQGame:
         .. math::
 
             J^L_{a:b} = \sum_{t=a}^{b-1} \left(x_t^\top Q^L x_t + u^{L\top}_t R^L u^L_t\right)
-                        + [b = T]\, x_T^\top Q^L_T x_T.
+                        + [b = T]\, x_T^\top Q^L_T x_T
+
+        (plus the cost's linear and cross terms, if any: :meth:`QuadraticCost.segment`).
 
         Parameters
         ----------
@@ -777,7 +779,9 @@ class LQGame:
         .. math::
 
             J^F_{a:b} = \sum_{t=a}^{b-1} \left(x_t^\top Q^F x_t + u^{F\top}_t R^F u^F_t\right)
-                        + [b = T]\, x_T^\top Q^F_T x_T.
+                        + [b = T]\, x_T^\top Q^F_T x_T
+
+        (plus the cost's linear and cross terms, if any: :meth:`QuadraticCost.segment`).
 
         Parameters
         ----------

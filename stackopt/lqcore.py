@@ -35,6 +35,17 @@ value recursion :math:`V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^
 (the paper prints :math:`K^F`; NOTES.md), and the follower's FB best
 response to announced leader gains.
 
+Linear and cross terms (:class:`~stackopt.QuadraticCost` with ``S, q, r,
+q_terminal``).  In the lifted state :math:`\hat x = [x; 1]` such a cost is a
+quadratic form, and the cross term goes away in :math:`v = u + G \hat x`
+(:func:`lift_cost`); the OLSE is then the TPBVP above with
+:math:`A_c = \mathrm{blkdiag}(\tilde A^L, \tilde A^F)` (:func:`affine_tpbvp`),
+solved by the same sweep, and the follower's OL best response the same
+Riccati recursion on the lifted data.  Feedback with the terms is the affine
+FSE of :func:`stackopt.lqaffine.fse_affine` (:func:`fse`,
+:func:`follower_feedback_affine`).  Costs without the terms never take these
+paths.
+
 Shapes.  The recursions (:func:`olse_sweep`, :func:`follower_riccati`,
 :func:`follower_feedforward`, :func:`follower_open_loop`, :func:`fse_sweep`,
 :func:`follower_feedback_sweep`, :func:`rollout`) take matrices with leading
@@ -1396,12 +1407,15 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
         response (with ``Z0`` given: one column per initial state instead).
         ``L`` has shape (T, m_L, n), or (T, m_L, k) with ``Z0``; ``F`` likewise
         with m_F.  ``method`` is the one actually used (``"sparse"`` after a
-        fallback).
+        fallback).  Costs with linear or cross terms: the plans are affine in
+        :math:`x_0`, and ``L_offset``, ``F_offset`` (and ``z_offset``,
+        ``q_offset``) hold the constant parts (:func:`olse_controls` adds them).
 
     Raises
     ------
     GameError
-        If ``method`` is unknown or ``belief`` does not fit the game.
+        If ``method`` is unknown or ``belief`` does not fit the game, or
+        ``method="batch"`` with costs that have linear or cross terms.
 
     Warns
     -----

@@ -240,10 +240,25 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     if seg.K_leader is None:
         raise GameError("a feedback solve returned no leader gains")
     if seg.k_leader is not None or not all(m.is_plain for m in models):
-        # Predictions below are -K^F (A x + B^L u^L): the paper's costs' linear policies.
-        raise GameError("feedback belief updates support costs x'Qx + u'Ru only; a model or "
-                        "the game has linear or cross terms (S, q, r, q_terminal)")
+        # Linear or cross terms: affine responses, predicted as a general game's are.
+        return [_affine_response(game, seg, m) for m in models]
     return np.array([lq.follower_response_feedback(game, seg.K_leader, cost=m) for m in models])
+
+
+def _affine_response(game: Any, seg: Result, model: Any) -> Any:
+    """A model's affine FB response to the announced (affine) leader policy of an LQ game."""
+    from . import lqcore as lq
+    from .play import AffinePolicies
+
+    assert seg.K_leader is not None
+    sol = lq.follower_feedback_affine(game, seg.K_leader, seg.k_leader, model)
+    assert sol.k_leader is not None and sol.k_follower is not None \
+        and sol.D_follower is not None
+    T = seg.K_leader.shape[0]
+    return AffinePolicies(sol.K_leader, sol.k_leader, sol.K_follower, sol.D_follower,
+                          np.zeros((T, game.m_follower, game.m_leader)), sol.k_follower,
+                          np.broadcast_to(game.A, (T,) + game.A.shape),
+                          np.broadcast_to(game.B_leader, (T,) + game.B_leader.shape))
 
 
 def _general_responses(game: Any, seg: Result, x_start: np.ndarray,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from hypothesis import strategies as st
 
@@ -24,14 +26,18 @@ def random_cost(rng: np.random.Generator, n: int, m: int) -> so.QuadraticCost:
 
 
 def random_game(seed: int, n: int, m_leader: int, m_follower: int, horizon: int,
-                radius: float) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
-    """A game with spectral radius ``radius`` (> 1: unstable), a belief != truth, and x0."""
+                radius: float, cost: Any = None) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
+    """A game with spectral radius ``radius`` (> 1: unstable), a belief != truth, and x0.
+
+    ``cost(rng, n, m)`` draws each cost; default :func:`random_cost`.
+    """
+    cost = random_cost if cost is None else cost
     rng = np.random.default_rng(seed)
     A = rng.standard_normal((n, n))
     A *= radius / max(np.max(np.abs(np.linalg.eigvals(A))), 1e-9)
     game = so.LQGame(A, rng.standard_normal((n, m_leader)), rng.standard_normal((n, m_follower)),
-                     random_cost(rng, n, m_leader), random_cost(rng, n, m_follower), horizon)
-    return game, random_cost(rng, n, m_follower), rng.standard_normal(n)
+                     cost(rng, n, m_leader), cost(rng, n, m_follower), horizon)
+    return game, cost(rng, n, m_follower), rng.standard_normal(n)
 
 
 @st.composite
@@ -57,10 +63,4 @@ def random_affine_cost(rng: np.random.Generator, n: int, m: int) -> so.Quadratic
 def random_affine_game(seed: int, n: int, m_leader: int, m_follower: int, horizon: int,
                        radius: float) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
     """:func:`random_game` with linear and cross terms in every cost (the belief's too)."""
-    rng = np.random.default_rng(seed)
-    A = rng.standard_normal((n, n))
-    A *= radius / max(np.max(np.abs(np.linalg.eigvals(A))), 1e-9)
-    game = so.LQGame(A, rng.standard_normal((n, m_leader)), rng.standard_normal((n, m_follower)),
-                     random_affine_cost(rng, n, m_leader),
-                     random_affine_cost(rng, n, m_follower), horizon)
-    return game, random_affine_cost(rng, n, m_follower), rng.standard_normal(n)
+    return random_game(seed, n, m_leader, m_follower, horizon, radius, random_affine_cost)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import reference
 from strategies import random_affine_cost, random_affine_game, random_game
-from tolerances import CASADI, LQCORE, QP, TERMS
+from tolerances import CASADI, LQCORE, MONTECARLO, QP, TERMS
 
 import stackopt as so
 from stackopt import lqcore
@@ -302,3 +302,15 @@ def test_constrained_game_with_terms_casadi_vs_qp() -> None:
         game.follower, "follower"))
     assert rq.status.ok and rc.status.ok
     assert _rel(rc.u_follower, rq.u_follower) <= CASADI["follower_br_rel"]
+
+
+@pytest.mark.parametrize("info", ["open_loop", "feedback"])
+def test_belief_updates_predict_the_true_model_exactly(info: str) -> None:
+    """MMAE with affine models: the TRUE model's one-step predictions are the realized states."""
+    game, other, x0 = random_affine_game(3, 3, 1, 1, 30, 1.5)
+    est = so.MMAE({"truth": game.follower, "other": other})
+    r = so.simulate_periodic(game, x0, info, 5, policy=est)
+    assert r.status == so.Status.OPTIMAL
+    scale = max(1.0, float(np.abs(r.x).max()))
+    assert est.residual_history[:, 0].max() <= MONTECARLO["true_residual_abs"] * scale
+    assert est.residual_history[:, 1].max() > 1e-6  # the other model is told apart
