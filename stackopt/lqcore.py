@@ -782,13 +782,14 @@ def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: Flo
     :math:`v = u^F + G \hat x`; its costates are the follower's own (the
     first n coordinates).
     """
-    if not cost.is_plain and not time_varying:
-        n = A.shape[0]
+    if not cost.is_plain:
+        n = A.shape[-1]
         Ah, BLh, BFh = lift_dynamics(A, B_leader, B_follower)
         lifted = lift_cost(cost)
         v, xh, ph = follower_open_loop(Ah - BFh @ lifted.G, BLh, BFh, lifted,
                                        np.asarray(u_leader, dtype=float)[..., None],
-                                       np.append(np.asarray(x0, dtype=float), 1.0)[:, None])
+                                       np.append(np.asarray(x0, dtype=float), 1.0)[:, None],
+                                       time_varying=time_varying)
         xh, ph = xh[..., 0], ph[..., 0]
         return FollowerPlay(v[..., 0] - xh[:-1] @ lifted.G.T, xh[:, :n], ph[:, :n])
     u, x, p = follower_open_loop(A, B_leader, B_follower, cost,
@@ -1250,12 +1251,19 @@ def lift_cost(cost: QuadraticCost) -> LiftedCost:
 
 def lift_dynamics(A: FloatArray, B_leader: FloatArray,
                   B_follower: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    r""":math:`\hat A = \mathrm{blkdiag}(A, 1)` and the inputs with a zero row appended."""
-    n = A.shape[0]
-    Ah = np.eye(n + 1)
-    Ah[:n, :n] = A
-    return (Ah, np.vstack([B_leader, np.zeros((1, B_leader.shape[1]))]),
-            np.vstack([B_follower, np.zeros((1, B_follower.shape[1]))]))
+    r""":math:`\hat A = \mathrm{blkdiag}(A, 1)` and the inputs with a zero row appended.
+
+    Leading (step) axes are kept: ``A`` may be (T, n, n) and the inputs (T, n, m).
+    """
+    n = A.shape[-1]
+    Ah = np.zeros(A.shape[:-2] + (n + 1, n + 1))
+    Ah[..., :n, :n] = A
+    Ah[..., n, n] = 1.0
+
+    def pad(B: FloatArray) -> FloatArray:
+        return np.concatenate([B, np.zeros(B.shape[:-2] + (1, B.shape[-1]))], axis=-2)
+
+    return Ah, pad(B_leader), pad(B_follower)
 
 
 def is_affine(*costs: QuadraticCost) -> bool:

@@ -60,7 +60,17 @@ def _linear_terms(H: sp.lil_matrix, idx: _Index, u: str, cost: so.QuadraticCost,
 def follower_response(game: so.LQGame, cost: so.QuadraticCost, u_leader: np.ndarray,
                       x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The follower's OL best response to a plan: (x (T+1, n), u_follower (T, m_F))."""
-    T, n, mF = game.horizon, game.n, game.m_follower
+    T = game.horizon
+    return follower_response_tv(*(np.broadcast_to(M, (T,) + M.shape) for M in (
+        game.A, game.B_leader, game.B_follower)), cost, u_leader, x0)
+
+
+def follower_response_tv(A: np.ndarray, B_leader: np.ndarray, B_follower: np.ndarray,
+                         cost: so.QuadraticCost, u_leader: np.ndarray,
+                         x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`follower_response` with per-step dynamics A (T, n, n), B (T, n, m)."""
+    T, n = A.shape[0], A.shape[1]
+    mF = B_follower.shape[2]
     idx = _Index(x=n * T, u=mF * T)
     H = sp.lil_matrix((idx.size, idx.size))
     for t in range(T):
@@ -71,13 +81,13 @@ def follower_response(game: so.LQGame, cost: so.QuadraticCost, u_leader: np.ndar
     c = _linear_terms(H, idx, "u", cost, x0, T, n, mF)
     E = sp.lil_matrix((n * T, idx.size))
     b = np.zeros(n * T)
-    for t in range(T):  # x_{t+1} - A x_t - B^F u_t = B^L u^L_t
+    for t in range(T):  # x_{t+1} - A_t x_t - B^F_t u_t = B^L_t u^L_t
         rows = slice(t * n, (t + 1) * n)
         E[rows, idx("x", t, n)] = np.eye(n)
         if t >= 1:
-            E[rows, idx("x", t - 1, n)] = -game.A
-        E[rows, idx("u", t, mF)] = -game.B_follower
-        b[rows] = game.B_leader @ u_leader[t] + (game.A @ x0 if t == 0 else 0.0)
+            E[rows, idx("x", t - 1, n)] = -A[t]
+        E[rows, idx("u", t, mF)] = -B_follower[t]
+        b[rows] = B_leader[t] @ u_leader[t] + (A[0] @ x0 if t == 0 else 0.0)
     w = _solve_eqp(H.tocsc(), c, E.tocsc(), b)
     x = np.vstack([x0, w[:n * T].reshape(T, n)])
     return x, w[n * T:].reshape(T, mF)

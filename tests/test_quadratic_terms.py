@@ -314,3 +314,41 @@ def test_belief_updates_predict_the_true_model_exactly(info: str) -> None:
     scale = max(1.0, float(np.abs(r.x).max()))
     assert est.residual_history[:, 0].max() <= MONTECARLO["true_residual_abs"] * scale
     assert est.residual_history[:, 1].max() > 1e-6  # the other model is told apart
+
+
+def test_follower_response_with_terms_on_time_varying_dynamics() -> None:
+    """Per-step dynamics: the affine response against the sparse KKT reference."""
+    game, _, x0 = random_affine_game(6, 3, 1, 1, 15, 2.0)
+    T = game.horizon
+    scale = 1.0 + 0.1 * np.arange(T)[:, None, None]
+    A = game.A[None] * scale
+    BL = np.broadcast_to(game.B_leader, (T, 3, 1))
+    BF = np.broadcast_to(game.B_follower, (T, 3, 1))
+    plan = np.random.default_rng(1).standard_normal((T, 1))
+    play = lqcore.follower_play_open_loop(A, BL, BF, game.follower, plan, x0,
+                                          time_varying=True)
+    x, uF = reference.follower_response_tv(A, BL, BF, game.follower, plan, x0)
+    assert _rel(play.u, uF) <= LQCORE["core_vs_reference"]
+    assert _rel(play.x, x) <= LQCORE["core_vs_reference"]
+
+
+@pytest.mark.casadi
+@pytest.mark.qp
+def test_time_varying_game_with_terms_casadi_vs_qp() -> None:
+    """Per-step dynamics (no closed form): the two KKT backends agree."""
+    game, belief, x0 = random_affine_game(21, 3, 1, 1, 8, 1.6)
+    T = game.horizon
+    A = game.A[None] * (1.0 + 0.05 * np.arange(T)[:, None, None])
+    cgame = so.ConvexGame(A, np.stack([game.B_leader] * T), np.stack([game.B_follower] * T),
+                          so.PlayerModel.from_quadratic(game.leader, "leader"),
+                          so.PlayerModel.from_quadratic(game.follower, "follower"), T)
+    model = so.PlayerModel.from_quadratic(belief, "follower")
+    rq = so.solve(cgame, x0, backend="qp", belief=model)
+    rc = so.solve(cgame, x0, backend="casadi", belief=model)
+    assert rq.status == so.Status.OPTIMAL and rc.status == so.Status.OPTIMAL
+    assert _rel(rc.u_leader, rq.u_leader) <= CASADI["vs_qp_rel"]
+    assert _rel(rc.u_follower, rq.u_follower) <= CASADI["vs_qp_rel"]
+    # The realized follower is the TRUE one's best response (the reference's sparse KKT).
+    _, uF = reference.follower_response_tv(cgame.A, cgame.B_leader, cgame.B_follower,
+                                           game.follower, rq.u_leader, x0)
+    assert _rel(rq.u_follower, uF) <= QP["vs_independent_rel"]

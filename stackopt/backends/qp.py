@@ -257,9 +257,10 @@ def _true_response(game: ConvexGame, dyn: Dynamics, uL: FloatArray, x0: FloatArr
     """The TRUE follower's BR to the plan: (u_follower, status, raw, method)."""
     model = game.follower
     if not model.has_constraints and model.quadratic is not None \
-            and not model.quadratic.is_plain and not dyn.time_varying:
-        play = follower_play_open_loop(dyn.A[0], dyn.B_leader[0], dyn.B_follower[0],
-                                       model.quadratic, uL, x0)
+            and not model.quadratic.is_plain:
+        # Linear or cross terms: the response is affine, not a map of (plan, x0).
+        play = follower_play_open_loop(dyn.A, dyn.B_leader, dyn.B_follower, model.quadratic,
+                                       uL, x0, time_varying=True)
         return play.u, Status.OPTIMAL, "closed_form", "riccati"
     if not model.has_constraints and model.quadratic is not None and model.quadratic.is_plain:
         M = cached_response_map(dyn, model.quadratic)
