@@ -1057,6 +1057,7 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
 
 __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol",
            "dynamics_residual", "failed", "finish", "fixed_point_residuals",
-           "follower_feedback_residuals", "follower_open_loop_residuals", "grade",
-           "leader_feedback_residuals", "lq_reducible", "realize_convex", "realize_feedback",
+           "follower_feedback_residuals", "follower_feedback_residuals_affine",
+           "follower_open_loop_residuals", "grade", "leader_feedback_residuals",
+           "leader_feedback_residuals_affine", "lq_reducible", "realize_convex", "realize_feedback",
            "realize_lq", "relative", "violation", "worst"]

@@ -55,7 +55,10 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     the leader's check ``leader_plan`` is the plan's relative distance to the
     TPBVP's (:func:`_batch_leader_residual`).  FB: the FSE gains of
     :func:`~stackopt.lqcore.fse` with the believed follower's gains and value
-    matrices, checked by :func:`~stackopt.play.leader_feedback_residuals`.
+    matrices, checked by :func:`~stackopt.play.leader_feedback_residuals`
+    (costs with linear or cross terms: the affine FSE, its policies in
+    ``Strategy.affine``, checked by
+    :func:`~stackopt.play.leader_feedback_residuals_affine`).
 
     Parameters
     ----------
@@ -151,7 +154,13 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         ``follower_costate`` (the TRUE follower's KKT conditions at the
         realized play); FB ``leader_stationarity``, ``leader_value``,
         ``follower_stationarity``, ``follower_value``; both ``dynamics``.
-        FB results carry ``K_leader`` and ``K_follower`` (the TRUE follower's).
+        FB results carry ``K_leader`` and ``K_follower`` (the TRUE follower's);
+        with linear or cross cost terms also the policies' offsets
+        ``k_leader``, ``k_follower`` and the follower's direct reaction
+        ``follower_cross`` (:meth:`~stackopt.Result.follower_policy`), and the
+        residuals are those of
+        :func:`~stackopt.play.leader_feedback_residuals_affine` and
+        :func:`~stackopt.play.follower_feedback_residuals_affine`.
 
     Raises
     ------
