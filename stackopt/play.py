@@ -1059,5 +1059,5 @@ __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol"
            "dynamics_residual", "failed", "finish", "fixed_point_residuals",
            "follower_feedback_residuals", "follower_feedback_residuals_affine",
            "follower_open_loop_residuals", "grade", "leader_feedback_residuals",
-           "leader_feedback_residuals_affine", "lq_reducible", "realize_convex", "realize_feedback",
-           "realize_lq", "relative", "violation", "worst"]
+           "leader_feedback_residuals_affine", "lq_reducible", "realize_convex",
+           "realize_feedback", "realize_lq", "relative", "violation", "worst"]
