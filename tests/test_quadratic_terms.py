@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import reference
 from strategies import random_affine_cost, random_affine_game, random_game
-from tolerances import CASADI, LQCORE, MONTECARLO, QP, TERMS
+from tolerances import CASADI, ILQ, LQCORE, MONTECARLO, QP, TERMS
 
 import stackopt as so
 from stackopt import lqcore
@@ -352,3 +352,18 @@ def test_time_varying_game_with_terms_casadi_vs_qp() -> None:
     _, uF = reference.follower_response_tv(cgame.A, cgame.B_leader, cgame.B_follower,
                                            game.follower, rq.u_leader, x0)
     assert _rel(rq.u_follower, uF) <= QP["vs_independent_rel"]
+
+
+@pytest.mark.casadi
+@pytest.mark.parametrize("case", [(4, 3, 1, 1, 10, 1.5), (5, 2, 2, 1, 15, 3.5)])
+def test_iterated_lq_feedback_agrees_with_the_closed_form(case: tuple) -> None:
+    """ilq on the game (and on its convex form) reaches the affine FSE of the lq backend."""
+    game, belief, x0 = random_affine_game(*case)
+    exact = so.solve(game, x0, info="feedback", belief=belief)
+    for g in (game, game.to_convex()):
+        b = belief if g is game else so.PlayerModel.from_quadratic(belief, "follower")
+        r = so.solve(g, x0, info="feedback", backend="ilq", belief=b)
+        assert r.status == so.Status.OPTIMAL, r.residuals
+        assert _rel(r.u_leader, exact.u_leader) <= ILQ["vs_fse_rel"]
+        assert _rel(r.u_follower, exact.u_follower) <= ILQ["vs_fse_rel"]
+        assert r.leader_cost == pytest.approx(exact.leader_cost, rel=ILQ["vs_fse_rel"])

@@ -191,8 +191,17 @@ class _PlayerDerivatives:
             H[:n, :n] = c.Q + c.Q.T
             H[own, own] = c.R + c.R.T
             z = np.concatenate([x[:-1], uL, uF], axis=1)
-            g = z @ H.T
             HT = c.Q_terminal + c.Q_terminal.T
+            if not c.is_plain:  # the cost's cross and linear terms (2x'Su + 2q'x + 2r'u)
+                H[:n, own], H[own, :n] = 2.0 * c.S, 2.0 * c.S.T
+                lin = np.zeros(N)
+                lin[:n], lin[own] = 2.0 * c.q, 2.0 * c.r
+                gq, gTq = z @ H.T, HT @ x[-1]
+                value = (0.5 * (float(np.sum(gq * z)) + float(gTq @ x[-1]))
+                         + float(np.sum(z @ lin)) + 2.0 * float(c.q_terminal @ x[-1]))
+                return QuadraticModel(np.broadcast_to(H, (T, N, N)), gq + lin, HT,
+                                      gTq + 2.0 * c.q_terminal, value)
+            g = z @ H.T
             gT = HT @ x[-1]
             return QuadraticModel(np.broadcast_to(H, (T, N, N)), g, HT, gT,
                                   0.5 * (float(np.sum(g * z)) + float(gT @ x[-1])))
