@@ -64,3 +64,13 @@ def random_affine_game(seed: int, n: int, m_leader: int, m_follower: int, horizo
                        radius: float) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
     """:func:`random_game` with linear and cross terms in every cost (the belief's too)."""
     return random_game(seed, n, m_leader, m_follower, horizon, radius, random_affine_cost)
+
+
+@st.composite
+def affine_games(draw: st.DrawFn, max_n: int = 5, max_T: int = 40, min_radius: float = 0.3,
+                 max_radius: float = 3.5) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
+    """Random (game, belief, x0) whose costs all have linear and cross terms."""
+    return random_affine_game(draw(st.integers(0, 2**32 - 1)), draw(st.integers(1, max_n)),
+                              draw(st.integers(1, 2)), draw(st.integers(1, 2)),
+                              draw(st.integers(1, max_T)),
+                              draw(st.floats(min_radius, max_radius)))

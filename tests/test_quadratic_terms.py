@@ -15,7 +15,8 @@ import warnings
 import numpy as np
 import pytest
 import reference
-from strategies import random_affine_cost, random_affine_game, random_game
+from hypothesis import given, settings
+from strategies import affine_games, random_affine_cost, random_affine_game, random_game
 from tolerances import CASADI, ILQ, LQCORE, MONTECARLO, QP, TERMS
 
 import stackopt as so
@@ -185,6 +186,19 @@ def test_open_loop_matches_sparse_kkt_reference(case: tuple, with_belief: bool) 
                                           rel=LQCORE["core_vs_reference"], abs=1e-9)
     assert r.follower_cost == pytest.approx(game.follower.total(x, uF),
                                             rel=LQCORE["core_vs_reference"], abs=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(affine_games())
+def test_open_loop_property_against_the_reference(drawn: tuple) -> None:
+    """Random games (1..5 states, horizons up to 40, spectral radius up to 3.5), any belief."""
+    game, belief, x0 = drawn
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", lqcore.ConditioningWarning)
+        r = so.solve(game, x0, belief=belief)
+    assert r.status == so.Status.OPTIMAL, r.residuals
+    plan = reference.olse(game, belief, x0)
+    assert _rel(r.u_leader, plan) <= LQCORE["core_vs_reference"]
 
 
 @pytest.mark.parametrize("case", CASES)
