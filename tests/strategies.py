@@ -42,12 +42,18 @@ def random_game(seed: int, n: int, m_leader: int, m_follower: int, horizon: int,
 
 @st.composite
 def games(draw: st.DrawFn, max_n: int = 6, max_T: int = 15, min_radius: float = 0.3,
-          max_radius: float = 1.4) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
-    """Random (game, belief, x0): n <= max_n, T <= max_T, 2-D controls included."""
-    return random_game(draw(st.integers(0, 2**32 - 1)), draw(st.integers(1, max_n)),
-                       draw(st.integers(1, 2)), draw(st.integers(1, 2)),
-                       draw(st.integers(1, max_T)),
-                       draw(st.floats(min_radius, max_radius)))
+          max_radius: float = 1.4, make: Any = None
+          ) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
+    """Random (game, belief, x0): n <= max_n, T <= max_T, 2-D controls included.
+
+    ``make`` builds the game from (seed, n, m_L, m_F, T, radius); default
+    :func:`random_game` (:func:`random_affine_game`: costs with linear and cross terms).
+    """
+    build = random_game if make is None else make
+    return build(draw(st.integers(0, 2**32 - 1)), draw(st.integers(1, max_n)),
+                 draw(st.integers(1, 2)), draw(st.integers(1, 2)),
+                 draw(st.integers(1, max_T)),
+                 draw(st.floats(min_radius, max_radius)))
 
 
 def random_affine_cost(rng: np.random.Generator, n: int, m: int) -> so.QuadraticCost:
@@ -65,12 +71,3 @@ def random_affine_game(seed: int, n: int, m_leader: int, m_follower: int, horizo
     """:func:`random_game` with linear and cross terms in every cost (the belief's too)."""
     return random_game(seed, n, m_leader, m_follower, horizon, radius, random_affine_cost)
 
-
-@st.composite
-def affine_games(draw: st.DrawFn, max_n: int = 5, max_T: int = 40, min_radius: float = 0.3,
-                 max_radius: float = 3.5) -> tuple[so.LQGame, so.QuadraticCost, np.ndarray]:
-    """Random (game, belief, x0) whose costs all have linear and cross terms."""
-    return random_affine_game(draw(st.integers(0, 2**32 - 1)), draw(st.integers(1, max_n)),
-                              draw(st.integers(1, 2)), draw(st.integers(1, 2)),
-                              draw(st.integers(1, max_T)),
-                              draw(st.floats(min_radius, max_radius)))

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import reference
 from hypothesis import given, settings
-from strategies import affine_games, random_affine_cost, random_affine_game, random_game
+from strategies import games, random_affine_cost, random_affine_game, random_game
 from tolerances import CASADI, ILQ, LQCORE, MONTECARLO, QP, TERMS
 
 import stackopt as so
@@ -189,7 +189,7 @@ def test_open_loop_matches_sparse_kkt_reference(case: tuple, with_belief: bool) 
 
 
 @settings(max_examples=25, deadline=None)
-@given(affine_games())
+@given(games(max_n=5, max_T=40, max_radius=3.5, make=random_affine_game))
 def test_open_loop_property_against_the_reference(drawn: tuple) -> None:
     """Random games (1..5 states, horizons up to 40, spectral radius up to 3.5), any belief."""
     game, belief, x0 = drawn
