@@ -412,6 +412,12 @@ class QuadraticCost:
         object.__setattr__(self, "_plain", plain)
         object.__setattr__(self, "_validated", set())
 
+    def __repr__(self) -> str:
+        # The paper's form prints as it always did; the terms only when present.
+        names = ("Q", "R", "Q_terminal") + (() if self.is_plain else
+                                            ("S", "q", "r", "q_terminal"))
+        return f"QuadraticCost({', '.join(f'{k}={getattr(self, k)!r}' for k in names)})"
+
     @property
     def is_plain(self) -> bool:
         """Whether ``S``, ``q``, ``r`` and ``q_terminal`` are all zero (the paper's cost)."""

@@ -110,6 +110,9 @@ def test_zero_terms_are_the_papers_cost() -> None:
     zeros = so.QuadraticCost(game.follower.Q, game.follower.R, game.follower.Q_terminal,
                              S=np.zeros((3, 1)), q=np.zeros(3), r=0.0, q_terminal=np.zeros(3))
     assert zeros.is_plain and not zeros.has_affine_terms
+    assert repr(zeros) == (f"QuadraticCost(Q={zeros.Q!r}, R={zeros.R!r}, "
+                           f"Q_terminal={zeros.Q_terminal!r})")
+    assert "q_terminal=" in repr(random_affine_cost(np.random.default_rng(0), 2, 1))
     other = game.with_follower(zeros)
     for info in ("open_loop", "feedback"):
         a, b = so.solve(game, x0, info=info), so.solve(other, x0, info=info)
