@@ -71,3 +71,15 @@ def random_affine_game(seed: int, n: int, m_leader: int, m_follower: int, horizo
     """:func:`random_game` with linear and cross terms in every cost (the belief's too)."""
     return random_game(seed, n, m_leader, m_follower, horizon, radius, random_affine_cost)
 
+
+def random_followers_game(seed: int, n: int, k: int, horizon: int, radius: float
+                          ) -> tuple[so.LQGame, list[so.QuadraticCost], np.ndarray]:
+    """A game with k followers (controls of size 1 or 2), spectral radius ``radius``,
+    one belief per follower (each != its truth) and x0."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, n))
+    A *= radius / max(np.max(np.abs(np.linalg.eigvals(A))), 1e-9)
+    ms = [int(rng.integers(1, 3)) for _ in range(k)]
+    game = so.LQGame(A, rng.standard_normal((n, 1)), [rng.standard_normal((n, m)) for m in ms],
+                     random_cost(rng, n, 1), [random_cost(rng, n, m) for m in ms], horizon)
+    return game, [random_cost(rng, n, m) for m in ms], rng.standard_normal(n)

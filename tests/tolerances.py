@@ -99,6 +99,9 @@ ILQ = {
     "certificate_rel": 1e-6,     # policies vs the second code path's LQ-FSE of the
                                  # approximation (the pipeline grades at tol = 1e-7)
     "replay_rel": 1e-12,         # leader_policy / follower_policy replay the nominal play
+    "belief_copy_rel": 1e-6,     # a belief equal to the truth but another object: the TRUE
+                                 # follower's response is a second iteration, stopped at the
+                                 # backend's tolerance (residual 1e-7), not the same numbers
     "feasibility_abs": 1e-7,     # constraint violation on the returned play
     "dp_gap_rel": 0.35,          # iterated-LQ fixed point vs DP on a grid, along the DP play,
                                  # scalar game with 0.1 sin(x): measured 0.31 (largest at the
@@ -111,4 +114,18 @@ TERMS = {
     "cost_rel": 1e-13,            # cost evaluation against the stage formula written out
     "stage_gradient_rel": 1e-9,   # FB deviation gradients by unit central differences
                                   # (exact for quadratics), relative to the cost-to-go values
+}
+
+#: Several followers (stackopt.lqfollowers) against the sparse KKT / rollout second paths.
+FOLLOWERS = {
+    # the O(T) sweeps vs one sparse LU of the whole KKT system: both backward stable,
+    # but with rho(A) = 3.5 over T = 100 the KKT system's condition number reaches
+    # 1e50 and its solve keeps ~1e-10 of the plan's scale (measured 2.5e-10 at n = 8)
+    "ol_vs_kkt": 1e-8,
+    # the reference's vec-form stage Nash and rollout-summed values drift on large gains:
+    # 7e-8 on gains of size 2e2 (n = 2, two followers, T = 6), where the reference's gains
+    # leave residuals of 1e-10 in the DP equations and the recursion's 1e-16
+    "fb_vs_reference": 1e-6,
+    "k1_vs_lqcore": 1e-10,       # the k-follower code at k = 1 vs the two-player code
+    "nash_vs_best_response": 1e-9,  # each follower's play vs its own Riccati BR to the rest
 }
