@@ -120,6 +120,14 @@ ILQ = {
                                  # below 1 % of the smallest gap: the fit measures the solver
 }
 
+#: Costs with linear and cross terms (tests/test_quadratic_terms.py).
+TERMS = {
+    "hand_abs": 1e-12,            # the one-stage game solved by hand: closed form, exact digits
+    "cost_rel": 1e-13,            # cost evaluation against the stage formula written out
+    "stage_gradient_rel": 1e-9,   # FB deviation gradients by unit central differences
+                                  # (exact for quadratics), relative to the cost-to-go values
+}
+
 #: Several followers (stackopt.lqfollowers) against the sparse KKT / rollout second paths.
 FOLLOWERS = {
     # the O(T) sweeps vs one sparse LU of the whole KKT system: both backward stable,

@@ -21,6 +21,7 @@ from ..lqcore import (
     OPEN_LOOP,
     closed_loop,
     fse,
+    is_affine,
     olse_controls,
 )
 from ..lqfollowers import NashRiccati, feedback_sweep, olse
@@ -30,6 +31,7 @@ from ..play import (
     check_tol,
     follower_lists,
     leader_feedback_residuals,
+    leader_feedback_residuals_affine,
     realize_lq,
     realize_lq_followers,
     relative,
@@ -56,7 +58,10 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     the leader's check ``leader_plan`` is the plan's relative distance to the
     TPBVP's (:func:`_batch_leader_residual`).  FB: the FSE gains of
     :func:`~stackopt.lqcore.fse` with the believed follower's gains and value
-    matrices, checked by :func:`~stackopt.play.leader_feedback_residuals`.
+    matrices, checked by :func:`~stackopt.play.leader_feedback_residuals`
+    (costs with linear or cross terms: the affine FSE, its policies in
+    ``Strategy.affine``, checked by
+    :func:`~stackopt.play.leader_feedback_residuals_affine`).
 
     Parameters
     ----------
@@ -85,6 +90,13 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
                 strategy = Strategy(OPEN_LOOP, stats, u_leader=uL, x=maps.z[:, :n, 0],
                                     u_follower=maps.F[:, :, 0], costate=maps.q[:, n:, 0],
                                     leader_residuals={"tpbvp": maps.residual})
+        elif sol_affine := (fse(game, belief) if is_affine(game.leader, belief) else None):
+            stats = SolverStats("lq", method="fse_affine", raw_status="closed_form")
+            strategy = Strategy(FEEDBACK, stats, K_leader=sol_affine.K_leader,
+                                K_follower=sol_affine.K_follower,
+                                V_follower=sol_affine.V_follower, affine=sol_affine,
+                                leader_residuals=leader_feedback_residuals_affine(
+                                    game, sol_affine))
         else:
             sol = fse(game, belief)
             stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
@@ -217,7 +229,13 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         ``follower_costate`` (the TRUE follower's KKT conditions at the
         realized play); FB ``leader_stationarity``, ``leader_value``,
         ``follower_stationarity``, ``follower_value``; both ``dynamics``.
-        FB results carry ``K_leader`` and ``K_follower`` (the TRUE follower's).
+        FB results carry ``K_leader`` and ``K_follower`` (the TRUE follower's);
+        with linear or cross cost terms also the policies' offsets
+        ``k_leader``, ``k_follower`` and the follower's direct reaction
+        ``follower_cross`` (:meth:`~stackopt.Result.follower_policy`), and the
+        residuals are those of
+        :func:`~stackopt.play.leader_feedback_residuals_affine` and
+        :func:`~stackopt.play.follower_feedback_residuals_affine`.
         With a sequence of followers ``u_follower``, ``follower_cost`` and
         ``K_follower`` are lists (one entry per follower, :math:`u^j_t =
         -K^j_t (A x_t + B^L u^L_t)`) and the followers' residuals are named
