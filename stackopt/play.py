@@ -1279,6 +1279,24 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
                      relative(policies.k_follower - offset, offset, u_follower, reaction))}
 
 
+def _feedback_plan_gap(game: Any, belief: Any, x0: FloatArray, policies: AffinePolicies,
+                       u_leader: FloatArray) -> float:
+    r"""A feedback plan's distance to the LQ closed form, on a game that is exactly LQ.
+
+    :math:`\max(\mathrm{rel}(K^L - K^{L\star}), \mathrm{rel}(u^L - u^{L\star}))`
+    with the FSE of :func:`stackopt.lqcore.fse` against ``belief`` and its
+    anticipated play from ``x0`` (the offsets enter through the play).
+    """
+    lqg = LQGame(*game.linear, game.leader.quadratic, belief.quadratic, game.horizon)
+    sol = lqcore.fse(lqg)
+    if sol.k_leader is None:
+        _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_follower)
+    else:
+        _, uL, _ = lqcore.affine_feedback_rollout(lqg, x0, sol)
+    return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
+               relative(u_leader - uL, uL))
+
+
 def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
                      policies: AffinePolicies | None, belief: Any, approximate: Approximator,
                      respond: FeedbackResponder, *, belief_is_truth: bool,
@@ -1299,6 +1317,11 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
     the anticipated play), ``leader_realized_feasibility`` (on the realized
     one, when they differ), ``follower_feasibility`` (:func:`violation`) and
     ``dynamics`` (:math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)`).
+    On a game that is exactly LQ (:attr:`~stackopt.nonlinear.NonlinearGame.is_lq`)
+    with a quadratic unconstrained belief, also ``leader_plan``: the leader's
+    gains and anticipated controls against the closed form
+    (:func:`_feedback_plan_gap`), which does not trust the backend's
+    approximation.
 
     Parameters
     ----------
@@ -1328,6 +1351,10 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
     with np.errstate(all="ignore"):
         residuals.update(fixed_point_residuals(approximate(xa, uLa, uFa, "belief"), xa, uLa,
                                                uFa, policies, leader=True))
+        if game.is_lq and belief.quadratic is not None and not belief.has_constraints:
+            # The fixed point is graded on the backend's own approximation; on an LQ game
+            # the closed form is a second path that catches a wrong approximation too.
+            residuals["leader_plan"] = _feedback_plan_gap(game, belief, x0, policies, uLa)
         x, uL, uF, follower = xa, uLa, uFa, policies
         if not belief_is_truth:
             x, uL, uF, response, status, report = respond(policies)

@@ -160,3 +160,34 @@ def test_feedback_simulations_of_convex_games_match_the_lq_game() -> None:
         assert res.status.ok
         assert rel(res.x, ref.x) <= ILQ["vs_fse_rel"]
         assert abs(res.leader_cost - ref.leader_cost) <= ILQ["vs_fse_rel"] * abs(ref.leader_cost)
+
+
+def test_a_wrong_approximation_is_caught_by_the_closed_form_on_lq_games(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """ilq's own fixed-point check trusts its quadratization; ``leader_plan`` does not."""
+    from stackopt.backends import ilq
+
+    game, belief, x0 = random_game(1, 3, 1, 1, 15, 1.5)
+    good = so.solve(game, x0, info="feedback", backend="ilq")
+    assert good.status is so.Status.OPTIMAL
+    assert good.residuals["leader_plan"] <= so.play.DEFAULT_TOL
+    right = ilq._Problem.approximate
+
+    def doubled_leader_state_weight(self: Any, *args: Any, **kwargs: Any) -> Any:
+        approx = right(self, *args, **kwargs)
+        n = approx.A.shape[1]
+        H = approx.leader.H.copy()
+        H[:, :n, :n] *= 2.0
+        leader = lqaffine.QuadraticModel(H, approx.leader.g, 2.0 * approx.leader.H_terminal,
+                                         approx.leader.g_terminal)
+        return lqaffine.LQApproximation(approx.A, approx.B_leader, approx.B_follower,
+                                        approx.c, leader, approx.follower)
+
+    monkeypatch.setattr(ilq._Problem, "approximate", doubled_leader_state_weight)
+    ilq_backend = so.backends.get_backend("ilq")
+    ilq_backend.clear_cache()
+    with pytest.warns(so.InaccurateSolutionWarning, match="leader_plan"):
+        bad = so.solve(game, x0, info="feedback", backend="ilq")
+    assert bad.residuals["leader_fixed_point"] <= so.play.DEFAULT_TOL  # fooled
+    assert bad.residuals["leader_plan"] > 1e-3
+    assert not bad.status.ok
