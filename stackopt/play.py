@@ -1287,7 +1287,8 @@ def _feedback_plan_gap(game: Any, belief: Any, x0: FloatArray, policies: AffineP
     with the FSE of :func:`stackopt.lqcore.fse` against ``belief`` and its
     anticipated play from ``x0`` (the offsets enter through the play).
     """
-    lqg = LQGame(*game.linear, game.leader.quadratic, belief.quadratic, game.horizon)
+    A, BL, BF = game.linear
+    lqg = LQGame(A, BL, BF, game.leader.quadratic, belief.quadratic, game.horizon)
     sol = lqcore.fse(lqg)
     if sol.k_leader is None:
         _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_follower)
