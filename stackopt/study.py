@@ -109,6 +109,10 @@ class GeneralStudyProblem:
         Passed to every :func:`stackopt.simulate_periodic` (backend options).
     info : mapping
         JSON-safe facts of the problem for problem.json (state names, units).
+    only : tuple of str, optional
+        The information structures the study runs (default: every one some
+        installed backend accepts); a problem restricts it when a solver that
+        accepts the game is not yet reliable enough on it for a study.
 
     Raises
     ------
@@ -128,6 +132,7 @@ class GeneralStudyProblem:
     description: str = ""
     options: Mapping[str, Any] = field(default_factory=dict)
     info: Mapping[str, Any] = field(default_factory=dict)
+    only: tuple[str, ...] | None = None
     #: The information structures some installed backend accepts (set at construction).
     infos: tuple[str, ...] = field(init=False, default=())
     #: The backend chosen for each of them.
@@ -150,7 +155,10 @@ class GeneralStudyProblem:
         StudyConfig(runs=1, horizon=T, taus=tuple(self.default_taus))  # validates the taus
         probe = self.game(TRUTHS[0], T)
         infos, backends = [], []
-        for info in INFOS:
+        if self.only is not None and not set(self.only) <= set(INFOS):
+            raise GameError(f"only must name information structures of {INFOS}, got "
+                            f"{self.only!r}")
+        for info in INFOS if self.only is None else tuple(self.only):
             able = [b for b in available_backends() if get_backend(b).accepts(probe, info)]
             if able:
                 infos.append(info)

@@ -145,3 +145,13 @@ def test_the_help_states_the_nonlinear_defaults_the_study_uses() -> None:
             f"{' '.join(map(str, cu.STUDY_TAUS))}") in text
     # a horizon without --taus: the default periods below it and the horizon itself
     assert study_problem("collision_unicycle").config(horizon=4).taus == (1, 2, 4)
+
+
+def test_a_problem_restricts_its_information_structures() -> None:
+    """``only`` picks the study's information structures; a wrong name is refused."""
+    import dataclasses
+
+    problem = cu.study_problem()
+    assert problem.infos == ("feedback",) and problem.backends == ("ilq",)
+    with pytest.raises(so.GameError, match="only must name information structures"):
+        dataclasses.replace(problem, only=("closed_loop",))
