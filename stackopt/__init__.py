@@ -3,7 +3,7 @@
 from .backends import available_backends
 from .bilevel import Bilevel
 from .convex import ConvexGame, LinearConstraint, PlayerModel
-from .estimation import MMAE
+from .estimation import MMAE, JointMMAE
 from .exceptions import (
     BackendError,
     BackendNotFound,
@@ -28,6 +28,7 @@ __all__ = [
     "ConvexGame",
     "GameError",
     "InaccurateSolutionWarning",
+    "JointMMAE",
     "LQGame",
     "LinearConstraint",
     "MMAE",

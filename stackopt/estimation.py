@@ -38,7 +38,8 @@ model (for the paper's ``("T", "I", "A")``: tracking, T).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import itertools
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -189,13 +190,8 @@ class MMAE:
     def __init__(self, models: Mapping[str, QuadraticCost],
                  temperature: float = DEFAULT_TEMPERATURE,
                  prior: ArrayLike | Mapping[str, float] | None = None) -> None:
-        if not isinstance(models, Mapping) or len(models) == 0:
-            raise GameError("models must be a non-empty mapping of name -> QuadraticCost")
-        for name, cost in models.items():
-            if not isinstance(cost, QuadraticCost):
-                raise GameError(f"models[{name!r}] must be a QuadraticCost, "
-                                f"got {type(cost).__name__}")
-        self.models: dict[str, QuadraticCost] = dict(models)
+        _check_models(models, "models")
+        self.models: dict[str, Any] = dict(models)
         self.names: tuple[str, ...] = tuple(self.models)
         self.temperature = check_temperature(temperature)
         self.prior = self._check_prior(prior)
@@ -245,8 +241,8 @@ class MMAE:
         return self.names[self.belief_index]
 
     @property
-    def belief_model(self) -> QuadraticCost:
-        """The current most probable follower model."""
+    def belief_model(self) -> Any:
+        """The current most probable follower model (a tuple of models for :class:`JointMMAE`)."""
         return self.models[self.belief]
 
     @property
@@ -311,5 +307,121 @@ class MMAE:
         return f"MMAE({probs}; belief={self.belief!r}, temperature={self.temperature:g})"
 
 
-__all__ = ["DEFAULT_TEMPERATURE", "MMAE", "bayes_update", "check_temperature",
+def _check_models(models: Any, name: str) -> None:
+    """Raise a GameError unless ``models`` is a non-empty mapping of name -> QuadraticCost."""
+    if not isinstance(models, Mapping) or len(models) == 0:
+        raise GameError(f"{name} must be a non-empty mapping of name -> QuadraticCost")
+    for key, cost in models.items():
+        if not isinstance(cost, QuadraticCost):
+            raise GameError(f"{name}[{key!r}] must be a QuadraticCost, "
+                            f"got {type(cost).__name__}")
+
+
+class JointMMAE(MMAE):
+    r"""An MMAE over joint hypotheses: one model per follower, every combination.
+
+    With k followers in Nash among themselves, the state a hypothesis
+    predicts depends on every follower's model at once: follower j's
+    response to the leader's strategy changes with what the others are
+    (their Nash equilibrium couples them).  The hypotheses are therefore the
+    tuples :math:`b = (b_1, \dots, b_k) \in \mathcal F_1 \times \dots \times
+    \mathcal F_k`, each predicting with the followers' Nash response of the
+    tuple; the update is the MMAE's (softmin likelihood, Bayes' rule) over
+    these :math:`\prod_j |\mathcal F_j|` hypotheses.
+
+    Why joint and not one estimator per follower: a per-follower estimator
+    scoring follower j's models must fix the other followers' models to
+    predict the state (e.g. at their current argmax), so a wrong belief about
+    one follower biases the evidence about the other, and the product of
+    per-follower posteriors is not the posterior.  The joint estimator is
+    exact Bayes for the model set; its cost is :math:`\prod_j |\mathcal F_j|`
+    Nash responses per re-plan (9 for two followers with three intentions
+    each, each an :math:`O(T)` sweep), affordable for a few followers.  The
+    per-follower beliefs are the marginals (:meth:`marginals`); the belief
+    used to plan is the argmax TUPLE (not the tuple of marginal argmaxes).
+
+    Parameters
+    ----------
+    models : sequence of mapping of str to QuadraticCost
+        ``models[j]``: follower j's candidate models, in tie-break order.
+        Hypotheses are ordered as :func:`itertools.product` of the mappings
+        (the last follower varies fastest) and named ``"A,I"`` (follower
+        names joined by commas); ties go to the first hypothesis.
+    temperature : float
+        Softmin temperature :math:`\theta > 0` (state units).
+    prior : array_like or mapping, optional
+        Over the hypotheses (by joint name); default uniform.
+
+    Attributes
+    ----------
+    follower_names : tuple of tuple of str
+        Each follower's model names.
+    combinations : tuple of tuple of str
+        Each hypothesis as a tuple of per-follower names, in hypothesis order.
+
+    Examples
+    --------
+    >>> from stackopt import QuadraticCost
+    >>> a, b = QuadraticCost(1, 1), QuadraticCost(2, 1)
+    >>> est = JointMMAE([{"a": a, "b": b}, {"a": a, "b": b}])
+    >>> est.names
+    ('a,a', 'a,b', 'b,a', 'b,b')
+    >>> est.belief_model == (a, a)
+    True
+    """
+
+    def __init__(self, models: Sequence[Mapping[str, QuadraticCost]],
+                 temperature: float = DEFAULT_TEMPERATURE,
+                 prior: ArrayLike | Mapping[str, float] | None = None) -> None:
+        if isinstance(models, Mapping) or not isinstance(models, Sequence) or not models:
+            raise GameError("models must be a non-empty sequence with one mapping of name -> "
+                            "QuadraticCost per follower")
+        for j, mapping in enumerate(models):
+            _check_models(mapping, f"models[{j}]")
+        self.follower_models: tuple[dict[str, QuadraticCost], ...] = tuple(
+            dict(m) for m in models)
+        self.follower_names = tuple(tuple(m) for m in self.follower_models)
+        self.combinations = tuple(itertools.product(*self.follower_names))
+        self.models = {",".join(combo): tuple(m[name] for m, name in
+                                             zip(self.follower_models, combo))
+                       for combo in self.combinations}
+        if len(self.models) != len(self.combinations):
+            raise GameError("model names must not contain ',' (it joins the followers' names)")
+        self.names = tuple(self.models)
+        self.temperature = check_temperature(temperature)
+        self.prior = self._check_prior(prior)
+        self.reset()
+
+    @property
+    def belief_names(self) -> tuple[str, ...]:
+        """The current argmax hypothesis as one name per follower."""
+        return self.combinations[self.belief_index]
+
+    def marginals(self, follower: int) -> FloatArray:
+        r"""Follower ``follower``'s marginal :math:`P(b_j \mid x_t)` over its own models.
+
+        Parameters
+        ----------
+        follower : int
+            The follower's index j.
+
+        Returns
+        -------
+        ndarray, shape (|F_j|,)
+            In the order of ``follower_names[j]``.
+        """
+        names = self.follower_names[follower]
+        p = self.probabilities
+        return np.array([sum(p[i] for i, combo in enumerate(self.combinations)
+                             if combo[follower] == name) for name in names])
+
+    def settings(self) -> dict[str, Any]:
+        """JSON-safe description, with the per-follower model names."""
+        out = super().settings()
+        out.update(estimator="JointMMAE", followers=[list(n) for n in self.follower_names],
+                   hypotheses="every combination of one model per follower")
+        return out
+
+
+__all__ = ["DEFAULT_TEMPERATURE", "MMAE", "JointMMAE", "bayes_update", "check_temperature",
            "log_normalize", "residual_norms"]

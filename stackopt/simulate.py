@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -11,7 +11,6 @@ from numpy.typing import ArrayLike
 
 from .backends import Backend
 from .exceptions import GameError
-from .game import require_single_follower
 from .result import Result, SimulationResult, Status
 from .solving import INFOS, solve
 
@@ -83,7 +82,11 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
     beliefs : sequence
         One follower model per update (``None`` means the true follower; a
         QuadraticCost on a general game is the unconstrained follower model
-        of that cost).
+        of that cost).  For an LQGame with a sequence of k followers, each
+        entry is itself a belief of :func:`stackopt.solve`: a sequence of k
+        models (None for a true follower), or None for all the truth; the
+        realized play of each segment is the TRUE followers' Nash response
+        to the announced remainder.
     update_times : sequence of int
         ``update_times[0] == 0``, strictly increasing, all < T.
     backend : str or Backend, optional
@@ -99,7 +102,9 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
         :math:`J^L_{t_K:T}`, with the terminal term); they add up to
         ``leader_cost``.  If a segment solve fails, the status says so and
         the rest of the trajectory is NaN.  ``status`` is the worst segment
-        status; the costs are NaN unless it is ok.
+        status; the costs are NaN unless it is ok.  With a sequence of
+        followers, ``u_follower``, ``follower_cost`` and (FB) ``K_follower``
+        are lists with one entry per follower, as in :class:`~stackopt.Result`.
 
     Raises
     ------
@@ -110,7 +115,6 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
     BackendNotFound
         If ``backend`` is unknown or not installed.
     """
-    require_single_follower(game, "simulate")
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
     T = game.horizon
@@ -139,18 +143,42 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
     return SimulationResult(
         x=x, u_leader=uL, u_follower=uF,
         leader_cost=float(seg_costs.sum()),
-        follower_cost=game.follower_cost(x, uL, uF) if done else float("nan"),
+        follower_cost=_follower_costs(game, x, uL, uF, done),
         segment_costs=seg_costs, beliefs=beliefs, update_times=times, status=status,
         info=info, K_leader=KL, K_follower=KF, segments=segments)
 
 
-def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any, tau: int,
-                           backend: str | Backend | None = None,
+def _follower_costs(game: Any, x: np.ndarray, uL: np.ndarray, uF: Any, done: bool) -> Any:
+    """The TRUE followers' costs of a play (a list with k followers); NaN unless ``done``."""
+    if done:
+        return game.follower_cost(x, uL, uF)
+    if getattr(game, "has_follower_sequence", False):
+        return [float("nan")] * game.n_followers
+    return float("nan")
+
+
+def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any,
+                           tau: int | Sequence[int], backend: str | Backend | None = None,
                            **options: Any) -> SimulationResult:
     r"""The paper's two-belief case: ``b1`` on :math:`[0, \tau)`, ``b2`` from ``tau`` on.
 
     ``simulate(game, x0, info, [b1, b2], [0, tau], ...)``, or
     ``simulate(game, x0, info, [b1], [0], ...)`` when ``tau == T``.
+
+    With k followers (an LQGame with a sequence of followers), ``b1`` and
+    ``b2`` hold one model per follower and ``tau`` may give one update time
+    per follower, :math:`\tau_j`: the leader believes :math:`b^1_j` about
+    follower j before :math:`\tau_j` and :math:`b^2_j` from :math:`\tau_j`
+    on.  It re-plans at every distinct :math:`\tau_j < T` (and at 0), each
+    time under the beliefs current then:
+
+    .. math::
+
+        t_0 = 0 < t_1 < \dots \text{ the distinct } \tau_j < T, \qquad
+        b_j(t_i) = b^1_j \text{ if } t_i < \tau_j \text{ else } b^2_j,
+
+    i.e. ``simulate`` with those update times and belief tuples.  A single
+    ``tau`` is every follower's update time (one re-plan, two segments).
 
     Parameters
     ----------
@@ -160,10 +188,12 @@ def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any
         Initial state.
     info : {"open_loop", "feedback"}
         Information structure.
-    b1, b2 : follower model or None
-        The beliefs before and from ``tau`` on (None: the true follower).
-    tau : int
+    b1, b2 : follower model or None; with k followers a sequence of k (or None)
+        The beliefs before and from ``tau`` on (None: the true follower; with
+        k followers, None for all of them, or None entries for some).
+    tau : int, or (k followers) a sequence of k ints
         Update time in ``1..T``; ``tau == T`` means no update (``b2`` unused).
+        Per follower with k followers: ``tau[j]`` is follower j's.
     backend : str or Backend
         Passed to :func:`stackopt.solve`; default None (the first installed
         backend that accepts the game).
@@ -174,12 +204,16 @@ def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any
     -------
     SimulationResult
         With ``segment_costs`` :math:`[J^L_{0:\tau-1}, J^L_{\tau:T}]` (one
-        entry, :math:`J^L_{0:T}`, when ``tau == T``).
+        entry, :math:`J^L_{0:T}`, when ``tau == T``); with per-follower
+        update times one entry per segment between the distinct times.
+        ``beliefs`` holds the belief (tuple) of each segment.
 
     Raises
     ------
     GameError
-        If ``tau`` is not an integer in ``1..T``, or as :func:`simulate`.
+        If ``tau`` is not an integer in ``1..T`` (or, with k followers, not
+        such an integer or a sequence of k of them), ``b1`` / ``b2`` do not
+        have one entry per follower, or as :func:`simulate`.
     BackendNotFound
         If ``backend`` is unknown or not installed.
 
@@ -187,13 +221,45 @@ def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any
     --------
     simulate : the general case.
     """
-    require_single_follower(game, "simulate_belief_update")
     T = game.horizon
+    if getattr(game, "has_follower_sequence", False):
+        times, beliefs = _follower_updates(game, b1, b2, tau)
+        return simulate(game, x0, info, beliefs, times, backend=backend, **options)
     if isinstance(tau, bool) or not isinstance(tau, (int, np.integer)) or not 1 <= tau <= T:
         raise GameError(f"tau must be an integer in 1..{T} (T = no update), got {tau!r}")
     if tau == T:
         return simulate(game, x0, info, [b1], [0], backend=backend, **options)
     return simulate(game, x0, info, [b1, b2], [0, int(tau)], backend=backend, **options)
+
+
+def _follower_beliefs(game: Any, belief: Any, name: str) -> list[Any]:
+    """``belief`` of a k-follower game as a list of k entries (None: every truth)."""
+    k = game.n_followers
+    if belief is None:
+        return [None] * k
+    if not isinstance(belief, (list, tuple)) or len(belief) != k:
+        raise GameError(f"{name} must be a sequence with one model per follower ({k}; None "
+                        f"for a true follower), or None for all the truth, got {belief!r}")
+    return list(belief)
+
+
+def _follower_updates(game: Any, b1: Any, b2: Any, tau: Any) -> tuple[list[int], list[Any]]:
+    r"""Update times and belief tuples of per-follower update times :math:`\tau_j`."""
+    T, k = game.horizon, game.n_followers
+    first = _follower_beliefs(game, b1, "b1")
+    second = _follower_beliefs(game, b2, "b2")
+    taus = [tau] * k if not isinstance(tau, (list, tuple, np.ndarray)) else list(tau)
+    if len(taus) != k:
+        raise GameError(f"tau has {len(taus)} entries, expected an integer or one update "
+                        f"time per follower ({k})")
+    for j, t in enumerate(taus):
+        if isinstance(t, bool) or not isinstance(t, (int, np.integer)) or not 1 <= t <= T:
+            raise GameError(f"tau[{j}] must be an integer in 1..{T} (T = no update for "
+                            f"follower {j}), got {t!r}")
+    times = [0] + sorted({int(t) for t in taus if t < T})
+    beliefs = [tuple(first[j] if start < taus[j] else second[j] for j in range(k))
+               for start in times]
+    return times, beliefs
 
 
 # --------------------------------------------------------------------------
@@ -245,6 +311,8 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
         if info == "open_loop":
             return _general_open_loop_responses(game, seg, x_start, models)
         return _general_responses(game, seg, x_start, models)
+    if game.has_follower_sequence:
+        return _followers_responses(game, info, seg, x_start, models)
     if info == "open_loop":
         return np.array([lq.follower_response_open_loop(game.A, game.B_leader, game.B_follower,
                                                         m, seg.u_leader, x_start)
@@ -252,6 +320,30 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     if seg.K_leader is None:
         raise GameError("a feedback solve returned no leader gains")
     return np.array([lq.follower_response_feedback(game, seg.K_leader, cost=m) for m in models])
+
+
+def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
+                         hypotheses: Sequence[tuple[Any, ...]]) -> np.ndarray:
+    r"""Each joint hypothesis's Nash response, stacked over the followers.
+
+    OL: the followers' Nash response of the tuple to the announced plan
+    (:func:`~stackopt.lqfollowers.nash_open_loop`), shape (M, T, sum m_j);
+    FB: their stage-wise Nash gains to the announced leader gains
+    (:func:`~stackopt.lqfollowers.feedback_sweep`), shape (M, T, sum m_j, n).
+    A hypothesis whose Nash response is not unique raises
+    :class:`~stackopt.NashNotUnique`.
+    """
+    from . import lqfollowers as lqf
+
+    if info == "open_loop":
+        return np.array([np.hstack(lqf.nash_open_loop(
+            game.A, game.B_leader, game.B_followers, tuple(h), seg.u_leader, x_start,
+            who="hypothesized").u) for h in hypotheses])
+    if seg.K_leader is None:
+        raise GameError("a feedback solve returned no leader gains")
+    return np.array([lqf.feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
+                                        tuple(h), game.horizon, K_leader=seg.K_leader,
+                                        who="hypothesized").K_followers for h in hypotheses])
 
 
 def _general_responses(game: Any, seg: Result, x_start: np.ndarray,
@@ -355,36 +447,52 @@ def _predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarra
         u_f = responses[:, k]                                   # (M, m_F)
     else:
         u_f = -np.einsum("mij,j->mi", responses[:, k], pre)     # -K^F(b) (A x + B^L u^L)
-    return np.asarray(pre[None, :] + u_f @ game.B_follower.T)
+    B_follower = np.hstack(game.B_followers)   # the followers' stacked inputs
+    return np.asarray(pre[None, :] + u_f @ B_follower.T)
 
 
-def _empty_play(game: Any, info: str, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray,
-                                                                 np.ndarray, np.ndarray | None,
-                                                                 np.ndarray | None]:
+def _empty_play(game: Any, info: str, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any,
+                                                                 np.ndarray | None, Any]:
     """NaN-filled x, u_leader, u_follower (and FB gains) for a play of ``game`` from ``x0``.
 
-    NaN, not zeros: a segment that fails leaves the rest of the play visibly unknown.
+    NaN, not zeros: a segment that fails leaves the rest of the play visibly
+    unknown.  With a sequence of followers ``u_follower`` and ``K_follower``
+    are lists, one array per follower (the layout of a k-follower Result).
     """
-    T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
+    T, n, mL = game.horizon, game.n, game.m_leader
     x = np.full((T + 1, n), np.nan)
     x[0] = x0
     feedback = info == "feedback"
-    return (x, np.full((T, mL), np.nan), np.full((T, mF), np.nan),
-            np.full((T, mL, n), np.nan) if feedback else None,
+    KL = np.full((T, mL, n), np.nan) if feedback else None
+    if getattr(game, "has_follower_sequence", False):
+        sizes = game.m_followers
+        return (x, np.full((T, mL), np.nan), [np.full((T, m), np.nan) for m in sizes], KL,
+                [np.full((T, m, n), np.nan) for m in sizes] if feedback else None)
+    mF = game.m_follower
+    return (x, np.full((T, mL), np.nan), np.full((T, mF), np.nan), KL,
             np.full((T, mF, n), np.nan) if feedback else None)
 
 
+def _copy_rows(dest: Any, src: Any, start: int, stop: int) -> None:
+    """``dest[start:stop] = src[:stop - start]``, per follower when both are lists."""
+    if isinstance(dest, list):
+        for d, s_ in zip(dest, src):
+            d[start:stop] = s_[:stop - start]
+    else:
+        dest[start:stop] = src[:stop - start]
+
+
 def _record_segment(seg: Result, start: int, stop: int, x: np.ndarray, uL: np.ndarray,
-                    uF: np.ndarray, KL: np.ndarray | None, KF: np.ndarray | None) -> int:
+                    uF: Any, KL: np.ndarray | None, KF: Any) -> int:
     """Copy the first ``stop - start`` steps of a segment solve into the full arrays."""
     steps = stop - start
     x[start + 1:stop + 1] = seg.x[1:steps + 1]
     uL[start:stop] = seg.u_leader[:steps]
-    uF[start:stop] = seg.u_follower[:steps]
+    _copy_rows(uF, seg.u_follower, start, stop)
     if KL is not None and KF is not None and seg.K_leader is not None \
             and seg.K_follower is not None:
         KL[start:stop] = seg.K_leader[:steps]
-        KF[start:stop] = seg.K_follower[:steps]
+        _copy_rows(KF, seg.K_follower, start, stop)
     return steps
 
 
@@ -422,9 +530,19 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         fixed belief at every
         update; an :class:`~stackopt.estimation.MMAE`: it is reset to its
         prior and drives the belief (its ``history`` then holds this run);
-        ``"adaptive"``: a new MMAE over ``models``.  Default None.
+        ``"adaptive"``: a new MMAE over ``models``.  Default None.  With a
+        sequence of k followers (LQGame): None; a sequence of k fixed models
+        (None entries: that follower's truth); a
+        :class:`~stackopt.estimation.JointMMAE` over k followers; or
+        ``"adaptive"``: a new JointMMAE over ``models``.
     models : mapping of str to QuadraticCost, optional
-        The candidate models for ``policy="adaptive"``.
+        The candidate models for ``policy="adaptive"``; with k followers a
+        sequence of k mappings, follower j's candidates.  The estimator is
+        then one JOINT estimator over every combination of one model per
+        follower (:class:`~stackopt.estimation.JointMMAE`: the followers'
+        Nash response couples them, so only a hypothesis on all of them at
+        once predicts the state exactly; see its docstring), and
+        ``belief_names`` holds the joint names (``"A,I"``).
     temperature : float, optional
         Softmin temperature for ``policy="adaptive"`` (default
         :data:`~stackopt.estimation.DEFAULT_TEMPERATURE`).
@@ -458,26 +576,41 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     BackendNotFound
         If ``backend`` is unknown or not installed.
     """
-    require_single_follower(game, "simulate_periodic")
     from .convex import PlayerModel
-    from .estimation import DEFAULT_TEMPERATURE, MMAE
+    from .estimation import DEFAULT_TEMPERATURE, MMAE, JointMMAE
     from .game import LQGame, QuadraticCost
 
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
     T = game.horizon
     tau = _check_tau(tau, T)
+    several = bool(getattr(game, "has_follower_sequence", False))
     estimator: MMAE | None = None
     if isinstance(policy, str):
         if policy != "adaptive":
             raise GameError(f"policy must be None, a QuadraticCost, an MMAE or 'adaptive', got "
                             f"{policy!r}")
         if models is None:
-            raise GameError("policy='adaptive' needs models (a mapping name -> QuadraticCost)")
-        estimator = MMAE(models, DEFAULT_TEMPERATURE if temperature is None else temperature)
+            raise GameError("policy='adaptive' needs models (a mapping name -> QuadraticCost; "
+                            "with k followers a sequence of k such mappings)")
+        theta = DEFAULT_TEMPERATURE if temperature is None else temperature
+        if several:
+            if isinstance(models, Mapping) or len(models) != game.n_followers:
+                raise GameError(f"models must be a sequence of one mapping name -> "
+                                f"QuadraticCost per follower ({game.n_followers}) for a game "
+                                "with a sequence of followers")
+            estimator = JointMMAE(models, theta)
+        else:
+            estimator = MMAE(models, theta)
     elif isinstance(policy, MMAE):
+        if several != isinstance(policy, JointMMAE) or (
+                several and len(policy.follower_names) != game.n_followers):
+            raise GameError("policy: a game with a sequence of k followers takes a JointMMAE "
+                            "over k followers, a single-follower game a plain MMAE")
         estimator = policy
         estimator.reset()
+    elif several and policy is not None:
+        game.check_beliefs(policy)  # one fixed model per follower (None: that truth)
     elif policy is not None and not isinstance(policy, (QuadraticCost, PlayerModel)):
         raise GameError(f"policy must be None, a QuadraticCost, a PlayerModel, an MMAE or "
                         f"'adaptive', got {type(policy).__name__}")
@@ -526,7 +659,7 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
                           for a, b in zip(bounds[:-1], bounds[1:])])
     return PeriodicSimulationResult(
         x=x, u_leader=uL, u_follower=uF, leader_cost=float(seg_costs.sum()),
-        follower_cost=game.follower_cost(x, uL, uF) if done else float("nan"),
+        follower_cost=_follower_costs(game, x, uL, uF, done),
         segment_costs=seg_costs, beliefs=beliefs, update_times=times, status=status,
         info=info, K_leader=KL, K_follower=KF, segments=segments, belief_names=names,
         model_names=estimator.names if estimator is not None else (),

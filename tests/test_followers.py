@@ -339,11 +339,8 @@ def test_the_other_solvers_refuse_several_followers_clearly() -> None:
             backend.solve(game, x0)
     with pytest.raises(so.GameError, match=r"cannot solve this LQGame with 2 followers.*'lq'"):
         so.solve(game, x0, backend="casadi")
-    with pytest.raises(so.GameError, match="simulate_belief_update does not take games with "
-                                           "several followers"):
-        so.simulate_belief_update(game, x0, "open_loop", None, None, 2)
-    with pytest.raises(so.GameError, match="several followers"):
-        so.simulate(game, x0, "open_loop", [None], [0])
+    with pytest.raises(so.GameError, match=r"cannot solve this LQGame with 2 followers"):
+        so.simulate_belief_update(game, x0, "open_loop", None, None, 2, backend="casadi")
     with pytest.raises(so.GameError, match="to_convex does not take"):
         game.to_convex()
 
