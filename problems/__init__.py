@@ -20,7 +20,8 @@ from typing import Any
 from stackopt.exceptions import GameError
 
 #: Registered problem names -> module (relative to this package).
-NAMES = ("appendix_b", "appendix_c", "collision_avoidance", "collision_unicycle")
+NAMES = ("appendix_b", "appendix_c", "collision_avoidance", "collision_two_drivers",
+         "collision_unicycle")
 
 
 @dataclass(frozen=True, eq=False)

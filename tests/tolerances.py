@@ -121,3 +121,20 @@ FOLLOWERS = {
     "k1_vs_lqcore": 1e-10,       # the k-follower code at k = 1 vs the two-player code
     "nash_vs_best_response": 1e-9,  # each follower's play vs its own Riccati BR to the rest
 }
+
+#: The two-driver collision problem and the k-follower simulations (tests/test_followers_sim.py).
+TWO_DRIVERS = {
+    # PSD: eigenvalues of matrices with entries of order 1 are exact to ~1e-15
+    "psd_abs": 1e-12,
+    # the followers' condensed OL Nash system must be far from singular: its 2-norm
+    # condition number at T = 20 (double integrators, no instability) is ~1e2 to 1e4
+    "nash_cond_max": 1e8,
+    # a k-follower simulation vs the same solves concatenated by hand: same code, the
+    # only difference is which arrays the numbers travel through (exact in practice)
+    "concatenated_rel": 1e-12,
+    # the OL lower bound's QP value vs its plan re-played through solve(): two
+    # numerically different paths of the same number (as SEARCH["bound_resimulated"])
+    "bound_resimulated": 1e-8,
+    # a bound below a simulated cost, relative slack for the rounding of both
+    "bound_below_rel": 1e-9,
+}
