@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from stackopt.problems import collision_two_drivers as c2
 from stackopt.problems import get
+from tolerances import TWO_DRIVERS
 
 import stackopt as so
 from stackopt.lqreference import followers_fse_reference
-from tolerances import TWO_DRIVERS
 
 D = np.array([[1.0, 1.0], [0.0, 1.0]])
 

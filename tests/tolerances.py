@@ -127,7 +127,7 @@ TWO_DRIVERS = {
     # PSD: eigenvalues of matrices with entries of order 1 are exact to ~1e-15
     "psd_abs": 1e-12,
     # the followers' condensed OL Nash system must be far from singular: its 2-norm
-    # condition number at T = 20 (double integrators, no instability) is ~1e2 to 1e4
+    # condition number at T = 20 (double integrators, no instability) is 2e4 to 3e4
     "nash_cond_max": 1e8,
     # a k-follower simulation vs the same solves concatenated by hand: same code, the
     # only difference is which arrays the numbers travel through (exact in practice)

@@ -47,7 +47,13 @@ CasADi is imported lazily: ``import stackopt`` never loads it.
 """
 
 from .bounds import fb_best_gains, markov_perfect_check, ol_bound_qp, ol_lower_bound
-from .certificate import CERTIFICATE_RTOL, certify, finite_second_cost, simulated_cost
+from .certificate import (
+    CERTIFICATE_RTOL,
+    certify,
+    finite_second_cost,
+    followers_second_cost,
+    simulated_cost,
+)
 from .convex import _ConvexObjective, search_convex
 from .core import Progress, SecondPath, search
 from .families import (
@@ -59,6 +65,7 @@ from .families import (
     ParametricFamily,
     make_family,
 )
+from .followers import joint_beliefs, search_followers
 from .inverse import inverse_belief
 from .objective import _Objective, _Realized
 from .report import _fmt_cost, format_table, search_cli
@@ -79,6 +86,7 @@ __all__ = [
     "fb_best_gains", "finite_second_cost", "format_table", "inverse_belief", "make_family",
     "markov_perfect_check",
     "ol_bound_qp", "ol_lower_bound", "search", "search_cli", "search_convex", "simulated_cost",
+    "followers_second_cost", "joint_beliefs", "search_followers",
     # private helpers the notebook, benchmark and tests reach for
     "_ConvexObjective", "_Objective", "_Realized", "_fmt_cost",
 ]

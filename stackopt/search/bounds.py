@@ -18,6 +18,7 @@ from ..lqcore import (
     follower_open_loop,
     fse_gains,
 )
+from ..lqfollowers import nash_open_loop
 from .certificate import simulated_cost
 from .objective import _Realized
 from .results import GainSearch, LowerBound, MarkovCheck
@@ -64,8 +65,25 @@ def ol_bound_qp(game: LQGame, x0: ArrayLike, tau: int
         ``x_tau`` under the zero plan.
     M_tau : ndarray, shape (n, T m_L)
         ``x_tau = a_tau + M_tau @ v``.
+
+    Notes
+    -----
+    With k followers (a game with a sequence of followers) the same
+    construction holds with the TRUE followers' OL Nash response in place of
+    the follower's best response.  It is unique
+    (:func:`~stackopt.lqfollowers.nash_open_loop` refuses it otherwise) and
+    linear in :math:`(v, x_0)`, so :math:`x = a + M v` again; from
+    :math:`x_\tau` the leader's least cost over all plans, the followers
+    responding with their true Nash equilibrium, is the k-follower OLSE under
+    the TRUE followers (it minimizes :math:`J^L` subject to exactly the true
+    followers' Nash conditions, which are the realized play: Prop. 1's
+    argument, follower by follower), a quadratic form
+    :math:`x_\tau^\top W x_\tau` again.  Every pair of belief tuples
+    :math:`(b^1, b^2)` with the update at :math:`\tau` is one such plan
+    followed by one such strategy, so the QP's minimum bounds them all; with
+    per-follower update times, the bound at the first of them,
+    :math:`\min_j \tau_j`, bounds every strategy that re-plans then.
     """
-    require_single_follower(game, "ol_bound_qp")
     x0v = game.check_x0(x0)
     T, n, mL = game.horizon, game.n, game.m_leader
     if isinstance(tau, bool) or not isinstance(tau, (int, np.integer)) or not 1 <= tau <= T:
@@ -110,7 +128,11 @@ def _true_state_maps(game: LQGame, T: int) -> tuple[FloatArray, FloatArray]:
     for t in range(T):
         U[t, :, t * mL:(t + 1) * mL] = np.eye(mL)
     X0 = np.hstack([np.zeros((n, k)), np.eye(n)])
-    _, x, _ = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower, U, X0)
+    if game.has_follower_sequence:  # the TRUE followers' Nash response, closed-loop states
+        x = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers, U, X0).x
+    else:
+        _, x, _ = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower, U,
+                                     X0)
     states = x.reshape(n * (T + 1), k + n)
     return states[:, k:], states[:, :k]
 
@@ -146,9 +168,12 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
     Any plan :math:`v` announced at 0 (the true follower responds to all of
     it), then the OLSE under :math:`b^\star` from :math:`x_\tau` (optimal there
     by Prop. 1).  Every belief pair is such a strategy, so the value bounds the
-    search from below.  The QP of :func:`ol_bound_qp` is convex (its Hessian is
-    a sum of PSD terms); it is solved exactly by least squares (the tail of the
-    plan may leave free directions: the minimum-norm minimizer is returned).
+    search from below.  With k followers: their TRUE OL Nash response in place
+    of the best response, and the k-follower OLSE under the true followers
+    after :math:`\tau` (the Notes of :func:`ol_bound_qp`).  The QP of
+    :func:`ol_bound_qp` is convex (its Hessian is a sum of PSD terms); it is
+    solved exactly by least squares (the tail of the plan may leave free
+    directions: the minimum-norm minimizer is returned).
 
     Parameters
     ----------
@@ -163,7 +188,6 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
         The value, the optimal first plan, the state it leads to at :math:`\tau`,
         the value re-played through independent numpy pieces, and the Hessian rank.
     """
-    require_single_follower(game, "ol_lower_bound")
     from ..solving import solve
 
     x0v = game.check_x0(x0)
@@ -177,8 +201,12 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
     # Re-play with the independent numpy pieces: the Riccati BR (closed-loop states), solve().
     from ..lqcore import follower_play_open_loop
 
-    x = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower, plan,
-                                x0v).x
+    if game.has_follower_sequence:
+        x = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers, plan,
+                           x0v).x
+    else:
+        x = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
+                                    plan, x0v).x
     first = game.leader.segment(x, plan, 0, tau)
     if tau == game.horizon:
         resim = first

@@ -7,13 +7,20 @@ core dependencies only.
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..game import LQGame, QuadraticCost
 from ..lqcore import FEEDBACK, OPEN_LOOP, ConditioningWarning, feedback_rollout
-from ..lqreference import follower_feedback_reference, fse_reference
+from ..lqreference import (
+    follower_feedback_reference,
+    followers_fse_reference,
+    followers_olse_kkt,
+    followers_open_loop_sparse,
+    fse_reference,
+)
 from ..simulate import simulate_belief_update
 from .results import Certificate
 
@@ -141,3 +148,82 @@ def finite_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: QuadraticCost
             sim = simulate_belief_update(game, x0v, OPEN_LOOP, b1c, b2c, tau, method="batch")
             path = "numpy simulate_belief_update (batch formula)"
     return (float(sim.leader_cost) if sim.status.ok else float("nan")), path
+
+
+# --------------------------------------------------------------------------
+# k followers: the second path through the independent references
+# --------------------------------------------------------------------------
+
+def _followers_segment(game: LQGame, info: str, beliefs: tuple[QuadraticCost, ...],
+                       x_start: FloatArray, steps: int) -> tuple[float, FloatArray]:
+    """Leader cost of the first ``steps`` stages of the strategy under ``beliefs``, and x_steps.
+
+    The strategy by :mod:`stackopt.lqreference` (OL: the OLSE as one sparse
+    KKT solve; FB: the FSE by backward induction on rollout values), the TRUE
+    followers' Nash response to it by the same module (OL: their stacked
+    sparse KKT system; FB: their stage Nash by the dense vec-form solve), the
+    play rolled out here.
+    """
+    if info == FEEDBACK:
+        KL = followers_fse_reference(game, beliefs)[0]
+        KF = followers_fse_reference(game, K_leader=KL)[1]
+        BF = np.hstack(game.B_followers)
+        x = np.empty((game.horizon + 1, game.n))
+        uL = np.empty((game.horizon, game.m_leader))
+        x[0] = x_start
+        for t in range(game.horizon):
+            uL[t] = -KL[t] @ x[t]
+            pre = game.A @ x[t] + game.B_leader @ uL[t]
+            x[t + 1] = pre - BF @ (KF[t] @ pre)
+    else:
+        uL = followers_olse_kkt(game, beliefs, x_start)[0]
+        _, x, _, _ = followers_open_loop_sparse(game.A, game.B_leader, game.B_followers,
+                                                game.followers, uL, x_start)
+    return game.leader.segment(x, uL, 0, steps), x[steps]
+
+
+def followers_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: Any, b2: Any,
+                          tau: int) -> tuple[float, str]:
+    r"""The certificate's second path with k followers, through :mod:`stackopt.lqreference`.
+
+    The same two-phase play as :func:`stackopt.simulate_belief_update` (the
+    strategy under ``b1`` announced at 0, the TRUE followers' Nash response
+    to all of it, the first :math:`\tau` steps; then the strategy under
+    ``b2`` on :math:`[\tau, T]` from :math:`x_\tau`), every piece by the
+    independent references: no step is shared with the :mod:`stackopt.lqfollowers`
+    sweeps of the first path.
+
+    Parameters
+    ----------
+    game : LQGame
+        With a sequence of followers (the TRUE ones).
+    x0 : array_like, shape (n,)
+    info : {"open_loop", "feedback"}
+    b1, b2 : sequence of (QuadraticCost or None), or None
+        The belief tuples (None entries: that follower's truth).
+    tau : int
+        Update time in ``1..T``.
+
+    Returns
+    -------
+    cost : float
+        The realized :math:`J^L_{0:\tau-1}(b^1) + J^L_{\tau:T}(b^2)` (NaN if a
+        reference solve fails).
+    path : str
+    """
+    x0v = game.check_x0(x0)
+    first_beliefs, second_beliefs = game.check_beliefs(b1), game.check_beliefs(b2)
+    T = game.horizon
+    path = ("lqreference: OLSE and the followers' Nash response as sparse KKT solves"
+            if info == OPEN_LOOP else
+            "lqreference: FSE and the followers' stage Nash from rollout values")
+    with np.errstate(all="ignore"):
+        try:
+            cost, x_tau = _followers_segment(game, info, first_beliefs, x0v, tau)
+            if tau < T:
+                second, _ = _followers_segment(game.remaining(tau), info, second_beliefs,
+                                               x_tau, T - tau)
+                cost += second
+        except (np.linalg.LinAlgError, RuntimeError):  # a singular reference system
+            return float("nan"), path
+    return float(cost), path

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost, require_single_follower
+from ..game import LQGame, QuadraticCost
 from ..lqcore import (
     FEEDBACK,
     INFOS,
@@ -72,7 +72,8 @@ class _Candidate:
 MAX_CERTIFY = 20
 
 
-def _certified_choice(candidates: list[_Candidate], family: FiniteFamily | ParametricFamily,
+def _certified_choice(candidates: list[_Candidate],
+                      family: FiniteFamily | ParametricFamily | None,
                       true_cost: float, first_path: str,
                       second_of: Callable[[QuadraticCost, QuadraticCost], tuple[float, str]],
                       *, finite: bool) -> tuple[_Candidate | None, Certificate | None, int]:
@@ -230,7 +231,11 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
         ``"finite"`` takes ``models``), a :class:`FiniteFamily` or a
         :class:`ParametricFamily`.
     models : mapping or sequence of QuadraticCost, optional
-        The finite set for ``family="finite"``.
+        The finite set for ``family="finite"``.  For a game with a sequence
+        of k followers: a sequence of k such sets, follower j's candidates;
+        the search is then over pairs of joint beliefs
+        (:func:`~stackopt.search.followers.search_followers`; finite
+        families only).
     seed : int
         Seed of the random multi-start points (the search is deterministic
         given the seed).
@@ -268,10 +273,19 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
         fails).  For the continuous families built around the truth,
         ``improvement >= 0``.
     """
-    require_single_follower(game, "search")
     if not isinstance(game, LQGame):
         raise GameError(f"game must be an LQGame, got {type(game).__name__}; convex games: "
                         "use search_convex")
+    if game.has_follower_sequence:
+        if family != "finite" or models is None:
+            raise GameError(f"family must be 'finite' with models (one finite set per "
+                            f"follower) for a game with a sequence of followers, got "
+                            f"family={family!r}: continuous families are for one follower")
+        check_info_tau(game, info, tau)
+        from .followers import search_followers
+
+        return search_followers(game, x0, info, int(tau), models, bounds=bounds,
+                                progress=progress)
     if gradient not in ("exact", "finite_difference"):
         raise GameError(f"gradient must be 'exact' or 'finite_difference', got {gradient!r}")
     if isinstance(n_starts, bool) or not isinstance(n_starts, int) or n_starts < 1:

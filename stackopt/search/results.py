@@ -189,8 +189,9 @@ class SearchResult:
     info : str
     tau : int
     family : str
-    b1, b2 : QuadraticCost
-        The best pair found.
+    b1, b2 : QuadraticCost, or tuple of QuadraticCost
+        The best pair found; with k followers each is a tuple of k models
+        (one per follower).
     theta1, theta2 : ndarray or None
         Their parameters (continuous families); indices for a finite family.
     best_cost : float
@@ -238,6 +239,9 @@ class SearchResult:
         lower), candidates whose certificate failed (then the best CERTIFIED
         pair, or the truth pair, is reported), an uninformative inverse
         construction.
+    belief_names : tuple of str or None
+        With k followers: the names of the best pair's joint beliefs
+        (``"T,A"``: follower 0's model name, follower 1's, ...).
     """
 
     info: str
@@ -265,6 +269,7 @@ class SearchResult:
     gradient: str = ""
     gradient_fallbacks: int = 0
     notes: list[str] = field(default_factory=list)
+    belief_names: tuple[str, str] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (every evaluation is counted, not listed).
@@ -276,7 +281,9 @@ class SearchResult:
             there is none), ``improvement_pct``, ``b1`` and ``b2`` (each
             ``{"Q", "R", "Q_terminal"}``), the certificate and ``notes``.
         """
-        def cost_dict(c: QuadraticCost) -> dict[str, Any]:
+        def cost_dict(c: Any) -> Any:
+            if isinstance(c, tuple):  # k followers: one model each
+                return [cost_dict(item) for item in c]
             return {"Q": c.Q.tolist(), "R": c.R.tolist(), "Q_terminal": c.Q_terminal.tolist()}
 
         def arr(a: Any) -> Any:
@@ -301,6 +308,8 @@ class SearchResult:
             "gradient": self.gradient, "gradient_fallbacks": self.gradient_fallbacks,
             "notes": list(self.notes),
         }
+        if self.belief_names is not None:
+            out["belief_names"] = list(self.belief_names)
         if self.markov is not None:
             out["markov"] = {"fse_cost": self.markov.fse_cost,
                              "best_cost": self.markov.best_cost, "miss": self.markov.miss,
