@@ -75,6 +75,9 @@ DELTA_DRIVERS = np.diag([0.02, 0.005])  # margin inside the PSD cone (Schur comp
 
 _D = np.array([[1.0, 1.0], [0.0, 1.0]])
 _B = np.array([[0.5], [1.0]])
+#: A name for each of the 12 states, in order.
+STATE_NAMES = ("p_L", "v_L", "p_1", "v_1", "p_2", "v_2",
+               "rp_L", "rv_L", "rp_1", "rv_1", "rp_2", "rv_2")
 #: Block index of each 2-vector in the state: leader, drivers 1 and 2, their references.
 _XL, _X1, _X2, _RL, _R1, _R2 = range(6)
 

@@ -79,8 +79,9 @@ def plot_trajectory(results: AnyResult | Mapping[str, AnyResult], *,
     -------
     Figure
         Panels: the states, the leader's and the follower's controls (drawn as
-        steps, :math:`u_t` held over :math:`[t, t+1)`), then the positions if
-        asked.  A simulation result's belief-update times are dotted lines.
+        steps, :math:`u_t` held over :math:`[t, t+1)`; with k followers all
+        of theirs in the follower panel, labelled :math:`u^{F_j}`), then the
+        positions if asked.  A simulation result's belief-update times are dotted lines.
 
     Examples
     --------
@@ -106,7 +107,12 @@ def plot_trajectory(results: AnyResult | Mapping[str, AnyResult], *,
         prefix = f"{label}: " if label else ""
         for i in shown:
             axes[0].plot(t_x, res.x[:, i], marker=".", label=f"{prefix}{names[i]}")
-        for ax, u, who in ((axes[1], res.u_leader, "u^L"), (axes[2], res.u_follower, "u^F")):
+        # k followers (a list of controls): all in the follower panel, as u^{F_j}
+        followers = res.u_follower if isinstance(res.u_follower, list) else [res.u_follower]
+        drawn = [(axes[1], res.u_leader, "u^L")] + [
+            (axes[2], u, "u^F" if len(followers) == 1 else f"u^{{F_{j}}}")
+            for j, u in enumerate(followers)]
+        for ax, u, who in drawn:
             for j in range(u.shape[1]):
                 part = f"[{j}]" if u.shape[1] > 1 else ""
                 ax.step(t_u, u[:, j], where="post", label=f"{prefix}${who}{part}$")
