@@ -162,6 +162,47 @@ def _olse_cost_form(game: LQGame) -> FloatArray:
     return 0.5 * (W + W.T)
 
 
+def _psd_root(M: FloatArray) -> FloatArray:
+    """:math:`S` with :math:`S^\top S = M` for a symmetric PSD ``M`` (negative rounding clipped)."""
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    return np.asarray(np.sqrt(np.clip(w, 0.0, None))[:, None] * V.T)
+
+
+def _bound_least_squares(game: LQGame, x0: FloatArray, tau: int) -> tuple[FloatArray, float]:
+    r"""The bound's QP as the least-squares problem :math:`\min_v \|F v + e\|^2`, and its value.
+
+    The same objective as :func:`ol_bound_qp`, its square roots stacked:
+    :math:`F = [S_Q M_0; \dots; S_Q M_{\tau-1}; S_R \otimes I; S_W M_\tau]`.
+    With k followers the maps :math:`M_t` of an unstable game reach
+    :math:`10^{13}` and more (the followers' Nash response amplifies the
+    plan, :mod:`stackopt.lqfollowers`), so that the normal equations
+    :math:`H v = -g` (condition squared) and the value
+    :math:`v^\top H v + 2 g^\top v + c` (cancellation of huge terms) lose
+    every digit; the factored solve keeps the condition of :math:`F` and the
+    value is the norm of the residual.
+    """
+    T, n, mL = game.horizon, game.n, game.m_leader
+    Xa, M = _true_state_maps(game, T)
+    a = Xa @ x0
+    SQ, SR = _psd_root(game.leader.Q), _psd_root(np.atleast_2d(game.leader.R))
+    W = game.leader.Q_terminal if tau == T else _olse_cost_form(game.remaining(tau))
+    rows, rhs = [], []
+    for t in range(tau):
+        rows.append(SQ @ M[t * n:(t + 1) * n])
+        rhs.append(SQ @ a[t * n:(t + 1) * n])
+        Rt = np.zeros((mL, mL * T))
+        Rt[:, t * mL:(t + 1) * mL] = SR
+        rows.append(Rt)
+        rhs.append(np.zeros(mL))
+    SW = _psd_root(W)
+    rows.append(SW @ M[tau * n:(tau + 1) * n])
+    rhs.append(SW @ a[tau * n:(tau + 1) * n])
+    F, e = np.vstack(rows), np.concatenate(rhs)
+    v, *_ = np.linalg.lstsq(F, -e, rcond=None)
+    r = F @ v + e
+    return np.asarray(v, dtype=float), float(r @ r)
+
+
 def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
     r"""The least realized leader cost of ANY OL strategy with an update at :math:`\tau`.
 
@@ -192,8 +233,11 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
 
     x0v = game.check_x0(x0)
     H, g, c, a_tau, M_tau = ol_bound_qp(game, x0v, tau)
-    v, *_ = np.linalg.lstsq(H, -g, rcond=None)
-    value = float(v @ H @ v + 2.0 * g @ v + c)
+    if game.has_follower_sequence:
+        v, value = _bound_least_squares(game, x0v, tau)
+    else:
+        v, *_ = np.linalg.lstsq(H, -g, rcond=None)
+        value = float(v @ H @ v + 2.0 * g @ v + c)
     rank = int(np.linalg.matrix_rank(H))
     T, mL = game.horizon, game.m_leader
     plan: FloatArray = np.asarray(v, dtype=float).reshape(T, mL)
