@@ -603,8 +603,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         else:
             estimator = MMAE(models, theta)
     elif isinstance(policy, MMAE):
-        if several != isinstance(policy, JointMMAE) or (
-                several and len(policy.follower_names) != game.n_followers):
+        joint = isinstance(policy, JointMMAE)
+        if several != joint or (isinstance(policy, JointMMAE)
+                                and len(policy.follower_names) != game.n_followers):
             raise GameError("policy: a game with a sequence of k followers takes a JointMMAE "
                             "over k followers, a single-follower game a plain MMAE")
         estimator = policy

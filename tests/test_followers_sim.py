@@ -16,11 +16,11 @@ import warnings
 
 import numpy as np
 import pytest
+from stackopt.problems import collision_two_drivers as c2
 from strategies import random_followers_game
 from tolerances import TWO_DRIVERS
 
 import stackopt as so
-from stackopt.problems import collision_two_drivers as c2
 from stackopt.search import joint_beliefs, ol_lower_bound, search
 
 # (seed, n, k, T, radius)

@@ -163,7 +163,7 @@ def _olse_cost_form(game: LQGame) -> FloatArray:
 
 
 def _psd_root(M: FloatArray) -> FloatArray:
-    """:math:`S` with :math:`S^\top S = M` for a symmetric PSD ``M`` (negative rounding clipped)."""
+    r""":math:`S` with :math:`S^\top S = M` for a symmetric PSD ``M`` (rounding clipped)."""
     w, V = np.linalg.eigh(0.5 * (M + M.T))
     return np.asarray(np.sqrt(np.clip(w, 0.0, None))[:, None] * V.T)
 
@@ -233,11 +233,11 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
 
     x0v = game.check_x0(x0)
     H, g, c, a_tau, M_tau = ol_bound_qp(game, x0v, tau)
-    if game.has_follower_sequence:
-        v, value = _bound_least_squares(game, x0v, tau)
-    else:
+    if not game.has_follower_sequence:
         v, *_ = np.linalg.lstsq(H, -g, rcond=None)
         value = float(v @ H @ v + 2.0 * g @ v + c)
+    else:
+        v, value = _bound_least_squares(game, x0v, tau)
     rank = int(np.linalg.matrix_rank(H))
     T, mL = game.horizon, game.m_leader
     plan: FloatArray = np.asarray(v, dtype=float).reshape(T, mL)

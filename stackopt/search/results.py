@@ -247,8 +247,8 @@ class SearchResult:
     info: str
     tau: int
     family: str
-    b1: QuadraticCost
-    b2: QuadraticCost
+    b1: Any   # a QuadraticCost, or with k followers a tuple of them
+    b2: Any
     theta1: Any
     theta2: Any
     best_cost: float
