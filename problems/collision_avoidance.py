@@ -98,6 +98,24 @@ def _blocks(rows: list[list[FloatArray]]) -> FloatArray:
     return np.block(rows)
 
 
+def check_sigma(sigma: float) -> float:
+    """``sigma`` as a float if it is a finite number in (0, 1], else a GameError.
+
+    Parameters
+    ----------
+    sigma : float
+        The references' decay.
+
+    Returns
+    -------
+    float
+    """
+    s = float(sigma)
+    if not (np.isfinite(s) and 0.0 < s <= 1.0):
+        raise GameError(f"sigma must be in (0, 1], got {sigma!r}")
+    return s
+
+
 def dynamics(sigma: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     r"""``(A, B_leader, B_follower)`` for the reference decay ``sigma`` in (0, 1].
 
@@ -117,9 +135,7 @@ def dynamics(sigma: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     GameError
         If ``sigma`` is not a finite number in (0, 1].
     """
-    s = float(sigma)
-    if not (np.isfinite(s) and 0.0 < s <= 1.0):
-        raise GameError(f"sigma must be in (0, 1], got {sigma!r}")
+    s = check_sigma(sigma)
     A = _blocks([[_D, _Z, _Z, _Z], [_Z, _D, _Z, _Z], [_Z, _Z, s * _I2, _Z],
                  [_Z, _Z, _Z, s * _I2]])
     BL = np.array([[0.5], [1.0], [0], [0], [0], [0], [0], [0]])

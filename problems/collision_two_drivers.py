@@ -65,6 +65,7 @@ from .collision_avoidance import (
     R_FOLLOWER,
     R_LEADER,
     W,
+    check_sigma,
 )
 
 FloatArray = NDArray[np.float64]
@@ -111,9 +112,7 @@ def dynamics(sigma: float) -> tuple[FloatArray, FloatArray, list[FloatArray]]:
     GameError
         If ``sigma`` is not a finite number in (0, 1].
     """
-    s = float(sigma)
-    if not (np.isfinite(s) and 0.0 < s <= 1.0):
-        raise GameError(f"sigma must be in (0, 1], got {sigma!r}")
+    s = check_sigma(sigma)
     A = np.zeros((12, 12))
     for i in (_XL, _X1, _X2):
         A[2 * i:2 * i + 2, 2 * i:2 * i + 2] = _D
