@@ -407,8 +407,9 @@ class JointMMAE(MMAE):
 
         Returns
         -------
-        ndarray, shape (|F_j|,)
-            In the order of ``follower_names[j]``.
+        ndarray, shape (M_j,)
+            One per model of follower j (M_j of them), in the order of
+            ``follower_names[j]``.
         """
         names = self.follower_names[follower]
         p = self.probabilities

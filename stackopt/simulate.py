@@ -572,7 +572,12 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         ``policy="adaptive"`` lacks ``models``, an estimator is used with a
         general game under open-loop information and no installed backend
         gives the follower's open-loop response on it, or a segment solve
-        rejects its arguments.
+        rejects its arguments.  With k followers: ``policy`` is an MMAE that
+        is not a JointMMAE over k followers (or a JointMMAE on a
+        single-follower game), or ``models`` is not one mapping per follower.
+    NashNotUnique
+        With k followers and an estimator: a hypothesis's Nash response to
+        the announced strategy is not unique (it predicts nothing).
     BackendNotFound
         If ``backend`` is unknown or not installed.
     """
