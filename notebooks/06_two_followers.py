@@ -149,6 +149,39 @@ print(f"draw {d}: truth {found.true_cost:.4f}, best pair {found.belief_names} "
       f"certificate relative difference {found.certificate.rel_diff:.1e}")
 
 # %% [markdown]
+# ## Learning the intentions: the joint estimator
+#
+# With `simulate_periodic(..., "adaptive", models=[models_1, models_2])` the
+# leader re-plans every step with the most probable pair of a
+# `stackopt.JointMMAE`: one probability per combination of intentions (nine
+# here), each predicting the state with the drivers' Nash response of that
+# combination. Joint, not one estimator per driver, because the drivers'
+# Nash equilibrium couples them: what driver 1 does depends on what driver 2
+# is. The uniform prior ties and picks the first pair, (T, T); below the
+# drivers are (A, I).
+
+# %%
+learning = c2.game(0.5, ("A", "I"))
+adaptive = so.simulate_periodic(learning, prob.x0, "feedback", 1, "adaptive",
+                                models=[c2.driver_models(1), c2.driver_models(2)])
+informed = so.simulate_periodic(learning, prob.x0, "feedback", 1, None)
+print("beliefs:", " ".join(adaptive.belief_names[:6]), "...")
+print(f"J^L adaptive {adaptive.leader_cost:.3f}, knowing the truth {informed.leader_cost:.3f}")
+last = dict(zip(adaptive.model_names, adaptive.probabilities[-1]))
+print("final P(A,I) =", round(last["A,I"], 3), "; driver 1's marginal over T, I, A:",
+      np.round(np.sum(adaptive.probabilities[-1].reshape(3, 3), axis=1), 3))
+# Per-follower update times: the leader learns driver 1 at t = 2 and driver 2 at t = 6.
+late = so.simulate_belief_update(learning, prob.x0, "feedback", c2.beliefs(("T", "T")), None,
+                                 tau=[2, 6])
+print(f"learned at 2 and 6: re-plans at {late.update_times.tolist()}, J^L {late.leader_cost:.3f}")
+
+# %% [markdown]
+# The first step, planned against (T, T), already separates the hypotheses
+# and the belief is (A, I) from then on; the probabilities stay spread
+# (later steps, with the states near their references, carry little
+# evidence), which does not matter here since the argmax is right.
+
+# %% [markdown]
 # ## Figures
 #
 # The realized cost of every belief pair relative to the truth, per draw
