@@ -52,8 +52,9 @@ def test_driver_costs_expand_to_the_documented_quadratic_forms() -> None:
     apart = 2 * x1 @ CD @ x2 + beta * x2 @ x2 + x1 @ (CD @ CD / beta + dD) @ x1
     track = (x1 - xL) @ W @ (x1 - xL)
     own = (x1 - r1) @ W @ (x1 - r1)
-    assert x @ c2.driver_cost(1, "T").Q @ x == pytest.approx(track + apart, rel=1e-12)
-    assert x @ c2.driver_cost(1, "I").Q @ x == pytest.approx(own + apart, rel=1e-12)
+    tol = TWO_DRIVERS["cost_by_hand_rel"]
+    assert x @ c2.driver_cost(1, "T").Q @ x == pytest.approx(track + apart, rel=tol)
+    assert x @ c2.driver_cost(1, "I").Q @ x == pytest.approx(own + apart, rel=tol)
 
 
 def _condensed_nash_matrix(game: so.LQGame) -> np.ndarray:

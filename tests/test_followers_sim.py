@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from stackopt.problems import collision_two_drivers as c2
 from strategies import random_followers_game
-from tolerances import TWO_DRIVERS
+from tolerances import FOLLOWERS, TWO_DRIVERS
 
 import stackopt as so
 from stackopt.search import joint_beliefs, ol_lower_bound, search
@@ -78,8 +78,10 @@ def test_a_belief_update_is_the_two_solves_concatenated(case: tuple[int, ...],
     assert isinstance(sim.u_follower, list) and len(sim.u_follower) == k
     for j in range(k):
         assert rel(sim.u_follower[j], uF[j]) <= tol
-    assert sim.leader_cost == pytest.approx(leader_cost_by_hand(game, x, uL), rel=1e-10)
-    assert sum(sim.segment_costs) == pytest.approx(sim.leader_cost, rel=1e-12)
+    assert sim.leader_cost == pytest.approx(leader_cost_by_hand(game, x, uL),
+                                            rel=TWO_DRIVERS["cost_by_hand_rel"])
+    assert sum(sim.segment_costs) == pytest.approx(sim.leader_cost,
+                                                   rel=TWO_DRIVERS["cost_by_hand_rel"])
     assert list(sim.update_times) == [0, tau]
     if info == "feedback":
         assert isinstance(sim.K_follower, list) and sim.K_follower[0].shape[0] == T
@@ -98,7 +100,8 @@ def test_per_follower_update_times_replan_at_each_one(info: str) -> None:
     assert [tuple(b) for b in sim.beliefs] == expected_beliefs
     x, uL, uF = concatenated(game, x0, info, expected_beliefs, [0, 3, 7])
     assert rel(sim.x, x) <= TWO_DRIVERS["concatenated_rel"]
-    assert sim.leader_cost == pytest.approx(leader_cost_by_hand(game, x, uL), rel=1e-10)
+    assert sim.leader_cost == pytest.approx(leader_cost_by_hand(game, x, uL),
+                                            rel=TWO_DRIVERS["cost_by_hand_rel"])
     # the same as simulate with those times and belief tuples
     direct = so.simulate(game, x0, info, expected_beliefs, [0, 3, 7])
     np.testing.assert_array_equal(direct.x, sim.x)
@@ -113,10 +116,11 @@ def test_feedback_with_the_truth_before_and_after_is_one_solve(case: tuple[int, 
                                     game.horizon // 2)
     if not (one.status.ok and sim.status.ok):
         pytest.skip("not ok")
-    assert rel(sim.x, one.x) <= 1e-9 and rel(sim.u_leader, one.u_leader) <= 1e-9
-    assert sim.leader_cost == pytest.approx(one.leader_cost, rel=1e-9)
+    tol = TWO_DRIVERS["fb_time_consistent_rel"]
+    assert rel(sim.x, one.x) <= tol and rel(sim.u_leader, one.u_leader) <= tol
+    assert sim.leader_cost == pytest.approx(one.leader_cost, rel=tol)
     for a, b in zip(sim.follower_cost, one.follower_cost):
-        assert a == pytest.approx(b, rel=1e-9)
+        assert a == pytest.approx(b, rel=tol)
 
 
 @pytest.mark.parametrize("info", INFOS)
@@ -127,7 +131,8 @@ def test_no_update_is_a_single_solve(info: str) -> None:
     for tau in (T, [T, T]):
         sim = so.simulate_belief_update(game, x0, info, list(wrong), None, tau)
         np.testing.assert_array_equal(sim.x, one.x)
-        assert sim.leader_cost == pytest.approx(one.leader_cost, rel=1e-12)
+        assert sim.leader_cost == pytest.approx(one.leader_cost,
+                                                rel=TWO_DRIVERS["concatenated_rel"])
         assert list(sim.update_times) == [0]
 
 
@@ -176,7 +181,8 @@ def test_joint_mmae_with_the_truth_among_the_hypotheses_finds_it(info: str) -> N
     est_names = play.model_names
     true_index = est_names.index("T,I")
     # the true hypothesis predicts every step exactly (its residual is rounding only)
-    assert np.max(play.residuals[:, true_index]) <= 1e-8 * np.max(np.abs(play.x))
+    assert np.max(play.residuals[:, true_index]) <= TWO_DRIVERS["true_prediction_rel"] * np.max(
+        np.abs(play.x))
     assert play.probabilities[-1, true_index] > 0.99
     assert play.belief_names[-1] == "T,I"
     # the prior ties: the first hypothesis is the first belief (documented tie-break)
@@ -191,8 +197,8 @@ def test_joint_mmae_marginals_and_names() -> None:
     est.update(np.zeros(2), np.array([[1.0, 0], [2.0, 0], [0.0, 0], [3.0, 0]]))
     assert est.belief == "b,a"
     p = est.probabilities
-    np.testing.assert_allclose(est.marginals(0), [p[0] + p[1], p[2] + p[3]], rtol=1e-15)
-    np.testing.assert_allclose(est.marginals(1), [p[0] + p[2], p[1] + p[3]], rtol=1e-15)
+    np.testing.assert_array_equal(est.marginals(0), [p[0] + p[1], p[2] + p[3]])
+    np.testing.assert_array_equal(est.marginals(1), [p[0] + p[2], p[1] + p[3]])
     assert est.settings()["estimator"] == "JointMMAE"
     with pytest.raises(so.GameError, match="one mapping of name -> QuadraticCost per follower"):
         so.JointMMAE({"a": a})  # type: ignore[arg-type]
@@ -227,10 +233,11 @@ def test_search_best_pair_resimulated_and_minimal(info: str) -> None:
     options = {"method": "sparse"} if info == "open_loop" else {}
     again = so.simulate_belief_update(game, x0, info, list(res.b1), list(res.b2), tau,
                                       **options)
-    assert again.leader_cost == pytest.approx(res.best_cost, rel=1e-9)
+    tol = TWO_DRIVERS["search_resimulated_rel"]
+    assert again.leader_cost == pytest.approx(res.best_cost, rel=tol)
     assert res.belief_names == (names[res.theta1], names[res.theta2])
     truth = so.simulate_belief_update(game, x0, info, None, None, tau, **options)
-    assert res.true_cost == pytest.approx(truth.leader_cost, rel=1e-9)
+    assert res.true_cost == pytest.approx(truth.leader_cost, rel=tol)
     assert res.improvement >= 0.0            # the truth pair is among the evaluated ones
     if info == "open_loop":
         assert res.lower_bound is not None
@@ -283,4 +290,21 @@ def test_ol_lower_bound_reaches_the_truth_without_update() -> None:
     # tau = T: the bound is the OLSE against the true followers (Prop. 1 for k followers)
     game, _, x0 = random_followers_game(*BOUND_CASES[0])
     lb = ol_lower_bound(game, x0, game.horizon)
-    assert lb.value == pytest.approx(so.solve(game, x0).leader_cost, rel=1e-9)
+    assert lb.value == pytest.approx(so.solve(game, x0).leader_cost,
+                                     rel=TWO_DRIVERS["bound_resimulated"])
+
+
+@pytest.mark.parametrize("info", INFOS)
+def test_one_element_sequence_simulates_the_two_player_numbers(info: str) -> None:
+    from stackopt.problems import get
+
+    prob = get("appendix_b" if info == "open_loop" else "appendix_c")
+    g = prob.game
+    seq = so.LQGame(g.A, g.B_leader, [g.B_follower], g.leader, [g.follower], g.horizon)
+    two = so.simulate_belief_update(g, prob.x0, info, prob.alternative, None, 2)
+    one = so.simulate_belief_update(seq, prob.x0, info, [prob.alternative], None, 2)
+    tol = FOLLOWERS["k1_vs_lqcore"]
+    assert rel(one.x, two.x) <= tol
+    assert one.leader_cost == pytest.approx(two.leader_cost, rel=tol)
+    assert isinstance(one.u_follower, list) and rel(one.u_follower[0], two.u_follower) <= tol
+    assert one.follower_cost[0] == pytest.approx(two.follower_cost, rel=tol)

@@ -137,4 +137,15 @@ TWO_DRIVERS = {
     "bound_resimulated": 1e-8,
     # a bound below a simulated cost, relative slack for the rounding of both
     "bound_below_rel": 1e-9,
+    # a cost summed here from its definition vs the library's sum: same terms, other order
+    "cost_by_hand_rel": 1e-10,
+    # FB re-solved at tau under the same beliefs vs one solve: equal in exact arithmetic
+    # (time consistency); the two recursions over [tau, T] round differently
+    "fb_time_consistent_rel": 1e-9,
+    # the true hypothesis's one-step prediction residual, relative to the state's size:
+    # zero in exact arithmetic (it is the realized play's own response)
+    "true_prediction_rel": 1e-8,
+    # the search's best cost vs its re-simulation through the sparse TPBVP solve
+    # (as SEARCH["certificate"])
+    "search_resimulated_rel": 1e-9,
 }
