@@ -55,6 +55,19 @@ def test_driver_costs_expand_to_the_documented_quadratic_forms() -> None:
     tol = TWO_DRIVERS["cost_by_hand_rel"]
     assert x @ c2.driver_cost(1, "T").Q @ x == pytest.approx(track + apart, rel=tol)
     assert x @ c2.driver_cost(1, "I").Q @ x == pytest.approx(own + apart, rel=tol)
+    CF, alpha, dF = np.diag([0.6, 0.1]), 0.6, np.diag([0.02, 0.005])
+    avoid = own + alpha * xL @ xL + 2 * xL @ CF @ x1 + x1 @ (CF @ CF / alpha + dF) @ x1
+    assert x @ c2.driver_cost(1, "A").Q @ x == pytest.approx(avoid + apart, rel=tol)
+    # driver 2: the same with the drivers' roles swapped
+    r2 = x[10:12]
+    apart2 = 2 * x2 @ CD @ x1 + beta * x1 @ x1 + x2 @ (CD @ CD / beta + dD) @ x2
+    assert x @ c2.driver_cost(2, "I").Q @ x == pytest.approx(
+        (x2 - r2) @ W @ (x2 - r2) + apart2, rel=tol)
+    # the leader: track r^L, same-side penalty towards both drivers
+    rL, CL, eps, dL = x[6:8], np.diag([0.8, 0.2]), 0.8, np.diag([0.1, 0.025])
+    leader = ((xL - rL) @ W @ (xL - rL) + sum(2 * xL @ CL @ xj + eps * xj @ xj for xj in (x1, x2))
+              + xL @ (2 * CL @ CL / eps + dL) @ xL)
+    assert x @ c2.leader_cost().Q @ x == pytest.approx(leader, rel=tol)
 
 
 def _condensed_nash_matrix(game: so.LQGame) -> np.ndarray:
