@@ -35,6 +35,17 @@ value recursion :math:`V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^
 (the paper prints :math:`K^F`; NOTES.md), and the follower's FB best
 response to announced leader gains.
 
+Linear and cross terms (:class:`~stackopt.QuadraticCost` with ``S, q, r,
+q_terminal``).  In the lifted state :math:`\hat x = [x; 1]` such a cost is a
+quadratic form, and the cross term goes away in :math:`v = u + G \hat x`
+(:func:`lift_cost`); the OLSE is then the TPBVP above with
+:math:`A_c = \mathrm{blkdiag}(\tilde A^L, \tilde A^F)` (:func:`affine_tpbvp`),
+solved by the same sweep, and the follower's OL best response the same
+Riccati recursion on the lifted data.  Feedback with the terms is the affine
+FSE of :func:`stackopt.lqaffine.fse_affine` (:func:`fse`,
+:func:`follower_feedback_affine`).  Costs without the terms never take these
+paths.
+
 Shapes.  The recursions (:func:`olse_sweep`, :func:`follower_riccati`,
 :func:`follower_feedforward`, :func:`follower_open_loop`, :func:`fse_sweep`,
 :func:`follower_feedback_sweep`, :func:`rollout`) take matrices with leading
@@ -394,6 +405,16 @@ def follower_gradient(A: FloatArray, B_follower: FloatArray, cost: Cost, x: Floa
     p = _mv(cost.Q_terminal, x[T])
     grad = np.empty(np.broadcast_shapes(u_follower.shape, (T,) + p.shape[:-1]
                                         + u_follower.shape[-1:]))
+    if not getattr(cost, "is_plain", True):
+        # The terms of a QuadraticCost: 2(R u + S'x + r + B'p), p_t = Qx + Su + q + A'p.
+        assert isinstance(cost, QuadraticCost)
+        p = p + cost.q_terminal
+        for t in range(T - 1, -1, -1):
+            grad[t] = 2.0 * (_mv(cost.R, u_follower[t]) + _mv(cost.S.T, x[t]) + cost.r
+                             + _mv(_mT(_at(B_follower, t, time_varying)), p))
+            p = (_mv(cost.Q, x[t]) + _mv(cost.S, u_follower[t]) + cost.q
+                 + _mv(_mT(_at(A, t, time_varying)), p))
+        return grad
     for t in range(T - 1, -1, -1):
         grad[t] = 2.0 * (_mv(cost.R, u_follower[t])
                          + _mv(_mT(_at(B_follower, t, time_varying)), p))
@@ -752,7 +773,25 @@ def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: Flo
     FollowerPlay
         Controls, states and costates; the unique minimizer of :math:`J^F`
         (strictly convex: :math:`R^F \succ 0`).
+
+    Notes
+    -----
+    A cost with linear or cross terms responds in the lifted state
+    :math:`\hat x = [x; 1]` (:func:`lift_cost`): the same recursion with
+    :math:`\hat A - \hat B^F G` and the lifted weights gives
+    :math:`v = u^F + G \hat x`; its costates are the follower's own (the
+    first n coordinates).
     """
+    if not cost.is_plain:
+        n = A.shape[-1]
+        Ah, BLh, BFh = lift_dynamics(A, B_leader, B_follower)
+        lifted = lift_cost(cost)
+        v, xh, ph = follower_open_loop(Ah - BFh @ lifted.G, BLh, BFh, lifted,
+                                       np.asarray(u_leader, dtype=float)[..., None],
+                                       np.append(np.asarray(x0, dtype=float), 1.0)[:, None],
+                                       time_varying=time_varying)
+        xh, ph = xh[..., 0], ph[..., 0]
+        return FollowerPlay(v[..., 0] - xh[:-1] @ lifted.G.T, xh[:, :n], ph[:, :n])
     u, x, p = follower_open_loop(A, B_leader, B_follower, cost,
                                  np.asarray(u_leader, dtype=float)[..., None],
                                  np.asarray(x0, dtype=float)[:, None],
@@ -847,6 +886,12 @@ class OLSEMaps:
         The TPBVP solution: augmented states :math:`z_t = [x_t; \mu_t]` and
         costates :math:`q_t = [\lambda_t; p_t]` (``q[0]`` unused), one column
         per initial state; None for ``"batch"``.
+    L_offset, F_offset : ndarray or None, shapes (T, m_L) and (T, m_F)
+        Costs with linear or cross terms (:func:`affine_tpbvp`): the plans are
+        affine in :math:`x_0`, ``u_leader[t] = L[t] @ x0 + L_offset[t]``;
+        None for the paper's costs.
+    z_offset, q_offset : ndarray or None, shape (T+1, 2n)
+        The same offsets of the TPBVP solution.
     """
 
     L: FloatArray
@@ -855,6 +900,10 @@ class OLSEMaps:
     residual: float
     z: FloatArray | None = None
     q: FloatArray | None = None
+    L_offset: FloatArray | None = None
+    F_offset: FloatArray | None = None
+    z_offset: FloatArray | None = None
+    q_offset: FloatArray | None = None
 
 
 def _inv_R_Bt(cost: Cost, B: FloatArray) -> FloatArray:
@@ -1145,6 +1194,164 @@ def olse_batch_maps(game: LQGame, belief: QuadraticCost) -> OLSEMaps:
                     "batch", float("nan"))
 
 
+
+# --------------------------------------------------------------------------
+# Costs with linear and cross terms: the lifted, cross-term-free form
+# --------------------------------------------------------------------------
+# A cost x'Qx + u'Ru + 2x'Su + 2q'x + 2r'u is the paper's form in the lifted
+# state x^ = [x; 1] (a constant coordinate, A^ = blkdiag(A, 1), inputs with a
+# zero last row), once its cross term is removed by v = u + G x^,
+# G = R^{-1} [S; r']':  x^'(Q^ - S^ R^{-1} S^')x^ + v'Rv.  The recursions then
+# run unchanged on the lifted data; the offsets are the constant column.
+
+
+class LiftedCost(NamedTuple):
+    r"""A cost in the lifted state :math:`\hat x = [x; 1]` without cross terms (:func:`lift_cost`).
+
+    Attributes
+    ----------
+    Q : ndarray, shape (n+1, n+1)
+        :math:`\hat Q - \hat S R^{-1} \hat S^\top` with
+        :math:`\hat Q = [[Q, q], [q^\top, 0]]`, :math:`\hat S = [S; r^\top]`.
+    R : ndarray, shape (m, m)
+    Q_terminal : ndarray, shape (n+1, n+1)
+        :math:`[[Q_T, q_T], [q_T^\top, 0]]`.
+    G : ndarray, shape (m, n+1)
+        :math:`R^{-1} \hat S^\top`: the cost is :math:`\hat x^\top Q \hat x + v^\top R v`
+        in :math:`v = u + G \hat x`, up to a constant.
+    """
+
+    Q: FloatArray
+    R: FloatArray
+    Q_terminal: FloatArray
+    G: FloatArray
+
+
+def lift_cost(cost: QuadraticCost) -> LiftedCost:
+    r"""The lifted form of a cost with linear and cross terms (see :class:`LiftedCost`).
+
+    Parameters
+    ----------
+    cost : QuadraticCost
+
+    Returns
+    -------
+    LiftedCost
+    """
+    n = cost.Q.shape[0]
+    Qh = np.zeros((n + 1, n + 1))
+    Qh[:n, :n], Qh[:n, n], Qh[n, :n] = cost.Q, cost.q, cost.q
+    QTh = np.zeros((n + 1, n + 1))
+    QTh[:n, :n], QTh[:n, n], QTh[n, :n] = cost.Q_terminal, cost.q_terminal, cost.q_terminal
+    Sh = np.vstack([cost.S, cost.r[None, :]])
+    G = np.asarray(cost.R_inverse @ Sh.T)
+    Qr = Qh - Sh @ G
+    return LiftedCost(0.5 * (Qr + Qr.T), cost.R, QTh, G)
+
+
+def lift_dynamics(A: FloatArray, B_leader: FloatArray,
+                  B_follower: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r""":math:`\hat A = \mathrm{blkdiag}(A, 1)` and the inputs with a zero row appended.
+
+    Leading (step) axes are kept: ``A`` may be (T, n, n) and the inputs (T, n, m).
+    """
+    n = A.shape[-1]
+    Ah = np.zeros(A.shape[:-2] + (n + 1, n + 1))
+    Ah[..., :n, :n] = A
+    Ah[..., n, n] = 1.0
+
+    def pad(B: FloatArray) -> FloatArray:
+        return np.concatenate([B, np.zeros(B.shape[:-2] + (1, B.shape[-1]))], axis=-2)
+
+    return Ah, pad(B_leader), pad(B_follower)
+
+
+def is_affine(*costs: QuadraticCost) -> bool:
+    """Whether any of the costs has linear or cross terms (the lifted code paths)."""
+    return any(not c.is_plain for c in costs)
+
+
+def affine_tpbvp(game: LQGame, belief: QuadraticCost
+                 ) -> tuple[tuple[FloatArray, ...], LiftedCost, LiftedCost]:
+    r"""The OLSE TPBVP of costs with linear and cross terms, in the lifted state.
+
+    With :math:`G^i` of :func:`lift_cost` and :math:`\tilde A^F = \hat A - \hat B^F G^F`,
+    :math:`\tilde A^L = \tilde A^F - \hat B^L G^L`, the conditions of the
+    module docstring hold with
+
+    .. math::
+
+        A_c = \mathrm{blkdiag}(\tilde A^L, \tilde A^F), \quad
+        Q_c = [[\tilde Q^L, \tilde Q^F], [\tilde Q^F, 0]], \quad
+        u^i_t = -(R^i)^{-1} \hat B^{i\top} \hat q^i_{t+1} - G^i \hat x_t
+
+    (:math:`\tilde Q^i` the lifted state weights, :math:`\hat q^L = \lambda`,
+    :math:`\hat q^F = p`): eliminating :math:`u^F_t` from the follower's
+    stationarity puts :math:`\tilde A^F` into its costate equation and the
+    dynamics, and :math:`u^L_t` then puts :math:`\tilde A^L` into the
+    dynamics and the leader's costate; the leader's multiplier of the
+    follower's costate equation is propagated by :math:`\tilde A^F`.  The
+    constant coordinate has :math:`\hat x_0 = 1`, :math:`\mu_0 = 0`.
+
+    Returns
+    -------
+    blocks : tuple of ndarray
+        :math:`(A_c, S_c, Q_c, P_T)`, each 2(n+1) square.
+    leader, belief : LiftedCost
+    """
+    A, BL, BF = lift_dynamics(game.A, game.B_leader, game.B_follower)
+    lead, foll = lift_cost(game.leader), lift_cost(belief)
+    AF = A - BF @ foll.G
+    AL = AF - BL @ lead.G
+    N = A.shape[0]
+    Ac = np.zeros((2 * N, 2 * N))
+    Ac[:N, :N], Ac[N:, N:] = AL, AF
+    Sc = _coupled(BL @ _inv_R_Bt(lead, BL), BF @ _inv_R_Bt(foll, BF))
+    return (Ac, Sc, _coupled(lead.Q, foll.Q), _coupled(lead.Q_terminal, foll.Q_terminal)), \
+        lead, foll
+
+
+def _lift_columns(Z0: FloatArray, n: int) -> FloatArray:
+    """[x0; mu0] columns (2n, k) -> lifted ones with constant 0, plus the offset column."""
+    k = Z0.shape[1]
+    Zh = np.zeros((2 * n + 2, k + 1))
+    Zh[:n, :k], Zh[n + 1:2 * n + 1, :k] = Z0[:n], Z0[n:]
+    Zh[n, k] = 1.0
+    return Zh
+
+
+def _drop_constant(w: FloatArray, n: int) -> FloatArray:
+    """Lifted stacks (..., 2n+2, k) -> the original coordinates (..., 2n, k)."""
+    return np.concatenate([w[..., :n, :], w[..., n + 1:2 * n + 1, :]], axis=-2)
+
+
+def _olse_maps_affine(game: LQGame, belief: QuadraticCost, method: str,
+                      Z0: FloatArray) -> OLSEMaps:
+    """:func:`olse_maps` for costs with linear or cross terms (:func:`affine_tpbvp`)."""
+    n, k = game.n, Z0.shape[1]
+    blocks, lead, foll = affine_tpbvp(game, belief)
+    z, q, residual, method = solve_tpbvp(blocks, game.horizon, _lift_columns(Z0, n), method)
+    BL, BF = (np.vstack([B, np.zeros((1, B.shape[1]))])
+              for B in (game.B_leader, game.B_follower))
+    N = n + 1
+    uL = -(_inv_R_Bt(lead, BL) @ q[1:, :N]) - lead.G @ z[:-1, :N]
+    uF = -(_inv_R_Bt(foll, BF) @ q[1:, N:]) - foll.G @ z[:-1, :N]
+    zo, qo = _drop_constant(z, n), _drop_constant(q, n)
+    return OLSEMaps(uL[..., :k], uF[..., :k], method, residual, zo[..., :k], qo[..., :k],
+                    uL[..., k], uF[..., k], zo[..., k], qo[..., k])
+
+
+def _with_offsets(maps: OLSEMaps) -> OLSEMaps:
+    """The maps of given initial states with the offsets added to every column."""
+    if maps.L_offset is None:
+        return maps
+    assert maps.F_offset is not None
+    z = None if maps.z is None or maps.z_offset is None else maps.z + maps.z_offset[..., None]
+    q = None if maps.q is None or maps.q_offset is None else maps.q + maps.q_offset[..., None]
+    return OLSEMaps(maps.L + maps.L_offset[..., None], maps.F + maps.F_offset[..., None],
+                    maps.method, maps.residual, z, q)
+
+
 def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
               method: str = "recursion", Z0: FloatArray | None = None) -> OLSEMaps:
     r"""The leader's OLSE under ``belief`` as linear maps of :math:`x_0`.
@@ -1181,12 +1388,15 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
         response (with ``Z0`` given: one column per initial state instead).
         ``L`` has shape (T, m_L, n), or (T, m_L, k) with ``Z0``; ``F`` likewise
         with m_F.  ``method`` is the one actually used (``"sparse"`` after a
-        fallback).
+        fallback).  Costs with linear or cross terms: the plans are affine in
+        :math:`x_0`, and ``L_offset``, ``F_offset`` (and ``z_offset``,
+        ``q_offset``) hold the constant parts (:func:`olse_controls` adds them).
 
     Raises
     ------
     GameError
-        If ``method`` is unknown or ``belief`` does not fit the game.
+        If ``method`` is unknown or ``belief`` does not fit the game, or
+        ``method="batch"`` with costs that have linear or cross terms.
 
     Warns
     -----
@@ -1196,12 +1406,18 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
     belief = game.check_belief(belief)
     if method not in OL_METHODS:
         raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
+    affine = is_affine(game.leader, belief)
     if method == "batch":
+        if affine:
+            raise GameError("method='batch' (the paper's formula) needs costs without linear "
+                            "or cross terms; use 'recursion' or 'sparse'")
         return olse_batch_maps(game, belief)
     n = game.n
-    blocks = _tpbvp_blocks(game, belief)
     if Z0 is None:
         Z0 = np.vstack([np.eye(n), np.zeros((n, n))])
+    if affine:
+        return _olse_maps_affine(game, belief, method, Z0)
+    blocks = _tpbvp_blocks(game, belief)
     z, q, residual, method = solve_tpbvp(blocks, game.horizon, Z0, method)
     uL, uF = _controls_from_costates(game, belief, q[1:])
     return OLSEMaps(uL, uF, method, residual, z, q)
@@ -1301,7 +1517,7 @@ def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = No
         maps = olse_maps(game, belief, method="batch")
         return np.einsum("tmn,n->tm", maps.L, x0v), maps
     Z0 = np.concatenate([x0v, np.zeros(game.n)])[:, None]
-    maps = olse_maps(game, belief, method=method, Z0=Z0)
+    maps = _with_offsets(olse_maps(game, belief, method=method, Z0=Z0))
     return maps.L[:, :, 0], maps
 
 
@@ -1479,12 +1695,51 @@ class FSESolution:
     V_leader, V_follower : ndarray, shape (T+1, n, n)
         :math:`V^L_t, V^F_t` of the recursion (``V[T]`` the terminal weights):
         the cost-to-go of each player is :math:`x_t^\top V_t x_t`.
+    k_leader, k_follower, D_follower : ndarray or None
+        Costs with linear or cross terms (None for the paper's): the policies
+        are affine, :math:`u^L_t = k^L_t - K^L_t x_t` and
+        :math:`u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t`
+        (:math:`D^F_t` the follower's direct reaction to its cross term),
+        shapes (T, m_L), (T, m_F), (T, m_F, n).
+    s_leader, s_follower : ndarray or None, shape (T+1, n)
+        The value functions' linear terms: the cost-to-go is
+        :math:`x^\top V_t x + 2 s_t^\top x` + const.
     """
 
     K_leader: FloatArray
     K_follower: FloatArray
     V_leader: FloatArray
     V_follower: FloatArray
+    k_leader: FloatArray | None = None
+    k_follower: FloatArray | None = None
+    D_follower: FloatArray | None = None
+    s_leader: FloatArray | None = None
+    s_follower: FloatArray | None = None
+
+
+def _cost_terms(cost: QuadraticCost) -> tuple[FloatArray, ...]:
+    return (cost.Q, cost.R, cost.Q_terminal, cost.S, cost.q, cost.r, cost.q_terminal)
+
+
+def _fse_affine(game: LQGame, belief: QuadraticCost, K_leader: FloatArray | None = None,
+                k_leader: FloatArray | None = None, T: int | None = None) -> FSESolution:
+    r"""FB with linear or cross terms: :func:`stackopt.lqaffine.fse_affine` on the game.
+
+    The affine FSE recursion (stage Q-functions with cross terms, affine
+    policies) is written once, in :mod:`stackopt.lqaffine`; its values are
+    twice the paper's (:math:`\tfrac12 x^\top S x + s^\top x`), halved here.
+    With ``K_leader`` (and ``k_leader``) given it is the follower's FB best
+    response to that leader policy.
+    """
+    from .lqaffine import fse_affine, quadratic_lq_approximation
+
+    horizon = game.horizon if T is None else T
+    approx = quadratic_lq_approximation(game.A, game.B_leader, game.B_follower,
+                                        _cost_terms(game.leader), _cost_terms(belief), horizon)
+    sol = fse_affine(approx, K_leader=K_leader, k_leader=k_leader)
+    return FSESolution(sol.K_leader, sol.K_follower, 0.5 * sol.S_leader, 0.5 * sol.S_follower,
+                       sol.k_leader, sol.k_follower, sol.D_state, 0.5 * sol.s_leader,
+                       0.5 * sol.s_follower)
 
 
 def fse(game: LQGame, belief: QuadraticCost | None = None) -> FSESolution:
@@ -1506,8 +1761,80 @@ def fse(game: LQGame, belief: QuadraticCost | None = None) -> FSESolution:
         If ``belief`` does not fit the game.
     """
     belief = game.check_belief(belief)
+    if is_affine(game.leader, belief):
+        return _fse_affine(game, belief)
     return fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief,
                      game.horizon)
+
+
+def follower_feedback_affine(game: LQGame, K_leader: ArrayLike, k_leader: ArrayLike | None,
+                             cost: QuadraticCost | None = None) -> FSESolution:
+    r"""The follower's FB best response to an affine leader policy :math:`k^L_t - K^L_t x`.
+
+    Costs with linear or cross terms (or a leader policy with offsets): the
+    response is affine, :math:`u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t`,
+    by :func:`stackopt.lqaffine.fse_affine` with the leader's policy given.
+
+    Parameters
+    ----------
+    game : LQGame
+        The dynamics (and, by default, the follower cost).
+    K_leader : array_like, shape (T', m_L, n)
+    k_leader : array_like, shape (T', m_L), or None (zero)
+    cost : QuadraticCost, optional
+        Follower cost; default ``game.follower``.
+
+    Returns
+    -------
+    FSESolution
+        The given leader policy, the follower's ``K_follower``, ``k_follower``,
+        ``D_follower``, ``V_follower`` and ``s_follower`` (and the leader's
+        values under the play).
+
+    Raises
+    ------
+    GameError
+        If ``cost`` does not fit the game or ``K_leader`` has the wrong shape.
+    """
+    cost = game.check_belief(cost, "cost")
+    KL = np.asarray(K_leader, dtype=float)
+    if KL.ndim != 3 or KL.shape[1:] != (game.m_leader, game.n):
+        raise GameError(f"K_leader has shape {KL.shape}, expected (T, {game.m_leader}, {game.n})")
+    kL = np.zeros(KL.shape[:2]) if k_leader is None else np.asarray(k_leader, dtype=float)
+    return _fse_affine(game, cost, KL, kL, KL.shape[0])
+
+
+def affine_feedback_rollout(game: LQGame, x0: FloatArray, sol: FSESolution
+                            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""Play affine FB policies from ``x0`` (:class:`FSESolution` with offsets).
+
+    .. math::
+
+        u^L_t = k^L_t - K^L_t x_t, \quad
+        u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t, \quad
+        x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t.
+
+    Returns
+    -------
+    x : ndarray, shape (T+1, n)
+    u_leader : ndarray, shape (T, m_L)
+    u_follower : ndarray, shape (T, m_F)
+    """
+    KL, KF = sol.K_leader, sol.K_follower
+    T = KL.shape[0]
+    kL = np.zeros(KL.shape[:2]) if sol.k_leader is None else sol.k_leader
+    kF = np.zeros(KF.shape[:2]) if sol.k_follower is None else sol.k_follower
+    D = np.zeros(KF.shape) if sol.D_follower is None else sol.D_follower
+    A, BL, BF = game.A, game.B_leader, game.B_follower
+    x = np.empty((T + 1, game.n))
+    uL, uF = np.empty((T, game.m_leader)), np.empty((T, game.m_follower))
+    x[0] = x0
+    for t in range(T):
+        uL[t] = kL[t] - KL[t] @ x[t]
+        y = A @ x[t] + BL @ uL[t]
+        uF[t] = kF[t] - KF[t] @ y - D[t] @ x[t]
+        x[t + 1] = y + BF @ uF[t]
+    return x, uL, uF
 
 
 def follower_response_feedback(game: LQGame, K_leader: ArrayLike,

@@ -319,6 +319,9 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
                          for m in models])
     if seg.K_leader is None:
         raise GameError("a feedback solve returned no leader gains")
+    if seg.k_leader is not None or not all(m.is_plain for m in models):
+        # Linear or cross terms: affine responses, predicted as a general game's are.
+        return [_affine_response(game, seg, m) for m in models]
     return np.array([lq.follower_response_feedback(game, seg.K_leader, cost=m) for m in models])
 
 
@@ -344,6 +347,22 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     return np.array([lqf.feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
                                         tuple(h), game.horizon, K_leader=seg.K_leader,
                                         who="hypothesized").K_followers for h in hypotheses])
+
+
+def _affine_response(game: Any, seg: Result, model: Any) -> Any:
+    """A model's affine FB response to the announced (affine) leader policy of an LQ game."""
+    from . import lqcore as lq
+    from .play import AffinePolicies
+
+    assert seg.K_leader is not None
+    sol = lq.follower_feedback_affine(game, seg.K_leader, seg.k_leader, model)
+    assert sol.k_leader is not None and sol.k_follower is not None \
+        and sol.D_follower is not None
+    T = seg.K_leader.shape[0]
+    return AffinePolicies(sol.K_leader, sol.k_leader, sol.K_follower, sol.D_follower,
+                          np.zeros((T, game.m_follower, game.m_leader)), sol.k_follower,
+                          np.broadcast_to(game.A, (T,) + game.A.shape),
+                          np.broadcast_to(game.B_leader, (T,) + game.B_leader.shape))
 
 
 def _general_responses(game: Any, seg: Result, x_start: np.ndarray,

@@ -38,10 +38,39 @@ def _solve_eqp(H: sp.spmatrix, c: np.ndarray, E: sp.spmatrix, b: np.ndarray) -> 
     return spla.splu(K).solve(rhs)[:H.shape[0]]
 
 
+def _linear_terms(H: sp.lil_matrix, idx: _Index, u: str, cost: so.QuadraticCost,
+                  x0: np.ndarray, T: int, n: int, m: int) -> np.ndarray:
+    """Add a cost's cross terms 2 x_t' S u_t to H (t >= 1); return its linear part c.
+
+    The objective is 1/2 w'Hw + c'w, so the cost's 2 q'x_t, 2 r'u_t, 2 q_T'x_T
+    and the cross term with the fixed x_0 (2 x_0' S u_0) enter c doubled.
+    """
+    c = np.zeros(idx.size)
+    for t in range(T):
+        if t >= 1:
+            H[idx("x", t - 1, n), idx(u, t, m)] = 2 * cost.S
+            H[idx(u, t, m), idx("x", t - 1, n)] = 2 * cost.S.T
+            c[idx("x", t - 1, n)] += 2 * cost.q
+        c[idx(u, t, m)] += 2 * cost.r
+    c[idx(u, 0, m)] += 2 * cost.S.T @ x0
+    c[idx("x", T - 1, n)] += 2 * cost.q_terminal
+    return c
+
+
 def follower_response(game: so.LQGame, cost: so.QuadraticCost, u_leader: np.ndarray,
                       x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The follower's OL best response to a plan: (x (T+1, n), u_follower (T, m_F))."""
-    T, n, mF = game.horizon, game.n, game.m_follower
+    T = game.horizon
+    return follower_response_tv(*(np.broadcast_to(M, (T,) + M.shape) for M in (
+        game.A, game.B_leader, game.B_follower)), cost, u_leader, x0)
+
+
+def follower_response_tv(A: np.ndarray, B_leader: np.ndarray, B_follower: np.ndarray,
+                         cost: so.QuadraticCost, u_leader: np.ndarray,
+                         x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`follower_response` with per-step dynamics A (T, n, n), B (T, n, m)."""
+    T, n = A.shape[0], A.shape[1]
+    mF = B_follower.shape[2]
     idx = _Index(x=n * T, u=mF * T)
     H = sp.lil_matrix((idx.size, idx.size))
     for t in range(T):
@@ -49,16 +78,17 @@ def follower_response(game: so.LQGame, cost: so.QuadraticCost, u_leader: np.ndar
             H[idx("x", t - 1, n), idx("x", t - 1, n)] = 2 * cost.Q
         H[idx("u", t, mF), idx("u", t, mF)] = 2 * cost.R
     H[idx("x", T - 1, n), idx("x", T - 1, n)] = 2 * cost.Q_terminal
+    c = _linear_terms(H, idx, "u", cost, x0, T, n, mF)
     E = sp.lil_matrix((n * T, idx.size))
     b = np.zeros(n * T)
-    for t in range(T):  # x_{t+1} - A x_t - B^F u_t = B^L u^L_t
+    for t in range(T):  # x_{t+1} - A_t x_t - B^F_t u_t = B^L_t u^L_t
         rows = slice(t * n, (t + 1) * n)
         E[rows, idx("x", t, n)] = np.eye(n)
         if t >= 1:
-            E[rows, idx("x", t - 1, n)] = -game.A
-        E[rows, idx("u", t, mF)] = -game.B_follower
-        b[rows] = game.B_leader @ u_leader[t] + (game.A @ x0 if t == 0 else 0.0)
-    w = _solve_eqp(H.tocsc(), np.zeros(idx.size), E.tocsc(), b)
+            E[rows, idx("x", t - 1, n)] = -A[t]
+        E[rows, idx("u", t, mF)] = -B_follower[t]
+        b[rows] = B_leader[t] @ u_leader[t] + (A[0] @ x0 if t == 0 else 0.0)
+    w = _solve_eqp(H.tocsc(), c, E.tocsc(), b)
     x = np.vstack([x0, w[:n * T].reshape(T, n)])
     return x, w[n * T:].reshape(T, mF)
 
@@ -67,8 +97,9 @@ def olse(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarray) -> np.ndarra
     """The leader's OLSE plan against ``belief``: its QP with the belief's KKT conditions.
 
     Variables x_1..x_T, u^L, u^F, p_1..p_T; constraints: the dynamics, the
-    belief's stationarity R u^F_t + B^F' p_{t+1} = 0, costates
-    p_t = Q x_t + A' p_{t+1} (t = 1..T-1) and p_T = Q_T x_T.
+    belief's stationarity R u^F_t + S' x_t + r + B^F' p_{t+1} = 0, costates
+    p_t = Q x_t + S u^F_t + q + A' p_{t+1} (t = 1..T-1) and p_T = Q_T x_T + q_T
+    (the terms S, q, r, q_T of the costs, zero for the paper's).
     """
     T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
     idx = _Index(x=n * T, uL=mL * T, uF=mF * T, p=n * T)
@@ -79,6 +110,7 @@ def olse(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarray) -> np.ndarra
     H[idx("x", T - 1, n), idx("x", T - 1, n)] = 2 * L.Q_terminal
     for t in range(T):
         H[idx("uL", t, mL), idx("uL", t, mL)] = 2 * L.R
+    c = _linear_terms(H, idx, "uL", L, x0, T, n, mL)
     rows = n * T + mF * T + n * T
     E = sp.lil_matrix((rows, idx.size))
     b = np.zeros(rows)
@@ -92,18 +124,26 @@ def olse(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarray) -> np.ndarra
         E[r:r + n, idx("uL", t, mL)] = -game.B_leader
         E[r:r + n, idx("uF", t, mF)] = -game.B_follower
         r += n
-    for t in range(T):  # R u_t + B' p_{t+1} = 0 (p_{t+1} is block t)
+    for t in range(T):  # R u_t + S' x_t + B' p_{t+1} = -r (p_{t+1} is block t)
         E[r:r + mF, idx("uF", t, mF)] = belief.R
         E[r:r + mF, idx("p", t, n)] = game.B_follower.T
+        if t >= 1:
+            E[r:r + mF, idx("x", t - 1, n)] = belief.S.T
+            b[r:r + mF] = -belief.r
+        else:
+            b[r:r + mF] = -belief.r - belief.S.T @ x0
         r += mF
-    for t in range(1, T):  # p_t - Q x_t - A' p_{t+1} = 0
+    for t in range(1, T):  # p_t - Q x_t - S u_t - A' p_{t+1} = q
         E[r:r + n, idx("p", t - 1, n)] = np.eye(n)
         E[r:r + n, idx("x", t - 1, n)] = -belief.Q
+        E[r:r + n, idx("uF", t, mF)] = -belief.S
         E[r:r + n, idx("p", t, n)] = -game.A.T
+        b[r:r + n] = belief.q
         r += n
-    E[r:r + n, idx("p", T - 1, n)] = np.eye(n)  # p_T - Q_T x_T = 0
+    E[r:r + n, idx("p", T - 1, n)] = np.eye(n)  # p_T - Q_T x_T = q_T
     E[r:r + n, idx("x", T - 1, n)] = -belief.Q_terminal
-    w = _solve_eqp(H.tocsc(), np.zeros(idx.size), E.tocsc(), b)
+    b[r:r + n] = belief.q_terminal
+    w = _solve_eqp(H.tocsc(), c, E.tocsc(), b)
     start = idx.offsets["uL"]
     return w[start:start + mL * T].reshape(T, mL)
 
@@ -114,3 +154,47 @@ def realized_leader_cost(game: so.LQGame, belief: so.QuadraticCost | None,
     plan = olse(game, game.follower if belief is None else belief, x0)
     x, _ = follower_response(game, game.follower, plan, x0)
     return game.leader.total(x, plan)
+
+
+def feedback_stage_gradients(game: so.LQGame, leader_policy, follower_policy,
+                             follower: so.QuadraticCost, t: int, x: np.ndarray,
+                             u_leader: np.ndarray) -> tuple[float, float]:
+    """The FB Stackelberg conditions at stage t by simulation only (no recursion).
+
+    ``leader_policy(s, x)`` and ``follower_policy(s, x, uL)`` are played from
+    stage t on.  The follower's cost-to-go from (t, x) with the leader's action
+    ``u_leader`` fixed, as a function of its own action u^F_t, and the leader's
+    cost-to-go from (t, x) as a function of u^L_t (the follower reacting by its
+    policy), are quadratics; their gradients at the policies' actions are
+    central differences with unit steps, exact for quadratics up to rounding.
+    Returns both gradients' max-abs, each relative to the cost-to-go values.
+    """
+    T = game.horizon
+    A, BL, BF = game.A, game.B_leader, game.B_follower
+
+    def play(uL_t: np.ndarray, uF_t: np.ndarray | None) -> tuple[float, float]:
+        xs, uLs, uFs = [x], [uL_t], []
+        uFs.append(follower_policy(t, x, uL_t) if uF_t is None else uF_t)
+        for s in range(t, T):
+            if s > t:
+                uLs.append(leader_policy(s, xs[-1]))
+                uFs.append(follower_policy(s, xs[-1], uLs[-1]))
+            xs.append(A @ xs[-1] + BL @ uLs[-1] + BF @ uFs[-1])
+        X, UL, UF = np.array(xs), np.array(uLs), np.array(uFs)
+        return game.leader.total(X, UL), follower.total(X, UF)
+
+    def gradient(f, u: np.ndarray) -> tuple[float, float]:
+        g, scale = np.zeros(u.size), abs(f(u))
+        for i in range(u.size):
+            e = np.zeros(u.size)
+            e[i] = 1.0
+            hi, lo = f(u + e), f(u - e)
+            g[i] = 0.5 * (hi - lo)
+            scale = max(scale, abs(hi), abs(lo))
+        return float(np.abs(g).max()), scale
+
+    uF_t = follower_policy(t, x, u_leader)
+    gF, sF = gradient(lambda v: play(u_leader, v)[1], uF_t)
+    uL_t = leader_policy(t, x)
+    gL, sL = gradient(lambda v: play(v, None)[0], uL_t)
+    return gF / max(sF, 1e-300), gL / max(sL, 1e-300)

@@ -35,6 +35,16 @@ CASADI = {
     "perturbation_rel": 1e-8,  # a perturbed leader plan may not be cheaper by more than this
 }
 
+#: Open-loop NonlinearGame (casadi: follower KKT + second-order check, IPOPT at 1e-12).
+NONLINEAR_OL = {
+    "feasibility_abs": 1e-8,     # bounds on the returned play (no bound relaxation in IPOPT)
+    "rollout_abs": 1e-9,         # shooting states vs a rollout of the plans (defects ~ 1e-12)
+    "perturbation_rel": 1e-9,    # a feasible perturbation of the follower's response may not be
+                                 # cheaper by more than IPOPT's accuracy
+    "second_order_fails": 0.5,   # r = max(0, -lambda_min) / max|lambda| of a maximum: 1 when its
+                                 # negative curvature is the largest one
+}
+
 #: Belief search (stackopt.search): certificate, bound vs cvxpy, gradients, inverse.
 SEARCH = {
     "certificate": 1e-8,         # the issue's agreement of the two code paths
@@ -103,9 +113,19 @@ ILQ = {
                                  # follower's response is a second iteration, stopped at the
                                  # backend's tolerance (residual 1e-7), not the same numbers
     "feasibility_abs": 1e-7,     # constraint violation on the returned play
-    "dp_gap_rel": 0.35,          # iterated-LQ fixed point vs DP on a grid, along the DP play,
-                                 # scalar game with 0.1 sin(x): measured 0.31 (largest at the
-                                 # first stages; 4e-3 at the last three; 1e-4 without the sine)
+    "dp_order_min": 0.8,         # the gap to DP is O(eps) (the LQ approximations drop the
+                                 # dynamics' second derivatives, of size eps): a fitted order of
+                                 # at least 0.8 over eps = 0.2 .. 0.025 (1 in theory)
+    "dp_grid_fraction": 0.01,    # DP's own error (closed form at eps = 0, two resolutions)
+                                 # below 1 % of the smallest gap: the fit measures the solver
+}
+
+#: Costs with linear and cross terms (tests/test_quadratic_terms.py).
+TERMS = {
+    "hand_abs": 1e-12,            # the one-stage game solved by hand: closed form, exact digits
+    "cost_rel": 1e-13,            # cost evaluation against the stage formula written out
+    "stage_gradient_rel": 1e-9,   # FB deviation gradients by unit central differences
+                                  # (exact for quadratics), relative to the cost-to-go values
 }
 
 #: Several followers (stackopt.lqfollowers) against the sparse KKT / rollout second paths.

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
+from ..game import LQGame, QuadraticCost, require_plain
 from ..lqcore import (
     FEEDBACK,
     INFOS,
@@ -276,6 +276,7 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
     if not isinstance(game, LQGame):
         raise GameError(f"game must be an LQGame, got {type(game).__name__}; convex games: "
                         "use search_convex")
+    require_plain(game.leader, "game.leader", "the belief search")
     if game.has_follower_sequence:
         if family != "finite" or models is None:
             raise GameError(f"family must be 'finite' with models (one finite set per "
@@ -284,8 +285,11 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
         check_info_tau(game, info, tau)
         from .followers import search_followers
 
+        for j, cost in enumerate(game.followers):
+            require_plain(cost, f"game.follower[{j}]", "the belief search")
         return search_followers(game, x0, info, int(tau), models, bounds=bounds,
                                 progress=progress)
+    require_plain(game.follower, "game.follower", "the belief search")
     if gradient not in ("exact", "finite_difference"):
         raise GameError(f"gradient must be 'exact' or 'finite_difference', got {gradient!r}")
     if isinstance(n_starts, bool) or not isinstance(n_starts, int) or n_starts < 1:
