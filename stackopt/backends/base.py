@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 from numpy.typing import ArrayLike
@@ -154,3 +155,52 @@ def check_warm_start(warm_start: Any, game: Any, info: str) -> Result | None:
     if warm_start.info != info:
         raise GameError(f"warm_start was solved with info={warm_start.info!r}, not {info!r}")
     return warm_start if warm_start.status.ok else None
+
+
+#: ``plan(game, x0, beliefs) -> Strategy``: a backend's open-loop plan against k
+#: believed followers (follower fields stacked, see :func:`stackopt.play.realize_lq_followers`).
+FollowersPlanner = Callable[[Any, Any, tuple[Any, ...]], Any]
+
+
+def solve_lq_followers(game: Any, x0: ArrayLike, belief: Any, tol: float,
+                       plan: FollowersPlanner, single: Callable[[Any, Any], Result]) -> Result:
+    r"""An open-loop LQ game with a sequence of followers, by a backend's own ``plan``.
+
+    The frame every non-closed-form backend shares for such games: the
+    beliefs checked (one per follower, None for the truth); one follower
+    solved as the two-player game (``single(game.single_follower(), belief)``)
+    with list-valued fields (:func:`~stackopt.play.follower_lists`), the very
+    same numbers; else the believed followers' Nash response checked to be
+    unique (their O(T) sweep :func:`~stackopt.lqfollowers.nash_riccati`: its
+    pivots are the followers' stacked stationarity system eliminated stage by
+    stage, so a singular pivot is a non-unique response and the leader's
+    problem is not defined), the backend's plan against them, and the
+    realized play, checks and grade of :func:`~stackopt.play.realize_lq_followers`
+    (the TRUE followers' Nash response to the plan, their uniqueness checked too).
+
+    Raises
+    ------
+    stackopt.NashNotUnique
+        If the believed or the TRUE followers' Nash response is not unique.
+    """
+    import time
+
+    from ..lqfollowers import NASH_RCOND, nash_riccati, not_unique
+    from ..play import check_tol, follower_lists, realize_lq_followers
+
+    beliefs = game.check_beliefs(belief)
+    if game.n_followers == 1:
+        return follower_lists(single(game.single_follower(),
+                                     None if belief is None else belief[0]))
+    tol = check_tol(tol)
+    x0v = game.check_x0(x0)
+    ric = nash_riccati(game.A, game.B_followers, beliefs, game.horizon)
+    if not ric.rcond >= NASH_RCOND:
+        raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
+    strategy = plan(game, x0v, beliefs)
+    truth = all(b is t for b, t in zip(beliefs, game.followers))
+    start = time.perf_counter()
+    result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
+                                  beliefs=beliefs, riccati=ric if truth else None)
+    result.stats.solve_time += time.perf_counter() - start
+    return result

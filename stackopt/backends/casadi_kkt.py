@@ -105,7 +105,7 @@ from ..play import (
     warn,
 )
 from ..result import Result, SolverStats, Status
-from .base import check_options, check_warm_start
+from .base import check_options, check_warm_start, solve_lq_followers
 
 FloatArray = NDArray[np.float64]
 
@@ -890,10 +890,11 @@ class _EqualityQP:
     system falls back to IPOPT.
     """
 
-    def __init__(self, matrices: Any, rhs: Any, n: int) -> None:
+    def __init__(self, matrices: Any, rhs: Any, n: int, convex: bool = False) -> None:
         self.matrices = matrices  # p -> (H, J)
         self.rhs = rhs            # p -> (grad f(0), g(0))
         self.n = n                # leading entries of p that are x0
+        self.convex = convex      # H >= 0 known by construction: no dense check
         self._lu: OrderedDict[bytes, tuple[Any, Any, Any, Any] | None] = OrderedDict()
 
     def _factor(self, pval: FloatArray) -> tuple[Any, Any, Any, Any] | None:
@@ -907,7 +908,7 @@ class _EqualityQP:
         import scipy.sparse.linalg as spla
 
         H, J = (m.sparse() for m in self.matrices(pval))
-        dense = H.toarray()
+        dense = H.toarray() if not self.convex else np.zeros((0, 0))
         scale = max(1.0, float(np.max(np.abs(dense), initial=0.0)))
         if dense.size and np.linalg.eigvalsh(0.5 * (dense + dense.T))[0] < -1e-12 * scale:
             return None
@@ -923,7 +924,18 @@ class _EqualityQP:
         """The fast path of ``prob``, or None when its NLP is not an equality QP."""
         equalities = np.all(prob.lbg == prob.ubg) and not prob.mpcc
         free = not (np.any(np.isfinite(prob.lbx)) or np.any(np.isfinite(prob.ubx)))
-        if not (equalities and free and ca.is_quadratic(f, w) and ca.is_linear(g, w)):
+        if not (equalities and free):
+            return None
+        return cls.build(ca, w, p, f, g, int(prob.layout.sizes["X"][0]))
+
+    @classmethod
+    def build(cls, ca: Any, w: Any, p: Any, f: Any, g: Any, n: int,
+              convex: bool = False) -> _EqualityQP | None:
+        r"""The fast path of :math:`\min f` s.t. :math:`g = 0` (None: not a QP), n = len(x0).
+
+        ``convex``: the objective is known convex (no dense eigenvalue check).
+        """
+        if not (ca.is_quadratic(f, w) and ca.is_linear(g, w)):
             return None
         zero = ca.DM.zeros(w.shape)
         H = ca.hessian(f, w)[0]
@@ -931,7 +943,7 @@ class _EqualityQP:
         grad0 = ca.substitute(ca.gradient(f, w), w, zero)
         g0 = ca.substitute(g, w, zero)
         return cls(ca.Function("eqp_matrices", [p], [H, J]),
-                   ca.Function("eqp_rhs", [p], [grad0, g0]), int(prob.layout.sizes["X"][0]))
+                   ca.Function("eqp_rhs", [p], [grad0, g0]), n, convex)
 
     def solve(self, pval: FloatArray
               ) -> tuple[FloatArray, FloatArray, dict[str, float]] | None:
@@ -1130,6 +1142,8 @@ class CasadiKKTBackend:
 
     def accepts(self, game: Any, info: str) -> bool:
         """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel."""
+        if isinstance(game, LQGame) and game.has_follower_sequence:
+            return info == OPEN_LOOP  # k followers: casadi_followers
         return (isinstance(game, (LQGame, ConvexGame, NonlinearGame, Bilevel))
                 and info == OPEN_LOOP and not getattr(game, "has_follower_sequence", False))
 
@@ -1484,6 +1498,12 @@ class CasadiKKTBackend:
         check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
                                            "initial_guess", "starts", "seed",
                                            "second_order_restarts"))
+        if isinstance(game, LQGame) and game.has_follower_sequence:
+            return self._solve_followers(game, x0, info, belief, dict(
+                tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
+                check_convexity=check_convexity, schedule=schedule,
+                solver_options=solver_options, initial_guess=initial_guess, starts=starts,
+                seed=seed, second_order_restarts=second_order_restarts))
         require_single_follower(game, "the casadi backend")
         restarts = check_int(second_order_restarts, "second_order_restarts", 0)
         if isinstance(game, Bilevel):
@@ -1703,6 +1723,40 @@ class CasadiKKTBackend:
             "tried": starts, "succeeded": len(ok), "optimal": len(optimal), "best": best,
             "seed": seed, "leader_costs": [r.leader_cost for r, _ in results],
             "statuses": [r.status.value for r, _ in results]}
+        return result
+
+    def _solve_followers(self, game: LQGame, x0: ArrayLike, info: str, belief: Any,
+                         options: dict[str, Any]) -> Result:
+        """An open-loop LQ game with k followers (:mod:`~stackopt.backends.casadi_followers`).
+
+        One follower: this backend's two-player solve with list fields.  Of the
+        options, ``tol``, ``max_iter``, ``verbose`` and ``solver_options`` apply
+        (the NLP is an equality QP: there is no homotopy, no start to choose);
+        ``warm_start`` is checked and has nothing to do.
+        """
+        from .casadi_followers import FollowersProblem, structure_key
+
+        if info != OPEN_LOOP:
+            raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
+                            f"feedback with several followers: backend='lq'")
+        check_warm_start(options["warm_start"], game, info)
+        opts: dict[str, Any] = {}
+        if options["max_iter"] is not None:
+            opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
+        opts.update(options["solver_options"] or {})
+
+        def plan(game: LQGame, x0v: FloatArray, beliefs: tuple[Any, ...]) -> Strategy:
+            key = (structure_key(game), _options_key(opts))
+            prob, cached = self._lookup(self._leader_cache, key,
+                                        lambda: FollowersProblem(game, opts))
+            return prob.plan(x0v, beliefs, cached)
+
+        def single(two_player: LQGame, b: Any) -> Result:
+            return self.solve(two_player, x0, info=info, belief=b, **options)
+
+        result = solve_lq_followers(game, x0, belief, options["tol"], plan, single)
+        if options["verbose"]:
+            print(result.summary())
         return result
 
     def _solve_bilevel(self, problem: Bilevel, x0: Any, belief: Any,

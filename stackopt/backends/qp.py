@@ -81,11 +81,11 @@ from numpy.typing import ArrayLike, NDArray
 from ..bilevel import Bilevel
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost, require_single_follower
+from ..game import LQGame, QuadraticCost
 from ..lqcore import follower_open_loop, follower_play_open_loop
 from ..play import DEFAULT_TOL, Strategy, check_tol, realize_convex
 from ..result import Result, SolverStats, Status
-from .base import COMMON_OPTIONS, check_options, check_warm_start
+from .base import COMMON_OPTIONS, check_options, check_warm_start, solve_lq_followers
 from .qp_compile import (
     _CACHE,
     DEFAULT_SOLVER_OPTIONS,
@@ -117,6 +117,7 @@ from .qp_system import (
     _data_key,
     _quadratic_of,
     cached_leader_system,
+    equality_solve,
     follower_kkt_residual,
     follower_system,
     leader_system,
@@ -443,6 +444,67 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
     return result
 
 
+def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...]
+                   ) -> Strategy:
+    r"""The leader's OL plan against k believed quadratic followers in Nash, substituted jointly.
+
+    The followers' stacked stationarity system (every follower's rows of
+    :func:`~stackopt.backends.qp_system.leader_system`, each given the
+    others' controls through the shared dynamics) is linear in the plan and
+    :math:`x_0`: substituted into the leader's QP as equality rows, the QP
+    has no inequality (an LQGame's players have no constraints) and is
+    solved exactly by its sparse KKT system
+    (:func:`~stackopt.backends.qp_system.equality_solve`, the factor cached
+    per game data, so a re-solve from another :math:`x_0` is one
+    back-substitution).  Clarabel is not needed for it.
+
+    Returns
+    -------
+    Strategy
+        Stacked follower controls; ``leader_residuals`` the KKT system's
+        ``leader_stationarity`` and ``leader_constraints``.
+
+    Raises
+    ------
+    stackopt.NashNotUnique
+        If the KKT matrix is singular (the believed followers' response is
+        then not unique; :func:`~stackopt.backends.base.solve_lq_followers`
+        checks their sweep first).
+    """
+    from ..lqfollowers import not_unique
+
+    start = time.perf_counter()
+    T, n, mL = game.horizon, game.n, game.m_leader
+    BF = np.hstack(game.B_followers)
+    dyn = Dynamics(*(np.broadcast_to(M, (T, *M.shape)) for M in (game.A, game.B_leader, BF)),
+                   time_varying=False)
+    leader = PlayerModel.from_quadratic(game.leader, "leader")
+    models = tuple(PlayerModel.from_quadratic(b, "follower") for b in beliefs)
+    key = _data_key("followers", dyn.A, dyn.B_leader, dyn.B_follower,
+                    *(M for c in (game.leader, *beliefs) for M in (c.Q, c.R, c.Q_terminal)))
+    with _CACHE_LOCK:
+        system = _SYSTEMS.get(key)
+        cached = system is not None
+        if system is None:
+            system = _SYSTEMS[key] = leader_system(dyn, leader, models, x0)
+            while len(_SYSTEMS) > SYSTEM_CACHE_SIZE:
+                _SYSTEMS.popitem(last=False)
+        _SYSTEMS.move_to_end(key)
+        system = system.with_x0(x0)
+        solved = equality_solve(system)
+    if solved is None:
+        raise not_unique("believed", "(the qp backend's stacked KKT matrix)", 0.0)
+    z, _, residuals = solved
+    stats = SolverStats("qp", method="followers_kkt", raw_status="kkt_solve",
+                        extra={"cached": cached})
+    stats.solve_time = time.perf_counter() - start
+    off = system.offsets
+    return Strategy(OPEN_LOOP, stats, u_leader=z[off["u_leader"]].reshape(T, mL),
+                    x=z[off["x"]].reshape(T + 1, n),
+                    u_follower=z[off["u_follower"]].reshape(T, BF.shape[1]),
+                    leader_residuals=residuals)
+
+
 class QPBackend:
     """cvxpy/Clarabel backend: open-loop games with quadratic players (see the module doc)."""
 
@@ -465,7 +527,7 @@ class QPBackend:
         if info != OPEN_LOOP:
             return False
         if isinstance(game, LQGame):
-            return not game.has_follower_sequence
+            return True
         if isinstance(game, Bilevel):
             return self._bilevel_structure(game) is not None
         return isinstance(game, ConvexGame) and all(
@@ -491,7 +553,6 @@ class QPBackend:
         A :class:`~stackopt.Bilevel` problem is one convex QP: ``initial_guess``,
         ``starts`` and ``seed`` are accepted and have nothing to do.
         """
-        require_single_follower(game, "the qp backend")
         if isinstance(game, Bilevel) and self.accepts(game, info):
             return self._solve_bilevel(game, x0, belief, options)
         if not self.accepts(game, info):
@@ -506,7 +567,9 @@ class QPBackend:
         check_options(self.name, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
                       ("polish", *settings))
         # Clarabel has no warm start; max_iter and verbose are Clarabel settings too.
-        check_warm_start(options.pop("warm_start", None), as_convex(game)[0], info)
+        followers = isinstance(game, LQGame) and game.has_follower_sequence
+        check_warm_start(options.pop("warm_start", None),
+                         game if followers else as_convex(game)[0], info)
         tol = check_tol(options.pop("tol", DEFAULT_TOL))
         if options.get("max_iter") is None:
             options.pop("max_iter", None)
@@ -514,7 +577,12 @@ class QPBackend:
         if x0 is None:
             raise GameError(f"x0 must be numeric, got None (the initial state is required "
                             f"to solve a {type(game).__name__})")
-        result = solve_qp(game, x0, belief=belief, tol=tol, **options)
+        if followers:
+            result = solve_lq_followers(
+                game, x0, belief, tol, followers_plan,
+                lambda single, b: solve_qp(single, x0, belief=b, tol=tol, **options))
+        else:
+            result = solve_qp(game, x0, belief=belief, tol=tol, **options)
         if verbose:
             print(result.summary())
         return result
@@ -548,4 +616,5 @@ class QPBackend:
 __all__ = ["DEFAULT_SOLVER_OPTIONS", "SCREENING_SOLVER_OPTIONS", "STATUS_MAP", "CompiledQP",
            "Dynamics", "QPBackend", "QPSystem", "SchurPolish", "StageRows",
            "clear_cache", "follower_kkt_residual", "follower_response_qp", "follower_system",
+           "followers_plan",
            "leader_system", "map_status", "polish_system", "response_map", "solve_qp"]

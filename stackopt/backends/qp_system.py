@@ -15,6 +15,7 @@ import hashlib
 import threading
 import warnings
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +27,7 @@ from ..convex import ConvexGame, PlayerModel
 from ..exceptions import GameError
 from ..game import QuadraticCost
 from ..lqcore import follower_gradient, prediction_matrices, rollout
+from ..play import relative
 
 FloatArray = NDArray[np.float64]
 
@@ -384,8 +386,8 @@ def _add_dynamics(E: _Triplets, dyn: Dynamics, x0: FloatArray, ox: int,
         E.add_many(r, ou + steps * B.shape[2], -B)
 
 
-def leader_system(dyn: Dynamics, leader: PlayerModel, belief: PlayerModel,
-                  x0: FloatArray) -> QPSystem:
+def leader_system(dyn: Dynamics, leader: PlayerModel,
+                  belief: PlayerModel | Sequence[PlayerModel], x0: FloatArray) -> QPSystem:
     r"""Assemble the leader's QP (belief KKT substituted) as a :class:`QPSystem`.
 
     Follower stationarity with :math:`\lambda_{t+1}` the multiplier of the
@@ -396,21 +398,60 @@ def leader_system(dyn: Dynamics, leader: PlayerModel, belief: PlayerModel,
         2 R u^F_t + B^{F\top}_t \lambda_{t+1} + C_u^\top \nu_t = 0,\quad
         2 Q x_t - \lambda_t + A_t^\top \lambda_{t+1} + C_x^\top \nu_t = 0\ (t \ge 1),\quad
         2 Q_T x_T - \lambda_T = 0.
+
+    With a sequence of k believed followers, ``dyn.B_follower`` stacks their
+    inputs (columns in the order of ``belief``) and every follower j has its
+    own multipliers :math:`\lambda^j, \nu^j` and these rows with its own
+    :math:`(Q^j, R^j, Q^j_T)` and :math:`B^j`, given the others' controls
+    (they enter through the shared dynamics): the stacked KKT system of the
+    followers' open-loop Nash equilibrium, linear in the plan and
+    :math:`x_0`.  ``lam`` then holds :math:`\lambda^1, \dots, \lambda^k`
+    one after the other (each t-major), ``nu`` likewise.
     """
-    lcost, bcost = _quadratic_of(leader, "leader"), _quadratic_of(belief, "belief")
+    beliefs = tuple(belief) if isinstance(belief, Sequence) else (belief,)
+    lcost = _quadratic_of(leader, "leader")
+    costs = [_quadratic_of(b, "belief" if len(beliefs) == 1 else f"belief[{j}]")
+             for j, b in enumerate(beliefs)]
     T, n = dyn.horizon, dyn.A.shape[1]
     mL, mF = dyn.B_leader.shape[2], dyn.B_follower.shape[2]
-    eqs = [c for c in belief.linear_constraints if c.equality]
-    Cx = np.vstack([c.state_matrix(n) for c in eqs]) if eqs else np.zeros((0, n))
-    Cu = np.vstack([c.C_u for c in eqs]) if eqs else np.zeros((0, mF))
-    d = np.concatenate([c.d for c in eqs]) if eqs else np.zeros(0)
-    q = Cu.shape[0]
+    ms = [c.R.shape[0] for c in costs]
+    rows = [_equality_rows(b, n, m) for b, m in zip(beliefs, ms)]
+    qs = [Cu.shape[0] for _, Cu, _ in rows]
     offsets, total = _layout({"x": n * (T + 1), "u_leader": mL * T, "u_follower": mF * T,
-                              "lam": n * T, "nu": q * T})
+                              "lam": n * T * len(beliefs), "nu": sum(qs) * T})
     ox, oL, oF = offsets["x"].start, offsets["u_leader"].start, offsets["u_follower"].start
-    olam, onu = offsets["lam"].start, offsets["nu"].start
     E = _Triplets()
     _add_dynamics(E, dyn, x0, ox, [(oL, dyn.B_leader), (oF, dyn.B_follower)], None)
+    col, olam, onu = 0, offsets["lam"].start, offsets["nu"].start
+    for cost, (Cx, Cu, d), m, q in zip(costs, rows, ms, qs):
+        B = dyn.B_follower[:, :, col:col + m]
+        _add_stationarity(E, dyn.A, B, cost, (Cx, Cu, d), ox, oF + col, mF, olam, onu)
+        col, olam, onu = col + m, olam + n * T, onu + q * T
+    return _finish_system(E, leader, lcost, n, T, ox, oL, total, offsets)
+
+
+def _equality_rows(model: PlayerModel, n: int, m: int
+                   ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A follower's equality rows :math:`C_x x_t + C_u u_t = d` (every stage), stacked."""
+    eqs = [c for c in model.linear_constraints if c.equality]
+    Cx = np.vstack([c.state_matrix(n) for c in eqs]) if eqs else np.zeros((0, n))
+    Cu = np.vstack([c.C_u for c in eqs]) if eqs else np.zeros((0, m))
+    d = np.concatenate([c.d for c in eqs]) if eqs else np.zeros(0)
+    return Cx, Cu, d
+
+
+def _add_stationarity(E: _Triplets, A: FloatArray, B: FloatArray, cost: QuadraticCost,
+                      equalities: tuple[FloatArray, FloatArray, FloatArray], ox: int, ou: int,
+                      stride: int, olam: int, onu: int) -> None:
+    r"""One follower's equality rows and Lagrangian stationarity (:func:`leader_system`).
+
+    Its control at step t sits at ``ou + t * stride`` (the stacked followers'
+    controls have stride :math:`\sum_j m_j`), its multipliers
+    :math:`\lambda_{t+1}, \nu_t` at ``olam + t n``, ``onu + t q``.
+    """
+    T, n, m = A.shape[0], A.shape[1], B.shape[2]
+    Cx, Cu, d = equalities
+    q = Cu.shape[0]
     steps = np.arange(T)
 
     def stack(block: FloatArray, count: int = T) -> FloatArray:
@@ -419,24 +460,23 @@ def leader_system(dyn: Dynamics, leader: PlayerModel, belief: PlayerModel,
     if q:
         r = E.rows_per_step(T, q, np.tile(d, T))
         E.add_many(r, ox + steps * n, stack(Cx))
-        E.add_many(r, oF + steps * mF, stack(Cu))
-    r = E.rows_per_step(T, mF)  # stationarity in u^F_t
-    E.add_many(r, oF + steps * mF, stack(2.0 * bcost.R))
-    E.add_many(r, olam + steps * n, np.transpose(dyn.B_follower, (0, 2, 1)))
+        E.add_many(r, ou + steps * stride, stack(Cu))
+    r = E.rows_per_step(T, m)  # stationarity in u_t
+    E.add_many(r, ou + steps * stride, stack(2.0 * cost.R))
+    E.add_many(r, olam + steps * n, np.transpose(B, (0, 2, 1)))
     if q:
         E.add_many(r, onu + steps * q, stack(Cu.T))
     if T >= 2:  # stationarity in x_t, t = 1..T-1
         later = steps[1:]
         r = E.rows_per_step(T - 1, n)
-        E.add_many(r, ox + later * n, stack(2.0 * bcost.Q, T - 1))
+        E.add_many(r, ox + later * n, stack(2.0 * cost.Q, T - 1))
         E.add_many(r, olam + (later - 1) * n, stack(-np.eye(n), T - 1))
-        E.add_many(r, olam + later * n, np.transpose(dyn.A[1:], (0, 2, 1)))
+        E.add_many(r, olam + later * n, np.transpose(A[1:], (0, 2, 1)))
         if q:
             E.add_many(r, onu + later * q, stack(Cx.T, T - 1))
     r0 = E.row(n)
-    E.add(r0, ox + T * n, 2.0 * bcost.Q_terminal)
+    E.add(r0, ox + T * n, 2.0 * cost.Q_terminal)
     E.add(r0, olam + (T - 1) * n, -np.eye(n))
-    return _finish_system(E, leader, lcost, n, T, ox, oL, total, offsets)
 
 
 def follower_system(dyn: Dynamics, follower: PlayerModel, u_leader: FloatArray,
@@ -582,6 +622,50 @@ def _equality_qp(system: QPSystem, active: NDArray[np.bool_]
     if not np.all(np.isfinite(sol)):
         return None
     return sol[:nz], sol[nz + nE:]
+
+
+def equality_solve(system: QPSystem
+                   ) -> tuple[FloatArray, FloatArray, dict[str, float]] | None:
+    r"""A QP without inequality rows by its KKT system: (z, multipliers of E, residual).
+
+    .. math::
+
+        \begin{bmatrix} P & E^\top \\ E & 0 \end{bmatrix}
+        \begin{bmatrix} z \\ \nu \end{bmatrix} = \begin{bmatrix} 0 \\ e \end{bmatrix},
+
+    one sparse LU kept in ``system.factors`` (re-solves from another
+    :math:`x_0` are one back-substitution).  The residuals: ``leader_stationarity``
+    :math:`P z + E^\top \nu` relative to its terms, ``leader_constraints``
+    :math:`E z - e` relative to :math:`\max(1, |z|)`.  None when
+    the KKT matrix is singular (for the leader's system of :func:`leader_system`:
+    the believed followers' response is not unique) or the solve not finite.
+    """
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    if system.G.shape[0]:
+        raise ValueError("equality_solve: the system has inequality rows")
+    nz = system.P.shape[0]
+    if b"equality" not in system.factors:
+        K = scipy.sparse.bmat([[system.P, system.E.T], [system.E, None]], format="csc")
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", scipy.sparse.linalg.MatrixRankWarning)
+                system.factors[b"equality"] = scipy.sparse.linalg.splu(K)
+        except RuntimeError:  # exactly singular
+            system.factors[b"equality"] = None
+    factor = system.factors[b"equality"]
+    if factor is None:
+        return None
+    sol = factor.solve(np.concatenate([np.zeros(nz), system.e]))
+    if not np.all(np.isfinite(sol)):
+        return None
+    z, nu = sol[:nz], sol[nz:]
+    Pz, Etnu = system.P @ z, system.E.T @ nu
+    scale = max(1.0, float(np.max(np.abs(z), initial=0.0)))
+    stat = relative(Pz + Etnu, Pz, Etnu)
+    feas = float(np.max(np.abs(system.E @ z - system.e), initial=0.0)) / scale
+    return z, nu, {"leader_stationarity": float(stat), "leader_constraints": feas}
 
 
 def _active_set_loop(system: QPSystem, active: NDArray[np.bool_],
