@@ -1,0 +1,162 @@
+"""One leader and k followers on the casadi and qp backends, against second paths.
+
+Expected values: :func:`stackopt.lqreference.followers_olse_kkt` (the leader's
+QP with every follower's KKT system as constraints, one scipy sparse LU in
+the original variables) for the plan, :func:`~stackopt.lqreference.followers_open_loop_sparse`
+(the TRUE followers' stacked KKT system at the plan) for the realized play,
+the lq backend's O(T) closed form (:mod:`stackopt.lqfollowers`), and the
+two-player solve of each backend for k = 1.  Random games have k = 2 and 3,
+spectral radius up to 3.5 and horizons up to 100; where the followers' OL
+response map is so badly conditioned that no play is determined to tol
+(``followers_sensitivity``, ``followers_anticipation``), a backend must not
+say ``optimal``, and may refuse only where the independent path sees the same.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from strategies import random_followers_game
+from test_followers import _reference_ill_conditioned, _singular_game
+from tolerances import FOLLOWERS
+
+import stackopt as so
+from stackopt import GameError, NashNotUnique
+from stackopt import lqreference as ref
+from stackopt.backends import get_backend
+
+pytestmark = [pytest.mark.casadi, pytest.mark.qp]
+
+BACKENDS = ["casadi", "qp"]
+
+# (seed, n, k, T, radius): k = 2 and 3, stable and unstable, short and long horizons
+CASES = [(0, 3, 2, 1, 0.8), (1, 4, 2, 12, 1.0), (2, 5, 3, 20, 2.0), (3, 4, 3, 30, 3.5),
+         (4, 6, 2, 100, 1.05), (5, 8, 2, 100, 3.5), (6, 3, 3, 100, 3.5), (7, 2, 2, 7, 0.3),
+         (9, 3, 2, 8, 3.5), (10, 4, 3, 10, 2.5)]
+
+
+def rel_err(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(np.asarray(a) - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+def _belief(game: so.LQGame, beliefs: list[so.QuadraticCost], which: str) -> list | None:
+    if which == "truth":
+        return None
+    if which == "first":
+        return [beliefs[0]] + [None] * (game.n_followers - 1)
+    return list(beliefs)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("which", ["truth", "first", "all"])
+def test_open_loop_agrees_with_the_kkt_reference_and_the_closed_form(
+        backend: str, case: tuple[int, ...], which: str) -> None:
+    game, beliefs, x0 = random_followers_game(*case)
+    belief = _belief(game, beliefs, which)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = so.solve(game, x0, "open_loop", belief=belief, backend=backend)
+    warned = any(issubclass(w.category, so.InaccurateSolutionWarning) for w in caught)
+    assert warned == (res.status is not so.Status.OPTIMAL)
+    assert res.stats.backend == backend
+    planned = game.check_beliefs(belief)
+    uL, uF_planned, _ = ref.followers_olse_kkt(game, planned, x0)
+    if res.status is not so.Status.OPTIMAL:
+        accuracy = res.stats.extra["accuracy"]
+        assert "followers_anticipation" in accuracy or "followers_sensitivity" in accuracy
+        assert _reference_ill_conditioned(game, planned, uL, uF_planned, x0)
+        return
+    assert rel_err(res.u_leader, uL) <= FOLLOWERS["ol_vs_kkt"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
+        closed = so.solve(game, x0, "open_loop", belief=belief, backend="lq")
+    if closed.status is so.Status.OPTIMAL:
+        assert rel_err(res.u_leader, closed.u_leader) <= FOLLOWERS["ol_vs_kkt"]
+    # the realized play: the TRUE followers' Nash response to the announced plan
+    us, x, _, _ = ref.followers_open_loop_sparse(game.A, game.B_leader, game.B_followers,
+                                                 game.followers, res.u_leader, x0)
+    assert isinstance(res.u_follower, list) and len(res.u_follower) == game.n_followers
+    for got, expected in zip(res.u_follower, us):
+        assert rel_err(got, expected) <= FOLLOWERS["ol_vs_kkt"]
+    assert rel_err(res.x, x) <= FOLLOWERS["ol_vs_kkt"]
+    costs = [c.total(x, u) for c, u in zip(game.followers, us)]
+    assert rel_err(res.follower_cost, costs) <= FOLLOWERS["ol_vs_kkt"]
+    assert abs(res.leader_cost - game.leader.total(x, res.u_leader)) <= \
+        FOLLOWERS["ol_vs_kkt"] * max(1.0, abs(res.leader_cost))
+    assert set(res.residuals) >= {f"follower[{j}]_{r}" for j in range(game.n_followers)
+                                  for r in ("stationarity", "costate")}
+
+
+def test_some_cases_are_optimal_on_both_backends() -> None:
+    """The agreement test above must not pass by grading everything non-optimal."""
+    for backend in BACKENDS:
+        optimal = 0
+        for case in CASES:
+            game, beliefs, x0 = random_followers_game(*case)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
+                res = so.solve(game, x0, "open_loop", belief=list(beliefs), backend=backend)
+            optimal += res.status is so.Status.OPTIMAL
+        assert optimal >= 5, backend
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_one_follower_sequence_is_the_two_player_solve(backend: str) -> None:
+    game, beliefs, x0 = random_followers_game(11, 4, 1, 15, 1.8)
+    single = game.single_follower()
+    for belief in (None, [beliefs[0]]):
+        # qp: a first (compiling) solve and its cached re-solves differ by rounding, so
+        # both solves compared here are re-solves
+        so.solve(single, x0, "open_loop", belief=None if belief is None else belief[0],
+                 backend=backend)
+        got = so.solve(game, x0, "open_loop", belief=belief, backend=backend)
+        two = so.solve(single, x0, "open_loop", belief=None if belief is None else belief[0],
+                       backend=backend)
+        assert isinstance(got.u_follower, list) and len(got.u_follower) == 1
+        np.testing.assert_array_equal(got.u_leader, two.u_leader)
+        np.testing.assert_array_equal(got.u_follower[0], two.u_follower)
+        assert got.follower_cost == [two.follower_cost]
+        assert got.status is two.status
+        assert "follower[0]_stationarity" in got.residuals
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_re_solves_reuse_the_built_system(backend: str) -> None:
+    game, beliefs, x0 = random_followers_game(12, 8, 2, 10, 1.0)
+    first = so.solve(game, x0, "open_loop", belief=list(beliefs), backend=backend)
+    again = so.solve(game, 2.0 * x0, "open_loop", belief=list(beliefs), backend=backend)
+    assert again.stats.extra["cached"] is True
+    # the game is linear: twice the initial state, twice the plan
+    assert rel_err(again.u_leader, 2.0 * first.u_leader) <= FOLLOWERS["ol_vs_kkt"]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("T", [1, 6])
+def test_non_unique_nash_is_refused(backend: str, T: int) -> None:
+    game, beliefs, x0 = _singular_game(T)
+    with pytest.raises(NashNotUnique, match=r"TRUE followers' Nash response is not unique"):
+        so.solve(game, x0, "open_loop", belief=beliefs, backend=backend)
+    with pytest.raises(NashNotUnique, match="believed followers"):
+        so.solve(game, x0, "open_loop", backend=backend)   # the leader plans against them
+    game, beliefs, x0 = _singular_game(4, leader_belief=True)
+    with pytest.raises(NashNotUnique, match="believed followers"):
+        so.solve(game, x0, "open_loop", belief=beliefs, backend=backend)
+    assert so.solve(game, x0, "open_loop", backend=backend).status is so.Status.OPTIMAL
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_validation(backend: str) -> None:
+    game, beliefs, x0 = random_followers_game(13, 3, 2, 5, 1.0)
+    with pytest.raises(GameError, match="belief"):
+        so.solve(game, x0, "open_loop", belief=beliefs[0], backend=backend)
+    with pytest.raises(GameError, match="belief"):
+        so.solve(game, x0, "open_loop", belief=[beliefs[0]], backend=backend)
+    with pytest.raises(GameError, match="x0"):
+        so.solve(game, np.ones(4), "open_loop", backend=backend)
+    with pytest.raises(GameError):
+        so.solve(game, x0, "feedback", backend=backend)
+    assert get_backend(backend).accepts(game, "open_loop")
+    assert not get_backend(backend).accepts(game, "feedback")
