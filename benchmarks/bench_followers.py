@@ -15,6 +15,15 @@ survives a loaded machine.  The last column is the largest relative
 difference of the plan to the leader's sparse KKT solve
 (:func:`stackopt.lqreference.followers_olse_kkt`).
 
+The casadi and qp backends (their k-follower formulation: the believed
+followers' stacked KKT systems substituted into the leader's problem, one
+sparse KKT solve) are timed on the same games: the build (casadi: the NLP's
+symbols, its Hessian and Jacobian, i.e. ``stats.extra["build_time"]`` of a
+first solve after the backend's cache is cleared; qp: the first solve, whose
+sparse system assembly and LU are cached) and the warm re-solve (the same
+game from another x0: one back-substitution, then the pipeline's grade), a
+median of batches; the target is a casadi build under 1 s.
+
 Run: ``python benchmarks/bench_followers.py`` (``--print-only``: do not
 rewrite its section of RESULTS.md).
 """
@@ -29,11 +38,14 @@ import numpy as np
 
 import stackopt as so
 from stackopt import lqreference
+from stackopt.backends import get_backend
+from stackopt.backends.qp import clear_cache as clear_qp_cache
 
 N = 8
 HORIZONS = (10, 100)
 TARGET_SOLVE = 465e-6
 TARGET_SETUP = 0.1
+TARGET_BUILD = 1.0
 
 
 def make_game(T: int) -> tuple[so.LQGame, so.LQGame, np.ndarray, float]:
@@ -77,6 +89,36 @@ def main() -> None:
         print(f"T={T:4d} setup {setup * 1e3:8.2f} ms  solve {wall * 1e6:9.1f} us (wall)  "
               f"{cpu * 1e6:9.1f} us (cpu)  two-player {cpu_single * 1e6:9.1f} us (cpu)  "
               f"diff {diff:.1e}", flush=True)
+    backend_rows = []
+    for T in HORIZONS:
+        game, _, x0, _ = make_game(T)
+        for name in ("casadi", "qp"):
+            if name not in so.available_backends():
+                continue
+            backend = get_backend(name)
+            if name == "casadi":
+                backend.clear_cache()
+            else:
+                clear_qp_cache()
+            start = time.perf_counter()
+            first = so.solve(game, x0, backend=name)
+            first_time = time.perf_counter() - start
+            build = float(first.stats.extra.get("build_time", first_time))
+            xs = [x0 * (1.0 + 0.01 * i) for i in range(4)]
+            count = [0]
+
+            def resolve(name: str = name, game: so.LQGame = game) -> None:
+                count[0] += 1
+                so.solve(game, xs[count[0] % 4], backend=name)
+
+            warm = _common.median_time(resolve, repeat=15, min_time=0.1)
+            uL, _, _ = lqreference.followers_olse_kkt(game, game.followers, x0)
+            diff = float(np.max(np.abs(first.u_leader - uL)) / np.max(np.abs(uL)))
+            backend_rows.append((name, T, build, first_time, warm, diff,
+                                 first.status.value))
+            print(f"{name:6s} T={T:4d} build {build * 1e3:8.1f} ms  first solve "
+                  f"{first_time * 1e3:8.1f} ms  warm re-solve {warm * 1e6:9.1f} us  "
+                  f"diff {diff:.1e}  {first.status.value}", flush=True)
     t10 = next(r for r in rows if r[0] == 10)
     checks = [
         (f"per solve at T = 10: {t10[2] * 1e6:.0f} us wall, {t10[3] * 1e6:.0f} us CPU "
@@ -90,6 +132,16 @@ def main() -> None:
     for T, setup, wall, cpu, cpu_single, diff in rows:
         table.append(f"| {T} | {setup * 1e3:.2f} | {wall * 1e6:.0f} | {cpu * 1e6:.0f} | "
                      f"{cpu_single * 1e6:.0f} | {cpu / cpu_single:.2f}x | {diff:.1e} |")
+    casadi_builds = [r for r in backend_rows if r[0] == "casadi"]
+    if casadi_builds:
+        worst = max(r[2] for r in casadi_builds)
+        checks.append((f"casadi build, worst over T = {', '.join(str(T) for T in HORIZONS)}: "
+                       f"{worst:.2f} s (target < {TARGET_BUILD:.0f} s)", worst < TARGET_BUILD))
+    backend_table = ["| backend | T | build (ms) | first solve (ms) | warm re-solve (us) "
+                     "| rel. diff vs sparse KKT | status |", "|---|---:|---:|---:|---:|---:|---|"]
+    for name, T, build, first_time, warm, diff, status in backend_rows:
+        backend_table.append(f"| {name} | {T} | {build * 1e3:.1f} | {first_time * 1e3:.1f} | "
+                             f"{warm * 1e6:.0f} | {diff:.1e} | {status} |")
     md = "\n".join([
         "## One leader, two followers (`benchmarks/bench_followers.py`)",
         "",
@@ -104,6 +156,12 @@ def main() -> None:
         f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
         "",
         *table,
+        "",
+        "casadi and qp on the same games (stacked KKT systems substituted; build: casadi's "
+        "NLP construction, qp's first solve; warm re-solve: another x0, the whole "
+        "`stackopt.solve`):",
+        "",
+        *backend_table,
         "",
         *[f"- {'PASS' if ok else 'FAIL'}: {text}" for text, ok in checks],
     ])

@@ -160,3 +160,19 @@ def test_validation(backend: str) -> None:
         so.solve(game, x0, "feedback", backend=backend)
     assert get_backend(backend).accepts(game, "open_loop")
     assert not get_backend(backend).accepts(game, "feedback")
+
+
+@pytest.mark.casadi
+def test_casadi_ipopt_fallback_gives_the_same_plan() -> None:
+    """Where the KKT system's LU is unavailable the NLP goes to IPOPT: the same plan."""
+    from stackopt.backends.casadi_followers import FollowersProblem
+
+    game, beliefs, x0 = random_followers_game(14, 4, 2, 8, 1.2)
+    prob = FollowersProblem(game, {})
+    prob.equality_qp = None
+    strategy = prob.plan(x0, tuple(beliefs), cached=False)
+    uL, uFs, x = ref.followers_olse_kkt(game, tuple(beliefs), x0)
+    assert strategy.stats.method == "followers_kkt_ipopt"
+    # IPOPT's tol (1e-12 in IPOPT_DEFAULTS) on a well-scaled QP
+    assert rel_err(strategy.u_leader, uL) <= FOLLOWERS["ipopt_vs_kkt"]
+    assert rel_err(strategy.u_follower, np.hstack(uFs)) <= FOLLOWERS["ipopt_vs_kkt"]

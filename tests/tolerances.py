@@ -140,4 +140,7 @@ FOLLOWERS = {
     "fb_vs_reference": 1e-6,
     "k1_vs_lqcore": 1e-10,       # the k-follower code at k = 1 vs the two-player code
     "nash_vs_best_response": 1e-9,  # each follower's play vs its own Riccati BR to the rest
+    # casadi's IPOPT fallback on the followers' KKT QP: an interior-point solve to IPOPT's
+    # tol = 1e-12 (IPOPT_DEFAULTS), not a direct solve; a stable game, n = 4, T = 8
+    "ipopt_vs_kkt": 1e-7,
 }

@@ -68,31 +68,35 @@ class FollowersProblem:
         from .casadi_kkt import _EqualityQP
 
         start = time.perf_counter()
+        SYM = ca.MX.sym  # see below why MX
         T, n, mL = game.horizon, game.n, game.m_leader
         ms, Bs = game.m_followers, game.B_followers
-        x0 = ca.SX.sym("x0", n)
-        X = ca.SX.sym("X", n, T)
-        UL = ca.SX.sym("UL", mL, T)
-        Us = [ca.SX.sym(f"U{j}", m, T) for j, m in enumerate(ms)]
-        Ps = [ca.SX.sym(f"P{j}", n, T) for j in range(len(ms))]
+        x0 = SYM("x0", n)
+        X = SYM("X", n, T)
+        UL = SYM("UL", mL, T)
+        Us = [SYM(f"U{j}", m, T) for j, m in enumerate(ms)]
+        Ps = [SYM(f"P{j}", n, T) for j in range(len(ms))]
         # the believed followers' weights: parameters, so a new belief needs no rebuild
-        Qs = [ca.SX.sym(f"Q{j}", n, n) for j in range(len(ms))]
-        Rs = [ca.SX.sym(f"R{j}", m, m) for j, m in enumerate(ms)]
-        QTs = [ca.SX.sym(f"QT{j}", n, n) for j in range(len(ms))]
-        xs = [x0] + [X[:, t] for t in range(T)]
-        dyn = ca.horzcat(*[
-            ca.mtimes(game.A, xs[t]) + ca.mtimes(game.B_leader, UL[:, t])
-            + sum(ca.mtimes(B, U[:, t]) for B, U in zip(Bs, Us)) - xs[t + 1]
-            for t in range(T)])
+        Qs = [SYM(f"Q{j}", n, n) for j in range(len(ms))]
+        Rs = [SYM(f"R{j}", m, m) for j, m in enumerate(ms)]
+        QTs = [SYM(f"QT{j}", n, n) for j in range(len(ms))]
+        # Whole-horizon matrix expressions (columns are stages) in MX, not stage loops in
+        # SX: the graph has a few dozen nodes whatever T, and casadi's Jacobian of it
+        # takes 0.05 s at n = 8, T = 100, two followers (1 s with SX stage loops).
+        before = ca.horzcat(x0, X[:, :T - 1])            # x_0 .. x_{T-1}
+        dyn = (ca.mtimes(game.A, before) + ca.mtimes(game.B_leader, UL)
+               + sum(ca.mtimes(B, U) for B, U in zip(Bs, Us)) - X)
         stationarity = []
-        for U, P, Q, R, QT in zip(Us, Ps, Qs, Rs, QTs):
-            cost = ca.bilin(QT, xs[T], xs[T]) + sum(
-                ca.bilin(Q, xs[t], xs[t]) + ca.bilin(R, U[:, t], U[:, t]) for t in range(T))
-            lag = cost + ca.dot(P, dyn)
-            stationarity.append(ca.gradient(lag, ca.vertcat(ca.vec(U), ca.vec(X))))
+        for B, U, P, Q, R, QT in zip(Bs, Us, Ps, Qs, Rs, QTs):
+            # the gradient of follower j's Lagrangian in (u^j, x_1..x_T), P[:, t] = p_{t+1}
+            grad_u = 2.0 * ca.mtimes(R, U) + ca.mtimes(B.T, P)
+            grad_x = ca.horzcat(2.0 * ca.mtimes(Q, X[:, :T - 1]) + ca.mtimes(game.A.T, P[:, 1:])
+                                - P[:, :T - 1],
+                                2.0 * ca.mtimes(QT, X[:, T - 1]) - P[:, T - 1])
+            stationarity += [ca.vec(grad_u), ca.vec(grad_x)]
         L = game.leader
-        leader_cost = ca.bilin(L.Q_terminal, xs[T], xs[T]) + sum(
-            ca.bilin(L.Q, xs[t], xs[t]) + ca.bilin(L.R, UL[:, t], UL[:, t]) for t in range(T))
+        leader_cost = (ca.dot(before, ca.mtimes(L.Q, before)) + ca.dot(UL, ca.mtimes(L.R, UL))
+                       + ca.bilin(L.Q_terminal, X[:, T - 1], X[:, T - 1]))
         self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
                        *[ca.vec(P) for P in Ps])
