@@ -63,6 +63,7 @@ from .game import (
     check_int,
     check_magnitude,
     check_start,
+    require_single_follower,
 )
 
 FloatArray = NDArray[np.float64]
@@ -725,6 +726,18 @@ class GameMethods:
         @property
         def m_follower(self) -> int: ...
 
+        @property
+        def has_follower_sequence(self) -> bool: ...
+
+        @property
+        def n_followers(self) -> int: ...
+
+        @property
+        def followers(self) -> tuple[PlayerModel, ...]: ...
+
+        @property
+        def m_followers(self) -> tuple[int, ...]: ...
+
     def with_follower(self, follower: PlayerModel) -> Any:
         """The same game with another follower model (e.g. a belief taken as truth)."""
         return replace(self, follower=follower)  # type: ignore[type-var]
@@ -734,7 +747,11 @@ class GameMethods:
         return replace(self, leader=leader)  # type: ignore[type-var]
 
     def check_belief(self, belief: PlayerModel | None, name: str = "belief") -> PlayerModel:
-        """Return ``belief`` (default: the true follower) after checking it fits the game."""
+        """Return ``belief`` (default: the true follower) after checking it fits the game.
+
+        Two-player games only; with a sequence of followers use ``check_beliefs``.
+        """
+        require_single_follower(self, "check_belief (use check_beliefs)")
         if belief is None:
             return self.follower
         if not isinstance(belief, PlayerModel):
@@ -745,6 +762,37 @@ class GameMethods:
             raise GameError(f"{name} must be a PlayerModel, got {type(belief).__name__}{hint}")
         belief.validate(name, self.n, self.m_follower, "follower")
         return belief
+
+    def check_beliefs(self, belief: Any) -> tuple[PlayerModel, ...]:
+        """The followers' models the leader plans against, one per follower, checked.
+
+        Parameters
+        ----------
+        belief : sequence of (PlayerModel or None), or None
+            One entry per follower, None standing for that TRUE follower;
+            None altogether: every follower's truth.  For the two-player game
+            a single PlayerModel (or None) is accepted too.
+
+        Raises
+        ------
+        GameError
+            If ``belief`` is not a sequence of k entries, or an entry does not
+            fit its follower; the message names ``belief[j]``.
+        """
+        if belief is None:
+            return self.followers
+        if not self.has_follower_sequence and not isinstance(belief, (list, tuple)):
+            return (self.check_belief(belief),)
+        if not isinstance(belief, (list, tuple)):
+            raise GameError(f"belief must be a sequence with one entry per follower "
+                            f"({self.n_followers}; None for a true follower), got "
+                            f"{type(belief).__name__}")
+        if len(belief) != self.n_followers:
+            raise GameError(f"belief has {len(belief)} entries, expected one per follower "
+                            f"({self.n_followers})")
+        return tuple(truth if b is None else _checked_model(b, f"belief[{j}]", self.n, m)
+                     for j, (b, truth, m) in enumerate(zip(belief, self.followers,
+                                                           self.m_followers)))
 
     def check_x0(self, x0: ArrayLike) -> FloatArray:
         """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
@@ -780,11 +828,21 @@ class ConvexGame(GameMethods):
     A : array_like, shape (n, n) or (T, n, n)
         State matrix, time-invariant or one per step.
     B_leader, B_follower : array_like, shape (n, m) or (T, n, m)
-        Input matrices (a 1-D sequence is a column).
+        Input matrices (a 1-D sequence is a column).  With a sequence of
+        followers ``B_follower`` is a sequence too: one input matrix
+        :math:`B^j` (n, m_j) or (T, n, m_j) per follower, in the order of
+        ``follower``.
     leader : PlayerModel
         The leader.
-    follower : PlayerModel
+    follower : PlayerModel, or a sequence of k of them
         The follower's TRUE model: it always plays its best response with it.
+        A list or tuple makes a game with ``len(follower)`` followers in Nash
+        among themselves (over whole control sequences, each given the
+        others' controls, as for :class:`~stackopt.LQGame`); stored as a
+        tuple, read through :attr:`followers`, :attr:`B_followers`,
+        :attr:`m_followers`.  Each follower's functions receive its OWN
+        controls as ``u_follower``.  A single model (not a sequence) is the
+        two-player game, unchanged.
     horizon : int
         :math:`T \ge 1`.
     time_offset : int
@@ -816,15 +874,40 @@ class ConvexGame(GameMethods):
         if A.shape[-1] != A.shape[-2]:
             raise GameError(f"A must be square, got shape {A.shape}")
         object.__setattr__(self, "A", A)
-        for attr in ("B_leader", "B_follower"):
-            object.__setattr__(self, attr, _dynamics_matrix(getattr(self, attr), attr,
-                                                            A.shape[-1], T, column=True))
-        for role, m in (("leader", self.m_leader), ("follower", self.m_follower)):
-            model = getattr(self, role)
+        n = A.shape[-1]
+        object.__setattr__(self, "B_leader",
+                           _dynamics_matrix(self.B_leader, "B_leader", n, T, column=True))
+        sequence = isinstance(self.follower, (list, tuple))
+        object.__setattr__(self, "_sequence", sequence)
+        if sequence:
+            # The annotations keep the two-player types (as LQGame): code for k
+            # followers reads the tuples through `followers` / `B_followers`.
+            k = len(self.follower)  # type: ignore[arg-type]
+            if not k:
+                raise GameError("follower is an empty sequence: a game needs at least one "
+                                "follower")
+            if not isinstance(self.B_follower, (list, tuple)) or len(self.B_follower) != k:
+                raise GameError(f"B_follower must be a sequence of {k} input matrices (one "
+                                f"per follower, as follower is a sequence), got "
+                                f"{type(self.B_follower).__name__}"
+                                + (f" of {len(self.B_follower)}"
+                                   if isinstance(self.B_follower, (list, tuple)) else ""))
+            object.__setattr__(self, "follower", tuple(self.follower))  # type: ignore[arg-type]
+            object.__setattr__(self, "B_follower", tuple(
+                _dynamics_matrix(B, f"B_follower[{j}]", n, T, column=True)
+                for j, B in enumerate(self.B_follower)))
+        else:
+            object.__setattr__(self, "B_follower",
+                               _dynamics_matrix(self.B_follower, "B_follower", n, T,
+                                                column=True))
+        roles = [("leader", self.leader, self.m_leader, "leader")]
+        roles += [(f"follower[{j}]" if sequence else "follower", model, m, "follower")
+                  for j, (model, m) in enumerate(zip(self.followers, self.m_followers))]
+        for name, model, m, role in roles:
             if not isinstance(model, PlayerModel):
-                raise GameError(f"{role} must be a PlayerModel, got {type(model).__name__}")
-            model.validate(role, self.n, m, role)
-            model.check_stages(role, m, T, self.time_offset)
+                raise GameError(f"{name} must be a PlayerModel, got {type(model).__name__}")
+            model.validate(name, self.n, m, role)
+            model.check_stages(name, m, T, self.time_offset)
 
     # -- sizes and matrices ----------------------------------------------------
 
@@ -840,13 +923,65 @@ class ConvexGame(GameMethods):
 
     @property
     def m_follower(self) -> int:
-        """Follower control dimension."""
-        return int(self.B_follower.shape[-1])
+        """Follower control dimension (of the only follower).
+
+        Raises
+        ------
+        GameError
+            For a game with several followers (use :attr:`m_followers`).
+        """
+        if self.n_followers > 1:
+            raise GameError(f"m_follower is ambiguous in a game with {self.n_followers} "
+                            "followers: use m_followers (one entry per follower)")
+        return int(self.B_followers[0].shape[-1])
+
+    @property
+    def has_follower_sequence(self) -> bool:
+        """Whether the followers were given as sequences (results then carry lists)."""
+        return bool(self._sequence)  # type: ignore[attr-defined]
+
+    @property
+    def n_followers(self) -> int:
+        """The number k of followers (1 for the two-player game)."""
+        return len(self.followers)
+
+    @property
+    def followers(self) -> tuple[PlayerModel, ...]:
+        """The TRUE followers' models, one per follower (a 1-tuple for the two-player game)."""
+        if self.has_follower_sequence:
+            return tuple(self.follower)  # type: ignore[arg-type]
+        return (self.follower,)
+
+    @property
+    def B_followers(self) -> tuple[FloatArray, ...]:
+        """The followers' input matrices :math:`B^j` ((n, m_j) or (T, n, m_j)), one each."""
+        if self.has_follower_sequence:
+            return tuple(self.B_follower)  # type: ignore[arg-type]
+        return (self.B_follower,)
+
+    @property
+    def m_followers(self) -> tuple[int, ...]:
+        """The followers' control dimensions :math:`m_j`."""
+        return tuple(int(B.shape[-1]) for B in self.B_followers)
+
+    def single_follower(self) -> ConvexGame:
+        """The two-player game of a one-element follower sequence (same numbers).
+
+        Raises
+        ------
+        GameError
+            If the game has more than one follower.
+        """
+        if self.n_followers != 1:
+            raise GameError(f"this game has {self.n_followers} followers, not one")
+        if not self.has_follower_sequence:
+            return self
+        return replace(self, B_follower=self.B_followers[0], follower=self.followers[0])
 
     @property
     def time_varying(self) -> bool:
         """Whether some dynamics matrix is given per step."""
-        return any(M.ndim == 3 for M in (self.A, self.B_leader, self.B_follower))
+        return any(M.ndim == 3 for M in (self.A, self.B_leader, *self.B_followers))
 
     def A_at(self, t: int) -> FloatArray:
         """:math:`A_t` (local stage index ``t = 0..T-1``)."""
@@ -857,8 +992,9 @@ class ConvexGame(GameMethods):
         return self.B_leader[t] if self.B_leader.ndim == 3 else self.B_leader
 
     def B_follower_at(self, t: int) -> FloatArray:
-        """:math:`B^F_t`."""
-        return self.B_follower[t] if self.B_follower.ndim == 3 else self.B_follower
+        r""":math:`B^F_t`; with k followers :math:`[B^1_t, \dots, B^k_t]` (stacked controls)."""
+        Bs = [B[t] if B.ndim == 3 else B for B in self.B_followers]
+        return Bs[0] if len(Bs) == 1 else np.hstack(Bs)
 
     # -- derived games -----------------------------------------------------------
 
@@ -869,16 +1005,21 @@ class ConvexGame(GameMethods):
         def tail(M: FloatArray) -> FloatArray:
             return M[start:] if M.ndim == 3 else M
 
-        return ConvexGame(tail(self.A), tail(self.B_leader), tail(self.B_follower), self.leader,
+        B_follower: Any = ([tail(B) for B in self.B_followers] if self.has_follower_sequence
+                           else tail(self.B_follower))
+        return ConvexGame(tail(self.A), tail(self.B_leader), B_follower, self.leader,
                           self.follower, self.horizon - start, self.time_offset + start)
 
     # -- numeric costs and trajectories ------------------------------------------
 
     def rollout(self, x0: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike) -> FloatArray:
-        """States of the dynamics from ``x0`` under both plans, shape (T+1, n)."""
+        """States of the dynamics from ``x0`` under both plans, shape (T+1, n).
+
+        With several followers ``u_follower`` stacks their controls, (T, sum m_j).
+        """
         T = self.horizon
         uL = np.asarray(u_leader, dtype=float).reshape(T, self.m_leader)
-        uF = np.asarray(u_follower, dtype=float).reshape(T, self.m_follower)
+        uF = np.asarray(u_follower, dtype=float).reshape(T, sum(self.m_followers))
         x = np.empty((T + 1, self.n))
         x[0] = self.check_x0(x0)
         for t in range(T):
@@ -923,28 +1064,52 @@ class ConvexGame(GameMethods):
         """
         if not isinstance(game, LQGame):
             raise GameError(f"game must be an LQGame, got {type(game).__name__}")
-        return cls(game.A, game.B_leader, game.B_follower,
-                   PlayerModel.from_quadratic(game.leader, "leader",
-                                              **_constraint_args(leader, "leader")),
-                   PlayerModel.from_quadratic(game.follower, "follower",
-                                              **_constraint_args(follower, "follower")),
-                   game.horizon)
+        lead = PlayerModel.from_quadratic(game.leader, "leader",
+                                          **_constraint_args(leader, "leader"))
+        if not game.has_follower_sequence:
+            return cls(game.A, game.B_leader, game.B_follower, lead,
+                       PlayerModel.from_quadratic(game.follower, "follower",
+                                                  **_constraint_args(follower, "follower")),
+                       game.horizon)
+        # k followers: ``follower`` is None or a sequence with one dict (or None) each
+        k = game.n_followers
+        if follower is not None and (not isinstance(follower, (list, tuple))
+                                     or len(follower) != k):
+            raise GameError(f"follower must be a sequence of {k} constraint dicts (or None), "
+                            f"one per follower, got {follower!r}")
+        per = follower if follower is not None else [None] * k
+        return cls(game.A, game.B_leader, list(game.B_followers), lead,
+                   [PlayerModel.from_quadratic(c, "follower",
+                                               **_constraint_args(d, f"follower[{j}]"))
+                    for j, (c, d) in enumerate(zip(game.followers, per))], game.horizon)
 
     @property
     def is_lq(self) -> bool:
         """Whether the game is an unconstrained time-invariant LQ game (see :meth:`to_lq`)."""
         return (not self.time_varying
                 and all(p.quadratic is not None and not p.has_constraints
-                        for p in (self.leader, self.follower)))
+                        for p in (self.leader, *self.followers)))
 
     def to_lq(self) -> LQGame:
         """The equivalent :class:`~stackopt.LQGame`; raises unless :attr:`is_lq`."""
         if not self.is_lq:
             raise GameError("to_lq needs time-invariant dynamics and unconstrained quadratic "
                             "players (PlayerModel.from_quadratic without constraints)")
-        assert self.leader.quadratic is not None and self.follower.quadratic is not None
+        assert self.leader.quadratic is not None
+        if self.has_follower_sequence:
+            return LQGame(self.A, self.B_leader, list(self.B_followers), self.leader.quadratic,
+                          [f.quadratic for f in self.followers], self.horizon)
+        assert self.follower.quadratic is not None
         return LQGame(self.A, self.B_leader, self.B_follower, self.leader.quadratic,
                       self.follower.quadratic, self.horizon)
+
+
+def _checked_model(model: Any, name: str, n: int, m: int) -> PlayerModel:
+    """``model`` as a follower model of n states and m controls, or a GameError naming it."""
+    if not isinstance(model, PlayerModel):
+        raise GameError(f"{name} must be a PlayerModel or None, got {type(model).__name__}")
+    model.validate(name, n, m, "follower")
+    return model
 
 
 def as_convex(game: LQGame | ConvexGame, belief: Any = None,

@@ -800,8 +800,10 @@ class LQGame:
             ``leader`` and/or ``follower``: a dict of constraint keyword
             arguments for that player (``u_lower``, ``u_upper``,
             ``linear_constraints``, ``inequalities``, ``equalities``); none
-            given: the unconstrained, exactly equivalent game.  Passed to
-            :meth:`~stackopt.ConvexGame.from_lq` unchanged.
+            given: the unconstrained, exactly equivalent game.  With a sequence
+            of followers ``follower`` is a sequence of such dicts (or None), one
+            per follower, and the result has the followers as a sequence too.
+            Passed to :meth:`~stackopt.ConvexGame.from_lq` unchanged.
 
         Returns
         -------
@@ -810,7 +812,6 @@ class LQGame:
         """
         from .convex import ConvexGame
 
-        require_single_follower(self, "to_convex")
         return ConvexGame.from_lq(self, **constraints)
 
     def with_follower(self, follower: QuadraticCost) -> LQGame:

@@ -48,9 +48,15 @@ class NonlinearGame(GameMethods):
         ``u_follower`` (m_F,); ``t`` is the absolute stage (``time_offset``
         included).  Twice differentiable where the solvers use it.
     n, m_leader, m_follower : int
-        State and control dimensions.
+        State and control dimensions.  With a sequence of followers
+        ``m_follower`` is a sequence of k sizes :math:`m_j` (stored as a tuple,
+        read through :attr:`m_followers`), and ``dynamics`` receives the
+        followers' controls as a list ``[u^1, ..., u^k]`` of symbols (m_j,).
     leader, follower : PlayerModel
-        The leader and the TRUE follower.
+        The leader and the TRUE follower; ``follower`` may be a sequence of k
+        models (one per follower, in Nash among themselves as for
+        :class:`~stackopt.ConvexGame`), each receiving its own controls as
+        ``u_follower``.
     horizon : int
         :math:`T \ge 1`.
     time_offset : int
@@ -77,26 +83,103 @@ class NonlinearGame(GameMethods):
     _steps: dict[int, Any] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        for attr in ("n", "m_leader", "m_follower", "horizon"):
+        for attr in ("n", "m_leader", "horizon"):
             object.__setattr__(self, attr, check_int(getattr(self, attr), attr, 1))
+        sequence = isinstance(self.follower, (list, tuple))
+        object.__setattr__(self, "_sequence", sequence)
+        if sequence:
+            k = len(self.follower)  # type: ignore[arg-type]
+            if not k:
+                raise GameError("follower is an empty sequence: a game needs at least one "
+                                "follower")
+            if not isinstance(self.m_follower, (list, tuple)) or len(self.m_follower) != k:
+                raise GameError(f"m_follower must be a sequence of {k} control sizes (one "
+                                f"per follower, as follower is a sequence), got "
+                                f"{self.m_follower!r}")
+            object.__setattr__(self, "follower", tuple(self.follower))  # type: ignore[arg-type]
+            object.__setattr__(self, "m_follower", tuple(
+                check_int(m, f"m_follower[{j}]", 1) for j, m in enumerate(self.m_follower)))
+        else:
+            object.__setattr__(self, "m_follower", check_int(self.m_follower, "m_follower", 1))
         object.__setattr__(self, "time_offset", check_int(self.time_offset, "time_offset", 0))
         if not callable(self.dynamics):
             raise GameError(f"dynamics must be callable, got {type(self.dynamics).__name__}")
-        for role, m in (("leader", self.m_leader), ("follower", self.m_follower)):
-            model = getattr(self, role)
+        roles = [("leader", self.leader, self.m_leader, "leader")]
+        roles += [(f"follower[{j}]" if sequence else "follower", model, m, "follower")
+                  for j, (model, m) in enumerate(zip(self.followers, self.m_followers))]
+        for name, model, m, role in roles:
             if not isinstance(model, PlayerModel):
-                raise GameError(f"{role} must be a PlayerModel, got {type(model).__name__}")
-            model.validate(role, self.n, m, role)
+                raise GameError(f"{name} must be a PlayerModel, got {type(model).__name__}")
+            model.validate(name, self.n, m, role)
         if self.linear is None:
             self._check_dynamics()
+
+    # -- the followers ---------------------------------------------------------------
+
+    @property
+    def has_follower_sequence(self) -> bool:
+        """Whether the followers were given as sequences (results then carry lists)."""
+        return bool(self._sequence)  # type: ignore[attr-defined]
+
+    @property
+    def n_followers(self) -> int:
+        """The number k of followers (1 for the two-player game)."""
+        return len(self.followers)
+
+    @property
+    def followers(self) -> tuple[PlayerModel, ...]:
+        """The TRUE followers' models, one per follower (a 1-tuple for the two-player game)."""
+        if self.has_follower_sequence:
+            return tuple(self.follower)  # type: ignore[arg-type]
+        return (self.follower,)
+
+    @property
+    def m_followers(self) -> tuple[int, ...]:
+        """The followers' control dimensions :math:`m_j`."""
+        if self.has_follower_sequence:
+            return tuple(self.m_follower)  # type: ignore[arg-type]
+        return (self.m_follower,)
+
+    def single_follower(self) -> NonlinearGame:
+        """The two-player game of a one-element follower sequence (same numbers).
+
+        Its dynamics receive the follower's controls directly (the one-element
+        list unwrapped).
+
+        Raises
+        ------
+        GameError
+            If the game has more than one follower.
+        """
+        if self.n_followers != 1:
+            raise GameError(f"this game has {self.n_followers} followers, not one")
+        if not self.has_follower_sequence:
+            return self
+        dynamics = self.dynamics
+
+        def single(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
+            return dynamics(x, u_leader, [u_follower], t)
+
+        return NonlinearGame(single, self.n, self.m_leader, self.m_followers[0], self.leader,
+                             self.followers[0], self.horizon, self.time_offset, self.linear)
+
+    def _controls(self, u_follower: Any) -> Any:
+        """What ``dynamics`` receives: the control, or the list of the followers' parts."""
+        if not self.has_follower_sequence:
+            return u_follower
+        parts, at = [], 0
+        for m in self.m_followers:
+            parts.append(u_follower[at:at + m])
+            at += m
+        return parts
 
     def _check_dynamics(self) -> None:
         import casadi as ca
 
-        x, uL, uF = ca.SX.sym("x", self.n), ca.SX.sym("uL", self.m_leader), \
-            ca.SX.sym("uF", self.m_follower)
+        x, uL = ca.SX.sym("x", self.n), ca.SX.sym("uL", self.m_leader)
+        uF = ca.SX.sym("uF", sum(self.m_followers))
         try:
-            out = ca.SX(self.dynamics(x, uL, uF, self.time_offset))
+            out = ca.SX(self.dynamics(x, uL, self._controls(uF), self.time_offset))
         except Exception as exc:  # a user callable: say which argument failed
             raise GameError(f"dynamics(x, u_leader, u_follower, t) failed on CasADi symbols: "
                             f"{exc}") from exc
@@ -112,7 +195,9 @@ class NonlinearGame(GameMethods):
         linear = self.linear
         if linear is not None:
             linear = tuple(M[start:] if M.ndim == 3 else M for M in linear)  # type: ignore
-        return NonlinearGame(self.dynamics, self.n, self.m_leader, self.m_follower, self.leader,
+        m_follower: Any = list(self.m_follower) if self.has_follower_sequence \
+            else self.m_follower  # type: ignore[arg-type]
+        return NonlinearGame(self.dynamics, self.n, self.m_leader, m_follower, self.leader,
                              self.follower, self.horizon - start, self.time_offset + start,
                              linear)
 
@@ -120,7 +205,10 @@ class NonlinearGame(GameMethods):
 
     def step(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
              t: int) -> FloatArray:
-        r""":math:`x_{t+1} = f_t(x, u^L, u^F)` numerically (``t`` the local stage)."""
+        r""":math:`x_{t+1} = f_t(x, u^L, u^F)` numerically (``t`` the local stage).
+
+        With several followers ``u_follower`` stacks their controls (sum m_j,).
+        """
         if self.linear is not None:
             A, BL, BF = (M[t] if M.ndim == 3 else M for M in self.linear)
             return np.asarray(A @ x + BL @ u_leader + BF @ u_follower)
@@ -128,10 +216,10 @@ class NonlinearGame(GameMethods):
         if fn is None:
             import casadi as ca
 
-            xs, uL, uF = ca.SX.sym("x", self.n), ca.SX.sym("uL", self.m_leader), \
-                ca.SX.sym("uF", self.m_follower)
-            fn = ca.Function("f", [xs, uL, uF],
-                             [ca.vec(self.dynamics(xs, uL, uF, t + self.time_offset))])
+            xs, uL = ca.SX.sym("x", self.n), ca.SX.sym("uL", self.m_leader)
+            uF = ca.SX.sym("uF", sum(self.m_followers))
+            fn = ca.Function("f", [xs, uL, uF], [ca.vec(self.dynamics(
+                xs, uL, self._controls(uF), t + self.time_offset))])
             self._steps[t] = fn
         return np.asarray(fn(x, u_leader, u_follower), dtype=float).ravel()
 
@@ -139,7 +227,7 @@ class NonlinearGame(GameMethods):
         """States from ``x0`` under both open-loop plans, shape (T+1, n)."""
         T = self.horizon
         uL = np.asarray(u_leader, dtype=float).reshape(T, self.m_leader)
-        uF = np.asarray(u_follower, dtype=float).reshape(T, self.m_follower)
+        uF = np.asarray(u_follower, dtype=float).reshape(T, sum(self.m_followers))
         x = np.empty((T + 1, self.n))
         x[0] = self.check_x0(x0)
         for t in range(T):
@@ -158,18 +246,26 @@ class NonlinearGame(GameMethods):
         """The exact :class:`NonlinearGame` of a :class:`~stackopt.ConvexGame`."""
         if not isinstance(game, ConvexGame):
             raise GameError(f"game must be a ConvexGame, got {type(game).__name__}")
-        A, BL, BF = game.A, game.B_leader, game.B_follower
+        A, BL, T = game.A, game.B_leader, game.horizon
+        Bs = game.B_followers
+        if any(B.ndim == 3 for B in Bs):  # the stacked inputs, per step
+            BF = np.concatenate([np.broadcast_to(B, (T, *B.shape[-2:])) for B in Bs], axis=-1)
+        else:
+            BF = np.hstack(Bs)
         offset = game.time_offset
+        sequence = game.has_follower_sequence
 
         def dynamics(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
             import casadi as ca
 
             k = t - offset
+            uF = ca.vertcat(*u_follower) if sequence else u_follower
             return (ca.mtimes(ca.DM(game.A_at(k)), x)
                     + ca.mtimes(ca.DM(game.B_leader_at(k)), u_leader)
-                    + ca.mtimes(ca.DM(game.B_follower_at(k)), u_follower))
+                    + ca.mtimes(ca.DM(game.B_follower_at(k)), uF))
 
-        return cls(dynamics, game.n, game.m_leader, game.m_follower, game.leader, game.follower,
+        m_follower: Any = list(game.m_followers) if sequence else game.m_follower
+        return cls(dynamics, game.n, game.m_leader, m_follower, game.leader, game.follower,
                    game.horizon, offset, (A, BL, BF))
 
     @classmethod
@@ -186,15 +282,20 @@ class NonlinearGame(GameMethods):
         """Whether the game is an unconstrained time-invariant LQ game (see :meth:`to_lq`)."""
         return (self.linear is not None and all(M.ndim == 2 for M in self.linear)
                 and all(p.quadratic is not None and not p.has_constraints
-                        for p in (self.leader, self.follower)))
+                        for p in (self.leader, *self.followers)))
 
     def to_lq(self) -> LQGame:
         """The equivalent :class:`~stackopt.LQGame`; raises unless :attr:`is_lq`."""
         if not self.is_lq:
             raise GameError("to_lq needs time-invariant linear dynamics and unconstrained "
                             "quadratic players")
-        assert self.linear is not None
-        assert self.leader.quadratic is not None and self.follower.quadratic is not None
+        assert self.linear is not None and self.leader.quadratic is not None
+        if self.has_follower_sequence:
+            A, BL, BF = self.linear
+            cuts = np.cumsum(self.m_followers)[:-1]
+            return LQGame(A, BL, np.split(BF, cuts, axis=1), self.leader.quadratic,
+                          [f.quadratic for f in self.followers], self.horizon)
+        assert self.follower.quadratic is not None
         return LQGame(*self.linear, self.leader.quadratic, self.follower.quadratic,
                       self.horizon)
 

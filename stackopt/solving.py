@@ -81,9 +81,8 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
     from .bilevel import Bilevel
-    from .game import LQGame
 
-    if isinstance(game, LQGame) and game.has_follower_sequence and game.n_followers == 1:
+    if getattr(game, "has_follower_sequence", False) and game.n_followers == 1:
         # One follower given as a sequence: the two-player game for every backend, its
         # result with list fields (the very same numbers).
         from .play import follower_lists

@@ -176,3 +176,108 @@ def test_casadi_ipopt_fallback_gives_the_same_plan() -> None:
     # IPOPT's tol (1e-12 in IPOPT_DEFAULTS) on a well-scaled QP
     assert rel_err(strategy.u_leader, uL) <= FOLLOWERS["ipopt_vs_kkt"]
     assert rel_err(strategy.u_follower, np.hstack(uFs)) <= FOLLOWERS["ipopt_vs_kkt"]
+
+
+# ------------------------------------------------------------------ general games, k followers
+
+def test_lq_game_with_followers_converts_exactly() -> None:
+    game, _, x0 = random_followers_game(15, 3, 3, 6, 2.0)
+    convex = game.to_convex(follower=[None, dict(u_lower=-np.ones(game.m_followers[1])),
+                                      None])
+    assert convex.has_follower_sequence and convex.n_followers == 3
+    assert convex.m_followers == game.m_followers
+    assert convex.followers[1].has_bounds and not convex.followers[0].has_constraints
+    for B, expected in zip(convex.B_followers, game.B_followers):
+        np.testing.assert_array_equal(B, expected)
+    plain = game.to_convex()
+    back = plain.to_lq()
+    assert back.n_followers == 3 and all(
+        b.Q is f.Q or np.array_equal(b.Q, f.Q) for b, f in zip(back.followers, game.followers))
+    nonlinear = so.NonlinearGame.from_convex(plain)
+    assert nonlinear.m_followers == game.m_followers and nonlinear.n_followers == 3
+    assert nonlinear.to_lq().m_followers == game.m_followers
+    # the dynamics: every representation steps as x' = A x + B^L u^L + sum_j B^j u^j
+    rng = np.random.default_rng(0)
+    uL = rng.standard_normal((6, game.m_leader))
+    us = [rng.standard_normal((6, m)) for m in game.m_followers]
+    x = x0.copy()
+    for t in range(6):
+        x = game.A @ x + game.B_leader @ uL[t] + sum(B @ u[t] for B, u in
+                                                     zip(game.B_followers, us))
+    stacked = np.hstack(us)
+    np.testing.assert_allclose(plain.rollout(x0, uL, stacked)[-1], x, rtol=1e-12)
+    np.testing.assert_allclose(nonlinear.rollout(x0, uL, stacked)[-1], x, rtol=1e-12)
+
+
+def test_nonlinear_game_passes_the_followers_controls_as_a_list() -> None:
+    import casadi as ca
+
+    seen = []
+
+    def dynamics(x: object, u_leader: object, u_follower: list, t: int) -> object:
+        seen.append(len(u_follower))
+        return 0.5 * x + ca.vertcat(u_leader, 0) + ca.vertcat(u_follower[0], u_follower[1][1])
+
+    lead = so.PlayerModel.from_quadratic(so.QuadraticCost(np.eye(2), 1.0), "leader")
+    f1 = so.PlayerModel.from_quadratic(so.QuadraticCost(np.eye(2), 1.0), "follower")
+    f2 = so.PlayerModel.from_quadratic(so.QuadraticCost(np.eye(2), np.eye(2)), "follower")
+    game = so.NonlinearGame(dynamics, 2, 1, [1, 2], lead, [f1, f2], 3)
+    assert seen and set(seen) == {2}
+    x = game.rollout([1.0, 2.0], np.ones((3, 1)), np.tile([1.0, 5.0, 2.0], (3, 1)))
+    # by hand: x' = 0.5 x + (u^L + u^1, u^2_2) = 0.5 x + (2, 2)
+    np.testing.assert_allclose(x[1], [2.5, 3.0])
+    with pytest.raises(GameError, match="m_follower must be a sequence of 2"):
+        so.NonlinearGame(dynamics, 2, 1, 1, lead, [f1, f2], 3)
+    with pytest.raises(GameError, match=r"follower\[1\]"):
+        so.NonlinearGame(dynamics, 2, 1, [1, 3], lead, [f1, f2], 3)
+    one = so.NonlinearGame(lambda x, uL, uF, t: 0.5 * x + ca.vertcat(uL, uF[0]), 2, 1, [1],
+                           lead, [f1], 3)
+    single = one.single_follower()
+    assert not single.has_follower_sequence and single.m_follower == 1
+    np.testing.assert_array_equal(single.rollout([1.0, 2.0], np.ones((3, 1)), np.ones((3, 1))),
+                                  one.rollout([1.0, 2.0], np.ones((3, 1)), np.ones((3, 1))))
+
+
+def test_convex_game_with_followers_validation() -> None:
+    game, _, _ = random_followers_game(16, 3, 2, 4, 1.0)
+    convex = game.to_convex()
+    lead, fs = convex.leader, list(convex.followers)
+    with pytest.raises(GameError, match="B_follower must be a sequence of 2"):
+        so.ConvexGame(game.A, game.B_leader, game.B_followers[0], lead, fs, 4)
+    with pytest.raises(GameError, match=r"B_follower\[1\]"):
+        so.ConvexGame(game.A, game.B_leader, [game.B_followers[0], np.ones((4, 1))], lead, fs,
+                      4)
+    with pytest.raises(GameError, match=r"follower\[0\] must be a PlayerModel"):
+        so.ConvexGame(game.A, game.B_leader, list(game.B_followers), lead,
+                      [game.followers[0], fs[1]], 4)
+    with pytest.raises(GameError, match="empty"):
+        so.ConvexGame(game.A, game.B_leader, [], lead, [], 4)
+    with pytest.raises(GameError, match="m_follower is ambiguous"):
+        convex.m_follower  # noqa: B018
+    with pytest.raises(GameError, match="check_beliefs"):
+        convex.check_belief(None)
+    assert convex.check_beliefs([None, fs[0].with_quadratic(game.followers[1])])[0] is fs[0]
+    with pytest.raises(GameError, match=r"belief\[1\] must be a PlayerModel"):
+        convex.check_beliefs([None, game.followers[1]])
+    with pytest.raises(GameError, match="follower must be a sequence of 2 constraint dicts"):
+        game.to_convex(follower=dict(u_lower=-1.0))
+    for backend in BACKENDS:   # no backend takes a general game with k > 1 followers yet
+        assert not get_backend(backend).accepts(convex, "open_loop")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_one_follower_convex_sequence_is_the_two_player_solve(backend: str) -> None:
+    game, _, x0 = random_followers_game(17, 3, 1, 6, 1.5)
+    # a binding bound: on the follower for casadi, on the leader for qp (which
+    # substitutes only followers without inequalities)
+    if backend == "casadi":
+        convex = game.to_convex(follower=[dict(u_upper=np.full(game.m_followers[0], 0.05))])
+    else:
+        convex = game.to_convex(leader=dict(u_upper=np.full(game.m_leader, 0.05)))
+    single = convex.single_follower()
+    assert not single.has_follower_sequence
+    two = so.solve(single, x0, "open_loop", backend=backend)
+    got = so.solve(convex, x0, "open_loop", backend=backend)
+    np.testing.assert_array_equal(got.u_leader, two.u_leader)
+    np.testing.assert_array_equal(got.u_follower[0], two.u_follower)
+    assert got.status is two.status

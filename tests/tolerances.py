@@ -142,5 +142,5 @@ FOLLOWERS = {
     "nash_vs_best_response": 1e-9,  # each follower's play vs its own Riccati BR to the rest
     # casadi's IPOPT fallback on the followers' KKT QP: an interior-point solve to IPOPT's
     # tol = 1e-12 (IPOPT_DEFAULTS), not a direct solve; a stable game, n = 4, T = 8
-    "ipopt_vs_kkt": 1e-7,
+    "ipopt_vs_kkt": 1e-10,  # measured 2e-14
 }

@@ -530,7 +530,7 @@ class QPBackend:
             return True
         if isinstance(game, Bilevel):
             return self._bilevel_structure(game) is not None
-        return isinstance(game, ConvexGame) and all(
+        return isinstance(game, ConvexGame) and not game.has_follower_sequence and all(
             p.quadratic is not None and p.has_only_linear_constraints and not p.stage_varying
             for p in (game.leader, game.follower))
 
