@@ -798,15 +798,39 @@ class GameMethods:
         """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
         return as_vector(x0, "x0", self.n)
 
+    def _stacked(self, u_follower: Any) -> Any:
+        """The followers' controls as one (T, sum m_j) array (a list is stacked)."""
+        if isinstance(u_follower, (list, tuple)):
+            return np.hstack([np.asarray(u, dtype=float) for u in u_follower])
+        return u_follower
+
     def leader_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
                     start: int = 0, stop: int | None = None) -> float:
-        """Leader segment cost :math:`J^L_{start:stop}` (terminal term iff ``stop == T``)."""
-        return self.leader.segment(x, u_leader, u_follower, start, stop, self.time_offset)
+        """Leader segment cost :math:`J^L_{start:stop}` (terminal term iff ``stop == T``).
+
+        With several followers ``u_follower`` is a list (one array per
+        follower) or their stacked controls; the leader's functions receive
+        the stacked controls, shape (sum m_j,) per stage.
+        """
+        return self.leader.segment(x, u_leader, self._stacked(u_follower), start, stop,
+                                   self.time_offset)
 
     def follower_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
                       start: int = 0, stop: int | None = None) -> float:
-        """TRUE follower segment cost :math:`J^F_{start:stop}`."""
-        return self.follower.segment(x, u_leader, u_follower, start, stop, self.time_offset)
+        """TRUE follower segment cost :math:`J^F_{start:stop}`.
+
+        With several followers: a list, follower j's cost :math:`J^j_{start:stop}`
+        on its own controls (``u_follower`` a list, one array per follower, or
+        their stacked controls).
+        """
+        if not self.has_follower_sequence:
+            return self.follower.segment(x, u_leader, u_follower, start, stop,
+                                         self.time_offset)
+        stacked = np.asarray(self._stacked(u_follower), dtype=float)
+        cuts = np.cumsum(self.m_followers)[:-1]
+        return [model.segment(x, u_leader, u, start, stop,  # type: ignore[return-value]
+                              self.time_offset)
+                for model, u in zip(self.followers, np.split(stacked, cuts, axis=-1))]
 
 
 @dataclass(frozen=True, eq=False)
@@ -892,7 +916,7 @@ class ConvexGame(GameMethods):
                                 f"{type(self.B_follower).__name__}"
                                 + (f" of {len(self.B_follower)}"
                                    if isinstance(self.B_follower, (list, tuple)) else ""))
-            object.__setattr__(self, "follower", tuple(self.follower))  # type: ignore[arg-type]
+            object.__setattr__(self, "follower", tuple(self.follower))
             object.__setattr__(self, "B_follower", tuple(
                 _dynamics_matrix(B, f"B_follower[{j}]", n, T, column=True)
                 for j, B in enumerate(self.B_follower)))
@@ -956,7 +980,7 @@ class ConvexGame(GameMethods):
     def B_followers(self) -> tuple[FloatArray, ...]:
         """The followers' input matrices :math:`B^j` ((n, m_j) or (T, n, m_j)), one each."""
         if self.has_follower_sequence:
-            return tuple(self.B_follower)  # type: ignore[arg-type]
+            return tuple(self.B_follower)
         return (self.B_follower,)
 
     @property
@@ -1078,10 +1102,12 @@ class ConvexGame(GameMethods):
             raise GameError(f"follower must be a sequence of {k} constraint dicts (or None), "
                             f"one per follower, got {follower!r}")
         per = follower if follower is not None else [None] * k
-        return cls(game.A, game.B_leader, list(game.B_followers), lead,
-                   [PlayerModel.from_quadratic(c, "follower",
-                                               **_constraint_args(d, f"follower[{j}]"))
-                    for j, (c, d) in enumerate(zip(game.followers, per))], game.horizon)
+        # sequences where the annotations say one follower (see __post_init__)
+        Bs: Any = list(game.B_followers)
+        models: Any = [PlayerModel.from_quadratic(c, "follower",
+                                                  **_constraint_args(d, f"follower[{j}]"))
+                       for j, (c, d) in enumerate(zip(game.followers, per))]
+        return cls(game.A, game.B_leader, Bs, lead, models, game.horizon)
 
     @property
     def is_lq(self) -> bool:
@@ -1097,8 +1123,9 @@ class ConvexGame(GameMethods):
                             "players (PlayerModel.from_quadratic without constraints)")
         assert self.leader.quadratic is not None
         if self.has_follower_sequence:
-            return LQGame(self.A, self.B_leader, list(self.B_followers), self.leader.quadratic,
-                          [f.quadratic for f in self.followers], self.horizon)
+            Bs: Any = list(self.B_followers)
+            costs: Any = [f.quadratic for f in self.followers]
+            return LQGame(self.A, self.B_leader, Bs, self.leader.quadratic, costs, self.horizon)
         assert self.follower.quadratic is not None
         return LQGame(self.A, self.B_leader, self.B_follower, self.leader.quadratic,
                       self.follower.quadratic, self.horizon)

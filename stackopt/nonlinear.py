@@ -96,7 +96,7 @@ class NonlinearGame(GameMethods):
                 raise GameError(f"m_follower must be a sequence of {k} control sizes (one "
                                 f"per follower, as follower is a sequence), got "
                                 f"{self.m_follower!r}")
-            object.__setattr__(self, "follower", tuple(self.follower))  # type: ignore[arg-type]
+            object.__setattr__(self, "follower", tuple(self.follower))
             object.__setattr__(self, "m_follower", tuple(
                 check_int(m, f"m_follower[{j}]", 1) for j, m in enumerate(self.m_follower)))
         else:
@@ -195,8 +195,8 @@ class NonlinearGame(GameMethods):
         linear = self.linear
         if linear is not None:
             linear = tuple(M[start:] if M.ndim == 3 else M for M in linear)  # type: ignore
-        m_follower: Any = list(self.m_follower) if self.has_follower_sequence \
-            else self.m_follower  # type: ignore[arg-type]
+        m_follower: Any = list(self.m_followers) if self.has_follower_sequence \
+            else self.m_follower
         return NonlinearGame(self.dynamics, self.n, self.m_leader, m_follower, self.leader,
                              self.follower, self.horizon - start, self.time_offset + start,
                              linear)
@@ -293,8 +293,9 @@ class NonlinearGame(GameMethods):
         if self.has_follower_sequence:
             A, BL, BF = self.linear
             cuts = np.cumsum(self.m_followers)[:-1]
-            return LQGame(A, BL, np.split(BF, cuts, axis=1), self.leader.quadratic,
-                          [f.quadratic for f in self.followers], self.horizon)
+            Bs: Any = np.split(BF, cuts, axis=1)
+            costs: Any = [f.quadratic for f in self.followers]
+            return LQGame(A, BL, Bs, self.leader.quadratic, costs, self.horizon)
         assert self.follower.quadratic is not None
         return LQGame(*self.linear, self.leader.quadratic, self.follower.quadratic,
                       self.horizon)

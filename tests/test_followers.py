@@ -332,20 +332,23 @@ def test_the_other_solvers_refuse_several_followers_clearly() -> None:
     x0 = np.ones(2)
     from stackopt.backends import get_backend
 
-    for backend in map(get_backend, ("casadi", "qp", "ilq")):
-        for info in ("open_loop", "feedback"):
-            assert not backend.accepts(game, info)
-        with pytest.raises(so.GameError, match="several followers"):
-            backend.solve(game, x0)
+    # casadi and qp take open-loop LQ games with k followers (tests/test_followers_backends.py)
+    for backend in map(get_backend, ("casadi", "qp")):
+        assert backend.accepts(game, "open_loop") and not backend.accepts(game, "feedback")
+    backend = get_backend("ilq")
+    for info in ("open_loop", "feedback"):
+        assert not backend.accepts(game, info)
+    with pytest.raises(so.GameError, match="several followers"):
+        backend.solve(game, x0)
     with pytest.raises(so.GameError, match=r"cannot solve this LQGame with 2 followers.*'lq'"):
-        so.solve(game, x0, backend="casadi")
+        so.solve(game, x0, "feedback", backend="casadi")
     with pytest.raises(so.GameError, match="simulate_belief_update does not take games with "
                                            "several followers"):
         so.simulate_belief_update(game, x0, "open_loop", None, None, 2)
     with pytest.raises(so.GameError, match="several followers"):
         so.simulate(game, x0, "open_loop", [None], [0])
-    with pytest.raises(so.GameError, match="to_convex does not take"):
-        game.to_convex()
+    # to_convex keeps the followers as a sequence (tests/test_followers_backends.py)
+    assert game.to_convex().n_followers == 2
 
 
 def test_results_with_several_followers_print_cut_and_serialize() -> None:

@@ -281,3 +281,19 @@ def test_one_follower_convex_sequence_is_the_two_player_solve(backend: str) -> N
     np.testing.assert_array_equal(got.u_leader, two.u_leader)
     np.testing.assert_array_equal(got.u_follower[0], two.u_follower)
     assert got.status is two.status
+
+
+def test_convex_game_costs_with_followers_are_the_lq_costs() -> None:
+    game, _, x0 = random_followers_game(18, 3, 2, 5, 1.5)
+    convex = game.to_convex()
+    rng = np.random.default_rng(1)
+    uL = rng.standard_normal((5, game.m_leader))
+    us = [rng.standard_normal((5, m)) for m in game.m_followers]
+    x = convex.rollout(x0, uL, np.hstack(us))
+    # the LQ costs summed by QuadraticCost.total (a second path: no PlayerModel callables)
+    expected = [c.total(x, u) for c, u in zip(game.followers, us)]
+    np.testing.assert_allclose(convex.follower_cost(x, uL, us), expected, rtol=1e-13)
+    np.testing.assert_allclose(convex.follower_cost(x, uL, np.hstack(us)), expected,
+                               rtol=1e-13)
+    assert abs(convex.leader_cost(x, uL, us) - game.leader.total(x, uL)) <= \
+        1e-13 * abs(game.leader.total(x, uL))

@@ -476,8 +476,8 @@ def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, .
     start = time.perf_counter()
     T, n, mL = game.horizon, game.n, game.m_leader
     BF = np.hstack(game.B_followers)
-    dyn = Dynamics(*(np.broadcast_to(M, (T, *M.shape)) for M in (game.A, game.B_leader, BF)),
-                   time_varying=False)
+    A, BL, BFt = (np.broadcast_to(M, (T, *M.shape)) for M in (game.A, game.B_leader, BF))
+    dyn = Dynamics(A, BL, BFt, time_varying=False)
     leader = PlayerModel.from_quadratic(game.leader, "leader")
     models = tuple(PlayerModel.from_quadratic(b, "follower") for b in beliefs)
     key = _data_key("followers", dyn.A, dyn.B_leader, dyn.B_follower,
