@@ -393,7 +393,9 @@ def test_one_element_sequence_through_another_backend_is_its_two_player_solve() 
     assert one.status is two.status is so.Status.OPTIMAL
     assert np.array_equal(one.u_leader, two.u_leader)
     assert isinstance(one.u_follower, list) and np.array_equal(one.u_follower[0], two.u_follower)
-    with pytest.raises(so.GameError, match="pass game.single_follower"):
-        from stackopt.backends import get_backend
+    # the backend itself takes the one-element sequence too (backends.base.solve_lq_followers)
+    from stackopt.backends import get_backend
 
-        get_backend("qp").solve(game, x0)
+    qp.clear_cache()
+    direct = get_backend("qp").solve(game, x0, belief=[beliefs[0]])
+    assert isinstance(direct.u_follower, list) and np.array_equal(direct.u_leader, two.u_leader)

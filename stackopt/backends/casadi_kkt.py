@@ -75,6 +75,10 @@ once and cached; :meth:`CasadiKKTBackend.responder`), or in closed form for an
 unconstrained quadratic follower; the anticipated response is played when it
 is optimal for the TRUE follower too (the optimistic convention, see
 :mod:`stackopt.play`).
+
+Several followers.  An open-loop :class:`~stackopt.LQGame` with k followers
+is solved by :mod:`~stackopt.backends.casadi_followers` (every believed
+follower's KKT system stacked).
 """
 
 from __future__ import annotations
@@ -1141,7 +1145,12 @@ class CasadiKKTBackend:
         self._response_cache: OrderedDict[tuple[Any, ...], _ResponseProblem] = OrderedDict()
 
     def accepts(self, game: Any, info: str) -> bool:
-        """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel."""
+        """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel.
+
+        An LQGame with a sequence of followers too (their stacked KKT systems,
+        :mod:`~stackopt.backends.casadi_followers`); general games with several
+        followers not yet.
+        """
         if isinstance(game, LQGame) and game.has_follower_sequence:
             return info == OPEN_LOOP  # k followers: casadi_followers
         return (isinstance(game, (LQGame, ConvexGame, NonlinearGame, Bilevel))

@@ -64,6 +64,13 @@ The reported ``u_follower`` is the TRUE follower's best response to the
 leader's plan: the closed-form Riccati response for an unconstrained
 follower (:func:`response_map`, cached), else the follower's own QP of
 :func:`follower_response_qp` (bounds, inequality and equality rows).
+
+Several followers (an open-loop :class:`~stackopt.LQGame` with a sequence of
+them): :func:`followers_plan` substitutes the believed followers' stacked
+stationarity rows jointly (:func:`~stackopt.backends.qp_system.leader_system`
+with a sequence of beliefs) and solves the resulting equality-constrained QP
+by its KKT system; the TRUE followers' Nash response is played
+(:func:`stackopt.play.realize_lq_followers`).
 """
 
 from __future__ import annotations
@@ -522,7 +529,9 @@ class QPBackend:
         response is a QP).  A :class:`~stackopt.Bilevel` problem is accepted
         when its lower level is a QP with equality constraints only and a
         unique response, and its upper level a convex QP with linear
-        constraints (:mod:`stackopt.backends.qp_bilevel`).
+        constraints (:mod:`stackopt.backends.qp_bilevel`).  An LQGame with a
+        sequence of followers is accepted under open loop (:func:`followers_plan`);
+        a ConvexGame with several followers is not (yet).
         """
         if info != OPEN_LOOP:
             return False
