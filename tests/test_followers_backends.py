@@ -261,8 +261,30 @@ def test_convex_game_with_followers_validation() -> None:
         convex.check_beliefs([None, game.followers[1]])
     with pytest.raises(GameError, match="follower must be a sequence of 2 constraint dicts"):
         game.to_convex(follower=dict(u_lower=-1.0))
-    for backend in BACKENDS:   # no backend takes a general game with k > 1 followers yet
-        assert not get_backend(backend).accepts(convex, "open_loop")
+    bounded = game.to_convex(follower=[dict(u_upper=np.ones(game.m_followers[0])), None])
+    for backend in BACKENDS:   # a general game with k > 1 followers only when exactly LQ
+        assert get_backend(backend).accepts(convex, "open_loop")
+        assert not get_backend(backend).accepts(bounded, "open_loop")
+        with pytest.raises(GameError, match="only when it is exactly LQ"):
+            get_backend(backend).solve(bounded, np.ones(3))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_exactly_lq_general_games_with_followers_are_their_lq_game(backend: str) -> None:
+    game, beliefs, x0 = random_followers_game(19, 3, 2, 8, 1.3)
+    convex = game.to_convex()
+    nonlinear = so.NonlinearGame.from_convex(convex)
+    models = [None, so.PlayerModel.from_quadratic(beliefs[1], "follower")]
+    expected = so.solve(game, x0, belief=[None, beliefs[1]], backend=backend)
+    assert expected.status is so.Status.OPTIMAL
+    for general in (convex, nonlinear):
+        got = so.solve(general, x0, belief=models, backend=backend)
+        np.testing.assert_array_equal(got.u_leader, expected.u_leader)
+        for a, b in zip(got.u_follower, expected.u_follower):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(GameError, match=r"belief\[1\] must be an unconstrained quadratic"):
+        so.solve(convex, x0, belief=[None, so.PlayerModel.from_quadratic(
+            beliefs[1], "follower", u_upper=np.ones(game.m_followers[1]))], backend=backend)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

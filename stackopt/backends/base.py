@@ -204,3 +204,49 @@ def solve_lq_followers(game: Any, x0: ArrayLike, belief: Any, tol: float,
                                   beliefs=beliefs, riccati=ric if truth else None)
     result.stats.solve_time += time.perf_counter() - start
     return result
+
+
+def lq_followers_game(game: Any) -> Any:
+    """The :class:`~stackopt.LQGame` of a general game with k followers that is exactly LQ.
+
+    A :class:`~stackopt.ConvexGame` or :class:`~stackopt.NonlinearGame`
+    with a sequence of followers, time-invariant linear dynamics and
+    unconstrained quadratic players (``game.is_lq``) is the LQ game of its
+    ``to_lq()``; None for any other game (an LQGame is returned as is).
+    """
+    from ..game import LQGame
+
+    if isinstance(game, LQGame):
+        return game
+    if getattr(game, "has_follower_sequence", False) and getattr(game, "is_lq", False):
+        return game.to_lq()
+    return None
+
+
+def lq_beliefs(game: Any, belief: Any) -> Any:
+    """Beliefs of a general game's followers as the QuadraticCost entries of its LQ game.
+
+    ``belief`` is None or a sequence of (PlayerModel or None); each model must
+    be an unconstrained quadratic one (its ``quadratic`` cost is used).
+
+    Raises
+    ------
+    GameError
+        Naming ``belief[j]`` when an entry is constrained or not quadratic.
+    """
+    from ..exceptions import GameError
+    from ..game import LQGame
+
+    if isinstance(game, LQGame) or belief is None:
+        return belief
+    checked = game.check_beliefs(belief)
+    out = []
+    for j, (b, truth) in enumerate(zip(checked, game.followers)):
+        if b is truth:
+            out.append(None)
+            continue
+        if b.quadratic is None or b.has_constraints:
+            raise GameError(f"belief[{j}] must be an unconstrained quadratic PlayerModel in a "
+                            f"general game with several followers (solved as its LQ game)")
+        out.append(b.quadratic)
+    return out

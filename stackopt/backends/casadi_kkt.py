@@ -109,7 +109,13 @@ from ..play import (
     warn,
 )
 from ..result import Result, SolverStats, Status
-from .base import check_options, check_warm_start, solve_lq_followers
+from .base import (
+    check_options,
+    check_warm_start,
+    lq_beliefs,
+    lq_followers_game,
+    solve_lq_followers,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -1151,8 +1157,9 @@ class CasadiKKTBackend:
         :mod:`~stackopt.backends.casadi_followers`); general games with several
         followers not yet.
         """
-        if isinstance(game, LQGame) and game.has_follower_sequence:
-            return info == OPEN_LOOP  # k followers: casadi_followers
+        if getattr(game, "has_follower_sequence", False):
+            # k followers: casadi_followers (general games only when exactly LQ)
+            return info == OPEN_LOOP and lq_followers_game(game) is not None
         return (isinstance(game, (LQGame, ConvexGame, NonlinearGame, Bilevel))
                 and info == OPEN_LOOP and not getattr(game, "has_follower_sequence", False))
 
@@ -1507,8 +1514,14 @@ class CasadiKKTBackend:
         check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
                                            "initial_guess", "starts", "seed",
                                            "second_order_restarts"))
-        if isinstance(game, LQGame) and game.has_follower_sequence:
-            return self._solve_followers(game, x0, info, belief, dict(
+        if getattr(game, "has_follower_sequence", False):
+            lq = lq_followers_game(game)
+            if lq is None:
+                raise GameError(f"the casadi backend solves a {type(game).__name__} with "
+                                f"several followers only when it is exactly LQ (time-invariant "
+                                f"linear dynamics, unconstrained quadratic players); general "
+                                f"games with several followers are not supported yet")
+            return self._solve_followers(lq, x0, info, lq_beliefs(game, belief), dict(
                 tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
                 check_convexity=check_convexity, schedule=schedule,
                 solver_options=solver_options, initial_guess=initial_guess, starts=starts,

@@ -92,7 +92,14 @@ from ..game import LQGame, QuadraticCost
 from ..lqcore import follower_open_loop, follower_play_open_loop
 from ..play import DEFAULT_TOL, Strategy, check_tol, realize_convex
 from ..result import Result, SolverStats, Status
-from .base import COMMON_OPTIONS, check_options, check_warm_start, solve_lq_followers
+from .base import (
+    COMMON_OPTIONS,
+    check_options,
+    check_warm_start,
+    lq_beliefs,
+    lq_followers_game,
+    solve_lq_followers,
+)
 from .qp_compile import (
     _CACHE,
     DEFAULT_SOLVER_OPTIONS,
@@ -530,13 +537,17 @@ class QPBackend:
         when its lower level is a QP with equality constraints only and a
         unique response, and its upper level a convex QP with linear
         constraints (:mod:`stackopt.backends.qp_bilevel`).  An LQGame with a
-        sequence of followers is accepted under open loop (:func:`followers_plan`);
-        a ConvexGame with several followers is not (yet).
+        sequence of followers is accepted under open loop (:func:`followers_plan`),
+        and so is a ConvexGame with several followers that is exactly LQ
+        (``is_lq``: solved as its ``to_lq()``); other general games with
+        several followers are not (yet).
         """
         if info != OPEN_LOOP:
             return False
         if isinstance(game, LQGame):
             return True
+        if getattr(game, "has_follower_sequence", False):  # k followers: exactly LQ only
+            return lq_followers_game(game) is not None
         if isinstance(game, Bilevel):
             return self._bilevel_structure(game) is not None
         return isinstance(game, ConvexGame) and not game.has_follower_sequence and all(
@@ -564,6 +575,11 @@ class QPBackend:
         """
         if isinstance(game, Bilevel) and self.accepts(game, info):
             return self._solve_bilevel(game, x0, belief, options)
+        if getattr(game, "has_follower_sequence", False) and lq_followers_game(game) is None:
+            raise GameError(f"the qp backend solves a {type(game).__name__} with several "
+                            f"followers only when it is exactly LQ (time-invariant linear "
+                            f"dynamics, unconstrained quadratic players); general games with "
+                            f"several followers are not supported yet")
         if not self.accepts(game, info):
             raise GameError(
                 f"the qp backend solves open-loop games with quadratic players and only "
@@ -576,9 +592,11 @@ class QPBackend:
         check_options(self.name, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
                       ("polish", *settings))
         # Clarabel has no warm start; max_iter and verbose are Clarabel settings too.
-        followers = isinstance(game, LQGame) and game.has_follower_sequence
+        followers = bool(getattr(game, "has_follower_sequence", False))
         check_warm_start(options.pop("warm_start", None),
                          game if followers else as_convex(game)[0], info)
+        if followers and not isinstance(game, LQGame):
+            belief, game = lq_beliefs(game, belief), lq_followers_game(game)
         tol = check_tol(options.pop("tol", DEFAULT_TOL))
         if options.get("max_iter") is None:
             options.pop("max_iter", None)
