@@ -240,7 +240,7 @@ def lq_beliefs(game: Any, belief: Any) -> Any:
     if isinstance(game, LQGame) or belief is None:
         return belief
     checked = game.check_beliefs(belief)
-    out = []
+    out: list[Any] = []
     for j, (b, truth) in enumerate(zip(checked, game.followers)):
         if b is truth:
             out.append(None)
