@@ -1178,6 +1178,105 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
     return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, follower_unique=unique)
 
 
+#: ``nash(u_leader, x0) -> (x, [u^1, ..., u^k], status, residuals, report)``: the TRUE
+#: followers' Nash response to a fixed plan (a backend's solve of their stacked KKT system).
+NashResponder = Callable[[FloatArray, FloatArray],
+                         tuple[FloatArray, list[FloatArray], Status, dict[str, float],
+                               dict[str, Any]]]
+#: ``best(j, u_leader, controls, x0) -> (cost, status)``: follower j's optimal cost given
+#: the plan and the others' controls, from its own problem (not its KKT system).
+BestResponseCost = Callable[[int, FloatArray, list[FloatArray], FloatArray],
+                            tuple[float, Status]]
+
+
+def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
+                       u: FloatArray) -> float:
+    r"""A box-bounded quadratic follower's first-order optimality at its controls, relative.
+
+    With :math:`g_t = \partial J / \partial u_t` (the adjoint of
+    :func:`stackopt.lqcore.follower_gradient`), optimality is :math:`g = 0`
+    off the bounds, :math:`g \le 0` at an upper bound and :math:`g \ge 0`
+    at a lower one; the residual is the largest violation relative to the
+    gradient's terms :math:`2 R u_t` and :math:`2 B^\top p_{t+1}`.  A control
+    counts as at a bound within ``BOUND_RTOL`` of the bound's scale.
+    """
+    cost = model.quadratic
+    m = u.shape[1]
+    grad = lqcore.follower_gradient(A, B, cost, x, u)
+    lower, upper = model.lower(m), model.upper(m)
+    near = BOUND_RTOL * np.maximum(1.0, np.abs(np.concatenate([lower, upper])))
+    at_upper = np.isfinite(upper) & (u >= upper - near[m:])
+    at_lower = np.isfinite(lower) & (u <= lower + near[:m])
+    violation_ = np.where(at_upper, np.maximum(grad, 0.0),
+                          np.where(at_lower, np.maximum(-grad, 0.0), np.abs(grad)))
+    own = 2.0 * u @ cost.R
+    return relative(violation_, own, grad - own)
+
+
+#: A bounded control counts as at its bound within this, relative to max(1, |bound|).
+BOUND_RTOL = 1e-9
+
+
+def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
+                             nash: NashResponder, best: BestResponseCost,
+                             tol: float = DEFAULT_TOL) -> Result:
+    r"""Realize an open-loop plan on a ConvexGame with k followers (the TRUE followers respond).
+
+    The play is the TRUE followers' Nash response to the plan from ``nash``
+    (their stacked KKT system at the fixed plan, with the leader's cost as
+    the objective, so that a non-unique response is the one best for the
+    leader: the optimistic convention; ``follower_unique`` is None, not
+    determined).  Each follower's optimality is then checked on its own
+    problem given the plan and the others' realized controls:
+    ``follower[j]_stationarity`` (:func:`projected_gradient`),
+    ``follower[j]_optimality_gap`` is :math:`(J^j - J^{j*}) / \max(1, |J^{j*}|)`
+    with :math:`J^{j*}` from ``best`` (infinite if that solve fails), and
+    ``follower[j]_feasibility`` its constraint violation; plus
+    ``leader_feasibility`` on the realized play and ``dynamics``.
+
+    Parameters
+    ----------
+    game : ConvexGame
+        With a sequence of followers.
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+        Open loop, follower fields stacked.
+    nash : NashResponder
+    best : BestResponseCost
+    tol : float
+
+    Returns
+    -------
+    Result
+        ``u_follower`` and ``follower_cost`` lists, one entry per follower.
+    """
+    uL = strategy.u_leader
+    assert uL is not None
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        x, us, status, checked, report = nash(uL, x0)
+        strategy.stats.extra["followers_response"] = report
+        if not status.ok:
+            strategy.status = worst(strategy.status, status)
+            return failed(game, OPEN_LOOP, strategy, f"the TRUE followers' Nash response "
+                                                     f"failed ({report.get('raw_status')})")
+        residuals.update(checked)
+        for j, (model, u, B) in enumerate(zip(game.followers, us, game.B_followers)):
+            residuals[follower_key(j, "follower_stationarity")] = projected_gradient(
+                game.A, B, model, x, u)
+            own = float(model.segment(x, uL, u, 0, None, game.time_offset))
+            optimal, br_status = best(j, uL, us, x0)
+            gap = (own - optimal) / max(1.0, abs(optimal)) if br_status.ok else float("inf")
+            residuals[follower_key(j, "follower_optimality_gap")] = max(gap, 0.0)
+            residuals[follower_key(j, "follower_feasibility")] = violation(
+                model, x, u, game.time_offset, u_leader=uL, u_follower=u)
+        stacked = np.hstack(us)
+        residuals["leader_feasibility"] = violation(game.leader, x, uL, game.time_offset,
+                                                    u_leader=uL, u_follower=stacked)
+        residuals["dynamics"] = game.dynamics_residual(x, uL, stacked)
+    return finish(game, OPEN_LOOP, strategy, x, uL, us, residuals, tol, follower_unique=None)
+
+
 # --------------------------------------------------------------------------
 # General games under feedback information: affine policies, fixed-point checks
 # --------------------------------------------------------------------------
@@ -1363,5 +1462,6 @@ __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol"
            "follower_key", "follower_lists", "follower_open_loop_residuals",
            "followers_feedback_residuals", "grade", "leader_feedback_residuals",
            "leader_feedback_residuals_affine", "lq_reducible", "nonlinear_dynamics_residual",
-           "realize_convex", "realize_feedback", "realize_lq", "realize_lq_followers",
+           "realize_convex", "realize_convex_followers", "realize_feedback", "realize_lq",
+           "realize_lq_followers",
            "relative", "violation", "worst"]

@@ -168,7 +168,7 @@ def test_casadi_ipopt_fallback_gives_the_same_plan() -> None:
     from stackopt.backends.casadi_followers import FollowersProblem
 
     game, beliefs, x0 = random_followers_game(14, 4, 2, 8, 1.2)
-    prob = FollowersProblem(game, {})
+    prob = FollowersProblem(game, None, {})
     prob.equality_qp = None
     strategy = prob.plan(x0, tuple(beliefs), cached=False)
     uL, uFs, x = ref.followers_olse_kkt(game, tuple(beliefs), x0)
@@ -262,11 +262,16 @@ def test_convex_game_with_followers_validation() -> None:
     with pytest.raises(GameError, match="follower must be a sequence of 2 constraint dicts"):
         game.to_convex(follower=dict(u_lower=-1.0))
     bounded = game.to_convex(follower=[dict(u_upper=np.ones(game.m_followers[0])), None])
-    for backend in BACKENDS:   # a general game with k > 1 followers only when exactly LQ
+    rows = so.LinearConstraint(C_u=np.ones((1, game.m_followers[0])), d=[1.0])
+    with_rows = game.to_convex(follower=[dict(linear_constraints=[rows]), None])
+    # a general game with k > 1 followers: exactly LQ (both), bounds only (casadi)
+    for backend in BACKENDS:
         assert get_backend(backend).accepts(convex, "open_loop")
-        assert not get_backend(backend).accepts(bounded, "open_loop")
+        refused = with_rows if backend == "casadi" else bounded
+        assert not get_backend(backend).accepts(refused, "open_loop")
         with pytest.raises(GameError, match="only when it is exactly LQ"):
-            get_backend(backend).solve(bounded, np.ones(3))
+            get_backend(backend).solve(refused, np.ones(3))
+    assert get_backend("casadi").accepts(bounded, "open_loop")
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -319,3 +324,122 @@ def test_convex_game_costs_with_followers_are_the_lq_costs() -> None:
                                rtol=1e-13)
     assert abs(convex.leader_cost(x, uL, us) - game.leader.total(x, uL)) <= \
         1e-13 * abs(game.leader.total(x, uL))
+
+
+# ------------------------------------------------ a ConvexGame with two followers, bounds
+
+def _best_response_lsq(game: so.LQGame, j: int, lower: np.ndarray, upper: np.ndarray,
+                       uL: np.ndarray, us: list, x0: np.ndarray) -> np.ndarray:
+    """Follower j's bounded best response to the plan and the others, by scipy's bounded
+    least squares on the condensed problem (stacked states built here by a plain loop:
+    no stackopt numerics): min |W (c + G u)|^2 + |S u|^2, l <= u <= h."""
+    import scipy.linalg
+    import scipy.optimize
+
+    T, n, m = game.horizon, game.n, game.m_followers[j]
+    B = game.B_followers[j]
+    cost = game.followers[j]
+    # x_t = c_t + sum_{s < t} A^{t-1-s} B u_s
+    c = np.zeros((T + 1, n))
+    c[0] = x0
+    G = np.zeros((T + 1, n, T, m))
+    for t in range(T):
+        drive = game.B_leader @ uL[t] + sum(Bi @ ui[t] for i, (Bi, ui) in
+                                            enumerate(zip(game.B_followers, us)) if i != j)
+        c[t + 1] = game.A @ c[t] + drive
+        G[t + 1] = np.einsum("ij,jsk->isk", game.A, G[t])
+        G[t + 1, :, t] = B
+    W = [scipy.linalg.sqrtm(cost.Q).real] * T + [scipy.linalg.sqrtm(cost.Q_terminal).real]
+    S = scipy.linalg.sqrtm(cost.R).real
+    rows = [W[t] @ G[t].reshape(n, T * m) for t in range(T + 1)]
+    rhs = [-W[t] @ c[t] for t in range(T + 1)]
+    rows.append(np.kron(np.eye(T), S))
+    rhs.append(np.zeros(T * m))
+    sol = scipy.optimize.lsq_linear(np.vstack(rows), np.concatenate(rhs),
+                                    bounds=(np.tile(lower, T), np.tile(upper, T)),
+                                    method="bvls", tol=1e-14)
+    return sol.x.reshape(T, m)
+
+
+def _bounded_game(seed: int, fraction: float) -> tuple:
+    game, beliefs, x0 = random_followers_game(seed, 3, 2, 8, 1.3)
+    free = so.solve(game, x0, backend="lq")
+    m0 = game.m_followers[0]
+    cap = fraction * float(np.max(np.abs(free.u_follower[0])))
+    lower, upper = -np.full(m0, cap), np.full(m0, cap)
+    convex = game.to_convex(follower=[dict(u_lower=lower, u_upper=upper), None])
+    return game, convex, beliefs, x0, free, (lower, upper)
+
+
+@pytest.mark.casadi
+@pytest.mark.parametrize("seed", [20, 21, 22])
+@pytest.mark.parametrize("believe", [False, True])
+def test_two_followers_one_bounded_each_plays_its_best_response(seed: int,
+                                                                believe: bool) -> None:
+    game, convex, beliefs, x0, _, (lower, upper) = _bounded_game(seed, 0.5)
+    belief = None
+    if believe:   # follower 1 believed to have another cost (follower 0: its truth)
+        belief = [None, so.PlayerModel.from_quadratic(beliefs[1], "follower")]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = so.solve(convex, x0, "open_loop", belief=belief, backend="casadi")
+    warned = any(issubclass(w.category, so.InaccurateSolutionWarning) for w in caught)
+    assert warned == (res.status is not so.Status.OPTIMAL)
+    if believe and res.status is not so.Status.OPTIMAL:
+        # the TRUE followers' response to a plan made against another follower can come
+        # out inaccurate (see casadi_followers.FollowersProblem.respond): graded so, and
+        # its numbers are then not checked; test_some_believed_bounded_cases_are_optimal
+        # keeps this from passing vacuously
+        assert any(k.startswith("follower") for k in res.stats.extra["accuracy"].split())
+        return
+    assert res.status is so.Status.OPTIMAL, res.stats.extra["accuracy"]
+    assert isinstance(res.u_follower, list) and len(res.u_follower) == 2
+    # the bound is active somewhere (the constrained case is exercised)
+    assert np.max(np.abs(res.u_follower[0])) >= upper[0] * (1 - 1e-9)
+    bounds = [(lower, upper), (np.full(game.m_followers[1], -np.inf),
+                               np.full(game.m_followers[1], np.inf))]
+    for j, (lo, hi) in enumerate(bounds):
+        expected = _best_response_lsq(game, j, lo, hi, res.u_leader, res.u_follower, x0)
+        assert rel_err(res.u_follower[j], expected) <= FOLLOWERS["bounded_vs_lsq"]
+    costs = [c.total(res.x, u) for c, u in zip(game.followers, res.u_follower)]
+    assert rel_err(res.follower_cost, costs) <= FOLLOWERS["ol_vs_kkt"]
+    if believe:
+        assert res.stats.extra["followers_response"]["raw_status"] == "Solve_Succeeded"
+
+
+@pytest.mark.casadi
+def test_some_believed_bounded_cases_are_optimal() -> None:
+    optimal = 0
+    for seed in (20, 21, 22):
+        game, convex, beliefs, x0, _, _ = _bounded_game(seed, 0.5)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
+            res = so.solve(convex, x0, belief=[None, so.PlayerModel.from_quadratic(
+                beliefs[1], "follower")], backend="casadi")
+        optimal += res.status is so.Status.OPTIMAL
+    assert optimal >= 2
+
+
+@pytest.mark.casadi
+def test_two_followers_with_inactive_bounds_are_the_lq_closed_form() -> None:
+    game, convex, _, x0, free, _ = _bounded_game(23, 50.0)
+    res = so.solve(convex, x0, "open_loop", backend="casadi")
+    assert res.status is so.Status.OPTIMAL
+    assert rel_err(res.u_leader, free.u_leader) <= FOLLOWERS["bounded_vs_lsq"]
+    for got, expected in zip(res.u_follower, free.u_follower):
+        assert rel_err(got, expected) <= FOLLOWERS["bounded_vs_lsq"]
+
+
+@pytest.mark.casadi
+def test_bounded_followers_game_refusals() -> None:
+    game, convex, beliefs, x0, _, _ = _bounded_game(24, 0.5)
+    rows = so.LinearConstraint(C_u=np.ones((1, game.m_followers[1])), d=[1.0])
+    with pytest.raises(GameError, match=r"belief\[1\] must be a quadratic PlayerModel"):
+        so.solve(convex, x0, belief=[None, so.PlayerModel.from_quadratic(
+            beliefs[1], "follower", linear_constraints=[rows])], backend="casadi")
+    other = game.to_convex(follower=[None, dict(linear_constraints=[rows])])
+    assert not get_backend("casadi").accepts(other, "open_loop")
+    with pytest.raises(GameError, match="constant bounds only"):
+        get_backend("casadi").solve(other, x0)
+    with pytest.raises(GameError):
+        so.solve(convex, x0, "feedback", backend="casadi")

@@ -143,4 +143,7 @@ FOLLOWERS = {
     # casadi's IPOPT fallback on the followers' KKT QP: an interior-point solve to IPOPT's
     # tol = 1e-12 (IPOPT_DEFAULTS), not a direct solve; a stable game, n = 4, T = 8
     "ipopt_vs_kkt": 1e-10,  # measured 2e-14
+    # bounded followers (casadi's MPCC homotopy, IPOPT tol 1e-12, last epsilon 1e-8) vs
+    # scipy's BVLS best response and the LQ closed form: measured 2e-11 (n = 3, T = 8)
+    "bounded_vs_lsq": 1e-7,
 }

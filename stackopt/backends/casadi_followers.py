@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..game import LQGame, QuadraticCost
+from ..game import LQGame
 from ..lqfollowers import not_unique
 from ..play import Strategy
 from ..result import SolverStats
@@ -58,11 +58,48 @@ FloatArray = NDArray[np.float64]
 
 OPEN_LOOP = "open_loop"
 
+#: The Scholtes schedule with bounded followers: the two-player default continued to
+#: 1e-12, because a bound active at a small multiplier leaves the control off by about
+#: epsilon / multiplier (1e-5 relative seen at epsilon = 1e-8, n = 3, T = 8).
+FOLLOWERS_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12)
+
+
+def bound_rows(lower: FloatArray, upper: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r"""Finite bounds :math:`l \le u \le h` as rows :math:`E u - e \le 0` (E of +-unit rows)."""
+    m = lower.size
+    iu, il = np.flatnonzero(np.isfinite(upper)), np.flatnonzero(np.isfinite(lower))
+    eye = np.eye(m)
+    return np.vstack([eye[iu], -eye[il]]), np.concatenate([upper[iu], -lower[il]])
+
 
 class FollowersProblem:
-    """The leader's NLP against k quadratic followers' stacked KKT systems, built once."""
+    r"""The leader's NLP against k quadratic followers' stacked KKT systems, built once.
 
-    def __init__(self, game: LQGame, solver_options: dict[str, Any]) -> None:
+    Follower j's bounds :math:`l^j \le u^j_t \le h^j` (rows :math:`E^j u^j_t
+    \le e^j`, multipliers :math:`\mu^j_t \ge 0`) add :math:`E^{j\top}
+    \mu^j_t` to its stationarity in :math:`u^j_t`, the rows themselves and
+    Scholtes' relaxed complementarity :math:`\mu^j_t \circ (E^j u^j_t -
+    e^j) \ge -\varepsilon`, solved by IPOPT for the decreasing schedule of
+    :data:`~stackopt.backends.casadi_kkt.DEFAULT_SCHEDULE`, each solve warm
+    started from the previous (the MPCC homotopy of the two-player backend).
+    The leader's bounds are bounds of its variables.  Without any inequality
+    the NLP is the equality QP of the module docstring.
+
+    Parameters
+    ----------
+    game : LQGame or ConvexGame
+        Time-invariant dynamics; the leader's cost (and, for a ConvexGame,
+        its constant bounds) enter the NLP.
+    follower_bounds : sequence of (ndarray, ndarray), or None
+        Each modelled follower's constant (lower, upper) bounds, ``+-inf``
+        where absent (None: none, as in an LQGame); the followers' weights are
+        parameters (see :meth:`parameters`).
+    solver_options : dict
+        IPOPT options over :data:`~stackopt.backends.casadi_kkt.IPOPT_DEFAULTS`.
+    """
+
+    def __init__(self, game: Any, follower_bounds: Any, solver_options: dict[str, Any]
+                 ) -> None:
         import casadi as ca
 
         from .casadi_kkt import _EqualityQP
@@ -71,11 +108,17 @@ class FollowersProblem:
         SYM = ca.MX.sym  # see below why MX
         T, n, mL = game.horizon, game.n, game.m_leader
         ms, Bs = game.m_followers, game.B_followers
+        A, BL = np.asarray(game.A), np.asarray(game.B_leader)
         x0 = SYM("x0", n)
         X = SYM("X", n, T)
         UL = SYM("UL", mL, T)
         Us = [SYM(f"U{j}", m, T) for j, m in enumerate(ms)]
         Ps = [SYM(f"P{j}", n, T) for j in range(len(ms))]
+        if follower_bounds is None:  # an LQGame: no bounds
+            follower_bounds = [(np.full(m, -np.inf), np.full(m, np.inf)) for m in ms]
+        rows = [bound_rows(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+                for lo, hi in follower_bounds]
+        MUs = [SYM(f"MU{j}", E.shape[0], T) for j, (E, _) in enumerate(rows)]
         # the believed followers' weights: parameters, so a new belief needs no rebuild
         Qs = [SYM(f"Q{j}", n, n) for j in range(len(ms))]
         Rs = [SYM(f"R{j}", m, m) for j, m in enumerate(ms)]
@@ -84,68 +127,104 @@ class FollowersProblem:
         # SX: the graph has a few dozen nodes whatever T, and casadi's Jacobian of it
         # takes 0.05 s at n = 8, T = 100, two followers (1 s with SX stage loops).
         before = ca.horzcat(x0, X[:, :T - 1])            # x_0 .. x_{T-1}
-        dyn = (ca.mtimes(game.A, before) + ca.mtimes(game.B_leader, UL)
-               + sum(ca.mtimes(B, U) for B, U in zip(Bs, Us)) - X)
-        stationarity = []
-        for B, U, P, Q, R, QT in zip(Bs, Us, Ps, Qs, Rs, QTs):
+        dyn = (ca.mtimes(A, before) + ca.mtimes(BL, UL)
+               + sum(ca.mtimes(np.asarray(B), U) for B, U in zip(Bs, Us)) - X)
+        stationarity, ineq, comp = [], [], []
+        for B, U, P, Q, R, QT, (E, e), MU in zip(Bs, Us, Ps, Qs, Rs, QTs, rows, MUs):
             # the gradient of follower j's Lagrangian in (u^j, x_1..x_T), P[:, t] = p_{t+1}
-            grad_u = 2.0 * ca.mtimes(R, U) + ca.mtimes(B.T, P)
-            grad_x = ca.horzcat(2.0 * ca.mtimes(Q, X[:, :T - 1]) + ca.mtimes(game.A.T, P[:, 1:])
+            grad_u = 2.0 * ca.mtimes(R, U) + ca.mtimes(np.asarray(B).T, P)
+            if E.shape[0]:
+                grad_u += ca.mtimes(E.T, MU)
+                g_rows = ca.mtimes(E, U) - ca.repmat(e, 1, T)
+                ineq.append(ca.vec(g_rows))
+                comp.append(ca.vec(MU * g_rows))
+            grad_x = ca.horzcat(2.0 * ca.mtimes(Q, X[:, :T - 1]) + ca.mtimes(A.T, P[:, 1:])
                                 - P[:, :T - 1],
                                 2.0 * ca.mtimes(QT, X[:, T - 1]) - P[:, T - 1])
             stationarity += [ca.vec(grad_u), ca.vec(grad_x)]
-        L = game.leader
+        L = game.leader if isinstance(game, LQGame) else game.leader.quadratic
         leader_cost = (ca.dot(before, ca.mtimes(L.Q, before)) + ca.dot(UL, ca.mtimes(L.R, UL))
                        + ca.bilin(L.Q_terminal, X[:, T - 1], X[:, T - 1]))
         self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
-                       *[ca.vec(P) for P in Ps])
+                       *[ca.vec(P) for P in Ps], *[ca.vec(MU) for MU in MUs])
         p = ca.vertcat(x0, *[ca.vertcat(ca.vec(Q), ca.vec(R), ca.vec(QT))
                              for Q, R, QT in zip(Qs, Rs, QTs)])
-        g = ca.vertcat(ca.vec(dyn), *stationarity)
+        equalities = ca.vertcat(ca.vec(dyn), *stationarity)
+        g = ca.vertcat(equalities, *ineq, *comp)
+        self.neq = int(equalities.numel())
+        self.nineq = sum(int(r.numel()) for r in ineq)
         self.ncon, self.nw = int(g.numel()), int(w.numel())
+        self.lbx, self.ubx = np.full(self.nw, -np.inf), np.full(self.nw, np.inf)
+        self.ul = slice(n * T, (n + mL) * T)
+        nmu = sum(E.shape[0] for E, _ in rows) * T
+        self.lbx[self.nw - nmu:] = 0.0                    # the multipliers mu >= 0
+        if not isinstance(game, LQGame):
+            lo, hi = game.leader.lower(mL), game.leader.upper(mL)
+            self.lbx[self.ul], self.ubx[self.ul] = np.tile(lo, T), np.tile(hi, T)
+        self.mpcc = self.nineq > 0
+        plain = not self.mpcc and not np.any(np.isfinite(self.lbx))
         # the leader's weights are validated PSD (R > 0): its Hessian is convex
-        self.equality_qp = _EqualityQP.build(ca, w, p, leader_cost, g, n, convex=True)
+        self.equality_qp = (_EqualityQP.build(ca, w, p, leader_cost, g, n, convex=True)
+                            if plain else None)
         self._nlp = {"x": w, "p": p, "f": leader_cost, "g": g}
+        # the response at a fixed plan: complementarity as an exact penalty (below)
+        self._response_nlp = {"x": w, "p": p, "g": ca.vertcat(equalities, *ineq),
+                              "f": -sum(ca.sum1(c) for c in comp) if comp else ca.MX(0)}
         self._options = solver_options
-        self._solver: Any = None  # IPOPT, built only if the KKT system is singular
+        self._solvers: dict[Any, Any] = {}  # IPOPT instances, built when first needed
         self.shape = (T, n, mL, ms)
         self.build_time = time.perf_counter() - start
 
     @staticmethod
-    def parameters(x0: FloatArray, beliefs: tuple[QuadraticCost, ...]) -> FloatArray:
+    def parameters(x0: FloatArray, beliefs: Any) -> FloatArray:
         """The NLP's parameter vector: x0, then each belief's vec(Q), vec(R), vec(Q_T)."""
         # casadi's vec is column-major
         return np.concatenate([x0] + [np.concatenate([b.Q.ravel("F"), b.R.ravel("F"),
                                                       b.Q_terminal.ravel("F")])
                                       for b in beliefs])
 
-    def plan(self, x0: FloatArray, beliefs: tuple[QuadraticCost, ...],
-             cached: bool) -> Strategy:
-        """The leader's plan and the anticipated play, as a stacked :class:`Strategy`."""
-        from .casadi_kkt import _nlpsol, _run_solver, map_status
+    def _ipopt(self, pval: FloatArray, fixed: FloatArray | None,
+               schedule: tuple[float, ...]) -> tuple[FloatArray, str, list[dict[str, Any]]]:
+        """IPOPT on the NLP (the plan fixed to ``fixed`` if given), homotopy if an MPCC.
 
-        start = time.perf_counter()
-        pval = self.parameters(x0, beliefs)
-        solved = None if self.equality_qp is None else self.equality_qp.solve(pval)
-        if solved is not None:
-            w, _, residuals = solved
-            raw, method = "kkt_solve", "followers_kkt_lu"
-            status = map_status("Solve_Succeeded")
-        else:
-            if self._solver is None:
-                import casadi as ca
+        Each homotopy step starts from the previous solution; with the plan
+        fixed the steps are cold IPOPT solves from it (the warm-start options,
+        a small initial barrier, fail more often there).
+        """
+        import casadi as ca
 
-                self._solver = _nlpsol(ca, "stackopt_followers_kkt", self._nlp, self._options,
-                                       warm=False)
-            out = _run_solver(self._solver, "the followers' KKT NLP", x0=np.zeros(self.nw),
-                              p=pval, lbg=np.zeros(self.ncon), ubg=np.zeros(self.ncon))
-            raw = str(self._solver.stats().get("return_status", "unknown"))
-            status, method = map_status(raw), "followers_kkt_ipopt"
+        from .casadi_kkt import _nlpsol, _run_solver
+
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        if fixed is not None:
+            lbx[self.ul] = ubx[self.ul] = fixed
+        lbg, ubg = np.zeros(self.ncon), np.zeros(self.ncon)
+        lbg[self.neq:self.neq + self.nineq] = -np.inf
+        ubg[self.neq + self.nineq:] = np.inf
+        w, lam_g, lam_x = np.zeros(self.nw), np.zeros(self.ncon), np.zeros(self.nw)
+        if fixed is not None:
+            w[self.ul] = fixed
+        log: list[dict[str, Any]] = []
+        raw = "unknown"
+        for step, eps in enumerate(schedule if self.mpcc else (0.0,)):
+            warm = step > 0 and fixed is None
+            if warm not in self._solvers:
+                self._solvers[warm] = _nlpsol(ca, f"stackopt_followers_kkt{'_warm' * warm}",
+                                              self._nlp, self._options, warm=warm)
+            solver = self._solvers[warm]
+            lbg[self.neq + self.nineq:] = -eps
+            out = _run_solver(solver, "the followers' KKT NLP", x0=w, p=pval, lbx=lbx,
+                              ubx=ubx, lbg=lbg, ubg=ubg, lam_g0=lam_g, lam_x0=lam_x)
+            raw = str(solver.stats().get("return_status", "unknown"))
             w = np.asarray(out["x"], dtype=float).ravel()
-            if raw == "Invalid_Number_Detected" or not np.all(np.isfinite(w)):
-                raise not_unique("believed", "(the casadi backend's stacked KKT system)", 0.0)
-            residuals = {}
+            lam_g = np.asarray(out["lam_g"], dtype=float).ravel()
+            lam_x = np.asarray(out["lam_x"], dtype=float).ravel()
+            log.append({"epsilon": eps, "status": raw})
+        return w, raw, log
+
+    def _unpack(self, w: FloatArray, x0: FloatArray
+                ) -> tuple[FloatArray, FloatArray, FloatArray]:
         T, n, mL, ms = self.shape
         blocks, k = {}, 0
         for key, size in self.sizes.items():
@@ -153,12 +232,171 @@ class FollowersProblem:
             k += size
         x = np.vstack([x0, blocks["X"].reshape(T, n)])
         uF = np.hstack([blocks[f"U{j}"].reshape(T, m) for j, m in enumerate(ms)])
-        stats = SolverStats("casadi", method=method, raw_status=raw,
-                            extra={"build_time": 0.0 if cached else self.build_time,
-                                   "cached": cached})
+        return x, blocks["UL"].reshape(T, mL), uF
+
+    def complementarity(self, w: FloatArray, pval: FloatArray) -> float:
+        r""":math:`\max(0, -\min_i \mu_i g_i)` relative to :math:`\max(1, |\mu| |g|)`."""
+        if not self.mpcc:
+            return 0.0
+        import casadi as ca
+
+        g = np.asarray(ca.Function("g", [self._nlp["x"], self._nlp["p"]],
+                                   [self._nlp["g"]])(w, pval)).ravel()
+        comp = g[self.neq + self.nineq:]
+        nmu = comp.size
+        mu, rows = w[self.nw - nmu:], g[self.neq:self.neq + self.nineq]
+        scale = max(1.0, float(np.max(np.abs(mu), initial=0.0))
+                    * float(np.max(np.abs(rows), initial=0.0)))
+        return float(np.max(np.abs(comp), initial=0.0)) / scale
+
+    def plan(self, x0: FloatArray, beliefs: Any, cached: bool,
+             schedule: tuple[float, ...] = ()) -> Strategy:
+        """The leader's plan and the anticipated play, as a stacked :class:`Strategy`."""
+        from .casadi_kkt import map_status
+
+        start = time.perf_counter()
+        pval = self.parameters(x0, beliefs)
+        solved = None if self.equality_qp is None else self.equality_qp.solve(pval)
+        extra: dict[str, Any] = {"build_time": 0.0 if cached else self.build_time,
+                                 "cached": cached}
+        if solved is not None:
+            w, _, residuals = solved
+            raw, method = "kkt_solve", "followers_kkt_lu"
+        else:
+            w, raw, log = self._ipopt(pval, None, tuple(schedule) or FOLLOWERS_SCHEDULE)
+            method = "followers_kkt_ipopt"
+            if not self.mpcc and (raw == "Invalid_Number_Detected"
+                                  or not np.all(np.isfinite(w))):
+                raise not_unique("believed", "(the casadi backend's stacked KKT system)", 0.0)
+            residuals = {"belief_complementarity": self.complementarity(w, pval)}
+            extra["homotopy"] = log
+        x, uL, uF = self._unpack(w, x0)
+        stats = SolverStats("casadi", method=method, raw_status=raw, extra=extra)
         stats.solve_time = time.perf_counter() - start
-        return Strategy(OPEN_LOOP, stats, u_leader=blocks["UL"].reshape(T, mL), x=x,
-                        u_follower=uF, leader_residuals=residuals, status=status)
+        return Strategy(OPEN_LOOP, stats, u_leader=uL, x=x, u_follower=uF,
+                        leader_residuals=residuals,
+                        status=map_status(raw if solved is None else "Solve_Succeeded"))
+
+    def respond(self, x0: FloatArray, followers: Any, u_leader: FloatArray,
+                start: Any = None) -> tuple[FloatArray, FloatArray, str, float]:
+        r"""The modelled followers' Nash response to a fixed plan: (x, controls, raw, comp).
+
+        Their stacked KKT system with the plan fixed.  Without bounds it is a
+        square linear system (solved by IPOPT in one Newton step); with bounds
+        the complementarity :math:`\mu \circ (E u - e) = 0` is the objective,
+        :math:`\min \sum -\mu \circ (E u - e) \ge 0` subject to the
+        stationarity, the rows and :math:`\mu \ge 0`: zero exactly at a
+        Nash response (an exact penalty, more robust at a fixed plan than the
+        Scholtes homotopy, which IPOPT reported infeasible there).  A response
+        that is not unique is then any of them, not the leader's preferred
+        one: ``follower_unique`` is reported None (not determined).
+        ``start``: the anticipated stacked controls, where IPOPT starts.
+        """
+        import casadi as ca
+
+        from .casadi_kkt import _nlpsol, _run_solver
+
+        pval = self.parameters(x0, followers)
+        if "response" not in self._solvers:
+            self._solvers["response"] = _nlpsol(ca, "stackopt_followers_nash",
+                                                self._response_nlp, self._options, warm=False)
+        solver = self._solvers["response"]
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        # vec(UL) of the (m_L, T) symbol is the (T, m_L) plan read row by row
+        lbx[self.ul] = ubx[self.ul] = np.asarray(u_leader, dtype=float).ravel()
+        w0 = np.zeros(self.nw)
+        w0[self.ul] = lbx[self.ul]
+        if start is not None:
+            T, n, mL, ms = self.shape
+            at = (n + mL) * T
+            for j, u in enumerate(np.split(np.asarray(start), np.cumsum(ms)[:-1], axis=1)):
+                w0[at:at + u.size] = u.ravel()
+                at += u.size
+        nrow = self.neq + self.nineq
+        lbg, ubg = np.zeros(nrow), np.zeros(nrow)
+        lbg[self.neq:] = -np.inf
+        out = _run_solver(solver, "the followers' Nash response", x0=w0, p=pval, lbx=lbx,
+                          ubx=ubx, lbg=lbg, ubg=ubg)
+        raw = str(solver.stats().get("return_status", "unknown"))
+        w = np.asarray(out["x"], dtype=float).ravel()
+        if self.mpcc and raw == "Solve_Succeeded":
+            # Polish on the active set the penalty found (the interior-point answer is
+            # ~1e-7 off at a bound): active rows as equalities, the other rows' multipliers
+            # zero, a square system; kept only if it solves.
+            evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
+                                   [self._response_nlp["g"]])
+            g_rows = np.asarray(evaluate(w, pval)).ravel()[self.neq:]
+            mus = slice(self.nw - g_rows.size, self.nw)
+            active = -g_rows <= 1e-6 * max(1.0, float(np.max(np.abs(g_rows), initial=0.0)))
+            lbg2, ubg2, lbx2, ubx2 = lbg.copy(), ubg.copy(), lbx.copy(), ubx.copy()
+            lbg2[self.neq:][active] = 0.0
+            ubx2[mus][~active] = 0.0
+            polished = _run_solver(solver, "the followers' Nash response (polish)", x0=w,
+                                   p=pval, lbx=lbx2, ubx=ubx2, lbg=lbg2, ubg=ubg2)
+            wp = np.asarray(polished["x"], dtype=float).ravel()
+            rows = np.asarray(evaluate(wp, pval)).ravel()
+            exact = (float(np.max(np.abs(rows[:self.neq]), initial=0.0)) <= 1e-10
+                     * max(1.0, float(np.max(np.abs(wp), initial=0.0)))
+                     and float(np.max(rows[self.neq:], initial=0.0)) <= 1e-12)
+            if str(solver.stats().get("return_status")) == "Solve_Succeeded" and exact:
+                w = wp
+        x, _, uF = self._unpack(w, x0)
+        return x, uF, raw, self.complementarity(w, pval)
+
+
+def bounds_only(model: Any) -> bool:
+    """Whether a general game's player is quadratic (paper's form) with constant bounds only."""
+    return (model.quadratic is not None and model.quadratic.is_plain
+            and not model.bounds_vary and not model.linear_constraints
+            and model.inequalities is None and model.equalities is None
+            and model.joint_inequalities is None and model.joint_equalities is None)
+
+
+def convex_key(game: Any, models: Any) -> tuple[Any, ...]:
+    """What a :class:`FollowersProblem` of a ConvexGame depends on: dynamics, leader, bounds."""
+    lead = game.leader
+    mL = game.m_leader
+    parts = [game.A, game.B_leader, *game.B_followers, lead.quadratic.Q, lead.quadratic.R,
+             lead.quadratic.Q_terminal, lead.lower(mL), lead.upper(mL)]
+    parts += [b for model, m in zip(models, game.m_followers)
+              for b in (model.lower(m), model.upper(m))]
+    return ("convex_followers", game.horizon, game.m_followers,
+            *(np.ascontiguousarray(M).tobytes() for M in parts))
+
+
+def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
+                       x0: FloatArray, solver_options: dict[str, Any]) -> tuple[float, str]:
+    r"""Follower j's optimal cost given the plan and the others' controls: (cost, raw status).
+
+    Its own convex QP (bounds as variable bounds), NOT its KKT system: the
+    states and its controls as IPOPT's variables, the others' inputs a fixed
+    drive :math:`d_t = B^L u^L_t + \sum_{i \ne j} B^i u^i_t`.  The grade's
+    per-follower check (:func:`stackopt.play.realize_convex_followers`).
+    """
+    import casadi as ca
+
+    from .casadi_kkt import _nlpsol, _run_solver
+
+    T, n = game.horizon, game.n
+    model, m = game.followers[j], game.m_followers[j]
+    cost = model.quadratic
+    drive = u_leader @ np.asarray(game.B_leader).T + sum(
+        u @ np.asarray(B).T for i, (B, u) in enumerate(zip(game.B_followers, controls))
+        if i != j)
+    X, U = ca.MX.sym("X", n, T), ca.MX.sym("U", m, T)
+    before = ca.horzcat(ca.DM(x0), X[:, :T - 1])
+    dyn = ca.mtimes(np.asarray(game.A), before) + ca.mtimes(
+        np.asarray(game.B_followers[j]), U) + ca.DM(drive.T) - X
+    f = (ca.dot(before, ca.mtimes(cost.Q, before)) + ca.dot(U, ca.mtimes(cost.R, U))
+         + ca.bilin(cost.Q_terminal, X[:, T - 1], X[:, T - 1]))
+    w = ca.vertcat(ca.vec(X), ca.vec(U))
+    solver = _nlpsol(ca, "stackopt_follower_best_response",
+                     {"x": w, "f": f, "g": ca.vec(dyn)}, solver_options, warm=False)
+    lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
+    lbx[n * T:], ubx[n * T:] = np.tile(model.lower(m), T), np.tile(model.upper(m), T)
+    out = _run_solver(solver, f"follower[{j}]'s best response", x0=np.zeros(w.numel()),
+                      lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+    return float(out["f"]), str(solver.stats().get("return_status", "unknown"))
 
 
 def structure_key(game: LQGame) -> tuple[Any, ...]:
@@ -170,4 +408,5 @@ def structure_key(game: LQGame) -> tuple[Any, ...]:
             game.A.shape, game.B_leader.shape)
 
 
-__all__ = ["FollowersProblem", "structure_key"]
+__all__ = ["FollowersProblem", "best_response_cost", "bound_rows", "bounds_only", "convex_key",
+           "structure_key"]

@@ -237,6 +237,15 @@ def _as_game(game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
     return as_convex(game, belief)
 
 
+def _bounded_followers_game(game: Any) -> bool:
+    """A ConvexGame with k followers for casadi_followers (bounds-only quadratic players)."""
+    from .casadi_followers import bounds_only
+
+    return (isinstance(game, ConvexGame) and game.has_follower_sequence
+            and not game.time_varying and bounds_only(game.leader)
+            and all(bounds_only(f) for f in game.followers))
+
+
 def map_status(raw: str) -> Status:
     """IPOPT's ``return_status`` through :data:`STATUS_MAP` (solver_error fallback)."""
     return STATUS_MAP.get(raw, Status.SOLVER_ERROR)
@@ -1158,8 +1167,9 @@ class CasadiKKTBackend:
         followers not yet.
         """
         if getattr(game, "has_follower_sequence", False):
-            # k followers: casadi_followers (general games only when exactly LQ)
-            return info == OPEN_LOOP and lq_followers_game(game) is not None
+            # k followers: casadi_followers (general games: exactly LQ, or bounds only)
+            return info == OPEN_LOOP and (lq_followers_game(game) is not None
+                                          or _bounded_followers_game(game))
         return (isinstance(game, (LQGame, ConvexGame, NonlinearGame, Bilevel))
                 and info == OPEN_LOOP and not getattr(game, "has_follower_sequence", False))
 
@@ -1516,11 +1526,17 @@ class CasadiKKTBackend:
                                            "second_order_restarts"))
         if getattr(game, "has_follower_sequence", False):
             lq = lq_followers_game(game)
+            if lq is None and _bounded_followers_game(game) and info == OPEN_LOOP:
+                return self._solve_convex_followers(game, x0, info, belief, dict(
+                    tol=tol, max_iter=max_iter, verbose=verbose, schedule=schedule,
+                    solver_options=solver_options, warm_start=warm_start))
             if lq is None:
                 raise GameError(f"the casadi backend solves a {type(game).__name__} with "
                                 f"several followers only when it is exactly LQ (time-invariant "
-                                f"linear dynamics, unconstrained quadratic players); general "
-                                f"games with several followers are not supported yet")
+                                f"linear dynamics, unconstrained quadratic players) or a "
+                                f"ConvexGame of quadratic players with constant bounds only "
+                                f"(time-invariant dynamics); other general games with several "
+                                f"followers are not supported yet")
             return self._solve_followers(lq, x0, info, lq_beliefs(game, belief), dict(
                 tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
                 check_convexity=check_convexity, schedule=schedule,
@@ -1770,13 +1786,88 @@ class CasadiKKTBackend:
         def plan(game: LQGame, x0v: FloatArray, beliefs: tuple[Any, ...]) -> Strategy:
             key = (structure_key(game), _options_key(opts))
             prob, cached = self._lookup(self._leader_cache, key,
-                                        lambda: FollowersProblem(game, opts))
+                                        lambda: FollowersProblem(game, None, opts))
             return prob.plan(x0v, beliefs, cached)
 
         def single(two_player: LQGame, b: Any) -> Result:
             return self.solve(two_player, x0, info=info, belief=b, **options)
 
         result = solve_lq_followers(game, x0, belief, options["tol"], plan, single)
+        if options["verbose"]:
+            print(result.summary())
+        return result
+
+    def _solve_convex_followers(self, game: ConvexGame, x0: ArrayLike, info: str,
+                                belief: Any, options: dict[str, Any]) -> Result:
+        """A ConvexGame with k quadratic followers with bounds (casadi_followers).
+
+        The leader's NLP with the believed followers' stacked KKT systems and
+        the MPCC homotopy (:class:`~stackopt.backends.casadi_followers.FollowersProblem`);
+        the realized play the TRUE followers' Nash response to the plan (the
+        same formulation at the fixed plan, the leader's cost as objective:
+        optimistic), each follower checked on its own problem
+        (:func:`~stackopt.backends.casadi_followers.best_response_cost`) and
+        graded by :func:`~stackopt.play.realize_convex_followers`.
+        """
+        from ..play import realize_convex_followers
+        from .casadi_followers import (
+            FollowersProblem,
+            best_response_cost,
+            bounds_only,
+            convex_key,
+        )
+
+        if info != OPEN_LOOP:
+            raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}")
+        beliefs = game.check_beliefs(belief)
+        for j, b in enumerate(beliefs):
+            if not bounds_only(b):
+                raise GameError(f"belief[{j}] must be a quadratic PlayerModel with constant "
+                                f"bounds only (no rows or callables) in a game with several "
+                                f"followers")
+        check_warm_start(options["warm_start"], game, info)
+        tol = check_tol(options["tol"])
+        x0v = game.check_x0(x0)
+        opts: dict[str, Any] = {}
+        if options["max_iter"] is not None:
+            opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
+        opts.update(options["solver_options"] or {})
+        # () is casadi_followers.FOLLOWERS_SCHEDULE (longer than the two-player default)
+        schedule = (tuple(self._schedule(options["schedule"]))
+                    if options["schedule"] is not None else ())
+        ms = game.m_followers
+
+        def problem(models: tuple[PlayerModel, ...]) -> tuple[FollowersProblem, bool]:
+            key = (convex_key(game, models), _options_key(opts))
+            return self._lookup(self._leader_cache, key, lambda: FollowersProblem(
+                game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
+
+        start = time.perf_counter()
+        prob, cached = problem(beliefs)
+        strategy = prob.plan(x0v, [b.quadratic for b in beliefs], cached, schedule)
+        truth, _ = problem(game.followers)
+        cuts = np.cumsum(ms)[:-1]
+
+        planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
+
+        def nash(u_leader: FloatArray, x0: FloatArray) -> Any:
+            if planned_truth and strategy.x is not None and strategy.u_follower is not None:
+                # The leader planned against the TRUE followers: the anticipated play is
+                # their Nash response (checked follower by follower by the pipeline).
+                return (strategy.x, list(np.split(strategy.u_follower, cuts, axis=1)),
+                        strategy.status, {}, {"raw_status": "anticipated"})
+            x, uF, raw, comp = truth.respond(x0, [f.quadratic for f in game.followers],
+                                             u_leader, strategy.u_follower)
+            return (x, list(np.split(uF, cuts, axis=1)), map_status(raw),
+                    {"followers_complementarity": comp}, {"raw_status": raw})
+
+        def best(j: int, u_leader: FloatArray, controls: list[FloatArray],
+                 x0: FloatArray) -> tuple[float, Status]:
+            cost, raw = best_response_cost(game, j, u_leader, controls, x0, opts)
+            return cost, map_status(raw)
+
+        result = realize_convex_followers(game, x0v, strategy, nash, best, tol)
+        result.stats.solve_time = time.perf_counter() - start
         if options["verbose"]:
             print(result.summary())
         return result
