@@ -37,8 +37,18 @@ fixed plan, a square linear system, by the O(T) sweep of
 :mod:`stackopt.lqfollowers`; unique or refused with
 :class:`~stackopt.NashNotUnique`, so no optimistic selection is needed),
 checked per follower and graded there, as for the lq and qp backends.
-General convex games with several followers (constraints, the MPCC
-homotopy) are not handled yet.
+
+Bounded followers (a :class:`~stackopt.ConvexGame` of quadratic players
+with constant control bounds, time-invariant dynamics): each believed
+follower's bounds add multipliers, rows and Scholtes' relaxed
+complementarity to its KKT system (:class:`FollowersProblem`), solved by
+IPOPT along :data:`FOLLOWERS_SCHEDULE`.  The realized play is then the
+anticipated one when the leader planned against the TRUE followers, else
+their Nash response at the plan (:meth:`FollowersProblem.respond`), and
+each follower is checked on its own problem
+(:func:`stackopt.play.realize_convex_followers`,
+:func:`best_response_cost`).  Linear rows, callables, stage-varying bounds
+and time-varying dynamics with several followers are not handled yet.
 """
 
 from __future__ import annotations
