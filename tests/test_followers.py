@@ -332,17 +332,18 @@ def test_the_other_solvers_refuse_several_followers_clearly() -> None:
     x0 = np.ones(2)
     from stackopt.backends import get_backend
 
-    for backend in map(get_backend, ("casadi", "qp", "ilq")):
-        for info in ("open_loop", "feedback"):
-            assert not backend.accepts(game, info)
-        with pytest.raises(so.GameError, match="several followers"):
-            backend.solve(game, x0)
+    # casadi and qp take open-loop LQ games with k followers (tests/test_followers_backends.py)
+    for backend in map(get_backend, ("casadi", "qp")):
+        assert backend.accepts(game, "open_loop") and not backend.accepts(game, "feedback")
+    backend = get_backend("ilq")
+    for info in ("open_loop", "feedback"):
+        assert not backend.accepts(game, info)
+    with pytest.raises(so.GameError, match="several followers"):
+        backend.solve(game, x0)
     with pytest.raises(so.GameError, match=r"cannot solve this LQGame with 2 followers.*'lq'"):
-        so.solve(game, x0, backend="casadi")
-    with pytest.raises(so.GameError, match=r"cannot solve this LQGame with 2 followers"):
-        so.simulate_belief_update(game, x0, "open_loop", None, None, 2, backend="casadi")
-    with pytest.raises(so.GameError, match="to_convex does not take"):
-        game.to_convex()
+        so.solve(game, x0, "feedback", backend="casadi")
+    # to_convex keeps the followers as a sequence (tests/test_followers_backends.py)
+    assert game.to_convex().n_followers == 2
 
 
 def test_results_with_several_followers_print_cut_and_serialize() -> None:
@@ -387,7 +388,9 @@ def test_one_element_sequence_through_another_backend_is_its_two_player_solve() 
     assert one.status is two.status is so.Status.OPTIMAL
     assert np.array_equal(one.u_leader, two.u_leader)
     assert isinstance(one.u_follower, list) and np.array_equal(one.u_follower[0], two.u_follower)
-    with pytest.raises(so.GameError, match="pass game.single_follower"):
-        from stackopt.backends import get_backend
+    # the backend itself takes the one-element sequence too (backends.base.solve_lq_followers)
+    from stackopt.backends import get_backend
 
-        get_backend("qp").solve(game, x0)
+    qp.clear_cache()
+    direct = get_backend("qp").solve(game, x0, belief=[beliefs[0]])
+    assert isinstance(direct.u_follower, list) and np.array_equal(direct.u_leader, two.u_leader)

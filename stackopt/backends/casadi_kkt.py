@@ -75,6 +75,10 @@ once and cached; :meth:`CasadiKKTBackend.responder`), or in closed form for an
 unconstrained quadratic follower; the anticipated response is played when it
 is optimal for the TRUE follower too (the optimistic convention, see
 :mod:`stackopt.play`).
+
+Several followers.  An open-loop :class:`~stackopt.LQGame` with k followers
+is solved by :mod:`~stackopt.backends.casadi_followers` (every believed
+follower's KKT system stacked).
 """
 
 from __future__ import annotations
@@ -105,7 +109,13 @@ from ..play import (
     warn,
 )
 from ..result import Result, SolverStats, Status
-from .base import check_options, check_warm_start
+from .base import (
+    check_options,
+    check_warm_start,
+    lq_beliefs,
+    lq_followers_game,
+    solve_lq_followers,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -225,6 +235,15 @@ def _as_game(game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
     if isinstance(game, NonlinearGame):
         return as_nonlinear(game, belief)
     return as_convex(game, belief)
+
+
+def _bounded_followers_game(game: Any) -> bool:
+    """A ConvexGame with k followers for casadi_followers (bounds-only quadratic players)."""
+    from .casadi_followers import bounds_only
+
+    return (isinstance(game, ConvexGame) and game.has_follower_sequence
+            and not game.time_varying and bounds_only(game.leader)
+            and all(bounds_only(f) for f in game.followers))
 
 
 def map_status(raw: str) -> Status:
@@ -890,10 +909,11 @@ class _EqualityQP:
     system falls back to IPOPT.
     """
 
-    def __init__(self, matrices: Any, rhs: Any, n: int) -> None:
+    def __init__(self, matrices: Any, rhs: Any, n: int, convex: bool = False) -> None:
         self.matrices = matrices  # p -> (H, J)
         self.rhs = rhs            # p -> (grad f(0), g(0))
         self.n = n                # leading entries of p that are x0
+        self.convex = convex      # H >= 0 known by construction: no dense check
         self._lu: OrderedDict[bytes, tuple[Any, Any, Any, Any] | None] = OrderedDict()
 
     def _factor(self, pval: FloatArray) -> tuple[Any, Any, Any, Any] | None:
@@ -907,7 +927,7 @@ class _EqualityQP:
         import scipy.sparse.linalg as spla
 
         H, J = (m.sparse() for m in self.matrices(pval))
-        dense = H.toarray()
+        dense = H.toarray() if not self.convex else np.zeros((0, 0))
         scale = max(1.0, float(np.max(np.abs(dense), initial=0.0)))
         if dense.size and np.linalg.eigvalsh(0.5 * (dense + dense.T))[0] < -1e-12 * scale:
             return None
@@ -923,7 +943,18 @@ class _EqualityQP:
         """The fast path of ``prob``, or None when its NLP is not an equality QP."""
         equalities = np.all(prob.lbg == prob.ubg) and not prob.mpcc
         free = not (np.any(np.isfinite(prob.lbx)) or np.any(np.isfinite(prob.ubx)))
-        if not (equalities and free and ca.is_quadratic(f, w) and ca.is_linear(g, w)):
+        if not (equalities and free):
+            return None
+        return cls.build(ca, w, p, f, g, int(prob.layout.sizes["X"][0]))
+
+    @classmethod
+    def build(cls, ca: Any, w: Any, p: Any, f: Any, g: Any, n: int,
+              convex: bool = False) -> _EqualityQP | None:
+        r"""The fast path of :math:`\min f` s.t. :math:`g = 0` (None: not a QP), n = len(x0).
+
+        ``convex``: the objective is known convex (no dense eigenvalue check).
+        """
+        if not (ca.is_quadratic(f, w) and ca.is_linear(g, w)):
             return None
         zero = ca.DM.zeros(w.shape)
         H = ca.hessian(f, w)[0]
@@ -931,7 +962,7 @@ class _EqualityQP:
         grad0 = ca.substitute(ca.gradient(f, w), w, zero)
         g0 = ca.substitute(g, w, zero)
         return cls(ca.Function("eqp_matrices", [p], [H, J]),
-                   ca.Function("eqp_rhs", [p], [grad0, g0]), int(prob.layout.sizes["X"][0]))
+                   ca.Function("eqp_rhs", [p], [grad0, g0]), n, convex)
 
     def solve(self, pval: FloatArray
               ) -> tuple[FloatArray, FloatArray, dict[str, float]] | None:
@@ -1129,7 +1160,16 @@ class CasadiKKTBackend:
         self._response_cache: OrderedDict[tuple[Any, ...], _ResponseProblem] = OrderedDict()
 
     def accepts(self, game: Any, info: str) -> bool:
-        """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel."""
+        """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel.
+
+        An LQGame with a sequence of followers too (their stacked KKT systems,
+        :mod:`~stackopt.backends.casadi_followers`); general games with several
+        followers not yet.
+        """
+        if getattr(game, "has_follower_sequence", False):
+            # k followers: casadi_followers (general games: exactly LQ, or bounds only)
+            return info == OPEN_LOOP and (lq_followers_game(game) is not None
+                                          or _bounded_followers_game(game))
         return (isinstance(game, (LQGame, ConvexGame, NonlinearGame, Bilevel))
                 and info == OPEN_LOOP and not getattr(game, "has_follower_sequence", False))
 
@@ -1484,6 +1524,24 @@ class CasadiKKTBackend:
         check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
                                            "initial_guess", "starts", "seed",
                                            "second_order_restarts"))
+        if getattr(game, "has_follower_sequence", False):
+            lq = lq_followers_game(game)
+            if lq is None and _bounded_followers_game(game) and info == OPEN_LOOP:
+                return self._solve_convex_followers(game, x0, info, belief, dict(
+                    tol=tol, max_iter=max_iter, verbose=verbose, schedule=schedule,
+                    solver_options=solver_options, warm_start=warm_start))
+            if lq is None:
+                raise GameError(f"the casadi backend solves a {type(game).__name__} with "
+                                f"several followers only when it is exactly LQ (time-invariant "
+                                f"linear dynamics, unconstrained quadratic players) or a "
+                                f"ConvexGame of quadratic players with constant bounds only "
+                                f"(time-invariant dynamics); other general games with several "
+                                f"followers are not supported yet")
+            return self._solve_followers(lq, x0, info, lq_beliefs(game, belief), dict(
+                tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
+                check_convexity=check_convexity, schedule=schedule,
+                solver_options=solver_options, initial_guess=initial_guess, starts=starts,
+                seed=seed, second_order_restarts=second_order_restarts))
         require_single_follower(game, "the casadi backend")
         restarts = check_int(second_order_restarts, "second_order_restarts", 0)
         if isinstance(game, Bilevel):
@@ -1703,6 +1761,115 @@ class CasadiKKTBackend:
             "tried": starts, "succeeded": len(ok), "optimal": len(optimal), "best": best,
             "seed": seed, "leader_costs": [r.leader_cost for r, _ in results],
             "statuses": [r.status.value for r, _ in results]}
+        return result
+
+    def _solve_followers(self, game: LQGame, x0: ArrayLike, info: str, belief: Any,
+                         options: dict[str, Any]) -> Result:
+        """An open-loop LQ game with k followers (:mod:`~stackopt.backends.casadi_followers`).
+
+        One follower: this backend's two-player solve with list fields.  Of the
+        options, ``tol``, ``max_iter``, ``verbose`` and ``solver_options`` apply
+        (the NLP is an equality QP: there is no homotopy, no start to choose);
+        ``warm_start`` is checked and has nothing to do.
+        """
+        from .casadi_followers import FollowersProblem, structure_key
+
+        if info != OPEN_LOOP:
+            raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
+                            f"feedback with several followers: backend='lq'")
+        check_warm_start(options["warm_start"], game, info)
+        opts: dict[str, Any] = {}
+        if options["max_iter"] is not None:
+            opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
+        opts.update(options["solver_options"] or {})
+
+        def plan(game: LQGame, x0v: FloatArray, beliefs: tuple[Any, ...]) -> Strategy:
+            key = (structure_key(game), _options_key(opts))
+            prob, cached = self._lookup(self._leader_cache, key,
+                                        lambda: FollowersProblem(game, None, opts))
+            return prob.plan(x0v, beliefs, cached)
+
+        def single(two_player: LQGame, b: Any) -> Result:
+            return self.solve(two_player, x0, info=info, belief=b, **options)
+
+        result = solve_lq_followers(game, x0, belief, options["tol"], plan, single)
+        if options["verbose"]:
+            print(result.summary())
+        return result
+
+    def _solve_convex_followers(self, game: ConvexGame, x0: ArrayLike, info: str,
+                                belief: Any, options: dict[str, Any]) -> Result:
+        """A ConvexGame with k quadratic followers with bounds (casadi_followers).
+
+        The leader's NLP with the believed followers' stacked KKT systems and
+        the MPCC homotopy (:class:`~stackopt.backends.casadi_followers.FollowersProblem`);
+        the realized play the TRUE followers' Nash response to the plan (the
+        same formulation at the fixed plan, the leader's cost as objective:
+        optimistic), each follower checked on its own problem
+        (:func:`~stackopt.backends.casadi_followers.best_response_cost`) and
+        graded by :func:`~stackopt.play.realize_convex_followers`.
+        """
+        from ..play import realize_convex_followers
+        from .casadi_followers import (
+            FollowersProblem,
+            best_response_cost,
+            bounds_only,
+            convex_key,
+        )
+
+        if info != OPEN_LOOP:
+            raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}")
+        beliefs = game.check_beliefs(belief)
+        for j, b in enumerate(beliefs):
+            if not bounds_only(b):
+                raise GameError(f"belief[{j}] must be a quadratic PlayerModel with constant "
+                                f"bounds only (no rows or callables) in a game with several "
+                                f"followers")
+        check_warm_start(options["warm_start"], game, info)
+        tol = check_tol(options["tol"])
+        x0v = game.check_x0(x0)
+        opts: dict[str, Any] = {}
+        if options["max_iter"] is not None:
+            opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
+        opts.update(options["solver_options"] or {})
+        # () is casadi_followers.FOLLOWERS_SCHEDULE (longer than the two-player default)
+        schedule = (tuple(self._schedule(options["schedule"]))
+                    if options["schedule"] is not None else ())
+        ms = game.m_followers
+
+        def problem(models: tuple[PlayerModel, ...]) -> tuple[FollowersProblem, bool]:
+            key = (convex_key(game, models), _options_key(opts))
+            return self._lookup(self._leader_cache, key, lambda: FollowersProblem(
+                game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
+
+        start = time.perf_counter()
+        prob, cached = problem(beliefs)
+        strategy = prob.plan(x0v, [b.quadratic for b in beliefs], cached, schedule)
+        truth, _ = problem(game.followers)
+        cuts = np.cumsum(ms)[:-1]
+
+        planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
+
+        def nash(u_leader: FloatArray, x0: FloatArray) -> Any:
+            if planned_truth and strategy.x is not None and strategy.u_follower is not None:
+                # The leader planned against the TRUE followers: the anticipated play is
+                # their Nash response (checked follower by follower by the pipeline).
+                return (strategy.x, list(np.split(strategy.u_follower, cuts, axis=1)),
+                        strategy.status, {}, {"raw_status": "anticipated"})
+            x, uF, raw, comp = truth.respond(x0, [f.quadratic for f in game.followers],
+                                             u_leader, strategy.u_follower)
+            return (x, list(np.split(uF, cuts, axis=1)), map_status(raw),
+                    {"followers_complementarity": comp}, {"raw_status": raw})
+
+        def best(j: int, u_leader: FloatArray, controls: list[FloatArray],
+                 x0: FloatArray) -> tuple[float, Status]:
+            cost, raw = best_response_cost(game, j, u_leader, controls, x0, opts)
+            return cost, map_status(raw)
+
+        result = realize_convex_followers(game, x0v, strategy, nash, best, tol)
+        result.stats.solve_time = time.perf_counter() - start
+        if options["verbose"]:
+            print(result.summary())
         return result
 
     def _solve_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
