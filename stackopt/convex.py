@@ -63,6 +63,7 @@ from .game import (
     check_int,
     check_magnitude,
     check_start,
+    per_follower,
     require_single_follower,
 )
 
@@ -779,20 +780,8 @@ class GameMethods:
             If ``belief`` is not a sequence of k entries, or an entry does not
             fit its follower; the message names ``belief[j]``.
         """
-        if belief is None:
-            return self.followers
-        if not self.has_follower_sequence and not isinstance(belief, (list, tuple)):
-            return (self.check_belief(belief),)
-        if not isinstance(belief, (list, tuple)):
-            raise GameError(f"belief must be a sequence with one entry per follower "
-                            f"({self.n_followers}; None for a true follower), got "
-                            f"{type(belief).__name__}")
-        if len(belief) != self.n_followers:
-            raise GameError(f"belief has {len(belief)} entries, expected one per follower "
-                            f"({self.n_followers})")
-        return tuple(truth if b is None else _checked_model(b, f"belief[{j}]", self.n, m)
-                     for j, (b, truth, m) in enumerate(zip(belief, self.followers,
-                                                           self.m_followers)))
+        return per_follower(self, belief,
+                            lambda b, name, m: _checked_model(b, name, self.n, m))
 
     def check_x0(self, x0: ArrayLike) -> FloatArray:
         """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import numbers
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -588,6 +589,32 @@ def require_plain(cost: QuadraticCost, name: str, what: str) -> None:
                         "supports costs x'Qx + u'Ru only")
 
 
+def per_follower(game: Any, belief: Any, entry: Callable[[Any, str, int], Any]
+                 ) -> tuple[Any, ...]:
+    """The per-follower beliefs of ``game`` (any kind), each checked by ``entry``.
+
+    The checks every game shares: None is every TRUE follower; a two-player
+    game also takes a single model; otherwise ``belief`` is a list or tuple
+    with one entry per follower, None standing for that TRUE follower.
+    ``entry(model, name, m_j)`` checks one given model (``name`` is
+    ``"belief[j]"``) and returns it.
+    """
+    if belief is None:
+        return tuple(game.followers)
+    if not game.has_follower_sequence and not isinstance(belief, (list, tuple)):
+        return (game.check_belief(belief),)
+    if not isinstance(belief, (list, tuple)):
+        raise GameError(f"belief must be a sequence with one entry per follower "
+                        f"({game.n_followers}; None for a true follower), got "
+                        f"{type(belief).__name__}")
+    if len(belief) != game.n_followers:
+        raise GameError(f"belief has {len(belief)} entries, expected one per follower "
+                        f"({game.n_followers})")
+    return tuple(truth if b is None else entry(b, f"belief[{j}]", m)
+                 for j, (b, truth, m) in enumerate(zip(belief, game.followers,
+                                                       game.m_followers)))
+
+
 @dataclass(frozen=True, eq=False)
 class LQGame:
     r"""An LQ Stackelberg game (one leader, one or k followers), time-invariant dynamics.
@@ -967,30 +994,16 @@ class LQGame:
             If ``belief`` is not a sequence of k entries, or an entry does not
             fit its follower; the message names ``belief[j]``.
         """
-        if belief is None:
-            return self.followers
-        if not self.has_follower_sequence and not isinstance(belief, (list, tuple)):
-            return (self.check_belief(belief),)
-        if not isinstance(belief, (list, tuple)):
-            raise GameError(f"belief must be a sequence with one entry per follower "
-                            f"({self.n_followers}; None for a true follower), got "
-                            f"{type(belief).__name__}")
-        if len(belief) != self.n_followers:
-            raise GameError(f"belief has {len(belief)} entries, expected one per follower "
-                            f"({self.n_followers})")
-        checked = []
-        for j, (b, truth, m) in enumerate(zip(belief, self.followers, self.m_followers)):
-            if b is None:
-                checked.append(truth)
-                continue
+        def entry(b: Any, name: str, m: int) -> QuadraticCost:
             if not isinstance(b, QuadraticCost):
-                raise GameError(f"belief[{j}] must be a QuadraticCost or None, got "
+                raise GameError(f"{name} must be a QuadraticCost or None, got "
                                 f"{type(b).__name__}")
-            b.validate(f"belief[{j}]", self.n, m)
+            b.validate(name, self.n, m)
             if self.n_followers > 1:
-                require_plain(b, f"belief[{j}]", "a game with several followers")
-            checked.append(b)
-        return tuple(checked)
+                require_plain(b, name, "a game with several followers")
+            return b
+
+        return per_follower(self, belief, entry)
 
     def check_x0(self, x0: ArrayLike) -> FloatArray:
         """Return ``x0`` as a finite vector of length n, or raise naming ``x0``.

@@ -71,8 +71,7 @@ def test_a_belief_update_is_the_two_solves_concatenated(case: tuple[int, ...],
         warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
         sim = so.simulate_belief_update(game, x0, info, b1, b2, tau)
         x, uL, uF = concatenated(game, x0, info, [b1, b2], [0, tau])
-    if not sim.status.ok:
-        pytest.skip(f"a segment solve is not ok ({sim.status.value}): nothing to compare")
+    assert sim.status.ok, sim.status  # the fixed cases are solvable: a failure is a defect
     tol = TWO_DRIVERS["concatenated_rel"]
     assert rel(sim.x, x) <= tol and rel(sim.u_leader, uL) <= tol
     assert isinstance(sim.u_follower, list) and len(sim.u_follower) == k
@@ -114,8 +113,7 @@ def test_feedback_with_the_truth_before_and_after_is_one_solve(case: tuple[int, 
     one = so.solve(game, x0, info="feedback")
     sim = so.simulate_belief_update(game, x0, "feedback", None, [None] * game.n_followers,
                                     game.horizon // 2)
-    if not (one.status.ok and sim.status.ok):
-        pytest.skip("not ok")
+    assert one.status.ok and sim.status.ok, (one.status, sim.status)
     tol = TWO_DRIVERS["fb_time_consistent_rel"]
     assert rel(sim.x, one.x) <= tol and rel(sim.u_leader, one.u_leader) <= tol
     assert sim.leader_cost == pytest.approx(one.leader_cost, rel=tol)
