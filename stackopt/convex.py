@@ -55,6 +55,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .exceptions import GameError
 from .game import (
+    Followers,
     LQGame,
     QuadraticCost,
     as_array,
@@ -709,7 +710,7 @@ def _dynamics_matrix(value: ArrayLike, name: str, rows: int | None, horizon: int
     return _frozen(check_magnitude(arr, name))
 
 
-class GameMethods:
+class GameMethods(Followers):
     """What every game made of :class:`PlayerModel` players shares (ConvexGame, NonlinearGame).
 
     Needs the attributes ``leader``, ``follower``, ``n``, ``m_follower`` and
@@ -726,15 +727,6 @@ class GameMethods:
 
         @property
         def m_follower(self) -> int: ...
-
-        @property
-        def has_follower_sequence(self) -> bool: ...
-
-        @property
-        def n_followers(self) -> int: ...
-
-        @property
-        def followers(self) -> tuple[PlayerModel, ...]: ...
 
         @property
         def m_followers(self) -> tuple[int, ...]: ...
@@ -947,23 +939,6 @@ class ConvexGame(GameMethods):
             raise GameError(f"m_follower is ambiguous in a game with {self.n_followers} "
                             "followers: use m_followers (one entry per follower)")
         return int(self.B_followers[0].shape[-1])
-
-    @property
-    def has_follower_sequence(self) -> bool:
-        """Whether the followers were given as sequences (results then carry lists)."""
-        return bool(self._sequence)  # type: ignore[attr-defined]
-
-    @property
-    def n_followers(self) -> int:
-        """The number k of followers (1 for the two-player game)."""
-        return len(self.followers)
-
-    @property
-    def followers(self) -> tuple[PlayerModel, ...]:
-        """The TRUE followers' models, one per follower (a 1-tuple for the two-player game)."""
-        if self.has_follower_sequence:
-            return tuple(self.follower)  # type: ignore[arg-type]
-        return (self.follower,)
 
     @property
     def B_followers(self) -> tuple[FloatArray, ...]:

@@ -615,8 +615,35 @@ def per_follower(game: Any, belief: Any, entry: Callable[[Any, str, int], Any]
                                                        game.m_followers)))
 
 
+class Followers:
+    """The follower accessors every game shares (the two-player game is k = 1).
+
+    A game sets ``_sequence`` (whether ``follower`` was given as a sequence)
+    at construction; ``follower`` is then the tuple of the followers' models.
+    """
+
+    follower: Any
+
+    @property
+    def has_follower_sequence(self) -> bool:
+        """Whether the followers were given as sequences (results then carry lists)."""
+        return bool(self._sequence)  # type: ignore[attr-defined]
+
+    @property
+    def n_followers(self) -> int:
+        """The number k of followers (1 for the two-player game)."""
+        return len(self.follower) if self.has_follower_sequence else 1
+
+    @property
+    def followers(self) -> tuple[Any, ...]:
+        """The TRUE followers' models, one per follower (a 1-tuple for the two-player game)."""
+        if self.has_follower_sequence:
+            return tuple(self.follower)
+        return (self.follower,)
+
+
 @dataclass(frozen=True, eq=False)
-class LQGame:
+class LQGame(Followers):
     r"""An LQ Stackelberg game (one leader, one or k followers), time-invariant dynamics.
 
     .. math::
@@ -727,23 +754,6 @@ class LQGame:
                                 "followers: use m_followers (one entry per follower)")
             return int(self.B_followers[0].shape[1])
         return int(self.B_follower.shape[1])
-
-    @property
-    def has_follower_sequence(self) -> bool:
-        """Whether the followers were given as sequences (results then carry lists)."""
-        return bool(self._sequence)  # type: ignore[attr-defined]
-
-    @property
-    def n_followers(self) -> int:
-        """The number k of followers (1 for the two-player game)."""
-        return len(self.follower) if self.has_follower_sequence else 1  # type: ignore[arg-type]
-
-    @property
-    def followers(self) -> tuple[QuadraticCost, ...]:
-        """The TRUE followers' costs, one per follower (a 1-tuple for the two-player game)."""
-        if self.has_follower_sequence:
-            return tuple(self.follower)  # type: ignore[arg-type]
-        return (self.follower,)
 
     @property
     def B_followers(self) -> tuple[FloatArray, ...]:

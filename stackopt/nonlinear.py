@@ -117,23 +117,6 @@ class NonlinearGame(GameMethods):
     # -- the followers ---------------------------------------------------------------
 
     @property
-    def has_follower_sequence(self) -> bool:
-        """Whether the followers were given as sequences (results then carry lists)."""
-        return bool(self._sequence)  # type: ignore[attr-defined]
-
-    @property
-    def n_followers(self) -> int:
-        """The number k of followers (1 for the two-player game)."""
-        return len(self.followers)
-
-    @property
-    def followers(self) -> tuple[PlayerModel, ...]:
-        """The TRUE followers' models, one per follower (a 1-tuple for the two-player game)."""
-        if self.has_follower_sequence:
-            return tuple(self.follower)  # type: ignore[arg-type]
-        return (self.follower,)
-
-    @property
     def m_followers(self) -> tuple[int, ...]:
         """The followers' control dimensions :math:`m_j`."""
         if self.has_follower_sequence:
