@@ -882,22 +882,16 @@ class ConvexGame(GameMethods):
         n = A.shape[-1]
         object.__setattr__(self, "B_leader",
                            _dynamics_matrix(self.B_leader, "B_leader", n, T, column=True))
-        sequence = isinstance(self.follower, (list, tuple))
-        object.__setattr__(self, "_sequence", sequence)
-        if sequence:
+        k = self._record_followers()
+        if k:
             # The annotations keep the two-player types (as LQGame): code for k
             # followers reads the tuples through `followers` / `B_followers`.
-            k = len(self.follower)  # type: ignore[arg-type]
-            if not k:
-                raise GameError("follower is an empty sequence: a game needs at least one "
-                                "follower")
             if not isinstance(self.B_follower, (list, tuple)) or len(self.B_follower) != k:
                 raise GameError(f"B_follower must be a sequence of {k} input matrices (one "
                                 f"per follower, as follower is a sequence), got "
                                 f"{type(self.B_follower).__name__}"
                                 + (f" of {len(self.B_follower)}"
                                    if isinstance(self.B_follower, (list, tuple)) else ""))
-            object.__setattr__(self, "follower", tuple(self.follower))
             object.__setattr__(self, "B_follower", tuple(
                 _dynamics_matrix(B, f"B_follower[{j}]", n, T, column=True)
                 for j, B in enumerate(self.B_follower)))
@@ -906,7 +900,7 @@ class ConvexGame(GameMethods):
                                _dynamics_matrix(self.B_follower, "B_follower", n, T,
                                                 column=True))
         roles = [("leader", self.leader, self.m_leader, "leader")]
-        roles += [(f"follower[{j}]" if sequence else "follower", model, m, "follower")
+        roles += [(self._follower_name(j), model, m, "follower")
                   for j, (model, m) in enumerate(zip(self.followers, self.m_followers))]
         for name, model, m, role in roles:
             if not isinstance(model, PlayerModel):

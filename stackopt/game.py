@@ -624,6 +624,32 @@ class Followers:
 
     follower: Any
 
+    def _record_followers(self) -> int:
+        """At construction: note whether ``follower`` is a sequence and store it as a tuple.
+
+        Returns
+        -------
+        int
+            k for a sequence of followers, 0 for the two-player game.
+
+        Raises
+        ------
+        GameError
+            For an empty sequence.
+        """
+        sequence = isinstance(self.follower, (list, tuple))
+        object.__setattr__(self, "_sequence", sequence)
+        if not sequence:
+            return 0
+        if not self.follower:
+            raise GameError("follower is an empty sequence: a game needs at least one follower")
+        object.__setattr__(self, "follower", tuple(self.follower))
+        return len(self.follower)
+
+    def _follower_name(self, j: int) -> str:
+        """``"follower"`` for the single follower, ``"follower[j]"`` in a sequence."""
+        return f"follower[{j}]" if self.has_follower_sequence else "follower"
+
     @property
     def has_follower_sequence(self) -> bool:
         """Whether the followers were given as sequences (results then carry lists)."""
@@ -701,19 +727,15 @@ class LQGame(Followers):
         A.flags.writeable = False
         object.__setattr__(self, "A", A)
         object.__setattr__(self, "B_leader", _input_matrix(self.B_leader, "B_leader", n))
-        followers = self.follower
-        if isinstance(followers, (list, tuple)):
+        k = self._record_followers()
+        if k:
             # Several followers: one cost and one input matrix each.  The annotations
             # keep the two-player types, which every single-follower caller relies on;
             # code for k followers reads the tuples through `followers`/`B_followers`.
-            object.__setattr__(self, "follower", _follower_costs(followers))
-            object.__setattr__(self, "B_follower",
-                               _follower_inputs(self.B_follower, len(followers), n))
-            object.__setattr__(self, "_sequence", True)
+            object.__setattr__(self, "B_follower", _follower_inputs(self.B_follower, k, n))
         else:
             object.__setattr__(self, "B_follower",
                                _input_matrix(self.B_follower, "B_follower", n))
-            object.__setattr__(self, "_sequence", False)
         roles = [("leader", self.leader, self.m_leader)]
         roles += [(self._follower_name(j), cost, B.shape[1])
                   for j, (cost, B) in enumerate(zip(self.followers, self.B_followers))]
@@ -724,10 +746,6 @@ class LQGame(Followers):
             if self.n_followers > 1:
                 require_plain(cost, role, "a game with several followers")
         object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
-
-    def _follower_name(self, j: int) -> str:
-        """``"follower"`` for the single follower, ``"follower[j]"`` in a sequence."""
-        return f"follower[{j}]" if self.has_follower_sequence else "follower"
 
     @property
     def n(self) -> int:
@@ -1044,13 +1062,6 @@ def _input_matrix(value: Any, name: str, n: int) -> FloatArray:
         raise GameError(f"{name} has {B.shape[0]} rows, expected n = {n} (rows of A)")
     B.flags.writeable = False
     return B
-
-
-def _follower_costs(followers: list[Any] | tuple[Any, ...]) -> tuple[QuadraticCost, ...]:
-    """The followers' costs as a tuple; at least one."""
-    if not followers:
-        raise GameError("follower is an empty sequence: a game needs at least one follower")
-    return tuple(followers)
 
 
 def _follower_inputs(value: Any, k: int, n: int) -> tuple[FloatArray, ...]:

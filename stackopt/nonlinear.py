@@ -85,18 +85,12 @@ class NonlinearGame(GameMethods):
     def __post_init__(self) -> None:
         for attr in ("n", "m_leader", "horizon"):
             object.__setattr__(self, attr, check_int(getattr(self, attr), attr, 1))
-        sequence = isinstance(self.follower, (list, tuple))
-        object.__setattr__(self, "_sequence", sequence)
-        if sequence:
-            k = len(self.follower)  # type: ignore[arg-type]
-            if not k:
-                raise GameError("follower is an empty sequence: a game needs at least one "
-                                "follower")
+        k = self._record_followers()
+        if k:
             if not isinstance(self.m_follower, (list, tuple)) or len(self.m_follower) != k:
                 raise GameError(f"m_follower must be a sequence of {k} control sizes (one "
                                 f"per follower, as follower is a sequence), got "
                                 f"{self.m_follower!r}")
-            object.__setattr__(self, "follower", tuple(self.follower))
             object.__setattr__(self, "m_follower", tuple(
                 check_int(m, f"m_follower[{j}]", 1) for j, m in enumerate(self.m_follower)))
         else:
@@ -105,7 +99,7 @@ class NonlinearGame(GameMethods):
         if not callable(self.dynamics):
             raise GameError(f"dynamics must be callable, got {type(self.dynamics).__name__}")
         roles = [("leader", self.leader, self.m_leader, "leader")]
-        roles += [(f"follower[{j}]" if sequence else "follower", model, m, "follower")
+        roles += [(self._follower_name(j), model, m, "follower")
                   for j, (model, m) in enumerate(zip(self.followers, self.m_followers))]
         for name, model, m, role in roles:
             if not isinstance(model, PlayerModel):
