@@ -1406,6 +1406,12 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
     belief = game.check_belief(belief)
     if method not in OL_METHODS:
         raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
+    return _olse_maps(game, belief, method, Z0)
+
+
+def _olse_maps(game: LQGame, belief: QuadraticCost, method: str,
+               Z0: FloatArray | None) -> OLSEMaps:
+    """:func:`olse_maps` for a checked ``belief`` and ``method``."""
     affine = is_affine(game.leader, belief)
     if method == "batch":
         if affine:
@@ -1512,12 +1518,21 @@ def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = No
     ConditioningWarning
         As in :func:`olse_maps`.
     """
-    x0v = game.check_x0(x0)
+    belief = game.check_belief(belief)
+    if method not in OL_METHODS:
+        raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
+    return olse_plan(game, game.check_x0(x0), belief, method)
+
+
+def olse_plan(game: LQGame, x0: FloatArray, belief: QuadraticCost,
+              method: str = "recursion") -> tuple[FloatArray, OLSEMaps]:
+    """:func:`olse_controls` for a checked ``x0`` (a vector), ``belief`` and ``method``."""
     if method == "batch":
-        maps = olse_maps(game, belief, method="batch")
-        return np.einsum("tmn,n->tm", maps.L, x0v), maps
-    Z0 = np.concatenate([x0v, np.zeros(game.n)])[:, None]
-    maps = _with_offsets(olse_maps(game, belief, method=method, Z0=Z0))
+        maps = _olse_maps(game, belief, "batch", None)
+        return np.einsum("tmn,n->tm", maps.L, x0), maps
+    Z0 = np.zeros((2 * game.n, 1))
+    Z0[:game.n, 0] = x0
+    maps = _with_offsets(_olse_maps(game, belief, method, Z0))
     return maps.L[:, :, 0], maps
 
 
@@ -1965,10 +1980,10 @@ def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,
     columns = x0.ndim == 2
     x = np.empty((T + 1,) + x0.shape)
     x[0] = x0
-    matmul = np.matmul
+    states, maps_t, dot = list(x), list(P), np.dot   # np.dot: lower call overhead than matmul
     for t in range(T):
-        matmul(P[t], x[t], out=x[t + 1])
+        dot(maps_t[t], states[t], out=states[t + 1])
     xs = x[:-1] if columns else x[:-1, :, None]
-    uL = -matmul(K_leader, xs)
-    uF = -matmul(U, xs)
+    uL = -np.matmul(K_leader, xs)
+    uF = -np.matmul(U, xs)
     return (x, uL, uF) if columns else (x, uL[..., 0], uF[..., 0])

@@ -46,7 +46,8 @@ from __future__ import annotations
 import math
 import sys
 import warnings
-from collections.abc import Callable, Mapping
+import weakref
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -107,15 +108,12 @@ def relative(error: Any, *terms: Any) -> float:
     # The reductions are called directly: on the small arrays of a single game
     # the wrappers of ndarray.max cost more than the arithmetic.
     worst = float(_MAX(np.abs(err), axis=None))
-    scale = 0.0
-    for term in terms:
-        a = term if isinstance(term, np.ndarray) else np.asarray(term, dtype=float)
-        if a.size:
-            size = float(_MAX(np.abs(a), axis=None))
-            if not math.isfinite(size):
-                return float("inf")
-            scale = max(scale, size)
-    if not math.isfinite(worst):
+    # The scale is the largest entry of all the terms: one reduction over them together.
+    flat = [(term if isinstance(term, np.ndarray) else np.asarray(term, dtype=float)).ravel()
+            for term in terms]
+    joined = np.concatenate(flat) if len(flat) > 1 else flat[0] if flat else flat
+    scale = float(_MAX(np.abs(joined), axis=None)) if len(joined) else 0.0
+    if not (math.isfinite(scale) and math.isfinite(worst)):
         return float("inf")
     return worst / max(scale, _TINY)
 
@@ -454,6 +452,187 @@ def leader_feedback_residuals_affine(game: LQGame, sol: lqcore.FSESolution
             "leader_value": _affine_value_residual(V, s, L, P, c, KL, kL)}
 
 
+class PlayCheck:
+    r"""A realized play of an LQGame checked and costed in one product (costs without terms).
+
+    The rows :math:`y_t = [u^L_t;\ x_t;\ x_t;\ u^F_t;\ x_{t+1};\ p_{t+1};\ p_t]`
+    (:math:`t = 0..T-1`; the costates only for an open-loop check) times
+    one matrix :math:`M` of the game give, per stage, the terms and the
+    errors of the equations :func:`dynamics_residual` and
+    :func:`follower_open_loop_residuals` check (with the TRUE follower cost):
+
+    .. math::
+
+        y_t^\top M = \big[R^L u^L_t,\ Q^L x_t,\ Q^F x_t,\ R^F u^F_t,\
+        f_t,\ x_{t+1} - f_t,\ x_{t+1},\ Q^L_T x_{t+1} \mid
+        B^{F\top} p_{t+1},\ R^F u^F_t + B^{F\top} p_{t+1},\
+        Q^F x_t + A^\top p_{t+1},\ p_t - Q^F x_t - A^\top p_{t+1},\ p_{t+1},\
+        Q^F_T x_{t+1},\ p_{t+1} - Q^F_T x_{t+1}\big]
+
+    with :math:`f_t = A x_t + B^L u^L_t + B^F u^F_t`.  The stage costs are
+    the products of the first blocks of :math:`y_t` and :math:`y_t^\top M`,
+    the terminal ones and the terminal costate row :math:`p_T = Q^F_T x_T`
+    are read off the last row, and the costate equations off the rows
+    :math:`t \ge 1`.  The residuals are those equations with their terms and
+    the scaling of :func:`relative`; one product instead of a few dozen
+    small ones is what keeps the pipeline's cost near the recursion's on
+    short horizons.
+
+    Parameters
+    ----------
+    game : LQGame
+        One follower, costs without linear or cross terms.
+    costate : bool
+        Whether the check has the follower's open-loop KKT conditions
+        (else: the dynamics and the costs only, for a feedback play).
+    """
+
+    def __init__(self, game: LQGame, costate: bool) -> None:
+        A, BL, BF, L, F = game.A, game.B_leader, game.B_follower, game.leader, game.follower
+        n, mL, mF = game.n, game.m_leader, game.m_follower
+        eye = np.eye(n)
+        sizes = [mL, n, n, mF, n] + ([n, n] if costate else [])
+        rows = np.cumsum([0] + sizes)                # uL, x, x, uF, x_next, p_next, p
+        widths = [mL, n, n, mF, n, n, n, n, n] + ([mF, mF, n, n, n, n] if costate else [])
+        cols = np.cumsum([0] + widths)
+        M = np.zeros((rows[-1], cols[-1]))
+
+        def put(row: int, col: int, block: FloatArray) -> None:
+            M[rows[row]:rows[row + 1], cols[col]:cols[col + 1]] += block
+
+        put(0, 0, L.R.T)
+        put(1, 1, L.Q.T)
+        put(2, 2, F.Q.T)
+        put(3, 3, F.R.T)
+        for row, block in ((1, A.T), (0, BL.T), (3, BF.T)):    # f_t, and x_{t+1} - f_t
+            put(row, 4, block)
+            put(row, 5, -block)
+        put(4, 5, eye)
+        put(4, 6, eye)
+        put(4, 7, L.Q_terminal.T)
+        put(4, 8, F.Q_terminal.T)
+        if costate:
+            put(5, 9, BF)
+            put(3, 10, F.R.T)
+            put(5, 10, BF)
+            put(2, 11, F.Q.T)
+            put(5, 11, A)
+            put(6, 12, eye)
+            put(2, 12, -F.Q.T)
+            put(5, 12, -A)
+            put(5, 13, eye)
+            put(4, 14, -F.Q_terminal.T)
+            put(5, 14, eye)
+        self.M = M
+        self.cols = cols.tolist()
+        self.starts = cols[:-1]
+        self.costate = costate
+        self.split = (mL + n, mL + 2 * n + mF)     # the leader's and the follower's cost blocks
+
+    def __call__(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
+                 costate: FloatArray | None = None
+                 ) -> tuple[dict[str, float], tuple[float, float]]:
+        """The residuals of the dynamics (and of the follower's KKT conditions), the costs.
+
+        Parameters
+        ----------
+        x : ndarray, shape (T+1, n)
+        u_leader, u_follower : ndarray, shapes (T, m_L) and (T, m_F)
+        costate : ndarray, shape (T+1, n), optional
+            The TRUE follower's :math:`p_t` (``costate[0]`` is not used);
+            required by an open-loop check.
+
+        Returns
+        -------
+        residuals : dict
+            ``dynamics``; open loop also ``follower_stationarity`` and
+            ``follower_costate``.
+        costs : tuple of float
+            :math:`(J^L, J^F)` of the play.
+        """
+        c = self.cols
+        xs = x[:-1]
+        parts = [u_leader, xs, xs, u_follower, x[1:]]
+        if self.costate:
+            assert costate is not None
+            parts += [costate[1:], costate[:-1]]
+        Y = np.concatenate(parts, axis=1)
+        W = Y @ self.M
+        # the maxima of |.| over the stages, block by block
+        whole = np.maximum.reduceat(_MAX(np.abs(W), axis=0), self.starts).tolist()
+        last = W[-1].tolist()
+        lead, split = self.split
+        stage = (Y[:, :split] * W[:, :split]).sum(axis=0).tolist()
+        xT = last[c[6]:c[7]]
+        costs = (sum(stage[:lead]) + _dot(xT, last[c[7]:c[8]]),
+                 sum(stage[lead:]) + _dot(xT, last[c[8]:c[9]]))
+        checks = {"dynamics": _ratio((whole[5],), (whole[6], whole[4]))}
+        if self.costate:
+            # the costate equations hold from t = 1, and p_T = Q^F_T x_T on the last row
+            inner = (np.maximum.reduceat(_MAX(np.abs(W[1:, c[11]:c[13]]), axis=0),
+                                         [0, c[12] - c[11]]).tolist() if len(W) > 1
+                     else [0.0, 0.0])
+            end_rhs = [abs(v) for v in last[c[8]:c[9]]]
+            end_error = [abs(v) for v in last[c[14]:c[15]]]
+            checks["follower_stationarity"] = _ratio((whole[10],), (whole[3], whole[9]))
+            checks["follower_costate"] = _ratio([inner[1]] + end_error,
+                                                [whole[13], inner[0]] + end_rhs)
+        return checks, costs
+
+
+def _dot(a: list[float], b: list[float]) -> float:
+    """The inner product of two short lists (cheaper than numpy on a handful of entries)."""
+    return sum(p * q for p, q in zip(a, b))
+
+
+_PLAY_CHECKS: weakref.WeakKeyDictionary[LQGame, dict[bool, PlayCheck]] = \
+    weakref.WeakKeyDictionary()
+
+
+def play_check(game: LQGame, costate: bool) -> PlayCheck | _SeparateChecks:
+    """The game's :class:`PlayCheck` (built once per game), or the separate checks.
+
+    Costs with linear or cross terms are checked by :func:`follower_open_loop_residuals`
+    and :func:`dynamics_residual` and costed by the game's cost methods
+    (:class:`_SeparateChecks`).
+    """
+    if not (game.leader.is_plain and game.follower.is_plain):
+        return _SeparateChecks(game, costate)
+    checks = _PLAY_CHECKS.get(game)
+    if checks is None:
+        checks = _PLAY_CHECKS[game] = {}
+    check = checks.get(costate)
+    if check is None:
+        check = checks[costate] = PlayCheck(game, costate)
+    return check
+
+
+class _SeparateChecks:
+    """The checks of :class:`PlayCheck` by the separate functions (any costs)."""
+
+    def __init__(self, game: LQGame, costate: bool) -> None:
+        self.game, self.costate = game, costate
+
+    def __call__(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
+                 costate: FloatArray | None = None) -> tuple[dict[str, float], None]:
+        game = self.game
+        checks: dict[str, float] = {}
+        if self.costate:
+            assert costate is not None
+            checks = follower_open_loop_residuals(game.A, game.B_follower, game.follower, x,
+                                                  u_follower, costate)
+        checks["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower, x,
+                                               u_leader, u_follower)
+        return checks, None
+
+
+def _ratio(errors: Sequence[float], terms: Sequence[float]) -> float:
+    """:func:`relative` from the maxima of an equation's error and of its terms."""
+    if not all(map(math.isfinite, errors)) or not all(map(math.isfinite, terms)):
+        return float("inf")
+    return max(errors) / max(max(terms), _TINY)
+
+
 def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
                       x: FloatArray, u_leader: FloatArray, u_follower: FloatArray) -> float:
     r"""Relative residual of :math:`x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t`.
@@ -536,6 +715,18 @@ def grade(residuals: Mapping[str, float], tol: float,
     return status, f"{text} > tol = {tol:g}"
 
 
+def _costs(game: Any, x: FloatArray, u_leader: FloatArray, u_follower: Any,
+           many: bool) -> tuple[float, Any]:
+    """:math:`(J^L, J^F)` of a play by the game's cost methods (inf on overflow)."""
+    with np.errstate(all="ignore"):
+        try:
+            follower = game.follower_cost(x, u_leader, u_follower)
+            return (float(game.leader_cost(x, u_leader, u_follower)),
+                    [float(c) for c in follower] if many else float(follower))
+        except (FloatingPointError, OverflowError):
+            return float("inf"), [float("inf")] * len(u_follower) if many else float("inf")
+
+
 def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: FloatArray,
            u_follower: FloatArray | list[FloatArray], residuals: dict[str, float], tol: float,
            *, K_leader: FloatArray | None = None,
@@ -543,7 +734,8 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
            follower_unique: bool | None = True,
            policy_dynamics: tuple[FloatArray, FloatArray] | None = None,
            k_leader: FloatArray | None = None, k_follower: FloatArray | None = None,
-           follower_cross: tuple[FloatArray, FloatArray] | None = None) -> Result:
+           follower_cross: tuple[FloatArray, FloatArray] | None = None,
+           costs: tuple[float, Any] | None = None) -> Result:
     """Costs, grade and the Result of a realized play (numbers NaN unless ok).
 
     Parameters
@@ -570,22 +762,21 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
         Feedback policies of a general game: the affine offsets and the
         follower's direct reaction :math:`(D^x_t, D^L_t)` (see
         :class:`AffinePolicies`).
+    costs : tuple, optional
+        :math:`(J^L, J^F)` of the play when the caller computed them with its
+        checks (:class:`PlayCheck`); default: from the game's cost methods.
 
     Returns
     -------
     Result
     """
     many = isinstance(u_follower, (list, tuple))
-    with np.errstate(all="ignore"):
-        try:
-            follower = game.follower_cost(x, u_leader, u_follower)
-            costs = (float(game.leader_cost(x, u_leader, u_follower)),
-                     [float(c) for c in follower] if many else float(follower))
-        except (FloatingPointError, OverflowError):
-            costs = (float("inf"), [float("inf")] * len(u_follower) if many else float("inf"))
+    if costs is None:
+        costs = _costs(game, x, u_leader, u_follower, many)
     # A non-finite play makes the dynamics residual non-finite, which grade() rejects;
     # the costs can still overflow on their own.
-    finite = math.isfinite(costs[0]) and all(map(math.isfinite, np.ravel(costs[1])))
+    finite = math.isfinite(costs[0]) and all(map(math.isfinite,
+                                                  costs[1] if many else (costs[1],)))
     status, message = grade(residuals, tol, strategy.status)
     if not finite and status.ok:
         status, message = Status.SOLVER_ERROR, "the play has non-finite numbers (overflow)"
@@ -682,17 +873,19 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
             uL = strategy.u_leader
             assert uL is not None
             x, uF, p = strategy.x, strategy.u_follower, strategy.costate
+            check = play_check(game, costate=True)
             checked: dict[str, float] = {}
+            costs = None
             if belief_is_truth and x is not None and uF is not None and p is not None:
-                checked = follower_open_loop_residuals(A, BF, truth, x, uF, p)
-            if not checked or not max(checked.values()) <= tol:
+                checked, costs = check(x, uL, uF, p)
+            if not checked or not max(checked["follower_stationarity"],
+                                      checked["follower_costate"]) <= tol:
                 play = lqcore.follower_play_open_loop(A, BL, BF, truth, uL, x0)
                 x, uF = play.x, play.u
-                checked = follower_open_loop_residuals(A, BF, truth, x, uF, play.p)
+                checked, costs = check(x, uL, uF, play.p)
             assert x is not None and uF is not None
             residuals.update(checked)
-            residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
-            return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol)
+            return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, costs=costs)
         KL = strategy.K_leader
         assert KL is not None
         if strategy.affine is not None or not truth.is_plain:
@@ -710,9 +903,10 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
         assert KF is not None
         residuals.update(checked)
         x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF, maps)
-        residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
+        played, costs = play_check(game, costate=False)(x, uL, uF)
+        residuals.update(played)
     return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
-                  K_follower=KF, policy_dynamics=(A, BL))
+                  K_follower=KF, policy_dynamics=(A, BL), costs=costs)
 
 
 def _realize_lq_feedback_affine(game: LQGame, x0: FloatArray, strategy: Strategy,

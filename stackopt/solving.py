@@ -7,6 +7,7 @@ from typing import Any
 from numpy.typing import ArrayLike
 
 from .backends import Backend, available_backends, get_backend
+from .bilevel import Bilevel
 from .exceptions import GameError
 from .result import Result
 
@@ -80,8 +81,6 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
     """
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
-    from .bilevel import Bilevel
-
     if getattr(game, "has_follower_sequence", False) and game.n_followers == 1:
         # One follower given as a sequence: the two-player game for every backend, its
         # result with list fields (the very same numbers).
@@ -102,11 +101,12 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         raise GameError(f"x0 must be numeric, got None (the initial state is required to "
                         f"solve a {type(game).__name__})")
     if backend is None:
-        able = [name for name in available_backends() if get_backend(name).accepts(game, info)]
-        if not able:
+        backend = next((name for name in available_backends()
+                        if get_backend(name).accepts(game, info)), None)
+        if backend is None:
             raise GameError(f"no installed backend can solve this {type(game).__name__} with "
                             f"info={info!r} (installed: {', '.join(available_backends())})")
-        backend = able[0]
+        return get_backend(backend).solve(game, x0, info=info, belief=belief, **options)
     impl = get_backend(backend)
     if not impl.accepts(game, info):
         able = [name for name in available_backends() if get_backend(name).accepts(game, info)]

@@ -23,6 +23,7 @@ from ..lqcore import (
     fse,
     is_affine,
     olse_controls,
+    olse_plan,
 )
 from ..lqfollowers import NashRiccati, feedback_sweep, olse
 from ..play import (
@@ -80,7 +81,7 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     start = time.perf_counter()
     with np.errstate(all="ignore"):
         if info == OPEN_LOOP:
-            uL, maps = olse_controls(game, x0, belief, method=method)
+            uL, maps = olse_plan(game, x0, belief, method)
             stats = SolverStats("lq", method=maps.method, raw_status="closed_form")
             if maps.z is None or maps.q is None:
                 res = {"leader_plan": _batch_leader_residual(game, belief, x0, uL)}
