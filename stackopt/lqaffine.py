@@ -51,12 +51,35 @@ and each player's value follows with both policies substituted
 :math:`s^i_t = W_t^\top (G^i_t w^0_t + h^i_t)`, from :math:`S^i_T = H^i_T`,
 :math:`s^i_T = g^i_T`.  Given a leader policy instead of the leader's
 minimization, the same recursion is the follower's feedback best response to it.
+
+With k followers (:math:`\delta u^F = (\delta u^1, \dots, \delta u^k)` stacked,
+each follower j with its own model :math:`(H^j_t, g^j_t)` in the same
+:math:`z` and its own value :math:`(S^j, s^j)`), the followers play a
+simultaneous Nash at each stage: follower j's stationarity in
+:math:`\delta u^j` given the others' controls, stacked, is
+
+.. math::
+
+    M_t = \begin{bmatrix} H^1_{1F} + B^{1\top} S^1_{t+1} B^F \\ \vdots \\
+          H^k_{kF} + B^{k\top} S^k_{t+1} B^F \end{bmatrix}, \qquad
+    M_t \, [K^F_t, D^x_t, D^L_t, -k^F_t] = \begin{bmatrix}
+    B^{j\top} S^j_{t+1}, & H^j_{jx}, & H^j_{jL}, &
+    g^j_j + B^{j\top} (S^j_{t+1} c_t + s^j_{t+1}) \end{bmatrix}_{j=1..k}
+
+(:math:`H^j_{jF}` the rows of follower j's own control, all followers'
+columns): with k = 1 the single follower's formulas above.  Each follower's
+own block :math:`H^j_{jj} + B^{j\top} S^j_{t+1} B^j` must be positive definite
+(its stage problem strictly convex) and :math:`M_t`, no longer symmetric,
+nonsingular (a unique stage Nash, the reciprocal condition of
+:data:`stackopt.lqfollowers.NASH_RCOND`).  The leader's step and the values
+are those above, with the stacked response and one value per player.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -112,7 +135,14 @@ class LQApproximation:
     c : ndarray, shape (T, n)
         Dynamics offsets (the defects of a nominal that is not a rollout).
     leader, follower : QuadraticModel
-        The follower model is the one the equilibrium is computed against.
+        The follower model is the one the equilibrium is computed against
+        (with k followers: the first one's, ``followers[0]``).
+    followers : tuple of QuadraticModel
+        With k followers: every follower's model, in
+        :math:`z = (x, u^L, u^1, \dots, u^k)`, ``B_follower`` their stacked
+        input matrices (module docstring); empty for the two-player game.
+    follower_sizes : tuple of int
+        With k followers: their control sizes :math:`m_j`.
     """
 
     A: FloatArray
@@ -121,11 +151,18 @@ class LQApproximation:
     c: FloatArray
     leader: QuadraticModel
     follower: QuadraticModel
+    followers: tuple[QuadraticModel, ...] = ()
+    follower_sizes: tuple[int, ...] = ()
 
     @property
     def horizon(self) -> int:
         """T."""
         return int(self.A.shape[0])
+
+    @property
+    def follower_models(self) -> tuple[QuadraticModel, ...]:
+        """Every follower's model (``(follower,)`` for the two-player game)."""
+        return self.followers if self.followers else (self.follower,)
 
 
 @dataclass
@@ -148,6 +185,9 @@ class AffineFSE:
     P_state, P_leader : ndarray, shapes (T, m_F, n) and (T, m_F, m_L)
         The follower's total reaction :math:`\delta u^F = k^F - P^x \delta x - P^L \delta u^L`:
         :math:`P^x = K^F A + D^x`, :math:`P^L = K^F B^L + D^L`.
+    S_followers, s_followers : tuple of ndarray
+        Every follower's value (``S_follower`` is the first one's); with k
+        followers the follower fields above stack theirs, rows in order.
     """
 
     K_leader: FloatArray
@@ -163,6 +203,8 @@ class AffineFSE:
 
     P_state: FloatArray
     P_leader: FloatArray
+    S_followers: tuple[FloatArray, ...] = ()
+    s_followers: tuple[FloatArray, ...] = ()
 
 
 def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int) -> FloatArray:
@@ -223,24 +265,32 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     kF = np.empty((T, mF))
     Px = np.empty((T, mF, n))
     PL = np.empty((T, mF, mL))
-    S = {p: np.empty((T + 1, n, n)) for p in ("L", "F")}
-    s = {p: np.empty((T + 1, n)) for p in ("L", "F")}
-    models = {"L": approx.leader, "F": approx.follower}
+    followers = approx.follower_models
+    # the players' values: "L" the leader, 0..k-1 the followers
+    models: dict[Any, QuadraticModel] = {"L": approx.leader}
+    models.update(enumerate(followers))
+    S = {p: np.empty((T + 1, n, n)) for p in models}
+    s = {p: np.empty((T + 1, n)) for p in models}
     for p, model in models.items():
         S[p][T] = 0.5 * (model.H_terminal + model.H_terminal.T)
         s[p][T] = model.g_terminal
     eye_mF, eye_mL = np.eye(mF), np.eye(mL)
+    # one follower (a one-element sequence too): the symmetric positive definite solve
+    cuts = np.cumsum((0, *approx.follower_sizes)) if len(followers) > 1 else None
     Z = np.zeros((N, n + mL))
     Z[:n + mL] = np.eye(n + mL)
     for t in range(T - 1, -1, -1):
         At, BLt, BFt, ct = A[t], BL[t], BF[t], c[t]
-        HF, gF = approx.follower.H[t], approx.follower.g[t]
-        SF, sF = S["F"][t + 1], s["F"][t + 1]
-        BtS = BFt.T @ SF
-        M = HF[iF, iF] + BtS @ BFt + regularization * eye_mF
-        rhs = np.concatenate([BtS, HF[iF, :n], HF[iF, iL],
-                              -(gF[iF] + BtS @ ct + BFt.T @ sF)[:, None]], axis=1)
-        sol = _solve_pd(0.5 * (M + M.T), rhs, "follower", t)
+        if cuts is None:
+            HF, gF = followers[0].H[t], followers[0].g[t]
+            SF, sF = S[0][t + 1], s[0][t + 1]
+            BtS = BFt.T @ SF
+            M = HF[iF, iF] + BtS @ BFt + regularization * eye_mF
+            rhs = np.concatenate([BtS, HF[iF, :n], HF[iF, iL],
+                                  -(gF[iF] + BtS @ ct + BFt.T @ sF)[:, None]], axis=1)
+            sol = _solve_pd(0.5 * (M + M.T), rhs, "follower", t)
+        else:
+            sol = _nash_stage(followers, cuts, S, s, BFt, ct, n, mL, t, regularization)
         KF[t], Dx[t], DL[t] = sol[:, :n], sol[:, n:2 * n], sol[:, 2 * n:2 * n + mL]
         kF[t] = sol[:, -1]
         Px[t] = KF[t] @ At + Dx[t]
@@ -270,7 +320,46 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
             St = W.T @ G[p] @ W
             S[p][t] = 0.5 * (St + St.T)
             s[p][t] = W.T @ (G[p] @ w0 + h[p])
-    return AffineFSE(KL, kL, KF, Dx, DL, kF, S["L"], s["L"], S["F"], s["F"], Px, PL)
+    k = len(followers)
+    return AffineFSE(KL, kL, KF, Dx, DL, kF, S["L"], s["L"], S[0], s[0], Px, PL,
+                     tuple(S[j] for j in range(k)), tuple(s[j] for j in range(k)))
+
+
+def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
+                S: dict[Any, FloatArray], s: dict[Any, FloatArray], BF: FloatArray,
+                c: FloatArray, n: int, mL: int, t: int, regularization: float) -> FloatArray:
+    r"""The k followers' stage Nash :math:`M_t^{-1} [\dots]` of the module docstring.
+
+    Returns the stacked solution ``[K^F, D^x, D^L, k^F]`` (columns as for one
+    follower).  Raises :class:`NotConvexError` when a follower's own block is
+    not positive definite or the stacked system is singular (the stage Nash
+    not unique).
+    """
+    from .lqfollowers import NASH_RCOND, _factor
+
+    mF = BF.shape[1]
+    off = n + mL
+    iL, iF = slice(n, off), slice(off, off + mF)
+    rows, rhs = [], []
+    for j, model in enumerate(followers):
+        own = slice(off + int(cuts[j]), off + int(cuts[j + 1]))
+        Bj = BF[:, int(cuts[j]):int(cuts[j + 1])]
+        H, g = model.H[t], model.g[t]
+        BtS = Bj.T @ S[j][t + 1]
+        rows.append(H[own, iF] + BtS @ BF)
+        rhs.append(np.concatenate([BtS, H[own, :n], H[own, iL],
+                                   -(g[own] + BtS @ c + Bj.T @ s[j][t + 1])[:, None]],
+                                  axis=1))
+    M = np.concatenate(rows, axis=0) + regularization * np.eye(mF)
+    for j in range(len(followers)):
+        a, b = int(cuts[j]), int(cuts[j + 1])
+        block = M[a:b, a:b]
+        # follower j's own stage problem must be strictly convex (its block PD)
+        _solve_pd(0.5 * (block + block.T), np.zeros((b - a, 1)), f"follower[{j}]", t)
+    lu = _factor(M, equilibrate=True)
+    if not lu.rcond >= NASH_RCOND:
+        raise NotConvexError("followers' Nash", t)
+    return lu.solve(np.concatenate(rhs, axis=0))
 
 
 def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,

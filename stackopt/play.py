@@ -1336,7 +1336,8 @@ def _times(M: FloatArray, v: FloatArray) -> FloatArray:
 
 def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
                           u_follower: FloatArray, policies: AffinePolicies, *,
-                          leader: bool) -> dict[str, float]:
+                          leader: bool, sizes: tuple[int, ...] | None = None
+                          ) -> dict[str, float]:
     r"""How far policies are from the LQ feedback Stackelberg solution around a trajectory.
 
     The LQ game ``approx`` (of :mod:`stackopt.lqaffine`, around
@@ -1345,12 +1346,15 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
     to ``policies``' leader part (``follower_fixed_point``).  Its policies in
     absolute form (offsets :math:`\bar u + K \bar x + k`) are compared with
     ``policies``, gains and offsets each by :func:`relative`.  A stage
-    problem that is not strictly convex gives ``inf``.
+    problem that is not strictly convex gives ``inf``.  With k followers
+    (``approx`` with one model per follower, follower fields stacked) and
+    their control ``sizes``, the followers' part is checked per follower on
+    its own rows: ``follower[j]_fixed_point``.
 
     Returns
     -------
     dict
-        ``leader_fixed_point`` or ``follower_fixed_point``.
+        ``leader_fixed_point`` or ``follower_fixed_point`` (per follower with ``sizes``).
     """
     from .lqaffine import NotConvexError, fse_affine
 
@@ -1364,6 +1368,8 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
             sol = fse_affine(approx, K_leader=K,
                              k_leader=policies.k_leader - _times(K, xs) - u_leader)
     except NotConvexError:
+        if sizes is not None and not leader:
+            return {follower_key(j, key): float("inf") for j in range(len(sizes))}
         return {key: float("inf")}
     if leader:
         KLx = _times(sol.K_leader, xs)
@@ -1372,10 +1378,25 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
                          relative(policies.k_leader - offset, offset, u_leader, KLx))}
     reaction = _times(sol.P_state, xs) + _times(sol.P_leader, u_leader)
     offset = u_follower + sol.k_follower + reaction
-    return {key: max(relative(policies.K_follower - sol.K_follower, sol.K_follower),
-                     relative(policies.D_state - sol.D_state, sol.D_state, sol.K_follower),
-                     relative(policies.D_leader - sol.D_leader, sol.D_leader, sol.K_follower),
-                     relative(policies.k_follower - offset, offset, u_follower, reaction))}
+    if sizes is None:
+        return {key: _follower_gap(policies, sol, offset, u_follower, reaction, slice(None))}
+    cuts = np.cumsum((0, *sizes))
+    return {follower_key(j, key): _follower_gap(policies, sol, offset, u_follower, reaction,
+                                                slice(int(cuts[j]), int(cuts[j + 1])))
+            for j in range(len(sizes))}
+
+
+def _follower_gap(policies: AffinePolicies, sol: Any, offset: FloatArray,
+                  u_follower: FloatArray, reaction: FloatArray, rows: slice) -> float:
+    """The follower fixed-point gap of :func:`fixed_point_residuals` on some rows."""
+    K = sol.K_follower[:, rows]
+    return max(relative(policies.K_follower[:, rows] - K, K),
+               relative(policies.D_state[:, rows] - sol.D_state[:, rows], sol.D_state[:, rows],
+                        K),
+               relative(policies.D_leader[:, rows] - sol.D_leader[:, rows],
+                        sol.D_leader[:, rows], K),
+               relative(policies.k_follower[:, rows] - offset[:, rows], offset[:, rows],
+                        u_follower[:, rows], reaction[:, rows]))
 
 
 def _feedback_plan_gap(game: Any, belief: Any, x0: FloatArray, policies: AffinePolicies,
@@ -1484,12 +1505,127 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
                   follower_cross=(follower.D_state, follower.D_leader))
 
 
+def _feedback_plan_gap_followers(game: Any, beliefs: tuple[Any, ...], x0: FloatArray,
+                                 policies: AffinePolicies, u_leader: FloatArray) -> float:
+    r"""A feedback plan's distance to the k-follower FSE closed form, on an exactly LQ game.
+
+    As :func:`_feedback_plan_gap` with
+    :func:`stackopt.lqfollowers.feedback_sweep` against the believed followers.
+    """
+    from .lqfollowers import feedback_sweep
+
+    A, BL, BF = game.linear
+    Bs = tuple(np.split(BF, np.cumsum(game.m_followers)[:-1], axis=1))
+    costs = tuple(b.quadratic for b in beliefs)
+    sol = feedback_sweep(A, BL, Bs, game.leader.quadratic, costs, game.horizon)
+    followers: Any = list(costs)  # sequences where the annotations say one follower
+    lqg = LQGame(A, BL, list(Bs), game.leader.quadratic, followers,  # type: ignore[arg-type]
+                 game.horizon)
+    _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_followers,
+                                       closed_loop(A, BL, BF, sol.K_leader, sol.K_followers))
+    return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
+               relative(u_leader - uL, uL))
+
+
+def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
+                               policies: AffinePolicies | None, beliefs: tuple[Any, ...],
+                               approximate: Approximator, respond: FeedbackResponder, *,
+                               belief_is_truth: bool, tol: float = DEFAULT_TOL) -> Result:
+    r"""Realize affine feedback policies on a general game with k followers (TRUE ones respond).
+
+    :func:`realize_feedback` with the followers' fields stacked
+    (:math:`u^F = (u^1, \dots, u^k)`, the policies' follower rows in that
+    order): the leader's policy was computed against ``beliefs`` around the
+    anticipated play; unless ``belief_is_truth``, ``respond`` computes the
+    TRUE followers' stage-wise feedback Nash response to the announced leader
+    policy and its play.  Checks: ``leader_fixed_point`` (against the LQ FSE
+    with k followers of the belief game's approximation around the
+    anticipated play), ``follower[j]_fixed_point`` (each TRUE follower's
+    policy against the TRUE followers' LQ Nash response to the leader's
+    policy around the realized play, :func:`fixed_point_residuals`),
+    ``leader_feasibility`` (anticipated play), ``leader_realized_feasibility``
+    (realized play, when they differ), ``follower[j]_feasibility`` and
+    ``dynamics``; on an exactly LQ game with quadratic unconstrained beliefs
+    also ``leader_plan`` against :func:`stackopt.lqfollowers.feedback_sweep`.
+
+    Parameters
+    ----------
+    game : NonlinearGame
+        With a sequence of followers.
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+        Follower fields stacked.
+    policies : AffinePolicies or None
+        Follower fields stacked.
+    beliefs : tuple of PlayerModel
+        One per follower.
+    approximate : Approximator
+        With one quadratic model per follower.
+    respond : FeedbackResponder
+    belief_is_truth : bool
+    tol : float
+
+    Returns
+    -------
+    Result
+        ``u_follower``, ``follower_cost`` and ``K_follower`` lists, one entry
+        per follower; ``k_follower`` and ``follower_cross`` stacked (read
+        through :meth:`~stackopt.Result.follower_policy` with the follower's index).
+    """
+    from .lqfollowers import split_rows
+
+    xa, uLa, uFa = strategy.x, strategy.u_leader, strategy.u_follower
+    if policies is None or xa is None or uLa is None or uFa is None:
+        return failed(game, FEEDBACK, strategy, "the solver computed no policy")
+    if not strategy.status.ok:
+        return failed(game, FEEDBACK, strategy,
+                      f"the iteration ended with {strategy.stats.raw_status}")
+    ms = game.m_followers
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        residuals.update(fixed_point_residuals(approximate(xa, uLa, uFa, "belief"), xa, uLa,
+                                               uFa, policies, leader=True))
+        if game.is_lq and all(b.quadratic is not None and not b.has_constraints
+                              for b in beliefs):
+            # the closed form: a second path that catches a wrong approximation too
+            residuals["leader_plan"] = _feedback_plan_gap_followers(game, beliefs, x0,
+                                                                    policies, uLa)
+        x, uL, uF, follower = xa, uLa, uFa, policies
+        if not belief_is_truth:
+            x, uL, uF, response, status, report = respond(policies)
+            strategy.stats.extra["follower_response"] = report
+            if not status.ok or response is None:
+                strategy.status = worst(strategy.status, status)
+                return failed(game, FEEDBACK, strategy, f"the TRUE followers' response failed "
+                                                        f"({report.get('raw_status')})")
+            follower = response
+        played = AffinePolicies(policies.K_leader, policies.k_leader, follower.K_follower,
+                                follower.D_state, follower.D_leader, follower.k_follower,
+                                follower.A, follower.B_leader)
+        residuals.update(fixed_point_residuals(approximate(x, uL, uF, "truth"), x, uL, uF,
+                                               played, leader=False, sizes=ms))
+        offset = game.time_offset
+        residuals["leader_feasibility"] = violation(game.leader, xa, uLa, offset)
+        if x is not xa:
+            residuals["leader_realized_feasibility"] = violation(game.leader, x, uL, offset)
+        us = split_rows(uF, ms, axis=1)
+        for j, (model, u) in enumerate(zip(game.followers, us)):
+            residuals[follower_key(j, "follower_feasibility")] = violation(model, x, u, offset)
+        residuals["dynamics"] = nonlinear_dynamics_residual(game, x, uL, uF)
+    return finish(game, FEEDBACK, strategy, x, uL, us, residuals, tol,
+                  K_leader=policies.K_leader, K_follower=split_rows(follower.K_follower, ms),
+                  policy_dynamics=(follower.A, follower.B_leader), k_leader=policies.k_leader,
+                  k_follower=follower.k_follower,
+                  follower_cross=(follower.D_state, follower.D_leader))
+
+
 __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol",
            "dynamics_residual", "failed", "finish", "fixed_point_residuals",
            "follower_feedback_residuals", "follower_feedback_residuals_affine",
            "follower_key", "follower_lists", "follower_open_loop_residuals",
            "followers_feedback_residuals", "grade", "leader_feedback_residuals",
            "leader_feedback_residuals_affine", "lq_reducible", "nonlinear_dynamics_residual",
-           "realize_convex", "realize_convex_followers", "realize_feedback", "realize_lq",
+           "realize_convex", "realize_convex_followers", "realize_feedback",
+           "realize_feedback_followers", "realize_lq",
            "realize_lq_followers",
            "relative", "violation", "worst"]

@@ -184,7 +184,12 @@ class Result:
                     or not 0 <= follower < len(gains):
                 raise GameError(f"follower must be an index in 0..{len(gains) - 1} (this "
                                 f"result has {len(gains)} followers), got {follower!r}")
+            # the offsets and direct reactions of a general game stack the followers' rows
+            first = sum(int(g.shape[1]) for g in gains[:int(follower)])
+            rows = slice(first, first + int(gains[int(follower)].shape[1]))
             gains = gains[int(follower)]
+        else:
+            rows = slice(None)
         K = self._gain(gains, t, "follower_policy")
         assert self.policy_dynamics is not None
         A, BL = (M[t] if M.ndim == 3 else M for M in self.policy_dynamics)
@@ -195,9 +200,9 @@ class Result:
             # a general game's follower also reacts directly to (x, u^L) through its
             # stage cost's cross terms: u^F = k^F - K^F (A x + B^L u^L) - D^x x - D^L u^L
             Dx, DL = self.follower_cross
-            u -= Dx[t] @ self._vector(x, Dx.shape[2], "x") \
-                + DL[t] @ self._vector(u_leader, DL.shape[2], "u_leader")
-        return u if self.k_follower is None else u + self.k_follower[t]
+            u -= Dx[t, rows] @ self._vector(x, Dx.shape[2], "x") \
+                + DL[t, rows] @ self._vector(u_leader, DL.shape[2], "u_leader")
+        return u if self.k_follower is None else u + self.k_follower[t, rows]
 
     def _gain(self, K: FloatArray | None, t: Any, what: str) -> FloatArray:
         from .exceptions import GameError

@@ -51,7 +51,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..convex import PlayerModel
 from ..exceptions import GameError
-from ..game import require_single_follower
 from ..lqaffine import AffineFSE, LQApproximation, NotConvexError, QuadraticModel, fse_affine
 from ..nonlinear import NonlinearGame, as_nonlinear
 from ..play import (
@@ -127,24 +126,31 @@ class _PlayerDerivatives:
     The augmented Lagrangian of the player's own constraints at multipliers
     :math:`(\lambda, \nu)` and penalty :math:`\rho` is added to its cost:
     :math:`\frac{1}{2\rho} \sum (\max(0, \lambda + \rho g)^2 - \lambda^2)
-    + \nu^\top h + \frac\rho2 |h|^2`.
+    + \nu^\top h + \frac\rho2 |h|^2`.  ``control``: a follower's own rows of
+    :math:`u^F` when it stacks several followers' controls (all of them by default).
     """
 
-    def __init__(self, game: NonlinearGame, model: PlayerModel, role: str) -> None:
+    def __init__(self, game: NonlinearGame, model: PlayerModel, role: str,
+                 control: slice = slice(None)) -> None:
         import casadi as ca
 
         n, mL, mF, T = game.n, game.m_leader, game.m_follower, game.horizon
-        m = mL if role == "leader" else mF
+        first, last, _ = control.indices(mF)
+        m = mL if role == "leader" else last - first
         self.quadratic = model.quadratic if not model.has_constraints else None
         self.role = role
+        self.own = slice(n, n + mL) if role == "leader" else \
+            slice(n + mL + first, n + mL + last)
         X = ca.SX.sym("X", n, T + 1)
         UL = ca.SX.sym("UL", mL, T)
         UF = ca.SX.sym("UF", mF, T)
+        # a follower's functions receive its own controls
+        UF_own = UF if control == slice(None) else UF[first:last, :]
         rho = ca.SX.sym("rho")
         eps = ca.SX.sym("eps")
         rows = []
         for t in range(T):
-            u = UL[:, t] if role == "leader" else UF[:, t]
+            u = UL[:, t] if role == "leader" else UF_own[:, t]
             rows.append(_constraint_rows(model, X[:, t], u, t + game.time_offset, m))
         self.p = len(rows[0][0]) if rows else 0
         self.q = len(rows[0][1]) if rows else 0
@@ -158,7 +164,9 @@ class _PlayerDerivatives:
         total = ca.SX(0)
         for t in range(T):
             z = ca.vertcat(X[:, t], UL[:, t], UF[:, t])
-            cost = ca.SX(model.stage_cost(X[:, t], UL[:, t], UF[:, t], t + game.time_offset))
+            cost = ca.SX(model.stage_cost(X[:, t], UL[:, t],
+                                          UF[:, t] if role == "leader" else UF_own[:, t],
+                                          t + game.time_offset))
             if cost.numel() != 1:
                 raise GameError(f"{role}.stage_cost must return a scalar, got shape "
                                 f"{cost.shape}")
@@ -199,7 +207,7 @@ class _PlayerDerivatives:
         N = n + mL + mF
         if self.quadratic is not None:  # exact and cheap: no CasADi call
             c = self.quadratic
-            own = slice(n, n + mL) if self.role == "leader" else slice(n + mL, N)
+            own = self.own
             H = np.zeros((N, N))
             H[:n, :n] = c.Q + c.Q.T
             H[own, own] = c.R + c.R.T
@@ -441,7 +449,8 @@ CONSISTENT = 1e-13
 
 def _cost(it: Iterate, leader_fixed: bool) -> float:
     """The merit far from the fixed point: the players' summed (augmented) costs."""
-    v = it.approx.follower.value
+    models = it.approx.followers
+    v = it.approx.follower.value if not models else sum(m.value for m in models)
     return v if leader_fixed else v + it.approx.leader.value
 
 
@@ -789,6 +798,47 @@ def policies_at(it: Iterate) -> AffinePolicies:
                           A=it.approx.A, B_leader=it.approx.B_leader)
 
 
+def iterate_from_starts(problem: _Problem, game: NonlinearGame, x0: FloatArray,
+                        warm: tuple[FloatArray, FloatArray, FloatArray] | None, *,
+                        tol: float, max_iter: int) -> tuple[IterationReport, list[str]]:
+    """:func:`iterate` from each start in turn until one converges, within one budget.
+
+    The starts: ``warm`` (a warm start's trajectory) when given; the initial
+    state held (a consistent rollout can overflow on unstable games); the
+    rollout of zero controls; the held state with the ``"steps"`` merit (the
+    fixed point an iteration reaches depends on where it starts).  ``game``'s
+    follower controls may stack several followers' (``m_follower`` their total).
+
+    Returns
+    -------
+    report : IterationReport
+        The last iteration's, ``iterations`` the LQ solves of all of them.
+    tried : list of str
+        Each start's outcome.
+    """
+    T = game.horizon
+    zeros = np.zeros((T, game.m_leader)), np.zeros((T, game.m_follower))
+    hold = (np.tile(x0, (T + 1, 1)), *zeros)
+    starts = [(hold, "costs")]
+    if warm is not None:
+        starts.insert(0, (warm, "costs"))
+    with np.errstate(all="ignore"):
+        rolled = game.rollout(x0, *zeros)
+    if np.all(np.isfinite(rolled)) and float(np.max(np.abs(rolled))) < 1e8:
+        starts.append(((rolled, *zeros), "costs"))
+    starts.append((hold, "steps"))
+    spent, tried = 0, []
+    for (x, uL, uF), merit in starts:
+        report = iterate(problem, game, x0, x, uL, uF, tol=tol,
+                         max_iter=max_iter - spent, merit=merit)
+        spent += report.iterations
+        tried.append(report.outcome)
+        if report.outcome == "converged" or spent >= max_iter:
+            break
+    report.iterations = spent
+    return report, tried
+
+
 def _replay(game: NonlinearGame, x0: FloatArray,
             warm: Result) -> tuple[FloatArray, FloatArray, FloatArray]:
     """A warm start's trajectory: its policies played from ``x0`` (its plays, without them)."""
@@ -836,7 +886,7 @@ class ILQBackend:
         return value
 
     def accepts(self, game: Any, info: str) -> bool:
-        """Feedback information on an LQGame, a ConvexGame or a NonlinearGame.
+        """Feedback information on an LQGame, a ConvexGame or a NonlinearGame (k followers too).
 
         Parameters
         ----------
@@ -850,8 +900,7 @@ class ILQBackend:
         from ..convex import ConvexGame
         from ..game import LQGame
 
-        return (info == FEEDBACK and isinstance(game, (LQGame, ConvexGame, NonlinearGame))
-                and not getattr(game, "has_follower_sequence", False))
+        return info == FEEDBACK and isinstance(game, (LQGame, ConvexGame, NonlinearGame))
 
     def problem(self, source: Any, game: NonlinearGame, belief: PlayerModel) -> _Problem:
         """The derivative functions of ``game`` with the leader and ``belief`` (cached)."""
@@ -923,7 +972,10 @@ class ILQBackend:
             ``stats.extra["anticipated"]`` the play against the belief (the
             trajectory the leader's policy is the LQ equilibrium around).
         """
-        require_single_follower(game, "the ilq backend")
+        if getattr(game, "has_follower_sequence", False):
+            from .ilq_followers import solve_followers  # k followers in Nash
+
+            return solve_followers(self, game, x0, info=info, belief=belief, **options)
         if not self.accepts(game, info):
             raise GameError(f"the ilq backend solves feedback information on LQGame, "
                             f"ConvexGame or NonlinearGame, got {type(game).__name__} with "
@@ -943,30 +995,10 @@ class ILQBackend:
         warm = check_warm_start(options.get("warm_start"), nl, info)
         start = time.perf_counter()
         problem = self.problem(source, nl, belief)
-        T = nl.horizon
-        zeros = np.zeros((T, nl.m_leader)), np.zeros((T, nl.m_follower))
-        # hold the initial state (a consistent rollout can overflow on unstable games);
-        # when that start does not lead to the fixed point, the rollout of zero controls
-        # (the fixed point of an iteration depends on where it starts: each start in turn,
-        # within the one budget of max_iter LQ solves)
-        hold = (np.tile(x0v, (T + 1, 1)), *zeros)
-        starts = [(hold, "costs")]
-        if warm is not None and np.all(np.isfinite(warm.x)):
-            starts.insert(0, (_replay(nl, x0v, warm), "costs"))
-        with np.errstate(all="ignore"):
-            rolled = nl.rollout(x0v, *zeros)
-        if np.all(np.isfinite(rolled)) and float(np.max(np.abs(rolled))) < 1e8:
-            starts.append(((rolled, *zeros), "costs"))
-        starts.append((hold, "steps"))
-        spent, tried = 0, []
-        for (x, uL, uF), merit in starts:
-            report = iterate(problem, nl, x0v, x, uL, uF, tol=tol,
-                             max_iter=int(max_iter) - spent, merit=merit)
-            spent += report.iterations
-            tried.append(report.outcome)
-            if report.outcome == "converged" or spent >= max_iter:
-                break
-        report.iterations = spent
+        warmed = _replay(nl, x0v, warm) if warm is not None and np.all(np.isfinite(warm.x)) \
+            else None
+        report, tried = iterate_from_starts(problem, nl, x0v, warmed, tol=tol,
+                                            max_iter=int(max_iter))
         it = report.last
         stats = SolverStats(self.name, method="iterated_lq", raw_status=report.outcome,
                             iterations=report.iterations)
@@ -1011,4 +1043,5 @@ class ILQBackend:
         return result
 
 
-__all__ = ["ILQBackend", "Iterate", "IterationReport", "Multipliers", "iterate", "policies_at"]
+__all__ = ["ILQBackend", "Iterate", "IterationReport", "Multipliers", "iterate",
+           "iterate_from_starts", "policies_at"]

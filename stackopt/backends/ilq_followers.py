@@ -1,0 +1,292 @@
+r"""Iterated LQ with k followers: feedback Stackelberg equilibria, the followers in stage Nash.
+
+The iteration of :mod:`stackopt.backends.ilq` (linearize the dynamics,
+quadratize every player's cost, solve the LQ feedback game with affine terms,
+roll out with a line search; constraints through the same augmented
+Lagrangian) with the followers' controls stacked,
+:math:`u^F = (u^1, \dots, u^k)`: the LQ step is
+:func:`stackopt.lqaffine.fse_affine` with one quadratic model per follower,
+in which the followers play a simultaneous Nash at each stage, each seeing
+:math:`x_t` and :math:`u^L_t` but not the others' controls of the stage
+(the information pattern of :func:`stackopt.lqfollowers.feedback_sweep`).
+
+The stacking is a view of the game (:class:`_Stacked`): the iteration's
+code sees one "follower" whose controls are the stacked ones, whose model is
+the k followers' models (:class:`_FollowersDerivatives`: each follower's
+cost quadratized in the whole :math:`z = (x, u^L, u^1, \dots, u^k)`, its
+constraints on its own controls, the multipliers of all of them stacked).
+The backend computes the leader's policy against the believed followers;
+:func:`stackopt.play.realize_feedback_followers` realizes the TRUE
+followers' Nash response (their own iterated-LQ feedback Nash response to the
+announced leader policy) and checks the fixed points.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..convex import PlayerModel
+from ..exceptions import GameError
+from ..game import LQGame
+from ..lqaffine import LQApproximation, QuadraticModel
+from ..nonlinear import NonlinearGame
+from ..play import (
+    DEFAULT_TOL,
+    FEEDBACK,
+    AffinePolicies,
+    Strategy,
+    check_tol,
+    follower_lists,
+    realize_feedback_followers,
+)
+from ..result import Result, SolverStats, Status
+from .base import COMMON_OPTIONS, check_options, check_warm_start
+from .ilq import (
+    DEFAULT_MAX_ITER,
+    STATUS_MAP,
+    Multipliers,
+    _DynamicsDerivatives,
+    _PlayerDerivatives,
+    _Problem,
+    iterate,
+    iterate_from_starts,
+    policies_at,
+)
+
+FloatArray = NDArray[np.float64]
+
+
+class _Stacked:
+    """A k-follower NonlinearGame seen with one follower whose controls stack theirs.
+
+    What the iteration of :mod:`~stackopt.backends.ilq` reads of a game:
+    sizes, ``dynamics`` (here on the stacked controls), ``step``,
+    ``rollout`` and ``linear`` (its ``B_follower`` already stacked).
+    """
+
+    def __init__(self, game: NonlinearGame) -> None:
+        self.game = game
+        self.n, self.m_leader, self.horizon = game.n, game.m_leader, game.horizon
+        self.m_follower = sum(game.m_followers)
+        self.time_offset, self.linear = game.time_offset, game.linear
+
+    def dynamics(self, x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
+        """The game's dynamics, the stacked controls split into the followers' list."""
+        return self.game.dynamics(x, u_leader, self.game._controls(u_follower), t)
+
+    def step(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
+             t: int) -> FloatArray:
+        """:meth:`NonlinearGame.step` (it takes the stacked controls)."""
+        return self.game.step(x, u_leader, u_follower, t)
+
+    def rollout(self, x0: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike) -> FloatArray:
+        """:meth:`NonlinearGame.rollout` (it takes the stacked controls)."""
+        return self.game.rollout(x0, u_leader, u_follower)
+
+
+class _FollowersDerivatives:
+    """The k followers as the iteration's one follower: models, constraints, multipliers.
+
+    Follower j's augmented cost is quadratized by its own
+    :class:`~stackopt.backends.ilq._PlayerDerivatives` (its functions get its
+    own controls, its constraints are on them); their constraint rows, and so
+    the multipliers, are stacked in follower order.
+    """
+
+    role = "follower"
+
+    def __init__(self, view: _Stacked, models: tuple[PlayerModel, ...]) -> None:
+        cuts = np.cumsum((0, *view.game.m_followers))
+        self.parts = [_PlayerDerivatives(view, model, "follower",  # type: ignore[arg-type]
+                                         slice(int(cuts[j]), int(cuts[j + 1])))
+                      for j, model in enumerate(models)]
+        self.p = sum(d.p for d in self.parts)
+        self.q = sum(d.q for d in self.parts)
+        self.sizes = self.parts[0].sizes
+        self._rows = (np.cumsum((0, *(d.p for d in self.parts))),
+                      np.cumsum((0, *(d.q for d in self.parts))))
+
+    def _split(self, mult: Multipliers, j: int) -> Multipliers:
+        """Follower j's rows of the stacked multipliers (one penalty for all)."""
+        g, h = self._rows
+        rows = slice(int(g[j]), int(g[j + 1]))
+        return Multipliers(mult.lam[rows], mult.nu[int(h[j]):int(h[j + 1])], mult.rho,
+                           mult.eps, None if mult.clamp is None else mult.clamp[rows])
+
+    def quadratize(self, x: FloatArray, uL: FloatArray, uF: FloatArray,
+                   mult: Multipliers) -> tuple[QuadraticModel, ...]:
+        """Every follower's quadratic model at a trajectory."""
+        return tuple(d.quadratize(x, uL, uF, self._split(mult, j))
+                     for j, d in enumerate(self.parts))
+
+    def constraints(self, x: FloatArray, uL: FloatArray,
+                    uF: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The followers' constraint values, stacked: ``g`` (p, T) and ``h`` (q, T)."""
+        values = [d.constraints(x, uL, uF) for d in self.parts]
+        return np.vstack([g for g, _ in values]), np.vstack([h for _, h in values])
+
+
+class _FollowersProblem(_Problem):
+    """The game with the leader and k follower models: approximations with k follower models."""
+
+    def __init__(self, dynamics: _DynamicsDerivatives, leader: _PlayerDerivatives,
+                 followers: _FollowersDerivatives, sizes: tuple[int, ...]) -> None:
+        super().__init__(dynamics, leader, followers)  # type: ignore[arg-type]
+        self.sizes = sizes
+
+    def approximate(self, x: FloatArray, uL: FloatArray, uF: FloatArray,
+                    mults: dict[str, Multipliers]) -> LQApproximation:
+        """The LQ approximation around a trajectory, one quadratic model per follower."""
+        A, BL, BF, f = self.dyn.linearize(x, uL, uF)
+        lead = self.players["leader"].quadratize(x, uL, uF, mults["leader"])
+        followers = self.players["follower"].quadratize(x, uL, uF, mults["follower"])
+        return LQApproximation(A, BL, BF, f - x[1:], lead, followers[0],  # type: ignore[index]
+                               followers, self.sizes)  # type: ignore[arg-type]
+
+
+def _problem(backend: Any, source: Any, view: _Stacked,
+             models: tuple[PlayerModel, ...]) -> _FollowersProblem:
+    """The derivative functions of the game with the leader and ``models`` (cached)."""
+    game = view.game
+    dyn = backend._cached(("dyn followers", source), lambda: _DynamicsDerivatives(view))  # type: ignore[arg-type]
+    lead = backend._cached(("player followers", source, game.leader, "leader"),
+                           lambda: _PlayerDerivatives(view,  # type: ignore[arg-type]
+                                                      game.leader, "leader"))
+    foll = backend._cached(("followers", source, models),
+                           lambda: _FollowersDerivatives(view, models))
+    return _FollowersProblem(dyn, lead, foll, game.m_followers)
+
+
+def _beliefs(game: Any, belief: Any) -> tuple[NonlinearGame, tuple[PlayerModel, ...]]:
+    """The game as a NonlinearGame and one checked follower model per follower."""
+    if isinstance(game, LQGame):
+        costs = game.check_beliefs(belief)
+        nl = NonlinearGame.from_lq(game)
+        return nl, tuple(truth if cost is true else PlayerModel.from_quadratic(cost, "follower")
+                         for cost, true, truth in zip(costs, game.followers, nl.followers))
+    # a ConvexGame's follower models are its NonlinearGame's (from_convex keeps them)
+    nl = game if isinstance(game, NonlinearGame) else NonlinearGame.from_convex(game)
+    return nl, tuple(game.check_beliefs(belief))
+
+
+def _replay(game: NonlinearGame, x0: FloatArray,
+            warm: Result) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A warm start's trajectory (followers stacked): its policies played from ``x0``."""
+    uFs = np.hstack(warm.u_follower)  # type: ignore[call-overload]
+    x, uL = warm.x.copy(), warm.u_leader.copy()
+    x[0] = x0
+    if warm.K_leader is None or warm.K_follower is None or warm.policy_dynamics is None:
+        return x, uL, uFs
+    uF = uFs.copy()
+    k = game.n_followers
+    with np.errstate(all="ignore"):
+        for t in range(game.horizon):
+            uL[t] = warm.leader_policy(t, x[t])
+            uF[t] = np.concatenate([warm.follower_policy(t, x[t], uL[t], j) for j in range(k)])
+            x[t + 1] = game.step(x[t], uL[t], uF[t], t)
+    if not np.all(np.isfinite(x)):
+        x, uL, uF = warm.x.copy(), warm.u_leader.copy(), uFs
+        x[0] = x0
+    return x, uL, uF
+
+
+def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDBACK,
+                    belief: Any = None, **options: Any) -> Result:
+    """Solve a game with a sequence of followers under feedback information by iterated LQ.
+
+    Parameters
+    ----------
+    backend : ILQBackend
+        Its cache holds the derivative functions.
+    game : LQGame, ConvexGame or NonlinearGame
+        With a sequence of followers (the TRUE ones).
+    x0 : array_like, shape (n,)
+    info : {"feedback"}
+    belief : sequence of (PlayerModel or None), optional
+        One model per follower the leader plans against (None: that TRUE
+        follower; QuadraticCosts for an LQGame); default every truth.
+    **options
+        As for :meth:`~stackopt.backends.ilq.ILQBackend.solve`.
+
+    Returns
+    -------
+    Result
+        ``u_follower``, ``follower_cost`` and ``K_follower`` lists (one entry
+        per follower); ``follower_policy(t, x, u_leader, j)`` follower j's
+        policy; residuals per follower (``follower[j]_fixed_point``,
+        ``follower[j]_feasibility``).  One follower (a one-element sequence)
+        is solved as the two-player game, with list-valued fields.
+    """
+    if not backend.accepts(game, info):
+        raise GameError(f"the ilq backend solves feedback information on LQGame, "
+                        f"ConvexGame or NonlinearGame, got {type(game).__name__} with "
+                        f"info={info!r}")
+    if game.n_followers == 1:
+        single = game.single_follower()
+        one = game.check_beliefs(belief)[0]
+        given = None if one is game.followers[0] else one
+        return follower_lists(backend.solve(single, x0, info=info, belief=given, **options))
+    check_options(backend.name, {k: v for k, v in options.items()
+                                 if k not in COMMON_OPTIONS}, ())
+    tol = check_tol(options.get("tol", DEFAULT_TOL))
+    max_iter = options.get("max_iter")
+    max_iter = DEFAULT_MAX_ITER if max_iter is None else max_iter
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
+            or max_iter < 0:
+        raise GameError(f"max_iter must be a non-negative integer, got {max_iter!r}")
+    nl, beliefs = _beliefs(game, belief)
+    x0v = nl.check_x0(x0)
+    warm = check_warm_start(options.get("warm_start"), nl, info)
+    start = time.perf_counter()
+    view = _Stacked(nl)
+    problem = _problem(backend, game, view, beliefs)
+    warmed = _replay(nl, x0v, warm) if warm is not None and np.all(np.isfinite(warm.x)) \
+        else None
+    report, tried = iterate_from_starts(problem, view, x0v, warmed,  # type: ignore[arg-type]
+                                        tol=tol, max_iter=int(max_iter))
+    it = report.last
+    stats = SolverStats(backend.name, method="iterated_lq", raw_status=report.outcome,
+                        iterations=report.iterations)
+    stats.extra.update(measure=it.measure, history=report.history, starts=tried,
+                       violation=report.violation,
+                       anticipated={"x": it.x, "u_leader": it.u_leader,
+                                    "u_follower": it.u_follower})
+    strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader, u_follower=it.u_follower,
+                        status=STATUS_MAP.get(report.outcome, Status.SOLVER_ERROR))
+    truth = all(b is f for b, f in zip(beliefs, nl.followers))
+    policies = policies_at(it) if it.approx is not None else None
+    mults = report.multipliers
+    true_problem = problem if truth else _problem(backend, game, view, nl.followers)
+    true_mults: list[dict[str, Multipliers]] = [mults]
+
+    def approximate(x: FloatArray, uL: FloatArray, uF: FloatArray,
+                    which: str) -> LQApproximation:
+        if which == "belief":
+            return problem.approximate(x, uL, uF, mults)
+        return true_problem.approximate(x, uL, uF, true_mults[0])
+
+    def respond(pol: AffinePolicies) -> tuple[Any, ...]:
+        rep = iterate(true_problem, view, x0v, it.x, it.u_leader,  # type: ignore[arg-type]
+                      it.u_follower, tol=tol, max_iter=int(max_iter),
+                      leader=(pol.K_leader, pol.k_leader), roles=("follower",))
+        true_mults[0] = rep.multipliers
+        status = STATUS_MAP.get(rep.outcome, Status.SOLVER_ERROR)
+        ok = rep.last.approx is not None
+        return (rep.last.x, rep.last.u_leader, rep.last.u_follower,
+                policies_at(rep.last) if ok else None, status,
+                {"raw_status": rep.outcome, "iterations": rep.iterations,
+                 "measure": rep.last.measure})
+
+    result = realize_feedback_followers(nl, x0v, strategy, policies, beliefs, approximate,
+                                        respond, belief_is_truth=truth, tol=tol)
+    result.stats.solve_time = time.perf_counter() - start
+    if options.get("verbose"):
+        print(result.summary())
+    return result
+
+
+__all__ = ["solve_followers"]
