@@ -198,3 +198,96 @@ def feedback_stage_gradients(game: so.LQGame, leader_policy, follower_policy,
     uL_t = leader_policy(t, x)
     gL, sL = gradient(lambda v: play(v, None)[0], uL_t)
     return gF / max(sF, 1e-300), gL / max(sL, 1e-300)
+
+
+# --------------------------------------------------------------------------
+# Feedback with k followers and affine terms: dynamic programming by simulation
+# --------------------------------------------------------------------------
+
+def _quadratic_fit(value, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Hessian S and gradient s at 0 of a quadratic ``value(X)`` (columns are points).
+
+    By central differences with unit steps:
+
+    :math:`S_{ab} = [V(e_a + e_b) - V(e_a - e_b) - V(-e_a + e_b) + V(-e_a - e_b)] / 4`
+    and :math:`s_a = [V(e_a) - V(-e_a)] / 2`: exact on a quadratic (up to rounding).
+    """
+    eye = np.eye(n)
+    points = [eye[:, [a]] * sa + eye[:, [b]] * sb for a in range(n) for b in range(n)
+              for sa, sb in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+    points += [eye[:, [a]] * sign for a in range(n) for sign in (1, -1)]
+    v = value(np.hstack(points))
+    quad = v[:4 * n * n].reshape(n, n, 4) @ np.array([1.0, -1.0, -1.0, 1.0]) / 4
+    lin = v[4 * n * n:].reshape(n, 2) @ np.array([0.5, -0.5])
+    return 0.5 * (quad + quad.T), lin
+
+
+def affine_feedback_followers(A: np.ndarray, B_leader: np.ndarray, B_follower: np.ndarray,
+                              c: np.ndarray, H: list[np.ndarray], g: list[np.ndarray],
+                              H_terminal: list[np.ndarray], g_terminal: list[np.ndarray],
+                              sizes: tuple[int, ...], leader_policy=None) -> dict[str, list]:
+    r"""The FB Stackelberg equilibrium with k followers of an affine LQ game, by simulation.
+
+    Players 0 (leader) and 1..k (followers), each with stage cost
+    :math:`\tfrac12 z^\top H^p_t z + g^{p\top}_t z`, :math:`z = (x, u^L, u^1..u^k)`,
+    terminal :math:`\tfrac12 x^\top H^p_T x + g^{p\top}_T x`, dynamics
+    :math:`x_{t+1} = A_t x + B^L_t u^L + B^F_t u^F + c_t` (all per stage).  Backwards
+    in t: each player's cost-to-go from t+1 under the policies already found is
+    SIMULATED (the affine play from many states, its costs summed) and fitted by
+    central differences (exact on quadratics); the stage Q-functions are then
+    differentiated by central differences too, the followers' Nash is the stacked
+    solve of their own rows of stationarity, and the leader minimizes its
+    Q-function with that response substituted.  No recursion formula is used.
+
+    ``leader_policy = (K, k)``, :math:`u^L = k - K x`, fixes the leader (the
+    followers' Nash response to it).  Returns the stage policies
+    ``KL, kL`` (:math:`u^L = kL - KL\,x`) and ``Rx, RL, r`` (:math:`u^F = r - R^x x - R^L u^L`).
+    """
+    T, n = A.shape[0], A.shape[1]
+    mL, mF = B_leader.shape[2], B_follower.shape[2]
+    N = n + mL + mF
+    k = len(sizes)
+    cuts = np.cumsum((0, *sizes))
+    out: dict[str, list] = {key: [None] * T for key in ("KL", "kL", "Rx", "RL", "r")}
+
+    def cost_to_go(p: int, start: int, X: np.ndarray) -> np.ndarray:
+        """Player p's cost from stage ``start`` on, from the states X (columns)."""
+        total = np.zeros(X.shape[1])
+        for t in range(start, T):
+            uL = out["kL"][t][:, None] - out["KL"][t] @ X
+            uF = out["r"][t][:, None] - out["Rx"][t] @ X - out["RL"][t] @ uL
+            Z = np.vstack([X, uL, uF])
+            total += 0.5 * np.sum(Z * (H[p][t] @ Z), axis=0) + g[p][t] @ Z
+            X = A[t] @ X + B_leader[t] @ uL + B_follower[t] @ uF + c[t][:, None]
+        return total + 0.5 * np.sum(X * (H_terminal[p] @ X), axis=0) + g_terminal[p] @ X
+
+    for t in range(T - 1, -1, -1):
+        values = [_quadratic_fit(lambda X, p=p: cost_to_go(p, t + 1, X), n)
+                  for p in range(k + 1)]
+
+        def q(p: int, Z: np.ndarray) -> np.ndarray:
+            S, s = values[p]
+            Y = A[t] @ Z[:n] + B_leader[t] @ Z[n:n + mL] + B_follower[t] @ Z[n + mL:] \
+                + c[t][:, None]
+            return 0.5 * np.sum(Z * (H[p][t] @ Z), axis=0) + g[p][t] @ Z \
+                + 0.5 * np.sum(Y * (S @ Y), axis=0) + s @ Y
+
+        derivs = [_quadratic_fit(lambda Z, p=p: q(p, Z), N) for p in range(k + 1)]
+        # followers: their own rows of stationarity, stacked, for every (x, u^L)
+        rows = [derivs[j + 1][0][n + mL + cuts[j]:n + mL + cuts[j + 1]] for j in range(k)]
+        grads = [derivs[j + 1][1][n + mL + cuts[j]:n + mL + cuts[j + 1]] for j in range(k)]
+        Hs, gs = np.vstack(rows), np.concatenate(grads)
+        react = np.linalg.solve(Hs[:, n + mL:], np.hstack([Hs[:, :n + mL], gs[:, None]]))
+        Rx, RL, r = react[:, :n], react[:, n:n + mL], -react[:, -1]
+        out["Rx"][t], out["RL"][t], out["r"][t] = Rx, RL, r
+        if leader_policy is None:
+            # the leader's Q-function with the response substituted: z = M w + m0
+            M = np.vstack([np.eye(n + mL), -np.hstack([Rx, RL])])
+            m0 = np.concatenate([np.zeros(n + mL), r])
+            HL, gL = derivs[0]
+            G, h = M.T @ HL @ M, M.T @ (HL @ m0 + gL)
+            sol = np.linalg.solve(G[n:, n:], np.hstack([G[n:, :n], h[n:, None]]))
+            out["KL"][t], out["kL"][t] = sol[:, :n], -sol[:, -1]
+        else:
+            out["KL"][t], out["kL"][t] = leader_policy[0][t], leader_policy[1][t]
+    return out

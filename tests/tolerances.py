@@ -175,3 +175,10 @@ TWO_DRIVERS = {
     # (as SEARCH["certificate"])
     "search_resimulated_rel": 1e-9,
 }
+
+#: The iterated-LQ solver with k followers (ilq backend).
+ILQ_FOLLOWERS = {
+    "vs_dp_rel": 1e-10,          # the affine k-follower step against DP by simulated
+                                 # costs-to-go and central differences (unit steps, exact on
+                                 # quadratics; measured 5e-14 with rho up to 3.5)
+}
