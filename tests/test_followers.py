@@ -335,11 +335,11 @@ def test_the_other_solvers_refuse_several_followers_clearly() -> None:
     # casadi and qp take open-loop LQ games with k followers (tests/test_followers_backends.py)
     for backend in map(get_backend, ("casadi", "qp")):
         assert backend.accepts(game, "open_loop") and not backend.accepts(game, "feedback")
+    # ilq takes feedback with k followers (tests/test_ilq_followers.py), not open loop
     backend = get_backend("ilq")
-    for info in ("open_loop", "feedback"):
-        assert not backend.accepts(game, info)
-    with pytest.raises(so.GameError, match="several followers"):
-        backend.solve(game, x0)
+    assert backend.accepts(game, "feedback") and not backend.accepts(game, "open_loop")
+    with pytest.raises(so.GameError, match="ilq backend solves feedback information"):
+        backend.solve(game, x0, info="open_loop")
     with pytest.raises(so.GameError, match=r"cannot solve this LQGame with 2 followers.*'lq'"):
         so.solve(game, x0, "feedback", backend="casadi")
     # to_convex keeps the followers as a sequence (tests/test_followers_backends.py)

@@ -19,7 +19,6 @@ Independent checks:
 
 from __future__ import annotations
 
-import warnings
 from typing import Any
 
 import casadi as ca
