@@ -100,6 +100,15 @@ class NotConvexError(ValueError):
         self.t = t
 
 
+class NashSingularError(NotConvexError):
+    """The followers' stacked stage system is singular: their stage Nash is not unique."""
+
+    def __init__(self, t: int, rcond: float) -> None:
+        ValueError.__init__(self, f"the followers' stage Nash system at t = {t} is singular "
+                                  f"(reciprocal condition {rcond:.2g})")
+        self.who, self.t, self.rcond = "followers", t, rcond
+
+
 @dataclass
 class QuadraticModel:
     r"""A player's quadratic cost model :math:`\tfrac12 z^\top H z + g^\top z` per stage.
@@ -332,8 +341,8 @@ def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
 
     Returns the stacked solution ``[K^F, D^x, D^L, k^F]`` (columns as for one
     follower).  Raises :class:`NotConvexError` when a follower's own block is
-    not positive definite or the stacked system is singular (the stage Nash
-    not unique).
+    not positive definite, :class:`NashSingularError` when the stacked system
+    is singular (the stage Nash not unique).
     """
     from .lqfollowers import NASH_RCOND, _factor
 
@@ -358,7 +367,7 @@ def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
         _solve_pd(0.5 * (block + block.T), np.zeros((b - a, 1)), f"follower[{j}]", t)
     lu = _factor(M, equilibrate=True)
     if not lu.rcond >= NASH_RCOND:
-        raise NotConvexError("followers' Nash", t)
+        raise NashSingularError(t, lu.rcond)
     return lu.solve(np.concatenate(rhs, axis=0))
 
 
@@ -410,5 +419,5 @@ def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: 
                            model(follower, slice(n + mL, N)))
 
 
-__all__ = ["AffineFSE", "LQApproximation", "NotConvexError", "QuadraticModel", "fse_affine",
-           "quadratic_lq_approximation"]
+__all__ = ["AffineFSE", "LQApproximation", "NashSingularError", "NotConvexError",
+           "QuadraticModel", "fse_affine", "quadratic_lq_approximation"]

@@ -434,3 +434,16 @@ def test_contradictory_constraints_give_a_non_ok_status() -> None:
     assert not res.status.ok
     assert all(np.all(np.isnan(u)) for u in res.u_follower)
     assert isinstance(res.K_follower, list) and len(res.K_follower) == 2
+
+
+@pytest.mark.parametrize("T", [1, 6])
+def test_a_non_unique_stage_nash_is_refused(T: int) -> None:
+    from test_followers import _singular_game
+
+    lq, beliefs, x0 = _singular_game(T)
+    game = ConvexGame.from_lq(lq)
+    models = [so.PlayerModel.from_quadratic(b, "follower") for b in beliefs]
+    with pytest.raises(so.NashNotUnique, match="believed followers' Nash response is not unique"):
+        so.solve(game, x0, "feedback", backend="ilq", max_iter=20)
+    with pytest.raises(so.NashNotUnique, match="TRUE followers' Nash response is not unique"):
+        so.solve(game, x0, "feedback", backend="ilq", belief=models, max_iter=20)

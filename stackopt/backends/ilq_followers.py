@@ -32,7 +32,14 @@ from numpy.typing import ArrayLike, NDArray
 from ..convex import PlayerModel
 from ..exceptions import GameError
 from ..game import LQGame
-from ..lqaffine import LQApproximation, QuadraticModel
+from ..lqaffine import (
+    LQApproximation,
+    NashSingularError,
+    NotConvexError,
+    QuadraticModel,
+    fse_affine,
+)
+from ..lqfollowers import not_unique
 from ..nonlinear import NonlinearGame
 from ..play import (
     DEFAULT_TOL,
@@ -48,7 +55,9 @@ from .base import COMMON_OPTIONS, check_options, check_warm_start
 from .ilq import (
     DEFAULT_MAX_ITER,
     STATUS_MAP,
+    IterationReport,
     Multipliers,
+    _deviation_leader,
     _DynamicsDerivatives,
     _PlayerDerivatives,
     _Problem,
@@ -194,6 +203,30 @@ def _replay(game: NonlinearGame, x0: FloatArray,
     return x, uL, uF
 
 
+def _refuse_if_not_unique(report: IterationReport, who: str,
+                          leader: tuple[FloatArray, FloatArray] | None = None) -> None:
+    """Raise NashNotUnique when an iteration failed on a singular followers' stage Nash.
+
+    Around its last iterate, the LQ step without regularization: a singular
+    stacked stage system there means the followers' response to the leader's
+    (approximate) policy is not unique, which no iteration can resolve.
+    """
+    it = report.last
+    if report.outcome == "converged" or it.approx is None:
+        return
+    lead = None if leader is None else _deviation_leader(leader, it.x, it.u_leader)
+    try:
+        if lead is None:
+            fse_affine(it.approx)
+        else:
+            fse_affine(it.approx, K_leader=lead[0], k_leader=lead[1])
+    except NashSingularError as exc:
+        raise not_unique(who, f"at stage {exc.t} (feedback, the iterated LQ's approximation "
+                              f"around its last iterate)", exc.rcond) from None
+    except NotConvexError:
+        return
+
+
 def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDBACK,
                     belief: Any = None, **options: Any) -> Result:
     """Solve a game with a sequence of followers under feedback information by iterated LQ.
@@ -220,6 +253,13 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
         policy; residuals per follower (``follower[j]_fixed_point``,
         ``follower[j]_feasibility``).  One follower (a one-element sequence)
         is solved as the two-player game, with list-valued fields.
+
+    Raises
+    ------
+    NashNotUnique
+        When the iteration of the believed (or the TRUE) followers fails on a
+        singular stacked stage system: their Nash response to the leader's
+        policy is not unique there.
     """
     if not backend.accepts(game, info):
         raise GameError(f"the ilq backend solves feedback information on LQGame, "
@@ -248,6 +288,7 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
         else None
     report, tried = iterate_from_starts(problem, view, x0v, warmed,  # type: ignore[arg-type]
                                         tol=tol, max_iter=int(max_iter))
+    _refuse_if_not_unique(report, "believed")
     it = report.last
     stats = SolverStats(backend.name, method="iterated_lq", raw_status=report.outcome,
                         iterations=report.iterations)
@@ -274,6 +315,7 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
                       it.u_follower, tol=tol, max_iter=int(max_iter),
                       leader=(pol.K_leader, pol.k_leader), roles=("follower",))
         true_mults[0] = rep.multipliers
+        _refuse_if_not_unique(rep, "TRUE", (pol.K_leader, pol.k_leader))
         status = STATUS_MAP.get(rep.outcome, Status.SOLVER_ERROR)
         ok = rep.last.approx is not None
         return (rep.last.x, rep.last.u_leader, rep.last.u_follower,
