@@ -171,7 +171,11 @@ def _beliefs(game: Any, beliefs: list[so.QuadraticCost], which: str) -> Any:
     return [None if b is None else so.PlayerModel.from_quadratic(b, "follower") for b in chosen]
 
 
-SOLVER_CASES = [(0, 3, 2, 10, 0.8), (1, 4, 3, 20, 1.6), (2, 3, 2, 30, 3.5), (5, 3, 3, 50, 1.2)]
+#: Unstable games and long horizons; not (8, 3, 3, 100, 3.5): there a relative change of
+#: 1e-14 in A moves the closed form's own gains by O(1) (the FSE recursion amplifies
+#: rounding), so no two paths agree and ilq reports a non-ok status (leader_plan).
+SOLVER_CASES = [(0, 3, 2, 10, 0.8), (1, 4, 3, 20, 1.6), (2, 3, 2, 30, 3.5), (5, 3, 3, 50, 1.2),
+                (6, 4, 2, 100, 2.0)]
 
 
 @pytest.mark.parametrize("case", SOLVER_CASES)
@@ -447,3 +451,15 @@ def test_a_non_unique_stage_nash_is_refused(T: int) -> None:
         so.solve(game, x0, "feedback", backend="ilq", max_iter=20)
     with pytest.raises(so.NashNotUnique, match="TRUE followers' Nash response is not unique"):
         so.solve(game, x0, "feedback", backend="ilq", belief=models, max_iter=20)
+
+
+def test_a_belief_update_simulation_plays_the_first_plan_until_the_update() -> None:
+    game = three_unicycles(T=8)
+    wrong = [_model(1, 1.0, 0.5), None]
+    first = so.solve(game, X0, info="feedback", belief=wrong)
+    sim = so.simulate_belief_update(game, X0, "feedback", wrong, None, 3)
+    assert first.status == "optimal"
+    # until the update the play is the first plan's, realized by the TRUE followers
+    assert rel(sim.x[:4], first.x[:4]) <= ILQ["certificate_rel"]
+    # after it the leader plans against the truth: another play than the first plan's
+    assert rel(sim.x[4:], first.x[4:]) > 1e-3
