@@ -37,6 +37,8 @@ The backend computes the leader's strategy against the belief; the shared
 pipeline (:func:`stackopt.play.realize_feedback`) realizes the TRUE
 follower's response -- its own iterated-LQ feedback best response to the
 announced affine leader policy -- and checks the fixed point independently.
+Games with a sequence of followers go to :mod:`stackopt.backends.ilq_followers`
+(the same iteration, the followers' controls stacked).
 """
 
 from __future__ import annotations

@@ -266,7 +266,8 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
                         f"ConvexGame or NonlinearGame, got {type(game).__name__} with "
                         f"info={info!r}")
     if game.n_followers == 1:
-        single = game.single_follower()
+        # one two-player game per source game, so that its derivatives are cached too
+        single = backend._cached(("single follower", game), game.single_follower)
         one = game.check_beliefs(belief)[0]
         given = None if one is game.followers[0] else one
         return follower_lists(backend.solve(single, x0, info=info, belief=given, **options))
