@@ -415,6 +415,21 @@ def test_follower_bounds_hold_on_the_returned_play() -> None:
         <= ILQ["replay_rel"]
 
 
+def test_a_follower_norm_constraint_holds_on_the_returned_play() -> None:
+    # a convex stage constraint on follower 0's own controls, |u^1_t| <= r
+    game = three_unicycles()
+    free = so.solve(game, X0, info="feedback", backend="ilq")
+    r = 0.5 * float(np.max(np.linalg.norm(free.u_follower[0], axis=1)))
+    limited = three_unicycles(followers=(_model(
+        1, 0.2, inequalities=lambda x, u, t: ca.sumsqr(u) - r ** 2), game.followers[1]))
+    res = so.solve(limited, X0, info="feedback", backend="ilq")
+    assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
+    norms = np.linalg.norm(res.u_follower[0], axis=1)
+    assert np.max(norms) ** 2 - r ** 2 <= ILQ["feasibility_abs"]
+    assert np.isclose(np.max(norms), r, atol=1e-6)  # it binds
+    assert res.residuals["follower[0]_feasibility"] <= ILQ["feasibility_abs"]
+
+
 def test_leader_bounds_hold_on_the_returned_play() -> None:
     game = three_unicycles()
     free = so.solve(game, X0, info="feedback", backend="ilq")
