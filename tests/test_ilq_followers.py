@@ -367,13 +367,28 @@ def certificate(game: NonlinearGame, res: so.Result, beliefs: tuple[so.PlayerMod
     return worst
 
 
-@pytest.mark.parametrize("belief", [None, "first"])
-def test_fixed_point_certificate_on_three_unicycles(belief: str | None) -> None:
+def random_x0(seed: int) -> np.ndarray:
+    """Positions on [-3, 3]^2, headings on [-pi, pi), speeds on [0, 1]."""
+    rng = np.random.default_rng(seed)
+    x0 = np.zeros(12)
+    for a in range(3):
+        x0[4 * a:4 * a + 2] = rng.uniform(-3, 3, 2)
+        x0[4 * a + 2] = rng.uniform(-np.pi, np.pi)
+        x0[4 * a + 3] = rng.uniform(0, 1)
+    return x0
+
+
+@pytest.mark.parametrize("start,belief", [(None, None), (None, "first"), (1, "both"),
+                                          (2, None)])
+def test_fixed_point_certificate_on_three_unicycles(start: int | None,
+                                                    belief: str | None) -> None:
     game = three_unicycles()
-    beliefs = tuple(game.followers) if belief is None else (_model(1, 1.0, 0.5),
-                                                            game.followers[1])
-    given = None if belief is None else [beliefs[0], None]
-    res = so.solve(game, X0, info="feedback", belief=given)
+    x0 = X0 if start is None else random_x0(start)
+    wrong = (_model(1, 1.0, 0.5), _model(2, 0.0, 2.0))
+    beliefs = {None: tuple(game.followers), "first": (wrong[0], game.followers[1]),
+               "both": wrong}[belief]
+    given = None if belief is None else list(beliefs)
+    res = so.solve(game, x0, info="feedback", belief=given)
     assert res.stats.backend == "ilq"
     assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
     assert res.stats.raw_status == "converged"
@@ -382,7 +397,7 @@ def test_fixed_point_certificate_on_three_unicycles(belief: str | None) -> None:
     worst = certificate(game, res, beliefs)
     print(f"fixed-point certificate (three unicycles, belief {belief}): {worst:.2e}")
     assert worst <= ILQ["certificate_rel"]
-    x = game.rollout(X0, res.u_leader, np.hstack(res.u_follower))
+    x = game.rollout(x0, res.u_leader, np.hstack(res.u_follower))
     assert rel(res.x, x) <= ILQ["replay_rel"]
 
 
