@@ -46,7 +46,6 @@ from __future__ import annotations
 import math
 import sys
 import warnings
-import weakref
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -91,8 +90,9 @@ def relative(error: Any, *terms: Any) -> float:
 
     Parameters
     ----------
-    error : array_like
-        The equation's residual :math:`e` (any shape; all stages at once).
+    error : array_like, or tuple of ndarray
+        The equation's residual :math:`e` (any shape; all stages at once), or
+        its pieces (e.g. the stages and the terminal condition).
     *terms : array_like
         The terms :math:`a^{(j)}` the equation sums (any shapes).
 
@@ -102,12 +102,20 @@ def relative(error: Any, *terms: Any) -> float:
         The relative residual; ``inf`` if anything is non-finite, 0 for an
         empty ``error``.
     """
-    err = error if isinstance(error, np.ndarray) else np.asarray(error, dtype=float)
-    if err.size == 0:
+    pieces = error if isinstance(error, tuple) else (error,)
+    worst, size = 0.0, 0
+    for piece in pieces:
+        err = piece if isinstance(piece, np.ndarray) else np.asarray(piece, dtype=float)
+        if err.size:
+            # The reductions are called directly: on the small arrays of a single game
+            # the wrappers of ndarray.max cost more than the arithmetic.
+            largest = float(_MAX(np.abs(err), axis=None))
+            if not math.isfinite(largest):
+                return float("inf")
+            worst = max(worst, largest)
+            size += err.size
+    if size == 0:
         return 0.0
-    # The reductions are called directly: on the small arrays of a single game
-    # the wrappers of ndarray.max cost more than the arithmetic.
-    worst = float(_MAX(np.abs(err), axis=None))
     # The scale is the largest entry of all the terms: one reduction over them together.
     flat = [(term if isinstance(term, np.ndarray) else np.asarray(term, dtype=float)).ravel()
             for term in terms]
@@ -282,11 +290,12 @@ def _value_residual(V: FloatArray, cost: QuadraticCost, P: FloatArray,
     ``G`` is the player's own gain (:math:`U_t` for the follower, :math:`K^L_t`
     for the leader).
     """
-    PVP = np.matmul(np.swapaxes(P, 1, 2), np.matmul(V[1:], P))
-    GRG = np.matmul(np.swapaxes(G, 1, 2), np.matmul(cost.R, G))
-    error = np.concatenate([(V[:-1] - cost.Q - PVP - GRG).ravel(),
-                            (V[-1] - cost.Q_terminal).ravel()])
-    return relative(error, V, cost.Q, PVP, GRG)
+    PVP = np.matmul(P.swapaxes(1, 2), np.matmul(V[1:], P))
+    GRG = np.matmul(G.swapaxes(1, 2), np.matmul(cost.R, G))
+    stages = V[:-1] - PVP
+    stages -= GRG
+    stages -= cost.Q
+    return relative((stages, V[-1] - cost.Q_terminal), V, cost.Q, PVP, GRG)
 
 
 def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: FloatArray,
@@ -324,7 +333,7 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     A, BL, L = game.A, game.B_leader, game.leader
     BF = game.B_follower if B_follower is None else B_follower
     E = np.eye(game.n) - np.matmul(BF, K_follower)
-    W = np.matmul(np.swapaxes(np.matmul(E, BL), 1, 2), np.matmul(V[1:], E))
+    W = np.matmul(np.matmul(E, BL).swapaxes(1, 2), np.matmul(V[1:], E))
     lhs = np.matmul(np.matmul(W, BL) + L.R, K_leader)
     WA = np.matmul(W, A)
     P, _ = maps if maps is not None else closed_loop(A, BL, BF, K_leader, K_follower)
@@ -464,17 +473,16 @@ class PlayCheck:
     .. math::
 
         y_t^\top M = \big[R^L u^L_t,\ Q^L x_t,\ Q^F x_t,\ R^F u^F_t,\
-        f_t,\ x_{t+1} - f_t,\ x_{t+1},\ Q^L_T x_{t+1} \mid
-        B^{F\top} p_{t+1},\ R^F u^F_t + B^{F\top} p_{t+1},\
-        Q^F x_t + A^\top p_{t+1},\ p_t - Q^F x_t - A^\top p_{t+1},\ p_{t+1},\
-        Q^F_T x_{t+1},\ p_{t+1} - Q^F_T x_{t+1}\big]
+        f_t,\ x_{t+1} - f_t,\ x_{t+1} \mid B^{F\top} p_{t+1},\
+        R^F u^F_t + B^{F\top} p_{t+1},\ Q^F x_t + A^\top p_{t+1},\
+        p_t - Q^F x_t - A^\top p_{t+1},\ p_{t+1}\big]
 
     with :math:`f_t = A x_t + B^L u^L_t + B^F u^F_t`.  The stage costs are
     the products of the first blocks of :math:`y_t` and :math:`y_t^\top M`,
-    the terminal ones and the terminal costate row :math:`p_T = Q^F_T x_T`
-    are read off the last row, and the costate equations off the rows
-    :math:`t \ge 1`.  The residuals are those equations with their terms and
-    the scaling of :func:`relative`; one product instead of a few dozen
+    the costate equations hold from :math:`t = 1`, and the terminal terms
+    (:math:`x_T^\top Q_T x_T`, :math:`p_T = Q^F_T x_T`) come from one product
+    with :math:`x_T`.  The residuals are those equations with their terms
+    and the scaling of :func:`relative`; one product instead of a few dozen
     small ones is what keeps the pipeline's cost near the recursion's on
     short horizons.
 
@@ -490,10 +498,9 @@ class PlayCheck:
     def __init__(self, game: LQGame, costate: bool) -> None:
         A, BL, BF, L, F = game.A, game.B_leader, game.B_follower, game.leader, game.follower
         n, mL, mF = game.n, game.m_leader, game.m_follower
-        eye = np.eye(n)
         sizes = [mL, n, n, mF, n] + ([n, n] if costate else [])
         rows = np.cumsum([0] + sizes)                # uL, x, x, uF, x_next, p_next, p
-        widths = [mL, n, n, mF, n, n, n, n, n] + ([mF, mF, n, n, n, n] if costate else [])
+        widths = [mL, n, n, mF, n, n, n] + ([mF, mF, n, n, n] if costate else [])
         cols = np.cumsum([0] + widths)
         M = np.zeros((rows[-1], cols[-1]))
 
@@ -507,26 +514,24 @@ class PlayCheck:
         for row, block in ((1, A.T), (0, BL.T), (3, BF.T)):    # f_t, and x_{t+1} - f_t
             put(row, 4, block)
             put(row, 5, -block)
-        put(4, 5, eye)
-        put(4, 6, eye)
-        put(4, 7, L.Q_terminal.T)
-        put(4, 8, F.Q_terminal.T)
+        put(4, 5, np.eye(n))
+        put(4, 6, np.eye(n))            # x_{t+1} itself: a term of the dynamics
         if costate:
-            put(5, 9, BF)
-            put(3, 10, F.R.T)
-            put(5, 10, BF)
-            put(2, 11, F.Q.T)
-            put(5, 11, A)
-            put(6, 12, eye)
-            put(2, 12, -F.Q.T)
-            put(5, 12, -A)
-            put(5, 13, eye)
-            put(4, 14, -F.Q_terminal.T)
-            put(5, 14, eye)
+            put(5, 7, BF)
+            put(3, 8, F.R.T)
+            put(5, 8, BF)
+            put(2, 9, F.Q.T)
+            put(5, 9, A)
+            put(6, 10, np.eye(n))
+            put(2, 10, -F.Q.T)
+            put(5, 10, -A)
+            put(5, 11, np.eye(n))       # p_{t+1} itself: a term of the costate equations
         self.M = M
         self.cols = cols.tolist()
         self.starts = cols[:-1]
+        self.terminal = np.hstack([L.Q_terminal.T, F.Q_terminal.T])
         self.costate = costate
+        self.n = n
         self.split = (mL + n, mL + 2 * n + mF)     # the leader's and the follower's cost blocks
 
     def __call__(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
@@ -550,7 +555,7 @@ class PlayCheck:
         costs : tuple of float
             :math:`(J^L, J^F)` of the play.
         """
-        c = self.cols
+        c, n = self.cols, self.n
         xs = x[:-1]
         parts = [u_leader, xs, xs, u_follower, x[1:]]
         if self.costate:
@@ -560,23 +565,25 @@ class PlayCheck:
         W = Y @ self.M
         # the maxima of |.| over the stages, block by block
         whole = np.maximum.reduceat(_MAX(np.abs(W), axis=0), self.starts).tolist()
-        last = W[-1].tolist()
         lead, split = self.split
         stage = (Y[:, :split] * W[:, :split]).sum(axis=0).tolist()
-        xT = last[c[6]:c[7]]
-        costs = (sum(stage[:lead]) + _dot(xT, last[c[7]:c[8]]),
-                 sum(stage[lead:]) + _dot(xT, last[c[8]:c[9]]))
+        xT = x[-1]
+        ends = (xT @ self.terminal).tolist()        # Q^L_T x_T, then Q^F_T x_T
+        xT_list = xT.tolist()
+        costs = (sum(stage[:lead]) + _dot(xT_list, ends[:n]),
+                 sum(stage[lead:]) + _dot(xT_list, ends[n:]))
         checks = {"dynamics": _ratio((whole[5],), (whole[6], whole[4]))}
         if self.costate:
-            # the costate equations hold from t = 1, and p_T = Q^F_T x_T on the last row
-            inner = (np.maximum.reduceat(_MAX(np.abs(W[1:, c[11]:c[13]]), axis=0),
-                                         [0, c[12] - c[11]]).tolist() if len(W) > 1
+            assert costate is not None
+            # the costate equations hold from t = 1, and p_T = Q^F_T x_T apart
+            inner = (np.maximum.reduceat(_MAX(np.abs(W[1:, c[9]:c[11]]), axis=0),
+                                         [0, c[10] - c[9]]).tolist() if len(W) > 1
                      else [0.0, 0.0])
-            end_rhs = [abs(v) for v in last[c[8]:c[9]]]
-            end_error = [abs(v) for v in last[c[14]:c[15]]]
-            checks["follower_stationarity"] = _ratio((whole[10],), (whole[3], whole[9]))
+            end_rhs = [abs(v) for v in ends[n:]]
+            end_error = [abs(p - v) for p, v in zip(costate[-1].tolist(), ends[n:])]
+            checks["follower_stationarity"] = _ratio((whole[8],), (whole[3], whole[7]))
             checks["follower_costate"] = _ratio([inner[1]] + end_error,
-                                                [whole[13], inner[0]] + end_rhs)
+                                                [whole[11], inner[0]] + end_rhs)
         return checks, costs
 
 
@@ -585,12 +592,8 @@ def _dot(a: list[float], b: list[float]) -> float:
     return sum(p * q for p, q in zip(a, b))
 
 
-_PLAY_CHECKS: weakref.WeakKeyDictionary[LQGame, dict[bool, PlayCheck]] = \
-    weakref.WeakKeyDictionary()
-
-
 def play_check(game: LQGame, costate: bool) -> PlayCheck | _SeparateChecks:
-    """The game's :class:`PlayCheck` (built once per game), or the separate checks.
+    """The game's :class:`PlayCheck` (built once per game and kind), or the separate checks.
 
     Costs with linear or cross terms are checked by :func:`follower_open_loop_residuals`
     and :func:`dynamics_residual` and costed by the game's cost methods
@@ -598,9 +601,8 @@ def play_check(game: LQGame, costate: bool) -> PlayCheck | _SeparateChecks:
     """
     if not (game.leader.is_plain and game.follower.is_plain):
         return _SeparateChecks(game, costate)
-    checks = _PLAY_CHECKS.get(game)
-    if checks is None:
-        checks = _PLAY_CHECKS[game] = {}
+    # An LQGame is immutable: its checks are kept with it (and go with it).
+    checks = game.__dict__.setdefault("_play_checks", {})
     check = checks.get(costate)
     if check is None:
         check = checks[costate] = PlayCheck(game, costate)

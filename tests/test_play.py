@@ -72,6 +72,52 @@ UNSTABLE = [(0, 1, 40, 3.0), (1, 2, 20, 2.0), (2, 3, 120, 3.5), (3, 2, 300, 3.5)
             (4, 3, 300, 1.5), (5, 1, 300, 2.5)]
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), T=st.integers(1, 25), costate=st.booleans(),
+       bad=st.sampled_from([None, np.nan, np.inf]))
+def test_the_fused_play_check_is_the_separate_equations(seed: int, T: int, costate: bool,
+                                                         bad: float | None) -> None:
+    """PlayCheck's one product gives the residuals of the separate functions and the costs.
+
+    On arbitrary (non-solution) plays, so that every residual is O(1) and each
+    error and term is exercised; the second path is the separate residual
+    functions and the cost methods (no shared product).  A non-finite entry
+    never passes a check.
+    """
+    from stackopt.play import PlayCheck, dynamics_residual, follower_open_loop_residuals
+
+    rng = np.random.default_rng(seed)
+    game, _, _ = random_game(seed, int(rng.integers(1, 5)), int(rng.integers(1, 3)),
+                             int(rng.integers(1, 3)), T, float(rng.uniform(0.5, 3.5)))
+    x = rng.standard_normal((T + 1, game.n))
+    uL = rng.standard_normal((T, game.m_leader))
+    uF = rng.standard_normal((T, game.m_follower))
+    p = rng.standard_normal((T + 1, game.n))
+    if bad is not None:
+        used = [x, uL, uF] + ([p[1:]] if costate else [])   # p_0 is not part of the check
+        used[int(rng.integers(len(used)))].flat[0] = bad
+    with np.errstate(all="ignore"):
+        fused, costs = PlayCheck(game, costate)(x, uL, uF, p if costate else None)
+        separate = {"dynamics": dynamics_residual(game.A, game.B_leader, game.B_follower, x,
+                                                  uL, uF)}
+        if costate:
+            separate.update(follower_open_loop_residuals(game.A, game.B_follower,
+                                                         game.follower, x, uF, p))
+        expected = (game.leader_cost(x, uL, uF), game.follower_cost(x, uL, uF))
+    assert fused.keys() == separate.keys()
+    if bad is not None:
+        # never a pass: what the separate equations find non-finite is infinite here
+        # too, and the rest is either the same number or (conservatively) infinite
+        assert any(value == np.inf for value in fused.values())
+        for key, value in separate.items():
+            assert fused[key] == np.inf or (np.isfinite(value) and fused[key] == pytest.approx(
+                value, rel=PIPELINE["fused_check"])), key
+        return
+    for key, value in separate.items():
+        assert fused[key] == pytest.approx(value, rel=PIPELINE["fused_check"]), key
+    assert costs == pytest.approx(expected, rel=PIPELINE["fused_check"])
+
+
 @pytest.mark.casadi
 @pytest.mark.qp
 @pytest.mark.parametrize("backend", BACKENDS)

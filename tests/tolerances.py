@@ -79,6 +79,7 @@ PIPELINE = {
     "appendix_exact_abs": 5e-4,    # the appendix costs at their exact digits
     "appendix_state_abs": 5e-5,    # x_3 of App. B
     "fse_perturbation_rel": 1e-10,  # a perturbed FSE leader gain may not be cheaper than this
+    "fused_check": 1e-12,          # PlayCheck's one product vs the separate equations: rounding
 }
 
 #: The LQ core (stackopt.lqcore) against itself and against stackopt.lqreference.
