@@ -1228,7 +1228,9 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
     leader: the optimistic convention; ``follower_unique`` is None, not
     determined).  Each follower's optimality is then checked on its own
     problem given the plan and the others' realized controls:
-    ``follower[j]_stationarity`` (:func:`projected_gradient`),
+    ``follower[j]_stationarity`` (:func:`projected_gradient` for a bounded
+    quadratic follower on fixed matrices, else ``nash``'s own, with its other
+    per-follower KKT residuals),
     ``follower[j]_optimality_gap`` is :math:`(J^j - J^{j*}) / \max(1, |J^{j*}|)`
     with :math:`J^{j*}` from ``best`` (infinite if that solve fails), and
     ``follower[j]_feasibility`` its constraint violation; plus
@@ -1236,8 +1238,9 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
 
     Parameters
     ----------
-    game : ConvexGame
-        With a sequence of followers.
+    game : ConvexGame or NonlinearGame
+        With a sequence of followers (on a NonlinearGame each check is local:
+        ``best`` is a local solve from the realized play).
     x0 : ndarray, shape (n,)
     strategy : Strategy
         Open loop, follower fields stacked.
@@ -1250,6 +1253,8 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
     Result
         ``u_follower`` and ``follower_cost`` lists, one entry per follower.
     """
+    from .nonlinear import NonlinearGame
+
     uL = strategy.u_leader
     assert uL is not None
     residuals = dict(strategy.leader_residuals)
@@ -1261,9 +1266,10 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
             return failed(game, OPEN_LOOP, strategy, f"the TRUE followers' Nash response "
                                                      f"failed ({report.get('raw_status')})")
         residuals.update(checked)
-        for j, (model, u, B) in enumerate(zip(game.followers, us, game.B_followers)):
-            residuals[follower_key(j, "follower_stationarity")] = projected_gradient(
-                game.A, B, model, x, u)
+        for j, (model, u) in enumerate(zip(game.followers, us)):
+            key = follower_key(j, "follower_stationarity")
+            if key not in checked:  # a bounded quadratic follower on fixed matrices
+                residuals[key] = projected_gradient(game.A, game.B_followers[j], model, x, u)
             own = float(model.segment(x, uL, u, 0, None, game.time_offset))
             optimal, br_status = best(j, uL, us, x0)
             gap = (own - optimal) / max(1.0, abs(optimal)) if br_status.ok else float("inf")
@@ -1273,7 +1279,9 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
         stacked = np.hstack(us)
         residuals["leader_feasibility"] = violation(game.leader, x, uL, game.time_offset,
                                                     u_leader=uL, u_follower=stacked)
-        residuals["dynamics"] = game.dynamics_residual(x, uL, stacked)
+        residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, stacked)
+                                 if isinstance(game, NonlinearGame)
+                                 else game.dynamics_residual(x, uL, stacked))
     return finish(game, OPEN_LOOP, strategy, x, uL, us, residuals, tol, follower_unique=None)
 
 

@@ -264,14 +264,16 @@ def test_convex_game_with_followers_validation() -> None:
     bounded = game.to_convex(follower=[dict(u_upper=np.ones(game.m_followers[0])), None])
     rows = so.LinearConstraint(C_u=np.ones((1, game.m_followers[0])), d=[1.0])
     with_rows = game.to_convex(follower=[dict(linear_constraints=[rows]), None])
-    # a general game with k > 1 followers: exactly LQ (both), bounds only (casadi)
+    # a general game with k > 1 followers: exactly LQ (both), any convex game (casadi,
+    # tests/test_followers_general.py), bounds refused by qp
     for backend in BACKENDS:
         assert get_backend(backend).accepts(convex, "open_loop")
-        refused = with_rows if backend == "casadi" else bounded
-        assert not get_backend(backend).accepts(refused, "open_loop")
-        with pytest.raises(GameError, match="only when it is exactly LQ"):
-            get_backend(backend).solve(refused, np.ones(3))
-    assert get_backend("casadi").accepts(bounded, "open_loop")
+    assert not get_backend("qp").accepts(bounded, "open_loop")
+    with pytest.raises(GameError, match="only when it is exactly LQ"):
+        get_backend("qp").solve(bounded, np.ones(3))
+    for refused in (bounded, with_rows):
+        assert get_backend("casadi").accepts(refused, "open_loop")
+        assert not get_backend("casadi").accepts(refused, "feedback")
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -433,13 +435,5 @@ def test_two_followers_with_inactive_bounds_are_the_lq_closed_form() -> None:
 @pytest.mark.casadi
 def test_bounded_followers_game_refusals() -> None:
     game, convex, beliefs, x0, _, _ = _bounded_game(24, 0.5)
-    rows = so.LinearConstraint(C_u=np.ones((1, game.m_followers[1])), d=[1.0])
-    with pytest.raises(GameError, match=r"belief\[1\] must be a quadratic PlayerModel"):
-        so.solve(convex, x0, belief=[None, so.PlayerModel.from_quadratic(
-            beliefs[1], "follower", linear_constraints=[rows])], backend="casadi")
-    other = game.to_convex(follower=[None, dict(linear_constraints=[rows])])
-    assert not get_backend("casadi").accepts(other, "open_loop")
-    with pytest.raises(GameError, match="constant bounds only"):
-        get_backend("casadi").solve(other, x0)
     with pytest.raises(GameError):
         so.solve(convex, x0, "feedback", backend="casadi")

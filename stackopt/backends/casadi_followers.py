@@ -155,63 +155,197 @@ class FollowersProblem:
         L = game.leader if isinstance(game, LQGame) else game.leader.quadratic
         leader_cost = (ca.dot(before, ca.mtimes(L.Q, before)) + ca.dot(UL, ca.mtimes(L.R, UL))
                        + ca.bilin(L.Q_terminal, X[:, T - 1], X[:, T - 1]))
-        self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
                        *[ca.vec(P) for P in Ps], *[ca.vec(MU) for MU in MUs])
         p = ca.vertcat(x0, *[ca.vertcat(ca.vec(Q), ca.vec(R), ca.vec(QT))
                              for Q, R, QT in zip(Qs, Rs, QTs)])
-        equalities = ca.vertcat(ca.vec(dyn), *stationarity)
-        g = ca.vertcat(equalities, *ineq, *comp)
-        self.neq = int(equalities.numel())
-        self.nineq = sum(int(r.numel()) for r in ineq)
-        self.ncon, self.nw = int(g.numel()), int(w.numel())
-        self.lbx, self.ubx = np.full(self.nw, -np.inf), np.full(self.nw, np.inf)
-        self.ul = slice(n * T, (n + mL) * T)
-        nmu = sum(E.shape[0] for E, _ in rows) * T
-        self.lbx[self.nw - nmu:] = 0.0                    # the multipliers mu >= 0
+        lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
         if not isinstance(game, LQGame):
             lo, hi = game.leader.lower(mL), game.leader.upper(mL)
-            self.lbx[self.ul], self.ubx[self.ul] = np.tile(lo, T), np.tile(hi, T)
-        self.mpcc = self.nineq > 0
-        plain = not self.mpcc and not np.any(np.isfinite(self.lbx))
+            lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = np.tile(lo, T), np.tile(hi, T)
         # the leader's weights are validated PSD (R > 0): its Hessian is convex
-        self.equality_qp = (_EqualityQP.build(ca, w, p, leader_cost, g, n, convex=True)
+        self._assemble(ca, game, w, p, leader_cost, ca.vertcat(ca.vec(dyn), *stationarity),
+                       ineq, comp, [], [], lbx, ubx, True, solver_options)
+        self.parametric = True
+        self.build_time = time.perf_counter() - start
+
+    @classmethod
+    def general(cls, game: Any, models: Any, names: Any,
+                solver_options: dict[str, Any]) -> FollowersProblem:
+        r"""The leader's NLP against k general followers' stacked KKT systems, built once.
+
+        Every follower's problem is :func:`~stackopt.backends.casadi_kkt._follower_system`
+        (the two-player backend's per-player Lagrangian and rows: bounds,
+        :class:`~stackopt.LinearConstraint` rows, convex callables, per-stage
+        bounds and right-hand sides), here in its own controls and the shared
+        states, the others' controls entering through the dynamics:
+
+        .. math::
+
+            \nabla_{u^j, x} \mathcal L^j = 0,\quad g^j \le 0,\quad h^j = 0,\quad
+            \lambda^j \ge 0,\quad \lambda^j_i g^j_i \ge -\varepsilon
+            \qquad (j = 1..k),
+
+        with the leader's own rows and bounds (its functions see the stacked
+        followers' controls).  Time-varying matrices and a
+        :class:`~stackopt.NonlinearGame`'s dynamics are taken stage by stage
+        (SX), so the models are constants of the NLP (built per model
+        objects, not per weights).
+
+        Parameters
+        ----------
+        game : ConvexGame or NonlinearGame
+            With a sequence of followers.
+        models : sequence of PlayerModel
+            The modelled followers (beliefs, or the truth).
+        names : sequence of str
+            Their names in error messages (``belief[j]``, ``follower[j]``).
+        solver_options : dict
+        """
+        import casadi as ca
+
+        from ..nonlinear import NonlinearGame
+        from .casadi_kkt import (
+            _follower_system,
+            _Params,
+            _player_cost,
+            _stack_stages,
+            _stage_constraints,
+            _Symbols,
+        )
+
+        start = time.perf_counter()
+        self = cls.__new__(cls)
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
+        Us = [ca.SX.sym(f"U{j}", m, T) for j, m in enumerate(ms)]
+        sym = _Symbols(x0, X, UL, ca.vertcat(*Us), _Params())
+        systems = [_follower_system(ca, game, model, name, sym, False, own_controls=U)
+                   for model, name, U in zip(models, names, Us)]
+        xs, UF = sym.xs, sym.UF
+        leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
+        gl, hl = [], []
+        for t in range(T):
+            g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
+                                                t + game.time_offset, n, mL, bounds=None,
+                                                u_leader=UL[:, t], u_follower=UF[:, t])
+            gl.append(g_t)
+            hl.append(h_t)
+        GL, _ = _stack_stages(ca, gl, "leader.inequalities")
+        HL, _ = _stack_stages(ca, hl, "leader.equalities")
+        # Multipliers of the inequalities last, in the order of their rows (see _assemble).
+        w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
+                       *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.NU) for fs in systems],
+                       *[ca.vec(fs.LAM) for fs in systems])
+        equalities = ca.vertcat(ca.vec(systems[0].dyn), *[fs.grad for fs in systems],
+                                *[ca.vec(fs.h) for fs in systems])
+        lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
+        lo, hi = game.leader.bounds_over(mL, T, game.time_offset)
+        lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = lo.ravel(), hi.ravel()
+        checks = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g))
+                  for fs in systems]
+        self._assemble(ca, game, w, x0, leader_cost, equalities,
+                       [ca.vec(fs.g) for fs in systems],
+                       [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
+                       lbx, ubx, False, solver_options, checks)
+        self.parametric = False
+        self.models = tuple(models)  # keep the cached objects (and their ids) alive
+        if isinstance(game, NonlinearGame):
+            # the per-follower second-order check (the two-player backend's _SecondOrder)
+            self._second_order = [(fs.second_order, fs) for fs in systems]
+            self._multipliers = ca.Function(
+                "followers_multipliers", [w],
+                [v for fs in systems for v in (ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))])
+        self.build_time = time.perf_counter() - start
+        return self
+
+    def _assemble(self, ca: Any, game: Any, w: Any, p: Any, leader_cost: Any,
+                  equalities: Any, ineq: list[Any], comp: list[Any], lead_ineq: list[Any],
+                  lead_eq: list[Any], lbx: FloatArray, ubx: FloatArray, convex: bool,
+                  solver_options: dict[str, Any], checks: Any = None) -> None:
+        r"""The NLP of either formulation: rows ``[equalities; ineq; comp; leader's rows]``.
+
+        ``equalities`` (dynamics, the followers' stationarity and equalities)
+        are :math:`= 0`, ``ineq`` (the followers' rows :math:`g \le 0`) and
+        ``comp`` (:math:`\lambda \circ g \ge -\varepsilon`) in the same order,
+        their multipliers :math:`\lambda \ge 0` the last entries of ``w``; the
+        leader's rows :math:`\le 0` and :math:`= 0` last (not in the response
+        problem at a fixed plan, which is the followers' alone).  ``checks``:
+        per follower (stationarity, :math:`\lambda \circ g`, h, g) for
+        :meth:`follower_residuals`.
+        """
+        from .casadi_kkt import _EqualityQP
+
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
+        ineq_rows, comp_rows = ca.vertcat(*ineq), ca.vertcat(*comp)
+        gl, hl = ca.vertcat(*lead_ineq), ca.vertcat(*lead_eq)
+        g = ca.vertcat(equalities, ineq_rows, comp_rows, gl, hl)
+        self.neq = int(equalities.numel())
+        self.nineq = int(ineq_rows.numel())
+        self.ncon, self.nw = int(g.numel()), int(w.numel())
+        at = self.neq + self.nineq
+        self.rows = slice(self.neq, at)
+        self.comp = slice(at, at + self.nineq)
+        self.mus = slice(self.nw - self.nineq, self.nw)
+        ngl = int(gl.numel())
+        self.lbg, self.ubg = np.zeros(self.ncon), np.zeros(self.ncon)
+        self.lbg[self.rows] = -np.inf
+        self.ubg[self.comp] = np.inf   # lbg of comp is -eps, set per homotopy step
+        self.lbg[self.comp.stop:self.comp.stop + ngl] = -np.inf
+        self.ul = slice(n * T, (n + mL) * T)
+        self.lbx, self.ubx = np.asarray(lbx, dtype=float), np.asarray(ubx, dtype=float)
+        self.lbx[self.mus] = 0.0                      # the multipliers lambda >= 0
+        self.mpcc = self.nineq > 0
+        plain = not self.mpcc and not ngl and not np.any(np.isfinite(self.lbx)) \
+            and not np.any(np.isfinite(self.ubx))
+        self.equality_qp = (_EqualityQP.build(ca, w, p, leader_cost, g, n, convex=convex)
                             if plain else None)
         self._nlp = {"x": w, "p": p, "f": leader_cost, "g": g}
-        # the response at a fixed plan: complementarity as an exact penalty (below)
-        self._response_nlp = {"x": w, "p": p, "g": ca.vertcat(equalities, *ineq),
-                              "f": -sum(ca.sum1(c) for c in comp) if comp else ca.MX(0)}
+        # the response at a fixed plan: complementarity as an exact penalty (see respond)
+        self._response_nlp = {"x": w, "p": p, "g": ca.vertcat(equalities, ineq_rows),
+                              "f": -ca.sum1(comp_rows) if self.nineq else ca.MX(0)
+                              if isinstance(w, ca.MX) else ca.SX(0)}
+        self._constraints = ca.Function("followers_rows", [w, p], [g])
+        lam_g, lam_x = type(w).sym("lam_g", self.ncon), type(w).sym("lam_x", self.nw)
+        # the leader NLP's Lagrangian gradient, term by term (its KKT check), built lazily
+        self._lagrangian_parts = (w, p, leader_cost, g, lam_g, lam_x)
+        self._lagrangian: Any = None
+        self._checks = None if checks is None else ca.Function(
+            "followers_kkt", [w, p], [v for c in checks for v in c])
+        self._second_order: Any = None
         self._options = solver_options
         self._solvers: dict[Any, Any] = {}  # IPOPT instances, built when first needed
         self.shape = (T, n, mL, ms)
-        self.build_time = time.perf_counter() - start
 
-    @staticmethod
-    def parameters(x0: FloatArray, beliefs: Any) -> FloatArray:
-        """The NLP's parameter vector: x0, then each belief's vec(Q), vec(R), vec(Q_T)."""
+    def parameters(self, x0: FloatArray, beliefs: Any) -> FloatArray:
+        """The NLP's parameters: x0, then (weights as parameters) each vec(Q), vec(R), vec(Q_T)."""
+        if not self.parametric:
+            return np.asarray(x0, dtype=float)
         # casadi's vec is column-major
         return np.concatenate([x0] + [np.concatenate([b.Q.ravel("F"), b.R.ravel("F"),
                                                       b.Q_terminal.ravel("F")])
                                       for b in beliefs])
 
     def _ipopt(self, pval: FloatArray, fixed: FloatArray | None,
-               schedule: tuple[float, ...]) -> tuple[FloatArray, str, list[dict[str, Any]]]:
+               schedule: tuple[float, ...]
+               ) -> tuple[FloatArray, FloatArray, FloatArray, str, list[dict[str, Any]]]:
         """IPOPT on the NLP (the plan fixed to ``fixed`` if given), homotopy if an MPCC.
 
         Each homotopy step starts from the previous solution; with the plan
         fixed the steps are cold IPOPT solves from it (the warm-start options,
-        a small initial barrier, fail more often there).
+        a small initial barrier, fail more often there).  Returns the point,
+        its multipliers (rows, variables), IPOPT's last status and the log; a
+        step that fails ends the homotopy at the previous one.
         """
         import casadi as ca
 
-        from .casadi_kkt import _nlpsol, _run_solver
+        from .casadi_kkt import _nlpsol, _run_solver, map_status
 
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
         if fixed is not None:
             lbx[self.ul] = ubx[self.ul] = fixed
-        lbg, ubg = np.zeros(self.ncon), np.zeros(self.ncon)
-        lbg[self.neq:self.neq + self.nineq] = -np.inf
-        ubg[self.neq + self.nineq:] = np.inf
+        lbg, ubg = self.lbg.copy(), self.ubg
         w, lam_g, lam_x = np.zeros(self.nw), np.zeros(self.ncon), np.zeros(self.nw)
         if fixed is not None:
             w[self.ul] = fixed
@@ -223,15 +357,20 @@ class FollowersProblem:
                 self._solvers[warm] = _nlpsol(ca, f"stackopt_followers_kkt{'_warm' * warm}",
                                               self._nlp, self._options, warm=warm)
             solver = self._solvers[warm]
-            lbg[self.neq + self.nineq:] = -eps
+            lbg[self.comp] = -eps
             out = _run_solver(solver, "the followers' KKT NLP", x0=w, p=pval, lbx=lbx,
                               ubx=ubx, lbg=lbg, ubg=ubg, lam_g0=lam_g, lam_x0=lam_x)
-            raw = str(solver.stats().get("return_status", "unknown"))
+            step_raw = str(solver.stats().get("return_status", "unknown"))
+            log.append({"epsilon": eps, "status": step_raw})
+            if step and not map_status(step_raw).ok:
+                # the previous relaxation was solved: keep it, the checks grade it
+                raw = f"{raw}; eps={eps:g}: {step_raw}"
+                break
+            raw = step_raw
             w = np.asarray(out["x"], dtype=float).ravel()
             lam_g = np.asarray(out["lam_g"], dtype=float).ravel()
             lam_x = np.asarray(out["lam_x"], dtype=float).ravel()
-            log.append({"epsilon": eps, "status": raw})
-        return w, raw, log
+        return w, lam_g, lam_x, raw, log
 
     def _unpack(self, w: FloatArray, x0: FloatArray
                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -248,20 +387,77 @@ class FollowersProblem:
         r""":math:`\max(0, -\min_i \mu_i g_i)` relative to :math:`\max(1, |\mu| |g|)`."""
         if not self.mpcc:
             return 0.0
-        import casadi as ca
-
-        g = np.asarray(ca.Function("g", [self._nlp["x"], self._nlp["p"]],
-                                   [self._nlp["g"]])(w, pval)).ravel()
-        comp = g[self.neq + self.nineq:]
-        nmu = comp.size
-        mu, rows = w[self.nw - nmu:], g[self.neq:self.neq + self.nineq]
+        g = np.asarray(self._constraints(w, pval)).ravel()
+        mu, rows = w[self.mus], g[self.rows]
         scale = max(1.0, float(np.max(np.abs(mu), initial=0.0))
                     * float(np.max(np.abs(rows), initial=0.0)))
-        return float(np.max(np.abs(comp), initial=0.0)) / scale
+        return float(np.max(np.abs(g[self.comp]), initial=0.0)) / scale
+
+    def leader_residuals(self, w: FloatArray, pval: FloatArray, lam_g: FloatArray,
+                         lam_x: FloatArray) -> dict[str, float]:
+        """The leader NLP's KKT residuals, as for one follower.
+
+        :func:`~stackopt.backends.casadi_kkt.leader_kkt_residuals`:
+        ``leader_stationarity``, ``leader_constraints``,
+        ``belief_complementarity``.
+        """
+        import casadi as ca
+
+        from .casadi_kkt import leader_kkt_residuals
+
+        if self._lagrangian is None:
+            w_, p, f, g, lam_g_, lam_x_ = self._lagrangian_parts
+            self._lagrangian = ca.Function(
+                "followers_leader_lagrangian", [w_, p, lam_g_, lam_x_],
+                [ca.gradient(f, w_), ca.mtimes(ca.jacobian(g, w_).T, lam_g_), lam_x_])
+        return leader_kkt_residuals(self._lagrangian, self._constraints, w, pval, lam_g,
+                                    lam_x, self.lbg, self.ubg, self.lbx, self.ubx, self.comp,
+                                    self.rows, self.mus)
+
+    def follower_residuals(self, w: FloatArray, pval: FloatArray, prefix: str = "follower"
+                           ) -> dict[str, float]:
+        r"""Each modelled follower's KKT residuals at ``w`` (general formulation), max-abs.
+
+        ``{prefix}[j]_stationarity`` (its Lagrangian's gradient in its own
+        controls and the states), ``{prefix}[j]_complementarity``
+        (:math:`\max |\lambda \circ g|`) and ``{prefix}[j]_kkt_feasibility``
+        (its rows), as the two-player backend's response check
+        (:func:`~stackopt.backends.casadi_kkt._kkt_residuals`); on a
+        NonlinearGame also ``{prefix}[j]_second_order``
+        (:class:`~stackopt.backends.casadi_kkt._SecondOrder`).
+        """
+        from .casadi_kkt import _max_abs
+
+        if self._checks is None:
+            return {}
+        values = [np.asarray(v, dtype=float).ravel() for v in self._checks(w, pval)]
+        out: dict[str, float] = {}
+        for j in range(len(values) // 4):
+            grad, comp, h, g = values[4 * j:4 * j + 4]
+            out[f"{prefix}[{j}]_stationarity"] = _max_abs(grad)
+            out[f"{prefix}[{j}]_complementarity"] = _max_abs(comp)
+            out[f"{prefix}[{j}]_kkt_feasibility"] = max(float(np.max(g, initial=0.0)),
+                                                        _max_abs(h))
+        if self._second_order is not None:
+            T, n, mL, ms = self.shape
+            x, uL, uF = self._unpack(w, pval[:n])
+            mult = [np.asarray(v, dtype=float).ravel() for v in self._multipliers(w)]
+            for j, (check, _) in enumerate(self._second_order):
+                r, _, _ = check.evaluate(pval[:n], x[1:].ravel(), uL.ravel(), uF.ravel(),
+                                         np.zeros(0), *mult[3 * j:3 * j + 3])
+                out[f"{prefix}[{j}]_second_order"] = r
+        return out
 
     def plan(self, x0: FloatArray, beliefs: Any, cached: bool,
              schedule: tuple[float, ...] = ()) -> Strategy:
-        """The leader's plan and the anticipated play, as a stacked :class:`Strategy`."""
+        """The leader's plan and the anticipated play, as a stacked :class:`Strategy`.
+
+        Its ``leader_residuals`` are the leader NLP's KKT residuals
+        (:meth:`leader_residuals`; from the linear system on the equality-QP
+        path) and, in the general formulation, the believed followers' own
+        (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
+        rest: ``optimal`` means what it means with one follower.
+        """
         from .casadi_kkt import map_status
 
         start = time.perf_counter()
@@ -273,22 +469,28 @@ class FollowersProblem:
             w, _, residuals = solved
             raw, method = "kkt_solve", "followers_kkt_lu"
         else:
-            w, raw, log = self._ipopt(pval, None, tuple(schedule) or FOLLOWERS_SCHEDULE)
+            w, lam_g, lam_x, raw, log = self._ipopt(pval, None,
+                                                    tuple(schedule) or FOLLOWERS_SCHEDULE)
             method = "followers_kkt_ipopt"
-            if not self.mpcc and (raw == "Invalid_Number_Detected"
-                                  or not np.all(np.isfinite(w))):
+            if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"
+                                                      or not np.all(np.isfinite(w))):
                 raise not_unique("believed", "(the casadi backend's stacked KKT system)", 0.0)
-            residuals = {"belief_complementarity": self.complementarity(w, pval)}
+            with np.errstate(all="ignore"):
+                residuals = self.leader_residuals(w, pval, lam_g, lam_x)
+                residuals.update(self.follower_residuals(w, pval, "belief"))
             extra["homotopy"] = log
+        self.last_plan = w
         x, uL, uF = self._unpack(w, x0)
         stats = SolverStats("casadi", method=method, raw_status=raw, extra=extra)
         stats.solve_time = time.perf_counter() - start
         return Strategy(OPEN_LOOP, stats, u_leader=uL, x=x, u_follower=uF,
                         leader_residuals=residuals,
-                        status=map_status(raw if solved is None else "Solve_Succeeded"))
+                        status=map_status(raw.split(";")[0] if solved is None
+                                          else "Solve_Succeeded"))
 
     def respond(self, x0: FloatArray, followers: Any, u_leader: FloatArray,
-                start: Any = None) -> tuple[FloatArray, FloatArray, str, float]:
+                start: Any = None, states: Any = None
+                ) -> tuple[FloatArray, FloatArray, str, float]:
         r"""The modelled followers' Nash response to a fixed plan: (x, controls, raw, comp).
 
         Their stacked KKT system with the plan fixed.  Without bounds it is a
@@ -300,7 +502,9 @@ class FollowersProblem:
         Scholtes homotopy, which IPOPT reported infeasible there).  A response
         that is not unique is then any of them, not the leader's preferred
         one: ``follower_unique`` is reported None (not determined).
-        ``start``: the anticipated stacked controls, where IPOPT starts.
+        ``start``: the anticipated stacked controls, where IPOPT starts
+        (``states``, (T+1, n): and the anticipated states).  The point is kept
+        as ``last_response`` (for :meth:`follower_residuals`).
         """
         import casadi as ca
 
@@ -316,12 +520,14 @@ class FollowersProblem:
         lbx[self.ul] = ubx[self.ul] = np.asarray(u_leader, dtype=float).ravel()
         w0 = np.zeros(self.nw)
         w0[self.ul] = lbx[self.ul]
+        T, n, mL, ms = self.shape
         if start is not None:
-            T, n, mL, ms = self.shape
             at = (n + mL) * T
             for j, u in enumerate(np.split(np.asarray(start), np.cumsum(ms)[:-1], axis=1)):
                 w0[at:at + u.size] = u.ravel()
                 at += u.size
+        if states is not None and np.all(np.isfinite(states)):
+            w0[:n * T] = np.asarray(states, dtype=float)[1:].ravel()
         nrow = self.neq + self.nineq
         lbg, ubg = np.zeros(nrow), np.zeros(nrow)
         lbg[self.neq:] = -np.inf
@@ -350,6 +556,7 @@ class FollowersProblem:
                      and float(np.max(rows[self.neq:], initial=0.0)) <= 1e-12)
             if str(solver.stats().get("return_status")) == "Solve_Succeeded" and exact:
                 w = wp
+        self.last_response = w
         x, _, uF = self._unpack(w, x0)
         return x, uF, raw, self.complementarity(w, pval)
 
@@ -409,6 +616,76 @@ def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
     return float(out["f"]), str(solver.stats().get("return_status", "unknown"))
 
 
+class OwnProblem:
+    r"""Follower j's own problem given the plan and the others' controls, built once.
+
+    .. math::
+
+        \min_{u^j, x}\ J^j \quad \text{s.t.}\quad x_{t+1} = f_t(x_t, u^L_t, u^1_t,
+        \dots, u^k_t),\ g^j_t \le 0,\ h^j_t = 0,
+
+    the others' controls and the plan parameters: a plain NLP (IPOPT), NOT
+    the follower's KKT system, for the grade's per-follower check
+    (:func:`stackopt.play.realize_convex_followers`).  Its cost, rows and
+    dynamics are those of
+    :func:`~stackopt.backends.casadi_kkt._follower_system` (the multiplier
+    symbols unused).  Convex followers: the global optimum; on a
+    NonlinearGame a local one, started from the realized play.
+    """
+
+    def __init__(self, game: Any, j: int, model: Any, name: str,
+                 solver_options: dict[str, Any]) -> None:
+        import casadi as ca
+
+        from .casadi_kkt import _follower_system, _nlpsol, _Params, _Symbols
+
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
+        Us = [ca.SX.sym(f"U{i}", m, T) for i, m in enumerate(ms)]
+        sym = _Symbols(x0, X, UL, ca.vertcat(*Us), _Params())
+        fs = _follower_system(ca, game, model, name, sym, False, own_controls=Us[j])
+        w = ca.vertcat(ca.vec(X), ca.vec(Us[j]))
+        p = ca.vertcat(x0, ca.vec(UL), *[ca.vec(U) for i, U in enumerate(Us) if i != j])
+        g = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
+        self.lbg = np.concatenate([np.zeros(n * T), np.full(fs.ng * T, -np.inf),
+                                   np.zeros(fs.nh * T)])
+        self.ubg = np.zeros(self.lbg.size)
+        self.solver = _nlpsol(ca, f"stackopt_follower_{j}_own", {"x": w, "p": p, "f": fs.cost,
+                                                                 "g": g},
+                              solver_options, warm=False)
+        self.j, self.n, self.T = j, n, T
+
+    def cost(self, x0: FloatArray, u_leader: FloatArray, controls: Any,
+             states: FloatArray) -> tuple[float, str]:
+        """The optimal cost and IPOPT's status, started from the play (``states``, controls)."""
+        from .casadi_kkt import _run_solver
+
+        j = self.j
+        pval = np.concatenate([x0, np.asarray(u_leader).ravel()]
+                              + [np.asarray(u).ravel() for i, u in enumerate(controls)
+                                 if i != j])
+        start = np.concatenate([np.asarray(states)[1:].ravel(), np.asarray(controls[j]).ravel()])
+        if not np.all(np.isfinite(start)):
+            start = np.zeros(start.size)
+        out = _run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
+                          lbg=self.lbg, ubg=self.ubg)
+        return float(out["f"]), str(self.solver.stats().get("return_status", "unknown"))
+
+
+def general_key(game: Any, models: Any, names: Any) -> tuple[Any, ...]:
+    """What a general :class:`FollowersProblem` depends on: dynamics, leader, the models."""
+    from ..nonlinear import NonlinearGame
+    from .casadi_kkt import _array_key, _model_key
+
+    if isinstance(game, NonlinearGame):
+        dynamics: tuple[Any, ...] = ("nonlinear", id(game.dynamics), game.n, game.m_leader)
+    else:
+        dynamics = tuple(_array_key(M) for M in (game.A, game.B_leader, *game.B_followers))
+    return ("general_followers", dynamics, game.horizon, game.time_offset, game.m_followers,
+            _model_key(game.leader, False), *(_model_key(m, False) for m in models),
+            tuple(names))
+
+
 def structure_key(game: LQGame) -> tuple[Any, ...]:
     """What a built :class:`FollowersProblem` depends on (not x0, not the followers' weights)."""
     L = game.leader
@@ -418,5 +695,5 @@ def structure_key(game: LQGame) -> tuple[Any, ...]:
             game.A.shape, game.B_leader.shape)
 
 
-__all__ = ["FollowersProblem", "best_response_cost", "bound_rows", "bounds_only", "convex_key",
-           "structure_key"]
+__all__ = ["FollowersProblem", "OwnProblem", "best_response_cost", "bound_rows", "bounds_only",
+           "convex_key", "general_key", "structure_key"]

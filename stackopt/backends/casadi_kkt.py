@@ -478,9 +478,22 @@ class _Symbols:
 
 
 def _follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
-                     sym: _Symbols, hessians: bool) -> _FollowerSystem:
-    T, n, mF = game.horizon, game.n, game.m_follower
+                     sym: _Symbols, hessians: bool, own_controls: Any = None
+                     ) -> _FollowerSystem:
+    r"""One follower's problem in symbols: its cost, rows, Lagrangian and gradient.
+
+    ``own_controls``: with k followers, this follower's controls (a block of
+    rows of ``sym.UF``, which stacks every follower's and drives the shared
+    dynamics); its cost and constraints see only its own controls, and its
+    Lagrangian is differentiated in its own controls and the states.  Default
+    ``sym.UF`` (the two-player game).
+    """
+    T, n = game.horizon, game.n
     xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params
+    stacked = UF
+    if own_controls is not None:
+        UF = own_controls
+    mF = int(UF.size1())
     cost = _player_cost(ca, game, model, name, xs, UL, UF, params, "follower")
     gs, hs = [], []
     g_src: list[str] = []
@@ -497,7 +510,7 @@ def _follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     P = ca.SX.sym("P", n, T)
     LAM = ca.SX.sym("LAM", ng, T)
     NU = ca.SX.sym("NU", nh, T)
-    dyn = ca.horzcat(*[_next_state(ca, game, xs[t], UL[:, t], UF[:, t], t) - xs[t + 1]
+    dyn = ca.horzcat(*[_next_state(ca, game, xs[t], UL[:, t], stacked[:, t], t) - xs[t + 1]
                        for t in range(T)])
     lag = cost + ca.dot(P, dyn)
     if ng:
@@ -508,7 +521,7 @@ def _follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     grad = ca.gradient(lag, own)
     system = _FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn)
     if isinstance(game, NonlinearGame):
-        system.second_order = _SecondOrder(ca, sym, system, own)
+        system.second_order = _SecondOrder(ca, sym, system, own, int(UF.numel()))
     elif hessians:
         system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src)
     return system
@@ -518,8 +531,10 @@ def _next_state(ca: Any, game: OLGame, x: Any, u_leader: Any,
                 u_follower: Any, t: int) -> Any:
     r""":math:`x_{t+1}` in symbols: the game's own dynamics, or its matrices (``t`` local)."""
     if isinstance(game, NonlinearGame):
-        return _column(ca, _call(game.dynamics, "dynamics", x, u_leader, u_follower,
-                                 t + game.time_offset), "dynamics")
+        # with k followers the dynamics receive the list of the followers' controls
+        return _column(ca, _call(game.dynamics, "dynamics", x, u_leader,
+                                 game._controls(u_follower), t + game.time_offset),
+                       "dynamics")
     return (ca.mtimes(game.A_at(t), x) + ca.mtimes(game.B_leader_at(t), u_leader)
             + ca.mtimes(game.B_follower_at(t), u_follower))
 
@@ -552,7 +567,9 @@ class _SecondOrder:
     saddle or a maximum whose most negative curvature is the largest one.
     """
 
-    def __init__(self, ca: Any, sym: _Symbols, fs: _FollowerSystem, own: Any) -> None:
+    def __init__(self, ca: Any, sym: _Symbols, fs: _FollowerSystem, own: Any,
+                 n_controls: int) -> None:
+        self.n_controls = n_controls  # the follower's own controls lead ``own``
         eq = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.h))
         self.fn = ca.Function(
             "follower_second_order",
@@ -578,7 +595,7 @@ class _SecondOrder:
         active = lam > ACTIVE_MULTIPLIER * max(1.0, float(np.max(np.abs(lam), initial=0.0)))
         J = np.vstack([Je, Jg[active]]) if lam.size else Je
         Z = sla.null_space(J) if J.shape[0] else np.eye(H.shape[0])
-        nu = np.asarray(UF).size
+        nu = self.n_controls
         if Z.shape[1] == 0:  # no freedom left: the response is the only feasible point
             return 0.0, float("inf"), np.zeros(nu)
         eig, vec = np.linalg.eigh(Z.T @ (0.5 * (H + H.T)) @ Z)
@@ -1142,6 +1159,55 @@ def _kkt_residuals(stat: Any, g: Any, h: Any, lam: Any) -> dict[str, float]:
     }
 
 
+def leader_kkt_residuals(lagrangian: Any, constraints: Any, w: FloatArray, pval: FloatArray,
+                         lam_g: FloatArray, lam_x: FloatArray, lbg: FloatArray,
+                         ubg: FloatArray, lbx: FloatArray, ubx: FloatArray, comp: slice,
+                         rows: slice, multipliers: slice) -> dict[str, float]:
+    r"""The leader NLP's KKT residuals at IPOPT's point: one scaling for 1 and k followers.
+
+    ``leader_stationarity``: the gradient of the NLP's Lagrangian,
+    :math:`\nabla f + J^\top \lambda_g + \lambda_x`, relative to its terms
+    (:func:`~stackopt.play.relative`), at the last relaxation solved (its
+    complementarity rows :math:`\lambda_i g_i \ge -\varepsilon` included);
+    ``leader_constraints``: the violation of every row but the relaxed
+    complementarity, and of the variable bounds, relative to
+    :math:`\max(1, |w|)`; ``belief_complementarity``: :math:`\max_i \max(0,
+    -\lambda_i g_i)` at :math:`\varepsilon = 0`, relative to
+    :math:`\max(1, |\lambda| |g|)`.
+
+    Parameters
+    ----------
+    lagrangian : casadi.Function
+        ``(w, p, lam_g, lam_x) -> (grad f, J^T lam_g, lam_x)``.
+    constraints : casadi.Function
+        ``(w, p) -> g``.
+    w, pval, lam_g, lam_x : ndarray
+        IPOPT's primal point, the parameters and its multipliers.
+    lbg, ubg, lbx, ubx : ndarray
+        The rows' and the variables' bounds (the complementarity rows' lower
+        bound is not read).
+    comp, rows, multipliers : slice
+        The complementarity rows :math:`\lambda_i g_i` in ``g``, the
+        followers' inequality rows :math:`g_i` in ``g`` and their multipliers
+        :math:`\lambda_i` in ``w`` (in the same order).
+    """
+    df, jl, lx = (np.asarray(v, dtype=float).ravel()
+                  for v in lagrangian(w, pval, lam_g, lam_x))
+    g_all = np.asarray(constraints(w, pval), dtype=float).ravel()
+    excess = np.maximum(np.maximum(lbg - g_all, g_all - ubg), 0.0)
+    excess[comp] = 0.0
+    bounds = np.maximum(np.maximum(lbx - w, w - ubx), 0.0)
+    scale = max(1.0, float(np.max(np.abs(w), initial=0.0)))
+    lam, g = w[multipliers], g_all[rows]
+    product = max(float(np.max(np.abs(lam), initial=0.0))
+                  * float(np.max(np.abs(g), initial=0.0)), 1.0)
+    return {"leader_stationarity": relative(df + jl + lx, df, jl, lx),
+            "leader_constraints": max(float(np.max(excess, initial=0.0)),
+                                      float(np.max(bounds, initial=0.0))) / scale,
+            "belief_complementarity": float(np.max(np.maximum(-g_all[comp], 0.0),
+                                                   initial=0.0)) / product}
+
+
 class CasadiKKTBackend:
     """Open-loop Stackelberg games by KKT substitution of the follower (CasADi + IPOPT).
 
@@ -1162,14 +1228,13 @@ class CasadiKKTBackend:
     def accepts(self, game: Any, info: str) -> bool:
         """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel.
 
-        An LQGame with a sequence of followers too (their stacked KKT systems,
-        :mod:`~stackopt.backends.casadi_followers`); general games with several
-        followers not yet.
+        A game with a sequence of followers too (their stacked KKT systems,
+        :mod:`~stackopt.backends.casadi_followers`).
         """
         if getattr(game, "has_follower_sequence", False):
-            # k followers: casadi_followers (general games: exactly LQ, or bounds only)
+            # k followers: casadi_followers (every open-loop LQ, convex or nonlinear game)
             return info == OPEN_LOOP and (lq_followers_game(game) is not None
-                                          or _bounded_followers_game(game))
+                                          or isinstance(game, (ConvexGame, NonlinearGame)))
         return (isinstance(game, (LQGame, ConvexGame, NonlinearGame, Bilevel))
                 and info == OPEN_LOOP and not getattr(game, "has_follower_sequence", False))
 
@@ -1526,17 +1591,14 @@ class CasadiKKTBackend:
                                            "second_order_restarts"))
         if getattr(game, "has_follower_sequence", False):
             lq = lq_followers_game(game)
-            if lq is None and _bounded_followers_game(game) and info == OPEN_LOOP:
+            if lq is None and isinstance(game, (ConvexGame, NonlinearGame)):
                 return self._solve_convex_followers(game, x0, info, belief, dict(
                     tol=tol, max_iter=max_iter, verbose=verbose, schedule=schedule,
                     solver_options=solver_options, warm_start=warm_start))
             if lq is None:
-                raise GameError(f"the casadi backend solves a {type(game).__name__} with "
-                                f"several followers only when it is exactly LQ (time-invariant "
-                                f"linear dynamics, unconstrained quadratic players) or a "
-                                f"ConvexGame of quadratic players with constant bounds only "
-                                f"(time-invariant dynamics); other general games with several "
-                                f"followers are not supported yet")
+                raise GameError(f"the casadi backend solves games with several followers "
+                                f"given as an LQGame, a ConvexGame or a NonlinearGame, got "
+                                f"{type(game).__name__}")
             return self._solve_followers(lq, x0, info, lq_beliefs(game, belief), dict(
                 tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
                 check_convexity=check_convexity, schedule=schedule,
@@ -1797,34 +1859,35 @@ class CasadiKKTBackend:
             print(result.summary())
         return result
 
-    def _solve_convex_followers(self, game: ConvexGame, x0: ArrayLike, info: str,
+    def _solve_convex_followers(self, game: OLGame, x0: ArrayLike, info: str,
                                 belief: Any, options: dict[str, Any]) -> Result:
-        """A ConvexGame with k quadratic followers with bounds (casadi_followers).
+        """A ConvexGame or NonlinearGame with k followers (casadi_followers).
 
         The leader's NLP with the believed followers' stacked KKT systems and
-        the MPCC homotopy (:class:`~stackopt.backends.casadi_followers.FollowersProblem`);
+        the MPCC homotopy (:class:`~stackopt.backends.casadi_followers.FollowersProblem`:
+        its MX form with the weights as parameters for quadratic players with
+        constant bounds on fixed matrices, else :meth:`FollowersProblem.general`);
         the realized play the TRUE followers' Nash response to the plan (the
-        same formulation at the fixed plan, the leader's cost as objective:
-        optimistic), each follower checked on its own problem
-        (:func:`~stackopt.backends.casadi_followers.best_response_cost`) and
-        graded by :func:`~stackopt.play.realize_convex_followers`.
+        same formulation at the fixed plan), each follower checked on its own
+        problem (:func:`~stackopt.backends.casadi_followers.best_response_cost`,
+        :class:`~stackopt.backends.casadi_followers.OwnProblem`) and graded by
+        :func:`~stackopt.play.realize_convex_followers`.  The Hessian
+        convexity check of a non-quadratic follower is not run with several
+        followers: its independent best response (the optimality gap) is graded.
         """
         from ..play import realize_convex_followers
         from .casadi_followers import (
             FollowersProblem,
+            OwnProblem,
             best_response_cost,
             bounds_only,
             convex_key,
+            general_key,
         )
 
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}")
         beliefs = game.check_beliefs(belief)
-        for j, b in enumerate(beliefs):
-            if not bounds_only(b):
-                raise GameError(f"belief[{j}] must be a quadratic PlayerModel with constant "
-                                f"bounds only (no rows or callables) in a game with several "
-                                f"followers")
         check_warm_start(options["warm_start"], game, info)
         tol = check_tol(options["tol"])
         x0v = game.check_x0(x0)
@@ -1836,34 +1899,59 @@ class CasadiKKTBackend:
         schedule = (tuple(self._schedule(options["schedule"]))
                     if options["schedule"] is not None else ())
         ms = game.m_followers
+        bounded = _bounded_followers_game(game) and all(bounds_only(b) for b in beliefs)
 
-        def problem(models: tuple[PlayerModel, ...]) -> tuple[FollowersProblem, bool]:
-            key = (convex_key(game, models), _options_key(opts))
-            return self._lookup(self._leader_cache, key, lambda: FollowersProblem(
-                game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
+        def problem(models: tuple[PlayerModel, ...], names: list[str]
+                    ) -> tuple[FollowersProblem, bool]:
+            if bounded:
+                key = (convex_key(game, models), _options_key(opts))
+                return self._lookup(self._leader_cache, key, lambda: FollowersProblem(
+                    game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
+            key = (general_key(game, models, names), _options_key(opts))
+            return self._lookup(self._leader_cache, key, lambda: FollowersProblem.general(
+                game, models, names, opts))
 
+        def weights(models: Any) -> list[Any]:
+            return [m.quadratic for m in models] if bounded else list(models)
+
+        k = len(ms)
+        truth_names = [f"follower[{j}]" for j in range(k)]
         start = time.perf_counter()
-        prob, cached = problem(beliefs)
-        strategy = prob.plan(x0v, [b.quadratic for b in beliefs], cached, schedule)
-        truth, _ = problem(game.followers)
+        prob, cached = problem(beliefs, [f"follower[{j}]" if b is f else f"belief[{j}]"
+                                         for j, (b, f) in enumerate(zip(beliefs,
+                                                                        game.followers))])
+        strategy = prob.plan(x0v, weights(beliefs), cached, schedule)
+        planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
+        truth, _ = problem(game.followers, truth_names)
         cuts = np.cumsum(ms)[:-1]
 
-        planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
-
         def nash(u_leader: FloatArray, x0: FloatArray) -> Any:
+            pval = truth.parameters(x0, weights(game.followers))
             if planned_truth and strategy.x is not None and strategy.u_follower is not None:
                 # The leader planned against the TRUE followers: the anticipated play is
                 # their Nash response (checked follower by follower by the pipeline).
                 return (strategy.x, list(np.split(strategy.u_follower, cuts, axis=1)),
-                        strategy.status, {}, {"raw_status": "anticipated"})
-            x, uF, raw, comp = truth.respond(x0, [f.quadratic for f in game.followers],
-                                             u_leader, strategy.u_follower)
-            return (x, list(np.split(uF, cuts, axis=1)), map_status(raw),
-                    {"followers_complementarity": comp}, {"raw_status": raw})
+                        strategy.status, truth.follower_residuals(prob.last_plan, pval),
+                        {"raw_status": "anticipated"})
+            x, uF, raw, comp = truth.respond(x0, weights(game.followers), u_leader,
+                                             strategy.u_follower, strategy.x)
+            checked = {"followers_complementarity": comp}
+            checked.update(truth.follower_residuals(truth.last_response, pval))
+            return (x, list(np.split(uF, cuts, axis=1)), map_status(raw), checked,
+                    {"raw_status": raw})
+
+        own: dict[int, OwnProblem] = {}
 
         def best(j: int, u_leader: FloatArray, controls: list[FloatArray],
                  x0: FloatArray) -> tuple[float, Status]:
-            cost, raw = best_response_cost(game, j, u_leader, controls, x0, opts)
+            if bounded:
+                cost, raw = best_response_cost(game, j, u_leader, controls, x0, opts)
+                return cost, map_status(raw)
+            if j not in own:
+                own[j] = OwnProblem(game, j, game.followers[j], truth_names[j], opts)
+            with np.errstate(all="ignore"):
+                states = game.rollout(x0, u_leader, np.hstack(controls))
+            cost, raw = own[j].cost(x0, u_leader, controls, states)
             return cost, map_status(raw)
 
         result = realize_convex_followers(game, x0v, strategy, nash, best, tol)
@@ -1890,24 +1978,11 @@ class CasadiKKTBackend:
     @staticmethod
     def _leader_residuals(prob: _LeaderProblem, w: FloatArray, pval: FloatArray,
                           lam_g: FloatArray, lam_x: FloatArray) -> dict[str, float]:
-        """The leader NLP's KKT residuals: Lagrangian gradient, and constraints at eps = 0."""
-        df, jl, lx = (np.asarray(v, dtype=float).ravel()
-                      for v in prob.lagrangian(w, pval, lam_g, lam_x))
-        g_all = np.asarray(prob.constraints(w, pval), dtype=float).ravel()
-        comp = prob.gslices["comp"]
-        excess = np.maximum(np.maximum(prob.lbg - g_all, g_all - prob.ubg), 0.0)
-        excess[comp] = 0.0
-        bounds = np.maximum(np.maximum(prob.lbx - w, w - prob.ubx), 0.0)
-        scale = max(1.0, float(np.max(np.abs(w), initial=0.0)))
-        lam = w[prob.layout.slices()["LAM"]]
-        g = g_all[prob.gslices["g"]]
-        product = max(float(np.max(np.abs(lam), initial=0.0))
-                      * float(np.max(np.abs(g), initial=0.0)), 1.0)
-        return {"leader_stationarity": relative(df + jl + lx, df, jl, lx),
-                "leader_constraints": max(float(np.max(excess, initial=0.0)),
-                                          float(np.max(bounds, initial=0.0))) / scale,
-                "belief_complementarity": float(np.max(np.maximum(-g_all[comp], 0.0),
-                                                       initial=0.0)) / product}
+        """The leader NLP's KKT residuals (:func:`leader_kkt_residuals`)."""
+        return leader_kkt_residuals(prob.lagrangian, prob.constraints, w, pval, lam_g, lam_x,
+                                    prob.lbg, prob.ubg, prob.lbx, prob.ubx,
+                                    prob.gslices["comp"], prob.gslices["g"],
+                                    prob.layout.slices()["LAM"])
 
     @staticmethod
     def _schedule(schedule: Sequence[float] | None) -> list[float]:
