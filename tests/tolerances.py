@@ -148,6 +148,20 @@ FOLLOWERS = {
     "bounded_vs_lsq": 1e-7,
 }
 
+#: casadi with k followers on general games (tests/test_followers_general.py).
+FOLLOWERS_GENERAL = {
+    # each TRUE follower's play vs its own QP in cvxpy/Clarabel (gaps 1e-12): the MPCC
+    # homotopy ends at epsilon = 1e-12, a bound active at a small multiplier leaves the
+    # control off by about epsilon / multiplier
+    "vs_cvxpy": 1e-6,
+    # the plan vs the numpy closed form of its MPCC piece (active sets fixed), and the
+    # piece's dual / primal feasibility, relative to the multipliers' / rows' scale
+    "vs_piece": 1e-6,
+    # a perturbation of a nonlinear follower's response may not lower its cost by more
+    # than IPOPT's accuracy (tol 1e-12) on costs of size 1
+    "perturbation_rel": 1e-9,
+}
+
 #: The two-driver collision problem and the k-follower simulations (tests/test_followers_sim.py).
 TWO_DRIVERS = {
     # PSD: eigenvalues of matrices with entries of order 1 are exact to ~1e-15

@@ -74,6 +74,14 @@ OPEN_LOOP = "open_loop"
 FOLLOWERS_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12)
 
 
+#: A response at a fixed plan counts as complementary (the penalty's answer kept) below
+#: this relative complementarity (:meth:`FollowersProblem.complementarity`).
+RESPONSE_COMPLEMENTARITY = 1e-10
+
+#: The smoothing of the Fischer-Burmeister response (mu s = delta), decreasing.
+FB_SCHEDULE: tuple[float, ...] = (1e-2, 1e-5, 1e-8, 1e-11, 1e-14)
+
+
 def bound_rows(lower: FloatArray, upper: FloatArray) -> tuple[FloatArray, FloatArray]:
     r"""Finite bounds :math:`l \le u \le h` as rows :math:`E u - e \le 0` (E of +-unit rows)."""
     m = lower.size
@@ -536,30 +544,97 @@ class FollowersProblem:
         raw = str(solver.stats().get("return_status", "unknown"))
         w = np.asarray(out["x"], dtype=float).ravel()
         if self.mpcc and raw == "Solve_Succeeded":
-            # Polish on the active set the penalty found (the interior-point answer is
-            # ~1e-7 off at a bound): active rows as equalities, the other rows' multipliers
-            # zero, a square system; kept only if it solves.
-            evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
-                                   [self._response_nlp["g"]])
-            g_rows = np.asarray(evaluate(w, pval)).ravel()[self.neq:]
-            mus = slice(self.nw - g_rows.size, self.nw)
-            active = -g_rows <= 1e-6 * max(1.0, float(np.max(np.abs(g_rows), initial=0.0)))
-            lbg2, ubg2, lbx2, ubx2 = lbg.copy(), ubg.copy(), lbx.copy(), ubx.copy()
-            lbg2[self.neq:][active] = 0.0
-            ubx2[mus][~active] = 0.0
-            polished = _run_solver(solver, "the followers' Nash response (polish)", x0=w,
-                                   p=pval, lbx=lbx2, ubx=ubx2, lbg=lbg2, ubg=ubg2)
-            wp = np.asarray(polished["x"], dtype=float).ravel()
-            rows = np.asarray(evaluate(wp, pval)).ravel()
-            exact = (float(np.max(np.abs(rows[:self.neq]), initial=0.0)) <= 1e-10
-                     * max(1.0, float(np.max(np.abs(wp), initial=0.0)))
-                     and float(np.max(rows[self.neq:], initial=0.0)) <= 1e-12)
-            if str(solver.stats().get("return_status")) == "Solve_Succeeded" and exact:
-                w = wp
+            w = self._polish(w, pval, lbx, ubx, lbg, ubg)
+        if self.mpcc and not (raw == "Solve_Succeeded"
+                              and self.complementarity(w, pval) <= RESPONSE_COMPLEMENTARITY):
+            # The penalty stopped at a local minimum above 0 (it is not convex): the
+            # smoothed Fischer-Burmeister system instead, a square system Newton solves
+            w, raw = self._fischer_burmeister(w0, w, raw, pval, lbx, ubx, lbg, ubg)
         self.last_response = w
         x, _, uF = self._unpack(w, x0)
         return x, uF, raw, self.complementarity(w, pval)
 
+
+    def _polish(self, w: FloatArray, pval: FloatArray, lbx: FloatArray, ubx: FloatArray,
+                lbg: FloatArray, ubg: FloatArray) -> FloatArray:
+        """Polish a response on its active set (see :meth:`respond`); ``w`` if it fails.
+
+        The interior-point answer is ~1e-7 off at a bound: the active rows as
+        equalities, the other rows' multipliers zero, a square system; kept
+        only if it solves.
+        """
+        import casadi as ca
+
+        from .casadi_kkt import _run_solver
+
+        solver = self._solvers["response"]
+        evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
+                               [self._response_nlp["g"]])
+        g_rows = np.asarray(evaluate(w, pval)).ravel()[self.neq:]
+        active = -g_rows <= 1e-6 * max(1.0, float(np.max(np.abs(g_rows), initial=0.0)))
+        lbg2, ubg2, lbx2, ubx2 = lbg.copy(), ubg.copy(), lbx.copy(), ubx.copy()
+        lbg2[self.neq:][active] = 0.0
+        ubx2[self.mus][~active] = 0.0
+        polished = _run_solver(solver, "the followers' Nash response (polish)", x0=w,
+                               p=pval, lbx=lbx2, ubx=ubx2, lbg=lbg2, ubg=ubg2)
+        wp = np.asarray(polished["x"], dtype=float).ravel()
+        rows = np.asarray(evaluate(wp, pval)).ravel()
+        exact = (float(np.max(np.abs(rows[:self.neq]), initial=0.0)) <= 1e-10
+                 * max(1.0, float(np.max(np.abs(wp), initial=0.0)))
+                 and float(np.max(rows[self.neq:], initial=0.0)) <= 1e-12)
+        if str(solver.stats().get("return_status")) == "Solve_Succeeded" and exact:
+            return wp
+        return w
+
+    def _fischer_burmeister(self, w0: FloatArray, w: FloatArray, raw: str, pval: FloatArray,
+                            lbx: FloatArray, ubx: FloatArray, lbg: FloatArray,
+                            ubg: FloatArray) -> tuple[FloatArray, str]:
+        r"""The followers' Nash response by the smoothed Fischer-Burmeister equations.
+
+        The complementarity :math:`\mu \ge 0,\ s = -g \ge 0,\ \mu s = 0` as
+        :math:`\mu + s - \sqrt{\mu^2 + s^2 + 2\delta} = 0` (that is,
+        :math:`\mu, s > 0,\ \mu s = \delta`): with the stationarity and the
+        dynamics a square smooth system at a fixed plan, solved by IPOPT
+        (no objective) for :data:`FB_SCHEDULE`, each step from the previous,
+        then polished on its active set.  Kept when it is complementary to
+        :data:`RESPONSE_COMPLEMENTARITY`, else the previous ``w``.
+        """
+        import casadi as ca
+
+        from .casadi_kkt import _nlpsol, _run_solver
+
+        if "fischer_burmeister" not in self._solvers:
+            x, p = self._response_nlp["x"], self._response_nlp["p"]
+            delta = type(x).sym("delta")
+            g = self._response_nlp["g"]
+            mu, slack = x[self.mus], -g[self.neq:]
+            fb = mu + slack - ca.sqrt(mu ** 2 + slack ** 2 + 2 * delta)
+            self._solvers["fischer_burmeister"] = _nlpsol(
+                ca, "stackopt_followers_nash_fb",
+                {"x": x, "p": ca.vertcat(p, delta), "f": 0, "g": ca.vertcat(g[:self.neq], fb)},
+                self._options, warm=False)
+        solver = self._solvers["fischer_burmeister"]
+        lbx2 = lbx.copy()
+        lbx2[self.mus] = -np.inf   # the equations keep mu >= 0
+        lbg2, ubg2 = np.zeros(lbg.size), np.zeros(ubg.size)
+        v = w.copy() if np.all(np.isfinite(w)) else w0.copy()
+        status = "not_run"
+        for delta in FB_SCHEDULE:
+            out = _run_solver(solver, "the followers' Nash response (Fischer-Burmeister)",
+                              x0=v, p=np.concatenate([pval, [delta]]), lbx=lbx2, ubx=ubx,
+                              lbg=lbg2, ubg=ubg2)
+            status = str(solver.stats().get("return_status", "unknown"))
+            if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+                return w, raw
+            v = np.asarray(out["x"], dtype=float).ravel()
+        v = np.maximum(v, lbx)   # mu >= -rounding
+        v = self._polish(v, pval, lbx, ubx, lbg, ubg)
+        if self.complementarity(v, pval) <= min(RESPONSE_COMPLEMENTARITY,
+                                                 self.complementarity(w, pval)) \
+                or raw != "Solve_Succeeded":
+            # the polished point is graded by its residuals, whatever the last step said
+            return v, "Solve_Succeeded"
+        return w, raw
 
 def bounds_only(model: Any) -> bool:
     """Whether a general game's player is quadratic (paper's form) with constant bounds only."""
