@@ -259,7 +259,7 @@ def _certify(case: dict[str, Any], res: so.Result, costs: list[so.QuadraticCost]
     import itertools
 
     game, x0, rows = case["game"], case["x0"], case["rows"]
-    T, n, mL = game.horizon, game.n, game.m_leader
+    T, n = game.horizon, game.n
     active = []
     for (C, e), u in zip(rows, res.u_follower):
         scale = max(1.0, float(np.max(np.abs(e), initial=0.0)))
@@ -534,3 +534,23 @@ def test_nonlinear_followers_are_each_at_a_local_minimum() -> None:
         d2 = u2 + 1e-3 * rng.standard_normal(u2.shape)
         assert costs(uL, d1, u2)[0] >= J1 - TOL["perturbation_rel"] * max(1.0, J1)
         assert costs(uL, u1, d2)[1] >= J2 - TOL["perturbation_rel"] * max(1.0, J2)
+
+
+@pytest.mark.parametrize("case", [(50, 3, 2, 8, 1.3), (51, 3, 3, 12, 3.5)])
+def test_bounds_only_followers_leader_is_graded_and_certified(case: tuple) -> None:
+    """The bounds-only formulation (weights as parameters) is graded and certified too."""
+    game, _, x0 = random_followers_game(*case)
+    free = so.solve(game, x0, backend="lq")
+    T, ms = game.horizon, game.m_followers
+    caps = [0.5 * float(np.max(np.abs(u))) for u in free.u_follower]
+    convex = game.to_convex(follower=[dict(u_lower=-np.full(m, cap), u_upper=np.full(m, cap))
+                                      for m, cap in zip(ms, caps)])
+    res = _solve(convex, x0)
+    assert res.status is so.Status.OPTIMAL, res.stats.extra["accuracy"]
+    assert res.stats.method == "followers_kkt_ipopt"
+    assert res.residuals["leader_stationarity"] <= DEFAULT_TOL
+    rows = [_rows(np.full((T, m), -cap), np.full((T, m), cap), None, None, T, m)
+            for m, cap in zip(ms, caps)]
+    c = dict(lq=game, game=convex, x0=x0, rows=rows)
+    _check_nash(c, res)
+    _certify(c, res, list(game.followers))

@@ -41,14 +41,36 @@ checked per follower and graded there, as for the lq and qp backends.
 Bounded followers (a :class:`~stackopt.ConvexGame` of quadratic players
 with constant control bounds, time-invariant dynamics): each believed
 follower's bounds add multipliers, rows and Scholtes' relaxed
-complementarity to its KKT system (:class:`FollowersProblem`), solved by
-IPOPT along :data:`FOLLOWERS_SCHEDULE`.  The realized play is then the
-anticipated one when the leader planned against the TRUE followers, else
-their Nash response at the plan (:meth:`FollowersProblem.respond`), and
-each follower is checked on its own problem
-(:func:`stackopt.play.realize_convex_followers`,
-:func:`best_response_cost`).  Linear rows, callables, stage-varying bounds
-and time-varying dynamics with several followers are not handled yet.
+complementarity to its KKT system (:class:`FollowersProblem`, its weights
+still parameters), solved by IPOPT along :data:`FOLLOWERS_SCHEDULE`.
+
+General followers (:meth:`FollowersProblem.general`: any other
+:class:`~stackopt.ConvexGame` or a :class:`~stackopt.NonlinearGame`): every
+follower's problem is built by the two-player backend's per-player code
+(:func:`~stackopt.backends.casadi_kkt._follower_system`: its cost, bounds
+(per stage too), :class:`~stackopt.LinearConstraint` rows, convex callables,
+its Lagrangian and gradient), in its own controls and the shared states, the
+others' controls entering through the dynamics; time-varying matrices and
+nonlinear dynamics stage by stage; the same homotopy.  On a NonlinearGame
+each follower's conditions are first order and its second-order check
+(:class:`~stackopt.backends.casadi_kkt._SecondOrder`, per follower) is
+graded: a local equilibrium, as with one follower.
+
+The leader's grade is the one of the two-player backend
+(:func:`~stackopt.backends.casadi_kkt.leader_kkt_residuals`:
+``leader_stationarity``, ``leader_constraints``, ``belief_complementarity``,
+one scaling), plus each believed follower's KKT residuals
+(``belief[j]_stationarity``, ...), so ``optimal`` means the same with k
+followers.  The realized play is the anticipated one when the leader planned
+against the TRUE followers, else their Nash response at the plan
+(:meth:`FollowersProblem.respond`: an exact penalty of the complementarity,
+the smoothed Fischer-Burmeister equations when it stalls); each follower is
+checked on its own problem (:func:`stackopt.play.realize_convex_followers`:
+its KKT residuals, and its optimality gap against :func:`best_response_cost`
+or :class:`OwnProblem`, a plain solve of its problem given the others).  With
+several followers the Hessian convexity check of a non-quadratic follower is
+not run (the independent solve's gap is graded instead), and ``warm_start``
+is checked but not used.
 """
 
 from __future__ import annotations
@@ -103,6 +125,9 @@ class FollowersProblem:
     The leader's bounds are bounds of its variables.  Without any inequality
     the NLP is the equality QP of the module docstring.
 
+    The general formulation (:meth:`general`) has the same attributes and
+    methods, with the models as constants.
+
     Parameters
     ----------
     game : LQGame or ConvexGame
@@ -120,7 +145,6 @@ class FollowersProblem:
                  ) -> None:
         import casadi as ca
 
-        from .casadi_kkt import _EqualityQP
 
         start = time.perf_counter()
         SYM = ca.MX.sym  # see below why MX
@@ -322,6 +346,8 @@ class FollowersProblem:
         self._checks = None if checks is None else ca.Function(
             "followers_kkt", [w, p], [v for c in checks for v in c])
         self._second_order: Any = None
+        self._multipliers: Any = None
+        self.models: tuple[Any, ...] = ()
         self._options = solver_options
         self._solvers: dict[Any, Any] = {}  # IPOPT instances, built when first needed
         self.shape = (T, n, mL, ms)

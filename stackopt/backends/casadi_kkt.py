@@ -76,9 +76,12 @@ unconstrained quadratic follower; the anticipated response is played when it
 is optimal for the TRUE follower too (the optimistic convention, see
 :mod:`stackopt.play`).
 
-Several followers.  An open-loop :class:`~stackopt.LQGame` with k followers
-is solved by :mod:`~stackopt.backends.casadi_followers` (every believed
-follower's KKT system stacked).
+Several followers.  An open-loop game with k followers (an
+:class:`~stackopt.LQGame`, a :class:`~stackopt.ConvexGame` or a
+:class:`~stackopt.NonlinearGame`) is solved by
+:mod:`~stackopt.backends.casadi_followers` (every believed follower's KKT
+system stacked, built by :func:`_follower_system` with its own controls, and
+the leader graded by :func:`leader_kkt_residuals` as here).
 """
 
 from __future__ import annotations
@@ -2001,5 +2004,5 @@ class CasadiKKTBackend:
         return eps
 
 
-__all__ = ["DEFAULT_SCHEDULE", "IPOPT_DEFAULTS", "STATUS_MAP",
+__all__ = ["DEFAULT_SCHEDULE", "IPOPT_DEFAULTS", "STATUS_MAP", "leader_kkt_residuals",
            "CasadiKKTBackend", "map_status"]
