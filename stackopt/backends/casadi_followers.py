@@ -348,6 +348,8 @@ class FollowersProblem:
         self._second_order: Any = None
         self._multipliers: Any = None
         self.models: tuple[Any, ...] = ()
+        #: follower j's own problem (OwnProblem), built when first needed and kept
+        self.own_problems: dict[int, Any] = {}
         self._options = solver_options
         self._solvers: dict[Any, Any] = {}  # IPOPT instances, built when first needed
         self.shape = (T, n, mL, ms)

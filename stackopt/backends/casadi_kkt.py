@@ -1943,7 +1943,7 @@ class CasadiKKTBackend:
             return (x, list(np.split(uF, cuts, axis=1)), map_status(raw), checked,
                     {"raw_status": raw})
 
-        own: dict[int, OwnProblem] = {}
+        own = truth.own_problems  # built once per TRUE followers' problem, kept with it
 
         def best(j: int, u_leader: FloatArray, controls: list[FloatArray],
                  x0: FloatArray) -> tuple[float, Status]:
