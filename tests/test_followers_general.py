@@ -413,9 +413,9 @@ def test_some_believed_cases_are_optimal() -> None:
             warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
             res = so.solve(c["game"], c["x0"], belief=belief, backend="casadi")
         optimal += res.status is so.Status.OPTIMAL
-    # at two of these plans the TRUE followers' Nash response is not found (their best
-    # responses cycle, and the KKT solves of FollowersProblem.respond fail): graded so
-    assert optimal >= 2
+    # at one of these plans (seed 42: rho = 3.5, T = 20) the TRUE followers' Nash response
+    # is found only to a relative complementarity of 3e-5 (graded optimal_inaccurate)
+    assert optimal >= 3
 
 
 @pytest.mark.parametrize("case", CASES[:3])

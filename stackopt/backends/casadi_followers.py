@@ -100,8 +100,12 @@ FOLLOWERS_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e
 #: this relative complementarity (:meth:`FollowersProblem.complementarity`).
 RESPONSE_COMPLEMENTARITY = 1e-10
 
-#: The smoothing of the Fischer-Burmeister response (mu s = delta), decreasing.
-FB_SCHEDULE: tuple[float, ...] = (1e-2, 1e-5, 1e-8, 1e-11, 1e-14)
+#: The smoothing of the Fischer-Burmeister response (mu s = delta), decreasing: started
+#: large, where the system is nearly the followers' unconstrained one (from delta = 1e-2
+#: or 1 IPOPT reported local infeasibility on plans made against a wrong belief, n = 3,
+#: T = 8; from 1e2 the continuation reached mu s ~ 1e-18 there).
+FB_SCHEDULE: tuple[float, ...] = (1e2, 1e1, 1.0, 1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10,
+                                  1e-12, 1e-14)
 
 
 def bound_rows(lower: FloatArray, upper: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -141,6 +145,9 @@ class FollowersProblem:
         IPOPT options over :data:`~stackopt.backends.casadi_kkt.IPOPT_DEFAULTS`.
     """
 
+    #: each follower's number of inequality rows (over the horizon), in order
+    _lam_sizes: list[int]
+
     def __init__(self, game: Any, follower_bounds: Any, solver_options: dict[str, Any]
                  ) -> None:
         import casadi as ca
@@ -161,6 +168,7 @@ class FollowersProblem:
         rows = [bound_rows(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
                 for lo, hi in follower_bounds]
         MUs = [SYM(f"MU{j}", E.shape[0], T) for j, (E, _) in enumerate(rows)]
+        lam_sizes = [E.shape[0] * T for E, _ in rows]
         # the believed followers' weights: parameters, so a new belief needs no rebuild
         Qs = [SYM(f"Q{j}", n, n) for j in range(len(ms))]
         Rs = [SYM(f"R{j}", m, m) for j, m in enumerate(ms)]
@@ -199,6 +207,7 @@ class FollowersProblem:
         self._assemble(ca, game, w, p, leader_cost, ca.vertcat(ca.vec(dyn), *stationarity),
                        ineq, comp, [], [], lbx, ubx, True, solver_options)
         self.parametric = True
+        self._lam_sizes = lam_sizes
         self.build_time = time.perf_counter() - start
 
     @classmethod
@@ -276,11 +285,16 @@ class FollowersProblem:
         lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = lo.ravel(), hi.ravel()
         checks = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g))
                   for fs in systems]
+        nlam = np.cumsum([0] + [fs.ng * T for fs in systems])
+        start_lam = int(w.numel()) - int(nlam[-1])
         self._assemble(ca, game, w, x0, leader_cost, equalities,
                        [ca.vec(fs.g) for fs in systems],
                        [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
                        lbx, ubx, False, solver_options, checks)
         self.parametric = False
+        self._lam_slices = [slice(start_lam + int(a), start_lam + int(b))
+                            for a, b in zip(nlam[:-1], nlam[1:])]
+        self._lam_sizes = [fs.ng * T for fs in systems]
         self.models = tuple(models)  # keep the cached objects (and their ids) alive
         if isinstance(game, NonlinearGame):
             # the per-follower second-order check (the two-player backend's _SecondOrder)
@@ -347,6 +361,8 @@ class FollowersProblem:
             "followers_kkt", [w, p], [v for c in checks for v in c])
         self._second_order: Any = None
         self._multipliers: Any = None
+        self._lam_slices: list[slice] = []
+        self._lam_sizes = []
         self.models: tuple[Any, ...] = ()
         #: follower j's own problem (OwnProblem), built when first needed and kept
         self.own_problems: dict[int, Any] = {}
@@ -420,14 +436,23 @@ class FollowersProblem:
         return x, blocks["UL"].reshape(T, mL), uF
 
     def complementarity(self, w: FloatArray, pval: FloatArray) -> float:
-        r""":math:`\max(0, -\min_i \mu_i g_i)` relative to :math:`\max(1, |\mu| |g|)`."""
+        r"""The worst follower's :math:`\max_i |\mu_i g_i|` relative to :math:`\max(1, |\mu| |g|)`.
+
+        Per follower (``_lam_sizes``: its rows, in order), so that one
+        follower's large multipliers do not hide another's complementarity.
+        """
         if not self.mpcc:
             return 0.0
         g = np.asarray(self._constraints(w, pval)).ravel()
-        mu, rows = w[self.mus], g[self.rows]
-        scale = max(1.0, float(np.max(np.abs(mu), initial=0.0))
-                    * float(np.max(np.abs(rows), initial=0.0)))
-        return float(np.max(np.abs(g[self.comp]), initial=0.0)) / scale
+        mu, rows, comp = w[self.mus], g[self.rows], g[self.comp]
+        worst, at = 0.0, 0
+        for size in self._lam_sizes or [mu.size]:
+            part = slice(at, at + size)
+            at += size
+            scale = max(1.0, float(np.max(np.abs(mu[part]), initial=0.0))
+                        * float(np.max(np.abs(rows[part]), initial=0.0)))
+            worst = max(worst, float(np.max(np.abs(comp[part]), initial=0.0)) / scale)
+        return worst
 
     def leader_residuals(self, w: FloatArray, pval: FloatArray, lam_g: FloatArray,
                          lam_x: FloatArray) -> dict[str, float]:
@@ -452,12 +477,14 @@ class FollowersProblem:
 
     def follower_residuals(self, w: FloatArray, pval: FloatArray, prefix: str = "follower"
                            ) -> dict[str, float]:
-        r"""Each modelled follower's KKT residuals at ``w`` (general formulation), max-abs.
+        r"""Each modelled follower's KKT residuals at ``w`` (general formulation).
 
         ``{prefix}[j]_stationarity`` (its Lagrangian's gradient in its own
-        controls and the states), ``{prefix}[j]_complementarity``
-        (:math:`\max |\lambda \circ g|`) and ``{prefix}[j]_kkt_feasibility``
-        (its rows), as the two-player backend's response check
+        controls and the states, max-abs), ``{prefix}[j]_complementarity``
+        (:math:`\max |\lambda \circ g|` relative to :math:`\max(1, |\lambda|
+        |g|)`, as :meth:`complementarity`: absolute, it would fail on the
+        large multipliers of unstable games) and ``{prefix}[j]_kkt_feasibility``
+        (its rows, max-abs), as the two-player backend's response check
         (:func:`~stackopt.backends.casadi_kkt._kkt_residuals`); on a
         NonlinearGame also ``{prefix}[j]_second_order``
         (:class:`~stackopt.backends.casadi_kkt._SecondOrder`).
@@ -471,7 +498,10 @@ class FollowersProblem:
         for j in range(len(values) // 4):
             grad, comp, h, g = values[4 * j:4 * j + 4]
             out[f"{prefix}[{j}]_stationarity"] = _max_abs(grad)
-            out[f"{prefix}[{j}]_complementarity"] = _max_abs(comp)
+            # relative as the homotopy's (complementarity): max(1, |lambda| |g|)
+            lam = w[self._lam_slices[j]]
+            out[f"{prefix}[{j}]_complementarity"] = _max_abs(comp) / max(
+                1.0, _max_abs(lam) * _max_abs(g))
             out[f"{prefix}[{j}]_kkt_feasibility"] = max(float(np.max(g, initial=0.0)),
                                                         _max_abs(h))
         if self._second_order is not None:
@@ -645,16 +675,29 @@ class FollowersProblem:
         lbx2 = lbx.copy()
         lbx2[self.mus] = -np.inf   # the equations keep mu >= 0
         lbg2, ubg2 = np.zeros(lbg.size), np.zeros(ubg.size)
-        v = w.copy() if np.all(np.isfinite(w)) else w0.copy()
-        status = "not_run"
-        for delta in FB_SCHEDULE:
-            out = _run_solver(solver, "the followers' Nash response (Fischer-Burmeister)",
-                              x0=v, p=np.concatenate([pval, [delta]]), lbx=lbx2, ubx=ubx,
-                              lbg=lbg2, ubg=ubg2)
-            status = str(solver.stats().get("return_status", "unknown"))
-            if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
-                return w, raw
-            v = np.asarray(out["x"], dtype=float).ravel()
+        # delta in the units of mu s: the penalty's point gives their scale
+        scale = 1.0
+        if np.all(np.isfinite(w)):
+            g_rows = np.asarray(self._constraints(w, pval)).ravel()[self.rows]
+            scale = max(1.0, float(np.max(np.abs(w[self.mus]), initial=0.0))
+                        * float(np.max(np.abs(g_rows), initial=0.0)))
+        # from the anticipated play (the penalty's point may be a poor local one), then
+        # from the penalty's point
+        for v in (w0.copy(), w.copy() if np.all(np.isfinite(w)) else None):
+            if v is None:
+                continue
+            for delta in FB_SCHEDULE:
+                out = _run_solver(solver, "the followers' Nash response (Fischer-Burmeister)",
+                                  x0=v, p=np.concatenate([pval, [delta * scale]]), lbx=lbx2,
+                                  ubx=ubx, lbg=lbg2, ubg=ubg2)
+                status = str(solver.stats().get("return_status", "unknown"))
+                if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+                    break
+                v = np.asarray(out["x"], dtype=float).ravel()
+            else:
+                break
+        else:
+            return w, raw
         v = np.maximum(v, lbx)   # mu >= -rounding
         v = self._polish(v, pval, lbx, ubx, lbg, ubg)
         if self.complementarity(v, pval) <= min(RESPONSE_COMPLEMENTARITY,
