@@ -1023,6 +1023,25 @@ def lq_reducible(game: Any, belief: Any) -> bool:
 VERIFY_STARTS = 6
 
 
+def verification_starts(u_follower: FloatArray, lower: FloatArray, upper: FloatArray
+                        ) -> list[FloatArray]:
+    r"""The :data:`VERIFY_STARTS` seeded starts of a follower's re-solves (:func:`_global_gap`).
+
+    Spread over scales :math:`10^{0..3} \max(1, |u^F|)` around the response,
+    uniform inside the bounds where both are finite, clipped to them elsewhere.
+    """
+    rng = np.random.default_rng(0)
+    base = max(1.0, float(np.max(np.abs(u_follower))))
+    finite = np.isfinite(lower) & np.isfinite(upper)
+    starts = []
+    for k in range(VERIFY_STARTS):
+        spread = base * 10.0 ** (3.0 * k / max(VERIFY_STARTS - 1, 1))
+        guess = u_follower + spread * rng.standard_normal(u_follower.shape)
+        box = lower + (upper - lower) * rng.uniform(size=u_follower.shape)
+        starts.append(np.where(finite, box, np.clip(guess, lower, upper)))
+    return starts
+
+
 def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatArray,
                 x: FloatArray, u_follower: FloatArray) -> float:
     r"""How much better than the reported response the follower does from other starts.
@@ -1033,18 +1052,11 @@ def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatAr
     A convex follower has gap 0 up to the solver's accuracy; a non-convex one
     whose reported response is only a local minimum has a positive gap.
     """
-    rng = np.random.default_rng(0)
     m = game.m_follower
     lo, hi = game.follower.bounds_over(m, game.horizon, game.time_offset)
     J = float(game.follower_cost(x, u_leader, u_follower))
     best = J
-    base = max(1.0, float(np.max(np.abs(u_follower))))
-    for k in range(VERIFY_STARTS):
-        spread = base * 10.0 ** (3.0 * k / max(VERIFY_STARTS - 1, 1))
-        guess = u_follower + spread * rng.standard_normal(u_follower.shape)
-        finite = np.isfinite(lo) & np.isfinite(hi)
-        box = lo + (hi - lo) * rng.uniform(size=u_follower.shape)
-        guess = np.where(finite, box, np.clip(guess, lo, hi))
+    for guess in verification_starts(u_follower, lo, hi):
         xk, uk, status, _, _ = respond(u_leader, x0, guess)
         if status.ok:
             best = min(best, float(game.follower_cost(xk, u_leader, uk)))

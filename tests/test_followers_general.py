@@ -554,3 +554,20 @@ def test_bounds_only_followers_leader_is_graded_and_certified(case: tuple) -> No
     c = dict(lq=game, game=convex, x0=x0, rows=rows)
     _check_nash(c, res)
     _certify(c, res, list(game.followers))
+
+
+def test_a_non_convex_follower_is_not_reported_optimal() -> None:
+    """Issue 8's follower, locally convex where the KKT point lands, among two followers."""
+    import casadi as ca
+
+    zero = lambda x: 0.0  # noqa: E731
+    lead = PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x) + ca.sumsqr(uL), zero)
+    f0 = PlayerModel.from_quadratic(so.QuadraticCost(np.eye(1), np.eye(1)), "follower")
+    f1 = PlayerModel(lambda x, uL, uF, t: -ca.cos(3 * uF[0]) + 0.5 * uF[0] + 0.02 * uF[0] ** 2,
+                     zero)
+    game = ConvexGame([[0.5]], [[1.0]], [[[1.0]], [[0.2]]], lead, [f0, f1], 2)
+    res = _solve(game, [1.0])
+    # its true best response (a far local minimum, -8.25 in issue 8) is found from the
+    # seeded starts: the KKT point is not its best response
+    assert res.status is not so.Status.OPTIMAL
+    assert res.residuals["follower[1]_optimality_gap"] > DEFAULT_TOL

@@ -802,20 +802,32 @@ class OwnProblem:
         self.j, self.n, self.T = j, n, T
 
     def cost(self, x0: FloatArray, u_leader: FloatArray, controls: Any,
-             states: FloatArray) -> tuple[float, str]:
-        """The optimal cost and IPOPT's status, started from the play (``states``, controls)."""
-        from .casadi_kkt import _run_solver
+             states: FloatArray, guesses: Any = ()) -> tuple[float, str]:
+        """The optimal cost and IPOPT's status, started from the play (``states``, controls).
+
+        ``guesses``: more starts (each (states, follower j's controls)); the
+        lowest cost of the successful solves is returned (a non-convex
+        follower's better local minimum shows as an optimality gap).
+        """
+        from .casadi_kkt import _run_solver, map_status
 
         j = self.j
         pval = np.concatenate([x0, np.asarray(u_leader).ravel()]
                               + [np.asarray(u).ravel() for i, u in enumerate(controls)
                                  if i != j])
-        start = np.concatenate([np.asarray(states)[1:].ravel(), np.asarray(controls[j]).ravel()])
-        if not np.all(np.isfinite(start)):
-            start = np.zeros(start.size)
-        out = _run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
-                          lbg=self.lbg, ubg=self.ubg)
-        return float(out["f"]), str(self.solver.stats().get("return_status", "unknown"))
+        best, raw = float("inf"), "not_run"
+        for k, (xs, u) in enumerate([(states, controls[j]), *guesses]):
+            start = np.concatenate([np.asarray(xs)[1:].ravel(), np.asarray(u).ravel()])
+            if not np.all(np.isfinite(start)):
+                start = np.zeros(start.size)
+            out = _run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
+                              lbg=self.lbg, ubg=self.ubg)
+            status = str(self.solver.stats().get("return_status", "unknown"))
+            if k == 0:
+                raw = status   # the solve from the play decides the status
+            if map_status(status).ok:
+                best = min(best, float(out["f"]))
+        return best, raw
 
 
 def general_key(game: Any, models: Any, names: Any) -> tuple[Any, ...]:

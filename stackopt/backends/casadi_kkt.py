@@ -1876,9 +1876,11 @@ class CasadiKKTBackend:
         :class:`~stackopt.backends.casadi_followers.OwnProblem`) and graded by
         :func:`~stackopt.play.realize_convex_followers`.  The Hessian
         convexity check of a non-quadratic follower is not run with several
-        followers: its independent best response (the optimality gap) is graded.
+        followers: its independent best response, re-solved from the seeded
+        starts of :func:`~stackopt.play.verification_starts` too (the
+        optimality gap), is graded.
         """
-        from ..play import realize_convex_followers
+        from ..play import realize_convex_followers, verification_starts
         from .casadi_followers import (
             FollowersProblem,
             OwnProblem,
@@ -1954,7 +1956,18 @@ class CasadiKKTBackend:
                 own[j] = OwnProblem(game, j, game.followers[j], truth_names[j], opts)
             with np.errstate(all="ignore"):
                 states = game.rollout(x0, u_leader, np.hstack(controls))
-            cost, raw = own[j].cost(x0, u_leader, controls, states)
+                guesses = []
+                model = game.followers[j]
+                if model.quadratic is None and not isinstance(game, NonlinearGame):
+                    # not checked convex (no Hessian check with k followers): re-solved
+                    # from the seeded starts of the two-player global check too
+                    lo, hi = model.bounds_over(ms[j], game.horizon, game.time_offset)
+                    for guess in verification_starts(controls[j], lo, hi):
+                        stacked = list(controls)
+                        stacked[j] = guess
+                        guesses.append((game.rollout(x0, u_leader, np.hstack(stacked)),
+                                        guess))
+            cost, raw = own[j].cost(x0, u_leader, controls, states, guesses)
             return cost, map_status(raw)
 
         result = realize_convex_followers(game, x0v, strategy, nash, best, tol)
