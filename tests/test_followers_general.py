@@ -571,3 +571,21 @@ def test_a_non_convex_follower_is_not_reported_optimal() -> None:
     # seeded starts: the KKT point is not its best response
     assert res.status is not so.Status.OPTIMAL
     assert res.residuals["follower[1]_optimality_gap"] > DEFAULT_TOL
+
+
+@pytest.mark.parametrize("case", [(52, 3, 3, 15, 3.5), (53, 4, 2, 40, 1.2)])
+def test_time_varying_unconstrained_followers_are_the_sparse_kkt_solution(case: tuple) -> None:
+    """No inequality: the general formulation's equality QP (one LU) vs the sparse QP here."""
+    game, _, x0 = random_followers_game(*case)
+    T = game.horizon
+    A = np.stack([game.A * (1.0 + 0.05 * np.cos(t)) for t in range(T)])
+    Bs = [np.stack([B * (1.0 - 0.02 * t / T) for t in range(T)]) for B in game.B_followers]
+    convex = ConvexGame(A, game.B_leader, Bs, PlayerModel.from_quadratic(game.leader, "leader"),
+                        [PlayerModel.from_quadratic(c, "follower") for c in game.followers], T)
+    res = _solve(convex, x0)
+    assert res.status is so.Status.OPTIMAL, res.stats.extra["accuracy"]
+    assert res.stats.method == "followers_kkt_lu"
+    rows = [(np.zeros((0, T * m)), np.zeros(0)) for m in game.m_followers]
+    c = dict(lq=game, game=convex, x0=x0, rows=rows)
+    assert _certify(c, res, list(game.followers)) == 1
+    _check_nash(c, res)

@@ -290,7 +290,8 @@ class FollowersProblem:
         self._assemble(ca, game, w, x0, leader_cost, equalities,
                        [ca.vec(fs.g) for fs in systems],
                        [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
-                       lbx, ubx, False, solver_options, checks)
+                       # a plain quadratic leader's weights are validated PSD: no dense check
+                       lbx, ubx, _plain_quadratic(game.leader), solver_options, checks)
         self.parametric = False
         self._lam_slices = [slice(start_lam + int(a), start_lam + int(b))
                             for a, b in zip(nlam[:-1], nlam[1:])]
@@ -706,6 +707,11 @@ class FollowersProblem:
             # the polished point is graded by its residuals, whatever the last step said
             return v, "Solve_Succeeded"
         return w, raw
+
+def _plain_quadratic(model: Any) -> bool:
+    """Whether a player's cost is quadratic of the paper's form (Q, R, Q_T validated PSD)."""
+    return model.quadratic is not None and model.quadratic.is_plain
+
 
 def bounds_only(model: Any) -> bool:
     """Whether a general game's player is quadratic (paper's form) with constant bounds only."""
