@@ -589,3 +589,37 @@ def test_time_varying_unconstrained_followers_are_the_sparse_kkt_solution(case: 
     c = dict(lq=game, game=convex, x0=x0, rows=rows)
     assert _certify(c, res, list(game.followers)) == 1
     _check_nash(c, res)
+
+
+def test_nonlinear_followers_with_a_wrong_belief_respond_with_their_truth() -> None:
+    """The leader believes follower 0 aims at x_1 = 2; the TRUE one (aiming at 1) responds."""
+    import casadi as ca
+
+    game, x0, step = _unicycles()
+    wrong = PlayerModel(lambda x, uL, uF, t: (x[1] - 2) ** 2 + ca.sumsqr(uF),
+                        lambda x: (x[1] - 2) ** 2, u_lower=[-0.8], u_upper=[0.8])
+    res = _solve(game, x0, belief=[wrong, None])
+    assert res.status is so.Status.OPTIMAL, res.stats.extra["accuracy"]
+    assert res.stats.extra["followers_response"]["raw_status"] != "anticipated"
+    for j in range(2):
+        assert res.residuals[f"follower[{j}]_second_order"] <= DEFAULT_TOL
+        assert res.residuals[f"belief[{j}]_second_order"] <= DEFAULT_TOL
+    T = game.horizon
+    uL, (u1, u2) = res.u_leader, res.u_follower
+    x = [x0]
+    for t in range(T):   # the reported states are the dynamics' (a plain numpy rollout)
+        x.append(step(x[t], uL[t], u1[t], u2[t]))
+    assert np.max(np.abs(np.array(x) - res.x)) <= 1e-9 * max(1.0, np.max(np.abs(res.x)))
+
+    def J1(v: np.ndarray) -> float:
+        xs = [x0]
+        for t in range(T):
+            xs.append(step(xs[t], uL[t], v[t], u2[t]))
+        return float(sum((xs[t][1] - 1) ** 2 + v[t] @ v[t] for t in range(T))
+                     + (xs[T][1] - 1) ** 2)
+
+    rng = np.random.default_rng(1)
+    base = J1(u1)
+    for _ in range(30):   # the TRUE follower 0 cannot gain by a feasible deviation
+        d = np.clip(u1 + 1e-3 * rng.standard_normal(u1.shape), -0.8, 0.8)
+        assert J1(d) >= base - TOL["perturbation_rel"] * max(1.0, base)
