@@ -623,3 +623,11 @@ def test_nonlinear_followers_with_a_wrong_belief_respond_with_their_truth() -> N
     for _ in range(30):   # the TRUE follower 0 cannot gain by a feasible deviation
         d = np.clip(u1 + 1e-3 * rng.standard_normal(u1.shape), -0.8, 0.8)
         assert J1(d) >= base - TOL["perturbation_rel"] * max(1.0, base)
+
+
+def test_options_the_general_formulation_does_not_take_are_refused() -> None:
+    c = _constrained(40, 3, 2, 8, 1.3, fraction=0.5)
+    with pytest.raises(so.GameError, match="initial_guess and starts"):
+        so.solve(c["game"], c["x0"], backend="casadi", starts=3)
+    with pytest.raises(so.GameError, match="info='feedback'"):
+        so.solve(c["game"], c["x0"], "feedback", backend="casadi")

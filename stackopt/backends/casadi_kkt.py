@@ -1595,6 +1595,9 @@ class CasadiKKTBackend:
         if getattr(game, "has_follower_sequence", False):
             lq = lq_followers_game(game)
             if lq is None and isinstance(game, (ConvexGame, NonlinearGame)):
+                if initial_guess is not None or starts != 1:
+                    raise GameError("initial_guess and starts are not supported with several "
+                                    "followers (the followers' KKT NLP starts from zero)")
                 return self._solve_convex_followers(game, x0, info, belief, dict(
                     tol=tol, max_iter=max_iter, verbose=verbose, schedule=schedule,
                     solver_options=solver_options, warm_start=warm_start))
