@@ -566,9 +566,12 @@ def test_a_non_convex_follower_is_not_reported_optimal() -> None:
     f1 = PlayerModel(lambda x, uL, uF, t: -ca.cos(3 * uF[0]) + 0.5 * uF[0] + 0.02 * uF[0] ** 2,
                      zero)
     game = ConvexGame([[0.5]], [[1.0]], [[[1.0]], [[0.2]]], lead, [f0, f1], 2)
-    res = _solve(game, [1.0])
-    # its true best response (a far local minimum, -8.25 in issue 8) is found from the
-    # seeded starts: the KKT point is not its best response
+    # the two-player backend's convexity check, in follower 1's own controls
+    with pytest.raises(so.GameError, match=r"follower\[1\]\.stage_cost is not convex"):
+        so.solve(game, [1.0], backend="casadi")
+    res = _solve(game, [1.0], check_convexity=False)
+    # unchecked, its true best response (a far local minimum, -8.25 in issue 8) is found
+    # from the seeded starts: the KKT point is not its best response
     assert res.status is not so.Status.OPTIMAL
     assert res.residuals["follower[1]_optimality_gap"] > DEFAULT_TOL
 

@@ -67,10 +67,11 @@ against the TRUE followers, else their Nash response at the plan
 the smoothed Fischer-Burmeister equations when it stalls); each follower is
 checked on its own problem (:func:`stackopt.play.realize_convex_followers`:
 its KKT residuals, and its optimality gap against :func:`best_response_cost`
-or :class:`OwnProblem`, a plain solve of its problem given the others).  With
-several followers the Hessian convexity check of a non-quadratic follower is
-not run (the independent solve's gap is graded instead), and ``warm_start``
-is checked but not used.
+or :class:`OwnProblem`, a plain solve of its problem given the others, from
+the play and from seeded starts for a non-quadratic follower).  A
+non-quadratic follower's convexity in its own controls is checked as with one
+follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
+skips it).  ``warm_start`` is checked but not used.
 """
 
 from __future__ import annotations
@@ -211,8 +212,8 @@ class FollowersProblem:
         self.build_time = time.perf_counter() - start
 
     @classmethod
-    def general(cls, game: Any, models: Any, names: Any,
-                solver_options: dict[str, Any]) -> FollowersProblem:
+    def general(cls, game: Any, models: Any, names: Any, solver_options: dict[str, Any],
+                check_convexity: bool = True) -> FollowersProblem:
         r"""The leader's NLP against k general followers' stacked KKT systems, built once.
 
         Every follower's problem is :func:`~stackopt.backends.casadi_kkt._follower_system`
@@ -242,11 +243,17 @@ class FollowersProblem:
         names : sequence of str
             Their names in error messages (``belief[j]``, ``follower[j]``).
         solver_options : dict
+        check_convexity : bool
+            Build each non-quadratic follower's convexity check in its own
+            controls (:class:`~stackopt.backends.casadi_kkt._Convexity`, the
+            two-player backend's, with :math:`B^j_t`; see
+            :meth:`check_convexity`).
         """
         import casadi as ca
 
         from ..nonlinear import NonlinearGame
         from .casadi_kkt import (
+            _exact_convexity,
             _follower_system,
             _Params,
             _player_cost,
@@ -261,8 +268,16 @@ class FollowersProblem:
         x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
         Us = [ca.SX.sym(f"U{j}", m, T) for j, m in enumerate(ms)]
         sym = _Symbols(x0, X, UL, ca.vertcat(*Us), _Params())
-        systems = [_follower_system(ca, game, model, name, sym, False, own_controls=U)
-                   for model, name, U in zip(models, names, Us)]
+        def own_input(B: FloatArray) -> Any:
+            return lambda t: B[t] if B.ndim == 3 else B
+
+        linear = not isinstance(game, NonlinearGame)
+        systems = [_follower_system(ca, game, model, name, sym,
+                                    check_convexity and linear and not _exact_convexity(model),
+                                    own_controls=U,
+                                    own_input=own_input(B) if linear else None)
+                   for model, name, U, B in zip(models, names, Us,
+                                                game.B_followers if linear else Us)]
         xs, UF = sym.xs, sym.UF
         leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
         gl, hl = [], []
@@ -293,6 +308,7 @@ class FollowersProblem:
                        # a plain quadratic leader's weights are validated PSD: no dense check
                        lbx, ubx, _plain_quadratic(game.leader), solver_options, checks)
         self.parametric = False
+        self._convexity = [fs.convexity for fs in systems]
         self._lam_slices = [slice(start_lam + int(a), start_lam + int(b))
                             for a, b in zip(nlam[:-1], nlam[1:])]
         self._lam_sizes = [fs.ng * T for fs in systems]
@@ -362,6 +378,7 @@ class FollowersProblem:
             "followers_kkt", [w, p], [v for c in checks for v in c])
         self._second_order: Any = None
         self._multipliers: Any = None
+        self._convexity: list[Any] = []
         self._lam_slices: list[slice] = []
         self._lam_sizes = []
         self.models: tuple[Any, ...] = ()
@@ -476,6 +493,22 @@ class FollowersProblem:
                                     lam_x, self.lbg, self.ubg, self.lbx, self.ubx, self.comp,
                                     self.rows, self.mus)
 
+    def check_convexity(self, w: FloatArray, x0: FloatArray) -> None:
+        """Each non-quadratic follower's convexity in its own controls around ``w``.
+
+        The two-player backend's check (:class:`~stackopt.backends.casadi_kkt._Convexity`:
+        its Hessians composed with the map from its controls to the states,
+        at the point and at seeded points around it): a GameError naming the
+        function and the point.  No-op for exact (quadratic, affine) followers.
+        """
+        if not any(c is not None for c in self._convexity):
+            return
+        T, n, mL, ms = self.shape
+        x, uL, uF = self._unpack(w, x0)
+        for check, u in zip(self._convexity, np.split(uF, np.cumsum(ms)[:-1], axis=1)):
+            if check is not None:
+                check.check(x0, x[1:], uL, u, np.zeros(0))
+
     def follower_residuals(self, w: FloatArray, pval: FloatArray, prefix: str = "follower"
                            ) -> dict[str, float]:
         r"""Each modelled follower's KKT residuals at ``w`` (general formulation).
@@ -545,6 +578,8 @@ class FollowersProblem:
             with np.errstate(all="ignore"):
                 residuals = self.leader_residuals(w, pval, lam_g, lam_x)
                 residuals.update(self.follower_residuals(w, pval, "belief"))
+            if map_status(raw.split(";")[0]).ok:
+                self.check_convexity(w, x0)
             extra["homotopy"] = log
         self.last_plan = w
         x, uL, uF = self._unpack(w, x0)
@@ -836,7 +871,7 @@ class OwnProblem:
         return best, raw
 
 
-def general_key(game: Any, models: Any, names: Any) -> tuple[Any, ...]:
+def general_key(game: Any, models: Any, names: Any, *flags: Any) -> tuple[Any, ...]:
     """What a general :class:`FollowersProblem` depends on: dynamics, leader, the models."""
     from ..nonlinear import NonlinearGame
     from .casadi_kkt import _array_key, _model_key
@@ -847,7 +882,7 @@ def general_key(game: Any, models: Any, names: Any) -> tuple[Any, ...]:
         dynamics = tuple(_array_key(M) for M in (game.A, game.B_leader, *game.B_followers))
     return ("general_followers", dynamics, game.horizon, game.time_offset, game.m_followers,
             _model_key(game.leader, False), *(_model_key(m, False) for m in models),
-            tuple(names))
+            tuple(names), *flags)
 
 
 def structure_key(game: LQGame) -> tuple[Any, ...]:

@@ -481,15 +481,16 @@ class _Symbols:
 
 
 def _follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
-                     sym: _Symbols, hessians: bool, own_controls: Any = None
-                     ) -> _FollowerSystem:
+                     sym: _Symbols, hessians: bool, own_controls: Any = None,
+                     own_input: Any = None) -> _FollowerSystem:
     r"""One follower's problem in symbols: its cost, rows, Lagrangian and gradient.
 
     ``own_controls``: with k followers, this follower's controls (a block of
     rows of ``sym.UF``, which stacks every follower's and drives the shared
     dynamics); its cost and constraints see only its own controls, and its
     Lagrangian is differentiated in its own controls and the states.  Default
-    ``sym.UF`` (the two-player game).
+    ``sym.UF`` (the two-player game).  ``own_input(t)``: then its input matrix
+    :math:`B^j_t` (for the convexity check, ``hessians``).
     """
     T, n = game.horizon, game.n
     xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params
@@ -526,7 +527,8 @@ def _follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     if isinstance(game, NonlinearGame):
         system.second_order = _SecondOrder(ca, sym, system, own, int(UF.numel()))
     elif hessians:
-        system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src)
+        system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src,
+                                      None if own_controls is None else UF, own_input)
     return system
 
 
@@ -629,9 +631,12 @@ class _Convexity:
 
     def __init__(self, ca: Any, game: ConvexGame, model: PlayerModel, name: str,
                  sym: _Symbols, cost: Any, g: Any, h: Any, g_src: list[str],
-                 h_src: list[str]) -> None:
-        T, n, mF = game.horizon, game.n, game.m_follower
-        xs, UF = sym.xs, sym.UF
+                 h_src: list[str], own: Any = None, own_input: Any = None) -> None:
+        # with k followers: ``own`` the follower's control symbols, ``own_input(t)`` its B^j_t
+        T, n = game.horizon, game.n
+        xs, UF = sym.xs, (sym.UF if own is None else own)
+        mF = int(UF.size1())
+        B_at = game.B_follower_at if own_input is None else own_input
         self.name, self.time_offset = name, game.time_offset
         (lo_l, hi_l), (lo_f, hi_f) = (game.leader.bounds_over(game.m_leader, T, self.time_offset),
                                       model.bounds_over(mF, T, self.time_offset))
@@ -644,7 +649,7 @@ class _Convexity:
             E = np.zeros((mF, T * mF))
             E[:, t * mF:(t + 1) * mF] = np.eye(mF)
             self.maps.append(np.vstack([S, E]))
-            S = game.A_at(t) @ S + game.B_follower_at(t) @ E
+            S = game.A_at(t) @ S + B_at(t) @ E
         self.maps.append(S)
         outputs = [ca.densify(ca.hessian(cost, blk)[0]) for blk in blocks]
         self.rows: list[tuple[str, int, int, bool]] = []  # (function, stage, row, equality)
@@ -1600,7 +1605,8 @@ class CasadiKKTBackend:
                                     "followers (the followers' KKT NLP starts from zero)")
                 return self._solve_convex_followers(game, x0, info, belief, dict(
                     tol=tol, max_iter=max_iter, verbose=verbose, schedule=schedule,
-                    solver_options=solver_options, warm_start=warm_start))
+                    solver_options=solver_options, warm_start=warm_start,
+                    check_convexity=bool(check_convexity)))
             if lq is None:
                 raise GameError(f"the casadi backend solves games with several followers "
                                 f"given as an LQGame, a ConvexGame or a NonlinearGame, got "
@@ -1878,10 +1884,10 @@ class CasadiKKTBackend:
         problem (:func:`~stackopt.backends.casadi_followers.best_response_cost`,
         :class:`~stackopt.backends.casadi_followers.OwnProblem`) and graded by
         :func:`~stackopt.play.realize_convex_followers`.  The Hessian
-        convexity check of a non-quadratic follower is not run with several
-        followers: its independent best response, re-solved from the seeded
-        starts of :func:`~stackopt.play.verification_starts` too (the
-        optimality gap), is graded.
+        convexity check of a non-quadratic follower is the two-player one in its
+        own controls (``check_convexity``; :meth:`FollowersProblem.check_convexity`),
+        and its independent best response is re-solved from the seeded starts
+        of :func:`~stackopt.play.verification_starts` too (the optimality gap).
         """
         from ..play import realize_convex_followers, verification_starts
         from .casadi_followers import (
@@ -1915,9 +1921,10 @@ class CasadiKKTBackend:
                 key = (convex_key(game, models), _options_key(opts))
                 return self._lookup(self._leader_cache, key, lambda: FollowersProblem(
                     game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
-            key = (general_key(game, models, names), _options_key(opts))
+            convex = options["check_convexity"]
+            key = (general_key(game, models, names, convex), _options_key(opts))
             return self._lookup(self._leader_cache, key, lambda: FollowersProblem.general(
-                game, models, names, opts))
+                game, models, names, opts, convex))
 
         def weights(models: Any) -> list[Any]:
             return [m.quadratic for m in models] if bounded else list(models)
@@ -1943,6 +1950,8 @@ class CasadiKKTBackend:
                         {"raw_status": "anticipated"})
             x, uF, raw, comp = truth.respond(x0, weights(game.followers), u_leader,
                                              strategy.u_follower, strategy.x)
+            if map_status(raw).ok:
+                truth.check_convexity(truth.last_response, x0)
             checked = {"followers_complementarity": comp}
             checked.update(truth.follower_residuals(truth.last_response, pval))
             return (x, list(np.split(uF, cuts, axis=1)), map_status(raw), checked,
