@@ -4,19 +4,20 @@ Expected values come from second paths that share no numerics with the
 backend (no casadi, no stackopt solver):
 
 - each follower's optimality given the plan and the others' realized
-  controls: its own convex program in cvxpy (Clarabel), in the condensed
-  variables built here by a plain loop (:func:`_maps`);
+  controls: its own convex program in cvxpy (Clarabel), in the original
+  (sparse) variables, states and controls, with rows built here by plain
+  loops, polished on its active set by numpy (:func:`_best_response_cvxpy`);
 - the leader's plan, where the followers' constraints are affine: the
   active-set certificate (:func:`_certify`): on every MPCC piece through
   the returned play (active rows as equalities, biactive rows both ways) the
-  followers' KKT conditions are linear in the plan (numpy), so the leader's
-  problem on the piece is a convex QP, solved by cvxpy: the plan must be
-  its optimum;
+  followers' KKT conditions (written here, :func:`_follower_kkt_rows`) are
+  linear, so the leader's problem on the piece is a convex QP, solved by
+  cvxpy: the plan must be its optimum;
 - with inactive constraints, :func:`stackopt.lqreference.followers_olse_kkt`
   (one sparse LU of the whole LQ KKT system).
 
-Random games have k = 2 and 3 followers, spectral radius up to 3.5 and
-horizons up to 40.
+Random games have k = 2 and 3 followers, spectral radius up to 3.5 (T = 20 at
+3.5) and horizons up to 40; nonlinear games are checked by perturbation.
 """
 
 from __future__ import annotations
