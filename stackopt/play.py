@@ -1219,6 +1219,25 @@ def lq_reducible(game: Any, belief: Any) -> bool:
 VERIFY_STARTS = 6
 
 
+def verification_starts(u_follower: FloatArray, lower: FloatArray, upper: FloatArray
+                        ) -> list[FloatArray]:
+    r"""The :data:`VERIFY_STARTS` seeded starts of a follower's re-solves (:func:`_global_gap`).
+
+    Spread over scales :math:`10^{0..3} \max(1, |u^F|)` around the response,
+    uniform inside the bounds where both are finite, clipped to them elsewhere.
+    """
+    rng = np.random.default_rng(0)
+    base = max(1.0, float(np.max(np.abs(u_follower))))
+    finite = np.isfinite(lower) & np.isfinite(upper)
+    starts = []
+    for k in range(VERIFY_STARTS):
+        spread = base * 10.0 ** (3.0 * k / max(VERIFY_STARTS - 1, 1))
+        guess = u_follower + spread * rng.standard_normal(u_follower.shape)
+        box = lower + (upper - lower) * rng.uniform(size=u_follower.shape)
+        starts.append(np.where(finite, box, np.clip(guess, lower, upper)))
+    return starts
+
+
 def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatArray,
                 x: FloatArray, u_follower: FloatArray) -> float:
     r"""How much better than the reported response the follower does from other starts.
@@ -1229,18 +1248,11 @@ def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatAr
     A convex follower has gap 0 up to the solver's accuracy; a non-convex one
     whose reported response is only a local minimum has a positive gap.
     """
-    rng = np.random.default_rng(0)
     m = game.m_follower
     lo, hi = game.follower.bounds_over(m, game.horizon, game.time_offset)
     J = float(game.follower_cost(x, u_leader, u_follower))
     best = J
-    base = max(1.0, float(np.max(np.abs(u_follower))))
-    for k in range(VERIFY_STARTS):
-        spread = base * 10.0 ** (3.0 * k / max(VERIFY_STARTS - 1, 1))
-        guess = u_follower + spread * rng.standard_normal(u_follower.shape)
-        finite = np.isfinite(lo) & np.isfinite(hi)
-        box = lo + (hi - lo) * rng.uniform(size=u_follower.shape)
-        guess = np.where(finite, box, np.clip(guess, lo, hi))
+    for guess in verification_starts(u_follower, lo, hi):
         xk, uk, status, _, _ = respond(u_leader, x0, guess)
         if status.ok:
             best = min(best, float(game.follower_cost(xk, u_leader, uk)))
@@ -1424,7 +1436,9 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
     leader: the optimistic convention; ``follower_unique`` is None, not
     determined).  Each follower's optimality is then checked on its own
     problem given the plan and the others' realized controls:
-    ``follower[j]_stationarity`` (:func:`projected_gradient`),
+    ``follower[j]_stationarity`` (:func:`projected_gradient` for a bounded
+    quadratic follower on fixed matrices, else ``nash``'s own, with its other
+    per-follower KKT residuals),
     ``follower[j]_optimality_gap`` is :math:`(J^j - J^{j*}) / \max(1, |J^{j*}|)`
     with :math:`J^{j*}` from ``best`` (infinite if that solve fails), and
     ``follower[j]_feasibility`` its constraint violation; plus
@@ -1432,8 +1446,9 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
 
     Parameters
     ----------
-    game : ConvexGame
-        With a sequence of followers.
+    game : ConvexGame or NonlinearGame
+        With a sequence of followers (on a NonlinearGame each check is local:
+        ``best`` is a local solve from the realized play).
     x0 : ndarray, shape (n,)
     strategy : Strategy
         Open loop, follower fields stacked.
@@ -1446,6 +1461,8 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
     Result
         ``u_follower`` and ``follower_cost`` lists, one entry per follower.
     """
+    from .nonlinear import NonlinearGame
+
     uL = strategy.u_leader
     assert uL is not None
     residuals = dict(strategy.leader_residuals)
@@ -1457,9 +1474,10 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
             return failed(game, OPEN_LOOP, strategy, f"the TRUE followers' Nash response "
                                                      f"failed ({report.get('raw_status')})")
         residuals.update(checked)
-        for j, (model, u, B) in enumerate(zip(game.followers, us, game.B_followers)):
-            residuals[follower_key(j, "follower_stationarity")] = projected_gradient(
-                game.A, B, model, x, u)
+        for j, (model, u) in enumerate(zip(game.followers, us)):
+            key = follower_key(j, "follower_stationarity")
+            if key not in checked:  # a bounded quadratic follower on fixed matrices
+                residuals[key] = projected_gradient(game.A, game.B_followers[j], model, x, u)
             own = float(model.segment(x, uL, u, 0, None, game.time_offset))
             optimal, br_status = best(j, uL, us, x0)
             gap = (own - optimal) / max(1.0, abs(optimal)) if br_status.ok else float("inf")
@@ -1469,7 +1487,9 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
         stacked = np.hstack(us)
         residuals["leader_feasibility"] = violation(game.leader, x, uL, game.time_offset,
                                                     u_leader=uL, u_follower=stacked)
-        residuals["dynamics"] = game.dynamics_residual(x, uL, stacked)
+        residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, stacked)
+                                 if isinstance(game, NonlinearGame)
+                                 else game.dynamics_residual(x, uL, stacked))
     return finish(game, OPEN_LOOP, strategy, x, uL, us, residuals, tol, follower_unique=None)
 
 

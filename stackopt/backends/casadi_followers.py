@@ -41,14 +41,37 @@ checked per follower and graded there, as for the lq and qp backends.
 Bounded followers (a :class:`~stackopt.ConvexGame` of quadratic players
 with constant control bounds, time-invariant dynamics): each believed
 follower's bounds add multipliers, rows and Scholtes' relaxed
-complementarity to its KKT system (:class:`FollowersProblem`), solved by
-IPOPT along :data:`FOLLOWERS_SCHEDULE`.  The realized play is then the
-anticipated one when the leader planned against the TRUE followers, else
-their Nash response at the plan (:meth:`FollowersProblem.respond`), and
-each follower is checked on its own problem
-(:func:`stackopt.play.realize_convex_followers`,
-:func:`best_response_cost`).  Linear rows, callables, stage-varying bounds
-and time-varying dynamics with several followers are not handled yet.
+complementarity to its KKT system (:class:`FollowersProblem`, its weights
+still parameters), solved by IPOPT along :data:`FOLLOWERS_SCHEDULE`.
+
+General followers (:meth:`FollowersProblem.general`: any other
+:class:`~stackopt.ConvexGame` or a :class:`~stackopt.NonlinearGame`): every
+follower's problem is built by the two-player backend's per-player code
+(:func:`~stackopt.backends.casadi_kkt._follower_system`: its cost, bounds
+(per stage too), :class:`~stackopt.LinearConstraint` rows, convex callables,
+its Lagrangian and gradient), in its own controls and the shared states, the
+others' controls entering through the dynamics; time-varying matrices and
+nonlinear dynamics stage by stage; the same homotopy.  On a NonlinearGame
+each follower's conditions are first order and its second-order check
+(:class:`~stackopt.backends.casadi_kkt._SecondOrder`, per follower) is
+graded: a local equilibrium, as with one follower.
+
+The leader's grade is the one of the two-player backend
+(:func:`~stackopt.backends.casadi_kkt.leader_kkt_residuals`:
+``leader_stationarity``, ``leader_constraints``, ``belief_complementarity``,
+one scaling), plus each believed follower's KKT residuals
+(``belief[j]_stationarity``, ...), so ``optimal`` means the same with k
+followers.  The realized play is the anticipated one when the leader planned
+against the TRUE followers, else their Nash response at the plan
+(:meth:`FollowersProblem.respond`: an exact penalty of the complementarity,
+the smoothed Fischer-Burmeister equations when it stalls); each follower is
+checked on its own problem (:func:`stackopt.play.realize_convex_followers`:
+its KKT residuals, and its optimality gap against :func:`best_response_cost`
+or :class:`OwnProblem`, a plain solve of its problem given the others, from
+the play and from seeded starts for a non-quadratic follower).  A
+non-quadratic follower's convexity in its own controls is checked as with one
+follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
+skips it).  ``warm_start`` is checked but not used.
 """
 
 from __future__ import annotations
@@ -74,6 +97,18 @@ OPEN_LOOP = "open_loop"
 FOLLOWERS_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12)
 
 
+#: A response at a fixed plan counts as complementary (the penalty's answer kept) below
+#: this relative complementarity (:meth:`FollowersProblem.complementarity`).
+RESPONSE_COMPLEMENTARITY = 1e-10
+
+#: The smoothing of the Fischer-Burmeister response (mu s = delta), decreasing: started
+#: large, where the system is nearly the followers' unconstrained one (from delta = 1e-2
+#: or 1 IPOPT reported local infeasibility on plans made against a wrong belief, n = 3,
+#: T = 8; from 1e2 the continuation reached mu s ~ 1e-18 there).
+FB_SCHEDULE: tuple[float, ...] = (1e2, 1e1, 1.0, 1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10,
+                                  1e-12, 1e-14)
+
+
 def bound_rows(lower: FloatArray, upper: FloatArray) -> tuple[FloatArray, FloatArray]:
     r"""Finite bounds :math:`l \le u \le h` as rows :math:`E u - e \le 0` (E of +-unit rows)."""
     m = lower.size
@@ -95,6 +130,9 @@ class FollowersProblem:
     The leader's bounds are bounds of its variables.  Without any inequality
     the NLP is the equality QP of the module docstring.
 
+    The general formulation (:meth:`general`) has the same attributes and
+    methods, with the models as constants.
+
     Parameters
     ----------
     game : LQGame or ConvexGame
@@ -108,11 +146,13 @@ class FollowersProblem:
         IPOPT options over :data:`~stackopt.backends.casadi_kkt.IPOPT_DEFAULTS`.
     """
 
+    #: each follower's number of inequality rows (over the horizon), in order
+    _lam_sizes: list[int]
+
     def __init__(self, game: Any, follower_bounds: Any, solver_options: dict[str, Any]
                  ) -> None:
         import casadi as ca
 
-        from .casadi_kkt import _EqualityQP
 
         start = time.perf_counter()
         SYM = ca.MX.sym  # see below why MX
@@ -129,6 +169,7 @@ class FollowersProblem:
         rows = [bound_rows(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
                 for lo, hi in follower_bounds]
         MUs = [SYM(f"MU{j}", E.shape[0], T) for j, (E, _) in enumerate(rows)]
+        lam_sizes = [E.shape[0] * T for E, _ in rows]
         # the believed followers' weights: parameters, so a new belief needs no rebuild
         Qs = [SYM(f"Q{j}", n, n) for j in range(len(ms))]
         Rs = [SYM(f"R{j}", m, m) for j, m in enumerate(ms)]
@@ -155,63 +196,226 @@ class FollowersProblem:
         L = game.leader if isinstance(game, LQGame) else game.leader.quadratic
         leader_cost = (ca.dot(before, ca.mtimes(L.Q, before)) + ca.dot(UL, ca.mtimes(L.R, UL))
                        + ca.bilin(L.Q_terminal, X[:, T - 1], X[:, T - 1]))
-        self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
                        *[ca.vec(P) for P in Ps], *[ca.vec(MU) for MU in MUs])
         p = ca.vertcat(x0, *[ca.vertcat(ca.vec(Q), ca.vec(R), ca.vec(QT))
                              for Q, R, QT in zip(Qs, Rs, QTs)])
-        equalities = ca.vertcat(ca.vec(dyn), *stationarity)
-        g = ca.vertcat(equalities, *ineq, *comp)
-        self.neq = int(equalities.numel())
-        self.nineq = sum(int(r.numel()) for r in ineq)
-        self.ncon, self.nw = int(g.numel()), int(w.numel())
-        self.lbx, self.ubx = np.full(self.nw, -np.inf), np.full(self.nw, np.inf)
-        self.ul = slice(n * T, (n + mL) * T)
-        nmu = sum(E.shape[0] for E, _ in rows) * T
-        self.lbx[self.nw - nmu:] = 0.0                    # the multipliers mu >= 0
+        lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
         if not isinstance(game, LQGame):
             lo, hi = game.leader.lower(mL), game.leader.upper(mL)
-            self.lbx[self.ul], self.ubx[self.ul] = np.tile(lo, T), np.tile(hi, T)
-        self.mpcc = self.nineq > 0
-        plain = not self.mpcc and not np.any(np.isfinite(self.lbx))
+            lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = np.tile(lo, T), np.tile(hi, T)
         # the leader's weights are validated PSD (R > 0): its Hessian is convex
-        self.equality_qp = (_EqualityQP.build(ca, w, p, leader_cost, g, n, convex=True)
+        self._assemble(ca, game, w, p, leader_cost, ca.vertcat(ca.vec(dyn), *stationarity),
+                       ineq, comp, [], [], lbx, ubx, True, solver_options)
+        self.parametric = True
+        self._lam_sizes = lam_sizes
+        self.build_time = time.perf_counter() - start
+
+    @classmethod
+    def general(cls, game: Any, models: Any, names: Any, solver_options: dict[str, Any],
+                check_convexity: bool = True) -> FollowersProblem:
+        r"""The leader's NLP against k general followers' stacked KKT systems, built once.
+
+        Every follower's problem is :func:`~stackopt.backends.casadi_kkt._follower_system`
+        (the two-player backend's per-player Lagrangian and rows: bounds,
+        :class:`~stackopt.LinearConstraint` rows, convex callables, per-stage
+        bounds and right-hand sides), here in its own controls and the shared
+        states, the others' controls entering through the dynamics:
+
+        .. math::
+
+            \nabla_{u^j, x} \mathcal L^j = 0,\quad g^j \le 0,\quad h^j = 0,\quad
+            \lambda^j \ge 0,\quad \lambda^j_i g^j_i \ge -\varepsilon
+            \qquad (j = 1..k),
+
+        with the leader's own rows and bounds (its functions see the stacked
+        followers' controls).  Time-varying matrices and a
+        :class:`~stackopt.NonlinearGame`'s dynamics are taken stage by stage
+        (SX), so the models are constants of the NLP (built per model
+        objects, not per weights).
+
+        Parameters
+        ----------
+        game : ConvexGame or NonlinearGame
+            With a sequence of followers.
+        models : sequence of PlayerModel
+            The modelled followers (beliefs, or the truth).
+        names : sequence of str
+            Their names in error messages (``belief[j]``, ``follower[j]``).
+        solver_options : dict
+        check_convexity : bool
+            Build each non-quadratic follower's convexity check in its own
+            controls (:class:`~stackopt.backends.casadi_kkt._Convexity`, the
+            two-player backend's, with :math:`B^j_t`; see
+            :meth:`check_convexity`).
+        """
+        import casadi as ca
+
+        from ..nonlinear import NonlinearGame
+        from .casadi_kkt import (
+            _exact_convexity,
+            _follower_system,
+            _Params,
+            _player_cost,
+            _stack_stages,
+            _stage_constraints,
+            _Symbols,
+        )
+
+        start = time.perf_counter()
+        self = cls.__new__(cls)
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
+        Us = [ca.SX.sym(f"U{j}", m, T) for j, m in enumerate(ms)]
+        sym = _Symbols(x0, X, UL, ca.vertcat(*Us), _Params())
+        def own_input(B: FloatArray) -> Any:
+            return lambda t: B[t] if B.ndim == 3 else B
+
+        linear = not isinstance(game, NonlinearGame)
+        systems = [_follower_system(ca, game, model, name, sym,
+                                    check_convexity and linear and not _exact_convexity(model),
+                                    own_controls=U,
+                                    own_input=own_input(B) if linear else None)
+                   for model, name, U, B in zip(models, names, Us,
+                                                game.B_followers if linear else Us)]
+        xs, UF = sym.xs, sym.UF
+        leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
+        gl, hl = [], []
+        for t in range(T):
+            g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
+                                                t + game.time_offset, n, mL, bounds=None,
+                                                u_leader=UL[:, t], u_follower=UF[:, t])
+            gl.append(g_t)
+            hl.append(h_t)
+        GL, _ = _stack_stages(ca, gl, "leader.inequalities")
+        HL, _ = _stack_stages(ca, hl, "leader.equalities")
+        # Multipliers of the inequalities last, in the order of their rows (see _assemble).
+        w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
+                       *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.NU) for fs in systems],
+                       *[ca.vec(fs.LAM) for fs in systems])
+        equalities = ca.vertcat(ca.vec(systems[0].dyn), *[fs.grad for fs in systems],
+                                *[ca.vec(fs.h) for fs in systems])
+        lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
+        lo, hi = game.leader.bounds_over(mL, T, game.time_offset)
+        lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = lo.ravel(), hi.ravel()
+        checks = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g))
+                  for fs in systems]
+        nlam = np.cumsum([0] + [fs.ng * T for fs in systems])
+        start_lam = int(w.numel()) - int(nlam[-1])
+        self._assemble(ca, game, w, x0, leader_cost, equalities,
+                       [ca.vec(fs.g) for fs in systems],
+                       [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
+                       # a plain quadratic leader's weights are validated PSD: no dense check
+                       lbx, ubx, _plain_quadratic(game.leader), solver_options, checks)
+        self.parametric = False
+        self._convexity = [fs.convexity for fs in systems]
+        self._lam_slices = [slice(start_lam + int(a), start_lam + int(b))
+                            for a, b in zip(nlam[:-1], nlam[1:])]
+        self._lam_sizes = [fs.ng * T for fs in systems]
+        self.models = tuple(models)  # keep the cached objects (and their ids) alive
+        if isinstance(game, NonlinearGame):
+            # the per-follower second-order check (the two-player backend's _SecondOrder)
+            self._second_order = [(fs.second_order, fs) for fs in systems]
+            self._multipliers = ca.Function(
+                "followers_multipliers", [w],
+                [v for fs in systems for v in (ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))])
+        self.build_time = time.perf_counter() - start
+        return self
+
+    def _assemble(self, ca: Any, game: Any, w: Any, p: Any, leader_cost: Any,
+                  equalities: Any, ineq: list[Any], comp: list[Any], lead_ineq: list[Any],
+                  lead_eq: list[Any], lbx: FloatArray, ubx: FloatArray, convex: bool,
+                  solver_options: dict[str, Any], checks: Any = None) -> None:
+        r"""The NLP of either formulation: rows ``[equalities; ineq; comp; leader's rows]``.
+
+        ``equalities`` (dynamics, the followers' stationarity and equalities)
+        are :math:`= 0`, ``ineq`` (the followers' rows :math:`g \le 0`) and
+        ``comp`` (:math:`\lambda \circ g \ge -\varepsilon`) in the same order,
+        their multipliers :math:`\lambda \ge 0` the last entries of ``w``; the
+        leader's rows :math:`\le 0` and :math:`= 0` last (not in the response
+        problem at a fixed plan, which is the followers' alone).  ``checks``:
+        per follower (stationarity, :math:`\lambda \circ g`, h, g) for
+        :meth:`follower_residuals`.
+        """
+        from .casadi_kkt import _EqualityQP
+
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
+        ineq_rows, comp_rows = ca.vertcat(*ineq), ca.vertcat(*comp)
+        gl, hl = ca.vertcat(*lead_ineq), ca.vertcat(*lead_eq)
+        g = ca.vertcat(equalities, ineq_rows, comp_rows, gl, hl)
+        self.neq = int(equalities.numel())
+        self.nineq = int(ineq_rows.numel())
+        self.ncon, self.nw = int(g.numel()), int(w.numel())
+        at = self.neq + self.nineq
+        self.rows = slice(self.neq, at)
+        self.comp = slice(at, at + self.nineq)
+        self.mus = slice(self.nw - self.nineq, self.nw)
+        ngl = int(gl.numel())
+        self.lbg, self.ubg = np.zeros(self.ncon), np.zeros(self.ncon)
+        self.lbg[self.rows] = -np.inf
+        self.ubg[self.comp] = np.inf   # lbg of comp is -eps, set per homotopy step
+        self.lbg[self.comp.stop:self.comp.stop + ngl] = -np.inf
+        self.ul = slice(n * T, (n + mL) * T)
+        self.lbx, self.ubx = np.asarray(lbx, dtype=float), np.asarray(ubx, dtype=float)
+        self.lbx[self.mus] = 0.0                      # the multipliers lambda >= 0
+        self.mpcc = self.nineq > 0
+        plain = not self.mpcc and not ngl and not np.any(np.isfinite(self.lbx)) \
+            and not np.any(np.isfinite(self.ubx))
+        self.equality_qp = (_EqualityQP.build(ca, w, p, leader_cost, g, n, convex=convex)
                             if plain else None)
         self._nlp = {"x": w, "p": p, "f": leader_cost, "g": g}
-        # the response at a fixed plan: complementarity as an exact penalty (below)
-        self._response_nlp = {"x": w, "p": p, "g": ca.vertcat(equalities, *ineq),
-                              "f": -sum(ca.sum1(c) for c in comp) if comp else ca.MX(0)}
+        # the response at a fixed plan: complementarity as an exact penalty (see respond)
+        self._response_nlp = {"x": w, "p": p, "g": ca.vertcat(equalities, ineq_rows),
+                              "f": -ca.sum1(comp_rows) if self.nineq else ca.MX(0)
+                              if isinstance(w, ca.MX) else ca.SX(0)}
+        self._constraints = ca.Function("followers_rows", [w, p], [g])
+        lam_g, lam_x = type(w).sym("lam_g", self.ncon), type(w).sym("lam_x", self.nw)
+        # the leader NLP's Lagrangian gradient, term by term (its KKT check), built lazily
+        self._lagrangian_parts = (w, p, leader_cost, g, lam_g, lam_x)
+        self._lagrangian: Any = None
+        self._checks = None if checks is None else ca.Function(
+            "followers_kkt", [w, p], [v for c in checks for v in c])
+        self._second_order: Any = None
+        self._multipliers: Any = None
+        self._convexity: list[Any] = []
+        self._lam_slices: list[slice] = []
+        self._lam_sizes = []
+        self.models: tuple[Any, ...] = ()
+        #: follower j's own problem (OwnProblem), built when first needed and kept
+        self.own_problems: dict[int, Any] = {}
         self._options = solver_options
         self._solvers: dict[Any, Any] = {}  # IPOPT instances, built when first needed
         self.shape = (T, n, mL, ms)
-        self.build_time = time.perf_counter() - start
 
-    @staticmethod
-    def parameters(x0: FloatArray, beliefs: Any) -> FloatArray:
-        """The NLP's parameter vector: x0, then each belief's vec(Q), vec(R), vec(Q_T)."""
+    def parameters(self, x0: FloatArray, beliefs: Any) -> FloatArray:
+        """The NLP's parameters: x0, then (weights as parameters) each vec(Q), vec(R), vec(Q_T)."""
+        if not self.parametric:
+            return np.asarray(x0, dtype=float)
         # casadi's vec is column-major
         return np.concatenate([x0] + [np.concatenate([b.Q.ravel("F"), b.R.ravel("F"),
                                                       b.Q_terminal.ravel("F")])
                                       for b in beliefs])
 
     def _ipopt(self, pval: FloatArray, fixed: FloatArray | None,
-               schedule: tuple[float, ...]) -> tuple[FloatArray, str, list[dict[str, Any]]]:
+               schedule: tuple[float, ...]
+               ) -> tuple[FloatArray, FloatArray, FloatArray, str, list[dict[str, Any]]]:
         """IPOPT on the NLP (the plan fixed to ``fixed`` if given), homotopy if an MPCC.
 
         Each homotopy step starts from the previous solution; with the plan
         fixed the steps are cold IPOPT solves from it (the warm-start options,
-        a small initial barrier, fail more often there).
+        a small initial barrier, fail more often there).  Returns the point,
+        its multipliers (rows, variables), IPOPT's last status and the log; a
+        step that fails ends the homotopy at the previous one.
         """
         import casadi as ca
 
-        from .casadi_kkt import _nlpsol, _run_solver
+        from .casadi_kkt import _nlpsol, _run_solver, map_status
 
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
         if fixed is not None:
             lbx[self.ul] = ubx[self.ul] = fixed
-        lbg, ubg = np.zeros(self.ncon), np.zeros(self.ncon)
-        lbg[self.neq:self.neq + self.nineq] = -np.inf
-        ubg[self.neq + self.nineq:] = np.inf
+        lbg, ubg = self.lbg.copy(), self.ubg
         w, lam_g, lam_x = np.zeros(self.nw), np.zeros(self.ncon), np.zeros(self.nw)
         if fixed is not None:
             w[self.ul] = fixed
@@ -223,15 +427,20 @@ class FollowersProblem:
                 self._solvers[warm] = _nlpsol(ca, f"stackopt_followers_kkt{'_warm' * warm}",
                                               self._nlp, self._options, warm=warm)
             solver = self._solvers[warm]
-            lbg[self.neq + self.nineq:] = -eps
+            lbg[self.comp] = -eps
             out = _run_solver(solver, "the followers' KKT NLP", x0=w, p=pval, lbx=lbx,
                               ubx=ubx, lbg=lbg, ubg=ubg, lam_g0=lam_g, lam_x0=lam_x)
-            raw = str(solver.stats().get("return_status", "unknown"))
+            step_raw = str(solver.stats().get("return_status", "unknown"))
+            log.append({"epsilon": eps, "status": step_raw})
+            if step and not map_status(step_raw).ok:
+                # the previous relaxation was solved: keep it, the checks grade it
+                raw = f"{raw}; eps={eps:g}: {step_raw}"
+                break
+            raw = step_raw
             w = np.asarray(out["x"], dtype=float).ravel()
             lam_g = np.asarray(out["lam_g"], dtype=float).ravel()
             lam_x = np.asarray(out["lam_x"], dtype=float).ravel()
-            log.append({"epsilon": eps, "status": raw})
-        return w, raw, log
+        return w, lam_g, lam_x, raw, log
 
     def _unpack(self, w: FloatArray, x0: FloatArray
                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -245,23 +454,110 @@ class FollowersProblem:
         return x, blocks["UL"].reshape(T, mL), uF
 
     def complementarity(self, w: FloatArray, pval: FloatArray) -> float:
-        r""":math:`\max(0, -\min_i \mu_i g_i)` relative to :math:`\max(1, |\mu| |g|)`."""
+        r"""The worst follower's :math:`\max_i |\mu_i g_i|` relative to :math:`\max(1, |\mu| |g|)`.
+
+        Per follower (``_lam_sizes``: its rows, in order), so that one
+        follower's large multipliers do not hide another's complementarity.
+        """
         if not self.mpcc:
             return 0.0
+        g = np.asarray(self._constraints(w, pval)).ravel()
+        mu, rows, comp = w[self.mus], g[self.rows], g[self.comp]
+        worst, at = 0.0, 0
+        for size in self._lam_sizes or [mu.size]:
+            part = slice(at, at + size)
+            at += size
+            scale = max(1.0, float(np.max(np.abs(mu[part]), initial=0.0))
+                        * float(np.max(np.abs(rows[part]), initial=0.0)))
+            worst = max(worst, float(np.max(np.abs(comp[part]), initial=0.0)) / scale)
+        return worst
+
+    def leader_residuals(self, w: FloatArray, pval: FloatArray, lam_g: FloatArray,
+                         lam_x: FloatArray) -> dict[str, float]:
+        """The leader NLP's KKT residuals, as for one follower.
+
+        :func:`~stackopt.backends.casadi_kkt.leader_kkt_residuals`:
+        ``leader_stationarity``, ``leader_constraints``,
+        ``belief_complementarity``.
+        """
         import casadi as ca
 
-        g = np.asarray(ca.Function("g", [self._nlp["x"], self._nlp["p"]],
-                                   [self._nlp["g"]])(w, pval)).ravel()
-        comp = g[self.neq + self.nineq:]
-        nmu = comp.size
-        mu, rows = w[self.nw - nmu:], g[self.neq:self.neq + self.nineq]
-        scale = max(1.0, float(np.max(np.abs(mu), initial=0.0))
-                    * float(np.max(np.abs(rows), initial=0.0)))
-        return float(np.max(np.abs(comp), initial=0.0)) / scale
+        from .casadi_kkt import leader_kkt_residuals
+
+        if self._lagrangian is None:
+            w_, p, f, g, lam_g_, lam_x_ = self._lagrangian_parts
+            self._lagrangian = ca.Function(
+                "followers_leader_lagrangian", [w_, p, lam_g_, lam_x_],
+                [ca.gradient(f, w_), ca.mtimes(ca.jacobian(g, w_).T, lam_g_), lam_x_])
+        return leader_kkt_residuals(self._lagrangian, self._constraints, w, pval, lam_g,
+                                    lam_x, self.lbg, self.ubg, self.lbx, self.ubx, self.comp,
+                                    self.rows, self.mus)
+
+    def check_convexity(self, w: FloatArray, x0: FloatArray) -> None:
+        """Each non-quadratic follower's convexity in its own controls around ``w``.
+
+        The two-player backend's check (:class:`~stackopt.backends.casadi_kkt._Convexity`:
+        its Hessians composed with the map from its controls to the states,
+        at the point and at seeded points around it): a GameError naming the
+        function and the point.  No-op for exact (quadratic, affine) followers.
+        """
+        if not any(c is not None for c in self._convexity):
+            return
+        T, n, mL, ms = self.shape
+        x, uL, uF = self._unpack(w, x0)
+        for check, u in zip(self._convexity, np.split(uF, np.cumsum(ms)[:-1], axis=1)):
+            if check is not None:
+                check.check(x0, x[1:], uL, u, np.zeros(0))
+
+    def follower_residuals(self, w: FloatArray, pval: FloatArray, prefix: str = "follower"
+                           ) -> dict[str, float]:
+        r"""Each modelled follower's KKT residuals at ``w`` (general formulation).
+
+        ``{prefix}[j]_stationarity`` (its Lagrangian's gradient in its own
+        controls and the states, max-abs), ``{prefix}[j]_complementarity``
+        (:math:`\max |\lambda \circ g|` relative to :math:`\max(1, |\lambda|
+        |g|)`, as :meth:`complementarity`: absolute, it would fail on the
+        large multipliers of unstable games) and ``{prefix}[j]_kkt_feasibility``
+        (its rows, max-abs), as the two-player backend's response check
+        (:func:`~stackopt.backends.casadi_kkt._kkt_residuals`); on a
+        NonlinearGame also ``{prefix}[j]_second_order``
+        (:class:`~stackopt.backends.casadi_kkt._SecondOrder`).
+        """
+        from .casadi_kkt import _max_abs
+
+        if self._checks is None:
+            return {}
+        values = [np.asarray(v, dtype=float).ravel() for v in self._checks(w, pval)]
+        out: dict[str, float] = {}
+        for j in range(len(values) // 4):
+            grad, comp, h, g = values[4 * j:4 * j + 4]
+            out[f"{prefix}[{j}]_stationarity"] = _max_abs(grad)
+            # relative as the homotopy's (complementarity): max(1, |lambda| |g|)
+            lam = w[self._lam_slices[j]]
+            out[f"{prefix}[{j}]_complementarity"] = _max_abs(comp) / max(
+                1.0, _max_abs(lam) * _max_abs(g))
+            out[f"{prefix}[{j}]_kkt_feasibility"] = max(float(np.max(g, initial=0.0)),
+                                                        _max_abs(h))
+        if self._second_order is not None:
+            T, n, mL, ms = self.shape
+            x, uL, uF = self._unpack(w, pval[:n])
+            mult = [np.asarray(v, dtype=float).ravel() for v in self._multipliers(w)]
+            for j, (check, _) in enumerate(self._second_order):
+                r, _, _ = check.evaluate(pval[:n], x[1:].ravel(), uL.ravel(), uF.ravel(),
+                                         np.zeros(0), *mult[3 * j:3 * j + 3])
+                out[f"{prefix}[{j}]_second_order"] = r
+        return out
 
     def plan(self, x0: FloatArray, beliefs: Any, cached: bool,
              schedule: tuple[float, ...] = ()) -> Strategy:
-        """The leader's plan and the anticipated play, as a stacked :class:`Strategy`."""
+        """The leader's plan and the anticipated play, as a stacked :class:`Strategy`.
+
+        Its ``leader_residuals`` are the leader NLP's KKT residuals
+        (:meth:`leader_residuals`; from the linear system on the equality-QP
+        path) and, in the general formulation, the believed followers' own
+        (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
+        rest: ``optimal`` means what it means with one follower.
+        """
         from .casadi_kkt import map_status
 
         start = time.perf_counter()
@@ -273,22 +569,30 @@ class FollowersProblem:
             w, _, residuals = solved
             raw, method = "kkt_solve", "followers_kkt_lu"
         else:
-            w, raw, log = self._ipopt(pval, None, tuple(schedule) or FOLLOWERS_SCHEDULE)
+            w, lam_g, lam_x, raw, log = self._ipopt(pval, None,
+                                                    tuple(schedule) or FOLLOWERS_SCHEDULE)
             method = "followers_kkt_ipopt"
-            if not self.mpcc and (raw == "Invalid_Number_Detected"
-                                  or not np.all(np.isfinite(w))):
+            if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"
+                                                      or not np.all(np.isfinite(w))):
                 raise not_unique("believed", "(the casadi backend's stacked KKT system)", 0.0)
-            residuals = {"belief_complementarity": self.complementarity(w, pval)}
+            with np.errstate(all="ignore"):
+                residuals = self.leader_residuals(w, pval, lam_g, lam_x)
+                residuals.update(self.follower_residuals(w, pval, "belief"))
+            if map_status(raw.split(";")[0]).ok:
+                self.check_convexity(w, x0)
             extra["homotopy"] = log
+        self.last_plan = w
         x, uL, uF = self._unpack(w, x0)
         stats = SolverStats("casadi", method=method, raw_status=raw, extra=extra)
         stats.solve_time = time.perf_counter() - start
         return Strategy(OPEN_LOOP, stats, u_leader=uL, x=x, u_follower=uF,
                         leader_residuals=residuals,
-                        status=map_status(raw if solved is None else "Solve_Succeeded"))
+                        status=map_status(raw.split(";")[0] if solved is None
+                                          else "Solve_Succeeded"))
 
     def respond(self, x0: FloatArray, followers: Any, u_leader: FloatArray,
-                start: Any = None) -> tuple[FloatArray, FloatArray, str, float]:
+                start: Any = None, states: Any = None
+                ) -> tuple[FloatArray, FloatArray, str, float]:
         r"""The modelled followers' Nash response to a fixed plan: (x, controls, raw, comp).
 
         Their stacked KKT system with the plan fixed.  Without bounds it is a
@@ -300,7 +604,9 @@ class FollowersProblem:
         Scholtes homotopy, which IPOPT reported infeasible there).  A response
         that is not unique is then any of them, not the leader's preferred
         one: ``follower_unique`` is reported None (not determined).
-        ``start``: the anticipated stacked controls, where IPOPT starts.
+        ``start``: the anticipated stacked controls, where IPOPT starts
+        (``states``, (T+1, n): and the anticipated states).  The point is kept
+        as ``last_response`` (for :meth:`follower_residuals`).
         """
         import casadi as ca
 
@@ -316,12 +622,14 @@ class FollowersProblem:
         lbx[self.ul] = ubx[self.ul] = np.asarray(u_leader, dtype=float).ravel()
         w0 = np.zeros(self.nw)
         w0[self.ul] = lbx[self.ul]
+        T, n, mL, ms = self.shape
         if start is not None:
-            T, n, mL, ms = self.shape
             at = (n + mL) * T
             for j, u in enumerate(np.split(np.asarray(start), np.cumsum(ms)[:-1], axis=1)):
                 w0[at:at + u.size] = u.ravel()
                 at += u.size
+        if states is not None and np.all(np.isfinite(states)):
+            w0[:n * T] = np.asarray(states, dtype=float)[1:].ravel()
         nrow = self.neq + self.nineq
         lbg, ubg = np.zeros(nrow), np.zeros(nrow)
         lbg[self.neq:] = -np.inf
@@ -330,28 +638,114 @@ class FollowersProblem:
         raw = str(solver.stats().get("return_status", "unknown"))
         w = np.asarray(out["x"], dtype=float).ravel()
         if self.mpcc and raw == "Solve_Succeeded":
-            # Polish on the active set the penalty found (the interior-point answer is
-            # ~1e-7 off at a bound): active rows as equalities, the other rows' multipliers
-            # zero, a square system; kept only if it solves.
-            evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
-                                   [self._response_nlp["g"]])
-            g_rows = np.asarray(evaluate(w, pval)).ravel()[self.neq:]
-            mus = slice(self.nw - g_rows.size, self.nw)
-            active = -g_rows <= 1e-6 * max(1.0, float(np.max(np.abs(g_rows), initial=0.0)))
-            lbg2, ubg2, lbx2, ubx2 = lbg.copy(), ubg.copy(), lbx.copy(), ubx.copy()
-            lbg2[self.neq:][active] = 0.0
-            ubx2[mus][~active] = 0.0
-            polished = _run_solver(solver, "the followers' Nash response (polish)", x0=w,
-                                   p=pval, lbx=lbx2, ubx=ubx2, lbg=lbg2, ubg=ubg2)
-            wp = np.asarray(polished["x"], dtype=float).ravel()
-            rows = np.asarray(evaluate(wp, pval)).ravel()
-            exact = (float(np.max(np.abs(rows[:self.neq]), initial=0.0)) <= 1e-10
-                     * max(1.0, float(np.max(np.abs(wp), initial=0.0)))
-                     and float(np.max(rows[self.neq:], initial=0.0)) <= 1e-12)
-            if str(solver.stats().get("return_status")) == "Solve_Succeeded" and exact:
-                w = wp
+            w = self._polish(w, pval, lbx, ubx, lbg, ubg)
+        if self.mpcc and not (raw == "Solve_Succeeded"
+                              and self.complementarity(w, pval) <= RESPONSE_COMPLEMENTARITY):
+            # The penalty stopped at a local minimum above 0 (it is not convex): the
+            # smoothed Fischer-Burmeister system instead, a square system Newton solves
+            w, raw = self._fischer_burmeister(w0, w, raw, pval, lbx, ubx, lbg, ubg)
+        self.last_response = w
         x, _, uF = self._unpack(w, x0)
         return x, uF, raw, self.complementarity(w, pval)
+
+
+    def _polish(self, w: FloatArray, pval: FloatArray, lbx: FloatArray, ubx: FloatArray,
+                lbg: FloatArray, ubg: FloatArray) -> FloatArray:
+        """Polish a response on its active set (see :meth:`respond`); ``w`` if it fails.
+
+        The interior-point answer is ~1e-7 off at a bound: the active rows as
+        equalities, the other rows' multipliers zero, a square system; kept
+        only if it solves.
+        """
+        import casadi as ca
+
+        from .casadi_kkt import _run_solver
+
+        solver = self._solvers["response"]
+        evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
+                               [self._response_nlp["g"]])
+        g_rows = np.asarray(evaluate(w, pval)).ravel()[self.neq:]
+        active = -g_rows <= 1e-6 * max(1.0, float(np.max(np.abs(g_rows), initial=0.0)))
+        lbg2, ubg2, lbx2, ubx2 = lbg.copy(), ubg.copy(), lbx.copy(), ubx.copy()
+        lbg2[self.neq:][active] = 0.0
+        ubx2[self.mus][~active] = 0.0
+        polished = _run_solver(solver, "the followers' Nash response (polish)", x0=w,
+                               p=pval, lbx=lbx2, ubx=ubx2, lbg=lbg2, ubg=ubg2)
+        wp = np.asarray(polished["x"], dtype=float).ravel()
+        rows = np.asarray(evaluate(wp, pval)).ravel()
+        exact = (float(np.max(np.abs(rows[:self.neq]), initial=0.0)) <= 1e-10
+                 * max(1.0, float(np.max(np.abs(wp), initial=0.0)))
+                 and float(np.max(rows[self.neq:], initial=0.0)) <= 1e-12)
+        if str(solver.stats().get("return_status")) == "Solve_Succeeded" and exact:
+            return wp
+        return w
+
+    def _fischer_burmeister(self, w0: FloatArray, w: FloatArray, raw: str, pval: FloatArray,
+                            lbx: FloatArray, ubx: FloatArray, lbg: FloatArray,
+                            ubg: FloatArray) -> tuple[FloatArray, str]:
+        r"""The followers' Nash response by the smoothed Fischer-Burmeister equations.
+
+        The complementarity :math:`\mu \ge 0,\ s = -g \ge 0,\ \mu s = 0` as
+        :math:`\mu + s - \sqrt{\mu^2 + s^2 + 2\delta} = 0` (that is,
+        :math:`\mu, s > 0,\ \mu s = \delta`): with the stationarity and the
+        dynamics a square smooth system at a fixed plan, solved by IPOPT
+        (no objective) for :data:`FB_SCHEDULE`, each step from the previous,
+        then polished on its active set.  Kept when it is complementary to
+        :data:`RESPONSE_COMPLEMENTARITY`, else the previous ``w``.
+        """
+        import casadi as ca
+
+        from .casadi_kkt import _nlpsol, _run_solver
+
+        if "fischer_burmeister" not in self._solvers:
+            x, p = self._response_nlp["x"], self._response_nlp["p"]
+            delta = type(x).sym("delta")
+            g = self._response_nlp["g"]
+            mu, slack = x[self.mus], -g[self.neq:]
+            fb = mu + slack - ca.sqrt(mu ** 2 + slack ** 2 + 2 * delta)
+            self._solvers["fischer_burmeister"] = _nlpsol(
+                ca, "stackopt_followers_nash_fb",
+                {"x": x, "p": ca.vertcat(p, delta), "f": 0, "g": ca.vertcat(g[:self.neq], fb)},
+                self._options, warm=False)
+        solver = self._solvers["fischer_burmeister"]
+        lbx2 = lbx.copy()
+        lbx2[self.mus] = -np.inf   # the equations keep mu >= 0
+        lbg2, ubg2 = np.zeros(lbg.size), np.zeros(ubg.size)
+        # delta in the units of mu s: the penalty's point gives their scale
+        scale = 1.0
+        if np.all(np.isfinite(w)):
+            g_rows = np.asarray(self._constraints(w, pval)).ravel()[self.rows]
+            scale = max(1.0, float(np.max(np.abs(w[self.mus]), initial=0.0))
+                        * float(np.max(np.abs(g_rows), initial=0.0)))
+        # from the anticipated play (the penalty's point may be a poor local one), then
+        # from the penalty's point
+        for v in (w0.copy(), w.copy() if np.all(np.isfinite(w)) else None):
+            if v is None:
+                continue
+            for delta in FB_SCHEDULE:
+                out = _run_solver(solver, "the followers' Nash response (Fischer-Burmeister)",
+                                  x0=v, p=np.concatenate([pval, [delta * scale]]), lbx=lbx2,
+                                  ubx=ubx, lbg=lbg2, ubg=ubg2)
+                status = str(solver.stats().get("return_status", "unknown"))
+                if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+                    break
+                v = np.asarray(out["x"], dtype=float).ravel()
+            else:
+                break
+        else:
+            return w, raw
+        v = np.maximum(v, lbx)   # mu >= -rounding
+        v = self._polish(v, pval, lbx, ubx, lbg, ubg)
+        if self.complementarity(v, pval) <= min(RESPONSE_COMPLEMENTARITY,
+                                                 self.complementarity(w, pval)) \
+                or raw != "Solve_Succeeded":
+            # the polished point is graded by its residuals, whatever the last step said
+            return v, "Solve_Succeeded"
+        return w, raw
+
+def _plain_quadratic(model: Any) -> bool:
+    """Whether a player's cost is quadratic of the paper's form (Q, R, Q_T validated PSD)."""
+    return model.quadratic is not None and model.quadratic.is_plain
 
 
 def bounds_only(model: Any) -> bool:
@@ -409,6 +803,88 @@ def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
     return float(out["f"]), str(solver.stats().get("return_status", "unknown"))
 
 
+class OwnProblem:
+    r"""Follower j's own problem given the plan and the others' controls, built once.
+
+    .. math::
+
+        \min_{u^j, x}\ J^j \quad \text{s.t.}\quad x_{t+1} = f_t(x_t, u^L_t, u^1_t,
+        \dots, u^k_t),\ g^j_t \le 0,\ h^j_t = 0,
+
+    the others' controls and the plan parameters: a plain NLP (IPOPT), NOT
+    the follower's KKT system, for the grade's per-follower check
+    (:func:`stackopt.play.realize_convex_followers`).  Its cost, rows and
+    dynamics are those of
+    :func:`~stackopt.backends.casadi_kkt._follower_system` (the multiplier
+    symbols unused).  Convex followers: the global optimum; on a
+    NonlinearGame a local one, started from the realized play.
+    """
+
+    def __init__(self, game: Any, j: int, model: Any, name: str,
+                 solver_options: dict[str, Any]) -> None:
+        import casadi as ca
+
+        from .casadi_kkt import _follower_system, _nlpsol, _Params, _Symbols
+
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
+        Us = [ca.SX.sym(f"U{i}", m, T) for i, m in enumerate(ms)]
+        sym = _Symbols(x0, X, UL, ca.vertcat(*Us), _Params())
+        fs = _follower_system(ca, game, model, name, sym, False, own_controls=Us[j])
+        w = ca.vertcat(ca.vec(X), ca.vec(Us[j]))
+        p = ca.vertcat(x0, ca.vec(UL), *[ca.vec(U) for i, U in enumerate(Us) if i != j])
+        g = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
+        self.lbg = np.concatenate([np.zeros(n * T), np.full(fs.ng * T, -np.inf),
+                                   np.zeros(fs.nh * T)])
+        self.ubg = np.zeros(self.lbg.size)
+        self.solver = _nlpsol(ca, f"stackopt_follower_{j}_own", {"x": w, "p": p, "f": fs.cost,
+                                                                 "g": g},
+                              solver_options, warm=False)
+        self.j, self.n, self.T = j, n, T
+
+    def cost(self, x0: FloatArray, u_leader: FloatArray, controls: Any,
+             states: FloatArray, guesses: Any = ()) -> tuple[float, str]:
+        """The optimal cost and IPOPT's status, started from the play (``states``, controls).
+
+        ``guesses``: more starts (each (states, follower j's controls)); the
+        lowest cost of the successful solves is returned (a non-convex
+        follower's better local minimum shows as an optimality gap).
+        """
+        from .casadi_kkt import _run_solver, map_status
+
+        j = self.j
+        pval = np.concatenate([x0, np.asarray(u_leader).ravel()]
+                              + [np.asarray(u).ravel() for i, u in enumerate(controls)
+                                 if i != j])
+        best, raw = float("inf"), "not_run"
+        for k, (xs, u) in enumerate([(states, controls[j]), *guesses]):
+            start = np.concatenate([np.asarray(xs)[1:].ravel(), np.asarray(u).ravel()])
+            if not np.all(np.isfinite(start)):
+                start = np.zeros(start.size)
+            out = _run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
+                              lbg=self.lbg, ubg=self.ubg)
+            status = str(self.solver.stats().get("return_status", "unknown"))
+            if k == 0:
+                raw = status   # the solve from the play decides the status
+            if map_status(status).ok:
+                best = min(best, float(out["f"]))
+        return best, raw
+
+
+def general_key(game: Any, models: Any, names: Any, *flags: Any) -> tuple[Any, ...]:
+    """What a general :class:`FollowersProblem` depends on: dynamics, leader, the models."""
+    from ..nonlinear import NonlinearGame
+    from .casadi_kkt import _array_key, _model_key
+
+    if isinstance(game, NonlinearGame):
+        dynamics: tuple[Any, ...] = ("nonlinear", id(game.dynamics), game.n, game.m_leader)
+    else:
+        dynamics = tuple(_array_key(M) for M in (game.A, game.B_leader, *game.B_followers))
+    return ("general_followers", dynamics, game.horizon, game.time_offset, game.m_followers,
+            _model_key(game.leader, False), *(_model_key(m, False) for m in models),
+            tuple(names), *flags)
+
+
 def structure_key(game: LQGame) -> tuple[Any, ...]:
     """What a built :class:`FollowersProblem` depends on (not x0, not the followers' weights)."""
     L = game.leader
@@ -418,5 +894,5 @@ def structure_key(game: LQGame) -> tuple[Any, ...]:
             game.A.shape, game.B_leader.shape)
 
 
-__all__ = ["FollowersProblem", "best_response_cost", "bound_rows", "bounds_only", "convex_key",
-           "structure_key"]
+__all__ = ["FollowersProblem", "OwnProblem", "best_response_cost", "bound_rows", "bounds_only",
+           "convex_key", "general_key", "structure_key"]
