@@ -405,6 +405,9 @@ def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
                                  models: Sequence[Any]) -> np.ndarray:
     r"""Each model's OL best response to the announced plan of a general game, (M, T, m_F).
 
+    With k followers each model is a tuple (one model per follower) and its
+    response the followers' Nash response, (M, T, sum m_j).
+
     The plan ``seg.u_leader`` is announced over the remaining horizon; model
     m answers with its own open-loop best response (a convex problem in its
     own controls, solved by the backend's ``follower_response``), as the LQ
@@ -412,7 +415,8 @@ def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
     model whose response fails is NaN: it then predicts no motion of the state.
     """
     responder = _open_loop_responder(game, seg)
-    out = np.full((len(models), game.horizon, game.m_follower), np.nan)
+    # with k followers: one model per follower, their Nash response stacked
+    out = np.full((len(models), game.horizon, sum(game.m_followers)), np.nan)
     for i, m in enumerate(models):
         u_f, status, _ = responder.follower_response(game, seg.u_leader, x_start,
                                                      _as_model(game, m))
@@ -422,11 +426,18 @@ def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
 
 
 def _as_model(game: Any, belief: Any) -> Any:
-    """A QuadraticCost belief of a general game as a follower PlayerModel (no constraints)."""
+    """A QuadraticCost belief of a general game as a follower PlayerModel (no constraints).
+
+    A sequence (one belief per follower) is mapped entry by entry.
+    """
     from .convex import PlayerModel
     from .game import LQGame, QuadraticCost
 
-    if isinstance(belief, QuadraticCost) and not isinstance(game, LQGame):
+    if isinstance(game, LQGame):
+        return belief
+    if isinstance(belief, (tuple, list)):   # one model per follower
+        return [_as_model(game, b) for b in belief]
+    if isinstance(belief, QuadraticCost):
         return PlayerModel.from_quadratic(belief, "follower")
     return belief
 
@@ -434,9 +445,9 @@ def _as_model(game: Any, belief: Any) -> Any:
 def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.ndarray,
                          u_leader: np.ndarray) -> np.ndarray:
     r"""One-step predictions of general-game models from their feedback policies."""
-    from .nonlinear import NonlinearGame, as_nonlinear
+    from .nonlinear import NonlinearGame
 
-    nl = game if isinstance(game, NonlinearGame) else as_nonlinear(game)[0]
+    nl = game if isinstance(game, NonlinearGame) else NonlinearGame.from_convex(game)
     out = np.tile(x_prev, (len(responses), 1))
     for i, pol in enumerate(responses):
         if pol is None:
@@ -456,9 +467,9 @@ def _predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarra
     if isinstance(responses, list):
         return _general_predictions(game, responses, k, x_prev, u_leader)
     if not isinstance(game, LQGame):  # open-loop responses of a general game
-        from .nonlinear import NonlinearGame, as_nonlinear
+        from .nonlinear import NonlinearGame
 
-        nl = game if isinstance(game, NonlinearGame) else as_nonlinear(game)[0]
+        nl = game if isinstance(game, NonlinearGame) else NonlinearGame.from_convex(game)
         return np.array([x_prev if np.any(np.isnan(u_f[k])) else
                          nl.step(x_prev, u_leader, u_f[k], k) for u_f in responses])
     pre = game.A @ x_prev + game.B_leader @ u_leader

@@ -187,6 +187,30 @@ def test_joint_mmae_with_the_truth_among_the_hypotheses_finds_it(info: str) -> N
     assert play.belief_names[0] == est_names[0] == "T,T"
 
 
+@pytest.mark.parametrize(("info", "backend"), [("feedback", "ilq"), ("open_loop", "casadi")])
+@pytest.mark.parametrize("kind", ["nonlinear", "convex"])
+def test_joint_mmae_on_a_general_game_is_the_lq_estimator(info: str, backend: str,
+                                                          kind: str) -> None:
+    """An LQ game posed as a general one: the same play and probabilities as the lq path.
+
+    The general path predicts each joint hypothesis by the ilq followers' Nash
+    response (feedback) or casadi's stacked KKT response (open loop); the
+    second path is the closed forms of stackopt.lqfollowers.
+    """
+    game, other, x0 = random_followers_game(21, 3, 2, 6, 1.3)
+    models = [{"true": f, "other": o} for f, o in zip(game.followers, other)]
+    general = (so.NonlinearGame.from_lq(game) if kind == "nonlinear"
+               else so.ConvexGame.from_lq(game))
+    lq_play = so.simulate_periodic(game, x0, info, 2, "adaptive", models=models, backend="lq")
+    play = so.simulate_periodic(general, x0, info, 2, "adaptive", models=models,
+                                backend=backend)
+    assert play.status.ok and lq_play.status.ok
+    assert play.belief_names == lq_play.belief_names
+    assert rel(play.x, lq_play.x) <= FOLLOWERS["general_estimator"]
+    assert np.max(np.abs(play.probabilities - lq_play.probabilities)) <= \
+        FOLLOWERS["general_estimator"]
+
+
 def test_joint_mmae_marginals_and_names() -> None:
     a, b, c = (so.QuadraticCost(np.eye(2) * s, 1.0) for s in (1.0, 2.0, 3.0))
     est = so.JointMMAE([{"a": a, "b": b}, {"a": a, "c": c}])

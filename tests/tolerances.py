@@ -147,6 +147,9 @@ FOLLOWERS = {
     # bounded followers (casadi's MPCC homotopy, IPOPT tol 1e-12, last epsilon 1e-8) vs
     # scipy's BVLS best response and the LQ closed form: measured 2e-11 (n = 3, T = 8)
     "bounded_vs_lsq": 1e-7,
+    # a general game's joint MMAE (ilq / casadi responses, tol 1e-7 fixed points and IPOPT
+    # at 1e-12) vs the lq closed forms on the same LQ game: measured 2e-16 (n = 2, T = 6)
+    "general_estimator": 1e-6,
 }
 
 #: casadi with k followers on general games (tests/test_followers_general.py).

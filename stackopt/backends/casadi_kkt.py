@@ -1360,6 +1360,10 @@ class CasadiKKTBackend:
         x0 : array_like, shape (n,)
         follower : PlayerModel, optional
             The responding model; default the TRUE follower ``game.follower``.
+            With a sequence of followers: one model per follower (None: that
+            TRUE follower), and the response is their Nash response to the
+            plan, stacked (T, sum m_j) (no saddle escapes; ``initial_guess``
+            is not used).
         check_convexity : bool
             Check the follower's convexity in its own controls (non-quadratic followers).
         solver_options : dict, optional
@@ -1390,6 +1394,9 @@ class CasadiKKTBackend:
         re-solved from there, at most :data:`ESCAPES` times; the cheapest
         local minimum found is returned.
         """
+        if getattr(game, "has_follower_sequence", False):
+            return self._followers_response(game, u_leader, x0, follower, check_convexity,
+                                            solver_options)
         uF, status, report = self._response_once(game, u_leader, x0, follower,
                                                  check_convexity, solver_options, initial_guess)
         escapes = 0
@@ -1871,6 +1878,55 @@ class CasadiKKTBackend:
             print(result.summary())
         return result
 
+    def _followers_problem(self, game: OLGame, models: tuple[PlayerModel, ...],
+                           names: list[str], opts: dict[str, Any], check_convexity: bool,
+                           bounded: bool) -> tuple[Any, bool]:
+        """The (cached) FollowersProblem of ``models`` on a general k-follower game.
+
+        ``bounded``: quadratic players with constant bounds (the weights are
+        parameters); else :meth:`FollowersProblem.general`.  Returns the
+        problem and whether it was cached.
+        """
+        from .casadi_followers import FollowersProblem, convex_key, general_key
+
+        if bounded:
+            ms = game.m_followers
+            key = (convex_key(game, models), _options_key(opts))
+            return self._lookup(self._leader_cache, key, lambda: FollowersProblem(
+                game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
+        key = (general_key(game, models, names, check_convexity), _options_key(opts))
+        return self._lookup(self._leader_cache, key, lambda: FollowersProblem.general(
+            game, models, names, opts, check_convexity))
+
+    def _followers_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
+                            models: Any, check_convexity: bool,
+                            solver_options: dict[str, Any] | None
+                            ) -> tuple[FloatArray, Status, dict[str, Any]]:
+        """:meth:`follower_response` of a game with k followers: the models' Nash response.
+
+        The modelled followers' stacked KKT system at the fixed plan
+        (:meth:`~stackopt.backends.casadi_followers.FollowersProblem.respond`);
+        ``models`` has one entry per follower (None: that TRUE follower).
+        """
+        from .casadi_followers import bounds_only
+
+        beliefs = tuple(game.check_beliefs(list(models)))
+        x0v = game.check_x0(x0)
+        plan = np.asarray(u_leader, dtype=float).reshape(game.horizon, game.m_leader)
+        opts = dict(solver_options or {})
+        bounded = _bounded_followers_game(game) and all(bounds_only(b) for b in beliefs)
+        names = [f"follower[{j}]" if b is f else f"belief[{j}]"
+                 for j, (b, f) in enumerate(zip(beliefs, game.followers))]
+        prob, _ = self._followers_problem(game, beliefs, names, opts, check_convexity, bounded)
+        weights = [b.quadratic for b in beliefs] if bounded else list(beliefs)
+        with np.errstate(all="ignore"):
+            x, uF, raw, comp = prob.respond(x0v, weights, plan)
+        status = map_status(raw)
+        report = {"raw_status": raw, "x": x, "complementarity": comp}
+        if not status.ok:
+            return np.full((game.horizon, sum(game.m_followers)), np.nan), status, report
+        return np.asarray(uF, dtype=float), status, report
+
     def _solve_convex_followers(self, game: OLGame, x0: ArrayLike, info: str,
                                 belief: Any, options: dict[str, Any]) -> Result:
         """A ConvexGame or NonlinearGame with k followers (casadi_followers).
@@ -1890,14 +1946,7 @@ class CasadiKKTBackend:
         of :func:`~stackopt.play.verification_starts` too (the optimality gap).
         """
         from ..play import realize_convex_followers, verification_starts
-        from .casadi_followers import (
-            FollowersProblem,
-            OwnProblem,
-            best_response_cost,
-            bounds_only,
-            convex_key,
-            general_key,
-        )
+        from .casadi_followers import FollowersProblem, OwnProblem, best_response_cost, bounds_only
 
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}")
@@ -1917,14 +1966,8 @@ class CasadiKKTBackend:
 
         def problem(models: tuple[PlayerModel, ...], names: list[str]
                     ) -> tuple[FollowersProblem, bool]:
-            if bounded:
-                key = (convex_key(game, models), _options_key(opts))
-                return self._lookup(self._leader_cache, key, lambda: FollowersProblem(
-                    game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
-            convex = options["check_convexity"]
-            key = (general_key(game, models, names, convex), _options_key(opts))
-            return self._lookup(self._leader_cache, key, lambda: FollowersProblem.general(
-                game, models, names, opts, convex))
+            return self._followers_problem(game, models, names, opts,
+                                           options["check_convexity"], bounded)
 
         def weights(models: Any) -> list[Any]:
             return [m.quadratic for m in models] if bounded else list(models)

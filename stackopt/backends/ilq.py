@@ -926,8 +926,10 @@ class ILQBackend:
         result : Result
             An ok feedback result (its leader policy is the announced one; its
             play is the first nominal).
-        model : PlayerModel
-            The follower model that responds.
+        model : PlayerModel, or sequence
+            The follower model that responds; with a sequence of followers,
+            one model per follower (None: that TRUE follower), and the
+            response is their feedback Nash response (stacked policies).
         tol, max_iter
             As for :meth:`solve`.
 
@@ -937,6 +939,10 @@ class ILQBackend:
             The model's policies (those of its last iterate when its iteration
             did not converge; None when there is none).
         """
+        if getattr(game, "has_follower_sequence", False):
+            from .ilq_followers import respond_followers
+
+            return respond_followers(self, game, x0, result, model, tol=tol, max_iter=max_iter)
         nl, model = as_nonlinear(game, model, "model")
         if result.K_leader is None or not result.status.ok:
             raise GameError("response needs an ok feedback result")

@@ -227,6 +227,50 @@ def _refuse_if_not_unique(report: IterationReport, who: str,
         return
 
 
+def respond_followers(backend: Any, game: Any, x0: ArrayLike, result: Result,
+                      models: Any, *, tol: float, max_iter: int) -> AffinePolicies | None:
+    """Modelled followers' feedback Nash response to the leader policy of a k-follower result.
+
+    The iteration of :func:`solve_followers` with the leader's announced
+    affine policy fixed (``roles=("follower",)``), from the result's play.
+
+    Parameters
+    ----------
+    backend : ILQBackend
+    game : ConvexGame, NonlinearGame or LQGame
+        With a sequence of followers; the game ``result`` was solved on.
+    x0 : array_like, shape (n,)
+    result : Result
+        An ok feedback result (its leader policy is the announced one).
+    models : sequence
+        One follower model per follower (None: that TRUE follower).
+    tol, max_iter
+        As for :meth:`~stackopt.backends.ilq.ILQBackend.solve`.
+
+    Returns
+    -------
+    AffinePolicies or None
+        The followers' stacked policies (of the last iterate when the
+        iteration did not converge; None when there is none).
+
+    Raises
+    ------
+    GameError
+        If ``result`` is not an ok feedback result or ``models`` does not fit.
+    """
+    if result.K_leader is None or not result.status.ok:
+        raise GameError("response needs an ok feedback result")
+    nl, beliefs = _beliefs(game, list(models))
+    view = _Stacked(nl)
+    x0v = nl.check_x0(x0)
+    kL = result.k_leader if result.k_leader is not None else np.zeros(result.u_leader.shape)
+    problem = _problem(backend, game, view, beliefs)
+    rep = iterate(problem, view, x0v, result.x, result.u_leader,  # type: ignore[arg-type]
+                  np.hstack(result.u_follower), tol=tol, max_iter=int(max_iter),  # type: ignore[call-overload]
+                  leader=(result.K_leader, kL), roles=("follower",))
+    return policies_at(rep.last) if rep.last.approx is not None else None
+
+
 def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDBACK,
                     belief: Any = None, **options: Any) -> Result:
     """Solve a game with a sequence of followers under feedback information by iterated LQ.
@@ -332,4 +376,4 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
     return result
 
 
-__all__ = ["solve_followers"]
+__all__ = ["respond_followers", "solve_followers"]
