@@ -433,6 +433,13 @@ class FollowersFSE(NamedTuple):
     V_followers : ndarray, shape (T+1, k, n, n)
     rcond : float
         The smallest reciprocal condition of the stage systems :math:`H_t`.
+    sensitivity : float or None
+        With ``tangent``: the gains' relative condition :math:`\kappa` with
+        respect to :math:`A` along the probe :func:`probe_direction`
+        (:func:`feedback_sweep`); None without.
+    dK_leader : ndarray or None, shape (T, m_L, n)
+        With ``tangent``: the leader gains' derivative along that probe (to
+        continue it into the followers' response to them); None without.
     """
 
     K_leader: FloatArray
@@ -440,15 +447,53 @@ class FollowersFSE(NamedTuple):
     V_leader: FloatArray | None
     V_followers: FloatArray
     rcond: float
+    sensitivity: float | None = None
+    dK_leader: FloatArray | None = None
 
 
 def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
                    leader: QuadraticCost, costs: tuple[QuadraticCost, ...], T: int, *,
-                   K_leader: FloatArray | None = None, who: str = "believed") -> FollowersFSE:
+                   K_leader: FloatArray | None = None, who: str = "believed",
+                   tangent: bool = False, dK_leader: FloatArray | None = None
+                   ) -> FollowersFSE:
     r"""The FSE with k followers, or (with ``K_leader``) the followers' FB Nash response.
 
     The backward recursion of the module docstring; with ``K_leader`` given
     the leader's step is skipped and its gains are the announced ones.
+
+    With ``tangent`` the recursion's derivative along the relative probe
+    :math:`\dot A = A \circ \Delta` (:func:`probe_direction`) is carried
+    with it (forward mode, reusing each stage's factorizations):
+
+    .. math::
+
+        H_t \dot K^F_t = \dot G_t - \dot H_t K^F_t, \quad
+        \dot G_t = [B^{j\top} \dot V^j_{t+1}]_j, \ \dot H_t = \dot G_t B^F, \quad
+        \dot E_t = -B^F \dot K^F_t, \\
+        (W_t B^L + R^L) \dot K^L_t = \dot W_t (A - B^L K^L_t) + W_t \dot A, \quad
+        \dot V_t = \mathrm{sym}_2(\dot P_t^\top V_{t+1} P_t) + P_t^\top \dot V_{t+1} P_t
+                   + \mathrm{sym}_2(\dot U_t^\top R U_t),
+
+    :math:`\mathrm{sym}_2(X) = X + X^\top`, :math:`\dot V_T = 0`, and
+
+    .. math::
+
+        \kappa = \max\left(\frac{\max|\dot K^L|}{\max|K^L|},
+                  \frac{\max|\dot K^F|}{\max|K^F|}\right) \Big/
+                  \frac{\max|\dot A|}{\max|A|},
+
+    the relative change of the gains (all stages) per relative change of
+    :math:`A`: a rounding error :math:`\varepsilon` in the data or in any
+    stage moves the gains by about :math:`\kappa \varepsilon`.  The
+    stage systems can all be well conditioned while :math:`\kappa` is
+    :math:`10^{100}`: with k >= 2 followers the backward map
+    :math:`V_{t+1} \mapsto V_t` of the coupled values is not a
+    contraction (the followers' feedback Nash is not a minimization of one
+    value, so the envelope argument that makes a Riccati step contract does
+    not hold), and on some unstable games it expands at every stage, with
+    bounded values: the computed gains then solve the stage equations to
+    rounding and mean nothing.  The cost is one more pass of products per
+    stage.
 
     Parameters
     ----------
@@ -466,6 +511,13 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
         Announced leader gains.
     who : str
         Which followers, for the refusal's message.
+    tangent : bool
+        Also the sensitivity :math:`\kappa` (above); default False.
+    dK_leader : ndarray, shape (T, m_L, n), optional
+        With ``tangent`` and ``K_leader``: the announced gains' derivative
+        along the same probe (a plan's ``dK_leader``), so that
+        :math:`\kappa` measures the whole chain plan -> response; default
+        zero (the response to fixed gains).
 
     Returns
     -------
@@ -493,6 +545,12 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     Rblock = _control_weights(costs)
     eye = np.eye(n)
     rcond = 1.0
+    if tangent:     # the derivatives along the probe; values' start at V_T: zero
+        dA = A * probe_direction(A.shape)
+        dKL = (np.zeros_like(KL) if dK_leader is None or not given
+               else np.asarray(dK_leader, dtype=float))
+        dKF = np.empty_like(KF)
+        dVL, dVF = np.zeros((n, n)), np.zeros((k, n, n))
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
             lu, BtV = _stage_system(Bs, BF, Rblock, VF[t + 1])
@@ -507,14 +565,59 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
                 KL[t] = np.linalg.solve(W @ B_leader + leader.R, W @ A)
             Acl = A - B_leader @ KL[t]
             P = E @ Acl
+            if tangent:
+                dG = np.vstack([B.T @ dVF[j] for j, B in enumerate(Bs)])
+                dKF[t] = lu.solve(dG - dG @ BF @ KF[t])
+                dE = -BF @ dKF[t]
+                if VL is not None:
+                    dW = (dE @ B_leader).T @ VL[t + 1] @ E + EB.T @ (dVL @ E + VL[t + 1] @ dE)
+                    dKL[t] = np.linalg.solve(W @ B_leader + leader.R, dW @ Acl + W @ dA)
+                dAcl = dA - B_leader @ dKL[t]
+                dP = dE @ Acl + E @ dAcl
             if VL is not None:
                 V = leader.Q + P.T @ VL[t + 1] @ P + KL[t].T @ leader.R @ KL[t]
+                if tangent:
+                    dVL = _sym2(dP.T @ VL[t + 1] @ P + dKL[t].T @ leader.R @ KL[t]) \
+                        + P.T @ dVL @ P
                 VL[t] = 0.5 * (V + V.T)
             for j, cost in enumerate(costs):
                 U = KF[t, offsets[j]:offsets[j + 1]] @ Acl
                 V = cost.Q + P.T @ VF[t + 1, j] @ P + U.T @ cost.R @ U
+                if tangent:
+                    Kj = KF[t, offsets[j]:offsets[j + 1]]
+                    dU = dKF[t, offsets[j]:offsets[j + 1]] @ Acl + Kj @ dAcl
+                    dVF[j] = _sym2(dP.T @ VF[t + 1, j] @ P + dU.T @ cost.R @ U) \
+                        + P.T @ dVF[j] @ P
                 VF[t, j] = 0.5 * (V + V.T)
-    return FollowersFSE(KL, KF, VL, VF, rcond)
+    if not tangent:
+        return FollowersFSE(KL, KF, VL, VF, rcond)
+    moved = max(_relative_change(dKL, KL), _relative_change(dKF, KF))
+    kappa = moved / _relative_change(dA, A) if np.isfinite(moved) else float("inf")
+    return FollowersFSE(KL, KF, VL, VF, rcond, kappa, dKL)
+
+
+def probe_direction(shape: tuple[int, ...]) -> FloatArray:
+    r"""The fixed relative probe :math:`\Delta` of :func:`feedback_sweep`'s sensitivity.
+
+    Entries :math:`\cos(i + 1/2)` in [-1, 1] (row-major i): deterministic,
+    of no structure a game could be aligned with, and applied entrywise
+    (:math:`\dot A = A \circ \Delta`) so that the zeros of a structured
+    :math:`A` stay zero.
+    """
+    return np.cos(np.arange(int(np.prod(shape))) + 0.5).reshape(shape)
+
+
+def _sym2(X: FloatArray) -> FloatArray:
+    return X + X.T
+
+
+def _relative_change(dX: FloatArray, X: FloatArray) -> float:
+    """:math:`\max|\dot X| / \max|X|` (0 for a zero ``X`` with a zero change)."""
+    top = float(np.abs(X).max(initial=0.0))
+    change = float(np.abs(dX).max(initial=0.0))
+    if not np.isfinite(change):
+        return float("inf")
+    return change / top if top > 0 else (0.0 if change == 0 else float("inf"))
 
 
 def _control_weights(costs: tuple[QuadraticCost, ...]) -> FloatArray:
@@ -561,4 +664,4 @@ def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
 
 __all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashRiccati",
            "feedback_sweep", "input_weights", "nash_open_loop", "nash_riccati", "not_unique",
-           "olse", "olse_blocks", "split_rows", "stage_rcond"]
+           "olse", "olse_blocks", "probe_direction", "split_rows", "stage_rcond"]

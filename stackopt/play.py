@@ -72,6 +72,7 @@ DEFAULT_TOL = 1e-7
 GROSS_TOL = 1e-3
 
 _TINY = float(np.finfo(float).tiny)
+_EPS = float(np.finfo(float).eps)
 _RANK = {s: i for i, s in enumerate(Status)}
 
 #: Residual names that measure constraint violation (graded ``infeasible`` when gross).
@@ -1002,7 +1003,8 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                          belief_is_truth: bool, tol: float = DEFAULT_TOL,
                          nash_rcond: float | None = None,
                          beliefs: tuple[QuadraticCost, ...] | None = None,
-                         riccati: Any = None) -> Result:
+                         riccati: Any = None,
+                         plan_tangent: tuple[float, FloatArray] | None = None) -> Result:
     r"""Realize a strategy on an LQ game with k followers (the TRUE followers' Nash responds).
 
     The strategy's follower fields stack the followers: ``u_follower``
@@ -1039,12 +1041,26 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         Feedback with ``belief_is_truth``: the smallest reciprocal condition
         of the followers' stage systems the backend found while planning
         against them, which spares computing them again; None: computed here.
+    plan_tangent : tuple (float, ndarray), optional
+        Feedback: the plan's sensitivity and leader-gain derivative
+        (``sensitivity``, ``dK_leader`` of
+        :func:`stackopt.lqfollowers.feedback_sweep` with ``tangent``), which
+        spares the response's sweep when the planned followers are the TRUE
+        ones and carries the plan's sensitivity into the response's
+        otherwise; None: the response's alone (the announced gains held fixed).
 
     Returns
     -------
     Result
         ``u_follower``, ``follower_cost`` and (feedback) ``K_follower`` are
-        lists, one entry per follower.
+        lists, one entry per follower.  Both information structures carry
+        ``followers_sensitivity`` :math:`= \kappa\,\varepsilon`
+        (:math:`\varepsilon` the unit roundoff), graded like every residual:
+        OL :math:`\kappa` the gain of the plan -> play map (:func:`_sensitivity`),
+        FB the relative condition of the gains with respect to :math:`A`
+        (``sensitivity`` of :func:`stackopt.lqfollowers.feedback_sweep`),
+        so that gains a rounding error of the data would move by more than
+        ``tol`` are not ``optimal``.
 
     Raises
     ------
@@ -1100,6 +1116,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         KF, V = strategy.K_follower, strategy.V_follower
         checked = {}
         maps = strategy.closed_loop
+        kappa = None if plan_tangent is None else plan_tangent[0]
         if belief_is_truth and KF is not None and V is not None and maps is not None:
             checked = followers_feedback_residuals(game, truth, KF, V, maps)
             if max(checked.values()) <= tol and (
@@ -1107,14 +1124,20 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                 rcond, stage = lqfollowers.stage_rcond(Bs, truth, V)
                 if not rcond >= lqfollowers.NASH_RCOND:
                     raise lqfollowers.not_unique("TRUE", f"at stage {stage} (feedback)", rcond)
-        if not checked or not max(checked.values()) <= tol:
-            sol = lqfollowers.feedback_sweep(A, BL, Bs, game.leader, truth, KL.shape[0],
-                                             K_leader=KL, who="TRUE")
-            KF = sol.K_followers
+        if not checked or not max(checked.values()) <= tol or kappa is None:
+            # The TRUE followers' response to the announced gains, with the derivative
+            # of the plan (when given) carried on: kappa then covers plan and response.
+            sol = lqfollowers.feedback_sweep(
+                A, BL, Bs, game.leader, truth, KL.shape[0], K_leader=KL, who="TRUE",
+                tangent=True, dK_leader=None if plan_tangent is None else plan_tangent[1])
+            KF, kappa = sol.K_followers, sol.sensitivity
             maps = closed_loop(A, BL, BF, KL, KF)
             checked = followers_feedback_residuals(game, truth, KF, sol.V_followers, maps)
-        assert KF is not None and maps is not None
+        assert KF is not None and maps is not None and kappa is not None
         residuals.update(checked)
+        # The stage residuals cannot see an expanding backward recursion (they hold to
+        # rounding on gains that a 1e-14 change of A moves by O(1)): its condition can.
+        residuals["followers_sensitivity"] = kappa * _EPS
         x, uL, uFs = lqcore.feedback_rollout(game, x0, KL, KF, maps)
         residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uFs)
     return finish(game, FEEDBACK, strategy, x, uL, lqfollowers.split_rows(uFs, ms, axis=1),
@@ -1150,7 +1173,7 @@ def _sensitivity(x_moved: FloatArray, u_moved: FloatArray, x: FloatArray,
     """
     change = np.concatenate([(x_moved - x).ravel(), (u_moved - u_followers).ravel()])
     gain = relative(change, x, u_followers) / _PROBE
-    return gain * float(np.finfo(float).eps) if math.isfinite(gain) else float("inf")
+    return gain * _EPS if math.isfinite(gain) else float("inf")
 
 
 def _open_loop_checks(A: FloatArray, Bs: tuple[FloatArray, ...],

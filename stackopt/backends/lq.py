@@ -140,7 +140,9 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
     Strategy
         Follower fields stacked (see :func:`~stackopt.play.realize_lq_followers`);
         ``stats.extra["nash_rcond"]`` the believed followers' smallest pivot
-        (OL) or stage-system (FB) reciprocal condition.
+        (OL) or stage-system (FB) reciprocal condition; FB also
+        ``stats.extra["plan_tangent"]``, the sweep's ``(sensitivity,
+        dK_leader)`` for :func:`~stackopt.play.realize_lq_followers`.
     NashRiccati or None
         OL: the believed followers' sweep (the TRUE one when they are the truth).
 
@@ -163,7 +165,8 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
             riccati = sol.riccati
         else:
             Bs = game.B_followers
-            fb = feedback_sweep(game.A, game.B_leader, Bs, game.leader, beliefs, game.horizon)
+            fb = feedback_sweep(game.A, game.B_leader, Bs, game.leader, beliefs, game.horizon,
+                                tangent=True)
             assert fb.V_leader is not None
             stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
             BF = np.hstack(Bs)
@@ -175,6 +178,8 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
                                     game, fb.K_leader, fb.K_followers, fb.V_leader, loop,
                                     B_follower=BF))
             stats.extra["nash_rcond"] = fb.rcond
+            assert fb.sensitivity is not None and fb.dK_leader is not None
+            stats.extra["plan_tangent"] = (fb.sensitivity, fb.dK_leader)
     stats.solve_time = time.perf_counter() - start
     return strategy, riccati
 
@@ -297,7 +302,8 @@ def _solve_followers(game: LQGame, x0: ArrayLike, info: str, belief: Any, method
     start = time.perf_counter()
     result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
                                   nash_rcond=strategy.stats.extra["nash_rcond"],
-                                  beliefs=beliefs, riccati=riccati if truth else None)
+                                  beliefs=beliefs, riccati=riccati if truth else None,
+                                  plan_tangent=strategy.stats.extra.pop("plan_tangent", None))
     result.stats.solve_time += time.perf_counter() - start
     return result
 
