@@ -612,7 +612,7 @@ def _sym2(X: FloatArray) -> FloatArray:
 
 
 def _relative_change(dX: FloatArray, X: FloatArray) -> float:
-    """:math:`\max|\dot X| / \max|X|` (0 for a zero ``X`` with a zero change)."""
+    r""":math:`\max|\dot X| / \max|X|` (0 for a zero ``X`` with a zero change)."""
     top = float(np.abs(X).max(initial=0.0))
     change = float(np.abs(dX).max(initial=0.0))
     if not np.isfinite(change):

@@ -182,3 +182,20 @@ ILQ_FOLLOWERS = {
                                  # costs-to-go and central differences (unit steps, exact on
                                  # quadratics; measured 5e-14 with rho up to 3.5)
 }
+
+#: Conditioning of the k-follower feedback closed form (tests/test_conditioning_followers.py).
+CONDITIONING = {
+    # The relative change of A applied by the perturbation test.
+    "perturbation": 1e-12,
+    # An optimal result has followers_sensitivity = kappa * eps <= tol = 1e-7, so a
+    # change 1e-12 of A moves its gains by kappa * 1e-12 <= 1e-7 / eps * 1e-12 = 4.5e-4 to
+    # first order (kappa measured along one probe; another direction of the same size
+    # may move them a few times more): 1e-2 is that bound with room for the direction,
+    # and still 1e10 below the O(1) moves of the ill-conditioned games it must catch.
+    "gains_moved": 1e-2,
+    # the costs of the rolled-out play move with the gains (and with A through the rollout)
+    "costs_moved": 1e-2,
+    # the sweep's tangent vs central differences (step 1e-7 relative: truncation ~1e-14
+    # times the third derivative, rounding ~eps / 1e-7 = 2e-9 of kappa)
+    "tangent_vs_fd": 1e-5,
+}
