@@ -562,16 +562,17 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
             if VL is not None:
                 EB = E @ B_leader
                 W = EB.T @ VL[t + 1] @ E
-                KL[t] = np.linalg.solve(W @ B_leader + leader.R, W @ A)
+                G = W @ B_leader + leader.R
+                KL[t] = np.linalg.solve(G, W @ A)
             Acl = A - B_leader @ KL[t]
             P = E @ Acl
             if tangent:
                 dG = np.vstack([B.T @ dVF[j] for j, B in enumerate(Bs)])
-                dKF[t] = lu.solve(dG - dG @ BF @ KF[t])
+                dKF[t] = lu.solve(dG @ E)                    # dG - dH K^F_t = dG E_t
                 dE = -BF @ dKF[t]
                 if VL is not None:
                     dW = (dE @ B_leader).T @ VL[t + 1] @ E + EB.T @ (dVL @ E + VL[t + 1] @ dE)
-                    dKL[t] = np.linalg.solve(W @ B_leader + leader.R, dW @ Acl + W @ dA)
+                    dKL[t] = np.linalg.solve(G, dW @ Acl + W @ dA)
                 dAcl = dA - B_leader @ dKL[t]
                 dP = dE @ Acl + E @ dAcl
             if VL is not None:
