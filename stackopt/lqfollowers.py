@@ -75,6 +75,23 @@ V^L_{t+1} E_t`, :math:`P_t = E_t (A - B^L K^L_t)`,
 :math:`V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t`,
 :math:`V^j_t = Q^j + P_t^\top V^j_{t+1} P_t + U^{j\top}_t R^j U^j_t`,
 :math:`U^j_t = K^j_t (A - B^L K^L_t)`.
+
+Feedback conditioning.  Nonsingular stage systems do not make the gains
+well determined either: with k >= 2 followers the backward map
+:math:`(V^L_{t+1}, V^j_{t+1}) \mapsto (V^L_t, V^j_t)` can expand at every
+stage while the values stay bounded (no :math:`|A|^{2T}` growth: on the
+reported game, three followers, n = 3, :math:`\rho(A) = 3.5`, T = 100, the
+values stay below 600 and every :math:`H_t` has reciprocal condition
+above 1e-6, yet a relative change 1e-14 of :math:`A` grows by about 1.4 a
+stage and moves the gains by O(1) at stage 0).  Each follower's step is a
+minimization given the others' gains, but its value also depends on the
+others' gains, so the contraction that the envelope argument gives a
+Riccati step (one follower, as in :mod:`stackopt.lqcore`, where 600 random
+games with :math:`\rho(A)` up to 3.5 and T up to 300 moved their gains by at
+most 6e5 times a change of :math:`A`) is lost.  The stage residuals then
+hold to rounding on meaningless gains; ``feedback_sweep(tangent=True)``
+measures the gains' condition :math:`\kappa` with respect to :math:`A`,
+graded by the pipeline as ``followers_sensitivity`` :math:`= \kappa\varepsilon`.
 """
 
 from __future__ import annotations
