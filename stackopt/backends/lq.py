@@ -246,7 +246,10 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         ``K_follower`` are lists (one entry per follower, :math:`u^j_t =
         -K^j_t (A x_t + B^L u^L_t)`) and the followers' residuals are named
         ``follower[j]_stationarity``, ``follower[j]_costate`` (OL) or
-        ``follower[j]_value`` (FB) (:func:`~stackopt.play.realize_lq_followers`).
+        ``follower[j]_value`` (FB), with ``followers_sensitivity`` (the
+        play's condition times the unit roundoff: OL the plan -> play map's
+        gain, FB the gains' condition with respect to ``A``)
+        (:func:`~stackopt.play.realize_lq_followers`).
 
     Raises
     ------
