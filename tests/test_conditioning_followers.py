@@ -118,7 +118,6 @@ def test_optimal_results_survive_a_perturbation_of_A(k: int) -> None:
             assert rel(costs(other), costs(result)) <= CONDITIONING["costs_moved"], seed
     # the survey must be able to fail both ways: optimal results to perturb, and (k >= 2)
     # ill-conditioned games that are rejected
-    print(f"k = {k}: {graded_optimal} optimal, {rejected} rejected")
     assert graded_optimal >= 16
     if k >= 2:
         assert rejected >= 1
