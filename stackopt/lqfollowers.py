@@ -601,12 +601,13 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
             for j, cost in enumerate(costs):
                 U = KF[t, offsets[j]:offsets[j + 1]] @ Acl
                 V = cost.Q + P.T @ VF[t + 1, j] @ P + U.T @ cost.R @ U
-                if tangent:
-                    Kj = KF[t, offsets[j]:offsets[j + 1]]
-                    dU = dKF[t, offsets[j]:offsets[j + 1]] @ Acl + Kj @ dAcl
-                    dVF[j] = _sym2(dP.T @ VF[t + 1, j] @ P + dU.T @ cost.R @ U) \
-                        + P.T @ dVF[j] @ P
                 VF[t, j] = 0.5 * (V + V.T)
+            if tangent:     # every follower at once: dU^j^T R^j U^j summed over its rows
+                dU = dKF[t] @ Acl + KF[t] @ dAcl
+                RU = Rblock @ (KF[t] @ Acl)
+                X = np.matmul(dP.T, np.matmul(VF[t + 1], P)) + np.add.reduceat(
+                    dU[:, :, None] * RU[:, None, :], offsets[:-1], axis=0)
+                dVF = X + X.transpose(0, 2, 1) + np.matmul(P.T, np.matmul(dVF, P))
     if not tangent:
         return FollowersFSE(KL, KF, VL, VF, rcond)
     moved = max(_relative_change(dKL, KL), _relative_change(dKF, KF))
