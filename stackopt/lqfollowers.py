@@ -85,7 +85,8 @@ values stay below 600 and every :math:`H_t` has reciprocal condition
 above 1e-6, yet a relative change 1e-14 of :math:`A` grows by about 1.5 a
 stage (:math:`\kappa = 2.7 \cdot 10^{19}`) and moves the gains by O(1) at
 stage 0).  Each follower's step is a minimization given the others' gains,
-but its value also depends on the others' gains, so the contraction that the envelope argument gives a
+but its value also depends on the others' gains, so the contraction that the
+envelope argument gives a
 Riccati step (one follower, as in :mod:`stackopt.lqcore`, where 600 random
 games with :math:`\rho(A)` up to 3.5 and T up to 300 moved their gains by at
 most 6e5 times a change of :math:`A`) is lost.  The stage residuals then
