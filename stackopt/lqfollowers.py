@@ -79,8 +79,9 @@ V^L_{t+1} E_t`, :math:`P_t = E_t (A - B^L K^L_t)`,
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import scipy.linalg
@@ -93,13 +94,43 @@ from .lqcore import solve_tpbvp
 
 FloatArray = NDArray[np.float64]
 
-#: Reciprocal condition number (1-norm, after row equilibration) below which
+_MAX = np.maximum.reduce
+
+#: Reciprocal condition number (1-norm; of the FB stage systems after row
+#: equilibration, of the OL pivots exactly) below which
 #: the followers' stacked stationarity system is taken as singular: their Nash
 #: response is then not unique (or does not exist), and a solve refuses it.
 NASH_RCOND = 1e-11
 
-_getrf, _getrs, _gecon = scipy.linalg.lapack.get_lapack_funcs(
-    ("getrf", "getrs", "gecon"), dtype=np.float64)
+_getrf, _getrs, _gecon, _gesv = scipy.linalg.lapack.get_lapack_funcs(
+    ("getrf", "getrs", "gecon", "gesv"), dtype=np.float64)
+
+#: How many (kind, costs) entries of derived blocks a game keeps (:func:`_per_game`).
+_CACHE_ENTRIES = 8
+
+_T = TypeVar("_T")
+
+
+def _per_game(game: LQGame, kind: str, costs: tuple[QuadraticCost, ...],
+              make: Callable[[], _T]) -> _T:
+    """``make()`` for ``game`` and these followers' ``costs``, cached on the game.
+
+    The game and the costs are immutable, so the blocks they determine are
+    computed once; the costs are keyed by identity and kept alive by the
+    entry (their ids stay theirs).  A few entries only: a belief search
+    passes a new belief at every solve.
+    """
+    cache = game._derived
+    key = (kind, *map(id, costs))
+    hit = cache.get(key)
+    if hit is None:
+        if len(cache) >= _CACHE_ENTRIES:
+            try:
+                cache.pop(next(iter(cache)), None)
+            except (RuntimeError, StopIteration):  # another thread changed it meanwhile
+                pass
+        hit = cache[key] = (costs, make())
+    return hit[1]  # type: ignore[no-any-return]
 
 
 class _LU(NamedTuple):
@@ -153,6 +184,67 @@ def input_weights(Bs: tuple[FloatArray, ...],
 # Open loop: the followers' Nash response to a plan
 # --------------------------------------------------------------------------
 
+class NashBlocks(NamedTuple):
+    r"""The constant blocks of k followers' OL Nash response (:func:`nash_blocks`).
+
+    Attributes
+    ----------
+    S : ndarray, shape (n, k n)
+        :math:`[S_1, \dots, S_k]`.
+    rhs : ndarray, shape (n, 2n + k n), Fortran order
+        :math:`[I, A, S]`: what each pivot :math:`M_t` is solved against.
+    Q, Q_terminal : ndarray, shape (k n, n)
+        The followers' weights, stacked.
+    AkT : ndarray, shape (k n, k n)
+        :math:`I_k \otimes A^\top`.
+    gains : ndarray, shape (sum m_j, k n)
+        :math:`\mathrm{blkdiag}_j((R^j)^{-1} B^{j\top})`: the stacked controls
+        are :math:`u_t = -` ``gains`` :math:`p_{t+1}`.
+    B, R : ndarray, shapes (k n, sum m_j) and (sum m_j, sum m_j)
+        :math:`\mathrm{blkdiag}_j(B^j)`, :math:`\mathrm{blkdiag}_j(R^j)`.
+    BF : ndarray, shape (n, sum m_j)
+        :math:`[B^1, \dots, B^k]`.
+    starts : ndarray of int, shape (k,)
+        Where each follower's controls start in a stack.
+    """
+
+    S: FloatArray
+    rhs: FloatArray
+    Q: FloatArray
+    Q_terminal: FloatArray
+    AkT: FloatArray
+    gains: FloatArray
+    B: FloatArray
+    R: FloatArray
+    BF: FloatArray
+    starts: NDArray[np.intp]
+
+
+def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
+                costs: tuple[QuadraticCost, ...]) -> NashBlocks:
+    """The constant blocks of the followers' OL Nash response (:class:`NashBlocks`)."""
+    n, k = A.shape[0], len(costs)
+    S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
+    sizes = [B.shape[1] for B in Bs]
+    return NashBlocks(
+        S, np.asfortranarray(np.hstack([np.eye(n), A, S])),
+        np.vstack([cost.Q for cost in costs]), np.vstack([cost.Q_terminal for cost in costs]),
+        _blocks_diagonal(A.T, k), _block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
+        _block_diagonal(list(Bs)), _block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
+        np.cumsum([0] + sizes[:-1]).astype(np.intp))
+
+
+def followers_blocks(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashBlocks:
+    """:func:`nash_blocks` of ``game``'s followers with these costs, cached on the game."""
+    return _per_game(game, "nash", costs,
+                     lambda: nash_blocks(game.A, game.B_followers, costs))
+
+
+def _block_diagonal(blocks: list[FloatArray]) -> FloatArray:
+    r""":math:`\mathrm{blkdiag}` of (possibly rectangular) blocks."""
+    return np.asarray(scipy.linalg.block_diag(*blocks), dtype=np.float64)
+
+
 @dataclass
 class NashRiccati:
     r"""The plan-independent part of the followers' OL Nash response (:func:`nash_riccati`).
@@ -161,29 +253,35 @@ class NashRiccati:
     ----------
     Pi : ndarray, shape (T+1, k, n, n)
         :math:`\Pi^j_t` (``Pi[T]`` the terminal weights).
-    pivots : list of _LU
-        The factored :math:`M_t`, t = 0..T-1.
     rcond : float
-        The smallest reciprocal condition of the pivots.
+        The smallest reciprocal condition (1-norm) of the pivots :math:`M_t`.
     worst : int
         The stage of that pivot.
-    MA : ndarray, shape (T, n, n)
-        The closed-loop maps :math:`M_t^{-1} A`.
-    AkT : ndarray, shape (k n, k n)
-        :math:`I_k \otimes A^\top`.
+    MA, Minv : ndarray, shape (T, n, n)
+        :math:`M_t^{-1} A` (the closed-loop maps) and :math:`M_t^{-1}`.
+    MS : ndarray, shape (T, n, k n)
+        :math:`M_t^{-1} S`.
+    blocks : NashBlocks
+        The constant blocks the sweep used.
     """
 
     Pi: FloatArray
-    pivots: list[_LU]
     rcond: float
     worst: int
     MA: FloatArray
-    AkT: FloatArray
+    Minv: FloatArray
+    MS: FloatArray
+    blocks: NashBlocks
 
 
 def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
-                 T: int) -> NashRiccati:
+                 T: int, *, blocks: NashBlocks | None = None) -> NashRiccati:
     r"""The open-loop Nash Riccati sweep of the followers (module docstring).
+
+    Each pivot is solved once against :math:`[I, A, S]` (LAPACK ``gesv``):
+    the closed-loop map, the maps the response to a plan needs, and the
+    inverse whose norm gives the pivot's exact 1-norm reciprocal condition
+    :math:`1 / (\|M_t\|_1 \|M_t^{-1}\|_1)` (all stages in one batched product).
 
     Parameters
     ----------
@@ -194,33 +292,47 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
         The responding followers' costs.
     T : int
         Horizon.
+    blocks : NashBlocks, optional
+        :func:`nash_blocks` of these followers, when the caller has them
+        (:func:`followers_blocks`).
 
     Returns
     -------
     NashRiccati
     """
     n, k = A.shape[0], len(costs)
-    S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
+    nb = nash_blocks(A, Bs, costs) if blocks is None else blocks
+    S, rhs, Q, AkT = nb.S, nb.rhs, nb.Q, nb.AkT
     # Pi_t stacked as (k n, n); A^T acts on every follower's block: I_k (x) A^T.
     Pi = np.empty((T + 1, k * n, n))
-    Pi[T] = np.vstack([cost.Q_terminal for cost in costs])
-    Q = np.vstack([cost.Q for cost in costs])
-    AkT = _blocks_diagonal(A.T, k)
-    pivots: list[_LU] = [None] * T  # type: ignore[list-item]
-    MA = np.empty((T, n, n))
-    eye, dot = np.eye(n), np.dot
-    rcond, worst = 1.0, 0
+    Pi[T] = nb.Q_terminal
+    M = np.empty((T, n, n))
+    sols: list[FloatArray] = [rhs] * T
+    singular = []
+    eye, dot, add, gesv = np.eye(n), np.dot, np.add, _gesv
+    # Views made once: at n = 8 the per-stage indexing is a visible share of the work.
+    Pis, Ms = list(Pi), list(M)
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
-            M = dot(S, Pi[t + 1])
-            M += eye
-            lu = _factor(M)
-            pivots[t] = lu
-            if lu.rcond < rcond or not lu.rcond >= 0:
-                rcond, worst = lu.rcond, t
-            MA[t] = lu.solve(A)                                           # M_t^{-1} A
-            np.add(Q, dot(AkT, dot(Pi[t + 1], MA[t])), out=Pi[t])
-    return NashRiccati(Pi.reshape(T + 1, k, n, n), pivots, rcond, worst, MA, AkT)
+            Mt, P_next = Ms[t], Pis[t + 1]
+            dot(S, P_next, out=Mt)
+            add(Mt, eye, out=Mt)
+            sol = gesv(Mt, rhs)[2:]
+            if sol[1] != 0:
+                singular.append(t)
+            sols[t] = sol[0]
+            dot(AkT, dot(P_next, sol[0][:, n:2 * n]), out=Pis[t])            # M_t^{-1} A
+            add(Pis[t], Q, out=Pis[t])
+        X = np.stack(sols)
+        Minv = X[:, :, :n]
+        rconds = 1.0 / (_MAX(np.abs(M).sum(axis=1), axis=1)
+                        * _MAX(np.abs(Minv).sum(axis=1), axis=1))
+    rconds[~np.isfinite(rconds)] = 0.0
+    rconds[singular] = 0.0
+    worst = int(np.argmin(rconds))
+    return NashRiccati(Pi.reshape(T + 1, k, n, n), float(rconds[worst]), worst,
+                       np.ascontiguousarray(X[:, :, n:2 * n]), np.ascontiguousarray(Minv),
+                       np.ascontiguousarray(X[:, :, 2 * n:]), nb)
 
 
 def _blocks_diagonal(M: FloatArray, count: int) -> FloatArray:
@@ -243,17 +355,29 @@ class FollowersPlay(NamedTuple):
     p : tuple of ndarray
         Follower j's costates :math:`p^j_t`, shape (T+1, n) (``p[j][0]`` from
         :math:`Q^j x_0 + A^\top p^j_1`).
+    u_stacked : ndarray, shape (T, sum m_j)
+        The controls side by side (``u`` are its column blocks).
+    p_stacked : ndarray, shape (T+1, k n)
+        The costates side by side.
     """
 
     u: tuple[FloatArray, ...]
     x: FloatArray
     p: tuple[FloatArray, ...]
+    u_stacked: FloatArray
+    p_stacked: FloatArray
 
 
 def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
                    costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray, *,
                    riccati: NashRiccati | None = None, who: str = "TRUE") -> FollowersPlay:
     r"""The followers' OL Nash response to a whole announced plan (module docstring).
+
+    With :math:`w_t = M_t^{-1} d_t` and :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`
+    the offset sweep is :math:`s_t = C_t w_t + H_t s_{t+1}`,
+    :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S` (its products batched over
+    the stages, one product a stage left), then
+    :math:`x_{t+1} = M_t^{-1} A x_t + w_t - M_t^{-1} S s_{t+1}`.
 
     Parameters
     ----------
@@ -291,27 +415,41 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     U = u_leader if columns else u_leader[..., None]
     X0 = x0 if columns else x0[:, None]
     c = U.shape[-1]
-    S = np.hstack(input_weights(Bs, costs))
+    nb = ric.blocks
     Pi = ric.Pi.reshape(T + 1, k * n, n)
-    d = np.matmul(B_leader, U)                                    # (T, n, c)
-    s = np.zeros((T + 1, k * n, c))
-    v = np.empty((T, n, c))          # M_t^{-1} (d_t - S s_{t+1}), reused forwards
-    dot = np.dot
+    matmul, dot, add = np.matmul, np.dot, np.add
     with np.errstate(all="ignore"):
+        w = matmul(ric.Minv, matmul(B_leader, U))              # M_t^{-1} d_t, (T, n, c)
+        C = matmul(nb.AkT, Pi[1:])
+        H = nb.AkT - matmul(C, ric.MS)
+        g = matmul(C, w)
+        s = np.empty((T + 1, k * n, c))
+        s[T] = 0.0
+        ss, Hs, gs = list(s), list(H), list(g)
         for t in range(T - 1, -1, -1):
-            v[t] = ric.pivots[t].solve(d[t] - dot(S, s[t + 1]))
-            s[t] = dot(ric.AkT, dot(Pi[t + 1], v[t]) + s[t + 1])  # A^T (.) per follower
+            dot(Hs[t], ss[t + 1], out=ss[t])
+            add(ss[t], gs[t], out=ss[t])
+        v = w - matmul(ric.MS, s[1:])            # M_t^{-1} (d_t - S s_{t+1})
         x = np.empty((T + 1, n, c))
         x[0] = X0
+        xs, MAs, vs = list(x), list(ric.MA), list(v)
         for t in range(T):
-            x[t + 1] = dot(ric.MA[t], x[t]) + v[t]
-        p = (np.matmul(Pi, x) + s).reshape(T + 1, k, n, c)
-    us = tuple(-np.matmul(cost.R_inverse @ B.T, p[1:, j]) for j, (B, cost) in
-               enumerate(zip(Bs, costs)))
+            dot(MAs[t], xs[t], out=xs[t + 1])
+            add(xs[t + 1], vs[t], out=xs[t + 1])
+        p = matmul(Pi, x) + s
+        u = -matmul(nb.gains, p[1:])
     if not columns:
-        return FollowersPlay(tuple(u[..., 0] for u in us), x[..., 0],
-                             tuple(p[:, j, :, 0] for j in range(k)))
-    return FollowersPlay(us, x, tuple(p[:, j] for j in range(k)))
+        u, x, p = u[..., 0], x[..., 0], p[..., 0]
+    return FollowersPlay(tuple(_columns(u, nb.starts, -1 if not columns else -2)), x,
+                         tuple(_columns(p, np.arange(k) * n, -1 if not columns else -2)),
+                         u, p)
+
+
+def _columns(stacked: FloatArray, starts: NDArray[np.intp], axis: int) -> list[FloatArray]:
+    """The per-follower blocks of a stack along ``axis`` (views), blocks starting at ``starts``."""
+    bounds = [int(a) for a in starts] + [stacked.shape[axis]]
+    lead = (slice(None),) * (stacked.ndim + axis if axis < 0 else axis)
+    return [stacked[lead + (slice(a, b),)] for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 # --------------------------------------------------------------------------
@@ -356,6 +494,10 @@ class FollowersOLSE(NamedTuple):
         ``"recursion"`` or ``"sparse"``.
     riccati : NashRiccati
         The believed followers' sweep (its ``rcond`` their smallest pivot condition).
+    u_stacked : ndarray, shape (T, sum m_j)
+        The followers' controls side by side (``u_followers`` its column blocks).
+    costate_stacked : ndarray, shape (T+1, k n)
+        The costates side by side.
     """
 
     u_leader: FloatArray
@@ -365,6 +507,8 @@ class FollowersOLSE(NamedTuple):
     residual: float
     method: str
     riccati: NashRiccati
+    u_stacked: FloatArray
+    costate_stacked: FloatArray
 
 
 def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
@@ -373,7 +517,8 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
 
     The TPBVP of the module docstring, by :func:`stackopt.lqcore.solve_tpbvp`;
     :math:`u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}`,
-    :math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`.
+    :math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`.  The TPBVP blocks and
+    the followers' constant blocks are cached on the game (per beliefs).
 
     Parameters
     ----------
@@ -400,19 +545,22 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
         When the sweep falls back to the sparse solve.
     """
     n, k, T = game.n, len(beliefs), game.horizon
-    ric = nash_riccati(game.A, game.B_followers, beliefs, T)
+    nb = followers_blocks(game, beliefs)
+    ric = nash_riccati(game.A, game.B_followers, beliefs, T, blocks=nb)
     if not ric.rcond >= NASH_RCOND:
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
-    blocks = olse_blocks(game, beliefs)
+    blocks, lead_gain = _per_game(game, "olse", beliefs, lambda: (
+        olse_blocks(game, beliefs), game.leader.R_inverse @ game.B_leader.T))
     Z0 = np.zeros(((k + 1) * n, 1))
     Z0[:n, 0] = x0
     z, q, residual, used = solve_tpbvp(blocks, T, Z0, method)
     z, q = z[..., 0], q[..., 0]
-    uL = -(q[1:, :n] @ (game.leader.R_inverse @ game.B_leader.T).T)
-    uF = tuple(-(q[1:, (j + 1) * n:(j + 2) * n] @ (b.R_inverse @ B.T).T)
-               for j, (B, b) in enumerate(zip(game.B_followers, beliefs)))
-    costates = tuple(q[:, (j + 1) * n:(j + 2) * n] for j in range(k))
-    return FollowersOLSE(uL, z[:, :n], uF, costates, residual, used, ric)
+    uL = -(q[1:, :n] @ lead_gain.T)
+    uF = -(q[1:, n:] @ nb.gains.T)
+    costate = q[:, n:]
+    return FollowersOLSE(uL, z[:, :n], tuple(_columns(uF, nb.starts, -1)),
+                         tuple(_columns(costate, np.arange(k) * n, -1)), residual, used, ric,
+                         uF, costate)
 
 
 # --------------------------------------------------------------------------
@@ -556,9 +704,10 @@ def stage_rcond(Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
 def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
                ) -> list[FloatArray]:
     """Split stacked followers' rows (gains (T, sum m_j, n), controls) per follower."""
-    return np.split(stacked, np.cumsum(sizes)[:-1], axis=axis)
+    return _columns(stacked, np.cumsum((0,) + tuple(sizes[:-1])), axis)
 
 
-__all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashRiccati",
-           "feedback_sweep", "input_weights", "nash_open_loop", "nash_riccati", "not_unique",
-           "olse", "olse_blocks", "split_rows", "stage_rcond"]
+__all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashBlocks",
+           "NashRiccati", "feedback_sweep", "followers_blocks", "input_weights", "nash_blocks",
+           "nash_open_loop", "nash_riccati", "not_unique", "olse", "olse_blocks", "split_rows",
+           "stage_rcond"]

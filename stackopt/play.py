@@ -808,7 +808,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                          belief_is_truth: bool, tol: float = DEFAULT_TOL,
                          nash_rcond: float | None = None,
                          beliefs: tuple[QuadraticCost, ...] | None = None,
-                         riccati: Any = None) -> Result:
+                         riccati: Any = None, believed_riccati: Any = None) -> Result:
     r"""Realize a strategy on an LQ game with k followers (the TRUE followers' Nash responds).
 
     The strategy's follower fields stack the followers: ``u_follower``
@@ -841,6 +841,8 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     riccati : NashRiccati, optional
         Open loop: :func:`~stackopt.lqfollowers.nash_riccati` of the TRUE
         followers, when the caller has it (it planned against them).
+    believed_riccati : NashRiccati, optional
+        Open loop: that of the followers in ``beliefs``, when the caller has it.
     nash_rcond : float, optional
         Feedback with ``belief_is_truth``: the smallest reciprocal condition
         of the followers' stage systems the backend found while planning
@@ -860,7 +862,6 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     from . import lqfollowers
 
     A, BL, Bs, truth = game.A, game.B_leader, game.B_followers, game.followers
-    BF, ms = np.hstack(Bs), game.m_followers
     residuals = dict(strategy.leader_residuals)
     with np.errstate(all="ignore"):
         if strategy.info == OPEN_LOOP:
@@ -873,36 +874,39 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
             # rho = 2, T = 20), while the sweep, whose pivots are well conditioned, agrees
             # with the sparse KKT solve.
             ric = riccati if riccati is not None else lqfollowers.nash_riccati(
-                A, Bs, truth, uL.shape[0])
+                A, Bs, truth, uL.shape[0], blocks=lqfollowers.followers_blocks(game, truth))
             # the plan and a probe plan (see _sensitivity) as two columns of one solve
             delta = _probe(uL)
             both = lqfollowers.nash_open_loop(A, BL, Bs, truth, np.stack([uL, uL + delta], -1),
                                               np.stack([x0, x0], -1), riccati=ric)
-            play = lqfollowers.FollowersPlay(tuple(u[..., 0] for u in both.u), both.x[..., 0],
-                                             tuple(p[..., 0] for p in both.p))
-            x, us = play.x, list(play.u)
-            checked = _open_loop_checks(A, Bs, truth, x, us, list(play.p))
+            x, uF = both.x[..., 0], both.u_stacked[..., 0]
+            checked = followers_open_loop_residuals(ric.blocks, x, uF, both.p_stacked[..., 0])
             residuals["followers_sensitivity"] = _sensitivity(
-                both.x[..., 1], np.hstack([u[..., 1] for u in both.u]), x, np.hstack(us))
+                both.x[..., 1], both.u_stacked[..., 1], x, uF)
             if strategy.u_follower is not None and beliefs is not None:
                 # The leader's plan against its belief, checked on the believed
                 # followers' own response to it: where that response map is badly
                 # conditioned (a gain of 1e13 seen, with pivots fine) a plan accurate
                 # to 1e-9 yields another play than the one planned for.
-                believed = play if belief_is_truth else lqfollowers.nash_open_loop(
-                    A, BL, Bs, beliefs, uL, x0, who="believed")
-                got = np.hstack(believed.u)
+                got, got_x = uF, x
+                if not belief_is_truth:
+                    believed = lqfollowers.nash_open_loop(A, BL, Bs, beliefs, uL, x0,
+                                                          riccati=believed_riccati,
+                                                          who="believed")
+                    got, got_x = believed.u_stacked, believed.x
                 # scaled by the whole play (states too): followers that barely act
                 # would make a relative difference of their controls alone noise
                 residuals["followers_anticipation"] = relative(
                     got - strategy.u_follower, strategy.u_follower, got,
-                    believed.x if strategy.x is None else strategy.x)
-            assert x is not None
+                    got_x if strategy.x is None else strategy.x)
             residuals.update(checked)
-            residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, np.hstack(us))
-            return finish(game, OPEN_LOOP, strategy, x, uL, us, residuals, tol)
+            residuals["dynamics"] = dynamics_residual(A, BL, ric.blocks.BF, x, uL, uF)
+            return finish(game, OPEN_LOOP, strategy, x, uL,
+                          lqfollowers.split_rows(uF, game.m_followers, axis=1), residuals,
+                          tol)
         KL = strategy.K_leader
         assert KL is not None
+        BF, ms = np.hstack(Bs), game.m_followers
         KF, V = strategy.K_follower, strategy.V_follower
         checked = {}
         maps = strategy.closed_loop
@@ -959,15 +963,65 @@ def _sensitivity(x_moved: FloatArray, u_moved: FloatArray, x: FloatArray,
     return gain * float(np.finfo(float).eps) if math.isfinite(gain) else float("inf")
 
 
-def _open_loop_checks(A: FloatArray, Bs: tuple[FloatArray, ...],
-                      costs: tuple[QuadraticCost, ...], x: FloatArray, us: list[FloatArray],
-                      ps: list[FloatArray]) -> dict[str, float]:
-    """Every follower's OL KKT residuals at a play, named per follower."""
+def followers_open_loop_residuals(blocks: Any, x: FloatArray, u: FloatArray,
+                                  p: FloatArray) -> dict[str, float]:
+    r"""Every follower's OL KKT residuals at a play, from stacked controls and costates.
+
+    Follower j's conditions of :func:`follower_open_loop_residuals` (its cost
+    plain, as every cost of a game with several followers):
+
+    .. math::
+
+        R^j u^j_t + B^{j\top} p^j_{t+1} = 0, \quad
+        p^j_t = Q^j x_t + A^\top p^j_{t+1} \ (t = 1..T-1), \quad p^j_T = Q^j_T x_T,
+
+    all followers in one product each (the block-diagonal weights of
+    :class:`~stackopt.lqfollowers.NashBlocks`), each follower scaled on its
+    own as by :func:`relative`.
+
+    Parameters
+    ----------
+    blocks : NashBlocks
+        The checked (TRUE) followers' blocks.
+    x : ndarray, shape (T+1, n)
+    u : ndarray, shape (T, sum m_j)
+        The followers' controls side by side.
+    p : ndarray, shape (T+1, k n)
+        Their costates side by side (``p[0]`` is not used).
+
+    Returns
+    -------
+    dict
+        ``follower[j]_stationarity`` and ``follower[j]_costate`` for every j.
+    """
+    Ru = u @ blocks.R.T
+    Bp = p[1:] @ blocks.B
+    # Q x_t + A' p_{t+1} for t = 1..T-1, and Q_T x_T as the row t = T (p_{T+1} = 0)
+    rhs = np.empty_like(p[1:])
+    np.matmul(x[1:-1], blocks.Q.T, out=rhs[:-1])
+    rhs[:-1] += p[2:] @ blocks.AkT.T
+    rhs[-1] = blocks.Q_terminal @ x[-1]
+    n = x.shape[1]
+    stationarity = _relative_per(blocks.starts, Ru + Bp, Ru, Bp)
+    costate = _relative_per(np.arange(len(blocks.starts)) * n, p[1:] - rhs, p[1:], rhs)
     out: dict[str, float] = {}
-    for j, (B, cost, u, p) in enumerate(zip(Bs, costs, us, ps)):
-        for name, value in follower_open_loop_residuals(A, B, cost, x, u, p).items():
-            out[follower_key(j, name)] = value
+    for j, (stat, cost) in enumerate(zip(stationarity, costate)):
+        out[f"follower[{j}]_stationarity"] = stat
+        out[f"follower[{j}]_costate"] = cost
     return out
+
+
+def _relative_per(starts: NDArray[np.intp], error: FloatArray, *terms: FloatArray
+                  ) -> list[float]:
+    """:func:`relative` of each column block of 2-D arrays (blocks starting at ``starts``)."""
+    def peaks(a: FloatArray) -> FloatArray:
+        return np.asarray(np.maximum.reduceat(_MAX(np.abs(a), axis=0), starts))
+
+    worst = peaks(error)
+    scale = _MAX([peaks(a) for a in terms], axis=0)
+    ratio = worst / np.maximum(scale, _TINY)
+    ratio[~(np.isfinite(worst) & np.isfinite(scale))] = np.inf
+    return [float(r) for r in ratio]
 
 
 def follower_lists(result: Result) -> Result:
@@ -1488,6 +1542,7 @@ __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol"
            "dynamics_residual", "failed", "finish", "fixed_point_residuals",
            "follower_feedback_residuals", "follower_feedback_residuals_affine",
            "follower_key", "follower_lists", "follower_open_loop_residuals",
+           "followers_open_loop_residuals",
            "followers_feedback_residuals", "grade", "leader_feedback_residuals",
            "leader_feedback_residuals_affine", "lq_reducible", "nonlinear_dynamics_residual",
            "realize_convex", "realize_convex_followers", "realize_feedback", "realize_lq",

@@ -185,7 +185,7 @@ def solve_lq_followers(game: Any, x0: ArrayLike, belief: Any, tol: float,
     """
     import time
 
-    from ..lqfollowers import NASH_RCOND, nash_riccati, not_unique
+    from ..lqfollowers import NASH_RCOND, followers_blocks, nash_riccati, not_unique
     from ..play import check_tol, follower_lists, realize_lq_followers
 
     beliefs = game.check_beliefs(belief)
@@ -194,14 +194,16 @@ def solve_lq_followers(game: Any, x0: ArrayLike, belief: Any, tol: float,
                                      None if belief is None else belief[0]))
     tol = check_tol(tol)
     x0v = game.check_x0(x0)
-    ric = nash_riccati(game.A, game.B_followers, beliefs, game.horizon)
+    ric = nash_riccati(game.A, game.B_followers, beliefs, game.horizon,
+                       blocks=followers_blocks(game, beliefs))
     if not ric.rcond >= NASH_RCOND:
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
     strategy = plan(game, x0v, beliefs)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
     start = time.perf_counter()
     result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
-                                  beliefs=beliefs, riccati=ric if truth else None)
+                                  beliefs=beliefs, riccati=ric if truth else None,
+                                  believed_riccati=ric)
     result.stats.solve_time += time.perf_counter() - start
     return result
 

@@ -155,8 +155,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
             sol = olse(game, x0, beliefs, method=method)
             stats = SolverStats("lq", method=sol.method, raw_status="closed_form")
             strategy = Strategy(OPEN_LOOP, stats, u_leader=sol.u_leader, x=sol.x,
-                                u_follower=np.hstack(sol.u_followers),
-                                costate=np.hstack(sol.costates),
+                                u_follower=sol.u_stacked, costate=sol.costate_stacked,
                                 leader_residuals={"tpbvp": sol.residual})
             stats.extra["nash_rcond"] = sol.riccati.rcond
             riccati = sol.riccati
@@ -296,7 +295,8 @@ def _solve_followers(game: LQGame, x0: ArrayLike, info: str, belief: Any, method
     start = time.perf_counter()
     result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
                                   nash_rcond=strategy.stats.extra["nash_rcond"],
-                                  beliefs=beliefs, riccati=riccati if truth else None)
+                                  beliefs=beliefs, riccati=riccati if truth else None,
+                                  believed_riccati=riccati)
     result.stats.solve_time += time.perf_counter() - start
     return result
 
