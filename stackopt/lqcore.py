@@ -1094,6 +1094,30 @@ def _woodbury_step(Ac: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
     return _Step(solve, shape)
 
 
+def _low_rank_step(Ac: FloatArray, G: FloatArray, Hinv: FloatArray) -> _Step:
+    r"""A single game's :math:`F_t = A_c - G (H^{-1} + G^\top P_{t+1} G)^{-1} G^\top P_{t+1} A_c`.
+
+    Woodbury with :math:`S_c = G H G^\top` given by :math:`(G, H^{-1})`: an
+    r-sized LAPACK ``gesv`` a stage instead of a d-sized one (d = (k+1)n
+    with k followers, r = m_L + 2 sum m_j).  An exactly singular inner
+    system gives NaN, which the TPBVP residual check catches.
+    """
+    GT = np.ascontiguousarray(G.T)
+    dot, gesv = np.dot, _gesv
+
+    def solve(P_next: FloatArray, t: int, out: FloatArray) -> None:
+        GtP = dot(GT, P_next)
+        inner = dot(GtP, G)
+        inner += Hinv
+        _, _, X, info = gesv(inner, dot(GtP, Ac))
+        if info != 0:
+            out[...] = np.nan
+            return
+        np.subtract(Ac, dot(G, X), out=out)
+
+    return _Step(solve, Ac.shape)
+
+
 def _sweep(step: _Step, Ac: FloatArray, Qc: FloatArray, PT: FloatArray, T: int,
            time_varying: bool, lam_gain: FloatArray | None = None,
            history: bool = True) -> OLSESweep:
@@ -1118,7 +1142,7 @@ def _sweep(step: _Step, Ac: FloatArray, Qc: FloatArray, PT: FloatArray, T: int,
         F = np.empty((T,) + shape)
     buf = np.empty(shape)
     # np.dot: the same BLAS gemm as np.matmul on single matrices, at half the call overhead.
-    matmul = np.dot if Sc is not None else np.matmul
+    matmul = np.dot if Sc is not None or len(shape) == 2 else np.matmul
     add, gesv = np.add, _gesv
     n = shape[-1] // 2
     ell = _Steps(T) if lam_gain is not None else None
@@ -1424,7 +1448,9 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
 
 
 def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
-                method: str = "recursion") -> tuple[FloatArray, FloatArray, float, str]:
+                method: str = "recursion",
+                low_rank: tuple[FloatArray, FloatArray] | None = None
+                ) -> tuple[FloatArray, FloatArray, float, str]:
     r"""The OLSE's TPBVP from :math:`z_0` = ``Z0``: the sweep, or the sparse solve.
 
     The blocks may be of any size d (2n for one follower, (k+1)n for k of
@@ -1441,6 +1467,10 @@ def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
     Z0 : ndarray, shape (d, k)
         Initial augmented states, one per column.
     method : {"recursion", "sparse"}
+    low_rank : tuple of ndarray, optional
+        :math:`(G, H^{-1})` with :math:`S_c = G H G^\top` of low rank r:
+        the recursion then solves r-sized systems (:func:`_low_rank_step`);
+        default: LAPACK ``gesv`` on :math:`I + S_c P_{t+1}`.
 
     Returns
     -------
@@ -1453,7 +1483,8 @@ def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
     if method == "recursion":
         with np.errstate(all="ignore"):
             Ac, Sc, Qc, PT = blocks
-            sweep = _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, T, False)
+            step = _gesv_step(Ac, Sc) if low_rank is None else _low_rank_step(Ac, *low_rank)
+            sweep = _sweep(step, Ac, Qc, PT, T, False)
             z = _olse_states(sweep.F, Z0)
             q = sweep.P @ z
             residual = _tpbvp_residual(blocks, z, q) if np.all(np.isfinite(q)) else np.inf

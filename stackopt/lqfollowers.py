@@ -130,7 +130,7 @@ def _per_game(game: LQGame, kind: str, costs: tuple[QuadraticCost, ...],
             except (RuntimeError, StopIteration):  # another thread changed it meanwhile
                 pass
         hit = cache[key] = (costs, make())
-    return hit[1]  # type: ignore[no-any-return]
+    return hit[1]
 
 
 class _LU(NamedTuple):
@@ -204,8 +204,12 @@ class NashBlocks(NamedTuple):
         :math:`\mathrm{blkdiag}_j(B^j)`, :math:`\mathrm{blkdiag}_j(R^j)`.
     BF : ndarray, shape (n, sum m_j)
         :math:`[B^1, \dots, B^k]`.
-    starts : ndarray of int, shape (k,)
-        Where each follower's controls start in a stack.
+    bounds, costate_bounds : tuple of int
+        Follower j's columns ``bounds[j]:bounds[j+1]`` in a stack of controls,
+        ``costate_bounds[j]:costate_bounds[j+1]`` in one of costates.
+    check_starts : ndarray of int
+        Where each follower's block starts in the columns of
+        :func:`stackopt.play.followers_open_loop_residuals`'s six stacked arrays.
     """
 
     S: FloatArray
@@ -217,7 +221,9 @@ class NashBlocks(NamedTuple):
     B: FloatArray
     R: FloatArray
     BF: FloatArray
-    starts: NDArray[np.intp]
+    bounds: tuple[int, ...]
+    costate_bounds: tuple[int, ...]
+    check_starts: NDArray[np.intp]
 
 
 def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
@@ -225,13 +231,17 @@ def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
     """The constant blocks of the followers' OL Nash response (:class:`NashBlocks`)."""
     n, k = A.shape[0], len(costs)
     S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
-    sizes = [B.shape[1] for B in Bs]
+    bounds = tuple(int(b) for b in np.cumsum([0] + [B.shape[1] for B in Bs]))
+    m = bounds[-1]
+    # three (T, sum m_j) arrays (stationarity), then three (T, k n) ones (costates)
+    starts = [w + b for w in (0, m, 2 * m) for b in bounds[:-1]]
+    starts += [3 * m + w + j * n for w in (0, k * n, 2 * k * n) for j in range(k)]
     return NashBlocks(
         S, np.asfortranarray(np.hstack([np.eye(n), A, S])),
         np.vstack([cost.Q for cost in costs]), np.vstack([cost.Q_terminal for cost in costs]),
         _blocks_diagonal(A.T, k), _block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
         _block_diagonal(list(Bs)), _block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
-        np.cumsum([0] + sizes[:-1]).astype(np.intp))
+        bounds, tuple(j * n for j in range(k + 1)), np.array(starts, dtype=np.intp))
 
 
 def followers_blocks(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashBlocks:
@@ -261,6 +271,11 @@ class NashRiccati:
         :math:`M_t^{-1} A` (the closed-loop maps) and :math:`M_t^{-1}`.
     MS : ndarray, shape (T, n, k n)
         :math:`M_t^{-1} S`.
+    C : ndarray, shape (T, k n, n)
+        :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`.
+    H : ndarray, shape (T, k n, k n)
+        :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S`, the offsets' backward map
+        (:func:`nash_open_loop`).
     blocks : NashBlocks
         The constant blocks the sweep used.
     """
@@ -271,6 +286,8 @@ class NashRiccati:
     MA: FloatArray
     Minv: FloatArray
     MS: FloatArray
+    C: FloatArray
+    H: FloatArray
     blocks: NashBlocks
 
 
@@ -307,32 +324,36 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
     Pi = np.empty((T + 1, k * n, n))
     Pi[T] = nb.Q_terminal
     M = np.empty((T, n, n))
+    C = np.empty((T, k * n, n))
     sols: list[FloatArray] = [rhs] * T
     singular = []
     eye, dot, add, gesv = np.eye(n), np.dot, np.add, _gesv
     # Views made once: at n = 8 the per-stage indexing is a visible share of the work.
-    Pis, Ms = list(Pi), list(M)
+    Pis, Ms, Cs = list(Pi), list(M), list(C)
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
             Mt, P_next = Ms[t], Pis[t + 1]
             dot(S, P_next, out=Mt)
             add(Mt, eye, out=Mt)
-            sol = gesv(Mt, rhs)[2:]
-            if sol[1] != 0:
+            sol, info = gesv(Mt, rhs)[2:]
+            if info != 0:
                 singular.append(t)
-            sols[t] = sol[0]
-            dot(AkT, dot(P_next, sol[0][:, n:2 * n]), out=Pis[t])            # M_t^{-1} A
+            sols[t] = sol
+            dot(AkT, P_next, out=Cs[t])
+            dot(Cs[t], sol[:, n:2 * n], out=Pis[t])                        # M_t^{-1} A
             add(Pis[t], Q, out=Pis[t])
         X = np.stack(sols)
         Minv = X[:, :, :n]
+        MS = np.ascontiguousarray(X[:, :, 2 * n:])
         rconds = 1.0 / (_MAX(np.abs(M).sum(axis=1), axis=1)
                         * _MAX(np.abs(Minv).sum(axis=1), axis=1))
+        H = AkT - np.matmul(C, MS)
     rconds[~np.isfinite(rconds)] = 0.0
     rconds[singular] = 0.0
     worst = int(np.argmin(rconds))
     return NashRiccati(Pi.reshape(T + 1, k, n, n), float(rconds[worst]), worst,
                        np.ascontiguousarray(X[:, :, n:2 * n]), np.ascontiguousarray(Minv),
-                       np.ascontiguousarray(X[:, :, 2 * n:]), nb)
+                       MS, C, H, nb)
 
 
 def _blocks_diagonal(M: FloatArray, count: int) -> FloatArray:
@@ -416,16 +437,13 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     X0 = x0 if columns else x0[:, None]
     c = U.shape[-1]
     nb = ric.blocks
-    Pi = ric.Pi.reshape(T + 1, k * n, n)
     matmul, dot, add = np.matmul, np.dot, np.add
     with np.errstate(all="ignore"):
         w = matmul(ric.Minv, matmul(B_leader, U))              # M_t^{-1} d_t, (T, n, c)
-        C = matmul(nb.AkT, Pi[1:])
-        H = nb.AkT - matmul(C, ric.MS)
-        g = matmul(C, w)
+        g = matmul(ric.C, w)
         s = np.empty((T + 1, k * n, c))
         s[T] = 0.0
-        ss, Hs, gs = list(s), list(H), list(g)
+        ss, Hs, gs = list(s), list(ric.H), list(g)
         for t in range(T - 1, -1, -1):
             dot(Hs[t], ss[t + 1], out=ss[t])
             add(ss[t], gs[t], out=ss[t])
@@ -436,18 +454,19 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
         for t in range(T):
             dot(MAs[t], xs[t], out=xs[t + 1])
             add(xs[t + 1], vs[t], out=xs[t + 1])
-        p = matmul(Pi, x) + s
-        u = -matmul(nb.gains, p[1:])
+        p = matmul(ric.Pi.reshape(T + 1, k * n, n), x)
+        p += s
+        u = matmul(nb.gains, p[1:])
+        np.negative(u, out=u)
     if not columns:
         u, x, p = u[..., 0], x[..., 0], p[..., 0]
-    return FollowersPlay(tuple(_columns(u, nb.starts, -1 if not columns else -2)), x,
-                         tuple(_columns(p, np.arange(k) * n, -1 if not columns else -2)),
-                         u, p)
+    axis = -2 if columns else -1
+    return FollowersPlay(tuple(_columns(u, nb.bounds, axis)), x,
+                         tuple(_columns(p, nb.costate_bounds, axis)), u, p)
 
 
-def _columns(stacked: FloatArray, starts: NDArray[np.intp], axis: int) -> list[FloatArray]:
-    """The per-follower blocks of a stack along ``axis`` (views), blocks starting at ``starts``."""
-    bounds = [int(a) for a in starts] + [stacked.shape[axis]]
+def _columns(stacked: FloatArray, bounds: tuple[int, ...], axis: int) -> list[FloatArray]:
+    """The per-follower blocks ``bounds[j]:bounds[j+1]`` of a stack along ``axis`` (views)."""
     lead = (slice(None),) * (stacked.ndim + axis if axis < 0 else axis)
     return [stacked[lead + (slice(a, b),)] for a, b in zip(bounds[:-1], bounds[1:])]
 
@@ -476,6 +495,34 @@ def olse_blocks(game: LQGame, beliefs: tuple[QuadraticCost, ...]) -> tuple[Float
     return (Ac, _arrow(SL, input_weights(game.B_followers, beliefs)),
             _arrow(L.Q, tuple(b.Q for b in beliefs)),
             _arrow(L.Q_terminal, tuple(b.Q_terminal for b in beliefs)))
+
+
+def olse_low_rank(game: LQGame, beliefs: tuple[QuadraticCost, ...]
+                  ) -> tuple[FloatArray, FloatArray]:
+    r"""The factors :math:`(G, H^{-1})` of :math:`S_c = G H G^\top` (rank m_L + 2 sum m_j).
+
+    :math:`G` has the columns :math:`[B^L; 0]`, :math:`[B^j; 0]` (follower j
+    acting on the state) and :math:`B^j` in block j+1 (on :math:`\mu^j`);
+    :math:`H` pairs the last two with :math:`(R^j)^{-1}`, so that
+    :math:`H^{-1} = \mathrm{blkdiag}(R^L, [[0, D], [D, 0]])`,
+    :math:`D = \mathrm{blkdiag}_j(R^j)`.
+    """
+    n, k, mL = game.n, len(beliefs), game.m_leader
+    Bs = game.B_followers
+    bounds = np.cumsum([0] + [B.shape[1] for B in Bs])
+    m = int(bounds[-1])
+    G = np.zeros(((k + 1) * n, mL + 2 * m))
+    G[:n, :mL] = game.B_leader
+    Hinv = np.zeros((mL + 2 * m, mL + 2 * m))
+    Hinv[:mL, :mL] = game.leader.R
+    for j, (B, b) in enumerate(zip(Bs, beliefs)):
+        acts = slice(mL + bounds[j], mL + bounds[j + 1])           # on the state
+        own = slice(mL + m + bounds[j], mL + m + bounds[j + 1])     # on mu^j
+        G[:n, acts] = B
+        G[(j + 1) * n:(j + 2) * n, own] = B
+        Hinv[acts, own] = b.R
+        Hinv[own, acts] = b.R
+    return G, Hinv
 
 
 class FollowersOLSE(NamedTuple):
@@ -549,17 +596,18 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
     ric = nash_riccati(game.A, game.B_followers, beliefs, T, blocks=nb)
     if not ric.rcond >= NASH_RCOND:
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
-    blocks, lead_gain = _per_game(game, "olse", beliefs, lambda: (
-        olse_blocks(game, beliefs), game.leader.R_inverse @ game.B_leader.T))
+    blocks, low_rank, lead_gain = _per_game(game, "olse", beliefs, lambda: (
+        olse_blocks(game, beliefs), olse_low_rank(game, beliefs),
+        game.leader.R_inverse @ game.B_leader.T))
     Z0 = np.zeros(((k + 1) * n, 1))
     Z0[:n, 0] = x0
-    z, q, residual, used = solve_tpbvp(blocks, T, Z0, method)
+    z, q, residual, used = solve_tpbvp(blocks, T, Z0, method, low_rank=low_rank)
     z, q = z[..., 0], q[..., 0]
     uL = -(q[1:, :n] @ lead_gain.T)
     uF = -(q[1:, n:] @ nb.gains.T)
     costate = q[:, n:]
-    return FollowersOLSE(uL, z[:, :n], tuple(_columns(uF, nb.starts, -1)),
-                         tuple(_columns(costate, np.arange(k) * n, -1)), residual, used, ric,
+    return FollowersOLSE(uL, z[:, :n], tuple(_columns(uF, nb.bounds, -1)),
+                         tuple(_columns(costate, nb.costate_bounds, -1)), residual, used, ric,
                          uF, costate)
 
 
@@ -704,10 +752,11 @@ def stage_rcond(Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
 def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
                ) -> list[FloatArray]:
     """Split stacked followers' rows (gains (T, sum m_j, n), controls) per follower."""
-    return _columns(stacked, np.cumsum((0,) + tuple(sizes[:-1])), axis)
+    return _columns(stacked, tuple(int(b) for b in np.cumsum((0,) + tuple(sizes))), axis)
 
 
 __all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashBlocks",
            "NashRiccati", "feedback_sweep", "followers_blocks", "input_weights", "nash_blocks",
-           "nash_open_loop", "nash_riccati", "not_unique", "olse", "olse_blocks", "split_rows",
+           "nash_open_loop", "nash_riccati", "not_unique", "olse", "olse_blocks",
+           "olse_low_rank", "split_rows",
            "stage_rcond"]

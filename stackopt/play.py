@@ -876,9 +876,11 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
             ric = riccati if riccati is not None else lqfollowers.nash_riccati(
                 A, Bs, truth, uL.shape[0], blocks=lqfollowers.followers_blocks(game, truth))
             # the plan and a probe plan (see _sensitivity) as two columns of one solve
-            delta = _probe(uL)
-            both = lqfollowers.nash_open_loop(A, BL, Bs, truth, np.stack([uL, uL + delta], -1),
-                                              np.stack([x0, x0], -1), riccati=ric)
+            plans = np.empty(uL.shape + (2,))
+            plans[..., 0] = uL
+            np.add(uL, _probe(uL), out=plans[..., 1])
+            both = lqfollowers.nash_open_loop(A, BL, Bs, truth, plans,
+                                              np.repeat(x0[:, None], 2, axis=1), riccati=ric)
             x, uF = both.x[..., 0], both.u_stacked[..., 0]
             checked = followers_open_loop_residuals(ric.blocks, x, uF, both.p_stacked[..., 0])
             residuals["followers_sensitivity"] = _sensitivity(
@@ -1001,27 +1003,21 @@ def followers_open_loop_residuals(blocks: Any, x: FloatArray, u: FloatArray,
     np.matmul(x[1:-1], blocks.Q.T, out=rhs[:-1])
     rhs[:-1] += p[2:] @ blocks.AkT.T
     rhs[-1] = blocks.Q_terminal @ x[-1]
-    n = x.shape[1]
-    stationarity = _relative_per(blocks.starts, Ru + Bp, Ru, Bp)
-    costate = _relative_per(np.arange(len(blocks.starts)) * n, p[1:] - rhs, p[1:], rhs)
+    # one reduction for all: the columns' maxima, then each follower's block of each array
+    peaks = np.maximum.reduceat(_MAX(np.abs(np.concatenate(
+        [Ru + Bp, Ru, Bp, p[1:] - rhs, p[1:], rhs], axis=1)), axis=0), blocks.check_starts)
+    k = len(blocks.bounds) - 1
+    peaks = peaks.reshape(2, 3, k)                     # (condition, error or term, follower)
+    worst = peaks[:, 0]
+    scale = _MAX(peaks[:, 1:], axis=1)                 # NaN-propagating, as relative() is
+    with np.errstate(all="ignore"):
+        ratio = worst / np.maximum(scale, _TINY)
+    ratio[~(np.isfinite(worst) & np.isfinite(scale))] = np.inf
     out: dict[str, float] = {}
-    for j, (stat, cost) in enumerate(zip(stationarity, costate)):
+    for j, (stat, cost) in enumerate(ratio.T.tolist()):
         out[f"follower[{j}]_stationarity"] = stat
         out[f"follower[{j}]_costate"] = cost
     return out
-
-
-def _relative_per(starts: NDArray[np.intp], error: FloatArray, *terms: FloatArray
-                  ) -> list[float]:
-    """:func:`relative` of each column block of 2-D arrays (blocks starting at ``starts``)."""
-    def peaks(a: FloatArray) -> FloatArray:
-        return np.asarray(np.maximum.reduceat(_MAX(np.abs(a), axis=0), starts))
-
-    worst = peaks(error)
-    scale = _MAX([peaks(a) for a in terms], axis=0)
-    ratio = worst / np.maximum(scale, _TINY)
-    ratio[~(np.isfinite(worst) & np.isfinite(scale))] = np.inf
-    return [float(r) for r in ratio]
 
 
 def follower_lists(result: Result) -> Result:
