@@ -85,6 +85,7 @@ from typing import NamedTuple, TypeVar
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
 import scipy.linalg.lapack
 from numpy.typing import NDArray
 
@@ -104,6 +105,7 @@ NASH_RCOND = 1e-11
 
 _getrf, _getrs, _gecon, _gesv = scipy.linalg.lapack.get_lapack_funcs(
     ("getrf", "getrs", "gecon", "gesv"), dtype=np.float64)
+_gemm = scipy.linalg.blas.get_blas_funcs("gemm", dtype=np.float64)
 
 #: How many (kind, costs) entries of derived blocks a game keeps (:func:`_per_game`).
 _CACHE_ENTRIES = 8
@@ -190,7 +192,8 @@ class NashBlocks(NamedTuple):
     Attributes
     ----------
     S : ndarray, shape (n, k n)
-        :math:`[S_1, \dots, S_k]`.
+        :math:`[S_1, \dots, S_k]` (this and ``rhs``, ``Q``, ``Q_terminal``,
+        ``AkT`` in Fortran order, the sweep's BLAS operands).
     rhs : ndarray, shape (n, 2n + k n), Fortran order
         :math:`[I, A, S]`: what each pivot :math:`M_t` is solved against.
     Q, Q_terminal : ndarray, shape (k n, n)
@@ -236,10 +239,13 @@ def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
     # three (T, sum m_j) arrays (stationarity), then three (T, k n) ones (costates)
     starts = [w + b for w in (0, m, 2 * m) for b in bounds[:-1]]
     starts += [3 * m + w + j * n for w in (0, k * n, 2 * k * n) for j in range(k)]
+    F = np.asfortranarray   # the sweep's BLAS operands, handed over without copies
     return NashBlocks(
-        S, np.asfortranarray(np.hstack([np.eye(n), A, S])),
-        np.vstack([cost.Q for cost in costs]), np.vstack([cost.Q_terminal for cost in costs]),
-        _blocks_diagonal(A.T, k), _block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
+        F(S), F(np.hstack([np.eye(n), A, S])),
+        F(np.vstack([cost.Q for cost in costs])),
+        F(np.vstack([cost.Q_terminal for cost in costs])),
+        F(_blocks_diagonal(A.T, k)),
+        _block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
         _block_diagonal(list(Bs)), _block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
         bounds, tuple(j * n for j in range(k + 1)), np.array(starts, dtype=np.intp))
 
@@ -267,15 +273,15 @@ class NashRiccati:
         The smallest reciprocal condition (1-norm) of the pivots :math:`M_t`.
     worst : int
         The stage of that pivot.
-    MA, Minv : ndarray, shape (T, n, n)
-        :math:`M_t^{-1} A` (the closed-loop maps) and :math:`M_t^{-1}`.
-    MS : ndarray, shape (T, n, k n)
-        :math:`M_t^{-1} S`.
+    solutions : list of ndarray
+        Stage t's :math:`M_t^{-1} [I, A, S]`, shape (n, 2n + k n), Fortran order.
+    Minv, MS : ndarray, shapes (T, n, n) and (T, n, k n)
+        :math:`M_t^{-1}` and :math:`M_t^{-1} S`.
     C : ndarray, shape (T, k n, n)
         :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`.
-    H : ndarray, shape (T, k n, k n)
-        :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S`, the offsets' backward map
-        (:func:`nash_open_loop`).
+    HT : ndarray, shape (T, k n, k n)
+        :math:`H_t^\top`, :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S` the
+        offsets' backward map (:func:`nash_open_loop`).
     blocks : NashBlocks
         The constant blocks the sweep used.
     """
@@ -283,12 +289,18 @@ class NashRiccati:
     Pi: FloatArray
     rcond: float
     worst: int
-    MA: FloatArray
+    solutions: list[FloatArray]
     Minv: FloatArray
     MS: FloatArray
     C: FloatArray
-    H: FloatArray
+    HT: FloatArray
     blocks: NashBlocks
+
+    @property
+    def MA(self) -> FloatArray:
+        """:math:`M_t^{-1} A`, shape (T, n, n): the closed-loop maps."""
+        n = self.Minv.shape[-1]
+        return np.array([sol[:, n:2 * n] for sol in self.solutions])
 
 
 def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
@@ -299,6 +311,9 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
     the closed-loop map, the maps the response to a plan needs, and the
     inverse whose norm gives the pivot's exact 1-norm reciprocal condition
     :math:`1 / (\|M_t\|_1 \|M_t^{-1}\|_1)` (all stages in one batched product).
+    The products are BLAS ``gemm`` calls on Fortran-ordered operands,
+    :math:`M_t = I + S \Pi_{t+1}` and :math:`\Pi_t = Q + C_t M_t^{-1} A` one
+    call each (at n = 8 the calls, not the flops, are the cost).
 
     Parameters
     ----------
@@ -321,39 +336,30 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
     nb = nash_blocks(A, Bs, costs) if blocks is None else blocks
     S, rhs, Q, AkT = nb.S, nb.rhs, nb.Q, nb.AkT
     # Pi_t stacked as (k n, n); A^T acts on every follower's block: I_k (x) A^T.
-    Pi = np.empty((T + 1, k * n, n))
-    Pi[T] = nb.Q_terminal
-    M = np.empty((T, n, n))
-    C = np.empty((T, k * n, n))
-    sols: list[FloatArray] = [rhs] * T
+    Pis: list[FloatArray] = [nb.Q_terminal] * (T + 1)
+    Ms, Cs, sols = [rhs] * T, [rhs] * T, [rhs] * T
     singular = []
-    eye, dot, add, gesv = np.eye(n), np.dot, np.add, _gesv
-    # Views made once: at n = 8 the per-stage indexing is a visible share of the work.
-    Pis, Ms, Cs = list(Pi), list(M), list(C)
+    eye, gemm, gesv = np.asfortranarray(np.eye(n)), _gemm, _gesv
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
-            Mt, P_next = Ms[t], Pis[t + 1]
-            dot(S, P_next, out=Mt)
-            add(Mt, eye, out=Mt)
+            P_next = Pis[t + 1]
+            Mt = gemm(1.0, S, P_next, 1.0, eye)                      # I + S Pi_{t+1}
             sol, info = gesv(Mt, rhs)[2:]
             if info != 0:
                 singular.append(t)
-            sols[t] = sol
-            dot(AkT, P_next, out=Cs[t])
-            dot(Cs[t], sol[:, n:2 * n], out=Pis[t])                        # M_t^{-1} A
-            add(Pis[t], Q, out=Pis[t])
-        X = np.stack(sols)
-        Minv = X[:, :, :n]
-        MS = np.ascontiguousarray(X[:, :, 2 * n:])
-        rconds = 1.0 / (_MAX(np.abs(M).sum(axis=1), axis=1)
+            Ct = gemm(1.0, AkT, P_next)
+            Pis[t] = gemm(1.0, Ct, sol[:, n:2 * n], 1.0, Q)            # M_t^{-1} A
+            Ms[t], Cs[t], sols[t] = Mt, Ct, sol
+        X = np.array(sols)
+        Minv, MS, C = X[:, :, :n], X[:, :, 2 * n:], np.array(Cs)
+        rconds = 1.0 / (_MAX(np.abs(np.array(Ms)).sum(axis=1), axis=1)
                         * _MAX(np.abs(Minv).sum(axis=1), axis=1))
-        H = AkT - np.matmul(C, MS)
+        HT = nb.AkT.T - np.matmul(MS.transpose(0, 2, 1), C.transpose(0, 2, 1))
     rconds[~np.isfinite(rconds)] = 0.0
     rconds[singular] = 0.0
     worst = int(np.argmin(rconds))
-    return NashRiccati(Pi.reshape(T + 1, k, n, n), float(rconds[worst]), worst,
-                       np.ascontiguousarray(X[:, :, n:2 * n]), np.ascontiguousarray(Minv),
-                       MS, C, H, nb)
+    return NashRiccati(np.array(Pis).reshape(T + 1, k, n, n), float(rconds[worst]), worst,
+                       sols, Minv, MS, C, HT, nb)
 
 
 def _blocks_diagonal(M: FloatArray, count: int) -> FloatArray:
@@ -396,8 +402,8 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
 
     With :math:`w_t = M_t^{-1} d_t` and :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`
     the offset sweep is :math:`s_t = C_t w_t + H_t s_{t+1}`,
-    :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S` (its products batched over
-    the stages, one product a stage left), then
+    :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S` (of :func:`nash_riccati`;
+    the products are batched over the stages, one ``gemm`` a stage is left), then
     :math:`x_{t+1} = M_t^{-1} A x_t + w_t - M_t^{-1} S s_{t+1}`.
 
     Parameters
@@ -437,30 +443,32 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     X0 = x0 if columns else x0[:, None]
     c = U.shape[-1]
     nb = ric.blocks
-    matmul, dot, add = np.matmul, np.dot, np.add
+    matmul, gemm, sols = np.matmul, _gemm, ric.solutions
     with np.errstate(all="ignore"):
-        w = matmul(ric.Minv, matmul(B_leader, U))              # M_t^{-1} d_t, (T, n, c)
-        g = matmul(ric.C, w)
-        s = np.empty((T + 1, k * n, c))
-        s[T] = 0.0
-        ss, Hs, gs = list(s), list(ric.H), list(g)
+        # Plans as rows, (T, c, .), so that every stage's operand is a Fortran-ordered
+        # view for BLAS gemm (one call a stage): w_t, g_t, s_t, x_t stored transposed.
+        wT = matmul(matmul(U.transpose(0, 2, 1), B_leader.T),
+                    ric.Minv.transpose(0, 2, 1))                   # (M_t^{-1} d_t)^T
+        gT = matmul(wT, ric.C.transpose(0, 2, 1))                  # (C_t w_t)^T
+        ss = [np.zeros((k * n, c), order="F")] * (T + 1)
         for t in range(T - 1, -1, -1):
-            dot(Hs[t], ss[t + 1], out=ss[t])
-            add(ss[t], gs[t], out=ss[t])
-        v = w - matmul(ric.MS, s[1:])            # M_t^{-1} (d_t - S s_{t+1})
-        x = np.empty((T + 1, n, c))
-        x[0] = X0
-        xs, MAs, vs = list(x), list(ric.MA), list(v)
+            ss[t] = gemm(1.0, ric.HT[t].T, ss[t + 1], 1.0, gT[t].T)
+        sT = np.array([st.T for st in ss])
+        vT = wT - matmul(sT[1:], ric.MS.transpose(0, 2, 1))      # M_t^{-1} (d_t - S s_{t+1})
+        xs = [np.asfortranarray(X0)] * (T + 1)
         for t in range(T):
-            dot(MAs[t], xs[t], out=xs[t + 1])
-            add(xs[t + 1], vs[t], out=xs[t + 1])
-        p = matmul(ric.Pi.reshape(T + 1, k * n, n), x)
-        p += s
-        u = matmul(nb.gains, p[1:])
-        np.negative(u, out=u)
-    if not columns:
-        u, x, p = u[..., 0], x[..., 0], p[..., 0]
-    axis = -2 if columns else -1
+            xs[t + 1] = gemm(1.0, sols[t][:, n:2 * n], xs[t], 1.0, vT[t].T)
+        xT = np.array([xt.T for xt in xs])
+        pT = matmul(xT, ric.Pi.reshape(T + 1, k * n, n).transpose(0, 2, 1))
+        pT += sT
+        uT = matmul(pT[1:], nb.gains.T)
+        np.negative(uT, out=uT)
+    if columns:
+        u, x, p = (a.transpose(0, 2, 1) for a in (uT, xT, pT))
+        axis = -2
+    else:
+        u, x, p = uT[:, 0], xT[:, 0], pT[:, 0]
+        axis = -1
     return FollowersPlay(tuple(_columns(u, nb.bounds, axis)), x,
                          tuple(_columns(p, nb.costate_bounds, axis)), u, p)
 
