@@ -79,6 +79,7 @@ V^L_{t+1} E_t`, :math:`P_t = E_t (A - B^L K^L_t)`,
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple, TypeVar
@@ -91,7 +92,7 @@ from numpy.typing import NDArray
 
 from .exceptions import NashNotUnique
 from .game import LQGame, QuadraticCost
-from .lqcore import solve_tpbvp
+from .lqcore import RECURSION_RTOL, ConditioningWarning, _tpbvp_residual, solve_tpbvp
 
 FloatArray = NDArray[np.float64]
 
@@ -107,7 +108,8 @@ _getrf, _getrs, _gecon, _gesv = scipy.linalg.lapack.get_lapack_funcs(
     ("getrf", "getrs", "gecon", "gesv"), dtype=np.float64)
 _gemm = scipy.linalg.blas.get_blas_funcs("gemm", dtype=np.float64)
 
-#: How many (kind, costs) entries of derived blocks a game keeps (:func:`_per_game`).
+#: How many (kind, costs) entries of derived blocks a game keeps (:func:`_per_game`):
+#: a solve against beliefs other than the truth uses five.
 _CACHE_ENTRIES = 8
 
 _T = TypeVar("_T")
@@ -117,15 +119,18 @@ def _per_game(game: LQGame, kind: str, costs: tuple[QuadraticCost, ...],
               make: Callable[[], _T]) -> _T:
     """``make()`` for ``game`` and these followers' ``costs``, cached on the game.
 
-    The game and the costs are immutable, so the blocks they determine are
-    computed once; the costs are keyed by identity and kept alive by the
-    entry (their ids stay theirs).  A few entries only: a belief search
-    passes a new belief at every solve.
+    The game and the costs are immutable, so the blocks and sweeps they
+    determine are computed once; the costs are keyed by identity and kept
+    alive by the entry (their ids stay theirs).  A few entries only, the
+    least recently used evicted first: a belief search passes a new belief
+    at every solve.
     """
     cache = game._derived
     key = (kind, *map(id, costs))
-    hit = cache.get(key)
-    if hit is None:
+    hit = cache.pop(key, None)
+    if hit is not None:
+        cache[key] = hit                  # the most recently used last, evicted last
+    else:
         if len(cache) >= _CACHE_ENTRIES:
             try:
                 cache.pop(next(iter(cache)), None)
@@ -254,6 +259,16 @@ def followers_blocks(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashBloc
     """:func:`nash_blocks` of ``game``'s followers with these costs, cached on the game."""
     return _per_game(game, "nash", costs,
                      lambda: nash_blocks(game.A, game.B_followers, costs))
+
+
+def followers_riccati(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashRiccati:
+    """:func:`nash_riccati` of ``game``'s followers with these costs, cached on the game.
+
+    It does not depend on the plan nor on :math:`x_0`; its arrays are shared
+    by every solve of the game (read them, do not write them).
+    """
+    return _per_game(game, "riccati", costs, lambda: nash_riccati(
+        game.A, game.B_followers, costs, game.horizon, blocks=followers_blocks(game, costs)))
 
 
 def _block_diagonal(blocks: list[FloatArray]) -> FloatArray:
@@ -572,8 +587,13 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
 
     The TPBVP of the module docstring, by :func:`stackopt.lqcore.solve_tpbvp`;
     :math:`u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}`,
-    :math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`.  The TPBVP blocks and
-    the followers' constant blocks are cached on the game (per beliefs).
+    :math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`.  Everything that does
+    not depend on :math:`x_0` is computed at the game's first solve against
+    these beliefs and cached on the game (:func:`_per_game`): the believed
+    followers' sweep (:func:`followers_riccati`) and the TPBVP's solution
+    from :math:`Z_0 = [I_n; 0]` (the TPBVP is linear in :math:`x_0`, see
+    :func:`stackopt.lqcore.olse_maps`); a solve applies them to ``x0`` and
+    checks the TPBVP residual at that solution.
 
     Parameters
     ----------
@@ -599,24 +619,57 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
     ConditioningWarning
         When the sweep falls back to the sparse solve.
     """
-    n, k, T = game.n, len(beliefs), game.horizon
-    nb = followers_blocks(game, beliefs)
-    ric = nash_riccati(game.A, game.B_followers, beliefs, T, blocks=nb)
+    n = game.n
+    ric = followers_riccati(game, beliefs)
     if not ric.rcond >= NASH_RCOND:
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
-    blocks, low_rank, lead_gain = _per_game(game, "olse", beliefs, lambda: (
-        olse_blocks(game, beliefs), olse_low_rank(game, beliefs),
-        game.leader.R_inverse @ game.B_leader.T))
-    Z0 = np.zeros(((k + 1) * n, 1))
-    Z0[:n, 0] = x0
-    z, q, residual, used = solve_tpbvp(blocks, T, Z0, method, low_rank=low_rank)
-    z, q = z[..., 0], q[..., 0]
-    uL = -(q[1:, :n] @ lead_gain.T)
+    fresh = []
+
+    def make() -> _OLSEMaps:
+        fresh.append(True)
+        return _olse_maps(game, beliefs, method)
+
+    maps = _per_game(game, f"olse:{method}", beliefs, make)
+    if maps.method != method and not fresh:      # the first solve's sweep warned itself
+        warnings.warn("OLSE recursion is ill-conditioned for this game and beliefs (relative "
+                      f"TPBVP residual > {RECURSION_RTOL:g}); the sparse solve is used",
+                      ConditioningWarning, stacklevel=2)
+    z, q = maps.z @ x0, maps.q @ x0
+    residual = (_tpbvp_residual(maps.blocks, z[..., None], q[..., None])
+                if np.isfinite(q).all() else float("inf"))
+    nb = ric.blocks
+    uL = -(q[1:, :n] @ maps.lead_gain.T)
     uF = -(q[1:, n:] @ nb.gains.T)
     costate = q[:, n:]
     return FollowersOLSE(uL, z[:, :n], tuple(_columns(uF, nb.bounds, -1)),
-                         tuple(_columns(costate, nb.costate_bounds, -1)), residual, used, ric,
-                         uF, costate)
+                         tuple(_columns(costate, nb.costate_bounds, -1)), residual,
+                         maps.method, ric, uF, costate)
+
+
+class _OLSEMaps(NamedTuple):
+    r"""The k-follower OLSE's TPBVP solved from :math:`Z_0 = [I_n; 0]` (:func:`_olse_maps`).
+
+    The TPBVP is linear in :math:`x_0`: its solution from any :math:`x_0` is
+    ``z @ x0``, ``q @ x0``.
+    """
+
+    blocks: tuple[FloatArray, ...]
+    lead_gain: FloatArray
+    z: FloatArray
+    q: FloatArray
+    method: str
+
+
+def _olse_maps(game: LQGame, beliefs: tuple[QuadraticCost, ...], method: str) -> _OLSEMaps:
+    """The OLSE's TPBVP maps for ``game`` against ``beliefs`` (the sweep, or the sparse solve)."""
+    n, k, T = game.n, len(beliefs), game.horizon
+    blocks = olse_blocks(game, beliefs)
+    Z0 = np.zeros(((k + 1) * n, n))
+    Z0[:n] = np.eye(n)
+    z, q, _, used = solve_tpbvp(blocks, T, Z0, method, low_rank=olse_low_rank(game, beliefs))
+    for a in (z, q):
+        a.flags.writeable = False   # shared by every solve of the game
+    return _OLSEMaps(blocks, game.leader.R_inverse @ game.B_leader.T, z, q, used)
 
 
 # --------------------------------------------------------------------------
@@ -764,7 +817,8 @@ def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
 
 
 __all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashBlocks",
-           "NashRiccati", "feedback_sweep", "followers_blocks", "input_weights", "nash_blocks",
+           "NashRiccati", "feedback_sweep", "followers_blocks", "followers_riccati",
+           "input_weights", "nash_blocks",
            "nash_open_loop", "nash_riccati", "not_unique", "olse", "olse_blocks",
            "olse_low_rank", "split_rows",
            "stage_rcond"]

@@ -873,8 +873,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
             # check to 1e-13 and still be off by 10% (seen with three followers, n = 5,
             # rho = 2, T = 20), while the sweep, whose pivots are well conditioned, agrees
             # with the sparse KKT solve.
-            ric = riccati if riccati is not None else lqfollowers.nash_riccati(
-                A, Bs, truth, uL.shape[0], blocks=lqfollowers.followers_blocks(game, truth))
+            ric = riccati if riccati is not None else lqfollowers.followers_riccati(game, truth)
             # the plan and a probe plan (see _sensitivity) as two columns of one solve
             plans = np.empty(uL.shape + (2,))
             plans[..., 0] = uL
@@ -941,7 +940,7 @@ _PROBE = 1e-6
 
 def _probe(u_leader: FloatArray) -> FloatArray:
     """A fixed plan perturbation of relative size :data:`_PROBE`."""
-    scale = max(float(np.abs(u_leader).max(initial=0.0)), _TINY)
+    scale = max(float(_MAX(np.abs(u_leader), axis=None, initial=0.0)), _TINY)
     return _PROBE * scale * np.cos(np.arange(u_leader.size) + 0.5).reshape(u_leader.shape)
 
 
@@ -1010,8 +1009,7 @@ def followers_open_loop_residuals(blocks: Any, x: FloatArray, u: FloatArray,
     peaks = peaks.reshape(2, 3, k)                     # (condition, error or term, follower)
     worst = peaks[:, 0]
     scale = _MAX(peaks[:, 1:], axis=1)                 # NaN-propagating, as relative() is
-    with np.errstate(all="ignore"):
-        ratio = worst / np.maximum(scale, _TINY)
+    ratio = worst / np.maximum(scale, _TINY)
     ratio[~(np.isfinite(worst) & np.isfinite(scale))] = np.inf
     out: dict[str, float] = {}
     for j, (stat, cost) in enumerate(ratio.T.tolist()):

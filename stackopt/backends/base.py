@@ -185,7 +185,7 @@ def solve_lq_followers(game: Any, x0: ArrayLike, belief: Any, tol: float,
     """
     import time
 
-    from ..lqfollowers import NASH_RCOND, followers_blocks, nash_riccati, not_unique
+    from ..lqfollowers import NASH_RCOND, followers_riccati, not_unique
     from ..play import check_tol, follower_lists, realize_lq_followers
 
     beliefs = game.check_beliefs(belief)
@@ -194,8 +194,7 @@ def solve_lq_followers(game: Any, x0: ArrayLike, belief: Any, tol: float,
                                      None if belief is None else belief[0]))
     tol = check_tol(tol)
     x0v = game.check_x0(x0)
-    ric = nash_riccati(game.A, game.B_followers, beliefs, game.horizon,
-                       blocks=followers_blocks(game, beliefs))
+    ric = followers_riccati(game, beliefs)
     if not ric.rcond >= NASH_RCOND:
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
     strategy = plan(game, x0v, beliefs)
