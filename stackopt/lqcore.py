@@ -92,6 +92,7 @@ RECURSION_RTOL = 1e-9
 _SPARSE_TERMS = 16
 
 _gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
+_maximum = np.maximum.reduce
 
 
 class ConditioningWarning(UserWarning):
@@ -941,9 +942,14 @@ def _tpbvp_residual(blocks: tuple[FloatArray, ...], z: FloatArray, q: FloatArray
     r1 = z[1:] - Ac @ z[:-1] + Sc @ q[1:]
     r2 = q[1:-1] - Qc @ z[1:-1] - Ac.T @ q[2:]
     r3 = q[-1] - PT @ z[-1]
-    worst = max(np.abs(r1).max(), np.abs(r2).max() if r2.size else 0.0, np.abs(r3).max())
-    scale = max(np.abs(z).max(), np.abs(q[1:]).max(), 1e-300)
-    mat_scale = max(1.0, np.abs(Ac).max(), np.abs(Sc).max(), np.abs(Qc).max(), np.abs(PT).max())
+
+    def peak(a: FloatArray) -> np.float64:
+        # the reduction itself: ndarray.max's Python wrapper costs more than these maxima
+        return _maximum(np.abs(a), axis=None)
+
+    worst = max(peak(r1), peak(r2) if r2.size else 0.0, peak(r3))
+    scale = max(peak(z), peak(q[1:]), 1e-300)
+    mat_scale = max(1.0, peak(Ac), peak(Sc), peak(Qc), peak(PT))
     return float(worst / (scale * mat_scale))
 
 

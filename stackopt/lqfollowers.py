@@ -392,22 +392,44 @@ class FollowersPlay(NamedTuple):
     Attributes
     ----------
     u : tuple of ndarray
-        Follower j's controls, shape (T, m_j).
+        Follower j's controls, shape (T, m_j) (a property: column blocks of ``u_stacked``).
     x : ndarray, shape (T+1, n)
     p : tuple of ndarray
         Follower j's costates :math:`p^j_t`, shape (T+1, n) (``p[j][0]`` from
-        :math:`Q^j x_0 + A^\top p^j_1`).
+        :math:`Q^j x_0 + A^\top p^j_1`; a property, blocks of ``p_stacked``).
     u_stacked : ndarray, shape (T, sum m_j)
-        The controls side by side (``u`` are its column blocks).
+        The controls side by side.
     p_stacked : ndarray, shape (T+1, k n)
         The costates side by side.
+    blocks : NashBlocks
+        The followers' blocks (where each one's columns are).
     """
 
-    u: tuple[FloatArray, ...]
     x: FloatArray
-    p: tuple[FloatArray, ...]
     u_stacked: FloatArray
     p_stacked: FloatArray
+    blocks: NashBlocks
+
+    @property
+    def u(self) -> tuple[FloatArray, ...]:
+        """Follower j's controls, one array per follower."""
+        return tuple(_columns(self.u_stacked, self.blocks.bounds, _follower_axis(self.x)))
+
+    @property
+    def p(self) -> tuple[FloatArray, ...]:
+        """Follower j's costates, one array per follower."""
+        return tuple(_columns(self.p_stacked, self.blocks.costate_bounds,
+                              _follower_axis(self.x)))
+
+
+def control_columns(stacked: FloatArray, blocks: NashBlocks) -> list[FloatArray]:
+    """Follower j's columns of stacked controls (T, sum m_j), one view per follower."""
+    return _columns(stacked, blocks.bounds, -1)
+
+
+def _follower_axis(x: FloatArray) -> int:
+    """The axis of the followers' stacked columns: -2 with plans as columns, else -1."""
+    return -2 if x.ndim == 3 else -1
 
 
 def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
@@ -479,13 +501,9 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
         uT = matmul(pT[1:], nb.gains.T)
         np.negative(uT, out=uT)
     if columns:
-        u, x, p = (a.transpose(0, 2, 1) for a in (uT, xT, pT))
-        axis = -2
-    else:
-        u, x, p = uT[:, 0], xT[:, 0], pT[:, 0]
-        axis = -1
-    return FollowersPlay(tuple(_columns(u, nb.bounds, axis)), x,
-                         tuple(_columns(p, nb.costate_bounds, axis)), u, p)
+        return FollowersPlay(xT.transpose(0, 2, 1), uT.transpose(0, 2, 1),
+                             pT.transpose(0, 2, 1), nb)
+    return FollowersPlay(xT[:, 0], uT[:, 0], pT[:, 0], nb)
 
 
 def _columns(stacked: FloatArray, bounds: tuple[int, ...], axis: int) -> list[FloatArray]:
@@ -556,29 +574,38 @@ class FollowersOLSE(NamedTuple):
     u_leader : ndarray, shape (T, m_L)
     x : ndarray, shape (T+1, n)
         The anticipated states.
-    u_followers, costates : tuple of ndarray
-        The believed followers' controls (T, m_j) and costates (T+1, n).
+    u_stacked : ndarray, shape (T, sum m_j)
+        The believed followers' controls side by side.
+    costate_stacked : ndarray, shape (T+1, k n)
+        Their costates side by side.
     residual : float
         Relative TPBVP residual.
     method : str
         ``"recursion"`` or ``"sparse"``.
     riccati : NashRiccati
         The believed followers' sweep (its ``rcond`` their smallest pivot condition).
-    u_stacked : ndarray, shape (T, sum m_j)
-        The followers' controls side by side (``u_followers`` its column blocks).
-    costate_stacked : ndarray, shape (T+1, k n)
-        The costates side by side.
+    u_followers, costates : tuple of ndarray
+        Properties: the believed followers' controls (T, m_j) and costates
+        (T+1, n), one array per follower.
     """
 
     u_leader: FloatArray
     x: FloatArray
-    u_followers: tuple[FloatArray, ...]
-    costates: tuple[FloatArray, ...]
+    u_stacked: FloatArray
+    costate_stacked: FloatArray
     residual: float
     method: str
     riccati: NashRiccati
-    u_stacked: FloatArray
-    costate_stacked: FloatArray
+
+    @property
+    def u_followers(self) -> tuple[FloatArray, ...]:
+        """Follower j's anticipated controls, one array per follower."""
+        return tuple(_columns(self.u_stacked, self.riccati.blocks.bounds, -1))
+
+    @property
+    def costates(self) -> tuple[FloatArray, ...]:
+        """Follower j's anticipated costates, one array per follower."""
+        return tuple(_columns(self.costate_stacked, self.riccati.blocks.costate_bounds, -1))
 
 
 def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
@@ -637,13 +664,10 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
     z, q = maps.z @ x0, maps.q @ x0
     residual = (_tpbvp_residual(maps.blocks, z[..., None], q[..., None])
                 if np.isfinite(q).all() else float("inf"))
-    nb = ric.blocks
     uL = -(q[1:, :n] @ maps.lead_gain.T)
-    uF = -(q[1:, n:] @ nb.gains.T)
+    uF = -(q[1:, n:] @ ric.blocks.gains.T)
     costate = q[:, n:]
-    return FollowersOLSE(uL, z[:, :n], tuple(_columns(uF, nb.bounds, -1)),
-                         tuple(_columns(costate, nb.costate_bounds, -1)), residual,
-                         maps.method, ric, uF, costate)
+    return FollowersOLSE(uL, z[:, :n], uF, costate, residual, maps.method, ric)
 
 
 class _OLSEMaps(NamedTuple):
@@ -817,8 +841,6 @@ def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
 
 
 __all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashBlocks",
-           "NashRiccati", "feedback_sweep", "followers_blocks", "followers_riccati",
-           "input_weights", "nash_blocks",
-           "nash_open_loop", "nash_riccati", "not_unique", "olse", "olse_blocks",
-           "olse_low_rank", "split_rows",
-           "stage_rcond"]
+           "NashRiccati", "control_columns", "feedback_sweep", "followers_blocks",
+           "followers_riccati", "input_weights", "nash_blocks", "nash_open_loop", "nash_riccati",
+           "not_unique", "olse", "olse_blocks", "olse_low_rank", "split_rows", "stage_rcond"]

@@ -903,8 +903,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
             residuals.update(checked)
             residuals["dynamics"] = dynamics_residual(A, BL, ric.blocks.BF, x, uL, uF)
             return finish(game, OPEN_LOOP, strategy, x, uL,
-                          lqfollowers.split_rows(uF, game.m_followers, axis=1), residuals,
-                          tol)
+                          lqfollowers.control_columns(uF, ric.blocks), residuals, tol)
         KL = strategy.K_leader
         assert KL is not None
         BF, ms = np.hstack(Bs), game.m_followers

@@ -102,11 +102,11 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         raise GameError(f"x0 must be numeric, got None (the initial state is required to "
                         f"solve a {type(game).__name__})")
     if backend is None:
-        able = [name for name in available_backends() if get_backend(name).accepts(game, info)]
-        if not able:
+        backend = next((name for name in available_backends()
+                        if get_backend(name).accepts(game, info)), None)
+        if backend is None:
             raise GameError(f"no installed backend can solve this {type(game).__name__} with "
                             f"info={info!r} (installed: {', '.join(available_backends())})")
-        backend = able[0]
     impl = get_backend(backend)
     if not impl.accepts(game, info):
         able = [name for name in available_backends() if get_backend(name).accepts(game, info)]
