@@ -3,15 +3,21 @@
 The issue's anchor: a Julia mixed-hierarchy solver reports 465 microseconds
 per solve of a three-player LQ chain at T = 10 after a 6.7 s build; the
 target is below that per solve with under 0.1 s of setup.  Setup is the
-game's construction plus the first solve in a process that has imported
-stackopt and solved once (nothing is compiled or cached: a closed form has
-no build; the process's very first solve, which imports what a solve loads
-lazily, is reported apart).  A
-solve is a whole ``stackopt.solve`` (the OLSE sweep, the TRUE followers'
-Nash response, every residual and the grade).  Wall times are medians of
-batches; CPU times are timed in alternation with the two-player solve of
-the same game with the second follower removed, so that their ratio
-survives a loaded machine.  The last column is the largest relative
+game's construction plus its first solve in a process that has imported
+stackopt and solved once (nothing is compiled; the process's very first
+solve, which imports what a solve loads lazily, is reported apart).  The
+first solve of a game against given beliefs computes what does not depend
+on x0 (the followers' Nash Riccati sweep, the OLSE's TPBVP maps from
+Z0 = [I; 0]: the TPBVP is linear in x0) and caches it on the game
+(``stackopt.lqfollowers.followers_riccati``, ``olse``).  A solve is a whole
+``stackopt.solve`` of such a game from an x0 (four initial states in turn):
+the plan from x0 and its TPBVP residual, the TRUE followers' Nash response
+to it (their backward and forward sweeps), every residual and the grade;
+"nothing cached" times the same solves with the game's cache cleared before
+each (the sweeps recomputed, as for a game solved once).  Wall times are
+medians of batches; CPU times are timed in alternation with the two-player
+solve of the same game with the second follower removed, so that their
+ratio survives a loaded machine.  The last column is the largest relative
 difference of the plan to the leader's sparse KKT solve
 (:func:`stackopt.lqreference.followers_olse_kkt`).
 
@@ -74,21 +80,30 @@ def main() -> None:
     # (the backend registry, scipy's LAPACK wrappers): timed apart from the setup.
     start = time.perf_counter()
     make_game(2)
-    cold = time.perf_counter() - start
-    print(f"first solve of the process (lazy imports included): {cold * 1e3:.1f} ms")
+    first_cold = time.perf_counter() - start
+    print(f"first solve of the process (lazy imports included): {first_cold * 1e3:.1f} ms")
     rows = []
     for T in HORIZONS:
         game, single, x0, setup = make_game(T)
-        wall = _common.median_time(lambda: so.solve(game, x0), repeat=15, min_time=0.1)
-        cpu, cpu_single = _common.paired_times(lambda: so.solve(game, x0),
-                                               lambda: so.solve(single, x0), rounds=51)
+        starts = [x0 * (1.0 + 0.01 * i) for i in range(4)]
+        turn = [0]
+
+        def solve(g: so.LQGame = game, cold: bool = False) -> None:
+            turn[0] += 1
+            if cold:
+                g._derived.clear()      # the game's cache: its x0-independent sweeps
+            so.solve(g, starts[turn[0] % 4])
+
+        wall = _common.median_time(solve, repeat=15, min_time=0.1)
+        cold = _common.median_time(lambda: solve(cold=True), repeat=15, min_time=0.1)
+        cpu, cpu_single = _common.paired_times(solve, lambda: solve(single), rounds=51)
         res = so.solve(game, x0)
         uL, _, _ = lqreference.followers_olse_kkt(game, game.followers, x0)
         diff = float(np.max(np.abs(res.u_leader - uL)) / np.max(np.abs(uL)))
-        rows.append((T, setup, wall, cpu, cpu_single, diff))
+        rows.append((T, setup, wall, cpu, cpu_single, cold, diff))
         print(f"T={T:4d} setup {setup * 1e3:8.2f} ms  solve {wall * 1e6:9.1f} us (wall)  "
               f"{cpu * 1e6:9.1f} us (cpu)  two-player {cpu_single * 1e6:9.1f} us (cpu)  "
-              f"diff {diff:.1e}", flush=True)
+              f"nothing cached {cold * 1e6:9.1f} us (wall)  diff {diff:.1e}", flush=True)
     backend_rows = []
     for T in HORIZONS:
         game, _, x0, _ = make_game(T)
@@ -122,16 +137,18 @@ def main() -> None:
     t10 = next(r for r in rows if r[0] == 10)
     checks = [
         (f"per solve at T = 10: {t10[2] * 1e6:.0f} us wall, {t10[3] * 1e6:.0f} us CPU "
-         f"(target < {TARGET_SOLVE * 1e6:.0f} us)", t10[3] < TARGET_SOLVE),
+         f"(target < {TARGET_SOLVE * 1e6:.0f} us; nothing cached: {t10[5] * 1e6:.0f} us wall)",
+         t10[3] < TARGET_SOLVE),
         (f"setup at T = 10: {t10[1] * 1e3:.1f} ms (target < {TARGET_SETUP * 1e3:.0f} ms)",
          t10[1] < TARGET_SETUP),
     ]
     table = ["| T | setup (ms) | solve, wall (us) | solve, CPU (us) | two-player solve, CPU (us) "
-             "| CPU ratio | rel. diff vs sparse KKT |",
-             "|---:|---:|---:|---:|---:|---:|---:|"]
-    for T, setup, wall, cpu, cpu_single, diff in rows:
+             "| CPU ratio | solve, nothing cached, wall (us) | rel. diff vs sparse KKT |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for T, setup, wall, cpu, cpu_single, cold, diff in rows:
         table.append(f"| {T} | {setup * 1e3:.2f} | {wall * 1e6:.0f} | {cpu * 1e6:.0f} | "
-                     f"{cpu_single * 1e6:.0f} | {cpu / cpu_single:.2f}x | {diff:.1e} |")
+                     f"{cpu_single * 1e6:.0f} | {cpu / cpu_single:.2f}x | {cold * 1e6:.0f} | "
+                     f"{diff:.1e} |")
     casadi_builds = [r for r in backend_rows if r[0] == "casadi"]
     if casadi_builds:
         worst = max(r[2] for r in casadi_builds)
@@ -146,12 +163,15 @@ def main() -> None:
         "## One leader, two followers (`benchmarks/bench_followers.py`)",
         "",
         f"LQ open loop, n = {N}, m_L = m_1 = m_2 = 1, spectral radius 1.02, one x0, the "
-        "lq backend through `stackopt.solve` (OLSE sweep, the TRUE followers' Nash "
-        "response, residuals, grade). Setup: game construction + first solve, in a process "
-        f"that has solved once (its very first solve, imports included: {cold * 1e3:.0f} ms). "
-        "CPU times "
-        "alternate with the two-player solve (second follower removed). BLAS threads "
-        "pinned to 1.",
+        "lq backend through `stackopt.solve`. Setup: game construction + first solve, in a "
+        "process that has solved once (its very first solve, imports included: "
+        f"{first_cold * 1e3:.0f} ms); the first solve caches on the game what does not depend "
+        "on x0 (the followers' Nash Riccati sweep, the OLSE's TPBVP maps). Solve: the same "
+        "game from four x0 in turn, each solve computing the plan from x0 and its TPBVP "
+        "residual, the TRUE followers' Nash response (their backward and forward sweeps), "
+        "every residual and the grade; 'nothing cached': the game's cache cleared before each "
+        "solve (every sweep recomputed). CPU times alternate with the two-player solve "
+        "(second follower removed). BLAS threads pinned to 1.",
         f"Machine: {_common.machine()}",
         f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
         "",

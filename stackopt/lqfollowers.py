@@ -267,8 +267,14 @@ def followers_riccati(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashRic
     It does not depend on the plan nor on :math:`x_0`; its arrays are shared
     by every solve of the game (read them, do not write them).
     """
-    return _per_game(game, "riccati", costs, lambda: nash_riccati(
-        game.A, game.B_followers, costs, game.horizon, blocks=followers_blocks(game, costs)))
+    def make() -> NashRiccati:
+        ric = nash_riccati(game.A, game.B_followers, costs, game.horizon,
+                           blocks=followers_blocks(game, costs))
+        for a in (ric.Pi, ric.Minv, ric.MS, ric.C, ric.HT, *ric.solutions):
+            a.flags.writeable = False   # shared by every solve of the game
+        return ric
+
+    return _per_game(game, "riccati", costs, make)
 
 
 def _block_diagonal(blocks: list[FloatArray]) -> FloatArray:

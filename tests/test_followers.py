@@ -227,6 +227,61 @@ def test_the_k_follower_code_at_k1_is_the_two_player_code() -> None:
     assert rel_err(play.u[0], br.u) <= FOLLOWERS["k1_vs_lqcore"]
 
 
+# ------------------------------------------------------------------ cached sweeps
+
+def _same(a: object, b: object) -> bool:
+    """Equal to the last bit (NaN equal to NaN), arrays, lists of them, dicts and floats."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return list(a) == list(b) and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return bool(np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float),
+                               equal_nan=True))
+
+
+@pytest.mark.parametrize("radius", [0.9, 3.5])
+def test_a_game_solved_before_gives_the_numbers_of_a_game_never_solved(radius: float) -> None:
+    """What a solve caches on the game (the x0-independent sweeps, per beliefs by identity)
+    is that of the beliefs asked for: solves switching between the truth, a belief and
+    another belief with other values, from several x0, give to the last bit the numbers of
+    the same solve of an equal game solved for the first time."""
+    game, beliefs, x0 = random_followers_game(31, 4, 3, 30, radius)
+    other = [so.QuadraticCost(2.0 * b.Q, b.R) for b in beliefs]
+
+    def fresh() -> so.LQGame:
+        return so.LQGame(game.A, game.B_leader, list(game.B_followers), game.leader,
+                         list(game.followers), game.horizon)
+
+    for i, belief in enumerate([None, beliefs, None, other, beliefs, None]):
+        start = x0 * (1.0 + 0.1 * i)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            got, want = (so.solve(g, start, belief=belief) for g in (game, fresh()))
+        assert got.status is want.status
+        for field in ("x", "u_leader", "u_follower", "leader_cost", "follower_cost",
+                      "residuals"):
+            assert _same(getattr(got, field), getattr(want, field)), (i, field)
+
+
+def test_the_olse_low_rank_factors_give_its_input_coupling() -> None:
+    game, beliefs, _ = random_followers_game(5, 3, 3, 4, 1.5)
+    _, Sc, _, _ = lqfollowers.olse_blocks(game, tuple(beliefs))
+    G, Hinv = lqfollowers.olse_low_rank(game, tuple(beliefs))
+    assert rel_err(G @ np.linalg.solve(Hinv, G.T), Sc) <= FOLLOWERS["low_rank_factors"]
+
+
+@pytest.mark.parametrize("radius", [0.5, 3.5])
+def test_the_pivots_rcond_is_their_exact_1_norm_condition(radius: float) -> None:
+    game, _, _ = random_followers_game(8, 4, 2, 12, radius)
+    ric = lqfollowers.nash_riccati(game.A, game.B_followers, game.followers, game.horizon)
+    S = np.hstack(lqfollowers.input_weights(game.B_followers, game.followers))
+    Pi = ric.Pi.reshape(game.horizon + 1, -1, game.n)
+    rconds = [1.0 / np.linalg.cond(np.eye(game.n) + S @ Pi[t + 1], 1)
+              for t in range(game.horizon)]
+    assert ric.worst == int(np.argmin(rconds))
+    assert abs(ric.rcond - min(rconds)) <= FOLLOWERS["pivot_rcond_rel"] * min(rconds)
+
+
 # ------------------------------------------------------------------ non-unique Nash
 
 def _singular_game(T: int, eps: float = 0.0, *, leader_belief: bool = False

@@ -146,6 +146,12 @@ FOLLOWERS = {
     # bounded followers (casadi's MPCC homotopy, IPOPT tol 1e-12, last epsilon 1e-8) vs
     # scipy's BVLS best response and the LQ closed form: measured 2e-11 (n = 3, T = 8)
     "bounded_vs_lsq": 1e-7,
+    # S_c = G H G^T from the Woodbury factors vs the blocks B^j (R^j)^{-1} B^jT: products
+    # of R and its inverse (R of condition <= 1e2 in the random games), rounding ~1e-15
+    "low_rank_factors": 1e-12,
+    # the sweep's exact 1-norm rcond (from the M_t^{-1} of its gesv) vs numpy's cond(M_t, 1)
+    # (its own inverse): both inverses are accurate to cond(M_t) * eps, cond <= 1e3 here
+    "pivot_rcond_rel": 1e-9,
 }
 
 #: The two-driver collision problem and the k-follower simulations (tests/test_followers_sim.py).
