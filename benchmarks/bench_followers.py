@@ -95,15 +95,16 @@ def main() -> None:
             so.solve(g, starts[turn[0] % 4])
 
         wall = _common.median_time(solve, repeat=15, min_time=0.1)
-        cold = _common.median_time(lambda: solve(cold=True), repeat=15, min_time=0.1)
         cpu, cpu_single = _common.paired_times(solve, lambda: solve(single), rounds=51)
+        cold, _ = _common.paired_times(lambda: solve(cold=True), lambda: solve(single),
+                                       rounds=21)
         res = so.solve(game, x0)
         uL, _, _ = lqreference.followers_olse_kkt(game, game.followers, x0)
         diff = float(np.max(np.abs(res.u_leader - uL)) / np.max(np.abs(uL)))
         rows.append((T, setup, wall, cpu, cpu_single, cold, diff))
         print(f"T={T:4d} setup {setup * 1e3:8.2f} ms  solve {wall * 1e6:9.1f} us (wall)  "
               f"{cpu * 1e6:9.1f} us (cpu)  two-player {cpu_single * 1e6:9.1f} us (cpu)  "
-              f"nothing cached {cold * 1e6:9.1f} us (wall)  diff {diff:.1e}", flush=True)
+              f"nothing cached {cold * 1e6:9.1f} us (cpu)  diff {diff:.1e}", flush=True)
     backend_rows = []
     for T in HORIZONS:
         game, _, x0, _ = make_game(T)
@@ -137,13 +138,13 @@ def main() -> None:
     t10 = next(r for r in rows if r[0] == 10)
     checks = [
         (f"per solve at T = 10: {t10[2] * 1e6:.0f} us wall, {t10[3] * 1e6:.0f} us CPU "
-         f"(target < {TARGET_SOLVE * 1e6:.0f} us; nothing cached: {t10[5] * 1e6:.0f} us wall)",
+         f"(target < {TARGET_SOLVE * 1e6:.0f} us; nothing cached: {t10[5] * 1e6:.0f} us CPU)",
          t10[3] < TARGET_SOLVE),
         (f"setup at T = 10: {t10[1] * 1e3:.1f} ms (target < {TARGET_SETUP * 1e3:.0f} ms)",
          t10[1] < TARGET_SETUP),
     ]
     table = ["| T | setup (ms) | solve, wall (us) | solve, CPU (us) | two-player solve, CPU (us) "
-             "| CPU ratio | solve, nothing cached, wall (us) | rel. diff vs sparse KKT |",
+             "| CPU ratio | solve, nothing cached, CPU (us) | rel. diff vs sparse KKT |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for T, setup, wall, cpu, cpu_single, cold, diff in rows:
         table.append(f"| {T} | {setup * 1e3:.2f} | {wall * 1e6:.0f} | {cpu * 1e6:.0f} | "

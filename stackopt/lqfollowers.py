@@ -278,8 +278,15 @@ def followers_riccati(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashRic
 
 
 def _block_diagonal(blocks: list[FloatArray]) -> FloatArray:
-    r""":math:`\mathrm{blkdiag}` of (possibly rectangular) blocks."""
-    return np.asarray(scipy.linalg.block_diag(*blocks), dtype=np.float64)
+    r""":math:`\mathrm{blkdiag}` of (possibly rectangular) blocks.
+
+    (scipy.linalg.block_diag's array-API dispatch costs 60 us at these sizes.)
+    """
+    rows, cols = (np.cumsum([0] + [M.shape[axis] for M in blocks]) for axis in (0, 1))
+    out = np.zeros((rows[-1], cols[-1]))
+    for M, r, c in zip(blocks, rows, cols):
+        out[r:r + M.shape[0], c:c + M.shape[1]] = M
+    return out
 
 
 @dataclass
