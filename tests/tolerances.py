@@ -79,6 +79,7 @@ PIPELINE = {
     "appendix_exact_abs": 5e-4,    # the appendix costs at their exact digits
     "appendix_state_abs": 5e-5,    # x_3 of App. B
     "fse_perturbation_rel": 1e-10,  # a perturbed FSE leader gain may not be cheaper than this
+    "fused_check": 1e-12,          # PlayCheck's one product vs the separate equations: rounding
 }
 
 #: The LQ core (stackopt.lqcore) against itself and against stackopt.lqreference.
@@ -152,6 +153,20 @@ FOLLOWERS = {
     # the sweep's exact 1-norm rcond (from the M_t^{-1} of its gesv) vs numpy's cond(M_t, 1)
     # (its own inverse): both inverses are accurate to cond(M_t) * eps, cond <= 1e3 here
     "pivot_rcond_rel": 1e-9,
+}
+
+#: casadi with k followers on general games (tests/test_followers_general.py).
+FOLLOWERS_GENERAL = {
+    # each TRUE follower's play vs its own QP in cvxpy/Clarabel (gaps 1e-12): the MPCC
+    # homotopy ends at epsilon = 1e-12, a bound active at a small multiplier leaves the
+    # control off by about epsilon / multiplier
+    "vs_cvxpy": 1e-6,
+    # the plan vs the numpy closed form of its MPCC piece (active sets fixed), and the
+    # piece's dual / primal feasibility, relative to the multipliers' / rows' scale
+    "vs_piece": 1e-6,
+    # a perturbation of a nonlinear follower's response may not lower its cost by more
+    # than IPOPT's accuracy (tol 1e-12) on costs of size 1
+    "perturbation_rel": 1e-9,
 }
 
 #: The two-driver collision problem and the k-follower simulations (tests/test_followers_sim.py).
