@@ -163,7 +163,7 @@ def main() -> None:
     md = "\n".join([
         "## One leader, two followers (`benchmarks/bench_followers.py`)",
         "",
-        f"LQ open loop, n = {N}, m_L = m_1 = m_2 = 1, spectral radius 1.02, one x0, the "
+        f"LQ open loop, n = {N}, m_L = m_1 = m_2 = 1, spectral radius 1.02, the "
         "lq backend through `stackopt.solve`. Setup: game construction + first solve, in a "
         "process that has solved once (its very first solve, imports included: "
         f"{first_cold * 1e3:.0f} ms); the first solve caches on the game what does not depend "
