@@ -97,27 +97,65 @@ graded by the pipeline as ``followers_sensitivity`` :math:`= \kappa\varepsilon`.
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
 import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 from .exceptions import NashNotUnique
 from .game import LQGame, QuadraticCost
-from .lqcore import solve_tpbvp
+from .lqcore import RECURSION_RTOL, ConditioningWarning, _tpbvp_residual, solve_tpbvp
 
 FloatArray = NDArray[np.float64]
 
-#: Reciprocal condition number (1-norm, after row equilibration) below which
+_MAX = np.maximum.reduce
+
+#: Reciprocal condition number (1-norm; of the FB stage systems after row
+#: equilibration, of the OL pivots exactly) below which
 #: the followers' stacked stationarity system is taken as singular: their Nash
 #: response is then not unique (or does not exist), and a solve refuses it.
 NASH_RCOND = 1e-11
 
-_getrf, _getrs, _gecon = scipy.linalg.lapack.get_lapack_funcs(
-    ("getrf", "getrs", "gecon"), dtype=np.float64)
+_getrf, _getrs, _gecon, _gesv = scipy.linalg.lapack.get_lapack_funcs(
+    ("getrf", "getrs", "gecon", "gesv"), dtype=np.float64)
+_gemm = scipy.linalg.blas.get_blas_funcs("gemm", dtype=np.float64)
+
+#: How many (kind, costs) entries of derived blocks a game keeps (:func:`_per_game`):
+#: a solve against beliefs other than the truth uses five.
+_CACHE_ENTRIES = 8
+
+_T = TypeVar("_T")
+
+
+def _per_game(game: LQGame, kind: str, costs: tuple[QuadraticCost, ...],
+              make: Callable[[], _T]) -> _T:
+    """``make()`` for ``game`` and these followers' ``costs``, cached on the game.
+
+    The game and the costs are immutable, so the blocks and sweeps they
+    determine are computed once; the costs are keyed by identity and kept
+    alive by the entry (their ids stay theirs).  A few entries only, the
+    least recently used evicted first: a belief search passes a new belief
+    at every solve.
+    """
+    cache = game._derived
+    key = (kind, *map(id, costs))
+    hit = cache.pop(key, None)
+    if hit is not None:
+        cache[key] = hit                  # the most recently used last, evicted last
+    else:
+        if len(cache) >= _CACHE_ENTRIES:
+            try:
+                cache.pop(next(iter(cache)), None)
+            except (RuntimeError, StopIteration):  # another thread changed it meanwhile
+                pass
+        hit = cache[key] = (costs, make())
+    return hit[1]
 
 
 class _LU(NamedTuple):
@@ -171,6 +209,104 @@ def input_weights(Bs: tuple[FloatArray, ...],
 # Open loop: the followers' Nash response to a plan
 # --------------------------------------------------------------------------
 
+class NashBlocks(NamedTuple):
+    r"""The constant blocks of k followers' OL Nash response (:func:`nash_blocks`).
+
+    Attributes
+    ----------
+    S : ndarray, shape (n, k n)
+        :math:`[S_1, \dots, S_k]` (this and ``rhs``, ``Q``, ``Q_terminal``,
+        ``AkT`` in Fortran order, the sweep's BLAS operands).
+    rhs : ndarray, shape (n, 2n + k n), Fortran order
+        :math:`[I, A, S]`: what each pivot :math:`M_t` is solved against.
+    Q, Q_terminal : ndarray, shape (k n, n)
+        The followers' weights, stacked.
+    AkT : ndarray, shape (k n, k n)
+        :math:`I_k \otimes A^\top`.
+    gains : ndarray, shape (sum m_j, k n)
+        :math:`\mathrm{blkdiag}_j((R^j)^{-1} B^{j\top})`: the stacked controls
+        are :math:`u_t = -` ``gains`` :math:`p_{t+1}`.
+    B, R : ndarray, shapes (k n, sum m_j) and (sum m_j, sum m_j)
+        :math:`\mathrm{blkdiag}_j(B^j)`, :math:`\mathrm{blkdiag}_j(R^j)`.
+    BF : ndarray, shape (n, sum m_j)
+        :math:`[B^1, \dots, B^k]`.
+    bounds, costate_bounds : tuple of int
+        Follower j's columns ``bounds[j]:bounds[j+1]`` in a stack of controls,
+        ``costate_bounds[j]:costate_bounds[j+1]`` in one of costates.
+    check_starts : ndarray of int
+        Where each follower's block starts in the columns of
+        :func:`stackopt.play.followers_open_loop_residuals`'s six stacked arrays.
+    """
+
+    S: FloatArray
+    rhs: FloatArray
+    Q: FloatArray
+    Q_terminal: FloatArray
+    AkT: FloatArray
+    gains: FloatArray
+    B: FloatArray
+    R: FloatArray
+    BF: FloatArray
+    bounds: tuple[int, ...]
+    costate_bounds: tuple[int, ...]
+    check_starts: NDArray[np.intp]
+
+
+def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
+                costs: tuple[QuadraticCost, ...]) -> NashBlocks:
+    """The constant blocks of the followers' OL Nash response (:class:`NashBlocks`)."""
+    n, k = A.shape[0], len(costs)
+    S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
+    bounds = tuple(int(b) for b in np.cumsum([0] + [B.shape[1] for B in Bs]))
+    m = bounds[-1]
+    # three (T, sum m_j) arrays (stationarity), then three (T, k n) ones (costates)
+    starts = [w + b for w in (0, m, 2 * m) for b in bounds[:-1]]
+    starts += [3 * m + w + j * n for w in (0, k * n, 2 * k * n) for j in range(k)]
+    F = np.asfortranarray   # the sweep's BLAS operands, handed over without copies
+    return NashBlocks(
+        F(S), F(np.hstack([np.eye(n), A, S])),
+        F(np.vstack([cost.Q for cost in costs])),
+        F(np.vstack([cost.Q_terminal for cost in costs])),
+        F(_blocks_diagonal(A.T, k)),
+        _block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
+        _block_diagonal(list(Bs)), _block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
+        bounds, tuple(j * n for j in range(k + 1)), np.array(starts, dtype=np.intp))
+
+
+def followers_blocks(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashBlocks:
+    """:func:`nash_blocks` of ``game``'s followers with these costs, cached on the game."""
+    return _per_game(game, "nash", costs,
+                     lambda: nash_blocks(game.A, game.B_followers, costs))
+
+
+def followers_riccati(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashRiccati:
+    """:func:`nash_riccati` of ``game``'s followers with these costs, cached on the game.
+
+    It does not depend on the plan nor on :math:`x_0`; its arrays are shared
+    by every solve of the game (read them, do not write them).
+    """
+    def make() -> NashRiccati:
+        ric = nash_riccati(game.A, game.B_followers, costs, game.horizon,
+                           blocks=followers_blocks(game, costs))
+        for a in (ric.Pi, ric.Minv, ric.MS, ric.C, ric.HT, *ric.solutions):
+            a.flags.writeable = False   # shared by every solve of the game
+        return ric
+
+    return _per_game(game, "riccati", costs, make)
+
+
+def _block_diagonal(blocks: list[FloatArray]) -> FloatArray:
+    r""":math:`\mathrm{blkdiag}` of (possibly rectangular) blocks.
+
+    (scipy.linalg.block_diag's array-API dispatch costs 60 us at these sizes.)
+    """
+    rows, cols = (np.cumsum([0] + [M.shape[axis] for M in blocks]) for axis in (0, 1))
+    out = np.zeros((rows[-1], cols[-1]))
+    for M, r, c in zip(blocks, rows, cols):
+        out[r:r + M.shape[0], c:c + M.shape[1]] = M
+    return out
+
+
 @dataclass
 class NashRiccati:
     r"""The plan-independent part of the followers' OL Nash response (:func:`nash_riccati`).
@@ -179,29 +315,51 @@ class NashRiccati:
     ----------
     Pi : ndarray, shape (T+1, k, n, n)
         :math:`\Pi^j_t` (``Pi[T]`` the terminal weights).
-    pivots : list of _LU
-        The factored :math:`M_t`, t = 0..T-1.
     rcond : float
-        The smallest reciprocal condition of the pivots.
+        The smallest reciprocal condition (1-norm) of the pivots :math:`M_t`.
     worst : int
         The stage of that pivot.
-    MA : ndarray, shape (T, n, n)
-        The closed-loop maps :math:`M_t^{-1} A`.
-    AkT : ndarray, shape (k n, k n)
-        :math:`I_k \otimes A^\top`.
+    solutions : list of ndarray
+        Stage t's :math:`M_t^{-1} [I, A, S]`, shape (n, 2n + k n), Fortran order.
+    Minv, MS : ndarray, shapes (T, n, n) and (T, n, k n)
+        :math:`M_t^{-1}` and :math:`M_t^{-1} S`.
+    C : ndarray, shape (T, k n, n)
+        :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`.
+    HT : ndarray, shape (T, k n, k n)
+        :math:`H_t^\top`, :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S` the
+        offsets' backward map (:func:`nash_open_loop`).
+    blocks : NashBlocks
+        The constant blocks the sweep used.
     """
 
     Pi: FloatArray
-    pivots: list[_LU]
     rcond: float
     worst: int
-    MA: FloatArray
-    AkT: FloatArray
+    solutions: list[FloatArray]
+    Minv: FloatArray
+    MS: FloatArray
+    C: FloatArray
+    HT: FloatArray
+    blocks: NashBlocks
+
+    @property
+    def MA(self) -> FloatArray:
+        """:math:`M_t^{-1} A`, shape (T, n, n): the closed-loop maps."""
+        n = self.Minv.shape[-1]
+        return np.array([sol[:, n:2 * n] for sol in self.solutions])
 
 
 def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
-                 T: int) -> NashRiccati:
+                 T: int, *, blocks: NashBlocks | None = None) -> NashRiccati:
     r"""The open-loop Nash Riccati sweep of the followers (module docstring).
+
+    Each pivot is solved once against :math:`[I, A, S]` (LAPACK ``gesv``):
+    the closed-loop map, the maps the response to a plan needs, and the
+    inverse whose norm gives the pivot's exact 1-norm reciprocal condition
+    :math:`1 / (\|M_t\|_1 \|M_t^{-1}\|_1)` (all stages in one batched product).
+    The products are BLAS ``gemm`` calls on Fortran-ordered operands,
+    :math:`M_t = I + S \Pi_{t+1}` and :math:`\Pi_t = Q + C_t M_t^{-1} A` one
+    call each (at n = 8 the calls, not the flops, are the cost).
 
     Parameters
     ----------
@@ -212,33 +370,42 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
         The responding followers' costs.
     T : int
         Horizon.
+    blocks : NashBlocks, optional
+        :func:`nash_blocks` of these followers, when the caller has them
+        (:func:`followers_blocks`).
 
     Returns
     -------
     NashRiccati
     """
     n, k = A.shape[0], len(costs)
-    S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
+    nb = nash_blocks(A, Bs, costs) if blocks is None else blocks
+    S, rhs, Q, AkT = nb.S, nb.rhs, nb.Q, nb.AkT
     # Pi_t stacked as (k n, n); A^T acts on every follower's block: I_k (x) A^T.
-    Pi = np.empty((T + 1, k * n, n))
-    Pi[T] = np.vstack([cost.Q_terminal for cost in costs])
-    Q = np.vstack([cost.Q for cost in costs])
-    AkT = _blocks_diagonal(A.T, k)
-    pivots: list[_LU] = [None] * T  # type: ignore[list-item]
-    MA = np.empty((T, n, n))
-    eye, dot = np.eye(n), np.dot
-    rcond, worst = 1.0, 0
+    Pis: list[FloatArray] = [nb.Q_terminal] * (T + 1)
+    Ms, Cs, sols = [rhs] * T, [rhs] * T, [rhs] * T
+    singular = []
+    eye, gemm, gesv = np.asfortranarray(np.eye(n)), _gemm, _gesv
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
-            M = dot(S, Pi[t + 1])
-            M += eye
-            lu = _factor(M)
-            pivots[t] = lu
-            if lu.rcond < rcond or not lu.rcond >= 0:
-                rcond, worst = lu.rcond, t
-            MA[t] = lu.solve(A)                                           # M_t^{-1} A
-            np.add(Q, dot(AkT, dot(Pi[t + 1], MA[t])), out=Pi[t])
-    return NashRiccati(Pi.reshape(T + 1, k, n, n), pivots, rcond, worst, MA, AkT)
+            P_next = Pis[t + 1]
+            Mt = gemm(1.0, S, P_next, 1.0, eye)                      # I + S Pi_{t+1}
+            sol, info = gesv(Mt, rhs)[2:]
+            if info != 0:
+                singular.append(t)
+            Ct = gemm(1.0, AkT, P_next)
+            Pis[t] = gemm(1.0, Ct, sol[:, n:2 * n], 1.0, Q)            # M_t^{-1} A
+            Ms[t], Cs[t], sols[t] = Mt, Ct, sol
+        X = np.array(sols)
+        Minv, MS, C = X[:, :, :n], X[:, :, 2 * n:], np.array(Cs)
+        rconds = 1.0 / (_MAX(np.abs(np.array(Ms)).sum(axis=1), axis=1)
+                        * _MAX(np.abs(Minv).sum(axis=1), axis=1))
+        HT = nb.AkT.T - np.matmul(MS.transpose(0, 2, 1), C.transpose(0, 2, 1))
+    rconds[~np.isfinite(rconds)] = 0.0
+    rconds[singular] = 0.0
+    worst = int(np.argmin(rconds))
+    return NashRiccati(np.array(Pis).reshape(T + 1, k, n, n), float(rconds[worst]), worst,
+                       sols, Minv, MS, C, HT, nb)
 
 
 def _blocks_diagonal(M: FloatArray, count: int) -> FloatArray:
@@ -256,22 +423,56 @@ class FollowersPlay(NamedTuple):
     Attributes
     ----------
     u : tuple of ndarray
-        Follower j's controls, shape (T, m_j).
+        Follower j's controls, shape (T, m_j) (a property: column blocks of ``u_stacked``).
     x : ndarray, shape (T+1, n)
     p : tuple of ndarray
         Follower j's costates :math:`p^j_t`, shape (T+1, n) (``p[j][0]`` from
-        :math:`Q^j x_0 + A^\top p^j_1`).
+        :math:`Q^j x_0 + A^\top p^j_1`; a property, blocks of ``p_stacked``).
+    u_stacked : ndarray, shape (T, sum m_j)
+        The controls side by side.
+    p_stacked : ndarray, shape (T+1, k n)
+        The costates side by side.
+    blocks : NashBlocks
+        The followers' blocks (where each one's columns are).
     """
 
-    u: tuple[FloatArray, ...]
     x: FloatArray
-    p: tuple[FloatArray, ...]
+    u_stacked: FloatArray
+    p_stacked: FloatArray
+    blocks: NashBlocks
+
+    @property
+    def u(self) -> tuple[FloatArray, ...]:
+        """Follower j's controls, one array per follower."""
+        return tuple(_columns(self.u_stacked, self.blocks.bounds, _follower_axis(self.x)))
+
+    @property
+    def p(self) -> tuple[FloatArray, ...]:
+        """Follower j's costates, one array per follower."""
+        return tuple(_columns(self.p_stacked, self.blocks.costate_bounds,
+                              _follower_axis(self.x)))
+
+
+def control_columns(stacked: FloatArray, blocks: NashBlocks) -> list[FloatArray]:
+    """Follower j's columns of stacked controls (T, sum m_j), one view per follower."""
+    return _columns(stacked, blocks.bounds, -1)
+
+
+def _follower_axis(x: FloatArray) -> int:
+    """The axis of the followers' stacked columns: -2 with plans as columns, else -1."""
+    return -2 if x.ndim == 3 else -1
 
 
 def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
                    costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray, *,
                    riccati: NashRiccati | None = None, who: str = "TRUE") -> FollowersPlay:
     r"""The followers' OL Nash response to a whole announced plan (module docstring).
+
+    With :math:`w_t = M_t^{-1} d_t` and :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`
+    the offset sweep is :math:`s_t = C_t w_t + H_t s_{t+1}`,
+    :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S` (of :func:`nash_riccati`;
+    the products are batched over the stages, one ``gemm`` a stage is left), then
+    :math:`x_{t+1} = M_t^{-1} A x_t + w_t - M_t^{-1} S s_{t+1}`.
 
     Parameters
     ----------
@@ -309,27 +510,37 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     U = u_leader if columns else u_leader[..., None]
     X0 = x0 if columns else x0[:, None]
     c = U.shape[-1]
-    S = np.hstack(input_weights(Bs, costs))
-    Pi = ric.Pi.reshape(T + 1, k * n, n)
-    d = np.matmul(B_leader, U)                                    # (T, n, c)
-    s = np.zeros((T + 1, k * n, c))
-    v = np.empty((T, n, c))          # M_t^{-1} (d_t - S s_{t+1}), reused forwards
-    dot = np.dot
+    nb = ric.blocks
+    matmul, gemm, sols = np.matmul, _gemm, ric.solutions
     with np.errstate(all="ignore"):
+        # Plans as rows, (T, c, .), so that every stage's operand is a Fortran-ordered
+        # view for BLAS gemm (one call a stage): w_t, g_t, s_t, x_t stored transposed.
+        wT = matmul(matmul(U.transpose(0, 2, 1), B_leader.T),
+                    ric.Minv.transpose(0, 2, 1))                   # (M_t^{-1} d_t)^T
+        gT = matmul(wT, ric.C.transpose(0, 2, 1))                  # (C_t w_t)^T
+        ss = [np.zeros((k * n, c), order="F")] * (T + 1)
         for t in range(T - 1, -1, -1):
-            v[t] = ric.pivots[t].solve(d[t] - dot(S, s[t + 1]))
-            s[t] = dot(ric.AkT, dot(Pi[t + 1], v[t]) + s[t + 1])  # A^T (.) per follower
-        x = np.empty((T + 1, n, c))
-        x[0] = X0
+            ss[t] = gemm(1.0, ric.HT[t].T, ss[t + 1], 1.0, gT[t].T)
+        sT = np.array([st.T for st in ss])
+        vT = wT - matmul(sT[1:], ric.MS.transpose(0, 2, 1))      # M_t^{-1} (d_t - S s_{t+1})
+        xs = [np.asfortranarray(X0)] * (T + 1)
         for t in range(T):
-            x[t + 1] = dot(ric.MA[t], x[t]) + v[t]
-        p = (np.matmul(Pi, x) + s).reshape(T + 1, k, n, c)
-    us = tuple(-np.matmul(cost.R_inverse @ B.T, p[1:, j]) for j, (B, cost) in
-               enumerate(zip(Bs, costs)))
-    if not columns:
-        return FollowersPlay(tuple(u[..., 0] for u in us), x[..., 0],
-                             tuple(p[:, j, :, 0] for j in range(k)))
-    return FollowersPlay(us, x, tuple(p[:, j] for j in range(k)))
+            xs[t + 1] = gemm(1.0, sols[t][:, n:2 * n], xs[t], 1.0, vT[t].T)
+        xT = np.array([xt.T for xt in xs])
+        pT = matmul(xT, ric.Pi.reshape(T + 1, k * n, n).transpose(0, 2, 1))
+        pT += sT
+        uT = matmul(pT[1:], nb.gains.T)
+        np.negative(uT, out=uT)
+    if columns:
+        return FollowersPlay(xT.transpose(0, 2, 1), uT.transpose(0, 2, 1),
+                             pT.transpose(0, 2, 1), nb)
+    return FollowersPlay(xT[:, 0], uT[:, 0], pT[:, 0], nb)
+
+
+def _columns(stacked: FloatArray, bounds: tuple[int, ...], axis: int) -> list[FloatArray]:
+    """The per-follower blocks ``bounds[j]:bounds[j+1]`` of a stack along ``axis`` (views)."""
+    lead = (slice(None),) * (stacked.ndim + axis if axis < 0 else axis)
+    return [stacked[lead + (slice(a, b),)] for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 # --------------------------------------------------------------------------
@@ -358,6 +569,34 @@ def olse_blocks(game: LQGame, beliefs: tuple[QuadraticCost, ...]) -> tuple[Float
             _arrow(L.Q_terminal, tuple(b.Q_terminal for b in beliefs)))
 
 
+def olse_low_rank(game: LQGame, beliefs: tuple[QuadraticCost, ...]
+                  ) -> tuple[FloatArray, FloatArray]:
+    r"""The factors :math:`(G, H^{-1})` of :math:`S_c = G H G^\top` (rank m_L + 2 sum m_j).
+
+    :math:`G` has the columns :math:`[B^L; 0]`, :math:`[B^j; 0]` (follower j
+    acting on the state) and :math:`B^j` in block j+1 (on :math:`\mu^j`);
+    :math:`H` pairs the last two with :math:`(R^j)^{-1}`, so that
+    :math:`H^{-1} = \mathrm{blkdiag}(R^L, [[0, D], [D, 0]])`,
+    :math:`D = \mathrm{blkdiag}_j(R^j)`.
+    """
+    n, k, mL = game.n, len(beliefs), game.m_leader
+    Bs = game.B_followers
+    bounds = np.cumsum([0] + [B.shape[1] for B in Bs])
+    m = int(bounds[-1])
+    G = np.zeros(((k + 1) * n, mL + 2 * m))
+    G[:n, :mL] = game.B_leader
+    Hinv = np.zeros((mL + 2 * m, mL + 2 * m))
+    Hinv[:mL, :mL] = game.leader.R
+    for j, (B, b) in enumerate(zip(Bs, beliefs)):
+        acts = slice(mL + bounds[j], mL + bounds[j + 1])           # on the state
+        own = slice(mL + m + bounds[j], mL + m + bounds[j + 1])     # on mu^j
+        G[:n, acts] = B
+        G[(j + 1) * n:(j + 2) * n, own] = B
+        Hinv[acts, own] = b.R
+        Hinv[own, acts] = b.R
+    return G, Hinv
+
+
 class FollowersOLSE(NamedTuple):
     """The k-follower OLSE from one initial state (:func:`olse`).
 
@@ -366,23 +605,38 @@ class FollowersOLSE(NamedTuple):
     u_leader : ndarray, shape (T, m_L)
     x : ndarray, shape (T+1, n)
         The anticipated states.
-    u_followers, costates : tuple of ndarray
-        The believed followers' controls (T, m_j) and costates (T+1, n).
+    u_stacked : ndarray, shape (T, sum m_j)
+        The believed followers' controls side by side.
+    costate_stacked : ndarray, shape (T+1, k n)
+        Their costates side by side.
     residual : float
         Relative TPBVP residual.
     method : str
         ``"recursion"`` or ``"sparse"``.
     riccati : NashRiccati
         The believed followers' sweep (its ``rcond`` their smallest pivot condition).
+    u_followers, costates : tuple of ndarray
+        Properties: the believed followers' controls (T, m_j) and costates
+        (T+1, n), one array per follower.
     """
 
     u_leader: FloatArray
     x: FloatArray
-    u_followers: tuple[FloatArray, ...]
-    costates: tuple[FloatArray, ...]
+    u_stacked: FloatArray
+    costate_stacked: FloatArray
     residual: float
     method: str
     riccati: NashRiccati
+
+    @property
+    def u_followers(self) -> tuple[FloatArray, ...]:
+        """Follower j's anticipated controls, one array per follower."""
+        return tuple(_columns(self.u_stacked, self.riccati.blocks.bounds, -1))
+
+    @property
+    def costates(self) -> tuple[FloatArray, ...]:
+        """Follower j's anticipated costates, one array per follower."""
+        return tuple(_columns(self.costate_stacked, self.riccati.blocks.costate_bounds, -1))
 
 
 def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
@@ -391,7 +645,13 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
 
     The TPBVP of the module docstring, by :func:`stackopt.lqcore.solve_tpbvp`;
     :math:`u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}`,
-    :math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`.
+    :math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`.  Everything that does
+    not depend on :math:`x_0` is computed at the game's first solve against
+    these beliefs and cached on the game (:func:`_per_game`): the believed
+    followers' sweep (:func:`followers_riccati`) and the TPBVP's solution
+    from :math:`Z_0 = [I_n; 0]` (the TPBVP is linear in :math:`x_0`, see
+    :func:`stackopt.lqcore.olse_maps`); a solve applies them to ``x0`` and
+    checks the TPBVP residual at that solution.
 
     Parameters
     ----------
@@ -417,20 +677,54 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
     ConditioningWarning
         When the sweep falls back to the sparse solve.
     """
-    n, k, T = game.n, len(beliefs), game.horizon
-    ric = nash_riccati(game.A, game.B_followers, beliefs, T)
+    n = game.n
+    ric = followers_riccati(game, beliefs)
     if not ric.rcond >= NASH_RCOND:
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
+    fresh = []
+
+    def make() -> _OLSEMaps:
+        fresh.append(True)
+        return _olse_maps(game, beliefs, method)
+
+    maps = _per_game(game, f"olse:{method}", beliefs, make)
+    if maps.method != method and not fresh:      # the first solve's sweep warned itself
+        warnings.warn("OLSE recursion is ill-conditioned for this game and beliefs (relative "
+                      f"TPBVP residual > {RECURSION_RTOL:g}); the sparse solve is used",
+                      ConditioningWarning, stacklevel=2)
+    z, q = maps.z @ x0, maps.q @ x0
+    residual = (_tpbvp_residual(maps.blocks, z[..., None], q[..., None])
+                if np.isfinite(q).all() else float("inf"))
+    uL = -(q[1:, :n] @ maps.lead_gain.T)
+    uF = -(q[1:, n:] @ ric.blocks.gains.T)
+    costate = q[:, n:]
+    return FollowersOLSE(uL, z[:, :n], uF, costate, residual, maps.method, ric)
+
+
+class _OLSEMaps(NamedTuple):
+    r"""The k-follower OLSE's TPBVP solved from :math:`Z_0 = [I_n; 0]` (:func:`_olse_maps`).
+
+    The TPBVP is linear in :math:`x_0`: its solution from any :math:`x_0` is
+    ``z @ x0``, ``q @ x0``.
+    """
+
+    blocks: tuple[FloatArray, ...]
+    lead_gain: FloatArray
+    z: FloatArray
+    q: FloatArray
+    method: str
+
+
+def _olse_maps(game: LQGame, beliefs: tuple[QuadraticCost, ...], method: str) -> _OLSEMaps:
+    """The OLSE's TPBVP maps for ``game`` against ``beliefs`` (the sweep, or the sparse solve)."""
+    n, k, T = game.n, len(beliefs), game.horizon
     blocks = olse_blocks(game, beliefs)
-    Z0 = np.zeros(((k + 1) * n, 1))
-    Z0[:n, 0] = x0
-    z, q, residual, used = solve_tpbvp(blocks, T, Z0, method)
-    z, q = z[..., 0], q[..., 0]
-    uL = -(q[1:, :n] @ (game.leader.R_inverse @ game.B_leader.T).T)
-    uF = tuple(-(q[1:, (j + 1) * n:(j + 2) * n] @ (b.R_inverse @ B.T).T)
-               for j, (B, b) in enumerate(zip(game.B_followers, beliefs)))
-    costates = tuple(q[:, (j + 1) * n:(j + 2) * n] for j in range(k))
-    return FollowersOLSE(uL, z[:, :n], uF, costates, residual, used, ric)
+    Z0 = np.zeros(((k + 1) * n, n))
+    Z0[:n] = np.eye(n)
+    z, q, _, used = solve_tpbvp(blocks, T, Z0, method, low_rank=olse_low_rank(game, beliefs))
+    for a in (z, q):
+        a.flags.writeable = False   # shared by every solve of the game
+    return _OLSEMaps(blocks, game.leader.R_inverse @ game.B_leader.T, z, q, used)
 
 
 # --------------------------------------------------------------------------
@@ -679,9 +973,11 @@ def stage_rcond(Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
 def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
                ) -> list[FloatArray]:
     """Split stacked followers' rows (gains (T, sum m_j, n), controls) per follower."""
-    return np.split(stacked, np.cumsum(sizes)[:-1], axis=axis)
+    return _columns(stacked, tuple(int(b) for b in np.cumsum((0,) + tuple(sizes))), axis)
 
 
-__all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashRiccati",
-           "feedback_sweep", "input_weights", "nash_open_loop", "nash_riccati", "not_unique",
-           "olse", "olse_blocks", "probe_direction", "split_rows", "stage_rcond"]
+__all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashBlocks",
+           "NashRiccati", "control_columns", "feedback_sweep", "followers_blocks",
+           "followers_riccati", "input_weights", "nash_blocks", "nash_open_loop", "nash_riccati",
+           "not_unique", "olse", "olse_blocks", "olse_low_rank", "probe_direction", "split_rows",
+           "stage_rcond"]

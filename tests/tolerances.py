@@ -150,6 +150,12 @@ FOLLOWERS = {
     # a general game's joint MMAE (ilq / casadi responses, tol 1e-7 fixed points and IPOPT
     # at 1e-12) vs the lq closed forms on the same LQ game: measured 2e-16 (n = 2, T = 6)
     "general_estimator": 1e-6,
+    # S_c = G H G^T from the Woodbury factors vs the blocks B^j (R^j)^{-1} B^jT: products
+    # of R and its inverse (R of condition <= 1e2 in the random games), rounding ~1e-15
+    "low_rank_factors": 1e-12,
+    # the sweep's exact 1-norm rcond (from the M_t^{-1} of its gesv) vs numpy's cond(M_t, 1)
+    # (its own inverse): both inverses are accurate to cond(M_t) * eps, cond <= 1e3 here
+    "pivot_rcond_rel": 1e-9,
 }
 
 #: casadi with k followers on general games (tests/test_followers_general.py).

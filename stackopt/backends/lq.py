@@ -158,8 +158,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
             sol = olse(game, x0, beliefs, method=method)
             stats = SolverStats("lq", method=sol.method, raw_status="closed_form")
             strategy = Strategy(OPEN_LOOP, stats, u_leader=sol.u_leader, x=sol.x,
-                                u_follower=np.hstack(sol.u_followers),
-                                costate=np.hstack(sol.costates),
+                                u_follower=sol.u_stacked, costate=sol.costate_stacked,
                                 leader_residuals={"tpbvp": sol.residual})
             stats.extra["nash_rcond"] = sol.riccati.rcond
             riccati = sol.riccati
@@ -306,6 +305,7 @@ def _solve_followers(game: LQGame, x0: ArrayLike, info: str, belief: Any, method
     result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
                                   nash_rcond=strategy.stats.extra["nash_rcond"],
                                   beliefs=beliefs, riccati=riccati if truth else None,
+                                  believed_riccati=riccati,
                                   plan_tangent=strategy.stats.extra.pop("plan_tangent", None))
     result.stats.solve_time += time.perf_counter() - start
     return result
