@@ -564,6 +564,9 @@ class PlayCheck:
             parts += [costate[1:], costate[:-1]]
         Y = np.concatenate(parts, axis=1)
         W = Y @ self.M
+        if self.costate:
+            # the costate equations hold from t = 1: row 0 of theirs is not an equation
+            W[0, c[9]:c[11]] = 0.0
         # the maxima of |.| over the stages, block by block
         whole = np.maximum.reduceat(_MAX(np.abs(W), axis=0), self.starts).tolist()
         lead, split = self.split
@@ -576,15 +579,12 @@ class PlayCheck:
         checks = {"dynamics": _ratio((whole[5],), (whole[6], whole[4]))}
         if self.costate:
             assert costate is not None
-            # the costate equations hold from t = 1, and p_T = Q^F_T x_T apart
-            inner = (np.maximum.reduceat(_MAX(np.abs(W[1:, c[9]:c[11]]), axis=0),
-                                         [0, c[10] - c[9]]).tolist() if len(W) > 1
-                     else [0.0, 0.0])
+            # and p_T = Q^F_T x_T apart
             end_rhs = [abs(v) for v in ends[n:]]
             end_error = [abs(p - v) for p, v in zip(costate[-1].tolist(), ends[n:])]
             checks["follower_stationarity"] = _ratio((whole[8],), (whole[3], whole[7]))
-            checks["follower_costate"] = _ratio([inner[1]] + end_error,
-                                                [whole[11], inner[0]] + end_rhs)
+            checks["follower_costate"] = _ratio([whole[10]] + end_error,
+                                                [whole[11], whole[9]] + end_rhs)
         return checks, costs
 
 
