@@ -206,71 +206,96 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     ------
     NotConvexError
         When a regularized stage Hessian is not positive definite.
+
+    Notes
+    -----
+    The recursion runs over tiny matrices (n = 12 on the collision problems),
+    where each numpy call costs more in dispatch than in arithmetic: the
+    per-stage slices of the data are taken for all stages at once before the
+    loop, both players' :math:`G^i, h^i, S^i, s^i` are one stacked (2, ., .)
+    product each, and the stage systems are solved into preallocated arrays.
+    Each product is the one of the stage formulas above, in the same order.
     """
     A, BL, BF, c = approx.A, approx.B_leader, approx.B_follower, approx.c
     T, n = A.shape[0], A.shape[1]
     mL, mF = BL.shape[2], BF.shape[2]
     N = n + mL + mF
-    iL, iF = slice(n, n + mL), slice(n + mL, N)
+    nw = n + mL
+    iL, iF = slice(n, nw), slice(nw, N)
     given = K_leader is not None
     KL = np.empty((T, mL, n)) if K_leader is None else np.asarray(K_leader, dtype=float)
     kL = np.empty((T, mL)) if k_leader is None else np.asarray(k_leader, dtype=float)
     if given and k_leader is None:
         kL = np.zeros((T, mL))
-    KF = np.empty((T, mF, n))
-    Dx = np.empty((T, mF, n))
-    DL = np.empty((T, mF, mL))
-    kF = np.empty((T, mF))
+    # the follower's stage system M [K^F, D^x, D^L, k^F] = [B'S, H_Fx, H_FL, -(...)], all t
+    rhs = np.empty((T, mF, n + nw + 1))
+    HF, gF = approx.follower.H, approx.follower.g
+    rhs[:, :, n:n + n] = HF[:, iF, :n]
+    rhs[:, :, 2 * n:2 * n + mL] = HF[:, iF, iL]
+    HFF, gFF = HF[:, iF, iF], gF[:, iF]
+    BFT = BF.transpose(0, 2, 1)
+    # both players' stage data stacked: (T, 2, N, N) and (T, 2, N)
+    Hs = np.stack([np.broadcast_to(approx.leader.H, HF.shape), HF], axis=1)
+    gs = np.stack([np.broadcast_to(approx.leader.g, gF.shape), gF], axis=1)
     Px = np.empty((T, mF, n))
     PL = np.empty((T, mF, mL))
-    S = {p: np.empty((T + 1, n, n)) for p in ("L", "F")}
-    s = {p: np.empty((T + 1, n)) for p in ("L", "F")}
-    models = {"L": approx.leader, "F": approx.follower}
-    for p, model in models.items():
-        S[p][T] = 0.5 * (model.H_terminal + model.H_terminal.T)
-        s[p][T] = model.g_terminal
-    eye_mF, eye_mL = np.eye(mF), np.eye(mL)
-    Z = np.zeros((N, n + mL))
-    Z[:n + mL] = np.eye(n + mL)
+    S = np.empty((T + 1, 2, n, n))
+    s = np.empty((T + 1, 2, n))
+    for i, model in enumerate((approx.leader, approx.follower)):
+        S[T, i] = 0.5 * (model.H_terminal + model.H_terminal.T)
+        s[T, i] = model.g_terminal
+    reg_F = regularization * np.eye(mF)
+    reg_L = regularization * np.eye(mL)
+    Z = np.zeros((N, nw))
+    Z[:nw] = np.eye(nw)
+    ZT = Z.T
+    z0 = np.zeros(N)
+    W = np.zeros((nw, n))
+    W[:n] = np.eye(n)
+    WT = W.T
+    w0 = np.zeros(nw)
+    rhs_L = np.empty((mL, n + 1))
+    HL, Hz = approx.leader.H, np.empty((2, N))
     for t in range(T - 1, -1, -1):
-        At, BLt, BFt, ct = A[t], BL[t], BF[t], c[t]
-        HF, gF = approx.follower.H[t], approx.follower.g[t]
-        SF, sF = S["F"][t + 1], s["F"][t + 1]
-        BtS = BFt.T @ SF
-        M = HF[iF, iF] + BtS @ BFt + regularization * eye_mF
-        rhs = np.concatenate([BtS, HF[iF, :n], HF[iF, iL],
-                              -(gF[iF] + BtS @ ct + BFt.T @ sF)[:, None]], axis=1)
-        sol = _solve_pd(0.5 * (M + M.T), rhs, "follower", t)
-        KF[t], Dx[t], DL[t] = sol[:, :n], sol[:, n:2 * n], sol[:, 2 * n:2 * n + mL]
-        kF[t] = sol[:, -1]
-        Px[t] = KF[t] @ At + Dx[t]
-        PL[t] = KF[t] @ BLt + DL[t]
+        At, BLt, BFt, BFTt, ct = A[t], BL[t], BF[t], BFT[t], c[t]
+        Sn, sn = S[t + 1], s[t + 1]
+        BtS = BFTt @ Sn[1]
+        M = HFF[t] + BtS @ BFt + reg_F
+        r = rhs[t]
+        r[:, :n] = BtS
+        r[:, -1] = -(gFF[t] + BtS @ ct + BFTt @ sn[1])
+        sol = _solve_pd(0.5 * (M + M.T), r, "follower", t)
+        rhs[t] = sol  # the follower's solution replaces its right-hand side
+        KFt, kFt = np.ascontiguousarray(sol[:, :n]), np.ascontiguousarray(sol[:, -1])
+        Pxt = Px[t] = KFt @ At + sol[:, n:2 * n]
+        PLt = PL[t] = KFt @ BLt + sol[:, 2 * n:2 * n + mL]
         # z = Z w + z0 and x_{t+1} = Y w + y0 with the follower's response substituted
-        Z[iF, :n], Z[iF, n:] = -Px[t], -PL[t]
-        z0 = np.zeros(N)
-        z0[iF] = kF[t]
-        Y = np.concatenate([At - BFt @ Px[t], BLt - BFt @ PL[t]], axis=1)
-        y0 = BFt @ kF[t] + ct
-        G, h = {}, {}
-        for p, model in models.items():
-            H = model.H[t]
-            Sp, sp = S[p][t + 1], s[p][t + 1]
-            G[p] = Z.T @ H @ Z + Y.T @ Sp @ Y
-            h[p] = Z.T @ (H @ z0 + model.g[t]) + Y.T @ (Sp @ y0 + sp)
+        Z[iF, :n], Z[iF, n:] = -Pxt, -PLt
+        z0[iF] = kFt
+        Y = np.concatenate([At - BFt @ Pxt, BLt - BFt @ PLt], axis=1)
+        y0 = BFt @ kFt + ct
+        YT = Y.T
+        G = ZT @ Hs[t] @ Z + YT @ Sn @ Y
+        Hz[0], Hz[1] = HL[t] @ z0, HF[t] @ z0  # on the given arrays (their BLAS path)
+        h = (ZT @ (Hz + gs[t])[:, :, None] + YT @ (Sn @ y0 + sn)[:, :, None])[:, :, 0]
         if not given:
-            GL = G["L"]
-            GLL = GL[n:, n:] + regularization * eye_mL
-            sol = _solve_pd(0.5 * (GLL + GLL.T),
-                            np.concatenate([GL[n:, :n], -h["L"][n:, None]], axis=1),
-                            "leader", t)
+            GL = G[0]
+            GLL = GL[n:, n:] + reg_L
+            rhs_L[:, :n] = GL[n:, :n]
+            rhs_L[:, n] = -h[0, n:]
+            sol = _solve_pd(0.5 * (GLL + GLL.T), rhs_L, "leader", t)
             KL[t], kL[t] = sol[:, :n], sol[:, -1]
-        W = np.concatenate([np.eye(n), -KL[t]], axis=0)
-        w0 = np.concatenate([np.zeros(n), kL[t]])
-        for p in models:
-            St = W.T @ G[p] @ W
-            S[p][t] = 0.5 * (St + St.T)
-            s[p][t] = W.T @ (G[p] @ w0 + h[p])
-    return AffineFSE(KL, kL, KF, Dx, DL, kF, S["L"], s["L"], S["F"], s["F"], Px, PL)
+        W[n:] = -KL[t]
+        w0[n:] = kL[t]
+        St = WT @ G @ W
+        S[t] = 0.5 * (St + St.transpose(0, 2, 1))
+        s[t] = (WT @ (G @ w0 + h)[:, :, None])[:, :, 0]
+    KF = rhs[:, :, :n].copy()
+    Dx = rhs[:, :, n:2 * n].copy()
+    DL = rhs[:, :, 2 * n:2 * n + mL].copy()
+    kF = rhs[:, :, -1].copy()
+    return AffineFSE(KL, kL, KF, Dx, DL, kF, S[:, 0].copy(), s[:, 0].copy(), S[:, 1].copy(),
+                     s[:, 1].copy(), Px, PL)
 
 
 def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
