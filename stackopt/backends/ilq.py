@@ -605,18 +605,26 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             count += 1
             alpha, best = 1.0, None
             local = it.measure <= LOCAL_MEASURE and it.regularization == 0.0
+            full = None
             if local:
-                step = _accelerated_step(game, x0, it, leader, mixing, solve_at,
-                                         problem.dyn.roller, target)
+                step, full = _accelerated_step(game, x0, it, leader, mixing, solve_at,
+                                               problem.dyn.roller, target)
                 if step is not None:
                     it = step
                     continue
-            mixing.reset()
+            else:
+                # the mixing history holds pairs (trajectory, its full step) of the local
+                # phase; it stays valid across the local phase's damped steps
+                mixing.reset()
             accepted = None
             for _ in range(LINE_SEARCH_STEPS):
-                with np.errstate(all="ignore"):
-                    trial = _rollout(game, x0, it, alpha, leader, problem.dyn.roller)
-                if np.all(np.isfinite(trial[0])):
+                if full is not None and alpha == 1.0:
+                    cand, trial = full, (full.x,)  # the full step, solved just above
+                else:
+                    with np.errstate(all="ignore"):
+                        trial = _rollout(game, x0, it, alpha, leader, problem.dyn.roller)
+                    cand = None
+                if cand is None and np.all(np.isfinite(trial[0])):
                     try:
                         cand = solve_at(*trial, max(0.0, it.regularization / 10)
                                         if it.regularization > 1e-6 else 0.0)
@@ -730,33 +738,60 @@ def _unpack(v: FloatArray, like: Iterate) -> tuple[FloatArray, FloatArray, Float
         v[nx + nL:].reshape(like.u_follower.shape)
 
 
+#: Below this multiple of the target the full step is solved first (it is a rollout, so
+#: it can end the iteration); above, the Anderson-mixed step first (one LQ solve an
+#: iteration when it decreases the measure, as it does near a fixed point that attracts).
+PLAIN_FIRST = 10.0
+
+
 def _accelerated_step(game: NonlinearGame, x0: FloatArray, it: Iterate,
                       leader: tuple[FloatArray, FloatArray] | None, mixing: _Anderson,
-                      solve_at: Any, roller: Any, target: float) -> Iterate | None:
-    """A full step, or the Anderson-mixed one when it is better; None if neither decreases."""
+                      solve_at: Any, roller: Any,
+                      target: float) -> tuple[Iterate | None, Iterate | None]:
+    """The Anderson-mixed step, or the full one when it is better; None if neither decreases.
+
+    Each candidate costs one LQ solve: far from the target the mixed step is
+    tried first and taken when it decreases the measure, and the full step
+    only when it does not; near the target the full step (a rollout, which can
+    be returned as converged) first, then the mixed one as before.  Also
+    returns the solved full step (None when it was not solved), which the
+    line search takes as its first trial.
+    """
     with np.errstate(all="ignore"):
         trial = _rollout(game, x0, it, 1.0, leader, roller)
     if not np.all(np.isfinite(trial[0])):
-        return None
+        return None, None
+    mixed = mixing.mix(_pack(it.x, it.u_leader, it.u_follower), _pack(*trial))
+
+    def solve_mixed() -> Iterate | None:
+        if mixed is None:
+            return None
+        try:
+            cand = solve_at(*_unpack(mixed, it), 0.0)
+        except NotConvexError:
+            return None
+        cand.consistent = False
+        return cand if np.isfinite(cand.measure) else None
+
+    cand = None
+    if it.measure > PLAIN_FIRST * target:
+        cand = solve_mixed()
+        if cand is not None and cand.measure < it.measure * (1 - 1e-4):
+            return cand, None
     try:
         plain = solve_at(*trial, 0.0)
     except NotConvexError:
-        return None
+        return None, None
     if plain.measure <= target:
-        return plain  # a converged rollout: nothing to mix
+        return plain, plain  # a converged rollout: nothing to mix
     best = plain
-    mixed = mixing.mix(_pack(it.x, it.u_leader, it.u_follower), _pack(*trial))
-    if mixed is not None:
-        try:
-            cand = solve_at(*_unpack(mixed, it), 0.0)
-            cand.consistent = False
-            if np.isfinite(cand.measure) and cand.measure < plain.measure:
-                best = cand
-        except NotConvexError:
-            pass
+    if it.measure <= PLAIN_FIRST * target:
+        cand = solve_mixed()
+    if cand is not None and cand.measure < plain.measure:
+        best = cand
     if not best.measure < it.measure * (1 - 1e-4):
-        return None
-    return best
+        return None, plain if np.isfinite(plain.measure) else None
+    return best, plain
 
 
 def _empty_iterate(x: FloatArray, uL: FloatArray, uF: FloatArray) -> Iterate:
@@ -789,22 +824,56 @@ def policies_at(it: Iterate) -> AffinePolicies:
                           A=it.approx.A, B_leader=it.approx.B_leader)
 
 
-def _replay(game: NonlinearGame, x0: FloatArray,
-            warm: Result) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """A warm start's trajectory: its policies played from ``x0`` (its plays, without them)."""
+def _replay(game: NonlinearGame, x0: FloatArray, warm: Result,
+            roller: Any = None) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""A warm start's trajectory: its policies played from ``x0`` (its plays, without them).
+
+    With ``roller`` (nonlinear dynamics) the policies are written around the
+    warm start's own play, :math:`u^L = \bar u^L + k - K (x - \bar x)` and
+    likewise for the follower, and played by the one rollout call of the
+    iteration (a stage-by-stage loop of CasADi calls cost several LQ solves).
+    """
     x, uL, uF = warm.x.copy(), warm.u_leader.copy(), warm.u_follower.copy()
     x[0] = x0
     if warm.K_leader is None or warm.K_follower is None or warm.policy_dynamics is None:
         return x, uL, uF
     with np.errstate(all="ignore"):
-        for t in range(game.horizon):
-            uL[t] = warm.leader_policy(t, x[t])
-            uF[t] = warm.follower_policy(t, x[t], uL[t])
-            x[t + 1] = game.step(x[t], uL[t], uF[t], t)
+        if roller is not None:
+            x, uL, uF = _replay_rolled(warm, x0, roller)
+        else:
+            for t in range(game.horizon):
+                uL[t] = warm.leader_policy(t, x[t])
+                uF[t] = warm.follower_policy(t, x[t], uL[t])
+                x[t + 1] = game.step(x[t], uL[t], uF[t], t)
     if not np.all(np.isfinite(x)):
         x, uL, uF = warm.x.copy(), warm.u_leader.copy(), warm.u_follower.copy()
         x[0] = x0
     return x, uL, uF
+
+
+def _replay_rolled(warm: Result, x0: FloatArray,
+                   roller: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""A feedback result's affine policies from ``x0`` by the rollout function.
+
+    :math:`u^F = k^F - P^x x - P^L u^L` with :math:`P^x = K^F A + D^x`,
+    :math:`P^L = K^F B^L + D^L` (:meth:`~stackopt.Result.follower_policy`).
+    """
+    assert warm.K_leader is not None and warm.policy_dynamics is not None
+    xb, uLb, uFb = warm.x, warm.u_leader, warm.u_follower
+    T = uLb.shape[0]
+    KL, KF = warm.K_leader, np.asarray(warm.K_follower)
+    A, BL = (np.broadcast_to(M, (T, *M.shape)) if M.ndim == 2 else M
+             for M in warm.policy_dynamics)
+    Px, PL = KF @ A, KF @ BL
+    if warm.follower_cross is not None:
+        Px, PL = Px + warm.follower_cross[0], PL + warm.follower_cross[1]
+    kL = np.zeros(uLb.shape) if warm.k_leader is None else warm.k_leader
+    kF = np.zeros(uFb.shape) if warm.k_follower is None else warm.k_follower
+    base = kL - np.einsum("tij,tj->ti", KL, xb[:-1])
+    dkF = kF - np.einsum("tij,tj->ti", Px, xb[:-1]) - np.einsum("tij,tj->ti", PL, uLb) - uFb
+    X, UL, UF = roller(x0, xb.T, uLb.T, uFb.T, base.T, KL.reshape(T, -1).T, np.zeros(kL.T.shape),
+                       Px.reshape(T, -1).T, PL.reshape(T, -1).T, dkF.T, 1.0)
+    return np.asarray(X).T, np.asarray(UL).T, np.asarray(UF).T
 
 
 # --------------------------------------------------------------------------
@@ -950,16 +1019,24 @@ class ILQBackend:
         # (the fixed point of an iteration depends on where it starts: each start in turn,
         # within the one budget of max_iter LQ solves)
         hold = (np.tile(x0v, (T + 1, 1)), *zeros)
-        starts = [(hold, "costs")]
+
+        def rolled() -> tuple[FloatArray, ...] | None:
+            with np.errstate(all="ignore"):
+                x = nl.rollout(x0v, *zeros)
+            return (x, *zeros) if np.all(np.isfinite(x)) and float(np.max(np.abs(x))) < 1e8 \
+                else None
+
+        # each start is built only when the ones before it did not converge
+        starts: list[tuple[Any, str]] = [(lambda: hold, "costs"), (rolled, "costs"),
+                                         (lambda: hold, "steps")]
         if warm is not None and np.all(np.isfinite(warm.x)):
-            starts.insert(0, (_replay(nl, x0v, warm), "costs"))
-        with np.errstate(all="ignore"):
-            rolled = nl.rollout(x0v, *zeros)
-        if np.all(np.isfinite(rolled)) and float(np.max(np.abs(rolled))) < 1e8:
-            starts.append(((rolled, *zeros), "costs"))
-        starts.append((hold, "steps"))
+            starts.insert(0, (lambda: _replay(nl, x0v, warm, problem.dyn.roller), "costs"))
         spent, tried = 0, []
-        for (x, uL, uF), merit in starts:
+        for build, merit in starts:
+            begin = build()
+            if begin is None:
+                continue
+            x, uL, uF = begin
             report = iterate(problem, nl, x0v, x, uL, uF, tol=tol,
                              max_iter=int(max_iter) - spent, merit=merit)
             spent += report.iterations
@@ -984,18 +1061,29 @@ class ILQBackend:
 
         def approximate(x: FloatArray, uL: FloatArray, uF: FloatArray,
                         which: str) -> LQApproximation:
-            if which == "belief":
+            if which == "belief" or truth:
+                # the iteration's own approximation around its last iterate, when asked for
+                # exactly that one (same trajectory, models and multipliers)
+                if x is it.x and uL is it.u_leader and uF is it.u_follower \
+                        and it.approx is not None:
+                    return it.approx
                 return problem.approximate(x, uL, uF, mults)
+            last = responded[0]
+            if last is not None and x is last.x and uL is last.u_leader \
+                    and uF is last.u_follower and last.approx is not None:
+                return last.approx
             return true_problem.approximate(x, uL, uF, true_mults[0])
 
         true_problem = problem if truth else self.problem(source, nl, nl.follower)
         true_mults: list[dict[str, Multipliers]] = [mults]
+        responded: list[Iterate | None] = [None]
 
         def respond(pol: AffinePolicies) -> tuple[Any, ...]:
             rep = iterate(true_problem, nl, x0v, it.x, it.u_leader, it.u_follower, tol=tol,
                           max_iter=int(max_iter), leader=(pol.K_leader, pol.k_leader),
                           roles=("follower",))
             true_mults[0] = rep.multipliers
+            responded[0] = rep.last
             status = STATUS_MAP.get(rep.outcome, Status.SOLVER_ERROR)
             ok = rep.last.approx is not None
             return (rep.last.x, rep.last.u_leader, rep.last.u_follower,
