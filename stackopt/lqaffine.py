@@ -230,12 +230,11 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     # the follower's stage system M [K^F, D^x, D^L, k^F] = [B'S, H_Fx, H_FL, -(...)], all t
     rhs = np.empty((T, mF, n + nw + 1))
     HF, gF = approx.follower.H, approx.follower.g
+    HL = approx.leader.H
     rhs[:, :, n:n + n] = HF[:, iF, :n]
     rhs[:, :, 2 * n:2 * n + mL] = HF[:, iF, iL]
-    HFF, gFF = HF[:, iF, iF], gF[:, iF]
-    BFT = BF.transpose(0, 2, 1)
     # both players' stage data stacked: (T, 2, N, N) and (T, 2, N)
-    Hs = np.stack([np.broadcast_to(approx.leader.H, HF.shape), HF], axis=1)
+    Hs = np.stack([np.broadcast_to(HL, HF.shape), HF], axis=1)
     gs = np.stack([np.broadcast_to(approx.leader.g, gF.shape), gF], axis=1)
     Px = np.empty((T, mF, n))
     PL = np.empty((T, mF, mL))
@@ -244,49 +243,58 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     for i, model in enumerate((approx.leader, approx.follower)):
         S[T, i] = 0.5 * (model.H_terminal + model.H_terminal.T)
         s[T, i] = model.g_terminal
-    reg_F = regularization * np.eye(mF)
-    reg_L = regularization * np.eye(mL)
+    reg_F = regularization * np.eye(mF) if regularization else None
+    reg_L = regularization * np.eye(mL) if regularization else None
     Z = np.zeros((N, nw))
     Z[:nw] = np.eye(nw)
-    ZT = Z.T
+    ZT, ZF = Z.T, Z[iF]
     z0 = np.zeros(N)
     W = np.zeros((nw, n))
     W[:n] = np.eye(n)
-    WT = W.T
+    WT, WL = W.T, W[n:]
     w0 = np.zeros(nw)
+    Y = np.empty((n, nw))
+    YT, Yx, YL = Y.T, Y[:, :n], Y[:, n:]
     rhs_L = np.empty((mL, n + 1))
-    HL, Hz = approx.leader.H, np.empty((2, N))
+    Hz = np.empty((2, N))
+    # per-stage views as lists: a list index costs less than an array index in the loop
+    stages = list(zip(A, BL, BF, BF.transpose(0, 2, 1), c, HF[:, iF, iF], gF[:, iF], HL, HF,
+                      Hs, gs, rhs))
     for t in range(T - 1, -1, -1):
-        At, BLt, BFt, BFTt, ct = A[t], BL[t], BF[t], BFT[t], c[t]
+        At, BLt, BFt, BFTt, ct, HFFt, gFFt, HLt, HFt, Hst, gst, r = stages[t]
         Sn, sn = S[t + 1], s[t + 1]
         BtS = BFTt @ Sn[1]
-        M = HFF[t] + BtS @ BFt + reg_F
-        r = rhs[t]
+        M = HFFt + BtS @ BFt
+        if reg_F is not None:
+            M = M + reg_F
         r[:, :n] = BtS
-        r[:, -1] = -(gFF[t] + BtS @ ct + BFTt @ sn[1])
+        r[:, -1] = -(gFFt + BtS @ ct + BFTt @ sn[1])
         sol = _solve_pd(0.5 * (M + M.T), r, "follower", t)
-        rhs[t] = sol  # the follower's solution replaces its right-hand side
+        r[...] = sol  # the follower's solution replaces its right-hand side
         KFt, kFt = np.ascontiguousarray(sol[:, :n]), np.ascontiguousarray(sol[:, -1])
         Pxt = Px[t] = KFt @ At + sol[:, n:2 * n]
         PLt = PL[t] = KFt @ BLt + sol[:, 2 * n:2 * n + mL]
         # z = Z w + z0 and x_{t+1} = Y w + y0 with the follower's response substituted
-        Z[iF, :n], Z[iF, n:] = -Pxt, -PLt
+        np.negative(Pxt, out=ZF[:, :n])
+        np.negative(PLt, out=ZF[:, n:])
         z0[iF] = kFt
-        Y = np.concatenate([At - BFt @ Pxt, BLt - BFt @ PLt], axis=1)
+        np.subtract(At, BFt @ Pxt, out=Yx)
+        np.subtract(BLt, BFt @ PLt, out=YL)
         y0 = BFt @ kFt + ct
-        YT = Y.T
-        G = ZT @ Hs[t] @ Z + YT @ Sn @ Y
-        Hz[0], Hz[1] = HL[t] @ z0, HF[t] @ z0  # on the given arrays (their BLAS path)
-        h = (ZT @ (Hz + gs[t])[:, :, None] + YT @ (Sn @ y0 + sn)[:, :, None])[:, :, 0]
-        if not given:
+        G = ZT @ Hst @ Z + YT @ Sn @ Y
+        Hz[0], Hz[1] = HLt @ z0, HFt @ z0  # on the given arrays (their BLAS path)
+        h = (ZT @ (Hz + gst)[:, :, None] + YT @ (Sn @ y0 + sn)[:, :, None])[:, :, 0]
+        if given:
+            KLt, kLt = KL[t], kL[t]
+        else:
             GL = G[0]
-            GLL = GL[n:, n:] + reg_L
+            GLL = GL[n:, n:] if reg_L is None else GL[n:, n:] + reg_L
             rhs_L[:, :n] = GL[n:, :n]
             rhs_L[:, n] = -h[0, n:]
             sol = _solve_pd(0.5 * (GLL + GLL.T), rhs_L, "leader", t)
-            KL[t], kL[t] = sol[:, :n], sol[:, -1]
-        W[n:] = -KL[t]
-        w0[n:] = kL[t]
+            KLt, kLt = KL[t], kL[t] = sol[:, :n], sol[:, -1]
+        np.negative(KLt, out=WL)
+        w0[n:] = kLt
         St = WT @ G @ W
         S[t] = 0.5 * (St + St.transpose(0, 2, 1))
         s[t] = (WT @ (G @ w0 + h)[:, :, None])[:, :, 0]

@@ -41,6 +41,7 @@ announced affine leader policy -- and checks the fixed point independently.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
@@ -95,6 +96,47 @@ def _smooth_max(s: Any, eps: Any) -> Any:
 # --------------------------------------------------------------------------
 # Derivatives: CasADi functions of all stages at once, built once per game
 # --------------------------------------------------------------------------
+
+class _Buffered:
+    """A CasADi function evaluated through its buffer interface.
+
+    ``Function.__call__`` converts each numpy argument to a DM and each result
+    back element by element, which cost ten times the evaluation itself on
+    the iteration's functions (all stages at once, a few thousand entries);
+    the buffer interface reads and writes numpy memory directly.  Called like
+    the function (arguments in CasADi's shapes); returns dense numpy arrays in
+    the results' shapes.  One buffer per thread: a buffer holds the pointers
+    of one evaluation.
+    """
+
+    def __init__(self, name: str, inputs: list[Any], outputs: list[Any]) -> None:
+        import casadi as ca
+
+        # dense results: the buffer holds every entry, structural zeros included
+        fn = ca.Function(name, inputs, [ca.densify(o) for o in outputs])
+        self.fn = fn
+        self.shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
+        self.sizes = [fn.nnz_in(i) for i in range(fn.n_in())]
+        self.local = threading.local()
+
+    def __call__(self, *args: Any) -> list[FloatArray]:
+        buffer = getattr(self.local, "buffer", None)
+        if buffer is None:
+            buffer = self.local.buffer = self.fn.buffer()
+        buf, evaluate = buffer
+        # CasADi is column-major: a matrix's memory is its transpose's C order
+        flat = [np.ravel(np.asarray(a, dtype=float), order="F") for a in args]
+        for i, (a, size) in enumerate(zip(flat, self.sizes)):
+            if a.size != size:  # the buffer would read past the array
+                raise ValueError(f"argument {i} of {self.fn.name()} has {a.size} entries, "
+                                 f"expected {size}")
+            buf.set_arg(i, memoryview(np.ascontiguousarray(a)))
+        outs = [np.empty(r * c) for r, c in self.shapes]
+        for i, o in enumerate(outs):
+            buf.set_res(i, memoryview(o))
+        evaluate()
+        return [o.reshape(shape, order="F") for o, shape in zip(outs, self.shapes)]
+
 
 def _constraint_rows(model: PlayerModel, x: Any, u: Any, t: int,
                      m: int) -> tuple[list[Any], list[Any]]:
@@ -186,10 +228,10 @@ class _PlayerDerivatives:
                             f"{terminal.shape}")
         HT, gT = ca.hessian(terminal, xT)
         outs = [ca.horzcat(*Hs), ca.horzcat(*gs), HT, gT, total + terminal]
-        self.quad_fn = ca.Function("quad", [X, UL, UF, LAM, NU, rho, eps, CL], outs)
-        self.cons_fn = ca.Function("cons", [X, UL, UF],
-                                   [ca.horzcat(*G) if G else ca.DM(0, T),
-                                    ca.horzcat(*Hc) if Hc else ca.DM(0, T)])
+        self.quad_fn = _Buffered("quad", [X, UL, UF, LAM, NU, rho, eps, CL], outs)
+        self.cons_fn = _Buffered("cons", [X, UL, UF],
+                                 [ca.horzcat(*G) if G else ca.SX(0, T),
+                                  ca.horzcat(*Hc) if Hc else ca.SX(0, T)])
         self.sizes = (n, mL, mF, T)
 
     def quadratize(self, x: FloatArray, uL: FloatArray, uF: FloatArray,
@@ -222,7 +264,7 @@ class _PlayerDerivatives:
                                            mult.eps, mult.clamp_mask)
         H = np.asarray(H).reshape(N, T, N).transpose(1, 0, 2)
         return QuadraticModel(H, np.asarray(g).T, np.asarray(HT), np.asarray(gT).ravel(),
-                              float(value))
+                              float(value.item()))
 
     def constraints(self, x: FloatArray, uL: FloatArray,
                     uF: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -295,7 +337,7 @@ class _DynamicsDerivatives:
             f = ca.vec(ca.SX(game.dynamics(X[:, t], UL[:, t], UF[:, t], t + game.time_offset)))
             F.append(f)
             J.append(ca.jacobian(f, z))
-        self.fn = ca.Function("lin", [X, UL, UF], [ca.horzcat(*F), ca.horzcat(*J)])
+        self.fn = _Buffered("lin", [X, UL, UF], [ca.horzcat(*F), ca.horzcat(*J)])
         self.roller = self._roller(game)
 
     @staticmethod
@@ -323,8 +365,8 @@ class _DynamicsDerivatives:
             xs.append(ca.vec(ca.SX(game.dynamics(xs[-1], uL, uF, t + game.time_offset))))
             uLs.append(uL)
             uFs.append(uF)
-        return ca.Function("rollout", [x0, Xb, ULb, UFb, base, KL, kL, Px, PL, kF, alpha],
-                           [ca.horzcat(*xs), ca.horzcat(*uLs), ca.horzcat(*uFs)])
+        return _Buffered("rollout", [x0, Xb, ULb, UFb, base, KL, kL, Px, PL, kF, alpha],
+                         [ca.horzcat(*xs), ca.horzcat(*uLs), ca.horzcat(*uFs)])
 
     def linearize(self, x: FloatArray, uL: FloatArray,
                   uF: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -699,7 +741,9 @@ class _Anderson:
     the defects); only rollouts are returned as converged.
     """
 
-    depth = 5
+    #: Pairs kept: 10 took fewer LQ solves than 5 or 3 on warm re-solves of the
+    #: collision problem (the lstsq over the history costs little at these sizes).
+    depth = 10
 
     def __init__(self) -> None:
         self.values: list[FloatArray] = []
@@ -738,24 +782,19 @@ def _unpack(v: FloatArray, like: Iterate) -> tuple[FloatArray, FloatArray, Float
         v[nx + nL:].reshape(like.u_follower.shape)
 
 
-#: Below this multiple of the target the full step is solved first (it is a rollout, so
-#: it can end the iteration); above, the Anderson-mixed step first (one LQ solve an
-#: iteration when it decreases the measure, as it does near a fixed point that attracts).
-PLAIN_FIRST = 10.0
-
-
 def _accelerated_step(game: NonlinearGame, x0: FloatArray, it: Iterate,
                       leader: tuple[FloatArray, FloatArray] | None, mixing: _Anderson,
                       solve_at: Any, roller: Any,
                       target: float) -> tuple[Iterate | None, Iterate | None]:
     """The Anderson-mixed step, or the full one when it is better; None if neither decreases.
 
-    Each candidate costs one LQ solve: far from the target the mixed step is
-    tried first and taken when it decreases the measure, and the full step
-    only when it does not; near the target the full step (a rollout, which can
-    be returned as converged) first, then the mixed one as before.  Also
-    returns the solved full step (None when it was not solved), which the
-    line search takes as its first trial.
+    Each candidate costs one LQ solve, so the mixed step is tried first and
+    taken when it decreases the measure (as it does near a fixed point that
+    attracts: one LQ solve an iteration), the full step only when it does
+    not -- or first, when the iterate is a mixed point already below the
+    target (the full step, a rollout, can then be returned as converged).
+    Also returns the solved full step (None when it was not solved), which
+    the line search takes as its first trial.
     """
     with np.errstate(all="ignore"):
         trial = _rollout(game, x0, it, 1.0, leader, roller)
@@ -774,7 +813,7 @@ def _accelerated_step(game: NonlinearGame, x0: FloatArray, it: Iterate,
         return cand if np.isfinite(cand.measure) else None
 
     cand = None
-    if it.measure > PLAIN_FIRST * target:
+    if it.measure > target:
         cand = solve_mixed()
         if cand is not None and cand.measure < it.measure * (1 - 1e-4):
             return cand, None
@@ -785,7 +824,7 @@ def _accelerated_step(game: NonlinearGame, x0: FloatArray, it: Iterate,
     if plain.measure <= target:
         return plain, plain  # a converged rollout: nothing to mix
     best = plain
-    if it.measure <= PLAIN_FIRST * target:
+    if it.measure <= target:
         cand = solve_mixed()
     if cand is not None and cand.measure < plain.measure:
         best = cand
