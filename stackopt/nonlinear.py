@@ -19,6 +19,7 @@ evaluated (at construction, once, to check the shape they return).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,6 +35,60 @@ FloatArray = NDArray[np.float64]
 
 #: ``dynamics(x_t, u_leader_t, u_follower_t, t) -> x_{t+1}`` (CasADi expressions).
 Dynamics = Callable[[Any, Any, Any, int], Any]
+
+
+class BufferedFunction:
+    """A CasADi function evaluated through its buffer interface.
+
+    ``Function.__call__`` converts each numpy argument to a DM and each result
+    back element by element, which cost ten times the evaluation itself on
+    the iterated-LQ solver's functions (all stages at once, a few thousand
+    entries) and most of a one-step evaluation; the buffer interface reads
+    and writes numpy memory directly.  Called like the function (arguments in
+    CasADi's shapes); returns dense numpy arrays in the results' shapes.  One
+    buffer per thread: a buffer holds the pointers of one evaluation.
+    """
+
+    def __init__(self, name: str, inputs: list[Any], outputs: list[Any]) -> None:
+        import casadi as ca
+
+        # dense results: the buffer holds every entry, structural zeros included
+        fn = ca.Function(name, inputs, [ca.densify(o) for o in outputs])
+        self.fn = fn
+        self.shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
+        self.sizes = [fn.nnz_in(i) for i in range(fn.n_in())]
+        self.local = threading.local()
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Without the thread's buffer (rebuilt on the first call after unpickling)."""
+        return {k: v for k, v in self.__dict__.items() if k != "local"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore the function; the buffer is rebuilt on the first call."""
+        self.__dict__.update(state)
+        self.local = threading.local()
+
+    def __call__(self, *args: Any) -> list[FloatArray]:
+        """Evaluate at ``args`` (numpy arrays in the inputs' CasADi shapes)."""
+        buffer = getattr(self.local, "buffer", None)
+        if buffer is None:
+            buffer = self.local.buffer = self.fn.buffer()
+        buf, evaluate = buffer
+        # CasADi is column-major: a matrix's memory is its transpose's C order.  The
+        # buffer keeps raw pointers: ``flat`` holds the arrays until the evaluation.
+        flat = [np.ascontiguousarray(np.ravel(np.asarray(a, dtype=float), order="F"))
+                for a in args]
+        for i, (a, size) in enumerate(zip(flat, self.sizes)):
+            if a.size != size:  # the buffer would read past the array
+                raise ValueError(f"argument {i} of {self.fn.name()} has {a.size} entries, "
+                                 f"expected {size}")
+            buf.set_arg(i, memoryview(a))
+        outs = [np.empty(r * c) for r, c in self.shapes]
+        for i, o in enumerate(outs):
+            buf.set_res(i, memoryview(o))
+        evaluate()
+        return [o.reshape(shape, order="F") for o, shape in zip(outs, self.shapes)]
+
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,10 +250,10 @@ class NonlinearGame(GameMethods):
 
             xs, uL = ca.SX.sym("x", self.n), ca.SX.sym("uL", self.m_leader)
             uF = ca.SX.sym("uF", sum(self.m_followers))
-            fn = ca.Function("f", [xs, uL, uF], [ca.vec(self.dynamics(
+            fn = BufferedFunction("f", [xs, uL, uF], [ca.vec(self.dynamics(
                 xs, uL, self._controls(uF), t + self.time_offset))])
             self._steps[t] = fn
-        return np.asarray(fn(x, u_leader, u_follower), dtype=float).ravel()
+        return fn(x, u_leader, u_follower)[0].ravel()
 
     def rollout(self, x0: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike) -> FloatArray:
         """States from ``x0`` under both open-loop plans, shape (T+1, n)."""

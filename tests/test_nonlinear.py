@@ -29,7 +29,7 @@ from tolerances import ILQ
 
 import stackopt as so
 from stackopt.convex import LinearConstraint
-from stackopt.nonlinear import NonlinearGame
+from stackopt.nonlinear import BufferedFunction, NonlinearGame
 
 pytestmark = pytest.mark.casadi
 
@@ -206,6 +206,43 @@ def test_policies_replay_the_returned_play_and_the_dynamics_hold() -> None:
                    res.u_follower[t]) <= ILQ["replay_rel"]
     x = game.rollout(res.x[0], res.u_leader, res.u_follower)
     assert rel(res.x, x) <= ILQ["replay_rel"]
+
+
+def test_a_warm_re_solve_from_a_moved_state_is_a_certified_fixed_point() -> None:
+    """The warm path (the previous policies replayed from the new state, then one LQ
+    solve an iteration with Anderson mixing) ends at a fixed point of the game's own
+    approximation: the certificate's second code path, as for a cold solve."""
+    game = cu.game("A", 12)
+    x0 = cu.random_x0(np.random.default_rng(5))
+    cold = so.solve(game, x0, info="feedback")
+    assert cold.status is so.Status.OPTIMAL
+    moved = x0 + 1e-2 * np.random.default_rng(6).standard_normal(x0.shape)
+    warm = so.solve(game, moved, info="feedback", warm_start=cold)
+    assert warm.status is so.Status.OPTIMAL, warm.stats.extra.get("accuracy")
+    assert warm.stats.extra["starts"] == ["converged"]  # from the warm start, no fallback
+    assert np.array_equal(warm.x[0], moved) and warm.stats.iterations >= 1
+    worst = assert_certificate(game, warm, game.follower)
+    print(f"fixed-point certificate (warm re-solve, unicycles): {worst:.2e}")
+    assert worst <= ILQ["certificate_rel"]
+
+
+def test_buffered_evaluation_is_casadis_own() -> None:
+    """BufferedFunction (numpy memory, no DM conversion) against Function.__call__."""
+    X, u, a = ca.SX.sym("X", 3, 4), ca.SX.sym("u", 2), ca.SX.sym("a")
+    outs = [ca.sin(X) * a + ca.repmat(u[0], 3, 4),  # dense
+            ca.jacobian(ca.vec(ca.cos(X)) * u[1], ca.vec(X)),  # sparse (diagonal)
+            ca.sumsqr(u), ca.SX(0, 4)]  # scalar, empty
+    fn = BufferedFunction("f", [X, u, a], outs)
+    ref = ca.Function("g", [X, u, a], outs)
+    rng = np.random.default_rng(0)
+    for args in [(rng.standard_normal((3, 4)), rng.standard_normal(2), 0.7),
+                 (rng.standard_normal((4, 3)).T, [1.0, -2.0], np.array(3.0))]:  # a view, a list
+        got = fn(*args)
+        want = [np.asarray(v, dtype=float) for v in ref(*args)]
+        assert [g.shape for g in got] == [w.shape for w in want]
+        assert all(np.array_equal(g, w) for g, w in zip(got, want))
+    with pytest.raises(ValueError, match="argument 1"):
+        fn(np.ones((3, 4)), np.ones(3), 1.0)
 
 
 # --------------------------------------------------------------------------

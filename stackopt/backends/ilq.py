@@ -41,7 +41,6 @@ announced affine leader policy -- and checks the fixed point independently.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
@@ -54,7 +53,7 @@ from ..convex import PlayerModel
 from ..exceptions import GameError
 from ..game import require_single_follower
 from ..lqaffine import AffineFSE, LQApproximation, NotConvexError, QuadraticModel, fse_affine
-from ..nonlinear import NonlinearGame, as_nonlinear
+from ..nonlinear import BufferedFunction, NonlinearGame, as_nonlinear
 from ..play import (
     DEFAULT_TOL,
     FEEDBACK,
@@ -96,47 +95,6 @@ def _smooth_max(s: Any, eps: Any) -> Any:
 # --------------------------------------------------------------------------
 # Derivatives: CasADi functions of all stages at once, built once per game
 # --------------------------------------------------------------------------
-
-class _Buffered:
-    """A CasADi function evaluated through its buffer interface.
-
-    ``Function.__call__`` converts each numpy argument to a DM and each result
-    back element by element, which cost ten times the evaluation itself on
-    the iteration's functions (all stages at once, a few thousand entries);
-    the buffer interface reads and writes numpy memory directly.  Called like
-    the function (arguments in CasADi's shapes); returns dense numpy arrays in
-    the results' shapes.  One buffer per thread: a buffer holds the pointers
-    of one evaluation.
-    """
-
-    def __init__(self, name: str, inputs: list[Any], outputs: list[Any]) -> None:
-        import casadi as ca
-
-        # dense results: the buffer holds every entry, structural zeros included
-        fn = ca.Function(name, inputs, [ca.densify(o) for o in outputs])
-        self.fn = fn
-        self.shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
-        self.sizes = [fn.nnz_in(i) for i in range(fn.n_in())]
-        self.local = threading.local()
-
-    def __call__(self, *args: Any) -> list[FloatArray]:
-        buffer = getattr(self.local, "buffer", None)
-        if buffer is None:
-            buffer = self.local.buffer = self.fn.buffer()
-        buf, evaluate = buffer
-        # CasADi is column-major: a matrix's memory is its transpose's C order
-        flat = [np.ravel(np.asarray(a, dtype=float), order="F") for a in args]
-        for i, (a, size) in enumerate(zip(flat, self.sizes)):
-            if a.size != size:  # the buffer would read past the array
-                raise ValueError(f"argument {i} of {self.fn.name()} has {a.size} entries, "
-                                 f"expected {size}")
-            buf.set_arg(i, memoryview(np.ascontiguousarray(a)))
-        outs = [np.empty(r * c) for r, c in self.shapes]
-        for i, o in enumerate(outs):
-            buf.set_res(i, memoryview(o))
-        evaluate()
-        return [o.reshape(shape, order="F") for o, shape in zip(outs, self.shapes)]
-
 
 def _constraint_rows(model: PlayerModel, x: Any, u: Any, t: int,
                      m: int) -> tuple[list[Any], list[Any]]:
@@ -228,8 +186,8 @@ class _PlayerDerivatives:
                             f"{terminal.shape}")
         HT, gT = ca.hessian(terminal, xT)
         outs = [ca.horzcat(*Hs), ca.horzcat(*gs), HT, gT, total + terminal]
-        self.quad_fn = _Buffered("quad", [X, UL, UF, LAM, NU, rho, eps, CL], outs)
-        self.cons_fn = _Buffered("cons", [X, UL, UF],
+        self.quad_fn = BufferedFunction("quad", [X, UL, UF, LAM, NU, rho, eps, CL], outs)
+        self.cons_fn = BufferedFunction("cons", [X, UL, UF],
                                  [ca.horzcat(*G) if G else ca.SX(0, T),
                                   ca.horzcat(*Hc) if Hc else ca.SX(0, T)])
         self.sizes = (n, mL, mF, T)
@@ -337,7 +295,7 @@ class _DynamicsDerivatives:
             f = ca.vec(ca.SX(game.dynamics(X[:, t], UL[:, t], UF[:, t], t + game.time_offset)))
             F.append(f)
             J.append(ca.jacobian(f, z))
-        self.fn = _Buffered("lin", [X, UL, UF], [ca.horzcat(*F), ca.horzcat(*J)])
+        self.fn = BufferedFunction("lin", [X, UL, UF], [ca.horzcat(*F), ca.horzcat(*J)])
         self.roller = self._roller(game)
 
     @staticmethod
@@ -365,7 +323,7 @@ class _DynamicsDerivatives:
             xs.append(ca.vec(ca.SX(game.dynamics(xs[-1], uL, uF, t + game.time_offset))))
             uLs.append(uL)
             uFs.append(uF)
-        return _Buffered("rollout", [x0, Xb, ULb, UFb, base, KL, kL, Px, PL, kF, alpha],
+        return BufferedFunction("rollout", [x0, Xb, ULb, UFb, base, KL, kL, Px, PL, kF, alpha],
                          [ca.horzcat(*xs), ca.horzcat(*uLs), ca.horzcat(*uFs)])
 
     def linearize(self, x: FloatArray, uL: FloatArray,
@@ -868,9 +826,9 @@ def _replay(game: NonlinearGame, x0: FloatArray, warm: Result,
     r"""A warm start's trajectory: its policies played from ``x0`` (its plays, without them).
 
     With ``roller`` (nonlinear dynamics) the policies are written around the
-    warm start's own play, :math:`u^L = \bar u^L + k - K (x - \bar x)` and
-    likewise for the follower, and played by the one rollout call of the
-    iteration (a stage-by-stage loop of CasADi calls cost several LQ solves).
+    warm start's own play, :math:`u^L = (k^L - K^L \bar x) - K^L (x - \bar x)`
+    and likewise for the follower, and played by the iteration's one rollout
+    call (a stage-by-stage loop of CasADi calls cost several LQ solves).
     """
     x, uL, uF = warm.x.copy(), warm.u_leader.copy(), warm.u_follower.copy()
     x[0] = x0
