@@ -54,7 +54,7 @@ class BufferedFunction:
 
         # dense results: the buffer holds every entry, structural zeros included
         fn = ca.Function(name, inputs, [ca.densify(o) for o in outputs])
-        self.fn = fn
+        self.fn: Any = fn
         self.shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
         self.sizes = [fn.nnz_in(i) for i in range(fn.n_in())]
         self.local = threading.local()
@@ -82,10 +82,10 @@ class BufferedFunction:
             if a.size != size:  # the buffer would read past the array
                 raise ValueError(f"argument {i} of {self.fn.name()} has {a.size} entries, "
                                  f"expected {size}")
-            buf.set_arg(i, memoryview(a))
+            buf.set_arg(i, a.data)
         outs = [np.empty(r * c) for r, c in self.shapes]
         for i, o in enumerate(outs):
-            buf.set_res(i, memoryview(o))
+            buf.set_res(i, o.data)
         evaluate()
         return [o.reshape(shape, order="F") for o, shape in zip(outs, self.shapes)]
 

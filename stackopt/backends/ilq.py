@@ -218,11 +218,11 @@ class _PlayerDerivatives:
             gT = HT @ x[-1]
             return QuadraticModel(np.broadcast_to(H, (T, N, N)), g, HT, gT,
                                   0.5 * (float(np.sum(g * z)) + float(gT @ x[-1])))
-        H, g, HT, gT, value = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
+        H, g, HT, gT, total = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
                                            mult.eps, mult.clamp_mask)
         H = np.asarray(H).reshape(N, T, N).transpose(1, 0, 2)
         return QuadraticModel(H, np.asarray(g).T, np.asarray(HT), np.asarray(gT).ravel(),
-                              float(value.item()))
+                              float(total.item()))
 
     def constraints(self, x: FloatArray, uL: FloatArray,
                     uF: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -619,7 +619,8 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             accepted = None
             for _ in range(LINE_SEARCH_STEPS):
                 if full is not None and alpha == 1.0:
-                    cand, trial = full, (full.x,)  # the full step, solved just above
+                    # the full step, solved just above
+                    cand, trial = full, (full.x, full.u_leader, full.u_follower)
                 else:
                     with np.errstate(all="ignore"):
                         trial = _rollout(game, x0, it, alpha, leader, problem.dyn.roller)
