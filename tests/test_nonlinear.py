@@ -444,6 +444,27 @@ def test_leader_constraints_hold_on_the_returned_play() -> None:
     assert res.residuals["leader_feasibility"] <= ILQ["feasibility_abs"]
 
 
+def test_a_warm_start_of_a_constrained_game_keeps_its_multipliers() -> None:
+    """The warm start's multipliers and penalty start the outer loop: the re-solve from a
+    moved state needs a fraction of the cold solve's iterations, and lands where a cold
+    solve from that state does, with the bound binding."""
+    game = pendulum()
+    free = so.solve(game, [1.0, 0.0], info="feedback")
+    lim = 0.5 * float(np.max(np.abs(free.u_leader)))
+    limited = game.with_leader(game.leader.with_constraints(u_lower=[-lim], u_upper=[lim]))
+    first = so.solve(limited, [1.0, 0.0], info="feedback")
+    moved = np.array([1.01, 0.01])
+    warm = so.solve(limited, moved, info="feedback", warm_start=first)
+    cold = so.solve(limited, moved, info="feedback")
+    assert warm.status is so.Status.OPTIMAL and cold.status is so.Status.OPTIMAL
+    assert warm.stats.extra["starts"] == ["converged"]
+    assert warm.stats.iterations <= cold.stats.iterations / 2, \
+        (warm.stats.iterations, cold.stats.iterations)
+    assert warm.residuals["leader_feasibility"] <= ILQ["feasibility_abs"]
+    assert np.isclose(np.max(np.abs(warm.u_leader)), lim, atol=1e-6)  # the bound binds
+    assert rel(warm.u_leader, cold.u_leader) <= ILQ["warm_vs_cold_rel"]
+
+
 def test_inactive_follower_bounds_change_nothing() -> None:
     game = pendulum()
     free = so.solve(game, [1.0, 0.0], info="feedback")

@@ -113,6 +113,10 @@ ILQ = {
                                  # follower's response is a second iteration, stopped at the
                                  # backend's tolerance (residual 1e-7), not the same numbers
     "feasibility_abs": 1e-7,     # constraint violation on the returned play
+    "warm_vs_cold_rel": 1e-4,    # a constrained game solved from a warm start and cold: two
+                                 # augmented-Lagrangian runs stopped at tol from different
+                                 # starts, their smoothed multipliers biased differently
+                                 # (measured 1e-7 .. 1e-5 on the pendulum's bounds)
     "dp_order_min": 0.8,         # the gap to DP is O(eps) (the LQ approximations drop the
                                  # dynamics' second derivatives, of size eps): a fitted order of
                                  # at least 0.8 over eps = 0.2 .. 0.025 (1 in theory)

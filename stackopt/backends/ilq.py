@@ -522,7 +522,8 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             uL: FloatArray, uF: FloatArray, *, tol: float, max_iter: int,
             leader: tuple[FloatArray, FloatArray] | None = None,
             roles: tuple[str, ...] = ("leader", "follower"),
-            merit: str = "costs") -> IterationReport:
+            merit: str = "costs",
+            multipliers: dict[str, Multipliers] | None = None) -> IterationReport:
     """Iterated LQ to the fixed point, inside an augmented-Lagrangian loop on the constraints.
 
     Parameters
@@ -544,6 +545,9 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
         Whose constraints are enforced (the follower's only for a best response).
     merit : {"costs", "steps"}
         The line search's merit far from the fixed point (see :func:`_accept`).
+    multipliers : dict, optional
+        The augmented-Lagrangian state to start from (a warm start's: its
+        multipliers and penalty); default none and the initial penalty.
 
     Returns
     -------
@@ -551,6 +555,7 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
     """
     target = tol / 10
     mults = {r: Multipliers.zero(problem.players[r]) for r in ("leader", "follower")}
+    mults.update(multipliers or {})
     active = [r for r in roles if problem.players[r].p or problem.players[r].q]
     count, reg, clamps = 0, 0.0, 0
     history: list[float] = []
@@ -874,6 +879,31 @@ def _replay_rolled(warm: Result, x0: FloatArray,
     return np.asarray(X).T, np.asarray(UL).T, np.asarray(UF).T
 
 
+def _warm_multipliers(warm: Result, problem: _Problem) -> dict[str, Multipliers] | None:
+    """A warm start's augmented-Lagrangian state, when it fits ``problem``.
+
+    The last ``T`` stages of its multipliers (a :meth:`~stackopt.Result.tail`
+    keeps the full plan's solver report), its penalty and smoothing; the rows
+    held as equalities are not kept (they were the previous stall's).  None
+    when the warm start has no multipliers of these shapes.
+    """
+    previous = warm.stats.extra.get("multipliers")
+    if not isinstance(previous, dict):
+        return None
+    out: dict[str, Multipliers] = {}
+    for role, d in problem.players.items():
+        mult = previous.get(role)
+        T = d.sizes[3]
+        if not isinstance(mult, Multipliers) or mult.lam.shape[0] != d.p \
+                or mult.nu.shape[0] != d.q or mult.lam.shape[1] < T \
+                or mult.lam.shape[1] != mult.nu.shape[1]:
+            return None
+        if d.p or d.q:
+            out[role] = Multipliers(mult.lam[:, -T:].copy(), mult.nu[:, -T:].copy(),
+                                    mult.rho, mult.eps)
+    return out
+
+
 # --------------------------------------------------------------------------
 # The backend
 # --------------------------------------------------------------------------
@@ -1025,18 +1055,21 @@ class ILQBackend:
                 else None
 
         # each start is built only when the ones before it did not converge
-        starts: list[tuple[Any, str]] = [(lambda: hold, "costs"), (rolled, "costs"),
-                                         (lambda: hold, "steps")]
+        starts: list[tuple[Any, str, Any]] = [(lambda: hold, "costs", None),
+                                              (rolled, "costs", None),
+                                              (lambda: hold, "steps", None)]
         if warm is not None and np.all(np.isfinite(warm.x)):
-            starts.insert(0, (lambda: _replay(nl, x0v, warm, problem.dyn.roller), "costs"))
+            starts.insert(0, (lambda: _replay(nl, x0v, warm, problem.dyn.roller), "costs",
+                              _warm_multipliers(warm, problem)))
         spent, tried = 0, []
-        for build, merit in starts:
+        for build, merit, previous in starts:
             begin = build()
             if begin is None:
                 continue
             x, uL, uF = begin
             report = iterate(problem, nl, x0v, x, uL, uF, tol=tol,
-                             max_iter=int(max_iter) - spent, merit=merit)
+                             max_iter=int(max_iter) - spent, merit=merit,
+                             multipliers=previous)
             spent += report.iterations
             tried.append(report.outcome)
             if report.outcome == "converged" or spent >= max_iter:
@@ -1046,7 +1079,7 @@ class ILQBackend:
         stats = SolverStats(self.name, method="iterated_lq", raw_status=report.outcome,
                             iterations=report.iterations)
         stats.extra.update(measure=it.measure, history=report.history, starts=tried,
-                           violation=report.violation,
+                           violation=report.violation, multipliers=report.multipliers,
                            anticipated={"x": it.x, "u_leader": it.u_leader,
                                         "u_follower": it.u_follower})
         strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader,
