@@ -33,6 +33,12 @@ or beyond their bounds are held as equalities of the augmented Lagrangian
 multiplier update when its multiplier turns negative (a held row with a
 negative multiplier is not converged).
 
+A warm start (a previous result, e.g. the last plan when re-planning) replays
+its policies from the new initial state and starts the outer loop from its
+multipliers and penalty.  Near the fixed point each iteration costs one LQ
+solve: the Anderson-mixed step is solved first and taken when it decreases
+the measure, the full step only when it does not.
+
 The backend computes the leader's strategy against the belief; the shared
 pipeline (:func:`stackopt.play.realize_feedback`) realizes the TRUE
 follower's response -- its own iterated-LQ feedback best response to the
@@ -1008,8 +1014,9 @@ class ILQBackend:
             for an LQGame); default the truth.
         **options
             ``tol``, ``max_iter`` (LQ solves, default 200), ``verbose``,
-            ``warm_start`` (a previous feedback Result: its trajectory is the
-            first nominal).
+            ``warm_start`` (a previous feedback Result: its policies played
+            from ``x0`` are the first nominal, and its multipliers and
+            penalty start the constraints' outer loop).
 
         Returns
         -------
