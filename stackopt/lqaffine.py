@@ -51,12 +51,35 @@ and each player's value follows with both policies substituted
 :math:`s^i_t = W_t^\top (G^i_t w^0_t + h^i_t)`, from :math:`S^i_T = H^i_T`,
 :math:`s^i_T = g^i_T`.  Given a leader policy instead of the leader's
 minimization, the same recursion is the follower's feedback best response to it.
+
+With k followers (:math:`\delta u^F = (\delta u^1, \dots, \delta u^k)` stacked,
+each follower j with its own model :math:`(H^j_t, g^j_t)` in the same
+:math:`z` and its own value :math:`(S^j, s^j)`), the followers play a
+simultaneous Nash at each stage: follower j's stationarity in
+:math:`\delta u^j` given the others' controls, stacked, is
+
+.. math::
+
+    M_t = \begin{bmatrix} H^1_{1F} + B^{1\top} S^1_{t+1} B^F \\ \vdots \\
+          H^k_{kF} + B^{k\top} S^k_{t+1} B^F \end{bmatrix}, \qquad
+    M_t \, [K^F_t, D^x_t, D^L_t, -k^F_t] = \begin{bmatrix}
+    B^{j\top} S^j_{t+1}, & H^j_{jx}, & H^j_{jL}, &
+    g^j_j + B^{j\top} (S^j_{t+1} c_t + s^j_{t+1}) \end{bmatrix}_{j=1..k}
+
+(:math:`H^j_{jF}` the rows of follower j's own control, all followers'
+columns): with k = 1 the single follower's formulas above.  Each follower's
+own block :math:`H^j_{jj} + B^{j\top} S^j_{t+1} B^j` must be positive definite
+(its stage problem strictly convex) and :math:`M_t`, no longer symmetric,
+nonsingular (a unique stage Nash, the reciprocal condition of
+:data:`stackopt.lqfollowers.NASH_RCOND`).  The leader's step and the values
+are those above, with the stacked response and one value per player.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -75,6 +98,15 @@ class NotConvexError(ValueError):
         super().__init__(f"the {who}'s stage problem at t = {t} is not strictly convex")
         self.who = who
         self.t = t
+
+
+class NashSingularError(NotConvexError):
+    """The followers' stacked stage system is singular: their stage Nash is not unique."""
+
+    def __init__(self, t: int, rcond: float) -> None:
+        ValueError.__init__(self, f"the followers' stage Nash system at t = {t} is singular "
+                                  f"(reciprocal condition {rcond:.2g})")
+        self.who, self.t, self.rcond = "followers", t, rcond
 
 
 @dataclass
@@ -112,7 +144,14 @@ class LQApproximation:
     c : ndarray, shape (T, n)
         Dynamics offsets (the defects of a nominal that is not a rollout).
     leader, follower : QuadraticModel
-        The follower model is the one the equilibrium is computed against.
+        The follower model is the one the equilibrium is computed against
+        (with k followers: the first one's, ``followers[0]``).
+    followers : tuple of QuadraticModel
+        With k followers: every follower's model, in
+        :math:`z = (x, u^L, u^1, \dots, u^k)`, ``B_follower`` their stacked
+        input matrices (module docstring); empty for the two-player game.
+    follower_sizes : tuple of int
+        With k followers: their control sizes :math:`m_j`.
     """
 
     A: FloatArray
@@ -121,11 +160,18 @@ class LQApproximation:
     c: FloatArray
     leader: QuadraticModel
     follower: QuadraticModel
+    followers: tuple[QuadraticModel, ...] = ()
+    follower_sizes: tuple[int, ...] = ()
 
     @property
     def horizon(self) -> int:
         """T."""
         return int(self.A.shape[0])
+
+    @property
+    def follower_models(self) -> tuple[QuadraticModel, ...]:
+        """Every follower's model (``(follower,)`` for the two-player game)."""
+        return self.followers if self.followers else (self.follower,)
 
 
 @dataclass
@@ -148,6 +194,9 @@ class AffineFSE:
     P_state, P_leader : ndarray, shapes (T, m_F, n) and (T, m_F, m_L)
         The follower's total reaction :math:`\delta u^F = k^F - P^x \delta x - P^L \delta u^L`:
         :math:`P^x = K^F A + D^x`, :math:`P^L = K^F B^L + D^L`.
+    S_followers, s_followers : tuple of ndarray
+        Every follower's value (``S_follower`` is the first one's); with k
+        followers the follower fields above stack theirs, rows in order.
     """
 
     K_leader: FloatArray
@@ -163,6 +212,8 @@ class AffineFSE:
 
     P_state: FloatArray
     P_leader: FloatArray
+    S_followers: tuple[FloatArray, ...] = ()
+    s_followers: tuple[FloatArray, ...] = ()
 
 
 def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int) -> FloatArray:
@@ -212,9 +263,10 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     The recursion runs over tiny matrices (n = 12 on the collision problems),
     where each numpy call costs more in dispatch than in arithmetic: the
     per-stage slices of the data are taken for all stages at once before the
-    loop, both players' :math:`G^i, h^i, S^i, s^i` are one stacked (2, ., .)
-    product each, and the stage systems are solved into preallocated arrays.
-    Each product is the one of the stage formulas above, in the same order.
+    loop, all players' :math:`G^i, h^i, S^i, s^i` are one stacked
+    (1 + k, ., .) product each, and the stage systems are solved into
+    preallocated arrays.  Each product is the one of the stage formulas
+    above, in the same order (the results are those of the per-player loop).
     """
     A, BL, BF, c = approx.A, approx.B_leader, approx.B_follower, approx.c
     T, n = A.shape[0], A.shape[1]
@@ -227,22 +279,30 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     kL = np.empty((T, mL)) if k_leader is None else np.asarray(k_leader, dtype=float)
     if given and k_leader is None:
         kL = np.zeros((T, mL))
+    followers = approx.follower_models
+    k = len(followers)
+    # the players stacked on one axis: 0 the leader, 1..k the followers
+    models = (approx.leader, *followers)
+    # one follower (a one-element sequence too): the symmetric positive definite solve
+    cuts = np.cumsum((0, *approx.follower_sizes)) if k > 1 else None
     # the follower's stage system M [K^F, D^x, D^L, k^F] = [B'S, H_Fx, H_FL, -(...)], all t
     rhs = np.empty((T, mF, n + nw + 1))
-    HF, gF = approx.follower.H, approx.follower.g
-    HL = approx.leader.H
+    HF, gF = followers[0].H, followers[0].g
     rhs[:, :, n:n + n] = HF[:, iF, :n]
     rhs[:, :, 2 * n:2 * n + mL] = HF[:, iF, iL]
-    # both players' stage data stacked: (T, 2, N, N) and (T, 2, N)
-    Hs = np.stack([np.broadcast_to(HL, HF.shape), HF], axis=1)
-    gs = np.stack([np.broadcast_to(approx.leader.g, gF.shape), gF], axis=1)
+    # the players' stage data stacked: (T, 1 + k, N, N) and (T, 1 + k, N)
+    Hs = np.stack([np.broadcast_to(m.H, (T, N, N)) for m in models], axis=1)
+    gs = np.stack([np.broadcast_to(m.g, (T, N)) for m in models], axis=1)
     Px = np.empty((T, mF, n))
     PL = np.empty((T, mF, mL))
-    S = np.empty((T + 1, 2, n, n))
-    s = np.empty((T + 1, 2, n))
-    for i, model in enumerate((approx.leader, approx.follower)):
+    S = np.empty((T + 1, 1 + k, n, n))
+    s = np.empty((T + 1, 1 + k, n))
+    for i, model in enumerate(models):
         S[T, i] = 0.5 * (model.H_terminal + model.H_terminal.T)
         s[T, i] = model.g_terminal
+    # each follower's values as (T + 1, n, n) views, for the followers' stage Nash
+    S_each = {j: S[:, 1 + j] for j in range(k)}
+    s_each = {j: s[:, 1 + j] for j in range(k)}
     reg_F = regularization * np.eye(mF) if regularization else None
     reg_L = regularization * np.eye(mL) if regularization else None
     Z = np.zeros((N, nw))
@@ -256,21 +316,25 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     Y = np.empty((n, nw))
     YT, Yx, YL = Y.T, Y[:, :n], Y[:, n:]
     rhs_L = np.empty((mL, n + 1))
-    Hz = np.empty((2, N))
+    Hz = np.empty((1 + k, N))
     # per-stage views as lists: a list index costs less than an array index in the loop
-    stages = list(zip(A, BL, BF, BF.transpose(0, 2, 1), c, HF[:, iF, iF], gF[:, iF], HL, HF,
-                      Hs, gs, rhs))
+    stages = list(zip(A, BL, BF, BF.transpose(0, 2, 1), c, HF[:, iF, iF], gF[:, iF],
+                      zip(*(m.H for m in models)), Hs, gs, rhs))
     for t in range(T - 1, -1, -1):
-        At, BLt, BFt, BFTt, ct, HFFt, gFFt, HLt, HFt, Hst, gst, r = stages[t]
+        At, BLt, BFt, BFTt, ct, HFFt, gFFt, Hts, Hst, gst, r = stages[t]
         Sn, sn = S[t + 1], s[t + 1]
-        BtS = BFTt @ Sn[1]
-        M = HFFt + BtS @ BFt
-        if reg_F is not None:
-            M = M + reg_F
-        r[:, :n] = BtS
-        r[:, -1] = -(gFFt + BtS @ ct + BFTt @ sn[1])
-        sol = _solve_pd(0.5 * (M + M.T), r, "follower", t)
-        r[...] = sol  # the follower's solution replaces its right-hand side
+        if cuts is None:
+            BtS = BFTt @ Sn[1]
+            M = HFFt + BtS @ BFt
+            if reg_F is not None:
+                M = M + reg_F
+            r[:, :n] = BtS
+            r[:, -1] = -(gFFt + BtS @ ct + BFTt @ sn[1])
+            sol = _solve_pd(0.5 * (M + M.T), r, "follower", t)
+        else:
+            sol = _nash_stage(followers, cuts, S_each, s_each, BFt, ct, n, mL, t,
+                              regularization)
+        r[...] = sol  # the followers' solution replaces their right-hand side
         KFt, kFt = np.ascontiguousarray(sol[:, :n]), np.ascontiguousarray(sol[:, -1])
         Pxt = Px[t] = KFt @ At + sol[:, n:2 * n]
         PLt = PL[t] = KFt @ BLt + sol[:, 2 * n:2 * n + mL]
@@ -282,7 +346,8 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
         np.subtract(BLt, BFt @ PLt, out=YL)
         y0 = BFt @ kFt + ct
         G = ZT @ Hst @ Z + YT @ Sn @ Y
-        Hz[0], Hz[1] = HLt @ z0, HFt @ z0  # on the given arrays (their BLAS path)
+        for i, H in enumerate(Hts):
+            Hz[i] = H @ z0  # on the given arrays (their BLAS path)
         h = (ZT @ (Hz + gst)[:, :, None] + YT @ (Sn @ y0 + sn)[:, :, None])[:, :, 0]
         if given:
             KLt, kLt = KL[t], kL[t]
@@ -302,8 +367,47 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     Dx = rhs[:, :, n:2 * n].copy()
     DL = rhs[:, :, 2 * n:2 * n + mL].copy()
     kF = rhs[:, :, -1].copy()
-    return AffineFSE(KL, kL, KF, Dx, DL, kF, S[:, 0].copy(), s[:, 0].copy(), S[:, 1].copy(),
-                     s[:, 1].copy(), Px, PL)
+    Sf = tuple(S[:, 1 + j].copy() for j in range(k))
+    sf = tuple(s[:, 1 + j].copy() for j in range(k))
+    return AffineFSE(KL, kL, KF, Dx, DL, kF, S[:, 0].copy(), s[:, 0].copy(), Sf[0], sf[0],
+                     Px, PL, Sf, sf)
+
+
+def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
+                S: dict[Any, FloatArray], s: dict[Any, FloatArray], BF: FloatArray,
+                c: FloatArray, n: int, mL: int, t: int, regularization: float) -> FloatArray:
+    r"""The k followers' stage Nash :math:`M_t^{-1} [\dots]` of the module docstring.
+
+    Returns the stacked solution ``[K^F, D^x, D^L, k^F]`` (columns as for one
+    follower).  Raises :class:`NotConvexError` when a follower's own block is
+    not positive definite, :class:`NashSingularError` when the stacked system
+    is singular (the stage Nash not unique).
+    """
+    from .lqfollowers import NASH_RCOND, _factor
+
+    mF = BF.shape[1]
+    off = n + mL
+    iL, iF = slice(n, off), slice(off, off + mF)
+    rows, rhs = [], []
+    for j, model in enumerate(followers):
+        own = slice(off + int(cuts[j]), off + int(cuts[j + 1]))
+        Bj = BF[:, int(cuts[j]):int(cuts[j + 1])]
+        H, g = model.H[t], model.g[t]
+        BtS = Bj.T @ S[j][t + 1]
+        rows.append(H[own, iF] + BtS @ BF)
+        rhs.append(np.concatenate([BtS, H[own, :n], H[own, iL],
+                                   -(g[own] + BtS @ c + Bj.T @ s[j][t + 1])[:, None]],
+                                  axis=1))
+    M = np.concatenate(rows, axis=0) + regularization * np.eye(mF)
+    for j in range(len(followers)):
+        a, b = int(cuts[j]), int(cuts[j + 1])
+        block = M[a:b, a:b]
+        # follower j's own stage problem must be strictly convex (its block PD)
+        _solve_pd(0.5 * (block + block.T), np.zeros((b - a, 1)), f"follower[{j}]", t)
+    lu = _factor(M, equilibrate=True)
+    if not lu.rcond >= NASH_RCOND:
+        raise NashSingularError(t, lu.rcond)
+    return lu.solve(np.concatenate(rhs, axis=0))
 
 
 def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
@@ -354,5 +458,5 @@ def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: 
                            model(follower, slice(n + mL, N)))
 
 
-__all__ = ["AffineFSE", "LQApproximation", "NotConvexError", "QuadraticModel", "fse_affine",
-           "quadratic_lq_approximation"]
+__all__ = ["AffineFSE", "LQApproximation", "NashSingularError", "NotConvexError",
+           "QuadraticModel", "fse_affine", "quadratic_lq_approximation"]

@@ -46,7 +46,7 @@ from __future__ import annotations
 import math
 import sys
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -90,8 +90,9 @@ def relative(error: Any, *terms: Any) -> float:
 
     Parameters
     ----------
-    error : array_like
-        The equation's residual :math:`e` (any shape; all stages at once).
+    error : array_like, or tuple of ndarray
+        The equation's residual :math:`e` (any shape; all stages at once), or
+        its pieces (e.g. the stages and the terminal condition).
     *terms : array_like
         The terms :math:`a^{(j)}` the equation sums (any shapes).
 
@@ -101,21 +102,26 @@ def relative(error: Any, *terms: Any) -> float:
         The relative residual; ``inf`` if anything is non-finite, 0 for an
         empty ``error``.
     """
-    err = error if isinstance(error, np.ndarray) else np.asarray(error, dtype=float)
-    if err.size == 0:
-        return 0.0
-    # The reductions are called directly: on the small arrays of a single game
-    # the wrappers of ndarray.max cost more than the arithmetic.
-    worst = float(_MAX(np.abs(err), axis=None))
-    scale = 0.0
-    for term in terms:
-        a = term if isinstance(term, np.ndarray) else np.asarray(term, dtype=float)
-        if a.size:
-            size = float(_MAX(np.abs(a), axis=None))
-            if not math.isfinite(size):
+    pieces = error if isinstance(error, tuple) else (error,)
+    worst, size = 0.0, 0
+    for piece in pieces:
+        err = piece if isinstance(piece, np.ndarray) else np.asarray(piece, dtype=float)
+        if err.size:
+            # The reductions are called directly: on the small arrays of a single game
+            # the wrappers of ndarray.max cost more than the arithmetic.
+            largest = float(_MAX(np.abs(err), axis=None))
+            if not math.isfinite(largest):
                 return float("inf")
-            scale = max(scale, size)
-    if not math.isfinite(worst):
+            worst = max(worst, largest)
+            size += err.size
+    if size == 0:
+        return 0.0
+    # The scale is the largest entry of all the terms: one reduction over them together.
+    flat = [(term if isinstance(term, np.ndarray) else np.asarray(term, dtype=float)).ravel()
+            for term in terms]
+    joined = np.concatenate(flat) if len(flat) > 1 else flat[0] if flat else flat
+    scale = float(_MAX(np.abs(joined), axis=None)) if len(joined) else 0.0
+    if not (math.isfinite(scale) and math.isfinite(worst)):
         return float("inf")
     return worst / max(scale, _TINY)
 
@@ -284,11 +290,12 @@ def _value_residual(V: FloatArray, cost: QuadraticCost, P: FloatArray,
     ``G`` is the player's own gain (:math:`U_t` for the follower, :math:`K^L_t`
     for the leader).
     """
-    PVP = np.matmul(np.swapaxes(P, 1, 2), np.matmul(V[1:], P))
-    GRG = np.matmul(np.swapaxes(G, 1, 2), np.matmul(cost.R, G))
-    error = np.concatenate([(V[:-1] - cost.Q - PVP - GRG).ravel(),
-                            (V[-1] - cost.Q_terminal).ravel()])
-    return relative(error, V, cost.Q, PVP, GRG)
+    PVP = np.matmul(P.swapaxes(1, 2), np.matmul(V[1:], P))
+    GRG = np.matmul(G.swapaxes(1, 2), np.matmul(cost.R, G))
+    stages = V[:-1] - PVP
+    stages -= GRG
+    stages -= cost.Q
+    return relative((stages, V[-1] - cost.Q_terminal), V, cost.Q, PVP, GRG)
 
 
 def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: FloatArray,
@@ -326,7 +333,7 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     A, BL, L = game.A, game.B_leader, game.leader
     BF = game.B_follower if B_follower is None else B_follower
     E = np.eye(game.n) - np.matmul(BF, K_follower)
-    W = np.matmul(np.swapaxes(np.matmul(E, BL), 1, 2), np.matmul(V[1:], E))
+    W = np.matmul(np.matmul(E, BL).swapaxes(1, 2), np.matmul(V[1:], E))
     lhs = np.matmul(np.matmul(W, BL) + L.R, K_leader)
     WA = np.matmul(W, A)
     P, _ = maps if maps is not None else closed_loop(A, BL, BF, K_leader, K_follower)
@@ -454,6 +461,180 @@ def leader_feedback_residuals_affine(game: LQGame, sol: lqcore.FSESolution
             "leader_value": _affine_value_residual(V, s, L, P, c, KL, kL)}
 
 
+class PlayCheck:
+    r"""A realized play of an LQGame checked and costed in one product (costs without terms).
+
+    The rows :math:`y_t = [u^L_t;\ x_t;\ x_t;\ u^F_t;\ x_{t+1};\ p_{t+1};\ p_t]`
+    (:math:`t = 0..T-1`; the costates only for an open-loop check) times
+    one matrix :math:`M` of the game give, per stage, the terms and the
+    errors of the equations :func:`dynamics_residual` and
+    :func:`follower_open_loop_residuals` check (with the TRUE follower cost):
+
+    .. math::
+
+        y_t^\top M = \big[R^L u^L_t,\ Q^L x_t,\ Q^F x_t,\ R^F u^F_t,\
+        f_t,\ x_{t+1} - f_t,\ x_{t+1} \mid B^{F\top} p_{t+1},\
+        R^F u^F_t + B^{F\top} p_{t+1},\ Q^F x_t + A^\top p_{t+1},\
+        p_t - Q^F x_t - A^\top p_{t+1},\ p_{t+1}\big]
+
+    with :math:`f_t = A x_t + B^L u^L_t + B^F u^F_t`.  The stage costs are
+    the products of the first blocks of :math:`y_t` and :math:`y_t^\top M`,
+    the costate equations hold from :math:`t = 1`, and the terminal terms
+    (:math:`x_T^\top Q_T x_T`, :math:`p_T = Q^F_T x_T`) come from one product
+    with :math:`x_T`.  The residuals are those equations with their terms
+    and the scaling of :func:`relative`; one product instead of a few dozen
+    small ones is what keeps the pipeline's cost near the recursion's on
+    short horizons.
+
+    Parameters
+    ----------
+    game : LQGame
+        One follower, costs without linear or cross terms.
+    costate : bool
+        Whether the check has the follower's open-loop KKT conditions
+        (else: the dynamics and the costs only, for a feedback play).
+    """
+
+    def __init__(self, game: LQGame, costate: bool) -> None:
+        A, BL, BF, L, F = game.A, game.B_leader, game.B_follower, game.leader, game.follower
+        n, mL, mF = game.n, game.m_leader, game.m_follower
+        sizes = [mL, n, n, mF, n] + ([n, n] if costate else [])
+        rows = np.cumsum([0] + sizes)                # uL, x, x, uF, x_next, p_next, p
+        widths = [mL, n, n, mF, n, n, n] + ([mF, mF, n, n, n] if costate else [])
+        cols = np.cumsum([0] + widths)
+        M = np.zeros((rows[-1], cols[-1]))
+
+        def put(row: int, col: int, block: FloatArray) -> None:
+            M[rows[row]:rows[row + 1], cols[col]:cols[col + 1]] += block
+
+        put(0, 0, L.R.T)
+        put(1, 1, L.Q.T)
+        put(2, 2, F.Q.T)
+        put(3, 3, F.R.T)
+        for row, block in ((1, A.T), (0, BL.T), (3, BF.T)):    # f_t, and x_{t+1} - f_t
+            put(row, 4, block)
+            put(row, 5, -block)
+        put(4, 5, np.eye(n))
+        put(4, 6, np.eye(n))            # x_{t+1} itself: a term of the dynamics
+        if costate:
+            put(5, 7, BF)
+            put(3, 8, F.R.T)
+            put(5, 8, BF)
+            put(2, 9, F.Q.T)
+            put(5, 9, A)
+            put(6, 10, np.eye(n))
+            put(2, 10, -F.Q.T)
+            put(5, 10, -A)
+            put(5, 11, np.eye(n))       # p_{t+1} itself: a term of the costate equations
+        self.M = M
+        self.cols = cols.tolist()
+        self.starts = cols[:-1]
+        self.terminal = np.hstack([L.Q_terminal.T, F.Q_terminal.T])
+        self.costate = costate
+        self.n = n
+        self.split = (mL + n, mL + 2 * n + mF)     # the leader's and the follower's cost blocks
+
+    def __call__(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
+                 costate: FloatArray | None = None
+                 ) -> tuple[dict[str, float], tuple[float, float]]:
+        """The residuals of the dynamics (and of the follower's KKT conditions), the costs.
+
+        Parameters
+        ----------
+        x : ndarray, shape (T+1, n)
+        u_leader, u_follower : ndarray, shapes (T, m_L) and (T, m_F)
+        costate : ndarray, shape (T+1, n), optional
+            The TRUE follower's :math:`p_t` (``costate[0]`` is not used);
+            required by an open-loop check.
+
+        Returns
+        -------
+        residuals : dict
+            ``dynamics``; open loop also ``follower_stationarity`` and
+            ``follower_costate``.
+        costs : tuple of float
+            :math:`(J^L, J^F)` of the play.
+        """
+        c, n = self.cols, self.n
+        xs = x[:-1]
+        parts = [u_leader, xs, xs, u_follower, x[1:]]
+        if self.costate:
+            assert costate is not None
+            parts += [costate[1:], costate[:-1]]
+        Y = np.concatenate(parts, axis=1)
+        W = Y @ self.M
+        # the maxima of |.| over the stages, block by block
+        whole = np.maximum.reduceat(_MAX(np.abs(W), axis=0), self.starts).tolist()
+        lead, split = self.split
+        stage = (Y[:, :split] * W[:, :split]).sum(axis=0).tolist()
+        xT = x[-1]
+        ends = (xT @ self.terminal).tolist()        # Q^L_T x_T, then Q^F_T x_T
+        xT_list = xT.tolist()
+        costs = (sum(stage[:lead]) + _dot(xT_list, ends[:n]),
+                 sum(stage[lead:]) + _dot(xT_list, ends[n:]))
+        checks = {"dynamics": _ratio((whole[5],), (whole[6], whole[4]))}
+        if self.costate:
+            assert costate is not None
+            # the costate equations hold from t = 1, and p_T = Q^F_T x_T apart
+            inner = (np.maximum.reduceat(_MAX(np.abs(W[1:, c[9]:c[11]]), axis=0),
+                                         [0, c[10] - c[9]]).tolist() if len(W) > 1
+                     else [0.0, 0.0])
+            end_rhs = [abs(v) for v in ends[n:]]
+            end_error = [abs(p - v) for p, v in zip(costate[-1].tolist(), ends[n:])]
+            checks["follower_stationarity"] = _ratio((whole[8],), (whole[3], whole[7]))
+            checks["follower_costate"] = _ratio([inner[1]] + end_error,
+                                                [whole[11], inner[0]] + end_rhs)
+        return checks, costs
+
+
+def _dot(a: list[float], b: list[float]) -> float:
+    """The inner product of two short lists (cheaper than numpy on a handful of entries)."""
+    return sum(p * q for p, q in zip(a, b))
+
+
+def play_check(game: LQGame, costate: bool) -> PlayCheck | _SeparateChecks:
+    """The game's :class:`PlayCheck` (built once per game and kind), or the separate checks.
+
+    Costs with linear or cross terms are checked by :func:`follower_open_loop_residuals`
+    and :func:`dynamics_residual` and costed by the game's cost methods
+    (:class:`_SeparateChecks`).
+    """
+    if not (game.leader.is_plain and game.follower.is_plain):
+        return _SeparateChecks(game, costate)
+    # An LQGame is immutable: its checks are kept with it (and go with it).
+    checks = game.__dict__.setdefault("_play_checks", {})
+    check = checks.get(costate)
+    if check is None:
+        check = checks[costate] = PlayCheck(game, costate)
+    return check
+
+
+class _SeparateChecks:
+    """The checks of :class:`PlayCheck` by the separate functions (any costs)."""
+
+    def __init__(self, game: LQGame, costate: bool) -> None:
+        self.game, self.costate = game, costate
+
+    def __call__(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
+                 costate: FloatArray | None = None) -> tuple[dict[str, float], None]:
+        game = self.game
+        checks: dict[str, float] = {}
+        if self.costate:
+            assert costate is not None
+            checks = follower_open_loop_residuals(game.A, game.B_follower, game.follower, x,
+                                                  u_follower, costate)
+        checks["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower, x,
+                                               u_leader, u_follower)
+        return checks, None
+
+
+def _ratio(errors: Sequence[float], terms: Sequence[float]) -> float:
+    """:func:`relative` from the maxima of an equation's error and of its terms."""
+    if not all(map(math.isfinite, errors)) or not all(map(math.isfinite, terms)):
+        return float("inf")
+    return max(errors) / max(max(terms), _TINY)
+
+
 def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
                       x: FloatArray, u_leader: FloatArray, u_follower: FloatArray) -> float:
     r"""Relative residual of :math:`x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t`.
@@ -536,6 +717,18 @@ def grade(residuals: Mapping[str, float], tol: float,
     return status, f"{text} > tol = {tol:g}"
 
 
+def _costs(game: Any, x: FloatArray, u_leader: FloatArray, u_follower: Any,
+           many: bool) -> tuple[float, Any]:
+    """:math:`(J^L, J^F)` of a play by the game's cost methods (inf on overflow)."""
+    with np.errstate(all="ignore"):
+        try:
+            follower = game.follower_cost(x, u_leader, u_follower)
+            return (float(game.leader_cost(x, u_leader, u_follower)),
+                    [float(c) for c in follower] if many else float(follower))
+        except (FloatingPointError, OverflowError):
+            return float("inf"), [float("inf")] * len(u_follower) if many else float("inf")
+
+
 def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: FloatArray,
            u_follower: FloatArray | list[FloatArray], residuals: dict[str, float], tol: float,
            *, K_leader: FloatArray | None = None,
@@ -543,7 +736,8 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
            follower_unique: bool | None = True,
            policy_dynamics: tuple[FloatArray, FloatArray] | None = None,
            k_leader: FloatArray | None = None, k_follower: FloatArray | None = None,
-           follower_cross: tuple[FloatArray, FloatArray] | None = None) -> Result:
+           follower_cross: tuple[FloatArray, FloatArray] | None = None,
+           costs: tuple[float, Any] | None = None) -> Result:
     """Costs, grade and the Result of a realized play (numbers NaN unless ok).
 
     Parameters
@@ -570,22 +764,21 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
         Feedback policies of a general game: the affine offsets and the
         follower's direct reaction :math:`(D^x_t, D^L_t)` (see
         :class:`AffinePolicies`).
+    costs : tuple, optional
+        :math:`(J^L, J^F)` of the play when the caller computed them with its
+        checks (:class:`PlayCheck`); default: from the game's cost methods.
 
     Returns
     -------
     Result
     """
     many = isinstance(u_follower, (list, tuple))
-    with np.errstate(all="ignore"):
-        try:
-            follower = game.follower_cost(x, u_leader, u_follower)
-            costs = (float(game.leader_cost(x, u_leader, u_follower)),
-                     [float(c) for c in follower] if many else float(follower))
-        except (FloatingPointError, OverflowError):
-            costs = (float("inf"), [float("inf")] * len(u_follower) if many else float("inf"))
+    if costs is None:
+        costs = _costs(game, x, u_leader, u_follower, many)
     # A non-finite play makes the dynamics residual non-finite, which grade() rejects;
     # the costs can still overflow on their own.
-    finite = math.isfinite(costs[0]) and all(map(math.isfinite, np.ravel(costs[1])))
+    finite = math.isfinite(costs[0]) and all(map(math.isfinite,
+                                                  costs[1] if many else (costs[1],)))
     status, message = grade(residuals, tol, strategy.status)
     if not finite and status.ok:
         status, message = Status.SOLVER_ERROR, "the play has non-finite numbers (overflow)"
@@ -682,17 +875,19 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
             uL = strategy.u_leader
             assert uL is not None
             x, uF, p = strategy.x, strategy.u_follower, strategy.costate
+            check = play_check(game, costate=True)
             checked: dict[str, float] = {}
+            costs = None
             if belief_is_truth and x is not None and uF is not None and p is not None:
-                checked = follower_open_loop_residuals(A, BF, truth, x, uF, p)
-            if not checked or not max(checked.values()) <= tol:
+                checked, costs = check(x, uL, uF, p)
+            if not checked or not max(checked["follower_stationarity"],
+                                      checked["follower_costate"]) <= tol:
                 play = lqcore.follower_play_open_loop(A, BL, BF, truth, uL, x0)
                 x, uF = play.x, play.u
-                checked = follower_open_loop_residuals(A, BF, truth, x, uF, play.p)
+                checked, costs = check(x, uL, uF, play.p)
             assert x is not None and uF is not None
             residuals.update(checked)
-            residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
-            return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol)
+            return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, costs=costs)
         KL = strategy.K_leader
         assert KL is not None
         if strategy.affine is not None or not truth.is_plain:
@@ -710,9 +905,10 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
         assert KF is not None
         residuals.update(checked)
         x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF, maps)
-        residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
+        played, costs = play_check(game, costate=False)(x, uL, uF)
+        residuals.update(played)
     return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
-                  K_follower=KF, policy_dynamics=(A, BL))
+                  K_follower=KF, policy_dynamics=(A, BL), costs=costs)
 
 
 def _realize_lq_feedback_affine(game: LQGame, x0: FloatArray, strategy: Strategy,
@@ -1023,6 +1219,25 @@ def lq_reducible(game: Any, belief: Any) -> bool:
 VERIFY_STARTS = 6
 
 
+def verification_starts(u_follower: FloatArray, lower: FloatArray, upper: FloatArray
+                        ) -> list[FloatArray]:
+    r"""The :data:`VERIFY_STARTS` seeded starts of a follower's re-solves (:func:`_global_gap`).
+
+    Spread over scales :math:`10^{0..3} \max(1, |u^F|)` around the response,
+    uniform inside the bounds where both are finite, clipped to them elsewhere.
+    """
+    rng = np.random.default_rng(0)
+    base = max(1.0, float(np.max(np.abs(u_follower))))
+    finite = np.isfinite(lower) & np.isfinite(upper)
+    starts = []
+    for k in range(VERIFY_STARTS):
+        spread = base * 10.0 ** (3.0 * k / max(VERIFY_STARTS - 1, 1))
+        guess = u_follower + spread * rng.standard_normal(u_follower.shape)
+        box = lower + (upper - lower) * rng.uniform(size=u_follower.shape)
+        starts.append(np.where(finite, box, np.clip(guess, lower, upper)))
+    return starts
+
+
 def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatArray,
                 x: FloatArray, u_follower: FloatArray) -> float:
     r"""How much better than the reported response the follower does from other starts.
@@ -1033,18 +1248,11 @@ def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatAr
     A convex follower has gap 0 up to the solver's accuracy; a non-convex one
     whose reported response is only a local minimum has a positive gap.
     """
-    rng = np.random.default_rng(0)
     m = game.m_follower
     lo, hi = game.follower.bounds_over(m, game.horizon, game.time_offset)
     J = float(game.follower_cost(x, u_leader, u_follower))
     best = J
-    base = max(1.0, float(np.max(np.abs(u_follower))))
-    for k in range(VERIFY_STARTS):
-        spread = base * 10.0 ** (3.0 * k / max(VERIFY_STARTS - 1, 1))
-        guess = u_follower + spread * rng.standard_normal(u_follower.shape)
-        finite = np.isfinite(lo) & np.isfinite(hi)
-        box = lo + (hi - lo) * rng.uniform(size=u_follower.shape)
-        guess = np.where(finite, box, np.clip(guess, lo, hi))
+    for guess in verification_starts(u_follower, lo, hi):
         xk, uk, status, _, _ = respond(u_leader, x0, guess)
         if status.ok:
             best = min(best, float(game.follower_cost(xk, u_leader, uk)))
@@ -1228,7 +1436,9 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
     leader: the optimistic convention; ``follower_unique`` is None, not
     determined).  Each follower's optimality is then checked on its own
     problem given the plan and the others' realized controls:
-    ``follower[j]_stationarity`` (:func:`projected_gradient`),
+    ``follower[j]_stationarity`` (:func:`projected_gradient` for a bounded
+    quadratic follower on fixed matrices, else ``nash``'s own, with its other
+    per-follower KKT residuals),
     ``follower[j]_optimality_gap`` is :math:`(J^j - J^{j*}) / \max(1, |J^{j*}|)`
     with :math:`J^{j*}` from ``best`` (infinite if that solve fails), and
     ``follower[j]_feasibility`` its constraint violation; plus
@@ -1236,8 +1446,9 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
 
     Parameters
     ----------
-    game : ConvexGame
-        With a sequence of followers.
+    game : ConvexGame or NonlinearGame
+        With a sequence of followers (on a NonlinearGame each check is local:
+        ``best`` is a local solve from the realized play).
     x0 : ndarray, shape (n,)
     strategy : Strategy
         Open loop, follower fields stacked.
@@ -1250,6 +1461,8 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
     Result
         ``u_follower`` and ``follower_cost`` lists, one entry per follower.
     """
+    from .nonlinear import NonlinearGame
+
     uL = strategy.u_leader
     assert uL is not None
     residuals = dict(strategy.leader_residuals)
@@ -1261,9 +1474,10 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
             return failed(game, OPEN_LOOP, strategy, f"the TRUE followers' Nash response "
                                                      f"failed ({report.get('raw_status')})")
         residuals.update(checked)
-        for j, (model, u, B) in enumerate(zip(game.followers, us, game.B_followers)):
-            residuals[follower_key(j, "follower_stationarity")] = projected_gradient(
-                game.A, B, model, x, u)
+        for j, (model, u) in enumerate(zip(game.followers, us)):
+            key = follower_key(j, "follower_stationarity")
+            if key not in checked:  # a bounded quadratic follower on fixed matrices
+                residuals[key] = projected_gradient(game.A, game.B_followers[j], model, x, u)
             own = float(model.segment(x, uL, u, 0, None, game.time_offset))
             optimal, br_status = best(j, uL, us, x0)
             gap = (own - optimal) / max(1.0, abs(optimal)) if br_status.ok else float("inf")
@@ -1273,7 +1487,9 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
         stacked = np.hstack(us)
         residuals["leader_feasibility"] = violation(game.leader, x, uL, game.time_offset,
                                                     u_leader=uL, u_follower=stacked)
-        residuals["dynamics"] = game.dynamics_residual(x, uL, stacked)
+        residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, stacked)
+                                 if isinstance(game, NonlinearGame)
+                                 else game.dynamics_residual(x, uL, stacked))
     return finish(game, OPEN_LOOP, strategy, x, uL, us, residuals, tol, follower_unique=None)
 
 
@@ -1336,7 +1552,8 @@ def _times(M: FloatArray, v: FloatArray) -> FloatArray:
 
 def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
                           u_follower: FloatArray, policies: AffinePolicies, *,
-                          leader: bool) -> dict[str, float]:
+                          leader: bool, sizes: tuple[int, ...] | None = None
+                          ) -> dict[str, float]:
     r"""How far policies are from the LQ feedback Stackelberg solution around a trajectory.
 
     The LQ game ``approx`` (of :mod:`stackopt.lqaffine`, around
@@ -1345,12 +1562,15 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
     to ``policies``' leader part (``follower_fixed_point``).  Its policies in
     absolute form (offsets :math:`\bar u + K \bar x + k`) are compared with
     ``policies``, gains and offsets each by :func:`relative`.  A stage
-    problem that is not strictly convex gives ``inf``.
+    problem that is not strictly convex gives ``inf``.  With k followers
+    (``approx`` with one model per follower, follower fields stacked) and
+    their control ``sizes``, the followers' part is checked per follower on
+    its own rows: ``follower[j]_fixed_point``.
 
     Returns
     -------
     dict
-        ``leader_fixed_point`` or ``follower_fixed_point``.
+        ``leader_fixed_point`` or ``follower_fixed_point`` (per follower with ``sizes``).
     """
     from .lqaffine import NotConvexError, fse_affine
 
@@ -1364,6 +1584,8 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
             sol = fse_affine(approx, K_leader=K,
                              k_leader=policies.k_leader - _times(K, xs) - u_leader)
     except NotConvexError:
+        if sizes is not None and not leader:
+            return {follower_key(j, key): float("inf") for j in range(len(sizes))}
         return {key: float("inf")}
     if leader:
         KLx = _times(sol.K_leader, xs)
@@ -1372,10 +1594,25 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
                          relative(policies.k_leader - offset, offset, u_leader, KLx))}
     reaction = _times(sol.P_state, xs) + _times(sol.P_leader, u_leader)
     offset = u_follower + sol.k_follower + reaction
-    return {key: max(relative(policies.K_follower - sol.K_follower, sol.K_follower),
-                     relative(policies.D_state - sol.D_state, sol.D_state, sol.K_follower),
-                     relative(policies.D_leader - sol.D_leader, sol.D_leader, sol.K_follower),
-                     relative(policies.k_follower - offset, offset, u_follower, reaction))}
+    if sizes is None:
+        return {key: _follower_gap(policies, sol, offset, u_follower, reaction, slice(None))}
+    cuts = np.cumsum((0, *sizes))
+    return {follower_key(j, key): _follower_gap(policies, sol, offset, u_follower, reaction,
+                                                slice(int(cuts[j]), int(cuts[j + 1])))
+            for j in range(len(sizes))}
+
+
+def _follower_gap(policies: AffinePolicies, sol: Any, offset: FloatArray,
+                  u_follower: FloatArray, reaction: FloatArray, rows: slice) -> float:
+    """The follower fixed-point gap of :func:`fixed_point_residuals` on some rows."""
+    K = sol.K_follower[:, rows]
+    return max(relative(policies.K_follower[:, rows] - K, K),
+               relative(policies.D_state[:, rows] - sol.D_state[:, rows], sol.D_state[:, rows],
+                        K),
+               relative(policies.D_leader[:, rows] - sol.D_leader[:, rows],
+                        sol.D_leader[:, rows], K),
+               relative(policies.k_follower[:, rows] - offset[:, rows], offset[:, rows],
+                        u_follower[:, rows], reaction[:, rows]))
 
 
 def _feedback_plan_gap(game: Any, belief: Any, x0: FloatArray, policies: AffinePolicies,
@@ -1484,12 +1721,127 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
                   follower_cross=(follower.D_state, follower.D_leader))
 
 
+def _feedback_plan_gap_followers(game: Any, beliefs: tuple[Any, ...], x0: FloatArray,
+                                 policies: AffinePolicies, u_leader: FloatArray) -> float:
+    r"""A feedback plan's distance to the k-follower FSE closed form, on an exactly LQ game.
+
+    As :func:`_feedback_plan_gap` with
+    :func:`stackopt.lqfollowers.feedback_sweep` against the believed followers.
+    """
+    from .lqfollowers import feedback_sweep
+
+    A, BL, BF = game.linear
+    Bs = tuple(np.split(BF, np.cumsum(game.m_followers)[:-1], axis=1))
+    costs = tuple(b.quadratic for b in beliefs)
+    sol = feedback_sweep(A, BL, Bs, game.leader.quadratic, costs, game.horizon)
+    followers: Any = list(costs)  # sequences where the annotations say one follower
+    lqg = LQGame(A, BL, list(Bs), game.leader.quadratic, followers,  # type: ignore[arg-type]
+                 game.horizon)
+    _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_followers,
+                                       closed_loop(A, BL, BF, sol.K_leader, sol.K_followers))
+    return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
+               relative(u_leader - uL, uL))
+
+
+def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
+                               policies: AffinePolicies | None, beliefs: tuple[Any, ...],
+                               approximate: Approximator, respond: FeedbackResponder, *,
+                               belief_is_truth: bool, tol: float = DEFAULT_TOL) -> Result:
+    r"""Realize affine feedback policies on a general game with k followers (TRUE ones respond).
+
+    :func:`realize_feedback` with the followers' fields stacked
+    (:math:`u^F = (u^1, \dots, u^k)`, the policies' follower rows in that
+    order): the leader's policy was computed against ``beliefs`` around the
+    anticipated play; unless ``belief_is_truth``, ``respond`` computes the
+    TRUE followers' stage-wise feedback Nash response to the announced leader
+    policy and its play.  Checks: ``leader_fixed_point`` (against the LQ FSE
+    with k followers of the belief game's approximation around the
+    anticipated play), ``follower[j]_fixed_point`` (each TRUE follower's
+    policy against the TRUE followers' LQ Nash response to the leader's
+    policy around the realized play, :func:`fixed_point_residuals`),
+    ``leader_feasibility`` (anticipated play), ``leader_realized_feasibility``
+    (realized play, when they differ), ``follower[j]_feasibility`` and
+    ``dynamics``; on an exactly LQ game with quadratic unconstrained beliefs
+    also ``leader_plan`` against :func:`stackopt.lqfollowers.feedback_sweep`.
+
+    Parameters
+    ----------
+    game : NonlinearGame
+        With a sequence of followers.
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+        Follower fields stacked.
+    policies : AffinePolicies or None
+        Follower fields stacked.
+    beliefs : tuple of PlayerModel
+        One per follower.
+    approximate : Approximator
+        With one quadratic model per follower.
+    respond : FeedbackResponder
+    belief_is_truth : bool
+    tol : float
+
+    Returns
+    -------
+    Result
+        ``u_follower``, ``follower_cost`` and ``K_follower`` lists, one entry
+        per follower; ``k_follower`` and ``follower_cross`` stacked (read
+        through :meth:`~stackopt.Result.follower_policy` with the follower's index).
+    """
+    from .lqfollowers import split_rows
+
+    xa, uLa, uFa = strategy.x, strategy.u_leader, strategy.u_follower
+    if policies is None or xa is None or uLa is None or uFa is None:
+        return failed(game, FEEDBACK, strategy, "the solver computed no policy")
+    if not strategy.status.ok:
+        return failed(game, FEEDBACK, strategy,
+                      f"the iteration ended with {strategy.stats.raw_status}")
+    ms = game.m_followers
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        residuals.update(fixed_point_residuals(approximate(xa, uLa, uFa, "belief"), xa, uLa,
+                                               uFa, policies, leader=True))
+        if game.is_lq and all(b.quadratic is not None and not b.has_constraints
+                              for b in beliefs):
+            # the closed form: a second path that catches a wrong approximation too
+            residuals["leader_plan"] = _feedback_plan_gap_followers(game, beliefs, x0,
+                                                                    policies, uLa)
+        x, uL, uF, follower = xa, uLa, uFa, policies
+        if not belief_is_truth:
+            x, uL, uF, response, status, report = respond(policies)
+            strategy.stats.extra["follower_response"] = report
+            if not status.ok or response is None:
+                strategy.status = worst(strategy.status, status)
+                return failed(game, FEEDBACK, strategy, f"the TRUE followers' response failed "
+                                                        f"({report.get('raw_status')})")
+            follower = response
+        played = AffinePolicies(policies.K_leader, policies.k_leader, follower.K_follower,
+                                follower.D_state, follower.D_leader, follower.k_follower,
+                                follower.A, follower.B_leader)
+        residuals.update(fixed_point_residuals(approximate(x, uL, uF, "truth"), x, uL, uF,
+                                               played, leader=False, sizes=ms))
+        offset = game.time_offset
+        residuals["leader_feasibility"] = violation(game.leader, xa, uLa, offset)
+        if x is not xa:
+            residuals["leader_realized_feasibility"] = violation(game.leader, x, uL, offset)
+        us = split_rows(uF, ms, axis=1)
+        for j, (model, u) in enumerate(zip(game.followers, us)):
+            residuals[follower_key(j, "follower_feasibility")] = violation(model, x, u, offset)
+        residuals["dynamics"] = nonlinear_dynamics_residual(game, x, uL, uF)
+    return finish(game, FEEDBACK, strategy, x, uL, us, residuals, tol,
+                  K_leader=policies.K_leader, K_follower=split_rows(follower.K_follower, ms),
+                  policy_dynamics=(follower.A, follower.B_leader), k_leader=policies.k_leader,
+                  k_follower=follower.k_follower,
+                  follower_cross=(follower.D_state, follower.D_leader))
+
+
 __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol",
            "dynamics_residual", "failed", "finish", "fixed_point_residuals",
            "follower_feedback_residuals", "follower_feedback_residuals_affine",
            "follower_key", "follower_lists", "follower_open_loop_residuals",
            "followers_feedback_residuals", "grade", "leader_feedback_residuals",
            "leader_feedback_residuals_affine", "lq_reducible", "nonlinear_dynamics_residual",
-           "realize_convex", "realize_convex_followers", "realize_feedback", "realize_lq",
+           "realize_convex", "realize_convex_followers", "realize_feedback",
+           "realize_feedback_followers", "realize_lq",
            "realize_lq_followers",
            "relative", "violation", "worst"]
