@@ -257,81 +257,120 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     ------
     NotConvexError
         When a regularized stage Hessian is not positive definite.
+
+    Notes
+    -----
+    The recursion runs over tiny matrices (n = 12 on the collision problems),
+    where each numpy call costs more in dispatch than in arithmetic: the
+    per-stage slices of the data are taken for all stages at once before the
+    loop, all players' :math:`G^i, h^i, S^i, s^i` are one stacked
+    (1 + k, ., .) product each, and the stage systems are solved into
+    preallocated arrays.  Each product is the one of the stage formulas
+    above, in the same order (the results are those of the per-player loop).
     """
     A, BL, BF, c = approx.A, approx.B_leader, approx.B_follower, approx.c
     T, n = A.shape[0], A.shape[1]
     mL, mF = BL.shape[2], BF.shape[2]
     N = n + mL + mF
-    iL, iF = slice(n, n + mL), slice(n + mL, N)
+    nw = n + mL
+    iL, iF = slice(n, nw), slice(nw, N)
     given = K_leader is not None
     KL = np.empty((T, mL, n)) if K_leader is None else np.asarray(K_leader, dtype=float)
     kL = np.empty((T, mL)) if k_leader is None else np.asarray(k_leader, dtype=float)
     if given and k_leader is None:
         kL = np.zeros((T, mL))
-    KF = np.empty((T, mF, n))
-    Dx = np.empty((T, mF, n))
-    DL = np.empty((T, mF, mL))
-    kF = np.empty((T, mF))
+    followers = approx.follower_models
+    k = len(followers)
+    # the players stacked on one axis: 0 the leader, 1..k the followers
+    models = (approx.leader, *followers)
+    # one follower (a one-element sequence too): the symmetric positive definite solve
+    cuts = np.cumsum((0, *approx.follower_sizes)) if k > 1 else None
+    # the follower's stage system M [K^F, D^x, D^L, k^F] = [B'S, H_Fx, H_FL, -(...)], all t
+    rhs = np.empty((T, mF, n + nw + 1))
+    HF, gF = followers[0].H, followers[0].g
+    rhs[:, :, n:n + n] = HF[:, iF, :n]
+    rhs[:, :, 2 * n:2 * n + mL] = HF[:, iF, iL]
+    # the players' stage data stacked: (T, 1 + k, N, N) and (T, 1 + k, N)
+    Hs = np.stack([np.broadcast_to(m.H, (T, N, N)) for m in models], axis=1)
+    gs = np.stack([np.broadcast_to(m.g, (T, N)) for m in models], axis=1)
     Px = np.empty((T, mF, n))
     PL = np.empty((T, mF, mL))
-    followers = approx.follower_models
-    # the players' values: "L" the leader, 0..k-1 the followers
-    models: dict[Any, QuadraticModel] = {"L": approx.leader}
-    models.update(enumerate(followers))
-    S = {p: np.empty((T + 1, n, n)) for p in models}
-    s = {p: np.empty((T + 1, n)) for p in models}
-    for p, model in models.items():
-        S[p][T] = 0.5 * (model.H_terminal + model.H_terminal.T)
-        s[p][T] = model.g_terminal
-    eye_mF, eye_mL = np.eye(mF), np.eye(mL)
-    # one follower (a one-element sequence too): the symmetric positive definite solve
-    cuts = np.cumsum((0, *approx.follower_sizes)) if len(followers) > 1 else None
-    Z = np.zeros((N, n + mL))
-    Z[:n + mL] = np.eye(n + mL)
+    S = np.empty((T + 1, 1 + k, n, n))
+    s = np.empty((T + 1, 1 + k, n))
+    for i, model in enumerate(models):
+        S[T, i] = 0.5 * (model.H_terminal + model.H_terminal.T)
+        s[T, i] = model.g_terminal
+    # each follower's values as (T + 1, n, n) views, for the followers' stage Nash
+    S_each = {j: S[:, 1 + j] for j in range(k)}
+    s_each = {j: s[:, 1 + j] for j in range(k)}
+    reg_F = regularization * np.eye(mF) if regularization else None
+    reg_L = regularization * np.eye(mL) if regularization else None
+    Z = np.zeros((N, nw))
+    Z[:nw] = np.eye(nw)
+    ZT, ZF = Z.T, Z[iF]
+    z0 = np.zeros(N)
+    W = np.zeros((nw, n))
+    W[:n] = np.eye(n)
+    WT, WL = W.T, W[n:]
+    w0 = np.zeros(nw)
+    Y = np.empty((n, nw))
+    YT, Yx, YL = Y.T, Y[:, :n], Y[:, n:]
+    rhs_L = np.empty((mL, n + 1))
+    Hz = np.empty((1 + k, N))
+    # per-stage views as lists: a list index costs less than an array index in the loop
+    stages = list(zip(A, BL, BF, BF.transpose(0, 2, 1), c, HF[:, iF, iF], gF[:, iF],
+                      zip(*(m.H for m in models)), Hs, gs, rhs))
     for t in range(T - 1, -1, -1):
-        At, BLt, BFt, ct = A[t], BL[t], BF[t], c[t]
+        At, BLt, BFt, BFTt, ct, HFFt, gFFt, Hts, Hst, gst, r = stages[t]
+        Sn, sn = S[t + 1], s[t + 1]
         if cuts is None:
-            HF, gF = followers[0].H[t], followers[0].g[t]
-            SF, sF = S[0][t + 1], s[0][t + 1]
-            BtS = BFt.T @ SF
-            M = HF[iF, iF] + BtS @ BFt + regularization * eye_mF
-            rhs = np.concatenate([BtS, HF[iF, :n], HF[iF, iL],
-                                  -(gF[iF] + BtS @ ct + BFt.T @ sF)[:, None]], axis=1)
-            sol = _solve_pd(0.5 * (M + M.T), rhs, "follower", t)
+            BtS = BFTt @ Sn[1]
+            M = HFFt + BtS @ BFt
+            if reg_F is not None:
+                M = M + reg_F
+            r[:, :n] = BtS
+            r[:, -1] = -(gFFt + BtS @ ct + BFTt @ sn[1])
+            sol = _solve_pd(0.5 * (M + M.T), r, "follower", t)
         else:
-            sol = _nash_stage(followers, cuts, S, s, BFt, ct, n, mL, t, regularization)
-        KF[t], Dx[t], DL[t] = sol[:, :n], sol[:, n:2 * n], sol[:, 2 * n:2 * n + mL]
-        kF[t] = sol[:, -1]
-        Px[t] = KF[t] @ At + Dx[t]
-        PL[t] = KF[t] @ BLt + DL[t]
+            sol = _nash_stage(followers, cuts, S_each, s_each, BFt, ct, n, mL, t,
+                              regularization)
+        r[...] = sol  # the followers' solution replaces their right-hand side
+        KFt, kFt = np.ascontiguousarray(sol[:, :n]), np.ascontiguousarray(sol[:, -1])
+        Pxt = Px[t] = KFt @ At + sol[:, n:2 * n]
+        PLt = PL[t] = KFt @ BLt + sol[:, 2 * n:2 * n + mL]
         # z = Z w + z0 and x_{t+1} = Y w + y0 with the follower's response substituted
-        Z[iF, :n], Z[iF, n:] = -Px[t], -PL[t]
-        z0 = np.zeros(N)
-        z0[iF] = kF[t]
-        Y = np.concatenate([At - BFt @ Px[t], BLt - BFt @ PL[t]], axis=1)
-        y0 = BFt @ kF[t] + ct
-        G, h = {}, {}
-        for p, model in models.items():
-            H = model.H[t]
-            Sp, sp = S[p][t + 1], s[p][t + 1]
-            G[p] = Z.T @ H @ Z + Y.T @ Sp @ Y
-            h[p] = Z.T @ (H @ z0 + model.g[t]) + Y.T @ (Sp @ y0 + sp)
-        if not given:
-            GL = G["L"]
-            GLL = GL[n:, n:] + regularization * eye_mL
-            sol = _solve_pd(0.5 * (GLL + GLL.T),
-                            np.concatenate([GL[n:, :n], -h["L"][n:, None]], axis=1),
-                            "leader", t)
-            KL[t], kL[t] = sol[:, :n], sol[:, -1]
-        W = np.concatenate([np.eye(n), -KL[t]], axis=0)
-        w0 = np.concatenate([np.zeros(n), kL[t]])
-        for p in models:
-            St = W.T @ G[p] @ W
-            S[p][t] = 0.5 * (St + St.T)
-            s[p][t] = W.T @ (G[p] @ w0 + h[p])
-    k = len(followers)
-    return AffineFSE(KL, kL, KF, Dx, DL, kF, S["L"], s["L"], S[0], s[0], Px, PL,
-                     tuple(S[j] for j in range(k)), tuple(s[j] for j in range(k)))
+        np.negative(Pxt, out=ZF[:, :n])
+        np.negative(PLt, out=ZF[:, n:])
+        z0[iF] = kFt
+        np.subtract(At, BFt @ Pxt, out=Yx)
+        np.subtract(BLt, BFt @ PLt, out=YL)
+        y0 = BFt @ kFt + ct
+        G = ZT @ Hst @ Z + YT @ Sn @ Y
+        for i, H in enumerate(Hts):
+            Hz[i] = H @ z0  # on the given arrays (their BLAS path)
+        h = (ZT @ (Hz + gst)[:, :, None] + YT @ (Sn @ y0 + sn)[:, :, None])[:, :, 0]
+        if given:
+            KLt, kLt = KL[t], kL[t]
+        else:
+            GL = G[0]
+            GLL = GL[n:, n:] if reg_L is None else GL[n:, n:] + reg_L
+            rhs_L[:, :n] = GL[n:, :n]
+            rhs_L[:, n] = -h[0, n:]
+            sol = _solve_pd(0.5 * (GLL + GLL.T), rhs_L, "leader", t)
+            KLt, kLt = KL[t], kL[t] = sol[:, :n], sol[:, -1]
+        np.negative(KLt, out=WL)
+        w0[n:] = kLt
+        St = WT @ G @ W
+        S[t] = 0.5 * (St + St.transpose(0, 2, 1))
+        s[t] = (WT @ (G @ w0 + h)[:, :, None])[:, :, 0]
+    KF = rhs[:, :, :n].copy()
+    Dx = rhs[:, :, n:2 * n].copy()
+    DL = rhs[:, :, 2 * n:2 * n + mL].copy()
+    kF = rhs[:, :, -1].copy()
+    Sf = tuple(S[:, 1 + j].copy() for j in range(k))
+    sf = tuple(s[:, 1 + j].copy() for j in range(k))
+    return AffineFSE(KL, kL, KF, Dx, DL, kF, S[:, 0].copy(), s[:, 0].copy(), Sf[0], sf[0],
+                     Px, PL, Sf, sf)
 
 
 def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],

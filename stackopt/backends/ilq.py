@@ -33,6 +33,12 @@ or beyond their bounds are held as equalities of the augmented Lagrangian
 multiplier update when its multiplier turns negative (a held row with a
 negative multiplier is not converged).
 
+A warm start (a previous result, e.g. the last plan when re-planning) replays
+its policies from the new initial state and starts the outer loop from its
+multipliers and penalty.  Near the fixed point each iteration costs one LQ
+solve: the Anderson-mixed step is solved first and taken when it decreases
+the measure, the full step only when it does not.
+
 The backend computes the leader's strategy against the belief; the shared
 pipeline (:func:`stackopt.play.realize_feedback`) realizes the TRUE
 follower's response -- its own iterated-LQ feedback best response to the
@@ -54,7 +60,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..convex import PlayerModel
 from ..exceptions import GameError
 from ..lqaffine import AffineFSE, LQApproximation, NotConvexError, QuadraticModel, fse_affine
-from ..nonlinear import NonlinearGame, as_nonlinear
+from ..nonlinear import BufferedFunction, NonlinearGame, as_nonlinear
 from ..play import (
     DEFAULT_TOL,
     FEEDBACK,
@@ -196,10 +202,10 @@ class _PlayerDerivatives:
                             f"{terminal.shape}")
         HT, gT = ca.hessian(terminal, xT)
         outs = [ca.horzcat(*Hs), ca.horzcat(*gs), HT, gT, total + terminal]
-        self.quad_fn = ca.Function("quad", [X, UL, UF, LAM, NU, rho, eps, CL], outs)
-        self.cons_fn = ca.Function("cons", [X, UL, UF],
-                                   [ca.horzcat(*G) if G else ca.DM(0, T),
-                                    ca.horzcat(*Hc) if Hc else ca.DM(0, T)])
+        self.quad_fn = BufferedFunction("quad", [X, UL, UF, LAM, NU, rho, eps, CL], outs)
+        self.cons_fn = BufferedFunction("cons", [X, UL, UF],
+                                        [ca.horzcat(*G) if G else ca.SX(0, T),
+                                         ca.horzcat(*Hc) if Hc else ca.SX(0, T)])
         self.sizes = (n, mL, mF, T)
 
     def quadratize(self, x: FloatArray, uL: FloatArray, uF: FloatArray,
@@ -228,11 +234,11 @@ class _PlayerDerivatives:
             gT = HT @ x[-1]
             return QuadraticModel(np.broadcast_to(H, (T, N, N)), g, HT, gT,
                                   0.5 * (float(np.sum(g * z)) + float(gT @ x[-1])))
-        H, g, HT, gT, value = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
+        H, g, HT, gT, total = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
                                            mult.eps, mult.clamp_mask)
         H = np.asarray(H).reshape(N, T, N).transpose(1, 0, 2)
         return QuadraticModel(H, np.asarray(g).T, np.asarray(HT), np.asarray(gT).ravel(),
-                              float(value))
+                              float(total.item()))
 
     def constraints(self, x: FloatArray, uL: FloatArray,
                     uF: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -305,7 +311,7 @@ class _DynamicsDerivatives:
             f = ca.vec(ca.SX(game.dynamics(X[:, t], UL[:, t], UF[:, t], t + game.time_offset)))
             F.append(f)
             J.append(ca.jacobian(f, z))
-        self.fn = ca.Function("lin", [X, UL, UF], [ca.horzcat(*F), ca.horzcat(*J)])
+        self.fn = BufferedFunction("lin", [X, UL, UF], [ca.horzcat(*F), ca.horzcat(*J)])
         self.roller = self._roller(game)
 
     @staticmethod
@@ -333,8 +339,8 @@ class _DynamicsDerivatives:
             xs.append(ca.vec(ca.SX(game.dynamics(xs[-1], uL, uF, t + game.time_offset))))
             uLs.append(uL)
             uFs.append(uF)
-        return ca.Function("rollout", [x0, Xb, ULb, UFb, base, KL, kL, Px, PL, kF, alpha],
-                           [ca.horzcat(*xs), ca.horzcat(*uLs), ca.horzcat(*uFs)])
+        return BufferedFunction("rollout", [x0, Xb, ULb, UFb, base, KL, kL, Px, PL, kF, alpha],
+                         [ca.horzcat(*xs), ca.horzcat(*uLs), ca.horzcat(*uFs)])
 
     def linearize(self, x: FloatArray, uL: FloatArray,
                   uF: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -533,7 +539,8 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             uL: FloatArray, uF: FloatArray, *, tol: float, max_iter: int,
             leader: tuple[FloatArray, FloatArray] | None = None,
             roles: tuple[str, ...] = ("leader", "follower"),
-            merit: str = "costs") -> IterationReport:
+            merit: str = "costs",
+            multipliers: dict[str, Multipliers] | None = None) -> IterationReport:
     """Iterated LQ to the fixed point, inside an augmented-Lagrangian loop on the constraints.
 
     Parameters
@@ -555,6 +562,9 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
         Whose constraints are enforced (the follower's only for a best response).
     merit : {"costs", "steps"}
         The line search's merit far from the fixed point (see :func:`_accept`).
+    multipliers : dict, optional
+        The augmented-Lagrangian state to start from (a warm start's: its
+        multipliers and penalty); default none and the initial penalty.
 
     Returns
     -------
@@ -562,6 +572,7 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
     """
     target = tol / 10
     mults = {r: Multipliers.zero(problem.players[r]) for r in ("leader", "follower")}
+    mults.update(multipliers or {})
     active = [r for r in roles if problem.players[r].p or problem.players[r].q]
     count, reg, clamps = 0, 0.0, 0
     history: list[float] = []
@@ -616,18 +627,27 @@ def iterate(problem: _Problem, game: NonlinearGame, x0: FloatArray, x: FloatArra
             count += 1
             alpha, best = 1.0, None
             local = it.measure <= LOCAL_MEASURE and it.regularization == 0.0
+            full = None
             if local:
-                step = _accelerated_step(game, x0, it, leader, mixing, solve_at,
-                                         problem.dyn.roller, target)
+                step, full = _accelerated_step(game, x0, it, leader, mixing, solve_at,
+                                               problem.dyn.roller, target)
                 if step is not None:
                     it = step
                     continue
-            mixing.reset()
+            else:
+                # the mixing history holds pairs (trajectory, its full step) of the local
+                # phase; it stays valid across the local phase's damped steps
+                mixing.reset()
             accepted = None
             for _ in range(LINE_SEARCH_STEPS):
-                with np.errstate(all="ignore"):
-                    trial = _rollout(game, x0, it, alpha, leader, problem.dyn.roller)
-                if np.all(np.isfinite(trial[0])):
+                if full is not None and alpha == 1.0:
+                    # the full step, solved just above
+                    cand, trial = full, (full.x, full.u_leader, full.u_follower)
+                else:
+                    with np.errstate(all="ignore"):
+                        trial = _rollout(game, x0, it, alpha, leader, problem.dyn.roller)
+                    cand = None
+                if cand is None and np.all(np.isfinite(trial[0])):
                     try:
                         cand = solve_at(*trial, max(0.0, it.regularization / 10)
                                         if it.regularization > 1e-6 else 0.0)
@@ -702,7 +722,9 @@ class _Anderson:
     the defects); only rollouts are returned as converged.
     """
 
-    depth = 5
+    #: Pairs kept: 10 took fewer LQ solves than 5 or 3 on warm re-solves of the
+    #: collision problem (the lstsq over the history costs little at these sizes).
+    depth = 10
 
     def __init__(self) -> None:
         self.values: list[FloatArray] = []
@@ -741,33 +763,62 @@ def _unpack(v: FloatArray, like: Iterate) -> tuple[FloatArray, FloatArray, Float
         v[nx + nL:].reshape(like.u_follower.shape)
 
 
+#: The mixed step alone is taken when it at least halves the measure; a smaller
+#: decrease solves the full step too (mixed points that barely decrease the measure,
+#: taken one after another, stalled a constrained game with three unicycles).
+MIXED_DECREASE = 0.5
+
+
 def _accelerated_step(game: NonlinearGame, x0: FloatArray, it: Iterate,
                       leader: tuple[FloatArray, FloatArray] | None, mixing: _Anderson,
-                      solve_at: Any, roller: Any, target: float) -> Iterate | None:
-    """A full step, or the Anderson-mixed one when it is better; None if neither decreases."""
+                      solve_at: Any, roller: Any,
+                      target: float) -> tuple[Iterate | None, Iterate | None]:
+    """The Anderson-mixed step, or the full one when it is better; None if neither decreases.
+
+    Each candidate costs one LQ solve, so the mixed step is tried first and
+    taken when it brings the measure below :data:`MIXED_DECREASE` times the
+    current one (as near a fixed point that attracts: one LQ solve an
+    iteration).  The full step is solved when it does not, or first when the
+    iterate is a mixed point already below the target (the full step, a
+    rollout, can then be returned as converged), and the better one taken.
+    Also returns the solved full step (None when it was not solved), which
+    the line search takes as its first trial.
+    """
     with np.errstate(all="ignore"):
         trial = _rollout(game, x0, it, 1.0, leader, roller)
     if not np.all(np.isfinite(trial[0])):
-        return None
+        return None, None
+    mixed = mixing.mix(_pack(it.x, it.u_leader, it.u_follower), _pack(*trial))
+
+    def solve_mixed() -> Iterate | None:
+        if mixed is None:
+            return None
+        try:
+            cand = solve_at(*_unpack(mixed, it), 0.0)
+        except NotConvexError:
+            return None
+        cand.consistent = False
+        return cand if np.isfinite(cand.measure) else None
+
+    cand = None
+    if it.measure > target:
+        cand = solve_mixed()
+        if cand is not None and cand.measure < MIXED_DECREASE * it.measure:
+            return cand, None
     try:
         plain = solve_at(*trial, 0.0)
     except NotConvexError:
-        return None
+        return None, None
     if plain.measure <= target:
-        return plain  # a converged rollout: nothing to mix
+        return plain, plain  # a converged rollout: nothing to mix
     best = plain
-    mixed = mixing.mix(_pack(it.x, it.u_leader, it.u_follower), _pack(*trial))
-    if mixed is not None:
-        try:
-            cand = solve_at(*_unpack(mixed, it), 0.0)
-            cand.consistent = False
-            if np.isfinite(cand.measure) and cand.measure < plain.measure:
-                best = cand
-        except NotConvexError:
-            pass
+    if it.measure <= target:
+        cand = solve_mixed()
+    if cand is not None and cand.measure < plain.measure:
+        best = cand
     if not best.measure < it.measure * (1 - 1e-4):
-        return None
-    return best
+        return None, plain if np.isfinite(plain.measure) else None
+    return best, plain
 
 
 def _empty_iterate(x: FloatArray, uL: FloatArray, uF: FloatArray) -> Iterate:
@@ -802,7 +853,9 @@ def policies_at(it: Iterate) -> AffinePolicies:
 
 def iterate_from_starts(problem: _Problem, game: NonlinearGame, x0: FloatArray,
                         warm: tuple[FloatArray, FloatArray, FloatArray] | None, *,
-                        tol: float, max_iter: int) -> tuple[IterationReport, list[str]]:
+                        tol: float, max_iter: int,
+                        multipliers: dict[str, Multipliers] | None = None
+                        ) -> tuple[IterationReport, list[str]]:
     """:func:`iterate` from each start in turn until one converges, within one budget.
 
     The starts: ``warm`` (a warm start's trajectory) when given; the initial
@@ -810,6 +863,8 @@ def iterate_from_starts(problem: _Problem, game: NonlinearGame, x0: FloatArray,
     rollout of zero controls; the held state with the ``"steps"`` merit (the
     fixed point an iteration reaches depends on where it starts).  ``game``'s
     follower controls may stack several followers' (``m_follower`` their total).
+    ``multipliers`` (a warm start's augmented-Lagrangian state) start the
+    iteration from ``warm``; the other starts begin with none.
 
     Returns
     -------
@@ -821,18 +876,27 @@ def iterate_from_starts(problem: _Problem, game: NonlinearGame, x0: FloatArray,
     T = game.horizon
     zeros = np.zeros((T, game.m_leader)), np.zeros((T, game.m_follower))
     hold = (np.tile(x0, (T + 1, 1)), *zeros)
-    starts = [(hold, "costs")]
+
+    def rolled() -> tuple[FloatArray, ...] | None:
+        with np.errstate(all="ignore"):
+            x = game.rollout(x0, *zeros)
+        return (x, *zeros) if np.all(np.isfinite(x)) and float(np.max(np.abs(x))) < 1e8 \
+            else None
+
+    # each start is built only when the ones before it did not converge
+    starts: list[tuple[Any, str, Any]] = [(lambda: hold, "costs", None),
+                                          (rolled, "costs", None),
+                                          (lambda: hold, "steps", None)]
     if warm is not None:
-        starts.insert(0, (warm, "costs"))
-    with np.errstate(all="ignore"):
-        rolled = game.rollout(x0, *zeros)
-    if np.all(np.isfinite(rolled)) and float(np.max(np.abs(rolled))) < 1e8:
-        starts.append(((rolled, *zeros), "costs"))
-    starts.append((hold, "steps"))
+        starts.insert(0, (lambda w=warm: w, "costs", multipliers))
     spent, tried = 0, []
-    for (x, uL, uF), merit in starts:
+    for build, merit, previous in starts:
+        begin = build()
+        if begin is None:
+            continue
+        x, uL, uF = begin
         report = iterate(problem, game, x0, x, uL, uF, tol=tol,
-                         max_iter=max_iter - spent, merit=merit)
+                         max_iter=max_iter - spent, merit=merit, multipliers=previous)
         spent += report.iterations
         tried.append(report.outcome)
         if report.outcome == "converged" or spent >= max_iter:
@@ -841,22 +905,81 @@ def iterate_from_starts(problem: _Problem, game: NonlinearGame, x0: FloatArray,
     return report, tried
 
 
-def _replay(game: NonlinearGame, x0: FloatArray,
-            warm: Result) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """A warm start's trajectory: its policies played from ``x0`` (its plays, without them)."""
+def _replay(game: NonlinearGame, x0: FloatArray, warm: Result,
+            roller: Any = None) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""A warm start's trajectory: its policies played from ``x0`` (its plays, without them).
+
+    With ``roller`` (nonlinear dynamics) the policies are written around the
+    warm start's own play, :math:`u^L = (k^L - K^L \bar x) - K^L (x - \bar x)`
+    and likewise for the follower, and played by the iteration's one rollout
+    call (a stage-by-stage loop of CasADi calls cost several LQ solves).
+    """
     x, uL, uF = warm.x.copy(), warm.u_leader.copy(), warm.u_follower.copy()
     x[0] = x0
     if warm.K_leader is None or warm.K_follower is None or warm.policy_dynamics is None:
         return x, uL, uF
     with np.errstate(all="ignore"):
-        for t in range(game.horizon):
-            uL[t] = warm.leader_policy(t, x[t])
-            uF[t] = warm.follower_policy(t, x[t], uL[t])
-            x[t + 1] = game.step(x[t], uL[t], uF[t], t)
+        if roller is not None:
+            x, uL, uF = _replay_rolled(warm, x0, roller)
+        else:
+            for t in range(game.horizon):
+                uL[t] = warm.leader_policy(t, x[t])
+                uF[t] = warm.follower_policy(t, x[t], uL[t])
+                x[t + 1] = game.step(x[t], uL[t], uF[t], t)
     if not np.all(np.isfinite(x)):
         x, uL, uF = warm.x.copy(), warm.u_leader.copy(), warm.u_follower.copy()
         x[0] = x0
     return x, uL, uF
+
+
+def _replay_rolled(warm: Result, x0: FloatArray,
+                   roller: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""A feedback result's affine policies from ``x0`` by the rollout function.
+
+    :math:`u^F = k^F - P^x x - P^L u^L` with :math:`P^x = K^F A + D^x`,
+    :math:`P^L = K^F B^L + D^L` (:meth:`~stackopt.Result.follower_policy`).
+    """
+    assert warm.K_leader is not None and warm.policy_dynamics is not None
+    xb, uLb, uFb = warm.x, warm.u_leader, warm.u_follower
+    T = uLb.shape[0]
+    KL, KF = warm.K_leader, np.asarray(warm.K_follower)
+    A, BL = (np.broadcast_to(M, (T, *M.shape)) if M.ndim == 2 else M
+             for M in warm.policy_dynamics)
+    Px, PL = KF @ A, KF @ BL
+    if warm.follower_cross is not None:
+        Px, PL = Px + warm.follower_cross[0], PL + warm.follower_cross[1]
+    kL = np.zeros(uLb.shape) if warm.k_leader is None else warm.k_leader
+    kF = np.zeros(uFb.shape) if warm.k_follower is None else warm.k_follower
+    base = kL - np.einsum("tij,tj->ti", KL, xb[:-1])
+    dkF = kF - np.einsum("tij,tj->ti", Px, xb[:-1]) - np.einsum("tij,tj->ti", PL, uLb) - uFb
+    X, UL, UF = roller(x0, xb.T, uLb.T, uFb.T, base.T, KL.reshape(T, -1).T, np.zeros(kL.T.shape),
+                       Px.reshape(T, -1).T, PL.reshape(T, -1).T, dkF.T, 1.0)
+    return np.asarray(X).T, np.asarray(UL).T, np.asarray(UF).T
+
+
+def _warm_multipliers(warm: Result, problem: _Problem) -> dict[str, Multipliers] | None:
+    """A warm start's augmented-Lagrangian state, when it fits ``problem``.
+
+    The last ``T`` stages of its multipliers (a :meth:`~stackopt.Result.tail`
+    keeps the full plan's solver report), its penalty and smoothing; the rows
+    held as equalities are not kept (they were the previous stall's).  None
+    when the warm start has no multipliers of these shapes.
+    """
+    previous = warm.stats.extra.get("multipliers")
+    if not isinstance(previous, dict):
+        return None
+    out: dict[str, Multipliers] = {}
+    for role, d in problem.players.items():
+        mult = previous.get(role)
+        T = d.sizes[3]
+        if not isinstance(mult, Multipliers) or mult.lam.shape[0] != d.p \
+                or mult.nu.shape[0] != d.q or mult.lam.shape[1] < T \
+                or mult.lam.shape[1] != mult.nu.shape[1]:
+            return None
+        if d.p or d.q:
+            out[role] = Multipliers(mult.lam[:, -T:].copy(), mult.nu[:, -T:].copy(),
+                                    mult.rho, mult.eps)
+    return out
 
 
 # --------------------------------------------------------------------------
@@ -968,8 +1091,9 @@ class ILQBackend:
             for an LQGame); default the truth.
         **options
             ``tol``, ``max_iter`` (LQ solves, default 200), ``verbose``,
-            ``warm_start`` (a previous feedback Result: its trajectory is the
-            first nominal).
+            ``warm_start`` (a previous feedback Result: its policies played
+            from ``x0`` are the first nominal, and its multipliers and
+            penalty start the constraints' outer loop).
 
         Returns
         -------
@@ -1003,15 +1127,17 @@ class ILQBackend:
         warm = check_warm_start(options.get("warm_start"), nl, info)
         start = time.perf_counter()
         problem = self.problem(source, nl, belief)
-        warmed = _replay(nl, x0v, warm) if warm is not None and np.all(np.isfinite(warm.x)) \
-            else None
-        report, tried = iterate_from_starts(problem, nl, x0v, warmed, tol=tol,
-                                            max_iter=int(max_iter))
+        warmed = _replay(nl, x0v, warm, problem.dyn.roller) \
+            if warm is not None and np.all(np.isfinite(warm.x)) else None
+        report, tried = iterate_from_starts(
+            problem, nl, x0v, warmed, tol=tol, max_iter=int(max_iter),
+            multipliers=None if warmed is None or warm is None
+            else _warm_multipliers(warm, problem))
         it = report.last
         stats = SolverStats(self.name, method="iterated_lq", raw_status=report.outcome,
                             iterations=report.iterations)
         stats.extra.update(measure=it.measure, history=report.history, starts=tried,
-                           violation=report.violation,
+                           violation=report.violation, multipliers=report.multipliers,
                            anticipated={"x": it.x, "u_leader": it.u_leader,
                                         "u_follower": it.u_follower})
         strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader,
@@ -1024,18 +1150,29 @@ class ILQBackend:
 
         def approximate(x: FloatArray, uL: FloatArray, uF: FloatArray,
                         which: str) -> LQApproximation:
-            if which == "belief":
+            if which == "belief" or truth:
+                # the iteration's own approximation around its last iterate, when asked for
+                # exactly that one (same trajectory, models and multipliers)
+                if x is it.x and uL is it.u_leader and uF is it.u_follower \
+                        and it.approx is not None:
+                    return it.approx
                 return problem.approximate(x, uL, uF, mults)
+            last = responded[0]
+            if last is not None and x is last.x and uL is last.u_leader \
+                    and uF is last.u_follower and last.approx is not None:
+                return last.approx
             return true_problem.approximate(x, uL, uF, true_mults[0])
 
         true_problem = problem if truth else self.problem(source, nl, nl.follower)
         true_mults: list[dict[str, Multipliers]] = [mults]
+        responded: list[Iterate | None] = [None]
 
         def respond(pol: AffinePolicies) -> tuple[Any, ...]:
             rep = iterate(true_problem, nl, x0v, it.x, it.u_leader, it.u_follower, tol=tol,
                           max_iter=int(max_iter), leader=(pol.K_leader, pol.k_leader),
                           roles=("follower",))
             true_mults[0] = rep.multipliers
+            responded[0] = rep.last
             status = STATUS_MAP.get(rep.outcome, Status.SOLVER_ERROR)
             ok = rep.last.approx is not None
             return (rep.last.x, rep.last.u_leader, rep.last.u_follower,
