@@ -1659,6 +1659,8 @@ class CasadiKKTBackend:
         opts.update(solver_options or {})
         warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
         prob, cached = self.leader_problem(cgame, bmodel, name, check_convexity, opts)
+        if initial_guess is None and isinstance(cgame, NonlinearGame):
+            initial_guess = self._response_start(cgame, bmodel, x0v, warm, opts)
         pval = np.concatenate([x0v, _param_values(bmodel, _parametric(bmodel))])
 
         start = time.perf_counter()
@@ -1761,6 +1763,33 @@ class CasadiKKTBackend:
         done = again.stats.extra.get("second_order_restarts", 0)
         again.stats.extra["second_order_restarts"] = done + 1
         return again
+
+    def _response_start(self, game: NonlinearGame, belief: PlayerModel, x0: FloatArray,
+                        warm: Result | None, opts: dict[str, Any]) -> _Start | None:
+        r"""A start on the believed follower's KKT manifold: its response to the start plan.
+
+        The plan is the warm start's (its tail after a re-plan) or zero.  On a
+        NonlinearGame the KKT rows of the leader's NLP are nonlinear in
+        :math:`(x, u^F, p)`: from the rolled-out states with the follower's
+        controls and multipliers at zero (or at the TRUE follower's realized
+        controls of a warm start, which the belief's rows do not hold) IPOPT's
+        restoration phase can end at a local minimum of the infeasibility
+        (``Infeasible_Problem_Detected`` on the unicycle study), while a
+        point that satisfies the dynamics and the belief's KKT system (the
+        multipliers are the response NLP's own) is feasible from the start.
+        None (the default start) when that response fails.
+        """
+        uL = (np.zeros((game.horizon, game.m_leader)) if warm is None
+              else np.asarray(warm.u_leader, dtype=float))
+        guess = None if warm is None else warm.u_follower
+        if not np.all(np.isfinite(uL)):
+            return None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            uF, status, report = self.follower_response(game, uL, x0, belief,
+                                                        solver_options=opts,
+                                                        initial_guess=guess)
+        return _Start(uL, uF, report["multipliers"]) if status.ok else None
 
     @staticmethod
     def _initial_point(prob: _LeaderProblem, game: OLGame, x0: FloatArray,
