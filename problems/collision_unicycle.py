@@ -161,10 +161,6 @@ def study_problem() -> GeneralStudyProblem:
         name="collision_unicycle", game=study_game, models=follower_models(),
         sample=random_x0, default_runs=STUDY_RUNS, default_horizon=STUDY_HORIZON,
         default_taus=STUDY_TAUS,
-        # Feedback only: the open-loop casadi path on this game (the follower's first-order
-        # conditions) left cells failed in a one-run study at T = 4 (measured), and a run
-        # with a failed cell is left out of every metric.
-        only=("feedback",),
         description="Sec. V collision avoidance with unicycle agents (nonlinear dynamics)",
         info={"state": ["px_L", "py_L", "theta_L", "v_L", "px_F", "py_F", "theta_F", "v_F",
                         "gx_L", "gy_L", "gx_F", "gy_F"],

@@ -159,3 +159,45 @@ def test_the_same_game_with_a_convex_follower_is_optimal() -> None:
     assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
     assert res.residuals["follower_second_order"] == 0.0
     assert res.stats.extra["follower_response"]["follower_min_curvature"] > 0
+
+
+def assert_local_equilibrium(game: NonlinearGame, res: so.Result) -> None:
+    """Graded optimal, the anticipated response a local minimum, and so the TRUE one: no
+    random perturbation of the TRUE follower's controls, rolled out here, is cheaper."""
+    assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
+    assert res.residuals["belief_second_order"] <= res.tol
+    assert res.residuals["follower_second_order"] <= res.tol
+    base = game.follower_cost(res.x, res.u_leader, res.u_follower)
+    free = np.full(res.u_follower.shape, np.inf)
+    rng = np.random.default_rng(1)
+    for size in (1e-2, 1e-3):
+        worst = min(perturbed_costs(game, res, rng, -free, free, size))
+        assert worst >= base - NONLINEAR_OL["perturbation_rel"] * max(1.0, abs(base))
+
+
+def test_a_cold_unicycle_solve_starts_on_the_believed_response() -> None:
+    # From zero plans with the follower's controls and multipliers at zero, IPOPT ended
+    # this solve (study run 0, seed 0, T = 4, belief I) in Infeasible_Problem_Detected;
+    # from the believed follower's response to the zero plan it is feasible from the start.
+    x0 = cu.random_x0(np.random.default_rng([0, 0]))
+    game = cu.game("A", 4)
+    model = so.PlayerModel.from_quadratic(cu.follower_cost("I"), "follower")
+    assert_local_equilibrium(game, so.solve(game, x0, belief=model))
+
+
+def test_a_warm_started_unicycle_re_plan_that_fails_is_solved_cold() -> None:
+    # The re-plan at t = 1 of the study's cell (run 0, seed 0, T = 10, truth I, tau = 1,
+    # belief T): from the first plan's tail the leader's NLP converged to a plan whose
+    # believed response is a saddle (belief_second_order 0.028, restarts returning to
+    # it); the cold start finds a local equilibrium.
+    x0 = cu.random_x0(np.random.default_rng([0, 0]))
+    game = cu.game("I", 10)
+    model = so.PlayerModel.from_quadratic(cu.follower_cost("T"), "follower")
+    first = so.solve(game, x0, belief=model)
+    assert first.status.ok
+    rest = game.remaining(1)
+    res = so.solve(rest, first.x[1], belief=model, warm_start=first.tail(1))
+    assert_local_equilibrium(rest, res)
+    if "warm_start_failed" in res.stats.extra:  # the fallback ran: it says why
+        assert res.stats.extra["warm_start_failed"] in {s.value for s in so.Status
+                                                        if not s.ok}

@@ -89,7 +89,7 @@ from __future__ import annotations
 import time
 import warnings
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -186,6 +186,9 @@ ESCAPE_STEP = 0.1
 #: Multistart boxes around the guess where a variable is not bounded on both sides:
 #: half-width ``START_RADIUS * max(1, |guess|)``.
 START_RADIUS = 10.0
+#: NonlinearGame: the multistart (seeded, see ``CasadiKKTBackend.solve``) a solve falls
+#: back to when its warm and cold starts both end non-ok.
+FALLBACK_STARTS = 6
 
 
 @dataclass
@@ -1642,25 +1645,20 @@ class CasadiKKTBackend:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
                             f"feedback information is solved in closed form for LQGame: "
                             f"backend='lq'")
+        if isinstance(game, NonlinearGame) and initial_guess is None:
+            return self._with_fallbacks(game, x0, warm_start, seed, dict(
+                info=info, belief=belief, tol=tol, max_iter=max_iter, verbose=verbose,
+                check_convexity=check_convexity, schedule=schedule,
+                solver_options=solver_options, second_order_restarts=restarts))
         truth_given = belief is None
         cgame, bmodel = _as_game(game, belief)
         truth = truth_given or bmodel is cgame.follower
         name = "follower" if truth else "belief"
         x0v = cgame.check_x0(x0)
         eps_list = self._schedule(schedule)
-        opts: dict[str, Any] = {}
-        if max_iter is not None:
-            if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
-                    or max_iter < 1:
-                raise GameError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-            opts["max_iter"] = int(max_iter)
-        if verbose:
-            opts.update(print_level=5, sb="no")
-        opts.update(solver_options or {})
+        opts = self._ipopt_options(max_iter, verbose, solver_options)
         warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
         prob, cached = self.leader_problem(cgame, bmodel, name, check_convexity, opts)
-        if initial_guess is None and isinstance(cgame, NonlinearGame):
-            initial_guess = self._response_start(cgame, bmodel, x0v, warm, opts)
         pval = np.concatenate([x0v, _param_values(bmodel, _parametric(bmodel))])
 
         start = time.perf_counter()
@@ -1763,6 +1761,74 @@ class CasadiKKTBackend:
         done = again.stats.extra.get("second_order_restarts", 0)
         again.stats.extra["second_order_restarts"] = done + 1
         return again
+
+    @staticmethod
+    def _ipopt_options(max_iter: Any, verbose: bool,
+                       solver_options: dict[str, Any] | None) -> dict[str, Any]:
+        """IPOPT's options of a solve: ``max_iter`` (checked), the log, ``solver_options``."""
+        opts: dict[str, Any] = {}
+        if max_iter is not None:
+            if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
+                    or max_iter < 1:
+                raise GameError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+            opts["max_iter"] = int(max_iter)
+        if verbose:
+            opts.update(print_level=5, sb="no")
+        opts.update(solver_options or {})
+        return opts
+
+    def _with_fallbacks(self, game: NonlinearGame, x0: ArrayLike, warm_start: Result | None,
+                        seed: Any, options: dict[str, Any]) -> Result:
+        """A NonlinearGame solve without a guess: warm start, cold start, then a multistart.
+
+        The starts, in order, until one ends ok: the believed follower's
+        response to the warm plan (:meth:`_response_start`; the warm play
+        itself when that response fails), the same at the zero plan (the cold
+        start), and :data:`FALLBACK_STARTS` points of the seeded multistart
+        around the cold one (:meth:`_multistart`, best ok kept).  Why:
+        the leader's NLP holds only the follower's KKT rows, so near a start
+        it can converge to a plan whose believed response is a saddle, and the
+        second-order restarts from the follower's local minimum near it return
+        to the same plan; measured on the unicycle study (T = 10), such
+        re-plans were solved from the cold start, and the cold solves that
+        failed so from another multistart point.  No check is relaxed: every
+        attempt is graded, the first ok one is returned with
+        ``stats.extra["fallbacks"]`` the statuses of the attempts before it,
+        else the last attempt, and only its warnings are shown.
+        """
+        cgame, bmodel = _as_game(game, options["belief"])
+        x0v = cgame.check_x0(x0)
+        warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
+        opts = self._ipopt_options(options["max_iter"], options["verbose"],
+                                   options["solver_options"])
+        cold: Any = self._response_start(cgame, bmodel, x0v, None, opts)
+        if cold is None:
+            cold = np.zeros((cgame.horizon, cgame.m_leader))
+        attempts: list[Callable[[], Result]] = []
+        if warm is not None:
+            start: Any = self._response_start(cgame, bmodel, x0v, warm, opts)
+            if start is None:  # the warm play itself (its states are its rollout)
+                start = (warm.u_leader, warm.u_follower)
+            attempts.append(lambda: self.solve(game, x0, warm_start=warm_start,
+                                               initial_guess=start, **options))
+        attempts.append(lambda: self.solve(game, x0, initial_guess=cold, **options))
+        # the multistart's first point is the cold plan and response without multipliers
+        center = (cold.u_leader, cold.u_follower) if isinstance(cold, _Start) else cold
+        attempts.append(lambda: self._multistart(game, x0, FALLBACK_STARTS, seed, center,
+                                                 options))
+        failed_before: list[str] = []
+        for attempt in attempts:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                result = attempt()
+            if result.status.ok:
+                break
+            failed_before.append(result.status.value)
+        if failed_before and result.status.ok:
+            result.stats.extra["fallbacks"] = failed_before
+        for w in caught:
+            warn(str(w.message), w.category)
+        return result
 
     def _response_start(self, game: NonlinearGame, belief: PlayerModel, x0: FloatArray,
                         warm: Result | None, opts: dict[str, Any]) -> _Start | None:
@@ -2101,5 +2167,6 @@ class CasadiKKTBackend:
         return eps
 
 
-__all__ = ["DEFAULT_SCHEDULE", "IPOPT_DEFAULTS", "STATUS_MAP", "leader_kkt_residuals",
+__all__ = ["DEFAULT_SCHEDULE", "FALLBACK_STARTS", "IPOPT_DEFAULTS", "STATUS_MAP",
+           "leader_kkt_residuals",
            "CasadiKKTBackend", "map_status"]
