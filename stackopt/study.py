@@ -18,8 +18,9 @@ run both.
 Information structures: only those some installed backend accepts for the
 problem's game (:attr:`GeneralStudyProblem.infos`, recorded in problem.json);
 e.g. the unicycle game of ``stackopt.problems.collision_unicycle`` has
-feedback (the ``ilq`` backend) and, once a backend solves nonlinear games in
-open loop, open loop too.
+feedback (the ``ilq`` backend) and open loop (the ``casadi`` backend: the
+believed follower replaced by its first-order conditions, a local
+Stackelberg equilibrium with a second-order check).
 
 Reproducibility: run ``r`` draws its initial state from
 ``np.random.default_rng([seed, r])`` through the problem's sampler, and its

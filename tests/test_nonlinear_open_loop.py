@@ -125,11 +125,12 @@ def well_game() -> NonlinearGame:
 
 
 def test_a_stationary_follower_response_that_is_a_maximum_is_not_ok() -> None:
-    # the leader's NLP finds the stationary point near u^F = 0 (it prefers it); without
-    # restarts the second-order check rejects it
+    # from the zero start (an explicit guess: no fallback starts) the leader's NLP finds
+    # the stationary point near u^F = 0 (it prefers it); without restarts the
+    # second-order check rejects it
     game = well_game()
     with pytest.warns(so.InaccurateSolutionWarning, match="second_order"):
-        res = so.solve(game, [0.5], second_order_restarts=0)
+        res = so.solve(game, [0.5], second_order_restarts=0, initial_guess=np.zeros((4, 1)))
     assert not res.status.ok
     assert np.all(np.isnan(res.u_leader)) and np.isnan(res.leader_cost)
     assert res.residuals["belief_second_order"] > NONLINEAR_OL["second_order_fails"]
@@ -143,12 +144,23 @@ def test_a_stationary_follower_response_that_is_a_maximum_is_not_ok() -> None:
 
 
 def test_a_restart_from_the_follower_s_local_minimum_finds_a_local_equilibrium() -> None:
-    res = so.solve(well_game(), [0.5])
+    # from the zero start (as in the test above), the restart does it
+    res = so.solve(well_game(), [0.5], initial_guess=np.zeros((4, 1)))
     assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
     assert res.stats.extra["second_order_restarts"] >= 1
     # the follower now plays in a well (|u| near 1), where its curvature is about 8
     assert np.min(np.abs(res.u_follower)) >= 0.5
     assert res.stats.extra["follower_response"]["follower_min_curvature"] > 0
+    assert res.residuals["belief_second_order"] == 0.0
+
+
+def test_without_a_guess_the_start_is_the_follower_s_local_minimum() -> None:
+    # the default start: the zero plan and the believed follower's response to it, which
+    # leaves the maximum at u^F = 0 (follower_response's escapes): no restart is needed
+    res = so.solve(well_game(), [0.5])
+    assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
+    assert "second_order_restarts" not in res.stats.extra
+    assert np.min(np.abs(res.u_follower)) >= 0.5
     assert res.residuals["belief_second_order"] == 0.0
 
 

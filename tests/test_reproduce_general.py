@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from stackopt.problems import collision_unicycle as cu
-from tolerances import ILQ
+from tolerances import ILQ, NONLINEAR_OL
 
 import stackopt as so
 from stackopt import plotting
@@ -50,14 +50,14 @@ def test_the_outputs_of_a_nonlinear_study(first: Path) -> None:
     study = study_problem("collision_unicycle")
     rows = (first / "runs.csv").read_text().splitlines()
     infos = study.infos
-    assert "feedback" in infos
+    assert infos == ("open_loop", "feedback")
     assert len(rows) == 1 + 2 * len(infos) * 2 * len(TRUTHS) * len(POLICIES)
     header = rows[0].split(",")
     # no sigma column: a run draws only its initial state
     assert header[:2] == ["run", "x0_0"] and header[12] == "x0_11"
     problem = json.loads((first / "problem.json").read_text())
     assert problem["problem"] == "collision_unicycle"
-    assert problem["solvers"]["feedback"] == "ilq"
+    assert problem["solvers"] == {"open_loop": "casadi", "feedback": "ilq"}
     assert problem["infos"] == list(infos)
     summary = json.loads((first / "summary.json").read_text())
     assert summary["problem"] == "collision_unicycle"
@@ -80,6 +80,23 @@ def test_a_cell_is_the_play_it_names(first: Path) -> None:
         assert float(row[17]) == pytest.approx(res.leader_cost, rel=ILQ["belief_copy_rel"])
     else:  # the solver failed on this state: the study must not report a number for it
         assert row[17] == "nan"
+
+
+def test_the_open_loop_cells_are_there_and_finite(first: Path) -> None:
+    """Every open-loop cell of the tiny study is a number (no failed solve), and the cell
+    with tau = T and the true model as the belief is one open-loop solve of the game."""
+    rows = [line.split(",") for line in (first / "runs.csv").read_text().splitlines()[1:]]
+    ol = [r for r in rows if r[13] == "open_loop"]
+    assert len(ol) == 2 * 2 * len(TRUTHS) * len(POLICIES)
+    assert all(np.isfinite(float(r[17])) for r in ol)
+    row = next(r for r in ol if r[0] == "1" and r[14:17] == ["2", "T", "T"])
+    x0 = cu.random_x0(np.random.default_rng([5, 1]))
+    model = so.PlayerModel.from_quadratic(cu.follower_cost("T"), "follower")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
+        res = so.solve(cu.game("T", 2), x0, info="open_loop", belief=model)
+    assert res.status.ok
+    assert float(row[17]) == pytest.approx(res.leader_cost, rel=NONLINEAR_OL["study_cell_rel"])
 
 
 def test_resume_does_no_work_and_a_second_sweep_is_identical(
@@ -152,6 +169,9 @@ def test_a_problem_restricts_its_information_structures() -> None:
     import dataclasses
 
     problem = cu.study_problem()
-    assert problem.infos == ("feedback",) and problem.backends == ("ilq",)
+    assert problem.infos == ("open_loop", "feedback")
+    assert problem.backends == ("casadi", "ilq")
+    only = dataclasses.replace(problem, only=("feedback",))
+    assert only.infos == ("feedback",) and only.backends == ("ilq",)
     with pytest.raises(so.GameError, match="only must name information structures"):
         dataclasses.replace(problem, only=("closed_loop",))

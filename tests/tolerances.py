@@ -41,6 +41,8 @@ NONLINEAR_OL = {
     "rollout_abs": 1e-9,         # shooting states vs a rollout of the plans (defects ~ 1e-12)
     "perturbation_rel": 1e-9,    # a feasible perturbation of the follower's response may not be
                                  # cheaper by more than IPOPT's accuracy
+    "study_cell_rel": 1e-9,      # a study cell vs the same open-loop solve called directly (the
+                                 # same belief model and starts: only rounding may differ)
     "second_order_fails": 0.5,   # r = max(0, -lambda_min) / max|lambda| of a maximum: 1 when its
                                  # negative curvature is the largest one
 }

@@ -1555,7 +1555,12 @@ class CasadiKKTBackend:
             IPOPT's log (print_level 5) and the result's summary.
         warm_start : Result, optional
             A previous result of this game: its plan, states and follower
-            controls start IPOPT (multipliers from zero).
+            controls start IPOPT (multipliers from zero).  On a NonlinearGame
+            without ``initial_guess``: the believed follower's response to its
+            plan, with that response's multipliers, and when that solve is not
+            ok the cold start, then a seeded multistart of
+            :data:`FALLBACK_STARTS` points (``stats.extra["fallbacks"]``: the
+            statuses of the attempts before the returned one).
         check_convexity : bool
             Refuse a non-convex follower (see the module docstring).
         schedule : sequence of float, optional
@@ -1569,7 +1574,11 @@ class CasadiKKTBackend:
         initial_guess : array_like or (array_like, array_like), optional
             Where IPOPT starts: the leader's plan (T, m_L), or a pair (plan,
             anticipated follower controls (T, m_F)); the states are rolled out
-            from it.  Default zeros (or ``warm_start``).
+            from it.  Default zeros (or ``warm_start``); on a NonlinearGame the
+            zero plan with the believed follower's response to it and its
+            multipliers (a point that satisfies the KKT rows, where the zero
+            start can end in IPOPT's restoration failure), with the fallbacks
+            of ``warm_start``.
         starts : int
             Multistart: solve from this many points (the first one is
             ``initial_guess``, the others seeded random points: uniform within
@@ -1830,7 +1839,7 @@ class CasadiKKTBackend:
             warn(str(w.message), w.category)
         return result
 
-    def _response_start(self, game: NonlinearGame, belief: PlayerModel, x0: FloatArray,
+    def _response_start(self, game: OLGame, belief: PlayerModel, x0: FloatArray,
                         warm: Result | None, opts: dict[str, Any]) -> _Start | None:
         r"""A start on the believed follower's KKT manifold: its response to the start plan.
 
