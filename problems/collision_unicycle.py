@@ -133,10 +133,10 @@ def random_x0(rng: np.random.Generator) -> FloatArray:
 
 
 #: The study's defaults (``stackopt reproduce --problem collision_unicycle``): each cell is
-#: a simulation with T / tau iterated-LQ solves (about 50 s of CPU a run at T = 10; the 4
-#: runs took 6 minutes on 2 loaded cores, see benchmarks/bench_study.py), so a shorter
-#: horizon and fewer runs than the LQ study.
-STUDY_RUNS = 4
+#: a simulation with T / tau solves, open loop (casadi) and feedback (ilq); about 2 minutes
+#: of CPU a run at T = 10 (4 runs, seed 0: 475 CPU-s, 13 minutes of wall clock on 2 cores
+#: loaded by other work), so a shorter horizon and far fewer runs than the LQ study.
+STUDY_RUNS = 2
 STUDY_HORIZON = 10
 STUDY_TAUS = (1, 2, 5, 10)
 
