@@ -97,11 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
         "report.md into --out. An interrupted run resumes from the chunks already there; "
         "a folder that holds another configuration is refused, never overwritten. "
         "--problem collision_unicycle runs the same study on the nonlinear unicycle game "
-        "(each cell a simulation, feedback information through the ilq backend, and open "
-        "loop when an installed backend solves it): its defaults, 4 runs at T = 10 with "
-        "taus 1 2 5 10, take about 50 s of CPU a run (6 minutes with --executor "
-        "processes --workers 2 on a loaded 2-core machine); larger runs belong on "
-        "--executor dask.")
+        "(each cell a simulation, open loop through the casadi backend and feedback "
+        "through the ilq backend): its defaults, 2 runs at T = 10 with taus 1 2 5 10, "
+        "take about 2 minutes of CPU a run (see the user guide for the measured wall "
+        "clock); larger runs belong on --executor dask.")
     rep.add_argument("--out", required=True, metavar="DIR",
                      help="output folder, created if missing (required)")
     rep.add_argument("--problem", default=None, metavar="NAME",
@@ -110,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "collision_avoidance)")
     rep.add_argument("--runs", type=int, default=None,
                      help="Monte Carlo runs (default: the problem's, 1000 for "
-                          "collision_avoidance, 4 for collision_unicycle)")
+                          "collision_avoidance, 2 for collision_unicycle)")
     rep.add_argument("--horizon", type=int, default=None, metavar="T",
                      help="horizon T (default: the problem's, 20 for collision_avoidance, "
                           "10 for collision_unicycle)")
