@@ -133,10 +133,11 @@ def random_x0(rng: np.random.Generator) -> FloatArray:
 
 
 #: The study's defaults (``stackopt reproduce --problem collision_unicycle``): each cell is
-#: a simulation with T / tau iterated-LQ solves (about 50 s of CPU a run at T = 10; the 4
-#: runs took 6 minutes on 2 loaded cores, see benchmarks/bench_study.py), so a shorter
-#: horizon and fewer runs than the LQ study.
-STUDY_RUNS = 4
+#: a simulation with T / tau solves, open loop (casadi) and feedback (ilq); 1 to 2 minutes
+#: of CPU a run at T = 10 (the 2 default runs: 1.7 minutes serially on a quiet machine;
+#: 4 runs: 13 minutes with 2 processes on 2 cores loaded by other work), so a shorter
+#: horizon and far fewer runs than the LQ study.
+STUDY_RUNS = 2
 STUDY_HORIZON = 10
 STUDY_TAUS = (1, 2, 5, 10)
 
@@ -153,7 +154,15 @@ def study_problem() -> GeneralStudyProblem:
     -------
     GeneralStudyProblem
         The three intentions as beliefs, initial states from :func:`random_x0`,
-        :data:`STUDY_RUNS` runs at T = :data:`STUDY_HORIZON` by default.
+        :data:`STUDY_RUNS` runs at T = :data:`STUDY_HORIZON` by default, under
+        both information structures: open loop through the ``casadi``
+        backend (the believed follower's first-order conditions, a local
+        Stackelberg equilibrium with its second-order check; each re-plan
+        starts on the believed follower's response to the previous plan's
+        tail, then falls back to the cold start and a seeded multistart) and
+        feedback through ``ilq``.  Measured with seed 0, T = 10, 4 runs: no
+        open-loop cell failed (192 of 192; in runs 0 and 1, 432 open-loop
+        solves, 4 of them solved by a fallback), 13 of 192 feedback cells did.
     """
     from stackopt.study import GeneralStudyProblem
 
@@ -161,10 +170,6 @@ def study_problem() -> GeneralStudyProblem:
         name="collision_unicycle", game=study_game, models=follower_models(),
         sample=random_x0, default_runs=STUDY_RUNS, default_horizon=STUDY_HORIZON,
         default_taus=STUDY_TAUS,
-        # Feedback only: the open-loop casadi path on this game (the follower's first-order
-        # conditions) left cells failed in a one-run study at T = 4 (measured), and a run
-        # with a failed cell is left out of every metric.
-        only=("feedback",),
         description="Sec. V collision avoidance with unicycle agents (nonlinear dynamics)",
         info={"state": ["px_L", "py_L", "theta_L", "v_L", "px_F", "py_F", "theta_F", "v_F",
                         "gx_L", "gy_L", "gx_F", "gy_F"],

@@ -89,7 +89,7 @@ from __future__ import annotations
 import time
 import warnings
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -186,6 +186,9 @@ ESCAPE_STEP = 0.1
 #: Multistart boxes around the guess where a variable is not bounded on both sides:
 #: half-width ``START_RADIUS * max(1, |guess|)``.
 START_RADIUS = 10.0
+#: NonlinearGame: the multistart (seeded, see ``CasadiKKTBackend.solve``) a solve falls
+#: back to when its warm and cold starts both end non-ok.
+FALLBACK_STARTS = 6
 
 
 @dataclass
@@ -1552,7 +1555,12 @@ class CasadiKKTBackend:
             IPOPT's log (print_level 5) and the result's summary.
         warm_start : Result, optional
             A previous result of this game: its plan, states and follower
-            controls start IPOPT (multipliers from zero).
+            controls start IPOPT (multipliers from zero).  On a NonlinearGame
+            without ``initial_guess``: the believed follower's response to its
+            plan, with that response's multipliers, and when that solve is not
+            ok the cold start, then a seeded multistart of
+            :data:`FALLBACK_STARTS` points (``stats.extra["fallbacks"]``: the
+            statuses of the attempts before the returned one).
         check_convexity : bool
             Refuse a non-convex follower (see the module docstring).
         schedule : sequence of float, optional
@@ -1566,7 +1574,11 @@ class CasadiKKTBackend:
         initial_guess : array_like or (array_like, array_like), optional
             Where IPOPT starts: the leader's plan (T, m_L), or a pair (plan,
             anticipated follower controls (T, m_F)); the states are rolled out
-            from it.  Default zeros (or ``warm_start``).
+            from it.  Default zeros (or ``warm_start``); on a NonlinearGame the
+            zero plan with the believed follower's response to it and its
+            multipliers (a point that satisfies the KKT rows, where the zero
+            start can end in IPOPT's restoration failure), with the fallbacks
+            of ``warm_start``.
         starts : int
             Multistart: solve from this many points (the first one is
             ``initial_guess``, the others seeded random points: uniform within
@@ -1642,21 +1654,18 @@ class CasadiKKTBackend:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
                             f"feedback information is solved in closed form for LQGame: "
                             f"backend='lq'")
+        if isinstance(game, NonlinearGame) and initial_guess is None:
+            return self._with_fallbacks(game, x0, warm_start, seed, dict(
+                info=info, belief=belief, tol=tol, max_iter=max_iter, verbose=verbose,
+                check_convexity=check_convexity, schedule=schedule,
+                solver_options=solver_options, second_order_restarts=restarts))
         truth_given = belief is None
         cgame, bmodel = _as_game(game, belief)
         truth = truth_given or bmodel is cgame.follower
         name = "follower" if truth else "belief"
         x0v = cgame.check_x0(x0)
         eps_list = self._schedule(schedule)
-        opts: dict[str, Any] = {}
-        if max_iter is not None:
-            if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
-                    or max_iter < 1:
-                raise GameError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-            opts["max_iter"] = int(max_iter)
-        if verbose:
-            opts.update(print_level=5, sb="no")
-        opts.update(solver_options or {})
+        opts = self._ipopt_options(max_iter, verbose, solver_options)
         warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
         prob, cached = self.leader_problem(cgame, bmodel, name, check_convexity, opts)
         pval = np.concatenate([x0v, _param_values(bmodel, _parametric(bmodel))])
@@ -1761,6 +1770,101 @@ class CasadiKKTBackend:
         done = again.stats.extra.get("second_order_restarts", 0)
         again.stats.extra["second_order_restarts"] = done + 1
         return again
+
+    @staticmethod
+    def _ipopt_options(max_iter: Any, verbose: bool,
+                       solver_options: dict[str, Any] | None) -> dict[str, Any]:
+        """IPOPT's options of a solve: ``max_iter`` (checked), the log, ``solver_options``."""
+        opts: dict[str, Any] = {}
+        if max_iter is not None:
+            if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
+                    or max_iter < 1:
+                raise GameError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+            opts["max_iter"] = int(max_iter)
+        if verbose:
+            opts.update(print_level=5, sb="no")
+        opts.update(solver_options or {})
+        return opts
+
+    def _with_fallbacks(self, game: NonlinearGame, x0: ArrayLike, warm_start: Result | None,
+                        seed: Any, options: dict[str, Any]) -> Result:
+        """A NonlinearGame solve without a guess: warm start, cold start, then a multistart.
+
+        The starts, in order, until one ends ok: the believed follower's
+        response to the warm plan (:meth:`_response_start`; the warm play
+        itself when that response fails), the same at the zero plan (the cold
+        start), and :data:`FALLBACK_STARTS` points of the seeded multistart
+        around the cold one (:meth:`_multistart`, best ok kept).  Why:
+        the leader's NLP holds only the follower's KKT rows, so near a start
+        it can converge to a plan whose believed response is a saddle, and the
+        second-order restarts from the follower's local minimum near it return
+        to the same plan; measured on the unicycle study (T = 10), such
+        re-plans were solved from the cold start, and the cold solves that
+        failed so from another multistart point.  No check is relaxed: every
+        attempt is graded, the first ok one is returned with
+        ``stats.extra["fallbacks"]`` the statuses of the attempts before it,
+        else the last attempt, and only its warnings are shown.
+        """
+        cgame, bmodel = _as_game(game, options["belief"])
+        x0v = cgame.check_x0(x0)
+        warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
+        opts = self._ipopt_options(options["max_iter"], options["verbose"],
+                                   options["solver_options"])
+        cold: Any = self._response_start(cgame, bmodel, x0v, None, opts)
+        if cold is None:
+            cold = np.zeros((cgame.horizon, cgame.m_leader))
+        attempts: list[Callable[[], Result]] = []
+        if warm is not None:
+            start: Any = self._response_start(cgame, bmodel, x0v, warm, opts)
+            if start is None:  # the warm play itself (its states are its rollout)
+                start = (warm.u_leader, warm.u_follower)
+            attempts.append(lambda: self.solve(game, x0, warm_start=warm_start,
+                                               initial_guess=start, **options))
+        attempts.append(lambda: self.solve(game, x0, initial_guess=cold, **options))
+        # the multistart's first point is the cold plan and response without multipliers
+        center = (cold.u_leader, cold.u_follower) if isinstance(cold, _Start) else cold
+        attempts.append(lambda: self._multistart(game, x0, FALLBACK_STARTS, seed, center,
+                                                 options))
+        failed_before: list[str] = []
+        for attempt in attempts:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                result = attempt()
+            if result.status.ok:
+                break
+            failed_before.append(result.status.value)
+        if failed_before and result.status.ok:
+            result.stats.extra["fallbacks"] = failed_before
+        for w in caught:
+            warn(str(w.message), w.category)
+        return result
+
+    def _response_start(self, game: OLGame, belief: PlayerModel, x0: FloatArray,
+                        warm: Result | None, opts: dict[str, Any]) -> _Start | None:
+        r"""A start on the believed follower's KKT manifold: its response to the start plan.
+
+        The plan is the warm start's (its tail after a re-plan) or zero.  On a
+        NonlinearGame the KKT rows of the leader's NLP are nonlinear in
+        :math:`(x, u^F, p)`: from the rolled-out states with the follower's
+        controls and multipliers at zero (or at the TRUE follower's realized
+        controls of a warm start, which the belief's rows do not hold) IPOPT's
+        restoration phase can end at a local minimum of the infeasibility
+        (``Infeasible_Problem_Detected`` on the unicycle study), while a
+        point that satisfies the dynamics and the belief's KKT system (the
+        multipliers are the response NLP's own) is feasible from the start.
+        None (the default start) when that response fails.
+        """
+        uL = (np.zeros((game.horizon, game.m_leader)) if warm is None
+              else np.asarray(warm.u_leader, dtype=float))
+        guess = None if warm is None else warm.u_follower
+        if not np.all(np.isfinite(uL)):
+            return None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            uF, status, report = self.follower_response(game, uL, x0, belief,
+                                                        solver_options=opts,
+                                                        initial_guess=guess)
+        return _Start(uL, uF, report["multipliers"]) if status.ok else None
 
     @staticmethod
     def _initial_point(prob: _LeaderProblem, game: OLGame, x0: FloatArray,
@@ -2072,5 +2176,6 @@ class CasadiKKTBackend:
         return eps
 
 
-__all__ = ["DEFAULT_SCHEDULE", "IPOPT_DEFAULTS", "STATUS_MAP", "leader_kkt_residuals",
+__all__ = ["DEFAULT_SCHEDULE", "FALLBACK_STARTS", "IPOPT_DEFAULTS", "STATUS_MAP",
+           "leader_kkt_residuals",
            "CasadiKKTBackend", "map_status"]
