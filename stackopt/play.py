@@ -130,7 +130,7 @@ def relative(error: Any, *terms: Any) -> float:
 def check_tol(tol: Any) -> float:
     """Return ``tol`` as a float in (0, 1), or raise a GameError naming it."""
     if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) \
-            or not np.isfinite(tol) or not 0 < tol < 1:
+            or not math.isfinite(tol) or not 0 < tol < 1:
         raise GameError(f"tol (the largest relative residual of an optimal result) must be "
                         f"a number in (0, 1), got {tol!r}")
     return float(tol)
