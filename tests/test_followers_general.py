@@ -571,7 +571,7 @@ def test_a_non_convex_follower_is_not_reported_optimal() -> None:
     with pytest.raises(so.GameError, match=r"follower\[1\]\.stage_cost is not convex"):
         so.solve(game, [1.0], backend="casadi")
     res = _solve(game, [1.0], check_convexity=False)
-    # unchecked, its true best response (a far local minimum, -8.25 in issue 8) is found
+    # unchecked, its true best response (a far minimum, cost about -8.25) is found
     # from the seeded starts: the KKT point is not its best response
     assert res.status is not so.Status.OPTIMAL
     assert res.residuals["follower[1]_optimality_gap"] > DEFAULT_TOL
