@@ -343,14 +343,28 @@ def as_nonlinear(game: Any, belief: Any = None,
     if isinstance(game, LQGame):
         if belief is not None:
             belief = PlayerModel.from_quadratic(game.check_belief(belief, name), "follower")
-        game = NonlinearGame.from_lq(game)
     elif isinstance(game, ConvexGame):
         belief = game.check_belief(belief, name)
-        game = NonlinearGame.from_convex(game)
+    nl = to_nonlinear(game)
+    return nl, nl.check_belief(belief, name)
+
+
+def to_nonlinear(game: Any) -> NonlinearGame:
+    """The :class:`NonlinearGame` of any game (one follower or a sequence of them).
+
+    Raises
+    ------
+    GameError
+        If ``game`` is not an LQGame, a ConvexGame or a NonlinearGame.
+    """
+    if isinstance(game, LQGame):
+        return NonlinearGame.from_lq(game)
+    if isinstance(game, ConvexGame):
+        return NonlinearGame.from_convex(game)
     if not isinstance(game, NonlinearGame):
         raise GameError(f"game must be an LQGame, a ConvexGame or a NonlinearGame, got "
                         f"{type(game).__name__}")
-    return game, game.check_belief(belief, name)
+    return game
 
 
-__all__ = ["NonlinearGame", "as_nonlinear"]
+__all__ = ["NonlinearGame", "as_nonlinear", "to_nonlinear"]

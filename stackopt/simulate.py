@@ -442,21 +442,12 @@ def _as_model(game: Any, belief: Any) -> Any:
     return belief
 
 
-def _nonlinear(game: Any) -> Any:
-    """The NonlinearGame of any game (one follower or a sequence of them)."""
-    from .game import LQGame
-    from .nonlinear import NonlinearGame
-
-    if isinstance(game, NonlinearGame):
-        return game
-    return NonlinearGame.from_lq(game) if isinstance(game, LQGame) else \
-        NonlinearGame.from_convex(game)
-
-
 def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.ndarray,
                          u_leader: np.ndarray) -> np.ndarray:
     r"""One-step predictions of general-game models from their feedback policies."""
-    nl = _nonlinear(game)
+    from .nonlinear import to_nonlinear
+
+    nl = to_nonlinear(game)
     out = np.tile(x_prev, (len(responses), 1))
     for i, pol in enumerate(responses):
         if pol is None:
@@ -476,7 +467,9 @@ def _predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarra
     if isinstance(responses, list):
         return _general_predictions(game, responses, k, x_prev, u_leader)
     if not isinstance(game, LQGame):  # open-loop responses of a general game
-        nl = _nonlinear(game)
+        from .nonlinear import to_nonlinear
+
+        nl = to_nonlinear(game)
         return np.array([x_prev if np.any(np.isnan(u_f[k])) else
                          nl.step(x_prev, u_leader, u_f[k], k) for u_f in responses])
     pre = game.A @ x_prev + game.B_leader @ u_leader

@@ -255,10 +255,8 @@ class FollowersProblem:
         from .casadi_kkt import (
             _exact_convexity,
             _follower_system,
+            _leader_rows,
             _Params,
-            _player_cost,
-            _stack_stages,
-            _stage_constraints,
             _Symbols,
         )
 
@@ -279,16 +277,7 @@ class FollowersProblem:
                    for model, name, U, B in zip(models, names, Us,
                                                 game.B_followers if linear else Us)]
         xs, UF = sym.xs, sym.UF
-        leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
-        gl, hl = [], []
-        for t in range(T):
-            g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
-                                                t + game.time_offset, n, mL, bounds=None,
-                                                u_leader=UL[:, t], u_follower=UF[:, t])
-            gl.append(g_t)
-            hl.append(h_t)
-        GL, _ = _stack_stages(ca, gl, "leader.inequalities")
-        HL, _ = _stack_stages(ca, hl, "leader.equalities")
+        leader_cost, GL, _, HL, _ = _leader_rows(ca, game, xs, UL, UF)
         # Multipliers of the inequalities last, in the order of their rows (see _assemble).
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
                        *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.NU) for fs in systems],

@@ -458,6 +458,23 @@ def _player_cost(ca: Any, game: OLGame, model: PlayerModel, name: str, xs: list[
     return total + _scalar(ca, value, f"{name}.terminal_cost")
 
 
+def _leader_rows(ca: Any, game: OLGame, xs: list[Any], UL: Any, UF: Any
+                 ) -> tuple[Any, Any, int, Any, int]:
+    """The leader's cost and its stacked stage constraints: (J^L, G^L, n_G, H^L, n_H)."""
+    n, mL = game.n, game.m_leader
+    leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
+    gl, hl = [], []
+    for t in range(game.horizon):
+        g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
+                                            t + game.time_offset, n, mL, bounds=None,
+                                            u_leader=UL[:, t], u_follower=UF[:, t])
+        gl.append(g_t)
+        hl.append(h_t)
+    GL, ngl = _stack_stages(ca, gl, "leader.inequalities")
+    HL, nhl = _stack_stages(ca, hl, "leader.equalities")
+    return leader_cost, GL, ngl, HL, nhl
+
+
 @dataclass
 class _Symbols:
     """The decision symbols of one horizon: x_0 (a parameter), states, controls, cost data."""
@@ -845,16 +862,7 @@ class _LeaderProblem:
         x0, X, UL, UF, xs, params = sym.x0, sym.X, sym.UL, sym.UF, sym.xs, sym.params
         fs = _follower_system(ca, game, belief, name, sym, check_hessian)
         self.ng, self.nh = fs.ng, fs.nh
-        leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
-        gl, hl = [], []
-        for t in range(T):
-            g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
-                                                t + game.time_offset, n, mL, bounds=None,
-                                                u_leader=UL[:, t], u_follower=UF[:, t])
-            gl.append(g_t)
-            hl.append(h_t)
-        GL, self.ngl = _stack_stages(ca, gl, "leader.inequalities")
-        HL, self.nhl = _stack_stages(ca, hl, "leader.equalities")
+        leader_cost, GL, self.ngl, HL, self.nhl = _leader_rows(ca, game, xs, UL, UF)
         self.layout = _Layout({"X": (n, T), "UL": (mL, T), "UF": (mF, T), "P": (n, T),
                                "LAM": (self.ng, T), "NU": (self.nh, T)})
         w = ca.vertcat(ca.vec(X), ca.vec(UL), ca.vec(UF), ca.vec(fs.P), ca.vec(fs.LAM),

@@ -986,6 +986,25 @@ def _warm_multipliers(warm: Result, problem: _Problem) -> dict[str, Multipliers]
 # The backend
 # --------------------------------------------------------------------------
 
+def checked_options(backend: str, options: dict[str, Any]) -> tuple[float, int]:
+    """``tol`` and ``max_iter`` of a solve (defaults filled in); unknown options refused.
+
+    Raises
+    ------
+    GameError
+        For an option the backend does not know, a bad ``tol``, or a
+        ``max_iter`` that is not a non-negative integer.
+    """
+    check_options(backend, {k: v for k, v in options.items() if k not in COMMON_OPTIONS}, ())
+    tol = check_tol(options.get("tol", DEFAULT_TOL))
+    max_iter = options.get("max_iter")
+    max_iter = DEFAULT_MAX_ITER if max_iter is None else max_iter
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
+            or max_iter < 0:
+        raise GameError(f"max_iter must be a non-negative integer, got {max_iter!r}")
+    return tol, int(max_iter)
+
+
 class ILQBackend:
     """Iterated LQ feedback Stackelberg solver for ConvexGame and NonlinearGame."""
 
@@ -1112,14 +1131,7 @@ class ILQBackend:
             raise GameError(f"the ilq backend solves feedback information on LQGame, "
                             f"ConvexGame or NonlinearGame, got {type(game).__name__} with "
                             f"info={info!r}")
-        check_options(self.name, {k: v for k, v in options.items()
-                                  if k not in COMMON_OPTIONS}, ())
-        tol = check_tol(options.get("tol", DEFAULT_TOL))
-        max_iter = options.get("max_iter")
-        max_iter = DEFAULT_MAX_ITER if max_iter is None else max_iter
-        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
-                or max_iter < 0:
-            raise GameError(f"max_iter must be a non-negative integer, got {max_iter!r}")
+        tol, max_iter = checked_options(self.name, options)
         source = game
         given = belief
         nl, belief = as_nonlinear(game, belief)

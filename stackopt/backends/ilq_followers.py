@@ -40,20 +40,17 @@ from ..lqaffine import (
     fse_affine,
 )
 from ..lqfollowers import not_unique
-from ..nonlinear import NonlinearGame
+from ..nonlinear import NonlinearGame, to_nonlinear
 from ..play import (
-    DEFAULT_TOL,
     FEEDBACK,
     AffinePolicies,
     Strategy,
-    check_tol,
     follower_lists,
     realize_feedback_followers,
 )
 from ..result import Result, SolverStats, Status
-from .base import COMMON_OPTIONS, check_options, check_warm_start
+from .base import check_warm_start
 from .ilq import (
-    DEFAULT_MAX_ITER,
     STATUS_MAP,
     IterationReport,
     Multipliers,
@@ -61,6 +58,7 @@ from .ilq import (
     _DynamicsDerivatives,
     _PlayerDerivatives,
     _Problem,
+    checked_options,
     iterate,
     iterate_from_starts,
     policies_at,
@@ -178,7 +176,7 @@ def _beliefs(game: Any, belief: Any) -> tuple[NonlinearGame, tuple[PlayerModel, 
         return nl, tuple(truth if cost is true else PlayerModel.from_quadratic(cost, "follower")
                          for cost, true, truth in zip(costs, game.followers, nl.followers))
     # a ConvexGame's follower models are its NonlinearGame's (from_convex keeps them)
-    nl = game if isinstance(game, NonlinearGame) else NonlinearGame.from_convex(game)
+    nl = to_nonlinear(game)
     return nl, tuple(game.check_beliefs(belief))
 
 
@@ -315,14 +313,7 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
         one = game.check_beliefs(belief)[0]
         given = None if one is game.followers[0] else one
         return follower_lists(backend.solve(single, x0, info=info, belief=given, **options))
-    check_options(backend.name, {k: v for k, v in options.items()
-                                 if k not in COMMON_OPTIONS}, ())
-    tol = check_tol(options.get("tol", DEFAULT_TOL))
-    max_iter = options.get("max_iter")
-    max_iter = DEFAULT_MAX_ITER if max_iter is None else max_iter
-    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
-            or max_iter < 0:
-        raise GameError(f"max_iter must be a non-negative integer, got {max_iter!r}")
+    tol, max_iter = checked_options(backend.name, options)
     nl, beliefs = _beliefs(game, belief)
     x0v = nl.check_x0(x0)
     warm = check_warm_start(options.get("warm_start"), nl, info)
