@@ -147,7 +147,7 @@ def as_matrix(value: ArrayLike, name: str, *, column: bool = False) -> FloatArra
         raise GameError(f"{name} must be a matrix, got an array with {arr.ndim} dimensions")
     if arr.size == 0:
         raise GameError(f"{name} is empty")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise GameError(f"{name} has non-finite entries (NaN or inf)")
     return arr
 
@@ -179,7 +179,7 @@ def as_vector(value: ArrayLike, name: str, size: int | None = None) -> FloatArra
     arr = as_array(value, name).reshape(-1)
     if size is not None and arr.shape != (size,):
         raise GameError(f"{name} has {arr.size} entries, expected {size}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise GameError(f"{name} has non-finite entries (NaN or inf)")
     return arr
 

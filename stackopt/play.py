@@ -162,6 +162,11 @@ class Strategy:
     closed_loop : tuple of ndarray or None
         Feedback: :func:`~stackopt.lqcore.closed_loop` of ``K_leader`` and
         ``K_follower``, when the backend has it.
+    V_leader : ndarray or None, shape (T+1, n, n)
+        Feedback on an LQ game: the leader's value matrices, for the pipeline
+        to check the leader's conditions (:func:`leader_feedback_residuals`)
+        in one pass with the follower's (:func:`feedback_residuals`); None
+        when ``leader_residuals`` holds them.
     leader_residuals : dict of str to float
         The leader's optimality conditions against its belief, each scaled by
         :func:`relative`.
@@ -185,6 +190,7 @@ class Strategy:
     K_follower: FloatArray | None = None
     V_follower: FloatArray | None = None
     closed_loop: tuple[FloatArray, FloatArray] | None = None
+    V_leader: FloatArray | None = None
     leader_residuals: dict[str, float] = field(default_factory=dict)
     status: Status = Status.OPTIMAL
     affine: lqcore.FSESolution | None = None
@@ -241,6 +247,160 @@ def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: Qu
             "follower_costate": relative(costate[1:] - rhs, costate[1:], rhs, Su)}
 
 
+class _Equations:
+    r"""The relative residuals of several equations, from one buffer in one pass.
+
+    Each equation gets two blocks of one flat buffer (:meth:`equation`): one
+    for its error, one for its terms, stacked along the first axis.  After
+    they are written, :meth:`residuals` takes one in-place :math:`|\cdot|`
+    and one ``maximum.reduceat`` over all blocks and forms every equation's
+    :func:`relative` from the two maxima: the same numbers as :func:`relative`
+    per equation, where on the small arrays of one game the reductions per
+    array cost more than the arithmetic.
+
+    Parameters
+    ----------
+    size : int
+        Floats all the blocks take (see :func:`_feedback_size`).
+    """
+
+    def __init__(self, size: int) -> None:
+        self._buffer = np.empty(size)
+        self._used = 0
+        self._starts: list[int] = []
+        self._names: list[str] = []
+
+    def equation(self, name: str, error_shape: tuple[int, ...],
+                 terms_shape: tuple[int, ...]) -> tuple[FloatArray, FloatArray]:
+        """The blocks to write equation ``name``'s error and its stacked terms into.
+
+        Neither may be empty (an LQ game has T, n, m >= 1): reduceat would read
+        the next block's first entry as an empty block's maximum.
+        """
+        start = self._used
+        middle = start + math.prod(error_shape)
+        end = middle + math.prod(terms_shape)
+        buffer = self._buffer
+        self._starts += (start, middle)
+        self._used = end
+        self._names.append(name)
+        # a buffer too small makes the slice short, which reshape refuses
+        return buffer[start:middle].reshape(error_shape), buffer[middle:end].reshape(terms_shape)
+
+    def residuals(self) -> dict[str, float]:
+        """Every equation's :func:`relative` (``inf`` if anything is non-finite)."""
+        used = self._buffer[:self._used]
+        np.abs(used, out=used)
+        maxima = np.maximum.reduceat(used, self._starts).tolist()
+        out = {}
+        for name, error, scale in zip(self._names, maxima[::2], maxima[1::2]):
+            finite = math.isfinite(error) and math.isfinite(scale)
+            out[name] = error / max(scale, _TINY) if finite else math.inf
+        return out
+
+
+def _feedback_size(T: int, n: int, m: int) -> int:
+    """Floats one player's FB conditions take in :class:`_Equations` (m its inputs)."""
+    return 3 * T * m * n + (4 * T + 3) * n * n
+
+
+def _value_conditions(eqs: _Equations, name: str, V: FloatArray, cost: QuadraticCost,
+                      P: FloatArray, G: FloatArray) -> None:
+    r"""The value recursion of a player under played gains, as equation ``name``.
+
+    :math:`V_t = Q + P_t^\top V_{t+1} P_t + G_t^\top R G_t`, :math:`V_T = Q_T`;
+    ``G`` is the player's own gain (:math:`U_t` for the follower, :math:`K^L_t`
+    for the leader).  Its terms: :math:`V`, :math:`Q`, :math:`P^\top V P`,
+    :math:`G^\top R G`.
+    """
+    T, n = P.shape[0], P.shape[-1]
+    error, terms = eqs.equation(name, (T + 1, n, n), (3 * T + 2, n, n))
+    PVP, GRG = terms[:T], terms[T:2 * T]
+    np.matmul(P.swapaxes(1, 2), np.matmul(V[1:], P), out=PVP)
+    np.matmul(G.swapaxes(1, 2), np.matmul(cost.R, G), out=GRG)
+    terms[2 * T:-1] = V
+    terms[-1] = cost.Q
+    stages = error[:T]
+    np.subtract(V[:-1], PVP, out=stages)
+    stages -= GRG
+    stages -= cost.Q
+    np.subtract(V[-1], cost.Q_terminal, out=error[T])
+
+
+def _follower_conditions(eqs: _Equations, B_follower: FloatArray, cost: QuadraticCost,
+                         K_follower: FloatArray, V: FloatArray,
+                         maps: tuple[FloatArray, FloatArray]) -> None:
+    """The equations of :func:`follower_feedback_residuals`, into ``eqs``."""
+    T, m, n = K_follower.shape
+    error, terms = eqs.equation("follower_stationarity", (T, m, n), (2 * T, m, n))
+    BtV, MK = terms[:T], terms[T:]
+    np.matmul(B_follower.T, V[1:], out=BtV)
+    np.matmul(cost.R + np.matmul(BtV, B_follower), K_follower, out=MK)
+    np.subtract(MK, BtV, out=error)
+    P, U = maps
+    _value_conditions(eqs, "follower_value", V, cost, P, U)
+
+
+def _leader_conditions(eqs: _Equations, game: LQGame, K_leader: FloatArray,
+                       B_follower: FloatArray, K_follower: FloatArray, V: FloatArray,
+                       P: FloatArray) -> None:
+    """The equations of :func:`leader_feedback_residuals`, into ``eqs``."""
+    A, BL, L = game.A, game.B_leader, game.leader
+    T, m, n = K_leader.shape
+    # W_t = y^T V E with y = E B^L, in products of m x n blocks: W = y^T V - (y^T V B^F) K^F
+    y = BL - np.matmul(B_follower, np.matmul(K_follower, BL))
+    yV = np.matmul(y.swapaxes(1, 2), V[1:])
+    W = yV - np.matmul(np.matmul(yV, B_follower), K_follower)
+    error, terms = eqs.equation("leader_stationarity", (T, m, n), (2 * T, m, n))
+    lhs, WA = terms[:T], terms[T:]
+    np.matmul(np.matmul(W, BL) + L.R, K_leader, out=lhs)
+    np.matmul(W, A, out=WA)
+    np.subtract(lhs, WA, out=error)
+    _value_conditions(eqs, "leader_value", V, L, P, K_leader)
+
+
+def feedback_residuals(game: LQGame, K_leader: FloatArray, *,
+                       leader: tuple[FloatArray, FloatArray, FloatArray] | None = None,
+                       follower: tuple[QuadraticCost, FloatArray, FloatArray,
+                                       tuple[FloatArray, FloatArray]] | None = None
+                       ) -> dict[str, float]:
+    r"""Both players' FB conditions in one pass (one buffer, one reduction).
+
+    The equations and numbers of :func:`leader_feedback_residuals` and
+    :func:`follower_feedback_residuals`, each scaled as by :func:`relative`.
+
+    Parameters
+    ----------
+    game : LQGame
+    K_leader : ndarray, shape (T, m_L, n)
+    leader : tuple, optional
+        ``(K_believed, V_leader, P_believed)``: the believed follower's gains,
+        the leader's value matrices and the closed loop :math:`P_t` of the two
+        (:func:`~stackopt.lqcore.closed_loop`).
+    follower : tuple, optional
+        ``(cost, K_follower, V_follower, (P, U))``: the follower cost checked,
+        its gains and values, and their closed loop.
+
+    Returns
+    -------
+    dict
+        The residuals of the players given.
+    """
+    T, _, n = K_leader.shape
+    size = _feedback_size(T, n, game.m_leader) if leader else 0
+    if follower:
+        size += _feedback_size(T, n, game.m_follower)
+    eqs = _Equations(size)
+    if leader:
+        K_believed, V_leader, P_believed = leader
+        _leader_conditions(eqs, game, K_leader, game.B_follower, K_believed, V_leader,
+                           P_believed)
+    if follower:
+        cost, K_follower, V_follower, maps = follower
+        _follower_conditions(eqs, game.B_follower, cost, K_follower, V_follower, maps)
+    return eqs.residuals()
+
+
 def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: FloatArray,
                                 K_follower: FloatArray, V: FloatArray,
                                 maps: tuple[FloatArray, FloatArray] | None = None
@@ -273,30 +433,9 @@ def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: Flo
     dict
         ``follower_stationarity`` and ``follower_value``, each :func:`relative`.
     """
-    BF = game.B_follower
-    BtV = np.matmul(BF.T, V[1:])
-    M = cost.R + np.matmul(BtV, BF)
-    MK = np.matmul(M, K_follower)
-    P, U = maps if maps is not None else closed_loop(game.A, game.B_leader, BF, K_leader,
-                                                       K_follower)
-    return {"follower_stationarity": relative(MK - BtV, MK, BtV),
-            "follower_value": _value_residual(V, cost, P, U)}
-
-
-def _value_residual(V: FloatArray, cost: QuadraticCost, P: FloatArray,
-                    G: FloatArray) -> float:
-    r"""Relative residual of the value recursion of a player under played gains.
-
-    :math:`V_t = Q + P_t^\top V_{t+1} P_t + G_t^\top R G_t`, :math:`V_T = Q_T`;
-    ``G`` is the player's own gain (:math:`U_t` for the follower, :math:`K^L_t`
-    for the leader).
-    """
-    PVP = np.matmul(P.swapaxes(1, 2), np.matmul(V[1:], P))
-    GRG = np.matmul(G.swapaxes(1, 2), np.matmul(cost.R, G))
-    stages = V[:-1] - PVP
-    stages -= GRG
-    stages -= cost.Q
-    return relative((stages, V[-1] - cost.Q_terminal), V, cost.Q, PVP, GRG)
+    if maps is None:
+        maps = closed_loop(game.A, game.B_leader, game.B_follower, K_leader, K_follower)
+    return feedback_residuals(game, K_leader, follower=(cost, K_follower, V, maps))
 
 
 def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: FloatArray,
@@ -331,15 +470,13 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     dict
         ``leader_stationarity`` and ``leader_value``, each :func:`relative`.
     """
-    A, BL, L = game.A, game.B_leader, game.leader
     BF = game.B_follower if B_follower is None else B_follower
-    E = np.eye(game.n) - np.matmul(BF, K_follower)
-    W = np.matmul(np.matmul(E, BL).swapaxes(1, 2), np.matmul(V[1:], E))
-    lhs = np.matmul(np.matmul(W, BL) + L.R, K_leader)
-    WA = np.matmul(W, A)
-    P, _ = maps if maps is not None else closed_loop(A, BL, BF, K_leader, K_follower)
-    return {"leader_stationarity": relative(lhs - WA, lhs, WA),
-            "leader_value": _value_residual(V, L, P, K_leader)}
+    P, _ = maps if maps is not None else closed_loop(game.A, game.B_leader, BF, K_leader,
+                                                       K_follower)
+    T, m, n = K_leader.shape
+    eqs = _Equations(_feedback_size(T, n, m))
+    _leader_conditions(eqs, game, K_leader, BF, K_follower, V, P)
+    return eqs.residuals()
 
 
 def _affine_loop(game: LQGame, sol: lqcore.FSESolution
@@ -854,7 +991,9 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
     unique best response); otherwise the follower's Riccati closed-loop law
     (:func:`stackopt.lqcore.follower_play_open_loop`) gives the response and
     the states.  Feedback: the same with the follower's DP equations and
-    :func:`stackopt.lqcore.follower_feedback`, rolled out in closed loop.
+    :func:`stackopt.lqcore.follower_feedback`, rolled out in closed loop; a
+    strategy with ``V_leader`` has the leader's conditions checked here too,
+    in the same pass (:func:`feedback_residuals`).
 
     Parameters
     ----------
@@ -894,15 +1033,26 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
         if strategy.affine is not None or not truth.is_plain:
             return _realize_lq_feedback_affine(game, x0, strategy, residuals,
                                                belief_is_truth, tol)
-        KF, V = strategy.K_follower, strategy.V_follower
+        KF, V, maps = strategy.K_follower, strategy.V_follower, strategy.closed_loop
+        if KF is not None and maps is None:
+            maps = closed_loop(A, BL, BF, KL, KF)
+        # The leader's conditions (against the believed gains) are checked in one pass
+        # with the follower's (feedback_residuals).
+        leader = None
+        if strategy.V_leader is not None:
+            assert KF is not None and maps is not None
+            leader = (KF, strategy.V_leader, maps[0])
         checked = {}
-        maps = strategy.closed_loop
-        if belief_is_truth and KF is not None and V is not None:
-            checked = follower_feedback_residuals(game, truth, KL, KF, V, maps)
-        if not checked or not max(checked.values()) <= tol:
+        if belief_is_truth and KF is not None and V is not None and maps is not None:
+            checked = feedback_residuals(game, KL, leader=leader,
+                                         follower=(truth, KF, V, maps))
+            leader = None
+        if not checked or not max(checked["follower_stationarity"],
+                                  checked["follower_value"]) <= tol:
             KF, V = lqcore.follower_feedback(game, KL)
             maps = closed_loop(A, BL, BF, KL, KF)
-            checked = follower_feedback_residuals(game, truth, KL, KF, V, maps)
+            checked.update(feedback_residuals(game, KL, leader=leader,
+                                              follower=(truth, KF, V, maps)))
         assert KF is not None
         residuals.update(checked)
         x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF, maps)
@@ -990,15 +1140,19 @@ def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
     BF = np.hstack(Bs)
     E = np.eye(n) - np.matmul(BF, K_followers)            # I - sum_i B^i K^i_t
     P, U = maps
-    out: dict[str, float] = {}
+    T = K_followers.shape[0]
+    eqs = _Equations(sum(_feedback_size(T, n, m) for m in game.m_followers))
     for j, (B, cost, K, Uj) in enumerate(zip(Bs, costs, split_rows(K_followers, game.m_followers),
                                               split_rows(U, game.m_followers))):
+        m = B.shape[1]
+        error, terms = eqs.equation(f"follower[{j}]_stationarity", (T, m, n), (2 * T, m, n))
+        lhs, rhs = terms[:T], terms[T:]
         BtV = np.matmul(B.T, V[1:, j])
-        lhs = np.matmul(cost.R + np.matmul(BtV, B), K)
-        rhs = np.matmul(BtV, E + np.matmul(B, K))          # the others' part of E only
-        out[f"follower[{j}]_stationarity"] = relative(lhs - rhs, lhs, rhs)
-        out[f"follower[{j}]_value"] = _value_residual(V[:, j], cost, P, Uj)
-    return out
+        np.matmul(cost.R + np.matmul(BtV, B), K, out=lhs)
+        np.matmul(BtV, E + np.matmul(B, K), out=rhs)      # the others' part of E only
+        np.subtract(lhs, rhs, out=error)
+        _value_conditions(eqs, f"follower[{j}]_value", V[:, j], cost, P, Uj)
+    return eqs.residuals()
 
 
 def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
@@ -1906,7 +2060,8 @@ def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
 
 
 __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol",
-           "dynamics_residual", "failed", "finish", "fixed_point_residuals",
+           "dynamics_residual", "failed", "feedback_residuals", "finish",
+           "fixed_point_residuals",
            "follower_feedback_residuals", "follower_feedback_residuals_affine",
            "follower_key", "follower_lists", "follower_open_loop_residuals",
            "followers_open_loop_residuals",

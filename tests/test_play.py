@@ -118,6 +118,64 @@ def test_the_fused_play_check_is_the_separate_equations(seed: int, T: int, costa
     assert costs == pytest.approx(expected, rel=PIPELINE["fused_check"])
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), T=st.integers(1, 25),
+       bad=st.sampled_from([None, np.nan, np.inf]))
+def test_the_one_pass_feedback_check_is_the_textbook_equations(seed: int, T: int,
+                                                               bad: float | None) -> None:
+    """feedback_residuals gives relative() of the FB equations as written in the paper.
+
+    On arbitrary (non-solution, non-symmetric) gains and values, so that every
+    residual is O(1): the second path forms :math:`E_t = I - B^F K^F_t`,
+    :math:`W_t = (E_t B^L)^\top V^L_{t+1} E_t` and the closed loops literally
+    and scales each equation with relative() (no shared buffer, no reordered
+    products).  A non-finite entry never passes.
+    """
+    from stackopt.play import feedback_residuals
+
+    rng = np.random.default_rng(seed)
+    game, belief, _ = random_game(seed, int(rng.integers(1, 5)), int(rng.integers(1, 3)),
+                                  int(rng.integers(1, 3)), T, float(rng.uniform(0.5, 3.5)))
+    A, BL, BF, L, n = game.A, game.B_leader, game.B_follower, game.leader, game.n
+    KL = rng.standard_normal((T, game.m_leader, n))
+    K_believed, K_played = (rng.standard_normal((T, game.m_follower, n)) for _ in range(2))
+    VL, VF = (rng.standard_normal((T + 1, n, n)) for _ in range(2))
+    if bad is not None:
+        arrays = [KL, K_believed, K_played, VL, VF]
+        arrays[int(rng.integers(len(arrays)))].flat[int(rng.integers(T * n))] = bad
+
+    def closed(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pre = np.stack([A - BL @ KL[t] for t in range(T)])
+        return np.stack([(np.eye(n) - BF @ K[t]) @ pre[t] for t in range(T)]), K @ pre
+
+    def value(V: np.ndarray, cost: so.QuadraticCost, P: np.ndarray, G: np.ndarray) -> float:
+        PVP = np.stack([P[t].T @ V[t + 1] @ P[t] for t in range(T)])
+        GRG = np.stack([G[t].T @ cost.R @ G[t] for t in range(T)])
+        return relative((V[:-1] - cost.Q - PVP - GRG, V[-1] - cost.Q_terminal),
+                        V, cost.Q, PVP, GRG)
+
+    with np.errstate(all="ignore"):
+        P_believed, _ = closed(K_believed)
+        P, U = closed(K_played)
+        E = [np.eye(n) - BF @ K_believed[t] for t in range(T)]
+        W = np.stack([(E[t] @ BL).T @ VL[t + 1] @ E[t] for t in range(T)])
+        lhs, WA = (W @ BL + L.R) @ KL, W @ A
+        BtV = np.stack([BF.T @ VF[t + 1] for t in range(T)])
+        MK = (belief.R + BtV @ BF) @ K_played
+        expected = {"leader_stationarity": relative(lhs - WA, lhs, WA),
+                    "leader_value": value(VL, L, P_believed, KL),
+                    "follower_stationarity": relative(MK - BtV, MK, BtV),
+                    "follower_value": value(VF, belief, P, U)}
+        got = feedback_residuals(game, KL, leader=(K_believed, VL, P_believed),
+                                 follower=(belief, K_played, VF, (P, U)))
+    assert got.keys() == expected.keys()
+    if bad is not None:
+        assert any(value == np.inf for value in got.values())
+    for key, value in expected.items():
+        assert got[key] == np.inf if not np.isfinite(value) else got[key] == pytest.approx(
+            value, rel=PIPELINE["fused_check"]), key
+
+
 @pytest.mark.casadi
 @pytest.mark.qp
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -21,6 +21,7 @@ from ..lqcore import (
     OPEN_LOOP,
     closed_loop,
     fse,
+    fse_sweep,
     is_affine,
     olse_controls,
     olse_plan,
@@ -59,8 +60,10 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     the leader's check ``leader_plan`` is the plan's relative distance to the
     TPBVP's (:func:`_batch_leader_residual`).  FB: the FSE gains of
     :func:`~stackopt.lqcore.fse` with the believed follower's gains and value
-    matrices, checked by :func:`~stackopt.play.leader_feedback_residuals`
-    (costs with linear or cross terms: the affine FSE, its policies in
+    matrices and the leader's values (``Strategy.V_leader``): the pipeline
+    checks the leader's conditions (:func:`~stackopt.play.leader_feedback_residuals`)
+    in one pass with the follower's (costs with linear or cross terms: the
+    affine FSE, its policies in
     ``Strategy.affine``, checked by
     :func:`~stackopt.play.leader_feedback_residuals_affine`).
 
@@ -99,15 +102,15 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
                                 leader_residuals=leader_feedback_residuals_affine(
                                     game, sol_affine))
         else:
-            sol = fse(game, belief)
+            # the belief is checked and plain here: the sweep itself, without fse's checks
+            sol = fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief,
+                            game.horizon)
             stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
             loop = closed_loop(game.A, game.B_leader, game.B_follower, sol.K_leader,
                                sol.K_follower)
             strategy = Strategy(FEEDBACK, stats, K_leader=sol.K_leader,
                                 K_follower=sol.K_follower, V_follower=sol.V_follower,
-                                closed_loop=loop,
-                                leader_residuals=leader_feedback_residuals(
-                                    game, sol.K_leader, sol.K_follower, sol.V_leader, loop))
+                                closed_loop=loop, V_leader=sol.V_leader)
     stats.solve_time = time.perf_counter() - start
     return strategy
 
