@@ -1973,9 +1973,13 @@ def closed_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
     P : ndarray, shape (T, n, n)
     U : ndarray, shape (T, m_F, n)
     """
-    pre = A - np.matmul(B_leader, K_leader)
+    # in place: two (T, n, n) arrays rather than four
+    pre = np.matmul(B_leader, K_leader)
+    np.subtract(A, pre, out=pre)
     U = np.matmul(K_follower, pre)
-    return pre - np.matmul(B_follower, U), U
+    P = np.matmul(B_follower, U)
+    np.subtract(pre, P, out=P)
+    return P, U
 
 
 def feedback_rollout(game: LQGame, x0: FloatArray, K_leader: FloatArray,

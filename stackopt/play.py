@@ -670,7 +670,8 @@ class PlayCheck:
         self.terminal = np.hstack([L.Q_terminal.T, F.Q_terminal.T])
         self.costate = costate
         self.n = n
-        self.split = (mL + n, mL + 2 * n + mF)     # the leader's and the follower's cost blocks
+        self.costed = mL + 2 * n + mF               # the cost blocks: the leader's, the follower's
+        self.players = np.array([0, mL + n])        # where each player's cost blocks start
 
     def __call__(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
                  costate: FloatArray | None = None
@@ -706,28 +707,22 @@ class PlayCheck:
             W[0, c[9]:c[11]] = 0.0
         # the maxima of |.| over the stages, block by block
         whole = np.maximum.reduceat(_MAX(np.abs(W), axis=0), self.starts).tolist()
-        lead, split = self.split
-        stage = (Y[:, :split] * W[:, :split]).sum(axis=0).tolist()
-        xT = x[-1]
-        ends = (xT @ self.terminal).tolist()        # Q^L_T x_T, then Q^F_T x_T
-        xT_list = xT.tolist()
-        costs = (sum(stage[:lead]) + _dot(xT_list, ends[:n]),
-                 sum(stage[lead:]) + _dot(xT_list, ends[n:]))
+        xT, k = x[-1], self.costed
+        ends = xT @ self.terminal                   # Q^L_T x_T, then Q^F_T x_T
+        # each player's stage costs (its blocks of y_t times y_t' M), then x_T' Q_T x_T
+        stage = np.add.reduceat((Y[:, :k] * W[:, :k]).sum(axis=0), self.players)
+        a, b = (stage + ends.reshape(2, n) @ xT).tolist()
+        costs = (a, b)
         checks = {"dynamics": _ratio((whole[5],), (whole[6], whole[4]))}
         if self.costate:
             assert costate is not None
             # and p_T = Q^F_T x_T apart
-            end_rhs = [abs(v) for v in ends[n:]]
-            end_error = [abs(p - v) for p, v in zip(costate[-1].tolist(), ends[n:])]
+            end_rhs = [abs(v) for v in ends[n:].tolist()]
+            end_error = [abs(p - v) for p, v in zip(costate[-1].tolist(), ends[n:].tolist())]
             checks["follower_stationarity"] = _ratio((whole[8],), (whole[3], whole[7]))
             checks["follower_costate"] = _ratio([whole[10]] + end_error,
                                                 [whole[11], whole[9]] + end_rhs)
         return checks, costs
-
-
-def _dot(a: list[float], b: list[float]) -> float:
-    """The inner product of two short lists (cheaper than numpy on a handful of entries)."""
-    return sum(p * q for p, q in zip(a, b))
 
 
 def play_check(game: LQGame, costate: bool) -> PlayCheck | _SeparateChecks:
