@@ -41,9 +41,9 @@ def median_time(fn: Callable[[], object], *, repeat: int = 7, min_time: float = 
     return statistics.median(samples)
 
 
-def paired_times(first: Callable[[], object], second: Callable[[], object], *,
-                 rounds: int = 201, min_time: float = 0.01) -> tuple[float, float]:
-    """Median CPU seconds per call of two functions timed in alternation (robust ratios).
+def paired_samples(first: Callable[[], object], second: Callable[[], object], *,
+                   rounds: int = 201, min_time: float = 0.01) -> tuple[list[float], list[float]]:
+    """CPU seconds per call of two functions timed in alternation, one sample per round.
 
     Each round times a batch of ``first`` then a batch of ``second`` (batches of
     at least ``min_time`` s), so a load change on a shared machine hits both
@@ -63,6 +63,16 @@ def paired_times(first: Callable[[], object], second: Callable[[], object], *,
             for _ in range(number):
                 fn()
             out.append((clock() - start) / number)
+    return a, b
+
+
+def paired_times(first: Callable[[], object], second: Callable[[], object], *,
+                 rounds: int = 201, min_time: float = 0.01) -> tuple[float, float]:
+    """Median CPU seconds per call of two functions timed in alternation (robust ratios).
+
+    The medians of :func:`paired_samples`.
+    """
+    a, b = paired_samples(first, second, rounds=rounds, min_time=min_time)
     return statistics.median(a), statistics.median(b)
 
 

@@ -12,6 +12,7 @@ Run: ``python benchmarks/bench_pipeline.py``.
 
 from __future__ import annotations
 
+import statistics
 import warnings
 
 import _common  # noqa: F401  (pins BLAS threads before numpy loads)
@@ -39,8 +40,8 @@ def main() -> None:
                 return so.solve(game, x0, info=info, backend="lq")
 
             assert full().status is so.Status.OPTIMAL
-            t_bare, t_full = _common.paired_times(bare, full, rounds=101 if T < 100 else 31)
-            rows.append((f"lq {info}", T, t_bare, t_full))
+            rows.append((f"lq {info}", T,
+                         *_common.paired_samples(bare, full, rounds=101 if T < 100 else 31)))
     game, _, x0 = make_game(20)
     casadi = so.solve(game, x0, backend="casadi")
     assert casadi.status is so.Status.OPTIMAL
@@ -54,15 +55,19 @@ def main() -> None:
             return so.solve(game, 0.9 * x0, backend="casadi", warm_start=casadi)
 
     rows.append(("casadi warm re-solve vs lq solve()", 20,
-                 *_common.paired_times(closed, resolve, rounds=51)))
+                 *_common.paired_samples(closed, resolve, rounds=51)))
     lines = ["## solve() end to end vs the bare closed form (bench_pipeline)", "",
              f"n = {N}, scalar controls; median CPU times of batches timed in alternation; the "
              "ratio is the pipeline's overhead (target: at most 1.3 for lq, 3 for the "
-             "casadi re-solve).", "",
-             "| what | T | baseline | solve() | ratio |", "|---|---|---|---|---|"]
-    for what, T, base, full in rows:
+             "casadi re-solve), with the 10th to 90th percentiles of the ratios of the "
+             "paired batches (the spread of one run on this shared machine).", "",
+             "| what | T | baseline | solve() | ratio | p10-p90 |", "|---|---|---|---|---|---|"]
+    for what, T, base_samples, full_samples in rows:
+        base, full = statistics.median(base_samples), statistics.median(full_samples)
+        low, *_, high = statistics.quantiles(
+            [f / b for b, f in zip(base_samples, full_samples)], n=10)
         lines.append(f"| {what} | {T} | {base * 1e3:.3f} ms | {full * 1e3:.3f} ms "
-                     f"| {full / base:.2f} |")
+                     f"| {full / base:.2f} | {low:.2f}-{high:.2f} |")
     lines += ["", f"Machine: {_common.machine()}"]
     text = "\n".join(lines)
     print(text)
