@@ -6,7 +6,7 @@ from typing import Any
 
 from numpy.typing import ArrayLike
 
-from .backends import Backend, available_backends, get_backend
+from .backends import REGISTRY, Backend, available_backends, get_backend
 from .bilevel import Bilevel
 from .exceptions import GameError
 from .result import Result
@@ -101,8 +101,10 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         raise GameError(f"x0 must be numeric, got None (the initial state is required to "
                         f"solve a {type(game).__name__})")
     if backend is None:
-        backend = next((name for name in available_backends()
-                        if get_backend(name).accepts(game, info)), None)
+        # in registry order, looking a backend's packages up only when the ones before
+        # it do not accept the game (a missing package is looked up on every call)
+        backend = next((name for name, entry in REGISTRY.items()
+                        if entry.installed() and get_backend(name).accepts(game, info)), None)
         if backend is None:
             raise GameError(f"no installed backend can solve this {type(game).__name__} with "
                             f"info={info!r} (installed: {', '.join(available_backends())})")

@@ -243,6 +243,25 @@ def test_bad_solve_arguments() -> None:
         so.solve(game, [1.0, 0.0], backend="nope")
 
 
+def test_a_backend_installed_after_a_failed_lookup_is_found(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A package missing at one lookup and present at the next (pip install in a session)."""
+    import sys
+
+    from stackopt import backends
+
+    monkeypatch.setattr(backends, "_FOUND", backends._FOUND - {"casadi"})   # never looked up
+    with monkeypatch.context() as hidden:
+        hidden.setitem(sys.modules, "casadi", None)                     # not installed
+        hidden.setattr(backends, "_INSTANCES", {})                      # nor loaded
+        assert "casadi" not in so.available_backends()
+        with pytest.raises(so.BackendNotFound, match="backend 'casadi' needs casadi"):
+            so.solve(make(), [1.0, 0.0], backend="casadi")
+    assert "casadi" not in backends._FOUND
+    assert "casadi" in so.available_backends()                           # installed now
+    assert so.solve(make(), [1.0, 0.0], backend="casadi").status is so.Status.OPTIMAL
+
+
 def test_bad_simulate_arguments() -> None:
     game = make()
     x0 = [1.0, 0.0]

@@ -212,12 +212,20 @@ def test_finite_family_equals_enumeration(name: str, info: str, tau: int) -> Non
 
 
 def _without_casadi(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Make ``import casadi`` fail (None in sys.modules) for this test."""
+    """Make ``import casadi`` fail (None in sys.modules) for this test, as if not installed.
+
+    The backend registry forgets having found it, so that it reports casadi's
+    backends missing (and finds them again after the test).
+    """
     import sys
 
+    from stackopt import backends
+
     monkeypatch.setitem(sys.modules, "casadi", None)
+    monkeypatch.setattr(backends, "_FOUND", backends._FOUND - {"casadi"})
     with pytest.raises(ImportError):
         import casadi  # noqa: F401
+    assert "casadi" not in so.available_backends()
 
 
 @pytest.mark.parametrize("name,info", [("appendix_b", "open_loop"), ("appendix_c", "feedback")])

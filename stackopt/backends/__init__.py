@@ -6,7 +6,6 @@ casadi or cvxpy; availability is checked with :func:`importlib.util.find_spec`.
 
 from __future__ import annotations
 
-import functools
 import importlib
 import importlib.util
 from dataclasses import dataclass
@@ -26,7 +25,7 @@ class BackendEntry:
     extra: str
 
     def installed(self) -> bool:
-        """Whether every required module can be imported (looked up once per process)."""
+        """Whether every required module can be imported (see :func:`_found`)."""
         return all(_found(mod) for mod in self.required_modules)
 
     def load(self) -> Backend:
@@ -36,10 +35,22 @@ class BackendEntry:
         return backend
 
 
-@functools.cache
+_FOUND: set[str] = set()
+
+
 def _found(module: str) -> bool:
-    """Whether ``module`` can be imported; cached, since ``solve`` asks on every call."""
-    return importlib.util.find_spec(module) is not None
+    """Whether ``module`` can be imported.
+
+    A module found is remembered (``solve`` asks on every call); one not found
+    is looked up again next time, since it may have been installed meanwhile
+    (``pip install`` in a running notebook).
+    """
+    if module in _FOUND:
+        return True
+    if importlib.util.find_spec(module) is None:
+        return False
+    _FOUND.add(module)
+    return True
 
 
 REGISTRY: dict[str, BackendEntry] = {
