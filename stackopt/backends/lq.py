@@ -62,10 +62,9 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     :func:`~stackopt.lqcore.fse` with the believed follower's gains and value
     matrices and the leader's values (``Strategy.V_leader``): the pipeline
     checks the leader's conditions (:func:`~stackopt.play.leader_feedback_residuals`)
-    in one pass with the follower's (costs with linear or cross terms: the
-    affine FSE, its policies in
-    ``Strategy.affine``, checked by
-    :func:`~stackopt.play.leader_feedback_residuals_affine`).
+    in one pass with the follower's.  Costs with linear or cross terms: the
+    affine FSE, its policies in ``Strategy.affine``, checked by
+    :func:`~stackopt.play.leader_feedback_residuals_affine`.
 
     Parameters
     ----------
