@@ -1853,6 +1853,18 @@ def _feedback_plan_gap(game: Any, belief: Any, x0: FloatArray, policies: AffineP
                relative(u_leader - uL, uL))
 
 
+def _unplayable(game: Any, strategy: Strategy,
+                policies: AffinePolicies | None) -> Result | None:
+    """The failed Result of feedback policies that cannot be realized, else None."""
+    if policies is None or strategy.x is None or strategy.u_leader is None \
+            or strategy.u_follower is None:
+        return failed(game, FEEDBACK, strategy, "the solver computed no policy")
+    if not strategy.status.ok:
+        return failed(game, FEEDBACK, strategy,
+                      f"the iteration ended with {strategy.stats.raw_status}")
+    return None
+
+
 def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
                      policies: AffinePolicies | None, belief: Any, approximate: Approximator,
                      respond: FeedbackResponder, *, belief_is_truth: bool,
@@ -1897,12 +1909,10 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
     -------
     Result
     """
+    if (refused := _unplayable(game, strategy, policies)) is not None:
+        return refused
     xa, uLa, uFa = strategy.x, strategy.u_leader, strategy.u_follower
-    if policies is None or xa is None or uLa is None or uFa is None:
-        return failed(game, FEEDBACK, strategy, "the solver computed no policy")
-    if not strategy.status.ok:
-        return failed(game, FEEDBACK, strategy,
-                      f"the iteration ended with {strategy.stats.raw_status}")
+    assert policies is not None and xa is not None and uLa is not None and uFa is not None
     residuals = dict(strategy.leader_residuals)
     with np.errstate(all="ignore"):
         residuals.update(fixed_point_residuals(approximate(xa, uLa, uFa, "belief"), xa, uLa,
@@ -2009,12 +2019,10 @@ def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
     """
     from .lqfollowers import split_rows
 
+    if (refused := _unplayable(game, strategy, policies)) is not None:
+        return refused
     xa, uLa, uFa = strategy.x, strategy.u_leader, strategy.u_follower
-    if policies is None or xa is None or uLa is None or uFa is None:
-        return failed(game, FEEDBACK, strategy, "the solver computed no policy")
-    if not strategy.status.ok:
-        return failed(game, FEEDBACK, strategy,
-                      f"the iteration ended with {strategy.stats.raw_status}")
+    assert policies is not None and xa is not None and uLa is not None and uFa is not None
     ms = game.m_followers
     residuals = dict(strategy.leader_residuals)
     with np.errstate(all="ignore"):

@@ -832,6 +832,18 @@ def _empty_iterate(x: FloatArray, uL: FloatArray, uF: FloatArray) -> Iterate:
     return Iterate(x, uL, uF, None, sol, nan, 0.0)  # type: ignore[arg-type]
 
 
+def response_play(rep: IterationReport) -> tuple[Any, ...]:
+    """A best-response iteration as a ``FeedbackResponder``'s answer.
+
+    ``(x, u_leader, u_follower, policies or None, status, report)``.
+    """
+    last = rep.last
+    return (last.x, last.u_leader, last.u_follower,
+            policies_at(last) if last.approx is not None else None,
+            STATUS_MAP.get(rep.outcome, Status.SOLVER_ERROR),
+            {"raw_status": rep.outcome, "iterations": rep.iterations, "measure": last.measure})
+
+
 def policies_at(it: Iterate) -> AffinePolicies:
     r"""The iterate's LQ-equilibrium policies in absolute form, around its trajectory.
 
@@ -1185,12 +1197,7 @@ class ILQBackend:
                           roles=("follower",))
             true_mults[0] = rep.multipliers
             responded[0] = rep.last
-            status = STATUS_MAP.get(rep.outcome, Status.SOLVER_ERROR)
-            ok = rep.last.approx is not None
-            return (rep.last.x, rep.last.u_leader, rep.last.u_follower,
-                    policies_at(rep.last) if ok else None, status,
-                    {"raw_status": rep.outcome, "iterations": rep.iterations,
-                     "measure": rep.last.measure})
+            return response_play(rep)
 
         result = realize_feedback(nl, x0v, strategy, policies, belief, approximate, respond,
                                   belief_is_truth=truth, tol=tol)
@@ -1201,4 +1208,4 @@ class ILQBackend:
 
 
 __all__ = ["ILQBackend", "Iterate", "IterationReport", "Multipliers", "iterate",
-           "iterate_from_starts", "policies_at"]
+           "iterate_from_starts", "policies_at", "response_play"]

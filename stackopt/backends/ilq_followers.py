@@ -62,6 +62,7 @@ from .ilq import (
     iterate,
     iterate_from_starts,
     policies_at,
+    response_play,
 )
 
 FloatArray = NDArray[np.float64]
@@ -352,12 +353,7 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
                       leader=(pol.K_leader, pol.k_leader), roles=("follower",))
         true_mults[0] = rep.multipliers
         _refuse_if_not_unique(rep, "TRUE", (pol.K_leader, pol.k_leader))
-        status = STATUS_MAP.get(rep.outcome, Status.SOLVER_ERROR)
-        ok = rep.last.approx is not None
-        return (rep.last.x, rep.last.u_leader, rep.last.u_follower,
-                policies_at(rep.last) if ok else None, status,
-                {"raw_status": rep.outcome, "iterations": rep.iterations,
-                 "measure": rep.last.measure})
+        return response_play(rep)
 
     result = realize_feedback_followers(nl, x0v, strategy, policies, beliefs, approximate,
                                         respond, belief_is_truth=truth, tol=tol)
