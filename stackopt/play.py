@@ -178,6 +178,17 @@ class Strategy:
         ``STATUS_MAP``); :func:`realize` grades on top of it.
     stats : SolverStats
         The solver report.
+    realization : Realization or None
+        How the pipeline realizes it (:meth:`realized_by`).
+    failure : str or None
+        Why the backend could not compute it (:meth:`failed_on`); None if it did.
+    planned_leader_cost : float
+        The leader's anticipated cost, when the backend computed it (NaN:
+        :func:`planned_leader_cost` computes it from the anticipated play).
+    follower_unique : bool or None
+        The backend's own proof that the follower's response is unique (e.g.
+        a positive-definite reduced Hessian), which the realized result then
+        reports; None: the pipeline's finding stands.
     """
 
     info: str
@@ -194,6 +205,75 @@ class Strategy:
     leader_residuals: dict[str, float] = field(default_factory=dict)
     status: Status = Status.OPTIMAL
     affine: lqcore.FSESolution | None = None
+    realization: Realization | None = None
+    failure: str | None = None
+    planned_leader_cost: float = float("nan")
+    follower_unique: bool | None = None
+
+    def realized_by(self, kind: str, game: Any, x0: FloatArray, **arguments: Any) -> Strategy:
+        """Mark this strategy to be realized by the pipeline's ``kind`` realizer (:func:`realize`).
+
+        Parameters
+        ----------
+        kind : str
+            A key of :data:`REALIZERS`.
+        game : object
+            The game the realizer plays (the backend's own form of it, e.g.
+            the ConvexGame of an LQGame).
+        x0 : ndarray, shape (n,)
+            The checked initial state.
+        **arguments
+            The realizer's other keyword arguments: the backend's responders
+            (the TRUE follower's solve) and what it knows of the belief.
+
+        Returns
+        -------
+        Strategy
+            ``self``.
+        """
+        self.realization = Realization(kind, game, x0, arguments)
+        return self
+
+    def failed_on(self, game: Any, why: str) -> Strategy:
+        """Mark this strategy as not computed (the pipeline returns a failed Result).
+
+        Parameters
+        ----------
+        game : object
+            The game, for the shapes of the NaN result.
+        why : str
+            What went wrong, for the warning and ``stats.extra["accuracy"]``.
+
+        Returns
+        -------
+        Strategy
+            ``self``.
+        """
+        self.failure = why
+        self.realization = Realization("failed", game, np.zeros(0), {})
+        return self
+
+
+@dataclass
+class Realization:
+    """How the pipeline realizes a strategy: the realizer and the backend's callbacks.
+
+    Attributes
+    ----------
+    kind : str
+        A key of :data:`REALIZERS`, or ``"failed"``.
+    game : object
+        The game the realizer plays.
+    x0 : ndarray
+        The checked initial state.
+    arguments : dict
+        The realizer's keyword arguments besides ``tol``.
+    """
+
+    kind: str
+    game: Any
+    x0: FloatArray
+    arguments: dict[str, Any]
 
 
 # --------------------------------------------------------------------------
@@ -1860,8 +1940,13 @@ def _unplayable(game: Any, strategy: Strategy,
             or strategy.u_follower is None:
         return failed(game, FEEDBACK, strategy, "the solver computed no policy")
     if not strategy.status.ok:
-        return failed(game, FEEDBACK, strategy,
-                      f"the iteration ended with {strategy.stats.raw_status}")
+        why = f"the iteration ended with {strategy.stats.raw_status}"
+        reg = float(strategy.stats.extra.get("regularization", 0.0))
+        if reg > 0.0:
+            # the stage problems of the last iterate were not convex: name the likely cause
+            why += (f": its stage problems needed regularization {reg:.3g} to be convex, so "
+                    f"a player's cost is not convex in its own controls along the iterates")
+        return failed(game, FEEDBACK, strategy, why)
     return None
 
 
@@ -2074,3 +2159,106 @@ __all__ = ["DEFAULT_TOL", "GROSS_TOL", "AffinePolicies", "Strategy", "check_tol"
            "realize_feedback_followers", "realize_lq",
            "realize_lq_followers",
            "relative", "violation", "worst"]
+
+
+# --------------------------------------------------------------------------
+# The one entry point: a strategy in, a graded Result out
+# --------------------------------------------------------------------------
+
+#: The realizers, by the ``kind`` a backend names in :meth:`Strategy.realized_by`.
+REALIZERS: dict[str, Callable[..., Result]] = {
+    "lq": realize_lq, "lq_followers": realize_lq_followers, "convex": realize_convex,
+    "convex_followers": realize_convex_followers, "feedback": realize_feedback,
+    "feedback_followers": realize_feedback_followers}
+
+
+def realize(strategy: Strategy, tol: float) -> Result:
+    r"""Realize a backend's strategy against the TRUE follower(s), check and grade it.
+
+    Parameters
+    ----------
+    strategy : Strategy
+        A backend's :meth:`~stackopt.backends.base.Backend.plan`, with its
+        :class:`Realization` (or its failure).
+    tol : float
+        The largest relative residual of an ``optimal`` result.
+
+    Returns
+    -------
+    Result
+        The realized play; ``planned_leader_cost`` the leader's cost on the
+        play it anticipated (:func:`planned_leader_cost`).
+    """
+    how = strategy.realization
+    if how is None:
+        raise GameError("a backend's plan must name its realization (Strategy.realized_by)")
+    if how.kind == "failed":
+        return failed(how.game, strategy.info, strategy, strategy.failure or "not computed")
+    result = REALIZERS[how.kind](how.game, how.x0, strategy, tol=tol, **how.arguments)
+    if result.status.ok:
+        result.planned_leader_cost = planned_leader_cost(how.game, how.x0, strategy)
+        if strategy.follower_unique is not None:
+            result.follower_unique = strategy.follower_unique
+    return result
+
+
+def anticipated_feedback_play(game: Any, x0: FloatArray, strategy: Strategy
+                              ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""The play an LQ feedback strategy anticipated: its policies against the believed follower.
+
+    .. math::
+
+        u^L_t = k^L_t - K^L_t x_t, \qquad
+        u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t, \qquad
+        x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t
+
+    (offsets and :math:`D^F` zero without linear or cross terms; with k
+    followers :math:`B^F` and :math:`u^F` stack theirs).
+    """
+    A, BL = game.A, game.B_leader
+    BF = np.hstack(game.B_followers) if getattr(game, "has_follower_sequence", False) \
+        else game.B_follower
+    KL, KF = strategy.K_leader, strategy.K_follower
+    assert KL is not None and KF is not None
+    aff = strategy.affine
+    T = KL.shape[0]
+    x = np.empty((T + 1, A.shape[0]))
+    uL = np.empty((T, KL.shape[1]))
+    uF = np.empty((T, KF.shape[1]))
+    x[0] = x0
+    for t in range(T):
+        uL[t] = -KL[t] @ x[t]
+        if aff is not None and aff.k_leader is not None:
+            uL[t] += aff.k_leader[t]
+        seen = A @ x[t] + BL @ uL[t]
+        uF[t] = -KF[t] @ seen
+        if aff is not None and aff.k_follower is not None:
+            uF[t] += aff.k_follower[t]
+        if aff is not None and aff.D_follower is not None:
+            uF[t] -= aff.D_follower[t] @ x[t]
+        x[t + 1] = seen + BF @ uF[t]
+    return x, uL, uF
+
+
+def planned_leader_cost(game: Any, x0: FloatArray, strategy: Strategy) -> float:
+    r"""The leader's ANTICIPATED cost of a strategy: its own cost on the play it planned for.
+
+    The backend's ``strategy.planned_leader_cost`` when it set one, else the
+    leader's cost :math:`J^L_{0:T}` on the anticipated play (``strategy.x``,
+    ``u_leader``, ``u_follower``); an LQ feedback strategy without one is
+    rolled out against the believed follower (:func:`anticipated_feedback_play`).
+    NaN when nothing was anticipated.
+    """
+    if math.isfinite(strategy.planned_leader_cost):
+        return strategy.planned_leader_cost
+    x, uL, uF = strategy.x, strategy.u_leader, strategy.u_follower
+    if strategy.info == FEEDBACK and x is None and strategy.K_follower is not None:
+        with np.errstate(all="ignore"):
+            x, uL, uF = anticipated_feedback_play(game, x0, strategy)
+    if x is None or uL is None or uF is None or len(x) != len(uL) + 1:
+        return float("nan")
+    with np.errstate(all="ignore"):
+        try:
+            return float(game.leader_cost(x, uL, uF))
+        except (FloatingPointError, OverflowError):
+            return float("inf")

@@ -103,6 +103,16 @@ class Result:
         planned for (the optimistic convention).  None: not determined.
     tol : float
         The tolerance the residuals were graded against.
+    planned_leader_cost : float
+        The leader's ANTICIPATED cost of the returned strategy: its cost on the
+        play it planned for (its belief's response).  With the truth as
+        belief it equals ``leader_cost`` (up to the optimistic convention
+        when the follower's response is not unique); NaN unless ``status.ok``.
+    follower_optimality : {"global", "local"} or None
+        How far the TRUE follower's response is certified: ``"global"`` when
+        its problem is convex (or the response was verified against an
+        independent global solve), ``"local"`` when only first- and
+        second-order conditions hold; None for a failed solve.
     """
 
     x: FloatArray
@@ -122,6 +132,8 @@ class Result:
     k_follower: FloatArray | None = None
     policy_dynamics: tuple[FloatArray, FloatArray] | None = None
     follower_cross: tuple[FloatArray, FloatArray] | None = None
+    planned_leader_cost: float = float("nan")
+    follower_optimality: str | None = None
 
     def leader_policy(self, t: int, x: Any) -> FloatArray:
         r"""The leader's feedback policy at stage ``t``: :math:`u^L_t = k^L_t - K^L_t x`.
@@ -250,6 +262,7 @@ class Result:
                       status=self.status, info=self.info,
                       K_leader=cut(self.K_leader), K_follower=cut(self.K_follower),
                       stats=self.stats, follower_unique=self.follower_unique, tol=self.tol,
+                      follower_optimality=self.follower_optimality,
                       k_leader=cut(self.k_leader), k_follower=cut(self.k_follower),
                       policy_dynamics=dynamics,
                       follower_cross=None if self.follower_cross is None else (
@@ -267,6 +280,8 @@ class Result:
         data: dict[str, Any] = {
             "status": self.status.value, "info": self.info,
             "leader_cost": self.leader_cost, "follower_cost": self.follower_cost,
+            "planned_leader_cost": self.planned_leader_cost,
+            "follower_optimality": self.follower_optimality,
             "x": self.x, "u_leader": self.u_leader, "u_follower": self.u_follower,
             "K_leader": self.K_leader, "K_follower": self.K_follower,
             "residuals": self.residuals, "follower_unique": self.follower_unique,
@@ -295,8 +310,11 @@ class Result:
                     if self.status.value != "optimal" else ""),
                  f"  horizon, states T = {T}, n = {n}",
                  f"  leader cost     {self.leader_cost:.10g}",
+                 f"  planned cost    {self.planned_leader_cost:.10g} (against the belief)",
                  f"  follower cost   {_format_costs(self.follower_cost, '.10g')}",
-                 f"  follower BR     {unique[self.follower_unique]}",
+                 f"  follower BR     {unique[self.follower_unique]}"
+                 + ("" if self.follower_optimality is None
+                    else f", {self.follower_optimality} optimum"),
                  f"  solve time      {self.stats.solve_time * 1e3:.3g} ms"]
         if self.residuals:
             lines.append(f"  residuals (relative, tol {self.tol:g}):")

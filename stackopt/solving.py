@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 from .backends import REGISTRY, Backend, available_backends, get_backend
-from .bilevel import Bilevel
+from .bilevel import Bilevel, bilevel_result, rename
 from .exceptions import GameError
+from .follower_checks import FollowerChecks
+from .game import check_int
+from .play import DEFAULT_TOL, check_tol
 from .result import Result
+from .starts import solve_from_starts
 
 INFOS = ("open_loop", "feedback")
 
@@ -44,10 +50,20 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         of an ``optimal`` result, default :data:`stackopt.play.DEFAULT_TOL`),
         ``max_iter`` (iterations of an iterative solver), ``verbose`` (print
         the solver's log and :meth:`Result.summary`), ``warm_start`` (a
-        previous :class:`Result` of the same game to start from).  The casadi
-        backend (and so a Bilevel problem) also takes ``initial_guess``,
-        ``starts`` (multistart from that many seeded points, the best
-        ``optimal`` result kept) and ``seed``.  Backend
+        previous :class:`Result` of the same game to start from), and
+        ``check_convexity`` (default True: a follower model whose stage or
+        terminal cost is not convex in its own controls at a sampled point is
+        refused, :class:`~stackopt.follower_checks.FollowerChecks`; False
+        skips the check, and the result's ``follower_optimality`` is
+        ``"local"``).  The casadi and ilq backends (and so a Bilevel problem)
+        also take ``initial_guess``, ``starts`` (default 1: plan from that
+        many starts, the backend's start and ``starts - 1`` seeded points)
+        and ``seed`` (default 0, of the seeded points); the converged plans
+        are ranked by the leader's ANTICIPATED cost (its cost against its
+        belief, ``result.planned_leader_cost``; never by the realized play)
+        and realized in that order until one is graded ``optimal``
+        (:func:`stackopt.starts.solve_from_starts`).  The other backends'
+        plans are unique: they plan once.  Backend
         options are flat keywords (e.g. ``method="sparse"`` for ``"lq"``); an
         unknown one raises a GameError that lists the backend's options.
 
@@ -56,7 +72,12 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
     Result
         ``x`` (T+1, n), ``u_leader`` (T, m_L), ``u_follower`` (T, m_F),
         ``leader_cost``, ``follower_cost``, ``status``; FB results also carry
-        ``K_leader`` and ``K_follower``.  A failed solve returns its status
+        ``K_leader`` and ``K_follower``.  ``planned_leader_cost`` is the
+        leader's anticipated cost (against its belief), and
+        ``follower_optimality`` how far the follower's response is certified:
+        ``"global"`` (its problem is convex) or ``"local"`` (first- and
+        second-order conditions only: a NonlinearGame, or
+        ``check_convexity=False``).  A failed solve returns its status
         (with a warning); only a malformed game or a missing backend raises.
 
     Raises
@@ -108,7 +129,7 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         if backend is None:
             raise GameError(f"no installed backend can solve this {type(game).__name__} with "
                             f"info={info!r} (installed: {', '.join(available_backends())})")
-        return get_backend(backend).solve(game, x0, info=info, belief=belief, **options)
+        return _plan_and_realize(get_backend(backend), game, x0, info, belief, options)
     impl = get_backend(backend)
     if not impl.accepts(game, info):
         able = [name for name in available_backends() if get_backend(name).accepts(game, info)]
@@ -125,4 +146,63 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
             f"backend {impl.name!r} cannot solve this {type(game).__name__}{what} with "
             f"info={info!r}{hint}"
         )
-    return impl.solve(game, x0, info=info, belief=belief, **options)
+    return _plan_and_realize(impl, game, x0, info, belief, options)
+
+
+def follower_checks(impl: Backend) -> FollowerChecks:
+    """The backend instance's follower checks (compiled once per model, cleared with it)."""
+    checks = getattr(impl, "follower_checks", None)
+    if checks is None:
+        checks = FollowerChecks()
+        impl.follower_checks = checks  # type: ignore[attr-defined]
+    return checks
+
+
+def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
+                      options: dict[str, Any]) -> Result:
+    """The backend's plan(s), the chosen one realized and graded, timed, printed if verbose.
+
+    A :class:`~stackopt.Bilevel` problem is planned as its one-stage game
+    (in the problem's names), unless the backend plans Bilevel problems
+    itself (``impl.plans_bilevel``, the qp backend's substituted QP).
+    """
+    tol = check_tol(options.get("tol", DEFAULT_TOL))
+    starts = check_int(options.pop("starts", 1), "starts", 1)
+    seed = check_int(options.pop("seed", 0), "seed", 0)
+    check = options.pop("check_convexity", True)
+    if not isinstance(check, (bool, np.bool_)):
+        raise GameError(f"check_convexity (whether the followers' convexity is checked) "
+                        f"must be True or False, got {check!r}")
+    if getattr(impl, "checks_convexity", False):
+        options["check_convexity"] = bool(check)
+    problem = game if isinstance(game, Bilevel) else None
+    start = time.perf_counter()
+    if problem is not None:
+        planned, x0 = problem.game, problem.x0
+        try:
+            if check:
+                follower_checks(impl).check(planned, x0, None, show_state=False)
+            if getattr(impl, "plans_bilevel", False):
+                result = solve_from_starts(impl, game, None, info, None, tol, starts, seed,
+                                           options)
+            else:
+                options["initial_guess"] = problem.guess(options.get("initial_guess"))
+                result = solve_from_starts(impl, planned, x0, info, None, tol, starts, seed,
+                                           options)
+        except GameError as exc:
+            raise GameError(rename(str(exc))) from None
+    else:
+        planned = game
+        if check:
+            follower_checks(impl).check(game, x0, belief)
+        result = solve_from_starts(impl, game, x0, info, belief, tol, starts, seed, options)
+    if result.status.ok:
+        result.follower_optimality = FollowerChecks.optimality(planned, bool(check))
+    if result.follower_optimality == "local" and result.follower_unique:
+        result.follower_unique = None  # a merely local response is never certified unique
+    if problem is not None:
+        result = bilevel_result(result)
+    result.stats.solve_time = time.perf_counter() - start
+    if options.get("verbose"):
+        print(result.summary())
+    return result

@@ -132,8 +132,13 @@ def test_multistart_keeps_the_best_optimal_start() -> None:
     many = solve_quietly(problem, starts=8, seed=3)
     starts = many.stats.extra["starts"]
     assert many.leader_cost <= one.leader_cost + BILEVEL["not_worse_abs"]
-    costs = [c for c, s in zip(starts["leader_costs"], starts["statuses"]) if s == "optimal"]
-    assert many.leader_cost == min(costs) and starts["seed"] == 3
+    # ranked by the leader's anticipated cost; for the truth as belief the realized cost
+    # is the anticipated one (optimistic convention)
+    costs = [c for c, s in zip(starts["planned_leader_costs"], starts["statuses"])
+             if s == "optimal"]
+    assert many.planned_leader_cost == min(costs) and starts["seed"] == 3
+    assert many.leader_cost == pytest.approx(many.planned_leader_cost,
+                                             abs=BILEVEL["not_worse_abs"])
 
 
 def test_initial_guess_for_x_or_for_x_and_y() -> None:

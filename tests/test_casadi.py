@@ -325,7 +325,7 @@ def test_options_and_information_are_checked() -> None:
     with pytest.raises(so.GameError, match="feedback.*backend='lq'"):
         so.solve(lq, x0, info="feedback", backend="casadi")
     with pytest.raises(so.GameError, match="feedback.*backend='lq'"):
-        CasadiKKTBackend().solve(lq, x0, info="feedback")
+        so.solve(lq, x0, info="feedback", backend=CasadiKKTBackend())
     with pytest.raises(so.GameError, match="unknown option"):
         so.solve(lq, x0, backend="casadi", method="sparse")
     with pytest.raises(so.GameError, match="schedule must be non-increasing"):
@@ -448,21 +448,21 @@ def test_solver_exceptions_are_wrapped(monkeypatch: pytest.MonkeyPatch) -> None:
 
     monkeypatch.setattr(prob, "solver", broken)
     with pytest.raises(so.BackendError, match="leader problem.*simulated casadi failure") as info:
-        backend.solve(game, x0)
+        so.solve(game, x0, backend=backend)
     assert str(info.value.__cause__) == "simulated casadi failure"
 
 
 def test_built_once_and_resolved_with_parameters() -> None:
     backend = CasadiKKTBackend()
     lq, belief, x0 = random_game(4, 3, 1, 1, 10, 1.2)
-    first = backend.solve(lq, x0)
+    first = so.solve(lq, x0, backend=backend)
     assert first.stats.extra["cached"] is False
     prob, _ = backend.leader_problem(*as_convex(lq))
     size = backend.cache_size
     rng = np.random.default_rng(0)
     for b in (belief, so.QuadraticCost(np.eye(3), 0.5), None):
         x0k = rng.standard_normal(3)
-        res = backend.solve(lq, x0k, belief=b)
+        res = so.solve(lq, x0k, belief=b, backend=backend)
         assert res.stats.extra["cached"] is True
         ref = so.solve(lq, x0k, belief=b)
         assert rel_err(res.u_leader, ref.u_leader) <= CASADI["vs_lq_rel"]
@@ -472,14 +472,14 @@ def test_built_once_and_resolved_with_parameters() -> None:
     # a general belief: cached per (structure, belief object)
     general = _general(lambda x, uL, uF, t: ca.sumsqr(x) + 2 * ca.sumsqr(uF))
     game = ConvexGame.from_lq(lq)
-    assert backend.solve(game, x0, belief=general).stats.extra["cached"] is False
-    assert backend.solve(game, 2 * x0, belief=general).stats.extra["cached"] is True
+    assert so.solve(game, x0, belief=general, backend=backend).stats.extra["cached"] is False
+    assert so.solve(game, 2 * x0, belief=general, backend=backend).stats.extra["cached"] is True
     # the key is the model's functions: the same functions in a new model share the NLP,
     # new functions get their own
     same = _general(general.stage_cost, general.terminal_cost)
-    assert backend.solve(game, x0, belief=same).stats.extra["cached"] is True
+    assert so.solve(game, x0, belief=same, backend=backend).stats.extra["cached"] is True
     other = _general(lambda x, uL, uF, t: ca.sumsqr(x) + 3 * ca.sumsqr(uF))
-    res = backend.solve(game, x0, belief=other)
+    res = so.solve(game, x0, belief=other, backend=backend)
     assert res.stats.extra["cached"] is False
     ref = so.solve(lq, x0, belief=so.QuadraticCost(np.eye(3), 3.0))
     assert rel_err(res.u_leader, ref.u_leader) <= CASADI["vs_lq_rel"]
@@ -528,10 +528,10 @@ def test_time_dependent_costs_are_cached_per_time_offset() -> None:
     head = ConvexGame(game.A, game.B_leader, game.B_follower, game.leader, game.follower, 5)
     tail = game.remaining(5)  # same structure and horizon, time_offset 5
     backend = CasadiKKTBackend()
-    r_head, r_tail = backend.solve(head, x0), backend.solve(tail, x0)
+    r_head, r_tail = so.solve(head, x0, backend=backend), so.solve(tail, x0, backend=backend)
     assert not r_tail.stats.extra["cached"]
     assert rel_err(r_head.u_leader, r_tail.u_leader) > 1e-3  # the references differ
-    fresh = CasadiKKTBackend().solve(tail, x0)
+    fresh = so.solve(tail, x0, backend=CasadiKKTBackend())
     np.testing.assert_allclose(r_tail.u_leader, fresh.u_leader, rtol=1e-10, atol=1e-12)
     assert r_tail.leader_cost == pytest.approx(
         game.leader.segment(r_tail.x, r_tail.u_leader, r_tail.u_follower, time_offset=5))
@@ -542,12 +542,12 @@ def test_equality_qp_path_matches_ipopt_and_the_closed_form() -> None:
     lq, belief, x0 = random_game(3, 3, 1, 2, 12, 1.4)
     backend = CasadiKKTBackend()
     for b in (None, belief):
-        fast = backend.solve(lq, x0, belief=b)
+        fast = so.solve(lq, x0, belief=b, backend=backend)
         assert fast.stats.method == "kkt_equality_qp" and fast.status is so.Status.OPTIMAL
         prob, _ = backend.leader_problem(*as_convex(lq, b))
         saved, prob.equality_qp = prob.equality_qp, None
         try:
-            slow = backend.solve(lq, x0, belief=b)
+            slow = so.solve(lq, x0, belief=b, backend=backend)
         finally:
             prob.equality_qp = saved
         assert slow.stats.method == "kkt_nlp"

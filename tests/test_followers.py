@@ -394,7 +394,7 @@ def test_the_other_solvers_refuse_several_followers_clearly() -> None:
     backend = get_backend("ilq")
     assert backend.accepts(game, "feedback") and not backend.accepts(game, "open_loop")
     with pytest.raises(so.GameError, match="ilq backend solves feedback information"):
-        backend.solve(game, x0, info="open_loop")
+        backend.plan(game, x0, info="open_loop")
     with pytest.raises(so.GameError, match=r"cannot solve this LQGame with 2 followers.*'lq'"):
         so.solve(game, x0, "feedback", backend="casadi")
     # to_convex keeps the followers as a sequence (tests/test_followers_backends.py)
@@ -443,9 +443,10 @@ def test_one_element_sequence_through_another_backend_is_its_two_player_solve() 
     assert one.status is two.status is so.Status.OPTIMAL
     assert np.array_equal(one.u_leader, two.u_leader)
     assert isinstance(one.u_follower, list) and np.array_equal(one.u_follower[0], two.u_follower)
-    # the backend itself takes the one-element sequence too (backends.base.solve_lq_followers)
+    # the backend's own k-follower KKT plan on the one-element sequence (solve() reduces it
+    # to the two-player game) is the same plan by another factorization
     from stackopt.backends import get_backend
 
     qp.clear_cache()
-    direct = get_backend("qp").solve(game, x0, belief=[beliefs[0]])
-    assert isinstance(direct.u_follower, list) and np.array_equal(direct.u_leader, two.u_leader)
+    direct = get_backend("qp").plan(game, x0, info="open_loop", belief=[beliefs[0]])
+    assert rel_err(direct.u_leader, two.u_leader) <= 1e-9

@@ -270,7 +270,7 @@ def test_convex_game_with_followers_validation() -> None:
         assert get_backend(backend).accepts(convex, "open_loop")
     assert not get_backend("qp").accepts(bounded, "open_loop")
     with pytest.raises(GameError, match="only when it is exactly LQ"):
-        get_backend("qp").solve(bounded, np.ones(3))
+        get_backend("qp").plan(bounded, np.ones(3), info="open_loop")
     for refused in (bounded, with_rows):
         assert get_backend("casadi").accepts(refused, "open_loop")
         assert not get_backend("casadi").accepts(refused, "feedback")

@@ -219,7 +219,7 @@ def test_a_warm_re_solve_from_a_moved_state_is_a_certified_fixed_point() -> None
     moved = x0 + 1e-2 * np.random.default_rng(6).standard_normal(x0.shape)
     warm = so.solve(game, moved, info="feedback", warm_start=cold)
     assert warm.status is so.Status.OPTIMAL, warm.stats.extra.get("accuracy")
-    assert warm.stats.extra["starts"] == ["converged"]  # from the warm start, no fallback
+    assert warm.stats.extra["iteration_starts"] == ["converged"]  # the warm start, no fallback
     assert np.array_equal(warm.x[0], moved) and warm.stats.iterations >= 1
     worst = assert_certificate(game, warm, game.follower)
     print(f"fixed-point certificate (warm re-solve, unicycles): {worst:.2e}")
@@ -457,7 +457,7 @@ def test_a_warm_start_of_a_constrained_game_keeps_its_multipliers() -> None:
     warm = so.solve(limited, moved, info="feedback", warm_start=first)
     cold = so.solve(limited, moved, info="feedback")
     assert warm.status is so.Status.OPTIMAL and cold.status is so.Status.OPTIMAL
-    assert warm.stats.extra["starts"] == ["converged"]
+    assert warm.stats.extra["iteration_starts"] == ["converged"]
     assert warm.stats.iterations <= cold.stats.iterations / 2, \
         (warm.stats.iterations, cold.stats.iterations)
     assert warm.residuals["leader_feasibility"] <= ILQ["feasibility_abs"]

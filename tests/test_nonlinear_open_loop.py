@@ -129,8 +129,12 @@ def test_a_stationary_follower_response_that_is_a_maximum_is_not_ok() -> None:
     # the stationary point near u^F = 0 (it prefers it); without restarts the
     # second-order check rejects it
     game = well_game()
+    # not convex in its own control: refused unless the user opts into local certificates
+    with pytest.raises(so.GameError, match=r"follower\.stage_cost is not convex .* t=0"):
+        so.solve(game, [0.5])
     with pytest.warns(so.InaccurateSolutionWarning, match="second_order"):
-        res = so.solve(game, [0.5], second_order_restarts=0, initial_guess=np.zeros((4, 1)))
+        res = so.solve(game, [0.5], second_order_restarts=0, initial_guess=np.zeros((4, 1)),
+                       check_convexity=False)
     assert not res.status.ok
     assert np.all(np.isnan(res.u_leader)) and np.isnan(res.leader_cost)
     assert res.residuals["belief_second_order"] > NONLINEAR_OL["second_order_fails"]
@@ -145,8 +149,9 @@ def test_a_stationary_follower_response_that_is_a_maximum_is_not_ok() -> None:
 
 def test_a_restart_from_the_follower_s_local_minimum_finds_a_local_equilibrium() -> None:
     # from the zero start (as in the test above), the restart does it
-    res = so.solve(well_game(), [0.5], initial_guess=np.zeros((4, 1)))
+    res = so.solve(well_game(), [0.5], initial_guess=np.zeros((4, 1)), check_convexity=False)
     assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
+    assert res.follower_optimality == "local" and res.follower_unique is not True
     assert res.stats.extra["second_order_restarts"] >= 1
     # the follower now plays in a well (|u| near 1), where its curvature is about 8
     assert np.min(np.abs(res.u_follower)) >= 0.5
@@ -157,8 +162,9 @@ def test_a_restart_from_the_follower_s_local_minimum_finds_a_local_equilibrium()
 def test_without_a_guess_the_start_is_the_follower_s_local_minimum() -> None:
     # the default start: the zero plan and the believed follower's response to it, which
     # leaves the maximum at u^F = 0 (follower_response's escapes): no restart is needed
-    res = so.solve(well_game(), [0.5])
+    res = so.solve(well_game(), [0.5], check_convexity=False)
     assert res.status is so.Status.OPTIMAL, res.stats.extra.get("accuracy")
+    assert res.follower_optimality == "local" and res.follower_unique is not True
     assert "second_order_restarts" not in res.stats.extra
     assert np.min(np.abs(res.u_follower)) >= 0.5
     assert res.residuals["belief_second_order"] == 0.0

@@ -523,7 +523,7 @@ def test_a_converged_point_ipopt_stopped_at_is_kept_when_its_checks_hold(
     bound = 0.5 * float(np.max(np.abs(free.u_follower)))
     limited = game.to_convex(follower=dict(u_lower=[-bound], u_upper=[bound]))
     backend = get_backend("casadi")
-    reference = backend.solve(limited, x0)
+    reference = so.solve(limited, x0, backend=backend)
     assert reference.status is Status.OPTIMAL
     prob, _ = backend.leader_problem(*as_convex(limited))
 
@@ -539,7 +539,7 @@ def test_a_converged_point_ipopt_stopped_at_is_kept_when_its_checks_hold(
 
     monkeypatch.setattr(prob, "solver", TooSmall(prob.solver))
     monkeypatch.setattr(prob, "warm_solver", TooSmall(prob.warm_solver))
-    res = backend.solve(limited, x0)
+    res = so.solve(limited, x0, backend=backend)
     assert res.status is Status.OPTIMAL  # the point passes every check: kept, not thrown away
     assert "Search_Direction_Becomes_Too_Small" in res.stats.raw_status
     assert res.leader_cost == pytest.approx(reference.leader_cost, rel=1e-12)

@@ -652,7 +652,7 @@ def test_bad_input_raises_game_error_naming_the_culprit() -> None:
     with pytest.raises(so.GameError, match="cannot solve this ConvexGame"):
         so.solve(nonquad, x0, backend="qp")
     with pytest.raises(so.GameError, match="quadratic players"):
-        backend.solve(nonquad, x0, info="open_loop")
+        backend.plan(nonquad, x0, info="open_loop")
     callable_g = convex.with_leader(convex.leader.with_constraints(
         inequalities=lambda x, u, t: u - 1.0))
     assert not backend.accepts(callable_g, "open_loop")

@@ -45,11 +45,15 @@ class Backend(Protocol):
         """
         ...
 
-    def solve(
+    def plan(
         self, game: Any, x0: ArrayLike | None, *, info: str, belief: Any = None,
         **options: Any
-    ) -> Result:
-        """Solve the game from ``x0``; the follower plays its true BR.
+    ) -> Any:
+        """The leader's strategy against ``belief``: the backend's whole job.
+
+        A backend never realizes or grades: :func:`stackopt.solve` realizes
+        the returned :class:`~stackopt.play.Strategy` against the TRUE
+        follower(s) (:func:`stackopt.play.realize`), checks and grades it.
 
         Parameters
         ----------
@@ -68,9 +72,12 @@ class Backend(Protocol):
 
         Returns
         -------
-        Result
-            The realized play; a failed solve returns a non-ok status (and
-            warns) instead of raising.
+        Strategy
+            The announced plan or policy, the play the leader anticipated,
+            its anticipated cost, multipliers and solver stats, and how the
+            pipeline realizes it (:meth:`~stackopt.play.Strategy.realized_by`);
+            a failed solve is a strategy marked failed
+            (:meth:`~stackopt.play.Strategy.failed_on`), never an exception.
 
         Raises
         ------
@@ -162,49 +169,42 @@ def check_warm_start(warm_start: Any, game: Any, info: str) -> Result | None:
 FollowersPlanner = Callable[[Any, Any, tuple[Any, ...]], Any]
 
 
-def solve_lq_followers(game: Any, x0: ArrayLike, belief: Any, tol: float,
-                       plan: FollowersPlanner, single: Callable[[Any, Any], Result]) -> Result:
-    r"""An open-loop LQ game with a sequence of followers, by a backend's own ``plan``.
+def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any,
+                      plan: FollowersPlanner) -> Any:
+    r"""An open-loop LQ game with k >= 2 followers, planned by a backend's own ``plan``.
 
     The frame every non-closed-form backend shares for such games: the
-    beliefs checked (one per follower, None for the truth); one follower
-    solved as the two-player game (``single(game.single_follower(), belief)``)
-    with list-valued fields (:func:`~stackopt.play.follower_lists`), the very
-    same numbers; else the believed followers' Nash response checked to be
-    unique (their O(T) sweep :func:`~stackopt.lqfollowers.nash_riccati`: its
-    pivots are the followers' stacked stationarity system eliminated stage by
-    stage, so a singular pivot is a non-unique response and the leader's
-    problem is not defined), the backend's plan against them, and the
-    realized play, checks and grade of :func:`~stackopt.play.realize_lq_followers`
-    (the TRUE followers' Nash response to the plan, their uniqueness checked too).
+    beliefs checked (one per follower, None for the truth); the believed
+    followers' Nash response checked to be unique (their O(T) sweep
+    :func:`~stackopt.lqfollowers.nash_riccati`: its pivots are the
+    followers' stacked stationarity system eliminated stage by stage, so a
+    singular pivot is a non-unique response and the leader's problem is not
+    defined); then the backend's plan against them, to be realized by
+    :func:`~stackopt.play.realize_lq_followers` (the TRUE followers' Nash
+    response to the plan, their uniqueness checked too).
+
+    Returns
+    -------
+    Strategy
+        With its realization.
 
     Raises
     ------
     stackopt.NashNotUnique
-        If the believed or the TRUE followers' Nash response is not unique.
+        If the believed followers' Nash response is not unique.
     """
-    import time
-
     from ..lqfollowers import NASH_RCOND, followers_riccati, not_unique
-    from ..play import check_tol, follower_lists, realize_lq_followers
 
     beliefs = game.check_beliefs(belief)
-    if game.n_followers == 1:
-        return follower_lists(single(game.single_follower(),
-                                     None if belief is None else belief[0]))
-    tol = check_tol(tol)
     x0v = game.check_x0(x0)
     ric = followers_riccati(game, beliefs)
     if not ric.rcond >= NASH_RCOND:
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
     strategy = plan(game, x0v, beliefs)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
-    start = time.perf_counter()
-    result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
-                                  beliefs=beliefs, riccati=ric if truth else None,
-                                  believed_riccati=ric)
-    result.stats.solve_time += time.perf_counter() - start
-    return result
+    return strategy.realized_by("lq_followers", game, x0v, belief_is_truth=truth,
+                                beliefs=beliefs, riccati=ric if truth else None,
+                                believed_riccati=ric)
 
 
 def lq_followers_game(game: Any) -> Any:

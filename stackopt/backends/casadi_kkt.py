@@ -96,7 +96,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..bilevel import Bilevel, BilevelResult, bilevel_result, rename
+from ..bilevel import Bilevel
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import BackendError, GameError
 from ..game import LQGame, check_int, require_single_follower
@@ -106,18 +106,18 @@ from ..play import (
     Responder,
     Strategy,
     check_tol,
-    failed,
-    realize_convex,
     relative,
     warn,
 )
 from ..result import Result, SolverStats, Status
+from ..starts import sample_start
+from ..symbolic import call_on_symbols, column, scalar
 from .base import (
     check_options,
     check_warm_start,
     lq_beliefs,
     lq_followers_game,
-    solve_lq_followers,
+    plan_lq_followers,
 )
 
 FloatArray = NDArray[np.float64]
@@ -183,9 +183,6 @@ SADDLE = 1e-8
 ESCAPES = 3
 ESCAPE_STEP = 0.1
 
-#: Multistart boxes around the guess where a variable is not bounded on both sides:
-#: half-width ``START_RADIUS * max(1, |guess|)``.
-START_RADIUS = 10.0
 #: NonlinearGame: the multistart (seeded, see ``CasadiKKTBackend.solve``) a solve falls
 #: back to when its warm and cold starts both end non-ok.
 FALLBACK_STARTS = 6
@@ -224,18 +221,6 @@ def _plans(game: OLGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
     return a.reshape(T, mL), None if b is None else b.reshape(T, mF)
 
 
-def _start_sample(rng: np.random.Generator, center: FloatArray, lower: FloatArray,
-                  upper: FloatArray) -> FloatArray:
-    """A multistart point: uniform in the bounds, or in the box around ``center`` they cut."""
-    c = np.clip(center, lower, upper)
-    radius = START_RADIUS * max(1.0, float(np.max(np.abs(c), initial=0.0)))
-    boxed = np.isfinite(lower) & np.isfinite(upper)
-    lo = np.where(boxed, lower, np.maximum(lower, c - radius))
-    hi = np.where(boxed, upper, np.minimum(upper, c + radius))
-    lo, hi = np.where(np.isfinite(lo), lo, c), np.where(np.isfinite(hi), hi, c)
-    return np.asarray(lo + (hi - lo) * rng.random(c.shape))
-
-
 def _as_game(game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
     """A NonlinearGame as it is, any other game as a ConvexGame; the checked belief."""
     if isinstance(game, NonlinearGame):
@@ -260,43 +245,6 @@ def map_status(raw: str) -> Status:
 # --------------------------------------------------------------------------
 # Symbolic pieces
 # --------------------------------------------------------------------------
-
-def _as_sx(ca: Any, value: Any, what: str, kind: str) -> Any:
-    """``value`` (an expression or a number) as an SX, or a GameError naming ``what``."""
-    try:
-        return ca.SX(value)
-    except (TypeError, NotImplementedError, RuntimeError):
-        raise GameError(f"{what} must return a {kind} CasADi expression, got "
-                        f"{type(value).__name__}") from None
-
-
-def _scalar(ca: Any, value: Any, what: str) -> Any:
-    """``value`` as a 1x1 SX, or a GameError naming the function that returned it."""
-    expr = _as_sx(ca, value, what, "scalar")
-    if expr.shape != (1, 1):
-        raise GameError(f"{what} must return a scalar, got shape {expr.shape}")
-    return expr
-
-
-def _column(ca: Any, value: Any, what: str) -> Any:
-    """``value`` as an SX column (a row is transposed), or a GameError naming ``what``."""
-    expr = _as_sx(ca, value, what, "vector")
-    if expr.size2() != 1 and expr.size1() == 1:
-        expr = expr.T
-    if expr.size2() != 1:
-        raise GameError(f"{what} must return a vector, got shape {expr.shape}")
-    return expr
-
-
-def _call(fn: Any, what: str, *args: Any) -> Any:
-    """Call a user function on CasADi symbols; wrap its failure in a GameError."""
-    try:
-        return fn(*args)
-    except GameError:
-        raise
-    except Exception as exc:  # a user function failing on symbols is a game fault
-        raise GameError(f"{what} failed on CasADi symbols: {type(exc).__name__}: {exc}") from exc
-
 
 @dataclass
 class _Params:
@@ -379,7 +327,7 @@ def _stage_constraints(ca: Any, model: PlayerModel, name: str, x: Any, u: Any, t
         if fn is None:
             continue
         what = f"{name}.{attr} (stage t={t})"
-        rows = _column(ca, _call(fn, f"{name}.{attr}", *args), what)
+        rows = column(call_on_symbols(fn, f"{name}.{attr}", *args), what)
         if equality and affine_in is not None and rows.numel() \
                 and not ca.is_linear(rows, affine_in):
             raise GameError(f"{what} must be affine in the follower's own control for the "
@@ -452,10 +400,11 @@ def _player_cost(ca: Any, game: OLGame, model: PlayerModel, name: str, xs: list[
         return total + ca.bilin(params.QT, xs[T], xs[T])
     for t in range(T):
         tt = t + game.time_offset
-        value = _call(model.stage_cost, f"{name}.stage_cost", xs[t], UL[:, t], UF[:, t], tt)
-        total += _scalar(ca, value, f"{name}.stage_cost (stage t={tt})")
-    value = _call(model.terminal_cost, f"{name}.terminal_cost", xs[T])
-    return total + _scalar(ca, value, f"{name}.terminal_cost")
+        value = call_on_symbols(model.stage_cost, f"{name}.stage_cost",
+                                xs[t], UL[:, t], UF[:, t], tt)
+        total += scalar(value, f"{name}.stage_cost (stage t={tt})")
+    value = call_on_symbols(model.terminal_cost, f"{name}.terminal_cost", xs[T])
+    return total + scalar(value, f"{name}.terminal_cost")
 
 
 def _leader_rows(ca: Any, game: OLGame, xs: list[Any], UL: Any, UF: Any
@@ -544,9 +493,10 @@ def _follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     own = ca.vertcat(ca.vec(UF), ca.vec(X))
     grad = ca.gradient(lag, own)
     system = _FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn)
-    if isinstance(game, NonlinearGame):
+    if isinstance(game, NonlinearGame) or not hessians:
+        # a follower not certified convex is graded on its second-order conditions
         system.second_order = _SecondOrder(ca, sym, system, own, int(UF.numel()))
-    elif hessians:
+    else:
         system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src,
                                       None if own_controls is None else UF, own_input)
     return system
@@ -557,7 +507,7 @@ def _next_state(ca: Any, game: OLGame, x: Any, u_leader: Any,
     r""":math:`x_{t+1}` in symbols: the game's own dynamics, or its matrices (``t`` local)."""
     if isinstance(game, NonlinearGame):
         # with k followers the dynamics receive the list of the followers' controls
-        return _column(ca, _call(game.dynamics, "dynamics", x, u_leader,
+        return column(call_on_symbols(game.dynamics, "dynamics", x, u_leader,
                                  game._controls(u_follower), t + game.time_offset),
                        "dynamics")
     return (ca.mtimes(game.A_at(t), x) + ca.mtimes(game.B_leader_at(t), u_leader)
@@ -1233,12 +1183,15 @@ class CasadiKKTBackend:
     Accepts :class:`~stackopt.convex.ConvexGame`, :class:`~stackopt.LQGame`
     (converted exactly) and :class:`~stackopt.NonlinearGame` (a local
     equilibrium, second-order checked) under open-loop information.  See the module docstring
-    for the formulation; :meth:`solve` for the options.
+    for the formulation; :meth:`plan` for the options.
     """
 
     name = "casadi"
     required_modules: tuple[str, ...] = ("casadi",)
     extra = "casadi"
+    #: Takes ``check_convexity`` itself: it also checks the open-loop problem's whole
+    #: Hessian around its solution (:class:`_Convexity`).
+    checks_convexity = True
 
     def __init__(self) -> None:
         self._leader_cache: OrderedDict[tuple[Any, ...], _LeaderProblem] = OrderedDict()
@@ -1258,9 +1211,12 @@ class CasadiKKTBackend:
                 and info == OPEN_LOOP and not getattr(game, "has_follower_sequence", False))
 
     def clear_cache(self) -> None:
-        """Forget every built NLP."""
+        """Forget every built NLP, and the solving layer's follower checks kept here."""
         self._leader_cache.clear()
         self._response_cache.clear()
+        checks = getattr(self, "follower_checks", None)
+        if checks is not None:
+            checks.clear_cache()
 
     @property
     def cache_size(self) -> int:
@@ -1530,18 +1486,18 @@ class CasadiKKTBackend:
 
         return respond
 
-    def solve(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
-              tol: float = DEFAULT_TOL, max_iter: int | None = None, verbose: bool = False,
-              warm_start: Result | None = None, check_convexity: bool = True,
-              schedule: Sequence[float] | None = None,
-              solver_options: dict[str, Any] | None = None, initial_guess: Any = None,
-              starts: int = 1, seed: int = 0, second_order_restarts: int = 2,
-              **options: Any) -> Result:
-        r"""Solve the open-loop game; the follower plays its TRUE best response.
+    def plan(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
+             tol: float = DEFAULT_TOL, max_iter: int | None = None, verbose: bool = False,
+             warm_start: Result | None = None, check_convexity: bool = True,
+             schedule: Sequence[float] | None = None,
+             solver_options: dict[str, Any] | None = None, initial_guess: Any = None,
+             second_order_restarts: int = 2, **options: Any) -> Strategy:
+        r"""The leader's open-loop plan from the KKT-substituted NLP, against its belief.
 
-        The leader's plan comes from the KKT-substituted NLP; the shared
-        pipeline (:func:`stackopt.play.realize_convex`) realizes, checks and
-        grades it.
+        :func:`stackopt.solve` realizes it against the TRUE follower
+        (:func:`stackopt.play.realize_convex`), checks and grades it; its
+        starts (``starts``, ``seed`` and the fallbacks of a nonlinear solve)
+        are proposed by :meth:`start_rounds`.
 
         Parameters
         ----------
@@ -1591,7 +1547,7 @@ class CasadiKKTBackend:
             Multistart: solve from this many points (the first one is
             ``initial_guess``, the others seeded random points: uniform within
             the bounds where both are finite, in a box of half-width
-            :data:`START_RADIUS` ``* max(1, |guess|)`` around the guess
+            :data:`~stackopt.starts.START_RADIUS` ``* max(1, |guess|)`` around the guess
             elsewhere) and keep the ``optimal`` result of lowest leader cost
             (or the best ``ok`` one when none is optimal).
             ``stats.extra["starts"]`` says how many succeeded.
@@ -1622,51 +1578,33 @@ class CasadiKKTBackend:
             follower-response report.
         """
         check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
-                                           "initial_guess", "starts", "seed",
-                                           "second_order_restarts"))
+                                           "initial_guess", "second_order_restarts"))
         if getattr(game, "has_follower_sequence", False):
             lq = lq_followers_game(game)
             if lq is None and isinstance(game, (ConvexGame, NonlinearGame)):
-                if initial_guess is not None or starts != 1:
+                if initial_guess is not None:
                     raise GameError("initial_guess and starts are not supported with several "
                                     "followers (the followers' KKT NLP starts from zero)")
-                return self._solve_convex_followers(game, x0, info, belief, dict(
-                    tol=tol, max_iter=max_iter, verbose=verbose, schedule=schedule,
+                return self._plan_convex_followers(game, x0, info, belief, dict(
+                    tol=tol, max_iter=max_iter, schedule=schedule,
                     solver_options=solver_options, warm_start=warm_start,
                     check_convexity=bool(check_convexity)))
             if lq is None:
                 raise GameError(f"the casadi backend solves games with several followers "
                                 f"given as an LQGame, a ConvexGame or a NonlinearGame, got "
                                 f"{type(game).__name__}")
-            return self._solve_followers(lq, x0, info, lq_beliefs(game, belief), dict(
-                tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
-                check_convexity=check_convexity, schedule=schedule,
-                solver_options=solver_options, initial_guess=initial_guess, starts=starts,
-                seed=seed, second_order_restarts=second_order_restarts))
+            return self._plan_followers(lq, x0, info, lq_beliefs(game, belief), dict(
+                max_iter=max_iter, warm_start=warm_start, solver_options=solver_options))
         require_single_follower(game, "the casadi backend")
         restarts = check_int(second_order_restarts, "second_order_restarts", 0)
         if isinstance(game, Bilevel):
-            return self._solve_bilevel(game, x0, belief, dict(
-                info=info, tol=tol, max_iter=max_iter, verbose=verbose, warm_start=warm_start,
-                check_convexity=check_convexity, schedule=schedule,
-                solver_options=solver_options, initial_guess=initial_guess, starts=starts,
-                seed=seed))
-        starts = check_int(starts, "starts", 1)
-        if starts > 1:
-            return self._multistart(game, x0, starts, seed, initial_guess, dict(
-                info=info, belief=belief, tol=tol, max_iter=max_iter, verbose=verbose,
-                warm_start=warm_start, check_convexity=check_convexity, schedule=schedule,
-                solver_options=solver_options))
+            raise GameError("a Bilevel problem is planned as its one-stage game: "
+                            "call stackopt.solve(problem, backend='casadi')")
         tol = check_tol(tol)
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
                             f"feedback information is solved in closed form for LQGame: "
                             f"backend='lq'")
-        if isinstance(game, NonlinearGame) and initial_guess is None:
-            return self._with_fallbacks(game, x0, warm_start, seed, dict(
-                info=info, belief=belief, tol=tol, max_iter=max_iter, verbose=verbose,
-                check_convexity=check_convexity, schedule=schedule,
-                solver_options=solver_options, second_order_restarts=restarts))
         truth_given = belief is None
         cgame, bmodel = _as_game(game, belief)
         truth = truth_given or bmodel is cgame.follower
@@ -1725,7 +1663,7 @@ class CasadiKKTBackend:
                             solve_time=time.perf_counter() - start, extra=extra)
         strategy = Strategy(OPEN_LOOP, stats, status=status)
         if not sol:
-            return failed(cgame, OPEN_LOOP, strategy, f"IPOPT: {raw}")
+            return strategy.failed_on(cgame, f"IPOPT: {raw}")
         w = w0
         blocks = prob.layout.unpack(w)
         prob.check_convexity(w, pval)
@@ -1748,30 +1686,29 @@ class CasadiKKTBackend:
             if again is not None:
                 return again
             extra["second_order_restarts"] = restarts
-        respond = self.responder(cgame, check_convexity, opts)
-        result = realize_convex(cgame, x0v, strategy, bmodel, respond, tol)
-        result.stats.solve_time = time.perf_counter() - start
-        if verbose:
-            print(result.summary())
-        return result
+        stats.solve_time = time.perf_counter() - start
+        return strategy.realized_by("convex", cgame, x0v, belief=bmodel,
+                                    respond=self.responder(cgame, check_convexity, opts))
 
     def _second_order_restart(self, game: Any, x0: ArrayLike, cgame: OLGame,
                               bmodel: PlayerModel, strategy: Strategy, restarts: int,
-                              opts: dict[str, Any], options: dict[str, Any]) -> Result | None:
-        """Re-solve from the believed follower's local minimum near a saddle (see solve)."""
+                              opts: dict[str, Any], options: dict[str, Any]
+                              ) -> Strategy | None:
+        """Re-plan from the believed follower's local minimum near a saddle (see plan)."""
         uL, uF = strategy.u_leader, strategy.u_follower
         assert uL is not None and uF is not None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             br, status, report = self.follower_response(
-                cgame, uL, cgame.check_x0(x0), bmodel, solver_options=opts, initial_guess=uF)
+                cgame, uL, cgame.check_x0(x0), bmodel, solver_options=opts, initial_guess=uF,
+                check_convexity=options["check_convexity"])
         if not status.ok or not report.get("follower_second_order", 1.0) <= options["tol"]:
             return None
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            again = self.solve(game, x0, initial_guess=_Start(uL, br, report["multipliers"]),
-                               second_order_restarts=restarts - 1, **options)
-        if not again.status.ok:
+            again = self.plan(game, x0, initial_guess=_Start(uL, br, report["multipliers"]),
+                              second_order_restarts=restarts - 1, **options)
+        if again.failure is not None or not again.status.ok:
             return None
         for w in caught:
             warn(str(w.message), w.category)
@@ -1794,58 +1731,119 @@ class CasadiKKTBackend:
         opts.update(solver_options or {})
         return opts
 
-    def _with_fallbacks(self, game: NonlinearGame, x0: ArrayLike, warm_start: Result | None,
-                        seed: Any, options: dict[str, Any]) -> Result:
-        """A NonlinearGame solve without a guess: warm start, cold start, then a multistart.
+    def start_rounds(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP,
+                     belief: Any = None, starts: int = 1, seed: int = 0,
+                     **options: Any) -> list[list[Callable[[], dict[str, Any]]]] | None:
+        r"""The starts of a solve, in rounds (:func:`stackopt.starts.solve_from_starts`).
 
-        The starts, in order, until one ends ok: the believed follower's
-        response to the warm plan (:meth:`_response_start`; the warm play
-        itself when that response fails), the same at the zero plan (the cold
-        start), and :data:`FALLBACK_STARTS` points of the seeded multistart
-        around the cold one (:meth:`_multistart`, best ok kept).  Why:
-        the leader's NLP holds only the follower's KKT rows, so near a start
-        it can converge to a plan whose believed response is a saddle, and the
-        second-order restarts from the follower's local minimum near it return
-        to the same plan; measured on the unicycle study (T = 10), such
-        re-plans were solved from the cold start, and the cold solves that
-        failed so from another multistart point.  No check is relaxed: every
-        attempt is graded, the first ok one is returned with
-        ``stats.extra["fallbacks"]`` the statuses of the attempts before it,
-        else the last attempt, and only its warnings are shown.
+        ``starts > 1``: one round, the multistart: ``initial_guess`` (on a
+        NonlinearGame without one, the cold start below) and ``starts - 1``
+        seeded points (uniform within the bounds where both are finite, in a
+        box of half-width :data:`~stackopt.starts.START_RADIUS` ``* max(1, |guess|)`` around the
+        guess elsewhere), each put on the believed follower's response to its
+        plan.  A NonlinearGame without ``initial_guess``: the fallbacks, one
+        round each, taken only when the rounds before end with no ``ok``
+        result: the believed follower's response to the warm plan
+        (:meth:`_response_start`; the warm play itself when that response
+        fails), the same at the zero plan (the cold start), and
+        :data:`FALLBACK_STARTS` points of the seeded multistart around the
+        cold one.  Why: the leader's NLP holds only the follower's KKT rows,
+        so near a start it can converge to a plan whose believed response is
+        a saddle, and the second-order restarts from the follower's local
+        minimum near it return to the same plan; measured on the unicycle
+        study (T = 10), such re-plans were solved from the cold start, and the
+        cold solves that failed so from another multistart point.  None (one
+        plan, as given) otherwise.  Only the leader's belief enters a start.
         """
-        cgame, bmodel = _as_game(game, options["belief"])
+        starts = check_int(starts, "starts", 1)
+        seed = check_int(seed, "seed", 0)
+        guess = options.get("initial_guess")
+        several = getattr(game, "has_follower_sequence", False)
+        if several:
+            if starts != 1:
+                raise GameError("initial_guess and starts are not supported with several "
+                                "followers (the followers' KKT NLP starts from zero)")
+            return None
+        nonlinear = isinstance(game, NonlinearGame) and guess is None
+        if starts == 1 and not nonlinear:
+            return None
+        if info != OPEN_LOOP or isinstance(game, Bilevel):
+            return None  # plan() names the fault
+        cgame, bmodel = _as_game(game, belief)
         x0v = cgame.check_x0(x0)
-        warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
-        opts = self._ipopt_options(options["max_iter"], options["verbose"],
-                                   options["solver_options"])
-        cold: Any = self._response_start(cgame, bmodel, x0v, None, opts)
-        if cold is None:
-            cold = np.zeros((cgame.horizon, cgame.m_leader))
-        attempts: list[Callable[[], Result]] = []
+        opts = self._ipopt_options(options.get("max_iter"), bool(options.get("verbose")),
+                                   options.get("solver_options"))
+        cold: list[Any] = []
+
+        def cold_start() -> Any:
+            if not cold:
+                point = self._response_start(cgame, bmodel, x0v, None, opts)
+                cold.append(np.zeros((cgame.horizon, cgame.m_leader)) if point is None
+                            else point)
+            return cold[0]
+
+        def center() -> Any:
+            # the multistart's first point is the cold plan and response without multipliers
+            c = cold_start()
+            return (c.u_leader, c.u_follower) if isinstance(c, _Start) else c
+
+        if starts > 1:
+            first = (lambda: {"initial_guess": cold_start()}) if nonlinear else (
+                lambda: {"initial_guess": guess})
+            return [[first, *self._seeded(cgame, bmodel, x0v, starts - 1, seed,
+                                          center if nonlinear else (lambda: guess), opts)]]
+        rounds: list[list[Callable[[], dict[str, Any]]]] = []
+        warm = check_warm_start(options.get("warm_start"), cgame, OPEN_LOOP)
         if warm is not None:
-            start: Any = self._response_start(cgame, bmodel, x0v, warm, opts)
-            if start is None:  # the warm play itself (its states are its rollout)
-                start = (warm.u_leader, warm.u_follower)
-            attempts.append(lambda: self.solve(game, x0, warm_start=warm_start,
-                                               initial_guess=start, **options))
-        attempts.append(lambda: self.solve(game, x0, initial_guess=cold, **options))
-        # the multistart's first point is the cold plan and response without multipliers
-        center = (cold.u_leader, cold.u_follower) if isinstance(cold, _Start) else cold
-        attempts.append(lambda: self._multistart(game, x0, FALLBACK_STARTS, seed, center,
-                                                 options))
-        failed_before: list[str] = []
-        for attempt in attempts:
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                result = attempt()
-            if result.status.ok:
-                break
-            failed_before.append(result.status.value)
-        if failed_before and result.status.ok:
-            result.stats.extra["fallbacks"] = failed_before
-        for w in caught:
-            warn(str(w.message), w.category)
-        return result
+            def warm_start() -> dict[str, Any]:
+                point: Any = self._response_start(cgame, bmodel, x0v, warm, opts)
+                if point is None:  # the warm play itself (its states are its rollout)
+                    point = (warm.u_leader, warm.u_follower)
+                return {"initial_guess": point}
+            rounds.append([warm_start])
+        rounds.append([lambda: {"initial_guess": cold_start(), "warm_start": None}])
+        rounds.append([lambda: {"initial_guess": center(), "warm_start": None},
+                       *self._seeded(cgame, bmodel, x0v, FALLBACK_STARTS - 1, seed, center,
+                                     opts, warm_start=None)])
+        return rounds
+
+    def _seeded(self, cgame: OLGame, bmodel: PlayerModel, x0v: FloatArray, count: int,
+                seed: int, center: Callable[[], Any], opts: dict[str, Any],
+                **extra: Any) -> list[Callable[[], dict[str, Any]]]:
+        """``count`` seeded starts around ``center()``, each on the believed follower's response.
+
+        The points are drawn in order from one generator (``seed``), when the
+        first of them is asked for.
+        """
+        drawn: list[dict[str, Any]] = []
+
+        def draw() -> None:
+            guess = center()
+            rng = np.random.default_rng(seed)
+            uL0, uF0 = _plans(cgame, guess) if guess is not None else (
+                np.zeros((cgame.horizon, cgame.m_leader)), None)
+            uF_center = np.zeros((cgame.horizon, cgame.m_follower)) if uF0 is None else uF0
+            T, off = cgame.horizon, cgame.time_offset
+            boxes = ((uL0, *cgame.leader.bounds_over(cgame.m_leader, T, off)),
+                     (uF_center, *cgame.follower.bounds_over(cgame.m_follower, T, off)))
+            for _ in range(count):
+                uL, uF = (sample_start(rng, *box) for box in boxes)
+                # Start on the believed follower's best response to the sampled plan: a
+                # point the leader's problem can move from (a random u_follower mostly
+                # lands in the basin of the same local solution, whatever the plan).
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    br, status, report = self.follower_response(
+                        cgame, uL, x0v, bmodel, check_convexity=False, solver_options=opts)
+                point = _Start(uL, br, report["multipliers"]) if status.ok else (uL, uF)
+                drawn.append({"initial_guess": point, **extra})
+
+        def start(k: int) -> dict[str, Any]:
+            if not drawn:
+                draw()
+            return drawn[k]
+
+        return [lambda k=k: start(k) for k in range(count)]  # type: ignore[misc]
 
     def _response_start(self, game: OLGame, belief: PlayerModel, x0: FloatArray,
                         warm: Result | None, opts: dict[str, Any]) -> _Start | None:
@@ -1911,58 +1909,12 @@ class CasadiKKTBackend:
                 w0[sl["X"]] = xs[1:].ravel()
         return w0
 
-    def _multistart(self, game: Any, x0: ArrayLike, starts: int, seed: Any, guess: Any,
-                    options: dict[str, Any]) -> Result:
-        """Solve from ``starts`` points and keep the best (see :meth:`solve`)."""
-        cgame, bmodel = _as_game(game, options.get("belief"))
-        seed = check_int(seed, "seed", 0)
-        rng = np.random.default_rng(seed)
-        uL0, uF0 = _plans(cgame, guess) if guess is not None else (
-            np.zeros((cgame.horizon, cgame.m_leader)), None)
-        uF_center = np.zeros((cgame.horizon, cgame.m_follower)) if uF0 is None else uF0
-        T = cgame.horizon
-        off = cgame.time_offset
-        boxes = ((uL0, *cgame.leader.bounds_over(cgame.m_leader, T, off)),
-                 (uF_center, *cgame.follower.bounds_over(cgame.m_follower, T, off)))
-        x0v = cgame.check_x0(x0)
-        points: list[Any] = [guess]
-        for _ in range(starts - 1):
-            uL, uF = (_start_sample(rng, *box) for box in boxes)
-            # Start on the believed follower's best response to the sampled plan: a point
-            # the leader's problem can move from (a random u_follower mostly lands in the
-            # basin of the same local solution, whatever the plan).
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                br, status, report = self.follower_response(
-                    cgame, uL, x0v, bmodel, check_convexity=False,
-                    solver_options=options.get("solver_options"))
-            points.append(_Start(uL, br, report["multipliers"]) if status.ok else (uL, uF))
-        results: list[tuple[Result, list[warnings.WarningMessage]]] = []
-        for point in points:
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                res = self.solve(game, x0, initial_guess=point, **options)
-            results.append((res, list(caught)))
-        ok = [k for k, (r, _) in enumerate(results) if r.status.ok]
-        optimal = [k for k in ok if results[k][0].status is Status.OPTIMAL]
-        pool = optimal or ok
-        best = min(pool, key=lambda k: results[k][0].leader_cost) if pool else 0
-        result, caught = results[best]
-        for w in caught:
-            warn(str(w.message), w.category)
-        result.stats.extra["starts"] = {
-            "tried": starts, "succeeded": len(ok), "optimal": len(optimal), "best": best,
-            "seed": seed, "leader_costs": [r.leader_cost for r, _ in results],
-            "statuses": [r.status.value for r, _ in results]}
-        return result
-
-    def _solve_followers(self, game: LQGame, x0: ArrayLike, info: str, belief: Any,
-                         options: dict[str, Any]) -> Result:
+    def _plan_followers(self, game: LQGame, x0: ArrayLike, info: str, belief: Any,
+                        options: dict[str, Any]) -> Strategy:
         """An open-loop LQ game with k followers (:mod:`~stackopt.backends.casadi_followers`).
 
-        One follower: this backend's two-player solve with list fields.  Of the
-        options, ``tol``, ``max_iter``, ``verbose`` and ``solver_options`` apply
-        (the NLP is an equality QP: there is no homotopy, no start to choose);
+        Of the options, ``max_iter`` and ``solver_options`` apply (the NLP is
+        an equality QP: there is no homotopy, no start to choose);
         ``warm_start`` is checked and has nothing to do.
         """
         from .casadi_followers import FollowersProblem, structure_key
@@ -1982,13 +1934,7 @@ class CasadiKKTBackend:
                                         lambda: FollowersProblem(game, None, opts))
             return prob.plan(x0v, beliefs, cached)
 
-        def single(two_player: LQGame, b: Any) -> Result:
-            return self.solve(two_player, x0, info=info, belief=b, **options)
-
-        result = solve_lq_followers(game, x0, belief, options["tol"], plan, single)
-        if options["verbose"]:
-            print(result.summary())
-        return result
+        return plan_lq_followers(game, x0, belief, plan)
 
     def _followers_problem(self, game: OLGame, models: tuple[PlayerModel, ...],
                            names: list[str], opts: dict[str, Any], check_convexity: bool,
@@ -2039,8 +1985,8 @@ class CasadiKKTBackend:
             return np.full((game.horizon, sum(game.m_followers)), np.nan), status, report
         return np.asarray(uF, dtype=float), status, report
 
-    def _solve_convex_followers(self, game: OLGame, x0: ArrayLike, info: str,
-                                belief: Any, options: dict[str, Any]) -> Result:
+    def _plan_convex_followers(self, game: OLGame, x0: ArrayLike, info: str,
+                               belief: Any, options: dict[str, Any]) -> Strategy:
         """A ConvexGame or NonlinearGame with k followers (casadi_followers).
 
         The leader's NLP with the believed followers' stacked KKT systems and
@@ -2057,14 +2003,13 @@ class CasadiKKTBackend:
         and its independent best response is re-solved from the seeded starts
         of :func:`~stackopt.play.verification_starts` too (the optimality gap).
         """
-        from ..play import realize_convex_followers, verification_starts
+        from ..play import verification_starts
         from .casadi_followers import FollowersProblem, OwnProblem, best_response_cost, bounds_only
 
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}")
         beliefs = game.check_beliefs(belief)
         check_warm_start(options["warm_start"], game, info)
-        tol = check_tol(options["tol"])
         x0v = game.check_x0(x0)
         opts: dict[str, Any] = {}
         if options["max_iter"] is not None:
@@ -2137,26 +2082,8 @@ class CasadiKKTBackend:
             cost, raw = own[j].cost(x0, u_leader, controls, states, guesses)
             return cost, map_status(raw)
 
-        result = realize_convex_followers(game, x0v, strategy, nash, best, tol)
-        result.stats.solve_time = time.perf_counter() - start
-        if options["verbose"]:
-            print(result.summary())
-        return result
-
-    def _solve_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
-                       options: dict[str, Any]) -> BilevelResult:
-        """A :class:`~stackopt.Bilevel` problem: its one-stage game, in the problem's names."""
-        if x0 is not None:
-            raise GameError("a Bilevel problem has no x0 (pass initial_guess= to start "
-                            "from a point)")
-        if belief is not None:
-            raise GameError("a Bilevel problem has no belief: its follower is the one given")
-        try:
-            options["initial_guess"] = problem.guess(options["initial_guess"])
-            result = self.solve(problem.game, problem.x0, **options)
-        except GameError as exc:
-            raise GameError(rename(str(exc))) from None
-        return bilevel_result(result)
+        strategy.stats.solve_time = time.perf_counter() - start
+        return strategy.realized_by("convex_followers", game, x0v, nash=nash, best=best)
 
     @staticmethod
     def _leader_residuals(prob: _LeaderProblem, w: FloatArray, pval: FloatArray,

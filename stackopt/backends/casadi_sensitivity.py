@@ -311,7 +311,7 @@ class _Solved:
 
 def _segment_function(ca: Any, game: ConvexGame, stop: int) -> Any:
     r"""CasADi ``(x_start, vec U^L, vec U^F) -> (J^L_{0:stop}, x_{stop})`` and its derivatives."""
-    from .casadi_kkt import _call, _scalar  # the backend's checked user calls
+    from ..symbolic import call_on_symbols, scalar
 
     T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
     x0 = ca.SX.sym("x0", n)
@@ -324,15 +324,16 @@ def _segment_function(ca: Any, game: ConvexGame, stop: int) -> Any:
     for t in range(T):
         if t < stop:
             tt = t + game.time_offset
-            value = _call(game.leader.stage_cost, "leader.stage_cost", x, UL[:, t], UF[:, t], tt)
-            cost += _scalar(ca, value, f"leader.stage_cost (stage t={tt})")
+            value = call_on_symbols(game.leader.stage_cost, "leader.stage_cost",
+                                    x, UL[:, t], UF[:, t], tt)
+            cost += scalar(value, f"leader.stage_cost (stage t={tt})")
         x = (ca.mtimes(game.A_at(t), x) + ca.mtimes(game.B_leader_at(t), UL[:, t])
              + ca.mtimes(game.B_follower_at(t), UF[:, t]))
         if t + 1 == stop:
             x_stop = x
     if stop == T:
-        value = _call(game.leader.terminal_cost, "leader.terminal_cost", x)
-        cost += _scalar(ca, value, "leader.terminal_cost")
+        value = call_on_symbols(game.leader.terminal_cost, "leader.terminal_cost", x)
+        cost += scalar(value, "leader.terminal_cost")
     grads = ca.gradient(cost, ca.vertcat(x0, uL, uF))
     jac = ca.jacobian(x_stop, ca.vertcat(uL, uF))
     return ca.Function("segment", [x0, uL, uF], [cost, x_stop, grads, jac])

@@ -67,7 +67,6 @@ from ..play import (
     AffinePolicies,
     Strategy,
     check_tol,
-    realize_feedback,
     relative,
 )
 from ..result import Result, SolverStats, Status
@@ -1007,7 +1006,8 @@ def checked_options(backend: str, options: dict[str, Any]) -> tuple[float, int]:
         For an option the backend does not know, a bad ``tol``, or a
         ``max_iter`` that is not a non-negative integer.
     """
-    check_options(backend, {k: v for k, v in options.items() if k not in COMMON_OPTIONS}, ())
+    check_options(backend, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
+                  ("initial_guess",))
     tol = check_tol(options.get("tol", DEFAULT_TOL))
     max_iter = options.get("max_iter")
     max_iter = DEFAULT_MAX_ITER if max_iter is None else max_iter
@@ -1015,6 +1015,38 @@ def checked_options(backend: str, options: dict[str, Any]) -> tuple[float, int]:
             or max_iter < 0:
         raise GameError(f"max_iter must be a non-negative integer, got {max_iter!r}")
     return tol, int(max_iter)
+
+
+def guessed_start(game: Any, x0: FloatArray, initial_guess: Any
+                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The first nominal of a guessed leader plan: its rollout with the followers at zero.
+
+    ``game`` is the iteration's game (its ``m_follower`` stacks every
+    follower's controls).  Where the rollout overflows (an unstable game and a
+    large guess), the initial state is held instead.
+
+    Raises
+    ------
+    GameError
+        If ``initial_guess`` is not ``T * m_L`` finite numbers.
+    """
+    T, mL = game.horizon, game.m_leader
+    try:
+        uL = np.array(initial_guess, dtype=float)
+    except (TypeError, ValueError):
+        raise GameError("initial_guess (the leader's plan, the first nominal of the "
+                        "iteration) must be a numeric array") from None
+    if uL.size != T * mL or not np.all(np.isfinite(uL)):
+        raise GameError(f"initial_guess (the leader's plan, the first nominal of the "
+                        f"iteration) must be {T * mL} finite numbers (shape ({T}, {mL})), "
+                        f"got shape {uL.shape}")
+    uL = uL.reshape(T, mL)
+    uF = np.zeros((T, game.m_follower))
+    with np.errstate(all="ignore"):
+        x = game.rollout(x0, uL, uF)
+    if not (np.all(np.isfinite(x)) and float(np.max(np.abs(x))) < 1e8):
+        x = np.tile(x0, (T + 1, 1))
+    return x, uL, uF
 
 
 class ILQBackend:
@@ -1028,8 +1060,11 @@ class ILQBackend:
         self._cache: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
 
     def clear_cache(self) -> None:
-        """Forget the CasADi functions built for previous games."""
+        """Forget the CasADi functions built for previous games, and the follower checks."""
         self._cache.clear()
+        checks = getattr(self, "follower_checks", None)
+        if checks is not None:
+            checks.clear_cache()
 
     def _cached(self, key: tuple[Any, ...], build: Any) -> Any:
         if key in self._cache:
@@ -1107,9 +1142,43 @@ class ILQBackend:
                       max_iter=max_iter, leader=(result.K_leader, kL), roles=("follower",))
         return policies_at(rep.last) if rep.last.approx is not None else None
 
-    def solve(self, game: Any, x0: ArrayLike, *, info: str = FEEDBACK, belief: Any = None,
-              **options: Any) -> Result:
-        """Solve under feedback information by iterated LQ (module docstring).
+    def start_rounds(self, game: Any, x0: ArrayLike, *, info: str = FEEDBACK,
+                     belief: Any = None, starts: int = 1, seed: int = 0,
+                     **options: Any) -> list[list[Any]] | None:
+        r"""The starts of a multistart (:func:`stackopt.starts.solve_from_starts`).
+
+        ``starts > 1``: one round, the default start (``initial_guess`` when
+        given, else the starts of :func:`iterate_from_starts`) and
+        ``starts - 1`` seeded leader plans as ``initial_guess`` (uniform within
+        the leader's bounds where both are finite, in a box of half-width
+        :data:`~stackopt.starts.START_RADIUS` ``* max(1, |guess|)`` around the
+        guess, zero by default, elsewhere).  None (one plan) otherwise.  Only
+        the leader's own data enter a start.
+        """
+        if starts == 1 or not self.accepts(game, info):
+            return None
+        from ..nonlinear import to_nonlinear
+        from ..starts import sample_start
+
+        nl = to_nonlinear(game)
+        T, mL = nl.horizon, nl.m_leader
+        guess = options.get("initial_guess")
+        center = np.zeros((T, mL)) if guess is None else \
+            guessed_start(nl, nl.check_x0(x0), guess)[1]
+        lower, upper = nl.leader.bounds_over(mL, T, nl.time_offset)
+        drawn: list[FloatArray] = []
+
+        def start(k: int) -> dict[str, Any]:
+            if not drawn:
+                rng = np.random.default_rng(seed)
+                drawn.extend(sample_start(rng, center, lower, upper) for _ in range(starts - 1))
+            return {"initial_guess": drawn[k], "warm_start": None}
+
+        return [[dict, *[lambda k=k: start(k) for k in range(starts - 1)]]]
+
+    def plan(self, game: Any, x0: ArrayLike, *, info: str = FEEDBACK, belief: Any = None,
+             **options: Any) -> Strategy:
+        """The leader's feedback policy by iterated LQ (module docstring).
 
         Parameters
         ----------
@@ -1124,21 +1193,24 @@ class ILQBackend:
             ``tol``, ``max_iter`` (LQ solves, default 200), ``verbose``,
             ``warm_start`` (a previous feedback Result: its policies played
             from ``x0`` are the first nominal, and its multipliers and
-            penalty start the constraints' outer loop).
+            penalty start the constraints' outer loop), ``initial_guess``
+            (a leader plan (T, m_L): its rollout with the followers' controls
+            at zero is the first nominal, :func:`guessed_start`).
 
         Returns
         -------
-        Result
-            Feedback policies (``leader_policy``, ``follower_policy``), the
-            realized play of the TRUE follower; ``stats.iterations`` the LQ
+        Strategy
+            Realized by :func:`stackopt.play.realize_feedback` into feedback
+            policies (``leader_policy``, ``follower_policy``) and the realized
+            play of the TRUE follower; ``stats.iterations`` the LQ
             solves, ``stats.extra["measure"]`` the final fixed-point measure,
             ``stats.extra["anticipated"]`` the play against the belief (the
             trajectory the leader's policy is the LQ equilibrium around).
         """
         if getattr(game, "has_follower_sequence", False):
-            from .ilq_followers import solve_followers  # k followers in Nash
+            from .ilq_followers import plan_followers  # k followers in Nash
 
-            return solve_followers(self, game, x0, info=info, belief=belief, **options)
+            return plan_followers(self, game, x0, info=info, belief=belief, **options)
         if not self.accepts(game, info):
             raise GameError(f"the ilq backend solves feedback information on LQGame, "
                             f"ConvexGame or NonlinearGame, got {type(game).__name__} with "
@@ -1153,6 +1225,8 @@ class ILQBackend:
         problem = self.problem(source, nl, belief)
         warmed = _replay(nl, x0v, warm, problem.dyn.roller) \
             if warm is not None and np.all(np.isfinite(warm.x)) else None
+        if warmed is None and options.get("initial_guess") is not None:
+            warmed = guessed_start(nl, x0v, options["initial_guess"])
         report, tried = iterate_from_starts(
             problem, nl, x0v, warmed, tol=tol, max_iter=int(max_iter),
             multipliers=None if warmed is None or warm is None
@@ -1160,8 +1234,9 @@ class ILQBackend:
         it = report.last
         stats = SolverStats(self.name, method="iterated_lq", raw_status=report.outcome,
                             iterations=report.iterations)
-        stats.extra.update(measure=it.measure, history=report.history, starts=tried,
-                           violation=report.violation, multipliers=report.multipliers,
+        stats.extra.update(measure=it.measure, history=report.history, iteration_starts=tried,
+                           violation=report.violation, regularization=it.regularization,
+                           multipliers=report.multipliers,
                            anticipated={"x": it.x, "u_leader": it.u_leader,
                                         "u_follower": it.u_follower})
         strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader,
@@ -1199,12 +1274,10 @@ class ILQBackend:
             responded[0] = rep.last
             return response_play(rep)
 
-        result = realize_feedback(nl, x0v, strategy, policies, belief, approximate, respond,
-                                  belief_is_truth=truth, tol=tol)
-        result.stats.solve_time = time.perf_counter() - start
-        if options.get("verbose"):
-            print(result.summary())
-        return result
+        stats.solve_time = time.perf_counter() - start
+        return strategy.realized_by("feedback", nl, x0v, policies=policies, belief=belief,
+                                    approximate=approximate, respond=respond,
+                                    belief_is_truth=truth)
 
 
 __all__ = ["ILQBackend", "Iterate", "IterationReport", "Multipliers", "iterate",

@@ -45,8 +45,6 @@ from ..play import (
     FEEDBACK,
     AffinePolicies,
     Strategy,
-    follower_lists,
-    realize_feedback_followers,
 )
 from ..result import Result, SolverStats, Status
 from .base import check_warm_start
@@ -59,6 +57,7 @@ from .ilq import (
     _PlayerDerivatives,
     _Problem,
     checked_options,
+    guessed_start,
     iterate,
     iterate_from_starts,
     policies_at,
@@ -230,7 +229,7 @@ def respond_followers(backend: Any, game: Any, x0: ArrayLike, result: Result,
                       models: Any, *, tol: float, max_iter: int) -> AffinePolicies | None:
     """Modelled followers' feedback Nash response to the leader policy of a k-follower result.
 
-    The iteration of :func:`solve_followers` with the leader's announced
+    The iteration of :func:`plan_followers` with the leader's announced
     affine policy fixed (``roles=("follower",)``), from the result's play.
 
     Parameters
@@ -244,7 +243,7 @@ def respond_followers(backend: Any, game: Any, x0: ArrayLike, result: Result,
     models : sequence
         One follower model per follower (None: that TRUE follower).
     tol, max_iter
-        As for :meth:`~stackopt.backends.ilq.ILQBackend.solve`.
+        As for :meth:`~stackopt.backends.ilq.ILQBackend.plan`.
 
     Returns
     -------
@@ -270,8 +269,8 @@ def respond_followers(backend: Any, game: Any, x0: ArrayLike, result: Result,
     return policies_at(rep.last) if rep.last.approx is not None else None
 
 
-def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDBACK,
-                    belief: Any = None, **options: Any) -> Result:
+def plan_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDBACK,
+                    belief: Any = None, **options: Any) -> Strategy:
     """Solve a game with a sequence of followers under feedback information by iterated LQ.
 
     Parameters
@@ -286,7 +285,7 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
         One model per follower the leader plans against (None: that TRUE
         follower; QuadraticCosts for an LQGame); default every truth.
     **options
-        As for :meth:`~stackopt.backends.ilq.ILQBackend.solve`.
+        As for :meth:`~stackopt.backends.ilq.ILQBackend.plan`.
 
     Returns
     -------
@@ -308,12 +307,6 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
         raise GameError(f"the ilq backend solves feedback information on LQGame, "
                         f"ConvexGame or NonlinearGame, got {type(game).__name__} with "
                         f"info={info!r}")
-    if game.n_followers == 1:
-        # one two-player game per source game, so that its derivatives are cached too
-        single = backend._cached(("single follower", game), game.single_follower)
-        one = game.check_beliefs(belief)[0]
-        given = None if one is game.followers[0] else one
-        return follower_lists(backend.solve(single, x0, info=info, belief=given, **options))
     tol, max_iter = checked_options(backend.name, options)
     nl, beliefs = _beliefs(game, belief)
     x0v = nl.check_x0(x0)
@@ -323,14 +316,16 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
     problem = _problem(backend, game, view, beliefs)
     warmed = _replay(nl, x0v, warm) if warm is not None and np.all(np.isfinite(warm.x)) \
         else None
+    if warmed is None and options.get("initial_guess") is not None:
+        warmed = guessed_start(view, x0v, options["initial_guess"])
     report, tried = iterate_from_starts(problem, view, x0v, warmed,  # type: ignore[arg-type]
                                         tol=tol, max_iter=int(max_iter))
     _refuse_if_not_unique(report, "believed")
     it = report.last
     stats = SolverStats(backend.name, method="iterated_lq", raw_status=report.outcome,
                         iterations=report.iterations)
-    stats.extra.update(measure=it.measure, history=report.history, starts=tried,
-                       violation=report.violation,
+    stats.extra.update(measure=it.measure, history=report.history, iteration_starts=tried,
+                       violation=report.violation, regularization=it.regularization,
                        anticipated={"x": it.x, "u_leader": it.u_leader,
                                     "u_follower": it.u_follower})
     strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader, u_follower=it.u_follower,
@@ -355,12 +350,10 @@ def solve_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDB
         _refuse_if_not_unique(rep, "TRUE", (pol.K_leader, pol.k_leader))
         return response_play(rep)
 
-    result = realize_feedback_followers(nl, x0v, strategy, policies, beliefs, approximate,
-                                        respond, belief_is_truth=truth, tol=tol)
-    result.stats.solve_time = time.perf_counter() - start
-    if options.get("verbose"):
-        print(result.summary())
-    return result
+    stats.solve_time = time.perf_counter() - start
+    return strategy.realized_by("feedback_followers", nl, x0v, policies=policies,
+                                beliefs=beliefs, approximate=approximate, respond=respond,
+                                belief_is_truth=truth)
 
 
-__all__ = ["respond_followers", "solve_followers"]
+__all__ = ["respond_followers", "plan_followers"]

@@ -28,17 +28,12 @@ from ..lqcore import (
 )
 from ..lqfollowers import NashRiccati, feedback_sweep, olse
 from ..play import (
-    DEFAULT_TOL,
     Strategy,
-    check_tol,
-    follower_lists,
     leader_feedback_residuals,
     leader_feedback_residuals_affine,
-    realize_lq,
-    realize_lq_followers,
     relative,
 )
-from ..result import Result, SolverStats
+from ..result import SolverStats
 from .base import COMMON_OPTIONS, check_options, check_warm_start
 
 FloatArray = NDArray[np.float64]
@@ -198,13 +193,14 @@ def _batch_leader_residual(game: LQGame, belief: QuadraticCost, x0: FloatArray,
     return relative(u_leader - exact, exact)
 
 
-def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
-             belief: QuadraticCost | None = None, method: str = "recursion",
-             tol: float = DEFAULT_TOL) -> Result:
-    """Solve an LQ game in closed form; the follower plays its TRUE best response.
+def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
+            belief: QuadraticCost | None = None, method: str = "recursion") -> Strategy:
+    """The leader's closed-form strategy on an LQ game, to be realized by the pipeline.
 
-    The strategy is :func:`lq_strategy`; the shared pipeline
-    (:func:`stackopt.play.realize_lq`) realizes, checks and grades it.
+    The strategy is :func:`lq_strategy` (:func:`followers_strategy` with a
+    sequence of followers); :func:`stackopt.solve` realizes it against the
+    TRUE follower(s) (:func:`stackopt.play.realize_lq`,
+    :func:`~stackopt.play.realize_lq_followers`), checks and grades it.
 
     Parameters
     ----------
@@ -224,45 +220,35 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         OL only: how the OLSE is computed (see :func:`~stackopt.lqcore.olse_maps`);
         default ``"recursion"``; ignored under ``"feedback"``; ``"batch"``
         is for one follower.
-    tol : float
-        Largest relative residual of an ``optimal`` result (default
-        :data:`~stackopt.play.DEFAULT_TOL`).
 
     Returns
     -------
-    Result
-        Residuals, all relative (see :mod:`stackopt.play`): OL ``tpbvp`` (the
-        leader's optimality system), ``follower_stationarity`` and
-        ``follower_costate`` (the TRUE follower's KKT conditions at the
-        realized play); FB ``leader_stationarity``, ``leader_value``,
-        ``follower_stationarity``, ``follower_value``; both ``dynamics``.
-        FB results carry ``K_leader`` and ``K_follower`` (the TRUE follower's);
-        with linear or cross cost terms also the policies' offsets
-        ``k_leader``, ``k_follower`` and the follower's direct reaction
-        ``follower_cross`` (:meth:`~stackopt.Result.follower_policy`), and the
-        residuals are those of
-        :func:`~stackopt.play.leader_feedback_residuals_affine` and
-        :func:`~stackopt.play.follower_feedback_residuals_affine`.
-        With a sequence of followers ``u_follower``, ``follower_cost`` and
-        ``K_follower`` are lists (one entry per follower, :math:`u^j_t =
-        -K^j_t (A x_t + B^L u^L_t)`) and the followers' residuals are named
+    Strategy
+        Realized into a Result whose residuals are, all relative (see
+        :mod:`stackopt.play`): OL ``tpbvp`` (the leader's optimality system),
+        ``follower_stationarity`` and ``follower_costate`` (the TRUE
+        follower's KKT conditions at the realized play); FB
+        ``leader_stationarity``, ``leader_value``, ``follower_stationarity``,
+        ``follower_value``; both ``dynamics``.  FB results carry ``K_leader``
+        and ``K_follower`` (the TRUE follower's); with linear or cross cost
+        terms also the policies' offsets ``k_leader``, ``k_follower`` and the
+        follower's direct reaction ``follower_cross``
+        (:meth:`~stackopt.Result.follower_policy`), and the residuals are
+        those of :func:`~stackopt.play.leader_feedback_residuals_affine` and
+        :func:`~stackopt.play.follower_feedback_residuals_affine`.  With a
+        sequence of followers the followers' residuals are named
         ``follower[j]_stationarity``, ``follower[j]_costate`` (OL) or
-        ``follower[j]_value`` (FB), with ``followers_sensitivity`` (the
-        play's condition times the unit roundoff: OL the plan -> play map's
-        gain, FB the gains' condition with respect to ``A``)
-        (:func:`~stackopt.play.realize_lq_followers`).
+        ``follower[j]_value`` (FB), with ``followers_sensitivity``.
 
     Raises
     ------
     GameError
-        If ``info``, ``x0``, ``belief``, ``method`` or ``tol`` is malformed;
+        If ``info``, ``x0``, ``belief`` or ``method`` is malformed;
         :class:`~stackopt.NashNotUnique` (a GameError) if the
-        believed or the TRUE followers' Nash response is not unique.
+        believed followers' Nash response is not unique.
 
     Warns
     -----
-    InaccurateSolutionWarning
-        With a status other than optimal (naming the failed residual).
     ConditioningWarning
         OL, when the recursion falls back to the sparse solve.
     """
@@ -270,47 +256,30 @@ def solve_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
     if method not in OL_METHODS:
         raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
-    if game.has_follower_sequence:
-        return _solve_followers(game, x0, info, belief, method, tol)
-    tol = check_tol(tol)
     x0v = game.check_x0(x0)
+    if game.has_follower_sequence:
+        return _plan_followers(game, x0v, info, belief, method)
     given = belief
     belief = game.check_belief(belief)
     strategy = lq_strategy(game, x0v, info, belief, method)
     truth = given is None or given is game.follower
-    start = time.perf_counter()
-    result = realize_lq(game, x0v, strategy, belief_is_truth=truth, tol=tol)
-    result.stats.solve_time += time.perf_counter() - start
-    return result
+    return strategy.realized_by("lq", game, x0v, belief_is_truth=truth)
 
 
-def _solve_followers(game: LQGame, x0: ArrayLike, info: str, belief: Any, method: str,
-                     tol: float) -> Result:
-    """:func:`solve_lq` for a game with a sequence of followers (one per entry of ``belief``).
-
-    One follower: the two-player game's solve, its result with list fields
-    (:func:`~stackopt.play.follower_lists`), the very same numbers.
-    """
+def _plan_followers(game: LQGame, x0v: FloatArray, info: str, belief: Any,
+                    method: str) -> Strategy:
+    """:func:`plan_lq` for a game with a sequence of followers (one per entry of ``belief``)."""
     beliefs = game.check_beliefs(belief)
-    if game.n_followers == 1:
-        single = None if belief is None else belief[0]
-        return follower_lists(solve_lq(game.single_follower(), x0, info=info, belief=single,
-                                       method=method, tol=tol))
     if method == "batch":
         raise GameError("method 'batch' (the paper's formula) is for one follower; with "
                         f"{game.n_followers} followers use 'recursion' or 'sparse'")
-    tol = check_tol(tol)
-    x0v = game.check_x0(x0)
     strategy, riccati = followers_strategy(game, x0v, info, beliefs, method)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
-    start = time.perf_counter()
-    result = realize_lq_followers(game, x0v, strategy, belief_is_truth=truth, tol=tol,
-                                  nash_rcond=strategy.stats.extra["nash_rcond"],
-                                  beliefs=beliefs, riccati=riccati if truth else None,
-                                  believed_riccati=riccati,
-                                  plan_tangent=strategy.stats.extra.pop("plan_tangent", None))
-    result.stats.solve_time += time.perf_counter() - start
-    return result
+    return strategy.realized_by(
+        "lq_followers", game, x0v, belief_is_truth=truth,
+        nash_rcond=strategy.stats.extra["nash_rcond"], beliefs=beliefs,
+        riccati=riccati if truth else None, believed_riccati=riccati,
+        plan_tangent=strategy.stats.extra.pop("plan_tangent", None))
 
 
 class LQBackend:
@@ -338,9 +307,9 @@ class LQBackend:
         """
         return isinstance(game, LQGame) and info in INFOS
 
-    def solve(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
-              **options: Any) -> Result:
-        """See :func:`solve_lq`; ``options`` may hold ``method``.
+    def plan(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
+             **options: Any) -> Strategy:
+        """See :func:`plan_lq`; ``options`` may hold ``method``.
 
         Parameters
         ----------
@@ -353,31 +322,26 @@ class LQBackend:
         belief : QuadraticCost, optional
             Follower model the leader optimizes against; default None (the truth).
         **options
-            ``tol``, ``verbose`` (print :meth:`~stackopt.Result.summary`),
-            ``max_iter`` and ``warm_start`` (accepted and unused: a closed form
-            has neither), ``method`` (OL: ``"recursion"``, ``"sparse"`` or
-            ``"batch"``); any other keyword raises a GameError.
+            ``method`` (OL: ``"recursion"``, ``"sparse"`` or ``"batch"``);
+            the common options (``tol``, ``verbose``, ``max_iter``,
+            ``warm_start``, ``initial_guess``) are accepted and unused: a
+            closed form has neither iterations nor a starting point.  Any
+            other keyword raises a GameError.
 
         Returns
         -------
-        Result
-            As :func:`solve_lq`.
+        Strategy
+            As :func:`plan_lq`.
 
         Raises
         ------
         GameError
-            If ``game`` is not an :class:`~stackopt.LQGame`, or as :func:`solve_lq`.
+            If ``game`` is not an :class:`~stackopt.LQGame`, or as :func:`plan_lq`.
         """
         if not isinstance(game, LQGame):
             raise GameError(f"the lq backend needs an LQGame, got {type(game).__name__}")
-        known = ("method",)
         check_options(self.name, {k: v for k, v in options.items()
-                                  if k not in COMMON_OPTIONS}, known)
-        # A closed form has no iterations and no starting point to use.
-        options.pop("max_iter", None)
-        check_warm_start(options.pop("warm_start", None), game, info)
-        verbose = options.pop("verbose", False)
-        result = solve_lq(game, x0, info=info, belief=belief, **options)
-        if verbose:
-            print(result.summary())
-        return result
+                                  if k not in COMMON_OPTIONS}, ("method",))
+        check_warm_start(options.get("warm_start"), game, info)
+        return plan_lq(game, x0, info=info, belief=belief,
+                       method=options.get("method", "recursion"))

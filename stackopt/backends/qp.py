@@ -90,15 +90,15 @@ from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import GameError
 from ..game import LQGame, QuadraticCost
 from ..lqcore import follower_open_loop, follower_play_open_loop
-from ..play import DEFAULT_TOL, Strategy, check_tol, realize_convex
-from ..result import Result, SolverStats, Status
+from ..play import DEFAULT_TOL, Strategy, check_tol
+from ..result import SolverStats, Status
 from .base import (
     COMMON_OPTIONS,
     check_options,
     check_warm_start,
     lq_beliefs,
     lq_followers_game,
-    solve_lq_followers,
+    plan_lq_followers,
 )
 from .qp_compile import (
     _CACHE,
@@ -330,19 +330,9 @@ def cached_response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     return M
 
 
-def _failed(game: ConvexGame, status: Status, stats: SolverStats, why: str) -> Result:
-    warnings.warn(f"qp backend: {why}; status {status.value}, returning NaNs",
-                  RuntimeWarning, stacklevel=3)
-    T, n = game.horizon, game.n
-    nan = float("nan")
-    return Result(x=np.full((T + 1, n), nan), u_leader=np.full((T, game.m_leader), nan),
-                  u_follower=np.full((T, game.m_follower), nan), leader_cost=nan,
-                  follower_cost=nan, status=status, info=OPEN_LOOP, stats=stats)
-
-
-def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
-             polish: bool = True, tol: float = DEFAULT_TOL, **options: Any) -> Result:
-    r"""Solve the open-loop game: the leader's QP with the belief's BR conditions substituted.
+def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
+            polish: bool = True, **options: Any) -> Strategy:
+    r"""The leader's open-loop plan: its QP with the belief's BR conditions substituted.
 
     Parameters
     ----------
@@ -361,9 +351,9 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
 
     Returns
     -------
-    Result
+    Strategy
         Realized, checked and graded by the shared pipeline
-        (:func:`stackopt.play.realize_convex`, with ``tol``): the leader's
+        (:func:`stackopt.play.realize_convex`): the leader's
         plan is graded on Clarabel's status and, where the leader's problem is
         an unconstrained LQ OLSE, on ``leader_plan``; the TRUE follower's
         ``follower_stationarity`` is its KKT residual with bounded
@@ -425,8 +415,9 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
                         extra={"cached": cached, **out.info})
     if not status.ok or any(v is None for v in values.values()):
         stats.solve_time = time.perf_counter() - start
-        return _failed(convex, status if not status.ok else Status.SOLVER_ERROR, stats,
-                       f"leader QP status {raw!r}")
+        failure = Strategy(OPEN_LOOP, stats, status=status if not status.ok
+                           else Status.SOLVER_ERROR)
+        return failure.failed_on(convex, f"leader QP status {raw!r}")
     uL = np.asarray(values["u_leader"], dtype=float).T.copy()
     x_pred = np.asarray(values["x"], dtype=float).T  # the states the leader plans on
     uF_pred = np.asarray(values["u_follower"], dtype=float).T.copy()
@@ -453,9 +444,7 @@ def solve_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
             cost = abs(convex.follower_cost(x, u_leader, uF))
         return x, uF, f_status, {"follower_stationarity": stationarity / max(1.0, cost)}, report
 
-    result = realize_convex(convex, x0v, strategy, model, respond, tol)
-    result.stats.solve_time = time.perf_counter() - start
-    return result
+    return strategy.realized_by("convex", convex, x0v, belief=model, respond=respond)
 
 
 def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...]
@@ -566,15 +555,18 @@ class QPBackend:
                                          if importlib.util.find_spec("casadi") else None)
         return self._structures[problem]
 
-    def solve(self, game: Any, x0: ArrayLike | None, *, info: str = OPEN_LOOP,
-              belief: Any = None, **options: Any) -> Result:
-        """See :func:`solve_qp`; ``options``: ``polish`` and Clarabel settings.
+    #: A Bilevel problem is planned here as one QP, not as its one-stage game.
+    plans_bilevel = True
 
-        A :class:`~stackopt.Bilevel` problem is one convex QP: ``initial_guess``,
-        ``starts`` and ``seed`` are accepted and have nothing to do.
+    def plan(self, game: Any, x0: ArrayLike | None, *, info: str = OPEN_LOOP,
+             belief: Any = None, **options: Any) -> Strategy:
+        """See :func:`plan_qp`; ``options``: ``polish`` and Clarabel settings.
+
+        A :class:`~stackopt.Bilevel` problem is one convex QP: ``initial_guess``
+        is accepted and has nothing to do.
         """
         if isinstance(game, Bilevel) and self.accepts(game, info):
-            return self._solve_bilevel(game, x0, belief, options)
+            return self._plan_bilevel(game, x0, belief, options)
         if getattr(game, "has_follower_sequence", False) and lq_followers_game(game) is None:
             raise GameError(f"the qp backend solves a {type(game).__name__} with several "
                             f"followers only when it is exactly LQ (time-invariant linear "
@@ -586,9 +578,7 @@ class QPBackend:
                 f"bounds / LinearConstraint rows; got a {type(game).__name__} with "
                 f"info={info!r} (use backend='casadi' for general convex games, "
                 f"backend='lq' for feedback)")
-        import clarabel
-
-        settings = tuple(k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_"))
+        settings = _clarabel_settings()
         check_options(self.name, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
                       ("polish", *settings))
         # Clarabel has no warm start; max_iter and verbose are Clarabel settings too.
@@ -597,33 +587,24 @@ class QPBackend:
                          game if followers else as_convex(game)[0], info)
         if followers and not isinstance(game, LQGame):
             belief, game = lq_beliefs(game, belief), lq_followers_game(game)
-        tol = check_tol(options.pop("tol", DEFAULT_TOL))
+        check_tol(options.pop("tol", DEFAULT_TOL))
         if options.get("max_iter") is None:
             options.pop("max_iter", None)
-        verbose = bool(options.get("verbose", False))
         if x0 is None:
             raise GameError(f"x0 must be numeric, got None (the initial state is required "
                             f"to solve a {type(game).__name__})")
         if followers:
-            result = solve_lq_followers(
-                game, x0, belief, tol, followers_plan,
-                lambda single, b: solve_qp(single, x0, belief=b, tol=tol, **options))
-        else:
-            result = solve_qp(game, x0, belief=belief, tol=tol, **options)
-        if verbose:
-            print(result.summary())
-        return result
+            return plan_lq_followers(game, x0, belief, followers_plan)
+        return plan_qp(game, x0, belief=belief, **options)
 
-    def _solve_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
-                       options: dict[str, Any]) -> Result:
+    def _plan_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
+                      options: dict[str, Any]) -> Strategy:
         from . import qp_bilevel
 
         if x0 is not None or belief is not None:
             raise GameError("a Bilevel problem has no x0 and no belief")
-        import clarabel
-
-        settings = tuple(k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_"))
-        known = ("initial_guess", "starts", "seed", *settings)
+        settings = _clarabel_settings()
+        known = ("initial_guess", *settings)
         check_options(self.name, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
                       known)
         tol = check_tol(options.pop("tol", DEFAULT_TOL))
@@ -633,15 +614,19 @@ class QPBackend:
         clarabel_opts = {k: v for k, v in options.items() if k in settings}
         if verbose:
             clarabel_opts["verbose"] = True
-        result = qp_bilevel.solve_bilevel_qp(problem, self._bilevel_structure(problem), tol,
-                                             clarabel_opts)
-        if verbose:
-            print(result.summary())
-        return result
+        return qp_bilevel.plan_bilevel_qp(problem, self._bilevel_structure(problem), tol,
+                                          clarabel_opts)
+
+
+def _clarabel_settings() -> tuple[str, ...]:
+    """The names of Clarabel's settings (passed through as options)."""
+    import clarabel
+
+    return tuple(k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_"))
 
 
 __all__ = ["DEFAULT_SOLVER_OPTIONS", "SCREENING_SOLVER_OPTIONS", "STATUS_MAP", "CompiledQP",
            "Dynamics", "QPBackend", "QPSystem", "SchurPolish", "StageRows",
            "clear_cache", "follower_kkt_residual", "follower_response_qp", "follower_system",
            "followers_plan",
-           "leader_system", "map_status", "polish_system", "response_map", "solve_qp"]
+           "leader_system", "map_status", "polish_system", "response_map", "plan_qp"]

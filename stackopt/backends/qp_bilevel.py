@@ -38,8 +38,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..bilevel import Bilevel, BilevelResult, bilevel_result
-from ..play import Strategy, failed, realize_convex, relative
+from ..bilevel import Bilevel
+from ..play import Strategy, relative
 from ..result import SolverStats, Status
 
 FloatArray = NDArray[np.float64]
@@ -178,9 +178,9 @@ def _follower_residuals(qb: QuadraticBilevel, x: FloatArray, y: FloatArray,
             if h.size else 0.0}
 
 
-def solve_bilevel_qp(problem: Bilevel, qb: QuadraticBilevel, tol: float,
-                     settings: dict[str, Any]) -> BilevelResult:
-    """Solve the substituted leader QP by cvxpy/Clarabel; realize and grade by the pipeline."""
+def plan_bilevel_qp(problem: Bilevel, qb: QuadraticBilevel, tol: float,
+                     settings: dict[str, Any]) -> Strategy:
+    """Plan the substituted leader QP by cvxpy/Clarabel (realized by the solving layer)."""
     import cvxpy as cp
 
     start = time.perf_counter()
@@ -209,7 +209,7 @@ def solve_bilevel_qp(problem: Bilevel, qb: QuadraticBilevel, tol: float,
     game = problem.game
     strategy = Strategy("open_loop", stats, status=status)
     if not status.ok or x.value is None:
-        return bilevel_result(failed(game, "open_loop", strategy, f"Clarabel: {prob.status}"))
+        return strategy.failed_on(game, f"Clarabel: {prob.status}")
     xv = np.asarray(x.value, dtype=float)
     yv = qb.K @ xv + qb.k
     # The leader QP's KKT residuals: stationarity with Clarabel's multipliers, and the
@@ -248,11 +248,9 @@ def solve_bilevel_qp(problem: Bilevel, qb: QuadraticBilevel, tol: float,
         return (np.zeros((2, 1)), y.reshape(1, -1), Status.OPTIMAL,
                 _follower_residuals(qb, xl, y, nu), {"raw_status": "linear solve"})
 
-    result = realize_convex(game, problem.x0, strategy, game.follower, respond, tol)
-    if result.status.ok:
-        result.follower_unique = True  # H_yy is positive definite on the null space of A_y
-    result.stats.solve_time = time.perf_counter() - start
-    return bilevel_result(result)
+    strategy.follower_unique = True  # H_yy is positive definite on the null space of A_y
+    return strategy.realized_by("convex", game, problem.x0, belief=game.follower,
+                                respond=respond)
 
 
-__all__ = ["CLARABEL_SETTINGS", "QuadraticBilevel", "quadratic_structure", "solve_bilevel_qp"]
+__all__ = ["CLARABEL_SETTINGS", "QuadraticBilevel", "quadratic_structure", "plan_bilevel_qp"]

@@ -142,9 +142,9 @@ def _olse_cost_form(game: LQGame) -> FloatArray:
 
     Linear in :math:`x`: :math:`W = \sum_t X_t^\top Q^L X_t + U_t^\top R^L U_t
     + X_T^\top Q^L_T X_T` from the plays of the unit initial states by
-    :func:`~stackopt.backends.lq.solve_lq` (closed-loop states).
+    :func:`stackopt.solve` with the lq backend (closed-loop states).
     """
-    from ..backends.lq import solve_lq
+    from ..solving import solve
 
     n = game.n
     W = np.zeros((n, n))
@@ -152,7 +152,7 @@ def _olse_cost_form(game: LQGame) -> FloatArray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         for k in range(n):
-            r = solve_lq(game, np.eye(n)[k], info=OPEN_LOOP)
+            r = solve(game, np.eye(n)[k], info=OPEN_LOOP, backend="lq")
             X.append(r.x)
             U.append(r.u_leader)
     Xs, Us = np.stack(X, axis=-1), np.stack(U, axis=-1)  # (T+1, n, n), (T, mL, n)
