@@ -54,7 +54,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .convex import ConvexGame
 from .exceptions import GameError
+from .game import LQGame
+from .nonlinear import NonlinearGame
 from .symbolic import call_on_symbols, scalar
 
 FloatArray = NDArray[np.float64]
@@ -273,9 +276,8 @@ def _refuse(entry: _Model, label: str, t: int,
 
 
 def _kind(game: Any) -> str:
-    from .convex import ConvexGame
-    from .nonlinear import NonlinearGame
-
+    if isinstance(game, LQGame):
+        return "lq"
     if isinstance(game, NonlinearGame):
         return "nonlinear"
     if isinstance(game, ConvexGame):

@@ -2196,7 +2196,14 @@ def realize(strategy: Strategy, tol: float) -> Result:
         return failed(how.game, strategy.info, strategy, strategy.failure or "not computed")
     result = REALIZERS[how.kind](how.game, how.x0, strategy, tol=tol, **how.arguments)
     if result.status.ok:
-        result.planned_leader_cost = planned_leader_cost(how.game, how.x0, strategy)
+        anticipated = (strategy.x, strategy.u_leader, strategy.u_follower)
+        played = (result.x, result.u_leader, result.u_follower)
+        if all(isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+               for a, b in zip(anticipated, played)):
+            # the play the leader anticipated is the one realized (the truth as belief)
+            result.planned_leader_cost = result.leader_cost
+        else:
+            result.planned_leader_cost = planned_leader_cost(how.game, how.x0, strategy)
         if strategy.follower_unique is not None:
             result.follower_unique = strategy.follower_unique
     return result

@@ -167,8 +167,8 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
     itself (``impl.plans_bilevel``, the qp backend's substituted QP).
     """
     tol = check_tol(options.get("tol", DEFAULT_TOL))
-    starts = check_int(options.pop("starts", 1), "starts", 1)
-    seed = check_int(options.pop("seed", 0), "seed", 0)
+    starts = check_int(options.pop("starts"), "starts", 1) if "starts" in options else 1
+    seed = check_int(options.pop("seed"), "seed", 0) if "seed" in options else 0
     check = options.pop("check_convexity", True)
     if not isinstance(check, (bool, np.bool_)):
         raise GameError(f"check_convexity (whether the followers' convexity is checked) "

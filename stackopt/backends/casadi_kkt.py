@@ -493,10 +493,11 @@ def _follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     own = ca.vertcat(ca.vec(UF), ca.vec(X))
     grad = ca.gradient(lag, own)
     system = _FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn)
-    if isinstance(game, NonlinearGame) or not hessians:
-        # a follower not certified convex is graded on its second-order conditions
+    if isinstance(game, NonlinearGame) or not (hessians or _exact_convexity(model)):
+        # a follower whose convexity is not certified (nonlinear dynamics, or a general
+        # model with check_convexity=False) is graded on its second-order conditions
         system.second_order = _SecondOrder(ca, sym, system, own, int(UF.numel()))
-    else:
+    elif hessians:
         system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src,
                                       None if own_controls is None else UF, own_input)
     return system

@@ -1,0 +1,213 @@
+"""The workloads of five benchmarks, before and after the one-seam restructuring (issue 18).
+
+Each timed call is a whole public ``stackopt.solve`` (or ``simulate``), so the
+same code runs on both trees: the rows of
+
+* ``bench_pipeline``: ``solve`` of an LQ game by ``lq`` (open loop and
+  feedback, n = 8, T in {20, 250}) and a casadi warm re-solve (T = 20);
+* ``bench_backends``: cached re-solves of the casadi and qp backends on its
+  LQ games (n = 8, T in {20, 100}, with and without leader bounds);
+* ``bench_feedback``: ilq feedback solves of ``collision_unicycle`` (T = 20)
+  from random states, cold and warm-started;
+* ``bench_followers``: a game with two followers by lq, casadi and qp
+  (T in {10, 100});
+* ``bench_bilevel``: the published static problems of
+  ``tests/bilevel_problems.py``, solved cold with one start and with
+  ``starts=8``.
+
+The trees (``--before PATH``: a source tree of the code before, e.g. from
+``git worktree add /tmp/before b9513e6``; and this one) are timed each in its
+own process, the two interleaved for :data:`ROUNDS` rounds; each row keeps
+its fastest round (CPU time of the process: the machine is shared).  BLAS
+threads pinned to 1.  Target: no row more than 5 % slower.
+Run: ``python benchmarks/bench_seam.py --before /tmp/before`` (about 10 min).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from itertools import cycle
+from pathlib import Path
+from typing import Any
+
+import _common
+import numpy as np
+
+import stackopt as so
+
+ROUNDS = 3
+TARGET = 1.05
+
+
+def cpu_per_call(fn: Callable[[], object], *, repeat: int = 5, min_time: float = 0.05
+                 ) -> float:
+    """The fastest of ``repeat`` batches (each >= ``min_time`` CPU s): CPU s per call."""
+    clock = time.process_time
+    fn()
+    start = clock()
+    fn()
+    number = max(1, int(min_time / max(clock() - start, 1e-7)))
+    best = float("inf")
+    for _ in range(repeat):
+        start = clock()
+        for _ in range(number):
+            fn()
+        best = min(best, (clock() - start) / number)
+    return best
+
+
+def _quiet(fn: Callable[[], object]) -> Callable[[], object]:
+    def run() -> object:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return fn()
+    return run
+
+
+def pipeline_rows() -> dict[str, float]:
+    from bench_lq import make_game
+
+    out = {}
+    for T in (20, 250):
+        game, _, x0 = make_game(T)
+        for info in ("open_loop", "feedback"):
+            out[f"pipeline: lq {info}, T = {T}"] = cpu_per_call(
+                lambda g=game, x=x0, i=info: so.solve(g, x, info=i, backend="lq"))
+    game, _, x0 = make_game(20)
+    first = so.solve(game, x0, backend="casadi")
+    out["pipeline: casadi warm re-solve, T = 20"] = cpu_per_call(_quiet(
+        lambda: so.solve(game, 0.9 * x0, backend="casadi", warm_start=first)))
+    return out
+
+
+def backends_rows() -> dict[str, float]:
+    import bench_backends
+
+    bench_backends.warm_up(["casadi", "qp"])
+    out = {}
+    for name in ("casadi", "qp"):
+        for constrained in (False, True):
+            for T in (20, 100):
+                game, belief, _, x0s = bench_backends.make_case(8, T, constrained)
+                states = cycle(x0s)
+                out[f"backends: {name} re-solve, n = 8, T = {T}"
+                    f"{', leader bounds' if constrained else ''}"] = cpu_per_call(_quiet(
+                        lambda g=game, b=belief, s=states, n=name: so.solve(
+                            g, next(s), backend=n, belief=b)))
+    return out
+
+
+def feedback_rows() -> dict[str, float]:
+    from stackopt.problems import collision_unicycle as cu
+
+    game = cu.game("A", 20)
+    rng = np.random.default_rng(20)
+    x0s = [cu.random_x0(rng) for _ in range(4)]
+    run = _quiet(lambda: so.solve(game, x0s[0], info="feedback"))
+    first = run()
+    states = cycle(x0s)
+    out = {"feedback: ilq cold solves, collision_unicycle T = 20": cpu_per_call(
+        _quiet(lambda: so.solve(game, next(states), info="feedback")), repeat=3, min_time=0.5)}
+    moved = x0s[0] + 1e-2
+    out["feedback: ilq warm re-solve, collision_unicycle T = 20"] = cpu_per_call(_quiet(
+        lambda: so.solve(game, moved, info="feedback", warm_start=first)), repeat=3)
+    return out
+
+
+def followers_rows() -> dict[str, float]:
+    from bench_followers import make_game
+
+    out = {}
+    for T in (10, 100):
+        game, _, x0, _ = make_game(T)
+        xs = cycle([x0 * (1.0 + 0.01 * i) for i in range(4)])
+        for name in ("lq", "casadi", "qp"):
+            out[f"followers: {name}, k = 2, T = {T}"] = cpu_per_call(_quiet(
+                lambda g=game, n=name: so.solve(g, next(xs), backend=n)))
+    return out
+
+
+def bilevel_rows() -> dict[str, float]:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from bilevel_problems import PROBLEMS
+
+    backend = so.backends.get_backend("casadi")
+    out = {}
+    for starts in (1, 8):
+        def all_problems(s: int = starts) -> None:
+            for p in PROBLEMS:
+                backend.clear_cache()  # type: ignore[attr-defined]
+                so.solve(p.build(), starts=s)
+        out[f"bilevel: {len(PROBLEMS)} problems cold, starts = {starts}"] = cpu_per_call(
+            _quiet(all_problems), repeat=2, min_time=0.0)
+    return out
+
+
+def timings() -> dict[str, float]:
+    """Every row's CPU seconds per call, in this process (this tree's stackopt)."""
+    warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
+    out: dict[str, float] = {}
+    for rows in (pipeline_rows, backends_rows, feedback_rows, followers_rows, bilevel_rows):
+        out.update(rows())
+        print(f"{rows.__name__} done", file=sys.stderr, flush=True)
+    return out
+
+
+def timed_tree(src: Path) -> dict[str, float]:
+    """:func:`timings` of the stackopt package under ``src``, in a fresh process."""
+    env = dict(os.environ, PYTHONPATH=str(src))  # ahead of the installed stackopt
+    out = subprocess.run([sys.executable, __file__, "--child", str(src)], check=True,
+                         capture_output=True, text=True, env=env, cwd="/").stdout
+    return dict(json.loads(out.strip().splitlines()[-1]))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--before", type=Path, required=True,
+                        help="a source tree of the code before the restructuring")
+    parser.add_argument("--rounds", type=int, default=ROUNDS, help="interleaved rounds")
+    args = parser.parse_args()
+    here = Path(__file__).resolve().parents[1]
+    best: dict[str, dict[str, float]] = {"before": {}, "after": {}}
+    for k in range(args.rounds):
+        for label, src in (("before", args.before), ("after", here)):
+            for key, value in timed_tree(src).items():
+                best[label][key] = min(value, best[label].get(key, float("inf")))
+            print(f"round {k + 1}: {label} done", flush=True)
+    lines = ["## Before and after the one seam (`benchmarks/bench_seam.py`)", "",
+             "The workloads of bench_pipeline, bench_backends, bench_feedback, "
+             "bench_followers and bench_bilevel, each a whole public `stackopt.solve`, on the "
+             f"tree before issue 18 (`{args.before}`) and now, each tree in its own process, "
+             f"interleaved for {args.rounds} rounds; each row the fastest round's CPU time "
+             f"per call.  Target: now / before <= {TARGET:.2f}.",
+             f"Machine: {_common.machine()}",
+             f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
+             "| workload | before (ms) | now (ms) | now / before |", "|:---|---:|---:|---:|"]
+    worst = 0.0
+    for key, after in best["after"].items():
+        before = best["before"][key]
+        ratio = after / before
+        worst = max(worst, ratio)
+        lines.append(f"| {key} | {before * 1e3:.3f} | {after * 1e3:.3f} | {ratio:.2f} |")
+    lines += ["", f"- {'PASS' if worst <= TARGET else 'FAIL'}: worst now / before = "
+              f"{worst:.2f} (target <= {TARGET:.2f})."]
+    md = "\n".join(lines)
+    _common.write_section("seam", md)
+    print(md)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--child":
+        # A child process of timed_tree: PYTHONPATH put the given tree's package first.
+        assert Path(so.__file__).resolve().is_relative_to(Path(sys.argv[2]).resolve())
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        print(json.dumps(timings()))
+    else:
+        main()
