@@ -35,7 +35,6 @@ import warnings
 from collections.abc import Callable
 from itertools import cycle
 from pathlib import Path
-from typing import Any
 
 import _common
 import numpy as np
