@@ -94,7 +94,7 @@ def convex_lines() -> list[str]:
                      res.gradient_fallbacks, res.certificate.passed))
     # Per call, and the gradient's agreement with central differences at a random point.
     sens = RealizedCostSensitivity(game, x0, TAU)
-    obj = S._ConvexObjective(family, lambda b1, b2: float("nan"), sens, float("inf"))
+    obj = S.ConvexObjective(family, lambda b1, b2: float("nan"), sens, float("inf"))
     z = 0.3 * np.random.default_rng(0).standard_normal(2 * d)
     b1, b2 = family.belief(z[:d]), family.belief(z[d:])
     raw = sens.evaluate(b1, b2)
@@ -164,8 +164,8 @@ def main() -> None:
     rows.append(("fd-numpy (2-point FD of simulate_belief_update)", wall, count, nit, best,
                  None))
 
-    realized = S._Realized(game, x0, "open_loop", TAU)
-    obj = S._Objective(realized, family)
+    realized = S.Realized(game, x0, "open_loop", TAU)
+    obj = S.Objective(realized, family)
     z = np.zeros(2 * family.dim)
     t_grad = _common.median_time(lambda: obj.fun(z))
     t_val = _common.median_time(lambda: obj.value(z))

@@ -61,7 +61,7 @@ print(f"paper's b' pair: {paper_b:.3f}; found: {res_b.best_cost:.3f}")
 def cost_grids(problem, info, tau, res, grid):
     """J over (theta_Q, theta_R) of b1 (b2 at its best) and of b2 (b1 at its best)."""
     fam = S.DiagonalFamily(problem.game.follower)
-    obj = S._Objective(S._Realized(problem.game, problem.x0, info, tau), fam)
+    obj = S.Objective(S.Realized(problem.game, problem.x0, info, tau), fam)
     reach = max(4.0, float(np.max(np.abs(np.concatenate([res.theta1, res.theta2])))) + 0.5)
     axis = np.linspace(-reach, reach, grid)
     panels = []
@@ -111,7 +111,7 @@ lb = res_b.lower_bound
 print(f"bound {lb.value:.3f} (re-simulated {lb.resimulated:.3f}); found {res_b.best_cost:.3f};"
       f" truth {res_b.true_cost:.3f}; gap closed {100 * res_b.gap_closed:.1f} %")
 print("bound plan:", np.round(lb.plan.ravel(), 3))
-print(f"inverse construction: belief {S._fmt_cost(res_b.inverse.belief)}, "
+print(f"inverse construction: belief {S.format_cost(res_b.inverse.belief)}, "
       f"relative residual {res_b.inverse.relative_residual:.3f}")
 
 # %% [markdown]
@@ -190,7 +190,7 @@ print(f"improvement {res_ca.improvement:.4f}, bound {res_ca.lower_bound.value:.4
 
 # %%
 fam = S.DiagonalFamily(ca_prob.game.follower)
-obj = S._Objective(S._Realized(ca_prob.game, ca_prob.x0, "open_loop", TAU_CA), fam)
+obj = S.Objective(S.Realized(ca_prob.game, ca_prob.x0, "open_loop", TAU_CA), fam)
 best = np.concatenate([res_ca.theta1, res_ca.theta2])
 steps = np.linspace(-3, 3, 9 if SMALL else 31)
 fig, ax = plt.subplots(figsize=(6, 3.5), constrained_layout=True)

@@ -1097,6 +1097,9 @@ def _checked_model(model: Any, name: str, n: int, m: int) -> PlayerModel:
     return model
 
 
+LQGame.convex_type = ConvexGame
+
+
 def as_convex(game: LQGame | ConvexGame, belief: Any = None,
               name: str = "belief") -> tuple[ConvexGame, PlayerModel]:
     """A :class:`ConvexGame` and a checked belief model from either kind of game.

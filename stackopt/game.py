@@ -13,7 +13,7 @@ import functools
 import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -851,6 +851,10 @@ class LQGame(Followers):
         """
         return self.with_horizon(self.horizon - check_start(start, self.horizon))
 
+    #: The class :meth:`to_convex` builds, set by :mod:`stackopt.convex` (which builds
+    #: on this module, so this one does not import it back).
+    convex_type: ClassVar[type[ConvexGame] | None] = None
+
     def to_convex(self, **constraints: Any) -> ConvexGame:
         """The exact :class:`~stackopt.ConvexGame` (``leader=``/``follower=`` constraint dicts).
 
@@ -870,9 +874,10 @@ class LQGame(Followers):
         ConvexGame
             The same dynamics, costs and horizon as a convex game.
         """
-        from .convex import ConvexGame
-
-        return ConvexGame.from_lq(self, **constraints)
+        convex = type(self).convex_type
+        if convex is None:  # stackopt.convex not imported (importing stackopt imports it)
+            raise GameError("to_convex needs stackopt.convex: import stackopt first")
+        return convex.from_lq(self, **constraints)
 
     def with_follower(self, follower: QuadraticCost) -> LQGame:
         """The same game with another follower cost (e.g. a belief taken as truth).

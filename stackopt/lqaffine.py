@@ -85,6 +85,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
 
+from .lqalgebra import NASH_RCOND, factor_with_rcond
+
 FloatArray = NDArray[np.float64]
 
 
@@ -383,8 +385,6 @@ def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
     not positive definite, :class:`NashSingularError` when the stacked system
     is singular (the stage Nash not unique).
     """
-    from .lqfollowers import NASH_RCOND, _factor
-
     mF = BF.shape[1]
     off = n + mL
     iL, iF = slice(n, off), slice(off, off + mF)
@@ -404,7 +404,7 @@ def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
         block = M[a:b, a:b]
         # follower j's own stage problem must be strictly convex (its block PD)
         _solve_pd(0.5 * (block + block.T), np.zeros((b - a, 1)), f"follower[{j}]", t)
-    lu = _factor(M, equilibrate=True)
+    lu = factor_with_rcond(M, equilibrate=True)
     if not lu.rcond >= NASH_RCOND:
         raise NashSingularError(t, lu.rcond)
     return lu.solve(np.concatenate(rhs, axis=0))

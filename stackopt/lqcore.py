@@ -65,14 +65,15 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
+import scipy.sparse
+import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from . import lqreference
 from .exceptions import GameError
 from .game import LQGame, QuadraticCost
 
@@ -173,7 +174,7 @@ def _Xb(X: FloatArray, B: FloatArray) -> FloatArray:
     return _mT(_tB(B, _mT(X)))
 
 
-def _Bu(B: FloatArray, U: FloatArray) -> FloatArray:
+def control_input(B: FloatArray, U: FloatArray) -> FloatArray:
     """``B U`` for an (n, m) B and U (..., m, k): only B's nonzero rows."""
     if not _sparse_terms(B, U):
         return _mul(B, U)
@@ -612,7 +613,7 @@ def follower_riccati(A: FloatArray, B_follower: FloatArray, cost: Cost, T: int, 
         BtP = _tB(B_t, P_next)
         M_t = cost.R + _Xb(BtP, B_t)
         K_t = _solve(M_t, _mul(BtP, A_t))
-        Acl_t = A_t - _Bu(B_t, K_t)
+        Acl_t = A_t - control_input(B_t, K_t)
         P_next = P.put_sym(t, cost.Q + _mul(_mul(_mT(A_t), P_next), Acl_t))
         K[t], M[t], Acl[t] = K_t, M_t, Acl_t
     m, n = B_follower.shape[-1], P_T.shape[-1]
@@ -731,8 +732,8 @@ def follower_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArr
     for t in range(T):
         us.append(-_mul(ric.K[t], xs[t]) - kappa[t])
         xs.append(_mul(_at(A, t, time_varying), xs[t])
-                  + _Bu(_at(B_leader, t, time_varying), U[t])
-                  + _Bu(_at(B_follower, t, time_varying), us[t]))
+                  + control_input(_at(B_leader, t, time_varying), U[t])
+                  + control_input(_at(B_follower, t, time_varying), us[t]))
     x = _stack(xs)
     u = _stack(us) if us else np.zeros((0,) + kappa.shape[1:])
     return u, x, np.matmul(ric.P, x) + N
@@ -932,7 +933,7 @@ def _controls_from_costates(game: LQGame, belief: QuadraticCost,
     return -(KL @ q_next[:, :n]), -(KF @ q_next[:, n:])
 
 
-def _tpbvp_residual(blocks: tuple[FloatArray, ...], z: FloatArray, q: FloatArray) -> float:
+def tpbvp_residual(blocks: tuple[FloatArray, ...], z: FloatArray, q: FloatArray) -> float:
     """Relative residual of the TPBVP at stacks z, q of shape (T+1, 2n, k) (q[0] unused).
 
     This is the recursion's conditioning check: a backward-stable solve of a
@@ -1090,7 +1091,7 @@ def _woodbury_step(Ac: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
         G_t, Ac_t = _at(G, t, time_varying), _at(Ac, t, time_varying)
         GtP = _tB(G_t, P_next)
         inner = Hinv + _Xb(GtP, G_t)
-        np.subtract(Ac_t, _Bu(G_t, _solve(inner, np.matmul(GtP, Ac_t), adjugate=True)),
+        np.subtract(Ac_t, control_input(G_t, _solve(inner, np.matmul(GtP, Ac_t), adjugate=True)),
                     out=out)
 
     d = Ac.shape[-1]
@@ -1459,6 +1460,64 @@ def _olse_maps(game: LQGame, belief: QuadraticCost, method: str,
     return OLSEMaps(uL, uF, method, residual, z, q)
 
 
+def tpbvp_sparse(blocks: tuple[FloatArray, ...], T: int,
+                 Z0: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r"""The OLSE TPBVP as one sparse block system in :math:`w = [z_1, q_1, \dots, z_T, q_T]`.
+
+    .. math::
+
+        z_{t+1} + S_c q_{t+1} - A_c z_t = 0, \quad
+        q_t - Q_c z_t - A_c^\top q_{t+1} = 0\ (1 \le t < T), \quad q_T - P_T z_T = 0.
+
+    Parameters
+    ----------
+    blocks : tuple of ndarray
+        :math:`(A_c, S_c, Q_c, P_T)`, each (2n, 2n).
+    T : int
+        Horizon.
+    Z0 : ndarray, shape (2n, k)
+        Initial augmented states :math:`[x_0; 0]`, one per column.
+
+    Returns
+    -------
+    z, q : ndarray, shape (T+1, 2n, k)
+        Augmented states and costates (``q[0]`` zero, unused).
+    """
+    Ac, Sc, Qc, PT = blocks
+    d = Ac.shape[0]
+    eye = scipy.sparse.identity(d, format="csr")
+    rows: list[list[Any]] = [[None] * (2 * T) for _ in range(2 * T)]
+
+    # Unknowns w = [z_1, q_1, ..., z_T, q_T]: z_t is block 2(t-1), q_t block 2(t-1)+1.
+    def zi(t: int) -> int:
+        return 2 * (t - 1)
+
+    def qi(t: int) -> int:
+        return 2 * (t - 1) + 1
+
+    for t in range(T):  # dynamics rows: z_{t+1} + Sc q_{t+1} - Ac z_t = 0
+        r = 2 * t
+        rows[r][zi(t + 1)] = eye
+        rows[r][qi(t + 1)] = scipy.sparse.csr_matrix(Sc)
+        if t >= 1:
+            rows[r][zi(t)] = scipy.sparse.csr_matrix(-Ac)
+    for t in range(1, T):  # costate rows: q_t - Qc z_t - Ac^T q_{t+1} = 0
+        r = 2 * t - 1
+        rows[r][qi(t)] = eye
+        rows[r][zi(t)] = scipy.sparse.csr_matrix(-Qc)
+        rows[r][qi(t + 1)] = scipy.sparse.csr_matrix(-Ac.T)
+    r = 2 * T - 1  # terminal: q_T - P_T z_T = 0
+    rows[r][qi(T)] = eye
+    rows[r][zi(T)] = scipy.sparse.csr_matrix(-PT)
+    K = scipy.sparse.bmat(rows, format="csc")
+    rhs = np.zeros((2 * T * d, Z0.shape[1]))
+    rhs[:d] = Ac @ Z0
+    w = scipy.sparse.linalg.splu(K).solve(rhs).reshape(T, 2, d, Z0.shape[1])
+    z = np.concatenate([Z0[None], w[:, 0]])
+    q = np.concatenate([np.zeros_like(Z0)[None], w[:, 1]])
+    return z, q
+
+
 def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
                 method: str = "recursion",
                 low_rank: tuple[FloatArray, FloatArray] | None = None
@@ -1488,7 +1547,7 @@ def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
     -------
     z, q : ndarray, shape (T+1, d, k)
     residual : float
-        Relative TPBVP residual (:func:`_tpbvp_residual`; inf if singular).
+        Relative TPBVP residual (:func:`tpbvp_residual`; inf if singular).
     method : str
         The method actually used.
     """
@@ -1499,7 +1558,7 @@ def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
             sweep = _sweep(step, Ac, Qc, PT, T, False)
             z = _olse_states(sweep.F, Z0)
             q = sweep.P @ z
-            residual = _tpbvp_residual(blocks, z, q) if np.all(np.isfinite(q)) else np.inf
+            residual = tpbvp_residual(blocks, z, q) if np.all(np.isfinite(q)) else np.inf
         if not residual <= RECURSION_RTOL:
             warnings.warn(
                 f"OLSE recursion is ill-conditioned (relative TPBVP residual {residual:.2g} "
@@ -1509,8 +1568,8 @@ def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
     if method == "sparse":
         with np.errstate(all="ignore"):
             try:
-                z, q = lqreference.tpbvp_sparse(blocks, T, Z0)
-                residual = _tpbvp_residual(blocks, z, q)
+                z, q = tpbvp_sparse(blocks, T, Z0)
+                residual = tpbvp_residual(blocks, z, q)
             except RuntimeError:  # SuperLU: exactly singular (overflowing data)
                 z = np.full((T + 1,) + Z0.shape, np.nan)
                 q, residual = z.copy(), float("inf")
@@ -1634,12 +1693,12 @@ def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leade
         A_t = _at(A, t, time_varying)
         BL, BF = _at(B_leader, t, time_varying), _at(B_follower, t, time_varying)
         KF_t, BtV = _follower_gain(BF, belief.R, VF_next)
-        EB = BL - _Bu(BF, _Xb(KF_t, BL))                        # E_t B^L
+        EB = BL - control_input(BF, _Xb(KF_t, BL))                        # E_t B^L
         VE = VL_next - _mm(_Xb(VL_next, BF), KF_t)              # V^L_{t+1} E_t
         W = _mul(_mT(EB), VE)
         KL_t = _solve(_Xb(W, BL) + leader.R, _mul(W, A_t))
-        Acl = A_t - _Bu(BL, KL_t)
-        P = Acl - _Bu(BF, _mul(KF_t, Acl))                 # (I - B^F K^F_t) Acl
+        Acl = A_t - control_input(BL, KL_t)
+        P = Acl - control_input(BF, _mul(KF_t, Acl))                 # (I - B^F K^F_t) Acl
         PVP = _mul(_mT(P), _mul(VL_next, P))
         VL_next = VL.put_sym(t, leader.Q + PVP + _mm(_mT(KL_t), _mm(leader.R, KL_t)))
         VF_next = VF.put_sym(t, _follower_value(belief.Q, VF_next, BtV, KF_t, Acl))
@@ -1687,7 +1746,7 @@ def follower_feedback_sweep(A: FloatArray, B_leader: FloatArray, B_follower: Flo
     for t in range(T - 1, -1, -1):
         BF = _at(B_follower, t, time_varying)
         KF_t, BtV = _follower_gain(BF, cost.R, VF_next)
-        Acl = _at(A, t, time_varying) - _Bu(_at(B_leader, t, time_varying), K_leader[t])
+        Acl = _at(A, t, time_varying) - control_input(_at(B_leader, t, time_varying), K_leader[t])
         VF_next = VF.put_sym(t, _follower_value(cost.Q, VF_next, BtV, KF_t, Acl))
         KF[t] = KF_t
     return (KF.array(empty=(0,) + K_leader.shape[1:-2] + (B_follower.shape[-1],

@@ -110,20 +110,15 @@ from numpy.typing import NDArray
 
 from .exceptions import NashNotUnique
 from .game import LQGame, QuadraticCost
-from .lqcore import RECURSION_RTOL, ConditioningWarning, _tpbvp_residual, solve_tpbvp
+from .lqalgebra import NASH_RCOND, LUFactor, factor_with_rcond
+from .lqcore import RECURSION_RTOL, ConditioningWarning, solve_tpbvp, tpbvp_residual
 
 FloatArray = NDArray[np.float64]
 
 _MAX = np.maximum.reduce
 
-#: Reciprocal condition number (1-norm; of the FB stage systems after row
-#: equilibration, of the OL pivots exactly) below which
-#: the followers' stacked stationarity system is taken as singular: their Nash
-#: response is then not unique (or does not exist), and a solve refuses it.
-NASH_RCOND = 1e-11
 
-_getrf, _getrs, _gecon, _gesv = scipy.linalg.lapack.get_lapack_funcs(
-    ("getrf", "getrs", "gecon", "gesv"), dtype=np.float64)
+_gesv = scipy.linalg.lapack.get_lapack_funcs(("gesv",), dtype=np.float64)[0]
 _gemm = scipy.linalg.blas.get_blas_funcs("gemm", dtype=np.float64)
 
 #: How many (kind, costs) entries of derived blocks a game keeps (:func:`_per_game`):
@@ -156,40 +151,6 @@ def _per_game(game: LQGame, kind: str, costs: tuple[QuadraticCost, ...],
                 pass
         hit = cache[key] = (costs, make())
     return hit[1]
-
-
-class _LU(NamedTuple):
-    """An LU factorization of a (row-scaled) matrix and its reciprocal condition."""
-
-    lu: FloatArray
-    piv: NDArray[np.int32]
-    scale: FloatArray | None
-    rcond: float
-
-    def solve(self, Y: FloatArray) -> FloatArray:
-        rhs = Y if self.scale is None else self.scale[:, None] * Y
-        x, _ = _getrs(self.lu, self.piv, rhs)
-        return np.asarray(x)
-
-
-def _factor(M: FloatArray, *, equilibrate: bool = False) -> _LU:
-    r"""LU-factor ``M`` (rows scaled to unit maxima with ``equilibrate``); its rcond estimate.
-
-    The 1-norm reciprocal condition of LAPACK ``gecon``.  Scaling the rows
-    (one follower's conditions in its own units) changes neither the solution
-    nor the singularity, only the estimate; the OL pivots :math:`I + S \Pi`
-    need none.
-    """
-    scale = None
-    if equilibrate:
-        rows = np.abs(M).max(axis=1)
-        scale = 1.0 / np.where(rows > 0, rows, 1.0)
-        M = scale[:, None] * M
-    lu, piv, info = _getrf(M)
-    if info != 0:
-        return _LU(lu, piv, scale, 0.0)
-    rcond, _ = _gecon(lu, float(np.abs(M).sum(axis=0).max()), norm="1")
-    return _LU(lu, piv, scale, float(rcond) if np.isfinite(rcond) else 0.0)
 
 
 def not_unique(who: str, where: str, rcond: float) -> NashNotUnique:
@@ -693,7 +654,7 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
                       f"TPBVP residual > {RECURSION_RTOL:g}); the sparse solve is used",
                       ConditioningWarning, stacklevel=2)
     z, q = maps.z @ x0, maps.q @ x0
-    residual = (_tpbvp_residual(maps.blocks, z[..., None], q[..., None])
+    residual = (tpbvp_residual(maps.blocks, z[..., None], q[..., None])
                 if np.isfinite(q).all() else float("inf"))
     uL = -(q[1:, :n] @ maps.lead_gain.T)
     uF = -(q[1:, n:] @ ric.blocks.gains.T)
@@ -940,10 +901,10 @@ def _control_weights(costs: tuple[QuadraticCost, ...]) -> FloatArray:
 
 
 def _stage_system(Bs: tuple[FloatArray, ...], BF: FloatArray, Rblock: FloatArray,
-                  V_next: FloatArray) -> tuple[_LU, FloatArray]:
+                  V_next: FloatArray) -> tuple[LUFactor, FloatArray]:
     r"""The factored stage system :math:`H_t` and its right-hand side :math:`[B^{j\top} V^j]_j`."""
     BtV = np.vstack([B.T @ V_next[j] for j, B in enumerate(Bs)])
-    return _factor(Rblock + BtV @ BF, equilibrate=True), BtV
+    return factor_with_rcond(Rblock + BtV @ BF, equilibrate=True), BtV
 
 
 def stage_rcond(Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],

@@ -3,9 +3,6 @@ r"""The one independent second path for the LQ core: sparse KKT solves and FB fr
 Certificates and tests compare :mod:`stackopt.lqcore` against these; none of
 them shares a recursion with it:
 
-* :func:`tpbvp_sparse`: the OLSE's TPBVP (NOTES.md) as one sparse block
-  system, solved by a sparse LU (also :func:`stackopt.lqcore.olse_maps`'
-  ``method="sparse"`` and its fallback when the sweep is ill-conditioned);
 * :func:`follower_open_loop_sparse`: the follower's OL best response from the
   sparse KKT system of its own problem (stationarity, costate, dynamics);
 * :func:`fse_reference` and :func:`follower_feedback_reference`: the FSE and
@@ -28,66 +25,9 @@ import scipy.sparse.linalg
 from numpy.typing import NDArray
 
 from .game import LQGame, QuadraticCost
+from .lqcore import feedback_rollout
 
 FloatArray = NDArray[np.float64]
-
-
-def tpbvp_sparse(blocks: tuple[FloatArray, ...], T: int,
-                 Z0: FloatArray) -> tuple[FloatArray, FloatArray]:
-    r"""The OLSE TPBVP as one sparse block system in :math:`w = [z_1, q_1, \dots, z_T, q_T]`.
-
-    .. math::
-
-        z_{t+1} + S_c q_{t+1} - A_c z_t = 0, \quad
-        q_t - Q_c z_t - A_c^\top q_{t+1} = 0\ (1 \le t < T), \quad q_T - P_T z_T = 0.
-
-    Parameters
-    ----------
-    blocks : tuple of ndarray
-        :math:`(A_c, S_c, Q_c, P_T)`, each (2n, 2n).
-    T : int
-        Horizon.
-    Z0 : ndarray, shape (2n, k)
-        Initial augmented states :math:`[x_0; 0]`, one per column.
-
-    Returns
-    -------
-    z, q : ndarray, shape (T+1, 2n, k)
-        Augmented states and costates (``q[0]`` zero, unused).
-    """
-    Ac, Sc, Qc, PT = blocks
-    d = Ac.shape[0]
-    eye = scipy.sparse.identity(d, format="csr")
-    rows: list[list[Any]] = [[None] * (2 * T) for _ in range(2 * T)]
-
-    # Unknowns w = [z_1, q_1, ..., z_T, q_T]: z_t is block 2(t-1), q_t block 2(t-1)+1.
-    def zi(t: int) -> int:
-        return 2 * (t - 1)
-
-    def qi(t: int) -> int:
-        return 2 * (t - 1) + 1
-
-    for t in range(T):  # dynamics rows: z_{t+1} + Sc q_{t+1} - Ac z_t = 0
-        r = 2 * t
-        rows[r][zi(t + 1)] = eye
-        rows[r][qi(t + 1)] = scipy.sparse.csr_matrix(Sc)
-        if t >= 1:
-            rows[r][zi(t)] = scipy.sparse.csr_matrix(-Ac)
-    for t in range(1, T):  # costate rows: q_t - Qc z_t - Ac^T q_{t+1} = 0
-        r = 2 * t - 1
-        rows[r][qi(t)] = eye
-        rows[r][zi(t)] = scipy.sparse.csr_matrix(-Qc)
-        rows[r][qi(t + 1)] = scipy.sparse.csr_matrix(-Ac.T)
-    r = 2 * T - 1  # terminal: q_T - P_T z_T = 0
-    rows[r][qi(T)] = eye
-    rows[r][zi(T)] = scipy.sparse.csr_matrix(-PT)
-    K = scipy.sparse.bmat(rows, format="csc")
-    rhs = np.zeros((2 * T * d, Z0.shape[1]))
-    rhs[:d] = Ac @ Z0
-    w = scipy.sparse.linalg.splu(K).solve(rhs).reshape(T, 2, d, Z0.shape[1])
-    z = np.concatenate([Z0[None], w[:, 0]])
-    q = np.concatenate([np.zeros_like(Z0)[None], w[:, 1]])
-    return z, q
 
 
 def _per_step(M: FloatArray, T: int) -> FloatArray:
@@ -206,8 +146,6 @@ def _stage_lstsq(V: FloatArray, B: FloatArray, R: FloatArray, target: FloatArray
 def _cost_to_go(game: LQGame, K_leader: FloatArray, K_follower: FloatArray,
                 leader: QuadraticCost, follower: QuadraticCost) -> tuple[FloatArray, FloatArray]:
     r"""Both players' :math:`V` with :math:`J^i = x^\top V^i x` under the gains, by rollouts."""
-    from .lqcore import feedback_rollout
-
     n = game.n
     x, uL, uF = feedback_rollout(game, np.eye(n), K_leader, K_follower)
 
@@ -308,8 +246,7 @@ def fse_reference(game: LQGame, belief: QuadraticCost | None = None
     return KL, KF
 
 
-__all__ = ["follower_feedback_reference", "follower_open_loop_sparse", "fse_reference",
-           "tpbvp_sparse"]
+__all__ = ["follower_feedback_reference", "follower_open_loop_sparse", "fse_reference"]
 
 
 # --------------------------------------------------------------------------

@@ -52,7 +52,7 @@ from .exceptions import GameError, StackoptError
 from .game import LQGame, QuadraticCost, require_plain
 from .lqcore import (
     Weights,
-    _Bu,
+    control_input,
     follower_feedback_sweep,
     follower_feedforward,
     follower_riccati,
@@ -74,7 +74,8 @@ _BLOCK = 200  # runs per internal block of the fast kernel
 CODE_MODULES = ("stackopt.montecarlo", "stackopt.estimation", "stackopt.lqcore")
 
 
-def _check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
+def check_bounded_int(value: Any, name: str, low: int, high: int | None = None) -> int:
+    """``value`` as an int in ``low..high``; the study's (and CLI's) messages name the bound."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise GameError(f"{name} must be an integer, got {value!r}")
     value = int(value)
@@ -120,9 +121,9 @@ class StudyConfig:
     temperature: float = DEFAULT_TEMPERATURE
 
     def __post_init__(self) -> None:
-        _check_int(self.runs, "runs", 1)
-        _check_int(self.seed, "seed", 0)
-        T = _check_int(self.horizon, "horizon", 1)
+        check_bounded_int(self.runs, "runs", 1)
+        check_bounded_int(self.seed, "seed", 0)
+        T = check_bounded_int(self.horizon, "horizon", 1)
         try:
             taus = tuple(self.taus)
         except TypeError:
@@ -314,7 +315,7 @@ def sample_run(config: StudyConfig, run: int) -> tuple[float, FloatArray]:
     sigma : float
     x0 : ndarray, shape (8,)
     """
-    run = _check_int(run, "run", 0)
+    run = check_bounded_int(run, "run", 0)
     rng = np.random.default_rng([config.seed, run])
     sigma = 1.0 - float(rng.random())
     x0 = rng.uniform(-config.x0_bound, config.x0_bound, STATE_DIM)
@@ -341,8 +342,8 @@ class ChunkResult:
     leader_cost: FloatArray
 
 
-def _check_runs(config: StudyConfig, runs: Sequence[int]) -> NDArray[np.int_]:
-    arr = [_check_int(r, "run", 0) for r in runs]
+def check_runs(config: StudyConfig, runs: Sequence[int]) -> NDArray[np.int_]:
+    arr = [check_bounded_int(r, "run", 0) for r in runs]
     if not arr:
         raise GameError("runs must hold at least one run index")
     bad = [r for r in arr if r >= config.runs]
@@ -381,7 +382,7 @@ def compute_chunk_naive(config: StudyConfig, runs: Sequence[int],
     """
     from .simulate import simulate_periodic
 
-    idx = _check_runs(config, runs)
+    idx = check_runs(config, runs)
     sigma, x0 = _samples(config, idx)
     models = problem.models
     out = np.empty((idx.size, len(INFOS), len(config.taus), len(TRUTHS), len(POLICIES)))
@@ -474,7 +475,7 @@ def _colsum(a: FloatArray) -> FloatArray:
 
 def _stage_cost(leader: Any, x: FloatArray, uL: FloatArray) -> FloatArray:
     r"""Column-wise :math:`x^\top Q^L x + u^{L\top} R^L u^L`, x (..., n, k), uL (..., mL, k)."""
-    return _colsum(x * np.matmul(leader.Q, x)) + _colsum(uL * _Bu(leader.R, uL))
+    return _colsum(x * np.matmul(leader.Q, x)) + _colsum(uL * control_input(leader.R, uL))
 
 
 def _terminal_cost(leader: Any, x: FloatArray) -> FloatArray:
@@ -531,7 +532,7 @@ def _ol_fixed(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leade
         rows = (c_col[:, None] * mF + np.arange(mF)[None, :]).T          # (mF, k)
         uF = -(Kx[..., rows, cols] + kz[..., rows, cols])                 # (R, B, mF, k)
         cost = cost + _stage_cost(leader, x, uL)
-        x = np.matmul(A, x) + _Bu(BL, uL) + _Bu(BF, uF)
+        x = np.matmul(A, x) + control_input(BL, uL) + control_input(BF, uF)
         z = np.matmul(maps.F[t], z)
     cost = cost + _terminal_cost(leader, x)
     return cost.reshape(R, nb, nb, NT)
@@ -598,10 +599,10 @@ def _ol_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, le
         uF = -(Kx[:, c_col, :, cols] + kz_m[:, c_col, :, cols])         # (k, R, mF)
         uF = np.ascontiguousarray(np.moveaxis(uF, 0, -1))               # (R, mF, k)
         cost = cost + _stage_cost(leader, x, uL)
-        drive = np.matmul(A[:, 0], x) + _Bu(BL, uL)
-        x_next = drive + _Bu(BF, uF)
-        pred = drive[:, None] + _Bu(BF, u_model)                        # (R, M, n, k)
-        xm = np.matmul(A, xm) + _Bu(BL, uL)[:, None] + _Bu(BF, u_model)
+        drive = np.matmul(A[:, 0], x) + control_input(BL, uL)
+        x_next = drive + control_input(BF, uF)
+        pred = drive[:, None] + control_input(BF, u_model)                        # (R, M, n, k)
+        xm = np.matmul(A, xm) + control_input(BL, uL)[:, None] + control_input(BF, u_model)
         log_p = _mmae_step(log_p, x_next, pred, temperature)
         z = _pick(np.matmul(maps.F[t], z[:, None]), b_idx, axis=1)[:, 0]
         x = x_next
@@ -628,11 +629,11 @@ def _fb_fixed(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray,
     cost = np.zeros((R, nb, nb))
     for t in range(T):
         uL = -np.matmul(maps.KL[t], x)                                  # (R, B, mL, C)
-        pre = np.matmul(A, x) + _Bu(BL, uL)
+        pre = np.matmul(A, x) + control_input(BL, uL)
         KFp = np.matmul(maps.KF[t].reshape(R, nb, nb * mF, n), pre)     # rows (c', f)
         uF = -KFp[..., rows, cols]                                      # (R, B, mF, C)
         cost = cost + _stage_cost(leader, x, uL)
-        x = pre + _Bu(BF, uF)
+        x = pre + control_input(BF, uF)
     return cost + _terminal_cost(leader, x)
 
 
@@ -652,10 +653,10 @@ def _fb_adaptive(maps: _Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, le
         belief = np.where(masks[t][k_col], np.argmax(log_p, axis=-1), belief)
         uL = -_pick(np.matmul(maps.KL[t], x[:, None]), belief[:, None, None, :], axis=1)[:, 0]
         cost = cost + _stage_cost(leader, x, uL)
-        pre = np.matmul(A, x) + _Bu(BL, uL)                             # (R, n, k)
+        pre = np.matmul(A, x) + control_input(BL, uL)                             # (R, n, k)
         KFp = np.matmul(maps.KF[t].reshape(R, nb * nb, mF, n), pre[:, None])
         u_model = -_pick_pairs(KFp, belief, nb)
-        pred = pre[:, None] + _Bu(BF, u_model)                          # (R, M, n, k)
+        pred = pre[:, None] + control_input(BF, u_model)                          # (R, M, n, k)
         x_next = np.ascontiguousarray(np.moveaxis(pred[:, c_col, :, cols], 0, -1))
         log_p = _mmae_step(log_p, x_next, pred, temperature)
         x = x_next
@@ -707,7 +708,7 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int], problem: StudyProble
     stacks, elementwise ops, gathers), so a run's numbers do not depend on
     which other runs share its chunk.
     """
-    idx = _check_runs(config, runs)
+    idx = check_runs(config, runs)
     sigma, x0 = _samples(config, idx)
     T = config.horizon
     A = np.array([problem.dynamics(s)[0] for s in sigma])

@@ -48,8 +48,8 @@ from .montecarlo import (
     TRUTHS,
     ChunkResult,
     StudyConfig,
-    _check_int,
-    _check_runs,
+    check_bounded_int,
+    check_runs,
     study_config,
 )
 
@@ -151,8 +151,8 @@ class GeneralStudyProblem:
             if not isinstance(cost, QuadraticCost):
                 raise GameError(f"models[{key!r}] must be a QuadraticCost, got "
                                 f"{type(cost).__name__}")
-        _check_int(self.default_runs, "default_runs", 1)
-        T = _check_int(self.default_horizon, "default_horizon", 1)
+        check_bounded_int(self.default_runs, "default_runs", 1)
+        T = check_bounded_int(self.default_horizon, "default_horizon", 1)
         StudyConfig(runs=1, horizon=T, taus=tuple(self.default_taus))  # validates the taus
         probe = self.game(TRUTHS[0], T)
         infos, backends = [], []
@@ -248,7 +248,7 @@ class GeneralStudyProblem:
         -------
         ndarray, shape (n,)
         """
-        rng = np.random.default_rng([config.seed, _check_int(run, "run", 0)])
+        rng = np.random.default_rng([config.seed, check_bounded_int(run, "run", 0)])
         return np.asarray(self.sample(rng), dtype=float).reshape(-1)
 
 
@@ -275,7 +275,7 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int],
     """
     from .simulate import simulate_periodic
 
-    idx = _check_runs(config, runs)
+    idx = check_runs(config, runs)
     x0 = np.array([problem.sample_run(config, int(r)) for r in idx])
     # one game per truth for the whole chunk: the backends cache their derivative
     # functions per game object, and a game does not depend on the run

@@ -165,13 +165,13 @@ def test_feedback_simulations_of_convex_games_match_the_lq_game() -> None:
 def test_a_wrong_approximation_is_caught_by_the_closed_form_on_lq_games(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """ilq's own fixed-point check trusts its quadratization; ``leader_plan`` does not."""
-    from stackopt.backends import ilq
+    from stackopt.backends import ilq_iteration as ilq
 
     game, belief, x0 = random_game(1, 3, 1, 1, 15, 1.5)
     good = so.solve(game, x0, info="feedback", backend="ilq")
     assert good.status is so.Status.OPTIMAL
     assert good.residuals["leader_plan"] <= so.play.DEFAULT_TOL
-    right = ilq._Problem.approximate
+    right = ilq.Problem.approximate
 
     def doubled_leader_state_weight(self: Any, *args: Any, **kwargs: Any) -> Any:
         approx = right(self, *args, **kwargs)
@@ -183,7 +183,7 @@ def test_a_wrong_approximation_is_caught_by_the_closed_form_on_lq_games(
         return lqaffine.LQApproximation(approx.A, approx.B_leader, approx.B_follower,
                                         approx.c, leader, approx.follower)
 
-    monkeypatch.setattr(ilq._Problem, "approximate", doubled_leader_state_weight)
+    monkeypatch.setattr(ilq.Problem, "approximate", doubled_leader_state_weight)
     ilq_backend = so.backends.get_backend("ilq")
     ilq_backend.clear_cache()
     with pytest.warns(so.InaccurateSolutionWarning, match="leader_plan"):

@@ -224,7 +224,7 @@ def test_olse_recursion_is_the_sparse_tpbvp_solution(seed: int, n: int, mL: int,
     if rec.method != "recursion":
         return
     blocks = lq._tpbvp_blocks(game, belief)
-    z, q = ref.tpbvp_sparse(blocks, T, np.vstack([np.eye(n), np.zeros((n, n))]))
+    z, q = lq.tpbvp_sparse(blocks, T, np.vstack([np.eye(n), np.zeros((n, n))]))
     assert rec.z is not None and rec.q is not None
     assert rel_err(rec.z, z) <= LQCORE["core_vs_reference"]
     assert rel_err(rec.q[1:], q[1:]) <= LQCORE["core_vs_reference"]

@@ -17,7 +17,6 @@ from tolerances import SEARCH
 
 import stackopt as so
 from stackopt import lqcore as lq
-from stackopt import lqreference
 
 #: The paper's b' totals (App. B printed 1390.6, NOTES.md 1390.579; App. C 299.426):
 #: the issue's thresholds.
@@ -355,7 +354,7 @@ def test_unstable_game_value_and_gradient_match_numpy(info: str) -> None:
     game = so.LQGame(3.0, 1.0, 1.0, so.QuadraticCost(1.0, 1.0), so.QuadraticCost(1.0, 1.0), 45)
     x0 = np.array([2.0])
     fam = s.DiagonalFamily(game.follower)
-    obj = s._Objective(s._Realized(game, x0, info, 3), fam)
+    obj = s.Objective(s.Realized(game, x0, info, 3), fam)
 
     def numpy_cost(zz: np.ndarray) -> float:
         return s.simulated_cost(game, x0, info, fam.belief(zz[:2]), fam.belief(zz[2:]), 3)
@@ -385,13 +384,13 @@ def test_corrupted_sparse_solver_fails_certificate(monkeypatch: pytest.MonkeyPat
     """Corrupt the real second path (the sparse TPBVP solve inside simulate): the check fails."""
     p = get("appendix_b")
     s = _search()
-    real = lqreference.tpbvp_sparse
+    real = lq.tpbvp_sparse
 
     def broken(blocks, T, Z0):
         z, q = real(blocks, T, Z0)
         return z, q * (1 + 1e-5)
 
-    monkeypatch.setattr(lqreference, "tpbvp_sparse", broken)
+    monkeypatch.setattr(lq, "tpbvp_sparse", broken)
     with pytest.warns(RuntimeWarning) as record:
         res = s.search(p.game, p.x0, "open_loop", 3, n_starts=1, bounds=False)
     assert not res.certificate.passed
@@ -418,7 +417,7 @@ def test_exact_gradient_matches_finite_differences_of_numpy_path(info: str, name
     s = _search()
     p = get(name)
     fam = s.make_family(family, p.game.follower)
-    obj = s._Objective(s._Realized(p.game, p.x0, info, 3), fam)
+    obj = s.Objective(s.Realized(p.game, p.x0, info, 3), fam)
     rng = np.random.default_rng(5)
     z = 0.3 * rng.standard_normal(2 * fam.dim)
     _, grad = obj(z)
@@ -695,7 +694,7 @@ def test_matrices_print_on_one_line() -> None:
     from stackopt.search.report import _fmt_matrix
 
     s = _search()
-    assert s._fmt_cost(so.QuadraticCost(2.5, 1.0)) == "Q=2.5, R=1"
+    assert s.format_cost(so.QuadraticCost(2.5, 1.0)) == "Q=2.5, R=1"
     assert _fmt_matrix(np.diag([1.0, 2.0, 0.5])) == "diag(1, 2, 0.5)"
     full = np.array([[2.0, 0.5], [0.5, 1.25]])
     text = _fmt_matrix(full)

@@ -63,7 +63,7 @@ def _exact(game: Any, x0: np.ndarray, tau: int, fam: Any, template: Any,
     """The search's exact objective at z: cost, gradient, its label, and the raw evaluation."""
     _, S, sens_mod = _modules()
     sens = sens_mod.RealizedCostSensitivity(game, x0, tau, template)
-    obj = S._ConvexObjective(fam, lambda b1, b2: np.nan, sens, penalty=np.inf)
+    obj = S.ConvexObjective(fam, lambda b1, b2: np.nan, sens, penalty=np.inf)
     cost, grad = obj(z)
     d = fam.dim
     raw = sens.evaluate(fam.belief(z[:d]), fam.belief(z[d:]))
@@ -144,7 +144,7 @@ def test_lq_game_matches_lq_search_gradient_and_fd() -> None:
     tau = 2
     cost, grad, label, _ = _exact(game, x0, tau, fam, game.follower, z)
     assert label == "exact"
-    lq_obj = S._Objective(S._Realized(lq, x0, "open_loop", tau), fam)
+    lq_obj = S.Objective(S.Realized(lq, x0, "open_loop", tau), fam)
     J_lq, g_lq = lq_obj.fun(z)
     assert cost == pytest.approx(float(J_lq), rel=SENSITIVITY["value_vs_lq"])
     assert _rel(grad, np.asarray(g_lq).ravel()) <= SENSITIVITY["exact_vs_lq"]
@@ -289,7 +289,7 @@ def test_degenerate_active_set_is_detected_and_falls_back() -> None:
     sens = sens_mod.RealizedCostSensitivity(game, p.x0, 3)
     raw = sens.evaluate(fam.belief(z[:2]), fam.belief(z[2:]))
     assert raw.reason == "degenerate" and raw.degenerate >= 1 and raw.grad_beta1 is None
-    obj = S._ConvexObjective(fam, lambda b1, b2: np.nan, sens, penalty=np.inf)
+    obj = S.ConvexObjective(fam, lambda b1, b2: np.nan, sens, penalty=np.inf)
     cost, grad = obj(z)
     assert obj.evaluations[-1].gradient == "degenerate/fd" and obj.fallbacks == 1
     assert np.all(np.isfinite(grad))

@@ -24,7 +24,7 @@ the stacked KKT system of the followers' open-loop Nash equilibrium over
 whole control sequences (necessary and sufficient: each follower's problem is
 a convex QP in its own controls, :math:`R^j \succ 0`).  It is an
 equality-constrained QP, solved exactly by its KKT system
-(:class:`~stackopt.backends.casadi_kkt._EqualityQP`: one sparse LU per
+(:class:`~stackopt.backends.casadi_nlp.EqualityQP`: one sparse LU per
 belief, kept, so a re-solve from another :math:`x_0` is one
 back-substitution), IPOPT only when that system is singular.  The believed
 followers' :math:`(Q^j, R^j, Q^j_T)` are NLP parameters: the NLP is built once
@@ -47,17 +47,17 @@ still parameters), solved by IPOPT along :data:`FOLLOWERS_SCHEDULE`.
 General followers (:meth:`FollowersProblem.general`: any other
 :class:`~stackopt.ConvexGame` or a :class:`~stackopt.NonlinearGame`): every
 follower's problem is built by the two-player backend's per-player code
-(:func:`~stackopt.backends.casadi_kkt._follower_system`: its cost, bounds
+(:func:`~stackopt.backends.casadi_nlp.follower_system`: its cost, bounds
 (per stage too), :class:`~stackopt.LinearConstraint` rows, convex callables,
 its Lagrangian and gradient), in its own controls and the shared states, the
 others' controls entering through the dynamics; time-varying matrices and
 nonlinear dynamics stage by stage; the same homotopy.  On a NonlinearGame
 each follower's conditions are first order and its second-order check
-(:class:`~stackopt.backends.casadi_kkt._SecondOrder`, per follower) is
+(:class:`~stackopt.backends.casadi_nlp._SecondOrder`, per follower) is
 graded: a local equilibrium, as with one follower.
 
 The leader's grade is the one of the two-player backend
-(:func:`~stackopt.backends.casadi_kkt.leader_kkt_residuals`:
+(:func:`~stackopt.backends.casadi_nlp.leader_kkt_residuals`:
 ``leader_stationarity``, ``leader_constraints``, ``belief_complementarity``,
 one scaling), plus each believed follower's KKT residuals
 (``belief[j]_stationarity``, ...), so ``optimal`` means the same with k
@@ -125,7 +125,7 @@ class FollowersProblem:
     \mu^j_t` to its stationarity in :math:`u^j_t`, the rows themselves and
     Scholtes' relaxed complementarity :math:`\mu^j_t \circ (E^j u^j_t -
     e^j) \ge -\varepsilon`, solved by IPOPT for the decreasing schedule of
-    :data:`~stackopt.backends.casadi_kkt.DEFAULT_SCHEDULE`, each solve warm
+    :data:`~stackopt.backends.casadi_nlp.DEFAULT_SCHEDULE`, each solve warm
     started from the previous (the MPCC homotopy of the two-player backend).
     The leader's bounds are bounds of its variables.  Without any inequality
     the NLP is the equality QP of the module docstring.
@@ -143,7 +143,7 @@ class FollowersProblem:
         where absent (None: none, as in an LQGame); the followers' weights are
         parameters (see :meth:`parameters`).
     solver_options : dict
-        IPOPT options over :data:`~stackopt.backends.casadi_kkt.IPOPT_DEFAULTS`.
+        IPOPT options over :data:`~stackopt.backends.casadi_nlp.IPOPT_DEFAULTS`.
     """
 
     #: each follower's number of inequality rows (over the horizon), in order
@@ -216,7 +216,7 @@ class FollowersProblem:
                 check_convexity: bool = True) -> FollowersProblem:
         r"""The leader's NLP against k general followers' stacked KKT systems, built once.
 
-        Every follower's problem is :func:`~stackopt.backends.casadi_kkt._follower_system`
+        Every follower's problem is :func:`~stackopt.backends.casadi_nlp.follower_system`
         (the two-player backend's per-player Lagrangian and rows: bounds,
         :class:`~stackopt.LinearConstraint` rows, convex callables, per-stage
         bounds and right-hand sides), here in its own controls and the shared
@@ -245,19 +245,19 @@ class FollowersProblem:
         solver_options : dict
         check_convexity : bool
             Build each non-quadratic follower's convexity check in its own
-            controls (:class:`~stackopt.backends.casadi_kkt._Convexity`, the
+            controls (:class:`~stackopt.backends.casadi_nlp._Convexity`, the
             two-player backend's, with :math:`B^j_t`; see
             :meth:`check_convexity`).
         """
         import casadi as ca
 
         from ..nonlinear import NonlinearGame
-        from .casadi_kkt import (
-            _exact_convexity,
-            _follower_system,
-            _leader_rows,
-            _Params,
-            _Symbols,
+        from .casadi_nlp import (
+            SymbolicParams,
+            Symbols,
+            exact_convexity,
+            follower_system,
+            leader_rows,
         )
 
         start = time.perf_counter()
@@ -265,19 +265,19 @@ class FollowersProblem:
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
         x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
         Us = [ca.SX.sym(f"U{j}", m, T) for j, m in enumerate(ms)]
-        sym = _Symbols(x0, X, UL, ca.vertcat(*Us), _Params())
+        sym = Symbols(x0, X, UL, ca.vertcat(*Us), SymbolicParams())
         def own_input(B: FloatArray) -> Any:
             return lambda t: B[t] if B.ndim == 3 else B
 
         linear = not isinstance(game, NonlinearGame)
-        systems = [_follower_system(ca, game, model, name, sym,
-                                    check_convexity and linear and not _exact_convexity(model),
+        systems = [follower_system(ca, game, model, name, sym,
+                                    check_convexity and linear and not exact_convexity(model),
                                     own_controls=U,
                                     own_input=own_input(B) if linear else None)
                    for model, name, U, B in zip(models, names, Us,
                                                 game.B_followers if linear else Us)]
         xs, UF = sym.xs, sym.UF
-        leader_cost, GL, _, HL, _ = _leader_rows(ca, game, xs, UL, UF)
+        leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF)
         # Multipliers of the inequalities last, in the order of their rows (see _assemble).
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
                        *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.NU) for fs in systems],
@@ -326,7 +326,7 @@ class FollowersProblem:
         per follower (stationarity, :math:`\lambda \circ g`, h, g) for
         :meth:`follower_residuals`.
         """
-        from .casadi_kkt import _EqualityQP
+        from .casadi_nlp import EqualityQP
 
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
         self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
@@ -351,7 +351,7 @@ class FollowersProblem:
         self.mpcc = self.nineq > 0
         plain = not self.mpcc and not ngl and not np.any(np.isfinite(self.lbx)) \
             and not np.any(np.isfinite(self.ubx))
-        self.equality_qp = (_EqualityQP.build(ca, w, p, leader_cost, g, n, convex=convex)
+        self.equality_qp = (EqualityQP.build(ca, w, p, leader_cost, g, n, convex=convex)
                             if plain else None)
         self._nlp = {"x": w, "p": p, "f": leader_cost, "g": g}
         # the response at a fixed plan: complementarity as an exact penalty (see respond)
@@ -399,7 +399,7 @@ class FollowersProblem:
         """
         import casadi as ca
 
-        from .casadi_kkt import _nlpsol, _run_solver, map_status
+        from .casadi_nlp import build_nlpsol, map_status, run_solver
 
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
         if fixed is not None:
@@ -413,11 +413,11 @@ class FollowersProblem:
         for step, eps in enumerate(schedule if self.mpcc else (0.0,)):
             warm = step > 0 and fixed is None
             if warm not in self._solvers:
-                self._solvers[warm] = _nlpsol(ca, f"stackopt_followers_kkt{'_warm' * warm}",
+                self._solvers[warm] = build_nlpsol(ca, f"stackopt_followers_kkt{'_warm' * warm}",
                                               self._nlp, self._options, warm=warm)
             solver = self._solvers[warm]
             lbg[self.comp] = -eps
-            out = _run_solver(solver, "the followers' KKT NLP", x0=w, p=pval, lbx=lbx,
+            out = run_solver(solver, "the followers' KKT NLP", x0=w, p=pval, lbx=lbx,
                               ubx=ubx, lbg=lbg, ubg=ubg, lam_g0=lam_g, lam_x0=lam_x)
             step_raw = str(solver.stats().get("return_status", "unknown"))
             log.append({"epsilon": eps, "status": step_raw})
@@ -465,13 +465,13 @@ class FollowersProblem:
                          lam_x: FloatArray) -> dict[str, float]:
         """The leader NLP's KKT residuals, as for one follower.
 
-        :func:`~stackopt.backends.casadi_kkt.leader_kkt_residuals`:
+        :func:`~stackopt.backends.casadi_nlp.leader_kkt_residuals`:
         ``leader_stationarity``, ``leader_constraints``,
         ``belief_complementarity``.
         """
         import casadi as ca
 
-        from .casadi_kkt import leader_kkt_residuals
+        from .casadi_nlp import leader_kkt_residuals
 
         if self._lagrangian is None:
             w_, p, f, g, lam_g_, lam_x_ = self._lagrangian_parts
@@ -485,7 +485,7 @@ class FollowersProblem:
     def check_convexity(self, w: FloatArray, x0: FloatArray) -> None:
         """Each non-quadratic follower's convexity in its own controls around ``w``.
 
-        The two-player backend's check (:class:`~stackopt.backends.casadi_kkt._Convexity`:
+        The two-player backend's check (:class:`~stackopt.backends.casadi_nlp._Convexity`:
         its Hessians composed with the map from its controls to the states,
         at the point and at seeded points around it): a GameError naming the
         function and the point.  No-op for exact (quadratic, affine) followers.
@@ -510,9 +510,9 @@ class FollowersProblem:
         (its rows, max-abs), as the two-player backend's response check
         (:func:`~stackopt.backends.casadi_kkt._kkt_residuals`); on a
         NonlinearGame also ``{prefix}[j]_second_order``
-        (:class:`~stackopt.backends.casadi_kkt._SecondOrder`).
+        (:class:`~stackopt.backends.casadi_nlp._SecondOrder`).
         """
-        from .casadi_kkt import _max_abs
+        from .casadi_nlp import max_abs
 
         if self._checks is None:
             return {}
@@ -520,13 +520,13 @@ class FollowersProblem:
         out: dict[str, float] = {}
         for j in range(len(values) // 4):
             grad, comp, h, g = values[4 * j:4 * j + 4]
-            out[f"{prefix}[{j}]_stationarity"] = _max_abs(grad)
+            out[f"{prefix}[{j}]_stationarity"] = max_abs(grad)
             # relative as the homotopy's (complementarity): max(1, |lambda| |g|)
             lam = w[self._lam_slices[j]]
-            out[f"{prefix}[{j}]_complementarity"] = _max_abs(comp) / max(
-                1.0, _max_abs(lam) * _max_abs(g))
+            out[f"{prefix}[{j}]_complementarity"] = max_abs(comp) / max(
+                1.0, max_abs(lam) * max_abs(g))
             out[f"{prefix}[{j}]_kkt_feasibility"] = max(float(np.max(g, initial=0.0)),
-                                                        _max_abs(h))
+                                                        max_abs(h))
         if self._second_order is not None:
             T, n, mL, ms = self.shape
             x, uL, uF = self._unpack(w, pval[:n])
@@ -547,7 +547,7 @@ class FollowersProblem:
         (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
         rest: ``optimal`` means what it means with one follower.
         """
-        from .casadi_kkt import map_status
+        from .casadi_nlp import map_status
 
         start = time.perf_counter()
         pval = self.parameters(x0, beliefs)
@@ -599,11 +599,11 @@ class FollowersProblem:
         """
         import casadi as ca
 
-        from .casadi_kkt import _nlpsol, _run_solver
+        from .casadi_nlp import build_nlpsol, run_solver
 
         pval = self.parameters(x0, followers)
         if "response" not in self._solvers:
-            self._solvers["response"] = _nlpsol(ca, "stackopt_followers_nash",
+            self._solvers["response"] = build_nlpsol(ca, "stackopt_followers_nash",
                                                 self._response_nlp, self._options, warm=False)
         solver = self._solvers["response"]
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
@@ -622,7 +622,7 @@ class FollowersProblem:
         nrow = self.neq + self.nineq
         lbg, ubg = np.zeros(nrow), np.zeros(nrow)
         lbg[self.neq:] = -np.inf
-        out = _run_solver(solver, "the followers' Nash response", x0=w0, p=pval, lbx=lbx,
+        out = run_solver(solver, "the followers' Nash response", x0=w0, p=pval, lbx=lbx,
                           ubx=ubx, lbg=lbg, ubg=ubg)
         raw = str(solver.stats().get("return_status", "unknown"))
         w = np.asarray(out["x"], dtype=float).ravel()
@@ -648,7 +648,7 @@ class FollowersProblem:
         """
         import casadi as ca
 
-        from .casadi_kkt import _run_solver
+        from .casadi_nlp import run_solver
 
         solver = self._solvers["response"]
         evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
@@ -658,7 +658,7 @@ class FollowersProblem:
         lbg2, ubg2, lbx2, ubx2 = lbg.copy(), ubg.copy(), lbx.copy(), ubx.copy()
         lbg2[self.neq:][active] = 0.0
         ubx2[self.mus][~active] = 0.0
-        polished = _run_solver(solver, "the followers' Nash response (polish)", x0=w,
+        polished = run_solver(solver, "the followers' Nash response (polish)", x0=w,
                                p=pval, lbx=lbx2, ubx=ubx2, lbg=lbg2, ubg=ubg2)
         wp = np.asarray(polished["x"], dtype=float).ravel()
         rows = np.asarray(evaluate(wp, pval)).ravel()
@@ -684,7 +684,7 @@ class FollowersProblem:
         """
         import casadi as ca
 
-        from .casadi_kkt import _nlpsol, _run_solver
+        from .casadi_nlp import build_nlpsol, run_solver
 
         if "fischer_burmeister" not in self._solvers:
             x, p = self._response_nlp["x"], self._response_nlp["p"]
@@ -692,7 +692,7 @@ class FollowersProblem:
             g = self._response_nlp["g"]
             mu, slack = x[self.mus], -g[self.neq:]
             fb = mu + slack - ca.sqrt(mu ** 2 + slack ** 2 + 2 * delta)
-            self._solvers["fischer_burmeister"] = _nlpsol(
+            self._solvers["fischer_burmeister"] = build_nlpsol(
                 ca, "stackopt_followers_nash_fb",
                 {"x": x, "p": ca.vertcat(p, delta), "f": 0, "g": ca.vertcat(g[:self.neq], fb)},
                 self._options, warm=False)
@@ -712,7 +712,7 @@ class FollowersProblem:
             if v is None:
                 continue
             for delta in FB_SCHEDULE:
-                out = _run_solver(solver, "the followers' Nash response (Fischer-Burmeister)",
+                out = run_solver(solver, "the followers' Nash response (Fischer-Burmeister)",
                                   x0=v, p=np.concatenate([pval, [delta * scale]]), lbx=lbx2,
                                   ubx=ubx, lbg=lbg2, ubg=ubg2)
                 status = str(solver.stats().get("return_status", "unknown"))
@@ -768,7 +768,7 @@ def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
     """
     import casadi as ca
 
-    from .casadi_kkt import _nlpsol, _run_solver
+    from .casadi_nlp import build_nlpsol, run_solver
 
     T, n = game.horizon, game.n
     model, m = game.followers[j], game.m_followers[j]
@@ -783,11 +783,11 @@ def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
     f = (ca.dot(before, ca.mtimes(cost.Q, before)) + ca.dot(U, ca.mtimes(cost.R, U))
          + ca.bilin(cost.Q_terminal, X[:, T - 1], X[:, T - 1]))
     w = ca.vertcat(ca.vec(X), ca.vec(U))
-    solver = _nlpsol(ca, "stackopt_follower_best_response",
+    solver = build_nlpsol(ca, "stackopt_follower_best_response",
                      {"x": w, "f": f, "g": ca.vec(dyn)}, solver_options, warm=False)
     lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
     lbx[n * T:], ubx[n * T:] = np.tile(model.lower(m), T), np.tile(model.upper(m), T)
-    out = _run_solver(solver, f"follower[{j}]'s best response", x0=np.zeros(w.numel()),
+    out = run_solver(solver, f"follower[{j}]'s best response", x0=np.zeros(w.numel()),
                       lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
     return float(out["f"]), str(solver.stats().get("return_status", "unknown"))
 
@@ -804,7 +804,7 @@ class OwnProblem:
     the follower's KKT system, for the grade's per-follower check
     (:func:`stackopt.play.realize_convex_followers`).  Its cost, rows and
     dynamics are those of
-    :func:`~stackopt.backends.casadi_kkt._follower_system` (the multiplier
+    :func:`~stackopt.backends.casadi_nlp.follower_system` (the multiplier
     symbols unused).  Convex followers: the global optimum; on a
     NonlinearGame a local one, started from the realized play.
     """
@@ -813,20 +813,20 @@ class OwnProblem:
                  solver_options: dict[str, Any]) -> None:
         import casadi as ca
 
-        from .casadi_kkt import _follower_system, _nlpsol, _Params, _Symbols
+        from .casadi_nlp import SymbolicParams, Symbols, build_nlpsol, follower_system
 
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
         x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
         Us = [ca.SX.sym(f"U{i}", m, T) for i, m in enumerate(ms)]
-        sym = _Symbols(x0, X, UL, ca.vertcat(*Us), _Params())
-        fs = _follower_system(ca, game, model, name, sym, False, own_controls=Us[j])
+        sym = Symbols(x0, X, UL, ca.vertcat(*Us), SymbolicParams())
+        fs = follower_system(ca, game, model, name, sym, False, own_controls=Us[j])
         w = ca.vertcat(ca.vec(X), ca.vec(Us[j]))
         p = ca.vertcat(x0, ca.vec(UL), *[ca.vec(U) for i, U in enumerate(Us) if i != j])
         g = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
         self.lbg = np.concatenate([np.zeros(n * T), np.full(fs.ng * T, -np.inf),
                                    np.zeros(fs.nh * T)])
         self.ubg = np.zeros(self.lbg.size)
-        self.solver = _nlpsol(ca, f"stackopt_follower_{j}_own", {"x": w, "p": p, "f": fs.cost,
+        self.solver = build_nlpsol(ca, f"stackopt_follower_{j}_own", {"x": w, "p": p, "f": fs.cost,
                                                                  "g": g},
                               solver_options, warm=False)
         self.j, self.n, self.T = j, n, T
@@ -839,7 +839,7 @@ class OwnProblem:
         lowest cost of the successful solves is returned (a non-convex
         follower's better local minimum shows as an optimality gap).
         """
-        from .casadi_kkt import _run_solver, map_status
+        from .casadi_nlp import map_status, run_solver
 
         j = self.j
         pval = np.concatenate([x0, np.asarray(u_leader).ravel()]
@@ -850,7 +850,7 @@ class OwnProblem:
             start = np.concatenate([np.asarray(xs)[1:].ravel(), np.asarray(u).ravel()])
             if not np.all(np.isfinite(start)):
                 start = np.zeros(start.size)
-            out = _run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
+            out = run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
                               lbg=self.lbg, ubg=self.ubg)
             status = str(self.solver.stats().get("return_status", "unknown"))
             if k == 0:
@@ -863,14 +863,14 @@ class OwnProblem:
 def general_key(game: Any, models: Any, names: Any, *flags: Any) -> tuple[Any, ...]:
     """What a general :class:`FollowersProblem` depends on: dynamics, leader, the models."""
     from ..nonlinear import NonlinearGame
-    from .casadi_kkt import _array_key, _model_key
+    from .casadi_nlp import array_key, model_key
 
     if isinstance(game, NonlinearGame):
         dynamics: tuple[Any, ...] = ("nonlinear", id(game.dynamics), game.n, game.m_leader)
     else:
-        dynamics = tuple(_array_key(M) for M in (game.A, game.B_leader, *game.B_followers))
+        dynamics = tuple(array_key(M) for M in (game.A, game.B_leader, *game.B_followers))
     return ("general_followers", dynamics, game.horizon, game.time_offset, game.m_followers,
-            _model_key(game.leader, False), *(_model_key(m, False) for m in models),
+            model_key(game.leader, False), *(model_key(m, False) for m in models),
             tuple(names), *flags)
 
 

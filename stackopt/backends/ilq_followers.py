@@ -48,15 +48,15 @@ from ..play import (
 )
 from ..result import Result, SolverStats, Status
 from .base import check_warm_start
-from .ilq import (
+from .ilq_iteration import (
     STATUS_MAP,
+    DynamicsDerivatives,
     IterationReport,
     Multipliers,
-    _deviation_leader,
-    _DynamicsDerivatives,
-    _PlayerDerivatives,
-    _Problem,
+    PlayerDerivatives,
+    Problem,
     checked_options,
+    deviation_leader,
     guessed_start,
     iterate,
     iterate_from_starts,
@@ -99,7 +99,7 @@ class _FollowersDerivatives:
     """The k followers as the iteration's one follower: models, constraints, multipliers.
 
     Follower j's augmented cost is quadratized by its own
-    :class:`~stackopt.backends.ilq._PlayerDerivatives` (its functions get its
+    :class:`~stackopt.backends.ilq_iteration.PlayerDerivatives` (its functions get its
     own controls, its constraints are on them); their constraint rows, and so
     the multipliers, are stacked in follower order.
     """
@@ -108,7 +108,7 @@ class _FollowersDerivatives:
 
     def __init__(self, view: _Stacked, models: tuple[PlayerModel, ...]) -> None:
         cuts = np.cumsum((0, *view.game.m_followers))
-        self.parts = [_PlayerDerivatives(view, model, "follower",  # type: ignore[arg-type]
+        self.parts = [PlayerDerivatives(view, model, "follower",  # type: ignore[arg-type]
                                          slice(int(cuts[j]), int(cuts[j + 1])))
                       for j, model in enumerate(models)]
         self.p = sum(d.p for d in self.parts)
@@ -137,10 +137,10 @@ class _FollowersDerivatives:
         return np.vstack([g for g, _ in values]), np.vstack([h for _, h in values])
 
 
-class _FollowersProblem(_Problem):
+class _FollowersProblem(Problem):
     """The game with the leader and k follower models: approximations with k follower models."""
 
-    def __init__(self, dynamics: _DynamicsDerivatives, leader: _PlayerDerivatives,
+    def __init__(self, dynamics: DynamicsDerivatives, leader: PlayerDerivatives,
                  followers: _FollowersDerivatives, sizes: tuple[int, ...]) -> None:
         super().__init__(dynamics, leader, followers)  # type: ignore[arg-type]
         self.sizes = sizes
@@ -159,9 +159,9 @@ def _problem(backend: Any, source: Any, view: _Stacked,
              models: tuple[PlayerModel, ...]) -> _FollowersProblem:
     """The derivative functions of the game with the leader and ``models`` (cached)."""
     game = view.game
-    dyn = backend._cached(("dyn followers", source), lambda: _DynamicsDerivatives(view))  # type: ignore[arg-type]
+    dyn = backend._cached(("dyn followers", source), lambda: DynamicsDerivatives(view))  # type: ignore[arg-type]
     lead = backend._cached(("player followers", source, game.leader, "leader"),
-                           lambda: _PlayerDerivatives(view,  # type: ignore[arg-type]
+                           lambda: PlayerDerivatives(view,  # type: ignore[arg-type]
                                                       game.leader, "leader"))
     foll = backend._cached(("followers", source, models),
                            lambda: _FollowersDerivatives(view, models))
@@ -180,7 +180,7 @@ def _beliefs(game: Any, belief: Any) -> tuple[NonlinearGame, tuple[PlayerModel, 
     return nl, tuple(game.check_beliefs(belief))
 
 
-def _replay(game: NonlinearGame, x0: FloatArray,
+def _replay_followers(game: NonlinearGame, x0: FloatArray,
             warm: Result) -> tuple[FloatArray, FloatArray, FloatArray]:
     """A warm start's trajectory (followers stacked): its policies played from ``x0``."""
     uFs = np.hstack(warm.u_follower)  # type: ignore[call-overload]
@@ -212,7 +212,7 @@ def _refuse_if_not_unique(report: IterationReport, who: str,
     it = report.last
     if report.outcome == "converged" or it.approx is None:
         return
-    lead = None if leader is None else _deviation_leader(leader, it.x, it.u_leader)
+    lead = None if leader is None else deviation_leader(leader, it.x, it.u_leader)
     try:
         if lead is None:
             fse_affine(it.approx)
@@ -314,7 +314,7 @@ def plan_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDBA
     start = time.perf_counter()
     view = _Stacked(nl)
     problem = _problem(backend, game, view, beliefs)
-    warmed = _replay(nl, x0v, warm) if warm is not None and np.all(np.isfinite(warm.x)) \
+    warmed = _replay_followers(nl, x0v, warm) if warm is not None and np.all(np.isfinite(warm.x)) \
         else None
     if warmed is None and options.get("initial_guess") is not None:
         warmed = guessed_start(view, x0v, options["initial_guess"])

@@ -101,41 +101,41 @@ from .base import (
     plan_lq_followers,
 )
 from .qp_compile import (
-    _CACHE,
+    CACHE,
     DEFAULT_SOLVER_OPTIONS,
     SCREENING_SOLVER_OPTIONS,
     STATUS_MAP,
     CompiledQP,
-    _belief_pattern,
-    _belief_values,
-    _build_follower,
-    _build_leader,
-    _cached,
-    _cost_values,
-    _dynamics_values,
-    _own_values,
-    _pattern,
-    _run_polished,
-    _Solved,
+    Solved,
+    belief_equality_pattern,
+    belief_values,
+    build_follower,
+    build_leader,
+    cached_compiled,
+    constraint_pattern,
+    cost_values,
+    dynamics_values,
     map_status,
+    own_values,
+    run_polished,
 )
 from .qp_system import (
-    _CACHE_LOCK,
-    _SYSTEMS,
+    CACHE_LOCK,
     SYSTEM_CACHE_SIZE,
+    SYSTEMS,
     Dynamics,
     QPSystem,
     SchurPolish,
     StageRows,
-    _check_substitutable,
-    _data_key,
-    _quadratic_of,
     cached_leader_system,
+    check_substitutable,
+    data_key,
     equality_solve,
     follower_kkt_residual,
     follower_system,
     leader_system,
     polish_system,
+    quadratic_of,
     warm_polish,
 )
 
@@ -146,9 +146,9 @@ OPEN_LOOP = "open_loop"
 
 def clear_cache() -> None:
     """Drop every compiled problem and assembled system (the next solves recompile)."""
-    with _CACHE_LOCK:
-        _CACHE.clear()
-        _SYSTEMS.clear()
+    with CACHE_LOCK:
+        CACHE.clear()
+        SYSTEMS.clear()
         _RESPONSE_MAPS.clear()
 
 
@@ -174,7 +174,7 @@ def _follower_model(game: ConvexGame, follower: Any) -> PlayerModel:
     if isinstance(follower, QuadraticCost):
         follower = PlayerModel.from_quadratic(follower, "follower")
     model = game.check_belief(follower, "follower")
-    _quadratic_of(model, "follower")
+    quadratic_of(model, "follower")
     return model
 
 
@@ -182,12 +182,12 @@ def _solve_follower(game: ConvexGame, dyn: Dynamics, model: PlayerModel, uL: Flo
                     x0: FloatArray, options: dict[str, Any],
                     polish: bool = True) -> tuple[FloatArray, Status, str]:
     """The follower's QP at the plan ``uL``: (u_follower (T, m_F), status, raw status)."""
-    cost = _quadratic_of(model, "follower")
+    cost = quadratic_of(model, "follower")
     n, mF, T = game.n, game.m_follower, game.horizon
-    pattern = _pattern(model, mF)
+    pattern = constraint_pattern(model, mF)
     affine = not cost.is_plain
-    compiled, _ = _cached(("follower", n, mF, T, dyn.time_varying, pattern, affine),
-                          lambda: _build_follower(n, mF, T, dyn.time_varying, pattern, affine))
+    compiled, _ = cached_compiled(("follower", n, mF, T, dyn.time_varying, pattern, affine),
+                          lambda: build_follower(n, mF, T, dyn.time_varying, pattern, affine))
     drive = np.einsum("tij,tj->it", dyn.B_leader, uL)
     refine = None
     # The polish systems (qp_system) hold the paper's costs only: with linear or
@@ -200,9 +200,9 @@ def _solve_follower(game: ConvexGame, dyn: Dynamics, model: PlayerModel, uL: Flo
                 [np.asarray(values[k], dtype=float).T.ravel() for k in ("x", "u_follower")]))
 
     with compiled.lock:
-        compiled.set(x0=x0, drive=drive, **_dynamics_values(dyn, {"BF": dyn.B_follower}),
-                     **_cost_values(cost, affine), **_own_values(model, mF, T, "F"))
-        out = _run_polished(compiled, options, refine)
+        compiled.set(x0=x0, drive=drive, **dynamics_values(dyn, {"BF": dyn.B_follower}),
+                     **cost_values(cost, affine), **own_values(model, mF, T, "F"))
+        out = run_polished(compiled, options, refine)
     value = out.values["u_follower"]
     if not out.status.ok or value is None:
         return (np.full((T, mF), np.nan),
@@ -316,14 +316,14 @@ _RESPONSE_MAPS: OrderedDict[bytes, FloatArray] = OrderedDict()
 
 def cached_response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     """:func:`response_map`, reused while the dynamics and the cost are unchanged."""
-    key = _data_key(dyn.A, dyn.B_leader, dyn.B_follower, cost.Q, cost.R, cost.Q_terminal)
-    with _CACHE_LOCK:
+    key = data_key(dyn.A, dyn.B_leader, dyn.B_follower, cost.Q, cost.R, cost.Q_terminal)
+    with CACHE_LOCK:
         hit = _RESPONSE_MAPS.get(key)
         if hit is not None:
             _RESPONSE_MAPS.move_to_end(key)
             return hit
     M = response_map(dyn, cost)
-    with _CACHE_LOCK:
+    with CACHE_LOCK:
         _RESPONSE_MAPS[key] = M
         while len(_RESPONSE_MAPS) > SYSTEM_CACHE_SIZE:
             _RESPONSE_MAPS.popitem(last=False)
@@ -368,20 +368,20 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         :func:`~stackopt.backends.qp_system.warm_polish`).
     """
     convex, model = as_convex(game, belief)
-    leader_cost_q = _quadratic_of(convex.leader, "leader")
-    _quadratic_of(convex.follower, "follower")
-    _check_substitutable(model, "belief" if belief is not None else
+    leader_cost_q = quadratic_of(convex.leader, "leader")
+    quadratic_of(convex.follower, "follower")
+    check_substitutable(model, "belief" if belief is not None else
                          "belief (by default the true follower)")
     x0v = convex.check_x0(x0)
     start = time.perf_counter()
     dyn = Dynamics.of(convex)
     n, mL, mF, T = convex.n, convex.m_leader, convex.m_follower, convex.horizon
-    pattern, bpattern = _pattern(convex.leader, mL), _belief_pattern(model)
-    belief_cost = _quadratic_of(model, "belief")
+    pattern, bpattern = constraint_pattern(convex.leader, mL), belief_equality_pattern(model)
+    belief_cost = quadratic_of(model, "belief")
     affine = not (leader_cost_q.is_plain and belief_cost.is_plain)
-    compiled, cached = _cached(
+    compiled, cached = cached_compiled(
         ("leader", n, mL, mF, T, dyn.time_varying, pattern, bpattern, affine),
-        lambda: _build_leader(n, mL, mF, T, dyn.time_varying, pattern, bpattern, affine))
+        lambda: build_leader(n, mL, mF, T, dyn.time_varying, pattern, bpattern, affine))
     refine = None
     # The polish systems hold the paper's costs only (see _solve_follower).
     if polish and convex.leader.has_inequalities and not affine:
@@ -399,16 +399,16 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
             # The previous solve's active set verified for this x0: the QP's KKT point.
             shapes = {"x": (T + 1, n), "u_leader": (T, mL), "u_follower": (T, mF)}
             plan = {k: warm[system.offsets[k]].reshape(shape).T for k, shape in shapes.items()}
-            out = _Solved(Status.OPTIMAL, "optimal (verified active set of the previous solve)",
+            out = Solved(Status.OPTIMAL, "optimal (verified active set of the previous solve)",
                           {"solve_time": 0.0, "iterations": 0, "warm_active_set": True,
                            "screening_fallback": False}, plan, warm)
         else:
-            compiled.set(x0=x0v, **_dynamics_values(dyn, {"BL": dyn.B_leader,
+            compiled.set(x0=x0v, **dynamics_values(dyn, {"BL": dyn.B_leader,
                                                           "BF": dyn.B_follower}),
-                         **_belief_values(model, T, affine),
-                         **_cost_values(leader_cost_q, affine),
-                         **_own_values(convex.leader, mL, T, "L"))
-            out = _run_polished(compiled, options, refine)
+                         **belief_values(model, T, affine),
+                         **cost_values(leader_cost_q, affine),
+                         **own_values(convex.leader, mL, T, "L"))
+            out = run_polished(compiled, options, refine)
     status, raw, values = out.status, out.raw, out.values
     stats = SolverStats("qp", method="belief_kkt_qp", raw_status=raw,
                         iterations=out.info.get("iterations"),
@@ -483,16 +483,16 @@ def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, .
     dyn = Dynamics(A, BL, BFt, time_varying=False)
     leader = PlayerModel.from_quadratic(game.leader, "leader")
     models = tuple(PlayerModel.from_quadratic(b, "follower") for b in beliefs)
-    key = _data_key("followers", dyn.A, dyn.B_leader, dyn.B_follower,
+    key = data_key("followers", dyn.A, dyn.B_leader, dyn.B_follower,
                     *(M for c in (game.leader, *beliefs) for M in (c.Q, c.R, c.Q_terminal)))
-    with _CACHE_LOCK:
-        system = _SYSTEMS.get(key)
+    with CACHE_LOCK:
+        system = SYSTEMS.get(key)
         cached = system is not None
         if system is None:
-            system = _SYSTEMS[key] = leader_system(dyn, leader, models, x0)
-            while len(_SYSTEMS) > SYSTEM_CACHE_SIZE:
-                _SYSTEMS.popitem(last=False)
-        _SYSTEMS.move_to_end(key)
+            system = SYSTEMS[key] = leader_system(dyn, leader, models, x0)
+            while len(SYSTEMS) > SYSTEM_CACHE_SIZE:
+                SYSTEMS.popitem(last=False)
+        SYSTEMS.move_to_end(key)
         system = system.with_x0(x0)
         solved = equality_solve(system)
     if solved is None:

@@ -3,7 +3,7 @@ r"""QP backend, compiled problems: the DPP cvxpy problems, cached per structure,
 The cvxpy side of :mod:`stackopt.backends.qp` (public API only: Parameters,
 ``Problem.solve(solver=CLARABEL)``): the leader's and the follower's QPs built
 once per structure with every datum a Parameter, re-solved with new values,
-and :func:`_run_polished` (screening pass, polish, full-settings fallback).
+and :func:`run_polished` (screening pass, polish, full-settings fallback).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from ..convex import PlayerModel
 from ..exceptions import BackendError
 from ..game import QuadraticCost
 from ..result import Status
-from .qp_system import _CACHE_LOCK, Dynamics, _quadratic_of, psd_sqrt
+from .qp_system import CACHE_LOCK, Dynamics, psd_sqrt, quadratic_of
 
 FloatArray = NDArray[np.float64]
 
@@ -125,26 +125,27 @@ class CompiledQP:
             self.assigned[key] = array.copy()
 
 
-_CACHE: OrderedDict[tuple[Any, ...], CompiledQP] = OrderedDict()
+CACHE: OrderedDict[tuple[Any, ...], CompiledQP] = OrderedDict()
 
 
-def _cached(key: tuple[Any, ...], build: Callable[[], CompiledQP]) -> tuple[CompiledQP, bool]:
+def cached_compiled(key: tuple[Any, ...], build: Callable[[], CompiledQP]
+                    ) -> tuple[CompiledQP, bool]:
     """The compiled problem for ``key`` (built on a miss) and whether it was cached."""
-    with _CACHE_LOCK:
-        hit = _CACHE.get(key)
+    with CACHE_LOCK:
+        hit = CACHE.get(key)
         if hit is not None:
-            _CACHE.move_to_end(key)
+            CACHE.move_to_end(key)
             return hit, True
         compiled = build()
         if not compiled.problem.is_dpp():
             raise BackendError(f"internal error: the qp problem {key[0]!r} is not DPP")
-        _CACHE[key] = compiled
-        while len(_CACHE) > CACHE_SIZE:
-            _CACHE.popitem(last=False)
+        CACHE[key] = compiled
+        while len(CACHE) > CACHE_SIZE:
+            CACHE.popitem(last=False)
         return compiled, False
 
 
-def _pattern(model: PlayerModel, m: int) -> tuple[Any, ...]:
+def constraint_pattern(model: PlayerModel, m: int) -> tuple[Any, ...]:
     """The constraint structure of a model: which bounds are finite, which rows exist."""
     lo, hi = model.lower(m), model.upper(m)
     rows = tuple((c.rows, c.C_x is not None, c.equality) for c in model.linear_constraints)
@@ -177,7 +178,7 @@ def _dynamics_constraints(cp: Any, params: dict[str, Any], X: Any, T: int, n: in
     return cons
 
 
-def _dynamics_values(dyn: Dynamics, names: dict[str, FloatArray]) -> dict[str, FloatArray]:
+def dynamics_values(dyn: Dynamics, names: dict[str, FloatArray]) -> dict[str, FloatArray]:
     """Parameter values of :func:`_dynamics_constraints` (``names``: input name -> (T, n, m))."""
     if not dyn.time_varying:
         return {"A": dyn.A[0], **{k: v[0] for k, v in names.items()}}
@@ -210,7 +211,7 @@ def _own_constraints(cp: Any, params: dict[str, Any], X: Any, U: Any, T: int,
     return cons
 
 
-def _own_values(model: PlayerModel, m: int, T: int, prefix: str) -> dict[str, FloatArray]:
+def own_values(model: PlayerModel, m: int, T: int, prefix: str) -> dict[str, FloatArray]:
     """Parameter values of :func:`_own_constraints`."""
     values: dict[str, FloatArray] = {}
     for key, bound in (("lb", model.lower(m)), ("ub", model.upper(m))):
@@ -250,7 +251,7 @@ def _cost_objective(cp: Any, params: dict[str, Any], X: Any, U: Any, T: int, n: 
     return cp.sum_squares(params["SQ"] @ X[:, :T]) + cp.sum_squares(params["SR"] @ U) + terminal
 
 
-def _cost_values(cost: QuadraticCost, affine: bool = False) -> dict[str, FloatArray]:
+def cost_values(cost: QuadraticCost, affine: bool = False) -> dict[str, FloatArray]:
     if affine:
         block = np.block([[cost.Q, cost.S], [cost.S.T, cost.R]])
         return {"SZ": psd_sqrt(block), "cq": cost.q, "cr": cost.r, "cqT": cost.q_terminal,
@@ -258,12 +259,12 @@ def _cost_values(cost: QuadraticCost, affine: bool = False) -> dict[str, FloatAr
     return {"SQ": psd_sqrt(cost.Q), "SR": psd_sqrt(cost.R), "SQT": psd_sqrt(cost.Q_terminal)}
 
 
-def _belief_pattern(model: PlayerModel) -> tuple[tuple[int, bool], ...]:
+def belief_equality_pattern(model: PlayerModel) -> tuple[tuple[int, bool], ...]:
     """The equality rows of a belief: (rows, has a state term) per LinearConstraint."""
     return tuple((c.rows, c.C_x is not None) for c in model.linear_constraints if c.equality)
 
 
-def _build_leader(n: int, mL: int, mF: int, T: int, time_varying: bool,
+def build_leader(n: int, mL: int, mF: int, T: int, time_varying: bool,
                   pattern: tuple[Any, ...], belief_pattern: tuple[Any, ...],
                   affine: bool = False) -> CompiledQP:
     r"""The leader's QP with the belief's optimality conditions as constraints (module doc).
@@ -333,9 +334,9 @@ def _build_leader(n: int, mL: int, mF: int, T: int, time_varying: bool,
     return CompiledQP(problem, params, variables)
 
 
-def _belief_values(model: PlayerModel, T: int, affine: bool = False) -> dict[str, FloatArray]:
-    """Parameter values of the belief in :func:`_build_leader`."""
-    cost = _quadratic_of(model, "belief")
+def belief_values(model: PlayerModel, T: int, affine: bool = False) -> dict[str, FloatArray]:
+    """Parameter values of the belief in :func:`build_leader`."""
+    cost = quadratic_of(model, "belief")
     values = {"Qb": cost.Q, "Rb": cost.R, "QTb": cost.Q_terminal}
     if affine:
         values.update(Sb=cost.S, rb=np.repeat(cost.r[:, None], T, axis=1), qTb=cost.q_terminal)
@@ -350,7 +351,7 @@ def _belief_values(model: PlayerModel, T: int, affine: bool = False) -> dict[str
     return values
 
 
-def _build_follower(n: int, mF: int, T: int, time_varying: bool,
+def build_follower(n: int, mF: int, T: int, time_varying: bool,
                     pattern: tuple[Any, ...], affine: bool = False) -> CompiledQP:
     """The follower's constrained QP at a fixed leader plan (its drive a Parameter)."""
     import cvxpy as cp
@@ -409,8 +410,8 @@ def _run(compiled: CompiledQP, options: dict[str, Any],
 
 
 @dataclass
-class _Solved:
-    """What :func:`_run_polished` found: status, variable values, the polished z."""
+class Solved:
+    """What :func:`run_polished` found: status, variable values, the polished z."""
 
     status: Status
     raw: str
@@ -419,8 +420,8 @@ class _Solved:
     polished: FloatArray | None
 
 
-def _run_polished(compiled: CompiledQP, options: dict[str, Any],
-                  refine: Callable[[dict[str, Any]], FloatArray | None] | None) -> _Solved:
+def run_polished(compiled: CompiledQP, options: dict[str, Any],
+                  refine: Callable[[dict[str, Any]], FloatArray | None] | None) -> Solved:
     """Solve (the caller holds the lock), then polish with ``refine`` when given.
 
     With ``refine`` the first pass is a screening solve
@@ -443,7 +444,7 @@ def _run_polished(compiled: CompiledQP, options: dict[str, Any],
         if better is not None or not screening:
             if refine is not None:
                 total["screening_fallback"] = not screening
-            return _Solved(status, raw, total, values, better)
+            return Solved(status, raw, total, values, better)
         if raw != "optimal" or not solved:
             continue  # screening failed: solve again at the full settings
     raise AssertionError("unreachable: the last pass always returns")  # pragma: no cover

@@ -178,7 +178,7 @@ class StageRows:
         return cls(Cx, Cu, d, eq)
 
 
-def _quadratic_of(model: PlayerModel, name: str) -> QuadraticCost:
+def quadratic_of(model: PlayerModel, name: str) -> QuadraticCost:
     if model.quadratic is None:
         raise GameError(f"the qp backend needs a quadratic {name} (PlayerModel.from_quadratic); "
                         f"use backend='casadi' for general convex costs")
@@ -188,9 +188,9 @@ def _quadratic_of(model: PlayerModel, name: str) -> QuadraticCost:
     return model.quadratic
 
 
-def _check_substitutable(model: PlayerModel, name: str) -> None:
+def check_substitutable(model: PlayerModel, name: str) -> None:
     """Raise unless ``model`` is quadratic without inequalities (its BR is affine)."""
-    _quadratic_of(model, name)
+    quadratic_of(model, name)
     if model.has_inequalities:
         raise GameError(f"{name} has inequality constraints (bounds or rows): its best response "
                         f"is not affine; the qp backend substitutes only unconstrained or "
@@ -216,7 +216,7 @@ def follower_kkt_residual(dynamics: Dynamics, model: PlayerModel, x0: FloatArray
     feasibility : float
         Max violation of the model's constraints.
     """
-    cost = _quadratic_of(model, "follower")
+    cost = quadratic_of(model, "follower")
     T, n = dynamics.horizon, dynamics.A.shape[1]
     mF = dynamics.B_follower.shape[2]
     xs = dynamics.rollout(x0, u_leader, u_follower)
@@ -409,8 +409,8 @@ def leader_system(dyn: Dynamics, leader: PlayerModel,
     one after the other (each t-major), ``nu`` likewise.
     """
     beliefs = tuple(belief) if isinstance(belief, Sequence) else (belief,)
-    lcost = _quadratic_of(leader, "leader")
-    costs = [_quadratic_of(b, "belief" if len(beliefs) == 1 else f"belief[{j}]")
+    lcost = quadratic_of(leader, "leader")
+    costs = [quadratic_of(b, "belief" if len(beliefs) == 1 else f"belief[{j}]")
              for j, b in enumerate(beliefs)]
     T, n = dyn.horizon, dyn.A.shape[1]
     mL, mF = dyn.B_leader.shape[2], dyn.B_follower.shape[2]
@@ -482,7 +482,7 @@ def _add_stationarity(E: _Triplets, A: FloatArray, B: FloatArray, cost: Quadrati
 def follower_system(dyn: Dynamics, follower: PlayerModel, u_leader: FloatArray,
                     x0: FloatArray) -> QPSystem:
     """Assemble the follower's QP at a fixed leader plan as a :class:`QPSystem`."""
-    cost = _quadratic_of(follower, "follower")
+    cost = quadratic_of(follower, "follower")
     T, n, mF = dyn.horizon, dyn.A.shape[1], dyn.B_follower.shape[2]
     offsets, total = _layout({"x": n * (T + 1), "u_follower": mF * T})
     E = _Triplets()
@@ -688,12 +688,12 @@ def _active_set_loop(system: QPSystem, active: NDArray[np.bool_],
     return None
 
 
-_SYSTEMS: OrderedDict[bytes, QPSystem] = OrderedDict()
+SYSTEMS: OrderedDict[bytes, QPSystem] = OrderedDict()
 #: Guards the caches of the qp backend (compiled problems, systems, response maps).
-_CACHE_LOCK = threading.Lock()
+CACHE_LOCK = threading.Lock()
 
 
-def _data_key(*parts: Any) -> bytes:
+def data_key(*parts: Any) -> bytes:
     """A digest of arrays (and hashable structure) that identifies a system's data."""
     h = hashlib.blake2b(digest_size=20)
     for part in parts:
@@ -706,7 +706,7 @@ def _data_key(*parts: Any) -> bytes:
 
 
 def _model_data(model: PlayerModel) -> list[Any]:
-    cost = _quadratic_of(model, "model")
+    cost = quadratic_of(model, "model")
     parts: list[Any] = [cost.Q, cost.R, cost.Q_terminal, model.u_lower, model.u_upper]
     for c in model.linear_constraints:
         parts += [c.C_u, c.d, c.C_x, c.equality]
@@ -716,15 +716,15 @@ def _model_data(model: PlayerModel) -> list[Any]:
 def cached_leader_system(dyn: Dynamics, leader: PlayerModel, belief: PlayerModel,
                          x0: FloatArray) -> QPSystem:
     """:func:`leader_system`, reused (with its LU factors) while the data are unchanged."""
-    key = _data_key(dyn.A, dyn.B_leader, dyn.B_follower, *_model_data(leader),
+    key = data_key(dyn.A, dyn.B_leader, dyn.B_follower, *_model_data(leader),
                     *_model_data(belief))
-    with _CACHE_LOCK:
-        system = _SYSTEMS.get(key)
+    with CACHE_LOCK:
+        system = SYSTEMS.get(key)
         if system is None:
-            system = _SYSTEMS[key] = leader_system(dyn, leader, belief, x0)
-            while len(_SYSTEMS) > SYSTEM_CACHE_SIZE:
-                _SYSTEMS.popitem(last=False)
-        _SYSTEMS.move_to_end(key)
+            system = SYSTEMS[key] = leader_system(dyn, leader, belief, x0)
+            while len(SYSTEMS) > SYSTEM_CACHE_SIZE:
+                SYSTEMS.popitem(last=False)
+        SYSTEMS.move_to_end(key)
     return system.with_x0(x0)
 
 

@@ -54,7 +54,7 @@ from .certificate import (
     followers_second_cost,
     simulated_cost,
 )
-from .convex import _ConvexObjective, search_convex
+from .convex import ConvexObjective, search_convex
 from .core import Progress, SecondPath, search
 from .families import (
     FAMILIES,
@@ -67,8 +67,8 @@ from .families import (
 )
 from .followers import joint_beliefs, search_followers
 from .inverse import inverse_belief
-from .objective import _Objective, _Realized
-from .report import _fmt_cost, format_table, search_cli
+from .objective import Objective, Realized
+from .report import format_cost, format_table, search_cli
 from .results import (
     Certificate,
     Evaluation,
@@ -88,5 +88,5 @@ __all__ = [
     "ol_bound_qp", "ol_lower_bound", "search", "search_cli", "search_convex", "simulated_cost",
     "followers_second_cost", "joint_beliefs", "search_followers",
     # private helpers the notebook, benchmark and tests reach for
-    "_ConvexObjective", "_Objective", "_Realized", "_fmt_cost",
+    "ConvexObjective", "Objective", "Realized", "format_cost",
 ]

@@ -20,7 +20,7 @@ from ..lqcore import (
 )
 from ..lqfollowers import nash_open_loop
 from .certificate import simulated_cost
-from .objective import _Realized
+from .objective import Realized
 from .results import GainSearch, LowerBound, MarkovCheck
 
 FloatArray = NDArray[np.float64]
@@ -265,7 +265,7 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
 # FB: best-known gains (IPOPT) and the Markov-perfectness check
 # --------------------------------------------------------------------------
 
-def _gain_nlp(realized: _Realized, split: bool, starts: list[FloatArray]
+def _gain_nlp(realized: Realized, split: bool, starts: list[FloatArray]
               ) -> tuple[float, FloatArray, list[str]]:
     """Minimize the realized FB cost over gains with IPOPT from several starts."""
     ca, g = realized.ca, realized.game
@@ -299,8 +299,8 @@ def _gain_nlp(realized: _Realized, split: bool, starts: list[FloatArray]
     return best_cost, best_z, statuses
 
 
-def _gain_vector(K: FloatArray) -> FloatArray:
-    # CasADi reshapes column-major: store each gain (m_L x n) column-major.
+def gain_vector(K: FloatArray) -> FloatArray:
+    """The gains (T, m_L, n) as one vector, each gain column-major (as CasADi reshapes)."""
     return np.concatenate([k.reshape(-1, order="F") for k in K] + [np.zeros(0)])
 
 
@@ -344,14 +344,14 @@ def fb_best_gains(game: LQGame, x0: ArrayLike, tau: int, *, seed: int = 0, n_sta
         The best realized cost found, its two gain sequences and the IPOPT statuses.
     """
     require_single_follower(game, "fb_best_gains")
-    realized = _Realized(game, np.asarray(x0, dtype=float).reshape(-1), FEEDBACK, tau)
+    realized = Realized(game, np.asarray(x0, dtype=float).reshape(-1), FEEDBACK, tau)
     T, mL, n = game.horizon, game.m_leader, game.n
     rng = np.random.default_rng(seed)
 
     def start_of(b1: QuadraticCost | None, b2: QuadraticCost | None) -> FloatArray:
         K1, _ = fse_gains(game, b1)
         K2, _ = fse_gains(game.remaining(tau), b2) if tau < T else (np.zeros((0, mL, n)), None)
-        return np.concatenate([_gain_vector(K1), _gain_vector(K2)])
+        return np.concatenate([gain_vector(K1), gain_vector(K2)])
 
     base = start_of(None, None)
     starts = [base] + [start_of(p, q) for p, q in extra_starts]
@@ -394,9 +394,9 @@ def markov_perfect_check(game: LQGame, x0: ArrayLike, *, seed: int = 0, n_starts
     """
     require_single_follower(game, "markov_perfect_check")
     T, mL, n = game.horizon, game.m_leader, game.n
-    realized = _Realized(game, np.asarray(x0, dtype=float).reshape(-1), FEEDBACK, T)
+    realized = Realized(game, np.asarray(x0, dtype=float).reshape(-1), FEEDBACK, T)
     rng = np.random.default_rng(seed)
-    base = _gain_vector(fse_gains(game)[0])
+    base = gain_vector(fse_gains(game)[0])
     starts = [base] + [_perturbed(rng, base) for _ in range(max(0, n_starts - 1))]
     best, z, statuses = _gain_nlp(realized, False, starts)
     fse_cost = simulated_cost(game, realized.x0, FEEDBACK, None, None, T)

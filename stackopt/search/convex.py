@@ -18,8 +18,8 @@ from ..lqcore import (
 from ..result import Status
 from ..simulate import simulate_belief_update
 from .certificate import CERTIFICATE_RTOL, certify
-from .core import Progress, _multistart, _on_bounds, _start_points, check_info_tau
-from .families import FiniteFamily, ParametricFamily, _casadi, make_family
+from .core import Progress, check_info_tau, family_start_points, multistart, on_bounds
+from .families import FiniteFamily, ParametricFamily, import_casadi, make_family
 from .results import Evaluation, SearchResult
 
 FloatArray = NDArray[np.float64]
@@ -35,14 +35,14 @@ def _belief_jacobian(family: ParametricFamily) -> Any:
     (column-major) of the SYMMETRIZED matrices, as :meth:`ParametricFamily.belief`
     builds them: the casadi backend's parameter vector of a quadratic belief.
     """
-    ca = _casadi()
+    ca = import_casadi()
     th = ca.SX.sym("theta", family.dim)
     mats = [0.5 * (M + M.T) for M in family.function(th)]
     beta = ca.vertcat(*[ca.vec(M) for M in mats])
     return ca.Function("dbeta_dtheta", [th], [ca.jacobian(beta, th)])
 
 
-class _ConvexObjective:
+class ConvexObjective:
     r"""The realized cost of a convex game and its gradient in :math:`(\theta^1, \theta^2)`.
 
     The value and the exact gradient by implicit differentiation of the
@@ -85,6 +85,7 @@ class _ConvexObjective:
         return g
 
     def __call__(self, z: FloatArray) -> tuple[float, FloatArray]:
+        """The objective and its gradient at ``z`` (the stacked belief parameters)."""
         d = self.d
         t1, t2 = z[:d].copy(), z[d:].copy()
         b1, b2 = self.family.belief(t1), self.family.belief(t2)
@@ -298,7 +299,7 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         d = fam.dim
         penalty = 1e6 * (1.0 + abs(true_cost))
         bounds = list(zip(np.tile(fam.lower, 2), np.tile(fam.upper, 2)))
-        start_points = _start_points(fam, 2, n_starts, seed)
+        start_points = family_start_points(fam, 2, n_starts, seed)
         if exact:
             sens = get_backend(backend).realized_cost_sensitivity(  # type: ignore[attr-defined]
                 game, x0v, int(tau), template, solver_options=solver_options)
@@ -309,8 +310,8 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
                               "gradient_fallbacks; belief_model=PlayerModel.from_quadratic("
                               "..., 'follower') gives smooth beliefs)", RuntimeWarning,
                               stacklevel=2)
-            cobj = _ConvexObjective(fam, realized, sens, penalty)
-            best_z, best, starts = _multistart(cobj, start_points, bounds, maxiter, progress,
+            cobj = ConvexObjective(fam, realized, sens, penalty)
+            best_z, best, starts = multistart(cobj, start_points, bounds, maxiter, progress,
                                                jac=True)
             evals, fallbacks = cobj.evaluations, cobj.fallbacks
         else:
@@ -319,14 +320,14 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
                 evals.append(Evaluation(z[:d].copy(), z[d:].copy(), c, "fd"))
                 return c if np.isfinite(c) else penalty
 
-            best_z, best, starts = _multistart(objective, start_points, bounds, maxiter,
+            best_z, best, starts = multistart(objective, start_points, bounds, maxiter,
                                                progress, jac=False)
         if best_z is None or (not best < true_cost and template is game.follower):
             # theta = 0 is the truth when the beliefs keep its constraints: never worse.
             best_z = np.zeros(2 * d)
         theta1, theta2 = best_z[:d], best_z[d:]
         b1, b2 = fam.belief(theta1), fam.belief(theta2)
-        at_bounds = _on_bounds(fam, (theta1, theta2))
+        at_bounds = on_bounds(fam, (theta1, theta2))
     best_sim = play(b1, b2)
     best_cost = float(best_sim.leader_cost) if best_sim.status.ok else float("nan")
     segs = tuple(float(c) for c in best_sim.segment_costs) if tau < T else (best_cost, 0.0)

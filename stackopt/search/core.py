@@ -25,7 +25,7 @@ from .bounds import fb_best_gains, markov_perfect_check, ol_lower_bound
 from .certificate import certify, finite_second_cost, simulated_cost
 from .families import FiniteFamily, ParametricFamily, make_family
 from .inverse import inverse_belief
-from .objective import _Objective, _Realized
+from .objective import Objective, Realized
 from .results import Certificate, Evaluation, SearchResult
 
 FloatArray = NDArray[np.float64]
@@ -144,7 +144,7 @@ def _finite_search(game: LQGame, x0: FloatArray, info: str, tau: int, family: Fi
 
 
 
-def _multistart(fun: Callable[[FloatArray], Any], starts: Sequence[FloatArray],
+def multistart(fun: Callable[[FloatArray], Any], starts: Sequence[FloatArray],
                 bounds: list[tuple[float, float]], maxiter: int, progress: Progress | None,
                 *, jac: bool) -> tuple[FloatArray | None, float, list[dict[str, Any]]]:
     """L-BFGS-B from every start; the best point, its value and a per-start report."""
@@ -166,7 +166,7 @@ def _multistart(fun: Callable[[FloatArray], Any], starts: Sequence[FloatArray],
     return best_z, best_cost, report
 
 
-def _start_points(family: ParametricFamily, copies: int, n_starts: int,
+def family_start_points(family: ParametricFamily, copies: int, n_starts: int,
                   seed: int) -> list[FloatArray]:
     """Start at theta = 0 (the base model, the truth) and seeded random points."""
     rng = np.random.default_rng(seed)
@@ -175,26 +175,26 @@ def _start_points(family: ParametricFamily, copies: int, n_starts: int,
         for _ in range(n_starts - 1)]
 
 
-def _on_bounds(family: ParametricFamily, thetas: Sequence[FloatArray]) -> int:
+def on_bounds(family: ParametricFamily, thetas: Sequence[FloatArray]) -> int:
     """How many coordinates sit on the family's box bounds."""
     span = 1e-9 * (family.upper - family.lower)
     return int(sum(np.sum((t <= family.lower + span) | (t >= family.upper - span))
                    for t in thetas))
 
 
-def _continuous_search(realized: _Realized, family: ParametricFamily, seed: int,
+def _continuous_search(realized: Realized, family: ParametricFamily, seed: int,
                        n_starts: int, gradient: str, maxiter: int,
                        progress: Progress | None
-                       ) -> tuple[_Objective, FloatArray, list[dict[str, Any]]]:
-    obj = _Objective(realized, family)
+                       ) -> tuple[Objective, FloatArray, list[dict[str, Any]]]:
+    obj = Objective(realized, family)
     copies = 1 if obj.single else 2
     bounds = list(zip(np.tile(family.lower, copies), np.tile(family.upper, copies)))
     zero = np.zeros(copies * family.dim)
     J0, _ = obj(zero)
     obj.penalty = 1e6 * (1.0 + abs(J0))
     exact = gradient == "exact"
-    best_z, best_cost, report = _multistart(obj if exact else obj.value_only,
-                                            _start_points(family, copies, n_starts, seed),
+    best_z, best_cost, report = multistart(obj if exact else obj.value_only,
+                                            family_start_points(family, copies, n_starts, seed),
                                             bounds, maxiter, progress, jac=exact)
     if best_z is None or not best_cost < J0:
         best_z = zero  # the truth is in the family: never report worse than it
@@ -324,7 +324,7 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
             return true_cost
         starts: list[dict[str, Any]] = []
     else:
-        realized = _Realized(game, x0v, info, tau)
+        realized = Realized(game, x0v, info, tau)
         obj, z, starts = _continuous_search(realized, fam, seed, n_starts, gradient, maxiter,
                                             progress)
         evals = obj.evaluations
@@ -367,7 +367,7 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
                          "best certified pair is reported")
     at_bounds = 0
     if isinstance(fam, ParametricFamily) and theta1 is not None:
-        at_bounds = _on_bounds(fam, (theta1,) if tau == game.horizon else (theta1, theta2))
+        at_bounds = on_bounds(fam, (theta1,) if tau == game.horizon else (theta1, theta2))
         if at_bounds:
             notes.append(f"best pair on the search box ({at_bounds} parameter(s) on a bound): "
                          "a wider box may go lower")

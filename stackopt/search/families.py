@@ -19,7 +19,7 @@ FloatArray = NDArray[np.float64]
 #: Matrices of one follower model: (Q, R, Q_terminal), numpy or CasADi.
 Matrices = tuple[Any, Any, Any]
 
-def _casadi() -> Any:
+def import_casadi() -> Any:
     """Import casadi lazily, with an error that names the extra."""
     try:
         import casadi
@@ -141,7 +141,7 @@ class ParametricFamily:
     @cached_property
     def function(self) -> Any:
         """CasADi function ``theta -> (Q, R, Q_terminal)`` (callable on SX or MX symbols)."""
-        ca = _casadi()
+        ca = import_casadi()
         th = ca.SX.sym("theta", self.dim)
         return ca.Function("family", [th], list(self.casadi_matrices(th)))
 
@@ -278,7 +278,7 @@ class DiagonalFamily(_StructuredFamily):
                 [self.bound] * len(idx))
 
     def _matrix(self, block: _Block, theta: Any) -> Any:
-        ca = _casadi()
+        ca = import_casadi()
         n = block.base.shape[0]
         scale = [ca.SX(1.0)] * n
         for k, i in enumerate(self._active(block)):
@@ -323,7 +323,7 @@ class CholeskyFamily(_StructuredFamily):
         return names, lo, hi
 
     def _matrix(self, block: _Block, theta: Any) -> Any:
-        ca = _casadi()
+        ca = import_casadi()
         n = block.base.shape[0]
         L0 = self.factors[block.label]
         L = ca.SX.zeros(n, n)

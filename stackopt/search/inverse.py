@@ -15,9 +15,9 @@ from ..lqcore import (
     fse_gains,
     olse_maps,
 )
-from .bounds import _gain_vector
+from .bounds import gain_vector
 from .families import FiniteFamily, ParametricFamily
-from .objective import _Realized
+from .objective import Realized
 from .results import InverseResult
 
 FloatArray = NDArray[np.float64]
@@ -94,7 +94,7 @@ def inverse_belief(game: LQGame, x0: ArrayLike, info: str, target: ArrayLike,
         k = int(np.argmin(res))
         return InverseResult(family.models[k], None, res[k], res[k] / norm,
                              strategy_np(family.models[k]))
-    realized = _Realized(sub, x0v, info, horizon)
+    realized = Realized(sub, x0v, info, horizon)
     ca = realized.ca
     th = realized.sym.sym("theta", family.dim)
     mats = tuple(family.function(th))
@@ -103,7 +103,7 @@ def inverse_belief(game: LQGame, x0: ArrayLike, info: str, target: ArrayLike,
         flat_target = tgt.reshape(-1)
     else:
         s = ca.vertcat(*[ca.vec(K) for K in realized.fse_gains(mats, horizon)])
-        flat_target = _gain_vector(tgt)
+        flat_target = gain_vector(tgt)
     r = s - ca.DM(flat_target)
     fr = ca.Function("r", [th], [r])
     fj = ca.Function("J", [th], [ca.jacobian(r, th)])

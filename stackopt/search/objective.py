@@ -18,7 +18,7 @@ from ..lqcore import (
     OPEN_LOOP,
     follower_riccati,
 )
-from .families import Matrices, ParametricFamily, _casadi
+from .families import Matrices, ParametricFamily, import_casadi
 from .results import Evaluation
 
 FloatArray = NDArray[np.float64]
@@ -42,7 +42,7 @@ class _RiccatiMaps:
     A_cl: list[FloatArray]
 
 
-class _Realized:
+class Realized:
     r"""The realized leader cost of a two-phase play, written symbolically in CasADi.
 
     Phase 1: the leader's strategy over the whole horizon :math:`[0, T]` is
@@ -71,7 +71,7 @@ class _Realized:
         if isinstance(tau, bool) or not isinstance(tau, (int, np.integer)) or not 1 <= tau <= T:
             raise GameError(f"tau must be an integer in 1..{T} (T = no update), got {tau!r}")
         self.game, self.x0, self.info, self.tau = game, game.check_x0(x0), info, int(tau)
-        self.ca = _casadi()
+        self.ca = import_casadi()
         # MX keeps the OL sweep's 2n x 2n solves as LAPACK nodes (SX would expand
         # them into scalar graphs: 6x slower); the FB recursion is n x n and
         # m x m solves, where SX is faster.
@@ -247,10 +247,10 @@ class _Realized:
         return float(out[0])
 
 
-class _Objective:
+class Objective:
     """The CasADi objective of a continuous family, with a record of every evaluation."""
 
-    def __init__(self, realized: _Realized, family: ParametricFamily) -> None:
+    def __init__(self, realized: Realized, family: ParametricFamily) -> None:
         ca = realized.ca
         d = family.dim
         self.single = realized.tau == realized.game.horizon  # no update: theta2 unused
@@ -269,6 +269,7 @@ class _Objective:
         return (z[:self.d].copy(), z[:self.d].copy() if self.single else z[self.d:].copy())
 
     def __call__(self, z: FloatArray) -> tuple[float, FloatArray]:
+        """The objective and its gradient at ``z`` (the stacked belief parameters)."""
         J, grad = self.fun(z)
         cost = float(J)
         g = np.array(grad, dtype=float).reshape(-1)

@@ -59,7 +59,7 @@ def _fmt_matrix(a: FloatArray) -> str:
     return "[" + ", ".join(rows) + "]"
 
 
-def _fmt_cost(c: QuadraticCost) -> str:
+def format_cost(c: QuadraticCost) -> str:
     """``Q=..., R=...`` (and ``QT=...`` when it differs from Q), on one line."""
     text = f"Q={_fmt_matrix(c.Q)}, R={_fmt_matrix(c.R)}"
     if not np.array_equal(c.Q, c.Q_terminal):
@@ -83,7 +83,7 @@ def format_table(res: SearchResult) -> str:
     rows = [("true pair (b*, b*)", f"{res.true_cost:.6f}"),
             ("best pair", f"{res.best_cost:.6f}"),
             ("  J_0:tau-1 / J_tau:T", f"{res.best_segments[0]:.6f} / {res.best_segments[1]:.6f}"),
-            ("  b1", _fmt_cost(res.b1)), ("  b2", _fmt_cost(res.b2)),
+            ("  b1", format_cost(res.b1)), ("  b2", format_cost(res.b2)),
             ("improvement", f"{res.improvement:.6f} ({res.improvement_pct:.3f} %)"),
             ("pairs evaluated", str(len(res.evaluations))),
             ("parameters on a box bound", str(res.at_bounds) + (
