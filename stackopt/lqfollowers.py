@@ -196,7 +196,7 @@ class NashBlocks(NamedTuple):
         ``costate_bounds[j]:costate_bounds[j+1]`` in one of costates.
     check_starts : ndarray of int
         Where each follower's block starts in the columns of
-        :func:`stackopt.play.followers_open_loop_residuals`'s six stacked arrays.
+        :func:`stackopt.residuals.followers_open_loop_residuals`'s six stacked arrays.
     """
 
     S: FloatArray

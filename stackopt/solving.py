@@ -13,7 +13,7 @@ from .bilevel import Bilevel, bilevel_result, rename
 from .exceptions import GameError
 from .follower_checks import FollowerChecks
 from .game import check_int
-from .play import DEFAULT_TOL, check_tol
+from .residuals import DEFAULT_TOL, check_tol
 from .result import Result
 from .starts import solve_from_starts
 
@@ -47,7 +47,7 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         for a true follower).
     **options
         Options every backend accepts: ``tol`` (the largest relative residual
-        of an ``optimal`` result, default :data:`stackopt.play.DEFAULT_TOL`),
+        of an ``optimal`` result, default :data:`stackopt.residuals.DEFAULT_TOL`),
         ``max_iter`` (iterations of an iterative solver), ``verbose`` (print
         the solver's log and :meth:`Result.summary`), ``warm_start`` (a
         previous :class:`Result` of the same game to start from), and

@@ -20,33 +20,13 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
-
-from .play import planned_leader_cost, realize, warn
+from .play import planned_leader_cost, realize
 from .result import Result, Status
-
-FloatArray = NDArray[np.float64]
-
-#: Multistart boxes around the guess where a variable is not bounded on both sides:
-#: half-width ``START_RADIUS * max(1, |guess|)``.
-START_RADIUS = 10.0
+from .strategy import warn
 
 #: A start: the option overrides of one plan (e.g. ``{"initial_guess": point}``),
 #: computed only when its round is reached.
 Start = Callable[[], dict[str, Any]]
-
-
-def sample_start(rng: np.random.Generator, center: FloatArray, lower: FloatArray,
-                 upper: FloatArray) -> FloatArray:
-    """A multistart point: uniform in the bounds, or in the box around ``center`` they cut."""
-    c = np.clip(center, lower, upper)
-    radius = START_RADIUS * max(1.0, float(np.max(np.abs(c), initial=0.0)))
-    boxed = np.isfinite(lower) & np.isfinite(upper)
-    lo = np.where(boxed, lower, np.maximum(lower, c - radius))
-    hi = np.where(boxed, upper, np.minimum(upper, c + radius))
-    lo, hi = np.where(np.isfinite(lo), lo, c), np.where(np.isfinite(hi), hi, c)
-    return np.asarray(lo + (hi - lo) * rng.random(c.shape))
 
 
 def _planned(plan: Any) -> float:
@@ -146,4 +126,4 @@ def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, 
     return result
 
 
-__all__ = ["START_RADIUS", "Start", "sample_start", "solve_from_starts"]
+__all__ = ["Start", "solve_from_starts"]

@@ -34,7 +34,7 @@ import stackopt as so
 from stackopt import lqreference as ref
 from stackopt.convex import ConvexGame, PlayerModel
 from stackopt.nonlinear import NonlinearGame
-from stackopt.play import DEFAULT_TOL
+from stackopt.residuals import DEFAULT_TOL
 
 pytestmark = pytest.mark.casadi
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
-from numpy.typing import ArrayLike
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from ..result import Result
 
+FloatArray = NDArray[np.float64]
 
 @runtime_checkable
 class Backend(Protocol):
@@ -41,7 +43,7 @@ class Backend(Protocol):
         Returns
         -------
         bool
-            True iff :meth:`solve` handles this kind of game under ``info``.
+            True iff :meth:`plan` handles this kind of game under ``info``.
         """
         ...
 
@@ -52,7 +54,7 @@ class Backend(Protocol):
         """The leader's strategy against ``belief``: the backend's whole job.
 
         A backend never realizes or grades: :func:`stackopt.solve` realizes
-        the returned :class:`~stackopt.play.Strategy` against the TRUE
+        the returned :class:`~stackopt.strategy.Strategy` against the TRUE
         follower(s) (:func:`stackopt.play.realize`), checks and grades it.
 
         Parameters
@@ -75,9 +77,9 @@ class Backend(Protocol):
         Strategy
             The announced plan or policy, the play the leader anticipated,
             its anticipated cost, multipliers and solver stats, and how the
-            pipeline realizes it (:meth:`~stackopt.play.Strategy.realized_by`);
+            pipeline realizes it (:meth:`~stackopt.strategy.Strategy.realized_by`);
             a failed solve is a strategy marked failed
-            (:meth:`~stackopt.play.Strategy.failed_on`), never an exception.
+            (:meth:`~stackopt.strategy.Strategy.failed_on`), never an exception.
 
         Raises
         ------
@@ -85,6 +87,22 @@ class Backend(Protocol):
             For a malformed game, ``x0``, ``belief`` or option.
         """
         ...
+
+
+#: Multistart boxes around the guess where a variable is not bounded on both sides:
+#: half-width ``START_RADIUS * max(1, |guess|)``.
+START_RADIUS = 10.0
+
+def sample_start(rng: np.random.Generator, center: FloatArray, lower: FloatArray,
+                 upper: FloatArray) -> FloatArray:
+    """A multistart point: uniform in the bounds, or in the box around ``center`` they cut."""
+    c = np.clip(center, lower, upper)
+    radius = START_RADIUS * max(1.0, float(np.max(np.abs(c), initial=0.0)))
+    boxed = np.isfinite(lower) & np.isfinite(upper)
+    lo = np.where(boxed, lower, np.maximum(lower, c - radius))
+    hi = np.where(boxed, upper, np.minimum(upper, c + radius))
+    lo, hi = np.where(np.isfinite(lo), lo, c), np.where(np.isfinite(hi), hi, c)
+    return np.asarray(lo + (hi - lo) * rng.random(c.shape))
 
 
 #: Options every backend accepts (:func:`stackopt.solve`).

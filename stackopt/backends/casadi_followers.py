@@ -84,8 +84,8 @@ from numpy.typing import NDArray
 
 from ..game import LQGame
 from ..lqfollowers import not_unique
-from ..play import Strategy
 from ..result import SolverStats
+from ..strategy import Strategy
 
 FloatArray = NDArray[np.float64]
 

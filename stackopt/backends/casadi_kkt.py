@@ -101,21 +101,16 @@ from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import GameError
 from ..game import LQGame, check_int, require_single_follower
 from ..nonlinear import NonlinearGame, as_nonlinear
-from ..play import (
-    DEFAULT_TOL,
-    Responder,
-    Strategy,
-    check_tol,
-    warn,
-)
+from ..residuals import DEFAULT_TOL, check_tol
 from ..result import Result, SolverStats, Status
-from ..starts import sample_start
+from ..strategy import Responder, Strategy, warn
 from .base import (
     check_options,
     check_warm_start,
     lq_beliefs,
     lq_followers_game,
     plan_lq_followers,
+    sample_start,
 )
 from .casadi_nlp import (
     CACHE_SIZE,
@@ -634,7 +629,7 @@ class CasadiKKTBackend:
             :class:`~stackopt.QuadraticCost` for an LQGame); default the truth.
         tol : float
             The largest relative residual of an ``optimal`` result (default
-            :data:`~stackopt.play.DEFAULT_TOL`).  IPOPT's own convergence
+            :data:`~stackopt.residuals.DEFAULT_TOL`).  IPOPT's own convergence
             tolerances are in :data:`IPOPT_DEFAULTS` (``solver_options``).
         max_iter : int, optional
             IPOPT's iteration limit (default 1000), per homotopy step.
@@ -670,7 +665,7 @@ class CasadiKKTBackend:
             Multistart: solve from this many points (the first one is
             ``initial_guess``, the others seeded random points: uniform within
             the bounds where both are finite, in a box of half-width
-            :data:`~stackopt.starts.START_RADIUS` ``* max(1, |guess|)`` around the guess
+            :data:`~stackopt.backends.base.START_RADIUS` ``* max(1, |guess|)`` around the guess
             elsewhere) and keep the ``optimal`` result of lowest leader cost
             (or the best ``ok`` one when none is optimal).
             ``stats.extra["starts"]`` says how many succeeded.
@@ -862,7 +857,8 @@ class CasadiKKTBackend:
         ``starts > 1``: one round, the multistart: ``initial_guess`` (on a
         NonlinearGame without one, the cold start below) and ``starts - 1``
         seeded points (uniform within the bounds where both are finite, in a
-        box of half-width :data:`~stackopt.starts.START_RADIUS` ``* max(1, |guess|)`` around the
+        box of half-width :data:`~stackopt.backends.base.START_RADIUS`
+        ``* max(1, |guess|)`` around the
         guess elsewhere), each put on the believed follower's response to its
         plan.  A NonlinearGame without ``initial_guess``: the fallbacks, one
         round each, taken only when the rounds before end with no ``ok``
@@ -1124,9 +1120,9 @@ class CasadiKKTBackend:
         convexity check of a non-quadratic follower is the two-player one in its
         own controls (``check_convexity``; :meth:`FollowersProblem.check_convexity`),
         and its independent best response is re-solved from the seeded starts
-        of :func:`~stackopt.play.verification_starts` too (the optimality gap).
+        of :func:`~stackopt.strategy.verification_starts` too (the optimality gap).
         """
-        from ..play import verification_starts
+        from ..strategy import verification_starts
         from .casadi_followers import FollowersProblem, OwnProblem, best_response_cost, bounds_only
 
         if info != OPEN_LOOP:

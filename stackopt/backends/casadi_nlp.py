@@ -23,9 +23,7 @@ from numpy.typing import NDArray
 from ..convex import ConvexGame, PlayerModel
 from ..exceptions import BackendError, GameError
 from ..nonlinear import NonlinearGame
-from ..play import (
-    relative,
-)
+from ..residuals import relative
 from ..result import Status
 from ..symbolic import call_on_symbols, column, scalar
 
@@ -899,7 +897,7 @@ def leader_kkt_residuals(lagrangian: Any, constraints: Any, w: FloatArray, pval:
 
     ``leader_stationarity``: the gradient of the NLP's Lagrangian,
     :math:`\nabla f + J^\top \lambda_g + \lambda_x`, relative to its terms
-    (:func:`~stackopt.play.relative`), at the last relaxation solved (its
+    (:func:`~stackopt.residuals.relative`), at the last relaxation solved (its
     complementarity rows :math:`\lambda_i g_i \ge -\varepsilon` included);
     ``leader_constraints``: the violation of every row but the relaxed
     complementarity, and of the variable bounds, relative to

@@ -22,13 +22,9 @@ from ..convex import PlayerModel
 from ..exceptions import GameError
 from ..lqaffine import LQApproximation
 from ..nonlinear import NonlinearGame, as_nonlinear
-from ..play import (
-    DEFAULT_TOL,
-    FEEDBACK,
-    AffinePolicies,
-    Strategy,
-)
+from ..residuals import DEFAULT_TOL, AffinePolicies
 from ..result import Result, SolverStats, Status
+from ..strategy import FEEDBACK, Strategy
 from .base import check_warm_start
 from .ilq_iteration import (
     DEFAULT_MAX_ITER,
@@ -156,14 +152,14 @@ class ILQBackend:
         given, else the starts of :func:`iterate_from_starts`) and
         ``starts - 1`` seeded leader plans as ``initial_guess`` (uniform within
         the leader's bounds where both are finite, in a box of half-width
-        :data:`~stackopt.starts.START_RADIUS` ``* max(1, |guess|)`` around the
+        :data:`~stackopt.backends.base.START_RADIUS` ``* max(1, |guess|)`` around the
         guess, zero by default, elsewhere).  None (one plan) otherwise.  Only
         the leader's own data enter a start.
         """
         if starts == 1 or not self.accepts(game, info):
             return None
         from ..nonlinear import to_nonlinear
-        from ..starts import sample_start
+        from .base import sample_start
 
         nl = to_nonlinear(game)
         T, mL = nl.horizon, nl.m_leader

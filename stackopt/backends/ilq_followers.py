@@ -41,12 +41,9 @@ from ..lqaffine import (
 )
 from ..lqfollowers import not_unique
 from ..nonlinear import NonlinearGame, to_nonlinear
-from ..play import (
-    FEEDBACK,
-    AffinePolicies,
-    Strategy,
-)
+from ..residuals import AffinePolicies
 from ..result import Result, SolverStats, Status
+from ..strategy import FEEDBACK, Strategy
 from .base import check_warm_start
 from .ilq_iteration import (
     STATUS_MAP,

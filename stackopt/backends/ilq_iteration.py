@@ -60,12 +60,7 @@ from ..convex import PlayerModel
 from ..exceptions import GameError
 from ..lqaffine import AffineFSE, LQApproximation, NotConvexError, QuadraticModel, fse_affine
 from ..nonlinear import BufferedFunction, NonlinearGame
-from ..play import (
-    DEFAULT_TOL,
-    AffinePolicies,
-    check_tol,
-    relative,
-)
+from ..residuals import DEFAULT_TOL, AffinePolicies, check_tol, relative
 from ..result import Result, Status
 from .base import COMMON_OPTIONS, check_options
 

@@ -27,13 +27,9 @@ from ..lqcore import (
     olse_plan,
 )
 from ..lqfollowers import NashRiccati, feedback_sweep, olse
-from ..play import (
-    Strategy,
-    leader_feedback_residuals,
-    leader_feedback_residuals_affine,
-    relative,
-)
+from ..residuals import leader_feedback_residuals, leader_feedback_residuals_affine, relative
 from ..result import SolverStats
+from ..strategy import Strategy
 from .base import COMMON_OPTIONS, check_options, check_warm_start
 
 FloatArray = NDArray[np.float64]
@@ -56,10 +52,10 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     TPBVP's (:func:`_batch_leader_residual`).  FB: the FSE gains of
     :func:`~stackopt.lqcore.fse` with the believed follower's gains and value
     matrices and the leader's values (``Strategy.V_leader``): the pipeline
-    checks the leader's conditions (:func:`~stackopt.play.leader_feedback_residuals`)
+    checks the leader's conditions (:func:`~stackopt.residuals.leader_feedback_residuals`)
     in one pass with the follower's.  Costs with linear or cross terms: the
     affine FSE, its policies in ``Strategy.affine``, checked by
-    :func:`~stackopt.play.leader_feedback_residuals_affine`.
+    :func:`~stackopt.residuals.leader_feedback_residuals_affine`.
 
     Parameters
     ----------
@@ -119,7 +115,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
     checked by its relative TPBVP residual ``tpbvp``.  FB: the FSE of
     :func:`~stackopt.lqfollowers.feedback_sweep`, the believed followers'
     stacked gains and value matrices, the leader checked by
-    :func:`~stackopt.play.leader_feedback_residuals` with the stacked inputs.
+    :func:`~stackopt.residuals.leader_feedback_residuals` with the stacked inputs.
 
     Parameters
     ----------
@@ -234,8 +230,8 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         terms also the policies' offsets ``k_leader``, ``k_follower`` and the
         follower's direct reaction ``follower_cross``
         (:meth:`~stackopt.Result.follower_policy`), and the residuals are
-        those of :func:`~stackopt.play.leader_feedback_residuals_affine` and
-        :func:`~stackopt.play.follower_feedback_residuals_affine`.  With a
+        those of :func:`~stackopt.residuals.leader_feedback_residuals_affine` and
+        :func:`~stackopt.residuals.follower_feedback_residuals_affine`.  With a
         sequence of followers the followers' residuals are named
         ``follower[j]_stationarity``, ``follower[j]_costate`` (OL) or
         ``follower[j]_value`` (FB), with ``followers_sensitivity``.

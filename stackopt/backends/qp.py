@@ -90,8 +90,9 @@ from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import GameError
 from ..game import LQGame, QuadraticCost
 from ..lqcore import follower_open_loop, follower_play_open_loop
-from ..play import DEFAULT_TOL, Strategy, check_tol
+from ..residuals import DEFAULT_TOL, check_tol
 from ..result import SolverStats, Status
+from ..strategy import Strategy
 from .base import (
     COMMON_OPTIONS,
     check_options,

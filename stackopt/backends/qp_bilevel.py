@@ -39,8 +39,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..bilevel import Bilevel
-from ..play import Strategy, relative
+from ..residuals import relative
 from ..result import SolverStats, Status
+from ..strategy import Strategy
 
 FloatArray = NDArray[np.float64]
 

@@ -27,7 +27,7 @@ from ..convex import ConvexGame, PlayerModel
 from ..exceptions import GameError
 from ..game import QuadraticCost
 from ..lqcore import follower_gradient, prediction_matrices, rollout
-from ..play import relative
+from ..residuals import relative
 
 FloatArray = NDArray[np.float64]
 

@@ -54,7 +54,7 @@ class ConvexObjective:
     differences of the realized cost, and the point is recorded and counted.
     """
 
-    #: Central-difference step of the fallback (relative to max(1, |theta_i|)): smooth-NLP
+    #: Central-difference step of the fallback (relative to ``max(1, |theta_i|)``): smooth-NLP
     #: values are accurate to ~1e-12 relative; MPCC values only to the Scholtes eps (1e-8).
     FD_STEP = 1e-6
     MPCC_FD_STEP = 1e-4
