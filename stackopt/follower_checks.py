@@ -47,13 +47,13 @@ realization checks the response's stationarity.
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .cache import LRUCache
 from .convex import ConvexGame
 from .exceptions import GameError
 from .game import LQGame
@@ -102,8 +102,8 @@ class FollowerChecks:
     """
 
     def __init__(self) -> None:
-        self._cache: OrderedDict[tuple[Any, ...], tuple[Any, list[Any]]] = OrderedDict()
-        self._passed: OrderedDict[tuple[Any, ...], tuple[Any, Any]] = OrderedDict()
+        self._cache: LRUCache[tuple[Any, list[Any]]] = LRUCache(CACHE_SIZE)
+        self._passed: LRUCache[tuple[Any, Any]] = LRUCache(CACHE_SIZE)
 
     def clear_cache(self) -> None:
         """Forget the compiled checks and the passed ones."""
@@ -156,12 +156,10 @@ class FollowerChecks:
             # benchmark) passed before: the test is deterministic
             key = (id(entry.model), id(game), entry.index, show_state, x0v.tobytes())
             if key in self._passed:
-                self._passed.move_to_end(key)
                 continue
             self._check_model(game, x0v, entry, show_state)
-            self._passed[key] = (entry.model, game)
-            if len(self._passed) > CACHE_SIZE:
-                self._passed.popitem(last=False)
+            passed: tuple[Any, Any] = (entry.model, game)  # held: their ids stay theirs
+            self._passed.get_or_build(key, lambda: passed)
 
     def _check_model(self, game: Any, x0: FloatArray, entry: _Model, show_state: bool) -> None:
         T, offset = game.horizon, game.time_offset
@@ -179,10 +177,16 @@ class FollowerChecks:
     def _functions(self, game: Any, entry: _Model, t: int) -> list[tuple[str, Any]]:
         """``(label, F)``: F(x, u_leader, u_others, u_own) -> (value, Hessian in u_own)."""
         key, held = _structure(game, entry, t)
-        hit = self._cache.get(key)
-        if hit is not None:
-            self._cache.move_to_end(key)
-            return hit[1]
+
+        def build() -> tuple[Any, list[Any]]:
+            return held, self._compile(game, entry, t)
+
+        entry_functions, _ = self._cache.get_or_build(key, build)
+        return entry_functions[1]
+
+    @staticmethod
+    def _compile(game: Any, entry: _Model, t: int) -> list[tuple[str, Any]]:
+        """The CasADi functions of :meth:`_functions` (built on a miss)."""
         import casadi as ca
 
         n, mL, ms = game.n, game.m_leader, game.m_followers
@@ -206,9 +210,6 @@ class FollowerChecks:
                                          [f, ca.densify(ca.hessian(f, own)[0])]
                                          ).map(3 * _points()))
                      for label, f in out]
-        self._cache[key] = (held, functions)
-        if len(self._cache) > CACHE_SIZE:
-            self._cache.popitem(last=False)
         return functions
 
     def _test(self, fn: Any, label: str, entry: _Model, game: Any, t: int, x0: FloatArray,

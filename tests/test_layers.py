@@ -29,7 +29,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "stackopt"
 
 LAYERS: list[tuple[str, set[str]]] = [
-    ("games", {"exceptions", "game", "convex", "nonlinear", "bilevel", "symbolic", "result"}),
+    ("games", {"exceptions", "cache", "game", "convex", "nonlinear", "bilevel", "symbolic",
+               "result"}),
     ("lq", {"lqalgebra", "lqaffine", "lqcore", "lqfollowers", "lqreference", "residuals"}),
     ("strategy", {"strategy"}),
     ("backends", {"backends"}),

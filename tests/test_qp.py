@@ -137,7 +137,7 @@ def test_problems_are_dpp_and_resolves_do_not_recompile() -> None:
     with spy as apply:
         first = so.solve(game, x0, backend="qp", belief=belief)
         assert apply.call_count == 1
-        (compiled,) = qp.CACHE.values()
+        (compiled,) = so.backends.get_backend("qp").caches.compiled.values()
         assert compiled.problem.is_dpp()
         program = compiled.problem._cache.param_prog
         assert program is not None
@@ -154,8 +154,8 @@ def test_problems_are_dpp_and_resolves_do_not_recompile() -> None:
             res = so.solve(limited, x_new, backend="qp", belief=bel)
             assert res.status.ok
         assert apply.call_count == 3  # one compile each for the leader's and follower's QP
-    assert len(qp.CACHE) == 3
-    assert all(c.problem.is_dpp() for c in qp.CACHE.values())
+    assert len(so.backends.get_backend("qp").caches.compiled) == 3
+    assert all(c.problem.is_dpp() for c in so.backends.get_backend("qp").caches.compiled.values())
 
 
 # --------------------------------------------------------------------------
@@ -228,7 +228,7 @@ def test_resolves_of_bounded_games_stay_exact_through_the_schur_polish() -> None
             assert np.max(np.abs(res.u_leader)) <= lim * (1 + 1e-9)
             ref = leader_box_plan(game, belief, x, -lim, lim)
             assert rel_err(res.u_leader, ref) <= QP["vs_independent_rel"]
-    schurs = [s.schur.get("polish") for s in qp.SYSTEMS.values()]
+    schurs = [s.schur.get("polish") for s in so.backends.get_backend("qp").caches.systems.values()]
     assert len(schurs) == 2 and all(isinstance(s, qp.SchurPolish) for s in schurs)
 
 

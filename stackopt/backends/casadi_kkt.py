@@ -88,7 +88,6 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -97,6 +96,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..bilevel import Bilevel
+from ..cache import LRUCache
 from ..convex import ConvexGame, PlayerModel, as_convex
 from ..exceptions import GameError
 from ..game import LQGame, check_int, require_single_follower
@@ -312,8 +312,8 @@ class CasadiKKTBackend:
     checks_convexity = True
 
     def __init__(self) -> None:
-        self._leader_cache: OrderedDict[tuple[Any, ...], LeaderProblem] = OrderedDict()
-        self._response_cache: OrderedDict[tuple[Any, ...], _ResponseProblem] = OrderedDict()
+        self._leader_cache: LRUCache[Any] = LRUCache(CACHE_SIZE)
+        self._response_cache: LRUCache[_ResponseProblem] = LRUCache(CACHE_SIZE)
 
     def accepts(self, game: Any, info: str) -> bool:
         """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel.
@@ -341,17 +341,6 @@ class CasadiKKTBackend:
         """Number of built NLPs held (leader problems and follower responses)."""
         return len(self._leader_cache) + len(self._response_cache)
 
-    @staticmethod
-    def _lookup(cache: OrderedDict[tuple[Any, ...], Any], key: tuple[Any, ...],
-                build: Any) -> tuple[Any, bool]:
-        if key in cache:
-            cache.move_to_end(key)
-            return cache[key], True
-        cache[key] = build()
-        if len(cache) > CACHE_SIZE:
-            cache.popitem(last=False)
-        return cache[key], False
-
     def leader_problem(self, game: OLGame, belief: PlayerModel, name: str = "belief",
                        check_convexity: bool = True,
                        solver_options: dict[str, Any] | None = None
@@ -364,7 +353,7 @@ class CasadiKKTBackend:
         key = (_game_key(game, game.leader, belief), model_key(game.leader, False),
                model_key(belief, parametric),
                check_hessian, _options_key(opts))
-        return self._lookup(self._leader_cache, key, lambda: LeaderProblem(
+        return self._leader_cache.get_or_build(key, lambda: LeaderProblem(
             game, belief, name, parametric, check_hessian, opts))
 
     def response_problem(self, game: OLGame, follower: PlayerModel,
@@ -378,7 +367,7 @@ class CasadiKKTBackend:
             and not isinstance(game, NonlinearGame)
         key = (_game_key(game, follower), model_key(follower, parametric), check_hessian,
                _options_key(opts))
-        return self._lookup(self._response_cache, key, lambda: _ResponseProblem(
+        return self._response_cache.get_or_build(key, lambda: _ResponseProblem(
             game, follower, parametric, check_hessian, opts))
 
     def response_solution(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
@@ -1049,7 +1038,7 @@ class CasadiKKTBackend:
 
         def plan(game: LQGame, x0v: FloatArray, beliefs: tuple[Any, ...]) -> Strategy:
             key = (structure_key(game), _options_key(opts))
-            prob, cached = self._lookup(self._leader_cache, key,
+            prob, cached = self._leader_cache.get_or_build(key,
                                         lambda: FollowersProblem(game, None, opts))
             return prob.plan(x0v, beliefs, cached)
 
@@ -1069,10 +1058,10 @@ class CasadiKKTBackend:
         if bounded:
             ms = game.m_followers
             key = (convex_key(game, models), _options_key(opts))
-            return self._lookup(self._leader_cache, key, lambda: FollowersProblem(
+            return self._leader_cache.get_or_build(key, lambda: FollowersProblem(
                 game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
         key = (general_key(game, models, names, check_convexity), _options_key(opts))
-        return self._lookup(self._leader_cache, key, lambda: FollowersProblem.general(
+        return self._leader_cache.get_or_build(key, lambda: FollowersProblem.general(
             game, models, names, opts, check_convexity))
 
     def _followers_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,

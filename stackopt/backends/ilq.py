@@ -12,12 +12,12 @@ response to the announced policy and checks the fixed point independently.
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..cache import LRUCache
 from ..convex import PlayerModel
 from ..exceptions import GameError
 from ..lqaffine import LQApproximation
@@ -58,24 +58,15 @@ class ILQBackend:
     extra = "casadi"
 
     def __init__(self) -> None:
-        self._cache: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
+        #: The CasADi functions built for the games solved (dynamics and player derivatives).
+        self.functions: LRUCache[Any] = LRUCache(CACHE_SIZE)
 
     def clear_cache(self) -> None:
         """Forget the CasADi functions built for previous games, and the follower checks."""
-        self._cache.clear()
+        self.functions.clear()
         checks = getattr(self, "follower_checks", None)
         if checks is not None:
             checks.clear_cache()
-
-    def _cached(self, key: tuple[Any, ...], build: Any) -> Any:
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        value = build()
-        self._cache[key] = value
-        if len(self._cache) > CACHE_SIZE:
-            self._cache.popitem(last=False)
-        return value
 
     def accepts(self, game: Any, info: str) -> bool:
         """Feedback information on an LQGame, a ConvexGame or a NonlinearGame (k followers too).
@@ -96,11 +87,12 @@ class ILQBackend:
 
     def problem(self, source: Any, game: NonlinearGame, belief: PlayerModel) -> Problem:
         """The derivative functions of ``game`` with the leader and ``belief`` (cached)."""
-        dyn = self._cached(("dyn", source), lambda: DynamicsDerivatives(game))
-        lead = self._cached(("player", source, game.leader, "leader"),
-                            lambda: PlayerDerivatives(game, game.leader, "leader"))
-        foll = self._cached(("player", source, belief, "follower"),
-                            lambda: PlayerDerivatives(game, belief, "follower"))
+        cache = self.functions
+        dyn, _ = cache.get_or_build(("dyn", source), lambda: DynamicsDerivatives(game))
+        lead, _ = cache.get_or_build(("player", source, game.leader, "leader"),
+                                     lambda: PlayerDerivatives(game, game.leader, "leader"))
+        foll, _ = cache.get_or_build(("player", source, belief, "follower"),
+                                     lambda: PlayerDerivatives(game, belief, "follower"))
         return Problem(dyn, lead, foll)
 
     def response(self, game: Any, x0: ArrayLike, result: Result, model: PlayerModel, *,

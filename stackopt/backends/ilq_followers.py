@@ -156,12 +156,14 @@ def _problem(backend: Any, source: Any, view: _Stacked,
              models: tuple[PlayerModel, ...]) -> _FollowersProblem:
     """The derivative functions of the game with the leader and ``models`` (cached)."""
     game = view.game
-    dyn = backend._cached(("dyn followers", source), lambda: DynamicsDerivatives(view))  # type: ignore[arg-type]
-    lead = backend._cached(("player followers", source, game.leader, "leader"),
-                           lambda: PlayerDerivatives(view,  # type: ignore[arg-type]
-                                                      game.leader, "leader"))
-    foll = backend._cached(("followers", source, models),
-                           lambda: _FollowersDerivatives(view, models))
+    cache = backend.functions
+    dyn, _ = cache.get_or_build(("dyn followers", source),
+                                lambda: DynamicsDerivatives(view))  # type: ignore[arg-type]
+    lead, _ = cache.get_or_build(("player followers", source, game.leader, "leader"),
+                                 lambda: PlayerDerivatives(view,  # type: ignore[arg-type]
+                                                           game.leader, "leader"))
+    foll, _ = cache.get_or_build(("followers", source, models),
+                                 lambda: _FollowersDerivatives(view, models))
     return _FollowersProblem(dyn, lead, foll, game.m_followers)
 
 

@@ -75,11 +75,11 @@ by its KKT system; the TRUE followers' Nash response is played
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import time
 import warnings
 import weakref
-from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -102,7 +102,6 @@ from .base import (
     plan_lq_followers,
 )
 from .qp_compile import (
-    CACHE,
     DEFAULT_SOLVER_OPTIONS,
     SCREENING_SOLVER_OPTIONS,
     STATUS_MAP,
@@ -121,10 +120,8 @@ from .qp_compile import (
     run_polished,
 )
 from .qp_system import (
-    CACHE_LOCK,
-    SYSTEM_CACHE_SIZE,
-    SYSTEMS,
     Dynamics,
+    QPCaches,
     QPSystem,
     SchurPolish,
     StageRows,
@@ -146,11 +143,17 @@ OPEN_LOOP = "open_loop"
 
 
 def clear_cache() -> None:
-    """Drop every compiled problem and assembled system (the next solves recompile)."""
-    with CACHE_LOCK:
-        CACHE.clear()
-        SYSTEMS.clear()
-        _RESPONSE_MAPS.clear()
+    """Empty the caches of the registry's qp backend (:meth:`QPBackend.clear_cache`)."""
+    _registry_caches().clear()
+
+
+def _registry_caches() -> QPCaches:
+    """The caches of the registry's qp backend, for the functions called without one."""
+    from . import get_backend
+
+    backend = get_backend("qp")
+    assert isinstance(backend, QPBackend)
+    return backend.caches
 
 
 # --------------------------------------------------------------------------
@@ -179,16 +182,17 @@ def _follower_model(game: ConvexGame, follower: Any) -> PlayerModel:
     return model
 
 
-def _solve_follower(game: ConvexGame, dyn: Dynamics, model: PlayerModel, uL: FloatArray,
-                    x0: FloatArray, options: dict[str, Any],
+def _solve_follower(caches: QPCaches, game: ConvexGame, dyn: Dynamics, model: PlayerModel,
+                    uL: FloatArray, x0: FloatArray, options: dict[str, Any],
                     polish: bool = True) -> tuple[FloatArray, Status, str]:
     """The follower's QP at the plan ``uL``: (u_follower (T, m_F), status, raw status)."""
     cost = quadratic_of(model, "follower")
     n, mF, T = game.n, game.m_follower, game.horizon
     pattern = constraint_pattern(model, mF)
     affine = not cost.is_plain
-    compiled, _ = cached_compiled(("follower", n, mF, T, dyn.time_varying, pattern, affine),
-                          lambda: build_follower(n, mF, T, dyn.time_varying, pattern, affine))
+    compiled, _ = cached_compiled(
+        caches, ("follower", n, mF, T, dyn.time_varying, pattern, affine),
+        lambda: build_follower(n, mF, T, dyn.time_varying, pattern, affine))
     drive = np.einsum("tij,tj->it", dyn.B_leader, uL)
     refine = None
     # The polish systems (qp_system) hold the paper's costs only: with linear or
@@ -216,7 +220,8 @@ def _solve_follower(game: ConvexGame, dyn: Dynamics, model: PlayerModel, uL: Flo
 
 def follower_response_qp(game: LQGame | ConvexGame, u_leader: ArrayLike, x0: ArrayLike,
                          follower: PlayerModel | QuadraticCost | None = None, *,
-                         polish: bool = True, **options: Any) -> tuple[FloatArray, Status]:
+                         polish: bool = True, caches: QPCaches | None = None,
+                         **options: Any) -> tuple[FloatArray, Status]:
     r"""The best response of a constrained quadratic follower to a whole leader plan.
 
     .. math::
@@ -255,7 +260,8 @@ def follower_response_qp(game: LQGame | ConvexGame, u_leader: ArrayLike, x0: Arr
     model = _follower_model(convex, follower)
     uL = _leader_plan(convex, u_leader)
     x0v = convex.check_x0(x0)
-    uF, status, raw = _solve_follower(convex, Dynamics.of(convex), model, uL, x0v, options,
+    uF, status, raw = _solve_follower(_registry_caches() if caches is None else caches,
+                                      convex, Dynamics.of(convex), model, uL, x0v, options,
                                       polish)
     if not status.ok:
         warnings.warn(f"follower_response_qp: cvxpy/Clarabel status {raw!r}; returning NaNs",
@@ -267,8 +273,8 @@ def follower_response_qp(game: LQGame | ConvexGame, u_leader: ArrayLike, x0: Arr
 # The backend
 # --------------------------------------------------------------------------
 
-def _true_response(game: ConvexGame, dyn: Dynamics, uL: FloatArray, x0: FloatArray,
-                   options: dict[str, Any],
+def _true_response(caches: QPCaches, game: ConvexGame, dyn: Dynamics, uL: FloatArray,
+                   x0: FloatArray, options: dict[str, Any],
                    polish: bool) -> tuple[FloatArray, Status, str, str]:
     """The TRUE follower's BR to the plan: (u_follower, status, raw, method)."""
     model = game.follower
@@ -279,10 +285,10 @@ def _true_response(game: ConvexGame, dyn: Dynamics, uL: FloatArray, x0: FloatArr
                                        uL, x0, time_varying=True)
         return play.u, Status.OPTIMAL, "closed_form", "riccati"
     if not model.has_constraints and model.quadratic is not None and model.quadratic.is_plain:
-        M = cached_response_map(dyn, model.quadratic)
+        M = cached_response_map(caches, dyn, model.quadratic)
         uF = (M @ np.concatenate([uL.reshape(-1), x0])).reshape(game.horizon, game.m_follower)
         return uF, Status.OPTIMAL, "closed_form", "riccati"
-    uF, status, raw = _solve_follower(game, dyn, model, uL, x0, options, polish)
+    uF, status, raw = _solve_follower(caches, game, dyn, model, uL, x0, options, polish)
     return uF, status, raw, "qp"
 
 
@@ -312,27 +318,15 @@ def response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     return u.reshape(T * mF, k + n)
 
 
-_RESPONSE_MAPS: OrderedDict[bytes, FloatArray] = OrderedDict()
-
-
-def cached_response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
+def cached_response_map(caches: QPCaches, dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     """:func:`response_map`, reused while the dynamics and the cost are unchanged."""
     key = data_key(dyn.A, dyn.B_leader, dyn.B_follower, cost.Q, cost.R, cost.Q_terminal)
-    with CACHE_LOCK:
-        hit = _RESPONSE_MAPS.get(key)
-        if hit is not None:
-            _RESPONSE_MAPS.move_to_end(key)
-            return hit
-    M = response_map(dyn, cost)
-    with CACHE_LOCK:
-        _RESPONSE_MAPS[key] = M
-        while len(_RESPONSE_MAPS) > SYSTEM_CACHE_SIZE:
-            _RESPONSE_MAPS.popitem(last=False)
+    M, _ = caches.response_maps.get_or_build(key, lambda: response_map(dyn, cost))
     return M
 
 
 def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
-            polish: bool = True, **options: Any) -> Strategy:
+            polish: bool = True, caches: QPCaches | None = None, **options: Any) -> Strategy:
     r"""The leader's open-loop plan: its QP with the belief's BR conditions substituted.
 
     Parameters
@@ -347,6 +341,9 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
     polish : bool
         Refine the interior-point solutions of constrained QPs on their active
         sets (:func:`polish_system`; kept only when it verifies), default True.
+    caches : QPCaches, optional
+        Where the compiled problems and systems are kept: the backend
+        instance's (default: the registry's qp backend's).
     **options
         Clarabel settings, passed through unchanged.
 
@@ -373,6 +370,7 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
     quadratic_of(convex.follower, "follower")
     check_substitutable(model, "belief" if belief is not None else
                          "belief (by default the true follower)")
+    caches = _registry_caches() if caches is None else caches
     x0v = convex.check_x0(x0)
     start = time.perf_counter()
     dyn = Dynamics.of(convex)
@@ -381,12 +379,12 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
     belief_cost = quadratic_of(model, "belief")
     affine = not (leader_cost_q.is_plain and belief_cost.is_plain)
     compiled, cached = cached_compiled(
-        ("leader", n, mL, mF, T, dyn.time_varying, pattern, bpattern, affine),
+        caches, ("leader", n, mL, mF, T, dyn.time_varying, pattern, bpattern, affine),
         lambda: build_leader(n, mL, mF, T, dyn.time_varying, pattern, bpattern, affine))
     refine = None
     # The polish systems hold the paper's costs only (see _solve_follower).
     if polish and convex.leader.has_inequalities and not affine:
-        system = cached_leader_system(dyn, convex.leader, model, x0v)
+        system = cached_leader_system(caches, dyn, convex.leader, model, x0v)
 
         def refine(values: dict[str, Any]) -> FloatArray | None:
             nus = [np.asarray(values[f"nu{k}"]) for k in range(len(bpattern))]
@@ -434,8 +432,8 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
 
     def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
                 ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
-        uF, f_status, f_raw, f_method = _true_response(convex, dyn, u_leader, x0, options,
-                                                       polish)
+        uF, f_status, f_raw, f_method = _true_response(caches, convex, dyn, u_leader, x0,
+                                                       options, polish)
         report: dict[str, Any] = {"raw_status": f_raw, "method": f_method}
         if not f_status.ok:
             return np.zeros(0), uF, f_status, {}, report
@@ -448,8 +446,8 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
     return strategy.realized_by("convex", convex, x0v, belief=model, respond=respond)
 
 
-def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...]
-                   ) -> Strategy:
+def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
+                   caches: QPCaches | None = None) -> Strategy:
     r"""The leader's OL plan against k believed quadratic followers in Nash, substituted jointly.
 
     The followers' stacked stationarity system (every follower's rows of
@@ -486,14 +484,10 @@ def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, .
     models = tuple(PlayerModel.from_quadratic(b, "follower") for b in beliefs)
     key = data_key("followers", dyn.A, dyn.B_leader, dyn.B_follower,
                     *(M for c in (game.leader, *beliefs) for M in (c.Q, c.R, c.Q_terminal)))
-    with CACHE_LOCK:
-        system = SYSTEMS.get(key)
-        cached = system is not None
-        if system is None:
-            system = SYSTEMS[key] = leader_system(dyn, leader, models, x0)
-            while len(SYSTEMS) > SYSTEM_CACHE_SIZE:
-                SYSTEMS.popitem(last=False)
-        SYSTEMS.move_to_end(key)
+    caches = _registry_caches() if caches is None else caches
+    with caches.lock:
+        system, cached = caches.systems.get_or_build(
+            key, lambda: leader_system(dyn, leader, models, x0))
         system = system.with_x0(x0)
         solved = equality_solve(system)
     if solved is None:
@@ -546,6 +540,15 @@ class QPBackend:
 
     def __init__(self) -> None:
         self._structures: weakref.WeakKeyDictionary[Bilevel, Any] = weakref.WeakKeyDictionary()
+        #: The compiled problems, systems and response maps of this instance.
+        self.caches = QPCaches()
+
+    def clear_cache(self) -> None:
+        """Forget the compiled problems, systems and response maps, and the follower checks."""
+        self.caches.clear()
+        checks = getattr(self, "follower_checks", None)
+        if checks is not None:
+            checks.clear_cache()
 
     def _bilevel_structure(self, problem: Bilevel) -> Any:
         """The substituted QP of a Bilevel problem (None outside the class), cached."""
@@ -595,8 +598,9 @@ class QPBackend:
             raise GameError(f"x0 must be numeric, got None (the initial state is required "
                             f"to solve a {type(game).__name__})")
         if followers:
-            return plan_lq_followers(game, x0, belief, followers_plan)
-        return plan_qp(game, x0, belief=belief, **options)
+            return plan_lq_followers(game, x0, belief, functools.partial(
+                followers_plan, caches=self.caches))
+        return plan_qp(game, x0, belief=belief, caches=self.caches, **options)
 
     def _plan_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
                       options: dict[str, Any]) -> Strategy:

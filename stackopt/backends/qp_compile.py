@@ -11,7 +11,6 @@ from __future__ import annotations
 import threading
 import time
 import warnings
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,7 +22,7 @@ from ..convex import PlayerModel
 from ..exceptions import BackendError
 from ..game import QuadraticCost
 from ..result import Status
-from .qp_system import CACHE_LOCK, Dynamics, psd_sqrt, quadratic_of
+from .qp_system import Dynamics, QPCaches, psd_sqrt, quadratic_of
 
 FloatArray = NDArray[np.float64]
 
@@ -70,16 +69,9 @@ SCREENING_SOLVER_OPTIONS: dict[str, Any] = {
     "iterative_refinement_enable": False,
 }
 
-#: How many compiled problems are kept (least recently used dropped first).
-CACHE_SIZE = 32
-
-#: How many assembled polish systems and response maps are kept, and how many
-#: LU factors (active sets) per system: bounded, since the factors of a long
-
 def map_status(raw: str) -> Status:
     """Map a cvxpy status string through :data:`STATUS_MAP` (fallback ``solver_error``)."""
     return STATUS_MAP.get(str(raw), Status.SOLVER_ERROR)
-
 
 
 # --------------------------------------------------------------------------
@@ -125,24 +117,18 @@ class CompiledQP:
             self.assigned[key] = array.copy()
 
 
-CACHE: OrderedDict[tuple[Any, ...], CompiledQP] = OrderedDict()
-
-
-def cached_compiled(key: tuple[Any, ...], build: Callable[[], CompiledQP]
-                    ) -> tuple[CompiledQP, bool]:
+def cached_compiled(caches: QPCaches, key: tuple[Any, ...],
+                    build: Callable[[], CompiledQP]) -> tuple[CompiledQP, bool]:
     """The compiled problem for ``key`` (built on a miss) and whether it was cached."""
-    with CACHE_LOCK:
-        hit = CACHE.get(key)
-        if hit is not None:
-            CACHE.move_to_end(key)
-            return hit, True
+    def checked() -> CompiledQP:
         compiled = build()
         if not compiled.problem.is_dpp():
             raise BackendError(f"internal error: the qp problem {key[0]!r} is not DPP")
-        CACHE[key] = compiled
-        while len(CACHE) > CACHE_SIZE:
-            CACHE.popitem(last=False)
-        return compiled, False
+        return compiled
+
+    compiled: CompiledQP
+    compiled, hit = caches.compiled.get_or_build(key, checked)
+    return compiled, hit
 
 
 def constraint_pattern(model: PlayerModel, m: int) -> tuple[Any, ...]:
@@ -450,5 +436,5 @@ def run_polished(compiled: CompiledQP, options: dict[str, Any],
     raise AssertionError("unreachable: the last pass always returns")  # pragma: no cover
 
 
-__all__ = ["CACHE_SIZE", "CompiledQP", "DEFAULT_SOLVER_OPTIONS", "SCREENING_SOLVER_OPTIONS",
+__all__ = ["CompiledQP", "DEFAULT_SOLVER_OPTIONS", "SCREENING_SOLVER_OPTIONS",
            "STATUS_MAP", "map_status"]

@@ -14,7 +14,6 @@ import functools
 import hashlib
 import threading
 import warnings
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,6 +22,7 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import NDArray
 
+from ..cache import LRUCache
 from ..convex import ConvexGame, PlayerModel
 from ..exceptions import GameError
 from ..game import QuadraticCost
@@ -31,8 +31,12 @@ from ..residuals import relative
 
 FloatArray = NDArray[np.float64]
 
+#: How many assembled polish systems and response maps are kept, and how many
+#: LU factors (active sets) per system: bounded, since the factors of a long
 #: horizon take megabytes.
 SYSTEM_CACHE_SIZE = 8
+#: Compiled DPP problems kept per backend instance (least recently used dropped first).
+COMPILED_CACHE_SIZE = 32
 FACTORS_PER_SYSTEM = 2
 
 #: Polish of a re-used system by the Schur complement on its active rows (see
@@ -688,9 +692,27 @@ def _active_set_loop(system: QPSystem, active: NDArray[np.bool_],
     return None
 
 
-SYSTEMS: OrderedDict[bytes, QPSystem] = OrderedDict()
-#: Guards the caches of the qp backend (compiled problems, systems, response maps).
-CACHE_LOCK = threading.Lock()
+class QPCaches:
+    """The qp backend's caches, owned by a backend instance (``QPBackend.caches``).
+
+    ``compiled``: the DPP problems by structure (:data:`COMPILED_CACHE_SIZE`);
+    ``systems``: the leaders' KKT systems with their factors, by data; and
+    ``response_maps``: the unconstrained followers' response maps, by data
+    (:data:`SYSTEM_CACHE_SIZE` each).  One lock guards the three.
+    """
+
+    def __init__(self) -> None:
+        lock = threading.RLock()
+        self.compiled: LRUCache[Any] = LRUCache(COMPILED_CACHE_SIZE, lock)
+        self.systems: LRUCache[QPSystem] = LRUCache(SYSTEM_CACHE_SIZE, lock)
+        self.response_maps: LRUCache[FloatArray] = LRUCache(SYSTEM_CACHE_SIZE, lock)
+        self.lock = lock
+
+    def clear(self) -> None:
+        """Forget every compiled problem, system and response map."""
+        with self.lock:
+            for cache in (self.compiled, self.systems, self.response_maps):
+                cache.clear()
 
 
 def data_key(*parts: Any) -> bytes:
@@ -713,19 +735,15 @@ def _model_data(model: PlayerModel) -> list[Any]:
     return parts
 
 
-def cached_leader_system(dyn: Dynamics, leader: PlayerModel, belief: PlayerModel,
-                         x0: FloatArray) -> QPSystem:
+def cached_leader_system(caches: QPCaches, dyn: Dynamics, leader: PlayerModel,
+                         belief: PlayerModel, x0: FloatArray) -> QPSystem:
     """:func:`leader_system`, reused (with its LU factors) while the data are unchanged."""
     key = data_key(dyn.A, dyn.B_leader, dyn.B_follower, *_model_data(leader),
                     *_model_data(belief))
-    with CACHE_LOCK:
-        system = SYSTEMS.get(key)
-        if system is None:
-            system = SYSTEMS[key] = leader_system(dyn, leader, belief, x0)
-            while len(SYSTEMS) > SYSTEM_CACHE_SIZE:
-                SYSTEMS.popitem(last=False)
-        SYSTEMS.move_to_end(key)
-    return system.with_x0(x0)
+    with caches.lock:
+        system, _ = caches.systems.get_or_build(
+            key, lambda: leader_system(dyn, leader, belief, x0))
+        return system.with_x0(x0)
 
 
 def polish_system(system: QPSystem, z: FloatArray) -> FloatArray | None:
@@ -806,6 +824,7 @@ def warm_polish(system: QPSystem) -> FloatArray | None:
 
 __all__ = ["ACTIVE_RTOL", "warm_polish", "Dynamics", "FACTORS_PER_SYSTEM", "POLISH_ACTIVE_RTOL",
            "POLISH_ITERATIONS", "QPSystem", "SCHUR_MAX_ENTRIES", "SCHUR_MIN_PIVOT",
-           "SYSTEM_CACHE_SIZE", "SchurPolish", "StageRows", "cached_leader_system",
+           "COMPILED_CACHE_SIZE", "QPCaches", "SYSTEM_CACHE_SIZE", "SchurPolish", "StageRows",
+           "cached_leader_system",
            "follower_kkt_residual", "follower_system", "leader_system", "polish_system",
            "psd_sqrt"]
