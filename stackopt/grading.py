@@ -19,9 +19,8 @@ from typing import Any
 import numpy as np
 
 from .residuals import (
-    FEASIBILITY,
     GROSS_TOL,
-    OUTCOMES,
+    residual_kind,
     worst,
 )
 from .result import Result, Status
@@ -84,8 +83,9 @@ def grade(residuals: Mapping[str, float], tol: float,
         return Status.OPTIMAL, ""
     status = Status.OPTIMAL_INACCURATE
     for key, value in bad.items():
-        if key not in OUTCOMES and not value <= GROSS_TOL:
-            status = worst(status, Status.INFEASIBLE if key in FEASIBILITY
+        kind = residual_kind(key)
+        if kind != "outcome" and not value <= GROSS_TOL:
+            status = worst(status, Status.INFEASIBLE if kind == "feasibility"
                            else Status.SOLVER_ERROR)
     text = ", ".join(f"{k} = {v:.3g}" for k, v in sorted(bad.items(), key=lambda kv: -kv[1]))
     return status, f"{text} > tol = {tol:g}"

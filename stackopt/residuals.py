@@ -21,6 +21,7 @@ iterated-LQ feedback play (:func:`fixed_point_residuals`) and the dynamics.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -51,14 +52,86 @@ _TINY = float(np.finfo(float).tiny)
 _RANK = {s: i for i, s in enumerate(Status)}
 
 
+#: Every residual a result can carry: its kind and what it checks.  Follower ``j`` of a
+#: sequence reports ``follower[j]_...`` and its belief ``belief[j]_...`` (the same kind).
+#: Kinds: "stationarity" (an optimality condition of the leader against its belief, or
+#: of the TRUE follower at the realized play, first or second order, or its gap to the
+#: best response), "feasibility" (a violated constraint: ``infeasible`` when gross),
+#: "outcome" (what the TRUE follower's play does to the leader's own constraints, which
+#: a wrong belief can break: at worst ``optimal_inaccurate``, the play reported) and
+#: "dynamics" (the states against the dynamics).  Every residual is relative: an
+#: error over the size of its terms (:func:`relative`, or the cost or variable scale
+#: a backend's KKT residual is taken against), so one ``tol`` grades them all.
+RESIDUALS: dict[str, tuple[str, str]] = {
+    "tpbvp": ("stationarity", "the leader's OLSE two-point boundary-value problem (LQ)"),
+    "leader_stationarity": ("stationarity", "the leader's KKT stationarity against its "
+                                            "belief"),
+    "leader_value": ("stationarity", "the leader's feedback value recursion against its "
+                                     "belief"),
+    "leader_constraints": ("stationarity", "the leader's problem's constraint rows at its "
+                                           "solution"),
+    "leader_plan": ("stationarity", "the leader's plan against the closed-form OLSE of "
+                                    "its unconstrained problem"),
+    "leader_fixed_point": ("stationarity", "the leader's policy against the LQ FSE of the "
+                                           "approximation around the play (iterated LQ)"),
+    "belief_stationarity": ("stationarity", "the believed follower's KKT stationarity in "
+                                            "the leader's problem"),
+    "belief_complementarity": ("stationarity", "the believed follower's complementarity in "
+                                               "the leader's problem"),
+    "belief_kkt_feasibility": ("stationarity", "the believed follower's constraint rows in "
+                                               "the leader's problem"),
+    "belief_second_order": ("stationarity", "the believed follower's second-order "
+                                            "condition (nonlinear dynamics)"),
+    "follower_stationarity": ("stationarity", "the TRUE follower's stationarity at the "
+                                              "realized play"),
+    "follower_costate": ("stationarity", "the TRUE follower's costate equations"),
+    "follower_value": ("stationarity", "the TRUE follower's feedback value recursion"),
+    "follower_complementarity": ("stationarity", "the TRUE follower's complementarity"),
+    "follower_kkt_feasibility": ("stationarity", "the TRUE follower's KKT rows"),
+    "complementarity": ("stationarity", "the TRUE follower's complementarity"),
+    "dual_feasibility": ("stationarity", "the sign of the TRUE follower's multipliers"),
+    "follower_second_order": ("stationarity", "the TRUE follower's second-order condition "
+                                              "(nonlinear dynamics, or uncertified "
+                                              "convexity)"),
+    "follower_fixed_point": ("stationarity", "the TRUE follower's policy against its LQ "
+                                             "response around the play (iterated LQ)"),
+    "follower_optimality_gap": ("stationarity", "the played response's cost against the "
+                                                "follower's best (optimistic convention)"),
+    "follower_global_gap": ("stationarity", "the played response against re-solves of the "
+                                            "follower's problem from several starts"),
+    "followers_anticipation": ("stationarity", "the k believed followers' Nash response "
+                                               "the leader planned on"),
+    "followers_complementarity": ("stationarity", "the k believed followers' "
+                                                  "complementarity"),
+    "followers_sensitivity": ("stationarity", "the rounding amplification of the k "
+                                              "followers' Nash response"),
+    "leader_feasibility": ("feasibility", "the leader's constraints on its plan"),
+    "follower_feasibility": ("feasibility", "the TRUE follower's constraints at the "
+                                            "realized play"),
+    "leader_realized_feasibility": ("outcome", "the leader's constraints on the REALIZED "
+                                               "play"),
+    "dynamics": ("dynamics", "the states against the dynamics"),
+}
+
+#: The kinds of :data:`RESIDUALS`.
+KINDS = ("stationarity", "feasibility", "outcome", "dynamics")
+
 #: Residual names that measure constraint violation (graded ``infeasible`` when gross).
-FEASIBILITY = ("leader_feasibility", "follower_feasibility")
+FEASIBILITY = tuple(k for k, (kind, _) in RESIDUALS.items() if kind == "feasibility")
+
+#: Residuals that measure an outcome of the game rather than the solve.
+OUTCOMES = tuple(k for k, (kind, _) in RESIDUALS.items() if kind == "outcome")
 
 
-#: Residuals that measure an outcome of the game rather than the solve (the leader's
-#: constraints on the REALIZED play, which a wrong belief can break): at worst
-#: ``optimal_inaccurate``, so that the play is reported.
-OUTCOMES = ("leader_realized_feasibility",)
+def residual_kind(name: str) -> str:
+    """The kind of a residual (:data:`RESIDUALS`), follower indices ``[j]`` removed.
+
+    Raises
+    ------
+    KeyError
+        For a name that is not in :data:`RESIDUALS` (a residual must be documented).
+    """
+    return RESIDUALS[re.sub(r"\[\d+\]", "", name)][0]
 
 
 _MAX = np.maximum.reduce
@@ -938,7 +1011,8 @@ def _follower_gap(policies: AffinePolicies, sol: Any, offset: FloatArray,
                         u_follower[:, rows], reaction[:, rows]))
 
 
-__all__ = ["AffinePolicies", "DEFAULT_TOL", "FEASIBILITY", "GROSS_TOL", "OUTCOMES", "PlayCheck",
+__all__ = ["KINDS", "RESIDUALS", "AffinePolicies", "DEFAULT_TOL", "FEASIBILITY", "GROSS_TOL",
+           "OUTCOMES", "PlayCheck", "residual_kind",
            "check_tol", "dynamics_residual", "feedback_residuals", "fixed_point_residuals",
            "follower_feedback_residuals", "follower_feedback_residuals_affine", "follower_key",
            "follower_open_loop_residuals", "followers_feedback_residuals",

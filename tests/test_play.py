@@ -40,19 +40,19 @@ def rel_err(a: Any, b: Any) -> float:
 
 def test_grade_maps_residuals_to_statuses() -> None:
     tol = 1e-7
-    assert grade({"a": 1e-9, "b": 0.0}, tol) == (Status.OPTIMAL, "")
-    status, message = grade({"a": 1e-9, "follower_stationarity": 3e-6}, tol)
+    assert grade({"tpbvp": 1e-9, "leader_stationarity": 0.0}, tol) == (Status.OPTIMAL, "")
+    status, message = grade({"tpbvp": 1e-9, "follower_stationarity": 3e-6}, tol)
     assert status is Status.OPTIMAL_INACCURATE and "follower_stationarity = 3e-06" in message
     assert grade({"dynamics": 10 * GROSS_TOL}, tol)[0] is Status.SOLVER_ERROR
     assert grade({"leader_feasibility": 10 * GROSS_TOL}, tol)[0] is Status.INFEASIBLE
     assert grade({"follower_feasibility": 10 * GROSS_TOL}, tol)[0] is Status.INFEASIBLE
     # an outcome of the game (the realized play breaking the leader's rows) is reported
     assert grade({"leader_realized_feasibility": 1.0}, tol)[0] is Status.OPTIMAL_INACCURATE
-    assert grade({"a": float("nan")}, tol)[0] is Status.SOLVER_ERROR
-    assert grade({"a": float("inf")}, tol)[0] is Status.SOLVER_ERROR
+    assert grade({"tpbvp": float("nan")}, tol)[0] is Status.SOLVER_ERROR
+    assert grade({"tpbvp": float("inf")}, tol)[0] is Status.SOLVER_ERROR
     # the solver's failure stands; a claimed inaccuracy is lifted when every check holds
-    assert grade({"a": 0.0}, tol, Status.USER_LIMIT)[0] is Status.USER_LIMIT
-    assert grade({"a": 0.0}, tol, Status.OPTIMAL_INACCURATE)[0] is Status.OPTIMAL
+    assert grade({"tpbvp": 0.0}, tol, Status.USER_LIMIT)[0] is Status.USER_LIMIT
+    assert grade({"tpbvp": 0.0}, tol, Status.OPTIMAL_INACCURATE)[0] is Status.OPTIMAL
 
 
 def test_relative_residual_is_scale_free() -> None:
