@@ -98,9 +98,12 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
             stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
             loop = closed_loop(game.A, game.B_leader, game.B_follower, sol.K_leader,
                                sol.K_follower)
+            # the leader's anticipated cost is its value at x0: J^L = x0' V^L_0 x0
+            x0v = np.asarray(x0, dtype=float).ravel()
             strategy = Strategy(FEEDBACK, stats, K_leader=sol.K_leader,
                                 K_follower=sol.K_follower, V_follower=sol.V_follower,
-                                closed_loop=loop, V_leader=sol.V_leader)
+                                closed_loop=loop, V_leader=sol.V_leader,
+                                planned_leader_cost=float(x0v @ sol.V_leader[0] @ x0v))
     stats.solve_time = time.perf_counter() - start
     return strategy
 
