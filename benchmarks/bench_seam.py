@@ -20,7 +20,7 @@ The trees (``--before PATH``: a source tree of the code before, e.g. from
 own process, the two interleaved for :data:`ROUNDS` rounds; each row keeps
 its fastest round (CPU time of the process: the machine is shared).  BLAS
 threads pinned to 1.  Target: no row more than 5 % slower.
-Run: ``python benchmarks/bench_seam.py --before /tmp/before`` (about 10 min).
+Run: ``python benchmarks/bench_seam.py --before /tmp/before`` (about 15 min).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -41,7 +42,7 @@ import numpy as np
 
 import stackopt as so
 
-ROUNDS = 3
+ROUNDS = 5
 TARGET = 1.05
 
 
@@ -175,27 +176,37 @@ def main() -> None:
     args = parser.parse_args()
     here = Path(__file__).resolve().parents[1]
     best: dict[str, dict[str, float]] = {"before": {}, "after": {}}
+    ratios: dict[str, list[float]] = {}
     for k in range(args.rounds):
-        for label, src in (("before", args.before), ("after", here)):
-            for key, value in timed_tree(src).items():
+        # the order alternates between rounds: neither tree always runs first
+        order = [("before", args.before), ("after", here)]
+        times = {label: timed_tree(src) for label, src in (order if k % 2 == 0
+                                                            else order[::-1])}
+        for key, after in times["after"].items():
+            before = times["before"][key]
+            ratios.setdefault(key, []).append(after / before)
+            for label, value in (("before", before), ("after", after)):
                 best[label][key] = min(value, best[label].get(key, float("inf")))
-            print(f"round {k + 1}: {label} done", flush=True)
+        print(f"round {k + 1} done", flush=True)
     lines = ["## Before and after the one seam (`benchmarks/bench_seam.py`)", "",
              "The workloads of bench_pipeline, bench_backends, bench_feedback, "
              "bench_followers and bench_bilevel, each a whole public `stackopt.solve`, on the "
              f"tree before issue 18 (`{args.before}`) and now, each tree in its own process, "
-             f"interleaved for {args.rounds} rounds; each row the fastest round's CPU time "
-             f"per call.  Target: now / before <= {TARGET:.2f}.",
+             f"for {args.rounds} rounds in alternating order.  Per row: the fastest round's "
+             "CPU time per call of each tree, and the median over the rounds of the ratio "
+             "now / before measured in the same round (the machine is shared: one round's "
+             f"times drift by tens of percent).  Target: now / before <= {TARGET:.2f}.",
              f"Machine: {_common.machine()}",
              f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
-             "| workload | before (ms) | now (ms) | now / before |", "|:---|---:|---:|---:|"]
+             "| workload | before (ms) | now (ms) | median now / before | range over rounds |",
+             "|:---|---:|---:|---:|:---|"]
     worst = 0.0
     for key, after in best["after"].items():
-        before = best["before"][key]
-        ratio = after / before
-        worst = max(worst, ratio)
-        lines.append(f"| {key} | {before * 1e3:.3f} | {after * 1e3:.3f} | {ratio:.2f} |")
-    lines += ["", f"- {'PASS' if worst <= TARGET else 'FAIL'}: worst now / before = "
+        median = statistics.median(ratios[key])
+        worst = max(worst, median)
+        lines.append(f"| {key} | {best['before'][key] * 1e3:.3f} | {after * 1e3:.3f} | "
+                     f"{median:.2f} | {min(ratios[key]):.2f} - {max(ratios[key]):.2f} |")
+    lines += ["", f"- {'PASS' if worst <= TARGET else 'FAIL'}: worst median now / before = "
               f"{worst:.2f} (target <= {TARGET:.2f})."]
     md = "\n".join(lines)
     _common.write_section("seam", md)
