@@ -104,3 +104,39 @@ def write_section(name: str, markdown: str) -> None:
     text = pattern.sub(lambda _: block, text) if pattern.search(text) else \
         text.rstrip() + "\n\n" + block + "\n"
     RESULTS.write_text(text)
+
+
+#: The command-line flag of a benchmark's child process (:func:`timed_in_tree`).
+CHILD_FLAG = "--child"
+
+
+def timed_in_tree(script: str, src: Path) -> dict[str, float]:
+    """Run ``script`` as a child on the stackopt package under ``src``; its timings.
+
+    ``PYTHONPATH`` puts the tree's package ahead of the installed one, so two
+    trees (the code before a change and after it) are timed with the same
+    script; the child answers with :func:`answer_as_child`.
+    """
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(src))
+    out = subprocess.run([sys.executable, script, CHILD_FLAG, str(src)], check=True,
+                         capture_output=True, text=True, env=env, cwd="/").stdout
+    return dict(json.loads(out.strip().splitlines()[-1]))
+
+
+def answer_as_child(timings: Callable[[], dict[str, float]]) -> bool:
+    """In a child of :func:`timed_in_tree`: print ``timings()`` as JSON and return True."""
+    import json
+    import sys
+
+    if len(sys.argv) != 3 or sys.argv[1] != CHILD_FLAG:
+        return False
+    import stackopt
+
+    # the tree's package, not the installed one, is the one timed
+    assert Path(stackopt.__file__).resolve().is_relative_to(Path(sys.argv[2]).resolve())
+    print(json.dumps(timings()))
+    return True

@@ -21,10 +21,7 @@ Run: ``python benchmarks/bench_bilevel.py --before /tmp/stackopt-a698957``
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
-import subprocess
 import sys
 import time
 import warnings
@@ -85,21 +82,13 @@ def dynamic_times() -> dict[str, float]:
     return out
 
 
-def timed_tree(src: Path) -> dict[str, float]:
-    """:func:`dynamic_times` of the stackopt package under ``src``, in a fresh process."""
-    env = dict(os.environ, PYTHONPATH=str(src))  # ahead of the installed stackopt
-    out = subprocess.run([sys.executable, __file__, "--dynamic-only", str(src)], check=True,
-                         capture_output=True, text=True, env=env).stdout
-    return dict(json.loads(out.strip().splitlines()[-1]))
-
-
 def dynamic_rows(before: Path) -> list[dict[str, Any]]:
     """Both trees, interleaved for ROUNDS rounds; the fastest round of each configuration."""
     here = Path(__file__).resolve().parents[1]
     best: dict[str, dict[str, float]] = {"before": {}, "after": {}}
     for _ in range(ROUNDS):
         for label, src in (("before", before), ("after", here)):
-            for key, value in timed_tree(src).items():
+            for key, value in _common.timed_in_tree(__file__, src).items():
                 best[label][key] = min(value, best[label].get(key, float("inf")))
     rows = []
     for key in best["after"]:
@@ -158,10 +147,5 @@ def main() -> None:
     print(md)
 
 
-if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "--dynamic-only":
-        # A child process of timed_tree: PYTHONPATH put the given tree's package first.
-        assert Path(so.__file__).resolve().is_relative_to(Path(sys.argv[2]).resolve())
-        print(json.dumps(dynamic_times()))
-    else:
-        main()
+if __name__ == "__main__" and not _common.answer_as_child(dynamic_times):
+    main()

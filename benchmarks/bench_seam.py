@@ -26,10 +26,7 @@ Run: ``python benchmarks/bench_seam.py --before /tmp/before`` (about 15 min).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
-import subprocess
 import sys
 import time
 import warnings
@@ -160,14 +157,6 @@ def timings() -> dict[str, float]:
     return out
 
 
-def timed_tree(src: Path) -> dict[str, float]:
-    """:func:`timings` of the stackopt package under ``src``, in a fresh process."""
-    env = dict(os.environ, PYTHONPATH=str(src))  # ahead of the installed stackopt
-    out = subprocess.run([sys.executable, __file__, "--child", str(src)], check=True,
-                         capture_output=True, text=True, env=env, cwd="/").stdout
-    return dict(json.loads(out.strip().splitlines()[-1]))
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--before", type=Path, required=True,
@@ -180,8 +169,9 @@ def main() -> None:
     for k in range(args.rounds):
         # the order alternates between rounds: neither tree always runs first
         order = [("before", args.before), ("after", here)]
-        times = {label: timed_tree(src) for label, src in (order if k % 2 == 0
-                                                            else order[::-1])}
+        if k % 2:
+            order.reverse()
+        times = {label: _common.timed_in_tree(__file__, src) for label, src in order}
         for key, after in times["after"].items():
             before = times["before"][key]
             ratios.setdefault(key, []).append(after / before)
@@ -213,11 +203,5 @@ def main() -> None:
     print(md)
 
 
-if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "--child":
-        # A child process of timed_tree: PYTHONPATH put the given tree's package first.
-        assert Path(so.__file__).resolve().is_relative_to(Path(sys.argv[2]).resolve())
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        print(json.dumps(timings()))
-    else:
-        main()
+if __name__ == "__main__" and not _common.answer_as_child(timings):
+    main()

@@ -58,7 +58,7 @@ from .convex import ConvexGame
 from .exceptions import GameError
 from .game import LQGame
 from .nonlinear import NonlinearGame
-from .symbolic import call_on_symbols, scalar
+from .symbolic import call_on_symbols, next_state, scalar, short
 
 FloatArray = NDArray[np.float64]
 
@@ -200,7 +200,7 @@ class FollowerChecks:
                                        x, uL, own, t_abs), f"{name}.stage_cost (stage t={t_abs})")
         out.append(("stage_cost", stage))
         if t == T - 1:
-            nxt = _transition(game, x, uL, us, t)
+            nxt = next_state(game, x, uL, ca.vertcat(*us), t)
             out.append(("terminal_cost",
                         scalar(call_on_symbols(entry.model.terminal_cost,
                                                f"{name}.terminal_cost", nxt),
@@ -253,8 +253,8 @@ class FollowerChecks:
             _refuse(entry, label, t + game.time_offset, where,
                     f"its Hessian in u_follower has eigenvalue {lam[k]:.3g} < 0")
         _refuse(entry, label, t + game.time_offset, where,
-                f"at the midpoint of u_follower = {_short(A[:, k])} and "
-                f"{_short(B[:, k])} it exceeds the mean of its values by {gap[k]:.3g}")
+                f"at the midpoint of u_follower = {short(A[:, k])} and "
+                f"{short(B[:, k])} it exceeds the mean of its values by {gap[k]:.3g}")
 
 
 def _points() -> int:
@@ -266,12 +266,12 @@ def _refuse(entry: _Model, label: str, t: int,
             where: tuple[FloatArray | None, FloatArray, FloatArray], reason: str) -> None:
     """Raise the GameError of a failed test, naming the model, function, stage and point."""
     x, uL, u = where
-    state = "" if x is None else f"x = {_short(x)}, "
+    state = "" if x is None else f"x = {short(x)}, "
     # a static problem (show_state False) has one stage and a placeholder state
     stage = f"stage t={t}, " if label == "stage_cost" and x is not None else ""
     raise GameError(
         f"{entry.name}.{label} is not convex in the follower's own controls at "
-        f"{stage}{state}u_leader = {_short(uL)}, u_follower = {_short(u)}: {reason}, so a "
+        f"{stage}{state}u_leader = {short(uL)}, u_follower = {short(u)}: {reason}, so a "
         f"stationary response need not be the follower's best response (pass "
         f"check_convexity=False to skip this check)")
 
@@ -331,20 +331,6 @@ def _structure(game: Any, entry: _Model, t: int) -> tuple[tuple[Any, ...], tuple
     return key, held
 
 
-def _transition(game: Any, x: Any, uL: Any, us: list[Any], t: int) -> Any:
-    """:math:`x_{t+1}` as a CasADi expression (t relative to the game's first stage)."""
-    import casadi as ca
-
-    if _kind(game) == "nonlinear":
-        controls = us[0] if game.n_followers == 1 else list(us)
-        return game.dynamics(x, uL, controls, t + game.time_offset)
-    out = ca.mtimes(game.A_at(t), x) + ca.mtimes(game.B_leader_at(t), uL)
-    for B, u in zip(game.B_followers, us):
-        Bt = np.asarray(B, dtype=float)
-        out += ca.mtimes(Bt[t] if Bt.ndim == 3 else Bt, u)
-    return out
-
-
 def _inside(values: FloatArray, lower: FloatArray, upper: FloatArray) -> FloatArray:
     """Uniform in the bounds where both are finite, ``values`` clipped to them elsewhere."""
     lo, hi = np.asarray(lower, dtype=float)[:, None], np.asarray(upper, dtype=float)[:, None]
@@ -352,10 +338,6 @@ def _inside(values: FloatArray, lower: FloatArray, upper: FloatArray) -> FloatAr
     span = np.where(boxed, hi - lo, 0.0)
     uniform = np.where(boxed, lo, 0.0) + span * (0.5 + np.tanh(values) / 2)
     return np.where(boxed, uniform, np.clip(values, lo, hi))
-
-
-def _short(v: FloatArray) -> str:
-    return "[" + ", ".join(f"{float(e):.4g}" for e in np.ravel(v)) + "]"
 
 
 __all__ = ["CACHE_SIZE", "CONVEXITY_RTOL", "JENSEN_RTOL", "FollowerChecks"]

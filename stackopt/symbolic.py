@@ -53,4 +53,30 @@ def call_on_symbols(fn: Callable[..., Any], what: str, *args: Any) -> Any:
         raise GameError(f"{what} failed on CasADi symbols: {type(exc).__name__}: {exc}") from exc
 
 
-__all__ = ["as_sx", "call_on_symbols", "column", "scalar"]
+def next_state(game: Any, x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
+    r""":math:`x_{t+1}` in symbols: the game's own dynamics, or its matrices.
+
+    ``u_follower`` stacks every follower's controls; ``t`` is relative to the
+    game's first stage (a NonlinearGame's dynamics see the absolute stage).
+    """
+    import casadi as ca
+
+    from .nonlinear import NonlinearGame
+
+    if isinstance(game, NonlinearGame):
+        # with k followers the dynamics receive the list of the followers' controls
+        return column(call_on_symbols(game.dynamics, "dynamics", x, u_leader,
+                                      game._controls(u_follower), t + game.time_offset),
+                      "dynamics")
+    return (ca.mtimes(game.A_at(t), x) + ca.mtimes(game.B_leader_at(t), u_leader)
+            + ca.mtimes(game.B_follower_at(t), u_follower))
+
+
+def short(v: Any) -> str:
+    """A vector in a message: its entries to four significant digits."""
+    import numpy as np
+
+    return "[" + ", ".join(f"{float(e):.4g}" for e in np.ravel(v)) + "]"
+
+
+__all__ = ["as_sx", "call_on_symbols", "column", "next_state", "scalar", "short"]

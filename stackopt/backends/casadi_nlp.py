@@ -25,7 +25,7 @@ from ..exceptions import BackendError, GameError
 from ..nonlinear import NonlinearGame
 from ..residuals import relative
 from ..result import Status
-from ..symbolic import call_on_symbols, column, scalar
+from ..symbolic import call_on_symbols, column, next_state, scalar, short
 
 FloatArray = NDArray[np.float64]
 
@@ -327,7 +327,7 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     P = ca.SX.sym("P", n, T)
     LAM = ca.SX.sym("LAM", ng, T)
     NU = ca.SX.sym("NU", nh, T)
-    dyn = ca.horzcat(*[_next_state(ca, game, xs[t], UL[:, t], stacked[:, t], t) - xs[t + 1]
+    dyn = ca.horzcat(*[next_state(game, xs[t], UL[:, t], stacked[:, t], t) - xs[t + 1]
                        for t in range(T)])
     lag = cost + ca.dot(P, dyn)
     if ng:
@@ -345,18 +345,6 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
         system.convexity = _Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src,
                                       None if own_controls is None else UF, own_input)
     return system
-
-
-def _next_state(ca: Any, game: OLGame, x: Any, u_leader: Any,
-                u_follower: Any, t: int) -> Any:
-    r""":math:`x_{t+1}` in symbols: the game's own dynamics, or its matrices (``t`` local)."""
-    if isinstance(game, NonlinearGame):
-        # with k followers the dynamics receive the list of the followers' controls
-        return column(call_on_symbols(game.dynamics, "dynamics", x, u_leader,
-                                 game._controls(u_follower), t + game.time_offset),
-                       "dynamics")
-    return (ca.mtimes(game.A_at(t), x) + ca.mtimes(game.B_leader_at(t), u_leader)
-            + ca.mtimes(game.B_follower_at(t), u_follower))
 
 
 #: A follower inequality is strongly active in the second-order check when its
@@ -569,13 +557,9 @@ def _sample(rng: np.random.Generator, center: FloatArray, lower: FloatArray,
 def _where(UL: FloatArray, UF: FloatArray) -> str:
     """A sampled point, short: the stage-0 controls (all of them for a one-stage problem)."""
     if UL.shape[0] == 1:
-        return f"at u_leader = {_short(UL[0])}, u_follower = {_short(UF[0])}"
-    return (f"at a sampled play with u_leader_0 = {_short(UL[0])}, "
-            f"u_follower_0 = {_short(UF[0])}")
-
-
-def _short(v: FloatArray) -> str:
-    return "[" + ", ".join(f"{float(e):.4g}" for e in np.ravel(v)) + "]"
+        return f"at u_leader = {short(UL[0])}, u_follower = {short(UF[0])}"
+    return (f"at a sampled play with u_leader_0 = {short(UL[0])}, "
+            f"u_follower_0 = {short(UF[0])}")
 
 
 # --------------------------------------------------------------------------

@@ -167,7 +167,8 @@ class ILQBackend:
                 drawn.extend(sample_start(rng, center, lower, upper) for _ in range(starts - 1))
             return {"initial_guess": drawn[k], "warm_start": None}
 
-        return [[dict, *[lambda k=k: start(k) for k in range(starts - 1)]]]
+        # the first start is the backend's own (no option overrides)
+        return [[lambda: {}, *[lambda k=k: start(k) for k in range(starts - 1)]]]
 
     def plan(self, game: Any, x0: ArrayLike, *, info: str = FEEDBACK, belief: Any = None,
              **options: Any) -> Strategy:
