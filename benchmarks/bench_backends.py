@@ -32,7 +32,7 @@ import _common
 import numpy as np
 
 import stackopt as so
-from stackopt.convex import ConvexGame, PlayerModel
+from stackopt.games.convex import ConvexGame, PlayerModel
 
 SIZES = (2, 8)
 HORIZONS = (20, 100)
@@ -101,7 +101,7 @@ def main() -> None:
     backends = {name: so.backends.get_backend(name) for name in names}
     qp_module = None
     if "qp" in names:
-        from stackopt.backends import qp as qp_module
+        from stackopt.backends.qp import backend as qp_module
     rows: list[dict[str, Any]] = []
     for constrained in (False, True):
         for n in SIZES:

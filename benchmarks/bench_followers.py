@@ -9,7 +9,7 @@ solve, which imports what a solve loads lazily, is reported apart).  The
 first solve of a game against given beliefs computes what does not depend
 on x0 (the followers' Nash Riccati sweep, the OLSE's TPBVP maps from
 Z0 = [I; 0]: the TPBVP is linear in x0) and caches it on the game
-(``stackopt.lqfollowers.followers_riccati``, ``olse``).  A solve is a whole
+(``stackopt.lq.followers.followers_riccati``, ``olse``).  A solve is a whole
 ``stackopt.solve`` of such a game from an x0 (four initial states in turn):
 the plan from x0 and its TPBVP residual, the TRUE followers' Nash response
 to it (their backward and forward sweeps), every residual and the grade;
@@ -19,7 +19,7 @@ medians of batches; CPU times are timed in alternation with the two-player
 solve of the same game with the second follower removed, so that their
 ratio survives a loaded machine.  The last column is the largest relative
 difference of the plan to the leader's sparse KKT solve
-(:func:`stackopt.lqreference.followers_olse_kkt`).
+(:func:`stackopt.lq.reference.followers_olse_kkt`).
 
 The casadi and qp backends (their k-follower formulation: the believed
 followers' stacked KKT systems substituted into the leader's problem, one
@@ -43,9 +43,9 @@ import _common  # noqa: F401  (pins BLAS threads before numpy loads)
 import numpy as np
 
 import stackopt as so
-from stackopt import lqreference
 from stackopt.backends import get_backend
-from stackopt.backends.qp import clear_cache as clear_qp_cache
+from stackopt.backends.qp.backend import clear_cache as clear_qp_cache
+from stackopt.lq import reference as lqreference
 
 N = 8
 HORIZONS = (10, 100)

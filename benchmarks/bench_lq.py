@@ -14,7 +14,7 @@ import _common  # noqa: F401  (pins BLAS threads before numpy loads)
 import numpy as np
 
 import stackopt as so
-from stackopt import lqcore as lq
+from stackopt.lq import core as lq
 
 N = 8
 HORIZONS = (20, 100, 500, 1000)

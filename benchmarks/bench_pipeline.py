@@ -1,10 +1,10 @@
 """Time ``solve()`` end to end against the bare recursions of the plan alone.
 
 ``solve()`` on an LQ game computes the leader's strategy and then runs the
-shared pipeline (:mod:`stackopt.play`): the TRUE follower's play, the costs,
+shared pipeline (:mod:`stackopt.pipeline.realize`): the TRUE follower's play, the costs,
 every residual and the grade.  The baseline is the bare closed form of the
-strategy alone (:func:`stackopt.lqcore.olse_controls` for OL,
-:func:`stackopt.lqcore.fse` for FB), run side by side in this one process on
+strategy alone (:func:`stackopt.lq.core.olse_controls` for OL,
+:func:`stackopt.lq.core.fse` for FB), run side by side in this one process on
 the same games (n = 8, scalar controls, T in {20, 250}, BLAS on one thread).
 Also the casadi backend's re-solve of a cached NLP against the closed form.
 Run: ``python benchmarks/bench_pipeline.py``.
@@ -19,7 +19,7 @@ import _common  # noqa: F401  (pins BLAS threads before numpy loads)
 from bench_lq import N, make_game
 
 import stackopt as so
-from stackopt import lqcore
+from stackopt.lq import core as lqcore
 
 HORIZONS = (20, 250)
 

@@ -11,10 +11,10 @@ finite-difference baselines, side by side in this one process, same starts:
 Records wall time of the whole search (same seed, same starts, same iteration
 cap), objective evaluations, evaluations per second and the best cost found.
 
-A second table: the same game as a :class:`~stackopt.convex.ConvexGame` with
+A second table: the same game as a :class:`~stackopt.games.convex.ConvexGame` with
 leader input bounds (active), searched by :func:`stackopt.search.search_convex`
 through the casadi backend with exact gradients (implicit differentiation of
-the backend's NLP solutions, :mod:`stackopt.backends.casadi_sensitivity`) against scipy's
+the backend's NLP solutions, :mod:`stackopt.backends.casadi.sensitivity`) against scipy's
 2-point differences of the realized cost (``gradient="fd"``), side by side.
 Run: ``python benchmarks/bench_search.py``.
 """
@@ -71,8 +71,8 @@ def convex_lines() -> list[str]:
     """Exact vs finite-difference gradients in the convex-game search (casadi backend)."""
     import warnings
 
-    from stackopt.backends.casadi_sensitivity import RealizedCostSensitivity
-    from stackopt.convex import ConvexGame
+    from stackopt.backends.casadi.sensitivity import RealizedCostSensitivity
+    from stackopt.games.convex import ConvexGame
 
     problem = get("collision_avoidance")
     game = ConvexGame.from_lq(problem.game, leader=dict(u_lower=[-CONVEX_BOUND],

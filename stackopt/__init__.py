@@ -1,8 +1,7 @@
 """stackopt: dynamic Stackelberg games under follower-intention (belief) updates."""
 
+from . import _moved
 from .backends import available_backends
-from .bilevel import Bilevel
-from .convex import ConvexGame, LinearConstraint, PlayerModel
 from .estimation import MMAE, JointMMAE
 from .exceptions import (
     BackendError,
@@ -13,13 +12,17 @@ from .exceptions import (
     StackoptError,
     StackoptWarning,
 )
-from .game import LQGame, QuadraticCost
-from .nonlinear import NonlinearGame
+from .games.bilevel import Bilevel
+from .games.convex import ConvexGame, LinearConstraint, PlayerModel
+from .games.lqgame import LQGame, QuadraticCost
+from .games.nonlinear import NonlinearGame
 from .result import Result, SimulationResult, SolverStats, Status
 from .simulate import simulate, simulate_belief_update, simulate_periodic
 from .solving import solve
 
 __version__ = "0.1.0"
+
+_moved.install()
 
 __all__ = [
     "BackendError",

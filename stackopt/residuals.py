@@ -29,10 +29,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import lqcore
 from .exceptions import GameError
-from .game import LQGame, QuadraticCost
-from .lqcore import closed_loop
+from .games.lqgame import LQGame, QuadraticCost
+from .lq import core as lqcore
+from .lq.core import closed_loop
 from .result import Status
 
 FloatArray = NDArray[np.float64]
@@ -363,7 +363,7 @@ def feedback_residuals(game: LQGame, K_leader: FloatArray, *,
     leader : tuple, optional
         ``(K_believed, V_leader, P_believed)``: the believed follower's gains,
         the leader's value matrices and the closed loop :math:`P_t` of the two
-        (:func:`~stackopt.lqcore.closed_loop`).
+        (:func:`~stackopt.lq.core.closed_loop`).
     follower : tuple, optional
         ``(cost, K_follower, V_follower, (P, U))``: the follower cost checked,
         its gains and values, and their closed loop.
@@ -413,7 +413,7 @@ def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: Flo
     K_leader, K_follower : ndarray, shapes (T, m_L, n) and (T, m_F, n)
     V : ndarray, shape (T+1, n, n)
     maps : tuple of ndarray, optional
-        :func:`~stackopt.lqcore.closed_loop` of the gains, when the caller has it.
+        :func:`~stackopt.lq.core.closed_loop` of the gains, when the caller has it.
 
     Returns
     -------
@@ -446,7 +446,7 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     V : ndarray, shape (T+1, n, n)
         The leader's value matrices.
     maps : tuple of ndarray, optional
-        :func:`~stackopt.lqcore.closed_loop` of the gains, when the caller has it.
+        :func:`~stackopt.lq.core.closed_loop` of the gains, when the caller has it.
     B_follower : ndarray, shape (n, sum m_j), optional
         With k followers: their stacked input matrices :math:`[B^1, \dots, B^k]`
         (``K_follower`` then stacks their gains, :math:`E_t = I - \sum_j B^j K^j_t`);
@@ -821,14 +821,14 @@ def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
     V : ndarray, shape (T+1, k, n, n)
         The followers' value matrices.
     maps : tuple of ndarray
-        :func:`~stackopt.lqcore.closed_loop` with the stacked input matrices.
+        :func:`~stackopt.lq.core.closed_loop` with the stacked input matrices.
 
     Returns
     -------
     dict
         ``follower[j]_stationarity`` and ``follower[j]_value`` for every j.
     """
-    from .lqfollowers import split_rows
+    from .lq.followers import split_rows
 
     Bs, n = game.B_followers, game.n
     BF = np.hstack(Bs)
@@ -862,7 +862,7 @@ def followers_open_loop_residuals(blocks: Any, x: FloatArray, u: FloatArray,
         p^j_t = Q^j x_t + A^\top p^j_{t+1} \ (t = 1..T-1), \quad p^j_T = Q^j_T x_T,
 
     all followers in one product each (the block-diagonal weights of
-    :class:`~stackopt.lqfollowers.NashBlocks`), each follower scaled on its
+    :class:`~stackopt.lq.followers.NashBlocks`), each follower scaled on its
     own as by :func:`relative`.
 
     Parameters
@@ -952,7 +952,7 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
                           ) -> dict[str, float]:
     r"""How far policies are from the LQ feedback Stackelberg solution around a trajectory.
 
-    The LQ game ``approx`` (of :mod:`stackopt.lqaffine`, around
+    The LQ game ``approx`` (of :mod:`stackopt.lq.affine`, around
     :math:`(x, u^L, u^F)`) is solved without regularization: its FSE when
     ``leader`` (``leader_fixed_point``), else the follower's best response
     to ``policies``' leader part (``follower_fixed_point``).  Its policies in
@@ -968,7 +968,7 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
     dict
         ``leader_fixed_point`` or ``follower_fixed_point`` (per follower with ``sizes``).
     """
-    from .lqaffine import NotConvexError, fse_affine
+    from .lq.affine import NotConvexError, fse_affine
 
     xs = x[:-1]
     key = "leader_fixed_point" if leader else "follower_fixed_point"

@@ -90,7 +90,7 @@ class Result:
         with a sequence of followers ``K_follower`` is a list of (T, m_j, n)
         arrays, :math:`u^j_t = -K^j_t (A x_t + B^L u^L_t)`.
     residuals : dict of str to float
-        The checks of the shared pipeline (:mod:`stackopt.play`), each a
+        The checks of the shared pipeline (:mod:`stackopt.pipeline.realize`), each a
         relative residual: the leader's conditions against its belief
         (``leader_*``, ``tpbvp``), the TRUE follower's optimality at the
         realized play (``follower_*``), constraint violations
@@ -229,7 +229,7 @@ class Result:
 
     @staticmethod
     def _vector(value: Any, size: int, name: str) -> FloatArray:
-        from .game import as_vector
+        from .games.lqgame import as_vector
 
         return as_vector(value, name, size)
 

@@ -304,8 +304,8 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     For a general game: a list of each model's feedback policies (FB), or an
     array of each model's open-loop response (OL, NaN where it failed).
     """
-    from . import lqcore as lq
-    from .game import LQGame
+    from .games.lqgame import LQGame
+    from .lq import core as lq
 
     if not isinstance(game, LQGame):
         if info == "open_loop":
@@ -330,13 +330,13 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     r"""Each joint hypothesis's Nash response, stacked over the followers.
 
     OL: the followers' Nash response of the tuple to the announced plan
-    (:func:`~stackopt.lqfollowers.nash_open_loop`), shape (M, T, sum m_j);
+    (:func:`~stackopt.lq.followers.nash_open_loop`), shape (M, T, sum m_j);
     FB: their stage-wise Nash gains to the announced leader gains
-    (:func:`~stackopt.lqfollowers.feedback_sweep`), shape (M, T, sum m_j, n).
+    (:func:`~stackopt.lq.followers.feedback_sweep`), shape (M, T, sum m_j, n).
     A hypothesis whose Nash response is not unique raises
     :class:`~stackopt.NashNotUnique`.
     """
-    from . import lqfollowers as lqf
+    from .lq import followers as lqf
 
     if info == "open_loop":
         return np.array([np.hstack(lqf.nash_open_loop(
@@ -351,7 +351,7 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
 
 def _affine_response(game: Any, seg: Result, model: Any) -> Any:
     """A model's affine FB response to the announced (affine) leader policy of an LQ game."""
-    from . import lqcore as lq
+    from .lq import core as lq
     from .residuals import AffinePolicies
 
     assert seg.K_leader is not None
@@ -370,7 +370,7 @@ def _general_responses(game: Any, seg: Result, x_start: np.ndarray,
     """Each model's feedback best response to the announced policy of a general game.
 
     Each model's iterated-LQ best response
-    (:meth:`~stackopt.backends.ilq.ILQBackend.response`); a model without
+    (:meth:`~stackopt.backends.ilq.backend.ILQBackend.response`); a model without
     any response predicts no motion of the state (it then explains little).
     """
     from .backends import get_backend
@@ -411,7 +411,7 @@ def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
     The plan ``seg.u_leader`` is announced over the remaining horizon; model
     m answers with its own open-loop best response (a convex problem in its
     own controls, solved by the backend's ``follower_response``), as the LQ
-    path does with :func:`~stackopt.lqcore.follower_response_open_loop`.  A
+    path does with :func:`~stackopt.lq.core.follower_response_open_loop`.  A
     model whose response fails is NaN: it then predicts no motion of the state.
     """
     responder = _open_loop_responder(game, seg)
@@ -430,8 +430,8 @@ def _as_model(game: Any, belief: Any) -> Any:
 
     A sequence (one belief per follower) is mapped entry by entry.
     """
-    from .convex import PlayerModel
-    from .game import LQGame, QuadraticCost
+    from .games.convex import PlayerModel
+    from .games.lqgame import LQGame, QuadraticCost
 
     if isinstance(game, LQGame):
         return belief
@@ -445,7 +445,7 @@ def _as_model(game: Any, belief: Any) -> Any:
 def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.ndarray,
                          u_leader: np.ndarray) -> np.ndarray:
     r"""One-step predictions of general-game models from their feedback policies."""
-    from .nonlinear import to_nonlinear
+    from .games.nonlinear import to_nonlinear
 
     nl = to_nonlinear(game)
     out = np.tile(x_prev, (len(responses), 1))
@@ -462,12 +462,12 @@ def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.nda
 def _predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarray,
                  u_leader: np.ndarray) -> np.ndarray:
     r"""One-step predictions :math:`\hat x_t(b)` of every model, shape (M, n)."""
-    from .game import LQGame
+    from .games.lqgame import LQGame
 
     if isinstance(responses, list):
         return _general_predictions(game, responses, k, x_prev, u_leader)
     if not isinstance(game, LQGame):  # open-loop responses of a general game
-        from .nonlinear import to_nonlinear
+        from .games.nonlinear import to_nonlinear
 
         nl = to_nonlinear(game)
         return np.array([x_prev if np.any(np.isnan(u_f[k])) else
@@ -611,9 +611,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     BackendNotFound
         If ``backend`` is unknown or not installed.
     """
-    from .convex import PlayerModel
     from .estimation import DEFAULT_TEMPERATURE, MMAE, JointMMAE
-    from .game import LQGame, QuadraticCost
+    from .games.convex import PlayerModel
+    from .games.lqgame import LQGame, QuadraticCost
 
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")

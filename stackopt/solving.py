@@ -9,13 +9,13 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .backends import REGISTRY, Backend, available_backends, get_backend
-from .bilevel import Bilevel, bilevel_result, rename
 from .exceptions import GameError
-from .follower_checks import FollowerChecks
-from .game import check_int
+from .games.bilevel import Bilevel, bilevel_result, rename
+from .games.lqgame import check_int
+from .pipeline.follower_checks import FollowerChecks
+from .pipeline.starts import solve_from_starts
 from .residuals import DEFAULT_TOL, check_tol
 from .result import Result
-from .starts import solve_from_starts
 
 INFOS = ("open_loop", "feedback")
 
@@ -29,7 +29,7 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
     game : LQGame, ConvexGame, NonlinearGame or Bilevel
         The game; its ``follower`` is the follower's TRUE cost.  A static
         :class:`~stackopt.Bilevel` problem is solved as its one-stage game,
-        without ``x0`` and ``belief``, into a :class:`~stackopt.bilevel.BilevelResult`.
+        without ``x0`` and ``belief``, into a :class:`~stackopt.games.bilevel.BilevelResult`.
     x0 : array_like, shape (n,)
         Initial state (required for a game, None for a Bilevel problem).
     info : {"open_loop", "feedback"}
@@ -53,7 +53,7 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         previous :class:`Result` of the same game to start from), and
         ``check_convexity`` (default True: a follower model whose stage or
         terminal cost is not convex in its own controls at a sampled point is
-        refused, :class:`~stackopt.follower_checks.FollowerChecks`; False
+        refused, :class:`~stackopt.pipeline.follower_checks.FollowerChecks`; False
         skips the check, and the result's ``follower_optimality`` is
         ``"local"``).  The casadi and ilq backends (and so a Bilevel problem)
         also take ``initial_guess``, ``starts`` (default 1: plan from that
@@ -62,7 +62,7 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         are ranked by the leader's ANTICIPATED cost (its cost against its
         belief, ``result.planned_leader_cost``; never by the realized play)
         and realized in that order until one is graded ``optimal``
-        (:func:`stackopt.starts.solve_from_starts`).  The other backends'
+        (:func:`stackopt.pipeline.starts.solve_from_starts`).  The other backends'
         plans are unique: they plan once.  Backend
         options are flat keywords (e.g. ``method="sparse"`` for ``"lq"``); an
         unknown one raises a GameError that lists the backend's options.
@@ -105,7 +105,7 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
     if getattr(game, "has_follower_sequence", False) and game.n_followers == 1:
         # One follower given as a sequence: the two-player game for every backend, its
         # result with list fields (the very same numbers).
-        from .play import follower_lists
+        from .pipeline.realize import follower_lists
 
         game.check_beliefs(belief)
         single = None if belief is None else belief[0]

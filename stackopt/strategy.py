@@ -4,8 +4,8 @@ A backend's :meth:`~stackopt.backends.base.Backend.plan` returns a
 :class:`Strategy`: the announced open-loop plan or feedback policy, the play
 the leader anticipated against its belief and its anticipated cost,
 multipliers and solver statistics, and a :class:`Realization` (which
-realization of :mod:`stackopt.play` plays it against the TRUE follower, with
-what).  The backend never grades: :func:`stackopt.play.realize` does.
+realization of :mod:`stackopt.pipeline.realize` plays it against the TRUE follower, with
+what).  The backend never grades: :func:`stackopt.pipeline.realize.realize` does.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import lqcore
 from .exceptions import InaccurateSolutionWarning
+from .lq import core as lqcore
 from .result import SolverStats, Status
 
 FloatArray = NDArray[np.float64]
@@ -56,7 +56,7 @@ class Strategy:
         (T, sum m_j, n), ``V_follower`` (T+1, k, n, n)
         (:func:`realize_lq_followers`).
     closed_loop : tuple of ndarray or None
-        Feedback: :func:`~stackopt.lqcore.closed_loop` of ``K_leader`` and
+        Feedback: :func:`~stackopt.lq.core.closed_loop` of ``K_leader`` and
         ``K_follower``, when the backend has it.
     V_leader : ndarray or None, shape (T+1, n, n)
         Feedback on an LQ game: the leader's value matrices, for the pipeline

@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from .estimation import MMAE
 from .exceptions import GameError, InaccurateSolutionWarning
-from .game import QuadraticCost
+from .games.lqgame import QuadraticCost
 from .montecarlo import (
     INFOS,
     POLICIES,
@@ -57,9 +57,9 @@ FloatArray = NDArray[np.float64]
 
 #: The library modules whose source determines a general study's numbers (besides the
 #: problem's own module and the modules of the backends that solve it).
-CODE_MODULES = ("stackopt.study", "stackopt.simulate", "stackopt.estimation", "stackopt.play",
-                "stackopt.lqcore", "stackopt.lqaffine", "stackopt.nonlinear", "stackopt.convex",
-                "stackopt.game")
+CODE_MODULES = ("stackopt.study", "stackopt.simulate", "stackopt.estimation",
+                "stackopt.pipeline.realize", "stackopt.lq.core", "stackopt.lq.affine",
+                "stackopt.games.nonlinear", "stackopt.games.convex", "stackopt.games.lqgame")
 
 
 def _quadratic(model: Any) -> QuadraticCost | None:

@@ -61,7 +61,7 @@ def next_state(game: Any, x: Any, u_leader: Any, u_follower: Any, t: int) -> Any
     """
     import casadi as ca
 
-    from .nonlinear import NonlinearGame
+    from .games.nonlinear import NonlinearGame
 
     if isinstance(game, NonlinearGame):
         # with k followers the dynamics receive the list of the followers' controls

@@ -24,9 +24,9 @@ from strategies import games, random_game
 from tolerances import CASADI, QP
 
 import stackopt as so
-from stackopt import lqcore as lq
 from stackopt.backends import REGISTRY, get_backend
-from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.lq import core as lq
 
 OL = "open_loop"
 _MARKS = {"casadi": (pytest.mark.casadi,), "qp": (pytest.mark.qp,)}

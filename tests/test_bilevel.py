@@ -18,7 +18,7 @@ from bilevel_problems import PROBLEMS, Published, by_name
 from tolerances import BILEVEL
 
 import stackopt as so
-from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
 
 ca = pytest.importorskip("casadi")
 pytestmark = pytest.mark.casadi
@@ -161,7 +161,7 @@ def test_optimistic_convention_for_an_indifferent_follower() -> None:
 def test_the_docstring_example_runs() -> None:
     import doctest
 
-    from stackopt import bilevel
+    from stackopt.games import bilevel as bilevel
 
     assert doctest.testmod(bilevel).failed == 0
 

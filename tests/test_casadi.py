@@ -17,13 +17,13 @@ from strategies import random_game
 from tolerances import CASADI
 
 import stackopt as so
-from stackopt import lqcore as lqb
-from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
+from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
+from stackopt.lq import core as lqb
 
 ca = pytest.importorskip("casadi")
 pytestmark = pytest.mark.casadi
 
-from stackopt.backends.casadi_kkt import (  # noqa: E402
+from stackopt.backends.casadi.kkt import (  # noqa: E402
     DEFAULT_SCHEDULE,
     STATUS_MAP,
     CasadiKKTBackend,

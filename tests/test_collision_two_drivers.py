@@ -9,7 +9,7 @@ from stackopt.problems import get
 from tolerances import TWO_DRIVERS
 
 import stackopt as so
-from stackopt.lqreference import followers_fse_reference
+from stackopt.lq.reference import followers_fse_reference
 
 D = np.array([[1.0, 1.0], [0.0, 1.0]])
 

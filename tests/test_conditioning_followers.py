@@ -32,7 +32,7 @@ from strategies import random_followers_game, random_game
 from tolerances import CONDITIONING
 
 import stackopt as so
-from stackopt import lqfollowers
+from stackopt.lq import followers as lqfollowers
 
 EPS = CONDITIONING["perturbation"]
 

@@ -1,4 +1,4 @@
-"""The general game definition (stackopt.convex): validation, conversion, numeric costs."""
+"""The general game definition (stackopt.games.convex): validation, conversion, numeric costs."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from strategies import random_game
 
 import stackopt as so
-from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
+from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
 
 
 @pytest.fixture
@@ -48,7 +48,7 @@ def test_from_lq_is_exact_and_converts_back(lq: so.LQGame) -> None:
 def test_import_stackopt_does_not_import_solvers(lq: so.LQGame) -> None:
     # A quadratic game evaluates its costs in numpy: no casadi needed.
     ConvexGame.from_lq(lq, follower=dict(u_upper=[1.0]))
-    code = ("import sys, stackopt, stackopt.convex; "
+    code = ("import sys, stackopt, stackopt.games.convex; "
             "assert not {'casadi', 'cvxpy'} & set(sys.modules), sorted(sys.modules)")
     import subprocess
 

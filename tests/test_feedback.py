@@ -17,9 +17,11 @@ from strategies import random_game
 from tolerances import ILQ
 
 import stackopt as so
-from stackopt import lqaffine, lqcore
-from stackopt.convex import ConvexGame, PlayerModel
-from stackopt.nonlinear import NonlinearGame
+from stackopt.games.convex import ConvexGame, PlayerModel
+from stackopt.games.nonlinear import NonlinearGame
+from stackopt.lq import affine as lqaffine
+from stackopt.lq import core as lqcore
+from stackopt.residuals import DEFAULT_TOL
 
 pytestmark = pytest.mark.casadi
 
@@ -165,12 +167,12 @@ def test_feedback_simulations_of_convex_games_match_the_lq_game() -> None:
 def test_a_wrong_approximation_is_caught_by_the_closed_form_on_lq_games(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """ilq's own fixed-point check trusts its quadratization; ``leader_plan`` does not."""
-    from stackopt.backends import ilq_iteration as ilq
+    from stackopt.backends.ilq import iteration as ilq
 
     game, belief, x0 = random_game(1, 3, 1, 1, 15, 1.5)
     good = so.solve(game, x0, info="feedback", backend="ilq")
     assert good.status is so.Status.OPTIMAL
-    assert good.residuals["leader_plan"] <= so.play.DEFAULT_TOL
+    assert good.residuals["leader_plan"] <= DEFAULT_TOL
     right = ilq.Problem.approximate
 
     def doubled_leader_state_weight(self: Any, *args: Any, **kwargs: Any) -> Any:
@@ -188,6 +190,6 @@ def test_a_wrong_approximation_is_caught_by_the_closed_form_on_lq_games(
     ilq_backend.clear_cache()
     with pytest.warns(so.InaccurateSolutionWarning, match="leader_plan"):
         bad = so.solve(game, x0, info="feedback", backend="ilq")
-    assert bad.residuals["leader_fixed_point"] <= so.play.DEFAULT_TOL  # fooled
+    assert bad.residuals["leader_fixed_point"] <= DEFAULT_TOL  # fooled
     assert bad.residuals["leader_plan"] > 1e-3
     assert not bad.status.ok

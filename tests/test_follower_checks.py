@@ -8,7 +8,7 @@ Two defects a user found, and their classes of input:
   one-stage game's anticipated cost is a quartic whose stationary points are
   the roots of a cubic, found here by ``numpy.roots``;
 * followers not convex in their own control were graded optimal under some
-  backends and game types; now :class:`stackopt.follower_checks.FollowerChecks`
+  backends and game types; now :class:`stackopt.pipeline.follower_checks.FollowerChecks`
   refuses them with one message under every backend, information structure,
   game type and number of followers, and ``follower_optimality`` says how far a
   response is certified.

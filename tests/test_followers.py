@@ -1,13 +1,13 @@
 """One leader and k followers in Nash among themselves: the lq backend against second paths.
 
 Expected values come from code that shares no numerics with the tested path:
-:func:`stackopt.lqreference.followers_olse_kkt` (the leader's QP with every
+:func:`stackopt.lq.reference.followers_olse_kkt` (the leader's QP with every
 follower's KKT system as constraints, one sparse LU),
-:func:`~stackopt.lqreference.followers_open_loop_sparse` (the followers'
-stacked KKT system), :func:`~stackopt.lqreference.followers_fse_reference`
+:func:`~stackopt.lq.reference.followers_open_loop_sparse` (the followers'
+stacked KKT system), :func:`~stackopt.lq.reference.followers_fse_reference`
 (backward induction on rollout values, the stage Nash in vec form, the
 leader by least squares), each follower's own Riccati best response to the
-others (:mod:`stackopt.lqcore`), and the two-player code for k = 1.  Random
+others (:mod:`stackopt.lq.core`), and the two-player code for k = 1.  Random
 games have spectral radius up to 3.5 and horizons up to 100.
 """
 
@@ -23,8 +23,10 @@ from strategies import random_followers_game
 from tolerances import FOLLOWERS
 
 import stackopt as so
-from stackopt import NashNotUnique, lqcore, lqfollowers
-from stackopt import lqreference as ref
+from stackopt import NashNotUnique
+from stackopt.lq import core as lqcore
+from stackopt.lq import followers as lqfollowers
+from stackopt.lq import reference as ref
 
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
@@ -433,7 +435,7 @@ def test_costs_with_linear_or_cross_terms_are_refused_with_several_followers() -
 
 @pytest.mark.qp
 def test_one_element_sequence_through_another_backend_is_its_two_player_solve() -> None:
-    from stackopt.backends import qp
+    from stackopt.backends.qp import backend as qp
 
     game, beliefs, x0 = random_followers_game(13, 3, 1, 8, 1.2)
     qp.clear_cache()    # the second solve would start from the first one's active set

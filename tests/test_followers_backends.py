@@ -1,10 +1,10 @@
 """One leader and k followers on the casadi and qp backends, against second paths.
 
-Expected values: :func:`stackopt.lqreference.followers_olse_kkt` (the leader's
+Expected values: :func:`stackopt.lq.reference.followers_olse_kkt` (the leader's
 QP with every follower's KKT system as constraints, one scipy sparse LU in
-the original variables) for the plan, :func:`~stackopt.lqreference.followers_open_loop_sparse`
+the original variables) for the plan, :func:`~stackopt.lq.reference.followers_open_loop_sparse`
 (the TRUE followers' stacked KKT system at the plan) for the realized play,
-the lq backend's O(T) closed form (:mod:`stackopt.lqfollowers`), and the
+the lq backend's O(T) closed form (:mod:`stackopt.lq.followers`), and the
 two-player solve of each backend for k = 1.  Random games have k = 2 and 3,
 spectral radius up to 3.5 and horizons up to 100; where the followers' OL
 response map is so badly conditioned that no play is determined to tol
@@ -24,8 +24,8 @@ from tolerances import FOLLOWERS
 
 import stackopt as so
 from stackopt import GameError, NashNotUnique
-from stackopt import lqreference as ref
 from stackopt.backends import get_backend
+from stackopt.lq import reference as ref
 
 pytestmark = [pytest.mark.casadi, pytest.mark.qp]
 
@@ -165,7 +165,7 @@ def test_validation(backend: str) -> None:
 @pytest.mark.casadi
 def test_casadi_ipopt_fallback_gives_the_same_plan() -> None:
     """Where the KKT system's LU is unavailable the NLP goes to IPOPT: the same plan."""
-    from stackopt.backends.casadi_followers import FollowersProblem
+    from stackopt.backends.casadi.followers import FollowersProblem
 
     game, beliefs, x0 = random_followers_game(14, 4, 2, 8, 1.2)
     prob = FollowersProblem(game, None, {})

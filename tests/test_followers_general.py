@@ -13,7 +13,7 @@ backend (no casadi, no stackopt solver):
   followers' KKT conditions (written here, :func:`_follower_kkt_rows`) are
   linear, so the leader's problem on the piece is a convex QP, solved by
   cvxpy: the plan must be its optimum;
-- with inactive constraints, :func:`stackopt.lqreference.followers_olse_kkt`
+- with inactive constraints, :func:`stackopt.lq.reference.followers_olse_kkt`
   (one sparse LU of the whole LQ KKT system).
 
 Random games have k = 2 and 3 followers, spectral radius up to 3.5 (T = 20 at
@@ -31,9 +31,9 @@ from strategies import random_followers_game
 from tolerances import FOLLOWERS, FOLLOWERS_GENERAL
 
 import stackopt as so
-from stackopt import lqreference as ref
-from stackopt.convex import ConvexGame, PlayerModel
-from stackopt.nonlinear import NonlinearGame
+from stackopt.games.convex import ConvexGame, PlayerModel
+from stackopt.games.nonlinear import NonlinearGame
+from stackopt.lq import reference as ref
 from stackopt.residuals import DEFAULT_TOL
 
 pytestmark = pytest.mark.casadi

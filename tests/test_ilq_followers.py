@@ -2,8 +2,8 @@
 
 Independent checks:
 
-* the LQ step (:func:`stackopt.lqaffine.fse_affine` with k follower models)
-  against :func:`stackopt.lqfollowers.feedback_sweep` on LQ games, and, with
+* the LQ step (:func:`stackopt.lq.affine.fse_affine` with k follower models)
+  against :func:`stackopt.lq.followers.feedback_sweep` on LQ games, and, with
   affine and cross terms, against dynamic programming by simulated
   costs-to-go and central differences
   (:func:`reference.affine_feedback_followers`, no recursion formula);
@@ -29,9 +29,10 @@ from strategies import random_followers_game
 from tolerances import ILQ, ILQ_FOLLOWERS
 
 import stackopt as so
-from stackopt import lqaffine, lqfollowers
-from stackopt.convex import ConvexGame
-from stackopt.nonlinear import NonlinearGame
+from stackopt.games.convex import ConvexGame
+from stackopt.games.nonlinear import NonlinearGame
+from stackopt.lq import affine as lqaffine
+from stackopt.lq import followers as lqfollowers
 
 pytestmark = pytest.mark.casadi
 

@@ -9,7 +9,7 @@ module of its own layer or a lower one, in the order
 
 (``strategy`` is the seam: what a backend returns and the pipeline realizes).
 Besides: no import cycle, no private name imported from another module, the
-independent LQ reference (``lqreference``) imported only by the certificates,
+independent LQ reference (``lq.reference``) imported only by the certificates,
 and the example problems (``stackopt.problems``) only by the command line.
 
 :data:`PENDING` lists the imports that still break these rules, each to be
@@ -29,13 +29,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "stackopt"
 
 LAYERS: list[tuple[str, set[str]]] = [
-    ("games", {"exceptions", "cache", "game", "convex", "nonlinear", "bilevel", "symbolic",
-               "result"}),
-    ("lq", {"lqalgebra", "lqaffine", "lqcore", "lqfollowers", "lqreference", "residuals"}),
+    ("games", {"_moved", "exceptions", "cache", "symbolic", "result", "games"}),
+    ("lq", {"lq", "residuals"}),
     ("strategy", {"strategy"}),
     ("backends", {"backends"}),
-    ("pipeline", {"grading", "play", "play_convex", "play_feedback", "follower_checks",
-                  "starts"}),
+    ("pipeline", {"pipeline"}),
     ("solving", {"solving"}),
     ("simulate", {"simulate", "estimation", "metrics"}),
     ("study/search", {"montecarlo", "study", "search"}),
@@ -123,7 +121,7 @@ def _violations() -> set[tuple[str, str, str]]:
             there = _layer(target)
             if here is not None and there is not None and there > here:
                 found.add((importer, target, f"{LAYERS[here][0]} imports {LAYERS[there][0]}"))
-            if target.endswith("lqreference") and not importer.startswith(
+            if target == "stackopt.lq.reference" and not importer.startswith(
                     ("stackopt.search.certificate",)):
                 found.add((importer, target, "the independent reference"))
             if name.startswith("_") and not name.startswith("__") and target != importer:

@@ -14,7 +14,7 @@ from stackopt.problems import get
 from tolerances import PAPER, PIPELINE
 
 import stackopt as so
-from stackopt import lqcore as lq
+from stackopt.lq import core as lq
 
 TWO_DEC = PAPER["two_decimals_abs"]
 

@@ -11,7 +11,7 @@ from strategies import games, random_game
 from tolerances import LQ
 
 import stackopt as so
-from stackopt import lqcore as lq
+from stackopt.lq import core as lq
 
 PROPS = settings(max_examples=60, deadline=None)
 

@@ -2,7 +2,7 @@
 
 Expected values come from another path each time: the single-game call of the
 same function (batched vs unbatched), the constant-matrix call (time-varying
-vs time-invariant), or :mod:`stackopt.lqreference` (sparse KKT solves, FB
+vs time-invariant), or :mod:`stackopt.lq.reference` (sparse KKT solves, FB
 equilibria from rollout values and least squares), on random games with
 spectral radius up to 3.5 and horizons up to 300 where the numbers stay finite.
 """
@@ -19,8 +19,8 @@ from strategies import random_game
 from tolerances import LQCORE
 
 import stackopt as so
-from stackopt import lqcore as lq
-from stackopt import lqreference as ref
+from stackopt.lq import core as lq
+from stackopt.lq import reference as ref
 
 PROPS = settings(max_examples=40, deadline=None)
 

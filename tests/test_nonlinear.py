@@ -7,7 +7,7 @@ Independent checks:
   returned trajectory, computed here by a second code path (derivatives
   built here with CasADi, and a dense per-stage solve of the stage
   Q-functions :math:`\\tfrac12 z^\\top (H + J^\\top S J) z + \\dots`, not
-  stackopt.lqaffine);
+  stackopt.lq.affine);
 * dynamic programming for a scalar nonlinear game whose nonlinearity is
   scaled by eps: the iterated-LQ fixed point drops the dynamics' second
   derivatives, so its gap to the exact feedback equilibrium must vanish at
@@ -28,8 +28,9 @@ from stackopt.problems import collision_unicycle as cu
 from tolerances import ILQ
 
 import stackopt as so
-from stackopt.convex import LinearConstraint
-from stackopt.nonlinear import BufferedFunction, NonlinearGame
+from stackopt.games.convex import LinearConstraint
+from stackopt.games.nonlinear import BufferedFunction, NonlinearGame
+from stackopt.residuals import DEFAULT_TOL
 
 pytestmark = pytest.mark.casadi
 
@@ -473,7 +474,7 @@ def test_inactive_follower_bounds_change_nothing() -> None:
                                                                 u_upper=[wide]))
     res = so.solve(bounded, [1.0, 0.0], info="feedback")
     assert res.status is so.Status.OPTIMAL
-    assert rel(res.u_leader, free.u_leader) <= 10 * so.play.DEFAULT_TOL
+    assert rel(res.u_leader, free.u_leader) <= 10 * DEFAULT_TOL
 
 
 @pytest.mark.parametrize("weight,draw", [(1.0, 1), (1.0, 8)])
@@ -532,7 +533,7 @@ def test_conversions_are_exact() -> None:
     rng = np.random.default_rng(0)
     uL, uF = rng.standard_normal((6, 1)), rng.standard_normal((6, 1))
     x = nl.rollout([1.0, -1.0], uL, uF)
-    from stackopt import lqcore
+    from stackopt.lq import core as lqcore
 
     # the same products, summed in another order: equal to rounding
     np.testing.assert_allclose(x, lqcore.rollout(lq.A, lq.B_leader, lq.B_follower,

@@ -26,7 +26,7 @@ from strategies import random_game
 from tolerances import CASADI, NONLINEAR_OL
 
 import stackopt as so
-from stackopt.nonlinear import NonlinearGame
+from stackopt.games.nonlinear import NonlinearGame
 
 pytestmark = pytest.mark.casadi
 

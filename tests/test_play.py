@@ -20,9 +20,9 @@ from strategies import random_game
 from tolerances import PIPELINE
 
 import stackopt as so
-from stackopt import lqcore
-from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel
-from stackopt.play import grade
+from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.lq import core as lqcore
+from stackopt.pipeline.realize import grade
 from stackopt.residuals import DEFAULT_TOL, GROSS_TOL, relative
 from stackopt.result import Status
 
@@ -512,8 +512,8 @@ def test_a_converged_point_ipopt_stopped_at_is_kept_when_its_checks_hold(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """IPOPT's "search direction too small" at a solved point: graded on the residuals."""
     from stackopt.backends import get_backend
-    from stackopt.backends.casadi_kkt import STATUS_MAP
-    from stackopt.convex import as_convex
+    from stackopt.backends.casadi.kkt import STATUS_MAP
+    from stackopt.games.convex import as_convex
 
     for code in ("Search_Direction_Becomes_Too_Small", "Solved_To_Acceptable_Level",
                  "Restoration_Failed", "Error_In_Step_Computation", "Invalid_Number_Detected",

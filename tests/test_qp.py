@@ -21,11 +21,11 @@ from strategies import games, random_game
 from tolerances import QP
 
 import stackopt as so
-from stackopt import lqcore as lq
-from stackopt.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.lq import core as lq
 
 cp = pytest.importorskip("cvxpy")
-qp = pytest.importorskip("stackopt.backends.qp")
+qp = pytest.importorskip("stackopt.backends.qp.backend")
 
 pytestmark = pytest.mark.qp
 

@@ -20,7 +20,7 @@ from strategies import games, random_affine_cost, random_affine_game, random_gam
 from tolerances import CASADI, ILQ, LQCORE, MONTECARLO, QP, TERMS
 
 import stackopt as so
-from stackopt import lqcore
+from stackopt.lq import core as lqcore
 
 # (seed, n, m_L, m_F, T, spectral radius): unstable games and long horizons included.
 CASES = [(0, 3, 1, 1, 20, 0.9), (1, 4, 2, 1, 60, 1.5), (2, 3, 1, 2, 100, 3.5),

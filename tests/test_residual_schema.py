@@ -10,7 +10,7 @@ import pytest
 from strategies import random_followers_game, random_game
 
 import stackopt as so
-from stackopt.grading import grade
+from stackopt.pipeline.grading import grade
 from stackopt.residuals import GROSS_TOL, KINDS, RESIDUALS, residual_kind
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "user_guide" / "backends.md"

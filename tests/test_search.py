@@ -16,7 +16,7 @@ from strategies import random_game
 from tolerances import SEARCH
 
 import stackopt as so
-from stackopt import lqcore as lq
+from stackopt.lq import core as lq
 
 #: The paper's b' totals (App. B printed 1390.6, NOTES.md 1390.579; App. C 299.426):
 #: the issue's thresholds.
@@ -577,7 +577,7 @@ def test_cli_json(argv: list[str], target: float, has_bound: bool,
 def _problem_file(folder: Path, *body: str) -> Path:
     """A user problem file: the imports, then ``def problem():`` with ``body`` as its lines."""
     path = folder / "user_problem.py"
-    head = ["import stackopt as so", "from stackopt.convex import ConvexGame",
+    head = ["import stackopt as so", "from stackopt.games.convex import ConvexGame",
             "from stackopt.problems import Problem, get", "def problem():"]
     path.write_text("\n".join(head + [f"    {line}" for line in body]) + "\n")
     return path
@@ -604,7 +604,7 @@ def test_cli_table_and_problem_file(tmp_path: Path, capsys: pytest.CaptureFixtur
 @pytest.mark.casadi
 @pytest.mark.qp
 def test_convex_search_with_leader_bounds_is_certified_by_qp() -> None:
-    from stackopt.convex import ConvexGame
+    from stackopt.games.convex import ConvexGame
 
     p = get("appendix_b")
     game = ConvexGame.from_lq(p.game, leader=dict(u_lower=[-3.0], u_upper=[3.0]))
@@ -626,7 +626,7 @@ def test_convex_search_with_leader_bounds_is_certified_by_qp() -> None:
 @pytest.mark.casadi
 @pytest.mark.qp
 def test_convex_search_of_an_lq_game_matches_the_lq_search(app_b_result) -> None:
-    from stackopt.convex import ConvexGame
+    from stackopt.games.convex import ConvexGame
 
     p, lq_res = app_b_result
     res = _search().search_convex(ConvexGame.from_lq(p.game), p.x0, 3, "diagonal", n_starts=1,
@@ -638,7 +638,7 @@ def test_convex_search_of_an_lq_game_matches_the_lq_search(app_b_result) -> None
 @pytest.mark.casadi
 def test_convex_finite_search_with_constrained_follower() -> None:
     """A belief with input bounds is an MPCC: no independent QP path, the status says so."""
-    from stackopt.convex import ConvexGame
+    from stackopt.games.convex import ConvexGame
 
     p = get("appendix_b")
     game = ConvexGame.from_lq(p.game, follower=dict(u_lower=[-5.0], u_upper=[5.0]))

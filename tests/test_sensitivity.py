@@ -26,8 +26,9 @@ ca = pytest.importorskip("casadi")
 
 
 def _modules() -> tuple[Any, Any, Any]:
-    from stackopt import convex, search
-    from stackopt.backends import casadi_sensitivity as sensitivity
+    from stackopt import search
+    from stackopt.backends.casadi import sensitivity as sensitivity
+    from stackopt.games import convex as convex
 
     return convex, search, sensitivity
 

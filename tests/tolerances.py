@@ -64,7 +64,7 @@ MONTECARLO = {
     "theory_rel": 1e-9,         # optimality inequalities (true belief lowest where theory says so)
 }
 
-#: Exact derivatives of convex-game belief updates (stackopt.backends.casadi_sensitivity).
+#: Exact derivatives of convex-game belief updates (stackopt.backends.casadi.sensitivity).
 SENSITIVITY = {
     "fd_step": 1e-5,             # central-difference step of the reference gradient
     "exact_vs_fd": 1e-5,         # the brief's agreement (relative to max(1, |fd|_inf))
@@ -75,7 +75,7 @@ SENSITIVITY = {
     "search_exact_vs_fd": 1e-6,  # best costs of the two gradient modes from the same starts
 }
 
-#: The shared play-and-check pipeline (stackopt.play): any backend, graded optimal.
+#: The shared play-and-check pipeline (stackopt.pipeline.realize): any backend, graded optimal.
 PIPELINE = {
     "optimal_vs_reference": 1e-6,  # an optimal result against the independent sparse KKT solve
     "appendix_exact_abs": 5e-4,    # the appendix costs at their exact digits
@@ -84,7 +84,7 @@ PIPELINE = {
     "fused_check": 1e-12,          # PlayCheck's one product vs the separate equations: rounding
 }
 
-#: The LQ core (stackopt.lqcore) against itself and against stackopt.lqreference.
+#: The LQ core (stackopt.lq.core) against itself and against stackopt.lq.reference.
 LQCORE = {
     "same_operations": 1e-14,     # time-varying / batched calls doing the very same operations
     "batched_vs_single": 1e-9,    # stacks (Woodbury OLSE step) vs single games (gesv step)
@@ -135,7 +135,7 @@ TERMS = {
                                   # (exact for quadratics), relative to the cost-to-go values
 }
 
-#: Several followers (stackopt.lqfollowers) against the sparse KKT / rollout second paths.
+#: Several followers (stackopt.lq.followers) against the sparse KKT / rollout second paths.
 FOLLOWERS = {
     # the O(T) sweeps vs one sparse LU of the whole KKT system: both backward stable,
     # but with rho(A) = 3.5 over T = 100 the KKT system's condition number reaches

@@ -56,7 +56,7 @@ def _found(module: str) -> bool:
 REGISTRY: dict[str, BackendEntry] = {
     "lq": BackendEntry("stackopt.backends.lq", "LQBackend", (), ""),
     "ilq": BackendEntry("stackopt.backends.ilq", "ILQBackend", ("casadi",), "casadi"),
-    "casadi": BackendEntry("stackopt.backends.casadi_kkt", "CasadiKKTBackend", ("casadi",),
+    "casadi": BackendEntry("stackopt.backends.casadi", "CasadiKKTBackend", ("casadi",),
                            "casadi"),
     "qp": BackendEntry("stackopt.backends.qp", "QPBackend", ("cvxpy", "clarabel"), "qp"),
 }

@@ -55,7 +55,7 @@ class Backend(Protocol):
 
         A backend never realizes or grades: :func:`stackopt.solve` realizes
         the returned :class:`~stackopt.strategy.Strategy` against the TRUE
-        follower(s) (:func:`stackopt.play.realize`), checks and grades it.
+        follower(s) (:func:`stackopt.pipeline.realize.realize`), checks and grades it.
 
         Parameters
         ----------
@@ -183,7 +183,8 @@ def check_warm_start(warm_start: Any, game: Any, info: str) -> Result | None:
 
 
 #: ``plan(game, x0, beliefs) -> Strategy``: a backend's open-loop plan against k
-#: believed followers (follower fields stacked, see :func:`stackopt.play.realize_lq_followers`).
+#: believed followers (follower fields stacked, see
+#: :func:`stackopt.pipeline.realize.realize_lq_followers`).
 FollowersPlanner = Callable[[Any, Any, tuple[Any, ...]], Any]
 
 
@@ -194,11 +195,11 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any,
     The frame every non-closed-form backend shares for such games: the
     beliefs checked (one per follower, None for the truth); the believed
     followers' Nash response checked to be unique (their O(T) sweep
-    :func:`~stackopt.lqfollowers.nash_riccati`: its pivots are the
+    :func:`~stackopt.lq.followers.nash_riccati`: its pivots are the
     followers' stacked stationarity system eliminated stage by stage, so a
     singular pivot is a non-unique response and the leader's problem is not
     defined); then the backend's plan against them, to be realized by
-    :func:`~stackopt.play.realize_lq_followers` (the TRUE followers' Nash
+    :func:`~stackopt.pipeline.realize.realize_lq_followers` (the TRUE followers' Nash
     response to the plan, their uniqueness checked too).
 
     Returns
@@ -211,7 +212,7 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any,
     stackopt.NashNotUnique
         If the believed followers' Nash response is not unique.
     """
-    from ..lqfollowers import NASH_RCOND, followers_riccati, not_unique
+    from ..lq.followers import NASH_RCOND, followers_riccati, not_unique
 
     beliefs = game.check_beliefs(belief)
     x0v = game.check_x0(x0)
@@ -233,7 +234,7 @@ def lq_followers_game(game: Any) -> Any:
     unconstrained quadratic players (``game.is_lq``) is the LQ game of its
     ``to_lq()``; None for any other game (an LQGame is returned as is).
     """
-    from ..game import LQGame
+    from ..games.lqgame import LQGame
 
     if isinstance(game, LQGame):
         return game
@@ -254,7 +255,7 @@ def lq_beliefs(game: Any, belief: Any) -> Any:
         Naming ``belief[j]`` when an entry is constrained or not quadratic.
     """
     from ..exceptions import GameError
-    from ..game import LQGame
+    from ..games.lqgame import LQGame
 
     if isinstance(game, LQGame) or belief is None:
         return belief

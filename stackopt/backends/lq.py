@@ -1,6 +1,6 @@
 r"""Closed-form LQ backend: OL and FB Stackelberg equilibria with numpy/scipy.
 
-The numerics live in :mod:`stackopt.lqcore`; this module is the backend
+The numerics live in :mod:`stackopt.lq.core`; this module is the backend
 around them.
 """
 
@@ -13,8 +13,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
-from ..lqcore import (
+from ..games.lqgame import LQGame, QuadraticCost
+from ..lq.core import (
     FEEDBACK,
     INFOS,
     OL_METHODS,
@@ -26,7 +26,7 @@ from ..lqcore import (
     olse_controls,
     olse_plan,
 )
-from ..lqfollowers import NashRiccati, feedback_sweep, olse
+from ..lq.followers import NashRiccati, feedback_sweep, olse
 from ..residuals import leader_feedback_residuals, leader_feedback_residuals_affine, relative
 from ..result import SolverStats
 from ..strategy import Strategy
@@ -43,14 +43,14 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
                 method: str = "recursion") -> Strategy:
     """The leader's closed-form strategy under ``belief``, with what it anticipated.
 
-    OL: the OLSE plan of :func:`~stackopt.lqcore.olse_controls`; the
+    OL: the OLSE plan of :func:`~stackopt.lq.core.olse_controls`; the
     anticipated play is the TPBVP solution itself (states of its stable
     forward map, the belief-follower's controls and costates), and the
     leader's condition is the relative TPBVP residual ``tpbvp``.  For
     ``method="batch"`` there is no TPBVP solution: nothing is anticipated, and
     the leader's check ``leader_plan`` is the plan's relative distance to the
     TPBVP's (:func:`_batch_leader_residual`).  FB: the FSE gains of
-    :func:`~stackopt.lqcore.fse` with the believed follower's gains and value
+    :func:`~stackopt.lq.core.fse` with the believed follower's gains and value
     matrices and the leader's values (``Strategy.V_leader``): the pipeline
     checks the leader's conditions (:func:`~stackopt.residuals.leader_feedback_residuals`)
     in one pass with the follower's.  Costs with linear or cross terms: the
@@ -65,7 +65,7 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     belief : QuadraticCost
         The (checked) follower model the leader optimizes against.
     method : {"recursion", "sparse", "batch"}
-        OL only, see :func:`~stackopt.lqcore.olse_maps`.
+        OL only, see :func:`~stackopt.lq.core.olse_maps`.
 
     Returns
     -------
@@ -113,10 +113,10 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
                        ) -> tuple[Strategy, NashRiccati | None]:
     """The leader's closed-form strategy against k believed followers in Nash.
 
-    OL: the OLSE of :func:`~stackopt.lqfollowers.olse`, anticipating the
+    OL: the OLSE of :func:`~stackopt.lq.followers.olse`, anticipating the
     believed followers' Nash play (states, stacked controls and costates),
     checked by its relative TPBVP residual ``tpbvp``.  FB: the FSE of
-    :func:`~stackopt.lqfollowers.feedback_sweep`, the believed followers'
+    :func:`~stackopt.lq.followers.feedback_sweep`, the believed followers'
     stacked gains and value matrices, the leader checked by
     :func:`~stackopt.residuals.leader_feedback_residuals` with the stacked inputs.
 
@@ -134,11 +134,11 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
     Returns
     -------
     Strategy
-        Follower fields stacked (see :func:`~stackopt.play.realize_lq_followers`);
+        Follower fields stacked (see :func:`~stackopt.pipeline.realize.realize_lq_followers`);
         ``stats.extra["nash_rcond"]`` the believed followers' smallest pivot
         (OL) or stage-system (FB) reciprocal condition; FB also
         ``stats.extra["plan_tangent"]``, the sweep's ``(sensitivity,
-        dK_leader)`` for :func:`~stackopt.play.realize_lq_followers`.
+        dK_leader)`` for :func:`~stackopt.pipeline.realize.realize_lq_followers`.
     NashRiccati or None
         OL: the believed followers' sweep (the TRUE one when they are the truth).
 
@@ -198,8 +198,8 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
 
     The strategy is :func:`lq_strategy` (:func:`followers_strategy` with a
     sequence of followers); :func:`stackopt.solve` realizes it against the
-    TRUE follower(s) (:func:`stackopt.play.realize_lq`,
-    :func:`~stackopt.play.realize_lq_followers`), checks and grades it.
+    TRUE follower(s) (:func:`stackopt.pipeline.realize.realize_lq`,
+    :func:`~stackopt.pipeline.realize.realize_lq_followers`), checks and grades it.
 
     Parameters
     ----------
@@ -216,7 +216,7 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         plans against the believed followers' Nash response, the TRUE
         followers' Nash response is played.
     method : {"recursion", "sparse", "batch"}
-        OL only: how the OLSE is computed (see :func:`~stackopt.lqcore.olse_maps`);
+        OL only: how the OLSE is computed (see :func:`~stackopt.lq.core.olse_maps`);
         default ``"recursion"``; ignored under ``"feedback"``; ``"batch"``
         is for one follower.
 
@@ -224,7 +224,7 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
     -------
     Strategy
         Realized into a Result whose residuals are, all relative (see
-        :mod:`stackopt.play`): OL ``tpbvp`` (the leader's optimality system),
+        :mod:`stackopt.pipeline.realize`): OL ``tpbvp`` (the leader's optimality system),
         ``follower_stationarity`` and ``follower_costate`` (the TRUE
         follower's KKT conditions at the realized play); FB
         ``leader_stationarity``, ``leader_value``, ``follower_stationarity``,

@@ -25,12 +25,12 @@ an exact convex QP over ALL leader plans with an update at :math:`\tau`; FB:
 :func:`fb_best_gains`, a best-known local optimum over gain sequences, and the
 Markov-perfectness check :func:`markov_perfect_check` of Def. 3), and the
 inverse construction of Prop. 2 (:func:`inverse_belief`).  General games
-(:class:`~stackopt.convex.ConvexGame`, :class:`~stackopt.NonlinearGame`) are
+(:class:`~stackopt.games.convex.ConvexGame`, :class:`~stackopt.NonlinearGame`) are
 searched through a backend by :func:`search_convex`, under either
 information structure, over the same families (a belief is the follower
 :class:`~stackopt.PlayerModel` with the family's quadratic cost): in open
 loop on a ConvexGame with exact gradients by implicit differentiation of the
-backend's NLP solutions (:mod:`stackopt.backends.casadi_sensitivity`), else
+backend's NLP solutions (:mod:`stackopt.backends.casadi.sensitivity`), else
 with finite differences.  The lower bound, the best-known FB gains, the
 Markov check and the inverse construction are results of the LQ closed form:
 LQ games only.

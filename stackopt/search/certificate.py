@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..game import LQGame, QuadraticCost
-from ..lqcore import FEEDBACK, OPEN_LOOP, ConditioningWarning, feedback_rollout
-from ..lqreference import (
+from ..games.lqgame import LQGame, QuadraticCost
+from ..lq.core import FEEDBACK, OPEN_LOOP, ConditioningWarning, feedback_rollout
+from ..lq.reference import (
     follower_feedback_reference,
     followers_fse_reference,
     followers_olse_kkt,
@@ -94,7 +94,7 @@ def _fb_segment_reference(game: LQGame, gains: FloatArray, x_start: FloatArray,
                           steps: int) -> tuple[float, FloatArray]:
     """Leader cost of ``steps`` stages of announced gains against the TRUE follower, and x_steps.
 
-    The follower's response by :func:`stackopt.lqreference.follower_feedback_reference`.
+    The follower's response by :func:`stackopt.lq.reference.follower_feedback_reference`.
     """
     KF, _ = follower_feedback_reference(game, gains)
     x, uL, _ = feedback_rollout(game, x_start, gains, KF)
@@ -109,10 +109,10 @@ def finite_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: QuadraticCost
     recursion (:func:`simulated_cost` uses the sparse TPBVP solve); if the
     recursion falls back to the sparse solve (ill-conditioned), the paper's
     batch formula is used instead so that the two paths stay different.  FB:
-    the independent path of :mod:`stackopt.lqreference` (the FSE and the true
+    the independent path of :mod:`stackopt.lq.reference` (the FSE and the true
     follower's response by backward induction on rollout values with
     least-squares stage problems), which shares no recursion with the
-    :mod:`stackopt.lqcore` FSE that :func:`simulated_cost` uses.
+    :mod:`stackopt.lq.core` FSE that :func:`simulated_cost` uses.
 
     Parameters
     ----------
@@ -158,7 +158,7 @@ def _followers_segment(game: LQGame, info: str, beliefs: tuple[QuadraticCost, ..
                        x_start: FloatArray, steps: int) -> tuple[float, FloatArray]:
     """Leader cost of the first ``steps`` stages of the strategy under ``beliefs``, and x_steps.
 
-    The strategy by :mod:`stackopt.lqreference` (OL: the OLSE as one sparse
+    The strategy by :mod:`stackopt.lq.reference` (OL: the OLSE as one sparse
     KKT solve; FB: the FSE by backward induction on rollout values), the TRUE
     followers' Nash response to it by the same module (OL: their stacked
     sparse KKT system; FB: their stage Nash by the dense vec-form solve), the
@@ -184,13 +184,13 @@ def _followers_segment(game: LQGame, info: str, beliefs: tuple[QuadraticCost, ..
 
 def followers_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: Any, b2: Any,
                           tau: int) -> tuple[float, str]:
-    r"""The certificate's second path with k followers, through :mod:`stackopt.lqreference`.
+    r"""The certificate's second path with k followers, through :mod:`stackopt.lq.reference`.
 
     The same two-phase play as :func:`stackopt.simulate_belief_update` (the
     strategy under ``b1`` announced at 0, the TRUE followers' Nash response
     to all of it, the first :math:`\tau` steps; then the strategy under
     ``b2`` on :math:`[\tau, T]` from :math:`x_\tau`), every piece by the
-    independent references: no step is shared with the :mod:`stackopt.lqfollowers`
+    independent references: no step is shared with the :mod:`stackopt.lq.followers`
     sweeps of the first path.
 
     Parameters

@@ -11,8 +11,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError, StackoptError
-from ..game import QuadraticCost, require_single_follower
-from ..lqcore import (
+from ..games.lqgame import QuadraticCost, require_single_follower
+from ..lq.core import (
     OPEN_LOOP,
 )
 from ..result import Status
@@ -47,7 +47,7 @@ class ConvexObjective:
 
     The value and the exact gradient by implicit differentiation of the
     backend's NLP solutions
-    (:class:`~stackopt.backends.casadi_sensitivity.RealizedCostSensitivity`), chained with
+    (:class:`~stackopt.backends.casadi.sensitivity.RealizedCostSensitivity`), chained with
     :math:`\partial\beta/\partial\theta` of the family by CasADi AD.  Where no
     exact gradient exists (degenerate active set, singular KKT matrix) or the
     beliefs make the leader's problem an MPCC, the gradient is central finite
@@ -129,7 +129,7 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     (default the ``ilq`` backend) the leader's policy is the iterated-LQ
     feedback equilibrium against the belief; the TRUE follower (with its
     constraints) responds.  A belief of a family is a follower
-    :class:`~stackopt.convex.PlayerModel`: ``belief_model`` (default the
+    :class:`~stackopt.games.convex.PlayerModel`: ``belief_model`` (default the
     true follower: same constraints) with the family's quadratic cost
     (:meth:`PlayerModel.with_quadratic`), for every game kind and
     information structure.
@@ -143,7 +143,7 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         :func:`stackopt.solve` names the backends).
     x0, tau, family, models, seed, n_starts
         As in :func:`search`; a finite family may hold
-        :class:`~stackopt.convex.PlayerModel` or QuadraticCost entries.
+        :class:`~stackopt.games.convex.PlayerModel` or QuadraticCost entries.
     info : {"open_loop", "feedback"}
         The information structure (default open loop).
     maxiter : int
@@ -190,7 +190,7 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     Notes
     -----
     The exact gradient (the casadi backend's ``realized_cost_sensitivity``,
-    :mod:`stackopt.backends.casadi_sensitivity`): the realized cost is a
+    :mod:`stackopt.backends.casadi.sensitivity`): the realized cost is a
     chain of four NLP solutions (leader plan under :math:`b^1`, true follower
     response, leader plan under :math:`b^2` from :math:`x_\tau`, response);
     each is differentiated by the implicit-function theorem on its KKT system
@@ -206,8 +206,8 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     """
     require_single_follower(game, "search_convex")
     from ..backends import get_backend
-    from ..convex import ConvexGame, PlayerModel
-    from ..nonlinear import NonlinearGame
+    from ..games.convex import ConvexGame, PlayerModel
+    from ..games.nonlinear import NonlinearGame
 
     if not isinstance(game, (ConvexGame, NonlinearGame)):
         raise GameError(f"game must be a ConvexGame or a NonlinearGame, got "
@@ -372,7 +372,7 @@ def _exact_lq(game: Any) -> Any:
 
     Exactly: time-invariant linear dynamics, unconstrained quadratic players.
     """
-    from ..nonlinear import as_nonlinear
+    from ..games.nonlinear import as_nonlinear
 
     nl = as_nonlinear(game)[0]
     return nl.to_lq() if nl.is_lq else None
@@ -395,7 +395,7 @@ def _replayed_cost(game: Any, x0: FloatArray, sim: Any) -> float:
     trajectory: a check of the simulation's bookkeeping (segments joined at
     the update, costs summed), with no solver in it.  NaN for a failed play.
     """
-    from ..nonlinear import as_nonlinear
+    from ..games.nonlinear import as_nonlinear
 
     if not sim.status.ok:
         return float("nan")
@@ -406,7 +406,7 @@ def _replayed_cost(game: Any, x0: FloatArray, sim: Any) -> float:
 
 def _finite_of_models(models: Mapping[str, Any] | Sequence[Any]) -> FiniteFamily:
     """A finite family whose entries may be PlayerModels (their quadratic cost is kept)."""
-    from ..convex import PlayerModel
+    from ..games.convex import PlayerModel
 
     items = list(models.items()) if isinstance(models, Mapping) else \
         [(f"model{i}", m) for i, m in enumerate(models)]

@@ -13,8 +13,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost, require_plain
-from ..lqcore import (
+from ..games.lqgame import LQGame, QuadraticCost, require_plain
+from ..lq.core import (
     FEEDBACK,
     INFOS,
     OPEN_LOOP,

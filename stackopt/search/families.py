@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import QuadraticCost
+from ..games.lqgame import QuadraticCost
 
 FloatArray = NDArray[np.float64]
 

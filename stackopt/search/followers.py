@@ -14,9 +14,9 @@ Each :math:`\mathcal F_j` is a finite set of follower j's models; all
 :math:`(\prod_j |\mathcal F_j|)^2` pairs are evaluated (only the
 :math:`\prod_j |\mathcal F_j|` diagonal ones when :math:`\tau = T`: ``b2`` is
 then unused).  The first path is the numpy one of
-:mod:`stackopt.lqfollowers` (the O(T) sweeps, through ``simulate_belief_update``);
+:mod:`stackopt.lq.followers` (the O(T) sweeps, through ``simulate_belief_update``);
 the certificate's second path is :func:`~.certificate.followers_second_cost`
-(the sparse KKT and rollout references of :mod:`stackopt.lqreference`).  In
+(the sparse KKT and rollout references of :mod:`stackopt.lq.reference`).  In
 open loop the lower bound :func:`~.bounds.ol_lower_bound` is computed for k
 followers too.  Continuous families (CasADi gradients through the
 k-follower recursions) and the FB gain NLPs are for one follower only.
@@ -34,8 +34,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
-from ..lqcore import OPEN_LOOP
+from ..games.lqgame import LQGame, QuadraticCost
+from ..lq.core import OPEN_LOOP
 from ..result import Status
 from ..simulate import simulate_belief_update
 from .bounds import ol_lower_bound

@@ -8,8 +8,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost, require_single_follower
-from ..lqcore import (
+from ..games.lqgame import LQGame, QuadraticCost, require_single_follower
+from ..lq.core import (
     INFOS,
     OPEN_LOOP,
     fse_gains,

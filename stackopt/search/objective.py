@@ -12,8 +12,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import GameError
-from ..game import LQGame, QuadraticCost
-from ..lqcore import (
+from ..games.lqgame import LQGame, QuadraticCost
+from ..lq.core import (
     INFOS,
     OPEN_LOOP,
     follower_riccati,

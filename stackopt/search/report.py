@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..game import LQGame, QuadraticCost
+from ..games.lqgame import LQGame, QuadraticCost
 from .convex import search_convex
 from .core import check_info_tau, search
 from .families import FiniteFamily

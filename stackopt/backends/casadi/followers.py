@@ -1,0 +1,887 @@
+r"""CasADi backend, k followers: the leader's NLP with every believed follower's KKT system.
+
+Formulation (multiple shooting, open loop, an :class:`~stackopt.LQGame` with
+a sequence of followers).  The decision variables are the states
+:math:`x_1, \dots, x_T`, the leader's plan, every follower's controls
+:math:`u^j_t` and its own costates :math:`p^j_{t+1}`.  Follower j's
+Lagrangian, given the others' controls (they enter through the shared
+dynamics),
+
+.. math::
+
+    \mathcal L^j = x_T^\top Q^j_T x_T + \sum_{t=0}^{T-1} \Big[x_t^\top Q^j x_t
+    + u^{j\top}_t R^j u^j_t + p^{j\top}_{t+1} \big(A x_t + B^L u^L_t
+    + \textstyle\sum_i B^i u^i_t - x_{t+1}\big)\Big],
+
+and the leader solves
+
+.. math::
+
+    \min\ J^L \quad \text{s.t.}\quad \text{dynamics},\quad
+    \nabla_{u^j} \mathcal L^j = 0,\ \nabla_{x} \mathcal L^j = 0\quad (j = 1..k):
+
+the stacked KKT system of the followers' open-loop Nash equilibrium over
+whole control sequences (necessary and sufficient: each follower's problem is
+a convex QP in its own controls, :math:`R^j \succ 0`).  It is an
+equality-constrained QP, solved exactly by its KKT system
+(:class:`~stackopt.backends.casadi.nlp.EqualityQP`: one sparse LU per
+belief, kept, so a re-solve from another :math:`x_0` is one
+back-substitution), IPOPT only when that system is singular.  The believed
+followers' :math:`(Q^j, R^j, Q^j_T)` are NLP parameters: the NLP is built once
+per game structure (dynamics, horizon, leader) and re-solved for new
+:math:`x_0` and beliefs.
+
+The realized play is the TRUE followers' Nash response to the plan
+(:func:`stackopt.pipeline.realize.realize_lq_followers`: their stacked KKT system at the
+fixed plan, a square linear system, by the O(T) sweep of
+:mod:`stackopt.lq.followers`; unique or refused with
+:class:`~stackopt.NashNotUnique`, so no optimistic selection is needed),
+checked per follower and graded there, as for the lq and qp backends.
+
+Bounded followers (a :class:`~stackopt.ConvexGame` of quadratic players
+with constant control bounds, time-invariant dynamics): each believed
+follower's bounds add multipliers, rows and Scholtes' relaxed
+complementarity to its KKT system (:class:`FollowersProblem`, its weights
+still parameters), solved by IPOPT along :data:`FOLLOWERS_SCHEDULE`.
+
+General followers (:meth:`FollowersProblem.general`: any other
+:class:`~stackopt.ConvexGame` or a :class:`~stackopt.NonlinearGame`): every
+follower's problem is built by the two-player backend's per-player code
+(:func:`~stackopt.backends.casadi.nlp.follower_system`: its cost, bounds
+(per stage too), :class:`~stackopt.LinearConstraint` rows, convex callables,
+its Lagrangian and gradient), in its own controls and the shared states, the
+others' controls entering through the dynamics; time-varying matrices and
+nonlinear dynamics stage by stage; the same homotopy.  On a NonlinearGame
+each follower's conditions are first order and its second-order check
+(:class:`~stackopt.backends.casadi.nlp._SecondOrder`, per follower) is
+graded: a local equilibrium, as with one follower.
+
+The leader's grade is the one of the two-player backend
+(:func:`~stackopt.backends.casadi.nlp.leader_kkt_residuals`:
+``leader_stationarity``, ``leader_constraints``, ``belief_complementarity``,
+one scaling), plus each believed follower's KKT residuals
+(``belief[j]_stationarity``, ...), so ``optimal`` means the same with k
+followers.  The realized play is the anticipated one when the leader planned
+against the TRUE followers, else their Nash response at the plan
+(:meth:`FollowersProblem.respond`: an exact penalty of the complementarity,
+the smoothed Fischer-Burmeister equations when it stalls); each follower is
+checked on its own problem (:func:`stackopt.pipeline.realize.realize_convex_followers`:
+its KKT residuals, and its optimality gap against :func:`best_response_cost`
+or :class:`OwnProblem`, a plain solve of its problem given the others, from
+the play and from seeded starts for a non-quadratic follower).  A
+non-quadratic follower's convexity in its own controls is checked as with one
+follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
+skips it).  ``warm_start`` is checked but not used.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ...games.lqgame import LQGame
+from ...lq.followers import not_unique
+from ...result import SolverStats
+from ...strategy import Strategy
+
+FloatArray = NDArray[np.float64]
+
+OPEN_LOOP = "open_loop"
+
+#: The Scholtes schedule with bounded followers: the two-player default continued to
+#: 1e-12, because a bound active at a small multiplier leaves the control off by about
+#: epsilon / multiplier (1e-5 relative seen at epsilon = 1e-8, n = 3, T = 8).
+FOLLOWERS_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12)
+
+
+#: A response at a fixed plan counts as complementary (the penalty's answer kept) below
+#: this relative complementarity (:meth:`FollowersProblem.complementarity`).
+RESPONSE_COMPLEMENTARITY = 1e-10
+
+#: The smoothing of the Fischer-Burmeister response (mu s = delta), decreasing: started
+#: large, where the system is nearly the followers' unconstrained one (from delta = 1e-2
+#: or 1 IPOPT reported local infeasibility on plans made against a wrong belief, n = 3,
+#: T = 8; from 1e2 the continuation reached mu s ~ 1e-18 there).
+FB_SCHEDULE: tuple[float, ...] = (1e2, 1e1, 1.0, 1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10,
+                                  1e-12, 1e-14)
+
+
+def bound_rows(lower: FloatArray, upper: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r"""Finite bounds :math:`l \le u \le h` as rows :math:`E u - e \le 0` (E of +-unit rows)."""
+    m = lower.size
+    iu, il = np.flatnonzero(np.isfinite(upper)), np.flatnonzero(np.isfinite(lower))
+    eye = np.eye(m)
+    return np.vstack([eye[iu], -eye[il]]), np.concatenate([upper[iu], -lower[il]])
+
+
+class FollowersProblem:
+    r"""The leader's NLP against k quadratic followers' stacked KKT systems, built once.
+
+    Follower j's bounds :math:`l^j \le u^j_t \le h^j` (rows :math:`E^j u^j_t
+    \le e^j`, multipliers :math:`\mu^j_t \ge 0`) add :math:`E^{j\top}
+    \mu^j_t` to its stationarity in :math:`u^j_t`, the rows themselves and
+    Scholtes' relaxed complementarity :math:`\mu^j_t \circ (E^j u^j_t -
+    e^j) \ge -\varepsilon`, solved by IPOPT for the decreasing schedule of
+    :data:`~stackopt.backends.casadi.nlp.DEFAULT_SCHEDULE`, each solve warm
+    started from the previous (the MPCC homotopy of the two-player backend).
+    The leader's bounds are bounds of its variables.  Without any inequality
+    the NLP is the equality QP of the module docstring.
+
+    The general formulation (:meth:`general`) has the same attributes and
+    methods, with the models as constants.
+
+    Parameters
+    ----------
+    game : LQGame or ConvexGame
+        Time-invariant dynamics; the leader's cost (and, for a ConvexGame,
+        its constant bounds) enter the NLP.
+    follower_bounds : sequence of (ndarray, ndarray), or None
+        Each modelled follower's constant (lower, upper) bounds, ``+-inf``
+        where absent (None: none, as in an LQGame); the followers' weights are
+        parameters (see :meth:`parameters`).
+    solver_options : dict
+        IPOPT options over :data:`~stackopt.backends.casadi.nlp.IPOPT_DEFAULTS`.
+    """
+
+    #: each follower's number of inequality rows (over the horizon), in order
+    _lam_sizes: list[int]
+
+    def __init__(self, game: Any, follower_bounds: Any, solver_options: dict[str, Any]
+                 ) -> None:
+        import casadi as ca
+
+
+        start = time.perf_counter()
+        SYM = ca.MX.sym  # see below why MX
+        T, n, mL = game.horizon, game.n, game.m_leader
+        ms, Bs = game.m_followers, game.B_followers
+        A, BL = np.asarray(game.A), np.asarray(game.B_leader)
+        x0 = SYM("x0", n)
+        X = SYM("X", n, T)
+        UL = SYM("UL", mL, T)
+        Us = [SYM(f"U{j}", m, T) for j, m in enumerate(ms)]
+        Ps = [SYM(f"P{j}", n, T) for j in range(len(ms))]
+        if follower_bounds is None:  # an LQGame: no bounds
+            follower_bounds = [(np.full(m, -np.inf), np.full(m, np.inf)) for m in ms]
+        rows = [bound_rows(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+                for lo, hi in follower_bounds]
+        MUs = [SYM(f"MU{j}", E.shape[0], T) for j, (E, _) in enumerate(rows)]
+        lam_sizes = [E.shape[0] * T for E, _ in rows]
+        # the believed followers' weights: parameters, so a new belief needs no rebuild
+        Qs = [SYM(f"Q{j}", n, n) for j in range(len(ms))]
+        Rs = [SYM(f"R{j}", m, m) for j, m in enumerate(ms)]
+        QTs = [SYM(f"QT{j}", n, n) for j in range(len(ms))]
+        # Whole-horizon matrix expressions (columns are stages) in MX, not stage loops in
+        # SX: the graph has a few dozen nodes whatever T, and casadi's Jacobian of it
+        # takes 0.05 s at n = 8, T = 100, two followers (1 s with SX stage loops).
+        before = ca.horzcat(x0, X[:, :T - 1])            # x_0 .. x_{T-1}
+        dyn = (ca.mtimes(A, before) + ca.mtimes(BL, UL)
+               + sum(ca.mtimes(np.asarray(B), U) for B, U in zip(Bs, Us)) - X)
+        stationarity, ineq, comp = [], [], []
+        for B, U, P, Q, R, QT, (E, e), MU in zip(Bs, Us, Ps, Qs, Rs, QTs, rows, MUs):
+            # the gradient of follower j's Lagrangian in (u^j, x_1..x_T), P[:, t] = p_{t+1}
+            grad_u = 2.0 * ca.mtimes(R, U) + ca.mtimes(np.asarray(B).T, P)
+            if E.shape[0]:
+                grad_u += ca.mtimes(E.T, MU)
+                g_rows = ca.mtimes(E, U) - ca.repmat(e, 1, T)
+                ineq.append(ca.vec(g_rows))
+                comp.append(ca.vec(MU * g_rows))
+            grad_x = ca.horzcat(2.0 * ca.mtimes(Q, X[:, :T - 1]) + ca.mtimes(A.T, P[:, 1:])
+                                - P[:, :T - 1],
+                                2.0 * ca.mtimes(QT, X[:, T - 1]) - P[:, T - 1])
+            stationarity += [ca.vec(grad_u), ca.vec(grad_x)]
+        L = game.leader if isinstance(game, LQGame) else game.leader.quadratic
+        leader_cost = (ca.dot(before, ca.mtimes(L.Q, before)) + ca.dot(UL, ca.mtimes(L.R, UL))
+                       + ca.bilin(L.Q_terminal, X[:, T - 1], X[:, T - 1]))
+        w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
+                       *[ca.vec(P) for P in Ps], *[ca.vec(MU) for MU in MUs])
+        p = ca.vertcat(x0, *[ca.vertcat(ca.vec(Q), ca.vec(R), ca.vec(QT))
+                             for Q, R, QT in zip(Qs, Rs, QTs)])
+        lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
+        if not isinstance(game, LQGame):
+            lo, hi = game.leader.lower(mL), game.leader.upper(mL)
+            lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = np.tile(lo, T), np.tile(hi, T)
+        # the leader's weights are validated PSD (R > 0): its Hessian is convex
+        self._assemble(ca, game, w, p, leader_cost, ca.vertcat(ca.vec(dyn), *stationarity),
+                       ineq, comp, [], [], lbx, ubx, True, solver_options)
+        self.parametric = True
+        self._lam_sizes = lam_sizes
+        self.build_time = time.perf_counter() - start
+
+    @classmethod
+    def general(cls, game: Any, models: Any, names: Any, solver_options: dict[str, Any],
+                check_convexity: bool = True) -> FollowersProblem:
+        r"""The leader's NLP against k general followers' stacked KKT systems, built once.
+
+        Every follower's problem is :func:`~stackopt.backends.casadi.nlp.follower_system`
+        (the two-player backend's per-player Lagrangian and rows: bounds,
+        :class:`~stackopt.LinearConstraint` rows, convex callables, per-stage
+        bounds and right-hand sides), here in its own controls and the shared
+        states, the others' controls entering through the dynamics:
+
+        .. math::
+
+            \nabla_{u^j, x} \mathcal L^j = 0,\quad g^j \le 0,\quad h^j = 0,\quad
+            \lambda^j \ge 0,\quad \lambda^j_i g^j_i \ge -\varepsilon
+            \qquad (j = 1..k),
+
+        with the leader's own rows and bounds (its functions see the stacked
+        followers' controls).  Time-varying matrices and a
+        :class:`~stackopt.NonlinearGame`'s dynamics are taken stage by stage
+        (SX), so the models are constants of the NLP (built per model
+        objects, not per weights).
+
+        Parameters
+        ----------
+        game : ConvexGame or NonlinearGame
+            With a sequence of followers.
+        models : sequence of PlayerModel
+            The modelled followers (beliefs, or the truth).
+        names : sequence of str
+            Their names in error messages (``belief[j]``, ``follower[j]``).
+        solver_options : dict
+        check_convexity : bool
+            Build each non-quadratic follower's convexity check in its own
+            controls (:class:`~stackopt.backends.casadi.nlp._Convexity`, the
+            two-player backend's, with :math:`B^j_t`; see
+            :meth:`check_convexity`).
+        """
+        import casadi as ca
+
+        from ...games.nonlinear import NonlinearGame
+        from .nlp import (
+            SymbolicParams,
+            Symbols,
+            exact_convexity,
+            follower_system,
+            leader_rows,
+        )
+
+        start = time.perf_counter()
+        self = cls.__new__(cls)
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
+        Us = [ca.SX.sym(f"U{j}", m, T) for j, m in enumerate(ms)]
+        sym = Symbols(x0, X, UL, ca.vertcat(*Us), SymbolicParams())
+        def own_input(B: FloatArray) -> Any:
+            return lambda t: B[t] if B.ndim == 3 else B
+
+        linear = not isinstance(game, NonlinearGame)
+        systems = [follower_system(ca, game, model, name, sym,
+                                    check_convexity and linear and not exact_convexity(model),
+                                    own_controls=U,
+                                    own_input=own_input(B) if linear else None)
+                   for model, name, U, B in zip(models, names, Us,
+                                                game.B_followers if linear else Us)]
+        xs, UF = sym.xs, sym.UF
+        leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF)
+        # Multipliers of the inequalities last, in the order of their rows (see _assemble).
+        w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
+                       *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.NU) for fs in systems],
+                       *[ca.vec(fs.LAM) for fs in systems])
+        equalities = ca.vertcat(ca.vec(systems[0].dyn), *[fs.grad for fs in systems],
+                                *[ca.vec(fs.h) for fs in systems])
+        lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
+        lo, hi = game.leader.bounds_over(mL, T, game.time_offset)
+        lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = lo.ravel(), hi.ravel()
+        checks = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g))
+                  for fs in systems]
+        nlam = np.cumsum([0] + [fs.ng * T for fs in systems])
+        start_lam = int(w.numel()) - int(nlam[-1])
+        self._assemble(ca, game, w, x0, leader_cost, equalities,
+                       [ca.vec(fs.g) for fs in systems],
+                       [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
+                       # a plain quadratic leader's weights are validated PSD: no dense check
+                       lbx, ubx, _plain_quadratic(game.leader), solver_options, checks)
+        self.parametric = False
+        self._convexity = [fs.convexity for fs in systems]
+        self._lam_slices = [slice(start_lam + int(a), start_lam + int(b))
+                            for a, b in zip(nlam[:-1], nlam[1:])]
+        self._lam_sizes = [fs.ng * T for fs in systems]
+        self.models = tuple(models)  # keep the cached objects (and their ids) alive
+        if isinstance(game, NonlinearGame):
+            # the per-follower second-order check (the two-player backend's _SecondOrder)
+            self._second_order = [(fs.second_order, fs) for fs in systems]
+            self._multipliers = ca.Function(
+                "followers_multipliers", [w],
+                [v for fs in systems for v in (ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))])
+        self.build_time = time.perf_counter() - start
+        return self
+
+    def _assemble(self, ca: Any, game: Any, w: Any, p: Any, leader_cost: Any,
+                  equalities: Any, ineq: list[Any], comp: list[Any], lead_ineq: list[Any],
+                  lead_eq: list[Any], lbx: FloatArray, ubx: FloatArray, convex: bool,
+                  solver_options: dict[str, Any], checks: Any = None) -> None:
+        r"""The NLP of either formulation: rows ``[equalities; ineq; comp; leader's rows]``.
+
+        ``equalities`` (dynamics, the followers' stationarity and equalities)
+        are :math:`= 0`, ``ineq`` (the followers' rows :math:`g \le 0`) and
+        ``comp`` (:math:`\lambda \circ g \ge -\varepsilon`) in the same order,
+        their multipliers :math:`\lambda \ge 0` the last entries of ``w``; the
+        leader's rows :math:`\le 0` and :math:`= 0` last (not in the response
+        problem at a fixed plan, which is the followers' alone).  ``checks``:
+        per follower (stationarity, :math:`\lambda \circ g`, h, g) for
+        :meth:`follower_residuals`.
+        """
+        from .nlp import EqualityQP
+
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
+        ineq_rows, comp_rows = ca.vertcat(*ineq), ca.vertcat(*comp)
+        gl, hl = ca.vertcat(*lead_ineq), ca.vertcat(*lead_eq)
+        g = ca.vertcat(equalities, ineq_rows, comp_rows, gl, hl)
+        self.neq = int(equalities.numel())
+        self.nineq = int(ineq_rows.numel())
+        self.ncon, self.nw = int(g.numel()), int(w.numel())
+        at = self.neq + self.nineq
+        self.rows = slice(self.neq, at)
+        self.comp = slice(at, at + self.nineq)
+        self.mus = slice(self.nw - self.nineq, self.nw)
+        ngl = int(gl.numel())
+        self.lbg, self.ubg = np.zeros(self.ncon), np.zeros(self.ncon)
+        self.lbg[self.rows] = -np.inf
+        self.ubg[self.comp] = np.inf   # lbg of comp is -eps, set per homotopy step
+        self.lbg[self.comp.stop:self.comp.stop + ngl] = -np.inf
+        self.ul = slice(n * T, (n + mL) * T)
+        self.lbx, self.ubx = np.asarray(lbx, dtype=float), np.asarray(ubx, dtype=float)
+        self.lbx[self.mus] = 0.0                      # the multipliers lambda >= 0
+        self.mpcc = self.nineq > 0
+        plain = not self.mpcc and not ngl and not np.any(np.isfinite(self.lbx)) \
+            and not np.any(np.isfinite(self.ubx))
+        self.equality_qp = (EqualityQP.build(ca, w, p, leader_cost, g, n, convex=convex)
+                            if plain else None)
+        self._nlp = {"x": w, "p": p, "f": leader_cost, "g": g}
+        # the response at a fixed plan: complementarity as an exact penalty (see respond)
+        self._response_nlp = {"x": w, "p": p, "g": ca.vertcat(equalities, ineq_rows),
+                              "f": -ca.sum1(comp_rows) if self.nineq else ca.MX(0)
+                              if isinstance(w, ca.MX) else ca.SX(0)}
+        self._constraints = ca.Function("followers_rows", [w, p], [g])
+        lam_g, lam_x = type(w).sym("lam_g", self.ncon), type(w).sym("lam_x", self.nw)
+        # the leader NLP's Lagrangian gradient, term by term (its KKT check), built lazily
+        self._lagrangian_parts = (w, p, leader_cost, g, lam_g, lam_x)
+        self._lagrangian: Any = None
+        self._checks = None if checks is None else ca.Function(
+            "followers_kkt", [w, p], [v for c in checks for v in c])
+        self._second_order: Any = None
+        self._multipliers: Any = None
+        self._convexity: list[Any] = []
+        self._lam_slices: list[slice] = []
+        self._lam_sizes = []
+        self.models: tuple[Any, ...] = ()
+        #: follower j's own problem (OwnProblem), built when first needed and kept
+        self.own_problems: dict[int, Any] = {}
+        self._options = solver_options
+        self._solvers: dict[Any, Any] = {}  # IPOPT instances, built when first needed
+        self.shape = (T, n, mL, ms)
+
+    def parameters(self, x0: FloatArray, beliefs: Any) -> FloatArray:
+        """The NLP's parameters: x0, then (weights as parameters) each vec(Q), vec(R), vec(Q_T)."""
+        if not self.parametric:
+            return np.asarray(x0, dtype=float)
+        # casadi's vec is column-major
+        return np.concatenate([x0] + [np.concatenate([b.Q.ravel("F"), b.R.ravel("F"),
+                                                      b.Q_terminal.ravel("F")])
+                                      for b in beliefs])
+
+    def _ipopt(self, pval: FloatArray, fixed: FloatArray | None,
+               schedule: tuple[float, ...]
+               ) -> tuple[FloatArray, FloatArray, FloatArray, str, list[dict[str, Any]]]:
+        """IPOPT on the NLP (the plan fixed to ``fixed`` if given), homotopy if an MPCC.
+
+        Each homotopy step starts from the previous solution; with the plan
+        fixed the steps are cold IPOPT solves from it (the warm-start options,
+        a small initial barrier, fail more often there).  Returns the point,
+        its multipliers (rows, variables), IPOPT's last status and the log; a
+        step that fails ends the homotopy at the previous one.
+        """
+        import casadi as ca
+
+        from .nlp import build_nlpsol, map_status, run_solver
+
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        if fixed is not None:
+            lbx[self.ul] = ubx[self.ul] = fixed
+        lbg, ubg = self.lbg.copy(), self.ubg
+        w, lam_g, lam_x = np.zeros(self.nw), np.zeros(self.ncon), np.zeros(self.nw)
+        if fixed is not None:
+            w[self.ul] = fixed
+        log: list[dict[str, Any]] = []
+        raw = "unknown"
+        for step, eps in enumerate(schedule if self.mpcc else (0.0,)):
+            warm = step > 0 and fixed is None
+            if warm not in self._solvers:
+                self._solvers[warm] = build_nlpsol(ca, f"stackopt_followers_kkt{'_warm' * warm}",
+                                              self._nlp, self._options, warm=warm)
+            solver = self._solvers[warm]
+            lbg[self.comp] = -eps
+            out = run_solver(solver, "the followers' KKT NLP", x0=w, p=pval, lbx=lbx,
+                              ubx=ubx, lbg=lbg, ubg=ubg, lam_g0=lam_g, lam_x0=lam_x)
+            step_raw = str(solver.stats().get("return_status", "unknown"))
+            log.append({"epsilon": eps, "status": step_raw})
+            if step and not map_status(step_raw).ok:
+                # the previous relaxation was solved: keep it, the checks grade it
+                raw = f"{raw}; eps={eps:g}: {step_raw}"
+                break
+            raw = step_raw
+            w = np.asarray(out["x"], dtype=float).ravel()
+            lam_g = np.asarray(out["lam_g"], dtype=float).ravel()
+            lam_x = np.asarray(out["lam_x"], dtype=float).ravel()
+        return w, lam_g, lam_x, raw, log
+
+    def _unpack(self, w: FloatArray, x0: FloatArray
+                ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        T, n, mL, ms = self.shape
+        blocks, k = {}, 0
+        for key, size in self.sizes.items():
+            blocks[key] = w[k:k + size]
+            k += size
+        x = np.vstack([x0, blocks["X"].reshape(T, n)])
+        uF = np.hstack([blocks[f"U{j}"].reshape(T, m) for j, m in enumerate(ms)])
+        return x, blocks["UL"].reshape(T, mL), uF
+
+    def complementarity(self, w: FloatArray, pval: FloatArray) -> float:
+        r"""The worst follower's :math:`\max_i |\mu_i g_i|` relative to :math:`\max(1, |\mu| |g|)`.
+
+        Per follower (``_lam_sizes``: its rows, in order), so that one
+        follower's large multipliers do not hide another's complementarity.
+        """
+        if not self.mpcc:
+            return 0.0
+        g = np.asarray(self._constraints(w, pval)).ravel()
+        mu, rows, comp = w[self.mus], g[self.rows], g[self.comp]
+        worst, at = 0.0, 0
+        for size in self._lam_sizes or [mu.size]:
+            part = slice(at, at + size)
+            at += size
+            scale = max(1.0, float(np.max(np.abs(mu[part]), initial=0.0))
+                        * float(np.max(np.abs(rows[part]), initial=0.0)))
+            worst = max(worst, float(np.max(np.abs(comp[part]), initial=0.0)) / scale)
+        return worst
+
+    def leader_residuals(self, w: FloatArray, pval: FloatArray, lam_g: FloatArray,
+                         lam_x: FloatArray) -> dict[str, float]:
+        """The leader NLP's KKT residuals, as for one follower.
+
+        :func:`~stackopt.backends.casadi.nlp.leader_kkt_residuals`:
+        ``leader_stationarity``, ``leader_constraints``,
+        ``belief_complementarity``.
+        """
+        import casadi as ca
+
+        from .nlp import leader_kkt_residuals
+
+        if self._lagrangian is None:
+            w_, p, f, g, lam_g_, lam_x_ = self._lagrangian_parts
+            self._lagrangian = ca.Function(
+                "followers_leader_lagrangian", [w_, p, lam_g_, lam_x_],
+                [ca.gradient(f, w_), ca.mtimes(ca.jacobian(g, w_).T, lam_g_), lam_x_])
+        return leader_kkt_residuals(self._lagrangian, self._constraints, w, pval, lam_g,
+                                    lam_x, self.lbg, self.ubg, self.lbx, self.ubx, self.comp,
+                                    self.rows, self.mus)
+
+    def check_convexity(self, w: FloatArray, x0: FloatArray) -> None:
+        """Each non-quadratic follower's convexity in its own controls around ``w``.
+
+        The two-player backend's check (:class:`~stackopt.backends.casadi.nlp._Convexity`:
+        its Hessians composed with the map from its controls to the states,
+        at the point and at seeded points around it): a GameError naming the
+        function and the point.  No-op for exact (quadratic, affine) followers.
+        """
+        if not any(c is not None for c in self._convexity):
+            return
+        T, n, mL, ms = self.shape
+        x, uL, uF = self._unpack(w, x0)
+        for check, u in zip(self._convexity, np.split(uF, np.cumsum(ms)[:-1], axis=1)):
+            if check is not None:
+                check.check(x0, x[1:], uL, u, np.zeros(0))
+
+    def follower_residuals(self, w: FloatArray, pval: FloatArray, prefix: str = "follower"
+                           ) -> dict[str, float]:
+        r"""Each modelled follower's KKT residuals at ``w`` (general formulation).
+
+        ``{prefix}[j]_stationarity`` (its Lagrangian's gradient in its own
+        controls and the states, max-abs), ``{prefix}[j]_complementarity``
+        (:math:`\max |\lambda \circ g|` relative to :math:`\max(1, |\lambda|
+        |g|)`, as :meth:`complementarity`: absolute, it would fail on the
+        large multipliers of unstable games) and ``{prefix}[j]_kkt_feasibility``
+        (its rows, max-abs), as the two-player backend's response check
+        (:func:`~stackopt.backends.casadi.kkt._kkt_residuals`); on a
+        NonlinearGame also ``{prefix}[j]_second_order``
+        (:class:`~stackopt.backends.casadi.nlp._SecondOrder`).
+        """
+        from .nlp import max_abs
+
+        if self._checks is None:
+            return {}
+        values = [np.asarray(v, dtype=float).ravel() for v in self._checks(w, pval)]
+        out: dict[str, float] = {}
+        for j in range(len(values) // 4):
+            grad, comp, h, g = values[4 * j:4 * j + 4]
+            out[f"{prefix}[{j}]_stationarity"] = max_abs(grad)
+            # relative as the homotopy's (complementarity): max(1, |lambda| |g|)
+            lam = w[self._lam_slices[j]]
+            out[f"{prefix}[{j}]_complementarity"] = max_abs(comp) / max(
+                1.0, max_abs(lam) * max_abs(g))
+            out[f"{prefix}[{j}]_kkt_feasibility"] = max(float(np.max(g, initial=0.0)),
+                                                        max_abs(h))
+        if self._second_order is not None:
+            T, n, mL, ms = self.shape
+            x, uL, uF = self._unpack(w, pval[:n])
+            mult = [np.asarray(v, dtype=float).ravel() for v in self._multipliers(w)]
+            for j, (check, _) in enumerate(self._second_order):
+                r, _, _ = check.evaluate(pval[:n], x[1:].ravel(), uL.ravel(), uF.ravel(),
+                                         np.zeros(0), *mult[3 * j:3 * j + 3])
+                out[f"{prefix}[{j}]_second_order"] = r
+        return out
+
+    def plan(self, x0: FloatArray, beliefs: Any, cached: bool,
+             schedule: tuple[float, ...] = ()) -> Strategy:
+        """The leader's plan and the anticipated play, as a stacked :class:`Strategy`.
+
+        Its ``leader_residuals`` are the leader NLP's KKT residuals
+        (:meth:`leader_residuals`; from the linear system on the equality-QP
+        path) and, in the general formulation, the believed followers' own
+        (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
+        rest: ``optimal`` means what it means with one follower.
+        """
+        from .nlp import map_status
+
+        start = time.perf_counter()
+        pval = self.parameters(x0, beliefs)
+        solved = None if self.equality_qp is None else self.equality_qp.solve(pval)
+        extra: dict[str, Any] = {"build_time": 0.0 if cached else self.build_time,
+                                 "cached": cached}
+        if solved is not None:
+            w, _, residuals = solved
+            raw, method = "kkt_solve", "followers_kkt_lu"
+        else:
+            w, lam_g, lam_x, raw, log = self._ipopt(pval, None,
+                                                    tuple(schedule) or FOLLOWERS_SCHEDULE)
+            method = "followers_kkt_ipopt"
+            if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"
+                                                      or not np.all(np.isfinite(w))):
+                raise not_unique("believed", "(the casadi backend's stacked KKT system)", 0.0)
+            with np.errstate(all="ignore"):
+                residuals = self.leader_residuals(w, pval, lam_g, lam_x)
+                residuals.update(self.follower_residuals(w, pval, "belief"))
+            if map_status(raw.split(";")[0]).ok:
+                self.check_convexity(w, x0)
+            extra["homotopy"] = log
+        self.last_plan = w
+        x, uL, uF = self._unpack(w, x0)
+        stats = SolverStats("casadi", method=method, raw_status=raw, extra=extra)
+        stats.solve_time = time.perf_counter() - start
+        return Strategy(OPEN_LOOP, stats, u_leader=uL, x=x, u_follower=uF,
+                        leader_residuals=residuals,
+                        status=map_status(raw.split(";")[0] if solved is None
+                                          else "Solve_Succeeded"))
+
+    def respond(self, x0: FloatArray, followers: Any, u_leader: FloatArray,
+                start: Any = None, states: Any = None
+                ) -> tuple[FloatArray, FloatArray, str, float]:
+        r"""The modelled followers' Nash response to a fixed plan: (x, controls, raw, comp).
+
+        Their stacked KKT system with the plan fixed.  Without bounds it is a
+        square linear system (solved by IPOPT in one Newton step); with bounds
+        the complementarity :math:`\mu \circ (E u - e) = 0` is the objective,
+        :math:`\min \sum -\mu \circ (E u - e) \ge 0` subject to the
+        stationarity, the rows and :math:`\mu \ge 0`: zero exactly at a
+        Nash response (an exact penalty, more robust at a fixed plan than the
+        Scholtes homotopy, which IPOPT reported infeasible there).  A response
+        that is not unique is then any of them, not the leader's preferred
+        one: ``follower_unique`` is reported None (not determined).
+        ``start``: the anticipated stacked controls, where IPOPT starts
+        (``states``, (T+1, n): and the anticipated states).  The point is kept
+        as ``last_response`` (for :meth:`follower_residuals`).
+        """
+        import casadi as ca
+
+        from .nlp import build_nlpsol, run_solver
+
+        pval = self.parameters(x0, followers)
+        if "response" not in self._solvers:
+            self._solvers["response"] = build_nlpsol(ca, "stackopt_followers_nash",
+                                                self._response_nlp, self._options, warm=False)
+        solver = self._solvers["response"]
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        # vec(UL) of the (m_L, T) symbol is the (T, m_L) plan read row by row
+        lbx[self.ul] = ubx[self.ul] = np.asarray(u_leader, dtype=float).ravel()
+        w0 = np.zeros(self.nw)
+        w0[self.ul] = lbx[self.ul]
+        T, n, mL, ms = self.shape
+        if start is not None:
+            at = (n + mL) * T
+            for j, u in enumerate(np.split(np.asarray(start), np.cumsum(ms)[:-1], axis=1)):
+                w0[at:at + u.size] = u.ravel()
+                at += u.size
+        if states is not None and np.all(np.isfinite(states)):
+            w0[:n * T] = np.asarray(states, dtype=float)[1:].ravel()
+        nrow = self.neq + self.nineq
+        lbg, ubg = np.zeros(nrow), np.zeros(nrow)
+        lbg[self.neq:] = -np.inf
+        out = run_solver(solver, "the followers' Nash response", x0=w0, p=pval, lbx=lbx,
+                          ubx=ubx, lbg=lbg, ubg=ubg)
+        raw = str(solver.stats().get("return_status", "unknown"))
+        w = np.asarray(out["x"], dtype=float).ravel()
+        if self.mpcc and raw == "Solve_Succeeded":
+            w = self._polish(w, pval, lbx, ubx, lbg, ubg)
+        if self.mpcc and not (raw == "Solve_Succeeded"
+                              and self.complementarity(w, pval) <= RESPONSE_COMPLEMENTARITY):
+            # The penalty stopped at a local minimum above 0 (it is not convex): the
+            # smoothed Fischer-Burmeister system instead, a square system Newton solves
+            w, raw = self._fischer_burmeister(w0, w, raw, pval, lbx, ubx, lbg, ubg)
+        self.last_response = w
+        x, _, uF = self._unpack(w, x0)
+        return x, uF, raw, self.complementarity(w, pval)
+
+
+    def _polish(self, w: FloatArray, pval: FloatArray, lbx: FloatArray, ubx: FloatArray,
+                lbg: FloatArray, ubg: FloatArray) -> FloatArray:
+        """Polish a response on its active set (see :meth:`respond`); ``w`` if it fails.
+
+        The interior-point answer is ~1e-7 off at a bound: the active rows as
+        equalities, the other rows' multipliers zero, a square system; kept
+        only if it solves.
+        """
+        import casadi as ca
+
+        from .nlp import run_solver
+
+        solver = self._solvers["response"]
+        evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
+                               [self._response_nlp["g"]])
+        g_rows = np.asarray(evaluate(w, pval)).ravel()[self.neq:]
+        active = -g_rows <= 1e-6 * max(1.0, float(np.max(np.abs(g_rows), initial=0.0)))
+        lbg2, ubg2, lbx2, ubx2 = lbg.copy(), ubg.copy(), lbx.copy(), ubx.copy()
+        lbg2[self.neq:][active] = 0.0
+        ubx2[self.mus][~active] = 0.0
+        polished = run_solver(solver, "the followers' Nash response (polish)", x0=w,
+                               p=pval, lbx=lbx2, ubx=ubx2, lbg=lbg2, ubg=ubg2)
+        wp = np.asarray(polished["x"], dtype=float).ravel()
+        rows = np.asarray(evaluate(wp, pval)).ravel()
+        exact = (float(np.max(np.abs(rows[:self.neq]), initial=0.0)) <= 1e-10
+                 * max(1.0, float(np.max(np.abs(wp), initial=0.0)))
+                 and float(np.max(rows[self.neq:], initial=0.0)) <= 1e-12)
+        if str(solver.stats().get("return_status")) == "Solve_Succeeded" and exact:
+            return wp
+        return w
+
+    def _fischer_burmeister(self, w0: FloatArray, w: FloatArray, raw: str, pval: FloatArray,
+                            lbx: FloatArray, ubx: FloatArray, lbg: FloatArray,
+                            ubg: FloatArray) -> tuple[FloatArray, str]:
+        r"""The followers' Nash response by the smoothed Fischer-Burmeister equations.
+
+        The complementarity :math:`\mu \ge 0,\ s = -g \ge 0,\ \mu s = 0` as
+        :math:`\mu + s - \sqrt{\mu^2 + s^2 + 2\delta} = 0` (that is,
+        :math:`\mu, s > 0,\ \mu s = \delta`): with the stationarity and the
+        dynamics a square smooth system at a fixed plan, solved by IPOPT
+        (no objective) for :data:`FB_SCHEDULE`, each step from the previous,
+        then polished on its active set.  Kept when it is complementary to
+        :data:`RESPONSE_COMPLEMENTARITY`, else the previous ``w``.
+        """
+        import casadi as ca
+
+        from .nlp import build_nlpsol, run_solver
+
+        if "fischer_burmeister" not in self._solvers:
+            x, p = self._response_nlp["x"], self._response_nlp["p"]
+            delta = type(x).sym("delta")
+            g = self._response_nlp["g"]
+            mu, slack = x[self.mus], -g[self.neq:]
+            fb = mu + slack - ca.sqrt(mu ** 2 + slack ** 2 + 2 * delta)
+            self._solvers["fischer_burmeister"] = build_nlpsol(
+                ca, "stackopt_followers_nash_fb",
+                {"x": x, "p": ca.vertcat(p, delta), "f": 0, "g": ca.vertcat(g[:self.neq], fb)},
+                self._options, warm=False)
+        solver = self._solvers["fischer_burmeister"]
+        lbx2 = lbx.copy()
+        lbx2[self.mus] = -np.inf   # the equations keep mu >= 0
+        lbg2, ubg2 = np.zeros(lbg.size), np.zeros(ubg.size)
+        # delta in the units of mu s: the penalty's point gives their scale
+        scale = 1.0
+        if np.all(np.isfinite(w)):
+            g_rows = np.asarray(self._constraints(w, pval)).ravel()[self.rows]
+            scale = max(1.0, float(np.max(np.abs(w[self.mus]), initial=0.0))
+                        * float(np.max(np.abs(g_rows), initial=0.0)))
+        # from the anticipated play (the penalty's point may be a poor local one), then
+        # from the penalty's point
+        for v in (w0.copy(), w.copy() if np.all(np.isfinite(w)) else None):
+            if v is None:
+                continue
+            for delta in FB_SCHEDULE:
+                out = run_solver(solver, "the followers' Nash response (Fischer-Burmeister)",
+                                  x0=v, p=np.concatenate([pval, [delta * scale]]), lbx=lbx2,
+                                  ubx=ubx, lbg=lbg2, ubg=ubg2)
+                status = str(solver.stats().get("return_status", "unknown"))
+                if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+                    break
+                v = np.asarray(out["x"], dtype=float).ravel()
+            else:
+                break
+        else:
+            return w, raw
+        v = np.maximum(v, lbx)   # mu >= -rounding
+        v = self._polish(v, pval, lbx, ubx, lbg, ubg)
+        if self.complementarity(v, pval) <= min(RESPONSE_COMPLEMENTARITY,
+                                                 self.complementarity(w, pval)) \
+                or raw != "Solve_Succeeded":
+            # the polished point is graded by its residuals, whatever the last step said
+            return v, "Solve_Succeeded"
+        return w, raw
+
+def _plain_quadratic(model: Any) -> bool:
+    """Whether a player's cost is quadratic of the paper's form (Q, R, Q_T validated PSD)."""
+    return model.quadratic is not None and model.quadratic.is_plain
+
+
+def bounds_only(model: Any) -> bool:
+    """Whether a general game's player is quadratic (paper's form) with constant bounds only."""
+    return (model.quadratic is not None and model.quadratic.is_plain
+            and not model.bounds_vary and not model.linear_constraints
+            and model.inequalities is None and model.equalities is None
+            and model.joint_inequalities is None and model.joint_equalities is None)
+
+
+def convex_key(game: Any, models: Any) -> tuple[Any, ...]:
+    """What a :class:`FollowersProblem` of a ConvexGame depends on: dynamics, leader, bounds."""
+    lead = game.leader
+    mL = game.m_leader
+    parts = [game.A, game.B_leader, *game.B_followers, lead.quadratic.Q, lead.quadratic.R,
+             lead.quadratic.Q_terminal, lead.lower(mL), lead.upper(mL)]
+    parts += [b for model, m in zip(models, game.m_followers)
+              for b in (model.lower(m), model.upper(m))]
+    return ("convex_followers", game.horizon, game.m_followers,
+            *(np.ascontiguousarray(M).tobytes() for M in parts))
+
+
+def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
+                       x0: FloatArray, solver_options: dict[str, Any]) -> tuple[float, str]:
+    r"""Follower j's optimal cost given the plan and the others' controls: (cost, raw status).
+
+    Its own convex QP (bounds as variable bounds), NOT its KKT system: the
+    states and its controls as IPOPT's variables, the others' inputs a fixed
+    drive :math:`d_t = B^L u^L_t + \sum_{i \ne j} B^i u^i_t`.  The grade's
+    per-follower check (:func:`stackopt.pipeline.realize.realize_convex_followers`).
+    """
+    import casadi as ca
+
+    from .nlp import build_nlpsol, run_solver
+
+    T, n = game.horizon, game.n
+    model, m = game.followers[j], game.m_followers[j]
+    cost = model.quadratic
+    drive = u_leader @ np.asarray(game.B_leader).T + sum(
+        u @ np.asarray(B).T for i, (B, u) in enumerate(zip(game.B_followers, controls))
+        if i != j)
+    X, U = ca.MX.sym("X", n, T), ca.MX.sym("U", m, T)
+    before = ca.horzcat(ca.DM(x0), X[:, :T - 1])
+    dyn = ca.mtimes(np.asarray(game.A), before) + ca.mtimes(
+        np.asarray(game.B_followers[j]), U) + ca.DM(drive.T) - X
+    f = (ca.dot(before, ca.mtimes(cost.Q, before)) + ca.dot(U, ca.mtimes(cost.R, U))
+         + ca.bilin(cost.Q_terminal, X[:, T - 1], X[:, T - 1]))
+    w = ca.vertcat(ca.vec(X), ca.vec(U))
+    solver = build_nlpsol(ca, "stackopt_follower_best_response",
+                     {"x": w, "f": f, "g": ca.vec(dyn)}, solver_options, warm=False)
+    lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
+    lbx[n * T:], ubx[n * T:] = np.tile(model.lower(m), T), np.tile(model.upper(m), T)
+    out = run_solver(solver, f"follower[{j}]'s best response", x0=np.zeros(w.numel()),
+                      lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+    return float(out["f"]), str(solver.stats().get("return_status", "unknown"))
+
+
+class OwnProblem:
+    r"""Follower j's own problem given the plan and the others' controls, built once.
+
+    .. math::
+
+        \min_{u^j, x}\ J^j \quad \text{s.t.}\quad x_{t+1} = f_t(x_t, u^L_t, u^1_t,
+        \dots, u^k_t),\ g^j_t \le 0,\ h^j_t = 0,
+
+    the others' controls and the plan parameters: a plain NLP (IPOPT), NOT
+    the follower's KKT system, for the grade's per-follower check
+    (:func:`stackopt.pipeline.realize.realize_convex_followers`).  Its cost, rows and
+    dynamics are those of
+    :func:`~stackopt.backends.casadi.nlp.follower_system` (the multiplier
+    symbols unused).  Convex followers: the global optimum; on a
+    NonlinearGame a local one, started from the realized play.
+    """
+
+    def __init__(self, game: Any, j: int, model: Any, name: str,
+                 solver_options: dict[str, Any]) -> None:
+        import casadi as ca
+
+        from .nlp import SymbolicParams, Symbols, build_nlpsol, follower_system
+
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
+        Us = [ca.SX.sym(f"U{i}", m, T) for i, m in enumerate(ms)]
+        sym = Symbols(x0, X, UL, ca.vertcat(*Us), SymbolicParams())
+        fs = follower_system(ca, game, model, name, sym, False, own_controls=Us[j])
+        w = ca.vertcat(ca.vec(X), ca.vec(Us[j]))
+        p = ca.vertcat(x0, ca.vec(UL), *[ca.vec(U) for i, U in enumerate(Us) if i != j])
+        g = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
+        self.lbg = np.concatenate([np.zeros(n * T), np.full(fs.ng * T, -np.inf),
+                                   np.zeros(fs.nh * T)])
+        self.ubg = np.zeros(self.lbg.size)
+        self.solver = build_nlpsol(ca, f"stackopt_follower_{j}_own", {"x": w, "p": p, "f": fs.cost,
+                                                                 "g": g},
+                              solver_options, warm=False)
+        self.j, self.n, self.T = j, n, T
+
+    def cost(self, x0: FloatArray, u_leader: FloatArray, controls: Any,
+             states: FloatArray, guesses: Any = ()) -> tuple[float, str]:
+        """The optimal cost and IPOPT's status, started from the play (``states``, controls).
+
+        ``guesses``: more starts (each (states, follower j's controls)); the
+        lowest cost of the successful solves is returned (a non-convex
+        follower's better local minimum shows as an optimality gap).
+        """
+        from .nlp import map_status, run_solver
+
+        j = self.j
+        pval = np.concatenate([x0, np.asarray(u_leader).ravel()]
+                              + [np.asarray(u).ravel() for i, u in enumerate(controls)
+                                 if i != j])
+        best, raw = float("inf"), "not_run"
+        for k, (xs, u) in enumerate([(states, controls[j]), *guesses]):
+            start = np.concatenate([np.asarray(xs)[1:].ravel(), np.asarray(u).ravel()])
+            if not np.all(np.isfinite(start)):
+                start = np.zeros(start.size)
+            out = run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
+                              lbg=self.lbg, ubg=self.ubg)
+            status = str(self.solver.stats().get("return_status", "unknown"))
+            if k == 0:
+                raw = status   # the solve from the play decides the status
+            if map_status(status).ok:
+                best = min(best, float(out["f"]))
+        return best, raw
+
+
+def general_key(game: Any, models: Any, names: Any, *flags: Any) -> tuple[Any, ...]:
+    """What a general :class:`FollowersProblem` depends on: dynamics, leader, the models."""
+    from ...games.nonlinear import NonlinearGame
+    from .nlp import array_key, model_key
+
+    if isinstance(game, NonlinearGame):
+        dynamics: tuple[Any, ...] = ("nonlinear", id(game.dynamics), game.n, game.m_leader)
+    else:
+        dynamics = tuple(array_key(M) for M in (game.A, game.B_leader, *game.B_followers))
+    return ("general_followers", dynamics, game.horizon, game.time_offset, game.m_followers,
+            model_key(game.leader, False), *(model_key(m, False) for m in models),
+            tuple(names), *flags)
+
+
+def structure_key(game: LQGame) -> tuple[Any, ...]:
+    """What a built :class:`FollowersProblem` depends on (not x0, not the followers' weights)."""
+    L = game.leader
+    return ("followers", game.horizon, game.m_followers,
+            *(np.ascontiguousarray(M).tobytes() for M in
+              (game.A, game.B_leader, *game.B_followers, L.Q, L.R, L.Q_terminal)),
+            game.A.shape, game.B_leader.shape)
+
+
+__all__ = ["FollowersProblem", "OwnProblem", "best_response_cost", "bound_rows", "bounds_only",
+           "convex_key", "general_key", "structure_key"]

@@ -1,0 +1,349 @@
+r"""Static bilevel problems: the one-stage case of the convex Stackelberg game.
+
+A :class:`Bilevel` problem is
+
+.. math::
+
+    \min_{x, y}\ F(x, y) \quad \text{s.t.}\quad G(x, y) \le 0,\ H(x, y) = 0,\
+    \underline x \le x \le \overline x,\quad
+    y \in \arg\min_{y'} \{ f(x, y') : g(x, y') \le 0,\ h(x, y') = 0,\
+    \underline y \le y' \le \overline y \},
+
+with the leader's decision :math:`x` and the follower's :math:`y`.  The lower
+level must be convex in :math:`y` for each :math:`x` (:math:`f`, :math:`g`
+convex, :math:`h` affine in :math:`y`; nonlinear in :math:`x` is fine); it
+need not be strictly convex (an LP lower level is accepted: its KKT
+conditions are still necessary and sufficient, and a non-unique response
+follows the optimistic convention: the follower plays, among its optimal
+responses, the one the leader planned for).
+
+There is no second formulation: :meth:`Bilevel.game` is the same problem
+as a one-stage :class:`~stackopt.ConvexGame` (a dummy state fixed at 0, the
+leader's decision as its stage-0 control, the follower's as its own, the
+constraints as joint stage constraints that see both), and every backend
+solves that game through its one formulation and the shared play-and-check
+pipeline (:mod:`stackopt.pipeline.realize`).  :func:`stackopt.solve` takes a
+:class:`Bilevel` without ``x0`` and returns a :class:`BilevelResult`.
+
+This module only defines and validates problems; casadi is imported lazily,
+to check the functions on symbols.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..exceptions import GameError
+from ..result import Result
+from .convex import ConvexGame, PlayerModel
+from .lqgame import as_array, check_int, check_magnitude
+
+FloatArray = NDArray[np.float64]
+
+#: ``fn(x, y)`` of CasADi symbols: a scalar (objectives) or a vector / list (constraints).
+BilevelFunction = Callable[[Any, Any], Any]
+
+_FUNCTIONS = ("leader_objective", "follower_objective", "leader_constraints",
+              "follower_constraints", "leader_equalities", "follower_equalities")
+
+#: Names of the game's pieces as the user wrote them (for messages of the backends).
+GAME_NAMES = {
+    "follower.stage_cost": "follower_objective", "belief.stage_cost": "follower_objective",
+    "leader.stage_cost": "leader_objective",
+    "follower.joint_inequalities": "follower_constraints",
+    "follower.joint_equalities": "follower_equalities",
+    "leader.joint_inequalities": "leader_constraints",
+    "leader.joint_equalities": "leader_equalities",
+    "initial_guess (u_leader)": "initial_guess (x)",
+    "initial_guess (u_follower)": "initial_guess (y)",
+    "u_leader": "x", "u_follower": "y", " (stage t=0, row": " (row", " (stage t=0)": "",
+    "follower's own controls": "follower's decision y",
+    "follower's own control": "follower's decision y",
+    "the follower's cost in y": "follower_objective in y",
+}
+
+
+def rename(message: str) -> str:
+    """A backend's message on the game of a :class:`Bilevel`, in the problem's own names."""
+    for old, new in GAME_NAMES.items():
+        message = message.replace(old, new)
+    return message
+
+
+def _bounds(value: Any, name: str, size: int) -> tuple[FloatArray, FloatArray] | None:
+    """``(lower, upper)`` as two checked vectors of ``size``, or a GameError naming ``name``."""
+    if value is None:
+        return None
+    if not isinstance(value, (tuple, list)) or len(value) != 2:
+        raise GameError(f"{name} must be a (lower, upper) pair of arrays, got "
+                        f"{type(value).__name__}"
+                        + (f" of length {len(value)}" if isinstance(value, (tuple, list))
+                           else ""))
+    out = []
+    for k, side in enumerate(("lower", "upper")):
+        arr = as_array(value[k], f"{name}[{k}] ({side})").reshape(-1)
+        if arr.size == 1 and size > 1:
+            arr = np.full(size, arr[0])
+        if arr.size != size:
+            raise GameError(f"{name}[{k}] ({side}) has {arr.size} entries, expected {size}")
+        if np.any(np.isnan(arr)):
+            raise GameError(f"{name}[{k}] ({side}) has NaN entries")
+        bad = np.inf if side == "lower" else -np.inf
+        if np.any(arr == bad):
+            raise GameError(f"{name}[{k}] ({side}) has {'+' if bad > 0 else '-'}inf entries "
+                            f"(an empty range); use {'-' if bad > 0 else '+'}inf for 'no bound'")
+        check_magnitude(arr, f"{name}[{k}]")
+        arr.flags.writeable = False
+        out.append(arr)
+    lo, hi = out
+    if np.any(lo > hi):
+        i = int(np.argmax(lo > hi))
+        raise GameError(f"{name}: lower[{i}] = {lo[i]:g} > upper[{i}] = {hi[i]:g}, the bounds "
+                        f"admit no point")
+    return lo, hi
+
+
+def _zero(x: Any) -> Any:
+    """The terminal cost of the one-stage game: none."""
+    return 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class Bilevel:
+    r"""A static bilevel problem with a convex lower level (see :mod:`stackopt.games.bilevel`).
+
+    Parameters
+    ----------
+    n_leader, n_follower : int
+        Sizes of the leader's decision :math:`x` and the follower's :math:`y` (>= 1).
+    leader_objective, follower_objective : callable
+        ``F(x, y)`` and ``f(x, y)``: scalar CasADi expressions of the symbols
+        ``x`` (n_leader,) and ``y`` (n_follower,).  ``f`` must be convex in ``y``.
+    leader_constraints, follower_constraints : callable, optional
+        ``G(x, y) <= 0`` and ``g(x, y) <= 0``: a vector, a list of scalars or a
+        scalar.  ``G`` may involve ``y`` (it must hold at the follower's
+        response); ``g`` must be convex in ``y`` for each ``x``.
+    leader_equalities, follower_equalities : callable, optional
+        ``H(x, y) = 0`` and ``h(x, y) = 0``; ``h`` must be affine in ``y`` for each ``x``.
+    leader_bounds, follower_bounds : (array_like, array_like), optional
+        ``(lower, upper)`` of ``x`` and of ``y``; ``-inf`` / ``+inf`` for no
+        bound, a scalar for every entry.
+
+    Raises
+    ------
+    GameError
+        A one-line message naming the argument: a size that is not an integer
+        >= 1, a function that is not callable, fails on symbols or returns the
+        wrong shape (a non-scalar objective), a follower equality that is not
+        affine in ``y``, bounds of the wrong length, NaN, or lower > upper.
+
+    Examples
+    --------
+    The linear bilevel program of Liu and Hart (1994), best known F = -16 at
+    x = y = 4:
+
+    >>> import stackopt as so
+    >>> prob = so.Bilevel(
+    ...     1, 1, lambda x, y: -x[0] - 3 * y[0], lambda x, y: y[0],
+    ...     follower_constraints=lambda x, y: [-x[0] + y[0] - 3, x[0] + 2 * y[0] - 12,
+    ...                                        4 * x[0] - y[0] - 12],
+    ...     leader_bounds=([0], [float("inf")]), follower_bounds=([0], [float("inf")]))
+    >>> res = so.solve(prob, starts=8)
+    >>> res.status.value, round(res.leader_cost, 6), res.u_leader.round(6).tolist()
+    ('optimal', -16.0, [4.0])
+    """
+
+    n_leader: int
+    n_follower: int
+    leader_objective: BilevelFunction
+    follower_objective: BilevelFunction
+    leader_constraints: BilevelFunction | None = None
+    follower_constraints: BilevelFunction | None = None
+    leader_equalities: BilevelFunction | None = None
+    follower_equalities: BilevelFunction | None = None
+    leader_bounds: tuple[ArrayLike, ArrayLike] | None = None
+    follower_bounds: tuple[ArrayLike, ArrayLike] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "n_leader", check_int(self.n_leader, "n_leader", 1))
+        object.__setattr__(self, "n_follower", check_int(self.n_follower, "n_follower", 1))
+        for attr in _FUNCTIONS:
+            fn = getattr(self, attr)
+            required = attr.endswith("objective")
+            if (fn is None and required) or (fn is not None and not callable(fn)):
+                raise GameError(f"{attr} must be callable{'' if required else ' or None'}, "
+                                f"got {type(fn).__name__}")
+        object.__setattr__(self, "leader_bounds",
+                           _bounds(self.leader_bounds, "leader_bounds", self.n_leader))
+        object.__setattr__(self, "follower_bounds",
+                           _bounds(self.follower_bounds, "follower_bounds", self.n_follower))
+        if importlib.util.find_spec("casadi") is not None:
+            self._check_functions()
+        object.__setattr__(self, "_game", self._build_game())
+
+    def _check_functions(self) -> None:
+        """Call every function on CasADi symbols: shapes, failures, affinity of ``h`` in y."""
+        import casadi as ca
+
+        x = ca.SX.sym("x", self.n_leader)
+        y = ca.SX.sym("y", self.n_follower)
+        for attr in _FUNCTIONS:
+            fn = getattr(self, attr)
+            if fn is None:
+                continue
+            expr = self._symbolic(ca, attr, fn, x, y)
+            if attr.endswith("objective") and expr.shape != (1, 1):
+                raise GameError(f"{attr} must return a scalar, got shape {expr.shape}")
+            if attr == "follower_equalities" and expr.numel() and not ca.is_linear(expr, y):
+                raise GameError("follower_equalities must be affine in y for each x (the "
+                                "follower's KKT conditions need it)")
+
+    @staticmethod
+    def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any) -> Any:
+        try:
+            value = fn(x, y)
+        except Exception as exc:  # a user function failing on symbols is a problem fault
+            text = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+            raise GameError(f"{attr} failed on CasADi symbols: {type(exc).__name__}: "
+                            f"{text[:300]}") from exc
+        try:
+            expr = ca.vertcat(*value) if isinstance(value, (list, tuple)) else ca.SX(value)
+        except Exception:
+            raise GameError(f"{attr} must return a CasADi expression (or a list of them), got "
+                            f"{type(value).__name__}") from None
+        if expr.size2() != 1 and expr.size1() == 1:
+            expr = expr.T
+        if expr.size2() != 1:
+            raise GameError(f"{attr} must return a vector, got shape {expr.shape}")
+        return expr
+
+    # -- the one-stage game ------------------------------------------------------
+
+    def _build_game(self) -> ConvexGame:
+        def column(fn: BilevelFunction | None) -> Any:
+            if fn is None:
+                return None
+
+            def stage(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
+                value = fn(u_leader, u_follower)
+                if isinstance(value, (list, tuple)):
+                    import casadi as ca
+
+                    return ca.vertcat(*value)
+                return value
+
+            return stage
+
+        def bounds(pair: Any) -> dict[str, Any]:
+            return {} if pair is None else {"u_lower": pair[0], "u_upper": pair[1]}
+
+        leader_cost, follower_cost = column(self.leader_objective), column(self.follower_objective)
+        leader = PlayerModel(stage_cost=leader_cost, terminal_cost=_zero,
+                             joint_inequalities=column(self.leader_constraints),
+                             joint_equalities=column(self.leader_equalities),
+                             **bounds(self.leader_bounds))
+        follower = PlayerModel(stage_cost=follower_cost, terminal_cost=_zero,
+                               joint_inequalities=column(self.follower_constraints),
+                               joint_equalities=column(self.follower_equalities),
+                               **bounds(self.follower_bounds))
+        return ConvexGame(np.zeros((1, 1)), np.zeros((1, self.n_leader)),
+                          np.zeros((1, self.n_follower)), leader, follower, horizon=1)
+
+    @property
+    def game(self) -> ConvexGame:
+        """The same problem as a one-stage :class:`~stackopt.ConvexGame` (state fixed at 0)."""
+        game: ConvexGame = self.__dict__["_game"]
+        return game
+
+    #: The initial state of :attr:`game`.
+    x0 = np.zeros(1)
+
+    def bounds(self, who: str) -> tuple[FloatArray, FloatArray]:
+        """``(lower, upper)`` of ``"leader"`` (x) or ``"follower"`` (y); infinite: no bound."""
+        n = self.n_leader if who == "leader" else self.n_follower
+        pair = self.leader_bounds if who == "leader" else self.follower_bounds
+        if pair is None:
+            return np.full(n, -np.inf), np.full(n, np.inf)
+        return np.asarray(pair[0], dtype=float), np.asarray(pair[1], dtype=float)
+
+    def guess(self, initial_guess: Any) -> Any:
+        """``initial_guess`` (x, or a pair (x, y)) as the game's stage-0 plans (1, n).
+
+        The backend checks their sizes (its messages, renamed by :func:`rename`).
+        """
+        if initial_guess is None:
+            return None
+
+        def plan(value: Any) -> FloatArray:
+            try:
+                return np.asarray(value, dtype=float).reshape(1, -1)
+            except (TypeError, ValueError):
+                raise GameError("initial_guess must be numbers: x, or a pair (x, y)") from None
+
+        if isinstance(initial_guess, tuple):
+            return tuple(plan(v) for v in initial_guess)
+        return plan(initial_guess)
+
+    def __repr__(self) -> str:
+        parts = [f"n_leader={self.n_leader}", f"n_follower={self.n_follower}"]
+        parts += [f.name for f in fields(self)
+                  if f.name in _FUNCTIONS[2:] and getattr(self, f.name) is not None]
+        return f"Bilevel({', '.join(parts)})"
+
+
+@dataclass(repr=False)
+class BilevelResult(Result):
+    """The solution of a :class:`Bilevel` problem: a :class:`~stackopt.Result` of its game.
+
+    ``u_leader`` is the leader's decision :math:`x` (n_leader,), ``u_follower``
+    the follower's response :math:`y` (n_follower,), ``leader_cost`` and
+    ``follower_cost`` are :math:`F(x, y)` and :math:`f(x, y)`; ``x`` holds
+    the game's dummy state trajectory (zeros).  ``status``, ``residuals``
+    and ``stats`` are the game's, graded by the shared pipeline: ``optimal``
+    means that the follower is optimal for its own problem at ``u_leader``
+    (solved independently) and every constraint holds within ``tol``.
+    """
+
+    def summary(self) -> str:
+        """A short report: status, the decisions, both objectives and the residuals."""
+        lines = [f"stackopt bilevel result ({self.stats.backend}, method "
+                 f"{self.stats.method or '-'})",
+                 f"  status          {self.status.value}"
+                 + (f" ({self.stats.extra.get('accuracy')})"
+                    if self.status.value != "optimal" else ""),
+                 f"  x (leader)      {_short(self.u_leader)}",
+                 f"  y (follower)    {_short(self.u_follower)}",
+                 f"  F (leader)      {self.leader_cost:.10g}",
+                 f"  f (follower)    {self.follower_cost:.10g}"]
+        starts = self.stats.extra.get("starts")
+        if starts:
+            lines.append(f"  starts          {starts['succeeded']} of {starts['tried']} ok")
+        if self.residuals:
+            lines.append(f"  residuals (relative, tol {self.tol:g}):")
+            lines += [f"    {k:<26} {v:.2e}" for k, v in self.residuals.items()]
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        return (f"BilevelResult(status={self.status.value!r}, leader_cost={self.leader_cost:.6g}, "
+                f"follower_cost={self.follower_cost:.6g}, backend={self.stats.backend!r})")
+
+
+def _short(v: FloatArray) -> str:
+    return "[" + ", ".join(f"{float(e):.6g}" for e in np.ravel(v)) + "]"
+
+
+def bilevel_result(result: Result) -> BilevelResult:
+    """The :class:`BilevelResult` of a result of :attr:`Bilevel.game`."""
+    data = {f.name: getattr(result, f.name) for f in fields(Result)}
+    data["u_leader"] = np.asarray(result.u_leader, dtype=float)[0].copy()
+    data["u_follower"] = np.asarray(result.u_follower, dtype=float)[0].copy()
+    return BilevelResult(**data)
+
+
+__all__ = ["Bilevel", "BilevelResult", "bilevel_result", "rename"]

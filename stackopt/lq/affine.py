@@ -1,0 +1,462 @@
+r"""The LQ feedback Stackelberg recursion with affine terms, cross terms and time-varying data.
+
+This is the general form of :func:`stackopt.lq.core.fse` that the iterated-LQ
+solver of general games (:mod:`stackopt.backends.ilq.backend`) solves at every
+iteration; on time-invariant pure-quadratic data it is that recursion
+exactly (the tests check it).  It is kept in its own module, self-contained,
+so that it can be folded into the batched LQ core later.
+
+The LQ game (in deviations :math:`\delta x, \delta u^L, \delta u^F` from a
+nominal trajectory, :math:`z = (\delta x, \delta u^L, \delta u^F)`):
+
+.. math::
+
+    \delta x_{t+1} = A_t \delta x_t + B^L_t \delta u^L_t + B^F_t \delta u^F_t + c_t, \\
+    J^i = \tfrac12 \delta x_T^\top H^i_T \delta x_T + g^{i\top}_T \delta x_T
+          + \sum_t \tfrac12 z_t^\top H^i_t z_t + g^{i\top}_t z_t ,
+
+with the full Hessians :math:`H^i_t` (cross terms between the state and
+both controls included).  Feedback information (the paper's pattern): the
+leader's policy is affine in :math:`\delta x_t`, the follower's in
+:math:`(\delta x_t, \delta u^L_t)`.  With the player's value
+:math:`V^i_{t+1}(y) = \tfrac12 y^\top S^i_{t+1} y + s^{i\top}_{t+1} y`, the
+follower minimizes its stage Q-function over :math:`\delta u^F` for every
+:math:`(\delta x, \delta u^L)`:
+
+.. math::
+
+    M_t = H^F_{FF} + B^{F\top} S^F_{t+1} B^F, \qquad
+    \delta u^F = k^F_t - K^F_t (A_t \delta x + B^L_t \delta u^L)
+                 - D^x_t \delta x - D^L_t \delta u^L, \\
+    K^F_t = M_t^{-1} B^{F\top} S^F_{t+1}, \quad
+    D^x_t = M_t^{-1} H^F_{Fx}, \quad D^L_t = M_t^{-1} H^F_{FL}, \quad
+    k^F_t = -M_t^{-1} (g^F_F + B^{F\top} (S^F_{t+1} c_t + s^F_{t+1})).
+
+:math:`K^F_t` acts on the post-leader state as in the paper
+(:math:`u^F = -K^F (A x + B^L u^L)`); :math:`D` is the direct reaction to the
+stage cost's cross terms (zero on the paper's games).  The leader minimizes
+its own stage Q-function with that affine response substituted
+(:math:`w = (\delta x, \delta u^L)`, :math:`z = Z_t w + z^0_t`,
+:math:`\delta x_{t+1} = Y_t w + y^0_t`):
+
+.. math::
+
+    G^i_t = Z_t^\top H^i_t Z_t + Y_t^\top S^i_{t+1} Y_t, \quad
+    h^i_t = Z_t^\top (H^i_t z^0_t + g^i_t) + Y_t^\top (S^i_{t+1} y^0_t + s^i_{t+1}), \\
+    \delta u^L = k^L_t - K^L_t \delta x, \quad K^L_t = (G^L_{LL})^{-1} G^L_{Lx}, \quad
+    k^L_t = -(G^L_{LL})^{-1} h^L_L,
+
+and each player's value follows with both policies substituted
+(:math:`w = W_t \delta x + w^0_t`): :math:`S^i_t = W_t^\top G^i_t W_t`,
+:math:`s^i_t = W_t^\top (G^i_t w^0_t + h^i_t)`, from :math:`S^i_T = H^i_T`,
+:math:`s^i_T = g^i_T`.  Given a leader policy instead of the leader's
+minimization, the same recursion is the follower's feedback best response to it.
+
+With k followers (:math:`\delta u^F = (\delta u^1, \dots, \delta u^k)` stacked,
+each follower j with its own model :math:`(H^j_t, g^j_t)` in the same
+:math:`z` and its own value :math:`(S^j, s^j)`), the followers play a
+simultaneous Nash at each stage: follower j's stationarity in
+:math:`\delta u^j` given the others' controls, stacked, is
+
+.. math::
+
+    M_t = \begin{bmatrix} H^1_{1F} + B^{1\top} S^1_{t+1} B^F \\ \vdots \\
+          H^k_{kF} + B^{k\top} S^k_{t+1} B^F \end{bmatrix}, \qquad
+    M_t \, [K^F_t, D^x_t, D^L_t, -k^F_t] = \begin{bmatrix}
+    B^{j\top} S^j_{t+1}, & H^j_{jx}, & H^j_{jL}, &
+    g^j_j + B^{j\top} (S^j_{t+1} c_t + s^j_{t+1}) \end{bmatrix}_{j=1..k}
+
+(:math:`H^j_{jF}` the rows of follower j's own control, all followers'
+columns): with k = 1 the single follower's formulas above.  Each follower's
+own block :math:`H^j_{jj} + B^{j\top} S^j_{t+1} B^j` must be positive definite
+(its stage problem strictly convex) and :math:`M_t`, no longer symmetric,
+nonsingular (a unique stage Nash, the reciprocal condition of
+:data:`stackopt.lq.followers.NASH_RCOND`).  The leader's step and the values
+are those above, with the stacked response and one value per player.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import lapack
+
+from .algebra import NASH_RCOND, factor_with_rcond
+
+FloatArray = NDArray[np.float64]
+
+
+_POSV = lapack.dposv
+
+
+class NotConvexError(ValueError):
+    """A stage minimization of the LQ approximation is not strictly convex."""
+
+    def __init__(self, who: str, t: int) -> None:
+        super().__init__(f"the {who}'s stage problem at t = {t} is not strictly convex")
+        self.who = who
+        self.t = t
+
+
+class NashSingularError(NotConvexError):
+    """The followers' stacked stage system is singular: their stage Nash is not unique."""
+
+    def __init__(self, t: int, rcond: float) -> None:
+        ValueError.__init__(self, f"the followers' stage Nash system at t = {t} is singular "
+                                  f"(reciprocal condition {rcond:.2g})")
+        self.who, self.t, self.rcond = "followers", t, rcond
+
+
+@dataclass
+class QuadraticModel:
+    r"""A player's quadratic cost model :math:`\tfrac12 z^\top H z + g^\top z` per stage.
+
+    Attributes
+    ----------
+    H : ndarray, shape (T, N, N)
+        Stage Hessians in :math:`z = (x, u^L, u^F)`, :math:`N = n + m_L + m_F`.
+    g : ndarray, shape (T, N)
+        Stage gradients.
+    H_terminal : ndarray, shape (n, n)
+    g_terminal : ndarray, shape (n,)
+    value : float
+        The cost at the expansion point (NaN when not known).
+    """
+
+    H: FloatArray
+    g: FloatArray
+    H_terminal: FloatArray
+    g_terminal: FloatArray
+    value: float = float("nan")
+
+
+@dataclass
+class LQApproximation:
+    r"""An LQ game with affine dynamics and quadratic-affine costs (module docstring).
+
+    Attributes
+    ----------
+    A : ndarray, shape (T, n, n)
+    B_leader : ndarray, shape (T, n, m_L)
+    B_follower : ndarray, shape (T, n, m_F)
+    c : ndarray, shape (T, n)
+        Dynamics offsets (the defects of a nominal that is not a rollout).
+    leader, follower : QuadraticModel
+        The follower model is the one the equilibrium is computed against
+        (with k followers: the first one's, ``followers[0]``).
+    followers : tuple of QuadraticModel
+        With k followers: every follower's model, in
+        :math:`z = (x, u^L, u^1, \dots, u^k)`, ``B_follower`` their stacked
+        input matrices (module docstring); empty for the two-player game.
+    follower_sizes : tuple of int
+        With k followers: their control sizes :math:`m_j`.
+    """
+
+    A: FloatArray
+    B_leader: FloatArray
+    B_follower: FloatArray
+    c: FloatArray
+    leader: QuadraticModel
+    follower: QuadraticModel
+    followers: tuple[QuadraticModel, ...] = ()
+    follower_sizes: tuple[int, ...] = ()
+
+    @property
+    def horizon(self) -> int:
+        """T."""
+        return int(self.A.shape[0])
+
+    @property
+    def follower_models(self) -> tuple[QuadraticModel, ...]:
+        """Every follower's model (``(follower,)`` for the two-player game)."""
+        return self.followers if self.followers else (self.follower,)
+
+
+@dataclass
+class AffineFSE:
+    r"""Policies and values of :func:`fse_affine` (module docstring for the symbols).
+
+    Attributes
+    ----------
+    K_leader : ndarray, shape (T, m_L, n)
+    k_leader : ndarray, shape (T, m_L)
+        :math:`\delta u^L_t = k^L_t - K^L_t \delta x_t`.
+    K_follower : ndarray, shape (T, m_F, n)
+        The gain on the post-leader state :math:`A_t \delta x + B^L_t \delta u^L`.
+    D_state, D_leader : ndarray, shapes (T, m_F, n) and (T, m_F, m_L)
+        The direct reaction to the follower cost's cross terms.
+    k_follower : ndarray, shape (T, m_F)
+    S_leader, S_follower : ndarray, shape (T+1, n, n)
+    s_leader, s_follower : ndarray, shape (T+1, n)
+        The players' value functions :math:`\tfrac12 x^\top S x + s^\top x` (+ const).
+    P_state, P_leader : ndarray, shapes (T, m_F, n) and (T, m_F, m_L)
+        The follower's total reaction :math:`\delta u^F = k^F - P^x \delta x - P^L \delta u^L`:
+        :math:`P^x = K^F A + D^x`, :math:`P^L = K^F B^L + D^L`.
+    S_followers, s_followers : tuple of ndarray
+        Every follower's value (``S_follower`` is the first one's); with k
+        followers the follower fields above stack theirs, rows in order.
+    """
+
+    K_leader: FloatArray
+    k_leader: FloatArray
+    K_follower: FloatArray
+    D_state: FloatArray
+    D_leader: FloatArray
+    k_follower: FloatArray
+    S_leader: FloatArray
+    s_leader: FloatArray
+    S_follower: FloatArray
+    s_follower: FloatArray
+
+    P_state: FloatArray
+    P_leader: FloatArray
+    S_followers: tuple[FloatArray, ...] = ()
+    s_followers: tuple[FloatArray, ...] = ()
+
+
+def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int) -> FloatArray:
+    """``M^{-1} rhs`` for a symmetric ``M`` that must be positive definite.
+
+    One LAPACK ``posv`` call factors and solves: its ``info > 0`` is the
+    definiteness test.  numpy's ``cholesky`` + ``solve`` did the same work
+    twice, each behind an error-state context, which dominated the iterated
+    solver's stage loop at these sizes.
+    """
+    if not math.isfinite(float(M.sum())):  # inf - inf is nan: one reduction catches both
+        raise NotConvexError(who, t)
+    _, sol, info = _POSV(M, rhs, lower=False, overwrite_a=False, overwrite_b=False)
+    if info != 0:
+        raise NotConvexError(who, t)
+    return np.asarray(sol, dtype=float)
+
+
+def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
+               k_leader: FloatArray | None = None,
+               regularization: float = 0.0) -> AffineFSE:
+    r"""The feedback Stackelberg equilibrium of an affine LQ game (or the follower's BR).
+
+    Parameters
+    ----------
+    approx : LQApproximation
+    K_leader, k_leader : ndarray, optional
+        A given leader policy :math:`\delta u^L = k^L - K^L \delta x`: then the
+        leader does not optimize and the result is the follower's feedback
+        best response to it (and both players' values under the play).
+    regularization : float
+        Added to the diagonal of both stage Hessians that are inverted
+        (:math:`M_t` and :math:`G^L_{LL}`), Levenberg-Marquardt style; the
+        equilibrium of the approximation is the one with 0.
+
+    Returns
+    -------
+    AffineFSE
+
+    Raises
+    ------
+    NotConvexError
+        When a regularized stage Hessian is not positive definite.
+
+    Notes
+    -----
+    The recursion runs over tiny matrices (n = 12 on the collision problems),
+    where each numpy call costs more in dispatch than in arithmetic: the
+    per-stage slices of the data are taken for all stages at once before the
+    loop, all players' :math:`G^i, h^i, S^i, s^i` are one stacked
+    (1 + k, ., .) product each, and the stage systems are solved into
+    preallocated arrays.  Each product is the one of the stage formulas
+    above, in the same order (the results are those of the per-player loop).
+    """
+    A, BL, BF, c = approx.A, approx.B_leader, approx.B_follower, approx.c
+    T, n = A.shape[0], A.shape[1]
+    mL, mF = BL.shape[2], BF.shape[2]
+    N = n + mL + mF
+    nw = n + mL
+    iL, iF = slice(n, nw), slice(nw, N)
+    given = K_leader is not None
+    KL = np.empty((T, mL, n)) if K_leader is None else np.asarray(K_leader, dtype=float)
+    kL = np.empty((T, mL)) if k_leader is None else np.asarray(k_leader, dtype=float)
+    if given and k_leader is None:
+        kL = np.zeros((T, mL))
+    followers = approx.follower_models
+    k = len(followers)
+    # the players stacked on one axis: 0 the leader, 1..k the followers
+    models = (approx.leader, *followers)
+    # one follower (a one-element sequence too): the symmetric positive definite solve
+    cuts = np.cumsum((0, *approx.follower_sizes)) if k > 1 else None
+    # the follower's stage system M [K^F, D^x, D^L, k^F] = [B'S, H_Fx, H_FL, -(...)], all t
+    rhs = np.empty((T, mF, n + nw + 1))
+    HF, gF = followers[0].H, followers[0].g
+    rhs[:, :, n:n + n] = HF[:, iF, :n]
+    rhs[:, :, 2 * n:2 * n + mL] = HF[:, iF, iL]
+    # the players' stage data stacked: (T, 1 + k, N, N) and (T, 1 + k, N)
+    Hs = np.stack([np.broadcast_to(m.H, (T, N, N)) for m in models], axis=1)
+    gs = np.stack([np.broadcast_to(m.g, (T, N)) for m in models], axis=1)
+    Px = np.empty((T, mF, n))
+    PL = np.empty((T, mF, mL))
+    S = np.empty((T + 1, 1 + k, n, n))
+    s = np.empty((T + 1, 1 + k, n))
+    for i, model in enumerate(models):
+        S[T, i] = 0.5 * (model.H_terminal + model.H_terminal.T)
+        s[T, i] = model.g_terminal
+    # each follower's values as (T + 1, n, n) views, for the followers' stage Nash
+    S_each = {j: S[:, 1 + j] for j in range(k)}
+    s_each = {j: s[:, 1 + j] for j in range(k)}
+    reg_F = regularization * np.eye(mF) if regularization else None
+    reg_L = regularization * np.eye(mL) if regularization else None
+    Z = np.zeros((N, nw))
+    Z[:nw] = np.eye(nw)
+    ZT, ZF = Z.T, Z[iF]
+    z0 = np.zeros(N)
+    W = np.zeros((nw, n))
+    W[:n] = np.eye(n)
+    WT, WL = W.T, W[n:]
+    w0 = np.zeros(nw)
+    Y = np.empty((n, nw))
+    YT, Yx, YL = Y.T, Y[:, :n], Y[:, n:]
+    rhs_L = np.empty((mL, n + 1))
+    Hz = np.empty((1 + k, N))
+    # per-stage views as lists: a list index costs less than an array index in the loop
+    stages = list(zip(A, BL, BF, BF.transpose(0, 2, 1), c, HF[:, iF, iF], gF[:, iF],
+                      zip(*(m.H for m in models)), Hs, gs, rhs))
+    for t in range(T - 1, -1, -1):
+        At, BLt, BFt, BFTt, ct, HFFt, gFFt, Hts, Hst, gst, r = stages[t]
+        Sn, sn = S[t + 1], s[t + 1]
+        if cuts is None:
+            BtS = BFTt @ Sn[1]
+            M = HFFt + BtS @ BFt
+            if reg_F is not None:
+                M = M + reg_F
+            r[:, :n] = BtS
+            r[:, -1] = -(gFFt + BtS @ ct + BFTt @ sn[1])
+            sol = _solve_pd(0.5 * (M + M.T), r, "follower", t)
+        else:
+            sol = _nash_stage(followers, cuts, S_each, s_each, BFt, ct, n, mL, t,
+                              regularization)
+        r[...] = sol  # the followers' solution replaces their right-hand side
+        KFt, kFt = np.ascontiguousarray(sol[:, :n]), np.ascontiguousarray(sol[:, -1])
+        Pxt = Px[t] = KFt @ At + sol[:, n:2 * n]
+        PLt = PL[t] = KFt @ BLt + sol[:, 2 * n:2 * n + mL]
+        # z = Z w + z0 and x_{t+1} = Y w + y0 with the follower's response substituted
+        np.negative(Pxt, out=ZF[:, :n])
+        np.negative(PLt, out=ZF[:, n:])
+        z0[iF] = kFt
+        np.subtract(At, BFt @ Pxt, out=Yx)
+        np.subtract(BLt, BFt @ PLt, out=YL)
+        y0 = BFt @ kFt + ct
+        G = ZT @ Hst @ Z + YT @ Sn @ Y
+        for i, H in enumerate(Hts):
+            Hz[i] = H @ z0  # on the given arrays (their BLAS path)
+        h = (ZT @ (Hz + gst)[:, :, None] + YT @ (Sn @ y0 + sn)[:, :, None])[:, :, 0]
+        if given:
+            KLt, kLt = KL[t], kL[t]
+        else:
+            GL = G[0]
+            GLL = GL[n:, n:] if reg_L is None else GL[n:, n:] + reg_L
+            rhs_L[:, :n] = GL[n:, :n]
+            rhs_L[:, n] = -h[0, n:]
+            sol = _solve_pd(0.5 * (GLL + GLL.T), rhs_L, "leader", t)
+            KLt, kLt = KL[t], kL[t] = sol[:, :n], sol[:, -1]
+        np.negative(KLt, out=WL)
+        w0[n:] = kLt
+        St = WT @ G @ W
+        S[t] = 0.5 * (St + St.transpose(0, 2, 1))
+        s[t] = (WT @ (G @ w0 + h)[:, :, None])[:, :, 0]
+    KF = rhs[:, :, :n].copy()
+    Dx = rhs[:, :, n:2 * n].copy()
+    DL = rhs[:, :, 2 * n:2 * n + mL].copy()
+    kF = rhs[:, :, -1].copy()
+    Sf = tuple(S[:, 1 + j].copy() for j in range(k))
+    sf = tuple(s[:, 1 + j].copy() for j in range(k))
+    return AffineFSE(KL, kL, KF, Dx, DL, kF, S[:, 0].copy(), s[:, 0].copy(), Sf[0], sf[0],
+                     Px, PL, Sf, sf)
+
+
+def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
+                S: dict[Any, FloatArray], s: dict[Any, FloatArray], BF: FloatArray,
+                c: FloatArray, n: int, mL: int, t: int, regularization: float) -> FloatArray:
+    r"""The k followers' stage Nash :math:`M_t^{-1} [\dots]` of the module docstring.
+
+    Returns the stacked solution ``[K^F, D^x, D^L, k^F]`` (columns as for one
+    follower).  Raises :class:`NotConvexError` when a follower's own block is
+    not positive definite, :class:`NashSingularError` when the stacked system
+    is singular (the stage Nash not unique).
+    """
+    mF = BF.shape[1]
+    off = n + mL
+    iL, iF = slice(n, off), slice(off, off + mF)
+    rows, rhs = [], []
+    for j, model in enumerate(followers):
+        own = slice(off + int(cuts[j]), off + int(cuts[j + 1]))
+        Bj = BF[:, int(cuts[j]):int(cuts[j + 1])]
+        H, g = model.H[t], model.g[t]
+        BtS = Bj.T @ S[j][t + 1]
+        rows.append(H[own, iF] + BtS @ BF)
+        rhs.append(np.concatenate([BtS, H[own, :n], H[own, iL],
+                                   -(g[own] + BtS @ c + Bj.T @ s[j][t + 1])[:, None]],
+                                  axis=1))
+    M = np.concatenate(rows, axis=0) + regularization * np.eye(mF)
+    for j in range(len(followers)):
+        a, b = int(cuts[j]), int(cuts[j + 1])
+        block = M[a:b, a:b]
+        # follower j's own stage problem must be strictly convex (its block PD)
+        _solve_pd(0.5 * (block + block.T), np.zeros((b - a, 1)), f"follower[{j}]", t)
+    lu = factor_with_rcond(M, equilibrate=True)
+    if not lu.rcond >= NASH_RCOND:
+        raise NashSingularError(t, lu.rcond)
+    return lu.solve(np.concatenate(rhs, axis=0))
+
+
+def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                               leader: tuple[FloatArray, ...],
+                               follower: tuple[FloatArray, ...],
+                               horizon: int) -> LQApproximation:
+    r"""The paper's LQ game as an :class:`LQApproximation` around zero.
+
+    Costs :math:`x^\top Q x + u^\top R u + 2 x^\top S u + 2 q^\top x + 2 r^\top u`
+    of the own control are :math:`\tfrac12 z^\top H z + g^\top z` with
+    :math:`H = 2 [[Q, S], [S^\top, R]]` on the player's blocks and
+    :math:`g = 2 (q, r)`; the value matrices (and linear terms) are then twice
+    the paper's.
+
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Time-invariant dynamics.
+    leader, follower : tuple of ndarray
+        ``(Q, R, Q_terminal)`` of each player, optionally followed by
+        ``(S, q, r, q_terminal)`` (:class:`~stackopt.QuadraticCost`'s terms).
+    horizon : int
+
+    Returns
+    -------
+    LQApproximation
+    """
+    T, n = horizon, A.shape[0]
+    mL, mF = B_leader.shape[1], B_follower.shape[1]
+    N = n + mL + mF
+
+    def model(cost: tuple[FloatArray, ...], own: slice) -> QuadraticModel:
+        Q, R, QT = cost[:3]
+        H = np.zeros((N, N))
+        H[:n, :n] = 2 * Q
+        H[own, own] = 2 * R
+        g, gT = np.zeros(N), np.zeros(n)
+        if len(cost) > 3:
+            S, q, r, qT = cost[3:]
+            H[:n, own], H[own, :n] = 2 * S, 2 * np.transpose(S)
+            g[:n], g[own], gT = 2 * q, 2 * r, 2 * qT
+        return QuadraticModel(np.broadcast_to(H, (T, N, N)), np.broadcast_to(g, (T, N)),
+                              2 * QT, gT)
+
+    return LQApproximation(np.broadcast_to(A, (T, n, n)), np.broadcast_to(B_leader, (T, n, mL)),
+                           np.broadcast_to(B_follower, (T, n, mF)), np.zeros((T, n)),
+                           model(leader, slice(n, n + mL)),
+                           model(follower, slice(n + mL, N)))
+
+
+__all__ = ["AffineFSE", "LQApproximation", "NashSingularError", "NotConvexError",
+           "QuadraticModel", "fse_affine", "quadratic_lq_approximation"]

@@ -1,0 +1,584 @@
+r"""Realize a leader strategy, check it and grade it: the pipeline every backend shares.
+
+This module holds the entry point (:func:`realize`, :data:`REALIZERS`) and
+the realizations of LQ games; the residual formulas are in
+:mod:`stackopt.residuals`, the grading in :mod:`stackopt.pipeline.grading`, the
+realizations of general games in :mod:`stackopt.pipeline.realize_convex` (open loop) and
+:mod:`stackopt.pipeline.realize_feedback` (feedback).
+
+A backend computes the leader's strategy only
+(:class:`~stackopt.strategy.Strategy`): an
+open-loop plan or feedback gains, the follower response it anticipated (under
+its belief) and the residuals of the leader's own optimality conditions
+against that belief.  :func:`realize` turns it into the :class:`~stackopt.Result`
+the same way for every backend:
+
+1. **The play.**  The TRUE follower's response to the announced strategy,
+   the states and both costs, in a numerically stable form: the follower's
+   Riccati closed-loop law for a quadratic follower (never an open-loop
+   re-roll of the plans, which multiplies rounding by :math:`|A|^T` on
+   unstable dynamics), the shooting states of a convex solve otherwise.
+2. **The checks**, one set of residuals with one scaling
+   (:func:`~stackopt.residuals.relative`):
+
+   .. math::
+
+       r = \frac{\max_i |e_i|}{\max(\max_j \max_i |a^{(j)}_i|,\ \mathrm{tiny})}
+
+   for an equation :math:`e = \sum_j a^{(j)}` whose terms are :math:`a^{(j)}`
+   (maxima over all stages), so that :math:`r \approx 10^{-16}` means exact to
+   rounding, whatever the units.  They are the leader's conditions against
+   its belief (from the backend), the TRUE follower's optimality at the
+   realized play, every player's constraint violation and the dynamics.
+3. **The grade** (:func:`~stackopt.pipeline.grading.grade`): ``optimal`` iff every residual
+   is at most ``tol`` (:data:`~stackopt.residuals.DEFAULT_TOL`, the ``tol`` option of
+   every backend);
+   a residual above ``tol`` gives ``optimal_inaccurate``, above
+   :data:`~stackopt.residuals.GROSS_TOL` ``infeasible`` (a constraint) or ``solver_error``
+   (anything else but the :data:`~stackopt.residuals.OUTCOMES`); each with an
+   :class:`~stackopt.InaccurateSolutionWarning` naming the residual and its
+   value.  Non-finite numbers are ``solver_error``.  Only ``ok`` results
+   carry numbers; the others carry NaN (the rejected play is kept in
+   ``stats.extra["rejected"]``).
+
+Non-unique follower responses follow the optimistic convention of bilevel
+programming: among its optimal responses the follower plays the one the
+leader planned for.  So when the anticipated response is optimal for the TRUE
+follower (feasible, and as good as its best response to tolerance) it is the
+reported play, and ``Result.follower_unique`` says whether another optimal
+response exists (with a warning when it does).  The reported ``leader_cost``
+is always the cost of the reported play.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ..exceptions import GameError
+from ..games.lqgame import LQGame, QuadraticCost
+from ..lq import core as lqcore
+from ..lq.core import closed_loop
+from ..residuals import (
+    DEFAULT_TOL,
+    GROSS_TOL,
+    AffinePolicies,
+    check_tol,
+    dynamics_residual,
+    feedback_residuals,
+    fixed_point_residuals,
+    follower_feedback_residuals,
+    follower_feedback_residuals_affine,
+    follower_key,
+    follower_open_loop_residuals,
+    followers_feedback_residuals,
+    followers_open_loop_residuals,
+    leader_feedback_residuals,
+    leader_feedback_residuals_affine,
+    nonlinear_dynamics_residual,
+    play_check,
+    relative,
+    worst,
+)
+from ..result import Result
+from ..strategy import (
+    FEEDBACK,
+    OPEN_LOOP,
+    FloatArray,
+    Strategy,
+)
+from .grading import (
+    failed,
+    finish,
+    grade,
+)
+from .realize_convex import (
+    BOUND_RTOL,
+    BestResponseCost,
+    NashResponder,
+    lq_reducible,
+    projected_gradient,
+    realize_convex,
+    realize_convex_followers,
+    violation,
+)
+from .realize_feedback import (
+    Approximator,
+    FeedbackResponder,
+    realize_feedback,
+    realize_feedback_followers,
+)
+
+_TINY = float(np.finfo(float).tiny)
+_MAX = np.maximum.reduce
+
+
+_EPS = float(np.finfo(float).eps)
+
+
+# --------------------------------------------------------------------------
+# Residuals of LQ optimality conditions (batched over the stages)
+# --------------------------------------------------------------------------
+
+
+# --------------------------------------------------------------------------
+# Grading
+# --------------------------------------------------------------------------
+
+
+# --------------------------------------------------------------------------
+# LQ games: the play in closed-loop form
+# --------------------------------------------------------------------------
+
+def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_truth: bool,
+               tol: float = DEFAULT_TOL) -> Result:
+    """Realize a strategy on an :class:`~stackopt.LQGame` (the TRUE follower responds).
+
+    Open loop: when the leader planned against the truth and the anticipated
+    play passes the TRUE follower's KKT check, it is the play (it IS the
+    unique best response); otherwise the follower's Riccati closed-loop law
+    (:func:`stackopt.lq.core.follower_play_open_loop`) gives the response and
+    the states.  Feedback: the same with the follower's DP equations and
+    :func:`stackopt.lq.core.follower_feedback`, rolled out in closed loop; a
+    strategy with ``V_leader`` has the leader's conditions checked here too,
+    in the same pass (:func:`feedback_residuals`).
+
+    Parameters
+    ----------
+    game : LQGame
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+    belief_is_truth : bool
+        Whether the leader planned against the TRUE follower.
+    tol : float
+
+    Returns
+    -------
+    Result
+    """
+    A, BL, BF, truth = game.A, game.B_leader, game.B_follower, game.follower
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        if strategy.info == OPEN_LOOP:
+            uL = strategy.u_leader
+            assert uL is not None
+            x, uF, p = strategy.x, strategy.u_follower, strategy.costate
+            check = play_check(game, costate=True)
+            checked: dict[str, float] = {}
+            costs = None
+            if belief_is_truth and x is not None and uF is not None and p is not None:
+                checked, costs = check(x, uL, uF, p)
+            if not checked or not max(checked["follower_stationarity"],
+                                      checked["follower_costate"]) <= tol:
+                play = lqcore.follower_play_open_loop(A, BL, BF, truth, uL, x0)
+                x, uF = play.x, play.u
+                checked, costs = check(x, uL, uF, play.p)
+            assert x is not None and uF is not None
+            residuals.update(checked)
+            return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, costs=costs)
+        KL = strategy.K_leader
+        assert KL is not None
+        if strategy.affine is not None or not truth.is_plain:
+            return _realize_lq_feedback_affine(game, x0, strategy, residuals,
+                                               belief_is_truth, tol)
+        KF, V, maps = strategy.K_follower, strategy.V_follower, strategy.closed_loop
+        if KF is not None and maps is None:
+            maps = closed_loop(A, BL, BF, KL, KF)
+        # The leader's conditions (against the believed gains) are checked in one pass
+        # with the follower's (feedback_residuals).
+        leader = None
+        if strategy.V_leader is not None:
+            assert KF is not None and maps is not None
+            leader = (KF, strategy.V_leader, maps[0])
+        checked = {}
+        if belief_is_truth and KF is not None and V is not None and maps is not None:
+            checked = feedback_residuals(game, KL, leader=leader,
+                                         follower=(truth, KF, V, maps))
+            leader = None
+        if not checked or not max(checked["follower_stationarity"],
+                                  checked["follower_value"]) <= tol:
+            KF, V = lqcore.follower_feedback(game, KL)
+            maps = closed_loop(A, BL, BF, KL, KF)
+            checked.update(feedback_residuals(game, KL, leader=leader,
+                                              follower=(truth, KF, V, maps)))
+        assert KF is not None
+        residuals.update(checked)
+        x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF, maps)
+        played, costs = play_check(game, costate=False)(x, uL, uF)
+        residuals.update(played)
+    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
+                  K_follower=KF, policy_dynamics=(A, BL), costs=costs)
+
+
+def _realize_lq_feedback_affine(game: LQGame, x0: FloatArray, strategy: Strategy,
+                                residuals: dict[str, float], belief_is_truth: bool,
+                                tol: float) -> Result:
+    """:func:`realize_lq` under feedback with affine policies (linear or cross cost terms)."""
+    truth = game.follower
+    KL = strategy.K_leader
+    assert KL is not None
+    planned = strategy.affine
+    checked: dict[str, float] = {}
+    with np.errstate(all="ignore"):
+        if belief_is_truth and planned is not None:
+            checked = follower_feedback_residuals_affine(game, truth, planned)
+        if planned is not None and checked and max(checked.values()) <= tol:
+            sol = planned
+        else:
+            sol = lqcore.follower_feedback_affine(
+                game, KL, None if planned is None else planned.k_leader, truth)
+            checked = follower_feedback_residuals_affine(game, truth, sol)
+        residuals.update(checked)
+        x, uL, uF = lqcore.affine_feedback_rollout(game, x0, sol)
+        residuals["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower,
+                                                  x, uL, uF)
+    assert sol.D_follower is not None
+    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
+                  K_follower=sol.K_follower, policy_dynamics=(game.A, game.B_leader),
+                  k_leader=sol.k_leader, k_follower=sol.k_follower,
+                  follower_cross=(sol.D_follower,
+                                  np.zeros(sol.D_follower.shape[:2] + (game.m_leader,))))
+
+
+# --------------------------------------------------------------------------
+# LQ games with k followers in Nash among themselves
+# --------------------------------------------------------------------------
+
+
+def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
+                         belief_is_truth: bool, tol: float = DEFAULT_TOL,
+                         nash_rcond: float | None = None,
+                         beliefs: tuple[QuadraticCost, ...] | None = None,
+                         riccati: Any = None, believed_riccati: Any = None,
+                         plan_tangent: tuple[float, FloatArray] | None = None) -> Result:
+    r"""Realize a strategy on an LQ game with k followers (the TRUE followers' Nash responds).
+
+    The strategy's follower fields stack the followers: ``u_follower``
+    (T, sum m_j), ``costate`` (T+1, k n), ``K_follower`` (T, sum m_j, n),
+    ``V_follower`` (T+1, k, n, n).  Open loop: when the leader planned
+    against the TRUE followers and the anticipated play passes every
+    follower's KKT check (:func:`follower_open_loop_residuals`, each
+    follower's problem given the others' controls), it is the play; otherwise
+    the TRUE followers' Nash response of
+    :func:`stackopt.lq.followers.nash_open_loop`.  Feedback: the same with
+    :func:`followers_feedback_residuals` and
+    :func:`stackopt.lq.followers.feedback_sweep` given the announced gains,
+    rolled out in closed loop.  Either way the TRUE followers' response is
+    checked to be unique (their stacked stationarity systems nonsingular).
+    Residuals are reported per follower (``follower[j]_stationarity``, ...).
+
+    Parameters
+    ----------
+    game : LQGame
+        With a sequence of followers.
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+    belief_is_truth : bool
+        Whether the leader planned against every TRUE follower.
+    tol : float
+    beliefs : tuple of QuadraticCost, optional
+        Open loop: the followers the leader planned against; with them and
+        the anticipated controls, ``followers_anticipation`` is the anticipated
+        controls' relative distance to those followers' Nash response to the plan.
+    riccati : NashRiccati, optional
+        Open loop: :func:`~stackopt.lq.followers.nash_riccati` of the TRUE
+        followers, when the caller has it (it planned against them).
+    believed_riccati : NashRiccati, optional
+        Open loop: that of the followers in ``beliefs``, when the caller has it.
+    nash_rcond : float, optional
+        Feedback with ``belief_is_truth``: the smallest reciprocal condition
+        of the followers' stage systems the backend found while planning
+        against them, which spares computing them again; None: computed here.
+    plan_tangent : tuple (float, ndarray), optional
+        Feedback: the plan's sensitivity and leader-gain derivative
+        (``sensitivity``, ``dK_leader`` of
+        :func:`stackopt.lq.followers.feedback_sweep` with ``tangent``), which
+        spares the response's sweep when the planned followers are the TRUE
+        ones and carries the plan's sensitivity into the response's
+        otherwise; None: the response's alone (the announced gains held fixed).
+
+    Returns
+    -------
+    Result
+        ``u_follower``, ``follower_cost`` and (feedback) ``K_follower`` are
+        lists, one entry per follower.  Both information structures carry
+        ``followers_sensitivity`` :math:`= \kappa\,\varepsilon`
+        (:math:`\varepsilon` the unit roundoff), graded like every residual:
+        OL :math:`\kappa` the gain of the plan -> play map (:func:`_sensitivity`),
+        FB the relative condition of the gains with respect to :math:`A`
+        (``sensitivity`` of :func:`stackopt.lq.followers.feedback_sweep`),
+        so that gains a rounding error of the data would move by more than
+        ``tol`` are not ``optimal``.
+
+    Raises
+    ------
+    stackopt.NashNotUnique
+        If the TRUE followers' Nash response is not unique.
+    """
+    from ..lq import followers as lqfollowers
+
+    A, BL, Bs, truth = game.A, game.B_leader, game.B_followers, game.followers
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        if strategy.info == OPEN_LOOP:
+            uL = strategy.u_leader
+            assert uL is not None
+            # Always the sweep's stable closed-loop response, never the anticipated play:
+            # with unstable dynamics the followers' whole-horizon KKT system is badly
+            # conditioned (rcond ~ rho^-2T), so an anticipated play can pass every KKT
+            # check to 1e-13 and still be off by 10% (seen with three followers, n = 5,
+            # rho = 2, T = 20), while the sweep, whose pivots are well conditioned, agrees
+            # with the sparse KKT solve.
+            ric = riccati if riccati is not None else lqfollowers.followers_riccati(game, truth)
+            # the plan and a probe plan (see _sensitivity) as two columns of one solve
+            plans = np.empty(uL.shape + (2,))
+            plans[..., 0] = uL
+            np.add(uL, _probe(uL), out=plans[..., 1])
+            both = lqfollowers.nash_open_loop(A, BL, Bs, truth, plans,
+                                              np.repeat(x0[:, None], 2, axis=1), riccati=ric)
+            x, uF = both.x[..., 0], both.u_stacked[..., 0]
+            checked = followers_open_loop_residuals(ric.blocks, x, uF, both.p_stacked[..., 0])
+            residuals["followers_sensitivity"] = _sensitivity(
+                both.x[..., 1], both.u_stacked[..., 1], x, uF)
+            if strategy.u_follower is not None and beliefs is not None:
+                # The leader's plan against its belief, checked on the believed
+                # followers' own response to it: where that response map is badly
+                # conditioned (a gain of 1e13 seen, with pivots fine) a plan accurate
+                # to 1e-9 yields another play than the one planned for.
+                got, got_x = uF, x
+                if not belief_is_truth:
+                    believed = lqfollowers.nash_open_loop(A, BL, Bs, beliefs, uL, x0,
+                                                          riccati=believed_riccati,
+                                                          who="believed")
+                    got, got_x = believed.u_stacked, believed.x
+                # scaled by the whole play (states too): followers that barely act
+                # would make a relative difference of their controls alone noise
+                residuals["followers_anticipation"] = relative(
+                    got - strategy.u_follower, strategy.u_follower, got,
+                    got_x if strategy.x is None else strategy.x)
+            residuals.update(checked)
+            residuals["dynamics"] = dynamics_residual(A, BL, ric.blocks.BF, x, uL, uF)
+            return finish(game, OPEN_LOOP, strategy, x, uL,
+                          lqfollowers.control_columns(uF, ric.blocks), residuals, tol)
+        KL = strategy.K_leader
+        assert KL is not None
+        BF, ms = np.hstack(Bs), game.m_followers
+        KF, V = strategy.K_follower, strategy.V_follower
+        checked = {}
+        maps = strategy.closed_loop
+        kappa = None if plan_tangent is None else plan_tangent[0]
+        if belief_is_truth and KF is not None and V is not None and maps is not None:
+            checked = followers_feedback_residuals(game, truth, KF, V, maps)
+            if max(checked.values()) <= tol and (
+                    nash_rcond is None or not nash_rcond >= lqfollowers.NASH_RCOND):
+                rcond, stage = lqfollowers.stage_rcond(Bs, truth, V)
+                if not rcond >= lqfollowers.NASH_RCOND:
+                    raise lqfollowers.not_unique("TRUE", f"at stage {stage} (feedback)", rcond)
+        if not checked or not max(checked.values()) <= tol or kappa is None:
+            # The TRUE followers' response to the announced gains, with the derivative
+            # of the plan (when given) carried on: kappa then covers plan and response.
+            sol = lqfollowers.feedback_sweep(
+                A, BL, Bs, game.leader, truth, KL.shape[0], K_leader=KL, who="TRUE",
+                tangent=True, dK_leader=None if plan_tangent is None else plan_tangent[1])
+            KF, kappa = sol.K_followers, sol.sensitivity
+            maps = closed_loop(A, BL, BF, KL, KF)
+            checked = followers_feedback_residuals(game, truth, KF, sol.V_followers, maps)
+        assert KF is not None and maps is not None and kappa is not None
+        residuals.update(checked)
+        # The stage residuals cannot see an expanding backward recursion (they hold to
+        # rounding on gains that a 1e-14 change of A moves by O(1)): its condition can.
+        residuals["followers_sensitivity"] = kappa * _EPS
+        x, uL, uFs = lqcore.feedback_rollout(game, x0, KL, KF, maps)
+        residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uFs)
+    return finish(game, FEEDBACK, strategy, x, uL, lqfollowers.split_rows(uFs, ms, axis=1),
+                  residuals, tol, K_leader=KL,
+                  K_follower=lqfollowers.split_rows(KF, ms),
+                  policy_dynamics=(A, BL))
+
+
+#: Relative size of the plan perturbation that measures the OL response's sensitivity.
+_PROBE = 1e-6
+
+
+def _probe(u_leader: FloatArray) -> FloatArray:
+    """A fixed plan perturbation of relative size :data:`_PROBE`."""
+    scale = max(float(_MAX(np.abs(u_leader), axis=None, initial=0.0)), _TINY)
+    return _PROBE * scale * np.cos(np.arange(u_leader.size) + 0.5).reshape(u_leader.shape)
+
+
+def _sensitivity(x_moved: FloatArray, u_moved: FloatArray, x: FloatArray,
+                 u_followers: FloatArray) -> float:
+    r"""How far the followers' OL Nash play moves when the plan moves by a rounding error.
+
+    :math:`\kappa\,\varepsilon` with :math:`\kappa` the relative gain of the
+    response map measured along the perturbation :func:`_probe` (``x_moved``,
+    ``u_moved``: the play against the perturbed plan; the map is affine, so
+    the difference is exact up to rounding), the change of the states and
+    the followers' controls over the size of the play (:func:`relative`), and
+    :math:`\varepsilon` the unit roundoff.  With
+    k >= 2 followers the map can amplify by :math:`10^{10}` to :math:`10^{54}`
+    (measured on random games, mostly unstable ones; the sparse KKT solve of
+    :mod:`stackopt.lq.reference` sees the same gains), and then no computed
+    play is determined to ``tol``: this residual says so.
+    """
+    change = np.concatenate([(x_moved - x).ravel(), (u_moved - u_followers).ravel()])
+    gain = relative(change, x, u_followers) / _PROBE
+    return gain * _EPS if math.isfinite(gain) else float("inf")
+
+
+def follower_lists(result: Result) -> Result:
+    """The result of a two-player game as that of its one-element follower sequence.
+
+    ``u_follower``, ``follower_cost`` and ``K_follower`` become one-element
+    lists and the follower's residuals are named ``follower[0]_*``; every
+    number is the same.
+    """
+    residuals = {(follower_key(0, k) if k.startswith("follower") else k): v
+                 for k, v in result.residuals.items()}
+    result.u_follower = [result.u_follower]  # type: ignore[assignment]
+    result.follower_cost = [result.follower_cost]  # type: ignore[assignment]
+    if result.K_follower is not None:
+        result.K_follower = [result.K_follower]  # type: ignore[assignment]
+    result.residuals = residuals
+    return result
+
+
+# --------------------------------------------------------------------------
+# Convex games: the TRUE follower's response, the optimistic convention
+# --------------------------------------------------------------------------
+
+
+# --------------------------------------------------------------------------
+# General games under feedback information: affine policies, fixed-point checks
+# --------------------------------------------------------------------------
+
+
+__all__ = [
+    "REALIZERS", "Approximator", "BOUND_RTOL", "BestResponseCost", "FeedbackResponder",
+    "NashResponder",
+    "anticipated_feedback_play", "failed", "finish", "follower_lists", "grade",
+    "lq_reducible", "planned_leader_cost", "projected_gradient", "realize", "realize_convex",
+    "realize_convex_followers", "realize_feedback", "realize_feedback_followers",
+    "realize_lq", "realize_lq_followers", "violation",
+    # the residuals (stackopt.residuals), the strategy (stackopt.strategy), the grading
+    # (stackopt.pipeline.grading) and the realizations of general games
+    # (stackopt.pipeline.realize_convex, realize_feedback), importable from here too
+    "AffinePolicies", "DEFAULT_TOL", "GROSS_TOL", "Strategy", "check_tol",
+    "dynamics_residual", "feedback_residuals", "fixed_point_residuals",
+    "follower_feedback_residuals", "follower_feedback_residuals_affine", "follower_key",
+    "follower_open_loop_residuals", "followers_feedback_residuals",
+    "followers_open_loop_residuals", "leader_feedback_residuals",
+    "leader_feedback_residuals_affine", "nonlinear_dynamics_residual", "relative", "worst"]
+
+
+# --------------------------------------------------------------------------
+# The one entry point: a strategy in, a graded Result out
+# --------------------------------------------------------------------------
+
+#: The realizers, by the ``kind`` a backend names in :meth:`Strategy.realized_by`.
+REALIZERS: dict[str, Callable[..., Result]] = {
+    "lq": realize_lq, "lq_followers": realize_lq_followers, "convex": realize_convex,
+    "convex_followers": realize_convex_followers, "feedback": realize_feedback,
+    "feedback_followers": realize_feedback_followers}
+
+
+def realize(strategy: Strategy, tol: float) -> Result:
+    r"""Realize a backend's strategy against the TRUE follower(s), check and grade it.
+
+    Parameters
+    ----------
+    strategy : Strategy
+        A backend's :meth:`~stackopt.backends.base.Backend.plan`, with its
+        :class:`Realization` (or its failure).
+    tol : float
+        The largest relative residual of an ``optimal`` result.
+
+    Returns
+    -------
+    Result
+        The realized play; ``planned_leader_cost`` the leader's cost on the
+        play it anticipated (:func:`planned_leader_cost`).
+    """
+    how = strategy.realization
+    if how is None:
+        raise GameError("a backend's plan must name its realization (Strategy.realized_by)")
+    if how.kind == "failed":
+        return failed(how.game, strategy.info, strategy, strategy.failure or "not computed")
+    result = REALIZERS[how.kind](how.game, how.x0, strategy, tol=tol, **how.arguments)
+    if result.status.ok:
+        anticipated = (strategy.x, strategy.u_leader, strategy.u_follower)
+        played = (result.x, result.u_leader, result.u_follower)
+        if all(isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+               for a, b in zip(anticipated, played)):
+            # the play the leader anticipated is the one realized (the truth as belief)
+            result.planned_leader_cost = result.leader_cost
+        else:
+            result.planned_leader_cost = planned_leader_cost(how.game, how.x0, strategy)
+        if strategy.follower_unique is not None:
+            result.follower_unique = strategy.follower_unique
+    return result
+
+
+def anticipated_feedback_play(game: Any, x0: FloatArray, strategy: Strategy
+                              ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""The play an LQ feedback strategy anticipated: its policies against the believed follower.
+
+    .. math::
+
+        u^L_t = k^L_t - K^L_t x_t, \qquad
+        u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t, \qquad
+        x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t
+
+    (offsets and :math:`D^F` zero without linear or cross terms; with k
+    followers :math:`B^F` and :math:`u^F` stack theirs).
+    """
+    A, BL = game.A, game.B_leader
+    BF = np.hstack(game.B_followers) if getattr(game, "has_follower_sequence", False) \
+        else game.B_follower
+    KL, KF = strategy.K_leader, strategy.K_follower
+    assert KL is not None and KF is not None
+    aff = strategy.affine
+    T = KL.shape[0]
+    x = np.empty((T + 1, A.shape[0]))
+    uL = np.empty((T, KL.shape[1]))
+    uF = np.empty((T, KF.shape[1]))
+    x[0] = x0
+    for t in range(T):
+        uL[t] = -KL[t] @ x[t]
+        if aff is not None and aff.k_leader is not None:
+            uL[t] += aff.k_leader[t]
+        seen = A @ x[t] + BL @ uL[t]
+        uF[t] = -KF[t] @ seen
+        if aff is not None and aff.k_follower is not None:
+            uF[t] += aff.k_follower[t]
+        if aff is not None and aff.D_follower is not None:
+            uF[t] -= aff.D_follower[t] @ x[t]
+        x[t + 1] = seen + BF @ uF[t]
+    return x, uL, uF
+
+
+def planned_leader_cost(game: Any, x0: FloatArray, strategy: Strategy) -> float:
+    r"""The leader's ANTICIPATED cost of a strategy: its own cost on the play it planned for.
+
+    The backend's ``strategy.planned_leader_cost`` when it set one, else the
+    leader's cost :math:`J^L_{0:T}` on the anticipated play (``strategy.x``,
+    ``u_leader``, ``u_follower``); an LQ feedback strategy without one is
+    rolled out against the believed follower (:func:`anticipated_feedback_play`).
+    NaN when nothing was anticipated.
+    """
+    if math.isfinite(strategy.planned_leader_cost):
+        return strategy.planned_leader_cost
+    x, uL, uF = strategy.x, strategy.u_leader, strategy.u_follower
+    if strategy.info == FEEDBACK and x is None and strategy.K_follower is not None:
+        with np.errstate(all="ignore"):
+            x, uL, uF = anticipated_feedback_play(game, x0, strategy)
+    if x is None or uL is None or uF is None or len(x) != len(uL) + 1:
+        return float("nan")
+    with np.errstate(all="ignore"):
+        try:
+            return float(game.leader_cost(x, uL, uF))
+        except (FloatingPointError, OverflowError):
+            return float("inf")

@@ -1,0 +1,288 @@
+r"""Realizing a feedback strategy on a general game: affine policies and their fixed point.
+
+The announced leader policy is played against the TRUE follower's (or the k
+TRUE followers') own iterated-LQ feedback response, and the play is checked
+as the fixed point of its LQ approximation (``leader_fixed_point``,
+``follower_fixed_point``) and against the plan the leader anticipated.
+Graded by :mod:`stackopt.pipeline.grading`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ..games.lqgame import LQGame
+from ..lq import core as lqcore
+from ..lq.core import closed_loop
+from ..residuals import (
+    DEFAULT_TOL,
+    AffinePolicies,
+    fixed_point_residuals,
+    follower_key,
+    nonlinear_dynamics_residual,
+    relative,
+    worst,
+)
+from ..result import Result
+from ..strategy import (
+    FEEDBACK,
+    FloatArray,
+    Strategy,
+)
+from .grading import (
+    failed,
+    finish,
+)
+from .realize_convex import (
+    violation,
+)
+
+#: ``approximate(x, u_leader, u_follower, which)``: the LQ approximation of the
+#: game around a trajectory, with the believed follower (``which="belief"``) or the
+#: TRUE one (``"truth"``), constraints entered as the solver's augmented Lagrangian.
+Approximator = Callable[[FloatArray, FloatArray, FloatArray, str], Any]
+
+
+#: ``respond(policies) -> (x, u_leader, u_follower, follower policies, status, report)``:
+#: the TRUE follower's feedback best response to the announced leader policy, rolled out.
+FeedbackResponder = Callable[[AffinePolicies], tuple[Any, ...]]
+
+
+def _feedback_plan_gap(game: Any, belief: Any, x0: FloatArray, policies: AffinePolicies,
+                       u_leader: FloatArray) -> float:
+    r"""A feedback plan's distance to the LQ closed form, on a game that is exactly LQ.
+
+    :math:`\max(\mathrm{rel}(K^L - K^{L\star}), \mathrm{rel}(u^L - u^{L\star}))`
+    with the FSE of :func:`stackopt.lq.core.fse` against ``belief`` and its
+    anticipated play from ``x0`` (the offsets enter through the play).
+    """
+    A, BL, BF = game.linear
+    lqg = LQGame(A, BL, BF, game.leader.quadratic, belief.quadratic, game.horizon)
+    sol = lqcore.fse(lqg)
+    if sol.k_leader is None:
+        _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_follower)
+    else:
+        _, uL, _ = lqcore.affine_feedback_rollout(lqg, x0, sol)
+    return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
+               relative(u_leader - uL, uL))
+
+
+def _unplayable(game: Any, strategy: Strategy,
+                policies: AffinePolicies | None) -> Result | None:
+    """The failed Result of feedback policies that cannot be realized, else None."""
+    if policies is None or strategy.x is None or strategy.u_leader is None \
+            or strategy.u_follower is None:
+        return failed(game, FEEDBACK, strategy, "the solver computed no policy")
+    if not strategy.status.ok:
+        why = f"the iteration ended with {strategy.stats.raw_status}"
+        reg = float(strategy.stats.extra.get("regularization", 0.0))
+        if reg > 0.0:
+            # the stage problems of the last iterate were not convex: name the likely cause
+            why += (f": its stage problems needed regularization {reg:.3g} to be convex, so "
+                    f"a player's cost is not convex in its own controls along the iterates")
+        return failed(game, FEEDBACK, strategy, why)
+    return None
+
+
+def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
+                     policies: AffinePolicies | None, belief: Any, approximate: Approximator,
+                     respond: FeedbackResponder, *, belief_is_truth: bool,
+                     tol: float = DEFAULT_TOL) -> Result:
+    r"""Realize affine feedback policies on a general game (the TRUE follower responds).
+
+    The leader's policy was computed against ``belief`` around the
+    anticipated play (``strategy.x``, ``u_leader``, ``u_follower``).  When
+    ``belief_is_truth`` the anticipated play and follower policy are the
+    realized ones; otherwise ``respond`` computes the TRUE follower's
+    feedback best response to the announced leader policy and its play.
+
+    Checks: ``leader_fixed_point`` (the leader's policy against the LQ FSE
+    of the belief game's approximation around the anticipated play),
+    ``follower_fixed_point`` (the follower's policy against the TRUE
+    follower's LQ best response to the leader's policy around the realized
+    play; see :func:`fixed_point_residuals`), ``leader_feasibility`` (on
+    the anticipated play), ``leader_realized_feasibility`` (on the realized
+    one, when they differ), ``follower_feasibility`` (:func:`violation`) and
+    ``dynamics`` (:math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)`).
+    On a game that is exactly LQ (:attr:`~stackopt.games.nonlinear.NonlinearGame.is_lq`)
+    with a quadratic unconstrained belief, also ``leader_plan``: the leader's
+    gains and anticipated controls against the closed form
+    (:func:`_feedback_plan_gap`), which does not trust the backend's
+    approximation.
+
+    Parameters
+    ----------
+    game : NonlinearGame
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+        With the anticipated play; its status is the iteration's outcome.
+    policies : AffinePolicies or None
+        The leader's policy and the believed follower's (None: none computed).
+    belief : PlayerModel
+    approximate : Approximator
+    respond : FeedbackResponder
+    belief_is_truth : bool
+    tol : float
+
+    Returns
+    -------
+    Result
+    """
+    if (refused := _unplayable(game, strategy, policies)) is not None:
+        return refused
+    xa, uLa, uFa = strategy.x, strategy.u_leader, strategy.u_follower
+    assert policies is not None and xa is not None and uLa is not None and uFa is not None
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        residuals.update(fixed_point_residuals(approximate(xa, uLa, uFa, "belief"), xa, uLa,
+                                               uFa, policies, leader=True))
+        if game.is_lq and belief.quadratic is not None and not belief.has_constraints:
+            # The fixed point is graded on the backend's own approximation; on an LQ game
+            # the closed form is a second path that catches a wrong approximation too.
+            residuals["leader_plan"] = _feedback_plan_gap(game, belief, x0, policies, uLa)
+        x, uL, uF, follower = xa, uLa, uFa, policies
+        if not belief_is_truth:
+            x, uL, uF, response, status, report = respond(policies)
+            strategy.stats.extra["follower_response"] = report
+            if not status.ok or response is None:
+                strategy.status = worst(strategy.status, status)
+                return failed(game, FEEDBACK, strategy,
+                              f"the TRUE follower's response failed ({report.get('raw_status')})")
+            follower = response
+        residuals.update(fixed_point_residuals(approximate(x, uL, uF, "truth"), x, uL, uF,
+                                               AffinePolicies(
+                                                   policies.K_leader, policies.k_leader,
+                                                   follower.K_follower, follower.D_state,
+                                                   follower.D_leader, follower.k_follower,
+                                                   follower.A, follower.B_leader),
+                                               leader=False))
+        offset = game.time_offset
+        residuals["leader_feasibility"] = violation(game.leader, xa, uLa, offset)
+        if x is not xa:
+            residuals["leader_realized_feasibility"] = violation(game.leader, x, uL, offset)
+        residuals["follower_feasibility"] = violation(game.follower, x, uF, offset)
+        residuals["dynamics"] = nonlinear_dynamics_residual(game, x, uL, uF)
+    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol,
+                  K_leader=policies.K_leader, K_follower=follower.K_follower,
+                  policy_dynamics=(follower.A, follower.B_leader), k_leader=policies.k_leader,
+                  k_follower=follower.k_follower,
+                  follower_cross=(follower.D_state, follower.D_leader))
+
+
+def _feedback_plan_gap_followers(game: Any, beliefs: tuple[Any, ...], x0: FloatArray,
+                                 policies: AffinePolicies, u_leader: FloatArray) -> float:
+    r"""A feedback plan's distance to the k-follower FSE closed form, on an exactly LQ game.
+
+    As :func:`_feedback_plan_gap` with
+    :func:`stackopt.lq.followers.feedback_sweep` against the believed followers.
+    """
+    from ..lq.followers import feedback_sweep
+
+    A, BL, BF = game.linear
+    Bs = tuple(np.split(BF, np.cumsum(game.m_followers)[:-1], axis=1))
+    costs = tuple(b.quadratic for b in beliefs)
+    sol = feedback_sweep(A, BL, Bs, game.leader.quadratic, costs, game.horizon)
+    followers: Any = list(costs)  # sequences where the annotations say one follower
+    lqg = LQGame(A, BL, list(Bs), game.leader.quadratic, followers,  # type: ignore[arg-type]
+                 game.horizon)
+    _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_followers,
+                                       closed_loop(A, BL, BF, sol.K_leader, sol.K_followers))
+    return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
+               relative(u_leader - uL, uL))
+
+
+def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
+                               policies: AffinePolicies | None, beliefs: tuple[Any, ...],
+                               approximate: Approximator, respond: FeedbackResponder, *,
+                               belief_is_truth: bool, tol: float = DEFAULT_TOL) -> Result:
+    r"""Realize affine feedback policies on a general game with k followers (TRUE ones respond).
+
+    :func:`realize_feedback` with the followers' fields stacked
+    (:math:`u^F = (u^1, \dots, u^k)`, the policies' follower rows in that
+    order): the leader's policy was computed against ``beliefs`` around the
+    anticipated play; unless ``belief_is_truth``, ``respond`` computes the
+    TRUE followers' stage-wise feedback Nash response to the announced leader
+    policy and its play.  Checks: ``leader_fixed_point`` (against the LQ FSE
+    with k followers of the belief game's approximation around the
+    anticipated play), ``follower[j]_fixed_point`` (each TRUE follower's
+    policy against the TRUE followers' LQ Nash response to the leader's
+    policy around the realized play, :func:`fixed_point_residuals`),
+    ``leader_feasibility`` (anticipated play), ``leader_realized_feasibility``
+    (realized play, when they differ), ``follower[j]_feasibility`` and
+    ``dynamics``; on an exactly LQ game with quadratic unconstrained beliefs
+    also ``leader_plan`` against :func:`stackopt.lq.followers.feedback_sweep`.
+
+    Parameters
+    ----------
+    game : NonlinearGame
+        With a sequence of followers.
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+        Follower fields stacked.
+    policies : AffinePolicies or None
+        Follower fields stacked.
+    beliefs : tuple of PlayerModel
+        One per follower.
+    approximate : Approximator
+        With one quadratic model per follower.
+    respond : FeedbackResponder
+    belief_is_truth : bool
+    tol : float
+
+    Returns
+    -------
+    Result
+        ``u_follower``, ``follower_cost`` and ``K_follower`` lists, one entry
+        per follower; ``k_follower`` and ``follower_cross`` stacked (read
+        through :meth:`~stackopt.Result.follower_policy` with the follower's index).
+    """
+    from ..lq.followers import split_rows
+
+    if (refused := _unplayable(game, strategy, policies)) is not None:
+        return refused
+    xa, uLa, uFa = strategy.x, strategy.u_leader, strategy.u_follower
+    assert policies is not None and xa is not None and uLa is not None and uFa is not None
+    ms = game.m_followers
+    residuals = dict(strategy.leader_residuals)
+    with np.errstate(all="ignore"):
+        residuals.update(fixed_point_residuals(approximate(xa, uLa, uFa, "belief"), xa, uLa,
+                                               uFa, policies, leader=True))
+        if game.is_lq and all(b.quadratic is not None and not b.has_constraints
+                              for b in beliefs):
+            # the closed form: a second path that catches a wrong approximation too
+            residuals["leader_plan"] = _feedback_plan_gap_followers(game, beliefs, x0,
+                                                                    policies, uLa)
+        x, uL, uF, follower = xa, uLa, uFa, policies
+        if not belief_is_truth:
+            x, uL, uF, response, status, report = respond(policies)
+            strategy.stats.extra["follower_response"] = report
+            if not status.ok or response is None:
+                strategy.status = worst(strategy.status, status)
+                return failed(game, FEEDBACK, strategy, f"the TRUE followers' response failed "
+                                                        f"({report.get('raw_status')})")
+            follower = response
+        played = AffinePolicies(policies.K_leader, policies.k_leader, follower.K_follower,
+                                follower.D_state, follower.D_leader, follower.k_follower,
+                                follower.A, follower.B_leader)
+        residuals.update(fixed_point_residuals(approximate(x, uL, uF, "truth"), x, uL, uF,
+                                               played, leader=False, sizes=ms))
+        offset = game.time_offset
+        residuals["leader_feasibility"] = violation(game.leader, xa, uLa, offset)
+        if x is not xa:
+            residuals["leader_realized_feasibility"] = violation(game.leader, x, uL, offset)
+        us = split_rows(uF, ms, axis=1)
+        for j, (model, u) in enumerate(zip(game.followers, us)):
+            residuals[follower_key(j, "follower_feasibility")] = violation(model, x, u, offset)
+        residuals["dynamics"] = nonlinear_dynamics_residual(game, x, uL, uF)
+    return finish(game, FEEDBACK, strategy, x, uL, us, residuals, tol,
+                  K_leader=policies.K_leader, K_follower=split_rows(follower.K_follower, ms),
+                  policy_dynamics=(follower.A, follower.B_leader), k_leader=policies.k_leader,
+                  k_follower=follower.k_follower,
+                  follower_cross=(follower.D_state, follower.D_leader))
+
+
+__all__ = ["Approximator", "FeedbackResponder", "realize_feedback",
+           "realize_feedback_followers"]
