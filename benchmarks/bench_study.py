@@ -26,7 +26,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from stackopt.sweep import run_sweep, study_problem  # noqa: E402
+from stackopt.cli.reproduce import study_problem  # noqa: E402
+from stackopt.sweep import run_sweep  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -39,7 +39,7 @@ from stackopt import plotting
 from stackopt.estimation import MMAE
 from stackopt.problems import collision_avoidance as ca
 from stackopt.simulate import simulate_periodic
-from stackopt.sweep import reproduce
+from stackopt.cli.reproduce import reproduce
 
 SMALL = os.environ.get("STACKOPT_NOTEBOOK_SMALL") == "1"
 RUNS = 40 if SMALL else 1000

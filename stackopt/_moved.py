@@ -1,4 +1,4 @@
-"""The modules' former names (before the subpackages), kept importable with a warning.
+"""The former names of modules and functions, kept importable with a warning.
 
 ``import stackopt.lqcore`` (or ``from stackopt.play import realize``) still
 works: a finder on :data:`sys.meta_path` answers for each former name with a
@@ -44,6 +44,30 @@ MOVED: dict[str, tuple[str, ...]] = {
     "stackopt.backends.qp_compile": ("stackopt.backends.qp.compile",),
     "stackopt.backends.qp_bilevel": ("stackopt.backends.qp.bilevel",),
 }
+
+
+#: Names moved out of a module that still exists: module -> {name: its new module}.
+MOVED_NAMES: dict[str, dict[str, str]] = {
+    "stackopt.sweep": {name: "stackopt.cli.reproduce" for name in (
+        "default_problem", "reproduce", "reproduce_cli", "study_problem", "write_outputs")},
+    "stackopt.search": {"search_cli": "stackopt.cli.search"},
+}
+
+
+def moved_attribute(module: str, name: str) -> Any:
+    """A module's ``__getattr__`` for the names it no longer holds (:data:`MOVED_NAMES`).
+
+    Raises
+    ------
+    AttributeError
+        For a name that never was there.
+    """
+    target = MOVED_NAMES.get(module, {}).get(name)
+    if target is None:
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+    warnings.warn(f"{module}.{name} is now {target}.{name}; the former name will be removed",
+                  DeprecationWarning, stacklevel=3)
+    return getattr(importlib.import_module(target), name)
 
 
 class _Forward(types.ModuleType):

@@ -270,7 +270,7 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int],
         c, p]`` over ``problem.infos`` (not every info of the LQ study).  A
         cell whose simulation does not end ok (a segment solve failed: the
         iterated-LQ solver can stall on a nonlinear game) is NaN, never a
-        number of a failed play; :func:`stackopt.sweep.write_outputs` leaves
+        number of a failed play; :func:`stackopt.cli.reproduce.write_outputs` leaves
         such runs out of the summary and says how many.
     """
     from .simulate import simulate_periodic

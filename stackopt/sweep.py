@@ -28,19 +28,16 @@ chunk size, so that
 The game is a :class:`~stackopt.montecarlo.StudyProblem` (the LQ study, its
 batched closed-form kernel) or a :class:`~stackopt.study.GeneralStudyProblem`
 (any game, a :func:`~stackopt.simulate_periodic` per cell, the information
-structures its installed backends accept); by default the paper's
-(:func:`default_problem`), resolved here so that the kernel modules never
-import a problem definition; :func:`study_problem` finds one by name.
+structures its installed backends accept), always given by the caller: the
+library never imports an example problem (:mod:`stackopt.cli.reproduce` finds
+one by name, the paper's by default, and writes the outputs: ``runs.csv``,
+``problem.json``, ``summary.json``, the figures and ``report.md``).
 
 One sweep writes to a folder at a time.
-
-When every chunk is present the outputs are (re)written: ``runs.csv``,
-``problem.json``, ``summary.json``, the figures (``fig*.png``) and ``report.md``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -52,7 +49,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from . import metrics
+from . import _moved
 from .exceptions import GameError, StackoptError
 from .montecarlo import (
     CODE_MODULES,
@@ -78,19 +75,6 @@ _FORMAT = 1
 #: A study problem: the LQ one (closed-form kernel) or a general game (simulations).
 AnyProblem = StudyProblem | GeneralStudyProblem
 Kernel = Callable[[StudyConfig, Sequence[int], Any], ChunkResult]
-
-
-def default_problem() -> StudyProblem:
-    """The paper's Sec. V game.
-
-    Returns
-    -------
-    StudyProblem
-        ``stackopt.problems.collision_avoidance.study_problem()``.
-    """
-    from .problems.collision_avoidance import study_problem
-
-    return study_problem()
 
 
 #: SHA-256 of each fingerprinted module's source file, taken once per process: for the
@@ -235,7 +219,8 @@ def atomic_write(path: Path, write: Callable[[IO[bytes]], object]) -> None:
     _fsync_dir(path.parent)
 
 
-def _write_text(path: Path, text: str) -> None:
+def write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (:func:`atomic_write`)."""
     atomic_write(path, lambda fh: fh.write(text.encode()))
 
 
@@ -323,7 +308,7 @@ def _describe_code(old: Any, new: dict[str, Any]) -> str:
 
 
 def prepare_folder(out: Path, config: StudyConfig, chunk_size: int | None,
-                   problem: AnyProblem | None = None) -> tuple[int, bool]:
+                   problem: AnyProblem) -> tuple[int, bool]:
     """Check ``out`` can hold this sweep; return ``(chunk_size, manifest_exists)``.
 
     Reads only; nothing is written (an unreachable scheduler must not leave a folder).
@@ -335,8 +320,7 @@ def prepare_folder(out: Path, config: StudyConfig, chunk_size: int | None,
     config : StudyConfig
     chunk_size : int or None
         The chunk size asked (None: the default, or the folder's own on a resume).
-    problem : StudyProblem or GeneralStudyProblem, optional
-        Default :func:`default_problem`.
+    problem : StudyProblem or GeneralStudyProblem
 
     Returns
     -------
@@ -351,7 +335,6 @@ def prepare_folder(out: Path, config: StudyConfig, chunk_size: int | None,
         ``out`` is a file, holds a different configuration, problem definition or code
         version, or is a non-empty folder that is not a sweep.
     """
-    problem = default_problem() if problem is None else problem
     fingerprint = _json_safe(config.to_dict())
     if out.exists() and not out.is_dir():
         raise GameError(f"output folder {str(out)!r} is an existing file")
@@ -414,14 +397,14 @@ def _write_manifest(out: Path, config: StudyConfig, chunk_size: int,
                     problem: AnyProblem) -> None:
     # The manifest first: a folder never holds sweep files without one.
     out.mkdir(parents=True, exist_ok=True)
-    _write_text(out / MANIFEST, json.dumps(
+    write_text(out / MANIFEST, json.dumps(
         {"stackopt_sweep": _FORMAT, "config": config.to_dict(), "chunk_size": chunk_size,
          "problem_sha256": problem_digest(config, problem),
          "code_version": code_version(problem)}, indent=2) + "\n")
     (out / CHUNK_DIR).mkdir(exist_ok=True)
 
 
-def _log(out: Path, message: str) -> None:
+def log(out: Path, message: str) -> None:
     """Append one line to DIR/sweep.log (what was computed when; not an output)."""
     stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime())
     with open(out / "sweep.log", "a") as fh:
@@ -719,7 +702,7 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
               scheduler: str | None = None, workers: int | None = None,
               chunk_size: int | None = None, progress: bool = True,
               kernel: Kernel | None = None,
-              problem: AnyProblem | None = None) -> tuple[ChunkResult, dict[str, Any]]:
+              problem: AnyProblem) -> tuple[ChunkResult, dict[str, Any]]:
     """Compute every chunk of the sweep not yet in ``out``; return the full result.
 
     Parameters
@@ -740,8 +723,8 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
     kernel : callable, optional
         ``kernel(config, runs, problem) -> ChunkResult``; default the problem's own
         (``problem.kernel()``). Must be picklable for processes/dask.
-    problem : StudyProblem or GeneralStudyProblem, optional
-        The game; default :func:`default_problem` (the paper's).
+    problem : StudyProblem or GeneralStudyProblem
+        The game (:func:`stackopt.cli.reproduce.study_problem` finds one by name).
 
     Returns
     -------
@@ -751,7 +734,6 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
         ``chunks``, ``reused``, ``computed``, ``chunk_size``, ``executor``, ``seconds``.
     """
     check_executor(executor, scheduler, workers)
-    problem = default_problem() if problem is None else problem
     path = Path(out)
     size, resumed = prepare_folder(path, config, chunk_size, problem)
     bounds = chunk_bounds(config.runs, size)
@@ -764,7 +746,7 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
     if todo:
         with make_executor(executor, scheduler, workers) as ex:
             _write_manifest(path, config, size, problem)
-            _log(path, f"{executor}: {len(todo)} of {len(bounds)} chunks to compute")
+            log(path, f"{executor}: {len(todo)} of {len(bounds)} chunks to compute")
             bar = _progress_bar(config.runs, config.runs - sum(b - a for a, b in todo),
                                 progress)
             try:
@@ -772,7 +754,7 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
                     _check_chunk(res, a, b, config, f"kernel result for runs {a}..{b - 1}",
                                  problem.infos)
                     save_chunk(path, a, b, res)
-                    _log(path, f"wrote chunk {a}-{b}")
+                    log(path, f"wrote chunk {a}-{b}")
                     if bar is not None:
                         bar.update(b - a)
             finally:
@@ -824,167 +806,6 @@ def runs_csv(config: StudyConfig, res: ChunkResult, infos: Sequence[str] = INFOS
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(config: StudyConfig, res: ChunkResult, out: str | os.PathLike[str],
-                  *, figures: bool = True, problem: AnyProblem | None = None) -> dict[str, Any]:
-    """Write runs.csv, problem.json, summary.json, the figures and report.md.
-
-    Parameters
-    ----------
-    config : StudyConfig
-    res : ChunkResult
-        Every run, in run order.
-    out : path
-        The output folder.
-    figures : bool
-        Draw the PNGs (needs matplotlib).
-    problem : StudyProblem or GeneralStudyProblem, optional
-        For problem.json and the information structures; default :func:`default_problem`.
-
-    Returns
-    -------
-    dict
-        The content of summary.json.
-    """
-    problem = default_problem() if problem is None else problem
-    path = Path(out)
-    axes: dict[str, Any] = {"infos": problem.infos, "taus": config.taus, "truths": TRUTHS,
-                            "policies": POLICIES}
-    # A general game's failed cells are NaN (stackopt.study.compute_chunk): the metrics
-    # compare the policies of a run with each other, so a run with any failed cell is
-    # left out whole, and the summary says which (the LQ study never has one).
-    complete = np.all(np.isfinite(res.leader_cost.reshape(len(res.run), -1)), axis=1)
-    if not np.any(complete):
-        raise StackoptError(f"every run of the sweep in {str(path)!r} has a failed "
-                            f"simulation (NaN cost in runs.csv): no summary to write")
-    costs = res.leader_cost[complete]
-    summary = metrics.summarize(costs, **axes)
-    claims = metrics.check_claims(costs, **axes)
-    failed = res.leader_cost.size - int(np.isfinite(res.leader_cost).sum())
-    summary = {"config": config.to_dict(), "problem": problem.name, **summary,
-               "failed_cells": failed,
-               "excluded_runs": res.run[~complete].tolist(), "claims": claims}
-    _write_text(path / "runs.csv", runs_csv(config, res, problem.infos, problem.parameter))
-    description = problem.describe(config)
-    _write_text(path / "problem.json", json.dumps(description, indent=2) + "\n")
-    _write_text(path / "summary.json", json.dumps(summary, indent=2) + "\n")
-    pngs: list[str] = []
-    if figures:
-        from . import plotting
-
-        pngs = plotting.save_figures(summary, path)
-    report = metrics.report_markdown(summary, claims, figures=pngs)
-    _write_text(path / "report.md", report)
-    return summary
-
-
-def study_problem(problem: str | AnyProblem | None) -> AnyProblem:
-    """A study problem from a name in ``stackopt.problems`` (or the problem itself).
-
-    Parameters
-    ----------
-    problem : str, StudyProblem, GeneralStudyProblem or None
-        None: :func:`default_problem`; a name: the ``study_problem()`` of that
-        module of ``stackopt.problems``.
-
-    Returns
-    -------
-    StudyProblem or GeneralStudyProblem
-
-    Raises
-    ------
-    GameError
-        One line for a name that is no problem, or a problem without a study,
-        listing the problems that have one.
-    """
-    if problem is None:
-        return default_problem()
-    if not isinstance(problem, str):
-        return problem
-    import importlib
-
-    from .problems import NAMES
-
-    studied = [name for name in NAMES
-               if callable(getattr(importlib.import_module(f"stackopt.problems.{name}"),
-                                   "study_problem", None))]
-    if problem not in studied:
-        what = "defines no Sec. V study" if problem in NAMES else "is not a problem"
-        raise GameError(f"problem {problem!r} {what}; problems with a study: "
-                        f"{', '.join(studied)}")
-    built: AnyProblem = importlib.import_module(f"stackopt.problems.{problem}").study_problem()
-    return built
-
-
-def reproduce(out: str | os.PathLike[str], runs: int | None = None, seed: int = 0,
-              executor: str = "serial", scheduler: str | None = None,
-              workers: int | None = None, chunk_size: int | None = None,
-              progress: bool = True, *, taus: Sequence[int] | None = None,
-              horizon: int | None = None, kernel: Kernel | None = None,
-              figures: bool = True,
-              problem: str | AnyProblem | None = None) -> dict[str, Any]:
-    """Run the Sec. V study into ``out`` (the Python API of ``stackopt reproduce``).
-
-    Parameters
-    ----------
-    out : path
-        Output folder; an interrupted call re-run with the same arguments resumes.
-    runs, seed : int
-        Monte Carlo runs (>= 1; default the problem's: 1000 for the paper's LQ game,
-        fewer for a nonlinear one, see its ``study_problem()``) and seed; run ``r``
-        draws from ``default_rng([seed, r])``.
-    executor, scheduler, workers, chunk_size, progress, kernel
-        See :func:`run_sweep`.
-    taus : sequence of int, optional
-        Re-planning periods (each in 1..T); default the problem's (the paper's
-        1, 2, 5, 10, 20 for T = 20).
-    horizon : int, optional
-        T; default the problem's (20 for the paper's game).
-    figures : bool
-        Draw the PNGs (needs matplotlib); report.md links those drawn.
-    problem : str, StudyProblem or GeneralStudyProblem, optional
-        A name in ``stackopt.problems`` (:func:`study_problem`) or a study
-        problem; default the paper's (:func:`default_problem`).
-
-    Returns
-    -------
-    dict
-        The content of summary.json plus ``"sweep"`` (chunk statistics of this call).
-    """
-    check_executor(executor, scheduler, workers)
-    study = study_problem(problem)
-    config = study.config(runs=runs, seed=seed, horizon=horizon, taus=taus)
-    res, stats = run_sweep(config, out, executor=executor, scheduler=scheduler,
-                           workers=workers, chunk_size=chunk_size, progress=progress,
-                           kernel=kernel, problem=study)
-    summary = write_outputs(config, res, out, figures=figures, problem=study)
-    _log(Path(out), f"outputs written ({stats['computed']} chunks computed, "
-                    f"{stats['reused']} reused)")
-    return {**summary, "sweep": stats}
-
-
-def reproduce_cli(args: argparse.Namespace) -> None:
-    """``stackopt reproduce``: run :func:`reproduce` from the parsed arguments; print a line.
-
-    Parameters
-    ----------
-    args : argparse.Namespace
-        ``out, runs, seed, executor, scheduler, workers`` and optionally ``chunk_size``,
-        ``no_progress``, ``taus``, ``horizon``, ``problem``.
-    """
-    summary = reproduce(args.out, runs=args.runs, seed=args.seed, executor=args.executor,
-                        scheduler=args.scheduler, workers=args.workers,
-                        chunk_size=getattr(args, "chunk_size", None),
-                        progress=not getattr(args, "no_progress", False),
-                        taus=getattr(args, "taus", None), horizon=getattr(args, "horizon", None),
-                        problem=getattr(args, "problem", None))
-    stats = summary["sweep"]
-    held = sum(c["holds"] for c in summary["claims"])
-    left = summary["excluded_runs"]
-    if left:
-        print(f"stackopt reproduce: {len(left)} of {summary['runs'] + len(left)} runs had a "
-              f"failed simulation (NaN in runs.csv) and are left out of the summary: runs "
-              f"{', '.join(map(str, left[:10]))}{', ...' if len(left) > 10 else ''}")
-    print(f"stackopt reproduce: {summary['problem']}, {summary['runs']} runs in {args.out} "
-          f"({stats['computed']} of {stats['chunks']} chunks computed, {stats['reused']} "
-          f"reused, {stats['seconds']:.2f} s); {held} of {len(summary['claims'])} Sec. V-D "
-          f"claims hold, see {Path(args.out) / 'report.md'}")
+def __getattr__(name: str) -> object:
+    """The names that moved to :mod:`stackopt.cli.reproduce`, with a warning."""
+    return _moved.moved_attribute(__name__, name)

@@ -12,8 +12,10 @@ import pytest
 import tqdm
 
 import stackopt
-from stackopt import cli, sweep
+from stackopt import sweep
 from stackopt.cli import build_parser, main
+from stackopt.cli import commands as cli
+from stackopt.cli import reproduce as study_command
 
 REAL_TQDM = tqdm.tqdm
 
@@ -145,7 +147,7 @@ def test_an_oserror_without_a_path_names_the_output_folder(
     def full(args: argparse.Namespace) -> None:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(sweep, "reproduce_cli", full)
+    monkeypatch.setattr(study_command, "reproduce_cli", full)
     assert main(["reproduce", "--out", str(tmp_path / "o")]) == 2
     assert capsys.readouterr().err == (f"stackopt reproduce: error: '{tmp_path / 'o'}': "
                                        "No space left on device\n")
@@ -163,7 +165,7 @@ def test_a_bug_keeps_its_traceback(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_an_interrupted_search_says_so_without_a_resume_hint(
         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    import stackopt.search as search
+    import stackopt.cli.search as search
 
     def interrupted(args: argparse.Namespace) -> None:
         raise KeyboardInterrupt

@@ -11,10 +11,6 @@ module of its own layer or a lower one, in the order
 Besides: no import cycle, no private name imported from another module, the
 independent LQ reference (``lq.reference``) imported only by the certificates,
 and the example problems (``stackopt.problems``) only by the command line.
-
-:data:`PENDING` lists the imports that still break these rules, each to be
-removed by the restructuring of issue 18 (item 5); the test fails when a new
-one appears and when a listed one is gone (so that the list only shrinks).
 """
 
 from __future__ import annotations
@@ -42,14 +38,6 @@ LAYERS: list[tuple[str, set[str]]] = [
     ("cli", {"cli", "__main__"}),
 ]
 
-#: Imports that still break a rule: (importer, imported).  The study's ``reproduce``
-#: (figures, the default problem) and the search's command line live below the
-#: command line for now.
-PENDING = {
-    ("stackopt.sweep", "stackopt.plotting"),
-    ("stackopt.sweep", "stackopt.problems"),
-    ("stackopt.search.report", "stackopt.problems"),
-}
 
 
 def _name(path: Path) -> str:
@@ -113,7 +101,7 @@ def _violations() -> set[tuple[str, str, str]]:
             if not target.startswith("stackopt"):
                 continue
             if target == "stackopt.problems" or target.startswith("stackopt.problems."):
-                if importer != "stackopt.cli":
+                if not importer.startswith("stackopt.cli"):
                     found.add((importer, "stackopt.problems", "example problems"))
                 continue
             if target not in modules:
@@ -130,11 +118,8 @@ def _violations() -> set[tuple[str, str, str]]:
 
 
 def test_imports_follow_the_layers() -> None:
-    found = _violations()
-    new = sorted(v for v in found if (v[0], v[1]) not in PENDING)
-    assert not new, "imports against the layers:\n" + "\n".join(map(str, new))
-    fixed = sorted(PENDING - {(v[0], v[1]) for v in found})
-    assert not fixed, f"no longer violations, remove them from PENDING: {fixed}"
+    found = sorted(_violations())
+    assert not found, "imports against the layers:\n" + "\n".join(map(str, found))
 
 
 def test_no_import_cycle() -> None:

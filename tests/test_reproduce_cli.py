@@ -15,9 +15,10 @@ import pytest
 
 from stackopt import plotting
 from stackopt.cli import main
+from stackopt.cli.reproduce import reproduce_cli
 from stackopt.exceptions import GameError
 from stackopt.montecarlo import INFOS, POLICIES, TAUS, TRUTHS
-from stackopt.sweep import CHUNK_DIR, reproduce_cli
+from stackopt.sweep import CHUNK_DIR
 
 RUNS = 24  # default chunk size for 24 runs: 3, so 8 chunks
 

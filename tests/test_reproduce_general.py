@@ -14,8 +14,9 @@ from tolerances import ILQ, NONLINEAR_OL
 import stackopt as so
 from stackopt import plotting
 from stackopt.cli import main
+from stackopt.cli.reproduce import default_problem, study_problem, write_outputs
 from stackopt.montecarlo import POLICIES, TRUTHS, ChunkResult, StudyConfig
-from stackopt.sweep import CHUNK_DIR, default_problem, study_problem, write_outputs
+from stackopt.sweep import CHUNK_DIR
 
 pytestmark = pytest.mark.casadi
 

@@ -17,6 +17,7 @@ import pytest
 
 import stackopt
 from stackopt import montecarlo, sweep
+from stackopt.cli.reproduce import default_problem, reproduce
 from stackopt.exceptions import GameError, StackoptError
 from stackopt.montecarlo import ChunkResult, StudyConfig, StudyProblem
 from stackopt.sweep import (
@@ -26,8 +27,6 @@ from stackopt.sweep import (
     chunk_bounds,
     chunk_path,
     default_chunk_size,
-    default_problem,
-    reproduce,
     run_sweep,
     runs_csv,
 )
@@ -119,7 +118,8 @@ def test_runs_csv_layout_and_exact_floats(tmp_path: Path) -> None:
 
 def test_serial_matches_the_kernel_and_chunking(tmp_path: Path, serial_csv: bytes) -> None:
     config = StudyConfig(runs=RUNS)
-    res, stats = run_sweep(config, tmp_path / "a", chunk_size=5, progress=False)
+    res, stats = run_sweep(config, tmp_path / "a", chunk_size=5, progress=False,
+                           problem=default_problem())
     direct = montecarlo.compute_chunk(config, list(range(RUNS)), default_problem())
     np.testing.assert_array_equal(res.leader_cost, direct.leader_cost)
     np.testing.assert_array_equal(res.run, np.arange(RUNS))

@@ -46,6 +46,7 @@ Markov check), :mod:`.inverse` (Prop. 2's construction) and :mod:`.report`
 CasADi is imported lazily: ``import stackopt`` never loads it.
 """
 
+from .. import _moved
 from .bounds import fb_best_gains, markov_perfect_check, ol_bound_qp, ol_lower_bound
 from .certificate import (
     CERTIFICATE_RTOL,
@@ -68,7 +69,7 @@ from .families import (
 from .followers import joint_beliefs, search_followers
 from .inverse import inverse_belief
 from .objective import Objective, Realized
-from .report import format_cost, format_table, search_cli
+from .report import format_cost, format_table
 from .results import (
     Certificate,
     Evaluation,
@@ -85,8 +86,13 @@ __all__ = [
     "Matrices", "ParametricFamily", "Progress", "SearchResult", "SecondPath", "certify",
     "fb_best_gains", "finite_second_cost", "format_table", "inverse_belief", "make_family",
     "markov_perfect_check",
-    "ol_bound_qp", "ol_lower_bound", "search", "search_cli", "search_convex", "simulated_cost",
+    "ol_bound_qp", "ol_lower_bound", "search", "search_convex", "simulated_cost",
     "followers_second_cost", "joint_beliefs", "search_followers",
     # private helpers the notebook, benchmark and tests reach for
     "ConvexObjective", "Objective", "Realized", "format_cost",
 ]
+
+
+def __getattr__(name: str) -> object:
+    """The names that moved to the command line, with a warning (:mod:`stackopt._moved`)."""
+    return _moved.moved_attribute(__name__, name)

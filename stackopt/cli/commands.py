@@ -12,8 +12,8 @@ import traceback
 from collections.abc import Iterator, Sequence
 from typing import NoReturn
 
-from . import __version__
-from .exceptions import StackoptError
+from .. import __version__
+from ..exceptions import StackoptError
 
 DESCRIPTION = """\
 Dynamic Stackelberg games with follower-intention (belief) updates.
@@ -45,8 +45,8 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
 def appendix_table() -> str:
     """The paper's App. B (OL) and App. C (FB) examples, re-computed, as a text table."""
-    from .problems import get
-    from .simulate import simulate_belief_update
+    from ..problems import get
+    from ..simulate import simulate_belief_update
 
     lines = [f"{'example':<12} {'info':<10} {'belief':<8} {'J_0:tau-1':>12} {'J_tau:T':>12} "
              f"{'J_0:T':>12}"]
@@ -189,7 +189,7 @@ def _run(args: argparse.Namespace) -> None:
     if args.command == "appendix":
         print(appendix_table())
     elif args.command == "reproduce":
-        from .sweep import reproduce_cli
+        from .reproduce import reproduce_cli
 
         reproduce_cli(args)
     elif args.command == "search":
