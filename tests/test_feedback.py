@@ -167,7 +167,7 @@ def test_feedback_simulations_of_convex_games_match_the_lq_game() -> None:
 def test_a_wrong_approximation_is_caught_by_the_closed_form_on_lq_games(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """ilq's own fixed-point check trusts its quadratization; ``leader_plan`` does not."""
-    from stackopt.backends.ilq import iteration as ilq
+    from stackopt.backends.ilq import derivatives as ilq
 
     game, belief, x0 = random_game(1, 3, 1, 1, 15, 1.5)
     good = so.solve(game, x0, info="feedback", backend="ilq")

@@ -1,12 +1,14 @@
 r"""Iterated-LQ backend: feedback Stackelberg equilibria of convex and nonlinear games.
 
 :class:`ILQBackend` plans the leader's feedback policy by the iteration of
-:mod:`stackopt.backends.ilq.iteration` (the algorithm, its line search,
-augmented Lagrangian and starts are described there); games with a sequence
-of followers go to :mod:`stackopt.backends.ilq.followers` (the same
-iteration, the followers' controls stacked).  The shared pipeline
-(:func:`stackopt.pipeline.realize.realize_feedback`) realizes the TRUE follower's
-response to the announced policy and checks the fixed point independently.
+:mod:`stackopt.backends.ilq.iteration` (the algorithm, its line search and
+augmented Lagrangian are described there; its starts in
+:mod:`stackopt.backends.ilq.starts`) against the believed followers, their
+controls stacked (the two-player game is k = 1).  The shared pipeline
+(:mod:`stackopt.pipeline.realize_feedback`) realizes the TRUE followers'
+response to the announced policy -- their own iterated-LQ feedback (Nash)
+response to the announced leader policy -- and checks the fixed points
+independently.
 """
 
 from __future__ import annotations
@@ -19,28 +21,39 @@ from numpy.typing import ArrayLike, NDArray
 
 from ...cache import LRUCache
 from ...exceptions import GameError
-from ...games.convex import PlayerModel
-from ...games.nonlinear import NonlinearGame, as_nonlinear
-from ...lq.affine import LQApproximation
+from ...games.convex import ConvexGame, PlayerModel
+from ...games.lqgame import LQGame
+from ...games.nonlinear import NonlinearGame, as_nonlinear, to_nonlinear
+from ...lq.affine import LQApproximation, NashSingularError, NotConvexError, fse_affine
+from ...lq.followers import not_unique
 from ...residuals import DEFAULT_TOL, AffinePolicies
 from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy
 from ..base import check_warm_start
-from .iteration import (
-    DEFAULT_MAX_ITER,
-    STATUS_MAP,
+from .derivatives import (
     DynamicsDerivatives,
-    Iterate,
+    FollowersDerivatives,
     Multipliers,
     PlayerDerivatives,
     Problem,
+    StackedGame,
+)
+from .iteration import (
+    DEFAULT_MAX_ITER,
+    STATUS_MAP,
+    Iterate,
+    IterationReport,
+    deviation_leader,
+    iterate,
+    policies_at,
+    response_play,
+)
+from .starts import (
     checked_options,
     guessed_start,
-    iterate,
     iterate_from_starts,
-    policies_at,
     replay_warm_start,
-    response_play,
+    stacked_rows,
     warm_multipliers,
 )
 
@@ -48,6 +61,54 @@ FloatArray = NDArray[np.float64]
 
 #: Built CasADi functions kept per backend instance (least recently used dropped).
 CACHE_SIZE = 32
+
+
+def follower_models(game: Any, belief: Any,
+                    name: str = "belief") -> tuple[NonlinearGame, tuple[PlayerModel, ...]]:
+    """The game as a NonlinearGame and one checked follower model per follower.
+
+    ``belief`` as the game takes it: for a bare follower one model (None:
+    the truth; a QuadraticCost for an LQGame), for a sequence of followers a
+    sequence with one entry per follower (None: that TRUE follower).  An
+    LQGame's QuadraticCost becomes an unconstrained quadratic model.
+    """
+    if not game.has_follower_sequence:
+        nl, model = as_nonlinear(game, belief, name)
+        return nl, (model,)
+    if isinstance(game, LQGame):
+        costs = game.check_beliefs(belief)
+        nl = NonlinearGame.from_lq(game)
+        return nl, tuple(truth if cost is true else PlayerModel.from_quadratic(cost, "follower")
+                         for cost, true, truth in zip(costs, game.followers, nl.followers))
+    # a ConvexGame's follower models are its NonlinearGame's (from_convex keeps them)
+    nl = to_nonlinear(game)
+    return nl, tuple(game.check_beliefs(belief))
+
+
+def _refuse_if_not_unique(report: IterationReport, who: str,
+                          leader: tuple[FloatArray, FloatArray] | None = None) -> None:
+    """Raise NashNotUnique when an iteration failed on a singular followers' stage Nash.
+
+    Around its last iterate, the LQ step without regularization: a singular
+    stacked stage system there means the followers' response to the leader's
+    (approximate) policy is not unique, which no iteration can resolve.  One
+    follower's stage system is symmetric positive definite or not convex,
+    never singular: nothing to check.
+    """
+    it = report.last
+    if report.outcome == "converged" or it.approx is None or len(it.approx.followers) < 2:
+        return
+    lead = None if leader is None else deviation_leader(leader, it.x, it.u_leader)
+    try:
+        if lead is None:
+            fse_affine(it.approx)
+        else:
+            fse_affine(it.approx, K_leader=lead[0], k_leader=lead[1])
+    except NashSingularError as exc:
+        raise not_unique(who, f"at stage {exc.t} (feedback, the iterated LQ's approximation "
+                              f"around its last iterate)", exc.rcond) from None
+    except NotConvexError:
+        return
 
 
 class ILQBackend:
@@ -80,29 +141,35 @@ class ILQBackend:
         -------
         bool
         """
-        from ...games.convex import ConvexGame
-        from ...games.lqgame import LQGame
-
         return info == FEEDBACK and isinstance(game, (LQGame, ConvexGame, NonlinearGame))
 
-    def problem(self, source: Any, game: NonlinearGame, belief: PlayerModel) -> Problem:
-        """The derivative functions of ``game`` with the leader and ``belief`` (cached)."""
+    def problem(self, source: Any, game: StackedGame,
+                models: tuple[PlayerModel, ...]) -> Problem:
+        """The derivative functions of ``game`` with the leader and follower ``models`` (cached).
+
+        ``source`` (the game as given, which an LQGame's or a ConvexGame's
+        NonlinearGame is rebuilt from at every solve) keys the cache.
+        """
         cache = self.functions
         dyn, _ = cache.get_or_build(("dyn", source), lambda: DynamicsDerivatives(game))
-        lead, _ = cache.get_or_build(("player", source, game.leader, "leader"),
-                                     lambda: PlayerDerivatives(game, game.leader, "leader"))
-        foll, _ = cache.get_or_build(("player", source, belief, "follower"),
-                                     lambda: PlayerDerivatives(game, belief, "follower"))
+        lead, _ = cache.get_or_build(("player", source, game.game.leader, "leader"),
+                                     lambda: PlayerDerivatives(game, game.game.leader,
+                                                               "leader"))
+        foll, _ = cache.get_or_build(("followers", source, models),
+                                     lambda: FollowersDerivatives(game, models))
         return Problem(dyn, lead, foll)
 
-    def response(self, game: Any, x0: ArrayLike, result: Result, model: PlayerModel, *,
+    def response(self, game: Any, x0: ArrayLike, result: Result, model: Any, *,
                  tol: float = DEFAULT_TOL,
                  max_iter: int = DEFAULT_MAX_ITER) -> AffinePolicies | None:
-        """A follower model's feedback best response to the leader policy of a result.
+        """Follower models' feedback (Nash) response to the leader policy of a result.
+
+        The iteration of :meth:`plan` with the leader's announced affine
+        policy fixed (``roles=("follower",)``), from the result's play.
 
         Parameters
         ----------
-        game : ConvexGame or NonlinearGame
+        game : LQGame, ConvexGame or NonlinearGame
             The game ``result`` was solved on.
         x0 : array_like, shape (n,)
         result : Result
@@ -113,26 +180,32 @@ class ILQBackend:
             one model per follower (None: that TRUE follower), and the
             response is their feedback Nash response (stacked policies).
         tol, max_iter
-            As for :meth:`solve`.
+            As for :meth:`plan`.
 
         Returns
         -------
         AffinePolicies or None
-            The model's policies (those of its last iterate when its iteration
-            did not converge; None when there is none).
-        """
-        if getattr(game, "has_follower_sequence", False):
-            from .followers import respond_followers
+            The models' policies, the followers' rows stacked (those of the
+            last iterate when the iteration did not converge; None when there
+            is none).
 
-            return respond_followers(self, game, x0, result, model, tol=tol, max_iter=max_iter)
-        nl, model = as_nonlinear(game, model, "model")
+        Raises
+        ------
+        GameError
+            If ``result`` is not an ok feedback result or ``model`` does not fit.
+        """
+        if game.has_follower_sequence:
+            model = list(model)
+        nl, models = follower_models(game, model, "model")
         if result.K_leader is None or not result.status.ok:
             raise GameError("response needs an ok feedback result")
         kL = result.k_leader if result.k_leader is not None else np.zeros(result.u_leader.shape)
         x0v = nl.check_x0(x0)
-        problem = self.problem(game, nl, model)
-        rep = iterate(problem, nl, x0v, result.x, result.u_leader, result.u_follower, tol=tol,
-                      max_iter=max_iter, leader=(result.K_leader, kL), roles=("follower",))
+        stacked = StackedGame(nl)
+        problem = self.problem(game, stacked, models)
+        rep = iterate(problem, stacked, x0v, result.x, result.u_leader,
+                      stacked_rows(result.u_follower), tol=tol, max_iter=int(max_iter),
+                      leader=(result.K_leader, kL), roles=("follower",))
         return policies_at(rep.last) if rep.last.approx is not None else None
 
     def start_rounds(self, game: Any, x0: ArrayLike, *, info: str = FEEDBACK,
@@ -150,14 +223,13 @@ class ILQBackend:
         """
         if starts == 1 or not self.accepts(game, info):
             return None
-        from ...games.nonlinear import to_nonlinear
         from ..base import sample_start
 
         nl = to_nonlinear(game)
         T, mL = nl.horizon, nl.m_leader
         guess = options.get("initial_guess")
         center = np.zeros((T, mL)) if guess is None else \
-            guessed_start(nl, nl.check_x0(x0), guess)[1]
+            guessed_start(StackedGame(nl), nl.check_x0(x0), guess)[1]
         lower, upper = nl.leader.bounds_over(mL, T, nl.time_offset)
         drawn: list[FloatArray] = []
 
@@ -177,12 +249,14 @@ class ILQBackend:
         Parameters
         ----------
         game : LQGame, ConvexGame or NonlinearGame
-            The game; its ``follower`` is the TRUE follower.
+            The game; its ``follower`` (one or a sequence) the TRUE follower(s).
         x0 : array_like, shape (n,)
         info : {"feedback"}
-        belief : PlayerModel, optional
-            The follower model the leader optimizes against (a QuadraticCost
-            for an LQGame); default the truth.
+        belief : optional
+            The follower model the leader optimizes against (a PlayerModel,
+            a QuadraticCost for an LQGame); with a sequence of followers a
+            sequence of them, one per follower (None: that TRUE follower).
+            Default the truth.
         **options
             ``tol``, ``max_iter`` (LQ solves, default 200), ``verbose``,
             ``warm_start`` (a previous feedback Result: its policies played
@@ -194,37 +268,44 @@ class ILQBackend:
         Returns
         -------
         Strategy
-            Realized by :func:`stackopt.pipeline.realize.realize_feedback` into feedback
-            policies (``leader_policy``, ``follower_policy``) and the realized
-            play of the TRUE follower; ``stats.iterations`` the LQ
-            solves, ``stats.extra["measure"]`` the final fixed-point measure,
+            Realized by :func:`stackopt.pipeline.realize_feedback.realize_feedback`
+            (:func:`~stackopt.pipeline.realize_feedback.realize_feedback_followers`
+            with a sequence of followers: results carry lists, one entry per
+            follower) into feedback policies (``leader_policy``,
+            ``follower_policy``) and the realized play of the TRUE
+            follower(s); ``stats.iterations`` the LQ solves,
+            ``stats.extra["measure"]`` the final fixed-point measure,
             ``stats.extra["anticipated"]`` the play against the belief (the
-            trajectory the leader's policy is the LQ equilibrium around).
-        """
-        if getattr(game, "has_follower_sequence", False):
-            from .followers import plan_followers  # k followers in Nash
+            trajectory the leader's policy is the LQ equilibrium around, the
+            followers' controls stacked).
 
-            return plan_followers(self, game, x0, info=info, belief=belief, **options)
+        Raises
+        ------
+        NashNotUnique
+            When the iteration of the believed (or the TRUE) followers fails on a
+            singular stacked stage system: their Nash response to the leader's
+            policy is not unique there.
+        """
         if not self.accepts(game, info):
             raise GameError(f"the ilq backend solves feedback information on LQGame, "
                             f"ConvexGame or NonlinearGame, got {type(game).__name__} with "
                             f"info={info!r}")
         tol, max_iter = checked_options(self.name, options)
-        source = game
-        given = belief
-        nl, belief = as_nonlinear(game, belief)
+        nl, beliefs = follower_models(game, belief)
         x0v = nl.check_x0(x0)
         warm = check_warm_start(options.get("warm_start"), nl, info)
         start = time.perf_counter()
-        problem = self.problem(source, nl, belief)
-        warmed = replay_warm_start(nl, x0v, warm, problem.dyn.roller) \
+        stacked = StackedGame(nl)
+        problem = self.problem(game, stacked, beliefs)
+        warmed = replay_warm_start(stacked, x0v, warm, problem.dyn.roller) \
             if warm is not None and np.all(np.isfinite(warm.x)) else None
         if warmed is None and options.get("initial_guess") is not None:
-            warmed = guessed_start(nl, x0v, options["initial_guess"])
+            warmed = guessed_start(stacked, x0v, options["initial_guess"])
         report, tried = iterate_from_starts(
-            problem, nl, x0v, warmed, tol=tol, max_iter=int(max_iter),
+            problem, stacked, x0v, warmed, tol=tol, max_iter=int(max_iter),
             multipliers=None if warmed is None or warm is None
             else warm_multipliers(warm, problem))
+        _refuse_if_not_unique(report, "believed")
         it = report.last
         stats = SolverStats(self.name, method="iterated_lq", raw_status=report.outcome,
                             iterations=report.iterations)
@@ -236,40 +317,43 @@ class ILQBackend:
         strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader,
                             u_follower=it.u_follower,
                             status=STATUS_MAP.get(report.outcome, Status.SOLVER_ERROR))
-        truth = given is None or given is nl.follower or (
-            isinstance(source, NonlinearGame) and given is source.follower)
+        truth = all(b is f for b, f in zip(beliefs, nl.followers))
         policies = policies_at(it) if it.approx is not None else None
         mults = report.multipliers
-
-        def approximate(x: FloatArray, uL: FloatArray, uF: FloatArray,
-                        which: str) -> LQApproximation:
-            if which == "belief" or truth:
-                # the iteration's own approximation around its last iterate, when asked for
-                # exactly that one (same trajectory, models and multipliers)
-                if x is it.x and uL is it.u_leader and uF is it.u_follower \
-                        and it.approx is not None:
-                    return it.approx
-                return problem.approximate(x, uL, uF, mults)
-            last = responded[0]
-            if last is not None and x is last.x and uL is last.u_leader \
-                    and uF is last.u_follower and last.approx is not None:
-                return last.approx
-            return true_problem.approximate(x, uL, uF, true_mults[0])
-
-        true_problem = problem if truth else self.problem(source, nl, nl.follower)
+        true_problem = problem if truth else self.problem(game, stacked, nl.followers)
         true_mults: list[dict[str, Multipliers]] = [mults]
         responded: list[Iterate | None] = [None]
 
+        def approximate(x: FloatArray, uL: FloatArray, uF: FloatArray,
+                        which: str) -> LQApproximation:
+            # the iteration's own approximation around its last iterate (or the TRUE
+            # followers' response's), when asked for exactly that one (same trajectory,
+            # models and multipliers)
+            last: Iterate | None
+            if which == "belief" or truth:
+                last, approximation, at = it, problem, mults
+            else:
+                last, approximation, at = responded[0], true_problem, true_mults[0]
+            if last is not None and x is last.x and uL is last.u_leader \
+                    and uF is last.u_follower and last.approx is not None:
+                return last.approx
+            return approximation.approximate(x, uL, uF, at)
+
         def respond(pol: AffinePolicies) -> tuple[Any, ...]:
-            rep = iterate(true_problem, nl, x0v, it.x, it.u_leader, it.u_follower, tol=tol,
-                          max_iter=int(max_iter), leader=(pol.K_leader, pol.k_leader),
-                          roles=("follower",))
+            rep = iterate(true_problem, stacked, x0v, it.x, it.u_leader, it.u_follower,
+                          tol=tol, max_iter=int(max_iter),
+                          leader=(pol.K_leader, pol.k_leader), roles=("follower",))
             true_mults[0] = rep.multipliers
             responded[0] = rep.last
+            _refuse_if_not_unique(rep, "TRUE", (pol.K_leader, pol.k_leader))
             return response_play(rep)
 
         stats.solve_time = time.perf_counter() - start
-        return strategy.realized_by("feedback", nl, x0v, policies=policies, belief=belief,
+        if nl.has_follower_sequence:
+            return strategy.realized_by("feedback_followers", nl, x0v, policies=policies,
+                                        beliefs=beliefs, approximate=approximate,
+                                        respond=respond, belief_is_truth=truth)
+        return strategy.realized_by("feedback", nl, x0v, policies=policies, belief=beliefs[0],
                                     approximate=approximate, respond=respond,
                                     belief_is_truth=truth)
 
