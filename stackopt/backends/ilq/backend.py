@@ -29,7 +29,7 @@ from ...lq.followers import not_unique
 from ...residuals import DEFAULT_TOL, AffinePolicies
 from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy
-from ..base import check_warm_start
+from ..base import check_warm_start, sample_start
 from .derivatives import (
     DynamicsDerivatives,
     FollowersDerivatives,
@@ -223,8 +223,6 @@ class ILQBackend:
         """
         if starts == 1 or not self.accepts(game, info):
             return None
-        from ..base import sample_start
-
         nl = to_nonlinear(game)
         T, mL = nl.horizon, nl.m_leader
         guess = options.get("initial_guess")
