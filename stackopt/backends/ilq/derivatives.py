@@ -95,7 +95,7 @@ class PlayerDerivatives:
     :math:`(\lambda, \nu)` and penalty :math:`\rho` is added to its cost:
     :math:`\frac{1}{2\rho} \sum (\max(0, \lambda + \rho g)^2 - \lambda^2)
     + \nu^\top h + \frac\rho2 |h|^2`.  ``control``: a follower's own rows of
-    :math:`u^F` when it stacks several followers' controls (all of them by default).
+    the stacked :math:`u^F` (all of them by default, as the leader's functions get).
     """
 
     def __init__(self, game: StackedGame, model: PlayerModel, role: str,
@@ -106,7 +106,6 @@ class PlayerDerivatives:
         first, last, _ = control.indices(mF)
         m = mL if role == "leader" else last - first
         self.quadratic = model.quadratic if not model.has_constraints else None
-        self.role = role
         self.own = slice(n, n + mL) if role == "leader" else \
             slice(n + mL + first, n + mL + last)
         X = ca.SX.sym("X", n, T + 1)
@@ -327,8 +326,6 @@ class FollowersDerivatives:
     constraints are on them); their constraint rows, and so the multipliers,
     are stacked in follower order.
     """
-
-    role = "follower"
 
     def __init__(self, game: StackedGame, models: tuple[PlayerModel, ...]) -> None:
         cuts = np.cumsum((0, *game.m_followers))
