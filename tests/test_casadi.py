@@ -23,10 +23,10 @@ from stackopt.lq import core as lqb
 ca = pytest.importorskip("casadi")
 pytestmark = pytest.mark.casadi
 
-from stackopt.backends.casadi.kkt import (  # noqa: E402
+from stackopt.backends.casadi.kkt import CasadiKKTBackend  # noqa: E402
+from stackopt.backends.casadi.solver import (  # noqa: E402
     DEFAULT_SCHEDULE,
     STATUS_MAP,
-    CasadiKKTBackend,
     map_status,
 )
 

@@ -512,7 +512,7 @@ def test_a_converged_point_ipopt_stopped_at_is_kept_when_its_checks_hold(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """IPOPT's "search direction too small" at a solved point: graded on the residuals."""
     from stackopt.backends import get_backend
-    from stackopt.backends.casadi.kkt import STATUS_MAP
+    from stackopt.backends.casadi.solver import STATUS_MAP
     from stackopt.games.convex import as_convex
 
     for code in ("Search_Direction_Becomes_Too_Small", "Solved_To_Acceptable_Level",

@@ -24,7 +24,7 @@ the stacked KKT system of the followers' open-loop Nash equilibrium over
 whole control sequences (necessary and sufficient: each follower's problem is
 a convex QP in its own controls, :math:`R^j \succ 0`).  It is an
 equality-constrained QP, solved exactly by its KKT system
-(:class:`~stackopt.backends.casadi.nlp.EqualityQP`: one sparse LU per
+(:class:`~stackopt.backends.casadi.solver.EqualityQP`: one sparse LU per
 belief, kept, so a re-solve from another :math:`x_0` is one
 back-substitution), IPOPT only when that system is singular.  The believed
 followers' :math:`(Q^j, R^j, Q^j_T)` are NLP parameters: the NLP is built once
@@ -53,11 +53,11 @@ its Lagrangian and gradient), in its own controls and the shared states, the
 others' controls entering through the dynamics; time-varying matrices and
 nonlinear dynamics stage by stage; the same homotopy.  On a NonlinearGame
 each follower's conditions are first order and its second-order check
-(:class:`~stackopt.backends.casadi.nlp._SecondOrder`, per follower) is
+(:class:`~stackopt.backends.casadi.checks.SecondOrder`, per follower) is
 graded: a local equilibrium, as with one follower.
 
 The leader's grade is the one of the two-player backend
-(:func:`~stackopt.backends.casadi.nlp.leader_kkt_residuals`:
+(:func:`~stackopt.backends.casadi.solver.leader_kkt_residuals`:
 ``leader_stationarity``, ``leader_constraints``, ``belief_complementarity``,
 one scaling), plus each believed follower's KKT residuals
 (``belief[j]_stationarity``, ...), so ``optimal`` means the same with k
@@ -66,8 +66,9 @@ against the TRUE followers, else their Nash response at the plan
 (:meth:`FollowersProblem.respond`: an exact penalty of the complementarity,
 the smoothed Fischer-Burmeister equations when it stalls); each follower is
 checked on its own problem (:func:`stackopt.pipeline.realize.realize_convex_followers`:
-its KKT residuals, and its optimality gap against :func:`best_response_cost`
-or :class:`OwnProblem`, a plain solve of its problem given the others, from
+its KKT residuals, and its optimality gap against
+:func:`~stackopt.backends.casadi.response.best_response_cost` or
+:class:`~stackopt.backends.casadi.response.OwnProblem`, a plain solve of its problem given the others, from
 the play and from seeded starts for a non-quadratic follower).  A
 non-quadratic follower's convexity in its own controls is checked as with one
 follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
@@ -80,16 +81,27 @@ import time
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ...games.convex import ConvexGame
 from ...games.lqgame import LQGame
+from ...games.nonlinear import NonlinearGame
 from ...lq.followers import not_unique
 from ...result import SolverStats
 from ...strategy import Strategy
-
-FloatArray = NDArray[np.float64]
-
-OPEN_LOOP = "open_loop"
+from .checks import exact_convexity
+from .nlp import Symbols, follower_system, leader_rows
+from .solver import (
+    OPEN_LOOP,
+    EqualityQP,
+    FloatArray,
+    array_key,
+    build_nlpsol,
+    leader_kkt_residuals,
+    map_status,
+    max_abs,
+    model_key,
+    run_solver,
+)
 
 #: The Scholtes schedule with bounded followers: the two-player default continued to
 #: 1e-12, because a bound active at a small multiplier leaves the control off by about
@@ -125,7 +137,7 @@ class FollowersProblem:
     \mu^j_t` to its stationarity in :math:`u^j_t`, the rows themselves and
     Scholtes' relaxed complementarity :math:`\mu^j_t \circ (E^j u^j_t -
     e^j) \ge -\varepsilon`, solved by IPOPT for the decreasing schedule of
-    :data:`~stackopt.backends.casadi.nlp.DEFAULT_SCHEDULE`, each solve warm
+    :data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`, each solve warm
     started from the previous (the MPCC homotopy of the two-player backend).
     The leader's bounds are bounds of its variables.  Without any inequality
     the NLP is the equality QP of the module docstring.
@@ -143,7 +155,7 @@ class FollowersProblem:
         where absent (None: none, as in an LQGame); the followers' weights are
         parameters (see :meth:`parameters`).
     solver_options : dict
-        IPOPT options over :data:`~stackopt.backends.casadi.nlp.IPOPT_DEFAULTS`.
+        IPOPT options over :data:`~stackopt.backends.casadi.solver.IPOPT_DEFAULTS`.
     """
 
     #: each follower's number of inequality rows (over the horizon), in order
@@ -152,7 +164,6 @@ class FollowersProblem:
     def __init__(self, game: Any, follower_bounds: Any, solver_options: dict[str, Any]
                  ) -> None:
         import casadi as ca
-
 
         start = time.perf_counter()
         SYM = ca.MX.sym  # see below why MX
@@ -245,37 +256,28 @@ class FollowersProblem:
         solver_options : dict
         check_convexity : bool
             Build each non-quadratic follower's convexity check in its own
-            controls (:class:`~stackopt.backends.casadi.nlp._Convexity`, the
+            controls (:class:`~stackopt.backends.casadi.checks.Convexity`, the
             two-player backend's, with :math:`B^j_t`; see
             :meth:`check_convexity`).
         """
         import casadi as ca
 
-        from ...games.nonlinear import NonlinearGame
-        from .nlp import (
-            SymbolicParams,
-            Symbols,
-            exact_convexity,
-            follower_system,
-            leader_rows,
-        )
-
         start = time.perf_counter()
         self = cls.__new__(cls)
-        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
-        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
-        Us = [ca.SX.sym(f"U{j}", m, T) for j, m in enumerate(ms)]
-        sym = Symbols(x0, X, UL, ca.vertcat(*Us), SymbolicParams())
+        T, n, mL = game.horizon, game.n, game.m_leader
+        sym = Symbols.of(ca, game, False)
+        X, UL, Us = sym.X, sym.UL, sym.controls
+
         def own_input(B: FloatArray) -> Any:
             return lambda t: B[t] if B.ndim == 3 else B
 
         linear = not isinstance(game, NonlinearGame)
         systems = [follower_system(ca, game, model, name, sym,
-                                    check_convexity and linear and not exact_convexity(model),
-                                    own_controls=U,
-                                    own_input=own_input(B) if linear else None)
-                   for model, name, U, B in zip(models, names, Us,
-                                                game.B_followers if linear else Us)]
+                                   check_convexity and linear and not exact_convexity(model),
+                                   own=j, own_input=own_input(B) if linear else None)
+                   for j, (model, name, B) in enumerate(zip(models, names,
+                                                            game.B_followers if linear
+                                                            else Us))]
         xs, UF = sym.xs, sym.UF
         leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF)
         # Multipliers of the inequalities last, in the order of their rows (see _assemble).
@@ -291,7 +293,7 @@ class FollowersProblem:
                   for fs in systems]
         nlam = np.cumsum([0] + [fs.ng * T for fs in systems])
         start_lam = int(w.numel()) - int(nlam[-1])
-        self._assemble(ca, game, w, x0, leader_cost, equalities,
+        self._assemble(ca, game, w, sym.x0, leader_cost, equalities,
                        [ca.vec(fs.g) for fs in systems],
                        [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
                        # a plain quadratic leader's weights are validated PSD: no dense check
@@ -303,7 +305,7 @@ class FollowersProblem:
         self._lam_sizes = [fs.ng * T for fs in systems]
         self.models = tuple(models)  # keep the cached objects (and their ids) alive
         if isinstance(game, NonlinearGame):
-            # the per-follower second-order check (the two-player backend's _SecondOrder)
+            # the per-follower second-order check (the two-player backend's SecondOrder)
             self._second_order = [(fs.second_order, fs) for fs in systems]
             self._multipliers = ca.Function(
                 "followers_multipliers", [w],
@@ -326,8 +328,6 @@ class FollowersProblem:
         per follower (stationarity, :math:`\lambda \circ g`, h, g) for
         :meth:`follower_residuals`.
         """
-        from .nlp import EqualityQP
-
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
         self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
         ineq_rows, comp_rows = ca.vertcat(*ineq), ca.vertcat(*comp)
@@ -371,7 +371,7 @@ class FollowersProblem:
         self._lam_slices: list[slice] = []
         self._lam_sizes = []
         self.models: tuple[Any, ...] = ()
-        #: follower j's own problem (OwnProblem), built when first needed and kept
+        #: follower j's own problem (response.OwnProblem), built when first needed and kept
         self.own_problems: dict[int, Any] = {}
         self._options = solver_options
         self._solvers: dict[Any, Any] = {}  # IPOPT instances, built when first needed
@@ -398,8 +398,6 @@ class FollowersProblem:
         step that fails ends the homotopy at the previous one.
         """
         import casadi as ca
-
-        from .nlp import build_nlpsol, map_status, run_solver
 
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
         if fixed is not None:
@@ -465,13 +463,11 @@ class FollowersProblem:
                          lam_x: FloatArray) -> dict[str, float]:
         """The leader NLP's KKT residuals, as for one follower.
 
-        :func:`~stackopt.backends.casadi.nlp.leader_kkt_residuals`:
+        :func:`~stackopt.backends.casadi.solver.leader_kkt_residuals`:
         ``leader_stationarity``, ``leader_constraints``,
         ``belief_complementarity``.
         """
         import casadi as ca
-
-        from .nlp import leader_kkt_residuals
 
         if self._lagrangian is None:
             w_, p, f, g, lam_g_, lam_x_ = self._lagrangian_parts
@@ -485,7 +481,7 @@ class FollowersProblem:
     def check_convexity(self, w: FloatArray, x0: FloatArray) -> None:
         """Each non-quadratic follower's convexity in its own controls around ``w``.
 
-        The two-player backend's check (:class:`~stackopt.backends.casadi.nlp._Convexity`:
+        The two-player backend's check (:class:`~stackopt.backends.casadi.checks.Convexity`:
         its Hessians composed with the map from its controls to the states,
         at the point and at seeded points around it): a GameError naming the
         function and the point.  No-op for exact (quadratic, affine) followers.
@@ -508,12 +504,10 @@ class FollowersProblem:
         |g|)`, as :meth:`complementarity`: absolute, it would fail on the
         large multipliers of unstable games) and ``{prefix}[j]_kkt_feasibility``
         (its rows, max-abs), as the two-player backend's response check
-        (:func:`~stackopt.backends.casadi.kkt._kkt_residuals`); on a
+        (:func:`~stackopt.backends.casadi.solver.follower_kkt_residuals`); on a
         NonlinearGame also ``{prefix}[j]_second_order``
-        (:class:`~stackopt.backends.casadi.nlp._SecondOrder`).
+        (:class:`~stackopt.backends.casadi.checks.SecondOrder`).
         """
-        from .nlp import max_abs
-
         if self._checks is None:
             return {}
         values = [np.asarray(v, dtype=float).ravel() for v in self._checks(w, pval)]
@@ -547,8 +541,6 @@ class FollowersProblem:
         (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
         rest: ``optimal`` means what it means with one follower.
         """
-        from .nlp import map_status
-
         start = time.perf_counter()
         pval = self.parameters(x0, beliefs)
         solved = None if self.equality_qp is None else self.equality_qp.solve(pval)
@@ -599,8 +591,6 @@ class FollowersProblem:
         """
         import casadi as ca
 
-        from .nlp import build_nlpsol, run_solver
-
         pval = self.parameters(x0, followers)
         if "response" not in self._solvers:
             self._solvers["response"] = build_nlpsol(ca, "stackopt_followers_nash",
@@ -648,8 +638,6 @@ class FollowersProblem:
         """
         import casadi as ca
 
-        from .nlp import run_solver
-
         solver = self._solvers["response"]
         evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
                                [self._response_nlp["g"]])
@@ -683,8 +671,6 @@ class FollowersProblem:
         :data:`RESPONSE_COMPLEMENTARITY`, else the previous ``w``.
         """
         import casadi as ca
-
-        from .nlp import build_nlpsol, run_solver
 
         if "fischer_burmeister" not in self._solvers:
             x, p = self._response_nlp["x"], self._response_nlp["p"]
@@ -745,6 +731,13 @@ def bounds_only(model: Any) -> bool:
             and model.joint_inequalities is None and model.joint_equalities is None)
 
 
+def bounded_followers_game(game: Any) -> bool:
+    """A ConvexGame with k followers of the MX formulation (bounds-only quadratic players)."""
+    return (isinstance(game, ConvexGame) and game.has_follower_sequence
+            and not game.time_varying and bounds_only(game.leader)
+            and all(bounds_only(f) for f in game.followers))
+
+
 def convex_key(game: Any, models: Any) -> tuple[Any, ...]:
     """What a :class:`FollowersProblem` of a ConvexGame depends on: dynamics, leader, bounds."""
     lead = game.leader
@@ -757,114 +750,8 @@ def convex_key(game: Any, models: Any) -> tuple[Any, ...]:
             *(np.ascontiguousarray(M).tobytes() for M in parts))
 
 
-def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
-                       x0: FloatArray, solver_options: dict[str, Any]) -> tuple[float, str]:
-    r"""Follower j's optimal cost given the plan and the others' controls: (cost, raw status).
-
-    Its own convex QP (bounds as variable bounds), NOT its KKT system: the
-    states and its controls as IPOPT's variables, the others' inputs a fixed
-    drive :math:`d_t = B^L u^L_t + \sum_{i \ne j} B^i u^i_t`.  The grade's
-    per-follower check (:func:`stackopt.pipeline.realize.realize_convex_followers`).
-    """
-    import casadi as ca
-
-    from .nlp import build_nlpsol, run_solver
-
-    T, n = game.horizon, game.n
-    model, m = game.followers[j], game.m_followers[j]
-    cost = model.quadratic
-    drive = u_leader @ np.asarray(game.B_leader).T + sum(
-        u @ np.asarray(B).T for i, (B, u) in enumerate(zip(game.B_followers, controls))
-        if i != j)
-    X, U = ca.MX.sym("X", n, T), ca.MX.sym("U", m, T)
-    before = ca.horzcat(ca.DM(x0), X[:, :T - 1])
-    dyn = ca.mtimes(np.asarray(game.A), before) + ca.mtimes(
-        np.asarray(game.B_followers[j]), U) + ca.DM(drive.T) - X
-    f = (ca.dot(before, ca.mtimes(cost.Q, before)) + ca.dot(U, ca.mtimes(cost.R, U))
-         + ca.bilin(cost.Q_terminal, X[:, T - 1], X[:, T - 1]))
-    w = ca.vertcat(ca.vec(X), ca.vec(U))
-    solver = build_nlpsol(ca, "stackopt_follower_best_response",
-                     {"x": w, "f": f, "g": ca.vec(dyn)}, solver_options, warm=False)
-    lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
-    lbx[n * T:], ubx[n * T:] = np.tile(model.lower(m), T), np.tile(model.upper(m), T)
-    out = run_solver(solver, f"follower[{j}]'s best response", x0=np.zeros(w.numel()),
-                      lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
-    return float(out["f"]), str(solver.stats().get("return_status", "unknown"))
-
-
-class OwnProblem:
-    r"""Follower j's own problem given the plan and the others' controls, built once.
-
-    .. math::
-
-        \min_{u^j, x}\ J^j \quad \text{s.t.}\quad x_{t+1} = f_t(x_t, u^L_t, u^1_t,
-        \dots, u^k_t),\ g^j_t \le 0,\ h^j_t = 0,
-
-    the others' controls and the plan parameters: a plain NLP (IPOPT), NOT
-    the follower's KKT system, for the grade's per-follower check
-    (:func:`stackopt.pipeline.realize.realize_convex_followers`).  Its cost, rows and
-    dynamics are those of
-    :func:`~stackopt.backends.casadi.nlp.follower_system` (the multiplier
-    symbols unused).  Convex followers: the global optimum; on a
-    NonlinearGame a local one, started from the realized play.
-    """
-
-    def __init__(self, game: Any, j: int, model: Any, name: str,
-                 solver_options: dict[str, Any]) -> None:
-        import casadi as ca
-
-        from .nlp import SymbolicParams, Symbols, build_nlpsol, follower_system
-
-        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
-        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
-        Us = [ca.SX.sym(f"U{i}", m, T) for i, m in enumerate(ms)]
-        sym = Symbols(x0, X, UL, ca.vertcat(*Us), SymbolicParams())
-        fs = follower_system(ca, game, model, name, sym, False, own_controls=Us[j])
-        w = ca.vertcat(ca.vec(X), ca.vec(Us[j]))
-        p = ca.vertcat(x0, ca.vec(UL), *[ca.vec(U) for i, U in enumerate(Us) if i != j])
-        g = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
-        self.lbg = np.concatenate([np.zeros(n * T), np.full(fs.ng * T, -np.inf),
-                                   np.zeros(fs.nh * T)])
-        self.ubg = np.zeros(self.lbg.size)
-        self.solver = build_nlpsol(ca, f"stackopt_follower_{j}_own", {"x": w, "p": p, "f": fs.cost,
-                                                                 "g": g},
-                              solver_options, warm=False)
-        self.j, self.n, self.T = j, n, T
-
-    def cost(self, x0: FloatArray, u_leader: FloatArray, controls: Any,
-             states: FloatArray, guesses: Any = ()) -> tuple[float, str]:
-        """The optimal cost and IPOPT's status, started from the play (``states``, controls).
-
-        ``guesses``: more starts (each (states, follower j's controls)); the
-        lowest cost of the successful solves is returned (a non-convex
-        follower's better local minimum shows as an optimality gap).
-        """
-        from .nlp import map_status, run_solver
-
-        j = self.j
-        pval = np.concatenate([x0, np.asarray(u_leader).ravel()]
-                              + [np.asarray(u).ravel() for i, u in enumerate(controls)
-                                 if i != j])
-        best, raw = float("inf"), "not_run"
-        for k, (xs, u) in enumerate([(states, controls[j]), *guesses]):
-            start = np.concatenate([np.asarray(xs)[1:].ravel(), np.asarray(u).ravel()])
-            if not np.all(np.isfinite(start)):
-                start = np.zeros(start.size)
-            out = run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
-                              lbg=self.lbg, ubg=self.ubg)
-            status = str(self.solver.stats().get("return_status", "unknown"))
-            if k == 0:
-                raw = status   # the solve from the play decides the status
-            if map_status(status).ok:
-                best = min(best, float(out["f"]))
-        return best, raw
-
-
 def general_key(game: Any, models: Any, names: Any, *flags: Any) -> tuple[Any, ...]:
     """What a general :class:`FollowersProblem` depends on: dynamics, leader, the models."""
-    from ...games.nonlinear import NonlinearGame
-    from .nlp import array_key, model_key
-
     if isinstance(game, NonlinearGame):
         dynamics: tuple[Any, ...] = ("nonlinear", id(game.dynamics), game.n, game.m_leader)
     else:
@@ -883,5 +770,5 @@ def structure_key(game: LQGame) -> tuple[Any, ...]:
             game.A.shape, game.B_leader.shape)
 
 
-__all__ = ["FollowersProblem", "OwnProblem", "best_response_cost", "bound_rows", "bounds_only",
-           "convex_key", "general_key", "structure_key"]
+__all__ = ["FOLLOWERS_SCHEDULE", "FollowersProblem", "bound_rows", "bounded_followers_game",
+           "bounds_only", "convex_key", "general_key", "structure_key"]

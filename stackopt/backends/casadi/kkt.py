@@ -24,10 +24,10 @@ the leader solves
 plus its own constraints.  Without follower inequalities this is a smooth
 NLP (one IPOPT solve; for LQ data a convex equality-constrained QP).  With
 them it is an MPCC, solved by Scholtes' relaxation: IPOPT solves it for a
-decreasing schedule of :math:`\varepsilon` (default :data:`DEFAULT_SCHEDULE`, from
+decreasing schedule of :math:`\varepsilon` (default :data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`, from
 :math:`10^{-1}` to :math:`10^{-8}`), each solve warm-started from the previous one.
 
-Status.  IPOPT's ``return_status`` goes through :data:`STATUS_MAP` (the claim);
+Status.  IPOPT's ``return_status`` goes through :data:`~stackopt.backends.casadi.solver.STATUS_MAP` (the claim);
 the backend returns the leader's plan with the leader NLP's KKT residuals
 (:meth:`CasadiKKTBackend.solve`), and the shared pipeline
 (:func:`stackopt.pipeline.realize.realize_convex`) plays, checks and grades it with the
@@ -46,7 +46,7 @@ exact for a quadratic follower with affine constraints (:math:`Q^F, Q^F_T
 \succeq 0`, :math:`R^F \succ 0`: Assumption 1 of the paper, validated with
 the model); otherwise the Hessians of its cost and nonlinear constraint rows,
 composed with the affine map from :math:`u^F` to the states, are checked at
-the solution and at seeded points around it (:class:`_Convexity`).  A
+the solution and at seeded points around it (:class:`~stackopt.backends.casadi.checks.Convexity`).  A
 non-convex follower raises :class:`~stackopt.GameError` naming the function
 and the point, unless ``check_convexity=False``.
 
@@ -61,7 +61,7 @@ place of :math:`A_t x_t + B^L_t u^L_t + B^F_t u^F_t` (in the Lagrangian and
 the dynamics rows).  Its follower's problem is not convex, so the KKT
 conditions only make the anticipated response stationary: the solution is a
 local Stackelberg equilibrium, and the convexity check is replaced by a
-second-order check of the follower's response (:class:`_SecondOrder`: the
+second-order check of the follower's response (:class:`~stackopt.backends.casadi.checks.SecondOrder`: the
 reduced Hessian of its Lagrangian positive definite on the null space of the
 dynamics and its active constraints), reported as ``belief_second_order``
 (the anticipated response) and ``follower_second_order`` (the TRUE
@@ -80,222 +80,53 @@ Several followers.  An open-loop game with k followers (an
 :class:`~stackopt.LQGame`, a :class:`~stackopt.ConvexGame` or a
 :class:`~stackopt.NonlinearGame`) is solved by
 :mod:`~stackopt.backends.casadi.followers` (every believed follower's KKT
-system stacked, built by :func:`follower_system` with its own controls, and
-the leader graded by :func:`leader_kkt_residuals` as here).
+system stacked, built by :func:`~stackopt.backends.casadi.nlp.follower_system` with its own controls, and
+the leader graded by :func:`~stackopt.backends.casadi.solver.leader_kkt_residuals` as here).
 """
 
 from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ...cache import LRUCache
 from ...exceptions import GameError
 from ...games.bilevel import Bilevel
-from ...games.convex import ConvexGame, PlayerModel, as_convex
+from ...games.convex import ConvexGame, PlayerModel
 from ...games.lqgame import LQGame, check_int, require_single_follower
-from ...games.nonlinear import NonlinearGame, as_nonlinear
+from ...games.nonlinear import NonlinearGame
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result, SolverStats, Status
-from ...strategy import Responder, Strategy, warn
+from ...strategy import Strategy, verification_starts, warn
 from ..base import (
     check_options,
     check_warm_start,
     lq_beliefs,
     lq_followers_game,
     plan_lq_followers,
-    sample_start,
 )
-from .nlp import (
-    CACHE_SIZE,
+from .checks import exact_convexity
+from .followers import FollowersProblem, bounded_followers_game, bounds_only, structure_key
+from .nlp import LeaderProblem, OLGame, as_open_loop, game_key, param_values, parametric
+from .response import OwnProblem, best_response_cost
+from .solver import (
     DEFAULT_SCHEDULE,
-    IPOPT_DEFAULTS,
-    KKT_RESIDUALS,
     OPEN_LOOP,
-    STATUS_MAP,
     FloatArray,
-    Layout,
-    LeaderProblem,
-    OLGame,
-    Symbols,
-    array_key,
-    build_nlpsol,
-    exact_convexity,
-    follower_system,
     leader_kkt_residuals,
     map_status,
-    max_abs,
     model_key,
+    options_key,
     run_solver,
 )
-
-#: A follower response whose second-order residual exceeds this is a saddle (or a
-#: maximum) to leave: the residual is exactly 0 at a strict local minimum, and of
-#: the order of rounding on a flat direction.
-SADDLE = 1e-8
-#: Escapes from a saddle of the follower's problem, and the step along its direction
-#: of negative curvature, relative to max(1, |u^F|) (see follower_response).
-ESCAPES = 3
-ESCAPE_STEP = 0.1
-#: NonlinearGame: the multistart (seeded, see ``CasadiKKTBackend.solve``) a solve falls
-#: back to when its warm and cold starts both end non-ok.
-FALLBACK_STARTS = 6
+from .starts import LeaderStarts, Start
 
 
-@dataclass
-class _Start:
-    """A multistart point: a plan, the believed follower's response and its multipliers."""
-
-    u_leader: FloatArray
-    u_follower: FloatArray
-    multipliers: FloatArray
-def _plans(game: OLGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
-    """An initial guess as (u_leader (T, m_L), u_follower (T, m_F) or None), or a GameError."""
-    T, mL, mF = game.horizon, game.m_leader, game.m_follower
-    uF: Any = None
-    uL = guess
-    if isinstance(guess, tuple):
-        if len(guess) != 2:
-            raise GameError(f"initial_guess must be a plan or a pair (u_leader, u_follower), "
-                            f"got a tuple of length {len(guess)}")
-        uL, uF = guess
-    try:
-        a = np.asarray(uL, dtype=float)
-        b = None if uF is None else np.asarray(uF, dtype=float)
-    except (TypeError, ValueError):
-        raise GameError("initial_guess must be numeric arrays") from None
-    if a.size != T * mL or not np.all(np.isfinite(a)):
-        raise GameError(f"initial_guess (u_leader) must be {T * mL} finite numbers (shape "
-                        f"({T}, {mL})), got shape {a.shape}")
-    if b is not None and (b.size != T * mF or not np.all(np.isfinite(b))):
-        raise GameError(f"initial_guess (u_follower) must be {T * mF} finite numbers (shape "
-                        f"({T}, {mF})), got shape {b.shape}")
-    return a.reshape(T, mL), None if b is None else b.reshape(T, mF)
-def _as_game(game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
-    """A NonlinearGame as it is, any other game as a ConvexGame; the checked belief."""
-    if isinstance(game, NonlinearGame):
-        return as_nonlinear(game, belief)
-    return as_convex(game, belief)
-def _bounded_followers_game(game: Any) -> bool:
-    """A ConvexGame with k followers for casadi_followers (bounds-only quadratic players)."""
-    from .followers import bounds_only
-
-    return (isinstance(game, ConvexGame) and game.has_follower_sequence
-            and not game.time_varying and bounds_only(game.leader)
-            and all(bounds_only(f) for f in game.followers))
-def _parametric(model: PlayerModel) -> bool:
-    """Whether a model's cost data are NLP parameters: a quadratic cost of the paper's form.
-
-    One built NLP then serves every such belief.  A cost with linear or cross
-    terms is a constant of its NLP (keyed by all its arrays), through the
-    model's stage functions.
-    """
-    return model.quadratic is not None and model.quadratic.is_plain
-def _param_values(model: PlayerModel, parametric: bool) -> FloatArray:
-    if not parametric:
-        return np.zeros(0)
-    cost = model.quadratic
-    assert cost is not None
-    return np.concatenate([cost.Q.ravel(order="F"), cost.R.ravel(order="F"),
-                           cost.Q_terminal.ravel(order="F")])
-class _ResponseProblem:
-    r"""The TRUE follower's own problem at a fixed leader plan, as a plain NLP (built once).
-
-    .. math::
-
-        \min_{u^F, x}\ J^F \quad \text{s.t.}\quad
-        A_t x_t + B^L_t u^L_t + B^F_t u^F_t - x_{t+1} = 0,\ g_t \le 0,\ h_t = 0.
-
-    IPOPT's multipliers of these rows are exactly :math:`p_{t+1}`,
-    :math:`\lambda_t` and :math:`\nu_t` of the follower's Lagrangian.
-    """
-
-    def __init__(self, game: OLGame, follower: PlayerModel, parametric: bool,
-                 check_hessian: bool, solver_options: dict[str, Any]) -> None:
-        import casadi as ca
-
-        start = time.perf_counter()
-        T, n, mF = game.horizon, game.n, game.m_follower
-        self.models = (follower,)
-        sym = Symbols.of(ca, game, parametric)
-        x0, X, UL, UF, params = sym.x0, sym.X, sym.UL, sym.UF, sym.params
-        fs = follower_system(ca, game, follower, "follower", sym, check_hessian)
-        self.ng, self.nh = fs.ng, fs.nh
-        self.layout = Layout({"X": (n, T), "UF": (mF, T)})
-        w = ca.vertcat(ca.vec(X), ca.vec(UF))
-        p = ca.vertcat(x0, ca.vec(UL), params.vector(ca))
-        g_all = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
-        self.nd = n * T
-        self.solver = build_nlpsol(ca, "stackopt_follower", {"x": w, "p": p, "f": fs.cost,
-                                                         "g": g_all}, solver_options, warm=False)
-        mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
-        self.kkt = ca.Function("follower_kkt", [w, p, mult], [fs.grad, ca.vec(fs.g),
-                                                               ca.vec(fs.h)])
-        self.cost = ca.Function("follower_cost", [w, p], [fs.cost])
-        self.last_run: dict[str, Any] = {}
-        self.convexity = fs.convexity
-        self.second_order = fs.second_order
-        self.lbg = np.concatenate([np.zeros(self.nd), np.full(self.ng * T, -np.inf),
-                                   np.zeros(self.nh * T)])
-        self.ubg = np.zeros(self.lbg.size)
-        self.n, self.mL, self.T = n, game.m_leader, T
-        self.build_time = time.perf_counter() - start
-
-    def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
-        """Check the follower's convexity around the solution ``w`` (no-op when exact)."""
-        if self.convexity is not None:
-            b = self.layout.unpack(w)
-            T = b["UF"].shape[0]
-            k = self.n + T * self.mL
-            self.convexity.check(pval[:self.n], b["X"], pval[self.n:k].reshape(T, self.mL),
-                                 b["UF"], pval[k:])
-
-    def second_order_residual(self, w: FloatArray, pval: FloatArray,
-                              mult: FloatArray) -> dict[str, Any]:
-        r"""``follower_second_order`` of a response (nonlinear dynamics only).
-
-        See :class:`_SecondOrder`; :math:`\lambda_{\min}` is reported as
-        ``follower_min_curvature`` and its direction in :math:`u^F` as
-        ``follower_descent`` (in the response report, not graded).
-        """
-        if self.second_order is None:
-            return {}
-        sl = self.layout.slices()
-        k, ng = self.n + self.T * self.mL, self.ng * self.T
-        r, low, down = self.second_order.evaluate(
-            pval[:self.n], w[sl["X"]], pval[self.n:k], w[sl["UF"]], pval[k:],
-            mult[:self.nd], mult[self.nd:self.nd + ng], mult[self.nd + ng:])
-        return {"follower_second_order": r, "follower_min_curvature": low,
-                "follower_descent": down.reshape(self.T, -1)}
-def _game_key(game: OLGame, *models: PlayerModel) -> tuple[Any, ...]:
-    if isinstance(game, NonlinearGame):  # the dynamics are a function of the stage
-        return ("nonlinear", id(game.dynamics), game.n, game.m_leader, game.m_follower,
-                game.horizon, game.time_offset)
-    # The stage index only matters to user functions; quadratic models ignore it.
-    timed = any(m.quadratic is None or not m.has_only_linear_constraints for m in models)
-    return (array_key(game.A), array_key(game.B_leader), array_key(game.B_follower),
-            game.horizon, game.time_offset if timed else None)
-def _options_key(options: dict[str, Any]) -> tuple[Any, ...]:
-    return tuple(sorted((k, repr(v)) for k, v in options.items()))
-def _kkt_residuals(stat: Any, g: Any, h: Any, lam: Any) -> dict[str, float]:
-    """Max-abs follower KKT residuals from the stationarity, constraints and multipliers."""
-    g = np.asarray(g, dtype=float).ravel()
-    lam = np.asarray(lam, dtype=float).ravel()
-    return {
-        "follower_stationarity": max_abs(stat),
-        "complementarity": max_abs(lam * g) if g.size else 0.0,
-        "follower_feasibility": max(float(np.max(g, initial=0.0)), max_abs(h)),
-        "dual_feasibility": float(np.max(-lam, initial=0.0)),
-    }
-
-
-class CasadiKKTBackend:
+class CasadiKKTBackend(LeaderStarts):
     """Open-loop Stackelberg games by KKT substitution of the follower (CasADi + IPOPT).
 
     Accepts :class:`~stackopt.games.convex.ConvexGame`, :class:`~stackopt.LQGame`
@@ -308,12 +139,8 @@ class CasadiKKTBackend:
     required_modules: tuple[str, ...] = ("casadi",)
     extra = "casadi"
     #: Takes ``check_convexity`` itself: it also checks the open-loop problem's whole
-    #: Hessian around its solution (:class:`_Convexity`).
+    #: Hessian around its solution (:class:`~stackopt.backends.casadi.checks.Convexity`).
     checks_convexity = True
-
-    def __init__(self) -> None:
-        self._leader_cache: LRUCache[Any] = LRUCache(CACHE_SIZE)
-        self._response_cache: LRUCache[_ResponseProblem] = LRUCache(CACHE_SIZE)
 
     def accepts(self, game: Any, info: str) -> bool:
         """Open-loop information on an LQGame, a ConvexGame, a NonlinearGame or a Bilevel.
@@ -347,173 +174,14 @@ class CasadiKKTBackend:
                        ) -> tuple[LeaderProblem, bool]:
         """The built (cached) leader NLP of ``game`` against ``belief``, and whether cached."""
         opts = dict(solver_options or {})
-        parametric = _parametric(belief)
+        weights = parametric(belief)
         check_hessian = check_convexity and not exact_convexity(belief) \
             and not isinstance(game, NonlinearGame)
-        key = (_game_key(game, game.leader, belief), model_key(game.leader, False),
-               model_key(belief, parametric),
-               check_hessian, _options_key(opts))
+        key = (game_key(game, game.leader, belief), model_key(game.leader, False),
+               model_key(belief, weights),
+               check_hessian, options_key(opts))
         return self._leader_cache.get_or_build(key, lambda: LeaderProblem(
-            game, belief, name, parametric, check_hessian, opts))
-
-    def response_problem(self, game: OLGame, follower: PlayerModel,
-                         check_convexity: bool = True,
-                         solver_options: dict[str, Any] | None = None
-                         ) -> tuple[_ResponseProblem, bool]:
-        """The built (cached) NLP of the follower's best response to a leader plan."""
-        opts = dict(solver_options or {})
-        parametric = _parametric(follower)
-        check_hessian = check_convexity and not exact_convexity(follower) \
-            and not isinstance(game, NonlinearGame)
-        key = (_game_key(game, follower), model_key(follower, parametric), check_hessian,
-               _options_key(opts))
-        return self._response_cache.get_or_build(key, lambda: _ResponseProblem(
-            game, follower, parametric, check_hessian, opts))
-
-    def response_solution(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
-                          follower: PlayerModel | None = None, *, check_convexity: bool = True,
-                          solver_options: dict[str, Any] | None = None,
-                          initial_guess: ArrayLike | None = None
-                          ) -> tuple[_ResponseProblem, FloatArray, FloatArray, FloatArray,
-                                     FloatArray, Status]:
-        r"""The follower's NLP at a fixed plan, solved: the one solve of every response.
-
-        :meth:`follower_response` and the sensitivities
-        (:mod:`stackopt.backends.casadi.sensitivity`) both call it.
-
-        Returns
-        -------
-        problem : the built (cached) response NLP
-        w, p, lam_g, lam_x : ndarray
-            IPOPT's solution, the parameter vector and the multipliers.
-        status : Status
-        """
-        follower = game.check_belief(follower, "follower")
-        x0v = game.check_x0(x0)
-        T, mL, mF = game.horizon, game.m_leader, game.m_follower
-        uL = np.asarray(u_leader, dtype=float)
-        if uL.shape != (T, mL) or not np.all(np.isfinite(uL)):
-            raise GameError(f"u_leader must be a finite array of shape ({T}, {mL}), got "
-                            f"shape {uL.shape}")
-        prob, cached = self.response_problem(game, follower, check_convexity, solver_options)
-        pval = np.concatenate([x0v, uL.ravel(), _param_values(follower, _parametric(follower))])
-        w_init = np.zeros(prob.layout.total)
-        if initial_guess is not None:
-            guess = np.asarray(initial_guess, dtype=float).reshape(T, mF)
-            if np.all(np.isfinite(guess)):
-                with np.errstate(all="ignore"):
-                    xs = game.rollout(x0v, uL, guess)[1:]
-                if np.all(np.isfinite(xs)):
-                    w_init = np.concatenate([xs.ravel(), guess.ravel()])
-        start = time.perf_counter()
-        sol = run_solver(prob.solver, "the follower's response", x0=w_init,
-                          p=pval, lbg=prob.lbg, ubg=prob.ubg)
-        stats = prob.solver.stats()
-        prob.last_run = {"raw_status": str(stats.get("return_status", "unknown")),
-                         "iterations": stats.get("iter_count"), "build_time": prob.build_time,
-                         "cached": cached, "solve_time": time.perf_counter() - start}
-        status = map_status(prob.last_run["raw_status"])
-        w = np.asarray(sol["x"]).ravel()
-        if status.ok:
-            prob.check_convexity(w, pval)
-        return (prob, w, pval, np.asarray(sol["lam_g"]).ravel(),
-                np.asarray(sol["lam_x"]).ravel(), status)
-
-    def follower_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
-                          follower: PlayerModel | None = None, *, check_convexity: bool = True,
-                          solver_options: dict[str, Any] | None = None,
-                          initial_guess: ArrayLike | None = None
-                          ) -> tuple[FloatArray, Status, dict[str, Any]]:
-        r"""The follower's best response to a whole leader plan (its own convex NLP).
-
-        Parameters
-        ----------
-        game : ConvexGame
-        u_leader : array_like, shape (T, m_L)
-            The announced plan.
-        x0 : array_like, shape (n,)
-        follower : PlayerModel, optional
-            The responding model; default the TRUE follower ``game.follower``.
-            With a sequence of followers: one model per follower (None: that
-            TRUE follower), and the response is their Nash response to the
-            plan, stacked (T, sum m_j) (no saddle escapes; ``initial_guess``
-            is not used).
-        check_convexity : bool
-            Check the follower's convexity in its own controls (non-quadratic followers).
-        solver_options : dict, optional
-            IPOPT options.
-        initial_guess : array_like, shape (T, m_F), optional
-            Where IPOPT starts (its states rolled out from it); default zeros.
-
-        Returns
-        -------
-        u_follower : ndarray, shape (T, m_F)
-            NaN unless the status is ok.
-        status : Status
-        report : dict
-            ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``,
-            ``x`` (the NLP's states, (T+1, n)), ``multipliers`` (IPOPT's, of the
-            dynamics, inequality and equality rows), ``cost`` and the KKT residuals
-            (``follower_stationarity``, ``complementarity``,
-            ``follower_feasibility``, ``dual_feasibility``), max-abs.  On a
-            NonlinearGame also ``follower_second_order``, ``follower_min_curvature``
-            and ``escapes`` (see below).
-
-        Notes
-        -----
-        On a NonlinearGame a stationary point that is not a local minimum (a
-        solve started at a saddle ends there: its gradient vanishes) is left
-        along its direction of negative curvature, both ways, by a step of
-        :data:`ESCAPE_STEP` ``* max(1, |u^F|)``, and the follower's problem is
-        re-solved from there, at most :data:`ESCAPES` times; the cheapest
-        local minimum found is returned.
-        """
-        if getattr(game, "has_follower_sequence", False):
-            return self._followers_response(game, u_leader, x0, follower, check_convexity,
-                                            solver_options)
-        uF, status, report = self._response_once(game, u_leader, x0, follower,
-                                                 check_convexity, solver_options, initial_guess)
-        escapes = 0
-        while status.ok and report.get("follower_second_order", 0.0) > SADDLE \
-                and escapes < ESCAPES:
-            escapes += 1
-            down = report["follower_descent"]
-            step = ESCAPE_STEP * max(1.0, float(np.max(np.abs(uF)))) \
-                / max(float(np.max(np.abs(down))), float(np.finfo(float).tiny))
-            tried = [self._response_once(game, u_leader, x0, follower, check_convexity,
-                                         solver_options, uF + sign * step * down)
-                     for sign in (1.0, -1.0)]
-            ok = [r for r in tried if r[1].ok]
-            if not ok:
-                break
-            uF, status, report = min(ok, key=lambda r: float(r[2]["cost"]))
-        report["escapes"] = escapes
-        return uF, status, report
-
-    def _response_once(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
-                       follower: PlayerModel | None, check_convexity: bool,
-                       solver_options: dict[str, Any] | None,
-                       initial_guess: ArrayLike | None
-                       ) -> tuple[FloatArray, Status, dict[str, Any]]:
-        """One solve of :meth:`follower_response` from ``initial_guess``."""
-        prob, w, pval, mult, _, status = self.response_solution(
-            game, u_leader, x0, follower, check_convexity=check_convexity,
-            solver_options=solver_options, initial_guess=initial_guess)
-        T, mF = game.horizon, game.m_follower
-        report: dict[str, Any] = dict(prob.last_run)
-        if not status.ok:
-            return np.full((T, mF), np.nan), status, report
-        stat, g, h = prob.kkt(w, pval, mult)
-        lam = mult[prob.nd:prob.nd + prob.ng * T]
-        report.update(_kkt_residuals(stat, g, h, lam))
-        report.update(prob.second_order_residual(w, pval, mult))
-        report["cost"] = float(np.asarray(prob.cost(w, pval)).reshape(()))
-        blocks = prob.layout.unpack(w)
-        report["x"] = np.vstack([pval[:game.n], blocks["X"]])
-        # The multipliers of the dynamics, inequality and equality rows: the costates
-        # p_1..p_T, lambda and nu of the follower's Lagrangian (time-major).
-        report["multipliers"] = mult
-        return blocks["UF"], status, report
+            game, belief, name, weights, check_hessian, opts))
 
     def leader_solution(self, game: ConvexGame, belief: PlayerModel, x0: ArrayLike, *,
                         check_convexity: bool = True,
@@ -528,7 +196,7 @@ class CasadiKKTBackend:
         """
         prob, _ = self.leader_problem(game, belief, "belief", check_convexity, solver_options)
         pval = np.concatenate([game.check_x0(x0),
-                               _param_values(belief, _parametric(belief))])
+                               param_values(belief, parametric(belief))])
         zeros_w, zeros_g = np.zeros(prob.layout.total), np.zeros(prob.ncon)
         sol = run_solver(prob.solver, "the leader problem", x0=zeros_w, p=pval, lbx=prob.lbx,
                           ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg, lam_x0=zeros_w,
@@ -572,27 +240,6 @@ class CasadiKKTBackend:
                                        check_convexity=check_convexity,
                                        solver_options=solver_options)
 
-    def responder(self, game: OLGame, check_convexity: bool,
-                  solver_options: dict[str, Any]) -> Responder:
-        r"""The TRUE follower's convex solve for :func:`~stackopt.pipeline.realize.realize_convex`.
-
-        Its KKT residuals are reported relative to :math:`\max(1, |J^F|)`.
-        """
-        def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
-                    ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
-            uF, status, report = self.follower_response(
-                game, u_leader, x0, check_convexity=check_convexity,
-                solver_options=solver_options, initial_guess=guess)
-            if not status.ok:
-                return np.zeros(0), uF, status, {}, report
-            scale = max(1.0, abs(float(report["cost"])))
-            checked = {k: float(report[k]) / scale for k in KKT_RESIDUALS}
-            if "follower_second_order" in report:  # relative already (_SecondOrder)
-                checked["follower_second_order"] = float(report["follower_second_order"])
-            return report.pop("x"), uF, status, checked, report
-
-        return respond
-
     def plan(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP, belief: Any = None,
              tol: float = DEFAULT_TOL, max_iter: int | None = None, verbose: bool = False,
              warm_start: Result | None = None, check_convexity: bool = True,
@@ -619,7 +266,8 @@ class CasadiKKTBackend:
         tol : float
             The largest relative residual of an ``optimal`` result (default
             :data:`~stackopt.residuals.DEFAULT_TOL`).  IPOPT's own convergence
-            tolerances are in :data:`IPOPT_DEFAULTS` (``solver_options``).
+            tolerances are in :data:`~stackopt.backends.casadi.solver.IPOPT_DEFAULTS`
+            (``solver_options``).
         max_iter : int, optional
             IPOPT's iteration limit (default 1000), per homotopy step.
         verbose : bool
@@ -630,17 +278,17 @@ class CasadiKKTBackend:
             without ``initial_guess``: the believed follower's response to its
             plan, with that response's multipliers, and when that solve is not
             ok the cold start, then a seeded multistart of
-            :data:`FALLBACK_STARTS` points (``stats.extra["fallbacks"]``: the
+            :data:`~stackopt.backends.casadi.starts.FALLBACK_STARTS` points (``stats.extra["fallbacks"]``: the
             statuses of the attempts before the returned one).
         check_convexity : bool
             Refuse a non-convex follower (see the module docstring).
         schedule : sequence of float, optional
             Scholtes relaxation parameters :math:`\varepsilon`, decreasing
-            (default :data:`DEFAULT_SCHEDULE`); used only when the belief has
+            (default :data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`); used only when the belief has
             inequality constraints.
         solver_options : dict, optional
             IPOPT options under their IPOPT names, passed through (over
-            :data:`IPOPT_DEFAULTS`).  Options casadi or IPOPT reject raise
+            :data:`~stackopt.backends.casadi.solver.IPOPT_DEFAULTS`).  Options casadi or IPOPT reject raise
             :class:`~stackopt.BackendError` (the casadi exception as ``__cause__``).
         initial_guess : array_like or (array_like, array_like), optional
             Where IPOPT starts: the leader's plan (T, m_L), or a pair (plan,
@@ -679,7 +327,7 @@ class CasadiKKTBackend:
             (:math:`\max_i \max(0, -\lambda_i g_i)` relative to
             :math:`\max(1, |\lambda| |g|)`: what a Scholtes schedule stopping at
             :math:`\varepsilon > 0` leaves), ``belief_second_order`` on a
-            NonlinearGame (:class:`_SecondOrder`), plus the pipeline's (see
+            NonlinearGame (:class:`~stackopt.backends.casadi.checks.SecondOrder`), plus the pipeline's (see
             :func:`~stackopt.pipeline.realize.realize_convex`).  ``stats.extra`` holds
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
@@ -713,18 +361,18 @@ class CasadiKKTBackend:
                             f"feedback information is solved in closed form for LQGame: "
                             f"backend='lq'")
         truth_given = belief is None
-        cgame, bmodel = _as_game(game, belief)
+        cgame, bmodel = as_open_loop(game, belief)
         truth = truth_given or bmodel is cgame.follower
         name = "follower" if truth else "belief"
         x0v = cgame.check_x0(x0)
         eps_list = self._schedule(schedule)
-        opts = self._ipopt_options(max_iter, verbose, solver_options)
+        opts = self.ipopt_options(max_iter, verbose, solver_options)
         warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
         prob, cached = self.leader_problem(cgame, bmodel, name, check_convexity, opts)
-        pval = np.concatenate([x0v, _param_values(bmodel, _parametric(bmodel))])
+        pval = np.concatenate([x0v, param_values(bmodel, parametric(bmodel))])
 
         start = time.perf_counter()
-        w0 = self._initial_point(prob, cgame, x0v, warm, initial_guess)
+        w0 = self.initial_point(prob.layout, cgame, x0v, warm, initial_guess)
         lam_x0 = np.zeros(prob.layout.total)
         lam_g0 = np.zeros(prob.ncon)
         homotopy: list[dict[str, Any]] = []
@@ -813,7 +461,7 @@ class CasadiKKTBackend:
             return None
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            again = self.plan(game, x0, initial_guess=_Start(uL, br, report["multipliers"]),
+            again = self.plan(game, x0, initial_guess=Start(uL, br, report["multipliers"]),
                               second_order_restarts=restarts - 1, **options)
         if again.failure is not None or not again.status.ok:
             return None
@@ -823,200 +471,6 @@ class CasadiKKTBackend:
         again.stats.extra["second_order_restarts"] = done + 1
         return again
 
-    @staticmethod
-    def _ipopt_options(max_iter: Any, verbose: bool,
-                       solver_options: dict[str, Any] | None) -> dict[str, Any]:
-        """IPOPT's options of a solve: ``max_iter`` (checked), the log, ``solver_options``."""
-        opts: dict[str, Any] = {}
-        if max_iter is not None:
-            if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
-                    or max_iter < 1:
-                raise GameError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-            opts["max_iter"] = int(max_iter)
-        if verbose:
-            opts.update(print_level=5, sb="no")
-        opts.update(solver_options or {})
-        return opts
-
-    def start_rounds(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP,
-                     belief: Any = None, starts: int = 1, seed: int = 0,
-                     **options: Any) -> list[list[Callable[[], dict[str, Any]]]] | None:
-        r"""The starts of a solve, in rounds (:func:`stackopt.pipeline.starts.solve_from_starts`).
-
-        ``starts > 1``: one round, the multistart: ``initial_guess`` (on a
-        NonlinearGame without one, the cold start below) and ``starts - 1``
-        seeded points (uniform within the bounds where both are finite, in a
-        box of half-width :data:`~stackopt.backends.base.START_RADIUS`
-        ``* max(1, |guess|)`` around the
-        guess elsewhere), each put on the believed follower's response to its
-        plan.  A NonlinearGame without ``initial_guess``: the fallbacks, one
-        round each, taken only when the rounds before end with no ``ok``
-        result: the believed follower's response to the warm plan
-        (:meth:`_response_start`; the warm play itself when that response
-        fails), the same at the zero plan (the cold start), and
-        :data:`FALLBACK_STARTS` points of the seeded multistart around the
-        cold one.  Why: the leader's NLP holds only the follower's KKT rows,
-        so near a start it can converge to a plan whose believed response is
-        a saddle, and the second-order restarts from the follower's local
-        minimum near it return to the same plan; measured on the unicycle
-        study (T = 10), such re-plans were solved from the cold start, and the
-        cold solves that failed so from another multistart point.  None (one
-        plan, as given) otherwise.  Only the leader's belief enters a start.
-        """
-        starts = check_int(starts, "starts", 1)
-        seed = check_int(seed, "seed", 0)
-        guess = options.get("initial_guess")
-        several = getattr(game, "has_follower_sequence", False)
-        if several:
-            if starts != 1:
-                raise GameError("initial_guess and starts are not supported with several "
-                                "followers (the followers' KKT NLP starts from zero)")
-            return None
-        nonlinear = isinstance(game, NonlinearGame) and guess is None
-        if starts == 1 and not nonlinear:
-            return None
-        if info != OPEN_LOOP or isinstance(game, Bilevel):
-            return None  # plan() names the fault
-        cgame, bmodel = _as_game(game, belief)
-        x0v = cgame.check_x0(x0)
-        opts = self._ipopt_options(options.get("max_iter"), bool(options.get("verbose")),
-                                   options.get("solver_options"))
-        cold: list[Any] = []
-
-        def cold_start() -> Any:
-            if not cold:
-                point = self._response_start(cgame, bmodel, x0v, None, opts)
-                cold.append(np.zeros((cgame.horizon, cgame.m_leader)) if point is None
-                            else point)
-            return cold[0]
-
-        def center() -> Any:
-            # the multistart's first point is the cold plan and response without multipliers
-            c = cold_start()
-            return (c.u_leader, c.u_follower) if isinstance(c, _Start) else c
-
-        if starts > 1:
-            first = (lambda: {"initial_guess": cold_start()}) if nonlinear else (
-                lambda: {"initial_guess": guess})
-            return [[first, *self._seeded(cgame, bmodel, x0v, starts - 1, seed,
-                                          center if nonlinear else (lambda: guess), opts)]]
-        rounds: list[list[Callable[[], dict[str, Any]]]] = []
-        warm = check_warm_start(options.get("warm_start"), cgame, OPEN_LOOP)
-        if warm is not None:
-            def warm_start() -> dict[str, Any]:
-                point: Any = self._response_start(cgame, bmodel, x0v, warm, opts)
-                if point is None:  # the warm play itself (its states are its rollout)
-                    point = (warm.u_leader, warm.u_follower)
-                return {"initial_guess": point}
-            rounds.append([warm_start])
-        rounds.append([lambda: {"initial_guess": cold_start(), "warm_start": None}])
-        rounds.append([lambda: {"initial_guess": center(), "warm_start": None},
-                       *self._seeded(cgame, bmodel, x0v, FALLBACK_STARTS - 1, seed, center,
-                                     opts, warm_start=None)])
-        return rounds
-
-    def _seeded(self, cgame: OLGame, bmodel: PlayerModel, x0v: FloatArray, count: int,
-                seed: int, center: Callable[[], Any], opts: dict[str, Any],
-                **extra: Any) -> list[Callable[[], dict[str, Any]]]:
-        """``count`` seeded starts around ``center()``, each on the believed follower's response.
-
-        The points are drawn in order from one generator (``seed``), when the
-        first of them is asked for.
-        """
-        drawn: list[dict[str, Any]] = []
-
-        def draw() -> None:
-            guess = center()
-            rng = np.random.default_rng(seed)
-            uL0, uF0 = _plans(cgame, guess) if guess is not None else (
-                np.zeros((cgame.horizon, cgame.m_leader)), None)
-            uF_center = np.zeros((cgame.horizon, cgame.m_follower)) if uF0 is None else uF0
-            T, off = cgame.horizon, cgame.time_offset
-            boxes = ((uL0, *cgame.leader.bounds_over(cgame.m_leader, T, off)),
-                     (uF_center, *cgame.follower.bounds_over(cgame.m_follower, T, off)))
-            for _ in range(count):
-                uL, uF = (sample_start(rng, *box) for box in boxes)
-                # Start on the believed follower's best response to the sampled plan: a
-                # point the leader's problem can move from (a random u_follower mostly
-                # lands in the basin of the same local solution, whatever the plan).
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    br, status, report = self.follower_response(
-                        cgame, uL, x0v, bmodel, check_convexity=False, solver_options=opts)
-                point = _Start(uL, br, report["multipliers"]) if status.ok else (uL, uF)
-                drawn.append({"initial_guess": point, **extra})
-
-        def start(k: int) -> dict[str, Any]:
-            if not drawn:
-                draw()
-            return drawn[k]
-
-        return [lambda k=k: start(k) for k in range(count)]  # type: ignore[misc]
-
-    def _response_start(self, game: OLGame, belief: PlayerModel, x0: FloatArray,
-                        warm: Result | None, opts: dict[str, Any]) -> _Start | None:
-        r"""A start on the believed follower's KKT manifold: its response to the start plan.
-
-        The plan is the warm start's (its tail after a re-plan) or zero.  On a
-        NonlinearGame the KKT rows of the leader's NLP are nonlinear in
-        :math:`(x, u^F, p)`: from the rolled-out states with the follower's
-        controls and multipliers at zero (or at the TRUE follower's realized
-        controls of a warm start, which the belief's rows do not hold) IPOPT's
-        restoration phase can end at a local minimum of the infeasibility
-        (``Infeasible_Problem_Detected`` on the unicycle study), while a
-        point that satisfies the dynamics and the belief's KKT system (the
-        multipliers are the response NLP's own) is feasible from the start.
-        None (the default start) when that response fails.
-        """
-        uL = (np.zeros((game.horizon, game.m_leader)) if warm is None
-              else np.asarray(warm.u_leader, dtype=float))
-        guess = None if warm is None else warm.u_follower
-        if not np.all(np.isfinite(uL)):
-            return None
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            uF, status, report = self.follower_response(game, uL, x0, belief,
-                                                        solver_options=opts,
-                                                        initial_guess=guess)
-        return _Start(uL, uF, report["multipliers"]) if status.ok else None
-
-    @staticmethod
-    def _initial_point(prob: LeaderProblem, game: OLGame, x0: FloatArray,
-                       warm: Result | None, guess: Any) -> FloatArray:
-        """IPOPT's start: the guess (plans, states rolled out), else the warm start, else 0."""
-        w0 = np.zeros(prob.layout.total)
-        sl = prob.layout.slices()
-        if isinstance(guess, _Start):
-            # The multipliers are the follower's own at (u_leader, u_follower): the start
-            # satisfies the believed follower's KKT system.
-            nd, nm = sl["P"].stop - sl["P"].start, guess.multipliers.size
-            w0[sl["P"]] = guess.multipliers[:nd]
-            w0[sl["P"].stop:sl["P"].stop + nm - nd] = guess.multipliers[nd:]
-            guess = (guess.u_leader, guess.u_follower)
-        if guess is not None:
-            uL, uF = _plans(game, guess)
-            with np.errstate(all="ignore"):
-                xs = game.rollout(x0, uL, np.zeros((game.horizon, game.m_follower))
-                                  if uF is None else uF)
-            w0[sl["UL"]] = uL.ravel()
-            if uF is not None:
-                w0[sl["UF"]] = uF.ravel()
-            if np.all(np.isfinite(xs)):
-                w0[sl["X"]] = xs[1:].ravel()
-        elif warm is not None:
-            w0[sl["X"]] = warm.x[1:].ravel()
-            w0[sl["UL"]] = warm.u_leader.ravel()
-            w0[sl["UF"]] = warm.u_follower.ravel()
-        elif isinstance(game, NonlinearGame):
-            # zero plans, and their states: a start on the dynamics' manifold (zero
-            # states can be a poor start, e.g. a unicycle's speed and heading)
-            with np.errstate(all="ignore"):
-                xs = game.rollout(x0, np.zeros((game.horizon, game.m_leader)),
-                                  np.zeros((game.horizon, game.m_follower)))
-            if np.all(np.isfinite(xs)):
-                w0[sl["X"]] = xs[1:].ravel()
-        return w0
-
     def _plan_followers(self, game: LQGame, x0: ArrayLike, info: str, belief: Any,
                         options: dict[str, Any]) -> Strategy:
         """An open-loop LQ game with k followers (:mod:`~stackopt.backends.casadi.followers`).
@@ -1025,8 +479,6 @@ class CasadiKKTBackend:
         an equality QP: there is no homotopy, no start to choose);
         ``warm_start`` is checked and has nothing to do.
         """
-        from .followers import FollowersProblem, structure_key
-
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
                             f"feedback with several followers: backend='lq'")
@@ -1037,61 +489,12 @@ class CasadiKKTBackend:
         opts.update(options["solver_options"] or {})
 
         def plan(game: LQGame, x0v: FloatArray, beliefs: tuple[Any, ...]) -> Strategy:
-            key = (structure_key(game), _options_key(opts))
+            key = (structure_key(game), options_key(opts))
             prob, cached = self._leader_cache.get_or_build(key,
                                         lambda: FollowersProblem(game, None, opts))
             return prob.plan(x0v, beliefs, cached)
 
         return plan_lq_followers(game, x0, belief, plan)
-
-    def _followers_problem(self, game: OLGame, models: tuple[PlayerModel, ...],
-                           names: list[str], opts: dict[str, Any], check_convexity: bool,
-                           bounded: bool) -> tuple[Any, bool]:
-        """The (cached) FollowersProblem of ``models`` on a general k-follower game.
-
-        ``bounded``: quadratic players with constant bounds (the weights are
-        parameters); else :meth:`FollowersProblem.general`.  Returns the
-        problem and whether it was cached.
-        """
-        from .followers import FollowersProblem, convex_key, general_key
-
-        if bounded:
-            ms = game.m_followers
-            key = (convex_key(game, models), _options_key(opts))
-            return self._leader_cache.get_or_build(key, lambda: FollowersProblem(
-                game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
-        key = (general_key(game, models, names, check_convexity), _options_key(opts))
-        return self._leader_cache.get_or_build(key, lambda: FollowersProblem.general(
-            game, models, names, opts, check_convexity))
-
-    def _followers_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
-                            models: Any, check_convexity: bool,
-                            solver_options: dict[str, Any] | None
-                            ) -> tuple[FloatArray, Status, dict[str, Any]]:
-        """:meth:`follower_response` of a game with k followers: the models' Nash response.
-
-        The modelled followers' stacked KKT system at the fixed plan
-        (:meth:`~stackopt.backends.casadi.followers.FollowersProblem.respond`);
-        ``models`` has one entry per follower (None: that TRUE follower).
-        """
-        from .followers import bounds_only
-
-        beliefs = tuple(game.check_beliefs(list(models)))
-        x0v = game.check_x0(x0)
-        plan = np.asarray(u_leader, dtype=float).reshape(game.horizon, game.m_leader)
-        opts = dict(solver_options or {})
-        bounded = _bounded_followers_game(game) and all(bounds_only(b) for b in beliefs)
-        names = [f"follower[{j}]" if b is f else f"belief[{j}]"
-                 for j, (b, f) in enumerate(zip(beliefs, game.followers))]
-        prob, _ = self._followers_problem(game, beliefs, names, opts, check_convexity, bounded)
-        weights = [b.quadratic for b in beliefs] if bounded else list(beliefs)
-        with np.errstate(all="ignore"):
-            x, uF, raw, comp = prob.respond(x0v, weights, plan)
-        status = map_status(raw)
-        report = {"raw_status": raw, "x": x, "complementarity": comp}
-        if not status.ok:
-            return np.full((game.horizon, sum(game.m_followers)), np.nan), status, report
-        return np.asarray(uF, dtype=float), status, report
 
     def _plan_convex_followers(self, game: OLGame, x0: ArrayLike, info: str,
                                belief: Any, options: dict[str, Any]) -> Strategy:
@@ -1111,9 +514,6 @@ class CasadiKKTBackend:
         and its independent best response is re-solved from the seeded starts
         of :func:`~stackopt.strategy.verification_starts` too (the optimality gap).
         """
-        from ...strategy import verification_starts
-        from .followers import FollowersProblem, OwnProblem, best_response_cost, bounds_only
-
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}")
         beliefs = game.check_beliefs(belief)
@@ -1127,7 +527,7 @@ class CasadiKKTBackend:
         schedule = (tuple(self._schedule(options["schedule"]))
                     if options["schedule"] is not None else ())
         ms = game.m_followers
-        bounded = _bounded_followers_game(game) and all(bounds_only(b) for b in beliefs)
+        bounded = bounded_followers_game(game) and all(bounds_only(b) for b in beliefs)
 
         def problem(models: tuple[PlayerModel, ...], names: list[str]
                     ) -> tuple[FollowersProblem, bool]:
@@ -1173,7 +573,8 @@ class CasadiKKTBackend:
                 cost, raw = best_response_cost(game, j, u_leader, controls, x0, opts)
                 return cost, map_status(raw)
             if j not in own:
-                own[j] = OwnProblem(game, j, game.followers[j], truth_names[j], opts)
+                own[j] = OwnProblem(game, j, game.followers[j], truth_names[j], False, False,
+                                    opts)
             with np.errstate(all="ignore"):
                 states = game.rollout(x0, u_leader, np.hstack(controls))
                 guesses = []
@@ -1187,7 +588,7 @@ class CasadiKKTBackend:
                         stacked[j] = guess
                         guesses.append((game.rollout(x0, u_leader, np.hstack(stacked)),
                                         guess))
-            cost, raw = own[j].cost(x0, u_leader, controls, states, guesses)
+            cost, raw = own[j].best_cost(x0, u_leader, controls, states, guesses)
             return cost, map_status(raw)
 
         strategy.stats.solve_time = time.perf_counter() - start
@@ -1219,6 +620,4 @@ class CasadiKKTBackend:
         return eps
 
 
-__all__ = ["DEFAULT_SCHEDULE", "FALLBACK_STARTS", "IPOPT_DEFAULTS", "STATUS_MAP",
-           "leader_kkt_residuals",
-           "CasadiKKTBackend", "map_status"]
+__all__ = ["CasadiKKTBackend"]

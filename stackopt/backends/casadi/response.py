@@ -1,0 +1,491 @@
+r"""The casadi backend's follower responses: each follower's own problem at a fixed plan.
+
+One class for 1 and k followers: :class:`OwnProblem` is follower j's
+problem given the leader's plan and the other followers' controls, a plain
+NLP (not its KKT system), built from the same symbols as the leader's NLP
+(:func:`~stackopt.backends.casadi.nlp.follower_system`).  With one follower
+(k = 1, no others) it is the TRUE follower's best response to a plan
+(:meth:`FollowerResponses.follower_response`, the realized play of
+:func:`~stackopt.pipeline.realize.realize_convex` and the sensitivities of
+:mod:`~stackopt.backends.casadi.sensitivity`); with k followers it is the
+grade's per-follower optimality check, and their joint Nash response at a
+plan is the believed followers' stacked KKT system
+(:meth:`~stackopt.backends.casadi.followers.FollowersProblem.respond`).
+
+:class:`FollowerResponses` is the backend's part that solves them, with the
+compiled-problem caches (:class:`~stackopt.backends.casadi.kkt.CasadiKKTBackend`
+derives from it).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ...cache import LRUCache
+from ...exceptions import GameError
+from ...games.convex import PlayerModel
+from ...games.nonlinear import NonlinearGame
+from ...result import Status
+from ...strategy import Responder
+from .checks import exact_convexity
+from .followers import (
+    FollowersProblem,
+    bounded_followers_game,
+    bounds_only,
+    convex_key,
+    general_key,
+)
+from .nlp import (
+    Layout,
+    OLGame,
+    Symbols,
+    follower_system,
+    game_key,
+    param_values,
+    parametric,
+)
+from .solver import (
+    CACHE_SIZE,
+    KKT_RESIDUALS,
+    FloatArray,
+    build_nlpsol,
+    follower_kkt_residuals,
+    map_status,
+    model_key,
+    options_key,
+    run_solver,
+)
+
+#: A follower response whose second-order residual exceeds this is a saddle (or a
+#: maximum) to leave: the residual is exactly 0 at a strict local minimum, and of
+#: the order of rounding on a flat direction.
+SADDLE = 1e-8
+#: Escapes from a saddle of the follower's problem, and the step along its direction
+#: of negative curvature, relative to max(1, |u^F|) (see follower_response).
+ESCAPES = 3
+ESCAPE_STEP = 0.1
+
+
+class OwnProblem:
+    r"""Follower j's own problem at a fixed plan and the others' controls, built once.
+
+    .. math::
+
+        \min_{u^j, x}\ J^j \quad \text{s.t.}\quad x_{t+1} = f_t(x_t, u^L_t, u^1_t,
+        \dots, u^k_t),\ g^j_t \le 0,\ h^j_t = 0,
+
+    the plan and the others' controls parameters: a plain NLP (IPOPT), NOT
+    the follower's KKT system.  Its cost, rows and dynamics are those of
+    :func:`~stackopt.backends.casadi.nlp.follower_system`; IPOPT's multipliers
+    of these rows are exactly :math:`p_{t+1}`, :math:`\lambda_t` and
+    :math:`\nu_t` of its Lagrangian.  Convex followers: the global optimum;
+    on a NonlinearGame a local one, near the start.
+
+    Parameters
+    ----------
+    game : ConvexGame or NonlinearGame
+    j : int
+        Which follower (0 with one follower).
+    model : PlayerModel
+        The responding model.
+    name : str
+        Its name in error messages.
+    parametric : bool
+        Its quadratic weights as NLP parameters
+        (:func:`~stackopt.backends.casadi.nlp.parametric`).
+    check_hessian : bool
+        Build its convexity check (:class:`~stackopt.backends.casadi.checks.Convexity`).
+    solver_options : dict
+        IPOPT options.
+    """
+
+    def __init__(self, game: OLGame, j: int, model: PlayerModel, name: str, parametric: bool,
+                 check_hessian: bool, solver_options: dict[str, Any]) -> None:
+        import casadi as ca
+
+        start = time.perf_counter()
+        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
+        self.models = (model,)
+        sym = Symbols.of(ca, game, parametric, own=j)
+        fs = follower_system(ca, game, model, name, sym, check_hessian, own=j)
+        self.ng, self.nh = fs.ng, fs.nh
+        self.layout = Layout({"X": (n, T), "UF": (ms[j], T)})
+        w = ca.vertcat(ca.vec(sym.X), ca.vec(sym.controls[j]))
+        others = [ca.vec(U) for i, U in enumerate(sym.controls) if i != j]
+        p = ca.vertcat(sym.x0, ca.vec(sym.UL), *others, sym.params.vector(ca))
+        g_all = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
+        self.nd = n * T
+        self.solver = build_nlpsol(ca, f"stackopt_follower_{j}", {"x": w, "p": p, "f": fs.cost,
+                                                                 "g": g_all},
+                                   solver_options, warm=False)
+        mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
+        self.kkt = ca.Function("follower_kkt", [w, p, mult], [fs.grad, ca.vec(fs.g),
+                                                               ca.vec(fs.h)])
+        self.cost_function = ca.Function("follower_cost", [w, p], [fs.cost])
+        self.last_run: dict[str, Any] = {}
+        self.convexity = fs.convexity
+        self.second_order = fs.second_order
+        self.lbg = np.concatenate([np.zeros(self.nd), np.full(self.ng * T, -np.inf),
+                                   np.zeros(self.nh * T)])
+        self.ubg = np.zeros(self.lbg.size)
+        self.j, self.ms, self.parametric = j, ms, parametric
+        self.n, self.mL, self.T = n, mL, T
+        #: where the model's weights start in the parameters (after x0, the plan, the others)
+        self.weights_at = n + T * (mL + sum(ms) - ms[j])
+        self.build_time = time.perf_counter() - start
+
+    def parameters(self, x0: FloatArray, u_leader: FloatArray, model: PlayerModel,
+                   controls: Any = ()) -> FloatArray:
+        """The NLP's parameters: x0, the plan, the others' controls (row by row), the weights.
+
+        ``model``: the responding model (its weights, when parametric: a cached
+        problem serves every model of its structure); ``controls``: every
+        follower's (T, m_i) controls (follower j's own entry is not read; none
+        with one follower).
+        """
+        others = [np.asarray(u, dtype=float).ravel() for i, u in enumerate(controls)
+                  if i != self.j]
+        return np.concatenate([x0, np.asarray(u_leader, dtype=float).ravel(), *others,
+                               param_values(model, self.parametric)])
+
+    def _stacked(self, w: FloatArray, pval: FloatArray) -> FloatArray:
+        """Every follower's controls at ``w`` (this one's) and ``pval`` (the others'), vec'ed."""
+        T, at = self.T, self.n + self.T * self.mL
+        blocks = []
+        for i, m in enumerate(self.ms):
+            if i == self.j:
+                blocks.append(w[self.layout.slices()["UF"]].reshape(T, m))
+            else:
+                blocks.append(pval[at:at + T * m].reshape(T, m))
+                at += T * m
+        return np.hstack(blocks).ravel()
+
+    def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
+        """Check the follower's convexity around the solution ``w`` (no-op when exact)."""
+        if self.convexity is not None:
+            b = self.layout.unpack(w)
+            k = self.n + self.T * self.mL
+            self.convexity.check(pval[:self.n], b["X"], pval[self.n:k].reshape(self.T, self.mL),
+                                 b["UF"], pval[self.weights_at:])
+
+    def second_order_residual(self, w: FloatArray, pval: FloatArray,
+                              mult: FloatArray) -> dict[str, Any]:
+        r"""``follower_second_order`` of a response (nonlinear dynamics only).
+
+        See :class:`~stackopt.backends.casadi.checks.SecondOrder`;
+        :math:`\lambda_{\min}` is reported as ``follower_min_curvature`` and
+        its direction in :math:`u^F` as ``follower_descent`` (in the response
+        report, not graded).
+        """
+        if self.second_order is None:
+            return {}
+        sl = self.layout.slices()
+        k, ng = self.n + self.T * self.mL, self.ng * self.T
+        r, low, down = self.second_order.evaluate(
+            pval[:self.n], w[sl["X"]], pval[self.n:k], self._stacked(w, pval),
+            pval[self.weights_at:], mult[:self.nd], mult[self.nd:self.nd + ng],
+            mult[self.nd + ng:])
+        return {"follower_second_order": r, "follower_min_curvature": low,
+                "follower_descent": down.reshape(self.T, -1)}
+
+    def best_cost(self, x0: FloatArray, u_leader: FloatArray, controls: Any,
+                  states: FloatArray, guesses: Any = ()) -> tuple[float, str]:
+        """The optimal cost and IPOPT's status, started from the play (``states``, controls).
+
+        ``guesses``: more starts (each (states, follower j's controls)); the
+        lowest cost of the successful solves is returned (a non-convex
+        follower's better local minimum shows as an optimality gap).
+        """
+        j = self.j
+        pval = self.parameters(x0, u_leader, self.models[0], controls)
+        best, raw = float("inf"), "not_run"
+        for k, (xs, u) in enumerate([(states, controls[j]), *guesses]):
+            start = np.concatenate([np.asarray(xs)[1:].ravel(), np.asarray(u).ravel()])
+            if not np.all(np.isfinite(start)):
+                start = np.zeros(start.size)
+            out = run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
+                              lbg=self.lbg, ubg=self.ubg)
+            status = str(self.solver.stats().get("return_status", "unknown"))
+            if k == 0:
+                raw = status   # the solve from the play decides the status
+            if map_status(status).ok:
+                best = min(best, float(out["f"]))
+        return best, raw
+
+
+def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
+                       x0: FloatArray, solver_options: dict[str, Any]) -> tuple[float, str]:
+    r"""Follower j's optimal cost given the plan and the others' controls: (cost, raw status).
+
+    Its own convex QP (bounds as variable bounds), NOT its KKT system: the
+    states and its controls as IPOPT's variables, the others' inputs a fixed
+    drive :math:`d_t = B^L u^L_t + \sum_{i \ne j} B^i u^i_t`.  The grade's
+    per-follower check (:func:`stackopt.pipeline.realize.realize_convex_followers`).
+    """
+    import casadi as ca
+
+    T, n = game.horizon, game.n
+    model, m = game.followers[j], game.m_followers[j]
+    cost = model.quadratic
+    drive = u_leader @ np.asarray(game.B_leader).T + sum(
+        u @ np.asarray(B).T for i, (B, u) in enumerate(zip(game.B_followers, controls))
+        if i != j)
+    X, U = ca.MX.sym("X", n, T), ca.MX.sym("U", m, T)
+    before = ca.horzcat(ca.DM(x0), X[:, :T - 1])
+    dyn = ca.mtimes(np.asarray(game.A), before) + ca.mtimes(
+        np.asarray(game.B_followers[j]), U) + ca.DM(drive.T) - X
+    f = (ca.dot(before, ca.mtimes(cost.Q, before)) + ca.dot(U, ca.mtimes(cost.R, U))
+         + ca.bilin(cost.Q_terminal, X[:, T - 1], X[:, T - 1]))
+    w = ca.vertcat(ca.vec(X), ca.vec(U))
+    solver = build_nlpsol(ca, "stackopt_follower_best_response",
+                     {"x": w, "f": f, "g": ca.vec(dyn)}, solver_options, warm=False)
+    lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
+    lbx[n * T:], ubx[n * T:] = np.tile(model.lower(m), T), np.tile(model.upper(m), T)
+    out = run_solver(solver, f"follower[{j}]'s best response", x0=np.zeros(w.numel()),
+                      lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+    return float(out["f"]), str(solver.stats().get("return_status", "unknown"))
+
+
+class FollowerResponses:
+    """The casadi backend's follower responses at a fixed plan, and its compiled-problem caches.
+
+    ``_leader_cache`` holds the leaders' NLPs (two-player and k-follower),
+    ``_response_cache`` the followers' own problems (:class:`OwnProblem`).
+    """
+
+    def __init__(self) -> None:
+        self._leader_cache: LRUCache[Any] = LRUCache(CACHE_SIZE)
+        self._response_cache: LRUCache[OwnProblem] = LRUCache(CACHE_SIZE)
+
+    def response_problem(self, game: OLGame, follower: PlayerModel,
+                         check_convexity: bool = True,
+                         solver_options: dict[str, Any] | None = None
+                         ) -> tuple[OwnProblem, bool]:
+        """The built (cached) NLP of the follower's best response to a leader plan."""
+        opts = dict(solver_options or {})
+        weights = parametric(follower)
+        check_hessian = check_convexity and not exact_convexity(follower) \
+            and not isinstance(game, NonlinearGame)
+        key = (game_key(game, follower), model_key(follower, weights), check_hessian,
+               options_key(opts))
+        return self._response_cache.get_or_build(key, lambda: OwnProblem(
+            game, 0, follower, "follower", weights, check_hessian, opts))
+
+    def response_solution(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
+                          follower: PlayerModel | None = None, *, check_convexity: bool = True,
+                          solver_options: dict[str, Any] | None = None,
+                          initial_guess: ArrayLike | None = None
+                          ) -> tuple[OwnProblem, FloatArray, FloatArray, FloatArray,
+                                     FloatArray, Status]:
+        r"""The follower's NLP at a fixed plan, solved: the one solve of every response.
+
+        :meth:`follower_response` and the sensitivities
+        (:mod:`stackopt.backends.casadi.sensitivity`) both call it.
+
+        Returns
+        -------
+        problem : the built (cached) response NLP
+        w, p, lam_g, lam_x : ndarray
+            IPOPT's solution, the parameter vector and the multipliers.
+        status : Status
+        """
+        follower = game.check_belief(follower, "follower")
+        x0v = game.check_x0(x0)
+        T, mL, mF = game.horizon, game.m_leader, game.m_follower
+        uL = np.asarray(u_leader, dtype=float)
+        if uL.shape != (T, mL) or not np.all(np.isfinite(uL)):
+            raise GameError(f"u_leader must be a finite array of shape ({T}, {mL}), got "
+                            f"shape {uL.shape}")
+        prob, cached = self.response_problem(game, follower, check_convexity, solver_options)
+        pval = prob.parameters(x0v, uL, follower)
+        w_init = np.zeros(prob.layout.total)
+        if initial_guess is not None:
+            guess = np.asarray(initial_guess, dtype=float).reshape(T, mF)
+            if np.all(np.isfinite(guess)):
+                with np.errstate(all="ignore"):
+                    xs = game.rollout(x0v, uL, guess)[1:]
+                if np.all(np.isfinite(xs)):
+                    w_init = np.concatenate([xs.ravel(), guess.ravel()])
+        start = time.perf_counter()
+        sol = run_solver(prob.solver, "the follower's response", x0=w_init,
+                          p=pval, lbg=prob.lbg, ubg=prob.ubg)
+        stats = prob.solver.stats()
+        prob.last_run = {"raw_status": str(stats.get("return_status", "unknown")),
+                         "iterations": stats.get("iter_count"), "build_time": prob.build_time,
+                         "cached": cached, "solve_time": time.perf_counter() - start}
+        status = map_status(prob.last_run["raw_status"])
+        w = np.asarray(sol["x"]).ravel()
+        if status.ok:
+            prob.check_convexity(w, pval)
+        return (prob, w, pval, np.asarray(sol["lam_g"]).ravel(),
+                np.asarray(sol["lam_x"]).ravel(), status)
+
+    def follower_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
+                          follower: PlayerModel | None = None, *, check_convexity: bool = True,
+                          solver_options: dict[str, Any] | None = None,
+                          initial_guess: ArrayLike | None = None
+                          ) -> tuple[FloatArray, Status, dict[str, Any]]:
+        r"""The follower's best response to a whole leader plan (its own convex NLP).
+
+        Parameters
+        ----------
+        game : ConvexGame
+        u_leader : array_like, shape (T, m_L)
+            The announced plan.
+        x0 : array_like, shape (n,)
+        follower : PlayerModel, optional
+            The responding model; default the TRUE follower ``game.follower``.
+            With a sequence of followers: one model per follower (None: that
+            TRUE follower), and the response is their Nash response to the
+            plan, stacked (T, sum m_j) (no saddle escapes; ``initial_guess``
+            is not used).
+        check_convexity : bool
+            Check the follower's convexity in its own controls (non-quadratic followers).
+        solver_options : dict, optional
+            IPOPT options.
+        initial_guess : array_like, shape (T, m_F), optional
+            Where IPOPT starts (its states rolled out from it); default zeros.
+
+        Returns
+        -------
+        u_follower : ndarray, shape (T, m_F)
+            NaN unless the status is ok.
+        status : Status
+        report : dict
+            ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``,
+            ``x`` (the NLP's states, (T+1, n)), ``multipliers`` (IPOPT's, of the
+            dynamics, inequality and equality rows), ``cost`` and the KKT residuals
+            (``follower_stationarity``, ``complementarity``,
+            ``follower_feasibility``, ``dual_feasibility``), max-abs.  On a
+            NonlinearGame also ``follower_second_order``, ``follower_min_curvature``
+            and ``escapes`` (see below).
+
+        Notes
+        -----
+        On a NonlinearGame a stationary point that is not a local minimum (a
+        solve started at a saddle ends there: its gradient vanishes) is left
+        along its direction of negative curvature, both ways, by a step of
+        :data:`ESCAPE_STEP` ``* max(1, |u^F|)``, and the follower's problem is
+        re-solved from there, at most :data:`ESCAPES` times; the cheapest
+        local minimum found is returned.
+        """
+        if getattr(game, "has_follower_sequence", False):
+            return self._followers_response(game, u_leader, x0, follower, check_convexity,
+                                            solver_options)
+        uF, status, report = self._response_once(game, u_leader, x0, follower,
+                                                 check_convexity, solver_options, initial_guess)
+        escapes = 0
+        while status.ok and report.get("follower_second_order", 0.0) > SADDLE \
+                and escapes < ESCAPES:
+            escapes += 1
+            down = report["follower_descent"]
+            step = ESCAPE_STEP * max(1.0, float(np.max(np.abs(uF)))) \
+                / max(float(np.max(np.abs(down))), float(np.finfo(float).tiny))
+            tried = [self._response_once(game, u_leader, x0, follower, check_convexity,
+                                         solver_options, uF + sign * step * down)
+                     for sign in (1.0, -1.0)]
+            ok = [r for r in tried if r[1].ok]
+            if not ok:
+                break
+            uF, status, report = min(ok, key=lambda r: float(r[2]["cost"]))
+        report["escapes"] = escapes
+        return uF, status, report
+
+    def _response_once(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
+                       follower: PlayerModel | None, check_convexity: bool,
+                       solver_options: dict[str, Any] | None,
+                       initial_guess: ArrayLike | None
+                       ) -> tuple[FloatArray, Status, dict[str, Any]]:
+        """One solve of :meth:`follower_response` from ``initial_guess``."""
+        prob, w, pval, mult, _, status = self.response_solution(
+            game, u_leader, x0, follower, check_convexity=check_convexity,
+            solver_options=solver_options, initial_guess=initial_guess)
+        T, mF = game.horizon, game.m_follower
+        report: dict[str, Any] = dict(prob.last_run)
+        if not status.ok:
+            return np.full((T, mF), np.nan), status, report
+        stat, g, h = prob.kkt(w, pval, mult)
+        lam = mult[prob.nd:prob.nd + prob.ng * T]
+        report.update(follower_kkt_residuals(stat, g, h, lam))
+        report.update(prob.second_order_residual(w, pval, mult))
+        report["cost"] = float(np.asarray(prob.cost_function(w, pval)).reshape(()))
+        blocks = prob.layout.unpack(w)
+        report["x"] = np.vstack([pval[:game.n], blocks["X"]])
+        # The multipliers of the dynamics, inequality and equality rows: the costates
+        # p_1..p_T, lambda and nu of the follower's Lagrangian (time-major).
+        report["multipliers"] = mult
+        return blocks["UF"], status, report
+
+    def responder(self, game: OLGame, check_convexity: bool,
+                  solver_options: dict[str, Any]) -> Responder:
+        r"""The TRUE follower's convex solve for :func:`~stackopt.pipeline.realize.realize_convex`.
+
+        Its KKT residuals are reported relative to :math:`\max(1, |J^F|)`.
+        """
+        def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
+                    ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
+            uF, status, report = self.follower_response(
+                game, u_leader, x0, check_convexity=check_convexity,
+                solver_options=solver_options, initial_guess=guess)
+            if not status.ok:
+                return np.zeros(0), uF, status, {}, report
+            scale = max(1.0, abs(float(report["cost"])))
+            checked = {k: float(report[k]) / scale for k in KKT_RESIDUALS}
+            if "follower_second_order" in report:  # relative already (SecondOrder)
+                checked["follower_second_order"] = float(report["follower_second_order"])
+            return report.pop("x"), uF, status, checked, report
+
+        return respond
+
+    def _followers_problem(self, game: OLGame, models: tuple[PlayerModel, ...],
+                           names: list[str], opts: dict[str, Any], check_convexity: bool,
+                           bounded: bool) -> tuple[Any, bool]:
+        """The (cached) FollowersProblem of ``models`` on a general k-follower game.
+
+        ``bounded``: quadratic players with constant bounds (the weights are
+        parameters); else :meth:`FollowersProblem.general`.  Returns the
+        problem and whether it was cached.
+        """
+        if bounded:
+            ms = game.m_followers
+            key = (convex_key(game, models), options_key(opts))
+            return self._leader_cache.get_or_build(key, lambda: FollowersProblem(
+                game, [(mo.lower(m), mo.upper(m)) for mo, m in zip(models, ms)], opts))
+        key = (general_key(game, models, names, check_convexity), options_key(opts))
+        return self._leader_cache.get_or_build(key, lambda: FollowersProblem.general(
+            game, models, names, opts, check_convexity))
+
+    def _followers_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
+                            models: Any, check_convexity: bool,
+                            solver_options: dict[str, Any] | None
+                            ) -> tuple[FloatArray, Status, dict[str, Any]]:
+        """:meth:`follower_response` of a game with k followers: the models' Nash response.
+
+        The modelled followers' stacked KKT system at the fixed plan
+        (:meth:`~stackopt.backends.casadi.followers.FollowersProblem.respond`);
+        ``models`` has one entry per follower (None: that TRUE follower).
+        """
+        beliefs = tuple(game.check_beliefs(list(models)))
+        x0v = game.check_x0(x0)
+        plan = np.asarray(u_leader, dtype=float).reshape(game.horizon, game.m_leader)
+        opts = dict(solver_options or {})
+        bounded = bounded_followers_game(game) and all(bounds_only(b) for b in beliefs)
+        names = [f"follower[{j}]" if b is f else f"belief[{j}]"
+                 for j, (b, f) in enumerate(zip(beliefs, game.followers))]
+        prob, _ = self._followers_problem(game, beliefs, names, opts, check_convexity, bounded)
+        weights = [b.quadratic for b in beliefs] if bounded else list(beliefs)
+        with np.errstate(all="ignore"):
+            x, uF, raw, comp = prob.respond(x0v, weights, plan)
+        status = map_status(raw)
+        report = {"raw_status": raw, "x": x, "complementarity": comp}
+        if not status.ok:
+            return np.full((game.horizon, sum(game.m_followers)), np.nan), status, report
+        return np.asarray(uF, dtype=float), status, report
+
+
+__all__ = ["ESCAPES", "ESCAPE_STEP", "SADDLE", "FollowerResponses", "OwnProblem",
+           "best_response_cost"]

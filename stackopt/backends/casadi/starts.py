@@ -1,0 +1,269 @@
+r"""The casadi backend's starts: where IPOPT starts the leader's NLP, and the multistart.
+
+A start is a leader plan, the believed followers' controls and (when they
+are the followers' own response to that plan, :class:`Start`) their
+multipliers: a point on the believed followers' KKT manifold, from which
+the leader's NLP is feasible at once.  :meth:`LeaderStarts.start_rounds`
+gives the rounds of :func:`stackopt.pipeline.starts.solve_from_starts` (the
+multistart ``starts``, and a NonlinearGame's fallbacks);
+:meth:`LeaderStarts.initial_point` the NLP's start of one solve.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ...exceptions import GameError
+from ...games.bilevel import Bilevel
+from ...games.convex import PlayerModel
+from ...games.lqgame import check_int
+from ...games.nonlinear import NonlinearGame
+from ...result import Result
+from ..base import check_warm_start, sample_start
+from .nlp import Layout, OLGame, as_open_loop
+from .response import FollowerResponses
+from .solver import OPEN_LOOP, FloatArray
+
+#: NonlinearGame: the multistart (seeded, see ``CasadiKKTBackend.solve``) a solve falls
+#: back to when its warm and cold starts both end non-ok.
+FALLBACK_STARTS = 6
+
+
+@dataclass
+class Start:
+    """A multistart point: a plan, the believed follower's response and its multipliers."""
+
+    u_leader: FloatArray
+    u_follower: FloatArray
+    multipliers: FloatArray
+
+
+def plans(game: OLGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
+    """An initial guess as (u_leader (T, m_L), u_follower (T, m_F) or None), or a GameError."""
+    T, mL, mF = game.horizon, game.m_leader, game.m_follower
+    uF: Any = None
+    uL = guess
+    if isinstance(guess, tuple):
+        if len(guess) != 2:
+            raise GameError(f"initial_guess must be a plan or a pair (u_leader, u_follower), "
+                            f"got a tuple of length {len(guess)}")
+        uL, uF = guess
+    try:
+        a = np.asarray(uL, dtype=float)
+        b = None if uF is None else np.asarray(uF, dtype=float)
+    except (TypeError, ValueError):
+        raise GameError("initial_guess must be numeric arrays") from None
+    if a.size != T * mL or not np.all(np.isfinite(a)):
+        raise GameError(f"initial_guess (u_leader) must be {T * mL} finite numbers (shape "
+                        f"({T}, {mL})), got shape {a.shape}")
+    if b is not None and (b.size != T * mF or not np.all(np.isfinite(b))):
+        raise GameError(f"initial_guess (u_follower) must be {T * mF} finite numbers (shape "
+                        f"({T}, {mF})), got shape {b.shape}")
+    return a.reshape(T, mL), None if b is None else b.reshape(T, mF)
+
+
+class LeaderStarts(FollowerResponses):
+    """The starts of the casadi backend's leader NLP (a base of the backend)."""
+
+    @staticmethod
+    def ipopt_options(max_iter: Any, verbose: bool,
+                       solver_options: dict[str, Any] | None) -> dict[str, Any]:
+        """IPOPT's options of a solve: ``max_iter`` (checked), the log, ``solver_options``."""
+        opts: dict[str, Any] = {}
+        if max_iter is not None:
+            if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
+                    or max_iter < 1:
+                raise GameError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+            opts["max_iter"] = int(max_iter)
+        if verbose:
+            opts.update(print_level=5, sb="no")
+        opts.update(solver_options or {})
+        return opts
+
+    def start_rounds(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP,
+                     belief: Any = None, starts: int = 1, seed: int = 0,
+                     **options: Any) -> list[list[Callable[[], dict[str, Any]]]] | None:
+        r"""The starts of a solve, in rounds (:func:`stackopt.pipeline.starts.solve_from_starts`).
+
+        ``starts > 1``: one round, the multistart: ``initial_guess`` (on a
+        NonlinearGame without one, the cold start below) and ``starts - 1``
+        seeded points (uniform within the bounds where both are finite, in a
+        box of half-width :data:`~stackopt.backends.base.START_RADIUS`
+        ``* max(1, |guess|)`` around the
+        guess elsewhere), each put on the believed follower's response to its
+        plan.  A NonlinearGame without ``initial_guess``: the fallbacks, one
+        round each, taken only when the rounds before end with no ``ok``
+        result: the believed follower's response to the warm plan
+        (:meth:`response_start`; the warm play itself when that response
+        fails), the same at the zero plan (the cold start), and
+        :data:`FALLBACK_STARTS` points of the seeded multistart around the
+        cold one.  Why: the leader's NLP holds only the follower's KKT rows,
+        so near a start it can converge to a plan whose believed response is
+        a saddle, and the second-order restarts from the follower's local
+        minimum near it return to the same plan; measured on the unicycle
+        study (T = 10), such re-plans were solved from the cold start, and the
+        cold solves that failed so from another multistart point.  None (one
+        plan, as given) otherwise.  Only the leader's belief enters a start.
+        """
+        starts = check_int(starts, "starts", 1)
+        seed = check_int(seed, "seed", 0)
+        guess = options.get("initial_guess")
+        several = getattr(game, "has_follower_sequence", False)
+        if several:
+            if starts != 1:
+                raise GameError("initial_guess and starts are not supported with several "
+                                "followers (the followers' KKT NLP starts from zero)")
+            return None
+        nonlinear = isinstance(game, NonlinearGame) and guess is None
+        if starts == 1 and not nonlinear:
+            return None
+        if info != OPEN_LOOP or isinstance(game, Bilevel):
+            return None  # plan() names the fault
+        cgame, bmodel = as_open_loop(game, belief)
+        x0v = cgame.check_x0(x0)
+        opts = self.ipopt_options(options.get("max_iter"), bool(options.get("verbose")),
+                                   options.get("solver_options"))
+        cold: list[Any] = []
+
+        def cold_start() -> Any:
+            if not cold:
+                point = self.response_start(cgame, bmodel, x0v, None, opts)
+                cold.append(np.zeros((cgame.horizon, cgame.m_leader)) if point is None
+                            else point)
+            return cold[0]
+
+        def center() -> Any:
+            # the multistart's first point is the cold plan and response without multipliers
+            c = cold_start()
+            return (c.u_leader, c.u_follower) if isinstance(c, Start) else c
+
+        if starts > 1:
+            first = (lambda: {"initial_guess": cold_start()}) if nonlinear else (
+                lambda: {"initial_guess": guess})
+            return [[first, *self._seeded(cgame, bmodel, x0v, starts - 1, seed,
+                                          center if nonlinear else (lambda: guess), opts)]]
+        rounds: list[list[Callable[[], dict[str, Any]]]] = []
+        warm = check_warm_start(options.get("warm_start"), cgame, OPEN_LOOP)
+        if warm is not None:
+            def warm_start() -> dict[str, Any]:
+                point: Any = self.response_start(cgame, bmodel, x0v, warm, opts)
+                if point is None:  # the warm play itself (its states are its rollout)
+                    point = (warm.u_leader, warm.u_follower)
+                return {"initial_guess": point}
+            rounds.append([warm_start])
+        rounds.append([lambda: {"initial_guess": cold_start(), "warm_start": None}])
+        rounds.append([lambda: {"initial_guess": center(), "warm_start": None},
+                       *self._seeded(cgame, bmodel, x0v, FALLBACK_STARTS - 1, seed, center,
+                                     opts, warm_start=None)])
+        return rounds
+
+    def _seeded(self, cgame: OLGame, bmodel: PlayerModel, x0v: FloatArray, count: int,
+                seed: int, center: Callable[[], Any], opts: dict[str, Any],
+                **extra: Any) -> list[Callable[[], dict[str, Any]]]:
+        """``count`` seeded starts around ``center()``, each on the believed follower's response.
+
+        The points are drawn in order from one generator (``seed``), when the
+        first of them is asked for.
+        """
+        drawn: list[dict[str, Any]] = []
+
+        def draw() -> None:
+            guess = center()
+            rng = np.random.default_rng(seed)
+            uL0, uF0 = plans(cgame, guess) if guess is not None else (
+                np.zeros((cgame.horizon, cgame.m_leader)), None)
+            uF_center = np.zeros((cgame.horizon, cgame.m_follower)) if uF0 is None else uF0
+            T, off = cgame.horizon, cgame.time_offset
+            boxes = ((uL0, *cgame.leader.bounds_over(cgame.m_leader, T, off)),
+                     (uF_center, *cgame.follower.bounds_over(cgame.m_follower, T, off)))
+            for _ in range(count):
+                uL, uF = (sample_start(rng, *box) for box in boxes)
+                # Start on the believed follower's best response to the sampled plan: a
+                # point the leader's problem can move from (a random u_follower mostly
+                # lands in the basin of the same local solution, whatever the plan).
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    br, status, report = self.follower_response(
+                        cgame, uL, x0v, bmodel, check_convexity=False, solver_options=opts)
+                point = Start(uL, br, report["multipliers"]) if status.ok else (uL, uF)
+                drawn.append({"initial_guess": point, **extra})
+
+        def start(k: int) -> dict[str, Any]:
+            if not drawn:
+                draw()
+            return drawn[k]
+
+        return [lambda k=k: start(k) for k in range(count)]  # type: ignore[misc]
+
+    def response_start(self, game: OLGame, belief: PlayerModel, x0: FloatArray,
+                        warm: Result | None, opts: dict[str, Any]) -> Start | None:
+        r"""A start on the believed follower's KKT manifold: its response to the start plan.
+
+        The plan is the warm start's (its tail after a re-plan) or zero.  On a
+        NonlinearGame the KKT rows of the leader's NLP are nonlinear in
+        :math:`(x, u^F, p)`: from the rolled-out states with the follower's
+        controls and multipliers at zero (or at the TRUE follower's realized
+        controls of a warm start, which the belief's rows do not hold) IPOPT's
+        restoration phase can end at a local minimum of the infeasibility
+        (``Infeasible_Problem_Detected`` on the unicycle study), while a
+        point that satisfies the dynamics and the belief's KKT system (the
+        multipliers are the response NLP's own) is feasible from the start.
+        None (the default start) when that response fails.
+        """
+        uL = (np.zeros((game.horizon, game.m_leader)) if warm is None
+              else np.asarray(warm.u_leader, dtype=float))
+        guess = None if warm is None else warm.u_follower
+        if not np.all(np.isfinite(uL)):
+            return None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            uF, status, report = self.follower_response(game, uL, x0, belief,
+                                                        solver_options=opts,
+                                                        initial_guess=guess)
+        return Start(uL, uF, report["multipliers"]) if status.ok else None
+
+    @staticmethod
+    def initial_point(layout: Layout, game: OLGame, x0: FloatArray,
+                       warm: Result | None, guess: Any) -> FloatArray:
+        """IPOPT's start: the guess (plans, states rolled out), else the warm start, else 0."""
+        w0 = np.zeros(layout.total)
+        sl = layout.slices()
+        if isinstance(guess, Start):
+            # The multipliers are the follower's own at (u_leader, u_follower): the start
+            # satisfies the believed follower's KKT system.
+            nd, nm = sl["P"].stop - sl["P"].start, guess.multipliers.size
+            w0[sl["P"]] = guess.multipliers[:nd]
+            w0[sl["P"].stop:sl["P"].stop + nm - nd] = guess.multipliers[nd:]
+            guess = (guess.u_leader, guess.u_follower)
+        if guess is not None:
+            uL, uF = plans(game, guess)
+            with np.errstate(all="ignore"):
+                xs = game.rollout(x0, uL, np.zeros((game.horizon, game.m_follower))
+                                  if uF is None else uF)
+            w0[sl["UL"]] = uL.ravel()
+            if uF is not None:
+                w0[sl["UF"]] = uF.ravel()
+            if np.all(np.isfinite(xs)):
+                w0[sl["X"]] = xs[1:].ravel()
+        elif warm is not None:
+            w0[sl["X"]] = warm.x[1:].ravel()
+            w0[sl["UL"]] = warm.u_leader.ravel()
+            w0[sl["UF"]] = warm.u_follower.ravel()
+        elif isinstance(game, NonlinearGame):
+            # zero plans, and their states: a start on the dynamics' manifold (zero
+            # states can be a poor start, e.g. a unicycle's speed and heading)
+            with np.errstate(all="ignore"):
+                xs = game.rollout(x0, np.zeros((game.horizon, game.m_leader)),
+                                  np.zeros((game.horizon, game.m_follower)))
+            if np.all(np.isfinite(xs)):
+                w0[sl["X"]] = xs[1:].ravel()
+        return w0
+
+
+__all__ = ["FALLBACK_STARTS", "LeaderStarts", "Start", "plans"]
