@@ -57,13 +57,13 @@ class SecondOrder:
     saddle or a maximum whose most negative curvature is the largest one.
     """
 
-    def __init__(self, ca: Any, sym: Symbols, fs: FollowerSystem, own: Any,
+    def __init__(self, ca: Any, sym: Symbols, params: Any, fs: FollowerSystem, own: Any,
                  n_controls: int) -> None:
         self.n_controls = n_controls  # the follower's own controls lead ``own``
         eq = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.h))
         self.fn = ca.Function(
             "follower_second_order",
-            [sym.x0, ca.vec(sym.X), ca.vec(sym.UL), ca.vec(sym.UF), sym.params.vector(ca),
+            [sym.x0, ca.vec(sym.X), ca.vec(sym.UL), ca.vec(sym.UF), params,
              ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU)],
             [ca.densify(ca.jacobian(fs.grad, own)), ca.densify(ca.jacobian(eq, own)),
              ca.densify(ca.jacobian(ca.vec(fs.g), own))])
@@ -115,7 +115,7 @@ class Convexity:
     """
 
     def __init__(self, ca: Any, game: ConvexGame, model: PlayerModel, name: str,
-                 sym: Symbols, cost: Any, g: Any, h: Any, g_src: list[str],
+                 sym: Symbols, params: Any, cost: Any, g: Any, h: Any, g_src: list[str],
                  h_src: list[str], own: Any, own_input: Any = None) -> None:
         # ``own``: the follower's control symbols (its block of sym.UF), ``own_input(t)``
         # its B^j_t (default the game's B^F_t)
@@ -147,7 +147,7 @@ class Convexity:
                         self.rows.append((src[i], t, i, equality))
         self.ranges = [_range_basis(M) for M in self.maps]
         self.fn = ca.Function("follower_convexity", [sym.x0, ca.vec(sym.X), ca.vec(sym.UL),
-                                                     ca.vec(UF), sym.params.vector(ca)],
+                                                     ca.vec(UF), params],
                               outputs)
         self.sampled = False
 

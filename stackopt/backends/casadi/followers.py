@@ -44,11 +44,11 @@ follower's bounds add multipliers, rows and Scholtes' relaxed
 complementarity to its KKT system (:class:`FollowersProblem`, its weights
 still parameters), solved by IPOPT along :data:`FOLLOWERS_SCHEDULE`.
 
-General followers (:meth:`FollowersProblem.general`: any other
+General followers (:meth:`FollowersProblem.general`, the one formulation
+of 1 and k followers: the two-player leader NLP is its k = 1 case; any other
 :class:`~stackopt.ConvexGame` or a :class:`~stackopt.NonlinearGame`): every
-follower's problem is built by the two-player backend's per-player code
-(:func:`~stackopt.backends.casadi.nlp.follower_system`: its cost, bounds
-(per stage too), :class:`~stackopt.LinearConstraint` rows, convex callables,
+follower's problem is :func:`~stackopt.backends.casadi.nlp.follower_system`
+(its cost, bounds (per stage too), :class:`~stackopt.LinearConstraint` rows, convex callables,
 its Lagrangian and gradient), in its own controls and the shared states, the
 others' controls entering through the dynamics; time-varying matrices and
 nonlinear dynamics stage by stage; the same homotopy.  On a NonlinearGame
@@ -68,8 +68,8 @@ the smoothed Fischer-Burmeister equations when it stalls); each follower is
 checked on its own problem (:func:`stackopt.pipeline.realize.realize_convex_followers`:
 its KKT residuals, and its optimality gap against
 :func:`~stackopt.backends.casadi.response.best_response_cost` or
-:class:`~stackopt.backends.casadi.response.OwnProblem`, a plain solve of its problem given the others, from
-the play and from seeded starts for a non-quadratic follower).  A
+:class:`~stackopt.backends.casadi.response.OwnProblem`, a plain solve of its
+problem given the others, from the play and from seeded starts for a non-quadratic follower).  A
 non-quadratic follower's convexity in its own controls is checked as with one
 follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
 skips it).  ``warm_start`` is checked but not used.
@@ -77,29 +77,30 @@ skips it).  ``warm_start`` is checked but not used.
 
 from __future__ import annotations
 
+import functools
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ...games.convex import ConvexGame
+from ...games.convex import PlayerModel
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...lq.followers import not_unique
-from ...result import SolverStats
+from ...result import SolverStats, Status
 from ...strategy import Strategy
 from .checks import exact_convexity
-from .nlp import Symbols, follower_system, leader_rows
+from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
 from .solver import (
     OPEN_LOOP,
     EqualityQP,
     FloatArray,
-    array_key,
     build_nlpsol,
     leader_kkt_residuals,
     map_status,
     max_abs,
-    model_key,
     run_solver,
 )
 
@@ -119,6 +120,20 @@ RESPONSE_COMPLEMENTARITY = 1e-10
 #: T = 8; from 1e2 the continuation reached mu s ~ 1e-18 there).
 FB_SCHEDULE: tuple[float, ...] = (1e2, 1e1, 1.0, 1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10,
                                   1e-12, 1e-14)
+
+
+@dataclass
+class Homotopy:
+    """What :meth:`FollowersProblem.homotopy` ends with: the point, multipliers, status, log."""
+
+    w: FloatArray
+    lam_g: FloatArray
+    lam_x: FloatArray
+    status: Status = Status.SOLVER_ERROR
+    raw: str = "not_run"
+    solved: bool = False   # whether a step was solved (else ``w`` is not a solution)
+    log: list[dict[str, Any]] = field(default_factory=list)
+    iterations: int = 0
 
 
 def bound_rows(lower: FloatArray, upper: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -142,8 +157,8 @@ class FollowersProblem:
     The leader's bounds are bounds of its variables.  Without any inequality
     the NLP is the equality QP of the module docstring.
 
-    The general formulation (:meth:`general`) has the same attributes and
-    methods, with the models as constants.
+    The general formulation (:meth:`general`, also the two-player one) has
+    the same attributes and methods.
 
     Parameters
     ----------
@@ -207,6 +222,10 @@ class FollowersProblem:
         L = game.leader if isinstance(game, LQGame) else game.leader.quadratic
         leader_cost = (ca.dot(before, ca.mtimes(L.Q, before)) + ca.dot(UL, ca.mtimes(L.R, UL))
                        + ca.bilin(L.Q_terminal, X[:, T - 1], X[:, T - 1]))
+        self.layout = Layout({"X": (n, T), "UL": (mL, T),
+                              **{f"U{j}": (m, T) for j, m in enumerate(ms)},
+                              **{f"P{j}": (n, T) for j in range(len(ms))},
+                              **{f"LAM{j}": (E.shape[0], T) for j, (E, _) in enumerate(rows)}})
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
                        *[ca.vec(P) for P in Ps], *[ca.vec(MU) for MU in MUs])
         p = ca.vertcat(x0, *[ca.vertcat(ca.vec(Q), ca.vec(R), ca.vec(QT))
@@ -219,19 +238,22 @@ class FollowersProblem:
         self._assemble(ca, game, w, p, leader_cost, ca.vertcat(ca.vec(dyn), *stationarity),
                        ineq, comp, [], [], lbx, ubx, True, solver_options)
         self.parametric = True
+        self._weights = (True,) * len(ms)
         self._lam_sizes = lam_sizes
         self.build_time = time.perf_counter() - start
 
     @classmethod
     def general(cls, game: Any, models: Any, names: Any, solver_options: dict[str, Any],
-                check_convexity: bool = True) -> FollowersProblem:
+                check_convexity: bool = True, parametric: Any = ()) -> FollowersProblem:
         r"""The leader's NLP against k general followers' stacked KKT systems, built once.
 
-        Every follower's problem is :func:`~stackopt.backends.casadi.nlp.follower_system`
-        (the two-player backend's per-player Lagrangian and rows: bounds,
+        The one formulation of the KKT substitution for 1 and k followers (the
+        two-player game is k = 1).  Every follower's problem is
+        :func:`~stackopt.backends.casadi.nlp.follower_system` (its cost, bounds,
         :class:`~stackopt.LinearConstraint` rows, convex callables, per-stage
-        bounds and right-hand sides), here in its own controls and the shared
-        states, the others' controls entering through the dynamics:
+        bounds and right-hand sides, its Lagrangian and gradient), in its own
+        controls and the shared states, the others' controls entering through
+        the dynamics:
 
         .. math::
 
@@ -242,13 +264,14 @@ class FollowersProblem:
         with the leader's own rows and bounds (its functions see the stacked
         followers' controls).  Time-varying matrices and a
         :class:`~stackopt.NonlinearGame`'s dynamics are taken stage by stage
-        (SX), so the models are constants of the NLP (built per model
-        objects, not per weights).
+        (SX).  The variables are :math:`(x, u^L, u^1..u^k, p^1..p^k,
+        \lambda^1..\lambda^k, \nu^1..\nu^k)` (:attr:`layout`), the rows
+        :math:`(\text{dynamics}, \nabla \mathcal L^{1..k}, h^{1..k},
+        g^{1..k}, \lambda \circ g, \text{leader's})`.
 
         Parameters
         ----------
         game : ConvexGame or NonlinearGame
-            With a sequence of followers.
         models : sequence of PlayerModel
             The modelled followers (beliefs, or the truth).
         names : sequence of str
@@ -256,16 +279,21 @@ class FollowersProblem:
         solver_options : dict
         check_convexity : bool
             Build each non-quadratic follower's convexity check in its own
-            controls (:class:`~stackopt.backends.casadi.checks.Convexity`, the
-            two-player backend's, with :math:`B^j_t`; see
-            :meth:`check_convexity`).
+            controls (:class:`~stackopt.backends.casadi.checks.Convexity`, with
+            :math:`B^j_t`; see :meth:`check_convexity`).
+        parametric : sequence of bool
+            Per follower, its quadratic weights as NLP parameters
+            (:func:`~stackopt.backends.casadi.nlp.parametric`: one built NLP
+            serves every such model; see :meth:`parameters`); default none, the
+            models are constants of the NLP (built per model objects).
         """
         import casadi as ca
 
         start = time.perf_counter()
         self = cls.__new__(cls)
         T, n, mL = game.horizon, game.n, game.m_leader
-        sym = Symbols.of(ca, game, False)
+        flags = tuple(parametric) + (False,) * (len(models) - len(parametric))
+        sym = Symbols.of(ca, game, flags)
         X, UL, Us = sym.X, sym.UL, sym.controls
 
         def own_input(B: FloatArray) -> Any:
@@ -280,10 +308,15 @@ class FollowersProblem:
                                                             else Us))]
         xs, UF = sym.xs, sym.UF
         leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF)
-        # Multipliers of the inequalities last, in the order of their rows (see _assemble).
+        k = len(systems)
+        self.layout = Layout({"X": (n, T), "UL": (mL, T),
+                              **{f"U{j}": (m, T) for j, m in enumerate(game.m_followers)},
+                              **{f"P{j}": (n, T) for j in range(k)},
+                              **{f"LAM{j}": (fs.ng, T) for j, fs in enumerate(systems)},
+                              **{f"NU{j}": (fs.nh, T) for j, fs in enumerate(systems)}})
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
-                       *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.NU) for fs in systems],
-                       *[ca.vec(fs.LAM) for fs in systems])
+                       *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.LAM) for fs in systems],
+                       *[ca.vec(fs.NU) for fs in systems])
         equalities = ca.vertcat(ca.vec(systems[0].dyn), *[fs.grad for fs in systems],
                                 *[ca.vec(fs.h) for fs in systems])
         lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
@@ -291,45 +324,44 @@ class FollowersProblem:
         lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = lo.ravel(), hi.ravel()
         checks = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g))
                   for fs in systems]
-        nlam = np.cumsum([0] + [fs.ng * T for fs in systems])
-        start_lam = int(w.numel()) - int(nlam[-1])
-        self._assemble(ca, game, w, sym.x0, leader_cost, equalities,
-                       [ca.vec(fs.g) for fs in systems],
+        slices = self.layout.slices()
+        self._assemble(ca, game, w, ca.vertcat(sym.x0, sym.parameters(ca)), leader_cost,
+                       equalities, [ca.vec(fs.g) for fs in systems],
                        [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
                        # a plain quadratic leader's weights are validated PSD: no dense check
-                       lbx, ubx, _plain_quadratic(game.leader), solver_options, checks)
-        self.parametric = False
+                       lbx, ubx, plain_quadratic(game.leader), solver_options, checks,
+                       slice(slices["LAM0"].start, slices[f"LAM{k - 1}"].stop))
+        self.parametric = any(flags)
+        self._weights = flags
         self._convexity = [fs.convexity for fs in systems]
-        self._lam_slices = [slice(start_lam + int(a), start_lam + int(b))
-                            for a, b in zip(nlam[:-1], nlam[1:])]
+        self._lam_slices = [slices[f"LAM{j}"] for j in range(k)]
         self._lam_sizes = [fs.ng * T for fs in systems]
-        self.models = tuple(models)  # keep the cached objects (and their ids) alive
-        if isinstance(game, NonlinearGame):
-            # the per-follower second-order check (the two-player backend's SecondOrder)
-            self._second_order = [(fs.second_order, fs) for fs in systems]
-            self._multipliers = ca.Function(
-                "followers_multipliers", [w],
-                [v for fs in systems for v in (ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))])
+        self.models = (game.leader, *models)  # keep the cached objects (and their ids) alive
+        # each follower's second-order check where its convexity is not certified
+        self._second_order = [fs.second_order for fs in systems]
+        self._multiplier_slices = [(slices[f"P{j}"], slices[f"LAM{j}"], slices[f"NU{j}"])
+                                   for j in range(k)]
         self.build_time = time.perf_counter() - start
         return self
 
     def _assemble(self, ca: Any, game: Any, w: Any, p: Any, leader_cost: Any,
                   equalities: Any, ineq: list[Any], comp: list[Any], lead_ineq: list[Any],
                   lead_eq: list[Any], lbx: FloatArray, ubx: FloatArray, convex: bool,
-                  solver_options: dict[str, Any], checks: Any = None) -> None:
+                  solver_options: dict[str, Any], checks: Any = None,
+                  mus: slice | None = None) -> None:
         r"""The NLP of either formulation: rows ``[equalities; ineq; comp; leader's rows]``.
 
         ``equalities`` (dynamics, the followers' stationarity and equalities)
         are :math:`= 0`, ``ineq`` (the followers' rows :math:`g \le 0`) and
         ``comp`` (:math:`\lambda \circ g \ge -\varepsilon`) in the same order,
-        their multipliers :math:`\lambda \ge 0` the last entries of ``w``; the
+        their multipliers :math:`\lambda \ge 0` the entries ``mus`` of ``w``
+        (default its last ones); the
         leader's rows :math:`\le 0` and :math:`= 0` last (not in the response
         problem at a fixed plan, which is the followers' alone).  ``checks``:
         per follower (stationarity, :math:`\lambda \circ g`, h, g) for
         :meth:`follower_residuals`.
         """
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
-        self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
         ineq_rows, comp_rows = ca.vertcat(*ineq), ca.vertcat(*comp)
         gl, hl = ca.vertcat(*lead_ineq), ca.vertcat(*lead_eq)
         g = ca.vertcat(equalities, ineq_rows, comp_rows, gl, hl)
@@ -339,7 +371,7 @@ class FollowersProblem:
         at = self.neq + self.nineq
         self.rows = slice(self.neq, at)
         self.comp = slice(at, at + self.nineq)
-        self.mus = slice(self.nw - self.nineq, self.nw)
+        self.mus = slice(self.nw - self.nineq, self.nw) if mus is None else mus
         ngl = int(gl.numel())
         self.lbg, self.ubg = np.zeros(self.ncon), np.zeros(self.ncon)
         self.lbg[self.rows] = -np.inf
@@ -365,8 +397,8 @@ class FollowersProblem:
         self._lagrangian: Any = None
         self._checks = None if checks is None else ca.Function(
             "followers_kkt", [w, p], [v for c in checks for v in c])
-        self._second_order: Any = None
-        self._multipliers: Any = None
+        self._second_order: list[Any] = []
+        self._multiplier_slices: list[tuple[slice, slice, slice]] = []
         self._convexity: list[Any] = []
         self._lam_slices: list[slice] = []
         self._lam_sizes = []
@@ -374,71 +406,103 @@ class FollowersProblem:
         #: follower j's own problem (response.OwnProblem), built when first needed and kept
         self.own_problems: dict[int, Any] = {}
         self._options = solver_options
-        self._solvers: dict[Any, Any] = {}  # IPOPT instances, built when first needed
+        # IPOPT instances of the response at a fixed plan, built when first needed
+        self._solvers: dict[Any, Any] = {}
         self.shape = (T, n, mL, ms)
 
     def parameters(self, x0: FloatArray, beliefs: Any) -> FloatArray:
-        """The NLP's parameters: x0, then (weights as parameters) each vec(Q), vec(R), vec(Q_T)."""
-        if not self.parametric:
-            return np.asarray(x0, dtype=float)
-        # casadi's vec is column-major
-        return np.concatenate([x0] + [np.concatenate([b.Q.ravel("F"), b.R.ravel("F"),
-                                                      b.Q_terminal.ravel("F")])
-                                      for b in beliefs])
+        """The NLP's parameters: x0, then each parametric follower's vec(Q), vec(R), vec(Q_T).
 
-    def _ipopt(self, pval: FloatArray, fixed: FloatArray | None,
-               schedule: tuple[float, ...]
-               ) -> tuple[FloatArray, FloatArray, FloatArray, str, list[dict[str, Any]]]:
-        """IPOPT on the NLP (the plan fixed to ``fixed`` if given), homotopy if an MPCC.
-
-        Each homotopy step starts from the previous solution; with the plan
-        fixed the steps are cold IPOPT solves from it (the warm-start options,
-        a small initial barrier, fail more often there).  Returns the point,
-        its multipliers (rows, variables), IPOPT's last status and the log; a
-        step that fails ends the homotopy at the previous one.
+        ``beliefs``: the modelled followers (PlayerModel, or their
+        QuadraticCost in the weights-as-parameters formulation), in order.
         """
+        parts = [np.asarray(x0, dtype=float)]
+        for belief, weights in zip(beliefs, self._weights):
+            if weights:  # casadi's vec is column-major
+                cost: Any = belief.quadratic if isinstance(belief, PlayerModel) else belief
+                parts += [cost.Q.ravel("F"), cost.R.ravel("F"), cost.Q_terminal.ravel("F")]
+        return np.concatenate(parts)
+
+    def _own_parameters(self, pval: FloatArray, j: int) -> FloatArray:
+        """Follower j's weight parameters in ``pval`` (empty when its weights are constants)."""
+        T, n, mL, ms = self.shape
+        at = n
+        for i, (m, weights) in enumerate(zip(ms, self._weights)):
+            size = (2 * n * n + m * m) if weights else 0
+            if i == j:
+                return pval[at:at + size]
+            at += size
+        return np.zeros(0)
+
+    def build_solvers(self) -> None:
+        """Build the leader NLP's IPOPT instances now (their options are checked here)."""
+        start = time.perf_counter()
+        self.built_solvers = (self.solver, self.warm_solver)
+        self.build_time += time.perf_counter() - start
+
+    @functools.cached_property
+    def solver(self) -> Any:
+        """IPOPT on the leader's NLP, from a cold start (built when first needed)."""
         import casadi as ca
 
-        lbx, ubx = self.lbx.copy(), self.ubx.copy()
-        if fixed is not None:
-            lbx[self.ul] = ubx[self.ul] = fixed
-        lbg, ubg = self.lbg.copy(), self.ubg
-        w, lam_g, lam_x = np.zeros(self.nw), np.zeros(self.ncon), np.zeros(self.nw)
-        if fixed is not None:
-            w[self.ul] = fixed
-        log: list[dict[str, Any]] = []
-        raw = "unknown"
-        for step, eps in enumerate(schedule if self.mpcc else (0.0,)):
-            warm = step > 0 and fixed is None
-            if warm not in self._solvers:
-                self._solvers[warm] = build_nlpsol(ca, f"stackopt_followers_kkt{'_warm' * warm}",
-                                              self._nlp, self._options, warm=warm)
-            solver = self._solvers[warm]
+        return build_nlpsol(ca, "stackopt_kkt", self._nlp, self._options, warm=False)
+
+    @functools.cached_property
+    def warm_solver(self) -> Any:
+        """IPOPT warm-started from the previous homotopy step (an MPCC only, else None)."""
+        import casadi as ca
+
+        return (build_nlpsol(ca, "stackopt_kkt_warm", self._nlp, self._options, warm=True)
+                if self.mpcc else None)
+
+    def homotopy(self, pval: FloatArray, schedule: Sequence[float],
+                 w0: FloatArray | None = None) -> Homotopy:
+        r"""IPOPT on the leader's NLP from ``w0`` (default 0); Scholtes' homotopy if an MPCC.
+
+        For each :math:`\varepsilon` of ``schedule`` (one solve at 0 without
+        follower inequalities) the rows :math:`\lambda_i g_i \ge -\varepsilon`,
+        each step warm-started from the previous solution and its multipliers
+        (:attr:`warm_solver`).  A step that fails ends the homotopy at the
+        previous one (kept: the checks grade it); a failed first step leaves
+        nothing solved.
+        """
+        w = np.zeros(self.nw) if w0 is None else w0
+        lam_g, lam_x = np.zeros(self.ncon), np.zeros(self.nw)
+        lbg = self.lbg.copy()
+        out = Homotopy(w, lam_g, lam_x)
+        for k, eps in enumerate(schedule if self.mpcc else (0.0,)):
             lbg[self.comp] = -eps
-            out = run_solver(solver, "the followers' KKT NLP", x0=w, p=pval, lbx=lbx,
-                              ubx=ubx, lbg=lbg, ubg=ubg, lam_g0=lam_g, lam_x0=lam_x)
-            step_raw = str(solver.stats().get("return_status", "unknown"))
-            log.append({"epsilon": eps, "status": step_raw})
-            if step and not map_status(step_raw).ok:
-                # the previous relaxation was solved: keep it, the checks grade it
-                raw = f"{raw}; eps={eps:g}: {step_raw}"
+            solver = self.solver if k == 0 or self.warm_solver is None else self.warm_solver
+            step = run_solver(solver, f"the leader problem (eps={eps:g})", x0=w, p=pval,
+                              lbx=self.lbx, ubx=self.ubx, lbg=lbg, ubg=self.ubg,
+                              lam_x0=lam_x, lam_g0=lam_g)
+            stats = solver.stats()
+            step_raw = str(stats.get("return_status", "unknown"))
+            out.iterations += int(stats.get("iter_count", 0))
+            out.log.append({"eps": eps, "raw_status": step_raw,
+                            "iterations": stats.get("iter_count")})
+            if not map_status(step_raw).ok:
+                if k == 0:
+                    out.status, out.raw = map_status(step_raw), step_raw
+                    out.w = np.asarray(step["x"], dtype=float).ravel()
+                else:
+                    # The previous relaxation was solved: keep it; the checks grade it.
+                    out.raw = f"{out.raw}; eps={eps:g}: {step_raw}"
                 break
-            raw = step_raw
-            w = np.asarray(out["x"], dtype=float).ravel()
-            lam_g = np.asarray(out["lam_g"], dtype=float).ravel()
-            lam_x = np.asarray(out["lam_x"], dtype=float).ravel()
-        return w, lam_g, lam_x, raw, log
+            w = np.asarray(step["x"], dtype=float).ravel()
+            lam_x = np.asarray(step["lam_x"], dtype=float).ravel()
+            lam_g = np.asarray(step["lam_g"], dtype=float).ravel()
+            out.w, out.lam_g, out.lam_x = w, lam_g, lam_x
+            out.status, out.raw, out.solved = map_status(step_raw), step_raw, True
+        return out
 
     def _unpack(self, w: FloatArray, x0: FloatArray
                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The states (T+1, n), the plan (T, m_L) and the stacked followers' controls at ``w``."""
         T, n, mL, ms = self.shape
-        blocks, k = {}, 0
-        for key, size in self.sizes.items():
-            blocks[key] = w[k:k + size]
-            k += size
-        x = np.vstack([x0, blocks["X"].reshape(T, n)])
-        uF = np.hstack([blocks[f"U{j}"].reshape(T, m) for j, m in enumerate(ms)])
-        return x, blocks["UL"].reshape(T, mL), uF
+        blocks = self.layout.unpack(w)
+        x = np.vstack([x0, blocks["X"]])
+        return x, blocks["UL"], np.hstack([blocks[f"U{j}"] for j in range(len(ms))])
 
     def complementarity(self, w: FloatArray, pval: FloatArray) -> float:
         r"""The worst follower's :math:`\max_i |\mu_i g_i|` relative to :math:`\max(1, |\mu| |g|)`.
@@ -478,21 +542,41 @@ class FollowersProblem:
                                     lam_x, self.lbg, self.ubg, self.lbx, self.ubx, self.comp,
                                     self.rows, self.mus)
 
-    def check_convexity(self, w: FloatArray, x0: FloatArray) -> None:
+    def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
         """Each non-quadratic follower's convexity in its own controls around ``w``.
 
-        The two-player backend's check (:class:`~stackopt.backends.casadi.checks.Convexity`:
-        its Hessians composed with the map from its controls to the states,
-        at the point and at seeded points around it): a GameError naming the
-        function and the point.  No-op for exact (quadratic, affine) followers.
+        The check of :class:`~stackopt.backends.casadi.checks.Convexity` (its
+        Hessians composed with the map from its controls to the states, at the
+        point and at seeded points around it): a GameError naming the function
+        and the point.  No-op for exact (quadratic, affine) followers.
         """
         if not any(c is not None for c in self._convexity):
             return
         T, n, mL, ms = self.shape
-        x, uL, uF = self._unpack(w, x0)
-        for check, u in zip(self._convexity, np.split(uF, np.cumsum(ms)[:-1], axis=1)):
+        x, uL, uF = self._unpack(w, pval[:n])
+        for j, (check, u) in enumerate(zip(self._convexity,
+                                           np.split(uF, np.cumsum(ms)[:-1], axis=1))):
             if check is not None:
-                check.check(x0, x[1:], uL, u, np.zeros(0))
+                check.check(pval[:n], x[1:], uL, u, self._own_parameters(pval, j))
+
+    def second_order(self, w: FloatArray, pval: FloatArray) -> list[float | None]:
+        """Each follower's second-order residual at ``w`` (None where its convexity is certified).
+
+        :class:`~stackopt.backends.casadi.checks.SecondOrder`: built for a
+        NonlinearGame, or a model whose convexity is not checked.
+        """
+        T, n, mL, ms = self.shape
+        x, uL, uF = self._unpack(w, pval[:n])
+        out: list[float | None] = []
+        for j, check in enumerate(self._second_order):
+            if check is None:
+                out.append(None)
+                continue
+            P, LAM, NU = (w[part] for part in self._multiplier_slices[j])
+            r, _, _ = check.evaluate(pval[:n], x[1:].ravel(), uL.ravel(), uF.ravel(),
+                                     self._own_parameters(pval, j), P, LAM, NU)
+            out.append(r)
+        return out
 
     def follower_residuals(self, w: FloatArray, pval: FloatArray, prefix: str = "follower"
                            ) -> dict[str, float]:
@@ -521,13 +605,8 @@ class FollowersProblem:
                 1.0, max_abs(lam) * max_abs(g))
             out[f"{prefix}[{j}]_kkt_feasibility"] = max(float(np.max(g, initial=0.0)),
                                                         max_abs(h))
-        if self._second_order is not None:
-            T, n, mL, ms = self.shape
-            x, uL, uF = self._unpack(w, pval[:n])
-            mult = [np.asarray(v, dtype=float).ravel() for v in self._multipliers(w)]
-            for j, (check, _) in enumerate(self._second_order):
-                r, _, _ = check.evaluate(pval[:n], x[1:].ravel(), uL.ravel(), uF.ravel(),
-                                         np.zeros(0), *mult[3 * j:3 * j + 3])
+        for j, r in enumerate(self.second_order(w, pval)):
+            if r is not None:
                 out[f"{prefix}[{j}]_second_order"] = r
         return out
 
@@ -550,8 +629,8 @@ class FollowersProblem:
             w, _, residuals = solved
             raw, method = "kkt_solve", "followers_kkt_lu"
         else:
-            w, lam_g, lam_x, raw, log = self._ipopt(pval, None,
-                                                    tuple(schedule) or FOLLOWERS_SCHEDULE)
+            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE)
+            w, lam_g, lam_x, raw, log = run.w, run.lam_g, run.lam_x, run.raw, run.log
             method = "followers_kkt_ipopt"
             if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"
                                                       or not np.all(np.isfinite(w))):
@@ -560,7 +639,7 @@ class FollowersProblem:
                 residuals = self.leader_residuals(w, pval, lam_g, lam_x)
                 residuals.update(self.follower_residuals(w, pval, "belief"))
             if map_status(raw.split(";")[0]).ok:
-                self.check_convexity(w, x0)
+                self.check_convexity(w, pval)
             extra["homotopy"] = log
         self.last_plan = w
         x, uL, uF = self._unpack(w, x0)
@@ -718,57 +797,4 @@ class FollowersProblem:
             return v, "Solve_Succeeded"
         return w, raw
 
-def _plain_quadratic(model: Any) -> bool:
-    """Whether a player's cost is quadratic of the paper's form (Q, R, Q_T validated PSD)."""
-    return model.quadratic is not None and model.quadratic.is_plain
-
-
-def bounds_only(model: Any) -> bool:
-    """Whether a general game's player is quadratic (paper's form) with constant bounds only."""
-    return (model.quadratic is not None and model.quadratic.is_plain
-            and not model.bounds_vary and not model.linear_constraints
-            and model.inequalities is None and model.equalities is None
-            and model.joint_inequalities is None and model.joint_equalities is None)
-
-
-def bounded_followers_game(game: Any) -> bool:
-    """A ConvexGame with k followers of the MX formulation (bounds-only quadratic players)."""
-    return (isinstance(game, ConvexGame) and game.has_follower_sequence
-            and not game.time_varying and bounds_only(game.leader)
-            and all(bounds_only(f) for f in game.followers))
-
-
-def convex_key(game: Any, models: Any) -> tuple[Any, ...]:
-    """What a :class:`FollowersProblem` of a ConvexGame depends on: dynamics, leader, bounds."""
-    lead = game.leader
-    mL = game.m_leader
-    parts = [game.A, game.B_leader, *game.B_followers, lead.quadratic.Q, lead.quadratic.R,
-             lead.quadratic.Q_terminal, lead.lower(mL), lead.upper(mL)]
-    parts += [b for model, m in zip(models, game.m_followers)
-              for b in (model.lower(m), model.upper(m))]
-    return ("convex_followers", game.horizon, game.m_followers,
-            *(np.ascontiguousarray(M).tobytes() for M in parts))
-
-
-def general_key(game: Any, models: Any, names: Any, *flags: Any) -> tuple[Any, ...]:
-    """What a general :class:`FollowersProblem` depends on: dynamics, leader, the models."""
-    if isinstance(game, NonlinearGame):
-        dynamics: tuple[Any, ...] = ("nonlinear", id(game.dynamics), game.n, game.m_leader)
-    else:
-        dynamics = tuple(array_key(M) for M in (game.A, game.B_leader, *game.B_followers))
-    return ("general_followers", dynamics, game.horizon, game.time_offset, game.m_followers,
-            model_key(game.leader, False), *(model_key(m, False) for m in models),
-            tuple(names), *flags)
-
-
-def structure_key(game: LQGame) -> tuple[Any, ...]:
-    """What a built :class:`FollowersProblem` depends on (not x0, not the followers' weights)."""
-    L = game.leader
-    return ("followers", game.horizon, game.m_followers,
-            *(np.ascontiguousarray(M).tobytes() for M in
-              (game.A, game.B_leader, *game.B_followers, L.Q, L.R, L.Q_terminal)),
-            game.A.shape, game.B_leader.shape)
-
-
-__all__ = ["FOLLOWERS_SCHEDULE", "FollowersProblem", "bound_rows", "bounded_followers_game",
-           "bounds_only", "convex_key", "general_key", "structure_key"]
+__all__ = ["FB_SCHEDULE", "FOLLOWERS_SCHEDULE", "FollowersProblem", "Homotopy", "bound_rows"]

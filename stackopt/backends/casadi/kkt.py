@@ -24,10 +24,12 @@ the leader solves
 plus its own constraints.  Without follower inequalities this is a smooth
 NLP (one IPOPT solve; for LQ data a convex equality-constrained QP).  With
 them it is an MPCC, solved by Scholtes' relaxation: IPOPT solves it for a
-decreasing schedule of :math:`\varepsilon` (default :data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`, from
-:math:`10^{-1}` to :math:`10^{-8}`), each solve warm-started from the previous one.
+decreasing schedule of :math:`\varepsilon` (default
+:data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`, from :math:`10^{-1}`
+to :math:`10^{-8}`), each solve warm-started from the previous one.
 
-Status.  IPOPT's ``return_status`` goes through :data:`~stackopt.backends.casadi.solver.STATUS_MAP` (the claim);
+Status.  IPOPT's ``return_status`` goes through
+:data:`~stackopt.backends.casadi.solver.STATUS_MAP` (the claim);
 the backend returns the leader's plan with the leader NLP's KKT residuals
 (:meth:`CasadiKKTBackend.solve`), and the shared pipeline
 (:func:`stackopt.pipeline.realize.realize_convex`) plays, checks and grades it with the
@@ -46,8 +48,9 @@ exact for a quadratic follower with affine constraints (:math:`Q^F, Q^F_T
 \succeq 0`, :math:`R^F \succ 0`: Assumption 1 of the paper, validated with
 the model); otherwise the Hessians of its cost and nonlinear constraint rows,
 composed with the affine map from :math:`u^F` to the states, are checked at
-the solution and at seeded points around it (:class:`~stackopt.backends.casadi.checks.Convexity`).  A
-non-convex follower raises :class:`~stackopt.GameError` naming the function
+the solution and at seeded points around it
+(:class:`~stackopt.backends.casadi.checks.Convexity`).  A non-convex follower raises
+:class:`~stackopt.GameError` naming the function
 and the point, unless ``check_convexity=False``.
 
 Caching.  The NLP (and the IPOPT instance) is built once per game structure
@@ -61,8 +64,9 @@ place of :math:`A_t x_t + B^L_t u^L_t + B^F_t u^F_t` (in the Lagrangian and
 the dynamics rows).  Its follower's problem is not convex, so the KKT
 conditions only make the anticipated response stationary: the solution is a
 local Stackelberg equilibrium, and the convexity check is replaced by a
-second-order check of the follower's response (:class:`~stackopt.backends.casadi.checks.SecondOrder`: the
-reduced Hessian of its Lagrangian positive definite on the null space of the
+second-order check of the follower's response
+(:class:`~stackopt.backends.casadi.checks.SecondOrder`: the reduced Hessian of its Lagrangian
+positive definite on the null space of the
 dynamics and its active constraints), reported as ``belief_second_order``
 (the anticipated response) and ``follower_second_order`` (the TRUE
 follower's realized one) and graded with the other residuals.  The TRUE
@@ -76,12 +80,20 @@ unconstrained quadratic follower; the anticipated response is played when it
 is optimal for the TRUE follower too (the optimistic convention, see
 :mod:`stackopt.pipeline.realize`).
 
-Several followers.  An open-loop game with k followers (an
-:class:`~stackopt.LQGame`, a :class:`~stackopt.ConvexGame` or a
-:class:`~stackopt.NonlinearGame`) is solved by
-:mod:`~stackopt.backends.casadi.followers` (every believed follower's KKT
-system stacked, built by :func:`~stackopt.backends.casadi.nlp.follower_system` with its own controls, and
-the leader graded by :func:`~stackopt.backends.casadi.solver.leader_kkt_residuals` as here).
+One formulation for 1 and k followers.  The leader's NLP above is the
+k-follower one (:meth:`~stackopt.backends.casadi.followers.FollowersProblem.general`:
+every believed follower's KKT system stacked, each built by
+:func:`~stackopt.backends.casadi.nlp.follower_system` in its own controls,
+the others' entering the shared dynamics) with k = 1; its homotopy, its
+residuals (:func:`~stackopt.backends.casadi.solver.leader_kkt_residuals`),
+its convexity and second-order checks are those of every k.  With k
+followers the plan is realized against the TRUE followers' Nash response
+(:func:`~stackopt.pipeline.realize.realize_convex_followers`).  Open-loop LQ
+games with k followers, and convex games of quadratic followers with
+constant bounds, take the same formulation in whole-horizon MX expressions
+with every follower's weights as parameters
+(:class:`~stackopt.backends.casadi.followers.FollowersProblem`: built in a
+tenth of the time of the stage-by-stage SX form at n = 8, T = 100).
 """
 
 from __future__ import annotations
@@ -110,18 +122,18 @@ from ..base import (
     plan_lq_followers,
 )
 from .checks import exact_convexity
-from .followers import FollowersProblem, bounded_followers_game, bounds_only, structure_key
-from .nlp import LeaderProblem, OLGame, as_open_loop, game_key, param_values, parametric
+from .followers import FollowersProblem, Homotopy
+from .nlp import OLGame, as_open_loop, bounded_followers_game, bounds_only, game_key, parametric
 from .response import OwnProblem, best_response_cost
 from .solver import (
     DEFAULT_SCHEDULE,
     OPEN_LOOP,
     FloatArray,
-    leader_kkt_residuals,
     map_status,
     model_key,
     options_key,
     run_solver,
+    structure_key,
 )
 from .starts import LeaderStarts, Start
 
@@ -171,8 +183,15 @@ class CasadiKKTBackend(LeaderStarts):
     def leader_problem(self, game: OLGame, belief: PlayerModel, name: str = "belief",
                        check_convexity: bool = True,
                        solver_options: dict[str, Any] | None = None
-                       ) -> tuple[LeaderProblem, bool]:
-        """The built (cached) leader NLP of ``game`` against ``belief``, and whether cached."""
+                       ) -> tuple[FollowersProblem, bool]:
+        """The built (cached) leader NLP of ``game`` against ``belief``, and whether cached.
+
+        The k-follower formulation with k = 1
+        (:meth:`~stackopt.backends.casadi.followers.FollowersProblem.general`),
+        the belief's plain quadratic weights as parameters, and its IPOPT
+        instances built with it (bad options raise here: nothing half-built
+        is cached).
+        """
         opts = dict(solver_options or {})
         weights = parametric(belief)
         check_hessian = check_convexity and not exact_convexity(belief) \
@@ -180,13 +199,18 @@ class CasadiKKTBackend(LeaderStarts):
         key = (game_key(game, game.leader, belief), model_key(game.leader, False),
                model_key(belief, weights),
                check_hessian, options_key(opts))
-        return self._leader_cache.get_or_build(key, lambda: LeaderProblem(
-            game, belief, name, weights, check_hessian, opts))
+        def build() -> FollowersProblem:
+            prob = FollowersProblem.general(game, (belief,), (name,), opts, check_convexity,
+                                            (weights,))
+            prob.build_solvers()
+            return prob
+
+        return self._leader_cache.get_or_build(key, build)
 
     def leader_solution(self, game: ConvexGame, belief: PlayerModel, x0: ArrayLike, *,
                         check_convexity: bool = True,
                         solver_options: dict[str, Any] | None = None
-                        ) -> tuple[LeaderProblem, FloatArray, FloatArray, FloatArray,
+                        ) -> tuple[FollowersProblem, FloatArray, FloatArray, FloatArray,
                                    FloatArray, Status]:
         r"""The leader's KKT-substituted NLP against ``belief``, one IPOPT solve from zero.
 
@@ -195,8 +219,7 @@ class CasadiKKTBackend(LeaderStarts):
         IPOPT's solution ``w``, the parameters ``p``, the multipliers and the status.
         """
         prob, _ = self.leader_problem(game, belief, "belief", check_convexity, solver_options)
-        pval = np.concatenate([game.check_x0(x0),
-                               param_values(belief, parametric(belief))])
+        pval = prob.parameters(game.check_x0(x0), [belief])
         zeros_w, zeros_g = np.zeros(prob.layout.total), np.zeros(prob.ncon)
         sol = run_solver(prob.solver, "the leader problem", x0=zeros_w, p=pval, lbx=prob.lbx,
                           ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg, lam_x0=zeros_w,
@@ -278,17 +301,20 @@ class CasadiKKTBackend(LeaderStarts):
             without ``initial_guess``: the believed follower's response to its
             plan, with that response's multipliers, and when that solve is not
             ok the cold start, then a seeded multistart of
-            :data:`~stackopt.backends.casadi.starts.FALLBACK_STARTS` points (``stats.extra["fallbacks"]``: the
+            :data:`~stackopt.backends.casadi.starts.FALLBACK_STARTS` points
+            (``stats.extra["fallbacks"]``: the
             statuses of the attempts before the returned one).
         check_convexity : bool
             Refuse a non-convex follower (see the module docstring).
         schedule : sequence of float, optional
             Scholtes relaxation parameters :math:`\varepsilon`, decreasing
-            (default :data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`); used only when the belief has
+            (default :data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`); used only when the
+            belief has
             inequality constraints.
         solver_options : dict, optional
             IPOPT options under their IPOPT names, passed through (over
-            :data:`~stackopt.backends.casadi.solver.IPOPT_DEFAULTS`).  Options casadi or IPOPT reject raise
+            :data:`~stackopt.backends.casadi.solver.IPOPT_DEFAULTS`).  Options casadi or IPOPT
+            reject raise
             :class:`~stackopt.BackendError` (the casadi exception as ``__cause__``).
         initial_guess : array_like or (array_like, array_like), optional
             Where IPOPT starts: the leader's plan (T, m_L), or a pair (plan,
@@ -327,7 +353,8 @@ class CasadiKKTBackend(LeaderStarts):
             (:math:`\max_i \max(0, -\lambda_i g_i)` relative to
             :math:`\max(1, |\lambda| |g|)`: what a Scholtes schedule stopping at
             :math:`\varepsilon > 0` leaves), ``belief_second_order`` on a
-            NonlinearGame (:class:`~stackopt.backends.casadi.checks.SecondOrder`), plus the pipeline's (see
+            NonlinearGame (:class:`~stackopt.backends.casadi.checks.SecondOrder`), plus the
+            pipeline's (see
             :func:`~stackopt.pipeline.realize.realize_convex`).  ``stats.extra`` holds
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
@@ -369,69 +396,43 @@ class CasadiKKTBackend(LeaderStarts):
         opts = self.ipopt_options(max_iter, verbose, solver_options)
         warm = check_warm_start(warm_start, cgame, OPEN_LOOP)
         prob, cached = self.leader_problem(cgame, bmodel, name, check_convexity, opts)
-        pval = np.concatenate([x0v, param_values(bmodel, parametric(bmodel))])
+        pval = prob.parameters(x0v, [bmodel])
 
         start = time.perf_counter()
-        w0 = self.initial_point(prob.layout, cgame, x0v, warm, initial_guess)
-        lam_x0 = np.zeros(prob.layout.total)
-        lam_g0 = np.zeros(prob.ncon)
-        homotopy: list[dict[str, Any]] = []
-        iterations = 0
-        status = Status.SOLVER_ERROR
-        raw = "not_run"
-        sol: dict[str, Any] = {}
         exact = prob.equality_qp.solve(pval) if prob.equality_qp is not None else None
         if exact is not None:  # one exact Newton step, graded by its KKT residuals
-            w0, lam_g0, leader_residuals = exact
-            status, raw, sol = Status.OPTIMAL, "equality_qp_kkt_solve", {"x": w0}
-            homotopy.append({"eps": 0.0, "raw_status": raw, "iterations": 1})
-        for k, eps in enumerate([] if exact is not None else
-                                eps_list if prob.mpcc else [0.0]):
-            lbg = prob.lbg.copy()
-            lbg[prob.gslices["comp"]] = -eps
-            solver = prob.solver if k == 0 or prob.warm_solver is None else prob.warm_solver
-            step = run_solver(solver, f"the leader problem (eps={eps:g})", x0=w0, p=pval,
-                               lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=prob.ubg,
-                               lam_x0=lam_x0, lam_g0=lam_g0)
-            st = solver.stats()
-            step_raw = str(st.get("return_status", "unknown"))
-            step_status = map_status(step_raw)
-            iterations += int(st.get("iter_count", 0))
-            homotopy.append({"eps": eps, "raw_status": step_raw,
-                             "iterations": st.get("iter_count")})
-            if not step_status.ok:
-                if k == 0:
-                    status, raw = step_status, step_raw
-                else:
-                    # The previous relaxation was solved: keep it; the checks grade it.
-                    raw = f"{raw}; eps={eps:g}: {step_raw}"
-                break
-            status, raw, sol = step_status, step_raw, step
-            w0 = np.asarray(step["x"]).ravel()
-            lam_x0 = np.asarray(step["lam_x"]).ravel()
-            lam_g0 = np.asarray(step["lam_g"]).ravel()
+            w, _, leader_residuals = exact
+            run = Homotopy(w, np.zeros(0), np.zeros(0), Status.OPTIMAL,
+                           "equality_qp_kkt_solve", True,
+                           [{"eps": 0.0, "raw_status": "equality_qp_kkt_solve", "iterations": 1}])
+        else:
+            run = prob.homotopy(pval, eps_list,
+                                self.initial_point(prob.layout, cgame, x0v, warm, initial_guess))
         method = ("kkt_mpcc_scholtes" if prob.mpcc else
                   "kkt_equality_qp" if exact is not None else "kkt_nlp")
         extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
-                                 "homotopy": homotopy, "belief_is_truth": truth}
-        stats = SolverStats("casadi", method=method, raw_status=raw, iterations=iterations,
+                                 "homotopy": run.log, "belief_is_truth": truth}
+        stats = SolverStats("casadi", method=method, raw_status=run.raw,
+                            iterations=run.iterations,
                             solve_time=time.perf_counter() - start, extra=extra)
-        strategy = Strategy(OPEN_LOOP, stats, status=status)
-        if not sol:
-            return strategy.failed_on(cgame, f"IPOPT: {raw}")
-        w = w0
+        strategy = Strategy(OPEN_LOOP, stats, status=run.status)
+        if not run.solved:
+            return strategy.failed_on(cgame, f"IPOPT: {run.raw}")
+        w = run.w
         blocks = prob.layout.unpack(w)
         prob.check_convexity(w, pval)
         strategy.u_leader = blocks["UL"]
         strategy.x = np.vstack([x0v, blocks["X"]])
-        strategy.u_follower = blocks["UF"]
+        strategy.u_follower = blocks["U0"]
         if bmodel.quadratic is not None:
             # The belief's Lagrangian multipliers p_{t+1} of its dynamics are twice the
             # costates of the convention R u + B' p = 0 (the cost is not halved).
-            strategy.costate = np.vstack([np.zeros(cgame.n), 0.5 * blocks["P"]])
+            strategy.costate = np.vstack([np.zeros(cgame.n), 0.5 * blocks["P0"]])
         strategy.leader_residuals = (leader_residuals if exact is not None else
-                                     self._leader_residuals(prob, w, pval, lam_g0, lam_x0))
-        strategy.leader_residuals.update(prob.second_order_residual(w, pval))
+                                     prob.leader_residuals(w, pval, run.lam_g, run.lam_x))
+        second = prob.second_order(w, pval)[0]
+        if second is not None:
+            strategy.leader_residuals["belief_second_order"] = second
         if restarts and not strategy.leader_residuals.get("belief_second_order", 0.0) <= tol:
             again = self._second_order_restart(
                 game, x0, cgame, bmodel, strategy, restarts, opts, dict(
@@ -559,7 +560,7 @@ class CasadiKKTBackend(LeaderStarts):
             x, uF, raw, comp = truth.respond(x0, weights(game.followers), u_leader,
                                              strategy.u_follower, strategy.x)
             if map_status(raw).ok:
-                truth.check_convexity(truth.last_response, x0)
+                truth.check_convexity(truth.last_response, pval)
             checked = {"followers_complementarity": comp}
             checked.update(truth.follower_residuals(truth.last_response, pval))
             return (x, list(np.split(uF, cuts, axis=1)), map_status(raw), checked,
@@ -593,15 +594,6 @@ class CasadiKKTBackend(LeaderStarts):
 
         strategy.stats.solve_time = time.perf_counter() - start
         return strategy.realized_by("convex_followers", game, x0v, nash=nash, best=best)
-
-    @staticmethod
-    def _leader_residuals(prob: LeaderProblem, w: FloatArray, pval: FloatArray,
-                          lam_g: FloatArray, lam_x: FloatArray) -> dict[str, float]:
-        """The leader NLP's KKT residuals (:func:`leader_kkt_residuals`)."""
-        return leader_kkt_residuals(prob.lagrangian, prob.constraints, w, pval, lam_g, lam_x,
-                                    prob.lbg, prob.ubg, prob.lbx, prob.ubx,
-                                    prob.gslices["comp"], prob.gslices["g"],
-                                    prob.layout.slices()["LAM"])
 
     @staticmethod
     def _schedule(schedule: Sequence[float] | None) -> list[float]:

@@ -11,7 +11,6 @@ leader's rows (:func:`leader_rows`) and the two-player leader NLP
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -24,7 +23,7 @@ from ...games.convex import ConvexGame, PlayerModel, as_convex
 from ...games.nonlinear import NonlinearGame, as_nonlinear
 from ...symbolic import call_on_symbols, column, next_state, scalar
 from .checks import Convexity, SecondOrder, exact_convexity
-from .solver import EqualityQP, FloatArray, array_key, build_nlpsol
+from .solver import FloatArray, array_key
 
 #: The games whose open-loop problem this backend builds (others are converted).
 OLGame = ConvexGame | NonlinearGame
@@ -197,15 +196,16 @@ class Symbols:
     """The decision symbols of one horizon: x_0 (a parameter), states, controls, cost data.
 
     ``UF`` stacks every follower's controls (``controls``, one (m_j, T)
-    block each, in order): they drive the shared dynamics; one follower is
-    the k = 1 case.
+    block each, in order): they drive the shared dynamics; ``params`` holds
+    each follower's weights as parameters (empty when it is not parametric).
+    One follower is the k = 1 case.
     """
 
     x0: Any
     X: Any  # (n, T): x_1 .. x_T
     UL: Any  # (m_L, T)
     UF: Any  # (sum m_j, T)
-    params: SymbolicParams
+    params: list[SymbolicParams]
     controls: list[Any]  # follower j's (m_j, T) block of UF
 
     @property
@@ -213,14 +213,19 @@ class Symbols:
         """[x_0, x_1, ..., x_T] as columns."""
         return [self.x0] + [self.X[:, t] for t in range(self.X.size2())]
 
+    def parameters(self, ca: Any) -> Any:
+        """Every follower's weight parameters, one column (empty when none is parametric)."""
+        return ca.vertcat(*[p.vector(ca) for p in self.params])
+
     @classmethod
-    def of(cls, ca: Any, game: OLGame, parametric: bool, own: int = 0) -> Symbols:
-        """The symbols of a game (follower ``own``'s cost data parameters if ``parametric``)."""
+    def of(cls, ca: Any, game: OLGame, parametric: Sequence[bool] = ()) -> Symbols:
+        """The symbols of a game; follower j's Q, R, Q_T parameters where ``parametric[j]``."""
         T, n, ms = game.horizon, game.n, game.m_followers
-        params = SymbolicParams()
-        if parametric:  # the modelled follower's Q, R, Q_T are NLP parameters, not constants
-            params = SymbolicParams(ca.SX.sym("Q", n, n), ca.SX.sym("R", ms[own], ms[own]),
-                                    ca.SX.sym("QT", n, n))
+        flags = list(parametric) + [False] * (len(ms) - len(parametric))
+        # a parametric follower's Q, R, Q_T are NLP parameters, not constants
+        params = [SymbolicParams(ca.SX.sym("Q", n, n), ca.SX.sym("R", m, m),
+                                 ca.SX.sym("QT", n, n)) if flag else SymbolicParams()
+                  for m, flag in zip(ms, flags)]
         controls = [ca.SX.sym(f"U{j}", m, T) for j, m in enumerate(ms)]
         return cls(ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", game.m_leader, T),
                    ca.vertcat(*controls), params, controls)
@@ -239,7 +244,7 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     convexity check (``hessians``; default ``game.B_follower_at``).
     """
     T, n = game.horizon, game.n
-    xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params
+    xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params[own]
     stacked, UF = UF, sym.controls[own]
     mF = int(UF.size1())
     cost = _player_cost(ca, game, model, name, xs, UL, UF, params, "follower")
@@ -271,10 +276,11 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     if isinstance(game, NonlinearGame) or not (hessians or exact_convexity(model)):
         # a follower whose convexity is not certified (nonlinear dynamics, or a general
         # model with check_convexity=False) is graded on its second-order conditions
-        system.second_order = SecondOrder(ca, sym, system, variables, int(UF.numel()))
+        system.second_order = SecondOrder(ca, sym, params.vector(ca), system, variables,
+                                          int(UF.numel()))
     elif hessians:
-        system.convexity = Convexity(ca, game, model, name, sym, cost, g, h, g_src, h_src,
-                                      UF, own_input)
+        system.convexity = Convexity(ca, game, model, name, sym, params.vector(ca), cost, g, h,
+                                     g_src, h_src, UF, own_input)
     return system
 
 
@@ -302,88 +308,6 @@ class Layout:
     def total(self) -> int:
         """The length of the decision vector."""
         return sum(r * c for r, c in self.sizes.values())
-
-
-class LeaderProblem:
-    """The leader's NLP with the belief follower's KKT conditions, built once."""
-
-    def __init__(self, game: OLGame, belief: PlayerModel, name: str, parametric: bool,
-                 check_hessian: bool, solver_options: dict[str, Any]) -> None:
-        import casadi as ca
-
-        start = time.perf_counter()
-        T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
-        self.models = (game.leader, belief)  # keep the cached objects (and their ids) alive
-        sym = Symbols.of(ca, game, parametric)
-        x0, X, UL, UF, xs, params = sym.x0, sym.X, sym.UL, sym.UF, sym.xs, sym.params
-        fs = follower_system(ca, game, belief, name, sym, check_hessian)
-        self.ng, self.nh = fs.ng, fs.nh
-        leader_cost, GL, self.ngl, HL, self.nhl = leader_rows(ca, game, xs, UL, UF)
-        self.layout = Layout({"X": (n, T), "UL": (mL, T), "UF": (mF, T), "P": (n, T),
-                               "LAM": (self.ng, T), "NU": (self.nh, T)})
-        w = ca.vertcat(ca.vec(X), ca.vec(UL), ca.vec(UF), ca.vec(fs.P), ca.vec(fs.LAM),
-                       ca.vec(fs.NU))
-        p = ca.vertcat(x0, params.vector(ca))
-        comp = fs.LAM * fs.g
-        blocks = [("dyn", ca.vec(fs.dyn)), ("stat", fs.grad), ("h", ca.vec(fs.h)),
-                  ("g", ca.vec(fs.g)), ("comp", ca.vec(comp)), ("gl", ca.vec(GL)),
-                  ("hl", ca.vec(HL))]
-        self.gslices: dict[str, slice] = {}
-        k = 0
-        for key, expr in blocks:
-            self.gslices[key] = slice(k, k + int(expr.numel()))
-            k += int(expr.numel())
-        g_all = ca.vertcat(*[expr for _, expr in blocks])
-        self.ncon = k
-        nlp = {"x": w, "p": p, "f": leader_cost, "g": g_all}
-        self.mpcc = self.ng > 0
-        self.solver = build_nlpsol(ca, "stackopt_kkt", nlp, solver_options, warm=False)
-        self.warm_solver = (build_nlpsol(ca, "stackopt_kkt_warm", nlp, solver_options, warm=True)
-                            if self.mpcc else None)
-        self.constraints = ca.Function("kkt_residuals", [w, p], [g_all])
-        # The leader NLP's Lagrangian gradient, term by term (the leader's KKT check).
-        lam_g, lam_x = ca.SX.sym("lam_g", self.ncon), ca.SX.sym("lam_x", w.numel())
-        self.lagrangian = ca.Function(
-            "leader_lagrangian", [w, p, lam_g, lam_x],
-            [ca.gradient(leader_cost, w), ca.mtimes(ca.jacobian(g_all, w).T, lam_g), lam_x])
-        self.convexity = fs.convexity
-        self.second_order = fs.second_order
-        # Variable bounds: multipliers of inequalities >= 0, leader control bounds.
-        sl = self.layout.slices()
-        self.lbx = np.full(self.layout.total, -np.inf)
-        self.ubx = np.full(self.layout.total, np.inf)
-        self.lbx[sl["LAM"]] = 0.0
-        lo, hi = game.leader.bounds_over(mL, T, game.time_offset)
-        self.lbx[sl["UL"]] = lo.ravel()
-        self.ubx[sl["UL"]] = hi.ravel()
-        self.lbg = np.zeros(self.ncon)
-        self.ubg = np.zeros(self.ncon)
-        for key in ("g", "gl"):
-            self.lbg[self.gslices[key]] = -np.inf
-        self.ubg[self.gslices["comp"]] = np.inf  # lbg of comp is -eps, set per solve
-        # the fast path when the NLP is an equality QP: no inequality row, no bound
-        equalities = np.all(self.lbg == self.ubg) and not self.mpcc
-        free = not (np.any(np.isfinite(self.lbx)) or np.any(np.isfinite(self.ubx)))
-        self.equality_qp = (EqualityQP.build(ca, w, p, leader_cost, g_all, n)
-                            if equalities and free else None)
-        self.n = n
-        self.build_time = time.perf_counter() - start
-
-    def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
-        """Check the belief's convexity around the solution ``w`` (no-op when exact)."""
-        if self.convexity is not None:
-            b = self.layout.unpack(w)
-            self.convexity.check(pval[:self.n], b["X"], b["UL"], b["UF"], pval[self.n:])
-
-    def second_order_residual(self, w: FloatArray, pval: FloatArray) -> dict[str, float]:
-        """``belief_second_order`` of the anticipated response (nonlinear dynamics only)."""
-        if self.second_order is None:
-            return {}
-        sl = self.layout.slices()
-        r, _, _ = self.second_order.evaluate(pval[:self.n], w[sl["X"]], w[sl["UL"]],
-                                             w[sl["UF"]], pval[self.n:], w[sl["P"]],
-                                             w[sl["LAM"]], w[sl["NU"]])
-        return {"belief_second_order": r}
 
 
 def as_open_loop(game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
@@ -423,3 +347,22 @@ def game_key(game: OLGame, *models: PlayerModel) -> tuple[Any, ...]:
     return (array_key(game.A), array_key(game.B_leader), array_key(game.B_follower),
             game.horizon, game.time_offset if timed else None)
 
+
+def plain_quadratic(model: Any) -> bool:
+    """Whether a player's cost is quadratic of the paper's form (Q, R, Q_T validated PSD)."""
+    return model.quadratic is not None and model.quadratic.is_plain
+
+
+def bounds_only(model: Any) -> bool:
+    """Whether a general game's player is quadratic (paper's form) with constant bounds only."""
+    return (model.quadratic is not None and model.quadratic.is_plain
+            and not model.bounds_vary and not model.linear_constraints
+            and model.inequalities is None and model.equalities is None
+            and model.joint_inequalities is None and model.joint_equalities is None)
+
+
+def bounded_followers_game(game: Any) -> bool:
+    """A ConvexGame with k followers of the MX formulation (bounds-only quadratic players)."""
+    return (isinstance(game, ConvexGame) and game.has_follower_sequence
+            and not game.time_varying and bounds_only(game.leader)
+            and all(bounds_only(f) for f in game.followers))

@@ -32,17 +32,13 @@ from ...games.nonlinear import NonlinearGame
 from ...result import Status
 from ...strategy import Responder
 from .checks import exact_convexity
-from .followers import (
-    FollowersProblem,
-    bounded_followers_game,
-    bounds_only,
-    convex_key,
-    general_key,
-)
+from .followers import FollowersProblem
 from .nlp import (
     Layout,
     OLGame,
     Symbols,
+    bounded_followers_game,
+    bounds_only,
     follower_system,
     game_key,
     param_values,
@@ -53,7 +49,9 @@ from .solver import (
     KKT_RESIDUALS,
     FloatArray,
     build_nlpsol,
+    convex_key,
     follower_kkt_residuals,
+    general_key,
     map_status,
     model_key,
     options_key,
@@ -110,13 +108,13 @@ class OwnProblem:
         start = time.perf_counter()
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
         self.models = (model,)
-        sym = Symbols.of(ca, game, parametric, own=j)
+        sym = Symbols.of(ca, game, [parametric and i == j for i in range(len(ms))])
         fs = follower_system(ca, game, model, name, sym, check_hessian, own=j)
         self.ng, self.nh = fs.ng, fs.nh
         self.layout = Layout({"X": (n, T), "UF": (ms[j], T)})
         w = ca.vertcat(ca.vec(sym.X), ca.vec(sym.controls[j]))
         others = [ca.vec(U) for i, U in enumerate(sym.controls) if i != j]
-        p = ca.vertcat(sym.x0, ca.vec(sym.UL), *others, sym.params.vector(ca))
+        p = ca.vertcat(sym.x0, ca.vec(sym.UL), *others, sym.parameters(ca))
         g_all = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
         self.nd = n * T
         self.solver = build_nlpsol(ca, f"stackopt_follower_{j}", {"x": w, "p": p, "f": fs.cost,

@@ -19,6 +19,8 @@ from numpy.typing import NDArray
 
 from ...exceptions import BackendError
 from ...games.convex import PlayerModel
+from ...games.lqgame import LQGame
+from ...games.nonlinear import NonlinearGame
 from ...residuals import relative
 from ...result import Status
 
@@ -236,6 +238,38 @@ def model_key(model: PlayerModel, parametric: bool) -> tuple[Any, ...]:
 
 
 
+
+
+def convex_key(game: Any, models: Any) -> tuple[Any, ...]:
+    """What a bounded k-follower NLP (MX) depends on: dynamics, leader, bounds."""
+    lead = game.leader
+    mL = game.m_leader
+    parts = [game.A, game.B_leader, *game.B_followers, lead.quadratic.Q, lead.quadratic.R,
+             lead.quadratic.Q_terminal, lead.lower(mL), lead.upper(mL)]
+    parts += [b for model, m in zip(models, game.m_followers)
+              for b in (model.lower(m), model.upper(m))]
+    return ("convex_followers", game.horizon, game.m_followers,
+            *(np.ascontiguousarray(M).tobytes() for M in parts))
+
+
+def general_key(game: Any, models: Any, names: Any, *flags: Any) -> tuple[Any, ...]:
+    """What a general k-follower NLP depends on: dynamics, leader, the models."""
+    if isinstance(game, NonlinearGame):
+        dynamics: tuple[Any, ...] = ("nonlinear", id(game.dynamics), game.n, game.m_leader)
+    else:
+        dynamics = tuple(array_key(M) for M in (game.A, game.B_leader, *game.B_followers))
+    return ("general_followers", dynamics, game.horizon, game.time_offset, game.m_followers,
+            model_key(game.leader, False), *(model_key(m, False) for m in models),
+            tuple(names), *flags)
+
+
+def structure_key(game: LQGame) -> tuple[Any, ...]:
+    """What a built LQ k-follower NLP depends on (not x0, not the followers' weights)."""
+    L = game.leader
+    return ("followers", game.horizon, game.m_followers,
+            *(np.ascontiguousarray(M).tobytes() for M in
+              (game.A, game.B_leader, *game.B_followers, L.Q, L.R, L.Q_terminal)),
+            game.A.shape, game.B_leader.shape)
 
 
 def options_key(options: dict[str, Any]) -> tuple[Any, ...]:

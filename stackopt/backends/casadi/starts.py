@@ -237,9 +237,9 @@ class LeaderStarts(FollowerResponses):
         if isinstance(guess, Start):
             # The multipliers are the follower's own at (u_leader, u_follower): the start
             # satisfies the believed follower's KKT system.
-            nd, nm = sl["P"].stop - sl["P"].start, guess.multipliers.size
-            w0[sl["P"]] = guess.multipliers[:nd]
-            w0[sl["P"].stop:sl["P"].stop + nm - nd] = guess.multipliers[nd:]
+            nd, nm = sl["P0"].stop - sl["P0"].start, guess.multipliers.size
+            w0[sl["P0"]] = guess.multipliers[:nd]
+            w0[sl["P0"].stop:sl["P0"].stop + nm - nd] = guess.multipliers[nd:]
             guess = (guess.u_leader, guess.u_follower)
         if guess is not None:
             uL, uF = plans(game, guess)
@@ -248,13 +248,13 @@ class LeaderStarts(FollowerResponses):
                                   if uF is None else uF)
             w0[sl["UL"]] = uL.ravel()
             if uF is not None:
-                w0[sl["UF"]] = uF.ravel()
+                w0[sl["U0"]] = uF.ravel()
             if np.all(np.isfinite(xs)):
                 w0[sl["X"]] = xs[1:].ravel()
         elif warm is not None:
             w0[sl["X"]] = warm.x[1:].ravel()
             w0[sl["UL"]] = warm.u_leader.ravel()
-            w0[sl["UF"]] = warm.u_follower.ravel()
+            w0[sl["U0"]] = warm.u_follower.ravel()
         elif isinstance(game, NonlinearGame):
             # zero plans, and their states: a start on the dynamics' manifold (zero
             # states can be a poor start, e.g. a unicycle's speed and heading)
