@@ -24,7 +24,7 @@ the stacked KKT system of the followers' open-loop Nash equilibrium over
 whole control sequences (necessary and sufficient: each follower's problem is
 a convex QP in its own controls, :math:`R^j \succ 0`).  It is an
 equality-constrained QP, solved exactly by its KKT system
-(:class:`~stackopt.backends.casadi.nlp.EqualityQP`: one sparse LU per
+(:class:`~stackopt.backends.casadi.solver.EqualityQP`: one sparse LU per
 belief, kept, so a re-solve from another :math:`x_0` is one
 back-substitution), IPOPT only when that system is singular.  The believed
 followers' :math:`(Q^j, R^j, Q^j_T)` are NLP parameters: the NLP is built once
@@ -44,20 +44,20 @@ follower's bounds add multipliers, rows and Scholtes' relaxed
 complementarity to its KKT system (:class:`FollowersProblem`, its weights
 still parameters), solved by IPOPT along :data:`FOLLOWERS_SCHEDULE`.
 
-General followers (:meth:`FollowersProblem.general`: any other
+General followers (:meth:`FollowersProblem.general`, the one formulation
+of 1 and k followers: the two-player leader NLP is its k = 1 case; any other
 :class:`~stackopt.ConvexGame` or a :class:`~stackopt.NonlinearGame`): every
-follower's problem is built by the two-player backend's per-player code
-(:func:`~stackopt.backends.casadi.nlp.follower_system`: its cost, bounds
-(per stage too), :class:`~stackopt.LinearConstraint` rows, convex callables,
+follower's problem is :func:`~stackopt.backends.casadi.nlp.follower_system`
+(its cost, bounds (per stage too), :class:`~stackopt.LinearConstraint` rows, convex callables,
 its Lagrangian and gradient), in its own controls and the shared states, the
 others' controls entering through the dynamics; time-varying matrices and
 nonlinear dynamics stage by stage; the same homotopy.  On a NonlinearGame
 each follower's conditions are first order and its second-order check
-(:class:`~stackopt.backends.casadi.nlp._SecondOrder`, per follower) is
+(:class:`~stackopt.backends.casadi.checks.SecondOrder`, per follower) is
 graded: a local equilibrium, as with one follower.
 
 The leader's grade is the one of the two-player backend
-(:func:`~stackopt.backends.casadi.nlp.leader_kkt_residuals`:
+(:func:`~stackopt.backends.casadi.solver.leader_kkt_residuals`:
 ``leader_stationarity``, ``leader_constraints``, ``belief_complementarity``,
 one scaling), plus each believed follower's KKT residuals
 (``belief[j]_stationarity``, ...), so ``optimal`` means the same with k
@@ -66,9 +66,10 @@ against the TRUE followers, else their Nash response at the plan
 (:meth:`FollowersProblem.respond`: an exact penalty of the complementarity,
 the smoothed Fischer-Burmeister equations when it stalls); each follower is
 checked on its own problem (:func:`stackopt.pipeline.realize.realize_convex_followers`:
-its KKT residuals, and its optimality gap against :func:`best_response_cost`
-or :class:`OwnProblem`, a plain solve of its problem given the others, from
-the play and from seeded starts for a non-quadratic follower).  A
+its KKT residuals, and its optimality gap against
+:func:`~stackopt.backends.casadi.response.best_response_cost` or
+:class:`~stackopt.backends.casadi.response.OwnProblem`, a plain solve of its
+problem given the others, from the play and from seeded starts for a non-quadratic follower).  A
 non-quadratic follower's convexity in its own controls is checked as with one
 follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
 skips it).  ``warm_start`` is checked but not used.
@@ -76,20 +77,32 @@ skips it).  ``warm_start`` is checked but not used.
 
 from __future__ import annotations
 
+import functools
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ...games.convex import PlayerModel
 from ...games.lqgame import LQGame
+from ...games.nonlinear import NonlinearGame
 from ...lq.followers import not_unique
-from ...result import SolverStats
+from ...result import SolverStats, Status
 from ...strategy import Strategy
-
-FloatArray = NDArray[np.float64]
-
-OPEN_LOOP = "open_loop"
+from .checks import exact_convexity
+from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
+from .solver import (
+    OPEN_LOOP,
+    EqualityQP,
+    FloatArray,
+    build_nlpsol,
+    leader_kkt_residuals,
+    map_status,
+    max_abs,
+    run_solver,
+)
 
 #: The Scholtes schedule with bounded followers: the two-player default continued to
 #: 1e-12, because a bound active at a small multiplier leaves the control off by about
@@ -109,6 +122,20 @@ FB_SCHEDULE: tuple[float, ...] = (1e2, 1e1, 1.0, 1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1
                                   1e-12, 1e-14)
 
 
+@dataclass
+class Homotopy:
+    """What :meth:`FollowersProblem.homotopy` ends with: the point, multipliers, status, log."""
+
+    w: FloatArray
+    lam_g: FloatArray
+    lam_x: FloatArray
+    status: Status = Status.SOLVER_ERROR
+    raw: str = "not_run"
+    solved: bool = False   # whether a step was solved (else ``w`` is not a solution)
+    log: list[dict[str, Any]] = field(default_factory=list)
+    iterations: int = 0
+
+
 def bound_rows(lower: FloatArray, upper: FloatArray) -> tuple[FloatArray, FloatArray]:
     r"""Finite bounds :math:`l \le u \le h` as rows :math:`E u - e \le 0` (E of +-unit rows)."""
     m = lower.size
@@ -125,13 +152,13 @@ class FollowersProblem:
     \mu^j_t` to its stationarity in :math:`u^j_t`, the rows themselves and
     Scholtes' relaxed complementarity :math:`\mu^j_t \circ (E^j u^j_t -
     e^j) \ge -\varepsilon`, solved by IPOPT for the decreasing schedule of
-    :data:`~stackopt.backends.casadi.nlp.DEFAULT_SCHEDULE`, each solve warm
+    :data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`, each solve warm
     started from the previous (the MPCC homotopy of the two-player backend).
     The leader's bounds are bounds of its variables.  Without any inequality
     the NLP is the equality QP of the module docstring.
 
-    The general formulation (:meth:`general`) has the same attributes and
-    methods, with the models as constants.
+    The general formulation (:meth:`general`, also the two-player one) has
+    the same attributes and methods.
 
     Parameters
     ----------
@@ -143,7 +170,7 @@ class FollowersProblem:
         where absent (None: none, as in an LQGame); the followers' weights are
         parameters (see :meth:`parameters`).
     solver_options : dict
-        IPOPT options over :data:`~stackopt.backends.casadi.nlp.IPOPT_DEFAULTS`.
+        IPOPT options over :data:`~stackopt.backends.casadi.solver.IPOPT_DEFAULTS`.
     """
 
     #: each follower's number of inequality rows (over the horizon), in order
@@ -152,7 +179,6 @@ class FollowersProblem:
     def __init__(self, game: Any, follower_bounds: Any, solver_options: dict[str, Any]
                  ) -> None:
         import casadi as ca
-
 
         start = time.perf_counter()
         SYM = ca.MX.sym  # see below why MX
@@ -196,6 +222,10 @@ class FollowersProblem:
         L = game.leader if isinstance(game, LQGame) else game.leader.quadratic
         leader_cost = (ca.dot(before, ca.mtimes(L.Q, before)) + ca.dot(UL, ca.mtimes(L.R, UL))
                        + ca.bilin(L.Q_terminal, X[:, T - 1], X[:, T - 1]))
+        self.layout = Layout({"X": (n, T), "UL": (mL, T),
+                              **{f"U{j}": (m, T) for j, m in enumerate(ms)},
+                              **{f"P{j}": (n, T) for j in range(len(ms))},
+                              **{f"LAM{j}": (E.shape[0], T) for j, (E, _) in enumerate(rows)}})
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
                        *[ca.vec(P) for P in Ps], *[ca.vec(MU) for MU in MUs])
         p = ca.vertcat(x0, *[ca.vertcat(ca.vec(Q), ca.vec(R), ca.vec(QT))
@@ -208,19 +238,22 @@ class FollowersProblem:
         self._assemble(ca, game, w, p, leader_cost, ca.vertcat(ca.vec(dyn), *stationarity),
                        ineq, comp, [], [], lbx, ubx, True, solver_options)
         self.parametric = True
+        self._weights = (True,) * len(ms)
         self._lam_sizes = lam_sizes
         self.build_time = time.perf_counter() - start
 
     @classmethod
     def general(cls, game: Any, models: Any, names: Any, solver_options: dict[str, Any],
-                check_convexity: bool = True) -> FollowersProblem:
+                check_convexity: bool = True, parametric: Any = ()) -> FollowersProblem:
         r"""The leader's NLP against k general followers' stacked KKT systems, built once.
 
-        Every follower's problem is :func:`~stackopt.backends.casadi.nlp.follower_system`
-        (the two-player backend's per-player Lagrangian and rows: bounds,
+        The one formulation of the KKT substitution for 1 and k followers (the
+        two-player game is k = 1).  Every follower's problem is
+        :func:`~stackopt.backends.casadi.nlp.follower_system` (its cost, bounds,
         :class:`~stackopt.LinearConstraint` rows, convex callables, per-stage
-        bounds and right-hand sides), here in its own controls and the shared
-        states, the others' controls entering through the dynamics:
+        bounds and right-hand sides, its Lagrangian and gradient), in its own
+        controls and the shared states, the others' controls entering through
+        the dynamics:
 
         .. math::
 
@@ -231,13 +264,14 @@ class FollowersProblem:
         with the leader's own rows and bounds (its functions see the stacked
         followers' controls).  Time-varying matrices and a
         :class:`~stackopt.NonlinearGame`'s dynamics are taken stage by stage
-        (SX), so the models are constants of the NLP (built per model
-        objects, not per weights).
+        (SX).  The variables are :math:`(x, u^L, u^1..u^k, p^1..p^k,
+        \lambda^1..\lambda^k, \nu^1..\nu^k)` (:attr:`layout`), the rows
+        :math:`(\text{dynamics}, \nabla \mathcal L^{1..k}, h^{1..k},
+        g^{1..k}, \lambda \circ g, \text{leader's})`.
 
         Parameters
         ----------
         game : ConvexGame or NonlinearGame
-            With a sequence of followers.
         models : sequence of PlayerModel
             The modelled followers (beliefs, or the truth).
         names : sequence of str
@@ -245,43 +279,44 @@ class FollowersProblem:
         solver_options : dict
         check_convexity : bool
             Build each non-quadratic follower's convexity check in its own
-            controls (:class:`~stackopt.backends.casadi.nlp._Convexity`, the
-            two-player backend's, with :math:`B^j_t`; see
-            :meth:`check_convexity`).
+            controls (:class:`~stackopt.backends.casadi.checks.Convexity`, with
+            :math:`B^j_t`; see :meth:`check_convexity`).
+        parametric : sequence of bool
+            Per follower, its quadratic weights as NLP parameters
+            (:func:`~stackopt.backends.casadi.nlp.parametric`: one built NLP
+            serves every such model; see :meth:`parameters`); default none, the
+            models are constants of the NLP (built per model objects).
         """
         import casadi as ca
 
-        from ...games.nonlinear import NonlinearGame
-        from .nlp import (
-            SymbolicParams,
-            Symbols,
-            exact_convexity,
-            follower_system,
-            leader_rows,
-        )
-
         start = time.perf_counter()
         self = cls.__new__(cls)
-        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
-        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
-        Us = [ca.SX.sym(f"U{j}", m, T) for j, m in enumerate(ms)]
-        sym = Symbols(x0, X, UL, ca.vertcat(*Us), SymbolicParams())
+        T, n, mL = game.horizon, game.n, game.m_leader
+        flags = tuple(parametric) + (False,) * (len(models) - len(parametric))
+        sym = Symbols.of(ca, game, flags)
+        X, UL, Us = sym.X, sym.UL, sym.controls
+
         def own_input(B: FloatArray) -> Any:
             return lambda t: B[t] if B.ndim == 3 else B
 
         linear = not isinstance(game, NonlinearGame)
         systems = [follower_system(ca, game, model, name, sym,
-                                    check_convexity and linear and not exact_convexity(model),
-                                    own_controls=U,
-                                    own_input=own_input(B) if linear else None)
-                   for model, name, U, B in zip(models, names, Us,
-                                                game.B_followers if linear else Us)]
+                                   check_convexity and linear and not exact_convexity(model),
+                                   own=j, own_input=own_input(B) if linear else None)
+                   for j, (model, name, B) in enumerate(zip(models, names,
+                                                            game.B_followers if linear
+                                                            else Us))]
         xs, UF = sym.xs, sym.UF
         leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF)
-        # Multipliers of the inequalities last, in the order of their rows (see _assemble).
+        k = len(systems)
+        self.layout = Layout({"X": (n, T), "UL": (mL, T),
+                              **{f"U{j}": (m, T) for j, m in enumerate(game.m_followers)},
+                              **{f"P{j}": (n, T) for j in range(k)},
+                              **{f"LAM{j}": (fs.ng, T) for j, fs in enumerate(systems)},
+                              **{f"NU{j}": (fs.nh, T) for j, fs in enumerate(systems)}})
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
-                       *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.NU) for fs in systems],
-                       *[ca.vec(fs.LAM) for fs in systems])
+                       *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.LAM) for fs in systems],
+                       *[ca.vec(fs.NU) for fs in systems])
         equalities = ca.vertcat(ca.vec(systems[0].dyn), *[fs.grad for fs in systems],
                                 *[ca.vec(fs.h) for fs in systems])
         lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
@@ -289,47 +324,44 @@ class FollowersProblem:
         lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = lo.ravel(), hi.ravel()
         checks = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g))
                   for fs in systems]
-        nlam = np.cumsum([0] + [fs.ng * T for fs in systems])
-        start_lam = int(w.numel()) - int(nlam[-1])
-        self._assemble(ca, game, w, x0, leader_cost, equalities,
-                       [ca.vec(fs.g) for fs in systems],
+        slices = self.layout.slices()
+        self._assemble(ca, game, w, ca.vertcat(sym.x0, sym.parameters(ca)), leader_cost,
+                       equalities, [ca.vec(fs.g) for fs in systems],
                        [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
                        # a plain quadratic leader's weights are validated PSD: no dense check
-                       lbx, ubx, _plain_quadratic(game.leader), solver_options, checks)
-        self.parametric = False
+                       lbx, ubx, plain_quadratic(game.leader), solver_options, checks,
+                       slice(slices["LAM0"].start, slices[f"LAM{k - 1}"].stop))
+        self.parametric = any(flags)
+        self._weights = flags
         self._convexity = [fs.convexity for fs in systems]
-        self._lam_slices = [slice(start_lam + int(a), start_lam + int(b))
-                            for a, b in zip(nlam[:-1], nlam[1:])]
+        self._lam_slices = [slices[f"LAM{j}"] for j in range(k)]
         self._lam_sizes = [fs.ng * T for fs in systems]
-        self.models = tuple(models)  # keep the cached objects (and their ids) alive
-        if isinstance(game, NonlinearGame):
-            # the per-follower second-order check (the two-player backend's _SecondOrder)
-            self._second_order = [(fs.second_order, fs) for fs in systems]
-            self._multipliers = ca.Function(
-                "followers_multipliers", [w],
-                [v for fs in systems for v in (ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))])
+        self.models = (game.leader, *models)  # keep the cached objects (and their ids) alive
+        # each follower's second-order check where its convexity is not certified
+        self._second_order = [fs.second_order for fs in systems]
+        self._multiplier_slices = [(slices[f"P{j}"], slices[f"LAM{j}"], slices[f"NU{j}"])
+                                   for j in range(k)]
         self.build_time = time.perf_counter() - start
         return self
 
     def _assemble(self, ca: Any, game: Any, w: Any, p: Any, leader_cost: Any,
                   equalities: Any, ineq: list[Any], comp: list[Any], lead_ineq: list[Any],
                   lead_eq: list[Any], lbx: FloatArray, ubx: FloatArray, convex: bool,
-                  solver_options: dict[str, Any], checks: Any = None) -> None:
+                  solver_options: dict[str, Any], checks: Any = None,
+                  mus: slice | None = None) -> None:
         r"""The NLP of either formulation: rows ``[equalities; ineq; comp; leader's rows]``.
 
         ``equalities`` (dynamics, the followers' stationarity and equalities)
         are :math:`= 0`, ``ineq`` (the followers' rows :math:`g \le 0`) and
         ``comp`` (:math:`\lambda \circ g \ge -\varepsilon`) in the same order,
-        their multipliers :math:`\lambda \ge 0` the last entries of ``w``; the
+        their multipliers :math:`\lambda \ge 0` the entries ``mus`` of ``w``
+        (default its last ones); the
         leader's rows :math:`\le 0` and :math:`= 0` last (not in the response
         problem at a fixed plan, which is the followers' alone).  ``checks``:
         per follower (stationarity, :math:`\lambda \circ g`, h, g) for
         :meth:`follower_residuals`.
         """
-        from .nlp import EqualityQP
-
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
-        self.sizes = {"X": n * T, "UL": mL * T, **{f"U{j}": m * T for j, m in enumerate(ms)}}
         ineq_rows, comp_rows = ca.vertcat(*ineq), ca.vertcat(*comp)
         gl, hl = ca.vertcat(*lead_ineq), ca.vertcat(*lead_eq)
         g = ca.vertcat(equalities, ineq_rows, comp_rows, gl, hl)
@@ -339,7 +371,7 @@ class FollowersProblem:
         at = self.neq + self.nineq
         self.rows = slice(self.neq, at)
         self.comp = slice(at, at + self.nineq)
-        self.mus = slice(self.nw - self.nineq, self.nw)
+        self.mus = slice(self.nw - self.nineq, self.nw) if mus is None else mus
         ngl = int(gl.numel())
         self.lbg, self.ubg = np.zeros(self.ncon), np.zeros(self.ncon)
         self.lbg[self.rows] = -np.inf
@@ -365,82 +397,112 @@ class FollowersProblem:
         self._lagrangian: Any = None
         self._checks = None if checks is None else ca.Function(
             "followers_kkt", [w, p], [v for c in checks for v in c])
-        self._second_order: Any = None
-        self._multipliers: Any = None
+        self._second_order: list[Any] = []
+        self._multiplier_slices: list[tuple[slice, slice, slice]] = []
         self._convexity: list[Any] = []
         self._lam_slices: list[slice] = []
         self._lam_sizes = []
         self.models: tuple[Any, ...] = ()
-        #: follower j's own problem (OwnProblem), built when first needed and kept
+        #: follower j's own problem (response.OwnProblem), built when first needed and kept
         self.own_problems: dict[int, Any] = {}
         self._options = solver_options
-        self._solvers: dict[Any, Any] = {}  # IPOPT instances, built when first needed
+        # IPOPT instances of the response at a fixed plan, built when first needed
+        self._solvers: dict[Any, Any] = {}
         self.shape = (T, n, mL, ms)
 
     def parameters(self, x0: FloatArray, beliefs: Any) -> FloatArray:
-        """The NLP's parameters: x0, then (weights as parameters) each vec(Q), vec(R), vec(Q_T)."""
-        if not self.parametric:
-            return np.asarray(x0, dtype=float)
-        # casadi's vec is column-major
-        return np.concatenate([x0] + [np.concatenate([b.Q.ravel("F"), b.R.ravel("F"),
-                                                      b.Q_terminal.ravel("F")])
-                                      for b in beliefs])
+        """The NLP's parameters: x0, then each parametric follower's vec(Q), vec(R), vec(Q_T).
 
-    def _ipopt(self, pval: FloatArray, fixed: FloatArray | None,
-               schedule: tuple[float, ...]
-               ) -> tuple[FloatArray, FloatArray, FloatArray, str, list[dict[str, Any]]]:
-        """IPOPT on the NLP (the plan fixed to ``fixed`` if given), homotopy if an MPCC.
-
-        Each homotopy step starts from the previous solution; with the plan
-        fixed the steps are cold IPOPT solves from it (the warm-start options,
-        a small initial barrier, fail more often there).  Returns the point,
-        its multipliers (rows, variables), IPOPT's last status and the log; a
-        step that fails ends the homotopy at the previous one.
+        ``beliefs``: the modelled followers (PlayerModel, or their
+        QuadraticCost in the weights-as-parameters formulation), in order.
         """
+        parts = [np.asarray(x0, dtype=float)]
+        for belief, weights in zip(beliefs, self._weights):
+            if weights:  # casadi's vec is column-major
+                cost: Any = belief.quadratic if isinstance(belief, PlayerModel) else belief
+                parts += [cost.Q.ravel("F"), cost.R.ravel("F"), cost.Q_terminal.ravel("F")]
+        return np.concatenate(parts)
+
+    def _own_parameters(self, pval: FloatArray, j: int) -> FloatArray:
+        """Follower j's weight parameters in ``pval`` (empty when its weights are constants)."""
+        T, n, mL, ms = self.shape
+        at = n
+        for i, (m, weights) in enumerate(zip(ms, self._weights)):
+            size = (2 * n * n + m * m) if weights else 0
+            if i == j:
+                return pval[at:at + size]
+            at += size
+        return np.zeros(0)
+
+    def build_solvers(self) -> None:
+        """Build the leader NLP's IPOPT instances now (their options are checked here)."""
+        start = time.perf_counter()
+        self.built_solvers = (self.solver, self.warm_solver)
+        self.build_time += time.perf_counter() - start
+
+    @functools.cached_property
+    def solver(self) -> Any:
+        """IPOPT on the leader's NLP, from a cold start (built when first needed)."""
         import casadi as ca
 
-        from .nlp import build_nlpsol, map_status, run_solver
+        return build_nlpsol(ca, "stackopt_kkt", self._nlp, self._options, warm=False)
 
-        lbx, ubx = self.lbx.copy(), self.ubx.copy()
-        if fixed is not None:
-            lbx[self.ul] = ubx[self.ul] = fixed
-        lbg, ubg = self.lbg.copy(), self.ubg
-        w, lam_g, lam_x = np.zeros(self.nw), np.zeros(self.ncon), np.zeros(self.nw)
-        if fixed is not None:
-            w[self.ul] = fixed
-        log: list[dict[str, Any]] = []
-        raw = "unknown"
-        for step, eps in enumerate(schedule if self.mpcc else (0.0,)):
-            warm = step > 0 and fixed is None
-            if warm not in self._solvers:
-                self._solvers[warm] = build_nlpsol(ca, f"stackopt_followers_kkt{'_warm' * warm}",
-                                              self._nlp, self._options, warm=warm)
-            solver = self._solvers[warm]
+    @functools.cached_property
+    def warm_solver(self) -> Any:
+        """IPOPT warm-started from the previous homotopy step (an MPCC only, else None)."""
+        import casadi as ca
+
+        return (build_nlpsol(ca, "stackopt_kkt_warm", self._nlp, self._options, warm=True)
+                if self.mpcc else None)
+
+    def homotopy(self, pval: FloatArray, schedule: Sequence[float],
+                 w0: FloatArray | None = None) -> Homotopy:
+        r"""IPOPT on the leader's NLP from ``w0`` (default 0); Scholtes' homotopy if an MPCC.
+
+        For each :math:`\varepsilon` of ``schedule`` (one solve at 0 without
+        follower inequalities) the rows :math:`\lambda_i g_i \ge -\varepsilon`,
+        each step warm-started from the previous solution and its multipliers
+        (:attr:`warm_solver`).  A step that fails ends the homotopy at the
+        previous one (kept: the checks grade it); a failed first step leaves
+        nothing solved.
+        """
+        w = np.zeros(self.nw) if w0 is None else w0
+        lam_g, lam_x = np.zeros(self.ncon), np.zeros(self.nw)
+        lbg = self.lbg.copy()
+        out = Homotopy(w, lam_g, lam_x)
+        for k, eps in enumerate(schedule if self.mpcc else (0.0,)):
             lbg[self.comp] = -eps
-            out = run_solver(solver, "the followers' KKT NLP", x0=w, p=pval, lbx=lbx,
-                              ubx=ubx, lbg=lbg, ubg=ubg, lam_g0=lam_g, lam_x0=lam_x)
-            step_raw = str(solver.stats().get("return_status", "unknown"))
-            log.append({"epsilon": eps, "status": step_raw})
-            if step and not map_status(step_raw).ok:
-                # the previous relaxation was solved: keep it, the checks grade it
-                raw = f"{raw}; eps={eps:g}: {step_raw}"
+            solver = self.solver if k == 0 or self.warm_solver is None else self.warm_solver
+            step = run_solver(solver, f"the leader problem (eps={eps:g})", x0=w, p=pval,
+                              lbx=self.lbx, ubx=self.ubx, lbg=lbg, ubg=self.ubg,
+                              lam_x0=lam_x, lam_g0=lam_g)
+            stats = solver.stats()
+            step_raw = str(stats.get("return_status", "unknown"))
+            out.iterations += int(stats.get("iter_count", 0))
+            out.log.append({"eps": eps, "raw_status": step_raw,
+                            "iterations": stats.get("iter_count")})
+            if not map_status(step_raw).ok:
+                if k == 0:
+                    out.status, out.raw = map_status(step_raw), step_raw
+                    out.w = np.asarray(step["x"], dtype=float).ravel()
+                else:
+                    # The previous relaxation was solved: keep it; the checks grade it.
+                    out.raw = f"{out.raw}; eps={eps:g}: {step_raw}"
                 break
-            raw = step_raw
-            w = np.asarray(out["x"], dtype=float).ravel()
-            lam_g = np.asarray(out["lam_g"], dtype=float).ravel()
-            lam_x = np.asarray(out["lam_x"], dtype=float).ravel()
-        return w, lam_g, lam_x, raw, log
+            w = np.asarray(step["x"], dtype=float).ravel()
+            lam_x = np.asarray(step["lam_x"], dtype=float).ravel()
+            lam_g = np.asarray(step["lam_g"], dtype=float).ravel()
+            out.w, out.lam_g, out.lam_x = w, lam_g, lam_x
+            out.status, out.raw, out.solved = map_status(step_raw), step_raw, True
+        return out
 
     def _unpack(self, w: FloatArray, x0: FloatArray
                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The states (T+1, n), the plan (T, m_L) and the stacked followers' controls at ``w``."""
         T, n, mL, ms = self.shape
-        blocks, k = {}, 0
-        for key, size in self.sizes.items():
-            blocks[key] = w[k:k + size]
-            k += size
-        x = np.vstack([x0, blocks["X"].reshape(T, n)])
-        uF = np.hstack([blocks[f"U{j}"].reshape(T, m) for j, m in enumerate(ms)])
-        return x, blocks["UL"].reshape(T, mL), uF
+        blocks = self.layout.unpack(w)
+        x = np.vstack([x0, blocks["X"]])
+        return x, blocks["UL"], np.hstack([blocks[f"U{j}"] for j in range(len(ms))])
 
     def complementarity(self, w: FloatArray, pval: FloatArray) -> float:
         r"""The worst follower's :math:`\max_i |\mu_i g_i|` relative to :math:`\max(1, |\mu| |g|)`.
@@ -465,13 +527,11 @@ class FollowersProblem:
                          lam_x: FloatArray) -> dict[str, float]:
         """The leader NLP's KKT residuals, as for one follower.
 
-        :func:`~stackopt.backends.casadi.nlp.leader_kkt_residuals`:
+        :func:`~stackopt.backends.casadi.solver.leader_kkt_residuals`:
         ``leader_stationarity``, ``leader_constraints``,
         ``belief_complementarity``.
         """
         import casadi as ca
-
-        from .nlp import leader_kkt_residuals
 
         if self._lagrangian is None:
             w_, p, f, g, lam_g_, lam_x_ = self._lagrangian_parts
@@ -482,21 +542,41 @@ class FollowersProblem:
                                     lam_x, self.lbg, self.ubg, self.lbx, self.ubx, self.comp,
                                     self.rows, self.mus)
 
-    def check_convexity(self, w: FloatArray, x0: FloatArray) -> None:
+    def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
         """Each non-quadratic follower's convexity in its own controls around ``w``.
 
-        The two-player backend's check (:class:`~stackopt.backends.casadi.nlp._Convexity`:
-        its Hessians composed with the map from its controls to the states,
-        at the point and at seeded points around it): a GameError naming the
-        function and the point.  No-op for exact (quadratic, affine) followers.
+        The check of :class:`~stackopt.backends.casadi.checks.Convexity` (its
+        Hessians composed with the map from its controls to the states, at the
+        point and at seeded points around it): a GameError naming the function
+        and the point.  No-op for exact (quadratic, affine) followers.
         """
         if not any(c is not None for c in self._convexity):
             return
         T, n, mL, ms = self.shape
-        x, uL, uF = self._unpack(w, x0)
-        for check, u in zip(self._convexity, np.split(uF, np.cumsum(ms)[:-1], axis=1)):
+        x, uL, uF = self._unpack(w, pval[:n])
+        for j, (check, u) in enumerate(zip(self._convexity,
+                                           np.split(uF, np.cumsum(ms)[:-1], axis=1))):
             if check is not None:
-                check.check(x0, x[1:], uL, u, np.zeros(0))
+                check.check(pval[:n], x[1:], uL, u, self._own_parameters(pval, j))
+
+    def second_order(self, w: FloatArray, pval: FloatArray) -> list[float | None]:
+        """Each follower's second-order residual at ``w`` (None where its convexity is certified).
+
+        :class:`~stackopt.backends.casadi.checks.SecondOrder`: built for a
+        NonlinearGame, or a model whose convexity is not checked.
+        """
+        T, n, mL, ms = self.shape
+        x, uL, uF = self._unpack(w, pval[:n])
+        out: list[float | None] = []
+        for j, check in enumerate(self._second_order):
+            if check is None:
+                out.append(None)
+                continue
+            P, LAM, NU = (w[part] for part in self._multiplier_slices[j])
+            r, _, _ = check.evaluate(pval[:n], x[1:].ravel(), uL.ravel(), uF.ravel(),
+                                     self._own_parameters(pval, j), P, LAM, NU)
+            out.append(r)
+        return out
 
     def follower_residuals(self, w: FloatArray, pval: FloatArray, prefix: str = "follower"
                            ) -> dict[str, float]:
@@ -508,12 +588,10 @@ class FollowersProblem:
         |g|)`, as :meth:`complementarity`: absolute, it would fail on the
         large multipliers of unstable games) and ``{prefix}[j]_kkt_feasibility``
         (its rows, max-abs), as the two-player backend's response check
-        (:func:`~stackopt.backends.casadi.kkt._kkt_residuals`); on a
+        (:func:`~stackopt.backends.casadi.solver.follower_kkt_residuals`); on a
         NonlinearGame also ``{prefix}[j]_second_order``
-        (:class:`~stackopt.backends.casadi.nlp._SecondOrder`).
+        (:class:`~stackopt.backends.casadi.checks.SecondOrder`).
         """
-        from .nlp import max_abs
-
         if self._checks is None:
             return {}
         values = [np.asarray(v, dtype=float).ravel() for v in self._checks(w, pval)]
@@ -527,13 +605,8 @@ class FollowersProblem:
                 1.0, max_abs(lam) * max_abs(g))
             out[f"{prefix}[{j}]_kkt_feasibility"] = max(float(np.max(g, initial=0.0)),
                                                         max_abs(h))
-        if self._second_order is not None:
-            T, n, mL, ms = self.shape
-            x, uL, uF = self._unpack(w, pval[:n])
-            mult = [np.asarray(v, dtype=float).ravel() for v in self._multipliers(w)]
-            for j, (check, _) in enumerate(self._second_order):
-                r, _, _ = check.evaluate(pval[:n], x[1:].ravel(), uL.ravel(), uF.ravel(),
-                                         np.zeros(0), *mult[3 * j:3 * j + 3])
+        for j, r in enumerate(self.second_order(w, pval)):
+            if r is not None:
                 out[f"{prefix}[{j}]_second_order"] = r
         return out
 
@@ -547,8 +620,6 @@ class FollowersProblem:
         (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
         rest: ``optimal`` means what it means with one follower.
         """
-        from .nlp import map_status
-
         start = time.perf_counter()
         pval = self.parameters(x0, beliefs)
         solved = None if self.equality_qp is None else self.equality_qp.solve(pval)
@@ -558,8 +629,8 @@ class FollowersProblem:
             w, _, residuals = solved
             raw, method = "kkt_solve", "followers_kkt_lu"
         else:
-            w, lam_g, lam_x, raw, log = self._ipopt(pval, None,
-                                                    tuple(schedule) or FOLLOWERS_SCHEDULE)
+            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE)
+            w, lam_g, lam_x, raw, log = run.w, run.lam_g, run.lam_x, run.raw, run.log
             method = "followers_kkt_ipopt"
             if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"
                                                       or not np.all(np.isfinite(w))):
@@ -568,7 +639,7 @@ class FollowersProblem:
                 residuals = self.leader_residuals(w, pval, lam_g, lam_x)
                 residuals.update(self.follower_residuals(w, pval, "belief"))
             if map_status(raw.split(";")[0]).ok:
-                self.check_convexity(w, x0)
+                self.check_convexity(w, pval)
             extra["homotopy"] = log
         self.last_plan = w
         x, uL, uF = self._unpack(w, x0)
@@ -598,8 +669,6 @@ class FollowersProblem:
         as ``last_response`` (for :meth:`follower_residuals`).
         """
         import casadi as ca
-
-        from .nlp import build_nlpsol, run_solver
 
         pval = self.parameters(x0, followers)
         if "response" not in self._solvers:
@@ -648,8 +717,6 @@ class FollowersProblem:
         """
         import casadi as ca
 
-        from .nlp import run_solver
-
         solver = self._solvers["response"]
         evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
                                [self._response_nlp["g"]])
@@ -683,8 +750,6 @@ class FollowersProblem:
         :data:`RESPONSE_COMPLEMENTARITY`, else the previous ``w``.
         """
         import casadi as ca
-
-        from .nlp import build_nlpsol, run_solver
 
         if "fischer_burmeister" not in self._solvers:
             x, p = self._response_nlp["x"], self._response_nlp["p"]
@@ -732,156 +797,4 @@ class FollowersProblem:
             return v, "Solve_Succeeded"
         return w, raw
 
-def _plain_quadratic(model: Any) -> bool:
-    """Whether a player's cost is quadratic of the paper's form (Q, R, Q_T validated PSD)."""
-    return model.quadratic is not None and model.quadratic.is_plain
-
-
-def bounds_only(model: Any) -> bool:
-    """Whether a general game's player is quadratic (paper's form) with constant bounds only."""
-    return (model.quadratic is not None and model.quadratic.is_plain
-            and not model.bounds_vary and not model.linear_constraints
-            and model.inequalities is None and model.equalities is None
-            and model.joint_inequalities is None and model.joint_equalities is None)
-
-
-def convex_key(game: Any, models: Any) -> tuple[Any, ...]:
-    """What a :class:`FollowersProblem` of a ConvexGame depends on: dynamics, leader, bounds."""
-    lead = game.leader
-    mL = game.m_leader
-    parts = [game.A, game.B_leader, *game.B_followers, lead.quadratic.Q, lead.quadratic.R,
-             lead.quadratic.Q_terminal, lead.lower(mL), lead.upper(mL)]
-    parts += [b for model, m in zip(models, game.m_followers)
-              for b in (model.lower(m), model.upper(m))]
-    return ("convex_followers", game.horizon, game.m_followers,
-            *(np.ascontiguousarray(M).tobytes() for M in parts))
-
-
-def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
-                       x0: FloatArray, solver_options: dict[str, Any]) -> tuple[float, str]:
-    r"""Follower j's optimal cost given the plan and the others' controls: (cost, raw status).
-
-    Its own convex QP (bounds as variable bounds), NOT its KKT system: the
-    states and its controls as IPOPT's variables, the others' inputs a fixed
-    drive :math:`d_t = B^L u^L_t + \sum_{i \ne j} B^i u^i_t`.  The grade's
-    per-follower check (:func:`stackopt.pipeline.realize.realize_convex_followers`).
-    """
-    import casadi as ca
-
-    from .nlp import build_nlpsol, run_solver
-
-    T, n = game.horizon, game.n
-    model, m = game.followers[j], game.m_followers[j]
-    cost = model.quadratic
-    drive = u_leader @ np.asarray(game.B_leader).T + sum(
-        u @ np.asarray(B).T for i, (B, u) in enumerate(zip(game.B_followers, controls))
-        if i != j)
-    X, U = ca.MX.sym("X", n, T), ca.MX.sym("U", m, T)
-    before = ca.horzcat(ca.DM(x0), X[:, :T - 1])
-    dyn = ca.mtimes(np.asarray(game.A), before) + ca.mtimes(
-        np.asarray(game.B_followers[j]), U) + ca.DM(drive.T) - X
-    f = (ca.dot(before, ca.mtimes(cost.Q, before)) + ca.dot(U, ca.mtimes(cost.R, U))
-         + ca.bilin(cost.Q_terminal, X[:, T - 1], X[:, T - 1]))
-    w = ca.vertcat(ca.vec(X), ca.vec(U))
-    solver = build_nlpsol(ca, "stackopt_follower_best_response",
-                     {"x": w, "f": f, "g": ca.vec(dyn)}, solver_options, warm=False)
-    lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
-    lbx[n * T:], ubx[n * T:] = np.tile(model.lower(m), T), np.tile(model.upper(m), T)
-    out = run_solver(solver, f"follower[{j}]'s best response", x0=np.zeros(w.numel()),
-                      lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
-    return float(out["f"]), str(solver.stats().get("return_status", "unknown"))
-
-
-class OwnProblem:
-    r"""Follower j's own problem given the plan and the others' controls, built once.
-
-    .. math::
-
-        \min_{u^j, x}\ J^j \quad \text{s.t.}\quad x_{t+1} = f_t(x_t, u^L_t, u^1_t,
-        \dots, u^k_t),\ g^j_t \le 0,\ h^j_t = 0,
-
-    the others' controls and the plan parameters: a plain NLP (IPOPT), NOT
-    the follower's KKT system, for the grade's per-follower check
-    (:func:`stackopt.pipeline.realize.realize_convex_followers`).  Its cost, rows and
-    dynamics are those of
-    :func:`~stackopt.backends.casadi.nlp.follower_system` (the multiplier
-    symbols unused).  Convex followers: the global optimum; on a
-    NonlinearGame a local one, started from the realized play.
-    """
-
-    def __init__(self, game: Any, j: int, model: Any, name: str,
-                 solver_options: dict[str, Any]) -> None:
-        import casadi as ca
-
-        from .nlp import SymbolicParams, Symbols, build_nlpsol, follower_system
-
-        T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
-        x0, X, UL = ca.SX.sym("x0", n), ca.SX.sym("X", n, T), ca.SX.sym("UL", mL, T)
-        Us = [ca.SX.sym(f"U{i}", m, T) for i, m in enumerate(ms)]
-        sym = Symbols(x0, X, UL, ca.vertcat(*Us), SymbolicParams())
-        fs = follower_system(ca, game, model, name, sym, False, own_controls=Us[j])
-        w = ca.vertcat(ca.vec(X), ca.vec(Us[j]))
-        p = ca.vertcat(x0, ca.vec(UL), *[ca.vec(U) for i, U in enumerate(Us) if i != j])
-        g = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.g), ca.vec(fs.h))
-        self.lbg = np.concatenate([np.zeros(n * T), np.full(fs.ng * T, -np.inf),
-                                   np.zeros(fs.nh * T)])
-        self.ubg = np.zeros(self.lbg.size)
-        self.solver = build_nlpsol(ca, f"stackopt_follower_{j}_own", {"x": w, "p": p, "f": fs.cost,
-                                                                 "g": g},
-                              solver_options, warm=False)
-        self.j, self.n, self.T = j, n, T
-
-    def cost(self, x0: FloatArray, u_leader: FloatArray, controls: Any,
-             states: FloatArray, guesses: Any = ()) -> tuple[float, str]:
-        """The optimal cost and IPOPT's status, started from the play (``states``, controls).
-
-        ``guesses``: more starts (each (states, follower j's controls)); the
-        lowest cost of the successful solves is returned (a non-convex
-        follower's better local minimum shows as an optimality gap).
-        """
-        from .nlp import map_status, run_solver
-
-        j = self.j
-        pval = np.concatenate([x0, np.asarray(u_leader).ravel()]
-                              + [np.asarray(u).ravel() for i, u in enumerate(controls)
-                                 if i != j])
-        best, raw = float("inf"), "not_run"
-        for k, (xs, u) in enumerate([(states, controls[j]), *guesses]):
-            start = np.concatenate([np.asarray(xs)[1:].ravel(), np.asarray(u).ravel()])
-            if not np.all(np.isfinite(start)):
-                start = np.zeros(start.size)
-            out = run_solver(self.solver, f"follower[{j}]'s best response", x0=start, p=pval,
-                              lbg=self.lbg, ubg=self.ubg)
-            status = str(self.solver.stats().get("return_status", "unknown"))
-            if k == 0:
-                raw = status   # the solve from the play decides the status
-            if map_status(status).ok:
-                best = min(best, float(out["f"]))
-        return best, raw
-
-
-def general_key(game: Any, models: Any, names: Any, *flags: Any) -> tuple[Any, ...]:
-    """What a general :class:`FollowersProblem` depends on: dynamics, leader, the models."""
-    from ...games.nonlinear import NonlinearGame
-    from .nlp import array_key, model_key
-
-    if isinstance(game, NonlinearGame):
-        dynamics: tuple[Any, ...] = ("nonlinear", id(game.dynamics), game.n, game.m_leader)
-    else:
-        dynamics = tuple(array_key(M) for M in (game.A, game.B_leader, *game.B_followers))
-    return ("general_followers", dynamics, game.horizon, game.time_offset, game.m_followers,
-            model_key(game.leader, False), *(model_key(m, False) for m in models),
-            tuple(names), *flags)
-
-
-def structure_key(game: LQGame) -> tuple[Any, ...]:
-    """What a built :class:`FollowersProblem` depends on (not x0, not the followers' weights)."""
-    L = game.leader
-    return ("followers", game.horizon, game.m_followers,
-            *(np.ascontiguousarray(M).tobytes() for M in
-              (game.A, game.B_leader, *game.B_followers, L.Q, L.R, L.Q_terminal)),
-            game.A.shape, game.B_leader.shape)
-
-
-__all__ = ["FollowersProblem", "OwnProblem", "best_response_cost", "bound_rows", "bounds_only",
-           "convex_key", "general_key", "structure_key"]
+__all__ = ["FB_SCHEDULE", "FOLLOWERS_SCHEDULE", "FollowersProblem", "Homotopy", "bound_rows"]
