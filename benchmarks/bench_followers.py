@@ -8,12 +8,12 @@ stackopt and solved once (nothing is compiled; the process's very first
 solve, which imports what a solve loads lazily, is reported apart).  The
 first solve of a game against given beliefs computes what does not depend
 on x0 (the followers' Nash Riccati sweep, the OLSE's TPBVP maps from
-Z0 = [I; 0]: the TPBVP is linear in x0) and caches it on the game
+Z0 = [I; 0]: the TPBVP is linear in x0) and keeps it in the lq backend's cache
 (``stackopt.lq.followers.followers_riccati``, ``olse``).  A solve is a whole
 ``stackopt.solve`` of such a game from an x0 (four initial states in turn):
 the plan from x0 and its TPBVP residual, the TRUE followers' Nash response
 to it (their backward and forward sweeps), every residual and the grade;
-"nothing cached" times the same solves with the game's cache cleared before
+"nothing cached" times the same solves with the backend's cache cleared before
 each (the sweeps recomputed, as for a game solved once).  Wall times are
 medians of batches; CPU times are timed in alternation with the two-player
 solve of the same game with the second follower removed, so that their
@@ -83,6 +83,7 @@ def main() -> None:
     first_cold = time.perf_counter() - start
     print(f"first solve of the process (lazy imports included): {first_cold * 1e3:.1f} ms")
     rows = []
+    lq_backend = get_backend("lq")
     for T in HORIZONS:
         game, single, x0, setup = make_game(T)
         starts = [x0 * (1.0 + 0.01 * i) for i in range(4)]
@@ -91,7 +92,7 @@ def main() -> None:
         def solve(g: so.LQGame = game, cold: bool = False) -> None:
             turn[0] += 1
             if cold:
-                g._derived.clear()      # the game's cache: its x0-independent sweeps
+                lq_backend.clear_cache()   # its x0-independent sweeps
             so.solve(g, starts[turn[0] % 4])
 
         wall = _common.median_time(solve, repeat=15, min_time=0.1)
@@ -166,12 +167,13 @@ def main() -> None:
         f"LQ open loop, n = {N}, m_L = m_1 = m_2 = 1, spectral radius 1.02, the "
         "lq backend through `stackopt.solve`. Setup: game construction + first solve, in a "
         "process that has solved once (its very first solve, imports included: "
-        f"{first_cold * 1e3:.0f} ms); the first solve caches on the game what does not depend "
-        "on x0 (the followers' Nash Riccati sweep, the OLSE's TPBVP maps). Solve: the same "
-        "game from four x0 in turn, each solve computing the plan from x0 and its TPBVP "
+        f"{first_cold * 1e3:.0f} ms); the first solve keeps in the lq backend's cache what "
+        "does not depend on x0 (the followers' Nash Riccati sweep, the OLSE's TPBVP maps). "
+        "Solve: the same game from four x0 in turn, each solve computing the plan from x0 "
+        "and its TPBVP "
         "residual, the TRUE followers' Nash response (their backward and forward sweeps), "
-        "every residual and the grade; 'nothing cached': the game's cache cleared before each "
-        "solve (every sweep recomputed). CPU times alternate with the two-player solve "
+        "every residual and the grade; 'nothing cached': the backend's cache cleared before "
+        "each solve (every sweep recomputed). CPU times alternate with the two-player solve "
         "(second follower removed). BLAS threads pinned to 1.",
         f"Machine: {_common.machine()}",
         f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",

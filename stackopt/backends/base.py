@@ -8,6 +8,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..cache import LRUCache
 from ..result import Result
 
 FloatArray = NDArray[np.float64]
@@ -188,8 +189,8 @@ def check_warm_start(warm_start: Any, game: Any, info: str) -> Result | None:
 FollowersPlanner = Callable[[Any, Any, tuple[Any, ...]], Any]
 
 
-def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any,
-                      plan: FollowersPlanner) -> Any:
+def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any, plan: FollowersPlanner,
+                      cache: LRUCache[Any] | None = None) -> Any:
     r"""An open-loop LQ game with k >= 2 followers, planned by a backend's own ``plan``.
 
     The frame every non-closed-form backend shares for such games: the
@@ -200,7 +201,9 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any,
     singular pivot is a non-unique response and the leader's problem is not
     defined); then the backend's plan against them, to be realized by
     :func:`~stackopt.pipeline.realize.realize_lq_followers` (the TRUE followers' Nash
-    response to the plan, their uniqueness checked too).
+    response to the plan, their uniqueness checked too).  The followers'
+    sweeps do not depend on x0: they are kept in ``cache`` (the calling
+    backend instance's) when one is given.
 
     Returns
     -------
@@ -216,14 +219,14 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any,
 
     beliefs = game.check_beliefs(belief)
     x0v = game.check_x0(x0)
-    ric = followers_riccati(game, beliefs)
+    ric = followers_riccati(game, beliefs, cache)
     if not ric.rcond >= NASH_RCOND:
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
     strategy = plan(game, x0v, beliefs)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
+    true_ric = ric if truth else followers_riccati(game, game.followers, cache)
     return strategy.realized_by("lq_followers", game, x0v, belief_is_truth=truth,
-                                beliefs=beliefs, riccati=ric if truth else None,
-                                believed_riccati=ric)
+                                beliefs=beliefs, riccati=true_ric, believed_riccati=ric)
 
 
 def lq_followers_game(game: Any) -> Any:

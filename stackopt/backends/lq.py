@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..cache import LRUCache
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost
 from ..lq.core import (
@@ -26,7 +27,7 @@ from ..lq.core import (
     olse_controls,
     olse_plan,
 )
-from ..lq.followers import NashRiccati, feedback_sweep, olse
+from ..lq.followers import NashRiccati, feedback_sweep, followers_riccati, olse
 from ..residuals import leader_feedback_residuals, leader_feedback_residuals_affine, relative
 from ..result import SolverStats
 from ..strategy import Strategy
@@ -38,7 +39,13 @@ FloatArray = NDArray[np.float64]
 # The backend
 # --------------------------------------------------------------------------
 
-#: Relative residual above which a closed-form result is reported optimal_inaccurate.
+#: How many derived pieces (the followers' blocks and sweeps, the OLSE's maps,
+#: each per game and costs, :func:`~stackopt.lq.followers.derived`) a backend
+#: instance keeps: a solve of a game with k followers against beliefs other
+#: than the truth uses five.
+CACHE_SIZE = 32
+
+
 def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
                 method: str = "recursion") -> Strategy:
     """The leader's closed-form strategy under ``belief``, with what it anticipated.
@@ -109,7 +116,8 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
 
 
 def followers_strategy(game: LQGame, x0: FloatArray, info: str,
-                       beliefs: tuple[QuadraticCost, ...], method: str = "recursion"
+                       beliefs: tuple[QuadraticCost, ...], method: str = "recursion",
+                       cache: LRUCache[Any] | None = None
                        ) -> tuple[Strategy, NashRiccati | None]:
     """The leader's closed-form strategy against k believed followers in Nash.
 
@@ -130,6 +138,8 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
         One (checked) model per follower.
     method : {"recursion", "sparse"}
         OL only.
+    cache : LRUCache, optional
+        Where the x0-independent pieces are kept (:class:`LQBackend`'s; default: none).
 
     Returns
     -------
@@ -151,7 +161,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
     riccati = None
     with np.errstate(all="ignore"):
         if info == OPEN_LOOP:
-            sol = olse(game, x0, beliefs, method=method)
+            sol = olse(game, x0, beliefs, method=method, cache=cache)
             stats = SolverStats("lq", method=sol.method, raw_status="closed_form")
             strategy = Strategy(OPEN_LOOP, stats, u_leader=sol.u_leader, x=sol.x,
                                 u_follower=sol.u_stacked, costate=sol.costate_stacked,
@@ -193,7 +203,8 @@ def _batch_leader_residual(game: LQGame, belief: QuadraticCost, x0: FloatArray,
 
 
 def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
-            belief: QuadraticCost | None = None, method: str = "recursion") -> Strategy:
+            belief: QuadraticCost | None = None, method: str = "recursion",
+            cache: LRUCache[Any] | None = None) -> Strategy:
     """The leader's closed-form strategy on an LQ game, to be realized by the pipeline.
 
     The strategy is :func:`lq_strategy` (:func:`followers_strategy` with a
@@ -219,6 +230,10 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         OL only: how the OLSE is computed (see :func:`~stackopt.lq.core.olse_maps`);
         default ``"recursion"``; ignored under ``"feedback"``; ``"batch"``
         is for one follower.
+    cache : LRUCache, optional
+        With a sequence of followers under open loop: where what does not
+        depend on x0 is kept between solves (a backend instance's,
+        :meth:`LQBackend.clear_cache`); default None, computed afresh.
 
     Returns
     -------
@@ -257,7 +272,7 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
     x0v = game.check_x0(x0)
     if game.has_follower_sequence:
-        return _plan_followers(game, x0v, info, belief, method)
+        return _plan_followers(game, x0v, info, belief, method, cache)
     given = belief
     belief = game.check_belief(belief)
     strategy = lq_strategy(game, x0v, info, belief, method)
@@ -266,18 +281,21 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
 
 
 def _plan_followers(game: LQGame, x0v: FloatArray, info: str, belief: Any,
-                    method: str) -> Strategy:
+                    method: str, cache: LRUCache[Any] | None) -> Strategy:
     """:func:`plan_lq` for a game with a sequence of followers (one per entry of ``belief``)."""
     beliefs = game.check_beliefs(belief)
     if method == "batch":
         raise GameError("method 'batch' (the paper's formula) is for one follower; with "
                         f"{game.n_followers} followers use 'recursion' or 'sparse'")
-    strategy, riccati = followers_strategy(game, x0v, info, beliefs, method)
+    strategy, riccati = followers_strategy(game, x0v, info, beliefs, method, cache)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
+    # the TRUE followers' sweep for the realization, kept in the same cache
+    true_riccati = riccati if truth or riccati is None else followers_riccati(
+        game, game.followers, cache)
     return strategy.realized_by(
         "lq_followers", game, x0v, belief_is_truth=truth,
         nash_rcond=strategy.stats.extra["nash_rcond"], beliefs=beliefs,
-        riccati=riccati if truth else None, believed_riccati=riccati,
+        riccati=true_riccati, believed_riccati=riccati,
         plan_tangent=strategy.stats.extra.pop("plan_tangent", None))
 
 
@@ -287,6 +305,15 @@ class LQBackend:
     name = "lq"
     required_modules: tuple[str, ...] = ()
     extra = ""
+
+    def __init__(self) -> None:
+        #: What the closed forms derive from a game and its (believed) followers
+        #: and do not depend on x0, kept between solves (:func:`plan_lq`).
+        self.cache: LRUCache[Any] = LRUCache(CACHE_SIZE)
+
+    def clear_cache(self) -> None:
+        """Forget what was derived for previous games (the next solves compute it afresh)."""
+        self.cache.clear()
 
     def accepts(self, game: Any, info: str) -> bool:
         """LQ games under either information structure.
@@ -343,4 +370,4 @@ class LQBackend:
                                   if k not in COMMON_OPTIONS}, ("method",))
         check_warm_start(options.get("warm_start"), game, info)
         return plan_lq(game, x0, info=info, belief=belief,
-                       method=options.get("method", "recursion"))
+                       method=options.get("method", "recursion"), cache=self.cache)

@@ -785,11 +785,6 @@ class LQGame(Followers):
         """The followers' control dimensions :math:`m_j`."""
         return tuple(int(B.shape[1]) for B in self.B_followers)
 
-    @functools.cached_property
-    def _derived(self) -> dict[Any, Any]:
-        """Constants the solvers derive from this game, by key (the game is immutable)."""
-        return {}
-
     def single_follower(self) -> LQGame:
         """The two-player game of a one-element follower sequence (same numbers).
 

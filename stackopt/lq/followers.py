@@ -100,7 +100,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 import scipy.linalg
@@ -108,6 +108,7 @@ import scipy.linalg.blas
 import scipy.linalg.lapack
 from numpy.typing import NDArray
 
+from ..cache import LRUCache
 from ..exceptions import NashNotUnique
 from ..games.lqgame import LQGame, QuadraticCost
 from .algebra import NASH_RCOND, LUFactor, factor_with_rcond
@@ -121,36 +122,24 @@ _MAX = np.maximum.reduce
 _gesv = scipy.linalg.lapack.get_lapack_funcs(("gesv",), dtype=np.float64)[0]
 _gemm = scipy.linalg.blas.get_blas_funcs("gemm", dtype=np.float64)
 
-#: How many (kind, costs) entries of derived blocks a game keeps (:func:`_per_game`):
-#: a solve against beliefs other than the truth uses five.
-_CACHE_ENTRIES = 8
-
 _T = TypeVar("_T")
 
 
-def _per_game(game: LQGame, kind: str, costs: tuple[QuadraticCost, ...],
-              make: Callable[[], _T]) -> _T:
-    """``make()`` for ``game`` and these followers' ``costs``, cached on the game.
+def derived(cache: LRUCache[Any] | None, game: LQGame, kind: str,
+            costs: tuple[QuadraticCost, ...], make: Callable[[], _T]) -> tuple[_T, bool]:
+    """``make()`` for ``game`` and its followers' ``costs``, kept in ``cache``; and if it was kept.
 
     The game and the costs are immutable, so the blocks and sweeps they
-    determine are computed once; the costs are keyed by identity and kept
-    alive by the entry (their ids stay theirs).  A few entries only, the
-    least recently used evicted first: a belief search passes a new belief
-    at every solve.
+    determine are computed once per cache (a backend instance's, see
+    :class:`~stackopt.backends.lq.LQBackend`); game and costs are keyed by
+    identity and kept alive by the entry (their ids stay theirs).  Without a
+    cache ``make()`` is computed afresh.
     """
-    cache = game._derived
-    key = (kind, *map(id, costs))
-    hit = cache.pop(key, None)
-    if hit is not None:
-        cache[key] = hit                  # the most recently used last, evicted last
-    else:
-        if len(cache) >= _CACHE_ENTRIES:
-            try:
-                cache.pop(next(iter(cache)), None)
-            except (RuntimeError, StopIteration):  # another thread changed it meanwhile
-                pass
-        hit = cache[key] = (costs, make())
-    return hit[1]
+    if cache is None:
+        return make(), False
+    entry, kept = cache.get_or_build((kind, id(game), *map(id, costs)),
+                                     lambda: (game, costs, make()))
+    return entry[2], kept
 
 
 def not_unique(who: str, where: str, rcond: float) -> NashNotUnique:
@@ -234,26 +223,28 @@ def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
         bounds, tuple(j * n for j in range(k + 1)), np.array(starts, dtype=np.intp))
 
 
-def followers_blocks(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashBlocks:
-    """:func:`nash_blocks` of ``game``'s followers with these costs, cached on the game."""
-    return _per_game(game, "nash", costs,
-                     lambda: nash_blocks(game.A, game.B_followers, costs))
+def followers_blocks(game: LQGame, costs: tuple[QuadraticCost, ...],
+                     cache: LRUCache[Any] | None = None) -> NashBlocks:
+    """:func:`nash_blocks` of ``game``'s followers with these costs, kept in ``cache`` if given."""
+    return derived(cache, game, "nash", costs,
+                   lambda: nash_blocks(game.A, game.B_followers, costs))[0]
 
 
-def followers_riccati(game: LQGame, costs: tuple[QuadraticCost, ...]) -> NashRiccati:
-    """:func:`nash_riccati` of ``game``'s followers with these costs, cached on the game.
+def followers_riccati(game: LQGame, costs: tuple[QuadraticCost, ...],
+                      cache: LRUCache[Any] | None = None) -> NashRiccati:
+    """:func:`nash_riccati` of ``game``'s followers with these costs, kept in ``cache`` if given.
 
     It does not depend on the plan nor on :math:`x_0`; its arrays are shared
-    by every solve of the game (read them, do not write them).
+    by every solve that finds it in ``cache`` (read them, do not write them).
     """
     def make() -> NashRiccati:
         ric = nash_riccati(game.A, game.B_followers, costs, game.horizon,
-                           blocks=followers_blocks(game, costs))
+                           blocks=followers_blocks(game, costs, cache))
         for a in (ric.Pi, ric.Minv, ric.MS, ric.C, ric.HT, *ric.solutions):
-            a.flags.writeable = False   # shared by every solve of the game
+            a.flags.writeable = False   # shared by every solve that finds it in the cache
         return ric
 
-    return _per_game(game, "riccati", costs, make)
+    return derived(cache, game, "riccati", costs, make)[0]
 
 
 def _block_diagonal(blocks: list[FloatArray]) -> FloatArray:
@@ -601,14 +592,14 @@ class FollowersOLSE(NamedTuple):
 
 
 def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
-         method: str = "recursion") -> FollowersOLSE:
+         method: str = "recursion", cache: LRUCache[Any] | None = None) -> FollowersOLSE:
     r"""The leader's OLSE against the (believed) followers' Nash response, from ``x0``.
 
     The TPBVP of the module docstring, by :func:`stackopt.lq.core.solve_tpbvp`;
     :math:`u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}`,
     :math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`.  Everything that does
     not depend on :math:`x_0` is computed at the game's first solve against
-    these beliefs and cached on the game (:func:`_per_game`): the believed
+    these beliefs and kept in ``cache`` (:func:`derived`): the believed
     followers' sweep (:func:`followers_riccati`) and the TPBVP's solution
     from :math:`Z_0 = [I_n; 0]` (the TPBVP is linear in :math:`x_0`, see
     :func:`stackopt.lq.core.olse_maps`); a solve applies them to ``x0`` and
@@ -622,6 +613,8 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
     beliefs : tuple of QuadraticCost
         One (checked) model per follower.
     method : {"recursion", "sparse"}
+    cache : LRUCache, optional
+        The backend instance's cache (default: nothing kept).
 
     Returns
     -------
@@ -639,17 +632,12 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
         When the sweep falls back to the sparse solve.
     """
     n = game.n
-    ric = followers_riccati(game, beliefs)
+    ric = followers_riccati(game, beliefs, cache)
     if not ric.rcond >= NASH_RCOND:
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
-    fresh = []
-
-    def make() -> _OLSEMaps:
-        fresh.append(True)
-        return _olse_maps(game, beliefs, method)
-
-    maps = _per_game(game, f"olse:{method}", beliefs, make)
-    if maps.method != method and not fresh:      # the first solve's sweep warned itself
+    maps, kept = derived(cache, game, f"olse:{method}", beliefs,
+                         lambda: _olse_maps(game, beliefs, method))
+    if maps.method != method and kept:      # the first solve's sweep warned itself
         warnings.warn("OLSE recursion is ill-conditioned for this game and beliefs (relative "
                       f"TPBVP residual > {RECURSION_RTOL:g}); the sparse solve is used",
                       ConditioningWarning, stacklevel=2)
@@ -938,7 +926,7 @@ def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
 
 
 __all__ = ["NASH_RCOND", "FollowersFSE", "FollowersOLSE", "FollowersPlay", "NashBlocks",
-           "NashRiccati", "control_columns", "feedback_sweep", "followers_blocks",
+           "NashRiccati", "control_columns", "derived", "feedback_sweep", "followers_blocks",
            "followers_riccati", "input_weights", "nash_blocks", "nash_open_loop", "nash_riccati",
            "not_unique", "olse", "olse_blocks", "olse_low_rank", "probe_direction", "split_rows",
            "stage_rcond"]

@@ -1042,7 +1042,7 @@ class CasadiKKTBackend:
                                         lambda: FollowersProblem(game, None, opts))
             return prob.plan(x0v, beliefs, cached)
 
-        return plan_lq_followers(game, x0, belief, plan)
+        return plan_lq_followers(game, x0, belief, plan, self._leader_cache)
 
     def _followers_problem(self, game: OLGame, models: tuple[PlayerModel, ...],
                            names: list[str], opts: dict[str, Any], check_convexity: bool,

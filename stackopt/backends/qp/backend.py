@@ -599,7 +599,7 @@ class QPBackend:
                             f"to solve a {type(game).__name__})")
         if followers:
             return plan_lq_followers(game, x0, belief, functools.partial(
-                followers_plan, caches=self.caches))
+                followers_plan, caches=self.caches), self.caches.compiled)
         return plan_qp(game, x0, belief=belief, caches=self.caches, **options)
 
     def _plan_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
