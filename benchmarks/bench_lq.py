@@ -14,7 +14,8 @@ import _common  # noqa: F401  (pins BLAS threads before numpy loads)
 import numpy as np
 
 import stackopt as so
-from stackopt.lq import core as lq
+from stackopt.lq.feedback import fse_gains
+from stackopt.lq.open_loop import olse_controls
 
 N = 8
 HORIZONS = (20, 100, 500, 1000)
@@ -67,20 +68,20 @@ def main() -> None:
     rows, rec_times = [], []
     for T in HORIZONS:
         game, belief, x0 = make_game(T)
-        ref, _ = lq.olse_controls(game, x0, belief)
-        sparse, _ = lq.olse_controls(game, x0, belief, method="sparse")
-        t_rec = _common.median_time(lambda: lq.olse_controls(game, x0, belief), repeat=15,
+        ref, _ = olse_controls(game, x0, belief)
+        sparse, _ = olse_controls(game, x0, belief, method="sparse")
+        t_rec = _common.median_time(lambda: olse_controls(game, x0, belief), repeat=15,
                                     min_time=0.1)
-        t_sparse = _common.median_time(lambda: lq.olse_controls(game, x0, belief,
+        t_sparse = _common.median_time(lambda: olse_controls(game, x0, belief,
                                                                  method="sparse"), repeat=5)
         heavy = T >= 500  # seconds per call: time once instead of a median of batches
-        t_batch = (timed_once(lambda: lq.olse_controls(game, x0, belief, method="batch"))
+        t_batch = (timed_once(lambda: olse_controls(game, x0, belief, method="batch"))
                    if heavy else _common.median_time(
-                       lambda: lq.olse_controls(game, x0, belief, method="batch"), repeat=5))
+                       lambda: olse_controls(game, x0, belief, method="batch"), repeat=5))
         dense = dense_port(game, belief, x0)
         t_dense = timed_once(lambda: dense_port(game, belief, x0)) if heavy else \
             _common.median_time(lambda: dense_port(game, belief, x0), repeat=5)
-        t_fse = _common.median_time(lambda: lq.fse_gains(game, belief))
+        t_fse = _common.median_time(lambda: fse_gains(game, belief))
         rec_times.append(t_rec)
         scale = np.max(np.abs(ref))
         rows.append((T, t_rec, t_sparse, t_batch, t_dense, t_fse, t_dense / t_rec,
@@ -111,7 +112,7 @@ def main() -> None:
         "",
         f"n = {N}, m_L = m_F = 1, spectral radius 1.02, one x0; medians of repeated batches "
         "(T >= 500: batch and dense port timed once). BLAS threads pinned to 1. "
-        "'recursion', 'sparse' and 'batch' time `lq.olse_controls` (the leader's OLSE plan "
+        "'recursion', 'sparse' and 'batch' time `olse_controls` (the leader's OLSE plan "
         "from one x0, TPBVP residual check included); a whole `stackopt.solve` adds the true "
         "follower's response, residuals and costs.",
         f"Machine: {_common.machine()}",

@@ -31,8 +31,8 @@ from numpy.typing import NDArray
 
 from .exceptions import GameError
 from .games.lqgame import LQGame, QuadraticCost
-from .lq import core as lqcore
-from .lq.core import closed_loop
+from .lq.feedback import FSESolution
+from .lq.rollout import closed_loop
 from .result import Status
 
 FloatArray = NDArray[np.float64]
@@ -363,7 +363,7 @@ def feedback_residuals(game: LQGame, K_leader: FloatArray, *,
     leader : tuple, optional
         ``(K_believed, V_leader, P_believed)``: the believed follower's gains,
         the leader's value matrices and the closed loop :math:`P_t` of the two
-        (:func:`~stackopt.lq.core.closed_loop`).
+        (:func:`~stackopt.lq.rollout.closed_loop`).
     follower : tuple, optional
         ``(cost, K_follower, V_follower, (P, U))``: the follower cost checked,
         its gains and values, and their closed loop.
@@ -413,7 +413,7 @@ def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: Flo
     K_leader, K_follower : ndarray, shapes (T, m_L, n) and (T, m_F, n)
     V : ndarray, shape (T+1, n, n)
     maps : tuple of ndarray, optional
-        :func:`~stackopt.lq.core.closed_loop` of the gains, when the caller has it.
+        :func:`~stackopt.lq.rollout.closed_loop` of the gains, when the caller has it.
 
     Returns
     -------
@@ -446,7 +446,7 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     V : ndarray, shape (T+1, n, n)
         The leader's value matrices.
     maps : tuple of ndarray, optional
-        :func:`~stackopt.lq.core.closed_loop` of the gains, when the caller has it.
+        :func:`~stackopt.lq.rollout.closed_loop` of the gains, when the caller has it.
     B_follower : ndarray, shape (n, sum m_j), optional
         With k followers: their stacked input matrices :math:`[B^1, \dots, B^k]`
         (``K_follower`` then stacks their gains, :math:`E_t = I - \sum_j B^j K^j_t`);
@@ -466,7 +466,7 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     return eqs.residuals()
 
 
-def _affine_loop(game: LQGame, sol: lqcore.FSESolution
+def _affine_loop(game: LQGame, sol: FSESolution
                  ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     r"""Closed loop of affine FB policies: :math:`x_{t+1} = P_t x_t + c_t`.
 
@@ -512,7 +512,7 @@ def _affine_value_residual(V: FloatArray, s: FloatArray, cost: QuadraticCost, P:
 
 
 def follower_feedback_residuals_affine(game: LQGame, cost: QuadraticCost,
-                                       sol: lqcore.FSESolution) -> dict[str, float]:
+                                       sol: FSESolution) -> dict[str, float]:
     r"""The FB follower's DP equations with linear and cross terms, under affine policies.
 
     With :math:`M_t = R + B^{F\top} V_{t+1} B^F`, the stage minimization over
@@ -546,7 +546,7 @@ def follower_feedback_residuals_affine(game: LQGame, cost: QuadraticCost,
             "follower_value": _affine_value_residual(V, s, cost, P, c, U, ubar)}
 
 
-def leader_feedback_residuals_affine(game: LQGame, sol: lqcore.FSESolution
+def leader_feedback_residuals_affine(game: LQGame, sol: FSESolution
                                      ) -> dict[str, float]:
     r"""The FSE leader's conditions with linear and cross terms, against the believed follower.
 
@@ -821,7 +821,7 @@ def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
     V : ndarray, shape (T+1, k, n, n)
         The followers' value matrices.
     maps : tuple of ndarray
-        :func:`~stackopt.lq.core.closed_loop` with the stacked input matrices.
+        :func:`~stackopt.lq.rollout.closed_loop` with the stacked input matrices.
 
     Returns
     -------
@@ -862,7 +862,7 @@ def followers_open_loop_residuals(blocks: Any, x: FloatArray, u: FloatArray,
         p^j_t = Q^j x_t + A^\top p^j_{t+1} \ (t = 1..T-1), \quad p^j_T = Q^j_T x_T,
 
     all followers in one product each (the block-diagonal weights of
-    :class:`~stackopt.lq.followers.NashBlocks`), each follower scaled on its
+    :class:`~stackopt.lq.nash.NashBlocks`), each follower scaled on its
     own as by :func:`relative`.
 
     Parameters

@@ -305,7 +305,7 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     array of each model's open-loop response (OL, NaN where it failed).
     """
     from .games.lqgame import LQGame
-    from .lq import core as lq
+    from .lq.response import follower_response_feedback, follower_response_open_loop
 
     if not isinstance(game, LQGame):
         if info == "open_loop":
@@ -314,7 +314,7 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     if game.has_follower_sequence:
         return _followers_responses(game, info, seg, x_start, models)
     if info == "open_loop":
-        return np.array([lq.follower_response_open_loop(game.A, game.B_leader, game.B_follower,
+        return np.array([follower_response_open_loop(game.A, game.B_leader, game.B_follower,
                                                         m, seg.u_leader, x_start)
                          for m in models])
     if seg.K_leader is None:
@@ -322,7 +322,7 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     if seg.k_leader is not None or not all(m.is_plain for m in models):
         # Linear or cross terms: affine responses, predicted as a general game's are.
         return [_affine_response(game, seg, m) for m in models]
-    return np.array([lq.follower_response_feedback(game, seg.K_leader, cost=m) for m in models])
+    return np.array([follower_response_feedback(game, seg.K_leader, cost=m) for m in models])
 
 
 def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
@@ -330,32 +330,33 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     r"""Each joint hypothesis's Nash response, stacked over the followers.
 
     OL: the followers' Nash response of the tuple to the announced plan
-    (:func:`~stackopt.lq.followers.nash_open_loop`), shape (M, T, sum m_j);
+    (:func:`~stackopt.lq.nash.nash_open_loop`), shape (M, T, sum m_j);
     FB: their stage-wise Nash gains to the announced leader gains
     (:func:`~stackopt.lq.followers.feedback_sweep`), shape (M, T, sum m_j, n).
     A hypothesis whose Nash response is not unique raises
     :class:`~stackopt.NashNotUnique`.
     """
-    from .lq import followers as lqf
+    from .lq.followers import feedback_sweep
+    from .lq.nash import nash_open_loop
 
     if info == "open_loop":
-        return np.array([np.hstack(lqf.nash_open_loop(
+        return np.array([np.hstack(nash_open_loop(
             game.A, game.B_leader, game.B_followers, tuple(h), seg.u_leader, x_start,
             who="hypothesized").u) for h in hypotheses])
     if seg.K_leader is None:
         raise GameError("a feedback solve returned no leader gains")
-    return np.array([lqf.feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
+    return np.array([feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
                                         tuple(h), game.horizon, K_leader=seg.K_leader,
                                         who="hypothesized").K_followers for h in hypotheses])
 
 
 def _affine_response(game: Any, seg: Result, model: Any) -> Any:
     """A model's affine FB response to the announced (affine) leader policy of an LQ game."""
-    from .lq import core as lq
+    from .lq.feedback import follower_feedback_affine
     from .residuals import AffinePolicies
 
     assert seg.K_leader is not None
-    sol = lq.follower_feedback_affine(game, seg.K_leader, seg.k_leader, model)
+    sol = follower_feedback_affine(game, seg.K_leader, seg.k_leader, model)
     assert sol.k_leader is not None and sol.k_follower is not None \
         and sol.D_follower is not None
     T = seg.K_leader.shape[0]
@@ -411,7 +412,7 @@ def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
     The plan ``seg.u_leader`` is announced over the remaining horizon; model
     m answers with its own open-loop best response (a convex problem in its
     own controls, solved by the backend's ``follower_response``), as the LQ
-    path does with :func:`~stackopt.lq.core.follower_response_open_loop`.  A
+    path does with :func:`~stackopt.lq.response.follower_response_open_loop`.  A
     model whose response fails is NaN: it then predicts no motion of the state.
     """
     responder = _open_loop_responder(game, seg)

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .exceptions import InaccurateSolutionWarning
-from .lq import core as lqcore
+from .lq import feedback as lqfeedback
 from .result import SolverStats, Status
 
 FloatArray = NDArray[np.float64]
@@ -56,7 +56,7 @@ class Strategy:
         (T, sum m_j, n), ``V_follower`` (T+1, k, n, n)
         (:func:`realize_lq_followers`).
     closed_loop : tuple of ndarray or None
-        Feedback: :func:`~stackopt.lq.core.closed_loop` of ``K_leader`` and
+        Feedback: :func:`~stackopt.lq.rollout.closed_loop` of ``K_leader`` and
         ``K_follower``, when the backend has it.
     V_leader : ndarray or None, shape (T+1, n, n)
         Feedback on an LQ game: the leader's value matrices, for the pipeline
@@ -100,7 +100,7 @@ class Strategy:
     V_leader: FloatArray | None = None
     leader_residuals: dict[str, float] = field(default_factory=dict)
     status: Status = Status.OPTIMAL
-    affine: lqcore.FSESolution | None = None
+    affine: lqfeedback.FSESolution | None = None
     realization: Realization | None = None
     failure: str | None = None
     planned_leader_cost: float = float("nan")

@@ -58,7 +58,9 @@ FloatArray = NDArray[np.float64]
 #: The library modules whose source determines a general study's numbers (besides the
 #: problem's own module and the modules of the backends that solve it).
 CODE_MODULES = ("stackopt.study", "stackopt.simulate", "stackopt.estimation",
-                "stackopt.pipeline.realize", "stackopt.lq.core", "stackopt.lq.affine",
+                "stackopt.pipeline.realize", "stackopt.lq.ops", "stackopt.lq.rollout",
+                "stackopt.lq.response", "stackopt.lq.open_loop", "stackopt.lq.feedback",
+                "stackopt.lq.affine",
                 "stackopt.games.nonlinear", "stackopt.games.convex", "stackopt.games.lqgame")
 
 

@@ -26,7 +26,8 @@ from tolerances import CASADI, QP
 import stackopt as so
 from stackopt.backends import REGISTRY, get_backend
 from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
-from stackopt.lq import core as lq
+from stackopt.lq.ops import ConditioningWarning
+from stackopt.lq.rollout import follower_gradient, rollout
 
 OL = "open_loop"
 _MARKS = {"casadi": (pytest.mark.casadi,), "qp": (pytest.mark.qp,)}
@@ -72,7 +73,7 @@ def rel_err(a: Any, b: Any) -> float:
 
 def closed_form(game: so.LQGame, x0: np.ndarray, belief: Any) -> so.Result:
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", lq.ConditioningWarning)
+        warnings.simplefilter("ignore", ConditioningWarning)
         return so.solve(game, x0, backend="lq", belief=belief)
 
 
@@ -84,10 +85,10 @@ def solve_with(name: str, game: Any, x0: np.ndarray, belief: Any = None) -> so.R
 
 def assert_independent_checks(game: so.LQGame, res: so.Result) -> None:
     """The TRUE follower is stationary, the states obey the dynamics (numpy, not the backend)."""
-    x = lq.rollout(game.A, game.B_leader, game.B_follower, res.x[0], res.u_leader,
+    x = rollout(game.A, game.B_leader, game.B_follower, res.x[0], res.u_leader,
                    res.u_follower)
     assert rel_err(res.x, x) < 1e-9
-    grad = lq.follower_gradient(game.A, game.B_follower, game.follower, res.x, res.u_follower)
+    grad = follower_gradient(game.A, game.B_follower, game.follower, res.x, res.u_follower)
     # the gradient 2 (R u + B' p) is a difference of terms of size |R u|
     scale = max(1.0, float(np.max(np.abs(res.u_follower @ game.follower.R))))
     assert float(np.max(np.abs(grad))) <= 10 * CASADI["kkt_rel"] * scale

@@ -18,7 +18,8 @@ from tolerances import CASADI
 
 import stackopt as so
 from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
-from stackopt.lq import core as lqb
+from stackopt.lq.ops import ConditioningWarning
+from stackopt.lq.response import follower_response_open_loop
 
 ca = pytest.importorskip("casadi")
 pytestmark = pytest.mark.casadi
@@ -315,7 +316,7 @@ def test_nonconvex_belief_is_named_and_opt_out_solves() -> None:
         so.solve(game, x0, backend="casadi", belief=concave)
     res = so.solve(game, x0, backend="casadi", belief=concave, check_convexity=False)
     assert res.status.ok  # the true (quadratic) follower still best-responds
-    uF = lqb.follower_response_open_loop(lq.A, lq.B_leader, lq.B_follower,
+    uF = follower_response_open_loop(lq.A, lq.B_leader, lq.B_follower,
                                                     lq.follower, res.u_leader, x0)
     assert rel_err(res.u_follower, uF) <= 1e-8
 
@@ -512,7 +513,7 @@ def test_simulate_with_constrained_true_follower() -> None:
     lq, lq_belief, lx0 = random_game(2, 3, 1, 2, 8, 1.1)
     loose = ConvexGame.from_lq(lq, follower=dict(u_lower=[-1e3] * 2, u_upper=[1e3] * 2))
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", lqb.ConditioningWarning)
+        warnings.simplefilter("ignore", ConditioningWarning)
         ref = so.simulate(lq, lx0, "open_loop", [lq_belief, None], times)
     got = so.simulate(loose, lx0, "open_loop", [loose.follower.with_quadratic(lq_belief), None],
                       times, backend="casadi")

@@ -32,7 +32,7 @@ from strategies import random_followers_game, random_game
 from tolerances import CONDITIONING
 
 import stackopt as so
-from stackopt.lq import followers as lqfollowers
+from stackopt.lq.followers import feedback_sweep, probe_direction
 
 EPS = CONDITIONING["perturbation"]
 
@@ -126,10 +126,10 @@ def test_optimal_results_survive_a_perturbation_of_A(k: int) -> None:
 def test_reported_case_is_not_optimal() -> None:
     game, beliefs, x0 = random_followers_game(8, 3, 3, 100, 3.5)
     # the ill-conditioning itself, by the perturbation of the report (1e-14 relative)
-    KL = lqfollowers.feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
+    KL = feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
                                     game.followers, 100).K_leader
     A = game.A * (1 + 1e-14 * np.random.default_rng(0).uniform(-1, 1, game.A.shape))
-    KL_moved = lqfollowers.feedback_sweep(A, game.B_leader, game.B_followers, game.leader,
+    KL_moved = feedback_sweep(A, game.B_leader, game.B_followers, game.leader,
                                           game.followers, 100).K_leader
     assert rel(KL_moved, KL) > 0.1
     with pytest.warns(so.InaccurateSolutionWarning, match="followers_sensitivity"):
@@ -149,19 +149,19 @@ def test_reported_case_is_not_optimal() -> None:
 def test_tangent_against_central_differences(seed: int) -> None:
     game, _, _ = random_followers_game(seed, 3, 2, 15, (0.5, 1.0, 2.0, 3.5)[seed])
     args = (game.B_leader, game.B_followers, game.leader, game.followers, 15)
-    sol = lqfollowers.feedback_sweep(game.A, *args, tangent=True)
-    plain = lqfollowers.feedback_sweep(game.A, *args)
+    sol = feedback_sweep(game.A, *args, tangent=True)
+    plain = feedback_sweep(game.A, *args)
     # the tangent leaves the recursion's numbers as they are, bit for bit
     assert np.array_equal(sol.K_leader, plain.K_leader)
     assert np.array_equal(sol.K_followers, plain.K_followers)
-    h, D = 1e-7, lqfollowers.probe_direction(game.A.shape)
-    up = lqfollowers.feedback_sweep(game.A * (1 + h * D), *args)
-    down = lqfollowers.feedback_sweep(game.A * (1 - h * D), *args)
+    h, D = 1e-7, probe_direction(game.A.shape)
+    up = feedback_sweep(game.A * (1 + h * D), *args)
+    down = feedback_sweep(game.A * (1 - h * D), *args)
     fd = (up.K_leader - down.K_leader) / (2 * h)
     assert sol.dK_leader is not None
     assert rel(sol.dK_leader, fd) <= CONDITIONING["tangent_vs_fd"]
     # the followers' response to the gains, with their derivative carried on
-    resp = lqfollowers.feedback_sweep(game.A, *args, K_leader=sol.K_leader, tangent=True,
+    resp = feedback_sweep(game.A, *args, K_leader=sol.K_leader, tangent=True,
                                       dK_leader=sol.dK_leader)
     assert resp.sensitivity == pytest.approx(sol.sensitivity, rel=1e-12)
     fdKF = (up.K_followers - down.K_followers) / (2 * h)

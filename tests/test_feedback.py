@@ -20,7 +20,8 @@ import stackopt as so
 from stackopt.games.convex import ConvexGame, PlayerModel
 from stackopt.games.nonlinear import NonlinearGame
 from stackopt.lq import affine as lqaffine
-from stackopt.lq import core as lqcore
+from stackopt.lq.feedback import fse
+from stackopt.lq.response import follower_feedback
 from stackopt.residuals import DEFAULT_TOL
 
 pytestmark = pytest.mark.casadi
@@ -40,7 +41,7 @@ CASES = [(0, 3, 2, 1, 30, 3.5), (1, 4, 1, 2, 60, 2.0), (2, 2, 1, 1, 100, 1.5),
 def test_affine_recursion_is_lqcore_fse_on_lq_data(case: tuple) -> None:
     game, belief, _ = random_game(*case)
     for b in (game.follower, belief):
-        ref = lqcore.fse(game, b)
+        ref = fse(game, b)
         approx = lqaffine.quadratic_lq_approximation(
             game.A, game.B_leader, game.B_follower,
             (game.leader.Q, game.leader.R, game.leader.Q_terminal), (b.Q, b.R, b.Q_terminal),
@@ -54,7 +55,7 @@ def test_affine_recursion_is_lqcore_fse_on_lq_data(case: tuple) -> None:
         assert np.all(sol.k_leader == 0) and np.all(sol.D_state == 0)
         # with the leader's gains given, the same recursion is the follower's best response
         br = lqaffine.fse_affine(approx, K_leader=ref.K_leader)
-        KF, _ = lqcore.follower_feedback(game, ref.K_leader, b)
+        KF, _ = follower_feedback(game, ref.K_leader, b)
         assert rel(br.K_follower, KF) <= ILQ["affine_vs_lqcore_rel"]
 
 

@@ -7,7 +7,8 @@ follower's KKT system as constraints, one sparse LU),
 stacked KKT system), :func:`~stackopt.lq.reference.followers_fse_reference`
 (backward induction on rollout values, the stage Nash in vec form, the
 leader by least squares), each follower's own Riccati best response to the
-others (:mod:`stackopt.lq.core`), and the two-player code for k = 1.  Random
+others (:mod:`stackopt.lq.response`, :mod:`stackopt.lq.open_loop`,
+:mod:`stackopt.lq.feedback`), and the two-player code for k = 1.  Random
 games have spectral radius up to 3.5 and horizons up to 100.
 """
 
@@ -24,9 +25,13 @@ from tolerances import FOLLOWERS
 
 import stackopt as so
 from stackopt import NashNotUnique
-from stackopt.lq import core as lqcore
-from stackopt.lq import followers as lqfollowers
 from stackopt.lq import reference as ref
+from stackopt.lq.feedback import fse
+from stackopt.lq.followers import feedback_sweep, olse, olse_blocks, olse_low_rank
+from stackopt.lq.nash import input_weights, nash_open_loop, nash_riccati
+from stackopt.lq.open_loop import olse_controls
+from stackopt.lq.ops import ConditioningWarning
+from stackopt.lq.response import follower_play_open_loop
 
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
@@ -122,7 +127,7 @@ def test_random_games_optimal_only_with_the_reference_numbers(
     belief = list(beliefs) if believe else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
-        warnings.simplefilter("ignore", lqcore.ConditioningWarning)
+        warnings.simplefilter("ignore", ConditioningWarning)
         try:
             res = so.solve(game, x0, info, belief=belief)
         except NashNotUnique:
@@ -159,7 +164,7 @@ def test_each_followers_play_is_its_own_best_response_to_the_others(
         others = [i for i in range(game.n_followers) if i != j]
         drive_B = np.hstack([game.B_leader] + [game.B_followers[i] for i in others])
         drive_u = np.hstack([res.u_leader] + [res.u_follower[i] for i in others])
-        best = lqcore.follower_play_open_loop(game.A, drive_B, B, cost, drive_u, x0)
+        best = follower_play_open_loop(game.A, drive_B, B, cost, drive_u, x0)
         assert rel_err(res.u_follower[j], best.u) <= FOLLOWERS["nash_vs_best_response"]
 
 
@@ -214,17 +219,17 @@ def test_one_element_sequence_gives_the_two_player_numbers(info: str, believe: b
 def test_the_k_follower_code_at_k1_is_the_two_player_code() -> None:
     game, _, x0 = random_followers_game(12, 5, 1, 25, 3.0)
     single = game.single_follower()
-    sol = lqfollowers.olse(game, x0, game.followers)
-    uL, _ = lqcore.olse_controls(single, x0)
+    sol = olse(game, x0, game.followers)
+    uL, _ = olse_controls(single, x0)
     assert rel_err(sol.u_leader, uL) <= FOLLOWERS["k1_vs_lqcore"]
-    fb = lqfollowers.feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
+    fb = feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
                                     game.followers, game.horizon)
-    two = lqcore.fse(single)
+    two = fse(single)
     assert rel_err(fb.K_leader, two.K_leader) <= FOLLOWERS["k1_vs_lqcore"]
     assert rel_err(fb.K_followers, two.K_follower) <= FOLLOWERS["k1_vs_lqcore"]
-    play = lqfollowers.nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers,
+    play = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers,
                                       uL, x0)
-    br = lqcore.follower_play_open_loop(game.A, game.B_leader, single.B_follower,
+    br = follower_play_open_loop(game.A, game.B_leader, single.B_follower,
                                         single.follower, uL, x0)
     assert rel_err(play.u[0], br.u) <= FOLLOWERS["k1_vs_lqcore"]
 
@@ -267,16 +272,16 @@ def test_a_game_solved_before_gives_the_numbers_of_a_game_never_solved(radius: f
 
 def test_the_olse_low_rank_factors_give_its_input_coupling() -> None:
     game, beliefs, _ = random_followers_game(5, 3, 3, 4, 1.5)
-    _, Sc, _, _ = lqfollowers.olse_blocks(game, tuple(beliefs))
-    G, Hinv = lqfollowers.olse_low_rank(game, tuple(beliefs))
+    _, Sc, _, _ = olse_blocks(game, tuple(beliefs))
+    G, Hinv = olse_low_rank(game, tuple(beliefs))
     assert rel_err(G @ np.linalg.solve(Hinv, G.T), Sc) <= FOLLOWERS["low_rank_factors"]
 
 
 @pytest.mark.parametrize("radius", [0.5, 3.5])
 def test_the_pivots_rcond_is_their_exact_1_norm_condition(radius: float) -> None:
     game, _, _ = random_followers_game(8, 4, 2, 12, radius)
-    ric = lqfollowers.nash_riccati(game.A, game.B_followers, game.followers, game.horizon)
-    S = np.hstack(lqfollowers.input_weights(game.B_followers, game.followers))
+    ric = nash_riccati(game.A, game.B_followers, game.followers, game.horizon)
+    S = np.hstack(input_weights(game.B_followers, game.followers))
     Pi = ric.Pi.reshape(game.horizon + 1, -1, game.n)
     rconds = [1.0 / np.linalg.cond(np.eye(game.n) + S @ Pi[t + 1], 1)
               for t in range(game.horizon)]

@@ -32,7 +32,7 @@ import stackopt as so
 from stackopt.games.convex import ConvexGame
 from stackopt.games.nonlinear import NonlinearGame
 from stackopt.lq import affine as lqaffine
-from stackopt.lq import followers as lqfollowers
+from stackopt.lq.followers import feedback_sweep
 
 pytestmark = pytest.mark.casadi
 
@@ -144,7 +144,7 @@ LQ_CASES = [(0, 3, 2, 10, 0.8), (1, 4, 3, 30, 1.6), (2, 3, 2, 60, 3.5), (3, 5, 3
 def test_affine_step_on_lq_games_is_the_closed_form_feedback_sweep(case: tuple[Any, ...]) -> None:
     game, _, _ = random_followers_game(*case)
     sol = lqaffine.fse_affine(lq_approximation(game))
-    fb = lqfollowers.feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
+    fb = feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
                                     game.followers, game.horizon)
     assert rel(sol.K_leader, fb.K_leader) <= ILQ["vs_fse_rel"]
     assert rel(sol.K_follower, fb.K_followers) <= ILQ["vs_fse_rel"]

@@ -14,7 +14,7 @@ from stackopt.problems import get
 from tolerances import PAPER, PIPELINE
 
 import stackopt as so
-from stackopt.lq import core as lq
+from stackopt.lq.feedback import fse_gains
 
 TWO_DEC = PAPER["two_decimals_abs"]
 
@@ -97,7 +97,7 @@ def test_app_c_follower_gains_are_true_br_not_belief_equilibrium(app_c: tuple) -
     # NOTES.md: the paper's K^{F'} is the TRUE follower's BR to K^{L'}, not the
     # follower gains of the FSE under b'.
     prob, _, alt = app_c
-    _, kf_belief = lq.fse_gains(prob.game, prob.alternative)
+    _, kf_belief = fse_gains(prob.game, prob.alternative)
     assert np.max(np.abs(kf_belief[:, 0, 0] - alt.K_follower[:, 0, 0])) > 0.05
 
 

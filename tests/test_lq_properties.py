@@ -11,7 +11,16 @@ from strategies import games, random_game
 from tolerances import LQ
 
 import stackopt as so
-from stackopt.lq import core as lq
+from stackopt.lq import open_loop as lqopenloop
+from stackopt.lq.feedback import fse_gains
+from stackopt.lq.open_loop import olse_maps
+from stackopt.lq.ops import ConditioningWarning
+from stackopt.lq.response import (
+    follower_play_open_loop,
+    follower_response_map,
+    follower_response_open_loop,
+)
+from stackopt.lq.rollout import follower_gradient, rollout
 
 PROPS = settings(max_examples=60, deadline=None)
 
@@ -37,16 +46,16 @@ def test_follower_br_is_stationary_and_minimal(case: tuple) -> None:
     rng = np.random.default_rng(0)
     uL = rng.standard_normal((game.horizon, game.m_leader))
     args = (game.A, game.B_leader, game.B_follower)
-    uF = lq.follower_response_open_loop(*args, game.follower, uL, x0)
-    x = lq.rollout(*args, x0, uL, uF)
-    grad = lq.follower_gradient(game.A, game.B_follower, game.follower, x, uF)
+    uF = follower_response_open_loop(*args, game.follower, uL, x0)
+    x = rollout(*args, x0, uL, uF)
+    grad = follower_gradient(game.A, game.B_follower, game.follower, x, uF)
     J = game.follower.total(x, uF)
     scale = max(1.0, np.max(np.abs(uF))) * max(1.0, J)
     assert np.max(np.abs(grad)) <= LQ["stationarity_rel"] * scale
     for d in perturbation_directions(rng, uF.shape):
         for h in (1e-3, 1e-1):
             up = uF + h * d
-            assert game.follower.total(lq.rollout(*args, x0, uL, up), up) >= J * (1 - 1e-12)
+            assert game.follower.total(rollout(*args, x0, uL, up), up) >= J * (1 - 1e-12)
 
 
 @PROPS
@@ -56,9 +65,9 @@ def test_follower_br_matches_paper_affine_map(case: tuple) -> None:
     game, _, x0 = case
     uL = np.random.default_rng(1).standard_normal((game.horizon, game.m_leader))
     args = (game.A, game.B_leader, game.B_follower, game.follower)
-    G_hat, H_hat = lq.follower_response_map(*args, game.horizon)
+    G_hat, H_hat = follower_response_map(*args, game.horizon)
     batch = (G_hat @ uL.ravel() + H_hat @ x0).reshape(game.horizon, -1)
-    np.testing.assert_allclose(lq.follower_response_open_loop(*args, uL, x0), batch,
+    np.testing.assert_allclose(follower_response_open_loop(*args, uL, x0), batch,
                                rtol=1e-6, atol=1e-8 * max(1.0, np.max(np.abs(batch))))
 
 
@@ -68,11 +77,11 @@ def test_olse_not_improved_by_any_perturbation(case: tuple) -> None:
     """The OLSE under b: no perturbation of u^L lowers J^L when the follower responds as b."""
     game, belief, x0 = case
     args = (game.A, game.B_leader, game.B_follower)
-    uL = np.einsum("tmn,n->tm", lq.olse_maps(game, belief).L, x0)
+    uL = np.einsum("tmn,n->tm", olse_maps(game, belief).L, x0)
 
     def leader_cost(u: np.ndarray) -> float:
-        uF = lq.follower_response_open_loop(*args, belief, u, x0)
-        return game.leader.total(lq.rollout(*args, x0, u, uF), u)
+        uF = follower_response_open_loop(*args, belief, u, x0)
+        return game.leader.total(rollout(*args, x0, u, uF), u)
 
     J = leader_cost(uL)
     rng = np.random.default_rng(2)
@@ -85,8 +94,8 @@ def test_olse_not_improved_by_any_perturbation(case: tuple) -> None:
 @given(games(max_radius=1.5))
 def test_recursion_equals_sparse_solve(case: tuple) -> None:
     game, belief, _ = case
-    rec = lq.olse_maps(game, belief, method="recursion")
-    sparse = lq.olse_maps(game, belief, method="sparse")
+    rec = olse_maps(game, belief, method="recursion")
+    sparse = olse_maps(game, belief, method="sparse")
     assert rec.method == "recursion"
     assert rel_err(rec.L, sparse.L) <= LQ["recursion_vs_sparse"]
     assert rel_err(rec.F, sparse.F) <= LQ["recursion_vs_sparse"]
@@ -96,8 +105,8 @@ def test_recursion_equals_sparse_solve(case: tuple) -> None:
 @given(games(max_n=4, max_T=10, max_radius=0.95))
 def test_batch_formula_agrees_on_stable_games(case: tuple) -> None:
     game, belief, _ = case
-    rec = lq.olse_maps(game, belief)
-    batch = lq.olse_maps(game, belief, method="batch")
+    rec = olse_maps(game, belief)
+    batch = olse_maps(game, belief, method="batch")
     assert rel_err(batch.L, rec.L) <= LQ["batch_vs_recursion"]
 
 
@@ -121,7 +130,7 @@ def test_fse_is_time_consistent(case: tuple) -> None:
     game, belief, x0 = case
     full = so.solve(game, x0, info="feedback", belief=belief)
     for t in range(game.horizon):
-        KL, _ = lq.fse_gains(game.remaining(t), belief)
+        KL, _ = fse_gains(game.remaining(t), belief)
         np.testing.assert_allclose(KL, full.K_leader[t:], rtol=1e-12, atol=1e-14)
     times = list(range(0, game.horizon, 2))
     sim = so.simulate(game, x0, "feedback", [belief] * len(times), times)
@@ -178,10 +187,10 @@ def test_feedback_br_is_optimal_among_all_follower_sequences(case: tuple) -> Non
 
 def test_recursion_falls_back_to_sparse_with_warning(monkeypatch: pytest.MonkeyPatch) -> None:
     game, belief, x0 = random_game(7, 4, 2, 1, 12, 1.3)
-    expected = lq.olse_maps(game, belief, method="sparse")
-    monkeypatch.setattr(lq, "RECURSION_RTOL", 0.0)  # every residual now "fails" the check
-    with pytest.warns(lq.ConditioningWarning, match="falling back to the sparse solve"):
-        maps = lq.olse_maps(game, belief)
+    expected = olse_maps(game, belief, method="sparse")
+    monkeypatch.setattr(lqopenloop, "RECURSION_RTOL", 0.0)  # every residual now "fails" the check
+    with pytest.warns(ConditioningWarning, match="falling back to the sparse solve"):
+        maps = olse_maps(game, belief)
     assert maps.method == "sparse"
     np.testing.assert_array_equal(maps.L, expected.L)
 
@@ -189,7 +198,7 @@ def test_recursion_falls_back_to_sparse_with_warning(monkeypatch: pytest.MonkeyP
 def test_unstable_long_horizon_recursion_needs_no_fallback() -> None:
     game, belief, x0 = random_game(3, 6, 2, 2, 15, 1.4)
     with warnings.catch_warnings():
-        warnings.simplefilter("error", lq.ConditioningWarning)
+        warnings.simplefilter("error", ConditioningWarning)
         res = so.solve(game, x0, belief=belief)
     assert res.status is so.Status.OPTIMAL
     assert res.residuals["tpbvp"] < 1e-12
@@ -209,7 +218,7 @@ def test_strongly_unstable_open_loop_is_accurate(a: float, T: int) -> None:
     assert max(res.residuals.values()) < 1e-10
     np.testing.assert_allclose(res.u_leader, sparse.u_leader, rtol=1e-9, atol=1e-12)
     idle = np.zeros((T, 1))
-    play = lq.follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
+    play = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
                                       idle, np.array([1.0]))
     assert res.leader_cost <= game.leader.total(play.x, idle) * (1 + 1e-12)
 

@@ -19,8 +19,17 @@ from strategies import random_game
 from tolerances import LQCORE
 
 import stackopt as so
-from stackopt.lq import core as lq
+from stackopt.lq import feedback as lqfeedback
 from stackopt.lq import reference as ref
+from stackopt.lq import rollout as lqrollout
+from stackopt.lq.open_loop import _tpbvp_blocks, olse_maps, olse_sweep, tpbvp_sparse
+from stackopt.lq.ops import ConditioningWarning, Weights
+from stackopt.lq.response import (
+    follower_feedback,
+    follower_feedback_sweep,
+    follower_open_loop,
+    follower_play_open_loop,
+)
 
 PROPS = settings(max_examples=40, deadline=None)
 
@@ -39,15 +48,15 @@ def game_stacks(draw: st.DrawFn, max_T: int = 30, max_radius: float = 3.5
                         draw(st.floats(0.3, max_radius))) for _ in range(3)]
 
 
-def _stack(cases: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, lq.Weights, lq.Weights,
-                                 lq.Weights]:
+def _stack(cases: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, Weights, Weights,
+                                 Weights]:
     games = [g for g, _, _ in cases]
     A = np.stack([g.A for g in games])
     BL = np.stack([g.B_leader for g in games])
     BF = np.stack([g.B_follower for g in games])
 
-    def weights(costs: list[so.QuadraticCost]) -> lq.Weights:
-        return lq.Weights(np.stack([c.Q for c in costs]), np.stack([c.R for c in costs]),
+    def weights(costs: list[so.QuadraticCost]) -> Weights:
+        return Weights(np.stack([c.Q for c in costs]), np.stack([c.R for c in costs]),
                           np.stack([c.Q_terminal for c in costs]))
 
     return (A, BL, BF, weights([g.leader for g in games]), weights([g.follower for g in games]),
@@ -62,14 +71,14 @@ def test_batched_olse_sweep_equals_single_games(cases: list) -> None:
     # The stack takes the Woodbury step, the single game LAPACK gesv on I + S_c P.
     A, BL, BF, leader, _, belief = _stack(cases)
     T = cases[0][0].horizon
-    sweep = lq.olse_sweep(A, BL, BF, leader, belief, T)
+    sweep = olse_sweep(A, BL, BF, leader, belief, T)
     for i, (game, b, x0) in enumerate(cases):
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", lq.ConditioningWarning)
-            single = lq.olse_maps(game, b)
+            warnings.simplefilter("ignore", ConditioningWarning)
+            single = olse_maps(game, b)
         if single.method != "recursion":       # ill-conditioned: no recursion to compare
             continue
-        one = lq.olse_sweep(game.A, game.B_leader, game.B_follower, game.leader, b, T)
+        one = olse_sweep(game.A, game.B_leader, game.B_follower, game.leader, b, T)
         assert rel_err(sweep.F[:, i], one.F) <= LQCORE["batched_vs_single"]
         assert rel_err(sweep.P[:, i], one.P) <= LQCORE["batched_vs_single"]
         Z0 = np.vstack([np.eye(game.n), np.zeros((game.n, game.n))])
@@ -87,10 +96,10 @@ def test_batched_fse_and_fb_response_equal_single_games(cases: list) -> None:
     A, BL, BF, leader, truth, belief = _stack(cases)
     T = cases[0][0].horizon
     with np.errstate(all="ignore"):
-        sol = lq.fse_sweep(A, BL, BF, leader, belief, T)
-        KF, VF = lq.follower_feedback_sweep(A, BL, BF, sol.K_leader, truth)
+        sol = lqfeedback.fse_sweep(A, BL, BF, leader, belief, T)
+        KF, VF = follower_feedback_sweep(A, BL, BF, sol.K_leader, truth)
     for i, (game, b, _) in enumerate(cases):
-        one = lq.fse(game, b)
+        one = lqfeedback.fse(game, b)
         if not all(np.all(np.isfinite(a)) for a in (one.V_leader, one.V_follower)):
             continue
         for got, want in ((sol.K_leader[:, i], one.K_leader), (sol.K_follower[:, i],
@@ -98,7 +107,7 @@ def test_batched_fse_and_fb_response_equal_single_games(cases: list) -> None:
                           (sol.V_leader[:, i], one.V_leader), (sol.V_follower[:, i],
                                                                  one.V_follower)):
             assert rel_err(got, want) <= LQCORE["batched_vs_single"]
-        KF1, VF1 = lq.follower_feedback(game, one.K_leader)
+        KF1, VF1 = follower_feedback(game, one.K_leader)
         assert rel_err(KF[:, i], KF1) <= LQCORE["batched_vs_single"]
         assert rel_err(VF[:, i], VF1) <= LQCORE["batched_vs_single"]
 
@@ -112,10 +121,10 @@ def test_batched_follower_open_loop_equals_single_games(cases: list) -> None:
     U = rng.standard_normal((T, 3, BL.shape[-1], 2))
     X0 = rng.standard_normal((3, A.shape[-1], 2))
     with np.errstate(all="ignore"):
-        u, x, p = lq.follower_open_loop(A, BL, BF, truth, U, X0)
+        u, x, p = follower_open_loop(A, BL, BF, truth, U, X0)
     for i, (game, _, _) in enumerate(cases):
         for j in range(2):
-            play = lq.follower_play_open_loop(game.A, game.B_leader, game.B_follower,
+            play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
                                               game.follower, U[:, i, :, j], X0[i, :, j])
             if not np.all(np.isfinite(play.p)):
                 continue
@@ -129,12 +138,12 @@ def test_rollout_and_gradient_broadcast_over_a_batch() -> None:
     rng = np.random.default_rng(0)
     uL, uF = rng.standard_normal((12, 3, 2)), rng.standard_normal((12, 3, 1))
     X0 = np.stack([x0, -x0, 2 * x0])
-    x = lq.rollout(game.A, game.B_leader, game.B_follower, X0, uL, uF)
-    g = lq.follower_gradient(game.A, game.B_follower, game.follower, x, uF)
+    x = lqrollout.rollout(game.A, game.B_leader, game.B_follower, X0, uL, uF)
+    g = lqrollout.follower_gradient(game.A, game.B_follower, game.follower, x, uF)
     for i in range(3):
-        xi = lq.rollout(game.A, game.B_leader, game.B_follower, X0[i], uL[:, i], uF[:, i])
+        xi = lqrollout.rollout(game.A, game.B_leader, game.B_follower, X0[i], uL[:, i], uF[:, i])
         assert rel_err(x[:, i], xi) <= LQCORE["same_operations"]
-        gi = lq.follower_gradient(game.A, game.B_follower, game.follower, xi, uF[:, i])
+        gi = lqrollout.follower_gradient(game.A, game.B_follower, game.follower, xi, uF[:, i])
         assert rel_err(g[:, i], gi) <= LQCORE["same_operations"]
 
 
@@ -153,30 +162,30 @@ def test_time_varying_path_with_constant_matrices_is_the_invariant_one(cases: li
     rng = np.random.default_rng(1)
     uL = rng.standard_normal((T, game.m_leader))
     uF = rng.standard_normal((T, game.m_follower))
-    ti = lq.rollout(game.A, game.B_leader, game.B_follower, x0, uL, uF)
-    tv = lq.rollout(A, BL, BF, x0, uL, uF, time_varying=True)
+    ti = lqrollout.rollout(game.A, game.B_leader, game.B_follower, x0, uL, uF)
+    tv = lqrollout.rollout(A, BL, BF, x0, uL, uF, time_varying=True)
     assert rel_err(tv, ti) <= LQCORE["same_operations"]
-    assert rel_err(lq.follower_gradient(A, BF, game.follower, tv, uF, time_varying=True),
-                   lq.follower_gradient(game.A, game.B_follower, game.follower, ti, uF)) \
+    assert rel_err(lqrollout.follower_gradient(A, BF, game.follower, tv, uF, time_varying=True),
+                   lqrollout.follower_gradient(game.A, game.B_follower, game.follower, ti, uF)) \
         <= LQCORE["same_operations"]
     for B, Bs in ((game.B_leader, BL), (game.B_follower, BF)):
-        for got, want in zip(lq.prediction_matrices(A, Bs, T, time_varying=True),
-                             lq.prediction_matrices(game.A, B, T)):
+        for got, want in zip(lqrollout.prediction_matrices(A, Bs, T, time_varying=True),
+                             lqrollout.prediction_matrices(game.A, B, T)):
             assert rel_err(got, want) <= LQCORE["same_operations"]
-    play = lq.follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
+    play = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
                                       uL, x0)
-    tv_play = lq.follower_play_open_loop(A, BL, BF, game.follower, uL, x0, time_varying=True)
+    tv_play = follower_play_open_loop(A, BL, BF, game.follower, uL, x0, time_varying=True)
     assert rel_err(tv_play.u, play.u) <= LQCORE["same_operations"]
-    fse = lq.fse(game, belief)
-    tv_fse = lq.fse_sweep(A, BL, BF, game.leader, belief, T, time_varying=True)
+    fse = lqfeedback.fse(game, belief)
+    tv_fse = lqfeedback.fse_sweep(A, BL, BF, game.leader, belief, T, time_varying=True)
     assert rel_err(tv_fse.K_leader, fse.K_leader) <= LQCORE["same_operations"]
     # the time-varying OLSE sweep takes the Woodbury step: agreement, not identity
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", lq.ConditioningWarning)
-        single = lq.olse_maps(game, belief)
+        warnings.simplefilter("ignore", ConditioningWarning)
+        single = olse_maps(game, belief)
     if single.method == "recursion":
-        tv_sweep = lq.olse_sweep(A, BL, BF, game.leader, belief, T, time_varying=True)
-        one = lq.olse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
+        tv_sweep = olse_sweep(A, BL, BF, game.leader, belief, T, time_varying=True)
+        one = olse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
         assert rel_err(tv_sweep.P, one.P) <= LQCORE["batched_vs_single"]
 
 
@@ -191,7 +200,7 @@ def test_time_varying_follower_response_is_its_sparse_kkt_solution(seed: int, n:
     cost = game.follower
     uL = rng.standard_normal((T, 1))
     with np.errstate(all="ignore"):
-        play = lq.follower_play_open_loop(A, BL, BF, cost, uL, x0, time_varying=True)
+        play = follower_play_open_loop(A, BL, BF, cost, uL, x0, time_varying=True)
     drive = np.einsum("tij,tj->ti", BL, uL)[..., None]
     u, x, p = ref.follower_open_loop_sparse(A, BF, cost, drive, x0[:, None])
     if not np.all(np.isfinite(play.x)):
@@ -200,7 +209,7 @@ def test_time_varying_follower_response_is_its_sparse_kkt_solution(seed: int, n:
     assert rel_err(play.x, x[..., 0]) <= LQCORE["core_vs_reference"]
     assert rel_err(play.p, p[..., 0]) <= LQCORE["core_vs_reference"]
     # and the adjoint gradient of J^F vanishes at the response
-    grad = lq.follower_gradient(A, BF, cost, play.x, play.u, time_varying=True)
+    grad = lqrollout.follower_gradient(A, BF, cost, play.x, play.u, time_varying=True)
     scale = np.max(np.abs(cost.R @ play.u.T)) + np.max(np.abs(play.p))
     assert np.max(np.abs(grad)) <= LQCORE["core_vs_reference"] * max(scale, 1e-300)
 
@@ -219,12 +228,12 @@ def test_olse_recursion_is_the_sparse_tpbvp_solution(seed: int, n: int, mL: int,
     radius, T = shape
     game, belief, x0 = random_game(seed, n, mL, mF, T, radius)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", lq.ConditioningWarning)
-        rec = lq.olse_maps(game, belief)
+        warnings.simplefilter("ignore", ConditioningWarning)
+        rec = olse_maps(game, belief)
     if rec.method != "recursion":
         return
-    blocks = lq._tpbvp_blocks(game, belief)
-    z, q = lq.tpbvp_sparse(blocks, T, np.vstack([np.eye(n), np.zeros((n, n))]))
+    blocks = _tpbvp_blocks(game, belief)
+    z, q = tpbvp_sparse(blocks, T, np.vstack([np.eye(n), np.zeros((n, n))]))
     assert rec.z is not None and rec.q is not None
     assert rel_err(rec.z, z) <= LQCORE["core_vs_reference"]
     assert rel_err(rec.q[1:], q[1:]) <= LQCORE["core_vs_reference"]
@@ -239,7 +248,7 @@ def test_follower_open_loop_is_the_sparse_kkt_solution(seed: int, n: int, mL: in
     game, _, x0 = random_game(seed, n, mL, mF, T, radius)
     uL = np.random.default_rng(seed).standard_normal((T, mL))
     with np.errstate(all="ignore"):
-        play = lq.follower_play_open_loop(game.A, game.B_leader, game.B_follower,
+        play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
                                           game.follower, uL, x0)
     if not np.all(np.isfinite(play.p)):
         return
@@ -255,11 +264,11 @@ def test_follower_open_loop_is_the_sparse_kkt_solution(seed: int, n: int, mL: in
 def test_fse_and_fb_response_are_the_rollout_references(seed: int, n: int, mL: int, mF: int,
                                                         radius: float, T: int) -> None:
     game, belief, _ = random_game(seed, n, mL, mF, T, radius)
-    sol = lq.fse(game, belief)
+    sol = lqfeedback.fse(game, belief)
     KL, KF = ref.fse_reference(game, belief)
     assert rel_err(sol.K_leader, KL) <= LQCORE["fb_vs_reference"]
     assert rel_err(sol.K_follower, KF) <= LQCORE["fb_vs_reference"]
-    KF_true, VF_true = lq.follower_feedback(game, sol.K_leader)
+    KF_true, VF_true = follower_feedback(game, sol.K_leader)
     KF_ref, VF_ref = ref.follower_feedback_reference(game, sol.K_leader)
     assert rel_err(KF_true, KF_ref) <= LQCORE["fb_vs_reference"]
     assert rel_err(VF_true, VF_ref) <= LQCORE["fb_vs_reference"]
@@ -268,11 +277,11 @@ def test_fse_and_fb_response_are_the_rollout_references(seed: int, n: int, mL: i
 def test_reference_paths_reject_nothing_silently() -> None:
     """The reference FB response is optimal: no perturbed gain does better for the follower."""
     game, belief, x0 = random_game(11, 3, 1, 1, 8, 1.3)
-    KL = lq.fse(game, belief).K_leader
+    KL = lqfeedback.fse(game, belief).K_leader
     KF, _ = ref.follower_feedback_reference(game, KL)
 
     def follower_cost(gains: np.ndarray) -> float:
-        x, uL, uF = lq.feedback_rollout(game, x0, KL, gains)
+        x, uL, uF = lqrollout.feedback_rollout(game, x0, KL, gains)
         return game.follower_cost(x, uL, uF)
 
     best = follower_cost(KF)
@@ -284,10 +293,10 @@ def test_reference_paths_reject_nothing_silently() -> None:
 @pytest.mark.parametrize("T", [0, 1])
 def test_short_horizons(T: int) -> None:
     game, belief, x0 = random_game(2, 3, 1, 2, max(T, 1), 1.2)
-    sweep = lq.olse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
+    sweep = olse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
     assert sweep.P.shape == (T + 1, 6, 6) and sweep.F.shape == (T, 6, 6)
-    u, x, p = lq.follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
+    u, x, p = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
                                     np.zeros((T, 1, 2)), np.ones((3, 2)))
     assert u.shape == (T, 2, 2) and x.shape == (T + 1, 3, 2) and p.shape == (T + 1, 3, 2)
-    sol = lq.fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
+    sol = lqfeedback.fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
     assert sol.K_leader.shape == (T, 1, 3) and sol.V_leader.shape == (T + 1, 3, 3)

@@ -533,10 +533,10 @@ def test_conversions_are_exact() -> None:
     rng = np.random.default_rng(0)
     uL, uF = rng.standard_normal((6, 1)), rng.standard_normal((6, 1))
     x = nl.rollout([1.0, -1.0], uL, uF)
-    from stackopt.lq import core as lqcore
+    from stackopt.lq import rollout as lqrollout
 
     # the same products, summed in another order: equal to rounding
-    np.testing.assert_allclose(x, lqcore.rollout(lq.A, lq.B_leader, lq.B_follower,
+    np.testing.assert_allclose(x, lqrollout.rollout(lq.A, lq.B_leader, lq.B_follower,
                                                  np.array([1.0, -1.0]), uL, uF), rtol=1e-14)
     assert nl.leader_cost(x, uL, uF) == pytest.approx(lq.leader_cost(x, uL, uF), rel=1e-15)
     # the symbolic dynamics of a converted game are the matrices too

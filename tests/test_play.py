@@ -21,7 +21,7 @@ from tolerances import PIPELINE
 
 import stackopt as so
 from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
-from stackopt.lq import core as lqcore
+from stackopt.lq.ops import ConditioningWarning
 from stackopt.pipeline.realize import grade
 from stackopt.residuals import DEFAULT_TOL, GROSS_TOL, relative
 from stackopt.result import Status
@@ -432,7 +432,7 @@ def test_result_to_dict_is_json_and_summary_reads() -> None:
 def test_warnings_form_a_hierarchy() -> None:
     assert issubclass(so.InaccurateSolutionWarning, so.StackoptWarning)
     assert issubclass(so.StackoptWarning, UserWarning)
-    assert issubclass(lqcore.ConditioningWarning, UserWarning)
+    assert issubclass(ConditioningWarning, UserWarning)
     game, x0 = _lq()
     with pytest.warns(so.InaccurateSolutionWarning) as record:
         so.solve(game, 1e300 * x0)

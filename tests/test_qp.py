@@ -22,7 +22,8 @@ from tolerances import QP
 
 import stackopt as so
 from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
-from stackopt.lq import core as lq
+from stackopt.lq.response import follower_response_map, follower_response_open_loop
+from stackopt.lq.rollout import follower_gradient, prediction_matrices, rollout
 
 cp = pytest.importorskip("cvxpy")
 qp = pytest.importorskip("stackopt.backends.qp.backend")
@@ -46,8 +47,8 @@ def sym_sqrt(M: np.ndarray) -> np.ndarray:
 def condensed(game: so.LQGame, cost: so.QuadraticCost) -> tuple[np.ndarray, ...]:
     """Paper's H, G^L, G^F and the stacked weights of ``cost``."""
     T = game.horizon
-    H, GL = lq.prediction_matrices(game.A, game.B_leader, T)
-    _, GF = lq.prediction_matrices(game.A, game.B_follower, T)
+    H, GL = prediction_matrices(game.A, game.B_leader, T)
+    _, GF = prediction_matrices(game.A, game.B_follower, T)
     Qbar = scipy.linalg.block_diag(*([cost.Q] * T + [cost.Q_terminal]))
     Rbar = scipy.linalg.block_diag(*([cost.R] * T))
     return H, GL, GF, Qbar, Rbar
@@ -75,7 +76,7 @@ def leader_box_plan(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarray, l
                     hi: float) -> np.ndarray:
     """The leader's bound-constrained plan with the paper's batch BR map substituted."""
     T = game.horizon
-    G_hat, H_hat = lq.follower_response_map(game.A, game.B_leader, game.B_follower, belief, T)
+    G_hat, H_hat = follower_response_map(game.A, game.B_leader, game.B_follower, belief, T)
     H, GL, GF, QL, RL = condensed(game, game.leader)
     SQ, SR = sym_sqrt(QL), sym_sqrt(RL)
     M = np.vstack([SQ @ (GL + GF @ G_hat), SR])
@@ -326,7 +327,7 @@ def test_leader_state_rows_active_satisfy_kkt(seed: int) -> None:
     # row holds on the states the leader predicts (belief BR), as in the QP.
     game, belief, x0 = random_game(seed, 3, 1, 1, 8, 1.1)
     T = game.horizon
-    G_hat, H_hat = lq.follower_response_map(game.A, game.B_leader, game.B_follower, belief, T)
+    G_hat, H_hat = follower_response_map(game.A, game.B_leader, game.B_follower, belief, T)
     H, GL, GF, QL, RL = condensed(game, game.leader)
     Geff, h = GL + GF @ G_hat, (H + GF @ H_hat) @ x0
     free = so.solve(game, x0, belief=belief).u_leader.ravel()
@@ -362,7 +363,7 @@ def test_random_constrained_games_status_and_kkt(seed: int) -> None:
     row = LinearConstraint(C_u=C_u, d=[d], C_x=C_x)
     limited = ConvexGame.from_lq(game, leader=dict(u_lower=[-lim], u_upper=[lim],
                                                    linear_constraints=(row,)))
-    G_hat, H_hat = lq.follower_response_map(game.A, game.B_leader, game.B_follower, belief, T)
+    G_hat, H_hat = follower_response_map(game.A, game.B_leader, game.B_follower, belief, T)
     H, GL, GF, QL, RL = condensed(game, game.leader)
     Geff, h = GL + GF @ G_hat, (H + GF @ H_hat) @ x0
     Cx_big = np.hstack([np.kron(np.eye(T), C_x), np.zeros((T, n))])
@@ -394,7 +395,7 @@ def test_random_constrained_games_status_and_kkt(seed: int) -> None:
 def test_follower_response_qp_with_inactive_limits_is_the_riccati_br(case: tuple) -> None:
     game, _, x0 = case
     uL = np.random.default_rng(3).standard_normal((game.horizon, game.m_leader))
-    ref = lq.follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
+    ref = follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
                                          uL, x0)
     wide = 10.0 * (1.0 + float(np.max(np.abs(ref))))
     m = game.m_follower
@@ -413,7 +414,7 @@ def test_follower_response_qp_with_active_limits_satisfies_kkt(case: tuple) -> N
     game, _, x0 = case
     uL = np.random.default_rng(4).standard_normal((game.horizon, game.m_leader))
     args = (game.A, game.B_leader, game.B_follower)
-    free = lq.follower_response_open_loop(*args, game.follower, uL, x0)
+    free = follower_response_open_loop(*args, game.follower, uL, x0)
     lim = 0.5 * float(np.max(np.abs(free)))
     m = game.m_follower
     limited = ConvexGame.from_lq(game, follower=dict(u_lower=[-lim] * m, u_upper=[lim] * m))
@@ -421,8 +422,8 @@ def test_follower_response_qp_with_active_limits_satisfies_kkt(case: tuple) -> N
     assert status.ok
     # KKT of the box QP as the natural residual u - P(u - grad) (no active-set
     # guessing), the gradient by the adjoint of the lq module.
-    x = lq.rollout(*args, x0, uL, uF)
-    grad = lq.follower_gradient(game.A, game.B_follower, game.follower, x, uF)
+    x = rollout(*args, x0, uL, uF)
+    grad = follower_gradient(game.A, game.B_follower, game.follower, x, uF)
     natural = uF - np.clip(uF - grad, -lim, lim)
     assert np.all(np.abs(uF) <= lim * (1 + 1e-9))
     assert np.max(np.abs(natural)) <= QP["kkt_rel"] * (1.0 + np.max(np.abs(grad)))
@@ -436,9 +437,9 @@ def test_follower_response_qp_with_state_rows_satisfies_kkt() -> None:
     game, _, x0 = random_game(11, 3, 1, 1, 9, 1.2)
     T = game.horizon
     uL = np.random.default_rng(5).standard_normal((T, 1))
-    free = lq.follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
+    free = follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
                                           uL, x0)
-    x_free = lq.rollout(game.A, game.B_leader, game.B_follower, x0, uL, free)
+    x_free = rollout(game.A, game.B_leader, game.B_follower, x0, uL, free)
     C_x = np.array([[0.5, 0.0, -0.4]])
     level = x_free[:-1] @ C_x[0] - free[:, 0]
     d = 0.5 * float(np.max(level))

@@ -20,7 +20,10 @@ from strategies import games, random_affine_cost, random_affine_game, random_gam
 from tolerances import CASADI, ILQ, LQCORE, MONTECARLO, QP, TERMS
 
 import stackopt as so
-from stackopt.lq import core as lqcore
+from stackopt.lq.feedback import _fse_affine, fse
+from stackopt.lq.open_loop import _olse_maps_affine, olse_maps
+from stackopt.lq.ops import ConditioningWarning
+from stackopt.lq.response import follower_play_open_loop
 
 # (seed, n, m_L, m_F, T, spectral radius): unstable games and long horizons included.
 CASES = [(0, 3, 1, 1, 20, 0.9), (1, 4, 2, 1, 60, 1.5), (2, 3, 1, 2, 100, 3.5),
@@ -125,11 +128,11 @@ def test_lifted_paths_reduce_to_the_papers_recursions() -> None:
     for seed in range(3):
         game, belief, x0 = random_game(seed, 4, 2, 1, 50, 2.0)
         Z0 = np.concatenate([x0, np.zeros(4)])[:, None]
-        plain = lqcore.olse_maps(game, belief, Z0=Z0)
-        lifted = lqcore._olse_maps_affine(game, belief, "recursion", Z0)
+        plain = olse_maps(game, belief, Z0=Z0)
+        lifted = _olse_maps_affine(game, belief, "recursion", Z0)
         assert _rel(lifted.L, plain.L) <= LQCORE["core_vs_reference"]
         assert np.abs(lifted.L_offset).max() == 0.0
-        ref, aff = lqcore.fse(game, belief), lqcore._fse_affine(game, belief)
+        ref, aff = fse(game, belief), _fse_affine(game, belief)
         assert _rel(aff.K_leader, ref.K_leader) <= LQCORE["fb_vs_reference"]
         assert _rel(aff.K_follower, ref.K_follower) <= LQCORE["fb_vs_reference"]
 
@@ -178,7 +181,7 @@ def test_open_loop_matches_sparse_kkt_reference(case: tuple, with_belief: bool) 
     game, belief, x0 = random_affine_game(*case)
     b = belief if with_belief else None
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", lqcore.ConditioningWarning)
+        warnings.simplefilter("ignore", ConditioningWarning)
         r = so.solve(game, x0, belief=b)
     assert r.status == so.Status.OPTIMAL, r.residuals
     plan = reference.olse(game, belief if with_belief else game.follower, x0)
@@ -197,7 +200,7 @@ def test_open_loop_property_against_the_reference(drawn: tuple) -> None:
     """Random games (1..5 states, horizons up to 40, spectral radius up to 3.5), any belief."""
     game, belief, x0 = drawn
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", lqcore.ConditioningWarning)
+        warnings.simplefilter("ignore", ConditioningWarning)
         r = so.solve(game, x0, belief=belief)
     assert r.status == so.Status.OPTIMAL, r.residuals
     plan = reference.olse(game, belief, x0)
@@ -342,7 +345,7 @@ def test_follower_response_with_terms_on_time_varying_dynamics() -> None:
     BL = np.broadcast_to(game.B_leader, (T, 3, 1))
     BF = np.broadcast_to(game.B_follower, (T, 3, 1))
     plan = np.random.default_rng(1).standard_normal((T, 1))
-    play = lqcore.follower_play_open_loop(A, BL, BF, game.follower, plan, x0,
+    play = follower_play_open_loop(A, BL, BF, game.follower, plan, x0,
                                           time_varying=True)
     x, uF = reference.follower_response_tv(A, BL, BF, game.follower, plan, x0)
     assert _rel(play.u, uF) <= LQCORE["core_vs_reference"]

@@ -16,7 +16,10 @@ from strategies import random_game
 from tolerances import SEARCH
 
 import stackopt as so
-from stackopt.lq import core as lq
+from stackopt.lq import open_loop as lqopenloop
+from stackopt.lq.feedback import fse_gains
+from stackopt.lq.response import follower_response_feedback
+from stackopt.lq.rollout import feedback_rollout
 
 #: The paper's b' totals (App. B printed 1390.6, NOTES.md 1390.579; App. C 299.426):
 #: the issue's thresholds.
@@ -384,13 +387,13 @@ def test_corrupted_sparse_solver_fails_certificate(monkeypatch: pytest.MonkeyPat
     """Corrupt the real second path (the sparse TPBVP solve inside simulate): the check fails."""
     p = get("appendix_b")
     s = _search()
-    real = lq.tpbvp_sparse
+    real = lqopenloop.tpbvp_sparse
 
     def broken(blocks, T, Z0):
         z, q = real(blocks, T, Z0)
         return z, q * (1 + 1e-5)
 
-    monkeypatch.setattr(lq, "tpbvp_sparse", broken)
+    monkeypatch.setattr(lqopenloop, "tpbvp_sparse", broken)
     with pytest.warns(RuntimeWarning) as record:
         res = s.search(p.game, p.x0, "open_loop", 3, n_starts=1, bounds=False)
     assert not res.certificate.passed
@@ -470,14 +473,14 @@ def test_user_defined_family_in_search() -> None:
 
 def _numpy_fb_cost(game: so.LQGame, x0: np.ndarray, K1: np.ndarray, K2, tau: int) -> float:
     """Realized FB cost of announced gains by the numpy BR and rollout (independent of CasADi)."""
-    KF1 = lq.follower_response_feedback(game, K1)
-    x, uL, _ = lq.feedback_rollout(game, x0, K1, KF1)
+    KF1 = follower_response_feedback(game, K1)
+    x, uL, _ = feedback_rollout(game, x0, K1, KF1)
     if K2 is None:
         return game.leader.total(x, uL)
     first = game.leader.segment(x, uL, 0, tau)
     rest = game.remaining(tau)
-    KF2 = lq.follower_response_feedback(rest, K2)
-    x2, uL2, _ = lq.feedback_rollout(rest, x[tau], K2, KF2)
+    KF2 = follower_response_feedback(rest, K2)
+    x2, uL2, _ = feedback_rollout(rest, x[tau], K2, KF2)
     return first + rest.leader.total(x2, uL2)
 
 
@@ -511,9 +514,9 @@ def test_inverse_recovers_a_reachable_target(info: str, name: str) -> None:
     p = get(name)
     fam = s.DiagonalFamily(p.game.follower)
     if info == "open_loop":
-        target = np.einsum("tmn,n->tm", lq.olse_maps(p.game, p.alternative).L, p.x0)
+        target = np.einsum("tmn,n->tm", lqopenloop.olse_maps(p.game, p.alternative).L, p.x0)
     else:
-        target = lq.fse_gains(p.game, p.alternative)[0]
+        target = fse_gains(p.game, p.alternative)[0]
     inv = s.inverse_belief(p.game, p.x0, info, target, fam, seed=0)
     assert inv.relative_residual <= SEARCH["inverse_rel"]
     np.testing.assert_allclose(inv.reproduced, target, rtol=1e-5, atol=1e-8)
@@ -524,11 +527,11 @@ def test_inverse_of_bound_plan_reports_residual(app_b_result) -> None:
     p, res = app_b_result
     inv = res.inverse
     assert inv is not None and res.lower_bound is not None
-    got = np.einsum("tmn,n->tm", lq.olse_maps(p.game, inv.belief).L, p.x0)
+    got = np.einsum("tmn,n->tm", lqopenloop.olse_maps(p.game, inv.belief).L, p.x0)
     assert inv.residual == pytest.approx(float(np.linalg.norm(got - res.lower_bound.plan)),
                                          rel=1e-9)
     # No belief does better than the least-squares optimum's start (the truth).
-    truth_plan = np.einsum("tmn,n->tm", lq.olse_maps(p.game).L, p.x0)
+    truth_plan = np.einsum("tmn,n->tm", lqopenloop.olse_maps(p.game).L, p.x0)
     assert inv.residual <= np.linalg.norm(truth_plan - res.lower_bound.plan) + 1e-12
 
 

@@ -84,7 +84,7 @@ PIPELINE = {
     "fused_check": 1e-12,          # PlayCheck's one product vs the separate equations: rounding
 }
 
-#: The LQ core (stackopt.lq.core) against itself and against stackopt.lq.reference.
+#: The one-follower LQ closed forms (stackopt.lq) against themselves and stackopt.lq.reference.
 LQCORE = {
     "same_operations": 1e-14,     # time-varying / batched calls doing the very same operations
     "batched_vs_single": 1e-9,    # stacks (Woodbury OLSE step) vs single games (gesv step)

@@ -368,7 +368,7 @@ class QuadraticCost:
     curvature is :math:`R \succ 0`.  The Schur complement
     :math:`Q - S R^{-1} S^\top \succeq 0` is the state weight of the same
     cost written in :math:`v = u + R^{-1} S^\top x`, which is what the Riccati
-    recursions of :mod:`stackopt.lq.core` need.  The linear terms do not
+    recursions of :mod:`stackopt.lq` need.  The linear terms do not
     affect convexity (they shift the minimizer and make the equilibria
     affine, not linear, in :math:`x_0`).
 

@@ -1,6 +1,6 @@
 r"""The LQ feedback Stackelberg recursion with affine terms, cross terms and time-varying data.
 
-This is the general form of :func:`stackopt.lq.core.fse` that the iterated-LQ
+This is the general form of :func:`stackopt.lq.feedback.fse` that the iterated-LQ
 solver of general games (:mod:`stackopt.backends.ilq.backend`) solves at every
 iteration; on time-invariant pure-quadratic data it is that recursion
 exactly (the tests check it).  It is kept in its own module, self-contained,
@@ -71,7 +71,7 @@ columns): with k = 1 the single follower's formulas above.  Each follower's
 own block :math:`H^j_{jj} + B^{j\top} S^j_{t+1} B^j` must be positive definite
 (its stage problem strictly convex) and :math:`M_t`, no longer symmetric,
 nonsingular (a unique stage Nash, the reciprocal condition of
-:data:`stackopt.lq.followers.NASH_RCOND`).  The leader's step and the values
+:data:`stackopt.lq.algebra.NASH_RCOND`).  The leader's step and the values
 are those above, with the stacked response and one value per player.
 """
 

@@ -1,6 +1,8 @@
 r"""The one independent second path for the LQ core: sparse KKT solves and FB from rollouts.
 
-Certificates and tests compare :mod:`stackopt.lq.core` against these; none of
+Certificates and tests compare the closed forms (:mod:`stackopt.lq.open_loop`,
+:mod:`stackopt.lq.feedback`, :mod:`stackopt.lq.response`, :mod:`stackopt.lq.nash`,
+:mod:`stackopt.lq.followers`) against these; none of
 them shares a recursion with it:
 
 * :func:`follower_open_loop_sparse`: the follower's OL best response from the
@@ -25,7 +27,7 @@ import scipy.sparse.linalg
 from numpy.typing import NDArray
 
 from ..games.lqgame import LQGame, QuadraticCost
-from .core import feedback_rollout
+from .rollout import feedback_rollout
 
 FloatArray = NDArray[np.float64]
 

@@ -60,8 +60,9 @@ import numpy as np
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost
-from ..lq import core as lqcore
-from ..lq.core import closed_loop
+from ..lq.feedback import affine_feedback_rollout, follower_feedback_affine
+from ..lq.response import follower_feedback, follower_play_open_loop
+from ..lq.rollout import closed_loop, feedback_rollout
 from ..residuals import (
     DEFAULT_TOL,
     GROSS_TOL,
@@ -140,9 +141,9 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
     Open loop: when the leader planned against the truth and the anticipated
     play passes the TRUE follower's KKT check, it is the play (it IS the
     unique best response); otherwise the follower's Riccati closed-loop law
-    (:func:`stackopt.lq.core.follower_play_open_loop`) gives the response and
+    (:func:`stackopt.lq.response.follower_play_open_loop`) gives the response and
     the states.  Feedback: the same with the follower's DP equations and
-    :func:`stackopt.lq.core.follower_feedback`, rolled out in closed loop; a
+    :func:`stackopt.lq.response.follower_feedback`, rolled out in closed loop; a
     strategy with ``V_leader`` has the leader's conditions checked here too,
     in the same pass (:func:`feedback_residuals`).
 
@@ -173,7 +174,7 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
                 checked, costs = check(x, uL, uF, p)
             if not checked or not max(checked["follower_stationarity"],
                                       checked["follower_costate"]) <= tol:
-                play = lqcore.follower_play_open_loop(A, BL, BF, truth, uL, x0)
+                play = follower_play_open_loop(A, BL, BF, truth, uL, x0)
                 x, uF = play.x, play.u
                 checked, costs = check(x, uL, uF, play.p)
             assert x is not None and uF is not None
@@ -200,13 +201,13 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
             leader = None
         if not checked or not max(checked["follower_stationarity"],
                                   checked["follower_value"]) <= tol:
-            KF, V = lqcore.follower_feedback(game, KL)
+            KF, V = follower_feedback(game, KL)
             maps = closed_loop(A, BL, BF, KL, KF)
             checked.update(feedback_residuals(game, KL, leader=leader,
                                               follower=(truth, KF, V, maps)))
         assert KF is not None
         residuals.update(checked)
-        x, uL, uF = lqcore.feedback_rollout(game, x0, KL, KF, maps)
+        x, uL, uF = feedback_rollout(game, x0, KL, KF, maps)
         played, costs = play_check(game, costate=False)(x, uL, uF)
         residuals.update(played)
     return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
@@ -228,11 +229,11 @@ def _realize_lq_feedback_affine(game: LQGame, x0: FloatArray, strategy: Strategy
         if planned is not None and checked and max(checked.values()) <= tol:
             sol = planned
         else:
-            sol = lqcore.follower_feedback_affine(
+            sol = follower_feedback_affine(
                 game, KL, None if planned is None else planned.k_leader, truth)
             checked = follower_feedback_residuals_affine(game, truth, sol)
         residuals.update(checked)
-        x, uL, uF = lqcore.affine_feedback_rollout(game, x0, sol)
+        x, uL, uF = affine_feedback_rollout(game, x0, sol)
         residuals["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower,
                                                   x, uL, uF)
     assert sol.D_follower is not None
@@ -263,7 +264,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     follower's KKT check (:func:`follower_open_loop_residuals`, each
     follower's problem given the others' controls), it is the play; otherwise
     the TRUE followers' Nash response of
-    :func:`stackopt.lq.followers.nash_open_loop`.  Feedback: the same with
+    :func:`stackopt.lq.nash.nash_open_loop`.  Feedback: the same with
     :func:`followers_feedback_residuals` and
     :func:`stackopt.lq.followers.feedback_sweep` given the announced gains,
     rolled out in closed loop.  Either way the TRUE followers' response is
@@ -284,7 +285,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         the anticipated controls, ``followers_anticipation`` is the anticipated
         controls' relative distance to those followers' Nash response to the plan.
     riccati : NashRiccati, optional
-        Open loop: :func:`~stackopt.lq.followers.nash_riccati` of the TRUE
+        Open loop: :func:`~stackopt.lq.nash.nash_riccati` of the TRUE
         followers, when the caller has it (it planned against them).
     believed_riccati : NashRiccati, optional
         Open loop: that of the followers in ``beliefs``, when the caller has it.
@@ -318,7 +319,9 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     stackopt.NashNotUnique
         If the TRUE followers' Nash response is not unique.
     """
-    from ..lq import followers as lqfollowers
+    from ..lq.algebra import NASH_RCOND
+    from ..lq.followers import feedback_sweep, split_rows, stage_rcond
+    from ..lq.nash import control_columns, followers_riccati, nash_open_loop, not_unique
 
     A, BL, Bs, truth = game.A, game.B_leader, game.B_followers, game.followers
     residuals = dict(strategy.leader_residuals)
@@ -332,12 +335,12 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
             # check to 1e-13 and still be off by 10% (seen with three followers, n = 5,
             # rho = 2, T = 20), while the sweep, whose pivots are well conditioned, agrees
             # with the sparse KKT solve.
-            ric = riccati if riccati is not None else lqfollowers.followers_riccati(game, truth)
+            ric = riccati if riccati is not None else followers_riccati(game, truth)
             # the plan and a probe plan (see _sensitivity) as two columns of one solve
             plans = np.empty(uL.shape + (2,))
             plans[..., 0] = uL
             np.add(uL, _probe(uL), out=plans[..., 1])
-            both = lqfollowers.nash_open_loop(A, BL, Bs, truth, plans,
+            both = nash_open_loop(A, BL, Bs, truth, plans,
                                               np.repeat(x0[:, None], 2, axis=1), riccati=ric)
             x, uF = both.x[..., 0], both.u_stacked[..., 0]
             checked = followers_open_loop_residuals(ric.blocks, x, uF, both.p_stacked[..., 0])
@@ -350,7 +353,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                 # to 1e-9 yields another play than the one planned for.
                 got, got_x = uF, x
                 if not belief_is_truth:
-                    believed = lqfollowers.nash_open_loop(A, BL, Bs, beliefs, uL, x0,
+                    believed = nash_open_loop(A, BL, Bs, beliefs, uL, x0,
                                                           riccati=believed_riccati,
                                                           who="believed")
                     got, got_x = believed.u_stacked, believed.x
@@ -362,7 +365,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
             residuals.update(checked)
             residuals["dynamics"] = dynamics_residual(A, BL, ric.blocks.BF, x, uL, uF)
             return finish(game, OPEN_LOOP, strategy, x, uL,
-                          lqfollowers.control_columns(uF, ric.blocks), residuals, tol)
+                          control_columns(uF, ric.blocks), residuals, tol)
         KL = strategy.K_leader
         assert KL is not None
         BF, ms = np.hstack(Bs), game.m_followers
@@ -373,14 +376,14 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         if belief_is_truth and KF is not None and V is not None and maps is not None:
             checked = followers_feedback_residuals(game, truth, KF, V, maps)
             if max(checked.values()) <= tol and (
-                    nash_rcond is None or not nash_rcond >= lqfollowers.NASH_RCOND):
-                rcond, stage = lqfollowers.stage_rcond(Bs, truth, V)
-                if not rcond >= lqfollowers.NASH_RCOND:
-                    raise lqfollowers.not_unique("TRUE", f"at stage {stage} (feedback)", rcond)
+                    nash_rcond is None or not nash_rcond >= NASH_RCOND):
+                rcond, stage = stage_rcond(Bs, truth, V)
+                if not rcond >= NASH_RCOND:
+                    raise not_unique("TRUE", f"at stage {stage} (feedback)", rcond)
         if not checked or not max(checked.values()) <= tol or kappa is None:
             # The TRUE followers' response to the announced gains, with the derivative
             # of the plan (when given) carried on: kappa then covers plan and response.
-            sol = lqfollowers.feedback_sweep(
+            sol = feedback_sweep(
                 A, BL, Bs, game.leader, truth, KL.shape[0], K_leader=KL, who="TRUE",
                 tangent=True, dK_leader=None if plan_tangent is None else plan_tangent[1])
             KF, kappa = sol.K_followers, sol.sensitivity
@@ -391,11 +394,11 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         # The stage residuals cannot see an expanding backward recursion (they hold to
         # rounding on gains that a 1e-14 change of A moves by O(1)): its condition can.
         residuals["followers_sensitivity"] = kappa * _EPS
-        x, uL, uFs = lqcore.feedback_rollout(game, x0, KL, KF, maps)
+        x, uL, uFs = feedback_rollout(game, x0, KL, KF, maps)
         residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uFs)
-    return finish(game, FEEDBACK, strategy, x, uL, lqfollowers.split_rows(uFs, ms, axis=1),
+    return finish(game, FEEDBACK, strategy, x, uL, split_rows(uFs, ms, axis=1),
                   residuals, tol, K_leader=KL,
-                  K_follower=lqfollowers.split_rows(KF, ms),
+                  K_follower=split_rows(KF, ms),
                   policy_dynamics=(A, BL))
 
 

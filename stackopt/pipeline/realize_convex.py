@@ -17,7 +17,10 @@ from typing import Any
 import numpy as np
 
 from ..games.lqgame import LQGame
-from ..lq import core as lqcore
+from ..lq.open_loop import olse_controls
+from ..lq.ops import ConditioningWarning
+from ..lq.response import follower_play_open_loop
+from ..lq.rollout import follower_gradient
 from ..residuals import (
     DEFAULT_TOL,
     dynamics_residual,
@@ -107,7 +110,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
 
     Checks added to the backend's leader residuals: ``leader_plan`` (when the
     leader's problem is an unconstrained LQ OLSE: the plan's distance to the
-    closed form of :func:`stackopt.lq.core.olse_controls`), the follower's
+    closed form of :func:`stackopt.lq.open_loop.olse_controls`), the follower's
     optimality (its KKT residuals, and
     ``follower_optimality_gap`` when the anticipated response is played,
     ``follower_global_gap`` for a non-quadratic follower: see
@@ -148,8 +151,8 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
             lqg = LQGame(game.A, game.B_leader, game.B_follower, game.leader.quadratic,
                          belief.quadratic, game.horizon)
             with warnings.catch_warnings():  # an internal check: its fallback is silent
-                warnings.simplefilter("ignore", lqcore.ConditioningWarning)
-                exact, _ = lqcore.olse_controls(lqg, x0)
+                warnings.simplefilter("ignore", ConditioningWarning)
+                exact, _ = olse_controls(lqg, x0)
             residuals["leader_plan"] = relative(uL - exact, exact)
         if not local and truth.quadratic is not None and not truth.has_constraints \
                 and not game.time_varying:
@@ -159,7 +162,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
                 checked = follower_open_loop_residuals(game.A, game.B_follower,
                                                        truth.quadratic, x, uF, p)
             if not checked or not max(checked.values()) <= tol:
-                play = lqcore.follower_play_open_loop(game.A, game.B_leader, game.B_follower,
+                play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
                                                       truth.quadratic, uL, x0)
                 x, uF = play.x, play.u
                 checked = follower_open_loop_residuals(game.A, game.B_follower,
@@ -228,7 +231,7 @@ def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
     r"""A box-bounded quadratic follower's first-order optimality at its controls, relative.
 
     With :math:`g_t = \partial J / \partial u_t` (the adjoint of
-    :func:`stackopt.lq.core.follower_gradient`), optimality is :math:`g = 0`
+    :func:`stackopt.lq.rollout.follower_gradient`), optimality is :math:`g = 0`
     off the bounds, :math:`g \le 0` at an upper bound and :math:`g \ge 0`
     at a lower one; the residual is the largest violation relative to the
     gradient's terms :math:`2 R u_t` and :math:`2 B^\top p_{t+1}`.  A control
@@ -236,7 +239,7 @@ def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
     """
     cost = model.quadratic
     m = u.shape[1]
-    grad = lqcore.follower_gradient(A, B, cost, x, u)
+    grad = follower_gradient(A, B, cost, x, u)
     lower, upper = model.lower(m), model.upper(m)
     near = BOUND_RTOL * np.maximum(1.0, np.abs(np.concatenate([lower, upper])))
     at_upper = np.isfinite(upper) & (u >= upper - near[m:])

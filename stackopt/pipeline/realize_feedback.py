@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 
 from ..games.lqgame import LQGame
-from ..lq import core as lqcore
-from ..lq.core import closed_loop
+from ..lq.feedback import affine_feedback_rollout, fse
+from ..lq.rollout import closed_loop, feedback_rollout
 from ..residuals import (
     DEFAULT_TOL,
     AffinePolicies,
@@ -56,16 +56,16 @@ def _feedback_plan_gap(game: Any, belief: Any, x0: FloatArray, policies: AffineP
     r"""A feedback plan's distance to the LQ closed form, on a game that is exactly LQ.
 
     :math:`\max(\mathrm{rel}(K^L - K^{L\star}), \mathrm{rel}(u^L - u^{L\star}))`
-    with the FSE of :func:`stackopt.lq.core.fse` against ``belief`` and its
+    with the FSE of :func:`stackopt.lq.feedback.fse` against ``belief`` and its
     anticipated play from ``x0`` (the offsets enter through the play).
     """
     A, BL, BF = game.linear
     lqg = LQGame(A, BL, BF, game.leader.quadratic, belief.quadratic, game.horizon)
-    sol = lqcore.fse(lqg)
+    sol = fse(lqg)
     if sol.k_leader is None:
-        _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_follower)
+        _, uL, _ = feedback_rollout(lqg, x0, sol.K_leader, sol.K_follower)
     else:
-        _, uL, _ = lqcore.affine_feedback_rollout(lqg, x0, sol)
+        _, uL, _ = affine_feedback_rollout(lqg, x0, sol)
     return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
                relative(u_leader - uL, uL))
 
@@ -188,7 +188,7 @@ def _feedback_plan_gap_followers(game: Any, beliefs: tuple[Any, ...], x0: FloatA
     followers: Any = list(costs)  # sequences where the annotations say one follower
     lqg = LQGame(A, BL, list(Bs), game.leader.quadratic, followers,  # type: ignore[arg-type]
                  game.horizon)
-    _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_followers,
+    _, uL, _ = feedback_rollout(lqg, x0, sol.K_leader, sol.K_followers,
                                        closed_loop(A, BL, BF, sol.K_leader, sol.K_followers))
     return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
                relative(u_leader - uL, uL))

@@ -12,13 +12,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost, require_single_follower
-from ..lq.core import (
-    FEEDBACK,
-    OPEN_LOOP,
-    follower_open_loop,
-    fse_gains,
-)
-from ..lq.followers import nash_open_loop
+from ..lq.feedback import fse_gains
+from ..lq.nash import nash_open_loop
+from ..lq.ops import FEEDBACK, OPEN_LOOP
+from ..lq.response import follower_open_loop
 from .certificate import simulated_cost
 from .objective import Realized
 from .results import GainSearch, LowerBound, MarkovCheck
@@ -71,7 +68,7 @@ def ol_bound_qp(game: LQGame, x0: ArrayLike, tau: int
     With k followers (a game with a sequence of followers) the same
     construction holds with the TRUE followers' OL Nash response in place of
     the follower's best response.  It is unique
-    (:func:`~stackopt.lq.followers.nash_open_loop` refuses it otherwise) and
+    (:func:`~stackopt.lq.nash.nash_open_loop` refuses it otherwise) and
     linear in :math:`(v, x_0)`, so :math:`x = a + M v` again; from
     :math:`x_\tau` the leader's least cost over all plans, the followers
     responding with their true Nash equilibrium, is the k-follower OLSE under
@@ -112,7 +109,7 @@ def _true_state_maps(game: LQGame, T: int) -> tuple[FloatArray, FloatArray]:
     r"""States of the TRUE follower's OL response as affine maps: :math:`x = X_a x_0 + M v`.
 
     The play is linear in ``(x0, v)``: the columns are plays of unit inputs by
-    :func:`~stackopt.lq.core.follower_open_loop` (all at once), whose states are
+    :func:`~stackopt.lq.response.follower_open_loop` (all at once), whose states are
     propagated under the follower's closed-loop Riccati law (stable), not by
     re-rolling the plan through :math:`A` (prediction matrices carry
     :math:`A^t` and lose everything to rounding on an unstable game).
@@ -243,7 +240,7 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
     plan: FloatArray = np.asarray(v, dtype=float).reshape(T, mL)
     x_tau = a_tau + M_tau @ v
     # Re-play with the independent numpy pieces: the Riccati BR (closed-loop states), solve().
-    from ..lq.core import follower_play_open_loop
+    from ..lq.response import follower_play_open_loop
 
     if game.has_follower_sequence:
         x = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers, plan,

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..games.lqgame import LQGame, QuadraticCost
-from ..lq.core import FEEDBACK, OPEN_LOOP, ConditioningWarning, feedback_rollout
+from ..lq.ops import FEEDBACK, OPEN_LOOP, ConditioningWarning
 from ..lq.reference import (
     follower_feedback_reference,
     followers_fse_reference,
@@ -21,6 +21,7 @@ from ..lq.reference import (
     followers_open_loop_sparse,
     fse_reference,
 )
+from ..lq.rollout import feedback_rollout
 from ..simulate import simulate_belief_update
 from .results import Certificate
 
@@ -112,7 +113,7 @@ def finite_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: QuadraticCost
     the independent path of :mod:`stackopt.lq.reference` (the FSE and the true
     follower's response by backward induction on rollout values with
     least-squares stage problems), which shares no recursion with the
-    :mod:`stackopt.lq.core` FSE that :func:`simulated_cost` uses.
+    :mod:`stackopt.lq.feedback` FSE that :func:`simulated_cost` uses.
 
     Parameters
     ----------

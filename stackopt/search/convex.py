@@ -12,9 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError, StackoptError
 from ..games.lqgame import QuadraticCost, require_single_follower
-from ..lq.core import (
-    OPEN_LOOP,
-)
+from ..lq.ops import OPEN_LOOP
 from ..result import Status
 from ..simulate import simulate_belief_update
 from .certificate import CERTIFICATE_RTOL, certify

@@ -14,7 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost, require_plain
-from ..lq.core import (
+from ..lq.ops import (
     FEEDBACK,
     INFOS,
     OPEN_LOOP,

@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost
-from ..lq.core import OPEN_LOOP
+from ..lq.ops import OPEN_LOOP
 from ..result import Status
 from ..simulate import simulate_belief_update
 from .bounds import ol_lower_bound

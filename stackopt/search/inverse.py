@@ -9,12 +9,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost, require_single_follower
-from ..lq.core import (
-    INFOS,
-    OPEN_LOOP,
-    fse_gains,
-    olse_maps,
-)
+from ..lq.feedback import fse_gains
+from ..lq.open_loop import olse_maps
+from ..lq.ops import INFOS, OPEN_LOOP
 from .bounds import gain_vector
 from .families import FiniteFamily, ParametricFamily
 from .objective import Realized

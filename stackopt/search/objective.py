@@ -13,11 +13,8 @@ from numpy.typing import NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost
-from ..lq.core import (
-    INFOS,
-    OPEN_LOOP,
-    follower_riccati,
-)
+from ..lq.ops import INFOS, OPEN_LOOP
+from ..lq.response import follower_riccati
 from .families import Matrices, ParametricFamily, import_casadi
 from .results import Evaluation
 
@@ -79,7 +76,7 @@ class Realized:
         self._maps: dict[int, _RiccatiMaps] = {}
 
     def riccati(self, horizon: int) -> _RiccatiMaps:
-        """The true follower's OL Riccati recursion on ``horizon`` (cached; lqcore)."""
+        """The true follower's OL Riccati recursion on ``horizon`` (cached; lq.response)."""
         if horizon not in self._maps:
             g = self.game
             ric = follower_riccati(g.A, g.B_follower, g.follower, horizon)

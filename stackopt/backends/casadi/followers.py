@@ -83,7 +83,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...games.lqgame import LQGame
-from ...lq.followers import not_unique
+from ...lq.nash import not_unique
 from ...result import SolverStats
 from ...strategy import Strategy
 

@@ -40,7 +40,7 @@ from ...lq.affine import (
     QuadraticModel,
     fse_affine,
 )
-from ...lq.followers import not_unique
+from ...lq.nash import not_unique
 from ...residuals import AffinePolicies
 from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy

@@ -89,7 +89,7 @@ from ...exceptions import GameError
 from ...games.bilevel import Bilevel
 from ...games.convex import ConvexGame, PlayerModel, as_convex
 from ...games.lqgame import LQGame, QuadraticCost
-from ...lq.core import follower_open_loop, follower_play_open_loop
+from ...lq.response import follower_open_loop, follower_play_open_loop
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import SolverStats, Status
 from ...strategy import Strategy
@@ -295,7 +295,7 @@ def _true_response(caches: QPCaches, game: ConvexGame, dyn: Dynamics, uL: FloatA
 def response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     r"""The unconstrained follower's BR as one matrix: :math:`\mathbf u^F = M [\mathbf u^L; x_0]`.
 
-    :func:`stackopt.lq.core.follower_open_loop` (time-varying) run on the unit
+    :func:`stackopt.lq.response.follower_open_loop` (time-varying) run on the unit
     columns of :math:`w = [\mathbf u^L; x_0]` all at once: the plan of column
     :math:`j \le m_L T` is the j-th unit leader input with :math:`x_0 = 0`,
     the last n columns are the unit initial states with a zero plan.  Costs
@@ -473,7 +473,7 @@ def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, .
         then not unique; :func:`~stackopt.backends.base.solve_lq_followers`
         checks their sweep first).
     """
-    from ...lq.followers import not_unique
+    from ...lq.nash import not_unique
 
     start = time.perf_counter()
     T, n, mL = game.horizon, game.n, game.m_leader

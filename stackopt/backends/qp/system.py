@@ -26,7 +26,7 @@ from ...cache import LRUCache
 from ...exceptions import GameError
 from ...games.convex import ConvexGame, PlayerModel
 from ...games.lqgame import QuadraticCost
-from ...lq.core import follower_gradient, prediction_matrices, rollout
+from ...lq.rollout import follower_gradient, prediction_matrices, rollout
 from ...residuals import relative
 
 FloatArray = NDArray[np.float64]
@@ -97,7 +97,7 @@ class Dynamics:
 
     def rollout(self, x0: FloatArray, u_leader: FloatArray,
                 u_follower: FloatArray) -> FloatArray:
-        """States (T+1, n) from ``x0`` under both plans (T, m), by lqcore's rollout."""
+        """States (T+1, n) from ``x0`` under both plans (T, m), by lq.rollout."""
         return rollout(self.A, self.B_leader, self.B_follower, x0, u_leader, u_follower,
                        time_varying=True)
 
@@ -110,7 +110,7 @@ class Dynamics:
 
     def follower_gradient(self, cost: QuadraticCost, x: FloatArray,
                           u_follower: FloatArray) -> FloatArray:
-        r"""Gradient of :math:`J^F` in the follower's controls, by the adjoint (lqcore).
+        r"""Gradient of :math:`J^F` in the follower's controls, by the adjoint (lq.rollout).
 
         .. math::
 
