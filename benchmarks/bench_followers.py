@@ -9,7 +9,7 @@ solve, which imports what a solve loads lazily, is reported apart).  The
 first solve of a game against given beliefs computes what does not depend
 on x0 (the followers' Nash Riccati sweep, the OLSE's TPBVP maps from
 Z0 = [I; 0]: the TPBVP is linear in x0) and keeps it in the lq backend's cache
-(``stackopt.lq.nash.followers_riccati``, ``olse``).  A solve is a whole
+(``stackopt.lq.response.followers_riccati``, ``olse``).  A solve is a whole
 ``stackopt.solve`` of such a game from an x0 (four initial states in turn):
 the plan from x0 and its TPBVP residual, the TRUE followers' Nash response
 to it (their backward and forward sweeps), every residual and the grade;

@@ -14,8 +14,8 @@ import _common  # noqa: F401  (pins BLAS threads before numpy loads)
 import numpy as np
 
 import stackopt as so
-from stackopt.lq.feedback import fse_gains
-from stackopt.lq.open_loop import olse_controls
+from stackopt.lq.fse import fse_gains
+from stackopt.lq.olse import olse_controls
 
 N = 8
 HORIZONS = (20, 100, 500, 1000)

@@ -3,8 +3,8 @@
 ``solve()`` on an LQ game computes the leader's strategy and then runs the
 shared pipeline (:mod:`stackopt.pipeline.realize`): the TRUE follower's play, the costs,
 every residual and the grade.  The baseline is the bare closed form of the
-strategy alone (:func:`stackopt.lq.open_loop.olse_controls` for OL,
-:func:`stackopt.lq.feedback.fse` for FB), run side by side in this one process on
+strategy alone (:func:`stackopt.lq.olse.olse_controls` for OL,
+:func:`stackopt.lq.fse.fse` for FB), run side by side in this one process on
 the same games (n = 8, scalar controls, T in {20, 250}, BLAS on one thread).
 Also the casadi backend's re-solve of a cached NLP against the closed form.
 Run: ``python benchmarks/bench_pipeline.py``.
@@ -19,8 +19,8 @@ import _common  # noqa: F401  (pins BLAS threads before numpy loads)
 from bench_lq import N, make_game
 
 import stackopt as so
-from stackopt.lq.feedback import fse
-from stackopt.lq.open_loop import olse_controls
+from stackopt.lq.fse import fse
+from stackopt.lq.olse import olse_controls
 
 HORIZONS = (20, 250)
 

@@ -14,7 +14,7 @@ class GameError(StackoptError, ValueError):
 class NashNotUnique(GameError):
     """The followers' Nash response is not unique: a stacked stationarity system is singular.
 
-    Raised for a game with several followers (:mod:`stackopt.lq.followers`),
+    Raised for a game with several followers (:mod:`stackopt.lq`),
     for the TRUE followers or the believed ones, naming which and where.
     """
 

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from .exceptions import GameError
 from .games.lqgame import LQGame, QuadraticCost
-from .lq.feedback import FSESolution
+from .lq.fse import FSESolution
 from .lq.rollout import closed_loop
 from .result import Status
 
@@ -828,7 +828,7 @@ def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
     dict
         ``follower[j]_stationarity`` and ``follower[j]_value`` for every j.
     """
-    from .lq.followers import split_rows
+    from .lq.fse import split_rows
 
     Bs, n = game.B_followers, game.n
     BF = np.hstack(Bs)
@@ -862,7 +862,7 @@ def followers_open_loop_residuals(blocks: Any, x: FloatArray, u: FloatArray,
         p^j_t = Q^j x_t + A^\top p^j_{t+1} \ (t = 1..T-1), \quad p^j_T = Q^j_T x_T,
 
     all followers in one product each (the block-diagonal weights of
-    :class:`~stackopt.lq.nash.NashBlocks`), each follower scaled on its
+    :class:`~stackopt.lq.response.NashBlocks`), each follower scaled on its
     own as by :func:`relative`.
 
     Parameters

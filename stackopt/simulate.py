@@ -305,7 +305,8 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     array of each model's open-loop response (OL, NaN where it failed).
     """
     from .games.lqgame import LQGame
-    from .lq.response import follower_response_feedback, follower_response_open_loop
+    from .lq.fse import follower_response_feedback
+    from .lq.response import follower_response_open_loop
 
     if not isinstance(game, LQGame):
         if info == "open_loop":
@@ -330,14 +331,14 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     r"""Each joint hypothesis's Nash response, stacked over the followers.
 
     OL: the followers' Nash response of the tuple to the announced plan
-    (:func:`~stackopt.lq.nash.nash_open_loop`), shape (M, T, sum m_j);
+    (:func:`~stackopt.lq.response.nash_open_loop`), shape (M, T, sum m_j);
     FB: their stage-wise Nash gains to the announced leader gains
-    (:func:`~stackopt.lq.followers.feedback_sweep`), shape (M, T, sum m_j, n).
+    (:func:`~stackopt.lq.fse.feedback_sweep`), shape (M, T, sum m_j, n).
     A hypothesis whose Nash response is not unique raises
     :class:`~stackopt.NashNotUnique`.
     """
-    from .lq.followers import feedback_sweep
-    from .lq.nash import nash_open_loop
+    from .lq.fse import feedback_sweep
+    from .lq.response import nash_open_loop
 
     if info == "open_loop":
         return np.array([np.hstack(nash_open_loop(
@@ -352,7 +353,7 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
 
 def _affine_response(game: Any, seg: Result, model: Any) -> Any:
     """A model's affine FB response to the announced (affine) leader policy of an LQ game."""
-    from .lq.feedback import follower_feedback_affine
+    from .lq.fse import follower_feedback_affine
     from .residuals import AffinePolicies
 
     assert seg.K_leader is not None

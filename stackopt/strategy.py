@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .exceptions import InaccurateSolutionWarning
-from .lq import feedback as lqfeedback
+from .lq import fse as lqfse
 from .result import SolverStats, Status
 
 FloatArray = NDArray[np.float64]
@@ -100,7 +100,7 @@ class Strategy:
     V_leader: FloatArray | None = None
     leader_residuals: dict[str, float] = field(default_factory=dict)
     status: Status = Status.OPTIMAL
-    affine: lqfeedback.FSESolution | None = None
+    affine: lqfse.FSESolution | None = None
     realization: Realization | None = None
     failure: str | None = None
     planned_leader_cost: float = float("nan")

@@ -59,8 +59,8 @@ FloatArray = NDArray[np.float64]
 #: problem's own module and the modules of the backends that solve it).
 CODE_MODULES = ("stackopt.study", "stackopt.simulate", "stackopt.estimation",
                 "stackopt.pipeline.realize", "stackopt.lq.ops", "stackopt.lq.rollout",
-                "stackopt.lq.response", "stackopt.lq.open_loop", "stackopt.lq.feedback",
-                "stackopt.lq.affine",
+                "stackopt.lq.response", "stackopt.lq.tpbvp", "stackopt.lq.olse",
+                "stackopt.lq.fse", "stackopt.lq.affine",
                 "stackopt.games.nonlinear", "stackopt.games.convex", "stackopt.games.lqgame")
 
 

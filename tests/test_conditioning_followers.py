@@ -32,7 +32,7 @@ from strategies import random_followers_game, random_game
 from tolerances import CONDITIONING
 
 import stackopt as so
-from stackopt.lq.followers import feedback_sweep, probe_direction
+from stackopt.lq.fse import feedback_sweep, probe_direction
 
 EPS = CONDITIONING["perturbation"]
 

@@ -20,8 +20,7 @@ import stackopt as so
 from stackopt.games.convex import ConvexGame, PlayerModel
 from stackopt.games.nonlinear import NonlinearGame
 from stackopt.lq import affine as lqaffine
-from stackopt.lq.feedback import fse
-from stackopt.lq.response import follower_feedback
+from stackopt.lq.fse import follower_feedback, fse
 from stackopt.residuals import DEFAULT_TOL
 
 pytestmark = pytest.mark.casadi

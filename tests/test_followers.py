@@ -7,8 +7,8 @@ follower's KKT system as constraints, one sparse LU),
 stacked KKT system), :func:`~stackopt.lq.reference.followers_fse_reference`
 (backward induction on rollout values, the stage Nash in vec form, the
 leader by least squares), each follower's own Riccati best response to the
-others (:mod:`stackopt.lq.response`, :mod:`stackopt.lq.open_loop`,
-:mod:`stackopt.lq.feedback`), and the two-player code for k = 1.  Random
+others (:mod:`stackopt.lq.response`, :mod:`stackopt.lq.olse`,
+:mod:`stackopt.lq.fse`), and the two-player code for k = 1.  Random
 games have spectral radius up to 3.5 and horizons up to 100.
 """
 
@@ -26,12 +26,15 @@ from tolerances import FOLLOWERS
 import stackopt as so
 from stackopt import NashNotUnique
 from stackopt.lq import reference as ref
-from stackopt.lq.feedback import fse
-from stackopt.lq.followers import feedback_sweep, olse, olse_blocks, olse_low_rank
-from stackopt.lq.nash import input_weights, nash_open_loop, nash_riccati
-from stackopt.lq.open_loop import olse_controls
+from stackopt.lq.fse import feedback_sweep, fse
+from stackopt.lq.olse import olse, olse_blocks, olse_controls, olse_low_rank
 from stackopt.lq.ops import ConditioningWarning
-from stackopt.lq.response import follower_play_open_loop
+from stackopt.lq.response import (
+    follower_play_open_loop,
+    input_weights,
+    nash_open_loop,
+    nash_riccati,
+)
 
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:

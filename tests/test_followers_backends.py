@@ -4,7 +4,7 @@ Expected values: :func:`stackopt.lq.reference.followers_olse_kkt` (the leader's
 QP with every follower's KKT system as constraints, one scipy sparse LU in
 the original variables) for the plan, :func:`~stackopt.lq.reference.followers_open_loop_sparse`
 (the TRUE followers' stacked KKT system at the plan) for the realized play,
-the lq backend's O(T) closed form (:mod:`stackopt.lq.followers`), and the
+the lq backend's O(T) closed form (:mod:`stackopt.lq.olse`, :mod:`stackopt.lq.fse`), and the
 two-player solve of each backend for k = 1.  Random games have k = 2 and 3,
 spectral radius up to 3.5 and horizons up to 100; where the followers' OL
 response map is so badly conditioned that no play is determined to tol

@@ -195,7 +195,7 @@ def test_joint_mmae_on_a_general_game_is_the_lq_estimator(info: str, backend: st
 
     The general path predicts each joint hypothesis by the ilq followers' Nash
     response (feedback) or casadi's stacked KKT response (open loop); the
-    second path is the closed forms of stackopt.lq.followers.
+    second path is the closed forms of stackopt.lq.
     """
     game, other, x0 = random_followers_game(21, 3, 2, 6, 1.3)
     models = [{"true": f, "other": o} for f, o in zip(game.followers, other)]

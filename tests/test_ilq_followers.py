@@ -3,7 +3,7 @@
 Independent checks:
 
 * the LQ step (:func:`stackopt.lq.affine.fse_affine` with k follower models)
-  against :func:`stackopt.lq.followers.feedback_sweep` on LQ games, and, with
+  against :func:`stackopt.lq.fse.feedback_sweep` on LQ games, and, with
   affine and cross terms, against dynamic programming by simulated
   costs-to-go and central differences
   (:func:`reference.affine_feedback_followers`, no recursion formula);
@@ -32,7 +32,7 @@ import stackopt as so
 from stackopt.games.convex import ConvexGame
 from stackopt.games.nonlinear import NonlinearGame
 from stackopt.lq import affine as lqaffine
-from stackopt.lq.followers import feedback_sweep
+from stackopt.lq.fse import feedback_sweep
 
 pytestmark = pytest.mark.casadi
 

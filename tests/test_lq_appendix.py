@@ -14,7 +14,7 @@ from stackopt.problems import get
 from tolerances import PAPER, PIPELINE
 
 import stackopt as so
-from stackopt.lq.feedback import fse_gains
+from stackopt.lq.fse import fse_gains
 
 TWO_DEC = PAPER["two_decimals_abs"]
 

@@ -11,9 +11,9 @@ from strategies import games, random_game
 from tolerances import LQ
 
 import stackopt as so
-from stackopt.lq import open_loop as lqopenloop
-from stackopt.lq.feedback import fse_gains
-from stackopt.lq.open_loop import olse_maps
+from stackopt.lq import tpbvp as lqtpbvp
+from stackopt.lq.fse import fse_gains
+from stackopt.lq.olse import olse_maps
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.response import (
     follower_play_open_loop,
@@ -188,7 +188,7 @@ def test_feedback_br_is_optimal_among_all_follower_sequences(case: tuple) -> Non
 def test_recursion_falls_back_to_sparse_with_warning(monkeypatch: pytest.MonkeyPatch) -> None:
     game, belief, x0 = random_game(7, 4, 2, 1, 12, 1.3)
     expected = olse_maps(game, belief, method="sparse")
-    monkeypatch.setattr(lqopenloop, "RECURSION_RTOL", 0.0)  # every residual now "fails" the check
+    monkeypatch.setattr(lqtpbvp, "RECURSION_RTOL", 0.0)  # every residual now "fails" the check
     with pytest.warns(ConditioningWarning, match="falling back to the sparse solve"):
         maps = olse_maps(game, belief)
     assert maps.method == "sparse"

@@ -19,17 +19,14 @@ from strategies import random_game
 from tolerances import LQCORE
 
 import stackopt as so
-from stackopt.lq import feedback as lqfeedback
+from stackopt.lq import fse as lqfse
 from stackopt.lq import reference as ref
 from stackopt.lq import rollout as lqrollout
-from stackopt.lq.open_loop import _tpbvp_blocks, olse_maps, olse_sweep, tpbvp_sparse
+from stackopt.lq.fse import follower_feedback, follower_feedback_sweep
+from stackopt.lq.olse import _tpbvp_blocks, olse_maps
 from stackopt.lq.ops import ConditioningWarning, Weights
-from stackopt.lq.response import (
-    follower_feedback,
-    follower_feedback_sweep,
-    follower_open_loop,
-    follower_play_open_loop,
-)
+from stackopt.lq.response import follower_open_loop, follower_play_open_loop
+from stackopt.lq.tpbvp import olse_sweep, tpbvp_sparse
 
 PROPS = settings(max_examples=40, deadline=None)
 
@@ -96,10 +93,10 @@ def test_batched_fse_and_fb_response_equal_single_games(cases: list) -> None:
     A, BL, BF, leader, truth, belief = _stack(cases)
     T = cases[0][0].horizon
     with np.errstate(all="ignore"):
-        sol = lqfeedback.fse_sweep(A, BL, BF, leader, belief, T)
+        sol = lqfse.fse_sweep(A, BL, BF, leader, belief, T)
         KF, VF = follower_feedback_sweep(A, BL, BF, sol.K_leader, truth)
     for i, (game, b, _) in enumerate(cases):
-        one = lqfeedback.fse(game, b)
+        one = lqfse.fse(game, b)
         if not all(np.all(np.isfinite(a)) for a in (one.V_leader, one.V_follower)):
             continue
         for got, want in ((sol.K_leader[:, i], one.K_leader), (sol.K_follower[:, i],
@@ -176,8 +173,8 @@ def test_time_varying_path_with_constant_matrices_is_the_invariant_one(cases: li
                                       uL, x0)
     tv_play = follower_play_open_loop(A, BL, BF, game.follower, uL, x0, time_varying=True)
     assert rel_err(tv_play.u, play.u) <= LQCORE["same_operations"]
-    fse = lqfeedback.fse(game, belief)
-    tv_fse = lqfeedback.fse_sweep(A, BL, BF, game.leader, belief, T, time_varying=True)
+    fse = lqfse.fse(game, belief)
+    tv_fse = lqfse.fse_sweep(A, BL, BF, game.leader, belief, T, time_varying=True)
     assert rel_err(tv_fse.K_leader, fse.K_leader) <= LQCORE["same_operations"]
     # the time-varying OLSE sweep takes the Woodbury step: agreement, not identity
     with warnings.catch_warnings():
@@ -264,7 +261,7 @@ def test_follower_open_loop_is_the_sparse_kkt_solution(seed: int, n: int, mL: in
 def test_fse_and_fb_response_are_the_rollout_references(seed: int, n: int, mL: int, mF: int,
                                                         radius: float, T: int) -> None:
     game, belief, _ = random_game(seed, n, mL, mF, T, radius)
-    sol = lqfeedback.fse(game, belief)
+    sol = lqfse.fse(game, belief)
     KL, KF = ref.fse_reference(game, belief)
     assert rel_err(sol.K_leader, KL) <= LQCORE["fb_vs_reference"]
     assert rel_err(sol.K_follower, KF) <= LQCORE["fb_vs_reference"]
@@ -277,7 +274,7 @@ def test_fse_and_fb_response_are_the_rollout_references(seed: int, n: int, mL: i
 def test_reference_paths_reject_nothing_silently() -> None:
     """The reference FB response is optimal: no perturbed gain does better for the follower."""
     game, belief, x0 = random_game(11, 3, 1, 1, 8, 1.3)
-    KL = lqfeedback.fse(game, belief).K_leader
+    KL = lqfse.fse(game, belief).K_leader
     KF, _ = ref.follower_feedback_reference(game, KL)
 
     def follower_cost(gains: np.ndarray) -> float:
@@ -298,5 +295,5 @@ def test_short_horizons(T: int) -> None:
     u, x, p = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
                                     np.zeros((T, 1, 2)), np.ones((3, 2)))
     assert u.shape == (T, 2, 2) and x.shape == (T + 1, 3, 2) and p.shape == (T + 1, 3, 2)
-    sol = lqfeedback.fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
+    sol = lqfse.fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
     assert sol.K_leader.shape == (T, 1, 3) and sol.V_leader.shape == (T + 1, 3, 3)

@@ -20,8 +20,8 @@ from strategies import games, random_affine_cost, random_affine_game, random_gam
 from tolerances import CASADI, ILQ, LQCORE, MONTECARLO, QP, TERMS
 
 import stackopt as so
-from stackopt.lq.feedback import _fse_affine, fse
-from stackopt.lq.open_loop import _olse_maps_affine, olse_maps
+from stackopt.lq.fse import _fse_affine, fse
+from stackopt.lq.olse import _olse_maps_affine, olse_maps
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.response import follower_play_open_loop
 

@@ -16,9 +16,9 @@ from strategies import random_game
 from tolerances import SEARCH
 
 import stackopt as so
-from stackopt.lq import open_loop as lqopenloop
-from stackopt.lq.feedback import fse_gains
-from stackopt.lq.response import follower_response_feedback
+from stackopt.lq import olse as lqolse
+from stackopt.lq import tpbvp as lqtpbvp
+from stackopt.lq.fse import follower_response_feedback, fse_gains
 from stackopt.lq.rollout import feedback_rollout
 
 #: The paper's b' totals (App. B printed 1390.6, NOTES.md 1390.579; App. C 299.426):
@@ -387,13 +387,13 @@ def test_corrupted_sparse_solver_fails_certificate(monkeypatch: pytest.MonkeyPat
     """Corrupt the real second path (the sparse TPBVP solve inside simulate): the check fails."""
     p = get("appendix_b")
     s = _search()
-    real = lqopenloop.tpbvp_sparse
+    real = lqtpbvp.tpbvp_sparse
 
     def broken(blocks, T, Z0):
         z, q = real(blocks, T, Z0)
         return z, q * (1 + 1e-5)
 
-    monkeypatch.setattr(lqopenloop, "tpbvp_sparse", broken)
+    monkeypatch.setattr(lqtpbvp, "tpbvp_sparse", broken)
     with pytest.warns(RuntimeWarning) as record:
         res = s.search(p.game, p.x0, "open_loop", 3, n_starts=1, bounds=False)
     assert not res.certificate.passed
@@ -514,7 +514,7 @@ def test_inverse_recovers_a_reachable_target(info: str, name: str) -> None:
     p = get(name)
     fam = s.DiagonalFamily(p.game.follower)
     if info == "open_loop":
-        target = np.einsum("tmn,n->tm", lqopenloop.olse_maps(p.game, p.alternative).L, p.x0)
+        target = np.einsum("tmn,n->tm", lqolse.olse_maps(p.game, p.alternative).L, p.x0)
     else:
         target = fse_gains(p.game, p.alternative)[0]
     inv = s.inverse_belief(p.game, p.x0, info, target, fam, seed=0)
@@ -527,11 +527,11 @@ def test_inverse_of_bound_plan_reports_residual(app_b_result) -> None:
     p, res = app_b_result
     inv = res.inverse
     assert inv is not None and res.lower_bound is not None
-    got = np.einsum("tmn,n->tm", lqopenloop.olse_maps(p.game, inv.belief).L, p.x0)
+    got = np.einsum("tmn,n->tm", lqolse.olse_maps(p.game, inv.belief).L, p.x0)
     assert inv.residual == pytest.approx(float(np.linalg.norm(got - res.lower_bound.plan)),
                                          rel=1e-9)
     # No belief does better than the least-squares optimum's start (the truth).
-    truth_plan = np.einsum("tmn,n->tm", lqopenloop.olse_maps(p.game).L, p.x0)
+    truth_plan = np.einsum("tmn,n->tm", lqolse.olse_maps(p.game).L, p.x0)
     assert inv.residual <= np.linalg.norm(truth_plan - res.lower_bound.plan) + 1e-12
 
 

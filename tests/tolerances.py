@@ -135,7 +135,7 @@ TERMS = {
                                   # (exact for quadratics), relative to the cost-to-go values
 }
 
-#: Several followers (stackopt.lq.followers) against the sparse KKT / rollout second paths.
+#: Several followers (stackopt.lq) against the sparse KKT / rollout second paths.
 FOLLOWERS = {
     # the O(T) sweeps vs one sparse LU of the whole KKT system: both backward stable,
     # but with rho(A) = 3.5 over T = 100 the KKT system's condition number reaches

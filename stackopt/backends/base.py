@@ -196,7 +196,7 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any, plan: FollowersPlan
     The frame every non-closed-form backend shares for such games: the
     beliefs checked (one per follower, None for the truth); the believed
     followers' Nash response checked to be unique (their O(T) sweep
-    :func:`~stackopt.lq.nash.nash_riccati`: its pivots are the
+    :func:`~stackopt.lq.response.nash_riccati`: its pivots are the
     followers' stacked stationarity system eliminated stage by stage, so a
     singular pivot is a non-unique response and the leader's problem is not
     defined); then the backend's plan against them, to be realized by
@@ -216,7 +216,7 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any, plan: FollowersPlan
         If the believed followers' Nash response is not unique.
     """
     from ..lq.algebra import NASH_RCOND
-    from ..lq.nash import followers_riccati, not_unique
+    from ..lq.response import followers_riccati, not_unique
 
     beliefs = game.check_beliefs(belief)
     x0v = game.check_x0(x0)

@@ -1,8 +1,7 @@
 r"""Closed-form LQ backend: OL and FB Stackelberg equilibria with numpy/scipy.
 
-The numerics live in :mod:`stackopt.lq` (:mod:`~stackopt.lq.open_loop`,
-:mod:`~stackopt.lq.feedback`, :mod:`~stackopt.lq.followers`); this module is the
-backend around them.
+The numerics live in :mod:`stackopt.lq` (:mod:`~stackopt.lq.olse`,
+:mod:`~stackopt.lq.fse`); this module is the backend around them.
 """
 
 from __future__ import annotations
@@ -16,11 +15,10 @@ from numpy.typing import ArrayLike, NDArray
 from ..cache import LRUCache
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost
-from ..lq.feedback import fse, fse_sweep
-from ..lq.followers import feedback_sweep, olse
-from ..lq.nash import NashRiccati, followers_riccati
-from ..lq.open_loop import olse_controls, olse_plan
+from ..lq.fse import feedback_sweep, fse, fse_sweep
+from ..lq.olse import olse, olse_controls, olse_plan
 from ..lq.ops import FEEDBACK, INFOS, OL_METHODS, OPEN_LOOP, is_affine
+from ..lq.response import NashRiccati, followers_riccati
 from ..lq.rollout import closed_loop
 from ..residuals import leader_feedback_residuals, leader_feedback_residuals_affine, relative
 from ..result import SolverStats
@@ -34,7 +32,7 @@ FloatArray = NDArray[np.float64]
 # --------------------------------------------------------------------------
 
 #: How many derived pieces (the followers' blocks and sweeps, the OLSE's maps,
-#: each per game and costs, :func:`~stackopt.lq.nash.derived`) a backend
+#: each per game and costs, :func:`~stackopt.lq.ops.derived`) a backend
 #: instance keeps: a solve of a game with k followers against beliefs other
 #: than the truth uses five.
 CACHE_SIZE = 32
@@ -44,14 +42,14 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
                 method: str = "recursion") -> Strategy:
     """The leader's closed-form strategy under ``belief``, with what it anticipated.
 
-    OL: the OLSE plan of :func:`~stackopt.lq.open_loop.olse_controls`; the
+    OL: the OLSE plan of :func:`~stackopt.lq.olse.olse_controls`; the
     anticipated play is the TPBVP solution itself (states of its stable
     forward map, the belief-follower's controls and costates), and the
     leader's condition is the relative TPBVP residual ``tpbvp``.  For
     ``method="batch"`` there is no TPBVP solution: nothing is anticipated, and
     the leader's check ``leader_plan`` is the plan's relative distance to the
     TPBVP's (:func:`_batch_leader_residual`).  FB: the FSE gains of
-    :func:`~stackopt.lq.feedback.fse` with the believed follower's gains and value
+    :func:`~stackopt.lq.fse.fse` with the believed follower's gains and value
     matrices and the leader's values (``Strategy.V_leader``): the pipeline
     checks the leader's conditions (:func:`~stackopt.residuals.leader_feedback_residuals`)
     in one pass with the follower's.  Costs with linear or cross terms: the
@@ -66,7 +64,7 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     belief : QuadraticCost
         The (checked) follower model the leader optimizes against.
     method : {"recursion", "sparse", "batch"}
-        OL only, see :func:`~stackopt.lq.open_loop.olse_maps`.
+        OL only, see :func:`~stackopt.lq.olse.olse_maps`.
 
     Returns
     -------
@@ -115,10 +113,10 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
                        ) -> tuple[Strategy, NashRiccati | None]:
     """The leader's closed-form strategy against k believed followers in Nash.
 
-    OL: the OLSE of :func:`~stackopt.lq.followers.olse`, anticipating the
+    OL: the OLSE of :func:`~stackopt.lq.olse.olse`, anticipating the
     believed followers' Nash play (states, stacked controls and costates),
     checked by its relative TPBVP residual ``tpbvp``.  FB: the FSE of
-    :func:`~stackopt.lq.followers.feedback_sweep`, the believed followers'
+    :func:`~stackopt.lq.fse.feedback_sweep`, the believed followers'
     stacked gains and value matrices, the leader checked by
     :func:`~stackopt.residuals.leader_feedback_residuals` with the stacked inputs.
 
@@ -221,7 +219,7 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         plans against the believed followers' Nash response, the TRUE
         followers' Nash response is played.
     method : {"recursion", "sparse", "batch"}
-        OL only: how the OLSE is computed (see :func:`~stackopt.lq.open_loop.olse_maps`);
+        OL only: how the OLSE is computed (see :func:`~stackopt.lq.olse.olse_maps`);
         default ``"recursion"``; ignored under ``"feedback"``; ``"batch"``
         is for one follower.
     cache : LRUCache, optional

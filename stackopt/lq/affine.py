@@ -1,6 +1,6 @@
 r"""The LQ feedback Stackelberg recursion with affine terms, cross terms and time-varying data.
 
-This is the general form of :func:`stackopt.lq.feedback.fse` that the iterated-LQ
+This is the general form of :func:`stackopt.lq.fse.fse` that the iterated-LQ
 solver of general games (:mod:`stackopt.backends.ilq.backend`) solves at every
 iteration; on time-invariant pure-quadratic data it is that recursion
 exactly (the tests check it).  It is kept in its own module, self-contained,

@@ -1,7 +1,8 @@
 r"""Dense factorizations the LQ sweeps share: an LU with its reciprocal condition.
 
 The followers' stacked stationarity systems (open-loop pivots, feedback stage
-systems: :mod:`stackopt.lq.followers`, :mod:`stackopt.lq.affine`) are solved by
+systems: :mod:`stackopt.lq.response`, :mod:`stackopt.lq.fse`,
+:mod:`stackopt.lq.affine`) are solved by
 one LU each, and refused as singular (their Nash response not unique) below
 :data:`NASH_RCOND`.
 """

@@ -33,27 +33,30 @@ paths.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Protocol
+from collections.abc import Callable
+from typing import Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
 from numpy.typing import NDArray
 
-from ..games.lqgame import QuadraticCost
+from ..cache import LRUCache
+from ..games.lqgame import LQGame, QuadraticCost
 
 FloatArray = NDArray[np.float64]
+
+#: Products with a constant input matrix of at most this many nonzeros are
+#: taken as sums over its nonzero entries when the other factor is a stack.
+_SPARSE_TERMS = 16
+_gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
+_T = TypeVar("_T")
+
 
 OPEN_LOOP = "open_loop"
 FEEDBACK = "feedback"
 INFOS = (OPEN_LOOP, FEEDBACK)
 OL_METHODS = ("recursion", "sparse", "batch")
-
-#: Products with a constant input matrix of at most this many nonzeros are
-#: taken as sums over its nonzero entries when the other factor is a stack.
-_SPARSE_TERMS = 16
-
-_gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
 
 
 class ConditioningWarning(UserWarning):
@@ -389,3 +392,20 @@ def lift_dynamics(A: FloatArray, B_leader: FloatArray,
 def is_affine(*costs: QuadraticCost) -> bool:
     """Whether any of the costs has linear or cross terms (the lifted code paths)."""
     return any(not c.is_plain for c in costs)
+
+
+def derived(cache: LRUCache[Any] | None, game: LQGame, kind: str,
+            costs: tuple[QuadraticCost, ...], make: Callable[[], _T]) -> tuple[_T, bool]:
+    """``make()`` for ``game`` and its followers' ``costs``, kept in ``cache``; and if it was kept.
+
+    The game and the costs are immutable, so the blocks and sweeps they
+    determine are computed once per cache (a backend instance's, see
+    :class:`~stackopt.backends.lq.LQBackend`); game and costs are keyed by
+    identity and kept alive by the entry (their ids stay theirs).  Without a
+    cache ``make()`` is computed afresh.
+    """
+    if cache is None:
+        return make(), False
+    entry, kept = cache.get_or_build((kind, id(game), *map(id, costs)),
+                                     lambda: (game, costs, make()))
+    return entry[2], kept

@@ -1,8 +1,7 @@
 r"""The one independent second path for the LQ core: sparse KKT solves and FB from rollouts.
 
-Certificates and tests compare the closed forms (:mod:`stackopt.lq.open_loop`,
-:mod:`stackopt.lq.feedback`, :mod:`stackopt.lq.response`, :mod:`stackopt.lq.nash`,
-:mod:`stackopt.lq.followers`) against these; none of
+Certificates and tests compare the closed forms (:mod:`stackopt.lq.olse`,
+:mod:`stackopt.lq.fse`, :mod:`stackopt.lq.response`) against these; none of
 them shares a recursion with it:
 
 * :func:`follower_open_loop_sparse`: the follower's OL best response from the

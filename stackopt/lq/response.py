@@ -1,27 +1,72 @@
-r"""The single follower's best responses to a leader plan (open loop) or policy (feedback).
+r"""The followers' open-loop best responses to a leader plan: one follower, and k in Nash.
 
-Open loop: the follower's Riccati recursion and feedforward, its play and
-its response as a linear map of the plan.  Feedback: the follower's
-backward recursion given announced leader gains.  With k followers in
-Nash among themselves see :mod:`stackopt.lq.nash`.
+One follower (:func:`follower_riccati`, :func:`follower_open_loop`,
+:func:`follower_play_open_loop`, ...): its Riccati recursion and
+feedforward, batched over leading axes (the Monte Carlo kernel), with
+time-varying dynamics (the qp backend) and linear and cross terms (the
+lifted form of :mod:`stackopt.lq.ops`).  k followers in Nash among
+themselves (:func:`nash_riccati`, :func:`nash_open_loop`), for one game:
+
+One leader, followers :math:`j = 1..k`:
+:math:`x_{t+1} = A x_t + B^L u^L_t + \sum_j B^j u^j_t`, follower j's cost
+:math:`x_T^\top Q^j_T x_T + \sum_t x_t^\top Q^j x_t + u^{j\top}_t R^j u^j_t`
+(its own control only; the others' controls act through the shared state).
+:math:`S_j = B^j (R^j)^{-1} B^{j\top}`.
+
+Open loop, the followers' Nash response to a plan.  Each follower's
+conditions (necessary and sufficient: its problem is strictly convex) are
+:math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`,
+:math:`p^j_t = Q^j x_t + A^\top p^j_{t+1}`, :math:`p^j_T = Q^j_T x_T`: a
+coupled TPBVP.  With the stacked costate :math:`p = [p^1; \dots; p^k]`
+swept as :math:`p_t = \Pi_t x_t + s_t` (:math:`\Pi_t` of shape (kn, n), not
+symmetric: the open-loop Nash Riccati equation),
+
+.. math::
+
+    M_t = I + \sum_j S_j \Pi^j_{t+1}, \quad
+    \Pi^j_t = Q^j + A^\top \Pi^j_{t+1} M_t^{-1} A, \quad \Pi^j_T = Q^j_T, \\
+    x_{t+1} = M_t^{-1} (A x_t + d_t - \textstyle\sum_j S_j s^j_{t+1}), \quad
+    s^j_t = A^\top \left(\Pi^j_{t+1} M_t^{-1} (d_t - \textstyle\sum_i S_i s^i_{t+1})
+            + s^j_{t+1}\right),
+
+with :math:`d_t = B^L u^L_t`, :math:`s_T = 0`.  The sweep is a block
+elimination with pivots :math:`M_t`: when they are all invertible the Nash
+response is unique for every plan and from every stage.  A singular pivot
+:math:`M_t` means that the followers' response to some plan from some state
+at stage t is not unique (or does not exist), as for the game restarted
+there (a re-planning); such followers are refused with a
+:class:`~stackopt.NashNotUnique` error, also when the response from :math:`x_0` alone
+happens to be unique.  Well-conditioned pivots do not make the response
+well determined, though: the map from the plan to the followers' play can
+amplify by :math:`10^{10}` and more (seen with unstable dynamics, and once
+with :math:`\rho(A) = 0.5`; the gain is the game's, not the method's: the
+sparse KKT solve of :mod:`stackopt.lq.reference` measures the same); the
+pipeline measures it (``followers_sensitivity`` in
+:func:`stackopt.pipeline.realize.realize_lq_followers`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+import scipy.linalg
+import scipy.linalg.blas
+import scipy.linalg.lapack
+from numpy.typing import NDArray
 
-from ..exceptions import GameError
+from ..cache import LRUCache
+from ..exceptions import NashNotUnique
 from ..games.lqgame import LQGame, QuadraticCost
+from .algebra import NASH_RCOND
 from .ops import (
     Cost,
     Steps,
     Xb,
     at,
     control_input,
+    derived,
     lift_cost,
     lift_dynamics,
     mm,
@@ -36,6 +81,10 @@ from .ops import (
 from .rollout import prediction_matrices
 
 FloatArray = NDArray[np.float64]
+
+_gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
+_gemm = scipy.linalg.blas.get_blas_funcs("gemm", dtype=np.float64)
+_MAX = np.maximum.reduce
 
 
 # --------------------------------------------------------------------------
@@ -401,134 +450,354 @@ def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: Float
     return sol[:, :GL.shape[1]], sol[:, GL.shape[1]:]
 
 
+def not_unique(who: str, where: str, rcond: float) -> NashNotUnique:
+    """The error refusing followers whose Nash response is not unique (``who``: which ones)."""
+    return NashNotUnique(
+        f"the {who} followers' Nash response is not unique: their stacked stationarity "
+        f"system is singular {where} (reciprocal condition {rcond:.2g} < {NASH_RCOND:g})")
+
+
+def input_weights(Bs: tuple[FloatArray, ...],
+                  costs: tuple[QuadraticCost, ...]) -> tuple[FloatArray, ...]:
+    r""":math:`S_j = B^j (R^j)^{-1} B^{j\top}`, one per follower."""
+    return tuple(B @ cost.R_inverse @ B.T for B, cost in zip(Bs, costs))
+
+
 # --------------------------------------------------------------------------
-# Feedback
+# Open loop: the followers' Nash response to a plan
 # --------------------------------------------------------------------------
 
-def follower_gain(B_follower: FloatArray, R: FloatArray,
-                   V: FloatArray) -> tuple[FloatArray, FloatArray]:
-    r""":math:`K = (R + B^\top V B)^{-1} B^\top V` and :math:`B^\top V`, for V = V^F_{t+1}."""
-    BtV = tB(B_follower, V)
-    return solve_stack(R + Xb(BtV, B_follower), BtV), BtV
+class NashBlocks(NamedTuple):
+    r"""The constant blocks of k followers' OL Nash response (:func:`nash_blocks`).
 
-
-def follower_value(Q: FloatArray, V: FloatArray, BtV: FloatArray, KF: FloatArray,
-                    Acl: FloatArray) -> FloatArray:
-    r"""The follower's :math:`V_t = Q + \bar A^\top (V - V B^F K^F_t) \bar A`, unsymmetrized.
-
-    :math:`\bar A = A - B^L K^L_t`.  With :math:`K^F_t` its minimizing gain this
-    equals :math:`Q + P_t^\top V P_t + U_t^\top R U_t` of the module docstring
-    (:math:`P_t = (I - B^F K^F_t) \bar A`, :math:`U_t = K^F_t \bar A`) at two
-    products fewer; :math:`V` is exactly symmetric, so :math:`V B^F = (B^{F\top} V)^\top`.
+    Attributes
+    ----------
+    S : ndarray, shape (n, k n)
+        :math:`[S_1, \dots, S_k]` (this and ``rhs``, ``Q``, ``Q_terminal``,
+        ``AkT`` in Fortran order, the sweep's BLAS operands).
+    rhs : ndarray, shape (n, 2n + k n), Fortran order
+        :math:`[I, A, S]`: what each pivot :math:`M_t` is solved against.
+    Q, Q_terminal : ndarray, shape (k n, n)
+        The followers' weights, stacked.
+    AkT : ndarray, shape (k n, k n)
+        :math:`I_k \otimes A^\top`.
+    gains : ndarray, shape (sum m_j, k n)
+        :math:`\mathrm{blkdiag}_j((R^j)^{-1} B^{j\top})`: the stacked controls
+        are :math:`u_t = -` ``gains`` :math:`p_{t+1}`.
+    B, R : ndarray, shapes (k n, sum m_j) and (sum m_j, sum m_j)
+        :math:`\mathrm{blkdiag}_j(B^j)`, :math:`\mathrm{blkdiag}_j(R^j)`.
+    BF : ndarray, shape (n, sum m_j)
+        :math:`[B^1, \dots, B^k]`.
+    bounds, costate_bounds : tuple of int
+        Follower j's columns ``bounds[j]:bounds[j+1]`` in a stack of controls,
+        ``costate_bounds[j]:costate_bounds[j+1]`` in one of costates.
+    check_starts : ndarray of int
+        Where each follower's block starts in the columns of
+        :func:`stackopt.residuals.followers_open_loop_residuals`'s six stacked arrays.
     """
-    inner = V - mm(mT(BtV), KF)
-    return np.asarray(Q + mul(np.ascontiguousarray(mT(Acl)), mm_fold(inner, Acl)))
+
+    S: FloatArray
+    rhs: FloatArray
+    Q: FloatArray
+    Q_terminal: FloatArray
+    AkT: FloatArray
+    gains: FloatArray
+    B: FloatArray
+    R: FloatArray
+    BF: FloatArray
+    bounds: tuple[int, ...]
+    costate_bounds: tuple[int, ...]
+    check_starts: NDArray[np.intp]
 
 
-def follower_feedback_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                            K_leader: FloatArray, cost: Cost, *, time_varying: bool = False,
-                            history: bool = True) -> tuple[FloatArray, FloatArray]:
-    r"""The follower's FB best response (:func:`follower_response_feedback`) for stacks.
+def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
+                costs: tuple[QuadraticCost, ...]) -> NashBlocks:
+    """The constant blocks of the followers' OL Nash response (:class:`NashBlocks`)."""
+    n, k = A.shape[0], len(costs)
+    S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
+    bounds = tuple(int(b) for b in np.cumsum([0] + [B.shape[1] for B in Bs]))
+    m = bounds[-1]
+    # three (T, sum m_j) arrays (stationarity), then three (T, k n) ones (costates)
+    starts = [w + b for w in (0, m, 2 * m) for b in bounds[:-1]]
+    starts += [3 * m + w + j * n for w in (0, k * n, 2 * k * n) for j in range(k)]
+    F = np.asfortranarray   # the sweep's BLAS operands, handed over without copies
+    return NashBlocks(
+        F(S), F(np.hstack([np.eye(n), A, S])),
+        F(np.vstack([cost.Q for cost in costs])),
+        F(np.vstack([cost.Q_terminal for cost in costs])),
+        F(blocks_diagonal(A.T, k)),
+        _block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
+        _block_diagonal(list(Bs)), _block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
+        bounds, tuple(j * n for j in range(k + 1)), np.array(starts, dtype=np.intp))
 
-    .. math::
 
-        K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1},\quad
-        V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t,\quad V^F_T = Q^F_T,
+def followers_blocks(game: LQGame, costs: tuple[QuadraticCost, ...],
+                     cache: LRUCache[Any] | None = None) -> NashBlocks:
+    """:func:`nash_blocks` of ``game``'s followers with these costs, kept in ``cache`` if given."""
+    return derived(cache, game, "nash", costs,
+                   lambda: nash_blocks(game.A, game.B_followers, costs))[0]
 
-    :math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`,
-    the value formed in the equal minimized form of :func:`fse_sweep`.
+
+def followers_riccati(game: LQGame, costs: tuple[QuadraticCost, ...],
+                      cache: LRUCache[Any] | None = None) -> NashRiccati:
+    """:func:`nash_riccati` of ``game``'s followers with these costs, kept in ``cache`` if given.
+
+    It does not depend on the plan nor on :math:`x_0`; its arrays are shared
+    by every solve that finds it in ``cache`` (read them, do not write them).
+    """
+    def make() -> NashRiccati:
+        ric = nash_riccati(game.A, game.B_followers, costs, game.horizon,
+                           blocks=followers_blocks(game, costs, cache))
+        for a in (ric.Pi, ric.Minv, ric.MS, ric.C, ric.HT, *ric.solutions):
+            a.flags.writeable = False   # shared by every solve that finds it in the cache
+        return ric
+
+    return derived(cache, game, "riccati", costs, make)[0]
+
+
+def _block_diagonal(blocks: list[FloatArray]) -> FloatArray:
+    r""":math:`\mathrm{blkdiag}` of (possibly rectangular) blocks.
+
+    (scipy.linalg.block_diag's array-API dispatch costs 60 us at these sizes.)
+    """
+    rows, cols = (np.cumsum([0] + [M.shape[axis] for M in blocks]) for axis in (0, 1))
+    out = np.zeros((rows[-1], cols[-1]))
+    for M, r, c in zip(blocks, rows, cols):
+        out[r:r + M.shape[0], c:c + M.shape[1]] = M
+    return out
+
+
+@dataclass
+class NashRiccati:
+    r"""The plan-independent part of the followers' OL Nash response (:func:`nash_riccati`).
+
+    Attributes
+    ----------
+    Pi : ndarray, shape (T+1, k, n, n)
+        :math:`\Pi^j_t` (``Pi[T]`` the terminal weights).
+    rcond : float
+        The smallest reciprocal condition (1-norm) of the pivots :math:`M_t`.
+    worst : int
+        The stage of that pivot.
+    solutions : list of ndarray
+        Stage t's :math:`M_t^{-1} [I, A, S]`, shape (n, 2n + k n), Fortran order.
+    Minv, MS : ndarray, shapes (T, n, n) and (T, n, k n)
+        :math:`M_t^{-1}` and :math:`M_t^{-1} S`.
+    C : ndarray, shape (T, k n, n)
+        :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`.
+    HT : ndarray, shape (T, k n, k n)
+        :math:`H_t^\top`, :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S` the
+        offsets' backward map (:func:`nash_open_loop`).
+    blocks : NashBlocks
+        The constant blocks the sweep used.
+    """
+
+    Pi: FloatArray
+    rcond: float
+    worst: int
+    solutions: list[FloatArray]
+    Minv: FloatArray
+    MS: FloatArray
+    C: FloatArray
+    HT: FloatArray
+    blocks: NashBlocks
+
+    @property
+    def MA(self) -> FloatArray:
+        """:math:`M_t^{-1} A`, shape (T, n, n): the closed-loop maps."""
+        n = self.Minv.shape[-1]
+        return np.array([sol[:, n:2 * n] for sol in self.solutions])
+
+
+def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
+                 T: int, *, blocks: NashBlocks | None = None) -> NashRiccati:
+    r"""The open-loop Nash Riccati sweep of the followers (module docstring).
+
+    Each pivot is solved once against :math:`[I, A, S]` (LAPACK ``gesv``):
+    the closed-loop map, the maps the response to a plan needs, and the
+    inverse whose norm gives the pivot's exact 1-norm reciprocal condition
+    :math:`1 / (\|M_t\|_1 \|M_t^{-1}\|_1)` (all stages in one batched product).
+    The products are BLAS ``gemm`` calls on Fortran-ordered operands,
+    :math:`M_t = I + S \Pi_{t+1}` and :math:`\Pi_t = Q + C_t M_t^{-1} A` one
+    call each (at n = 8 the calls, not the flops, are the cost).
 
     Parameters
     ----------
-    A, B_leader, B_follower : ndarray
-        Dynamics as in :func:`fse_sweep`.
-    K_leader : ndarray, shape (T, ..., m_L, n)
-        The announced leader gains.
-    cost : QuadraticCost or Weights
-        The responding follower cost, possibly stacked.
-    time_varying : bool
-        Whether the dynamics carry a leading step axis.
-    history : bool
-        As in :func:`fse_sweep`.
+    A : ndarray, shape (n, n)
+    Bs : tuple of ndarray
+        The followers' input matrices :math:`B^j` (n, m_j).
+    costs : tuple of QuadraticCost
+        The responding followers' costs.
+    T : int
+        Horizon.
+    blocks : NashBlocks, optional
+        :func:`nash_blocks` of these followers, when the caller has them
+        (:func:`followers_blocks`).
 
     Returns
     -------
-    K_follower : ndarray, shape (T, ..., m_F, n)
-    V_follower : ndarray, shape (T+1, ..., n, n), or (1, ..., n, n) without history
+    NashRiccati
     """
-    T = K_leader.shape[0]
-    VF_T = np.asarray(cost.Q_terminal, dtype=float)
-    KF, VF = Steps(T), Steps(T + 1, history)
-    VF_next = VF_T
-    for t in range(T - 1, -1, -1):
-        BF = at(B_follower, t, time_varying)
-        KF_t, BtV = follower_gain(BF, cost.R, VF_next)
-        Acl = at(A, t, time_varying) - control_input(at(B_leader, t, time_varying), K_leader[t])
-        VF_next = VF.put_sym(t, follower_value(cost.Q, VF_next, BtV, KF_t, Acl))
-        KF[t] = KF_t
-    return (KF.array(empty=(0,) + K_leader.shape[1:-2] + (B_follower.shape[-1],
-                                                          K_leader.shape[-1])),
-            VF.array(VF_T))
+    n, k = A.shape[0], len(costs)
+    nb = nash_blocks(A, Bs, costs) if blocks is None else blocks
+    S, rhs, Q, AkT = nb.S, nb.rhs, nb.Q, nb.AkT
+    # Pi_t stacked as (k n, n); A^T acts on every follower's block: I_k (x) A^T.
+    Pis: list[FloatArray] = [nb.Q_terminal] * (T + 1)
+    Ms, Cs, sols = [rhs] * T, [rhs] * T, [rhs] * T
+    singular = []
+    eye, gemm, gesv = np.asfortranarray(np.eye(n)), _gemm, _gesv
+    with np.errstate(all="ignore"):
+        for t in range(T - 1, -1, -1):
+            P_next = Pis[t + 1]
+            Mt = gemm(1.0, S, P_next, 1.0, eye)                      # I + S Pi_{t+1}
+            sol, info = gesv(Mt, rhs)[2:]
+            if info != 0:
+                singular.append(t)
+            Ct = gemm(1.0, AkT, P_next)
+            Pis[t] = gemm(1.0, Ct, sol[:, n:2 * n], 1.0, Q)            # M_t^{-1} A
+            Ms[t], Cs[t], sols[t] = Mt, Ct, sol
+        X = np.array(sols)
+        Minv, MS, C = X[:, :, :n], X[:, :, 2 * n:], np.array(Cs)
+        rconds = 1.0 / (_MAX(np.abs(np.array(Ms)).sum(axis=1), axis=1)
+                        * _MAX(np.abs(Minv).sum(axis=1), axis=1))
+        HT = nb.AkT.T - np.matmul(MS.transpose(0, 2, 1), C.transpose(0, 2, 1))
+    rconds[~np.isfinite(rconds)] = 0.0
+    rconds[singular] = 0.0
+    worst = int(np.argmin(rconds))
+    return NashRiccati(np.array(Pis).reshape(T + 1, k, n, n), float(rconds[worst]), worst,
+                       sols, Minv, MS, C, HT, nb)
 
 
-def follower_response_feedback(game: LQGame, K_leader: ArrayLike,
-                               cost: QuadraticCost | None = None) -> FloatArray:
-    r"""The follower's FB best response to an announced leader gain sequence.
+def blocks_diagonal(M: FloatArray, count: int) -> FloatArray:
+    r""":math:`I_{count} \otimes M` (np.kron's general product costs more at these sizes)."""
+    r, c = M.shape
+    out = np.zeros((count * r, count * c))
+    for i in range(count):
+        out[i * r:(i + 1) * r, i * c:(i + 1) * c] = M
+    return out
 
-    Its own backward recursion with its cost (the TRUE one by default),
-    :math:`V^F_T = Q^F_T`, :math:`K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1}
-    B^{F\top} V^F_{t+1}`, :math:`V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t`.
-    The follower sees the leader's action: :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`.
-    Here
 
-    .. math::
+class FollowersPlay(NamedTuple):
+    r"""The followers' Nash response to a plan: controls and costates per follower, states.
 
-        P_t = (I - B^F K^F_t)(A - B^L K^L_t), \qquad U_t = K^F_t (A - B^L K^L_t).
+    Attributes
+    ----------
+    u : tuple of ndarray
+        Follower j's controls, shape (T, m_j) (a property: column blocks of ``u_stacked``).
+    x : ndarray, shape (T+1, n)
+    p : tuple of ndarray
+        Follower j's costates :math:`p^j_t`, shape (T+1, n) (``p[j][0]`` from
+        :math:`Q^j x_0 + A^\top p^j_1`; a property, blocks of ``p_stacked``).
+    u_stacked : ndarray, shape (T, sum m_j)
+        The controls side by side.
+    p_stacked : ndarray, shape (T+1, k n)
+        The costates side by side.
+    blocks : NashBlocks
+        The followers' blocks (where each one's columns are).
+    """
+
+    x: FloatArray
+    u_stacked: FloatArray
+    p_stacked: FloatArray
+    blocks: NashBlocks
+
+    @property
+    def u(self) -> tuple[FloatArray, ...]:
+        """Follower j's controls, one array per follower."""
+        return tuple(split_columns(self.u_stacked, self.blocks.bounds, _follower_axis(self.x)))
+
+    @property
+    def p(self) -> tuple[FloatArray, ...]:
+        """Follower j's costates, one array per follower."""
+        return tuple(split_columns(self.p_stacked, self.blocks.costate_bounds,
+                              _follower_axis(self.x)))
+
+
+def control_columns(stacked: FloatArray, blocks: NashBlocks) -> list[FloatArray]:
+    """Follower j's columns of stacked controls (T, sum m_j), one view per follower."""
+    return split_columns(stacked, blocks.bounds, -1)
+
+
+def _follower_axis(x: FloatArray) -> int:
+    """The axis of the followers' stacked columns: -2 with plans as columns, else -1."""
+    return -2 if x.ndim == 3 else -1
+
+
+def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
+                   costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray, *,
+                   riccati: NashRiccati | None = None, who: str = "TRUE") -> FollowersPlay:
+    r"""The followers' OL Nash response to a whole announced plan (module docstring).
+
+    With :math:`w_t = M_t^{-1} d_t` and :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`
+    the offset sweep is :math:`s_t = C_t w_t + H_t s_{t+1}`,
+    :math:`H_t = I_k \otimes A^\top - C_t M_t^{-1} S` (of :func:`nash_riccati`;
+    the products are batched over the stages, one ``gemm`` a stage is left), then
+    :math:`x_{t+1} = M_t^{-1} A x_t + w_t - M_t^{-1} S s_{t+1}`.
 
     Parameters
     ----------
-    game : LQGame
-        The dynamics (and, by default, the follower cost).
-    K_leader : array_like, shape (T', m_L, n)
-        Announced gains over the remaining horizon T' (<= T).
-    cost : QuadraticCost, optional
-        Follower cost; default ``game.follower``.
+    A, B_leader : ndarray, shapes (n, n) and (n, m_L)
+    Bs : tuple of ndarray
+        The followers' input matrices.
+    costs : tuple of QuadraticCost
+        The responding followers' costs (normally the TRUE ones).
+    u_leader : ndarray, shape (T, m_L), or (T, m_L, c)
+        The plan, or c plans as columns; T is read from it.
+    x0 : ndarray, shape (n,), or (n, c) with c plans
+    riccati : NashRiccati, optional
+        :func:`nash_riccati` of these followers, when the caller has it.
+    who : str
+        Which followers, for the refusal's message.
 
     Returns
     -------
-    ndarray, shape (T', m_F, n)
-        The follower's gains :math:`K^F_0, \dots, K^F_{T'-1}`.
+    FollowersPlay
+        The unique Nash response, states propagated by the sweep's closed-loop
+        map :math:`M_t^{-1} A` (with c plans: one column each, ``u`` of
+        shapes (T, m_j, c), ``x`` and ``p`` (T+1, n, c)).
 
     Raises
     ------
-    GameError
-        If ``cost`` does not fit the game or ``K_leader`` has the wrong shape.
+    NashNotUnique
+        If a pivot :math:`M_t` is singular (reciprocal condition below
+        :data:`NASH_RCOND`).
     """
-    return follower_feedback(game, K_leader, cost)[0]
+    T, n, k = u_leader.shape[0], A.shape[0], len(costs)
+    ric = nash_riccati(A, Bs, costs, T) if riccati is None else riccati
+    if not ric.rcond >= NASH_RCOND:
+        raise not_unique(who, f"at stage {ric.worst} (open loop)", ric.rcond)
+    columns = u_leader.ndim == 3        # several plans at once, one per column
+    U = u_leader if columns else u_leader[..., None]
+    X0 = x0 if columns else x0[:, None]
+    c = U.shape[-1]
+    nb = ric.blocks
+    matmul, gemm, sols = np.matmul, _gemm, ric.solutions
+    with np.errstate(all="ignore"):
+        # Plans as rows, (T, c, .), so that every stage's operand is a Fortran-ordered
+        # view for BLAS gemm (one call a stage): w_t, g_t, s_t, x_t stored transposed.
+        wT = matmul(matmul(U.transpose(0, 2, 1), B_leader.T),
+                    ric.Minv.transpose(0, 2, 1))                   # (M_t^{-1} d_t)^T
+        gT = matmul(wT, ric.C.transpose(0, 2, 1))                  # (C_t w_t)^T
+        ss = [np.zeros((k * n, c), order="F")] * (T + 1)
+        for t in range(T - 1, -1, -1):
+            ss[t] = gemm(1.0, ric.HT[t].T, ss[t + 1], 1.0, gT[t].T)
+        sT = np.array([st.T for st in ss])
+        vT = wT - matmul(sT[1:], ric.MS.transpose(0, 2, 1))      # M_t^{-1} (d_t - S s_{t+1})
+        xs = [np.asfortranarray(X0)] * (T + 1)
+        for t in range(T):
+            xs[t + 1] = gemm(1.0, sols[t][:, n:2 * n], xs[t], 1.0, vT[t].T)
+        xT = np.array([xt.T for xt in xs])
+        pT = matmul(xT, ric.Pi.reshape(T + 1, k * n, n).transpose(0, 2, 1))
+        pT += sT
+        uT = matmul(pT[1:], nb.gains.T)
+        np.negative(uT, out=uT)
+    if columns:
+        return FollowersPlay(xT.transpose(0, 2, 1), uT.transpose(0, 2, 1),
+                             pT.transpose(0, 2, 1), nb)
+    return FollowersPlay(xT[:, 0], uT[:, 0], pT[:, 0], nb)
 
 
-def follower_feedback(game: LQGame, K_leader: ArrayLike,
-                      cost: QuadraticCost | None = None) -> tuple[FloatArray, FloatArray]:
-    r"""The recursion of :func:`follower_response_feedback`, keeping the value matrices.
-
-    Parameters
-    ----------
-    game, K_leader, cost
-        As in :func:`follower_response_feedback`.
-
-    Returns
-    -------
-    K_follower : ndarray, shape (T', m_F, n)
-    V_follower : ndarray, shape (T'+1, n, n)
-        :math:`V^F_t` under the played gains (``V[T']`` the terminal weight).
-
-    Raises
-    ------
-    GameError
-        As :func:`follower_response_feedback`.
-    """
-    cost = game.check_belief(cost, "cost")
-    KL = np.asarray(K_leader, dtype=float)
-    if KL.ndim != 3 or KL.shape[1:] != (game.m_leader, game.n):
-        raise GameError(f"K_leader has shape {KL.shape}, expected (T, {game.m_leader}, {game.n})")
-    return follower_feedback_sweep(game.A, game.B_leader, game.B_follower, KL, cost)
+def split_columns(stacked: FloatArray, bounds: tuple[int, ...], axis: int) -> list[FloatArray]:
+    """The per-follower blocks ``bounds[j]:bounds[j+1]`` of a stack along ``axis`` (views)."""
+    lead = (slice(None),) * (stacked.ndim + axis if axis < 0 else axis)
+    return [stacked[lead + (slice(a, b),)] for a, b in zip(bounds[:-1], bounds[1:])]

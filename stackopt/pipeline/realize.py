@@ -60,8 +60,8 @@ import numpy as np
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost
-from ..lq.feedback import affine_feedback_rollout, follower_feedback_affine
-from ..lq.response import follower_feedback, follower_play_open_loop
+from ..lq.fse import affine_feedback_rollout, follower_feedback, follower_feedback_affine
+from ..lq.response import follower_play_open_loop
 from ..lq.rollout import closed_loop, feedback_rollout
 from ..residuals import (
     DEFAULT_TOL,
@@ -143,7 +143,7 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
     unique best response); otherwise the follower's Riccati closed-loop law
     (:func:`stackopt.lq.response.follower_play_open_loop`) gives the response and
     the states.  Feedback: the same with the follower's DP equations and
-    :func:`stackopt.lq.response.follower_feedback`, rolled out in closed loop; a
+    :func:`stackopt.lq.fse.follower_feedback`, rolled out in closed loop; a
     strategy with ``V_leader`` has the leader's conditions checked here too,
     in the same pass (:func:`feedback_residuals`).
 
@@ -264,9 +264,9 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     follower's KKT check (:func:`follower_open_loop_residuals`, each
     follower's problem given the others' controls), it is the play; otherwise
     the TRUE followers' Nash response of
-    :func:`stackopt.lq.nash.nash_open_loop`.  Feedback: the same with
+    :func:`stackopt.lq.response.nash_open_loop`.  Feedback: the same with
     :func:`followers_feedback_residuals` and
-    :func:`stackopt.lq.followers.feedback_sweep` given the announced gains,
+    :func:`stackopt.lq.fse.feedback_sweep` given the announced gains,
     rolled out in closed loop.  Either way the TRUE followers' response is
     checked to be unique (their stacked stationarity systems nonsingular).
     Residuals are reported per follower (``follower[j]_stationarity``, ...).
@@ -285,7 +285,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         the anticipated controls, ``followers_anticipation`` is the anticipated
         controls' relative distance to those followers' Nash response to the plan.
     riccati : NashRiccati, optional
-        Open loop: :func:`~stackopt.lq.nash.nash_riccati` of the TRUE
+        Open loop: :func:`~stackopt.lq.response.nash_riccati` of the TRUE
         followers, when the caller has it (it planned against them).
     believed_riccati : NashRiccati, optional
         Open loop: that of the followers in ``beliefs``, when the caller has it.
@@ -296,7 +296,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     plan_tangent : tuple (float, ndarray), optional
         Feedback: the plan's sensitivity and leader-gain derivative
         (``sensitivity``, ``dK_leader`` of
-        :func:`stackopt.lq.followers.feedback_sweep` with ``tangent``), which
+        :func:`stackopt.lq.fse.feedback_sweep` with ``tangent``), which
         spares the response's sweep when the planned followers are the TRUE
         ones and carries the plan's sensitivity into the response's
         otherwise; None: the response's alone (the announced gains held fixed).
@@ -310,7 +310,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         (:math:`\varepsilon` the unit roundoff), graded like every residual:
         OL :math:`\kappa` the gain of the plan -> play map (:func:`_sensitivity`),
         FB the relative condition of the gains with respect to :math:`A`
-        (``sensitivity`` of :func:`stackopt.lq.followers.feedback_sweep`),
+        (``sensitivity`` of :func:`stackopt.lq.fse.feedback_sweep`),
         so that gains a rounding error of the data would move by more than
         ``tol`` are not ``optimal``.
 
@@ -320,8 +320,8 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
         If the TRUE followers' Nash response is not unique.
     """
     from ..lq.algebra import NASH_RCOND
-    from ..lq.followers import feedback_sweep, split_rows, stage_rcond
-    from ..lq.nash import control_columns, followers_riccati, nash_open_loop, not_unique
+    from ..lq.fse import feedback_sweep, split_rows, stage_rcond
+    from ..lq.response import control_columns, followers_riccati, nash_open_loop, not_unique
 
     A, BL, Bs, truth = game.A, game.B_leader, game.B_followers, game.followers
     residuals = dict(strategy.leader_residuals)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..games.lqgame import LQGame
-from ..lq.open_loop import olse_controls
+from ..lq.olse import olse_controls
 from ..lq.ops import ConditioningWarning
 from ..lq.response import follower_play_open_loop
 from ..lq.rollout import follower_gradient
@@ -110,7 +110,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
 
     Checks added to the backend's leader residuals: ``leader_plan`` (when the
     leader's problem is an unconstrained LQ OLSE: the plan's distance to the
-    closed form of :func:`stackopt.lq.open_loop.olse_controls`), the follower's
+    closed form of :func:`stackopt.lq.olse.olse_controls`), the follower's
     optimality (its KKT residuals, and
     ``follower_optimality_gap`` when the anticipated response is played,
     ``follower_global_gap`` for a non-quadratic follower: see

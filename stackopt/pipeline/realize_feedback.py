@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..games.lqgame import LQGame
-from ..lq.feedback import affine_feedback_rollout, fse
+from ..lq.fse import affine_feedback_rollout, fse
 from ..lq.rollout import closed_loop, feedback_rollout
 from ..residuals import (
     DEFAULT_TOL,
@@ -56,7 +56,7 @@ def _feedback_plan_gap(game: Any, belief: Any, x0: FloatArray, policies: AffineP
     r"""A feedback plan's distance to the LQ closed form, on a game that is exactly LQ.
 
     :math:`\max(\mathrm{rel}(K^L - K^{L\star}), \mathrm{rel}(u^L - u^{L\star}))`
-    with the FSE of :func:`stackopt.lq.feedback.fse` against ``belief`` and its
+    with the FSE of :func:`stackopt.lq.fse.fse` against ``belief`` and its
     anticipated play from ``x0`` (the offsets enter through the play).
     """
     A, BL, BF = game.linear
@@ -177,9 +177,9 @@ def _feedback_plan_gap_followers(game: Any, beliefs: tuple[Any, ...], x0: FloatA
     r"""A feedback plan's distance to the k-follower FSE closed form, on an exactly LQ game.
 
     As :func:`_feedback_plan_gap` with
-    :func:`stackopt.lq.followers.feedback_sweep` against the believed followers.
+    :func:`stackopt.lq.fse.feedback_sweep` against the believed followers.
     """
-    from ..lq.followers import feedback_sweep
+    from ..lq.fse import feedback_sweep
 
     A, BL, BF = game.linear
     Bs = tuple(np.split(BF, np.cumsum(game.m_followers)[:-1], axis=1))
@@ -213,7 +213,7 @@ def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
     ``leader_feasibility`` (anticipated play), ``leader_realized_feasibility``
     (realized play, when they differ), ``follower[j]_feasibility`` and
     ``dynamics``; on an exactly LQ game with quadratic unconstrained beliefs
-    also ``leader_plan`` against :func:`stackopt.lq.followers.feedback_sweep`.
+    also ``leader_plan`` against :func:`stackopt.lq.fse.feedback_sweep`.
 
     Parameters
     ----------
@@ -239,7 +239,7 @@ def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
         per follower; ``k_follower`` and ``follower_cross`` stacked (read
         through :meth:`~stackopt.Result.follower_policy` with the follower's index).
     """
-    from ..lq.followers import split_rows
+    from ..lq.fse import split_rows
 
     if (refused := _unplayable(game, strategy, policies)) is not None:
         return refused

@@ -12,10 +12,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost, require_single_follower
-from ..lq.feedback import fse_gains
-from ..lq.nash import nash_open_loop
+from ..lq.fse import fse_gains
 from ..lq.ops import FEEDBACK, OPEN_LOOP
-from ..lq.response import follower_open_loop
+from ..lq.response import follower_open_loop, nash_open_loop
 from .certificate import simulated_cost
 from .objective import Realized
 from .results import GainSearch, LowerBound, MarkovCheck
@@ -68,7 +67,7 @@ def ol_bound_qp(game: LQGame, x0: ArrayLike, tau: int
     With k followers (a game with a sequence of followers) the same
     construction holds with the TRUE followers' OL Nash response in place of
     the follower's best response.  It is unique
-    (:func:`~stackopt.lq.nash.nash_open_loop` refuses it otherwise) and
+    (:func:`~stackopt.lq.response.nash_open_loop` refuses it otherwise) and
     linear in :math:`(v, x_0)`, so :math:`x = a + M v` again; from
     :math:`x_\tau` the leader's least cost over all plans, the followers
     responding with their true Nash equilibrium, is the k-follower OLSE under
@@ -172,7 +171,7 @@ def _bound_least_squares(game: LQGame, x0: FloatArray, tau: int) -> tuple[FloatA
     :math:`F = [S_Q M_0; \dots; S_Q M_{\tau-1}; S_R \otimes I; S_W M_\tau]`.
     With k followers the maps :math:`M_t` of an unstable game reach
     :math:`10^{13}` and more (the followers' Nash response amplifies the
-    plan, :mod:`stackopt.lq.followers`), so that the normal equations
+    plan, :mod:`stackopt.lq.response`), so that the normal equations
     :math:`H v = -g` (condition squared) and the value
     :math:`v^\top H v + 2 g^\top v + c` (cancellation of huge terms) lose
     every digit; the factored solve keeps the condition of :math:`F` and the

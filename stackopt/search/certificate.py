@@ -113,7 +113,7 @@ def finite_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: QuadraticCost
     the independent path of :mod:`stackopt.lq.reference` (the FSE and the true
     follower's response by backward induction on rollout values with
     least-squares stage problems), which shares no recursion with the
-    :mod:`stackopt.lq.feedback` FSE that :func:`simulated_cost` uses.
+    :mod:`stackopt.lq.fse` FSE that :func:`simulated_cost` uses.
 
     Parameters
     ----------
@@ -191,7 +191,7 @@ def followers_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: Any, b2: A
     strategy under ``b1`` announced at 0, the TRUE followers' Nash response
     to all of it, the first :math:`\tau` steps; then the strategy under
     ``b2`` on :math:`[\tau, T]` from :math:`x_\tau`), every piece by the
-    independent references: no step is shared with the :mod:`stackopt.lq.followers`
+    independent references: no step is shared with the :mod:`stackopt.lq`
     sweeps of the first path.
 
     Parameters

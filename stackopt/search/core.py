@@ -14,11 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost, require_plain
-from ..lq.ops import (
-    FEEDBACK,
-    INFOS,
-    OPEN_LOOP,
-)
+from ..lq.ops import FEEDBACK, INFOS, OPEN_LOOP
 from ..result import Status
 from ..simulate import simulate_belief_update
 from .bounds import fb_best_gains, markov_perfect_check, ol_lower_bound

@@ -14,7 +14,7 @@ Each :math:`\mathcal F_j` is a finite set of follower j's models; all
 :math:`(\prod_j |\mathcal F_j|)^2` pairs are evaluated (only the
 :math:`\prod_j |\mathcal F_j|` diagonal ones when :math:`\tau = T`: ``b2`` is
 then unused).  The first path is the numpy one of
-:mod:`stackopt.lq.followers` (the O(T) sweeps, through ``simulate_belief_update``);
+:mod:`stackopt.lq` (the O(T) sweeps, through ``simulate_belief_update``);
 the certificate's second path is :func:`~.certificate.followers_second_cost`
 (the sparse KKT and rollout references of :mod:`stackopt.lq.reference`).  In
 open loop the lower bound :func:`~.bounds.ol_lower_bound` is computed for k

@@ -9,8 +9,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost, require_single_follower
-from ..lq.feedback import fse_gains
-from ..lq.open_loop import olse_maps
+from ..lq.fse import fse_gains
+from ..lq.olse import olse_maps
 from ..lq.ops import INFOS, OPEN_LOOP
 from .bounds import gain_vector
 from .families import FiniteFamily, ParametricFamily

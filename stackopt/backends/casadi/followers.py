@@ -34,7 +34,7 @@ per game structure (dynamics, horizon, leader) and re-solved for new
 The realized play is the TRUE followers' Nash response to the plan
 (:func:`stackopt.pipeline.realize.realize_lq_followers`: their stacked KKT system at the
 fixed plan, a square linear system, by the O(T) sweep of
-:mod:`stackopt.lq.followers`; unique or refused with
+:mod:`stackopt.lq.response`; unique or refused with
 :class:`~stackopt.NashNotUnique`, so no optimistic selection is needed),
 checked per follower and graded there, as for the lq and qp backends.
 
@@ -83,7 +83,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...games.lqgame import LQGame
-from ...lq.nash import not_unique
+from ...lq.response import not_unique
 from ...result import SolverStats
 from ...strategy import Strategy
 

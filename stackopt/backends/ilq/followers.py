@@ -8,7 +8,7 @@ Lagrangian) with the followers' controls stacked,
 :func:`stackopt.lq.affine.fse_affine` with one quadratic model per follower,
 in which the followers play a simultaneous Nash at each stage, each seeing
 :math:`x_t` and :math:`u^L_t` but not the others' controls of the stage
-(the information pattern of :func:`stackopt.lq.followers.feedback_sweep`).
+(the information pattern of :func:`stackopt.lq.fse.feedback_sweep`).
 
 The stacking is a view of the game (:class:`_Stacked`): the iteration's
 code sees one "follower" whose controls are the stacked ones, whose model is
@@ -40,7 +40,7 @@ from ...lq.affine import (
     QuadraticModel,
     fse_affine,
 )
-from ...lq.nash import not_unique
+from ...lq.response import not_unique
 from ...residuals import AffinePolicies
 from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy

@@ -473,7 +473,7 @@ def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, .
         then not unique; :func:`~stackopt.backends.base.solve_lq_followers`
         checks their sweep first).
     """
-    from ...lq.nash import not_unique
+    from ...lq.response import not_unique
 
     start = time.perf_counter()
     T, n, mL = game.horizon, game.n, game.m_leader

@@ -1,4 +1,4 @@
-r"""The leader's open-loop Stackelberg equilibrium (OLSE): the TPBVP, its sweep and solves.
+r"""The OLSE's two-point boundary value problem (TPBVP): its O(T) sweep, sparse solve, check.
 
 Open loop (paper App. A/B and NOTES.md).  The follower's first-order
 conditions are a costate recursion; the leader minimizes its cost subject to
@@ -11,45 +11,27 @@ boundary value problem (TPBVP) on the augmented state
     z_{t+1} = A_c z_t - S_c q_{t+1}, \quad q_t = Q_c z_t + A_c^\top q_{t+1},
     \quad q_T = P_T z_T, \quad \mu_0 = 0,
 
-with :math:`S_i = B^i (R^i)^{-1} B^{i\top}`, :math:`A_c = \mathrm{blkdiag}(A, A)`,
-:math:`S_c = [[S_L, S_F], [S_F, 0]]`, :math:`Q_c = [[Q^L, Q^F], [Q^F, 0]]`,
-:math:`P_T = [[Q^L_T, Q^F_T], [Q^F_T, 0]]`.  The sweep :math:`q_t = P_t z_t`,
-
-.. math::
-
-    P_t = Q_c + A_c^\top P_{t+1} (I + S_c P_{t+1})^{-1} A_c, \qquad
-    z_{t+1} = (I + S_c P_{t+1})^{-1} A_c z_t,
-
-solves it in :math:`O(T)`; :math:`u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}`.
-The same TPBVP is also solved as one sparse block system (the fallback), and
-the paper's batch formula is kept as an independent cross-check.
-
-The TPBVP solve (:func:`solve_tpbvp`: the sweep, with a Woodbury step for
-low-rank couplings, the sparse fallback) serves k followers too
-(:mod:`stackopt.lq.followers`).  Costs with linear or cross terms take the
-lifted form of :mod:`stackopt.lq.ops` (:func:`affine_tpbvp`).
+The blocks may be of any size d: 2n for one follower, (k+1)n for k of them
+(:mod:`stackopt.lq.olse` builds them); a coupling :math:`S_c = G H G^\top` of
+low rank takes the Woodbury step.  :func:`olse_sweep` is the batched sweep
+of the Monte Carlo kernel (stacks of one-follower games).
 """
 
 from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg.lapack
 import scipy.sparse
 import scipy.sparse.linalg
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost
 from .ops import (
-    OL_METHODS,
     ConditioningWarning,
     Cost,
-    LiftedCost,
     Steps,
     Xb,
     at,
@@ -57,86 +39,20 @@ from .ops import (
     control_input,
     coupled,
     inv_R_Bt,
-    is_affine,
-    lift_cost,
-    lift_dynamics,
     mT,
     solve_stack,
-    stacked_weights,
     tB,
 )
-from .response import follower_response_map
-from .rollout import prediction_matrices
 
 FloatArray = NDArray[np.float64]
 
 _gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
+_maximum = np.maximum.reduce
 
 
 #: Relative TPBVP residual above which the O(T) recursion is deemed
 #: ill-conditioned and the sparse solve takes over (with a warning).
 RECURSION_RTOL = 1e-9
-_maximum = np.maximum.reduce
-
-
-# --------------------------------------------------------------------------
-# Open loop: the leader's OLSE under a belief
-# --------------------------------------------------------------------------
-
-@dataclass
-class OLSEMaps:
-    r"""OLSE controls as linear maps of the initial state.
-
-    ``u_leader[t] = L[t] @ x0`` and the belief-follower's equilibrium response
-    ``u_follower[t] = F[t] @ x0``.
-
-    Attributes
-    ----------
-    L : ndarray, shape (T, m_L, n)
-    F : ndarray, shape (T, m_F, n)
-    method : str
-        ``"recursion"``, ``"sparse"`` or ``"batch"``.
-    residual : float
-        Relative TPBVP residual of the solution (NaN for ``"batch"``).
-    z, q : ndarray or None, shape (T+1, 2n, k)
-        The TPBVP solution: augmented states :math:`z_t = [x_t; \mu_t]` and
-        costates :math:`q_t = [\lambda_t; p_t]` (``q[0]`` unused), one column
-        per initial state; None for ``"batch"``.
-    L_offset, F_offset : ndarray or None, shapes (T, m_L) and (T, m_F)
-        Costs with linear or cross terms (:func:`affine_tpbvp`): the plans are
-        affine in :math:`x_0`, ``u_leader[t] = L[t] @ x0 + L_offset[t]``;
-        None for the paper's costs.
-    z_offset, q_offset : ndarray or None, shape (T+1, 2n)
-        The same offsets of the TPBVP solution.
-    """
-
-    L: FloatArray
-    F: FloatArray
-    method: str
-    residual: float
-    z: FloatArray | None = None
-    q: FloatArray | None = None
-    L_offset: FloatArray | None = None
-    F_offset: FloatArray | None = None
-    z_offset: FloatArray | None = None
-    q_offset: FloatArray | None = None
-
-
-def _tpbvp_blocks(game: LQGame, belief: QuadraticCost) -> tuple[FloatArray, ...]:
-    """The TPBVP blocks (A_c, S_c, Q_c, P_T) of the module docstring."""
-    SL = game.B_leader @ inv_R_Bt(game.leader, game.B_leader)
-    SF = game.B_follower @ inv_R_Bt(belief, game.B_follower)
-    return (blkdiag2(game.A), coupled(SL, SF), coupled(game.leader.Q, belief.Q),
-            coupled(game.leader.Q_terminal, belief.Q_terminal))
-
-
-def _controls_from_costates(game: LQGame, belief: QuadraticCost,
-                            q_next: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """u^L_t, u^F_t from q_{t+1} = [lambda; p], for a stack (T, 2n, k)."""
-    n = game.n
-    KL = inv_R_Bt(game.leader, game.B_leader)
-    KF = inv_R_Bt(belief, game.B_follower)
-    return -(KL @ q_next[:, :n]), -(KF @ q_next[:, n:])
 
 
 def tpbvp_residual(blocks: tuple[FloatArray, ...], z: FloatArray, q: FloatArray) -> float:
@@ -393,202 +309,6 @@ def _olse_states(F: FloatArray, Z0: FloatArray) -> FloatArray:
     return z
 
 
-def olse_batch_maps(game: LQGame, belief: QuadraticCost) -> OLSEMaps:
-    r"""OLSE by the paper's batch formula (App. A), an independent cross-check.
-
-    .. math::
-
-        u^L = -\left[(G^F \hat G + G^L)^\top \bar Q^L (G^F \hat G + G^L) + \bar R^L\right]^{-1}
-        (G^F \hat G + G^L)^\top \bar Q^L (H + G^F \hat H) x_0.
-
-    It squares condition numbers and costs :math:`O(n T^3)`: with an unstable
-    ``A`` it drifts already at moderate T.  Use it to check, not to solve.
-
-    Parameters
-    ----------
-    game : LQGame
-        The game (its ``follower`` is ignored: the leader optimizes against
-        ``belief``).
-    belief : QuadraticCost
-        The follower model; required and not validated here (:func:`olse_maps`
-        with ``method="batch"`` validates it, and None there means the truth).
-
-    Returns
-    -------
-    OLSEMaps
-        ``L`` of shape (T, m_L, n), ``F`` of shape (T, m_F, n)
-        (:math:`u^F = \hat G u^L + \hat H x_0`), method ``"batch"``, residual NaN.
-    """
-    T, n = game.horizon, game.n
-    H, GL = prediction_matrices(game.A, game.B_leader, T)
-    _, GF = prediction_matrices(game.A, game.B_follower, T)
-    G_hat, H_hat = follower_response_map(game.A, game.B_leader, game.B_follower, belief, T)
-    QL, RL = stacked_weights(game.leader, T)
-    Geff = GF @ G_hat + GL
-    L = -np.linalg.solve(Geff.T @ QL @ Geff + RL, Geff.T @ QL @ (H + GF @ H_hat))
-    F = G_hat @ L + H_hat
-    return OLSEMaps(L.reshape(T, game.m_leader, n), F.reshape(T, game.m_follower, n),
-                    "batch", float("nan"))
-
-
-def affine_tpbvp(game: LQGame, belief: QuadraticCost
-                 ) -> tuple[tuple[FloatArray, ...], LiftedCost, LiftedCost]:
-    r"""The OLSE TPBVP of costs with linear and cross terms, in the lifted state.
-
-    With :math:`G^i` of :func:`lift_cost` and :math:`\tilde A^F = \hat A - \hat B^F G^F`,
-    :math:`\tilde A^L = \tilde A^F - \hat B^L G^L`, the conditions of the
-    module docstring hold with
-
-    .. math::
-
-        A_c = \mathrm{blkdiag}(\tilde A^L, \tilde A^F), \quad
-        Q_c = [[\tilde Q^L, \tilde Q^F], [\tilde Q^F, 0]], \quad
-        u^i_t = -(R^i)^{-1} \hat B^{i\top} \hat q^i_{t+1} - G^i \hat x_t
-
-    (:math:`\tilde Q^i` the lifted state weights, :math:`\hat q^L = \lambda`,
-    :math:`\hat q^F = p`): eliminating :math:`u^F_t` from the follower's
-    stationarity puts :math:`\tilde A^F` into its costate equation and the
-    dynamics, and :math:`u^L_t` then puts :math:`\tilde A^L` into the
-    dynamics and the leader's costate; the leader's multiplier of the
-    follower's costate equation is propagated by :math:`\tilde A^F`.  The
-    constant coordinate has :math:`\hat x_0 = 1`, :math:`\mu_0 = 0`.
-
-    Returns
-    -------
-    blocks : tuple of ndarray
-        :math:`(A_c, S_c, Q_c, P_T)`, each 2(n+1) square.
-    leader, belief : LiftedCost
-    """
-    A, BL, BF = lift_dynamics(game.A, game.B_leader, game.B_follower)
-    lead, foll = lift_cost(game.leader), lift_cost(belief)
-    AF = A - BF @ foll.G
-    AL = AF - BL @ lead.G
-    N = A.shape[0]
-    Ac = np.zeros((2 * N, 2 * N))
-    Ac[:N, :N], Ac[N:, N:] = AL, AF
-    Sc = coupled(BL @ inv_R_Bt(lead, BL), BF @ inv_R_Bt(foll, BF))
-    return (Ac, Sc, coupled(lead.Q, foll.Q), coupled(lead.Q_terminal, foll.Q_terminal)), \
-        lead, foll
-
-
-def _lift_columns(Z0: FloatArray, n: int) -> FloatArray:
-    """[x0; mu0] columns (2n, k) -> lifted ones with constant 0, plus the offset column."""
-    k = Z0.shape[1]
-    Zh = np.zeros((2 * n + 2, k + 1))
-    Zh[:n, :k], Zh[n + 1:2 * n + 1, :k] = Z0[:n], Z0[n:]
-    Zh[n, k] = 1.0
-    return Zh
-
-
-def _drop_constant(w: FloatArray, n: int) -> FloatArray:
-    """Lifted stacks (..., 2n+2, k) -> the original coordinates (..., 2n, k)."""
-    return np.concatenate([w[..., :n, :], w[..., n + 1:2 * n + 1, :]], axis=-2)
-
-
-def _olse_maps_affine(game: LQGame, belief: QuadraticCost, method: str,
-                      Z0: FloatArray) -> OLSEMaps:
-    """:func:`olse_maps` for costs with linear or cross terms (:func:`affine_tpbvp`)."""
-    n, k = game.n, Z0.shape[1]
-    blocks, lead, foll = affine_tpbvp(game, belief)
-    z, q, residual, method = solve_tpbvp(blocks, game.horizon, _lift_columns(Z0, n), method)
-    BL, BF = (np.vstack([B, np.zeros((1, B.shape[1]))])
-              for B in (game.B_leader, game.B_follower))
-    N = n + 1
-    uL = -(inv_R_Bt(lead, BL) @ q[1:, :N]) - lead.G @ z[:-1, :N]
-    uF = -(inv_R_Bt(foll, BF) @ q[1:, N:]) - foll.G @ z[:-1, :N]
-    zo, qo = _drop_constant(z, n), _drop_constant(q, n)
-    return OLSEMaps(uL[..., :k], uF[..., :k], method, residual, zo[..., :k], qo[..., :k],
-                    uL[..., k], uF[..., k], zo[..., k], qo[..., k])
-
-
-def _with_offsets(maps: OLSEMaps) -> OLSEMaps:
-    """The maps of given initial states with the offsets added to every column."""
-    if maps.L_offset is None:
-        return maps
-    assert maps.F_offset is not None
-    z = None if maps.z is None or maps.z_offset is None else maps.z + maps.z_offset[..., None]
-    q = None if maps.q is None or maps.q_offset is None else maps.q + maps.q_offset[..., None]
-    return OLSEMaps(maps.L + maps.L_offset[..., None], maps.F + maps.F_offset[..., None],
-                    maps.method, maps.residual, z, q)
-
-
-def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
-              method: str = "recursion", Z0: FloatArray | None = None) -> OLSEMaps:
-    r"""The leader's OLSE under ``belief`` as linear maps of :math:`x_0`.
-
-    Solves the TPBVP of the module docstring (with :math:`(Q^F, R^F, Q^F_T)` of
-    ``belief``) and reads the controls off the costates
-    :math:`q_{t+1} = [\lambda_{t+1}; p_{t+1}]`:
-
-    .. math::
-
-        u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}, \qquad
-        u^F_t = -(R^F)^{-1} B^{F\top} p_{t+1}.
-
-    Parameters
-    ----------
-    game : LQGame
-        The game (its ``follower`` is ignored here: the leader optimizes
-        against ``belief``).
-    belief : QuadraticCost, optional
-        The follower model the leader optimizes against; default the true follower.
-    method : {"recursion", "sparse", "batch"}
-        ``"recursion"`` (default) is the :math:`O(T)` sweep; when its TPBVP
-        residual exceeds :data:`RECURSION_RTOL` it falls back to ``"sparse"``
-        with a :class:`ConditioningWarning`.  ``"batch"`` is the paper's formula.
-    Z0 : ndarray, shape (2n, k), optional
-        Initial augmented states :math:`[x_0; \mu_0 = 0]`, one per column;
-        default :math:`[I; 0]`, which yields the maps themselves.  Ignored by
-        ``method="batch"`` (which always returns the maps).
-
-    Returns
-    -------
-    OLSEMaps
-        ``L[t] @ x0`` is :math:`u^L_t`; ``F[t] @ x0`` the belief-follower's
-        response (with ``Z0`` given: one column per initial state instead).
-        ``L`` has shape (T, m_L, n), or (T, m_L, k) with ``Z0``; ``F`` likewise
-        with m_F.  ``method`` is the one actually used (``"sparse"`` after a
-        fallback).  Costs with linear or cross terms: the plans are affine in
-        :math:`x_0`, and ``L_offset``, ``F_offset`` (and ``z_offset``,
-        ``q_offset``) hold the constant parts (:func:`olse_controls` adds them).
-
-    Raises
-    ------
-    GameError
-        If ``method`` is unknown or ``belief`` does not fit the game, or
-        ``method="batch"`` with costs that have linear or cross terms.
-
-    Warns
-    -----
-    ConditioningWarning
-        When the recursion is ill-conditioned and the sparse solve is used.
-    """
-    belief = game.check_belief(belief)
-    if method not in OL_METHODS:
-        raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
-    return _olse_maps(game, belief, method, Z0)
-
-
-def _olse_maps(game: LQGame, belief: QuadraticCost, method: str,
-               Z0: FloatArray | None) -> OLSEMaps:
-    """:func:`olse_maps` for a checked ``belief`` and ``method``."""
-    affine = is_affine(game.leader, belief)
-    if method == "batch":
-        if affine:
-            raise GameError("method='batch' (the paper's formula) needs costs without linear "
-                            "or cross terms; use 'recursion' or 'sparse'")
-        return olse_batch_maps(game, belief)
-    n = game.n
-    if Z0 is None:
-        Z0 = np.vstack([np.eye(n), np.zeros((n, n))])
-    if affine:
-        return _olse_maps_affine(game, belief, method, Z0)
-    blocks = _tpbvp_blocks(game, belief)
-    z, q, residual, method = solve_tpbvp(blocks, game.horizon, Z0, method)
-    uL, uF = _controls_from_costates(game, belief, q[1:])
-    return OLSEMaps(uL, uF, method, residual, z, q)
-
-
 def tpbvp_sparse(blocks: tuple[FloatArray, ...], T: int,
                  Z0: FloatArray) -> tuple[FloatArray, FloatArray]:
     r"""The OLSE TPBVP as one sparse block system in :math:`w = [z_1, q_1, \dots, z_T, q_T]`.
@@ -654,7 +374,7 @@ def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
     r"""The OLSE's TPBVP from :math:`z_0` = ``Z0``: the sweep, or the sparse solve.
 
     The blocks may be of any size d (2n for one follower, (k+1)n for k of
-    them, :mod:`stackopt.lq.followers`).  ``"recursion"`` falls back to
+    them, :mod:`stackopt.lq.olse`).  ``"recursion"`` falls back to
     ``"sparse"`` (with a :class:`ConditioningWarning`) when its relative
     residual exceeds :data:`RECURSION_RTOL`.
 
@@ -703,59 +423,3 @@ def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
                 z = np.full((T + 1,) + Z0.shape, np.nan)
                 q, residual = z.copy(), float("inf")
     return z, q, residual, method
-
-
-def olse_controls(game: LQGame, x0: ArrayLike, belief: QuadraticCost | None = None, *,
-                  method: str = "recursion") -> tuple[FloatArray, OLSEMaps]:
-    r"""The OLSE leader plan from one initial state (cheaper than the full maps).
-
-    :math:`u^L_t = L_t x_0` with :math:`L` of :func:`olse_maps`, computed by
-    passing :math:`Z_0 = [x_0; 0]` instead of forming the maps.
-
-    Parameters
-    ----------
-    game : LQGame
-        The game (its ``follower`` is ignored: the leader optimizes against
-        ``belief``).
-    x0 : array_like, shape (n,)
-        Initial state.
-    belief : QuadraticCost, optional
-        The follower model the leader optimizes against; default the true follower.
-    method : {"recursion", "sparse", "batch"}
-        As in :func:`olse_maps`; default ``"recursion"``.
-
-    Returns
-    -------
-    u_leader : ndarray, shape (T, m_L)
-    maps : OLSEMaps
-        With ``L`` and ``F`` of shape (T, m, 1): the plan and the
-        belief-follower's response for this ``x0`` (method and residual as in
-        :func:`olse_maps`).  With ``method="batch"``: the full maps, shape
-        (T, m, n).
-
-    Raises
-    ------
-    GameError
-        If ``x0``, ``belief`` or ``method`` is malformed.
-
-    Warns
-    -----
-    ConditioningWarning
-        As in :func:`olse_maps`.
-    """
-    belief = game.check_belief(belief)
-    if method not in OL_METHODS:
-        raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
-    return olse_plan(game, game.check_x0(x0), belief, method)
-
-
-def olse_plan(game: LQGame, x0: FloatArray, belief: QuadraticCost,
-              method: str = "recursion") -> tuple[FloatArray, OLSEMaps]:
-    """:func:`olse_controls` for a checked ``x0`` (a vector), ``belief`` and ``method``."""
-    if method == "batch":
-        maps = _olse_maps(game, belief, "batch", None)
-        return np.einsum("tmn,n->tm", maps.L, x0), maps
-    Z0 = np.zeros((2 * game.n, 1))
-    Z0[:game.n, 0] = x0
-    maps = _with_offsets(_olse_maps(game, belief, method, Z0))
-    return maps.L[:, :, 0], maps

@@ -1,0 +1,727 @@
+r"""The feedback Stackelberg equilibrium (FSE) and the followers' feedback best responses.
+
+Feedback (App. A/C).  The FSE backward recursion with the corrected leader
+value recursion :math:`V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t`
+(the paper prints :math:`K^F`; NOTES.md), and the follower's FB best
+response to announced leader gains.
+
+Costs with linear or cross terms: the affine k-follower FSE of
+:func:`stackopt.lq.affine.fse_affine` with one follower (:func:`fse`,
+:func:`follower_feedback_affine`).  Without them, one follower takes
+:func:`fse_sweep` (batched; the Monte Carlo kernel's too), k followers
+:func:`feedback_sweep`: at k = 1 the latter gives the same gains to
+5e-15 but takes 1.5 times as long (n = 8, T = 250), so the one-follower
+recursion is kept as the fast path.
+
+One leader, followers :math:`j = 1..k`:
+:math:`x_{t+1} = A x_t + B^L u^L_t + \sum_j B^j u^j_t`, follower j's cost
+:math:`x_T^\top Q^j_T x_T + \sum_t x_t^\top Q^j x_t + u^{j\top}_t R^j u^j_t`
+(its own control only; the others' controls act through the shared state).
+:math:`S_j = B^j (R^j)^{-1} B^{j\top}`.
+
+.. math::
+
+    A_c = \mathrm{blkdiag}(A, \dots, A), \quad
+    S_c = \begin{bmatrix} S_L & S_1 & \cdots & S_k \\ S_1 & 0 \\ \vdots & & \ddots \\
+          S_k & & & 0 \end{bmatrix}, \quad
+    Q_c = \begin{bmatrix} Q^L & Q^1 & \cdots & Q^k \\ Q^1 & 0 \\ \vdots & & \ddots \\
+          Q^k & & & 0 \end{bmatrix},
+
+:math:`P_T` as :math:`Q_c` with the terminal weights; it is solved by
+:func:`stackopt.lq.tpbvp.solve_tpbvp` (the same sweep, same sparse fallback).
+
+Feedback.  At stage t the followers see :math:`y = A x_t + B^L u^L_t` and
+play :math:`u^j_t = -K^j_t y` simultaneously; follower j's stage problem
+:math:`\min u^{j\top} R^j u^j + x_{t+1}^\top V^j_{t+1} x_{t+1}` gives the
+stacked stationarity system
+
+.. math::
+
+    H_t K^F_t = \begin{bmatrix} B^{1\top} V^1_{t+1} \\ \vdots \\ B^{k\top} V^k_{t+1}
+    \end{bmatrix}, \quad
+    (H_t)_{ji} = \delta_{ji} R^j + B^{j\top} V^j_{t+1} B^i,
+
+:math:`K^F_t = [K^1_t; \dots; K^k_t]`; :math:`H_t` singular means a
+non-unique stage Nash (refused).  With :math:`E_t = I - \sum_j B^j K^j_t`
+the leader's gain and values are those of the two-player FSE,
+:math:`K^L_t = (W_t B^L + R^L)^{-1} W_t A`, :math:`W_t = B^{L\top} E_t^\top
+V^L_{t+1} E_t`, :math:`P_t = E_t (A - B^L K^L_t)`,
+:math:`V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t`,
+:math:`V^j_t = Q^j + P_t^\top V^j_{t+1} P_t + U^{j\top}_t R^j U^j_t`,
+:math:`U^j_t = K^j_t (A - B^L K^L_t)`.
+
+Feedback conditioning.  Nonsingular stage systems do not make the gains
+well determined either: with k >= 2 followers the backward map
+:math:`(V^L_{t+1}, V^j_{t+1}) \mapsto (V^L_t, V^j_t)` can expand at every
+stage while the values stay bounded (no :math:`|A|^{2T}` growth: on the
+reported game, three followers, n = 3, :math:`\rho(A) = 3.5`, T = 100, the
+values stay below 600 and every :math:`H_t` has reciprocal condition
+above 1e-6, yet a relative change 1e-14 of :math:`A` grows by about 1.5 a
+stage (:math:`\kappa = 2.7 \cdot 10^{19}`) and moves the gains by O(1) at
+stage 0).  Each follower's step is a minimization given the others' gains,
+but its value also depends on the others' gains, so the contraction that the
+envelope argument gives a
+Riccati step (one follower, as in :func:`fse_sweep`, where 600 random
+games with :math:`\rho(A)` up to 3.5 and T up to 300 moved their gains by at
+most 6e5 times a change of :math:`A`) is lost.  The stage residuals then
+hold to rounding on meaningless gains; ``feedback_sweep(tangent=True)``
+measures the gains' condition :math:`\kappa` with respect to :math:`A`,
+graded by the pipeline as ``followers_sensitivity`` :math:`= \kappa\varepsilon`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+
+from ..exceptions import GameError
+from ..games.lqgame import LQGame, QuadraticCost
+from .affine import fse_affine, quadratic_lq_approximation
+from .algebra import NASH_RCOND, LUFactor, factor_with_rcond
+from .ops import (
+    Cost,
+    Steps,
+    Xb,
+    at,
+    control_input,
+    is_affine,
+    mm,
+    mm_fold,
+    mT,
+    mul,
+    solve_stack,
+    tB,
+)
+from .response import not_unique, split_columns
+
+FloatArray = NDArray[np.float64]
+
+
+# --------------------------------------------------------------------------
+# Feedback
+# --------------------------------------------------------------------------
+
+def follower_gain(B_follower: FloatArray, R: FloatArray,
+                   V: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r""":math:`K = (R + B^\top V B)^{-1} B^\top V` and :math:`B^\top V`, for V = V^F_{t+1}."""
+    BtV = tB(B_follower, V)
+    return solve_stack(R + Xb(BtV, B_follower), BtV), BtV
+
+
+def follower_value(Q: FloatArray, V: FloatArray, BtV: FloatArray, KF: FloatArray,
+                    Acl: FloatArray) -> FloatArray:
+    r"""The follower's :math:`V_t = Q + \bar A^\top (V - V B^F K^F_t) \bar A`, unsymmetrized.
+
+    :math:`\bar A = A - B^L K^L_t`.  With :math:`K^F_t` its minimizing gain this
+    equals :math:`Q + P_t^\top V P_t + U_t^\top R U_t` of the module docstring
+    (:math:`P_t = (I - B^F K^F_t) \bar A`, :math:`U_t = K^F_t \bar A`) at two
+    products fewer; :math:`V` is exactly symmetric, so :math:`V B^F = (B^{F\top} V)^\top`.
+    """
+    inner = V - mm(mT(BtV), KF)
+    return np.asarray(Q + mul(np.ascontiguousarray(mT(Acl)), mm_fold(inner, Acl)))
+
+
+def follower_feedback_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+                            K_leader: FloatArray, cost: Cost, *, time_varying: bool = False,
+                            history: bool = True) -> tuple[FloatArray, FloatArray]:
+    r"""The follower's FB best response (:func:`follower_response_feedback`) for stacks.
+
+    .. math::
+
+        K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1},\quad
+        V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t,\quad V^F_T = Q^F_T,
+
+    :math:`P_t = (I - B^F K^F_t)(A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`,
+    the value formed in the equal minimized form of :func:`fse_sweep`.
+
+    Parameters
+    ----------
+    A, B_leader, B_follower : ndarray
+        Dynamics as in :func:`fse_sweep`.
+    K_leader : ndarray, shape (T, ..., m_L, n)
+        The announced leader gains.
+    cost : QuadraticCost or Weights
+        The responding follower cost, possibly stacked.
+    time_varying : bool
+        Whether the dynamics carry a leading step axis.
+    history : bool
+        As in :func:`fse_sweep`.
+
+    Returns
+    -------
+    K_follower : ndarray, shape (T, ..., m_F, n)
+    V_follower : ndarray, shape (T+1, ..., n, n), or (1, ..., n, n) without history
+    """
+    T = K_leader.shape[0]
+    VF_T = np.asarray(cost.Q_terminal, dtype=float)
+    KF, VF = Steps(T), Steps(T + 1, history)
+    VF_next = VF_T
+    for t in range(T - 1, -1, -1):
+        BF = at(B_follower, t, time_varying)
+        KF_t, BtV = follower_gain(BF, cost.R, VF_next)
+        Acl = at(A, t, time_varying) - control_input(at(B_leader, t, time_varying), K_leader[t])
+        VF_next = VF.put_sym(t, follower_value(cost.Q, VF_next, BtV, KF_t, Acl))
+        KF[t] = KF_t
+    return (KF.array(empty=(0,) + K_leader.shape[1:-2] + (B_follower.shape[-1],
+                                                          K_leader.shape[-1])),
+            VF.array(VF_T))
+
+
+def follower_response_feedback(game: LQGame, K_leader: ArrayLike,
+                               cost: QuadraticCost | None = None) -> FloatArray:
+    r"""The follower's FB best response to an announced leader gain sequence.
+
+    Its own backward recursion with its cost (the TRUE one by default),
+    :math:`V^F_T = Q^F_T`, :math:`K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1}
+    B^{F\top} V^F_{t+1}`, :math:`V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t`.
+    The follower sees the leader's action: :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`.
+    Here
+
+    .. math::
+
+        P_t = (I - B^F K^F_t)(A - B^L K^L_t), \qquad U_t = K^F_t (A - B^L K^L_t).
+
+    Parameters
+    ----------
+    game : LQGame
+        The dynamics (and, by default, the follower cost).
+    K_leader : array_like, shape (T', m_L, n)
+        Announced gains over the remaining horizon T' (<= T).
+    cost : QuadraticCost, optional
+        Follower cost; default ``game.follower``.
+
+    Returns
+    -------
+    ndarray, shape (T', m_F, n)
+        The follower's gains :math:`K^F_0, \dots, K^F_{T'-1}`.
+
+    Raises
+    ------
+    GameError
+        If ``cost`` does not fit the game or ``K_leader`` has the wrong shape.
+    """
+    return follower_feedback(game, K_leader, cost)[0]
+
+
+def follower_feedback(game: LQGame, K_leader: ArrayLike,
+                      cost: QuadraticCost | None = None) -> tuple[FloatArray, FloatArray]:
+    r"""The recursion of :func:`follower_response_feedback`, keeping the value matrices.
+
+    Parameters
+    ----------
+    game, K_leader, cost
+        As in :func:`follower_response_feedback`.
+
+    Returns
+    -------
+    K_follower : ndarray, shape (T', m_F, n)
+    V_follower : ndarray, shape (T'+1, n, n)
+        :math:`V^F_t` under the played gains (``V[T']`` the terminal weight).
+
+    Raises
+    ------
+    GameError
+        As :func:`follower_response_feedback`.
+    """
+    cost = game.check_belief(cost, "cost")
+    KL = np.asarray(K_leader, dtype=float)
+    if KL.ndim != 3 or KL.shape[1:] != (game.m_leader, game.n):
+        raise GameError(f"K_leader has shape {KL.shape}, expected (T, {game.m_leader}, {game.n})")
+    return follower_feedback_sweep(game.A, game.B_leader, game.B_follower, KL, cost)
+
+
+def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leader: Cost,
+              belief: Cost, T: int, *, time_varying: bool = False,
+              history: bool = True) -> FSESolution:
+    r"""The FSE recursion of :func:`fse_gains` for stacks of games.
+
+    .. math::
+
+        K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1}, \quad
+        K^L_t = (W_t B^L + R^L)^{-1} W_t A, \quad
+        W_t = B^{L\top} E_t^\top V^L_{t+1} E_t,\ E_t = I - B^F K^F_t,
+
+    with the value recursions of :func:`fse_gains`.  The (believed) follower's is formed as
+    :math:`V^F_t = Q^F + \bar A_t^\top (V^F_{t+1} - V^F_{t+1} B^F K^F_t) \bar A_t`,
+    :math:`\bar A_t = A - B^L K^L_t`, equal to the form there because
+    :math:`K^F_t` minimizes; both values are re-symmetrized at every step.
+
+    Parameters
+    ----------
+    A, B_leader, B_follower, leader, belief, T, time_varying
+        As in :func:`olse_sweep`.
+    history : bool
+        Whether to keep every value matrix; False keeps :math:`V_0` only
+        (shape (1, ...)), sparing the memory when only the gains are needed.
+
+    Returns
+    -------
+    FSESolution
+        Stacks over time (batch axes broadcast).
+    """
+    VL_T = np.asarray(leader.Q_terminal, dtype=float)
+    VF_T = np.asarray(belief.Q_terminal, dtype=float)
+    KL, KF, VL, VF = Steps(T), Steps(T), Steps(T + 1, history), Steps(T + 1, history)
+    VL_next, VF_next = VL_T, VF_T
+    for t in range(T - 1, -1, -1):
+        A_t = at(A, t, time_varying)
+        BL, BF = at(B_leader, t, time_varying), at(B_follower, t, time_varying)
+        KF_t, BtV = follower_gain(BF, belief.R, VF_next)
+        EB = BL - control_input(BF, Xb(KF_t, BL))                        # E_t B^L
+        VE = VL_next - mm(Xb(VL_next, BF), KF_t)              # V^L_{t+1} E_t
+        W = mul(mT(EB), VE)
+        KL_t = solve_stack(Xb(W, BL) + leader.R, mul(W, A_t))
+        Acl = A_t - control_input(BL, KL_t)
+        P = Acl - control_input(BF, mul(KF_t, Acl))                 # (I - B^F K^F_t) Acl
+        PVP = mul(mT(P), mul(VL_next, P))
+        VL_next = VL.put_sym(t, leader.Q + PVP + mm(mT(KL_t), mm(leader.R, KL_t)))
+        VF_next = VF.put_sym(t, follower_value(belief.Q, VF_next, BtV, KF_t, Acl))
+        KL[t], KF[t] = KL_t, KF_t
+    n, mL, mF = VL_T.shape[-1], B_leader.shape[-1], B_follower.shape[-1]
+    return FSESolution(KL.array(empty=(0, mL, n)), KF.array(empty=(0, mF, n)),
+                       VL.array(VL_T), VF.array(VF_T))
+
+
+def fse_gains(game: LQGame, belief: QuadraticCost | None = None) -> tuple[FloatArray, FloatArray]:
+    r"""The feedback Stackelberg equilibrium under ``belief`` (paper App. A).
+
+    .. math::
+
+        K^F_t = (R^F + B^{F\top} V^F_{t+1} B^F)^{-1} B^{F\top} V^F_{t+1},\quad
+        E_t = I - B^F K^F_t, \\
+        K^L_t = (B^{L\top} E_t^\top V^L_{t+1} E_t B^L + R^L)^{-1}
+                 B^{L\top} E_t^\top V^L_{t+1} E_t A, \\
+        V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^L_t,\quad
+        V^F_t = Q^F + P_t^\top V^F_{t+1} P_t + U_t^\top R^F U_t,
+
+    with :math:`P_t = E_t (A - B^L K^L_t)`, :math:`U_t = K^F_t (A - B^L K^L_t)`,
+    :math:`V^L_T = Q^L_T`, :math:`V^F_T = Q^F_T`; :math:`(Q^F, R^F, Q^F_T)` are the
+    belief's.  Convention: :math:`u^L_t = -K^L_t x_t`,
+    :math:`u^F_t = -K^F_t (A x_t + B^L u^L_t)`.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game (its ``follower`` is ignored: the equilibrium is computed
+        against ``belief``).
+    belief : QuadraticCost, optional
+        The follower model the leader optimizes against; default the true follower.
+
+    Returns
+    -------
+    K_leader : ndarray, shape (T, m_L, n)
+    K_follower : ndarray, shape (T, m_F, n)
+        The belief-follower's equilibrium gains.
+
+    Raises
+    ------
+    GameError
+        If ``belief`` does not fit the game.
+    """
+    sol = fse(game, belief)
+    return sol.K_leader, sol.K_follower
+
+
+@dataclass
+class FSESolution:
+    r"""The FSE gains and both players' value matrices (:func:`fse`).
+
+    Attributes
+    ----------
+    K_leader : ndarray, shape (T, m_L, n)
+    K_follower : ndarray, shape (T, m_F, n)
+        The (believed) follower's equilibrium gains.
+    V_leader, V_follower : ndarray, shape (T+1, n, n)
+        :math:`V^L_t, V^F_t` of the recursion (``V[T]`` the terminal weights):
+        the cost-to-go of each player is :math:`x_t^\top V_t x_t`.
+    k_leader, k_follower, D_follower : ndarray or None
+        Costs with linear or cross terms (None for the paper's): the policies
+        are affine, :math:`u^L_t = k^L_t - K^L_t x_t` and
+        :math:`u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t`
+        (:math:`D^F_t` the follower's direct reaction to its cross term),
+        shapes (T, m_L), (T, m_F), (T, m_F, n).
+    s_leader, s_follower : ndarray or None, shape (T+1, n)
+        The value functions' linear terms: the cost-to-go is
+        :math:`x^\top V_t x + 2 s_t^\top x` + const.
+    """
+
+    K_leader: FloatArray
+    K_follower: FloatArray
+    V_leader: FloatArray
+    V_follower: FloatArray
+    k_leader: FloatArray | None = None
+    k_follower: FloatArray | None = None
+    D_follower: FloatArray | None = None
+    s_leader: FloatArray | None = None
+    s_follower: FloatArray | None = None
+
+
+def _cost_terms(cost: QuadraticCost) -> tuple[FloatArray, ...]:
+    return (cost.Q, cost.R, cost.Q_terminal, cost.S, cost.q, cost.r, cost.q_terminal)
+
+
+def _fse_affine(game: LQGame, belief: QuadraticCost, K_leader: FloatArray | None = None,
+                k_leader: FloatArray | None = None, T: int | None = None) -> FSESolution:
+    r"""FB with linear or cross terms: :func:`stackopt.lq.affine.fse_affine` on the game.
+
+    The affine FSE recursion (stage Q-functions with cross terms, affine
+    policies) is written once, in :mod:`stackopt.lq.affine`; its values are
+    twice the paper's (:math:`\tfrac12 x^\top S x + s^\top x`), halved here.
+    With ``K_leader`` (and ``k_leader``) given it is the follower's FB best
+    response to that leader policy.
+    """
+    horizon = game.horizon if T is None else T
+    approx = quadratic_lq_approximation(game.A, game.B_leader, game.B_follower,
+                                        _cost_terms(game.leader), _cost_terms(belief), horizon)
+    sol = fse_affine(approx, K_leader=K_leader, k_leader=k_leader)
+    return FSESolution(sol.K_leader, sol.K_follower, 0.5 * sol.S_leader, 0.5 * sol.S_follower,
+                       sol.k_leader, sol.k_follower, sol.D_state, 0.5 * sol.s_leader,
+                       0.5 * sol.s_follower)
+
+
+def fse(game: LQGame, belief: QuadraticCost | None = None) -> FSESolution:
+    r"""The FSE recursion of :func:`fse_gains`, keeping the value matrices.
+
+    Parameters
+    ----------
+    game, belief
+        As in :func:`fse_gains`.
+
+    Returns
+    -------
+    FSESolution
+        Gains and value matrices; the follower's are the belief's.
+
+    Raises
+    ------
+    GameError
+        If ``belief`` does not fit the game.
+    """
+    belief = game.check_belief(belief)
+    if is_affine(game.leader, belief):
+        return _fse_affine(game, belief)
+    return fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief,
+                     game.horizon)
+
+
+def follower_feedback_affine(game: LQGame, K_leader: ArrayLike, k_leader: ArrayLike | None,
+                             cost: QuadraticCost | None = None) -> FSESolution:
+    r"""The follower's FB best response to an affine leader policy :math:`k^L_t - K^L_t x`.
+
+    Costs with linear or cross terms (or a leader policy with offsets): the
+    response is affine, :math:`u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t`,
+    by :func:`stackopt.lq.affine.fse_affine` with the leader's policy given.
+
+    Parameters
+    ----------
+    game : LQGame
+        The dynamics (and, by default, the follower cost).
+    K_leader : array_like, shape (T', m_L, n)
+    k_leader : array_like, shape (T', m_L), or None (zero)
+    cost : QuadraticCost, optional
+        Follower cost; default ``game.follower``.
+
+    Returns
+    -------
+    FSESolution
+        The given leader policy, the follower's ``K_follower``, ``k_follower``,
+        ``D_follower``, ``V_follower`` and ``s_follower`` (and the leader's
+        values under the play).
+
+    Raises
+    ------
+    GameError
+        If ``cost`` does not fit the game or ``K_leader`` has the wrong shape.
+    """
+    cost = game.check_belief(cost, "cost")
+    KL = np.asarray(K_leader, dtype=float)
+    if KL.ndim != 3 or KL.shape[1:] != (game.m_leader, game.n):
+        raise GameError(f"K_leader has shape {KL.shape}, expected (T, {game.m_leader}, {game.n})")
+    kL = np.zeros(KL.shape[:2]) if k_leader is None else np.asarray(k_leader, dtype=float)
+    return _fse_affine(game, cost, KL, kL, KL.shape[0])
+
+
+def affine_feedback_rollout(game: LQGame, x0: FloatArray, sol: FSESolution
+                            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""Play affine FB policies from ``x0`` (:class:`FSESolution` with offsets).
+
+    .. math::
+
+        u^L_t = k^L_t - K^L_t x_t, \quad
+        u^F_t = k^F_t - K^F_t (A x_t + B^L u^L_t) - D^F_t x_t, \quad
+        x_{t+1} = A x_t + B^L u^L_t + B^F u^F_t.
+
+    Returns
+    -------
+    x : ndarray, shape (T+1, n)
+    u_leader : ndarray, shape (T, m_L)
+    u_follower : ndarray, shape (T, m_F)
+    """
+    KL, KF = sol.K_leader, sol.K_follower
+    T = KL.shape[0]
+    kL = np.zeros(KL.shape[:2]) if sol.k_leader is None else sol.k_leader
+    kF = np.zeros(KF.shape[:2]) if sol.k_follower is None else sol.k_follower
+    D = np.zeros(KF.shape) if sol.D_follower is None else sol.D_follower
+    A, BL, BF = game.A, game.B_leader, game.B_follower
+    x = np.empty((T + 1, game.n))
+    uL, uF = np.empty((T, game.m_leader)), np.empty((T, game.m_follower))
+    x[0] = x0
+    for t in range(T):
+        uL[t] = kL[t] - KL[t] @ x[t]
+        y = A @ x[t] + BL @ uL[t]
+        uF[t] = kF[t] - KF[t] @ y - D[t] @ x[t]
+        x[t + 1] = y + BF @ uF[t]
+    return x, uL, uF
+
+
+# --------------------------------------------------------------------------
+# Feedback: the FSE and the followers' stage-wise Nash response
+# --------------------------------------------------------------------------
+
+class FollowersFSE(NamedTuple):
+    r"""FB gains and values with k followers (:func:`feedback_sweep`).
+
+    Attributes
+    ----------
+    K_leader : ndarray, shape (T, m_L, n)
+    K_followers : ndarray, shape (T, sum m_j, n)
+        The stacked :math:`K^F_t = [K^1_t; \dots; K^k_t]`,
+        :math:`u^j_t = -K^j_t (A x_t + B^L u^L_t)`.
+    V_leader : ndarray or None, shape (T+1, n, n)
+        None for a given leader (the followers' response only).
+    V_followers : ndarray, shape (T+1, k, n, n)
+    rcond : float
+        The smallest reciprocal condition of the stage systems :math:`H_t`.
+    sensitivity : float or None
+        With ``tangent``: the gains' relative condition :math:`\kappa` with
+        respect to :math:`A` along the probe :func:`probe_direction`
+        (:func:`feedback_sweep`); None without.
+    dK_leader : ndarray or None, shape (T, m_L, n)
+        With ``tangent``: the leader gains' derivative along that probe (to
+        continue it into the followers' response to them); None without.
+    """
+
+    K_leader: FloatArray
+    K_followers: FloatArray
+    V_leader: FloatArray | None
+    V_followers: FloatArray
+    rcond: float
+    sensitivity: float | None = None
+    dK_leader: FloatArray | None = None
+
+
+def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
+                   leader: QuadraticCost, costs: tuple[QuadraticCost, ...], T: int, *,
+                   K_leader: FloatArray | None = None, who: str = "believed",
+                   tangent: bool = False, dK_leader: FloatArray | None = None
+                   ) -> FollowersFSE:
+    r"""The FSE with k followers, or (with ``K_leader``) the followers' FB Nash response.
+
+    The backward recursion of the module docstring; with ``K_leader`` given
+    the leader's step is skipped and its gains are the announced ones.
+
+    With ``tangent`` the recursion's derivative along the relative probe
+    :math:`\dot A = A \circ \Delta` (:func:`probe_direction`) is carried
+    with it (forward mode, reusing each stage's factorizations):
+
+    .. math::
+
+        H_t \dot K^F_t = \dot G_t - \dot H_t K^F_t, \quad
+        \dot G_t = [B^{j\top} \dot V^j_{t+1}]_j, \ \dot H_t = \dot G_t B^F, \quad
+        \dot E_t = -B^F \dot K^F_t, \\
+        (W_t B^L + R^L) \dot K^L_t = \dot W_t (A - B^L K^L_t) + W_t \dot A, \quad
+        \dot V_t = \mathrm{sym}_2(\dot P_t^\top V_{t+1} P_t) + P_t^\top \dot V_{t+1} P_t
+                   + \mathrm{sym}_2(\dot U_t^\top R U_t),
+
+    :math:`\mathrm{sym}_2(X) = X + X^\top`, :math:`\dot V_T = 0`, and
+
+    .. math::
+
+        \kappa = \max\left(\frac{\max|\dot K^L|}{\max|K^L|},
+                  \frac{\max|\dot K^F|}{\max|K^F|}\right) \Big/
+                  \frac{\max|\dot A|}{\max|A|},
+
+    the relative change of the gains (all stages) per relative change of
+    :math:`A`: a rounding error :math:`\varepsilon` in the data or in any
+    stage moves the gains by about :math:`\kappa \varepsilon`.  The
+    stage systems can all be well conditioned while :math:`\kappa` is
+    :math:`10^{100}`: with k >= 2 followers the backward map
+    :math:`V_{t+1} \mapsto V_t` of the coupled values is not a
+    contraction (the followers' feedback Nash is not a minimization of one
+    value, so the envelope argument that makes a Riccati step contract does
+    not hold), and on some unstable games it expands at every stage, with
+    bounded values: the computed gains then solve the stage equations to
+    rounding and mean nothing.  The cost is one more pass of products per
+    stage.
+
+    Parameters
+    ----------
+    A, B_leader : ndarray
+    Bs : tuple of ndarray
+        The followers' input matrices.
+    leader : QuadraticCost
+        The leader's cost (unused with ``K_leader``).
+    costs : tuple of QuadraticCost
+        The followers' costs (the believed ones for the FSE, the TRUE ones
+        for a response).
+    T : int
+        Horizon (the length of ``K_leader`` when given).
+    K_leader : ndarray, shape (T, m_L, n), optional
+        Announced leader gains.
+    who : str
+        Which followers, for the refusal's message.
+    tangent : bool
+        Also the sensitivity :math:`\kappa` (above); default False.
+    dK_leader : ndarray, shape (T, m_L, n), optional
+        With ``tangent`` and ``K_leader``: the announced gains' derivative
+        along the same probe (a plan's ``dK_leader``), so that
+        :math:`\kappa` measures the whole chain plan -> response; default
+        zero (the response to fixed gains).
+
+    Returns
+    -------
+    FollowersFSE
+
+    Raises
+    ------
+    NashNotUnique
+        If a stage's stacked stationarity system :math:`H_t` is singular.
+    """
+    n, k = A.shape[0], len(costs)
+    BF = np.hstack(Bs)
+    sizes = [B.shape[1] for B in Bs]
+    offsets = np.cumsum([0] + sizes)
+    mL = B_leader.shape[1]
+    given = K_leader is not None
+    KL = np.empty((T, mL, n)) if K_leader is None else np.asarray(K_leader, dtype=float)
+    KF = np.empty((T, int(offsets[-1]), n))
+    VF = np.empty((T + 1, k, n, n))
+    VL = None if given else np.empty((T + 1, n, n))
+    for j, cost in enumerate(costs):
+        VF[T, j] = cost.Q_terminal
+    if VL is not None:
+        VL[T] = leader.Q_terminal
+    Rblock = _control_weights(costs)
+    eye = np.eye(n)
+    rcond = 1.0
+    if tangent:     # the derivatives along the probe; values' start at V_T: zero
+        dA = A * probe_direction(A.shape)
+        dKL = (np.zeros_like(KL) if dK_leader is None or not given
+               else np.asarray(dK_leader, dtype=float))
+        dKF = np.empty_like(KF)
+        dVL, dVF = np.zeros((n, n)), np.zeros((k, n, n))
+    with np.errstate(all="ignore"):
+        for t in range(T - 1, -1, -1):
+            lu, BtV = _stage_system(Bs, BF, Rblock, VF[t + 1])
+            if not lu.rcond >= NASH_RCOND:
+                raise not_unique(who, f"at stage {t} (feedback)", lu.rcond)
+            rcond = min(rcond, lu.rcond)
+            KF[t] = lu.solve(BtV)
+            E = eye - BF @ KF[t]
+            if VL is not None:
+                EB = E @ B_leader
+                W = EB.T @ VL[t + 1] @ E
+                G = W @ B_leader + leader.R
+                KL[t] = np.linalg.solve(G, W @ A)
+            Acl = A - B_leader @ KL[t]
+            P = E @ Acl
+            if tangent:
+                dG = np.vstack([B.T @ dVF[j] for j, B in enumerate(Bs)])
+                dKF[t] = lu.solve(dG @ E)                    # dG - dH K^F_t = dG E_t
+                dE = -BF @ dKF[t]
+                if VL is not None:
+                    dW = (dE @ B_leader).T @ VL[t + 1] @ E + EB.T @ (dVL @ E + VL[t + 1] @ dE)
+                    dKL[t] = np.linalg.solve(G, dW @ Acl + W @ dA)
+                dAcl = dA - B_leader @ dKL[t]
+                dP = dE @ Acl + E @ dAcl
+            if VL is not None:
+                V = leader.Q + P.T @ VL[t + 1] @ P + KL[t].T @ leader.R @ KL[t]
+                if tangent:
+                    dVL = _sym2(dP.T @ VL[t + 1] @ P + dKL[t].T @ leader.R @ KL[t]) \
+                        + P.T @ dVL @ P
+                VL[t] = 0.5 * (V + V.T)
+            for j, cost in enumerate(costs):
+                U = KF[t, offsets[j]:offsets[j + 1]] @ Acl
+                V = cost.Q + P.T @ VF[t + 1, j] @ P + U.T @ cost.R @ U
+                VF[t, j] = 0.5 * (V + V.T)
+            if tangent:     # every follower at once: dU^j^T R^j U^j summed over its rows
+                dU = dKF[t] @ Acl + KF[t] @ dAcl
+                RU = Rblock @ (KF[t] @ Acl)
+                X = np.matmul(dP.T, np.matmul(VF[t + 1], P)) + np.add.reduceat(
+                    dU[:, :, None] * RU[:, None, :], offsets[:-1], axis=0)
+                dVF = X + X.transpose(0, 2, 1) + np.matmul(P.T, np.matmul(dVF, P))
+    if not tangent:
+        return FollowersFSE(KL, KF, VL, VF, rcond)
+    moved = max(_relative_change(dKL, KL), _relative_change(dKF, KF))
+    kappa = moved / _relative_change(dA, A) if np.isfinite(moved) else float("inf")
+    return FollowersFSE(KL, KF, VL, VF, rcond, kappa, dKL)
+
+
+def probe_direction(shape: tuple[int, ...]) -> FloatArray:
+    r"""The fixed relative probe :math:`\Delta` of :func:`feedback_sweep`'s sensitivity.
+
+    Entries :math:`\cos(i + 1/2)` in [-1, 1] (row-major i): deterministic,
+    of no structure a game could be aligned with, and applied entrywise
+    (:math:`\dot A = A \circ \Delta`) so that the zeros of a structured
+    :math:`A` stay zero.
+    """
+    return np.cos(np.arange(int(np.prod(shape))) + 0.5).reshape(shape)
+
+
+def _sym2(X: FloatArray) -> FloatArray:
+    return X + X.T
+
+
+def _relative_change(dX: FloatArray, X: FloatArray) -> float:
+    r""":math:`\max|\dot X| / \max|X|` (0 for a zero ``X`` with a zero change)."""
+    top = float(np.abs(X).max(initial=0.0))
+    change = float(np.abs(dX).max(initial=0.0))
+    if not np.isfinite(change):
+        return float("inf")
+    return change / top if top > 0 else (0.0 if change == 0 else float("inf"))
+
+
+def _control_weights(costs: tuple[QuadraticCost, ...]) -> FloatArray:
+    r""":math:`\mathrm{blkdiag}(R^1, \dots, R^k)`."""
+    return np.asarray(scipy.linalg.block_diag(*[cost.R for cost in costs]), dtype=np.float64)
+
+
+def _stage_system(Bs: tuple[FloatArray, ...], BF: FloatArray, Rblock: FloatArray,
+                  V_next: FloatArray) -> tuple[LUFactor, FloatArray]:
+    r"""The factored stage system :math:`H_t` and its right-hand side :math:`[B^{j\top} V^j]_j`."""
+    BtV = np.vstack([B.T @ V_next[j] for j, B in enumerate(Bs)])
+    return factor_with_rcond(Rblock + BtV @ BF, equilibrate=True), BtV
+
+
+def stage_rcond(Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
+                V: FloatArray) -> tuple[float, int]:
+    r"""The smallest reciprocal condition of the FB stage systems :math:`H_t` and its stage.
+
+    Parameters
+    ----------
+    Bs : tuple of ndarray
+    costs : tuple of QuadraticCost
+    V : ndarray, shape (T+1, k, n, n)
+        The followers' value matrices.
+
+    Returns
+    -------
+    rcond : float
+    stage : int
+    """
+    BF, Rblock = np.hstack(Bs), _control_weights(costs)
+    values = [_stage_system(Bs, BF, Rblock, V[t + 1])[0].rcond for t in range(V.shape[0] - 1)]
+    if not values:
+        return 1.0, 0
+    worst = int(np.argmin(values))
+    return values[worst], worst
+
+
+def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
+               ) -> list[FloatArray]:
+    """Split stacked followers' rows (gains (T, sum m_j, n), controls) per follower."""
+    return split_columns(stacked, tuple(int(b) for b in np.cumsum((0,) + tuple(sizes))), axis)
