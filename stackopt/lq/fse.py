@@ -102,7 +102,7 @@ FloatArray = NDArray[np.float64]
 
 
 # --------------------------------------------------------------------------
-# Feedback
+# One follower's feedback best response to announced leader gains
 # --------------------------------------------------------------------------
 
 def follower_gain(B_follower: FloatArray, R: FloatArray,
@@ -233,6 +233,10 @@ def follower_feedback(game: LQGame, K_leader: ArrayLike,
         raise GameError(f"K_leader has shape {KL.shape}, expected (T, {game.m_leader}, {game.n})")
     return follower_feedback_sweep(game.A, game.B_leader, game.B_follower, KL, cost)
 
+
+# --------------------------------------------------------------------------
+# The FSE with one follower (batched: also the Monte Carlo kernel's)
+# --------------------------------------------------------------------------
 
 def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leader: Cost,
               belief: Cost, T: int, *, time_varying: bool = False,
@@ -479,7 +483,7 @@ def affine_feedback_rollout(game: LQGame, x0: FloatArray, sol: FSESolution
 
 
 # --------------------------------------------------------------------------
-# Feedback: the FSE and the followers' stage-wise Nash response
+# k followers: the FSE and the followers' stage-wise Nash response
 # --------------------------------------------------------------------------
 
 class FollowersFSE(NamedTuple):

@@ -2,21 +2,27 @@ r"""Shared pieces of the LQ numerics: information structures, costs, small stack
 
 The constants and types every LQ module reads, the dense helpers of the
 batched recursions (products and solves over leading batch axes, kept
-elementwise so that an item never depends on its stack), and the lifted
-form of costs with linear and cross terms.
+elementwise so that an item never depends on its stack), the lifted
+form of costs with linear and cross terms, and :func:`derived`, which keeps
+what the closed forms derive from a game in the cache of the backend
+instance that passes one.
 
-Shapes.  The recursions (:func:`olse_sweep`, :func:`follower_riccati`,
-:func:`follower_feedforward`, :func:`follower_open_loop`, :func:`fse_sweep`,
-:func:`follower_feedback_sweep`, :func:`rollout`) take matrices with leading
-*batch* axes, ``(..., n, n)``, broadcast against each other, and return
-stacks with the time axis first, ``(T, ..., ...)``; an empty batch shape is
-the single game.  With ``time_varying=True`` the dynamics carry one more
-leading axis, the step: ``A`` of shape ``(T, ..., n, n)``.  Every map is
-linear in the initial state, so states are carried as matrices of columns
-(one per initial state or unit input), and the FB gains do not depend on it
-at all.  Each item of a stack is computed by its own kernel calls (stacked
-matmul / solve, elementwise operations), so an item's numbers never depend on
-what else shares its stack (the Monte Carlo kernel's bit-reproducibility).
+Shapes. The recursions (:func:`~stackopt.lq.tpbvp.olse_sweep`,
+:func:`~stackopt.lq.response.follower_riccati`,
+:func:`~stackopt.lq.response.follower_feedforward`,
+:func:`~stackopt.lq.response.follower_open_loop`,
+:func:`~stackopt.lq.fse.fse_sweep`,
+:func:`~stackopt.lq.fse.follower_feedback_sweep`,
+:func:`~stackopt.lq.rollout.rollout`) take matrices with leading *batch* axes,
+``(..., n, n)``, broadcast against each other, and return stacks with the time
+axis first, ``(T, ..., ...)``; an empty batch shape is the single game. With
+``time_varying=True`` the dynamics carry one more leading axis, the step: ``A``
+of shape ``(T, ..., n, n)``. Every map is linear in the initial state, so
+states are carried as matrices of columns (one per initial state or unit
+input), and the FB gains do not depend on it at all. Each item of a stack is
+computed by its own kernel calls (stacked matmul / solve, elementwise
+operations), so an item's numbers never depend on what else shares its stack
+(the Monte Carlo kernel's bit-reproducibility).
 
 
 Linear and cross terms (:class:`~stackopt.QuadraticCost` with ``S, q, r,
@@ -50,7 +56,6 @@ FloatArray = NDArray[np.float64]
 #: taken as sums over its nonzero entries when the other factor is a stack.
 _SPARSE_TERMS = 16
 _gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
-_T = TypeVar("_T")
 
 
 OPEN_LOOP = "open_loop"
@@ -392,6 +397,13 @@ def lift_dynamics(A: FloatArray, B_leader: FloatArray,
 def is_affine(*costs: QuadraticCost) -> bool:
     """Whether any of the costs has linear or cross terms (the lifted code paths)."""
     return any(not c.is_plain for c in costs)
+
+
+# --------------------------------------------------------------------------
+# What the closed forms derive from a game, kept in a backend's cache
+# --------------------------------------------------------------------------
+
+_T = TypeVar("_T")
 
 
 def derived(cache: LRUCache[Any] | None, game: LQGame, kind: str,
