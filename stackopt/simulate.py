@@ -316,7 +316,7 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
         return _followers_responses(game, info, seg, x_start, models)
     if info == "open_loop":
         return np.array([follower_response_open_loop(game.A, game.B_leader, game.B_follower,
-                                                        m, seg.u_leader, x_start)
+                                                     m, seg.u_leader, x_start)
                          for m in models])
     if seg.K_leader is None:
         raise GameError("a feedback solve returned no leader gains")
@@ -347,8 +347,8 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     if seg.K_leader is None:
         raise GameError("a feedback solve returned no leader gains")
     return np.array([feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
-                                        tuple(h), game.horizon, K_leader=seg.K_leader,
-                                        who="hypothesized").K_followers for h in hypotheses])
+                                    tuple(h), game.horizon, K_leader=seg.K_leader,
+                                    who="hypothesized").K_followers for h in hypotheses])
 
 
 def _affine_response(game: Any, seg: Result, model: Any) -> Any:

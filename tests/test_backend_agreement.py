@@ -86,7 +86,7 @@ def solve_with(name: str, game: Any, x0: np.ndarray, belief: Any = None) -> so.R
 def assert_independent_checks(game: so.LQGame, res: so.Result) -> None:
     """The TRUE follower is stationary, the states obey the dynamics (numpy, not the backend)."""
     x = rollout(game.A, game.B_leader, game.B_follower, res.x[0], res.u_leader,
-                   res.u_follower)
+                res.u_follower)
     assert rel_err(res.x, x) < 1e-9
     grad = follower_gradient(game.A, game.B_follower, game.follower, res.x, res.u_follower)
     # the gradient 2 (R u + B' p) is a difference of terms of size |R u|

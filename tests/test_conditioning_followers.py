@@ -127,10 +127,10 @@ def test_reported_case_is_not_optimal() -> None:
     game, beliefs, x0 = random_followers_game(8, 3, 3, 100, 3.5)
     # the ill-conditioning itself, by the perturbation of the report (1e-14 relative)
     KL = feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
-                                    game.followers, 100).K_leader
+                        game.followers, 100).K_leader
     A = game.A * (1 + 1e-14 * np.random.default_rng(0).uniform(-1, 1, game.A.shape))
     KL_moved = feedback_sweep(A, game.B_leader, game.B_followers, game.leader,
-                                          game.followers, 100).K_leader
+                              game.followers, 100).K_leader
     assert rel(KL_moved, KL) > 0.1
     with pytest.warns(so.InaccurateSolutionWarning, match="followers_sensitivity"):
         result = so.solve(game, x0, info="feedback", backend="lq")
@@ -162,7 +162,7 @@ def test_tangent_against_central_differences(seed: int) -> None:
     assert rel(sol.dK_leader, fd) <= CONDITIONING["tangent_vs_fd"]
     # the followers' response to the gains, with their derivative carried on
     resp = feedback_sweep(game.A, *args, K_leader=sol.K_leader, tangent=True,
-                                      dK_leader=sol.dK_leader)
+                          dK_leader=sol.dK_leader)
     assert resp.sensitivity == pytest.approx(sol.sensitivity, rel=1e-12)
     fdKF = (up.K_followers - down.K_followers) / (2 * h)
     probe = np.abs(game.A * D).max() / np.abs(game.A).max()

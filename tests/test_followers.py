@@ -226,14 +226,14 @@ def test_the_k_follower_code_at_k1_is_the_two_player_code() -> None:
     uL, _ = olse_controls(single, x0)
     assert rel_err(sol.u_leader, uL) <= FOLLOWERS["k1_vs_lqcore"]
     fb = feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
-                                    game.followers, game.horizon)
+                        game.followers, game.horizon)
     two = fse(single)
     assert rel_err(fb.K_leader, two.K_leader) <= FOLLOWERS["k1_vs_lqcore"]
     assert rel_err(fb.K_followers, two.K_follower) <= FOLLOWERS["k1_vs_lqcore"]
     play = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers,
-                                      uL, x0)
+                          uL, x0)
     br = follower_play_open_loop(game.A, game.B_leader, single.B_follower,
-                                        single.follower, uL, x0)
+                                 single.follower, uL, x0)
     assert rel_err(play.u[0], br.u) <= FOLLOWERS["k1_vs_lqcore"]
 
 

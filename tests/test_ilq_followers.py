@@ -145,7 +145,7 @@ def test_affine_step_on_lq_games_is_the_closed_form_feedback_sweep(case: tuple[A
     game, _, _ = random_followers_game(*case)
     sol = lqaffine.fse_affine(lq_approximation(game))
     fb = feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
-                                    game.followers, game.horizon)
+                        game.followers, game.horizon)
     assert rel(sol.K_leader, fb.K_leader) <= ILQ["vs_fse_rel"]
     assert rel(sol.K_follower, fb.K_followers) <= ILQ["vs_fse_rel"]
     assert np.max(np.abs(sol.D_state)) == 0.0 and np.max(np.abs(sol.k_follower)) == 0.0

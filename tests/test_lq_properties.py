@@ -219,7 +219,7 @@ def test_strongly_unstable_open_loop_is_accurate(a: float, T: int) -> None:
     np.testing.assert_allclose(res.u_leader, sparse.u_leader, rtol=1e-9, atol=1e-12)
     idle = np.zeros((T, 1))
     play = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                      idle, np.array([1.0]))
+                                   idle, np.array([1.0]))
     assert res.leader_cost <= game.leader.total(play.x, idle) * (1 + 1e-12)
 
 

@@ -54,7 +54,7 @@ def _stack(cases: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, Weights, We
 
     def weights(costs: list[so.QuadraticCost]) -> Weights:
         return Weights(np.stack([c.Q for c in costs]), np.stack([c.R for c in costs]),
-                          np.stack([c.Q_terminal for c in costs]))
+                       np.stack([c.Q_terminal for c in costs]))
 
     return (A, BL, BF, weights([g.leader for g in games]), weights([g.follower for g in games]),
             weights([b for _, b, _ in cases]))
@@ -122,7 +122,7 @@ def test_batched_follower_open_loop_equals_single_games(cases: list) -> None:
     for i, (game, _, _) in enumerate(cases):
         for j in range(2):
             play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
-                                              game.follower, U[:, i, :, j], X0[i, :, j])
+                                           game.follower, U[:, i, :, j], X0[i, :, j])
             if not np.all(np.isfinite(play.p)):
                 continue
             assert rel_err(u[:, i, :, j], play.u) <= LQCORE["batched_vs_single"]
@@ -170,7 +170,7 @@ def test_time_varying_path_with_constant_matrices_is_the_invariant_one(cases: li
                              lqrollout.prediction_matrices(game.A, B, T)):
             assert rel_err(got, want) <= LQCORE["same_operations"]
     play = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                      uL, x0)
+                                   uL, x0)
     tv_play = follower_play_open_loop(A, BL, BF, game.follower, uL, x0, time_varying=True)
     assert rel_err(tv_play.u, play.u) <= LQCORE["same_operations"]
     fse = lqfse.fse(game, belief)
@@ -293,7 +293,7 @@ def test_short_horizons(T: int) -> None:
     sweep = olse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
     assert sweep.P.shape == (T + 1, 6, 6) and sweep.F.shape == (T, 6, 6)
     u, x, p = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                    np.zeros((T, 1, 2)), np.ones((3, 2)))
+                                 np.zeros((T, 1, 2)), np.ones((3, 2)))
     assert u.shape == (T, 2, 2) and x.shape == (T + 1, 3, 2) and p.shape == (T + 1, 3, 2)
     sol = lqfse.fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
     assert sol.K_leader.shape == (T, 1, 3) and sol.V_leader.shape == (T + 1, 3, 3)

@@ -396,7 +396,7 @@ def test_follower_response_qp_with_inactive_limits_is_the_riccati_br(case: tuple
     game, _, x0 = case
     uL = np.random.default_rng(3).standard_normal((game.horizon, game.m_leader))
     ref = follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                         uL, x0)
+                                      uL, x0)
     wide = 10.0 * (1.0 + float(np.max(np.abs(ref))))
     m = game.m_follower
     model = PlayerModel.from_quadratic(game.follower, "follower", u_lower=[-wide] * m,
@@ -438,7 +438,7 @@ def test_follower_response_qp_with_state_rows_satisfies_kkt() -> None:
     T = game.horizon
     uL = np.random.default_rng(5).standard_normal((T, 1))
     free = follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                          uL, x0)
+                                       uL, x0)
     x_free = rollout(game.A, game.B_leader, game.B_follower, x0, uL, free)
     C_x = np.array([[0.5, 0.0, -0.4]])
     level = x_free[:-1] @ C_x[0] - free[:, 0]

@@ -346,7 +346,7 @@ def test_follower_response_with_terms_on_time_varying_dynamics() -> None:
     BF = np.broadcast_to(game.B_follower, (T, 3, 1))
     plan = np.random.default_rng(1).standard_normal((T, 1))
     play = follower_play_open_loop(A, BL, BF, game.follower, plan, x0,
-                                          time_varying=True)
+                                   time_varying=True)
     x, uF = reference.follower_response_tv(A, BL, BF, game.follower, plan, x0)
     assert _rel(play.u, uF) <= LQCORE["core_vs_reference"]
     assert _rel(play.x, x) <= LQCORE["core_vs_reference"]

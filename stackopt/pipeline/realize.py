@@ -341,7 +341,7 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
             plans[..., 0] = uL
             np.add(uL, _probe(uL), out=plans[..., 1])
             both = nash_open_loop(A, BL, Bs, truth, plans,
-                                              np.repeat(x0[:, None], 2, axis=1), riccati=ric)
+                                  np.repeat(x0[:, None], 2, axis=1), riccati=ric)
             x, uF = both.x[..., 0], both.u_stacked[..., 0]
             checked = followers_open_loop_residuals(ric.blocks, x, uF, both.p_stacked[..., 0])
             residuals["followers_sensitivity"] = _sensitivity(
@@ -354,8 +354,8 @@ def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                 got, got_x = uF, x
                 if not belief_is_truth:
                     believed = nash_open_loop(A, BL, Bs, beliefs, uL, x0,
-                                                          riccati=believed_riccati,
-                                                          who="believed")
+                                              riccati=believed_riccati,
+                                              who="believed")
                     got, got_x = believed.u_stacked, believed.x
                 # scaled by the whole play (states too): followers that barely act
                 # would make a relative difference of their controls alone noise

@@ -163,7 +163,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
                                                        truth.quadratic, x, uF, p)
             if not checked or not max(checked.values()) <= tol:
                 play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
-                                                      truth.quadratic, uL, x0)
+                                               truth.quadratic, uL, x0)
                 x, uF = play.x, play.u
                 checked = follower_open_loop_residuals(game.A, game.B_follower,
                                                        truth.quadratic, x, uF, play.p)

@@ -189,7 +189,7 @@ def _feedback_plan_gap_followers(game: Any, beliefs: tuple[Any, ...], x0: FloatA
     lqg = LQGame(A, BL, list(Bs), game.leader.quadratic, followers,  # type: ignore[arg-type]
                  game.horizon)
     _, uL, _ = feedback_rollout(lqg, x0, sol.K_leader, sol.K_followers,
-                                       closed_loop(A, BL, BF, sol.K_leader, sol.K_followers))
+                                closed_loop(A, BL, BF, sol.K_leader, sol.K_followers))
     return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
                relative(u_leader - uL, uL))
 
