@@ -84,7 +84,7 @@ PIPELINE = {
     "fused_check": 1e-12,          # PlayCheck's one product vs the separate equations: rounding
 }
 
-#: The LQ core (stackopt.lq.core) against itself and against stackopt.lq.reference.
+#: The one-follower LQ closed forms (stackopt.lq) against themselves and stackopt.lq.reference.
 LQCORE = {
     "same_operations": 1e-14,     # time-varying / batched calls doing the very same operations
     "batched_vs_single": 1e-9,    # stacks (Woodbury OLSE step) vs single games (gesv step)
@@ -135,7 +135,7 @@ TERMS = {
                                   # (exact for quadratics), relative to the cost-to-go values
 }
 
-#: Several followers (stackopt.lq.followers) against the sparse KKT / rollout second paths.
+#: Several followers (stackopt.lq) against the sparse KKT / rollout second paths.
 FOLLOWERS = {
     # the O(T) sweeps vs one sparse LU of the whole KKT system: both backward stable,
     # but with rho(A) = 3.5 over T = 100 the KKT system's condition number reaches

@@ -368,7 +368,7 @@ class QuadraticCost:
     curvature is :math:`R \succ 0`.  The Schur complement
     :math:`Q - S R^{-1} S^\top \succeq 0` is the state weight of the same
     cost written in :math:`v = u + R^{-1} S^\top x`, which is what the Riccati
-    recursions of :mod:`stackopt.lq.core` need.  The linear terms do not
+    recursions of :mod:`stackopt.lq` need.  The linear terms do not
     affect convexity (they shift the minimizer and make the equilibria
     affine, not linear, in :math:`x_0`).
 
@@ -784,11 +784,6 @@ class LQGame(Followers):
     def m_followers(self) -> tuple[int, ...]:
         """The followers' control dimensions :math:`m_j`."""
         return tuple(int(B.shape[1]) for B in self.B_followers)
-
-    @functools.cached_property
-    def _derived(self) -> dict[Any, Any]:
-        """Constants the solvers derive from this game, by key (the game is immutable)."""
-        return {}
 
     def single_follower(self) -> LQGame:
         """The two-player game of a one-element follower sequence (same numbers).

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..games.lqgame import LQGame, QuadraticCost
-from ..lq.core import FEEDBACK, OPEN_LOOP, ConditioningWarning, feedback_rollout
+from ..lq.ops import FEEDBACK, OPEN_LOOP, ConditioningWarning
 from ..lq.reference import (
     follower_feedback_reference,
     followers_fse_reference,
@@ -21,6 +21,7 @@ from ..lq.reference import (
     followers_open_loop_sparse,
     fse_reference,
 )
+from ..lq.rollout import feedback_rollout
 from ..simulate import simulate_belief_update
 from .results import Certificate
 
@@ -112,7 +113,7 @@ def finite_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: QuadraticCost
     the independent path of :mod:`stackopt.lq.reference` (the FSE and the true
     follower's response by backward induction on rollout values with
     least-squares stage problems), which shares no recursion with the
-    :mod:`stackopt.lq.core` FSE that :func:`simulated_cost` uses.
+    :mod:`stackopt.lq.fse` FSE that :func:`simulated_cost` uses.
 
     Parameters
     ----------
@@ -190,7 +191,7 @@ def followers_second_cost(game: LQGame, x0: ArrayLike, info: str, b1: Any, b2: A
     strategy under ``b1`` announced at 0, the TRUE followers' Nash response
     to all of it, the first :math:`\tau` steps; then the strategy under
     ``b2`` on :math:`[\tau, T]` from :math:`x_\tau`), every piece by the
-    independent references: no step is shared with the :mod:`stackopt.lq.followers`
+    independent references: no step is shared with the :mod:`stackopt.lq`
     sweeps of the first path.
 
     Parameters

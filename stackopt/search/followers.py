@@ -14,7 +14,7 @@ Each :math:`\mathcal F_j` is a finite set of follower j's models; all
 :math:`(\prod_j |\mathcal F_j|)^2` pairs are evaluated (only the
 :math:`\prod_j |\mathcal F_j|` diagonal ones when :math:`\tau = T`: ``b2`` is
 then unused).  The first path is the numpy one of
-:mod:`stackopt.lq.followers` (the O(T) sweeps, through ``simulate_belief_update``);
+:mod:`stackopt.lq` (the O(T) sweeps, through ``simulate_belief_update``);
 the certificate's second path is :func:`~.certificate.followers_second_cost`
 (the sparse KKT and rollout references of :mod:`stackopt.lq.reference`).  In
 open loop the lower bound :func:`~.bounds.ol_lower_bound` is computed for k
@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost
-from ..lq.core import OPEN_LOOP
+from ..lq.ops import OPEN_LOOP
 from ..result import Status
 from ..simulate import simulate_belief_update
 from .bounds import ol_lower_bound

@@ -34,7 +34,7 @@ per game structure (dynamics, horizon, leader) and re-solved for new
 The realized play is the TRUE followers' Nash response to the plan
 (:func:`stackopt.pipeline.realize.realize_lq_followers`: their stacked KKT system at the
 fixed plan, a square linear system, by the O(T) sweep of
-:mod:`stackopt.lq.followers`; unique or refused with
+:mod:`stackopt.lq.response`; unique or refused with
 :class:`~stackopt.NashNotUnique`, so no optimistic selection is needed),
 checked per follower and graded there, as for the lq and qp backends.
 
@@ -88,7 +88,7 @@ import numpy as np
 from ...games.convex import PlayerModel
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
-from ...lq.followers import not_unique
+from ...lq.response import not_unique
 from ...result import SolverStats, Status
 from ...strategy import Strategy
 from .checks import exact_convexity

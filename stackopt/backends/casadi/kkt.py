@@ -495,7 +495,7 @@ class CasadiKKTBackend(LeaderStarts):
                                         lambda: FollowersProblem(game, None, opts))
             return prob.plan(x0v, beliefs, cached)
 
-        return plan_lq_followers(game, x0, belief, plan)
+        return plan_lq_followers(game, x0, belief, plan, self._leader_cache)
 
     def _plan_convex_followers(self, game: OLGame, x0: ArrayLike, info: str,
                                belief: Any, options: dict[str, Any]) -> Strategy:

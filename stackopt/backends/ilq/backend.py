@@ -25,7 +25,7 @@ from ...games.convex import ConvexGame, PlayerModel
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame, as_nonlinear, to_nonlinear
 from ...lq.affine import LQApproximation, NashSingularError, NotConvexError, fse_affine
-from ...lq.followers import not_unique
+from ...lq.response import not_unique
 from ...residuals import DEFAULT_TOL, AffinePolicies
 from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy

@@ -43,7 +43,7 @@ two-player game being k = 1: the LQ step is :func:`~stackopt.lq.affine.fse_affin
 with one quadratic model per follower, in which the followers play a
 simultaneous Nash at each stage, each seeing :math:`x_t` and :math:`u^L_t`
 but not the others' controls of the stage (the information pattern of
-:func:`stackopt.lq.followers.feedback_sweep`).  The derivatives are those of
+:func:`stackopt.lq.fse.feedback_sweep`).  The derivatives are those of
 :mod:`stackopt.backends.ilq.derivatives`, the starts (warm starts among them)
 those of :mod:`stackopt.backends.ilq.starts`; the backend
 (:class:`stackopt.backends.ilq.backend.ILQBackend`) computes the leader's
