@@ -49,14 +49,15 @@ def test_sdist_and_wheel_hold_the_package(dist: Path) -> None:
     wheel = dist / f"stackopt-{version}-py3-none-any.whl"
     sdist = dist / f"stackopt-{version}.tar.gz"
     names = set(zipfile.ZipFile(wheel).namelist())
-    for member in ("stackopt/__main__.py", "stackopt/py.typed", "stackopt/plotting.py",
-                   "stackopt/problems/appendix_b.py", "stackopt/search/core.py",
-                   "stackopt/backends/lq.py"):
+    # every module of every subpackage (a subpackage missing from pyproject's list is lost)
+    modules = {p.relative_to(ROOT).as_posix() for p in (ROOT / "stackopt").rglob("*.py")}
+    for member in sorted(modules) + ["stackopt/py.typed", "stackopt/problems/appendix_b.py"]:
         assert member in names, member
     assert not any(n.startswith(("tests/", "docs/", "problems/")) for n in names)
     with tarfile.open(sdist) as tar:
         members = {n.split("/", 1)[1] for n in tar.getnames() if "/" in n}
-    assert {"pyproject.toml", "README.md", "stackopt/cli.py", "problems/appendix_b.py"} <= members
+    assert {"pyproject.toml", "README.md", "problems/appendix_b.py"} <= members
+    assert modules <= members
 
 
 def test_the_wheel_runs_from_a_fresh_environment(dist: Path, tmp_path: Path) -> None:
