@@ -352,7 +352,7 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
 def _affine_response(game: Any, seg: Result, model: Any) -> Any:
     """A model's affine FB response to the announced (affine) leader policy of an LQ game."""
     from .lq import core as lq
-    from .residuals import AffinePolicies
+    from .residuals.general import AffinePolicies
 
     assert seg.K_leader is not None
     sol = lq.follower_feedback_affine(game, seg.K_leader, seg.k_leader, model)

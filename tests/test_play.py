@@ -22,7 +22,7 @@ from tolerances import PIPELINE
 import stackopt as so
 from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
 from stackopt.lq import core as lqcore
-from stackopt.pipeline.realize import grade
+from stackopt.pipeline.grading import grade
 from stackopt.residuals import DEFAULT_TOL, GROSS_TOL, relative
 from stackopt.result import Status
 
@@ -85,7 +85,7 @@ def test_the_fused_play_check_is_the_separate_equations(seed: int, T: int, costa
     functions and the cost methods (no shared product).  A non-finite entry
     never passes a check.
     """
-    from stackopt.residuals import PlayCheck, dynamics_residual, follower_open_loop_residuals
+    from stackopt.residuals.lq import PlayCheck, dynamics_residual, follower_open_loop_residuals
 
     rng = np.random.default_rng(seed)
     game, _, _ = random_game(seed, int(rng.integers(1, 5)), int(rng.integers(1, 3)),
@@ -132,7 +132,7 @@ def test_the_one_pass_feedback_check_is_the_textbook_equations(seed: int, T: int
     and scales each equation with relative() (no shared buffer, no reordered
     products).  A non-finite entry never passes.
     """
-    from stackopt.residuals import feedback_residuals
+    from stackopt.residuals.lq import feedback_residuals
 
     rng = np.random.default_rng(seed)
     game, belief, _ = random_game(seed, int(rng.integers(1, 5)), int(rng.integers(1, 3)),

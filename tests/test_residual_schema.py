@@ -11,26 +11,30 @@ from strategies import random_followers_game, random_game
 
 import stackopt as so
 from stackopt.pipeline.grading import grade
-from stackopt.residuals import GROSS_TOL, KINDS, RESIDUALS, residual_kind
+from stackopt.residuals import GROSS_TOL, KINDS, RESIDUALS, SCALINGS, residual_kind
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "user_guide" / "backends.md"
 
 
 def test_every_residual_has_one_of_the_kinds() -> None:
-    assert {kind for kind, _ in RESIDUALS.values()} <= set(KINDS)
-    assert all(meaning for _, meaning in RESIDUALS.values())
+    assert {row.kind for row in RESIDUALS.values()} <= set(KINDS)
+    assert all(row.meaning for row in RESIDUALS.values())
+
+
+def test_every_residual_has_one_of_the_scalings() -> None:
+    assert {row.scaling for row in RESIDUALS.values()} <= set(SCALINGS)
 
 
 def test_the_guide_lists_exactly_the_table() -> None:
     text = DOCS.read_text()
     table = text[text.index("| residual | kind |"):]
     table = table[:table.index("\n\n")]
-    listed: dict[str, str] = {}
+    listed: dict[str, tuple[str, str]] = {}
     for row in table.splitlines()[2:]:
-        names, kind, _ = (cell.strip() for cell in row.strip("|").split("|"))
+        names, kind, scaling, _ = (cell.strip() for cell in row.strip("|").split("|"))
         for name in re.findall(r"`([a-z_]+)`", names):
-            listed[name] = kind
-    assert listed == {name: kind for name, (kind, _) in RESIDUALS.items()}
+            listed[name] = (kind, scaling)
+    assert listed == {name: (row.kind, row.scaling) for name, row in RESIDUALS.items()}
 
 
 @pytest.mark.parametrize("name,kind", [

@@ -221,7 +221,7 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any,
         raise not_unique("believed", f"at stage {ric.worst} (open loop)", ric.rcond)
     strategy = plan(game, x0v, beliefs)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
-    return strategy.realized_by("lq_followers", game, x0v, belief_is_truth=truth,
+    return strategy.realized_by("lq", game, x0v, belief_is_truth=truth,
                                 beliefs=beliefs, riccati=ric if truth else None,
                                 believed_riccati=ric)
 

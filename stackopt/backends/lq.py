@@ -27,7 +27,8 @@ from ..lq.core import (
     olse_plan,
 )
 from ..lq.followers import NashRiccati, feedback_sweep, olse
-from ..residuals import leader_feedback_residuals, leader_feedback_residuals_affine, relative
+from ..residuals import relative
+from ..residuals.lq import leader_feedback_residuals, leader_feedback_residuals_affine
 from ..result import SolverStats
 from ..strategy import Strategy
 from .base import COMMON_OPTIONS, check_options, check_warm_start
@@ -275,7 +276,7 @@ def _plan_followers(game: LQGame, x0v: FloatArray, info: str, belief: Any,
     strategy, riccati = followers_strategy(game, x0v, info, beliefs, method)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
     return strategy.realized_by(
-        "lq_followers", game, x0v, belief_is_truth=truth,
+        "lq", game, x0v, belief_is_truth=truth,
         nash_rcond=strategy.stats.extra["nash_rcond"], beliefs=beliefs,
         riccati=riccati if truth else None, believed_riccati=riccati,
         plan_tangent=strategy.stats.extra.pop("plan_tangent", None))

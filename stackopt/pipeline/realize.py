@@ -62,71 +62,24 @@ from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost
 from ..lq import core as lqcore
 from ..lq.core import closed_loop
-from ..residuals import (
-    DEFAULT_TOL,
-    GROSS_TOL,
-    AffinePolicies,
-    check_tol,
+from ..residuals import follower_key, relative
+from ..residuals.lq import (
     dynamics_residual,
     feedback_residuals,
-    fixed_point_residuals,
-    follower_feedback_residuals,
     follower_feedback_residuals_affine,
-    follower_key,
-    follower_open_loop_residuals,
     followers_feedback_residuals,
     followers_open_loop_residuals,
-    leader_feedback_residuals,
-    leader_feedback_residuals_affine,
-    nonlinear_dynamics_residual,
     play_check,
-    relative,
-    worst,
 )
 from ..result import Result
-from ..strategy import (
-    FEEDBACK,
-    OPEN_LOOP,
-    FloatArray,
-    Strategy,
-)
-from .grading import (
-    failed,
-    finish,
-    grade,
-)
-from .realize_convex import (
-    BOUND_RTOL,
-    BestResponseCost,
-    NashResponder,
-    lq_reducible,
-    projected_gradient,
-    realize_convex,
-    realize_convex_followers,
-    violation,
-)
-from .realize_feedback import (
-    Approximator,
-    FeedbackResponder,
-    realize_feedback,
-    realize_feedback_followers,
-)
+from ..strategy import FEEDBACK, OPEN_LOOP, FloatArray, Strategy
+from .grading import failed, finish
+from .realize_convex import realize_convex
+from .realize_feedback import realize_feedback
 
 _TINY = float(np.finfo(float).tiny)
 _MAX = np.maximum.reduce
-
-
 _EPS = float(np.finfo(float).eps)
-
-
-# --------------------------------------------------------------------------
-# Residuals of LQ optimality conditions (batched over the stages)
-# --------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------
-# Grading
-# --------------------------------------------------------------------------
 
 
 # --------------------------------------------------------------------------
@@ -134,8 +87,45 @@ _EPS = float(np.finfo(float).eps)
 # --------------------------------------------------------------------------
 
 def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_truth: bool,
-               tol: float = DEFAULT_TOL) -> Result:
-    """Realize a strategy on an :class:`~stackopt.LQGame` (the TRUE follower responds).
+               tol: float, **followers: Any) -> Result:
+    r"""Realize a strategy on an :class:`~stackopt.LQGame` (the TRUE follower(s) respond).
+
+    One follower: :func:`_realize_lq_follower`; a sequence of k followers
+    (their Nash equilibrium among themselves): :func:`_realize_lq_followers`.
+    The two are kept apart because the results differ in what they carry,
+    not only in speed: the k-follower play is the followers' stable sweep
+    with the sensitivity of their Nash response graded
+    (``followers_sensitivity``), while one follower's response is unique and
+    well conditioned (:math:`R^F \succ 0`, one Riccati recursion), so its
+    anticipated play is kept when it passes the TRUE follower's checks, with
+    none of the Nash-specific residuals.
+
+    Parameters
+    ----------
+    game : LQGame
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+    belief_is_truth : bool
+        Whether the leader planned against the TRUE follower(s).
+    tol : float
+    **followers
+        With a sequence of followers, what the backend knows of them
+        (``beliefs``, ``riccati``, ``believed_riccati``, ``nash_rcond``,
+        ``plan_tangent``: see :func:`_realize_lq_followers`).
+
+    Returns
+    -------
+    Result
+    """
+    if game.has_follower_sequence:
+        return _realize_lq_followers(game, x0, strategy, belief_is_truth=belief_is_truth,
+                                     tol=tol, **followers)
+    return _realize_lq_follower(game, x0, strategy, belief_is_truth=belief_is_truth, tol=tol)
+
+
+def _realize_lq_follower(game: LQGame, x0: FloatArray, strategy: Strategy, *,
+                         belief_is_truth: bool, tol: float) -> Result:
+    """:func:`realize_lq` with one follower (the TRUE follower responds).
 
     Open loop: when the leader planned against the truth and the anticipated
     play passes the TRUE follower's KKT check, it is the play (it IS the
@@ -146,18 +136,6 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
     strategy with ``V_leader`` has the leader's conditions checked here too,
     in the same pass (:func:`feedback_residuals`).
 
-    Parameters
-    ----------
-    game : LQGame
-    x0 : ndarray, shape (n,)
-    strategy : Strategy
-    belief_is_truth : bool
-        Whether the leader planned against the TRUE follower.
-    tol : float
-
-    Returns
-    -------
-    Result
     """
     A, BL, BF, truth = game.A, game.B_leader, game.B_follower, game.follower
     residuals = dict(strategy.leader_residuals)
@@ -248,13 +226,13 @@ def _realize_lq_feedback_affine(game: LQGame, x0: FloatArray, strategy: Strategy
 # --------------------------------------------------------------------------
 
 
-def realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
-                         belief_is_truth: bool, tol: float = DEFAULT_TOL,
-                         nash_rcond: float | None = None,
-                         beliefs: tuple[QuadraticCost, ...] | None = None,
-                         riccati: Any = None, believed_riccati: Any = None,
-                         plan_tangent: tuple[float, FloatArray] | None = None) -> Result:
-    r"""Realize a strategy on an LQ game with k followers (the TRUE followers' Nash responds).
+def _realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
+                          belief_is_truth: bool, tol: float,
+                          nash_rcond: float | None = None,
+                          beliefs: tuple[QuadraticCost, ...] | None = None,
+                          riccati: Any = None, believed_riccati: Any = None,
+                          plan_tangent: tuple[float, FloatArray] | None = None) -> Result:
+    r""":func:`realize_lq` with k followers (the TRUE followers' Nash equilibrium responds).
 
     The strategy's follower fields stack the followers: ``u_follower``
     (T, sum m_j), ``costate`` (T+1, k n), ``K_follower`` (T, sum m_j, n),
@@ -447,42 +425,13 @@ def follower_lists(result: Result) -> Result:
 
 
 # --------------------------------------------------------------------------
-# Convex games: the TRUE follower's response, the optimistic convention
-# --------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------
-# General games under feedback information: affine policies, fixed-point checks
-# --------------------------------------------------------------------------
-
-
-__all__ = [
-    "REALIZERS", "Approximator", "BOUND_RTOL", "BestResponseCost", "FeedbackResponder",
-    "NashResponder",
-    "anticipated_feedback_play", "failed", "finish", "follower_lists", "grade",
-    "lq_reducible", "planned_leader_cost", "projected_gradient", "realize", "realize_convex",
-    "realize_convex_followers", "realize_feedback", "realize_feedback_followers",
-    "realize_lq", "realize_lq_followers", "violation",
-    # the residuals (stackopt.residuals), the strategy (stackopt.strategy), the grading
-    # (stackopt.pipeline.grading) and the realizations of general games
-    # (stackopt.pipeline.realize_convex, realize_feedback), importable from here too
-    "AffinePolicies", "DEFAULT_TOL", "GROSS_TOL", "Strategy", "check_tol",
-    "dynamics_residual", "feedback_residuals", "fixed_point_residuals",
-    "follower_feedback_residuals", "follower_feedback_residuals_affine", "follower_key",
-    "follower_open_loop_residuals", "followers_feedback_residuals",
-    "followers_open_loop_residuals", "leader_feedback_residuals",
-    "leader_feedback_residuals_affine", "nonlinear_dynamics_residual", "relative", "worst"]
-
-
-# --------------------------------------------------------------------------
 # The one entry point: a strategy in, a graded Result out
 # --------------------------------------------------------------------------
 
 #: The realizers, by the ``kind`` a backend names in :meth:`Strategy.realized_by`.
+#: One per game type and information structure, for one follower or k alike.
 REALIZERS: dict[str, Callable[..., Result]] = {
-    "lq": realize_lq, "lq_followers": realize_lq_followers, "convex": realize_convex,
-    "convex_followers": realize_convex_followers, "feedback": realize_feedback,
-    "feedback_followers": realize_feedback_followers}
+    "lq": realize_lq, "convex": realize_convex, "feedback": realize_feedback}
 
 
 def realize(strategy: Strategy, tol: float) -> Result:
@@ -582,3 +531,7 @@ def planned_leader_cost(game: Any, x0: FloatArray, strategy: Strategy) -> float:
             return float(game.leader_cost(x, uL, uF))
         except (FloatingPointError, OverflowError):
             return float("inf")
+
+
+__all__ = ["REALIZERS", "anticipated_feedback_play", "follower_lists", "planned_leader_cost",
+           "realize", "realize_lq"]

@@ -18,15 +18,9 @@ import numpy as np
 
 from ..games.lqgame import LQGame
 from ..lq import core as lqcore
-from ..residuals import (
-    DEFAULT_TOL,
-    dynamics_residual,
-    follower_key,
-    follower_open_loop_residuals,
-    nonlinear_dynamics_residual,
-    relative,
-    worst,
-)
+from ..residuals import follower_key, of_cost, of_play, relative, worst
+from ..residuals.general import nonlinear_dynamics_residual
+from ..residuals.lq import dynamics_residual, follower_open_loop_residuals
 from ..result import Result, Status
 from ..strategy import (
     OPEN_LOOP,
@@ -43,16 +37,13 @@ from .grading import (
 
 def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0, *,
               u_leader: FloatArray | None = None, u_follower: FloatArray | None = None) -> float:
-    r"""A player's constraint violation relative to :math:`\max(1, |x|, |u|)`.
+    r"""A player's constraint violation, "play" scaling (:func:`~stackopt.residuals.of_play`).
 
-    Constraints are in the user's units, so their violation is measured
-    against the size of the play with a floor of 1 (an absolute violation for
-    plays of size below 1).  ``u_leader`` and ``u_follower`` (the whole play)
-    are needed by a model with joint constraints.
+    ``u_leader`` and ``u_follower`` (the whole play) are needed by a model
+    with joint constraints.
     """
-    scale = max(1.0, float(np.max(np.abs(x))), float(np.max(np.abs(u_own), initial=0.0)))
-    return float(model.violation(x, u_own, time_offset, u_leader=u_leader,
-                                 u_follower=u_follower)) / scale
+    return of_play(model.violation(x, u_own, time_offset, u_leader=u_leader,
+                                   u_follower=u_follower), x, u_own)
 
 
 def lq_reducible(game: Any, belief: Any) -> bool:
@@ -80,12 +71,48 @@ def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatAr
         xk, uk, status, _, _ = respond(u_leader, x0, guess)
         if status.ok:
             best = min(best, float(game.follower_cost(xk, u_leader, uk)))
-    return max(J - best, 0.0) / max(abs(J), 1.0)
+    return of_cost(max(J - best, 0.0), J)
 
 
-def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
-                   respond: Responder, tol: float = DEFAULT_TOL) -> Result:
-    r"""Realize an open-loop plan on a :class:`~stackopt.ConvexGame` (the TRUE follower responds).
+def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, tol: float,
+                   **responses: Any) -> Result:
+    r"""Realize an open-loop plan on a convex or nonlinear game (the TRUE follower(s) respond).
+
+    One follower: :func:`_realize_convex_follower` (``belief`` and
+    ``respond``: the believed model and the TRUE follower's solve, with the
+    optimistic convention between its anticipated and solved responses and
+    the global check of a non-quadratic follower); a sequence of k followers:
+    :func:`_realize_convex_followers` (``nash`` and ``best``: the TRUE
+    followers' Nash response, whose leader-cost objective is the optimistic
+    convention, and each follower's best response to the others).  The
+    backends respond with different solves for the two, so the
+    realizations take different callbacks; their checks are named and
+    scaled alike (:data:`~stackopt.residuals.RESIDUALS`).
+
+    Parameters
+    ----------
+    game : ConvexGame or NonlinearGame
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+        Open loop, with the anticipated play when the backend has it
+        (follower fields stacked with k followers).
+    tol : float
+    **responses
+        ``belief`` and ``respond`` for one follower, ``nash`` and ``best``
+        for a sequence.
+
+    Returns
+    -------
+    Result
+    """
+    if game.has_follower_sequence:
+        return _realize_convex_followers(game, x0, strategy, tol=tol, **responses)
+    return _realize_convex_follower(game, x0, strategy, tol=tol, **responses)
+
+
+def _realize_convex_follower(game: Any, x0: FloatArray, strategy: Strategy, *, belief: Any,
+                             respond: Responder, tol: float) -> Result:
+    r""":func:`realize_convex` with one follower (the TRUE follower responds).
 
     The TRUE follower's response: for an unconstrained quadratic follower on
     time-invariant dynamics, the anticipated play when the leader planned
@@ -185,7 +212,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
             if not strict and xa is not None and ua is not None:
                 Ja = float(game.follower_cost(xa, uL, ua))
                 Jr = float(game.follower_cost(x, uL, uF))
-                gap = (Ja - Jr) / max(1.0, abs(Jr))
+                gap = of_cost(Ja - Jr, Jr)
                 if violation(truth, xa, ua, game.time_offset, u_leader=uL,
                              u_follower=ua) <= tol and gap <= tol:
                     if relative(ua - uF, ua, uF) > np.sqrt(tol):
@@ -251,10 +278,10 @@ def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
 BOUND_RTOL = 1e-9
 
 
-def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
-                             nash: NashResponder, best: BestResponseCost,
-                             tol: float = DEFAULT_TOL) -> Result:
-    r"""Realize an open-loop plan on a ConvexGame with k followers (the TRUE followers respond).
+def _realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy, *,
+                              nash: NashResponder, best: BestResponseCost,
+                              tol: float) -> Result:
+    r""":func:`realize_convex` with k followers (the TRUE followers respond).
 
     The play is the TRUE followers' Nash response to the plan from ``nash``
     (their stacked KKT system at the fixed plan, with the leader's cost as
@@ -306,7 +333,7 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
                 residuals[key] = projected_gradient(game.A, game.B_followers[j], model, x, u)
             own = float(model.segment(x, uL, u, 0, None, game.time_offset))
             optimal, br_status = best(j, uL, us, x0)
-            gap = (own - optimal) / max(1.0, abs(optimal)) if br_status.ok else float("inf")
+            gap = of_cost(own - optimal, optimal) if br_status.ok else float("inf")
             residuals[follower_key(j, "follower_optimality_gap")] = max(gap, 0.0)
             residuals[follower_key(j, "follower_feasibility")] = violation(
                 model, x, u, game.time_offset, u_leader=uL, u_follower=u)
@@ -320,4 +347,4 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
 
 
 __all__ = ["BOUND_RTOL", "BestResponseCost", "NashResponder", "lq_reducible",
-           "projected_gradient", "realize_convex", "realize_convex_followers", "violation"]
+           "projected_gradient", "realize_convex", "violation"]

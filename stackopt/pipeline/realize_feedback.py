@@ -17,14 +17,11 @@ import numpy as np
 from ..games.lqgame import LQGame
 from ..lq import core as lqcore
 from ..lq.core import closed_loop
-from ..residuals import (
-    DEFAULT_TOL,
+from ..residuals import follower_keys, relative, worst
+from ..residuals.general import (
     AffinePolicies,
     fixed_point_residuals,
-    follower_key,
     nonlinear_dynamics_residual,
-    relative,
-    worst,
 )
 from ..result import Result
 from ..strategy import (
@@ -51,23 +48,39 @@ Approximator = Callable[[FloatArray, FloatArray, FloatArray, str], Any]
 FeedbackResponder = Callable[[AffinePolicies], tuple[Any, ...]]
 
 
-def _feedback_plan_gap(game: Any, belief: Any, x0: FloatArray, policies: AffinePolicies,
-                       u_leader: FloatArray) -> float:
+def _feedback_plan_gap(game: Any, beliefs: tuple[Any, ...], x0: FloatArray,
+                       policies: AffinePolicies, u_leader: FloatArray) -> float:
     r"""A feedback plan's distance to the LQ closed form, on a game that is exactly LQ.
 
     :math:`\max(\mathrm{rel}(K^L - K^{L\star}), \mathrm{rel}(u^L - u^{L\star}))`
-    with the FSE of :func:`stackopt.lq.core.fse` against ``belief`` and its
-    anticipated play from ``x0`` (the offsets enter through the play).
+    with the FSE against the believed followers and its anticipated play from
+    ``x0`` (the offsets enter through the play): :func:`stackopt.lq.core.fse`
+    for one follower (it has the affine terms), the k-follower recursion
+    :func:`stackopt.lq.followers.feedback_sweep` for a sequence.
     """
+    from ..lq.followers import feedback_sweep
+
     A, BL, BF = game.linear
-    lqg = LQGame(A, BL, BF, game.leader.quadratic, belief.quadratic, game.horizon)
-    sol = lqcore.fse(lqg)
-    if sol.k_leader is None:
-        _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_follower)
+    if not game.has_follower_sequence:
+        lqg = LQGame(A, BL, BF, game.leader.quadratic, beliefs[0].quadratic, game.horizon)
+        sol = lqcore.fse(lqg)
+        if sol.k_leader is None:
+            _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_follower)
+        else:
+            _, uL, _ = lqcore.affine_feedback_rollout(lqg, x0, sol)
+        K_leader = sol.K_leader
     else:
-        _, uL, _ = lqcore.affine_feedback_rollout(lqg, x0, sol)
-    return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
-               relative(u_leader - uL, uL))
+        Bs = tuple(np.split(BF, np.cumsum(game.m_followers)[:-1], axis=1))
+        costs = tuple(b.quadratic for b in beliefs)
+        swept = feedback_sweep(A, BL, Bs, game.leader.quadratic, costs, game.horizon)
+        followers: Any = list(costs)  # sequences where the annotations say one follower
+        lqg = LQGame(A, BL, list(Bs), game.leader.quadratic, followers,  # type: ignore[arg-type]
+                     game.horizon)
+        _, uL, _ = lqcore.feedback_rollout(
+            lqg, x0, swept.K_leader, swept.K_followers,
+            closed_loop(A, BL, BF, swept.K_leader, swept.K_followers))
+        K_leader = swept.K_leader
+    return max(relative(policies.K_leader - K_leader, K_leader), relative(u_leader - uL, uL))
 
 
 def _unplayable(game: Any, strategy: Strategy,
@@ -88,30 +101,33 @@ def _unplayable(game: Any, strategy: Strategy,
 
 
 def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
-                     policies: AffinePolicies | None, belief: Any, approximate: Approximator,
-                     respond: FeedbackResponder, *, belief_is_truth: bool,
-                     tol: float = DEFAULT_TOL) -> Result:
-    r"""Realize affine feedback policies on a general game (the TRUE follower responds).
+                     policies: AffinePolicies | None, beliefs: tuple[Any, ...],
+                     approximate: Approximator, respond: FeedbackResponder, *,
+                     belief_is_truth: bool, tol: float) -> Result:
+    r"""Realize affine feedback policies on a general game (the TRUE followers respond).
 
-    The leader's policy was computed against ``belief`` around the
-    anticipated play (``strategy.x``, ``u_leader``, ``u_follower``).  When
-    ``belief_is_truth`` the anticipated play and follower policy are the
-    realized ones; otherwise ``respond`` computes the TRUE follower's
-    feedback best response to the announced leader policy and its play.
+    The leader's policy was computed against ``beliefs`` (one per follower)
+    around the anticipated play (``strategy.x``, ``u_leader``,
+    ``u_follower``; with k followers their fields are stacked,
+    :math:`u^F = (u^1, \dots, u^k)`, and so are the policies' follower rows).
+    When ``belief_is_truth`` the anticipated play and follower policies are
+    the realized ones; otherwise ``respond`` computes the TRUE followers'
+    feedback response to the announced leader policy (one follower's best
+    response, or k followers' stage-wise Nash response) and its play.
 
     Checks: ``leader_fixed_point`` (the leader's policy against the LQ FSE
     of the belief game's approximation around the anticipated play),
-    ``follower_fixed_point`` (the follower's policy against the TRUE
-    follower's LQ best response to the leader's policy around the realized
-    play; see :func:`fixed_point_residuals`), ``leader_feasibility`` (on
-    the anticipated play), ``leader_realized_feasibility`` (on the realized
-    one, when they differ), ``follower_feasibility`` (:func:`violation`) and
-    ``dynamics`` (:math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)`).
-    On a game that is exactly LQ (:attr:`~stackopt.games.nonlinear.NonlinearGame.is_lq`)
-    with a quadratic unconstrained belief, also ``leader_plan``: the leader's
-    gains and anticipated controls against the closed form
-    (:func:`_feedback_plan_gap`), which does not trust the backend's
-    approximation.
+    ``follower_fixed_point`` (each TRUE follower's policy against the TRUE
+    followers' LQ response to the leader's policy around the realized play;
+    see :func:`fixed_point_residuals`), ``leader_feasibility`` (on the
+    anticipated play), ``leader_realized_feasibility`` (on the realized one,
+    when they differ), ``follower_feasibility`` (:func:`violation`) and
+    ``dynamics`` (:math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)`); follower ``j``
+    of a sequence reports ``follower[j]_...``.  On a game that is exactly LQ
+    (:attr:`~stackopt.games.nonlinear.NonlinearGame.is_lq`) with quadratic
+    unconstrained beliefs, also ``leader_plan``: the leader's gains and
+    anticipated controls against the closed form (:func:`_feedback_plan_gap`),
+    which does not trust the backend's approximation.
 
     Parameters
     ----------
@@ -120,110 +136,7 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
     strategy : Strategy
         With the anticipated play; its status is the iteration's outcome.
     policies : AffinePolicies or None
-        The leader's policy and the believed follower's (None: none computed).
-    belief : PlayerModel
-    approximate : Approximator
-    respond : FeedbackResponder
-    belief_is_truth : bool
-    tol : float
-
-    Returns
-    -------
-    Result
-    """
-    if (refused := _unplayable(game, strategy, policies)) is not None:
-        return refused
-    xa, uLa, uFa = strategy.x, strategy.u_leader, strategy.u_follower
-    assert policies is not None and xa is not None and uLa is not None and uFa is not None
-    residuals = dict(strategy.leader_residuals)
-    with np.errstate(all="ignore"):
-        residuals.update(fixed_point_residuals(approximate(xa, uLa, uFa, "belief"), xa, uLa,
-                                               uFa, policies, leader=True))
-        if game.is_lq and belief.quadratic is not None and not belief.has_constraints:
-            # The fixed point is graded on the backend's own approximation; on an LQ game
-            # the closed form is a second path that catches a wrong approximation too.
-            residuals["leader_plan"] = _feedback_plan_gap(game, belief, x0, policies, uLa)
-        x, uL, uF, follower = xa, uLa, uFa, policies
-        if not belief_is_truth:
-            x, uL, uF, response, status, report = respond(policies)
-            strategy.stats.extra["follower_response"] = report
-            if not status.ok or response is None:
-                strategy.status = worst(strategy.status, status)
-                return failed(game, FEEDBACK, strategy,
-                              f"the TRUE follower's response failed ({report.get('raw_status')})")
-            follower = response
-        residuals.update(fixed_point_residuals(approximate(x, uL, uF, "truth"), x, uL, uF,
-                                               AffinePolicies(
-                                                   policies.K_leader, policies.k_leader,
-                                                   follower.K_follower, follower.D_state,
-                                                   follower.D_leader, follower.k_follower,
-                                                   follower.A, follower.B_leader),
-                                               leader=False))
-        offset = game.time_offset
-        residuals["leader_feasibility"] = violation(game.leader, xa, uLa, offset)
-        if x is not xa:
-            residuals["leader_realized_feasibility"] = violation(game.leader, x, uL, offset)
-        residuals["follower_feasibility"] = violation(game.follower, x, uF, offset)
-        residuals["dynamics"] = nonlinear_dynamics_residual(game, x, uL, uF)
-    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol,
-                  K_leader=policies.K_leader, K_follower=follower.K_follower,
-                  policy_dynamics=(follower.A, follower.B_leader), k_leader=policies.k_leader,
-                  k_follower=follower.k_follower,
-                  follower_cross=(follower.D_state, follower.D_leader))
-
-
-def _feedback_plan_gap_followers(game: Any, beliefs: tuple[Any, ...], x0: FloatArray,
-                                 policies: AffinePolicies, u_leader: FloatArray) -> float:
-    r"""A feedback plan's distance to the k-follower FSE closed form, on an exactly LQ game.
-
-    As :func:`_feedback_plan_gap` with
-    :func:`stackopt.lq.followers.feedback_sweep` against the believed followers.
-    """
-    from ..lq.followers import feedback_sweep
-
-    A, BL, BF = game.linear
-    Bs = tuple(np.split(BF, np.cumsum(game.m_followers)[:-1], axis=1))
-    costs = tuple(b.quadratic for b in beliefs)
-    sol = feedback_sweep(A, BL, Bs, game.leader.quadratic, costs, game.horizon)
-    followers: Any = list(costs)  # sequences where the annotations say one follower
-    lqg = LQGame(A, BL, list(Bs), game.leader.quadratic, followers,  # type: ignore[arg-type]
-                 game.horizon)
-    _, uL, _ = lqcore.feedback_rollout(lqg, x0, sol.K_leader, sol.K_followers,
-                                       closed_loop(A, BL, BF, sol.K_leader, sol.K_followers))
-    return max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
-               relative(u_leader - uL, uL))
-
-
-def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
-                               policies: AffinePolicies | None, beliefs: tuple[Any, ...],
-                               approximate: Approximator, respond: FeedbackResponder, *,
-                               belief_is_truth: bool, tol: float = DEFAULT_TOL) -> Result:
-    r"""Realize affine feedback policies on a general game with k followers (TRUE ones respond).
-
-    :func:`realize_feedback` with the followers' fields stacked
-    (:math:`u^F = (u^1, \dots, u^k)`, the policies' follower rows in that
-    order): the leader's policy was computed against ``beliefs`` around the
-    anticipated play; unless ``belief_is_truth``, ``respond`` computes the
-    TRUE followers' stage-wise feedback Nash response to the announced leader
-    policy and its play.  Checks: ``leader_fixed_point`` (against the LQ FSE
-    with k followers of the belief game's approximation around the
-    anticipated play), ``follower[j]_fixed_point`` (each TRUE follower's
-    policy against the TRUE followers' LQ Nash response to the leader's
-    policy around the realized play, :func:`fixed_point_residuals`),
-    ``leader_feasibility`` (anticipated play), ``leader_realized_feasibility``
-    (realized play, when they differ), ``follower[j]_feasibility`` and
-    ``dynamics``; on an exactly LQ game with quadratic unconstrained beliefs
-    also ``leader_plan`` against :func:`stackopt.lq.followers.feedback_sweep`.
-
-    Parameters
-    ----------
-    game : NonlinearGame
-        With a sequence of followers.
-    x0 : ndarray, shape (n,)
-    strategy : Strategy
-        Follower fields stacked.
-    policies : AffinePolicies or None
-        Follower fields stacked.
+        The leader's policy and the believed followers' (None: none computed).
     beliefs : tuple of PlayerModel
         One per follower.
     approximate : Approximator
@@ -235,9 +148,10 @@ def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
     Returns
     -------
     Result
-        ``u_follower``, ``follower_cost`` and ``K_follower`` lists, one entry
-        per follower; ``k_follower`` and ``follower_cross`` stacked (read
-        through :meth:`~stackopt.Result.follower_policy` with the follower's index).
+        For a sequence of followers ``u_follower``, ``follower_cost`` and
+        ``K_follower`` are lists, one entry per follower; ``k_follower`` and
+        ``follower_cross`` stacked (read through
+        :meth:`~stackopt.Result.follower_policy` with the follower's index).
     """
     from ..lq.followers import split_rows
 
@@ -245,44 +159,48 @@ def realize_feedback_followers(game: Any, x0: FloatArray, strategy: Strategy,
         return refused
     xa, uLa, uFa = strategy.x, strategy.u_leader, strategy.u_follower
     assert policies is not None and xa is not None and uLa is not None and uFa is not None
-    ms = game.m_followers
+    ms, sequence = game.m_followers, game.has_follower_sequence
     residuals = dict(strategy.leader_residuals)
     with np.errstate(all="ignore"):
         residuals.update(fixed_point_residuals(approximate(xa, uLa, uFa, "belief"), xa, uLa,
                                                uFa, policies, leader=True))
         if game.is_lq and all(b.quadratic is not None and not b.has_constraints
                               for b in beliefs):
-            # the closed form: a second path that catches a wrong approximation too
-            residuals["leader_plan"] = _feedback_plan_gap_followers(game, beliefs, x0,
-                                                                    policies, uLa)
+            # The fixed point is graded on the backend's own approximation; on an LQ game
+            # the closed form is a second path that catches a wrong approximation too.
+            residuals["leader_plan"] = _feedback_plan_gap(game, beliefs, x0, policies, uLa)
         x, uL, uF, follower = xa, uLa, uFa, policies
         if not belief_is_truth:
             x, uL, uF, response, status, report = respond(policies)
             strategy.stats.extra["follower_response"] = report
             if not status.ok or response is None:
                 strategy.status = worst(strategy.status, status)
-                return failed(game, FEEDBACK, strategy, f"the TRUE followers' response failed "
+                whose = "followers'" if sequence else "follower's"
+                return failed(game, FEEDBACK, strategy, f"the TRUE {whose} response failed "
                                                         f"({report.get('raw_status')})")
             follower = response
         played = AffinePolicies(policies.K_leader, policies.k_leader, follower.K_follower,
                                 follower.D_state, follower.D_leader, follower.k_follower,
                                 follower.A, follower.B_leader)
-        residuals.update(fixed_point_residuals(approximate(x, uL, uF, "truth"), x, uL, uF,
-                                               played, leader=False, sizes=ms))
+        residuals.update(fixed_point_residuals(
+            approximate(x, uL, uF, "truth"), x, uL, uF, played, leader=False,
+            followers=tuple(zip(follower_keys(game, "follower_fixed_point"), ms))))
         offset = game.time_offset
         residuals["leader_feasibility"] = violation(game.leader, xa, uLa, offset)
         if x is not xa:
             residuals["leader_realized_feasibility"] = violation(game.leader, x, uL, offset)
         us = split_rows(uF, ms, axis=1)
-        for j, (model, u) in enumerate(zip(game.followers, us)):
-            residuals[follower_key(j, "follower_feasibility")] = violation(model, x, u, offset)
+        for key, model, u in zip(follower_keys(game, "follower_feasibility"), game.followers,
+                                 us):
+            residuals[key] = violation(model, x, u, offset)
         residuals["dynamics"] = nonlinear_dynamics_residual(game, x, uL, uF)
-    return finish(game, FEEDBACK, strategy, x, uL, us, residuals, tol,
-                  K_leader=policies.K_leader, K_follower=split_rows(follower.K_follower, ms),
+    K_follower = follower.K_follower
+    return finish(game, FEEDBACK, strategy, x, uL, us if sequence else uF, residuals, tol,
+                  K_leader=policies.K_leader,
+                  K_follower=split_rows(K_follower, ms) if sequence else K_follower,
                   policy_dynamics=(follower.A, follower.B_leader), k_leader=policies.k_leader,
                   k_follower=follower.k_follower,
                   follower_cross=(follower.D_state, follower.D_leader))
 
 
-__all__ = ["Approximator", "FeedbackResponder", "realize_feedback",
-           "realize_feedback_followers"]
+__all__ = ["Approximator", "FeedbackResponder", "realize_feedback"]

@@ -1191,7 +1191,7 @@ class CasadiKKTBackend:
             return cost, map_status(raw)
 
         strategy.stats.solve_time = time.perf_counter() - start
-        return strategy.realized_by("convex_followers", game, x0v, nash=nash, best=best)
+        return strategy.realized_by("convex", game, x0v, nash=nash, best=best)
 
     @staticmethod
     def _leader_residuals(prob: LeaderProblem, w: FloatArray, pval: FloatArray,

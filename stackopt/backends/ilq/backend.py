@@ -22,7 +22,8 @@ from ...exceptions import GameError
 from ...games.convex import PlayerModel
 from ...games.nonlinear import NonlinearGame, as_nonlinear
 from ...lq.affine import LQApproximation
-from ...residuals import DEFAULT_TOL, AffinePolicies
+from ...residuals import DEFAULT_TOL
+from ...residuals.general import AffinePolicies
 from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy
 from ..base import check_warm_start
@@ -269,7 +270,7 @@ class ILQBackend:
             return response_play(rep)
 
         stats.solve_time = time.perf_counter() - start
-        return strategy.realized_by("feedback", nl, x0v, policies=policies, belief=belief,
+        return strategy.realized_by("feedback", nl, x0v, policies=policies, beliefs=(belief,),
                                     approximate=approximate, respond=respond,
                                     belief_is_truth=truth)
 

@@ -41,7 +41,7 @@ from ...lq.affine import (
     fse_affine,
 )
 from ...lq.followers import not_unique
-from ...residuals import AffinePolicies
+from ...residuals.general import AffinePolicies
 from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy
 from ..base import check_warm_start
@@ -350,7 +350,7 @@ def plan_followers(backend: Any, game: Any, x0: ArrayLike, *, info: str = FEEDBA
         return response_play(rep)
 
     stats.solve_time = time.perf_counter() - start
-    return strategy.realized_by("feedback_followers", nl, x0v, policies=policies,
+    return strategy.realized_by("feedback", nl, x0v, policies=policies,
                                 beliefs=beliefs, approximate=approximate, respond=respond,
                                 belief_is_truth=truth)
 

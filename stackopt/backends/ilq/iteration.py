@@ -60,7 +60,8 @@ from ...exceptions import GameError
 from ...games.convex import PlayerModel
 from ...games.nonlinear import BufferedFunction, NonlinearGame
 from ...lq.affine import AffineFSE, LQApproximation, NotConvexError, QuadraticModel, fse_affine
-from ...residuals import DEFAULT_TOL, AffinePolicies, check_tol, relative
+from ...residuals import DEFAULT_TOL, check_tol, relative
+from ...residuals.general import AffinePolicies
 from ...result import Result, Status
 from ..base import COMMON_OPTIONS, check_options
 

@@ -1,190 +1,33 @@
-r"""The residuals every result is graded on: one scaling, and the LQ optimality conditions.
+r"""The residuals of LQ play: the optimality conditions of followers and leader, batched.
 
-:func:`relative` is the scaling of every residual the pipeline grades: an
-equation's error over the size of its terms (floored at the smallest normal
-number), so a residual is scale-free and 0 for an exact solution.
-:data:`DEFAULT_TOL` is the grading tolerance, :data:`GROSS_TOL` the level
-above which a result's numbers are withheld (``infeasible`` or
-``solver_error``).  Residual names of kind "feasibility" (:data:`FEASIBILITY`)
-grade a violated constraint as ``infeasible``; "outcome" residuals
-(:data:`OUTCOMES`) report what the TRUE follower's play does to the leader's
-own constraints and never withhold the numbers.
-
-The formulas here are the conditions of LQ play in closed-loop form, batched
-over the stages: the follower's open-loop stationarity and costate equations
+The conditions of LQ play in closed-loop form, batched over the stages: the
+follower's open-loop stationarity and costate equations
 (:func:`follower_open_loop_residuals`), the feedback value and gain
 conditions of both players (:func:`feedback_residuals` and the affine
-variants), the k followers' Nash conditions, the fixed point of an
-iterated-LQ feedback play (:func:`fixed_point_residuals`) and the dynamics.
+variants), the k followers' Nash conditions
+(:func:`followers_open_loop_residuals`, :func:`followers_feedback_residuals`),
+a realized play checked and costed in one product (:class:`PlayCheck`) and
+the dynamics (:func:`dynamics_residual`); each scaled by
+:func:`~stackopt.residuals.relative`, as :data:`~stackopt.residuals.RESIDUALS`
+records.
 """
 
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from .exceptions import GameError
-from .games.lqgame import LQGame, QuadraticCost
-from .lq import core as lqcore
-from .lq.core import closed_loop
-from .result import Status
-
-FloatArray = NDArray[np.float64]
-
-
-#: Default of the ``tol`` option: the largest relative residual of an ``optimal`` result.
-DEFAULT_TOL = 1e-7
-
-
-#: A relative residual beyond this is not an inaccuracy but a failed solve.
-GROSS_TOL = 1e-3
-
+from ..games.lqgame import LQGame, QuadraticCost
+from ..lq import core as lqcore
+from ..lq.core import closed_loop
+from . import FloatArray, relative
 
 _TINY = float(np.finfo(float).tiny)
 
-
-_RANK = {s: i for i, s in enumerate(Status)}
-
-
-#: Every residual a result can carry: its kind and what it checks.  Follower ``j`` of a
-#: sequence reports ``follower[j]_...`` and its belief ``belief[j]_...`` (the same kind).
-#: Kinds: "stationarity" (an optimality condition of the leader against its belief, or
-#: of the TRUE follower at the realized play, first or second order, or its gap to the
-#: best response), "feasibility" (a violated constraint: ``infeasible`` when gross),
-#: "outcome" (what the TRUE follower's play does to the leader's own constraints, which
-#: a wrong belief can break: at worst ``optimal_inaccurate``, the play reported) and
-#: "dynamics" (the states against the dynamics).  Every residual is relative: an
-#: error over the size of its terms (:func:`relative`, or the cost or variable scale
-#: a backend's KKT residual is taken against), so one ``tol`` grades them all.
-RESIDUALS: dict[str, tuple[str, str]] = {
-    "tpbvp": ("stationarity", "the leader's OLSE two-point boundary-value problem (LQ)"),
-    "leader_stationarity": ("stationarity", "the leader's KKT stationarity against its "
-                                            "belief"),
-    "leader_value": ("stationarity", "the leader's feedback value recursion against its "
-                                     "belief"),
-    "leader_constraints": ("stationarity", "the leader's problem's constraint rows at its "
-                                           "solution"),
-    "leader_plan": ("stationarity", "the leader's plan against the closed-form OLSE of "
-                                    "its unconstrained problem"),
-    "leader_fixed_point": ("stationarity", "the leader's policy against the LQ FSE of the "
-                                           "approximation around the play (iterated LQ)"),
-    "belief_stationarity": ("stationarity", "the believed follower's KKT stationarity in "
-                                            "the leader's problem"),
-    "belief_complementarity": ("stationarity", "the believed follower's complementarity in "
-                                               "the leader's problem"),
-    "belief_kkt_feasibility": ("stationarity", "the believed follower's constraint rows in "
-                                               "the leader's problem"),
-    "belief_second_order": ("stationarity", "the believed follower's second-order "
-                                            "condition (nonlinear dynamics)"),
-    "follower_stationarity": ("stationarity", "the TRUE follower's stationarity at the "
-                                              "realized play"),
-    "follower_costate": ("stationarity", "the TRUE follower's costate equations"),
-    "follower_value": ("stationarity", "the TRUE follower's feedback value recursion"),
-    "follower_complementarity": ("stationarity", "the TRUE follower's complementarity"),
-    "follower_kkt_feasibility": ("stationarity", "the TRUE follower's KKT rows"),
-    "complementarity": ("stationarity", "the TRUE follower's complementarity"),
-    "dual_feasibility": ("stationarity", "the sign of the TRUE follower's multipliers"),
-    "follower_second_order": ("stationarity", "the TRUE follower's second-order condition "
-                                              "(nonlinear dynamics, or uncertified "
-                                              "convexity)"),
-    "follower_fixed_point": ("stationarity", "the TRUE follower's policy against its LQ "
-                                             "response around the play (iterated LQ)"),
-    "follower_optimality_gap": ("stationarity", "the played response's cost against the "
-                                                "follower's best (optimistic convention)"),
-    "follower_global_gap": ("stationarity", "the played response against re-solves of the "
-                                            "follower's problem from several starts"),
-    "followers_anticipation": ("stationarity", "the k believed followers' Nash response "
-                                               "the leader planned on"),
-    "followers_complementarity": ("stationarity", "the k believed followers' "
-                                                  "complementarity"),
-    "followers_sensitivity": ("stationarity", "the rounding amplification of the k "
-                                              "followers' Nash response"),
-    "leader_feasibility": ("feasibility", "the leader's constraints on its plan"),
-    "follower_feasibility": ("feasibility", "the TRUE follower's constraints at the "
-                                            "realized play"),
-    "leader_realized_feasibility": ("outcome", "the leader's constraints on the REALIZED "
-                                               "play"),
-    "dynamics": ("dynamics", "the states against the dynamics"),
-}
-
-#: The kinds of :data:`RESIDUALS`.
-KINDS = ("stationarity", "feasibility", "outcome", "dynamics")
-
-#: Residual names that measure constraint violation (graded ``infeasible`` when gross).
-FEASIBILITY = tuple(k for k, (kind, _) in RESIDUALS.items() if kind == "feasibility")
-
-#: Residuals that measure an outcome of the game rather than the solve.
-OUTCOMES = tuple(k for k, (kind, _) in RESIDUALS.items() if kind == "outcome")
-
-
-def residual_kind(name: str) -> str:
-    """The kind of a residual (:data:`RESIDUALS`), follower indices ``[j]`` removed.
-
-    Raises
-    ------
-    KeyError
-        For a name that is not in :data:`RESIDUALS` (a residual must be documented).
-    """
-    return RESIDUALS[re.sub(r"\[\d+\]", "", name)][0]
-
-
 _MAX = np.maximum.reduce
-
-
-def relative(error: Any, *terms: Any) -> float:
-    r"""The shared residual scaling: :math:`\max|e| / \max(\max_j \max|a^{(j)}|, \mathrm{tiny})`.
-
-    Parameters
-    ----------
-    error : array_like, or tuple of ndarray
-        The equation's residual :math:`e` (any shape; all stages at once), or
-        its pieces (e.g. the stages and the terminal condition).
-    *terms : array_like
-        The terms :math:`a^{(j)}` the equation sums (any shapes).
-
-    Returns
-    -------
-    float
-        The relative residual; ``inf`` if anything is non-finite, 0 for an
-        empty ``error``.
-    """
-    pieces = error if isinstance(error, tuple) else (error,)
-    worst, size = 0.0, 0
-    for piece in pieces:
-        err = piece if isinstance(piece, np.ndarray) else np.asarray(piece, dtype=float)
-        if err.size:
-            # The reductions are called directly: on the small arrays of a single game
-            # the wrappers of ndarray.max cost more than the arithmetic.
-            largest = float(_MAX(np.abs(err), axis=None))
-            if not math.isfinite(largest):
-                return float("inf")
-            worst = max(worst, largest)
-            size += err.size
-    if size == 0:
-        return 0.0
-    # The scale is the largest entry of all the terms: one reduction over them together.
-    flat = [(term if isinstance(term, np.ndarray) else np.asarray(term, dtype=float)).ravel()
-            for term in terms]
-    joined = np.concatenate(flat) if len(flat) > 1 else flat[0] if flat else flat
-    scale = float(_MAX(np.abs(joined), axis=None)) if len(joined) else 0.0
-    if not (math.isfinite(scale) and math.isfinite(worst)):
-        return float("inf")
-    return worst / max(scale, _TINY)
-
-
-def check_tol(tol: Any) -> float:
-    """Return ``tol`` as a float in (0, 1), or raise a GameError naming it."""
-    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) \
-            or not math.isfinite(tol) or not 0 < tol < 1:
-        raise GameError(f"tol (the largest relative residual of an optimal result) must be "
-                        f"a number in (0, 1), got {tol!r}")
-    return float(tol)
 
 
 def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: QuadraticCost,
@@ -785,15 +628,6 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
     return relative(x[1:] - rhs, x[1:], rhs)
 
 
-def worst(*statuses: Status) -> Status:
-    """The worst of some statuses, in :class:`~stackopt.Status` order."""
-    return max(statuses, key=lambda s: _RANK[s])
-
-
-def follower_key(j: int, name: str) -> str:
-    """Follower j's residual name: ``follower_stationarity`` -> ``follower[j]_stationarity``."""
-    return name.replace("follower", f"follower[{j}]", 1)
-
 
 def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
                                  K_followers: FloatArray, V: FloatArray,
@@ -828,7 +662,7 @@ def followers_feedback_residuals(game: LQGame, costs: tuple[QuadraticCost, ...],
     dict
         ``follower[j]_stationarity`` and ``follower[j]_value`` for every j.
     """
-    from .lq.followers import split_rows
+    from ..lq.followers import split_rows
 
     Bs, n = game.B_followers, game.n
     BF = np.hstack(Bs)
@@ -903,119 +737,9 @@ def followers_open_loop_residuals(blocks: Any, x: FloatArray, u: FloatArray,
     return out
 
 
-@dataclass
-class AffinePolicies:
-    r"""Feedback policies of a general game, in absolute form.
 
-    .. math::
-
-        u^L_t = k^L_t - K^L_t x, \qquad
-        u^F_t = k^F_t - K^F_t (A_t x + B^L_t u^L) - D^x_t x - D^L_t u^L,
-
-    with :math:`(A_t, B^L_t)` the dynamics' linearization at the nominal
-    trajectory: :math:`K^F_t` acts on the post-leader state as in the paper,
-    :math:`D` is the direct reaction to cross terms of the follower's stage
-    cost (zero on the paper's games), and the offsets absorb the nominal point.
-
-    Attributes
-    ----------
-    K_leader, k_leader : ndarray, shapes (T, m_L, n) and (T, m_L)
-    K_follower, D_state, D_leader, k_follower : ndarray
-        Shapes (T, m_F, n), (T, m_F, n), (T, m_F, m_L), (T, m_F).
-    A, B_leader : ndarray, shapes (T, n, n) and (T, n, m_L)
-    """
-
-    K_leader: FloatArray
-    k_leader: FloatArray
-    K_follower: FloatArray
-    D_state: FloatArray
-    D_leader: FloatArray
-    k_follower: FloatArray
-    A: FloatArray
-    B_leader: FloatArray
-
-
-def nonlinear_dynamics_residual(game: Any, x: FloatArray, u_leader: FloatArray,
-                                u_follower: FloatArray) -> float:
-    r""":math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)` on a NonlinearGame's play (:func:`relative`)."""
-    f = np.array([game.step(x[t], u_leader[t], u_follower[t], t) for t in range(game.horizon)])
-    return relative(x[1:] - f, x[1:], f)
-
-
-def _times(M: FloatArray, v: FloatArray) -> FloatArray:
-    return np.einsum("tij,tj->ti", M, v)
-
-
-def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
-                          u_follower: FloatArray, policies: AffinePolicies, *,
-                          leader: bool, sizes: tuple[int, ...] | None = None
-                          ) -> dict[str, float]:
-    r"""How far policies are from the LQ feedback Stackelberg solution around a trajectory.
-
-    The LQ game ``approx`` (of :mod:`stackopt.lq.affine`, around
-    :math:`(x, u^L, u^F)`) is solved without regularization: its FSE when
-    ``leader`` (``leader_fixed_point``), else the follower's best response
-    to ``policies``' leader part (``follower_fixed_point``).  Its policies in
-    absolute form (offsets :math:`\bar u + K \bar x + k`) are compared with
-    ``policies``, gains and offsets each by :func:`relative`.  A stage
-    problem that is not strictly convex gives ``inf``.  With k followers
-    (``approx`` with one model per follower, follower fields stacked) and
-    their control ``sizes``, the followers' part is checked per follower on
-    its own rows: ``follower[j]_fixed_point``.
-
-    Returns
-    -------
-    dict
-        ``leader_fixed_point`` or ``follower_fixed_point`` (per follower with ``sizes``).
-    """
-    from .lq.affine import NotConvexError, fse_affine
-
-    xs = x[:-1]
-    key = "leader_fixed_point" if leader else "follower_fixed_point"
-    try:
-        if leader:
-            sol = fse_affine(approx)
-        else:
-            K = policies.K_leader
-            sol = fse_affine(approx, K_leader=K,
-                             k_leader=policies.k_leader - _times(K, xs) - u_leader)
-    except NotConvexError:
-        if sizes is not None and not leader:
-            return {follower_key(j, key): float("inf") for j in range(len(sizes))}
-        return {key: float("inf")}
-    if leader:
-        KLx = _times(sol.K_leader, xs)
-        offset = u_leader + sol.k_leader + KLx
-        return {key: max(relative(policies.K_leader - sol.K_leader, sol.K_leader),
-                         relative(policies.k_leader - offset, offset, u_leader, KLx))}
-    reaction = _times(sol.P_state, xs) + _times(sol.P_leader, u_leader)
-    offset = u_follower + sol.k_follower + reaction
-    if sizes is None:
-        return {key: _follower_gap(policies, sol, offset, u_follower, reaction, slice(None))}
-    cuts = np.cumsum((0, *sizes))
-    return {follower_key(j, key): _follower_gap(policies, sol, offset, u_follower, reaction,
-                                                slice(int(cuts[j]), int(cuts[j + 1])))
-            for j in range(len(sizes))}
-
-
-def _follower_gap(policies: AffinePolicies, sol: Any, offset: FloatArray,
-                  u_follower: FloatArray, reaction: FloatArray, rows: slice) -> float:
-    """The follower fixed-point gap of :func:`fixed_point_residuals` on some rows."""
-    K = sol.K_follower[:, rows]
-    return max(relative(policies.K_follower[:, rows] - K, K),
-               relative(policies.D_state[:, rows] - sol.D_state[:, rows], sol.D_state[:, rows],
-                        K),
-               relative(policies.D_leader[:, rows] - sol.D_leader[:, rows],
-                        sol.D_leader[:, rows], K),
-               relative(policies.k_follower[:, rows] - offset[:, rows], offset[:, rows],
-                        u_follower[:, rows], reaction[:, rows]))
-
-
-__all__ = ["KINDS", "RESIDUALS", "AffinePolicies", "DEFAULT_TOL", "FEASIBILITY", "GROSS_TOL",
-           "OUTCOMES", "PlayCheck", "residual_kind",
-           "check_tol", "dynamics_residual", "feedback_residuals", "fixed_point_residuals",
-           "follower_feedback_residuals", "follower_feedback_residuals_affine", "follower_key",
+__all__ = ["PlayCheck", "dynamics_residual", "feedback_residuals",
+           "follower_feedback_residuals", "follower_feedback_residuals_affine",
            "follower_open_loop_residuals", "followers_feedback_residuals",
            "followers_open_loop_residuals", "leader_feedback_residuals",
-           "leader_feedback_residuals_affine", "nonlinear_dynamics_residual", "play_check",
-           "relative", "worst"]
+           "leader_feedback_residuals_affine", "play_check"]
