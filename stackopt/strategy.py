@@ -54,7 +54,7 @@ class Strategy:
         (T+1, n, n).  With k followers the follower fields stack them:
         ``u_follower`` (T, sum m_j), ``costate`` (T+1, k n), ``K_follower``
         (T, sum m_j, n), ``V_follower`` (T+1, k, n, n)
-        (:func:`realize_lq_followers`).
+        (:func:`~stackopt.pipeline.realize.realize_lq`).
     closed_loop : tuple of ndarray or None
         Feedback: :func:`~stackopt.lq.core.closed_loop` of ``K_leader`` and
         ``K_follower``, when the backend has it.
@@ -112,7 +112,8 @@ class Strategy:
         Parameters
         ----------
         kind : str
-            A key of :data:`REALIZERS`.
+            A key of :data:`~stackopt.pipeline.realize.REALIZERS` (``"lq"``, ``"convex"``,
+            ``"feedback"``: one per game type, for one follower or k).
         game : object
             The game the realizer plays (the backend's own form of it, e.g.
             the ConvexGame of an LQGame).
