@@ -261,14 +261,14 @@ def test_plain_truth_with_a_belief_that_has_terms_and_back() -> None:
 def test_a_wrong_affine_play_is_not_optimal() -> None:
     """The pipeline grades the TRUE follower's KKT conditions with its linear terms."""
     game, _, x0 = random_affine_game(1, 3, 1, 1, 10, 1.2)
-    from stackopt import residuals
     from stackopt.backends.lq import lq_strategy
+    from stackopt.residuals.lq import follower_open_loop_residuals
 
     strategy = lq_strategy(game, x0, "open_loop", game.follower)
     assert strategy.u_follower is not None
     strategy.u_follower = strategy.u_follower + 1e-3  # not the best response
-    res = residuals.follower_open_loop_residuals(game.A, game.B_follower, game.follower,
-                                                 strategy.x, strategy.u_follower, strategy.costate)
+    res = follower_open_loop_residuals(game.A, game.B_follower, game.follower, strategy.x,
+                                       strategy.u_follower, strategy.costate)
     assert res["follower_stationarity"] > 1e-6
 
 

@@ -86,6 +86,7 @@ _EPS = float(np.finfo(float).eps)
 # LQ games: the play in closed-loop form
 # --------------------------------------------------------------------------
 
+
 def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_truth: bool,
                tol: float, **followers: Any) -> Result:
     r"""Realize a strategy on an :class:`~stackopt.LQGame` (the TRUE follower(s) respond).
@@ -135,7 +136,6 @@ def _realize_lq_follower(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     :func:`stackopt.lq.core.follower_feedback`, rolled out in closed loop; a
     strategy with ``V_leader`` has the leader's conditions checked here too,
     in the same pass (:func:`feedback_residuals`).
-
     """
     A, BL, BF, truth = game.A, game.B_leader, game.B_follower, game.follower
     residuals = dict(strategy.leader_residuals)
