@@ -53,6 +53,11 @@ def lq_reducible(game: Any, belief: Any) -> bool:
             and not belief.has_constraints)
 
 
+#: A responder's name of its solve's constraint rows -> the residual's name (the rows
+#: are a KKT residual in the "cost" scaling, not the play's "feasibility").
+_KKT_ROWS = {"follower_feasibility": "follower_kkt_feasibility"}
+
+
 def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatArray,
                 x: FloatArray, u_follower: FloatArray) -> float:
     r"""How much better than the reported response the follower does from other starts.
@@ -141,8 +146,9 @@ def _realize_convex_follower(game: Any, x0: FloatArray, strategy: Strategy, *, b
     :func:`_global_gap`),
     ``leader_feasibility`` (the plan on the anticipated states),
     ``leader_realized_feasibility`` (on the realized states; see
-    :data:`OUTCOMES`), ``follower_feasibility`` (:func:`violation`) and
-    ``dynamics``.
+    :data:`OUTCOMES`), ``follower_feasibility`` (:func:`violation` on the
+    play; the responder's own constraint rows are its
+    ``follower_kkt_feasibility``) and ``dynamics``.
 
     Parameters
     ----------
@@ -201,7 +207,10 @@ def _realize_convex_follower(game: Any, x0: FloatArray, strategy: Strategy, *, b
                 strategy.status = worst(strategy.status, status)
                 return failed(game, OPEN_LOOP, strategy,
                               f"the TRUE follower's response failed ({report.get('raw_status')})")
-            residuals.update(checked)
+            # The solve's own constraint rows are a KKT residual in the cost scaling (as
+            # each follower's of a sequence): follower_feasibility is the play's violation.
+            residuals.update((_KKT_ROWS.get(name, name), value)
+                             for name, value in checked.items())
             if truth.quadratic is None and not local:
                 residuals["follower_global_gap"] = _global_gap(game, respond, uL, x0, x, uF)
             # A quadratic follower (R positive definite) has one best response: it is
@@ -228,9 +237,8 @@ def _realize_convex_follower(game: Any, x0: FloatArray, strategy: Strategy, *, b
             # the belief is wrong: a real outcome of the game, not a failed solve.
             residuals["leader_realized_feasibility"] = violation(
                 game.leader, x, uL, game.time_offset, u_leader=uL, u_follower=uF)
-        residuals["follower_feasibility"] = max(
-            residuals.get("follower_feasibility", 0.0),
-            violation(truth, x, uF, game.time_offset, u_leader=uL, u_follower=uF))
+        residuals["follower_feasibility"] = violation(truth, x, uF, game.time_offset,
+                                                      u_leader=uL, u_follower=uF)
         residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, uF) if local else
                                  dynamics_residual(game.A, game.B_leader, game.B_follower,
                                                    x, uL, uF))
