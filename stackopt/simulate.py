@@ -11,6 +11,7 @@ from numpy.typing import ArrayLike
 
 from .backends import Backend
 from .exceptions import GameError
+from .lq.fse import follower_feedback_affine
 from .result import Result, SimulationResult, Status
 from .solving import INFOS, solve
 
@@ -353,8 +354,7 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
 
 def _affine_response(game: Any, seg: Result, model: Any) -> Any:
     """A model's affine FB response to the announced (affine) leader policy of an LQ game."""
-    from .lq.fse import follower_feedback_affine
-    from .residuals import AffinePolicies
+    from .residuals.general import AffinePolicies
 
     assert seg.K_leader is not None
     sol = follower_feedback_affine(game, seg.K_leader, seg.k_leader, model)

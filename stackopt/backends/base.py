@@ -226,7 +226,7 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any, plan: FollowersPlan
     strategy = plan(game, x0v, beliefs)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
     true_ric = ric if truth else followers_riccati(game, game.followers, cache)
-    return strategy.realized_by("lq_followers", game, x0v, belief_is_truth=truth,
+    return strategy.realized_by("lq", game, x0v, belief_is_truth=truth,
                                 beliefs=beliefs, riccati=true_ric, believed_riccati=ric)
 
 

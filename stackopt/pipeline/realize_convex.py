@@ -21,15 +21,9 @@ from ..lq.olse import olse_controls
 from ..lq.ops import ConditioningWarning
 from ..lq.response import follower_play_open_loop
 from ..lq.rollout import follower_gradient
-from ..residuals import (
-    DEFAULT_TOL,
-    dynamics_residual,
-    follower_key,
-    follower_open_loop_residuals,
-    nonlinear_dynamics_residual,
-    relative,
-    worst,
-)
+from ..residuals import follower_key, of_cost, of_play, relative, worst
+from ..residuals.general import nonlinear_dynamics_residual
+from ..residuals.lq import dynamics_residual, follower_open_loop_residuals
 from ..result import Result, Status
 from ..strategy import (
     OPEN_LOOP,
@@ -46,16 +40,13 @@ from .grading import (
 
 def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0, *,
               u_leader: FloatArray | None = None, u_follower: FloatArray | None = None) -> float:
-    r"""A player's constraint violation relative to :math:`\max(1, |x|, |u|)`.
+    r"""A player's constraint violation, "play" scaling (:func:`~stackopt.residuals.of_play`).
 
-    Constraints are in the user's units, so their violation is measured
-    against the size of the play with a floor of 1 (an absolute violation for
-    plays of size below 1).  ``u_leader`` and ``u_follower`` (the whole play)
-    are needed by a model with joint constraints.
+    ``u_leader`` and ``u_follower`` (the whole play) are needed by a model
+    with joint constraints.
     """
-    scale = max(1.0, float(np.max(np.abs(x))), float(np.max(np.abs(u_own), initial=0.0)))
-    return float(model.violation(x, u_own, time_offset, u_leader=u_leader,
-                                 u_follower=u_follower)) / scale
+    return of_play(model.violation(x, u_own, time_offset, u_leader=u_leader,
+                                   u_follower=u_follower), x, u_own)
 
 
 def lq_reducible(game: Any, belief: Any) -> bool:
@@ -63,6 +54,11 @@ def lq_reducible(game: Any, belief: Any) -> bool:
     return (not game.time_varying and game.leader.quadratic is not None
             and not game.leader.has_constraints and belief.quadratic is not None
             and not belief.has_constraints)
+
+
+#: A responder's name of its solve's constraint rows -> the residual's name (the rows
+#: are a KKT residual in the "cost" scaling, not the play's "feasibility").
+_KKT_ROWS = {"follower_feasibility": "follower_kkt_feasibility"}
 
 
 def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatArray,
@@ -83,12 +79,48 @@ def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatAr
         xk, uk, status, _, _ = respond(u_leader, x0, guess)
         if status.ok:
             best = min(best, float(game.follower_cost(xk, u_leader, uk)))
-    return max(J - best, 0.0) / max(abs(J), 1.0)
+    return of_cost(max(J - best, 0.0), J)
 
 
-def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
-                   respond: Responder, tol: float = DEFAULT_TOL) -> Result:
-    r"""Realize an open-loop plan on a :class:`~stackopt.ConvexGame` (the TRUE follower responds).
+def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, tol: float,
+                   **responses: Any) -> Result:
+    r"""Realize an open-loop plan on a convex or nonlinear game (the TRUE follower(s) respond).
+
+    One follower: :func:`_realize_convex_follower` (``belief`` and
+    ``respond``: the believed model and the TRUE follower's solve, with the
+    optimistic convention between its anticipated and solved responses and
+    the global check of a non-quadratic follower); a sequence of k followers:
+    :func:`_realize_convex_followers` (``nash`` and ``best``: the TRUE
+    followers' Nash response, whose leader-cost objective is the optimistic
+    convention, and each follower's best response to the others).  The
+    backends respond with different solves for the two, so the
+    realizations take different callbacks; their checks are named and
+    scaled alike (:data:`~stackopt.residuals.RESIDUALS`).
+
+    Parameters
+    ----------
+    game : ConvexGame or NonlinearGame
+    x0 : ndarray, shape (n,)
+    strategy : Strategy
+        Open loop, with the anticipated play when the backend has it
+        (follower fields stacked with k followers).
+    tol : float
+    **responses
+        ``belief`` and ``respond`` for one follower, ``nash`` and ``best``
+        for a sequence.
+
+    Returns
+    -------
+    Result
+    """
+    if game.has_follower_sequence:
+        return _realize_convex_followers(game, x0, strategy, tol=tol, **responses)
+    return _realize_convex_follower(game, x0, strategy, tol=tol, **responses)
+
+
+def _realize_convex_follower(game: Any, x0: FloatArray, strategy: Strategy, *, belief: Any,
+                             respond: Responder, tol: float) -> Result:
+    r""":func:`realize_convex` with one follower (the TRUE follower responds).
 
     The TRUE follower's response: for an unconstrained quadratic follower on
     time-invariant dynamics, the anticipated play when the leader planned
@@ -117,8 +149,9 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
     :func:`_global_gap`),
     ``leader_feasibility`` (the plan on the anticipated states),
     ``leader_realized_feasibility`` (on the realized states; see
-    :data:`OUTCOMES`), ``follower_feasibility`` (:func:`violation`) and
-    ``dynamics``.
+    :data:`OUTCOMES`), ``follower_feasibility`` (:func:`violation` on the
+    play; the responder's own constraint rows are its
+    ``follower_kkt_feasibility``) and ``dynamics``.
 
     Parameters
     ----------
@@ -177,7 +210,10 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
                 strategy.status = worst(strategy.status, status)
                 return failed(game, OPEN_LOOP, strategy,
                               f"the TRUE follower's response failed ({report.get('raw_status')})")
-            residuals.update(checked)
+            # The solve's own constraint rows are a KKT residual in the cost scaling (as
+            # each follower's of a sequence): follower_feasibility is the play's violation.
+            residuals.update((_KKT_ROWS.get(name, name), value)
+                             for name, value in checked.items())
             if truth.quadratic is None and not local:
                 residuals["follower_global_gap"] = _global_gap(game, respond, uL, x0, x, uF)
             # A quadratic follower (R positive definite) has one best response: it is
@@ -188,7 +224,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
             if not strict and xa is not None and ua is not None:
                 Ja = float(game.follower_cost(xa, uL, ua))
                 Jr = float(game.follower_cost(x, uL, uF))
-                gap = (Ja - Jr) / max(1.0, abs(Jr))
+                gap = of_cost(Ja - Jr, Jr)
                 if violation(truth, xa, ua, game.time_offset, u_leader=uL,
                              u_follower=ua) <= tol and gap <= tol:
                     if relative(ua - uF, ua, uF) > np.sqrt(tol):
@@ -204,9 +240,8 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
             # the belief is wrong: a real outcome of the game, not a failed solve.
             residuals["leader_realized_feasibility"] = violation(
                 game.leader, x, uL, game.time_offset, u_leader=uL, u_follower=uF)
-        residuals["follower_feasibility"] = max(
-            residuals.get("follower_feasibility", 0.0),
-            violation(truth, x, uF, game.time_offset, u_leader=uL, u_follower=uF))
+        residuals["follower_feasibility"] = violation(truth, x, uF, game.time_offset,
+                                                      u_leader=uL, u_follower=uF)
         residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, uF) if local else
                                  dynamics_residual(game.A, game.B_leader, game.B_follower,
                                                    x, uL, uF))
@@ -254,10 +289,10 @@ def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
 BOUND_RTOL = 1e-9
 
 
-def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
-                             nash: NashResponder, best: BestResponseCost,
-                             tol: float = DEFAULT_TOL) -> Result:
-    r"""Realize an open-loop plan on a ConvexGame with k followers (the TRUE followers respond).
+def _realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy, *,
+                              nash: NashResponder, best: BestResponseCost,
+                              tol: float) -> Result:
+    r""":func:`realize_convex` with k followers (the TRUE followers respond).
 
     The play is the TRUE followers' Nash response to the plan from ``nash``
     (their stacked KKT system at the fixed plan, with the leader's cost as
@@ -309,7 +344,7 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
                 residuals[key] = projected_gradient(game.A, game.B_followers[j], model, x, u)
             own = float(model.segment(x, uL, u, 0, None, game.time_offset))
             optimal, br_status = best(j, uL, us, x0)
-            gap = (own - optimal) / max(1.0, abs(optimal)) if br_status.ok else float("inf")
+            gap = of_cost(own - optimal, optimal) if br_status.ok else float("inf")
             residuals[follower_key(j, "follower_optimality_gap")] = max(gap, 0.0)
             residuals[follower_key(j, "follower_feasibility")] = violation(
                 model, x, u, game.time_offset, u_leader=uL, u_follower=u)
@@ -323,4 +358,4 @@ def realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy,
 
 
 __all__ = ["BOUND_RTOL", "BestResponseCost", "NashResponder", "lq_reducible",
-           "projected_gradient", "realize_convex", "realize_convex_followers", "violation"]
+           "projected_gradient", "realize_convex", "violation"]

@@ -593,7 +593,7 @@ class CasadiKKTBackend(LeaderStarts):
             return cost, map_status(raw)
 
         strategy.stats.solve_time = time.perf_counter() - start
-        return strategy.realized_by("convex_followers", game, x0v, nash=nash, best=best)
+        return strategy.realized_by("convex", game, x0v, nash=nash, best=best)
 
     @staticmethod
     def _schedule(schedule: Sequence[float] | None) -> list[float]:

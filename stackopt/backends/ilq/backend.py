@@ -26,7 +26,8 @@ from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame, as_nonlinear, to_nonlinear
 from ...lq.affine import LQApproximation, NashSingularError, NotConvexError, fse_affine
 from ...lq.response import not_unique
-from ...residuals import DEFAULT_TOL, AffinePolicies
+from ...residuals import DEFAULT_TOL
+from ...residuals.general import AffinePolicies
 from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy
 from ..base import check_warm_start, sample_start
@@ -347,11 +348,7 @@ class ILQBackend:
             return response_play(rep)
 
         stats.solve_time = time.perf_counter() - start
-        if nl.has_follower_sequence:
-            return strategy.realized_by("feedback_followers", nl, x0v, policies=policies,
-                                        beliefs=beliefs, approximate=approximate,
-                                        respond=respond, belief_is_truth=truth)
-        return strategy.realized_by("feedback", nl, x0v, policies=policies, belief=beliefs[0],
+        return strategy.realized_by("feedback", nl, x0v, policies=policies, beliefs=beliefs,
                                     approximate=approximate, respond=respond,
                                     belief_is_truth=truth)
 

@@ -62,7 +62,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...lq.affine import AffineFSE, LQApproximation, NotConvexError, fse_affine
-from ...residuals import AffinePolicies, relative
+from ...residuals import relative
+from ...residuals.general import AffinePolicies
 from ...result import Status
 from .derivatives import Multipliers, Problem, StackedGame
 
