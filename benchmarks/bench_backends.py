@@ -32,7 +32,8 @@ import _common
 import numpy as np
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame, PlayerModel
+from stackopt.games.convex import ConvexGame
+from stackopt.games.player import PlayerModel
 
 SIZES = (2, 8)
 HORIZONS = (20, 100)

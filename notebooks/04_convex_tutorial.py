@@ -39,7 +39,8 @@ import numpy as np
 
 import stackopt as so
 from stackopt.backends import get_backend
-from stackopt.games.convex import ConvexGame, PlayerModel
+from stackopt.games.convex import ConvexGame
+from stackopt.games.player import PlayerModel
 from stackopt.plotting import plot_trajectory
 
 SMALL = os.environ.get("STACKOPT_NOTEBOOK_SMALL") == "1"

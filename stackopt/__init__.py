@@ -13,9 +13,11 @@ from .exceptions import (
     StackoptWarning,
 )
 from .games.bilevel import Bilevel
-from .games.convex import ConvexGame, LinearConstraint, PlayerModel
-from .games.lqgame import LQGame, QuadraticCost
+from .games.convex import ConvexGame
+from .games.lqgame import LQGame
 from .games.nonlinear import NonlinearGame
+from .games.player import LinearConstraint, PlayerModel
+from .games.quadratic import QuadraticCost
 from .result import Result, SimulationResult, SolverStats, Status
 from .simulate import simulate, simulate_belief_update, simulate_periodic
 from .solving import solve

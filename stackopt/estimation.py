@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .exceptions import GameError
-from .games.lqgame import QuadraticCost
+from .games.quadratic import QuadraticCost
 
 FloatArray = NDArray[np.float64]
 

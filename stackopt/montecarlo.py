@@ -49,7 +49,8 @@ from .estimation import (
     check_temperature,
 )
 from .exceptions import GameError, StackoptError
-from .games.lqgame import LQGame, QuadraticCost, require_plain
+from .games.lqgame import LQGame
+from .games.quadratic import QuadraticCost, require_plain
 from .lq.fse import follower_feedback_sweep, fse_sweep
 from .lq.ops import Weights, control_input
 from .lq.response import follower_feedforward, follower_riccati

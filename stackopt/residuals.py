@@ -30,7 +30,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .exceptions import GameError
-from .games.lqgame import LQGame, QuadraticCost
+from .games.lqgame import LQGame
+from .games.quadratic import QuadraticCost
 from .lq.fse import FSESolution
 from .lq.rollout import closed_loop
 from .result import Status

@@ -229,7 +229,7 @@ class Result:
 
     @staticmethod
     def _vector(value: Any, size: int, name: str) -> FloatArray:
-        from .games.lqgame import as_vector
+        from .games.validation import as_vector
 
         return as_vector(value, name, size)
 

@@ -432,8 +432,9 @@ def _as_model(game: Any, belief: Any) -> Any:
 
     A sequence (one belief per follower) is mapped entry by entry.
     """
-    from .games.convex import PlayerModel
-    from .games.lqgame import LQGame, QuadraticCost
+    from .games.lqgame import LQGame
+    from .games.player import PlayerModel
+    from .games.quadratic import QuadraticCost
 
     if isinstance(game, LQGame):
         return belief
@@ -614,8 +615,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         If ``backend`` is unknown or not installed.
     """
     from .estimation import DEFAULT_TEMPERATURE, MMAE, JointMMAE
-    from .games.convex import PlayerModel
-    from .games.lqgame import LQGame, QuadraticCost
+    from .games.lqgame import LQGame
+    from .games.player import PlayerModel
+    from .games.quadratic import QuadraticCost
 
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")

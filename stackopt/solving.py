@@ -11,7 +11,7 @@ from numpy.typing import ArrayLike
 from .backends import REGISTRY, Backend, available_backends, get_backend
 from .exceptions import GameError
 from .games.bilevel import Bilevel, bilevel_result, rename
-from .games.lqgame import check_int
+from .games.validation import check_int
 from .pipeline.follower_checks import FollowerChecks
 from .pipeline.starts import solve_from_starts
 from .residuals import DEFAULT_TOL, check_tol

@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from .estimation import MMAE
 from .exceptions import GameError, InaccurateSolutionWarning
-from .games.lqgame import QuadraticCost
+from .games.quadratic import QuadraticCost
 from .montecarlo import (
     INFOS,
     POLICIES,

@@ -25,7 +25,8 @@ from tolerances import CASADI, QP
 
 import stackopt as so
 from stackopt.backends import REGISTRY, get_backend
-from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.games.convex import ConvexGame
+from stackopt.games.player import LinearConstraint, PlayerModel
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.rollout import follower_gradient, rollout
 

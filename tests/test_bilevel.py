@@ -18,7 +18,8 @@ from bilevel_problems import PROBLEMS, Published, by_name
 from tolerances import BILEVEL
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.games.convex import ConvexGame
+from stackopt.games.player import LinearConstraint, PlayerModel
 
 ca = pytest.importorskip("casadi")
 pytestmark = pytest.mark.casadi

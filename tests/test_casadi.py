@@ -17,7 +17,8 @@ from strategies import random_game
 from tolerances import CASADI
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
+from stackopt.games.convex import ConvexGame, as_convex
+from stackopt.games.player import LinearConstraint, PlayerModel
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.response import follower_response_open_loop
 

@@ -9,7 +9,8 @@ import pytest
 from strategies import random_game
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
+from stackopt.games.convex import ConvexGame, as_convex
+from stackopt.games.player import LinearConstraint, PlayerModel
 
 
 @pytest.fixture

@@ -17,8 +17,9 @@ from strategies import random_game
 from tolerances import ILQ
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame, PlayerModel
+from stackopt.games.convex import ConvexGame
 from stackopt.games.nonlinear import NonlinearGame
+from stackopt.games.player import PlayerModel
 from stackopt.lq import affine as lqaffine
 from stackopt.lq.fse import follower_feedback, fse
 from stackopt.residuals import DEFAULT_TOL

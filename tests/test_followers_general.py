@@ -31,8 +31,9 @@ from strategies import random_followers_game
 from tolerances import FOLLOWERS, FOLLOWERS_GENERAL
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame, PlayerModel
+from stackopt.games.convex import ConvexGame
 from stackopt.games.nonlinear import NonlinearGame
+from stackopt.games.player import PlayerModel
 from stackopt.lq import reference as ref
 from stackopt.residuals import DEFAULT_TOL
 

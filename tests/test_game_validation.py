@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.games.convex import ConvexGame
+from stackopt.games.player import LinearConstraint, PlayerModel
 
 GOOD = dict(A=[[1.0, 1.0], [0.0, 1.0]], B_leader=[0.5, 1.0], B_follower=[0.0, 1.0],
             leader=so.QuadraticCost(np.eye(2), 1.0), follower=so.QuadraticCost(np.eye(2), 2.0),

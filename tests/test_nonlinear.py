@@ -28,8 +28,8 @@ from stackopt.problems import collision_unicycle as cu
 from tolerances import ILQ
 
 import stackopt as so
-from stackopt.games.convex import LinearConstraint
 from stackopt.games.nonlinear import BufferedFunction, NonlinearGame
+from stackopt.games.player import LinearConstraint
 from stackopt.residuals import DEFAULT_TOL
 
 pytestmark = pytest.mark.casadi

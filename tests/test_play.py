@@ -20,7 +20,8 @@ from strategies import random_game
 from tolerances import PIPELINE
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.games.convex import ConvexGame
+from stackopt.games.player import LinearConstraint, PlayerModel
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.pipeline.realize import grade
 from stackopt.residuals import DEFAULT_TOL, GROSS_TOL, relative

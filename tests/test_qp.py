@@ -21,7 +21,8 @@ from strategies import games, random_game
 from tolerances import QP
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
+from stackopt.games.convex import ConvexGame
+from stackopt.games.player import LinearConstraint, PlayerModel
 from stackopt.lq.response import follower_response_map, follower_response_open_loop
 from stackopt.lq.rollout import follower_gradient, prediction_matrices, rollout
 

@@ -14,7 +14,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..cache import LRUCache
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..lq.fse import feedback_sweep, fse, fse_sweep
 from ..lq.olse import olse, olse_controls, olse_plan
 from ..lq.ops import FEEDBACK, INFOS, OL_METHODS, OPEN_LOOP, is_affine

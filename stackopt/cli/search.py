@@ -7,7 +7,8 @@ import sys
 from collections.abc import Mapping
 from typing import Any
 
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..search import FiniteFamily, format_table, search, search_convex
 from ..search.core import check_info_tau
 from ..search.report import finite_or_null

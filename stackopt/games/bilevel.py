@@ -41,8 +41,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from ..result import Result
-from .convex import ConvexGame, PlayerModel
-from .lqgame import as_array, check_int, check_magnitude
+from .convex import ConvexGame
+from .player import PlayerModel
+from .validation import as_array, check_int, check_magnitude
 
 FloatArray = NDArray[np.float64]
 

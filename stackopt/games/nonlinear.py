@@ -28,8 +28,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from .convex import ConvexGame, GameMethods, PlayerModel
-from .lqgame import LQGame, check_int, check_start
+from .convex import ConvexGame, GameMethods
+from .lqgame import LQGame
+from .player import PlayerModel
+from .validation import check_int, check_start
 
 FloatArray = NDArray[np.float64]
 

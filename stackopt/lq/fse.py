@@ -79,7 +79,8 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from .affine import fse_affine, quadratic_lq_approximation
 from .algebra import NASH_RCOND, LUFactor, factor_with_rcond
 from .ops import (

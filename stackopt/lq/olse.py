@@ -29,7 +29,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..cache import LRUCache
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from .algebra import NASH_RCOND
 from .ops import (
     OL_METHODS,

@@ -48,7 +48,8 @@ import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 from ..cache import LRUCache
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 
 FloatArray = NDArray[np.float64]
 
@@ -84,7 +85,7 @@ class Cost(Protocol):
 class Weights(NamedTuple):
     """A stack of quadratic costs: ``Q`` (..., n, n), ``R`` (..., m, m), ``Q_terminal``.
 
-    :class:`~stackopt.games.lqgame.QuadraticCost` is the single (validated) cost; this
+    :class:`~stackopt.games.quadratic.QuadraticCost` is the single (validated) cost; this
     is the stacked one the batched recursions also accept (not validated).
     """
 

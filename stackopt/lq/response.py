@@ -58,7 +58,8 @@ from numpy.typing import NDArray
 
 from ..cache import LRUCache
 from ..exceptions import NashNotUnique
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from .algebra import NASH_RCOND
 from .ops import (
     Cost,

@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from .ops import Cost, at, mT, mv, stack_items
 
 FloatArray = NDArray[np.float64]

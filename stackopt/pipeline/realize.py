@@ -59,7 +59,8 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..lq.fse import affine_feedback_rollout, follower_feedback, follower_feedback_affine
 from ..lq.response import follower_play_open_loop
 from ..lq.rollout import closed_loop, feedback_rollout

@@ -11,7 +11,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost, require_single_follower
+from ..games.followers import require_single_follower
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..lq.fse import fse_gains
 from ..lq.ops import FEEDBACK, OPEN_LOOP
 from ..lq.response import follower_open_loop, nash_open_loop

@@ -12,7 +12,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..lq.ops import FEEDBACK, OPEN_LOOP, ConditioningWarning
 from ..lq.reference import (
     follower_feedback_reference,

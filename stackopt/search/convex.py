@@ -11,7 +11,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError, StackoptError
-from ..games.lqgame import QuadraticCost, require_single_follower
+from ..games.followers import require_single_follower
+from ..games.quadratic import QuadraticCost
 from ..lq.ops import OPEN_LOOP
 from ..result import Status
 from ..simulate import simulate_belief_update
@@ -204,8 +205,9 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     """
     require_single_follower(game, "search_convex")
     from ..backends import get_backend
-    from ..games.convex import ConvexGame, PlayerModel
+    from ..games.convex import ConvexGame
     from ..games.nonlinear import NonlinearGame
+    from ..games.player import PlayerModel
 
     if not isinstance(game, (ConvexGame, NonlinearGame)):
         raise GameError(f"game must be a ConvexGame or a NonlinearGame, got "
@@ -404,7 +406,7 @@ def _replayed_cost(game: Any, x0: FloatArray, sim: Any) -> float:
 
 def _finite_of_models(models: Mapping[str, Any] | Sequence[Any]) -> FiniteFamily:
     """A finite family whose entries may be PlayerModels (their quadratic cost is kept)."""
-    from ..games.convex import PlayerModel
+    from ..games.player import PlayerModel
 
     items = list(models.items()) if isinstance(models, Mapping) else \
         [(f"model{i}", m) for i, m in enumerate(models)]

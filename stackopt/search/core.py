@@ -13,7 +13,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost, require_plain
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost, require_plain
 from ..lq.ops import FEEDBACK, INFOS, OPEN_LOOP
 from ..result import Status
 from ..simulate import simulate_belief_update

@@ -34,7 +34,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..lq.ops import OPEN_LOOP
 from ..result import Status
 from ..simulate import simulate_belief_update

@@ -8,7 +8,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost, require_single_follower
+from ..games.followers import require_single_follower
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..lq.fse import fse_gains
 from ..lq.olse import olse_maps
 from ..lq.ops import INFOS, OPEN_LOOP

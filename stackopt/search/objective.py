@@ -12,7 +12,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..lq.ops import INFOS, OPEN_LOOP
 from ..lq.response import follower_riccati
 from .families import Matrices, ParametricFamily, import_casadi

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..games.lqgame import QuadraticCost
+from ..games.quadratic import QuadraticCost
 from ..result import Status
 
 FloatArray = NDArray[np.float64]

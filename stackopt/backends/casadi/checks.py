@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ...exceptions import GameError
-from ...games.convex import ConvexGame, PlayerModel
+from ...games.convex import ConvexGame
+from ...games.player import PlayerModel
 from ...symbolic import short
 from .solver import FloatArray
 

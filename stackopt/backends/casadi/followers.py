@@ -85,9 +85,9 @@ from typing import Any
 
 import numpy as np
 
-from ...games.convex import PlayerModel
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
+from ...games.player import PlayerModel
 from ...lq.response import not_unique
 from ...result import SolverStats, Status
 from ...strategy import Strategy

@@ -108,9 +108,12 @@ from numpy.typing import ArrayLike
 
 from ...exceptions import GameError
 from ...games.bilevel import Bilevel
-from ...games.convex import ConvexGame, PlayerModel
-from ...games.lqgame import LQGame, check_int, require_single_follower
+from ...games.convex import ConvexGame
+from ...games.followers import require_single_follower
+from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
+from ...games.player import PlayerModel
+from ...games.validation import check_int
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result, SolverStats, Status
 from ...strategy import Strategy, verification_starts, warn

@@ -19,8 +19,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...exceptions import GameError
-from ...games.convex import ConvexGame, PlayerModel, as_convex
+from ...games.convex import ConvexGame, as_convex
 from ...games.nonlinear import NonlinearGame, as_nonlinear
+from ...games.player import PlayerModel
 from ...symbolic import call_on_symbols, column, next_state, scalar
 from .checks import Convexity, SecondOrder, exact_convexity
 from .solver import FloatArray, array_key

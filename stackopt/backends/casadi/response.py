@@ -27,8 +27,8 @@ from numpy.typing import ArrayLike
 
 from ...cache import LRUCache
 from ...exceptions import GameError
-from ...games.convex import PlayerModel
 from ...games.nonlinear import NonlinearGame
+from ...games.player import PlayerModel
 from ...result import Status
 from ...strategy import Responder
 from .checks import exact_convexity

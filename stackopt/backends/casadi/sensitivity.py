@@ -73,8 +73,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ...exceptions import GameError
-from ...games.convex import ConvexGame, PlayerModel
-from ...games.lqgame import QuadraticCost, require_plain
+from ...games.convex import ConvexGame
+from ...games.player import PlayerModel
+from ...games.quadratic import QuadraticCost, require_plain
 from ...result import Status
 
 FloatArray = NDArray[np.float64]

@@ -18,9 +18,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...exceptions import BackendError
-from ...games.convex import PlayerModel
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
+from ...games.player import PlayerModel
 from ...residuals import relative
 from ...result import Status
 

@@ -21,9 +21,9 @@ from numpy.typing import ArrayLike
 
 from ...exceptions import GameError
 from ...games.bilevel import Bilevel
-from ...games.convex import PlayerModel
-from ...games.lqgame import check_int
 from ...games.nonlinear import NonlinearGame
+from ...games.player import PlayerModel
+from ...games.validation import check_int
 from ...result import Result
 from ..base import check_warm_start, sample_start
 from .nlp import Layout, OLGame, as_open_loop

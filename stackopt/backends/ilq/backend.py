@@ -21,9 +21,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from ...cache import LRUCache
 from ...exceptions import GameError
-from ...games.convex import ConvexGame, PlayerModel
+from ...games.convex import ConvexGame
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame, as_nonlinear, to_nonlinear
+from ...games.player import PlayerModel
 from ...lq.affine import LQApproximation, NashSingularError, NotConvexError, fse_affine
 from ...lq.response import not_unique
 from ...residuals import DEFAULT_TOL, AffinePolicies

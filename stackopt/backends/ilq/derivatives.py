@@ -22,8 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...exceptions import GameError
-from ...games.convex import PlayerModel
 from ...games.nonlinear import BufferedFunction, NonlinearGame
+from ...games.player import PlayerModel
 from ...lq.affine import LQApproximation, QuadraticModel
 
 FloatArray = NDArray[np.float64]

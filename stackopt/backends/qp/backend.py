@@ -87,8 +87,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from ...exceptions import GameError
 from ...games.bilevel import Bilevel
-from ...games.convex import ConvexGame, PlayerModel, as_convex
-from ...games.lqgame import LQGame, QuadraticCost
+from ...games.convex import ConvexGame, as_convex
+from ...games.lqgame import LQGame
+from ...games.player import PlayerModel
+from ...games.quadratic import QuadraticCost
 from ...lq.response import follower_open_loop, follower_play_open_loop
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import SolverStats, Status

@@ -19,8 +19,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ...exceptions import BackendError
-from ...games.convex import PlayerModel
-from ...games.lqgame import QuadraticCost
+from ...games.player import PlayerModel
+from ...games.quadratic import QuadraticCost
 from ...result import Status
 from .system import Dynamics, QPCaches, psd_sqrt, quadratic_of
 

@@ -24,8 +24,9 @@ from numpy.typing import NDArray
 
 from ...cache import LRUCache
 from ...exceptions import GameError
-from ...games.convex import ConvexGame, PlayerModel
-from ...games.lqgame import QuadraticCost
+from ...games.convex import ConvexGame
+from ...games.player import PlayerModel
+from ...games.quadratic import QuadraticCost
 from ...lq.rollout import follower_gradient, prediction_matrices, rollout
 from ...residuals import relative
 
