@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..lq.fse import FSESolution
 from ..lq.rollout import closed_loop
 from . import FloatArray, relative
