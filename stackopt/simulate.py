@@ -11,6 +11,7 @@ from numpy.typing import ArrayLike
 
 from .backends import Backend
 from .exceptions import GameError
+from .lq.fse import follower_feedback_affine
 from .result import Result, SimulationResult, Status
 from .solving import INFOS, solve
 
@@ -353,8 +354,7 @@ def _followers_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
 
 def _affine_response(game: Any, seg: Result, model: Any) -> Any:
     """A model's affine FB response to the announced (affine) leader policy of an LQ game."""
-    from .lq.fse import follower_feedback_affine
-    from .residuals import AffinePolicies
+    from .residuals.general import AffinePolicies
 
     assert seg.K_leader is not None
     sol = follower_feedback_affine(game, seg.K_leader, seg.k_leader, model)
@@ -432,8 +432,9 @@ def _as_model(game: Any, belief: Any) -> Any:
 
     A sequence (one belief per follower) is mapped entry by entry.
     """
-    from .games.convex import PlayerModel
-    from .games.lqgame import LQGame, QuadraticCost
+    from .games.lqgame import LQGame
+    from .games.player import PlayerModel
+    from .games.quadratic import QuadraticCost
 
     if isinstance(game, LQGame):
         return belief
@@ -614,8 +615,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         If ``backend`` is unknown or not installed.
     """
     from .estimation import DEFAULT_TEMPERATURE, MMAE, JointMMAE
-    from .games.convex import PlayerModel
-    from .games.lqgame import LQGame, QuadraticCost
+    from .games.lqgame import LQGame
+    from .games.player import PlayerModel
+    from .games.quadratic import QuadraticCost
 
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")

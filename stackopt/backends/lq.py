@@ -14,13 +14,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..cache import LRUCache
 from ..exceptions import GameError
-from ..games.lqgame import LQGame, QuadraticCost
+from ..games.lqgame import LQGame
+from ..games.quadratic import QuadraticCost
 from ..lq.fse import feedback_sweep, fse, fse_sweep
 from ..lq.olse import olse, olse_controls, olse_plan
 from ..lq.ops import FEEDBACK, INFOS, OL_METHODS, OPEN_LOOP, is_affine
 from ..lq.response import NashRiccati, followers_riccati
 from ..lq.rollout import closed_loop
-from ..residuals import leader_feedback_residuals, leader_feedback_residuals_affine, relative
+from ..residuals import relative
+from ..residuals.lq import leader_feedback_residuals, leader_feedback_residuals_affine
 from ..result import SolverStats
 from ..strategy import Strategy
 from .base import COMMON_OPTIONS, check_options, check_warm_start
@@ -285,7 +287,7 @@ def _plan_followers(game: LQGame, x0v: FloatArray, info: str, belief: Any,
     true_riccati = riccati if truth or riccati is None else followers_riccati(
         game, game.followers, cache)
     return strategy.realized_by(
-        "lq_followers", game, x0v, belief_is_truth=truth,
+        "lq", game, x0v, belief_is_truth=truth,
         nash_rcond=strategy.stats.extra["nash_rcond"], beliefs=beliefs,
         riccati=true_riccati, believed_riccati=riccati,
         plan_tangent=strategy.stats.extra.pop("plan_tangent", None))
