@@ -33,7 +33,7 @@ LAYERS: list[tuple[str, set[str]]] = [
     ("solving", {"solving"}),
     ("simulate", {"simulate", "estimation", "metrics"}),
     ("study/search", {"montecarlo", "study", "search"}),
-    ("sweep", {"sweep"}),
+    ("sweep", {"executors", "sweep"}),
     ("plotting", {"plotting"}),
     ("cli", {"cli", "__main__"}),
 ]

@@ -22,8 +22,9 @@ import numpy as np
 
 from .. import metrics
 from ..exceptions import GameError, StackoptError
+from ..executors import AnyProblem, Kernel, check_executor
 from ..montecarlo import POLICIES, TRUTHS, ChunkResult, StudyConfig, StudyProblem
-from ..sweep import AnyProblem, Kernel, check_executor, log, run_sweep, runs_csv, write_text
+from ..sweep import log, run_sweep, runs_csv, write_text
 
 
 def default_problem() -> StudyProblem:
