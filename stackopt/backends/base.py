@@ -185,7 +185,7 @@ def check_warm_start(warm_start: Any, game: Any, info: str) -> Result | None:
 
 #: ``plan(game, x0, beliefs) -> Strategy``: a backend's open-loop plan against k
 #: believed followers (follower fields stacked, see
-#: :func:`stackopt.pipeline.realize.realize_lq_followers`).
+#: :func:`stackopt.pipeline.realize.realize_lq`).
 FollowersPlanner = Callable[[Any, Any, tuple[Any, ...]], Any]
 
 
@@ -200,7 +200,7 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any, plan: FollowersPlan
     followers' stacked stationarity system eliminated stage by stage, so a
     singular pivot is a non-unique response and the leader's problem is not
     defined); then the backend's plan against them, to be realized by
-    :func:`~stackopt.pipeline.realize.realize_lq_followers` (the TRUE followers' Nash
+    :func:`~stackopt.pipeline.realize.realize_lq` (the TRUE followers' Nash
     response to the plan, their uniqueness checked too).  The followers'
     sweeps do not depend on x0: they are kept in ``cache`` (the calling
     backend instance's) when one is given.

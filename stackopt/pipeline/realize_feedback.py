@@ -54,9 +54,9 @@ def _feedback_plan_gap(game: Any, beliefs: tuple[Any, ...], x0: FloatArray,
 
     :math:`\max(\mathrm{rel}(K^L - K^{L\star}), \mathrm{rel}(u^L - u^{L\star}))`
     with the FSE against the believed followers and its anticipated play from
-    ``x0`` (the offsets enter through the play): :func:`stackopt.lq.core.fse`
+    ``x0`` (the offsets enter through the play): :func:`stackopt.lq.fse.fse`
     for one follower (it has the affine terms), the k-follower recursion
-    :func:`stackopt.lq.followers.feedback_sweep` for a sequence.
+    :func:`stackopt.lq.fse.feedback_sweep` for a sequence.
     """
     from ..lq.fse import feedback_sweep
 

@@ -141,7 +141,7 @@ def search_followers(game: LQGame, x0: Any, info: str, tau: int, models: Any, *,
             segments[(i, j)] = segs
             if progress is not None:
                 progress(1)
-    first_path = "numpy simulate_belief_update (lqfollowers sweeps)"
+    first_path = "numpy simulate_belief_update (lq.fse sweeps)"
     notes: list[str] = []
     rejected = 0
     chosen = None

@@ -269,8 +269,7 @@ class ILQBackend:
         -------
         Strategy
             Realized by :func:`stackopt.pipeline.realize_feedback.realize_feedback`
-            (:func:`~stackopt.pipeline.realize_feedback.realize_feedback_followers`
-            with a sequence of followers: results carry lists, one entry per
+            (with a sequence of followers results carry lists, one entry per
             follower) into feedback policies (``leader_policy``,
             ``follower_policy``) and the realized play of the TRUE
             follower(s); ``stats.iterations`` the LQ solves,
