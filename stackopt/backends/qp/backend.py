@@ -131,7 +131,7 @@ from .system import (
     check_substitutable,
     data_key,
     equality_solve,
-    follower_kkt_residual,
+    follower_stationarity,
     follower_system,
     leader_system,
     polish_system,
@@ -441,9 +441,8 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
             return np.zeros(0), uF, f_status, {}, report
         with np.errstate(all="ignore"):
             x = dyn.rollout(x0, u_leader, uF)
-            stationarity, _ = follower_kkt_residual(dyn, convex.follower, x0, u_leader, uF)
-            cost = abs(convex.follower_cost(x, u_leader, uF))
-        return x, uF, f_status, {"follower_stationarity": stationarity / max(1.0, cost)}, report
+            stationarity = follower_stationarity(dyn, convex.follower, x0, u_leader, uF)
+        return x, uF, f_status, {"follower_stationarity": stationarity}, report
 
     return strategy.realized_by("convex", convex, x0v, belief=model, respond=respond)
 
@@ -634,6 +633,6 @@ def _clarabel_settings() -> tuple[str, ...]:
 
 __all__ = ["DEFAULT_SOLVER_OPTIONS", "SCREENING_SOLVER_OPTIONS", "STATUS_MAP", "CompiledQP",
            "Dynamics", "QPBackend", "QPSystem", "SchurPolish", "StageRows",
-           "clear_cache", "follower_kkt_residual", "follower_response_qp", "follower_system",
+           "clear_cache", "follower_stationarity", "follower_response_qp", "follower_system",
            "followers_plan",
            "leader_system", "map_status", "polish_system", "response_map", "plan_qp"]

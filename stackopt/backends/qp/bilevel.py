@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...games.bilevel import Bilevel
-from ...residuals import relative
+from ...residuals import of_cost, relative
 from ...result import SolverStats, Status
 from ...strategy import Strategy
 
@@ -67,6 +67,8 @@ class QuadraticBilevel:
 
     ``y = K x + k`` with multipliers ``nu = Kn x + kn``; the leader's QP is
     ``0.5 x'Px + q'x + r`` subject to ``Gx x <= gx``, ``Ex x = ex`` and its bounds.
+    The follower's objective is ``0.5 z'Hf z + cf'z + f0`` and its equality rows
+    ``Ah z + bh = 0``, ``z = (x, y)``.
     """
 
     K: FloatArray
@@ -81,6 +83,7 @@ class QuadraticBilevel:
     ex: FloatArray
     Hf: FloatArray
     cf: FloatArray
+    f0: float
     Ah: FloatArray
     bh: FloatArray
 
@@ -91,15 +94,15 @@ def _vector(ca: Any, value: Any) -> Any:
     return ca.vertcat(*value) if isinstance(value, (list, tuple)) else ca.SX(value)
 
 
-def _quadratic(ca: Any, expr: Any, z: Any) -> tuple[FloatArray, FloatArray] | None:
-    """(H, c) with expr = 0.5 z'Hz + c'z + const, or None when expr is not quadratic."""
+def _quadratic(ca: Any, expr: Any, z: Any) -> tuple[FloatArray, FloatArray, float] | None:
+    """(H, c, f0) with expr = 0.5 z'Hz + c'z + f0, or None when expr is not quadratic."""
     H = ca.hessian(expr, z)[0]
     if ca.depends_on(H, z):
         return None
     g = ca.gradient(expr, z)
-    fn = ca.Function("q", [z], [H, g])
-    Hn, c = (np.asarray(v, dtype=float) for v in fn(np.zeros(z.numel())))
-    return 0.5 * (Hn + Hn.T), c.ravel()
+    fn = ca.Function("q", [z], [H, g, expr])
+    Hn, c, f0 = (np.asarray(v, dtype=float) for v in fn(np.zeros(z.numel())))
+    return 0.5 * (Hn + Hn.T), c.ravel(), float(f0.item())
 
 
 def _affine(ca: Any, expr: Any, z: Any) -> tuple[FloatArray, FloatArray] | None:
@@ -135,7 +138,7 @@ def quadratic_structure(problem: Bilevel) -> QuadraticBilevel | None:
                             else problem.leader_equalities(x, y)), z)
     if f is None or F is None or h is None or G is None or E is None:
         return None
-    Hf, cf = f
+    Hf, cf, f0 = f
     Ah, bh = h
     p = Ah.shape[0]
     M = np.block([[Hf[nx:, nx:], Ah[:, nx:].T], [Ah[:, nx:], np.zeros((p, p))]])
@@ -154,7 +157,7 @@ def quadratic_structure(problem: Bilevel) -> QuadraticBilevel | None:
     Kn, kn = sol[ny:, :nx], sol[ny:, nx]
     T = np.vstack([np.eye(nx), K])
     t = np.concatenate([np.zeros(nx), k])
-    HF, cF = F
+    HF, cF, _ = F
     P = T.T @ HF @ T
     P = 0.5 * (P + P.T)
     if float(np.linalg.eigvalsh(P)[0]) < -1e-10 * max(1.0, float(np.max(np.abs(P)))):
@@ -162,21 +165,29 @@ def quadratic_structure(problem: Bilevel) -> QuadraticBilevel | None:
     q = T.T @ (HF @ t + cF)
     (JG, g0), (JE, e0) = G, E
     return QuadraticBilevel(K, k, Kn, kn, P, q, JG @ T, -(JG @ t + g0), JE @ T,
-                            -(JE @ t + e0), Hf, cf, Ah, bh)
+                            -(JE @ t + e0), Hf, cf, f0, Ah, bh)
 
 
 def _follower_residuals(qb: QuadraticBilevel, x: FloatArray, y: FloatArray,
                         nu: FloatArray) -> dict[str, float]:
-    """The follower's KKT residuals at (x, y, nu): stationarity and feasibility, relative."""
+    r"""The follower's KKT residuals at (x, y, nu), each in its scaling of the schema.
+
+    ``follower_stationarity`` (relative): :math:`H_{yz} z + c_y + A_y^\top \nu`
+    over its three terms; ``follower_kkt_feasibility`` ("cost"): the
+    equality rows :math:`\max |A_h z + b_h|` over :math:`\max(1, |f(x, y)|)`
+    (:func:`~stackopt.residuals.of_cost`), as every backend's responder
+    reports the rows of its follower's solve (the play's own violation,
+    ``follower_feasibility``, is the solving layer's).
+    """
     nx = x.size
     z = np.concatenate([x, y])
     Hz = qb.Hf[nx:] @ z
     Aν = qb.Ah[:, nx:].T @ nu
     c = qb.cf[nx:]
     h = qb.Ah @ z + qb.bh
+    cost = 0.5 * float(z @ qb.Hf @ z) + float(qb.cf @ z) + qb.f0
     return {"follower_stationarity": relative(Hz + c + Aν, Hz, c, Aν),
-            "follower_feasibility": relative(h, qb.Ah[:, :nx] @ x, qb.Ah[:, nx:] @ y, qb.bh)
-            if h.size else 0.0}
+            "follower_kkt_feasibility": of_cost(float(np.max(np.abs(h), initial=0.0)), cost)}
 
 
 def plan_bilevel_qp(problem: Bilevel, qb: QuadraticBilevel, tol: float,
@@ -237,6 +248,7 @@ def plan_bilevel_qp(problem: Bilevel, qb: QuadraticBilevel, tol: float,
     strategy.u_leader = xv.reshape(1, nx)
     strategy.u_follower = yv.reshape(1, -1)
     strategy.x = np.zeros((2, 1))
+    # leader_constraints in the "variables" scaling: the solved QP's variables are x alone.
     strategy.leader_residuals = {
         "leader_stationarity": relative(sum(grad), *grad),
         "leader_constraints": violation / max(1.0, float(np.max(np.abs(xv))))}

@@ -202,46 +202,55 @@ def check_substitutable(model: PlayerModel, name: str) -> None:
                         f"equality-constrained followers (use backend='casadi')")
 
 
-def follower_kkt_residual(dynamics: Dynamics, model: PlayerModel, x0: FloatArray,
-                          u_leader: FloatArray, u_follower: FloatArray) -> tuple[float, float]:
-    r"""Stationarity and feasibility of a follower's response, re-checked in numpy.
+def follower_stationarity(dynamics: Dynamics, model: PlayerModel, x0: FloatArray,
+                          u_leader: FloatArray, u_follower: FloatArray) -> float:
+    r"""A follower's first-order optimality at its response, re-checked in numpy, relative.
 
-    The reduced gradient :math:`g = 2 G^{F\top} \bar Q \mathbf x + 2 \bar R \mathbf u^F`
-    (by the adjoint, :meth:`Dynamics.follower_gradient`) and the constraint
-    Jacobian :math:`J = C_x G^F + C_u` give the residual
-    :math:`\min \|g + J_{\mathcal A}^\top \lambda\|_\infty`-ish over multipliers of
-    the active rows :math:`\mathcal A` (equalities free, inequalities
-    :math:`\lambda \ge 0`), found by bounded least squares; independent of the
-    solver's own duals.
+    The reduced gradient (by the adjoint, :meth:`Dynamics.follower_gradient`)
+    is the sum of the follower's own term and the term through the states,
+
+    .. math::
+
+        g = 2 \bar R \mathbf u^F + 2 G^{F\top} \bar Q \mathbf x,
+
+    and with the constraint Jacobian :math:`J = C_x G^F + C_u` the residual is
+    :math:`e = g + J_{\mathcal A}^\top \lambda`, the multipliers of the active
+    rows :math:`\mathcal A` (equalities free, inequalities :math:`\lambda \ge
+    0`) found by bounded least squares: independent of the solver's own
+    duals.  It is reported :func:`~stackopt.residuals.relative` to the three
+    terms :math:`2 \bar R \mathbf u^F`, :math:`2 G^{F\top} \bar Q \mathbf x`
+    and :math:`J_{\mathcal A}^\top \lambda` kept apart (the "relative" scaling
+    of ``follower_stationarity``, as the LQ path's
+    :func:`~stackopt.residuals.lq.follower_open_loop_residuals`), so an
+    exact optimum, where they cancel, gives about the unit roundoff.
 
     Returns
     -------
-    stationarity : float
-        Max-abs of :math:`g + J_{\mathcal A}^\top \lambda`.
-    feasibility : float
-        Max violation of the model's constraints.
+    float
+        :math:`\max|e|` over the largest entry of the terms.
     """
     cost = quadratic_of(model, "follower")
     T, n = dynamics.horizon, dynamics.A.shape[1]
     mF = dynamics.B_follower.shape[2]
     xs = dynamics.rollout(x0, u_leader, u_follower)
     grad = dynamics.follower_gradient(cost, xs, u_follower).reshape(-1)
+    own = 2.0 * (u_follower @ cost.R.T).reshape(-1)
+    through_states = grad - own
     if not model.has_constraints:
-        return float(np.max(np.abs(grad))), 0.0
+        return relative(grad, own, through_states)
     x, uFv = xs.reshape(-1), u_follower.reshape(-1)
     GF = dynamics.prediction[2]
     rows = StageRows.of(model, n, mF, T)
     g = rows.C_x @ x + rows.C_u @ uFv - rows.d
-    feas = float(np.max(np.where(rows.equality, np.abs(g), np.maximum(g, 0.0)), initial=0.0))
     J = rows.C_x @ GF + rows.C_u
     scale = 1.0 + np.abs(rows.d) + np.abs(rows.C_u).sum(axis=1) * float(np.abs(uFv).max())
     active = rows.equality | (g >= -ACTIVE_RTOL * scale)
     if not np.any(active):
-        return float(np.max(np.abs(grad))), feas
+        return relative(grad, own, through_states)
     Ja = J[active].T
     lower = np.where(rows.equality[active], -np.inf, 0.0)
-    lam = scipy.optimize.lsq_linear(Ja, -grad, bounds=(lower, np.inf)).x
-    return float(np.max(np.abs(grad + Ja @ lam))), feas
+    multiplier_term = Ja @ scipy.optimize.lsq_linear(Ja, -grad, bounds=(lower, np.inf)).x
+    return relative(grad + multiplier_term, own, through_states, multiplier_term)
 
 
 @dataclass
@@ -827,5 +836,5 @@ __all__ = ["ACTIVE_RTOL", "warm_polish", "Dynamics", "FACTORS_PER_SYSTEM", "POLI
            "POLISH_ITERATIONS", "QPSystem", "SCHUR_MAX_ENTRIES", "SCHUR_MIN_PIVOT",
            "COMPILED_CACHE_SIZE", "QPCaches", "SYSTEM_CACHE_SIZE", "SchurPolish", "StageRows",
            "cached_leader_system",
-           "follower_kkt_residual", "follower_system", "leader_system", "polish_system",
+           "follower_stationarity", "follower_system", "leader_system", "polish_system",
            "psd_sqrt"]
