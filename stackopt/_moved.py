@@ -53,7 +53,7 @@ MOVED: dict[str, tuple[str, ...]] = {
                                         "stackopt.backends.ilq.derivatives",
                                         "stackopt.backends.ilq.starts"),
     "stackopt.backends.ilq_followers": ("stackopt.backends.ilq.backend",),
-    "stackopt.backends.qp_system": ("stackopt.backends.qp.system",),
+    "stackopt.backends.qp_system": ("stackopt.backends.qp.system", "stackopt.backends.qp.polish"),
     "stackopt.backends.qp_compile": ("stackopt.backends.qp.compile",),
     "stackopt.backends.qp_bilevel": ("stackopt.backends.qp.bilevel",),
 }

@@ -28,6 +28,9 @@ from stackopt.lq.rollout import follower_gradient, prediction_matrices, rollout
 
 cp = pytest.importorskip("cvxpy")
 qp = pytest.importorskip("stackopt.backends.qp.backend")
+qp_compile = pytest.importorskip("stackopt.backends.qp.compile")
+qp_polish = pytest.importorskip("stackopt.backends.qp.polish")
+qp_system = pytest.importorskip("stackopt.backends.qp.system")
 
 pytestmark = pytest.mark.qp
 
@@ -231,7 +234,7 @@ def test_resolves_of_bounded_games_stay_exact_through_the_schur_polish() -> None
             ref = leader_box_plan(game, belief, x, -lim, lim)
             assert rel_err(res.u_leader, ref) <= QP["vs_independent_rel"]
     schurs = [s.schur.get("polish") for s in so.backends.get_backend("qp").caches.systems.values()]
-    assert len(schurs) == 2 and all(isinstance(s, qp.SchurPolish) for s in schurs)
+    assert len(schurs) == 2 and all(isinstance(s, qp_polish.SchurPolish) for s in schurs)
 
 
 def test_resolves_start_from_the_previous_active_set_and_match_clarabel() -> None:
@@ -256,8 +259,8 @@ def test_resolves_start_from_the_previous_active_set_and_match_clarabel() -> Non
 def test_schur_polish_equals_a_dense_kkt_solve() -> None:
     game, belief, x0, lim, limited = bounded_case(5, n=3, T=6)
     bel = PlayerModel.from_quadratic(belief, "follower")
-    system = qp.leader_system(qp.Dynamics.of(limited), limited.leader, bel, x0)
-    schur = qp.SchurPolish.of(system)
+    system = qp_system.leader_system(qp_system.Dynamics.of(limited), limited.leader, bel, x0)
+    schur = qp_polish.SchurPolish.of(system)
     assert schur is not None
     P, E, G = (M.toarray() for M in (system.P, system.E, system.G))
     nz, nE = P.shape[0], E.shape[0]
@@ -271,8 +274,8 @@ def test_schur_polish_equals_a_dense_kkt_solve() -> None:
         K = np.block([[P, E.T, GA.T], [E, np.zeros((nE, nE + GA.shape[0]))],
                       [GA, np.zeros((GA.shape[0], nE + GA.shape[0]))]])
         ref = np.linalg.solve(K, np.concatenate([np.zeros(nz), system.e, system.h[active]]))
-        solved = schur.solve(qp.QPSystem(system.P, system.E, system.e, system.G, system.h,
-                                         system.offsets), active)
+        solved = schur.solve(qp_system.QPSystem(system.P, system.E, system.e, system.G,
+                                                system.h, system.offsets), active)
         assert solved is not None
         z, mu = solved
         assert rel_err(z, ref[:nz]) <= 1e-9
@@ -307,7 +310,7 @@ def test_screening_pass_is_loose_and_a_failed_polish_falls_back_to_full_toleranc
     with mock.patch.object(cp.Problem, "solve", autospec=True, side_effect=spy):
         plain = so.solve(limited, x0, backend="qp", belief=bel)
         assert [c.get("iterative_refinement_enable", True) for c in calls] == [False]
-        assert calls[0]["tol_feas"] == qp.SCREENING_SOLVER_OPTIONS["tol_feas"]
+        assert calls[0]["tol_feas"] == qp_compile.SCREENING_SOLVER_OPTIONS["tol_feas"]
         # No warm start from the first solve's active set: Clarabel must run.
         with mock.patch.object(qp, "polish_system", refuse_once), \
                 mock.patch.object(qp, "warm_polish", lambda system: None):
@@ -315,7 +318,7 @@ def test_screening_pass_is_loose_and_a_failed_polish_falls_back_to_full_toleranc
     assert not plain.stats.extra["screening_fallback"]
     # The second solve: screening, its polish refused, then the full settings.
     assert [c.get("iterative_refinement_enable", True) for c in calls[1:]] == [False, True]
-    assert calls[2]["tol_feas"] == qp.DEFAULT_SOLVER_OPTIONS["tol_feas"]
+    assert calls[2]["tol_feas"] == qp_compile.DEFAULT_SOLVER_OPTIONS["tol_feas"]
     assert fallback.stats.extra["screening_fallback"] and fallback.stats.extra["polished"]
     for res in (plain, fallback):
         assert res.status.ok
@@ -586,8 +589,8 @@ def test_status_map_covers_cvxpy_statuses() -> None:
                 s.INFEASIBLE_OR_UNBOUNDED: so.Status.INFEASIBLE,
                 s.USER_LIMIT: so.Status.USER_LIMIT, s.SOLVER_ERROR: so.Status.SOLVER_ERROR}
     for raw, status in expected.items():
-        assert qp.map_status(raw) is status
-    assert qp.map_status("something new") is so.Status.SOLVER_ERROR
+        assert qp_compile.map_status(raw) is status
+    assert qp_compile.map_status("something new") is so.Status.SOLVER_ERROR
 
 
 def _game_and_belief(seed: int = 61) -> tuple[Any, ...]:

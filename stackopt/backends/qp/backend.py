@@ -38,23 +38,26 @@ recompiling.
 
 Accuracy.  Clarabel runs at 1e-12 tolerances; when a constrained QP has
 inequality rows its interior-point solution is then polished on its active
-set (:func:`polish_system`: a sparse KKT solve, with a few active-set
+set (:func:`~stackopt.backends.qp.polish.polish_system`: a sparse KKT solve, with a few active-set
 corrections if needed, kept only if feasible, with multipliers of the right
 sign and not worse), which makes active bounds exact even when the controls
 are tiny at the scale of the states (where an interior-point method with
 absolute tolerances cannot resolve them).  Since the polish then decides the
 answer, such QPs are first solved by a cheaper screening pass
-(:data:`SCREENING_SOLVER_OPTIONS`) that only has to find the active set; the
-full-tolerance solve runs only when that pass or its polish fails.  A
+(:data:`~stackopt.backends.qp.compile.SCREENING_SOLVER_OPTIONS`) that only has
+to find the active set; the full-tolerance solve runs only when that pass or
+its polish fails.  A
 re-solve of the same system (another :math:`x_0`) first tries the active set
 of its previous verified polish without any interior-point pass
-(:func:`~stackopt.backends.qp.system.warm_polish`: kept only when feasible with
+(:func:`~stackopt.backends.qp.polish.warm_polish`: kept only when feasible with
 multipliers of the right sign, i.e. at the QP's KKT point).  Re-solves
 of the same system polish by a Schur complement on a factorization kept
-across calls (:class:`SchurPolish`) instead of one sparse LU per active set.
+across calls (:class:`~stackopt.backends.qp.polish.SchurPolish`) instead of one
+sparse LU per active set.
 
 Modules, one concern each: :mod:`~stackopt.backends.qp.system` (the game's
-data in numpy, the substituted KKT systems and their polish),
+data in numpy, the substituted KKT systems), :mod:`~stackopt.backends.qp.polish`
+(their exact solves on an active set),
 :mod:`~stackopt.backends.qp.compile` (the DPP cvxpy problems, cached per
 structure, solved by cvxpy's public CLARABEL interface),
 :mod:`~stackopt.backends.qp.bilevel` (static bilevel problems) and this one
@@ -104,10 +107,6 @@ from ..base import (
     plan_lq_followers,
 )
 from .compile import (
-    DEFAULT_SOLVER_OPTIONS,
-    SCREENING_SOLVER_OPTIONS,
-    STATUS_MAP,
-    CompiledQP,
     Solved,
     belief_equality_pattern,
     belief_values,
@@ -117,26 +116,20 @@ from .compile import (
     constraint_pattern,
     cost_values,
     dynamics_values,
-    map_status,
     own_values,
     run_polished,
 )
+from .polish import equality_solve, polish_system, warm_polish
 from .system import (
     Dynamics,
     QPCaches,
-    QPSystem,
-    SchurPolish,
-    StageRows,
     cached_leader_system,
     check_substitutable,
     data_key,
-    equality_solve,
     follower_stationarity,
     follower_system,
     leader_system,
-    polish_system,
     quadratic_of,
-    warm_polish,
 )
 
 FloatArray = NDArray[np.float64]
@@ -247,9 +240,10 @@ def follower_response_qp(game: LQGame | ConvexGame, u_leader: ArrayLike, x0: Arr
         The responding model; default the game's TRUE follower.  It needs
         ``quadratic`` set and only bounds / :class:`LinearConstraint` rows.
     polish : bool
-        Refine the interior-point solution on its active set (:func:`polish_system`).
+        Refine the interior-point solution on its active set (:func:`~.polish.polish_system`).
     **options
-        Clarabel settings, passed through (see :data:`DEFAULT_SOLVER_OPTIONS`).
+        Clarabel settings, passed through (see
+        :data:`~stackopt.backends.qp.compile.DEFAULT_SOLVER_OPTIONS`).
 
     Returns
     -------
@@ -342,7 +336,7 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         follower); quadratic, without inequality constraints.
     polish : bool
         Refine the interior-point solutions of constrained QPs on their active
-        sets (:func:`polish_system`; kept only when it verifies), default True.
+        sets (:func:`~.polish.polish_system`; kept only when it verifies), default True.
     caches : QPCaches, optional
         Where the compiled problems and systems are kept: the backend
         instance's (default: the registry's qp backend's).
@@ -365,7 +359,7 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         ``solve_time`` then sum both passes) and ``warm_active_set`` (the
         active set of the previous solve of this system verified for this
         :math:`x_0`: the QP solved without Clarabel, see
-        :func:`~stackopt.backends.qp.system.warm_polish`).
+        :func:`~stackopt.backends.qp.polish.warm_polish`).
     """
     convex, model = as_convex(game, belief)
     leader_cost_q = quadratic_of(convex.leader, "leader")
@@ -457,7 +451,7 @@ def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, .
     :math:`x_0`: substituted into the leader's QP as equality rows, the QP
     has no inequality (an LQGame's players have no constraints) and is
     solved exactly by its sparse KKT system
-    (:func:`~stackopt.backends.qp.system.equality_solve`, the factor cached
+    (:func:`~stackopt.backends.qp.polish.equality_solve`, the factor cached
     per game data, so a re-solve from another :math:`x_0` is one
     back-substitution).  Clarabel is not needed for it.
 
@@ -631,8 +625,5 @@ def _clarabel_settings() -> tuple[str, ...]:
     return tuple(k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_"))
 
 
-__all__ = ["DEFAULT_SOLVER_OPTIONS", "SCREENING_SOLVER_OPTIONS", "STATUS_MAP", "CompiledQP",
-           "Dynamics", "QPBackend", "QPSystem", "SchurPolish", "StageRows",
-           "clear_cache", "follower_stationarity", "follower_response_qp", "follower_system",
-           "followers_plan",
-           "leader_system", "map_status", "polish_system", "response_map", "plan_qp"]
+__all__ = ["QPBackend", "cached_response_map", "clear_cache", "follower_response_qp",
+           "followers_plan", "plan_qp", "response_map"]
