@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from strategies import random_followers_game, random_game
+from tolerances import GRADED
 
 import stackopt as so
 from stackopt.pipeline.grading import grade
@@ -72,3 +73,5 @@ def test_every_residual_a_solve_reports_is_in_the_table() -> None:
         for name in res.residuals:
             assert residual_kind(name) in KINDS
             assert np.isfinite(res.residuals[name])
+            if res.status is so.Status.OPTIMAL:
+                assert res.residuals[name] <= GRADED[re.sub(r"\[\d+\]", "", name)], name

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+from stackopt.residuals import DEFAULT_TOL, RESIDUALS
+
+#: The residuals the grading reads (the schema, stackopt.residuals.RESIDUALS: one kind and
+#: one scaling a name): an ``optimal`` result at the default ``tol`` has each at most this.
+GRADED = dict.fromkeys(RESIDUALS, DEFAULT_TOL)
+
 #: Closed-form LQ: recursion vs sparse solve vs batch formula.
 LQ = {
     "recursion_vs_sparse": 1e-9,
