@@ -27,7 +27,7 @@ import stackopt as so
 from stackopt import NashNotUnique
 from stackopt.lq import reference as ref
 from stackopt.lq.fse import feedback_sweep, fse
-from stackopt.lq.olse import olse, olse_blocks, olse_controls, olse_low_rank
+from stackopt.lq.olse import olse, olse_blocks, olse_controls
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.response import (
     follower_play_open_loop,
@@ -35,6 +35,7 @@ from stackopt.lq.response import (
     nash_open_loop,
     nash_riccati,
 )
+from stackopt.lq.tpbvp import low_rank_coupling
 
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
@@ -276,7 +277,8 @@ def test_a_game_solved_before_gives_the_numbers_of_a_game_never_solved(radius: f
 def test_the_olse_low_rank_factors_give_its_input_coupling() -> None:
     game, beliefs, _ = random_followers_game(5, 3, 3, 4, 1.5)
     _, Sc, _, _ = olse_blocks(game, tuple(beliefs))
-    G, Hinv = olse_low_rank(game, tuple(beliefs))
+    G, Hinv = low_rank_coupling(game.B_leader, game.B_followers, game.leader.R,
+                                [b.R for b in beliefs])
     assert rel_err(G @ np.linalg.solve(Hinv, G.T), Sc) <= FOLLOWERS["low_rank_factors"]
 
 

@@ -23,7 +23,7 @@ from stackopt.lq import fse as lqfse
 from stackopt.lq import reference as ref
 from stackopt.lq import rollout as lqrollout
 from stackopt.lq.fse import follower_feedback, follower_feedback_sweep
-from stackopt.lq.olse import _tpbvp_blocks, olse_maps
+from stackopt.lq.olse import olse_blocks, olse_maps
 from stackopt.lq.ops import ConditioningWarning, Weights
 from stackopt.lq.response import follower_open_loop, follower_play_open_loop
 from stackopt.lq.tpbvp import olse_sweep, tpbvp_sparse
@@ -229,7 +229,7 @@ def test_olse_recursion_is_the_sparse_tpbvp_solution(seed: int, n: int, mL: int,
         rec = olse_maps(game, belief)
     if rec.method != "recursion":
         return
-    blocks = _tpbvp_blocks(game, belief)
+    blocks = olse_blocks(game, (belief,))
     z, q = tpbvp_sparse(blocks, T, np.vstack([np.eye(n), np.zeros((n, n))]))
     assert rec.z is not None and rec.q is not None
     assert rel_err(rec.z, z) <= LQCORE["core_vs_reference"]

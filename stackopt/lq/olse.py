@@ -35,8 +35,6 @@ from .ops import (
     OL_METHODS,
     ConditioningWarning,
     LiftedCost,
-    blkdiag2,
-    coupled,
     derived,
     inv_R_Bt,
     is_affine,
@@ -46,15 +44,19 @@ from .ops import (
 )
 from .response import (
     NashRiccati,
-    blocks_diagonal,
     follower_response_map,
     followers_riccati,
-    input_weights,
     not_unique,
     split_columns,
 )
 from .rollout import prediction_matrices
-from .tpbvp import RECURSION_RTOL, solve_tpbvp, tpbvp_residual
+from .tpbvp import (
+    RECURSION_RTOL,
+    low_rank_coupling,
+    solve_tpbvp,
+    tpbvp_blocks,
+    tpbvp_residual,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -100,14 +102,6 @@ class OLSEMaps:
     F_offset: FloatArray | None = None
     z_offset: FloatArray | None = None
     q_offset: FloatArray | None = None
-
-
-def _tpbvp_blocks(game: LQGame, belief: QuadraticCost) -> tuple[FloatArray, ...]:
-    """The TPBVP blocks (A_c, S_c, Q_c, P_T) of the module docstring."""
-    SL = game.B_leader @ inv_R_Bt(game.leader, game.B_leader)
-    SF = game.B_follower @ inv_R_Bt(belief, game.B_follower)
-    return (blkdiag2(game.A), coupled(SL, SF), coupled(game.leader.Q, belief.Q),
-            coupled(game.leader.Q_terminal, belief.Q_terminal))
 
 
 def _controls_from_costates(game: LQGame, belief: QuadraticCost,
@@ -188,13 +182,10 @@ def affine_tpbvp(game: LQGame, belief: QuadraticCost
     A, BL, BF = lift_dynamics(game.A, game.B_leader, game.B_follower)
     lead, foll = lift_cost(game.leader), lift_cost(belief)
     AF = A - BF @ foll.G
-    AL = AF - BL @ lead.G
+    blocks = tpbvp_blocks(AF, BL, (BF,), lead, (foll,))
     N = A.shape[0]
-    Ac = np.zeros((2 * N, 2 * N))
-    Ac[:N, :N], Ac[N:, N:] = AL, AF
-    Sc = coupled(BL @ inv_R_Bt(lead, BL), BF @ inv_R_Bt(foll, BF))
-    return (Ac, Sc, coupled(lead.Q, foll.Q), coupled(lead.Q_terminal, foll.Q_terminal)), \
-        lead, foll
+    blocks[0][:N, :N] = AF - BL @ lead.G        # the leader's block: A^L, not A^F
+    return blocks, lead, foll
 
 
 def _lift_columns(Z0: FloatArray, n: int) -> FloatArray:
@@ -309,7 +300,7 @@ def _olse_maps(game: LQGame, belief: QuadraticCost, method: str,
         Z0 = np.vstack([np.eye(n), np.zeros((n, n))])
     if affine:
         return _olse_maps_affine(game, belief, method, Z0)
-    blocks = _tpbvp_blocks(game, belief)
+    blocks = olse_blocks(game, (belief,))
     z, q, residual, method = solve_tpbvp(blocks, game.horizon, Z0, method)
     uL, uF = _controls_from_costates(game, belief, q[1:])
     return OLSEMaps(uL, uF, method, residual, z, q)
@@ -375,54 +366,13 @@ def olse_plan(game: LQGame, x0: FloatArray, belief: QuadraticCost,
 # Open loop: the leader's OLSE against k followers
 # --------------------------------------------------------------------------
 
-def _arrow(first: FloatArray, others: tuple[FloatArray, ...]) -> FloatArray:
-    """The (k+1)n block matrix with ``first`` at (0, 0), ``others[j]`` at (0, j+1) and (j+1, 0)."""
-    n, k = first.shape[0], len(others)
-    out = np.zeros(((k + 1) * n, (k + 1) * n))
-    out[:n, :n] = first
-    for j, M in enumerate(others):
-        out[:n, (j + 1) * n:(j + 2) * n] = M
-        out[(j + 1) * n:(j + 2) * n, :n] = M
-    return out
-
-
 def olse_blocks(game: LQGame, beliefs: tuple[QuadraticCost, ...]) -> tuple[FloatArray, ...]:
-    r"""The k-follower TPBVP blocks :math:`(A_c, S_c, Q_c, P_T)` of the module docstring."""
-    k = len(beliefs)
-    L = game.leader
-    SL = game.B_leader @ L.R_inverse @ game.B_leader.T
-    Ac = blocks_diagonal(game.A, k + 1)
-    return (Ac, _arrow(SL, input_weights(game.B_followers, beliefs)),
-            _arrow(L.Q, tuple(b.Q for b in beliefs)),
-            _arrow(L.Q_terminal, tuple(b.Q_terminal for b in beliefs)))
+    r"""The TPBVP blocks :math:`(A_c, S_c, Q_c, P_T)` of ``game`` against ``beliefs`` (k = 1 too).
 
-
-def olse_low_rank(game: LQGame, beliefs: tuple[QuadraticCost, ...]
-                  ) -> tuple[FloatArray, FloatArray]:
-    r"""The factors :math:`(G, H^{-1})` of :math:`S_c = G H G^\top` (rank m_L + 2 sum m_j).
-
-    :math:`G` has the columns :math:`[B^L; 0]`, :math:`[B^j; 0]` (follower j
-    acting on the state) and :math:`B^j` in block j+1 (on :math:`\mu^j`);
-    :math:`H` pairs the last two with :math:`(R^j)^{-1}`, so that
-    :math:`H^{-1} = \mathrm{blkdiag}(R^L, [[0, D], [D, 0]])`,
-    :math:`D = \mathrm{blkdiag}_j(R^j)`.
+    :func:`~stackopt.lq.tpbvp.tpbvp_blocks` of the game's dynamics and
+    leader, one belief per follower.
     """
-    n, k, mL = game.n, len(beliefs), game.m_leader
-    Bs = game.B_followers
-    bounds = np.cumsum([0] + [B.shape[1] for B in Bs])
-    m = int(bounds[-1])
-    G = np.zeros(((k + 1) * n, mL + 2 * m))
-    G[:n, :mL] = game.B_leader
-    Hinv = np.zeros((mL + 2 * m, mL + 2 * m))
-    Hinv[:mL, :mL] = game.leader.R
-    for j, (B, b) in enumerate(zip(Bs, beliefs)):
-        acts = slice(mL + bounds[j], mL + bounds[j + 1])           # on the state
-        own = slice(mL + m + bounds[j], mL + m + bounds[j + 1])     # on mu^j
-        G[:n, acts] = B
-        G[(j + 1) * n:(j + 2) * n, own] = B
-        Hinv[acts, own] = b.R
-        Hinv[own, acts] = b.R
-    return G, Hinv
+    return tpbvp_blocks(game.A, game.B_leader, game.B_followers, game.leader, beliefs)
 
 
 class FollowersOLSE(NamedTuple):
@@ -547,7 +497,9 @@ def _followers_olse_maps(game: LQGame, beliefs: tuple[QuadraticCost, ...],
     blocks = olse_blocks(game, beliefs)
     Z0 = np.zeros(((k + 1) * n, n))
     Z0[:n] = np.eye(n)
-    z, q, _, used = solve_tpbvp(blocks, T, Z0, method, low_rank=olse_low_rank(game, beliefs))
+    low_rank = low_rank_coupling(game.B_leader, game.B_followers, game.leader.R,
+                                 [b.R for b in beliefs])
+    z, q, _, used = solve_tpbvp(blocks, T, Z0, method, low_rank=low_rank)
     for a in (z, q):
         a.flags.writeable = False   # shared by every solve of the game
     return _FollowersOLSEMaps(blocks, game.leader.R_inverse @ game.B_leader.T, z, q, used)

@@ -39,7 +39,7 @@ paths.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
@@ -287,23 +287,34 @@ def mv(M: FloatArray, v: FloatArray) -> FloatArray:
     return np.matmul(M, v[..., None])[..., 0]
 
 
-def coupled(upper: FloatArray, lower: FloatArray) -> FloatArray:
-    """The TPBVP block :math:`[[U, L], [L, 0]]` for stacks U, L (..., n, n)."""
-    shape = np.broadcast_shapes(upper.shape, lower.shape)
-    n = shape[-1]
-    out = np.zeros(shape[:-2] + (2 * n, 2 * n))
-    out[..., :n, :n] = upper
-    out[..., :n, n:] = lower
-    out[..., n:, :n] = lower
+def arrow(first: FloatArray, others: Sequence[FloatArray]) -> FloatArray:
+    r"""The TPBVP's "arrow" block: ``first`` at (0, 0), ``others[j]`` at (0, j+1) and (j+1, 0).
+
+    For stacks (..., n, n) broadcast together: the (k+1)n matrix
+    :math:`[[U, L_1, \dots, L_k], [L_1, 0, \dots], \dots, [L_k, 0, \dots]]`
+    (k = 1: :math:`[[U, L], [L, 0]]`).
+    """
+    shape = np.broadcast_shapes(first.shape, *(M.shape for M in others))
+    n, k = shape[-1], len(others)
+    out = np.zeros(shape[:-2] + ((k + 1) * n, (k + 1) * n))
+    out[..., :n, :n] = first
+    for j, M in enumerate(others, start=1):
+        out[..., :n, j * n:(j + 1) * n] = M
+        out[..., j * n:(j + 1) * n, :n] = M
     return out
 
 
-def blkdiag2(A: FloatArray) -> FloatArray:
-    r""":math:`\mathrm{blkdiag}(A, A)` for a stack A (..., n, n)."""
-    n = A.shape[-1]
-    out = np.zeros(A.shape[:-2] + (2 * n, 2 * n))
-    out[..., :n, :n] = A
-    out[..., n:, n:] = A
+def block_diagonal(blocks: Sequence[FloatArray]) -> FloatArray:
+    r""":math:`\mathrm{blkdiag}` of (possibly rectangular) blocks, stacks (..., r_i, c_i) too.
+
+    (scipy.linalg.block_diag's array-API dispatch costs 60 us at these
+    sizes, and it takes no stacks.)
+    """
+    lead = np.broadcast_shapes(*(M.shape[:-2] for M in blocks))
+    rows, cols = (np.cumsum([0] + [M.shape[axis] for M in blocks]) for axis in (-2, -1))
+    out = np.zeros(lead + (rows[-1], cols[-1]))
+    for M, r, c in zip(blocks, rows, cols):
+        out[..., r:r + M.shape[-2], c:c + M.shape[-1]] = M
     return out
 
 

@@ -65,6 +65,7 @@ from .ops import (
     Steps,
     Xb,
     at,
+    block_diagonal,
     control_input,
     derived,
     lift_cost,
@@ -525,9 +526,9 @@ def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
         F(S), F(np.hstack([np.eye(n), A, S])),
         F(np.vstack([cost.Q for cost in costs])),
         F(np.vstack([cost.Q_terminal for cost in costs])),
-        F(blocks_diagonal(A.T, k)),
-        _block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
-        _block_diagonal(list(Bs)), _block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
+        F(block_diagonal([A.T] * k)),
+        block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
+        block_diagonal(Bs), block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
         bounds, tuple(j * n for j in range(k + 1)), np.array(starts, dtype=np.intp))
 
 
@@ -553,18 +554,6 @@ def followers_riccati(game: LQGame, costs: tuple[QuadraticCost, ...],
         return ric
 
     return derived(cache, game, "riccati", costs, make)[0]
-
-
-def _block_diagonal(blocks: list[FloatArray]) -> FloatArray:
-    r""":math:`\mathrm{blkdiag}` of (possibly rectangular) blocks.
-
-    (scipy.linalg.block_diag's array-API dispatch costs 60 us at these sizes.)
-    """
-    rows, cols = (np.cumsum([0] + [M.shape[axis] for M in blocks]) for axis in (0, 1))
-    out = np.zeros((rows[-1], cols[-1]))
-    for M, r, c in zip(blocks, rows, cols):
-        out[r:r + M.shape[0], c:c + M.shape[1]] = M
-    return out
 
 
 @dataclass
@@ -666,15 +655,6 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
     worst = int(np.argmin(rconds))
     return NashRiccati(np.array(Pis).reshape(T + 1, k, n, n), float(rconds[worst]), worst,
                        sols, Minv, MS, C, HT, nb)
-
-
-def blocks_diagonal(M: FloatArray, count: int) -> FloatArray:
-    r""":math:`I_{count} \otimes M` (np.kron's general product costs more at these sizes)."""
-    r, c = M.shape
-    out = np.zeros((count * r, count * c))
-    for i in range(count):
-        out[i * r:(i + 1) * r, i * c:(i + 1) * c] = M
-    return out
 
 
 class FollowersPlay(NamedTuple):

@@ -20,7 +20,7 @@ of the Monte Carlo kernel (stacks of one-follower games).
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -34,10 +34,10 @@ from .ops import (
     Cost,
     Steps,
     Xb,
+    arrow,
     at,
-    blkdiag2,
+    block_diagonal,
     control_input,
-    coupled,
     inv_R_Bt,
     mT,
     solve_stack,
@@ -97,16 +97,72 @@ class OLSESweep(NamedTuple):
     ell: FloatArray | None = None
 
 
-def _input_coupling(B_leader: FloatArray, B_follower: FloatArray) -> FloatArray:
-    r""":math:`G = [[B^L, B^F, 0], [0, 0, B^F]]`, the factor of :math:`S_c = G H G^\top`."""
+def tpbvp_blocks(A: FloatArray, B_leader: FloatArray, B_followers: Sequence[FloatArray],
+                 leader: Cost, beliefs: Sequence[Cost]) -> tuple[FloatArray, ...]:
+    r"""The TPBVP blocks :math:`(A_c, S_c, Q_c, P_T)` against k followers (k = 1: one).
+
+    .. math::
+
+        A_c = I_{k+1} \otimes A, \quad
+        S_c = \mathrm{arrow}(S_L; S_1, \dots, S_k), \quad
+        Q_c = \mathrm{arrow}(Q^L; Q^1, \dots, Q^k), \quad
+        P_T = \mathrm{arrow}(Q^L_T; Q^1_T, \dots, Q^k_T)
+
+    (:func:`~stackopt.lq.ops.arrow`), :math:`S_i = B^i ((R^i)^{-1} B^{i\top})`
+    multiplied in that order (the one-follower numbers of the paper).  Stacks
+    of games (and per-step dynamics) broadcast along the leading axes.
+
+    Parameters
+    ----------
+    A : ndarray, shape (..., n, n)
+    B_leader : ndarray, shape (..., n, m_L)
+    B_followers : sequence of ndarray, shapes (..., n, m_j)
+    leader : QuadraticCost or Weights
+    beliefs : sequence of QuadraticCost or Weights
+        One follower model per entry of ``B_followers``.
+
+    Returns
+    -------
+    tuple of ndarray
+        Each of shape (..., (k+1) n, (k+1) n).
+    """
+    A = np.asarray(A, dtype=float)
+    S = [B @ inv_R_Bt(c, B) for B, c in zip((B_leader, *B_followers), (leader, *beliefs))]
+    return (block_diagonal([A] * (len(beliefs) + 1)), arrow(S[0], S[1:]),
+            arrow(leader.Q, [b.Q for b in beliefs]),
+            arrow(leader.Q_terminal, [b.Q_terminal for b in beliefs]))
+
+
+def low_rank_coupling(B_leader: FloatArray, B_followers: Sequence[FloatArray],
+                      R_leader: FloatArray, R_beliefs: Sequence[FloatArray]
+                      ) -> tuple[FloatArray, FloatArray]:
+    r"""The factors :math:`(G, H^{-1})` of :math:`S_c = G H G^\top` (rank m_L + 2 sum m_j).
+
+    :math:`G` has the columns :math:`[B^L; 0]`, :math:`[B^j; 0]` (follower j
+    acting on the state) and :math:`B^j` in block j+1 (on :math:`\mu^j`);
+    :math:`H` pairs the last two with :math:`(R^j)^{-1}`, so that
+    :math:`H^{-1} = \mathrm{blkdiag}(R^L, [[0, D], [D, 0]])`,
+    :math:`D = \mathrm{blkdiag}_j(R^j)`.  One follower:
+    :math:`G = [[B^L, B^F, 0], [0, 0, B^F]]`.  Stacks broadcast along the
+    leading axes.
+    """
     n, mL = B_leader.shape[-2:]
-    mF = B_follower.shape[-1]
-    lead = np.broadcast_shapes(B_leader.shape[:-2], B_follower.shape[:-2])
-    G = np.zeros(lead + (2 * n, mL + 2 * mF))
+    bounds = np.cumsum([0] + [B.shape[-1] for B in B_followers])
+    m, k = int(bounds[-1]), len(B_followers)
+    lead = np.broadcast_shapes(*(np.shape(M)[:-2] for M in (B_leader, *B_followers)))
+    R_lead = np.broadcast_shapes(*(np.shape(R)[:-2] for R in (R_leader, *R_beliefs)))
+    G = np.zeros(lead + ((k + 1) * n, mL + 2 * m))
     G[..., :n, :mL] = B_leader
-    G[..., :n, mL:mL + mF] = B_follower
-    G[..., n:, mL + mF:] = B_follower
-    return G
+    Hinv = np.zeros(R_lead + (mL + 2 * m, mL + 2 * m))
+    Hinv[..., :mL, :mL] = R_leader
+    for j, (B, R) in enumerate(zip(B_followers, R_beliefs)):
+        acts = slice(mL + bounds[j], mL + bounds[j + 1])           # on the state
+        own = slice(mL + m + bounds[j], mL + m + bounds[j + 1])     # on mu^j
+        G[..., :n, acts] = B
+        G[..., (j + 1) * n:(j + 2) * n, own] = B
+        Hinv[..., acts, own] = R
+        Hinv[..., own, acts] = R
+    return G, Hinv
 
 
 def olse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leader: Cost,
@@ -158,16 +214,12 @@ def olse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, lead
         :math:`P_t`, :math:`F_t` (and :math:`\ell_t`) as stacks over time
         (batch axes broadcast).
     """
-    Ac = blkdiag2(np.asarray(A, dtype=float))
-    Qc = coupled(leader.Q, belief.Q)
-    PT = coupled(leader.Q_terminal, belief.Q_terminal)
+    Ac, Sc, Qc, PT = tpbvp_blocks(A, B_leader, (B_follower,), leader, (belief,))
     single = not time_varying and all(np.ndim(M) == 2 for M in (
         A, B_leader, B_follower, leader.Q, leader.R, leader.Q_terminal, belief.Q, belief.R,
         belief.Q_terminal))
     lam_gain = -mT(inv_R_Bt(leader, B_leader)) if generator else None   # (..., n, m_L)
     if single:
-        Sc = coupled(B_leader @ inv_R_Bt(leader, B_leader),
-                      B_follower @ inv_R_Bt(belief, B_follower))
         return _sweep(_gesv_step(Ac, Sc), Ac, Qc, PT, T, False, lam_gain, history)
     step = _woodbury_step(Ac, np.asarray(B_leader, dtype=float),
                           np.asarray(B_follower, dtype=float), leader.R, belief.R, time_varying)
@@ -201,13 +253,7 @@ def _gesv_step(Ac: FloatArray, Sc: FloatArray) -> _Step:
 def _woodbury_step(Ac: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
                    R_leader: FloatArray, R_belief: FloatArray, time_varying: bool) -> _Step:
     r"""A stack's :math:`F_t = A_c - G (H^{-1} + G^\top P_{t+1} G)^{-1} G^\top P_{t+1} A_c`."""
-    G = _input_coupling(B_leader, B_follower)
-    mL, mF = B_leader.shape[-1], B_follower.shape[-1]
-    lead = np.broadcast_shapes(np.shape(R_leader)[:-2], np.shape(R_belief)[:-2])
-    Hinv = np.zeros(lead + (mL + 2 * mF, mL + 2 * mF))
-    Hinv[..., :mL, :mL] = R_leader
-    Hinv[..., mL:mL + mF, mL + mF:] = R_belief
-    Hinv[..., mL + mF:, mL:mL + mF] = R_belief
+    G, Hinv = low_rank_coupling(B_leader, (B_follower,), R_leader, (R_belief,))
 
     def solve(P_next: FloatArray, t: int, out: FloatArray) -> None:
         G_t, Ac_t = at(G, t, time_varying), at(Ac, t, time_varying)
@@ -218,7 +264,7 @@ def _woodbury_step(Ac: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
 
     d = Ac.shape[-1]
     step_lead = Ac.shape[1 if time_varying else 0:-2]
-    shape = np.broadcast_shapes(step_lead + (d, d), lead + (d, d),
+    shape = np.broadcast_shapes(step_lead + (d, d), Hinv.shape[:-2] + (d, d),
                                 G.shape[1 if time_varying else 0:-2] + (d, d))
     return _Step(solve, shape)
 
