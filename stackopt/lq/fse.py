@@ -11,24 +11,13 @@ Costs with linear or cross terms: the affine k-follower FSE of
 :func:`fse_sweep` (batched; the Monte Carlo kernel's too), k followers
 :func:`feedback_sweep`: at k = 1 the latter gives the same gains to
 5e-15 but takes 1.5 times as long (n = 8, T = 250), so the one-follower
-recursion is kept as the fast path.
+recursion is kept as the fast path: one algorithm (the recursion below),
+its k = 1 case written out.
 
 One leader, followers :math:`j = 1..k`:
 :math:`x_{t+1} = A x_t + B^L u^L_t + \sum_j B^j u^j_t`, follower j's cost
 :math:`x_T^\top Q^j_T x_T + \sum_t x_t^\top Q^j x_t + u^{j\top}_t R^j u^j_t`
 (its own control only; the others' controls act through the shared state).
-:math:`S_j = B^j (R^j)^{-1} B^{j\top}`.
-
-.. math::
-
-    A_c = \mathrm{blkdiag}(A, \dots, A), \quad
-    S_c = \begin{bmatrix} S_L & S_1 & \cdots & S_k \\ S_1 & 0 \\ \vdots & & \ddots \\
-          S_k & & & 0 \end{bmatrix}, \quad
-    Q_c = \begin{bmatrix} Q^L & Q^1 & \cdots & Q^k \\ Q^1 & 0 \\ \vdots & & \ddots \\
-          Q^k & & & 0 \end{bmatrix},
-
-:math:`P_T` as :math:`Q_c` with the terminal weights; it is solved by
-:func:`stackopt.lq.tpbvp.solve_tpbvp` (the same sweep, same sparse fallback).
 
 Feedback.  At stage t the followers see :math:`y = A x_t + B^L u^L_t` and
 play :math:`u^j_t = -K^j_t y` simultaneously; follower j's stage problem
@@ -242,6 +231,11 @@ def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leade
               belief: Cost, T: int, *, time_varying: bool = False,
               history: bool = True) -> FSESolution:
     r"""The FSE recursion of :func:`fse_gains` for stacks of games.
+
+    This is :func:`feedback_sweep`'s recursion at k = 1 with the stage
+    system solved in the follower's control space, the measured fast path of
+    the module docstring (1.5 times faster at n = 8, T = 250; batch axes and
+    per-step dynamics, which the k-follower sweep does not take).
 
     .. math::
 
@@ -526,7 +520,9 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     r"""The FSE with k followers, or (with ``K_leader``) the followers' FB Nash response.
 
     The backward recursion of the module docstring; with ``K_leader`` given
-    the leader's step is skipped and its gains are the announced ones.
+    the leader's step is skipped and its gains are the announced ones.  One
+    follower without linear or cross terms takes its k = 1 fast path,
+    :func:`fse_sweep`.
 
     With ``tangent`` the recursion's derivative along the relative probe
     :math:`\dot A = A \circ \Delta` (:func:`probe_direction`) is carried

@@ -1,6 +1,7 @@
 r"""The leader's open-loop Stackelberg equilibrium (OLSE) against one or k followers.
 
-The TPBVP of :mod:`stackopt.lq.tpbvp`, its blocks built here: one follower
+The TPBVP of :mod:`stackopt.lq.tpbvp`, its blocks built once for k
+followers (:func:`olse_blocks`, k = 1 for one): one follower
 (:func:`olse_maps`, :func:`olse_controls`: with linear and cross terms too,
 and the paper's batch formula as a cross-check) and k followers in Nash
 (:func:`olse`), solved by the same :func:`~stackopt.lq.tpbvp.solve_tpbvp`.
@@ -15,7 +16,19 @@ Open loop, the OLSE.  The leader's conditions against the followers' costate
 equations give the TPBVP of :mod:`stackopt.lq.tpbvp` on
 :math:`z = [x; \mu^1; \dots; \mu^k]`, :math:`q = [\lambda; p^1; \dots; p^k]`
 (:math:`\mu^j` the leader's multiplier on follower j's costate equation,
-:math:`\mu^j_0 = 0`), with "arrow" blocks of size (k+1)n:
+:math:`\mu^j_0 = 0`), with "arrow" blocks of size (k+1)n
+(:func:`~stackopt.lq.tpbvp.tpbvp_blocks`, k = 1 for one follower):
+
+.. math::
+
+    A_c = \mathrm{blkdiag}(A, \dots, A), \quad
+    S_c = \begin{bmatrix} S_L & S_1 & \cdots & S_k \\ S_1 & 0 \\ \vdots & & \ddots \\
+          S_k & & & 0 \end{bmatrix}, \quad
+    Q_c = \begin{bmatrix} Q^L & Q^1 & \cdots & Q^k \\ Q^1 & 0 \\ \vdots & & \ddots \\
+          Q^k & & & 0 \end{bmatrix},
+
+:math:`P_T` as :math:`Q_c` with the terminal weights; it is solved by
+:func:`stackopt.lq.tpbvp.solve_tpbvp` (the same sweep, same sparse fallback).
 """
 
 from __future__ import annotations

@@ -12,8 +12,9 @@ boundary value problem (TPBVP) on the augmented state
     \quad q_T = P_T z_T, \quad \mu_0 = 0,
 
 The blocks may be of any size d: 2n for one follower, (k+1)n for k of them
-(:mod:`stackopt.lq.olse` builds them); a coupling :math:`S_c = G H G^\top` of
-low rank takes the Woodbury step.  :func:`olse_sweep` is the batched sweep
+(:func:`tpbvp_blocks` builds them, for stacks of games too); a coupling
+:math:`S_c = G H G^\top` of low rank (:func:`low_rank_coupling`) takes the
+Woodbury step.  :func:`olse_sweep` is the batched sweep
 of the Monte Carlo kernel (stacks of one-follower games).
 """
 
