@@ -306,7 +306,7 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     """
     from .games.lqgame import LQGame
     from .lq.fse import follower_response_feedback
-    from .lq.response import follower_response_open_loop
+    from .lq.response import nash_open_loop
 
     if not isinstance(game, LQGame):
         if info == "open_loop":
@@ -315,9 +315,8 @@ def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     if game.has_follower_sequence:
         return _followers_responses(game, info, seg, x_start, models)
     if info == "open_loop":
-        return np.array([follower_response_open_loop(game.A, game.B_leader, game.B_follower,
-                                                     m, seg.u_leader, x_start)
-                         for m in models])
+        return np.array([nash_open_loop(game.A, game.B_leader, (game.B_follower,), (m,),
+                                        seg.u_leader, x_start).u_stacked for m in models])
     if seg.K_leader is None:
         raise GameError("a feedback solve returned no leader gains")
     if seg.k_leader is not None or not all(m.is_plain for m in models):
@@ -413,7 +412,7 @@ def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
     The plan ``seg.u_leader`` is announced over the remaining horizon; model
     m answers with its own open-loop best response (a convex problem in its
     own controls, solved by the backend's ``follower_response``), as the LQ
-    path does with :func:`~stackopt.lq.response.follower_response_open_loop`.  A
+    path does with :func:`~stackopt.lq.response.nash_open_loop`.  A
     model whose response fails is NaN: it then predicts no motion of the state.
     """
     responder = _open_loop_responder(game, seg)

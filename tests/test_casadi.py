@@ -19,7 +19,7 @@ from tolerances import CASADI
 import stackopt as so
 from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel, as_convex
 from stackopt.lq.ops import ConditioningWarning
-from stackopt.lq.response import follower_response_open_loop
+from stackopt.lq.response import nash_open_loop
 
 ca = pytest.importorskip("casadi")
 pytestmark = pytest.mark.casadi
@@ -316,8 +316,8 @@ def test_nonconvex_belief_is_named_and_opt_out_solves() -> None:
         so.solve(game, x0, backend="casadi", belief=concave)
     res = so.solve(game, x0, backend="casadi", belief=concave, check_convexity=False)
     assert res.status.ok  # the true (quadratic) follower still best-responds
-    uF = follower_response_open_loop(lq.A, lq.B_leader, lq.B_follower,
-                                                    lq.follower, res.u_leader, x0)
+    uF = nash_open_loop(lq.A, lq.B_leader, (lq.B_follower,), (lq.follower,), res.u_leader,
+                        x0).u_stacked
     assert rel_err(res.u_follower, uF) <= 1e-8
 
 

@@ -30,7 +30,7 @@ from stackopt.lq.fse import feedback_sweep, fse
 from stackopt.lq.olse import olse, olse_blocks, olse_controls
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.response import (
-    follower_play_open_loop,
+    follower_open_loop,
     input_weights,
     nash_open_loop,
     nash_riccati,
@@ -168,8 +168,9 @@ def test_each_followers_play_is_its_own_best_response_to_the_others(
         others = [i for i in range(game.n_followers) if i != j]
         drive_B = np.hstack([game.B_leader] + [game.B_followers[i] for i in others])
         drive_u = np.hstack([res.u_leader] + [res.u_follower[i] for i in others])
-        best = follower_play_open_loop(game.A, drive_B, B, cost, drive_u, x0)
-        assert rel_err(res.u_follower[j], best.u) <= FOLLOWERS["nash_vs_best_response"]
+        best = nash_open_loop(game.A, drive_B, (B,), (cost,), drive_u, x0)
+        assert rel_err(res.u_follower[j], best.u_stacked) \
+            <= FOLLOWERS["nash_vs_best_response"]
 
 
 @pytest.mark.parametrize("case", FB_CASES)
@@ -233,9 +234,9 @@ def test_the_k_follower_code_at_k1_is_the_two_player_code() -> None:
     assert rel_err(fb.K_followers, two.K_follower) <= FOLLOWERS["k1_vs_lqcore"]
     play = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers,
                           uL, x0)
-    br = follower_play_open_loop(game.A, game.B_leader, single.B_follower,
-                                 single.follower, uL, x0)
-    assert rel_err(play.u[0], br.u) <= FOLLOWERS["k1_vs_lqcore"]
+    br, _, _ = follower_open_loop(game.A, game.B_leader, single.B_follower, single.follower,
+                                  uL[..., None], x0[:, None])
+    assert rel_err(play.u[0], br[..., 0]) <= FOLLOWERS["k1_vs_lqcore"]
 
 
 # ------------------------------------------------------------------ cached sweeps

@@ -16,9 +16,8 @@ from stackopt.lq.fse import fse_gains
 from stackopt.lq.olse import olse_maps
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.response import (
-    follower_play_open_loop,
     follower_response_map,
-    follower_response_open_loop,
+    nash_open_loop,
 )
 from stackopt.lq.rollout import follower_gradient, rollout
 
@@ -46,7 +45,8 @@ def test_follower_br_is_stationary_and_minimal(case: tuple) -> None:
     rng = np.random.default_rng(0)
     uL = rng.standard_normal((game.horizon, game.m_leader))
     args = (game.A, game.B_leader, game.B_follower)
-    uF = follower_response_open_loop(*args, game.follower, uL, x0)
+    uF = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (game.follower,),
+                        uL, x0).u_stacked
     x = rollout(*args, x0, uL, uF)
     grad = follower_gradient(game.A, game.B_follower, game.follower, x, uF)
     J = game.follower.total(x, uF)
@@ -67,7 +67,8 @@ def test_follower_br_matches_paper_affine_map(case: tuple) -> None:
     args = (game.A, game.B_leader, game.B_follower, game.follower)
     G_hat, H_hat = follower_response_map(*args, game.horizon)
     batch = (G_hat @ uL.ravel() + H_hat @ x0).reshape(game.horizon, -1)
-    np.testing.assert_allclose(follower_response_open_loop(*args, uL, x0), batch,
+    play = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (game.follower,), uL, x0)
+    np.testing.assert_allclose(play.u_stacked, batch,
                                rtol=1e-6, atol=1e-8 * max(1.0, np.max(np.abs(batch))))
 
 
@@ -80,7 +81,8 @@ def test_olse_not_improved_by_any_perturbation(case: tuple) -> None:
     uL = np.einsum("tmn,n->tm", olse_maps(game, belief).L, x0)
 
     def leader_cost(u: np.ndarray) -> float:
-        uF = follower_response_open_loop(*args, belief, u, x0)
+        uF = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (belief,),
+                            u, x0).u_stacked
         return game.leader.total(rollout(*args, x0, u, uF), u)
 
     J = leader_cost(uL)
@@ -218,8 +220,8 @@ def test_strongly_unstable_open_loop_is_accurate(a: float, T: int) -> None:
     assert max(res.residuals.values()) < 1e-10
     np.testing.assert_allclose(res.u_leader, sparse.u_leader, rtol=1e-9, atol=1e-12)
     idle = np.zeros((T, 1))
-    play = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                   idle, np.array([1.0]))
+    play = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (game.follower,),
+                          idle, np.array([1.0]))
     assert res.leader_cost <= game.leader.total(play.x, idle) * (1 + 1e-12)
 
 

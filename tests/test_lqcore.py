@@ -25,7 +25,7 @@ from stackopt.lq import rollout as lqrollout
 from stackopt.lq.fse import follower_feedback, follower_feedback_sweep
 from stackopt.lq.olse import olse_blocks, olse_maps
 from stackopt.lq.ops import ConditioningWarning, Weights
-from stackopt.lq.response import follower_open_loop, follower_play_open_loop
+from stackopt.lq.response import follower_open_loop, nash_open_loop
 from stackopt.lq.tpbvp import olse_sweep, tpbvp_sparse
 
 PROPS = settings(max_examples=40, deadline=None)
@@ -121,13 +121,13 @@ def test_batched_follower_open_loop_equals_single_games(cases: list) -> None:
         u, x, p = follower_open_loop(A, BL, BF, truth, U, X0)
     for i, (game, _, _) in enumerate(cases):
         for j in range(2):
-            play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
-                                           game.follower, U[:, i, :, j], X0[i, :, j])
-            if not np.all(np.isfinite(play.p)):
+            play = nash_open_loop(game.A, game.B_leader, (game.B_follower,),
+                                  (game.follower,), U[:, i, :, j], X0[i, :, j])
+            if not np.all(np.isfinite(play.p_stacked)):
                 continue
-            assert rel_err(u[:, i, :, j], play.u) <= LQCORE["batched_vs_single"]
+            assert rel_err(u[:, i, :, j], play.u_stacked) <= LQCORE["batched_vs_single"]
             assert rel_err(x[:, i, :, j], play.x) <= LQCORE["batched_vs_single"]
-            assert rel_err(p[:, i, :, j], play.p) <= LQCORE["batched_vs_single"]
+            assert rel_err(p[:, i, :, j], play.p_stacked) <= LQCORE["batched_vs_single"]
 
 
 def test_rollout_and_gradient_broadcast_over_a_batch() -> None:
@@ -169,10 +169,11 @@ def test_time_varying_path_with_constant_matrices_is_the_invariant_one(cases: li
         for got, want in zip(lqrollout.prediction_matrices(A, Bs, T, time_varying=True),
                              lqrollout.prediction_matrices(game.A, B, T)):
             assert rel_err(got, want) <= LQCORE["same_operations"]
-    play = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                   uL, x0)
-    tv_play = follower_play_open_loop(A, BL, BF, game.follower, uL, x0, time_varying=True)
-    assert rel_err(tv_play.u, play.u) <= LQCORE["same_operations"]
+    play_u, _, _ = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
+                                      uL[..., None], x0[:, None])
+    tv_u, _, _ = follower_open_loop(A, BL, BF, game.follower, uL[..., None], x0[:, None],
+                                    time_varying=True)
+    assert rel_err(tv_u, play_u) <= LQCORE["same_operations"]
     fse = lqfse.fse(game, belief)
     tv_fse = lqfse.fse_sweep(A, BL, BF, game.leader, belief, T, time_varying=True)
     assert rel_err(tv_fse.K_leader, fse.K_leader) <= LQCORE["same_operations"]
@@ -197,17 +198,18 @@ def test_time_varying_follower_response_is_its_sparse_kkt_solution(seed: int, n:
     cost = game.follower
     uL = rng.standard_normal((T, 1))
     with np.errstate(all="ignore"):
-        play = follower_play_open_loop(A, BL, BF, cost, uL, x0, time_varying=True)
+        play_u, play_x, play_p = (a[..., 0] for a in follower_open_loop(
+            A, BL, BF, cost, uL[..., None], x0[:, None], time_varying=True))
     drive = np.einsum("tij,tj->ti", BL, uL)[..., None]
     u, x, p = ref.follower_open_loop_sparse(A, BF, cost, drive, x0[:, None])
-    if not np.all(np.isfinite(play.x)):
+    if not np.all(np.isfinite(play_x)):
         return
-    assert rel_err(play.u, u[..., 0]) <= LQCORE["core_vs_reference"]
-    assert rel_err(play.x, x[..., 0]) <= LQCORE["core_vs_reference"]
-    assert rel_err(play.p, p[..., 0]) <= LQCORE["core_vs_reference"]
+    assert rel_err(play_u, u[..., 0]) <= LQCORE["core_vs_reference"]
+    assert rel_err(play_x, x[..., 0]) <= LQCORE["core_vs_reference"]
+    assert rel_err(play_p, p[..., 0]) <= LQCORE["core_vs_reference"]
     # and the adjoint gradient of J^F vanishes at the response
-    grad = lqrollout.follower_gradient(A, BF, cost, play.x, play.u, time_varying=True)
-    scale = np.max(np.abs(cost.R @ play.u.T)) + np.max(np.abs(play.p))
+    grad = lqrollout.follower_gradient(A, BF, cost, play_x, play_u, time_varying=True)
+    scale = np.max(np.abs(cost.R @ play_u.T)) + np.max(np.abs(play_p))
     assert np.max(np.abs(grad)) <= LQCORE["core_vs_reference"] * max(scale, 1e-300)
 
 
@@ -245,13 +247,13 @@ def test_follower_open_loop_is_the_sparse_kkt_solution(seed: int, n: int, mL: in
     game, _, x0 = random_game(seed, n, mL, mF, T, radius)
     uL = np.random.default_rng(seed).standard_normal((T, mL))
     with np.errstate(all="ignore"):
-        play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
-                                          game.follower, uL, x0)
-    if not np.all(np.isfinite(play.p)):
+        play = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (game.follower,),
+                              uL, x0)
+    if not np.all(np.isfinite(play.p_stacked)):
         return
     u, x, p = ref.follower_open_loop_sparse(game.A, game.B_follower, game.follower,
                                             (uL @ game.B_leader.T)[..., None], x0[:, None])
-    assert rel_err(play.u, u[..., 0]) <= LQCORE["core_vs_reference"]
+    assert rel_err(play.u_stacked, u[..., 0]) <= LQCORE["core_vs_reference"]
     assert rel_err(play.x, x[..., 0]) <= LQCORE["core_vs_reference"]
 
 

@@ -22,7 +22,7 @@ from tolerances import QP
 
 import stackopt as so
 from stackopt.games.convex import ConvexGame, LinearConstraint, PlayerModel
-from stackopt.lq.response import follower_response_map, follower_response_open_loop
+from stackopt.lq.response import follower_response_map, nash_open_loop
 from stackopt.lq.rollout import follower_gradient, prediction_matrices, rollout
 
 cp = pytest.importorskip("cvxpy")
@@ -395,8 +395,8 @@ def test_random_constrained_games_status_and_kkt(seed: int) -> None:
 def test_follower_response_qp_with_inactive_limits_is_the_riccati_br(case: tuple) -> None:
     game, _, x0 = case
     uL = np.random.default_rng(3).standard_normal((game.horizon, game.m_leader))
-    ref = follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                      uL, x0)
+    ref = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (game.follower,), uL,
+                         x0).u_stacked
     wide = 10.0 * (1.0 + float(np.max(np.abs(ref))))
     m = game.m_follower
     model = PlayerModel.from_quadratic(game.follower, "follower", u_lower=[-wide] * m,
@@ -414,7 +414,8 @@ def test_follower_response_qp_with_active_limits_satisfies_kkt(case: tuple) -> N
     game, _, x0 = case
     uL = np.random.default_rng(4).standard_normal((game.horizon, game.m_leader))
     args = (game.A, game.B_leader, game.B_follower)
-    free = follower_response_open_loop(*args, game.follower, uL, x0)
+    free = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (game.follower,),
+                          uL, x0).u_stacked
     lim = 0.5 * float(np.max(np.abs(free)))
     m = game.m_follower
     limited = ConvexGame.from_lq(game, follower=dict(u_lower=[-lim] * m, u_upper=[lim] * m))
@@ -437,8 +438,8 @@ def test_follower_response_qp_with_state_rows_satisfies_kkt() -> None:
     game, _, x0 = random_game(11, 3, 1, 1, 9, 1.2)
     T = game.horizon
     uL = np.random.default_rng(5).standard_normal((T, 1))
-    free = follower_response_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                       uL, x0)
+    free = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (game.follower,), uL,
+                          x0).u_stacked
     x_free = rollout(game.A, game.B_leader, game.B_follower, x0, uL, free)
     C_x = np.array([[0.5, 0.0, -0.4]])
     level = x_free[:-1] @ C_x[0] - free[:, 0]

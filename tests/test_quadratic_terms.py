@@ -17,13 +17,13 @@ import pytest
 import reference
 from hypothesis import given, settings
 from strategies import games, random_affine_cost, random_affine_game, random_game
-from tolerances import CASADI, ILQ, LQCORE, MONTECARLO, QP, TERMS
+from tolerances import CASADI, FOLLOWERS, ILQ, LQCORE, MONTECARLO, QP, TERMS
 
 import stackopt as so
 from stackopt.lq.fse import _fse_affine, fse
 from stackopt.lq.olse import _olse_maps_affine, olse_maps
 from stackopt.lq.ops import ConditioningWarning
-from stackopt.lq.response import follower_play_open_loop
+from stackopt.lq.response import follower_open_loop, nash_open_loop
 
 # (seed, n, m_L, m_F, T, spectral radius): unstable games and long horizons included.
 CASES = [(0, 3, 1, 1, 20, 0.9), (1, 4, 2, 1, 60, 1.5), (2, 3, 1, 2, 100, 3.5),
@@ -345,11 +345,11 @@ def test_follower_response_with_terms_on_time_varying_dynamics() -> None:
     BL = np.broadcast_to(game.B_leader, (T, 3, 1))
     BF = np.broadcast_to(game.B_follower, (T, 3, 1))
     plan = np.random.default_rng(1).standard_normal((T, 1))
-    play = follower_play_open_loop(A, BL, BF, game.follower, plan, x0,
-                                   time_varying=True)
+    u, xs, _ = follower_open_loop(A, BL, BF, game.follower, plan[..., None], x0[:, None],
+                                  time_varying=True)
     x, uF = reference.follower_response_tv(A, BL, BF, game.follower, plan, x0)
-    assert _rel(play.u, uF) <= LQCORE["core_vs_reference"]
-    assert _rel(play.x, x) <= LQCORE["core_vs_reference"]
+    assert _rel(u[..., 0], uF) <= LQCORE["core_vs_reference"]
+    assert _rel(xs[..., 0], x) <= LQCORE["core_vs_reference"]
 
 
 @pytest.mark.casadi
@@ -387,3 +387,24 @@ def test_iterated_lq_feedback_agrees_with_the_closed_form(case: tuple) -> None:
         assert _rel(r.u_leader, exact.u_leader) <= ILQ["vs_fse_rel"]
         assert _rel(r.u_follower, exact.u_follower) <= ILQ["vs_fse_rel"]
         assert r.leader_cost == pytest.approx(exact.leader_cost, rel=ILQ["vs_fse_rel"])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_k_followers_with_cross_terms_each_play_their_best_response(seed: int) -> None:
+    """The lifted Nash sweep (per-follower costate maps) against each follower's own BR."""
+    rng = np.random.default_rng(seed)
+    n, T, ms = 3, 12, (1, 2, 1)
+    A = rng.standard_normal((n, n))
+    A *= 1.3 / np.max(np.abs(np.linalg.eigvals(A)))
+    BL, Bs = rng.standard_normal((n, 1)), tuple(rng.standard_normal((n, m)) for m in ms)
+    costs = tuple(random_affine_cost(rng, n, m) for m in ms)
+    plan, x0 = rng.standard_normal((T, 1)), rng.standard_normal(n)
+    play = nash_open_loop(A, BL, Bs, costs, plan, x0)
+    for j, (B, cost) in enumerate(zip(Bs, costs)):
+        # follower j facing the leader and the other followers as a known drive
+        drive_B = np.hstack([BL] + [Bs[i] for i in range(len(ms)) if i != j])
+        drive_u = np.hstack([plan] + [play.u[i] for i in range(len(ms)) if i != j])
+        u, x, p = follower_open_loop(A, drive_B, B, cost, drive_u[..., None], x0[:, None])
+        assert _rel(play.u[j], u[..., 0]) <= FOLLOWERS["nash_vs_best_response"]
+        assert _rel(play.p[j], p[..., 0]) <= FOLLOWERS["nash_vs_best_response"]
+        assert _rel(play.x, x[..., 0]) <= FOLLOWERS["nash_vs_best_response"]

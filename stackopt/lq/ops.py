@@ -388,9 +388,8 @@ def lift_cost(cost: QuadraticCost) -> LiftedCost:
     return LiftedCost(0.5 * (Qr + Qr.T), cost.R, QTh, G)
 
 
-def lift_dynamics(A: FloatArray, B_leader: FloatArray,
-                  B_follower: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    r""":math:`\hat A = \mathrm{blkdiag}(A, 1)` and the inputs with a zero row appended.
+def lift_dynamics(A: FloatArray, *inputs: FloatArray) -> tuple[FloatArray, ...]:
+    r""":math:`\hat A = \mathrm{blkdiag}(A, 1)` and the input matrices with a zero row appended.
 
     Leading (step) axes are kept: ``A`` may be (T, n, n) and the inputs (T, n, m).
     """
@@ -398,11 +397,8 @@ def lift_dynamics(A: FloatArray, B_leader: FloatArray,
     Ah = np.zeros(A.shape[:-2] + (n + 1, n + 1))
     Ah[..., :n, :n] = A
     Ah[..., n, n] = 1.0
-
-    def pad(B: FloatArray) -> FloatArray:
-        return np.concatenate([B, np.zeros(B.shape[:-2] + (1, B.shape[-1]))], axis=-2)
-
-    return Ah, pad(B_leader), pad(B_follower)
+    return (Ah, *(np.concatenate([B, np.zeros(B.shape[:-2] + (1, B.shape[-1]))], axis=-2)
+                  for B in inputs))
 
 
 def is_affine(*costs: QuadraticCost) -> bool:

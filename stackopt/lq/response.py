@@ -1,11 +1,13 @@
-r"""The followers' open-loop best responses to a leader plan: one follower, and k in Nash.
+r"""The followers' open-loop (Nash) response to a leader plan, k >= 1 (one follower: k = 1).
 
-One follower (:func:`follower_riccati`, :func:`follower_open_loop`,
-:func:`follower_play_open_loop`, ...): its Riccati recursion and
-feedforward, batched over leading axes (the Monte Carlo kernel), with
-time-varying dynamics (the qp backend) and linear and cross terms (the
-lifted form of :mod:`stackopt.lq.ops`).  k followers in Nash among
-themselves (:func:`nash_riccati`, :func:`nash_open_loop`), for one game:
+One response: :func:`nash_open_loop` (:func:`nash_riccati`, the sweep
+below), for one game and any k, linear and cross cost terms included (in
+the lifted state, its Notes).  Its k = 1 case in the follower's control
+space, :func:`follower_riccati`, :func:`follower_feedforward`,
+:func:`follower_open_loop`, is kept for what the single-game sweep does not
+take: stacks of games (the Monte Carlo kernel of
+:mod:`stackopt.montecarlo`, bench_study.py, and the belief search) and
+per-step dynamics (the qp backend).
 
 One leader, followers :math:`j = 1..k`:
 :math:`x_{t+1} = A x_t + B^L u^L_t + \sum_j B^j u^j_t`, follower j's cost
@@ -91,62 +93,6 @@ _MAX = np.maximum.reduce
 # --------------------------------------------------------------------------
 # Open loop: the follower's best response
 # --------------------------------------------------------------------------
-
-@dataclass
-class FollowerPlay:
-    r"""The follower's OL best response to a plan, in closed-loop form.
-
-    Attributes
-    ----------
-    u : ndarray, shape (T, m_F)
-        :math:`u^F_t = -K_t x_t - k_t`.
-    x : ndarray, shape (T+1, n)
-        States propagated under that law (numerically stable where the plan
-        alone, re-rolled open loop, would amplify rounding by :math:`|A|^T`).
-    p : ndarray, shape (T+1, n)
-        Costates :math:`p_t = P_t x_t + s_t` (half the value gradient).
-    """
-
-    u: FloatArray
-    x: FloatArray
-    p: FloatArray
-
-    def kkt_residuals(self, A: FloatArray, B_follower: FloatArray,
-                      cost: QuadraticCost) -> dict[str, float]:
-        r"""Local (per-stage) KKT residuals of the follower's problem, relative.
-
-        .. math::
-
-            r^u_t = R u_t + B^\top p_{t+1}, \quad
-            r^p_t = p_t - Q x_t - A^\top p_{t+1}, \quad r^p_T = p_T - Q_T x_T,
-
-        each divided by the size of its terms, so that ~1e-15 means exact.
-
-        Parameters
-        ----------
-        A : ndarray, shape (n, n)
-            State matrix.
-        B_follower : ndarray, shape (n, m_F)
-            Follower input matrix :math:`B`.
-        cost : QuadraticCost
-            The follower cost :math:`(Q, R, Q_T)` the conditions are checked
-            against (normally the TRUE one).
-
-        Returns
-        -------
-        dict of str to float
-            ``"follower_stationarity"``: :math:`\max |r^u|` over
-            :math:`\max(|R u|, |B^\top p|)`; ``"follower_costate"``:
-            :math:`\max(|r^p|)` over :math:`\max(|p|, |Q x|, |A^\top p|)`.
-        """
-        Ru, Bp = self.u @ cost.R.T, self.p[1:] @ B_follower
-        Qx, Ap = self.x[:-1] @ cost.Q.T, self.p[1:] @ A
-        stat = np.abs(Ru + Bp).max() / max(np.abs(Ru).max(), np.abs(Bp).max(), 1e-300)
-        terminal = self.p[-1] - cost.Q_terminal @ self.x[-1]
-        costate = max(np.abs(self.p[:-1] - Qx - Ap).max(), np.abs(terminal).max()) / max(
-            np.abs(self.p).max(), np.abs(Qx).max(), np.abs(Ap).max(), 1e-300)
-        return {"follower_stationarity": float(stat), "follower_costate": float(costate)}
-
 
 class FollowerRiccati(NamedTuple):
     r"""The plan-independent part of the follower's OL best response (:func:`follower_riccati`).
@@ -290,14 +236,24 @@ def follower_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArr
 
     Everything is linear in (plan, initial state): unit columns give the
     response as a matrix (:func:`follower_response_map`'s columns, qp's
-    ``response_map``).
+    ``response_map``).  This is the k = 1 case of :func:`nash_open_loop`
+    (same conditions, the pivot in the follower's control space) for what
+    the k-follower sweep does not take: stacks of games (the Monte Carlo
+    kernel, the belief search) and per-step dynamics (the qp backend).
+
+    A cost with linear or cross terms responds in the lifted state
+    :math:`\hat x = [x; 1]` (:func:`lift_cost`): the same recursion with
+    :math:`\hat A - \hat B^F G` and the lifted weights gives
+    :math:`v = u^F + G \hat x`; its costates are the follower's own (the
+    first n coordinates).
 
     Parameters
     ----------
     A, B_leader, B_follower : ndarray
         Dynamics, shapes (..., n, n), (..., n, m_L), (..., n, m_F), or per step.
     cost : QuadraticCost or Weights
-        The responding follower cost.
+        The responding follower cost (a QuadraticCost may have linear or
+        cross terms).
     U : ndarray, shape (T, ..., m_L, k)
         Leader plans, column j the plan of column j.
     X0 : ndarray, shape (..., n, k)
@@ -315,6 +271,15 @@ def follower_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArr
     p : ndarray, shape (T+1, ..., n, k)
         Costates (half the value gradient).
     """
+    if isinstance(cost, QuadraticCost) and not cost.is_plain:
+        n = A.shape[-1]
+        Ah, BLh, BFh = lift_dynamics(A, B_leader, B_follower)
+        lifted = lift_cost(cost)
+        X0 = np.asarray(X0, dtype=float)
+        X0h = np.concatenate([X0, np.ones(X0.shape[:-2] + (1, X0.shape[-1]))], axis=-2)
+        v, xh, ph = follower_open_loop(Ah - BFh @ lifted.G, BLh, BFh, lifted, U, X0h,
+                                       time_varying=time_varying)
+        return v - np.matmul(lifted.G, xh[:-1]), xh[..., :n, :], ph[..., :n, :]
     T = U.shape[0]
     ric = follower_riccati(A, B_follower, cost, T, time_varying=time_varying)
     kappa, N = follower_feedforward(ric, B_leader, B_follower, U, time_varying=time_varying,
@@ -330,87 +295,6 @@ def follower_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArr
     x = stack_items(xs)
     u = stack_items(us) if us else np.zeros((0,) + kappa.shape[1:])
     return u, x, np.matmul(ric.P, x) + N
-
-
-def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                            cost: QuadraticCost, u_leader: FloatArray,
-                            x0: FloatArray, *, time_varying: bool = False) -> FollowerPlay:
-    r"""The follower's OL best response to a whole announced leader plan.
-
-    Riccati recursion with the known drive :math:`d_t = B^L u^L_t`
-    (:func:`follower_open_loop` with one column):
-
-    .. math::
-
-        K_t = M_t^{-1} B^\top P_{t+1} A,\ k_t = M_t^{-1} B^\top (P_{t+1} d_t + s_{t+1}),
-        \ M_t = R + B^\top P_{t+1} B, \\
-        P_t = Q + A^\top P_{t+1} (A - B K_t),\
-        s_t = (A - B K_t)^\top (P_{t+1} d_t + s_{t+1}),
-
-    with :math:`P_T = Q_T`, :math:`s_T = 0` and :math:`u^F_t = -K_t x_t - k_t`.
-
-    Parameters
-    ----------
-    A, B_leader, B_follower : ndarray
-        Dynamics, shapes (n, n), (n, m_L) and (n, m_F) (per step, (T, ...),
-        with ``time_varying``).
-    cost : QuadraticCost
-        The follower cost that responds (the TRUE one, or a belief).
-    u_leader : ndarray, shape (T, m_L)
-        The announced leader plan; T is read from it.
-    x0 : ndarray, shape (n,)
-        Initial state.
-    time_varying : bool
-        Whether the dynamics carry a leading step axis.
-
-    Returns
-    -------
-    FollowerPlay
-        Controls, states and costates; the unique minimizer of :math:`J^F`
-        (strictly convex: :math:`R^F \succ 0`).
-
-    Notes
-    -----
-    A cost with linear or cross terms responds in the lifted state
-    :math:`\hat x = [x; 1]` (:func:`lift_cost`): the same recursion with
-    :math:`\hat A - \hat B^F G` and the lifted weights gives
-    :math:`v = u^F + G \hat x`; its costates are the follower's own (the
-    first n coordinates).
-    """
-    if not cost.is_plain:
-        n = A.shape[-1]
-        Ah, BLh, BFh = lift_dynamics(A, B_leader, B_follower)
-        lifted = lift_cost(cost)
-        v, xh, ph = follower_open_loop(Ah - BFh @ lifted.G, BLh, BFh, lifted,
-                                       np.asarray(u_leader, dtype=float)[..., None],
-                                       np.append(np.asarray(x0, dtype=float), 1.0)[:, None],
-                                       time_varying=time_varying)
-        xh, ph = xh[..., 0], ph[..., 0]
-        return FollowerPlay(v[..., 0] - xh[:-1] @ lifted.G.T, xh[:, :n], ph[:, :n])
-    u, x, p = follower_open_loop(A, B_leader, B_follower, cost,
-                                 np.asarray(u_leader, dtype=float)[..., None],
-                                 np.asarray(x0, dtype=float)[:, None],
-                                 time_varying=time_varying)
-    return FollowerPlay(u[..., 0], x[..., 0], p[..., 0])
-
-
-def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                                cost: QuadraticCost, u_leader: FloatArray,
-                                x0: FloatArray) -> FloatArray:
-    """The follower's OL best-response controls.
-
-    Parameters
-    ----------
-    A, B_leader, B_follower, cost, u_leader, x0
-        As in :func:`follower_play_open_loop`.
-
-    Returns
-    -------
-    ndarray, shape (T, m_F)
-        The unique minimizer :math:`u^F` of :math:`J^F` given ``u_leader``
-        (``follower_play_open_loop(...).u``).
-    """
-    return follower_play_open_loop(A, B_leader, B_follower, cost, u_leader, x0).u
 
 
 def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
@@ -459,7 +343,7 @@ def not_unique(who: str, where: str, rcond: float) -> NashNotUnique:
 
 
 def input_weights(Bs: tuple[FloatArray, ...],
-                  costs: tuple[QuadraticCost, ...]) -> tuple[FloatArray, ...]:
+                  costs: tuple[NashCost, ...]) -> tuple[FloatArray, ...]:
     r""":math:`S_j = B^j (R^j)^{-1} B^{j\top}`, one per follower."""
     return tuple(B @ cost.R_inverse @ B.T for B, cost in zip(Bs, costs))
 
@@ -481,7 +365,8 @@ class NashBlocks(NamedTuple):
     Q, Q_terminal : ndarray, shape (k n, n)
         The followers' weights, stacked.
     AkT : ndarray, shape (k n, k n)
-        :math:`I_k \otimes A^\top`.
+        :math:`\mathrm{blkdiag}_j(A^{j\top})`, :math:`I_k \otimes A^\top` without
+        cross terms (:func:`nash_open_loop`).
     gains : ndarray, shape (sum m_j, k n)
         :math:`\mathrm{blkdiag}_j((R^j)^{-1} B^{j\top})`: the stacked controls
         are :math:`u_t = -` ``gains`` :math:`p_{t+1}`.
@@ -511,9 +396,36 @@ class NashBlocks(NamedTuple):
     check_starts: NDArray[np.intp]
 
 
-def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
-                costs: tuple[QuadraticCost, ...]) -> NashBlocks:
-    """The constant blocks of the followers' OL Nash response (:class:`NashBlocks`)."""
+class LiftedNashCost(NamedTuple):
+    r"""Follower j's weights in the lifted state :math:`\hat x = [x; 1]` (:func:`lift_cost`).
+
+    Attributes
+    ----------
+    Q, R, Q_terminal, G : ndarray
+        Those of :class:`~stackopt.lq.ops.LiftedCost`.
+    R_inverse : ndarray
+        The follower's :math:`R^{-1}` (its cost's own, cached).
+    """
+
+    Q: FloatArray
+    R: FloatArray
+    Q_terminal: FloatArray
+    G: FloatArray
+    R_inverse: FloatArray
+
+
+#: A responding follower's weights: its cost, or their lifted form.
+NashCost = QuadraticCost | LiftedNashCost
+
+
+def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[NashCost, ...], *,
+                own: tuple[FloatArray, ...] | None = None) -> NashBlocks:
+    """The constant blocks of the followers' OL Nash response (:class:`NashBlocks`).
+
+    ``A`` is the map of the state, ``own[j]`` the one of follower j's
+    costate equation (default ``A`` for every follower; they differ with
+    cross terms, :func:`nash_open_loop`).
+    """
     n, k = A.shape[0], len(costs)
     S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
     bounds = tuple(int(b) for b in np.cumsum([0] + [B.shape[1] for B in Bs]))
@@ -526,7 +438,7 @@ def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
         F(S), F(np.hstack([np.eye(n), A, S])),
         F(np.vstack([cost.Q for cost in costs])),
         F(np.vstack([cost.Q_terminal for cost in costs])),
-        F(block_diagonal([A.T] * k)),
+        F(block_diagonal([M.T for M in (own or (A,) * k)])),
         block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
         block_diagonal(Bs), block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
         bounds, tuple(j * n for j in range(k + 1)), np.array(starts, dtype=np.intp))
@@ -598,7 +510,7 @@ class NashRiccati:
         return np.array([sol[:, n:2 * n] for sol in self.solutions])
 
 
-def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
+def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[NashCost, ...],
                  T: int, *, blocks: NashBlocks | None = None) -> NashRiccati:
     r"""The open-loop Nash Riccati sweep of the followers (module docstring).
 
@@ -706,7 +618,12 @@ def _follower_axis(x: FloatArray) -> int:
 def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
                    costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray, *,
                    riccati: NashRiccati | None = None, who: str = "TRUE") -> FollowersPlay:
-    r"""The followers' OL Nash response to a whole announced plan (module docstring).
+    r"""The followers' OL Nash response to a whole announced plan (module docstring), k >= 1.
+
+    One follower is k = 1: its best response.  (:func:`follower_open_loop` is
+    the same response for stacks of games and per-step dynamics, which this
+    single-game BLAS sweep does not take; at k = 1, n = 8, T = 250 this
+    sweep takes half its time.)
 
     With :math:`w_t = M_t^{-1} d_t` and :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`
     the offset sweep is :math:`s_t = C_t w_t + H_t s_{t+1}`,
@@ -720,12 +637,14 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     Bs : tuple of ndarray
         The followers' input matrices.
     costs : tuple of QuadraticCost
-        The responding followers' costs (normally the TRUE ones).
+        The responding followers' costs (normally the TRUE ones), linear and
+        cross terms included.
     u_leader : ndarray, shape (T, m_L), or (T, m_L, c)
         The plan, or c plans as columns; T is read from it.
     x0 : ndarray, shape (n,), or (n, c) with c plans
     riccati : NashRiccati, optional
-        :func:`nash_riccati` of these followers, when the caller has it.
+        :func:`nash_riccati` of these followers, when the caller has it
+        (costs without linear or cross terms; the others are swept afresh).
     who : str
         Which followers, for the refusal's message.
 
@@ -736,14 +655,60 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
         map :math:`M_t^{-1} A` (with c plans: one column each, ``u`` of
         shapes (T, m_j, c), ``x`` and ``p`` (T+1, n, c)).
 
+    Notes
+    -----
+    Linear and cross terms: follower j's stationarity
+    :math:`R^j u^j_t + S^{j\top} x_t + r^j + B^{j\top} p^j_{t+1} = 0` makes
+    :math:`u^j_t = v^j_t - G^j \hat x_t` in the lifted state
+    :math:`\hat x = [x; 1]` (:func:`lift_cost`), so that the state moves by
+    :math:`\bar A = \hat A - \sum_j \hat B^j G^j` and follower j's costate
+    by its own :math:`A^j = \hat A - \hat B^j G^j` (the others' controls are
+    given sequences in its problem): the sweep above with the lifted weights,
+    :math:`\bar A` in :math:`[I, \bar A, S]` and
+    :math:`\mathrm{blkdiag}_j(A^{j\top})` for :math:`I_k \otimes A^\top`
+    (at k = 1 the lifted best response of one follower).  The costates are
+    the first n coordinates of the lifted ones.
+
     Raises
     ------
     NashNotUnique
         If a pivot :math:`M_t` is singular (reciprocal condition below
         :data:`NASH_RCOND`).
     """
-    T, n, k = u_leader.shape[0], A.shape[0], len(costs)
-    ric = nash_riccati(A, Bs, costs, T) if riccati is None else riccati
+    if any(not cost.is_plain for cost in costs):
+        return _lifted_open_loop(A, B_leader, Bs, costs, u_leader, x0, who)
+    ric = nash_riccati(A, Bs, costs, u_leader.shape[0]) if riccati is None else riccati
+    return _swept_play(ric, B_leader, u_leader, x0, who)
+
+
+def _lifted_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
+                      costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray,
+                      who: str) -> FollowersPlay:
+    """:func:`nash_open_loop` of costs with linear or cross terms (its Notes)."""
+    n, k = A.shape[0], len(costs)
+    Ah, BLh, *lifted_inputs = lift_dynamics(A, B_leader, *Bs)
+    Bhs = tuple(lifted_inputs)
+    weights = tuple(LiftedNashCost(*lift_cost(cost), cost.R_inverse) for cost in costs)
+    own = tuple(Ah - B @ w.G for B, w in zip(Bhs, weights))
+    A_state = Ah.copy()
+    for B, w in zip(Bhs, weights):
+        A_state -= B @ w.G
+    ric = nash_riccati(A_state, Bhs, weights, u_leader.shape[0],
+                       blocks=nash_blocks(A_state, Bhs, weights, own=own))
+    x0 = np.asarray(x0, dtype=float)
+    play = _swept_play(ric, BLh, u_leader, np.concatenate([x0, np.ones((1,) + x0.shape[1:])]),
+                       who)
+    G, xh = np.vstack([w.G for w in weights]), play.x
+    u = play.u_stacked - (np.matmul(G, xh[:-1]) if xh.ndim == 3 else xh[:-1] @ G.T)
+    own_coordinates = [j * (n + 1) + i for j in range(k) for i in range(n)]
+    return FollowersPlay(xh[:, :n], u, play.p_stacked[:, own_coordinates],
+                         nash_blocks(A, Bs, costs))
+
+
+def _swept_play(ric: NashRiccati, B_leader: FloatArray, u_leader: FloatArray,
+                x0: FloatArray, who: str) -> FollowersPlay:
+    """The play of :func:`nash_open_loop` from the followers' sweep ``ric``."""
+    T, k, n = u_leader.shape[0], ric.Pi.shape[1], ric.Pi.shape[-1]
     if not ric.rcond >= NASH_RCOND:
         raise not_unique(who, f"at stage {ric.worst} (open loop)", ric.rcond)
     columns = u_leader.ndim == 3        # several plans at once, one per column

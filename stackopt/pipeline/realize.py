@@ -61,7 +61,7 @@ import numpy as np
 from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost
 from ..lq.fse import affine_feedback_rollout, follower_feedback, follower_feedback_affine
-from ..lq.response import follower_play_open_loop
+from ..lq.response import nash_open_loop
 from ..lq.rollout import closed_loop, feedback_rollout
 from ..residuals import (
     DEFAULT_TOL,
@@ -140,8 +140,8 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
 
     Open loop: when the leader planned against the truth and the anticipated
     play passes the TRUE follower's KKT check, it is the play (it IS the
-    unique best response); otherwise the follower's Riccati closed-loop law
-    (:func:`stackopt.lq.response.follower_play_open_loop`) gives the response and
+    unique best response); otherwise the follower's open-loop response
+    (:func:`stackopt.lq.response.nash_open_loop`, k = 1) gives the controls and
     the states.  Feedback: the same with the follower's DP equations and
     :func:`stackopt.lq.fse.follower_feedback`, rolled out in closed loop; a
     strategy with ``V_leader`` has the leader's conditions checked here too,
@@ -174,9 +174,9 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
                 checked, costs = check(x, uL, uF, p)
             if not checked or not max(checked["follower_stationarity"],
                                       checked["follower_costate"]) <= tol:
-                play = follower_play_open_loop(A, BL, BF, truth, uL, x0)
-                x, uF = play.x, play.u
-                checked, costs = check(x, uL, uF, play.p)
+                play = nash_open_loop(A, BL, (BF,), (truth,), uL, x0)
+                x, uF = play.x, play.u_stacked
+                checked, costs = check(x, uL, uF, play.p_stacked)
             assert x is not None and uF is not None
             residuals.update(checked)
             return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, costs=costs)

@@ -19,7 +19,7 @@ import numpy as np
 from ..games.lqgame import LQGame
 from ..lq.olse import olse_controls
 from ..lq.ops import ConditioningWarning
-from ..lq.response import follower_play_open_loop
+from ..lq.response import nash_open_loop
 from ..lq.rollout import follower_gradient
 from ..residuals import (
     DEFAULT_TOL,
@@ -162,11 +162,11 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, belief: Any,
                 checked = follower_open_loop_residuals(game.A, game.B_follower,
                                                        truth.quadratic, x, uF, p)
             if not checked or not max(checked.values()) <= tol:
-                play = follower_play_open_loop(game.A, game.B_leader, game.B_follower,
-                                               truth.quadratic, uL, x0)
-                x, uF = play.x, play.u
+                play = nash_open_loop(game.A, game.B_leader, (game.B_follower,),
+                                      (truth.quadratic,), uL, x0)
+                x, uF = play.x, play.u_stacked
                 checked = follower_open_loop_residuals(game.A, game.B_follower,
-                                                       truth.quadratic, x, uF, play.p)
+                                                       truth.quadratic, x, uF, play.p_stacked)
             assert x is not None and uF is not None
             residuals.update(checked)
         else:

@@ -14,7 +14,7 @@ from ..exceptions import GameError
 from ..games.lqgame import LQGame, QuadraticCost, require_single_follower
 from ..lq.fse import fse_gains
 from ..lq.ops import FEEDBACK, OPEN_LOOP
-from ..lq.response import follower_open_loop, nash_open_loop
+from ..lq.response import nash_open_loop
 from .certificate import simulated_cost
 from .objective import Realized
 from .results import GainSearch, LowerBound, MarkovCheck
@@ -108,8 +108,8 @@ def _true_state_maps(game: LQGame, T: int) -> tuple[FloatArray, FloatArray]:
     r"""States of the TRUE follower's OL response as affine maps: :math:`x = X_a x_0 + M v`.
 
     The play is linear in ``(x0, v)``: the columns are plays of unit inputs by
-    :func:`~stackopt.lq.response.follower_open_loop` (all at once), whose states are
-    propagated under the follower's closed-loop Riccati law (stable), not by
+    :func:`~stackopt.lq.response.nash_open_loop` (all at once), whose states are
+    propagated under the followers' closed-loop map (stable), not by
     re-rolling the plan through :math:`A` (prediction matrices carry
     :math:`A^t` and lose everything to rounding on an unstable game).
 
@@ -124,11 +124,8 @@ def _true_state_maps(game: LQGame, T: int) -> tuple[FloatArray, FloatArray]:
     for t in range(T):
         U[t, :, t * mL:(t + 1) * mL] = np.eye(mL)
     X0 = np.hstack([np.zeros((n, k)), np.eye(n)])
-    if game.has_follower_sequence:  # the TRUE followers' Nash response, closed-loop states
-        x = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers, U, X0).x
-    else:
-        _, x, _ = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower, U,
-                                     X0)
+    # the TRUE followers' (Nash) response, closed-loop states
+    x = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers, U, X0).x
     states = x.reshape(n * (T + 1), k + n)
     return states[:, k:], states[:, :k]
 
@@ -239,14 +236,7 @@ def ol_lower_bound(game: LQGame, x0: ArrayLike, tau: int) -> LowerBound:
     plan: FloatArray = np.asarray(v, dtype=float).reshape(T, mL)
     x_tau = a_tau + M_tau @ v
     # Re-play with the independent numpy pieces: the Riccati BR (closed-loop states), solve().
-    from ..lq.response import follower_play_open_loop
-
-    if game.has_follower_sequence:
-        x = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers, plan,
-                           x0v).x
-    else:
-        x = follower_play_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                    plan, x0v).x
+    x = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers, plan, x0v).x
     first = game.leader.segment(x, plan, 0, tau)
     if tau == game.horizon:
         resim = first

@@ -89,7 +89,7 @@ from ...exceptions import GameError
 from ...games.bilevel import Bilevel
 from ...games.convex import ConvexGame, PlayerModel, as_convex
 from ...games.lqgame import LQGame, QuadraticCost
-from ...lq.response import follower_open_loop, follower_play_open_loop
+from ...lq.response import follower_open_loop
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import SolverStats, Status
 from ...strategy import Strategy
@@ -281,9 +281,9 @@ def _true_response(caches: QPCaches, game: ConvexGame, dyn: Dynamics, uL: FloatA
     if not model.has_constraints and model.quadratic is not None \
             and not model.quadratic.is_plain:
         # Linear or cross terms: the response is affine, not a map of (plan, x0).
-        play = follower_play_open_loop(dyn.A, dyn.B_leader, dyn.B_follower, model.quadratic,
-                                       uL, x0, time_varying=True)
-        return play.u, Status.OPTIMAL, "closed_form", "riccati"
+        u, _, _ = follower_open_loop(dyn.A, dyn.B_leader, dyn.B_follower, model.quadratic,
+                                     uL[..., None], x0[:, None], time_varying=True)
+        return u[..., 0], Status.OPTIMAL, "closed_form", "riccati"
     if not model.has_constraints and model.quadratic is not None and model.quadratic.is_plain:
         M = cached_response_map(caches, dyn, model.quadratic)
         uF = (M @ np.concatenate([uL.reshape(-1), x0])).reshape(game.horizon, game.m_follower)
