@@ -30,7 +30,6 @@ from stackopt.lq.fse import feedback_sweep, fse
 from stackopt.lq.olse import olse, olse_blocks, olse_controls
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.response import (
-    follower_open_loop,
     input_weights,
     nash_open_loop,
     nash_riccati,
@@ -234,8 +233,9 @@ def test_the_k_follower_code_at_k1_is_the_two_player_code() -> None:
     assert rel_err(fb.K_followers, two.K_follower) <= FOLLOWERS["k1_vs_lqcore"]
     play = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers,
                           uL, x0)
-    br, _, _ = follower_open_loop(game.A, game.B_leader, single.B_follower, single.follower,
-                                  uL[..., None], x0[:, None])
+    # the two-player OL response is the k = 1 case itself: against its sparse KKT solve
+    br, _, _ = ref.follower_open_loop_sparse(single.A, single.B_follower, single.follower,
+                                             (uL @ single.B_leader.T)[..., None], x0[:, None])
     assert rel_err(play.u[0], br[..., 0]) <= FOLLOWERS["k1_vs_lqcore"]
 
 

@@ -25,7 +25,7 @@ from stackopt.lq import rollout as lqrollout
 from stackopt.lq.fse import follower_feedback, follower_feedback_sweep
 from stackopt.lq.olse import olse_blocks, olse_maps
 from stackopt.lq.ops import ConditioningWarning, Weights
-from stackopt.lq.response import follower_open_loop, nash_open_loop
+from stackopt.lq.response import follower_feedforward, follower_riccati, nash_open_loop
 from stackopt.lq.tpbvp import olse_sweep, tpbvp_sparse
 
 PROPS = settings(max_examples=40, deadline=None)
@@ -112,13 +112,22 @@ def test_batched_fse_and_fb_response_equal_single_games(cases: list) -> None:
 @PROPS
 @given(game_stacks())
 def test_batched_follower_open_loop_equals_single_games(cases: list) -> None:
+    """The k = 1 fast path for stacks (the Monte Carlo kernel's) against single games."""
     A, BL, BF, _, truth, _ = _stack(cases)
     T = cases[0][0].horizon
     rng = np.random.default_rng(T)
     U = rng.standard_normal((T, 3, BL.shape[-1], 2))
     X0 = rng.standard_normal((3, A.shape[-1], 2))
     with np.errstate(all="ignore"):
-        u, x, p = follower_open_loop(A, BL, BF, truth, U, X0)
+        # u_t = -K_t x_t - kappa_t under the closed-loop law, p_t = P_t x_t + N_t
+        ric = follower_riccati(A, BF, truth, T)
+        kappa, N = follower_feedforward(ric, BL, BF, U, costates=True)
+        xs, us = [X0], []
+        for t in range(T):
+            us.append(-(ric.K[t] @ xs[t]) - kappa[t])
+            xs.append(A @ xs[t] + BL @ U[t] + BF @ us[t])
+        u, x = np.array(us), np.array(xs)
+        p = ric.P @ x + N
     for i, (game, _, _) in enumerate(cases):
         for j in range(2):
             play = nash_open_loop(game.A, game.B_leader, (game.B_follower,),
@@ -169,11 +178,9 @@ def test_time_varying_path_with_constant_matrices_is_the_invariant_one(cases: li
         for got, want in zip(lqrollout.prediction_matrices(A, Bs, T, time_varying=True),
                              lqrollout.prediction_matrices(game.A, B, T)):
             assert rel_err(got, want) <= LQCORE["same_operations"]
-    play_u, _, _ = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                      uL[..., None], x0[:, None])
-    tv_u, _, _ = follower_open_loop(A, BL, BF, game.follower, uL[..., None], x0[:, None],
-                                    time_varying=True)
-    assert rel_err(tv_u, play_u) <= LQCORE["same_operations"]
+    play = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (game.follower,), uL, x0)
+    tv_play = nash_open_loop(A, BL, (BF,), (game.follower,), uL, x0)
+    assert rel_err(tv_play.u_stacked, play.u_stacked) <= LQCORE["same_operations"]
     fse = lqfse.fse(game, belief)
     tv_fse = lqfse.fse_sweep(A, BL, BF, game.leader, belief, T, time_varying=True)
     assert rel_err(tv_fse.K_leader, fse.K_leader) <= LQCORE["same_operations"]
@@ -198,8 +205,8 @@ def test_time_varying_follower_response_is_its_sparse_kkt_solution(seed: int, n:
     cost = game.follower
     uL = rng.standard_normal((T, 1))
     with np.errstate(all="ignore"):
-        play_u, play_x, play_p = (a[..., 0] for a in follower_open_loop(
-            A, BL, BF, cost, uL[..., None], x0[:, None], time_varying=True))
+        play = nash_open_loop(A, BL, (BF,), (cost,), uL, x0)
+        play_u, play_x, play_p = play.u_stacked, play.x, play.p_stacked
     drive = np.einsum("tij,tj->ti", BL, uL)[..., None]
     u, x, p = ref.follower_open_loop_sparse(A, BF, cost, drive, x0[:, None])
     if not np.all(np.isfinite(play_x)):
@@ -294,8 +301,9 @@ def test_short_horizons(T: int) -> None:
     game, belief, x0 = random_game(2, 3, 1, 2, max(T, 1), 1.2)
     sweep = olse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
     assert sweep.P.shape == (T + 1, 6, 6) and sweep.F.shape == (T, 6, 6)
-    u, x, p = follower_open_loop(game.A, game.B_leader, game.B_follower, game.follower,
-                                 np.zeros((T, 1, 2)), np.ones((3, 2)))
+    play = nash_open_loop(game.A, game.B_leader, (game.B_follower,), (game.follower,),
+                          np.zeros((T, 1, 2)), np.ones((3, 2)))
+    u, x, p = play.u_stacked, play.x, play.p_stacked
     assert u.shape == (T, 2, 2) and x.shape == (T + 1, 3, 2) and p.shape == (T + 1, 3, 2)
     sol = lqfse.fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief, T)
     assert sol.K_leader.shape == (T, 1, 3) and sol.V_leader.shape == (T + 1, 3, 3)

@@ -23,7 +23,7 @@ import stackopt as so
 from stackopt.lq.fse import _fse_affine, fse
 from stackopt.lq.olse import _olse_maps_affine, olse_maps
 from stackopt.lq.ops import ConditioningWarning
-from stackopt.lq.response import follower_open_loop, nash_open_loop
+from stackopt.lq.response import nash_open_loop
 
 # (seed, n, m_L, m_F, T, spectral radius): unstable games and long horizons included.
 CASES = [(0, 3, 1, 1, 20, 0.9), (1, 4, 2, 1, 60, 1.5), (2, 3, 1, 2, 100, 3.5),
@@ -345,11 +345,10 @@ def test_follower_response_with_terms_on_time_varying_dynamics() -> None:
     BL = np.broadcast_to(game.B_leader, (T, 3, 1))
     BF = np.broadcast_to(game.B_follower, (T, 3, 1))
     plan = np.random.default_rng(1).standard_normal((T, 1))
-    u, xs, _ = follower_open_loop(A, BL, BF, game.follower, plan[..., None], x0[:, None],
-                                  time_varying=True)
+    play = nash_open_loop(A, BL, (BF,), (game.follower,), plan, x0)
     x, uF = reference.follower_response_tv(A, BL, BF, game.follower, plan, x0)
-    assert _rel(u[..., 0], uF) <= LQCORE["core_vs_reference"]
-    assert _rel(xs[..., 0], x) <= LQCORE["core_vs_reference"]
+    assert _rel(play.u_stacked, uF) <= LQCORE["core_vs_reference"]
+    assert _rel(play.x, x) <= LQCORE["core_vs_reference"]
 
 
 @pytest.mark.casadi
@@ -404,7 +403,7 @@ def test_k_followers_with_cross_terms_each_play_their_best_response(seed: int) -
         # follower j facing the leader and the other followers as a known drive
         drive_B = np.hstack([BL] + [Bs[i] for i in range(len(ms)) if i != j])
         drive_u = np.hstack([plan] + [play.u[i] for i in range(len(ms)) if i != j])
-        u, x, p = follower_open_loop(A, drive_B, B, cost, drive_u[..., None], x0[:, None])
-        assert _rel(play.u[j], u[..., 0]) <= FOLLOWERS["nash_vs_best_response"]
-        assert _rel(play.p[j], p[..., 0]) <= FOLLOWERS["nash_vs_best_response"]
-        assert _rel(play.x, x[..., 0]) <= FOLLOWERS["nash_vs_best_response"]
+        best = nash_open_loop(A, drive_B, (B,), (cost,), drive_u, x0)
+        assert _rel(play.u[j], best.u_stacked) <= FOLLOWERS["nash_vs_best_response"]
+        assert _rel(play.p[j], best.p_stacked) <= FOLLOWERS["nash_vs_best_response"]
+        assert _rel(play.x, best.x) <= FOLLOWERS["nash_vs_best_response"]

@@ -1,13 +1,13 @@
 r"""The followers' open-loop (Nash) response to a leader plan, k >= 1 (one follower: k = 1).
 
 One response: :func:`nash_open_loop` (:func:`nash_riccati`, the sweep
-below), for one game and any k, linear and cross cost terms included (in
-the lifted state, its Notes).  Its k = 1 case in the follower's control
-space, :func:`follower_riccati`, :func:`follower_feedforward`,
-:func:`follower_open_loop`, is kept for what the single-game sweep does not
-take: stacks of games (the Monte Carlo kernel of
-:mod:`stackopt.montecarlo`, bench_study.py, and the belief search) and
-per-step dynamics (the qp backend).
+below), for one game and any k, with per-step dynamics (the qp backend) and
+linear and cross cost terms (in the lifted state, its Notes).  Its k = 1
+case in the follower's control space, :func:`follower_riccati` and
+:func:`follower_feedforward`, is kept as the fast path for stacks of games,
+which the single-game BLAS sweep does not take: the Monte Carlo kernel of
+:mod:`stackopt.montecarlo` (``make run``'s study) and the belief search's
+objective.
 
 One leader, followers :math:`j = 1..k`:
 :math:`x_{t+1} = A x_t + B^L u^L_t + \sum_j B^j u^j_t`, follower j's cost
@@ -77,7 +77,6 @@ from .ops import (
     mT,
     mul,
     solve_stack,
-    stack_items,
     stacked_weights,
     tB,
 )
@@ -91,7 +90,8 @@ _MAX = np.maximum.reduce
 
 
 # --------------------------------------------------------------------------
-# Open loop: the follower's best response
+# Open loop, k = 1 for stacks of games (the fast path): the follower's best
+# response with its pivot in the control space
 # --------------------------------------------------------------------------
 
 class FollowerRiccati(NamedTuple):
@@ -221,82 +221,6 @@ def follower_feedforward(riccati: FollowerRiccati, B_leader: FloatArray,
     return kappa.array(empty=(0, m, k)), stack
 
 
-def follower_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                       cost: Cost, U: FloatArray, X0: FloatArray, *,
-                       time_varying: bool = False) -> tuple[FloatArray, FloatArray, FloatArray]:
-    r"""The follower's OL best response to plans :math:`u^L_t = U_t` (one per column).
-
-    :func:`follower_riccati` and :func:`follower_feedforward` (:math:`\Phi = I`),
-    then the states under the closed-loop law
-
-    .. math::
-
-        u^F_t = -K_t x_t - \kappa_t, \quad x_{t+1} = A_t x_t + B^L_t U_t + B^F_t u^F_t,
-        \quad p_t = P_t x_t + N_t.
-
-    Everything is linear in (plan, initial state): unit columns give the
-    response as a matrix (:func:`follower_response_map`'s columns, qp's
-    ``response_map``).  This is the k = 1 case of :func:`nash_open_loop`
-    (same conditions, the pivot in the follower's control space) for what
-    the k-follower sweep does not take: stacks of games (the Monte Carlo
-    kernel, the belief search) and per-step dynamics (the qp backend).
-
-    A cost with linear or cross terms responds in the lifted state
-    :math:`\hat x = [x; 1]` (:func:`lift_cost`): the same recursion with
-    :math:`\hat A - \hat B^F G` and the lifted weights gives
-    :math:`v = u^F + G \hat x`; its costates are the follower's own (the
-    first n coordinates).
-
-    Parameters
-    ----------
-    A, B_leader, B_follower : ndarray
-        Dynamics, shapes (..., n, n), (..., n, m_L), (..., n, m_F), or per step.
-    cost : QuadraticCost or Weights
-        The responding follower cost (a QuadraticCost may have linear or
-        cross terms).
-    U : ndarray, shape (T, ..., m_L, k)
-        Leader plans, column j the plan of column j.
-    X0 : ndarray, shape (..., n, k)
-        Initial states, one per column.
-    time_varying : bool
-        Whether the dynamics carry a leading step axis.
-
-    Returns
-    -------
-    u : ndarray, shape (T, ..., m_F, k)
-        The follower's controls.
-    x : ndarray, shape (T+1, ..., n, k)
-        States under the closed-loop law (stable where re-rolling the plans
-        through :math:`A` would amplify rounding by :math:`|A|^T`).
-    p : ndarray, shape (T+1, ..., n, k)
-        Costates (half the value gradient).
-    """
-    if isinstance(cost, QuadraticCost) and not cost.is_plain:
-        n = A.shape[-1]
-        Ah, BLh, BFh = lift_dynamics(A, B_leader, B_follower)
-        lifted = lift_cost(cost)
-        X0 = np.asarray(X0, dtype=float)
-        X0h = np.concatenate([X0, np.ones(X0.shape[:-2] + (1, X0.shape[-1]))], axis=-2)
-        v, xh, ph = follower_open_loop(Ah - BFh @ lifted.G, BLh, BFh, lifted, U, X0h,
-                                       time_varying=time_varying)
-        return v - np.matmul(lifted.G, xh[:-1]), xh[..., :n, :], ph[..., :n, :]
-    T = U.shape[0]
-    ric = follower_riccati(A, B_follower, cost, T, time_varying=time_varying)
-    kappa, N = follower_feedforward(ric, B_leader, B_follower, U, time_varying=time_varying,
-                                    costates=True)
-    assert N is not None
-    xs = [np.asarray(X0, dtype=float)]
-    us: list[FloatArray] = []
-    for t in range(T):
-        us.append(-mul(ric.K[t], xs[t]) - kappa[t])
-        xs.append(mul(at(A, t, time_varying), xs[t])
-                  + control_input(at(B_leader, t, time_varying), U[t])
-                  + control_input(at(B_follower, t, time_varying), us[t]))
-    x = stack_items(xs)
-    u = stack_items(us) if us else np.zeros((0,) + kappa.shape[1:])
-    return u, x, np.matmul(ric.P, x) + N
-
-
 def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
                           cost: QuadraticCost, T: int) -> tuple[FloatArray, FloatArray]:
     r"""The affine BR map :math:`b(u^L) = \hat G u^L + \hat H x_0` (paper eq. br_ol_lq).
@@ -311,7 +235,7 @@ def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: Float
     :math:`\bar R^F = \mathrm{blkdiag}(R^F, \dots, R^F)` (T blocks); the controls
     are stacked in time, :math:`u = [u_0; \dots; u_{T-1}]`.  This is the paper's
     dense formula (the batch cross-check's building block); the same map by
-    the :math:`O(T)` recursion is :func:`follower_open_loop` on unit columns.
+    the :math:`O(T)` recursion is :func:`nash_open_loop` on unit columns.
 
     Parameters
     ----------
@@ -345,7 +269,7 @@ def not_unique(who: str, where: str, rcond: float) -> NashNotUnique:
 def input_weights(Bs: tuple[FloatArray, ...],
                   costs: tuple[NashCost, ...]) -> tuple[FloatArray, ...]:
     r""":math:`S_j = B^j (R^j)^{-1} B^{j\top}`, one per follower."""
-    return tuple(B @ cost.R_inverse @ B.T for B, cost in zip(Bs, costs))
+    return tuple(B @ cost.R_inverse @ mT(B) for B, cost in zip(Bs, costs))
 
 
 # --------------------------------------------------------------------------
@@ -353,7 +277,10 @@ def input_weights(Bs: tuple[FloatArray, ...],
 # --------------------------------------------------------------------------
 
 class NashBlocks(NamedTuple):
-    r"""The constant blocks of k followers' OL Nash response (:func:`nash_blocks`).
+    r"""The blocks of k followers' OL Nash response (:func:`nash_blocks`).
+
+    With per-step dynamics every block made of :math:`A` or :math:`B^j`
+    carries a leading step axis (T, ...), not in Fortran order.
 
     Attributes
     ----------
@@ -420,27 +347,31 @@ NashCost = QuadraticCost | LiftedNashCost
 
 def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[NashCost, ...], *,
                 own: tuple[FloatArray, ...] | None = None) -> NashBlocks:
-    """The constant blocks of the followers' OL Nash response (:class:`NashBlocks`).
+    """The blocks of the followers' OL Nash response (:class:`NashBlocks`).
 
     ``A`` is the map of the state, ``own[j]`` the one of follower j's
     costate equation (default ``A`` for every follower; they differ with
-    cross terms, :func:`nash_open_loop`).
+    cross terms, :func:`nash_open_loop`).  ``A`` of shape (T, n, n) means
+    per-step dynamics (the inputs and ``own`` per step too): the blocks then
+    carry the step axis.
     """
-    n, k = A.shape[0], len(costs)
-    S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
-    bounds = tuple(int(b) for b in np.cumsum([0] + [B.shape[1] for B in Bs]))
+    n, k = A.shape[-1], len(costs)
+    S = np.concatenate(input_weights(Bs, costs), axis=-1)         # (n, k n)
+    bounds = tuple(int(b) for b in np.cumsum([0] + [B.shape[-1] for B in Bs]))
     m = bounds[-1]
     # three (T, sum m_j) arrays (stationarity), then three (T, k n) ones (costates)
     starts = [w + b for w in (0, m, 2 * m) for b in bounds[:-1]]
     starts += [3 * m + w + j * n for w in (0, k * n, 2 * k * n) for j in range(k)]
-    F = np.asfortranarray   # the sweep's BLAS operands, handed over without copies
+    # The sweep's BLAS operands, handed over without copies (per step: copied by f2py).
+    F = np.asarray if A.ndim == 3 else np.asfortranarray
     return NashBlocks(
-        F(S), F(np.hstack([np.eye(n), A, S])),
+        F(S), F(np.concatenate([np.broadcast_to(np.eye(n), A.shape), A, S], axis=-1)),
         F(np.vstack([cost.Q for cost in costs])),
         F(np.vstack([cost.Q_terminal for cost in costs])),
-        F(block_diagonal([M.T for M in (own or (A,) * k)])),
-        block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
-        block_diagonal(Bs), block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
+        F(block_diagonal([mT(M) for M in (own or (A,) * k)])),
+        block_diagonal([c.R_inverse @ mT(B) for B, c in zip(Bs, costs)]),
+        block_diagonal(Bs), block_diagonal([cost.R for cost in costs]),
+        np.concatenate(Bs, axis=-1),
         bounds, tuple(j * n for j in range(k + 1)), np.array(starts, dtype=np.intp))
 
 
@@ -524,9 +455,9 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[NashCos
 
     Parameters
     ----------
-    A : ndarray, shape (n, n)
+    A : ndarray, shape (n, n), or (T, n, n) per step
     Bs : tuple of ndarray
-        The followers' input matrices :math:`B^j` (n, m_j).
+        The followers' input matrices :math:`B^j` (n, m_j), per step with ``A``.
     costs : tuple of QuadraticCost
         The responding followers' costs.
     T : int
@@ -539,33 +470,40 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[NashCos
     -------
     NashRiccati
     """
-    n, k = A.shape[0], len(costs)
+    n, k = A.shape[-1], len(costs)
     nb = nash_blocks(A, Bs, costs) if blocks is None else blocks
-    S, rhs, Q, AkT = nb.S, nb.rhs, nb.Q, nb.AkT
+    Q = nb.Q
+
+    def steps(M: FloatArray) -> list[FloatArray]:
+        return list(M) if M.ndim == 3 else [M] * T      # per-step dynamics, or constant
+
+    Ss, rhss, AkTs = steps(nb.S), steps(nb.rhs), steps(nb.AkT)
     # Pi_t stacked as (k n, n); A^T acts on every follower's block: I_k (x) A^T.
     Pis: list[FloatArray] = [nb.Q_terminal] * (T + 1)
-    Ms, Cs, sols = [rhs] * T, [rhs] * T, [rhs] * T
+    Ms, Cs, sols = list(rhss), list(rhss), list(rhss)
     singular = []
     eye, gemm, gesv = np.asfortranarray(np.eye(n)), _gemm, _gesv
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
             P_next = Pis[t + 1]
-            Mt = gemm(1.0, S, P_next, 1.0, eye)                      # I + S Pi_{t+1}
-            sol, info = gesv(Mt, rhs)[2:]
+            Mt = gemm(1.0, Ss[t], P_next, 1.0, eye)                  # I + S Pi_{t+1}
+            sol, info = gesv(Mt, rhss[t])[2:]
             if info != 0:
                 singular.append(t)
-            Ct = gemm(1.0, AkT, P_next)
+            Ct = gemm(1.0, AkTs[t], P_next)
             Pis[t] = gemm(1.0, Ct, sol[:, n:2 * n], 1.0, Q)            # M_t^{-1} A
             Ms[t], Cs[t], sols[t] = Mt, Ct, sol
-        X = np.array(sols)
-        Minv, MS, C = X[:, :, :n], X[:, :, 2 * n:], np.array(Cs)
-        rconds = 1.0 / (_MAX(np.abs(np.array(Ms)).sum(axis=1), axis=1)
+        # (reshaped: T = 0 has no stages but keeps the stages' shapes)
+        X = np.array(sols).reshape(T, n, nb.rhs.shape[-1])
+        Minv, MS, C = X[:, :, :n], X[:, :, 2 * n:], np.array(Cs).reshape(T, k * n, n)
+        rconds = 1.0 / (_MAX(np.abs(np.array(Ms).reshape(T, n, n)).sum(axis=1), axis=1)
                         * _MAX(np.abs(Minv).sum(axis=1), axis=1))
-        HT = nb.AkT.T - np.matmul(MS.transpose(0, 2, 1), C.transpose(0, 2, 1))
+        HT = mT(nb.AkT) - np.matmul(MS.transpose(0, 2, 1), C.transpose(0, 2, 1))
     rconds[~np.isfinite(rconds)] = 0.0
     rconds[singular] = 0.0
-    worst = int(np.argmin(rconds))
-    return NashRiccati(np.array(Pis).reshape(T + 1, k, n, n), float(rconds[worst]), worst,
+    worst = int(np.argmin(rconds)) if T else 0
+    return NashRiccati(np.array(Pis).reshape(T + 1, k, n, n),
+                       float(rconds[worst]) if T else float("inf"), worst,
                        sols, Minv, MS, C, HT, nb)
 
 
@@ -620,10 +558,10 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
                    riccati: NashRiccati | None = None, who: str = "TRUE") -> FollowersPlay:
     r"""The followers' OL Nash response to a whole announced plan (module docstring), k >= 1.
 
-    One follower is k = 1: its best response.  (:func:`follower_open_loop` is
-    the same response for stacks of games and per-step dynamics, which this
-    single-game BLAS sweep does not take; at k = 1, n = 8, T = 250 this
-    sweep takes half its time.)
+    One follower is k = 1: its best response (at n = 8, T = 250 in half the
+    time of the one-follower recursion it replaces).  Stacks of games take
+    the k = 1 path :func:`follower_riccati` and :func:`follower_feedforward`
+    (the Monte Carlo kernel).
 
     With :math:`w_t = M_t^{-1} d_t` and :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`
     the offset sweep is :math:`s_t = C_t w_t + H_t s_{t+1}`,
@@ -634,8 +572,9 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     Parameters
     ----------
     A, B_leader : ndarray, shapes (n, n) and (n, m_L)
+        Dynamics; per step (T, n, n) and (T, n, m_L) (the qp backend).
     Bs : tuple of ndarray
-        The followers' input matrices.
+        The followers' input matrices, per step with ``A``.
     costs : tuple of QuadraticCost
         The responding followers' costs (normally the TRUE ones), linear and
         cross terms included.
@@ -685,7 +624,7 @@ def _lifted_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray,
                       costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray,
                       who: str) -> FollowersPlay:
     """:func:`nash_open_loop` of costs with linear or cross terms (its Notes)."""
-    n, k = A.shape[0], len(costs)
+    n, k = A.shape[-1], len(costs)
     Ah, BLh, *lifted_inputs = lift_dynamics(A, B_leader, *Bs)
     Bhs = tuple(lifted_inputs)
     weights = tuple(LiftedNashCost(*lift_cost(cost), cost.R_inverse) for cost in costs)
@@ -720,7 +659,7 @@ def _swept_play(ric: NashRiccati, B_leader: FloatArray, u_leader: FloatArray,
     with np.errstate(all="ignore"):
         # Plans as rows, (T, c, .), so that every stage's operand is a Fortran-ordered
         # view for BLAS gemm (one call a stage): w_t, g_t, s_t, x_t stored transposed.
-        wT = matmul(matmul(U.transpose(0, 2, 1), B_leader.T),
+        wT = matmul(matmul(U.transpose(0, 2, 1), mT(B_leader)),
                     ric.Minv.transpose(0, 2, 1))                   # (M_t^{-1} d_t)^T
         gT = matmul(wT, ric.C.transpose(0, 2, 1))                  # (C_t w_t)^T
         ss = [np.zeros((k * n, c), order="F")] * (T + 1)
@@ -734,7 +673,7 @@ def _swept_play(ric: NashRiccati, B_leader: FloatArray, u_leader: FloatArray,
         xT = np.array([xt.T for xt in xs])
         pT = matmul(xT, ric.Pi.reshape(T + 1, k * n, n).transpose(0, 2, 1))
         pT += sT
-        uT = matmul(pT[1:], nb.gains.T)
+        uT = matmul(pT[1:], mT(nb.gains))
         np.negative(uT, out=uT)
     if columns:
         return FollowersPlay(xT.transpose(0, 2, 1), uT.transpose(0, 2, 1),

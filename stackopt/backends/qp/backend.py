@@ -89,7 +89,7 @@ from ...exceptions import GameError
 from ...games.bilevel import Bilevel
 from ...games.convex import ConvexGame, PlayerModel, as_convex
 from ...games.lqgame import LQGame, QuadraticCost
-from ...lq.response import follower_open_loop
+from ...lq.response import nash_open_loop
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import SolverStats, Status
 from ...strategy import Strategy
@@ -281,9 +281,9 @@ def _true_response(caches: QPCaches, game: ConvexGame, dyn: Dynamics, uL: FloatA
     if not model.has_constraints and model.quadratic is not None \
             and not model.quadratic.is_plain:
         # Linear or cross terms: the response is affine, not a map of (plan, x0).
-        u, _, _ = follower_open_loop(dyn.A, dyn.B_leader, dyn.B_follower, model.quadratic,
-                                     uL[..., None], x0[:, None], time_varying=True)
-        return u[..., 0], Status.OPTIMAL, "closed_form", "riccati"
+        play = nash_open_loop(dyn.A, dyn.B_leader, (dyn.B_follower,), (model.quadratic,),
+                              uL, x0)
+        return play.u_stacked, Status.OPTIMAL, "closed_form", "riccati"
     if not model.has_constraints and model.quadratic is not None and model.quadratic.is_plain:
         M = cached_response_map(caches, dyn, model.quadratic)
         uF = (M @ np.concatenate([uL.reshape(-1), x0])).reshape(game.horizon, game.m_follower)
@@ -295,7 +295,7 @@ def _true_response(caches: QPCaches, game: ConvexGame, dyn: Dynamics, uL: FloatA
 def response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     r"""The unconstrained follower's BR as one matrix: :math:`\mathbf u^F = M [\mathbf u^L; x_0]`.
 
-    :func:`stackopt.lq.response.follower_open_loop` (time-varying) run on the unit
+    :func:`stackopt.lq.response.nash_open_loop` (per-step dynamics) run on the unit
     columns of :math:`w = [\mathbf u^L; x_0]` all at once: the plan of column
     :math:`j \le m_L T` is the j-th unit leader input with :math:`x_0 = 0`,
     the last n columns are the unit initial states with a zero plan.  Costs
@@ -313,8 +313,7 @@ def response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     for t in range(T):
         U[t, :, t * mL:(t + 1) * mL] = np.eye(mL)
     X0 = np.hstack([np.zeros((n, k)), np.eye(n)])
-    u, _, _ = follower_open_loop(dyn.A, dyn.B_leader, dyn.B_follower, cost, U, X0,
-                                 time_varying=True)
+    u = nash_open_loop(dyn.A, dyn.B_leader, (dyn.B_follower,), (cost,), U, X0).u_stacked
     return u.reshape(T * mF, k + n)
 
 
