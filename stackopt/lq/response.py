@@ -478,7 +478,7 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[NashCos
         return list(M) if M.ndim == 3 else [M] * T      # per-step dynamics, or constant
 
     Ss, rhss, AkTs = steps(nb.S), steps(nb.rhs), steps(nb.AkT)
-    # Pi_t stacked as (k n, n); A^T acts on every follower's block: I_k (x) A^T.
+    # Pi_t stacked as (k n, n); follower j's block moves by its A^{j T} (AkT).
     Pis: list[FloatArray] = [nb.Q_terminal] * (T + 1)
     Ms, Cs, sols = list(rhss), list(rhss), list(rhss)
     singular = []
