@@ -294,7 +294,8 @@ def arrow(first: FloatArray, others: Sequence[FloatArray]) -> FloatArray:
     :math:`[[U, L_1, \dots, L_k], [L_1, 0, \dots], \dots, [L_k, 0, \dots]]`
     (k = 1: :math:`[[U, L], [L, 0]]`).
     """
-    shape = np.broadcast_shapes(first.shape, *(M.shape for M in others))
+    shape = first.shape if all(M.shape == first.shape for M in others) else \
+        np.broadcast_shapes(first.shape, *(M.shape for M in others))   # (its call costs 6 us)
     n, k = shape[-1], len(others)
     out = np.zeros(shape[:-2] + ((k + 1) * n, (k + 1) * n))
     out[..., :n, :n] = first
@@ -310,11 +311,13 @@ def block_diagonal(blocks: Sequence[FloatArray]) -> FloatArray:
     (scipy.linalg.block_diag's array-API dispatch costs 60 us at these
     sizes, and it takes no stacks.)
     """
-    lead = np.broadcast_shapes(*(M.shape[:-2] for M in blocks))
-    rows, cols = (np.cumsum([0] + [M.shape[axis] for M in blocks]) for axis in (-2, -1))
-    out = np.zeros(lead + (rows[-1], cols[-1]))
-    for M, r, c in zip(blocks, rows, cols):
+    lead = np.broadcast_shapes(*(M.shape[:-2] for M in blocks)) \
+        if any(M.ndim > 2 for M in blocks) else ()
+    out = np.zeros(lead + (sum(M.shape[-2] for M in blocks), sum(M.shape[-1] for M in blocks)))
+    r = c = 0
+    for M in blocks:
         out[..., r:r + M.shape[-2], c:c + M.shape[-1]] = M
+        r, c = r + M.shape[-2], c + M.shape[-1]
     return out
 
 

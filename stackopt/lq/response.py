@@ -612,7 +612,10 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     ------
     NashNotUnique
         If a pivot :math:`M_t` is singular (reciprocal condition below
-        :data:`NASH_RCOND`).
+        :data:`NASH_RCOND`), with k >= 2 followers.  One follower's problem
+        is strictly convex (:math:`R \succ 0`, :math:`Q \succeq 0`): its
+        response is unique, and an ill-conditioned pivot (extreme data) only
+        costs accuracy, which the callers' KKT residuals grade.
     """
     if any(not cost.is_plain for cost in costs):
         return _lifted_open_loop(A, B_leader, Bs, costs, u_leader, x0, who)
@@ -648,7 +651,7 @@ def _swept_play(ric: NashRiccati, B_leader: FloatArray, u_leader: FloatArray,
                 x0: FloatArray, who: str) -> FollowersPlay:
     """The play of :func:`nash_open_loop` from the followers' sweep ``ric``."""
     T, k, n = u_leader.shape[0], ric.Pi.shape[1], ric.Pi.shape[-1]
-    if not ric.rcond >= NASH_RCOND:
+    if k > 1 and not ric.rcond >= NASH_RCOND:
         raise not_unique(who, f"at stage {ric.worst} (open loop)", ric.rcond)
     columns = u_leader.ndim == 3        # several plans at once, one per column
     U = u_leader if columns else u_leader[..., None]
