@@ -27,14 +27,14 @@ import stackopt as so
 from stackopt import NashNotUnique
 from stackopt.lq import reference as ref
 from stackopt.lq.fse import feedback_sweep, fse
-from stackopt.lq.olse import olse, olse_blocks, olse_controls, olse_low_rank
+from stackopt.lq.olse import olse, olse_blocks, olse_controls
 from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.response import (
-    follower_play_open_loop,
     input_weights,
     nash_open_loop,
     nash_riccati,
 )
+from stackopt.lq.tpbvp import low_rank_coupling
 
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
@@ -167,8 +167,9 @@ def test_each_followers_play_is_its_own_best_response_to_the_others(
         others = [i for i in range(game.n_followers) if i != j]
         drive_B = np.hstack([game.B_leader] + [game.B_followers[i] for i in others])
         drive_u = np.hstack([res.u_leader] + [res.u_follower[i] for i in others])
-        best = follower_play_open_loop(game.A, drive_B, B, cost, drive_u, x0)
-        assert rel_err(res.u_follower[j], best.u) <= FOLLOWERS["nash_vs_best_response"]
+        best = nash_open_loop(game.A, drive_B, (B,), (cost,), drive_u, x0)
+        assert rel_err(res.u_follower[j], best.u_stacked) \
+            <= FOLLOWERS["nash_vs_best_response"]
 
 
 @pytest.mark.parametrize("case", FB_CASES)
@@ -232,9 +233,10 @@ def test_the_k_follower_code_at_k1_is_the_two_player_code() -> None:
     assert rel_err(fb.K_followers, two.K_follower) <= FOLLOWERS["k1_vs_lqcore"]
     play = nash_open_loop(game.A, game.B_leader, game.B_followers, game.followers,
                           uL, x0)
-    br = follower_play_open_loop(game.A, game.B_leader, single.B_follower,
-                                 single.follower, uL, x0)
-    assert rel_err(play.u[0], br.u) <= FOLLOWERS["k1_vs_lqcore"]
+    # the two-player OL response is the k = 1 case itself: against its sparse KKT solve
+    br, _, _ = ref.follower_open_loop_sparse(single.A, single.B_follower, single.follower,
+                                             (uL @ single.B_leader.T)[..., None], x0[:, None])
+    assert rel_err(play.u[0], br[..., 0]) <= FOLLOWERS["k1_vs_lqcore"]
 
 
 # ------------------------------------------------------------------ cached sweeps
@@ -276,7 +278,8 @@ def test_a_game_solved_before_gives_the_numbers_of_a_game_never_solved(radius: f
 def test_the_olse_low_rank_factors_give_its_input_coupling() -> None:
     game, beliefs, _ = random_followers_game(5, 3, 3, 4, 1.5)
     _, Sc, _, _ = olse_blocks(game, tuple(beliefs))
-    G, Hinv = olse_low_rank(game, tuple(beliefs))
+    G, Hinv = low_rank_coupling(game.B_leader, game.B_followers, game.leader.R,
+                                [b.R for b in beliefs])
     assert rel_err(G @ np.linalg.solve(Hinv, G.T), Sc) <= FOLLOWERS["low_rank_factors"]
 
 

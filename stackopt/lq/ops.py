@@ -39,7 +39,7 @@ paths.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
@@ -288,23 +288,37 @@ def mv(M: FloatArray, v: FloatArray) -> FloatArray:
     return np.matmul(M, v[..., None])[..., 0]
 
 
-def coupled(upper: FloatArray, lower: FloatArray) -> FloatArray:
-    """The TPBVP block :math:`[[U, L], [L, 0]]` for stacks U, L (..., n, n)."""
-    shape = np.broadcast_shapes(upper.shape, lower.shape)
-    n = shape[-1]
-    out = np.zeros(shape[:-2] + (2 * n, 2 * n))
-    out[..., :n, :n] = upper
-    out[..., :n, n:] = lower
-    out[..., n:, :n] = lower
+def arrow(first: FloatArray, others: Sequence[FloatArray]) -> FloatArray:
+    r"""The TPBVP's "arrow" block: ``first`` at (0, 0), ``others[j]`` at (0, j+1) and (j+1, 0).
+
+    For stacks (..., n, n) broadcast together: the (k+1)n matrix
+    :math:`[[U, L_1, \dots, L_k], [L_1, 0, \dots], \dots, [L_k, 0, \dots]]`
+    (k = 1: :math:`[[U, L], [L, 0]]`).
+    """
+    shape = first.shape if all(M.shape == first.shape for M in others) else \
+        np.broadcast_shapes(first.shape, *(M.shape for M in others))   # (its call costs 6 us)
+    n, k = shape[-1], len(others)
+    out = np.zeros(shape[:-2] + ((k + 1) * n, (k + 1) * n))
+    out[..., :n, :n] = first
+    for j, M in enumerate(others, start=1):
+        out[..., :n, j * n:(j + 1) * n] = M
+        out[..., j * n:(j + 1) * n, :n] = M
     return out
 
 
-def blkdiag2(A: FloatArray) -> FloatArray:
-    r""":math:`\mathrm{blkdiag}(A, A)` for a stack A (..., n, n)."""
-    n = A.shape[-1]
-    out = np.zeros(A.shape[:-2] + (2 * n, 2 * n))
-    out[..., :n, :n] = A
-    out[..., n:, n:] = A
+def block_diagonal(blocks: Sequence[FloatArray]) -> FloatArray:
+    r""":math:`\mathrm{blkdiag}` of (possibly rectangular) blocks, stacks (..., r_i, c_i) too.
+
+    (scipy.linalg.block_diag's array-API dispatch costs 60 us at these
+    sizes, and it takes no stacks.)
+    """
+    lead = np.broadcast_shapes(*(M.shape[:-2] for M in blocks)) \
+        if any(M.ndim > 2 for M in blocks) else ()
+    out = np.zeros(lead + (sum(M.shape[-2] for M in blocks), sum(M.shape[-1] for M in blocks)))
+    r = c = 0
+    for M in blocks:
+        out[..., r:r + M.shape[-2], c:c + M.shape[-1]] = M
+        r, c = r + M.shape[-2], c + M.shape[-1]
     return out
 
 
@@ -378,9 +392,8 @@ def lift_cost(cost: QuadraticCost) -> LiftedCost:
     return LiftedCost(0.5 * (Qr + Qr.T), cost.R, QTh, G)
 
 
-def lift_dynamics(A: FloatArray, B_leader: FloatArray,
-                  B_follower: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    r""":math:`\hat A = \mathrm{blkdiag}(A, 1)` and the inputs with a zero row appended.
+def lift_dynamics(A: FloatArray, *inputs: FloatArray) -> tuple[FloatArray, ...]:
+    r""":math:`\hat A = \mathrm{blkdiag}(A, 1)` and the input matrices with a zero row appended.
 
     Leading (step) axes are kept: ``A`` may be (T, n, n) and the inputs (T, n, m).
     """
@@ -388,11 +401,8 @@ def lift_dynamics(A: FloatArray, B_leader: FloatArray,
     Ah = np.zeros(A.shape[:-2] + (n + 1, n + 1))
     Ah[..., :n, :n] = A
     Ah[..., n, n] = 1.0
-
-    def pad(B: FloatArray) -> FloatArray:
-        return np.concatenate([B, np.zeros(B.shape[:-2] + (1, B.shape[-1]))], axis=-2)
-
-    return Ah, pad(B_leader), pad(B_follower)
+    return (Ah, *(np.concatenate([B, np.zeros(B.shape[:-2] + (1, B.shape[-1]))], axis=-2)
+                  for B in inputs))
 
 
 def is_affine(*costs: QuadraticCost) -> bool:

@@ -1,11 +1,13 @@
-r"""The followers' open-loop best responses to a leader plan: one follower, and k in Nash.
+r"""The followers' open-loop (Nash) response to a leader plan, k >= 1 (one follower: k = 1).
 
-One follower (:func:`follower_riccati`, :func:`follower_open_loop`,
-:func:`follower_play_open_loop`, ...): its Riccati recursion and
-feedforward, batched over leading axes (the Monte Carlo kernel), with
-time-varying dynamics (the qp backend) and linear and cross terms (the
-lifted form of :mod:`stackopt.lq.ops`).  k followers in Nash among
-themselves (:func:`nash_riccati`, :func:`nash_open_loop`), for one game:
+One response: :func:`nash_open_loop` (:func:`nash_riccati`, the sweep
+below), for one game and any k, with per-step dynamics (the qp backend) and
+linear and cross cost terms (in the lifted state, its Notes).  Its k = 1
+case in the follower's control space, :func:`follower_riccati` and
+:func:`follower_feedforward`, is kept as the fast path for stacks of games,
+which the single-game BLAS sweep does not take: the Monte Carlo kernel of
+:mod:`stackopt.montecarlo` (``make run``'s study) and the belief search's
+objective.
 
 One leader, followers :math:`j = 1..k`:
 :math:`x_{t+1} = A x_t + B^L u^L_t + \sum_j B^j u^j_t`, follower j's cost
@@ -66,6 +68,7 @@ from .ops import (
     Steps,
     Xb,
     at,
+    block_diagonal,
     control_input,
     derived,
     lift_cost,
@@ -75,7 +78,6 @@ from .ops import (
     mT,
     mul,
     solve_stack,
-    stack_items,
     stacked_weights,
     tB,
 )
@@ -89,64 +91,9 @@ _MAX = np.maximum.reduce
 
 
 # --------------------------------------------------------------------------
-# Open loop: the follower's best response
+# Open loop, k = 1 for stacks of games (the fast path): the follower's best
+# response with its pivot in the control space
 # --------------------------------------------------------------------------
-
-@dataclass
-class FollowerPlay:
-    r"""The follower's OL best response to a plan, in closed-loop form.
-
-    Attributes
-    ----------
-    u : ndarray, shape (T, m_F)
-        :math:`u^F_t = -K_t x_t - k_t`.
-    x : ndarray, shape (T+1, n)
-        States propagated under that law (numerically stable where the plan
-        alone, re-rolled open loop, would amplify rounding by :math:`|A|^T`).
-    p : ndarray, shape (T+1, n)
-        Costates :math:`p_t = P_t x_t + s_t` (half the value gradient).
-    """
-
-    u: FloatArray
-    x: FloatArray
-    p: FloatArray
-
-    def kkt_residuals(self, A: FloatArray, B_follower: FloatArray,
-                      cost: QuadraticCost) -> dict[str, float]:
-        r"""Local (per-stage) KKT residuals of the follower's problem, relative.
-
-        .. math::
-
-            r^u_t = R u_t + B^\top p_{t+1}, \quad
-            r^p_t = p_t - Q x_t - A^\top p_{t+1}, \quad r^p_T = p_T - Q_T x_T,
-
-        each divided by the size of its terms, so that ~1e-15 means exact.
-
-        Parameters
-        ----------
-        A : ndarray, shape (n, n)
-            State matrix.
-        B_follower : ndarray, shape (n, m_F)
-            Follower input matrix :math:`B`.
-        cost : QuadraticCost
-            The follower cost :math:`(Q, R, Q_T)` the conditions are checked
-            against (normally the TRUE one).
-
-        Returns
-        -------
-        dict of str to float
-            ``"follower_stationarity"``: :math:`\max |r^u|` over
-            :math:`\max(|R u|, |B^\top p|)`; ``"follower_costate"``:
-            :math:`\max(|r^p|)` over :math:`\max(|p|, |Q x|, |A^\top p|)`.
-        """
-        Ru, Bp = self.u @ cost.R.T, self.p[1:] @ B_follower
-        Qx, Ap = self.x[:-1] @ cost.Q.T, self.p[1:] @ A
-        stat = np.abs(Ru + Bp).max() / max(np.abs(Ru).max(), np.abs(Bp).max(), 1e-300)
-        terminal = self.p[-1] - cost.Q_terminal @ self.x[-1]
-        costate = max(np.abs(self.p[:-1] - Qx - Ap).max(), np.abs(terminal).max()) / max(
-            np.abs(self.p).max(), np.abs(Qx).max(), np.abs(Ap).max(), 1e-300)
-        return {"follower_stationarity": float(stat), "follower_costate": float(costate)}
-
 
 class FollowerRiccati(NamedTuple):
     r"""The plan-independent part of the follower's OL best response (:func:`follower_riccati`).
@@ -275,144 +222,6 @@ def follower_feedforward(riccati: FollowerRiccati, B_leader: FloatArray,
     return kappa.array(empty=(0, m, k)), stack
 
 
-def follower_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                       cost: Cost, U: FloatArray, X0: FloatArray, *,
-                       time_varying: bool = False) -> tuple[FloatArray, FloatArray, FloatArray]:
-    r"""The follower's OL best response to plans :math:`u^L_t = U_t` (one per column).
-
-    :func:`follower_riccati` and :func:`follower_feedforward` (:math:`\Phi = I`),
-    then the states under the closed-loop law
-
-    .. math::
-
-        u^F_t = -K_t x_t - \kappa_t, \quad x_{t+1} = A_t x_t + B^L_t U_t + B^F_t u^F_t,
-        \quad p_t = P_t x_t + N_t.
-
-    Everything is linear in (plan, initial state): unit columns give the
-    response as a matrix (:func:`follower_response_map`'s columns, qp's
-    ``response_map``).
-
-    Parameters
-    ----------
-    A, B_leader, B_follower : ndarray
-        Dynamics, shapes (..., n, n), (..., n, m_L), (..., n, m_F), or per step.
-    cost : QuadraticCost or Weights
-        The responding follower cost.
-    U : ndarray, shape (T, ..., m_L, k)
-        Leader plans, column j the plan of column j.
-    X0 : ndarray, shape (..., n, k)
-        Initial states, one per column.
-    time_varying : bool
-        Whether the dynamics carry a leading step axis.
-
-    Returns
-    -------
-    u : ndarray, shape (T, ..., m_F, k)
-        The follower's controls.
-    x : ndarray, shape (T+1, ..., n, k)
-        States under the closed-loop law (stable where re-rolling the plans
-        through :math:`A` would amplify rounding by :math:`|A|^T`).
-    p : ndarray, shape (T+1, ..., n, k)
-        Costates (half the value gradient).
-    """
-    T = U.shape[0]
-    ric = follower_riccati(A, B_follower, cost, T, time_varying=time_varying)
-    kappa, N = follower_feedforward(ric, B_leader, B_follower, U, time_varying=time_varying,
-                                    costates=True)
-    assert N is not None
-    xs = [np.asarray(X0, dtype=float)]
-    us: list[FloatArray] = []
-    for t in range(T):
-        us.append(-mul(ric.K[t], xs[t]) - kappa[t])
-        xs.append(mul(at(A, t, time_varying), xs[t])
-                  + control_input(at(B_leader, t, time_varying), U[t])
-                  + control_input(at(B_follower, t, time_varying), us[t]))
-    x = stack_items(xs)
-    u = stack_items(us) if us else np.zeros((0,) + kappa.shape[1:])
-    return u, x, np.matmul(ric.P, x) + N
-
-
-def follower_play_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                            cost: QuadraticCost, u_leader: FloatArray,
-                            x0: FloatArray, *, time_varying: bool = False) -> FollowerPlay:
-    r"""The follower's OL best response to a whole announced leader plan.
-
-    Riccati recursion with the known drive :math:`d_t = B^L u^L_t`
-    (:func:`follower_open_loop` with one column):
-
-    .. math::
-
-        K_t = M_t^{-1} B^\top P_{t+1} A,\ k_t = M_t^{-1} B^\top (P_{t+1} d_t + s_{t+1}),
-        \ M_t = R + B^\top P_{t+1} B, \\
-        P_t = Q + A^\top P_{t+1} (A - B K_t),\
-        s_t = (A - B K_t)^\top (P_{t+1} d_t + s_{t+1}),
-
-    with :math:`P_T = Q_T`, :math:`s_T = 0` and :math:`u^F_t = -K_t x_t - k_t`.
-
-    Parameters
-    ----------
-    A, B_leader, B_follower : ndarray
-        Dynamics, shapes (n, n), (n, m_L) and (n, m_F) (per step, (T, ...),
-        with ``time_varying``).
-    cost : QuadraticCost
-        The follower cost that responds (the TRUE one, or a belief).
-    u_leader : ndarray, shape (T, m_L)
-        The announced leader plan; T is read from it.
-    x0 : ndarray, shape (n,)
-        Initial state.
-    time_varying : bool
-        Whether the dynamics carry a leading step axis.
-
-    Returns
-    -------
-    FollowerPlay
-        Controls, states and costates; the unique minimizer of :math:`J^F`
-        (strictly convex: :math:`R^F \succ 0`).
-
-    Notes
-    -----
-    A cost with linear or cross terms responds in the lifted state
-    :math:`\hat x = [x; 1]` (:func:`lift_cost`): the same recursion with
-    :math:`\hat A - \hat B^F G` and the lifted weights gives
-    :math:`v = u^F + G \hat x`; its costates are the follower's own (the
-    first n coordinates).
-    """
-    if not cost.is_plain:
-        n = A.shape[-1]
-        Ah, BLh, BFh = lift_dynamics(A, B_leader, B_follower)
-        lifted = lift_cost(cost)
-        v, xh, ph = follower_open_loop(Ah - BFh @ lifted.G, BLh, BFh, lifted,
-                                       np.asarray(u_leader, dtype=float)[..., None],
-                                       np.append(np.asarray(x0, dtype=float), 1.0)[:, None],
-                                       time_varying=time_varying)
-        xh, ph = xh[..., 0], ph[..., 0]
-        return FollowerPlay(v[..., 0] - xh[:-1] @ lifted.G.T, xh[:, :n], ph[:, :n])
-    u, x, p = follower_open_loop(A, B_leader, B_follower, cost,
-                                 np.asarray(u_leader, dtype=float)[..., None],
-                                 np.asarray(x0, dtype=float)[:, None],
-                                 time_varying=time_varying)
-    return FollowerPlay(u[..., 0], x[..., 0], p[..., 0])
-
-
-def follower_response_open_loop(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
-                                cost: QuadraticCost, u_leader: FloatArray,
-                                x0: FloatArray) -> FloatArray:
-    """The follower's OL best-response controls.
-
-    Parameters
-    ----------
-    A, B_leader, B_follower, cost, u_leader, x0
-        As in :func:`follower_play_open_loop`.
-
-    Returns
-    -------
-    ndarray, shape (T, m_F)
-        The unique minimizer :math:`u^F` of :math:`J^F` given ``u_leader``
-        (``follower_play_open_loop(...).u``).
-    """
-    return follower_play_open_loop(A, B_leader, B_follower, cost, u_leader, x0).u
-
-
 def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
                           cost: QuadraticCost, T: int) -> tuple[FloatArray, FloatArray]:
     r"""The affine BR map :math:`b(u^L) = \hat G u^L + \hat H x_0` (paper eq. br_ol_lq).
@@ -427,7 +236,7 @@ def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: Float
     :math:`\bar R^F = \mathrm{blkdiag}(R^F, \dots, R^F)` (T blocks); the controls
     are stacked in time, :math:`u = [u_0; \dots; u_{T-1}]`.  This is the paper's
     dense formula (the batch cross-check's building block); the same map by
-    the :math:`O(T)` recursion is :func:`follower_open_loop` on unit columns.
+    the :math:`O(T)` recursion is :func:`nash_open_loop` on unit columns.
 
     Parameters
     ----------
@@ -459,9 +268,9 @@ def not_unique(who: str, where: str, rcond: float) -> NashNotUnique:
 
 
 def input_weights(Bs: tuple[FloatArray, ...],
-                  costs: tuple[QuadraticCost, ...]) -> tuple[FloatArray, ...]:
+                  costs: tuple[NashCost, ...]) -> tuple[FloatArray, ...]:
     r""":math:`S_j = B^j (R^j)^{-1} B^{j\top}`, one per follower."""
-    return tuple(B @ cost.R_inverse @ B.T for B, cost in zip(Bs, costs))
+    return tuple(B @ cost.R_inverse @ mT(B) for B, cost in zip(Bs, costs))
 
 
 # --------------------------------------------------------------------------
@@ -469,7 +278,10 @@ def input_weights(Bs: tuple[FloatArray, ...],
 # --------------------------------------------------------------------------
 
 class NashBlocks(NamedTuple):
-    r"""The constant blocks of k followers' OL Nash response (:func:`nash_blocks`).
+    r"""The blocks of k followers' OL Nash response (:func:`nash_blocks`).
+
+    With per-step dynamics every block made of :math:`A` or :math:`B^j`
+    carries a leading step axis (T, ...), not in Fortran order.
 
     Attributes
     ----------
@@ -481,7 +293,8 @@ class NashBlocks(NamedTuple):
     Q, Q_terminal : ndarray, shape (k n, n)
         The followers' weights, stacked.
     AkT : ndarray, shape (k n, k n)
-        :math:`I_k \otimes A^\top`.
+        :math:`\mathrm{blkdiag}_j(A^{j\top})`, :math:`I_k \otimes A^\top` without
+        cross terms (:func:`nash_open_loop`).
     gains : ndarray, shape (sum m_j, k n)
         :math:`\mathrm{blkdiag}_j((R^j)^{-1} B^{j\top})`: the stacked controls
         are :math:`u_t = -` ``gains`` :math:`p_{t+1}`.
@@ -511,24 +324,55 @@ class NashBlocks(NamedTuple):
     check_starts: NDArray[np.intp]
 
 
-def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...],
-                costs: tuple[QuadraticCost, ...]) -> NashBlocks:
-    """The constant blocks of the followers' OL Nash response (:class:`NashBlocks`)."""
-    n, k = A.shape[0], len(costs)
-    S = np.hstack(input_weights(Bs, costs))                      # (n, k n)
-    bounds = tuple(int(b) for b in np.cumsum([0] + [B.shape[1] for B in Bs]))
+class LiftedNashCost(NamedTuple):
+    r"""Follower j's weights in the lifted state :math:`\hat x = [x; 1]` (:func:`lift_cost`).
+
+    Attributes
+    ----------
+    Q, R, Q_terminal, G : ndarray
+        Those of :class:`~stackopt.lq.ops.LiftedCost`.
+    R_inverse : ndarray
+        The follower's :math:`R^{-1}` (its cost's own, cached).
+    """
+
+    Q: FloatArray
+    R: FloatArray
+    Q_terminal: FloatArray
+    G: FloatArray
+    R_inverse: FloatArray
+
+
+#: A responding follower's weights: its cost, or their lifted form.
+NashCost = QuadraticCost | LiftedNashCost
+
+
+def nash_blocks(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[NashCost, ...], *,
+                own: tuple[FloatArray, ...] | None = None) -> NashBlocks:
+    """The blocks of the followers' OL Nash response (:class:`NashBlocks`).
+
+    ``A`` is the map of the state, ``own[j]`` the one of follower j's
+    costate equation (default ``A`` for every follower; they differ with
+    cross terms, :func:`nash_open_loop`).  ``A`` of shape (T, n, n) means
+    per-step dynamics (the inputs and ``own`` per step too): the blocks then
+    carry the step axis.
+    """
+    n, k = A.shape[-1], len(costs)
+    S = np.concatenate(input_weights(Bs, costs), axis=-1)         # (n, k n)
+    bounds = tuple(int(b) for b in np.cumsum([0] + [B.shape[-1] for B in Bs]))
     m = bounds[-1]
     # three (T, sum m_j) arrays (stationarity), then three (T, k n) ones (costates)
     starts = [w + b for w in (0, m, 2 * m) for b in bounds[:-1]]
     starts += [3 * m + w + j * n for w in (0, k * n, 2 * k * n) for j in range(k)]
-    F = np.asfortranarray   # the sweep's BLAS operands, handed over without copies
+    # The sweep's BLAS operands, handed over without copies (per step: copied by f2py).
+    F = np.asarray if A.ndim == 3 else np.asfortranarray
     return NashBlocks(
-        F(S), F(np.hstack([np.eye(n), A, S])),
+        F(S), F(np.concatenate([np.broadcast_to(np.eye(n), A.shape), A, S], axis=-1)),
         F(np.vstack([cost.Q for cost in costs])),
         F(np.vstack([cost.Q_terminal for cost in costs])),
-        F(blocks_diagonal(A.T, k)),
-        _block_diagonal([c.R_inverse @ B.T for B, c in zip(Bs, costs)]),
-        _block_diagonal(list(Bs)), _block_diagonal([cost.R for cost in costs]), np.hstack(Bs),
+        F(block_diagonal([mT(M) for M in (own or (A,) * k)])),
+        block_diagonal([c.R_inverse @ mT(B) for B, c in zip(Bs, costs)]),
+        block_diagonal(Bs), block_diagonal([cost.R for cost in costs]),
+        np.concatenate(Bs, axis=-1),
         bounds, tuple(j * n for j in range(k + 1)), np.array(starts, dtype=np.intp))
 
 
@@ -554,18 +398,6 @@ def followers_riccati(game: LQGame, costs: tuple[QuadraticCost, ...],
         return ric
 
     return derived(cache, game, "riccati", costs, make)[0]
-
-
-def _block_diagonal(blocks: list[FloatArray]) -> FloatArray:
-    r""":math:`\mathrm{blkdiag}` of (possibly rectangular) blocks.
-
-    (scipy.linalg.block_diag's array-API dispatch costs 60 us at these sizes.)
-    """
-    rows, cols = (np.cumsum([0] + [M.shape[axis] for M in blocks]) for axis in (0, 1))
-    out = np.zeros((rows[-1], cols[-1]))
-    for M, r, c in zip(blocks, rows, cols):
-        out[r:r + M.shape[0], c:c + M.shape[1]] = M
-    return out
 
 
 @dataclass
@@ -610,7 +442,7 @@ class NashRiccati:
         return np.array([sol[:, n:2 * n] for sol in self.solutions])
 
 
-def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
+def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[NashCost, ...],
                  T: int, *, blocks: NashBlocks | None = None) -> NashRiccati:
     r"""The open-loop Nash Riccati sweep of the followers (module docstring).
 
@@ -624,9 +456,9 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
 
     Parameters
     ----------
-    A : ndarray, shape (n, n)
+    A : ndarray, shape (n, n), or (T, n, n) per step
     Bs : tuple of ndarray
-        The followers' input matrices :math:`B^j` (n, m_j).
+        The followers' input matrices :math:`B^j` (n, m_j), per step with ``A``.
     costs : tuple of QuadraticCost
         The responding followers' costs.
     T : int
@@ -639,43 +471,41 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[Quadrat
     -------
     NashRiccati
     """
-    n, k = A.shape[0], len(costs)
+    n, k = A.shape[-1], len(costs)
     nb = nash_blocks(A, Bs, costs) if blocks is None else blocks
-    S, rhs, Q, AkT = nb.S, nb.rhs, nb.Q, nb.AkT
-    # Pi_t stacked as (k n, n); A^T acts on every follower's block: I_k (x) A^T.
+    Q = nb.Q
+
+    def steps(M: FloatArray) -> list[FloatArray]:
+        return list(M) if M.ndim == 3 else [M] * T      # per-step dynamics, or constant
+
+    Ss, rhss, AkTs = steps(nb.S), steps(nb.rhs), steps(nb.AkT)
+    # Pi_t stacked as (k n, n); follower j's block moves by its A^{j T} (AkT).
     Pis: list[FloatArray] = [nb.Q_terminal] * (T + 1)
-    Ms, Cs, sols = [rhs] * T, [rhs] * T, [rhs] * T
+    Ms, Cs, sols = list(rhss), list(rhss), list(rhss)
     singular = []
     eye, gemm, gesv = np.asfortranarray(np.eye(n)), _gemm, _gesv
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
             P_next = Pis[t + 1]
-            Mt = gemm(1.0, S, P_next, 1.0, eye)                      # I + S Pi_{t+1}
-            sol, info = gesv(Mt, rhs)[2:]
+            Mt = gemm(1.0, Ss[t], P_next, 1.0, eye)                  # I + S Pi_{t+1}
+            sol, info = gesv(Mt, rhss[t])[2:]
             if info != 0:
                 singular.append(t)
-            Ct = gemm(1.0, AkT, P_next)
+            Ct = gemm(1.0, AkTs[t], P_next)
             Pis[t] = gemm(1.0, Ct, sol[:, n:2 * n], 1.0, Q)            # M_t^{-1} A
             Ms[t], Cs[t], sols[t] = Mt, Ct, sol
-        X = np.array(sols)
-        Minv, MS, C = X[:, :, :n], X[:, :, 2 * n:], np.array(Cs)
-        rconds = 1.0 / (_MAX(np.abs(np.array(Ms)).sum(axis=1), axis=1)
+        # (reshaped: T = 0 has no stages but keeps the stages' shapes)
+        X = np.array(sols).reshape(T, n, nb.rhs.shape[-1])
+        Minv, MS, C = X[:, :, :n], X[:, :, 2 * n:], np.array(Cs).reshape(T, k * n, n)
+        rconds = 1.0 / (_MAX(np.abs(np.array(Ms).reshape(T, n, n)).sum(axis=1), axis=1)
                         * _MAX(np.abs(Minv).sum(axis=1), axis=1))
-        HT = nb.AkT.T - np.matmul(MS.transpose(0, 2, 1), C.transpose(0, 2, 1))
+        HT = mT(nb.AkT) - np.matmul(MS.transpose(0, 2, 1), C.transpose(0, 2, 1))
     rconds[~np.isfinite(rconds)] = 0.0
     rconds[singular] = 0.0
-    worst = int(np.argmin(rconds))
-    return NashRiccati(np.array(Pis).reshape(T + 1, k, n, n), float(rconds[worst]), worst,
+    worst = int(np.argmin(rconds)) if T else 0
+    return NashRiccati(np.array(Pis).reshape(T + 1, k, n, n),
+                       float(rconds[worst]) if T else float("inf"), worst,
                        sols, Minv, MS, C, HT, nb)
-
-
-def blocks_diagonal(M: FloatArray, count: int) -> FloatArray:
-    r""":math:`I_{count} \otimes M` (np.kron's general product costs more at these sizes)."""
-    r, c = M.shape
-    out = np.zeros((count * r, count * c))
-    for i in range(count):
-        out[i * r:(i + 1) * r, i * c:(i + 1) * c] = M
-    return out
 
 
 class FollowersPlay(NamedTuple):
@@ -727,7 +557,12 @@ def _follower_axis(x: FloatArray) -> int:
 def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
                    costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray, *,
                    riccati: NashRiccati | None = None, who: str = "TRUE") -> FollowersPlay:
-    r"""The followers' OL Nash response to a whole announced plan (module docstring).
+    r"""The followers' OL Nash response to a whole announced plan (module docstring), k >= 1.
+
+    One follower is k = 1: its best response (at n = 8, T = 250 in half the
+    time of the one-follower recursion it replaces).  Stacks of games take
+    the k = 1 path :func:`follower_riccati` and :func:`follower_feedforward`
+    (the Monte Carlo kernel).
 
     With :math:`w_t = M_t^{-1} d_t` and :math:`C_t = (I_k \otimes A^\top) \Pi_{t+1}`
     the offset sweep is :math:`s_t = C_t w_t + H_t s_{t+1}`,
@@ -738,15 +573,18 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     Parameters
     ----------
     A, B_leader : ndarray, shapes (n, n) and (n, m_L)
+        Dynamics; per step (T, n, n) and (T, n, m_L) (the qp backend).
     Bs : tuple of ndarray
-        The followers' input matrices.
+        The followers' input matrices, per step with ``A``.
     costs : tuple of QuadraticCost
-        The responding followers' costs (normally the TRUE ones).
+        The responding followers' costs (normally the TRUE ones), linear and
+        cross terms included.
     u_leader : ndarray, shape (T, m_L), or (T, m_L, c)
         The plan, or c plans as columns; T is read from it.
     x0 : ndarray, shape (n,), or (n, c) with c plans
     riccati : NashRiccati, optional
-        :func:`nash_riccati` of these followers, when the caller has it.
+        :func:`nash_riccati` of these followers, when the caller has it
+        (costs without linear or cross terms; the others are swept afresh).
     who : str
         Which followers, for the refusal's message.
 
@@ -757,15 +595,64 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
         map :math:`M_t^{-1} A` (with c plans: one column each, ``u`` of
         shapes (T, m_j, c), ``x`` and ``p`` (T+1, n, c)).
 
+    Notes
+    -----
+    Linear and cross terms: follower j's stationarity
+    :math:`R^j u^j_t + S^{j\top} x_t + r^j + B^{j\top} p^j_{t+1} = 0` makes
+    :math:`u^j_t = v^j_t - G^j \hat x_t` in the lifted state
+    :math:`\hat x = [x; 1]` (:func:`lift_cost`), so that the state moves by
+    :math:`\bar A = \hat A - \sum_j \hat B^j G^j` and follower j's costate
+    by its own :math:`A^j = \hat A - \hat B^j G^j` (the others' controls are
+    given sequences in its problem): the sweep above with the lifted weights,
+    :math:`\bar A` in :math:`[I, \bar A, S]` and
+    :math:`\mathrm{blkdiag}_j(A^{j\top})` for :math:`I_k \otimes A^\top`
+    (at k = 1 the lifted best response of one follower).  The costates are
+    the first n coordinates of the lifted ones.
+
     Raises
     ------
     NashNotUnique
         If a pivot :math:`M_t` is singular (reciprocal condition below
-        :data:`NASH_RCOND`).
+        :data:`NASH_RCOND`), with k >= 2 followers.  One follower's problem
+        is strictly convex (:math:`R \succ 0`, :math:`Q \succeq 0`): its
+        response is unique, and an ill-conditioned pivot (extreme data) only
+        costs accuracy, which the callers' KKT residuals grade.
     """
-    T, n, k = u_leader.shape[0], A.shape[0], len(costs)
-    ric = nash_riccati(A, Bs, costs, T) if riccati is None else riccati
-    if not ric.rcond >= NASH_RCOND:
+    if any(not cost.is_plain for cost in costs):
+        return _lifted_open_loop(A, B_leader, Bs, costs, u_leader, x0, who)
+    ric = nash_riccati(A, Bs, costs, u_leader.shape[0]) if riccati is None else riccati
+    return _swept_play(ric, B_leader, u_leader, x0, who)
+
+
+def _lifted_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ...],
+                      costs: tuple[QuadraticCost, ...], u_leader: FloatArray, x0: FloatArray,
+                      who: str) -> FollowersPlay:
+    """:func:`nash_open_loop` of costs with linear or cross terms (its Notes)."""
+    n, k = A.shape[-1], len(costs)
+    Ah, BLh, *lifted_inputs = lift_dynamics(A, B_leader, *Bs)
+    Bhs = tuple(lifted_inputs)
+    weights = tuple(LiftedNashCost(*lift_cost(cost), cost.R_inverse) for cost in costs)
+    own = tuple(Ah - B @ w.G for B, w in zip(Bhs, weights))
+    A_state = Ah.copy()
+    for B, w in zip(Bhs, weights):
+        A_state -= B @ w.G
+    ric = nash_riccati(A_state, Bhs, weights, u_leader.shape[0],
+                       blocks=nash_blocks(A_state, Bhs, weights, own=own))
+    x0 = np.asarray(x0, dtype=float)
+    play = _swept_play(ric, BLh, u_leader, np.concatenate([x0, np.ones((1,) + x0.shape[1:])]),
+                       who)
+    G, xh = np.vstack([w.G for w in weights]), play.x
+    u = play.u_stacked - (np.matmul(G, xh[:-1]) if xh.ndim == 3 else xh[:-1] @ G.T)
+    own_coordinates = [j * (n + 1) + i for j in range(k) for i in range(n)]
+    return FollowersPlay(xh[:, :n], u, play.p_stacked[:, own_coordinates],
+                         nash_blocks(A, Bs, costs))
+
+
+def _swept_play(ric: NashRiccati, B_leader: FloatArray, u_leader: FloatArray,
+                x0: FloatArray, who: str) -> FollowersPlay:
+    """The play of :func:`nash_open_loop` from the followers' sweep ``ric``."""
+    T, k, n = u_leader.shape[0], ric.Pi.shape[1], ric.Pi.shape[-1]
+    if k > 1 and not ric.rcond >= NASH_RCOND:
         raise not_unique(who, f"at stage {ric.worst} (open loop)", ric.rcond)
     columns = u_leader.ndim == 3        # several plans at once, one per column
     U = u_leader if columns else u_leader[..., None]
@@ -776,7 +663,7 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     with np.errstate(all="ignore"):
         # Plans as rows, (T, c, .), so that every stage's operand is a Fortran-ordered
         # view for BLAS gemm (one call a stage): w_t, g_t, s_t, x_t stored transposed.
-        wT = matmul(matmul(U.transpose(0, 2, 1), B_leader.T),
+        wT = matmul(matmul(U.transpose(0, 2, 1), mT(B_leader)),
                     ric.Minv.transpose(0, 2, 1))                   # (M_t^{-1} d_t)^T
         gT = matmul(wT, ric.C.transpose(0, 2, 1))                  # (C_t w_t)^T
         ss = [np.zeros((k * n, c), order="F")] * (T + 1)
@@ -790,7 +677,7 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
         xT = np.array([xt.T for xt in xs])
         pT = matmul(xT, ric.Pi.reshape(T + 1, k * n, n).transpose(0, 2, 1))
         pT += sT
-        uT = matmul(pT[1:], nb.gains.T)
+        uT = matmul(pT[1:], mT(nb.gains))
         np.negative(uT, out=uT)
     if columns:
         return FollowersPlay(xT.transpose(0, 2, 1), uT.transpose(0, 2, 1),

@@ -62,7 +62,7 @@ from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
 from ..lq.fse import affine_feedback_rollout, follower_feedback, follower_feedback_affine
-from ..lq.response import follower_play_open_loop
+from ..lq.response import nash_open_loop
 from ..lq.rollout import closed_loop, feedback_rollout
 from ..residuals import follower_key, relative
 from ..residuals.lq import (
@@ -132,8 +132,8 @@ def _realize_lq_follower(game: LQGame, x0: FloatArray, strategy: Strategy, *,
 
     Open loop: when the leader planned against the truth and the anticipated
     play passes the TRUE follower's KKT check, it is the play (it IS the
-    unique best response); otherwise the follower's Riccati closed-loop law
-    (:func:`stackopt.lq.response.follower_play_open_loop`) gives the response and
+    unique best response); otherwise the follower's open-loop response
+    (:func:`stackopt.lq.response.nash_open_loop`, k = 1) gives the controls and
     the states.  Feedback: the same with the follower's DP equations and
     :func:`stackopt.lq.fse.follower_feedback`, rolled out in closed loop; a
     strategy with ``V_leader`` has the leader's conditions checked here too,
@@ -153,9 +153,9 @@ def _realize_lq_follower(game: LQGame, x0: FloatArray, strategy: Strategy, *,
                 checked, costs = check(x, uL, uF, p)
             if not checked or not max(checked["follower_stationarity"],
                                       checked["follower_costate"]) <= tol:
-                play = follower_play_open_loop(A, BL, BF, truth, uL, x0)
-                x, uF = play.x, play.u
-                checked, costs = check(x, uL, uF, play.p)
+                play = nash_open_loop(A, BL, (BF,), (truth,), uL, x0)
+                x, uF = play.x, play.u_stacked
+                checked, costs = check(x, uL, uF, play.p_stacked)
             assert x is not None and uF is not None
             residuals.update(checked)
             return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, costs=costs)
