@@ -631,7 +631,111 @@ def test_nonlinear_followers_with_a_wrong_belief_respond_with_their_truth() -> N
 
 def test_options_the_general_formulation_does_not_take_are_refused() -> None:
     c = _constrained(40, 3, 2, 8, 1.3, fraction=0.5)
-    with pytest.raises(so.GameError, match="initial_guess and starts"):
-        so.solve(c["game"], c["x0"], backend="casadi", starts=3)
     with pytest.raises(so.GameError, match="info='feedback'"):
         so.solve(c["game"], c["x0"], "feedback", backend="casadi")
+
+
+# ------------------------------------------- starts, warm starts and initial guesses, k = 2
+
+def _bounded_lq(seed: int) -> tuple[ConvexGame, np.ndarray]:
+    """An LQ game whose follower 0 has active constant bounds (the MX formulation)."""
+    game, _, x0 = random_followers_game(seed, 3, 2, 8, 1.3)
+    free = so.solve(game, x0, backend="lq")
+    cap = 0.5 * float(np.max(np.abs(free.u_follower[0])))
+    m0 = game.m_followers[0]
+    bounds = dict(u_lower=-np.full(m0, cap), u_upper=np.full(m0, cap))
+    return game.to_convex(follower=[bounds, None]), x0
+
+
+def _start_games() -> dict[str, tuple[Any, np.ndarray]]:
+    c = _constrained(40, 3, 2, 8, 1.3, fraction=0.5)
+    game, x0, _ = _unicycles()
+    return {"bounded_lq": _bounded_lq(20), "convex": (c["game"], c["x0"]),
+            "nonlinear": (game, x0)}
+
+
+@pytest.mark.parametrize("kind", ["bounded_lq", "convex", "nonlinear"])
+def test_followers_multistart_keeps_the_plan_of_one_start(kind: str) -> None:
+    game, x0 = _start_games()[kind]
+    one = _solve(game, x0)
+    four = _solve(game, x0, starts=4)
+    assert one.status.ok and four.status.ok
+    report = four.stats.extra["starts"]
+    assert report["tried"] == 4 and report["succeeded"] == 4
+    assert four.planned_leader_cost <= one.planned_leader_cost + 1e-9 * max(
+        1.0, abs(one.planned_leader_cost))
+    if kind != "nonlinear":   # convex followers: the starts agree on one plan
+        assert rel_err(four.u_leader, one.u_leader) <= 1e-6
+        assert all(c == pytest.approx(one.planned_leader_cost, rel=1e-8)
+                   for c in report["planned_leader_costs"])
+
+
+def _one_stage_followers(sign_true: float) -> tuple[ConvexGame, list[PlayerModel]]:
+    """T = 1, x' = x + u_L + u_1 + u_2, leader (u_L^2 - 1)^2 + (u_1 + u_2) / 4.
+
+    Each TRUE follower j is ``(u_j - sign_true u_L)^2``, each belief the other
+    sign: the belief's play is u_j = -s u_L and the leader anticipates
+    (u^2 - 1)^2 - s u / 2, the one-follower case of test_follower_checks.
+    """
+    leader = PlayerModel(stage_cost=lambda x, uL, uF, t: (uL[0] ** 2 - 1) ** 2
+                         + 0.25 * (uF[0][0] + uF[1][0]), terminal_cost=lambda x: 0)
+
+    def follower(sign: float) -> PlayerModel:
+        return PlayerModel(stage_cost=lambda x, uL, uF, t: (uF[0] - sign * uL[0]) ** 2,
+                           terminal_cost=lambda x: 0)
+
+    game = ConvexGame([[1.0]], [[1.0]], [[[1.0]], [[1.0]]], leader,
+                      [follower(sign_true), follower(sign_true)], 1)
+    return game, [follower(-sign_true), follower(-sign_true)]
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+@pytest.mark.parametrize("starts", [3, 8])
+def test_followers_multistart_keeps_the_plan_best_under_the_belief(sign: float,
+                                                                   starts: int) -> None:
+    game, belief = _one_stage_followers(sign)
+    roots = np.roots([4.0, 0.0, -4.0, -0.5 * sign])
+    minima = [float(r.real) for r in roots if abs(r.imag) < 1e-12 and 12 * r.real ** 2 > 4]
+
+    def anticipated(u: float) -> float:
+        return (u ** 2 - 1) ** 2 - 0.5 * sign * u
+
+    best, other = min(minima, key=anticipated), max(minima, key=anticipated)
+    assert anticipated(other) > anticipated(best) + 0.5
+    res = _solve(game, np.zeros(1), belief=belief, starts=starts)
+    assert res.status is so.Status.OPTIMAL
+    uL = float(res.u_leader[0, 0])
+    assert uL == pytest.approx(best, abs=1e-6)
+    assert res.planned_leader_cost == pytest.approx(anticipated(uL), abs=1e-9)
+    assert res.stats.extra["starts"]["tried"] == starts
+    for u in res.u_follower:   # realized against the TRUE followers, u_j = s u_L
+        assert float(u[0, 0]) == pytest.approx(sign * uL, abs=1e-6)
+    # the truth prefers the other plan: the leader chose by its belief
+    assert (other ** 2 - 1) ** 2 + 0.5 * sign * other < res.leader_cost
+
+
+@pytest.mark.parametrize("kind", ["bounded_lq", "convex", "nonlinear"])
+def test_followers_warm_start_reproduces_the_cold_solve(kind: str) -> None:
+    game, x0 = _start_games()[kind]
+    cold = _solve(game, x0)
+    warm = _solve(game, x0, warm_start=cold)
+    assert cold.status.ok and warm.status is cold.status
+    assert rel_err(warm.u_leader, cold.u_leader) <= 1e-6
+    assert warm.planned_leader_cost == pytest.approx(cold.planned_leader_cost, rel=1e-8)
+
+
+def test_followers_initial_guess_is_taken_and_checked() -> None:
+    game, x0 = _start_games()["convex"]
+    cold = _solve(game, x0)
+    for guess in (cold.u_leader, (cold.u_leader, cold.u_follower),
+                  (cold.u_leader, np.hstack(cold.u_follower))):
+        assert _solve(game, x0, initial_guess=guess).status.ok
+    T = game.horizon
+    with pytest.raises(so.GameError, match=r"initial_guess \(u_leader\)"):
+        so.solve(game, x0, backend="casadi", initial_guess=np.zeros((T + 1, 1)))
+    with pytest.raises(so.GameError, match=r"initial_guess \(u_follower\) must be 2 arrays"):
+        so.solve(game, x0, backend="casadi", initial_guess=(cold.u_leader,
+                                                            [cold.u_follower[0]]))
+    with pytest.raises(so.GameError, match=r"initial_guess \(u_follower\)"):
+        so.solve(game, x0, backend="casadi", starts=3,
+                 initial_guess=(cold.u_leader, np.zeros((T, 1))))

@@ -72,7 +72,9 @@ its KKT residuals, and its optimality gap against
 problem given the others, from the play and from seeded starts for a non-quadratic follower).  A
 non-quadratic follower's convexity in its own controls is checked as with one
 follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
-skips it).  ``warm_start`` is checked but not used.
+skips it).  ``initial_guess`` and ``warm_start`` start IPOPT as with one
+follower, and the multistart's points are put on the believed followers' Nash
+response (:mod:`~stackopt.backends.casadi.starts`).
 """
 
 from __future__ import annotations
@@ -611,14 +613,16 @@ class FollowersProblem:
         return out
 
     def plan(self, x0: FloatArray, beliefs: Any, cached: bool,
-             schedule: tuple[float, ...] = ()) -> Strategy:
+             schedule: tuple[float, ...] = (), w0: FloatArray | None = None) -> Strategy:
         """The leader's plan and the anticipated play, as a stacked :class:`Strategy`.
 
         Its ``leader_residuals`` are the leader NLP's KKT residuals
         (:meth:`leader_residuals`; from the linear system on the equality-QP
         path) and, in the general formulation, the believed followers' own
         (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
-        rest: ``optimal`` means what it means with one follower.
+        rest: ``optimal`` means what it means with one follower.  ``w0``:
+        where IPOPT starts (default 0; not read on the equality-QP path, whose
+        one solution is exact).
         """
         start = time.perf_counter()
         pval = self.parameters(x0, beliefs)
@@ -629,7 +633,7 @@ class FollowersProblem:
             w, _, residuals = solved
             raw, method = "kkt_solve", "followers_kkt_lu"
         else:
-            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE)
+            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE, w0)
             w, lam_g, lam_x, raw, log = run.w, run.lam_g, run.lam_x, run.raw, run.log
             method = "followers_kkt_ipopt"
             if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"

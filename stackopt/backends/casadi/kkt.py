@@ -135,7 +135,7 @@ from .solver import (
     run_solver,
     structure_key,
 )
-from .starts import LeaderStarts, Start
+from .starts import LeaderStarts, Start, plans
 
 
 class CasadiKKTBackend(LeaderStarts):
@@ -364,19 +364,17 @@ class CasadiKKTBackend(LeaderStarts):
         if getattr(game, "has_follower_sequence", False):
             lq = lq_followers_game(game)
             if lq is None and isinstance(game, (ConvexGame, NonlinearGame)):
-                if initial_guess is not None:
-                    raise GameError("initial_guess and starts are not supported with several "
-                                    "followers (the followers' KKT NLP starts from zero)")
                 return self._plan_convex_followers(game, x0, info, belief, dict(
                     tol=tol, max_iter=max_iter, schedule=schedule,
                     solver_options=solver_options, warm_start=warm_start,
-                    check_convexity=bool(check_convexity)))
+                    check_convexity=bool(check_convexity), initial_guess=initial_guess))
             if lq is None:
                 raise GameError(f"the casadi backend solves games with several followers "
                                 f"given as an LQGame, a ConvexGame or a NonlinearGame, got "
                                 f"{type(game).__name__}")
             return self._plan_followers(lq, x0, info, lq_beliefs(game, belief), dict(
-                max_iter=max_iter, warm_start=warm_start, solver_options=solver_options))
+                max_iter=max_iter, warm_start=warm_start, solver_options=solver_options,
+                initial_guess=initial_guess))
         require_single_follower(game, "the casadi backend")
         restarts = check_int(second_order_restarts, "second_order_restarts", 0)
         if isinstance(game, Bilevel):
@@ -478,12 +476,15 @@ class CasadiKKTBackend(LeaderStarts):
 
         Of the options, ``max_iter`` and ``solver_options`` apply (the NLP is
         an equality QP: there is no homotopy, no start to choose);
-        ``warm_start`` is checked and has nothing to do.
+        ``warm_start`` and ``initial_guess`` are checked and have nothing to
+        do (the one solution is exact from any start).
         """
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}; "
                             f"feedback with several followers: backend='lq'")
         check_warm_start(options["warm_start"], game, info)
+        if options["initial_guess"] is not None:
+            plans(game, options["initial_guess"])
         opts: dict[str, Any] = {}
         if options["max_iter"] is not None:
             opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
@@ -518,8 +519,9 @@ class CasadiKKTBackend(LeaderStarts):
         if info != OPEN_LOOP:
             raise GameError(f"the casadi backend solves info='open_loop' only, got {info!r}")
         beliefs = game.check_beliefs(belief)
-        check_warm_start(options["warm_start"], game, info)
+        warm = check_warm_start(options["warm_start"], game, info)
         x0v = game.check_x0(x0)
+        guess = options["initial_guess"]
         opts: dict[str, Any] = {}
         if options["max_iter"] is not None:
             opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
@@ -544,7 +546,17 @@ class CasadiKKTBackend(LeaderStarts):
         prob, cached = problem(beliefs, [f"follower[{j}]" if b is f else f"belief[{j}]"
                                          for j, (b, f) in enumerate(zip(beliefs,
                                                                         game.followers))])
-        strategy = prob.plan(x0v, weights(beliefs), cached, schedule)
+        if guess is None and warm is not None:
+            # The warm plan with the believed followers' Nash response to it and its
+            # multipliers, as a nonlinear solve's warm round with one follower: from the
+            # warm play with zero multipliers the homotopy's first relaxation can walk to
+            # another local solution of the MPCC (0.007 % costlier, n = 3, k = 2, T = 8).
+            guess = self.response_start(game, beliefs, x0v, warm, opts)
+        # IPOPT's start as with one follower (initial_point); zero without a guess or a
+        # warm start (no rolled-out cold start, no fallbacks: see start_rounds)
+        w0 = (None if warm is None and guess is None
+              else self.initial_point(prob.layout, game, x0v, warm, guess))
+        strategy = prob.plan(x0v, weights(beliefs), cached, schedule, w0)
         planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
         truth, _ = problem(game.followers, truth_names)
         cuts = np.cumsum(ms)[:-1]

@@ -482,6 +482,8 @@ class FollowerResponses:
         report = {"raw_status": raw, "x": x, "complementarity": comp}
         if not status.ok:
             return np.full((game.horizon, sum(game.m_followers)), np.nan), status, report
+        # the followers' costates and multipliers, in the leader NLP's order (its start)
+        report["multipliers"] = prob.last_response[prob.layout.slices()["P0"].start:]
         return np.asarray(uF, dtype=float), status, report
 
 

@@ -25,7 +25,7 @@ from ...games.convex import PlayerModel
 from ...games.lqgame import check_int
 from ...games.nonlinear import NonlinearGame
 from ...result import Result
-from ..base import check_warm_start, sample_start
+from ..base import check_warm_start, lq_followers_game, sample_start
 from .nlp import Layout, OLGame, as_open_loop
 from .response import FollowerResponses
 from .solver import OPEN_LOOP, FloatArray
@@ -45,8 +45,15 @@ class Start:
 
 
 def plans(game: OLGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
-    """An initial guess as (u_leader (T, m_L), u_follower (T, m_F) or None), or a GameError."""
-    T, mL, mF = game.horizon, game.m_leader, game.m_follower
+    """An initial guess as (u_leader (T, m_L), the followers' controls or None), or a GameError.
+
+    The followers' controls of a pair ``(u_leader, u_follower)`` are one
+    array (T, m_F) for one follower; for k followers the sequence of their
+    k arrays (T, m_j) or the stacked (T, sum m_j), returned stacked.
+    """
+    T, mL = game.horizon, game.m_leader
+    ms = tuple(game.m_followers)
+    mF = sum(ms)
     uF: Any = None
     uL = guess
     if isinstance(guess, tuple):
@@ -54,6 +61,11 @@ def plans(game: OLGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
             raise GameError(f"initial_guess must be a plan or a pair (u_leader, u_follower), "
                             f"got a tuple of length {len(guess)}")
         uL, uF = guess
+    if getattr(game, "has_follower_sequence", False) and isinstance(uF, (list, tuple)):
+        if len(uF) != len(ms) or any(np.shape(u) != (T, m) for u, m in zip(uF, ms)):
+            raise GameError(f"initial_guess (u_follower) must be {len(ms)} arrays of shapes "
+                            f"{[(T, m) for m in ms]}, got shapes {[np.shape(u) for u in uF]}")
+        uF = np.hstack(uF)
     try:
         a = np.asarray(uL, dtype=float)
         b = None if uF is None else np.asarray(uF, dtype=float)
@@ -92,14 +104,16 @@ class LeaderStarts(FollowerResponses):
         r"""The starts of a solve, in rounds (:func:`stackopt.pipeline.starts.solve_from_starts`).
 
         ``starts > 1``: one round, the multistart: ``initial_guess`` (on a
-        NonlinearGame without one, the cold start below) and ``starts - 1``
-        seeded points (uniform within the bounds where both are finite, in a
-        box of half-width :data:`~stackopt.backends.base.START_RADIUS`
-        ``* max(1, |guess|)`` around the
-        guess elsewhere), each put on the believed follower's response to its
-        plan.  A NonlinearGame without ``initial_guess``: the fallbacks, one
-        round each, taken only when the rounds before end with no ``ok``
-        result: the believed follower's response to the warm plan
+        NonlinearGame with one follower and without a guess, the cold start
+        below) and ``starts - 1`` seeded points (uniform within the leader's
+        and the believed followers' bounds where both are finite, in a box of
+        half-width :data:`~stackopt.backends.base.START_RADIUS`
+        ``* max(1, |guess|)`` around the guess elsewhere), each put on the
+        believed followers' response to its plan (:meth:`believed_response`:
+        one follower's best response, k followers' Nash response).  A
+        NonlinearGame with one follower and without ``initial_guess``: the
+        fallbacks, one round each, taken only when the rounds before end with
+        no ``ok`` result: the believed follower's response to the warm plan
         (:meth:`response_start`; the warm play itself when that response
         fails), the same at the zero plan (the cold start), and
         :data:`FALLBACK_STARTS` points of the seeded multistart around the
@@ -108,32 +122,38 @@ class LeaderStarts(FollowerResponses):
         a saddle, and the second-order restarts from the follower's local
         minimum near it return to the same plan; measured on the unicycle
         study (T = 10), such re-plans were solved from the cold start, and the
-        cold solves that failed so from another multistart point.  None (one
-        plan, as given) otherwise.  Only the leader's belief enters a start.
+        cold solves that failed so from another multistart point.  With k
+        followers a nonlinear solve starts from zero (no fallbacks).  None
+        (one plan, as given) otherwise, and for an open-loop LQ game with k
+        followers (an equality QP: one solution, whatever the start).  Only
+        the leader's data enter a start: its bounds and its belief.
         """
         starts = check_int(starts, "starts", 1)
         seed = check_int(seed, "seed", 0)
         guess = options.get("initial_guess")
         several = getattr(game, "has_follower_sequence", False)
-        if several:
-            if starts != 1:
-                raise GameError("initial_guess and starts are not supported with several "
-                                "followers (the followers' KKT NLP starts from zero)")
-            return None
-        nonlinear = isinstance(game, NonlinearGame) and guess is None
+        nonlinear = isinstance(game, NonlinearGame) and guess is None and not several
         if starts == 1 and not nonlinear:
             return None
-        if info != OPEN_LOOP or isinstance(game, Bilevel):
-            return None  # plan() names the fault
-        cgame, bmodel = as_open_loop(game, belief)
+        if info != OPEN_LOOP or isinstance(game, Bilevel) or (
+                several and lq_followers_game(game) is not None):
+            return None  # plan() names the fault, or solves exactly
+        cgame, models = self.believed(game, belief)
         x0v = cgame.check_x0(x0)
+        if guess is not None:
+            plans(cgame, guess)  # a malformed guess is named before any solve
         opts = self.ipopt_options(options.get("max_iter"), bool(options.get("verbose")),
                                    options.get("solver_options"))
+        # One follower's response at a random plan is not checked convex there; k
+        # followers' Nash response is never checked, and the flag keys the built problem
+        # it shares with the plan.
+        responding = {"check_convexity": several and bool(options.get("check_convexity",
+                                                                      True))}
         cold: list[Any] = []
 
         def cold_start() -> Any:
             if not cold:
-                point = self.response_start(cgame, bmodel, x0v, None, opts)
+                point = self.response_start(cgame, models, x0v, None, opts)
                 cold.append(np.zeros((cgame.horizon, cgame.m_leader)) if point is None
                             else point)
             return cold[0]
@@ -146,53 +166,81 @@ class LeaderStarts(FollowerResponses):
         if starts > 1:
             first = (lambda: {"initial_guess": cold_start()}) if nonlinear else (
                 lambda: {"initial_guess": guess})
-            return [[first, *self._seeded(cgame, bmodel, x0v, starts - 1, seed,
-                                          center if nonlinear else (lambda: guess), opts)]]
+            return [[first, *self._seeded(cgame, models, x0v, starts - 1, seed,
+                                          center if nonlinear else (lambda: guess), opts,
+                                          responding)]]
         rounds: list[list[Callable[[], dict[str, Any]]]] = []
         warm = check_warm_start(options.get("warm_start"), cgame, OPEN_LOOP)
         if warm is not None:
             def warm_start() -> dict[str, Any]:
-                point: Any = self.response_start(cgame, bmodel, x0v, warm, opts)
+                point: Any = self.response_start(cgame, models, x0v, warm, opts)
                 if point is None:  # the warm play itself (its states are its rollout)
                     point = (warm.u_leader, warm.u_follower)
                 return {"initial_guess": point}
             rounds.append([warm_start])
         rounds.append([lambda: {"initial_guess": cold_start(), "warm_start": None}])
         rounds.append([lambda: {"initial_guess": center(), "warm_start": None},
-                       *self._seeded(cgame, bmodel, x0v, FALLBACK_STARTS - 1, seed, center,
-                                     opts, warm_start=None)])
+                       *self._seeded(cgame, models, x0v, FALLBACK_STARTS - 1, seed, center,
+                                     opts, responding, warm_start=None)])
         return rounds
 
-    def _seeded(self, cgame: OLGame, bmodel: PlayerModel, x0v: FloatArray, count: int,
+    @staticmethod
+    def believed(game: Any, belief: Any) -> tuple[OLGame, Any]:
+        """The open-loop game and the believed followers: one model, or k of them (checked)."""
+        if getattr(game, "has_follower_sequence", False):
+            return game, tuple(game.check_beliefs(belief))
+        return as_open_loop(game, belief)
+
+    def believed_response(self, game: OLGame, models: Any, x0: FloatArray, u_leader: FloatArray,
+                          opts: dict[str, Any], **options: Any) -> Start | None:
+        """The believed followers' response to a plan, with its multipliers (None: failed).
+
+        One follower: its best response (:meth:`follower_response`, with its
+        saddle escapes); k followers: their Nash response at the plan
+        (:meth:`~stackopt.backends.casadi.followers.FollowersProblem.respond`).
+        The multipliers are the leader NLP's entries after the controls (see
+        :meth:`initial_point`).
+        """
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            uF, status, report = self.follower_response(game, u_leader, x0, models,
+                                                        solver_options=opts, **options)
+        return Start(u_leader, uF, report["multipliers"]) if status.ok else None
+
+    def _seeded(self, cgame: OLGame, models: Any, x0v: FloatArray, count: int,
                 seed: int, center: Callable[[], Any], opts: dict[str, Any],
-                **extra: Any) -> list[Callable[[], dict[str, Any]]]:
-        """``count`` seeded starts around ``center()``, each on the believed follower's response.
+                responding: dict[str, Any], **extra: Any
+                ) -> list[Callable[[], dict[str, Any]]]:
+        """``count`` seeded starts around ``center()``, each on the believed followers' response.
 
         The points are drawn in order from one generator (``seed``), when the
-        first of them is asked for.
+        first of them is asked for, in the leader's bounds and the believed
+        followers' (``models``: one model, or k); ``responding``: the options
+        of their response (:meth:`believed_response`).
         """
         drawn: list[dict[str, Any]] = []
+        T, off = cgame.horizon, cgame.time_offset
+        believed = models if isinstance(models, tuple) else (models,)
+        mF = sum(cgame.m_followers)
 
         def draw() -> None:
             guess = center()
             rng = np.random.default_rng(seed)
             uL0, uF0 = plans(cgame, guess) if guess is not None else (
-                np.zeros((cgame.horizon, cgame.m_leader)), None)
-            uF_center = np.zeros((cgame.horizon, cgame.m_follower)) if uF0 is None else uF0
-            T, off = cgame.horizon, cgame.time_offset
+                np.zeros((T, cgame.m_leader)), None)
+            uF_center = np.zeros((T, mF)) if uF0 is None else uF0
+            lower, upper = zip(*(model.bounds_over(m, T, off)
+                                 for model, m in zip(believed, cgame.m_followers)))
             boxes = ((uL0, *cgame.leader.bounds_over(cgame.m_leader, T, off)),
-                     (uF_center, *cgame.follower.bounds_over(cgame.m_follower, T, off)))
+                     (uF_center, np.hstack(lower), np.hstack(upper)))
             for _ in range(count):
                 uL, uF = (sample_start(rng, *box) for box in boxes)
-                # Start on the believed follower's best response to the sampled plan: a
-                # point the leader's problem can move from (a random u_follower mostly
-                # lands in the basin of the same local solution, whatever the plan).
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    br, status, report = self.follower_response(
-                        cgame, uL, x0v, bmodel, check_convexity=False, solver_options=opts)
-                point = Start(uL, br, report["multipliers"]) if status.ok else (uL, uF)
-                drawn.append({"initial_guess": point, **extra})
+                # Start on the believed followers' response to the sampled plan: a
+                # point the leader's problem can move from (random followers' controls
+                # mostly land in the basin of the same local solution, whatever the plan).
+                point = self.believed_response(cgame, models, x0v, uL, opts, **responding)
+                drawn.append({"initial_guess": (uL, uF) if point is None else point,
+                              **extra})
 
         def start(k: int) -> dict[str, Any]:
             if not drawn:
@@ -221,46 +269,52 @@ class LeaderStarts(FollowerResponses):
         guess = None if warm is None else warm.u_follower
         if not np.all(np.isfinite(uL)):
             return None
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            uF, status, report = self.follower_response(game, uL, x0, belief,
-                                                        solver_options=opts,
-                                                        initial_guess=guess)
-        return Start(uL, uF, report["multipliers"]) if status.ok else None
+        return self.believed_response(game, belief, x0, uL, opts, initial_guess=guess)
 
     @staticmethod
     def initial_point(layout: Layout, game: OLGame, x0: FloatArray,
                        warm: Result | None, guess: Any) -> FloatArray:
-        """IPOPT's start: the guess (plans, states rolled out), else the warm start, else 0."""
+        """IPOPT's start: the guess (plans, states rolled out), else the warm start, else 0.
+
+        The leader NLP's variables (:attr:`~stackopt.backends.casadi.followers.FollowersProblem.layout`)
+        are the states, the plan, every follower's controls ``U0..``, then
+        the multipliers (each follower's costates, then its inequalities' and
+        equalities'): a :class:`Start`'s multipliers fill that tail.
+        """
         w0 = np.zeros(layout.total)
         sl = layout.slices()
+        ms = tuple(game.m_followers)
+        controls = [sl[f"U{j}"] for j in range(len(ms))]
         if isinstance(guess, Start):
-            # The multipliers are the follower's own at (u_leader, u_follower): the start
-            # satisfies the believed follower's KKT system.
-            nd, nm = sl["P0"].stop - sl["P0"].start, guess.multipliers.size
-            w0[sl["P0"]] = guess.multipliers[:nd]
-            w0[sl["P0"].stop:sl["P0"].stop + nm - nd] = guess.multipliers[nd:]
+            # The multipliers are the followers' own at (u_leader, u_follower): the start
+            # satisfies the believed followers' KKT systems.
+            at = sl["P0"].start
+            w0[at:at + guess.multipliers.size] = guess.multipliers
             guess = (guess.u_leader, guess.u_follower)
         if guess is not None:
             uL, uF = plans(game, guess)
             with np.errstate(all="ignore"):
-                xs = game.rollout(x0, uL, np.zeros((game.horizon, game.m_follower))
+                xs = game.rollout(x0, uL, np.zeros((game.horizon, sum(ms)))
                                   if uF is None else uF)
             w0[sl["UL"]] = uL.ravel()
             if uF is not None:
-                w0[sl["U0"]] = uF.ravel()
+                for part, u in zip(controls, np.split(uF, np.cumsum(ms)[:-1], axis=1)):
+                    w0[part] = u.ravel()
             if np.all(np.isfinite(xs)):
                 w0[sl["X"]] = xs[1:].ravel()
         elif warm is not None:
             w0[sl["X"]] = warm.x[1:].ravel()
             w0[sl["UL"]] = warm.u_leader.ravel()
-            w0[sl["U0"]] = warm.u_follower.ravel()
+            played = warm.u_follower if isinstance(warm.u_follower, list) \
+                else [warm.u_follower]
+            for part, u in zip(controls, played):
+                w0[part] = np.asarray(u).ravel()
         elif isinstance(game, NonlinearGame):
             # zero plans, and their states: a start on the dynamics' manifold (zero
             # states can be a poor start, e.g. a unicycle's speed and heading)
             with np.errstate(all="ignore"):
                 xs = game.rollout(x0, np.zeros((game.horizon, game.m_leader)),
-                                  np.zeros((game.horizon, game.m_follower)))
+                                  np.zeros((game.horizon, sum(ms))))
             if np.all(np.isfinite(xs)):
                 w0[sl["X"]] = xs[1:].ravel()
         return w0
