@@ -303,7 +303,10 @@ class CasadiKKTBackend(LeaderStarts):
             ok the cold start, then a seeded multistart of
             :data:`~stackopt.backends.casadi.starts.FALLBACK_STARTS` points
             (``stats.extra["fallbacks"]``: the
-            statuses of the attempts before the returned one).
+            statuses of the attempts before the returned one).  With k
+            followers: the warm plan with the believed followers' Nash
+            response to it and its multipliers (the warm play when that
+            response fails); no fallbacks.
         check_convexity : bool
             Refuse a non-convex follower (see the module docstring).
         schedule : sequence of float, optional
@@ -318,9 +321,12 @@ class CasadiKKTBackend(LeaderStarts):
             :class:`~stackopt.BackendError` (the casadi exception as ``__cause__``).
         initial_guess : array_like or (array_like, array_like), optional
             Where IPOPT starts: the leader's plan (T, m_L), or a pair (plan,
-            anticipated follower controls (T, m_F)); the states are rolled out
-            from it.  Default zeros (or ``warm_start``); on a NonlinearGame the
-            zero plan with the believed follower's response to it and its
+            anticipated follower controls (T, m_F); with k followers their k
+            arrays (T, m_j) or the stacked (T, sum m_j)); the states are
+            rolled out from it (an open-loop LQ game with k followers: checked,
+            its one exact solution needs no start).  Default zeros (or
+            ``warm_start``); on a NonlinearGame with one follower the zero
+            plan with the believed follower's response to it and its
             multipliers (a point that satisfies the KKT rows, where the zero
             start can end in IPOPT's restoration failure), with the fallbacks
             of ``warm_start``.
@@ -329,13 +335,15 @@ class CasadiKKTBackend(LeaderStarts):
             ``initial_guess``, the others seeded random points: uniform within
             the bounds where both are finite, in a box of half-width
             :data:`~stackopt.backends.base.START_RADIUS` ``* max(1, |guess|)`` around the guess
-            elsewhere) and keep the ``optimal`` result of lowest leader cost
-            (or the best ``ok`` one when none is optimal).
+            elsewhere), each on the believed followers' response to its plan,
+            and keep the ``optimal`` result of lowest anticipated leader cost
+            (or the best ``ok`` one when none is optimal); for 1 and k
+            followers.
             ``stats.extra["starts"]`` says how many succeeded.
         seed : int
             Seed of the multistart points.
         second_order_restarts : int
-            NonlinearGame: when the anticipated response fails its second-order
+            NonlinearGame with one follower: when the anticipated response fails its second-order
             check (the leader's NLP found a plan whose believed response is a
             saddle), the leader's NLP is re-solved, at most this many times,
             from the plan and the believed follower's local minimum near that

@@ -12,6 +12,27 @@ grade's per-follower optimality check, and their joint Nash response at a
 plan is the believed followers' stacked KKT system
 (:meth:`~stackopt.backends.casadi.followers.FollowersProblem.respond`).
 
+Why two algorithms at a fixed plan.  One follower's response is an
+optimization, :math:`\min_{u^F} J^F` given the plan: IPOPT on that NLP
+descends its cost, so it ends at a local minimum (on a NonlinearGame a
+stationary point it started at is left along negative curvature,
+:meth:`FollowerResponses.follower_response`), in one solve, with IPOPT's
+multipliers the follower's costates (the starts and the sensitivities read
+them).  k followers' Nash response is an equilibrium: each minimizes its
+own cost given the others', and no one objective has the equilibria as its
+minima (the sum of the costs does not: its minimizer is the followers'
+cooperative optimum), so it is the stacked KKT system solved as equations
+with complementarity, an exact penalty, then the smoothed Fischer-Burmeister
+system.  With k = 1 that system is the follower's KKT system: solving it
+so would not descend the cost (a saddle or a maximum of a non-convex
+follower is a root as well, and the escapes have no cost to compare),
+would return the polished complementarity point instead of IPOPT's
+minimizer (other last digits), and would cost a penalty solve, a polish
+and, when the penalty stalls, the Fischer-Burmeister schedule, where the
+optimization is one IPOPT solve.  The two problems therefore keep their
+own solves; both are built from the same symbols
+(:func:`~stackopt.backends.casadi.nlp.follower_system`).
+
 :class:`FollowerResponses` is the backend's part that solves them, with the
 compiled-problem caches (:class:`~stackopt.backends.casadi.kkt.CasadiKKTBackend`
 derives from it).

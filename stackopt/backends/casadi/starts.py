@@ -21,8 +21,7 @@ from numpy.typing import ArrayLike
 
 from ...exceptions import GameError
 from ...games.bilevel import Bilevel
-from ...games.convex import PlayerModel
-from ...games.lqgame import check_int
+from ...games.lqgame import LQGame, check_int
 from ...games.nonlinear import NonlinearGame
 from ...result import Result
 from ..base import check_warm_start, lq_followers_game, sample_start
@@ -44,7 +43,7 @@ class Start:
     multipliers: FloatArray
 
 
-def plans(game: OLGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
+def plans(game: OLGame | LQGame, guess: Any) -> tuple[FloatArray, FloatArray | None]:
     """An initial guess as (u_leader (T, m_L), the followers' controls or None), or a GameError.
 
     The followers' controls of a pair ``(u_leader, u_follower)`` are one
@@ -249,9 +248,11 @@ class LeaderStarts(FollowerResponses):
 
         return [lambda k=k: start(k) for k in range(count)]  # type: ignore[misc]
 
-    def response_start(self, game: OLGame, belief: PlayerModel, x0: FloatArray,
+    def response_start(self, game: OLGame, belief: Any, x0: FloatArray,
                         warm: Result | None, opts: dict[str, Any]) -> Start | None:
         r"""A start on the believed follower's KKT manifold: its response to the start plan.
+
+        ``belief``: one model, or k followers' (their Nash response).
 
         The plan is the warm start's (its tail after a re-plan) or zero.  On a
         NonlinearGame the KKT rows of the leader's NLP are nonlinear in
@@ -276,8 +277,9 @@ class LeaderStarts(FollowerResponses):
                        warm: Result | None, guess: Any) -> FloatArray:
         """IPOPT's start: the guess (plans, states rolled out), else the warm start, else 0.
 
-        The leader NLP's variables (:attr:`~stackopt.backends.casadi.followers.FollowersProblem.layout`)
-        are the states, the plan, every follower's controls ``U0..``, then
+        The leader NLP's variables (the ``layout`` of
+        :class:`~stackopt.backends.casadi.followers.FollowersProblem`) are
+        the states, the plan, every follower's controls ``U0..``, then
         the multipliers (each follower's costates, then its inequalities' and
         equalities'): a :class:`Start`'s multipliers fill that tail.
         """
