@@ -72,9 +72,8 @@ its KKT residuals, and its optimality gap against
 problem given the others, from the play and from seeded starts for a non-quadratic follower).  A
 non-quadratic follower's convexity in its own controls is checked as with one
 follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
-skips it).  ``initial_guess`` and ``warm_start`` start IPOPT as with one
-follower, and the multistart's points are put on the believed followers' Nash
-response (:mod:`~stackopt.backends.casadi.starts`).
+skips it).  Starts, warm starts and initial guesses are those of one
+follower (:mod:`~stackopt.backends.casadi.starts`).
 """
 
 from __future__ import annotations
@@ -621,8 +620,7 @@ class FollowersProblem:
         path) and, in the general formulation, the believed followers' own
         (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
         rest: ``optimal`` means what it means with one follower.  ``w0``:
-        where IPOPT starts (default 0; not read on the equality-QP path, whose
-        one solution is exact).
+        IPOPT's start (default 0; the equality-QP path's one solution needs none).
         """
         start = time.perf_counter()
         pval = self.parameters(x0, beliefs)
@@ -709,7 +707,6 @@ class FollowersProblem:
         self.last_response = w
         x, _, uF = self._unpack(w, x0)
         return x, uF, raw, self.complementarity(w, pval)
-
 
     def _polish(self, w: FloatArray, pval: FloatArray, lbx: FloatArray, ubx: FloatArray,
                 lbg: FloatArray, ubg: FloatArray) -> FloatArray:
