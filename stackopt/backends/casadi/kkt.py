@@ -303,10 +303,10 @@ class CasadiKKTBackend(LeaderStarts):
             ok the cold start, then a seeded multistart of
             :data:`~stackopt.backends.casadi.starts.FALLBACK_STARTS` points
             (``stats.extra["fallbacks"]``: the
-            statuses of the attempts before the returned one).  With k
-            followers: the warm plan with the believed followers' Nash
-            response to it and its multipliers (the warm play when that
-            response fails); no fallbacks.
+            statuses of the attempts before the returned one); with k
+            followers their Nash response.  A ConvexGame with k followers:
+            the warm plan with the believed followers' Nash response to it and
+            its multipliers (the warm play when that response fails).
         check_convexity : bool
             Refuse a non-convex follower (see the module docstring).
         schedule : sequence of float, optional
@@ -325,7 +325,7 @@ class CasadiKKTBackend(LeaderStarts):
             arrays (T, m_j) or the stacked (T, sum m_j)); the states are
             rolled out from it (an open-loop LQ game with k followers: checked,
             its one exact solution needs no start).  Default zeros (or
-            ``warm_start``); on a NonlinearGame with one follower the zero
+            ``warm_start``); on a NonlinearGame the zero
             plan with the believed follower's response to it and its
             multipliers (a point that satisfies the KKT rows, where the zero
             start can end in IPOPT's restoration failure), with the fallbacks
@@ -559,9 +559,10 @@ class CasadiKKTBackend(LeaderStarts):
             # multipliers, as a nonlinear solve's warm round with one follower: from the
             # warm play with zero multipliers the homotopy's first relaxation can walk to
             # another local solution of the MPCC (0.007 % costlier, n = 3, k = 2, T = 8).
-            guess = self.response_start(game, beliefs, x0v, warm, opts)
+            guess = self.response_start(game, beliefs, x0v, warm, opts,
+                                        check_convexity=options["check_convexity"])
         # IPOPT's start as with one follower (initial_point); zero without a guess or a
-        # warm start (no rolled-out cold start, no fallbacks: see start_rounds)
+        # warm start (a nonlinear solve's cold start is a guess: see start_rounds)
         w0 = (None if warm is None and guess is None
               else self.initial_point(prob.layout, game, x0v, warm, guess))
         strategy = prob.plan(x0v, weights(beliefs), cached, schedule, w0)

@@ -103,16 +103,16 @@ class LeaderStarts(FollowerResponses):
         r"""The starts of a solve, in rounds (:func:`stackopt.pipeline.starts.solve_from_starts`).
 
         ``starts > 1``: one round, the multistart: ``initial_guess`` (on a
-        NonlinearGame with one follower and without a guess, the cold start
-        below) and ``starts - 1`` seeded points (uniform within the leader's
-        and the believed followers' bounds where both are finite, in a box of
+        NonlinearGame without one, the cold start below) and ``starts - 1``
+        seeded points (uniform within the leader's and the believed
+        followers' bounds where both are finite, in a box of
         half-width :data:`~stackopt.backends.base.START_RADIUS`
         ``* max(1, |guess|)`` around the guess elsewhere), each put on the
         believed followers' response to its plan (:meth:`believed_response`:
         one follower's best response, k followers' Nash response).  A
-        NonlinearGame with one follower and without ``initial_guess``: the
-        fallbacks, one round each, taken only when the rounds before end with
-        no ``ok`` result: the believed follower's response to the warm plan
+        NonlinearGame without ``initial_guess``: the fallbacks, one round
+        each, taken only when the rounds before end with no ``ok`` result:
+        the believed followers' response to the warm plan
         (:meth:`response_start`; the warm play itself when that response
         fails), the same at the zero plan (the cold start), and
         :data:`FALLBACK_STARTS` points of the seeded multistart around the
@@ -121,8 +121,7 @@ class LeaderStarts(FollowerResponses):
         a saddle, and the second-order restarts from the follower's local
         minimum near it return to the same plan; measured on the unicycle
         study (T = 10), such re-plans were solved from the cold start, and the
-        cold solves that failed so from another multistart point.  With k
-        followers a nonlinear solve starts from zero (no fallbacks).  None
+        cold solves that failed so from another multistart point.  None
         (one plan, as given) otherwise, and for an open-loop LQ game with k
         followers (an equality QP: one solution, whatever the start).  Only
         the leader's data enter a start: its bounds and its belief.
@@ -131,7 +130,7 @@ class LeaderStarts(FollowerResponses):
         seed = check_int(seed, "seed", 0)
         guess = options.get("initial_guess")
         several = getattr(game, "has_follower_sequence", False)
-        nonlinear = isinstance(game, NonlinearGame) and guess is None and not several
+        nonlinear = isinstance(game, NonlinearGame) and guess is None
         if starts == 1 and not nonlinear:
             return None
         if info != OPEN_LOOP or isinstance(game, Bilevel) or (
@@ -143,16 +142,17 @@ class LeaderStarts(FollowerResponses):
             plans(cgame, guess)  # a malformed guess is named before any solve
         opts = self.ipopt_options(options.get("max_iter"), bool(options.get("verbose")),
                                    options.get("solver_options"))
-        # One follower's response at a random plan is not checked convex there; k
-        # followers' Nash response is never checked, and the flag keys the built problem
-        # it shares with the plan.
-        responding = {"check_convexity": several and bool(options.get("check_convexity",
-                                                                      True))}
+        # k followers' Nash response is not checked convex, and the flag keys the built
+        # problem it shares with the plan; one follower's response at a seeded plan is
+        # not checked convex there (its cold and warm responses are).
+        keyed = {"check_convexity": bool(options.get("check_convexity", True))} \
+            if several else {}
+        responding = keyed or {"check_convexity": False}
         cold: list[Any] = []
 
         def cold_start() -> Any:
             if not cold:
-                point = self.response_start(cgame, models, x0v, None, opts)
+                point = self.response_start(cgame, models, x0v, None, opts, **keyed)
                 cold.append(np.zeros((cgame.horizon, cgame.m_leader)) if point is None
                             else point)
             return cold[0]
@@ -172,7 +172,7 @@ class LeaderStarts(FollowerResponses):
         warm = check_warm_start(options.get("warm_start"), cgame, OPEN_LOOP)
         if warm is not None:
             def warm_start() -> dict[str, Any]:
-                point: Any = self.response_start(cgame, models, x0v, warm, opts)
+                point: Any = self.response_start(cgame, models, x0v, warm, opts, **keyed)
                 if point is None:  # the warm play itself (its states are its rollout)
                     point = (warm.u_leader, warm.u_follower)
                 return {"initial_guess": point}
@@ -249,10 +249,12 @@ class LeaderStarts(FollowerResponses):
         return [lambda k=k: start(k) for k in range(count)]  # type: ignore[misc]
 
     def response_start(self, game: OLGame, belief: Any, x0: FloatArray,
-                        warm: Result | None, opts: dict[str, Any]) -> Start | None:
+                        warm: Result | None, opts: dict[str, Any], **options: Any
+                        ) -> Start | None:
         r"""A start on the believed follower's KKT manifold: its response to the start plan.
 
-        ``belief``: one model, or k followers' (their Nash response).
+        ``belief``: one model, or k followers' (their Nash response);
+        ``options``: those of :meth:`believed_response`.
 
         The plan is the warm start's (its tail after a re-plan) or zero.  On a
         NonlinearGame the KKT rows of the leader's NLP are nonlinear in
@@ -270,7 +272,8 @@ class LeaderStarts(FollowerResponses):
         guess = None if warm is None else warm.u_follower
         if not np.all(np.isfinite(uL)):
             return None
-        return self.believed_response(game, belief, x0, uL, opts, initial_guess=guess)
+        return self.believed_response(game, belief, x0, uL, opts, initial_guess=guess,
+                                      **options)
 
     @staticmethod
     def initial_point(layout: Layout, game: OLGame, x0: FloatArray,
