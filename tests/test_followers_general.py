@@ -670,7 +670,7 @@ def test_followers_multistart_keeps_the_plan_of_one_start(kind: str) -> None:
                    for c in report["planned_leader_costs"])
 
 
-def _one_stage_followers(sign_true: float) -> tuple[ConvexGame, list[PlayerModel]]:
+def _one_stage_followers(sign_true: float, kind: str) -> tuple[Any, list[PlayerModel]]:
     """T = 1, x' = x + u_L + u_1 + u_2, leader (u_L^2 - 1)^2 + (u_1 + u_2) / 4.
 
     Each TRUE follower j is ``(u_j - sign_true u_L)^2``, each belief the other
@@ -684,16 +684,20 @@ def _one_stage_followers(sign_true: float) -> tuple[ConvexGame, list[PlayerModel
         return PlayerModel(stage_cost=lambda x, uL, uF, t: (uF[0] - sign * uL[0]) ** 2,
                            terminal_cost=lambda x: 0)
 
-    game = ConvexGame([[1.0]], [[1.0]], [[[1.0]], [[1.0]]], leader,
-                      [follower(sign_true), follower(sign_true)], 1)
+    truths = [follower(sign_true), follower(sign_true)]
+    game = (ConvexGame([[1.0]], [[1.0]], [[[1.0]], [[1.0]]], leader, truths, 1)
+            if kind == "convex" else
+            NonlinearGame(lambda x, uL, uF, t: x + uL + uF[0] + uF[1], 1, 1, [1, 1], leader,
+                          truths, 1))
     return game, [follower(-sign_true), follower(-sign_true)]
 
 
+@pytest.mark.parametrize("kind", ["convex", "nonlinear"])
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 @pytest.mark.parametrize("starts", [3, 8])
-def test_followers_multistart_keeps_the_plan_best_under_the_belief(sign: float,
+def test_followers_multistart_keeps_the_plan_best_under_the_belief(kind: str, sign: float,
                                                                    starts: int) -> None:
-    game, belief = _one_stage_followers(sign)
+    game, belief = _one_stage_followers(sign, kind)
     roots = np.roots([4.0, 0.0, -4.0, -0.5 * sign])
     minima = [float(r.real) for r in roots if abs(r.imag) < 1e-12 and 12 * r.real ** 2 > 4]
 
