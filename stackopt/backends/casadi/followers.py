@@ -72,7 +72,8 @@ its KKT residuals, and its optimality gap against
 problem given the others, from the play and from seeded starts for a non-quadratic follower).  A
 non-quadratic follower's convexity in its own controls is checked as with one
 follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
-skips it).  ``warm_start`` is checked but not used.
+skips it).  Starts, warm starts and initial guesses are those of one
+follower (:mod:`~stackopt.backends.casadi.starts`).
 """
 
 from __future__ import annotations
@@ -611,14 +612,15 @@ class FollowersProblem:
         return out
 
     def plan(self, x0: FloatArray, beliefs: Any, cached: bool,
-             schedule: tuple[float, ...] = ()) -> Strategy:
+             schedule: tuple[float, ...] = (), w0: FloatArray | None = None) -> Strategy:
         """The leader's plan and the anticipated play, as a stacked :class:`Strategy`.
 
         Its ``leader_residuals`` are the leader NLP's KKT residuals
         (:meth:`leader_residuals`; from the linear system on the equality-QP
         path) and, in the general formulation, the believed followers' own
         (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
-        rest: ``optimal`` means what it means with one follower.
+        rest: ``optimal`` means what it means with one follower.  ``w0``:
+        IPOPT's start (default 0; the equality-QP path's one solution needs none).
         """
         start = time.perf_counter()
         pval = self.parameters(x0, beliefs)
@@ -629,7 +631,7 @@ class FollowersProblem:
             w, _, residuals = solved
             raw, method = "kkt_solve", "followers_kkt_lu"
         else:
-            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE)
+            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE, w0)
             w, lam_g, lam_x, raw, log = run.w, run.lam_g, run.lam_x, run.raw, run.log
             method = "followers_kkt_ipopt"
             if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"
@@ -705,7 +707,6 @@ class FollowersProblem:
         self.last_response = w
         x, _, uF = self._unpack(w, x0)
         return x, uF, raw, self.complementarity(w, pval)
-
 
     def _polish(self, w: FloatArray, pval: FloatArray, lbx: FloatArray, ubx: FloatArray,
                 lbg: FloatArray, ubg: FloatArray) -> FloatArray:
