@@ -138,11 +138,11 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
     Returns
     -------
     Strategy
-        Follower fields stacked (see :func:`~stackopt.pipeline.realize.realize_lq_followers`);
+        Follower fields stacked (see :func:`~stackopt.pipeline.realize.realize_lq`);
         ``stats.extra["nash_rcond"]`` the believed followers' smallest pivot
         (OL) or stage-system (FB) reciprocal condition; FB also
         ``stats.extra["plan_tangent"]``, the sweep's ``(sensitivity,
-        dK_leader)`` for :func:`~stackopt.pipeline.realize.realize_lq_followers`.
+        dK_leader)`` for :func:`~stackopt.pipeline.realize.realize_lq`.
     NashRiccati or None
         OL: the believed followers' sweep (the TRUE one when they are the truth).
 
@@ -204,7 +204,7 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
     The strategy is :func:`lq_strategy` (:func:`followers_strategy` with a
     sequence of followers); :func:`stackopt.solve` realizes it against the
     TRUE follower(s) (:func:`stackopt.pipeline.realize.realize_lq`,
-    :func:`~stackopt.pipeline.realize.realize_lq_followers`), checks and grades it.
+    :func:`~stackopt.pipeline.realize.realize_lq`), checks and grades it.
 
     Parameters
     ----------

@@ -44,7 +44,7 @@ amplify by :math:`10^{10}` and more (seen with unstable dynamics, and once
 with :math:`\rho(A) = 0.5`; the gain is the game's, not the method's: the
 sparse KKT solve of :mod:`stackopt.lq.reference` measures the same); the
 pipeline measures it (``followers_sensitivity`` in
-:func:`stackopt.pipeline.realize.realize_lq_followers`).
+:func:`stackopt.pipeline.realize.realize_lq`).
 """
 
 from __future__ import annotations

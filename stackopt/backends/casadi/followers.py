@@ -32,9 +32,8 @@ per game structure (dynamics, horizon, leader) and re-solved for new
 :math:`x_0` and beliefs.
 
 The realized play is the TRUE followers' Nash response to the plan
-(:func:`stackopt.pipeline.realize.realize_lq_followers`: their stacked KKT system at the
-fixed plan, a square linear system, by the O(T) sweep of
-:mod:`stackopt.lq.response`; unique or refused with
+(:func:`stackopt.pipeline.realize.realize_lq`: their stacked KKT system at the fixed
+plan, by the O(T) sweep of :mod:`stackopt.lq.response`; unique or refused with
 :class:`~stackopt.NashNotUnique`, so no optimistic selection is needed),
 checked per follower and graded there, as for the lq and qp backends.
 
@@ -65,7 +64,7 @@ followers.  The realized play is the anticipated one when the leader planned
 against the TRUE followers, else their Nash response at the plan
 (:meth:`FollowersProblem.respond`: an exact penalty of the complementarity,
 the smoothed Fischer-Burmeister equations when it stalls); each follower is
-checked on its own problem (:func:`stackopt.pipeline.realize.realize_convex_followers`:
+checked on its own problem (:func:`stackopt.pipeline.realize_convex.realize_convex`:
 its KKT residuals, and its optimality gap against
 :func:`~stackopt.backends.casadi.response.best_response_cost` or
 :class:`~stackopt.backends.casadi.response.OwnProblem`, a plain solve of its

@@ -88,7 +88,7 @@ the others' entering the shared dynamics) with k = 1; its homotopy, its
 residuals (:func:`~stackopt.backends.casadi.solver.leader_kkt_residuals`),
 its convexity and second-order checks are those of every k.  With k
 followers the plan is realized against the TRUE followers' Nash response
-(:func:`~stackopt.pipeline.realize.realize_convex_followers`).  Open-loop LQ
+(:func:`~stackopt.pipeline.realize_convex.realize_convex`).  Open-loop LQ
 games with k followers, and convex games of quadratic followers with
 constant bounds, take the same formulation in whole-horizon MX expressions
 with every follower's weights as parameters
@@ -164,7 +164,7 @@ class CasadiKKTBackend(LeaderStarts):
         :mod:`~stackopt.backends.casadi.followers`).
         """
         if getattr(game, "has_follower_sequence", False):
-            # k followers: casadi_followers (every open-loop LQ, convex or nonlinear game)
+            # k followers: casadi.followers (every open-loop LQ, convex or nonlinear game)
             return info == OPEN_LOOP and (lq_followers_game(game) is not None
                                           or isinstance(game, (ConvexGame, NonlinearGame)))
         return (isinstance(game, (LQGame, ConvexGame, NonlinearGame, Bilevel))
@@ -511,7 +511,7 @@ class CasadiKKTBackend(LeaderStarts):
 
     def _plan_convex_followers(self, game: OLGame, x0: ArrayLike, info: str,
                                belief: Any, options: dict[str, Any]) -> Strategy:
-        """A ConvexGame or NonlinearGame with k followers (casadi_followers).
+        """A ConvexGame or NonlinearGame with k followers (casadi.followers).
 
         The leader's NLP with the believed followers' stacked KKT systems and
         the MPCC homotopy (:class:`~stackopt.backends.casadi.followers.FollowersProblem`:
@@ -521,7 +521,7 @@ class CasadiKKTBackend(LeaderStarts):
         same formulation at the fixed plan), each follower checked on its own
         problem (:func:`~stackopt.backends.casadi.followers.best_response_cost`,
         :class:`~stackopt.backends.casadi.followers.OwnProblem`) and graded by
-        :func:`~stackopt.pipeline.realize.realize_convex_followers`.  The Hessian
+        :func:`~stackopt.pipeline.realize_convex.realize_convex`.  The Hessian
         convexity check of a non-quadratic follower is the two-player one in its
         own controls (``check_convexity``; :meth:`FollowersProblem.check_convexity`),
         and its independent best response is re-solved from the seeded starts
@@ -537,7 +537,7 @@ class CasadiKKTBackend(LeaderStarts):
         if options["max_iter"] is not None:
             opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
         opts.update(options["solver_options"] or {})
-        # () is casadi_followers.FOLLOWERS_SCHEDULE (longer than the two-player default)
+        # () is casadi.followers.FOLLOWERS_SCHEDULE (longer than the two-player default)
         schedule = (tuple(self._schedule(options["schedule"]))
                     if options["schedule"] is not None else ())
         ms = game.m_followers

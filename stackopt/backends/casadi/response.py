@@ -243,7 +243,7 @@ def best_response_cost(game: Any, j: int, u_leader: FloatArray, controls: Any,
     Its own convex QP (bounds as variable bounds), NOT its KKT system: the
     states and its controls as IPOPT's variables, the others' inputs a fixed
     drive :math:`d_t = B^L u^L_t + \sum_{i \ne j} B^i u^i_t`.  The grade's
-    per-follower check (:func:`stackopt.pipeline.realize.realize_convex_followers`).
+    per-follower check (:func:`stackopt.pipeline.realize_convex.realize_convex`).
     """
     import casadi as ca
 

@@ -73,7 +73,7 @@ them): :func:`followers_plan` substitutes the believed followers' stacked
 stationarity rows jointly (:func:`~stackopt.backends.qp.system.leader_system`
 with a sequence of beliefs) and solves the resulting equality-constrained QP
 by its KKT system; the TRUE followers' Nash response is played
-(:func:`stackopt.pipeline.realize.realize_lq_followers`).
+(:func:`stackopt.pipeline.realize.realize_lq`).
 """
 
 from __future__ import annotations
@@ -190,7 +190,7 @@ def _solve_follower(caches: QPCaches, game: ConvexGame, dyn: Dynamics, model: Pl
         lambda: build_follower(n, mF, T, dyn.time_varying, pattern, affine))
     drive = np.einsum("tij,tj->it", dyn.B_leader, uL)
     refine = None
-    # The polish systems (qp_system) hold the paper's costs only: with linear or
+    # The polish systems (qp.system) hold the paper's costs only: with linear or
     # cross terms the interior-point solution at 1e-12 stands on its own.
     if polish and model.has_inequalities and not affine:
         system = follower_system(dyn, model, uL, x0)
