@@ -137,6 +137,15 @@ def answer_as_child(timings: Callable[[], dict[str, float]]) -> bool:
     import stackopt
 
     # the tree's package, not the installed one, is the one timed
-    assert Path(stackopt.__file__).resolve().is_relative_to(Path(sys.argv[2]).resolve())
-    print(json.dumps(timings()))
+    tree = Path(sys.argv[2]).resolve()
+    assert Path(stackopt.__file__).resolve().is_relative_to(tree)
+    result = timings()
+    # ... and no module of another tree was mixed in (a workload importing a module the
+    # tree does not have would otherwise get the installed package's)
+    mixed = sorted(name for name, mod in list(sys.modules.items())
+                   if name.startswith("stackopt.") and getattr(mod, "__file__", None)
+                   and not name.startswith("stackopt.problems")
+                   and not Path(mod.__file__).resolve().is_relative_to(tree))
+    assert not mixed, f"modules from outside {tree}: {mixed}"
+    print(json.dumps(result))
     return True

@@ -32,8 +32,7 @@ import _common
 import numpy as np
 
 import stackopt as so
-from stackopt.games.convex import ConvexGame
-from stackopt.games.player import PlayerModel
+from stackopt import ConvexGame, PlayerModel
 
 SIZES = (2, 8)
 HORIZONS = (20, 100)

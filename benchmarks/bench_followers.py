@@ -44,8 +44,7 @@ import numpy as np
 
 import stackopt as so
 from stackopt.backends import get_backend
-from stackopt.backends.qp.backend import clear_cache as clear_qp_cache
-from stackopt.lq import reference as lqreference
+from stackopt.backends.qp import clear_cache as clear_qp_cache
 
 N = 8
 HORIZONS = (10, 100)
@@ -76,6 +75,10 @@ def make_game(T: int) -> tuple[so.LQGame, so.LQGame, np.ndarray, float]:
 
 
 def main() -> None:
+    # internal modules are imported here, not at module level: bench_seam imports this
+    # module's workloads into the tree it times (the public API only)
+    from stackopt.lq import reference as lqreference
+
     # The process's first solve also imports the modules a solve loads lazily
     # (the backend registry, scipy's LAPACK wrappers): timed apart from the setup.
     start = time.perf_counter()

@@ -14,8 +14,6 @@ import _common  # noqa: F401  (pins BLAS threads before numpy loads)
 import numpy as np
 
 import stackopt as so
-from stackopt.lq.fse import fse_gains
-from stackopt.lq.olse import olse_controls
 
 N = 8
 HORIZONS = (20, 100, 500, 1000)
@@ -65,6 +63,11 @@ def timed_once(fn) -> float:  # type: ignore[no-untyped-def]
 
 
 def main() -> None:
+    # internal modules are imported here, not at module level: bench_seam imports this
+    # module's workloads into the tree it times (the public API only)
+    from stackopt.lq.fse import fse_gains
+    from stackopt.lq.olse import olse_controls
+
     rows, rec_times = [], []
     for T in HORIZONS:
         game, belief, x0 = make_game(T)
