@@ -32,7 +32,7 @@ LAYERS: list[tuple[str, set[str]]] = [
     ("pipeline", {"pipeline"}),
     ("solving", {"solving"}),
     ("simulate", {"simulate", "estimation", "metrics"}),
-    ("study/search", {"montecarlo", "study", "search"}),
+    ("study/search", {"batched", "montecarlo", "study", "search"}),
     ("sweep", {"executors", "sweep"}),
     ("plotting", {"plotting"}),
     ("cli", {"cli", "__main__"}),
