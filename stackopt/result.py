@@ -61,6 +61,34 @@ class SolverStats:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class Problem:
+    """What a result was solved from (set by :func:`stackopt.solve`).
+
+    Attributes
+    ----------
+    game : Any
+        The game as given (its ``follower`` the TRUE follower).
+    x0 : ndarray or None
+        The initial state (None for a Bilevel problem).
+    info : str
+        ``"open_loop"`` or ``"feedback"``.
+    belief : Any
+        The follower model the leader planned against (None: the truth).
+    backend : str
+        The backend's registry name.
+    options : dict
+        The options of the solve (``tol``, ``max_iter``, backend options, ...).
+    """
+
+    game: Any
+    x0: Any
+    info: str
+    belief: Any
+    backend: str
+    options: dict[str, Any]
+
+
 @dataclass
 class Result:
     """A realized play of the game.
@@ -113,6 +141,10 @@ class Result:
         its problem is convex (or the response was verified against an
         independent global solve), ``"local"`` when only first- and
         second-order conditions hold; None for a failed solve.
+    problem : Problem or None
+        What the result was solved from (game, x0, info, belief, backend,
+        options), set by :func:`stackopt.solve`; None for a result built
+        otherwise (e.g. :meth:`tail`).
     """
 
     x: FloatArray
@@ -134,6 +166,7 @@ class Result:
     follower_cross: tuple[FloatArray, FloatArray] | None = None
     planned_leader_cost: float = float("nan")
     follower_optimality: str | None = None
+    problem: Problem | None = None
 
     def leader_policy(self, t: int, x: Any) -> FloatArray:
         r"""The leader's feedback policy at stage ``t``: :math:`u^L_t = k^L_t - K^L_t x`.

@@ -15,7 +15,7 @@ from .games.validation import check_int
 from .pipeline.follower_checks import FollowerChecks
 from .pipeline.starts import solve_from_starts
 from .residuals import DEFAULT_TOL, check_tol
-from .result import Result
+from .result import Problem, Result
 
 INFOS = ("open_loop", "feedback")
 
@@ -109,8 +109,12 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
 
         game.check_beliefs(belief)
         single = None if belief is None else belief[0]
-        return follower_lists(solve(game.single_follower(), x0, info, backend, single,
-                                    **options))
+        listed = follower_lists(solve(game.single_follower(), x0, info, backend, single,
+                                      **options))
+        if listed.problem is not None:
+            listed.problem = Problem(game, listed.problem.x0, info, belief,
+                                     listed.problem.backend, listed.problem.options)
+        return listed
 
     if isinstance(game, Bilevel):
         if x0 is not None:
@@ -166,6 +170,7 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
     (in the problem's names), unless the backend plans Bilevel problems
     itself (``impl.plans_bilevel``, the qp backend's substituted QP).
     """
+    given = dict(options)
     tol = check_tol(options.get("tol", DEFAULT_TOL))
     starts = check_int(options.pop("starts"), "starts", 1) if "starts" in options else 1
     seed = check_int(options.pop("seed"), "seed", 0) if "seed" in options else 0
@@ -203,6 +208,8 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
     if problem is not None:
         result = bilevel_result(result)
     result.stats.solve_time = time.perf_counter() - start
+    result.problem = Problem(game, None if problem is not None else x0, info, belief,
+                             impl.name, given)
     if options.get("verbose"):
         print(result.summary())
     return result

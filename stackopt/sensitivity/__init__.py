@@ -1,0 +1,161 @@
+r"""Derivatives of a solved equilibrium with respect to the game's named parameters.
+
+:func:`sensitivity` differentiates the REALIZED play of a result (what
+:func:`stackopt.solve` reports) exactly, by the implicit function theorem on
+the conditions the result was graded on, through both of its stages: the
+leader's strategy from its data and its belief, then the true followers'
+response.  The parameter names are those of
+:mod:`stackopt.sensitivity.parameters`.
+
+One differentiator per backend (:data:`DIFFERENTIATORS`), like the
+pipeline's realizers: so far ``"lq"`` (:mod:`stackopt.sensitivity.lq`, open
+loop and feedback, beliefs, one or k followers, costs with linear and cross
+terms).  The results of the ``casadi``, ``ilq`` and ``qp`` backends (the KKT
+system with its active set, the iterated LQ fixed point) are refused with a
+GameError naming the backend, never differentiated wrongly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from ..exceptions import GameError
+from ..games.lqgame import LQGame
+from ..result import Result, Status
+from . import lq
+from .parameters import check_names, lq_parameters
+
+#: The differentiators, by backend name: ``(result, wrt) -> (play, directions)`` where
+#: ``play`` maps each output to a :class:`~stackopt.sensitivity.tangent.Tangent`
+#: (a list of them per follower) and ``directions`` each name to its slice of
+#: the tangent directions.
+DIFFERENTIATORS: dict[str, Callable[[Any, list[str]], tuple[dict[str, Any],
+                                                             dict[str, slice]]]] = {
+    "lq": lq.differentiate}
+
+OUTPUTS = ("x", "u_leader", "u_follower", "leader_cost", "follower_cost", "K_leader",
+           "K_follower")
+
+
+def parameter_names(result: Result) -> list[str]:
+    """The parameter names :func:`sensitivity` accepts for ``result`` (in a fixed order).
+
+    Raises
+    ------
+    GameError
+        As :func:`sensitivity` for a result it cannot differentiate.
+    """
+    problem = _problem(result)
+    return list(lq_parameters(problem.game, problem.x0, problem.belief))
+
+
+def sensitivity(result: Result, wrt: str | Sequence[str]) -> dict[str, Any]:
+    r"""The exact derivatives of a solved play with respect to named parameters.
+
+    Parameters
+    ----------
+    result : Result
+        An ``optimal`` result of :func:`stackopt.solve` (it records its problem
+        in ``result.problem``).
+    wrt : str or list of str
+        Parameter names (:func:`parameter_names`): ``"x0"``, ``"A"``,
+        ``"B_leader"``, ``"B_follower"``, ``"leader.Q"``, ``"follower.R"``,
+        ``"follower.q"``, ``"belief.Q"``, ...; with several followers
+        ``"B_follower[j]"``, ``"follower[j].Q"``, ``"belief[j].Q"``.  Without a
+        belief (the leader knows the follower) ``"follower.F"`` moves the
+        truth and the leader's model together, ``"belief.F"`` the model alone.
+
+    Returns
+    -------
+    dict
+        For one name: output -> derivative, the outputs ``x``, ``u_leader``,
+        ``u_follower``, ``leader_cost``, ``follower_cost`` and, for feedback,
+        ``K_leader``, ``K_follower``; each array has the output's shape
+        followed by the parameter's, ``d[..., i, j]`` = :math:`\partial
+        \,\mathrm{out}[\dots] / \partial \theta_{ij}`.  With several followers
+        ``u_follower``, ``follower_cost`` and ``K_follower`` are lists, as in
+        the result.  For a list of names: name -> that mapping.
+
+    Notes
+    -----
+    Each entry of a matrix parameter is its own direction.  The symmetric
+    weights (``Q``, ``R``, ``Q_terminal``) enter the costs as
+    :math:`x^\top Q x`, which sees :math:`(Q + Q^\top)/2` only, so
+    ``d[..., i, j] == d[..., j, i]`` and a symmetric change :math:`\delta Q`
+    moves an output by :math:`\sum_{ij} d_{ij}\,\delta Q_{ij}` (an off-diagonal
+    pair moved together counts twice).  ``"follower.Q"`` does not move
+    ``Q_terminal`` (a separate parameter, even when it defaulted to ``Q``).
+
+    The derivative exists where the equilibrium is unique: a result that is
+    not ``optimal``, a follower response that is not unique, or a singular
+    stage or reduced problem is refused with a GameError naming the cause.
+
+    Raises
+    ------
+    GameError
+        For a result without its problem, one the backend cannot
+        differentiate yet (naming the backend), a non-optimal or non-unique
+        result, or an unknown name (with a "did you mean").
+
+    Examples
+    --------
+    >>> import stackopt as so
+    >>> game = so.LQGame(A=1.2, B_leader=1.0, B_follower=0.5,
+    ...                  leader=so.QuadraticCost(1, 1), follower=so.QuadraticCost(2, 1),
+    ...                  horizon=3)
+    >>> d = so.sensitivity(so.solve(game, x0=1.0), "follower.R")
+    >>> d["u_leader"].shape
+    (3, 1, 1, 1)
+    """
+    problem = _problem(result)
+    known = list(lq_parameters(problem.game, problem.x0, problem.belief))
+    names = check_names(wrt, known)
+    play, where = DIFFERENTIATORS[problem.backend](result, names)
+    shapes = {name: np.shape(value) for name, value in
+              lq_parameters(problem.game, problem.x0, problem.belief).items()}
+    out = {name: {key: _derivative(value, where[name], shapes[name], result, key)
+                  for key, value in play.items()} for name in names}
+    return out[names[0]] if isinstance(wrt, str) else out
+
+
+def _derivative(value: Any, directions: slice, shape: tuple[int, ...], result: Result,
+                key: str) -> Any:
+    """One output's derivative along one parameter: output shape + parameter shape."""
+    if isinstance(value, list) and not isinstance(getattr(result, key), list):
+        value = value[0]  # the two-player result holds one follower's output, not a list
+    if isinstance(value, list):
+        return [_derivative(v, directions, shape, result, "") for v in value]
+    size = directions.stop - directions.start
+    dot = np.zeros((size,) + value.shape) if value.dot is None else value.dot[directions]
+    return np.moveaxis(dot.reshape(shape + value.shape), tuple(range(len(shape))),
+                       tuple(range(-len(shape), 0))) if shape else dot.reshape(value.shape)
+
+
+def _problem(result: Any) -> Any:
+    """The result's problem if it can be differentiated, or a one-line GameError."""
+    if not isinstance(result, Result):
+        raise GameError(f"result must be a stackopt Result, got {type(result).__name__}")
+    problem = result.problem
+    if problem is None:
+        raise GameError("result has no problem record (result.problem is None): differentiate "
+                        "a result returned by stackopt.solve")
+    if problem.backend not in DIFFERENTIATORS:
+        raise GameError(f"sensitivity is not available yet for results of backend "
+                        f"{problem.backend!r} (available: {', '.join(DIFFERENTIATORS)}); "
+                        f"solve an LQGame with backend='lq'")
+    if not isinstance(problem.game, LQGame):
+        raise GameError(f"sensitivity of backend {problem.backend!r} needs an LQGame, got "
+                        f"{type(problem.game).__name__}")
+    if result.status is not Status.OPTIMAL:
+        raise GameError(f"the derivative does not exist for a result with status "
+                        f"{result.status.value!r} (only an optimal result is differentiated)")
+    if result.follower_unique is False:
+        raise GameError("the derivative does not exist: the follower's best response to the "
+                        "announced strategy is not unique (result.follower_unique is False)")
+    return problem
+
+
+__all__ = ["DIFFERENTIATORS", "OUTPUTS", "parameter_names", "sensitivity"]

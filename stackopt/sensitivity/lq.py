@@ -1,0 +1,383 @@
+r"""Exact derivatives of an LQ game's realized play (the ``lq`` backend's results).
+
+The equilibrium is recomputed on :class:`~stackopt.sensitivity.tangent.Tangent`
+arrays, so that every step carries its exact derivative along the seeded
+parameter directions (forward mode, the implicit function theorem applied to
+each linear solve: :math:`d(M^{-1}b) = M^{-1}(db - dM\,M^{-1}b)`).  Both stages
+of a result are followed: the leader's strategy from the leader's data and its
+BELIEF, then the TRUE followers' response to it and the realized play.  The
+recomputed values must agree with the result (:func:`check_agreement`),
+otherwise no derivative is returned.
+
+Open loop.  Stacked over the horizon, :math:`x = \Phi x_0 + G^L u^L + \sum_j G^j u^j`
+(:math:`x` of length (T+1)n); a player's cost is
+:math:`x^\top \bar Q x + u^\top \bar R u + 2 x^\top \bar S u + 2 \bar q^\top x
++ 2 \bar r^\top u` with block-diagonal :math:`\bar Q = \mathrm{diag}(Q, \dots,
+Q, Q_T)`, :math:`\bar R`, :math:`\bar S` (zero last block row) and stacked
+:math:`\bar q = (q, \dots, q, q_T)`, :math:`\bar r`.  A player whose own control
+:math:`u` enters the states through :math:`\tilde G` is stationary iff
+
+.. math::
+
+    \tfrac12 \nabla_u J = (\tilde G^\top \bar Q + \bar S^\top)\, x
+        + (\tilde G^\top \bar S + \bar R)\, u + \tilde G^\top \bar q + \bar r = 0.
+
+The followers' Nash response to :math:`u^L` solves their stacked conditions
+(:math:`\tilde G = G^j`): :math:`u^F = P u^L + p`; the leader's plan solves its
+condition with :math:`\tilde G = G^L + G^F P` and :math:`x = \Phi x_0 + G^F p +
+\tilde G u^L`: the open-loop Stackelberg equilibrium, whose conditions are the
+TPBVP of :mod:`stackopt.lq.olse` in condensed form (the same solution, the
+leader's reduced problem being a strictly convex QP).  The realized play is the
+TRUE followers' :math:`P, p` applied to the plan.  Cost: dense, O((T m)^3)
+once and O(T^2) per direction.
+
+Feedback.  The state is augmented with a constant, :math:`z = (x, 1)`, so that
+the linear terms become quadratic ones: :math:`\hat A = \mathrm{diag}(A, 1)`,
+:math:`\hat B = (B; 0)`, :math:`\hat Q = [[Q, q], [q^\top, 0]]`,
+:math:`\hat S = (S; r^\top)`, :math:`\hat Q_T = [[Q_T, q_T], [q_T^\top, 0]]`.
+At each stage, from the value matrices :math:`V_{t+1}`, the followers see
+:math:`y = \hat A z + \hat B^L u^L` and solve
+:math:`\sum_i (\delta_{ji} R^j + B^{j\top} V^j B^i) u^i = -(B^{j\top} V^j y + \hat S^{j\top} z)`,
+i.e. :math:`u^F = -K^F y - D z`; with :math:`E = I - B^F K^F` the leader's gain is
+:math:`K^L = (R^L + \tilde B^\top V^L \tilde B)^{-1}(\hat S^{L\top} + \tilde B^\top V^L
+(E \hat A - B^F D))`, :math:`\tilde B = E \hat B^L`; the closed loop
+:math:`\Pi = E(\hat A - \hat B^L K^L) - B^F D`, the follower actions
+:math:`u^j = -U^j z`, :math:`U^j = K^j (\hat A - \hat B^L K^L) + D^j`, and
+
+.. math::
+
+    V_t = \hat Q + K^\top R K - \hat S K - K^\top \hat S^\top + \Pi^\top V_{t+1} \Pi
+
+for each player (its own gain K: :math:`K^L` or :math:`U^j`), :math:`V_T = \hat Q_T`:
+the FSE recursion of :mod:`stackopt.lq.fse` (and of :mod:`stackopt.lq.affine`
+with linear and cross terms).  The realization runs the same stage with the
+announced :math:`K^L` fixed and the TRUE followers' costs.  O(T) per direction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ..exceptions import GameError
+from ..games.lqgame import LQGame
+from .parameters import COST_FIELDS, SYMMETRIC, belief_given, beliefs, lq_parameters, role
+from .tangent import Tangent, concat, lift, seeded, solve, stack
+
+
+class Cost(NamedTuple):
+    """A quadratic cost's fields as tangents (:class:`~stackopt.QuadraticCost`'s names)."""
+
+    Q: Tangent
+    R: Tangent
+    Q_terminal: Tangent
+    S: Tangent
+    q: Tangent
+    r: Tangent
+    q_terminal: Tangent
+
+
+@dataclass
+class Data:
+    """A game's data as tangents: dynamics, x0, the leader, the true followers, the beliefs."""
+
+    x0: Tangent
+    A: Tangent
+    B_leader: Tangent
+    B_followers: list[Tangent]
+    leader: Cost
+    truths: list[Cost]
+    beliefs: list[Cost]
+    T: int
+
+
+def seed(game: LQGame, x0: Any, belief: Any, wrt: list[str]) -> tuple[Data, dict[str, slice]]:
+    """The game's data with the directions of ``wrt`` seeded, and each name's directions.
+
+    A follower without a belief of its own is planned for by its true cost:
+    its model shares the true fields' tangents (``"follower.F"`` moves both)
+    except those named ``"belief.F"``.
+    """
+    values = lq_parameters(game, x0, belief)
+    sizes = [values[name].size for name in wrt]
+    p = int(sum(sizes))
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+    where = {name: slice(int(a), int(b)) for name, a, b in zip(wrt, offsets, offsets[1:])}
+
+    def param(name: str) -> Tangent:
+        value = values[name]
+        if name not in where:
+            return Tangent(value)
+        return seeded(value, where[name].start, p, symmetric=name.rsplit(".", 1)[-1]
+                      in SYMMETRIC and "." in name)
+
+    def cost(name: str, fallback: Cost | None = None) -> Cost:
+        return Cost(*(param(f"{name}.{f}") if fallback is None or f"{name}.{f}" in where
+                      else getattr(fallback, f) for f in COST_FIELDS))
+
+    k = game.n_followers if game.has_follower_sequence else None
+    truths = [cost(role("follower", j, k)) for j in range(len(game.followers))]
+    models = [cost(role("belief", j, k), None if belief_given(game, belief, j) else truths[j])
+              for j in range(len(truths))]
+    BF = [param("B_follower" if k is None else f"B_follower[{j}]") for j in range(len(truths))]
+    return Data(param("x0"), param("A"), param("B_leader"), BF, cost("leader"), truths, models,
+                game.horizon), where
+
+
+# --------------------------------------------------------------------------
+# Open loop: the condensed stationarity conditions
+# --------------------------------------------------------------------------
+
+def _blocks(M: Tangent, W: Tangent, count: int) -> Tangent:
+    """``W`` applied to each of the first ``count`` row blocks of ``M`` (stacked)."""
+    b, c = W.shape[1], M.shape[1]
+    X = M[:count * b].reshape(count, b, c).moveaxis(0, 1).reshape(b, count * c)
+    return (W @ X).reshape(W.shape[0], count, c).moveaxis(1, 0).reshape(count * W.shape[0], c)
+
+
+class Stacked:
+    """One player's stacked cost over the horizon: the operators of the module docstring."""
+
+    def __init__(self, cost: Cost, T: int) -> None:
+        self.cost, self.T = cost, T
+        self.q = concat([cost.q.reshape(-1, 1)] * T + [cost.q_terminal.reshape(-1, 1)], 0)
+        self.r = concat([cost.r.reshape(-1, 1)] * T, 0)
+
+    def Q(self, M: Tangent) -> Tangent:
+        """:math:`\\bar Q M` for M of (T+1)n rows."""
+        n = self.cost.Q.shape[0]
+        return concat([_blocks(M, self.cost.Q, self.T),
+                       self.cost.Q_terminal @ M[self.T * n:]], 0)
+
+    def S(self, M: Tangent) -> Tangent:
+        """:math:`\\bar S M` for M of Tm rows (zero on the last state block)."""
+        n = self.cost.Q.shape[0]
+        return concat([_blocks(M, self.cost.S, self.T), Tangent(np.zeros((n, M.shape[1])))], 0)
+
+    def St(self, M: Tangent) -> Tangent:
+        """:math:`\\bar S^\\top M` for M of (T+1)n rows."""
+        return _blocks(M, self.cost.S.T, self.T)
+
+    def R(self, M: Tangent) -> Tangent:
+        return _blocks(M, self.cost.R, self.T)
+
+    def grad_x(self, G: Tangent, M: Tangent) -> Tangent:
+        """:math:`(\\tilde G^\\top \\bar Q + \\bar S^\\top) M`: the condition's state part."""
+        return G.T @ self.Q(M) + self.St(M)
+
+    def grad_u(self, G: Tangent, M: Tangent) -> Tangent:
+        """:math:`(\\tilde G^\\top \\bar S + \\bar R) M`: the condition's own-control part."""
+        return G.T @ self.S(M) + self.R(M)
+
+    def linear(self, G: Tangent) -> Tangent:
+        return G.T @ self.q + self.r
+
+    def total(self, x: Tangent, u: Tangent) -> Tangent:
+        """The total cost of the stacked states ``x`` and controls ``u`` (columns)."""
+        return (x.T @ self.Q(x) + u.T @ self.R(u) + 2.0 * (x.T @ self.S(u))
+                + 2.0 * (self.q.T @ x + self.r.T @ u))[0, 0]
+
+
+def _inputs(A: Tangent, B: Tangent, T: int) -> Tangent:
+    """:math:`G` of one input: block row t+1 is :math:`A\\,(\\text{row } t) + B` at column t."""
+    n, m = B.shape
+    rows = [Tangent(np.zeros((n, T * m)))]
+    for t in range(T):
+        place = np.zeros((m, T * m))
+        place[:, t * m:(t + 1) * m] = np.eye(m)
+        rows.append(A @ rows[-1] + B @ place)
+    return concat(rows, 0)
+
+
+def _free(A: Tangent, x0: Tangent, T: int) -> Tangent:
+    """:math:`\\Phi x_0`: the states without controls, stacked as a column."""
+    x = [x0.reshape(-1, 1)]
+    for _ in range(T):
+        x.append(A @ x[-1])
+    return concat(x, 0)
+
+
+def _response(costs: list[Stacked], G: list[Tangent], G_L: Tangent, c: Tangent
+              ) -> tuple[Tangent, Tangent]:
+    """The followers' Nash response :math:`u^F = P u^L + p` (stacked), or a GameError."""
+    rows, lead, const = [], [], []
+    for j, (cj, Gj) in enumerate(zip(costs, G)):
+        blocks = [cj.grad_x(Gj, Gi) for Gi in G]
+        blocks[j] = blocks[j] + cj.grad_u(Gj, Tangent(np.eye(Gj.shape[1])))
+        rows.append(concat(blocks, 1))
+        lead.append(cj.grad_x(Gj, G_L))
+        const.append(cj.grad_x(Gj, c) + cj.linear(Gj))
+    H = concat(rows, 0)
+    _require_nonsingular(H.val, "the followers' response (their stacked stationarity system)")
+    return solve(H, -concat(lead, 0)), solve(H, -concat(const, 0))
+
+
+def _require_nonsingular(M: np.ndarray, what: str) -> None:
+    if np.linalg.cond(M) > 1e14:
+        raise GameError(f"the derivative does not exist: {what} is singular (condition "
+                        f"{np.linalg.cond(M):.2g}), its solution is not unique")
+
+
+def _split(u: Tangent, sizes: list[int], T: int) -> list[Tangent]:
+    out, first = [], 0
+    for m in sizes:
+        out.append(u[first:first + T * m].reshape(T, m))
+        first += T * m
+    return out
+
+
+def open_loop(data: Data) -> dict[str, Any]:
+    """The realized open-loop play as tangents: ``x``, ``u_leader``, ``u_follower`` (list), costs."""
+    T = data.T
+    c = _free(data.A, data.x0, T)
+    G_L = _inputs(data.A, data.B_leader, T)
+    G = [_inputs(data.A, B, T) for B in data.B_followers]
+    G_F = concat(G, 1)
+    P, p = _response([Stacked(b, T) for b in data.beliefs], G, G_L, c)
+    leader = Stacked(data.leader, T)
+    Gt, ct = G_L + G_F @ P, c + G_F @ p
+    H = leader.grad_x(Gt, Gt) + leader.grad_u(Gt, Tangent(np.eye(Gt.shape[1])))
+    _require_nonsingular(H.val, "the leader's reduced problem")
+    u_L = solve(H, -(leader.grad_x(Gt, ct) + leader.linear(Gt)))
+    truths = [Stacked(f, T) for f in data.truths]
+    P, p = _response(truths, G, G_L, c)
+    u_F = P @ u_L + p
+    x = c + G_L @ u_L + G_F @ u_F
+    sizes = [B.shape[1] for B in data.B_followers]
+    us = _split(u_F, sizes, T)
+    return {"x": x.reshape(T + 1, -1), "u_leader": u_L.reshape(T, -1), "u_follower": us,
+            "leader_cost": leader.total(x, u_L),
+            "follower_cost": [f.total(x, u.reshape(-1, 1)) for f, u in zip(truths, us)]}
+
+
+# --------------------------------------------------------------------------
+# Feedback: the stage recursion on the augmented state
+# --------------------------------------------------------------------------
+
+class Augmented(NamedTuple):
+    """A cost on :math:`z = (x, 1)`: :math:`\\hat Q`, :math:`R`, :math:`\\hat S`, :math:`\\hat Q_T`."""
+
+    Q: Tangent
+    R: Tangent
+    S: Tangent
+    Q_terminal: Tangent
+
+
+def _augment(cost: Cost) -> Augmented:
+    def square(M: Tangent, v: Tangent) -> Tangent:
+        col = v.reshape(-1, 1)
+        return concat([concat([M, col], 1), concat([col.T, Tangent(np.zeros((1, 1)))], 1)], 0)
+
+    return Augmented(square(cost.Q, cost.q), cost.R,
+                     concat([cost.S, cost.r.reshape(1, -1)], 0),
+                     square(cost.Q_terminal, cost.q_terminal))
+
+
+def _stage(A: Tangent, BL: Tangent, BF: list[Tangent], followers: list[Augmented],
+           V: list[Tangent], leader: Augmented | None, VL: Tangent | None,
+           KL: Tangent | None) -> tuple[Tangent, list[Tangent], list[Tangent], list[Tangent]]:
+    """One stage: the leader's gain (given ``KL`` or planned), the followers' K, U; new values.
+
+    Returns ``(K_L, K_F list, U list, the closed loop)`` packed as ``(KL, KF, U, [Pi])``.
+    """
+    H = concat([concat([(fj.R if i == j else Tangent(np.zeros((Bj.shape[1], Bi.shape[1]))))
+                        + Bj.T @ V[j] @ Bi for i, Bi in enumerate(BF)], 1)
+                for j, (fj, Bj) in enumerate(zip(followers, BF))], 0)
+    _require_nonsingular(H.val, "a stage of the followers' feedback Nash response")
+    BtV = concat([Bj.T @ V[j] for j, Bj in enumerate(BF)], 0)
+    KD = solve(H, concat([BtV, concat([fj.S.T for fj in followers], 0)], 1))
+    size = A.shape[0]
+    KF_all, D_all = KD[:, :size], KD[:, size:]
+    B_F = concat(BF, 1)
+    E = Tangent(np.eye(size)) - B_F @ KF_all
+    if KL is None:
+        assert leader is not None and VL is not None
+        Bt = E @ BL
+        M = leader.R + Bt.T @ VL @ Bt
+        _require_nonsingular(M.val, "a stage of the leader's feedback problem")
+        KL = solve(M, leader.S.T + Bt.T @ VL @ (E @ A - B_F @ D_all))
+    Acl = A - BL @ KL
+    Pi = E @ Acl - B_F @ D_all
+    sizes = np.cumsum([0] + [B.shape[1] for B in BF])
+    KF = [KF_all[int(a):int(b)] for a, b in zip(sizes, sizes[1:])]
+    U = [KF[j] @ Acl + D_all[int(a):int(b)] for j, (a, b) in enumerate(zip(sizes, sizes[1:]))]
+    return KL, KF, U, [Pi]
+
+
+def _value(cost: Augmented, K: Tangent, Pi: Tangent, V: Tangent) -> Tangent:
+    return (cost.Q + K.T @ cost.R @ K - cost.S @ K - K.T @ cost.S.T + Pi.T @ V @ Pi).sym()
+
+
+def _sweep(A: Tangent, BL: Tangent, BF: list[Tangent], followers: list[Augmented], T: int,
+           leader: Augmented | None = None, KL_given: list[Tangent] | None = None
+           ) -> tuple[list[Tangent], list[list[Tangent]], list[list[Tangent]], list[Tangent]]:
+    """The backward recursion: planned (``leader``) or against announced gains (``KL_given``)."""
+    V = [f.Q_terminal for f in followers]
+    VL = None if leader is None else leader.Q_terminal
+    KLs, KFs, Us, Pis = [None] * T, [None] * T, [None] * T, [None] * T
+    for t in range(T - 1, -1, -1):
+        KL, KF, U, (Pi,) = _stage(A, BL, BF, followers, V, leader, VL,
+                                  None if KL_given is None else KL_given[t])
+        if leader is not None and VL is not None:
+            VL = _value(leader, KL, Pi, VL)
+        V = [_value(f, Uj, Pi, Vj) for f, Uj, Vj in zip(followers, U, V)]
+        KLs[t], KFs[t], Us[t], Pis[t] = KL, KF, U, Pi
+    return KLs, KFs, Us, Pis  # type: ignore[return-value]
+
+
+def feedback(data: Data) -> dict[str, Any]:
+    """The realized feedback play as tangents, with the gains ``K_leader``, ``K_follower``."""
+    T, n = data.T, data.A.shape[0]
+    zero_col, zero_row = Tangent(np.zeros((n, 1))), Tangent(np.zeros((1, n)))
+    A = concat([concat([data.A, zero_col], 1), concat([zero_row, Tangent(np.ones((1, 1)))], 1)],
+               0)
+
+    def tall(B: Tangent) -> Tangent:
+        return concat([B, Tangent(np.zeros((1, B.shape[1])))], 0)
+
+    BL, BF = tall(data.B_leader), [tall(B) for B in data.B_followers]
+    leader = _augment(data.leader)
+    KL, _, _, _ = _sweep(A, BL, BF, [_augment(b) for b in data.beliefs], T, leader)
+    _, KF, U, Pi = _sweep(A, BL, BF, [_augment(f) for f in data.truths], T, KL_given=KL)
+    z = [concat([data.x0.reshape(-1, 1), Tangent(np.ones((1, 1)))], 0)]
+    for t in range(T):
+        z.append(Pi[t] @ z[-1])
+    x = stack([zt[:n, 0] for zt in z])
+    u_L = stack([-(KL[t] @ z[t])[:, 0] for t in range(T)])
+    us = [stack([-(U[t][j] @ z[t])[:, 0] for t in range(T)]) for j in range(len(BF))]
+    xs, uL = x.reshape(-1, 1), u_L.reshape(-1, 1)
+    lead = Stacked(data.leader, T)
+    truths = [Stacked(f, T) for f in data.truths]
+    return {"x": x, "u_leader": u_L, "u_follower": us,
+            "leader_cost": lead.total(xs, uL),
+            "follower_cost": [f.total(xs, u.reshape(-1, 1)) for f, u in zip(truths, us)],
+            "K_leader": stack([K[:, :n] for K in KL]),
+            "K_follower": [stack([KF[t][j][:, :n] for t in range(T)]) for j in range(len(BF))]}
+
+
+def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str, slice]]:
+    """The realized play of ``result`` recomputed as tangents along ``wrt``, checked."""
+    problem = result.problem
+    data, where = seed(problem.game, problem.x0, problem.belief, wrt)
+    play = open_loop(data) if problem.info == "open_loop" else feedback(data)
+    check_agreement(result, play)
+    return play, where
+
+
+def check_agreement(result: Any, play: dict[str, Any]) -> None:
+    """Raise unless the recomputed play is the result's, to 1e-6 relative (per output)."""
+    for name, value in play.items():
+        reported = getattr(result, name)
+        mine = value if isinstance(value, list) else [value]
+        theirs = reported if isinstance(reported, list) else [reported]
+        for a, b in zip(mine, theirs):
+            b = np.asarray(b, dtype=float)
+            gap = float(np.max(np.abs(a.val - b), initial=0.0))
+            scale = max(1.0, float(np.max(np.abs(b), initial=0.0)))
+            if not gap <= 1e-6 * scale:
+                raise GameError(f"sensitivity: the equilibrium recomputed for its derivatives "
+                                f"differs from the result in {name} by {gap:.2g} (relative "
+                                f"{gap / scale:.2g}): the conditions are too ill-conditioned "
+                                "to differentiate here (backend lq)")
