@@ -18,7 +18,9 @@ from .games.lqgame import LQGame
 from .games.nonlinear import NonlinearGame
 from .games.player import LinearConstraint, PlayerModel
 from .games.quadratic import QuadraticCost
-from .result import Result, SimulationResult, SolverStats, Status
+from .inverse import FollowerFit, fit_follower
+from .result import Problem, Result, SimulationResult, SolverStats, Status
+from .sensitivity import parameter_names, sensitivity
 from .simulate import simulate, simulate_belief_update, simulate_periodic
 from .solving import solve
 
@@ -30,6 +32,7 @@ __all__ = [
     "BackendError",
     "BackendNotFound",
     "Bilevel",
+    "FollowerFit",
     "ConvexGame",
     "GameError",
     "InaccurateSolutionWarning",
@@ -40,6 +43,7 @@ __all__ = [
     "NashNotUnique",
     "NonlinearGame",
     "PlayerModel",
+    "Problem",
     "QuadraticCost",
     "Result",
     "SimulationResult",
@@ -48,6 +52,9 @@ __all__ = [
     "StackoptWarning",
     "Status",
     "available_backends",
+    "fit_follower",
+    "parameter_names",
+    "sensitivity",
     "simulate",
     "simulate_belief_update",
     "simulate_periodic",

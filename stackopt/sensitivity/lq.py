@@ -64,7 +64,7 @@ import numpy as np
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from .parameters import COST_FIELDS, SYMMETRIC, belief_given, beliefs, lq_parameters, role
-from .tangent import Tangent, concat, lift, seeded, solve, stack
+from .tangent import Tangent, concat, seeded, solve, stack
 
 
 class Cost(NamedTuple):
@@ -113,16 +113,19 @@ def seed(game: LQGame, x0: Any, belief: Any, wrt: list[str]) -> tuple[Data, dict
         return seeded(value, where[name].start, p, symmetric=name.rsplit(".", 1)[-1]
                       in SYMMETRIC and "." in name)
 
-    def cost(name: str, fallback: Cost | None = None) -> Cost:
-        return Cost(*(param(f"{name}.{f}") if fallback is None or f"{name}.{f}" in where
-                      else getattr(fallback, f) for f in COST_FIELDS))
+    def cost(name: str, given: Any, fallback: Cost | None = None) -> Cost:
+        # a field that is not a parameter (k followers: S, q, r, q_terminal) is a constant
+        return Cost(*(getattr(fallback, f) if fallback is not None and f"{name}.{f}" not in where
+                      else param(f"{name}.{f}") if f"{name}.{f}" in values
+                      else Tangent(getattr(given, f)) for f in COST_FIELDS))
 
     k = game.n_followers if game.has_follower_sequence else None
-    truths = [cost(role("follower", j, k)) for j in range(len(game.followers))]
-    models = [cost(role("belief", j, k), None if belief_given(game, belief, j) else truths[j])
-              for j in range(len(truths))]
+    truths = [cost(role("follower", j, k), f) for j, f in enumerate(game.followers)]
+    models = [cost(role("belief", j, k), b, None if belief_given(game, belief, j) else truths[j])
+              for j, b in enumerate(beliefs(game, belief))]
     BF = [param("B_follower" if k is None else f"B_follower[{j}]") for j in range(len(truths))]
-    return Data(param("x0"), param("A"), param("B_leader"), BF, cost("leader"), truths, models,
+    return Data(param("x0"), param("A"), param("B_leader"), BF, cost("leader", game.leader),
+                truths, models,
                 game.horizon), where
 
 
@@ -146,32 +149,34 @@ class Stacked:
         self.r = concat([cost.r.reshape(-1, 1)] * T, 0)
 
     def Q(self, M: Tangent) -> Tangent:
-        """:math:`\\bar Q M` for M of (T+1)n rows."""
+        r""":math:`\bar Q M` for M of (T+1)n rows."""
         n = self.cost.Q.shape[0]
         return concat([_blocks(M, self.cost.Q, self.T),
                        self.cost.Q_terminal @ M[self.T * n:]], 0)
 
     def S(self, M: Tangent) -> Tangent:
-        """:math:`\\bar S M` for M of Tm rows (zero on the last state block)."""
+        r""":math:`\bar S M` for M of Tm rows (zero on the last state block)."""
         n = self.cost.Q.shape[0]
         return concat([_blocks(M, self.cost.S, self.T), Tangent(np.zeros((n, M.shape[1])))], 0)
 
     def St(self, M: Tangent) -> Tangent:
-        """:math:`\\bar S^\\top M` for M of (T+1)n rows."""
+        r""":math:`\bar S^\top M` for M of (T+1)n rows."""
         return _blocks(M, self.cost.S.T, self.T)
 
     def R(self, M: Tangent) -> Tangent:
+        r""":math:`\bar R M` for M of Tm rows."""
         return _blocks(M, self.cost.R, self.T)
 
     def grad_x(self, G: Tangent, M: Tangent) -> Tangent:
-        """:math:`(\\tilde G^\\top \\bar Q + \\bar S^\\top) M`: the condition's state part."""
+        r""":math:`(\tilde G^\top \bar Q + \bar S^\top) M`: the condition's state part."""
         return G.T @ self.Q(M) + self.St(M)
 
     def grad_u(self, G: Tangent, M: Tangent) -> Tangent:
-        """:math:`(\\tilde G^\\top \\bar S + \\bar R) M`: the condition's own-control part."""
+        r""":math:`(\tilde G^\top \bar S + \bar R) M`: the condition's own-control part."""
         return G.T @ self.S(M) + self.R(M)
 
     def linear(self, G: Tangent) -> Tangent:
+        r""":math:`\tilde G^\top \bar q + \bar r`: the condition's constant part."""
         return G.T @ self.q + self.r
 
     def total(self, x: Tangent, u: Tangent) -> Tangent:
@@ -181,7 +186,7 @@ class Stacked:
 
 
 def _inputs(A: Tangent, B: Tangent, T: int) -> Tangent:
-    """:math:`G` of one input: block row t+1 is :math:`A\\,(\\text{row } t) + B` at column t."""
+    r""":math:`G` of one input: block row t+1 is :math:`A\,(\text{row } t) + B` at column t."""
     n, m = B.shape
     rows = [Tangent(np.zeros((n, T * m)))]
     for t in range(T):
@@ -192,7 +197,7 @@ def _inputs(A: Tangent, B: Tangent, T: int) -> Tangent:
 
 
 def _free(A: Tangent, x0: Tangent, T: int) -> Tangent:
-    """:math:`\\Phi x_0`: the states without controls, stacked as a column."""
+    r""":math:`\Phi x_0`: the states without controls, stacked as a column."""
     x = [x0.reshape(-1, 1)]
     for _ in range(T):
         x.append(A @ x[-1])
@@ -229,7 +234,7 @@ def _split(u: Tangent, sizes: list[int], T: int) -> list[Tangent]:
 
 
 def open_loop(data: Data) -> dict[str, Any]:
-    """The realized open-loop play as tangents: ``x``, ``u_leader``, ``u_follower`` (list), costs."""
+    """The realized open-loop play as tangents: states, controls (followers' a list), costs."""
     T = data.T
     c = _free(data.A, data.x0, T)
     G_L = _inputs(data.A, data.B_leader, T)
@@ -257,7 +262,7 @@ def open_loop(data: Data) -> dict[str, Any]:
 # --------------------------------------------------------------------------
 
 class Augmented(NamedTuple):
-    """A cost on :math:`z = (x, 1)`: :math:`\\hat Q`, :math:`R`, :math:`\\hat S`, :math:`\\hat Q_T`."""
+    r"""A cost on the augmented state :math:`z = (x, 1)`: :math:`\hat Q, R, \hat S, \hat Q_T`."""
 
     Q: Tangent
     R: Tangent
@@ -316,7 +321,10 @@ def _sweep(A: Tangent, BL: Tangent, BF: list[Tangent], followers: list[Augmented
     """The backward recursion: planned (``leader``) or against announced gains (``KL_given``)."""
     V = [f.Q_terminal for f in followers]
     VL = None if leader is None else leader.Q_terminal
-    KLs, KFs, Us, Pis = [None] * T, [None] * T, [None] * T, [None] * T
+    KLs: list[Any] = [None] * T
+    KFs: list[Any] = [None] * T
+    Us: list[Any] = [None] * T
+    Pis: list[Any] = [None] * T
     for t in range(T - 1, -1, -1):
         KL, KF, U, (Pi,) = _stage(A, BL, BF, followers, V, leader, VL,
                                   None if KL_given is None else KL_given[t])
@@ -324,7 +332,7 @@ def _sweep(A: Tangent, BL: Tangent, BF: list[Tangent], followers: list[Augmented
             VL = _value(leader, KL, Pi, VL)
         V = [_value(f, Uj, Pi, Vj) for f, Uj, Vj in zip(followers, U, V)]
         KLs[t], KFs[t], Us[t], Pis[t] = KL, KF, U, Pi
-    return KLs, KFs, Us, Pis  # type: ignore[return-value]
+    return KLs, KFs, Us, Pis
 
 
 def feedback(data: Data) -> dict[str, Any]:

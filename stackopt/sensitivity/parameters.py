@@ -62,8 +62,9 @@ def lq_parameters(game: LQGame, x0: Any, belief: Any) -> dict[str, np.ndarray]:
     costs = [("leader", game.leader)]
     costs += [(role("follower", j, k), c) for j, c in enumerate(game.followers)]
     costs += [(role("belief", j, k), c) for j, c in enumerate(beliefs(game, belief))]
+    fields = COST_FIELDS if k is None else SYMMETRIC  # k followers: costs x'Qx + u'Ru only
     for name, cost in costs:
-        for f in COST_FIELDS:
+        for f in fields:
             values[f"{name}.{f}"] = np.asarray(getattr(cost, f))
     return values
 
@@ -128,9 +129,10 @@ def with_values(game: LQGame, x0: Any, belief: Any, values: dict[str, Any]
         name = role("belief", j, k)
         moved = any(f"{name}.{f}" in values for f in COST_FIELDS)
         models.append(changed(model, name) if belief_given(game, belief, j) or moved else None)
+    follower: Any = truths[0] if k is None else truths
+    inputs: Any = BF[0] if k is None else BF
     new_game = dataclasses.replace(game, leader=changed(game.leader, "leader"),
-                                   follower=truths[0] if k is None else truths,
-                                   B_follower=BF[0] if k is None else BF, **dyn)
+                                   follower=follower, B_follower=inputs, **dyn)
     if k is None:
         return new_game, x0, models[0]
     return new_game, x0, None if all(m is None for m in models) else models

@@ -32,6 +32,7 @@ class Tangent:
 
     @property
     def shape(self) -> tuple[int, ...]:
+        """The value's shape."""
         return self.val.shape
 
     @property
@@ -76,6 +77,7 @@ class Tangent:
                        None if self.dot is None else self.dot[(slice(None),) + index])
 
     def reshape(self, *shape: int) -> Tangent:
+        """The value reshaped (one axis may be -1), the derivatives alike."""
         val = self.val.reshape(shape)
         return Tangent(val, None if self.dot is None
                        else self.dot.reshape(self.dot.shape[:1] + val.shape))
@@ -92,7 +94,7 @@ class Tangent:
                        else self.dot.reshape(self.dot.shape[0], -1).sum(axis=1))
 
     def sym(self) -> Tangent:
-        """:math:`(M + M^\\top)/2` (a value matrix kept exactly symmetric)."""
+        r""":math:`(M + M^\top)/2` (a value matrix kept exactly symmetric)."""
         return 0.5 * (self + self.T)
 
 

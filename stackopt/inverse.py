@@ -1,0 +1,365 @@
+r"""Learning the follower: its parameters fitted to observed plays (inverse games).
+
+:func:`fit_follower` fits named parameters of an LQ game to observed plays by
+(weighted) least squares, with the exact derivatives of
+:func:`stackopt.sensitivity` as the Jacobian of
+:func:`scipy.optimize.least_squares`.
+
+The model of an observation: the realized play of :func:`stackopt.solve`
+from its ``x0`` on the game with the candidate parameters.  By default
+(``belief=None``) the leader knows the follower: the candidate follower is
+both the truth and the leader's model, so a play is an equilibrium play of
+the candidate game.  With ``belief=`` a fixed model the leader planned
+against, the candidate is the TRUE follower only (the leader's plan moves
+with the fitted parameters only through the data it shares, e.g. ``A``).
+
+Under independent Gaussian noise of standard deviation :math:`\sigma_k` on
+the observed entries of observation k, the fit is the maximum-likelihood
+estimate, and its Gauss-Newton covariance is :math:`\hat\sigma^2 (J^\top
+J)^{-1}` with J the Jacobian of the weighted residuals :math:`(y_{model} -
+y)/\sigma_k` at the estimate: :math:`\hat\sigma^2 = 1` when every
+observation states its ``noise``, otherwise the residual variance
+:math:`\|r\|^2 / (N - p)` (N residuals, p fitted entries).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.optimize
+from numpy.typing import NDArray
+
+from .exceptions import GameError, StackoptWarning
+from .games.lqgame import LQGame
+from .result import Status
+from .sensitivity import sensitivity
+from .sensitivity.parameters import SYMMETRIC, check_names, lq_parameters, with_values
+from .solving import INFOS, solve
+
+FloatArray = NDArray[np.float64]
+
+#: A singular value of the weighted Jacobian below this fraction of the largest
+#: marks an unidentifiable direction.
+RANK_RTOL = 1e-8
+#: The residual of a candidate the game refuses (e.g. R not positive definite):
+#: large, so that the trust region step is rejected and shrunk.
+REFUSED = 1e8
+
+
+@dataclass
+class FollowerFit:
+    """The outcome of :func:`fit_follower`.
+
+    Attributes
+    ----------
+    game : LQGame
+        The game with the fitted parameters.
+    estimate : dict of str to ndarray
+        Parameter name -> fitted value (symmetric matrices symmetric).
+    covariance : ndarray, shape (p, p)
+        Gauss-Newton covariance of the fitted entries, in the order of
+        ``entries``; the rows and columns of entries in an unidentifiable
+        direction are NaN.
+    entries : list of str
+        The fitted entries, e.g. ``"follower.Q[0,1]"`` (a symmetric matrix by its
+        upper triangle, ``i <= j``).
+    status : Status
+        ``optimal`` when the least-squares solve converged with every model
+        solve optimal; ``user_limit`` at the evaluation limit; ``solver_error``
+        otherwise.
+    residual : ndarray
+        The weighted residuals at the estimate.
+    unidentifiable : list of str
+        Entries with a share in a direction the plays do not determine
+        (a singular information matrix by SVD), each named once.
+    message : str
+        The least-squares solver's message.
+    """
+
+    game: LQGame
+    estimate: dict[str, FloatArray]
+    covariance: FloatArray
+    entries: list[str]
+    status: Status
+    residual: FloatArray
+    unidentifiable: list[str] = field(default_factory=list)
+    message: str = ""
+
+
+@dataclass
+class _Observation:
+    x0: FloatArray
+    x: FloatArray
+    u_leader: FloatArray | None
+    u_follower: list[FloatArray] | None
+    noise: float | None
+
+
+def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[str],
+                 info: str = "open_loop", initial: dict[str, Any] | None = None, *,
+                 belief: Any = None, max_nfev: int = 100) -> FollowerFit:
+    r"""Estimate parameters of the follower (or of any part of the game) from observed plays.
+
+    Parameters
+    ----------
+    game : LQGame
+        The game; its current values are the starting point (except those
+        in ``initial``).
+    observations : sequence
+        Each an ``(x0, x)`` pair, ``x`` the observed states of shape (T+1, n)
+        (``x[0]`` is not fitted: the play starts from the given ``x0``),
+        or a dict with keys ``x0``, ``x`` and optionally ``u_leader`` (T, m_L),
+        ``u_follower`` (T, m_F; a list with several followers) and ``noise``
+        (the standard deviation of the observed entries).
+    wrt : str or list of str
+        The parameter names to fit (:mod:`stackopt.sensitivity.parameters`),
+        e.g. ``"follower.Q"``; ``"x0"`` is each observation's own.
+    info : {"open_loop", "feedback"}
+        The information structure of the observed plays.
+    initial : dict, optional
+        Name -> starting value, for names of ``wrt``.
+    belief : optional
+        None (default): the leader knows the follower (the fitted follower is
+        also its model); otherwise the fixed model the leader planned against.
+    max_nfev : int
+        The least-squares solver's evaluation limit.
+
+    Returns
+    -------
+    FollowerFit
+        ``.game``, ``.estimate``, ``.covariance``, ``.status``, ``.residual``,
+        ``.unidentifiable`` (with a :class:`~stackopt.StackoptWarning` when
+        not empty).
+
+    Raises
+    ------
+    GameError
+        For a game that is not an LQGame, an unknown ``info`` or name (with a
+        "did you mean"), or a malformed observation (naming it and its key).
+    """
+    if not isinstance(game, LQGame):
+        raise GameError(f"fit_follower needs an LQGame, got {type(game).__name__}")
+    if info not in INFOS:
+        raise GameError(f"info must be one of {INFOS}, got {info!r}")
+    obs = _observations(game, observations)
+    known = [n for n in lq_parameters(game, obs[0].x0, belief) if n != "x0"]
+    names = check_names(wrt, known)
+    start = {n: v for n, v in lq_parameters(game, obs[0].x0, belief).items() if n in names}
+    if initial is not None:
+        if not isinstance(initial, dict):
+            raise GameError(f"initial must be a dict of parameter name -> value, got "
+                            f"{type(initial).__name__}")
+        for name in check_names(list(initial), names, "initial"):
+            start[name] = np.asarray(initial[name], dtype=float).reshape(start[name].shape)
+    layout = _Layout(names, start)
+    model = _Model(game, belief, info, obs, layout)
+    fit = scipy.optimize.least_squares(model.residual, layout.pack(start), jac=model.jacobian,
+                                       method="trf", x_scale="jac", max_nfev=max_nfev,
+                                       xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    estimate = layout.unpack(fit.x)
+    fitted, _, _ = with_values(game, obs[0].x0, belief, estimate)
+    J, r = model.jacobian(fit.x), model.residual(fit.x)
+    covariance, lost = _covariance(J, r, layout.entries, all(o.noise is not None for o in obs))
+    if lost:
+        warnings.warn(f"fit_follower: the plays do not determine {', '.join(lost)} (a singular "
+                      "information matrix); their covariance is NaN", StackoptWarning,
+                      stacklevel=2)
+    ok = fit.success and model.all_optimal
+    status = Status.OPTIMAL if ok else Status.USER_LIMIT if fit.status == 0 \
+        else Status.SOLVER_ERROR
+    return FollowerFit(fitted, estimate, covariance, layout.entries, status, r, lost,
+                       str(fit.message))
+
+
+class _Layout:
+    """The fitted entries as one vector: symmetric matrices by their upper triangle."""
+
+    def __init__(self, names: list[str], values: dict[str, FloatArray]) -> None:
+        self.names, self.shapes = names, {n: np.shape(values[n]) for n in names}
+        self.entries: list[str] = []
+        self.index: dict[str, list[tuple[int, ...]]] = {}
+        for name in names:
+            shape = self.shapes[name]
+            cells = [i for i in np.ndindex(*shape)
+                     if not (self.symmetric(name) and i[0] > i[1])]
+            self.index[name] = cells
+            self.entries += [f"{name}[{','.join(map(str, i))}]" for i in cells]
+
+    def symmetric(self, name: str) -> bool:
+        return "." in name and name.rsplit(".", 1)[1] in SYMMETRIC and \
+            len(self.shapes[name]) == 2
+
+    def pack(self, values: dict[str, FloatArray]) -> FloatArray:
+        return np.array([values[n][i] for n in self.names for i in self.index[n]], dtype=float)
+
+    def unpack(self, theta: FloatArray) -> dict[str, FloatArray]:
+        out, k = {}, 0
+        for name in self.names:
+            value = np.zeros(self.shapes[name])
+            for i in self.index[name]:
+                value[i] = theta[k]
+                if self.symmetric(name):
+                    value[i[::-1]] = theta[k]
+                k += 1
+            out[name] = value
+        return out
+
+    def columns(self, derivative: dict[str, FloatArray], rows: int) -> FloatArray:
+        """Per fitted entry, the derivative of ``rows`` outputs (an off-diagonal pair summed)."""
+        cols = []
+        for name in self.names:
+            D = derivative[name].reshape(rows, *self.shapes[name])
+            for i in self.index[name]:
+                col = D[(slice(None),) + i]
+                if self.symmetric(name) and i[0] != i[1]:
+                    col = col + D[(slice(None),) + i[::-1]]
+                cols.append(col)
+        return np.stack(cols, axis=1) if cols else np.zeros((rows, 0))
+
+
+class _Model:
+    """The weighted residuals of the observations and their Jacobian, one solve per point."""
+
+    def __init__(self, game: LQGame, belief: Any, info: str, obs: list[_Observation],
+                 layout: _Layout) -> None:
+        self.game, self.belief, self.info, self.obs, self.layout = game, belief, info, obs, layout
+        self.point: FloatArray | None = None
+        self.results: list[Any] | None = None
+        self.all_optimal = True
+        self.size = sum(o.x[1:].size + (0 if o.u_leader is None else o.u_leader.size)
+                        + sum(u.size for u in o.u_follower or []) for o in obs)
+
+    def _solve(self, theta: FloatArray) -> list[Any] | None:
+        if self.point is not None and np.array_equal(theta, self.point):
+            return self.results
+        values = self.layout.unpack(theta)
+        try:
+            results = []
+            for o in self.obs:
+                g, x0, b = with_values(self.game, o.x0, self.belief, values)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", StackoptWarning)
+                    results.append(solve(g, x0, self.info, backend="lq", belief=b))
+        except GameError:
+            results = None
+        if results is not None and not all(r.status is Status.OPTIMAL for r in results):
+            results = None
+        self.point, self.results = theta.copy(), results
+        return results
+
+    def residual(self, theta: FloatArray) -> FloatArray:
+        results = self._solve(theta)
+        if results is None:
+            return np.full(self.size, REFUSED)
+        parts = []
+        for o, r in zip(self.obs, results):
+            w = 1.0 if o.noise is None else 1.0 / o.noise
+            parts.append(w * (r.x[1:] - o.x[1:]).ravel())
+            if o.u_leader is not None:
+                parts.append(w * (r.u_leader - o.u_leader).ravel())
+            for mine, seen in zip(_listed(r.u_follower), o.u_follower or []):
+                parts.append(w * (mine - seen).ravel())
+        return np.concatenate(parts)
+
+    def jacobian(self, theta: FloatArray) -> FloatArray:
+        results = self._solve(theta)
+        if results is None:
+            self.all_optimal = False
+            return np.zeros((self.size, len(self.layout.entries)))
+        blocks = []
+        for o, r in zip(self.obs, results):
+            w = 1.0 if o.noise is None else 1.0 / o.noise
+            d = sensitivity(r, self.layout.names)
+            blocks.append(w * self.layout.columns(
+                {n: d[n]["x"][1:] for n in self.layout.names}, o.x[1:].size))
+            if o.u_leader is not None:
+                blocks.append(w * self.layout.columns(
+                    {n: d[n]["u_leader"] for n in self.layout.names}, o.u_leader.size))
+            for j, seen in enumerate(o.u_follower or []):
+                blocks.append(w * self.layout.columns(
+                    {n: _listed(d[n]["u_follower"])[j] for n in self.layout.names}, seen.size))
+        return np.concatenate(blocks, axis=0)
+
+
+def _listed(value: Any) -> list[Any]:
+    return value if isinstance(value, list) else [value]
+
+
+def _covariance(J: FloatArray, r: FloatArray, entries: list[str], noise_given: bool
+                ) -> tuple[FloatArray, list[str]]:
+    r""":math:`\hat\sigma^2 (J^\top J)^{-1}` on the identified directions, and the lost entries."""
+    p = J.shape[1]
+    _, s, Vt = np.linalg.svd(J, full_matrices=False)
+    keep = s > RANK_RTOL * (s[0] if s.size and s[0] > 0 else 1.0)
+    lost: list[str] = []
+    for v in Vt[~keep]:
+        lost += [entries[i] for i in np.flatnonzero(np.abs(v) > 0.1 * np.max(np.abs(v)))
+                 if entries[i] not in lost]
+    dof = J.shape[0] - int(keep.sum())
+    sigma2 = 1.0 if noise_given else (float(r @ r) / dof if dof > 0 else float("nan"))
+    V = Vt[keep].T
+    cov = sigma2 * (V / s[keep] ** 2) @ V.T if p else np.zeros((0, 0))
+    bad = [entries.index(e) for e in lost]
+    cov[bad, :] = np.nan
+    cov[:, bad] = np.nan
+    return cov, lost
+
+
+def _observations(game: LQGame, observations: Any) -> list[_Observation]:
+    """The observations checked against the game's sizes, one-line errors naming each."""
+    if not isinstance(observations, (list, tuple)) or not observations:
+        raise GameError(f"observations must be a non-empty sequence of (x0, x) pairs or dicts, "
+                        f"got {type(observations).__name__}")
+    T, n = game.horizon, game.n
+    out = []
+    for k, item in enumerate(observations):
+        where = f"observations[{k}]"
+        if isinstance(item, dict):
+            unknown = set(item) - {"x0", "x", "u_leader", "u_follower", "noise"}
+            if unknown or "x0" not in item or "x" not in item:
+                raise GameError(f"{where} must have keys x0, x and optionally u_leader, "
+                                f"u_follower, noise; got {sorted(item)}")
+            data = item
+        elif isinstance(item, (list, tuple)) and len(item) == 2:
+            data = {"x0": item[0], "x": item[1]}
+        else:
+            raise GameError(f"{where} must be an (x0, x) pair or a dict, got {item!r:.60}")
+        x0 = game.check_x0(data["x0"])
+        x = _array(data["x"], f"{where}['x']", (T + 1, n), "(T+1, n)")
+        uL = None if data.get("u_leader") is None else _array(
+            data["u_leader"], f"{where}['u_leader']", (T, game.m_leader), "(T, m_L)")
+        uF = None
+        if data.get("u_follower") is not None:
+            given = _listed(data["u_follower"]) if game.has_follower_sequence \
+                else [data["u_follower"]]
+            if len(given) != len(game.B_followers):
+                raise GameError(f"{where}['u_follower'] has {len(given)} entries, expected "
+                                f"one per follower ({len(game.B_followers)})")
+            uF = [_array(u, f"{where}['u_follower']", (T, B.shape[1]), "(T, m_F)")
+                  for u, B in zip(given, game.B_followers)]
+        noise = data.get("noise")
+        if noise is not None and not (isinstance(noise, (int, float, np.floating))
+                                      and np.isfinite(noise) and noise > 0):
+            raise GameError(f"{where}['noise'] (the observation's noise std) must be a "
+                            f"positive number, got {noise!r}")
+        out.append(_Observation(x0, x, uL, uF, None if noise is None else float(noise)))
+    return out
+
+
+def _array(value: Any, name: str, shape: tuple[int, ...], what: str) -> FloatArray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise GameError(f"{name} must be numeric, got {type(value).__name__}") from None
+    if a.shape != shape:
+        raise GameError(f"{name} has shape {a.shape}, expected {shape} {what}")
+    if not np.all(np.isfinite(a)):
+        raise GameError(f"{name} has non-finite entries")
+    return a
+
+
+__all__ = ["FollowerFit", "fit_follower"]
