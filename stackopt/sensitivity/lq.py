@@ -29,7 +29,10 @@ condition with :math:`\tilde G = G^L + G^F P` and :math:`x = \Phi x_0 + G^F p +
 TPBVP of :mod:`stackopt.lq.olse` in condensed form (the same solution, the
 leader's reduced problem being a strictly convex QP).  The realized play is the
 TRUE followers' :math:`P, p` applied to the plan.  Cost: dense, O((T m)^3)
-once and O(T^2) per direction.
+once and O(T^2) per direction.  The condensed matrices hold :math:`A^t`, so
+on long unstable horizons they lose precision (condition about
+:math:`\rho(A)^{2T}`): beyond a condition of 1e14 the derivative is refused
+(a GameError), never returned inaccurate.
 
 Feedback.  The state is augmented with a constant, :math:`z = (x, 1)`, so that
 the linear terms become quadratic ones: :math:`\hat A = \mathrm{diag}(A, 1)`,
@@ -221,8 +224,9 @@ def _response(costs: list[Stacked], G: list[Tangent], G_L: Tangent, c: Tangent
 
 def _require_nonsingular(M: np.ndarray, what: str) -> None:
     if np.linalg.cond(M) > 1e14:
-        raise GameError(f"the derivative does not exist: {what} is singular (condition "
-                        f"{np.linalg.cond(M):.2g}), its solution is not unique")
+        raise GameError(f"sensitivity: {what} is singular or too ill-conditioned to "
+                        f"differentiate (condition {np.linalg.cond(M):.2g}); no derivative is "
+                        "returned (backend lq)")
 
 
 def _split(u: Tangent, sizes: list[int], T: int) -> list[Tangent]:
