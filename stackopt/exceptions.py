@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterable
+
 
 class StackoptError(Exception):
     """Base class of every error raised by stackopt."""
@@ -37,3 +40,16 @@ class InaccurateSolutionWarning(StackoptWarning, RuntimeWarning):
     Also a ``RuntimeWarning``, so that filters on numerical runtime warnings
     catch it.
     """
+
+
+def did_you_mean(word: object, choices: Iterable[str]) -> str:
+    """``" (did you mean 'x'?)"`` for the closest of ``choices`` to a misspelt ``word``.
+
+    The hint every check of a name (an option, a keyword, a backend, a
+    problem) appends to its message, from :func:`difflib.get_close_matches`
+    (ratio at least 0.6); ``""`` when nothing is close or ``word`` is not a str.
+    """
+    if not isinstance(word, str):
+        return ""
+    close = difflib.get_close_matches(word, list(choices), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""

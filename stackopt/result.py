@@ -61,8 +61,75 @@ class SolverStats:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+class Outcome:
+    """``success`` and ``message`` of a result, on scipy's ``OptimizeResult`` conventions.
+
+    A base of :class:`Result`, :class:`SimulationResult` and
+    :class:`~stackopt.games.bilevel.BilevelResult`: each has a ``status``
+    and a solver report ``stats`` (a simulation: its segments' solves).
+    """
+
+    status: Status
+    tol: float
+
+    @property
+    def success(self) -> bool:
+        """Whether the promise of the result held: ``status`` is ``optimal``.
+
+        As scipy's ``OptimizeResult.success`` (the solver reports that it
+        converged): ``optimal`` means that the reported play is what happens,
+        every constraint holds, the followers' responses are optimal for their
+        TRUE problems and the leader's conditions hold against its belief,
+        every residual within ``tol``.  ``optimal_inaccurate`` is not a
+        success (a residual failed the tolerance, :attr:`message` names it),
+        though its numbers are usable: ``status.ok`` says that.
+        """
+        return self.status is Status.OPTIMAL
+
+    @property
+    def message(self) -> str:
+        """One line: the status and why (the failed residual, or the solver's report).
+
+        E.g. ``"optimal: every residual within tol 1e-07"`` or
+        ``"optimal_inaccurate: follower_stationarity = 3.1e-05 > tol 1e-07"``.
+        """
+        why = self._reason()
+        if why in ("", "ok"):
+            why = f"every residual within tol {self.tol:g}" if self.status.ok \
+                else "no reason reported"
+        return f"{self.status.value}: " + " ".join(str(why).split())
+
+    def _reason(self) -> str:
+        stats: SolverStats = getattr(self, "stats")
+        return str(stats.extra.get("accuracy") or stats.raw_status or "")
+
+
 @dataclass
-class Result:
+class Rollout:
+    """A play of a result's strategy from a new initial state (:meth:`Result.rollout`).
+
+    Attributes
+    ----------
+    x : ndarray, shape (T+1, n)
+        The states.
+    u_leader : ndarray, shape (T, m_L)
+        The leader's controls.
+    u_follower : ndarray, shape (T, m_F), or list of them
+        The followers' controls (a list, one per follower, for a sequence).
+    leader_cost, follower_cost : float
+        The TRUE costs of the play, as :attr:`Result.leader_cost` (a list of
+        follower costs for a sequence).
+    """
+
+    x: FloatArray
+    u_leader: FloatArray
+    u_follower: Any
+    leader_cost: float
+    follower_cost: Any
+
+
+@dataclass
+class Result(Outcome):
     """A realized play of the game.
 
     The leader announces a strategy computed under its belief; the follower
@@ -134,6 +201,73 @@ class Result:
     follower_cross: tuple[FloatArray, FloatArray] | None = None
     planned_leader_cost: float = float("nan")
     follower_optimality: str | None = None
+    #: The game solved (set by :func:`stackopt.solve`), for :meth:`rollout`.
+    game: Any = field(default=None, repr=False, compare=False)
+
+    def rollout(self, x0: Any) -> Rollout:
+        r"""Play the returned strategy from a new initial state ``x0``.
+
+        A feedback result plays its policies stage by stage from ``x0``:
+        :math:`u^L_t = k^L_t - K^L_t x_t` and the followers'
+        :meth:`follower_policy` of :math:`(x_t, u^L_t)`, through the game's
+        own dynamics.  On a :class:`~stackopt.NonlinearGame` (or a constrained
+        general game) those policies are the LOCAL affine approximations
+        around the solved play (an iterated-LQ fixed point): the rollout
+        applies them, unchanged, to the nonlinear dynamics, so far from the
+        solved trajectory it is not the equilibrium of the new initial state
+        (solve again from ``x0`` for that).  An open-loop result announced
+        controls, not a policy: the rollout plays the same controls
+        ``u_leader`` and ``u_follower`` from ``x0`` (what the announcement
+        implies when the play does not re-optimize; the followers' best
+        response to it from another state generally differs).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The new initial state.
+
+        Returns
+        -------
+        Rollout
+            States, controls and the TRUE costs of the play.
+
+        Raises
+        ------
+        GameError
+            For a result that is not ``ok`` (its numbers are NaN), one not
+            returned by :func:`stackopt.solve` (no game), or a bad ``x0``.
+        """
+        from .exceptions import GameError
+
+        game = self.game
+        if game is None:
+            raise GameError("rollout needs the game of the result: call it on a result of "
+                            "stackopt.solve")
+        if not self.status.ok:
+            raise GameError(f"rollout needs an ok result, this one is {self.status.value}")
+        x0v = game.check_x0(x0)
+        many = isinstance(self.u_follower, list)
+        T = self.u_leader.shape[0]
+        x = np.empty((T + 1, x0v.size))
+        x[0] = x0v
+        uL = np.array(self.u_leader, dtype=float)
+        parts = [np.array(u, dtype=float) for u in self.u_follower] if many \
+            else [np.array(self.u_follower, dtype=float)]
+        policy = self.policy_dynamics is not None
+        # far from the solved play a nonlinear system may overflow: the costs say so (inf)
+        with np.errstate(all="ignore"):
+            for t in range(T):
+                if policy:
+                    uL[t] = self.leader_policy(t, x[t])
+                    for j, part in enumerate(parts):
+                        part[t] = self.follower_policy(t, x[t], uL[t], j if many else None)
+                x[t + 1] = game.step(x[t], uL[t], np.concatenate([p[t] for p in parts]), t)
+            uF: Any = parts if many else parts[0]
+            follower = game.follower_cost(x, uL, uF)
+            return Rollout(x=x, u_leader=uL, u_follower=uF,
+                           leader_cost=float(game.leader_cost(x, uL, uF)),
+                           follower_cost=[float(c) for c in follower] if many
+                           else float(follower))
 
     def leader_policy(self, t: int, x: Any) -> FloatArray:
         r"""The leader's feedback policy at stage ``t``: :math:`u^L_t = k^L_t - K^L_t x`.
@@ -286,12 +420,10 @@ class Result:
             "K_leader": self.K_leader, "K_follower": self.K_follower,
             "residuals": self.residuals, "follower_unique": self.follower_unique,
             "tol": self.tol,
-            "stats": {"backend": self.stats.backend, "method": self.stats.method,
-                      "raw_status": self.stats.raw_status,
-                      "iterations": self.stats.iterations,
-                      "solve_time": self.stats.solve_time, "extra": self.stats.extra},
+            "success": self.success, "message": self.message,
+            "stats": stats_dict(self.stats),
         }
-        return _jsonable(data)
+        return jsonable(data)
 
     def summary(self) -> str:
         """A short human-readable report: status, costs, sizes and the residuals.
@@ -343,17 +475,24 @@ def _nan_costs(cost: Any) -> Any:
     return [float("nan")] * len(cost) if isinstance(cost, list) else float("nan")
 
 
-def _jsonable(value: Any) -> Any:
+def stats_dict(stats: SolverStats) -> dict[str, Any]:
+    """A solver report as a dict (its ``extra`` made JSON-serializable by :func:`jsonable`)."""
+    return {"backend": stats.backend, "method": stats.method, "raw_status": stats.raw_status,
+            "iterations": stats.iterations, "solve_time": stats.solve_time,
+            "extra": stats.extra}
+
+
+def jsonable(value: Any) -> Any:
     """``value`` with arrays as lists, numpy scalars as Python ones, non-finite floats as None."""
     if isinstance(value, enum.Enum):
         return value.value
     if isinstance(value, dict):
-        items = ((str(k), _jsonable(v)) for k, v in value.items())
+        items = ((str(k), jsonable(v)) for k, v in value.items())
         return {k: v for k, v in items if v is not _SKIP}
     if isinstance(value, (list, tuple)):
-        return [v for v in map(_jsonable, value) if v is not _SKIP]
+        return [v for v in map(jsonable, value) if v is not _SKIP]
     if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
     if isinstance(value, (int, np.integer)):
@@ -369,7 +508,7 @@ _SKIP = object()
 
 
 @dataclass
-class SimulationResult:
+class SimulationResult(Outcome):
     """A play with belief updates (paper Sec. III-B).
 
     Attributes
@@ -392,7 +531,13 @@ class SimulationResult:
     K_leader, K_follower : ndarray or None
         Realized gains (feedback only), shapes (T, m_L, n) and (T, m_F, n).
     segments : list of Result
-        The per-update solves (each over its remaining horizon).
+        The per-update solves (each over its remaining horizon); shorter than
+        ``update_times`` when a segment's solve failed (the play stops there).
+
+    Notes
+    -----
+    ``success`` and ``message`` are those of the worst segment: the
+    simulation succeeds when every segment's solve is ``optimal``.
     """
 
     x: FloatArray
@@ -409,8 +554,102 @@ class SimulationResult:
     K_follower: FloatArray | None = None
     segments: list[Result] = field(default_factory=list)
 
+    @property
+    def tol(self) -> float:  # type: ignore[override]
+        """The tolerance of the segments' residuals (NaN without a segment)."""
+        return self.segments[0].tol if self.segments else float("nan")
+
+    @property
+    def message(self) -> str:
+        """One line: the status and, unless every segment is optimal, the worst segment's why.
+
+        E.g. ``"optimal_inaccurate: segment 1 (t = 5): follower_stationarity = ..."``.
+        """
+        worst = next((k for k, seg in enumerate(self.segments) if seg.status is self.status
+                      and seg.status is not Status.OPTIMAL), None)
+        if worst is None:
+            return (f"{self.status.value}: every segment's residuals within tol {self.tol:g}"
+                    if self.segments else f"{self.status.value}: no segment solved")
+        why = self.segments[worst].message.split(": ", 1)[-1]
+        return f"{self.status.value}: segment {worst} (t = {int(self.update_times[worst])}): {why}"
+
+    def _segment_rows(self) -> list[dict[str, Any]]:
+        """One row per update: its stages, belief, leader cost and solve's status."""
+        T = self.u_leader.shape[0]
+        bounds = [*map(int, self.update_times), T]
+        rows = []
+        for k, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
+            seg = self.segments[k] if k < len(self.segments) else None
+            rows.append({"start": start, "stop": stop, "belief": describe_belief(self.beliefs[k]),
+                         "leader_cost": float(self.segment_costs[k]),
+                         "status": "not solved" if seg is None else seg.status.value,
+                         "message": "an earlier segment failed" if seg is None else seg.message,
+                         "planned_leader_cost": float("nan") if seg is None
+                         else seg.planned_leader_cost,
+                         "backend": "" if seg is None else seg.stats.backend})
+        return rows
+
+    def to_dict(self) -> dict[str, Any]:
+        """The simulation as JSON-serializable data (arrays as nested lists, NaN as None).
+
+        Returns
+        -------
+        dict
+            ``status``, ``success``, ``message``, ``info``, both total costs,
+            the play (``x``, ``u_leader``, ``u_follower``, the gains),
+            ``update_times``, ``segment_costs`` and ``segments``: per update its
+            ``start`` and ``stop`` stages, the ``belief`` (:func:`describe_belief`),
+            the segment's ``leader_cost``, the solve's ``status``, ``message``,
+            ``planned_leader_cost`` (over its remaining horizon) and ``backend``.
+        """
+        return jsonable({
+            "status": self.status.value, "success": self.success, "message": self.message,
+            "info": self.info, "leader_cost": self.leader_cost,
+            "follower_cost": self.follower_cost, "x": self.x, "u_leader": self.u_leader,
+            "u_follower": self.u_follower, "K_leader": self.K_leader,
+            "K_follower": self.K_follower, "update_times": self.update_times,
+            "segment_costs": self.segment_costs, "segments": self._segment_rows()})
+
+    def summary(self) -> str:
+        """A short report: status, the total costs, and a line per segment.
+
+        Returns
+        -------
+        str
+            Several lines, e.g. for ``print(sim.summary())``.
+        """
+        lines = [f"stackopt simulation ({self.info}, {len(self.update_times)} segments, "
+                 f"T = {self.u_leader.shape[0]})",
+                 f"  status          {self.message}",
+                 f"  leader cost     {self.leader_cost:.10g}",
+                 f"  follower cost   {_format_costs(self.follower_cost, '.10g')}",
+                 "  segment  stages     leader cost       status              belief"]
+        for k, row in enumerate(self._segment_rows()):
+            belief = row["belief"]
+            label = belief if isinstance(belief, str) else str(belief)
+            lines.append(f"  {k:<8} {row['start']:>3}..{row['stop']:<5} "
+                         f"{row['leader_cost']:<17.10g} {row['status']:<19} {label[:60]}")
+        return "\n".join(lines)
+
     def __repr__(self) -> str:
         return (
             f"SimulationResult(info={self.info!r}, status={self.status.value!r}, "
             f"update_times={self.update_times.tolist()}, leader_cost={self.leader_cost:.6g})"
         )
+
+
+def describe_belief(belief: Any) -> Any:
+    """A belief as data: ``"truth"`` for None, a quadratic cost's matrices, else its class.
+
+    A sequence (one belief per follower) is described entry by entry.
+    """
+    if belief is None:
+        return "truth"
+    if isinstance(belief, (list, tuple)):
+        return [describe_belief(b) for b in belief]
+    cost = getattr(belief, "quadratic", None) or belief
+    if all(hasattr(cost, k) for k in ("Q", "R", "Q_terminal")):
+        return {"kind": type(cost).__name__,
+                "Q": jsonable(cost.Q), "R": jsonable(cost.R),
+                "Q_terminal": jsonable(cost.Q_terminal)}
+    return type(belief).__name__

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -40,11 +40,20 @@ def check_update_times(update_times: ArrayLike, horizon: int) -> np.ndarray:
         If ``update_times`` is empty or not 1-D, not integral, does not start
         at 0, is not strictly increasing or reaches T.
     """
-    times = np.asarray(update_times)
+    try:
+        times = np.asarray(update_times)
+    except ValueError:  # ragged nesting
+        raise GameError("update_times (the stages where the leader re-plans) must be a "
+                        "non-empty 1-D sequence of integers") from None
     if times.ndim != 1 or times.size == 0:
-        raise GameError("update_times must be a non-empty 1-D sequence of integers")
+        raise GameError("update_times (the stages where the leader re-plans) must be a "
+                        "non-empty 1-D sequence of integers")
     if times.dtype == bool:
         raise GameError(f"update_times must be integers, got booleans {times.tolist()}")
+    if times.dtype.kind not in "iuf" or any(isinstance(t, (bool, np.bool_))
+                                            for t in times.tolist()):
+        raise GameError(f"update_times (the stages where the leader re-plans) must be "
+                        f"integers, got {times.tolist()!r}")
     if not np.issubdtype(times.dtype, np.integer):
         if not np.all(np.equal(np.mod(times, 1), 0)):
             raise GameError(f"update_times must be integers, got {times.tolist()}")
@@ -120,6 +129,10 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
     T = game.horizon
     times = check_update_times(update_times, T)
+    if isinstance(beliefs, (str, bytes)) or not isinstance(beliefs, Iterable):
+        raise GameError(f"beliefs (the follower model of each segment, one per update time) "
+                        f"must be a sequence, got {type(beliefs).__name__}; for one model on "
+                        f"every segment pass [belief] * len(update_times)")
     beliefs = list(beliefs)
     if len(beliefs) != times.size:
         raise GameError(f"beliefs has {len(beliefs)} entries but update_times has {times.size}")

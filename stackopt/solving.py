@@ -5,13 +5,12 @@ from __future__ import annotations
 import time
 from typing import Any
 
-import numpy as np
 from numpy.typing import ArrayLike
 
 from .backends import REGISTRY, Backend, available_backends, get_backend
 from .exceptions import GameError
-from .games.bilevel import Bilevel, bilevel_result, rename
-from .games.validation import check_int
+from .games.bilevel import Bilevel, bilevel_result, game_warm_start, rename
+from .games.validation import check_flag, check_int
 from .pipeline.follower_checks import FollowerChecks
 from .pipeline.starts import solve_from_starts
 from .residuals import DEFAULT_TOL, check_tol
@@ -109,8 +108,10 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
 
         game.check_beliefs(belief)
         single = None if belief is None else belief[0]
-        return follower_lists(solve(game.single_follower(), x0, info, backend, single,
-                                    **options))
+        result = follower_lists(solve(game.single_follower(), x0, info, backend, single,
+                                      **options))
+        result.game = game
+        return result
 
     if isinstance(game, Bilevel):
         if x0 is not None:
@@ -140,6 +141,10 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         else:
             installed = ", ".join(available_backends())
             hint = f"; no installed backend accepts it (installed: {installed})"
+        if isinstance(game, Bilevel):
+            reason = getattr(impl, "refusal", lambda *_: None)(game, info)
+            raise GameError(f"backend {impl.name!r} cannot solve this Bilevel problem"
+                            f"{': ' + reason if reason else ''}{hint}")
         several = getattr(game, "n_followers", 1)
         what = f" with {several} followers" if several > 1 else ""
         raise GameError(
@@ -169,16 +174,16 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
     tol = check_tol(options.get("tol", DEFAULT_TOL))
     starts = check_int(options.pop("starts"), "starts", 1) if "starts" in options else 1
     seed = check_int(options.pop("seed"), "seed", 0) if "seed" in options else 0
-    check = options.pop("check_convexity", True)
-    if not isinstance(check, (bool, np.bool_)):
-        raise GameError(f"check_convexity (whether the followers' convexity is checked) "
-                        f"must be True or False, got {check!r}")
+    check = check_flag(options.pop("check_convexity", True), "check_convexity",
+                       "whether the followers' convexity is checked")
     if getattr(impl, "checks_convexity", False):
         options["check_convexity"] = bool(check)
     problem = game if isinstance(game, Bilevel) else None
     start = time.perf_counter()
     if problem is not None:
         planned, x0 = problem.game, problem.x0
+        if "warm_start" in options:
+            options["warm_start"] = game_warm_start(options["warm_start"], problem)
         try:
             if check:
                 follower_checks(impl).check(planned, x0, None, show_state=False)
@@ -202,6 +207,8 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
         result.follower_unique = None  # a merely local response is never certified unique
     if problem is not None:
         result = bilevel_result(result)
+    else:
+        result.game = game
     result.stats.solve_time = time.perf_counter() - start
     if options.get("verbose"):
         print(result.summary())

@@ -14,6 +14,16 @@ from typing import Any
 from .exceptions import GameError
 
 
+def one_line(exc: BaseException, limit: int = 300) -> str:
+    """``"Type: message"`` of an exception on one line, at most ``limit`` characters.
+
+    CasADi's messages span lines (its "Possible prototypes are: ..." list); a
+    GameError is one line, so every wrapped fault is reduced here.
+    """
+    text = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+    return f"{type(exc).__name__}: {text[:limit]}"
+
+
 def as_sx(value: Any, what: str, kind: str) -> Any:
     """``value`` (an expression or a number) as an SX, or a GameError naming ``what``."""
     import casadi as ca
@@ -50,7 +60,7 @@ def call_on_symbols(fn: Callable[..., Any], what: str, *args: Any) -> Any:
     except GameError:
         raise
     except Exception as exc:  # a user function failing on symbols is a game fault
-        raise GameError(f"{what} failed on CasADi symbols: {type(exc).__name__}: {exc}") from exc
+        raise GameError(f"{what} failed on CasADi symbols: {one_line(exc)}") from exc
 
 
 def next_state(game: Any, x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
@@ -79,4 +89,4 @@ def short(v: Any) -> str:
     return "[" + ", ".join(f"{float(e):.4g}" for e in np.ravel(v)) + "]"
 
 
-__all__ = ["as_sx", "call_on_symbols", "column", "next_state", "scalar", "short"]
+__all__ = ["as_sx", "call_on_symbols", "column", "next_state", "one_line", "scalar", "short"]

@@ -173,7 +173,9 @@ def test_result_reads_in_the_problems_names() -> None:
     text = res.summary()
     assert "x (leader)" in text and "starts          2 of 2 ok" in text
     assert "BilevelResult(status='optimal'" in repr(res)
-    assert res.to_dict()["u_leader"] == pytest.approx([4.0])
+    # the static result's x and y are the two decisions (Liu and Hart 1994: x = y = 4)
+    assert res.to_dict()["x"] == pytest.approx([4.0])
+    assert res.to_dict()["y"] == pytest.approx([4.0])
 
 
 # -- convexity in the follower's own decision -------------------------------------------------
@@ -233,7 +235,7 @@ def _ok(**kw: Any) -> dict[str, Any]:
      r"leader_objective must return a scalar, got shape \(2, 1\)"),
     (_ok(follower_objective=lambda x, y: x[3]),
      "follower_objective failed on CasADi symbols"),
-    (_ok(follower_objective=lambda x, y: "cost"), "follower_objective must return a CasADi"),
+    (_ok(follower_objective=lambda x, y: "cost"), "follower_objective must return a scalar CasADi expression, got str"),
     (_ok(follower_constraints=lambda x, y: ca.SX.zeros(2, 2)),
      r"follower_constraints must return a vector, got shape \(2, 2\)"),
     (_ok(follower_equalities=lambda x, y: y[0] ** 2 - x[0]),

@@ -11,7 +11,7 @@ import importlib.util
 from dataclasses import dataclass
 from typing import Any
 
-from ..exceptions import BackendNotFound
+from ..exceptions import BackendNotFound, did_you_mean
 from .base import Backend
 
 
@@ -104,7 +104,8 @@ def get_backend(backend: str | Backend) -> Backend:
     entry = REGISTRY.get(backend)
     if entry is None:
         raise BackendNotFound(
-            f"unknown backend {backend!r}; installed backends: {installed}; "
+            f"unknown backend {backend!r}{did_you_mean(backend, REGISTRY)}; installed "
+            f"backends: {installed}; "
             f"known backends: {', '.join(REGISTRY)}"
         )
     if not entry.installed():

@@ -109,31 +109,67 @@ def sample_start(rng: np.random.Generator, center: FloatArray, lower: FloatArray
 #: Options every backend accepts (:func:`stackopt.solve`).
 COMMON_OPTIONS = ("tol", "max_iter", "verbose", "warm_start")
 
+#: The keywords :func:`stackopt.solve` itself takes: a misspelling of one of them
+#: arrives among the options, and the message suggests the keyword.
+SOLVE_KEYWORDS = ("x0", "info", "backend", "belief", "starts", "seed", "check_convexity")
+
+
+def check_max_iter(value: Any) -> int | None:
+    """``max_iter`` (iterations of an iterative solver) as an int, None for the default.
+
+    The one check of the option on every backend: a non-negative integer
+    (0 stops at the start, where a solver allows it), never a bool.
+
+    Raises
+    ------
+    GameError
+        Naming ``max_iter`` and its role, for anything else.
+    """
+    if value is None:
+        return None
+    from ..games.validation import check_int
+
+    return check_int(value, "max_iter (the solver's iteration limit)", 0)
+
 
 def check_options(backend: str, options: dict[str, Any], known: tuple[str, ...]) -> None:
-    """Raise a GameError naming the backend's known options if ``options`` has others.
+    """Refuse an option the backend does not know; check the common options' values.
 
     Parameters
     ----------
     backend : str
         The backend's name, for the message.
     options : dict
-        The backend-specific keyword arguments received.
+        Every keyword argument the backend received (the common ones
+        included).
     known : tuple of str
         The backend-specific options it understands.
 
     Raises
     ------
     GameError
-        For any key of ``options`` not in ``known``.
+        For any key of ``options`` not in :data:`COMMON_OPTIONS` or ``known``
+        (the message suggests the closest name, :func:`~stackopt.exceptions.did_you_mean`,
+        and lists the backend's options); for a ``tol``
+        (:func:`~stackopt.residuals.check_tol`), ``max_iter``
+        (:func:`check_max_iter`) or ``verbose`` (True or False) of the wrong kind.
     """
-    unknown = sorted(set(options) - set(known))
-    if unknown:
-        from ..exceptions import GameError
+    from ..exceptions import GameError, did_you_mean
+    from ..games.validation import check_flag
+    from ..residuals import check_tol
 
+    unknown = sorted(set(options) - set(COMMON_OPTIONS) - set(known))
+    if unknown:
+        allowed = COMMON_OPTIONS + known
+        hint = did_you_mean(unknown[0], allowed + SOLVE_KEYWORDS)
         raise GameError(
-            f"unknown option(s) {', '.join(map(repr, unknown))} for the {backend!r} backend; "
-            f"its options: {', '.join(COMMON_OPTIONS + known)}")
+            f"unknown option(s) {', '.join(map(repr, unknown))} for the {backend!r} backend"
+            f"{hint}; its options: {', '.join(allowed)}")
+    if "tol" in options:
+        check_tol(options["tol"])
+    check_max_iter(options.get("max_iter"))
+    if "verbose" in options:
+        check_flag(options["verbose"], "verbose", "whether the solver's log is printed")
 
 
 def check_warm_start(warm_start: Any, game: Any, info: str) -> Result | None:

@@ -25,7 +25,7 @@ from ..residuals import relative
 from ..residuals.lq import leader_feedback_residuals, leader_feedback_residuals_affine
 from ..result import SolverStats
 from ..strategy import Strategy
-from .base import COMMON_OPTIONS, check_options, check_warm_start
+from .base import check_options, check_warm_start
 
 FloatArray = NDArray[np.float64]
 
@@ -360,8 +360,7 @@ class LQBackend:
         """
         if not isinstance(game, LQGame):
             raise GameError(f"the lq backend needs an LQGame, got {type(game).__name__}")
-        check_options(self.name, {k: v for k, v in options.items()
-                                  if k not in COMMON_OPTIONS}, ("method",))
+        check_options(self.name, options, ("method",))
         check_warm_start(options.get("warm_start"), game, info)
         return plan_lq(game, x0, info=info, belief=belief,
                        method=options.get("method", "recursion"), cache=self.cache)

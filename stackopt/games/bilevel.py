@@ -33,17 +33,18 @@ from __future__ import annotations
 
 import importlib.util
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
-from ..result import Result
+from ..result import Outcome, Result, SolverStats, Status, jsonable, stats_dict
+from ..symbolic import call_on_symbols, column, scalar
 from .convex import ConvexGame
 from .player import PlayerModel
-from .validation import as_array, check_int, check_magnitude
+from .validation import as_array, check_int, check_magnitude, suggest_keywords
 
 FloatArray = NDArray[np.float64]
 
@@ -110,11 +111,7 @@ def _bounds(value: Any, name: str, size: int) -> tuple[FloatArray, FloatArray] |
     return lo, hi
 
 
-def _zero(x: Any) -> Any:
-    """The terminal cost of the one-stage game: none."""
-    return 0.0
-
-
+@suggest_keywords
 @dataclass(frozen=True, eq=False)
 class Bilevel:
     r"""A static bilevel problem with a convex lower level (see :mod:`stackopt.games.bilevel`).
@@ -199,30 +196,22 @@ class Bilevel:
             if fn is None:
                 continue
             expr = self._symbolic(ca, attr, fn, x, y)
-            if attr.endswith("objective") and expr.shape != (1, 1):
-                raise GameError(f"{attr} must return a scalar, got shape {expr.shape}")
             if attr == "follower_equalities" and expr.numel() and not ca.is_linear(expr, y):
                 raise GameError("follower_equalities must be affine in y for each x (the "
                                 "follower's KKT conditions need it)")
 
     @staticmethod
     def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any) -> Any:
-        try:
-            value = fn(x, y)
-        except Exception as exc:  # a user function failing on symbols is a problem fault
-            text = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
-            raise GameError(f"{attr} failed on CasADi symbols: {type(exc).__name__}: "
-                            f"{text[:300]}") from exc
-        try:
-            expr = ca.vertcat(*value) if isinstance(value, (list, tuple)) else ca.SX(value)
-        except Exception:
-            raise GameError(f"{attr} must return a CasADi expression (or a list of them), got "
-                            f"{type(value).__name__}") from None
-        if expr.size2() != 1 and expr.size1() == 1:
-            expr = expr.T
-        if expr.size2() != 1:
-            raise GameError(f"{attr} must return a vector, got shape {expr.shape}")
-        return expr
+        value = call_on_symbols(fn, attr, x, y)
+        if isinstance(value, (list, tuple)):
+            try:
+                value = ca.vertcat(*value)
+            except Exception:
+                raise GameError(f"{attr} must return a CasADi expression (or a list of them), "
+                                f"got a {type(value).__name__} of "
+                                f"{', '.join(sorted({type(v).__name__ for v in value}))}"
+                                ) from None
+        return scalar(value, attr) if attr.endswith("objective") else column(value, attr)
 
     # -- the one-stage game ------------------------------------------------------
 
@@ -245,11 +234,11 @@ class Bilevel:
             return {} if pair is None else {"u_lower": pair[0], "u_upper": pair[1]}
 
         leader_cost, follower_cost = column(self.leader_objective), column(self.follower_objective)
-        leader = PlayerModel(stage_cost=leader_cost, terminal_cost=_zero,
+        leader = PlayerModel(stage_cost=leader_cost,
                              joint_inequalities=column(self.leader_constraints),
                              joint_equalities=column(self.leader_equalities),
                              **bounds(self.leader_bounds))
-        follower = PlayerModel(stage_cost=follower_cost, terminal_cost=_zero,
+        follower = PlayerModel(stage_cost=follower_cost,
                                joint_inequalities=column(self.follower_constraints),
                                joint_equalities=column(self.follower_equalities),
                                **bounds(self.follower_bounds))
@@ -298,28 +287,103 @@ class Bilevel:
         return f"Bilevel({', '.join(parts)})"
 
 
-@dataclass(repr=False)
-class BilevelResult(Result):
-    """The solution of a :class:`Bilevel` problem: a :class:`~stackopt.Result` of its game.
+#: Residuals of the one-stage game that say nothing about a static problem: its
+#: dummy state is identically zero.
+STATIC_OMITTED = ("dynamics",)
 
-    ``u_leader`` is the leader's decision :math:`x` (n_leader,), ``u_follower``
-    the follower's response :math:`y` (n_follower,), ``leader_cost`` and
-    ``follower_cost`` are :math:`F(x, y)` and :math:`f(x, y)`; ``x`` holds
-    the game's dummy state trajectory (zeros).  ``status``, ``residuals``
-    and ``stats`` are the game's, graded by the shared pipeline: ``optimal``
-    means that the follower is optimal for its own problem at ``u_leader``
-    (solved independently) and every constraint holds within ``tol``.
+
+@dataclass(repr=False)
+class BilevelResult(Outcome):
+    r"""The solution of a :class:`Bilevel` problem, in the problem's names.
+
+    Attributes
+    ----------
+    x : ndarray, shape (n_leader,)
+        The leader's decision :math:`x`.
+    y : ndarray, shape (n_follower,)
+        The follower's response :math:`y`, optimal for its own problem at ``x``.
+    leader_cost, follower_cost : float
+        :math:`F(x, y)` and :math:`f(x, y)`.
+    status : Status
+        Graded by the shared pipeline as for any game: ``optimal`` means that
+        ``y`` is optimal for the follower's problem at ``x`` (solved
+        independently) and every constraint holds, within ``tol``; the numbers
+        are NaN unless ``status.ok``.
+    residuals : dict of str to float
+        The one-stage game's checks (:mod:`stackopt.residuals`), but for the
+        dummy state's (:data:`STATIC_OMITTED`).  The ``belief_*`` entries are
+        the follower's KKT system inside the leader's problem (the response
+        the leader plans for: the follower itself, a static problem has no
+        belief).
+    stats : SolverStats
+        The solver report; ``stats.extra["starts"]`` counts a multistart.
+    tol : float
+        The tolerance of the residuals.
+    follower_unique : bool or None
+        Whether the follower's response at ``x`` is unique (None: unknown);
+        when it is not, ``y`` is the one the leader planned for.
+    follower_optimality : {"global", "local"} or None
+        How far ``y`` is certified (see :attr:`stackopt.Result.follower_optimality`).
+    planned_leader_cost : float
+        :math:`F` on the response the leader planned for (equal to
+        ``leader_cost`` up to the optimistic convention).
+
+    Notes
+    -----
+    ``u_leader`` and ``u_follower`` are the same arrays as ``x`` and ``y``
+    (the names of the one-stage game, :attr:`Bilevel.game`).  A static
+    problem has no state trajectory, feedback policy or tail:
+    :class:`~stackopt.Result`'s ``K_leader``, ``leader_policy``, ``tail``
+    and ``rollout`` do not apply and are not attributes.
     """
+
+    x: FloatArray
+    y: FloatArray
+    leader_cost: float
+    follower_cost: float
+    status: Status
+    residuals: dict[str, float] = field(default_factory=dict)
+    stats: SolverStats = field(default_factory=lambda: SolverStats(backend=""))
+    tol: float = float("nan")
+    follower_unique: bool | None = True
+    follower_optimality: str | None = None
+    planned_leader_cost: float = float("nan")
+
+    @property
+    def u_leader(self) -> FloatArray:
+        """The leader's decision, :attr:`x` (the one-stage game's name)."""
+        return self.x
+
+    @property
+    def u_follower(self) -> FloatArray:
+        """The follower's decision, :attr:`y` (the one-stage game's name)."""
+        return self.y
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result as JSON-serializable data (arrays as lists, NaN as None).
+
+        Returns
+        -------
+        dict
+            ``status``, ``success``, ``message``, ``x``, ``y``, both objectives,
+            the residuals, ``tol``, the follower's uniqueness and optimality,
+            and ``stats`` (its JSON-serializable ``extra`` entries only).
+        """
+        return jsonable({
+            "status": self.status.value, "success": self.success, "message": self.message,
+            "x": self.x, "y": self.y,
+            "leader_cost": self.leader_cost, "follower_cost": self.follower_cost,
+            "residuals": self.residuals, "tol": self.tol,
+            "follower_unique": self.follower_unique,
+            "follower_optimality": self.follower_optimality, "stats": stats_dict(self.stats)})
 
     def summary(self) -> str:
         """A short report: status, the decisions, both objectives and the residuals."""
         lines = [f"stackopt bilevel result ({self.stats.backend}, method "
                  f"{self.stats.method or '-'})",
-                 f"  status          {self.status.value}"
-                 + (f" ({self.stats.extra.get('accuracy')})"
-                    if self.status.value != "optimal" else ""),
-                 f"  x (leader)      {_short(self.u_leader)}",
-                 f"  y (follower)    {_short(self.u_follower)}",
+                 f"  status          {self.message}",
+                 f"  x (leader)      {_short(self.x)}",
+                 f"  y (follower)    {_short(self.y)}",
                  f"  F (leader)      {self.leader_cost:.10g}",
                  f"  f (follower)    {self.follower_cost:.10g}"]
         starts = self.stats.extra.get("starts")
@@ -341,10 +405,41 @@ def _short(v: FloatArray) -> str:
 
 def bilevel_result(result: Result) -> BilevelResult:
     """The :class:`BilevelResult` of a result of :attr:`Bilevel.game`."""
-    data = {f.name: getattr(result, f.name) for f in fields(Result)}
-    data["u_leader"] = np.asarray(result.u_leader, dtype=float)[0].copy()
-    data["u_follower"] = np.asarray(result.u_follower, dtype=float)[0].copy()
-    return BilevelResult(**data)
+    return BilevelResult(
+        x=np.asarray(result.u_leader, dtype=float)[0].copy(),
+        y=np.asarray(result.u_follower, dtype=float)[0].copy(),
+        leader_cost=result.leader_cost, follower_cost=result.follower_cost,
+        status=result.status,
+        residuals={k: v for k, v in result.residuals.items() if k not in STATIC_OMITTED},
+        stats=result.stats, tol=result.tol, follower_unique=result.follower_unique,
+        follower_optimality=result.follower_optimality,
+        planned_leader_cost=result.planned_leader_cost)
 
 
-__all__ = ["Bilevel", "BilevelResult", "bilevel_result", "rename"]
+def game_warm_start(warm_start: Any, problem: Bilevel) -> Result | None:
+    """A :class:`BilevelResult` of ``problem`` as a warm start of its one-stage game.
+
+    Raises
+    ------
+    GameError
+        Naming ``warm_start`` when it is not a BilevelResult, or its decisions
+        do not have the problem's sizes.
+    """
+    if warm_start is None:
+        return None
+    if not isinstance(warm_start, BilevelResult):
+        raise GameError(f"warm_start (a previous solution to start from) must be a "
+                        f"BilevelResult of this problem, got {type(warm_start).__name__}")
+    sizes = (np.size(warm_start.x), np.size(warm_start.y))
+    if sizes != (problem.n_leader, problem.n_follower):
+        raise GameError(f"warm_start (a previous solution to start from) has x, y of sizes "
+                        f"{sizes}, expected ({problem.n_leader}, {problem.n_follower}): not a "
+                        f"result of this problem")
+    return Result(x=np.zeros((2, 1)), u_leader=np.reshape(warm_start.x, (1, -1)),
+                  u_follower=np.reshape(warm_start.y, (1, -1)),
+                  leader_cost=warm_start.leader_cost, follower_cost=warm_start.follower_cost,
+                  status=warm_start.status, info="open_loop", stats=warm_start.stats,
+                  tol=warm_start.tol)
+
+
+__all__ = ["Bilevel", "BilevelResult", "bilevel_result", "game_warm_start", "rename"]

@@ -57,7 +57,16 @@ from .followers import Followers, per_follower, require_single_follower
 from .lqgame import LQGame
 from .player import PlayerModel, constraint_args, frozen
 from .quadratic import QuadraticCost
-from .validation import as_array, as_matrix, as_vector, check_int, check_magnitude, check_start
+from .validation import (
+    as_array,
+    as_matrix,
+    as_vector,
+    check_int,
+    check_magnitude,
+    check_rows,
+    check_start,
+    suggest_keywords,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -80,8 +89,8 @@ def _dynamics_matrix(value: ArrayLike, name: str, rows: int | None, horizon: int
     else:
         raise GameError(f"{name} must be a matrix or a (T, rows, cols) stack, got "
                         f"{arr.ndim} dimensions")
-    if rows is not None and arr.shape[-2] != rows:
-        raise GameError(f"{name} has {arr.shape[-2]} rows, expected n = {rows} (rows of A)")
+    if rows is not None:
+        check_rows(arr, name, rows)
     return frozen(check_magnitude(arr, name))
 
 
@@ -189,6 +198,7 @@ class GameMethods(Followers):
                 for model, u in zip(self.followers, np.split(stacked, cuts, axis=-1))]
 
 
+@suggest_keywords
 @dataclass(frozen=True, eq=False)
 class ConvexGame(GameMethods):
     r"""A two-player open-loop Stackelberg game with linear dynamics and convex players.
@@ -369,6 +379,15 @@ class ConvexGame(GameMethods):
 
     # -- numeric costs and trajectories ------------------------------------------
 
+    def step(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
+             t: int) -> FloatArray:
+        r""":math:`x_{t+1} = A_t x + B^L_t u^L + B^F_t u^F` (``t`` the local stage).
+
+        With several followers ``u_follower`` stacks their controls (sum m_j,).
+        """
+        return np.asarray(self.A_at(t) @ x + self.B_leader_at(t) @ u_leader
+                          + self.B_follower_at(t) @ u_follower)
+
     def rollout(self, x0: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike) -> FloatArray:
         """States of the dynamics from ``x0`` under both plans, shape (T+1, n).
 
@@ -380,8 +399,7 @@ class ConvexGame(GameMethods):
         x = np.empty((T + 1, self.n))
         x[0] = self.check_x0(x0)
         for t in range(T):
-            x[t + 1] = (self.A_at(t) @ x[t] + self.B_leader_at(t) @ uL[t]
-                        + self.B_follower_at(t) @ uF[t])
+            x[t + 1] = self.step(x[t], uL[t], uF[t], t)
         return x
 
     def dynamics_residual(self, x: FloatArray, u_leader: FloatArray,

@@ -18,7 +18,15 @@ from numpy.typing import ArrayLike, NDArray
 from ..exceptions import GameError
 from .followers import Followers, per_follower, require_single_follower
 from .quadratic import QuadraticCost, require_plain
-from .validation import as_matrix, as_vector, check_int, check_magnitude, check_start
+from .validation import (
+    as_matrix,
+    as_vector,
+    check_int,
+    check_magnitude,
+    check_rows,
+    check_start,
+    suggest_keywords,
+)
 
 if TYPE_CHECKING:
     from .convex import ConvexGame
@@ -26,6 +34,7 @@ if TYPE_CHECKING:
 FloatArray = NDArray[np.float64]
 
 
+@suggest_keywords
 @dataclass(frozen=True, eq=False)
 class LQGame(Followers):
     r"""An LQ Stackelberg game (one leader, one or k followers), time-invariant dynamics.
@@ -252,6 +261,12 @@ class LQGame(Followers):
         """
         return LQGame(self.A, self.B_leader, self.B_follower, self.leader, follower, self.horizon)
 
+    def step(self, x: FloatArray, u_leader: FloatArray, u_follower: FloatArray,
+             t: int = 0) -> FloatArray:
+        r""":math:`x_{t+1} = A x + B^L u^L + B^F u^F` (k followers: ``u_follower`` stacked)."""
+        B = self.B_followers[0] if len(self.B_followers) == 1 else np.hstack(self.B_followers)
+        return np.asarray(self.A @ x + self.B_leader @ u_leader + B @ u_follower)
+
     def leader_cost(self, x: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike,
                     start: int = 0, stop: int | None = None) -> float:
         r"""Leader segment cost :math:`J^L_{start:stop}` (``u_follower`` unused).
@@ -421,8 +436,7 @@ class LQGame(Followers):
 def _input_matrix(value: Any, name: str, n: int) -> FloatArray:
     """An input matrix of n rows (a 1-D sequence read as a column), read-only."""
     B = check_magnitude(as_matrix(value, name, column=True), name)
-    if B.shape[0] != n:
-        raise GameError(f"{name} has {B.shape[0]} rows, expected n = {n} (rows of A)")
+    check_rows(B, name, n)
     B.flags.writeable = False
     return B
 

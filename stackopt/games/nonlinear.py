@@ -31,7 +31,7 @@ from ..exceptions import GameError
 from .convex import ConvexGame, GameMethods
 from .lqgame import LQGame
 from .player import PlayerModel
-from .validation import check_int, check_start
+from .validation import check_int, check_start, suggest_keywords
 
 FloatArray = NDArray[np.float64]
 
@@ -93,6 +93,7 @@ class BufferedFunction:
 
 
 
+@suggest_keywords
 @dataclass(frozen=True, eq=False)
 class NonlinearGame(GameMethods):
     r"""A two-player Stackelberg game with nonlinear dynamics (module docstring).

@@ -13,7 +13,7 @@ This module only defines and validates models; it never imports a solver.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from .quadratic import QuadraticCost
-from .validation import as_array, as_matrix, as_vector, check_magnitude
+from .validation import as_array, as_matrix, as_vector, check_magnitude, suggest_keywords
 
 FloatArray = NDArray[np.float64]
 
@@ -118,6 +118,7 @@ def _per_stage(value: Any, name: str, size: int, T: int, offset: int) -> FloatAr
     return np.tile(arr, (T, 1))
 
 
+@suggest_keywords
 @dataclass(frozen=True, eq=False)
 class LinearConstraint:
     r"""Affine stage constraint on a player's own control, at every stage.
@@ -253,6 +254,12 @@ def _quadratic_terminal(cost: QuadraticCost) -> TerminalCost:
     return terminal
 
 
+def zero_terminal_cost(x: Any) -> float:
+    r"""The terminal cost of a model given none: :math:`\phi(x_T) = 0`."""
+    return 0.0
+
+
+@suggest_keywords
 @dataclass(frozen=True, eq=False)
 class PlayerModel:
     r"""One player's cost and constraints (a true player or a belief about the follower).
@@ -277,8 +284,9 @@ class PlayerModel:
         ``u_follower`` (m_F,); ``t`` is the absolute stage index (an int,
         ``ConvexGame.time_offset`` included) for time-varying costs.
         A follower's stage cost must be convex in (x, u_follower).
-    terminal_cost : callable
-        ``terminal_cost(x_T)``, a scalar CasADi expression.
+    terminal_cost : callable, optional
+        ``terminal_cost(x_T)``, a scalar CasADi expression; default
+        :func:`zero_terminal_cost` (no terminal term, :math:`\phi = 0`).
     u_lower, u_upper : array_like or callable, optional
         Bounds on the player's own control; ``-inf`` / ``+inf`` entries mean
         no bound.  A vector (m_own,) holds at every stage; a (T, m_own) array
@@ -328,7 +336,7 @@ class PlayerModel:
     """
 
     stage_cost: StageCost
-    terminal_cost: TerminalCost
+    terminal_cost: TerminalCost = field(default_factory=lambda: zero_terminal_cost)
     u_lower: FloatArray | None = None
     u_upper: FloatArray | None = None
     linear_constraints: tuple[LinearConstraint, ...] = ()

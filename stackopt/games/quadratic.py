@@ -19,9 +19,11 @@ from .validation import (
     check_square,
     check_symmetric,
     smallest_eigenvalue,
+    suggest_keywords,
 )
 
 
+@suggest_keywords
 @dataclass(frozen=True, eq=False)
 class QuadraticCost:
     r"""A player's quadratic cost (paper App. A), with optional linear and cross terms.

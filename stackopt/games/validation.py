@@ -9,13 +9,15 @@ data is real, rectangular, finite and of magnitude at most :data:`MAX_ENTRY`.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import numbers
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..exceptions import GameError
+from ..exceptions import GameError, did_you_mean
 
 FloatArray = NDArray[np.float64]
 
@@ -207,6 +209,30 @@ def check_int(value: Any, name: str, minimum: int) -> int:
     return int(value)
 
 
+def check_flag(value: Any, name: str, role: str) -> bool:
+    """Return ``value`` as a bool, or raise naming ``name`` and its ``role`` unless it is one.
+
+    ``role`` says what the flag decides (e.g. ``"whether the solver's log is
+    printed"``); a numpy bool is accepted, ``0``, ``1`` or ``"yes"`` are not.
+    """
+    if not isinstance(value, (bool, np.bool_)):
+        raise GameError(f"{name} ({role}) must be True or False, got {value!r}")
+    return bool(value)
+
+
+def check_rows(mat: FloatArray, name: str, n: int) -> None:
+    """Raise unless the matrix (or each of a (T, r, c) stack) has ``n`` rows, the rows of A.
+
+    An input matrix written as a row, ``B_leader=[[0, dt]]`` for a game of two
+    states, has its transpose's shape: the message suggests the column.
+    """
+    rows, cols = mat.shape[-2:]
+    if rows != n:
+        hint = (f"; did you mean its transpose, of shape ({cols}, {rows})? (an input "
+                f"matrix has one row per state)") if cols == n else ""
+        raise GameError(f"{name} has {rows} rows, expected n = {n} (rows of A){hint}")
+
+
 def check_square(mat: FloatArray, name: str, size: int) -> None:
     """Raise unless ``mat`` is ``size`` x ``size``.
 
@@ -309,3 +335,30 @@ def check_start(start: Any, horizon: int) -> int:
             or not 0 <= int(start) < horizon:
         raise GameError(f"start must be in 0..{horizon - 1}, got {start!r}")
     return int(start)
+
+
+_Class = TypeVar("_Class", bound=type)
+
+
+def suggest_keywords(cls: _Class) -> _Class:
+    """A dataclass whose constructor names a misspelt keyword and the closest real one.
+
+    Python's own ``TypeError`` ("unexpected keyword argument 'u_lowr'") says
+    neither what the class takes nor what was meant; the wrapped constructor
+    raises a one-line :class:`~stackopt.GameError` with
+    :func:`~stackopt.exceptions.did_you_mean` and the list of arguments.
+    """
+    names = tuple(f.name for f in dataclasses.fields(cls) if f.init)
+    init = cls.__init__
+
+    @functools.wraps(init)
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        unknown = [k for k in kwargs if k not in names]
+        if unknown:
+            raise GameError(f"{cls.__name__} got an unknown argument {unknown[0]!r}"
+                            f"{did_you_mean(unknown[0], names)}; its arguments: "
+                            f"{', '.join(names)}")
+        init(self, *args, **kwargs)
+
+    cls.__init__ = __init__  # type: ignore[misc]
+    return cls

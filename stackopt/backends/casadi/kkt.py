@@ -118,6 +118,7 @@ from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result, SolverStats, Status
 from ...strategy import Strategy, verification_starts, warn
 from ..base import (
+    check_max_iter,
     check_options,
     check_warm_start,
     lq_beliefs,
@@ -370,8 +371,10 @@ class CasadiKKTBackend(LeaderStarts):
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
         """
-        check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
-                                           "initial_guess", "second_order_restarts"))
+        check_options(self.name, {**options, "tol": tol, "max_iter": max_iter,
+                                  "verbose": verbose},
+                      ("check_convexity", "schedule", "solver_options", "initial_guess",
+                       "second_order_restarts"))
         if getattr(game, "has_follower_sequence", False):
             lq = lq_followers_game(game)
             if lq is None and isinstance(game, (ConvexGame, NonlinearGame)):
@@ -498,7 +501,7 @@ class CasadiKKTBackend(LeaderStarts):
             plans(game, options["initial_guess"])
         opts: dict[str, Any] = {}
         if options["max_iter"] is not None:
-            opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
+            opts["max_iter"] = check_max_iter(options["max_iter"])
         opts.update(options["solver_options"] or {})
 
         def plan(game: LQGame, x0v: FloatArray, beliefs: tuple[Any, ...]) -> Strategy:
@@ -535,7 +538,7 @@ class CasadiKKTBackend(LeaderStarts):
         guess = options["initial_guess"]
         opts: dict[str, Any] = {}
         if options["max_iter"] is not None:
-            opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
+            opts["max_iter"] = check_max_iter(options["max_iter"])
         opts.update(options["solver_options"] or {})
         # () is casadi.followers.FOLLOWERS_SCHEDULE (longer than the two-player default)
         schedule = (tuple(self._schedule(options["schedule"]))

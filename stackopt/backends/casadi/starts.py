@@ -25,7 +25,7 @@ from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...games.validation import check_int
 from ...result import Result
-from ..base import check_warm_start, lq_followers_game, sample_start
+from ..base import check_max_iter, check_warm_start, lq_followers_game, sample_start
 from .nlp import Layout, OLGame, as_open_loop
 from .response import FollowerResponses
 from .solver import OPEN_LOOP, FloatArray
@@ -89,10 +89,7 @@ class LeaderStarts(FollowerResponses):
         """IPOPT's options of a solve: ``max_iter`` (checked), the log, ``solver_options``."""
         opts: dict[str, Any] = {}
         if max_iter is not None:
-            if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
-                    or max_iter < 1:
-                raise GameError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-            opts["max_iter"] = int(max_iter)
+            opts["max_iter"] = check_max_iter(max_iter)
         if verbose:
             opts.update(print_level=5, sb="no")
         opts.update(solver_options or {})

@@ -25,6 +25,7 @@ from ...exceptions import GameError
 from ...games.nonlinear import BufferedFunction, NonlinearGame
 from ...games.player import PlayerModel
 from ...lq.affine import LQApproximation, QuadraticModel
+from ...symbolic import call_on_symbols, column, scalar
 
 FloatArray = NDArray[np.float64]
 
@@ -63,7 +64,7 @@ class StackedGame:
         return self.game.dynamics(x, u_leader, self.game._controls(u_follower), t)
 
 
-def _constraint_rows(model: PlayerModel, x: Any, u: Any, t: int,
+def _constraint_rows(model: PlayerModel, role: str, x: Any, u: Any, t: int,
                      m: int) -> tuple[list[Any], list[Any]]:
     """The player's stage constraints as CasADi rows ``g <= 0`` and ``h == 0``."""
     import casadi as ca
@@ -81,10 +82,11 @@ def _constraint_rows(model: PlayerModel, x: Any, u: Any, t: int,
         rows = ca.mtimes(ca.DM(con.state_matrix(n)), x) + ca.mtimes(ca.DM(con.C_u), u) \
             - ca.DM(con.d)
         (eq if con.equality else ineq).extend(ca.vertsplit(rows))
-    if model.inequalities is not None:
-        ineq.extend(ca.vertsplit(ca.vec(ca.SX(model.inequalities(x, u, t)))))
-    if model.equalities is not None:
-        eq.extend(ca.vertsplit(ca.vec(ca.SX(model.equalities(x, u, t)))))
+    for attr, rows in (("inequalities", ineq), ("equalities", eq)):
+        fn = getattr(model, attr)
+        if fn is not None:
+            what = f"{role}.{attr}"
+            rows.extend(ca.vertsplit(column(call_on_symbols(fn, what, x, u, t), what)))
     return ineq, eq
 
 
@@ -118,7 +120,7 @@ class PlayerDerivatives:
         rows = []
         for t in range(T):
             u = UL[:, t] if role == "leader" else UF_own[:, t]
-            rows.append(_constraint_rows(model, X[:, t], u, t + game.time_offset, m))
+            rows.append(_constraint_rows(model, role, X[:, t], u, t + game.time_offset, m))
         self.p = len(rows[0][0]) if rows else 0
         self.q = len(rows[0][1]) if rows else 0
         if any(len(g) != self.p or len(h) != self.q for g, h in rows):
@@ -131,12 +133,10 @@ class PlayerDerivatives:
         total = ca.SX(0)
         for t in range(T):
             z = ca.vertcat(X[:, t], UL[:, t], UF[:, t])
-            cost = ca.SX(model.stage_cost(X[:, t], UL[:, t],
+            cost = scalar(call_on_symbols(model.stage_cost, f"{role}.stage_cost", X[:, t],
+                                          UL[:, t],
                                           UF[:, t] if role == "leader" else UF_own[:, t],
-                                          t + game.time_offset))
-            if cost.numel() != 1:
-                raise GameError(f"{role}.stage_cost must return a scalar, got shape "
-                                f"{cost.shape}")
+                                          t + game.time_offset), f"{role}.stage_cost")
             g_rows, h_rows = rows[t]
             if self.p:
                 gv = ca.vertcat(*g_rows)
@@ -155,10 +155,8 @@ class PlayerDerivatives:
             Hs.append(H)
             gs.append(g)
         xT = X[:, T]
-        terminal = ca.SX(model.terminal_cost(xT))
-        if terminal.numel() != 1:
-            raise GameError(f"{role}.terminal_cost must return a scalar, got shape "
-                            f"{terminal.shape}")
+        terminal = scalar(call_on_symbols(model.terminal_cost, f"{role}.terminal_cost", xT),
+                          f"{role}.terminal_cost")
         HT, gT = ca.hessian(terminal, xT)
         outs = [ca.horzcat(*Hs), ca.horzcat(*gs), HT, gT, total + terminal]
         self.quad_fn = BufferedFunction("quad", [X, UL, UF, LAM, NU, rho, eps, CL], outs)
@@ -267,7 +265,8 @@ class DynamicsDerivatives:
         F, J = [], []
         for t in range(T):
             z = ca.vertcat(X[:, t], UL[:, t], UF[:, t])
-            f = ca.vec(ca.SX(game.dynamics(X[:, t], UL[:, t], UF[:, t], t + game.time_offset)))
+            f = column(call_on_symbols(game.dynamics, "dynamics", X[:, t], UL[:, t], UF[:, t],
+                                       t + game.time_offset), "dynamics")
             F.append(f)
             J.append(ca.jacobian(f, z))
         self.fn = BufferedFunction("lin", [X, UL, UF], [ca.horzcat(*F), ca.horzcat(*J)])
@@ -295,7 +294,8 @@ class DynamicsDerivatives:
             duL = uL - ULb[:, t]
             uF = UFb[:, t] + alpha * kF[:, t] - ca.mtimes(ca.reshape(Px[:, t], n, mF).T, dx) \
                 - ca.mtimes(ca.reshape(PL[:, t], mL, mF).T, duL)
-            xs.append(ca.vec(ca.SX(game.dynamics(xs[-1], uL, uF, t + game.time_offset))))
+            xs.append(column(call_on_symbols(game.dynamics, "dynamics", xs[-1], uL, uF,
+                                             t + game.time_offset), "dynamics"))
             uLs.append(uL)
             uFs.append(uF)
         return BufferedFunction("rollout", [x0, Xb, ULb, UFb, base, KL, kL, Px, PL, kF, alpha],

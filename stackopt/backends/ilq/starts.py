@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from ...exceptions import GameError
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result
-from ..base import COMMON_OPTIONS, check_options
+from ..base import check_max_iter, check_options
 from .derivatives import Multipliers, Problem, StackedGame
 from .iteration import DEFAULT_MAX_ITER, IterationReport, iterate
 
@@ -182,15 +182,10 @@ def checked_options(backend: str, options: dict[str, Any]) -> tuple[float, int]:
         For an option the backend does not know, a bad ``tol``, or a
         ``max_iter`` that is not a non-negative integer.
     """
-    check_options(backend, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
-                  ("initial_guess",))
-    tol = check_tol(options.get("tol", DEFAULT_TOL))
-    max_iter = options.get("max_iter")
-    max_iter = DEFAULT_MAX_ITER if max_iter is None else max_iter
-    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) \
-            or max_iter < 0:
-        raise GameError(f"max_iter must be a non-negative integer, got {max_iter!r}")
-    return tol, int(max_iter)
+    check_options(backend, options, ("initial_guess",))
+    max_iter = check_max_iter(options.get("max_iter"))
+    return check_tol(options.get("tol", DEFAULT_TOL)), \
+        DEFAULT_MAX_ITER if max_iter is None else max_iter
 
 
 def guessed_start(game: StackedGame, x0: FloatArray, initial_guess: Any

@@ -99,7 +99,7 @@ from ...residuals import DEFAULT_TOL, check_tol
 from ...result import SolverStats, Status
 from ...strategy import Strategy
 from ..base import (
-    COMMON_OPTIONS,
+    check_max_iter,
     check_options,
     check_warm_start,
     lq_beliefs,
@@ -556,6 +556,14 @@ class QPBackend:
     #: A Bilevel problem is planned here as one QP, not as its one-stage game.
     plans_bilevel = True
 
+    def refusal(self, game: Any, info: str) -> str | None:
+        """Why a Bilevel problem is refused (None for other games: the info and kind say it)."""
+        if not isinstance(game, Bilevel) or self.accepts(game, info):
+            return None
+        from . import bilevel as qp_bilevel
+
+        return qp_bilevel.refusal(game)
+
     def plan(self, game: Any, x0: ArrayLike | None, *, info: str = OPEN_LOOP,
              belief: Any = None, **options: Any) -> Strategy:
         """See :func:`plan_qp`; ``options``: ``polish`` and Clarabel settings.
@@ -577,17 +585,16 @@ class QPBackend:
                 f"info={info!r} (use backend='casadi' for general convex games, "
                 f"backend='lq' for feedback)")
         settings = _clarabel_settings()
-        check_options(self.name, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
-                      ("polish", *settings))
+        check_options(self.name, options, ("polish", *settings))
         # Clarabel has no warm start; max_iter and verbose are Clarabel settings too.
         followers = bool(getattr(game, "has_follower_sequence", False))
         check_warm_start(options.pop("warm_start", None),
                          game if followers else as_convex(game)[0], info)
         if followers and not isinstance(game, LQGame):
             belief, game = lq_beliefs(game, belief), lq_followers_game(game)
-        check_tol(options.pop("tol", DEFAULT_TOL))
-        if options.get("max_iter") is None:
-            options.pop("max_iter", None)
+        options.pop("tol", None)
+        if (max_iter := check_max_iter(options.pop("max_iter", None))) is not None:
+            options["max_iter"] = max_iter
         if x0 is None:
             raise GameError(f"x0 must be numeric, got None (the initial state is required "
                             f"to solve a {type(game).__name__})")
@@ -604,12 +611,11 @@ class QPBackend:
             raise GameError("a Bilevel problem has no x0 and no belief")
         settings = _clarabel_settings()
         known = ("initial_guess", *settings)
-        check_options(self.name, {k: v for k, v in options.items() if k not in COMMON_OPTIONS},
-                      known)
+        check_options(self.name, options, known)
         tol = check_tol(options.pop("tol", DEFAULT_TOL))
         verbose = bool(options.pop("verbose", False))
-        if options.get("max_iter") is None:
-            options.pop("max_iter", None)
+        if (max_iter := check_max_iter(options.pop("max_iter", None))) is not None:
+            options["max_iter"] = max_iter
         clarabel_opts = {k: v for k, v in options.items() if k in settings}
         if verbose:
             clarabel_opts["verbose"] = True

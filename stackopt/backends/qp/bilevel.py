@@ -117,6 +117,24 @@ def _affine(ca: Any, expr: Any, z: Any) -> tuple[FloatArray, FloatArray] | None:
     return J.reshape(-1, n), b.ravel()
 
 
+def refusal(problem: Bilevel) -> str:
+    """Why ``problem`` is outside the qp backend's class (for the message of a refusal).
+
+    The class: a quadratic lower level with affine equality constraints only
+    and a unique response (so that the response is affine in x), and a convex
+    quadratic upper level with affine constraints.
+    """
+    lo, hi = problem.bounds("follower")
+    if problem.follower_constraints is not None:
+        return ("its follower has inequality constraints (follower_constraints); the qp "
+                "backend solves lower levels with equality constraints only")
+    if np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)):
+        return ("its follower has bounds (follower_bounds); the qp backend solves lower "
+                "levels with equality constraints only")
+    return ("it is not a quadratic bilevel program with an affine, unique follower "
+            "response and a convex leader QP (quadratic objectives, affine constraints)")
+
+
 def quadratic_structure(problem: Bilevel) -> QuadraticBilevel | None:
     """The substituted QP of ``problem``, or None when it is outside the qp backend's class."""
     import casadi as ca
