@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from stackopt.exceptions import GameError
+from stackopt.exceptions import GameError, did_you_mean
 
 #: Registered problem names -> module (relative to this package).
 NAMES = ("appendix_b", "appendix_c", "collision_avoidance", "collision_two_drivers",
@@ -98,8 +98,9 @@ def get(name_or_path: str) -> Problem:
         if not callable(getattr(module, "problem", None)):
             raise GameError(f"problem file {path} defines no function problem()")
         return _checked(module.problem(), str(path))
-    raise GameError(f"unknown problem {name_or_path!r}: use one of {', '.join(NAMES)} "
-                    "or the path of a .py file that defines problem()")
+    raise GameError(f"unknown problem {name_or_path!r}{did_you_mean(name_or_path, NAMES)}: "
+                    f"use one of {', '.join(NAMES)} or the path of a .py file that defines "
+                    "problem()")
 
 
 __all__ = ["NAMES", "Problem", "get"]

@@ -53,3 +53,14 @@ def did_you_mean(word: object, choices: Iterable[str]) -> str:
         return ""
     close = difflib.get_close_matches(word, list(choices), n=1)
     return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def one_line(exc: BaseException, limit: int = 300) -> str:
+    """``"Type: message"`` of an exception on one line, at most ``limit`` characters.
+
+    CasADi's messages span lines (its "Possible prototypes are: ..." list); a
+    GameError is one line, so every wrapped fault of a user's function is
+    reduced here (:func:`stackopt.symbolic.call_on_symbols` and the games' checks).
+    """
+    text = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+    return f"{type(exc).__name__}: {text[:limit]}"

@@ -222,6 +222,22 @@ def simulate_belief_update(game: Any, x0: ArrayLike, info: str, b1: Any, b2: Any
         update times one entry per segment between the distinct times.
         ``beliefs`` holds the belief (tuple) of each segment.
 
+    Notes
+    -----
+    The leader RE-PLANS at ``tau`` even when its belief does not change, so
+    under open loop ``simulate_belief_update(game, x0, "open_loop", None,
+    None, tau)`` is not the play of ``solve(game, x0)``: an open-loop
+    Stackelberg plan is not time-consistent, and the plan made at ``tau``
+    from the state reached differs from the tail of the plan made at 0.  The
+    old tail is still available to the re-plan, and the TRUE follower's
+    response to it on :math:`[\tau, T]` is the tail of its response (the
+    principle of optimality for the follower's own problem), so the
+    re-planned leader cost is at most ``solve``'s:
+    :math:`J^L_{\text{sim}} \le J^L_{\text{solve}}` (the first segment is
+    the same).  Under feedback the equilibrium is time-consistent (subgame
+    perfect): the re-plan reproduces the tail, and the simulation is the
+    play of ``solve`` up to the solver's tolerance.
+
     Raises
     ------
     GameError

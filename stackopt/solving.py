@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, overload
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 from .backends import REGISTRY, Backend, available_backends, get_backend
 from .exceptions import GameError
-from .games.bilevel import Bilevel, bilevel_result, game_warm_start, rename
-from .games.validation import check_flag, check_int
+from .games.bilevel import Bilevel, BilevelResult, bilevel_result, game_warm_start, rename
+from .games.lqgame import LQGame
+from .games.validation import check_flag, check_int, register_game_check
 from .pipeline.follower_checks import FollowerChecks
 from .pipeline.starts import solve_from_starts
 from .residuals import DEFAULT_TOL, check_tol
@@ -19,8 +22,21 @@ from .result import Result
 INFOS = ("open_loop", "feedback")
 
 
+@overload
+def solve(game: Bilevel, x0: None = None, info: str = "open_loop",
+          backend: str | Backend | None = None, belief: None = None,
+          **options: Any) -> BilevelResult: ...
+
+
+@overload
 def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
-          backend: str | Backend | None = None, belief: Any = None, **options: Any) -> Result:
+          backend: str | Backend | None = None, belief: Any = None,
+          **options: Any) -> Result: ...
+
+
+def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
+          backend: str | Backend | None = None, belief: Any = None,
+          **options: Any) -> Result | BilevelResult:
     """Solve a Stackelberg game: the leader plans under ``belief``, the follower plays its BR.
 
     Parameters
@@ -154,6 +170,94 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
     return _plan_and_realize(impl, game, x0, info, belief, options)
 
 
+@dataclass
+class GameCheck:
+    """What :meth:`game.check() <stackopt.LQGame.check>` checked, and what a solve can promise.
+
+    Attributes
+    ----------
+    kind : str
+        The game's type (``"LQGame"``, ``"ConvexGame"``, ``"NonlinearGame"``, ``"Bilevel"``).
+    followers : int
+        The number of followers.
+    convexity : {"sampled", "exact"}
+        How the followers' convexity in their own controls was established:
+        ``"sampled"`` (a model of functions, tested at seeded points by
+        :class:`~stackopt.pipeline.follower_checks.FollowerChecks`) or
+        ``"exact"`` (quadratic data, positive definite by construction).
+    follower_optimality : {"global", "local"}
+        What a successful solve certifies the followers' responses to be
+        (``"local"`` through nonlinear dynamics), as
+        :attr:`stackopt.Result.follower_optimality`.
+    backends : dict of str to list of str
+        Per information structure, the installed backends that accept the
+        game (a Bilevel problem: ``"static"`` only).
+    """
+
+    kind: str
+    followers: int
+    convexity: str
+    follower_optimality: str
+    backends: dict[str, list[str]] = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        solvers = "; ".join(f"{info}: {', '.join(names) or 'none installed'}"
+                            for info, names in self.backends.items())
+        return (f"{self.kind} with {self.followers} follower(s): well-posed; convexity "
+                f"{self.convexity}, responses certified {self.follower_optimality}; "
+                f"backends {solvers}")
+
+
+def check_game(game: Any, x0: Any = None, belief: Any = None) -> GameCheck:
+    """The checks :func:`solve` runs before any backend, without solving (``game.check()``).
+
+    The follower models the solve would use are checked convex in their own
+    controls (:meth:`FollowerChecks.check`, centred on ``x0``, default zeros),
+    the belief and ``x0`` validated as :func:`solve` does, and for an LQ game
+    with several followers their Nash response's uniqueness is checked, for
+    the TRUE followers and the believed ones (the open-loop sweep
+    :func:`~stackopt.lq.response.followers_riccati`).
+
+    Raises
+    ------
+    GameError
+        As :func:`solve` would (e.g. a follower not convex in its own
+        controls, a malformed ``x0`` or ``belief``, a non-unique Nash response).
+    """
+    from .lq.algebra import NASH_RCOND
+    from .lq.response import followers_riccati, not_unique
+
+    checks = FollowerChecks()
+    if isinstance(game, Bilevel):
+        try:
+            checks.check(game.game, game.x0, None, show_state=False)
+        except GameError as exc:
+            raise GameError(rename(str(exc))) from None
+        planned, infos, beliefs = game.game, {"static": "open_loop"}, ()
+    else:
+        x0v = game.check_x0(np.zeros(game.n) if x0 is None else x0)
+        beliefs = game.check_beliefs(belief)
+        checks.check(game, x0v, belief)
+        if isinstance(game, LQGame) and game.n_followers > 1:
+            for who, models in (("true", game.followers), ("believed", beliefs)):
+                ric = followers_riccati(game, models)
+                if not ric.rcond >= NASH_RCOND:
+                    raise not_unique(who, f"at stage {ric.worst} (open loop)", ric.rcond)
+        planned, infos = game, {info: info for info in INFOS}
+    exact = isinstance(planned, LQGame) or all(
+        m.quadratic is not None for m in (*planned.followers, *beliefs))
+    return GameCheck(
+        kind=type(game).__name__, followers=getattr(planned, "n_followers", 1),
+        convexity="exact" if exact else "sampled",
+        follower_optimality=FollowerChecks.optimality(planned, True),
+        backends={label: [name for name in available_backends()
+                          if get_backend(name).accepts(game, info)]
+                  for label, info in infos.items()})
+
+
+register_game_check(check_game)
+
+
 def follower_checks(impl: Backend) -> FollowerChecks:
     """The backend instance's follower checks (compiled once per model, cleared with it)."""
     checks = getattr(impl, "follower_checks", None)
@@ -164,7 +268,7 @@ def follower_checks(impl: Backend) -> FollowerChecks:
 
 
 def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
-                      options: dict[str, Any]) -> Result:
+                      options: dict[str, Any]) -> Any:
     """The backend's plan(s), the chosen one realized and graded, timed, printed if verbose.
 
     A :class:`~stackopt.Bilevel` problem is planned as its one-stage game
@@ -205,11 +309,12 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
         result.follower_optimality = FollowerChecks.optimality(planned, bool(check))
     if result.follower_optimality == "local" and result.follower_unique:
         result.follower_unique = None  # a merely local response is never certified unique
+    out: Result | BilevelResult = result
     if problem is not None:
-        result = bilevel_result(result)
+        out = bilevel_result(result)
     else:
         result.game = game
-    result.stats.solve_time = time.perf_counter() - start
+    out.stats.solve_time = time.perf_counter() - start
     if options.get("verbose"):
-        print(result.summary())
-    return result
+        print(out.summary())
+    return out

@@ -11,17 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from .exceptions import GameError
-
-
-def one_line(exc: BaseException, limit: int = 300) -> str:
-    """``"Type: message"`` of an exception on one line, at most ``limit`` characters.
-
-    CasADi's messages span lines (its "Possible prototypes are: ..." list); a
-    GameError is one line, so every wrapped fault is reduced here.
-    """
-    text = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
-    return f"{type(exc).__name__}: {text[:limit]}"
+from .exceptions import GameError, one_line
 
 
 def as_sx(value: Any, what: str, kind: str) -> Any:
@@ -89,4 +79,4 @@ def short(v: Any) -> str:
     return "[" + ", ".join(f"{float(e):.4g}" for e in np.ravel(v)) + "]"
 
 
-__all__ = ["as_sx", "call_on_symbols", "column", "next_state", "one_line", "scalar", "short"]
+__all__ = ["as_sx", "call_on_symbols", "column", "next_state", "scalar", "short"]

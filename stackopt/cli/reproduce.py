@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from .. import metrics
-from ..exceptions import GameError, StackoptError
+from ..exceptions import GameError, StackoptError, did_you_mean
 from ..executors import AnyProblem, Kernel, check_executor
 from ..montecarlo import POLICIES, TRUTHS, ChunkResult, StudyConfig, StudyProblem
 from ..sweep import log, run_sweep, runs_csv, write_text
@@ -126,8 +126,8 @@ def study_problem(problem: str | AnyProblem | None) -> AnyProblem:
                                    "study_problem", None))]
     if problem not in studied:
         what = "defines no Sec. V study" if problem in NAMES else "is not a problem"
-        raise GameError(f"problem {problem!r} {what}; problems with a study: "
-                        f"{', '.join(studied)}")
+        raise GameError(f"problem {problem!r} {what}{did_you_mean(problem, studied)}; "
+                        f"problems with a study: {', '.join(studied)}")
     built: AnyProblem = importlib.import_module(f"stackopt.problems.{problem}").study_problem()
     return built
 

@@ -44,7 +44,7 @@ from ..result import Outcome, Result, SolverStats, Status, jsonable, stats_dict
 from ..symbolic import call_on_symbols, column, scalar
 from .convex import ConvexGame
 from .player import PlayerModel
-from .validation import as_array, check_int, check_magnitude, suggest_keywords
+from .validation import as_array, check_int, check_magnitude, run_game_check, suggest_keywords
 
 FloatArray = NDArray[np.float64]
 
@@ -244,6 +244,27 @@ class Bilevel:
                                **bounds(self.follower_bounds))
         return ConvexGame(np.zeros((1, 1)), np.zeros((1, self.n_leader)),
                           np.zeros((1, self.n_follower)), leader, follower, horizon=1)
+
+    def check(self) -> Any:
+        """Run the checks :func:`stackopt.solve` runs on the problem, without solving.
+
+        Its functions were traced on symbols at construction; this adds the
+        convexity test of the follower's objective and constraints in ``y``
+        at sampled points (:class:`~stackopt.pipeline.follower_checks.FollowerChecks`).
+
+        Returns
+        -------
+        GameCheck
+            What was checked and what a solve can promise
+            (:class:`stackopt.solving.GameCheck`).
+
+        Raises
+        ------
+        GameError
+            The error :func:`stackopt.solve` would raise before any backend
+            runs (e.g. a follower objective not convex in ``y``).
+        """
+        return run_game_check(self)
 
     @property
     def game(self) -> ConvexGame:

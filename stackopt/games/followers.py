@@ -1,8 +1,9 @@
 """What every game type shares about its followers: one follower is k = 1.
 
 :class:`Followers` gives ``game.followers`` (always a tuple), ``n_followers``
-and ``has_follower_sequence`` (whether results carry lists);
-:func:`per_follower` reads a belief per follower.
+and ``has_follower_sequence`` (whether results carry lists), and
+``check()``, the checks of the followers a solve runs; :func:`per_follower`
+reads a belief per follower.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ..exceptions import GameError
+from .validation import run_game_check
 
 
 def per_follower(game: Any, belief: Any, entry: Callable[[Any, str, int], Any]
@@ -73,6 +75,37 @@ class Followers:
     def _follower_name(self, j: int) -> str:
         """``"follower"`` for the single follower, ``"follower[j]"`` in a sequence."""
         return f"follower[{j}]" if self.has_follower_sequence else "follower"
+
+    def check(self, x0: Any = None, belief: Any = None) -> Any:
+        """Run the checks :func:`stackopt.solve` runs on the game, without solving.
+
+        The game's data were validated at construction; this adds the checks
+        that need the whole game: every follower model the solve would use
+        (the TRUE followers and ``belief``) tested convex in its own controls
+        at sampled points (:class:`~stackopt.pipeline.follower_checks.FollowerChecks`;
+        exact quadratic data need no sampling), and for an LQ game with
+        several followers the uniqueness of their Nash response.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,), optional
+            The initial state the sampled states are centred on; default zeros.
+        belief : optional
+            The leader's belief, as for :func:`stackopt.solve`; default None (the truth).
+
+        Returns
+        -------
+        GameCheck
+            What was checked and what a solve can promise
+            (:class:`stackopt.solving.GameCheck`).
+
+        Raises
+        ------
+        GameError
+            The error :func:`stackopt.solve` would raise for this game, ``x0``
+            or ``belief`` before any backend runs.
+        """
+        return run_game_check(self, x0, belief)
 
     @property
     def has_follower_sequence(self) -> bool:

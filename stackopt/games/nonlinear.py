@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..exceptions import GameError
+from ..exceptions import GameError, one_line
 from .convex import ConvexGame, GameMethods
 from .lqgame import LQGame
 from .player import PlayerModel
@@ -217,7 +217,7 @@ class NonlinearGame(GameMethods):
             out = ca.SX(self.dynamics(x, uL, self._controls(uF), self.time_offset))
         except Exception as exc:  # a user callable: say which argument failed
             raise GameError(f"dynamics(x, u_leader, u_follower, t) failed on CasADi symbols: "
-                            f"{exc}") from exc
+                            f"{one_line(exc)}") from exc
         if out.shape not in ((self.n, 1), (1, self.n)):
             raise GameError(f"dynamics must return a vector of n = {self.n} entries, got shape "
                             f"{out.shape}")

@@ -349,7 +349,7 @@ def suggest_keywords(cls: _Class) -> _Class:
     :func:`~stackopt.exceptions.did_you_mean` and the list of arguments.
     """
     names = tuple(f.name for f in dataclasses.fields(cls) if f.init)
-    init = cls.__init__
+    init = cls.__init__  # type: ignore[misc]
 
     @functools.wraps(init)
     def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
@@ -362,3 +362,20 @@ def suggest_keywords(cls: _Class) -> _Class:
 
     cls.__init__ = __init__  # type: ignore[misc]
     return cls
+
+
+# The solving layer's checks of a whole game (its followers' convexity, a Nash
+# response's uniqueness) live above this layer; ``game.check()`` reaches them
+# through this hook, which :mod:`stackopt.solving` fills when it is imported (as
+# ``import stackopt`` always does), so no module here imports upwards.
+_GAME_CHECK: list[Any] = []
+
+
+def register_game_check(check: Any) -> None:
+    """Install ``check(game, x0, belief)``, the checks :func:`stackopt.solve` runs."""
+    _GAME_CHECK[:] = [check]
+
+
+def run_game_check(game: Any, x0: Any = None, belief: Any = None) -> Any:
+    """Run the installed game check (see :func:`stackopt.solving.check_game`)."""
+    return _GAME_CHECK[0](game, x0, belief)

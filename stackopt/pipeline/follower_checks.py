@@ -241,8 +241,9 @@ class FollowerChecks:
         scale = np.maximum(1.0, np.max(np.abs(np.where(np.isfinite(Ha), Ha, 0.0)), axis=(1, 2)))
         curved = lam < -CONVEXITY_RTOL * scale
         values = np.stack([fa, fb, fm])
-        gap = fm - 0.5 * (fa + fb)
-        size = np.maximum(1.0, np.max(np.abs(values), axis=0))
+        with np.errstate(all="ignore"):  # a cost undefined at a point (inf - inf) is not tested
+            gap = fm - 0.5 * (fa + fb)
+            size = np.maximum(1.0, np.max(np.abs(values), axis=0))
         jensen = np.all(np.isfinite(values), axis=0) & (gap > JENSEN_RTOL * size)
         bad = np.flatnonzero(curved | jensen)
         if bad.size == 0:
