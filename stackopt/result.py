@@ -625,8 +625,7 @@ class SimulationResult(Outcome):
                  f"  follower cost   {_format_costs(self.follower_cost, '.10g')}",
                  "  segment  stages     leader cost       status              belief"]
         for k, row in enumerate(self._segment_rows()):
-            belief = row["belief"]
-            label = belief if isinstance(belief, str) else str(belief)
+            label = _belief_label(row["belief"])
             lines.append(f"  {k:<8} {row['start']:>3}..{row['stop']:<5} "
                          f"{row['leader_cost']:<17.10g} {row['status']:<19} {label[:60]}")
         return "\n".join(lines)
@@ -636,6 +635,18 @@ class SimulationResult(Outcome):
             f"SimulationResult(info={self.info!r}, status={self.status.value!r}, "
             f"update_times={self.update_times.tolist()}, leader_cost={self.leader_cost:.6g})"
         )
+
+
+def _belief_label(described: Any) -> str:
+    """A :func:`describe_belief` on one line: ``truth``, ``QuadraticCost(Q=..., R=...)``."""
+    if isinstance(described, list):
+        return "[" + ", ".join(map(_belief_label, described)) + "]"
+    if isinstance(described, dict):
+        entries = {k: np.ravel(np.asarray(described[k], dtype=float)) for k in ("Q", "R")}
+        return f"{described['kind']}(" + ", ".join(
+            f"{k}={np.array2string(v, precision=3, separator=' ')}"
+            for k, v in entries.items()) + ")"
+    return str(described)
 
 
 def describe_belief(belief: Any) -> Any:
