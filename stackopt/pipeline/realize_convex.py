@@ -1,21 +1,25 @@
 r"""Realizing an open-loop strategy on a convex or nonlinear game: the TRUE followers' play.
 
-The TRUE follower's response to the announced plan is its own problem at the
-fixed plan, solved by the backend's responder; the play the leader
-anticipated is kept where it is optimal for the TRUE follower too (the
-optimistic convention), and the response is checked against independent
-re-solves from several starts (``follower_global_gap``).  With k followers,
-their Nash response.  Graded by :mod:`stackopt.pipeline.grading`.
+One realization for k >= 1 followers (one follower is k = 1): the TRUE
+followers' response to the announced plan (their Nash response; one
+follower's own problem), in closed form where their problem is LQ, else by
+the backend's responder; the play the leader anticipated is kept where it is
+optimal for every TRUE follower too (the optimistic convention); each
+follower is checked on its own problem, a non-quadratic one against
+re-solves from several starts (the global check).  Graded by
+:mod:`stackopt.pipeline.grading`.
 """
 
 from __future__ import annotations
 
+import re
 import warnings
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from ..lq.olse import olse_controls
 from ..lq.ops import ConditioningWarning
@@ -49,53 +53,115 @@ def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0
                                    u_follower=u_follower), x, u_own)
 
 
-def lq_reducible(game: Any, belief: Any) -> bool:
-    """Whether the leader's problem against ``belief`` is an unconstrained LQ OLSE."""
-    return (not game.time_varying and game.leader.quadratic is not None
-            and not game.leader.has_constraints and belief.quadratic is not None
-            and not belief.has_constraints)
+def lq_reducible(game: Any, beliefs: tuple[Any, ...]) -> bool:
+    """Whether the leader's problem against ``beliefs`` is one follower's unconstrained LQ OLSE."""
+    return (len(beliefs) == 1 and not game.time_varying and game.leader.quadratic is not None
+            and not game.leader.has_constraints and beliefs[0].quadratic is not None
+            and not beliefs[0].has_constraints)
 
 
-#: A responder's name of its solve's constraint rows -> the residual's name (the rows
-#: are a KKT residual in the "cost" scaling, not the play's "feasibility").
-_KKT_ROWS = {"follower_feasibility": "follower_kkt_feasibility"}
+#: ``best(j, u_leader, controls, x0) -> (cost, status)``: follower j's optimal cost given
+#: the plan and the others' controls, from its own problem (not the followers' joint
+#: solve), re-solved from several starts where its convexity is not certified.
+BestResponseCost = Callable[[int, FloatArray, list[FloatArray], FloatArray],
+                            tuple[float, Status]]
 
 
-def _global_gap(game: Any, respond: Responder, u_leader: FloatArray, x0: FloatArray,
-                x: FloatArray, u_follower: FloatArray) -> float:
-    r"""How much better than the reported response the follower does from other starts.
+def _kkt_name(name: str) -> str:
+    """A responder's residual name in the schema: its solve's constraint rows are KKT rows.
 
-    The follower's problem is re-solved from :data:`VERIFY_STARTS` seeded
-    starting points spread over scales :math:`10^{0..3} \max(1, |u^F|)` (inside
-    finite bounds); the gap is :math:`(J^F - \min_k J^F_k)^+ / \max(|J^F|, 1)`.
-    A convex follower has gap 0 up to the solver's accuracy; a non-convex one
-    whose reported response is only a local minimum has a positive gap.
+    ``follower_feasibility`` (``follower[j]_feasibility``) of a responder is
+    the residual of its solve's constraint rows, in the "cost" scaling: the
+    schema's ``follower_kkt_feasibility``; the play's own violation is
+    ``follower_feasibility`` (:func:`violation`).
     """
-    m = game.m_follower
-    lo, hi = game.follower.bounds_over(m, game.horizon, game.time_offset)
-    J = float(game.follower_cost(x, u_leader, u_follower))
-    best = J
-    for guess in verification_starts(u_follower, lo, hi):
-        xk, uk, status, _, _ = respond(u_leader, x0, guess)
-        if status.ok:
-            best = min(best, float(game.follower_cost(xk, u_leader, uk)))
-    return of_cost(max(J - best, 0.0), J)
+    if re.fullmatch(r"follower(\[\d+\])?_feasibility", name):
+        return name.replace("_feasibility", "_kkt_feasibility")
+    return name
 
 
-def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, tol: float,
-                   **responses: Any) -> Result:
-    r"""Realize an open-loop plan on a convex or nonlinear game (the TRUE follower(s) respond).
+def _own_best(game: Any, respond: Responder) -> BestResponseCost:
+    r"""One follower's best cost from re-solves of its own problem (the global check).
 
-    One follower: :func:`_realize_convex_follower` (``belief`` and
-    ``respond``: the believed model and the TRUE follower's solve, with the
-    optimistic convention between its anticipated and solved responses and
-    the global check of a non-quadratic follower); a sequence of k followers:
-    :func:`_realize_convex_followers` (``nash`` and ``best``: the TRUE
-    followers' Nash response, whose leader-cost objective is the optimistic
-    convention, and each follower's best response to the others).  The
-    backends respond with different solves for the two, so the
-    realizations take different callbacks; their checks are named and
-    scaled alike (:data:`~stackopt.residuals.RESIDUALS`).
+    With one follower the response ``respond`` solves is the follower's own
+    problem: it is re-solved from the :data:`~stackopt.strategy.VERIFY_STARTS`
+    seeded starts of :func:`~stackopt.strategy.verification_starts` (spread
+    over scales :math:`10^{0..3} \max(1, |u^F|)` around the response, inside
+    finite bounds); the best is the least TRUE cost of the starts that
+    solved (infinite if none did: nothing better was found).
+    """
+    def best(j: int, u_leader: FloatArray, controls: list[FloatArray],
+             x0: FloatArray) -> tuple[float, Status]:
+        lo, hi = game.follower.bounds_over(game.m_follower, game.horizon, game.time_offset)
+        optimal = float("inf")
+        for guess in verification_starts(controls[j], lo, hi):
+            xk, uk, status, _, _ = respond(u_leader, x0, guess)
+            if status.ok:
+                optimal = min(optimal, float(game.follower_cost(xk, u_leader, uk)))
+        return optimal, Status.OPTIMAL
+
+    return best
+
+
+def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tuple[Any, ...],
+                   respond: Responder, best: BestResponseCost | None = None,
+                   tol: float) -> Result:
+    r"""Realize an open-loop plan on a convex or nonlinear game: the TRUE followers respond.
+
+    One body for k >= 1 followers, one follower being k = 1.  The play is the
+    TRUE followers' response to the plan:
+
+    - where their problem is LQ (every TRUE follower quadratic and
+      unconstrained, time-invariant linear dynamics): the anticipated play
+      when the leader planned against the truth and it passes each
+      follower's KKT check (it is then THE response), else their Nash
+      response in closed form (:func:`stackopt.lq.response.nash_open_loop`,
+      unique); each follower's ``follower_stationarity`` and
+      ``follower_costate`` (:func:`~stackopt.residuals.lq.follower_open_loop_residuals`);
+    - otherwise ``respond``, the backend's solve of the TRUE followers'
+      problems at the fixed plan (their stacked KKT system for k >= 2, with
+      the leader's cost as the objective; one follower's own problem), from
+      the anticipated controls, and its residuals.
+
+    Each follower j is then checked on its own problem (residuals named by
+    :func:`~stackopt.residuals.follower_key` with k >= 2, plain with one
+    follower):
+
+    - ``follower_stationarity``: ``respond``'s, else
+      :func:`projected_gradient` (a bounded quadratic follower on fixed matrices);
+    - the optimistic convention: the anticipated play is played instead of
+      the solved one when it is feasible for every TRUE follower and each
+      follower's TRUE cost on it is within ``tol`` of its best response to
+      the others' anticipated controls (with one follower: the solved
+      response), ``follower_optimality_gap``
+      :math:`(J^j - J^{j*})^+ / \max(1, |J^{j*}|)`; ``follower_unique`` is
+      then False when the two plays differ;
+    - with k >= 2, whose response is their joint solve and not each one's
+      own problem: ``follower_optimality_gap`` of the played control against
+      ``best`` (infinite if that solve fails);
+    - the global check of a non-quadratic follower of a convex game, whose
+      convexity is only sampled: with one follower ``follower_global_gap``
+      :math:`(J^F - \min_k J^F_k)^+ / \max(|J^F|, 1)` over re-solves from
+      several starts (:func:`_own_best`; a convex follower has gap 0 up to
+      the solver's accuracy, a local minimum a positive one), with k >= 2
+      inside ``best`` (from the same starts);
+    - ``follower_feasibility``: :func:`violation` on the play (a responder's
+      own constraint rows are its ``follower_kkt_feasibility``).
+
+    One follower's quadratic response is unique (:math:`R^F \succ 0`):
+    ``follower_unique`` True and no optimistic convention; otherwise it is
+    None (not determined) unless the convention played another response.
+    On a :class:`~stackopt.NonlinearGame` the followers' problems are not
+    convex: ``respond`` finds a local response whose second-order check
+    (``follower_second_order``) is graded, there is no global check and
+    ``best`` is a local solve from the realized play.
+
+    The leader's checks added to the backend's: ``leader_plan`` (one
+    follower, the leader's problem an unconstrained LQ OLSE: the plan's
+    distance to :func:`stackopt.lq.olse.olse_controls`),
+    ``leader_feasibility`` (the plan on the anticipated play),
+    ``leader_realized_feasibility`` (on the realized play when it differs;
+    see :data:`~stackopt.residuals.OUTCOMES`) and ``dynamics``.
 
     Parameters
     ----------
@@ -104,161 +170,148 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, tol: float,
     strategy : Strategy
         Open loop, with the anticipated play when the backend has it
         (follower fields stacked with k followers).
-    tol : float
-    **responses
-        ``belief`` and ``respond`` for one follower, ``nash`` and ``best``
-        for a sequence.
-
-    Returns
-    -------
-    Result
-    """
-    if game.has_follower_sequence:
-        return _realize_convex_followers(game, x0, strategy, tol=tol, **responses)
-    return _realize_convex_follower(game, x0, strategy, tol=tol, **responses)
-
-
-def _realize_convex_follower(game: Any, x0: FloatArray, strategy: Strategy, *, belief: Any,
-                             respond: Responder, tol: float) -> Result:
-    r""":func:`realize_convex` with one follower (the TRUE follower responds).
-
-    The TRUE follower's response: for an unconstrained quadratic follower on
-    time-invariant dynamics, the anticipated play when the leader planned
-    against the truth and that play passes the follower's KKT check (it is
-    then THE best response), else its Riccati closed-loop law (stable, exact);
-    otherwise ``respond``, the backend's convex solve of the follower's own
-    problem (its shooting states are the play).  A quadratic follower's
-    response is unique (:math:`R^F \succ 0`).  For any other follower the
-    optimistic convention applies: when the anticipated response is feasible
-    for the TRUE follower and its TRUE cost is within ``tol`` of the solved
-    response's, the anticipated one is played; ``follower_unique`` is False
-    when the two differ (and None when they agree: not determined).
-
-    On a :class:`~stackopt.NonlinearGame` the follower's problem is not convex:
-    ``respond`` (started from the anticipated response) finds a local minimum
-    and its second-order check (``follower_second_order``) is graded; the
-    response is not unique in general, so the optimistic convention applies,
-    and there is no global check.
-
-    Checks added to the backend's leader residuals: ``leader_plan`` (when the
-    leader's problem is an unconstrained LQ OLSE: the plan's distance to the
-    closed form of :func:`stackopt.lq.olse.olse_controls`), the follower's
-    optimality (its KKT residuals, and
-    ``follower_optimality_gap`` when the anticipated response is played,
-    ``follower_global_gap`` for a non-quadratic follower: see
-    :func:`_global_gap`),
-    ``leader_feasibility`` (the plan on the anticipated states),
-    ``leader_realized_feasibility`` (on the realized states; see
-    :data:`OUTCOMES`), ``follower_feasibility`` (:func:`violation` on the
-    play; the responder's own constraint rows are its
-    ``follower_kkt_feasibility``) and ``dynamics``.
-
-    Parameters
-    ----------
-    game : ConvexGame or NonlinearGame
-    x0 : ndarray, shape (n,)
-    strategy : Strategy
-        Open-loop, with the anticipated play when the backend has it.
-    belief : PlayerModel
-        The follower model the leader planned against.
+    beliefs : tuple of PlayerModel
+        The follower models the leader planned against, one per follower
+        (the TRUE model itself where it planned against the truth).
     respond : Responder
-        The TRUE follower's convex solve, for followers that are not
-        unconstrained quadratic.
+        The TRUE followers' response ``(u_leader, x0, guess) -> (x, u_follower
+        stacked, status, residuals, report)``.
+    best : BestResponseCost, optional
+        Follower j's best response cost; required with k >= 2 (with one
+        follower its own problem is ``respond``'s: :func:`_own_best`).
     tol : float
 
     Returns
     -------
     Result
+        ``u_follower`` and ``follower_cost`` lists with a sequence of followers.
     """
     from ..games.nonlinear import NonlinearGame
 
     uL = strategy.u_leader
     assert uL is not None
-    truth = game.follower
+    # Nonlinear dynamics: the followers' problems are not convex, their responses local.
+    local = isinstance(game, NonlinearGame)
+    truths, ms = game.followers, game.m_followers
+    # the followers' input matrices (linear dynamics only)
+    Bs: tuple[Any, ...] = (None,) * len(truths) if local else game.B_followers
+    sequence = game.has_follower_sequence
+    joint = len(truths) > 1  # the response is the followers' joint solve
+
+    def key(j: int, name: str) -> str:
+        return follower_key(j, name) if sequence else name
+
+    def split(stacked: FloatArray) -> list[FloatArray]:
+        return np.split(stacked, np.cumsum(ms)[:-1], axis=1) if joint else [stacked]
+
+    if best is None:
+        if joint:
+            raise GameError("realize_convex needs the followers' best responses (best) "
+                            "with several followers")
+        best = _own_best(game, respond)
     residuals = dict(strategy.leader_residuals)
     unique: bool | None = True
-    # Nonlinear dynamics: the follower's problem is not convex, its response is local.
-    local = isinstance(game, NonlinearGame)
+    xa, ua = strategy.x, strategy.u_follower
     with np.errstate(all="ignore"):
-        if not local and lq_reducible(game, belief):
+        if not local and lq_reducible(game, beliefs):
             lqg = LQGame(game.A, game.B_leader, game.B_follower, game.leader.quadratic,
-                         belief.quadratic, game.horizon)
+                         beliefs[0].quadratic, game.horizon)
             with warnings.catch_warnings():  # an internal check: its fallback is silent
                 warnings.simplefilter("ignore", ConditioningWarning)
                 exact, _ = olse_controls(lqg, x0)
             residuals["leader_plan"] = relative(uL - exact, exact)
-        if not local and truth.quadratic is not None and not truth.has_constraints \
-                and not game.time_varying:
+        if not local and not game.time_varying and all(
+                t.quadratic is not None and not t.has_constraints for t in truths):
+            costs = tuple(t.quadratic for t in truths)
+
+            def kkt(x: FloatArray, us: list[FloatArray], ps: list[FloatArray]
+                    ) -> dict[str, float]:
+                return {key(j, name): value
+                        for j, (B, c, u, p) in enumerate(zip(Bs, costs, us, ps))
+                        for name, value in follower_open_loop_residuals(
+                            game.A, B, c, x, u, p).items()}
+
             checked: dict[str, float] = {}
-            x, uF, p = strategy.x, strategy.u_follower, strategy.costate
-            if belief is truth and x is not None and uF is not None and p is not None:
-                checked = follower_open_loop_residuals(game.A, game.B_follower,
-                                                       truth.quadratic, x, uF, p)
+            x, uF, p = xa, ua, strategy.costate
+            if all(b is t for b, t in zip(beliefs, truths)) and x is not None \
+                    and uF is not None and p is not None:
+                checked = kkt(x, split(uF), np.split(p, len(truths), axis=1))
             if not checked or not max(checked.values()) <= tol:
-                play = nash_open_loop(game.A, game.B_leader, (game.B_follower,),
-                                      (truth.quadratic,), uL, x0)
+                play = nash_open_loop(game.A, game.B_leader, Bs, costs, uL, x0)
                 x, uF = play.x, play.u_stacked
-                checked = follower_open_loop_residuals(game.A, game.B_follower,
-                                                       truth.quadratic, x, uF, play.p_stacked)
+                checked = kkt(x, list(play.u), list(play.p))
             assert x is not None and uF is not None
             residuals.update(checked)
+            us = split(uF)
         else:
-            guess = strategy.u_follower
-            x, uF, status, checked, report = respond(uL, x0, guess)
-            strategy.stats.extra["follower_response"] = report
+            x, uF, status, checked, report = respond(uL, x0, ua)
+            strategy.stats.extra["followers_response" if joint
+                                 else "follower_response"] = report
             if not status.ok:
                 strategy.status = worst(strategy.status, status)
+                who = "followers' Nash response" if joint else "follower's response"
                 return failed(game, OPEN_LOOP, strategy,
-                              f"the TRUE follower's response failed ({report.get('raw_status')})")
-            # The solve's own constraint rows are a KKT residual in the cost scaling (as
-            # each follower's of a sequence): follower_feasibility is the play's violation.
-            residuals.update((_KKT_ROWS.get(name, name), value)
-                             for name, value in checked.items())
-            if truth.quadratic is None and not local:
-                residuals["follower_global_gap"] = _global_gap(game, respond, uL, x0, x, uF)
-            # A quadratic follower (R positive definite) has one best response: it is
-            # played.  Otherwise the anticipated response is played when it is optimal too.
-            strict = truth.quadratic is not None and not local
+                              f"the TRUE {who} failed ({report.get('raw_status')})")
+            residuals.update((_kkt_name(name), value) for name, value in checked.items())
+            us = split(uF)
+            for j, (model, B, u) in enumerate(zip(truths, Bs, us)):
+                if key(j, "follower_stationarity") not in residuals:
+                    # a bounded quadratic follower on fixed matrices
+                    residuals[key(j, "follower_stationarity")] = projected_gradient(
+                        game.A, B, model, x, u)
+            # One quadratic follower (R positive definite) has one best response: it is
+            # played.  Otherwise the anticipated play is played when it is optimal too.
+            strict = not joint and truths[0].quadratic is not None and not local
             unique = True if strict else None
-            xa, ua = strategy.x, strategy.u_follower
-            if not strict and xa is not None and ua is not None:
-                Ja = float(game.follower_cost(xa, uL, ua))
-                Jr = float(game.follower_cost(x, uL, uF))
-                gap = of_cost(Ja - Jr, Jr)
-                if violation(truth, xa, ua, game.time_offset, u_leader=uL,
-                             u_follower=ua) <= tol and gap <= tol:
+            if not joint and truths[0].quadratic is None and not local:
+                # the global check, on the solved response (its convexity is only sampled)
+                own = float(game.follower_cost(x, uL, uF))
+                optimal, _ = best(0, uL, us, x0)
+                residuals["follower_global_gap"] = of_cost(max(own - optimal, 0.0), own)
+            played = False  # the anticipated play, by the optimistic convention
+            if not strict and xa is not None and ua is not None and xa is not x:
+                anticipated, gaps = split(ua), []
+                for j, (model, u) in enumerate(zip(truths, anticipated)):
+                    own = float(model.segment(xa, uL, u, 0, None, game.time_offset))
+                    # with one follower its best response is the solved one
+                    optimal, br_status = (best(j, uL, anticipated, x0) if joint else (
+                        float(model.segment(x, uL, uF, 0, None, game.time_offset)),
+                        Status.OPTIMAL))
+                    gap = of_cost(own - optimal, optimal) if br_status.ok else float("inf")
+                    if not (violation(model, xa, u, game.time_offset, u_leader=uL,
+                                      u_follower=u) <= tol and gap <= tol):
+                        break
+                    gaps.append(max(gap, 0.0))
+                else:
                     if relative(ua - uF, ua, uF) > np.sqrt(tol):
                         unique = False
-                    x, uF = xa, ua
-                    residuals["follower_optimality_gap"] = max(gap, 0.0)
-        xa = strategy.x if strategy.x is not None else x
-        ua = strategy.u_follower if strategy.u_follower is not None else uF
-        residuals["leader_feasibility"] = violation(game.leader, xa, uL, game.time_offset,
-                                                    u_leader=uL, u_follower=ua)
-        if xa is not x or ua is not uF:
+                    x, uF, us, played = xa, ua, anticipated, True
+                    residuals.update((key(j, "follower_optimality_gap"), gap)
+                                     for j, gap in enumerate(gaps))
+            for j, (model, u) in enumerate(zip(truths, us)):
+                if joint and not played:
+                    # the joint solve is not each follower's own problem: its best response
+                    own = float(model.segment(x, uL, u, 0, None, game.time_offset))
+                    optimal, br_status = best(j, uL, us, x0)
+                    gap = of_cost(own - optimal, optimal) if br_status.ok else float("inf")
+                    residuals[key(j, "follower_optimality_gap")] = max(gap, 0.0)
+        xp = xa if xa is not None else x
+        up = ua if ua is not None else uF
+        residuals["leader_feasibility"] = violation(game.leader, xp, uL, game.time_offset,
+                                                    u_leader=uL, u_follower=up)
+        if xp is not x or up is not uF:
             # The plan can hold on the anticipated play and fail on the real one when
             # the belief is wrong: a real outcome of the game, not a failed solve.
             residuals["leader_realized_feasibility"] = violation(
                 game.leader, x, uL, game.time_offset, u_leader=uL, u_follower=uF)
-        residuals["follower_feasibility"] = violation(truth, x, uF, game.time_offset,
-                                                      u_leader=uL, u_follower=uF)
+        for j, (model, u) in enumerate(zip(truths, us)):
+            residuals[key(j, "follower_feasibility")] = violation(
+                model, x, u, game.time_offset, u_leader=uL, u_follower=u)
         residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, uF) if local else
-                                 dynamics_residual(game.A, game.B_leader, game.B_follower,
-                                                   x, uL, uF))
-    return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, follower_unique=unique)
-
-
-#: ``nash(u_leader, x0) -> (x, [u^1, ..., u^k], status, residuals, report)``: the TRUE
-#: followers' Nash response to a fixed plan (a backend's solve of their stacked KKT system).
-NashResponder = Callable[[FloatArray, FloatArray],
-                         tuple[FloatArray, list[FloatArray], Status, dict[str, float],
-                               dict[str, Any]]]
-
-
-#: ``best(j, u_leader, controls, x0) -> (cost, status)``: follower j's optimal cost given
-#: the plan and the others' controls, from its own problem (not its KKT system).
-BestResponseCost = Callable[[int, FloatArray, list[FloatArray], FloatArray],
-                            tuple[float, Status]]
+                                 dynamics_residual(game.A, game.B_leader,
+                                                   np.concatenate(Bs, axis=-1), x, uL, uF))
+    return finish(game, OPEN_LOOP, strategy, x, uL, us if sequence else uF, residuals, tol,
+                  follower_unique=unique if not joint else (False if unique is False else None))
 
 
 def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
@@ -289,73 +342,5 @@ def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
 BOUND_RTOL = 1e-9
 
 
-def _realize_convex_followers(game: Any, x0: FloatArray, strategy: Strategy, *,
-                              nash: NashResponder, best: BestResponseCost,
-                              tol: float) -> Result:
-    r""":func:`realize_convex` with k followers (the TRUE followers respond).
-
-    The play is the TRUE followers' Nash response to the plan from ``nash``
-    (their stacked KKT system at the fixed plan, with the leader's cost as
-    the objective, so that a non-unique response is the one best for the
-    leader: the optimistic convention; ``follower_unique`` is None, not
-    determined).  Each follower's optimality is then checked on its own
-    problem given the plan and the others' realized controls:
-    ``follower[j]_stationarity`` (:func:`projected_gradient` for a bounded
-    quadratic follower on fixed matrices, else ``nash``'s own, with its other
-    per-follower KKT residuals),
-    ``follower[j]_optimality_gap`` is :math:`(J^j - J^{j*}) / \max(1, |J^{j*}|)`
-    with :math:`J^{j*}` from ``best`` (infinite if that solve fails), and
-    ``follower[j]_feasibility`` its constraint violation; plus
-    ``leader_feasibility`` on the realized play and ``dynamics``.
-
-    Parameters
-    ----------
-    game : ConvexGame or NonlinearGame
-        With a sequence of followers (on a NonlinearGame each check is local:
-        ``best`` is a local solve from the realized play).
-    x0 : ndarray, shape (n,)
-    strategy : Strategy
-        Open loop, follower fields stacked.
-    nash : NashResponder
-    best : BestResponseCost
-    tol : float
-
-    Returns
-    -------
-    Result
-        ``u_follower`` and ``follower_cost`` lists, one entry per follower.
-    """
-    from ..games.nonlinear import NonlinearGame
-
-    uL = strategy.u_leader
-    assert uL is not None
-    residuals = dict(strategy.leader_residuals)
-    with np.errstate(all="ignore"):
-        x, us, status, checked, report = nash(uL, x0)
-        strategy.stats.extra["followers_response"] = report
-        if not status.ok:
-            strategy.status = worst(strategy.status, status)
-            return failed(game, OPEN_LOOP, strategy, f"the TRUE followers' Nash response "
-                                                     f"failed ({report.get('raw_status')})")
-        residuals.update(checked)
-        for j, (model, u) in enumerate(zip(game.followers, us)):
-            key = follower_key(j, "follower_stationarity")
-            if key not in checked:  # a bounded quadratic follower on fixed matrices
-                residuals[key] = projected_gradient(game.A, game.B_followers[j], model, x, u)
-            own = float(model.segment(x, uL, u, 0, None, game.time_offset))
-            optimal, br_status = best(j, uL, us, x0)
-            gap = of_cost(own - optimal, optimal) if br_status.ok else float("inf")
-            residuals[follower_key(j, "follower_optimality_gap")] = max(gap, 0.0)
-            residuals[follower_key(j, "follower_feasibility")] = violation(
-                model, x, u, game.time_offset, u_leader=uL, u_follower=u)
-        stacked = np.hstack(us)
-        residuals["leader_feasibility"] = violation(game.leader, x, uL, game.time_offset,
-                                                    u_leader=uL, u_follower=stacked)
-        residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, stacked)
-                                 if isinstance(game, NonlinearGame)
-                                 else game.dynamics_residual(x, uL, stacked))
-    return finish(game, OPEN_LOOP, strategy, x, uL, us, residuals, tol, follower_unique=None)
-
-
-__all__ = ["BOUND_RTOL", "BestResponseCost", "NashResponder", "lq_reducible",
+__all__ = ["BOUND_RTOL", "BestResponseCost", "lq_reducible",
            "projected_gradient", "realize_convex", "violation"]

@@ -452,7 +452,7 @@ class CasadiKKTBackend(LeaderStarts):
                 return again
             extra["second_order_restarts"] = restarts
         stats.solve_time = time.perf_counter() - start
-        return strategy.realized_by("convex", cgame, x0v, belief=bmodel,
+        return strategy.realized_by("convex", cgame, x0v, beliefs=(bmodel,),
                                     respond=self.responder(cgame, check_convexity, opts))
 
     def _second_order_restart(self, game: Any, x0: ArrayLike, cgame: OLGame,
@@ -571,15 +571,14 @@ class CasadiKKTBackend(LeaderStarts):
         strategy = prob.plan(x0v, weights(beliefs), cached, schedule, w0)
         planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
         truth, _ = problem(game.followers, truth_names)
-        cuts = np.cumsum(ms)[:-1]
 
-        def nash(u_leader: FloatArray, x0: FloatArray) -> Any:
+        def nash(u_leader: FloatArray, x0: FloatArray, _guess: FloatArray | None) -> Any:
             pval = truth.parameters(x0, weights(game.followers))
             if planned_truth and strategy.x is not None and strategy.u_follower is not None:
                 # The leader planned against the TRUE followers: the anticipated play is
                 # their Nash response (checked follower by follower by the pipeline).
-                return (strategy.x, list(np.split(strategy.u_follower, cuts, axis=1)),
-                        strategy.status, truth.follower_residuals(prob.last_plan, pval),
+                return (strategy.x, strategy.u_follower, strategy.status,
+                        truth.follower_residuals(prob.last_plan, pval),
                         {"raw_status": "anticipated"})
             x, uF, raw, comp = truth.respond(x0, weights(game.followers), u_leader,
                                              strategy.u_follower, strategy.x)
@@ -587,8 +586,7 @@ class CasadiKKTBackend(LeaderStarts):
                 truth.check_convexity(truth.last_response, pval)
             checked = {"followers_complementarity": comp}
             checked.update(truth.follower_residuals(truth.last_response, pval))
-            return (x, list(np.split(uF, cuts, axis=1)), map_status(raw), checked,
-                    {"raw_status": raw})
+            return x, uF, map_status(raw), checked, {"raw_status": raw}
 
         own = truth.own_problems  # built once per TRUE followers' problem, kept with it
 
@@ -617,7 +615,8 @@ class CasadiKKTBackend(LeaderStarts):
             return cost, map_status(raw)
 
         strategy.stats.solve_time = time.perf_counter() - start
-        return strategy.realized_by("convex", game, x0v, nash=nash, best=best)
+        return strategy.realized_by("convex", game, x0v, beliefs=beliefs, respond=nash,
+                                    best=best)
 
     @staticmethod
     def _schedule(schedule: Sequence[float] | None) -> list[float]:

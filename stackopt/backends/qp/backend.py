@@ -437,7 +437,7 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
             stationarity = follower_stationarity(dyn, convex.follower, x0, u_leader, uF)
         return x, uF, f_status, {"follower_stationarity": stationarity}, report
 
-    return strategy.realized_by("convex", convex, x0v, belief=model, respond=respond)
+    return strategy.realized_by("convex", convex, x0v, beliefs=(model,), respond=respond)
 
 
 def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,

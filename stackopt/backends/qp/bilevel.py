@@ -262,7 +262,7 @@ def plan_bilevel_qp(problem: Bilevel, qb: QuadraticBilevel, tol: float,
                 _follower_residuals(qb, xl, y, nu), {"raw_status": "linear solve"})
 
     strategy.follower_unique = True  # H_yy is positive definite on the null space of A_y
-    return strategy.realized_by("convex", game, problem.x0, belief=game.follower,
+    return strategy.realized_by("convex", game, problem.x0, beliefs=(game.follower,),
                                 respond=respond)
 
 
