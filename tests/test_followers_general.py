@@ -744,3 +744,32 @@ def test_followers_initial_guess_is_taken_and_checked() -> None:
     with pytest.raises(so.GameError, match=r"initial_guess \(u_follower\)"):
         so.solve(game, x0, backend="casadi", starts=3,
                  initial_guess=(cold.u_leader, np.zeros((T, 1))))
+
+
+@pytest.mark.casadi
+@pytest.mark.parametrize("seed, radius", [(50, 0.9), (51, 3.5)])
+def test_unconstrained_quadratic_followers_of_a_bounded_leader_respond_in_closed_form(
+        seed: int, radius: float) -> None:
+    """Leader bounded, followers unconstrained quadratic: their problem is LQ (k = 2).
+
+    The TRUE followers' response is their Nash response in closed form,
+    checked against the independent stacked sparse KKT solve of
+    :func:`stackopt.lq.reference.followers_open_loop_sparse` at the realized
+    plan, with each follower's KKT residuals (stationarity and costate).
+    """
+    game, beliefs, x0 = random_followers_game(seed, 3, 2, 8, radius)
+    free = so.solve(game, x0, backend="lq")
+    cap = 0.5 * float(np.max(np.abs(free.u_leader)))
+    leader = PlayerModel.from_quadratic(game.leader, "leader", u_lower=-cap, u_upper=cap)
+    convex = ConvexGame(game.A, game.B_leader, list(game.B_followers), leader,
+                        [PlayerModel.from_quadratic(c, "follower") for c in game.followers],
+                        game.horizon)
+    res = _solve(convex, x0)
+    assert res.status is so.Status.OPTIMAL
+    assert np.max(np.abs(res.u_leader)) == pytest.approx(cap, rel=1e-6)  # active bounds
+    us, x, _, _ = ref.followers_open_loop_sparse(game.A, game.B_leader, game.B_followers,
+                                                 game.followers, res.u_leader, x0)
+    for j in range(2):
+        assert rel_err(res.u_follower[j], us[j]) < FOLLOWERS["ol_vs_kkt"]
+        assert res.residuals[f"follower[{j}]_costate"] <= res.tol
+    assert rel_err(res.x, x) < FOLLOWERS["ol_vs_kkt"]
