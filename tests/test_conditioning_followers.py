@@ -32,7 +32,8 @@ from strategies import random_followers_game, random_game
 from tolerances import CONDITIONING
 
 import stackopt as so
-from stackopt.lq.fse import feedback_sweep, probe_direction
+from stackopt.lq.affine import probe_direction
+from stackopt.lq.fse import feedback_sweep
 
 EPS = CONDITIONING["perturbation"]
 

@@ -85,12 +85,14 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
 
-from .algebra import NASH_RCOND, factor_with_rcond
+from .algebra import NASH_RCOND, LUFactor, factor_with_rcond
 
 FloatArray = NDArray[np.float64]
 
 
 _POSV = lapack.dposv
+_POTRS = lapack.dpotrs
+_POCON = lapack.dpocon
 
 
 class NotConvexError(ValueError):
@@ -199,6 +201,16 @@ class AffineFSE:
     S_followers, s_followers : tuple of ndarray
         Every follower's value (``S_follower`` is the first one's); with k
         followers the follower fields above stack theirs, rows in order.
+    rcond : float or None
+        The smallest reciprocal condition of the followers' stage systems
+        :math:`M_t` (k >= 2: of the equilibrated LU that solves them; one
+        follower: of its Cholesky factor, with ``tangent`` only, else None).
+    sensitivity : float or None
+        With ``tangent``: the gains' relative condition :math:`\kappa` with
+        respect to :math:`A` along :func:`probe_direction` (:func:`fse_affine`).
+    dK_leader : ndarray or None, shape (T, m_L, n)
+        With ``tangent``: the leader gains' derivative along that probe (to
+        continue it into the followers' response to them).
     """
 
     K_leader: FloatArray
@@ -216,40 +228,107 @@ class AffineFSE:
     P_leader: FloatArray
     S_followers: tuple[FloatArray, ...] = ()
     s_followers: tuple[FloatArray, ...] = ()
+    rcond: float | None = None
+    sensitivity: float | None = None
+    dK_leader: FloatArray | None = None
 
 
-def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int) -> FloatArray:
-    """``M^{-1} rhs`` for a symmetric ``M`` that must be positive definite.
+def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int
+              ) -> tuple[FloatArray, FloatArray]:
+    """``M^{-1} rhs`` for a symmetric ``M`` that must be positive definite, and its factor.
 
     One LAPACK ``posv`` call factors and solves: its ``info > 0`` is the
     definiteness test.  numpy's ``cholesky`` + ``solve`` did the same work
     twice, each behind an error-state context, which dominated the iterated
-    solver's stage loop at these sizes.
+    solver's stage loop at these sizes.  The returned Cholesky factor (upper)
+    solves the tangent's systems with the same matrix (``potrs``).
     """
     if not math.isfinite(float(M.sum())):  # inf - inf is nan: one reduction catches both
         raise NotConvexError(who, t)
-    _, sol, info = _POSV(M, rhs, lower=False, overwrite_a=False, overwrite_b=False)
+    factor, sol, info = _POSV(M, rhs, lower=False, overwrite_a=False, overwrite_b=False)
     if info != 0:
         raise NotConvexError(who, t)
+    return factor, np.asarray(sol, dtype=float)
+
+
+def _cholesky_solve(factor: FloatArray, rhs: FloatArray) -> FloatArray:
+    """``M^{-1} rhs`` from the upper Cholesky factor of :func:`_solve_pd`."""
+    sol, _ = _POTRS(factor, rhs, lower=False)
     return np.asarray(sol, dtype=float)
 
 
 def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
-               k_leader: FloatArray | None = None,
-               regularization: float = 0.0) -> AffineFSE:
-    r"""The feedback Stackelberg equilibrium of an affine LQ game (or the follower's BR).
+               k_leader: FloatArray | None = None, regularization: float = 0.0,
+               tangent: bool = False, dK_leader: FloatArray | None = None) -> AffineFSE:
+    r"""The feedback Stackelberg equilibrium of an affine LQ game (or the followers' BR).
+
+    The one FSE recursion of the library (module docstring): one follower or
+    k followers in a stage-wise Nash, the paper's LQ games being the case
+    :math:`c = 0`, :math:`g = 0`, no cross terms
+    (:func:`quadratic_lq_approximation`).  The one-follower games without
+    linear or cross terms also have the batched fast path
+    :func:`stackopt.lq.fse.fse_sweep` (the Monte Carlo kernel's), its k = 1
+    case written in the paper's variables.
+
+    With ``tangent`` the recursion's derivative along the relative probe
+    :math:`\dot A_t = A_t \circ \Delta` (:func:`probe_direction`) is carried
+    with it, forward mode, reusing each stage's factorizations.  Only the
+    quadratic part moves the gains, so only it is differentiated:
+
+    .. math::
+
+        M_t \, [\dot K^F_t, \dot D^x_t, \dot D^L_t] =
+            [\dot\Gamma_t, 0, 0] - \dot\Gamma_t B^F_t [K^F_t, D^x_t, D^L_t], \quad
+        \dot\Gamma_t = [B^{j\top} \dot S^j_{t+1}]_j, \\
+        \dot P^x_t = \dot K^F_t A_t + K^F_t \dot A_t + \dot D^x_t, \quad
+        \dot P^L_t = \dot K^F_t B^L_t + \dot D^L_t, \\
+        \dot G^i_t = \dot Z_t^\top H^i_t Z_t + Z_t^\top H^i_t \dot Z_t
+            + \dot Y_t^\top S^i_{t+1} Y_t + Y_t^\top S^i_{t+1} \dot Y_t
+            + Y_t^\top \dot S^i_{t+1} Y_t, \\
+        G^L_{LL} \dot K^L_t = \dot G^L_{Lx} - \dot G^L_{LL} K^L_t, \quad
+        \dot S^i_t = \mathrm{sym}(\dot W_t^\top G^i_t W_t + W_t^\top G^i_t \dot W_t
+            + W_t^\top \dot G^i_t W_t),
+
+    (:math:`\dot Z_t, \dot Y_t, \dot W_t` the derivatives of the substitutions
+    above: :math:`-\dot P` in the followers' rows of :math:`Z`,
+    :math:`\dot Y = [\dot A - B^F \dot P^x, -B^F \dot P^L]`,
+    :math:`\dot W = [0; -\dot K^L]`), :math:`\dot S_T = 0`, and
+
+    .. math::
+
+        \kappa = \max\left(\frac{\max|\dot K^L|}{\max|K^L|},
+                  \frac{\max|\dot K^F|}{\max|K^F|}\right) \Big/
+                  \frac{\max|\dot A|}{\max|A|},
+
+    the relative change of the gains (all stages) per relative change of
+    :math:`A`: a rounding error :math:`\varepsilon` in the data or in any
+    stage moves the gains by about :math:`\kappa \varepsilon`.  The
+    stage systems can all be well conditioned while :math:`\kappa` is
+    :math:`10^{100}`: with k >= 2 followers the backward map
+    :math:`S_{t+1} \mapsto S_t` of the coupled values is not a contraction
+    (the followers' feedback Nash is not a minimization of one value, so the
+    envelope argument that makes a Riccati step contract does not hold), and
+    on some unstable games it expands at every stage, with bounded values:
+    the computed gains then solve the stage equations to rounding and mean
+    nothing.  The cost is one more pass of products per stage.
 
     Parameters
     ----------
     approx : LQApproximation
     K_leader, k_leader : ndarray, optional
         A given leader policy :math:`\delta u^L = k^L - K^L \delta x`: then the
-        leader does not optimize and the result is the follower's feedback
-        best response to it (and both players' values under the play).
+        leader does not optimize and the result is the followers' feedback
+        best response to it (and every player's values under the play).
     regularization : float
         Added to the diagonal of both stage Hessians that are inverted
         (:math:`M_t` and :math:`G^L_{LL}`), Levenberg-Marquardt style; the
         equilibrium of the approximation is the one with 0.
+    tangent : bool
+        Also the sensitivity :math:`\kappa` (above); default False.
+    dK_leader : ndarray, shape (T, m_L, n), optional
+        With ``tangent`` and ``K_leader``: the given gains' derivative along
+        the same probe (a plan's ``dK_leader``), so that :math:`\kappa`
+        measures the whole chain plan -> response; default zero.
 
     Returns
     -------
@@ -258,7 +337,10 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     Raises
     ------
     NotConvexError
-        When a regularized stage Hessian is not positive definite.
+        When a regularized stage Hessian is not positive definite (or not finite).
+    NashSingularError
+        With k >= 2 followers, when a stage's stacked system :math:`M_t` is
+        singular (reciprocal condition below :data:`~stackopt.lq.algebra.NASH_RCOND`).
 
     Notes
     -----
@@ -313,12 +395,23 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     z0 = np.zeros(N)
     W = np.zeros((nw, n))
     W[:n] = np.eye(n)
-    WT, WL = W.T, W[n:]
+    WL = W[n:]
     w0 = np.zeros(nw)
     Y = np.empty((n, nw))
     YT, Yx, YL = Y.T, Y[:, :n], Y[:, n:]
     rhs_L = np.empty((mL, n + 1))
     Hz = np.empty((1 + k, N))
+    worst = 1.0     # the smallest reciprocal condition of the followers' stage systems
+    if tangent:     # the derivatives along the probe; the values' start at S_T: zero
+        probe = probe_direction((n, n))
+        dA = A * probe
+        dKL = (np.zeros_like(KL) if dK_leader is None or not given
+               else np.asarray(dK_leader, dtype=float))
+        dKF = np.empty((T, mF, n))
+        dS = np.zeros((1 + k, n, n))
+        dZ, dW, dY = np.zeros((N, nw)), np.zeros((nw, n)), np.empty((n, nw))
+        rows = [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])] \
+            if cuts is not None else [slice(0, mF)]
     # per-stage views as lists: a list index costs less than an array index in the loop
     stages = list(zip(A, BL, BF, BF.transpose(0, 2, 1), c, HF[:, iF, iF], gF[:, iF],
                       zip(*(m.H for m in models)), Hs, gs, rhs))
@@ -332,10 +425,22 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
                 M = M + reg_F
             r[:, :n] = BtS
             r[:, -1] = -(gFFt + BtS @ ct + BFTt @ sn[1])
-            sol = _solve_pd(0.5 * (M + M.T), r, "follower", t)
+            M = 0.5 * (M + M.T)
+            factor, sol = _solve_pd(M, r, "follower", t)
+            if tangent:
+                worst = min(worst, _cholesky_rcond(factor, M))
         else:
-            sol = _nash_stage(followers, cuts, S_each, s_each, BFt, ct, n, mL, t,
-                              regularization)
+            lu, sol = _nash_stage(followers, cuts, S_each, s_each, BFt, ct, n, mL, t,
+                                  regularization)
+            worst = min(worst, lu.rcond)
+        if tangent:     # the followers' columns [K^F, D^x, D^L] moved by dS_{t+1}
+            dGam = np.vstack([BFTt[rows[j]] @ dS[1 + j] for j in range(k)])
+            d_rhs = -dGam @ (BFt @ sol[:, :2 * n + mL])
+            d_rhs[:, :n] += dGam
+            dsol = _cholesky_solve(factor, d_rhs) if cuts is None else lu.solve(d_rhs)
+            dKF[t] = dsol[:, :n]
+            dPx = dsol[:, :n] @ At + sol[:, :n] @ dA[t] + dsol[:, n:2 * n]
+            dPL = dsol[:, :n] @ BLt + dsol[:, 2 * n:]
         r[...] = sol  # the followers' solution replaces their right-hand side
         KFt, kFt = np.ascontiguousarray(sol[:, :n]), np.ascontiguousarray(sol[:, -1])
         Pxt = Px[t] = KFt @ At + sol[:, n:2 * n]
@@ -347,43 +452,97 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
         np.subtract(At, BFt @ Pxt, out=Yx)
         np.subtract(BLt, BFt @ PLt, out=YL)
         y0 = BFt @ kFt + ct
-        G = ZT @ Hst @ Z + YT @ Sn @ Y
-        for i, H in enumerate(Hts):
-            Hz[i] = H @ z0  # on the given arrays (their BLAS path)
-        h = (ZT @ (Hz + gst)[:, :, None] + YT @ (Sn @ y0 + sn)[:, :, None])[:, :, 0]
+        if tangent:
+            np.negative(dPx, out=dZ[iF, :n])
+            np.negative(dPL, out=dZ[iF, n:])
+            np.subtract(dA[t], BFt @ dPx, out=dY[:, :n])
+            np.negative(BFt @ dPL, out=dY[:, n:])
         if given:
             KLt, kLt = KL[t], kL[t]
-        else:
-            GL = G[0]
+        else:   # the leader's stage Q-function in w = (x, u^L)
+            H0, S0 = Hts[0], Sn[0]
+            GL = ZT @ H0 @ Z + YT @ S0 @ Y
             GLL = GL[n:, n:] if reg_L is None else GL[n:, n:] + reg_L
             rhs_L[:, :n] = GL[n:, :n]
-            rhs_L[:, n] = -h[0, n:]
-            sol = _solve_pd(0.5 * (GLL + GLL.T), rhs_L, "leader", t)
+            rhs_L[:, n] = -(ZT[n:] @ (H0 @ z0 + gst[0]) + YT[n:] @ (S0 @ y0 + sn[0]))
+            factor_L, sol = _solve_pd(0.5 * (GLL + GLL.T), rhs_L, "leader", t)
             KLt, kLt = KL[t], kL[t] = sol[:, :n], sol[:, -1]
+            if tangent:
+                dGL = (dZ.T @ H0 @ Z + ZT @ H0 @ dZ + dY.T @ S0 @ Y + YT @ S0 @ dY
+                       + YT @ dS[0] @ Y)
+                dKL[t] = _cholesky_solve(factor_L, dGL[n:, :n] - dGL[n:, n:] @ KLt)
         np.negative(KLt, out=WL)
         w0[n:] = kLt
-        St = WT @ G @ W
+        # every player's value in closed loop, z = C x + c0, x_{t+1} = P x + p0: a sum
+        # of semidefinite forms for convex costs (W'GW would cancel O(|K|^2) terms)
+        C, P = Z @ W, Y @ W
+        HC = Hst @ C
+        SP = Sn @ P
+        St = C.T @ HC + P.T @ SP
         S[t] = 0.5 * (St + St.transpose(0, 2, 1))
-        s[t] = (WT @ (G @ w0 + h)[:, :, None])[:, :, 0]
+        c0, p0 = Z @ w0 + z0, Y @ w0 + y0
+        for i, H in enumerate(Hts):
+            Hz[i] = H @ c0  # on the given arrays (their BLAS path)
+        s[t] = (C.T @ (Hz + gst)[:, :, None] + P.T @ (Sn @ p0 + sn)[:, :, None])[:, :, 0]
+        if tangent:
+            np.negative(dKL[t], out=dW[n:])
+            dC, dP = dZ @ W + Z @ dW, dY @ W + Y @ dW
+            dSt = (dC.T @ HC + C.T @ (Hst @ dC) + dP.T @ SP + P.T @ (Sn @ dP)
+                   + P.T @ dS @ P)
+            dS = 0.5 * (dSt + dSt.transpose(0, 2, 1))
     KF = rhs[:, :, :n].copy()
     Dx = rhs[:, :, n:2 * n].copy()
     DL = rhs[:, :, 2 * n:2 * n + mL].copy()
     kF = rhs[:, :, -1].copy()
     Sf = tuple(S[:, 1 + j].copy() for j in range(k))
     sf = tuple(s[:, 1 + j].copy() for j in range(k))
+    rcond = worst if cuts is not None or tangent else None
+    sensitivity, dK = None, None
+    if tangent:
+        moved = max(relative_change(dKL, KL), relative_change(dKF, KF))
+        sensitivity = moved / relative_change(dA, A) if np.isfinite(moved) else float("inf")
+        dK = dKL
     return AffineFSE(KL, kL, KF, Dx, DL, kF, S[:, 0].copy(), s[:, 0].copy(), Sf[0], sf[0],
-                     Px, PL, Sf, sf)
+                     Px, PL, Sf, sf, rcond, sensitivity, dK)
+
+
+def _cholesky_rcond(factor: FloatArray, M: FloatArray) -> float:
+    """The reciprocal condition (1-norm) of ``M`` from its Cholesky factor."""
+    rc, _ = _POCON(factor, float(np.abs(M).sum(axis=0).max()), lower=False)
+    return float(rc)
+
+
+def probe_direction(shape: tuple[int, ...]) -> FloatArray:
+    r"""The fixed relative probe :math:`\Delta` of :func:`fse_affine`'s sensitivity.
+
+    Entries :math:`\cos(i + 1/2)` in [-1, 1] (row-major i): deterministic,
+    of no structure a game could be aligned with, and applied entrywise
+    (:math:`\dot A = A \circ \Delta`) so that the zeros of a structured
+    :math:`A` stay zero.
+    """
+    return np.cos(np.arange(int(np.prod(shape))) + 0.5).reshape(shape)
+
+
+def relative_change(dX: FloatArray, X: FloatArray) -> float:
+    r""":math:`\max|\dot X| / \max|X|` (0 for a zero ``X`` with a zero change)."""
+    top = float(np.abs(X).max(initial=0.0))
+    change = float(np.abs(dX).max(initial=0.0))
+    if not np.isfinite(change):
+        return float("inf")
+    return change / top if top > 0 else (0.0 if change == 0 else float("inf"))
 
 
 def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
                 S: dict[Any, FloatArray], s: dict[Any, FloatArray], BF: FloatArray,
-                c: FloatArray, n: int, mL: int, t: int, regularization: float) -> FloatArray:
+                c: FloatArray, n: int, mL: int, t: int, regularization: float
+                ) -> tuple[LUFactor, FloatArray]:
     r"""The k followers' stage Nash :math:`M_t^{-1} [\dots]` of the module docstring.
 
-    Returns the stacked solution ``[K^F, D^x, D^L, k^F]`` (columns as for one
-    follower).  Raises :class:`NotConvexError` when a follower's own block is
-    not positive definite, :class:`NashSingularError` when the stacked system
-    is singular (the stage Nash not unique).
+    Returns the factored :math:`M_t` and the stacked solution
+    ``[K^F, D^x, D^L, k^F]`` (columns as for one follower).  Raises
+    :class:`NotConvexError` when a follower's own block is not positive
+    definite, :class:`NashSingularError` when the stacked system is singular
+    (the stage Nash not unique).
     """
     mF = BF.shape[1]
     off = n + mL
@@ -407,12 +566,13 @@ def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
     lu = factor_with_rcond(M, equilibrate=True)
     if not lu.rcond >= NASH_RCOND:
         raise NashSingularError(t, lu.rcond)
-    return lu.solve(np.concatenate(rhs, axis=0))
+    return lu, lu.solve(np.concatenate(rhs, axis=0))
 
 
-def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
+def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray,
+                               B_follower: FloatArray | tuple[FloatArray, ...],
                                leader: tuple[FloatArray, ...],
-                               follower: tuple[FloatArray, ...],
+                               follower: tuple[Any, ...],
                                horizon: int) -> LQApproximation:
     r"""The paper's LQ game as an :class:`LQApproximation` around zero.
 
@@ -424,8 +584,11 @@ def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: 
 
     Parameters
     ----------
-    A, B_leader, B_follower : ndarray
+    A, B_leader : ndarray
         Time-invariant dynamics.
+    B_follower : ndarray or tuple of ndarray
+        The follower's input matrix, or a tuple of the k followers' (then
+        ``follower`` is a tuple of their cost terms, in the same order).
     leader, follower : tuple of ndarray
         ``(Q, R, Q_terminal)`` of each player, optionally followed by
         ``(S, q, r, q_terminal)`` (:class:`~stackopt.QuadraticCost`'s terms).
@@ -434,10 +597,17 @@ def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: 
     Returns
     -------
     LQApproximation
+        With k followers, their models in
+        :math:`z = (x, u^L, u^1, \dots, u^k)` and ``B_follower`` stacked.
     """
+    several = isinstance(B_follower, tuple)
+    Bs = B_follower if isinstance(B_follower, tuple) else (B_follower,)
+    costs = follower if several else (follower,)
     T, n = horizon, A.shape[0]
-    mL, mF = B_leader.shape[1], B_follower.shape[1]
+    sizes = tuple(int(B.shape[1]) for B in Bs)
+    mL, mF = B_leader.shape[1], sum(sizes)
     N = n + mL + mF
+    cuts = np.cumsum((n + mL, *sizes))
 
     def model(cost: tuple[FloatArray, ...], own: slice) -> QuadraticModel:
         Q, R, QT = cost[:3]
@@ -452,11 +622,15 @@ def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray, B_follower: 
         return QuadraticModel(np.broadcast_to(H, (T, N, N)), np.broadcast_to(g, (T, N)),
                               2 * QT, gT)
 
+    models = tuple(model(cost, slice(int(cuts[j]), int(cuts[j + 1])))
+                   for j, cost in enumerate(costs))
+    BF = Bs[0] if len(Bs) == 1 else np.hstack(Bs)
     return LQApproximation(np.broadcast_to(A, (T, n, n)), np.broadcast_to(B_leader, (T, n, mL)),
-                           np.broadcast_to(B_follower, (T, n, mF)), np.zeros((T, n)),
-                           model(leader, slice(n, n + mL)),
-                           model(follower, slice(n + mL, N)))
+                           np.broadcast_to(BF, (T, n, mF)), np.zeros((T, n)),
+                           model(leader, slice(n, n + mL)), models[0],
+                           models if several else (), sizes if several else ())
 
 
 __all__ = ["AffineFSE", "LQApproximation", "NashSingularError", "NotConvexError",
-           "QuadraticModel", "fse_affine", "quadratic_lq_approximation"]
+           "QuadraticModel", "fse_affine", "probe_direction", "quadratic_lq_approximation",
+           "relative_change"]

@@ -5,14 +5,18 @@ value recursion :math:`V^L_t = Q^L + P_t^\top V^L_{t+1} P_t + K^{L\top}_t R^L K^
 (the paper prints :math:`K^F`; NOTES.md), and the follower's FB best
 response to announced leader gains.
 
-Costs with linear or cross terms: the affine k-follower FSE of
-:func:`stackopt.lq.affine.fse_affine` with one follower (:func:`fse`,
-:func:`follower_feedback_affine`).  Without them, one follower takes
-:func:`fse_sweep` (batched; the Monte Carlo kernel's too), k followers
-:func:`feedback_sweep`: at k = 1 the latter gives the same gains to
-5e-15 but takes 1.5 times as long (n = 8, T = 250), so the one-follower
-recursion is kept as the fast path: one algorithm (the recursion below),
-its k = 1 case written out.
+One algorithm with one fast path.  The FSE recursion below is written once,
+for k followers with linear and cross terms and time-varying data, as
+:func:`stackopt.lq.affine.fse_affine`; this module states it in the paper's
+variables and calls it: :func:`fse` (one follower with linear or cross
+terms), :func:`follower_feedback_affine` (its best response) and
+:func:`feedback_sweep` (k followers, with the sensitivity below).  Its k = 1
+case on the paper's costs is also written out here as :func:`fse_sweep`
+(and :func:`follower_feedback_sweep` for the response), the measured fast
+path: batch axes and per-step dynamics (the Monte Carlo kernel's), and
+fewer, smaller products than the general stage formulas (z = (x, u^L, u^F)
+blocks): at n = 8, T = 250 it is about 3 times faster than ``fse_affine``
+on the same game, with the same gains to 1e-14 (the tests check it).
 
 One leader, followers :math:`j = 1..k`:
 :math:`x_{t+1} = A x_t + B^L u^L_t + \sum_j B^j u^j_t`, follower j's cost
@@ -70,8 +74,8 @@ from numpy.typing import ArrayLike, NDArray
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
-from .affine import fse_affine, quadratic_lq_approximation
-from .algebra import NASH_RCOND, LUFactor, factor_with_rcond
+from .affine import NotConvexError, fse_affine, quadratic_lq_approximation
+from .algebra import LUFactor, factor_with_rcond
 from .ops import (
     Cost,
     Steps,
@@ -493,12 +497,13 @@ class FollowersFSE(NamedTuple):
     V_leader : ndarray or None, shape (T+1, n, n)
         None for a given leader (the followers' response only).
     V_followers : ndarray, shape (T+1, k, n, n)
-    rcond : float
-        The smallest reciprocal condition of the stage systems :math:`H_t`.
+    rcond : float or None
+        The smallest reciprocal condition of the stage systems :math:`H_t`
+        (one follower: with ``tangent`` only, else None).
     sensitivity : float or None
         With ``tangent``: the gains' relative condition :math:`\kappa` with
-        respect to :math:`A` along the probe :func:`probe_direction`
-        (:func:`feedback_sweep`); None without.
+        respect to :math:`A` along the probe
+        :func:`~stackopt.lq.affine.probe_direction`; None without.
     dK_leader : ndarray or None, shape (T, m_L, n)
         With ``tangent``: the leader gains' derivative along that probe (to
         continue it into the followers' response to them); None without.
@@ -508,7 +513,7 @@ class FollowersFSE(NamedTuple):
     K_followers: FloatArray
     V_leader: FloatArray | None
     V_followers: FloatArray
-    rcond: float
+    rcond: float | None
     sensitivity: float | None = None
     dK_leader: FloatArray | None = None
 
@@ -520,44 +525,17 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
                    ) -> FollowersFSE:
     r"""The FSE with k followers, or (with ``K_leader``) the followers' FB Nash response.
 
-    The backward recursion of the module docstring; with ``K_leader`` given
-    the leader's step is skipped and its gains are the announced ones.  One
-    follower without linear or cross terms takes its k = 1 fast path,
-    :func:`fse_sweep`.
-
-    With ``tangent`` the recursion's derivative along the relative probe
-    :math:`\dot A = A \circ \Delta` (:func:`probe_direction`) is carried
-    with it (forward mode, reusing each stage's factorizations):
-
-    .. math::
-
-        H_t \dot K^F_t = \dot G_t - \dot H_t K^F_t, \quad
-        \dot G_t = [B^{j\top} \dot V^j_{t+1}]_j, \ \dot H_t = \dot G_t B^F, \quad
-        \dot E_t = -B^F \dot K^F_t, \\
-        (W_t B^L + R^L) \dot K^L_t = \dot W_t (A - B^L K^L_t) + W_t \dot A, \quad
-        \dot V_t = \mathrm{sym}_2(\dot P_t^\top V_{t+1} P_t) + P_t^\top \dot V_{t+1} P_t
-                   + \mathrm{sym}_2(\dot U_t^\top R U_t),
-
-    :math:`\mathrm{sym}_2(X) = X + X^\top`, :math:`\dot V_T = 0`, and
-
-    .. math::
-
-        \kappa = \max\left(\frac{\max|\dot K^L|}{\max|K^L|},
-                  \frac{\max|\dot K^F|}{\max|K^F|}\right) \Big/
-                  \frac{\max|\dot A|}{\max|A|},
-
-    the relative change of the gains (all stages) per relative change of
-    :math:`A`: a rounding error :math:`\varepsilon` in the data or in any
-    stage moves the gains by about :math:`\kappa \varepsilon`.  The
-    stage systems can all be well conditioned while :math:`\kappa` is
-    :math:`10^{100}`: with k >= 2 followers the backward map
-    :math:`V_{t+1} \mapsto V_t` of the coupled values is not a
-    contraction (the followers' feedback Nash is not a minimization of one
-    value, so the envelope argument that makes a Riccati step contract does
-    not hold), and on some unstable games it expands at every stage, with
-    bounded values: the computed gains then solve the stage equations to
-    rounding and mean nothing.  The cost is one more pass of products per
-    stage.
+    The recursion of the module docstring is
+    :func:`stackopt.lq.affine.fse_affine` on the game written as an
+    :class:`~stackopt.lq.affine.LQApproximation` around zero
+    (:func:`~stackopt.lq.affine.quadratic_lq_approximation`, values twice the
+    paper's, halved here); with ``K_leader`` given the leader's step is
+    skipped and its gains are the announced ones.  With ``tangent`` it also
+    carries the gains' derivative along the probe
+    :func:`~stackopt.lq.affine.probe_direction` and reports their relative
+    condition :math:`\kappa` with respect to :math:`A` (``fse_affine``'s
+    Notes): the stage residuals cannot see an expanding backward recursion,
+    its condition can.
 
     Parameters
     ----------
@@ -576,7 +554,7 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     who : str
         Which followers, for the refusal's message.
     tangent : bool
-        Also the sensitivity :math:`\kappa` (above); default False.
+        Also the sensitivity :math:`\kappa`; default False.
     dK_leader : ndarray, shape (T, m_L, n), optional
         With ``tangent`` and ``K_leader``: the announced gains' derivative
         along the same probe (a plan's ``dK_leader``), so that
@@ -590,100 +568,24 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     Raises
     ------
     NashNotUnique
-        If a stage's stacked stationarity system :math:`H_t` is singular.
+        If a stage's stacked stationarity system :math:`H_t` is singular (or
+        its numbers are not finite).
     """
-    n, k = A.shape[0], len(costs)
-    BF = np.hstack(Bs)
-    sizes = [B.shape[1] for B in Bs]
-    offsets = np.cumsum([0] + sizes)
-    mL = B_leader.shape[1]
-    given = K_leader is not None
-    KL = np.empty((T, mL, n)) if K_leader is None else np.asarray(K_leader, dtype=float)
-    KF = np.empty((T, int(offsets[-1]), n))
-    VF = np.empty((T + 1, k, n, n))
-    VL = None if given else np.empty((T + 1, n, n))
-    for j, cost in enumerate(costs):
-        VF[T, j] = cost.Q_terminal
-    if VL is not None:
-        VL[T] = leader.Q_terminal
-    Rblock = _control_weights(costs)
-    eye = np.eye(n)
-    rcond = 1.0
-    if tangent:     # the derivatives along the probe; values' start at V_T: zero
-        dA = A * probe_direction(A.shape)
-        dKL = (np.zeros_like(KL) if dK_leader is None or not given
-               else np.asarray(dK_leader, dtype=float))
-        dKF = np.empty_like(KF)
-        dVL, dVF = np.zeros((n, n)), np.zeros((k, n, n))
+    approx = quadratic_lq_approximation(A, B_leader, tuple(Bs), _cost_terms(leader),
+                                        tuple(_cost_terms(cost) for cost in costs), T)
     with np.errstate(all="ignore"):
-        for t in range(T - 1, -1, -1):
-            lu, BtV = _stage_system(Bs, BF, Rblock, VF[t + 1])
-            if not lu.rcond >= NASH_RCOND:
-                raise not_unique(who, f"at stage {t} (feedback)", lu.rcond)
-            rcond = min(rcond, lu.rcond)
-            KF[t] = lu.solve(BtV)
-            E = eye - BF @ KF[t]
-            if VL is not None:
-                EB = E @ B_leader
-                W = EB.T @ VL[t + 1] @ E
-                G = W @ B_leader + leader.R
-                KL[t] = np.linalg.solve(G, W @ A)
-            Acl = A - B_leader @ KL[t]
-            P = E @ Acl
-            if tangent:
-                dG = np.vstack([B.T @ dVF[j] for j, B in enumerate(Bs)])
-                dKF[t] = lu.solve(dG @ E)                    # dG - dH K^F_t = dG E_t
-                dE = -BF @ dKF[t]
-                if VL is not None:
-                    dW = (dE @ B_leader).T @ VL[t + 1] @ E + EB.T @ (dVL @ E + VL[t + 1] @ dE)
-                    dKL[t] = np.linalg.solve(G, dW @ Acl + W @ dA)
-                dAcl = dA - B_leader @ dKL[t]
-                dP = dE @ Acl + E @ dAcl
-            if VL is not None:
-                V = leader.Q + P.T @ VL[t + 1] @ P + KL[t].T @ leader.R @ KL[t]
-                if tangent:
-                    dVL = _sym2(dP.T @ VL[t + 1] @ P + dKL[t].T @ leader.R @ KL[t]) \
-                        + P.T @ dVL @ P
-                VL[t] = 0.5 * (V + V.T)
-            for j, cost in enumerate(costs):
-                U = KF[t, offsets[j]:offsets[j + 1]] @ Acl
-                V = cost.Q + P.T @ VF[t + 1, j] @ P + U.T @ cost.R @ U
-                VF[t, j] = 0.5 * (V + V.T)
-            if tangent:     # every follower at once: dU^j^T R^j U^j summed over its rows
-                dU = dKF[t] @ Acl + KF[t] @ dAcl
-                RU = Rblock @ (KF[t] @ Acl)
-                X = np.matmul(dP.T, np.matmul(VF[t + 1], P)) + np.add.reduceat(
-                    dU[:, :, None] * RU[:, None, :], offsets[:-1], axis=0)
-                dVF = X + X.transpose(0, 2, 1) + np.matmul(P.T, np.matmul(dVF, P))
-    if not tangent:
-        return FollowersFSE(KL, KF, VL, VF, rcond)
-    moved = max(_relative_change(dKL, KL), _relative_change(dKF, KF))
-    kappa = moved / _relative_change(dA, A) if np.isfinite(moved) else float("inf")
-    return FollowersFSE(KL, KF, VL, VF, rcond, kappa, dKL)
-
-
-def probe_direction(shape: tuple[int, ...]) -> FloatArray:
-    r"""The fixed relative probe :math:`\Delta` of :func:`feedback_sweep`'s sensitivity.
-
-    Entries :math:`\cos(i + 1/2)` in [-1, 1] (row-major i): deterministic,
-    of no structure a game could be aligned with, and applied entrywise
-    (:math:`\dot A = A \circ \Delta`) so that the zeros of a structured
-    :math:`A` stay zero.
-    """
-    return np.cos(np.arange(int(np.prod(shape))) + 0.5).reshape(shape)
-
-
-def _sym2(X: FloatArray) -> FloatArray:
-    return X + X.T
-
-
-def _relative_change(dX: FloatArray, X: FloatArray) -> float:
-    r""":math:`\max|\dot X| / \max|X|` (0 for a zero ``X`` with a zero change)."""
-    top = float(np.abs(X).max(initial=0.0))
-    change = float(np.abs(dX).max(initial=0.0))
-    if not np.isfinite(change):
-        return float("inf")
-    return change / top if top > 0 else (0.0 if change == 0 else float("inf"))
+        try:
+            sol = fse_affine(approx, K_leader=K_leader, tangent=tangent, dK_leader=dK_leader)
+        except NotConvexError as err:
+            if err.who == "leader":
+                raise
+            # convex costs: a singular stage system, or numbers that overflowed
+            raise not_unique(who, f"at stage {err.t} (feedback)",
+                             getattr(err, "rcond", float("nan"))) from None
+    values = 0.5 * np.stack(sol.S_followers, axis=1)
+    return FollowersFSE(sol.K_leader, sol.K_follower, None if K_leader is not None
+                        else 0.5 * sol.S_leader, values, sol.rcond, sol.sensitivity,
+                        sol.dK_leader)
 
 
 def _control_weights(costs: tuple[QuadraticCost, ...]) -> FloatArray:
