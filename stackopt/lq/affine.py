@@ -93,6 +93,7 @@ FloatArray = NDArray[np.float64]
 _POSV = lapack.dposv
 _POTRS = lapack.dpotrs
 _POCON = lapack.dpocon
+_POTRF = lapack.dpotrf
 
 
 class NotConvexError(ValueError):
@@ -357,7 +358,7 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     mL, mF = BL.shape[2], BF.shape[2]
     N = n + mL + mF
     nw = n + mL
-    iL, iF = slice(n, nw), slice(nw, N)
+    iF = slice(nw, N)
     given = K_leader is not None
     KL = np.empty((T, mL, n)) if K_leader is None else np.asarray(K_leader, dtype=float)
     kL = np.empty((T, mL)) if k_leader is None else np.asarray(k_leader, dtype=float)
@@ -368,12 +369,20 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     # the players stacked on one axis: 0 the leader, 1..k the followers
     models = (approx.leader, *followers)
     # one follower (a one-element sequence too): the symmetric positive definite solve
-    cuts = np.cumsum((0, *approx.follower_sizes)) if k > 1 else None
-    # the follower's stage system M [K^F, D^x, D^L, k^F] = [B'S, H_Fx, H_FL, -(...)], all t
+    several = k > 1
+    cuts = np.cumsum((0, *approx.follower_sizes)) if several else np.array([0, mF])
+    rows = [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]
+    # the followers' stage system M [K^F, D^x, D^L, k^F] = [Gam, H_Fx, H_FL, -(...)], all
+    # t: follower j's rows from its own model (module docstring), the parts of M and of
+    # the right-hand side that do not depend on the values taken before the loop
     rhs = np.empty((T, mF, n + nw + 1))
-    HF, gF = followers[0].H, followers[0].g
-    rhs[:, :, n:n + n] = HF[:, iF, :n]
-    rhs[:, :, 2 * n:2 * n + mL] = HF[:, iF, iL]
+    M_data = np.empty((T, mF, mF))
+    g_own = np.empty((T, mF))
+    for j, model in enumerate(followers):
+        own = slice(nw + int(cuts[j]), nw + int(cuts[j + 1]))
+        rhs[:, rows[j], n:n + nw] = model.H[:, own, :nw]
+        M_data[:, rows[j]] = model.H[:, own, iF]
+        g_own[:, rows[j]] = model.g[:, own]
     # the players' stage data stacked: (T, 1 + k, N, N) and (T, 1 + k, N)
     Hs = np.stack([np.broadcast_to(m.H, (T, N, N)) for m in models], axis=1)
     gs = np.stack([np.broadcast_to(m.g, (T, N)) for m in models], axis=1)
@@ -384,23 +393,21 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     for i, model in enumerate(models):
         S[T, i] = 0.5 * (model.H_terminal + model.H_terminal.T)
         s[T, i] = model.g_terminal
-    # each follower's values as (T + 1, n, n) views, for the followers' stage Nash
-    S_each = {j: S[:, 1 + j] for j in range(k)}
-    s_each = {j: s[:, 1 + j] for j in range(k)}
     reg_F = regularization * np.eye(mF) if regularization else None
     reg_L = regularization * np.eye(mL) if regularization else None
-    Z = np.zeros((N, nw))
-    Z[:nw] = np.eye(nw)
-    ZT, ZF = Z.T, Z[iF]
-    z0 = np.zeros(N)
-    W = np.zeros((nw, n))
-    W[:n] = np.eye(n)
-    WL = W[n:]
-    w0 = np.zeros(nw)
-    Y = np.empty((n, nw))
-    YT, Yx, YL = Y.T, Y[:, :n], Y[:, n:]
+    # the substitutions with their offsets as a last column: [Z, z0], [Y, y0], and
+    # [[W, w0], [0, 1]], so that [Z, z0] [[W, w0], [0, 1]] = [C, c0] is one product
+    Za = np.zeros((N, nw + 1))
+    Za[:nw, :nw] = np.eye(nw)
+    Z, z0 = Za[:, :nw], Za[:, nw]
+    ZF, ZL = Z[iF], Z[:, n:]
+    Wa = np.zeros((nw + 1, n + 1))
+    Wa[:n, :n] = np.eye(n)
+    Wa[nw, n] = 1.0
+    W, WL, w0L = Wa[:nw, :n], Wa[n:nw, :n], Wa[n:nw, n]
+    Ya = np.empty((n, nw + 1))
+    Y, Yx, YL, y0 = Ya[:, :nw], Ya[:, :n], Ya[:, n:nw], Ya[:, nw]
     rhs_L = np.empty((mL, n + 1))
-    Hz = np.empty((1 + k, N))
     worst = 1.0     # the smallest reciprocal condition of the followers' stage systems
     if tangent:     # the derivatives along the probe; the values' start at S_T: zero
         probe = probe_direction((n, n))
@@ -410,34 +417,35 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
         dKF = np.empty((T, mF, n))
         dS = np.zeros((1 + k, n, n))
         dZ, dW, dY = np.zeros((N, nw)), np.zeros((nw, n)), np.empty((n, nw))
-        rows = [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])] \
-            if cuts is not None else [slice(0, mF)]
     # per-stage views as lists: a list index costs less than an array index in the loop
-    stages = list(zip(A, BL, BF, BF.transpose(0, 2, 1), c, HF[:, iF, iF], gF[:, iF],
+    stages = list(zip(A, BL, BF, BF.transpose(0, 2, 1), c, M_data, g_own,
                       zip(*(m.H for m in models)), Hs, gs, rhs))
     for t in range(T - 1, -1, -1):
-        At, BLt, BFt, BFTt, ct, HFFt, gFFt, Hts, Hst, gst, r = stages[t]
+        At, BLt, BFt, BFTt, ct, MFt, gFt, Hts, Hst, gst, r = stages[t]
         Sn, sn = S[t + 1], s[t + 1]
-        if cuts is None:
-            BtS = BFTt @ Sn[1]
-            M = HFFt + BtS @ BFt
-            if reg_F is not None:
-                M = M + reg_F
-            r[:, :n] = BtS
-            r[:, -1] = -(gFFt + BtS @ ct + BFTt @ sn[1])
+        if several:
+            Gam = np.vstack([BFTt[rows[j]] @ Sn[1 + j] for j in range(k)])
+            Gs = np.concatenate([BFTt[rows[j]] @ sn[1 + j] for j in range(k)])
+        else:
+            Gam, Gs = BFTt @ Sn[1], BFTt @ sn[1]
+        M = MFt + Gam @ BFt
+        if reg_F is not None:
+            M = M + reg_F
+        r[:, :n] = Gam
+        r[:, -1] = -(gFt + Gam @ ct + Gs)
+        if several:
+            lu, sol = _nash_stage(M, r, rows, t)
+            worst = min(worst, lu.rcond)
+        else:
             M = 0.5 * (M + M.T)
             factor, sol = _solve_pd(M, r, "follower", t)
             if tangent:
                 worst = min(worst, _cholesky_rcond(factor, M))
-        else:
-            lu, sol = _nash_stage(followers, cuts, S_each, s_each, BFt, ct, n, mL, t,
-                                  regularization)
-            worst = min(worst, lu.rcond)
         if tangent:     # the followers' columns [K^F, D^x, D^L] moved by dS_{t+1}
             dGam = np.vstack([BFTt[rows[j]] @ dS[1 + j] for j in range(k)])
             d_rhs = -dGam @ (BFt @ sol[:, :2 * n + mL])
             d_rhs[:, :n] += dGam
-            dsol = _cholesky_solve(factor, d_rhs) if cuts is None else lu.solve(d_rhs)
+            dsol = lu.solve(d_rhs) if several else _cholesky_solve(factor, d_rhs)
             dKF[t] = dsol[:, :n]
             dPx = dsol[:, :n] @ At + sol[:, :n] @ dA[t] + dsol[:, n:2 * n]
             dPL = dsol[:, :n] @ BLt + dsol[:, 2 * n:]
@@ -451,7 +459,7 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
         z0[iF] = kFt
         np.subtract(At, BFt @ Pxt, out=Yx)
         np.subtract(BLt, BFt @ PLt, out=YL)
-        y0 = BFt @ kFt + ct
+        np.add(BFt @ kFt, ct, out=y0)
         if tangent:
             np.negative(dPx, out=dZ[iF, :n])
             np.negative(dPL, out=dZ[iF, n:])
@@ -459,32 +467,30 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
             np.negative(BFt @ dPL, out=dY[:, n:])
         if given:
             KLt, kLt = KL[t], kL[t]
-        else:   # the leader's stage Q-function in w = (x, u^L)
+        else:   # the leader's rows of its stage Q-function in w = (x, u^L): [G_L, h_L]
             H0, S0 = Hts[0], Sn[0]
-            GL = ZT @ H0 @ Z + YT @ S0 @ Y
-            GLL = GL[n:, n:] if reg_L is None else GL[n:, n:] + reg_L
-            rhs_L[:, :n] = GL[n:, :n]
-            rhs_L[:, n] = -(ZT[n:] @ (H0 @ z0 + gst[0]) + YT[n:] @ (S0 @ y0 + sn[0]))
+            GLa = ZL.T @ (H0 @ Za) + YL.T @ (S0 @ Ya)
+            GLL = GLa[:, n:nw] if reg_L is None else GLa[:, n:nw] + reg_L
+            rhs_L[:, :n] = GLa[:, :n]
+            rhs_L[:, n] = -(GLa[:, nw] + ZL.T @ gst[0] + YL.T @ sn[0])
             factor_L, sol = _solve_pd(0.5 * (GLL + GLL.T), rhs_L, "leader", t)
             KLt, kLt = KL[t], kL[t] = sol[:, :n], sol[:, -1]
             if tangent:
-                dGL = (dZ.T @ H0 @ Z + ZT @ H0 @ dZ + dY.T @ S0 @ Y + YT @ S0 @ dY
-                       + YT @ dS[0] @ Y)
-                dKL[t] = _cholesky_solve(factor_L, dGL[n:, :n] - dGL[n:, n:] @ KLt)
+                dGL = (dZ[:, n:].T @ H0 @ Z + ZL.T @ H0 @ dZ + dY[:, n:].T @ S0 @ Y
+                       + YL.T @ S0 @ dY + YL.T @ dS[0] @ Y)
+                dKL[t] = _cholesky_solve(factor_L, dGL[:, :n] - dGL[:, n:] @ KLt)
         np.negative(KLt, out=WL)
-        w0[n:] = kLt
+        w0L[...] = kLt
         # every player's value in closed loop, z = C x + c0, x_{t+1} = P x + p0: a sum
         # of semidefinite forms for convex costs (W'GW would cancel O(|K|^2) terms)
-        C, P = Z @ W, Y @ W
-        HC = Hst @ C
-        SP = Sn @ P
-        St = C.T @ HC + P.T @ SP
-        S[t] = 0.5 * (St + St.transpose(0, 2, 1))
-        c0, p0 = Z @ w0 + z0, Y @ w0 + y0
-        for i, H in enumerate(Hts):
-            Hz[i] = H @ c0  # on the given arrays (their BLAS path)
-        s[t] = (C.T @ (Hz + gst)[:, :, None] + P.T @ (Sn @ p0 + sn)[:, :, None])[:, :, 0]
+        Ca, Pa = Za @ Wa, Ya @ Wa
+        C, P = Ca[:, :n], Pa[:, :n]
+        HC, SP = Hst @ Ca, Sn @ Pa
+        Va = Ca.T @ HC + Pa.T @ SP
+        S[t] = 0.5 * (Va[:, :n, :n] + Va[:, :n, :n].transpose(0, 2, 1))
+        s[t] = Va[:, :n, n] + gst @ C + sn @ P
         if tangent:
+            HC, SP = HC[:, :, :n], SP[:, :, :n]
             np.negative(dKL[t], out=dW[n:])
             dC, dP = dZ @ W + Z @ dW, dY @ W + Y @ dW
             dSt = (dC.T @ HC + C.T @ (Hst @ dC) + dP.T @ SP + P.T @ (Sn @ dP)
@@ -496,7 +502,7 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     kF = rhs[:, :, -1].copy()
     Sf = tuple(S[:, 1 + j].copy() for j in range(k))
     sf = tuple(s[:, 1 + j].copy() for j in range(k))
-    rcond = worst if cuts is not None or tangent else None
+    rcond = worst if several or tangent else None
     sensitivity, dK = None, None
     if tangent:
         moved = max(relative_change(dKL, KL), relative_change(dKF, KF))
@@ -532,9 +538,7 @@ def relative_change(dX: FloatArray, X: FloatArray) -> float:
     return change / top if top > 0 else (0.0 if change == 0 else float("inf"))
 
 
-def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
-                S: dict[Any, FloatArray], s: dict[Any, FloatArray], BF: FloatArray,
-                c: FloatArray, n: int, mL: int, t: int, regularization: float
+def _nash_stage(M: FloatArray, rhs: FloatArray, rows: list[slice], t: int
                 ) -> tuple[LUFactor, FloatArray]:
     r"""The k followers' stage Nash :math:`M_t^{-1} [\dots]` of the module docstring.
 
@@ -544,29 +548,16 @@ def _nash_stage(followers: tuple[QuadraticModel, ...], cuts: NDArray[np.int_],
     definite, :class:`NashSingularError` when the stacked system is singular
     (the stage Nash not unique).
     """
-    mF = BF.shape[1]
-    off = n + mL
-    iL, iF = slice(n, off), slice(off, off + mF)
-    rows, rhs = [], []
-    for j, model in enumerate(followers):
-        own = slice(off + int(cuts[j]), off + int(cuts[j + 1]))
-        Bj = BF[:, int(cuts[j]):int(cuts[j + 1])]
-        H, g = model.H[t], model.g[t]
-        BtS = Bj.T @ S[j][t + 1]
-        rows.append(H[own, iF] + BtS @ BF)
-        rhs.append(np.concatenate([BtS, H[own, :n], H[own, iL],
-                                   -(g[own] + BtS @ c + Bj.T @ s[j][t + 1])[:, None]],
-                                  axis=1))
-    M = np.concatenate(rows, axis=0) + regularization * np.eye(mF)
-    for j in range(len(followers)):
-        a, b = int(cuts[j]), int(cuts[j + 1])
-        block = M[a:b, a:b]
+    for j, own in enumerate(rows):
         # follower j's own stage problem must be strictly convex (its block PD)
-        _solve_pd(0.5 * (block + block.T), np.zeros((b - a, 1)), f"follower[{j}]", t)
+        block = M[own, own]
+        block = 0.5 * (block + block.T)
+        if not math.isfinite(float(block.sum())) or _POTRF(block, lower=False)[1] != 0:
+            raise NotConvexError(f"follower[{j}]", t)
     lu = factor_with_rcond(M, equilibrate=True)
     if not lu.rcond >= NASH_RCOND:
         raise NashSingularError(t, lu.rcond)
-    return lu, lu.solve(np.concatenate(rhs, axis=0))
+    return lu, lu.solve(rhs)
 
 
 def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray,
