@@ -19,6 +19,7 @@ Independent checks:
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import casadi as ca
@@ -26,12 +27,13 @@ import numpy as np
 import pytest
 import reference as ref
 from strategies import random_followers_game
-from tolerances import ILQ, ILQ_FOLLOWERS
+from tolerances import CONDITIONING, ILQ, ILQ_FOLLOWERS
 
 import stackopt as so
 from stackopt.games.convex import ConvexGame
 from stackopt.games.nonlinear import NonlinearGame
 from stackopt.lq import affine as lqaffine
+from stackopt.lq import reference as lqreference
 from stackopt.lq.fse import feedback_sweep
 
 pytestmark = pytest.mark.casadi
@@ -141,16 +143,52 @@ LQ_CASES = [(0, 3, 2, 10, 0.8), (1, 4, 3, 30, 1.6), (2, 3, 2, 60, 3.5), (3, 5, 3
 
 
 @pytest.mark.parametrize("case", LQ_CASES)
-def test_affine_step_on_lq_games_is_the_closed_form_feedback_sweep(case: tuple[Any, ...]) -> None:
+def test_affine_step_on_lq_games_is_the_fse_from_the_definition(case: tuple[Any, ...]) -> None:
+    """On LQ games the affine step is the k-follower FSE, checked against the reference
+    built from the definition (values summed from rollouts, no value recursion)."""
     game, _, _ = random_followers_game(*case)
     sol = lqaffine.fse_affine(lq_approximation(game))
+    KL, KF = lqreference.followers_fse_reference(game)
+    assert rel(sol.K_leader, KL) <= ILQ["vs_fse_rel"]
+    assert rel(sol.K_follower, KF) <= ILQ["vs_fse_rel"]
+    assert np.max(np.abs(sol.D_state)) == 0.0 and np.max(np.abs(sol.k_follower)) == 0.0
+    # the LQ-game entry point is the same recursion, values halved to the paper's
     fb = feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader,
                         game.followers, game.horizon)
-    assert rel(sol.K_leader, fb.K_leader) <= ILQ["vs_fse_rel"]
-    assert rel(sol.K_follower, fb.K_followers) <= ILQ["vs_fse_rel"]
-    assert np.max(np.abs(sol.D_state)) == 0.0 and np.max(np.abs(sol.k_follower)) == 0.0
-    for j in range(game.n_followers):  # the values are twice the paper's
-        assert rel(sol.S_followers[j][0] / 2, fb.V_followers[0, j]) <= ILQ["vs_fse_rel"]
+    assert np.array_equal(fb.K_leader, sol.K_leader)
+    for j in range(game.n_followers):
+        assert np.array_equal(fb.V_followers[:, j], sol.S_followers[j] / 2)
+
+
+@pytest.mark.parametrize("case", AFFINE_CASES + [(5, 3, (2,), 8, 2.0), (6, 2, (1,), 12, 3.5)])
+def test_affine_tangent_against_central_differences(case: tuple[Any, ...]) -> None:
+    """The forward-mode tangent of the recursion (time-varying data, cross terms, one
+    follower or k) is its derivative along the relative probe of A, by central differences,
+    and leaves the recursion's numbers as they are."""
+    approx = random_affine_approximation(*case)
+    sol = lqaffine.fse_affine(approx, tangent=True)
+    plain = lqaffine.fse_affine(approx)
+    assert np.array_equal(sol.K_leader, plain.K_leader)
+    assert np.array_equal(sol.K_follower, plain.K_follower)
+    assert sol.rcond is not None and 0.0 < sol.rcond <= 1.0
+    h, D = 1e-7, lqaffine.probe_direction(approx.A.shape[1:])
+
+    def moved(sign: float) -> lqaffine.AffineFSE:
+        return lqaffine.fse_affine(dataclasses.replace(approx, A=approx.A * (1 + sign * h * D)))
+
+    up, down = moved(1.0), moved(-1.0)
+    fdKL = (up.K_leader - down.K_leader) / (2 * h)
+    fdKF = (up.K_follower - down.K_follower) / (2 * h)
+    assert sol.dK_leader is not None
+    assert rel(sol.dK_leader, fdKL) <= CONDITIONING["tangent_vs_fd"]
+    probe = np.abs(approx.A * D).max() / np.abs(approx.A).max()
+    kappa = max(np.abs(fdKL).max() / np.abs(sol.K_leader).max(),
+                np.abs(fdKF).max() / np.abs(sol.K_follower).max()) / probe
+    assert sol.sensitivity == pytest.approx(kappa, rel=CONDITIONING["tangent_vs_fd"])
+    # the followers' response to given gains, their derivative carried on
+    resp = lqaffine.fse_affine(approx, K_leader=sol.K_leader, k_leader=sol.k_leader,
+                               tangent=True, dK_leader=sol.dK_leader)
+    assert resp.sensitivity == pytest.approx(sol.sensitivity, rel=1e-10)
 
 
 # --------------------------------------------------------------------------

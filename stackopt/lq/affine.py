@@ -514,7 +514,7 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
 
 def _cholesky_rcond(factor: FloatArray, M: FloatArray) -> float:
     """The reciprocal condition (1-norm) of ``M`` from its Cholesky factor."""
-    rc, _ = _POCON(factor, float(np.abs(M).sum(axis=0).max()), lower=False)
+    rc, _ = _POCON(factor, float(np.abs(M).sum(axis=0).max()), uplo="U")
     return float(rc)
 
 
