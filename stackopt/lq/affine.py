@@ -1,10 +1,12 @@
 r"""The LQ feedback Stackelberg recursion with affine terms, cross terms and time-varying data.
 
-This is the general form of :func:`stackopt.lq.fse.fse` that the iterated-LQ
-solver of general games (:mod:`stackopt.backends.ilq.backend`) solves at every
-iteration; on time-invariant pure-quadratic data it is that recursion
-exactly (the tests check it).  It is kept in its own module, self-contained,
-so that it can be folded into the batched LQ core later.
+This is the library's one FSE recursion, for one follower or k followers in
+a stage-wise Nash: the LQ games' FSE (:func:`stackopt.lq.fse.fse`,
+:func:`stackopt.lq.fse.feedback_sweep`, the paper's costs being the case
+without offsets or cross terms) and the LQ step that the iterated-LQ solver of
+general games (:mod:`stackopt.backends.ilq.backend`) solves at every
+iteration.  Its one-follower case on the paper's costs has a batched fast
+path, :func:`stackopt.lq.fse.fse_sweep` (the tests check that the two agree).
 
 The LQ game (in deviations :math:`\delta x, \delta u^L, \delta u^F` from a
 nominal trajectory, :math:`z = (\delta x, \delta u^L, \delta u^F)`):
@@ -47,8 +49,13 @@ its own stage Q-function with that affine response substituted
     k^L_t = -(G^L_{LL})^{-1} h^L_L,
 
 and each player's value follows with both policies substituted
-(:math:`w = W_t \delta x + w^0_t`): :math:`S^i_t = W_t^\top G^i_t W_t`,
-:math:`s^i_t = W_t^\top (G^i_t w^0_t + h^i_t)`, from :math:`S^i_T = H^i_T`,
+(:math:`w = W_t \delta x + w^0_t`, so :math:`z = C_t \delta x + c^0_t`,
+:math:`\delta x_{t+1} = P_t \delta x + p^0_t` with :math:`C_t = Z_t W_t`,
+:math:`P_t = Y_t W_t`): :math:`S^i_t = C_t^\top H^i_t C_t + P_t^\top S^i_{t+1} P_t`
+(equal to :math:`W_t^\top G^i_t W_t`, but a sum of semidefinite terms for a
+convex cost, where :math:`W^\top G W` cancels terms of size
+:math:`|K^L|^2 |G|`), :math:`s^i_t = C_t^\top (H^i_t c^0_t + g^i_t)
++ P_t^\top (S^i_{t+1} p^0_t + s^i_{t+1})`, from :math:`S^i_T = H^i_T`,
 :math:`s^i_T = g^i_T`.  Given a leader policy instead of the leader's
 minimization, the same recursion is the follower's feedback best response to it.
 
@@ -283,17 +290,19 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
         \dot\Gamma_t = [B^{j\top} \dot S^j_{t+1}]_j, \\
         \dot P^x_t = \dot K^F_t A_t + K^F_t \dot A_t + \dot D^x_t, \quad
         \dot P^L_t = \dot K^F_t B^L_t + \dot D^L_t, \\
-        \dot G^i_t = \dot Z_t^\top H^i_t Z_t + Z_t^\top H^i_t \dot Z_t
-            + \dot Y_t^\top S^i_{t+1} Y_t + Y_t^\top S^i_{t+1} \dot Y_t
-            + Y_t^\top \dot S^i_{t+1} Y_t, \\
-        G^L_{LL} \dot K^L_t = \dot G^L_{Lx} - \dot G^L_{LL} K^L_t, \quad
-        \dot S^i_t = \mathrm{sym}(\dot W_t^\top G^i_t W_t + W_t^\top G^i_t \dot W_t
-            + W_t^\top \dot G^i_t W_t),
+        \dot G^L_t = \dot Z_t^\top H^L_t Z_t + Z_t^\top H^L_t \dot Z_t
+            + \dot Y_t^\top S^L_{t+1} Y_t + Y_t^\top S^L_{t+1} \dot Y_t
+            + Y_t^\top \dot S^L_{t+1} Y_t, \quad
+        G^L_{LL} \dot K^L_t = \dot G^L_{Lx} - \dot G^L_{LL} K^L_t, \\
+        \dot S^i_t = \mathrm{sym}_2(\dot C_t^\top H^i_t C_t
+            + \dot P_t^\top S^i_{t+1} P_t) + P_t^\top \dot S^i_{t+1} P_t,
 
     (:math:`\dot Z_t, \dot Y_t, \dot W_t` the derivatives of the substitutions
-    above: :math:`-\dot P` in the followers' rows of :math:`Z`,
+    above: :math:`-\dot P^x, -\dot P^L` in the followers' rows of :math:`Z`,
     :math:`\dot Y = [\dot A - B^F \dot P^x, -B^F \dot P^L]`,
-    :math:`\dot W = [0; -\dot K^L]`), :math:`\dot S_T = 0`, and
+    :math:`\dot W = [0; -\dot K^L]`; :math:`\dot C = \dot Z W + Z \dot W`,
+    :math:`\dot P = \dot Y W + Y \dot W`; :math:`\mathrm{sym}_2(X) = X + X^\top`),
+    :math:`\dot S_T = 0`, and
 
     .. math::
 

@@ -15,8 +15,9 @@ case on the paper's costs is also written out here as :func:`fse_sweep`
 (and :func:`follower_feedback_sweep` for the response), the measured fast
 path: batch axes and per-step dynamics (the Monte Carlo kernel's), and
 fewer, smaller products than the general stage formulas (z = (x, u^L, u^F)
-blocks): at n = 8, T = 250 it is about 3 times faster than ``fse_affine``
-on the same game, with the same gains to 1e-14 (the tests check it).
+blocks): at n = 8, T = 250 ``fse_affine`` takes 1.9 times as long on the
+same game, with the same gains to 1e-15 (``benchmarks/bench_fse.py``; the
+tests check the agreement).
 
 One leader, followers :math:`j = 1..k`:
 :math:`x_{t+1} = A x_t + B^L u^L_t + \sum_j B^j u^j_t`, follower j's cost
@@ -237,10 +238,9 @@ def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leade
               history: bool = True) -> FSESolution:
     r"""The FSE recursion of :func:`fse_gains` for stacks of games.
 
-    This is :func:`feedback_sweep`'s recursion at k = 1 with the stage
-    system solved in the follower's control space, the measured fast path of
-    the module docstring (1.5 times faster at n = 8, T = 250; batch axes and
-    per-step dynamics, which the k-follower sweep does not take).
+    This is :func:`stackopt.lq.affine.fse_affine`'s recursion at k = 1 on the
+    paper's costs, in the paper's variables: the measured fast path of the
+    module docstring (1.9 times faster at n = 8, T = 250), with batch axes.
 
     .. math::
 
