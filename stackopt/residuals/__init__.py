@@ -116,7 +116,10 @@ RESIDUALS: dict[str, Residual] = {
                                     "(nonlinear dynamics)"),
     "follower_stationarity": Residual("stationarity", "relative",
                                       "the TRUE follower's stationarity at the realized "
-                                      "play"),
+                                      "play, over the terms of its gradient"),
+    "follower_kkt_stationarity": Residual("stationarity", "cost",
+                                          "the gradient of the TRUE follower's Lagrangian "
+                                          "in the backend's solve of its problem"),
     "follower_costate": Residual("stationarity", "relative",
                                  "the TRUE follower's costate equations"),
     "follower_value": Residual("stationarity", "relative",
@@ -124,7 +127,8 @@ RESIDUALS: dict[str, Residual] = {
     "follower_complementarity": Residual("stationarity", "multipliers",
                                          "the TRUE follower's complementarity"),
     "follower_kkt_feasibility": Residual("stationarity", "cost",
-                                         "the TRUE follower's KKT rows"),
+                                         "the TRUE follower's constraint rows in the "
+                                         "backend's solve of its problem"),
     "complementarity": Residual("stationarity", "cost",
                                 "the TRUE follower's complementarity"),
     "dual_feasibility": Residual("stationarity", "cost",

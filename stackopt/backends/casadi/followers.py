@@ -98,6 +98,7 @@ from .solver import (
     EqualityQP,
     FloatArray,
     build_nlpsol,
+    follower_kkt_residuals,
     leader_kkt_residuals,
     map_status,
     max_abs,
@@ -322,8 +323,8 @@ class FollowersProblem:
         lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
         lo, hi = game.leader.bounds_over(mL, T, game.time_offset)
         lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = lo.ravel(), hi.ravel()
-        checks = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g))
-                  for fs in systems]
+        checks = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g), fs.cost,
+                   *fs.terms) for fs in systems]
         slices = self.layout.slices()
         self._assemble(ca, game, w, ca.vertcat(sym.x0, sym.parameters(ca)), leader_cost,
                        equalities, [ca.vec(fs.g) for fs in systems],
@@ -358,8 +359,8 @@ class FollowersProblem:
         (default its last ones); the
         leader's rows :math:`\le 0` and :math:`= 0` last (not in the response
         problem at a fixed plan, which is the followers' alone).  ``checks``:
-        per follower (stationarity, :math:`\lambda \circ g`, h, g) for
-        :meth:`follower_residuals`.
+        per follower (stationarity, :math:`\lambda \circ g`, h, g, its cost,
+        the stationarity's terms) for :meth:`follower_residuals`.
         """
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
         ineq_rows, comp_rows = ca.vertcat(*ineq), ca.vertcat(*comp)
@@ -397,6 +398,7 @@ class FollowersProblem:
         self._lagrangian: Any = None
         self._checks = None if checks is None else ca.Function(
             "followers_kkt", [w, p], [v for c in checks for v in c])
+        self._check_sizes = [len(c) for c in checks or ()]
         self._second_order: list[Any] = []
         self._multiplier_slices: list[tuple[slice, slice, slice]] = []
         self._convexity: list[Any] = []
@@ -582,29 +584,36 @@ class FollowersProblem:
                            ) -> dict[str, float]:
         r"""Each modelled follower's KKT residuals at ``w`` (general formulation).
 
-        ``{prefix}[j]_stationarity`` (its Lagrangian's gradient in its own
-        controls and the states, max-abs), ``{prefix}[j]_complementarity``
-        (:math:`\max |\lambda \circ g|` relative to :math:`\max(1, |\lambda|
-        |g|)`, as :meth:`complementarity`: absolute, it would fail on the
-        large multipliers of unstable games) and ``{prefix}[j]_kkt_feasibility``
-        (its rows, max-abs), as the two-player backend's response check
-        (:func:`~stackopt.backends.casadi.solver.follower_kkt_residuals`); on a
-        NonlinearGame also ``{prefix}[j]_second_order``
+        Those of :func:`~stackopt.backends.casadi.solver.follower_kkt_residuals`,
+        as the two-player backend's response check: for the TRUE followers
+        (``prefix`` "follower") ``follower[j]_stationarity`` relative to its
+        terms and ``follower[j]_kkt_stationarity`` over :math:`\max(1, |J^j|)`;
+        for the believed ones in the leader's problem only the latter, as
+        ``belief[j]_stationarity`` (their "cost" scaling); and
+        ``{prefix}[j]_kkt_feasibility`` (its rows over :math:`\max(1, |J^j|)`),
+        ``{prefix}[j]_complementarity`` (:math:`\max |\lambda \circ g|`
+        relative to :math:`\max(1, |\lambda| |g|)`, as :meth:`complementarity`:
+        absolute, it would fail on the large multipliers of unstable games); on
+        a NonlinearGame also ``{prefix}[j]_second_order``
         (:class:`~stackopt.backends.casadi.checks.SecondOrder`).
         """
         if self._checks is None:
             return {}
         values = [np.asarray(v, dtype=float).ravel() for v in self._checks(w, pval)]
         out: dict[str, float] = {}
-        for j in range(len(values) // 4):
-            grad, comp, h, g = values[4 * j:4 * j + 4]
-            out[f"{prefix}[{j}]_stationarity"] = max_abs(grad)
+        at = 0
+        for j, size in enumerate(self._check_sizes):
+            grad, comp, h, g, cost, *terms = values[at:at + size]
+            at += size
+            name = f"{prefix}[{j}]"
+            kkt = follower_kkt_residuals(grad, terms, g, h, float(cost[0]), name)
+            if prefix == "belief":
+                kkt[f"{name}_stationarity"] = kkt.pop(f"{name}_kkt_stationarity")
+            out.update(kkt)
             # relative as the homotopy's (complementarity): max(1, |lambda| |g|)
             lam = w[self._lam_slices[j]]
-            out[f"{prefix}[{j}]_complementarity"] = max_abs(comp) / max(
+            out[f"{name}_complementarity"] = max_abs(comp) / max(
                 1.0, max_abs(lam) * max_abs(g))
-            out[f"{prefix}[{j}]_kkt_feasibility"] = max(float(np.max(g, initial=0.0)),
-                                                        max_abs(h))
         for j, r in enumerate(self.second_order(w, pval)):
             if r is not None:
                 out[f"{prefix}[{j}]_second_order"] = r

@@ -12,7 +12,7 @@ leader's rows (:func:`leader_rows`) and the two-player leader NLP
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -142,6 +142,8 @@ class FollowerSystem:
     NU: Any  # (nh, T)
     grad: Any  # gradient of the Lagrangian in [vec(UF); vec(X)]
     dyn: Any  # (n, T): f_t(x_t, u^L_t, u^F_t) - x_{t+1}
+    #: the terms that ``grad`` sums (:func:`follower_system`), the scale of its residual
+    terms: list[Any] = field(default_factory=list)
     convexity: Convexity | None = None
     second_order: SecondOrder | None = None
 
@@ -264,8 +266,9 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     P = ca.SX.sym("P", n, T)
     LAM = ca.SX.sym("LAM", ng, T)
     NU = ca.SX.sym("NU", nh, T)
-    dyn = ca.horzcat(*[next_state(game, xs[t], UL[:, t], stacked[:, t], t) - xs[t + 1]
-                       for t in range(T)])
+    ahead = ca.horzcat(*[next_state(game, xs[t], UL[:, t], stacked[:, t], t)
+                         for t in range(T)])
+    dyn = ahead - X
     lag = cost + ca.dot(P, dyn)
     if ng:
         lag += ca.dot(LAM, g)
@@ -273,7 +276,17 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
         lag += ca.dot(NU, h)
     variables = ca.vertcat(ca.vec(UF), ca.vec(X))
     grad = ca.gradient(lag, variables)
-    system = FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn)
+    # The terms of the gradient, for its residual's "relative" scaling: the cost's gradient
+    # split by its quadratic model at the point, H v + (grad J - H v) (for a quadratic cost
+    # H v + c, the split of every backend's quadratic followers), and the multipliers'
+    # terms, p_{t+1} through the dynamics, -p_t, and the rows'.
+    own = ca.gradient(cost, variables)
+    curved = ca.jtimes(own, variables, variables)
+    terms = [curved, own - curved, ca.gradient(ca.dot(P, ahead), variables),
+             ca.vertcat(ca.SX(UF.numel(), 1), -ca.vec(P)),
+             *([ca.gradient(ca.dot(LAM, g), variables)] if ng else []),
+             *([ca.gradient(ca.dot(NU, h), variables)] if nh else [])]
+    system = FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn, terms)
     if isinstance(game, NonlinearGame) or not (hessians or exact_convexity(model)):
         # a follower whose convexity is not certified (nonlinear dynamics, or a general
         # model with check_convexity=False) is graded on its second-order conditions

@@ -50,6 +50,7 @@ from ...cache import LRUCache
 from ...exceptions import GameError
 from ...games.nonlinear import NonlinearGame
 from ...games.player import PlayerModel
+from ...residuals import of_cost
 from ...result import Status
 from ...strategy import Responder
 from .checks import exact_convexity
@@ -67,13 +68,13 @@ from .nlp import (
 )
 from .solver import (
     CACHE_SIZE,
-    KKT_RESIDUALS,
     FloatArray,
     build_nlpsol,
     convex_key,
     follower_kkt_residuals,
     general_key,
     map_status,
+    max_abs,
     model_key,
     options_key,
     run_solver,
@@ -87,6 +88,12 @@ SADDLE = 1e-8
 #: of negative curvature, relative to max(1, |u^F|) (see follower_response).
 ESCAPES = 3
 ESCAPE_STEP = 0.1
+
+#: The TRUE follower's KKT residuals a response reports (:meth:`FollowerResponses.responder`):
+#: ``follower_stationarity`` relative to its terms, the rest of its solve's KKT rows in the
+#: "cost" scaling (:data:`~stackopt.residuals.RESIDUALS`).
+KKT_RESIDUALS = ("follower_stationarity", "follower_kkt_stationarity",
+                 "follower_kkt_feasibility", "complementarity", "dual_feasibility")
 
 
 class OwnProblem:
@@ -143,7 +150,7 @@ class OwnProblem:
                                    solver_options, warm=False)
         mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
         self.kkt = ca.Function("follower_kkt", [w, p, mult], [fs.grad, ca.vec(fs.g),
-                                                               ca.vec(fs.h)])
+                                                               ca.vec(fs.h), *fs.terms])
         self.cost_function = ca.Function("follower_cost", [w, p], [fs.cost])
         self.last_run: dict[str, Any] = {}
         self.convexity = fs.convexity
@@ -378,8 +385,9 @@ class FollowerResponses:
             ``raw_status``, ``iterations``, ``build_time``, ``cached``, ``solve_time``,
             ``x`` (the NLP's states, (T+1, n)), ``multipliers`` (IPOPT's, of the
             dynamics, inequality and equality rows), ``cost`` and the KKT residuals
-            (``follower_stationarity``, ``complementarity``,
-            ``follower_feasibility``, ``dual_feasibility``), max-abs.  On a
+            of :data:`KKT_RESIDUALS` (``follower_stationarity`` relative to its
+            terms, the others over :math:`\max(1, |J^F|)`:
+            :func:`~stackopt.backends.casadi.solver.follower_kkt_residuals`).  On a
             NonlinearGame also ``follower_second_order``, ``follower_min_curvature``
             and ``escapes`` (see below).
 
@@ -427,11 +435,15 @@ class FollowerResponses:
         report: dict[str, Any] = dict(prob.last_run)
         if not status.ok:
             return np.full((T, mF), np.nan), status, report
-        stat, g, h = prob.kkt(w, pval, mult)
+        stat, g, h, *terms = (np.asarray(v, dtype=float).ravel()
+                              for v in prob.kkt(w, pval, mult))
         lam = mult[prob.nd:prob.nd + prob.ng * T]
-        report.update(follower_kkt_residuals(stat, g, h, lam))
+        cost = float(np.asarray(prob.cost_function(w, pval)).reshape(()))
+        report.update(follower_kkt_residuals(stat, terms, g, h, cost))
+        report["complementarity"] = of_cost(max_abs(lam * g), cost)
+        report["dual_feasibility"] = of_cost(float(np.max(-lam, initial=0.0)), cost)
         report.update(prob.second_order_residual(w, pval, mult))
-        report["cost"] = float(np.asarray(prob.cost_function(w, pval)).reshape(()))
+        report["cost"] = cost
         blocks = prob.layout.unpack(w)
         report["x"] = np.vstack([pval[:game.n], blocks["X"]])
         # The multipliers of the dynamics, inequality and equality rows: the costates
@@ -443,7 +455,8 @@ class FollowerResponses:
                   solver_options: dict[str, Any]) -> Responder:
         r"""The TRUE follower's convex solve for :func:`~stackopt.pipeline.realize.realize_convex`.
 
-        Its KKT residuals are reported relative to :math:`\max(1, |J^F|)`.
+        Its KKT residuals are those of :data:`KKT_RESIDUALS`, each in its
+        scaling of the schema (:meth:`follower_response`).
         """
         def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
                     ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
@@ -452,8 +465,7 @@ class FollowerResponses:
                 solver_options=solver_options, initial_guess=guess)
             if not status.ok:
                 return np.zeros(0), uF, status, {}, report
-            scale = max(1.0, abs(float(report["cost"])))
-            checked = {k: float(report[k]) / scale for k in KKT_RESIDUALS}
+            checked = {k: float(report[k]) for k in KKT_RESIDUALS}
             if "follower_second_order" in report:  # relative already (SecondOrder)
                 checked["follower_second_order"] = float(report["follower_second_order"])
             return report.pop("x"), uF, status, checked, report
@@ -508,5 +520,5 @@ class FollowerResponses:
         return np.asarray(uF, dtype=float), status, report
 
 
-__all__ = ["ESCAPES", "ESCAPE_STEP", "SADDLE", "FollowerResponses", "OwnProblem",
+__all__ = ["ESCAPES", "ESCAPE_STEP", "KKT_RESIDUALS", "SADDLE", "FollowerResponses", "OwnProblem",
            "best_response_cost"]

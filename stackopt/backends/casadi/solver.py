@@ -12,6 +12,7 @@ equality-constrained QP), the KKT residuals of a solution (the leader's,
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -21,7 +22,7 @@ from ...exceptions import BackendError
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...games.player import PlayerModel
-from ...residuals import relative
+from ...residuals import of_cost, relative
 from ...result import Status
 
 FloatArray = NDArray[np.float64]
@@ -283,21 +284,26 @@ def max_abs(a: Any) -> float:
     return float(np.max(np.abs(arr))) if arr.size else 0.0
 
 
-#: The follower KKT residuals of :func:`follower_kkt_residuals`.
-KKT_RESIDUALS = ("follower_stationarity", "complementarity", "follower_feasibility",
-                 "dual_feasibility")
+def follower_kkt_residuals(grad: Any, terms: Sequence[Any], g: Any, h: Any, cost: float,
+                           name: str = "follower") -> dict[str, float]:
+    r"""A follower's KKT residuals at a point of its problem, each in its scaling of the schema.
 
-
-def follower_kkt_residuals(stat: Any, g: Any, h: Any, lam: Any) -> dict[str, float]:
-    """Max-abs follower KKT residuals from the stationarity, constraints and multipliers."""
-    g = np.asarray(g, dtype=float).ravel()
-    lam = np.asarray(lam, dtype=float).ravel()
-    return {
-        "follower_stationarity": max_abs(stat),
-        "complementarity": max_abs(lam * g) if g.size else 0.0,
-        "follower_feasibility": max(float(np.max(g, initial=0.0)), max_abs(h)),
-        "dual_feasibility": float(np.max(-lam, initial=0.0)),
-    }
+    ``{name}_stationarity`` ("relative", :func:`~stackopt.residuals.relative`):
+    the gradient of its Lagrangian in its own controls and the states,
+    :math:`\nabla J + J_f^\top p + J_g^\top \lambda + J_h^\top \nu`, over the
+    largest of the ``terms`` it sums (the cost's gradient split by its quadratic
+    model at the point, :math:`H v` and :math:`\nabla J - H v`, and the
+    multipliers' terms: :func:`~stackopt.backends.casadi.nlp.follower_system`),
+    so that at a quadratic follower's optimum it is the rounding of the terms
+    that cancel, as every backend reports it; ``{name}_kkt_stationarity`` and
+    ``{name}_kkt_feasibility`` ("cost", :func:`~stackopt.residuals.of_cost`):
+    the same gradient's and the rows' :math:`\max(g^+, |h|)` largest entries
+    over :math:`\max(1, |J|)`, ``cost`` being :math:`J` at the point.
+    """
+    return {f"{name}_stationarity": relative(grad, *terms),
+            f"{name}_kkt_stationarity": of_cost(max_abs(grad), cost),
+            f"{name}_kkt_feasibility": of_cost(
+                max(float(np.max(np.asarray(g, dtype=float), initial=0.0)), max_abs(h)), cost)}
 
 
 def leader_kkt_residuals(lagrangian: Any, constraints: Any, w: FloatArray, pval: FloatArray,
