@@ -47,6 +47,7 @@ MOVED: dict[str, tuple[str, ...]] = {
                                      "stackopt.backends.casadi.checks",
                                      "stackopt.backends.casadi.solver"),
     "stackopt.backends.casadi_followers": ("stackopt.backends.casadi.followers",
+                                           "stackopt.backends.casadi.nash",
                                            "stackopt.backends.casadi.response"),
     "stackopt.backends.casadi_sensitivity": ("stackopt.backends.casadi.sensitivity",),
     "stackopt.backends.ilq_iteration": ("stackopt.backends.ilq.iteration",

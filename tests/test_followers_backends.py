@@ -389,7 +389,7 @@ def test_two_followers_one_bounded_each_plays_its_best_response(seed: int,
     assert warned == (res.status is not so.Status.OPTIMAL)
     if believe and res.status is not so.Status.OPTIMAL:
         # the TRUE followers' response to a plan made against another follower can come
-        # out inaccurate (see casadi_followers.FollowersProblem.respond): graded so, and
+        # out inaccurate (see casadi.nash.NashResponse.respond): graded so, and
         # its numbers are then not checked; test_some_believed_bounded_cases_are_optimal
         # keeps this from passing vacuously
         assert any(k.startswith("follower") for k in res.stats.extra["accuracy"].split())

@@ -62,16 +62,18 @@ one scaling), plus each believed follower's KKT residuals
 (``belief[j]_stationarity``, ...), so ``optimal`` means the same with k
 followers.  The realized play is the anticipated one when the leader planned
 against the TRUE followers, else their Nash response at the plan
-(:meth:`FollowersProblem.respond`: an exact penalty of the complementarity,
-the smoothed Fischer-Burmeister equations when it stalls); each follower is
-checked on its own problem (:func:`stackopt.pipeline.realize_convex.realize_convex`:
-its KKT residuals, and its optimality gap against
+(:meth:`~stackopt.backends.casadi.nash.NashResponse.respond`: an exact
+penalty of the complementarity, the smoothed Fischer-Burmeister equations
+when it stalls); each follower is checked on its own problem
+(:func:`stackopt.pipeline.realize_convex.realize_convex`: its KKT residuals,
+and its optimality gap against
 :func:`~stackopt.backends.casadi.response.best_response_cost` or
 :class:`~stackopt.backends.casadi.response.OwnProblem`, a plain solve of its
-problem given the others, from the play and from seeded starts for a non-quadratic follower).  A
-non-quadratic follower's convexity in its own controls is checked as with one
-follower (:meth:`FollowersProblem.check_convexity`; ``check_convexity=False``
-skips it).  Starts, warm starts and initial guesses are those of one
+problem given the others, from the play and from seeded starts for a
+non-quadratic follower).  A non-quadratic follower's convexity in its own
+controls is checked as with one follower
+(:meth:`FollowersProblem.check_convexity`; ``check_convexity=False`` skips
+it).  Starts, warm starts and initial guesses are those of one
 follower (:mod:`~stackopt.backends.casadi.starts`).
 """
 
@@ -92,6 +94,7 @@ from ...lq.response import not_unique
 from ...result import SolverStats, Status
 from ...strategy import Strategy
 from .checks import exact_convexity
+from .nash import NashResponse
 from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
 from .solver import (
     OPEN_LOOP,
@@ -109,18 +112,6 @@ from .solver import (
 #: 1e-12, because a bound active at a small multiplier leaves the control off by about
 #: epsilon / multiplier (1e-5 relative seen at epsilon = 1e-8, n = 3, T = 8).
 FOLLOWERS_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12)
-
-
-#: A response at a fixed plan counts as complementary (the penalty's answer kept) below
-#: this relative complementarity (:meth:`FollowersProblem.complementarity`).
-RESPONSE_COMPLEMENTARITY = 1e-10
-
-#: The smoothing of the Fischer-Burmeister response (mu s = delta), decreasing: started
-#: large, where the system is nearly the followers' unconstrained one (from delta = 1e-2
-#: or 1 IPOPT reported local infeasibility on plans made against a wrong belief, n = 3,
-#: T = 8; from 1e2 the continuation reached mu s ~ 1e-18 there).
-FB_SCHEDULE: tuple[float, ...] = (1e2, 1e1, 1.0, 1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10,
-                                  1e-12, 1e-14)
 
 
 @dataclass
@@ -388,10 +379,10 @@ class FollowersProblem:
                             if plain else None)
         self._nlp = {"x": w, "p": p, "f": leader_cost, "g": g}
         # the response at a fixed plan: complementarity as an exact penalty (see respond)
-        self._response_nlp = {"x": w, "p": p, "g": ca.vertcat(equalities, ineq_rows),
+        self.response_nlp = {"x": w, "p": p, "g": ca.vertcat(equalities, ineq_rows),
                               "f": -ca.sum1(comp_rows) if self.nineq else ca.MX(0)
                               if isinstance(w, ca.MX) else ca.SX(0)}
-        self._constraints = ca.Function("followers_rows", [w, p], [g])
+        self.constraints = ca.Function("followers_rows", [w, p], [g])
         lam_g, lam_x = type(w).sym("lam_g", self.ncon), type(w).sym("lam_x", self.nw)
         # the leader NLP's Lagrangian gradient, term by term (its KKT check), built lazily
         self._lagrangian_parts = (w, p, leader_cost, g, lam_g, lam_x)
@@ -407,10 +398,10 @@ class FollowersProblem:
         self.models: tuple[Any, ...] = ()
         #: follower j's own problem (response.OwnProblem), built when first needed and kept
         self.own_problems: dict[int, Any] = {}
-        self._options = solver_options
-        # IPOPT instances of the response at a fixed plan, built when first needed
-        self._solvers: dict[Any, Any] = {}
+        self.options = solver_options
         self.shape = (T, n, mL, ms)
+        #: the modelled followers' Nash response to a fixed plan, on these rows
+        self.nash = NashResponse(self)
 
     def parameters(self, x0: FloatArray, beliefs: Any) -> FloatArray:
         """The NLP's parameters: x0, then each parametric follower's vec(Q), vec(R), vec(Q_T).
@@ -447,14 +438,14 @@ class FollowersProblem:
         """IPOPT on the leader's NLP, from a cold start (built when first needed)."""
         import casadi as ca
 
-        return build_nlpsol(ca, "stackopt_kkt", self._nlp, self._options, warm=False)
+        return build_nlpsol(ca, "stackopt_kkt", self._nlp, self.options, warm=False)
 
     @functools.cached_property
     def warm_solver(self) -> Any:
         """IPOPT warm-started from the previous homotopy step (an MPCC only, else None)."""
         import casadi as ca
 
-        return (build_nlpsol(ca, "stackopt_kkt_warm", self._nlp, self._options, warm=True)
+        return (build_nlpsol(ca, "stackopt_kkt_warm", self._nlp, self.options, warm=True)
                 if self.mpcc else None)
 
     def homotopy(self, pval: FloatArray, schedule: Sequence[float],
@@ -498,7 +489,7 @@ class FollowersProblem:
             out.status, out.raw, out.solved = map_status(step_raw), step_raw, True
         return out
 
-    def _unpack(self, w: FloatArray, x0: FloatArray
+    def unpack(self, w: FloatArray, x0: FloatArray
                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """The states (T+1, n), the plan (T, m_L) and the stacked followers' controls at ``w``."""
         T, n, mL, ms = self.shape
@@ -514,7 +505,7 @@ class FollowersProblem:
         """
         if not self.mpcc:
             return 0.0
-        g = np.asarray(self._constraints(w, pval)).ravel()
+        g = np.asarray(self.constraints(w, pval)).ravel()
         mu, rows, comp = w[self.mus], g[self.rows], g[self.comp]
         worst, at = 0.0, 0
         for size in self._lam_sizes or [mu.size]:
@@ -540,7 +531,7 @@ class FollowersProblem:
             self._lagrangian = ca.Function(
                 "followers_leader_lagrangian", [w_, p, lam_g_, lam_x_],
                 [ca.gradient(f, w_), ca.mtimes(ca.jacobian(g, w_).T, lam_g_), lam_x_])
-        return leader_kkt_residuals(self._lagrangian, self._constraints, w, pval, lam_g,
+        return leader_kkt_residuals(self._lagrangian, self.constraints, w, pval, lam_g,
                                     lam_x, self.lbg, self.ubg, self.lbx, self.ubx, self.comp,
                                     self.rows, self.mus)
 
@@ -555,7 +546,7 @@ class FollowersProblem:
         if not any(c is not None for c in self._convexity):
             return
         T, n, mL, ms = self.shape
-        x, uL, uF = self._unpack(w, pval[:n])
+        x, uL, uF = self.unpack(w, pval[:n])
         for j, (check, u) in enumerate(zip(self._convexity,
                                            np.split(uF, np.cumsum(ms)[:-1], axis=1))):
             if check is not None:
@@ -568,7 +559,7 @@ class FollowersProblem:
         NonlinearGame, or a model whose convexity is not checked.
         """
         T, n, mL, ms = self.shape
-        x, uL, uF = self._unpack(w, pval[:n])
+        x, uL, uF = self.unpack(w, pval[:n])
         out: list[float | None] = []
         for j, check in enumerate(self._second_order):
             if check is None:
@@ -652,7 +643,7 @@ class FollowersProblem:
                 self.check_convexity(w, pval)
             extra["homotopy"] = log
         self.last_plan = w
-        x, uL, uF = self._unpack(w, x0)
+        x, uL, uF = self.unpack(w, x0)
         stats = SolverStats("casadi", method=method, raw_status=raw, extra=extra)
         stats.solve_time = time.perf_counter() - start
         return Strategy(OPEN_LOOP, stats, u_leader=uL, x=x, u_follower=uF,
@@ -660,150 +651,5 @@ class FollowersProblem:
                         status=map_status(raw.split(";")[0] if solved is None
                                           else "Solve_Succeeded"))
 
-    def respond(self, x0: FloatArray, followers: Any, u_leader: FloatArray,
-                start: Any = None, states: Any = None
-                ) -> tuple[FloatArray, FloatArray, str, float]:
-        r"""The modelled followers' Nash response to a fixed plan: (x, controls, raw, comp).
 
-        Their stacked KKT system with the plan fixed.  Without bounds it is a
-        square linear system (solved by IPOPT in one Newton step); with bounds
-        the complementarity :math:`\mu \circ (E u - e) = 0` is the objective,
-        :math:`\min \sum -\mu \circ (E u - e) \ge 0` subject to the
-        stationarity, the rows and :math:`\mu \ge 0`: zero exactly at a
-        Nash response (an exact penalty, more robust at a fixed plan than the
-        Scholtes homotopy, which IPOPT reported infeasible there).  A response
-        that is not unique is then any of them, not the leader's preferred
-        one: ``follower_unique`` is reported None (not determined).
-        ``start``: the anticipated stacked controls, where IPOPT starts
-        (``states``, (T+1, n): and the anticipated states).  The point is kept
-        as ``last_response`` (for :meth:`follower_residuals`).
-        """
-        import casadi as ca
-
-        pval = self.parameters(x0, followers)
-        if "response" not in self._solvers:
-            self._solvers["response"] = build_nlpsol(ca, "stackopt_followers_nash",
-                                                self._response_nlp, self._options, warm=False)
-        solver = self._solvers["response"]
-        lbx, ubx = self.lbx.copy(), self.ubx.copy()
-        # vec(UL) of the (m_L, T) symbol is the (T, m_L) plan read row by row
-        lbx[self.ul] = ubx[self.ul] = np.asarray(u_leader, dtype=float).ravel()
-        w0 = np.zeros(self.nw)
-        w0[self.ul] = lbx[self.ul]
-        T, n, mL, ms = self.shape
-        if start is not None:
-            at = (n + mL) * T
-            for j, u in enumerate(np.split(np.asarray(start), np.cumsum(ms)[:-1], axis=1)):
-                w0[at:at + u.size] = u.ravel()
-                at += u.size
-        if states is not None and np.all(np.isfinite(states)):
-            w0[:n * T] = np.asarray(states, dtype=float)[1:].ravel()
-        nrow = self.neq + self.nineq
-        lbg, ubg = np.zeros(nrow), np.zeros(nrow)
-        lbg[self.neq:] = -np.inf
-        out = run_solver(solver, "the followers' Nash response", x0=w0, p=pval, lbx=lbx,
-                          ubx=ubx, lbg=lbg, ubg=ubg)
-        raw = str(solver.stats().get("return_status", "unknown"))
-        w = np.asarray(out["x"], dtype=float).ravel()
-        if self.mpcc and raw == "Solve_Succeeded":
-            w = self._polish(w, pval, lbx, ubx, lbg, ubg)
-        if self.mpcc and not (raw == "Solve_Succeeded"
-                              and self.complementarity(w, pval) <= RESPONSE_COMPLEMENTARITY):
-            # The penalty stopped at a local minimum above 0 (it is not convex): the
-            # smoothed Fischer-Burmeister system instead, a square system Newton solves
-            w, raw = self._fischer_burmeister(w0, w, raw, pval, lbx, ubx, lbg, ubg)
-        self.last_response = w
-        x, _, uF = self._unpack(w, x0)
-        return x, uF, raw, self.complementarity(w, pval)
-
-    def _polish(self, w: FloatArray, pval: FloatArray, lbx: FloatArray, ubx: FloatArray,
-                lbg: FloatArray, ubg: FloatArray) -> FloatArray:
-        """Polish a response on its active set (see :meth:`respond`); ``w`` if it fails.
-
-        The interior-point answer is ~1e-7 off at a bound: the active rows as
-        equalities, the other rows' multipliers zero, a square system; kept
-        only if it solves.
-        """
-        import casadi as ca
-
-        solver = self._solvers["response"]
-        evaluate = ca.Function("rows", [self._response_nlp["x"], self._response_nlp["p"]],
-                               [self._response_nlp["g"]])
-        g_rows = np.asarray(evaluate(w, pval)).ravel()[self.neq:]
-        active = -g_rows <= 1e-6 * max(1.0, float(np.max(np.abs(g_rows), initial=0.0)))
-        lbg2, ubg2, lbx2, ubx2 = lbg.copy(), ubg.copy(), lbx.copy(), ubx.copy()
-        lbg2[self.neq:][active] = 0.0
-        ubx2[self.mus][~active] = 0.0
-        polished = run_solver(solver, "the followers' Nash response (polish)", x0=w,
-                               p=pval, lbx=lbx2, ubx=ubx2, lbg=lbg2, ubg=ubg2)
-        wp = np.asarray(polished["x"], dtype=float).ravel()
-        rows = np.asarray(evaluate(wp, pval)).ravel()
-        exact = (float(np.max(np.abs(rows[:self.neq]), initial=0.0)) <= 1e-10
-                 * max(1.0, float(np.max(np.abs(wp), initial=0.0)))
-                 and float(np.max(rows[self.neq:], initial=0.0)) <= 1e-12)
-        if str(solver.stats().get("return_status")) == "Solve_Succeeded" and exact:
-            return wp
-        return w
-
-    def _fischer_burmeister(self, w0: FloatArray, w: FloatArray, raw: str, pval: FloatArray,
-                            lbx: FloatArray, ubx: FloatArray, lbg: FloatArray,
-                            ubg: FloatArray) -> tuple[FloatArray, str]:
-        r"""The followers' Nash response by the smoothed Fischer-Burmeister equations.
-
-        The complementarity :math:`\mu \ge 0,\ s = -g \ge 0,\ \mu s = 0` as
-        :math:`\mu + s - \sqrt{\mu^2 + s^2 + 2\delta} = 0` (that is,
-        :math:`\mu, s > 0,\ \mu s = \delta`): with the stationarity and the
-        dynamics a square smooth system at a fixed plan, solved by IPOPT
-        (no objective) for :data:`FB_SCHEDULE`, each step from the previous,
-        then polished on its active set.  Kept when it is complementary to
-        :data:`RESPONSE_COMPLEMENTARITY`, else the previous ``w``.
-        """
-        import casadi as ca
-
-        if "fischer_burmeister" not in self._solvers:
-            x, p = self._response_nlp["x"], self._response_nlp["p"]
-            delta = type(x).sym("delta")
-            g = self._response_nlp["g"]
-            mu, slack = x[self.mus], -g[self.neq:]
-            fb = mu + slack - ca.sqrt(mu ** 2 + slack ** 2 + 2 * delta)
-            self._solvers["fischer_burmeister"] = build_nlpsol(
-                ca, "stackopt_followers_nash_fb",
-                {"x": x, "p": ca.vertcat(p, delta), "f": 0, "g": ca.vertcat(g[:self.neq], fb)},
-                self._options, warm=False)
-        solver = self._solvers["fischer_burmeister"]
-        lbx2 = lbx.copy()
-        lbx2[self.mus] = -np.inf   # the equations keep mu >= 0
-        lbg2, ubg2 = np.zeros(lbg.size), np.zeros(ubg.size)
-        # delta in the units of mu s: the penalty's point gives their scale
-        scale = 1.0
-        if np.all(np.isfinite(w)):
-            g_rows = np.asarray(self._constraints(w, pval)).ravel()[self.rows]
-            scale = max(1.0, float(np.max(np.abs(w[self.mus]), initial=0.0))
-                        * float(np.max(np.abs(g_rows), initial=0.0)))
-        # from the anticipated play (the penalty's point may be a poor local one), then
-        # from the penalty's point
-        for v in (w0.copy(), w.copy() if np.all(np.isfinite(w)) else None):
-            if v is None:
-                continue
-            for delta in FB_SCHEDULE:
-                out = run_solver(solver, "the followers' Nash response (Fischer-Burmeister)",
-                                  x0=v, p=np.concatenate([pval, [delta * scale]]), lbx=lbx2,
-                                  ubx=ubx, lbg=lbg2, ubg=ubg2)
-                status = str(solver.stats().get("return_status", "unknown"))
-                if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
-                    break
-                v = np.asarray(out["x"], dtype=float).ravel()
-            else:
-                break
-        else:
-            return w, raw
-        v = np.maximum(v, lbx)   # mu >= -rounding
-        v = self._polish(v, pval, lbx, ubx, lbg, ubg)
-        if self.complementarity(v, pval) <= min(RESPONSE_COMPLEMENTARITY,
-                                                 self.complementarity(w, pval)) \
-                or raw != "Solve_Succeeded":
-            # the polished point is graded by its residuals, whatever the last step said
-            return v, "Solve_Succeeded"
-        return w, raw
-
-__all__ = ["FB_SCHEDULE", "FOLLOWERS_SCHEDULE", "FollowersProblem", "Homotopy", "bound_rows"]
+__all__ = ["FOLLOWERS_SCHEDULE", "FollowersProblem", "Homotopy", "bound_rows"]

@@ -581,12 +581,12 @@ class CasadiKKTBackend(LeaderStarts):
                 return (strategy.x, list(np.split(strategy.u_follower, cuts, axis=1)),
                         strategy.status, truth.follower_residuals(prob.last_plan, pval),
                         {"raw_status": "anticipated"})
-            x, uF, raw, comp = truth.respond(x0, weights(game.followers), u_leader,
+            x, uF, raw, comp = truth.nash.respond(x0, weights(game.followers), u_leader,
                                              strategy.u_follower, strategy.x)
             if map_status(raw).ok:
-                truth.check_convexity(truth.last_response, pval)
+                truth.check_convexity(truth.nash.last_response, pval)
             checked = {"followers_complementarity": comp}
-            checked.update(truth.follower_residuals(truth.last_response, pval))
+            checked.update(truth.follower_residuals(truth.nash.last_response, pval))
             return (x, list(np.split(uF, cuts, axis=1)), map_status(raw), checked,
                     {"raw_status": raw})
 

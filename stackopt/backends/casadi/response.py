@@ -10,7 +10,7 @@ NLP (not its KKT system), built from the same symbols as the leader's NLP
 :mod:`~stackopt.backends.casadi.sensitivity`); with k followers it is the
 grade's per-follower optimality check, and their joint Nash response at a
 plan is the believed followers' stacked KKT system
-(:meth:`~stackopt.backends.casadi.followers.FollowersProblem.respond`).
+(:meth:`~stackopt.backends.casadi.nash.NashResponse.respond`).
 
 Why two algorithms at a fixed plan.  One follower's response is an
 optimization, :math:`\min_{u^F} J^F` given the plan: IPOPT on that NLP
@@ -497,7 +497,7 @@ class FollowerResponses:
         """:meth:`follower_response` of a game with k followers: the models' Nash response.
 
         The modelled followers' stacked KKT system at the fixed plan
-        (:meth:`~stackopt.backends.casadi.followers.FollowersProblem.respond`);
+        (:meth:`~stackopt.backends.casadi.nash.NashResponse.respond`);
         ``models`` has one entry per follower (None: that TRUE follower).
         """
         beliefs = tuple(game.check_beliefs(list(models)))
@@ -510,13 +510,13 @@ class FollowerResponses:
         prob, _ = self._followers_problem(game, beliefs, names, opts, check_convexity, bounded)
         weights = [b.quadratic for b in beliefs] if bounded else list(beliefs)
         with np.errstate(all="ignore"):
-            x, uF, raw, comp = prob.respond(x0v, weights, plan)
+            x, uF, raw, comp = prob.nash.respond(x0v, weights, plan)
         status = map_status(raw)
         report = {"raw_status": raw, "x": x, "complementarity": comp}
         if not status.ok:
             return np.full((game.horizon, sum(game.m_followers)), np.nan), status, report
         # the followers' costates and multipliers, in the leader NLP's order (its start)
-        report["multipliers"] = prob.last_response[prob.layout.slices()["P0"].start:]
+        report["multipliers"] = prob.nash.last_response[prob.layout.slices()["P0"].start:]
         return np.asarray(uF, dtype=float), status, report
 
 

@@ -197,7 +197,7 @@ class LeaderStarts(FollowerResponses):
 
         One follower: its best response (:meth:`follower_response`, with its
         saddle escapes); k followers: their Nash response at the plan
-        (:meth:`~stackopt.backends.casadi.followers.FollowersProblem.respond`).
+        (:meth:`~stackopt.backends.casadi.nash.NashResponse.respond`).
         The multipliers are the leader NLP's entries after the controls (see
         :meth:`initial_point`).
         """
