@@ -555,3 +555,39 @@ def test_equality_qp_path_matches_ipopt_and_the_closed_form() -> None:
         assert slow.stats.method == "kkt_nlp"
         assert rel_err(fast.u_leader, slow.u_leader) <= CASADI["vs_lq_rel"]
         assert rel_err(fast.u_leader, so.solve(lq, x0, belief=b).u_leader) <= CASADI["vs_lq_rel"]
+
+
+def test_follower_stationarity_scale_is_the_terms_of_the_gradient() -> None:
+    """``follower_stationarity``'s terms sum to the follower's Lagrangian gradient and, for a
+    quadratic follower, are its closed forms: 2 R u_t, 2 Q x_t, 2 Q_T x_T, B'p, A'p, -p."""
+    from stackopt.backends.casadi.nlp import Symbols, follower_system
+
+    lq, _, _ = random_game(11, 3, 1, 2, 6, 2.5)
+    row = LinearConstraint(C_u=[[1.0, -1.0]], C_x=[[1.0, 0.0, 0.0]], d=[0.5])
+    game = ConvexGame.from_lq(lq, follower=dict(linear_constraints=(row,),
+                                                u_lower=[-1.0, -1.0], u_upper=[1.0, 1.0]))
+    sym = Symbols.of(ca, game, [False])
+    fs = follower_system(ca, game, game.follower, "follower", sym, False)
+    inputs = [sym.x0, sym.X, sym.UL, sym.controls[0], fs.P, fs.LAM, fs.NU]
+    evaluate = ca.Function("terms", inputs, [fs.grad, *fs.terms])
+    rng = np.random.default_rng(5)
+    values = [rng.standard_normal(v.shape) for v in inputs]
+    grad, *terms = (np.asarray(v, dtype=float).ravel() for v in evaluate(*values))
+    scale = max(float(np.max(np.abs(t))) for t in terms)
+    assert len(terms) == 5 and fs.ng > 0  # the rows' term: bounds and the linear row
+    assert np.max(np.abs(sum(terms) - grad)) <= 1e-13 * scale
+    T, n, mF = game.horizon, game.n, game.m_follower
+    _, X, _, U, P = values[:5]
+    cost = lq.follower
+    A, B = np.asarray(game.A), np.asarray(game.B_follower)
+    last = np.zeros((n, 1))
+    expected = [
+        np.concatenate([(2 * cost.R @ U).ravel("F"),
+                        np.hstack([2 * cost.Q @ X[:, :T - 1],
+                                   2 * cost.Q_terminal @ X[:, T - 1:]]).ravel("F")]),
+        np.zeros(grad.size),
+        np.concatenate([(B.T @ P).ravel("F"), np.hstack([A.T @ P[:, 1:], last]).ravel("F")]),
+        np.concatenate([np.zeros(mF * T), -P.ravel("F")]),
+    ]
+    for k, (got, want) in enumerate(zip(terms, expected)):
+        assert np.max(np.abs(got - want)) <= 1e-13 * scale, k

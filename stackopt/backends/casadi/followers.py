@@ -378,10 +378,10 @@ class FollowersProblem:
         self.equality_qp = (EqualityQP.build(ca, w, p, leader_cost, g, n, convex=convex)
                             if plain else None)
         self._nlp = {"x": w, "p": p, "f": leader_cost, "g": g}
-        # the response at a fixed plan: complementarity as an exact penalty (see respond)
+        # the response at a fixed plan: complementarity as an exact penalty (casadi.nash)
         self.response_nlp = {"x": w, "p": p, "g": ca.vertcat(equalities, ineq_rows),
-                              "f": -ca.sum1(comp_rows) if self.nineq else ca.MX(0)
-                              if isinstance(w, ca.MX) else ca.SX(0)}
+                             "f": -ca.sum1(comp_rows) if self.nineq else ca.MX(0)
+                             if isinstance(w, ca.MX) else ca.SX(0)}
         self.constraints = ca.Function("followers_rows", [w, p], [g])
         lam_g, lam_x = type(w).sym("lam_g", self.ncon), type(w).sym("lam_x", self.nw)
         # the leader NLP's Lagrangian gradient, term by term (its KKT check), built lazily
@@ -490,7 +490,7 @@ class FollowersProblem:
         return out
 
     def unpack(self, w: FloatArray, x0: FloatArray
-                ) -> tuple[FloatArray, FloatArray, FloatArray]:
+               ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """The states (T+1, n), the plan (T, m_L) and the stacked followers' controls at ``w``."""
         T, n, mL, ms = self.shape
         blocks = self.layout.unpack(w)
