@@ -569,7 +569,7 @@ def test_follower_stationarity_scale_is_the_terms_of_the_gradient() -> None:
     sym = Symbols.of(ca, game, [False])
     fs = follower_system(ca, game, game.follower, "follower", sym, False)
     inputs = [sym.x0, sym.X, sym.UL, sym.controls[0], fs.P, fs.LAM, fs.NU]
-    evaluate = ca.Function("terms", inputs, [fs.grad, *fs.terms])
+    evaluate = ca.Function("terms", inputs, [fs.grad, *fs.terms(ca)])
     rng = np.random.default_rng(5)
     values = [rng.standard_normal(v.shape) for v in inputs]
     grad, *terms = (np.asarray(v, dtype=float).ravel() for v in evaluate(*values))

@@ -314,14 +314,12 @@ class FollowersProblem:
         lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
         lo, hi = game.leader.bounds_over(mL, T, game.time_offset)
         lbx[n * T:(n + mL) * T], ubx[n * T:(n + mL) * T] = lo.ravel(), hi.ravel()
-        checks = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g), fs.cost,
-                   *fs.terms) for fs in systems]
         slices = self.layout.slices()
         self._assemble(ca, game, w, ca.vertcat(sym.x0, sym.parameters(ca)), leader_cost,
                        equalities, [ca.vec(fs.g) for fs in systems],
                        [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
                        # a plain quadratic leader's weights are validated PSD: no dense check
-                       lbx, ubx, plain_quadratic(game.leader), solver_options, checks,
+                       lbx, ubx, plain_quadratic(game.leader), solver_options, systems,
                        slice(slices["LAM0"].start, slices[f"LAM{k - 1}"].stop))
         self.parametric = any(flags)
         self._weights = flags
@@ -339,7 +337,7 @@ class FollowersProblem:
     def _assemble(self, ca: Any, game: Any, w: Any, p: Any, leader_cost: Any,
                   equalities: Any, ineq: list[Any], comp: list[Any], lead_ineq: list[Any],
                   lead_eq: list[Any], lbx: FloatArray, ubx: FloatArray, convex: bool,
-                  solver_options: dict[str, Any], checks: Any = None,
+                  solver_options: dict[str, Any], systems: Any = (),
                   mus: slice | None = None) -> None:
         r"""The NLP of either formulation: rows ``[equalities; ineq; comp; leader's rows]``.
 
@@ -349,9 +347,9 @@ class FollowersProblem:
         their multipliers :math:`\lambda \ge 0` the entries ``mus`` of ``w``
         (default its last ones); the
         leader's rows :math:`\le 0` and :math:`= 0` last (not in the response
-        problem at a fixed plan, which is the followers' alone).  ``checks``:
-        per follower (stationarity, :math:`\lambda \circ g`, h, g, its cost,
-        the stationarity's terms) for :meth:`follower_residuals`.
+        problem at a fixed plan, which is the followers' alone).  ``systems``:
+        the followers' :class:`~stackopt.backends.casadi.nlp.FollowerSystem`
+        (general formulation) for :meth:`follower_residuals`.
         """
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
         ineq_rows, comp_rows = ca.vertcat(*ineq), ca.vertcat(*comp)
@@ -387,9 +385,10 @@ class FollowersProblem:
         # the leader NLP's Lagrangian gradient, term by term (its KKT check), built lazily
         self._lagrangian_parts = (w, p, leader_cost, g, lam_g, lam_x)
         self._lagrangian: Any = None
-        self._checks = None if checks is None else ca.Function(
-            "followers_kkt", [w, p], [v for c in checks for v in c])
-        self._check_sizes = [len(c) for c in checks or ()]
+        # each follower's KKT check, built when first needed (follower_residuals)
+        self._systems = list(systems)
+        self._checks: Any = None
+        self._check_sizes: list[int] = []
         self._second_order: list[Any] = []
         self._multiplier_slices: list[tuple[slice, slice, slice]] = []
         self._convexity: list[Any] = []
@@ -588,8 +587,16 @@ class FollowersProblem:
         a NonlinearGame also ``{prefix}[j]_second_order``
         (:class:`~stackopt.backends.casadi.checks.SecondOrder`).
         """
-        if self._checks is None:
+        if not self._systems:
             return {}
+        if self._checks is None:
+            import casadi as ca
+
+            parts = [(fs.grad, ca.vec(fs.LAM * fs.g), ca.vec(fs.h), ca.vec(fs.g), fs.cost,
+                      *fs.terms(ca)) for fs in self._systems]
+            w_, p = self._lagrangian_parts[:2]
+            self._checks = ca.Function("followers_kkt", [w_, p], [v for c in parts for v in c])
+            self._check_sizes = [len(c) for c in parts]
         values = [np.asarray(v, dtype=float).ravel() for v in self._checks(w, pval)]
         out: dict[str, float] = {}
         at = 0

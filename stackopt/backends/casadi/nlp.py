@@ -12,7 +12,7 @@ leader's rows (:func:`leader_rows`) and the two-player leader NLP
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -142,8 +142,8 @@ class FollowerSystem:
     NU: Any  # (nh, T)
     grad: Any  # gradient of the Lagrangian in [vec(UF); vec(X)]
     dyn: Any  # (n, T): f_t(x_t, u^L_t, u^F_t) - x_{t+1}
-    #: the terms that ``grad`` sums (:func:`follower_system`), the scale of its residual
-    terms: list[Any] = field(default_factory=list)
+    variables: Any = None  # [vec(UF); vec(X)]
+    ahead: Any = None  # (n, T): f_t(x_t, u^L_t, u^F_t)
     convexity: Convexity | None = None
     second_order: SecondOrder | None = None
 
@@ -156,6 +156,27 @@ class FollowerSystem:
     def nh(self) -> int:
         """Equality rows per stage."""
         return int(self.h.size1())
+
+    def terms(self, ca: Any) -> list[Any]:
+        r"""The terms that :attr:`grad` sums: the scale of its "relative" residual.
+
+        The cost's gradient split by its quadratic model at the point,
+        :math:`H v` and :math:`\nabla J - H v` (for a quadratic cost the
+        split :math:`H v + c` of every backend's quadratic followers), and the
+        multipliers' terms: :math:`p_{t+1}` through the dynamics,
+        :math:`-p_t`, and the rows' :math:`J_g^\top \lambda`,
+        :math:`J_h^\top \nu` (built when a check needs them).
+        """
+        v = self.variables
+        own = ca.gradient(self.cost, v)
+        curved = ca.jtimes(own, v, v)
+        terms = [curved, own - curved, ca.gradient(ca.dot(self.P, self.ahead), v),
+                 ca.vertcat(ca.SX(v.numel() - self.P.numel(), 1), -ca.vec(self.P))]
+        if self.ng:
+            terms.append(ca.gradient(ca.dot(self.LAM, self.g), v))
+        if self.nh:
+            terms.append(ca.gradient(ca.dot(self.NU, self.h), v))
+        return terms
 
 
 def _player_cost(ca: Any, game: OLGame, model: PlayerModel, name: str, xs: list[Any],
@@ -276,17 +297,7 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
         lag += ca.dot(NU, h)
     variables = ca.vertcat(ca.vec(UF), ca.vec(X))
     grad = ca.gradient(lag, variables)
-    # The terms of the gradient, for its residual's "relative" scaling: the cost's gradient
-    # split by its quadratic model at the point, H v + (grad J - H v) (for a quadratic cost
-    # H v + c, the split of every backend's quadratic followers), and the multipliers'
-    # terms, p_{t+1} through the dynamics, -p_t, and the rows'.
-    own = ca.gradient(cost, variables)
-    curved = ca.jtimes(own, variables, variables)
-    terms = [curved, own - curved, ca.gradient(ca.dot(P, ahead), variables),
-             ca.vertcat(ca.SX(UF.numel(), 1), -ca.vec(P)),
-             *([ca.gradient(ca.dot(LAM, g), variables)] if ng else []),
-             *([ca.gradient(ca.dot(NU, h), variables)] if nh else [])]
-    system = FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn, terms)
+    system = FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn, variables, ahead)
     if isinstance(game, NonlinearGame) or not (hessians or exact_convexity(model)):
         # a follower whose convexity is not certified (nonlinear dynamics, or a general
         # model with check_convexity=False) is graded on its second-order conditions

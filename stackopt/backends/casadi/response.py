@@ -150,7 +150,7 @@ class OwnProblem:
                                    solver_options, warm=False)
         mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
         self.kkt = ca.Function("follower_kkt", [w, p, mult], [fs.grad, ca.vec(fs.g),
-                                                               ca.vec(fs.h), *fs.terms])
+                                                               ca.vec(fs.h), *fs.terms(ca)])
         self.cost_function = ca.Function("follower_cost", [w, p], [fs.cost])
         self.last_run: dict[str, Any] = {}
         self.convexity = fs.convexity
