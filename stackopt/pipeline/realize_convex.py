@@ -12,7 +12,6 @@ re-solves from several starts (the global check).  Graded by
 
 from __future__ import annotations
 
-import re
 import warnings
 from collections.abc import Callable
 from typing import Any
@@ -65,19 +64,6 @@ def lq_reducible(game: Any, beliefs: tuple[Any, ...]) -> bool:
 #: solve), re-solved from several starts where its convexity is not certified.
 BestResponseCost = Callable[[int, FloatArray, list[FloatArray], FloatArray],
                             tuple[float, Status]]
-
-
-def _kkt_name(name: str) -> str:
-    """A responder's residual name in the schema: its solve's constraint rows are KKT rows.
-
-    ``follower_feasibility`` (``follower[j]_feasibility``) of a responder is
-    the residual of its solve's constraint rows, in the "cost" scaling: the
-    schema's ``follower_kkt_feasibility``; the play's own violation is
-    ``follower_feasibility`` (:func:`violation`).
-    """
-    if re.fullmatch(r"follower(\[\d+\])?_feasibility", name):
-        return name.replace("_feasibility", "_kkt_feasibility")
-    return name
 
 
 def _own_best(game: Any, respond: Responder) -> BestResponseCost:
@@ -252,7 +238,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
                 who = "followers' Nash response" if joint else "follower's response"
                 return failed(game, OPEN_LOOP, strategy,
                               f"the TRUE {who} failed ({report.get('raw_status')})")
-            residuals.update((_kkt_name(name), value) for name, value in checked.items())
+            residuals.update(checked)
             us = split(uF)
             for j, (model, B, u) in enumerate(zip(truths, Bs, us)):
                 if key(j, "follower_stationarity") not in residuals:

@@ -350,7 +350,7 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         plan is graded on Clarabel's status and, where the leader's problem is
         an unconstrained LQ OLSE, on ``leader_plan``; the TRUE follower's
         ``follower_stationarity`` is its KKT residual with bounded
-        least-squares multipliers, relative to :math:`\max(1, |J^F|)`.
+        least-squares multipliers, relative to its terms.
         ``stats.extra`` holds ``cached`` (no compilation), ``compilation_time``,
         the method of the true response, ``polished`` and, for a polished
         (constrained) QP, ``screening_fallback`` (the screening pass did not
