@@ -376,6 +376,17 @@ def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]
     return lines + [""]
 
 
+def _tie_note(summary: dict[str, Any], block: dict[str, Any], tau: Any,
+              truths: Sequence[str]) -> str:
+    """The sentence under a lowest-cost table or figure: the ties and what they add up to."""
+    share, ties = block["lowest_cost_share"], block["ties"][str(tau)]
+    tied = [f"truth {t}: {ties[t]} of {summary['runs']} runs tie, the row adds up to "
+            f"{sum(share[t].values()):.1f} %" for t in truths if ties[t]]
+    return (f"Ties count for every tied policy (tau = {tau}); "
+            + ("; ".join(tied) if tied else "no run has a tie, every row adds up to 100 %")
+            + ".")
+
+
 def report_markdown(summary: dict[str, Any], claims: Sequence[dict[str, Any]], *,
                     figures: Sequence[str] = ()) -> str:
     """report.md: the claim checks (holds / does not hold, with the numbers) and the tables.
@@ -427,6 +438,7 @@ def report_markdown(summary: dict[str, Any], claims: Sequence[dict[str, Any]], *
         lines += _md_table(["truth \\ policy", *policies, "ties"],
                            [[t, *(f"{block['lowest_cost_share'][t][p]:.1f}" for p in policies),
                              str(ties[t])] for t in truths])
+        lines += [_tie_note(summary, block, ref, truths), ""]
         lines += [f"### % of runs with the lowest cost for each tau (Fig. "
                   f"{3 if info == 'open_loop' else 5})", ""]
         lines += _md_table(["truth", "tau", *policies, "true belief beaten", "ties"],
@@ -439,5 +451,12 @@ def report_markdown(summary: dict[str, Any], claims: Sequence[dict[str, Any]], *
                            [[t, *(f"{block['excess_cost_pct'][t][p]:.3f}" for p in policies)]
                             for t in truths])
     if figures:
-        lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
+        lines += ["## Figures", ""]
+        for f in figures:
+            lines.append(f"![{f}]({f})")
+            info = next((i for i, tag in (("open_loop", "fig2_"), ("feedback", "fig4_"))
+                         if f.startswith(tag) and i in summary), None)
+            if info is not None:  # the figure of the table with the ties, its note under it
+                lines += ["", _tie_note(summary, summary[info], ref, truths)]
+            lines.append("")
     return "\n".join(lines)

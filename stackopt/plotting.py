@@ -52,6 +52,50 @@ def _mark_updates(axes: Sequence[Axes], runs: dict[str, Any]) -> None:
             ax.axvline(t, color="gray", ls=":", lw=1, label="belief update" if k == 0 else None)
 
 
+#: Line styles of the components drawn in one panel, in order; past the third, a
+#: marker is added (so many components stay apart).  No dotted style: the dotted
+#: vertical lines are the belief updates.
+_STYLES = ("-", "--", "-.")
+_MARKERS = (None, "o", "s", "^", "v", "D", "P", "X")
+#: Offset, in points, of a panel's legend below its axes: clear of the tick labels and "t".
+_LEGEND_DROP = 34.0
+
+
+def _style(i: int) -> dict[str, Any]:
+    """The line style and marker of the i-th component of a panel."""
+    marker = _MARKERS[(i // len(_STYLES)) % len(_MARKERS)]
+    return {"ls": _STYLES[i % len(_STYLES)], "marker": marker, "markevery": 0.1,
+            "markersize": 4.0}
+
+
+def _run_colors(count: int) -> list[Any]:
+    """One colour per run: the default cycle up to ten runs, evenly along viridis beyond."""
+    if count <= 10:
+        return [f"C{k}" for k in range(count)]
+    from matplotlib import colormaps
+
+    return [colormaps["viridis"](v) for v in np.linspace(0.0, 0.92, count)]
+
+
+def _key(label: str, color: Any, style: dict[str, Any]) -> Any:
+    """A legend entry (a line drawn nowhere) for a colour or a line style."""
+    from matplotlib.lines import Line2D
+
+    return Line2D([], [], color=color, label=label,
+                  **{k: v for k, v in style.items() if k != "markevery"})
+
+
+def _legend_below(ax: Axes, handles: list[Any]) -> None:
+    """The panel's legend under its axes (below the tick labels and the x label)."""
+    from matplotlib.transforms import offset_copy
+
+    ax.legend(handles=handles, loc="upper center", fontsize=7, frameon=False,
+              ncols=min(len(handles), 3), handlelength=2.6,
+              bbox_to_anchor=(0.5, 0.0),
+              bbox_transform=offset_copy(ax.transAxes, ax.figure, y=-_LEGEND_DROP,
+                                         units="points"))
+
+
 def plot_trajectory(results: AnyResult | Mapping[str, AnyResult], *,
                     state_labels: Sequence[str] | None = None,
                     states: Sequence[int] | None = None,
@@ -78,6 +122,10 @@ def plot_trajectory(results: AnyResult | Mapping[str, AnyResult], *,
     Returns
     -------
     Figure
+        With several results the colour is the result and the line style the
+        component (a figure legend of the results at the right, a legend of
+        the components under each panel, none over the data); one result's
+        components differ in colour and style.
         Panels: the states, the leader's and the follower's controls (drawn as
         steps, :math:`u_t` held over :math:`[t, t+1)`; with k followers all
         of theirs in the follower panel, labelled :math:`u^{F_j}`), then the
@@ -100,26 +148,61 @@ def plot_trajectory(results: AnyResult | Mapping[str, AnyResult], *,
     names = list(state_labels) if state_labels is not None else [f"x[{i}]" for i in range(n)]
     if len(names) != n:
         raise ValueError(f"state_labels has {len(names)} names for {n} states")
-    fig = _figure(4.0 * (3 + (positions is not None)), 3.4)
-    axes = fig.subplots(1, 3 + (positions is not None), squeeze=False)[0]
-    for label, res in runs.items():
-        t_x, t_u = np.arange(res.x.shape[0]), np.arange(res.u_leader.shape[0])
-        prefix = f"{label}: " if label else ""
-        for i in shown:
-            axes[0].plot(t_x, res.x[:, i], marker=".", label=f"{prefix}{names[i]}")
+    # each panel's components: (legend name, the values of a result), drawn in this order
+    followers = first.u_follower if isinstance(first.u_follower, list) else [first.u_follower]
+
+    def controls(who: str, get: Any, m: int) -> list[tuple[str, Any]]:
+        return [(f"${who}[{c}]$" if m > 1 else f"${who}$",
+                 lambda res, c=c: get(res)[:, c]) for c in range(m)]
+
+    def follower(res: Any, j: int) -> Any:
+        return res.u_follower[j] if isinstance(res.u_follower, list) else res.u_follower
+
+    panels: list[list[tuple[str, Any]]] = [
+        [(names[i], lambda res, i=i: res.x[:, i]) for i in shown],
+        controls("u^L", lambda res: res.u_leader, first.u_leader.shape[1]),
         # k followers (a list of controls): all in the follower panel, as u^{F_j}
-        followers = res.u_follower if isinstance(res.u_follower, list) else [res.u_follower]
-        drawn = [(axes[1], res.u_leader, "u^L")] + [
-            (axes[2], u, "u^F" if len(followers) == 1 else f"u^{{F_{j}}}")
-            for j, u in enumerate(followers)]
-        for ax, u, who in drawn:
-            for j in range(u.shape[1]):
-                part = f"[{j}]" if u.shape[1] > 1 else ""
-                ax.step(t_u, u[:, j], where="post", label=f"{prefix}${who}{part}$")
-        for who, (i, j) in (positions or {}).items():
-            line, = axes[3].plot(res.x[:, i], res.x[:, j], label=f"{prefix}{who}")
-            axes[3].plot(res.x[0, i], res.x[0, j], "o", color=line.get_color())
+        [entry for j, u in enumerate(followers) for entry in controls(
+            "u^F" if len(followers) == 1 else f"u^{{F_{j}}}",
+            lambda res, j=j: follower(res, j), u.shape[1])]]
+    if positions is not None:
+        panels.append([(who, lambda res, ij=ij: (res.x[:, ij[0]], res.x[:, ij[1]]))
+                       for who, ij in positions.items()])
+    rows = max(-(-len(p) // 3) for p in panels)  # legend rows under the fullest panel
+    fig = _figure(4.0 * len(panels) + 1.2 * (len(runs) > 1), 3.3 + 0.17 * rows)
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    # several runs: the colour is the run, the line style the component; one run: both
+    # are the component
+    colors = _run_colors(len(runs))
+    for p, (ax, components) in enumerate(zip(axes, panels)):
+        handles = []
+        for c, (name, values) in enumerate(components):
+            style = _style(c)
+            if p == 0 and style["marker"] is None:  # the states' times marked as points
+                style.update(marker=".", markevery=1)
+            for k, (label, res) in enumerate(runs.items()):
+                color = colors[k] if len(runs) > 1 else f"C{c % 10}"
+                prefix = f"{label}: " if label else ""
+                if p == 0:
+                    ax.plot(values(res), color=color, label=prefix + name, **style)
+                elif p < 3:
+                    u = values(res)
+                    ax.step(np.arange(u.shape[0]), u, where="post", color=color,
+                            label=prefix + name, **style)
+                else:
+                    px, py = values(res)
+                    ax.plot(px, py, color=color, label=prefix + name, **style)
+                    ax.plot(px[0], py[0], "o", color=color)
+            handles.append(_key(name, "black" if len(runs) > 1 else f"C{c % 10}", style))
+        _legend_below(ax, handles)
     _mark_updates(axes[:3], runs)
+    keys = [_key(label, color, {"ls": "-", "lw": 2.0})
+            for label, color in zip(runs, colors)] if len(runs) > 1 else []
+    if any(len(getattr(res, "update_times", [])) > 1 for res in runs.values()):
+        keys.append(_key("belief update", "gray", {"ls": ":", "lw": 1.0}))
+    if keys:
+        fig.legend(handles=keys, loc="outside right upper", fontsize=8, frameon=False,
+                   ncols=-(-len(keys) // 16))
     for ax, name in zip(axes, ("state $x_t$", "leader control $u^L_t$",
                                "follower control $u^F_t$")):
         ax.set_title(name)
@@ -129,10 +212,35 @@ def plot_trajectory(results: AnyResult | Mapping[str, AnyResult], *,
         axes[3].set_aspect("equal", adjustable="datalim")
     for ax in axes:
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
     if title:
         fig.suptitle(title)
     return fig
+
+
+#: The widest figure of :func:`plot_costs` (inches); more runs share it.
+_MAX_WIDTH = 12.0
+#: Width of a character per point of font size (inches): DejaVu Sans averages 0.6 em.
+_CHAR = 0.6 / 72
+#: Font sizes (points) of the run labels (matplotlib's default tick size) and the totals.
+_TICK_SIZE, _TOTAL_SIZE = 10.0, 9.0
+
+
+def _fits(texts: Sequence[str], size: float, slot: float) -> tuple[bool, int]:
+    """How texts of one font size go in slots of ``slot`` inches along the axis.
+
+    Level when the widest is narrower than ``slot``; else upright (90
+    degrees), where a text needs only its line height, and where even that is
+    more than ``slot``, on every k-th slot only.
+
+    Returns
+    -------
+    level : bool
+    every : int
+        The stride of the slots that get a text.
+    """
+    if max(len(t) for t in texts) * _CHAR * size < 0.9 * slot:
+        return True, 1
+    return False, int(np.ceil(1.4 * size / 72 / slot))
 
 
 def plot_costs(results: AnyResult | Mapping[str, AnyResult], *,
@@ -152,7 +260,10 @@ def plot_costs(results: AnyResult | Mapping[str, AnyResult], *,
     Returns
     -------
     Figure
-        One stacked bar per result, its total printed on top.
+        One stacked bar per result, its total printed on top.  The figure
+        widens with the results up to 12 inches; labels and totals that
+        would overlap level are set upright, and where even that does not
+        fit only every k-th result is labelled.
 
     Examples
     --------
@@ -166,7 +277,16 @@ def plot_costs(results: AnyResult | Mapping[str, AnyResult], *,
     ['b*', "b'"]
     """
     runs = _named(results)
-    fig = _figure(2.6 + 1.3 * len(runs), 3.4)
+    labels, totals = list(runs), [f"{res.leader_cost:.3f}" for res in runs.values()]
+    width = min(2.6 + 1.3 * len(runs), _MAX_WIDTH)
+    slot = (width - 2.3) / len(runs)  # inches a bar has (less the y label and the legend)
+    level, every = _fits(labels, _TICK_SIZE, slot)
+    level_totals, every_total = _fits(totals, _TOTAL_SIZE, slot)
+    every = max(every, every_total)  # a total is printed over each labelled bar
+    # upright labels take their length below the axes, upright totals theirs above the bars
+    drop = 0.0 if level else max(map(len, labels)) * _CHAR * _TICK_SIZE
+    rise = 0.0 if level_totals else max(map(len, totals)) * _CHAR * _TOTAL_SIZE + 0.1
+    fig = _figure(width, 3.4 + drop + rise)
     ax = fig.add_subplot()
     colors = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]
     labelled: set[str] = set()
@@ -183,12 +303,16 @@ def plot_costs(results: AnyResult | Mapping[str, AnyResult], *,
                    edgecolor="white", label=None if name in labelled else name)
             labelled.add(name)
             bottom += float(cost)
-        ax.text(x, bottom, f"{res.leader_cost:.3f}", ha="center", va="bottom", fontsize=9)
+        if x % every == 0:
+            ax.text(x, bottom, totals[x], ha="center", va="bottom", fontsize=_TOTAL_SIZE,
+                    rotation=0 if level_totals else 90)
     tops = [float(res.leader_cost) for res in runs.values()]
-    ax.set_xticks(range(len(runs)), list(runs))
+    ticks = list(range(0, len(runs), every))
+    ax.set_xticks(ticks, [labels[k] for k in ticks], rotation=0 if level else 90)
     ax.set_xlim(-0.6, len(runs) - 0.4)
     if all(np.isfinite(tops)) and min(tops) >= 0.0:  # room for the totals above the bars
-        ax.set_ylim(0.0, 1.12 * max(tops) or 1.0)
+        # the axes are about 2.4 inches high; upright totals take ``rise`` of them
+        ax.set_ylim(0.0, 1.12 * max(tops) * (2.4 + rise) / 2.4 or 1.0)
     ax.set_ylabel("leader cost")
     ax.set_title(title or "leader cost by segment")
     ax.grid(axis="y", alpha=0.3)
@@ -202,19 +326,57 @@ def _labels(summary: dict[str, Any]) -> tuple[list[str], list[str], list[str]]:
     return truths, list(block["lowest_cost_share"][truths[0]]), list(block["update_time"])
 
 
+#: Font size of a matrix cell's number (points).
+_CELL_SIZE = 11.0
+
+
+def _cell_width(values: Sequence[np.ndarray], fmt: str, policies: list[str]) -> float:
+    """Inches a matrix column needs for its numbers and its (level) policy label."""
+    widest = max(len(fmt.format(v)) for val in values for v in np.ravel(val))
+    return max(widest * _CHAR * _CELL_SIZE, max(map(len, policies)) * _CHAR * _TICK_SIZE) + 0.2
+
+
+def _matrix_figure(panels: int, cell: float, policies: list[str], truths: list[str],
+                   side: float) -> Figure:
+    """A figure for ``panels`` truth x policy matrices, at least the paper's size (Fig. 2)."""
+    width = panels * max(side, 2.6 + cell * len(policies)) + 1.0
+    return _figure(width, max(3.6, 2.5 + 0.45 * len(truths)))
+
+
 def _annotated_matrix(ax: Axes, values: np.ndarray, truths: list[str], policies: list[str],
                       color: np.ndarray, vmax: float, fmt: str, cmap: str) -> Any:
     image = ax.imshow(color, cmap=cmap, vmin=0.0, vmax=vmax, aspect="auto")
     for i in range(values.shape[0]):
         for j in range(values.shape[1]):
             dark = color[i, j] > 0.6 * vmax
-            ax.text(j, i, fmt.format(values[i, j]), ha="center", va="center", fontsize=11,
-                    color="white" if dark else "black")
+            ax.text(j, i, fmt.format(values[i, j]), ha="center", va="center",
+                    fontsize=_CELL_SIZE, color="white" if dark else "black")
     ax.set_xticks(range(len(policies)), policies)
     ax.set_yticks(range(len(truths)), [_NAMES.get(t, t) for t in truths])
     ax.set_xlabel("leader's BR belief (policy)")
     ax.set_ylabel("follower's true BR")
     return image
+
+
+def _tie_caption(fig: Figure, summary: dict[str, Any], info: str, truths: list[str],
+                 taus: list[str], what: str) -> None:
+    """The tie convention under a lowest-cost figure, with the number of tied runs.
+
+    A run in which several policies tie for the lowest cost counts as a win of
+    each (:func:`stackopt.metrics.lowest_cost_share`), so the shares of a truth
+    add up to more than 100 % exactly when some of its runs have a tie.
+    """
+    import textwrap
+
+    ties = summary[info]["ties"]
+    counts = ", ".join(f"{t} " + "/".join(str(ties[k][t]) for k in taus) for t in truths)
+    at = f" at τ = {'/'.join(taus)}" if len(taus) > 1 else ""
+    size = 8.0
+    line = int(0.9 * fig.get_figwidth() / (_CHAR * size))  # characters a line holds
+    fig.supxlabel(f"A tie (costs within {summary['tie_rtol']:g}, relative) counts for every "
+                  f"tied policy,\nso {what} can add up to more than 100 %.\n"
+                  + textwrap.fill(f"Runs with a tie{at}, of {summary['runs']}: {counts}.",
+                                  line), fontsize=size, color="0.25")
 
 
 def lowest_cost_matrix(summary: dict[str, Any], info: str) -> Figure:
@@ -229,17 +391,21 @@ def lowest_cost_matrix(summary: dict[str, Any], info: str) -> Figure:
     Returns
     -------
     Figure
-        The truth x policy matrix at the reference tau, cells annotated.
+        The truth x policy matrix at the reference tau, cells annotated; a
+        caption states the tie convention (a tie counts for every tied
+        policy, so a row can add up to more than 100 %) and the number of
+        runs with a tie for each truth.
     """
     truths, policies, _ = _labels(summary)
     table = summary[info]["lowest_cost_share"]
     values = np.array([[table[t][p] for p in policies] for t in truths])
-    fig = _figure(6.2, 3.6)
+    fig = _matrix_figure(1, _cell_width([values], "{:.1f} %", policies), policies, truths, 5.2)
     ax = fig.add_subplot()
     image = _annotated_matrix(ax, values, truths, policies, values, 100.0, "{:.1f} %", "Blues")
     fig.colorbar(image, ax=ax, label="% of runs with the lowest cost")
     ax.set_title(f"{_TITLES[info]}: % of runs with the lowest cost, "
                  f"τ = {summary['reference_tau']} (N = {summary['runs']})")
+    _tie_caption(fig, summary, info, truths, [str(summary["reference_tau"])], "a row")
     return fig
 
 
@@ -248,17 +414,28 @@ def _pct_label(value: float) -> str:
     return f"{value:.0f}" if value == round(value) else f"{value:.1f}"
 
 
+#: Font size of a bar's percentage (points); a bar narrower than that needs is unlabelled.
+_BAR_SIZE = 7.0
+#: The widest figure of :func:`update_time_bars` (inches); more bars share it.
+_MAX_BARS_WIDTH = 16.0
+
+
 def _bars(ax: Axes, update: dict[str, Any], truth: str, policies: list[str],
-          taus: list[str]) -> None:
+          taus: list[str], bar: float) -> None:
+    """One panel of grouped bars; ``bar`` is the inches a bar has, for its label."""
     width = 0.8 / len(policies)
     x = np.arange(len(taus))
+    texts = [_pct_label(update[k][truth][p]) for k in taus for p in policies]
+    level, every = _fits(texts, _BAR_SIZE, bar)
     for j, p in enumerate(policies):
         heights = [update[k][truth][p] for k in taus]
         bars = ax.bar(x + (j - (len(policies) - 1) / 2) * width, heights, width,
                       label=_NAMES.get(p, p), color=_COLORS.get(p))
-        ax.bar_label(bars, fmt=_pct_label, fontsize=7, padding=1)
+        if every == 1:  # labels that would overlap are left out: the y axis reads them
+            ax.bar_label(bars, fmt=_pct_label, fontsize=_BAR_SIZE, padding=1,
+                         rotation=0 if level else 90)
     ax.set_xticks(x, [f"τ = {k}" for k in taus])
-    ax.set_ylim(0, 112)
+    ax.set_ylim(0, 112 if level or every > 1 else 125)
     ax.set_ylabel("% of runs with the lowest cost")
     ax.set_title(f"true BR: {_NAMES.get(truth, truth)}")
     ax.grid(axis="y", alpha=0.3)
@@ -279,17 +456,22 @@ def update_time_bars(summary: dict[str, Any], info: str,
     Returns
     -------
     Figure
+        With the tie convention and the runs with a tie at each tau as caption.
     """
     all_truths, policies, taus = _labels(summary)
     chosen = ["A" if "A" in all_truths else all_truths[0]] if truths is None else truths
-    fig = _figure(9.0, 3.2 * len(chosen))
+    # a level label "100" needs about 0.18 inch a bar; beyond the widest figure bars narrow
+    width = min(_MAX_BARS_WIDTH, max(9.0, 2.4 + len(taus) * (0.18 * len(policies) + 0.3)))
+    fig = _figure(width, 3.2 * len(chosen))
     axes = fig.subplots(len(chosen), 1, squeeze=False)[:, 0]
+    bar = (width - 2.4) / len(taus) * 0.8 / len(policies)
     for ax, truth in zip(axes, chosen):
-        _bars(ax, summary[info]["update_time"], truth, policies, taus)
+        _bars(ax, summary[info]["update_time"], truth, policies, taus, bar)
     axes[0].legend(title="leader's belief", loc="upper left", bbox_to_anchor=(1.01, 1.0),
                    fontsize=8, frameon=False)
     fig.suptitle(f"{_TITLES[info]}: lowest-cost share for each re-planning period τ "
                  f"(N = {summary['runs']})")
+    _tie_caption(fig, summary, info, chosen, taus, "a group of bars")
     return fig
 
 
@@ -314,7 +496,8 @@ def excess_cost_matrices(summary: dict[str, Any]) -> Figure:
     values = [np.array([[summary[i]["excess_cost_pct"][t][p] for p in policies]
                         for t in truths]) for i in infos]
     vmax = max(float(np.log10(1.0 + v).max()) for v in values) or 1.0
-    fig = _figure(6.0 * len(infos) + 1.0, 3.6)
+    fig = _matrix_figure(len(infos), _cell_width(values, "{:.3f} %", policies), policies,
+                         truths, 6.0)
     axes = fig.subplots(1, len(infos), squeeze=False)[0]
     images = []
     for ax, info, val in zip(axes, infos, values):
