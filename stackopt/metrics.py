@@ -454,9 +454,9 @@ def report_markdown(summary: dict[str, Any], claims: Sequence[dict[str, Any]], *
         lines += ["## Figures", ""]
         for f in figures:
             lines.append(f"![{f}]({f})")
-            info = next((i for i, tag in (("open_loop", "fig2_"), ("feedback", "fig4_"))
-                         if f.startswith(tag) and i in summary), None)
-            if info is not None:  # the figure of the table with the ties, its note under it
-                lines += ["", _tie_note(summary, summary[info], ref, truths)]
+            tagged = {"fig2_": "open_loop", "fig4_": "feedback"}
+            of = next((i for tag, i in tagged.items() if f.startswith(tag)), "")
+            if of in summary:  # the figure of the table with the ties, its note under it
+                lines += ["", _tie_note(summary, summary[of], ref, truths)]
             lines.append("")
     return "\n".join(lines)

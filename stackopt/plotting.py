@@ -85,15 +85,14 @@ def _key(label: str, color: Any, style: dict[str, Any]) -> Any:
                   **{k: v for k, v in style.items() if k != "markevery"})
 
 
-def _legend_below(ax: Axes, handles: list[Any]) -> None:
+def _legend_below(fig: Figure, ax: Axes, handles: list[Any]) -> None:
     """The panel's legend under its axes (below the tick labels and the x label)."""
     from matplotlib.transforms import offset_copy
 
+    below = offset_copy(ax.transAxes, fig, y=-_LEGEND_DROP, units="points")
     ax.legend(handles=handles, loc="upper center", fontsize=7, frameon=False,
-              ncols=min(len(handles), 3), handlelength=2.6,
-              bbox_to_anchor=(0.5, 0.0),
-              bbox_transform=offset_copy(ax.transAxes, ax.figure, y=-_LEGEND_DROP,
-                                         units="points"))
+              ncols=min(len(handles), 3), handlelength=2.6, bbox_to_anchor=(0.5, 0.0),
+              bbox_transform=below)
 
 
 def plot_trajectory(results: AnyResult | Mapping[str, AnyResult], *,
@@ -194,7 +193,7 @@ def plot_trajectory(results: AnyResult | Mapping[str, AnyResult], *,
                     ax.plot(px, py, color=color, label=prefix + name, **style)
                     ax.plot(px[0], py[0], "o", color=color)
             handles.append(_key(name, "black" if len(runs) > 1 else f"C{c % 10}", style))
-        _legend_below(ax, handles)
+        _legend_below(fig, ax, handles)
     _mark_updates(axes[:3], runs)
     keys = [_key(label, color, {"ls": "-", "lw": 2.0})
             for label, color in zip(runs, colors)] if len(runs) > 1 else []

@@ -49,7 +49,11 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         Options every backend accepts: ``tol`` (the largest relative residual
         of an ``optimal`` result, default :data:`stackopt.residuals.DEFAULT_TOL`),
         ``max_iter`` (iterations of an iterative solver), ``verbose`` (print
-        the solver's log and :meth:`Result.summary`), ``warm_start`` (a
+        the solver's iteration log and :meth:`Result.summary`; what each
+        backend logs: the backends guide), ``progress`` (a tqdm progress bar
+        of the starts, the iterations on its postfix: None, the default, on a
+        terminal once the solve has run 2 s; True always; False never),
+        ``warm_start`` (a
         previous :class:`Result` of the same game to start from), and
         ``check_convexity`` (default True: a follower model whose stage or
         terminal cost is not convex in its own controls at a sampled point is
@@ -175,6 +179,11 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
                         f"must be True or False, got {check!r}")
     if getattr(impl, "checks_convexity", False):
         options["check_convexity"] = bool(check)
+    progress = options.pop("progress", None)
+    if progress is not None and not isinstance(progress, (bool, np.bool_)):
+        raise GameError(f"progress (whether a progress bar is shown) must be True, False "
+                        f"or None, got {progress!r}")
+    progress = None if progress is None else bool(progress)
     problem = game if isinstance(game, Bilevel) else None
     start = time.perf_counter()
     if problem is not None:
@@ -184,18 +193,19 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
                 follower_checks(impl).check(planned, x0, None, show_state=False)
             if getattr(impl, "plans_bilevel", False):
                 result = solve_from_starts(impl, game, None, info, None, tol, starts, seed,
-                                           options)
+                                           options, progress)
             else:
                 options["initial_guess"] = problem.guess(options.get("initial_guess"))
                 result = solve_from_starts(impl, planned, x0, info, None, tol, starts, seed,
-                                           options)
+                                           options, progress)
         except GameError as exc:
             raise GameError(rename(str(exc))) from None
     else:
         planned = game
         if check:
             follower_checks(impl).check(game, x0, belief)
-        result = solve_from_starts(impl, game, x0, info, belief, tol, starts, seed, options)
+        result = solve_from_starts(impl, game, x0, info, belief, tol, starts, seed, options,
+                                   progress)
     if result.status.ok:
         result.follower_optimality = FollowerChecks.optimality(planned, bool(check))
     if result.follower_optimality == "local" and result.follower_unique:

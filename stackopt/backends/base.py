@@ -1,8 +1,11 @@
-"""The backend protocol: what every solver backend provides."""
+"""The backend protocol and what backends share: options, starts, iteration log, progress bar."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -104,6 +107,109 @@ def sample_start(rng: np.random.Generator, center: FloatArray, lower: FloatArray
     hi = np.where(boxed, upper, np.minimum(upper, c + radius))
     lo, hi = np.where(np.isfinite(lo), lo, c), np.where(np.isfinite(hi), hi, c)
     return np.asarray(lo + (hi - lo) * rng.random(c.shape))
+
+
+class IterationLog:
+    """The iteration log of an iterative backend: a header, then one line per iteration.
+
+    Printed to ``sys.stdout`` (where IPOPT and Clarabel print theirs) only when
+    ``verbose``; with a progress bar on the terminal the lines go through
+    ``tqdm.write`` so that the two do not garble each other.  Each line also
+    updates the running progress bar's postfix (:func:`progress_bar`), so a
+    long single solve shows its iterations on the bar even when not verbose.
+
+    Parameters
+    ----------
+    title : str
+        What is iterated, e.g. ``"ilq: the leader's plan"``.
+    columns : sequence of str
+        The names of the values of a line, in order.
+    verbose : bool
+        Print; False only updates the progress bar.
+
+    Examples
+    --------
+    >>> log = IterationLog("demo", ("iter", "residual"), verbose=True)
+    >>> log(1, 0.25)
+    demo
+     iter     residual
+        1    2.500e-01
+    """
+
+    def __init__(self, title: str, columns: Sequence[str], verbose: bool) -> None:
+        self.title, self.columns, self.verbose = title, tuple(columns), bool(verbose)
+        self._titled = self._headed = False
+
+    def _cell(self, value: Any, column: str) -> str:
+        width = max(12, len(column))
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+            return f"{value!s:>{width}}"
+        if isinstance(value, (int, np.integer)):
+            return f"{int(value):>{max(5, len(column))}d}"
+        return f"{float(value):>{width}.3e}"
+
+    def note(self, text: str) -> None:
+        """A line of its own (a new start, a multiplier update), under the title."""
+        self._write(f"  {text}")
+
+    def __call__(self, *values: Any) -> None:
+        """One iteration's line: ``values`` in the order of ``columns``."""
+        cells = [self._cell(v, c) for v, c in zip(values, self.columns)]
+        bar = _BAR.get()
+        if bar is not None:
+            bar.set_postfix_str(", ".join(f"{c} {v.strip()}" for c, v in
+                                          zip(self.columns, cells)), refresh=False)
+            bar.update(0)  # redraws, once the bar's delay has passed
+        if not self._headed:
+            self._headed = True
+            self._write(" ".join(f"{c:>{len(cell)}}" for c, cell in zip(self.columns, cells)))
+        self._write(" ".join(cells))
+
+    def _write(self, line: str) -> None:
+        if not self.verbose:
+            return
+        if not self._titled:
+            self._titled = True
+            self._write(self.title)
+        bar = _BAR.get()
+        if bar is not None and not bar.disable:
+            bar.write(line, file=sys.stdout)
+        else:
+            print(line)
+
+
+#: The progress bar of the running solve (None: none), for :class:`IterationLog`.
+_BAR: ContextVar[Any] = ContextVar("stackopt_progress_bar", default=None)
+#: Seconds a solve runs before its progress bar appears: short solves show none.
+PROGRESS_DELAY = 2.0
+
+
+@contextmanager
+def progress_bar(total: int, description: str, progress: bool | None) -> Iterator[Any]:
+    """A tqdm bar over ``total`` units (a solve's starts), or None.
+
+    ``progress``: None shows the bar only on a terminal (tqdm's
+    ``disable=None``) and only once the solve has run
+    :data:`PROGRESS_DELAY` seconds; True always; False never.  Without tqdm
+    (the ``progress`` extra) there is no bar.  While it runs, the
+    :class:`IterationLog` lines of the backends update its postfix.
+    """
+    try:
+        from tqdm import tqdm
+    except ImportError:  # the optional "progress" extra
+        tqdm = None
+    if progress is False or tqdm is None:
+        yield None
+        return
+    bar = tqdm(total=total, desc=description, unit="start", leave=False,
+               disable=None if progress is None else False, file=sys.stderr,
+               delay=PROGRESS_DELAY if progress is None else 0.0)
+    token = _BAR.set(bar)
+    try:
+        yield bar
+    finally:
+        _BAR.reset(token)
+        bar.close()
 
 
 #: Options every backend accepts (:func:`stackopt.solve`).

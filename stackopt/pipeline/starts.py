@@ -20,6 +20,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from ..backends.base import progress_bar
 from ..result import Result, Status
 from ..strategy import warn
 from .realize import planned_leader_cost, realize
@@ -44,7 +45,8 @@ def _replay(caught: Sequence[warnings.WarningMessage]) -> None:
 
 
 def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, tol: float,
-                      starts: int, seed: int, options: dict[str, Any]) -> Result:
+                      starts: int, seed: int, options: dict[str, Any],
+                      progress: bool | None = None) -> Result:
     """Plan, choose by the leader's anticipated cost, realize and grade (module docstring).
 
     Parameters
@@ -62,6 +64,10 @@ def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, 
         Seed of the backend's random starts.
     options : dict
         The backend's options.
+    progress : bool or None
+        The progress bar (:func:`~stackopt.backends.base.progress_bar`, one
+        unit a start, the iterations of an iterative backend on its postfix):
+        None on a terminal once the solve has run 2 s, True always, False never.
 
     Returns
     -------
@@ -76,12 +82,28 @@ def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, 
     rounds_of = getattr(backend, "start_rounds", None)
     rounds: list[list[Start]] | None = None if rounds_of is None else rounds_of(
         game, x0, info=info, belief=belief, starts=starts, seed=seed, **options)
-    if rounds is None:
-        return realize(backend.plan(game, x0, info=info, belief=belief, **options), tol)
+    name = getattr(backend, "name", type(backend).__name__)
+    with progress_bar(1 if rounds is None else len(rounds[0]), f"{name} solve", progress) as bar:
+        if rounds is None:
+            result = realize(backend.plan(game, x0, info=info, belief=belief, **options), tol)
+            if bar is not None:
+                bar.update(1)
+            return result
+        return _from_rounds(backend, game, x0, info, belief, tol, seed, options, rounds,
+                            bar, name)
+
+
+def _from_rounds(backend: Any, game: Any, x0: Any, info: str, belief: Any, tol: float,
+                 seed: int, options: dict[str, Any], rounds: list[list[Start]],
+                 bar: Any, name: str) -> Result:
+    """:func:`solve_from_starts` over the backend's rounds of starts, ``bar`` ticked per plan."""
     failed_before: list[str] = []
     result: Result | None = None
     caught: list[warnings.WarningMessage] = []
-    for starts_of_round in rounds:
+    for number, starts_of_round in enumerate(rounds):
+        if bar is not None and number > 0:  # a fallback round: the bar counts its starts
+            bar.reset(total=len(starts_of_round))
+            bar.set_description(f"{name} solve: fallback {number}")
         plans = []
         for start in starts_of_round:
             with warnings.catch_warnings(record=True) as seen:
@@ -89,6 +111,8 @@ def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, 
                 plan = backend.plan(game, x0, info=info, belief=belief,
                                     **{**options, **start()})
             plans.append((plan, list(seen)))
+            if bar is not None:
+                bar.update(1)
         costs = [_planned(p) for p, _ in plans]
         # converged plans first, by anticipated cost; the order of the starts breaks ties
         order = sorted(range(len(plans)), key=lambda k: (

@@ -91,6 +91,7 @@ from ...games.player import PlayerModel
 from ...lq.response import not_unique
 from ...result import SolverStats, Status
 from ...strategy import Strategy
+from ..base import IterationLog
 from .checks import exact_convexity
 from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
 from .solver import (
@@ -113,6 +114,8 @@ FOLLOWERS_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e
 #: A response at a fixed plan counts as complementary (the penalty's answer kept) below
 #: this relative complementarity (:meth:`FollowersProblem.complementarity`).
 RESPONSE_COMPLEMENTARITY = 1e-10
+#: The columns of a homotopy step's log line (:meth:`FollowersProblem.homotopy`).
+HOMOTOPY_COLUMNS = ("step", "eps", "IPOPT status", "iterations")
 
 #: The smoothing of the Fischer-Burmeister response (mu s = delta), decreasing: started
 #: large, where the system is nearly the followers' unconstrained one (from delta = 1e-2
@@ -456,7 +459,7 @@ class FollowersProblem:
                 if self.mpcc else None)
 
     def homotopy(self, pval: FloatArray, schedule: Sequence[float],
-                 w0: FloatArray | None = None) -> Homotopy:
+                 w0: FloatArray | None = None, log: IterationLog | None = None) -> Homotopy:
         r"""IPOPT on the leader's NLP from ``w0`` (default 0); Scholtes' homotopy if an MPCC.
 
         For each :math:`\varepsilon` of ``schedule`` (one solve at 0 without
@@ -464,7 +467,7 @@ class FollowersProblem:
         each step warm-started from the previous solution and its multipliers
         (:attr:`warm_solver`).  A step that fails ends the homotopy at the
         previous one (kept: the checks grade it); a failed first step leaves
-        nothing solved.
+        nothing solved.  ``log`` gets a line per step (:data:`HOMOTOPY_COLUMNS`).
         """
         w = np.zeros(self.nw) if w0 is None else w0
         lam_g, lam_x = np.zeros(self.ncon), np.zeros(self.nw)
@@ -481,6 +484,8 @@ class FollowersProblem:
             out.iterations += int(stats.get("iter_count", 0))
             out.log.append({"eps": eps, "raw_status": step_raw,
                             "iterations": stats.get("iter_count")})
+            if log is not None:
+                log(k + 1, float(eps), step_raw, int(stats.get("iter_count", 0)))
             if not map_status(step_raw).ok:
                 if k == 0:
                     out.status, out.raw = map_status(step_raw), step_raw
@@ -611,7 +616,8 @@ class FollowersProblem:
         return out
 
     def plan(self, x0: FloatArray, beliefs: Any, cached: bool,
-             schedule: tuple[float, ...] = (), w0: FloatArray | None = None) -> Strategy:
+             schedule: tuple[float, ...] = (), w0: FloatArray | None = None,
+             homotopy_log: IterationLog | None = None) -> Strategy:
         """The leader's plan and the anticipated play, as a stacked :class:`Strategy`.
 
         Its ``leader_residuals`` are the leader NLP's KKT residuals
@@ -619,7 +625,8 @@ class FollowersProblem:
         path) and, in the general formulation, the believed followers' own
         (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
         rest: ``optimal`` means what it means with one follower.  ``w0``:
-        IPOPT's start (default 0; the equality-QP path's one solution needs none).
+        IPOPT's start (default 0; the equality-QP path's one solution needs none);
+        ``homotopy_log``: the homotopy's log (:meth:`homotopy`).
         """
         start = time.perf_counter()
         pval = self.parameters(x0, beliefs)
@@ -630,7 +637,7 @@ class FollowersProblem:
             w, _, residuals = solved
             raw, method = "kkt_solve", "followers_kkt_lu"
         else:
-            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE, w0)
+            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE, w0, homotopy_log)
             w, lam_g, lam_x, raw, log = run.w, run.lam_g, run.lam_x, run.raw, run.log
             method = "followers_kkt_ipopt"
             if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"

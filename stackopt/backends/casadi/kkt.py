@@ -118,6 +118,7 @@ from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result, SolverStats, Status
 from ...strategy import Strategy, verification_starts, warn
 from ..base import (
+    IterationLog,
     check_options,
     check_warm_start,
     lq_beliefs,
@@ -125,7 +126,7 @@ from ..base import (
     plan_lq_followers,
 )
 from .checks import exact_convexity
-from .followers import FollowersProblem, Homotopy
+from .followers import HOMOTOPY_COLUMNS, FollowersProblem, Homotopy
 from .nlp import OLGame, as_open_loop, bounded_followers_game, bounds_only, game_key, parametric
 from .response import OwnProblem, best_response_cost
 from .solver import (
@@ -378,7 +379,8 @@ class CasadiKKTBackend(LeaderStarts):
                 return self._plan_convex_followers(game, x0, info, belief, dict(
                     tol=tol, max_iter=max_iter, schedule=schedule,
                     solver_options=solver_options, warm_start=warm_start,
-                    check_convexity=bool(check_convexity), initial_guess=initial_guess))
+                    check_convexity=bool(check_convexity), initial_guess=initial_guess,
+                    verbose=verbose))
             if lq is None:
                 raise GameError(f"the casadi backend solves games with several followers "
                                 f"given as an LQGame, a ConvexGame or a NonlinearGame, got "
@@ -416,7 +418,9 @@ class CasadiKKTBackend(LeaderStarts):
                            [{"eps": 0.0, "raw_status": "equality_qp_kkt_solve", "iterations": 1}])
         else:
             run = prob.homotopy(pval, eps_list,
-                                self.initial_point(prob.layout, cgame, x0v, warm, initial_guess))
+                                self.initial_point(prob.layout, cgame, x0v, warm, initial_guess),
+                                IterationLog("casadi: the leader's KKT problem, by homotopy step",
+                                             HOMOTOPY_COLUMNS, verbose))
         method = ("kkt_mpcc_scholtes" if prob.mpcc else
                   "kkt_equality_qp" if exact is not None else "kkt_nlp")
         extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
@@ -536,6 +540,7 @@ class CasadiKKTBackend(LeaderStarts):
         opts: dict[str, Any] = {}
         if options["max_iter"] is not None:
             opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
+        opts.update(self.ipopt_options(None, bool(options["verbose"]), None))  # IPOPT's log
         opts.update(options["solver_options"] or {})
         # () is casadi.followers.FOLLOWERS_SCHEDULE (longer than the two-player default)
         schedule = (tuple(self._schedule(options["schedule"]))
@@ -568,7 +573,9 @@ class CasadiKKTBackend(LeaderStarts):
         # warm start (a nonlinear solve's cold start is a guess: see start_rounds)
         w0 = (None if warm is None and guess is None
               else self.initial_point(prob.layout, game, x0v, warm, guess))
-        strategy = prob.plan(x0v, weights(beliefs), cached, schedule, w0)
+        strategy = prob.plan(x0v, weights(beliefs), cached, schedule, w0, IterationLog(
+            "casadi: the leader's KKT problem of the followers, by homotopy step",
+            HOMOTOPY_COLUMNS, bool(options["verbose"])))
         planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
         truth, _ = problem(game.followers, truth_names)
         cuts = np.cumsum(ms)[:-1]

@@ -31,7 +31,7 @@ from ...residuals import DEFAULT_TOL
 from ...residuals.general import AffinePolicies
 from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy
-from ..base import check_warm_start, sample_start
+from ..base import IterationLog, check_warm_start, sample_start
 from .derivatives import (
     DynamicsDerivatives,
     FollowersDerivatives,
@@ -42,6 +42,7 @@ from .derivatives import (
 )
 from .iteration import (
     DEFAULT_MAX_ITER,
+    LOG_COLUMNS,
     STATUS_MAP,
     Iterate,
     IterationReport,
@@ -300,10 +301,13 @@ class ILQBackend:
             if warm is not None and np.all(np.isfinite(warm.x)) else None
         if warmed is None and options.get("initial_guess") is not None:
             warmed = guessed_start(stacked, x0v, options["initial_guess"])
+        verbose = bool(options.get("verbose"))
         report, tried = iterate_from_starts(
             problem, stacked, x0v, warmed, tol=tol, max_iter=int(max_iter),
             multipliers=None if warmed is None or warm is None
-            else warm_multipliers(warm, problem))
+            else warm_multipliers(warm, problem),
+            log=IterationLog("ilq: the leader's policy against the belief", LOG_COLUMNS,
+                             verbose))
         _refuse_if_not_unique(report, "believed")
         it = report.last
         stats = SolverStats(self.name, method="iterated_lq", raw_status=report.outcome,
@@ -341,7 +345,9 @@ class ILQBackend:
         def respond(pol: AffinePolicies) -> tuple[Any, ...]:
             rep = iterate(true_problem, stacked, x0v, it.x, it.u_leader, it.u_follower,
                           tol=tol, max_iter=int(max_iter),
-                          leader=(pol.K_leader, pol.k_leader), roles=("follower",))
+                          leader=(pol.K_leader, pol.k_leader), roles=("follower",),
+                          log=IterationLog("ilq: the TRUE followers' response", LOG_COLUMNS,
+                                           verbose))
             true_mults[0] = rep.multipliers
             responded[0] = rep.last
             _refuse_if_not_unique(rep, "TRUE", (pol.K_leader, pol.k_leader))

@@ -65,6 +65,7 @@ from ...lq.affine import AffineFSE, LQApproximation, NotConvexError, fse_affine
 from ...residuals import relative
 from ...residuals.general import AffinePolicies
 from ...result import Status
+from ..base import IterationLog
 from .derivatives import Multipliers, Problem, StackedGame
 
 FloatArray = NDArray[np.float64]
@@ -80,6 +81,8 @@ STATUS_MAP = {"converged": Status.OPTIMAL, "max_iter": Status.USER_LIMIT,
 STALL_ITERATIONS = 25
 
 DEFAULT_MAX_ITER = 200
+#: The columns of an iteration's log line (:func:`iterate`).
+LOG_COLUMNS = ("iter", "measure", "merit", "step", "regularization")
 #: Step halvings of the line search before the smallest step is taken anyway.
 LINE_SEARCH_STEPS = 12
 
@@ -226,7 +229,8 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
             leader: tuple[FloatArray, FloatArray] | None = None,
             roles: tuple[str, ...] = ("leader", "follower"),
             merit: str = "costs",
-            multipliers: dict[str, Multipliers] | None = None) -> IterationReport:
+            multipliers: dict[str, Multipliers] | None = None,
+            log: IterationLog | None = None) -> IterationReport:
     """Iterated LQ to the fixed point, inside an augmented-Lagrangian loop on the constraints.
 
     Parameters
@@ -251,6 +255,11 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
     multipliers : dict, optional
         The augmented-Lagrangian state to start from (a warm start's: its
         multipliers and penalty); default none and the initial penalty.
+    log : IterationLog, optional
+        Gets a line per iteration (:data:`LOG_COLUMNS`: the LQ solves so far,
+        the fixed-point measure, the line search's steps merit, the step taken
+        -- ``alpha``, or ``"accel"`` for the Anderson-mixed step -- and the
+        regularization) and a note at each active-set step and multiplier update.
 
     Returns
     -------
@@ -302,6 +311,8 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
                 clamps += 1
                 for r in active:
                     mults[r] = _clamped(problem, it, r, mults[r])
+                if log is not None:
+                    log.note("stalled: the rows at their bounds held (active-set step)")
                 record, since = float("inf"), 0
                 mixing.reset()
                 try:
@@ -319,6 +330,8 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
                                                problem.dyn.roller, target)
                 if step is not None:
                     it = step
+                    if log is not None:
+                        log(count, it.measure, _merit(it), "accel", it.regularization)
                     continue
             else:
                 # the mixing history holds pairs (trajectory, its full step) of the local
@@ -351,6 +364,9 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
                 return IterationReport(it, "diverged", count, mults, violation, history)
             it = accepted if accepted is not None else best
             merits.append(_merit(it))
+            if log is not None:
+                log(count, it.measure, merits[-1], alpha if accepted is not None else "best",
+                    it.regularization)
         if not active:
             return IterationReport(it, outcome, count, mults, 0.0, history)
         violation = max(problem.violation(it.x, it.u_leader, it.u_follower, r) for r in active)
@@ -361,6 +377,9 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
                     float(np.max(np.abs(it.u_follower), initial=0.0)))
         if violation / scale <= target and slack <= target:
             return IterationReport(it, "converged", count, mults, violation, history)
+        if log is not None:
+            log.note(f"multipliers updated: violation {violation:.3e}, "
+                     f"complementarity {slack:.3e}")
         for r in active:
             g, h = problem.players[r].constraints(it.x, it.u_leader, it.u_follower)
             mults[r] = mults[r].update(g, h)

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from ...exceptions import GameError
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result
-from ..base import COMMON_OPTIONS, check_options
+from ..base import COMMON_OPTIONS, IterationLog, check_options
 from .derivatives import Multipliers, Problem, StackedGame
 from .iteration import DEFAULT_MAX_ITER, IterationReport, iterate
 
@@ -29,7 +29,8 @@ FloatArray = NDArray[np.float64]
 def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
                         warm: tuple[FloatArray, FloatArray, FloatArray] | None, *,
                         tol: float, max_iter: int,
-                        multipliers: dict[str, Multipliers] | None = None
+                        multipliers: dict[str, Multipliers] | None = None,
+                        log: IterationLog | None = None
                         ) -> tuple[IterationReport, list[str]]:
     """:func:`iterate` from each start in turn until one converges, within one budget.
 
@@ -39,7 +40,8 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
     fixed point an iteration reaches depends on where it starts).  ``game``'s
     follower controls stack the followers' (``m_follower`` their total).
     ``multipliers`` (a warm start's augmented-Lagrangian state) start the
-    iteration from ``warm``; the other starts begin with none.
+    iteration from ``warm``; the other starts begin with none.  ``log`` gets a
+    note at each start and the lines of its iterations (:func:`iterate`).
 
     Returns
     -------
@@ -59,21 +61,28 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
             else None
 
     # each start is built only when the ones before it did not converge
-    starts: list[tuple[Any, str, Any]] = [(lambda: hold, "costs", None),
-                                          (rolled, "costs", None),
-                                          (lambda: hold, "steps", None)]
+    starts: list[tuple[Any, str, Any, str]] = [
+        (lambda: hold, "costs", None, "the initial state held"),
+        (rolled, "costs", None, "the rollout of zero controls"),
+        (lambda: hold, "steps", None, "the initial state held")]
     if warm is not None:
-        starts.insert(0, (lambda w=warm: w, "costs", multipliers))
+        starts.insert(0, (lambda w=warm: w, "costs", multipliers, "the warm start"))
     spent, tried = 0, []
-    for build, merit, previous in starts:
+    for build, merit, previous, what in starts:
         begin = build()
         if begin is None:
             continue
         x, uL, uF = begin
+        if log is not None:
+            log.note(f"start from {what}, merit {merit!r}")
         report = iterate(problem, game, x0, x, uL, uF, tol=tol,
-                         max_iter=max_iter - spent, merit=merit, multipliers=previous)
+                         max_iter=max_iter - spent, merit=merit, multipliers=previous,
+                         log=log)
         spent += report.iterations
         tried.append(report.outcome)
+        if log is not None:
+            log.note(f"{report.outcome} after {report.iterations} iterations, "
+                     f"measure {report.last.measure:.3e}")
         if report.outcome == "converged" or spent >= max_iter:
             break
     report.iterations = spent
