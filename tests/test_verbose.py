@@ -117,3 +117,19 @@ def test_progress_must_be_a_bool_or_none() -> None:
 def test_progress_bar_is_nothing_when_off() -> None:
     with progress_bar(3, "x", False) as bar:
         assert bar is None
+
+
+@pytest.mark.casadi
+def test_casadi_verbose_on_several_followers(capsys: pytest.CaptureFixture[str]) -> None:
+    from test_followers_general import _unicycles
+
+    game, x0, _ = _unicycles()
+    so.solve(game, x0, backend="casadi", info="open_loop")
+    assert capsys.readouterr() == ("", "")
+    res = so.solve(game, x0, backend="casadi", info="open_loop", verbose=True)
+    out = capsys.readouterr().out
+    assert "This is Ipopt version" in out
+    assert "casadi: the leader's KKT problem of the followers, by homotopy step" in out
+    steps = [line.split() for line in out.splitlines()
+             if len(line.split()) == 4 and line.split()[0].isdigit()]
+    assert len(steps) == len(res.stats.extra["homotopy"])
