@@ -3,25 +3,40 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, overload
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from .backends import REGISTRY, Backend, available_backends, get_backend
 from .exceptions import GameError
-from .games.bilevel import Bilevel, bilevel_result, rename
-from .games.validation import check_int
+from .games.bilevel import Bilevel, BilevelResult, bilevel_result, game_warm_start, rename
+from .games.lqgame import LQGame
+from .games.validation import check_flag, check_int, register_game_check
 from .pipeline.follower_checks import FollowerChecks
 from .pipeline.starts import solve_from_starts
 from .residuals import DEFAULT_TOL, check_tol
-from .result import Result
+from .result import Problem, Result
 
 INFOS = ("open_loop", "feedback")
 
 
+@overload
+def solve(game: Bilevel, x0: None = None, info: str = "open_loop",
+          backend: str | Backend | None = None, belief: None = None,
+          **options: Any) -> BilevelResult: ...
+
+
+@overload
 def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
-          backend: str | Backend | None = None, belief: Any = None, **options: Any) -> Result:
+          backend: str | Backend | None = None, belief: Any = None,
+          **options: Any) -> Result: ...
+
+
+def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
+          backend: str | Backend | None = None, belief: Any = None,
+          **options: Any) -> Result | BilevelResult:
     """Solve a Stackelberg game: the leader plans under ``belief``, the follower plays its BR.
 
     Parameters
@@ -113,8 +128,12 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
 
         game.check_beliefs(belief)
         single = None if belief is None else belief[0]
-        return follower_lists(solve(game.single_follower(), x0, info, backend, single,
-                                    **options))
+        listed = follower_lists(solve(game.single_follower(), x0, info, backend, single,
+                                      **options))
+        if listed.problem is not None:
+            listed.problem = Problem(game, listed.problem.x0, info, belief,
+                                     listed.problem.backend, listed.problem.options)
+        return listed
 
     if isinstance(game, Bilevel):
         if x0 is not None:
@@ -144,6 +163,10 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         else:
             installed = ", ".join(available_backends())
             hint = f"; no installed backend accepts it (installed: {installed})"
+        if isinstance(game, Bilevel):
+            reason = getattr(impl, "refusal", lambda *_: None)(game, info)
+            raise GameError(f"backend {impl.name!r} cannot solve this Bilevel problem"
+                            f"{': ' + reason if reason else ''}{hint}")
         several = getattr(game, "n_followers", 1)
         what = f" with {several} followers" if several > 1 else ""
         raise GameError(
@@ -151,6 +174,94 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
             f"info={info!r}{hint}"
         )
     return _plan_and_realize(impl, game, x0, info, belief, options)
+
+
+@dataclass
+class GameCheck:
+    """What :meth:`game.check() <stackopt.LQGame.check>` checked, and what a solve can promise.
+
+    Attributes
+    ----------
+    kind : str
+        The game's type (``"LQGame"``, ``"ConvexGame"``, ``"NonlinearGame"``, ``"Bilevel"``).
+    followers : int
+        The number of followers.
+    convexity : {"sampled", "exact"}
+        How the followers' convexity in their own controls was established:
+        ``"sampled"`` (a model of functions, tested at seeded points by
+        :class:`~stackopt.pipeline.follower_checks.FollowerChecks`) or
+        ``"exact"`` (quadratic data, positive definite by construction).
+    follower_optimality : {"global", "local"}
+        What a successful solve certifies the followers' responses to be
+        (``"local"`` through nonlinear dynamics), as
+        :attr:`stackopt.Result.follower_optimality`.
+    backends : dict of str to list of str
+        Per information structure, the installed backends that accept the
+        game (a Bilevel problem: ``"static"`` only).
+    """
+
+    kind: str
+    followers: int
+    convexity: str
+    follower_optimality: str
+    backends: dict[str, list[str]] = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        solvers = "; ".join(f"{info}: {', '.join(names) or 'none installed'}"
+                            for info, names in self.backends.items())
+        return (f"{self.kind} with {self.followers} follower(s): well-posed; convexity "
+                f"{self.convexity}, responses certified {self.follower_optimality}; "
+                f"backends {solvers}")
+
+
+def check_game(game: Any, x0: Any = None, belief: Any = None) -> GameCheck:
+    """The checks :func:`solve` runs before any backend, without solving (``game.check()``).
+
+    The follower models the solve would use are checked convex in their own
+    controls (:meth:`FollowerChecks.check`, centred on ``x0``, default zeros),
+    the belief and ``x0`` validated as :func:`solve` does, and for an LQ game
+    with several followers their Nash response's uniqueness is checked, for
+    the TRUE followers and the believed ones (the open-loop sweep
+    :func:`~stackopt.lq.response.followers_riccati`).
+
+    Raises
+    ------
+    GameError
+        As :func:`solve` would (e.g. a follower not convex in its own
+        controls, a malformed ``x0`` or ``belief``, a non-unique Nash response).
+    """
+    from .lq.algebra import NASH_RCOND
+    from .lq.response import followers_riccati, not_unique
+
+    checks = FollowerChecks()
+    if isinstance(game, Bilevel):
+        try:
+            checks.check(game.game, game.x0, None, show_state=False)
+        except GameError as exc:
+            raise GameError(rename(str(exc))) from None
+        planned, infos, beliefs = game.game, {"static": "open_loop"}, ()
+    else:
+        x0v = game.check_x0(np.zeros(game.n) if x0 is None else x0)
+        beliefs = game.check_beliefs(belief)
+        checks.check(game, x0v, belief)
+        if isinstance(game, LQGame) and game.n_followers > 1:
+            for who, models in (("true", game.followers), ("believed", beliefs)):
+                ric = followers_riccati(game, models)
+                if not ric.rcond >= NASH_RCOND:
+                    raise not_unique(who, f"at stage {ric.worst} (open loop)", ric.rcond)
+        planned, infos = game, {info: info for info in INFOS}
+    exact = isinstance(planned, LQGame) or all(
+        m.quadratic is not None for m in (*planned.followers, *beliefs))
+    return GameCheck(
+        kind=type(game).__name__, followers=getattr(planned, "n_followers", 1),
+        convexity="exact" if exact else "sampled",
+        follower_optimality=FollowerChecks.optimality(planned, True),
+        backends={label: [name for name in available_backends()
+                          if get_backend(name).accepts(game, info)]
+                  for label, info in infos.items()})
+
+
+register_game_check(check_game)
 
 
 def follower_checks(impl: Backend) -> FollowerChecks:
@@ -163,31 +274,30 @@ def follower_checks(impl: Backend) -> FollowerChecks:
 
 
 def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
-                      options: dict[str, Any]) -> Result:
+                      options: dict[str, Any]) -> Any:
     """The backend's plan(s), the chosen one realized and graded, timed, printed if verbose.
 
     A :class:`~stackopt.Bilevel` problem is planned as its one-stage game
     (in the problem's names), unless the backend plans Bilevel problems
     itself (``impl.plans_bilevel``, the qp backend's substituted QP).
     """
+    given = dict(options)
     tol = check_tol(options.get("tol", DEFAULT_TOL))
     starts = check_int(options.pop("starts"), "starts", 1) if "starts" in options else 1
     seed = check_int(options.pop("seed"), "seed", 0) if "seed" in options else 0
-    check = options.pop("check_convexity", True)
-    if not isinstance(check, (bool, np.bool_)):
-        raise GameError(f"check_convexity (whether the followers' convexity is checked) "
-                        f"must be True or False, got {check!r}")
+    check = check_flag(options.pop("check_convexity", True), "check_convexity",
+                       "whether the followers' convexity is checked")
     if getattr(impl, "checks_convexity", False):
         options["check_convexity"] = bool(check)
-    progress = options.pop("progress", None)
-    if progress is not None and not isinstance(progress, (bool, np.bool_)):
-        raise GameError(f"progress (whether a progress bar is shown) must be True, False "
-                        f"or None, got {progress!r}")
-    progress = None if progress is None else bool(progress)
+    progress = options.pop("progress", None)  # None: a bar on a terminal, for long solves
+    if progress is not None:
+        progress = check_flag(progress, "progress", "whether a progress bar is shown")
     problem = game if isinstance(game, Bilevel) else None
     start = time.perf_counter()
     if problem is not None:
         planned, x0 = problem.game, problem.x0
+        if "warm_start" in options:
+            options["warm_start"] = game_warm_start(options["warm_start"], problem)
         try:
             if check:
                 follower_checks(impl).check(planned, x0, None, show_state=False)
@@ -210,9 +320,12 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
         result.follower_optimality = FollowerChecks.optimality(planned, bool(check))
     if result.follower_optimality == "local" and result.follower_unique:
         result.follower_unique = None  # a merely local response is never certified unique
+    out: Result | BilevelResult = result
+    result.problem = Problem(game, None if problem is not None else x0, info, belief,
+                             impl.name, given)
     if problem is not None:
-        result = bilevel_result(result)
-    result.stats.solve_time = time.perf_counter() - start
+        out = bilevel_result(result)
+    out.stats.solve_time = time.perf_counter() - start
     if options.get("verbose"):
-        print(result.summary())
-    return result
+        print(out.summary())
+    return out

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from .exceptions import GameError
+from .exceptions import GameError, one_line
 
 
 def as_sx(value: Any, what: str, kind: str) -> Any:
@@ -50,7 +50,7 @@ def call_on_symbols(fn: Callable[..., Any], what: str, *args: Any) -> Any:
     except GameError:
         raise
     except Exception as exc:  # a user function failing on symbols is a game fault
-        raise GameError(f"{what} failed on CasADi symbols: {type(exc).__name__}: {exc}") from exc
+        raise GameError(f"{what} failed on CasADi symbols: {one_line(exc)}") from exc
 
 
 def next_state(game: Any, x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:

@@ -110,8 +110,10 @@ def test_multistart_progress_bar(capsys: pytest.CaptureFixture[str]) -> None:
 def test_progress_must_be_a_bool_or_none() -> None:
     prob = get("appendix_b")
     with pytest.raises(GameError, match=r"progress \(whether a progress bar is shown\) "
-                                        r"must be True, False or None, got 'yes'"):
+                                        r"must be True or False, got 'yes'"):
         so.solve(prob.game, prob.x0, progress="yes")
+    with pytest.raises(GameError, match="did you mean 'progress'"):
+        so.solve(prob.game, prob.x0, progres=True)
 
 
 def test_progress_bar_is_nothing_when_off() -> None:

@@ -119,6 +119,7 @@ from ...result import Result, SolverStats, Status
 from ...strategy import Strategy, verification_starts, warn
 from ..base import (
     IterationLog,
+    check_max_iter,
     check_options,
     check_warm_start,
     lq_beliefs,
@@ -371,8 +372,10 @@ class CasadiKKTBackend(LeaderStarts):
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
         """
-        check_options(self.name, options, ("check_convexity", "schedule", "solver_options",
-                                           "initial_guess", "second_order_restarts"))
+        check_options(self.name, {**options, "tol": tol, "max_iter": max_iter,
+                                  "verbose": verbose},
+                      ("check_convexity", "schedule", "solver_options", "initial_guess",
+                       "second_order_restarts"))
         if getattr(game, "has_follower_sequence", False):
             lq = lq_followers_game(game)
             if lq is None and isinstance(game, (ConvexGame, NonlinearGame)):
@@ -456,7 +459,7 @@ class CasadiKKTBackend(LeaderStarts):
                 return again
             extra["second_order_restarts"] = restarts
         stats.solve_time = time.perf_counter() - start
-        return strategy.realized_by("convex", cgame, x0v, belief=bmodel,
+        return strategy.realized_by("convex", cgame, x0v, beliefs=(bmodel,),
                                     respond=self.responder(cgame, check_convexity, opts))
 
     def _second_order_restart(self, game: Any, x0: ArrayLike, cgame: OLGame,
@@ -502,7 +505,7 @@ class CasadiKKTBackend(LeaderStarts):
             plans(game, options["initial_guess"])
         opts: dict[str, Any] = {}
         if options["max_iter"] is not None:
-            opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
+            opts["max_iter"] = check_max_iter(options["max_iter"])
         opts.update(options["solver_options"] or {})
 
         def plan(game: LQGame, x0v: FloatArray, beliefs: tuple[Any, ...]) -> Strategy:
@@ -539,7 +542,7 @@ class CasadiKKTBackend(LeaderStarts):
         guess = options["initial_guess"]
         opts: dict[str, Any] = {}
         if options["max_iter"] is not None:
-            opts["max_iter"] = check_int(options["max_iter"], "max_iter", 1)
+            opts["max_iter"] = check_max_iter(options["max_iter"])
         opts.update(self.ipopt_options(None, bool(options["verbose"]), None))  # IPOPT's log
         opts.update(options["solver_options"] or {})
         # () is casadi.followers.FOLLOWERS_SCHEDULE (longer than the two-player default)
@@ -578,15 +581,14 @@ class CasadiKKTBackend(LeaderStarts):
             HOMOTOPY_COLUMNS, bool(options["verbose"])))
         planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
         truth, _ = problem(game.followers, truth_names)
-        cuts = np.cumsum(ms)[:-1]
 
-        def nash(u_leader: FloatArray, x0: FloatArray) -> Any:
+        def nash(u_leader: FloatArray, x0: FloatArray, _guess: FloatArray | None) -> Any:
             pval = truth.parameters(x0, weights(game.followers))
             if planned_truth and strategy.x is not None and strategy.u_follower is not None:
                 # The leader planned against the TRUE followers: the anticipated play is
                 # their Nash response (checked follower by follower by the pipeline).
-                return (strategy.x, list(np.split(strategy.u_follower, cuts, axis=1)),
-                        strategy.status, truth.follower_residuals(prob.last_plan, pval),
+                return (strategy.x, strategy.u_follower, strategy.status,
+                        truth.follower_residuals(prob.last_plan, pval),
                         {"raw_status": "anticipated"})
             x, uF, raw, comp = truth.respond(x0, weights(game.followers), u_leader,
                                              strategy.u_follower, strategy.x)
@@ -594,8 +596,7 @@ class CasadiKKTBackend(LeaderStarts):
                 truth.check_convexity(truth.last_response, pval)
             checked = {"followers_complementarity": comp}
             checked.update(truth.follower_residuals(truth.last_response, pval))
-            return (x, list(np.split(uF, cuts, axis=1)), map_status(raw), checked,
-                    {"raw_status": raw})
+            return x, uF, map_status(raw), checked, {"raw_status": raw}
 
         own = truth.own_problems  # built once per TRUE followers' problem, kept with it
 
@@ -624,7 +625,8 @@ class CasadiKKTBackend(LeaderStarts):
             return cost, map_status(raw)
 
         strategy.stats.solve_time = time.perf_counter() - start
-        return strategy.realized_by("convex", game, x0v, nash=nash, best=best)
+        return strategy.realized_by("convex", game, x0v, beliefs=beliefs, respond=nash,
+                                    best=best)
 
     @staticmethod
     def _schedule(schedule: Sequence[float] | None) -> list[float]:
