@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
 import os
+import pkgutil
 import re
 import sys
 from pathlib import Path
@@ -14,6 +16,7 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 
 import stackopt  # noqa: E402
+from stackopt.backends import capability_table  # noqa: E402
 
 project = "stackopt"
 author = "the stackopt developers"
@@ -37,12 +40,46 @@ for script in sorted((ROOT / "notebooks").glob("*.py")):
     target = EXAMPLES / f"{script.stem}.ipynb"
     jupytext.write(jupytext.read(script), target)
 
-exclude_patterns = ["_build", "Thumbs.db", ".DS_Store", "jupyter_execute"]
+# Which backend solves which game, asked of the backends (stackopt.backends.capability_table):
+# the backends guide includes it, tests/test_readme.py holds the README's copy to it.
+(HERE / "generated").mkdir(exist_ok=True)
+(HERE / "generated" / "capabilities.md").write_text(capability_table())
+
+exclude_patterns = ["_build", "Thumbs.db", ".DS_Store", "jupyter_execute", "generated/*.md"]
 templates_path = ["_templates"]
 source_suffix = {".rst": "restructuredtext", ".md": "myst-nb", ".ipynb": "myst-nb"}
 
 # -- API reference: autosummary walks the package, so a new function gets a page
 autosummary_generate = True
+
+
+def _canonical_names() -> dict[str, str]:
+    """``module.name`` -> canonical name of every public object also listed elsewhere.
+
+    A class or function exported by several modules' ``__all__`` (``stackopt.Bilevel``,
+    defined in ``stackopt.games.bilevel``) gets one page, under the shortest public
+    name that exports it; the other listings are skipped by the module template.
+    """
+    homes: dict[int, list[str]] = {}
+    modules = ["stackopt"] + [m.name for m in pkgutil.walk_packages(stackopt.__path__, "stackopt.")
+                              if not any(p.startswith("_") for p in m.name.split("."))]
+    for modname in modules:
+        module = importlib.import_module(modname)
+        defined = [name for name, obj in vars(module).items()
+                   if not name.startswith("_") and getattr(obj, "__module__", None) == modname]
+        for name in dict.fromkeys([*getattr(module, "__all__", ()), *defined]):
+            obj = getattr(module, name)
+            if callable(obj):
+                homes.setdefault(id(obj), []).append(f"{modname}.{name}")
+    canonical = {}
+    for names in homes.values():
+        names.sort(key=lambda full: (full.count("."), full))
+        canonical.update({name: names[0] for name in names[1:]})
+    return canonical
+
+
+# the module template lists an object on its canonical page only, and links it elsewhere
+autosummary_context = {"canonical": _canonical_names()}
 autosummary_imported_members = False
 autosummary_ignore_module_all = False  # the top-level page lists stackopt.__all__
 autodoc_default_options = {"member-order": "bysource"}
@@ -73,22 +110,28 @@ html_theme_options = {
 html_static_path: list[str] = []
 
 
-# -- autosummary cuts a docstring's summary at the first ". "; inside an inline
-# literal of the first line (``start .. stop-1``, ``--info ... --tau``) that cut
-# leaves the literal open and docutils warns.  A word joiner after such a period
-# (invisible) keeps the sentence whole; only those first-line literals change.
+# -- autosummary cuts a docstring's summary at the first ". " that leaves valid
+# markup (it knows only "e.g.", "i.e." and "et al."): after the paper's
+# abbreviations ("App. B", "Sec. V-D", "Figs. 2") and inside an inline literal
+# (``start .. stop-1``) that cut is wrong.  A word joiner after such a period
+# (invisible, not a space) keeps the sentence whole; only the first paragraph,
+# the summary, changes.
 _LITERAL = re.compile(r"``.+?``")
+_ABBREVIATION = re.compile(r"(?<![\w.])(App|Sec|Secs|Def|Prop|Fig|Figs|eq|Eq|s\.t)\.(?=\s|$)")
 
 
-def _keep_literals_whole(app: object, what: str, name: str, obj: object, options: object,
-                         lines: list[str]) -> None:
+def _keep_summary_whole(app: object, what: str, name: str, obj: object, options: object,
+                        lines: list[str]) -> None:
     first = next((i for i, line in enumerate(lines) if line.strip()), None)
-    if first is not None:
-        lines[first] = _LITERAL.sub(lambda m: re.sub(r"\.(?=\s)", ".\u2060", m.group(0)),
-                                    lines[first])
+    if first is None:
+        return
+    end = next((i for i in range(first, len(lines)) if not lines[i].strip()), len(lines))
+    for i in range(first, end):
+        line = _LITERAL.sub(lambda m: re.sub(r"\.(?=\s|$)", ".\u2060", m.group(0)), lines[i])
+        lines[i] = _ABBREVIATION.sub("\\1.\u2060", line)
 
 
 def setup(app: object) -> None:  # noqa: D103
     # before numpydoc (priority 500) reshapes the docstring
-    app.connect("autodoc-process-docstring", _keep_literals_whole,  # type: ignore[attr-defined]
+    app.connect("autodoc-process-docstring", _keep_summary_whole,  # type: ignore[attr-defined]
                 priority=400)

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .backends import REGISTRY, Backend, available_backends, get_backend
+from .backends import REGISTRY, Backend, available_backends, get_backend, solvers_of
 from .exceptions import GameError
 from .games.bilevel import Bilevel, bilevel_result, rename
 from .games.validation import check_int
@@ -39,7 +39,9 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
     backend : str or Backend, optional
         A registry name (see :func:`available_backends`) or a backend instance;
         default None: the first installed backend, in registry order
-        (``lq``, ``casadi``, ``qp``), that accepts the game under ``info``.
+        (``lq``, ``ilq``, ``casadi``, ``qp``), that accepts the game under
+        ``info``; which backend accepts which game is
+        :func:`stackopt.backends.capabilities`.
     belief : optional
         The follower model the leader optimizes against, of the same kind as
         ``game.follower``; default None: the true follower.  For a game with
@@ -127,19 +129,21 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         backend = next((name for name, entry in REGISTRY.items()
                         if entry.installed() and get_backend(name).accepts(game, info)), None)
         if backend is None:
+            solvers = solvers_of(game)
             raise GameError(f"no installed backend can solve this {type(game).__name__} with "
-                            f"info={info!r} (installed: {', '.join(available_backends())})")
+                            f"info={info!r} (installed: {', '.join(available_backends())})"
+                            + (f"; {solvers}" if solvers else ""))
         return _plan_and_realize(get_backend(backend), game, x0, info, belief, options)
     impl = get_backend(backend)
     if not impl.accepts(game, info):
         able = [name for name in available_backends() if get_backend(name).accepts(game, info)]
         if able:
             hint = f"; backends that can: {', '.join(able)} (backend={able[0]!r})"
-        elif info == "feedback":
-            hint = "; feedback information is solved in closed form for an LQGame: backend='lq'"
         else:
             installed = ", ".join(available_backends())
-            hint = f"; no installed backend accepts it (installed: {installed})"
+            solvers = solvers_of(game)
+            hint = f"; no installed backend accepts it (installed: {installed})" + (
+                f"; {solvers}" if solvers else "")
         several = getattr(game, "n_followers", 1)
         what = f" with {several} followers" if several > 1 else ""
         raise GameError(

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-PAGES = sorted(p for p in DOCS.rglob("*.md") if "_build" not in p.parts)
+PAGES = sorted(p for p in DOCS.rglob("*.md") if not {"_build", "generated"} & set(p.parts))
 
 
 def python_blocks(page: Path) -> list[str]:
@@ -52,3 +52,41 @@ def test_the_docs_build_needs_no_network() -> None:
     conf = (DOCS / "conf.py").read_text()
     assert "sphinx.ext.intersphinx" not in conf
     assert "nb_execution_raise_on_error = True" in conf
+
+
+@pytest.mark.casadi
+@pytest.mark.parametrize("info", ["open_loop", "feedback"])
+def test_the_backend_table_is_what_solve_does(info: str) -> None:
+    """Every backend a row lists solves its probe game; every other one is refused."""
+    import warnings
+
+    import stackopt as so
+    from stackopt.backends import PROBES, REGISTRY, capabilities
+
+    rows = iter(capabilities())
+    for game_name, _, ks, build in PROBES:
+        for k in ks:
+            row = next(rows)
+            game = build(k)
+            x0 = None if game_name == "Bilevel" else [1.0]
+            assert type(game).__name__ == row.game
+            for name in REGISTRY:
+                if name in row.backends(info):
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("error", so.InaccurateSolutionWarning)
+                        res = so.solve(game, x0, info=info, backend=name)
+                    assert res.status.value == "optimal", (row, name)
+                else:
+                    with pytest.raises(so.GameError, match="cannot solve"):
+                        so.solve(game, x0, info=info, backend=name)
+
+
+@pytest.mark.casadi
+def test_no_backend_names_the_ones_that_solve_the_kind() -> None:
+    """The refusal of a combination nobody solves reads the table."""
+    import stackopt as so
+    from stackopt.backends import PROBES
+
+    bilevel = PROBES[-1][3](1)
+    with pytest.raises(so.GameError, match=r"a Bilevel is solved by casadi, qp \(open loop\)$"):
+        so.solve(bilevel, info="feedback")

@@ -191,7 +191,7 @@ class GameMethods(Followers):
 
 @dataclass(frozen=True, eq=False)
 class ConvexGame(GameMethods):
-    r"""A two-player open-loop Stackelberg game with linear dynamics and convex players.
+    r"""A Stackelberg game with linear dynamics and convex players (one follower or several).
 
     .. math::
 

@@ -95,7 +95,7 @@ class BufferedFunction:
 
 @dataclass(frozen=True, eq=False)
 class NonlinearGame(GameMethods):
-    r"""A two-player Stackelberg game with nonlinear dynamics (module docstring).
+    r"""A Stackelberg game with nonlinear dynamics :math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)`.
 
     Parameters
     ----------
