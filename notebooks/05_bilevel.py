@@ -30,15 +30,11 @@
 # checked against their published optima.
 
 # %%
-import warnings
-
 import casadi as ca
 import numpy as np
 
 import stackopt as so
 
-INF = float("inf")
-warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
 
 # %% [markdown]
 # ## A linear lower level: Bard (1991), F* = -12 at (4, 4)
