@@ -22,11 +22,12 @@ typecheck: $(STAMP)
 pytest: $(STAMP)
 	STACKOPT_REQUIRE_ALL=1 MPLBACKEND=Agg OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest
 
-# The site, warnings as errors; the notebooks are executed by myst-nb (their
-# figures come from the inline backend, hence no MPLBACKEND here).
+# The site, warnings as errors and every cross-reference resolved (-n, nitpicky);
+# the notebooks are executed by myst-nb (their figures come from the inline
+# backend, hence no MPLBACKEND here).
 docs: $(STAMP)
 	rm -rf docs/_build docs/generated docs/jupyter_execute
-	env -u MPLBACKEND OPENBLAS_NUM_THREADS=1 $(BIN)/python -m sphinx -W --keep-going -b html \
+	env -u MPLBACKEND OPENBLAS_NUM_THREADS=1 $(BIN)/python -m sphinx -n -W --keep-going -b html \
 		-d docs/_build/doctrees docs docs/_build/html
 	@echo "docs: open docs/_build/html/index.html"
 

@@ -7,7 +7,9 @@ import os
 import pkgutil
 import re
 import sys
+import types
 from pathlib import Path
+from typing import Any
 
 import jupytext
 
@@ -78,8 +80,22 @@ def _canonical_names() -> dict[str, str]:
     return canonical
 
 
+def _generic_aliases() -> set[str]:
+    """``module.name`` of the module-level ``X = tuple[...]`` aliases.
+
+    autodoc fails to format a signature for such a ``types.GenericAlias`` (it
+    looks like a class), so the module template leaves them out.
+    """
+    names = set()
+    for modname in [m.name for m in pkgutil.walk_packages(stackopt.__path__, "stackopt.")]:
+        module = importlib.import_module(modname)
+        names.update(f"{modname}.{name}" for name, value in vars(module).items()
+                     if isinstance(value, types.GenericAlias) and value.__origin__ is tuple)
+    return names
+
+
 # the module template lists an object on its canonical page only, and links it elsewhere
-autosummary_context = {"canonical": _canonical_names()}
+autosummary_context = {"canonical": _canonical_names(), "aliases": _generic_aliases()}
 autosummary_imported_members = False
 autosummary_ignore_module_all = False  # the top-level page lists stackopt.__all__
 autodoc_default_options = {"member-order": "bysource"}
@@ -97,6 +113,27 @@ nb_merge_streams = True
 myst_enable_extensions = ["dollarmath", "amsmath"]
 myst_heading_anchors = 3
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+# -- nitpicky: every cross-reference must resolve (``make docs`` also passes -n -W).
+# The build needs no network, so there is no intersphinx inventory of Python, numpy
+# or scipy to resolve against; these are the external names the API pages refer to
+# (type aliases' targets, base classes, a "see also"), each left unlinked on purpose.
+nitpicky = True
+nitpick_ignore = [
+    ("py:class", "numpy.ndarray"),             # FloatArray and the other array aliases
+    ("py:class", "numpy.float64"),
+    ("py:class", "numpy.dtype"),
+    ("py:class", "collections.abc.Callable"),  # the callable type aliases
+    ("py:class", "enum.Enum"),                 # Status's base class
+    ("py:func", "itertools.product"),          # the finite search family's order
+    ("py:class", "matplotlib.figure.Figure"),  # what the plotting functions return
+    ("py:func", "importlib.util.find_spec"),   # how the registry finds a backend
+    ("py:class", "casadi.DM"),                 # CasADi's dense matrix
+    # bases that are internal by design: a TypeVar and two undocumented mixins
+    ("py:obj", "stackopt.cache.V"),
+    ("py:class", "stackopt.search.families._StructuredFamily"),
+    ("py:class", "stackopt.games.convex.GameMethods"),
+]
 
 # -- no network at build time: no intersphinx, the theme's assets are local
 html_theme = "pydata_sphinx_theme"
@@ -131,7 +168,28 @@ def _keep_summary_whole(app: object, what: str, name: str, obj: object, options:
         lines[i] = _ABBREVIATION.sub("\\1.\u2060", line)
 
 
-def setup(app: object) -> None:  # noqa: D103
+# -- viewcode keeps one anchor prefix per source module (the module of the first
+# object documented from it): the source page of stackopt.estimation links
+# ``stackopt.check_temperature`` when stackopt.MMAE (the top-level name) came first,
+# though the function's page says ``stackopt.estimation.check_temperature``.  Each
+# signature also gets the id that viewcode's backlink uses.
+def _viewcode_ids(app: Any, doctree: Any) -> None:
+    from sphinx import addnodes
+    from sphinx.ext.viewcode import _get_full_modname
+
+    modules = getattr(app.env, "_viewcode_modules", {})
+    for signature in doctree.findall(addnodes.desc_signature):
+        modname, fullname = signature.get("module"), signature.get("fullname")
+        if not modname or not fullname:
+            continue
+        entry = modules.get(_get_full_modname(modname, fullname))
+        if entry and entry[3] != modname:
+            alias = f"{entry[3]}.{fullname}"
+            if alias not in signature["ids"]:
+                signature["ids"].append(alias)
+
+
+def setup(app: Any) -> None:  # noqa: D103
     # before numpydoc (priority 500) reshapes the docstring
-    app.connect("autodoc-process-docstring", _keep_summary_whole,  # type: ignore[attr-defined]
-                priority=400)
+    app.connect("autodoc-process-docstring", _keep_summary_whole, priority=400)
+    app.connect("doctree-read", _viewcode_ids, priority=600)  # after viewcode's (500)

@@ -161,7 +161,7 @@ class MMAE:
         The candidate follower models, in tie-break order (first wins ties).
     temperature : float
         Softmin temperature :math:`\theta > 0` (state units), default
-        :data:`DEFAULT_TEMPERATURE`.
+        :data:`~stackopt.estimation.DEFAULT_TEMPERATURE`.
     prior : array_like or mapping, optional
         Initial probabilities (positive, normalized here); default uniform,
         the paper's :math:`P(b \mid x_0) = 1/|\mathcal F|`.

@@ -104,7 +104,7 @@ class ProcessExecutor:
 
     A worker that dies (killed, out of memory) breaks a ProcessPoolExecutor; the
     chunks it had not finished are then resubmitted to a fresh pool, at most
-    :attr:`restarts` times, as dask reschedules the tasks of a lost worker.
+    ``restarts`` times, as dask reschedules the tasks of a lost worker.
     """
 
     name = "processes"
@@ -145,7 +145,7 @@ class ProcessExecutor:
         Raises
         ------
         StackoptError
-            If the workers died more than :attr:`restarts` times.
+            If the workers died more than ``restarts`` times.
         """
         from concurrent.futures import as_completed
         from concurrent.futures.process import BrokenProcessPool
@@ -252,7 +252,7 @@ def check_executor(executor: str, scheduler: str | None, workers: int | None) ->
     Parameters
     ----------
     executor : str
-        One of :data:`EXECUTORS`.
+        One of ``EXECUTORS``.
     scheduler : str or None
         A dask scheduler address.
     workers : int or None

@@ -21,7 +21,7 @@ plays its TRUE best response to the announced remainder.
 
 Two code paths compute the same numbers (both take ``(config, runs, problem)``):
 
-* :func:`compute_chunk_naive`: :func:`stackopt.simulate.simulate_periodic`
+* :func:`compute_chunk_naive`: :func:`stackopt.simulate_periodic`
   per run x info x tau x truth x policy, every re-plan solved from scratch
   (OL with the paper's batch formula).
 * :func:`compute_chunk`: the fast kernel (see its docstring), batched over
@@ -353,7 +353,7 @@ def _samples(config: StudyConfig, runs: NDArray[np.int_]) -> tuple[FloatArray, F
 
 def compute_chunk_naive(config: StudyConfig, runs: Sequence[int],
                         problem: StudyProblem) -> ChunkResult:
-    """The straightforward path: one :func:`~stackopt.simulate.simulate_periodic` per cell.
+    """The straightforward path: one :func:`~stackopt.simulate_periodic` per cell.
 
     Every re-plan is solved from scratch through :func:`stackopt.solve` (OL with
     ``method="batch"``, the paper's formula); the adaptive policy is a fresh

@@ -17,7 +17,7 @@ class Status(str, enum.Enum):
 
     A backend maps its own raw codes onto these through one ``STATUS_MAP``
     with ``solver_error`` as the fallback; the raw code is kept in
-    :attr:`SolverStats.raw_status`.
+    ``SolverStats.raw_status``.
     """
 
     OPTIMAL = "optimal"

@@ -1,4 +1,4 @@
-"""The unified entry point: :func:`solve` over every registered backend."""
+"""The unified entry point: :func:`~stackopt.solve` over every registered backend."""
 
 from __future__ import annotations
 

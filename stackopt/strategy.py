@@ -1,6 +1,6 @@
 r"""What a backend returns: the leader's strategy, and how the pipeline realizes it.
 
-A backend's :meth:`~stackopt.backends.base.Backend.plan` returns a
+A backend's :meth:`~stackopt.backends.Backend.plan` returns a
 :class:`Strategy`: the announced open-loop plan or feedback policy, the play
 the leader anticipated against its belief and its anticipated cost,
 multipliers and solver statistics, and a :class:`Realization` (which
@@ -60,18 +60,18 @@ class Strategy:
         ``K_follower``, when the backend has it.
     V_leader : ndarray or None, shape (T+1, n, n)
         Feedback on an LQ game: the leader's value matrices, for the pipeline
-        to check the leader's conditions (:func:`leader_feedback_residuals`)
-        in one pass with the follower's (:func:`feedback_residuals`); None
+        to check the leader's conditions (:func:`~stackopt.residuals.lq.leader_feedback_residuals`)
+        in one pass with the follower's (:func:`~stackopt.residuals.lq.feedback_residuals`); None
         when ``leader_residuals`` holds them.
     leader_residuals : dict of str to float
         The leader's optimality conditions against its belief, each scaled by
-        :func:`relative`.
+        :func:`~stackopt.residuals.relative`.
     affine : FSESolution or None
         Feedback with linear or cross cost terms: the affine policies (the
         leader's announced one and the believed follower's, with values).
     status : Status
         The numerical solver's own outcome (through the backend's
-        ``STATUS_MAP``); :func:`realize` grades on top of it.
+        ``STATUS_MAP``); :func:`~stackopt.pipeline.realize.realize` grades on top of it.
     stats : SolverStats
         The solver report.
     realization : Realization or None
@@ -80,7 +80,8 @@ class Strategy:
         Why the backend could not compute it (:meth:`failed_on`); None if it did.
     planned_leader_cost : float
         The leader's anticipated cost, when the backend computed it (NaN:
-        :func:`planned_leader_cost` computes it from the anticipated play).
+        :func:`~stackopt.pipeline.realize.planned_leader_cost` computes it from the anticipated
+        play).
     follower_unique : bool or None
         The backend's own proof that the follower's response is unique (e.g.
         a positive-definite reduced Hessian), which the realized result then
@@ -107,7 +108,7 @@ class Strategy:
     follower_unique: bool | None = None
 
     def realized_by(self, kind: str, game: Any, x0: FloatArray, **arguments: Any) -> Strategy:
-        """Mark this strategy to be realized by the pipeline's ``kind`` realizer (:func:`realize`).
+        """Mark this strategy for the pipeline's ``kind`` realizer (:func:`~.realize`).
 
         Parameters
         ----------
@@ -158,7 +159,7 @@ class Realization:
     Attributes
     ----------
     kind : str
-        A key of :data:`REALIZERS`, or ``"failed"``.
+        A key of :data:`~stackopt.pipeline.realize.REALIZERS`, or ``"failed"``.
     game : object
         The game the realizer plays.
     x0 : ndarray
@@ -197,7 +198,7 @@ VERIFY_STARTS = 6
 
 def verification_starts(u_follower: FloatArray, lower: FloatArray, upper: FloatArray
                         ) -> list[FloatArray]:
-    r"""The :data:`VERIFY_STARTS` seeded starts of a follower's re-solves (:func:`_global_gap`).
+    r"""The :data:`VERIFY_STARTS` seeded starts of a follower's re-solves (``_global_gap``).
 
     Spread over scales :math:`10^{0..3} \max(1, |u^F|)` around the response,
     uniform inside the bounds where both are finite, clipped to them elsewhere.

@@ -1,4 +1,4 @@
-r"""The Sec. V study on any game: a :class:`GeneralStudyProblem` and its kernel.
+r"""The Sec. V study on any game: a :class:`~stackopt.study.GeneralStudyProblem` and its kernel.
 
 The LQ study (:mod:`stackopt.montecarlo`) has a batched closed-form kernel.
 A game with nonlinear dynamics or constraints has none: here every cell

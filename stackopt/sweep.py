@@ -6,7 +6,8 @@ kernel (:func:`stackopt.montecarlo.compute_chunk` for the LQ study; per-run
 independent: a run's numbers do not depend on which runs share its chunk) and
 written to ``DIR/chunks/`` as soon
 as it completes, atomically (temporary file, fsync, rename). ``DIR/manifest.json``
-holds the configuration fingerprint (:meth:`StudyConfig.to_dict`), a digest of
+holds the configuration fingerprint
+(:meth:`StudyConfig.to_dict <stackopt.montecarlo.StudyConfig.to_dict>`), a digest of
 the problem definition (its ``describe(config)``, problem.json: the
 dynamics, every cost matrix, the solvers, the estimator settings), the code version that
 computed the chunks (:func:`code_version`: ``stackopt.__version__`` and a
@@ -100,7 +101,7 @@ def code_version(problem: AnyProblem) -> dict[str, Any]:
     ----------
     problem : StudyProblem or GeneralStudyProblem
         Its :meth:`~stackopt.montecarlo.StudyProblem.code_modules` are fingerprinted
-        (for the LQ study :data:`CODE_MODULES` and the module of its dynamics).
+        (for the LQ study :data:`~stackopt.study.CODE_MODULES` and the module of its dynamics).
 
     Returns
     -------

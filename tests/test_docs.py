@@ -16,7 +16,8 @@ PAGES = sorted(p for p in DOCS.rglob("*.md") if not {"_build", "generated"} & se
 
 
 def python_blocks(page: Path) -> list[str]:
-    return re.findall(r"```python\n(.*?)```", page.read_text(), re.S)
+    """A page's Python: its ``python`` blocks and the code cells myst-nb executes."""
+    return re.findall(r"```(?:python|\{code-cell\} ipython3)\n(.*?)```", page.read_text(), re.S)
 
 
 @pytest.mark.casadi

@@ -3,7 +3,7 @@
 Entries name their module lazily so that ``import stackopt`` never imports
 casadi or cvxpy; availability is checked with :func:`importlib.util.find_spec`.
 :func:`capabilities` asks every backend's
-:meth:`~stackopt.backends.base.Backend.accepts` which game it solves under
+:meth:`~stackopt.backends.Backend.accepts` which game it solves under
 which information structure, on a probe game of every kind.
 """
 
@@ -59,6 +59,8 @@ def _found(module: str) -> bool:
     return True
 
 
+#: The backends by name, in preference order: ``solve(..., backend=None)`` takes the
+#: first installed one that accepts the game.
 REGISTRY: dict[str, BackendEntry] = {
     "lq": BackendEntry("stackopt.backends.lq", "LQBackend", (), ""),
     "ilq": BackendEntry("stackopt.backends.ilq", "ILQBackend", ("casadi",), "casadi"),
@@ -257,7 +259,7 @@ def capabilities(backends: list[str] | None = None) -> list[Capability]:
 
     Every probe game of :data:`PROBES` (each kind of game, with one follower
     and with a sequence of followers) is offered to each backend's
-    :meth:`~stackopt.backends.base.Backend.accepts` under ``"open_loop"``
+    :meth:`~stackopt.backends.Backend.accepts` under ``"open_loop"``
     and ``"feedback"``.  The probes are built with CasADi, so the table
     needs it (``stackopt[casadi]``).
 

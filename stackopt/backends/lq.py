@@ -50,13 +50,13 @@ def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
     leader's condition is the relative TPBVP residual ``tpbvp``.  For
     ``method="batch"`` there is no TPBVP solution: nothing is anticipated, and
     the leader's check ``leader_plan`` is the plan's relative distance to the
-    TPBVP's (:func:`_batch_leader_residual`).  FB: the FSE gains of
+    TPBVP's (``_batch_leader_residual``).  FB: the FSE gains of
     :func:`~stackopt.lq.fse.fse` with the believed follower's gains and value
     matrices and the leader's values (``Strategy.V_leader``): the pipeline
-    checks the leader's conditions (:func:`~stackopt.residuals.leader_feedback_residuals`)
+    checks the leader's conditions (:func:`~stackopt.residuals.lq.leader_feedback_residuals`)
     in one pass with the follower's.  Costs with linear or cross terms: the
     affine FSE, its policies in ``Strategy.affine``, checked by
-    :func:`~stackopt.residuals.leader_feedback_residuals_affine`.
+    :func:`~stackopt.residuals.lq.leader_feedback_residuals_affine`.
 
     Parameters
     ----------
@@ -120,7 +120,7 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
     checked by its relative TPBVP residual ``tpbvp``.  FB: the FSE of
     :func:`~stackopt.lq.fse.feedback_sweep`, the believed followers'
     stacked gains and value matrices, the leader checked by
-    :func:`~stackopt.residuals.leader_feedback_residuals` with the stacked inputs.
+    :func:`~stackopt.residuals.lq.leader_feedback_residuals` with the stacked inputs.
 
     Parameters
     ----------
@@ -242,8 +242,8 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
         terms also the policies' offsets ``k_leader``, ``k_follower`` and the
         follower's direct reaction ``follower_cross``
         (:meth:`~stackopt.Result.follower_policy`), and the residuals are
-        those of :func:`~stackopt.residuals.leader_feedback_residuals_affine` and
-        :func:`~stackopt.residuals.follower_feedback_residuals_affine`.  With a
+        those of :func:`~stackopt.residuals.lq.leader_feedback_residuals_affine` and
+        :func:`~stackopt.residuals.lq.follower_feedback_residuals_affine`.  With a
         sequence of followers the followers' residuals are named
         ``follower[j]_stationarity``, ``follower[j]_costate`` (OL) or
         ``follower[j]_value`` (FB), with ``followers_sensitivity``.

@@ -37,7 +37,7 @@ def search_cli(args: Any) -> None:
     args : argparse.Namespace
         ``problem``, ``info``, ``tau``, ``family``, ``seed``, ``json`` (see
         :mod:`stackopt.cli`).  ``info`` and ``tau`` are validated before the
-        progress bar starts; an invalid one raises :class:`GameError`.
+        progress bar starts; an invalid one raises :class:`~stackopt.GameError`.
     """
     from ..problems import get
 

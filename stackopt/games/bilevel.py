@@ -17,7 +17,7 @@ conditions are still necessary and sufficient, and a non-unique response
 follows the optimistic convention: the follower plays, among its optimal
 responses, the one the leader planned for).
 
-There is no second formulation: :meth:`Bilevel.game` is the same problem
+There is no second formulation: :meth:`Bilevel.game <stackopt.Bilevel.game>` is the same problem
 as a one-stage :class:`~stackopt.ConvexGame` (a dummy state fixed at 0, the
 leader's decision as its stage-0 control, the follower's as its own, the
 constraints as joint stage constraints that see both), and every backend
@@ -276,7 +276,8 @@ class Bilevel:
     def guess(self, initial_guess: Any) -> Any:
         """``initial_guess`` (x, or a pair (x, y)) as the game's stage-0 plans (1, n).
 
-        The backend checks their sizes (its messages, renamed by :func:`rename`).
+        The backend checks their sizes (its messages, renamed by
+        :func:`~stackopt.games.bilevel.rename`).
         """
         if initial_guess is None:
             return None
@@ -340,7 +341,7 @@ def _short(v: FloatArray) -> str:
 
 
 def bilevel_result(result: Result) -> BilevelResult:
-    """The :class:`BilevelResult` of a result of :attr:`Bilevel.game`."""
+    """The :class:`BilevelResult` of a result of :attr:`Bilevel.game <stackopt.Bilevel.game>`."""
     data = {f.name: getattr(result, f.name) for f in fields(Result)}
     data["u_leader"] = np.asarray(result.u_leader, dtype=float)[0].copy()
     data["u_follower"] = np.asarray(result.u_follower, dtype=float)[0].copy()

@@ -8,7 +8,7 @@ A :class:`ConvexGame` is the open-loop Stackelberg game
 
     J^i = \phi^i(x_T) + \sum_{t=0}^{T-1} \ell^i_t(x_t, u^L_t, u^F_t),
 
-where each player ``i`` has a :class:`PlayerModel`: a stage cost
+where each player ``i`` has a :class:`~stackopt.PlayerModel`: a stage cost
 :math:`\ell^i_t` and a terminal cost :math:`\phi^i` written as Python
 functions of CasADi symbols, and optional constraints on its OWN control
 at every stage :math:`t = 0, \dots, T-1`:
@@ -36,7 +36,7 @@ a state term at :math:`t = 0` involves the GIVEN :math:`x_0`: a row that no
 
 The follower minimizes :math:`J^F` over its controls given the leader's
 whole announced plan; the leader minimizes :math:`J^L` anticipating that
-best response (computed under a *belief*: another :class:`PlayerModel`
+best response (computed under a *belief*: another :class:`~stackopt.PlayerModel`
 of the same kind as the true follower).
 
 This module only defines and validates games; it never imports a solver.
@@ -86,7 +86,7 @@ def _dynamics_matrix(value: ArrayLike, name: str, rows: int | None, horizon: int
 
 
 class GameMethods(Followers):
-    """What every game made of :class:`PlayerModel` players shares (ConvexGame, NonlinearGame).
+    """What every game of :class:`~stackopt.PlayerModel` players shares (convex, nonlinear).
 
     Needs the attributes ``leader``, ``follower``, ``n``, ``m_follower`` and
     ``time_offset`` of a frozen dataclass.
@@ -197,7 +197,7 @@ class ConvexGame(GameMethods):
 
         x_{t+1} = A_t x_t + B^L_t u^L_t + B^F_t u^F_t, \qquad t = 0, \dots, T-1,
 
-    with costs and constraints of the two :class:`PlayerModel`.  The stage
+    with costs and constraints of the two :class:`~stackopt.PlayerModel`.  The stage
     index passed to the players' functions is ``t + time_offset`` (so that
     :meth:`remaining` keeps time-varying costs aligned).  Constraints hold at
     the stages :math:`t = 0, \dots, T-1`; the terminal state :math:`x_T` is
@@ -219,7 +219,8 @@ class ConvexGame(GameMethods):
         A list or tuple makes a game with ``len(follower)`` followers in Nash
         among themselves (over whole control sequences, each given the
         others' controls, as for :class:`~stackopt.LQGame`); stored as a
-        tuple, read through :attr:`followers`, :attr:`B_followers`,
+        tuple, read through :attr:`~stackopt.games.followers.Followers.followers`,
+        :attr:`B_followers`,
         :attr:`m_followers`.  Each follower's functions receive its OWN
         controls as ``u_follower``.  A single model (not a sequence) is the
         two-player game, unchanged.

@@ -98,7 +98,7 @@ def require_single_follower(game: Any, what: str) -> None:
     Parameters
     ----------
     game : object
-        Any game; only :class:`LQGame` can have several followers.
+        Any game; only :class:`~stackopt.LQGame` can have several followers.
     what : str
         The refusing function or backend, for the message.
 

@@ -4,7 +4,8 @@ Validation follows one rule: every fault raises :class:`~stackopt.GameError`
 (a ``ValueError``) with a one-line message that names the argument, its role
 once the role is known, and the fault, e.g.
 ``"follower.R is not positive definite (smallest eigenvalue -0.3)"``.  Game
-data is real, rectangular, finite and of magnitude at most :data:`MAX_ENTRY`.
+data is real, rectangular, finite and of magnitude at most
+:data:`~stackopt.games.validation.MAX_ENTRY`.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ class LQGame(Followers):
         State matrix (may be unstable).
     B_leader : array_like, shape (n, m_L)
         Leader input matrix; a 1-D sequence is read as a column.  Entries of
-        ``A`` and ``B`` are finite reals of magnitude at most :data:`MAX_ENTRY`.
+        ``A`` and ``B`` are finite reals of magnitude at most
+        :data:`~stackopt.games.validation.MAX_ENTRY`.
     B_follower : array_like, shape (n, m_F), or a sequence of k of them
         The follower's input matrix; with a sequence of followers, one input
         matrix :math:`B^j` (n, m_j) per follower, in the order of ``follower``.

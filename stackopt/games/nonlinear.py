@@ -1,4 +1,4 @@
-r"""Games with nonlinear dynamics: :class:`NonlinearGame`.
+r"""Games with nonlinear dynamics: :class:`~stackopt.NonlinearGame`.
 
 .. math::
 
@@ -8,8 +8,9 @@ r"""Games with nonlinear dynamics: :class:`NonlinearGame`.
 
 with ``dynamics(x, u_leader, u_follower, t)`` written in CasADi symbols and
 each player a :class:`~stackopt.PlayerModel` (costs, bounds, constraints) as
-for a :class:`~stackopt.ConvexGame`.  :meth:`NonlinearGame.from_lq` and
-:meth:`NonlinearGame.from_convex` convert the other games exactly; such a
+for a :class:`~stackopt.ConvexGame`.  :meth:`~stackopt.NonlinearGame.from_lq` and
+:meth:`~stackopt.NonlinearGame.from_convex` convert the other games
+exactly; such a
 game keeps its matrices (``linear``), so that its rollouts are plain matrix
 products.  Beliefs are follower :class:`~stackopt.PlayerModel`\ s.
 

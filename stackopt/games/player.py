@@ -1,4 +1,4 @@
-r"""A player of a general game: :class:`PlayerModel` (its costs, the constraints on its control).
+r"""A player of a general game: :class:`~stackopt.PlayerModel` (its costs and constraints).
 
 A model's stage cost :math:`\ell_t(x_t, u^L_t, u^F_t)` and terminal cost
 :math:`\phi(x_T)` are Python functions of CasADi symbols (or the quadratic

@@ -1,4 +1,4 @@
-"""A player's quadratic cost (:class:`QuadraticCost`, the paper's App. A weights and more)."""
+"""A quadratic cost, :class:`~stackopt.QuadraticCost` (the paper's App. A weights and more)."""
 
 from __future__ import annotations
 
@@ -83,7 +83,7 @@ class QuadraticCost:
     Scalars and lists are accepted where a 1x1 or vector is meant.  At
     construction the entries are converted and checked for finiteness
     (messages name ``QuadraticCost.Q``: the role is not known yet); the
-    checks against a game (shapes, magnitude at most :data:`MAX_ENTRY`,
+    checks against a game (shapes, magnitude at most :data:`~stackopt.games.validation.MAX_ENTRY`,
     symmetry, definiteness) run when the cost is attached to one
     (:class:`LQGame` for ``leader``/``follower``, :func:`stackopt.solve` for
     a ``belief``), so that the messages name the cost's role, e.g.
@@ -152,7 +152,8 @@ class QuadraticCost:
         GameError
             Naming ``name.Q``, ``name.R``, ``name.Q_terminal``, ``name.S``,
             ``name.q``, ``name.r`` or ``name.q_terminal`` and the fault (shape,
-            an entry above :data:`MAX_ENTRY`, asymmetry, definiteness), or
+            an entry above :data:`~stackopt.games.validation.MAX_ENTRY`, asymmetry, definiteness),
+            or
             the stage block :math:`[[Q, S], [S^\top, R]]` when it is not
             positive semidefinite (see the class notes).
         """

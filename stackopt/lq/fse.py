@@ -252,7 +252,7 @@ def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leade
     Parameters
     ----------
     A, B_leader, B_follower, leader, belief, T, time_varying
-        As in :func:`olse_sweep`.
+        As in :func:`~stackopt.lq.tpbvp.olse_sweep`.
     history : bool
         Whether to keep every value matrix; False keeps :math:`V_0` only
         (shape (1, ...)), sparing the memory when only the gains are needed.

@@ -169,7 +169,8 @@ def affine_tpbvp(game: LQGame, belief: QuadraticCost
                  ) -> tuple[tuple[FloatArray, ...], LiftedCost, LiftedCost]:
     r"""The OLSE TPBVP of costs with linear and cross terms, in the lifted state.
 
-    With :math:`G^i` of :func:`lift_cost` and :math:`\tilde A^F = \hat A - \hat B^F G^F`,
+    With :math:`G^i` of :func:`~stackopt.lq.ops.lift_cost` and
+    :math:`\tilde A^F = \hat A - \hat B^F G^F`,
     :math:`\tilde A^L = \tilde A^F - \hat B^L G^L`, the conditions of the
     module docstring hold with
 
@@ -265,8 +266,8 @@ def olse_maps(game: LQGame, belief: QuadraticCost | None = None, *,
         The follower model the leader optimizes against; default the true follower.
     method : {"recursion", "sparse", "batch"}
         ``"recursion"`` (default) is the :math:`O(T)` sweep; when its TPBVP
-        residual exceeds :data:`RECURSION_RTOL` it falls back to ``"sparse"``
-        with a :class:`ConditioningWarning`.  ``"batch"`` is the paper's formula.
+        residual exceeds :data:`~stackopt.lq.tpbvp.RECURSION_RTOL` it falls back to ``"sparse"``
+        with a :class:`~stackopt.lq.ops.ConditioningWarning`.  ``"batch"`` is the paper's formula.
     Z0 : ndarray, shape (2n, k), optional
         Initial augmented states :math:`[x_0; \mu_0 = 0]`, one per column;
         default :math:`[I; 0]`, which yields the maps themselves.  Ignored by
@@ -439,8 +440,8 @@ def olse(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, ...], *,
     :math:`u^L_t = -(R^L)^{-1} B^{L\top} \lambda_{t+1}`,
     :math:`u^j_t = -(R^j)^{-1} B^{j\top} p^j_{t+1}`.  Everything that does
     not depend on :math:`x_0` is computed at the game's first solve against
-    these beliefs and kept in ``cache`` (:func:`derived`): the believed
-    followers' sweep (:func:`followers_riccati`) and the TPBVP's solution
+    these beliefs and kept in ``cache`` (:func:`~stackopt.lq.ops.derived`): the believed
+    followers' sweep (:func:`~stackopt.lq.response.followers_riccati`) and the TPBVP's solution
     from :math:`Z_0 = [I_n; 0]` (the TPBVP is linear in :math:`x_0`, see
     :func:`stackopt.lq.olse.olse_maps`); a solve applies them to ``x0`` and
     checks the TPBVP residual at that solution.

@@ -10,7 +10,7 @@ instance that passes one.
 Shapes. The recursions (:func:`~stackopt.lq.tpbvp.olse_sweep`,
 :func:`~stackopt.lq.response.follower_riccati`,
 :func:`~stackopt.lq.response.follower_feedforward`,
-:func:`~stackopt.lq.response.follower_open_loop`,
+``follower_open_loop``,
 :func:`~stackopt.lq.fse.fse_sweep`,
 :func:`~stackopt.lq.fse.follower_feedback_sweep`,
 :func:`~stackopt.lq.rollout.rollout`) take matrices with leading *batch* axes,
@@ -29,11 +29,11 @@ Linear and cross terms (:class:`~stackopt.QuadraticCost` with ``S, q, r,
 q_terminal``).  In the lifted state :math:`\hat x = [x; 1]` such a cost is a
 quadratic form, and the cross term goes away in :math:`v = u + G \hat x`
 (:func:`lift_cost`); the OLSE is then the TPBVP above with
-:math:`A_c = \mathrm{blkdiag}(\tilde A^L, \tilde A^F)` (:func:`affine_tpbvp`),
+:math:`A_c = \mathrm{blkdiag}(\tilde A^L, \tilde A^F)` (:func:`~stackopt.lq.olse.affine_tpbvp`),
 solved by the same sweep, and the follower's OL best response the same
 Riccati recursion on the lifted data.  Feedback with the terms is the affine
-FSE of :func:`stackopt.lq.affine.fse_affine` (:func:`fse`,
-:func:`follower_feedback_affine`).  Costs without the terms never take these
+FSE of :func:`stackopt.lq.affine.fse_affine` (:func:`~stackopt.lq.fse.fse`,
+:func:`~stackopt.lq.fse.follower_feedback_affine`).  Costs without the terms never take these
 paths.
 """
 

@@ -367,7 +367,7 @@ def followers_open_loop_sparse(A: FloatArray, B_leader: FloatArray, Bs: tuple[Fl
     r"""The followers' OL Nash response to a plan from their stacked sparse KKT system.
 
     Every follower's stationarity and costate rows and the dynamics
-    (:class:`_FollowersKKT`), the plan moved to the right-hand side, solved
+    (``_FollowersKKT``), the plan moved to the right-hand side, solved
     by one sparse LU: each follower's problem is strictly convex, so a
     solution is a Nash equilibrium, and it is unique iff the system is nonsingular.
 
@@ -414,7 +414,7 @@ def followers_olse_kkt(game: LQGame, beliefs: tuple[QuadraticCost, ...], x0: Flo
         + x_T^\top Q^L_T x_T \quad \text{s.t.}\ C w = b,
 
     :math:`C w = b` the believed followers' stacked KKT system and the
-    dynamics (:class:`_FollowersKKT`): the Lagrangian system
+    dynamics (``_FollowersKKT``): the Lagrangian system
     :math:`[[2H, C^\top], [C, 0]] [w; \nu] = [0; b]` in the original variables,
     sharing nothing with the augmented TPBVP.
 
@@ -518,7 +518,7 @@ def followers_fse_reference(game: LQGame, beliefs: tuple[QuadraticCost, ...] | N
     from rollouts of the unit initial states under the gains already found
     for the later stages (no value recursion); the followers' stage Nash is
     the dense vec-form solve of their first-order conditions
-    (:func:`_stage_nash`), and the leader, anticipating it
+    (``_stage_nash``), and the leader, anticipating it
     (:math:`E = I - \sum_j B^j K^j_t`), solves the least-squares problem
     :math:`\min_K \|S_{V^L} E (A - B^L K)\|_F^2 + \|S_{R^L} K\|_F^2`.
 

@@ -231,7 +231,7 @@ def follower_response_map(A: FloatArray, B_leader: FloatArray, B_follower: Float
         \hat G = -(G^{F\top} \bar Q^F G^F + \bar R^F)^{-1} G^{F\top} \bar Q^F G^L,\quad
         \hat H = -(G^{F\top} \bar Q^F G^F + \bar R^F)^{-1} G^{F\top} \bar Q^F H,
 
-    with :math:`H, G^L, G^F` of :func:`prediction_matrices`,
+    with :math:`H, G^L, G^F` of :func:`~stackopt.lq.rollout.prediction_matrices`,
     :math:`\bar Q^F = \mathrm{blkdiag}(Q^F, \dots, Q^F, Q^F_T)` (T+1 blocks) and
     :math:`\bar R^F = \mathrm{blkdiag}(R^F, \dots, R^F)` (T blocks); the controls
     are stacked in time, :math:`u = [u_0; \dots; u_{T-1}]`.  This is the paper's
@@ -307,7 +307,7 @@ class NashBlocks(NamedTuple):
         ``costate_bounds[j]:costate_bounds[j+1]`` in one of costates.
     check_starts : ndarray of int
         Where each follower's block starts in the columns of
-        :func:`stackopt.residuals.followers_open_loop_residuals`'s six stacked arrays.
+        :func:`stackopt.residuals.lq.followers_open_loop_residuals`'s six stacked arrays.
     """
 
     S: FloatArray
@@ -325,7 +325,7 @@ class NashBlocks(NamedTuple):
 
 
 class LiftedNashCost(NamedTuple):
-    r"""Follower j's weights in the lifted state :math:`\hat x = [x; 1]` (:func:`lift_cost`).
+    r"""Follower j's weights in the lifted state :math:`\hat x = [x; 1]` (:func:`~.ops.lift_cost`).
 
     Attributes
     ----------
@@ -600,7 +600,7 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     Linear and cross terms: follower j's stationarity
     :math:`R^j u^j_t + S^{j\top} x_t + r^j + B^{j\top} p^j_{t+1} = 0` makes
     :math:`u^j_t = v^j_t - G^j \hat x_t` in the lifted state
-    :math:`\hat x = [x; 1]` (:func:`lift_cost`), so that the state moves by
+    :math:`\hat x = [x; 1]` (:func:`~stackopt.lq.ops.lift_cost`), so that the state moves by
     :math:`\bar A = \hat A - \sum_j \hat B^j G^j` and follower j's costate
     by its own :math:`A^j = \hat A - \hat B^j G^j` (the others' controls are
     given sequences in its problem): the sweep above with the lifted weights,
@@ -613,7 +613,7 @@ def nash_open_loop(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     ------
     NashNotUnique
         If a pivot :math:`M_t` is singular (reciprocal condition below
-        :data:`NASH_RCOND`), with k >= 2 followers.  One follower's problem
+        :data:`~stackopt.lq.algebra.NASH_RCOND`), with k >= 2 followers.  One follower's problem
         is strictly convex (:math:`R \succ 0`, :math:`Q \succeq 0`): its
         response is unique, and an ill-conditioned pivot (extreme data) only
         costs accuracy, which the callers' KKT residuals grade.

@@ -187,7 +187,7 @@ def olse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, lead
 
     an :math:`(m_L + 2 m_F)`-sized solve per item instead of a :math:`2n` one
     (both invertible together).  :math:`P_t` is not re-symmetrized; the
-    callers' TPBVP residual (:func:`olse_maps`) checks the outcome.
+    callers' TPBVP residual (:func:`~stackopt.lq.olse.olse_maps`) checks the outcome.
 
     Parameters
     ----------
@@ -422,7 +422,7 @@ def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
 
     The blocks may be of any size d (2n for one follower, (k+1)n for k of
     them, :mod:`stackopt.lq.olse`).  ``"recursion"`` falls back to
-    ``"sparse"`` (with a :class:`ConditioningWarning`) when its relative
+    ``"sparse"`` (with a :class:`~stackopt.lq.ops.ConditioningWarning`) when its relative
     residual exceeds :data:`RECURSION_RTOL`.
 
     Parameters
@@ -436,7 +436,7 @@ def solve_tpbvp(blocks: tuple[FloatArray, ...], T: int, Z0: FloatArray,
     method : {"recursion", "sparse"}
     low_rank : tuple of ndarray, optional
         :math:`(G, H^{-1})` with :math:`S_c = G H G^\top` of low rank r:
-        the recursion then solves r-sized systems (:func:`_low_rank_step`);
+        the recursion then solves r-sized systems (``_low_rank_step``);
         default: LAPACK ``gesv`` on :math:`I + S_c P_{t+1}`.
 
     Returns

@@ -95,7 +95,7 @@ class FollowerChecks:
 
     One instance belongs to one backend instance (``clear_cache`` empties it
     with the backend's).  Compiled CasADi functions are keyed by the model
-    and the game's structure (:func:`_structure`): a game's tail, or the same
+    and the game's structure (``_structure``): a game's tail, or the same
     model in a new game, reuses them.  The functions keyed by ``id`` are held
     with the entry, so an ``id`` is not reused while it is cached; at most
     :data:`CACHE_SIZE` entries are kept (least recently used dropped).

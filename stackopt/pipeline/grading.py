@@ -63,7 +63,7 @@ def grade(residuals: Mapping[str, float], tol: float,
     Parameters
     ----------
     residuals : mapping of str to float
-        Relative residuals (:func:`relative`).
+        Relative residuals (:func:`~stackopt.residuals.relative`).
     tol : float
         The largest residual of an ``optimal`` result.
     claimed : Status
@@ -137,10 +137,10 @@ def finish(game: Any, info: str, strategy: Strategy, x: FloatArray, u_leader: Fl
     k_leader, k_follower, follower_cross : ndarray, optional
         Feedback policies of a general game: the affine offsets and the
         follower's direct reaction :math:`(D^x_t, D^L_t)` (see
-        :class:`AffinePolicies`).
+        :class:`~stackopt.residuals.general.AffinePolicies`).
     costs : tuple, optional
         :math:`(J^L, J^F)` of the play when the caller computed them with its
-        checks (:class:`PlayCheck`); default: from the game's cost methods.
+        checks (:class:`~stackopt.residuals.lq.PlayCheck`); default: from the game's cost methods.
 
     Returns
     -------

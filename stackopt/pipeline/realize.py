@@ -93,8 +93,8 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
                tol: float, **followers: Any) -> Result:
     r"""Realize a strategy on an :class:`~stackopt.LQGame` (the TRUE follower(s) respond).
 
-    One follower: :func:`_realize_lq_follower`; a sequence of k followers
-    (their Nash equilibrium among themselves): :func:`_realize_lq_followers`.
+    One follower: ``_realize_lq_follower``; a sequence of k followers
+    (their Nash equilibrium among themselves): ``_realize_lq_followers``.
     The two are kept apart because the results differ in what they carry,
     not only in speed: the k-follower play is the followers' stable sweep
     with the sensitivity of their Nash response graded
@@ -114,7 +114,7 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
     **followers
         With a sequence of followers, what the backend knows of them
         (``beliefs``, ``riccati``, ``believed_riccati``, ``nash_rcond``,
-        ``plan_tangent``: see :func:`_realize_lq_followers`).
+        ``plan_tangent``: see ``_realize_lq_followers``).
 
     Returns
     -------
@@ -432,7 +432,8 @@ def follower_lists(result: Result) -> Result:
 # The one entry point: a strategy in, a graded Result out
 # --------------------------------------------------------------------------
 
-#: The realizers, by the ``kind`` a backend names in :meth:`Strategy.realized_by`.
+#: The realizers, by the ``kind`` a backend names in
+#: :meth:`Strategy.realized_by <stackopt.strategy.Strategy.realized_by>`.
 #: One per game type and information structure, for one follower or k alike.
 REALIZERS: dict[str, Callable[..., Result]] = {
     "lq": realize_lq, "convex": realize_convex, "feedback": realize_feedback}
@@ -444,8 +445,8 @@ def realize(strategy: Strategy, tol: float) -> Result:
     Parameters
     ----------
     strategy : Strategy
-        A backend's :meth:`~stackopt.backends.base.Backend.plan`, with its
-        :class:`Realization` (or its failure).
+        A backend's :meth:`~stackopt.backends.Backend.plan`, with its
+        :class:`~stackopt.strategy.Realization` (or its failure).
     tol : float
         The largest relative residual of an ``optimal`` result.
 

@@ -86,11 +86,11 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, tol: float,
                    **responses: Any) -> Result:
     r"""Realize an open-loop plan on a convex or nonlinear game (the TRUE follower(s) respond).
 
-    One follower: :func:`_realize_convex_follower` (``belief`` and
+    One follower: ``_realize_convex_follower`` (``belief`` and
     ``respond``: the believed model and the TRUE follower's solve, with the
     optimistic convention between its anticipated and solved responses and
     the global check of a non-quadratic follower); a sequence of k followers:
-    :func:`_realize_convex_followers` (``nash`` and ``best``: the TRUE
+    ``_realize_convex_followers`` (``nash`` and ``best``: the TRUE
     followers' Nash response, whose leader-cost objective is the optimistic
     convention, and each follower's best response to the others).  The
     backends respond with different solves for the two, so the
@@ -285,7 +285,7 @@ def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
     return relative(violation_, own, grad - own)
 
 
-#: A bounded control counts as at its bound within this, relative to max(1, |bound|).
+#: A bounded control counts as at its bound within this, relative to ``max(1, |bound|)``.
 BOUND_RTOL = 1e-9
 
 

@@ -119,14 +119,14 @@ def realize_feedback(game: Any, x0: FloatArray, strategy: Strategy,
     of the belief game's approximation around the anticipated play),
     ``follower_fixed_point`` (each TRUE follower's policy against the TRUE
     followers' LQ response to the leader's policy around the realized play;
-    see :func:`fixed_point_residuals`), ``leader_feasibility`` (on the
+    see :func:`~stackopt.residuals.general.fixed_point_residuals`), ``leader_feasibility`` (on the
     anticipated play), ``leader_realized_feasibility`` (on the realized one,
-    when they differ), ``follower_feasibility`` (:func:`violation`) and
+    when they differ), ``follower_feasibility`` (``violation``) and
     ``dynamics`` (:math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)`); follower ``j``
     of a sequence reports ``follower[j]_...``.  On a game that is exactly LQ
-    (:attr:`~stackopt.games.nonlinear.NonlinearGame.is_lq`) with quadratic
+    (``is_lq``) with quadratic
     unconstrained beliefs, also ``leader_plan``: the leader's gains and
-    anticipated controls against the closed form (:func:`_feedback_plan_gap`),
+    anticipated controls against the closed form (``_feedback_plan_gap``),
     which does not trust the backend's approximation.
 
     Parameters

@@ -1,7 +1,7 @@
 r"""Choosing among a backend's plans by what the leader knows: multistart and fallbacks.
 
 A backend with a starting point (casadi) proposes its starts in rounds
-(:meth:`start_rounds`): the multistart's seeded points, or the fallbacks of a
+(``start_rounds``): the multistart's seeded points, or the fallbacks of a
 nonlinear solve (warm start, then cold start, then a seeded multistart).  For
 each round every start is planned; the plans that converged are ranked by the
 leader's ANTICIPATED cost (:func:`stackopt.pipeline.realize.planned_leader_cost`: its cost

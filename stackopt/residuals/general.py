@@ -52,7 +52,7 @@ class AffinePolicies:
 
 def nonlinear_dynamics_residual(game: Any, x: FloatArray, u_leader: FloatArray,
                                 u_follower: FloatArray) -> float:
-    r""":math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)` on a NonlinearGame's play (:func:`relative`)."""
+    r""":math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)` on a NonlinearGame's play (:func:`~.relative`)."""
     f = np.array([game.step(x[t], u_leader[t], u_follower[t], t) for t in range(game.horizon)])
     return relative(x[1:] - f, x[1:], f)
 
@@ -72,7 +72,7 @@ def fixed_point_residuals(approx: Any, x: FloatArray, u_leader: FloatArray,
     ``leader`` (``leader_fixed_point``), else the follower's best response
     to ``policies``' leader part (``follower_fixed_point``).  Its policies in
     absolute form (offsets :math:`\bar u + K \bar x + k`) are compared with
-    ``policies``, gains and offsets each by :func:`relative`.  A stage
+    ``policies``, gains and offsets each by :func:`~stackopt.residuals.relative`.  A stage
     problem that is not strictly convex gives ``inf``.  The followers' part
     is checked per follower on its own rows (``approx`` with one model per
     follower, follower fields stacked).

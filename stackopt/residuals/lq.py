@@ -58,7 +58,8 @@ def follower_open_loop_residuals(A: FloatArray, B_follower: FloatArray, cost: Qu
     Returns
     -------
     dict
-        ``follower_stationarity`` and ``follower_costate``, each :func:`relative`.
+        ``follower_stationarity`` and ``follower_costate``, each
+        :func:`~stackopt.residuals.relative`.
     """
     Ru = u_follower @ cost.R.T
     Bp = costate[1:] @ B_follower
@@ -85,7 +86,8 @@ class _Equations:
     for its error, one for its terms, stacked along the first axis.  After
     they are written, :meth:`residuals` takes one in-place :math:`|\cdot|`
     and one ``maximum.reduceat`` over all blocks and forms every equation's
-    :func:`relative` from the two maxima: the same numbers as :func:`relative`
+    :func:`~stackopt.residuals.relative` from the two maxima: the same numbers as
+    :func:`~stackopt.residuals.relative`
     per equation, where on the small arrays of one game the reductions per
     array cost more than the arithmetic.
 
@@ -119,7 +121,7 @@ class _Equations:
         return buffer[start:middle].reshape(error_shape), buffer[middle:end].reshape(terms_shape)
 
     def residuals(self) -> dict[str, float]:
-        """Every equation's :func:`relative` (``inf`` if anything is non-finite)."""
+        """Every equation's :func:`~.relative` (``inf`` if anything is non-finite)."""
         used = self._buffer[:self._used]
         np.abs(used, out=used)
         maxima = np.maximum.reduceat(used, self._starts).tolist()
@@ -198,7 +200,7 @@ def feedback_residuals(game: LQGame, K_leader: FloatArray, *,
     r"""Both players' FB conditions in one pass (one buffer, one reduction).
 
     The equations and numbers of :func:`leader_feedback_residuals` and
-    :func:`follower_feedback_residuals`, each scaled as by :func:`relative`.
+    :func:`follower_feedback_residuals`, each scaled as by :func:`~stackopt.residuals.relative`.
 
     Parameters
     ----------
@@ -262,7 +264,8 @@ def follower_feedback_residuals(game: LQGame, cost: QuadraticCost, K_leader: Flo
     Returns
     -------
     dict
-        ``follower_stationarity`` and ``follower_value``, each :func:`relative`.
+        ``follower_stationarity`` and ``follower_value``, each
+        :func:`~stackopt.residuals.relative`.
     """
     if maps is None:
         maps = closed_loop(game.A, game.B_leader, game.B_follower, K_leader, K_follower)
@@ -299,7 +302,7 @@ def leader_feedback_residuals(game: LQGame, K_leader: FloatArray, K_follower: Fl
     Returns
     -------
     dict
-        ``leader_stationarity`` and ``leader_value``, each :func:`relative`.
+        ``leader_stationarity`` and ``leader_value``, each :func:`~stackopt.residuals.relative`.
     """
     BF = game.B_follower if B_follower is None else B_follower
     P, _ = maps if maps is not None else closed_loop(game.A, game.B_leader, BF, K_leader,
@@ -367,12 +370,13 @@ def follower_feedback_residuals_affine(game: LQGame, cost: QuadraticCost,
         M_t K^F_t = B^{F\top} V_{t+1}, \quad M_t D^F_t = S^\top, \quad
         M_t k^F_t = -(r + B^{F\top} s_{t+1}),
 
-    and the values are the cost-to-go (:func:`_affine_value_residual`).
+    and the values are the cost-to-go (``_affine_value_residual``).
 
     Returns
     -------
     dict
-        ``follower_stationarity`` and ``follower_value``, each :func:`relative`.
+        ``follower_stationarity`` and ``follower_value``, each
+        :func:`~stackopt.residuals.relative`.
     """
     V, s = sol.V_follower, sol.s_follower
     KF, kF, D = sol.K_follower, sol.k_follower, sol.D_follower
@@ -402,12 +406,12 @@ def leader_feedback_residuals_affine(game: LQGame, sol: FSESolution
         N_t K^L_t = S^{L\top} + w_t^\top V^L_{t+1} \bar A_t, \quad
         N_t k^L_t = -(r^L + w_t^\top (V^L_{t+1} B^F k^F_t + s^L_{t+1})),
 
-    and the leader's values are its cost-to-go (:func:`_affine_value_residual`).
+    and the leader's values are its cost-to-go (``_affine_value_residual``).
 
     Returns
     -------
     dict
-        ``leader_stationarity`` and ``leader_value``, each :func:`relative`.
+        ``leader_stationarity`` and ``leader_value``, each :func:`~stackopt.residuals.relative`.
     """
     A, BL, BF, L = game.A, game.B_leader, game.B_follower, game.leader
     V, s = sol.V_leader, sol.s_leader
@@ -451,7 +455,7 @@ class PlayCheck:
     the costate equations hold from :math:`t = 1`, and the terminal terms
     (:math:`x_T^\top Q_T x_T`, :math:`p_T = Q^F_T x_T`) come from one product
     with :math:`x_T`.  The residuals are those equations with their terms
-    and the scaling of :func:`relative`; one product instead of a few dozen
+    and the scaling of :func:`~stackopt.residuals.relative`; one product instead of a few dozen
     small ones is what keeps the pipeline's cost near the recursion's on
     short horizons.
 
@@ -561,7 +565,7 @@ def play_check(game: LQGame, costate: bool) -> PlayCheck | _SeparateChecks:
 
     Costs with linear or cross terms are checked by :func:`follower_open_loop_residuals`
     and :func:`dynamics_residual` and costed by the game's cost methods
-    (:class:`_SeparateChecks`).
+    (``_SeparateChecks``).
     """
     if not (game.leader.is_plain and game.follower.is_plain):
         return _SeparateChecks(game, costate)
@@ -593,7 +597,7 @@ class _SeparateChecks:
 
 
 def _ratio(errors: Sequence[float], terms: Sequence[float]) -> float:
-    """:func:`relative` from the maxima of an equation's error and of its terms."""
+    """:func:`~.relative` from the maxima of an equation's error and of its terms."""
     if not all(map(math.isfinite, errors)) or not all(map(math.isfinite, terms)):
         return float("inf")
     return max(errors) / max(max(terms), _TINY)
@@ -616,7 +620,7 @@ def dynamics_residual(A: FloatArray, B_leader: FloatArray, B_follower: FloatArra
     Returns
     -------
     float
-        :func:`relative` of the equation over all stages.
+        :func:`~stackopt.residuals.relative` of the equation over all stages.
     """
     def times(M: FloatArray, v: FloatArray) -> FloatArray:
         return np.einsum("tij,tj->ti", M, v) if M.ndim == 3 else v @ M.T
@@ -698,7 +702,7 @@ def followers_open_loop_residuals(blocks: Any, x: FloatArray, u: FloatArray,
 
     all followers in one product each (the block-diagonal weights of
     :class:`~stackopt.lq.response.NashBlocks`), each follower scaled on its
-    own as by :func:`relative`.
+    own as by :func:`~stackopt.residuals.relative`.
 
     Parameters
     ----------

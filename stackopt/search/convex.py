@@ -128,9 +128,10 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
     (default the ``ilq`` backend) the leader's policy is the iterated-LQ
     feedback equilibrium against the belief; the TRUE follower (with its
     constraints) responds.  A belief of a family is a follower
-    :class:`~stackopt.games.convex.PlayerModel`: ``belief_model`` (default the
+    :class:`~stackopt.PlayerModel`: ``belief_model`` (default the
     true follower: same constraints) with the family's quadratic cost
-    (:meth:`PlayerModel.with_quadratic`), for every game kind and
+    (:meth:`PlayerModel.with_quadratic <stackopt.PlayerModel.with_quadratic>`), for every game kind
+    and
     information structure.
 
     Parameters
@@ -142,7 +143,7 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         :func:`stackopt.solve` names the backends).
     x0, tau, family, models, seed, n_starts
         As in :func:`search`; a finite family may hold
-        :class:`~stackopt.games.convex.PlayerModel` or QuadraticCost entries.
+        :class:`~stackopt.PlayerModel` or QuadraticCost entries.
     info : {"open_loop", "feedback"}
         The information structure (default open loop).
     maxiter : int
@@ -167,7 +168,8 @@ def search_convex(game: Any, x0: ArrayLike, tau: int,
         The second path.  Open loop (default ``"qp"``): a cvxpy/Clarabel QP of
         the same play, independent of ``backend``.  Feedback: ``"lq"`` (the
         default when the game is exactly an LQ game and the beliefs carry no
-        constraints: the closed-form FSE of :meth:`NonlinearGame.to_lq`, no
+        constraints: the closed-form FSE of
+        :meth:`NonlinearGame.to_lq <stackopt.NonlinearGame.to_lq>`, no
         iteration in it), else ``"replay"`` (no second feedback solver exists
         for a general game): the reported play's controls re-rolled from
         ``x0`` through the game's own dynamics and the leader's cost

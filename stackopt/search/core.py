@@ -36,7 +36,7 @@ SecondPath = Callable[[QuadraticCost, QuadraticCost], float]
 
 
 def check_info_tau(game: Any, info: str, tau: Any) -> None:
-    """Raise a :class:`GameError` naming ``info`` or ``tau`` when either is invalid.
+    """Raise a :class:`~stackopt.GameError` naming ``info`` or ``tau`` when either is invalid.
 
     Parameters
     ----------
@@ -231,7 +231,7 @@ def search(game: LQGame, x0: ArrayLike, info: str, tau: int,
         The finite set for ``family="finite"``.  For a game with a sequence
         of k followers: a sequence of k such sets, follower j's candidates;
         the search is then over pairs of joint beliefs
-        (:func:`~stackopt.search.followers.search_followers`; finite
+        (:func:`~stackopt.search.search_followers`; finite
         families only).
     seed : int
         Seed of the random multi-start points (the search is deterministic

@@ -15,9 +15,9 @@ Each :math:`\mathcal F_j` is a finite set of follower j's models; all
 :math:`\prod_j |\mathcal F_j|` diagonal ones when :math:`\tau = T`: ``b2`` is
 then unused).  The first path is the numpy one of
 :mod:`stackopt.lq` (the O(T) sweeps, through ``simulate_belief_update``);
-the certificate's second path is :func:`~.certificate.followers_second_cost`
+the certificate's second path is :func:`~stackopt.search.followers_second_cost`
 (the sparse KKT and rollout references of :mod:`stackopt.lq.reference`).  In
-open loop the lower bound :func:`~.bounds.ol_lower_bound` is computed for k
+open loop the lower bound :func:`~stackopt.search.ol_lower_bound` is computed for k
 followers too.  Continuous families (CasADi gradients through the
 k-follower recursions) and the FB gain NLPs are for one follower only.
 """
@@ -115,7 +115,7 @@ def search_followers(game: LQGame, x0: Any, info: str, tau: int, models: Any, *,
     models : sequence of k mappings (or sequences) of QuadraticCost
         Follower j's candidate models ``models[j]``.
     bounds : bool
-        OL: compute :func:`~.bounds.ol_lower_bound` (k followers).
+        OL: compute :func:`~stackopt.search.ol_lower_bound` (k followers).
     progress : callable, optional
         Called with 1 after every pair.
 
@@ -125,7 +125,7 @@ def search_followers(game: LQGame, x0: Any, info: str, tau: int, models: Any, *,
         ``b1`` and ``b2`` are model tuples, ``theta1``/``theta2`` their
         indices in the joint order of :func:`joint_beliefs` and
         ``belief_names`` their names; ``evaluations`` holds every pair.  The
-        best pair whose two paths agree (:func:`~.certificate.certify`) is
+        best pair whose two paths agree (:func:`~stackopt.search.certify`) is
         reported, as in :func:`~stackopt.search.search`.
     """
     x0v = game.check_x0(x0)

@@ -55,7 +55,7 @@ class Realized:
     the forward map :math:`z_{t+1} = F_t z_t` of the belief's TPBVP sweep
     (NOTES.md), and the true follower's OL response is its Riccati
     feedback-plus-feedforward law :math:`u^F_t = -K_t x_t - k_t` with
-    :math:`x` propagated under it (:class:`_RiccatiMaps`).  FB plays are
+    :math:`x` propagated under it (``_RiccatiMaps``).  FB plays are
     closed loop by construction.  All of it is written here, a separate code
     path from :func:`stackopt.simulate_belief_update`.
     """

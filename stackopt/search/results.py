@@ -29,7 +29,7 @@ class Evaluation:
     finite-difference mode: scipy differences such values), ``"<reason>/fd"``
     (the exact mode found no exact gradient there, e.g. ``"degenerate/fd"``,
     and used central differences instead, counted in
-    :attr:`SearchResult.gradient_fallbacks`), ``"failed"`` (a solve failed);
+    ``SearchResult.gradient_fallbacks``), ``"failed"`` (a solve failed);
     empty for a finite family (no gradient).
     """
 

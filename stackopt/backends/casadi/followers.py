@@ -265,7 +265,7 @@ class FollowersProblem:
         followers' controls).  Time-varying matrices and a
         :class:`~stackopt.NonlinearGame`'s dynamics are taken stage by stage
         (SX).  The variables are :math:`(x, u^L, u^1..u^k, p^1..p^k,
-        \lambda^1..\lambda^k, \nu^1..\nu^k)` (:attr:`layout`), the rows
+        \lambda^1..\lambda^k, \nu^1..\nu^k)` (``layout``), the rows
         :math:`(\text{dynamics}, \nabla \mathcal L^{1..k}, h^{1..k},
         g^{1..k}, \lambda \circ g, \text{leader's})`.
 
@@ -612,7 +612,7 @@ class FollowersProblem:
 
     def plan(self, x0: FloatArray, beliefs: Any, cached: bool,
              schedule: tuple[float, ...] = (), w0: FloatArray | None = None) -> Strategy:
-        """The leader's plan and the anticipated play, as a stacked :class:`Strategy`.
+        """The leader's plan and the anticipated play, as a stacked :class:`~.strategy.Strategy`.
 
         Its ``leader_residuals`` are the leader NLP's KKT residuals
         (:meth:`leader_residuals`; from the linear system on the equality-QP

@@ -31,8 +31,8 @@ to :math:`10^{-8}`), each solve warm-started from the previous one.
 Status.  IPOPT's ``return_status`` goes through
 :data:`~stackopt.backends.casadi.solver.STATUS_MAP` (the claim);
 the backend returns the leader's plan with the leader NLP's KKT residuals
-(:meth:`CasadiKKTBackend.solve`), and the shared pipeline
-(:func:`stackopt.pipeline.realize.realize_convex`) plays, checks and grades it with the
+(``CasadiKKTBackend.solve``), and the shared pipeline
+(:func:`stackopt.pipeline.realize_convex.realize_convex`) plays, checks and grades it with the
 ``tol`` option, as for every backend.  A schedule stopping at a large
 :math:`\varepsilon` leaves the belief's complementarity at about that
 :math:`\varepsilon`: graded, never a silent success.  Exceptions raised by
@@ -75,7 +75,7 @@ minimum near it; no global check).
 
 The follower in the result.  The TRUE follower's response to the plan is its
 own convex problem at fixed :math:`u^L`, solved as a plain NLP by IPOPT (built
-once and cached; :meth:`CasadiKKTBackend.responder`), or in closed form for an
+once and cached; ``CasadiKKTBackend.responder``), or in closed form for an
 unconstrained quadratic follower; the anticipated response is played when it
 is optimal for the TRUE follower too (the optimistic convention, see
 :mod:`stackopt.pipeline.realize`).
@@ -217,7 +217,7 @@ class CasadiKKTBackend(LeaderStarts):
                                    FloatArray, Status]:
         r"""The leader's KKT-substituted NLP against ``belief``, one IPOPT solve from zero.
 
-        The smooth case of :meth:`solve` (a belief without inequalities: no
+        The smooth case of :func:`~stackopt.solve` (a belief without inequalities: no
         homotopy), used by the sensitivities; returns the built problem,
         IPOPT's solution ``w``, the parameters ``p``, the multipliers and the status.
         """
@@ -275,9 +275,9 @@ class CasadiKKTBackend(LeaderStarts):
         r"""The leader's open-loop plan from the KKT-substituted NLP, against its belief.
 
         :func:`stackopt.solve` realizes it against the TRUE follower
-        (:func:`stackopt.pipeline.realize.realize_convex`), checks and grades it; its
+        (:func:`stackopt.pipeline.realize_convex.realize_convex`), checks and grades it; its
         starts (``starts``, ``seed`` and the fallbacks of a nonlinear solve)
-        are proposed by :meth:`start_rounds`.
+        are proposed by ``start_rounds``.
 
         Parameters
         ----------
@@ -350,8 +350,9 @@ class CasadiKKTBackend(LeaderStarts):
             check (the leader's NLP found a plan whose believed response is a
             saddle), the leader's NLP is re-solved, at most this many times,
             from the plan and the believed follower's local minimum near that
-            saddle (:meth:`follower_response`); the first restart that gives an
-            ok result is returned, else the original one, graded.
+            saddle
+            (:meth:`~stackopt.backends.casadi.response.FollowerResponses.follower_response`);
+            the first restart that gives an ok result is returned, else the original one, graded.
             ``stats.extra["second_order_restarts"]`` says how many ran.
 
         Returns
@@ -366,7 +367,7 @@ class CasadiKKTBackend(LeaderStarts):
             :math:`\varepsilon > 0` leaves), ``belief_second_order`` on a
             NonlinearGame (:class:`~stackopt.backends.casadi.checks.SecondOrder`), plus the
             pipeline's (see
-            :func:`~stackopt.pipeline.realize.realize_convex`).  ``stats.extra`` holds
+            :func:`~stackopt.pipeline.realize_convex.realize_convex`).  ``stats.extra`` holds
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
         """

@@ -5,7 +5,7 @@ backend).  Here: a follower's problem in symbols (:func:`follower_system`:
 its cost, rows, Lagrangian and gradient, in its own controls with the
 others' entering the shared dynamics: one follower is the k = 1 case), the
 leader's rows (:func:`leader_rows`) and the two-player leader NLP
-(:class:`LeaderProblem`); the k-follower NLP is
+(``LeaderProblem``); the k-follower NLP is
 :class:`~stackopt.backends.casadi.followers.FollowersProblem`.
 """
 

@@ -6,7 +6,7 @@ NLP (not its KKT system), built from the same symbols as the leader's NLP
 (:func:`~stackopt.backends.casadi.nlp.follower_system`).  With one follower
 (k = 1, no others) it is the TRUE follower's best response to a plan
 (:meth:`FollowerResponses.follower_response`, the realized play of
-:func:`~stackopt.pipeline.realize.realize_convex` and the sensitivities of
+:func:`~stackopt.pipeline.realize_convex.realize_convex` and the sensitivities of
 :mod:`~stackopt.backends.casadi.sensitivity`); with k followers it is the
 grade's per-follower optimality check, and their joint Nash response at a
 plan is the believed followers' stacked KKT system
@@ -84,7 +84,7 @@ from .solver import (
 #: the order of rounding on a flat direction.
 SADDLE = 1e-8
 #: Escapes from a saddle of the follower's problem, and the step along its direction
-#: of negative curvature, relative to max(1, |u^F|) (see follower_response).
+#: of negative curvature, relative to ``max(1, |u^F|)`` (see follower_response).
 ESCAPES = 3
 ESCAPE_STEP = 0.1
 
@@ -388,7 +388,7 @@ class FollowerResponses:
         On a NonlinearGame a stationary point that is not a local minimum (a
         solve started at a saddle ends there: its gradient vanishes) is left
         along its direction of negative curvature, both ways, by a step of
-        :data:`ESCAPE_STEP` ``* max(1, |u^F|)``, and the follower's problem is
+        ``ESCAPE_STEP`` ``* max(1, |u^F|)``, and the follower's problem is
         re-solved from there, at most :data:`ESCAPES` times; the cheapest
         local minimum found is returned.
         """
@@ -441,7 +441,7 @@ class FollowerResponses:
 
     def responder(self, game: OLGame, check_convexity: bool,
                   solver_options: dict[str, Any]) -> Responder:
-        r"""The TRUE follower's convex solve for :func:`~stackopt.pipeline.realize.realize_convex`.
+        r"""The TRUE follower's convex solve for :func:`~.realize_convex.realize_convex`.
 
         Its KKT residuals are reported relative to :math:`\max(1, |J^F|)`.
         """

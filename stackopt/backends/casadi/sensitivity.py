@@ -1,9 +1,9 @@
 r"""The casadi backend's sensitivities: exact derivatives of its NLP solutions.
 
-:meth:`~stackopt.backends.casadi.kkt.CasadiKKTBackend.realized_cost_sensitivity`
+:meth:`~stackopt.backends.casadi.CasadiKKTBackend.realized_cost_sensitivity`
 is the public entry point; the NLPs differentiated here are the backend's own,
-solved by its own methods (:meth:`~stackopt.backends.casadi.kkt.CasadiKKTBackend.leader_solution`,
-:meth:`~stackopt.backends.casadi.kkt.CasadiKKTBackend.response_solution`).
+solved by its own methods (:meth:`~stackopt.backends.casadi.CasadiKKTBackend.leader_solution`,
+``response_solution``).
 
 Implicit differentiation at a solution.  For a parametric NLP
 
@@ -43,7 +43,7 @@ set from the solver's multipliers and bound flags by its internal rules, and
 the previous attempt through the casadi backend saw zero Jacobians with
 present but inactive leader bounds and failures with follower bounds.  Here
 the active set is decided explicitly by a documented strict-complementarity
-test (:data:`COMPLEMENTARITY_RATIO`), degeneracy is reported, and the
+test (``COMPLEMENTARITY_RATIO``), degeneracy is reported, and the
 derivative is one sparse LU solve.
 
 The realized cost of an open-loop belief update in a
@@ -99,7 +99,7 @@ class ActiveSet:
     ----------
     rows : ndarray of int
         Active constraint rows: equalities, and inequalities whose multiplier
-        exceeds their slack by :data:`COMPLEMENTARITY_RATIO`.
+        exceeds their slack by ``COMPLEMENTARITY_RATIO``.
     fixed : ndarray of int
         Variables held at a bound (same test on their bound multipliers).
     degenerate : int

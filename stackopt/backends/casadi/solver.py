@@ -30,7 +30,7 @@ OPEN_LOOP = "open_loop"
 
 #: Every IPOPT ``return_status`` -> the status the solver claims (fallback: solver_error).
 #: A claimed ``optimal`` or ``optimal_inaccurate`` is then graded by the shared checks
-#: (:func:`stackopt.pipeline.realize.grade`): a point IPOPT stopped at for lack of progress
+#: (:func:`stackopt.pipeline.grading.grade`): a point IPOPT stopped at for lack of progress
 #: (``Search_Direction_Becomes_Too_Small``) is kept when its residuals hold.
 STATUS_MAP: dict[str, Status] = {
     "Solve_Succeeded": Status.OPTIMAL,

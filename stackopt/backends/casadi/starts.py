@@ -195,7 +195,8 @@ class LeaderStarts(FollowerResponses):
                           opts: dict[str, Any], **options: Any) -> Start | None:
         """The believed followers' response to a plan, with its multipliers (None: failed).
 
-        One follower: its best response (:meth:`follower_response`, with its
+        One follower: its best response
+        (:meth:`~stackopt.backends.casadi.response.FollowerResponses.follower_response`, with its
         saddle escapes); k followers: their Nash response at the plan
         (:meth:`~stackopt.backends.casadi.followers.FollowersProblem.respond`).
         The multipliers are the leader NLP's entries after the controls (see

@@ -216,7 +216,7 @@ class ILQBackend:
         r"""The starts of a multistart (:func:`stackopt.pipeline.starts.solve_from_starts`).
 
         ``starts > 1``: one round, the default start (``initial_guess`` when
-        given, else the starts of :func:`iterate_from_starts`) and
+        given, else the starts of :func:`~stackopt.backends.ilq.starts.iterate_from_starts`) and
         ``starts - 1`` seeded leader plans as ``initial_guess`` (uniform within
         the leader's bounds where both are finite, in a box of half-width
         :data:`~stackopt.backends.base.START_RADIUS` ``* max(1, |guess|)`` around the
@@ -263,7 +263,7 @@ class ILQBackend:
             from ``x0`` are the first nominal, and its multipliers and
             penalty start the constraints' outer loop), ``initial_guess``
             (a leader plan (T, m_L): its rollout with the followers' controls
-            at zero is the first nominal, :func:`guessed_start`).
+            at zero is the first nominal, :func:`~stackopt.backends.ilq.starts.guessed_start`).
 
         Returns
         -------

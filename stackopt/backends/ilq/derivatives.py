@@ -214,7 +214,7 @@ class Multipliers:
     """Augmented-Lagrangian state of one player: multipliers, penalty, held rows.
 
     ``clamp`` (p, T), when set, marks the inequality rows held as equalities
-    (the active-set step of :func:`iterate`).
+    (the active-set step of :func:`~stackopt.backends.ilq.iteration.iterate`).
     """
 
     lam: FloatArray
@@ -225,7 +225,7 @@ class Multipliers:
 
     @property
     def clamp_mask(self) -> FloatArray:
-        """The clamped rows as 0/1 (p, T): held as equalities (see :func:`iterate`)."""
+        """The clamped rows as 0/1 (p, T): held as equalities (see :func:`~.iteration.iterate`)."""
         return np.zeros(self.lam.shape) if self.clamp is None else self.clamp.astype(float)
 
     def estimate(self, g: FloatArray) -> FloatArray:

@@ -30,7 +30,7 @@ the follower at the switch of its response, common with binding follower
 bounds), is a kink of the penalty where the LQ models flip between the row
 on and off and the iteration cycles; when the iteration stalls, the rows at
 or beyond their bounds are held as equalities of the augmented Lagrangian
-(an active-set step, :func:`_clamped`), and a held row is released at a
+(an active-set step, ``_clamped``), and a held row is released at a
 multiplier update when its multiplier turns negative (a held row with a
 negative multiplier is not converged).
 
@@ -247,7 +247,7 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
     roles : tuple of str
         Whose constraints are enforced (the follower's only for a best response).
     merit : {"costs", "steps"}
-        The line search's merit far from the fixed point (see :func:`_accept`).
+        The line search's merit far from the fixed point (see ``_accept``).
     multipliers : dict, optional
         The augmented-Lagrangian state to start from (a warm start's: its
         multipliers and penalty); default none and the initial penalty.

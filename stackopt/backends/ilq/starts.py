@@ -31,7 +31,7 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
                         tol: float, max_iter: int,
                         multipliers: dict[str, Multipliers] | None = None
                         ) -> tuple[IterationReport, list[str]]:
-    """:func:`iterate` from each start in turn until one converges, within one budget.
+    """:func:`~.iteration.iterate` from each start in turn until one converges, within one budget.
 
     The starts: ``warm`` (a warm start's trajectory) when given; the initial
     state held (a consistent rollout can overflow on unstable games); the

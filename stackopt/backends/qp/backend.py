@@ -69,7 +69,8 @@ follower (:func:`response_map`, cached), else the follower's own QP of
 :func:`follower_response_qp` (bounds, inequality and equality rows).
 
 Several followers (an open-loop :class:`~stackopt.LQGame` with a sequence of
-them): :func:`followers_plan` substitutes the believed followers' stacked
+them): :func:`~stackopt.backends.qp.backend.followers_plan` substitutes the believed followers'
+stacked
 stationarity rows jointly (:func:`~stackopt.backends.qp.system.leader_system`
 with a sequence of beliefs) and solves the resulting equality-constrained QP
 by its KKT system; the TRUE followers' Nash response is played
@@ -238,7 +239,7 @@ def follower_response_qp(game: LQGame | ConvexGame, u_leader: ArrayLike, x0: Arr
     x0 : array_like, shape (n,)
     follower : PlayerModel or QuadraticCost, optional
         The responding model; default the game's TRUE follower.  It needs
-        ``quadratic`` set and only bounds / :class:`LinearConstraint` rows.
+        ``quadratic`` set and only bounds / :class:`~stackopt.LinearConstraint` rows.
     polish : bool
         Refine the interior-point solution on its active set (:func:`~.polish.polish_system`).
     **options
@@ -346,7 +347,7 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
     -------
     Strategy
         Realized, checked and graded by the shared pipeline
-        (:func:`stackopt.pipeline.realize.realize_convex`): the leader's
+        (:func:`stackopt.pipeline.realize_convex.realize_convex`): the leader's
         plan is graded on Clarabel's status and, where the leader's problem is
         an unconstrained LQ OLSE, on ``leader_plan``; the TRUE follower's
         ``follower_stationarity`` is its KKT residual with bounded
@@ -464,7 +465,7 @@ def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, .
     ------
     stackopt.NashNotUnique
         If the KKT matrix is singular (the believed followers' response is
-        then not unique; :func:`~stackopt.backends.base.solve_lq_followers`
+        then not unique; ``solve_lq_followers``
         checks their sweep first).
     """
     from ...lq.response import not_unique
@@ -507,7 +508,7 @@ class QPBackend:
     def accepts(self, game: Any, info: str) -> bool:
         """Open loop; an LQGame, or a ConvexGame of quadratic players with linear constraints.
 
-        The players may have bounds and :class:`~stackopt.games.convex.LinearConstraint`
+        The players may have bounds and :class:`~stackopt.LinearConstraint`
         rows, no callables.  The leader plans against the belief's affine BR, so
         a belief with inequality constraints is refused at solve time
         (GameError), while a TRUE follower with input limits is fine (its
@@ -515,7 +516,8 @@ class QPBackend:
         when its lower level is a QP with equality constraints only and a
         unique response, and its upper level a convex QP with linear
         constraints (:mod:`stackopt.backends.qp.bilevel`).  An LQGame with a
-        sequence of followers is accepted under open loop (:func:`followers_plan`),
+        sequence of followers is accepted under open loop
+        (:func:`~stackopt.backends.qp.backend.followers_plan`),
         and so is a ConvexGame with several followers that is exactly LQ
         (``is_lq``: solved as its ``to_lq()``); other general games with
         several followers are not (yet).
@@ -558,7 +560,7 @@ class QPBackend:
 
     def plan(self, game: Any, x0: ArrayLike | None, *, info: str = OPEN_LOOP,
              belief: Any = None, **options: Any) -> Strategy:
-        """See :func:`plan_qp`; ``options``: ``polish`` and Clarabel settings.
+        """See :func:`~.backend.plan_qp`; ``options``: ``polish`` and Clarabel settings.
 
         A :class:`~stackopt.Bilevel` problem is one convex QP: ``initial_guess``
         is accepted and has nothing to do.

@@ -25,7 +25,7 @@ from the CasADi functions exactly (constant Hessians, affine constraints); a
 problem outside it is not accepted (``backend="casadi"`` solves it).
 
 The play and its grade go through the shared pipeline on the problem's
-one-stage game (:func:`stackopt.pipeline.realize.realize_convex`), the follower's
+one-stage game (:func:`stackopt.pipeline.realize_convex.realize_convex`), the follower's
 response to the plan being the same linear solve.
 """
 

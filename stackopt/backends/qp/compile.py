@@ -3,7 +3,7 @@ r"""QP backend, compiled problems: the DPP cvxpy problems, cached per structure,
 The cvxpy side of :mod:`stackopt.backends.qp.backend` (public API only: Parameters,
 ``Problem.solve(solver=CLARABEL)``): the leader's and the follower's QPs built
 once per structure with every datum a Parameter, re-solved with new values,
-and :func:`run_polished` (screening pass, polish, full-settings fallback).
+and ``run_polished`` (screening pass, polish, full-settings fallback).
 """
 
 from __future__ import annotations
@@ -397,7 +397,7 @@ def _run(compiled: CompiledQP, options: dict[str, Any],
 
 @dataclass
 class Solved:
-    """What :func:`run_polished` found: status, variable values, the polished z."""
+    """What ``run_polished`` found: status, variable values, the polished z."""
 
     status: Status
     raw: str

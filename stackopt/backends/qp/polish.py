@@ -64,7 +64,7 @@ class SchurPolish:
     re-solve from a new :math:`x_0` with a new active set costs one
     back-substitution plus the columns of rows never active before, instead of a
     new sparse LU of the whole KKT matrix.  Exact linear algebra: the same
-    solution as the direct LU of :func:`_equality_qp` up to rounding.
+    solution as the direct LU of ``_equality_qp`` up to rounding.
     """
 
     def __init__(self, system: QPSystem, lu: Any) -> None:
