@@ -28,6 +28,7 @@
 # returned play, an approximation off it.
 
 # %%
+# %matplotlib inline
 import os
 
 import casadi as ca
@@ -77,7 +78,7 @@ for res in (ol, fb):
 assert ol.status.ok and fb.status.ok
 
 # %%
-fig = plot_trajectory({"open loop": ol, "feedback": fb}, state_labels=["angle", "velocity"])
+plot_trajectory({"open loop": ol, "feedback": fb}, state_labels=["angle", "velocity"])
 
 # %% [markdown]
 # ## The feedback policies, off the trajectory

@@ -17,7 +17,9 @@ PAGES = sorted(p for p in DOCS.rglob("*.md") if not {"_build", "generated"} & se
 
 def python_blocks(page: Path) -> list[str]:
     """A page's Python: its ``python`` blocks and the code cells myst-nb executes."""
-    return re.findall(r"```(?:python|\{code-cell\} ipython3)\n(.*?)```", page.read_text(), re.S)
+    blocks = re.findall(r"```(?:python|\{code-cell\} ipython3)\n(.*?)```", page.read_text(), re.S)
+    # a cell's options and IPython magics (``%matplotlib inline``) are not Python
+    return [re.sub(r"(?m)^(?::\w+:|%).*\n", "", block) for block in blocks]
 
 
 @pytest.mark.casadi
