@@ -154,7 +154,7 @@ def study_problem() -> GeneralStudyProblem:
     -------
     GeneralStudyProblem
         The three intentions as beliefs, initial states from :func:`random_x0`,
-        :data:`STUDY_RUNS` runs at T = :data:`STUDY_HORIZON` by default, under
+        :data:`STUDY_RUNS` runs at T = ``STUDY_HORIZON`` by default, under
         both information structures: open loop through the ``casadi``
         backend (the believed follower's first-order conditions, a local
         Stackelberg equilibrium with its second-order check; each re-plan
