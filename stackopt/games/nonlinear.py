@@ -1,4 +1,4 @@
-r"""Games with nonlinear dynamics: :class:`NonlinearGame`.
+r"""Games with nonlinear dynamics: :class:`~stackopt.NonlinearGame`.
 
 .. math::
 
@@ -8,8 +8,9 @@ r"""Games with nonlinear dynamics: :class:`NonlinearGame`.
 
 with ``dynamics(x, u_leader, u_follower, t)`` written in CasADi symbols and
 each player a :class:`~stackopt.PlayerModel` (costs, bounds, constraints) as
-for a :class:`~stackopt.ConvexGame`.  :meth:`NonlinearGame.from_lq` and
-:meth:`NonlinearGame.from_convex` convert the other games exactly; such a
+for a :class:`~stackopt.ConvexGame`.  :meth:`~stackopt.NonlinearGame.from_lq` and
+:meth:`~stackopt.NonlinearGame.from_convex` convert the other games
+exactly; such a
 game keeps its matrices (``linear``), so that its rollouts are plain matrix
 products.  Beliefs are follower :class:`~stackopt.PlayerModel`\ s.
 
@@ -96,7 +97,7 @@ class BufferedFunction:
 @suggest_keywords
 @dataclass(frozen=True, eq=False)
 class NonlinearGame(GameMethods):
-    r"""A two-player Stackelberg game with nonlinear dynamics (module docstring).
+    r"""A Stackelberg game with nonlinear dynamics :math:`x_{t+1} = f_t(x_t, u^L_t, u^F_t)`.
 
     Parameters
     ----------

@@ -324,7 +324,7 @@ def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
     return relative(violation_, own, grad - own)
 
 
-#: A bounded control counts as at its bound within this, relative to max(1, |bound|).
+#: A bounded control counts as at its bound within this, relative to ``max(1, |bound|)``.
 BOUND_RTOL = 1e-9
 
 
