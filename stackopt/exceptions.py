@@ -46,7 +46,7 @@ def did_you_mean(word: object, choices: Iterable[str]) -> str:
     """``" (did you mean 'x'?)"`` for the closest of ``choices`` to a misspelt ``word``.
 
     The hint every check of a name (an option, a keyword, a backend, a
-    problem) appends to its message, from :func:`difflib.get_close_matches`
+    problem) appends to its message, from ``difflib.get_close_matches``
     (ratio at least 0.6); ``""`` when nothing is close or ``word`` is not a str.
     """
     if not isinstance(word, str):

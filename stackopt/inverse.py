@@ -1,9 +1,9 @@
 r"""Learning the follower: its parameters fitted to observed plays (inverse games).
 
-:func:`fit_follower` fits named parameters of an LQ game to observed plays by
+:func:`~stackopt.fit_follower` fits named parameters of an LQ game to observed plays by
 (weighted) least squares, with the exact derivatives of
 :func:`stackopt.sensitivity` as the Jacobian of
-:func:`scipy.optimize.least_squares`.
+``scipy.optimize.least_squares``.
 
 The model of an observation: the realized play of :func:`stackopt.solve`
 from its ``x0`` on the game with the candidate parameters.  By default
@@ -52,7 +52,7 @@ REFUSED = 1e8
 
 @dataclass
 class FollowerFit:
-    """The outcome of :func:`fit_follower`.
+    """The outcome of :func:`~stackopt.fit_follower`.
 
     Attributes
     ----------
@@ -116,7 +116,7 @@ def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[
         ``u_follower`` (T, m_F; a list with several followers) and ``noise``
         (the standard deviation of the observed entries).
     wrt : str or list of str
-        The parameter names to fit (:mod:`stackopt.sensitivity.parameters`),
+        The parameter names to fit (``stackopt.sensitivity.parameters``),
         e.g. ``"follower.Q"``; ``"x0"`` is each observation's own.
     info : {"open_loop", "feedback"}
         The information structure of the observed plays.

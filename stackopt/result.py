@@ -134,7 +134,7 @@ class Outcome:
 
 @dataclass
 class Rollout:
-    """A play of a result's strategy from a new initial state (:meth:`Result.rollout`).
+    """A play of a result's strategy from a new initial state (:meth:`~stackopt.Result.rollout`).
 
     Attributes
     ----------
@@ -145,7 +145,7 @@ class Rollout:
     u_follower : ndarray, shape (T, m_F), or list of them
         The followers' controls (a list, one per follower, for a sequence).
     leader_cost, follower_cost : float
-        The TRUE costs of the play, as :attr:`Result.leader_cost` (a list of
+        The TRUE costs of the play, as ``Result.leader_cost`` (a list of
         follower costs for a sequence).
     """
 
@@ -629,7 +629,7 @@ class SimulationResult(Outcome):
             ``status``, ``success``, ``message``, ``info``, both total costs,
             the play (``x``, ``u_leader``, ``u_follower``, the gains),
             ``update_times``, ``segment_costs`` and ``segments``: per update its
-            ``start`` and ``stop`` stages, the ``belief`` (:func:`describe_belief`),
+            ``start`` and ``stop`` stages, the ``belief`` (``describe_belief``),
             the segment's ``leader_cost``, the solve's ``status``, ``message``,
             ``planned_leader_cost`` (over its remaining horizon) and ``backend``.
         """
@@ -669,7 +669,7 @@ class SimulationResult(Outcome):
 
 
 def _belief_label(described: Any) -> str:
-    """A :func:`describe_belief` on one line: ``truth``, ``QuadraticCost(Q=..., R=...)``."""
+    """A ``describe_belief`` on one line: ``truth``, ``QuadraticCost(Q=..., R=...)``."""
     if isinstance(described, list):
         return "[" + ", ".join(map(_belief_label, described)) + "]"
     if isinstance(described, dict):

@@ -182,7 +182,7 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
 
 @dataclass
 class GameCheck:
-    """What :meth:`game.check() <stackopt.LQGame.check>` checked, and what a solve can promise.
+    """What ``game.check()`` checked, and what a solve can promise.
 
     Attributes
     ----------
@@ -198,7 +198,7 @@ class GameCheck:
     follower_optimality : {"global", "local"}
         What a successful solve certifies the followers' responses to be
         (``"local"`` through nonlinear dynamics), as
-        :attr:`stackopt.Result.follower_optimality`.
+        ``Result.follower_optimality``.
     backends : dict of str to list of str
         Per information structure, the installed backends that accept the
         game (a Bilevel problem: ``"static"`` only).
@@ -219,11 +219,13 @@ class GameCheck:
 
 
 def check_game(game: Any, x0: Any = None, belief: Any = None) -> GameCheck:
-    """The checks :func:`solve` runs before any backend, without solving (``game.check()``).
+    """The checks :func:`~stackopt.solve` runs before any backend, without solving.
 
-    The follower models the solve would use are checked convex in their own
-    controls (:meth:`FollowerChecks.check`, centred on ``x0``, default zeros),
-    the belief and ``x0`` validated as :func:`solve` does, and for an LQ game
+    What ``game.check()`` runs.  The follower models the solve would use are
+    checked convex in their own controls
+    (:meth:`~stackopt.pipeline.follower_checks.FollowerChecks.check`, centred
+    on ``x0``, default zeros),
+    the belief and ``x0`` validated as :func:`~stackopt.solve` does, and for an LQ game
     with several followers their Nash response's uniqueness is checked, for
     the TRUE followers and the believed ones (the open-loop sweep
     :func:`~stackopt.lq.response.followers_riccati`).
@@ -231,7 +233,7 @@ def check_game(game: Any, x0: Any = None, belief: Any = None) -> GameCheck:
     Raises
     ------
     GameError
-        As :func:`solve` would (e.g. a follower not convex in its own
+        As :func:`~stackopt.solve` would (e.g. a follower not convex in its own
         controls, a malformed ``x0`` or ``belief``, a non-unique Nash response).
     """
     from .lq.algebra import NASH_RCOND

@@ -333,7 +333,7 @@ class BilevelResult(Outcome):
         are NaN unless ``status.ok``.
     residuals : dict of str to float
         The one-stage game's checks (:mod:`stackopt.residuals`), but for the
-        dummy state's (:data:`STATIC_OMITTED`).  The ``belief_*`` entries are
+        dummy state's (``STATIC_OMITTED``).  The ``belief_*`` entries are
         the follower's KKT system inside the leader's problem (the response
         the leader plans for: the follower itself, a static problem has no
         belief).
@@ -345,7 +345,7 @@ class BilevelResult(Outcome):
         Whether the follower's response at ``x`` is unique (None: unknown);
         when it is not, ``y`` is the one the leader planned for.
     follower_optimality : {"global", "local"} or None
-        How far ``y`` is certified (see :attr:`stackopt.Result.follower_optimality`).
+        How far ``y`` is certified (see ``stackopt.Result.follower_optimality``).
     planned_leader_cost : float
         :math:`F` on the response the leader planned for (equal to
         ``leader_cost`` up to the optimistic convention).
@@ -355,7 +355,7 @@ class BilevelResult(Outcome):
     Notes
     -----
     ``u_leader`` and ``u_follower`` are the same arrays as ``x`` and ``y``
-    (the names of the one-stage game, :attr:`Bilevel.game`).  A static
+    (the names of the one-stage game, :attr:`Bilevel.game <stackopt.Bilevel.game>`).  A static
     problem has no state trajectory, feedback policy or tail:
     :class:`~stackopt.Result`'s ``K_leader``, ``leader_policy``, ``tail``
     and ``rollout`` do not apply and are not attributes.
@@ -376,12 +376,12 @@ class BilevelResult(Outcome):
 
     @property
     def u_leader(self) -> FloatArray:
-        """The leader's decision, :attr:`x` (the one-stage game's name)."""
+        """The leader's decision, ``x`` (the one-stage game's name)."""
         return self.x
 
     @property
     def u_follower(self) -> FloatArray:
-        """The follower's decision, :attr:`y` (the one-stage game's name)."""
+        """The follower's decision, ``y`` (the one-stage game's name)."""
         return self.y
 
     def to_dict(self) -> dict[str, Any]:

@@ -286,7 +286,7 @@ class PlayerModel:
         A follower's stage cost must be convex in (x, u_follower).
     terminal_cost : callable, optional
         ``terminal_cost(x_T)``, a scalar CasADi expression; default
-        :func:`zero_terminal_cost` (no terminal term, :math:`\phi = 0`).
+        ``zero_terminal_cost`` (no terminal term, :math:`\phi = 0`).
     u_lower, u_upper : array_like or callable, optional
         Bounds on the player's own control; ``-inf`` / ``+inf`` entries mean
         no bound.  A vector (m_own,) holds at every stage; a (T, m_own) array

@@ -128,7 +128,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
     - the global check of a non-quadratic follower of a convex game, whose
       convexity is only sampled: with one follower ``follower_global_gap``
       :math:`(J^F - \min_k J^F_k)^+ / \max(|J^F|, 1)` over re-solves from
-      several starts (:func:`_own_best`; a convex follower has gap 0 up to
+      several starts (``_own_best``; a convex follower has gap 0 up to
       the solver's accuracy, a local minimum a positive one), with k >= 2
       inside ``best`` (from the same starts);
     - ``follower_feasibility``: :func:`violation` on the play (a responder's
@@ -164,7 +164,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
         stacked, status, residuals, report)``.
     best : BestResponseCost, optional
         Follower j's best response cost; required with k >= 2 (with one
-        follower its own problem is ``respond``'s: :func:`_own_best`).
+        follower its own problem is ``respond``'s: ``_own_best``).
     tol : float
 
     Returns

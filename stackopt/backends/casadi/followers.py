@@ -461,7 +461,7 @@ class FollowersProblem:
         each step warm-started from the previous solution and its multipliers
         (:attr:`warm_solver`).  A step that fails ends the homotopy at the
         previous one (kept: the checks grade it); a failed first step leaves
-        nothing solved.  ``log`` gets a line per step (:data:`HOMOTOPY_COLUMNS`).
+        nothing solved.  ``log`` gets a line per step (``HOMOTOPY_COLUMNS``).
         """
         w = np.zeros(self.nw) if w0 is None else w0
         lam_g, lam_x = np.zeros(self.ncon), np.zeros(self.nw)

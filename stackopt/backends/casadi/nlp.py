@@ -158,7 +158,7 @@ class FollowerSystem:
         return int(self.h.size1())
 
     def terms(self, ca: Any) -> list[Any]:
-        r"""The terms that :attr:`grad` sums: the scale of its "relative" residual.
+        r"""The terms that ``grad`` sums: the scale of its "relative" residual.
 
         The cost's gradient split by its quadratic model at the point,
         :math:`H v` and :math:`\nabla J - H v` (for a quadratic cost the

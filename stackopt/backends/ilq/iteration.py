@@ -256,7 +256,7 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
         The augmented-Lagrangian state to start from (a warm start's: its
         multipliers and penalty); default none and the initial penalty.
     log : IterationLog, optional
-        Gets a line per iteration (:data:`LOG_COLUMNS`: the LQ solves so far,
+        Gets a line per iteration (``LOG_COLUMNS``: the LQ solves so far,
         the fixed-point measure, the line search's steps merit, the step taken
         -- ``alpha``, or ``"accel"`` for the Anderson-mixed step -- and the
         regularization) and a note at each active-set step and multiplier update.

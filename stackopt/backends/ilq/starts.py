@@ -41,7 +41,8 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
     follower controls stack the followers' (``m_follower`` their total).
     ``multipliers`` (a warm start's augmented-Lagrangian state) start the
     iteration from ``warm``; the other starts begin with none.  ``log`` gets a
-    note at each start and the lines of its iterations (:func:`iterate`).
+    note at each start and the lines of its iterations
+    (:func:`~stackopt.backends.ilq.iteration.iterate`).
 
     Returns
     -------
