@@ -113,6 +113,20 @@ class Result:
         its problem is convex (or the response was verified against an
         independent global solve), ``"local"`` when only first- and
         second-order conditions hold; None for a failed solve.
+    lower_bound : float
+        A proved lower bound on the leader's anticipated cost (against its
+        belief; its true cost when the belief is the truth): the global
+        backend's (SCIP's dual bound), or the certificate's of
+        ``solve(..., certify=True)``.  NaN when no bound was proved (every
+        other backend).  Set whatever the status (a ``user_limit`` solve
+        reports the bound it reached).
+    certified : bool or None
+        ``solve(..., certify=True)`` only: True when the global backend
+        proved that no plan is better than the returned one (its
+        ``planned_leader_cost`` is within the certificate's gap of
+        ``lower_bound``), False when it found a better plan (in
+        ``stats.extra["certificate"]``), None when undecided (the global
+        solve stopped early) or not asked for.
     """
 
     x: FloatArray
@@ -134,6 +148,8 @@ class Result:
     follower_cross: tuple[FloatArray, FloatArray] | None = None
     planned_leader_cost: float = float("nan")
     follower_optimality: str | None = None
+    lower_bound: float = float("nan")
+    certified: bool | None = None
 
     def leader_policy(self, t: int, x: Any) -> FloatArray:
         r"""The leader's feedback policy at stage ``t``: :math:`u^L_t = k^L_t - K^L_t x`.
@@ -282,6 +298,7 @@ class Result:
             "leader_cost": self.leader_cost, "follower_cost": self.follower_cost,
             "planned_leader_cost": self.planned_leader_cost,
             "follower_optimality": self.follower_optimality,
+            "lower_bound": self.lower_bound, "certified": self.certified,
             "x": self.x, "u_leader": self.u_leader, "u_follower": self.u_follower,
             "K_leader": self.K_leader, "K_follower": self.K_follower,
             "residuals": self.residuals, "follower_unique": self.follower_unique,
@@ -311,6 +328,7 @@ class Result:
                  f"  horizon, states T = {T}, n = {n}",
                  f"  leader cost     {self.leader_cost:.10g}",
                  f"  planned cost    {self.planned_leader_cost:.10g} (against the belief)",
+                 *_bound_lines(self),
                  f"  follower cost   {_format_costs(self.follower_cost, '.10g')}",
                  f"  follower BR     {unique[self.follower_unique]}"
                  + ("" if self.follower_optimality is None
@@ -329,6 +347,16 @@ class Result:
             f"follower_cost={_format_costs(self.follower_cost, '.6g')}, "
             f"backend={self.stats.backend!r})"
         )
+
+
+def _bound_lines(result: Result) -> list[str]:
+    """The summary's lines of a proved bound and a certificate (none without them)."""
+    lines = []
+    if np.isfinite(result.lower_bound):
+        lines.append(f"  lower bound     {result.lower_bound:.10g} (proved, leader's cost)")
+    if result.certified is not None:
+        lines.append(f"  certified       {'global optimum' if result.certified else 'NOT global'}")
+    return lines
 
 
 def _format_costs(cost: Any, spec: str) -> str:

@@ -16,6 +16,7 @@ from .pipeline.follower_checks import FollowerChecks
 from .pipeline.starts import solve_from_starts
 from .residuals import DEFAULT_TOL, check_tol
 from .result import Result
+from .strategy import warn
 
 INFOS = ("open_loop", "feedback")
 
@@ -66,6 +67,10 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         plans are unique: they plan once.  Backend
         options are flat keywords (e.g. ``method="sparse"`` for ``"lq"``); an
         unknown one raises a GameError that lists the backend's options.
+        ``certify=True`` (any backend) also solves the game by the global
+        backend and reports whether the answer is the global one:
+        ``result.certified`` and ``result.lower_bound`` (see :class:`Result`;
+        a GameError when the game is outside the global backend's class).
 
     Returns
     -------
@@ -158,6 +163,42 @@ def follower_checks(impl: Backend) -> FollowerChecks:
     return checks
 
 
+def _certify(result: Result, game: Any, x0: Any, info: str, belief: Any, tol: float,
+             check: bool) -> None:
+    r"""Certify ``result`` by the global backend: ``lower_bound``, ``certified``.
+
+    The global solve of the same game against the same belief proves a
+    bound :math:`\underline F` on the leader's anticipated cost; the result
+    is certified when its ``planned_leader_cost`` :math:`F` satisfies
+    :math:`F - \underline F \le \max(g_a, g_r \max(1, |\underline F|), tol \max(1, |F|))`
+    (:data:`~stackopt.backends.mip.scip.SCIP_DEFAULTS`: the gaps of an ``optimal``
+    global solve), refuted when the global plan is better than :math:`F` by
+    more than that, undecided otherwise.  The global result's status, costs,
+    bound and plan are kept in ``stats.extra["certificate"]``.
+    """
+    from .backends.mip.scip import SCIP_DEFAULTS
+
+    if result.stats.backend == "global":
+        result.certified = result.status.value == "optimal" or None
+        return
+    proof = solve(game, x0, info, "global", belief, tol=tol, check_convexity=check)
+    bound, planned = proof.lower_bound, result.planned_leader_cost
+    slack = max(SCIP_DEFAULTS["limits/absgap"],
+                SCIP_DEFAULTS["limits/gap"] * max(1.0, abs(bound)), tol * max(1.0, abs(planned)))
+    result.lower_bound = bound
+    if result.status.ok and planned - bound <= slack:
+        result.certified = True
+    elif proof.status.ok and proof.planned_leader_cost < planned - slack:
+        result.certified = False
+        warn(f"certify: the global backend found a better plan (leader's anticipated cost "
+             f"{proof.planned_leader_cost:.10g} < {planned:.10g}): the answer is a local one",
+             UserWarning)
+    result.stats.extra["certificate"] = {
+        "status": proof.status.value, "lower_bound": bound,
+        "planned_leader_cost": proof.planned_leader_cost, "leader_cost": proof.leader_cost,
+        "u_leader": np.asarray(proof.u_leader)}
+
+
 def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
                       options: dict[str, Any]) -> Result:
     """The backend's plan(s), the chosen one realized and graded, timed, printed if verbose.
@@ -169,6 +210,10 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
     tol = check_tol(options.get("tol", DEFAULT_TOL))
     starts = check_int(options.pop("starts"), "starts", 1) if "starts" in options else 1
     seed = check_int(options.pop("seed"), "seed", 0) if "seed" in options else 0
+    certify = options.pop("certify", False)
+    if not isinstance(certify, (bool, np.bool_)):
+        raise GameError(f"certify (whether the global backend certifies the answer) must be "
+                        f"True or False, got {certify!r}")
     check = options.pop("check_convexity", True)
     if not isinstance(check, (bool, np.bool_)):
         raise GameError(f"check_convexity (whether the followers' convexity is checked) "
@@ -176,6 +221,7 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
     if getattr(impl, "checks_convexity", False):
         options["check_convexity"] = bool(check)
     problem = game if isinstance(game, Bilevel) else None
+    given_x0 = x0
     start = time.perf_counter()
     if problem is not None:
         planned, x0 = problem.game, problem.x0
@@ -200,6 +246,9 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
         result.follower_optimality = FollowerChecks.optimality(planned, bool(check))
     if result.follower_optimality == "local" and result.follower_unique:
         result.follower_unique = None  # a merely local response is never certified unique
+    result.lower_bound = float(result.stats.extra.get("lower_bound", np.nan))
+    if certify:
+        _certify(result, game, given_x0, info, belief, tol, bool(check))
     if problem is not None:
         result = bilevel_result(result)
     result.stats.solve_time = time.perf_counter() - start

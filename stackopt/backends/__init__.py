@@ -59,6 +59,9 @@ REGISTRY: dict[str, BackendEntry] = {
     "casadi": BackendEntry("stackopt.backends.casadi", "CasadiKKTBackend", ("casadi",),
                            "casadi"),
     "qp": BackendEntry("stackopt.backends.qp", "QPBackend", ("cvxpy", "clarabel"), "qp"),
+    # last: a certified global solve can take exponential time (backend="global" asks for it)
+    "global": BackendEntry("stackopt.backends.mip", "GlobalBackend", ("pyscipopt", "casadi"),
+                           "global"),
 }
 
 _INSTANCES: dict[str, Backend] = {}

@@ -1,0 +1,263 @@
+r"""The global backend: the leader's problem over its followers' exact KKT sets, by SCIP.
+
+A game qualifies when, against the leader's belief, every follower solves an
+LP or a convex QP (objective quadratic with a constant Hessian, positive
+semidefinite in its own decisions; constraint rows and bounds affine) and
+the leader's objective and constraints are linear or quadratic (convex or
+not): :mod:`~stackopt.backends.mip.structure` reads that from the CasADi
+callables and refuses anything else with a one-line GameError naming the
+piece.  The followers' KKT conditions, complementarity as SOS1 sets, and the
+leader's problem are one mixed-integer (quadratically constrained) program
+(:mod:`~stackopt.backends.mip.scip`) that SCIP solves to global optimality.
+
+``status`` of the plan is ``optimal`` only when SCIP proves global
+optimality within its gap limits (:data:`~stackopt.backends.mip.scip.SCIP_DEFAULTS`:
+relative 1e-6, absolute 1e-6); the proved bound on the leader's anticipated
+cost travels in ``stats.extra["lower_bound"]`` to ``Result.lower_bound``.
+With ``time_limit=`` seconds a solve stopped early is ``user_limit``; its
+best plan (when one was found) is realized and kept in
+``stats.extra["rejected"]`` with the bound.  The plan then goes through the
+shared realization and grade: the TRUE follower re-solved by the casadi
+backend's independent convex solve
+(:meth:`~stackopt.backends.casadi.response.FollowerResponses.responder`),
+every constraint checked; an LQGame with k followers through its Nash
+realization (:func:`~stackopt.backends.base.plan_lq_followers`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ...exceptions import GameError
+from ...games.bilevel import Bilevel
+from ...games.convex import ConvexGame, as_convex
+from ...games.lqgame import LQGame
+from ...games.player import PlayerModel
+from ...residuals import DEFAULT_TOL, check_tol, of_cost
+from ...result import SolverStats
+from ...strategy import OPEN_LOOP, Responder, Strategy
+from ..base import (
+    COMMON_OPTIONS,
+    check_options,
+    check_warm_start,
+    lq_beliefs,
+    lq_followers_game,
+    plan_lq_followers,
+)
+from .scip import Solved, solve_program
+from .structure import FloatArray, GameProgram, game_program
+
+#: The global backend's own options (besides :data:`~stackopt.backends.base.COMMON_OPTIONS`).
+OPTIONS = ("time_limit", "scip_params", "initial_guess")
+
+
+def _leader_residuals(program: GameProgram, solved: Solved, prefix: list[str]
+                      ) -> dict[str, float]:
+    r"""The program's own conditions at SCIP's point, in the schema's scalings.
+
+    Per follower: ``belief_stationarity`` (its stationarity rows over
+    :math:`\max(1, |f|)`), ``belief_complementarity`` (:math:`\max_i
+    \lambda_i s_i` over :math:`\max(1, \max |\lambda| |s|)`) and
+    ``belief_kkt_feasibility`` (its rows' violation); ``leader_constraints``
+    the leader's rows over :math:`\max(1, |v|)`.
+    """
+    v = solved.v
+    assert v is not None
+    out: dict[str, float] = {}
+    for f, (lam, nu), name in zip(program.followers, solved.duals, prefix):
+        grad = (f.objective.H[0] @ v + f.objective.c[0])[f.own]
+        pieces = [grad, f.ineq.c[:, f.own].T @ lam, f.eq.c[:, f.own].T @ nu]
+        cost = float(f.objective.value(v)[0])
+        out[f"{name}_stationarity"] = of_cost(float(np.max(np.abs(sum(pieces)), initial=0.0)),
+                                              cost)
+        g = f.ineq.value(v)
+        product = np.abs(lam * g)
+        out[f"{name}_complementarity"] = float(np.max(product, initial=0.0)) / max(
+            1.0, float(np.max(np.abs(lam), initial=0.0)) * float(np.max(np.abs(g), initial=0.0)))
+        bad = max(float(np.max(g, initial=0.0)), float(np.max(np.abs(f.eq.value(v)), initial=0.0)))
+        out[f"{name}_kkt_feasibility"] = of_cost(bad, cost)
+    rows = max(float(np.max(program.ineq.value(v), initial=0.0)),
+               float(np.max(np.abs(program.eq.value(v)), initial=0.0)),
+               float(np.max(program.lower - v, initial=0.0)),
+               float(np.max(v - program.upper, initial=0.0)))
+    out["leader_constraints"] = rows / max(1.0, float(np.max(np.abs(v), initial=0.0)))
+    return out
+
+
+def _cold_retry(respond: Responder) -> Responder:
+    """``respond``, solved again from its default start when the guessed start fails.
+
+    The pipeline starts the TRUE follower's solve at the anticipated response:
+    for an LP follower SCIP's answer is an exact, often degenerate, vertex,
+    from which IPOPT can stall (its multipliers diverge).  Both solves are of
+    the follower's own problem; the one with the smaller worst residual is kept.
+    """
+    def again(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None) -> Any:
+        first = respond(u_leader, x0, guess)
+        if guess is None or (first[2].ok and max(first[3].values(), default=0.0) <= 1e-12):
+            return first
+        second = respond(u_leader, x0, None)
+        if not second[2].ok:
+            return first
+        if not first[2].ok or max(second[3].values(), default=0.0) < max(
+                first[3].values(), default=0.0):
+            return second
+        return first
+
+    return again
+
+
+class GlobalBackend:
+    """SCIP backend: certified global optima of open-loop games with LP/QP followers."""
+
+    name = "global"
+    required_modules: tuple[str, ...] = ("pyscipopt", "casadi")
+    extra = "global"
+
+    def __init__(self) -> None:
+        from ..casadi.response import FollowerResponses
+
+        #: The TRUE follower's independent convex solves (casadi), compiled once per model.
+        self.responses = FollowerResponses()
+
+    def clear_cache(self) -> None:
+        """Forget the compiled follower responses and the follower checks."""
+        self.responses = type(self.responses)()
+        checks = getattr(self, "follower_checks", None)
+        if checks is not None:
+            checks.clear_cache()
+
+    def accepts(self, game: Any, info: str) -> bool:
+        """Open loop; an LQGame or a ConvexGame (a Bilevel problem is its one-stage game).
+
+        Whether its pieces are linear or quadratic is read when it is
+        planned (a GameError naming what is not); several followers only on
+        an LQGame or a ConvexGame that is exactly LQ (its players unconstrained).
+        """
+        if info != OPEN_LOOP or not isinstance(game, (LQGame, ConvexGame, Bilevel)):
+            return False
+        if getattr(game, "has_follower_sequence", False):
+            return lq_followers_game(game) is not None
+        return True
+
+    def plan(self, game: Any, x0: ArrayLike | None, *, info: str = OPEN_LOOP,
+             belief: Any = None, **options: Any) -> Strategy:
+        """The leader's globally optimal plan against ``belief`` (see the module doc).
+
+        Parameters
+        ----------
+        game : LQGame or ConvexGame
+        x0 : array_like, shape (n,)
+        info : {"open_loop"}
+        belief : optional
+            As :func:`stackopt.solve`.
+        **options
+            ``time_limit`` (seconds, default none: until optimality is
+            proved), ``scip_params`` (SCIP parameters, passed through over
+            :data:`~stackopt.backends.mip.scip.SCIP_DEFAULTS`), ``max_iter``
+            (SCIP's node limit), ``verbose`` (SCIP's log), ``tol`` and
+            ``warm_start`` (checked; a global solve needs no start), and
+            ``initial_guess`` (a Bilevel problem's; nothing to do here).
+
+        Returns
+        -------
+        Strategy
+            ``status`` from SCIP (:data:`~stackopt.backends.mip.scip.STATUS_MAP`);
+            ``stats.extra``: ``lower_bound``, ``gap``, ``nodes``, ``pairs``
+            (complementarity pairs), ``scip_time``, ``build_time``.
+
+        Raises
+        ------
+        GameError
+            For a game outside the class (naming the piece), a bad option,
+            ``x0`` or belief.
+        """
+        if isinstance(game, Bilevel) or not self.accepts(game, info):
+            raise GameError(f"the global backend solves open-loop LQGame and ConvexGame "
+                            f"games (and Bilevel problems) whose followers solve LPs or "
+                            f"convex QPs; got a {type(game).__name__} with info={info!r}"
+                            + (" with several constrained followers (not supported yet)"
+                               if getattr(game, "has_follower_sequence", False) else ""))
+        check_options(self.name, {k: v for k, v in options.items()
+                                  if k not in COMMON_OPTIONS}, OPTIONS)
+        check_tol(options.get("tol", DEFAULT_TOL))
+        time_limit = options.get("time_limit")
+        if time_limit is not None and not (isinstance(time_limit, (int, float))
+                                           and not isinstance(time_limit, bool)
+                                           and time_limit > 0):
+            raise GameError(f"time_limit (seconds of the global solve) must be a positive "
+                            f"number, got {time_limit!r}")
+        params = dict(options.get("scip_params") or {})
+        if not isinstance(params, dict):
+            raise GameError("scip_params must be a dict of SCIP parameters")
+        if options.get("max_iter") is not None:
+            params["limits/totalnodes"] = int(options["max_iter"])
+        solve = {"time_limit": time_limit, "verbose": bool(options.get("verbose", False)),
+                 "params": params}
+        if x0 is None:
+            raise GameError(f"x0 must be numeric, got None (the initial state is required "
+                            f"to solve a {type(game).__name__})")
+        if getattr(game, "has_follower_sequence", False):
+            lq = lq_followers_game(game)
+            check_warm_start(options.get("warm_start"), game, info)
+            beliefs = lq_beliefs(game, belief)
+
+            def planner(lq_game: LQGame, x0v: FloatArray, models: tuple[Any, ...]
+                        ) -> Strategy:
+                convex = ConvexGame.from_lq(lq_game)
+                players = tuple(PlayerModel.from_quadratic(m, "follower") for m in models)
+                names = [f"belief[{j}]" for j in range(len(players))]
+                return self._plan(convex, x0v, players, names, solve)
+
+            strategy = plan_lq_followers(lq, x0, beliefs, planner)
+            if strategy.failure is not None:  # not realized: no plan was found
+                return strategy.failed_on(lq, strategy.failure)
+            return strategy
+        convex, model = as_convex(game, belief)
+        check_warm_start(options.get("warm_start"), convex, info)
+        x0v = convex.check_x0(x0)
+        name = "follower" if model is convex.follower else "belief"
+        strategy = self._plan(convex, x0v, (model,), [name], solve)
+        if strategy.failure is not None:
+            return strategy
+        return strategy.realized_by("convex", convex, x0v, belief=model,
+                                    respond=_cold_retry(self.responses.responder(convex, True,
+                                                                                 {})))
+
+    def _plan(self, game: ConvexGame, x0: FloatArray, models: tuple[PlayerModel, ...],
+              names: list[str], solve: dict[str, Any]) -> Strategy:
+        """The program of ``game`` against ``models``, solved; the plan with its bound."""
+        start = time.perf_counter()
+        program = game_program(game, x0, models, names)
+        solved = solve_program(program, **solve)
+        stats = SolverStats("global", method="kkt_sos1_scip", raw_status=solved.raw,
+                            iterations=solved.info["nodes"],
+                            extra={**solved.info, "lower_bound": solved.lower_bound,
+                                   "gap": solved.gap})
+        strategy = Strategy(OPEN_LOOP, stats, status=solved.status)
+        stats.solve_time = time.perf_counter() - start
+        if solved.v is None:
+            return strategy.failed_on(game, f"SCIP: {solved.raw} (no feasible plan found)")
+        v = solved.v
+        T, n = game.horizon, game.n
+        off = program.offsets
+        strategy.x = np.vstack([x0, v[off["x"]].reshape(T, n)])
+        strategy.u_leader = v[off["u_leader"]].reshape(T, game.m_leader)
+        strategy.u_follower = np.hstack([v[off[f"u_follower[{j}]"]].reshape(T, m)
+                                         for j, m in enumerate(game.m_followers)])
+        strategy.planned_leader_cost = solved.objective
+        prefix = ["belief"] if len(models) == 1 else [f"belief[{j}]" for j in range(len(models))]
+        strategy.leader_residuals = _leader_residuals(program, solved, prefix)
+        stats.extra["duals"] = [{"inequalities": lam, "equalities": nu}
+                                for lam, nu in solved.duals]
+        if not solved.status.ok:
+            # stopped early: the best plan found is realized and kept with its bound
+            stats.extra["incumbent_leader_cost"] = solved.objective
+        return strategy
+
+
+__all__ = ["GlobalBackend", "OPTIONS"]
