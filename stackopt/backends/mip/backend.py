@@ -48,6 +48,8 @@ from ..base import (
     lq_followers_game,
     plan_lq_followers,
 )
+from .polish import polish
+from .response import is_lp, lp_responder
 from .scip import Solved, solve_program
 from .structure import FloatArray, GameProgram, game_program
 
@@ -211,7 +213,8 @@ class GlobalBackend:
                 convex = ConvexGame.from_lq(lq_game)
                 players = tuple(PlayerModel.from_quadratic(m, "follower") for m in models)
                 names = [f"belief[{j}]" for j in range(len(players))]
-                return self._plan(convex, x0v, players, names, solve)
+                return self._plan(convex, x0v, game_program(convex, x0v, players, names),
+                                  solve)
 
             strategy = plan_lq_followers(lq, x0, beliefs, planner)
             if strategy.failure is not None:  # not realized: no plan was found
@@ -220,20 +223,35 @@ class GlobalBackend:
         convex, model = as_convex(game, belief)
         check_warm_start(options.get("warm_start"), convex, info)
         x0v = convex.check_x0(x0)
-        name = "follower" if model is convex.follower else "belief"
-        strategy = self._plan(convex, x0v, (model,), [name], solve)
+        truth = model is convex.follower
+        program = game_program(convex, x0v, (model,), ["follower" if truth else "belief"])
+        strategy = self._plan(convex, x0v, program, solve)
         if strategy.failure is not None:
             return strategy
         return strategy.realized_by("convex", convex, x0v, belief=model,
-                                    respond=_cold_retry(self.responses.responder(convex, True,
-                                                                                 {})))
+                                    respond=self._responder(convex, x0v, program, truth))
 
-    def _plan(self, game: ConvexGame, x0: FloatArray, models: tuple[PlayerModel, ...],
-              names: list[str], solve: dict[str, Any]) -> Strategy:
-        """The program of ``game`` against ``models``, solved; the plan with its bound."""
+    def _responder(self, game: ConvexGame, x0: FloatArray, program: GameProgram,
+                   truth: bool) -> Responder:
+        """The TRUE follower's solve: HiGHS for an LP follower, else casadi's convex solve."""
+        try:
+            true_program = program if truth else game_program(game, x0, (game.follower,),
+                                                               ["follower"])
+        except GameError:  # a TRUE follower outside the class: casadi's general solve
+            true_program = None
+        if true_program is not None and is_lp(true_program.followers[0]):
+            return lp_responder(true_program, true_program.followers[0])
+        return _cold_retry(self.responses.responder(game, True, {}))
+
+    @staticmethod
+    def _plan(game: ConvexGame, x0: FloatArray, program: GameProgram,
+              solve: dict[str, Any]) -> Strategy:
+        """``program`` (of ``game`` against the believed followers) solved; the plan, its bound."""
         start = time.perf_counter()
-        program = game_program(game, x0, models, names)
         solved = solve_program(program, **solve)
+        polished = polish(program, solved)
+        solved = solved if polished is None else polished
+        solved.info["polished"] = polished is not None
         stats = SolverStats("global", method="kkt_sos1_scip", raw_status=solved.raw,
                             iterations=solved.info["nodes"],
                             extra={**solved.info, "lower_bound": solved.lower_bound,
@@ -250,7 +268,8 @@ class GlobalBackend:
         strategy.u_follower = np.hstack([v[off[f"u_follower[{j}]"]].reshape(T, m)
                                          for j, m in enumerate(game.m_followers)])
         strategy.planned_leader_cost = solved.objective
-        prefix = ["belief"] if len(models) == 1 else [f"belief[{j}]" for j in range(len(models))]
+        k = len(program.followers)
+        prefix = ["belief"] if k == 1 else [f"belief[{j}]" for j in range(k)]
         strategy.leader_residuals = _leader_residuals(program, solved, prefix)
         stats.extra["duals"] = [{"inequalities": lam, "equalities": nu}
                                 for lam, nu in solved.duals]
