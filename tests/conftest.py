@@ -21,6 +21,7 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 _NEEDS = {
     "casadi": ("casadi",),
     "qp": ("cvxpy", "clarabel"),
+    "global": ("pyscipopt", "casadi"),
     "dask": ("dask", "distributed"),
     "plot": ("matplotlib", "jupytext", "nbclient"),
 }

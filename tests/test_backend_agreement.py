@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from strategies import games, random_game
-from tolerances import CASADI, QP
+from tolerances import CASADI, GLOBAL, QP
 
 import stackopt as so
 from stackopt.backends import REGISTRY, get_backend
@@ -31,8 +31,9 @@ from stackopt.lq.ops import ConditioningWarning
 from stackopt.lq.rollout import follower_gradient, rollout
 
 OL = "open_loop"
-_MARKS = {"casadi": (pytest.mark.casadi,), "qp": (pytest.mark.qp,)}
-_TOL = {"casadi": CASADI["vs_lq_rel"], "qp": QP["vs_lq_rel"]}
+_MARKS = {"casadi": (pytest.mark.casadi,), "qp": (pytest.mark.qp,),
+          "global": (getattr(pytest.mark, "global"),)}
+_TOL = {"casadi": CASADI["vs_lq_rel"], "qp": QP["vs_lq_rel"], "global": GLOBAL["vs_lq_rel"]}
 AGREEMENT = settings(max_examples=15, deadline=None)
 
 

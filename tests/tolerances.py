@@ -31,6 +31,13 @@ QP = {
     "feasibility_abs": 1e-7,
 }
 
+#: Global backend (SCIP at relative and absolute gaps 1e-6, its point refined on its piece).
+GLOBAL = {
+    "vs_lq_rel": 1e-6,  # u_leader, u_follower, leader_cost against the closed form
+    "gap_rel": 1e-6,  # a cost against a proved bound: SCIP's gap limits (SCIP_DEFAULTS)
+    "vs_published_rel": 1e-6,  # leader_cost against a published optimum (4-6 digits printed)
+}
+
 #: CasADi KKT backend (IPOPT at tol 1e-12, no bound relaxation).
 CASADI = {
     "vs_lq_rel": 1e-6,  # u_leader, u_follower, leader_cost against the closed form

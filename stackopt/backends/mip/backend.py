@@ -49,7 +49,7 @@ from ..base import (
     plan_lq_followers,
 )
 from .polish import polish
-from .response import is_lp, lp_responder
+from .response import exact_responder
 from .scip import Solved, solve_program
 from .structure import FloatArray, GameProgram, game_program
 
@@ -233,15 +233,20 @@ class GlobalBackend:
 
     def _responder(self, game: ConvexGame, x0: FloatArray, program: GameProgram,
                    truth: bool) -> Responder:
-        """The TRUE follower's solve: HiGHS for an LP follower, else casadi's convex solve."""
+        """The TRUE follower's solve: exact in the class (:func:`.response.exact_responder`).
+
+        A TRUE follower outside the class (the belief inside it) is solved by
+        casadi's general convex solve.
+        """
         try:
             true_program = program if truth else game_program(game, x0, (game.follower,),
                                                                ["follower"])
         except GameError:  # a TRUE follower outside the class: casadi's general solve
             true_program = None
-        if true_program is not None and is_lp(true_program.followers[0]):
-            return lp_responder(true_program, true_program.followers[0])
-        return _cold_retry(self.responses.responder(game, True, {}))
+        general = _cold_retry(self.responses.responder(game, True, {}))
+        if true_program is None:
+            return general
+        return exact_responder(true_program, true_program.followers[0], general)
 
     @staticmethod
     def _plan(game: ConvexGame, x0: FloatArray, program: GameProgram,

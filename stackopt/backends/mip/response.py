@@ -1,4 +1,4 @@
-r"""The TRUE follower's response to a fixed plan when its problem is an LP: HiGHS, exactly.
+r"""The TRUE follower's exact response to a fixed plan: HiGHS for an LP, an active-set QP solve.
 
 At the leader's fixed variables :math:`r` the follower's problem of
 :class:`~stackopt.backends.mip.structure.FollowerData` is, in its own
@@ -12,9 +12,13 @@ decisions :math:`d` (states and controls),
 an LP when :math:`H_{dd} = 0`, solved by scipy's HiGHS (``linprog``): a
 vertex with its multipliers, exact where an interior-point solve started
 at a degenerate vertex (SCIP's answers often are) may stall.  HiGHS shares
-no numerics with SCIP (whose LPs are SoPlex's).  A quadratic follower is
-left to the casadi backend's convex solve (its solution is interior-ish in
-general, where IPOPT is accurate).
+no numerics with SCIP (whose LPs are SoPlex's).  A convex QP follower is
+solved by the casadi backend's convex solve (IPOPT) and refined on the
+active set of its answer: the equality-constrained QP of the active rows
+by its KKT system, the multipliers of the active inequality rows by
+nonnegative least squares (unique or not: a degenerate vertex has many),
+kept when every row holds (:data:`REFINE_TOL`).  The residuals of either
+are the follower's KKT conditions at the response, computed here.
 """
 
 from __future__ import annotations
@@ -28,6 +32,9 @@ from ...result import Status
 from ...strategy import Responder
 from .structure import FloatArray, FollowerData, GameProgram
 
+#: A refined QP response must satisfy every row and its stationarity to this, relative.
+REFINE_TOL = 1e-10
+
 #: scipy's linprog status -> Status.
 LINPROG_STATUS = {0: Status.OPTIMAL, 1: Status.USER_LIMIT, 2: Status.INFEASIBLE,
                   3: Status.UNBOUNDED}
@@ -39,55 +46,115 @@ def is_lp(follower: FollowerData) -> bool:
     return not np.any(follower.objective.H[0][np.ix_(own, own)])
 
 
-def lp_responder(program: GameProgram, follower: FollowerData) -> Responder:
-    """The responder of an LP follower (module docstring), for the convex realization.
+def _checked(f: FollowerData, v: FloatArray, lam: FloatArray, nu: FloatArray
+             ) -> dict[str, float]:
+    """The follower's KKT residuals at ``v`` (the responders' names and scalings)."""
+    own = f.own
+    J = float(f.objective.value(v)[0])
+    scale = max(1.0, abs(J))
+    g = f.ineq.value(v)
+    terms = [(f.objective.H[0] @ v + f.objective.c[0])[own], f.ineq.c[:, own].T @ lam,
+             f.eq.c[:, own].T @ nu]
+    return {"follower_stationarity": relative(sum(terms), *terms),
+            "complementarity": float(np.max(np.abs(lam * g), initial=0.0)) / scale,
+            "follower_feasibility": max(float(np.max(g, initial=0.0)), float(np.max(
+                np.abs(f.eq.value(v)), initial=0.0))) / scale,
+            "dual_feasibility": float(np.max(-lam, initial=0.0)) / scale}
 
-    ``program`` is a two-player game's (its follower's controls ``u_follower[0]``).
+
+def _refine(f: FollowerData, v: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+    """``(v, lambda, nu)`` exact on the active set of ``v`` (module docstring), or None."""
+    from scipy.optimize import nnls
+
+    own = f.own
+    scale = max(1.0, float(np.max(np.abs(v), initial=0.0)))
+    active = np.flatnonzero(f.ineq.value(v) >= -1e-7 * scale)
+    H = f.objective.H[0]
+    A, E = f.ineq.c[np.ix_(active, own)], f.eq.c[:, own]
+    rest = v.copy()
+    rest[own] = 0.0
+    q = (H @ rest + f.objective.c[0])[own]
+    rows = np.vstack([A, E])
+    rhs = -np.concatenate([f.ineq.value(rest)[active], f.eq.value(rest)])
+    k = rows.shape[0]
+    K = np.block([[H[np.ix_(own, own)], rows.T], [rows, np.zeros((k, k))]])
+    d = np.linalg.lstsq(K, np.concatenate([-q, rhs]), rcond=None)[0][:own.size]
+    w = rest.copy()
+    w[own] = d
+    grad = (H @ w + f.objective.c[0])[own]
+    # multipliers: A' lam + E' (nu+ - nu-) = -grad with lam, nu+, nu- >= 0
+    M = np.hstack([A.T, E.T, -E.T])
+    mult, _ = nnls(M, -grad) if M.shape[1] else (np.zeros(0), 0.0)
+    lam = np.zeros(f.ineq.rows)
+    lam[active] = mult[:active.size]
+    nu = mult[active.size:active.size + E.shape[0]] - mult[active.size + E.shape[0]:]
+    checked = _checked(f, w, lam, nu)
+    if max(checked.values()) > REFINE_TOL:
+        return None
+    return w, lam, nu
+
+
+def exact_responder(program: GameProgram, follower: FollowerData,
+                    fallback: Responder) -> Responder:
+    """The TRUE follower's responder (module docstring) for the convex realization.
+
+    ``program`` is a two-player game's (its follower's controls
+    ``u_follower[0]``); ``fallback`` solves a QP follower (the casadi
+    backend's convex solve), whose answer is then refined.
     """
     own = follower.own
     off = program.offsets
+    lp = is_lp(follower)
 
     def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
                 ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
-        from scipy.optimize import linprog
-
         T = u_leader.shape[0]
         base = np.zeros(program.size)
         base[off["u_leader"]] = np.asarray(u_leader, dtype=float).ravel()
-        obj = follower.objective
-        cost = (obj.H[0] @ base + obj.c[0])[own]
-
-        def rows(q: Any) -> tuple[FloatArray, FloatArray]:
-            return q.c[:, own], -q.value(base)
-
-        A, b = rows(follower.ineq)
-        E, e = rows(follower.eq)
-        out = linprog(cost, A_ub=A if A.size else None, b_ub=b if A.size else None,
-                      A_eq=E if E.size else None, b_eq=e if E.size else None,
-                      bounds=(None, None), method="highs")
-        status = LINPROG_STATUS.get(int(out.status), Status.SOLVER_ERROR)
-        report: dict[str, Any] = {"raw_status": str(out.message), "method": "highs_lp"}
-        if not status.ok or out.x is None:
+        if lp:
+            v, lam, nu, status, report = _highs(follower, base)
+        else:
+            x, uF, status, checked, report = fallback(u_leader, x0, guess)
+            v = base.copy()
+            if status.ok:
+                v[off["x"]] = x[1:].ravel()
+                v[off["u_follower[0]"]] = uF.ravel()
+                refined = _refine(follower, v)
+                report["refined"] = refined is not None
+                if refined is None:
+                    return x, uF, status, checked, report
+                v, lam, nu = refined
+        if not status.ok:
             width = off["u_follower[0]"].stop - off["u_follower[0]"].start
             return np.zeros(0), np.full((T, width // T), np.nan), status, {}, report
-        v = base.copy()
-        v[own] = out.x
-        lam = -np.asarray(out.ineqlin.marginals) if A.size else np.zeros(0)
-        nu = -np.asarray(out.eqlin.marginals) if E.size else np.zeros(0)
-        J = float(obj.value(v)[0])
-        scale = max(1.0, abs(J))
-        g = follower.ineq.value(v)
-        terms = [cost, A.T @ lam, E.T @ nu]
-        checked = {
-            "follower_stationarity": relative(sum(terms), *terms),
-            "complementarity": float(np.max(np.abs(lam * g), initial=0.0)) / scale,
-            "follower_feasibility": max(float(np.max(g, initial=0.0)), float(np.max(
-                np.abs(follower.eq.value(v)), initial=0.0))) / scale,
-            "dual_feasibility": float(np.max(-lam, initial=0.0)) / scale}
         x = np.vstack([x0, v[off["x"]].reshape(T, x0.size)])
-        return x, v[off["u_follower[0]"]].reshape(T, -1), status, checked, report
+        return (x, v[off["u_follower[0]"]].reshape(T, -1), status,
+                _checked(follower, v, lam, nu), report)
 
     return respond
 
 
-__all__ = ["LINPROG_STATUS", "is_lp", "lp_responder"]
+def _highs(f: FollowerData, base: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray,
+                                                       Status, dict[str, Any]]:
+    """The LP follower's vertex and multipliers at the leader's fixed variables ``base``."""
+    from scipy.optimize import linprog
+
+    own = f.own
+    cost = (f.objective.H[0] @ base + f.objective.c[0])[own]
+    A, b = f.ineq.c[:, own], -f.ineq.value(base)
+    E, e = f.eq.c[:, own], -f.eq.value(base)
+    out = linprog(cost, A_ub=A if A.size else None, b_ub=b if A.size else None,
+                  A_eq=E if E.size else None, b_eq=e if E.size else None,
+                  bounds=(None, None), method="highs")
+    status = LINPROG_STATUS.get(int(out.status), Status.SOLVER_ERROR)
+    report: dict[str, Any] = {"raw_status": str(out.message), "method": "highs_lp"}
+    v = base.copy()
+    if not status.ok or out.x is None:
+        return v, np.zeros(0), np.zeros(0), status, report
+    v[own] = out.x
+    lam = -np.asarray(out.ineqlin.marginals) if A.size else np.zeros(0)
+    nu = -np.asarray(out.eqlin.marginals) if E.size else np.zeros(0)
+    return v, lam, nu, status, report
+
+
+__all__ = ["LINPROG_STATUS", "REFINE_TOL", "exact_responder", "is_lp"]

@@ -134,9 +134,9 @@ def _quadratic(ca: Any, expr: Any, v: Any, what: str, degree: int) -> Quadratic:
     for i in range(p):
         hess = ca.hessian(expr[i], v)[0]
         if ca.depends_on(hess, v):
-            raise GameError(f"{what} (row {i}) is not quadratic in the decisions: its Hessian "
-                            f"is not constant (the global backend takes linear or quadratic "
-                            f"functions only)")
+            row = f" (row {i})" if p > 1 else ""
+            raise GameError(f"{what}{row} is not quadratic: its Hessian is not constant (the "
+                            f"global backend takes linear or quadratic functions only)")
         rows.append(hess)
     fn = ca.Function("quadratic", [v], [*rows, ca.jacobian(expr, v), expr])
     out = [np.asarray(a, dtype=float) for a in fn(np.zeros(N))]
