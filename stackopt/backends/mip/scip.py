@@ -43,7 +43,7 @@ from .structure import FloatArray, GameProgram, Quadratic
 #: |F_{bound}|)`, and its feasibility tolerance (tighter than SCIP's 1e-6
 #: default, since the play is graded at ``tol``).
 SCIP_DEFAULTS: dict[str, float] = {"limits/gap": 1e-6, "limits/absgap": 1e-6,
-                                   "numerics/feastol": 1e-9}
+                                   "numerics/feastol": 1e-8}
 
 #: SCIP's status -> Status (fallback solver_error).  ``gaplimit`` is optimality
 #: proved within the gap limits.
