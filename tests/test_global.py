@@ -78,7 +78,8 @@ def test_a_local_optimum_is_refuted_and_the_global_one_certified() -> None:
     best = so.solve(mersha_dempe(), backend="global")
     assert best.status.value == "optimal"
     assert abs(best.leader_cost + 20.0) <= _slack(20.0)
-    assert abs(float(best.u_leader[0]) - 8.0) <= 1e-6 and abs(float(best.u_follower[0]) - 6.0) <= 1e-6
+    assert abs(float(best.u_leader[0]) - 8.0) <= GLOBAL["vs_published_rel"] * 8.0
+    assert abs(float(best.u_follower[0]) - 6.0) <= GLOBAL["vs_published_rel"] * 6.0
     assert -20.0 - _slack(20.0) <= best.lower_bound <= -20.0 + _slack(20.0)
     with pytest.warns(UserWarning, match="found a better plan"):
         refuted = so.solve(mersha_dempe(), certify=True)

@@ -65,19 +65,19 @@ def polish(program: GameProgram, solved: Solved) -> Solved | None:
         rows.append(coef)
         rhs.append(value)
 
-    for q, index in ((program.ineq, lead), (program.eq, np.arange(program.eq.rows))):
+    for group, index in ((program.ineq, lead), (program.eq, np.arange(program.eq.rows))):
         for i in index:
-            add(np.concatenate([q.c[i], np.zeros(size - N)]), -float(q.d[i]))
+            add(np.concatenate([group.c[i], np.zeros(size - N)]), -float(group.d[i]))
     for bound in (program.lower, program.upper):
         for i in np.flatnonzero(np.isfinite(bound) & (np.abs(v - bound) <= 1e-7 * scale)):
-            e = np.zeros(size)
-            e[i] = 1.0
-            add(e, float(bound[i]))
+            unit = np.zeros(size)
+            unit[i] = 1.0
+            add(unit, float(bound[i]))
     for f, (active, lam0, nu0) in zip(program.followers, blocks):
-        for i in active:
-            add(np.concatenate([f.ineq.c[i], np.zeros(size - N)]), -float(f.ineq.d[i]))
-        for i in range(f.eq.rows):
-            add(np.concatenate([f.eq.c[i], np.zeros(size - N)]), -float(f.eq.d[i]))
+        for a in active:
+            add(np.concatenate([f.ineq.c[a], np.zeros(size - N)]), -float(f.ineq.d[a]))
+        for e in range(f.eq.rows):
+            add(np.concatenate([f.eq.c[e], np.zeros(size - N)]), -float(f.eq.d[e]))
         H, c = f.objective.H[0], f.objective.c[0]
         for k in f.own:
             row = np.zeros(size)

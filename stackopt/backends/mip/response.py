@@ -102,7 +102,6 @@ def exact_responder(program: GameProgram, follower: FollowerData,
     ``u_follower[0]``); ``fallback`` solves a QP follower (the casadi
     backend's convex solve), whose answer is then refined.
     """
-    own = follower.own
     off = program.offsets
     lp = is_lp(follower)
 

@@ -78,7 +78,7 @@ class Solved:
 
 
 def _row(coef: Any, c: FloatArray, d: float, H: FloatArray | None, v: list[Any]) -> Any:
-    """The SCIP expression :math:`\\tfrac12 v^\\top H v + c^\\top v + d` (sparse terms only)."""
+    r"""The SCIP expression :math:`\tfrac12 v^\top H v + c^\top v + d` (sparse terms only)."""
     expr = coef.Expr() + float(d)
     for i in np.flatnonzero(c):
         expr += float(c[i]) * v[i]
@@ -145,10 +145,10 @@ def solve_program(program: GameProgram, *, time_limit: float | None = None,
             expr = scip.Expr() + float(grad_c[i])
             for k in np.flatnonzero(grad_H[i]):
                 expr += float(grad_H[i, k]) * v[k]
-            for r in np.flatnonzero(f.ineq.c[:, i]):
-                expr += float(f.ineq.c[r, i]) * lam[r]
-            for r in np.flatnonzero(f.eq.c[:, i]):
-                expr += float(f.eq.c[r, i]) * nu[r]
+            for a in np.flatnonzero(f.ineq.c[:, i]):
+                expr += float(f.ineq.c[a, i]) * lam[a]
+            for e in np.flatnonzero(f.eq.c[:, i]):
+                expr += float(f.eq.c[e, i]) * nu[e]
             model.addCons(expr == 0, name=f"stationarity{j}_{i}")
         for r, expr in enumerate(_rows(scip, f.ineq, v)):
             slack = model.addVar(f"s{j}_{r}", lb=0.0, ub=None)

@@ -49,7 +49,10 @@ PSD_TOL = 1e-9
 
 @dataclass(frozen=True)
 class Quadratic:
-    r"""Rows :math:`q_i(v) = \tfrac12 v^\top H_i v + c_i^\top v + d_i`, H (p, N, N), c (p, N), d (p,)."""
+    r"""Rows :math:`q_i(v) = \tfrac12 v^\top H_i v + c_i^\top v + d_i`.
+
+    ``H`` (p, N, N), ``c`` (p, N), ``d`` (p,).
+    """
 
     H: FloatArray
     c: FloatArray
