@@ -13,9 +13,17 @@
    :data:`ROUNDS` rounds and the fastest round kept (the machine is shared:
    one round's medians vary by up to 2x).  Target: no regression beyond 10 %.
 
+3. The global backend (``backend="global"``, SCIP): on the published
+   problems it accepts, its median cold time beside casadi's with 1 and 8
+   starts (one process, the same problems); on open-loop LQ games with a
+   box on the follower's input (n = 2, T = 5, 10, 20) its time and value
+   beside casadi's; how its time grows with the number of complementarity
+   pairs (the box's 2 T rows); and its proved gap against a time limit on
+   the largest of them.
+
 Every timed call is a whole ``stackopt.solve``.  BLAS threads pinned to 1.
 Run: ``python benchmarks/bench_bilevel.py --before /tmp/stackopt-a698957``
-(about 3 min).
+(about 3 min), or ``--global`` for part 3 alone (about 3 min).
 """
 
 from __future__ import annotations
@@ -64,6 +72,135 @@ def static_rows() -> list[dict[str, Any]]:
     return rows
 
 
+#: Published problems outside the global backend's class (a follower row quadratic in y).
+NOT_GLOBAL = ("d_1992_01",)
+
+
+def global_static_rows() -> list[dict[str, Any]]:
+    """Per accepted published problem: median cold times of global, casadi 1 and 8 starts."""
+    rows = []
+    for p in PROBLEMS:
+        if p.name in NOT_GLOBAL:
+            continue
+        row: dict[str, Any] = {"name": p.name, "kind": p.kind}
+        for label, backend, starts in (("global", "global", 1), ("c1", "casadi", 1),
+                                       ("c8", "casadi", 8)):
+            times, res = [], None
+            for _ in range(REPEATS):
+                so.backends.get_backend(backend).clear_cache()  # type: ignore[attr-defined]
+                problem = p.build()
+                start = time.perf_counter()
+                res = so.solve(problem, backend=backend, starts=starts)
+                times.append(time.perf_counter() - start)
+            assert res is not None
+            row[f"t_{label}"] = statistics.median(times)
+            row[f"hit_{label}"] = bool(res.status.ok and abs(res.leader_cost - p.best)
+                                       <= 1e-3 * max(1.0, abs(p.best)))
+        rows.append(row)
+        print(row, flush=True)
+    return rows
+
+
+def bounded_game(T: int, seed: int = 0) -> tuple[Any, Any]:
+    """An open-loop LQ game (n = 2, spectral radius 1.2) with |u_follower| <= 0.3."""
+    import numpy as np
+
+    from stackopt.games.convex import ConvexGame
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(2, 2))
+    A *= 1.2 / max(abs(np.linalg.eigvals(A)))
+    lq = so.LQGame(A=A, B_leader=rng.normal(size=(2, 1)), B_follower=rng.normal(size=(2, 1)),
+                   leader=so.QuadraticCost(np.eye(2), np.eye(1)),
+                   follower=so.QuadraticCost(2 * np.eye(2), np.eye(1)), horizon=T)
+    game = ConvexGame.from_lq(lq, follower=dict(u_lower=[-0.3], u_upper=[0.3]))
+    return game, np.array([3.0, -2.0])
+
+
+def global_game_rows(horizons: tuple[int, ...]) -> list[dict[str, Any]]:
+    """Per horizon: one solve each of global, casadi 1 and 8 starts (s) and their costs."""
+    rows = []
+    for T in horizons:
+        game, x0 = bounded_game(T)
+        row: dict[str, Any] = {"T": T, "pairs": 2 * T}
+        for label, backend, starts in (("global", "global", 1), ("c1", "casadi", 1),
+                                       ("c8", "casadi", 8)):
+            so.backends.get_backend(backend).clear_cache()  # type: ignore[attr-defined]
+            start = time.perf_counter()
+            res = so.solve(game, x0, backend=backend, starts=starts)
+            row[f"t_{label}"] = time.perf_counter() - start
+            row[f"F_{label}"] = res.leader_cost
+            if label == "global":
+                row["bound"] = res.lower_bound
+                row["nodes"] = res.stats.extra.get("nodes")
+        rows.append(row)
+        print(row, flush=True)
+    return rows
+
+
+def gap_over_time(T: int, limits: tuple[float, ...]) -> list[dict[str, Any]]:
+    """The global backend on the T-stage game stopped at each time limit: its bound and gap."""
+    game, x0 = bounded_game(T)
+    rows = []
+    for limit in limits:
+        res = so.solve(game, x0, backend="global", time_limit=limit)
+        extra = res.stats.extra
+        rows.append({"limit": limit, "status": res.status.value, "bound": res.lower_bound,
+                     "best": extra.get("incumbent_leader_cost", res.leader_cost),
+                     "gap": extra.get("gap"), "nodes": extra.get("nodes")})
+        print(rows[-1], flush=True)
+    return rows
+
+
+def global_section() -> str:
+    """Part 3 of the module docstring, as a RESULTS.md section."""
+    warnings.simplefilter("ignore")
+    bench_backends.warm_up(["casadi"])
+    static = global_static_rows()
+    games = global_game_rows((5, 10, 20))
+    pairs = global_game_rows((2, 4, 6, 8, 12, 16, 20, 24))
+    gaps = gap_over_time(24, (0.25, 0.5, 1.0, 2.0, 4.0, 8.0))
+    lines = ["## The global backend (`benchmarks/bench_bilevel.py --global`)", "",
+             f"Machine: {_common.machine()}",
+             f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
+             f"Published problems the global backend accepts ({len(static)} of "
+             f"{len(PROBLEMS)}), cold solves, median of {REPEATS}; 'reach' as above.", "",
+             "| lower level | problems | global (ms) | reach | casadi 1 start (ms) | reach | "
+             "casadi starts=8 (ms) | reach | global / casadi 8 |",
+             "|:---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for kind in ("LP", "QP", "NLP", "all"):
+        sel = [r for r in static if kind in ("all", r["kind"])]
+        if not sel:
+            continue
+        med = {k: statistics.median(r[f"t_{k}"] for r in sel) for k in ("global", "c1", "c8")}
+        lines.append(f"| {kind} | {len(sel)} | {med['global'] * 1e3:.1f} | "
+                     f"{sum(r['hit_global'] for r in sel)}/{len(sel)} | "
+                     f"{med['c1'] * 1e3:.1f} | {sum(r['hit_c1'] for r in sel)}/{len(sel)} | "
+                     f"{med['c8'] * 1e3:.1f} | {sum(r['hit_c8'] for r in sel)}/{len(sel)} | "
+                     f"{statistics.median(r['t_global'] / r['t_c8'] for r in sel):.2f} |")
+    lines += ["", "Open-loop LQ games, n = 2, |u_follower| <= 0.3 (one solve each, s):", "",
+              "| T | pairs | global (s) | nodes | casadi 1 (s) | casadi 8 (s) | F global | "
+              "lower bound | F casadi 8 |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in games:
+        lines.append(f"| {r['T']} | {r['pairs']} | {r['t_global']:.2f} | {r['nodes']} | "
+                     f"{r['t_c1']:.2f} | {r['t_c8']:.2f} | {r['F_global']:.8g} | "
+                     f"{r['bound']:.8g} | {r['F_c8']:.8g} |")
+    lines += ["", "Time against the number of complementarity pairs (the same games, T = "
+              "pairs / 2):", "", "| pairs | global (s) | nodes | global / casadi 8 |",
+              "|---:|---:|---:|---:|"]
+    for r in pairs:
+        lines.append(f"| {r['pairs']} | {r['t_global']:.2f} | {r['nodes']} | "
+                     f"{r['t_global'] / r['t_c8']:.1f} |")
+    lines += ["", "The proved gap against a time limit (T = 24, 48 pairs):", "",
+              "| time limit (s) | status | best plan found | lower bound | gap | nodes |",
+              "|---:|:---|---:|---:|---:|---:|"]
+    for r in gaps:
+        gap = r["gap"] if r["gap"] is not None else float("nan")
+        lines.append(f"| {r['limit']:g} | {r['status']} | {r['best']:.8g} | "
+                     f"{r['bound']:.8g} | {gap:.2e} | {r['nodes']} |")
+    return "\n".join(lines)
+
+
 BACKENDS = ("casadi", "qp")
 
 
@@ -102,9 +239,18 @@ def dynamic_rows(before: Path) -> list[dict[str, Any]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--before", type=Path, required=True,
+    parser.add_argument("--before", type=Path,
                         help="a source tree of the code before the Bilevel layer")
+    parser.add_argument("--global", dest="global_only", action="store_true",
+                        help="only the global backend's rows (part 3)")
     args = parser.parse_args()
+    if args.global_only or args.before is None:
+        if not args.global_only:
+            parser.error("--before is required (or --global)")
+        md = global_section()
+        _common.write_section("bilevel_global", md)
+        print(md)
+        return
     warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
     bench_backends.warm_up(["casadi"])
     static = static_rows()
