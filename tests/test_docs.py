@@ -91,5 +91,6 @@ def test_no_backend_names_the_ones_that_solve_the_kind() -> None:
     from stackopt.backends import PROBES
 
     bilevel = PROBES[-1][3](1)
-    with pytest.raises(so.GameError, match=r"a Bilevel is solved by casadi, qp \(open loop\)$"):
+    with pytest.raises(so.GameError,
+                       match=r"a Bilevel is solved by casadi, qp, global \(open loop\)$"):
         so.solve(bilevel, info="feedback")

@@ -218,7 +218,7 @@ def test_check_without_solving() -> None:
     report = lq_game().check()
     assert report.follower_optimality == "global" and "lq" in report.backends["feedback"]
     assert pendulum_game(5).check().follower_optimality == "local"
-    assert liu_hart().check().backends == {"static": ["casadi"]}
+    assert liu_hart().check().backends == {"static": ["casadi", "global"]}  # inequalities: not qp
     concave = so.Bilevel(1, 1, lambda x, y: x[0] ** 2, lambda x, y: -y[0] ** 2,
                          follower_bounds=([-1], [1]))
     with pytest.raises(so.GameError, match="not convex") as checked:

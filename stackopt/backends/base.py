@@ -218,7 +218,7 @@ COMMON_OPTIONS = ("tol", "max_iter", "verbose", "warm_start")
 #: The keywords :func:`stackopt.solve` itself takes: a misspelling of one of them
 #: arrives among the options, and the message suggests the keyword.
 SOLVE_KEYWORDS = ("x0", "info", "backend", "belief", "starts", "seed", "check_convexity",
-                  "progress")
+                  "progress", "certify")
 
 
 def check_max_iter(value: Any) -> int | None:

@@ -349,6 +349,12 @@ class BilevelResult(Outcome):
     planned_leader_cost : float
         :math:`F` on the response the leader planned for (equal to
         ``leader_cost`` up to the optimistic convention).
+    lower_bound : float
+        A proved lower bound on :math:`F` (the global backend's, or the
+        certificate's of ``certify=True``); NaN when none was proved.
+    certified : bool or None
+        ``certify=True`` only: whether the answer is proved globally optimal
+        (see ``stackopt.Result.certified``).
     problem : Problem or None
         What it was solved from (set by :func:`stackopt.solve`).
 
@@ -372,6 +378,8 @@ class BilevelResult(Outcome):
     follower_unique: bool | None = True
     follower_optimality: str | None = None
     planned_leader_cost: float = float("nan")
+    lower_bound: float = float("nan")
+    certified: bool | None = None
     problem: Problem | None = None
 
     @property
@@ -391,8 +399,9 @@ class BilevelResult(Outcome):
         -------
         dict
             ``status``, ``success``, ``message``, ``x``, ``y``, both objectives,
-            the residuals, ``tol``, the follower's uniqueness and optimality,
-            and ``stats`` (its JSON-serializable ``extra`` entries only).
+            the residuals, ``tol``, the follower's uniqueness and
+            optimality, ``lower_bound``, ``certified`` and ``stats`` (its
+            JSON-serializable ``extra`` entries only).
         """
         return jsonable({
             "status": self.status.value, "success": self.success, "message": self.message,
@@ -400,7 +409,9 @@ class BilevelResult(Outcome):
             "leader_cost": self.leader_cost, "follower_cost": self.follower_cost,
             "residuals": self.residuals, "tol": self.tol,
             "follower_unique": self.follower_unique,
-            "follower_optimality": self.follower_optimality, "stats": stats_dict(self.stats)})
+            "follower_optimality": self.follower_optimality,
+            "lower_bound": self.lower_bound, "certified": self.certified,
+            "stats": stats_dict(self.stats)})
 
     def summary(self) -> str:
         """A short report: status, the decisions, both objectives and the residuals."""
@@ -411,6 +422,11 @@ class BilevelResult(Outcome):
                  f"  y (follower)    {_short(self.y)}",
                  f"  F (leader)      {self.leader_cost:.10g}",
                  f"  f (follower)    {self.follower_cost:.10g}"]
+        if np.isfinite(self.lower_bound):
+            lines.append(f"  lower bound     {self.lower_bound:.10g} (proved, F)")
+        if self.certified is not None:
+            verdict = "global optimum" if self.certified else "NOT global"
+            lines.append(f"  certified       {verdict}")
         starts = self.stats.extra.get("starts")
         if starts:
             lines.append(f"  starts          {starts['succeeded']} of {starts['tried']} ok")
@@ -438,7 +454,8 @@ def bilevel_result(result: Result) -> BilevelResult:
         residuals={k: v for k, v in result.residuals.items() if k not in STATIC_OMITTED},
         stats=result.stats, tol=result.tol, follower_unique=result.follower_unique,
         follower_optimality=result.follower_optimality,
-        planned_leader_cost=result.planned_leader_cost, problem=result.problem)
+        planned_leader_cost=result.planned_leader_cost, lower_bound=result.lower_bound,
+        certified=result.certified, problem=result.problem)
 
 
 def game_warm_start(warm_start: Any, problem: Bilevel) -> Result | None:
