@@ -68,12 +68,23 @@ leader's plan: the closed-form Riccati response for an unconstrained
 follower (:func:`response_map`, cached), else the follower's own QP of
 :func:`follower_response_qp` (bounds, inequality and equality rows).
 
-Several followers (an open-loop :class:`~stackopt.LQGame` with a sequence of
-them): :func:`followers_plan` substitutes the believed followers' stacked
+Several followers (an open-loop game with a sequence of them that is exactly
+LQ): :func:`plan_qp` substitutes the believed followers' stacked
 stationarity rows jointly (:func:`~stackopt.backends.qp.system.leader_system`
-with a sequence of beliefs) and solves the resulting equality-constrained QP
-by its KKT system; the TRUE followers' Nash response is played
-(:func:`stackopt.pipeline.realize.realize_lq`).
+with a sequence of beliefs, :func:`followers_plan`) and solves the resulting
+equality-constrained QP by its KKT system; the TRUE followers' Nash response
+is played (:func:`stackopt.pipeline.realize.realize_lq`).  Why not the
+compiled problem and Clarabel, as for one follower: the QP then has no
+inequality row, so the interior-point method only approximates what one
+sparse LU (kept per game data, a re-solve from another :math:`x_0` one
+back-substitution) gives exactly; measured on bench_followers' games (n = 8,
+k = 2), a Clarabel solve of the smaller one-follower QP with the two
+followers' inputs stacked already takes 5.1 ms at T = 10 and 16.4 ms at
+T = 100, against 0.84 ms and 3.4 ms for the whole k-follower solve (plan,
+realization and grade).  And the realization: the k followers' sweep
+(:func:`stackopt.pipeline.realize.realize_lq`) grades how sensitive their
+Nash response is to the plan (``followers_sensitivity``,
+``followers_anticipation``), which the convex realization does not.
 """
 
 from __future__ import annotations
@@ -322,17 +333,31 @@ def cached_response_map(caches: QPCaches, dyn: Dynamics, cost: QuadraticCost) ->
 
 def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
             polish: bool = True, caches: QPCaches | None = None, **options: Any) -> Strategy:
-    r"""The leader's open-loop plan: its QP with the belief's BR conditions substituted.
+    r"""The leader's open-loop plan: its QP with the beliefs' BR conditions substituted.
+
+    One entry for k >= 1 followers.  One follower: the compiled DPP problem
+    solved by Clarabel (and polished on its active set), realized by
+    :func:`stackopt.pipeline.realize_convex.realize_convex`.  k >= 2 believed
+    followers (a game that is exactly LQ, the only one with several
+    followers this backend accepts): :func:`followers_plan`, the same
+    substituted QP (the stationarity rows of every follower,
+    :func:`~stackopt.backends.qp.system.leader_system`) solved exactly by its
+    KKT system, realized by the k followers' sweep
+    (:func:`~stackopt.backends.base.plan_lq_followers`).
 
     Parameters
     ----------
-    game : LQGame or ConvexGame
+    game : LQGame, ConvexGame or NonlinearGame
         Quadratic players; the leader may have bounds and linear rows, the
         TRUE follower too (its response is then :func:`follower_response_qp`).
+        With several followers the game must be exactly LQ
+        (:func:`~stackopt.backends.base.lq_followers_game`).
     x0 : array_like, shape (n,)
-    belief : QuadraticCost (LQGame) or PlayerModel (ConvexGame), optional
+    belief : optional
         The follower model the leader plans against (default: the true
-        follower); quadratic, without inequality constraints.
+        follower): a QuadraticCost (LQGame) or PlayerModel (ConvexGame),
+        quadratic, without inequality constraints; with several followers a
+        sequence, one entry per follower (None for a TRUE one).
     polish : bool
         Refine the interior-point solutions of constrained QPs on their active
         sets (:func:`~.polish.polish_system`; kept only when it verifies), default True.
@@ -360,12 +385,20 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         :math:`x_0`: the QP solved without Clarabel, see
         :func:`~stackopt.backends.qp.polish.warm_polish`).
     """
+    caches = _registry_caches() if caches is None else caches
+    if game.n_followers > 1:
+        # The leader's QP against k >= 2 believed followers has no inequality row (the
+        # game is exactly LQ): its KKT system, solved exactly, is 5-6 times faster than
+        # a Clarabel solve (see the module doc), and it is realized by the k followers'
+        # sweep, which grades the sensitivity of their Nash response.
+        return plan_lq_followers(lq_followers_game(game), x0, lq_beliefs(game, belief),
+                                 functools.partial(followers_plan, caches=caches),
+                                 caches.compiled)
     convex, model = as_convex(game, belief)
     leader_cost_q = quadratic_of(convex.leader, "leader")
     quadratic_of(convex.follower, "follower")
     check_substitutable(model, "belief" if belief is not None else
                          "belief (by default the true follower)")
-    caches = _registry_caches() if caches is None else caches
     x0v = convex.check_x0(x0)
     start = time.perf_counter()
     dyn = Dynamics.of(convex)
@@ -522,13 +555,13 @@ class QPBackend:
         """
         if info != OPEN_LOOP:
             return False
-        if isinstance(game, LQGame):
-            return True
-        if getattr(game, "has_follower_sequence", False):  # k followers: exactly LQ only
-            return lq_followers_game(game) is not None
         if isinstance(game, Bilevel):
             return self._bilevel_structure(game) is not None
-        return isinstance(game, ConvexGame) and not game.has_follower_sequence and all(
+        if lq_followers_game(game) is not None:  # an LQGame, or exactly LQ with k followers
+            return True
+        # one follower: the TRUE followers' joint response to a plan under constraints
+        # is not a QP this backend solves
+        return isinstance(game, ConvexGame) and game.n_followers == 1 and all(
             p.quadratic is not None and p.has_only_linear_constraints and not p.stage_varying
             for p in (game.leader, game.follower))
 
@@ -573,35 +606,32 @@ class QPBackend:
         """
         if isinstance(game, Bilevel) and self.accepts(game, info):
             return self._plan_bilevel(game, x0, belief, options)
-        if getattr(game, "has_follower_sequence", False) and lq_followers_game(game) is None:
-            raise GameError(f"the qp backend solves a {type(game).__name__} with several "
-                            f"followers only when it is exactly LQ (time-invariant linear "
-                            f"dynamics, unconstrained quadratic players); general games with "
-                            f"several followers are not supported yet")
         if not self.accepts(game, info):
-            raise GameError(
-                f"the qp backend solves open-loop games with quadratic players and only "
-                f"bounds / LinearConstraint rows; got a {type(game).__name__} with "
-                f"info={info!r} (use backend='casadi' for general convex games, "
-                f"backend='lq' for feedback)")
+            raise GameError(self._refused(game, info))
         settings = _clarabel_settings()
         check_options(self.name, options, ("polish", *settings))
         # Clarabel has no warm start; max_iter and verbose are Clarabel settings too.
-        followers = bool(getattr(game, "has_follower_sequence", False))
-        check_warm_start(options.pop("warm_start", None),
-                         game if followers else as_convex(game)[0], info)
-        if followers and not isinstance(game, LQGame):
-            belief, game = lq_beliefs(game, belief), lq_followers_game(game)
+        check_warm_start(options.pop("warm_start", None), game, info)
         options.pop("tol", None)
         if (max_iter := check_max_iter(options.pop("max_iter", None))) is not None:
             options["max_iter"] = max_iter
         if x0 is None:
             raise GameError(f"x0 must be numeric, got None (the initial state is required "
                             f"to solve a {type(game).__name__})")
-        if followers:
-            return plan_lq_followers(game, x0, belief, functools.partial(
-                followers_plan, caches=self.caches), self.caches.compiled)
         return plan_qp(game, x0, belief=belief, caches=self.caches, **options)
+
+    @staticmethod
+    def _refused(game: Any, info: str) -> str:
+        """Why a game outside :meth:`accepts` is refused (the one-line GameError)."""
+        if getattr(game, "n_followers", 1) > 1:
+            return (f"the qp backend solves a {type(game).__name__} with several followers "
+                    f"only when it is exactly LQ (time-invariant linear dynamics, "
+                    f"unconstrained quadratic players); general games with several "
+                    f"followers are not supported yet")
+        return (f"the qp backend solves open-loop games with quadratic players and only "
+                f"bounds / LinearConstraint rows; got a {type(game).__name__} with "
+                f"info={info!r} (use backend='casadi' for general convex games, "
+                f"backend='lq' for feedback)")
 
     def _plan_bilevel(self, problem: Bilevel, x0: Any, belief: Any,
                       options: dict[str, Any]) -> Strategy:
