@@ -335,10 +335,10 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
             polish: bool = True, caches: QPCaches | None = None, **options: Any) -> Strategy:
     r"""The leader's open-loop plan: its QP with the beliefs' BR conditions substituted.
 
-    One entry for k >= 1 followers.  One follower: the compiled DPP problem
+    One entry for k >= 1 followers.  One bare follower: the compiled DPP problem
     solved by Clarabel (and polished on its active set), realized by
-    :func:`stackopt.pipeline.realize_convex.realize_convex`.  k >= 2 believed
-    followers (a game that is exactly LQ, the only one with several
+    :func:`stackopt.pipeline.realize_convex.realize_convex`.  A sequence of
+    believed followers (a game that is exactly LQ, the only one with several
     followers this backend accepts): :func:`followers_plan`, the same
     substituted QP (the stationarity rows of every follower,
     :func:`~stackopt.backends.qp.system.leader_system`) solved exactly by its
@@ -386,11 +386,13 @@ def plan_qp(game: LQGame | ConvexGame, x0: ArrayLike, *, belief: Any = None,
         :func:`~stackopt.backends.qp.polish.warm_polish`).
     """
     caches = _registry_caches() if caches is None else caches
-    if game.n_followers > 1:
-        # The leader's QP against k >= 2 believed followers has no inequality row (the
-        # game is exactly LQ): its KKT system, solved exactly, is 5-6 times faster than
-        # a Clarabel solve (see the module doc), and it is realized by the k followers'
-        # sweep, which grades the sensitivity of their Nash response.
+    if game.has_follower_sequence:
+        # The leader's QP against a sequence of believed followers has no inequality
+        # row (the game is exactly LQ): its KKT system, solved exactly, is 5-6 times
+        # faster than a Clarabel solve (see the module doc), and it is realized by the
+        # followers' sweep, which grades the sensitivity of their Nash response.
+        # (stackopt.solve gives a one-element sequence to the backend as its bare
+        # follower.)
         return plan_lq_followers(lq_followers_game(game), x0, lq_beliefs(game, belief),
                                  functools.partial(followers_plan, caches=caches),
                                  caches.compiled)
@@ -559,9 +561,9 @@ class QPBackend:
             return self._bilevel_structure(game) is not None
         if lq_followers_game(game) is not None:  # an LQGame, or exactly LQ with k followers
             return True
-        # one follower: the TRUE followers' joint response to a plan under constraints
-        # is not a QP this backend solves
-        return isinstance(game, ConvexGame) and game.n_followers == 1 and all(
+        # one bare follower: the TRUE followers' joint response to a plan under
+        # constraints is not a QP this backend solves
+        return isinstance(game, ConvexGame) and not game.has_follower_sequence and all(
             p.quadratic is not None and p.has_only_linear_constraints and not p.stage_varying
             for p in (game.leader, game.follower))
 
@@ -623,7 +625,7 @@ class QPBackend:
     @staticmethod
     def _refused(game: Any, info: str) -> str:
         """Why a game outside :meth:`accepts` is refused (the one-line GameError)."""
-        if getattr(game, "n_followers", 1) > 1:
+        if getattr(game, "has_follower_sequence", False):
             return (f"the qp backend solves a {type(game).__name__} with several followers "
                     f"only when it is exactly LQ (time-invariant linear dynamics, "
                     f"unconstrained quadratic players); general games with several "
