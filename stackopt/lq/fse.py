@@ -69,14 +69,12 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
 from .affine import NotConvexError, fse_affine, quadratic_lq_approximation
-from .algebra import LUFactor, factor_with_rcond
 from .ops import (
     Cost,
     Steps,
@@ -530,7 +528,10 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     :class:`~stackopt.lq.affine.LQApproximation` around zero
     (:func:`~stackopt.lq.affine.quadratic_lq_approximation`, values twice the
     paper's, halved here); with ``K_leader`` given the leader's step is
-    skipped and its gains are the announced ones.  With ``tangent`` it also
+    skipped and its gains are the announced ones.  One follower on the
+    paper's costs without ``tangent`` takes the module's fast path
+    (:func:`fse_sweep`, or :func:`follower_feedback_sweep` with
+    ``K_leader``), the same recursion in fewer products.  With ``tangent`` it also
     carries the gains' derivative along the probe
     :func:`~stackopt.lq.affine.probe_direction` and reports their relative
     condition :math:`\kappa` with respect to :math:`A` (``fse_affine``'s
@@ -571,6 +572,15 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
         If a stage's stacked stationarity system :math:`H_t` is singular (or
         its numbers are not finite).
     """
+    if len(costs) == 1 and not tangent and costs[0].is_plain and (
+            K_leader is not None or leader.is_plain):
+        # One follower on the paper's costs: the measured fast path (module docstring).
+        if K_leader is not None:
+            KF, VF = follower_feedback_sweep(A, B_leader, Bs[0], K_leader, costs[0])
+            return FollowersFSE(K_leader, KF, None, VF[:, None], None)
+        one = fse_sweep(A, B_leader, Bs[0], leader, costs[0], T)
+        return FollowersFSE(one.K_leader, one.K_follower, one.V_leader,
+                            one.V_follower[:, None], None)
     approx = quadratic_lq_approximation(A, B_leader, tuple(Bs), _cost_terms(leader),
                                         tuple(_cost_terms(cost) for cost in costs), T)
     with np.errstate(all="ignore"):
@@ -586,42 +596,6 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     return FollowersFSE(sol.K_leader, sol.K_follower, None if K_leader is not None
                         else 0.5 * sol.S_leader, values, sol.rcond, sol.sensitivity,
                         sol.dK_leader)
-
-
-def _control_weights(costs: tuple[QuadraticCost, ...]) -> FloatArray:
-    r""":math:`\mathrm{blkdiag}(R^1, \dots, R^k)`."""
-    return np.asarray(scipy.linalg.block_diag(*[cost.R for cost in costs]), dtype=np.float64)
-
-
-def _stage_system(Bs: tuple[FloatArray, ...], BF: FloatArray, Rblock: FloatArray,
-                  V_next: FloatArray) -> tuple[LUFactor, FloatArray]:
-    r"""The factored stage system :math:`H_t` and its right-hand side :math:`[B^{j\top} V^j]_j`."""
-    BtV = np.vstack([B.T @ V_next[j] for j, B in enumerate(Bs)])
-    return factor_with_rcond(Rblock + BtV @ BF, equilibrate=True), BtV
-
-
-def stage_rcond(Bs: tuple[FloatArray, ...], costs: tuple[QuadraticCost, ...],
-                V: FloatArray) -> tuple[float, int]:
-    r"""The smallest reciprocal condition of the FB stage systems :math:`H_t` and its stage.
-
-    Parameters
-    ----------
-    Bs : tuple of ndarray
-    costs : tuple of QuadraticCost
-    V : ndarray, shape (T+1, k, n, n)
-        The followers' value matrices.
-
-    Returns
-    -------
-    rcond : float
-    stage : int
-    """
-    BF, Rblock = np.hstack(Bs), _control_weights(costs)
-    values = [_stage_system(Bs, BF, Rblock, V[t + 1])[0].rcond for t in range(V.shape[0] - 1)]
-    if not values:
-        return 1.0, 0
-    worst = int(np.argmin(values))
-    return values[worst], worst
 
 
 def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2

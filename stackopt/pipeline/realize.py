@@ -61,8 +61,9 @@ import numpy as np
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
-from ..lq.fse import affine_feedback_rollout, follower_feedback, follower_feedback_affine
-from ..lq.response import nash_open_loop
+from ..lq.algebra import NASH_RCOND
+from ..lq.fse import affine_feedback_rollout, feedback_sweep, follower_feedback_affine, split_rows
+from ..lq.response import NashRiccati, followers_riccati, nash_open_loop
 from ..lq.rollout import closed_loop, feedback_rollout
 from ..residuals import follower_key, relative
 from ..residuals.lq import (
@@ -90,190 +91,72 @@ _EPS = float(np.finfo(float).eps)
 
 
 def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_truth: bool,
-               tol: float, **followers: Any) -> Result:
-    r"""Realize a strategy on an :class:`~stackopt.LQGame` (the TRUE follower(s) respond).
+               tol: float, nash_rcond: float | None = None,
+               beliefs: tuple[QuadraticCost, ...] | None = None,
+               riccati: NashRiccati | None = None, believed_riccati: NashRiccati | None = None,
+               plan_tangent: tuple[float, FloatArray] | None = None) -> Result:
+    r"""Realize a strategy on an :class:`~stackopt.LQGame`: the TRUE followers respond.
 
-    One follower: :func:`_realize_lq_follower`; a sequence of k followers
-    (their Nash equilibrium among themselves): :func:`_realize_lq_followers`.
-    The two are kept apart because the results differ in what they carry,
-    not only in speed: the k-follower play is the followers' stable sweep
-    with the sensitivity of their Nash response graded
-    (``followers_sensitivity``), while one follower's response is unique and
-    well conditioned (:math:`R^F \succ 0`, one Riccati recursion), so its
-    anticipated play is kept when it passes the TRUE follower's checks, with
-    none of the Nash-specific residuals.
+    One body for k followers (their Nash equilibrium among themselves); one
+    follower is k = 1.  The strategy's follower fields stack the followers:
+    ``u_follower`` (T, sum m_j), ``costate`` (T+1, k n), ``K_follower``
+    (T, sum m_j, n), ``V_follower`` (T+1, n, n) for one follower and
+    (T+1, k, n, n) for k.
 
-    Parameters
-    ----------
-    game : LQGame
-    x0 : ndarray, shape (n,)
-    strategy : Strategy
-    belief_is_truth : bool
-        Whether the leader planned against the TRUE follower(s).
-    tol : float
-    **followers
-        With a sequence of followers, what the backend knows of them
-        (``beliefs``, ``riccati``, ``believed_riccati``, ``nash_rcond``,
-        ``plan_tangent``: see :func:`_realize_lq_followers`).
+    Open loop: the TRUE followers' response to the plan
+    (:func:`stackopt.lq.response.nash_open_loop`), checked by every
+    follower's KKT conditions (:class:`~stackopt.residuals.lq.PlayCheck`
+    for one follower, which also costs the play;
+    :func:`~stackopt.residuals.lq.followers_open_loop_residuals` for k).
+    Feedback: the TRUE followers' response to the announced gains
+    (:func:`stackopt.lq.fse.feedback_sweep`, whose k = 1 case is the
+    follower's Riccati recursion) rolled out in closed loop, checked by
+    every follower's DP equations; a strategy with ``V_leader`` has the
+    leader's conditions checked in the same pass
+    (:func:`~stackopt.residuals.lq.feedback_residuals`).  Costs with linear
+    or cross terms (one follower): :func:`_realize_lq_feedback_affine`.
 
-    Returns
-    -------
-    Result
-    """
-    if game.has_follower_sequence:
-        return _realize_lq_followers(game, x0, strategy, belief_is_truth=belief_is_truth,
-                                     tol=tol, **followers)
-    return _realize_lq_follower(game, x0, strategy, belief_is_truth=belief_is_truth, tol=tol)
-
-
-def _realize_lq_follower(game: LQGame, x0: FloatArray, strategy: Strategy, *,
-                         belief_is_truth: bool, tol: float) -> Result:
-    """:func:`realize_lq` with one follower (the TRUE follower responds).
-
-    Open loop: when the leader planned against the truth and the anticipated
-    play passes the TRUE follower's KKT check, it is the play (it IS the
-    unique best response); otherwise the follower's open-loop response
-    (:func:`stackopt.lq.response.nash_open_loop`, k = 1) gives the controls and
-    the states.  Feedback: the same with the follower's DP equations and
-    :func:`stackopt.lq.fse.follower_feedback`, rolled out in closed loop; a
-    strategy with ``V_leader`` has the leader's conditions checked here too,
-    in the same pass (:func:`feedback_residuals`).
-    """
-    A, BL, BF, truth = game.A, game.B_leader, game.B_follower, game.follower
-    residuals = dict(strategy.leader_residuals)
-    with np.errstate(all="ignore"):
-        if strategy.info == OPEN_LOOP:
-            uL = strategy.u_leader
-            assert uL is not None
-            x, uF, p = strategy.x, strategy.u_follower, strategy.costate
-            check = play_check(game, costate=True)
-            checked: dict[str, float] = {}
-            costs = None
-            if belief_is_truth and x is not None and uF is not None and p is not None:
-                checked, costs = check(x, uL, uF, p)
-            if not checked or not max(checked["follower_stationarity"],
-                                      checked["follower_costate"]) <= tol:
-                play = nash_open_loop(A, BL, (BF,), (truth,), uL, x0)
-                x, uF = play.x, play.u_stacked
-                checked, costs = check(x, uL, uF, play.p_stacked)
-            assert x is not None and uF is not None
-            residuals.update(checked)
-            return finish(game, OPEN_LOOP, strategy, x, uL, uF, residuals, tol, costs=costs)
-        KL = strategy.K_leader
-        assert KL is not None
-        if strategy.affine is not None or not truth.is_plain:
-            return _realize_lq_feedback_affine(game, x0, strategy, residuals,
-                                               belief_is_truth, tol)
-        KF, V, maps = strategy.K_follower, strategy.V_follower, strategy.closed_loop
-        if KF is not None and maps is None:
-            maps = closed_loop(A, BL, BF, KL, KF)
-        # The leader's conditions (against the believed gains) are checked in one pass
-        # with the follower's (feedback_residuals).
-        leader = None
-        if strategy.V_leader is not None:
-            assert KF is not None and maps is not None
-            leader = (KF, strategy.V_leader, maps[0])
-        checked = {}
-        if belief_is_truth and KF is not None and V is not None and maps is not None:
-            checked = feedback_residuals(game, KL, leader=leader,
-                                         follower=(truth, KF, V, maps))
-            leader = None
-        if not checked or not max(checked["follower_stationarity"],
-                                  checked["follower_value"]) <= tol:
-            KF, V = follower_feedback(game, KL)
-            maps = closed_loop(A, BL, BF, KL, KF)
-            checked.update(feedback_residuals(game, KL, leader=leader,
-                                              follower=(truth, KF, V, maps)))
-        assert KF is not None
-        residuals.update(checked)
-        x, uL, uF = feedback_rollout(game, x0, KL, KF, maps)
-        played, costs = play_check(game, costate=False)(x, uL, uF)
-        residuals.update(played)
-    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
-                  K_follower=KF, policy_dynamics=(A, BL), costs=costs)
-
-
-def _realize_lq_feedback_affine(game: LQGame, x0: FloatArray, strategy: Strategy,
-                                residuals: dict[str, float], belief_is_truth: bool,
-                                tol: float) -> Result:
-    """:func:`realize_lq` under feedback with affine policies (linear or cross cost terms)."""
-    truth = game.follower
-    KL = strategy.K_leader
-    assert KL is not None
-    planned = strategy.affine
-    checked: dict[str, float] = {}
-    with np.errstate(all="ignore"):
-        if belief_is_truth and planned is not None:
-            checked = follower_feedback_residuals_affine(game, truth, planned)
-        if planned is not None and checked and max(checked.values()) <= tol:
-            sol = planned
-        else:
-            sol = follower_feedback_affine(
-                game, KL, None if planned is None else planned.k_leader, truth)
-            checked = follower_feedback_residuals_affine(game, truth, sol)
-        residuals.update(checked)
-        x, uL, uF = affine_feedback_rollout(game, x0, sol)
-        residuals["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower,
-                                                  x, uL, uF)
-    assert sol.D_follower is not None
-    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
-                  K_follower=sol.K_follower, policy_dynamics=(game.A, game.B_leader),
-                  k_leader=sol.k_leader, k_follower=sol.k_follower,
-                  follower_cross=(sol.D_follower,
-                                  np.zeros(sol.D_follower.shape[:2] + (game.m_leader,))))
-
-
-# --------------------------------------------------------------------------
-# LQ games with k followers in Nash among themselves
-# --------------------------------------------------------------------------
-
-
-def _realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
-                          belief_is_truth: bool, tol: float,
-                          nash_rcond: float | None = None,
-                          beliefs: tuple[QuadraticCost, ...] | None = None,
-                          riccati: Any = None, believed_riccati: Any = None,
-                          plan_tangent: tuple[float, FloatArray] | None = None) -> Result:
-    r""":func:`realize_lq` with k followers (the TRUE followers' Nash equilibrium responds).
-
-    The strategy's follower fields stack the followers: ``u_follower``
-    (T, sum m_j), ``costate`` (T+1, k n), ``K_follower`` (T, sum m_j, n),
-    ``V_follower`` (T+1, k, n, n).  Open loop: when the leader planned
-    against the TRUE followers and the anticipated play passes every
-    follower's KKT check (:func:`follower_open_loop_residuals`, each
-    follower's problem given the others' controls), it is the play; otherwise
-    the TRUE followers' Nash response of
-    :func:`stackopt.lq.response.nash_open_loop`.  Feedback: the same with
-    :func:`followers_feedback_residuals` and
-    :func:`stackopt.lq.fse.feedback_sweep` given the announced gains,
-    rolled out in closed loop.  Either way the TRUE followers' response is
-    checked to be unique (their stacked stationarity systems nonsingular).
-    Residuals are reported per follower (``follower[j]_stationarity``, ...).
+    The anticipated play (the planned gains) is the play when the leader
+    planned against the truth and it passes the TRUE followers' checks, and
+    the checks certify it: one follower's problem is strictly convex and its
+    response map well conditioned, while with k >= 2 followers their
+    response map can amplify rounding by :math:`10^{10}` and more, so the
+    open-loop play is then always the followers' stable sweep, and the
+    feedback gains are kept only with the stage systems' conditioning and
+    the plan's sensitivity that the backend found (``nash_rcond``,
+    ``plan_tangent``).  The rounding amplification of a Nash response,
+    ``followers_sensitivity``, and the leader's anticipation of it,
+    ``followers_anticipation``, are graded where the followers play a Nash
+    game (k >= 2): one follower's response moves by at most a few unit
+    roundoffs (:math:`\kappa\varepsilon \le 6 \cdot 10^{-15}` under either
+    information structure on 300 random games with :math:`\rho(A)` up to
+    3.5 and T up to 200), so the residual could not fail there.
 
     Parameters
     ----------
     game : LQGame
-        With a sequence of followers.
     x0 : ndarray, shape (n,)
     strategy : Strategy
     belief_is_truth : bool
         Whether the leader planned against every TRUE follower.
     tol : float
-    beliefs : tuple of QuadraticCost, optional
-        Open loop: the followers the leader planned against; with them and
-        the anticipated controls, ``followers_anticipation`` is the anticipated
-        controls' relative distance to those followers' Nash response to the plan.
-    riccati : NashRiccati, optional
-        Open loop: :func:`~stackopt.lq.response.nash_riccati` of the TRUE
-        followers, when the caller has it (it planned against them).
-    believed_riccati : NashRiccati, optional
-        Open loop: that of the followers in ``beliefs``, when the caller has it.
     nash_rcond : float, optional
-        Feedback with ``belief_is_truth``: the smallest reciprocal condition
-        of the followers' stage systems the backend found while planning
-        against them, which spares computing them again; None: computed here.
+        Feedback with ``belief_is_truth`` and k >= 2: the smallest reciprocal
+        condition of the followers' stage systems the backend found while
+        planning against them (:attr:`~stackopt.lq.fse.FollowersFSE.rcond`);
+        None: the response is swept here, which checks them.
+    beliefs : tuple of QuadraticCost, optional
+        Open loop, k >= 2: the followers the leader planned against; with
+        them and the anticipated controls, ``followers_anticipation`` is the
+        anticipated controls' relative distance to those followers' Nash
+        response to the plan.
+    riccati : NashRiccati, optional
+        Open loop, k >= 2: :func:`~stackopt.lq.response.nash_riccati` of the
+        TRUE followers, when the caller has it.
+    believed_riccati : NashRiccati, optional
+        Open loop, k >= 2: that of the followers in ``beliefs``, when the caller has it.
     plan_tangent : tuple (float, ndarray), optional
-        Feedback: the plan's sensitivity and leader-gain derivative
+        Feedback, k >= 2: the plan's sensitivity and leader-gain derivative
         (``sensitivity``, ``dK_leader`` of
         :func:`stackopt.lq.fse.feedback_sweep` with ``tangent``), which
         spares the response's sweep when the planned followers are the TRUE
@@ -283,8 +166,10 @@ def _realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     Returns
     -------
     Result
-        ``u_follower``, ``follower_cost`` and (feedback) ``K_follower`` are
-        lists, one entry per follower.  Both information structures carry
+        For a sequence of followers ``u_follower``, ``follower_cost`` and
+        (feedback) ``K_follower`` are lists, one entry per follower, and the
+        followers' residuals are named ``follower[j]_...``.  With k >= 2
+        followers both information structures carry
         ``followers_sensitivity`` :math:`= \kappa\,\varepsilon`
         (:math:`\varepsilon` the unit roundoff), graded like every residual:
         OL :math:`\kappa` the gain of the plan -> play map (:func:`_sensitivity`),
@@ -298,87 +183,192 @@ def _realize_lq_followers(game: LQGame, x0: FloatArray, strategy: Strategy, *,
     stackopt.NashNotUnique
         If the TRUE followers' Nash response is not unique.
     """
-    from ..lq.algebra import NASH_RCOND
-    from ..lq.fse import feedback_sweep, split_rows, stage_rcond
-    from ..lq.response import control_columns, followers_riccati, nash_open_loop, not_unique
-
-    A, BL, Bs, truth = game.A, game.B_leader, game.B_followers, game.followers
     residuals = dict(strategy.leader_residuals)
     with np.errstate(all="ignore"):
         if strategy.info == OPEN_LOOP:
-            uL = strategy.u_leader
-            assert uL is not None
-            # Always the sweep's stable closed-loop response, never the anticipated play:
-            # with unstable dynamics the followers' whole-horizon KKT system is badly
-            # conditioned (rcond ~ rho^-2T), so an anticipated play can pass every KKT
-            # check to 1e-13 and still be off by 10% (seen with three followers, n = 5,
-            # rho = 2, T = 20), while the sweep, whose pivots are well conditioned, agrees
-            # with the sparse KKT solve.
-            ric = riccati if riccati is not None else followers_riccati(game, truth)
+            return _realize_lq_open_loop(game, x0, strategy, residuals, belief_is_truth, tol,
+                                         beliefs, riccati, believed_riccati)
+        if strategy.affine is not None or not all(f.is_plain for f in game.followers):
+            return _realize_lq_feedback_affine(game, x0, strategy, residuals,
+                                               belief_is_truth, tol)
+        return _realize_lq_feedback(game, x0, strategy, residuals, belief_is_truth, tol,
+                                    nash_rcond, plan_tangent)
+
+
+def _followers_output(game: LQGame, stacked: FloatArray, axis: int) -> Any:
+    """The followers' stacked rows as the result carries them: a list for a sequence."""
+    if game.has_follower_sequence:
+        return split_rows(stacked, game.m_followers, axis=axis)
+    return stacked
+
+
+def _realize_lq_open_loop(game: LQGame, x0: FloatArray, strategy: Strategy,
+                          residuals: dict[str, float], belief_is_truth: bool, tol: float,
+                          beliefs: tuple[QuadraticCost, ...] | None,
+                          riccati: NashRiccati | None,
+                          believed_riccati: NashRiccati | None) -> Result:
+    """:func:`realize_lq` under open loop (k followers, one is k = 1)."""
+    A, BL, Bs, truth = game.A, game.B_leader, game.B_followers, game.followers
+    nash = len(truth) > 1
+    uL = strategy.u_leader
+    assert uL is not None
+    if nash:
+        # The sweep of the TRUE followers gives their blocks for the checks too.
+        ric = riccati if riccati is not None else followers_riccati(game, truth)
+        blocks = ric.blocks
+
+        def check(x: FloatArray, uF: FloatArray, p: FloatArray
+                  ) -> tuple[dict[str, float], None]:
+            checked = followers_open_loop_residuals(blocks, x, uF, p)
+            checked["dynamics"] = dynamics_residual(A, BL, blocks.BF, x, uL, uF)
+            return checked, None
+    else:
+        ric, single = None, play_check(game, costate=True)
+
+        def check(x: FloatArray, uF: FloatArray, p: FloatArray
+                  ) -> tuple[dict[str, float], Any]:
+            return single(x, uL, uF, p)
+    x, uF, p = strategy.x, strategy.u_follower, strategy.costate
+    checked: dict[str, float] = {}
+    costs = None
+    # With k >= 2 followers their whole-horizon KKT system is badly conditioned on
+    # unstable dynamics (rcond ~ rho^-2T): an anticipated play can pass every KKT check
+    # to 1e-13 and still be off by 10% (three followers, n = 5, rho = 2, T = 20), while
+    # the sweep, whose pivots are well conditioned, agrees with the sparse KKT solve.
+    if not nash and belief_is_truth and x is not None and uF is not None and p is not None:
+        checked, costs = check(x, uF, p)
+    if not checked or not max(v for k, v in checked.items() if k != "dynamics") <= tol:
+        if nash:
             # the plan and a probe plan (see _sensitivity) as two columns of one solve
             plans = np.empty(uL.shape + (2,))
             plans[..., 0] = uL
             np.add(uL, _probe(uL), out=plans[..., 1])
             both = nash_open_loop(A, BL, Bs, truth, plans,
                                   np.repeat(x0[:, None], 2, axis=1), riccati=ric)
-            x, uF = both.x[..., 0], both.u_stacked[..., 0]
-            checked = followers_open_loop_residuals(ric.blocks, x, uF, both.p_stacked[..., 0])
+            x, uF, p = both.x[..., 0], both.u_stacked[..., 0], both.p_stacked[..., 0]
             residuals["followers_sensitivity"] = _sensitivity(
                 both.x[..., 1], both.u_stacked[..., 1], x, uF)
-            if strategy.u_follower is not None and beliefs is not None:
-                # The leader's plan against its belief, checked on the believed
-                # followers' own response to it: where that response map is badly
-                # conditioned (a gain of 1e13 seen, with pivots fine) a plan accurate
-                # to 1e-9 yields another play than the one planned for.
-                got, got_x = uF, x
-                if not belief_is_truth:
-                    believed = nash_open_loop(A, BL, Bs, beliefs, uL, x0,
-                                              riccati=believed_riccati,
-                                              who="believed")
-                    got, got_x = believed.u_stacked, believed.x
-                # scaled by the whole play (states too): followers that barely act
-                # would make a relative difference of their controls alone noise
-                residuals["followers_anticipation"] = relative(
-                    got - strategy.u_follower, strategy.u_follower, got,
-                    got_x if strategy.x is None else strategy.x)
-            residuals.update(checked)
-            residuals["dynamics"] = dynamics_residual(A, BL, ric.blocks.BF, x, uL, uF)
-            return finish(game, OPEN_LOOP, strategy, x, uL,
-                          control_columns(uF, ric.blocks), residuals, tol)
-        KL = strategy.K_leader
-        assert KL is not None
-        BF, ms = np.hstack(Bs), game.m_followers
-        KF, V = strategy.K_follower, strategy.V_follower
-        checked = {}
-        maps = strategy.closed_loop
-        kappa = None if plan_tangent is None else plan_tangent[0]
-        if belief_is_truth and KF is not None and V is not None and maps is not None:
-            checked = followers_feedback_residuals(game, truth, KF, V, maps)
-            if max(checked.values()) <= tol and (
-                    nash_rcond is None or not nash_rcond >= NASH_RCOND):
-                rcond, stage = stage_rcond(Bs, truth, V)
-                if not rcond >= NASH_RCOND:
-                    raise not_unique("TRUE", f"at stage {stage} (feedback)", rcond)
-        if not checked or not max(checked.values()) <= tol or kappa is None:
-            # The TRUE followers' response to the announced gains, with the derivative
-            # of the plan (when given) carried on: kappa then covers plan and response.
-            sol = feedback_sweep(
-                A, BL, Bs, game.leader, truth, KL.shape[0], K_leader=KL, who="TRUE",
-                tangent=True, dK_leader=None if plan_tangent is None else plan_tangent[1])
-            KF, kappa = sol.K_followers, sol.sensitivity
-            maps = closed_loop(A, BL, BF, KL, KF)
-            checked = followers_feedback_residuals(game, truth, KF, sol.V_followers, maps)
-        assert KF is not None and maps is not None and kappa is not None
-        residuals.update(checked)
+        else:
+            play = nash_open_loop(A, BL, Bs, truth, uL, x0)
+            x, uF, p = play.x, play.u_stacked, play.p_stacked
+        if nash and strategy.u_follower is not None and beliefs is not None:
+            # The leader's plan against its belief, checked on the believed followers'
+            # own response to it: where that response map is badly conditioned (a gain
+            # of 1e13 seen, with pivots fine) a plan accurate to 1e-9 yields another
+            # play than the one planned for.
+            got, got_x = uF, x
+            if not belief_is_truth:
+                believed = nash_open_loop(A, BL, Bs, beliefs, uL, x0,
+                                          riccati=believed_riccati, who="believed")
+                got, got_x = believed.u_stacked, believed.x
+            # scaled by the whole play (states too): followers that barely act would
+            # make a relative difference of their controls alone noise
+            residuals["followers_anticipation"] = relative(
+                got - strategy.u_follower, strategy.u_follower, got,
+                got_x if strategy.x is None else strategy.x)
+        checked, costs = check(x, uF, p)
+    assert x is not None and uF is not None
+    residuals.update(checked)
+    return finish(game, OPEN_LOOP, strategy, x, uL, _followers_output(game, uF, 1),
+                  residuals, tol, costs=costs)
+
+
+def _realize_lq_feedback(game: LQGame, x0: FloatArray, strategy: Strategy,
+                         residuals: dict[str, float], belief_is_truth: bool, tol: float,
+                         nash_rcond: float | None,
+                         plan_tangent: tuple[float, FloatArray] | None) -> Result:
+    """:func:`realize_lq` under feedback, costs without linear or cross terms."""
+    A, BL, Bs, truth = game.A, game.B_leader, game.B_followers, game.followers
+    nash = len(truth) > 1
+    BF = np.hstack(Bs) if nash else Bs[0]
+    KL = strategy.K_leader
+    assert KL is not None
+    KF, V, maps = strategy.K_follower, strategy.V_follower, strategy.closed_loop
+    if KF is not None and maps is None:
+        maps = closed_loop(A, BL, BF, KL, KF)
+    # The leader's conditions (against the believed gains) are checked in one pass
+    # with the follower's (feedback_residuals).
+    leader = None
+    if strategy.V_leader is not None:
+        assert KF is not None and maps is not None
+        leader = (KF, strategy.V_leader, maps[0])
+
+    def check(KF: FloatArray, V: FloatArray, maps: tuple[FloatArray, FloatArray],
+              leader: Any) -> dict[str, float]:
+        if nash:
+            return followers_feedback_residuals(game, truth, KF, V, maps)
+        return feedback_residuals(game, KL, leader=leader, follower=(truth[0], KF, V, maps))
+
+    # k >= 2: the planned gains are kept only with the stage systems' conditioning and the
+    # plan's sensitivity the backend found (the sweep below finds both otherwise).
+    kappa = None if plan_tangent is None else plan_tangent[0]
+    certified = not nash or (kappa is not None and nash_rcond is not None
+                             and nash_rcond >= NASH_RCOND)
+    checked: dict[str, float] = {}
+    if belief_is_truth and certified and KF is not None and V is not None \
+            and maps is not None:
+        checked = check(KF, V, maps, leader)
+        leader = None
+    if not checked or not max(v for k, v in checked.items() if k.startswith("follower")) <= tol:
+        # The TRUE followers' response to the announced gains, with the derivative of the
+        # plan (when given) carried on: kappa then covers plan and response.
+        sol = feedback_sweep(
+            A, BL, Bs, game.leader, truth, KL.shape[0], K_leader=KL, who="TRUE",
+            tangent=nash, dK_leader=None if plan_tangent is None else plan_tangent[1])
+        KF, V, kappa = sol.K_followers, sol.V_followers, sol.sensitivity
+        if not nash:
+            V = V[:, 0]
+        maps = closed_loop(A, BL, BF, KL, KF)
+        checked.update(check(KF, V, maps, leader))
+    assert KF is not None and maps is not None
+    residuals.update(checked)
+    if nash:
         # The stage residuals cannot see an expanding backward recursion (they hold to
         # rounding on gains that a 1e-14 change of A moves by O(1)): its condition can.
+        assert kappa is not None
         residuals["followers_sensitivity"] = kappa * _EPS
-        x, uL, uFs = feedback_rollout(game, x0, KL, KF, maps)
-        residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uFs)
-    return finish(game, FEEDBACK, strategy, x, uL, split_rows(uFs, ms, axis=1),
-                  residuals, tol, K_leader=KL,
-                  K_follower=split_rows(KF, ms),
-                  policy_dynamics=(A, BL))
+    x, uL, uF = feedback_rollout(game, x0, KL, KF, maps)
+    if nash:
+        costs = None
+        residuals["dynamics"] = dynamics_residual(A, BL, BF, x, uL, uF)
+    else:
+        played, costs = play_check(game, costate=False)(x, uL, uF)
+        residuals.update(played)
+    return finish(game, FEEDBACK, strategy, x, uL, _followers_output(game, uF, 1), residuals,
+                  tol, K_leader=KL, K_follower=_followers_output(game, KF, -2),
+                  policy_dynamics=(A, BL), costs=costs)
+
+
+def _realize_lq_feedback_affine(game: LQGame, x0: FloatArray, strategy: Strategy,
+                                residuals: dict[str, float], belief_is_truth: bool,
+                                tol: float) -> Result:
+    """:func:`realize_lq` under feedback with affine policies (linear or cross cost terms).
+
+    One follower (the costs of k followers have no such terms).
+    """
+    truth = game.follower
+    KL = strategy.K_leader
+    assert KL is not None
+    planned = strategy.affine
+    checked: dict[str, float] = {}
+    if belief_is_truth and planned is not None:
+        checked = follower_feedback_residuals_affine(game, truth, planned)
+    if planned is not None and checked and max(checked.values()) <= tol:
+        sol = planned
+    else:
+        sol = follower_feedback_affine(
+            game, KL, None if planned is None else planned.k_leader, truth)
+        checked = follower_feedback_residuals_affine(game, truth, sol)
+    residuals.update(checked)
+    x, uL, uF = affine_feedback_rollout(game, x0, sol)
+    residuals["dynamics"] = dynamics_residual(game.A, game.B_leader, game.B_follower,
+                                              x, uL, uF)
+    assert sol.D_follower is not None
+    return finish(game, FEEDBACK, strategy, x, uL, uF, residuals, tol, K_leader=KL,
+                  K_follower=sol.K_follower, policy_dynamics=(game.A, game.B_leader),
+                  k_leader=sol.k_leader, k_follower=sol.k_follower,
+                  follower_cross=(sol.D_follower,
+                                  np.zeros(sol.D_follower.shape[:2] + (game.m_leader,))))
 
 
 #: Relative size of the plan perturbation that measures the OL response's sensitivity.
