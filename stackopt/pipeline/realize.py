@@ -218,7 +218,7 @@ def _realize_lq_open_loop(game: LQGame, x0: FloatArray, strategy: Strategy,
         blocks = ric.blocks
 
         def check(x: FloatArray, uF: FloatArray, p: FloatArray
-                  ) -> tuple[dict[str, float], None]:
+                  ) -> tuple[dict[str, float], Any]:
             checked = followers_open_loop_residuals(blocks, x, uF, p)
             checked["dynamics"] = dynamics_residual(A, BL, blocks.BF, x, uL, uF)
             return checked, None
