@@ -381,41 +381,49 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     several = k > 1
     cuts = np.cumsum((0, *approx.follower_sizes)) if several else np.array([0, mF])
     rows = [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]
-    # the followers' stage system M [K^F, D^x, D^L, k^F] = [Gam, H_Fx, H_FL, -(...)], all
-    # t: follower j's rows from its own model (module docstring), the parts of M and of
-    # the right-hand side that do not depend on the values taken before the loop
+    # Homogeneous coordinates fold every affine term into one matrix product: the
+    # stage data [[H, g], [g', 0]] (Np = N + 1), the dynamics [[A, B^L, B^F, c], [0, 1]],
+    # each value [[S, s], [s', *]] (the constant * never reaches a gain).  Then every
+    # player's stage Q-function is one stacked product, Q = H + F' V F, the followers'
+    # stage system M = Q^j[own_j, F] with right-hand side [B^j' S^j, H^j_(x,L), -Q^j[own_j, 1]].
+    Np = N + 1
+    Hh = np.zeros((T, 1 + k, Np, Np))
+    for i, model in enumerate(models):
+        Hh[:, i, :N, :N] = model.H
+        Hh[:, i, :N, N] = model.g
+        Hh[:, i, N, :N] = model.g
+    Fh = np.zeros((T, n + 1, Np))
+    Fh[:, :n, :n], Fh[:, :n, n:nw], Fh[:, :n, nw:N], Fh[:, :n, N] = A, BL, BF, c
+    Fh[:, n, N] = 1.0
+    FhT = np.ascontiguousarray(Fh.transpose(0, 2, 1))
+    ABL = np.ascontiguousarray(Fh[:, :n, :nw])
+    # the solutions [K^F, D^x, D^L, k^F] are written over their right-hand sides, whose
+    # direct-reaction columns [H_Fx, H_FL] do not depend on the values: filled here
     rhs = np.empty((T, mF, n + nw + 1))
-    M_data = np.empty((T, mF, mF))
-    g_own = np.empty((T, mF))
     for j, model in enumerate(followers):
         own = slice(nw + int(cuts[j]), nw + int(cuts[j + 1]))
         rhs[:, rows[j], n:n + nw] = model.H[:, own, :nw]
-        M_data[:, rows[j]] = model.H[:, own, iF]
-        g_own[:, rows[j]] = model.g[:, own]
-    # the players' stage data stacked: (T, 1 + k, N, N) and (T, 1 + k, N)
-    Hs = np.stack([np.broadcast_to(m.H, (T, N, N)) for m in models], axis=1)
-    gs = np.stack([np.broadcast_to(m.g, (T, N)) for m in models], axis=1)
-    Px = np.empty((T, mF, n))
-    PL = np.empty((T, mF, mL))
-    S = np.empty((T + 1, 1 + k, n, n))
-    s = np.empty((T + 1, 1 + k, n))
+    # follower row i of the stacked system belongs to player 1 + j (its own control row nw + i)
+    player = np.repeat(1 + np.arange(k), [r.stop - r.start for r in rows])
+    own_row = nw + np.arange(mF)
+    PxL = np.empty((T, mF, nw))
+    V = np.zeros((T + 1, 1 + k, n + 1, n + 1))
     for i, model in enumerate(models):
-        S[T, i] = 0.5 * (model.H_terminal + model.H_terminal.T)
-        s[T, i] = model.g_terminal
+        V[T, i, :n, :n] = 0.5 * (model.H_terminal + model.H_terminal.T)
+        V[T, i, :n, n] = V[T, i, n, :n] = model.g_terminal
     reg_F = regularization * np.eye(mF) if regularization else None
     reg_L = regularization * np.eye(mL) if regularization else None
-    # the substitutions with their offsets as a last column: [Z, z0], [Y, y0], and
-    # [[W, w0], [0, 1]], so that [Z, z0] [[W, w0], [0, 1]] = [C, c0] is one product
-    Za = np.zeros((N, nw + 1))
-    Za[:nw, :nw] = np.eye(nw)
-    Z, z0 = Za[:, :nw], Za[:, nw]
-    ZF, ZL = Z[iF], Z[:, n:]
+    # the substitutions with their offsets as a last column and the homogeneous row:
+    # z = Zh w (w = (x, u^L, 1)) and w = Wa x (x homogeneous), so C = Zh Wa, P = F C
+    Zh = np.zeros((Np, nw + 1))
+    Zh[:nw, :nw] = np.eye(nw)
+    Zh[N, nw] = 1.0
+    ZhF, z0F, ZhL = Zh[iF, :nw], Zh[iF, nw], Zh[:, n:nw]
+    Z = Zh[:N, :nw]
     Wa = np.zeros((nw + 1, n + 1))
     Wa[:n, :n] = np.eye(n)
     Wa[nw, n] = 1.0
     W, WL, w0L = Wa[:nw, :n], Wa[n:nw, :n], Wa[n:nw, n]
-    Ya = np.empty((n, nw + 1))
-    Y, Yx, YL, y0 = Ya[:, :nw], Ya[:, :n], Ya[:, n:nw], Ya[:, nw]
     rhs_L = np.empty((mL, n + 1))
     worst = 1.0     # the smallest reciprocal condition of the followers' stage systems
     if tangent:     # the derivatives along the probe; the values' start at S_T: zero
@@ -427,21 +435,20 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
         dS = np.zeros((1 + k, n, n))
         dZ, dW, dY = np.zeros((N, nw)), np.zeros((nw, n)), np.empty((n, nw))
     # per-stage views as lists: a list index costs less than an array index in the loop
-    stages = list(zip(A, BL, BF, BF.transpose(0, 2, 1), c, M_data, g_own,
-                      zip(*(m.H for m in models)), Hs, gs, rhs))
+    stages = list(zip(A, BL, BF, Fh, FhT, ABL, Hh, rhs, PxL))
     for t in range(T - 1, -1, -1):
-        At, BLt, BFt, BFTt, ct, MFt, gFt, Hts, Hst, gst, r = stages[t]
-        Sn, sn = S[t + 1], s[t + 1]
+        At, BLt, BFt, Ft, FTt, ABLt, Ht, r, Pt = stages[t]
+        Vn = V[t + 1]
+        U = Vn @ Ft                 # V F: its columns B^F give S B^F
+        Q = Ht + FTt @ U            # every player's stage Q-function in (x, u^L, u^F, 1)
         if several:
-            Gam = np.vstack([BFTt[rows[j]] @ Sn[1 + j] for j in range(k)])
-            Gs = np.concatenate([BFTt[rows[j]] @ sn[1 + j] for j in range(k)])
+            Mf = Q[player, own_row]
+            r[:, :n] = U[player, :n, own_row]
         else:
-            Gam, Gs = BFTt @ Sn[1], BFTt @ sn[1]
-        M = MFt + Gam @ BFt
-        if reg_F is not None:
-            M = M + reg_F
-        r[:, :n] = Gam
-        r[:, -1] = -(gFt + Gam @ ct + Gs)
+            Mf = Q[1, iF]
+            r[:, :n] = U[1, :n, iF].T
+        r[:, -1] = -Mf[:, N]
+        M = Mf[:, iF] if reg_F is None else Mf[:, iF] + reg_F
         if several:
             lu, sol = _nash_stage(M, r, rows, t)
             worst = min(worst, lu.rcond)
@@ -450,8 +457,9 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
             factor, sol = _solve_pd(M, r, "follower", t)
             if tangent:
                 worst = min(worst, _cholesky_rcond(factor, M))
+        Sn = Vn[:, :n, :n]
         if tangent:     # the followers' columns [K^F, D^x, D^L] moved by dS_{t+1}
-            dGam = np.vstack([BFTt[rows[j]] @ dS[1 + j] for j in range(k)])
+            dGam = np.vstack([BFt[:, rows[j]].T @ dS[1 + j] for j in range(k)])
             d_rhs = -dGam @ (BFt @ sol[:, :2 * n + mL])
             d_rhs[:, :n] += dGam
             dsol = lu.solve(d_rhs) if several else _cholesky_solve(factor, d_rhs)
@@ -459,32 +467,30 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
             dPx = dsol[:, :n] @ At + sol[:, :n] @ dA[t] + dsol[:, n:2 * n]
             dPL = dsol[:, :n] @ BLt + dsol[:, 2 * n:]
         r[...] = sol  # the followers' solution replaces their right-hand side
-        KFt, kFt = np.ascontiguousarray(sol[:, :n]), np.ascontiguousarray(sol[:, -1])
-        Pxt = Px[t] = KFt @ At + sol[:, n:2 * n]
-        PLt = PL[t] = KFt @ BLt + sol[:, 2 * n:2 * n + mL]
-        # z = Z w + z0 and x_{t+1} = Y w + y0 with the follower's response substituted
-        np.negative(Pxt, out=ZF[:, :n])
-        np.negative(PLt, out=ZF[:, n:])
-        z0[iF] = kFt
-        np.subtract(At, BFt @ Pxt, out=Yx)
-        np.subtract(BLt, BFt @ PLt, out=YL)
-        np.add(BFt @ kFt, ct, out=y0)
+        # the followers' total reaction [P^x, P^L] = K^F [A, B^L] + [D^x, D^L]
+        np.add(r[:, :n] @ ABLt, r[:, n:n + nw], out=Pt)
+        # z = Zh w with the followers' response substituted
+        np.negative(Pt, out=ZhF)
+        z0F[...] = r[:, -1]
         if tangent:
+            Y = ABLt - BFt @ Pt
+            YL = Y[:, n:]
             np.negative(dPx, out=dZ[iF, :n])
             np.negative(dPL, out=dZ[iF, n:])
             np.subtract(dA[t], BFt @ dPx, out=dY[:, :n])
             np.negative(BFt @ dPL, out=dY[:, n:])
         if given:
             KLt, kLt = KL[t], kL[t]
-        else:   # the leader's rows of its stage Q-function in w = (x, u^L): [G_L, h_L]
-            H0, S0 = Hts[0], Sn[0]
-            GLa = ZL.T @ (H0 @ Za) + YL.T @ (S0 @ Ya)
+        else:   # the leader's rows of its stage Q-function in w = (x, u^L, 1): [G_L, h_L]
+            GLa = ZhL.T @ (Q[0] @ Zh)
             GLL = GLa[:, n:nw] if reg_L is None else GLa[:, n:nw] + reg_L
             rhs_L[:, :n] = GLa[:, :n]
-            rhs_L[:, n] = -(GLa[:, nw] + ZL.T @ gst[0] + YL.T @ sn[0])
+            rhs_L[:, n] = -GLa[:, nw]
             factor_L, sol = _solve_pd(0.5 * (GLL + GLL.T), rhs_L, "leader", t)
             KLt, kLt = KL[t], kL[t] = sol[:, :n], sol[:, -1]
             if tangent:
+                H0, S0 = Ht[0, :N, :N], Sn[0]
+                ZL = Z[:, n:]
                 dGL = (dZ[:, n:].T @ H0 @ Z + ZL.T @ H0 @ dZ + dY[:, n:].T @ S0 @ Y
                        + YL.T @ S0 @ dY + YL.T @ dS[0] @ Y)
                 dKL[t] = _cholesky_solve(factor_L, dGL[:, :n] - dGL[:, n:] @ KLt)
@@ -492,23 +498,25 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
         w0L[...] = kLt
         # every player's value in closed loop, z = C x + c0, x_{t+1} = P x + p0: a sum
         # of semidefinite forms for convex costs (W'GW would cancel O(|K|^2) terms)
-        Ca, Pa = Za @ Wa, Ya @ Wa
-        C, P = Ca[:, :n], Pa[:, :n]
-        HC, SP = Hst @ Ca, Sn @ Pa
-        Va = Ca.T @ HC + Pa.T @ SP
-        S[t] = 0.5 * (Va[:, :n, :n] + Va[:, :n, :n].transpose(0, 2, 1))
-        s[t] = Va[:, :n, n] + gst @ C + sn @ P
+        Ca = Zh @ Wa
+        Pa = Ft @ Ca
+        HC, VP = Ht @ Ca, Vn @ Pa
+        Va = Ca.T @ HC + Pa.T @ VP
+        np.multiply(0.5, Va + Va.transpose(0, 2, 1), out=V[t])
         if tangent:
-            HC, SP = HC[:, :, :n], SP[:, :, :n]
+            C, P = Ca[:N, :n], Pa[:n, :n]
+            HC, SP = HC[:, :N, :n], VP[:, :n, :n]
             np.negative(dKL[t], out=dW[n:])
             dC, dP = dZ @ W + Z @ dW, dY @ W + Y @ dW
-            dSt = (dC.T @ HC + C.T @ (Hst @ dC) + dP.T @ SP + P.T @ (Sn @ dP)
+            dSt = (dC.T @ HC + C.T @ (Ht[:, :N, :N] @ dC) + dP.T @ SP + P.T @ (Sn @ dP)
                    + P.T @ dS @ P)
             dS = 0.5 * (dSt + dSt.transpose(0, 2, 1))
     KF = rhs[:, :, :n].copy()
     Dx = rhs[:, :, n:2 * n].copy()
     DL = rhs[:, :, 2 * n:2 * n + mL].copy()
     kF = rhs[:, :, -1].copy()
+    Px, PL = PxL[:, :, :n].copy(), PxL[:, :, n:].copy()
+    S, s = V[:, :, :n, :n], V[:, :, :n, n]
     Sf = tuple(S[:, 1 + j].copy() for j in range(k))
     sf = tuple(s[:, 1 + j].copy() for j in range(k))
     rcond = worst if several or tangent else None
