@@ -459,7 +459,8 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
                 worst = min(worst, _cholesky_rcond(factor, M))
         Sn = Vn[:, :n, :n]
         if tangent:     # the followers' columns [K^F, D^x, D^L] moved by dS_{t+1}
-            dGam = np.vstack([BFt[:, rows[j]].T @ dS[1 + j] for j in range(k)])
+            dU = dS @ BFt   # dS B^F: follower row i of dGam is B^F_i' dS^(its player)
+            dGam = dU[player, :, own_row - nw] if several else dU[1].T
             d_rhs = -dGam @ (BFt @ sol[:, :2 * n + mL])
             d_rhs[:, :n] += dGam
             dsol = lu.solve(d_rhs) if several else _cholesky_solve(factor, d_rhs)
@@ -473,12 +474,8 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
         np.negative(Pt, out=ZhF)
         z0F[...] = r[:, -1]
         if tangent:
-            Y = ABLt - BFt @ Pt
-            YL = Y[:, n:]
             np.negative(dPx, out=dZ[iF, :n])
             np.negative(dPL, out=dZ[iF, n:])
-            np.subtract(dA[t], BFt @ dPx, out=dY[:, :n])
-            np.negative(BFt @ dPL, out=dY[:, n:])
         if given:
             KLt, kLt = KL[t], kL[t]
         else:   # the leader's rows of its stage Q-function in w = (x, u^L, 1): [G_L, h_L]
@@ -490,7 +487,10 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
             KLt, kLt = KL[t], kL[t] = sol[:, :n], sol[:, -1]
             if tangent:
                 H0, S0 = Ht[0, :N, :N], Sn[0]
-                ZL = Z[:, n:]
+                Y, ZL = ABLt - BFt @ Pt, Z[:, n:]
+                YL = Y[:, n:]
+                np.subtract(dA[t], BFt @ dPx, out=dY[:, :n])
+                np.negative(BFt @ dPL, out=dY[:, n:])
                 dGL = (dZ[:, n:].T @ H0 @ Z + ZL.T @ H0 @ dZ + dY[:, n:].T @ S0 @ Y
                        + YL.T @ S0 @ dY + YL.T @ dS[0] @ Y)
                 dKL[t] = _cholesky_solve(factor_L, dGL[:, :n] - dGL[:, n:] @ KLt)
@@ -507,10 +507,12 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
             C, P = Ca[:N, :n], Pa[:n, :n]
             HC, SP = HC[:, :N, :n], VP[:, :n, :n]
             np.negative(dKL[t], out=dW[n:])
-            dC, dP = dZ @ W + Z @ dW, dY @ W + Y @ dW
-            dSt = (dC.T @ HC + C.T @ (Ht[:, :N, :N] @ dC) + dP.T @ SP + P.T @ (Sn @ dP)
-                   + P.T @ dS @ P)
-            dS = 0.5 * (dSt + dSt.transpose(0, 2, 1))
+            # P = [A, B^L, B^F] C and C's state rows are the identity: dP = dA + F dC
+            dC = dZ @ W + Z @ dW
+            dP = dA[t] + Ft[:n, :N] @ dC
+            # sym_2(dC' H C + dP' S P) + P' dS P, its two halves of one product each
+            dSt = dC.T @ HC + dP.T @ SP + 0.5 * (P.T @ dS @ P)
+            dS = dSt + dSt.transpose(0, 2, 1)
     KF = rhs[:, :, :n].copy()
     Dx = rhs[:, :, n:2 * n].copy()
     DL = rhs[:, :, 2 * n:2 * n + mL].copy()
