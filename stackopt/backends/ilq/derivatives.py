@@ -382,8 +382,6 @@ class Problem:
         lead = self.leader.quadratize(x, uL, uF, mults["leader"])
         followers = self.followers.quadratize(x, uL, uF, mults["follower"])
         return LQApproximation(A, BL, BF, f - x[1:], lead, followers[0], followers, self.sizes)
-        quads = [self.players[r].quadratize(x, uL, uF, mults[r]) for r in ("leader", "follower")]
-        return LQApproximation(A, BL, BF, f - x[1:], quads[0], quads[1])
 
     def complementarity(self, x: FloatArray, uL: FloatArray, uF: FloatArray, role: str,
                         mult: Multipliers) -> float:
