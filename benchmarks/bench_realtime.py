@@ -112,7 +112,7 @@ def followers_rows() -> dict[str, float]:
 
 
 def timings() -> dict[str, float]:
-    """This tree's rows (the workloads chosen by ``BENCH_REALTIME``)."""
+    """The rows of the tree imported (the workloads chosen by ``BENCH_REALTIME``)."""
     warnings.simplefilter("ignore")
     which = os.environ.get("BENCH_REALTIME", "both")
     out: dict[str, float] = {}

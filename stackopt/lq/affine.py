@@ -355,12 +355,19 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     Notes
     -----
     The recursion runs over tiny matrices (n = 12 on the collision problems),
-    where each numpy call costs more in dispatch than in arithmetic: the
-    per-stage slices of the data are taken for all stages at once before the
-    loop, all players' :math:`G^i, h^i, S^i, s^i` are one stacked
-    (1 + k, ., .) product each, and the stage systems are solved into
-    preallocated arrays.  Each product is the one of the stage formulas
-    above, in the same order (the results are those of the per-player loop).
+    where each numpy call costs more in dispatch than in arithmetic.  In
+    homogeneous coordinates (:math:`z = (\delta x, \delta u^L, \delta u^F, 1)`)
+    the stage data are :math:`\bar H^i = [[H^i, g^i], [g^{i\top}, 0]]`, the
+    dynamics :math:`\bar F = [[A, B^L, B^F, c], [0, 0, 0, 1]]` and the values
+    :math:`\bar V^i = [[S^i, s^i], [s^{i\top}, *]]` (the constant never reaches a
+    gain), so that every player's stage Q-function is one stacked (1 + k, ., .)
+    product :math:`\bar H^i + \bar F^\top \bar V^i_{t+1} \bar F`: the
+    followers' :math:`M_t` and right-hand side and the leader's
+    :math:`[G^L, h^L]` are slices of it (:math:`G = Z^\top Q Z`), and the
+    values :math:`\bar C^\top \bar H \bar C + \bar P^\top \bar V \bar P`
+    with :math:`\bar P = \bar F \bar C` are one stacked product too.  The
+    per-stage slices of the data are taken for all stages before the loop
+    and the stage systems solved into preallocated arrays.
     """
     A, BL, BF, c = approx.A, approx.B_leader, approx.B_follower, approx.c
     T, n = A.shape[0], A.shape[1]
@@ -457,7 +464,6 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
             factor, sol = _solve_pd(M, r, "follower", t)
             if tangent:
                 worst = min(worst, _cholesky_rcond(factor, M))
-        Sn = Vn[:, :n, :n]
         if tangent:     # the followers' columns [K^F, D^x, D^L] moved by dS_{t+1}
             dU = dS @ BFt   # dS B^F: follower row i of dGam is B^F_i' dS^(its player)
             dGam = dU[player, :, own_row - nw] if several else dU[1].T
@@ -486,7 +492,7 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
             factor_L, sol = _solve_pd(0.5 * (GLL + GLL.T), rhs_L, "leader", t)
             KLt, kLt = KL[t], kL[t] = sol[:, :n], sol[:, -1]
             if tangent:
-                H0, S0 = Ht[0, :N, :N], Sn[0]
+                H0, S0 = Ht[0, :N, :N], Vn[0, :n, :n]
                 Y, ZL = ABLt - BFt @ Pt, Z[:, n:]
                 YL = Y[:, n:]
                 np.subtract(dA[t], BFt @ dPx, out=dY[:, :n])
@@ -504,7 +510,7 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
         Va = Ca.T @ HC + Pa.T @ VP
         np.multiply(0.5, Va + Va.transpose(0, 2, 1), out=V[t])
         if tangent:
-            C, P = Ca[:N, :n], Pa[:n, :n]
+            P = Pa[:n, :n]
             HC, SP = HC[:, :N, :n], VP[:, :n, :n]
             np.negative(dKL[t], out=dW[n:])
             # P = [A, B^L, B^F] C and C's state rows are the identity: dP = dA + F dC
