@@ -107,6 +107,15 @@ def _terminal_cost(leader: Any, x: FloatArray) -> FloatArray:
 # (columns = (truth, tau) pairs or truths), so one small matmul per run
 # advances all of them.  The column count is fixed by the configuration, not
 # by the chunk, so the per-run kernel calls are the same in every chunk.
+#
+# Where the products of a run under its models or beliefs share a factor of
+# n or more rows (the dynamics A; the beliefs' F against one plan state),
+# they are one product per run: the shared left factor times the models'
+# columns side by side (_per_run), or the beliefs' F stacked as rows against
+# the shared right factor.  The gemm forms each entry as the same sum in the
+# same order either way, which the study's byte-identical runs.csv checks;
+# products with a row per input (the gains) stay per item, since BLAS takes
+# another path there (gemv) whose sums differ in the last bit.
 
 
 class _Layout(NamedTuple):
@@ -132,9 +141,20 @@ def _layout(maps: Maps, masks: NDArray[np.bool_]) -> _Layout:
                    cols=np.arange(nb * NT))
 
 
-def _pick(stack: FloatArray, index: NDArray[np.int_], axis: int) -> FloatArray:
-    """``stack`` indexed per (run, column) along ``axis`` (index has the run and column axes)."""
-    return np.ascontiguousarray(np.take_along_axis(stack, index, axis=axis))
+def _per_run(M: FloatArray, X: FloatArray) -> FloatArray:
+    """``M X`` for M (R, p, n) or (p, n) and X (R, B, n, k): one product per run, B k columns."""
+    R, B, n, k = X.shape
+    side = np.ascontiguousarray(np.swapaxes(X, 1, 2)).reshape(R, n, B * k)
+    return np.swapaxes(np.matmul(M, side).reshape(R, -1, B, k), 1, 2)
+
+
+def _choose(stack: FloatArray, belief: NDArray[np.int64]) -> FloatArray:
+    """``stack[r, belief[r, j], ..., j]``: each column's item of its own belief, (R, ..., k)."""
+    sel = belief.reshape(belief.shape[:1] + (1,) * (stack.ndim - 3) + belief.shape[1:])
+    out = stack[:, -1]
+    for b in range(stack.shape[1] - 2, -1, -1):
+        out = np.where(sel == b, stack[:, b], out)
+    return out
 
 
 def ol_fixed(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
@@ -151,12 +171,14 @@ def ol_fixed(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader:
     x = np.ascontiguousarray(np.broadcast_to(x0[:, None, :, None], (R, nb, n, cols.size)))
     z = np.zeros((R, nb, 2 * n, cols.size))
     cost = np.zeros((R, nb, cols.size))
+    rows = (c_col[:, None] * mF + np.arange(mF)[None, :]).T              # (mF, k)
     for t in range(T):
-        z = np.where(masks[t][k_col], np.concatenate([x, np.zeros_like(x)], axis=-2), z)
+        reset = np.flatnonzero(masks[t][k_col])
+        z[..., :n, reset] = x[..., reset]
+        z[..., n:, reset] = 0.0
         uL = np.matmul(maps.ell[t], z)                                    # (R, B, mL, k)
         Kx = np.matmul(maps.K[t].reshape(R, 1, nb * mF, n), x)            # rows (c', f)
         kz = np.matmul(maps.kappa[t].reshape(R, nb, nb * mF, 2 * n), z)
-        rows = (c_col[:, None] * mF + np.arange(mF)[None, :]).T          # (mF, k)
         uF = -(Kx[..., rows, cols] + kz[..., rows, cols])                 # (R, B, mF, k)
         cost = cost + _stage_cost(leader, x, uL)
         x = np.matmul(A, x) + control_input(BL, uL) + control_input(BF, uF)
@@ -180,10 +202,9 @@ def _adaptive_start(x0: FloatArray, lay: _Layout
     return x, log_p, belief, np.zeros((R, ncol))
 
 
-def _pick_pairs(stack: FloatArray, belief: NDArray[np.int64], nb: int) -> FloatArray:
+def _choose_pairs(stack: FloatArray, belief: NDArray[np.int64], nb: int) -> FloatArray:
     """Rows ``(belief b, model m)`` of ``stack`` (R, B * M, ..., k), every m, b per column."""
-    model_rows = np.arange(nb)[None, :, None]
-    return _pick(stack, (belief[:, None, :] * nb + model_rows)[..., None, :], axis=1)
+    return _choose(stack.reshape((stack.shape[0], nb, nb) + stack.shape[2:]), belief)
 
 
 def _mmae_step(log_p: FloatArray, x_next: FloatArray, pred: FloatArray,
@@ -207,31 +228,34 @@ def ol_adaptive(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, lead
     """
     lay = _layout(maps, masks)
     T, R, nb, NT, n, mF, c_col, k_col, cols = lay
-    A = maps.A[:, None]
+    A = maps.A
     x, log_p, belief, cost = _adaptive_start(x0, lay)
     xm = np.ascontiguousarray(np.broadcast_to(x[:, None], (R, nb, n, cols.size)))
     z = np.zeros((R, 2 * n, cols.size))
     for t in range(T):
-        reset = masks[t][k_col]
-        belief = np.where(reset, np.argmax(log_p, axis=-1), belief)
-        z = np.where(reset, np.concatenate([x, np.zeros_like(x)], axis=-2), z)
-        xm = np.where(reset, x[:, None], xm)
-        b_idx = belief[:, None, None, :]
-        uL = _pick(np.matmul(maps.ell[t], z[:, None]), b_idx, axis=1)[:, 0]   # (R, mL, k)
+        reset = np.flatnonzero(masks[t][k_col])
+        belief[:, reset] = np.argmax(log_p[:, reset], axis=-1)
+        z[:, :n, reset] = x[:, :, reset]
+        z[:, n:, reset] = 0.0
+        xm[..., reset] = x[:, None, :, reset]
+        uL = _choose(np.matmul(maps.ell[t], z[:, None]), belief)                # (R, mL, k)
         kz = np.matmul(maps.kappa[t].reshape(R, nb * nb, mF, 2 * n), z[:, None])
-        kz_m = _pick_pairs(kz, belief, nb)
+        kz_m = _choose_pairs(kz, belief, nb)
         Kxm = np.matmul(maps.K[t], xm)                                  # (R, M, mF, k)
         u_model = -(Kxm + kz_m)                                         # (R, M, mF, k)
         Kx = np.matmul(maps.K[t], x[:, None])                           # (R, M, mF, k)
         uF = -(Kx[:, c_col, :, cols] + kz_m[:, c_col, :, cols])         # (k, R, mF)
         uF = np.ascontiguousarray(np.moveaxis(uF, 0, -1))               # (R, mF, k)
         cost = cost + _stage_cost(leader, x, uL)
-        drive = np.matmul(A[:, 0], x) + control_input(BL, uL)
+        leader_drive = control_input(BL, uL)
+        drive = np.matmul(A, x) + leader_drive
         x_next = drive + control_input(BF, uF)
-        pred = drive[:, None] + control_input(BF, u_model)                        # (R, M, n, k)
-        xm = np.matmul(A, xm) + control_input(BL, uL)[:, None] + control_input(BF, u_model)
+        follower_drive = control_input(BF, u_model)
+        pred = drive[:, None] + follower_drive                                   # (R, M, n, k)
+        xm = _per_run(A, xm) + leader_drive[:, None] + follower_drive
         log_p = _mmae_step(log_p, x_next, pred, temperature)
-        z = _pick(np.matmul(maps.F[t], z[:, None]), b_idx, axis=1)[:, 0]
+        Fz = np.matmul(maps.F[t].reshape(R, nb * 2 * n, 2 * n), z)      # beliefs' F as rows
+        z = np.ascontiguousarray(_choose(Fz.reshape(R, nb, 2 * n, cols.size), belief))
         x = x_next
     cost = cost + _terminal_cost(leader, x)
     return cost.reshape(R, nb, NT)
@@ -277,12 +301,13 @@ def fb_adaptive(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, lead
     A = maps.A
     x, log_p, belief, cost = _adaptive_start(x0, lay)
     for t in range(T):
-        belief = np.where(masks[t][k_col], np.argmax(log_p, axis=-1), belief)
-        uL = -_pick(np.matmul(maps.KL[t], x[:, None]), belief[:, None, None, :], axis=1)[:, 0]
+        reset = np.flatnonzero(masks[t][k_col])
+        belief[:, reset] = np.argmax(log_p[:, reset], axis=-1)
+        uL = -_choose(np.matmul(maps.KL[t], x[:, None]), belief)
         cost = cost + _stage_cost(leader, x, uL)
         pre = np.matmul(A, x) + control_input(BL, uL)                             # (R, n, k)
         KFp = np.matmul(maps.KF[t].reshape(R, nb * nb, mF, n), pre[:, None])
-        u_model = -_pick_pairs(KFp, belief, nb)
+        u_model = -_choose_pairs(KFp, belief, nb)
         pred = pre[:, None] + control_input(BF, u_model)                          # (R, M, n, k)
         x_next = np.ascontiguousarray(np.moveaxis(pred[:, c_col, :, cols], 0, -1))
         log_p = _mmae_step(log_p, x_next, pred, temperature)
