@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.optimize
 from numpy.typing import NDArray
 
 from .exceptions import GameError, StackoptWarning
@@ -157,6 +156,8 @@ def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[
             start[name] = np.asarray(initial[name], dtype=float).reshape(start[name].shape)
     layout = _Layout(names, start)
     model = _Model(game, belief, info, obs, layout)
+    import scipy.optimize  # here: importing it costs a study that never fits a second
+
     fit = scipy.optimize.least_squares(model.residual, layout.pack(start), jac=model.jacobian,
                                        method="trf", x_scale="jac", max_nfev=max_nfev,
                                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
