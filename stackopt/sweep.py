@@ -181,7 +181,8 @@ def chunk_path(out: Path, start: int, stop: int) -> Path:
 # --------------------------------------------------------------------------- files
 
 
-def _fsync_dir(path: Path) -> None:
+def sync_folder(path: Path) -> None:
+    """Make the renames into the folder ``path`` durable (an fsync of the folder)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -189,7 +190,8 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def atomic_write(path: Path, write: Callable[[IO[bytes]], object]) -> None:
+def atomic_write(path: Path, write: Callable[[IO[bytes]], object], *,
+                 sync: bool = True) -> None:
     """Write ``path`` all or nothing: a temporary file, fsync, rename, fsync the folder.
 
     Parameters
@@ -197,6 +199,13 @@ def atomic_write(path: Path, write: Callable[[IO[bytes]], object]) -> None:
     path : Path
     write : callable
         ``write(fh)`` writes the content to the open binary file ``fh``.
+    sync : bool
+        fsync the folder after the rename.  A caller that writes several files
+        into one folder may sync it once after the last (:func:`sync_folder`):
+        the file's own fsync comes before the rename, so a file under its final
+        name is always complete, and a rename lost to a crash before the
+        folder's sync only leaves the file missing (a resumed sweep recomputes
+        a missing chunk).
     """
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
@@ -208,12 +217,13 @@ def atomic_write(path: Path, write: Callable[[IO[bytes]], object]) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
-    _fsync_dir(path.parent)
+    if sync:
+        sync_folder(path.parent)
 
 
-def write_text(path: Path, text: str) -> None:
+def write_text(path: Path, text: str, *, sync: bool = True) -> None:
     """Write ``text`` to ``path`` atomically (:func:`atomic_write`)."""
-    atomic_write(path, lambda fh: fh.write(text.encode()))
+    atomic_write(path, lambda fh: fh.write(text.encode()), sync=sync)
 
 
 def _json_safe(obj: Any) -> Any:
@@ -221,7 +231,8 @@ def _json_safe(obj: Any) -> Any:
     return json.loads(json.dumps(obj))
 
 
-def save_chunk(out: Path, start: int, stop: int, res: ChunkResult) -> None:
+def save_chunk(out: Path, start: int, stop: int, res: ChunkResult, *,
+               sync: bool = True) -> None:
     """Write one computed chunk atomically.
 
     Parameters
@@ -230,11 +241,13 @@ def save_chunk(out: Path, start: int, stop: int, res: ChunkResult) -> None:
         As for :func:`chunk_path`.
     res : ChunkResult
         Its runs must be ``start .. stop - 1``.
+    sync : bool
+        As for :func:`atomic_write`.
     """
     def write(fh: IO[bytes]) -> None:
         np.savez(fh, run=res.run, sigma=res.sigma, x0=res.x0, leader_cost=res.leader_cost)
 
-    atomic_write(chunk_path(out, start, stop), write)
+    atomic_write(chunk_path(out, start, stop), write, sync=sync)
 
 
 def load_chunk(out: Path, start: int, stop: int, config: StudyConfig,
@@ -474,13 +487,16 @@ def run_sweep(config: StudyConfig, out: str | os.PathLike[str], *, executor: str
                 for a, b, res in ex.map(kernel, config, problem, todo):
                     _check_chunk(res, a, b, config, f"kernel result for runs {a}..{b - 1}",
                                  problem.infos)
-                    save_chunk(path, a, b, res)
+                    # the folder is synced once, below (a rename lost before that is a
+                    # missing chunk, recomputed on resume)
+                    save_chunk(path, a, b, res, sync=False)
                     log(path, f"wrote chunk {a}-{b}")
                     if bar is not None:
                         bar.update(b - a)
             finally:
                 if bar is not None:
                     bar.close()
+                sync_folder(path / CHUNK_DIR)
     parts = [load_chunk(path, a, b, config, problem.infos) for a, b in bounds]
     full = ChunkResult(run=np.concatenate([p.run for p in parts]),
                        sigma=np.concatenate([p.sigma for p in parts]),

@@ -24,7 +24,7 @@ from .. import metrics
 from ..exceptions import GameError, StackoptError, did_you_mean
 from ..executors import AnyProblem, Kernel, check_executor
 from ..montecarlo import POLICIES, TRUTHS, ChunkResult, StudyConfig, StudyProblem
-from ..sweep import log, run_sweep, runs_csv, write_text
+from ..sweep import log, run_sweep, runs_csv, sync_folder, write_text
 
 
 def default_problem() -> StudyProblem:
@@ -80,17 +80,21 @@ def write_outputs(config: StudyConfig, res: ChunkResult, out: str | os.PathLike[
     summary = {"config": config.to_dict(), "problem": problem.name, **summary,
                "failed_cells": failed,
                "excluded_runs": res.run[~complete].tolist(), "claims": claims}
-    write_text(path / "runs.csv", runs_csv(config, res, problem.infos, problem.parameter))
+    # one fsync of the folder after the last file, not one per file (atomic_write)
+    write_text(path / "runs.csv", runs_csv(config, res, problem.infos, problem.parameter),
+               sync=False)
     description = problem.describe(config)
-    write_text(path / "problem.json", json.dumps(description, indent=2) + "\n")
-    write_text(path / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_text(path / "problem.json", json.dumps(description, indent=2) + "\n",
+               sync=False)
+    write_text(path / "summary.json", json.dumps(summary, indent=2) + "\n", sync=False)
     pngs: list[str] = []
     if figures:
         from .. import plotting
 
         pngs = plotting.save_figures(summary, path)
     report = metrics.report_markdown(summary, claims, figures=pngs)
-    write_text(path / "report.md", report)
+    write_text(path / "report.md", report, sync=False)
+    sync_folder(path)
     return summary
 
 
