@@ -130,7 +130,7 @@ def test_reproduce_under_a_regular_file_is_one_line(tmp_path: Path,
 
 def test_reproduce_on_a_full_disk_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                               capsys: pytest.CaptureFixture[str]) -> None:
-    def full(path: Path, write: object) -> None:
+    def full(path: Path, write: object, **options: object) -> None:
         raise OSError(28, "No space left on device", str(path))
 
     monkeypatch.setattr(sweep, "atomic_write", full)
