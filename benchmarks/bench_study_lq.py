@@ -10,7 +10,7 @@ tree (:func:`_common.timed_in_tree`):
   child's CPU seconds around it;
 * end to end: ``python -m stackopt reproduce --out DIR --no-progress`` (what
   ``make run`` runs: imports, the sweep, runs.csv, summary, the figures), the
-  wall seconds of the whole child process.
+  wall and CPU (user + system) seconds of the whole child process.
 
 The children's runs.csv and summary.json are compared byte for byte between
 the trees.  Medians and p90 over ``--rounds`` rounds; the ratios (now / before)
@@ -28,6 +28,7 @@ from _common import answer_as_child, machine, timed_in_tree  # first: pins BLAS 
 
 import argparse  # noqa: E402
 import os  # noqa: E402
+import resource  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -52,13 +53,16 @@ def child_timings() -> dict[str, float]:
     return {"wall": float(stats["seconds"]), "cpu": cpu}
 
 
-def end_to_end(src: Path, out: Path) -> float:
-    """Wall seconds of ``python -m stackopt reproduce --out out`` on the tree ``src``."""
+def end_to_end(src: Path, out: Path) -> tuple[float, float]:
+    """Wall and CPU seconds of ``python -m stackopt reproduce --out out`` on the tree ``src``."""
     env = dict(os.environ, PYTHONPATH=str(src), MPLBACKEND="Agg")
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     subprocess.run([sys.executable, "-m", "stackopt", "reproduce", "--out", str(out),
                     "--no-progress"], check=True, capture_output=True, env=env, cwd="/")
-    return time.perf_counter() - start
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def p90(samples: list[float]) -> float:
@@ -75,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     trees = {"before": args.before.resolve(), "now": Path(__file__).resolve().parents[1]}
     samples: dict[str, dict[str, list[float]]] = {
-        label: {"wall": [], "cpu": [], "end_to_end": []} for label in trees}
+        label: {"wall": [], "cpu": [], "end_to_end": [], "end_to_end_cpu": []}
+        for label in trees}
     with tempfile.TemporaryDirectory() as tmp:
         outs = {label: Path(tmp) / label for label in trees}
         for _ in range(args.rounds):
@@ -85,16 +90,20 @@ def main(argv: list[str] | None = None) -> int:
                 samples[label]["cpu"].append(got["cpu"])
                 if outs[label].exists():
                     subprocess.run(["rm", "-rf", str(outs[label])], check=True)
-                samples[label]["end_to_end"].append(end_to_end(src, outs[label]))
+                wall, cpu = end_to_end(src, outs[label])
+                samples[label]["end_to_end"].append(wall)
+                samples[label]["end_to_end_cpu"].append(cpu)
         same = {name: (outs["before"] / name).read_bytes() == (outs["now"] / name).read_bytes()
                 for name in ("runs.csv", "summary.json")}
     print(machine())
     print(f"load average {os.getloadavg()[0]:.1f} (1 min); {args.rounds} alternating rounds")
     print("| measure | before median (p90) s | now median (p90) s | now / before | target |")
     print("|---|---|---|---|---|")
-    targets = {"wall": TARGET_COMPUTE, "cpu": TARGET_COMPUTE, "end_to_end": TARGET_END_TO_END}
+    targets = {"wall": TARGET_COMPUTE, "cpu": TARGET_COMPUTE, "end_to_end": TARGET_END_TO_END,
+               "end_to_end_cpu": TARGET_END_TO_END}
     for key, what in (("wall", "compute, wall"), ("cpu", "compute, CPU"),
-                      ("end_to_end", "`stackopt reproduce` end to end, wall")):
+                      ("end_to_end", "`stackopt reproduce` end to end, wall"),
+                      ("end_to_end_cpu", "`stackopt reproduce` end to end, CPU")):
         b, n = samples["before"][key], samples["now"][key]
         print(f"| {what} | {statistics.median(b):.3f} ({p90(b):.3f}) | "
               f"{statistics.median(n):.3f} ({p90(n):.3f}) | "
