@@ -63,6 +63,9 @@ SCALINGS: dict[str, str] = {
     "curvature": "max(0, -lambda_min) over max |lambda| of a Hessian in the player's own "
                  "controls",
     "rounding": "kappa eps: a condition number times the unit roundoff",
+    "descent": "a linearized descent -min grad f' d over |d|_inf <= 1, over "
+               "max(1, |grad f|_inf)",
+    "response": "a distance in the follower's variables over max(1, |u^F|)",
 }
 
 
@@ -159,6 +162,13 @@ RESIDUALS: dict[str, Residual] = {
                                      "the TRUE follower's constraints at the realized play"),
     "leader_realized_feasibility": Residual("outcome", "play",
                                             "the leader's constraints on the REALIZED play"),
+    "leader_mpcc_stationarity": Residual("outcome", "descent",
+                                         "the leader's descent on a branch of its MPCC at "
+                                         "bi-active follower rows (0: B-stationary)"),
+    "follower_response_error": Residual("outcome", "response",
+                                        "the played response against the TRUE follower's "
+                                        "independent solve, where the played one is not "
+                                        "an alternative optimum"),
     "dynamics": Residual("dynamics", "relative", "the states against the dynamics"),
 }
 

@@ -91,11 +91,13 @@ from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...games.player import PlayerModel
 from ...lq.response import not_unique
+from ...residuals import DEFAULT_TOL
 from ...result import SolverStats, Status
-from ...strategy import Strategy
+from ...strategy import Strategy, warn
 from .checks import exact_convexity
 from .nash import NashResponse
 from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
+from .stationarity import Verdict, branch_bounds, verdict
 from .solver import (
     OPEN_LOOP,
     EqualityQP,
@@ -113,6 +115,12 @@ from .solver import (
 #: epsilon / multiplier (1e-5 relative seen at epsilon = 1e-8, n = 3, T = 8).
 FOLLOWERS_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12)
 
+#: At most this many escapes along a descent branch of the MPCC (:meth:`FollowersProblem.escape`).
+ESCAPES = 3
+#: The escape's start: this far along the descent direction (box-normalized), relative
+#: to max(1, |w|).
+STEP = 1e-3
+
 
 @dataclass
 class Homotopy:
@@ -126,6 +134,26 @@ class Homotopy:
     solved: bool = False   # whether a step was solved (else ``w`` is not a solution)
     log: list[dict[str, Any]] = field(default_factory=list)
     iterations: int = 0
+    #: an MPCC's stationarity at ``w`` (:mod:`~stackopt.backends.casadi.stationarity`)
+    stationarity: Verdict | None = None
+    escapes: int = 0
+
+    def record(self, residuals: dict[str, float], extra: dict[str, Any]) -> None:
+        """The verdict into a plan's residuals and stats (where a pair is bi-active).
+
+        ``extra["stationarity"]`` (an MPCC's), and where a pair is bi-active
+        ``leader_mpcc_stationarity`` (graded) and a warning naming the pairs
+        when the plan is not proved B-stationary.
+        """
+        v = self.stationarity
+        if v is None:
+            return
+        extra["stationarity"] = {**v.report(), "escapes": self.escapes}
+        if v.kind == "strict":
+            return
+        residuals["leader_mpcc_stationarity"] = v.descent
+        if not v.stationary:
+            warn(v.message("casadi"))
 
 
 def bound_rows(lower: FloatArray, upper: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -385,6 +413,7 @@ class FollowersProblem:
         # the leader NLP's Lagrangian gradient, term by term (its KKT check), built lazily
         self._lagrangian_parts = (w, p, leader_cost, g, lam_g, lam_x)
         self._lagrangian: Any = None
+        self._linearization: Any = None
         # each follower's KKT check, built when first needed (follower_residuals)
         self._systems = list(systems)
         self._checks: Any = None
@@ -447,8 +476,22 @@ class FollowersProblem:
         return (build_nlpsol(ca, "stackopt_kkt_warm", self._nlp, self.options, warm=True)
                 if self.mpcc else None)
 
+    def linearization(self, w: FloatArray, pval: FloatArray) -> tuple[FloatArray, Any, float]:
+        """The leader's gradient, the rows' (sparse) Jacobian and its cost at ``w``.
+
+        The function is built when first needed.
+        """
+        import casadi as ca
+
+        if self._linearization is None:
+            w_, p, f, g = self._lagrangian_parts[:4]
+            self._linearization = ca.Function("leader_linearization", [w_, p],
+                                              [ca.gradient(f, w_), ca.jacobian(g, w_), f])
+        grad, J, f = self._linearization(w, pval)
+        return np.asarray(grad, dtype=float).ravel(), J.sparse(), float(f)
+
     def homotopy(self, pval: FloatArray, schedule: Sequence[float],
-                 w0: FloatArray | None = None) -> Homotopy:
+                 w0: FloatArray | None = None, tol: float = DEFAULT_TOL) -> Homotopy:
         r"""IPOPT on the leader's NLP from ``w0`` (default 0); Scholtes' homotopy if an MPCC.
 
         For each :math:`\varepsilon` of ``schedule`` (one solve at 0 without
@@ -456,7 +499,9 @@ class FollowersProblem:
         each step warm-started from the previous solution and its multipliers
         (:attr:`warm_solver`).  A step that fails ends the homotopy at the
         previous one (kept: the checks grade it); a failed first step leaves
-        nothing solved.
+        nothing solved.  An MPCC's solution is then checked for B-stationarity
+        at its bi-active pairs and left along a descent branch
+        (:meth:`escape`, ``tol`` on the descent).
         """
         w = np.zeros(self.nw) if w0 is None else w0
         lam_g, lam_x = np.zeros(self.ncon), np.zeros(self.nw)
@@ -486,7 +531,55 @@ class FollowersProblem:
             lam_g = np.asarray(step["lam_g"], dtype=float).ravel()
             out.w, out.lam_g, out.lam_x = w, lam_g, lam_x
             out.status, out.raw, out.solved = map_status(step_raw), step_raw, True
+        if self.mpcc and out.solved and map_status(out.raw.split(";")[0]).ok:
+            self.escape(pval, out, lbg, tol)
         return out
+
+    def escape(self, pval: FloatArray, out: Homotopy, lbg: FloatArray, tol: float) -> None:
+        r"""Check ``out`` for B-stationarity; leave it along a descent branch (in place).
+
+        :func:`~stackopt.backends.casadi.stationarity.verdict` at ``out.w``.
+        While a branch descends (at most :data:`ESCAPES` times): the NLP with
+        that branch's complementarity fixed (:math:`g_i = 0` or
+        :math:`\lambda_i = 0` at the bi-active pairs), from a step along the
+        descent direction, then the relaxed NLP of the last homotopy step
+        (``lbg``) from its solution; kept when ok and the leader's cost
+        decreased, and checked again.  ``out.stationarity`` is the last verdict.
+        """
+        v = verdict(self, out.w, pval, tol)
+        cost = self.linearization(out.w, pval)[2] if not v.stationary else 0.0
+        for _ in range(ESCAPES):
+            if v.stationary or v.direction is None:
+                break
+            lbg_b, ubx_b = branch_bounds(self, v, lbg, self.ubx)
+            start = out.w + STEP * max(1.0, max_abs(out.w)) * v.direction
+            branch = run_solver(self.solver, "the leader problem on an MPCC branch",
+                                x0=start, p=pval, lbx=self.lbx, ubx=ubx_b, lbg=lbg_b,
+                                ubg=self.ubg, lam_x0=np.zeros(self.nw),
+                                lam_g0=np.zeros(self.ncon))
+            raw = str(self.solver.stats().get("return_status", "unknown"))
+            out.log.append({"eps": "branch", "raw_status": raw,
+                            "iterations": self.solver.stats().get("iter_count")})
+            if not map_status(raw).ok:
+                break
+            solver = self.warm_solver
+            step = run_solver(solver, "the leader problem after an MPCC branch",
+                              x0=branch["x"], p=pval, lbx=self.lbx, ubx=self.ubx, lbg=lbg,
+                              ubg=self.ubg, lam_x0=branch["lam_x"], lam_g0=branch["lam_g"])
+            raw = str(solver.stats().get("return_status", "unknown"))
+            out.iterations += int(solver.stats().get("iter_count", 0))
+            out.log.append({"eps": float(-lbg[self.comp][0]) if self.nineq else 0.0,
+                            "raw_status": raw, "iterations": solver.stats().get("iter_count")})
+            new_cost = float(step["f"])
+            if not map_status(raw).ok or not new_cost < cost - tol * max(1.0, abs(cost)):
+                break
+            out.w = np.asarray(step["x"], dtype=float).ravel()
+            out.lam_x = np.asarray(step["lam_x"], dtype=float).ravel()
+            out.lam_g = np.asarray(step["lam_g"], dtype=float).ravel()
+            out.status, out.raw, cost = map_status(raw), raw, new_cost
+            out.escapes += 1
+            v = verdict(self, out.w, pval, tol)
+        out.stationarity = v
 
     def unpack(self, w: FloatArray, x0: FloatArray
                ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -618,7 +711,8 @@ class FollowersProblem:
         return out
 
     def plan(self, x0: FloatArray, beliefs: Any, cached: bool,
-             schedule: tuple[float, ...] = (), w0: FloatArray | None = None) -> Strategy:
+             schedule: tuple[float, ...] = (), w0: FloatArray | None = None,
+             tol: float = DEFAULT_TOL) -> Strategy:
         """The leader's plan and the anticipated play, as a stacked :class:`Strategy`.
 
         Its ``leader_residuals`` are the leader NLP's KKT residuals
@@ -627,6 +721,7 @@ class FollowersProblem:
         (:meth:`follower_residuals`, as ``belief[j]_...``), graded with the
         rest: ``optimal`` means what it means with one follower.  ``w0``:
         IPOPT's start (default 0; the equality-QP path's one solution needs none).
+        ``tol``: the B-stationarity test's (:meth:`homotopy`).
         """
         start = time.perf_counter()
         pval = self.parameters(x0, beliefs)
@@ -637,7 +732,7 @@ class FollowersProblem:
             w, _, residuals = solved
             raw, method = "kkt_solve", "followers_kkt_lu"
         else:
-            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE, w0)
+            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE, w0, tol)
             w, lam_g, lam_x, raw, log = run.w, run.lam_g, run.lam_x, run.raw, run.log
             method = "followers_kkt_ipopt"
             if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"
@@ -646,6 +741,7 @@ class FollowersProblem:
             with np.errstate(all="ignore"):
                 residuals = self.leader_residuals(w, pval, lam_g, lam_x)
                 residuals.update(self.follower_residuals(w, pval, "belief"))
+            run.record(residuals, extra)
             if map_status(raw.split(";")[0]).ok:
                 self.check_convexity(w, pval)
             extra["homotopy"] = log

@@ -419,7 +419,8 @@ class CasadiKKTBackend(LeaderStarts):
                            [{"eps": 0.0, "raw_status": "equality_qp_kkt_solve", "iterations": 1}])
         else:
             run = prob.homotopy(pval, eps_list,
-                                self.initial_point(prob.layout, cgame, x0v, warm, initial_guess))
+                                self.initial_point(prob.layout, cgame, x0v, warm, initial_guess),
+                                tol)
         method = ("kkt_mpcc_scholtes" if prob.mpcc else
                   "kkt_equality_qp" if exact is not None else "kkt_nlp")
         extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
@@ -442,6 +443,7 @@ class CasadiKKTBackend(LeaderStarts):
             strategy.costate = np.vstack([np.zeros(cgame.n), 0.5 * blocks["P0"]])
         strategy.leader_residuals = (leader_residuals if exact is not None else
                                      prob.leader_residuals(w, pval, run.lam_g, run.lam_x))
+        run.record(strategy.leader_residuals, extra)
         second = prob.second_order(w, pval)[0]
         if second is not None:
             strategy.leader_residuals["belief_second_order"] = second
@@ -571,7 +573,7 @@ class CasadiKKTBackend(LeaderStarts):
         # warm start (a nonlinear solve's cold start is a guess: see start_rounds)
         w0 = (None if warm is None and guess is None
               else self.initial_point(prob.layout, game, x0v, warm, guess))
-        strategy = prob.plan(x0v, weights(beliefs), cached, schedule, w0)
+        strategy = prob.plan(x0v, weights(beliefs), cached, schedule, w0, options["tol"])
         planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
         truth, _ = problem(game.followers, truth_names)
 
