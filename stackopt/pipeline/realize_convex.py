@@ -121,12 +121,13 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
       the others' anticipated controls (with one follower: the solved
       response), ``follower_optimality_gap``
       :math:`(J^j - J^{j*})^+ / \max(1, |J^{j*}|)`; ``follower_unique`` is
-      then False when the two plays differ; ``follower_response_error``
-      :math:`\|u^j - u^{j*}\|_\infty / \max(1, \|u^j\|_\infty)`, the
-      distance in the follower's variables to the solved response, where the
-      anticipated cost is below the solved one by more than ``tol`` (no
-      alternative optimum: an infeasible point its rows' values do not show,
-      as a degenerate ``y**2 <= 0``), else 0;
+      then False when the two plays differ.  An anticipated cost below the
+      solved one by more than ``tol`` is an impossible response (an
+      infeasible point its rows' values do not show, as a degenerate
+      ``y**2 <= 0``): the solved response is played, and the anticipated
+      one's distance to it in the follower's variables graded,
+      ``follower_response_error``
+      :math:`\|u^j - u^{j*}\|_\infty / \max(1, \|u^j\|_\infty)`;
     - with k >= 2, whose response is their joint solve and not each one's
       own problem: ``follower_optimality_gap`` of the played control against
       ``best`` (infinite if that solve fails);
@@ -261,7 +262,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
                 residuals["follower_global_gap"] = of_cost(max(own - optimal, 0.0), own)
             played = False  # the anticipated play, by the optimistic convention
             if not strict and xa is not None and ua is not None and xa is not x:
-                anticipated, gaps, errors = split(ua), [], []
+                anticipated, gaps = split(ua), []
                 solved = split(uF)
                 for j, (model, u) in enumerate(zip(truths, anticipated)):
                     own = float(model.segment(xa, uL, u, 0, None, game.time_offset))
@@ -273,20 +274,20 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
                     if not (violation(model, xa, u, game.time_offset, u_leader=uL,
                                       u_follower=u) <= tol and gap <= tol):
                         break
+                    if gap < -tol:
+                        # cheaper than the TRUE follower's best: the leader planned on an
+                        # impossible response; the solved one is played
+                        residuals[key(j, "follower_response_error")] = of_cost(
+                            float(np.max(np.abs(u - solved[j]), initial=0.0)),
+                            float(np.max(np.abs(u), initial=0.0)))
+                        break
                     gaps.append(max(gap, 0.0))
-                    # cheaper than the solved response beyond tol: not an alternative
-                    # optimum (an infeasible point whose rows hide it, e.g. y**2 <= 0)
-                    errors.append(of_cost(float(np.max(np.abs(u - solved[j]), initial=0.0)),
-                                          float(np.max(np.abs(u), initial=0.0)))
-                                  if gap < -tol else 0.0)
                 else:
                     if relative(ua - uF, ua, uF) > np.sqrt(tol):
                         unique = False
                     x, uF, us, played = xa, ua, anticipated, True
                     residuals.update((key(j, "follower_optimality_gap"), gap)
                                      for j, gap in enumerate(gaps))
-                    residuals.update((key(j, "follower_response_error"), error)
-                                     for j, error in enumerate(errors))
             for j, (model, u) in enumerate(zip(truths, us)):
                 if joint and not played:
                     # the joint solve is not each follower's own problem: its best response

@@ -166,9 +166,9 @@ RESIDUALS: dict[str, Residual] = {
                                          "the leader's descent on a branch of its MPCC at "
                                          "bi-active follower rows (0: B-stationary)"),
     "follower_response_error": Residual("outcome", "response",
-                                        "the played response against the TRUE follower's "
-                                        "independent solve, where the played one is not "
-                                        "an alternative optimum"),
+                                        "the anticipated response against the TRUE "
+                                        "follower's independent solve, where it is "
+                                        "cheaper than the TRUE best"),
     "dynamics": Residual("dynamics", "relative", "the states against the dynamics"),
 }
 

@@ -97,7 +97,6 @@ from ...strategy import Strategy, warn
 from .checks import exact_convexity
 from .nash import NashResponse
 from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
-from .stationarity import Verdict, branch_bounds, verdict
 from .solver import (
     OPEN_LOOP,
     EqualityQP,
@@ -109,6 +108,7 @@ from .solver import (
     max_abs,
     run_solver,
 )
+from .stationarity import Verdict, branch_bounds, verdict
 
 #: The Scholtes schedule with bounded followers: the two-player default continued to
 #: 1e-12, because a bound active at a small multiplier leaves the control off by about
@@ -544,7 +544,11 @@ class FollowersProblem:
         :math:`\lambda_i = 0` at the bi-active pairs), from a step along the
         descent direction, then the relaxed NLP of the last homotopy step
         (``lbg``) from its solution; kept when ok and the leader's cost
-        decreased, and checked again.  ``out.stationarity`` is the last verdict.
+        decreased, and checked again.  A branch whose own solution does not
+        lower the cost by ``tol`` (relative) leaves the point B-stationary to
+        ``tol`` (:meth:`~stackopt.backends.casadi.stationarity.Verdict.within_tol`:
+        a point off a kink by about IPOPT's accuracy has a linearized descent
+        towards it that gains nothing).  ``out.stationarity`` is the last verdict.
         """
         v = verdict(self, out.w, pval, tol)
         cost = self.linearization(out.w, pval)[2] if not v.stationary else 0.0
@@ -561,6 +565,11 @@ class FollowersProblem:
             out.log.append({"eps": "branch", "raw_status": raw,
                             "iterations": self.solver.stats().get("iter_count")})
             if not map_status(raw).ok:
+                break
+            if not float(branch["f"]) < cost - tol * max(1.0, abs(cost)):
+                # the branch's own local solution is no better: the descent is the
+                # linearization's at a point within tol of a B-stationary one
+                v = v.within_tol()
                 break
             solver = self.warm_solver
             step = run_solver(solver, "the leader problem after an MPCC branch",

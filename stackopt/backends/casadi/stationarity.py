@@ -90,7 +90,8 @@ class Verdict:
     direction : ndarray, or None
         Its descent direction in the NLP's variables.
     test : str
-        Which test decided: ``"relaxed LP"`` or ``"MILP"``.
+        Which test decided: ``"relaxed LP"`` or ``"MILP"`` (and the branch's
+        NLP, :meth:`within_tol`).
     """
 
     kind: str
@@ -104,6 +105,11 @@ class Verdict:
     def stationary(self) -> bool:
         """Whether the point is proved B-stationary (or has no bi-active pair)."""
         return self.kind in ("strict", "S", "B")
+
+    def within_tol(self) -> Verdict:
+        """B-stationary to tol: the descent branch's own NLP solution does not lower the cost."""
+        return Verdict("B", self.biactive, 0.0, test=f"{self.test}; its descent branch's NLP "
+                                                     f"solution no better by tol")
 
     def report(self) -> dict[str, Any]:
         """What ``stats.extra["stationarity"]`` holds."""
@@ -164,7 +170,7 @@ class Linearization:
         return A_eq, A_ub, lo, hi
 
     def relaxed(self) -> float:
-        r"""min :math:`\nabla f^\top d` on the relaxed cone (HiGHS LP): 0 iff S-stationary."""
+        r"""Min :math:`\nabla f^\top d` on the relaxed cone (HiGHS LP): 0 iff S-stationary."""
         A_eq, A_ub, lo, hi = self.cone()
         res = linprog(self.grad, A_ub=A_ub, b_ub=np.zeros(A_ub.shape[0]), A_eq=A_eq,
                       b_eq=np.zeros(A_eq.shape[0]), bounds=np.column_stack([lo, hi]),
@@ -173,7 +179,7 @@ class Linearization:
 
     def branches(self, time_limit: float) -> tuple[float, np.ndarray | None,
                                                     FloatArray | None, bool]:
-        r"""min :math:`\nabla f^\top d` on the MPCC's linearized cone (HiGHS MILP).
+        r"""Min :math:`\nabla f^\top d` on the MPCC's linearized cone (HiGHS MILP).
 
         A binary :math:`z_i` per bi-active pair chooses its branch: "row
         active" :math:`J_i d = 0` (:math:`z_i = 1`) or "multiplier zero"
