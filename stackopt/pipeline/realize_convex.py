@@ -121,7 +121,13 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
       the others' anticipated controls (with one follower: the solved
       response), ``follower_optimality_gap``
       :math:`(J^j - J^{j*})^+ / \max(1, |J^{j*}|)`; ``follower_unique`` is
-      then False when the two plays differ;
+      then False when the two plays differ.  An anticipated cost below the
+      solved one by more than ``tol`` is an impossible response (an
+      infeasible point its rows' values do not show, as a degenerate
+      ``y**2 <= 0``): the solved response is played, and the anticipated
+      one's distance to it in the follower's variables graded,
+      ``follower_response_error``
+      :math:`\|u^j - u^{j*}\|_\infty / \max(1, \|u^j\|_\infty)`;
     - with k >= 2, whose response is their joint solve and not each one's
       own problem: ``follower_optimality_gap`` of the played control against
       ``best`` (infinite if that solve fails);
@@ -257,6 +263,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
             played = False  # the anticipated play, by the optimistic convention
             if not strict and xa is not None and ua is not None and xa is not x:
                 anticipated, gaps = split(ua), []
+                solved = split(uF)
                 for j, (model, u) in enumerate(zip(truths, anticipated)):
                     own = float(model.segment(xa, uL, u, 0, None, game.time_offset))
                     # with one follower its best response is the solved one
@@ -266,6 +273,13 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
                     gap = of_cost(own - optimal, optimal) if br_status.ok else float("inf")
                     if not (violation(model, xa, u, game.time_offset, u_leader=uL,
                                       u_follower=u) <= tol and gap <= tol):
+                        break
+                    if gap < -tol:
+                        # cheaper than the TRUE follower's best: the leader planned on an
+                        # impossible response; the solved one is played
+                        residuals[key(j, "follower_response_error")] = of_cost(
+                            float(np.max(np.abs(u - solved[j]), initial=0.0)),
+                            float(np.max(np.abs(u), initial=0.0)))
                         break
                     gaps.append(max(gap, 0.0))
                 else:

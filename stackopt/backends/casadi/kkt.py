@@ -424,7 +424,7 @@ class CasadiKKTBackend(LeaderStarts):
             run = prob.homotopy(pval, eps_list,
                                 self.initial_point(prob.layout, cgame, x0v, warm, initial_guess),
                                 IterationLog("casadi: the leader's KKT problem, by homotopy step",
-                                             HOMOTOPY_COLUMNS, verbose))
+                                             HOMOTOPY_COLUMNS, verbose), tol)
         method = ("kkt_mpcc_scholtes" if prob.mpcc else
                   "kkt_equality_qp" if exact is not None else "kkt_nlp")
         extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
@@ -447,6 +447,7 @@ class CasadiKKTBackend(LeaderStarts):
             strategy.costate = np.vstack([np.zeros(cgame.n), 0.5 * blocks["P0"]])
         strategy.leader_residuals = (leader_residuals if exact is not None else
                                      prob.leader_residuals(w, pval, run.lam_g, run.lam_x))
+        run.record(strategy.leader_residuals, extra)
         second = prob.second_order(w, pval)[0]
         if second is not None:
             strategy.leader_residuals["belief_second_order"] = second
@@ -579,7 +580,7 @@ class CasadiKKTBackend(LeaderStarts):
               else self.initial_point(prob.layout, game, x0v, warm, guess))
         strategy = prob.plan(x0v, weights(beliefs), cached, schedule, w0, IterationLog(
             "casadi: the leader's KKT problem of the followers, by homotopy step",
-            HOMOTOPY_COLUMNS, bool(options["verbose"])))
+            HOMOTOPY_COLUMNS, bool(options["verbose"])), options["tol"])
         planned_truth = all(b is f for b, f in zip(beliefs, game.followers))
         truth, _ = problem(game.followers, truth_names)
 

@@ -69,9 +69,10 @@ follower (:func:`response_map`, cached), else the follower's own QP of
 :func:`follower_response_qp` (bounds, inequality and equality rows).
 
 Several followers (an open-loop game with a sequence of them that is exactly
-LQ): :func:`~stackopt.backends.qp.backend.plan_qp` substitutes the believed followers' stacked
-stationarity rows jointly (:func:`~stackopt.backends.qp.system.leader_system`
-with a sequence of beliefs, :func:`~stackopt.backends.qp.backend.followers_plan`) and solves the resulting
+LQ): :func:`~stackopt.backends.qp.backend.plan_qp` substitutes the believed
+followers' stacked stationarity rows jointly
+(:func:`~stackopt.backends.qp.system.leader_system` with a sequence of beliefs,
+:func:`~stackopt.backends.qp.backend.followers_plan`) and solves the resulting
 equality-constrained QP by its KKT system; the TRUE followers' Nash response
 is played (:func:`stackopt.pipeline.realize.realize_lq`).  Why not the
 compiled problem and Clarabel, as for one follower: the QP then has no
