@@ -114,7 +114,7 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
     every follower's DP equations; a strategy with ``V_leader`` has the
     leader's conditions checked in the same pass
     (:func:`~stackopt.residuals.lq.feedback_residuals`).  Costs with linear
-    or cross terms (one follower): :func:`_realize_lq_feedback_affine`.
+    or cross terms (one follower): ``_realize_lq_feedback_affine``.
 
     The anticipated play (the planned gains) is the play when the leader
     planned against the truth and it passes the TRUE followers' checks, and
@@ -172,7 +172,7 @@ def realize_lq(game: LQGame, x0: FloatArray, strategy: Strategy, *, belief_is_tr
         followers both information structures carry
         ``followers_sensitivity`` :math:`= \kappa\,\varepsilon`
         (:math:`\varepsilon` the unit roundoff), graded like every residual:
-        OL :math:`\kappa` the gain of the plan -> play map (:func:`_sensitivity`),
+        OL :math:`\kappa` the gain of the plan -> play map (``_sensitivity``),
         FB the relative condition of the gains with respect to :math:`A`
         (``sensitivity`` of :func:`stackopt.lq.fse.feedback_sweep`),
         so that gains a rounding error of the data would move by more than
@@ -422,8 +422,9 @@ def follower_lists(result: Result) -> Result:
 # The one entry point: a strategy in, a graded Result out
 # --------------------------------------------------------------------------
 
-#: The realizers, by the ``kind`` a backend names in :meth:`Strategy.realized_by`.
-#: One per game type and information structure, for one follower or k alike.
+#: The realizers, by the ``kind`` a backend names in
+#: :meth:`Strategy.realized_by <stackopt.strategy.Strategy.realized_by>`. One per game
+#: type and information structure, for one follower or k alike.
 REALIZERS: dict[str, Callable[..., Result]] = {
     "lq": realize_lq, "convex": realize_convex, "feedback": realize_feedback}
 
@@ -434,8 +435,8 @@ def realize(strategy: Strategy, tol: float) -> Result:
     Parameters
     ----------
     strategy : Strategy
-        A backend's :meth:`~stackopt.backends.base.Backend.plan`, with its
-        :class:`Realization` (or its failure).
+        A backend's :meth:`~stackopt.backends.Backend.plan`, with its
+        :class:`~stackopt.strategy.Realization` (or its failure).
     tol : float
         The largest relative residual of an ``optimal`` result.
 

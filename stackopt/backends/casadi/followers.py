@@ -548,7 +548,7 @@ class FollowersProblem:
         r"""Check ``out`` for B-stationarity; leave it along a descent branch (in place).
 
         :func:`~stackopt.backends.casadi.stationarity.verdict` at ``out.w``.
-        While a branch descends (at most :data:`ESCAPES` times): the NLP with
+        While a branch descends (at most ``ESCAPES`` times): the NLP with
         that branch's complementarity fixed (:math:`g_i = 0` or
         :math:`\lambda_i = 0` at the bi-active pairs), from a step along the
         descent direction, then the relaxed NLP of the last homotopy step

@@ -22,7 +22,7 @@ inactive pair's :math:`\lambda_i = 0`) and, at bi-active pairs,
 
 The point is B-stationary iff :math:`\min \nabla f^\top d = 0` over that
 cone.  Without the last (complementarity) condition the cone is the relaxed
-NLP's and its problem one LP (HiGHS, :func:`scipy.optimize.linprog`): value
+NLP's and its problem one LP (HiGHS, ``scipy.optimize.linprog``): value
 0 there is S-stationarity (the relaxed NLP's KKT conditions, by LP duality),
 which implies B-stationarity with no constraint qualification.  Otherwise
 the union of the :math:`2^m` branches is one MILP (:meth:`Linearization.branches`:
@@ -55,11 +55,11 @@ from .solver import FloatArray
 
 #: A pair is bi-active when its multiplier and its slack are both at most this, relative
 #: to max(1, the largest multiplier) and max(1, the largest slack); a leader row or bound
-#: is active within this relative to max(1, |bound|).
+#: is active within this relative to max(1, \|bound\|).
 BIACTIVE = 1e-6
 
 #: ... or when both are at most this and neither exceeds the other by
-#: :data:`~stackopt.backends.casadi.sensitivity.COMPLEMENTARITY_RATIO`: a Scholtes step
+#: ``sensitivity.COMPLEMENTARITY_RATIO``: a Scholtes step
 #: ending at epsilon leaves a bi-active pair on :math:`\lambda_i s_i = \varepsilon`
 #: (1.4e-4 and 7e-5 at epsilon = 1e-8), not at 0.
 DEGENERATE = 1e-2
@@ -143,7 +143,7 @@ class Linearization:
         r"""The relaxed cone: ``A_eq d = 0``, ``A_ub d <= 0``, ``lo <= d <= hi`` (the box in it).
 
         The bi-active pairs' rows :math:`J_i d \le 0` are the last rows of
-        ``A_ub``, in the order of :attr:`biactive`.
+        ``A_ub``, in the order of ``biactive``.
         """
         prob, J = self.problem, self.J
         nw = self.w.size
@@ -186,7 +186,7 @@ class Linearization:
         :math:`d_{\lambda_i} = 0`, exactly as :math:`-M_i (1 - z_i) \le J_i d`
         and :math:`d_{\lambda_i} \le z_i`, with :math:`M_i = \|J_i\|_1`, the
         bound of :math:`|J_i d|` over the box (proved, not guessed).  Returns
-        the value, the branch (:data:`ROW_ACTIVE` where :math:`z_i = 1`), the
+        the value, the branch (``ROW_ACTIVE`` where :math:`z_i = 1`), the
         direction, and whether the value is proved (not stopped by ``time_limit``).
         """
         A_eq, A_ub, lo, hi = self.cone()

@@ -30,7 +30,7 @@ import numpy as np
 from .scip import Solved
 from .structure import FloatArray, GameProgram, Quadratic
 
-#: Feasibility of the refined point, relative to max(1, |w|).
+#: Feasibility of the refined point, relative to max(1, \|w\|).
 POLISH_TOL = 1e-10
 
 

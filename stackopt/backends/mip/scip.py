@@ -21,7 +21,7 @@ an epigraph variable :math:`\tau \ge F(v)`; its quadratic rows are SCIP
 nonlinear constraints, which SCIP solves to global optimality by spatial
 branch-and-bound.
 
-The multipliers are variables of the program (:attr:`Solved.duals`), so a
+The multipliers are variables of the program (``Solved.duals``), so a
 leader's objective or constraint in them (pricing problems) is more rows of
 the same program.
 """
