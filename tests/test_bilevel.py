@@ -134,12 +134,14 @@ def test_multistart_keeps_the_best_optimal_start() -> None:
     starts = many.stats.extra["starts"]
     assert many.leader_cost <= one.leader_cost + BILEVEL["not_worse_abs"]
     # ranked by the leader's anticipated cost; for the truth as belief the realized cost
-    # is the anticipated one (optimistic convention)
+    # is the anticipated one within tol (the follower's unique response is played, the
+    # anticipated one graded by its distance to it)
     costs = [c for c, s in zip(starts["planned_leader_costs"], starts["statuses"])
              if s == "optimal"]
     assert many.planned_leader_cost == min(costs) and starts["seed"] == 3
-    assert many.leader_cost == pytest.approx(many.planned_leader_cost,
-                                             abs=BILEVEL["not_worse_abs"])
+    assert many.status is so.Status.OPTIMAL
+    assert many.residuals.get("follower_response_error", 0.0) <= many.tol
+    assert many.leader_cost == pytest.approx(many.planned_leader_cost, rel=many.tol)
 
 
 def test_initial_guess_for_x_or_for_x_and_y() -> None:

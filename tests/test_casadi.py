@@ -28,6 +28,7 @@ pytestmark = pytest.mark.casadi
 from stackopt.backends.casadi.kkt import CasadiKKTBackend  # noqa: E402
 from stackopt.backends.casadi.solver import (  # noqa: E402
     DEFAULT_SCHEDULE,
+    REFINE_SCHEDULE,
     STATUS_MAP,
     map_status,
 )
@@ -367,7 +368,10 @@ def test_homotopy_schedule_is_an_option() -> None:
     assert res.status.ok
     assert [h["eps"] for h in res.stats.extra["homotopy"]] == [1e-1, 1e-4, 1e-8]
     ref = so.solve(game, x0, backend="casadi")
-    assert [h["eps"] for h in ref.stats.extra["homotopy"]] == list(DEFAULT_SCHEDULE)
+    # the default schedule, continued along the refinement while the solution moves
+    eps = [h["eps"] for h in ref.stats.extra["homotopy"]]
+    assert eps[:len(DEFAULT_SCHEDULE)] == list(DEFAULT_SCHEDULE)
+    assert eps[len(DEFAULT_SCHEDULE):] == list(REFINE_SCHEDULE[:len(eps) - len(DEFAULT_SCHEDULE)])
     assert rel_err(res.u_leader, ref.u_leader) <= 1e-6
     # a smooth problem (no follower inequalities) is one NLP solve
     smooth = so.solve(game.with_follower(game.follower.with_constraints(

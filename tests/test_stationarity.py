@@ -105,10 +105,18 @@ def test_without_the_escape_the_kink_is_graded_not_optimal_naming_its_pairs(
 def test_random_bounded_followers_optimal_only_at_a_local_minimum(seed: int) -> None:
     rng = np.random.default_rng(100 + seed)
     n = int(rng.integers(25, 61))
-    problem, F = boxed(n, 100 + seed, scale=float(rng.uniform(0.5, 2.0)))
+    scale = float(rng.uniform(0.5, 2.0))
+    problem, F = boxed(n, 100 + seed, scale=scale)
     r = quiet(problem)
     assert r.status.ok
+    # whatever the grade, the reported play is what happens: the TRUE response to the
+    # plan and its cost (seed 101 was graded optimal at a leader cost 8.6e-5 below it)
+    x = float(r.x[0])
+    c = scale * np.random.default_rng(100 + seed).uniform(-1, 1, n)
+    assert np.asarray(r.y).ravel() == pytest.approx(np.clip(x * c, 0, 1), abs=r.tol)
+    assert r.leader_cost == pytest.approx(F(x), rel=r.tol)
     if r.status is so.Status.OPTIMAL:
+        assert r.planned_leader_cost == pytest.approx(F(x), rel=r.tol)
         # the plan is a local minimum of the leader's cost under the TRUE response
         assert is_local_min(F, float(r.x[0]), F(float(r.x[0])))
     else:
@@ -154,9 +162,12 @@ def test_degenerate_lower_level_is_its_one_point_or_not_optimal(name: str, tol: 
         y = feasible(r.x)
         assert np.max(np.abs(r.y - y)) <= tol * max(1.0, float(np.max(np.abs(y))))
     else:
-        assert r.status.ok  # the point is reported, with the residual that failed
-        assert any("follower_response_error" in str(w.message) for w in caught)
-        assert r.residuals["follower_response_error"] > tol
+        assert r.status.ok  # the point is reported, with the residuals that failed
+        failed = {k for k, v in r.residuals.items() if not v <= tol}
+        # LICQ fails at the one feasible point: either the anticipated response is off
+        # in the follower's variables, or the leader's multipliers grow without bound
+        assert failed and failed <= {"follower_response_error", "leader_stationarity"}
+        assert all(any(k in str(w.message) for w in caught) for k in failed)
 
 
 def test_the_issue_degenerate_case_is_not_optimal_at_its_wrong_point() -> None:
@@ -165,7 +176,7 @@ def test_the_issue_degenerate_case_is_not_optimal_at_its_wrong_point() -> None:
     assert not (r.status is so.Status.OPTIMAL and abs(r.y[0]) > 1e-7)
     # the played response is the TRUE follower's (y = 0 within tol)
     assert abs(r.y[0]) <= 1e-7 and r.follower_cost == pytest.approx(1.0, abs=1e-7)
-    if r.status is not so.Status.OPTIMAL:
-        # the anticipated y = 1.35e-6 violates y**2 <= 0 by 1.8e-12 only: the error
-        # shows in the follower's variables, not in its rows
-        assert r.residuals["follower_response_error"] > 1e-6
+    # an anticipated y that violates y**2 <= 0 by y**2 only shows in the follower's
+    # variables, not in its rows: optimal only if that distance is within tol
+    if r.status is so.Status.OPTIMAL:
+        assert r.residuals.get("follower_response_error", 0.0) <= r.tol

@@ -12,6 +12,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..cache import LRUCache
+from ..exceptions import GameError, did_you_mean
+from ..games.lqgame import LQGame
+from ..games.validation import check_flag, check_int
+from ..lq.algebra import NASH_RCOND
+from ..lq.response import followers_riccati, not_unique
+from ..residuals import check_tol
 from ..result import Result
 
 FloatArray = NDArray[np.float64]
@@ -198,7 +204,11 @@ def progress_bar(total: int, description: str, progress: bool | None) -> Iterato
         from tqdm import tqdm
     except ImportError:  # the optional "progress" extra
         tqdm = None
-    if progress is False or tqdm is None:
+    # tqdm's disable=None (no bar off a terminal), decided before building one: a
+    # solve in a script or a loop pays nothing for its bar
+    off_terminal = progress is None and not (hasattr(sys.stderr, "isatty")
+                                             and sys.stderr.isatty())
+    if progress is False or tqdm is None or off_terminal:
         yield None
         return
     bar = tqdm(total=total, desc=description, unit="start", leave=False,
@@ -234,8 +244,6 @@ def check_max_iter(value: Any) -> int | None:
     """
     if value is None:
         return None
-    from ..games.validation import check_int
-
     return check_int(value, "max_iter (the solver's iteration limit)", 0)
 
 
@@ -261,10 +269,6 @@ def check_options(backend: str, options: dict[str, Any], known: tuple[str, ...])
         (:func:`~stackopt.residuals.check_tol`), ``max_iter``
         (:func:`check_max_iter`) or ``verbose`` (True or False) of the wrong kind.
     """
-    from ..exceptions import GameError, did_you_mean
-    from ..games.validation import check_flag
-    from ..residuals import check_tol
-
     unknown = sorted(set(options) - set(COMMON_OPTIONS) - set(known))
     if unknown:
         allowed = COMMON_OPTIONS + known
@@ -304,8 +308,6 @@ def check_warm_start(warm_start: Any, game: Any, info: str) -> Result | None:
     """
     if warm_start is None:
         return None
-    from ..exceptions import GameError
-
     if not isinstance(warm_start, Result):
         raise GameError(f"warm_start must be a Result of a previous solve of this game, got "
                         f"{type(warm_start).__name__}")
@@ -358,9 +360,6 @@ def plan_lq_followers(game: Any, x0: ArrayLike, belief: Any, plan: FollowersPlan
     stackopt.NashNotUnique
         If the believed followers' Nash response is not unique.
     """
-    from ..lq.algebra import NASH_RCOND
-    from ..lq.response import followers_riccati, not_unique
-
     beliefs = game.check_beliefs(belief)
     x0v = game.check_x0(x0)
     ric = followers_riccati(game, beliefs, cache)
@@ -381,8 +380,6 @@ def lq_followers_game(game: Any) -> Any:
     unconstrained quadratic players (``game.is_lq``) is the LQ game of its
     ``to_lq()``; None for any other game (an LQGame is returned as is).
     """
-    from ..games.lqgame import LQGame
-
     if isinstance(game, LQGame):
         return game
     if getattr(game, "has_follower_sequence", False) and getattr(game, "is_lq", False):
@@ -401,9 +398,6 @@ def lq_beliefs(game: Any, belief: Any) -> Any:
     GameError
         Naming ``belief[j]`` when an entry is constrained or not quadratic.
     """
-    from ..exceptions import GameError
-    from ..games.lqgame import LQGame
-
     if isinstance(game, LQGame) or belief is None:
         return belief
     checked = game.check_beliefs(belief)

@@ -66,6 +66,7 @@ graded by the pipeline as ``followers_sensitivity`` :math:`= \kappa\varepsilon`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import accumulate
 from typing import NamedTuple
 
 import numpy as np
@@ -601,4 +602,4 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
 def split_rows(stacked: FloatArray, sizes: tuple[int, ...], axis: int = -2
                ) -> list[FloatArray]:
     """Split stacked followers' rows (gains (T, sum m_j, n), controls) per follower."""
-    return split_columns(stacked, tuple(int(b) for b in np.cumsum((0,) + tuple(sizes))), axis)
+    return split_columns(stacked, tuple(accumulate(sizes, initial=0)), axis)

@@ -237,6 +237,8 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
             us = split(uF)
         else:
             x, uF, status, checked, report = respond(uL, x0, ua)
+            # () -> whether the solved response is a strict minimum (one follower)
+            strict_minimum = report.pop("unique", None)
             strategy.stats.extra["followers_response" if joint
                                  else "follower_response"] = report
             if not status.ok:
@@ -274,12 +276,22 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
                     if not (violation(model, xa, u, game.time_offset, u_leader=uL,
                                       u_follower=u) <= tol and gap <= tol):
                         break
+                    error = of_cost(float(np.max(np.abs(u - solved[j]), initial=0.0)),
+                                    float(np.max(np.abs(u), initial=0.0)))
                     if gap < -tol:
                         # cheaper than the TRUE follower's best: the leader planned on an
                         # impossible response; the solved one is played
-                        residuals[key(j, "follower_response_error")] = of_cost(
-                            float(np.max(np.abs(u - solved[j]), initial=0.0)),
-                            float(np.max(np.abs(u), initial=0.0)))
+                        residuals[key(j, "follower_response_error")] = error
+                        break
+                    if not joint and strict_minimum is not None and strict_minimum():
+                        # The TRUE response is the one minimum: it is played.  A play only
+                        # within tol of it in cost is not a second response (a cost gap of
+                        # tol allows sqrt(tol) in the variables, and the leader's cost moves
+                        # with them); its distance is the plan's error when the leader
+                        # believed the truth.
+                        unique = True
+                        if beliefs[0] is truths[0]:
+                            residuals["follower_response_error"] = error
                         break
                     gaps.append(max(gap, 0.0))
                 else:

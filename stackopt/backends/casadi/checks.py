@@ -61,22 +61,33 @@ class SecondOrder:
     def __init__(self, ca: Any, sym: Symbols, params: Any, fs: FollowerSystem, own: Any,
                  n_controls: int) -> None:
         self.n_controls = n_controls  # the follower's own controls lead ``own``
-        eq = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.h))
-        self.fn = ca.Function(
-            "follower_second_order",
-            [sym.x0, ca.vec(sym.X), ca.vec(sym.UL), ca.vec(sym.UF), params,
-             ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU)],
-            [ca.densify(ca.jacobian(fs.grad, own)), ca.densify(ca.jacobian(eq, own)),
-             ca.densify(ca.jacobian(ca.vec(fs.g), own))])
+        self._symbols = (ca, sym, params, fs, own)
+        self._fn: Any = None
 
-    def evaluate(self, x0: FloatArray, X: FloatArray, UL: FloatArray, UF: FloatArray,
-                 params: FloatArray, P: FloatArray, LAM: FloatArray,
-                 NU: FloatArray) -> tuple[float, float, FloatArray]:
-        r"""The residual :math:`r`, :math:`\lambda_{\min}` and its direction in :math:`u^F`.
+    @property
+    def fn(self) -> Any:
+        """The Hessian and Jacobians as one CasADi Function, built on first use.
 
-        The arguments are vec'ed.  The direction is the :math:`u^F` part of
-        :math:`Z v` for the eigenvector :math:`v` of :math:`\lambda_{\min}` (the
-        way down from a saddle), in the layout of ``UF``.
+        Built lazily: a convex follower's check (:attr:`FollowerSystem.curvature`)
+        is evaluated only where a response's uniqueness decides what is played.
+        """
+        if self._fn is None:
+            ca, sym, params, fs, own = self._symbols
+            eq = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.h))
+            self._fn = ca.Function(
+                "follower_second_order",
+                [sym.x0, ca.vec(sym.X), ca.vec(sym.UL), ca.vec(sym.UF), params,
+                 ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU)],
+                [ca.densify(ca.jacobian(fs.grad, own)), ca.densify(ca.jacobian(eq, own)),
+                 ca.densify(ca.jacobian(ca.vec(fs.g), own))])
+        return self._fn
+
+    def spectrum(self, x0: FloatArray, X: FloatArray, UL: FloatArray, UF: FloatArray,
+                 params: FloatArray, P: FloatArray, LAM: FloatArray, NU: FloatArray
+                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        r"""The eigenvalues and eigenvectors of :math:`Z^\top H Z`, and :math:`Z` (vec'ed args).
+
+        No eigenvalues when :math:`Z` is empty (the active rows fix the response).
         """
         import scipy.linalg as sla
 
@@ -86,14 +97,41 @@ class SecondOrder:
         active = lam > ACTIVE_MULTIPLIER * max(1.0, float(np.max(np.abs(lam), initial=0.0)))
         J = np.vstack([Je, Jg[active]]) if lam.size else Je
         Z = sla.null_space(J) if J.shape[0] else np.eye(H.shape[0])
-        nu = self.n_controls
-        if Z.shape[1] == 0:  # no freedom left: the response is the only feasible point
-            return 0.0, float("inf"), np.zeros(nu)
+        if Z.shape[1] == 0:
+            return np.zeros(0), np.zeros((0, 0)), Z
         eig, vec = np.linalg.eigh(Z.T @ (0.5 * (H + H.T)) @ Z)
+        return eig, vec, Z
+
+    def evaluate(self, *args: FloatArray) -> tuple[float, float, FloatArray]:
+        r"""The residual :math:`r`, :math:`\lambda_{\min}` and its direction in :math:`u^F`.
+
+        The arguments are those of :meth:`spectrum`.  The direction is the
+        :math:`u^F` part of :math:`Z v` for the eigenvector :math:`v` of
+        :math:`\lambda_{\min}` (the way down from a saddle), in the layout of ``UF``.
+        """
+        eig, vec, Z = self.spectrum(*args)
+        nu = self.n_controls
+        if eig.size == 0:  # no freedom left: the response is the only feasible point
+            return 0.0, float("inf"), np.zeros(nu)
         if not np.all(np.isfinite(eig)):
             return float("inf"), float("nan"), np.zeros(nu)
         scale = max(float(np.max(np.abs(eig))), float(np.finfo(float).tiny))
         return max(0.0, -float(eig[0])) / scale, float(eig[0]), (Z @ vec[:, 0])[:nu]
+
+    def strict(self, *args: FloatArray) -> bool:
+        r"""Whether the response is a strict local minimum: :math:`Z^\top H Z \succ 0`.
+
+        :math:`\lambda_{\min} > ` :data:`CONVEXITY_RTOL` :math:`\max_i
+        |\lambda_i|` (or no freedom left).  On a convex problem a strict
+        local minimum is its unique minimum.  Conservative: a weakly active
+        row is left out of :math:`Z`'s constraints, which only enlarges the
+        space the curvature is taken over.
+        """
+        eig, _, _ = self.spectrum(*args)
+        if eig.size == 0:
+            return True
+        return bool(np.all(np.isfinite(eig))
+                    and eig[0] > CONVEXITY_RTOL * float(np.max(np.abs(eig))))
 
 
 class Convexity:

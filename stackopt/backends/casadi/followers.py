@@ -41,7 +41,8 @@ Bounded followers (a :class:`~stackopt.ConvexGame` of quadratic players
 with constant control bounds, time-invariant dynamics): each believed
 follower's bounds add multipliers, rows and Scholtes' relaxed
 complementarity to its KKT system (:class:`FollowersProblem`, its weights
-still parameters), solved by IPOPT along :data:`FOLLOWERS_SCHEDULE`.
+still parameters), solved by IPOPT along
+:data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`.
 
 General followers (:meth:`FollowersProblem.general`, the one formulation
 of 1 and k followers: the two-player leader NLP is its k = 1 case; any other
@@ -99,7 +100,9 @@ from .checks import exact_convexity
 from .nash import NashResponse
 from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
 from .solver import (
+    DEFAULT_SCHEDULE,
     OPEN_LOOP,
+    REFINE_SCHEDULE,
     EqualityQP,
     FloatArray,
     build_nlpsol,
@@ -110,11 +113,6 @@ from .solver import (
     run_solver,
 )
 from .stationarity import Verdict, branch_bounds, verdict
-
-#: The Scholtes schedule with bounded followers: the two-player default continued to
-#: 1e-12, because a bound active at a small multiplier leaves the control off by about
-#: epsilon / multiplier (1e-5 relative seen at epsilon = 1e-8, n = 3, T = 8).
-FOLLOWERS_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12)
 
 #: At most this many escapes along a descent branch of the MPCC (:meth:`FollowersProblem.escape`).
 ESCAPES = 3
@@ -497,13 +495,16 @@ class FollowersProblem:
 
     def homotopy(self, pval: FloatArray, schedule: Sequence[float],
                  w0: FloatArray | None = None, log: IterationLog | None = None,
-                 tol: float = DEFAULT_TOL) -> Homotopy:
+                 tol: float = DEFAULT_TOL, refine: Sequence[float] = ()) -> Homotopy:
         r"""IPOPT on the leader's NLP from ``w0`` (default 0); Scholtes' homotopy if an MPCC.
 
         For each :math:`\varepsilon` of ``schedule`` (one solve at 0 without
         follower inequalities) the rows :math:`\lambda_i g_i \ge -\varepsilon`,
         each step warm-started from the previous solution and its multipliers
-        (:attr:`warm_solver`).  A step that fails ends the homotopy at the
+        (:attr:`warm_solver`), then each of ``refine`` while the last step
+        moved the solution by more than ``tol`` (relative to
+        :math:`\max(1, |w|)`: not yet converged in :math:`\varepsilon`).  A
+        step that fails ends the homotopy at the
         previous one (kept: the checks grade it); a failed first step leaves
         nothing solved.  ``log`` gets a line per step (``HOMOTOPY_COLUMNS``).
         An MPCC's solution is then checked for B-stationarity at its
@@ -514,7 +515,14 @@ class FollowersProblem:
         lam_g, lam_x = np.zeros(self.ncon), np.zeros(self.nw)
         lbg = self.lbg.copy()
         out = Homotopy(w, lam_g, lam_x)
-        for k, eps in enumerate(schedule if self.mpcc else (0.0,)):
+        steps, more = list(schedule if self.mpcc else (0.0,)), list(refine if self.mpcc else ())
+        moved = float("inf")  # the last step's change of the solution, relative
+        k = -1
+        while k + 1 < len(steps) or (more and out.solved and moved > tol):
+            k += 1
+            if k == len(steps):
+                steps.append(more.pop(0))
+            eps = steps[k]
             lbg[self.comp] = -eps
             solver = self.solver if k == 0 or self.warm_solver is None else self.warm_solver
             step = run_solver(solver, f"the leader problem (eps={eps:g})", x0=w, p=pval,
@@ -527,6 +535,11 @@ class FollowersProblem:
                             "iterations": stats.get("iter_count")})
             if log is not None:
                 log(k + 1, float(eps), step_raw, int(stats.get("iter_count", 0)))
+            if k >= len(schedule) and step_raw != "Solve_Succeeded":
+                # a refinement is kept only when IPOPT solved it (an acceptable-level
+                # point at eps = 1e-12 can be worse than the solved one before it)
+                out.log[-1]["kept"] = False
+                break
             if not map_status(step_raw).ok:
                 if k == 0:
                     out.status, out.raw = map_status(step_raw), step_raw
@@ -538,6 +551,8 @@ class FollowersProblem:
             w = np.asarray(step["x"], dtype=float).ravel()
             lam_x = np.asarray(step["lam_x"], dtype=float).ravel()
             lam_g = np.asarray(step["lam_g"], dtype=float).ravel()
+            if out.solved:
+                moved = max_abs(w - out.w) / max(1.0, max_abs(w))
             out.w, out.lam_g, out.lam_x = w, lam_g, lam_x
             out.status, out.raw, out.solved = map_status(step_raw), step_raw, True
         if self.mpcc and out.solved and map_status(out.raw.split(";")[0]).ok:
@@ -752,8 +767,10 @@ class FollowersProblem:
             w, _, residuals = solved
             raw, method = "kkt_solve", "followers_kkt_lu"
         else:
-            run = self.homotopy(pval, tuple(schedule) or FOLLOWERS_SCHEDULE, w0, homotopy_log,
-                                tol)
+            # k followers' plans need the whole refinement (their Nash response's
+            # multipliers off at eps = 1e-8 on bounded followers, measured): always taken
+            run = self.homotopy(pval, tuple(schedule) or DEFAULT_SCHEDULE + REFINE_SCHEDULE,
+                                w0, homotopy_log, tol)
             w, lam_g, lam_x, raw, log = run.w, run.lam_g, run.lam_x, run.raw, run.log
             method = "followers_kkt_ipopt"
             if not self.mpcc and self.parametric and (raw == "Invalid_Number_Detected"
@@ -776,4 +793,4 @@ class FollowersProblem:
                                           else "Solve_Succeeded"))
 
 
-__all__ = ["FOLLOWERS_SCHEDULE", "FollowersProblem", "Homotopy", "bound_rows"]
+__all__ = ["FollowersProblem", "Homotopy", "bound_rows"]

@@ -133,6 +133,7 @@ from .response import OwnProblem, best_response_cost
 from .solver import (
     DEFAULT_SCHEDULE,
     OPEN_LOOP,
+    REFINE_SCHEDULE,
     FloatArray,
     map_status,
     model_key,
@@ -316,9 +317,10 @@ class CasadiKKTBackend(LeaderStarts):
             Refuse a non-convex follower (see the module docstring).
         schedule : sequence of float, optional
             Scholtes relaxation parameters :math:`\varepsilon`, decreasing
-            (default :data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`); used only when the
-            belief has
-            inequality constraints.
+            (default :data:`~stackopt.backends.casadi.solver.DEFAULT_SCHEDULE`,
+            continued along :data:`~stackopt.backends.casadi.solver.REFINE_SCHEDULE`
+            while the solution still moves); used only when the
+            belief has inequality constraints.
         solver_options : dict, optional
             IPOPT options under their IPOPT names, passed through (over
             :data:`~stackopt.backends.casadi.solver.IPOPT_DEFAULTS`).  Options casadi or IPOPT
@@ -424,7 +426,8 @@ class CasadiKKTBackend(LeaderStarts):
             run = prob.homotopy(pval, eps_list,
                                 self.initial_point(prob.layout, cgame, x0v, warm, initial_guess),
                                 IterationLog("casadi: the leader's KKT problem, by homotopy step",
-                                             HOMOTOPY_COLUMNS, verbose), tol)
+                                             HOMOTOPY_COLUMNS, verbose), tol,
+                                refine=REFINE_SCHEDULE if schedule is None else ())
         method = ("kkt_mpcc_scholtes" if prob.mpcc else
                   "kkt_equality_qp" if exact is not None else "kkt_nlp")
         extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
@@ -547,7 +550,7 @@ class CasadiKKTBackend(LeaderStarts):
             opts["max_iter"] = check_max_iter(options["max_iter"])
         opts.update(self.ipopt_options(None, bool(options["verbose"]), None))  # IPOPT's log
         opts.update(options["solver_options"] or {})
-        # () is casadi.followers.FOLLOWERS_SCHEDULE (longer than the two-player default)
+        # () is DEFAULT_SCHEDULE
         schedule = (tuple(self._schedule(options["schedule"]))
                     if options["schedule"] is not None else ())
         ms = game.m_followers

@@ -145,7 +145,10 @@ class FollowerSystem:
     variables: Any = None  # [vec(UF); vec(X)]
     ahead: Any = None  # (n, T): f_t(x_t, u^L_t, u^F_t)
     convexity: Convexity | None = None
+    #: graded on a follower whose convexity is not certified (``follower_second_order``)
     second_order: SecondOrder | None = None
+    #: the same conditions, built on first use: a response's uniqueness
+    curvature: SecondOrder | None = None
 
     @property
     def ng(self) -> int:
@@ -298,11 +301,12 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     variables = ca.vertcat(ca.vec(UF), ca.vec(X))
     grad = ca.gradient(lag, variables)
     system = FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn, variables, ahead)
+    system.curvature = SecondOrder(ca, sym, params.vector(ca), system, variables,
+                                   int(UF.numel()))
     if isinstance(game, NonlinearGame) or not (hessians or exact_convexity(model)):
         # a follower whose convexity is not certified (nonlinear dynamics, or a general
         # model with check_convexity=False) is graded on its second-order conditions
-        system.second_order = SecondOrder(ca, sym, params.vector(ca), system, variables,
-                                          int(UF.numel()))
+        system.second_order = system.curvature
     elif hessians:
         system.convexity = Convexity(ca, game, model, name, sym, params.vector(ca), cost, g, h,
                                      g_src, h_src, UF, own_input)

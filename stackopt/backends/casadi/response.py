@@ -41,6 +41,7 @@ derives from it).
 from __future__ import annotations
 
 import time
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -79,6 +80,15 @@ from .solver import (
     options_key,
     run_solver,
 )
+
+#: ``OwnProblem.polish``: a follower row within ACTIVE_ROW of 0 (relative to
+#: max(1, |w|)) is active; one whose multiplier is below DEGENERATE_MULTIPLIER (relative
+#: to max(1, |lambda|)) may be degenerate, and the response is re-solved on its active
+#: set, freeing rows whose multiplier is below -SIGN_TOL, for POLISH_ROUNDS rounds.
+ACTIVE_ROW = 1e-5
+DEGENERATE_MULTIPLIER = 1e-3
+SIGN_TOL = 1e-9
+POLISH_ROUNDS = 3
 
 #: A follower response whose second-order residual exceeds this is a saddle (or a
 #: maximum) to leave: the residual is exactly 0 at a strict local minimum, and of
@@ -155,6 +165,7 @@ class OwnProblem:
         self.last_run: dict[str, Any] = {}
         self.convexity = fs.convexity
         self.second_order = fs.second_order
+        self.curvature = fs.curvature
         self.lbg = np.concatenate([np.zeros(self.nd), np.full(self.ng * T, -np.inf),
                                    np.zeros(self.nh * T)])
         self.ubg = np.zeros(self.lbg.size)
@@ -163,6 +174,55 @@ class OwnProblem:
         #: where the model's weights start in the parameters (after x0, the plan, the others)
         self.weights_at = n + T * (mL + sum(ms) - ms[j])
         self.build_time = time.perf_counter() - start
+
+    def polish(self, w: FloatArray, pval: FloatArray, lam_g: FloatArray
+               ) -> tuple[FloatArray, FloatArray]:
+        r"""IPOPT's response re-solved on its active set where complementarity is degenerate.
+
+        At a row both active and with a small multiplier an interior point
+        ends about :math:`\sqrt{\mu}` off (1e-6 in the variables at IPOPT's
+        tol 1e-12), where a strictly complementary row is exact to the
+        tolerance.  Only there (an active row, :math:`-g_i \le`
+        :data:`ACTIVE_ROW` :math:`\max(1, |w|)`, whose multiplier is below
+        :data:`DEGENERATE_MULTIPLIER` :math:`\max(1, |\lambda|)`) the active
+        rows are re-solved as equalities and the others left out (an
+        interior point's barrier would keep a row near its bound
+        :math:`\sqrt{\mu}` off again), warm, a primal-dual active-set step:
+        a row whose equality multiplier has the wrong sign (:math:`< -`
+        :data:`SIGN_TOL` :math:`\max(1, |\lambda|)`) was not active and is
+        freed, at most :data:`POLISH_ROUNDS` times.  The point is kept when
+        IPOPT succeeds, every row holds and the signs are right; else IPOPT's
+        point stays.
+        """
+        ng = self.ng * self.T
+        if not ng:
+            return w, lam_g
+        rows = slice(self.nd, self.nd + ng)
+        g = np.asarray(self.kkt(w, pval, lam_g)[1], dtype=float).ravel()
+        lam = lam_g[rows]
+        scale = max(1.0, float(np.max(np.abs(w), initial=0.0)))
+        lam_scale = max(1.0, float(np.max(np.abs(lam), initial=0.0)))
+        active = -g <= ACTIVE_ROW * scale
+        if not np.any(active & (lam <= DEGENERATE_MULTIPLIER * lam_scale)):
+            return w, lam_g
+        for _ in range(POLISH_ROUNDS):
+            # the active rows as equalities, the others left out (checked after)
+            lbg, ubg = self.lbg.copy(), self.ubg.copy()
+            lbg[rows] = np.where(active, 0.0, -np.inf)
+            ubg[rows] = np.where(active, 0.0, np.inf)
+            sol = run_solver(self.solver, "the follower's response (polish)", x0=w, p=pval,
+                              lam_g0=lam_g, lbg=lbg, ubg=ubg)
+            if not map_status(str(self.solver.stats().get("return_status"))).ok:
+                break
+            wp, lp = np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+            wrong = active & (lp[rows] < -SIGN_TOL * lam_scale)
+            if not np.any(wrong):
+                gp = np.asarray(self.kkt(wp, pval, lp)[1], dtype=float).ravel()
+                if float(np.max(gp, initial=0.0)) <= 1e-12 * scale:
+                    return wp, lp
+                break
+            active &= ~wrong
+        return w, lam_g
 
     def parameters(self, x0: FloatArray, u_leader: FloatArray, model: PlayerModel,
                    controls: Any = ()) -> FloatArray:
@@ -209,14 +269,26 @@ class OwnProblem:
         """
         if self.second_order is None:
             return {}
-        sl = self.layout.slices()
-        k, ng = self.n + self.T * self.mL, self.ng * self.T
-        r, low, down = self.second_order.evaluate(
-            pval[:self.n], w[sl["X"]], pval[self.n:k], self._stacked(w, pval),
-            pval[self.weights_at:], mult[:self.nd], mult[self.nd:self.nd + ng],
-            mult[self.nd + ng:])
+        r, low, down = self.second_order.evaluate(*self._curvature_args(w, pval, mult))
         return {"follower_second_order": r, "follower_min_curvature": low,
                 "follower_descent": down.reshape(self.T, -1)}
+
+    def unique(self, w: FloatArray, pval: FloatArray, mult: FloatArray) -> bool:
+        """Whether the response ``w`` is a strict local minimum (the only one if convex).
+
+        :meth:`~stackopt.backends.casadi.checks.SecondOrder.strict` on the
+        Hessian of the follower's Lagrangian, its multipliers ``mult``.
+        """
+        assert self.curvature is not None
+        return self.curvature.strict(*self._curvature_args(w, pval, mult))
+
+    def _curvature_args(self, w: FloatArray, pval: FloatArray, mult: FloatArray
+                        ) -> tuple[FloatArray, ...]:
+        sl = self.layout.slices()
+        k, ng = self.n + self.T * self.mL, self.ng * self.T
+        return (pval[:self.n], w[sl["X"]], pval[self.n:k], self._stacked(w, pval),
+                pval[self.weights_at:], mult[:self.nd], mult[self.nd:self.nd + ng],
+                mult[self.nd + ng:])
 
     def best_cost(self, x0: FloatArray, u_leader: FloatArray, controls: Any,
                   states: FloatArray, guesses: Any = ()) -> tuple[float, str]:
@@ -344,11 +416,11 @@ class FollowerResponses:
                          "iterations": stats.get("iter_count"), "build_time": prob.build_time,
                          "cached": cached, "solve_time": time.perf_counter() - start}
         status = map_status(prob.last_run["raw_status"])
-        w = np.asarray(sol["x"]).ravel()
+        w, lam_g = np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
         if status.ok:
+            w, lam_g = prob.polish(w, pval, lam_g)
             prob.check_convexity(w, pval)
-        return (prob, w, pval, np.asarray(sol["lam_g"]).ravel(),
-                np.asarray(sol["lam_x"]).ravel(), status)
+        return prob, w, pval, lam_g, np.asarray(sol["lam_x"]).ravel(), status
 
     def follower_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
@@ -449,6 +521,9 @@ class FollowerResponses:
         # The multipliers of the dynamics, inequality and equality rows: the costates
         # p_1..p_T, lambda and nu of the follower's Lagrangian (time-major).
         report["multipliers"] = mult
+        if prob.curvature is not None:
+            # evaluated (a Hessian) only where the response's uniqueness decides the play
+            report["unique"] = partial(prob.unique, w, pval, mult)
         return blocks["UF"], status, report
 
     def responder(self, game: OLGame, check_convexity: bool,
@@ -463,6 +538,12 @@ class FollowerResponses:
             uF, status, report = self.follower_response(
                 game, u_leader, x0, check_convexity=check_convexity,
                 solver_options=solver_options, initial_guess=guess)
+            if not status.ok and guess is not None:
+                # IPOPT can fail from the anticipated play (a degenerate vertex, where
+                # its restoration phase stalls) and succeed from its default start
+                uF, status, report = self.follower_response(
+                    game, u_leader, x0, check_convexity=check_convexity,
+                    solver_options=solver_options)
             if not status.ok:
                 return np.zeros(0), uF, status, {}, report
             checked = {k: float(report[k]) for k in KKT_RESIDUALS}
@@ -520,5 +601,6 @@ class FollowerResponses:
         return np.asarray(uF, dtype=float), status, report
 
 
-__all__ = ["ESCAPES", "ESCAPE_STEP", "KKT_RESIDUALS", "SADDLE", "FollowerResponses", "OwnProblem",
+__all__ = ["ACTIVE_ROW", "DEGENERATE_MULTIPLIER", "ESCAPES", "ESCAPE_STEP", "KKT_RESIDUALS",
+           "POLISH_ROUNDS", "SADDLE", "SIGN_TOL", "FollowerResponses", "OwnProblem",
            "best_response_cost"]
