@@ -9,6 +9,7 @@ from .exceptions import (
     GameError,
     InaccurateSolutionWarning,
     NashNotUnique,
+    ReplanFailed,
     StackoptError,
     StackoptWarning,
 )
@@ -19,6 +20,7 @@ from .games.nonlinear import NonlinearGame
 from .games.player import LinearConstraint, PlayerModel
 from .games.quadratic import QuadraticCost
 from .inverse import FollowerFit, fit_follower
+from .receding import RecedingHorizon
 from .result import Problem, Result, SimulationResult, SolverStats, Status
 from .sensitivity import parameter_names, sensitivity
 from .simulate import simulate, simulate_belief_update, simulate_periodic
@@ -45,6 +47,8 @@ __all__ = [
     "PlayerModel",
     "Problem",
     "QuadraticCost",
+    "RecedingHorizon",
+    "ReplanFailed",
     "Result",
     "SimulationResult",
     "SolverStats",

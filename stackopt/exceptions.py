@@ -30,6 +30,10 @@ class BackendError(StackoptError, RuntimeError):
     """A backend raised an exception of its own; wrapped with its context."""
 
 
+class ReplanFailed(StackoptError, RuntimeError):
+    """A receding-horizon re-plan failed and no earlier plan is in force to fall back on."""
+
+
 class StackoptWarning(UserWarning):
     """Base class of every warning stackopt issues."""
 

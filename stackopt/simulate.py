@@ -143,7 +143,7 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
     status = Status.OPTIMAL
     for k, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
         seg = solve(game.remaining(start), x_now, info=info, backend=backend,
-                    belief=_as_model(game, beliefs[k]), **options)
+                    belief=as_model(game, beliefs[k]), **options)
         segments.append(seg)
         if _STATUS_RANK[seg.status] > _STATUS_RANK[status]:
             status = seg.status
@@ -327,7 +327,7 @@ def _check_tau(tau: Any, T: int) -> int:
     return int(tau)
 
 
-def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
+def model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
                      models: Sequence[Any]) -> Any:
     """Each model's response to the announced remainder: OL sequences or FB gains, stacked.
 
@@ -406,7 +406,7 @@ def _general_responses(game: Any, seg: Result, x_start: np.ndarray,
     from .backends import get_backend
 
     ilq: Any = get_backend("ilq")
-    return [ilq.response(game, x_start, seg, _as_model(game, m)) for m in models]
+    return [ilq.response(game, x_start, seg, as_model(game, m)) for m in models]
 
 
 def _open_loop_responder(game: Any, seg: Result) -> Any:
@@ -449,13 +449,13 @@ def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
     out = np.full((len(models), game.horizon, sum(game.m_followers)), np.nan)
     for i, m in enumerate(models):
         u_f, status, _ = responder.follower_response(game, seg.u_leader, x_start,
-                                                     _as_model(game, m))
+                                                     as_model(game, m))
         if status.ok:
             out[i] = u_f
     return out
 
 
-def _as_model(game: Any, belief: Any) -> Any:
+def as_model(game: Any, belief: Any) -> Any:
     """A QuadraticCost belief of a general game as a follower PlayerModel (no constraints).
 
     A sequence (one belief per follower) is mapped entry by entry.
@@ -467,7 +467,7 @@ def _as_model(game: Any, belief: Any) -> Any:
     if isinstance(game, LQGame):
         return belief
     if isinstance(belief, (tuple, list)):   # one model per follower
-        return [_as_model(game, b) for b in belief]
+        return [as_model(game, b) for b in belief]
     if isinstance(belief, QuadraticCost):
         return PlayerModel.from_quadratic(belief, "follower")
     return belief
@@ -490,7 +490,7 @@ def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.nda
     return out
 
 
-def _predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarray,
+def model_predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarray,
                  u_leader: np.ndarray) -> np.ndarray:
     r"""One-step predictions :math:`\hat x_t(b)` of every model, shape (M, n)."""
     from .games.lqgame import LQGame
@@ -696,9 +696,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     previous = 0
     for start, stop in zip(bounds[:-1], bounds[1:]):
         if estimator is not None:
-            belief, label = _as_model(game, estimator.belief_model), estimator.belief
+            belief, label = as_model(game, estimator.belief_model), estimator.belief
         else:
-            belief, label = _as_model(game, policy), ("truth" if policy is None else "fixed")
+            belief, label = as_model(game, policy), ("truth" if policy is None else "fixed")
         beliefs.append(belief)
         names.append(label)
         remaining = game.remaining(start)
@@ -714,12 +714,12 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
             break
         steps = _record_segment(seg, start, stop, x, uL, uF, KL, KF)
         if estimator is not None:
-            responses = _model_responses(remaining, info, seg, x_now,
+            responses = model_responses(remaining, info, seg, x_now,
                                          list(estimator.models.values()))
             stepper = game if isinstance(game, LQGame) else remaining
             for k in range(steps):
                 t = start + k
-                estimator.update(x[t + 1], _predictions(stepper, info, responses, k, x[t],
+                estimator.update(x[t + 1], model_predictions(stepper, info, responses, k, x[t],
                                                         uL[t]))
         x_now = x[stop]
     done = status.ok

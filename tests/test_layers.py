@@ -31,7 +31,7 @@ LAYERS: list[tuple[str, set[str]]] = [
     ("backends", {"backends"}),
     ("pipeline", {"pipeline"}),
     ("solving", {"solving"}),
-    ("simulate", {"simulate", "estimation", "metrics", "sensitivity", "inverse"}),
+    ("simulate", {"simulate", "estimation", "metrics", "sensitivity", "inverse", "receding"}),
     ("study/search", {"batched", "montecarlo", "study", "search"}),
     ("sweep", {"executors", "sweep"}),
     ("plotting", {"plotting"}),

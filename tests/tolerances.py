@@ -242,3 +242,16 @@ CONDITIONING = {
     # times the third derivative, rounding ~eps / 1e-7 = 2e-9 of kappa)
     "tangent_vs_fd": 1e-5,
 }
+
+#: RecedingHorizon (tests/test_receding_horizon.py).
+RECEDING = {
+    "vs_reference_rel": 1e-8,        # a closed loop against the independent references' (the
+                                     # sparse OLSE KKT solve, the FSE by backward induction on
+                                     # rollout values), unstable windows included
+    "probability_abs": 1e-10,        # the MMAE's probabilities against textbook Bayes on the
+                                     # references' one-step predictions
+    "warm_vs_cold_rel": 1e-6,        # the unicycle's ilq closed loop warm and cold: two
+                                     # fixed-point iterations stopped at tol 1e-7
+    "casadi_vs_reference_rel": 1e-6, # the casadi backend's OL plans (IPOPT) against the LQ
+                                     # reference (CASADI's vs_lq_rel)
+}

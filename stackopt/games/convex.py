@@ -163,6 +163,31 @@ class GameMethods(Followers):
         """Return ``x0`` as a finite vector of length n, or raise naming ``x0``."""
         return as_vector(x0, "x0", self.n)
 
+    def with_horizon(self, horizon: int) -> Any:
+        """The same game over another horizon (e.g. a receding window of ``horizon`` stages).
+
+        Parameters
+        ----------
+        horizon : int
+            The new horizon, an integer >= 1.
+
+        Returns
+        -------
+        ConvexGame or NonlinearGame
+            Dynamics, players and ``time_offset`` unchanged.
+
+        Raises
+        ------
+        GameError
+            If ``horizon`` is not an integer >= 1, or the dynamics are given
+            per stage (``time_varying``: a matrix per stage of THIS horizon has
+            no meaning over another one).
+        """
+        if getattr(self, "time_varying", False):
+            raise GameError("with_horizon needs time-invariant dynamics; this game gives its "
+                            "dynamics matrices per stage (time_varying)")
+        return replace(self, horizon=check_int(horizon, "horizon", 1))  # type: ignore[type-var]
+
     def _stacked(self, u_follower: Any) -> Any:
         """The followers' controls as one (T, sum m_j) array (a list is stacked)."""
         if isinstance(u_follower, (list, tuple)):

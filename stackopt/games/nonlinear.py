@@ -225,6 +225,11 @@ class NonlinearGame(GameMethods):
 
     # -- derived games -----------------------------------------------------------
 
+    @property
+    def time_varying(self) -> bool:
+        """Whether the game's exact linear dynamics (``linear``) give a matrix per stage."""
+        return self.linear is not None and any(M.ndim == 3 for M in self.linear)
+
     def remaining(self, start: int) -> NonlinearGame:
         """The game on the remaining horizon ``[start, T]`` (re-planning at ``start``)."""
         start = check_start(start, self.horizon)
