@@ -53,6 +53,7 @@ def closed_loop(leader, x0, steps):
 
 
 def timing(leader):
+    """Median and p90 of the time per step."""
     ms = 1e3 * np.array(leader.timings[1:])   # the first re-plan is cold in every run
     return f"median {np.median(ms):.1f} ms, p90 {np.quantile(ms, 0.9):.1f} ms"
 

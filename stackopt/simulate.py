@@ -331,8 +331,31 @@ def model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
                      models: Sequence[Any]) -> Any:
     """Each model's response to the announced remainder: OL sequences or FB gains, stacked.
 
-    For a general game: a list of each model's feedback policies (FB), or an
-    array of each model's open-loop response (OL, NaN where it failed).
+    What an estimator's one-step predictions are made of
+    (:func:`model_predictions`), shared by :func:`simulate_periodic` and
+    :class:`~stackopt.RecedingHorizon`.
+
+    Parameters
+    ----------
+    game : LQGame, ConvexGame or NonlinearGame
+        The game ``seg`` was solved on (the remainder, or the window).
+    info : {"open_loop", "feedback"}
+        Its information structure.
+    seg : Result
+        An ok result: the announced plan (``u_leader``) or leader policy.
+    x_start : ndarray, shape (n,)
+        The state the plan starts from.
+    models : sequence
+        The follower models (with k followers, one tuple of k models each).
+
+    Returns
+    -------
+    ndarray or list
+        On an LQGame: the models' OL responses (M, T, m_F) or FB gains
+        (M, T, m_F, n) (a list of affine policies when the costs have linear
+        or cross terms); on a general game: a list of each model's feedback
+        policies (FB), or an array of each model's open-loop response (OL,
+        NaN where it failed).
     """
     from .games.lqgame import LQGame
     from .lq.fse import follower_response_feedback
@@ -458,7 +481,20 @@ def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
 def as_model(game: Any, belief: Any) -> Any:
     """A QuadraticCost belief of a general game as a follower PlayerModel (no constraints).
 
-    A sequence (one belief per follower) is mapped entry by entry.
+    A sequence (one belief per follower) is mapped entry by entry; on an
+    LQGame, and for any other belief, ``belief`` itself.
+
+    Parameters
+    ----------
+    game : LQGame, ConvexGame or NonlinearGame
+        The game the belief is for.
+    belief : Any
+        A follower model, None, or a sequence of them.
+
+    Returns
+    -------
+    Any
+        The belief as :func:`stackopt.solve` takes it on ``game``.
     """
     from .games.lqgame import LQGame
     from .games.player import PlayerModel
@@ -491,8 +527,34 @@ def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.nda
 
 
 def model_predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarray,
-                 u_leader: np.ndarray) -> np.ndarray:
-    r"""One-step predictions :math:`\hat x_t(b)` of every model, shape (M, n)."""
+                      u_leader: np.ndarray) -> np.ndarray:
+    r"""One-step predictions :math:`\hat x_t(b)` of every model, shape (M, n).
+
+    .. math::
+
+        \hat x_{t+1}(b) = f_k(x_t, u^L_t, \hat u^F_k(b)),
+
+    with :math:`\hat u^F_k(b)` model b's response at stage ``k`` of the
+    announced plan (:func:`model_responses`): its control (OL) or its policy
+    at :math:`(x_t, u^L_t)` (FB).
+
+    Parameters
+    ----------
+    game : LQGame, ConvexGame or NonlinearGame
+        The game whose dynamics step the predictions.
+    info : {"open_loop", "feedback"}
+        The information structure of the responses.
+    responses : ndarray or list
+        What :func:`model_responses` returned.
+    k : int
+        The stage of the announced plan.
+    x_prev, u_leader : ndarray, shapes (n,) and (m_L,)
+        The state and the leader's control of that stage.
+
+    Returns
+    -------
+    ndarray, shape (M, n)
+    """
     from .games.lqgame import LQGame
 
     if isinstance(responses, list):

@@ -17,13 +17,17 @@ from typing import Any
 import numpy as np
 import pytest
 import reference as ref
-from strategies import random_game
+from strategies import random_followers_game, random_game
 from tolerances import RECEDING
 
 import stackopt as so
 from stackopt import ConvexGame, RecedingHorizon, ReplanFailed, StackoptWarning
 from stackopt.backends.lq import LQBackend
-from stackopt.lq.reference import follower_feedback_reference, fse_reference
+from stackopt.lq.reference import (
+    follower_feedback_reference,
+    followers_fse_reference,
+    fse_reference,
+)
 from stackopt.receding import shifted
 
 
@@ -82,6 +86,29 @@ def test_the_lq_closed_loop_is_the_references_one(info: str, seed: int, radius: 
     assert leader.statuses == [so.Status.OPTIMAL] * steps and not any(leader.fallbacks)
 
 
+@pytest.mark.parametrize("radius", [0.9, 2.5])
+def test_two_followers_feedback_closed_loop_is_the_references_one(radius: float) -> None:
+    """The leader's FSE gains against the beliefs, the TRUE followers' Nash gains to them."""
+    game, beliefs, x0 = random_followers_game(16, 3, 2, 30, radius)
+    leader = RecedingHorizon(game, "feedback", 6, belief=beliefs)
+    window = game.with_horizon(6)
+    K_leader, _ = followers_fse_reference(window, tuple(beliefs))
+    _, K_true = followers_fse_reference(window, None, K_leader)
+    B = np.hstack(window.B_followers)
+    x, x_ref = x0, x0
+    for _ in range(6):
+        u = leader.step(x)
+        u_ref = -K_leader[0] @ x_ref
+        pre = window.A @ x_ref + window.B_leader @ u_ref
+        x_ref = pre - B @ (K_true[0] @ pre)
+        assert leader.last is not None
+        x = leader.last.x[1]
+        assert rel(u, u_ref) <= RECEDING["vs_reference_rel"]
+        assert rel(x, x_ref) <= RECEDING["vs_reference_rel"]
+    moved = shifted(leader.last, window)
+    assert [u.shape for u in moved.u_follower] == [u.shape for u in leader.last.u_follower]
+
+
 @pytest.mark.parametrize("info", ["open_loop", "feedback"])
 def test_the_estimator_observes_each_state_against_the_references_predictions(
         info: str) -> None:
@@ -111,6 +138,35 @@ def test_the_estimator_observes_each_state_against_the_references_predictions(
         assert leader.last is not None
         x = leader.last.x[1]
     assert estimator.belief == "truth"
+
+
+class LastWins:
+    """An estimator by protocol only: the model named by the last state's sign."""
+
+    def __init__(self, models: dict[str, so.QuadraticCost]) -> None:
+        self.models, self.seen = models, []
+        self.belief_model = models["a"]
+
+    def update(self, x: np.ndarray, predictions: np.ndarray) -> None:
+        self.seen.append((x.copy(), np.asarray(predictions).shape))
+        self.belief_model = self.models["a" if x[0] >= 0 else "b"]
+
+    def reset(self) -> None:
+        self.seen = []
+
+
+def test_any_object_with_the_estimator_protocol_drives_the_belief() -> None:
+    game, other, x0 = random_game(15, 2, 1, 1, 10, 1.2)
+    estimator = LastWins({"a": game.follower, "b": other})
+    leader = RecedingHorizon(game, "open_loop", 4, belief=estimator)
+    x = np.abs(x0)
+    leader.step(x)
+    assert estimator.seen == []               # nothing observed before the first plan
+    leader.step(-x)                          # the belief becomes "b"
+    assert len(estimator.seen) == 1 and estimator.seen[0][1] == (2, 2)
+    u_ref, _, _ = reference_step(game.with_horizon(4), "open_loop", other, -x)
+    assert leader.last is not None and rel(leader.last.u_leader[0], u_ref) \
+        <= RECEDING["vs_reference_rel"]
 
 
 @pytest.mark.parametrize("info", ["open_loop", "feedback"])
