@@ -2,7 +2,7 @@ r"""Receding-horizon control: re-plan a window of the game at every step, warm.
 
 A :class:`RecedingHorizon` controller holds the game over a window of
 ``horizon`` stages, :math:`H`, built once (``game.with_horizon(H)``).  At
-every call of :meth:`RecedingHorizon.step` with the current state
+every call of :meth:`~stackopt.RecedingHorizon.step` with the current state
 :math:`x_t` it solves the window from :math:`x_t`,
 
 .. math::
@@ -14,7 +14,7 @@ commits to the plan (OL: the control sequence; FB: the policies) and applies
 its first control, :math:`u^L_t = u^L_0` (FB: :math:`\pi^L_0(x_t)`).  The
 window slides with time: the next step solves the same :math:`H`-stage game
 from :math:`x_{t+1}`, warm-started from the previous plan shifted by one
-stage, its last stage repeated (:func:`shifted`).
+stage, its last stage repeated (:func:`~stackopt.receding.shifted`).
 
 The window is the same game at every step, so the game must be stationary:
 its dynamics and costs the same at every stage (a game with per-stage
@@ -158,7 +158,8 @@ class RecedingHorizon:
     (:func:`stackopt.solve` on ``game.with_horizon(horizon)``), commits to
     the plan (open loop: its controls; feedback: its policies) and applies
     the first control.  The plan is warm-started from the previous one
-    shifted by the stages elapsed (:func:`shifted`) when ``shift`` is set.
+    shifted by the stages elapsed (:func:`~stackopt.receding.shifted`) when ``shift``
+    is set.
 
     Parameters
     ----------
@@ -169,7 +170,7 @@ class RecedingHorizon:
         against, as for :func:`stackopt.solve`: with ``belief=None`` the
         leader's model of the follower (the plan's play is then the play the
         leader predicts); with a belief, the TRUE follower of a simulation
-        (the play of :attr:`last` is what that follower does).
+        (the play of ``last`` is what that follower does).
     info : {"open_loop", "feedback"}
         The information structure of every re-plan.
     horizon : int
