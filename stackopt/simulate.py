@@ -143,7 +143,7 @@ def simulate(game: Any, x0: ArrayLike, info: str, beliefs: Sequence[Any],
     status = Status.OPTIMAL
     for k, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
         seg = solve(game.remaining(start), x_now, info=info, backend=backend,
-                    belief=_as_model(game, beliefs[k]), **options)
+                    belief=as_model(game, beliefs[k]), **options)
         segments.append(seg)
         if _STATUS_RANK[seg.status] > _STATUS_RANK[status]:
             status = seg.status
@@ -327,12 +327,35 @@ def _check_tau(tau: Any, T: int) -> int:
     return int(tau)
 
 
-def _model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
+def model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
                      models: Sequence[Any]) -> Any:
     """Each model's response to the announced remainder: OL sequences or FB gains, stacked.
 
-    For a general game: a list of each model's feedback policies (FB), or an
-    array of each model's open-loop response (OL, NaN where it failed).
+    What an estimator's one-step predictions are made of
+    (:func:`model_predictions`), shared by :func:`simulate_periodic` and
+    :class:`~stackopt.RecedingHorizon`.
+
+    Parameters
+    ----------
+    game : LQGame, ConvexGame or NonlinearGame
+        The game ``seg`` was solved on (the remainder, or the window).
+    info : {"open_loop", "feedback"}
+        Its information structure.
+    seg : Result
+        An ok result: the announced plan (``u_leader``) or leader policy.
+    x_start : ndarray, shape (n,)
+        The state the plan starts from.
+    models : sequence
+        The follower models (with k followers, one tuple of k models each).
+
+    Returns
+    -------
+    ndarray or list
+        On an LQGame: the models' OL responses (M, T, m_F) or FB gains
+        (M, T, m_F, n) (a list of affine policies when the costs have linear
+        or cross terms); on a general game: a list of each model's feedback
+        policies (FB), or an array of each model's open-loop response (OL,
+        NaN where it failed).
     """
     from .games.lqgame import LQGame
     from .lq.fse import follower_response_feedback
@@ -406,7 +429,7 @@ def _general_responses(game: Any, seg: Result, x_start: np.ndarray,
     from .backends import get_backend
 
     ilq: Any = get_backend("ilq")
-    return [ilq.response(game, x_start, seg, _as_model(game, m)) for m in models]
+    return [ilq.response(game, x_start, seg, as_model(game, m)) for m in models]
 
 
 def _open_loop_responder(game: Any, seg: Result) -> Any:
@@ -449,16 +472,29 @@ def _general_open_loop_responses(game: Any, seg: Result, x_start: np.ndarray,
     out = np.full((len(models), game.horizon, sum(game.m_followers)), np.nan)
     for i, m in enumerate(models):
         u_f, status, _ = responder.follower_response(game, seg.u_leader, x_start,
-                                                     _as_model(game, m))
+                                                     as_model(game, m))
         if status.ok:
             out[i] = u_f
     return out
 
 
-def _as_model(game: Any, belief: Any) -> Any:
+def as_model(game: Any, belief: Any) -> Any:
     """A QuadraticCost belief of a general game as a follower PlayerModel (no constraints).
 
-    A sequence (one belief per follower) is mapped entry by entry.
+    A sequence (one belief per follower) is mapped entry by entry; on an
+    LQGame, and for any other belief, ``belief`` itself.
+
+    Parameters
+    ----------
+    game : LQGame, ConvexGame or NonlinearGame
+        The game the belief is for.
+    belief : Any
+        A follower model, None, or a sequence of them.
+
+    Returns
+    -------
+    Any
+        The belief as :func:`stackopt.solve` takes it on ``game``.
     """
     from .games.lqgame import LQGame
     from .games.player import PlayerModel
@@ -467,7 +503,7 @@ def _as_model(game: Any, belief: Any) -> Any:
     if isinstance(game, LQGame):
         return belief
     if isinstance(belief, (tuple, list)):   # one model per follower
-        return [_as_model(game, b) for b in belief]
+        return [as_model(game, b) for b in belief]
     if isinstance(belief, QuadraticCost):
         return PlayerModel.from_quadratic(belief, "follower")
     return belief
@@ -490,9 +526,35 @@ def _general_predictions(game: Any, responses: list[Any], t: int, x_prev: np.nda
     return out
 
 
-def _predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarray,
-                 u_leader: np.ndarray) -> np.ndarray:
-    r"""One-step predictions :math:`\hat x_t(b)` of every model, shape (M, n)."""
+def model_predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.ndarray,
+                      u_leader: np.ndarray) -> np.ndarray:
+    r"""One-step predictions :math:`\hat x_t(b)` of every model, shape (M, n).
+
+    .. math::
+
+        \hat x_{t+1}(b) = f_k(x_t, u^L_t, \hat u^F_k(b)),
+
+    with :math:`\hat u^F_k(b)` model b's response at stage ``k`` of the
+    announced plan (:func:`model_responses`): its control (OL) or its policy
+    at :math:`(x_t, u^L_t)` (FB).
+
+    Parameters
+    ----------
+    game : LQGame, ConvexGame or NonlinearGame
+        The game whose dynamics step the predictions.
+    info : {"open_loop", "feedback"}
+        The information structure of the responses.
+    responses : ndarray or list
+        What :func:`model_responses` returned.
+    k : int
+        The stage of the announced plan.
+    x_prev, u_leader : ndarray, shapes (n,) and (m_L,)
+        The state and the leader's control of that stage.
+
+    Returns
+    -------
+    ndarray, shape (M, n)
+    """
     from .games.lqgame import LQGame
 
     if isinstance(responses, list):
@@ -696,9 +758,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     previous = 0
     for start, stop in zip(bounds[:-1], bounds[1:]):
         if estimator is not None:
-            belief, label = _as_model(game, estimator.belief_model), estimator.belief
+            belief, label = as_model(game, estimator.belief_model), estimator.belief
         else:
-            belief, label = _as_model(game, policy), ("truth" if policy is None else "fixed")
+            belief, label = as_model(game, policy), ("truth" if policy is None else "fixed")
         beliefs.append(belief)
         names.append(label)
         remaining = game.remaining(start)
@@ -714,12 +776,12 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
             break
         steps = _record_segment(seg, start, stop, x, uL, uF, KL, KF)
         if estimator is not None:
-            responses = _model_responses(remaining, info, seg, x_now,
+            responses = model_responses(remaining, info, seg, x_now,
                                          list(estimator.models.values()))
             stepper = game if isinstance(game, LQGame) else remaining
             for k in range(steps):
                 t = start + k
-                estimator.update(x[t + 1], _predictions(stepper, info, responses, k, x[t],
+                estimator.update(x[t + 1], model_predictions(stepper, info, responses, k, x[t],
                                                         uL[t]))
         x_now = x[stop]
     done = status.ok
