@@ -19,6 +19,7 @@ from .games.nonlinear import NonlinearGame
 from .games.player import LinearConstraint, PlayerModel
 from .games.quadratic import QuadraticCost
 from .inverse import FollowerFit, fit_follower
+from .online import ContinuousEstimator
 from .result import Problem, Result, SimulationResult, SolverStats, Status
 from .sensitivity import parameter_names, sensitivity
 from .simulate import simulate, simulate_belief_update, simulate_periodic
@@ -32,6 +33,7 @@ __all__ = [
     "BackendError",
     "BackendNotFound",
     "Bilevel",
+    "ContinuousEstimator",
     "ConvexGame",
     "FollowerFit",
     "GameError",

@@ -96,6 +96,9 @@ class _Observation:
     u_leader: FloatArray | None
     u_follower: list[FloatArray] | None
     noise: float | None
+    start: int
+    steps: int
+    belief: Any
 
 
 def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[str],
@@ -112,8 +115,16 @@ def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[
         Each an ``(x0, x)`` pair, ``x`` the observed states of shape (T+1, n)
         (``x[0]`` is not fitted: the play starts from the given ``x0``),
         or a dict with keys ``x0``, ``x`` and optionally ``u_leader`` (T, m_L),
-        ``u_follower`` (T, m_F; a list with several followers) and ``noise``
-        (the standard deviation of the observed entries).
+        ``u_follower`` (T, m_F; a list with several followers), ``noise``
+        (the standard deviation of the observed entries), ``start``,
+        ``steps`` and ``belief``.  A play that begins at stage ``start``
+        (default 0) is the play of the remaining game
+        (:meth:`~stackopt.LQGame.remaining`) from ``x0``; with ``steps``
+        only its first ``steps`` steps are observed (``x`` of shape
+        (steps+1, n), the controls (steps, m)), the remaining horizon
+        ``T - start`` when not given; ``belief`` is the model the leader
+        planned this play against (default: the ``belief`` argument), as
+        for a piece of a play with re-planning.
     wrt : str or list of str
         The parameter names to fit (``stackopt.sensitivity.parameters``),
         e.g. ``"follower.Q"``; ``"x0"`` is each observation's own.
@@ -144,7 +155,7 @@ def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[
         raise GameError(f"fit_follower needs an LQGame, got {type(game).__name__}")
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
-    obs = _observations(game, observations)
+    obs = _observations(game, observations, belief)
     known = [n for n in lq_parameters(game, obs[0].x0, belief) if n != "x0"]
     names = check_names(wrt, known)
     start = {n: v for n, v in lq_parameters(game, obs[0].x0, belief).items() if n in names}
@@ -241,7 +252,8 @@ class _Model:
         try:
             results = []
             for o in self.obs:
-                g, x0, b = with_values(self.game, o.x0, self.belief, values)
+                played = self.game.remaining(o.start) if o.start else self.game
+                g, x0, b = with_values(played, o.x0, o.belief, values)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", StackoptWarning)
                     results.append(solve(g, x0, self.info, backend="lq", belief=b))
@@ -258,12 +270,12 @@ class _Model:
             return np.full(self.size, REFUSED)
         parts = []
         for o, r in zip(self.obs, results):
-            w = 1.0 if o.noise is None else 1.0 / o.noise
-            parts.append(w * (r.x[1:] - o.x[1:]).ravel())
+            w, s = 1.0 if o.noise is None else 1.0 / o.noise, o.steps
+            parts.append(w * (r.x[1:s + 1] - o.x[1:]).ravel())
             if o.u_leader is not None:
-                parts.append(w * (r.u_leader - o.u_leader).ravel())
+                parts.append(w * (r.u_leader[:s] - o.u_leader).ravel())
             for mine, seen in zip(_listed(r.u_follower), o.u_follower or []):
-                parts.append(w * (mine - seen).ravel())
+                parts.append(w * (mine[:s] - seen).ravel())
         return np.concatenate(parts)
 
     def jacobian(self, theta: FloatArray) -> FloatArray:
@@ -273,16 +285,17 @@ class _Model:
             return np.zeros((self.size, len(self.layout.entries)))
         blocks = []
         for o, r in zip(self.obs, results):
-            w = 1.0 if o.noise is None else 1.0 / o.noise
+            w, s = 1.0 if o.noise is None else 1.0 / o.noise, o.steps
             d = sensitivity(r, self.layout.names)
             blocks.append(w * self.layout.columns(
-                {n: d[n]["x"][1:] for n in self.layout.names}, o.x[1:].size))
+                {n: d[n]["x"][1:s + 1] for n in self.layout.names}, o.x[1:].size))
             if o.u_leader is not None:
                 blocks.append(w * self.layout.columns(
-                    {n: d[n]["u_leader"] for n in self.layout.names}, o.u_leader.size))
+                    {n: d[n]["u_leader"][:s] for n in self.layout.names}, o.u_leader.size))
             for j, seen in enumerate(o.u_follower or []):
                 blocks.append(w * self.layout.columns(
-                    {n: _listed(d[n]["u_follower"])[j] for n in self.layout.names}, seen.size))
+                    {n: _listed(d[n]["u_follower"])[j][:s] for n in self.layout.names},
+                    seen.size))
         return np.concatenate(blocks, axis=0)
 
 
@@ -310,7 +323,7 @@ def _covariance(J: FloatArray, r: FloatArray, entries: list[str], noise_given: b
     return cov, lost
 
 
-def _observations(game: LQGame, observations: Any) -> list[_Observation]:
+def _observations(game: LQGame, observations: Any, belief: Any) -> list[_Observation]:
     """The observations checked against the game's sizes, one-line errors naming each."""
     if not isinstance(observations, (list, tuple)) or not observations:
         raise GameError(f"observations must be a non-empty sequence of (x0, x) pairs or dicts, "
@@ -320,19 +333,23 @@ def _observations(game: LQGame, observations: Any) -> list[_Observation]:
     for k, item in enumerate(observations):
         where = f"observations[{k}]"
         if isinstance(item, dict):
-            unknown = set(item) - {"x0", "x", "u_leader", "u_follower", "noise"}
+            unknown = set(item) - {"x0", "x", "u_leader", "u_follower", "noise", "start",
+                                   "steps", "belief"}
             if unknown or "x0" not in item or "x" not in item:
                 raise GameError(f"{where} must have keys x0, x and optionally u_leader, "
-                                f"u_follower, noise; got {sorted(item)}")
+                                f"u_follower, noise, start, steps, belief; got {sorted(item)}")
             data = item
         elif isinstance(item, (list, tuple)) and len(item) == 2:
             data = {"x0": item[0], "x": item[1]}
         else:
             raise GameError(f"{where} must be an (x0, x) pair or a dict, got {item!r:.60}")
         x0 = game.check_x0(data["x0"])
-        x = _array(data["x"], f"{where}['x']", (T + 1, n), "(T+1, n)")
+        start = _stage(data.get("start", 0), f"{where}['start']", 0, T - 1)
+        steps = _stage(data.get("steps", T - start), f"{where}['steps']", 1, T - start)
+        S, rows = (T, "T") if start == 0 and "steps" not in data else (steps, "steps")
+        x = _array(data["x"], f"{where}['x']", (S + 1, n), f"({rows}+1, n)")
         uL = None if data.get("u_leader") is None else _array(
-            data["u_leader"], f"{where}['u_leader']", (T, game.m_leader), "(T, m_L)")
+            data["u_leader"], f"{where}['u_leader']", (S, game.m_leader), f"({rows}, m_L)")
         uF = None
         if data.get("u_follower") is not None:
             given = _listed(data["u_follower"]) if game.has_follower_sequence \
@@ -340,15 +357,30 @@ def _observations(game: LQGame, observations: Any) -> list[_Observation]:
             if len(given) != len(game.B_followers):
                 raise GameError(f"{where}['u_follower'] has {len(given)} entries, expected "
                                 f"one per follower ({len(game.B_followers)})")
-            uF = [_array(u, f"{where}['u_follower']", (T, B.shape[1]), "(T, m_F)")
+            uF = [_array(u, f"{where}['u_follower']", (S, B.shape[1]), f"({rows}, m_F)")
                   for u, B in zip(given, game.B_followers)]
         noise = data.get("noise")
         if noise is not None and not (isinstance(noise, (int, float, np.floating))
                                       and np.isfinite(noise) and noise > 0):
             raise GameError(f"{where}['noise'] (the observation's noise std) must be a "
                             f"positive number, got {noise!r}")
-        out.append(_Observation(x0, x, uL, uF, None if noise is None else float(noise)))
+        planned = belief
+        if data.get("belief") is not None:
+            planned = data["belief"]
+            try:
+                game.check_beliefs(planned)
+            except GameError as exc:
+                raise GameError(f"{where}['belief']: {exc}") from None
+        out.append(_Observation(x0, x, uL, uF, None if noise is None else float(noise), start,
+                                steps, planned))
     return out
+
+
+def _stage(value: Any, name: str, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) \
+            or not low <= value <= high:
+        raise GameError(f"{name} must be an integer in {low}..{high}, got {value!r}")
+    return int(value)
 
 
 def _array(value: Any, name: str, shape: tuple[int, ...], what: str) -> FloatArray:

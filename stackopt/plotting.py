@@ -535,6 +535,53 @@ def figures(summary: dict[str, Any]) -> dict[str, Figure]:
     return figs
 
 
+def continuous_excess(summary: dict[str, Any]) -> Figure:
+    """The continuous-intentions study: the excess over the oracle and the share beating it.
+
+    Parameters
+    ----------
+    summary : dict
+        :func:`stackopt.intentions.summarize_continuous` output (continuous.json).
+
+    Returns
+    -------
+    Figure
+        One column per information structure: above, the mean % by which the
+        MMAE's and the continuous estimator's leader cost exceeds the
+        oracle's, for each re-planning period; below, the % of cells where it
+        is lower than the oracle's (a wrong estimate beating the truth).
+    """
+    infos = [i for i in ("open_loop", "feedback") if i in summary]
+    names = {"Ad": "MMAE over T, I, A (Ad)", "Ct": "continuous estimator (Ct)"}
+    colors = {"Ad": _COLORS["Ad"], "Ct": "#ff7f0e"}
+    fig = _figure(4.6 * len(infos) + 1.0, 6.0)
+    axes = fig.subplots(2, len(infos), squeeze=False)
+    for col, info in enumerate(infos):
+        taus = list(summary[info])
+        x = np.arange(len(taus))
+        for row, key in enumerate(("mean_excess_pct", "beats_oracle_pct")):
+            ax = axes[row, col]
+            for j, p in enumerate(("Ad", "Ct")):
+                heights = [summary[info][t][p][key] or 0.0 for t in taus]
+                bars = ax.bar(x + (j - 0.5) * 0.4, heights, 0.4, color=colors[p],
+                              label=names[p])
+                ax.bar_label(bars, fmt="%.3g", fontsize=_BAR_SIZE, padding=1)
+            ax.set_xticks(x, [f"τ = {t}" for t in taus])
+            ax.set_ylabel("mean % above the oracle" if row == 0
+                          else "% of cells below the oracle")
+            ax.grid(axis="y", alpha=0.3)
+            ax.margins(y=0.15)
+            if row == 1:  # a share: from 0, with room when every bar is 0
+                ax.set_ylim(0.0, max(5.0, 1.15 * ax.get_ylim()[1]))
+        axes[0, col].set_title(f"{_TITLES[info]}: cost excess over the oracle")
+        axes[1, col].set_title(f"{_TITLES[info]}: a wrong estimate beats the truth")
+    axes[0, -1].legend(title="leader", loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8,
+                       frameon=False)
+    fig.suptitle(f"Continuous intentions: weights scaled in [1/{summary['spread']:g}, "
+                 f"{summary['spread']:g}] (N = {summary['runs']} runs x 3 intentions)")
+    return fig
+
+
 def save_figures(summary: dict[str, Any], out: str | os.PathLike[str],
                  dpi: int = 130) -> list[str]:
     """Write every figure as PNG into ``out`` (each atomically).
@@ -553,8 +600,37 @@ def save_figures(summary: dict[str, Any], out: str | os.PathLike[str],
     list of str
         The file names written, in the order of :func:`figures`.
     """
+    return _write_pngs(figures(summary), out, dpi)
+
+
+#: The file name of :func:`continuous_excess` in a continuous study's folder.
+CONTINUOUS_FIGURE = "fig_continuous_excess.png"
+
+
+def save_continuous_figure(summary: dict[str, Any], out: str | os.PathLike[str],
+                           dpi: int = 130) -> list[str]:
+    """Write :func:`continuous_excess` as ``fig_continuous_excess.png`` into ``out``.
+
+    Parameters
+    ----------
+    summary : dict
+        :func:`stackopt.intentions.summarize_continuous` output.
+    out : path
+        An existing folder.
+    dpi : int
+        Resolution.
+
+    Returns
+    -------
+    list of str
+        The file name written.
+    """
+    return _write_pngs({CONTINUOUS_FIGURE: continuous_excess(summary)}, out, dpi)
+
+
+def _write_pngs(figs: dict[str, Figure], out: str | os.PathLike[str], dpi: int) -> list[str]:
     names = []
-    for name, fig in figures(summary).items():
+    for name, fig in figs.items():
         tmp = Path(out) / f".{name}.tmp.png"
         fig.savefig(tmp, dpi=dpi)
         os.replace(tmp, Path(out) / name)  # readers never see a half-written PNG

@@ -585,13 +585,18 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         Information structure of every segment solve.
     tau : int
         Re-planning period in ``1..T``; ``tau == T`` never re-plans.
-    policy : None, QuadraticCost, PlayerModel, MMAE or "adaptive"
+    policy : None, QuadraticCost, PlayerModel, MMAE, ContinuousEstimator or "adaptive"
         ``None``: the truth; a QuadraticCost or PlayerModel (for a general
         game a QuadraticCost is an unconstrained quadratic follower): that
         fixed belief at every
         update; an :class:`~stackopt.estimation.MMAE`: it is reset to its
         prior and drives the belief (its ``history`` then holds this run);
-        ``"adaptive"``: a new MMAE over ``models``.  Default None.  With a
+        ``"adaptive"``: a new MMAE over ``models``; a
+        :class:`~stackopt.online.ContinuousEstimator` (an LQGame with one
+        follower): it is started on the game and its estimate, refitted on
+        the play so far at every update, is the belief (``belief_names``
+        ``"estimate"``; its ``estimates`` and ``fits`` then hold this run).
+        Default None.  With a
         sequence of k followers (LQGame): None; a sequence of k fixed models
         (None entries: that follower's truth); a
         :class:`~stackopt.estimation.JointMMAE` over k followers; or
@@ -646,6 +651,7 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     from .games.lqgame import LQGame
     from .games.player import PlayerModel
     from .games.quadratic import QuadraticCost
+    from .online import ContinuousEstimator
 
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
@@ -653,6 +659,7 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     tau = _check_tau(tau, T)
     several = bool(getattr(game, "has_follower_sequence", False))
     estimator: MMAE | None = None
+    online: ContinuousEstimator | None = None
     if isinstance(policy, str):
         if policy != "adaptive":
             raise GameError(f"policy must be None, a QuadraticCost, an MMAE or 'adaptive', got "
@@ -677,6 +684,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
                             "over k followers, a single-follower game a plain MMAE")
         estimator = policy
         estimator.reset()
+    elif isinstance(policy, ContinuousEstimator):
+        online = policy
+        online.start(game, info)
     elif several and policy is not None:
         game.check_beliefs(policy)  # one fixed model per follower (None: that truth)
     elif policy is not None and not isinstance(policy, (QuadraticCost, PlayerModel)):
@@ -697,6 +707,8 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     for start, stop in zip(bounds[:-1], bounds[1:]):
         if estimator is not None:
             belief, label = _as_model(game, estimator.belief_model), estimator.belief
+        elif online is not None:
+            belief, label = online.next_belief(), "estimate"
         else:
             belief, label = _as_model(game, policy), ("truth" if policy is None else "fixed")
         beliefs.append(belief)
@@ -713,6 +725,8 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         if not seg.status.ok:
             break
         steps = _record_segment(seg, start, stop, x, uL, uF, KL, KF)
+        if online is not None:
+            online.observe(start, x[start:stop + 1], uL[start:stop], belief)
         if estimator is not None:
             responses = _model_responses(remaining, info, seg, x_now,
                                          list(estimator.models.values()))

@@ -128,6 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--taus", type=int, nargs="+", default=None, metavar="TAU",
                      help="re-planning periods, each in 1..T (default: the problem's, "
                           "1 2 5 10 20 at T = 20; for another T those below T and T)")
+    rep.add_argument("--intentions", default="paper", choices=["paper", "continuous"],
+                     help="the TRUE follower: one of the paper's models (paper), or each "
+                          "model's weights scaled by a random factor per run (continuous: "
+                          "compares the MMAE, the continuous estimator and the oracle; writes "
+                          "continuous.csv, continuous.json, fig_continuous_excess.png and "
+                          "continuous_report.md; default 5 runs, taus 5 10, about 20 s) "
+                          "(default: paper)")
+    rep.add_argument("--spread", type=float, default=None, metavar="S",
+                     help="with --intentions continuous: the factors are log-uniform in "
+                          "[1/S, S] (default: 2)")
     _add_progress_option(rep)
 
     srch = _subcommand(

@@ -142,7 +142,8 @@ def reproduce(out: str | os.PathLike[str], runs: int | None = None, seed: int = 
               progress: bool = True, *, taus: Sequence[int] | None = None,
               horizon: int | None = None, kernel: Kernel | None = None,
               figures: bool = True,
-              problem: str | AnyProblem | None = None) -> dict[str, Any]:
+              problem: str | AnyProblem | None = None, intentions: str = "paper",
+              spread: float | None = None) -> dict[str, Any]:
     """Run the Sec. V study into ``out`` (the Python API of ``stackopt reproduce``).
 
     Parameters
@@ -165,12 +166,33 @@ def reproduce(out: str | os.PathLike[str], runs: int | None = None, seed: int = 
     problem : str, StudyProblem or GeneralStudyProblem, optional
         A name in ``stackopt.problems`` (:func:`study_problem`) or a study
         problem; default the paper's (:func:`default_problem`).
+    intentions : {"paper", "continuous"}
+        ``"paper"`` (default): the paper's study, the TRUE follower one of
+        its models; ``"continuous"``: :func:`reproduce_continuous` (the true
+        follower drawn around them), with its own outputs.
+    spread : float, optional
+        For ``intentions="continuous"`` only: the largest factor of the
+        follower's weights (default :data:`stackopt.intentions.SPREAD`).
 
     Returns
     -------
     dict
-        The content of summary.json plus ``"sweep"`` (chunk statistics of this call).
+        The content of summary.json plus ``"sweep"`` (chunk statistics of this call);
+        for ``intentions="continuous"`` that of continuous.json.
     """
+    if intentions not in INTENTIONS:
+        raise GameError(f"intentions must be one of {', '.join(INTENTIONS)}, got "
+                        f"{intentions!r}{did_you_mean(str(intentions), INTENTIONS)}")
+    if intentions == "continuous":
+        if executor != "serial" or chunk_size is not None or kernel is not None:
+            raise GameError("executor, chunk_size and kernel: the continuous-intentions study "
+                            "runs serially in one call (no sweep); leave them at their "
+                            "defaults")
+        return reproduce_continuous(out, runs=runs, seed=seed, taus=taus, horizon=horizon,
+                                    spread=spread, figures=figures, problem=problem)
+    if spread is not None:
+        raise GameError("spread (the factor range of the follower's weights) applies only to "
+                        "intentions='continuous'")
     check_executor(executor, scheduler, workers)
     study = study_problem(problem)
     config = study.config(runs=runs, seed=seed, horizon=horizon, taus=taus)
@@ -183,6 +205,80 @@ def reproduce(out: str | os.PathLike[str], runs: int | None = None, seed: int = 
     return {**summary, "sweep": stats}
 
 
+#: The follower intentions of the study: the paper's models, or drawn around them.
+INTENTIONS = ("paper", "continuous")
+
+
+def reproduce_continuous(out: str | os.PathLike[str], runs: int | None = None, seed: int = 0,
+                         *, taus: Sequence[int] | None = None, horizon: int | None = None,
+                         spread: float | None = None, figures: bool = True,
+                         problem: str | AnyProblem | None = None) -> dict[str, Any]:
+    """The study with continuous intentions (:mod:`stackopt.intentions`) into ``out``.
+
+    Writes ``continuous.csv`` (one row per run, intention, info and tau),
+    ``continuous.json`` (the summary), ``fig_continuous_excess.png`` and
+    ``continuous_report.md``: file names of their own, so that a folder of
+    the paper's study is never overwritten.
+
+    Parameters
+    ----------
+    out : path
+        Output folder, created if missing.
+    runs, seed : int
+        Runs (default :data:`stackopt.intentions.RUNS`) and seed; run ``r``
+        draws sigma and x0 as the paper's study does and its factors from
+        ``default_rng([seed, r, 1])``.
+    taus : sequence of int, optional
+        Default :data:`stackopt.intentions.TAUS` (those up to T).
+    horizon : int, optional
+        T; default the problem's (20).
+    spread : float, optional
+        Default :data:`stackopt.intentions.SPREAD`.
+    figures : bool
+        Draw the PNG (needs matplotlib).
+    problem : str or StudyProblem, optional
+        An LQ study problem; default the paper's.
+
+    Returns
+    -------
+    dict
+        The content of continuous.json.
+
+    Raises
+    ------
+    GameError
+        For a problem without the LQ study (a nonlinear game's), or a bad
+        runs, taus, horizon or spread.
+    """
+    from .. import intentions as ci
+
+    study = study_problem(problem)
+    if not isinstance(study, StudyProblem):
+        raise GameError(f"problem {study.name!r}: the continuous-intentions study needs an LQ "
+                        "study problem (collision_avoidance)")
+    T = study.default_horizon if horizon is None else horizon
+    if taus is None:
+        taus = [t for t in ci.TAUS if t <= T] or [T]
+    config = StudyConfig(runs=ci.RUNS if runs is None else runs, seed=seed, horizon=T,
+                         taus=tuple(taus))
+    rho = ci.SPREAD if spread is None else ci.check_spread(spread)
+    res = ci.continuous_study(study, config, rho)
+    summary = ci.summarize_continuous(res, config, rho)
+    summary["problem"] = study.name
+    path = Path(out)
+    path.mkdir(parents=True, exist_ok=True)
+    write_text(path / "continuous.csv", ci.continuous_csv(res, config), sync=False)
+    write_text(path / "continuous.json", json.dumps(summary, indent=2) + "\n", sync=False)
+    pngs: list[str] = []
+    if figures:
+        from .. import plotting
+
+        pngs = plotting.save_continuous_figure(summary, path)
+    write_text(path / "continuous_report.md", ci.continuous_report(summary, pngs), sync=False)
+    sync_folder(path)
+    return summary
+
+
 def reproduce_cli(args: argparse.Namespace) -> None:
     """``stackopt reproduce``: run :func:`reproduce` from the parsed arguments; print a line.
 
@@ -192,12 +288,25 @@ def reproduce_cli(args: argparse.Namespace) -> None:
         ``out, runs, seed, executor, scheduler, workers`` and optionally ``chunk_size``,
         ``no_progress``, ``taus``, ``horizon``, ``problem``.
     """
+    if getattr(args, "intentions", "paper") == "continuous":
+        summary = reproduce(args.out, runs=args.runs, seed=args.seed, executor=args.executor,
+                            scheduler=args.scheduler, workers=args.workers,
+                            chunk_size=getattr(args, "chunk_size", None),
+                            taus=getattr(args, "taus", None),
+                            horizon=getattr(args, "horizon", None),
+                            problem=getattr(args, "problem", None), intentions="continuous",
+                            spread=getattr(args, "spread", None))
+        print(f"stackopt reproduce: continuous intentions on {summary['problem']}, "
+              f"{summary['runs']} runs in {args.out}, see "
+              f"{Path(args.out) / 'continuous_report.md'}")
+        return
     summary = reproduce(args.out, runs=args.runs, seed=args.seed, executor=args.executor,
                         scheduler=args.scheduler, workers=args.workers,
                         chunk_size=getattr(args, "chunk_size", None),
                         progress=not getattr(args, "no_progress", False),
                         taus=getattr(args, "taus", None), horizon=getattr(args, "horizon", None),
-                        problem=getattr(args, "problem", None))
+                        problem=getattr(args, "problem", None),
+                        spread=getattr(args, "spread", None))
     stats = summary["sweep"]
     held = sum(c["holds"] for c in summary["claims"])
     left = summary["excluded_runs"]
@@ -211,4 +320,5 @@ def reproduce_cli(args: argparse.Namespace) -> None:
           f"claims hold, see {Path(args.out) / 'report.md'}")
 
 
-__all__ = ["default_problem", "reproduce", "reproduce_cli", "study_problem", "write_outputs"]
+__all__ = ["INTENTIONS", "default_problem", "reproduce", "reproduce_continuous", "reproduce_cli",
+           "study_problem", "write_outputs"]
