@@ -12,11 +12,11 @@ exactly one of its models T, I, A.  Here run ``r`` draws, besides its
     \texttt{default\_rng([seed, r, 1])},
 
 log-uniform in :math:`[1/\rho, \rho]` (the spread :math:`\rho \ge 1`,
-default :data:`SPREAD` = 2: the weights at most halved or doubled), and the
+default :data:`~stackopt.intentions.SPREAD` = 2: the weights at most halved or doubled), and the
 TRUE follower of intention c is the model with its state weights scaled,
 :math:`(s_c Q^F(c), s_c Q^F_T(c), R^F(c))`.  For every information
 structure, re-planning period :math:`\tau` and intention, three leaders
-play against it (:data:`POLICIES`):
+play against it (:data:`~stackopt.intentions.POLICIES`):
 
 * ``Ad``: the MMAE over the paper's models T, I, A (none of them is the
   truth unless :math:`s_c = 1`);
@@ -31,12 +31,13 @@ play against it (:data:`POLICIES`):
 
 The leader's cost excess over the oracle, :math:`E = (J_p - J_{Or}) /
 |J_{Or}|`, and the share of cells where a policy's (wrong) estimate beats
-the truth, :math:`J_p < J_{Or} (1 - 10^{-9})` (:data:`BEAT_RTOL`: equal costs
+the truth, :math:`J_p < J_{Or} (1 - 10^{-9})` (:data:`~stackopt.intentions.BEAT_RTOL`: equal costs
 to rounding do not count), are the paper's question in the continuum.
 
 Cost: a cell of ``Ct`` refits on every segment so far at every re-plan;
-with the defaults (:data:`RUNS` runs, :data:`TAUS`, T = 20, both information
-structures) the study takes about 20 s of one core.
+with the defaults (:data:`~stackopt.intentions.RUNS` runs,
+:data:`~stackopt.intentions.TAUS`, T = 20, both information structures) the
+study takes about 15 s of one core.
 """
 
 from __future__ import annotations
@@ -101,7 +102,7 @@ def intention_factors(config: StudyConfig, run: int, spread: float) -> FloatArra
 
 @dataclass
 class ContinuousStudyResult:
-    """The leader's costs of the continuous study.
+    r"""The leader's costs of the continuous study.
 
     Attributes
     ----------
@@ -112,7 +113,7 @@ class ContinuousStudyResult:
         NaN where a simulation did not end ok.
     estimated_factor : ndarray, shape (R, len(infos), len(taus), 3)
         The continuous estimator's last estimate as a factor,
-        :math:`R^F(c) / \\hat R`.
+        :math:`R^F(c) / \hat R`.
     infos : tuple of str
     """
 
@@ -133,7 +134,7 @@ def true_follower(problem: StudyProblem, truth: str, factor: float) -> Any:
 
 def continuous_study(problem: StudyProblem, config: StudyConfig, spread: float = SPREAD,
                      infos: Sequence[str] = INFOS) -> ContinuousStudyResult:
-    """Every cell of the continuous study (see the module docstring).
+    r"""Every cell of the continuous study (see the module docstring).
 
     Parameters
     ----------
@@ -142,7 +143,7 @@ def continuous_study(problem: StudyProblem, config: StudyConfig, spread: float =
     config : StudyConfig
         Runs, seed, horizon, taus and the MMAE's temperature.
     spread : float
-        :math:`\\rho \\ge 1`.
+        :math:`\rho \ge 1`.
     infos : sequence of str
         The information structures.
 
@@ -240,11 +241,12 @@ def summarize_continuous(res: ContinuousStudyResult, config: StudyConfig,
 
 
 def continuous_report(summary: dict[str, Any], figures: Sequence[str] = ()) -> str:
-    """The Markdown report of :func:`summarize_continuous` (continuous_report.md).
+    """The Markdown report of a continuous study (continuous_report.md).
 
     Parameters
     ----------
     summary : dict
+        :func:`~stackopt.intentions.summarize_continuous` output.
     figures : sequence of str
         PNG file names to link.
 

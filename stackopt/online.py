@@ -1,7 +1,7 @@
-r"""Continuous intention estimation in the loop: the follower's parameters refitted at each re-plan.
+r"""Continuous intention estimation: the follower's parameters refitted at each re-plan.
 
 The MMAE (:mod:`stackopt.estimation`) chooses among a few fixed follower
-models.  :class:`ContinuousEstimator` estimates named parameters of the
+models.  :class:`~stackopt.online.ContinuousEstimator` estimates named parameters of the
 follower's cost instead (``"follower.Q"``, ``"follower.R"``, ``"follower.q"``,
 ...), by :func:`stackopt.fit_follower` on the play observed so far, and the
 leader plans against the estimate: the estimate is the leader's belief.
@@ -89,7 +89,8 @@ class ContinuousEstimator:
     r"""The follower's cost parameters, refitted on the play so far at every re-plan.
 
     A policy of :func:`stackopt.simulate_periodic`: at each update the leader
-    plans against :meth:`next_belief`, the current estimate; after each
+    plans against the current estimate
+    (:meth:`~stackopt.online.ContinuousEstimator.next_belief`); after each
     segment the estimator observes the segment's states (and, without
     noise, the leader's controls) and refits at the next update, warm-started
     from the previous estimate (see the module docstring for the
@@ -102,7 +103,7 @@ class ContinuousEstimator:
         segment, the starting point of the first fit, and the values of the
         fields not in ``wrt``.
     wrt : str or sequence of str
-        The fitted fields, names of :data:`FOLLOWER_NAMES` (e.g.
+        The fitted fields, names of :data:`~stackopt.online.FOLLOWER_NAMES` (e.g.
         ``"follower.R"`` or ``["follower.Q", "follower.q"]``).
     noise : float, optional
         The standard deviation :math:`\sigma` of the observed states (the
@@ -221,7 +222,7 @@ class ContinuousEstimator:
         Returns
         -------
         QuadraticCost
-            The estimate, also appended to :attr:`estimates`.
+            The estimate, also appended to ``estimates``.
         """
         if self._stale:
             self._refit()
@@ -230,14 +231,14 @@ class ContinuousEstimator:
 
     def observe(self, start: int, x: FloatArray, u_leader: FloatArray,
                 belief: QuadraticCost) -> None:
-        """Record one segment of the play.
+        r"""Record one segment of the play.
 
         Parameters
         ----------
         start : int
             The stage :math:`t_k` the segment starts at.
         x : ndarray, shape (steps+1, n)
-            The observed states :math:`x_{t_k}, \\dots, x_{t_{k+1}}`; ``x[0]``
+            The observed states :math:`x_{t_k}, \dots, x_{t_{k+1}}`; ``x[0]``
             is where the leader re-planned from.
         u_leader : ndarray, shape (steps, m_L)
             The leader's controls of the segment.

@@ -242,3 +242,8 @@ CONDITIONING = {
     # times the third derivative, rounding ~eps / 1e-7 = 2e-9 of kappa)
     "tangent_vs_fd": 1e-5,
 }
+
+#: The continuous intention estimator in the loop (tests/test_online_estimator.py).
+ONLINE = {
+    "recovery": 1e-6,  # the brief's target: the truth from noiseless play, relative
+}
