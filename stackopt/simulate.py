@@ -304,7 +304,9 @@ class PeriodicSimulationResult(SimulationResult):
     ----------
     belief_names : list of str
         The model name used at each update (``"truth"`` / ``"fixed"`` for a
-        fixed policy).
+        fixed policy, ``"estimate"`` for a
+        :class:`~stackopt.online.ContinuousEstimator`, whose ``estimates``
+        hold the models).
     model_names : tuple of str
         The estimator's models in order (empty for a fixed policy).
     probabilities : ndarray or None, shape (T+1, M)

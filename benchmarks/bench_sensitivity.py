@@ -1,0 +1,83 @@
+"""The cost of ``stackopt.sensitivity`` relative to the solve it differentiates, and of a fit.
+
+On random LQ games (n = 4, scalar controls, spectral radius 0.95) at T = 20
+and T = 200, open loop and feedback, side by side in this one process: the
+median time of ``solve(..., backend="lq")``, of ``sensitivity(result, wrt)``
+for a growing number of parameter entries p (``"follower.R"``: 1,
+``"follower.Q"``: 16, ``["A", "follower.Q"]``: 32, ``["A", "B_leader",
+"follower.Q", "leader.Q"]``: 52) and their ratio, and of one
+``fit_follower`` iteration (one residual and one Jacobian evaluation of one
+observed play: ``max_nfev=1``) for the same names.  It prints the rows; it
+does not write RESULTS.md.
+Run: ``python benchmarks/bench_sensitivity.py [--repeat K]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import warnings
+
+import _common
+import numpy as np
+
+import stackopt as so
+
+N = 4
+#: Stable: at T = 200 an unstable A makes the open-loop response system singular to
+#: working precision (1.2 ** 200 ~ 1e16), which sensitivity refuses.
+RADIUS = 0.95
+HORIZONS = (20, 200)
+NAMES: tuple[tuple[str, ...], ...] = (("follower.R",), ("follower.Q",), ("A", "follower.Q"),
+                                      ("A", "B_leader", "follower.Q", "leader.Q"))
+
+
+def game(T: int) -> tuple[so.LQGame, np.ndarray]:
+    rng = np.random.default_rng(T)
+    A = rng.standard_normal((N, N))
+    A *= RADIUS / np.max(np.abs(np.linalg.eigvals(A)))
+    cost = [so.QuadraticCost(M @ M.T + np.eye(N), 1.0)
+            for M in (rng.standard_normal((N, N)) for _ in range(2))]
+    return so.LQGame(A, rng.standard_normal((N, 1)), rng.standard_normal((N, 1)), cost[0],
+                     cost[1], T), rng.standard_normal(N)
+
+
+def entries(res: so.Result, names: tuple[str, ...]) -> int:
+    d = so.sensitivity(res, list(names))
+    return sum(int(np.prod(np.shape(d[n]["leader_cost"]))) for n in names)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=5)
+    args = parser.parse_args()
+    print(_common.machine())
+    print(f"{'info':<10} {'T':>4} {'wrt':<38} {'p':>3} {'solve ms':>9} {'sens ms':>9} "
+          f"{'sens/solve':>10} {'fit iter ms':>11}")
+    for info in ("open_loop", "feedback"):
+        for T in HORIZONS:
+            g, x0 = game(T)
+            res = so.solve(g, x0, info, backend="lq")
+            assert res.status is so.Status.OPTIMAL
+            t_solve = _common.median_time(lambda: so.solve(g, x0, info, backend="lq"),
+                                          repeat=args.repeat)
+            obs = [{"x0": x0, "x": res.x}]
+            wrong = dataclasses.replace(g, follower=dataclasses.replace(
+                g.follower, R=2.0 * g.follower.R))
+            for names in NAMES:
+                t_sens = _common.median_time(lambda: so.sensitivity(res, list(names)),
+                                             repeat=args.repeat)
+
+                def one_iteration() -> None:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        so.fit_follower(wrong, obs, list(names), info, max_nfev=1)
+
+                t_fit = _common.median_time(one_iteration, repeat=args.repeat)
+                print(f"{info:<10} {T:>4} {', '.join(names):<38} {entries(res, names):>3} "
+                      f"{1e3 * t_solve:>9.2f} {1e3 * t_sens:>9.2f} {t_sens / t_solve:>10.1f} "
+                      f"{1e3 * t_fit:>11.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
