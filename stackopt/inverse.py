@@ -166,7 +166,7 @@ def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[
         for name in check_names(list(initial), names, "initial"):
             start[name] = np.asarray(initial[name], dtype=float).reshape(start[name].shape)
     layout = _Layout(names, start)
-    model = _Model(game, belief, info, obs, layout)
+    model = _Model(game, info, obs, layout)
     import scipy.optimize  # here: importing it costs a study that never fits a second
 
     fit = scipy.optimize.least_squares(model.residual, layout.pack(start), jac=model.jacobian,
@@ -234,11 +234,14 @@ class _Layout:
 
 
 class _Model:
-    """The weighted residuals of the observations and their Jacobian, one solve per point."""
+    """The weighted residuals of the observations and their Jacobian, one solve per point.
 
-    def __init__(self, game: LQGame, belief: Any, info: str, obs: list[_Observation],
+    Each observation carries the leader's model it was planned against.
+    """
+
+    def __init__(self, game: LQGame, info: str, obs: list[_Observation],
                  layout: _Layout) -> None:
-        self.game, self.belief, self.info, self.obs, self.layout = game, belief, info, obs, layout
+        self.game, self.info, self.obs, self.layout = game, info, obs, layout
         self.point: FloatArray | None = None
         self.results: list[Any] | None = None
         self.all_optimal = True
