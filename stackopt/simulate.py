@@ -639,8 +639,10 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         ``temperature`` is given without ``policy="adaptive"``,
         ``policy="adaptive"`` lacks ``models``, an estimator is used with a
         general game under open-loop information and no installed backend
-        gives the follower's open-loop response on it, or a segment solve
-        rejects its arguments.  With k followers: ``policy`` is an MMAE that
+        gives the follower's open-loop response on it, a
+        ContinuousEstimator is used on a game it cannot fit (not an LQGame
+        with one follower), or a segment solve rejects its arguments.  With
+        k followers: ``policy`` is an MMAE that
         is not a JointMMAE over k followers (or a JointMMAE on a
         single-follower game), or ``models`` is not one mapping per follower.
     NashNotUnique
