@@ -20,6 +20,7 @@ from .games.nonlinear import NonlinearGame
 from .games.player import LinearConstraint, PlayerModel
 from .games.quadratic import QuadraticCost
 from .inverse import FollowerFit, fit_follower
+from .online import ContinuousEstimator
 from .receding import RecedingHorizon
 from .result import Problem, Result, SimulationResult, SolverStats, Status
 from .sensitivity import parameter_names, sensitivity
@@ -34,6 +35,7 @@ __all__ = [
     "BackendError",
     "BackendNotFound",
     "Bilevel",
+    "ContinuousEstimator",
     "ConvexGame",
     "FollowerFit",
     "GameError",

@@ -255,3 +255,8 @@ RECEDING = {
     "casadi_vs_reference_rel": 1e-6, # the casadi backend's OL plans (IPOPT) against the LQ
                                      # reference (CASADI's vs_lq_rel)
 }
+
+#: The continuous intention estimator in the loop (tests/test_online_estimator.py).
+ONLINE = {
+    "recovery": 1e-6,  # the brief's target: the truth from noiseless play, relative
+}
