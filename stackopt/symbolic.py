@@ -53,6 +53,50 @@ def call_on_symbols(fn: Callable[..., Any], what: str, *args: Any) -> Any:
         raise GameError(f"{what} failed on CasADi symbols: {one_line(exc)}") from exc
 
 
+def cone_pair(fn: Callable[..., Any], what: str, *args: Any) -> tuple[Any, Any]:
+    """``fn(*args)`` on CasADi symbols as ``(t, v)``: a 1x1 and a column SX.
+
+    Raises
+    ------
+    GameError
+        Naming ``what`` when ``fn`` fails, does not return a pair, or returns
+        a ``t`` that is not a scalar or a ``v`` that is not a vector.
+    """
+    import casadi as ca
+
+    value = call_on_symbols(fn, what, *args)
+    if not isinstance(value, (tuple, list)) or len(value) != 2:
+        got = (f"a {type(value).__name__} of length {len(value)}"
+               if isinstance(value, (tuple, list)) else f"a {type(value).__name__}")
+        raise GameError(f"{what} must return a pair (t, v) meaning ||v||_2 <= t, got {got}")
+    t, v = value
+    if isinstance(v, (list, tuple)):
+        try:
+            v = ca.vertcat(*v)
+        except Exception:
+            raise GameError(f"{what}: v must be a CasADi vector (or a list of scalars), "
+                            f"got a {type(v).__name__}") from None
+    t_expr = scalar(t, f"{what} (its t)")
+    v_expr = column(v, f"{what} (its v)")
+    if v_expr.numel() == 0:
+        raise GameError(f"{what}: v is empty (a cone needs a vector v of length >= 1)")
+    return t_expr, v_expr
+
+
+def check_affine(ca: Any, t: Any, v: Any, variables: Any, what: str, whose: str) -> None:
+    """A GameError naming ``what`` when ``t`` or ``v`` is not affine in ``variables``.
+
+    Affine: the Jacobian in ``variables`` does not depend on them (exact, on
+    the symbols: :func:`casadi.jacobian` and :func:`casadi.depends_on`).
+    """
+    for part, expr in (("t", t), ("v", v)):
+        jac = ca.jacobian(expr, variables)
+        if ca.depends_on(jac, variables):
+            raise GameError(f"{what}: {part} is not affine in {whose}; a second-order cone "
+                            f"||v||_2 <= t needs t and v affine in them (a convex lower "
+                            f"level)")
+
+
 def next_state(game: Any, x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
     r""":math:`x_{t+1}` in symbols: the game's own dynamics, or its matrices.
 
@@ -79,4 +123,5 @@ def short(v: Any) -> str:
     return "[" + ", ".join(f"{float(e):.4g}" for e in np.ravel(v)) + "]"
 
 
-__all__ = ["as_sx", "call_on_symbols", "column", "next_state", "scalar", "short"]
+__all__ = ["as_sx", "call_on_symbols", "check_affine", "column", "cone_pair", "next_state",
+           "scalar", "short"]

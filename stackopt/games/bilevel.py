@@ -41,7 +41,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from ..result import Outcome, Problem, Result, SolverStats, Status, jsonable, stats_dict
-from ..symbolic import call_on_symbols, column, scalar
+from ..symbolic import call_on_symbols, check_affine, column, cone_pair, scalar
+from .cones import check_cones
 from .convex import ConvexGame
 from .player import PlayerModel
 from .validation import as_array, check_int, check_magnitude, run_game_check, suggest_keywords
@@ -68,6 +69,7 @@ GAME_NAMES = {
     "follower's own controls": "follower's decision y",
     "follower's own control": "follower's decision y",
     "the follower's cost in y": "follower_objective in y",
+    "follower.follower_cones": "follower_cones",
 }
 
 
@@ -132,6 +134,12 @@ class Bilevel:
     leader_bounds, follower_bounds : (array_like, array_like), optional
         ``(lower, upper)`` of ``x`` and of ``y``; ``-inf`` / ``+inf`` for no
         bound, a scalar for every entry.
+    follower_cones : sequence of callable, optional
+        Second-order cones of the lower level: each ``fn(x, y) -> (t, v)``
+        means :math:`\|v\|_2 \le t`, with ``t`` a scalar and ``v`` a vector,
+        both affine in ``y`` for each ``x`` (:mod:`stackopt.games.cones`).
+        Solved through the conic optimality conditions of the lower level
+        (the casadi backend; see ``stackopt.backends.casadi.cones``).
 
     Raises
     ------
@@ -139,6 +147,7 @@ class Bilevel:
         A one-line message naming the argument: a size that is not an integer
         >= 1, a function that is not callable, fails on symbols or returns the
         wrong shape (a non-scalar objective), a follower equality that is not
+        affine in ``y``, a cone that does not return ``(t, v)`` or is not
         affine in ``y``, bounds of the wrong length, NaN, or lower > upper.
 
     Examples
@@ -167,6 +176,7 @@ class Bilevel:
     follower_equalities: BilevelFunction | None = None
     leader_bounds: tuple[ArrayLike, ArrayLike] | None = None
     follower_bounds: tuple[ArrayLike, ArrayLike] | None = None
+    follower_cones: tuple[BilevelFunction, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "n_leader", check_int(self.n_leader, "n_leader", 1))
@@ -181,6 +191,8 @@ class Bilevel:
                            _bounds(self.leader_bounds, "leader_bounds", self.n_leader))
         object.__setattr__(self, "follower_bounds",
                            _bounds(self.follower_bounds, "follower_bounds", self.n_follower))
+        object.__setattr__(self, "follower_cones",
+                           check_cones(self.follower_cones, "follower_cones"))
         if importlib.util.find_spec("casadi") is not None:
             self._check_functions()
         object.__setattr__(self, "_game", self._build_game())
@@ -199,6 +211,9 @@ class Bilevel:
             if attr == "follower_equalities" and expr.numel() and not ca.is_linear(expr, y):
                 raise GameError("follower_equalities must be affine in y for each x (the "
                                 "follower's KKT conditions need it)")
+        for k, fn in enumerate(self.follower_cones):
+            t, v = cone_pair(fn, f"follower_cones[{k}]", x, y)
+            check_affine(ca, t, v, y, f"follower_cones[{k}]", "y")
 
     @staticmethod
     def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any) -> Any:
@@ -241,6 +256,8 @@ class Bilevel:
         follower = PlayerModel(stage_cost=follower_cost,
                                joint_inequalities=column(self.follower_constraints),
                                joint_equalities=column(self.follower_equalities),
+                               follower_cones=tuple(_stage_cone(fn)
+                                                    for fn in self.follower_cones),
                                **bounds(self.follower_bounds))
         return ConvexGame(np.zeros((1, 1)), np.zeros((1, self.n_leader)),
                           np.zeros((1, self.n_follower)), leader, follower, horizon=1)
@@ -306,7 +323,17 @@ class Bilevel:
         parts = [f"n_leader={self.n_leader}", f"n_follower={self.n_follower}"]
         parts += [f.name for f in fields(self)
                   if f.name in _FUNCTIONS[2:] and getattr(self, f.name) is not None]
+        if self.follower_cones:
+            parts.append(f"follower_cones={len(self.follower_cones)}")
         return f"Bilevel({', '.join(parts)})"
+
+
+def _stage_cone(fn: BilevelFunction) -> Any:
+    """A cone ``fn(x, y)`` of a Bilevel as its one-stage game's ``fn(x, u_L, u_F, t)``."""
+    def stage(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
+        return fn(u_leader, u_follower)
+
+    return stage
 
 
 #: Residuals of the one-stage game that say nothing about a static problem: its

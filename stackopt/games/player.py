@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
+from .cones import ConeFunction, check_cones, cone_violation
 from .quadratic import QuadraticCost
 from .validation import as_array, as_matrix, as_vector, check_magnitude, suggest_keywords
 
@@ -45,7 +46,7 @@ ROLES = ("leader", "follower")
 
 
 _CONSTRAINT_ARGS = ("u_lower", "u_upper", "linear_constraints", "inequalities", "equalities",
-                    "joint_inequalities", "joint_equalities")
+                    "joint_inequalities", "joint_equalities", "follower_cones")
 
 
 def constraint_args(constraints: Any, name: str) -> dict[str, Any]:
@@ -311,6 +312,14 @@ class PlayerModel:
         a follower's are parametrized by the leader's control, with the same
         convexity (inequalities) and affinity (equalities) requirement in the
         follower's own controls as ``inequalities`` and ``equalities``.
+    follower_cones : sequence of callable, optional
+        A follower's second-order cones, stage by stage:
+        ``fn(x, u_leader, u_follower, t) -> (t_expr, v)`` meaning
+        :math:`\|v\|_2 \le t_{expr}` at stage ``t``, with ``t_expr`` a scalar
+        and ``v`` a vector, both affine in the follower's own controls and the
+        states (checked by the casadi backend; see :mod:`stackopt.games.cones`).
+        Solved through their conic optimality conditions (the casadi backend
+        only).
     quadratic : QuadraticCost, optional
         Set when the cost is EXACTLY :math:`x^\top Q x + u^\top R u` of the own
         control (terminal :math:`x^\top Q_T x`).  Backends then use its matrices
@@ -346,6 +355,7 @@ class PlayerModel:
     role: str | None = None
     joint_inequalities: JointConstraintFunction | None = None
     joint_equalities: JointConstraintFunction | None = None
+    follower_cones: tuple[ConeFunction, ...] = ()
 
     def __post_init__(self) -> None:
         if self.role is not None and (not isinstance(self.role, str) or self.role not in ROLES):
@@ -360,6 +370,8 @@ class PlayerModel:
             fn = getattr(self, attr)
             if fn is not None and not callable(fn):
                 raise GameError(f"{who}{attr} must be callable or None, got {type(fn).__name__}")
+        object.__setattr__(self, "follower_cones",
+                           check_cones(self.follower_cones, f"{who}follower_cones"))
         lo = _bound_vector(self.u_lower, f"{who}u_lower", -1.0)
         hi = _bound_vector(self.u_upper, f"{who}u_upper", +1.0)
         object.__setattr__(self, "u_lower", lo)
@@ -426,7 +438,8 @@ class PlayerModel:
                 "linear_constraints": self.linear_constraints,
                 "inequalities": self.inequalities, "equalities": self.equalities,
                 "joint_inequalities": self.joint_inequalities,
-                "joint_equalities": self.joint_equalities}
+                "joint_equalities": self.joint_equalities,
+                "follower_cones": self.follower_cones}
 
     # -- structure -----------------------------------------------------------
 
@@ -485,7 +498,7 @@ class PlayerModel:
     def has_inequalities(self) -> bool:
         """Whether the model has any inequality (finite bound, inequality row, callable ``g``)."""
         return (self.has_bounds or self.inequalities is not None
-                or self.joint_inequalities is not None
+                or self.joint_inequalities is not None or bool(self.follower_cones)
                 or any(not c.equality for c in self.linear_constraints))
 
     @property
@@ -507,8 +520,9 @@ class PlayerModel:
     @property
     def has_only_linear_constraints(self) -> bool:
         """Whether every constraint is a bound or a :class:`LinearConstraint` (no callables)."""
-        return all(fn is None for fn in (self.inequalities, self.equalities,
-                                         self.joint_inequalities, self.joint_equalities))
+        return not self.follower_cones and all(
+            fn is None for fn in (self.inequalities, self.equalities,
+                                  self.joint_inequalities, self.joint_equalities))
 
     def validate(self, name: str, n: int, m: int, role: str | None = None) -> None:
         """Check shapes against the game (state ``n``, own control ``m``) and the role.
@@ -625,7 +639,8 @@ class PlayerModel:
         for con in self.linear_constraints:
             r = con.residual(x, u_own, time_offset)
             worst = max(worst, float(np.max(np.abs(r) if con.equality else r, initial=0.0)))
-        joint = self.joint_inequalities is not None or self.joint_equalities is not None
+        joint = (self.joint_inequalities is not None or self.joint_equalities is not None
+                 or bool(self.follower_cones))
         if self.inequalities is None and self.equalities is None and not joint:
             return worst
         if joint and (u_leader is None or u_follower is None):
@@ -649,6 +664,18 @@ class PlayerModel:
                     worst = max(worst, worst_of(self.joint_inequalities, both, False))
                 if self.joint_equalities is not None:
                     worst = max(worst, worst_of(self.joint_equalities, both, True))
+                worst = max(worst, self._cone_violation(both))
+        return worst
+
+    def _cone_violation(self, args: tuple[Any, ...]) -> float:
+        r"""The worst :math:`\max(\|v\|_2 - t, 0)` of ``follower_cones`` at one stage."""
+        import casadi as ca
+
+        worst = 0.0
+        for fn in self.follower_cones:
+            t, v = fn(*args)
+            v = ca.vertcat(*v) if isinstance(v, (list, tuple)) else v
+            worst = max(worst, cone_violation(float(ca.DM(t)), np.asarray(ca.DM(v))))
         return worst
 
 

@@ -96,6 +96,7 @@ from ...result import SolverStats, Status
 from ...strategy import Strategy, warn
 from ..base import IterationLog
 from .checks import exact_convexity
+from .cones import cone_complementarity, conic_pieces
 from .nash import NashResponse
 from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
 from .solver import (
@@ -200,6 +201,8 @@ class FollowersProblem:
 
     #: each follower's number of inequality rows (over the horizon), in order
     _lam_sizes: list[int]
+    #: the rows mu0 t + mu'v <= eps of the followers' cones (casadi.cones; none by default)
+    cone_comp = slice(0, 0)
 
     def __init__(self, game: Any, follower_bounds: Any, solver_options: dict[str, Any]
                  ) -> None:
@@ -334,14 +337,16 @@ class FollowersProblem:
         xs, UF = sym.xs, sym.UF
         leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF)
         k = len(systems)
+        cones = conic_pieces(ca, game, systems)
         self.layout = Layout({"X": (n, T), "UL": (mL, T),
                               **{f"U{j}": (m, T) for j, m in enumerate(game.m_followers)},
                               **{f"P{j}": (n, T) for j in range(k)},
                               **{f"LAM{j}": (fs.ng, T) for j, fs in enumerate(systems)},
-                              **{f"NU{j}": (fs.nh, T) for j, fs in enumerate(systems)}})
+                              **{f"NU{j}": (fs.nh, T) for j, fs in enumerate(systems)},
+                              **cones.layout})
         w = ca.vertcat(ca.vec(X), ca.vec(UL), *[ca.vec(U) for U in Us],
                        *[ca.vec(fs.P) for fs in systems], *[ca.vec(fs.LAM) for fs in systems],
-                       *[ca.vec(fs.NU) for fs in systems])
+                       *[ca.vec(fs.NU) for fs in systems], *cones.duals)
         equalities = ca.vertcat(ca.vec(systems[0].dyn), *[fs.grad for fs in systems],
                                 *[ca.vec(fs.h) for fs in systems])
         lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
@@ -350,10 +355,12 @@ class FollowersProblem:
         slices = self.layout.slices()
         self._assemble(ca, game, w, ca.vertcat(sym.x0, sym.parameters(ca)), leader_cost,
                        equalities, [ca.vec(fs.g) for fs in systems],
-                       [ca.vec(fs.LAM * fs.g) for fs in systems], [ca.vec(GL)], [ca.vec(HL)],
+                       [ca.vec(fs.LAM * fs.g) for fs in systems],
+                       [ca.vec(GL), *cones.rows], [ca.vec(HL)],
                        # a plain quadratic leader's weights are validated PSD: no dense check
                        lbx, ubx, plain_quadratic(game.leader), solver_options, systems,
                        slice(slices["LAM0"].start, slices[f"LAM{k - 1}"].stop))
+        cones.place(self)
         self.parametric = any(flags)
         self._weights = flags
         self._convexity = [fs.convexity for fs in systems]
@@ -512,13 +519,14 @@ class FollowersProblem:
         """
         w = np.zeros(self.nw) if w0 is None else w0
         lam_g, lam_x = np.zeros(self.ncon), np.zeros(self.nw)
-        lbg = self.lbg.copy()
+        lbg, ubg = self.lbg.copy(), self.ubg.copy()
         out = Homotopy(w, lam_g, lam_x)
         for k, eps in enumerate(schedule if self.mpcc else (0.0,)):
             lbg[self.comp] = -eps
+            ubg[self.cone_comp] = eps  # the cones' mu0 t + mu'v <= eps (casadi.cones)
             solver = self.solver if k == 0 or self.warm_solver is None else self.warm_solver
             step = run_solver(solver, f"the leader problem (eps={eps:g})", x0=w, p=pval,
-                              lbx=self.lbx, ubx=self.ubx, lbg=lbg, ubg=self.ubg,
+                              lbx=self.lbx, ubx=self.ubx, lbg=lbg, ubg=ubg,
                               lam_x0=lam_x, lam_g0=lam_g)
             stats = solver.stats()
             step_raw = str(stats.get("return_status", "unknown"))
@@ -641,9 +649,13 @@ class FollowersProblem:
             self._lagrangian = ca.Function(
                 "followers_leader_lagrangian", [w_, p, lam_g_, lam_x_],
                 [ca.gradient(f, w_), ca.mtimes(ca.jacobian(g, w_).T, lam_g_), lam_x_])
-        return leader_kkt_residuals(self._lagrangian, self.constraints, w, pval, lam_g,
-                                    lam_x, self.lbg, self.ubg, self.lbx, self.ubx, self.comp,
-                                    self.rows, self.mus)
+        residuals = leader_kkt_residuals(self._lagrangian, self.constraints, w, pval, lam_g,
+                                         lam_x, self.lbg, self.ubg, self.lbx, self.ubx,
+                                         self.comp, self.rows, self.mus)
+        if self.cone_comp.stop > self.cone_comp.start:
+            residuals["belief_complementarity"] = max(
+                residuals["belief_complementarity"], cone_complementarity(self, w, pval))
+        return residuals
 
     def check_convexity(self, w: FloatArray, pval: FloatArray) -> None:
         """Each non-quadratic follower's convexity in its own controls around ``w``.

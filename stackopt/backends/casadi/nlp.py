@@ -24,6 +24,7 @@ from ...games.nonlinear import NonlinearGame, as_nonlinear
 from ...games.player import PlayerModel
 from ...symbolic import call_on_symbols, column, next_state, scalar
 from .checks import Convexity, SecondOrder, exact_convexity
+from .cones import ConeBlock, cone_block
 from .solver import FloatArray, array_key
 
 #: The games whose open-loop problem this backend builds (others are converted).
@@ -146,6 +147,7 @@ class FollowerSystem:
     ahead: Any = None  # (n, T): f_t(x_t, u^L_t, u^F_t)
     convexity: Convexity | None = None
     second_order: SecondOrder | None = None
+    cones: ConeBlock | None = None  # its second-order cones and their duals
 
     @property
     def ng(self) -> int:
@@ -176,6 +178,8 @@ class FollowerSystem:
             terms.append(ca.gradient(ca.dot(self.LAM, self.g), v))
         if self.nh:
             terms.append(ca.gradient(ca.dot(self.NU, self.h), v))
+        if self.cones is not None:
+            terms.append(ca.gradient(self.cones.lagrangian(ca), v))
         return terms
 
 
@@ -295,9 +299,12 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
         lag += ca.dot(LAM, g)
     if nh:
         lag += ca.dot(NU, h)
+    cones = cone_block(ca, model, name, xs, UL, UF, game.time_offset)
+    if cones is not None:
+        lag += cones.lagrangian(ca)
     variables = ca.vertcat(ca.vec(UF), ca.vec(X))
     grad = ca.gradient(lag, variables)
-    system = FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn, variables, ahead)
+    system = FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn, variables, ahead, cones=cones)
     if isinstance(game, NonlinearGame) or not (hessians or exact_convexity(model)):
         # a follower whose convexity is not certified (nonlinear dynamics, or a general
         # model with check_convexity=False) is graded on its second-order conditions
@@ -382,6 +389,7 @@ def bounds_only(model: Any) -> bool:
     """Whether a general game's player is quadratic (paper's form) with constant bounds only."""
     return (model.quadratic is not None and model.quadratic.is_plain
             and not model.bounds_vary and not model.linear_constraints
+            and not model.follower_cones
             and model.inequalities is None and model.equalities is None
             and model.joint_inequalities is None and model.joint_equalities is None)
 

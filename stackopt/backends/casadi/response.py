@@ -54,6 +54,7 @@ from ...residuals import of_cost
 from ...result import Status
 from ...strategy import Responder
 from .checks import exact_convexity
+from .conic_response import ConicResponse
 from .followers import FollowersProblem
 from .nlp import (
     Layout,
@@ -320,6 +321,10 @@ class FollowerResponses:
         status : Status
         """
         follower = game.check_belief(follower, "follower")
+        if follower.follower_cones:
+            raise GameError("the follower's NLP at a fixed plan (and the sensitivities) does "
+                            "not take follower_cones: its response is a conic program "
+                            "(follower_response)")
         x0v = game.check_x0(x0)
         T, mL, mF = game.horizon, game.m_leader, game.m_follower
         uL = np.asarray(u_leader, dtype=float)
@@ -403,6 +408,9 @@ class FollowerResponses:
         if getattr(game, "has_follower_sequence", False):
             return self._followers_response(game, u_leader, x0, follower, check_convexity,
                                             solver_options)
+        model = game.check_belief(follower, "follower")
+        if model.follower_cones:
+            return self._conic_response(game, u_leader, x0, model)
         uF, status, report = self._response_once(game, u_leader, x0, follower,
                                                  check_convexity, solver_options, initial_guess)
         escapes = 0
@@ -420,6 +428,24 @@ class FollowerResponses:
                 break
             uF, status, report = min(ok, key=lambda r: float(r[2]["cost"]))
         report["escapes"] = escapes
+        return uF, status, report
+
+    def _conic_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
+                        model: PlayerModel) -> tuple[FloatArray, Status, dict[str, Any]]:
+        """:meth:`follower_response` of a follower with cones: its conic program by Clarabel.
+
+        :class:`~stackopt.backends.casadi.conic_response.ConicResponse`, built
+        once per game and model (kept with the leaders' NLPs).
+        """
+        T, mL = game.horizon, game.m_leader
+        uL = np.asarray(u_leader, dtype=float)
+        if uL.shape != (T, mL) or not np.all(np.isfinite(uL)):
+            raise GameError(f"u_leader must be a finite array of shape ({T}, {mL}), got "
+                            f"shape {uL.shape}")
+        key = ("conic_response", game_key(game, model), model_key(model, False))
+        prob, cached = self._leader_cache.get_or_build(key, lambda: ConicResponse(game, model))
+        uF, status, report = prob.respond(game.check_x0(x0), uL)
+        report["cached"] = cached
         return uF, status, report
 
     def _response_once(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,

@@ -225,6 +225,7 @@ def model_key(model: PlayerModel, parametric: bool) -> tuple[Any, ...]:
                  for c in model.linear_constraints)
     callables = tuple(None if fn is None else id(fn) for fn in (
         model.inequalities, model.equalities, model.joint_inequalities, model.joint_equalities))
+    callables += tuple(id(fn) for fn in model.follower_cones)
     if model.quadratic is not None:
         cost: tuple[Any, ...] = ("quadratic", model.role)
         if not parametric:

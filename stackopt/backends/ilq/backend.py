@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ...cache import LRUCache
 from ...exceptions import GameError
+from ...games.cones import cone_refusal
 from ...games.convex import ConvexGame
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame, as_nonlinear, to_nonlinear
@@ -144,7 +145,15 @@ class ILQBackend:
         -------
         bool
         """
-        return info == FEEDBACK and isinstance(game, (LQGame, ConvexGame, NonlinearGame))
+        return (info == FEEDBACK and isinstance(game, (LQGame, ConvexGame, NonlinearGame))
+                and self.refusal(game, info) is None)
+
+    def refusal(self, game: Any, info: str) -> str | None:
+        """Why ``game`` is refused for its cones (None: no cones, or not this backend's game)."""
+        if not isinstance(game, (ConvexGame, NonlinearGame)):
+            return None
+        return cone_refusal(game, "ilq", "approximates each stage by an LQ game with "
+                                         "linear constraints")
 
     def problem(self, source: Any, game: StackedGame,
                 models: tuple[PlayerModel, ...]) -> Problem:

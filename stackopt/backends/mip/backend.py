@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike
 
 from ...exceptions import GameError
 from ...games.bilevel import Bilevel
+from ...games.cones import cone_refusal
 from ...games.convex import ConvexGame, as_convex
 from ...games.lqgame import LQGame
 from ...games.player import PlayerModel
@@ -150,6 +151,11 @@ class GlobalBackend:
             return f"the global backend solves open-loop games, not info={info!r}"
         if not isinstance(game, (LQGame, ConvexGame, Bilevel)):
             return f"the global backend does not take a {type(game).__name__}"
+        cones = cone_refusal(game, "global", "reformulates an LP or convex-QP follower's "
+                                             "complementarity exactly (SOS1), and a cone's "
+                                             "is not of that kind")
+        if cones is not None:
+            return cones
         if getattr(game, "has_follower_sequence", False):
             if lq_followers_game(game) is None:
                 return "several followers only where their problem is exactly LQ"

@@ -102,6 +102,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ...exceptions import GameError
 from ...games.bilevel import Bilevel
+from ...games.cones import cone_refusal
 from ...games.convex import ConvexGame, as_convex
 from ...games.lqgame import LQGame
 from ...games.player import PlayerModel
@@ -557,7 +558,7 @@ class QPBackend:
         (``is_lq``: solved as its ``to_lq()``); other general games with
         several followers are not (yet).
         """
-        if info != OPEN_LOOP:
+        if info != OPEN_LOOP or self._cones(game) is not None:
             return False
         if isinstance(game, Bilevel):
             return self._bilevel_structure(game) is not None
@@ -590,11 +591,19 @@ class QPBackend:
                                          if importlib.util.find_spec("casadi") else None)
         return self._structures[problem]
 
+    @staticmethod
+    def _cones(game: Any) -> str | None:
+        return cone_refusal(game, "qp", "substitutes the follower's affine best response, "
+                                        "which a cone's does not have")
+
     #: A Bilevel problem is planned here as one QP, not as its one-stage game.
     plans_bilevel = True
 
     def refusal(self, game: Any, info: str) -> str | None:
-        """Why a Bilevel problem is refused (None for other games: the info and kind say it)."""
+        """Why a Bilevel problem or a game with cones is refused (None: info and kind say it)."""
+        cones = self._cones(game)
+        if cones is not None:
+            return cones
         if not isinstance(game, Bilevel) or self.accepts(game, info):
             return None
         from . import bilevel as qp_bilevel
