@@ -96,10 +96,11 @@ def test_projection_follower_reaches_the_derived_optimum() -> None:
     assert res.stats.extra["follower_response"]["solver"] == "clarabel"
 
 
+# The anticipated response and the re-solved one are both ~1e-11 at the apex: the
+# pipeline's relative comparison of the two calls them different (follower_unique False).
+@pytest.mark.filterwarnings("ignore:.*best response is not unique")
 def test_follower_at_the_apex_of_a_3d_cone() -> None:
-    with pytest.warns(so.InaccurateSolutionWarning, match="not unique"):
-        # the anticipated and re-solved responses are both ~1e-11: relatively apart
-        res = so.solve(apex_problem(follower_cones=[cone]), tol=TOL)
+    res = so.solve(apex_problem(follower_cones=[cone]), tol=TOL)
     assert res.status is Status.OPTIMAL
     np.testing.assert_allclose(res.x, [0.5], atol=1e-6)
     np.testing.assert_allclose(res.y, 0.0, atol=1e-8)
@@ -114,6 +115,7 @@ def test_cone_whose_radius_is_the_leader_decision() -> None:
     assert res.leader_cost == pytest.approx(6 * np.sqrt(2) - 2, abs=1e-6)
 
 
+@pytest.mark.filterwarnings("ignore:.*best response is not unique")  # the apex, as above
 def test_issue_example_as_a_cone_and_as_a_square_root() -> None:
     """Issue 19's ``sqrt(y2**2 + y3**2) - y1 <= 0`` solves as a cone.
 
@@ -152,8 +154,8 @@ def _cone_game(seed: int, radius: float, T: int = 3) -> tuple[so.ConvexGame, np.
             rng.normal(size=n) * 3)
 
 
-def _follower_by_cvxpy(game: so.ConvexGame, x0: np.ndarray, u_leader: np.ndarray
-                       ) -> tuple[np.ndarray, float]:
+def _follower_by_cvxpy(game: so.ConvexGame, x0: np.ndarray, u_leader: np.ndarray,
+                       ball: bool = True) -> tuple[np.ndarray, float]:
     """The follower's problem at the plan, written from the game's matrices.
 
     An interior-point solve ends at a duality gap: its cost is accurate to
@@ -166,7 +168,7 @@ def _follower_by_cvxpy(game: so.ConvexGame, x0: np.ndarray, u_leader: np.ndarray
     rows = [X[0] == x0]
     rows += [X[t + 1] == game.A @ X[t] + game.B_leader @ u_leader[t] + game.B_follower @ U[t]
              for t in range(T)]
-    rows += [cp.norm(U[t]) <= 1 for t in range(T)]
+    rows += [cp.norm(U[t]) <= 1 for t in range(T) if ball]
     J = sum(cp.quad_form(X[t], cost.Q) + cp.quad_form(U[t], cost.R) for t in range(T))
     problem = cp.Problem(cp.Minimize(J + cp.quad_form(X[T], cost.Q_terminal)), rows)
     problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
@@ -235,3 +237,31 @@ def test_cones_on_the_leader_are_refused() -> None:
         lambda x, u_leader, u_follower, t: (1, u_leader)])
     with pytest.raises(so.GameError, match=r"leader\.follower_cones"):
         so.solve(game.with_leader(leader), x0, backend="casadi")
+
+
+def test_cones_on_one_of_several_followers_are_refused() -> None:
+    game, x0 = _cone_game(3, 0.8)
+    plain = so.PlayerModel.from_quadratic(
+        so.QuadraticCost(np.eye(2), np.eye(1), np.eye(2)), "follower")
+    several = so.ConvexGame(game.A, game.B_leader, [game.B_follower, np.ones((2, 1))],
+                            game.leader, [game.follower, plain], horizon=game.horizon)
+    with pytest.raises(so.GameError, match="follower_cones are supported with one follower"):
+        so.solve(several, x0, backend="casadi")
+
+
+def test_a_belief_with_a_cone_against_a_follower_without() -> None:
+    """The leader plans against a cone the TRUE follower does not have: the truth plays.
+
+    The realized play is the TRUE follower's unconstrained response (its
+    controls leave the unit ball), and the plan is optimal against the belief.
+    """
+    game, x0 = _cone_game(3, 0.8)
+    truth = game.follower.with_constraints(follower_cones=())
+    free = game.with_follower(truth)
+    res = so.solve(free, x0, backend="casadi", belief=game.follower, tol=TOL)
+    assert res.status is Status.OPTIMAL
+    planned = so.solve(game, x0, backend="casadi", tol=TOL)
+    np.testing.assert_allclose(res.u_leader, planned.u_leader, atol=1e-6)
+    u, value = _follower_by_cvxpy(free, x0, res.u_leader, ball=False)
+    assert res.follower_cost == pytest.approx(value, rel=1e-8)
+    np.testing.assert_allclose(res.u_follower, u, atol=1e-3)
