@@ -23,6 +23,7 @@ cp = pytest.importorskip("cvxpy")
 pytestmark = [pytest.mark.casadi, pytest.mark.qp]
 
 TOL = 1e-6
+INF = float("inf")
 
 
 def cone(x: object, y: object) -> tuple[object, object]:
@@ -115,6 +116,36 @@ def test_cone_whose_radius_is_the_leader_decision() -> None:
     assert res.leader_cost == pytest.approx(6 * np.sqrt(2) - 2, abs=1e-6)
 
 
+def test_a_cone_and_a_bound_together() -> None:
+    r"""The disc problem with the bound :math:`y_1 \le 1/2` (scalar and conic pairs).
+
+    For :math:`x > 1/\sqrt 2` the disc's optimum :math:`\tfrac{x}{\sqrt 2}(1, 1)`
+    violates the bound: :math:`y = (1/2, \sqrt{x^2 - 1/4})` and
+    :math:`F = (x - 3)^2 + 1 + 2\sqrt{x^2 - 1/4}`, stationary where
+    :math:`(3 - x)\sqrt{x^2 - 1/4} = x` (a root in (1.5, 2), found here by
+    bisection; F there is about 5.9, below the other branch's least value
+    :math:`F(1/\sqrt 2) = 7.24`).
+    """
+    def gap(x: float) -> float:
+        return (3 - x) * np.sqrt(x * x - 0.25) - x
+
+    lo, hi = 1.5, 2.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if gap(mid) > 0 else (lo, mid)
+    x = 0.5 * (lo + hi)
+    problem = so.Bilevel(1, 2, lambda x, y: (x[0] - 3) ** 2 + 2 * (y[0] + y[1]),
+                         lambda x, y: -y[0] - y[1],
+                         follower_cones=[lambda x, y: (x[0], y)], leader_bounds=([0], [2]),
+                         follower_bounds=([-INF, -INF], [0.5, INF]))
+    res = so.solve(problem, tol=TOL)
+    assert res.status is Status.OPTIMAL
+    np.testing.assert_allclose(res.x, [x], atol=1e-6)
+    np.testing.assert_allclose(res.y, [0.5, np.sqrt(x * x - 0.25)], atol=1e-6)
+    assert res.leader_cost == pytest.approx((x - 3) ** 2 + 1 + 2 * np.sqrt(x * x - 0.25),
+                                            abs=1e-7)
+
+
 @pytest.mark.filterwarnings("ignore:.*best response is not unique")  # the apex, as above
 def test_issue_example_as_a_cone_and_as_a_square_root() -> None:
     """Issue 19's ``sqrt(y2**2 + y3**2) - y1 <= 0`` solves as a cone.
@@ -176,9 +207,10 @@ def _follower_by_cvxpy(game: so.ConvexGame, x0: np.ndarray, u_leader: np.ndarray
     return np.asarray(U.value), float(problem.value)
 
 
-@pytest.mark.parametrize(("seed", "radius"), [(3, 0.8), (4, 2.0), (5, 3.5)])
-def test_game_follower_with_a_cone_on_its_control(seed: int, radius: float) -> None:
-    game, x0 = _cone_game(seed, radius)
+@pytest.mark.parametrize(("seed", "radius", "T"), [(3, 0.8, 3), (4, 2.0, 3), (5, 3.5, 3),
+                                                   (8, 3.5, 10)])
+def test_game_follower_with_a_cone_on_its_control(seed: int, radius: float, T: int) -> None:
+    game, x0 = _cone_game(seed, radius, T)
     res = so.solve(game, x0, backend="casadi", tol=TOL)
     assert res.status is Status.OPTIMAL
     assert np.all(np.linalg.norm(res.u_follower, axis=1) <= 1 + 1e-9)
