@@ -12,6 +12,8 @@ itself, with :math:`\|w\| \le -s` the apex, otherwise
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -97,15 +99,16 @@ def test_projection_follower_reaches_the_derived_optimum() -> None:
     assert res.stats.extra["follower_response"]["solver"] == "clarabel"
 
 
-# The anticipated response and the re-solved one are both ~1e-11 at the apex: the
-# pipeline's relative comparison of the two calls them different (follower_unique False).
-@pytest.mark.filterwarnings("ignore:.*best response is not unique")
 def test_follower_at_the_apex_of_a_3d_cone() -> None:
-    res = so.solve(apex_problem(follower_cones=[cone]), tol=TOL)
+    with warnings.catch_warnings():
+        # the anticipated response and the re-solved one, both ~1e-11, are one response
+        warnings.simplefilter("error")
+        res = so.solve(apex_problem(follower_cones=[cone]), tol=TOL)
     assert res.status is Status.OPTIMAL
     np.testing.assert_allclose(res.x, [0.5], atol=1e-6)
     np.testing.assert_allclose(res.y, 0.0, atol=1e-8)
     assert res.leader_cost == pytest.approx(0.0, abs=1e-7)
+    assert res.follower_unique is not False
 
 
 def test_cone_whose_radius_is_the_leader_decision() -> None:
@@ -146,7 +149,6 @@ def test_a_cone_and_a_bound_together() -> None:
                                             abs=1e-7)
 
 
-@pytest.mark.filterwarnings("ignore:.*best response is not unique")  # the apex, as above
 def test_issue_example_as_a_cone_and_as_a_square_root() -> None:
     """Issue 19's ``sqrt(y2**2 + y3**2) - y1 <= 0`` solves as a cone.
 

@@ -283,7 +283,9 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
                         break
                     gaps.append(max(gap, 0.0))
                 else:
-                    if relative(ua - uF, ua, uF) > np.sqrt(tol):
+                    # floored at 1, as the play scaling: two responses near 0 (at a
+                    # cone's apex, ~1e-11 and ~1e-10) agree to the solvers' accuracy
+                    if relative(ua - uF, ua, uF, 1.0) > np.sqrt(tol):
                         unique = False
                     x, uF, us, played = xa, ua, anticipated, True
                     residuals.update((key(j, "follower_optimality_gap"), gap)
