@@ -299,3 +299,23 @@ def test_a_belief_with_a_cone_against_a_follower_without() -> None:
     u, value = _follower_by_cvxpy(free, x0, res.u_leader, ball=False)
     assert res.follower_cost == pytest.approx(value, rel=1e-8)
     np.testing.assert_allclose(res.u_follower, u, atol=1e-3)
+
+
+def test_a_plan_at_a_biactive_cone_pair_is_not_graded_optimal() -> None:
+    r"""Both the follower's cone and its dual at the apex: B-stationarity is not tested there.
+
+    :math:`y = \mathrm{proj}_{\mathcal K}(x, 0, 0)` is :math:`(x, 0, 0)` for
+    :math:`x \ge 0` and the apex for :math:`x \le 0`, so :math:`F = x^2 + y_1`
+    is least at :math:`x = 0`, where :math:`y = 0` and the follower's dual
+    :math:`y - (x, 0, 0) = 0` too.  The plan is right, but the pair's conic
+    pieces are not checked: ``optimal_inaccurate``, with a warning saying why.
+    """
+    problem = so.Bilevel(1, 3, lambda x, y: x[0] ** 2 + y[0],
+                         lambda x, y: 0.5 * ((y[0] - x[0]) ** 2 + y[1] ** 2 + y[2] ** 2),
+                         follower_cones=[cone], leader_bounds=([-3], [3]))
+    with pytest.warns(so.InaccurateSolutionWarning, match="status optimal_inaccurate"), \
+            pytest.warns(so.InaccurateSolutionWarning, match=r"cone pairs \[0\] .* at the apex"):
+        res = so.solve(problem, tol=TOL)
+    assert res.status is Status.OPTIMAL_INACCURATE
+    assert res.residuals["leader_mpcc_stationarity"] == 1.0
+    assert abs(res.x[0]) < 1e-5 and res.stats.extra["stationarity"]["kind"] == "cone"

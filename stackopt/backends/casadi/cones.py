@@ -63,6 +63,8 @@ import numpy as np
 from ...exceptions import GameError
 from ...games.player import PlayerModel
 from ...symbolic import check_affine, cone_pair
+from .sensitivity import COMPLEMENTARITY_RATIO
+from .stationarity import BIACTIVE, DEGENERATE
 
 
 @dataclass
@@ -157,6 +159,7 @@ class ConicPieces:
     rows: list[Any] = field(default_factory=list)
     values: list[Any] = field(default_factory=list)  # the stacked (t, v), vectorized
     complementarity: int = 0
+    sizes: tuple[int, ...] = ()  # each cone's 1 + q, at one stage
 
     def place(self, prob: Any) -> None:
         """Mark the complementarity rows of ``prob`` (its ``cone_comp``) and make it an MPCC.
@@ -171,6 +174,7 @@ class ConicPieces:
 
         stop = int(np.flatnonzero(np.isinf(prob.lbg))[-1]) + 1
         prob.cone_comp = slice(stop - self.complementarity, stop)
+        prob.cone_sizes = self.sizes
         prob.mpcc = True
         w, p = prob._nlp["x"], prob._nlp["p"]
         prob.cone_values = ca.Function("follower_cones", [w, p],
@@ -203,6 +207,7 @@ def conic_pieces(ca: Any, game: Any, systems: Any) -> ConicPieces:
         member, comp = cones.pieces(ca)
         pieces.rows += [member, comp]
         pieces.complementarity += int(comp.numel())
+        pieces.sizes = cones.sizes
     return pieces
 
 
@@ -219,4 +224,32 @@ def cone_complementarity(prob: Any, w: Any, pval: Any) -> float:
     return float(np.max(np.abs(g[prob.cone_comp]), initial=0.0)) / scale
 
 
-__all__ = ["ConeBlock", "ConicPieces", "cone_block", "cone_complementarity", "conic_pieces"]
+def biactive_cones(prob: Any, w: Any, pval: Any) -> Any:
+    r"""The cone pairs (index over stages and cones) at which both sides are at the apex.
+
+    There :math:`(t, v) \approx 0` and :math:`(\mu_0, \mu) \approx 0`
+    (norms relative to :math:`\max(1, \cdot)` of all of them, as
+    :func:`~stackopt.backends.casadi.stationarity.linearize` classifies the
+    scalar pairs: both at most ``BIACTIVE``, or both at most ``DEGENERATE``
+    and within ``COMPLEMENTARITY_RATIO`` of each other).  The tangent cone
+    of the SOC complementarity set there is the union of :math:`\{0\}
+    \times \mathcal K`, :math:`\mathcal K \times \{0\}` and the opposite
+    rays of the boundary: infinitely many pieces, not tested here.
+    """
+    s, mu = (np.asarray(v, dtype=float).ravel() for v in prob.cone_values(w, pval))
+    norms = []
+    at = 0
+    while at < s.size:
+        for q in prob.cone_sizes:
+            norms.append((np.linalg.norm(s[at:at + q]), np.linalg.norm(mu[at:at + q])))
+            at += q
+    primal, dual = np.array(norms, dtype=float).T
+    primal = primal / max(1.0, float(np.max(primal, initial=0.0)))
+    dual = dual / max(1.0, float(np.max(dual, initial=0.0)))
+    big, small = np.maximum(primal, dual), np.minimum(primal, dual)
+    return np.flatnonzero((big <= BIACTIVE) | ((big <= DEGENERATE)
+                                               & (big <= COMPLEMENTARITY_RATIO * small)))
+
+
+__all__ = ["ConeBlock", "ConicPieces", "biactive_cones", "cone_block", "cone_complementarity",
+           "conic_pieces"]

@@ -96,7 +96,7 @@ from ...result import SolverStats, Status
 from ...strategy import Strategy, warn
 from ..base import IterationLog
 from .checks import exact_convexity
-from .cones import cone_complementarity, conic_pieces
+from .cones import biactive_cones, cone_complementarity, conic_pieces
 from .nash import NashResponse
 from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
 from .solver import (
@@ -550,6 +550,10 @@ class FollowersProblem:
             out.status, out.raw, out.solved = map_status(step_raw), step_raw, True
         if self.mpcc and out.solved and map_status(out.raw.split(";")[0]).ok:
             self.escape(pval, out, lbg, tol)
+            cones = (biactive_cones(self, out.w, pval) if self.cone_comp.stop
+                     else np.zeros(0, dtype=int))
+            if cones.size and (out.stationarity is None or out.stationarity.stationary):
+                out.stationarity = Verdict("cone", cones, 1.0, test="bi-active cone pairs")
         return out
 
     def escape(self, pval: FloatArray, out: Homotopy, lbg: FloatArray, tol: float) -> None:

@@ -80,7 +80,9 @@ class Verdict:
     kind : str
         ``"S"``, ``"B"``, ``"C"``, ``"weak"`` or ``"unverified"`` (see the
         module docstring); ``"strict"`` without bi-active pairs (strict
-        complementarity: the NLP's own KKT conditions are the test).
+        complementarity: the NLP's own KKT conditions are the test);
+        ``"cone"`` where a second-order cone pair is bi-active (not tested,
+        :func:`~stackopt.backends.casadi.cones.biactive_cones`: ``descent`` 1).
     biactive : ndarray of int
         The bi-active pairs (indices of the followers' stacked rows).
     descent : float
@@ -118,6 +120,11 @@ class Verdict:
 
     def message(self, backend: str) -> str:
         """The warning of a point that is not proved B-stationary."""
+        if self.kind == "cone":
+            return (f"{backend} backend: the leader's plan is not proved B-stationary: the "
+                    f"follower's cone pairs {self.biactive.tolist()} (stage by stage) have "
+                    f"both (t, v) and its dual at the apex, where the conic pieces are not "
+                    f"tested")
         what = {"C": "only C-stationary", "weak": "only weakly stationary",
                 "unverified": "not proved B-stationary (its branch MILP stopped at "
                               "the time limit)"}[self.kind]
