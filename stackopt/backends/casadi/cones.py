@@ -46,7 +46,9 @@ the Jordan-product equations :math:`\mu_0 t + \mu^\top v = 0,\ \mu_0 v + t
 \mu = 0` imposed exactly, has no interior for IPOPT at any
 :math:`\varepsilon` and was not taken.  The B-stationarity test of the
 scalar pairs (:mod:`~stackopt.backends.casadi.stationarity`) does not
-cover the cone pairs.
+cover the cone pairs: a plan where both sides of a cone pair are at the
+apex (:func:`biactive_cones`, where the Scholtes limit can be only
+C-stationary) is reported not proved B-stationary, and graded so.
 
 The realized follower is never graded by this system: it is re-solved at
 the leader's plan as a conic program by Clarabel
