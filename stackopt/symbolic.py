@@ -87,7 +87,7 @@ def check_affine(ca: Any, t: Any, v: Any, variables: Any, what: str, whose: str)
     """A GameError naming ``what`` when ``t`` or ``v`` is not affine in ``variables``.
 
     Affine: the Jacobian in ``variables`` does not depend on them (exact, on
-    the symbols: :func:`casadi.jacobian` and :func:`casadi.depends_on`).
+    the symbols: ``casadi.jacobian`` and ``casadi.depends_on``).
     """
     for part, expr in (("t", t), ("v", v)):
         jac = ca.jacobian(expr, variables)
