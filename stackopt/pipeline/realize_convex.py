@@ -127,7 +127,15 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
       ``y**2 <= 0``): the solved response is played, and the anticipated
       one's distance to it in the follower's variables graded,
       ``follower_response_error``
-      :math:`\|u^j - u^{j*}\|_\infty / \max(1, \|u^j\|_\infty)`;
+      :math:`\|u^j - u^{j*}\|_\infty / \max(1, \|u^j\|_\infty)`.  With one
+      follower whose solved response is a strict minimum (the responder's
+      ``report["unique"]``: its Lagrangian's Hessian positive definite on its
+      active rows, so on a convex problem its only minimum) there is no
+      second response: the solved one is played, ``follower_unique`` is
+      True, and with the truth as belief the anticipated play's distance is
+      ``follower_response_error`` (a cost within ``tol`` allows
+      :math:`\sqrt{tol}` in the variables, and the leader's cost moves with
+      them);
     - with k >= 2, whose response is their joint solve and not each one's
       own problem: ``follower_optimality_gap`` of the played control against
       ``best`` (infinite if that solve fails);
@@ -295,7 +303,9 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
                         break
                     gaps.append(max(gap, 0.0))
                 else:
-                    if relative(ua - uF, ua, uF) > np.sqrt(tol):
+                    # floored at 1, as the play scaling: two responses near 0 (at a
+                    # cone's apex, ~1e-11 and ~1e-10) agree to the solvers' accuracy
+                    if relative(ua - uF, ua, uF, 1.0) > np.sqrt(tol):
                         unique = False
                     x, uF, us, played = xa, ua, anticipated, True
                     residuals.update((key(j, "follower_optimality_gap"), gap)
