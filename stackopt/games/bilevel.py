@@ -31,9 +31,11 @@ to check the functions on symbols.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
+import inspect
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -69,6 +71,16 @@ GAME_NAMES = {
     "follower's own control": "follower's decision y",
     "the follower's cost in y": "follower_objective in y",
 }
+
+
+#: The leader's functions that may take the follower's multipliers as a third argument.
+PRICED = ("leader_objective", "leader_constraints", "leader_equalities")
+
+#: The groups of the follower's multipliers, the keys of ``duals``: ``"constraints"``
+#: (of ``follower_constraints``, in its rows' order), ``"equalities"`` (of
+#: ``follower_equalities``), ``"lower"`` and ``"upper"`` (of the bounds of ``y``, one
+#: entry per variable of ``y``, 0 where the bound is infinite).
+DUAL_GROUPS = ("constraints", "equalities", "lower", "upper")
 
 
 def rename(message: str) -> str:
@@ -109,6 +121,31 @@ def _bounds(value: Any, name: str, size: int) -> tuple[FloatArray, FloatArray] |
         raise GameError(f"{name}: lower[{i}] = {lo[i]:g} > upper[{i}] = {hi[i]:g}, the bounds "
                         f"admit no point")
     return lo, hi
+
+
+def _arity(fn: Any, attr: str) -> int:
+    """How many arguments ``fn`` takes: 2 ``(x, y)``, or 3 ``(x, y, duals)`` for a leader's.
+
+    Raises
+    ------
+    GameError
+        Naming ``attr`` when ``fn`` cannot be called with 2 (or, a leader's
+        function, 3) positional arguments.
+    """
+    try:
+        signature = inspect.signature(fn)
+    except (TypeError, ValueError):  # a builtin without a signature: called as (x, y)
+        return 2
+    allowed = (2, 3) if attr in PRICED else (2,)
+    for count in allowed:
+        try:
+            signature.bind(*range(count))
+        except TypeError:
+            continue
+        return count
+    takes = ("(x, y) or (x, y, duals), duals the follower's multipliers" if attr in PRICED
+             else "(x, y): the follower's own functions do not take multipliers")
+    raise GameError(f"{attr} must take {takes}; got a function of signature {signature}")
 
 
 @suggest_keywords
@@ -177,6 +214,9 @@ class Bilevel:
             if (fn is None and required) or (fn is not None and not callable(fn)):
                 raise GameError(f"{attr} must be callable{'' if required else ' or None'}, "
                                 f"got {type(fn).__name__}")
+        object.__setattr__(self, "_arity", {attr: _arity(getattr(self, attr), attr)
+                                            for attr in _FUNCTIONS
+                                            if getattr(self, attr) is not None})
         object.__setattr__(self, "leader_bounds",
                            _bounds(self.leader_bounds, "leader_bounds", self.n_leader))
         object.__setattr__(self, "follower_bounds",
@@ -191,18 +231,32 @@ class Bilevel:
 
         x = ca.SX.sym("x", self.n_leader)
         y = ca.SX.sym("y", self.n_follower)
-        for attr in _FUNCTIONS:
+        sizes: dict[str, int] = {}
+        # the follower's functions first: its rows size the duals a leader function takes
+        for attr in sorted(_FUNCTIONS, key=lambda a: a.startswith("leader")):
             fn = getattr(self, attr)
             if fn is None:
                 continue
-            expr = self._symbolic(ca, attr, fn, x, y)
+            priced = self.__dict__["_arity"][attr] == 3
+            duals = self._dual_symbols(ca, sizes) if priced else None
+            expr = self._symbolic(ca, attr, fn, x, y, duals)
+            sizes[attr] = int(expr.numel())
             if attr == "follower_equalities" and expr.numel() and not ca.is_linear(expr, y):
                 raise GameError("follower_equalities must be affine in y for each x (the "
                                 "follower's KKT conditions need it)")
+        object.__setattr__(self, "_sizes", sizes)
+
+    def _dual_symbols(self, ca: Any, sizes: dict[str, int]) -> Duals:
+        """Symbols of the follower's multipliers in the groups of :data:`DUAL_GROUPS`."""
+        return Duals(constraints=ca.SX.sym("lam", sizes.get("follower_constraints", 0)),
+                     equalities=ca.SX.sym("nu", sizes.get("follower_equalities", 0)),
+                     lower=ca.SX.sym("mu_lower", self.n_follower),
+                     upper=ca.SX.sym("mu_upper", self.n_follower))
 
     @staticmethod
-    def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any) -> Any:
-        value = call_on_symbols(fn, attr, x, y)
+    def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any,
+                  duals: dict[str, Any] | None = None) -> Any:
+        value = call_on_symbols(fn, attr, x, y, *(() if duals is None else (duals,)))
         if isinstance(value, (list, tuple)):
             try:
                 value = ca.vertcat(*value)
@@ -216,31 +270,33 @@ class Bilevel:
     # -- the one-stage game ------------------------------------------------------
 
     def _build_game(self) -> ConvexGame:
-        def column(fn: BilevelFunction | None) -> Any:
+        pricing = self.pricing
+
+        def column(fn: BilevelFunction | None, attr: str) -> Any:
             if fn is None:
                 return None
+            if pricing is not None and self.__dict__["_arity"][attr] == 3:
+                return PricedFunction(fn, attr, pricing)
 
             def stage(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
-                value = fn(u_leader, u_follower)
-                if isinstance(value, (list, tuple)):
-                    import casadi as ca
-
-                    return ca.vertcat(*value)
-                return value
+                return _stacked(fn(u_leader, u_follower))
 
             return stage
 
         def bounds(pair: Any) -> dict[str, Any]:
             return {} if pair is None else {"u_lower": pair[0], "u_upper": pair[1]}
 
-        leader_cost, follower_cost = column(self.leader_objective), column(self.follower_objective)
-        leader = PlayerModel(stage_cost=leader_cost,
-                             joint_inequalities=column(self.leader_constraints),
-                             joint_equalities=column(self.leader_equalities),
+        leader = PlayerModel(stage_cost=column(self.leader_objective, "leader_objective"),
+                             joint_inequalities=column(self.leader_constraints,
+                                                       "leader_constraints"),
+                             joint_equalities=column(self.leader_equalities,
+                                                     "leader_equalities"),
                              **bounds(self.leader_bounds))
-        follower = PlayerModel(stage_cost=follower_cost,
-                               joint_inequalities=column(self.follower_constraints),
-                               joint_equalities=column(self.follower_equalities),
+        follower = PlayerModel(stage_cost=column(self.follower_objective, "follower_objective"),
+                               joint_inequalities=column(self.follower_constraints,
+                                                         "follower_constraints"),
+                               joint_equalities=column(self.follower_equalities,
+                                                       "follower_equalities"),
                                **bounds(self.follower_bounds))
         return ConvexGame(np.zeros((1, 1)), np.zeros((1, self.n_leader)),
                           np.zeros((1, self.n_follower)), leader, follower, horizon=1)
@@ -265,6 +321,21 @@ class Bilevel:
             runs (e.g. a follower objective not convex in ``y``).
         """
         return run_game_check(self)
+
+    @property
+    def pricing(self) -> Pricing | None:
+        """The follower's multipliers the leader's functions take (None: they take none).
+
+        Set when ``leader_objective``, ``leader_constraints`` or
+        ``leader_equalities`` takes a third argument (:class:`Pricing`).
+        """
+        arity = self.__dict__["_arity"]
+        if not any(arity.get(attr) == 3 for attr in PRICED):
+            return None
+        if "_sizes" not in self.__dict__:
+            raise GameError("a leader function of the follower's multipliers (duals) needs "
+                            "casadi (pip install stackopt[casadi])")
+        return Pricing(self)
 
     @property
     def game(self) -> ConvexGame:
@@ -307,6 +378,160 @@ class Bilevel:
         parts += [f.name for f in fields(self)
                   if f.name in _FUNCTIONS[2:] and getattr(self, f.name) is not None]
         return f"Bilevel({', '.join(parts)})"
+
+
+def _stacked(value: Any) -> Any:
+    """A function's value, a list of expressions stacked into one column."""
+    if isinstance(value, (list, tuple)):
+        import casadi as ca
+
+        return ca.vertcat(*value)
+    return value
+
+
+class Duals(dict[str, Any]):
+    """The ``duals`` a leader function receives: the follower's multipliers by group.
+
+    A dict of :data:`DUAL_GROUPS`, whose missing key names the groups.
+    """
+
+    def __missing__(self, key: str) -> Any:
+        raise KeyError(f"duals has no group {key!r}; its groups: {', '.join(DUAL_GROUPS)}")
+
+
+@dataclass(frozen=True, eq=False)
+class Pricing:
+    r"""The follower's multipliers in the leader's problem: their groups and their check.
+
+    The follower's Lagrangian, with the multipliers of each group of
+    :data:`DUAL_GROUPS`,
+
+    .. math::
+
+        \mathcal L(y; x) = f(x, y) + \lambda^\top g(x, y) + \nu^\top h(x, y)
+        + \underline\mu^\top (\underline y - y) + \overline\mu^\top (y - \overline y),
+
+    so :math:`\lambda, \underline\mu, \overline\mu \ge 0` (the multipliers of
+    rows :math:`\le 0`) and :math:`\nu` free.  The multiplier of an equality
+    :math:`h_i = 0` is the derivative of the follower's optimal value in the
+    row's constant: a balance written ``demand - supply = 0`` has the market
+    price as its multiplier (written ``supply - demand``, its negative).
+    """
+
+    problem: Bilevel
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        """The number of multipliers in each group."""
+        traced = self.problem.__dict__["_sizes"]
+        n = self.problem.n_follower
+        return {"constraints": traced.get("follower_constraints", 0),
+                "equalities": traced.get("follower_equalities", 0), "lower": n, "upper": n}
+
+    def named(self, constraints: Any, equalities: Any, lower: Any, upper: Any
+              ) -> dict[str, Any]:
+        """The ``duals`` mapping of :data:`DUAL_GROUPS` (symbols, or numbers)."""
+        return Duals(constraints=constraints, equalities=equalities, lower=lower, upper=upper)
+
+    def numeric(self, duals: dict[str, Any]) -> dict[str, FloatArray]:
+        """``duals`` as read-only float vectors of the groups' sizes."""
+        out = {}
+        for key, size in self.sizes.items():
+            value = np.asarray(duals[key], dtype=float).reshape(-1)
+            if value.size != size:
+                raise GameError(f"duals[{key!r}] has {value.size} entries, expected {size}")
+            value.flags.writeable = False
+            out[key] = value
+        return out
+
+    def bind(self, model: PlayerModel, duals: dict[str, Any]) -> PlayerModel:
+        """The leader's model with its functions of the multipliers at ``duals``.
+
+        ``duals`` are symbols (a backend's formulation) or numbers (the
+        realized play: converted to ``casadi.DM``, as the model's evaluations
+        pass the play).
+        """
+        if isinstance(next(iter(duals.values())), np.ndarray):
+            import casadi as ca
+
+            duals = Duals({key: ca.DM(value) for key, value in duals.items()})
+        bound = {attr: functools.partial(fn, duals=duals)
+                 for attr in ("stage_cost", "joint_inequalities", "joint_equalities")
+                 if isinstance(fn := getattr(model, attr), PricedFunction)}
+        return replace(model, **bound)
+
+    def bind_game(self, game: ConvexGame, duals: dict[str, Any]) -> ConvexGame:
+        """:attr:`Bilevel.game <stackopt.Bilevel.game>` with its leader bound at ``duals``."""
+        return replace(game, leader=self.bind(game.leader, duals))
+
+    def kkt_terms(self, x: FloatArray, y: FloatArray
+                  ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        r"""The follower's :math:`\nabla_y f`, :math:`J_y g`, :math:`J_y h` and :math:`g` at (x, y).
+
+        What its KKT conditions with given multipliers are made of
+        (:func:`stackopt.pipeline.priced.dual_feasibility`).
+        """
+        import casadi as ca
+
+        out = self._terms()(ca.DM(x), ca.DM(y))
+        grad, jac_g, jac_h, g = (np.asarray(v, dtype=float) for v in out)
+        return grad.ravel(), jac_g.reshape(-1, y.size), jac_h.reshape(-1, y.size), g.ravel()
+
+    def _terms(self) -> Any:
+        """The follower's gradient, its rows' Jacobians and ``g`` as a function of (x, y)."""
+        cached = self.problem.__dict__.get("_dual_terms")
+        if cached is not None:
+            return cached
+        import casadi as ca
+
+        problem = self.problem
+        x = ca.SX.sym("x", problem.n_leader)
+        y = ca.SX.sym("y", problem.n_follower)
+
+        def rows(attr: str) -> Any:
+            fn = getattr(problem, attr)
+            return (ca.SX(0, 1) if fn is None
+                    else problem._symbolic(ca, attr, fn, x, y))
+
+        f = problem._symbolic(ca, "follower_objective", problem.follower_objective, x, y)
+        g, h = rows("follower_constraints"), rows("follower_equalities")
+        terms = ca.Function("follower_kkt_terms", [x, y],
+                            [ca.gradient(f, y), ca.jacobian(g, y), ca.jacobian(h, y), g])
+        object.__setattr__(problem, "_dual_terms", terms)
+        return terms
+
+
+@dataclass(frozen=True, eq=False)
+class PricedFunction:
+    """A leader function of the follower's multipliers, as a stage function of the game.
+
+    ``fn(x, y, duals)`` is called with the ``duals`` keyword a backend
+    passes (:meth:`Pricing.bind`); without it the leader's problem cannot be
+    written, and the call names the function.
+    """
+
+    fn: Callable[..., Any]
+    name: str
+    pricing: Pricing
+
+    def __call__(self, x: Any, u_leader: Any, u_follower: Any, t: int,
+                 duals: dict[str, Any] | None = None) -> Any:
+        """The function's value at the stage's controls, with the follower's ``duals``."""
+        if duals is None:
+            raise GameError(f"{self.name} takes the follower's multipliers (duals): only "
+                            f"backend='casadi' or 'global' writes them into the leader's "
+                            f"problem")
+        return _stacked(self.fn(u_leader, u_follower, duals))
+
+
+def pricing_of(game: Any) -> Pricing | None:
+    """The :class:`Pricing` of a game whose leader's functions take the follower's duals."""
+    leader = getattr(game, "leader", None)
+    for attr in ("stage_cost", "joint_inequalities", "joint_equalities"):
+        fn = getattr(leader, attr, None)
+        if isinstance(fn, PricedFunction):
+            return fn.pricing
+    return None
 
 
 #: Residuals of the one-stage game that say nothing about a static problem: its
@@ -355,6 +580,13 @@ class BilevelResult(Outcome):
     certified : bool or None
         ``certify=True`` only: whether the answer is proved globally optimal
         (see ``stackopt.Result.certified``).
+    follower_duals : dict of str to ndarray, or None
+        The follower's multipliers at ``(x, y)`` by group (:data:`DUAL_GROUPS`,
+        the signs of :class:`Pricing`) when the leader's functions take them
+        (None otherwise): the ones the leader planned with, checked to be
+        KKT multipliers of the follower's problem at the realized play
+        (``follower_dual_feasibility``).  Where they are not unique, the
+        leader's choice among them (the optimistic convention).
     problem : Problem or None
         What it was solved from (set by :func:`stackopt.solve`).
 
@@ -380,6 +612,7 @@ class BilevelResult(Outcome):
     planned_leader_cost: float = float("nan")
     lower_bound: float = float("nan")
     certified: bool | None = None
+    follower_duals: dict[str, FloatArray] | None = None
     problem: Problem | None = None
 
     @property
@@ -400,7 +633,7 @@ class BilevelResult(Outcome):
         dict
             ``status``, ``success``, ``message``, ``x``, ``y``, both objectives,
             the residuals, ``tol``, the follower's uniqueness and
-            optimality, ``lower_bound``, ``certified`` and ``stats`` (its
+            optimality, ``lower_bound``, ``certified``, ``follower_duals`` and ``stats`` (its
             JSON-serializable ``extra`` entries only).
         """
         return jsonable({
@@ -411,7 +644,7 @@ class BilevelResult(Outcome):
             "follower_unique": self.follower_unique,
             "follower_optimality": self.follower_optimality,
             "lower_bound": self.lower_bound, "certified": self.certified,
-            "stats": stats_dict(self.stats)})
+            "follower_duals": self.follower_duals, "stats": stats_dict(self.stats)})
 
     def summary(self) -> str:
         """A short report: status, the decisions, both objectives and the residuals."""
@@ -424,6 +657,9 @@ class BilevelResult(Outcome):
                  f"  f (follower)    {self.follower_cost:.10g}"]
         if np.isfinite(self.lower_bound):
             lines.append(f"  lower bound     {self.lower_bound:.10g} (proved, F)")
+        if self.follower_duals is not None:
+            lines += [f"  dual {key:<11} {_short(value)}"
+                      for key, value in self.follower_duals.items() if value.size]
         if self.certified is not None:
             verdict = "global optimum" if self.certified else "NOT global"
             lines.append(f"  certified       {verdict}")
@@ -455,7 +691,17 @@ def bilevel_result(result: Result) -> BilevelResult:
         stats=result.stats, tol=result.tol, follower_unique=result.follower_unique,
         follower_optimality=result.follower_optimality,
         planned_leader_cost=result.planned_leader_cost, lower_bound=result.lower_bound,
-        certified=result.certified, problem=result.problem)
+        certified=result.certified, problem=result.problem,
+        follower_duals=_played_duals(result))
+
+
+def _played_duals(result: Result) -> dict[str, FloatArray] | None:
+    """The follower's multipliers of a priced problem's result (NaN unless it is ok)."""
+    duals = result.stats.extra.get("follower_duals")
+    if duals is None:
+        return None
+    return {key: (np.asarray(value, dtype=float).copy() if result.status.ok
+                  else np.full(np.shape(value), np.nan)) for key, value in duals.items()}
 
 
 def game_warm_start(warm_start: Any, problem: Bilevel) -> Result | None:
@@ -484,4 +730,6 @@ def game_warm_start(warm_start: Any, problem: Bilevel) -> Result | None:
                   tol=warm_start.tol)
 
 
-__all__ = ["Bilevel", "BilevelResult", "bilevel_result", "game_warm_start", "rename"]
+__all__ = ["DUAL_GROUPS", "PRICED", "Bilevel", "BilevelResult", "Duals", "Pricing",
+           "PricedFunction",
+           "bilevel_result", "game_warm_start", "pricing_of", "rename"]

@@ -39,6 +39,7 @@ from .grading import (
     failed,
     finish,
 )
+from .priced import dual_feasibility, played_game
 
 
 def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0, *,
@@ -178,10 +179,14 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
     Result
         ``u_follower`` and ``follower_cost`` lists with a sequence of followers.
     """
+    from ..games.bilevel import pricing_of
     from ..games.nonlinear import NonlinearGame
 
     uL = strategy.u_leader
     assert uL is not None
+    pricing = pricing_of(game)
+    if pricing is not None:  # the leader's functions at the multipliers it planned with
+        game, duals = played_game(pricing, game, strategy)
     # Nonlinear dynamics: the followers' problems are not convex, their responses local.
     local = isinstance(game, NonlinearGame)
     truths, ms = game.followers, game.m_followers
@@ -310,6 +315,9 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
         residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, uF) if local else
                                  dynamics_residual(game.A, game.B_leader,
                                                    np.concatenate(Bs, axis=-1), x, uL, uF))
+        if pricing is not None:
+            residuals["follower_dual_feasibility"] = dual_feasibility(pricing, uL[0], uF[0],
+                                                                      duals)
     return finish(game, OPEN_LOOP, strategy, x, uL, us if sequence else uF, residuals, tol,
                   follower_unique=unique if not joint else (False if unique is False else None))
 

@@ -66,6 +66,8 @@ SCALINGS: dict[str, str] = {
     "descent": "a linearized descent -min grad f' d over |d|_inf <= 1, over "
                "max(1, |grad f|_inf)",
     "response": "a distance in the follower's variables over max(1, |u^F|)",
+    "duals": "the largest of a KKT system's stationarity (relative), its complementarity "
+             "over max(1, |lambda| |g|) and its multipliers' signs over max(1, |lambda|)",
 }
 
 
@@ -136,6 +138,10 @@ RESIDUALS: dict[str, Residual] = {
                                 "the TRUE follower's complementarity"),
     "dual_feasibility": Residual("stationarity", "cost",
                                  "the sign of the TRUE follower's multipliers"),
+    "follower_dual_feasibility": Residual("stationarity", "duals",
+                                          "the reported multipliers of the TRUE follower "
+                                          "(a leader's function of them) as KKT "
+                                          "multipliers at the realized play"),
     "follower_second_order": Residual("stationarity", "curvature",
                                       "the TRUE follower's second-order condition "
                                       "(nonlinear dynamics, or uncertified convexity)"),

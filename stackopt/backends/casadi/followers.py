@@ -87,6 +87,7 @@ from typing import Any
 
 import numpy as np
 
+from ...games.bilevel import pricing_of
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...games.player import PlayerModel
@@ -97,7 +98,7 @@ from ...strategy import Strategy, warn
 from ..base import IterationLog
 from .checks import exact_convexity
 from .nash import NashResponse
-from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
+from .nlp import Layout, Symbols, follower_duals, follower_system, leader_rows, plain_quadratic
 from .solver import (
     OPEN_LOOP,
     EqualityQP,
@@ -332,7 +333,10 @@ class FollowersProblem:
                                                             game.B_followers if linear
                                                             else Us))]
         xs, UF = sym.xs, sym.UF
-        leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF)
+        pricing = pricing_of(game)
+        leader = None if pricing is None else pricing.bind(game.leader, follower_duals(
+            pricing, models[0], systems[0].LAM[:, 0], systems[0].NU[:, 0], ca.SX.zeros))
+        leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF, leader)
         k = len(systems)
         self.layout = Layout({"X": (n, T), "UL": (mL, T),
                               **{f"U{j}": (m, T) for j, m in enumerate(game.m_followers)},

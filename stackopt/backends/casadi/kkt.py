@@ -107,7 +107,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ...exceptions import GameError
-from ...games.bilevel import Bilevel
+from ...games.bilevel import Bilevel, pricing_of
 from ...games.convex import ConvexGame
 from ...games.followers import require_single_follower
 from ...games.lqgame import LQGame
@@ -128,7 +128,15 @@ from ..base import (
 )
 from .checks import exact_convexity
 from .followers import HOMOTOPY_COLUMNS, FollowersProblem, Homotopy
-from .nlp import OLGame, as_open_loop, bounded_followers_game, bounds_only, game_key, parametric
+from .nlp import (
+    OLGame,
+    as_open_loop,
+    bounded_followers_game,
+    bounds_only,
+    follower_duals,
+    game_key,
+    parametric,
+)
 from .response import OwnProblem, best_response_cost
 from .solver import (
     DEFAULT_SCHEDULE,
@@ -441,6 +449,13 @@ class CasadiKKTBackend(LeaderStarts):
         strategy.u_leader = blocks["UL"]
         strategy.x = np.vstack([x0v, blocks["X"]])
         strategy.u_follower = blocks["U0"]
+        pricing = pricing_of(cgame)
+        if pricing is not None:  # the multipliers the leader planned with, and its cost
+            duals = pricing.numeric(follower_duals(pricing, bmodel, blocks["LAM0"][0],
+                                                   blocks["NU0"][0], np.zeros))
+            extra["follower_duals"] = duals
+            strategy.planned_leader_cost = pricing.bind_game(cgame, duals).leader_cost(
+                strategy.x, strategy.u_leader, strategy.u_follower)
         if bmodel.quadratic is not None:
             # The belief's Lagrangian multipliers p_{t+1} of its dynamics are twice the
             # costates of the convention R u + B' p = 0 (the cost is not halved).

@@ -11,7 +11,7 @@ leader's rows (:func:`leader_rows`) and the two-player leader NLP
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...exceptions import GameError
+from ...games.bilevel import Pricing
 from ...games.convex import ConvexGame, as_convex
 from ...games.nonlinear import NonlinearGame, as_nonlinear
 from ...games.player import PlayerModel
@@ -198,14 +199,19 @@ def _player_cost(ca: Any, game: OLGame, model: PlayerModel, name: str, xs: list[
     return total + scalar(value, f"{name}.terminal_cost")
 
 
-def leader_rows(ca: Any, game: OLGame, xs: list[Any], UL: Any, UF: Any
-                 ) -> tuple[Any, Any, int, Any, int]:
-    """The leader's cost and its stacked stage constraints: (J^L, G^L, n_G, H^L, n_H)."""
+def leader_rows(ca: Any, game: OLGame, xs: list[Any], UL: Any, UF: Any,
+                leader: PlayerModel | None = None) -> tuple[Any, Any, int, Any, int]:
+    """The leader's cost and its stacked stage constraints: (J^L, G^L, n_G, H^L, n_H).
+
+    ``leader``: the game's leader with its functions of the follower's
+    multipliers bound to their symbols (:func:`follower_duals`).
+    """
     n, mL = game.n, game.m_leader
-    leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
+    leader = game.leader if leader is None else leader
+    leader_cost = _player_cost(ca, game, leader, "leader", xs, UL, UF, None, "leader")
     gl, hl = [], []
     for t in range(game.horizon):
-        g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
+        g_t, h_t, _, _ = _stage_constraints(ca, leader, "leader", xs[t], UL[:, t],
                                             t + game.time_offset, n, mL, bounds=None,
                                             u_leader=UL[:, t], u_follower=UF[:, t])
         gl.append(g_t)
@@ -307,6 +313,27 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
         system.convexity = Convexity(ca, game, model, name, sym, params.vector(ca), cost, g, h,
                                      g_src, h_src, UF, own_input)
     return system
+
+
+def follower_duals(pricing: Pricing, model: PlayerModel, lam: Any, nu: Any,
+                   zeros: Callable[[int], Any]) -> dict[str, Any]:
+    """A static follower's multipliers (:class:`~stackopt.games.bilevel.Pricing`'s groups).
+
+    ``lam`` and ``nu`` are the one stage's multipliers of its rows in the
+    order of its system (:func:`follower_system`: the finite upper bounds,
+    the finite lower bounds, then its joint inequalities; its joint
+    equalities), symbols or numbers; ``zeros(n)`` makes a vector of the same
+    kind, the multiplier of an infinite bound.
+    """
+    n = pricing.problem.n_follower
+    lo, hi = model.lower(n), model.upper(n)
+    lower, upper = zeros(n), zeros(n)
+    k = 0
+    for side, finite in ((upper, np.isfinite(hi)), (lower, np.isfinite(lo))):
+        for i in np.flatnonzero(finite):
+            side[int(i)] = lam[k]
+            k += 1
+    return pricing.named(lam[k:], nu, lower, upper)
 
 
 @dataclass

@@ -82,8 +82,9 @@ def _leader_residuals(program: GameProgram, solved: Solved, prefix: list[str]
             1.0, float(np.max(np.abs(lam), initial=0.0)) * float(np.max(np.abs(g), initial=0.0)))
         bad = max(float(np.max(g, initial=0.0)), float(np.max(np.abs(f.eq.value(v)), initial=0.0)))
         out[f"{name}_kkt_feasibility"] = of_cost(bad, cost)
-    rows = max(float(np.max(program.ineq.value(v), initial=0.0)),
-               float(np.max(np.abs(program.eq.value(v)), initial=0.0)),
+    lead = program.leader_point(v, solved.duals)
+    rows = max(float(np.max(program.ineq.value(lead), initial=0.0)),
+               float(np.max(np.abs(program.eq.value(lead)), initial=0.0)),
                float(np.max(program.lower - v, initial=0.0)),
                float(np.max(v - program.upper, initial=0.0)))
     out["leader_constraints"] = rows / max(1.0, float(np.max(np.abs(v), initial=0.0)))
@@ -293,6 +294,8 @@ class GlobalBackend:
         strategy.leader_residuals = _leader_residuals(program, solved, prefix)
         stats.extra["duals"] = [{"inequalities": lam, "equalities": nu}
                                 for lam, nu in solved.duals]
+        if program.named_duals is not None:  # the multipliers the leader planned with
+            stats.extra["follower_duals"] = program.named_duals(*solved.duals[0])
         if not solved.status.ok:
             # stopped early: the best plan found is realized and kept with its bound
             stats.extra["incumbent_leader_cost"] = solved.objective

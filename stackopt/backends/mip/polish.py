@@ -41,7 +41,8 @@ def _affine(q: Quadratic, rows: np.ndarray) -> bool:
 def polish(program: GameProgram, solved: Solved) -> Solved | None:
     """SCIP's point refined on its piece (module docstring), or None when it does not verify."""
     v = solved.v
-    if v is None:
+    if v is None or program.named_duals is not None:
+        # a leader of the multipliers: its rows are not over v alone
         return None
     N = program.size
     blocks = []  # per follower: (active rows, lambda offset, nu offset)

@@ -22,8 +22,11 @@ nonlinear constraints, which SCIP solves to global optimality by spatial
 branch-and-bound.
 
 The multipliers are variables of the program (``Solved.duals``), so a
-leader's objective or constraint in them (pricing problems) is more rows of
-the same program.
+leader's objective or constraint in them (a pricing problem, a
+:class:`~stackopt.Bilevel` leader of the follower's ``duals``) is more rows of
+the same program: its price-times-quantity terms :math:`\nu\, y` are
+non-convex (bilinear) quadratics, which SCIP's spatial branch-and-bound
+handles as any other.
 """
 
 from __future__ import annotations
@@ -130,10 +133,6 @@ def solve_program(program: GameProgram, *, time_limit: float | None = None,
     N = program.size
     v = [model.addVar(f"v{i}", lb=_bound(program.lower[i]), ub=_bound(program.upper[i]))
          for i in range(N)]
-    for i, expr in enumerate(_rows(scip, program.ineq, v)):
-        model.addCons(expr <= 0, name=f"leader_ineq{i}")
-    for i, expr in enumerate(_rows(scip, program.eq, v)):
-        model.addCons(expr == 0, name=f"leader_eq{i}")
     duals: list[tuple[list[Any], list[Any]]] = []
     for j, f in enumerate(program.followers):
         lam = [model.addVar(f"lam{j}_{i}", lb=0.0, ub=None) for i in range(f.ineq.rows)]
@@ -156,13 +155,19 @@ def solve_program(program: GameProgram, *, time_limit: float | None = None,
             model.addConsSOS1([lam[r], slack], name=f"complementarity{j}_{r}")
         for r, expr in enumerate(_rows(scip, f.eq, v)):
             model.addCons(expr == 0, name=f"follower_eq{j}_{r}")
+    # the leader's rows: in v, and in the follower's multipliers when they take them
+    lead = v if program.named_duals is None else [*v, *duals[0][0], *duals[0][1]]
+    for i, expr in enumerate(_rows(scip, program.ineq, lead)):
+        model.addCons(expr <= 0, name=f"leader_ineq{i}")
+    for i, expr in enumerate(_rows(scip, program.eq, lead)):
+        model.addCons(expr == 0, name=f"leader_eq{i}")
     objective = program.objective
     if objective.linear:
-        model.setObjective(_row(scip, objective.c[0], float(objective.d[0]), None, v),
+        model.setObjective(_row(scip, objective.c[0], float(objective.d[0]), None, lead),
                            "minimize")
     else:
         tau = model.addVar("tau", lb=None, ub=None)
-        model.addCons(_row(scip, objective.c[0], float(objective.d[0]), objective.H[0], v)
+        model.addCons(_row(scip, objective.c[0], float(objective.d[0]), objective.H[0], lead)
                       - tau <= 0, name="epigraph")
         model.setObjective(tau, "minimize")
     build = time.perf_counter() - start
@@ -183,7 +188,7 @@ def solve_program(program: GameProgram, *, time_limit: float | None = None,
     values = [(np.array([model.getSolVal(sol, x) for x in lam], dtype=float),
                np.array([model.getSolVal(sol, x) for x in nu], dtype=float))
               for lam, nu in duals]
-    best = float(program.objective.value(point)[0])
+    best = float(program.objective.value(program.leader_point(point, values))[0])
     gap = float(model.getGap())
     return Solved(status, raw, point, values, best,
                   bound if math.isfinite(bound) else -math.inf, gap, info)

@@ -31,6 +31,7 @@ and constraints may be any quadratics (convex or not).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...exceptions import GameError
+from ...games.bilevel import Pricing, pricing_of
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -101,11 +103,23 @@ class GameProgram:
     ineq: Quadratic
     eq: Quadratic
     followers: tuple[FollowerData, ...]
+    #: A leader of the follower's multipliers: its multipliers in the groups of
+    #: :class:`~stackopt.games.bilevel.Pricing`, from the follower's ``(lambda, nu)``.
+    named_duals: Callable[[Any, Any], dict[str, Any]] | None = None
 
     @property
     def pairs(self) -> int:
         """The number of complementarity pairs (the followers' inequality rows)."""
         return sum(f.ineq.rows for f in self.followers)
+
+    def leader_point(self, v: FloatArray, duals: list[tuple[FloatArray, FloatArray]]
+                     ) -> FloatArray:
+        r"""The point of the leader's rows: ``v``, and the multipliers :math:`(\lambda, \nu)`
+        of the follower when the leader's functions take them (``named_duals``)."""
+        if self.named_duals is None:
+            return v
+        lam, nu = duals[0]
+        return np.concatenate([v, lam, nu])
 
 
 def _expression(ca: Any, value: Any, what: str) -> Any:
@@ -212,7 +226,7 @@ class _Play:
 
 
 def _player(ca: Any, play: _Play, game: Any, model: Any, own: list[Any], name: str,
-            others: list[Any], decisions: IntArray | None = None
+            others: list[Any], decisions: IntArray | None = None, over: Any = None
             ) -> tuple[Quadratic, Quadratic, Quadratic]:
     """A player's (objective, inequality rows, equality rows) on the play's symbols.
 
@@ -221,8 +235,13 @@ def _player(ca: Any, play: _Play, game: Any, model: Any, own: list[Any], name: s
     bounds on its own controls are NOT among the rows (the caller places them).
     A follower's ``decisions`` (indices of v) must enter its rows affinely:
     quadratic terms in them would make its feasible set non-polyhedral and its
-    constraint gradients variable.
+    constraint gradients variable.  ``over``: the symbols the rows are
+    quadratic in (default ``v``; a leader of the follower's multipliers:
+    ``v`` and the multipliers, :func:`game_program`).
     """
+    v = play.v if over is None else over
+    N = int(v.numel())
+
     def rows_of(expr: Any, what: str) -> Quadratic:
         q = _quadratic(ca, expr, v, what, 2)
         if decisions is not None and q.rows:
@@ -234,7 +253,6 @@ def _player(ca: Any, play: _Play, game: Any, model: Any, own: list[Any], name: s
         return q
 
     T, off = game.horizon, game.time_offset
-    v, N = play.v, play.size
     cost = model.terminal_cost(play.x[T])
     for t in range(T):
         cost = cost + model.stage_cost(play.x[t], play.u_leader[t], others[t], t + off)
@@ -306,10 +324,9 @@ def game_program(game: Any, x0: FloatArray, beliefs: tuple[Any, ...],
     lower, upper = np.full(N, -np.inf), np.full(N, np.inf)
     lo, hi = game.leader.bounds_over(game.m_leader, T, game.time_offset)
     lower[play.offsets["u_leader"]], upper[play.offsets["u_leader"]] = lo.ravel(), hi.ravel()
-    objective, ineq, eq = _player(ca, play, game, game.leader, play.u_leader, "leader",
-                                  play.u_stacked)
     dynamics = _quadratic(ca, play.dynamics, play.v, "the dynamics", 1)
     followers = []
+    f_rows: list[tuple[int, int]] = []
     states = np.arange(play.offsets["x"].start, play.offsets["x"].stop)
     for j, (model, name) in enumerate(zip(beliefs, names)):
         key = f"u_follower[{j}]"
@@ -319,14 +336,70 @@ def game_program(game: Any, x0: FloatArray, beliefs: tuple[Any, ...],
         own = np.concatenate([states, index])
         f_obj, f_ineq, f_eq = _player(ca, play, game, model, play.u_followers[j], name,
                                       play.u_followers[j], own)
+        f_rows.append((f_ineq.rows, f_eq.rows))
         data = FollowerData(name, own, f_obj,
                             _stack([f_ineq, _bound_rows(index, flo.ravel(), fhi.ravel(), N)],
                                    N),
                             _stack([f_eq, dynamics], N))
         _check_convex(data, name)
         followers.append(data)
+    leader, over, named = game.leader, None, None
+    pricing = pricing_of(game)
+    if pricing is not None:
+        # the leader's rows are quadratic in (v, lambda, nu) of its follower
+        f = followers[0]
+        lam, nu = ca.SX.sym("lam", f.ineq.rows), ca.SX.sym("nu", f.eq.rows)
+        over = ca.vertcat(play.v, lam, nu)
+        named = _dual_groups(pricing, beliefs[0], *f_rows[0])
+        leader = pricing.bind(leader, named(lam, nu))
+    objective, ineq, eq = _player(ca, play, game, leader, play.u_leader, "leader",
+                                  play.u_stacked, over=over)
+    size = N if over is None else int(over.numel())
     return GameProgram(N, play.offsets, lower, upper, objective, ineq,
-                       _stack([eq, dynamics], N), tuple(followers))
+                       _stack([eq, _widen(dynamics, size)], size), tuple(followers), named)
+
+
+def _widen(q: Quadratic, size: int) -> Quadratic:
+    """Rows over ``v`` as rows over ``(v, ...)`` of ``size`` (zero coefficients after ``v``)."""
+    N = q.c.shape[1]
+    if size == N:
+        return q
+    H = np.zeros((q.rows, size, size))
+    H[:, :N, :N] = q.H
+    c = np.zeros((q.rows, size))
+    c[:, :N] = q.c
+    return Quadratic(H, c, q.d)
+
+
+def _dual_groups(pricing: Pricing, model: Any, constraints: int, equalities: int
+                 ) -> Callable[[Any, Any], dict[str, Any]]:
+    """The follower's ``(lambda, nu)`` of :func:`game_program`'s rows by the pricing's groups.
+
+    Its inequality rows are its constraints' then its bounds' (per variable,
+    the finite lower then the finite upper, :func:`_bound_rows`); its
+    equality rows its equalities' then the dynamics'.
+    """
+    n = pricing.problem.n_follower
+    lo, hi = model.lower(n), model.upper(n)
+
+    def named(lam: Any, nu: Any) -> dict[str, Any]:
+        symbolic = not isinstance(lam, np.ndarray)
+        lower, upper = ([0.0] * n, [0.0] * n)
+        k = constraints
+        for i in range(n):
+            for side, bound in ((lower, lo[i]), (upper, hi[i])):
+                if np.isfinite(bound):
+                    side[i] = lam[k]
+                    k += 1
+        if symbolic:
+            import casadi as ca
+
+            lower_v, upper_v = ca.vertcat(*lower), ca.vertcat(*upper)
+        else:
+            lower_v, upper_v = np.array(lower, dtype=float), np.array(upper, dtype=float)
+        return pricing.named(lam[:constraints], nu[:equalities], lower_v, upper_v)
+
+    return named
 
 
 __all__ = ["FollowerData", "GameProgram", "PSD_TOL", "Quadratic", "game_program"]

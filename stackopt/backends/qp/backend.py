@@ -559,8 +559,8 @@ class QPBackend:
         """
         if info != OPEN_LOOP:
             return False
-        if isinstance(game, Bilevel):
-            return self._bilevel_structure(game) is not None
+        if isinstance(game, Bilevel):  # a leader of the follower's duals: casadi, global
+            return game.pricing is None and self._bilevel_structure(game) is not None
         if lq_followers_game(game) is not None:  # an LQGame, or exactly LQ with k followers
             return True
         # one bare follower: the TRUE followers' joint response to a plan under
@@ -597,6 +597,9 @@ class QPBackend:
         """Why a Bilevel problem is refused (None for other games: the info and kind say it)."""
         if not isinstance(game, Bilevel) or self.accepts(game, info):
             return None
+        if game.pricing is not None:
+            return ("its leader takes the follower's multipliers (duals): backend='casadi' "
+                    "or 'global' writes them into the leader's problem")
         from . import bilevel as qp_bilevel
 
         return qp_bilevel.refusal(game)
