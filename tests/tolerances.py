@@ -38,6 +38,13 @@ GLOBAL = {
     "vs_published_rel": 1e-6,  # leader_cost against a published optimum (4-6 digits printed)
 }
 
+#: The follower's multipliers in the leader's problem (tests/test_duals.py).
+DUALS = {
+    "vs_published_rel": 1e-6,  # x, y, the price and F against a hand-derived / published optimum
+    "kkt_rel": 1e-7,  # the reported multipliers in the follower's KKT rows, written out by hand
+    "vs_clarabel_rel": 1e-6,  # unique multipliers against Clarabel's duals (its 1e-9 accuracy)
+}
+
 #: CasADi KKT backend (IPOPT at tol 1e-12, no bound relaxation).
 CASADI = {
     "vs_lq_rel": 1e-6,  # u_leader, u_follower, leader_cost against the closed form
