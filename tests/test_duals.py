@@ -299,3 +299,81 @@ def test_the_qp_backend_refuses_a_leader_of_the_duals() -> None:
     with pytest.raises(GameError, match="takes the follower's multipliers"):
         so.solve(bidding(), backend="qp")
     assert "qp" not in so.Bilevel.check(bidding()).backends["static"]
+
+
+def _market(rng: np.random.Generator) -> tuple[so.Bilevel, dict[str, object]]:
+    """A random merit-order market: the leader (cost c0, capacity Q0) offers at x <= cap."""
+    k = 3
+    costs = np.round(rng.uniform(5.0, 30.0, k), 2)
+    caps = np.round(rng.uniform(10.0, 60.0, k), 1)
+    c0, q0, cap = float(np.round(rng.uniform(0.0, 10.0), 2)), float(np.round(
+        rng.uniform(20.0, 80.0), 1)), 35.0
+    demand = float(np.round(rng.uniform(0.4, 0.9) * (caps.sum() + q0), 1))
+    problem = so.Bilevel(
+        1, k + 1, lambda x, y, duals: (c0 - duals["equalities"][0]) * y[0],
+        lambda x, y: x[0] * y[0] + sum(float(c) * y[i + 1] for i, c in enumerate(costs)),
+        follower_equalities=lambda x, y: demand - sum(y[i] for i in range(k + 1)),
+        follower_bounds=([0.0] * (k + 1), [q0, *caps]), leader_bounds=([0.0], [cap]))
+    return problem, {"costs": costs, "caps": caps, "c0": c0, "q0": q0, "cap": cap,
+                     "demand": demand}
+
+
+def _enumerated_optimum(m: dict[str, object]) -> float:
+    """The leader's optimistic optimum by enumeration of its offers (HiGHS only).
+
+    Between consecutive rival costs the dispatch's structure is fixed: the
+    leader's quantity is constant and the price is either its own offer
+    (increasing profit) or a rival's cost, so the supremum over an interval is
+    at its right end, where the leader ties with a rival (or meets its cap).
+    At an offer, any optimal dispatch with any optimal price is a KKT pair of
+    the LP (its primal and dual optimal sets are independent), so the
+    optimistic value is (max price - c0) * max quantity when the margin is
+    >= 0: each an LP over the optimal face.
+    """
+    costs, caps = np.asarray(m["costs"]), np.asarray(m["caps"])
+    c0, q0, cap, demand = (float(m[key]) for key in ("c0", "q0", "cap", "demand"))
+    upper = np.concatenate([[q0], caps])
+    best = 0.0  # an offer at cap above every rival sells nothing: F = 0 is always feasible
+    for x in [0.0, cap, *[float(c) for c in costs if c <= cap]]:
+        price = np.concatenate([[x], costs])
+        primal = linprog(price, A_eq=np.ones((1, upper.size)), b_eq=[demand],
+                         bounds=list(zip(np.zeros(upper.size), upper)), method="highs")
+        assert primal.status == 0
+        slack = 1e-9 * max(1.0, abs(primal.fun))
+        # the largest quantity of the leader on the optimal face
+        most = linprog(-np.eye(upper.size)[0], A_ub=price[None, :], b_ub=[primal.fun + slack],
+                       A_eq=np.ones((1, upper.size)), b_eq=[demand],
+                       bounds=list(zip(np.zeros(upper.size), upper)), method="highs")
+        # the largest price among the dual optimal solutions: max nu D - sum mu_i u_i s.t.
+        # nu - mu_i <= c_i, mu >= 0, at the primal optimum's value
+        n = upper.size
+        dual = linprog(np.concatenate([[-1.0], np.zeros(n)]),
+                       A_ub=np.vstack([np.hstack([np.ones((n, 1)), -np.eye(n)]),
+                                       -np.concatenate([[demand], -upper])[None, :]]),
+                       b_ub=np.concatenate([price, [-primal.fun + slack]]),
+                       bounds=[(None, None)] + [(0, None)] * n, method="highs")
+        assert most.status == 0 and dual.status == 0
+        best = max(best, (dual.x[0] - c0) * -most.fun)
+    return -best
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_markets_casadi_never_beats_the_enumeration(seed: int) -> None:
+    problem, market = _market(np.random.default_rng(seed))
+    expected = _enumerated_optimum(market)
+    local = _solve(problem, "casadi")
+    assert local.status.value == "optimal"
+    assert local.leader_cost >= expected - DUALS["vs_published_rel"] * max(1.0, abs(expected))
+    assert local.residuals["follower_dual_feasibility"] <= GRADED["follower_dual_feasibility"]
+
+
+@needs_global
+@pytest.mark.parametrize("seed", range(6))
+def test_random_markets_global_reaches_the_enumeration(seed: int) -> None:
+    problem, market = _market(np.random.default_rng(seed))
+    expected = _enumerated_optimum(market)
+    scale = max(1.0, abs(expected))
+    best = _solve(problem, "global")
+    assert best.status.value == "optimal"
+    assert abs(best.leader_cost - expected) <= DUALS["vs_published_rel"] * scale
+    assert best.lower_bound <= expected + DUALS["vs_published_rel"] * scale

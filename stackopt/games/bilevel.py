@@ -17,6 +17,16 @@ conditions are still necessary and sufficient, and a non-unique response
 follows the optimistic convention: the follower plays, among its optimal
 responses, the one the leader planned for).
 
+The leader's functions may take the follower's multipliers as a third
+argument, ``F(x, y, duals)`` (pricing problems: the price of a market is
+the multiplier of its balance), ``duals`` by the groups of
+:data:`DUAL_GROUPS` with the signs of :class:`Pricing`; non-unique
+multipliers follow the optimistic convention too (the leader's problem
+ranges over them).  :class:`PricedFunction` carries such a function in the
+one-stage game, where a backend binds the multipliers of its formulation
+(:meth:`Pricing.bind`), and the realization checks the reported ones
+against the TRUE follower (:mod:`stackopt.pipeline.priced`).
+
 There is no second formulation: :meth:`Bilevel.game <stackopt.Bilevel.game>` is the same problem
 as a one-stage :class:`~stackopt.ConvexGame` (a dummy state fixed at 0, the
 leader's decision as its stage-0 control, the follower's as its own, the
@@ -160,6 +170,12 @@ class Bilevel:
     leader_objective, follower_objective : callable
         ``F(x, y)`` and ``f(x, y)``: scalar CasADi expressions of the symbols
         ``x`` (n_leader,) and ``y`` (n_follower,).  ``f`` must be convex in ``y``.
+        The leader's functions (``F``, ``G``, ``H``) may take a third
+        argument, ``F(x, y, duals)``: the follower's multipliers by the groups
+        of :data:`DUAL_GROUPS` (``duals["constraints"]`` of ``g`` in its rows'
+        order, ``duals["equalities"]`` of ``h``, ``duals["lower"]`` and
+        ``duals["upper"]`` of the bounds of ``y``; signs in :class:`Pricing`),
+        reported in :attr:`BilevelResult.follower_duals`.
     leader_constraints, follower_constraints : callable, optional
         ``G(x, y) <= 0`` and ``g(x, y) <= 0``: a vector, a list of scalars or a
         scalar.  ``G`` may involve ``y`` (it must hold at the follower's
@@ -174,7 +190,9 @@ class Bilevel:
     ------
     GameError
         A one-line message naming the argument: a size that is not an integer
-        >= 1, a function that is not callable, fails on symbols or returns the
+        >= 1, a function that is not callable, takes another number of
+        arguments than ``(x, y)`` (or a leader's ``(x, y, duals)``), fails on
+        symbols (a group of ``duals`` that does not exist) or returns the
         wrong shape (a non-scalar objective), a follower equality that is not
         affine in ``y``, bounds of the wrong length, NaN, or lower > upper.
 
@@ -428,10 +446,28 @@ class Pricing:
         return {"constraints": traced.get("follower_constraints", 0),
                 "equalities": traced.get("follower_equalities", 0), "lower": n, "upper": n}
 
-    def named(self, constraints: Any, equalities: Any, lower: Any, upper: Any
-              ) -> dict[str, Any]:
+    def named(self, constraints: Any, equalities: Any, lower: Any, upper: Any) -> Duals:
         """The ``duals`` mapping of :data:`DUAL_GROUPS` (symbols, or numbers)."""
         return Duals(constraints=constraints, equalities=equalities, lower=lower, upper=upper)
+
+    def from_rows(self, lam: Any, nu: Any, constraints: slice, lower: dict[int, int],
+                  upper: dict[int, int], zeros: Callable[[int], Any]) -> Duals:
+        """The groups from a formulation's multipliers of the follower's rows.
+
+        ``lam`` (inequality rows) and ``nu`` (equality rows, the follower's
+        equalities first) are symbols or numbers; ``constraints`` the slice of
+        ``lam`` of ``follower_constraints``, ``lower`` / ``upper`` the row of
+        ``lam`` of each finite bound of ``y`` (variable -> row); ``zeros(n)`` a
+        vector of the same kind, the multipliers of the infinite bounds.
+        """
+        n = self.problem.n_follower
+        by_bound = []
+        for rows in (lower, upper):
+            side = zeros(n)
+            for i, k in rows.items():
+                side[i] = lam[k]
+            by_bound.append(side)
+        return self.named(lam[constraints], nu[:self.sizes["equalities"]], *by_bound)
 
     def numeric(self, duals: dict[str, Any]) -> dict[str, FloatArray]:
         """``duals`` as read-only float vectors of the groups' sizes."""
@@ -455,18 +491,19 @@ class Pricing:
             import casadi as ca
 
             duals = Duals({key: ca.DM(value) for key, value in duals.items()})
-        bound = {attr: functools.partial(fn, duals=duals)
-                 for attr in ("stage_cost", "joint_inequalities", "joint_equalities")
-                 if isinstance(fn := getattr(model, attr), PricedFunction)}
+        bound: dict[str, Any] = {
+            attr: functools.partial(fn, duals=duals)
+            for attr in ("stage_cost", "joint_inequalities", "joint_equalities")
+            if isinstance(fn := getattr(model, attr), PricedFunction)}
         return replace(model, **bound)
 
-    def bind_game(self, game: ConvexGame, duals: dict[str, Any]) -> ConvexGame:
+    def bind_game(self, game: Any, duals: dict[str, Any]) -> Any:
         """:attr:`Bilevel.game <stackopt.Bilevel.game>` with its leader bound at ``duals``."""
         return replace(game, leader=self.bind(game.leader, duals))
 
     def kkt_terms(self, x: FloatArray, y: FloatArray
                   ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        r"""The follower's :math:`\nabla_y f`, :math:`J_y g`, :math:`J_y h` and :math:`g` at (x, y).
+        r"""The follower's :math:`\nabla_y f`, :math:`J_y g`, :math:`J_y h`, :math:`g` at (x, y).
 
         What its KKT conditions with given multipliers are made of
         (:func:`stackopt.pipeline.priced.dual_feasibility`).

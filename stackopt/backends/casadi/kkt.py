@@ -21,7 +21,10 @@ the leader solves
     \nabla_{u^F_t} \mathcal L^F = 0,\ \nabla_{x_{t}} \mathcal L^F = 0\ (t = 1..T),\quad
     g_t \le 0,\ h_t = 0,\ \lambda_t \ge 0,\ \lambda_{t,i}\, g_{t,i} \ge -\varepsilon,
 
-plus its own constraints.  Without follower inequalities this is a smooth
+plus its own constraints (a :class:`~stackopt.Bilevel` leader of the
+follower's ``duals`` sees its multipliers :math:`\lambda, \nu` there:
+:func:`~stackopt.backends.casadi.nlp.follower_duals`).  Without follower
+inequalities this is a smooth
 NLP (one IPOPT solve; for LQ data a convex equality-constrained QP).  With
 them it is an MPCC, solved by Scholtes' relaxation: IPOPT solves it for a
 decreasing schedule of :math:`\varepsilon` (default

@@ -317,23 +317,19 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
 
 def follower_duals(pricing: Pricing, model: PlayerModel, lam: Any, nu: Any,
                    zeros: Callable[[int], Any]) -> dict[str, Any]:
-    """A static follower's multipliers (:class:`~stackopt.games.bilevel.Pricing`'s groups).
+    """A static follower's multipliers by :class:`~stackopt.games.bilevel.Pricing`'s groups.
 
     ``lam`` and ``nu`` are the one stage's multipliers of its rows in the
     order of its system (:func:`follower_system`: the finite upper bounds,
     the finite lower bounds, then its joint inequalities; its joint
-    equalities), symbols or numbers; ``zeros(n)`` makes a vector of the same
-    kind, the multiplier of an infinite bound.
+    equalities), symbols or numbers of the kind of ``zeros(n)``.
     """
     n = pricing.problem.n_follower
-    lo, hi = model.lower(n), model.upper(n)
-    lower, upper = zeros(n), zeros(n)
-    k = 0
-    for side, finite in ((upper, np.isfinite(hi)), (lower, np.isfinite(lo))):
-        for i in np.flatnonzero(finite):
-            side[int(i)] = lam[k]
-            k += 1
-    return pricing.named(lam[k:], nu, lower, upper)
+    upper = np.flatnonzero(np.isfinite(model.upper(n)))
+    lower = np.flatnonzero(np.isfinite(model.lower(n)))
+    return pricing.from_rows(lam, nu, slice(upper.size + lower.size, None),
+                             {int(i): upper.size + k for k, i in enumerate(lower)},
+                             {int(i): k for k, i in enumerate(upper)}, zeros)
 
 
 @dataclass

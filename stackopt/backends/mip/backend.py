@@ -6,7 +6,8 @@ semidefinite in its own decisions; constraint rows and bounds affine) and
 the leader's objective and constraints are linear or quadratic (convex or
 not): :mod:`~stackopt.backends.mip.structure` reads that from the CasADi
 callables and refuses anything else with a one-line GameError naming the
-piece.  The followers' KKT conditions, complementarity as SOS1 sets, and the
+piece (a :class:`~stackopt.Bilevel` leader of the follower's ``duals``:
+quadratic in them too).  The followers' KKT conditions, complementarity as SOS1 sets, and the
 leader's problem are one mixed-integer (quadratically constrained) program
 (:mod:`~stackopt.backends.mip.scip`) that SCIP solves to global optimality.
 

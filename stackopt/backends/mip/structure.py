@@ -26,7 +26,12 @@ variables is
 
 with :math:`D_j` its decision indices, convex when :math:`H_j[D_j, D_j]
 \succeq 0` (checked exactly, by its eigenvalues).  The leader's objective
-and constraints may be any quadratics (convex or not).
+and constraints may be any quadratics (convex or not).  A leader of its
+follower's multipliers (a :class:`~stackopt.Bilevel` problem's ``duals``,
+:class:`~stackopt.games.bilevel.Pricing`) has its rows read as quadratics in
+:math:`(v, \lambda, \nu)`, the follower's multipliers of the rows above
+(``GameProgram.named_duals`` maps them to the problem's groups), so a
+price-times-quantity term :math:`\nu\, y` is one bilinear entry.
 """
 
 from __future__ import annotations
@@ -114,8 +119,11 @@ class GameProgram:
 
     def leader_point(self, v: FloatArray, duals: list[tuple[FloatArray, FloatArray]]
                      ) -> FloatArray:
-        r"""The point of the leader's rows: ``v``, and the multipliers :math:`(\lambda, \nu)`
-        of the follower when the leader's functions take them (``named_duals``)."""
+        r"""The point of the leader's rows: ``v``, and the follower's multipliers.
+
+        :math:`(v, \lambda, \nu)` when the leader's functions take them
+        (``named_duals``).
+        """
         if self.named_duals is None:
             return v
         lam, nu = duals[0]
@@ -326,7 +334,7 @@ def game_program(game: Any, x0: FloatArray, beliefs: tuple[Any, ...],
     lower[play.offsets["u_leader"]], upper[play.offsets["u_leader"]] = lo.ravel(), hi.ravel()
     dynamics = _quadratic(ca, play.dynamics, play.v, "the dynamics", 1)
     followers = []
-    f_rows: list[tuple[int, int]] = []
+    f_rows: list[int] = []
     states = np.arange(play.offsets["x"].start, play.offsets["x"].stop)
     for j, (model, name) in enumerate(zip(beliefs, names)):
         key = f"u_follower[{j}]"
@@ -336,7 +344,7 @@ def game_program(game: Any, x0: FloatArray, beliefs: tuple[Any, ...],
         own = np.concatenate([states, index])
         f_obj, f_ineq, f_eq = _player(ca, play, game, model, play.u_followers[j], name,
                                       play.u_followers[j], own)
-        f_rows.append((f_ineq.rows, f_eq.rows))
+        f_rows.append(f_ineq.rows)
         data = FollowerData(name, own, f_obj,
                             _stack([f_ineq, _bound_rows(index, flo.ravel(), fhi.ravel(), N)],
                                    N),
@@ -350,7 +358,7 @@ def game_program(game: Any, x0: FloatArray, beliefs: tuple[Any, ...],
         f = followers[0]
         lam, nu = ca.SX.sym("lam", f.ineq.rows), ca.SX.sym("nu", f.eq.rows)
         over = ca.vertcat(play.v, lam, nu)
-        named = _dual_groups(pricing, beliefs[0], *f_rows[0])
+        named = _dual_groups(pricing, beliefs[0], f_rows[0], ca.SX.zeros)
         leader = pricing.bind(leader, named(lam, nu))
     objective, ineq, eq = _player(ca, play, game, leader, play.u_leader, "leader",
                                   play.u_stacked, over=over)
@@ -371,7 +379,7 @@ def _widen(q: Quadratic, size: int) -> Quadratic:
     return Quadratic(H, c, q.d)
 
 
-def _dual_groups(pricing: Pricing, model: Any, constraints: int, equalities: int
+def _dual_groups(pricing: Pricing, model: Any, constraints: int, zeros: Any
                  ) -> Callable[[Any, Any], dict[str, Any]]:
     """The follower's ``(lambda, nu)`` of :func:`game_program`'s rows by the pricing's groups.
 
@@ -380,24 +388,18 @@ def _dual_groups(pricing: Pricing, model: Any, constraints: int, equalities: int
     equality rows its equalities' then the dynamics'.
     """
     n = pricing.problem.n_follower
-    lo, hi = model.lower(n), model.upper(n)
+    lower: dict[int, int] = {}
+    upper: dict[int, int] = {}
+    k = constraints
+    for i, (lo, hi) in enumerate(zip(model.lower(n), model.upper(n))):
+        for rows, bound in ((lower, lo), (upper, hi)):
+            if np.isfinite(bound):
+                rows[i] = k
+                k += 1
 
     def named(lam: Any, nu: Any) -> dict[str, Any]:
-        symbolic = not isinstance(lam, np.ndarray)
-        lower, upper = ([0.0] * n, [0.0] * n)
-        k = constraints
-        for i in range(n):
-            for side, bound in ((lower, lo[i]), (upper, hi[i])):
-                if np.isfinite(bound):
-                    side[i] = lam[k]
-                    k += 1
-        if symbolic:
-            import casadi as ca
-
-            lower_v, upper_v = ca.vertcat(*lower), ca.vertcat(*upper)
-        else:
-            lower_v, upper_v = np.array(lower, dtype=float), np.array(upper, dtype=float)
-        return pricing.named(lam[:constraints], nu[:equalities], lower_v, upper_v)
+        kind = zeros if not isinstance(lam, np.ndarray) else np.zeros
+        return pricing.from_rows(lam, nu, slice(0, constraints), lower, upper, kind)
 
     return named
 
