@@ -133,6 +133,14 @@ def solve_program(program: GameProgram, *, time_limit: float | None = None,
     N = program.size
     v = [model.addVar(f"v{i}", lb=_bound(program.lower[i]), ub=_bound(program.upper[i]))
          for i in range(N)]
+    def leader_rows(lead: list[Any]) -> None:
+        for i, expr in enumerate(_rows(scip, program.ineq, lead)):
+            model.addCons(expr <= 0, name=f"leader_ineq{i}")
+        for i, expr in enumerate(_rows(scip, program.eq, lead)):
+            model.addCons(expr == 0, name=f"leader_eq{i}")
+
+    if program.named_duals is None:
+        leader_rows(v)
     duals: list[tuple[list[Any], list[Any]]] = []
     for j, f in enumerate(program.followers):
         lam = [model.addVar(f"lam{j}_{i}", lb=0.0, ub=None) for i in range(f.ineq.rows)]
@@ -155,12 +163,10 @@ def solve_program(program: GameProgram, *, time_limit: float | None = None,
             model.addConsSOS1([lam[r], slack], name=f"complementarity{j}_{r}")
         for r, expr in enumerate(_rows(scip, f.eq, v)):
             model.addCons(expr == 0, name=f"follower_eq{j}_{r}")
-    # the leader's rows: in v, and in the follower's multipliers when they take them
-    lead = v if program.named_duals is None else [*v, *duals[0][0], *duals[0][1]]
-    for i, expr in enumerate(_rows(scip, program.ineq, lead)):
-        model.addCons(expr <= 0, name=f"leader_ineq{i}")
-    for i, expr in enumerate(_rows(scip, program.eq, lead)):
-        model.addCons(expr == 0, name=f"leader_eq{i}")
+    lead = v
+    if program.named_duals is not None:  # rows in v and the follower's multipliers
+        lead = [*v, *duals[0][0], *duals[0][1]]
+        leader_rows(lead)
     objective = program.objective
     if objective.linear:
         model.setObjective(_row(scip, objective.c[0], float(objective.d[0]), None, lead),

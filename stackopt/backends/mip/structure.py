@@ -332,6 +332,9 @@ def game_program(game: Any, x0: FloatArray, beliefs: tuple[Any, ...],
     lower, upper = np.full(N, -np.inf), np.full(N, np.inf)
     lo, hi = game.leader.bounds_over(game.m_leader, T, game.time_offset)
     lower[play.offsets["u_leader"]], upper[play.offsets["u_leader"]] = lo.ravel(), hi.ravel()
+    pricing = pricing_of(game)
+    if pricing is None:  # the leader's rows in v (read first: its refusals come first)
+        leader = _player(ca, play, game, game.leader, play.u_leader, "leader", play.u_stacked)
     dynamics = _quadratic(ca, play.dynamics, play.v, "the dynamics", 1)
     followers = []
     f_rows: list[int] = []
@@ -351,18 +354,17 @@ def game_program(game: Any, x0: FloatArray, beliefs: tuple[Any, ...],
                             _stack([f_eq, dynamics], N))
         _check_convex(data, name)
         followers.append(data)
-    leader, over, named = game.leader, None, None
-    pricing = pricing_of(game)
+    named, size = None, N
     if pricing is not None:
         # the leader's rows are quadratic in (v, lambda, nu) of its follower
         f = followers[0]
         lam, nu = ca.SX.sym("lam", f.ineq.rows), ca.SX.sym("nu", f.eq.rows)
         over = ca.vertcat(play.v, lam, nu)
         named = _dual_groups(pricing, beliefs[0], f_rows[0], ca.SX.zeros)
-        leader = pricing.bind(leader, named(lam, nu))
-    objective, ineq, eq = _player(ca, play, game, leader, play.u_leader, "leader",
-                                  play.u_stacked, over=over)
-    size = N if over is None else int(over.numel())
+        leader = _player(ca, play, game, pricing.bind(game.leader, named(lam, nu)),
+                         play.u_leader, "leader", play.u_stacked, over=over)
+        size = int(over.numel())
+    objective, ineq, eq = leader
     return GameProgram(N, play.offsets, lower, upper, objective, ineq,
                        _stack([eq, _widen(dynamics, size)], size), tuple(followers), named)
 
