@@ -20,11 +20,13 @@ responses, the one the leader planned for).
 The leader's functions may take the follower's multipliers as a third
 argument, ``F(x, y, duals)`` (pricing problems: the price of a market is
 the multiplier of its balance), ``duals`` by the groups of
-:data:`DUAL_GROUPS` with the signs of :class:`Pricing`; non-unique
+:data:`~stackopt.games.pricing.DUAL_GROUPS` with the signs of
+:class:`~stackopt.games.pricing.Pricing`; non-unique
 multipliers follow the optimistic convention too (the leader's problem
-ranges over them).  :class:`PricedFunction` carries such a function in the
-one-stage game, where a backend binds the multipliers of its formulation
-(:meth:`Pricing.bind`), and the realization checks the reported ones
+ranges over them).  :class:`~stackopt.games.pricing.PricedFunction` carries
+such a function in the one-stage game, where a backend binds the multipliers
+of its formulation (:meth:`~stackopt.games.pricing.Pricing.bind`), and the
+realization checks the reported ones
 against the TRUE follower (:mod:`stackopt.pipeline.priced`).
 
 There is no second formulation: :meth:`Bilevel.game <stackopt.Bilevel.game>` is the same problem
@@ -41,11 +43,10 @@ to check the functions on symbols.
 
 from __future__ import annotations
 
-import functools
 import importlib.util
 import inspect
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -56,6 +57,7 @@ from ..result import Outcome, Problem, Result, SolverStats, Status, jsonable, st
 from ..symbolic import call_on_symbols, column, scalar
 from .convex import ConvexGame
 from .player import PlayerModel
+from .pricing import Duals, PricedFunction, Pricing, stacked
 from .validation import as_array, check_int, check_magnitude, run_game_check, suggest_keywords
 
 FloatArray = NDArray[np.float64]
@@ -85,13 +87,6 @@ GAME_NAMES = {
 
 #: The leader's functions that may take the follower's multipliers as a third argument.
 PRICED = ("leader_objective", "leader_constraints", "leader_equalities")
-
-#: The groups of the follower's multipliers, the keys of ``duals``: ``"constraints"``
-#: (of ``follower_constraints``, in its rows' order), ``"equalities"`` (of
-#: ``follower_equalities``), ``"lower"`` and ``"upper"`` (of the bounds of ``y``, one
-#: entry per variable of ``y``, 0 where the bound is infinite).
-DUAL_GROUPS = ("constraints", "equalities", "lower", "upper")
-
 
 def rename(message: str) -> str:
     """A backend's message on the game of a :class:`Bilevel`, in the problem's own names."""
@@ -172,9 +167,10 @@ class Bilevel:
         ``x`` (n_leader,) and ``y`` (n_follower,).  ``f`` must be convex in ``y``.
         The leader's functions (``F``, ``G``, ``H``) may take a third
         argument, ``F(x, y, duals)``: the follower's multipliers by the groups
-        of :data:`DUAL_GROUPS` (``duals["constraints"]`` of ``g`` in its rows'
-        order, ``duals["equalities"]`` of ``h``, ``duals["lower"]`` and
-        ``duals["upper"]`` of the bounds of ``y``; signs in :class:`Pricing`),
+        of :data:`~stackopt.games.pricing.DUAL_GROUPS` (``duals["constraints"]``
+        of ``g`` in its rows' order, ``duals["equalities"]`` of ``h``,
+        ``duals["lower"]`` and ``duals["upper"]`` of the bounds of ``y``; signs
+        in :class:`~stackopt.games.pricing.Pricing`),
         reported in :attr:`BilevelResult.follower_duals`.
     leader_constraints, follower_constraints : callable, optional
         ``G(x, y) <= 0`` and ``g(x, y) <= 0``: a vector, a list of scalars or a
@@ -265,7 +261,7 @@ class Bilevel:
         object.__setattr__(self, "_sizes", sizes)
 
     def _dual_symbols(self, ca: Any, sizes: dict[str, int]) -> Duals:
-        """Symbols of the follower's multipliers in the groups of :data:`DUAL_GROUPS`."""
+        """Symbols of the follower's multipliers, by the groups of ``DUAL_GROUPS``."""
         return Duals(constraints=ca.SX.sym("lam", sizes.get("follower_constraints", 0)),
                      equalities=ca.SX.sym("nu", sizes.get("follower_equalities", 0)),
                      lower=ca.SX.sym("mu_lower", self.n_follower),
@@ -297,7 +293,7 @@ class Bilevel:
                 return PricedFunction(fn, attr, pricing)
 
             def stage(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
-                return _stacked(fn(u_leader, u_follower))
+                return stacked(fn(u_leader, u_follower))
 
             return stage
 
@@ -345,15 +341,26 @@ class Bilevel:
         """The follower's multipliers the leader's functions take (None: they take none).
 
         Set when ``leader_objective``, ``leader_constraints`` or
-        ``leader_equalities`` takes a third argument (:class:`Pricing`).
+        ``leader_equalities`` takes a third argument
+        (:class:`~stackopt.games.pricing.Pricing`).
         """
+        if "_pricing" in self.__dict__:
+            pricing: Pricing | None = self.__dict__["_pricing"]
+            return pricing
         arity = self.__dict__["_arity"]
-        if not any(arity.get(attr) == 3 for attr in PRICED):
-            return None
-        if "_sizes" not in self.__dict__:
-            raise GameError("a leader function of the follower's multipliers (duals) needs "
-                            "casadi (pip install stackopt[casadi])")
-        return Pricing(self)
+        pricing = None
+        if any(arity.get(attr) == 3 for attr in PRICED):
+            if "_sizes" not in self.__dict__:
+                raise GameError("a leader function of the follower's multipliers (duals) "
+                                "needs casadi (pip install stackopt[casadi])")
+            sizes = self.__dict__["_sizes"]
+            pricing = Pricing(self.n_leader, self.n_follower,
+                              sizes.get("follower_constraints", 0),
+                              sizes.get("follower_equalities", 0), *self.bounds("follower"),
+                              self.follower_objective, self.follower_constraints,
+                              self.follower_equalities)
+        object.__setattr__(self, "_pricing", pricing)
+        return pricing
 
     @property
     def game(self) -> ConvexGame:
@@ -396,179 +403,6 @@ class Bilevel:
         parts += [f.name for f in fields(self)
                   if f.name in _FUNCTIONS[2:] and getattr(self, f.name) is not None]
         return f"Bilevel({', '.join(parts)})"
-
-
-def _stacked(value: Any) -> Any:
-    """A function's value, a list of expressions stacked into one column."""
-    if isinstance(value, (list, tuple)):
-        import casadi as ca
-
-        return ca.vertcat(*value)
-    return value
-
-
-class Duals(dict[str, Any]):
-    """The ``duals`` a leader function receives: the follower's multipliers by group.
-
-    A dict of :data:`DUAL_GROUPS`, whose missing key names the groups.
-    """
-
-    def __missing__(self, key: str) -> Any:
-        raise KeyError(f"duals has no group {key!r}; its groups: {', '.join(DUAL_GROUPS)}")
-
-
-@dataclass(frozen=True, eq=False)
-class Pricing:
-    r"""The follower's multipliers in the leader's problem: their groups and their check.
-
-    The follower's Lagrangian, with the multipliers of each group of
-    :data:`DUAL_GROUPS`,
-
-    .. math::
-
-        \mathcal L(y; x) = f(x, y) + \lambda^\top g(x, y) + \nu^\top h(x, y)
-        + \underline\mu^\top (\underline y - y) + \overline\mu^\top (y - \overline y),
-
-    so :math:`\lambda, \underline\mu, \overline\mu \ge 0` (the multipliers of
-    rows :math:`\le 0`) and :math:`\nu` free.  The multiplier of an equality
-    :math:`h_i = 0` is the derivative of the follower's optimal value in the
-    row's constant: a balance written ``demand - supply = 0`` has the market
-    price as its multiplier (written ``supply - demand``, its negative).
-    """
-
-    problem: Bilevel
-
-    @property
-    def sizes(self) -> dict[str, int]:
-        """The number of multipliers in each group."""
-        traced = self.problem.__dict__["_sizes"]
-        n = self.problem.n_follower
-        return {"constraints": traced.get("follower_constraints", 0),
-                "equalities": traced.get("follower_equalities", 0), "lower": n, "upper": n}
-
-    def named(self, constraints: Any, equalities: Any, lower: Any, upper: Any) -> Duals:
-        """The ``duals`` mapping of :data:`DUAL_GROUPS` (symbols, or numbers)."""
-        return Duals(constraints=constraints, equalities=equalities, lower=lower, upper=upper)
-
-    def from_rows(self, lam: Any, nu: Any, constraints: slice, lower: dict[int, int],
-                  upper: dict[int, int], zeros: Callable[[int], Any]) -> Duals:
-        """The groups from a formulation's multipliers of the follower's rows.
-
-        ``lam`` (inequality rows) and ``nu`` (equality rows, the follower's
-        equalities first) are symbols or numbers; ``constraints`` the slice of
-        ``lam`` of ``follower_constraints``, ``lower`` / ``upper`` the row of
-        ``lam`` of each finite bound of ``y`` (variable -> row); ``zeros(n)`` a
-        vector of the same kind, the multipliers of the infinite bounds.
-        """
-        n = self.problem.n_follower
-        by_bound = []
-        for rows in (lower, upper):
-            side = zeros(n)
-            for i, k in rows.items():
-                side[i] = lam[k]
-            by_bound.append(side)
-        return self.named(lam[constraints], nu[:self.sizes["equalities"]], *by_bound)
-
-    def numeric(self, duals: dict[str, Any]) -> dict[str, FloatArray]:
-        """``duals`` as read-only float vectors of the groups' sizes."""
-        out = {}
-        for key, size in self.sizes.items():
-            value = np.asarray(duals[key], dtype=float).reshape(-1)
-            if value.size != size:
-                raise GameError(f"duals[{key!r}] has {value.size} entries, expected {size}")
-            value.flags.writeable = False
-            out[key] = value
-        return out
-
-    def bind(self, model: PlayerModel, duals: dict[str, Any]) -> PlayerModel:
-        """The leader's model with its functions of the multipliers at ``duals``.
-
-        ``duals`` are symbols (a backend's formulation) or numbers (the
-        realized play: converted to ``casadi.DM``, as the model's evaluations
-        pass the play).
-        """
-        if isinstance(next(iter(duals.values())), np.ndarray):
-            import casadi as ca
-
-            duals = Duals({key: ca.DM(value) for key, value in duals.items()})
-        bound: dict[str, Any] = {
-            attr: functools.partial(fn, duals=duals)
-            for attr in ("stage_cost", "joint_inequalities", "joint_equalities")
-            if isinstance(fn := getattr(model, attr), PricedFunction)}
-        return replace(model, **bound)
-
-    def bind_game(self, game: Any, duals: dict[str, Any]) -> Any:
-        """:attr:`Bilevel.game <stackopt.Bilevel.game>` with its leader bound at ``duals``."""
-        return replace(game, leader=self.bind(game.leader, duals))
-
-    def kkt_terms(self, x: FloatArray, y: FloatArray
-                  ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        r"""The follower's :math:`\nabla_y f`, :math:`J_y g`, :math:`J_y h`, :math:`g` at (x, y).
-
-        What its KKT conditions with given multipliers are made of
-        (:func:`stackopt.pipeline.priced.dual_feasibility`).
-        """
-        import casadi as ca
-
-        out = self._terms()(ca.DM(x), ca.DM(y))
-        grad, jac_g, jac_h, g = (np.asarray(v, dtype=float) for v in out)
-        return grad.ravel(), jac_g.reshape(-1, y.size), jac_h.reshape(-1, y.size), g.ravel()
-
-    def _terms(self) -> Any:
-        """The follower's gradient, its rows' Jacobians and ``g`` as a function of (x, y)."""
-        cached = self.problem.__dict__.get("_dual_terms")
-        if cached is not None:
-            return cached
-        import casadi as ca
-
-        problem = self.problem
-        x = ca.SX.sym("x", problem.n_leader)
-        y = ca.SX.sym("y", problem.n_follower)
-
-        def rows(attr: str) -> Any:
-            fn = getattr(problem, attr)
-            return (ca.SX(0, 1) if fn is None
-                    else problem._symbolic(ca, attr, fn, x, y))
-
-        f = problem._symbolic(ca, "follower_objective", problem.follower_objective, x, y)
-        g, h = rows("follower_constraints"), rows("follower_equalities")
-        terms = ca.Function("follower_kkt_terms", [x, y],
-                            [ca.gradient(f, y), ca.jacobian(g, y), ca.jacobian(h, y), g])
-        object.__setattr__(problem, "_dual_terms", terms)
-        return terms
-
-
-@dataclass(frozen=True, eq=False)
-class PricedFunction:
-    """A leader function of the follower's multipliers, as a stage function of the game.
-
-    ``fn(x, y, duals)`` is called with the ``duals`` keyword a backend
-    passes (:meth:`Pricing.bind`); without it the leader's problem cannot be
-    written, and the call names the function.
-    """
-
-    fn: Callable[..., Any]
-    name: str
-    pricing: Pricing
-
-    def __call__(self, x: Any, u_leader: Any, u_follower: Any, t: int,
-                 duals: dict[str, Any] | None = None) -> Any:
-        """The function's value at the stage's controls, with the follower's ``duals``."""
-        if duals is None:
-            raise GameError(f"{self.name} takes the follower's multipliers (duals): only "
-                            f"backend='casadi' or 'global' writes them into the leader's "
-                            f"problem")
-        return _stacked(self.fn(u_leader, u_follower, duals))
-
-
-def pricing_of(game: Any) -> Pricing | None:
-    """The :class:`Pricing` of a game whose leader's functions take the follower's duals."""
-    leader = getattr(game, "leader", None)
-    for attr in ("stage_cost", "joint_inequalities", "joint_equalities"):
-        fn = getattr(leader, attr, None)
-        if isinstance(fn, PricedFunction):
-            return fn.pricing
-    return None
 
 
 #: Residuals of the one-stage game that say nothing about a static problem: its
@@ -618,8 +452,9 @@ class BilevelResult(Outcome):
         ``certify=True`` only: whether the answer is proved globally optimal
         (see ``stackopt.Result.certified``).
     follower_duals : dict of str to ndarray, or None
-        The follower's multipliers at ``(x, y)`` by group (:data:`DUAL_GROUPS`,
-        the signs of :class:`Pricing`) when the leader's functions take them
+        The follower's multipliers at ``(x, y)`` by group
+        (:data:`~stackopt.games.pricing.DUAL_GROUPS`, the signs of
+        :class:`~stackopt.games.pricing.Pricing`) when the leader's functions take them
         (None otherwise): the ones the leader planned with, checked to be
         KKT multipliers of the follower's problem at the realized play
         (``follower_dual_feasibility``).  Where they are not unique, the
@@ -767,6 +602,4 @@ def game_warm_start(warm_start: Any, problem: Bilevel) -> Result | None:
                   tol=warm_start.tol)
 
 
-__all__ = ["DUAL_GROUPS", "PRICED", "Bilevel", "BilevelResult", "Duals", "Pricing",
-           "PricedFunction",
-           "bilevel_result", "game_warm_start", "pricing_of", "rename"]
+__all__ = ["PRICED", "Bilevel", "BilevelResult", "bilevel_result", "game_warm_start", "rename"]

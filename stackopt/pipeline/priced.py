@@ -1,10 +1,10 @@
 r"""The follower's multipliers in the leader's problem: the played duals and their check.
 
 A :class:`~stackopt.Bilevel` problem whose leader's functions take the
-follower's multipliers (:class:`~stackopt.games.bilevel.Pricing`) is planned
+follower's multipliers (:class:`~stackopt.games.pricing.Pricing`) is planned
 by a backend that writes them into the leader's problem and reports the ones
 it planned with (``strategy.stats.extra["follower_duals"]``, by the groups of
-:data:`~stackopt.games.bilevel.DUAL_GROUPS`).  The realization evaluates the
+:data:`~stackopt.games.pricing.DUAL_GROUPS`).  The realization evaluates the
 leader's functions at those multipliers (:func:`played_game`) and grades
 whether they are multipliers of the TRUE follower's problem at the realized
 play (:func:`dual_feasibility`): where the follower's multipliers are not
@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import GameError
-from ..games.bilevel import Pricing
+from ..games.pricing import Pricing
 from ..residuals import relative
 from ..strategy import FloatArray, Strategy
 
@@ -46,7 +46,7 @@ def dual_feasibility(pricing: Pricing, x: FloatArray, y: FloatArray,
                      duals: dict[str, FloatArray]) -> float:
     r"""``follower_dual_feasibility``: the follower's KKT conditions with the reported duals.
 
-    With the follower's Lagrangian of :class:`~stackopt.games.bilevel.Pricing`
+    With the follower's Lagrangian of :class:`~stackopt.games.pricing.Pricing`
     at the realized :math:`(x, y)`, the largest of: the stationarity
     :math:`\nabla_y f + J_g^\top \lambda + J_h^\top \nu - \underline\mu
     + \overline\mu` over its largest term (:func:`~stackopt.residuals.relative`);
@@ -59,7 +59,7 @@ def dual_feasibility(pricing: Pricing, x: FloatArray, y: FloatArray,
     being convex, proves :math:`y` optimal too).
     """
     grad, jac_g, jac_h, g = pricing.kkt_terms(x, y)
-    lo, hi = pricing.problem.bounds("follower")
+    lo, hi = pricing.lower, pricing.upper
     lam, nu = duals["constraints"], duals["equalities"]
     mu_lo, mu_hi = duals["lower"], duals["upper"]
     pieces = [grad, jac_g.T @ lam, jac_h.T @ nu, -mu_lo, mu_hi]

@@ -179,8 +179,8 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
     Result
         ``u_follower`` and ``follower_cost`` lists with a sequence of followers.
     """
-    from ..games.bilevel import pricing_of
     from ..games.nonlinear import NonlinearGame
+    from ..games.pricing import pricing_of
 
     uL = strategy.u_leader
     assert uL is not None

@@ -87,10 +87,10 @@ from typing import Any
 
 import numpy as np
 
-from ...games.bilevel import pricing_of
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...games.player import PlayerModel
+from ...games.pricing import pricing_of
 from ...lq.response import not_unique
 from ...residuals import DEFAULT_TOL
 from ...result import SolverStats, Status

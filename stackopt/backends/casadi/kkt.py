@@ -110,12 +110,13 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ...exceptions import GameError
-from ...games.bilevel import Bilevel, pricing_of
+from ...games.bilevel import Bilevel
 from ...games.convex import ConvexGame
 from ...games.followers import require_single_follower
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...games.player import PlayerModel
+from ...games.pricing import pricing_of
 from ...games.validation import check_int
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result, SolverStats, Status

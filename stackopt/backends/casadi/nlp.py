@@ -19,10 +19,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...exceptions import GameError
-from ...games.bilevel import Pricing
 from ...games.convex import ConvexGame, as_convex
 from ...games.nonlinear import NonlinearGame, as_nonlinear
 from ...games.player import PlayerModel
+from ...games.pricing import Pricing
 from ...symbolic import call_on_symbols, column, next_state, scalar
 from .checks import Convexity, SecondOrder, exact_convexity
 from .solver import FloatArray, array_key
@@ -317,14 +317,14 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
 
 def follower_duals(pricing: Pricing, model: PlayerModel, lam: Any, nu: Any,
                    zeros: Callable[[int], Any]) -> dict[str, Any]:
-    """A static follower's multipliers by :class:`~stackopt.games.bilevel.Pricing`'s groups.
+    """A static follower's multipliers by :class:`~stackopt.games.pricing.Pricing`'s groups.
 
     ``lam`` and ``nu`` are the one stage's multipliers of its rows in the
     order of its system (:func:`follower_system`: the finite upper bounds,
     the finite lower bounds, then its joint inequalities; its joint
     equalities), symbols or numbers of the kind of ``zeros(n)``.
     """
-    n = pricing.problem.n_follower
+    n = pricing.n_follower
     upper = np.flatnonzero(np.isfinite(model.upper(n)))
     lower = np.flatnonzero(np.isfinite(model.lower(n)))
     return pricing.from_rows(lam, nu, slice(upper.size + lower.size, None),

@@ -28,7 +28,7 @@ with :math:`D_j` its decision indices, convex when :math:`H_j[D_j, D_j]
 \succeq 0` (checked exactly, by its eigenvalues).  The leader's objective
 and constraints may be any quadratics (convex or not).  A leader of its
 follower's multipliers (a :class:`~stackopt.Bilevel` problem's ``duals``,
-:class:`~stackopt.games.bilevel.Pricing`) has its rows read as quadratics in
+:class:`~stackopt.games.pricing.Pricing`) has its rows read as quadratics in
 :math:`(v, \lambda, \nu)`, the follower's multipliers of the rows above
 (``GameProgram.named_duals`` maps them to the problem's groups), so a
 price-times-quantity term :math:`\nu\, y` is one bilinear entry.
@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...exceptions import GameError
-from ...games.bilevel import Pricing, pricing_of
+from ...games.pricing import Pricing, pricing_of
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -109,7 +109,7 @@ class GameProgram:
     eq: Quadratic
     followers: tuple[FollowerData, ...]
     #: A leader of the follower's multipliers: its multipliers in the groups of
-    #: :class:`~stackopt.games.bilevel.Pricing`, from the follower's ``(lambda, nu)``.
+    #: :class:`~stackopt.games.pricing.Pricing`, from the follower's ``(lambda, nu)``.
     named_duals: Callable[[Any, Any], dict[str, Any]] | None = None
 
     @property
@@ -389,7 +389,7 @@ def _dual_groups(pricing: Pricing, model: Any, constraints: int, zeros: Any
     the finite lower then the finite upper, :func:`_bound_rows`); its
     equality rows its equalities' then the dynamics'.
     """
-    n = pricing.problem.n_follower
+    n = pricing.n_follower
     lower: dict[int, int] = {}
     upper: dict[int, int] = {}
     k = constraints
