@@ -377,3 +377,42 @@ def test_random_markets_global_reaches_the_enumeration(seed: int) -> None:
     assert best.status.value == "optimal"
     assert abs(best.leader_cost - expected) <= DUALS["vs_published_rel"] * scale
     assert best.lower_bound <= expected + DUALS["vs_published_rel"] * scale
+
+
+@params
+def test_a_smooth_leader_of_an_equality_multiplier(backend: str) -> None:
+    """No inequality anywhere: casadi's one equality-QP solve, SCIP's bilinear program.
+
+    By hand: the follower min (y_1 - x)^2 + y_2^2 s.t. 1 - y_1 - y_2 = 0 has
+    2 (y_1 - x) - nu = 0 and 2 y_2 - nu = 0, so nu = 1 - x and y_1 = (1 + x) / 2;
+    the leader's F = (x - 1)^2 + nu^2 + y_1 = 2 (x - 1)^2 + (1 + x) / 2 is least
+    at x = 7/8: F = 31/32, nu = 1/8.
+    """
+    problem = so.Bilevel(1, 2, lambda x, y, d: (x[0] - 1) ** 2 + d["equalities"][0] ** 2 + y[0],
+                         lambda x, y: (y[0] - x[0]) ** 2 + y[1] ** 2,
+                         follower_equalities=lambda x, y: 1 - y[0] - y[1])
+    res = _solve(problem, backend)
+    assert res.status.value == "optimal"
+    # SCIP's point is feasible to its 1e-8 and its cost within its gap
+    rel = DUALS["vs_published_rel"] if backend == "casadi" else 1e-6
+    assert np.allclose(res.x, [7 / 8], atol=rel * 10) and abs(res.leader_cost - 31 / 32) <= rel
+    assert np.allclose(res.follower_duals["equalities"], [1 / 8], atol=rel * 10)
+
+
+@needs_global
+def test_the_global_backend_refuses_a_leader_not_quadratic_in_the_duals() -> None:
+    problem = so.Bilevel(1, 1, lambda x, y, d: d["lower"][0] ** 3 + x[0],
+                         lambda x, y: (y[0] - x[0]) ** 2, follower_bounds=([0], [1]))
+    with pytest.raises(GameError, match="leader_objective is not quadratic"):
+        so.solve(problem, backend="global")
+
+
+@needs_global
+def test_certify_refutes_the_local_offer() -> None:
+    """casadi from one start stops at F = -800 (an offer below the rival's cost); the
+    global bound -1500 (by hand above) refutes it."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = so.solve(bidding(), backend="casadi", starts=1, certify=True)
+    assert res.certified is False
+    assert abs(res.lower_bound - BIDDING["F"]) <= DUALS["vs_published_rel"] * 1500
