@@ -46,7 +46,7 @@ def stacked(value: Any) -> Any:
 class Duals(dict[str, Any]):
     """The ``duals`` a leader function receives: the follower's multipliers by group.
 
-    A dict of :data:`DUAL_GROUPS`, whose missing key names the groups.
+    A dict of :data:`~stackopt.games.pricing.DUAL_GROUPS`, whose missing key names the groups.
     """
 
     def __missing__(self, key: str) -> Any:
@@ -58,7 +58,7 @@ class Pricing:
     r"""The follower's multipliers in the leader's problem: their groups and their check.
 
     The follower's Lagrangian, with the multipliers of each group of
-    :data:`DUAL_GROUPS`,
+    :data:`~stackopt.games.pricing.DUAL_GROUPS`,
 
     .. math::
 
@@ -94,7 +94,10 @@ class Pricing:
                 "lower": n, "upper": n}
 
     def named(self, constraints: Any, equalities: Any, lower: Any, upper: Any) -> Duals:
-        """The ``duals`` mapping of :data:`DUAL_GROUPS` (symbols, or numbers)."""
+        """The ``duals`` mapping of the groups (symbols, or numbers).
+
+        Its keys are :data:`~stackopt.games.pricing.DUAL_GROUPS`.
+        """
         return Duals(constraints=constraints, equalities=equalities, lower=lower, upper=upper)
 
     def from_rows(self, lam: Any, nu: Any, constraints: slice, lower: dict[int, int],

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
+from ..games.pricing import pricing_of
 from ..lq.olse import olse_controls
 from ..lq.ops import ConditioningWarning
 from ..lq.response import nash_open_loop
@@ -139,7 +140,14 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
       the solver's accuracy, a local minimum a positive one), with k >= 2
       inside ``best`` (from the same starts);
     - ``follower_feasibility``: :func:`violation` on the play (a responder's
-      own constraint rows are its ``follower_kkt_feasibility``).
+      own constraint rows are its ``follower_kkt_feasibility``);
+    - a :class:`~stackopt.Bilevel` leader of the follower's multipliers
+      (:func:`~stackopt.games.pricing.pricing_of`): its functions evaluated at
+      the multipliers the backend planned with
+      (:func:`~stackopt.pipeline.priced.played_game`), and those graded as
+      KKT multipliers of the TRUE follower at the realized play,
+      ``follower_dual_feasibility``
+      (:func:`~stackopt.pipeline.priced.dual_feasibility`).
 
     One follower's quadratic response is unique (:math:`R^F \succ 0`):
     ``follower_unique`` True and no optimistic convention; otherwise it is
@@ -180,7 +188,6 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
         ``u_follower`` and ``follower_cost`` lists with a sequence of followers.
     """
     from ..games.nonlinear import NonlinearGame
-    from ..games.pricing import pricing_of
 
     uL = strategy.u_leader
     assert uL is not None
