@@ -171,7 +171,7 @@ class Bilevel:
         of ``g`` in its rows' order, ``duals["equalities"]`` of ``h``,
         ``duals["lower"]`` and ``duals["upper"]`` of the bounds of ``y``; signs
         in :class:`~stackopt.games.pricing.Pricing`),
-        reported in ``follower_duals`` of :class:`BilevelResult`.
+        reported in ``follower_duals`` of :class:`~stackopt.games.bilevel.BilevelResult`.
     leader_constraints, follower_constraints : callable, optional
         ``G(x, y) <= 0`` and ``g(x, y) <= 0``: a vector, a list of scalars or a
         scalar.  ``G`` may involve ``y`` (it must hold at the follower's
