@@ -17,6 +17,18 @@ conditions are still necessary and sufficient, and a non-unique response
 follows the optimistic convention: the follower plays, among its optimal
 responses, the one the leader planned for).
 
+The leader's functions may take the follower's multipliers as a third
+argument, ``F(x, y, duals)`` (pricing problems: the price of a market is
+the multiplier of its balance), ``duals`` by the groups of
+:data:`~stackopt.games.pricing.DUAL_GROUPS` with the signs of
+:class:`~stackopt.games.pricing.Pricing`; non-unique
+multipliers follow the optimistic convention too (the leader's problem
+ranges over them).  :class:`~stackopt.games.pricing.PricedFunction` carries
+such a function in the one-stage game, where a backend binds the multipliers
+of its formulation (:meth:`~stackopt.games.pricing.Pricing.bind`), and the
+realization checks the reported ones
+against the TRUE follower (:mod:`stackopt.pipeline.priced`).
+
 There is no second formulation: :meth:`Bilevel.game <stackopt.Bilevel.game>` is the same problem
 as a one-stage :class:`~stackopt.ConvexGame` (a dummy state fixed at 0, the
 leader's decision as its stage-0 control, the follower's as its own, the
@@ -32,6 +44,7 @@ to check the functions on symbols.
 from __future__ import annotations
 
 import importlib.util
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -45,6 +58,7 @@ from ..symbolic import call_on_symbols, check_affine, column, cone_pair, scalar
 from .cones import check_cones
 from .convex import ConvexGame
 from .player import PlayerModel
+from .pricing import Duals, PricedFunction, Pricing, stacked
 from .validation import as_array, check_int, check_magnitude, run_game_check, suggest_keywords
 
 FloatArray = NDArray[np.float64]
@@ -72,6 +86,9 @@ GAME_NAMES = {
     "follower.follower_cones": "follower_cones",
 }
 
+
+#: The leader's functions that may take the follower's multipliers as a third argument.
+PRICED = ("leader_objective", "leader_constraints", "leader_equalities")
 
 def rename(message: str) -> str:
     """A backend's message on the game of a :class:`Bilevel`, in the problem's own names."""
@@ -113,6 +130,31 @@ def _bounds(value: Any, name: str, size: int) -> tuple[FloatArray, FloatArray] |
     return lo, hi
 
 
+def _arity(fn: Any, attr: str) -> int:
+    """How many arguments ``fn`` takes: 2 ``(x, y)``, or 3 ``(x, y, duals)`` for a leader's.
+
+    Raises
+    ------
+    GameError
+        Naming ``attr`` when ``fn`` cannot be called with 2 (or, a leader's
+        function, 3) positional arguments.
+    """
+    try:
+        signature = inspect.signature(fn)
+    except (TypeError, ValueError):  # a builtin without a signature: called as (x, y)
+        return 2
+    allowed = (2, 3) if attr in PRICED else (2,)
+    for count in allowed:
+        try:
+            signature.bind(*range(count))
+        except TypeError:
+            continue
+        return count
+    takes = ("(x, y) or (x, y, duals), duals the follower's multipliers" if attr in PRICED
+             else "(x, y): the follower's own functions do not take multipliers")
+    raise GameError(f"{attr} must take {takes}; got a function of signature {signature}")
+
+
 @suggest_keywords
 @dataclass(frozen=True, eq=False)
 class Bilevel:
@@ -125,6 +167,13 @@ class Bilevel:
     leader_objective, follower_objective : callable
         ``F(x, y)`` and ``f(x, y)``: scalar CasADi expressions of the symbols
         ``x`` (n_leader,) and ``y`` (n_follower,).  ``f`` must be convex in ``y``.
+        The leader's functions (``F``, ``G``, ``H``) may take a third
+        argument, ``F(x, y, duals)``: the follower's multipliers by the groups
+        of :data:`~stackopt.games.pricing.DUAL_GROUPS` (``duals["constraints"]``
+        of ``g`` in its rows' order, ``duals["equalities"]`` of ``h``,
+        ``duals["lower"]`` and ``duals["upper"]`` of the bounds of ``y``; signs
+        in :class:`~stackopt.games.pricing.Pricing`),
+        reported in ``follower_duals`` of :class:`~stackopt.games.bilevel.BilevelResult`.
     leader_constraints, follower_constraints : callable, optional
         ``G(x, y) <= 0`` and ``g(x, y) <= 0``: a vector, a list of scalars or a
         scalar.  ``G`` may involve ``y`` (it must hold at the follower's
@@ -145,7 +194,9 @@ class Bilevel:
     ------
     GameError
         A one-line message naming the argument: a size that is not an integer
-        >= 1, a function that is not callable, fails on symbols or returns the
+        >= 1, a function that is not callable, takes another number of
+        arguments than ``(x, y)`` (or a leader's ``(x, y, duals)``), fails on
+        symbols (a group of ``duals`` that does not exist) or returns the
         wrong shape (a non-scalar objective), a follower equality that is not
         affine in ``y``, a cone that does not return ``(t, v)`` or is not
         affine in ``y``, bounds of the wrong length, NaN, or lower > upper.
@@ -187,6 +238,9 @@ class Bilevel:
             if (fn is None and required) or (fn is not None and not callable(fn)):
                 raise GameError(f"{attr} must be callable{'' if required else ' or None'}, "
                                 f"got {type(fn).__name__}")
+        object.__setattr__(self, "_arity", {attr: _arity(getattr(self, attr), attr)
+                                            for attr in _FUNCTIONS
+                                            if getattr(self, attr) is not None})
         object.__setattr__(self, "leader_bounds",
                            _bounds(self.leader_bounds, "leader_bounds", self.n_leader))
         object.__setattr__(self, "follower_bounds",
@@ -203,21 +257,35 @@ class Bilevel:
 
         x = ca.SX.sym("x", self.n_leader)
         y = ca.SX.sym("y", self.n_follower)
-        for attr in _FUNCTIONS:
+        sizes: dict[str, int] = {}
+        # the follower's functions first: its rows size the duals a leader function takes
+        for attr in sorted(_FUNCTIONS, key=lambda a: a.startswith("leader")):
             fn = getattr(self, attr)
             if fn is None:
                 continue
-            expr = self._symbolic(ca, attr, fn, x, y)
+            priced = self.__dict__["_arity"][attr] == 3
+            duals = self._dual_symbols(ca, sizes) if priced else None
+            expr = self._symbolic(ca, attr, fn, x, y, duals)
+            sizes[attr] = int(expr.numel())
             if attr == "follower_equalities" and expr.numel() and not ca.is_linear(expr, y):
                 raise GameError("follower_equalities must be affine in y for each x (the "
                                 "follower's KKT conditions need it)")
         for k, fn in enumerate(self.follower_cones):
             t, v = cone_pair(fn, f"follower_cones[{k}]", x, y)
             check_affine(ca, t, v, y, f"follower_cones[{k}]", "y")
+        object.__setattr__(self, "_sizes", sizes)
+
+    def _dual_symbols(self, ca: Any, sizes: dict[str, int]) -> Duals:
+        """Symbols of the follower's multipliers, by the groups of ``DUAL_GROUPS``."""
+        return Duals(constraints=ca.SX.sym("lam", sizes.get("follower_constraints", 0)),
+                     equalities=ca.SX.sym("nu", sizes.get("follower_equalities", 0)),
+                     lower=ca.SX.sym("mu_lower", self.n_follower),
+                     upper=ca.SX.sym("mu_upper", self.n_follower))
 
     @staticmethod
-    def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any) -> Any:
-        value = call_on_symbols(fn, attr, x, y)
+    def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any,
+                  duals: dict[str, Any] | None = None) -> Any:
+        value = call_on_symbols(fn, attr, x, y, *(() if duals is None else (duals,)))
         if isinstance(value, (list, tuple)):
             try:
                 value = ca.vertcat(*value)
@@ -231,31 +299,33 @@ class Bilevel:
     # -- the one-stage game ------------------------------------------------------
 
     def _build_game(self) -> ConvexGame:
-        def column(fn: BilevelFunction | None) -> Any:
+        pricing = self.pricing
+
+        def column(fn: BilevelFunction | None, attr: str) -> Any:
             if fn is None:
                 return None
+            if pricing is not None and self.__dict__["_arity"][attr] == 3:
+                return PricedFunction(fn, attr, pricing)
 
             def stage(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
-                value = fn(u_leader, u_follower)
-                if isinstance(value, (list, tuple)):
-                    import casadi as ca
-
-                    return ca.vertcat(*value)
-                return value
+                return stacked(fn(u_leader, u_follower))
 
             return stage
 
         def bounds(pair: Any) -> dict[str, Any]:
             return {} if pair is None else {"u_lower": pair[0], "u_upper": pair[1]}
 
-        leader_cost, follower_cost = column(self.leader_objective), column(self.follower_objective)
-        leader = PlayerModel(stage_cost=leader_cost,
-                             joint_inequalities=column(self.leader_constraints),
-                             joint_equalities=column(self.leader_equalities),
+        leader = PlayerModel(stage_cost=column(self.leader_objective, "leader_objective"),
+                             joint_inequalities=column(self.leader_constraints,
+                                                       "leader_constraints"),
+                             joint_equalities=column(self.leader_equalities,
+                                                     "leader_equalities"),
                              **bounds(self.leader_bounds))
-        follower = PlayerModel(stage_cost=follower_cost,
-                               joint_inequalities=column(self.follower_constraints),
-                               joint_equalities=column(self.follower_equalities),
+        follower = PlayerModel(stage_cost=column(self.follower_objective, "follower_objective"),
+                               joint_inequalities=column(self.follower_constraints,
+                                                         "follower_constraints"),
+                               joint_equalities=column(self.follower_equalities,
+                                                       "follower_equalities"),
                                follower_cones=tuple(_stage_cone(fn)
                                                     for fn in self.follower_cones),
                                **bounds(self.follower_bounds))
@@ -282,6 +352,32 @@ class Bilevel:
             runs (e.g. a follower objective not convex in ``y``).
         """
         return run_game_check(self)
+
+    @property
+    def pricing(self) -> Pricing | None:
+        """The follower's multipliers the leader's functions take (None: they take none).
+
+        Set when ``leader_objective``, ``leader_constraints`` or
+        ``leader_equalities`` takes a third argument
+        (:class:`~stackopt.games.pricing.Pricing`).
+        """
+        if "_pricing" in self.__dict__:
+            pricing: Pricing | None = self.__dict__["_pricing"]
+            return pricing
+        arity = self.__dict__["_arity"]
+        pricing = None
+        if any(arity.get(attr) == 3 for attr in PRICED):
+            if "_sizes" not in self.__dict__:
+                raise GameError("a leader function of the follower's multipliers (duals) "
+                                "needs casadi (pip install stackopt[casadi])")
+            sizes = self.__dict__["_sizes"]
+            pricing = Pricing(self.n_leader, self.n_follower,
+                              sizes.get("follower_constraints", 0),
+                              sizes.get("follower_equalities", 0), *self.bounds("follower"),
+                              self.follower_objective, self.follower_constraints,
+                              self.follower_equalities)
+        object.__setattr__(self, "_pricing", pricing)
+        return pricing
 
     @property
     def game(self) -> ConvexGame:
@@ -382,6 +478,14 @@ class BilevelResult(Outcome):
     certified : bool or None
         ``certify=True`` only: whether the answer is proved globally optimal
         (see ``stackopt.Result.certified``).
+    follower_duals : dict of str to ndarray, or None
+        The follower's multipliers at ``(x, y)`` by group
+        (:data:`~stackopt.games.pricing.DUAL_GROUPS`, the signs of
+        :class:`~stackopt.games.pricing.Pricing`) when the leader's functions take them
+        (None otherwise): the ones the leader planned with, checked to be
+        KKT multipliers of the follower's problem at the realized play
+        (``follower_dual_feasibility``).  Where they are not unique, the
+        leader's choice among them (the optimistic convention).
     problem : Problem or None
         What it was solved from (set by :func:`stackopt.solve`).
 
@@ -407,6 +511,7 @@ class BilevelResult(Outcome):
     planned_leader_cost: float = float("nan")
     lower_bound: float = float("nan")
     certified: bool | None = None
+    follower_duals: dict[str, FloatArray] | None = None
     problem: Problem | None = None
 
     @property
@@ -427,7 +532,7 @@ class BilevelResult(Outcome):
         dict
             ``status``, ``success``, ``message``, ``x``, ``y``, both objectives,
             the residuals, ``tol``, the follower's uniqueness and
-            optimality, ``lower_bound``, ``certified`` and ``stats`` (its
+            optimality, ``lower_bound``, ``certified``, ``follower_duals`` and ``stats`` (its
             JSON-serializable ``extra`` entries only).
         """
         return jsonable({
@@ -438,7 +543,7 @@ class BilevelResult(Outcome):
             "follower_unique": self.follower_unique,
             "follower_optimality": self.follower_optimality,
             "lower_bound": self.lower_bound, "certified": self.certified,
-            "stats": stats_dict(self.stats)})
+            "follower_duals": self.follower_duals, "stats": stats_dict(self.stats)})
 
     def summary(self) -> str:
         """A short report: status, the decisions, both objectives and the residuals."""
@@ -451,6 +556,9 @@ class BilevelResult(Outcome):
                  f"  f (follower)    {self.follower_cost:.10g}"]
         if np.isfinite(self.lower_bound):
             lines.append(f"  lower bound     {self.lower_bound:.10g} (proved, F)")
+        if self.follower_duals is not None:
+            lines += [f"  dual {key:<11} {_short(value)}"
+                      for key, value in self.follower_duals.items() if value.size]
         if self.certified is not None:
             verdict = "global optimum" if self.certified else "NOT global"
             lines.append(f"  certified       {verdict}")
@@ -482,7 +590,17 @@ def bilevel_result(result: Result) -> BilevelResult:
         stats=result.stats, tol=result.tol, follower_unique=result.follower_unique,
         follower_optimality=result.follower_optimality,
         planned_leader_cost=result.planned_leader_cost, lower_bound=result.lower_bound,
-        certified=result.certified, problem=result.problem)
+        certified=result.certified, problem=result.problem,
+        follower_duals=_played_duals(result))
+
+
+def _played_duals(result: Result) -> dict[str, FloatArray] | None:
+    """The follower's multipliers of a priced problem's result (NaN unless it is ok)."""
+    duals = result.stats.extra.get("follower_duals")
+    if duals is None:
+        return None
+    return {key: (np.asarray(value, dtype=float).copy() if result.status.ok
+                  else np.full(np.shape(value), np.nan)) for key, value in duals.items()}
 
 
 def game_warm_start(warm_start: Any, problem: Bilevel) -> Result | None:
@@ -511,4 +629,4 @@ def game_warm_start(warm_start: Any, problem: Bilevel) -> Result | None:
                   tol=warm_start.tol)
 
 
-__all__ = ["Bilevel", "BilevelResult", "bilevel_result", "game_warm_start", "rename"]
+__all__ = ["PRICED", "Bilevel", "BilevelResult", "bilevel_result", "game_warm_start", "rename"]

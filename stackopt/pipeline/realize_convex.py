@@ -20,6 +20,7 @@ import numpy as np
 
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
+from ..games.pricing import pricing_of
 from ..lq.olse import olse_controls
 from ..lq.ops import ConditioningWarning
 from ..lq.response import nash_open_loop
@@ -39,6 +40,7 @@ from .grading import (
     failed,
     finish,
 )
+from .priced import dual_feasibility, played_game
 
 
 def violation(model: Any, x: FloatArray, u_own: FloatArray, time_offset: int = 0, *,
@@ -146,7 +148,14 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
       the solver's accuracy, a local minimum a positive one), with k >= 2
       inside ``best`` (from the same starts);
     - ``follower_feasibility``: :func:`violation` on the play (a responder's
-      own constraint rows are its ``follower_kkt_feasibility``).
+      own constraint rows are its ``follower_kkt_feasibility``);
+    - a :class:`~stackopt.Bilevel` leader of the follower's multipliers
+      (:func:`~stackopt.games.pricing.pricing_of`): its functions evaluated at
+      the multipliers the backend planned with
+      (:func:`~stackopt.pipeline.priced.played_game`), and those graded as
+      KKT multipliers of the TRUE follower at the realized play,
+      ``follower_dual_feasibility``
+      (:func:`~stackopt.pipeline.priced.dual_feasibility`).
 
     One follower's quadratic response is unique (:math:`R^F \succ 0`):
     ``follower_unique`` True and no optimistic convention; otherwise it is
@@ -190,6 +199,9 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
 
     uL = strategy.u_leader
     assert uL is not None
+    pricing = pricing_of(game)
+    if pricing is not None:  # the leader's functions at the multipliers it planned with
+        game, duals = played_game(pricing, game, strategy)
     # Nonlinear dynamics: the followers' problems are not convex, their responses local.
     local = isinstance(game, NonlinearGame)
     truths, ms = game.followers, game.m_followers
@@ -332,6 +344,9 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
         residuals["dynamics"] = (nonlinear_dynamics_residual(game, x, uL, uF) if local else
                                  dynamics_residual(game.A, game.B_leader,
                                                    np.concatenate(Bs, axis=-1), x, uL, uF))
+        if pricing is not None:
+            residuals["follower_dual_feasibility"] = dual_feasibility(pricing, uL[0], uF[0],
+                                                                      duals)
     return finish(game, OPEN_LOOP, strategy, x, uL, us if sequence else uF, residuals, tol,
                   follower_unique=unique if not joint else (False if unique is False else None))
 

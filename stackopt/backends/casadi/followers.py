@@ -91,6 +91,7 @@ import numpy as np
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...games.player import PlayerModel
+from ...games.pricing import pricing_of
 from ...lq.response import not_unique
 from ...residuals import DEFAULT_TOL
 from ...result import SolverStats, Status
@@ -99,7 +100,7 @@ from ..base import IterationLog
 from .checks import exact_convexity
 from .cones import biactive_cones, cone_complementarity, conic_pieces
 from .nash import NashResponse
-from .nlp import Layout, Symbols, follower_system, leader_rows, plain_quadratic
+from .nlp import Layout, Symbols, follower_duals, follower_system, leader_rows, plain_quadratic
 from .solver import (
     DEFAULT_SCHEDULE,
     OPEN_LOOP,
@@ -333,7 +334,10 @@ class FollowersProblem:
                                                             game.B_followers if linear
                                                             else Us))]
         xs, UF = sym.xs, sym.UF
-        leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF)
+        pricing = pricing_of(game)
+        leader = None if pricing is None else pricing.bind(game.leader, follower_duals(
+            pricing, models[0], systems[0].LAM[:, 0], systems[0].NU[:, 0], ca.SX.zeros))
+        leader_cost, GL, _, HL, _ = leader_rows(ca, game, xs, UL, UF, leader)
         k = len(systems)
         cones = conic_pieces(ca, game, systems)
         self.layout = Layout({"X": (n, T), "UL": (mL, T),

@@ -21,7 +21,10 @@ the leader solves
     \nabla_{u^F_t} \mathcal L^F = 0,\ \nabla_{x_{t}} \mathcal L^F = 0\ (t = 1..T),\quad
     g_t \le 0,\ h_t = 0,\ \lambda_t \ge 0,\ \lambda_{t,i}\, g_{t,i} \ge -\varepsilon,
 
-plus its own constraints.  Without follower inequalities this is a smooth
+plus its own constraints (a :class:`~stackopt.Bilevel` leader of the
+follower's ``duals`` sees its multipliers :math:`\lambda, \nu` there:
+:func:`~stackopt.backends.casadi.nlp.follower_duals`).  Without follower
+inequalities this is a smooth
 NLP (one IPOPT solve; for LQ data a convex equality-constrained QP).  With
 them it is an MPCC, solved by Scholtes' relaxation: IPOPT solves it for a
 decreasing schedule of :math:`\varepsilon` (default
@@ -113,6 +116,7 @@ from ...games.followers import require_single_follower
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...games.player import PlayerModel
+from ...games.pricing import pricing_of
 from ...games.validation import check_int
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result, SolverStats, Status
@@ -128,7 +132,15 @@ from ..base import (
 )
 from .checks import exact_convexity
 from .followers import HOMOTOPY_COLUMNS, FollowersProblem, Homotopy
-from .nlp import OLGame, as_open_loop, bounded_followers_game, bounds_only, game_key, parametric
+from .nlp import (
+    OLGame,
+    as_open_loop,
+    bounded_followers_game,
+    bounds_only,
+    follower_duals,
+    game_key,
+    parametric,
+)
 from .response import OwnProblem, best_response_cost
 from .solver import (
     DEFAULT_SCHEDULE,
@@ -444,6 +456,13 @@ class CasadiKKTBackend(LeaderStarts):
         strategy.u_leader = blocks["UL"]
         strategy.x = np.vstack([x0v, blocks["X"]])
         strategy.u_follower = blocks["U0"]
+        pricing = pricing_of(cgame)
+        if pricing is not None:  # the multipliers the leader planned with, and its cost
+            duals = pricing.numeric(follower_duals(pricing, bmodel, blocks["LAM0"][0],
+                                                   blocks["NU0"][0], np.zeros))
+            extra["follower_duals"] = duals
+            strategy.planned_leader_cost = pricing.bind_game(cgame, duals).leader_cost(
+                strategy.x, strategy.u_leader, strategy.u_follower)
         if bmodel.quadratic is not None:
             # The belief's Lagrangian multipliers p_{t+1} of its dynamics are twice the
             # costates of the convention R u + B' p = 0 (the cost is not halved).

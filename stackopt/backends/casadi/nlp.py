@@ -11,7 +11,7 @@ leader's rows (:func:`leader_rows`) and the two-player leader NLP
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +22,7 @@ from ...exceptions import GameError
 from ...games.convex import ConvexGame, as_convex
 from ...games.nonlinear import NonlinearGame, as_nonlinear
 from ...games.player import PlayerModel
+from ...games.pricing import Pricing
 from ...symbolic import call_on_symbols, column, next_state, scalar
 from .checks import Convexity, SecondOrder, exact_convexity
 from .cones import ConeBlock, cone_block
@@ -205,14 +206,19 @@ def _player_cost(ca: Any, game: OLGame, model: PlayerModel, name: str, xs: list[
     return total + scalar(value, f"{name}.terminal_cost")
 
 
-def leader_rows(ca: Any, game: OLGame, xs: list[Any], UL: Any, UF: Any
-                 ) -> tuple[Any, Any, int, Any, int]:
-    """The leader's cost and its stacked stage constraints: (J^L, G^L, n_G, H^L, n_H)."""
+def leader_rows(ca: Any, game: OLGame, xs: list[Any], UL: Any, UF: Any,
+                leader: PlayerModel | None = None) -> tuple[Any, Any, int, Any, int]:
+    """The leader's cost and its stacked stage constraints: (J^L, G^L, n_G, H^L, n_H).
+
+    ``leader``: the game's leader with its functions of the follower's
+    multipliers bound to their symbols (:func:`follower_duals`).
+    """
     n, mL = game.n, game.m_leader
-    leader_cost = _player_cost(ca, game, game.leader, "leader", xs, UL, UF, None, "leader")
+    leader = game.leader if leader is None else leader
+    leader_cost = _player_cost(ca, game, leader, "leader", xs, UL, UF, None, "leader")
     gl, hl = [], []
     for t in range(game.horizon):
-        g_t, h_t, _, _ = _stage_constraints(ca, game.leader, "leader", xs[t], UL[:, t],
+        g_t, h_t, _, _ = _stage_constraints(ca, leader, "leader", xs[t], UL[:, t],
                                             t + game.time_offset, n, mL, bounds=None,
                                             u_leader=UL[:, t], u_follower=UF[:, t])
         gl.append(g_t)
@@ -318,6 +324,23 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
         system.convexity = Convexity(ca, game, model, name, sym, params.vector(ca), cost, g, h,
                                      g_src, h_src, UF, own_input)
     return system
+
+
+def follower_duals(pricing: Pricing, model: PlayerModel, lam: Any, nu: Any,
+                   zeros: Callable[[int], Any]) -> dict[str, Any]:
+    """A static follower's multipliers by :class:`~stackopt.games.pricing.Pricing`'s groups.
+
+    ``lam`` and ``nu`` are the one stage's multipliers of its rows in the
+    order of its system (:func:`follower_system`: the finite upper bounds,
+    the finite lower bounds, then its joint inequalities; its joint
+    equalities), symbols or numbers of the kind of ``zeros(n)``.
+    """
+    n = pricing.n_follower
+    upper = np.flatnonzero(np.isfinite(model.upper(n)))
+    lower = np.flatnonzero(np.isfinite(model.lower(n)))
+    return pricing.from_rows(lam, nu, slice(upper.size + lower.size, None),
+                             {int(i): upper.size + k for k, i in enumerate(lower)},
+                             {int(i): k for k, i in enumerate(upper)}, zeros)
 
 
 @dataclass

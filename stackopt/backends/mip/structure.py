@@ -26,11 +26,17 @@ variables is
 
 with :math:`D_j` its decision indices, convex when :math:`H_j[D_j, D_j]
 \succeq 0` (checked exactly, by its eigenvalues).  The leader's objective
-and constraints may be any quadratics (convex or not).
+and constraints may be any quadratics (convex or not).  A leader of its
+follower's multipliers (a :class:`~stackopt.Bilevel` problem's ``duals``,
+:class:`~stackopt.games.pricing.Pricing`) has its rows read as quadratics in
+:math:`(v, \lambda, \nu)`, the follower's multipliers of the rows above
+(``GameProgram.named_duals`` maps them to the problem's groups), so a
+price-times-quantity term :math:`\nu\, y` is one bilinear entry.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...exceptions import GameError
+from ...games.pricing import Pricing, pricing_of
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -101,11 +108,26 @@ class GameProgram:
     ineq: Quadratic
     eq: Quadratic
     followers: tuple[FollowerData, ...]
+    #: A leader of the follower's multipliers: its multipliers in the groups of
+    #: :class:`~stackopt.games.pricing.Pricing`, from the follower's ``(lambda, nu)``.
+    named_duals: Callable[[Any, Any], dict[str, Any]] | None = None
 
     @property
     def pairs(self) -> int:
         """The number of complementarity pairs (the followers' inequality rows)."""
         return sum(f.ineq.rows for f in self.followers)
+
+    def leader_point(self, v: FloatArray, duals: list[tuple[FloatArray, FloatArray]]
+                     ) -> FloatArray:
+        r"""The point of the leader's rows: ``v``, and the follower's multipliers.
+
+        :math:`(v, \lambda, \nu)` when the leader's functions take them
+        (``named_duals``).
+        """
+        if self.named_duals is None:
+            return v
+        lam, nu = duals[0]
+        return np.concatenate([v, lam, nu])
 
 
 def _expression(ca: Any, value: Any, what: str) -> Any:
@@ -212,7 +234,7 @@ class _Play:
 
 
 def _player(ca: Any, play: _Play, game: Any, model: Any, own: list[Any], name: str,
-            others: list[Any], decisions: IntArray | None = None
+            others: list[Any], decisions: IntArray | None = None, over: Any = None
             ) -> tuple[Quadratic, Quadratic, Quadratic]:
     """A player's (objective, inequality rows, equality rows) on the play's symbols.
 
@@ -221,8 +243,13 @@ def _player(ca: Any, play: _Play, game: Any, model: Any, own: list[Any], name: s
     bounds on its own controls are NOT among the rows (the caller places them).
     A follower's ``decisions`` (indices of v) must enter its rows affinely:
     quadratic terms in them would make its feasible set non-polyhedral and its
-    constraint gradients variable.
+    constraint gradients variable.  ``over``: the symbols the rows are
+    quadratic in (default ``v``; a leader of the follower's multipliers:
+    ``v`` and the multipliers, :func:`game_program`).
     """
+    v = play.v if over is None else over
+    N = int(v.numel())
+
     def rows_of(expr: Any, what: str) -> Quadratic:
         q = _quadratic(ca, expr, v, what, 2)
         if decisions is not None and q.rows:
@@ -234,7 +261,6 @@ def _player(ca: Any, play: _Play, game: Any, model: Any, own: list[Any], name: s
         return q
 
     T, off = game.horizon, game.time_offset
-    v, N = play.v, play.size
     cost = model.terminal_cost(play.x[T])
     for t in range(T):
         cost = cost + model.stage_cost(play.x[t], play.u_leader[t], others[t], t + off)
@@ -306,10 +332,12 @@ def game_program(game: Any, x0: FloatArray, beliefs: tuple[Any, ...],
     lower, upper = np.full(N, -np.inf), np.full(N, np.inf)
     lo, hi = game.leader.bounds_over(game.m_leader, T, game.time_offset)
     lower[play.offsets["u_leader"]], upper[play.offsets["u_leader"]] = lo.ravel(), hi.ravel()
-    objective, ineq, eq = _player(ca, play, game, game.leader, play.u_leader, "leader",
-                                  play.u_stacked)
+    pricing = pricing_of(game)
+    if pricing is None:  # the leader's rows in v (read first: its refusals come first)
+        leader = _player(ca, play, game, game.leader, play.u_leader, "leader", play.u_stacked)
     dynamics = _quadratic(ca, play.dynamics, play.v, "the dynamics", 1)
     followers = []
+    f_rows: list[int] = []
     states = np.arange(play.offsets["x"].start, play.offsets["x"].stop)
     for j, (model, name) in enumerate(zip(beliefs, names)):
         key = f"u_follower[{j}]"
@@ -319,14 +347,63 @@ def game_program(game: Any, x0: FloatArray, beliefs: tuple[Any, ...],
         own = np.concatenate([states, index])
         f_obj, f_ineq, f_eq = _player(ca, play, game, model, play.u_followers[j], name,
                                       play.u_followers[j], own)
+        f_rows.append(f_ineq.rows)
         data = FollowerData(name, own, f_obj,
                             _stack([f_ineq, _bound_rows(index, flo.ravel(), fhi.ravel(), N)],
                                    N),
                             _stack([f_eq, dynamics], N))
         _check_convex(data, name)
         followers.append(data)
+    named, size = None, N
+    if pricing is not None:
+        # the leader's rows are quadratic in (v, lambda, nu) of its follower
+        f = followers[0]
+        lam, nu = ca.SX.sym("lam", f.ineq.rows), ca.SX.sym("nu", f.eq.rows)
+        over = ca.vertcat(play.v, lam, nu)
+        named = _dual_groups(pricing, beliefs[0], f_rows[0], ca.SX.zeros)
+        leader = _player(ca, play, game, pricing.bind(game.leader, named(lam, nu)),
+                         play.u_leader, "leader", play.u_stacked, over=over)
+        size = int(over.numel())
+    objective, ineq, eq = leader
     return GameProgram(N, play.offsets, lower, upper, objective, ineq,
-                       _stack([eq, dynamics], N), tuple(followers))
+                       _stack([eq, _widen(dynamics, size)], size), tuple(followers), named)
+
+
+def _widen(q: Quadratic, size: int) -> Quadratic:
+    """Rows over ``v`` as rows over ``(v, ...)`` of ``size`` (zero coefficients after ``v``)."""
+    N = q.c.shape[1]
+    if size == N:
+        return q
+    H = np.zeros((q.rows, size, size))
+    H[:, :N, :N] = q.H
+    c = np.zeros((q.rows, size))
+    c[:, :N] = q.c
+    return Quadratic(H, c, q.d)
+
+
+def _dual_groups(pricing: Pricing, model: Any, constraints: int, zeros: Any
+                 ) -> Callable[[Any, Any], dict[str, Any]]:
+    """The follower's ``(lambda, nu)`` of :func:`game_program`'s rows by the pricing's groups.
+
+    Its inequality rows are its constraints' then its bounds' (per variable,
+    the finite lower then the finite upper, :func:`_bound_rows`); its
+    equality rows its equalities' then the dynamics'.
+    """
+    n = pricing.n_follower
+    lower: dict[int, int] = {}
+    upper: dict[int, int] = {}
+    k = constraints
+    for i, (lo, hi) in enumerate(zip(model.lower(n), model.upper(n))):
+        for rows, bound in ((lower, lo), (upper, hi)):
+            if np.isfinite(bound):
+                rows[i] = k
+                k += 1
+
+    def named(lam: Any, nu: Any) -> dict[str, Any]:
+        kind = zeros if not isinstance(lam, np.ndarray) else np.zeros
+        return pricing.from_rows(lam, nu, slice(0, constraints), lower, upper, kind)
+
+    return named
 
 
 __all__ = ["FollowerData", "GameProgram", "PSD_TOL", "Quadratic", "game_program"]
