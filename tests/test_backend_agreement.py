@@ -131,16 +131,10 @@ def test_convex_form_and_time_varying_stack_agree_with_closed_form(name: str, se
 
 
 def _accepting(game: Any, x0: np.ndarray, belief: Any) -> dict[str, so.Result]:
-    """Solve with every installed local backend that accepts ``game`` (the registry decides).
-
-    The global backend is left out here: its time is not bounded by the
-    problem's size (SCIP stalled at the root node for over 30 s on the
-    leader-constrained games below, n = 3, T = 12); tests/test_global.py
-    compares it with casadi on the games it is for.
-    """
+    """Solve with every installed backend that accepts ``game`` (the registry decides)."""
     out = {}
     for name in so.available_backends():
-        if name != "global" and get_backend(name).accepts(game, OL):
+        if get_backend(name).accepts(game, OL):
             out[name] = so.solve(game, x0, backend=name, belief=belief)
     return out
 

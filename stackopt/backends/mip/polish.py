@@ -18,16 +18,20 @@ solved by its KKT system
 
 (least squares: a face of an LP has many solutions, any of them will do).
 The refined point is kept only when it is feasible for every row left out
-(to :data:`POLISH_TOL`), its multipliers have the right sign and its cost is
-not above SCIP's: then it is a point of the program at least as good,
-which SCIP's bound still certifies.
+(to :data:`POLISH_TOL`) and its multipliers have the right sign: then it is
+a point of the program.  It replaces SCIP's when its cost is not above
+SCIP's, or when it is within SCIP's gap limits
+(:data:`~stackopt.backends.mip.scip.SCIP_DEFAULTS`) of the proved bound:
+SCIP's point satisfies the rows only to its feasibility tolerance (1e-8), so
+it may be cheaper than every exactly feasible point by about that much,
+while the refined point keeps the certificate the status claims.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .scip import Solved
+from .scip import SCIP_DEFAULTS, Solved
 from .structure import FloatArray, GameProgram, Quadratic
 
 #: Feasibility of the refined point, relative to max(1, \|w\|).
@@ -109,7 +113,10 @@ def polish(program: GameProgram, solved: Solved) -> Solved | None:
                     float(np.max(-lam, initial=0.0)))
         duals.append((lam, w[nu0:nu0 + f.eq.rows].copy()))
     cost = float(program.objective.value(point)[0])
-    if worst > limit or cost > solved.objective + limit * max(1.0, abs(solved.objective)):
+    bound = solved.lower_bound
+    ceiling = max(solved.objective, bound + max(SCIP_DEFAULTS["limits/absgap"],
+                                                SCIP_DEFAULTS["limits/gap"] * abs(bound)))
+    if worst > limit or cost > ceiling + limit * max(1.0, abs(solved.objective)):
         return None
     return Solved(solved.status, solved.raw, point, duals, cost, solved.lower_bound,
                   solved.gap, {**solved.info, "polished": True})

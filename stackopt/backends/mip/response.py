@@ -53,7 +53,9 @@ def _checked(f: FollowerData, v: FloatArray, lam: FloatArray, nu: FloatArray
     J = float(f.objective.value(v)[0])
     scale = max(1.0, abs(J))
     g = f.ineq.value(v)
-    terms = [(f.objective.H[0] @ v + f.objective.c[0])[own], f.ineq.c[:, own].T @ lam,
+    # the gradient's own two terms count in the scale: at a plan where they cancel
+    # (an indifferent LP follower) the residual is their rounding, not 100%
+    terms = [(f.objective.H[0] @ v)[own], f.objective.c[0][own], f.ineq.c[:, own].T @ lam,
              f.eq.c[:, own].T @ nu]
     return {"follower_stationarity": relative(sum(terms), *terms),
             "complementarity": float(np.max(np.abs(lam * g), initial=0.0)) / scale,

@@ -16,9 +16,10 @@ bound on the variables (no big-M, hence nothing guessed).  For a convex
 follower these conditions are necessary and sufficient (its rows are affine:
 no constraint qualification is needed), so the program's feasible set is
 exactly the leader's bilevel feasible set, the followers in Nash among
-themselves when k > 1.  The leader's quadratic objective (convex or not) is
-an epigraph variable :math:`\tau \ge F(v)`; its quadratic rows are SCIP
-nonlinear constraints, which SCIP solves to global optimality by spatial
+themselves when k > 1.  The leader's quadratic objective is a sum of
+univariate epigraphs when it is convex, one epigraph :math:`\tau \ge F(v)`
+otherwise (:func:`_set_objective`); its quadratic rows are SCIP nonlinear
+constraints, which SCIP solves to global optimality by spatial
 branch-and-bound.
 
 The multipliers are variables of the program (``Solved.duals``), so a
@@ -56,6 +57,11 @@ STATUS_MAP: dict[str, Status] = {
     "sollimit": Status.USER_LIMIT, "bestsollimit": Status.USER_LIMIT,
     "userinterrupt": Status.USER_LIMIT,
 }
+
+
+#: Eigenvalues of the leader's Hessian this small, relative to the largest, are rounding
+#: (:func:`_set_objective`).
+EIGEN_TOL = 1e-12
 
 
 @dataclass
@@ -97,6 +103,50 @@ def _rows(coef: Any, q: Quadratic, v: list[Any]) -> list[Any]:
 
 def _bound(value: float) -> float | None:
     return float(value) if math.isfinite(value) else None
+
+
+def _set_objective(model: Any, scip: Any, objective: Quadratic, v: list[Any]) -> None:
+    r"""The leader's objective :math:`F(v) = \tfrac12 v^\top H v + c^\top v + d` on ``model``.
+
+    Linear: SCIP's objective.  Convex (:math:`H \succeq 0`): separable
+    epigraphs over the eigenvectors of :math:`H = \sum_i e_i q_i q_i^\top`,
+
+    .. math::
+
+        \min\ \textstyle\sum_i t_i + c^\top v + d \quad\text{s.t.}\quad
+        w_i = \sqrt{e_i}\, q_i^\top v,\ \tfrac12 w_i^2 \le t_i,
+
+    the same value at every point.  SCIP bounds a node by an LP with
+    gradient cuts of the nonlinear rows; on one epigraph
+    :math:`\tau \ge F(v)` in all of :math:`v` each cut shaves one face of a
+    many-dimensional paraboloid, and on a leader-constrained LQ game (72
+    variables) the root bound does not move in thousands of rounds; on
+    univariate rows every cut is exact along its own direction, and the same
+    games close at the root.  Eigenvalues of magnitude at most
+    :data:`EIGEN_TOL` :math:`\cdot \max(1, \max_i |e_i|)` are rounding and
+    dropped.  Otherwise (:math:`F` not convex) one epigraph row
+    :math:`F(v) \le \tau`, which SCIP relaxes by spatial branch-and-bound.
+    """
+    linear = _row(scip, objective.c[0], float(objective.d[0]), None, v)
+    if objective.linear:
+        model.setObjective(linear, "minimize")
+        return
+    H = objective.H[0]
+    e, Q = np.linalg.eigh(H)
+    small = EIGEN_TOL * max(1.0, float(np.max(np.abs(e))))
+    if e[0] < -small:
+        tau = model.addVar("tau", lb=None, ub=None)
+        model.addCons(_row(scip, objective.c[0], float(objective.d[0]), H, v) - tau <= 0,
+                      name="epigraph")
+        model.setObjective(tau, "minimize")
+        return
+    for i in np.flatnonzero(e > small):
+        w = model.addVar(f"w{i}", lb=None, ub=None)
+        model.addCons(w == _row(scip, np.sqrt(e[i]) * Q[:, i], 0.0, None, v), name=f"eigen{i}")
+        t = model.addVar(f"t{i}", lb=0.0, ub=None)
+        model.addCons(0.5 * w * w - t <= 0, name=f"epigraph{i}")
+        linear += t
+    model.setObjective(linear, "minimize")
 
 
 def solve_program(program: GameProgram, *, time_limit: float | None = None,
@@ -156,15 +206,7 @@ def solve_program(program: GameProgram, *, time_limit: float | None = None,
             model.addConsSOS1([lam[r], slack], name=f"complementarity{j}_{r}")
         for r, expr in enumerate(_rows(scip, f.eq, v)):
             model.addCons(expr == 0, name=f"follower_eq{j}_{r}")
-    objective = program.objective
-    if objective.linear:
-        model.setObjective(_row(scip, objective.c[0], float(objective.d[0]), None, v),
-                           "minimize")
-    else:
-        tau = model.addVar("tau", lb=None, ub=None)
-        model.addCons(_row(scip, objective.c[0], float(objective.d[0]), objective.H[0], v)
-                      - tau <= 0, name="epigraph")
-        model.setObjective(tau, "minimize")
+    _set_objective(model, scip, program.objective, v)
     build = time.perf_counter() - start
     model.optimize()
     raw = str(model.getStatus())
@@ -189,4 +231,4 @@ def solve_program(program: GameProgram, *, time_limit: float | None = None,
                   bound if math.isfinite(bound) else -math.inf, gap, info)
 
 
-__all__ = ["SCIP_DEFAULTS", "STATUS_MAP", "Solved", "solve_program"]
+__all__ = ["EIGEN_TOL", "SCIP_DEFAULTS", "STATUS_MAP", "Solved", "solve_program"]
