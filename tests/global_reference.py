@@ -141,3 +141,100 @@ def random_linear_bilevel(seed: int, kind: str, nx: int = 1, ny: int = 2,
     Gy = np.vstack([Gy, -np.eye(ny), np.eye(ny)])
     g0 = np.concatenate([g0, np.zeros(ny), -10 * np.ones(ny)])
     return LinearBilevel(P, p, Q, C, c, Gx, Gy, g0, (np.zeros(nx), 10 * np.ones(nx)))
+
+
+@dataclass(frozen=True)
+class BoxedFollowersGame:
+    """An open-loop game (x_{t+1} = A x_t + B_L uL_t + sum_j B_j u^j_t, one input each) with
+    stage costs x'Qx + u'Ru (t < T) and x_T' Q x_T, each follower's input in [-box, box].
+
+    :meth:`enumerate` is the leader's optimum over the followers' Nash responses
+    (optimistic), by every pattern of their inputs (at the lower bound, at the
+    upper one, free): on a pattern the responses are affine conditions on the
+    condensed plan z = (uL, u^1, ..., u^k) (free inputs stationary and inside
+    the box, bound ones with the gradient's sign), and the leader's convex QP
+    over them is solved by cvxpy/Clarabel.
+    """
+
+    A: np.ndarray
+    B_leader: np.ndarray
+    B_followers: tuple[np.ndarray, ...]
+    Q_leader: np.ndarray
+    Q_followers: tuple[np.ndarray, ...]
+    horizon: int
+    box: float
+    x0: np.ndarray
+
+    def game(self) -> object:
+        """The same game as a :class:`stackopt.games.convex.ConvexGame`."""
+        from stackopt.games.convex import ConvexGame
+        from stackopt.games.player import PlayerModel
+
+        leader = PlayerModel.from_quadratic(so.QuadraticCost(self.Q_leader, np.eye(1)),
+                                            "leader")
+        followers = [PlayerModel.from_quadratic(so.QuadraticCost(Q, np.eye(1)), "follower",
+                                                u_lower=[-self.box], u_upper=[self.box])
+                     for Q in self.Q_followers]
+        return ConvexGame(self.A, self.B_leader, list(self.B_followers), leader, followers,
+                          horizon=self.horizon)
+
+    def _condensed(self) -> tuple[np.ndarray, list[np.ndarray]]:
+        """States (x_1..x_T stacked) = c + sum_b G_b z_b for the blocks b = leader, followers."""
+        T, n = self.horizon, self.A.shape[0]
+        powers = [np.linalg.matrix_power(self.A, k) for k in range(T + 1)]
+        c = np.concatenate([powers[t + 1] @ self.x0 for t in range(T)])
+        blocks = []
+        for B in (self.B_leader, *self.B_followers):
+            G = np.zeros((T * n, T))
+            for t in range(T):
+                for s in range(t + 1):
+                    G[t * n:(t + 1) * n, s] = (powers[t - s] @ B).ravel()
+            blocks.append(G)
+        return c, blocks
+
+    def cost(self, Q: np.ndarray, x: np.ndarray, u: np.ndarray) -> float:
+        """sum_t x_t'Q x_t + u_t^2 (t < T) + x_T'Q x_T, x of shape (T + 1, n)."""
+        return float(sum(x[t] @ Q @ x[t] for t in range(self.horizon + 1)) + u @ u)
+
+    def enumerate(self) -> tuple[float, np.ndarray]:
+        """The least leader cost over every pattern, and its plan uL (T,)."""
+        import cvxpy as cp
+
+        T, k = self.horizon, len(self.B_followers)
+        c, G = self._condensed()
+        z = [cp.Variable(T) for _ in range(k + 1)]
+        x = c + sum(Gb @ zb for Gb, zb in zip(G, z))
+        best, plan = np.inf, np.zeros(T)
+        for pattern in itertools.product((-1, 0, 1), repeat=k * T):
+            cons = []
+            for j in range(k):
+                Qbar = np.kron(np.eye(T), self.Q_followers[j])
+                grad = 2 * G[j + 1].T @ Qbar @ x + 2 * z[j + 1]
+                for t in range(T):
+                    side = pattern[j * T + t]
+                    if side == 0:
+                        cons += [grad[t] == 0, cp.abs(z[j + 1][t]) <= self.box]
+                    else:  # at the bound side * box: the gradient pushes outwards
+                        cons += [z[j + 1][t] == side * self.box, side * grad[t] <= 0]
+            Qbar = np.kron(np.eye(T), self.Q_leader)
+            objective = cp.quad_form(x, cp.psd_wrap(Qbar)) + cp.sum_squares(z[0])
+            prob = cp.Problem(cp.Minimize(objective), cons)
+            prob.solve(solver=cp.CLARABEL)
+            if prob.status == "optimal" and prob.value < best:
+                best, plan = float(prob.value), np.asarray(z[0].value, dtype=float)
+        return best + float(self.x0 @ self.Q_leader @ self.x0), plan
+
+
+def random_boxed_followers(seed: int, horizon: int, k: int = 2) -> BoxedFollowersGame:
+    """A random two-state game with k boxed followers (spectral radius 1.1)."""
+    rng = np.random.default_rng(seed)
+    n = 2
+    A = rng.normal(size=(n, n))
+    A *= 1.1 / max(abs(np.linalg.eigvals(A)))
+    Bs = tuple(rng.normal(size=(n, 1)) for _ in range(k))
+    Qs = []
+    for _ in range(k):
+        M = rng.normal(size=(n, n))
+        Qs.append(M @ M.T / n + np.eye(n))
+    return BoxedFollowersGame(A, rng.normal(size=(n, 1)), Bs, np.eye(n), tuple(Qs), horizon,
+                              0.3, rng.normal(size=n) * 2)

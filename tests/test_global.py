@@ -15,7 +15,7 @@ import casadi as ca
 import numpy as np
 import pytest
 from bilevel_problems import PROBLEMS, by_name
-from global_reference import random_linear_bilevel
+from global_reference import random_boxed_followers, random_linear_bilevel
 from tolerances import GLOBAL
 
 import stackopt as so
@@ -105,10 +105,12 @@ def test_random_bilevel_programs_agree_with_the_enumeration_of_active_sets(kind:
     assert best.status.value == "optimal", best.stats.extra.get("accuracy")
     assert abs(best.leader_cost - exact) <= _slack(exact)
     assert best.lower_bound <= exact + _slack(exact)
-    local = _quiet(program.problem(), starts=8, certify=True)
+    local = _quiet(program.problem(), starts=16, certify=True)
     if local.status.ok:
-        # a local answer is a bilevel-feasible plan: never below the proved bound
+        # a local answer is a bilevel-feasible plan: never below the proved bound, and
+        # the global one never worse than it
         assert local.leader_cost >= best.lower_bound - _slack(best.lower_bound)
+        assert best.leader_cost <= local.leader_cost + _slack(local.leader_cost)
         if local.certified:
             assert abs(local.leader_cost - best.leader_cost) <= _slack(best.leader_cost)
 
@@ -153,6 +155,43 @@ def test_several_followers_of_an_lq_game_match_the_closed_form() -> None:
     assert best.status.value == "optimal"
     assert abs(best.leader_cost - exact.leader_cost) <= GLOBAL["vs_lq_rel"] * exact.leader_cost
     assert best.lower_bound <= exact.leader_cost + _slack(exact.leader_cost)
+
+
+@pytest.mark.qp  # the enumeration's pieces are solved by cvxpy/Clarabel
+@pytest.mark.parametrize("seed", range(2))
+def test_two_constrained_followers_agree_with_the_enumeration_of_their_patterns(
+        seed: int) -> None:
+    reference = random_boxed_followers(seed, 2)
+    exact, plan = reference.enumerate()  # 81 patterns of the 4 bounded inputs
+    best = so.solve(reference.game(), reference.x0, backend="global")
+    assert best.status.value == "optimal", best.stats.extra.get("accuracy")
+    assert abs(best.leader_cost - exact) <= _slack(exact)
+    assert best.lower_bound <= exact + _slack(exact)
+    # the enumeration's plan is Clarabel's (1e-8); the leader's cost is strictly convex in it
+    assert np.max(np.abs(best.u_leader.ravel() - plan)) <= 1e-6
+    # each TRUE follower's box is honoured, and graded on its own problem
+    for j, u in enumerate(best.u_follower):
+        assert np.all(np.abs(u) <= reference.box + 1e-9)
+        assert best.residuals[f"follower[{j}]_optimality_gap"] <= GLOBAL["gap_rel"]
+    local = _quiet(reference.game(), reference.x0, backend="casadi", starts=8)
+    if local.status.ok:
+        assert best.leader_cost <= local.leader_cost + _slack(local.leader_cost)
+
+
+def test_a_wrong_belief_of_two_constrained_followers_is_realized_by_the_truth() -> None:
+    reference = random_boxed_followers(2, 3)
+    game = reference.game()
+    wrong = [m.with_quadratic(so.QuadraticCost(5 * np.eye(2), np.eye(1)))
+             for m in game.followers]
+    believed = so.solve(game, reference.x0, backend="global", belief=wrong)
+    assert believed.status.ok, believed.stats.extra.get("accuracy")
+    # the plan is played against the TRUE followers: each one's play is graded against
+    # its own problem at the others' controls (an exact active-set solve, not SCIP's)
+    truth = so.solve(game, reference.x0, backend="global")
+    assert believed.leader_cost >= truth.lower_bound - _slack(truth.lower_bound)
+    for j in range(2):
+        assert believed.residuals[f"follower[{j}]_optimality_gap"] <= GLOBAL["gap_rel"]
+        assert np.all(np.abs(believed.u_follower[j]) <= reference.box + 1e-9)
 
 
 def test_a_time_limit_stops_with_user_limit_and_a_bound() -> None:
@@ -206,12 +245,12 @@ def test_other_classes_are_refused() -> None:
         so.solve(game, x0, info="feedback", backend="global")
     with pytest.raises(GameError, match="cannot solve"):
         so.solve(NonlinearGame.from_convex(game), x0, backend="global")
-    boxed = PlayerModel.from_quadratic(so.QuadraticCost(1, 1), "follower", u_lower=[-1],
-                                       u_upper=[1])
+    quartic = PlayerModel(stage_cost=lambda x, uL, uF, t: uF[0] ** 4 + x[0] ** 2,
+                          terminal_cost=lambda x: 0.0, u_lower=[-1], u_upper=[1])
     two = ConvexGame(np.eye(1), np.ones((1, 1)), [np.ones((1, 1)), np.ones((1, 1))],
                      PlayerModel.from_quadratic(so.QuadraticCost(1, 1), "leader"),
-                     [boxed, boxed], horizon=3)
-    with pytest.raises(GameError, match="cannot solve"):
+                     [quartic, quartic], horizon=3)
+    with pytest.raises(GameError, match="follower.0.\\.stage_cost is not quadratic"):
         so.solve(two, np.ones(1), backend="global")
     with pytest.raises(GameError, match="time_limit"):
         so.solve(game, x0, backend="global", time_limit=-1)

@@ -21,7 +21,9 @@ shared realization and grade: the TRUE follower re-solved by the casadi
 backend's independent convex solve
 (:meth:`~stackopt.backends.casadi.response.FollowerResponses.responder`),
 every constraint checked; an LQGame with k followers through its Nash
-realization (:func:`~stackopt.backends.base.plan_lq_followers`).
+realization (:func:`~stackopt.backends.base.plan_lq_followers`), a
+ConvexGame with k constrained followers through the convex one
+(:meth:`GlobalBackend._plan_followers`).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from ...games.convex import ConvexGame, as_convex
 from ...games.lqgame import LQGame
 from ...games.player import PlayerModel
 from ...residuals import DEFAULT_TOL, check_tol, of_cost
-from ...result import SolverStats
+from ...result import SolverStats, Status
 from ...strategy import OPEN_LOOP, Responder, Strategy
 from ..base import (
     COMMON_OPTIONS,
@@ -49,7 +51,7 @@ from ..base import (
     plan_lq_followers,
 )
 from .polish import polish
-from .response import exact_responder
+from .response import exact_responder, fixed_plan, followers_checked, own_best
 from .scip import Solved, solve_program
 from .structure import FloatArray, GameProgram, game_program
 
@@ -137,9 +139,9 @@ class GlobalBackend:
         """Open loop, on a game whose followers solve LPs or convex QPs (:meth:`refusal`).
 
         An LQGame, a ConvexGame or a Bilevel problem (its one-stage game),
-        its pieces linear or quadratic as the module doc says; several
-        followers only on an LQGame or a ConvexGame that is exactly LQ (its
-        players unconstrained).  The structure is read from the game's own
+        its pieces linear or quadratic as the module doc says, with one
+        follower or several (a ConvexGame's constrained followers too:
+        :meth:`_plan_followers`).  The structure is read from the game's own
         callables (against its TRUE followers; a belief is read when planned).
         """
         return self.refusal(game, info) is None
@@ -151,8 +153,14 @@ class GlobalBackend:
         if not isinstance(game, (LQGame, ConvexGame, Bilevel)):
             return f"the global backend does not take a {type(game).__name__}"
         if getattr(game, "has_follower_sequence", False):
-            if lq_followers_game(game) is None:
-                return "several followers only where their problem is exactly LQ"
+            if lq_followers_game(game) is not None:
+                return None
+            assert isinstance(game, ConvexGame)  # an LQGame's followers are exactly LQ
+            try:
+                game_program(game, np.zeros(game.n), game.followers,
+                             [f"follower[{j}]" for j in range(game.n_followers)])
+            except GameError as exc:
+                return str(exc)
             return None
         convex = game.game if isinstance(game, Bilevel) else as_convex(game, None)[0]
         try:
@@ -197,8 +205,7 @@ class GlobalBackend:
             raise GameError(f"the global backend solves open-loop LQGame and ConvexGame "
                             f"games (and Bilevel problems) whose followers solve LPs or "
                             f"convex QPs; got a {type(game).__name__} with info={info!r}"
-                            + (" with several constrained followers (not supported yet)"
-                               if getattr(game, "has_follower_sequence", False) else ""))
+                            )
         check_options(self.name, {k: v for k, v in options.items()
                                   if k not in COMMON_OPTIONS}, OPTIONS)
         check_tol(options.get("tol", DEFAULT_TOL))
@@ -218,6 +225,9 @@ class GlobalBackend:
         if x0 is None:
             raise GameError(f"x0 must be numeric, got None (the initial state is required "
                             f"to solve a {type(game).__name__})")
+        if getattr(game, "has_follower_sequence", False) and lq_followers_game(game) is None:
+            return self._plan_followers(game, x0, belief, solve, options.get("warm_start"),
+                                        info)
         if getattr(game, "has_follower_sequence", False):
             lq = lq_followers_game(game)
             check_warm_start(options.get("warm_start"), game, info)
@@ -245,6 +255,79 @@ class GlobalBackend:
             return strategy
         return strategy.realized_by("convex", convex, x0v, beliefs=(model,),
                                     respond=self._responder(convex, x0v, program, truth))
+
+    def _plan_followers(self, game: ConvexGame, x0: ArrayLike, belief: Any,
+                        solve: dict[str, Any], warm_start: Any, info: str) -> Strategy:
+        """A ConvexGame with k >= 2 followers in the class, some constrained.
+
+        The leader's program against the believed followers' joint KKT
+        conditions (:func:`_plan`), realized by the one convex realization
+        (:func:`~stackopt.pipeline.realize_convex.realize_convex`): the TRUE
+        followers' Nash response to the plan from their own KKT program with
+        the plan fixed (:func:`.response.fixed_plan`, by SCIP, the leader's
+        objective choosing among several responses: the optimistic
+        convention), and each follower graded against its own problem at the
+        others' controls (:func:`.response.own_best`: HiGHS for an LP, the
+        exact active-set solve of a QP).
+        """
+        check_warm_start(warm_start, game, info)
+        x0v = game.check_x0(x0)
+        beliefs = game.check_beliefs(belief)
+        truth = all(b is t for b, t in zip(beliefs, game.followers))
+        names = [f"{'follower' if truth else 'belief'}[{j}]" for j in range(len(beliefs))]
+        program = game_program(game, x0v, beliefs, names)
+        strategy = self._plan(game, x0v, program, solve)
+        if strategy.failure is not None:
+            return strategy
+        true_program = program if truth else game_program(
+            game, x0v, game.followers, [f"follower[{j}]" for j in range(len(beliefs))])
+        quiet = {**solve, "verbose": False}
+        off = true_program.offsets
+
+        def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None) -> Any:
+            fixed = fixed_plan(true_program, u_leader)
+            solved = solve_program(fixed, **quiet)
+            polished = polish(fixed, solved)
+            solved = solved if polished is None else polished
+            report = {"raw_status": solved.raw, "method": "kkt_sos1_scip",
+                      "nodes": solved.info["nodes"]}
+            T = game.horizon
+            if solved.v is None or not solved.status.ok:
+                status = solved.status if not solved.status.ok else Status.SOLVER_ERROR
+                return np.zeros(0), np.full((T, sum(game.m_followers)), np.nan), status, {}, \
+                    report
+            v = solved.v
+            x = np.vstack([x0, v[off["x"]].reshape(T, game.n)])
+            uF = np.hstack([v[off[f"u_follower[{j}]"]].reshape(T, m)
+                            for j, m in enumerate(game.m_followers)])
+            return x, uF, solved.status, followers_checked(fixed, v, solved.duals), report
+
+        def own_qp(f: Any, play: FloatArray) -> tuple[float, Status]:
+            """The follower's own convex QP at the others' fixed variables, by SCIP."""
+            lower, upper = play.copy(), play.copy()
+            lower[f.own], upper[f.own] = -np.inf, np.inf
+            alone = GameProgram(true_program.size, off, lower, upper, f.objective, f.ineq,
+                                f.eq, ())
+            solved = solve_program(alone, **quiet)
+            polished = polish(alone, solved)
+            solved = solved if polished is None else polished
+            if solved.v is None or not solved.status.ok:
+                return np.inf, solved.status if not solved.status.ok else Status.SOLVER_ERROR
+            return solved.objective, Status.OPTIMAL
+
+        def best(j: int, u_leader: FloatArray, controls: list[FloatArray],
+                 x0: FloatArray) -> tuple[float, Status]:
+            T = game.horizon
+            play = np.zeros(true_program.size)
+            play[off["u_leader"]] = np.asarray(u_leader, dtype=float).ravel()
+            for i, u in enumerate(controls):
+                play[off[f"u_follower[{i}]"]] = np.asarray(u, dtype=float).ravel()
+            x = game.rollout(x0, u_leader, np.hstack(controls))
+            play[off["x"]] = np.asarray(x)[1:T + 1].ravel()
+            return own_best(true_program, j, play, own_qp)
+
+        return strategy.realized_by("convex", game, x0v, beliefs=beliefs, respond=respond,
+                                    best=best)
 
     def _responder(self, game: ConvexGame, x0: FloatArray, program: GameProgram,
                    truth: bool) -> Responder:

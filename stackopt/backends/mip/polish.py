@@ -42,26 +42,78 @@ def _affine(q: Quadratic, rows: np.ndarray) -> bool:
     return not np.any(q.H[rows])
 
 
+#: Branch corrections tried when the piece read off SCIP's point does not verify.
+MAX_FLIPS = 4
+
+
 def polish(program: GameProgram, solved: Solved) -> Solved | None:
-    """SCIP's point refined on its piece (module docstring), or None when it does not verify."""
+    """SCIP's point refined on its piece (module docstring), or None when it does not verify.
+
+    A pair that is bi-active at SCIP's point (slack and multiplier both about
+    zero) belongs to two pieces; the one read first (the row active) may give
+    its multiplier the wrong sign, or the other one a violated row: such rows
+    change sides and the piece is solved again, at most :data:`MAX_FLIPS` times.
+    """
     v = solved.v
     if v is None:
         return None
+    actives = []
+    for f, (lam, nu) in zip(program.followers, solved.duals):
+        if not _affine(f.eq, np.arange(f.eq.rows)):
+            return None
+        actives.append(-f.ineq.value(v) <= lam)
+    scale = max(1.0, float(np.max(np.abs(v), initial=0.0)))
+    lead = np.flatnonzero(program.ineq.value(v) >= -1e-7 * scale)
+    if not (_affine(program.ineq, lead) and _affine(program.eq, np.arange(program.eq.rows))):
+        return None
+    for _ in range(MAX_FLIPS + 1):
+        if not all(_affine(f.ineq, np.flatnonzero(a)) for f, a in zip(program.followers,
+                                                                      actives)):
+            return None
+        piece = _piece(program, v, scale, [np.flatnonzero(a) for a in actives], lead)
+        if piece is None:
+            return None
+        point, duals, limit = piece
+        flipped = False
+        for f, active, (lam, _) in zip(program.followers, actives, duals):
+            wrong_sign = active & (lam < -limit)
+            violated = ~active & (f.ineq.value(point) > limit)
+            active[wrong_sign] = False
+            active[violated] = True
+            flipped = flipped or bool(np.any(wrong_sign | violated))
+        if not flipped:
+            break
+    worst = max(float(np.max(program.ineq.value(point), initial=0.0)),
+                float(np.max(program.lower - point, initial=0.0)),
+                float(np.max(point - program.upper, initial=0.0)))
+    for f, (lam, _) in zip(program.followers, duals):
+        worst = max(worst, float(np.max(f.ineq.value(point), initial=0.0)),
+                    float(np.max(-lam, initial=0.0)))
+    cost = float(program.objective.value(point)[0])
+    bound = solved.lower_bound
+    ceiling = max(solved.objective, bound + max(SCIP_DEFAULTS["limits/absgap"],
+                                                SCIP_DEFAULTS["limits/gap"] * abs(bound)))
+    if worst > limit or cost > ceiling + limit * max(1.0, abs(solved.objective)):
+        return None
+    return Solved(solved.status, solved.raw, point, duals, cost, solved.lower_bound,
+                  solved.gap, {**solved.info, "polished": True})
+
+
+def _piece(program: GameProgram, v: FloatArray, scale: float, actives: list[np.ndarray],
+           lead: np.ndarray) -> tuple[FloatArray, list[tuple[FloatArray, FloatArray]],
+                                      float] | None:
+    """The leader's objective over one piece: (point, duals, feasibility limit), or None.
+
+    ``actives`` are each follower's active rows (slack zero; the others'
+    multipliers zero), ``lead`` the leader's rows kept as equalities; the
+    variables' bounds active at ``v`` are kept as equalities too.
+    """
     N = program.size
     blocks = []  # per follower: (active rows, lambda offset, nu offset)
     size = N
-    for f, (lam, nu) in zip(program.followers, solved.duals):
-        slack = -f.ineq.value(v)
-        active = np.flatnonzero(slack <= lam)
-        if not (_affine(f.ineq, active) and _affine(f.eq, np.arange(f.eq.rows))):
-            return None
+    for f, active in zip(program.followers, actives):
         blocks.append((active, size, size + active.size))
         size += active.size + f.eq.rows
-    scale = max(1.0, float(np.max(np.abs(v), initial=0.0)))
-    g = program.ineq.value(v)
-    lead = np.flatnonzero(g >= -1e-7 * scale)
-    if not (_affine(program.ineq, lead) and _affine(program.eq, np.arange(program.eq.rows))):
-        return None
     rows: list[FloatArray] = []
     rhs: list[float] = []
 
@@ -97,29 +149,15 @@ def polish(program: GameProgram, solved: Solved) -> Solved | None:
     K = np.block([[P, C.T], [C, np.zeros((C.shape[0], C.shape[0]))]])
     sol = np.linalg.lstsq(K, np.concatenate([-q, np.array(rhs)]), rcond=None)[0]
     w = sol[:size]
-    point = w[:N]
-    wscale = max(1.0, float(np.max(np.abs(w), initial=0.0)))
-    limit = POLISH_TOL * wscale
+    limit = POLISH_TOL * max(1.0, float(np.max(np.abs(w), initial=0.0)))
     if float(np.max(np.abs(C @ w - np.array(rhs)), initial=0.0)) > limit:
         return None  # the piece's equalities have no solution near the point
-    worst = max(float(np.max(program.ineq.value(point), initial=0.0)),
-                float(np.max(program.lower - point, initial=0.0)),
-                float(np.max(point - program.upper, initial=0.0)))
     duals = []
     for f, (active, lam0, nu0) in zip(program.followers, blocks):
         lam = np.zeros(f.ineq.rows)
         lam[active] = w[lam0:lam0 + active.size]
-        worst = max(worst, float(np.max(f.ineq.value(point), initial=0.0)),
-                    float(np.max(-lam, initial=0.0)))
         duals.append((lam, w[nu0:nu0 + f.eq.rows].copy()))
-    cost = float(program.objective.value(point)[0])
-    bound = solved.lower_bound
-    ceiling = max(solved.objective, bound + max(SCIP_DEFAULTS["limits/absgap"],
-                                                SCIP_DEFAULTS["limits/gap"] * abs(bound)))
-    if worst > limit or cost > ceiling + limit * max(1.0, abs(solved.objective)):
-        return None
-    return Solved(solved.status, solved.raw, point, duals, cost, solved.lower_bound,
-                  solved.gap, {**solved.info, "polished": True})
+    return w[:N], duals, limit
 
 
-__all__ = ["POLISH_TOL", "polish"]
+__all__ = ["MAX_FLIPS", "POLISH_TOL", "polish"]

@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from ...residuals import relative
+from ...residuals import follower_key, of_cost, relative
 from ...result import Status
 from ...strategy import Responder
-from .structure import FloatArray, FollowerData, GameProgram
+from .structure import FloatArray, FollowerData, GameProgram, Quadratic
 
 #: A refined QP response must satisfy every row and its stationarity to this, relative.
 REFINE_TOL = 1e-10
@@ -158,4 +158,67 @@ def _highs(f: FollowerData, base: FloatArray) -> tuple[FloatArray, FloatArray, F
     return v, lam, nu, status, report
 
 
-__all__ = ["LINPROG_STATUS", "REFINE_TOL", "exact_responder", "is_lp"]
+def fixed_plan(program: GameProgram, u_leader: FloatArray) -> GameProgram:
+    """``program`` with the leader's controls fixed to ``u_leader`` and without its rows.
+
+    What remains is the followers' KKT conditions (their rows hold the
+    dynamics): the TRUE followers' Nash responses to the plan, among which
+    the leader's objective picks (the optimistic convention).
+    """
+    from dataclasses import replace
+
+    N = program.size
+    lower, upper = program.lower.copy(), program.upper.copy()
+    s = program.offsets["u_leader"]
+    lower[s] = upper[s] = np.asarray(u_leader, dtype=float).ravel()
+    empty = Quadratic(np.zeros((0, N, N)), np.zeros((0, N)), np.zeros(0))
+    return replace(program, lower=lower, upper=upper, ineq=empty, eq=empty)
+
+
+def followers_checked(program: GameProgram, v: FloatArray,
+                      duals: list[tuple[FloatArray, FloatArray]]) -> dict[str, float]:
+    r"""Each TRUE follower's KKT residuals at ``v`` with its multipliers (k >= 2 names).
+
+    ``follower[j]_stationarity`` relative to its gradient's terms,
+    ``follower[j]_complementarity`` (:math:`\max_i |\lambda_i g_i|` over
+    :math:`\max(1, \max|\lambda| \max|g|)`) and ``follower[j]_kkt_feasibility``
+    (its rows' violation and a negative multiplier over :math:`\max(1, |J^j|)`).
+    """
+    out: dict[str, float] = {}
+    for j, (f, (lam, nu)) in enumerate(zip(program.followers, duals)):
+        checked = _checked(f, v, lam, nu)
+        g = f.ineq.value(v)
+        cost = float(f.objective.value(v)[0])
+        out[follower_key(j, "follower_stationarity")] = checked["follower_stationarity"]
+        out[follower_key(j, "follower_complementarity")] = float(
+            np.max(np.abs(lam * g), initial=0.0)) / max(
+            1.0, float(np.max(np.abs(lam), initial=0.0)) * float(np.max(np.abs(g), initial=0.0)))
+        bad = max(float(np.max(g, initial=0.0)), float(np.max(np.abs(f.eq.value(v)),
+                                                               initial=0.0)),
+                  float(np.max(-lam, initial=0.0)))
+        out[follower_key(j, "follower_kkt_feasibility")] = of_cost(bad, cost)
+    return out
+
+
+def own_best(program: GameProgram, j: int, play: FloatArray, fallback: Any
+             ) -> tuple[float, Status]:
+    r"""Follower j's optimal cost at the others' fixed variables in ``play`` (its own problem).
+
+    Not the followers' joint solve: follower j alone, the leader's and the
+    other followers' controls fixed.  An LP by HiGHS; a QP exactly on the
+    active set of ``play`` (:func:`_refine`: kept when its KKT conditions
+    hold, which for a convex QP is optimality), else by ``fallback(f, play)``
+    (the global solve of the follower's own convex QP).
+    """
+    f = program.followers[j]
+    if is_lp(f):
+        v, _, _, status, _ = _highs(f, play)
+        return (float(f.objective.value(v)[0]), status) if status.ok else (np.inf, status)
+    refined = _refine(f, play)
+    if refined is not None:
+        return float(f.objective.value(refined[0])[0]), Status.OPTIMAL
+    return fallback(f, play)
+
+
+__all__ = ["LINPROG_STATUS", "REFINE_TOL", "exact_responder", "fixed_plan",
+           "followers_checked", "is_lp", "own_best"]

@@ -212,6 +212,8 @@ def solve_program(program: GameProgram, *, time_limit: float | None = None,
     raw = str(model.getStatus())
     status = STATUS_MAP.get(raw, Status.SOLVER_ERROR)
     bound = float(model.getDualbound())
+    if abs(bound) >= model.infinity():  # SCIP's infinity (1e20): no bound proved yet
+        bound = -math.inf
     info: dict[str, Any] = {"build_time": build, "nodes": int(model.getNNodes()),
                             "scip_time": float(model.getSolvingTime()),
                             "pairs": program.pairs, "variables": N}
