@@ -39,6 +39,7 @@ from .derivatives import (
     PlayerDerivatives,
     Problem,
     StackedGame,
+    closed_form,
 )
 from .iteration import (
     DEFAULT_MAX_ITER,
@@ -146,20 +147,34 @@ class ILQBackend:
         """
         return info == FEEDBACK and isinstance(game, (LQGame, ConvexGame, NonlinearGame))
 
-    def problem(self, source: Any, game: StackedGame,
-                models: tuple[PlayerModel, ...]) -> Problem:
+    def problem(self, game: StackedGame, models: tuple[PlayerModel, ...]) -> Problem:
         """The derivative functions of ``game`` with the leader and follower ``models`` (cached).
 
-        ``source`` (the game as given, which an LQGame's or a ConvexGame's
-        NonlinearGame is rebuilt from at every solve) keys the cache.
+        Keyed by what the functions are built from, so that the games of a
+        re-planning loop (:meth:`~stackopt.NonlinearGame.remaining`: the same
+        dynamics and players on a shorter horizon) share them: nonlinear
+        dynamics by their callable, sizes, horizon and time offset, a
+        player's functions by its model, role, sizes, horizon and time offset.
+        What compiles nothing is built at every call and not kept: linear
+        dynamics (read from the game at every linearization) and players
+        whose costs are quadratized in closed form (quadratic, unconstrained),
+        so that the beliefs of an estimator, a new model at every update, do
+        not push the compiled functions out.
         """
         cache = self.functions
-        dyn, _ = cache.get_or_build(("dyn", source), lambda: DynamicsDerivatives(game))
-        lead, _ = cache.get_or_build(("player", source, game.game.leader, "leader"),
-                                     lambda: PlayerDerivatives(game, game.game.leader,
-                                                               "leader"))
-        foll, _ = cache.get_or_build(("followers", source, models),
-                                     lambda: FollowersDerivatives(game, models))
+        shape = (game.n, game.m_leader, tuple(game.m_followers), game.horizon,
+                 game.time_offset)
+
+        def kept(key: tuple[Any, ...], compiled: bool, build: Any) -> Any:
+            return cache.get_or_build(key, build)[0] if compiled else build()
+
+        leader = game.game.leader
+        dyn = kept(("dyn", game.game.dynamics, *shape), game.linear is None,
+                   lambda: DynamicsDerivatives(game))
+        lead = kept(("player", leader, "leader", *shape), not closed_form(leader),
+                    lambda: PlayerDerivatives(game, leader, "leader"))
+        foll = kept(("followers", models, *shape), not all(map(closed_form, models)),
+                    lambda: FollowersDerivatives(game, models))
         return Problem(dyn, lead, foll)
 
     def response(self, game: Any, x0: ArrayLike, result: Result, model: Any, *,
@@ -205,7 +220,7 @@ class ILQBackend:
         kL = result.k_leader if result.k_leader is not None else np.zeros(result.u_leader.shape)
         x0v = nl.check_x0(x0)
         stacked = StackedGame(nl)
-        problem = self.problem(game, stacked, models)
+        problem = self.problem(stacked, models)
         rep = iterate(problem, stacked, x0v, result.x, result.u_leader,
                       stacked_rows(result.u_follower), tol=tol, max_iter=int(max_iter),
                       leader=(result.K_leader, kL), roles=("follower",))
@@ -296,7 +311,7 @@ class ILQBackend:
         warm = check_warm_start(options.get("warm_start"), nl, info)
         start = time.perf_counter()
         stacked = StackedGame(nl)
-        problem = self.problem(game, stacked, beliefs)
+        problem = self.problem(stacked, beliefs)
         warmed = replay_warm_start(stacked, x0v, warm, problem.dyn.roller) \
             if warm is not None and np.all(np.isfinite(warm.x)) else None
         if warmed is None and options.get("initial_guess") is not None:
@@ -323,7 +338,7 @@ class ILQBackend:
         truth = all(b is f for b, f in zip(beliefs, nl.followers))
         policies = policies_at(it) if it.approx is not None else None
         mults = report.multipliers
-        true_problem = problem if truth else self.problem(game, stacked, nl.followers)
+        true_problem = problem if truth else self.problem(stacked, nl.followers)
         true_mults: list[dict[str, Multipliers]] = [mults]
         responded: list[Iterate | None] = [None]
 

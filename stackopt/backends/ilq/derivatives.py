@@ -90,6 +90,14 @@ def _constraint_rows(model: PlayerModel, role: str, x: Any, u: Any, t: int,
     return ineq, eq
 
 
+def closed_form(model: PlayerModel) -> bool:
+    """Whether a player's cost is quadratized in closed form: quadratic, unconstrained.
+
+    Nothing is compiled for such a player (:class:`PlayerDerivatives`).
+    """
+    return model.quadratic is not None and not model.has_constraints
+
+
 class PlayerDerivatives:
     r"""A player's augmented stage costs, quadratized at all stages by one CasADi call.
 
@@ -107,9 +115,15 @@ class PlayerDerivatives:
         n, mL, mF, T = game.n, game.m_leader, game.m_follower, game.horizon
         first, last, _ = control.indices(mF)
         m = mL if role == "leader" else last - first
-        self.quadratic = model.quadratic if not model.has_constraints else None
+        self.quadratic = model.quadratic if closed_form(model) else None
         self.own = slice(n, n + mL) if role == "leader" else \
             slice(n + mL + first, n + mL + last)
+        self.sizes = (n, mL, mF, T)
+        self.p = self.q = 0
+        self.quad_fn: BufferedFunction | None = None
+        self.cons_fn: BufferedFunction | None = None
+        if self.quadratic is not None:  # quadratized in closed form, nothing to build
+            return
         X = ca.SX.sym("X", n, T + 1)
         UL = ca.SX.sym("UL", mL, T)
         UF = ca.SX.sym("UF", mF, T)
@@ -163,7 +177,6 @@ class PlayerDerivatives:
         self.cons_fn = BufferedFunction("cons", [X, UL, UF],
                                         [ca.horzcat(*G) if G else ca.SX(0, T),
                                          ca.horzcat(*Hc) if Hc else ca.SX(0, T)])
-        self.sizes = (n, mL, mF, T)
 
     def quadratize(self, x: FloatArray, uL: FloatArray, uF: FloatArray,
                    mult: Multipliers) -> QuadraticModel:
@@ -191,6 +204,7 @@ class PlayerDerivatives:
             gT = HT @ x[-1]
             return QuadraticModel(np.broadcast_to(H, (T, N, N)), g, HT, gT,
                                   0.5 * (float(np.sum(g * z)) + float(gT @ x[-1])))
+        assert self.quad_fn is not None
         H, g, HT, gT, total = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
                                            mult.eps, mult.clamp_mask)
         H = np.asarray(H).reshape(N, T, N).transpose(1, 0, 2)
@@ -201,7 +215,7 @@ class PlayerDerivatives:
                     uF: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Constraint values ``g`` (p, T) and ``h`` (q, T) at a trajectory."""
         T = self.sizes[3]
-        if not (self.p or self.q):
+        if self.cons_fn is None or not (self.p or self.q):
             return np.zeros((0, T)), np.zeros((0, T))
         g, h = self.cons_fn(x.T, uL.T, uF.T)
         return np.asarray(g).reshape(self.p, T), np.asarray(h).reshape(self.q, T)
@@ -403,4 +417,4 @@ class Problem:
 
 
 __all__ = ["DynamicsDerivatives", "FollowersDerivatives", "Multipliers", "PlayerDerivatives",
-           "Problem", "StackedGame"]
+           "Problem", "StackedGame", "closed_form"]

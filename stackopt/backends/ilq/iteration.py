@@ -423,8 +423,9 @@ class _Anderson:
     Near the fixed point the iterated-LQ map contracts only linearly (its LQ
     approximations drop the dynamics' curvature), at rates near 1 on some
     games; mixing the last few rollouts removes the slow modes.  The mixed
-    trajectory need not satisfy the dynamics (its LQ approximation carries
-    the defects); only rollouts are returned as converged.
+    trajectory need not satisfy the dynamics: :func:`_accelerated_step` plays
+    it through them (a rollout around it), as only rollouts are returned as
+    converged.
     """
 
     #: Pairs kept: 10 took fewer LQ solves than 5 or 3 on warm re-solves of the
@@ -483,9 +484,11 @@ def _accelerated_step(game: StackedGame, x0: FloatArray, it: Iterate,
     Each candidate costs one LQ solve, so the mixed step is tried first and
     taken when it brings the measure below :data:`MIXED_DECREASE` times the
     current one (as near a fixed point that attracts: one LQ solve an
-    iteration).  The full step is solved when it does not, or first when the
-    iterate is a mixed point already below the target (the full step, a
-    rollout, can then be returned as converged), and the better one taken.
+    iteration).  The mixed point is played through the dynamics around it
+    (a rollout, which can be returned as converged).  The full step is solved
+    when the mixed one does not decrease enough, or first when the iterate is
+    below the target but no rollout (a warm start's trajectory: the full step
+    can then be returned as converged), and the better one taken.
     Also returns the solved full step (None when it was not solved), which
     the line search takes as its first trial.
     """
@@ -498,11 +501,19 @@ def _accelerated_step(game: StackedGame, x0: FloatArray, it: Iterate,
     def solve_mixed() -> Iterate | None:
         if mixed is None:
             return None
+        # the mixed point projected onto the rollouts: played through the true dynamics
+        # by the current policies written around it (no feedforward), so that a mixed
+        # step can be returned as converged (no last LQ solve of its full step)
+        x, uL, uF = _unpack(mixed, it)
+        with np.errstate(all="ignore"):
+            point = _rollout(game, x0, replace(it, x=x, u_leader=uL, u_follower=uF), 0.0,
+                             leader, roller)
+        if not np.all(np.isfinite(point[0])):
+            return None
         try:
-            cand = solve_at(*_unpack(mixed, it), 0.0)
+            cand = solve_at(*point, 0.0)
         except NotConvexError:
             return None
-        cand.consistent = False
         return cand if np.isfinite(cand.measure) else None
 
     cand = None
