@@ -148,3 +148,24 @@ def test_replanning_from_the_tail_reaches_the_cold_fixed_point_in_fewer_iteratio
     assert cold.status is warm.status is so.Status.OPTIMAL
     _agree(warm, cold)
     assert warm.stats.iterations < cold.stats.iterations
+
+
+def test_remaining_games_step_at_their_absolute_stage():
+    # the step functions are shared with the remaining games, keyed by the absolute stage
+    game = _game(6)
+    later = game.remaining(2)
+    rng = np.random.default_rng(5)
+    x, uL, uF = rng.standard_normal(cu.N), rng.standard_normal(2), rng.standard_normal(2)
+    game.step(x, uL, uF, 0)  # built first at the parent's stage 0
+
+    def by_hand(t):
+        dt = cu.DT * (1.0 + 0.2 * t)
+        out = x.copy()
+        for p, th, v, u in ((slice(0, 2), 2, 3, uL), (slice(4, 6), 6, 7, uF)):
+            out[p] = x[p] + dt * x[v] * np.array([np.cos(x[th]), np.sin(x[th])])
+            out[th], out[v] = x[th] + dt * u[0], x[v] + dt * u[1]
+        return out
+
+    for t in range(4):
+        np.testing.assert_allclose(later.step(x, uL, uF, t), by_hand(t + 2), rtol=1e-14)
+        np.testing.assert_allclose(game.step(x, uL, uF, t), by_hand(t), rtol=1e-14)

@@ -233,9 +233,12 @@ class NonlinearGame(GameMethods):
             linear = tuple(M[start:] if M.ndim == 3 else M for M in linear)  # type: ignore
         m_follower: Any = list(self.m_followers) if self.has_follower_sequence \
             else self.m_follower
-        return NonlinearGame(self.dynamics, self.n, self.m_leader, m_follower, self.leader,
+        game = NonlinearGame(self.dynamics, self.n, self.m_leader, m_follower, self.leader,
                              self.follower, self.horizon - start, self.time_offset + start,
                              linear)
+        # the same dynamics: the step functions (keyed by the absolute stage) are shared
+        object.__setattr__(game, "_steps", self._steps)
+        return game
 
     # -- numeric dynamics and costs ------------------------------------------------
 
@@ -248,7 +251,7 @@ class NonlinearGame(GameMethods):
         if self.linear is not None:
             A, BL, BF = (M[t] if M.ndim == 3 else M for M in self.linear)
             return np.asarray(A @ x + BL @ u_leader + BF @ u_follower)
-        fn = self._steps.get(t)
+        fn = self._steps.get(t + self.time_offset)
         if fn is None:
             import casadi as ca
 
@@ -256,7 +259,7 @@ class NonlinearGame(GameMethods):
             uF = ca.SX.sym("uF", sum(self.m_followers))
             fn = BufferedFunction("f", [xs, uL, uF], [ca.vec(self.dynamics(
                 xs, uL, self._controls(uF), t + self.time_offset))])
-            self._steps[t] = fn
+            self._steps[t + self.time_offset] = fn
         return fn(x, u_leader, u_follower)[0].ravel()
 
     def rollout(self, x0: ArrayLike, u_leader: ArrayLike, u_follower: ArrayLike) -> FloatArray:
