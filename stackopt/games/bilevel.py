@@ -32,7 +32,7 @@ to check the functions on symbols.
 from __future__ import annotations
 
 import importlib.util
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -43,6 +43,7 @@ from ..exceptions import GameError
 from ..result import Outcome, Problem, Result, SolverStats, Status, jsonable, stats_dict
 from ..symbolic import call_on_symbols, column, scalar
 from .convex import ConvexGame
+from .parametric import bind, check_parameters, takes_parameters
 from .player import PlayerModel
 from .validation import as_array, check_int, check_magnitude, run_game_check, suggest_keywords
 
@@ -132,6 +133,14 @@ class Bilevel:
     leader_bounds, follower_bounds : (array_like, array_like), optional
         ``(lower, upper)`` of ``x`` and of ``y``; ``-inf`` / ``+inf`` for no
         bound, a scalar for every entry.
+    leader_parameters, follower_parameters : dict, optional
+        Named numbers or arrays of the leader's functions (``F``, ``G``,
+        ``H``) and of the follower's (``f``, ``g``, ``h``): a function
+        ``fn(x, y, p)`` (one more argument) receives them as a dict
+        ``p[name]`` (:mod:`stackopt.games.parametric`).  They are the
+        parameters ``"leader.<name>"`` and ``"follower.<name>"`` of
+        :func:`stackopt.sensitivity` (and of the one-stage :attr:`game`'s
+        players).
 
     Raises
     ------
@@ -167,8 +176,13 @@ class Bilevel:
     follower_equalities: BilevelFunction | None = None
     leader_bounds: tuple[ArrayLike, ArrayLike] | None = None
     follower_bounds: tuple[ArrayLike, ArrayLike] | None = None
+    leader_parameters: Mapping[str, Any] | None = None
+    follower_parameters: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
+        for side in ("leader", "follower"):
+            object.__setattr__(self, f"{side}_parameters", check_parameters(
+                getattr(self, f"{side}_parameters"), f"{side}_parameters"))
         object.__setattr__(self, "n_leader", check_int(self.n_leader, "n_leader", 1))
         object.__setattr__(self, "n_follower", check_int(self.n_follower, "n_follower", 1))
         for attr in _FUNCTIONS:
@@ -192,13 +206,18 @@ class Bilevel:
         x = ca.SX.sym("x", self.n_leader)
         y = ca.SX.sym("y", self.n_follower)
         for attr in _FUNCTIONS:
-            fn = getattr(self, attr)
+            fn = self._bound(attr)
             if fn is None:
                 continue
             expr = self._symbolic(ca, attr, fn, x, y)
             if attr == "follower_equalities" and expr.numel() and not ca.is_linear(expr, y):
                 raise GameError("follower_equalities must be affine in y for each x (the "
                                 "follower's KKT conditions need it)")
+
+    def _bound(self, attr: str) -> Any:
+        """The function ``attr`` with its side's parameters bound when it takes them."""
+        return bind(getattr(self, attr), 2, getattr(self, f"{attr.split('_')[0]}_parameters"),
+                    attr)
 
     @staticmethod
     def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any) -> Any:
@@ -216,31 +235,37 @@ class Bilevel:
     # -- the one-stage game ------------------------------------------------------
 
     def _build_game(self) -> ConvexGame:
-        def column(fn: BilevelFunction | None) -> Any:
+        def column(attr: str) -> Any:
+            fn: BilevelFunction | None = getattr(self, attr)
             if fn is None:
                 return None
 
-            def stage(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
-                value = fn(u_leader, u_follower)
+            def stage(x: Any, u_leader: Any, u_follower: Any, t: int, *p: Any) -> Any:
+                value = fn(u_leader, u_follower, *p)
                 if isinstance(value, (list, tuple)):
                     import casadi as ca
 
                     return ca.vertcat(*value)
                 return value
 
+            if takes_parameters(fn, 2, attr):
+                # the game's player passes its parameters on (and rebinds them to symbols)
+                return lambda x, u_leader, u_follower, t, p: stage(x, u_leader, u_follower,
+                                                                  t, p)
             return stage
 
         def bounds(pair: Any) -> dict[str, Any]:
             return {} if pair is None else {"u_lower": pair[0], "u_upper": pair[1]}
 
-        leader_cost, follower_cost = column(self.leader_objective), column(self.follower_objective)
+        leader_cost, follower_cost = column("leader_objective"), column("follower_objective")
         leader = PlayerModel(stage_cost=leader_cost,
-                             joint_inequalities=column(self.leader_constraints),
-                             joint_equalities=column(self.leader_equalities),
-                             **bounds(self.leader_bounds))
+                             joint_inequalities=column("leader_constraints"),
+                             joint_equalities=column("leader_equalities"),
+                             parameters=self.leader_parameters, **bounds(self.leader_bounds))
         follower = PlayerModel(stage_cost=follower_cost,
-                               joint_inequalities=column(self.follower_constraints),
-                               joint_equalities=column(self.follower_equalities),
+                               joint_inequalities=column("follower_constraints"),
+                               joint_equalities=column("follower_equalities"),
+                               parameters=self.follower_parameters,
                                **bounds(self.follower_bounds))
         return ConvexGame(np.zeros((1, 1)), np.zeros((1, self.n_leader)),
                           np.zeros((1, self.n_follower)), leader, follower, horizon=1)

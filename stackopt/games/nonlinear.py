@@ -21,8 +21,8 @@ evaluated (at construction, once, to check the shape they return).
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -31,6 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..exceptions import GameError, one_line
 from .convex import ConvexGame, GameMethods
 from .lqgame import LQGame
+from .parametric import Bound, bind, bound_values, check_parameters
 from .player import PlayerModel
 from .validation import check_int, check_start, suggest_keywords
 
@@ -123,6 +124,11 @@ class NonlinearGame(GameMethods):
     linear : tuple of ndarray, optional
         ``(A, B_leader, B_follower)`` (each (rows, cols) or (T, rows, cols))
         when the dynamics are exactly linear (set by the conversions).
+    parameters : dict, optional
+        Named numbers or arrays of the dynamics: ``dynamics(x, u_leader,
+        u_follower, t, p)`` (one more argument) receives them as a dict
+        ``p[name]`` (:mod:`stackopt.games.parametric`); the parameters
+        ``"dynamics.<name>"`` of :func:`stackopt.sensitivity`.
 
     Raises
     ------
@@ -139,6 +145,7 @@ class NonlinearGame(GameMethods):
     horizon: int
     time_offset: int = 0
     linear: tuple[FloatArray, FloatArray, FloatArray] | None = None
+    parameters: Mapping[str, Any] | None = None
     _steps: dict[int, Any] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -157,6 +164,7 @@ class NonlinearGame(GameMethods):
         object.__setattr__(self, "time_offset", check_int(self.time_offset, "time_offset", 0))
         if not callable(self.dynamics):
             raise GameError(f"dynamics must be callable, got {type(self.dynamics).__name__}")
+        self._bind_parameters()
         roles = [("leader", self.leader, self.m_leader, "leader")]
         roles += [(self._follower_name(j), model, m, "follower")
                   for j, (model, m) in enumerate(zip(self.followers, self.m_followers))]
@@ -209,6 +217,33 @@ class NonlinearGame(GameMethods):
             at += m
         return parts
 
+    def _bind_parameters(self) -> None:
+        """Validate ``parameters`` and pass them to the dynamics when it takes them."""
+        values = check_parameters(self.parameters, "parameters")
+        if values is None:
+            values = bound_values(self.dynamics)
+        object.__setattr__(self, "parameters", values)
+        dynamics = bind(self.dynamics, 4, values, "dynamics")
+        if values and not isinstance(dynamics, Bound):
+            raise GameError("parameters are given but dynamics does not take them (a last "
+                            "positional argument, the dict of the parameters)")
+        object.__setattr__(self, "dynamics", dynamics)
+
+    def with_parameters(self, **values: Any) -> NonlinearGame:
+        """The same game with the named dynamics parameters set to ``values``.
+
+        Raises
+        ------
+        GameError
+            For a name the dynamics do not have.
+        """
+        current = dict(self.parameters or {})
+        unknown = sorted(set(values) - set(current))
+        if unknown:
+            raise GameError(f"with_parameters: {unknown} are not parameters of the dynamics "
+                            f"(they have {sorted(current) or 'none'})")
+        return replace(self, parameters={**current, **values})
+
     def _check_dynamics(self) -> None:
         import casadi as ca
 
@@ -235,7 +270,7 @@ class NonlinearGame(GameMethods):
             else self.m_follower
         return NonlinearGame(self.dynamics, self.n, self.m_leader, m_follower, self.leader,
                              self.follower, self.horizon - start, self.time_offset + start,
-                             linear)
+                             linear, self.parameters)
 
     # -- numeric dynamics and costs ------------------------------------------------
 

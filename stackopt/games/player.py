@@ -12,6 +12,7 @@ This module only defines and validates models; it never imports a solver.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -20,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
+from .parametric import Bound, bind, bound_values, check_parameters
 from .quadratic import QuadraticCost
 from .validation import as_array, as_matrix, as_vector, check_magnitude, suggest_keywords
 
@@ -42,6 +44,11 @@ JointConstraintFunction = Callable[[Any, Any, Any, int], Any]
 
 
 ROLES = ("leader", "follower")
+
+
+#: The model's functions and the number of arguments each takes before the parameter dict.
+FUNCTIONS = (("stage_cost", 4), ("terminal_cost", 1), ("inequalities", 3), ("equalities", 3),
+             ("joint_inequalities", 4), ("joint_equalities", 4))
 
 
 _CONSTRAINT_ARGS = ("u_lower", "u_upper", "linear_constraints", "inequalities", "equalities",
@@ -320,6 +327,16 @@ class PlayerModel:
         Whose control is "own" in ``quadratic``; set by :meth:`from_quadratic`
         and checked when the model is attached to a game.  ``None`` for a
         general model (its functions receive both controls anyway).
+    parameters : dict, optional
+        Named numbers or arrays (at most two dimensions) the functions depend
+        on: a function that takes one more positional argument than above
+        (``stage_cost(x, u_leader, u_follower, t, p)``, ``terminal_cost(x, p)``,
+        ``inequalities(x, u, t, p)``, ...) receives them as a dict
+        ``p[name]``; the others are called as before
+        (:mod:`stackopt.games.parametric`).  They are the model's parameters
+        ``"leader.<name>"``, ``"follower.<name>"``, ``"belief.<name>"`` of
+        :func:`stackopt.sensitivity`, which calls the functions with CasADi
+        symbols in their place.  Change them with :meth:`with_parameters`.
 
     Notes
     -----
@@ -346,8 +363,10 @@ class PlayerModel:
     role: str | None = None
     joint_inequalities: JointConstraintFunction | None = None
     joint_equalities: JointConstraintFunction | None = None
+    parameters: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
+        self._bind_parameters()
         if self.role is not None and (not isinstance(self.role, str) or self.role not in ROLES):
             raise GameError(f"PlayerModel.role must be one of {ROLES} or None, got {self.role!r}")
         # A model built for a role (from_quadratic) names it; a general one, the class.
@@ -388,6 +407,57 @@ class PlayerModel:
         if self.quadratic is not None and self.role is None:
             raise GameError("a model with `quadratic` needs role='leader' or 'follower' "
                             "(whose control the cost holds); use PlayerModel.from_quadratic")
+
+    def _bind_parameters(self) -> None:
+        """Validate ``parameters`` and pass them to the functions that take them.
+
+        A model rebuilt from another's bound functions without ``parameters``
+        (``PlayerModel(stage_cost=model.stage_cost)``) keeps their values.
+        """
+        who = f"{self.role}." if self.role else "PlayerModel."
+        fns = [getattr(self, attr) for attr, _ in FUNCTIONS]
+        values = check_parameters(self.parameters, f"{who}parameters")
+        if values is None:
+            values = bound_values(*fns)
+        object.__setattr__(self, "parameters", values)
+        takers = []
+        for (attr, base), fn in zip(FUNCTIONS, fns):
+            if fn is not None and callable(fn):
+                fn = bind(fn, base, values, f"{who}{attr}")
+                object.__setattr__(self, attr, fn)
+                takers.append(isinstance(fn, Bound))
+        if values and not any(takers):
+            raise GameError(f"{who}parameters are given but no function of the model takes "
+                            "them (a last positional argument, the dict of the parameters)")
+
+    def with_parameters(self, **values: Any) -> PlayerModel:
+        """The same model with the named parameters set to ``values`` (the others kept).
+
+        Raises
+        ------
+        GameError
+            For a name the model does not have.
+        """
+        current = dict(self.parameters or {})
+        unknown = sorted(set(values) - set(current))
+        if unknown:
+            raise GameError(f"with_parameters: {unknown} are not parameters of the model "
+                            f"(it has {sorted(current) or 'none'})")
+        return replace(self, parameters={**current, **values})
+
+    def bound_to(self, values: Mapping[str, Any]) -> PlayerModel:
+        """A copy whose functions receive ``values`` (e.g. CasADi symbols), unchecked.
+
+        For tracing the functions on symbolic parameters: the copy is not
+        validated again (its bounds and rows are this model's).
+        """
+        out = copy.copy(self)
+        for attr, base in FUNCTIONS:
+            fn = getattr(self, attr)
+            if isinstance(fn, Bound):
+                object.__setattr__(out, attr, bind(fn, base, values, attr))
+        object.__setattr__(out, "parameters", values)
+        return out
 
     @classmethod
     def from_quadratic(cls, cost: QuadraticCost, role: str, **constraints: Any) -> PlayerModel:

@@ -8,11 +8,15 @@ response.  The parameter names are those of
 :mod:`stackopt.sensitivity.parameters`.
 
 One differentiator per backend (:data:`DIFFERENTIATORS`), like the
-pipeline's realizers: so far ``"lq"`` (:mod:`stackopt.sensitivity.lq`, open
-loop and feedback, beliefs, one or k followers, costs with linear and cross
-terms).  The results of the ``casadi``, ``ilq`` and ``qp`` backends (the KKT
-system with its active set, the iterated LQ fixed point) are refused with a
-GameError naming the backend, never differentiated wrongly.
+pipeline's realizers: ``"lq"`` (:mod:`stackopt.sensitivity.lq`, an
+:class:`~stackopt.LQGame`: open loop and feedback, beliefs, one or k
+followers, costs with linear and cross terms) and ``"casadi"``
+(:mod:`stackopt.sensitivity.casadi`: the open-loop KKT system with its active
+set, of a :class:`~stackopt.ConvexGame`, a :class:`~stackopt.NonlinearGame`
+or a static :class:`~stackopt.Bilevel` problem, beliefs, one or k
+followers).  The results of the ``ilq`` and ``qp`` backends (the iterated LQ
+fixed point) are refused with a GameError naming the backend, never
+differentiated wrongly.
 """
 
 from __future__ import annotations
@@ -23,10 +27,13 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import GameError
+from ..games.bilevel import Bilevel
+from ..games.convex import ConvexGame
 from ..games.lqgame import LQGame
-from ..result import Result, Status
-from . import lq
-from .parameters import check_names, lq_parameters
+from ..games.nonlinear import NonlinearGame
+from ..result import Outcome, Status
+from . import casadi, lq
+from .parameters import check_names, general_parameters, lq_parameters
 
 #: The differentiators, by backend name: ``(result, wrt) -> (play, directions)`` where
 #: ``play`` maps each output to a :class:`~stackopt.sensitivity.tangent.Tangent`
@@ -34,13 +41,20 @@ from .parameters import check_names, lq_parameters
 #: the tangent directions.
 DIFFERENTIATORS: dict[str, Callable[[Any, list[str]], tuple[dict[str, Any],
                                                              dict[str, slice]]]] = {
-    "lq": lq.differentiate}
+    "lq": lq.differentiate, "casadi": casadi.differentiate}
+
+#: The games each differentiator takes.
+GAMES: dict[str, tuple[type, ...]] = {"lq": (LQGame,),
+                                      "casadi": (ConvexGame, NonlinearGame, Bilevel)}
 
 OUTPUTS = ("x", "u_leader", "u_follower", "leader_cost", "follower_cost", "K_leader",
            "K_follower")
 
+#: The outputs of a static :class:`~stackopt.Bilevel` problem (its decisions x and y).
+BILEVEL_OUTPUTS = ("x", "y", "leader_cost", "follower_cost")
 
-def parameter_names(result: Result) -> list[str]:
+
+def parameter_names(result: Outcome) -> list[str]:
     """The parameter names :func:`sensitivity` accepts for ``result`` (in a fixed order).
 
     Raises
@@ -48,11 +62,17 @@ def parameter_names(result: Result) -> list[str]:
     GameError
         As :func:`sensitivity` for a result it cannot differentiate.
     """
-    problem = _problem(result)
-    return list(lq_parameters(problem.game, problem.x0, problem.belief))
+    return list(_parameters(_problem(result)))
 
 
-def sensitivity(result: Result, wrt: str | Sequence[str]) -> dict[str, Any]:
+def _parameters(problem: Any) -> dict[str, Any]:
+    """The parameter names of a result's problem, with their values."""
+    if isinstance(problem.game, LQGame):
+        return lq_parameters(problem.game, problem.x0, problem.belief)
+    return general_parameters(problem.game, problem.x0, problem.belief)
+
+
+def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
     r"""The exact derivatives of a solved play with respect to named parameters.
 
     Parameters
@@ -111,17 +131,16 @@ def sensitivity(result: Result, wrt: str | Sequence[str]) -> dict[str, Any]:
     (3, 1, 1, 1)
     """
     problem = _problem(result)
-    known = list(lq_parameters(problem.game, problem.x0, problem.belief))
-    names = check_names(wrt, known)
+    known = _parameters(problem)
+    names = check_names(wrt, list(known))
     play, where = DIFFERENTIATORS[problem.backend](result, names)
-    shapes = {name: np.shape(value) for name, value in
-              lq_parameters(problem.game, problem.x0, problem.belief).items()}
+    shapes = {name: np.shape(value) for name, value in known.items()}
     out = {name: {key: _derivative(value, where[name], shapes[name], result, key)
                   for key, value in play.items()} for name in names}
     return out[names[0]] if isinstance(wrt, str) else out
 
 
-def _derivative(value: Any, directions: slice, shape: tuple[int, ...], result: Result,
+def _derivative(value: Any, directions: slice, shape: tuple[int, ...], result: Outcome,
                 key: str) -> Any:
     """One output's derivative along one parameter: output shape + parameter shape."""
     if isinstance(value, list) and not isinstance(getattr(result, key), list):
@@ -136,7 +155,7 @@ def _derivative(value: Any, directions: slice, shape: tuple[int, ...], result: R
 
 def _problem(result: Any) -> Any:
     """The result's problem if it can be differentiated, or a one-line GameError."""
-    if not isinstance(result, Result):
+    if not isinstance(result, Outcome) or not hasattr(result, "problem"):
         raise GameError(f"result must be a stackopt Result, got {type(result).__name__}")
     problem = result.problem
     if problem is None:
@@ -145,17 +164,20 @@ def _problem(result: Any) -> Any:
     if problem.backend not in DIFFERENTIATORS:
         raise GameError(f"sensitivity is not available yet for results of backend "
                         f"{problem.backend!r} (available: {', '.join(DIFFERENTIATORS)}); "
-                        f"solve an LQGame with backend='lq'")
-    if not isinstance(problem.game, LQGame):
-        raise GameError(f"sensitivity of backend {problem.backend!r} needs an LQGame, got "
+                        f"solve with backend='lq' or 'casadi'")
+    games = GAMES[problem.backend]
+    if not isinstance(problem.game, games):
+        raise GameError(f"sensitivity of backend {problem.backend!r} needs "
+                        f"{' or '.join(g.__name__ for g in games)}, got "
                         f"{type(problem.game).__name__}")
     if result.status is not Status.OPTIMAL:
         raise GameError(f"the derivative does not exist for a result with status "
                         f"{result.status.value!r} (only an optimal result is differentiated)")
-    if result.follower_unique is False:
+    if getattr(result, "follower_unique", None) is False:
         raise GameError("the derivative does not exist: the follower's best response to the "
                         "announced strategy is not unique (result.follower_unique is False)")
     return problem
 
 
-__all__ = ["DIFFERENTIATORS", "OUTPUTS", "parameter_names", "sensitivity"]
+__all__ = ["BILEVEL_OUTPUTS", "DIFFERENTIATORS", "GAMES", "OUTPUTS", "parameter_names",
+           "sensitivity"]

@@ -15,6 +15,16 @@ follower) ``"follower.F"`` moves both, as solving the changed game does, and
 ``"belief.F"`` moves the leader's model alone (away from the truth).  Each
 field is its own parameter: ``"follower.Q"`` does not move ``Q_terminal``
 (even where the game's ``Q_terminal`` was defaulted to ``Q``).
+
+A :class:`~stackopt.ConvexGame` or :class:`~stackopt.NonlinearGame` has the
+parameters its models and dynamics declare (``parameters={name: value}``,
+:mod:`stackopt.games.parametric`): ``"x0"``, ``"dynamics.<name>"`` (a
+NonlinearGame's), ``"leader.<name>"``, ``"follower.<name>"``
+(``"follower[j].<name>"``) and ``"belief.<name>"`` (``"belief[j].<name>"``:
+the parameters of the model the leader plans against, its follower's when it
+has no belief of its own, with the same meaning as above).  A
+:class:`~stackopt.Bilevel` problem has ``"leader.<name>"`` and
+``"follower.<name>"`` (its ``leader_parameters`` and ``follower_parameters``).
 """
 
 from __future__ import annotations
@@ -27,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import GameError
+from ..games.bilevel import Bilevel
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
 
@@ -69,6 +80,36 @@ def lq_parameters(game: LQGame, x0: Any, belief: Any) -> dict[str, np.ndarray]:
     return values
 
 
+def general_parameters(game: Any, x0: Any, belief: Any) -> dict[str, np.ndarray]:
+    """Every parameter name of a ConvexGame, NonlinearGame or Bilevel problem, with its value.
+
+    Parameters
+    ----------
+    game : ConvexGame, NonlinearGame or Bilevel
+    x0 : array_like, shape (n,), or None (a Bilevel problem)
+    belief : PlayerModel, sequence of them (None entries: the truth), or None
+
+    Returns
+    -------
+    dict of str to ndarray
+        In a fixed order: ``x0``, dynamics, leader, followers, beliefs.
+    """
+    if isinstance(game, Bilevel):
+        return {f"{side}.{name}": value for side in ("leader", "follower")
+                for name, value in (getattr(game, f"{side}_parameters") or {}).items()}
+    k = game.n_followers if game.has_follower_sequence else None
+    values: dict[str, np.ndarray] = {"x0": game.check_x0(x0)}
+    values.update({f"dynamics.{name}": value for name, value in
+                   (getattr(game, "parameters", None) or {}).items()})
+    models = [("leader", game.leader)]
+    models += [(role("follower", j, k), f) for j, f in enumerate(game.followers)]
+    models += [(role("belief", j, k), b) for j, b in enumerate(game.check_beliefs(belief))]
+    for who, model in models:
+        values.update({f"{who}.{name}": value
+                       for name, value in (model.parameters or {}).items()})
+    return values
+
+
 def beliefs(game: LQGame, belief: Any) -> list[QuadraticCost]:
     """The leader's model of each follower (its truth where the belief is None)."""
     if not game.has_follower_sequence:
@@ -77,7 +118,7 @@ def beliefs(game: LQGame, belief: Any) -> list[QuadraticCost]:
     return [f if b is None else b for f, b in zip(game.followers, given)]
 
 
-def belief_given(game: LQGame, belief: Any, j: int) -> bool:
+def belief_given(game: Any, belief: Any, j: int) -> bool:
     """Whether the leader's model of follower j is a belief of its own (not the truth)."""
     if not game.has_follower_sequence:
         return belief is not None

@@ -257,7 +257,7 @@ class Symbols:
 
 def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
                     sym: Symbols, hessians: bool, own: int = 0,
-                    own_input: Any = None) -> FollowerSystem:
+                    own_input: Any = None, checks: bool = True) -> FollowerSystem:
     r"""Follower ``own``'s problem in symbols: its cost, rows, Lagrangian and gradient.
 
     Its controls are block ``own`` of ``sym.UF`` (``sym.controls[own]``;
@@ -265,7 +265,9 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     cost and constraints see only its own controls, and its Lagrangian is
     differentiated in its own controls and the states.  One follower is the
     k = 1 case.  ``own_input(t)``: its input matrix :math:`B^j_t` for the
-    convexity check (``hessians``; default ``game.B_follower_at``).
+    convexity check (``hessians``; default ``game.B_follower_at``).  Without
+    ``checks`` neither check is built (the system alone, e.g. traced on
+    symbolic parameters that are no input of the checks' functions).
     """
     T, n = game.horizon, game.n
     xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params[own]
@@ -298,6 +300,8 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     variables = ca.vertcat(ca.vec(UF), ca.vec(X))
     grad = ca.gradient(lag, variables)
     system = FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn, variables, ahead)
+    if not checks:
+        return system
     if isinstance(game, NonlinearGame) or not (hessians or exact_convexity(model)):
         # a follower whose convexity is not certified (nonlinear dynamics, or a general
         # model with check_convexity=False) is graded on its second-order conditions

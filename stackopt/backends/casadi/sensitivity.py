@@ -116,7 +116,7 @@ class ActiveSet:
     active_inequalities: int
 
 
-def _classify(value: FloatArray, lower: FloatArray, upper: FloatArray, mult: FloatArray,
+def classify(value: FloatArray, lower: FloatArray, upper: FloatArray, mult: FloatArray,
               mult_scale: float) -> tuple[FloatArray, FloatArray, int]:
     """Active / degenerate masks of ``lower <= value <= upper`` with multipliers ``mult``."""
     equality = lower == upper
@@ -190,8 +190,8 @@ class NLPSensitivity:
         mscale = max(1.0, float(np.max(np.abs(grad_f), initial=0.0)),
                      float(np.max(np.abs(lam_g), initial=0.0)),
                      float(np.max(np.abs(lam_x), initial=0.0)))
-        act_g, deg_g, ineq_g = _classify(g, lbg, ubg, lam_g, mscale)
-        act_x, deg_x, ineq_x = _classify(w, lbx, ubx, lam_x, mscale)
+        act_g, deg_g, ineq_g = classify(g, lbg, ubg, lam_g, mscale)
+        act_x, deg_x, ineq_x = classify(w, lbx, ubx, lam_x, mscale)
         return ActiveSet(np.flatnonzero(act_g), np.flatnonzero(act_x),
                          int(np.count_nonzero(deg_g) + np.count_nonzero(deg_x)),
                          ineq_g + ineq_x)
@@ -522,4 +522,4 @@ class RealizedCostSensitivity:
         return out
 
 
-__all__ = ["ActiveSet", "NLPSensitivity", "Realized", "RealizedCostSensitivity"]
+__all__ = ["ActiveSet", "NLPSensitivity", "Realized", "RealizedCostSensitivity", "classify"]
