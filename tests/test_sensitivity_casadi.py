@@ -304,6 +304,19 @@ def test_parameter_errors(kwargs: dict[str, Any], match: str) -> None:
         so.PlayerModel(**kwargs)
 
 
+def test_parametric_models_pickle() -> None:
+    # the process executors pickle games: a model keeps its functions and its values
+    import pickle
+
+    model = so.PlayerModel(stage_follower, terminal_follower,
+                           parameters={"W": np.eye(2), "r": 1.0, "c": [0.1]})
+    back = pickle.loads(pickle.dumps(model))
+    x, u = np.array([1.0, 2.0]), np.array([0.5])
+    assert back.stage_value(x, np.zeros(1), u, 0) == model.stage_value(x, np.zeros(1), u, 0)
+    with pytest.raises(so.GameError, match="read-only"):
+        model.parameters["r"] = 2.0
+
+
 def test_remaining_keeps_the_binding() -> None:
     game = so.NonlinearGame(lambda x, uL, uF, t, p: p["a"] * x + uL + uF, 1, 1, 1,
                             so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x) + ca.sumsqr(uL)),

@@ -24,13 +24,25 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable, Mapping
-from types import MappingProxyType
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
 from ..exceptions import GameError
 from .validation import as_array, check_magnitude
+
+
+class ParameterValues(dict[str, Any]):
+    """Checked parameter values: a read-only dict (picklable, unlike a mapping proxy)."""
+
+    def _read_only(self, *args: Any, **kwargs: Any) -> NoReturn:
+        raise GameError("parameter values are read-only: use with_parameters(name=value)")
+
+    __setitem__ = __delitem__ = __ior__ = _read_only
+    clear = pop = popitem = setdefault = update = _read_only
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (ParameterValues, (dict(self),))
 
 
 def check_parameters(values: Any, name: str) -> Mapping[str, Any] | None:
@@ -44,8 +56,7 @@ def check_parameters(values: Any, name: str) -> Mapping[str, Any] | None:
     """
     if values is None:
         return None
-    if isinstance(values, MappingProxyType) and all(
-            isinstance(v, np.ndarray) and not v.flags.writeable for v in values.values()):
+    if isinstance(values, ParameterValues):
         return values
     if not isinstance(values, Mapping):
         raise GameError(f"{name} must be a dict name -> value, got {type(values).__name__}")
@@ -61,7 +72,7 @@ def check_parameters(values: Any, name: str) -> Mapping[str, Any] | None:
         check_magnitude(arr, f"{name}[{key!r}]")
         arr.flags.writeable = False
         out[key] = arr
-    return MappingProxyType(out)
+    return ParameterValues(out)
 
 
 def takes_parameters(fn: Callable[..., Any], base: int, name: str) -> bool:
@@ -147,4 +158,5 @@ def bound_values(*fns: Any) -> Mapping[str, Any] | None:
     return next((fn.values for fn in fns if isinstance(fn, Bound)), None)
 
 
-__all__ = ["Bound", "bind", "bound_values", "check_parameters", "raw", "takes_parameters"]
+__all__ = ["Bound", "ParameterValues", "bind", "bound_values", "check_parameters", "raw",
+           "takes_parameters"]

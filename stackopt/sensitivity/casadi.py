@@ -132,17 +132,14 @@ def _traced(model: Any, values: dict[str, Any]) -> Any:
     return model.bound_to(values) if model.parameters else model
 
 
-def _belief_values(params: Parameters, j: int, k: int | None, truth: Any, given: bool) -> Any:
-    """The dict of the leader's model of follower j.
+def _belief_values(params: Parameters, j: int, k: int | None, truth: Any) -> dict[str, Any]:
+    """The dict of the leader's model of follower j when it has no belief of its own.
 
-    A belief of its own is its own parameters; without one the model is the
-    truth's functions, moved by ``"follower.<name>"`` (with the truth) and by
-    ``"belief.<name>"`` (alone): the truth's values plus the belief's
-    displacement from them.
+    The model is the truth's functions, moved by ``"follower.<name>"`` (with
+    the truth) and by ``"belief.<name>"`` (alone): the truth's values plus the
+    belief's displacement from them.
     """
     who = role("belief", j, k)
-    if given:
-        return None
     truth_values = params.of(role("follower", j, k), truth.parameters)
     return {key: truth_values[key] + (params.shaped[f"{who}.{key}"] - value)
             if f"{who}.{key}" in params.shaped else truth_values[key]
@@ -214,10 +211,6 @@ def _leader_inequalities(ca: Any, game: Any, UL: Any, GL: Any) -> Any:
     return ca.vertcat(*rows) if rows else ca.SX(0, 1)
 
 
-def _function(ca: Any, name: str, inputs: list[Any], outputs: list[Any]) -> Any:
-    return ca.Function(name, inputs, outputs)
-
-
 def _num(value: Any) -> FloatArray:
     return np.asarray(value, dtype=float).ravel()
 
@@ -260,7 +253,7 @@ class Equilibrium:
         traced_truths = [_traced(f, params.of(role("follower", j, k), f.parameters))
                          for j, f in enumerate(truths)]
         models = [_traced(b, params.of(role("belief", j, k), b.parameters) if given[j]
-                          else _belief_values(params, j, k, b, False))
+                          else _belief_values(params, j, k, b))
                   for j, b in enumerate(planned)]
         dynamics = None
         if isinstance(game, NonlinearGame):
@@ -304,7 +297,7 @@ class Equilibrium:
         lam, g = ca.vertcat(*a.lam), ca.vertcat(*a.g)
         fb = lam - g - ca.sqrt(lam ** 2 + g ** 2 + 2 * eps ** 2)
         F = ca.vertcat(*a.equations, fb)
-        fn = _function(ca, "belief_response", [a.unknowns, ca.vec(self.UL), self.params.theta,
+        fn = ca.Function("belief_response", [a.unknowns, ca.vec(self.UL), self.params.theta,
                                                eps], [F, ca.jacobian(F, a.unknowns)])
         v = np.concatenate([realized, np.zeros(int(a.unknowns.numel()) - realized.size)])
 
@@ -362,7 +355,7 @@ class Equilibrium:
         fr = ca.vertcat(*eq_r)
         w = ca.vertcat(self.z, mu, self.r.unknowns)
         F = ca.vertcat(fa, fr)
-        stat = _function(ca, "stat", [self.z, self.params.theta],
+        stat = ca.Function("stat", [self.z, self.params.theta],
                          [ca.gradient(self.JL, self.z), ca.jacobian(C, self.z)])
         g0, JC = (np.asarray(v, dtype=float) for v in stat(za, theta))
         mu_v = _lstsq(JC.T, -g0.ravel())
@@ -379,7 +372,7 @@ class Equilibrium:
         values = []
         for j, (grad, mult, g, lam, start) in enumerate(zip(block.grads, block.mults, block.g,
                                                             block.lam, block.lam_at)):
-            fn = _function(ca, "mult", [ca.vec(self.UL), prim, mult, self.params.theta],
+            fn = ca.Function("mult", [ca.vec(self.UL), prim, mult, self.params.theta],
                            [grad, ca.jacobian(grad, mult), g])
             zero = np.zeros(int(mult.numel()))
             r0, Jm, gv = (np.asarray(v, dtype=float) for v in fn(ul, primal, zero, theta))
@@ -440,7 +433,7 @@ class Equilibrium:
         ca = self.ca
         if not self.GL.numel():
             return np.zeros(0, dtype=int)
-        fn = _function(ca, "leader", [self.z, self.params.theta],
+        fn = ca.Function("leader", [self.z, self.params.theta],
                        [ca.gradient(self.JL, self.z), ca.jacobian(C, self.z),
                         ca.jacobian(self.GL, self.z), self.GL])
         g0, JC, JG, G = (np.asarray(v, dtype=float) for v in fn(za, theta))
@@ -458,7 +451,7 @@ class Equilibrium:
     def _polish(self, F: Any, w: Any, w0: FloatArray) -> FloatArray:
         """Newton's method on F(w) = 0 from ``w0``; the point must stay the result's."""
         ca = self.ca
-        fn = _function(ca, "newton", [w, self.params.theta], [F, ca.jacobian(F, w)])
+        fn = ca.Function("newton", [w, self.params.theta], [F, ca.jacobian(F, w)])
         theta = self.params.theta_value
         v = w0.copy()
         for _ in range(20):
@@ -485,7 +478,7 @@ class Equilibrium:
         F, w_value, w = self.point()
         theta = self.params.theta
         outputs = self._outputs()
-        fn = _function(ca, "ift", [w, theta],
+        fn = ca.Function("ift", [w, theta],
                        [F, ca.jacobian(F, w), ca.jacobian(F, theta)]
                        + [o for _, o in outputs] + [ca.jacobian(o, w) for _, o in outputs]
                        + [ca.jacobian(o, theta) for _, o in outputs])
