@@ -77,7 +77,7 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
 
     Parameters
     ----------
-    result : Result
+    result : Result or BilevelResult
         An ``optimal`` result of :func:`stackopt.solve` (it records its problem
         in ``result.problem``).
     wrt : str or list of str
@@ -87,6 +87,12 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
         ``"B_follower[j]"``, ``"follower[j].Q"``, ``"belief[j].Q"``.  Without a
         belief (the leader knows the follower) ``"follower.F"`` moves the
         truth and the leader's model together, ``"belief.F"`` the model alone.
+        A ConvexGame or NonlinearGame (backend ``casadi``, open loop) has
+        ``"x0"``, ``"dynamics.<name>"``, ``"leader.<name>"``,
+        ``"follower.<name>"`` (``"follower[j].<name>"``) and
+        ``"belief.<name>"`` for the ``parameters=`` of its models and
+        dynamics; a Bilevel problem ``"leader.<name>"`` and
+        ``"follower.<name>"``.
 
     Returns
     -------
@@ -97,7 +103,9 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
         followed by the parameter's, ``d[..., i, j]`` = :math:`\partial
         \,\mathrm{out}[\dots] / \partial \theta_{ij}`.  With several followers
         ``u_follower``, ``follower_cost`` and ``K_follower`` are lists, as in
-        the result.  For a list of names: name -> that mapping.
+        the result.  A Bilevel problem's outputs are ``x``, ``y``,
+        ``leader_cost``, ``follower_cost``.  For a list of names: name -> that
+        mapping.
 
     Notes
     -----
@@ -109,9 +117,11 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
     pair moved together counts twice).  ``"follower.Q"`` does not move
     ``Q_terminal`` (a separate parameter, even when it defaulted to ``Q``).
 
-    The derivative exists where the equilibrium is unique: a result that is
-    not ``optimal``, a follower response that is not unique, or a singular
-    stage or reduced problem is refused with a GameError naming the cause.
+    The derivative exists where the equilibrium is unique and smooth: a
+    result that is not ``optimal``, a follower response that is not unique,
+    a singular stage, reduced or KKT problem, or (casadi) a weakly active
+    constraint (on its bound with a zero multiplier: a kink) is refused with
+    a GameError naming the cause.
 
     Raises
     ------
