@@ -148,7 +148,7 @@ def active_count(result: Any, bound: float) -> int:
 
 
 @pytest.mark.parametrize("seed, radius", [(3, 0.8), (4, 0.8), (0, 2.0), (2, 2.0), (1, 3.5),
-                                          (6, 3.5)])
+                                          (7, 3.5)])
 def test_convex_open_loop_one_follower_with_active_bounds(seed: int, radius: float) -> None:
     rng = np.random.default_rng(seed)
     solve = convex_game(rng, 2, [1], 3, radius, 1.0)
