@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import importlib.util
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -57,6 +57,7 @@ from ..result import Outcome, Problem, Result, SolverStats, Status, jsonable, st
 from ..symbolic import call_on_symbols, check_affine, column, cone_pair, scalar
 from .cones import check_cones
 from .convex import ConvexGame
+from .parametric import bind, check_parameters, takes_parameters
 from .player import PlayerModel
 from .pricing import Duals, PricedFunction, Pricing, stacked
 from .validation import as_array, check_int, check_magnitude, run_game_check, suggest_keywords
@@ -130,8 +131,12 @@ def _bounds(value: Any, name: str, size: int) -> tuple[FloatArray, FloatArray] |
     return lo, hi
 
 
-def _arity(fn: Any, attr: str) -> int:
+def _arity(fn: Any, attr: str, parametrized: bool = False) -> int:
     """How many arguments ``fn`` takes: 2 ``(x, y)``, or 3 ``(x, y, duals)`` for a leader's.
+
+    On a side with ``parameters`` (``parametrized``) a third argument is the
+    parameter dict (:mod:`stackopt.games.parametric`), and a function of the
+    duals is refused: the two do not combine yet.
 
     Raises
     ------
@@ -143,6 +148,16 @@ def _arity(fn: Any, attr: str) -> int:
         signature = inspect.signature(fn)
     except (TypeError, ValueError):  # a builtin without a signature: called as (x, y)
         return 2
+    if parametrized:
+        for count in (2, 3):
+            try:
+                signature.bind(*range(count))
+            except TypeError:
+                continue
+            return 2  # (x, y) or (x, y, parameters): bound by _bound
+        raise GameError(f"{attr} must take (x, y) or (x, y, p), p the dict of its side's "
+                        f"parameters (the follower's duals and parameters= do not combine); "
+                        f"got a function of signature {signature}")
     allowed = (2, 3) if attr in PRICED else (2,)
     for count in allowed:
         try:
@@ -189,6 +204,14 @@ class Bilevel:
         both affine in ``y`` for each ``x`` (:mod:`stackopt.games.cones`).
         Solved through the conic optimality conditions of the lower level
         (the casadi backend; see ``stackopt.backends.casadi.cones``).
+    leader_parameters, follower_parameters : dict, optional
+        Named numbers or arrays of the leader's functions (``F``, ``G``,
+        ``H``) and of the follower's (``f``, ``g``, ``h``): a function
+        ``fn(x, y, p)`` (one more argument) receives them as a dict
+        ``p[name]`` (:mod:`stackopt.games.parametric`).  They are the
+        parameters ``"leader.<name>"`` and ``"follower.<name>"`` of
+        :func:`stackopt.sensitivity` (and of the one-stage :attr:`game`'s
+        players).
 
     Raises
     ------
@@ -228,8 +251,13 @@ class Bilevel:
     leader_bounds: tuple[ArrayLike, ArrayLike] | None = None
     follower_bounds: tuple[ArrayLike, ArrayLike] | None = None
     follower_cones: tuple[BilevelFunction, ...] = ()
+    leader_parameters: Mapping[str, Any] | None = None
+    follower_parameters: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
+        for side in ("leader", "follower"):
+            object.__setattr__(self, f"{side}_parameters", check_parameters(
+                getattr(self, f"{side}_parameters"), f"{side}_parameters"))
         object.__setattr__(self, "n_leader", check_int(self.n_leader, "n_leader", 1))
         object.__setattr__(self, "n_follower", check_int(self.n_follower, "n_follower", 1))
         for attr in _FUNCTIONS:
@@ -238,9 +266,10 @@ class Bilevel:
             if (fn is None and required) or (fn is not None and not callable(fn)):
                 raise GameError(f"{attr} must be callable{'' if required else ' or None'}, "
                                 f"got {type(fn).__name__}")
-        object.__setattr__(self, "_arity", {attr: _arity(getattr(self, attr), attr)
-                                            for attr in _FUNCTIONS
-                                            if getattr(self, attr) is not None})
+        object.__setattr__(self, "_arity", {
+            attr: _arity(getattr(self, attr), attr,
+                         getattr(self, f"{attr.split('_')[0]}_parameters") is not None)
+            for attr in _FUNCTIONS if getattr(self, attr) is not None})
         object.__setattr__(self, "leader_bounds",
                            _bounds(self.leader_bounds, "leader_bounds", self.n_leader))
         object.__setattr__(self, "follower_bounds",
@@ -260,7 +289,7 @@ class Bilevel:
         sizes: dict[str, int] = {}
         # the follower's functions first: its rows size the duals a leader function takes
         for attr in sorted(_FUNCTIONS, key=lambda a: a.startswith("leader")):
-            fn = getattr(self, attr)
+            fn = self._bound(attr)
             if fn is None:
                 continue
             priced = self.__dict__["_arity"][attr] == 3
@@ -282,6 +311,11 @@ class Bilevel:
                      lower=ca.SX.sym("mu_lower", self.n_follower),
                      upper=ca.SX.sym("mu_upper", self.n_follower))
 
+    def _bound(self, attr: str) -> Any:
+        """The function ``attr`` with its side's parameters bound when it takes them."""
+        return bind(getattr(self, attr), 2, getattr(self, f"{attr.split('_')[0]}_parameters"),
+                    attr)
+
     @staticmethod
     def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any,
                   duals: dict[str, Any] | None = None) -> Any:
@@ -301,33 +335,35 @@ class Bilevel:
     def _build_game(self) -> ConvexGame:
         pricing = self.pricing
 
-        def column(fn: BilevelFunction | None, attr: str) -> Any:
+        def column(attr: str) -> Any:
+            fn: BilevelFunction | None = getattr(self, attr)
             if fn is None:
                 return None
             if pricing is not None and self.__dict__["_arity"][attr] == 3:
                 return PricedFunction(fn, attr, pricing)
 
-            def stage(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
-                return stacked(fn(u_leader, u_follower))
+            def stage(x: Any, u_leader: Any, u_follower: Any, t: int, *p: Any) -> Any:
+                return stacked(fn(u_leader, u_follower, *p))
 
+            if takes_parameters(fn, 2, attr):
+                # the game's player passes its parameters on (and rebinds them to symbols)
+                return lambda x, u_leader, u_follower, t, p: stage(x, u_leader, u_follower,
+                                                                  t, p)
             return stage
 
         def bounds(pair: Any) -> dict[str, Any]:
             return {} if pair is None else {"u_lower": pair[0], "u_upper": pair[1]}
 
-        leader = PlayerModel(stage_cost=column(self.leader_objective, "leader_objective"),
-                             joint_inequalities=column(self.leader_constraints,
-                                                       "leader_constraints"),
-                             joint_equalities=column(self.leader_equalities,
-                                                     "leader_equalities"),
-                             **bounds(self.leader_bounds))
-        follower = PlayerModel(stage_cost=column(self.follower_objective, "follower_objective"),
-                               joint_inequalities=column(self.follower_constraints,
-                                                         "follower_constraints"),
-                               joint_equalities=column(self.follower_equalities,
-                                                       "follower_equalities"),
+        leader = PlayerModel(stage_cost=column("leader_objective"),
+                             joint_inequalities=column("leader_constraints"),
+                             joint_equalities=column("leader_equalities"),
+                             parameters=self.leader_parameters, **bounds(self.leader_bounds))
+        follower = PlayerModel(stage_cost=column("follower_objective"),
+                               joint_inequalities=column("follower_constraints"),
+                               joint_equalities=column("follower_equalities"),
                                follower_cones=tuple(_stage_cone(fn)
                                                     for fn in self.follower_cones),
+                               parameters=self.follower_parameters,
                                **bounds(self.follower_bounds))
         return ConvexGame(np.zeros((1, 1)), np.zeros((1, self.n_leader)),
                           np.zeros((1, self.n_follower)), leader, follower, horizon=1)
@@ -367,6 +403,10 @@ class Bilevel:
         arity = self.__dict__["_arity"]
         pricing = None
         if any(arity.get(attr) == 3 for attr in PRICED):
+            if self.follower_parameters is not None:
+                raise GameError("a leader function of the follower's duals with "
+                                "follower_parameters is not supported: the follower's KKT "
+                                "terms are read without its parameters")
             if "_sizes" not in self.__dict__:
                 raise GameError("a leader function of the follower's multipliers (duals) "
                                 "needs casadi (pip install stackopt[casadi])")

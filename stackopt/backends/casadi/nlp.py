@@ -270,7 +270,7 @@ class Symbols:
 
 def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
                     sym: Symbols, hessians: bool, own: int = 0,
-                    own_input: Any = None) -> FollowerSystem:
+                    own_input: Any = None, checks: bool = True) -> FollowerSystem:
     r"""Follower ``own``'s problem in symbols: its cost, rows, Lagrangian and gradient.
 
     Its controls are block ``own`` of ``sym.UF`` (``sym.controls[own]``;
@@ -278,7 +278,9 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     cost and constraints see only its own controls, and its Lagrangian is
     differentiated in its own controls and the states.  One follower is the
     k = 1 case.  ``own_input(t)``: its input matrix :math:`B^j_t` for the
-    convexity check (``hessians``; default ``game.B_follower_at``).
+    convexity check (``hessians``; default ``game.B_follower_at``).  Without
+    ``checks`` neither check is built (the system alone, e.g. traced on
+    symbolic parameters that are no input of the checks' functions).
     """
     T, n = game.horizon, game.n
     xs, X, UL, UF, params = sym.xs, sym.X, sym.UL, sym.UF, sym.params[own]
@@ -314,6 +316,8 @@ def follower_system(ca: Any, game: OLGame, model: PlayerModel, name: str,
     variables = ca.vertcat(ca.vec(UF), ca.vec(X))
     grad = ca.gradient(lag, variables)
     system = FollowerSystem(cost, g, h, P, LAM, NU, grad, dyn, variables, ahead, cones=cones)
+    if not checks:
+        return system
     system.curvature = SecondOrder(ca, sym, params.vector(ca), system, variables,
                                    int(UF.numel()))
     if isinstance(game, NonlinearGame) or not (hessians or exact_convexity(model)):
