@@ -250,7 +250,9 @@ def test_refusal_at_a_weakly_active_constraint() -> None:
         lambda x, y, p: (y[0] - x[0]) ** 2,
         follower_constraints=lambda x, y, p: [y[0] - p["cap"]],
         follower_parameters={"cap": 1.0})
-    result = so.solve(problem)
+    # at the kink the relaxed MPCC's anticipated y is 2.8e-7 from the TRUE response y = 1
+    # (graded as follower_response_error at the default tol 1e-7): tol 1e-6 here
+    result = so.solve(problem, tol=1e-6)
     assert result.status is so.Status.OPTIMAL
     with pytest.raises(so.GameError, match="follower's inequality row 0 .* is weakly active"):
         so.sensitivity(result, "follower.cap")

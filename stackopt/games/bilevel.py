@@ -313,8 +313,11 @@ class Bilevel:
 
     def _bound(self, attr: str) -> Any:
         """The function ``attr`` with its side's parameters bound when it takes them."""
-        return bind(getattr(self, attr), 2, getattr(self, f"{attr.split('_')[0]}_parameters"),
-                    attr)
+        fn = getattr(self, attr)
+        if fn is None:
+            return None
+        return bind(fn, self.__dict__["_arity"][attr],
+                    getattr(self, f"{attr.split('_')[0]}_parameters"), attr)
 
     @staticmethod
     def _symbolic(ca: Any, attr: str, fn: BilevelFunction, x: Any, y: Any,
