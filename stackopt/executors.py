@@ -15,6 +15,7 @@ import warnings
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
+from .backends.base import spawn_pool
 from .exceptions import GameError, StackoptError
 from .montecarlo import (
     ChunkResult,
@@ -92,13 +93,6 @@ class SerialExecutor:
             yield start, stop, run_chunk(kernel, config, problem, start, stop)
 
 
-def _ignore_sigint() -> None:
-    """Worker initializer: Ctrl-C is the parent's to handle (it stops the pool)."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 class ProcessExecutor:
     """Local worker processes (``concurrent.futures.ProcessPoolExecutor``, spawn).
 
@@ -115,12 +109,7 @@ class ProcessExecutor:
         self.pool = self._new_pool()
 
     def _new_pool(self) -> Any:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        # spawn: the parent may run threads (tqdm, dask), which fork does not copy safely.
-        return ProcessPoolExecutor(max_workers=self.workers, initializer=_ignore_sigint,
-                                   mp_context=multiprocessing.get_context("spawn"))
+        return spawn_pool(self.workers)
 
     def __enter__(self) -> ProcessExecutor:
         return self

@@ -85,7 +85,14 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         are ranked by the leader's ANTICIPATED cost (its cost against its
         belief, ``result.planned_leader_cost``; never by the realized play)
         and realized in that order until one is graded ``optimal``
-        (:func:`stackopt.pipeline.starts.solve_from_starts`).  The other backends'
+        (:func:`stackopt.pipeline.starts.solve_from_starts`).  ``workers``
+        (default 1) plans the starts on that many spawned processes, with
+        the same result: each worker imports stackopt and builds the
+        problem anew (about a second), so it pays for solves whose starts
+        take seconds; the game and options are sent pickled (by cloudpickle
+        when installed, else they must be module-level), the backend is
+        the registry's of that name, and a script that uses it needs the
+        ``if __name__ == "__main__":`` guard of :mod:`multiprocessing`.  The other backends'
         plans are unique: they plan once.  Backend
         options are flat keywords (e.g. ``method="sparse"`` for ``"lq"``); an
         unknown one raises a GameError that lists the backend's options.
@@ -333,6 +340,8 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
     tol = check_tol(options.get("tol", DEFAULT_TOL))
     starts = check_int(options.pop("starts"), "starts", 1) if "starts" in options else 1
     seed = check_int(options.pop("seed"), "seed", 0) if "seed" in options else 0
+    workers = check_int(options.pop("workers"), "workers (the processes that plan the starts)",
+                        1) if "workers" in options else 1
     certify = check_flag(options.pop("certify", False), "certify",
                          "whether the global backend certifies the answer")
     check = check_flag(options.pop("check_convexity", True), "check_convexity",
@@ -354,11 +363,11 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
                 follower_checks(impl).check(planned, x0, None, show_state=False)
             if getattr(impl, "plans_bilevel", False):
                 result = solve_from_starts(impl, game, None, info, None, tol, starts, seed,
-                                           options, progress)
+                                           options, progress, workers)
             else:
                 options["initial_guess"] = problem.guess(options.get("initial_guess"))
                 result = solve_from_starts(impl, planned, x0, info, None, tol, starts, seed,
-                                           options, progress)
+                                           options, progress, workers)
         except GameError as exc:
             raise GameError(rename(str(exc))) from None
     else:
@@ -366,7 +375,7 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
         if check:
             follower_checks(impl).check(game, x0, belief)
         result = solve_from_starts(impl, game, x0, info, belief, tol, starts, seed, options,
-                                   progress)
+                                   progress, workers)
     if result.status.ok:
         result.follower_optimality = FollowerChecks.optimality(planned, bool(check))
     if result.follower_optimality == "local" and result.follower_unique:

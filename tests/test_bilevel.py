@@ -142,6 +142,27 @@ def test_multistart_keeps_the_best_optimal_start() -> None:
                                              abs=BILEVEL["not_worse_abs"])
 
 
+@pytest.mark.parametrize("name", ["cw_1990_02", "aw_1990_01", "bf_1982_02"])
+def test_multistart_on_worker_processes_is_the_same_solve(
+        name: str, multistart_results: dict[str, Any]) -> None:
+    # workers=2 plans the starts in two spawned processes and re-plans the chosen one
+    # here: every number of the result is that of the serial multistart
+    _, _, serial = multistart_results[name]
+    parallel = solve_quietly(by_name(name).build(), starts=8, workers=2)
+    assert parallel.status is serial.status
+    assert parallel.stats.extra["starts"] == serial.stats.extra["starts"]
+    for field in ("x", "y", "leader_cost", "follower_cost", "planned_leader_cost"):
+        assert np.array_equal(np.asarray(getattr(parallel, field)),
+                              np.asarray(getattr(serial, field))), field
+    assert parallel.residuals == serial.residuals
+
+
+def test_workers_is_checked() -> None:
+    problem = by_name("lh_1994_01").build()
+    with pytest.raises(so.GameError, match="workers .* must be an integer >= 1"):
+        so.solve(problem, starts=2, workers=0)
+
+
 def test_initial_guess_for_x_or_for_x_and_y() -> None:
     problem = by_name("cw_1990_02").build()
     guessed = solve_quietly(problem, initial_guess=([1.0], [3.0]))

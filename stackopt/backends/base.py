@@ -212,13 +212,36 @@ def progress_bar(total: int, description: str, progress: bool | None) -> Iterato
         bar.close()
 
 
+def _ignore_sigint() -> None:
+    """Worker initializer: Ctrl-C is the parent's to handle (it stops the pool)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def spawn_pool(workers: int) -> Any:
+    """A pool of ``workers`` local processes (``ProcessPoolExecutor``, spawn).
+
+    The one way the library starts worker processes: a sweep's chunks
+    (:class:`stackopt.executors.ProcessExecutor`) and a solve's starts
+    (``workers=``, :func:`stackopt.pipeline.starts.solve_from_starts`).
+    Spawned, not forked: the parent may run threads (tqdm, dask), which fork
+    does not copy safely; Ctrl-C is left to the parent.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=workers, initializer=_ignore_sigint,
+                               mp_context=multiprocessing.get_context("spawn"))
+
+
 #: Options every backend accepts (:func:`stackopt.solve`).
 COMMON_OPTIONS = ("tol", "max_iter", "verbose", "warm_start")
 
 #: The keywords :func:`stackopt.solve` itself takes: a misspelling of one of them
 #: arrives among the options, and the message suggests the keyword.
-SOLVE_KEYWORDS = ("x0", "info", "backend", "belief", "starts", "seed", "check_convexity",
-                  "progress", "certify")
+SOLVE_KEYWORDS = ("x0", "info", "backend", "belief", "starts", "seed", "workers",
+                  "check_convexity", "progress", "certify")
 
 
 def check_max_iter(value: Any) -> int | None:

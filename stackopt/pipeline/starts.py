@@ -11,16 +11,27 @@ round with no ``ok`` result hands over to the next.  So the true follower
 enters only through the grade: the play of a plan the leader prefers that is
 then found inaccurate is not reported, but no plan is preferred for how it
 does against the truth.
+
+With ``workers > 1`` a round's starts are planned on that many spawned
+processes (:func:`~stackopt.backends.base.spawn_pool`), each worker
+re-creating the backend's rounds (they are seeded, so the same starts) and
+returning per start only what the ranking reads: whether it converged, its
+anticipated cost and its status.  The plans are then realized in the same
+order, each re-planned here from its start (a plan is a deterministic
+function of its start), so the result is the one of ``workers=1``; what
+the workers save is the plans that are not realized.
 """
 
 from __future__ import annotations
 
 import math
+import pickle
 import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from ..backends.base import progress_bar
+from ..backends.base import progress_bar, spawn_pool
+from ..exceptions import GameError
 from ..result import Result, Status
 from ..strategy import warn
 from .realize import planned_leader_cost, realize
@@ -44,9 +55,60 @@ def _replay(caught: Sequence[warnings.WarningMessage]) -> None:
         warn(str(w.message), w.category)
 
 
+#: What the ranking reads of a plan: (not converged, anticipated cost, status value).
+Summary = tuple[bool, float, str]
+
+
+def _summary(plan: Any) -> Summary:
+    failed = plan.failure is not None or not plan.status.ok
+    status = plan.status.value if plan.failure is None else Status.SOLVER_ERROR.value
+    return failed, _planned(plan), status
+
+
+def _plan_start(backend: Any, game: Any, x0: Any, info: str, belief: Any,
+                options: dict[str, Any], start: Start) -> tuple[Any, list[Any]]:
+    """One start's plan, with the warnings it raised (recorded, replayed for the chosen one)."""
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        plan = backend.plan(game, x0, info=info, belief=belief, **{**options, **start()})
+    return plan, list(seen)
+
+
+def _worker_summaries(payload: bytes, number: int, ks: Sequence[int]) -> list[Summary]:
+    """In a worker: the summaries of starts ``ks`` of round ``number`` (see the module docstring)."""
+    from ..backends import get_backend
+
+    name, game, x0, info, belief, starts, seed, options = pickle.loads(payload)
+    backend = get_backend(name)
+    rounds = backend.start_rounds(game, x0, info=info, belief=belief, starts=starts,
+                                  seed=seed, **options)
+    out = []
+    for k in ks:
+        plan, _ = _plan_start(backend, game, x0, info, belief, options, rounds[number][k])
+        out.append(_summary(plan))
+    return out
+
+
+def _dumps(value: Any) -> bytes:
+    """``value`` pickled for a spawned worker (by cloudpickle when installed: lambdas too)."""
+    try:
+        import cloudpickle
+    except ImportError:  # the dask extra brings it; plain pickle takes module-level functions
+        dump: Callable[[Any], bytes] = pickle.dumps
+    else:
+        dump = cloudpickle.dumps
+    try:
+        return dump(value)
+    except Exception as exc:  # pickling reports by many types
+        raise GameError(f"workers > 1 sends the game and its options to worker processes, "
+                        f"and they do not pickle ({type(exc).__name__}: {exc}); use "
+                        f"workers=1 or module-level functions (or install cloudpickle)"
+                        ) from None
+
+
 def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, tol: float,
                       starts: int, seed: int, options: dict[str, Any],
-                      progress: bool | None = None) -> Result:
+                      progress: bool | None = None, workers: int = 1) -> Result:
     """Plan, choose by the leader's anticipated cost, realize and grade (module docstring).
 
     Parameters
@@ -68,6 +130,9 @@ def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, 
         The progress bar (:func:`~stackopt.backends.base.progress_bar`, one
         unit a start, the iterations of an iterative backend on its postfix):
         None on a terminal once the solve has run 2 s, True always, False never.
+    workers : int
+        Processes that plan a round's starts (1: here, one after the other;
+        the result is the same, see the module docstring).
 
     Returns
     -------
@@ -89,14 +154,39 @@ def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, 
             if bar is not None:
                 bar.update(1)
             return result
+        remote = ((name, game, x0, info, belief, starts, seed, options), workers) \
+            if workers > 1 else None
         return _from_rounds(backend, game, x0, info, belief, tol, seed, options, rounds,
-                            bar, name)
+                            bar, name, remote)
+
+
+def _summaries_on(remote: tuple[tuple[Any, ...], int], number: int, count: int,
+                  bar: Any) -> list[Summary]:
+    """The summaries of round ``number``'s ``count`` starts, planned on ``remote``'s workers."""
+    arguments, workers = remote
+    payload = _dumps(arguments)
+    parts = [list(range(count))[w::workers] for w in range(min(workers, count))]
+    out: list[Summary | None] = [None] * count
+    with spawn_pool(len(parts)) as pool:
+        futures = [pool.submit(_worker_summaries, payload, number, ks) for ks in parts]
+        for ks, fut in zip(parts, futures):
+            for k, got in zip(ks, fut.result()):
+                out[k] = got
+            if bar is not None:
+                bar.update(len(ks))
+    return [s for s in out if s is not None]
 
 
 def _from_rounds(backend: Any, game: Any, x0: Any, info: str, belief: Any, tol: float,
                  seed: int, options: dict[str, Any], rounds: list[list[Start]],
-                 bar: Any, name: str) -> Result:
-    """:func:`solve_from_starts` over the backend's rounds of starts, ``bar`` ticked per plan."""
+                 bar: Any, name: str, remote: tuple[tuple[Any, ...], int] | None = None
+                 ) -> Result:
+    """:func:`solve_from_starts` over the backend's rounds of starts, ``bar`` ticked per plan.
+
+    ``remote``: the arguments of :func:`_worker_summaries` (the backend's
+    name, the game, ..., the options) and the number of workers that plan
+    the rounds of several starts (None: every plan here).
+    """
     failed_before: list[str] = []
     result: Result | None = None
     caught: list[warnings.WarningMessage] = []
@@ -104,24 +194,26 @@ def _from_rounds(backend: Any, game: Any, x0: Any, info: str, belief: Any, tol: 
         if bar is not None and number > 0:  # a fallback round: the bar counts its starts
             bar.reset(total=len(starts_of_round))
             bar.set_description(f"{name} solve: fallback {number}")
-        plans = []
-        for start in starts_of_round:
-            with warnings.catch_warnings(record=True) as seen:
-                warnings.simplefilter("always")
-                plan = backend.plan(game, x0, info=info, belief=belief,
-                                    **{**options, **start()})
-            plans.append((plan, list(seen)))
-            if bar is not None:
-                bar.update(1)
-        costs = [_planned(p) for p, _ in plans]
+        plans: dict[int, tuple[Any, list[Any]]] = {}
+        if remote is not None and len(starts_of_round) > 1:
+            summaries = _summaries_on(remote, number, len(starts_of_round), bar)
+        else:
+            for k, start in enumerate(starts_of_round):
+                plans[k] = _plan_start(backend, game, x0, info, belief, options, start)
+                if bar is not None:
+                    bar.update(1)
+            summaries = [_summary(plans[k][0]) for k in range(len(starts_of_round))]
+        costs = [cost for _, cost, _ in summaries]
         # converged plans first, by anticipated cost; the order of the starts breaks ties
-        order = sorted(range(len(plans)), key=lambda k: (
-            plans[k][0].failure is not None or not plans[k][0].status.ok, costs[k]))
+        order = sorted(range(len(summaries)), key=lambda k: (summaries[k][0], costs[k]))
         chosen: tuple[int, Result, list[warnings.WarningMessage]] | None = None
         optimal = 0
         for k in order:
             if chosen is not None and chosen[1].status.ok and math.isinf(costs[k]):
                 break  # only plans that did not converge are left
+            if k not in plans:  # planned by a worker: the same plan, from the same start
+                plans[k] = _plan_start(backend, game, x0, info, belief, options,
+                                       starts_of_round[k])
             with warnings.catch_warnings(record=True) as seen:
                 warnings.simplefilter("always")
                 realized = realize(plans[k][0], tol)
@@ -133,13 +225,12 @@ def _from_rounds(backend: Any, game: Any, x0: Any, info: str, belief: Any, tol: 
                 chosen = (k, realized, plans[k][1] + list(seen))
         assert chosen is not None
         best, result, caught = chosen
-        if len(plans) > 1:
+        if len(summaries) > 1:
             result.stats.extra["starts"] = {
-                "tried": len(plans), "succeeded": sum(math.isfinite(c) for c in costs),
+                "tried": len(summaries), "succeeded": sum(math.isfinite(c) for c in costs),
                 "optimal": optimal, "best": best, "seed": seed,
                 "planned_leader_costs": costs,
-                "statuses": [p.status.value if p.failure is None else Status.SOLVER_ERROR.value
-                             for p, _ in plans]}
+                "statuses": [status for _, _, status in summaries]}
         if result.status.ok:
             break
         failed_before.append(result.status.value)
