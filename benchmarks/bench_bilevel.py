@@ -21,6 +21,12 @@
    pairs (the box's 2 T rows); and its proved gap against a time limit on
    the largest of them.
 
+4. The multistart (``--multistart``, issue 21 item 4): per published
+   problem, alternating, the cold solve with 1 start, with ``starts=8`` and
+   with ``starts=8, workers=2`` (the starts on two spawned processes, the
+   same result: checked here too); the median over the problems of the
+   ratio starts=8 / 1 start (target 2.5) and the medians.  Printed only.
+
 Every timed call is a whole ``stackopt.solve``.  BLAS threads pinned to 1.
 Run: ``python benchmarks/bench_bilevel.py --before /tmp/stackopt-a698957``
 (about 3 min), or ``--global`` for part 3 alone (about 3 min).
@@ -29,6 +35,7 @@ Run: ``python benchmarks/bench_bilevel.py --before /tmp/stackopt-a698957``
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -237,13 +244,56 @@ def dynamic_rows(before: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def multistart_rows(rounds: int) -> str:
+    """Part 4: 1 start, starts=8 and starts=8 on 2 workers, per problem, as a markdown table."""
+    backend = so.backends.get_backend("casadi")
+    modes = {"1 start": {}, "starts=8": {"starts": 8}, "starts=8, workers=2": {"starts": 8,
+                                                                             "workers": 2}}
+    times: dict[str, dict[str, list[float]]] = {m: {p.name: [] for p in PROBLEMS} for m in modes}
+    same = True
+    for _ in range(rounds):
+        for p in PROBLEMS:
+            got = {}
+            for mode, options in modes.items():
+                backend.clear_cache()  # type: ignore[attr-defined]
+                problem = p.build()
+                start = time.perf_counter()
+                got[mode] = so.solve(problem, **options)
+                times[mode][p.name].append(time.perf_counter() - start)
+            a, b = got["starts=8"], got["starts=8, workers=2"]
+            same &= bool(a.leader_cost == b.leader_cost and (a.x == b.x).all()
+                         and a.stats.extra["starts"] == b.stats.extra["starts"])
+    med = {m: {name: statistics.median(v) for name, v in t.items()} for m, t in times.items()}
+    ratio = {m: statistics.median(med[m][p.name] / med["1 start"][p.name] for p in PROBLEMS)
+             for m in modes}
+    lines = [f"Multistart, {len(PROBLEMS)} published problems, cold solves (cache cleared), "
+             f"median of {rounds} alternating rounds per problem; machine: {_common.machine()}; "
+             f"load average {os.getloadavg()[0]:.1f}", "",
+             "| solve | median time (ms) | p90 (ms) | median ratio to 1 start | target |",
+             "|:---|---:|---:|---:|---:|"]
+    for mode in modes:
+        values = sorted(med[mode].values())
+        p90 = values[min(len(values) - 1, round(0.9 * (len(values) - 1)))]
+        lines.append(f"| {mode} | {statistics.median(values) * 1e3:.1f} | {p90 * 1e3:.1f} | "
+                     f"{ratio[mode]:.2f} | {'2.5' if mode == 'starts=8' else ''} |")
+    lines += ["", f"workers=2 gives the serial result on every problem: {same}"]
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--before", type=Path,
                         help="a source tree of the code before the Bilevel layer")
     parser.add_argument("--global", dest="global_only", action="store_true",
                         help="only the global backend's rows (part 3)")
+    parser.add_argument("--multistart", type=int, metavar="ROUNDS", default=0,
+                        help="only the multistart rows (part 4), printed, over ROUNDS rounds")
     args = parser.parse_args()
+    if args.multistart:
+        warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
+        bench_backends.warm_up(["casadi"])
+        print(multistart_rows(args.multistart))
+        return
     if args.global_only or args.before is None:
         if not args.global_only:
             parser.error("--before is required (or --global)")

@@ -75,11 +75,11 @@ def _plan_start(backend: Any, game: Any, x0: Any, info: str, belief: Any,
 
 
 def _worker_summaries(payload: bytes, number: int, ks: Sequence[int]) -> list[Summary]:
-    """In a worker: the summaries of starts ``ks`` of round ``number`` (see the module docstring)."""
+    """In a worker: the summaries of starts ``ks`` of round ``number`` (module docstring)."""
     from ..backends import get_backend
 
     name, game, x0, info, belief, starts, seed, options = pickle.loads(payload)
-    backend = get_backend(name)
+    backend: Any = get_backend(name)  # one with start_rounds (the parent's has it)
     rounds = backend.start_rounds(game, x0, info=info, belief=belief, starts=starts,
                                   seed=seed, **options)
     out = []
