@@ -82,6 +82,10 @@ from .solver import (
     run_solver,
 )
 
+#: A TRUE follower's response from the anticipated play whose worst KKT residual is
+#: above this is solved again from IPOPT's default start (``FollowerResponses.responder``).
+RETRY_RESIDUAL = 1e-9
+
 #: ``OwnProblem.polish``: a follower row within ACTIVE_ROW of 0 (relative to
 #: max(1, |w|)) is active; one whose multiplier is below DEGENERATE_MULTIPLIER (relative
 #: to max(1, |lambda|)) may be degenerate, and the response is re-solved on its active
@@ -192,8 +196,9 @@ class OwnProblem:
         a row whose equality multiplier has the wrong sign (:math:`< -`
         :data:`SIGN_TOL` :math:`\max(1, |\lambda|)`) was not active and is
         freed, at most :data:`POLISH_ROUNDS` times.  The point is kept when
-        IPOPT succeeds, every row holds and the signs are right; else IPOPT's
-        point stays.
+        IPOPT succeeds, every row holds, the signs are right and the
+        complementarity is no worse than the interior point's (redundant
+        active rows leave the multipliers free); else IPOPT's point stays.
         """
         ng = self.ng * self.T
         if not ng:
@@ -219,7 +224,11 @@ class OwnProblem:
             wrong = active & (lp[rows] < -SIGN_TOL * lam_scale)
             if not np.any(wrong):
                 gp = np.asarray(self.kkt(wp, pval, lp)[1], dtype=float).ravel()
-                if float(np.max(gp, initial=0.0)) <= 1e-12 * scale:
+                # more active rows than the point needs (LICQ fails) leave the equality
+                # multipliers undetermined, and IPOPT's can be huge: kept only when the
+                # complementarity is no worse than the interior point's
+                if float(np.max(gp, initial=0.0)) <= 1e-12 * scale and \
+                        max_abs(lp[rows] * gp) <= max(max_abs(lam * g), 1e-14 * lam_scale):
                     return wp, lp
                 break
             active &= ~wrong
@@ -559,22 +568,30 @@ class FollowerResponses:
         Its KKT residuals are those of :data:`KKT_RESIDUALS`, each in its
         scaling of the schema (:meth:`follower_response`).
         """
-        def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
-                    ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
+        def solve(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
+                  ) -> tuple[FloatArray, Status, dict[str, Any], dict[str, float]]:
             uF, status, report = self.follower_response(
                 game, u_leader, x0, check_convexity=check_convexity,
                 solver_options=solver_options, initial_guess=guess)
-            if not status.ok and guess is not None:
-                # IPOPT can fail from the anticipated play (a degenerate vertex, where
-                # its restoration phase stalls) and succeed from its default start
-                uF, status, report = self.follower_response(
-                    game, u_leader, x0, check_convexity=check_convexity,
-                    solver_options=solver_options)
-            if not status.ok:
-                return np.zeros(0), uF, status, {}, report
-            checked = {k: float(report[k]) for k in KKT_RESIDUALS}
+            checked = {k: float(report[k]) for k in KKT_RESIDUALS} if status.ok else {}
             if "follower_second_order" in report:  # relative already (SecondOrder)
                 checked["follower_second_order"] = float(report["follower_second_order"])
+            return uF, status, report, checked
+
+        def respond(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
+                    ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
+            uF, status, report, checked = solve(u_leader, x0, guess)
+            worst = max(checked.values(), default=0.0)
+            if guess is not None and (not status.ok or worst > RETRY_RESIDUAL):
+                # From the anticipated play IPOPT can fail or end with diverging multipliers
+                # (an exact degenerate vertex: its restoration phase stalls, or redundant
+                # active rows); its default start is tried, the smaller worst residual kept.
+                again = solve(u_leader, x0, None)
+                if again[1].ok and (not status.ok or max(again[3].values(), default=0.0)
+                                    < worst):
+                    uF, status, report, checked = again
+            if not status.ok:
+                return np.zeros(0), uF, status, {}, report
             return report.pop("x"), uF, status, checked, report
 
         return respond
@@ -628,5 +645,5 @@ class FollowerResponses:
 
 
 __all__ = ["ACTIVE_ROW", "DEGENERATE_MULTIPLIER", "ESCAPES", "ESCAPE_STEP", "KKT_RESIDUALS",
-           "POLISH_ROUNDS", "SADDLE", "SIGN_TOL", "FollowerResponses", "OwnProblem",
-           "best_response_cost"]
+           "POLISH_ROUNDS", "RETRY_RESIDUAL", "SADDLE", "SIGN_TOL", "FollowerResponses",
+           "OwnProblem", "best_response_cost"]
