@@ -36,7 +36,7 @@ to rounding do not count), are the paper's question in the continuum.
 
 Cost: a cell of ``Ct`` refits on every segment so far at every re-plan;
 with the defaults (:data:`~stackopt.intentions.RUNS` runs,
-:data:`~stackopt.intentions.TAUS`, T = 20, both information structures) the
+``TAUS``, T = 20, both information structures) the
 study takes about 15 s of one core.
 """
 

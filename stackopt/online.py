@@ -90,7 +90,7 @@ class ContinuousEstimator:
 
     A policy of :func:`stackopt.simulate_periodic`: at each update the leader
     plans against the current estimate
-    (:meth:`~stackopt.online.ContinuousEstimator.next_belief`); after each
+    (:meth:`~stackopt.ContinuousEstimator.next_belief`); after each
     segment the estimator observes the segment's states (and, without
     noise, the leader's controls) and refits at the next update, warm-started
     from the previous estimate (see the module docstring for the

@@ -92,7 +92,7 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         take seconds; the game and options are sent pickled (by cloudpickle
         when installed, else they must be module-level), the backend is
         the registry's of that name, and a script that uses it needs the
-        ``if __name__ == "__main__":`` guard of :mod:`multiprocessing`.  The other backends'
+        ``if __name__ == "__main__":`` guard of ``multiprocessing``.  The other backends'
         plans are unique: they plan once.  Backend
         options are flat keywords (e.g. ``method="sparse"`` for ``"lq"``); an
         unknown one raises a GameError that lists the backend's options.

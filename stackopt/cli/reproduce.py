@@ -229,7 +229,7 @@ def reproduce_continuous(out: str | os.PathLike[str], runs: int | None = None, s
         draws sigma and x0 as the paper's study does and its factors from
         ``default_rng([seed, r, 1])``.
     taus : sequence of int, optional
-        Default :data:`stackopt.intentions.TAUS` (those up to T).
+        Default ``stackopt.intentions.TAUS`` (those up to T).
     horizon : int, optional
         T; default the problem's (20).
     spread : float, optional

@@ -158,5 +158,5 @@ def bound_values(*fns: Any) -> Mapping[str, Any] | None:
     return next((fn.values for fn in fns if isinstance(fn, Bound)), None)
 
 
-__all__ = ["Bound", "ParameterValues", "bind", "bound_values", "check_parameters", "raw",
+__all__ = ["Bound", "bind", "bound_values", "check_parameters", "raw",
            "takes_parameters"]

@@ -68,7 +68,7 @@ class SecondOrder:
     def fn(self) -> Any:
         """The Hessian and Jacobians as one CasADi Function, built on first use.
 
-        Built lazily: a convex follower's check (:attr:`FollowerSystem.curvature`)
+        Built lazily: a convex follower's check (``FollowerSystem.curvature``)
         is evaluated only where a response's uniqueness decides what is played.
         """
         if self._fn is None:

@@ -86,13 +86,16 @@ from .solver import (
 #: above this is solved again from IPOPT's default start (``FollowerResponses.responder``).
 RETRY_RESIDUAL = 1e-9
 
-#: ``OwnProblem.polish``: a follower row within ACTIVE_ROW of 0 (relative to
-#: max(1, |w|)) is active; one whose multiplier is below DEGENERATE_MULTIPLIER (relative
-#: to max(1, |lambda|)) may be degenerate, and the response is re-solved on its active
-#: set, freeing rows whose multiplier is below -SIGN_TOL, for POLISH_ROUNDS rounds.
+#: ``OwnProblem.polish``: a follower row within this of 0, relative to max(1, \|w\|),
+#: is active.
 ACTIVE_ROW = 1e-5
+#: ``OwnProblem.polish``: an active row whose multiplier is below this, relative to
+#: max(1, \|lambda\|), may be degenerate, and the response is re-solved on its active set.
 DEGENERATE_MULTIPLIER = 1e-3
+#: ``OwnProblem.polish``: a row whose equality multiplier is below minus this (relative)
+#: was not active, and is freed.
 SIGN_TOL = 1e-9
+#: ``OwnProblem.polish``: the most rounds of freeing rows.
 POLISH_ROUNDS = 3
 
 #: A follower response whose second-order residual exceeds this is a saddle (or a

@@ -24,7 +24,7 @@ backend's independent convex solve
 every constraint checked; an LQGame with k followers through its Nash
 realization (:func:`~stackopt.backends.base.plan_lq_followers`), a
 ConvexGame with k constrained followers through the convex one
-(:meth:`GlobalBackend._plan_followers`).
+(``GlobalBackend._plan_followers``).
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ class GlobalBackend:
         An LQGame, a ConvexGame or a Bilevel problem (its one-stage game),
         its pieces linear or quadratic as the module doc says, with one
         follower or several (a ConvexGame's constrained followers too:
-        :meth:`_plan_followers`).  The structure is read from the game's own
+        ``_plan_followers``).  The structure is read from the game's own
         callables (against its TRUE followers; a belief is read when planned).
         """
         return self.refusal(game, info) is None

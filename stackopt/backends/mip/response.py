@@ -206,7 +206,7 @@ def own_best(program: GameProgram, j: int, play: FloatArray, fallback: Any
 
     Not the followers' joint solve: follower j alone, the leader's and the
     other followers' controls fixed.  An LP by HiGHS; a QP exactly on the
-    active set of ``play`` (:func:`_refine`: kept when its KKT conditions
+    active set of ``play`` (``_refine``: kept when its KKT conditions
     hold, which for a convex QP is optimality), else by ``fallback(f, play)``
     (the global solve of the follower's own convex QP).
     """

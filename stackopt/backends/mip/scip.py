@@ -18,7 +18,7 @@ no constraint qualification is needed), so the program's feasible set is
 exactly the leader's bilevel feasible set, the followers in Nash among
 themselves when k > 1.  The leader's quadratic objective is a sum of
 univariate epigraphs when it is convex, one epigraph :math:`\tau \ge F(v)`
-otherwise (:func:`_set_objective`); its quadratic rows are SCIP nonlinear
+otherwise (``_set_objective``); its quadratic rows are SCIP nonlinear
 constraints, which SCIP solves to global optimality by spatial
 branch-and-bound.
 
@@ -63,7 +63,7 @@ STATUS_MAP: dict[str, Status] = {
 
 
 #: Eigenvalues of the leader's Hessian this small, relative to the largest, are rounding
-#: (:func:`_set_objective`).
+#: (``_set_objective``).
 EIGEN_TOL = 1e-12
 
 
