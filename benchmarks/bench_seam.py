@@ -102,7 +102,9 @@ def backends_rows() -> dict[str, float]:
 
 
 def feedback_rows() -> dict[str, float]:
-    from stackopt.problems import collision_unicycle as cu
+    # the problem of the tree being timed (stackopt.problems is the installed tree's)
+    sys.path.insert(0, str(Path(so.__file__).resolve().parents[1]))
+    from problems import collision_unicycle as cu
 
     game = cu.game("A", 20)
     rng = np.random.default_rng(20)
