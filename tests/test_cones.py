@@ -251,10 +251,10 @@ def test_bad_cone_input_names_the_argument() -> None:
         so.PlayerModel(stage_cost=lambda x, uL, uF, t: 0, follower_cones=["cone"])
 
 
-@pytest.mark.parametrize("backend", ["qp", "global", "ilq"])
+@pytest.mark.parametrize("backend", [pytest.param("qp", marks=pytest.mark.qp),
+                                     pytest.param("global", marks=getattr(pytest.mark, "global")),
+                                     "ilq"])
 def test_backends_without_cones_refuse_them(backend: str) -> None:
-    if backend not in so.available_backends():
-        pytest.skip(f"{backend} is not installed")
     game, x0 = _cone_game(3, 0.8)
     info = "feedback" if backend == "ilq" else "open_loop"
     with pytest.raises(so.GameError, match=rf"follower_cones .* casadi backend only: the "

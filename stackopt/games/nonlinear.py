@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..exceptions import GameError, one_line
 from .convex import ConvexGame, GameMethods
 from .lqgame import LQGame
-from .parametric import Bound, bind, bound_values, check_parameters
+from .parametric import Bound, bind, bound_values, check_parameters, with_values
 from .player import PlayerModel
 from .validation import check_int, check_start, suggest_keywords
 
@@ -237,12 +237,7 @@ class NonlinearGame(GameMethods):
         GameError
             For a name the dynamics do not have.
         """
-        current = dict(self.parameters or {})
-        unknown = sorted(set(values) - set(current))
-        if unknown:
-            raise GameError(f"with_parameters: {unknown} are not parameters of the dynamics "
-                            f"(they have {sorted(current) or 'none'})")
-        return replace(self, parameters={**current, **values})
+        return with_values(self, values, "the dynamics", "they have")
 
     def _check_dynamics(self) -> None:
         import casadi as ca

@@ -22,6 +22,7 @@ default bound in a loop) is a function without parameters.
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from collections.abc import Callable, Mapping
 from typing import Any, NoReturn
@@ -153,10 +154,27 @@ def bind(fn: Any, base: int, values: Mapping[str, Any] | None, name: str) -> Any
     return Bound(user, values)
 
 
+def with_values(obj: Any, values: Mapping[str, Any], what: str, has: str) -> Any:
+    """``obj`` (a frozen dataclass with ``parameters``) with the named ones set to ``values``.
+
+    Raises
+    ------
+    GameError
+        For a name ``obj``'s parameters do not have (``what`` names their
+        owner, ``has`` its verb phrase in the message).
+    """
+    current = dict(obj.parameters or {})
+    unknown = sorted(set(values) - set(current))
+    if unknown:
+        raise GameError(f"with_parameters: {unknown} are not parameters of {what} "
+                        f"({has} {sorted(current) or 'none'})")
+    return dataclasses.replace(obj, parameters={**current, **values})
+
+
 def bound_values(*fns: Any) -> Mapping[str, Any] | None:
     """The dict bound to the first of ``fns`` that has one (None when none has)."""
     return next((fn.values for fn in fns if isinstance(fn, Bound)), None)
 
 
 __all__ = ["Bound", "bind", "bound_values", "check_parameters", "raw",
-           "takes_parameters"]
+           "takes_parameters", "with_values"]

@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import GameError
 from .cones import ConeFunction, check_cones, cone_violation
-from .parametric import Bound, bind, bound_values, check_parameters
+from .parametric import Bound, bind, bound_values, check_parameters, with_values
 from .quadratic import QuadraticCost
 from .validation import as_array, as_matrix, as_vector, check_magnitude, suggest_keywords
 
@@ -450,12 +450,7 @@ class PlayerModel:
         GameError
             For a name the model does not have.
         """
-        current = dict(self.parameters or {})
-        unknown = sorted(set(values) - set(current))
-        if unknown:
-            raise GameError(f"with_parameters: {unknown} are not parameters of the model "
-                            f"(it has {sorted(current) or 'none'})")
-        return replace(self, parameters={**current, **values})
+        return with_values(self, values, "the model", "it has")
 
     def bound_to(self, values: Mapping[str, Any]) -> PlayerModel:
         """A copy whose functions receive ``values`` (e.g. CasADi symbols), unchecked.
