@@ -26,6 +26,7 @@ Run: ``python benchmarks/bench_seam.py --before /tmp/before`` (about 15 min).
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -68,40 +69,67 @@ def _quiet(fn: Callable[[], object]) -> Callable[[], object]:
     return run
 
 
-def pipeline_rows() -> dict[str, float]:
+#: A row's workload: the call timed, and the ``repeat`` and ``min_time`` of
+#: :func:`cpu_per_call` for it.
+Workload = tuple[Callable[[], object], int, float]
+
+
+#: The row names of one backend in :func:`backends_rows`, after its name.
+ROWS_OF_BACKEND = tuple(f", n = 8, T = {T}{bounds}" for bounds in ("", ", leader bounds")
+                        for T in (20, 100))
+
+
+def _row(fn: Callable[[], object], repeat: int = 5, min_time: float = 0.05) -> Workload:
+    return _quiet(fn), repeat, min_time
+
+
+def _every(key: str) -> bool:
+    return True
+
+
+#: Which rows a group builds (the others' set-up, e.g. a first solve, is skipped).
+Wanted = Callable[[str], bool]
+
+
+def pipeline_rows(wanted: Wanted = _every) -> dict[str, Workload]:
     from bench_lq import make_game
 
     out = {}
     for T in (20, 250):
         game, _, x0 = make_game(T)
         for info in ("open_loop", "feedback"):
-            out[f"pipeline: lq {info}, T = {T}"] = cpu_per_call(
+            out[f"pipeline: lq {info}, T = {T}"] = _row(
                 lambda g=game, x=x0, i=info: so.solve(g, x, info=i, backend="lq"))
-    game, _, x0 = make_game(20)
-    first = so.solve(game, x0, backend="casadi")
-    out["pipeline: casadi warm re-solve, T = 20"] = cpu_per_call(_quiet(
-        lambda: so.solve(game, 0.9 * x0, backend="casadi", warm_start=first)))
+    key = "pipeline: casadi warm re-solve, T = 20"
+    if wanted(key):
+        game, _, x0 = make_game(20)
+        first = so.solve(game, x0, backend="casadi")
+        out[key] = _row(lambda: so.solve(game, 0.9 * x0, backend="casadi", warm_start=first))
     return out
 
 
-def backends_rows() -> dict[str, float]:
+def backends_rows(wanted: Wanted = _every) -> dict[str, Workload]:
     import bench_backends
 
-    bench_backends.warm_up(["casadi", "qp"])
     out = {}
     for name in ("casadi", "qp"):
+        if any(wanted(f"backends: {name} re-solve{rest}") for rest in ROWS_OF_BACKEND):
+            bench_backends.warm_up([name])
         for constrained in (False, True):
             for T in (20, 100):
+                key = (f"backends: {name} re-solve, n = 8, T = {T}"
+                       f"{', leader bounds' if constrained else ''}")
+                if not wanted(key):
+                    continue
                 game, belief, _, x0s = bench_backends.make_case(8, T, constrained)
                 states = cycle(x0s)
-                out[f"backends: {name} re-solve, n = 8, T = {T}"
-                    f"{', leader bounds' if constrained else ''}"] = cpu_per_call(_quiet(
+                out[key] = _row(
                         lambda g=game, b=belief, s=states, n=name: so.solve(
-                            g, next(s), backend=n, belief=b)))
+                            g, next(s), backend=n, belief=b))
     return out
 
 
-def feedback_rows() -> dict[str, float]:
+def feedback_rows(wanted: Wanted = _every) -> dict[str, Workload]:
     # the problem of the tree being timed (stackopt.problems is the installed tree's)
     sys.path.insert(0, str(Path(so.__file__).resolve().parents[1]))
     from problems import collision_unicycle as cu
@@ -112,15 +140,15 @@ def feedback_rows() -> dict[str, float]:
     run = _quiet(lambda: so.solve(game, x0s[0], info="feedback"))
     first = run()
     states = cycle(x0s)
-    out = {"feedback: ilq cold solves, collision_unicycle T = 20": cpu_per_call(
-        _quiet(lambda: so.solve(game, next(states), info="feedback")), repeat=3, min_time=0.5)}
+    out = {"feedback: ilq cold solves, collision_unicycle T = 20": _row(
+        lambda: so.solve(game, next(states), info="feedback"), repeat=3, min_time=0.5)}
     moved = x0s[0] + 1e-2
-    out["feedback: ilq warm re-solve, collision_unicycle T = 20"] = cpu_per_call(_quiet(
-        lambda: so.solve(game, moved, info="feedback", warm_start=first)), repeat=3)
+    out["feedback: ilq warm re-solve, collision_unicycle T = 20"] = _row(
+        lambda: so.solve(game, moved, info="feedback", warm_start=first), repeat=3)
     return out
 
 
-def followers_rows() -> dict[str, float]:
+def followers_rows(wanted: Wanted = _every) -> dict[str, Workload]:
     from bench_followers import make_game
 
     out = {}
@@ -128,12 +156,12 @@ def followers_rows() -> dict[str, float]:
         game, _, x0, _ = make_game(T)
         xs = cycle([x0 * (1.0 + 0.01 * i) for i in range(4)])
         for name in ("lq", "casadi", "qp"):
-            out[f"followers: {name}, k = 2, T = {T}"] = cpu_per_call(_quiet(
-                lambda g=game, n=name: so.solve(g, next(xs), backend=n)))
+            out[f"followers: {name}, k = 2, T = {T}"] = _row(
+                lambda g=game, n=name: so.solve(g, next(xs), backend=n))
     return out
 
 
-def bilevel_rows() -> dict[str, float]:
+def bilevel_rows(wanted: Wanted = _every) -> dict[str, Workload]:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from bilevel_problems import PROBLEMS
 
@@ -144,19 +172,112 @@ def bilevel_rows() -> dict[str, float]:
             for p in PROBLEMS:
                 backend.clear_cache()  # type: ignore[attr-defined]
                 so.solve(p.build(), starts=s)
-        out[f"bilevel: {len(PROBLEMS)} problems cold, starts = {starts}"] = cpu_per_call(
-            _quiet(all_problems), repeat=2, min_time=0.0)
+        out[f"bilevel: {len(PROBLEMS)} problems cold, starts = {starts}"] = _row(
+            all_problems, repeat=2, min_time=0.0)
     return out
+
+
+#: Each group of rows by the prefix of its keys.
+GROUPS = {"pipeline": pipeline_rows, "backends": backends_rows, "feedback": feedback_rows,
+          "followers": followers_rows, "bilevel": bilevel_rows}
+ROWS = tuple(GROUPS.values())
+
+#: The CPython function that brackets each row's counted calls under callgrind
+#: (``--toggle-collect``, and a dump after it): itertools.filterfalse's ``next``,
+#: which loops over all of a row's calls at once and which none of the libraries
+#: call (``map``, used inside stackopt, would toggle the count off in nested calls).
+MARKER = "filterfalse_next"
+#: Counted calls per row (after two uncounted ones that fill the caches); the
+#: bilevel rows (seconds each) are counted once.
+COUNTED = 10
+
+
+def count_child(calls: int) -> None:
+    """Under callgrind: each row's workload ``calls`` times inside one :data:`MARKER` call.
+
+    Prints the row keys in the order of their dumps (JSON).
+    """
+    import itertools
+    import json
+
+    warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
+    keys = []
+    for rows in ROWS:
+        for key, (fn, _, _) in rows().items():
+            fn(), fn()
+            n = 1 if key.startswith("bilevel") else calls
+            list(itertools.filterfalse(lambda _: (fn(), True)[1], range(n)))
+            keys.append([key, n])
+            print(f"{key} counted", file=sys.stderr, flush=True)
+    print(json.dumps(keys))
+
+
+def instructions(src: Path, calls: int, where: Path) -> dict[str, float]:
+    """Instructions per call of every row on the tree ``src``, counted by callgrind."""
+    import json
+    import subprocess
+
+    env = dict(os.environ, PYTHONPATH=str(src), PYTHONHASHSEED="0")
+    out = where / "callgrind.out"
+    run = subprocess.run(
+        ["valgrind", "--tool=callgrind", "--collect-atstart=no",
+         f"--toggle-collect={MARKER}", f"--dump-after={MARKER}",
+         f"--callgrind-out-file={out}", sys.executable, __file__, "--count", str(calls)],
+        check=True, capture_output=True, text=True, env=env, cwd="/")
+    keys = json.loads(run.stdout.strip().splitlines()[-1])
+    totals = []
+    for k in range(1, len(keys) + 1):
+        text = Path(f"{out}.{k}").read_text()
+        totals.append(int(text.split("\nsummary: ")[1].split()[0]))
+    assert not Path(f"{out}.{len(keys) + 1}").exists(), "a library called the marker"
+    return {key: total / n for (key, n), total in zip(keys, totals)}
 
 
 def timings() -> dict[str, float]:
     """Every row's CPU seconds per call, in this process (this tree's stackopt)."""
     warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
     out: dict[str, float] = {}
-    for rows in (pipeline_rows, backends_rows, feedback_rows, followers_rows, bilevel_rows):
-        out.update(rows())
+    for rows in ROWS:
+        for key, (fn, repeat, min_time) in rows().items():
+            out[key] = cpu_per_call(fn, repeat=repeat, min_time=min_time)
         print(f"{rows.__name__} done", file=sys.stderr, flush=True)
     return out
+
+
+def counted_rows(before: Path, here: Path) -> None:
+    """The instruction counts of both trees (``--instructions``), one child per tree, all rows in it."""
+    import concurrent.futures
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp, concurrent.futures.ThreadPoolExecutor(2) as pool:
+        dirs = [Path(tmp) / label for label in ("before", "now")]
+        for d in dirs:
+            d.mkdir()
+        # the two trees' children run side by side (a count does not depend on the load)
+        before_counts, now_counts = pool.map(instructions, (before, here), (COUNTED,) * 2,
+                                             dirs)
+    lines = ["## Before and after the one seam, in instructions "
+             "(`benchmarks/bench_seam.py --instructions`)", "",
+             f"Instructions per call counted by callgrind ({COUNTED} calls after two "
+             "uncounted ones, each tree in its own process, the same script): unlike CPU "
+             "time, the count does not move with the machine's load, so one run decides.  "
+             "It weighs every instruction alike (no cache misses, no BLAS threads).  "
+             f"Target: now / before <= {TARGET:.2f}.",
+             f"Machine: {_common.machine()}",
+             f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
+             "| workload | before (10^6 instr.) | now (10^6 instr.) | now / before |",
+             "|:---|---:|---:|---:|"]
+    worst = 0.0
+    for key, a in now_counts.items():
+        b = before_counts[key]
+        worst = max(worst, a / b)
+        lines.append(f"| {key} | {b / 1e6:.2f} | {a / 1e6:.2f} | {a / b:.3f} |")
+        print(lines[-1], flush=True)
+    lines += ["", f"- {'PASS' if worst <= TARGET else 'FAIL'}: worst now / before = "
+              f"{worst:.3f} (target <= {TARGET:.2f})."]
+    md = "\n".join(lines)
+    _common.write_section("seam-instructions", md)
+    print(md)
 
 
 def main() -> None:
@@ -164,8 +285,13 @@ def main() -> None:
     parser.add_argument("--before", type=Path, required=True,
                         help="a source tree of the code before the restructuring")
     parser.add_argument("--rounds", type=int, default=ROUNDS, help="interleaved rounds")
+    parser.add_argument("--instructions", action="store_true",
+                        help="count instructions with callgrind instead of timing")
     args = parser.parse_args()
     here = Path(__file__).resolve().parents[1]
+    if args.instructions:
+        counted_rows(args.before, here)
+        return
     best: dict[str, dict[str, float]] = {"before": {}, "after": {}}
     ratios: dict[str, list[float]] = {}
     for k in range(args.rounds):
@@ -205,5 +331,7 @@ def main() -> None:
     print(md)
 
 
-if __name__ == "__main__" and not _common.answer_as_child(timings):
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--count":
+    count_child(int(sys.argv[2]))
+elif __name__ == "__main__" and not _common.answer_as_child(timings):
     main()

@@ -23,7 +23,7 @@ casadi = pytest.importorskip("casadi")
 ca = casadi
 
 import stackopt as so  # noqa: E402
-from stackopt.backends.casadi import followers as casadi_followers  # noqa: E402
+from stackopt.backends.casadi import homotopy as casadi_homotopy  # noqa: E402
 
 
 def boxed(n: int, seed: int, scale: float = 1.0) -> tuple[so.Bilevel, Any]:
@@ -89,7 +89,7 @@ def problem_c(n: int, seed: int) -> np.ndarray:
 
 def test_without_the_escape_the_kink_is_graded_not_optimal_naming_its_pairs(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(casadi_followers, "ESCAPES", 0)
+    monkeypatch.setattr(casadi_homotopy, "ESCAPES", 0)
     problem, F = boxed(50, 0)
     with pytest.warns(so.InaccurateSolutionWarning,
                       match=r"(C-stationary|weakly stationary).*bi-active follower rows \[\d"):

@@ -131,7 +131,8 @@ from ..base import (
     plan_lq_followers,
 )
 from .checks import exact_convexity
-from .followers import HOMOTOPY_COLUMNS, FollowersProblem, Homotopy
+from .followers import FollowersProblem
+from .homotopy import HOMOTOPY_COLUMNS, Homotopy, homotopy
 from .nlp import (
     OLGame,
     as_open_loop,
@@ -435,11 +436,11 @@ class CasadiKKTBackend(LeaderStarts):
                            "equality_qp_kkt_solve", True,
                            [{"eps": 0.0, "raw_status": "equality_qp_kkt_solve", "iterations": 1}])
         else:
-            run = prob.homotopy(pval, eps_list,
-                                self.initial_point(prob.layout, cgame, x0v, warm, initial_guess),
-                                IterationLog("casadi: the leader's KKT problem, by homotopy step",
-                                             HOMOTOPY_COLUMNS, verbose), tol,
-                                refine=REFINE_SCHEDULE if schedule is None else ())
+            run = homotopy(prob, pval, eps_list,
+                           self.initial_point(prob.layout, cgame, x0v, warm, initial_guess),
+                           IterationLog("casadi: the leader's KKT problem, by homotopy step",
+                                        HOMOTOPY_COLUMNS, verbose), tol,
+                           refine=REFINE_SCHEDULE if schedule is None else ())
         method = ("kkt_mpcc_scholtes" if prob.mpcc else
                   "kkt_equality_qp" if exact is not None else "kkt_nlp")
         extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
