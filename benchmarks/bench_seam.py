@@ -245,7 +245,7 @@ def timings() -> dict[str, float]:
 
 
 def counted_rows(before: Path, here: Path) -> None:
-    """The instruction counts of both trees (``--instructions``), one child per tree, all rows in it."""
+    """Both trees' instruction counts (``--instructions``): one child per tree, every row."""
     import concurrent.futures
     import tempfile
 

@@ -35,8 +35,9 @@ from numpy.typing import ArrayLike, NDArray
 from .backends import Backend
 from .exceptions import GameError, ReplanFailed, StackoptWarning
 from .games.validation import as_vector, check_int
+from .periodic import model_predictions, model_responses
 from .result import Result, Status
-from .simulate import as_model, model_predictions, model_responses
+from .segments import as_model
 from .solving import INFOS, solve
 
 FloatArray = NDArray[np.float64]

@@ -1,0 +1,214 @@
+r"""A play assembled from segment solves: the loop of every simulation with re-planning.
+
+The leader re-plans at update times :math:`t_0 = 0 < t_1 < \dots < t_K < T`:
+on each segment :math:`[t_k, t_{k+1})` it solves the remaining game from the
+state reached, under the belief of that update, and the first
+:math:`t_{k+1} - t_k` steps of the realized play are kept.  :func:`play_segments`
+runs that loop for :func:`stackopt.simulate` and
+:func:`stackopt.simulate_periodic` (which adds warm starts and an estimator's
+observations through its ``observe`` hook).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .backends import Backend
+from .result import Result, Status
+from .solving import solve
+
+#: The rank of each status, worst last (the order of :class:`~stackopt.Status`).
+STATUS_RANK = {s: i for i, s in enumerate(Status)}
+
+
+def as_model(game: Any, belief: Any) -> Any:
+    """A QuadraticCost belief of a general game as a follower PlayerModel (no constraints).
+
+    A sequence (one belief per follower) is mapped entry by entry; on an
+    LQGame, and for any other belief, ``belief`` itself.
+
+    Parameters
+    ----------
+    game : LQGame, ConvexGame or NonlinearGame
+        The game the belief is for.
+    belief : Any
+        A follower model, None, or a sequence of them.
+
+    Returns
+    -------
+    Any
+        The belief as :func:`stackopt.solve` takes it on ``game``.
+    """
+    from .games.lqgame import LQGame
+    from .games.player import PlayerModel
+    from .games.quadratic import QuadraticCost
+
+    if isinstance(game, LQGame):
+        return belief
+    if isinstance(belief, (tuple, list)):   # one model per follower
+        return [as_model(game, b) for b in belief]
+    if isinstance(belief, QuadraticCost):
+        return PlayerModel.from_quadratic(belief, "follower")
+    return belief
+
+
+def empty_play(game: Any, info: str, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any,
+                                                                np.ndarray | None, Any]:
+    """NaN-filled x, u_leader, u_follower (and FB gains) for a play of ``game`` from ``x0``.
+
+    NaN, not zeros: a segment that fails leaves the rest of the play visibly
+    unknown.  With a sequence of followers ``u_follower`` and ``K_follower``
+    are lists, one array per follower (the layout of a k-follower Result).
+    """
+    T, n, mL = game.horizon, game.n, game.m_leader
+    x = np.full((T + 1, n), np.nan)
+    x[0] = x0
+    feedback = info == "feedback"
+    KL = np.full((T, mL, n), np.nan) if feedback else None
+    if getattr(game, "has_follower_sequence", False):
+        sizes = game.m_followers
+        return (x, np.full((T, mL), np.nan), [np.full((T, m), np.nan) for m in sizes], KL,
+                [np.full((T, m, n), np.nan) for m in sizes] if feedback else None)
+    mF = game.m_follower
+    return (x, np.full((T, mL), np.nan), np.full((T, mF), np.nan), KL,
+            np.full((T, mF, n), np.nan) if feedback else None)
+
+
+def _copy_rows(dest: Any, src: Any, start: int, stop: int) -> None:
+    """``dest[start:stop] = src[:stop - start]``, per follower when both are lists."""
+    if isinstance(dest, list):
+        for d, s_ in zip(dest, src):
+            d[start:stop] = s_[:stop - start]
+    else:
+        dest[start:stop] = src[:stop - start]
+
+
+@dataclass
+class Play:
+    """The play of :func:`play_segments`: the arrays, the segments and their outcome.
+
+    Attributes
+    ----------
+    x, u_leader, u_follower, K_leader, K_follower
+        As in :class:`~stackopt.SimulationResult` (NaN after a failed segment).
+    segments : list of Result
+        The segment solves, in order (the last one the failed one, if any).
+    beliefs : list
+        The belief of each segment solve, as passed to :func:`stackopt.solve`.
+    status : Status
+        The worst segment status.
+    segment_costs : ndarray, shape (K+1,)
+        The leader's cost of each segment (NaN unless ``status`` is ok).
+    follower_cost : float or list of float
+        The TRUE followers' costs of the whole play (NaN unless ``status`` is ok).
+    """
+
+    x: np.ndarray
+    u_leader: np.ndarray
+    u_follower: Any
+    K_leader: np.ndarray | None
+    K_follower: Any
+    segments: list[Result]
+    beliefs: list[Any]
+    status: Status
+    segment_costs: np.ndarray
+    follower_cost: Any
+
+    def fields(self) -> dict[str, Any]:
+        """The keyword arguments of a :class:`~stackopt.SimulationResult` of this play."""
+        return dict(x=self.x, u_leader=self.u_leader, u_follower=self.u_follower,
+                    leader_cost=float(self.segment_costs.sum()),
+                    follower_cost=self.follower_cost, segment_costs=self.segment_costs,
+                    status=self.status, K_leader=self.K_leader, K_follower=self.K_follower,
+                    segments=self.segments)
+
+
+#: What :func:`play_segments` calls after each solved segment: ``observe(remaining,
+#: seg, belief, start, stop, x, u_leader)`` with the remaining game, the segment's
+#: solve and belief, its bounds and the play's arrays (filled up to ``stop``).
+Observer = Callable[[Any, Result, Any, int, int, np.ndarray, np.ndarray], None]
+
+
+def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
+                  belief_at: Callable[[int], Any], backend: str | Backend | None,
+                  options: dict[str, Any], *, warm: bool = False,
+                  observe: Observer | None = None) -> Play:
+    r"""Solve and play each segment :math:`[t_k, t_{k+1})` of ``bounds`` in turn.
+
+    Segment k is :func:`stackopt.solve` of ``game.remaining(t_k)`` from the
+    state reached, under ``belief_at(k)`` (called just before the solve, so it
+    sees what ``observe`` recorded), with ``options``; with ``warm``, each
+    solve after the first starts from the previous plan's tail
+    (:meth:`~stackopt.Result.tail`) unless ``options`` has a ``warm_start``.
+    The first :math:`t_{k+1} - t_k` steps of its realized play are kept; a
+    segment whose status is not ok ends the play there.
+
+    Parameters
+    ----------
+    game : LQGame, ConvexGame or NonlinearGame
+    x0 : ndarray, shape (n,)
+        The checked initial state.
+    info : {"open_loop", "feedback"}
+    bounds : sequence of int
+        :math:`t_0 = 0, t_1, \dots, t_K, T`.
+    belief_at : callable
+        ``belief_at(k)``: the belief of segment k, as :func:`stackopt.solve` takes it.
+    backend : str or Backend or None
+    options : dict
+        Passed to every solve.
+    warm : bool
+        Warm-start from the previous segment's tail; default False.
+    observe : callable, optional
+        Called after each segment that was ok (:data:`Observer`).
+
+    Returns
+    -------
+    Play
+    """
+    x, uL, uF, KL, KF = empty_play(game, info, x0)
+    segments: list[Result] = []
+    beliefs: list[Any] = []
+    status = Status.OPTIMAL
+    x_now, previous = x0, 0
+    for k, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
+        belief = belief_at(k)
+        beliefs.append(belief)
+        remaining = game.remaining(start)
+        if warm and segments and "warm_start" not in options:
+            seg = solve(remaining, x_now, info=info, backend=backend, belief=belief,
+                        warm_start=segments[-1].tail(start - previous), **options)
+        else:
+            seg = solve(remaining, x_now, info=info, backend=backend, belief=belief, **options)
+        previous = start
+        segments.append(seg)
+        status = max(status, seg.status, key=STATUS_RANK.__getitem__)
+        if not seg.status.ok:
+            break
+        steps = stop - start
+        x[start + 1:stop + 1] = seg.x[1:steps + 1]
+        uL[start:stop] = seg.u_leader[:steps]
+        _copy_rows(uF, seg.u_follower, start, stop)
+        if KL is not None and KF is not None and seg.K_leader is not None \
+                and seg.K_follower is not None:
+            KL[start:stop] = seg.K_leader[:steps]
+            _copy_rows(KF, seg.K_follower, start, stop)
+        if observe is not None:
+            observe(remaining, seg, belief, start, stop, x, uL)
+        x_now = x[stop]
+    done = status.ok
+    seg_costs = np.array([game.leader_cost(x, uL, uF, a, b) if done else np.nan
+                          for a, b in zip(bounds[:-1], bounds[1:])])
+    if done:
+        follower_cost = game.follower_cost(x, uL, uF)
+    elif getattr(game, "has_follower_sequence", False):
+        follower_cost = [float("nan")] * game.n_followers
+    else:
+        follower_cost = float("nan")
+    return Play(x, uL, uF, KL, KF, segments, beliefs, status, seg_costs, follower_cost)
+
+
+__all__ = ["STATUS_RANK", "Observer", "Play", "as_model", "empty_play", "play_segments"]
