@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import types
 from collections.abc import Callable, Mapping
 from typing import Any, NoReturn
 
@@ -85,18 +86,28 @@ def takes_parameters(fn: Callable[..., Any], base: int, name: str) -> bool:
         If ``fn`` requires more than ``base + 1`` positional arguments, or
         cannot take ``base``.
     """
-    try:
-        signature = inspect.signature(fn)
-    except (TypeError, ValueError):  # a builtin or a CasADi Function: the plain arguments
-        return False
-    kinds = [p for p in signature.parameters.values()
-             if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
-    required = sum(p.default is p.empty for p in kinds)
-    varargs = any(p.kind is p.VAR_POSITIONAL for p in signature.parameters.values())
+    if isinstance(fn, types.FunctionType) and not hasattr(fn, "__wrapped__"):
+        # a plain function: its code object says what inspect.signature would, at a
+        # small fraction of the cost (models are built at every solve of an LQGame
+        # by a general backend)
+        code = fn.__code__
+        positional = code.co_argcount
+        required = positional - len(fn.__defaults__ or ())
+        varargs = bool(code.co_flags & inspect.CO_VARARGS)
+    else:
+        try:
+            signature = inspect.signature(fn)
+        except (TypeError, ValueError):  # a builtin or a CasADi Function: the plain arguments
+            return False
+        kinds = [p for p in signature.parameters.values()
+                 if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+        positional = len(kinds)
+        required = sum(p.default is p.empty for p in kinds)
+        varargs = any(p.kind is p.VAR_POSITIONAL for p in signature.parameters.values())
     if required == base + 1:
         return True
-    if required > base + 1 or (len(kinds) < base and not varargs):
-        raise GameError(f"{name} takes {required if required > base + 1 else len(kinds)} "
+    if required > base + 1 or (positional < base and not varargs):
+        raise GameError(f"{name} takes {required if required > base + 1 else positional} "
                         f"positional arguments, expected {base} (or {base + 1}, the last "
                         "the dict of the parameters)")
     return False
