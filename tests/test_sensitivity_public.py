@@ -160,8 +160,11 @@ def test_refusals_are_one_line_game_errors():
     bare = dataclasses.replace(r, problem=None)
     with pytest.raises(so.GameError, match="no problem record"):
         so.sensitivity(bare, "A")
+    other = dataclasses.replace(r, problem=dataclasses.replace(r.problem, backend="qp"))
+    with pytest.raises(so.GameError, match="not available yet for results of backend 'qp'"):
+        so.sensitivity(other, "A")
     other = dataclasses.replace(r, problem=dataclasses.replace(r.problem, backend="ilq"))
-    with pytest.raises(so.GameError, match="not available yet for results of backend 'ilq'"):
+    with pytest.raises(so.GameError, match="backend 'ilq' needs ConvexGame or NonlinearGame"):
         so.sensitivity(other, "A")
     other = dataclasses.replace(r, problem=dataclasses.replace(r.problem, backend="casadi"))
     with pytest.raises(so.GameError, match="backend 'casadi' needs ConvexGame"):

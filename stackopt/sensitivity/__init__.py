@@ -32,7 +32,7 @@ from ..games.convex import ConvexGame
 from ..games.lqgame import LQGame
 from ..games.nonlinear import NonlinearGame
 from ..result import Outcome, Status
-from . import casadi, lq
+from . import casadi, ilq, lq
 from .parameters import check_names, general_parameters, lq_parameters
 
 #: The differentiators, by backend name: ``(result, wrt) -> (play, directions)`` where
@@ -41,11 +41,12 @@ from .parameters import check_names, general_parameters, lq_parameters
 #: the tangent directions.
 DIFFERENTIATORS: dict[str, Callable[[Any, list[str]], tuple[dict[str, Any],
                                                              dict[str, slice]]]] = {
-    "lq": lq.differentiate, "casadi": casadi.differentiate}
+    "lq": lq.differentiate, "casadi": casadi.differentiate, "ilq": ilq.differentiate}
 
 #: The games each differentiator takes.
 GAMES: dict[str, tuple[type, ...]] = {"lq": (LQGame,),
-                                      "casadi": (ConvexGame, NonlinearGame, Bilevel)}
+                                      "casadi": (ConvexGame, NonlinearGame, Bilevel),
+                                      "ilq": (ConvexGame, NonlinearGame)}
 
 OUTPUTS = ("x", "u_leader", "u_follower", "leader_cost", "follower_cost", "K_leader",
            "K_follower")
@@ -174,7 +175,7 @@ def _problem(result: Any) -> Any:
     if problem.backend not in DIFFERENTIATORS:
         raise GameError(f"sensitivity is not available yet for results of backend "
                         f"{problem.backend!r} (available: {', '.join(DIFFERENTIATORS)}); "
-                        f"solve with backend='lq' or 'casadi'")
+                        f"solve with backend={' or '.join(map(repr, DIFFERENTIATORS))}")
     games = GAMES[problem.backend]
     if not isinstance(problem.game, games):
         raise GameError(f"sensitivity of backend {problem.backend!r} needs "

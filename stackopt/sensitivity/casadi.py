@@ -127,12 +127,12 @@ class Parameters:
         return out
 
 
-def _traced(model: Any, values: dict[str, Any]) -> Any:
+def traced(model: Any, values: dict[str, Any]) -> Any:
     """``model`` with its functions traced on ``values`` (unchanged without parameters)."""
     return model.bound_to(values) if model.parameters else model
 
 
-def _belief_values(params: Parameters, j: int, k: int | None, truth: Any) -> dict[str, Any]:
+def belief_values(params: Parameters, j: int, k: int | None, truth: Any) -> dict[str, Any]:
     """The dict of the leader's model of follower j when it has no belief of its own.
 
     The model is the truth's functions, moved by ``"follower.<name>"`` (with
@@ -249,11 +249,11 @@ class Equilibrium:
         truths = list(game.followers)
         given = [belief_given(game, belief, j) for j in range(len(truths))]
         planned = list(game.check_beliefs(belief))
-        leader = _traced(game.leader, params.of("leader", game.leader.parameters))
-        traced_truths = [_traced(f, params.of(role("follower", j, k), f.parameters))
+        leader = traced(game.leader, params.of("leader", game.leader.parameters))
+        traced_truths = [traced(f, params.of(role("follower", j, k), f.parameters))
                          for j, f in enumerate(truths)]
-        models = [_traced(b, params.of(role("belief", j, k), b.parameters) if given[j]
-                          else _belief_values(params, j, k, b))
+        models = [traced(b, params.of(role("belief", j, k), b.parameters) if given[j]
+                         else belief_values(params, j, k, b))
                   for j, b in enumerate(planned)]
         dynamics = None
         if isinstance(game, NonlinearGame):
@@ -555,4 +555,5 @@ def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str
     return eq.differentiate(), eq.params.where()
 
 
-__all__ = ["AGREEMENT", "MAX_CONDITION", "WEAK", "Equilibrium", "differentiate"]
+__all__ = ["AGREEMENT", "MAX_CONDITION", "WEAK", "Equilibrium", "Parameters", "belief_values",
+           "differentiate", "traced"]
