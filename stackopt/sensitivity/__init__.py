@@ -14,9 +14,12 @@ followers, costs with linear and cross terms) and ``"casadi"``
 (:mod:`stackopt.sensitivity.casadi`: the open-loop KKT system with its active
 set, of a :class:`~stackopt.ConvexGame`, a :class:`~stackopt.NonlinearGame`
 or a static :class:`~stackopt.Bilevel` problem, beliefs, one or k
-followers).  The results of the ``ilq`` and ``qp`` backends (the iterated LQ
-fixed point) are refused with a GameError naming the backend, never
-differentiated wrongly.
+followers) and ``"ilq"`` (:mod:`stackopt.sensitivity.ilq`: the feedback
+equilibria of a ConvexGame or a NonlinearGame, the iterated-LQ fixed points
+of the leader's plan against its belief and of the TRUE followers' response,
+beliefs, one or k followers; games with constraints are refused).  The
+results of the ``qp`` backend (and of any other) are refused with a
+GameError naming the backend, never differentiated wrongly.
 """
 
 from __future__ import annotations
@@ -92,8 +95,8 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
         ``"x0"``, ``"dynamics.<name>"``, ``"leader.<name>"``,
         ``"follower.<name>"`` (``"follower[j].<name>"``) and
         ``"belief.<name>"`` for the ``parameters=`` of its models and
-        dynamics; a Bilevel problem ``"leader.<name>"`` and
-        ``"follower.<name>"``.
+        dynamics, and so has one solved with backend ``ilq`` (feedback); a
+        Bilevel problem ``"leader.<name>"`` and ``"follower.<name>"``.
 
     Returns
     -------
@@ -122,7 +125,12 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
     result that is not ``optimal``, a follower response that is not unique,
     a singular stage, reduced or KKT problem, or (casadi) a weakly active
     constraint (on its bound with a zero multiplier: a kink) is refused with
-    a GameError naming the cause.
+    a GameError naming the cause.  Backend ``ilq`` differentiates the fixed
+    point the result was graded on (the LQ approximation's affine FSE about
+    the play it produces: the dynamics linearized to first order, the costs'
+    full Hessians), refuses a singular fixed-point Jacobian and, for now,
+    every game with constraints (its augmented Lagrangian is not a
+    differentiable KKT system).
 
     Raises
     ------

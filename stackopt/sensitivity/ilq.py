@@ -194,7 +194,8 @@ class ModelFunctions:
         terminal = [phi, gT, ca.vec(HT), ca.jacobian(ca.vec(HT), xT),
                     ca.jacobian(ca.vec(HT), theta), ca.jacobian(gT, theta),
                     ca.jacobian(phi, theta)]
-        self.fn = ca.Function(f"ilq_sens_{who}", [Z, xT, theta],
+        name = "".join(ch if ch.isalnum() else "_" for ch in who).strip("_")
+        self.fn = ca.Function(f"ilq_sensitivity_{name}", [Z, xT, theta],
                               [ca.horzcat(*o) if o else ca.SX(0, T) for o in outs]
                               + [ca.vec(e) for e in terminal])
 

@@ -1,0 +1,322 @@
+"""stackopt.sensitivity of the ilq backend, against central finite differences of solve.
+
+The results differentiated are feedback equilibria of backend ``ilq`` (the
+iterated-LQ fixed point of the leader's plan against its belief, then of the
+TRUE followers' response): random ConvexGames with smooth non-quadratic
+costs (unstable dynamics up to spectral radius 3.5 on short horizons, with
+and without a belief, one and two followers) and a pendulum-like
+NonlinearGame with parameters of its dynamics.  The expected derivatives are
+central differences of :func:`stackopt.solve` re-solved with each parameter
+entry moved by ``h = 1e-5 (1 + |value|)`` at ``tol=1e-12`` (a code path
+sharing no numerics with the implicit function theorem of
+:mod:`stackopt.sensitivity.ilq`).  A second check: on an LQ game written as
+a ConvexGame the ilq derivatives are the ``lq`` differentiator's on the
+equivalent LQGame (the closed-form FSE recursion on tangents).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+import stackopt as so
+
+ca = pytest.importorskip("casadi")
+
+#: Agreement with the central differences: |fd - d| <= RTOL * max(1, |d|) per output
+#: (infinity norms over the output's entries).
+RTOL = 1e-6
+OPTIONS = {"info": "feedback", "backend": "ilq", "tol": 1e-12}
+OUTPUTS = ("x", "u_leader", "u_follower", "leader_cost", "follower_cost", "K_leader",
+           "K_follower")
+
+
+def moved(values: dict[str, Any], name: str, i: int, h: float) -> dict[str, Any]:
+    """``values`` with entry i (C order) of parameter ``name`` moved by h."""
+    out = {key: np.array(value, dtype=float) for key, value in values.items()}
+    flat = out[name].reshape(-1)
+    flat[i] += h
+    return out
+
+
+def as_list(value: Any) -> list[np.ndarray]:
+    return [np.asarray(v, dtype=float) for v in value] if isinstance(value, list) \
+        else [np.asarray(value, dtype=float)]
+
+
+def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt: list[str],
+             names: dict[str, str] | None = None) -> float:
+    """The worst relative gap of ``sensitivity`` to central differences; asserts RTOL.
+
+    ``names`` maps a key of ``values`` to its parameter name when they differ
+    (a belief displacement, see ``params``).
+    """
+    names = names or {}
+    result = solve(values)
+    assert result.status is so.Status.OPTIMAL, result.status
+    d = so.sensitivity(result, [names.get(w, w) for w in wrt])
+    worst = 0.0
+    for key_ in wrt:
+        name = names.get(key_, key_)
+        value = np.asarray(values[key_], dtype=float)
+        for i in range(max(value.size, 1)):
+            h = 1e-5 * (1.0 + abs(float(value.reshape(-1)[i])))
+            plus, minus = solve(moved(values, key_, i, h)), solve(moved(values, key_, i, -h))
+            assert plus.status is so.Status.OPTIMAL and minus.status is so.Status.OPTIMAL
+            for key in OUTPUTS:
+                for a, b, mine in zip(as_list(getattr(plus, key)), as_list(getattr(minus, key)),
+                                      as_list(d[name][key])):
+                    fd = (a - b) / (2 * h)
+                    got = mine.reshape(fd.shape + (-1,))[..., i] if value.ndim else mine
+                    gap = float(np.max(np.abs(fd - got), initial=0.0))
+                    size = max(1.0, float(np.max(np.abs(got), initial=0.0)))
+                    worst = max(worst, gap / size)
+                    assert gap <= RTOL * size, (name, i, key, gap, size)
+    return worst
+
+
+# --------------------------------------------------------------------------
+# Random convex games with non-quadratic costs
+# --------------------------------------------------------------------------
+
+def stage_leader(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
+    e = x - p["goal"]
+    return ca.sumsqr(e) + 0.3 * ca.sum1(ca.log(ca.cosh(e))) + p["r"] * ca.sumsqr(u_leader) \
+        + 0.1 * ca.sumsqr(u_follower)
+
+
+def terminal_leader(x: Any, p: Any) -> Any:
+    return p["qT"] * ca.sumsqr(x - p["goal"])
+
+
+def stage_follower(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
+    return ca.bilin(p["W"], x, x) + p["r"] * ca.sumsqr(u_follower) \
+        + ca.dot(p["c"], u_follower) + 0.2 * ca.sum1(ca.exp(0.5 * u_follower)) \
+        + 0.1 * ca.sumsqr(x[0] - u_follower[0]) ** 2
+
+
+def terminal_follower(x: Any, p: Any) -> Any:
+    return ca.bilin(p["W"], x, x) + 0.1 * ca.sum1(ca.log(ca.cosh(x)))
+
+
+def params(values: dict[str, Any], who: str) -> dict[str, Any]:
+    return {key.split(".", 1)[1]: v for key, v in values.items()
+            if key.split(".", 1)[0] == who}
+
+
+def convex_values(rng: np.random.Generator, n: int, ms: list[int], belief: bool
+                  ) -> dict[str, Any]:
+    values: dict[str, Any] = {"x0": rng.standard_normal(n), "leader.goal": rng.standard_normal(n),
+                              "leader.r": 0.5 + rng.random(), "leader.qT": 1.0 + rng.random()}
+    k = len(ms)
+    roles = ["follower"] if k == 1 else [f"follower[{j}]" for j in range(k)]
+    kinds = roles + ([r.replace("follower", "belief") for r in roles] if belief else [])
+    for who in kinds:
+        j = kinds.index(who) % k
+        M = rng.standard_normal((n, n))
+        values[f"{who}.W"] = M @ M.T / n + np.eye(n)
+        values[f"{who}.r"] = 0.5 + rng.random()
+        values[f"{who}.c"] = rng.standard_normal(ms[j])
+    return values
+
+
+def convex_game(rng: np.random.Generator, n: int, ms: list[int], T: int, radius: float
+                ) -> Callable[[dict[str, Any]], Any]:
+    """A solve of a random game from its parameter values (two-player when one m).
+
+    Keys ``"belief.<name>"`` give the leader a belief of its own; keys
+    ``"shift.<name>"`` (the no-belief case) displace the leader's model of
+    the follower from the truth, none when all are zero.
+    """
+    A = rng.standard_normal((n, n))
+    A *= radius / np.max(np.abs(np.linalg.eigvals(A)))
+    BL = rng.standard_normal((n, 1))
+    BF = [rng.standard_normal((n, m)) for m in ms]
+    k = len(ms)
+    roles = ["follower"] if k == 1 else [f"follower[{j}]" for j in range(k)]
+
+    def follower(p: dict[str, Any]) -> so.PlayerModel:
+        return so.PlayerModel(stage_follower, terminal_follower, parameters=p)
+
+    def model(values: dict[str, Any], who: str) -> so.PlayerModel | None:
+        belief = who.replace("follower", "belief")
+        if f"{belief}.W" in values:
+            return follower(params(values, belief))
+        shift = params(values, who.replace("follower", "shift"))
+        if not any(np.any(v != 0) for v in shift.values()):
+            return None
+        base = params(values, who)
+        return follower({key: base[key] + shift.get(key, 0.0) for key in base})
+
+    def solve(values: dict[str, Any]) -> Any:
+        leader = so.PlayerModel(stage_leader, terminal_leader,
+                                parameters=params(values, "leader"))
+        truths = [follower(params(values, who)) for who in roles]
+        beliefs = [model(values, who) for who in roles]
+        if k == 1:
+            game = so.ConvexGame(A, BL, BF[0], leader, truths[0], horizon=T)
+            return so.solve(game, values["x0"], belief=beliefs[0], **OPTIONS)
+        game = so.ConvexGame(A, BL, BF, leader, truths, horizon=T)
+        return so.solve(game, values["x0"],
+                        belief=None if all(b is None for b in beliefs) else beliefs, **OPTIONS)
+
+    return solve
+
+
+@pytest.mark.parametrize("seed, radius, T", [(0, 0.8, 5), (1, 2.0, 4), (2, 3.5, 3)])
+def test_convex_feedback_one_follower(seed: int, radius: float, T: int) -> None:
+    rng = np.random.default_rng(seed)
+    solve = convex_game(rng, 2, [1], T, radius)
+    values = convex_values(rng, 2, [1], belief=False)
+    values["shift.r"] = 0.0  # "belief.r": the leader's model moved away from the truth
+    result = solve(values)
+    assert so.parameter_names(result) == [k for k in values if not k.startswith("shift")] + [
+        "belief.W", "belief.r", "belief.c"]
+    worst = check_fd(solve, values, list(values), {"shift.r": "belief.r"})
+    assert worst <= RTOL
+
+
+def test_convex_feedback_with_a_belief() -> None:
+    rng = np.random.default_rng(11)
+    solve = convex_game(rng, 2, [1], 4, 2.5)
+    values = convex_values(rng, 2, [1], belief=True)
+    result = solve(values)
+    # the leader's model is far from the truth: its anticipated play is not the realized one
+    anticipated = result.stats.extra["anticipated"]["x"]
+    assert np.max(np.abs(anticipated - result.x)) > 1e-2
+    check_fd(solve, values, list(values))
+
+
+@pytest.mark.parametrize("seed, belief", [(22, False), (26, True)])
+def test_convex_feedback_two_followers(seed: int, belief: bool) -> None:
+    rng = np.random.default_rng(seed)
+    solve = convex_game(rng, 2, [1, 1], 3, 3.5)
+    values = convex_values(rng, 2, [1, 1], belief=belief)
+    names = list(values)
+    assert "follower[1].W" in names and ("belief[0].c" in names) == belief
+    result = solve(values)
+    assert isinstance(result.u_follower, list) and len(result.K_follower) == 2
+    wrt = ["x0", "leader.goal", "follower[0].r", "follower[1].c"]
+    wrt += ["belief[1].r", "belief[0].W"] if belief else []
+    check_fd(solve, values, wrt)
+
+
+# --------------------------------------------------------------------------
+# A nonlinear game
+# --------------------------------------------------------------------------
+
+def nonlinear_solve(values: dict[str, Any]) -> Any:
+    """A damped pendulum on a cart, n = 3, with parameters of its dynamics and both players."""
+    def dynamics(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
+        return ca.vertcat(x[0] + 0.2 * x[1],
+                          x[1] + 0.2 * (-p["g"] * ca.sin(x[0]) - 0.3 * x[1]
+                                        + p["b"] * u_leader[0] + ca.cos(x[0]) * x[2]),
+                          0.9 * x[2] + 0.5 * u_follower[0])
+
+    leader = so.PlayerModel(lambda x, uL, uF, t, p: ca.sumsqr(x[:2] - p["goal"]) + ca.sumsqr(uL),
+                            lambda x, p: 2 * ca.sumsqr(x[:2] - p["goal"]),
+                            parameters={"goal": values["leader.goal"]})
+
+    def follower(w: Any) -> so.PlayerModel:
+        return so.PlayerModel(lambda x, uL, uF, t, p: p["w"] * (1 - ca.cos(x[0]))
+                              + 0.5 * x[2] ** 2 + ca.sumsqr(uF),
+                              lambda x, p: p["w"] * x[0] ** 2, parameters={"w": w})
+
+    game = so.NonlinearGame(dynamics, 3, 1, 1, leader, follower(values["follower.w"]),
+                            horizon=6,
+                            parameters={"g": values["dynamics.g"], "b": values["dynamics.b"]})
+    belief = None if "belief.w" not in values else follower(values["belief.w"])
+    return so.solve(game, values["x0"], belief=belief, **OPTIONS)
+
+
+@pytest.mark.parametrize("belief", [False, True])
+def test_nonlinear_feedback_dynamics_parameters(belief: bool) -> None:
+    values = {"x0": np.array([0.8, -0.3, 0.2]), "dynamics.g": 2.0, "dynamics.b": 1.5,
+              "leader.goal": np.array([0.2, 0.0]), "follower.w": 3.0}
+    if belief:
+        values["belief.w"] = 1.0
+    result = nonlinear_solve(values)
+    assert so.parameter_names(result) == list(values) + ([] if belief else ["belief.w"])
+    check_fd(nonlinear_solve, values, list(values))
+
+
+# --------------------------------------------------------------------------
+# A second code path: the lq differentiator on the same LQ game
+# --------------------------------------------------------------------------
+
+def test_lq_game_as_convex_game_agrees_with_the_lq_differentiator() -> None:
+    rng = np.random.default_rng(5)
+    n, T = 3, 6
+    A = rng.standard_normal((n, n))
+    A *= 1.8 / np.max(np.abs(np.linalg.eigvals(A)))
+    BL, BF = rng.standard_normal((n, 1)), rng.standard_normal((n, 2))
+    M = rng.standard_normal((n, n))
+    QL, QF = np.eye(n), M @ M.T / n + 0.5 * np.eye(n)
+    RL, RF = np.array([[0.7]]), np.array([[1.0, 0.2], [0.2, 0.6]])
+    QFb = QF + 0.3 * np.eye(n)  # the leader's belief about the follower
+    x0 = rng.standard_normal(n)
+
+    def player(Q: Any, R: Any, own: int) -> so.PlayerModel:
+        def stage(x: Any, uL: Any, uF: Any, t: int, p: Any) -> Any:
+            return ca.bilin(p["Q"], x, x) + ca.bilin(p["R"], (x, uL, uF)[own],
+                                                     (x, uL, uF)[own])
+
+        return so.PlayerModel(stage, lambda x, p: ca.bilin(p["Q"], x, x),
+                              parameters={"Q": Q, "R": R})
+
+    # the terminal weight is Q itself in the ConvexGame: compare the LQGame's "Q" and
+    # "Q_terminal" derivatives summed
+    game = so.ConvexGame(A, BL, BF, player(QL, RL, 1), player(QF, RF, 2), horizon=T)
+    mine = so.solve(game, x0, belief=player(QFb, RF, 2), **OPTIONS)
+    lqg = so.LQGame(A, BL, BF, so.QuadraticCost(QL, RL), so.QuadraticCost(QF, RF), horizon=T)
+    ref = so.solve(lqg, x0, info="feedback", backend="lq", belief=so.QuadraticCost(QFb, RF))
+    assert mine.status is so.Status.OPTIMAL and ref.status is so.Status.OPTIMAL
+    d = so.sensitivity(mine, ["x0", "leader.Q", "follower.Q", "follower.R", "belief.Q",
+                              "belief.R"])
+    e = so.sensitivity(ref, ["x0", "leader.Q", "leader.Q_terminal", "follower.Q",
+                             "follower.Q_terminal", "follower.R", "belief.Q",
+                             "belief.Q_terminal", "belief.R"])
+    for name in ("x0", "leader.Q", "follower.Q", "follower.R", "belief.Q", "belief.R"):
+        for key in OUTPUTS:
+            expected = np.asarray(e[name][key])
+            if name.endswith(".Q"):
+                expected = expected + np.asarray(e[name + "_terminal"][key])
+            got = np.asarray(d[name][key])
+            size = max(1.0, float(np.max(np.abs(expected))))
+            assert np.max(np.abs(got - expected)) <= 1e-8 * size, (name, key)
+
+
+# --------------------------------------------------------------------------
+# Refusals
+# --------------------------------------------------------------------------
+
+def test_refusals() -> None:
+    rng = np.random.default_rng(3)
+    A, BL, BF = 0.9 * np.eye(2), rng.standard_normal((2, 1)), rng.standard_normal((2, 1))
+    leader = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x) + ca.sumsqr(uL))
+    follower = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x - 1) + ca.sumsqr(uF),
+                              u_lower=[-0.2], u_upper=[0.2])
+    game = so.ConvexGame(A, BL, BF, leader, follower, horizon=4)
+    result = so.solve(game, [1.0, -1.0], **OPTIONS)
+    assert result.status is so.Status.OPTIMAL
+    with pytest.raises(so.GameError, match="does not differentiate constrained games "
+                                           r"\(follower has constraints"):
+        so.sensitivity(result, "x0")
+    # two LQ solves do not reach the fixed point of a non-quadratic game
+    bent = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x - 1) + ca.sumsqr(uF)
+                          + ca.sum1(ca.exp(uF)))
+    free = so.ConvexGame(A, BL, BF, leader, bent, horizon=4)
+    with pytest.warns(so.InaccurateSolutionWarning, match="max_iter"):
+        capped = so.solve(free, [1.0, -1.0], info="feedback", backend="ilq", max_iter=2)
+    assert capped.status is not so.Status.OPTIMAL
+    with pytest.raises(so.GameError, match="only an optimal result is differentiated"):
+        so.sensitivity(capped, "x0")
+    lq = so.solve(so.LQGame(A, BL, BF, so.QuadraticCost(np.eye(2), 1.0),
+                            so.QuadraticCost(np.eye(2), 1.0), horizon=4),
+                  [1.0, -1.0], info="feedback", backend="ilq")
+    assert lq.status is so.Status.OPTIMAL
+    with pytest.raises(so.GameError, match="backend 'ilq' needs ConvexGame or NonlinearGame"):
+        so.sensitivity(lq, "x0")
