@@ -7,8 +7,13 @@ for a growing number of parameter entries p (``"follower.R"``: 1,
 ``"follower.Q"``: 16, ``["A", "follower.Q"]``: 32, ``["A", "B_leader",
 "follower.Q", "leader.Q"]``: 52) and their ratio, and of one
 ``fit_follower`` iteration (one residual and one Jacobian evaluation of one
-observed play: ``max_nfev=1``) for the same names.  It prints the rows; it
-does not write RESULTS.md.
+observed play: ``max_nfev=1``) for the same names.  Then the ilq rows: the
+same random dynamics as a ConvexGame with smooth non-quadratic costs (weights
+``"leader.Q"``, ``"follower.Q"``, ``"follower.R"`` as parameters), feedback,
+``solve(..., backend="ilq")`` against ``sensitivity`` of its result (the
+implicit function theorem on the two iterated-LQ fixed points, O(T^2): its
+Jacobian in the trajectories is dense); no fit column (``-``).  It prints the
+rows; it does not write RESULTS.md.
 Run: ``python benchmarks/bench_sensitivity.py [--repeat K]``.
 """
 
@@ -40,6 +45,47 @@ def game(T: int) -> tuple[so.LQGame, np.ndarray]:
             for M in (rng.standard_normal((N, N)) for _ in range(2))]
     return so.LQGame(A, rng.standard_normal((N, 1)), rng.standard_normal((N, 1)), cost[0],
                      cost[1], T), rng.standard_normal(N)
+
+
+#: The ilq rows' parameter names (entries: 1, 16, 33).
+ILQ_NAMES: tuple[tuple[str, ...], ...] = (("follower.R",), ("follower.Q",),
+                                          ("follower.R", "follower.Q", "leader.Q"))
+
+
+def convex_game(T: int) -> tuple[so.ConvexGame, np.ndarray]:
+    """The dynamics of :func:`game` with non-quadratic costs of parametric weights."""
+    import casadi as ca
+
+    lq, x0 = game(T)
+
+    def leader(x: object, uL: object, uF: object, t: int, p: dict) -> object:
+        return ca.bilin(p["Q"], x, x) + ca.sumsqr(uL) + 0.1 * ca.sum1(ca.log(ca.cosh(x)))
+
+    def follower(x: object, uL: object, uF: object, t: int, p: dict) -> object:
+        return ca.bilin(p["Q"], x, x) + p["R"] * ca.sumsqr(uF) \
+            + 0.1 * ca.sum1(ca.exp(0.3 * uF))
+
+    def terminal(x: object, p: dict) -> object:
+        return ca.bilin(p["Q"], x, x)
+
+    lead = so.PlayerModel(leader, terminal, parameters={"Q": lq.leader.Q})
+    foll = so.PlayerModel(follower, terminal, parameters={"Q": lq.follower.Q, "R": 1.0})
+    return so.ConvexGame(lq.A, lq.B_leader, lq.B_follower, lead, foll, horizon=T), x0
+
+
+def ilq_rows(repeat: int) -> None:
+    for T in HORIZONS:
+        g, x0 = convex_game(T)
+        res = so.solve(g, x0, "feedback", backend="ilq")
+        assert res.status is so.Status.OPTIMAL
+        t_solve = _common.median_time(lambda: so.solve(g, x0, "feedback", backend="ilq"),
+                                      repeat=repeat)
+        for names in ILQ_NAMES:
+            t_sens = _common.median_time(lambda: so.sensitivity(res, list(names)),
+                                         repeat=repeat if T < 100 else 1)
+            print(f"{'fb (ilq)':<10} {T:>4} {', '.join(names):<38} {entries(res, names):>3} "
+                  f"{1e3 * t_solve:>9.2f} {1e3 * t_sens:>9.2f} {t_sens / t_solve:>10.1f} "
+                  f"{'-':>11}", flush=True)
 
 
 def entries(res: so.Result, names: tuple[str, ...]) -> int:
@@ -77,6 +123,7 @@ def main() -> None:
                 print(f"{info:<10} {T:>4} {', '.join(names):<38} {entries(res, names):>3} "
                       f"{1e3 * t_solve:>9.2f} {1e3 * t_sens:>9.2f} {t_sens / t_solve:>10.1f} "
                       f"{1e3 * t_fit:>11.2f}", flush=True)
+    ilq_rows(args.repeat)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ import pytest
 import stackopt as so
 
 ca = pytest.importorskip("casadi")
+pytestmark = pytest.mark.casadi
 
 #: Agreement with the central differences: |fd - d| <= RTOL * max(1, |d|) per output
 #: (infinity norms over the output's entries).

@@ -76,6 +76,7 @@ from ..exceptions import GameError
 from ..games.convex import ConvexGame
 from ..games.nonlinear import NonlinearGame, to_nonlinear
 from ..games.parametric import Bound
+from ..lq.algebra import factor_with_rcond
 from ..symbolic import call_on_symbols, column, scalar
 from .casadi import Parameters, belief_values, traced
 from .parameters import belief_given, general_parameters, role
@@ -116,6 +117,14 @@ class Layout:
         self.x0 = np.arange(where["x0"].start, where["x0"].stop) if "x0" in where \
             else np.full(self.n, -1)
 
+    def directions(self, which: int) -> int:
+        r"""The directions a block's quantities carry: θ and the blocks up to ``which``.
+
+        The anticipated play does not depend on the realized one, so its
+        tangents carry only :math:`(\theta, \tau^a)` (:func:`pad` lifts them).
+        """
+        return self.ntheta + (which + 1) * self.block
+
     def offset(self, which: int) -> int:
         """The first direction of block 0 (anticipated) or 1 (realized)."""
         return self.ntheta + which * self.block
@@ -135,13 +144,13 @@ class Layout:
 
 
 def _tangent(value: FloatArray, local: FloatArray, idx: NDArray[np.int_],
-             dtheta: FloatArray, layout: Layout, vec: bool = False) -> Tangent:
+             dtheta: FloatArray, layout: Layout, which: int, vec: bool = False) -> Tangent:
     """A stage quantity with its local Jacobian (columns ``idx``) and its θ-Jacobian.
 
     The Jacobians' rows are the entries of ``value`` in C order, or with
     ``vec`` in column-major order (CasADi's ``vec`` of a matrix).
     """
-    p = layout.p
+    p = layout.directions(which)
     dot = np.zeros((p, value.size))
     keep = idx >= 0
     np.add.at(dot, idx[keep], local[:, keep].T)
@@ -210,19 +219,20 @@ class ModelFunctions:
             idx = layout.stage(which, t)
             cost, g, H, dH, dHt, dgt, dct = (o[:, t] for o in out[:7])
             g_t = _tangent(g, H.reshape(N, N, order="F"), idx, dgt.reshape(N, nt, order="F"),
-                           layout)
+                           layout, which)
             H_t = _tangent(H.reshape(N, N, order="F"), dH.reshape(N * N, N, order="F"), idx,
-                           dHt.reshape(N * N, nt, order="F"), layout, vec=True)
-            c_t = _tangent(cost.reshape(()), g.reshape(1, N), idx, dct.reshape(1, nt), layout)
+                           dHt.reshape(N * N, nt, order="F"), layout, which, vec=True)
+            c_t = _tangent(cost.reshape(()), g.reshape(1, N), idx, dct.reshape(1, nt), layout,
+                           which)
             stages.append(StageData(g_t, H_t, c_t))
         phi, gT, HT, dHT, dHTt, dgTt, dphit = (o.ravel() for o in out[7:])
         idx = layout.terminal(which)
         HTm = HT.reshape(n, n, order="F")
-        term = StageData(_tangent(gT, HTm, idx, dgTt.reshape(n, nt, order="F"), layout),
+        term = StageData(_tangent(gT, HTm, idx, dgTt.reshape(n, nt, order="F"), layout, which),
                          _tangent(HTm, dHT.reshape(n * n, n, order="F"), idx,
-                                  dHTt.reshape(n * n, nt, order="F"), layout, vec=True),
+                                  dHTt.reshape(n * n, nt, order="F"), layout, which, vec=True),
                          _tangent(phi.reshape(()), gT.reshape(1, n), idx, dphit.reshape(1, nt),
-                                  layout))
+                                  layout, which))
         return stages, term
 
 
@@ -261,9 +271,9 @@ class DynamicsFunctions:
             idx = layout.stage(which, t)
             Jt = J[:, t].reshape(n, N, order="F")
             theta_part = dth[:, t].reshape(-1, nt, order="F") if nt else np.zeros((n + n * N, 0))
-            f_t = _tangent(f[:, t], Jt, idx, theta_part[:n], layout)
+            f_t = _tangent(f[:, t], Jt, idx, theta_part[:n], layout, which)
             J_t = _tangent(Jt, dJ[:, t].reshape(n * N, N, order="F"), idx, theta_part[n:],
-                           layout, vec=True)
+                           layout, which, vec=True)
             out.append(StageData(J_t, f_t, f_t))
         return out
 
@@ -280,6 +290,14 @@ class Recursion:
     k_leader: list[Tangent]
     K_follower: list[Tangent]
     k_follower: list[Tangent]
+
+
+def pad(v: Tangent, p: int) -> Tangent:
+    """``v`` with zero derivatives along the directions after its own, up to p."""
+    if v.dot is None or v.dot.shape[0] == p:
+        return v
+    extra = np.zeros((p - v.dot.shape[0],) + v.shape)
+    return Tangent(v.val, np.concatenate([v.dot, extra], axis=0))
 
 
 def _eye(size: int) -> Tangent:
@@ -455,18 +473,19 @@ class FixedPoints:
         for which in (0, 1):
             o = which * lay.block
             v = w[o:o + lay.block]
-            dot = np.zeros((lay.p, lay.block))
+            p = lay.directions(which)
+            dot = np.zeros((p, lay.block))
             dot[lay.offset(which) + np.arange(lay.block), np.arange(lay.block)] = 1.0
-            x0dot = np.zeros((lay.p, n))
+            x0dot = np.zeros((p, n))
             keep = lay.x0 >= 0
             x0dot[lay.x0[keep], np.arange(n)[keep]] = 1.0
-            X = concat([Tangent(self.x0.reshape(1, n), x0dot.reshape(lay.p, 1, n)),
+            X = concat([Tangent(self.x0.reshape(1, n), x0dot.reshape(p, 1, n)),
                         Tangent(v[:T * n].reshape(T, n),
-                                dot[:, :T * n].reshape(lay.p, T, n))], 0)
+                                dot[:, :T * n].reshape(p, T, n))], 0)
             UL = Tangent(v[T * n:T * (n + mL)].reshape(T, mL),
-                         dot[:, T * n:T * (n + mL)].reshape(lay.p, T, mL))
+                         dot[:, T * n:T * (n + mL)].reshape(p, T, mL))
             UF = Tangent(v[T * (n + mL):].reshape(T, mF),
-                         dot[:, T * (n + mL):].reshape(lay.p, T, mF))
+                         dot[:, T * (n + mL):].reshape(p, T, mF))
             out.append([X, UL, UF])
         return out[0], out[1]
 
@@ -485,6 +504,10 @@ class FixedPoints:
         dyn_a, (lead_a, *fol_a) = self._data(Xa, ULa, UFa, 0, [self.leader, *self.beliefs])
         nexts_a = [Xa[t + 1] for t in range(T)]
         plan = fse_tangent(dyn_a, nexts_a, lead_a, fol_a, self.cuts, n, mL)
+        p = lay.p
+        plan = Recursion(*([pad(q, p) for q in field] for field in
+                           (plan.K_leader, plan.k_leader, plan.K_follower, plan.k_follower)))
+        Xa, ULa = pad(Xa, p), pad(ULa, p)
         # the announced policy u = kbar - K x, kbar = u^a + K x^a; in deviations around
         # the realized play its offset is kappa = kbar - K x^r - u^r
         kappa = [(ULa[t] - ULr[t]).reshape(-1, 1)
@@ -493,7 +516,7 @@ class FixedPoints:
         nexts_r = [Xr[t + 1] for t in range(T)]
         resp = fse_tangent(dyn_r, nexts_r, None, fol_r, self.cuts, n, mL,
                            given=(plan.K_leader, kappa))
-        parts = [dyn_a[t].value - nexts_a[t] for t in range(T)] + plan.k_leader \
+        parts = [pad(dyn_a[t].value - nexts_a[t], p) for t in range(T)] + plan.k_leader \
             + plan.k_follower + [dyn_r[t].value - nexts_r[t] for t in range(T)] + kappa \
             + resp.k_follower
         G = concat([q.reshape(-1) for q in parts], 0)
@@ -536,10 +559,10 @@ class FixedPoints:
             f, Jw, _ = self._jacobians(G)
             if float(np.max(np.abs(f), initial=0.0)) <= 1e-14 * scale:
                 break
-            try:
-                step = np.linalg.solve(Jw, f)
-            except np.linalg.LinAlgError:
+            lu = factor_with_rcond(Jw, equilibrate=True)
+            if not lu.rcond > 0.0:
                 break
+            step = lu.solve(f.reshape(-1, 1)).ravel()
             w = w - step
             G, play = self.residual(w)
             if float(np.max(np.abs(step), initial=0.0)) <= 1e-15 * scale:
@@ -557,13 +580,13 @@ class FixedPoints:
             raise GameError(f"sensitivity: the ilq fixed-point conditions do not hold at the "
                             f"result (residual {np.max(np.abs(f)):.2g} after Newton steps): no "
                             "derivative")
-        cond = float(np.linalg.cond(Jw))
-        if not cond <= MAX_CONDITION:
+        # the rows equilibrated (each equation in its own units), the 1-norm estimate
+        lu = factor_with_rcond(Jw, equilibrate=True)
+        if not lu.rcond * MAX_CONDITION >= 1.0:
             raise GameError(f"sensitivity: the ilq fixed point's Jacobian is singular "
-                            f"(condition {cond:.2g}): the fixed point is not locally unique, "
-                            "no derivative")
-        dw = np.asarray(-np.linalg.solve(Jw, Jt) if Jt.size else np.zeros((Jw.shape[0], 0)),
-                        dtype=float)
+                            f"(reciprocal condition {lu.rcond:.2g}): the fixed point is not "
+                            "locally unique, no derivative")
+        dw = np.asarray(-lu.solve(Jt), dtype=float) if Jt.size else np.zeros((Jw.shape[0], 0))
         outputs = self._outputs(play)
         self._check_agreement(outputs)
         nt = self.layout.ntheta
@@ -629,4 +652,4 @@ def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str
 
 __all__ = ["AGREEMENT", "MAX_CONDITION", "NEWTON_STEPS", "DynamicsFunctions", "FixedPoints",
            "Layout", "ModelFunctions", "Recursion", "StageData", "differentiate",
-           "fse_tangent"]
+           "fse_tangent", "pad"]
