@@ -205,6 +205,20 @@ def test_convex_feedback_two_followers(seed: int, belief: bool) -> None:
     check_fd(solve, values, wrt)
 
 
+def test_convex_feedback_two_followers_one_belief() -> None:
+    # follower 0 has a belief of its own, follower 1 is planned for by its truth:
+    # "belief[1].r" moves the leader's model of follower 1 alone
+    rng = np.random.default_rng(26)
+    solve = convex_game(rng, 2, [1, 1], 3, 3.5)
+    values = convex_values(rng, 2, [1, 1], belief=True)
+    values = {k: v for k, v in values.items() if not k.startswith("belief[1]")}
+    values["shift[1].r"] = 0.0
+    result = solve(values)
+    assert "belief[1].r" in so.parameter_names(result)
+    check_fd(solve, values, ["follower[1].r", "belief[0].c", "shift[1].r"],
+             {"shift[1].r": "belief[1].r"})
+
+
 # --------------------------------------------------------------------------
 # A nonlinear game
 # --------------------------------------------------------------------------
