@@ -258,6 +258,43 @@ def test_nonlinear_feedback_dynamics_parameters(belief: bool) -> None:
     check_fd(nonlinear_solve, values, list(values))
 
 
+def two_driver_solve(values: dict[str, Any]) -> Any:
+    """A unicycle-like leader and two followers on a lane (n = 4), the followers in Nash."""
+    def dynamics(x: Any, u_leader: Any, u_follower: list[Any], t: int, p: Any) -> Any:
+        return ca.vertcat(x[0] + 0.2 * x[2] * ca.cos(x[1]),
+                          x[1] + 0.2 * p["turn"] * u_leader[0],
+                          x[2] + 0.2 * (u_follower[0][0] - 0.1 * x[2] ** 2),
+                          x[3] + 0.2 * (u_follower[1][0] + ca.sin(x[1])))
+
+    leader = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x[:2] - 0.5) + ca.sumsqr(uL)
+                            + 0.1 * ca.sumsqr(uF),
+                            lambda x: ca.sumsqr(x[:2] - 0.5))
+
+    def follower(i: int, w: Any) -> so.PlayerModel:
+        return so.PlayerModel(lambda x, uL, uF, t, p: p["w"] * (x[2 + i] - 1.0) ** 2
+                              + ca.sumsqr(uF) + 0.05 * ca.sumsqr(x[2] - x[3]),
+                              lambda x, p: p["w"] * (x[2 + i] - 1.0) ** 2, parameters={"w": w})
+
+    truths = [follower(i, values[f"follower[{i}].w"]) for i in range(2)]
+    game = so.NonlinearGame(dynamics, 4, 1, [1, 1], leader, truths, horizon=4,
+                            parameters={"turn": values["dynamics.turn"]})
+    belief = None
+    if "belief[1].w" in values:
+        belief = [None, follower(1, values["belief[1].w"])]
+    return so.solve(game, values["x0"], belief=belief, **OPTIONS)
+
+
+@pytest.mark.parametrize("belief", [False, True])
+def test_nonlinear_feedback_two_followers(belief: bool) -> None:
+    values = {"x0": np.array([0.1, 0.2, 0.5, 0.8]), "dynamics.turn": 1.3,
+              "follower[0].w": 2.0, "follower[1].w": 1.0}
+    if belief:
+        values["belief[1].w"] = 3.0
+    result = two_driver_solve(values)
+    assert len(result.u_follower) == 2
+    check_fd(two_driver_solve, values, list(values))
+
+
 # --------------------------------------------------------------------------
 # A second code path: the lq differentiator on the same LQ game
 # --------------------------------------------------------------------------
