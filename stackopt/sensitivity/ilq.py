@@ -59,9 +59,14 @@ returned.
 Refusals (GameError naming the cause): a game with constraints (the
 iteration's augmented Lagrangian with smoothed multipliers is not a
 differentiable KKT system: constrained ilq games are not differentiated),
-a singular :math:`G_w` (condition above :data:`MAX_CONDITION`: a fixed point
-that is not locally unique), a singular stage (not strictly convex, or the
-followers' stage Nash not unique) and a polished point away from the result.
+a singular :math:`G_w` (reciprocal condition below 1 / :data:`MAX_CONDITION`:
+a fixed point that is not locally unique), a singular stage system (the
+followers' stage Nash or the leader's stage problem) and a polished point
+away from the result.
+
+Cost.  Every stage's feedforward depends on the data of all later stages, so
+:math:`G_w` is dense: the recursion carries :math:`2T(n + m_L + m_F)` directions
+(the anticipated block half of them), O(T^2) in all, and one dense solve.
 """
 
 from __future__ import annotations
