@@ -16,6 +16,7 @@ equivalent LQGame (the closed-form FSE recursion on tangents).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -372,3 +373,11 @@ def test_refusals() -> None:
     assert lq.status is so.Status.OPTIMAL
     with pytest.raises(so.GameError, match="backend 'ilq' needs ConvexGame or NonlinearGame"):
         so.sensitivity(lq, "x0")
+    # a result whose play is not its game's fixed point (moved by 1e-3): Newton's method
+    # finds the fixed point, which differs from the recorded play
+    plain = so.solve(free, [1.0, -1.0], **OPTIONS)
+    assert plain.status is so.Status.OPTIMAL
+    assert np.all(np.isfinite(so.sensitivity(plain, "x0")["u_leader"]))
+    moved_play = dataclasses.replace(plain, u_leader=plain.u_leader + 1e-3)
+    with pytest.raises(so.GameError, match="differs from the result in u_leader"):
+        so.sensitivity(moved_play, "x0")
