@@ -355,7 +355,7 @@ def fse_tangent(dyn: list[StageData], x_next: list[Tangent], leader: tuple[Any, 
     first = 1 if leader is not None else 0
     for t in range(T - 1, -1, -1):
         J = dyn[t].first
-        A, BL, BF = J[:, :n], J[:, n:nw], J[:, nw:]
+        BF = J[:, nw:]
         N = J.shape[1]
         c = (dyn[t].value - x_next[t]).reshape(-1, 1)
         rows, rhs = [], []
@@ -364,28 +364,32 @@ def fse_tangent(dyn: list[StageData], x_next: list[Tangent], leader: tuple[Any, 
             Bj = BF[:, cuts[j]:cuts[j + 1]]
             Sj, sj = S[first + j], s[first + j].reshape(-1, 1)
             H, g = stages[t].second, stages[t].first
-            rows.append(H[own, nw:N] + Bj.T @ Sj @ BF)
-            rhs.append(concat([Bj.T @ Sj, H[own, :nw],
-                               -(g[own].reshape(-1, 1) + Bj.T @ (Sj @ c + sj))], 1))
+            BtS = Bj.T @ Sj
+            rows.append(H[own, nw:N] + BtS @ BF)
+            rhs.append(concat([BtS, H[own, :nw],
+                               -(g[own].reshape(-1, 1) + BtS @ c + Bj.T @ sj)], 1))
         M = concat(rows, 0)
         _require_nonsingular(M.val, t)
         sol = solve(M, concat(rhs, 0))
         KF, D, kF = sol[:, :n], sol[:, n:n + nw], sol[:, n + nw:]
-        P = KF @ concat([A, BL], 1) + D  # [P^x, P^L]
+        AB = J[:, :nw]
+        P = KF @ AB + D  # [P^x, P^L]
         Z = concat([_eye(nw), -P], 0)
         z0 = concat([_zeros(nw, 1), kF], 0)
-        Y = concat([A, BL], 1) - BF @ P
+        Y = AB - BF @ P
         y0 = BF @ kF + c
         if given is None:
             assert leader is not None
             HL, gL = leader[0][t].second, leader[0][t].first.reshape(-1, 1)
             SL, sL = S[0], s[0].reshape(-1, 1)
-            G = Z.T @ HL @ Z + Y.T @ SL @ Y
-            h = Z.T @ (HL @ z0 + gL) + Y.T @ (SL @ y0 + sL)
-            GLL = G[n:nw, n:nw]
+            # only the leader's rows of its stage Q-function: [G_Lx, G_LL], h_L
+            ZL, YL = Z[:, n:nw], Y[:, n:nw]
+            GL = ZL.T @ (HL @ Z) + YL.T @ (SL @ Y)
+            hL = ZL.T @ (HL @ z0 + gL) + YL.T @ (SL @ y0 + sL)
+            GLL = GL[:, n:nw]
             _require_nonsingular(GLL.val, t)
-            KL = solve(GLL, G[n:nw, :n])
-            kL = -solve(GLL, h[n:nw])
+            KL = solve(GLL, GL[:, :n])
+            kL = -solve(GLL, hL)
         else:
             KL, kL = given[0][t], given[1][t].reshape(-1, 1)
         W = concat([_eye(n), -KL], 0)
