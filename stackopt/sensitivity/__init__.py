@@ -14,9 +14,12 @@ followers, costs with linear and cross terms) and ``"casadi"``
 (:mod:`stackopt.sensitivity.casadi`: the open-loop KKT system with its active
 set, of a :class:`~stackopt.ConvexGame`, a :class:`~stackopt.NonlinearGame`
 or a static :class:`~stackopt.Bilevel` problem, beliefs, one or k
-followers).  The results of the ``ilq`` and ``qp`` backends (the iterated LQ
-fixed point) are refused with a GameError naming the backend, never
-differentiated wrongly.
+followers) and ``"ilq"`` (:mod:`stackopt.sensitivity.ilq`: the feedback
+equilibria of a ConvexGame or a NonlinearGame, the iterated-LQ fixed points
+of the leader's plan against its belief and of the TRUE followers' response,
+beliefs, one or k followers; games with constraints are refused).  The
+results of the ``qp`` backend (and of any other) are refused with a
+GameError naming the backend, never differentiated wrongly.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from ..games.convex import ConvexGame
 from ..games.lqgame import LQGame
 from ..games.nonlinear import NonlinearGame
 from ..result import Outcome, Status
-from . import casadi, lq
+from . import casadi, ilq, lq
 from .parameters import check_names, general_parameters, lq_parameters
 
 #: The differentiators, by backend name: ``(result, wrt) -> (play, directions)`` where
@@ -41,11 +44,12 @@ from .parameters import check_names, general_parameters, lq_parameters
 #: the tangent directions.
 DIFFERENTIATORS: dict[str, Callable[[Any, list[str]], tuple[dict[str, Any],
                                                              dict[str, slice]]]] = {
-    "lq": lq.differentiate, "casadi": casadi.differentiate}
+    "lq": lq.differentiate, "casadi": casadi.differentiate, "ilq": ilq.differentiate}
 
 #: The games each differentiator takes.
 GAMES: dict[str, tuple[type, ...]] = {"lq": (LQGame,),
-                                      "casadi": (ConvexGame, NonlinearGame, Bilevel)}
+                                      "casadi": (ConvexGame, NonlinearGame, Bilevel),
+                                      "ilq": (ConvexGame, NonlinearGame)}
 
 OUTPUTS = ("x", "u_leader", "u_follower", "leader_cost", "follower_cost", "K_leader",
            "K_follower")
@@ -91,8 +95,8 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
         ``"x0"``, ``"dynamics.<name>"``, ``"leader.<name>"``,
         ``"follower.<name>"`` (``"follower[j].<name>"``) and
         ``"belief.<name>"`` for the ``parameters=`` of its models and
-        dynamics; a Bilevel problem ``"leader.<name>"`` and
-        ``"follower.<name>"``.
+        dynamics, and so has one solved with backend ``ilq`` (feedback); a
+        Bilevel problem ``"leader.<name>"`` and ``"follower.<name>"``.
 
     Returns
     -------
@@ -121,7 +125,12 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
     result that is not ``optimal``, a follower response that is not unique,
     a singular stage, reduced or KKT problem, or (casadi) a weakly active
     constraint (on its bound with a zero multiplier: a kink) is refused with
-    a GameError naming the cause.
+    a GameError naming the cause.  Backend ``ilq`` differentiates the fixed
+    point the result was graded on (the LQ approximation's affine FSE about
+    the play it produces: the dynamics linearized to first order, the costs'
+    full Hessians), refuses a singular fixed-point Jacobian and, for now,
+    every game with constraints (its augmented Lagrangian is not a
+    differentiable KKT system).
 
     Raises
     ------
@@ -174,7 +183,7 @@ def _problem(result: Any) -> Any:
     if problem.backend not in DIFFERENTIATORS:
         raise GameError(f"sensitivity is not available yet for results of backend "
                         f"{problem.backend!r} (available: {', '.join(DIFFERENTIATORS)}); "
-                        f"solve with backend='lq' or 'casadi'")
+                        f"solve with backend={' or '.join(map(repr, DIFFERENTIATORS))}")
     games = GAMES[problem.backend]
     if not isinstance(problem.game, games):
         raise GameError(f"sensitivity of backend {problem.backend!r} needs "
