@@ -1,9 +1,24 @@
 r"""Learning the follower: its parameters fitted to observed plays (inverse games).
 
-:func:`~stackopt.fit_follower` fits named parameters of an LQ game to observed plays by
-(weighted) least squares, with the exact derivatives of
+:func:`~stackopt.fit_follower` fits named parameters of a game to observed
+plays by (weighted) least squares, with the exact derivatives of
 :func:`stackopt.sensitivity` as the Jacobian of
-``scipy.optimize.least_squares``.
+``scipy.optimize.least_squares``.  One code path for every game that
+:func:`stackopt.sensitivity` differentiates; what differs between the game
+types is only how a candidate game is built from parameter values and which
+backend solves it (:func:`fit_backend`):
+
+* an :class:`~stackopt.LQGame` (names of
+  :func:`stackopt.sensitivity.parameters.lq_parameters`: ``"follower.Q"``,
+  ``"A"``, ...), solved by the ``lq`` backend, open loop and feedback;
+* a :class:`~stackopt.ConvexGame` or :class:`~stackopt.NonlinearGame` (the
+  ``parameters=`` its models and dynamics declare: ``"follower.<name>"``,
+  ``"follower[j].<name>"``, ``"dynamics.<name>"``, ``"leader.<name>"``,
+  ``"belief.<name>"``), rebuilt with
+  :meth:`~stackopt.PlayerModel.with_parameters` and solved by ``casadi``
+  under open-loop information; under feedback by the backend whose results
+  :data:`stackopt.sensitivity.DIFFERENTIATORS` differentiates (``ilq``), and
+  refused while there is none.
 
 The model of an observation: the realized play of :func:`stackopt.solve`
 from its ``x0`` on the game with the candidate parameters.  By default
@@ -24,6 +39,7 @@ observation states its ``noise``, otherwise the residual variance
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -33,10 +49,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .exceptions import GameError, StackoptWarning
+from .games.convex import ConvexGame
 from .games.lqgame import LQGame
+from .games.nonlinear import NonlinearGame
 from .result import Status
-from .sensitivity import sensitivity
-from .sensitivity.parameters import SYMMETRIC, check_names, lq_parameters, with_values
+from .sensitivity import DIFFERENTIATORS, GAMES, sensitivity
+from .sensitivity.parameters import (
+    SYMMETRIC,
+    belief_given,
+    check_names,
+    general_parameters,
+    lq_parameters,
+    role,
+    with_values,
+)
 from .solving import INFOS, solve
 
 FloatArray = NDArray[np.float64]
@@ -47,6 +73,9 @@ RANK_RTOL = 1e-8
 #: The residual of a candidate the game refuses (e.g. R not positive definite):
 #: large, so that the trust region step is rejected and shrunk.
 REFUSED = 1e8
+#: The backend that solves (and whose results :func:`stackopt.sensitivity`
+#: differentiates) a general game under feedback information.
+FEEDBACK_BACKEND = "ilq"
 
 
 @dataclass
@@ -55,17 +84,19 @@ class FollowerFit:
 
     Attributes
     ----------
-    game : LQGame
+    game : LQGame, ConvexGame or NonlinearGame
         The game with the fitted parameters.
     estimate : dict of str to ndarray
-        Parameter name -> fitted value (symmetric matrices symmetric).
+        Parameter name -> fitted value (an LQ game's symmetric matrices
+        symmetric; a general game's parameters in their declared shapes).
     covariance : ndarray, shape (p, p)
         Gauss-Newton covariance of the fitted entries, in the order of
         ``entries``; the rows and columns of entries in an unidentifiable
         direction are NaN.
     entries : list of str
-        The fitted entries, e.g. ``"follower.Q[0,1]"`` (a symmetric matrix by its
-        upper triangle, ``i <= j``).
+        The fitted entries, e.g. ``"follower.Q[0,1]"`` (an LQ game's symmetric
+        matrix by its upper triangle, ``i <= j``), ``"follower.goal[1]"``,
+        or ``"follower.w"`` for a scalar parameter.
     status : Status
         ``optimal`` when the least-squares solve converged with every model
         solve optimal; ``user_limit`` at the evaluation limit; ``solver_error``
@@ -79,7 +110,7 @@ class FollowerFit:
         The least-squares solver's message.
     """
 
-    game: LQGame
+    game: Any
     estimate: dict[str, FloatArray]
     covariance: FloatArray
     entries: list[str]
@@ -101,16 +132,51 @@ class _Observation:
     belief: Any
 
 
-def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[str],
+def fit_follower(game: Any, observations: Sequence[Any], wrt: str | Sequence[str],
                  info: str = "open_loop", initial: dict[str, Any] | None = None, *,
-                 belief: Any = None, max_nfev: int = 100) -> FollowerFit:
+                 belief: Any = None, max_nfev: int = 100, **options: Any) -> FollowerFit:
     r"""Estimate parameters of the follower (or of any part of the game) from observed plays.
+
+    With the observations :math:`y_k` (the observed states
+    :math:`x_1, \dots, x_S` of play k and, when given, its controls) and the
+    model :math:`y_k(\vartheta)`, the realized play of :func:`stackopt.solve`
+    from the observation's ``x0`` on the game with the parameters
+    :math:`\vartheta`, the estimate is
+
+    .. math::
+
+        \hat\vartheta = \arg\min_\vartheta \sum_k
+        \big\| y_k(\vartheta) - y_k \big\|^2 / \sigma_k^2,
+
+    found by trust-region Gauss-Newton steps (``scipy.optimize.least_squares``)
+    whose Jacobian :math:`J = \partial r / \partial \vartheta` of the weighted
+    residuals :math:`r_k = (y_k(\vartheta) - y_k)/\sigma_k` is exact
+    (:func:`stackopt.sensitivity`: the implicit function theorem on the
+    conditions each model play was graded on).  Under independent Gaussian
+    noise :math:`\mathcal N(0, \sigma_k^2)` on the observed entries it is the
+    maximum-likelihood estimate, with the Gauss-Newton covariance
+
+    .. math::
+
+        \operatorname{Cov}\hat\vartheta \approx \hat\sigma^2 (J^\top J)^{-1},
+        \qquad \hat\sigma^2 = 1 \ \text{(every } \sigma_k \text{ given)}, \quad
+        \text{else } \hat\sigma^2 = \|r\|^2 / (N - p)
+
+    (N residuals, p fitted entries, :math:`\sigma_k = 1` where not given).
+    A direction :math:`v` with :math:`\|J v\| \le` :data:`RANK_RTOL`
+    :math:`\cdot \|J\|_2` is not determined by the plays (a parameter that
+    does not enter them, or two that enter only through their product): its
+    entries are named in ``unidentifiable`` and their covariance is NaN.
 
     Parameters
     ----------
-    game : LQGame
+    game : LQGame, ConvexGame or NonlinearGame
         The game; its current values are the starting point (except those
-        in ``initial``).
+        in ``initial``).  A ConvexGame or NonlinearGame is fitted in the
+        parameters its models and dynamics declare (``parameters=`` of
+        :class:`~stackopt.PlayerModel` and of the NonlinearGame), solved by
+        the ``casadi`` backend under open-loop information; see
+        :func:`fit_backend` for feedback.
     observations : sequence
         Each an ``(x0, x)`` pair, ``x`` the observed states of shape (T+1, n)
         (``x[0]`` is not fitted: the play starts from the given ``x0``),
@@ -118,16 +184,16 @@ def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[
         ``u_follower`` (T, m_F; a list with several followers), ``noise``
         (the standard deviation of the observed entries), ``start``,
         ``steps`` and ``belief``.  A play that begins at stage ``start``
-        (default 0) is the play of the remaining game
-        (:meth:`~stackopt.LQGame.remaining`) from ``x0``; with ``steps``
-        only its first ``steps`` steps are observed (``x`` of shape
-        (steps+1, n), the controls (steps, m)), the remaining horizon
-        ``T - start`` when not given; ``belief`` is the model the leader
-        planned this play against (default: the ``belief`` argument), as
-        for a piece of a play with re-planning.
+        (default 0) is the play of the remaining game (``game.remaining``)
+        from ``x0``; with ``steps`` only its first ``steps`` steps are
+        observed (``x`` of shape (steps+1, n), the controls (steps, m)), the
+        remaining horizon ``T - start`` when not given; ``belief`` is the
+        model the leader planned this play against (default: the ``belief``
+        argument), as for a piece of a play with re-planning.
     wrt : str or list of str
-        The parameter names to fit (``stackopt.sensitivity.parameters``),
-        e.g. ``"follower.Q"``; ``"x0"`` is each observation's own.
+        The parameter names to fit (:mod:`stackopt.sensitivity.parameters`),
+        e.g. ``"follower.Q"`` (LQ), ``"follower.w"`` or ``"follower[1].w"``
+        (general); ``"x0"`` is each observation's own and not fitted.
     info : {"open_loop", "feedback"}
         The information structure of the observed plays.
     initial : dict, optional
@@ -137,6 +203,9 @@ def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[
         also its model); otherwise the fixed model the leader planned against.
     max_nfev : int
         The least-squares solver's evaluation limit.
+    **options
+        Passed unchanged to every model solve (:func:`stackopt.solve`), e.g.
+        ``tol``; the backend is :func:`fit_backend`'s.
 
     Returns
     -------
@@ -148,32 +217,60 @@ def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[
     Raises
     ------
     GameError
-        For a game that is not an LQGame, an unknown ``info`` or name (with a
-        "did you mean"), or a malformed observation (naming it and its key).
+        For a game that is not an LQGame, ConvexGame or NonlinearGame, a
+        general game without parameters, feedback on a general game while no
+        differentiator of its feedback results exists, an unknown ``info``
+        or name (with a "did you mean"), or a malformed observation (naming
+        it and its key).
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> import numpy as np
+    >>> import stackopt as so
+    >>> def follower_model(w):
+    ...     return so.PlayerModel(lambda x, uL, uF, t, p: p["w"] * x[0] ** 4 + ca.sumsqr(uF),
+    ...                           parameters={"w": w})
+    >>> leader = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x) + ca.sumsqr(uL))
+    >>> game = so.ConvexGame(1.1 * np.eye(1), [[1.0]], [[0.5]], leader, follower_model(2.0),
+    ...                      horizon=4)
+    >>> x = so.solve(game, x0=[1.0], backend="casadi", tol=1e-10).x
+    >>> guess = game.with_follower(follower_model(1.0))
+    >>> fit = so.fit_follower(guess, [([1.0], x)], "follower.w", tol=1e-10)
+    >>> round(float(fit.estimate["follower.w"]), 6)
+    2.0
     """
-    if not isinstance(game, LQGame):
-        raise GameError(f"fit_follower needs an LQGame, got {type(game).__name__}")
-    if info not in INFOS:
-        raise GameError(f"info must be one of {INFOS}, got {info!r}")
+    backend = fit_backend(game, info)
     obs = _observations(game, observations, belief)
-    known = [n for n in lq_parameters(game, obs[0].x0, belief) if n != "x0"]
+    everything = parameters_of(game, obs[0].x0, belief)
+    known = [n for n in everything if n != "x0"]
+    if not known:
+        raise GameError(f"fit_follower: the {type(game).__name__} has no parameters to fit: "
+                        "declare them with parameters={name: value} on the follower's "
+                        "PlayerModel (or on the game's dynamics)")
     names = check_names(wrt, known)
-    start = {n: v for n, v in lq_parameters(game, obs[0].x0, belief).items() if n in names}
+    start = {n: np.asarray(v, dtype=float) for n, v in everything.items() if n in names}
     if initial is not None:
         if not isinstance(initial, dict):
             raise GameError(f"initial must be a dict of parameter name -> value, got "
                             f"{type(initial).__name__}")
         for name in check_names(list(initial), names, "initial"):
-            start[name] = np.asarray(initial[name], dtype=float).reshape(start[name].shape)
-    layout = _Layout(names, start)
-    model = _Model(game, info, obs, layout)
+            try:
+                start[name] = np.asarray(initial[name], dtype=float).reshape(start[name].shape)
+            except (TypeError, ValueError):
+                raise GameError(f"initial[{name!r}] must be numeric of shape "
+                                f"{start[name].shape}, got {initial[name]!r:.60}") from None
+    symmetric = {n for n in names if isinstance(game, LQGame) and n.rsplit(".", 1)[-1]
+                 in SYMMETRIC and np.ndim(start[n]) == 2}
+    layout = _Layout(names, start, symmetric)
+    model = _Model(game, info, backend, obs, layout, options)
     import scipy.optimize  # here: importing it costs a study that never fits a second
 
     fit = scipy.optimize.least_squares(model.residual, layout.pack(start), jac=model.jacobian,
                                        method="trf", x_scale="jac", max_nfev=max_nfev,
                                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
     estimate = layout.unpack(fit.x)
-    fitted, _, _ = with_values(game, obs[0].x0, belief, estimate)
+    fitted, _, _ = candidate(game, obs[0].x0, belief, estimate)
     J, r = model.jacobian(fit.x), model.residual(fit.x)
     covariance, lost = _covariance(J, r, layout.entries, all(o.noise is not None for o in obs))
     if lost:
@@ -187,11 +284,94 @@ def fit_follower(game: LQGame, observations: Sequence[Any], wrt: str | Sequence[
                        str(fit.message))
 
 
-class _Layout:
-    """The fitted entries as one vector: symmetric matrices by their upper triangle."""
+# --------------------------------------------------------------------------
+# What differs between the game types: the backend, the names, the candidate
+# --------------------------------------------------------------------------
 
-    def __init__(self, names: list[str], values: dict[str, FloatArray]) -> None:
+def fit_backend(game: Any, info: str) -> str:
+    """The backend that solves ``game``'s model plays under ``info`` in a fit.
+
+    ``lq`` for an LQGame; for a ConvexGame or NonlinearGame ``casadi`` under
+    open-loop information and :data:`FEEDBACK_BACKEND` under feedback, once
+    :data:`stackopt.sensitivity.DIFFERENTIATORS` differentiates its results.
+
+    Raises
+    ------
+    GameError
+        For another kind of game, an unknown ``info``, or feedback on a
+        general game while its feedback derivatives are not available (never
+        a fit on derivatives that do not exist).
+    """
+    if info not in INFOS:
+        raise GameError(f"info must be one of {INFOS}, got {info!r}")
+    if isinstance(game, LQGame):
+        return "lq"
+    if not isinstance(game, (ConvexGame, NonlinearGame)):
+        raise GameError(f"fit_follower needs an LQGame, ConvexGame or NonlinearGame, got "
+                        f"{type(game).__name__}")
+    if info == "open_loop":
+        return "casadi"
+    if FEEDBACK_BACKEND in DIFFERENTIATORS and isinstance(game, GAMES[FEEDBACK_BACKEND]):
+        return FEEDBACK_BACKEND
+    raise GameError(f"fit_follower: feedback derivatives of general games are not available: "
+                    f"stackopt.sensitivity differentiates no {FEEDBACK_BACKEND!r} (feedback) "
+                    f"result of a {type(game).__name__} yet (differentiators: "
+                    f"{', '.join(DIFFERENTIATORS)}); fit it under info='open_loop'")
+
+
+def parameters_of(game: Any, x0: Any, belief: Any) -> dict[str, Any]:
+    """Every parameter name of ``game`` solved from ``x0`` under ``belief``, with its value."""
+    if isinstance(game, LQGame):
+        return lq_parameters(game, x0, belief)
+    return general_parameters(game, x0, belief)
+
+
+def candidate(game: Any, x0: Any, belief: Any, values: dict[str, Any]) -> tuple[Any, Any, Any]:
+    """``(game, x0, belief)`` with the named parameters set to ``values`` (validated anew).
+
+    An LQ game through :func:`stackopt.sensitivity.parameters.with_values`; a
+    general one by :meth:`~stackopt.PlayerModel.with_parameters` of its
+    models (and :meth:`~stackopt.NonlinearGame.with_parameters` of its
+    dynamics), with the names' meaning of :func:`stackopt.sensitivity`:
+    without a belief of its own ``"follower.<name>"`` moves the truth and the
+    leader's model together, and a ``"belief.<name>"`` makes the leader's
+    model its own (the follower's model with that parameter moved).
+    """
+    if isinstance(game, LQGame):
+        return with_values(game, x0, belief, values)
+    check_names(list(values), list(general_parameters(game, x0, belief)), "parameters")
+    k = game.n_followers if game.has_follower_sequence else None
+
+    def moved(model: Any, who: str) -> Any:
+        new = {name.split(".", 1)[1]: value for name, value in values.items()
+               if name.split(".", 1)[0] == who}
+        return model.with_parameters(**new) if new else model
+
+    truths = [moved(f, role("follower", j, k)) for j, f in enumerate(game.followers)]
+    models: list[Any] = []
+    for j, model in enumerate(game.check_beliefs(belief)):
+        who = role("belief", j, k)
+        mine = belief_given(game, belief, j) or any(n.startswith(who + ".") for n in values)
+        models.append(moved(model, who) if mine else None)
+    dynamics = {name.split(".", 1)[1]: value for name, value in values.items()
+                if name.startswith("dynamics.")}
+    if dynamics:
+        game = game.with_parameters(**dynamics)
+    new_game = dataclasses.replace(game, leader=moved(game.leader, "leader"),
+                                   follower=truths[0] if k is None else truths)
+    x0 = values.get("x0", x0)
+    if k is None:
+        return new_game, x0, models[0]
+    return new_game, x0, None if all(m is None for m in models) else models
+
+
+class _Layout:
+    """The fitted entries as one vector: the ``symmetric`` matrices by their upper triangle."""
+
+    def __init__(self, names: list[str], values: dict[str, FloatArray],
+                 symmetric: set[str]) -> None:
         self.names, self.shapes = names, {n: np.shape(values[n]) for n in names}
+        self.symmetric_names = symmetric
         self.entries: list[str] = []
         self.index: dict[str, list[tuple[int, ...]]] = {}
         for name in names:
@@ -199,11 +379,10 @@ class _Layout:
             cells = [i for i in np.ndindex(*shape)
                      if not (self.symmetric(name) and i[0] > i[1])]
             self.index[name] = cells
-            self.entries += [f"{name}[{','.join(map(str, i))}]" for i in cells]
+            self.entries += [f"{name}[{','.join(map(str, i))}]" if i else name for i in cells]
 
     def symmetric(self, name: str) -> bool:
-        return "." in name and name.rsplit(".", 1)[1] in SYMMETRIC and \
-            len(self.shapes[name]) == 2
+        return name in self.symmetric_names
 
     def pack(self, values: dict[str, FloatArray]) -> FloatArray:
         return np.array([values[n][i] for n in self.names for i in self.index[n]], dtype=float)
@@ -239,9 +418,10 @@ class _Model:
     Each observation carries the leader's model it was planned against.
     """
 
-    def __init__(self, game: LQGame, info: str, obs: list[_Observation],
-                 layout: _Layout) -> None:
+    def __init__(self, game: Any, info: str, backend: str, obs: list[_Observation],
+                 layout: _Layout, options: dict[str, Any]) -> None:
         self.game, self.info, self.obs, self.layout = game, info, obs, layout
+        self.backend, self.options = backend, options
         self.point: FloatArray | None = None
         self.results: list[Any] | None = None
         self.all_optimal = True
@@ -256,10 +436,11 @@ class _Model:
             results = []
             for o in self.obs:
                 played = self.game.remaining(o.start) if o.start else self.game
-                g, x0, b = with_values(played, o.x0, o.belief, values)
+                g, x0, b = candidate(played, o.x0, o.belief, values)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", StackoptWarning)
-                    results.append(solve(g, x0, self.info, backend="lq", belief=b))
+                    results.append(solve(g, x0, self.info, backend=self.backend, belief=b,
+                                         **self.options))
         except GameError:
             results = None
         if results is not None and not all(r.status is Status.OPTIMAL for r in results):
@@ -326,7 +507,7 @@ def _covariance(J: FloatArray, r: FloatArray, entries: list[str], noise_given: b
     return cov, lost
 
 
-def _observations(game: LQGame, observations: Any, belief: Any) -> list[_Observation]:
+def _observations(game: Any, observations: Any, belief: Any) -> list[_Observation]:
     """The observations checked against the game's sizes, one-line errors naming each."""
     if not isinstance(observations, (list, tuple)) or not observations:
         raise GameError(f"observations must be a non-empty sequence of (x0, x) pairs or dicts, "
@@ -357,11 +538,11 @@ def _observations(game: LQGame, observations: Any, belief: Any) -> list[_Observa
         if data.get("u_follower") is not None:
             given = _listed(data["u_follower"]) if game.has_follower_sequence \
                 else [data["u_follower"]]
-            if len(given) != len(game.B_followers):
+            if len(given) != game.n_followers:
                 raise GameError(f"{where}['u_follower'] has {len(given)} entries, expected "
-                                f"one per follower ({len(game.B_followers)})")
-            uF = [_array(u, f"{where}['u_follower']", (S, B.shape[1]), f"({rows}, m_F)")
-                  for u, B in zip(given, game.B_followers)]
+                                f"one per follower ({game.n_followers})")
+            uF = [_array(u, f"{where}['u_follower']", (S, m), f"({rows}, m_F)")
+                  for u, m in zip(given, game.m_followers)]
         noise = data.get("noise")
         if noise is not None and not (isinstance(noise, (int, float, np.floating))
                                       and np.isfinite(noise) and noise > 0):

@@ -2,9 +2,13 @@ r"""Continuous intention estimation: the follower's parameters refitted at each 
 
 The MMAE (:mod:`stackopt.estimation`) chooses among a few fixed follower
 models.  :class:`~stackopt.online.ContinuousEstimator` estimates named parameters of the
-follower's cost instead (``"follower.Q"``, ``"follower.R"``, ``"follower.q"``,
-...), by :func:`stackopt.fit_follower` on the play observed so far, and the
-leader plans against the estimate: the estimate is the leader's belief.
+follower instead, by :func:`stackopt.fit_follower` on the play observed so
+far, and the leader plans against the estimate: the estimate is the leader's
+belief.  On an :class:`~stackopt.LQGame` the parameters are the fields of the
+follower's cost (``"follower.Q"``, ``"follower.R"``, ``"follower.q"``, ...);
+on a :class:`~stackopt.ConvexGame` or :class:`~stackopt.NonlinearGame` those
+the follower's :class:`~stackopt.PlayerModel` declares
+(``parameters={name: value}``: ``"follower.<name>"``).
 
 With re-planning at :math:`t_0 = 0 < t_1 < \dots < t_K < T`, segment k of the
 play starts at :math:`x_{t_k}`, where the leader announced its strategy on
@@ -53,12 +57,19 @@ which one noise level per observation cannot weigh).
 The estimator never sees the true follower: the game it fits is the played
 game with the follower replaced by its current estimate.
 
+On a general game the same holds with the follower's best response to
+the announced plan (open loop) given by its KKT conditions instead of the
+LQ optimality conditions: the seen steps are the first steps of the
+response of the model :math:`\vartheta` to the plan the leader computed
+against :math:`\hat\theta_k`, solved and differentiated by the ``casadi``
+backend.
+
 The fit is that of :func:`~stackopt.fit_follower`, so the estimator works for
-the games it fits: an :class:`~stackopt.LQGame` with one follower.  The
-ConvexGame and NonlinearGame are refused: their fit needs
-``fit_follower`` to solve and differentiate them (the casadi and ilq
-differentiators of :mod:`stackopt.sensitivity` and a model solve by those
-backends).
+the games it fits, with one follower: an :class:`~stackopt.LQGame` (open loop
+and feedback), a ConvexGame or NonlinearGame under open-loop information,
+and under feedback once :mod:`stackopt.sensitivity` differentiates their
+feedback results (:func:`stackopt.inverse.fit_backend`; until then
+:meth:`~stackopt.ContinuousEstimator.start` refuses with a GameError).
 """
 
 from __future__ import annotations
@@ -72,39 +83,59 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .exceptions import GameError, StackoptWarning
+from .games.convex import ConvexGame
 from .games.lqgame import LQGame
+from .games.nonlinear import NonlinearGame
+from .games.player import PlayerModel
 from .games.quadratic import QuadraticCost
-from .inverse import FollowerFit, fit_follower
+from .inverse import FollowerFit, fit_backend, fit_follower
 from .result import Status
 from .sensitivity.parameters import COST_FIELDS, check_names
-from .solving import INFOS
 
 FloatArray = NDArray[np.float64]
 
-#: The names the estimator fits: the fields of the follower's cost.
+#: The names the estimator fits on an LQGame: the fields of the follower's cost.
 FOLLOWER_NAMES = tuple(f"follower.{f}" for f in COST_FIELDS)
 
 
 class ContinuousEstimator:
-    r"""The follower's cost parameters, refitted on the play so far at every re-plan.
+    r"""The follower's parameters, refitted on the play so far at every re-plan.
 
     A policy of :func:`stackopt.simulate_periodic`: at each update the leader
     plans against the current estimate
     (:meth:`~stackopt.ContinuousEstimator.next_belief`); after each
     segment the estimator observes the segment's states (and, without
-    noise, the leader's controls) and refits at the next update, warm-started
-    from the previous estimate (see the module docstring for the
-    estimate and what a segment tells under each information structure).
+    noise, the leader's controls) and refits at the next update,
+    warm-started from the previous estimate:
+
+    .. math::
+
+        \hat\theta_{k+1} = \arg\min_\vartheta \sum_{j \le k}
+        \sum_{t = t_j + 1}^{t_{j+1}} \big\| x_t(\vartheta; x_{t_j}, \hat\theta_j)
+        - x_t \big\|^2 / \sigma^2,
+
+    with :math:`x_t(\vartheta; x_{t_j}, \hat\theta_j)` the realized play of the
+    remaining game from :math:`x_{t_j}` when the leader plans against
+    :math:`\hat\theta_j` and the follower is :math:`\vartheta`
+    (:func:`~stackopt.fit_follower`, started at :math:`\hat\theta_k`; see the
+    module docstring for what a segment tells under each information
+    structure).
 
     Parameters
     ----------
-    model : QuadraticCost
+    model : QuadraticCost or PlayerModel
         The leader's initial model of the follower: the belief of the first
         segment, the starting point of the first fit, and the values of the
-        fields not in ``wrt``.
+        parameters not in ``wrt``.  A QuadraticCost for an
+        :class:`~stackopt.LQGame`; a PlayerModel with ``parameters=`` for a
+        ConvexGame or NonlinearGame (its functions and constraints are the
+        leader's structural model of the follower, its parameter values the
+        estimate).
     wrt : str or sequence of str
-        The fitted fields, names of :data:`~stackopt.online.FOLLOWER_NAMES` (e.g.
-        ``"follower.R"`` or ``["follower.Q", "follower.q"]``).
+        The fitted parameters: for a QuadraticCost names of
+        :data:`~stackopt.online.FOLLOWER_NAMES` (e.g. ``"follower.R"`` or
+        ``["follower.Q", "follower.q"]``); for a PlayerModel
+        ``"follower.<name>"`` for names of its ``parameters``.
     noise : float, optional
         The standard deviation :math:`\sigma` of the observed states (the
         fits are then maximum-likelihood, the covariances absolute); None
@@ -112,10 +143,15 @@ class ContinuousEstimator:
         residual variance.
     max_nfev : int
         The evaluation limit of each fit (:func:`~stackopt.fit_follower`).
+    **options
+        Passed unchanged to the model solves of each fit (``fit_follower``'s
+        ``**options``, e.g. ``tol`` of the casadi backend); give the play's
+        solves (``simulate_periodic``'s options) the same accuracy, or the
+        fit sees the gap between the two as noise.
 
     Attributes
     ----------
-    estimates : list of QuadraticCost
+    estimates : list of QuadraticCost or PlayerModel
         The belief of every update of the last simulation, in order.
     fits : list of FollowerFit
         The fit of every update after the first.  A fit that fails
@@ -130,9 +166,9 @@ class ContinuousEstimator:
     Raises
     ------
     GameError
-        If ``model`` is not a QuadraticCost, ``wrt`` names no follower
-        field, ``noise`` is not a positive number or ``max_nfev`` not a
-        positive integer.
+        If ``model`` is not a QuadraticCost or a PlayerModel with
+        parameters, ``wrt`` names none of its parameters, ``noise`` is not a
+        positive number or ``max_nfev`` not a positive integer.
 
     Examples
     --------
@@ -146,13 +182,21 @@ class ContinuousEstimator:
     1.0
     """
 
-    def __init__(self, model: QuadraticCost, wrt: str | Sequence[str], *,
-                 noise: float | None = None, max_nfev: int = 50) -> None:
-        if not isinstance(model, QuadraticCost):
+    def __init__(self, model: QuadraticCost | PlayerModel, wrt: str | Sequence[str], *,
+                 noise: float | None = None, max_nfev: int = 50, **options: Any) -> None:
+        if isinstance(model, QuadraticCost):
+            known: Sequence[str] = FOLLOWER_NAMES
+        elif isinstance(model, PlayerModel):
+            known = [f"follower.{name}" for name in model.parameters or {}]
+            if not known:
+                raise GameError("model (the leader's initial model of the follower) is a "
+                                "PlayerModel without parameters: declare the estimated ones "
+                                "with parameters={name: value}")
+        else:
             raise GameError(f"model (the leader's initial model of the follower) must be a "
-                            f"QuadraticCost, got {type(model).__name__}")
+                            f"QuadraticCost or a PlayerModel, got {type(model).__name__}")
         self.model = model
-        self.wrt = check_names(wrt, FOLLOWER_NAMES)
+        self.wrt = check_names(wrt, known)
         if noise is not None and not (isinstance(noise, (int, float, np.floating))
                                       and not isinstance(noise, bool)
                                       and np.isfinite(noise) and noise > 0):
@@ -164,7 +208,8 @@ class ContinuousEstimator:
             raise GameError(f"max_nfev (each fit's evaluation limit) must be a positive "
                             f"integer, got {max_nfev!r}")
         self.max_nfev = int(max_nfev)
-        self._game: LQGame | None = None
+        self.options = dict(options)
+        self._game: Any = None
         self._info = "open_loop"
         self.reset()
 
@@ -172,7 +217,7 @@ class ContinuousEstimator:
         """Forget the play: back to the initial model, no observation."""
         self._current = self.model
         self._stale = False
-        self.estimates: list[QuadraticCost] = []
+        self.estimates: list[Any] = []
         self.fits: list[FollowerFit] = []
         self.pieces: list[dict[str, Any]] = []
 
@@ -181,30 +226,35 @@ class ContinuousEstimator:
 
         Parameters
         ----------
-        game : LQGame
-            The played game; its TRUE follower is dropped here, never read.
+        game : LQGame, ConvexGame or NonlinearGame
+            The played game, with one follower; its TRUE follower is dropped
+            here, never read.
         info : {"open_loop", "feedback"}
 
         Raises
         ------
         GameError
-            For a game :func:`~stackopt.fit_follower` does not fit (not an
-            LQGame, or several followers), a model that does not fit the
-            game, or an unknown ``info``.
+            For a game :func:`~stackopt.fit_follower` does not fit (another
+            kind, several followers, or feedback on a general game without a
+            differentiator of its feedback results), a model of the other
+            kind (a QuadraticCost for a general game, a PlayerModel for an
+            LQGame) or that does not fit the game, or an unknown ``info``.
         """
-        if not isinstance(game, LQGame):
-            raise GameError(f"ContinuousEstimator needs an LQGame, got {type(game).__name__}: "
-                            "it refits through stackopt.fit_follower, which solves and "
-                            "differentiates LQ games only so far (a ConvexGame or "
-                            "NonlinearGame needs the casadi/ilq differentiators of "
-                            "stackopt.sensitivity in fit_follower)")
+        if not isinstance(game, (LQGame, ConvexGame, NonlinearGame)):
+            raise GameError(f"ContinuousEstimator needs an LQGame, ConvexGame or "
+                            f"NonlinearGame, got {type(game).__name__}")
         if game.has_follower_sequence:
             raise GameError("ContinuousEstimator estimates one follower; the game has a "
                             f"sequence of {game.n_followers}")
-        if info not in INFOS:
-            raise GameError(f"info must be one of {INFOS}, got {info!r}")
+        fit_backend(game, info)  # refuses what a fit would refuse, before the play starts
+        lq = isinstance(game, LQGame)
+        if lq != isinstance(self.model, QuadraticCost):
+            want = "QuadraticCost" if lq else "PlayerModel with parameters"
+            raise GameError(f"model (the leader's initial model of the follower) must be a "
+                            f"{want} for a {type(game).__name__}, got "
+                            f"{type(self.model).__name__}")
         try:
-            self._game = dataclasses.replace(game, follower=self.model)
+            self._game = dataclasses.replace(game, follower=self.model)  # type: ignore[arg-type]
         except GameError as exc:
             raise GameError(f"model (the leader's initial model of the follower) does not "
                             f"fit the game: {exc}") from None
@@ -212,16 +262,16 @@ class ContinuousEstimator:
         self.reset()
 
     @property
-    def current(self) -> QuadraticCost:
+    def current(self) -> Any:
         """The current estimate (the initial model before any fit)."""
         return self._current
 
-    def next_belief(self) -> QuadraticCost:
+    def next_belief(self) -> Any:
         """The belief of the next update: refit on the pieces observed since the last one.
 
         Returns
         -------
-        QuadraticCost
+        QuadraticCost or PlayerModel
             The estimate, also appended to ``estimates``.
         """
         if self._stale:
@@ -229,8 +279,7 @@ class ContinuousEstimator:
         self.estimates.append(self._current)
         return self._current
 
-    def observe(self, start: int, x: FloatArray, u_leader: FloatArray,
-                belief: QuadraticCost) -> None:
+    def observe(self, start: int, x: FloatArray, u_leader: FloatArray, belief: Any) -> None:
         r"""Record one segment of the play.
 
         Parameters
@@ -242,7 +291,7 @@ class ContinuousEstimator:
             is where the leader re-planned from.
         u_leader : ndarray, shape (steps, m_L)
             The leader's controls of the segment.
-        belief : QuadraticCost
+        belief : QuadraticCost or PlayerModel
             The model the leader planned the segment against.
         """
         if self._game is None:
@@ -265,7 +314,7 @@ class ContinuousEstimator:
             # an unidentified direction early in the play is expected; the fit records it
             warnings.simplefilter("ignore", StackoptWarning)
             fit = fit_follower(game, self.pieces, self.wrt, self._info,
-                               max_nfev=self.max_nfev)
+                               max_nfev=self.max_nfev, **self.options)
         self.fits.append(fit)
         if fit.status in (Status.OPTIMAL, Status.USER_LIMIT):
             self._current = fit.game.follower
@@ -273,8 +322,12 @@ class ContinuousEstimator:
 
     def settings(self) -> dict[str, Any]:
         """JSON-safe settings (for a study's problem.json)."""
-        return {"estimator": "continuous", "wrt": list(self.wrt), "noise": self.noise,
-                "max_nfev": self.max_nfev}
+        out: dict[str, Any] = {"estimator": "continuous", "wrt": list(self.wrt),
+                               "noise": self.noise, "max_nfev": self.max_nfev}
+        if self.options:
+            out["options"] = {key: list(v) if isinstance(v, tuple) else v
+                              for key, v in self.options.items()}
+        return out
 
 
 __all__ = ["FOLLOWER_NAMES", "ContinuousEstimator"]

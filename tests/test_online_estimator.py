@@ -169,7 +169,8 @@ def test_bad_input_names_the_argument():
     with pytest.raises(so.GameError, match="model .* does not fit the game"):
         so.simulate_periodic(game, x0, "open_loop", 2, est)
     convex = game.to_convex()
-    with pytest.raises(so.GameError, match="needs an LQGame, got ConvexGame.*fit_follower"):
+    with pytest.raises(so.GameError, match="model .* must be a PlayerModel with parameters for "
+                                           "a ConvexGame, got QuadraticCost"):
         so.simulate_periodic(convex, x0, "open_loop", 2, so.ContinuousEstimator(model,
                                                                                 "follower.R"))
     plain = so.QuadraticCost(model.Q, model.R)
@@ -267,3 +268,97 @@ def test_reproduce_continuous_bad_input_exits_2(tmp_path: Path, argv, message, c
     assert main(["reproduce", "--out", str(tmp_path / "o"), *argv]) == 2
     assert capsys.readouterr().err == f"stackopt reproduce: error: {message}\n"
     assert not (tmp_path / "o").exists()
+
+
+# --------------------------------------------------------------------------
+# General games: the follower's parameters= of a NonlinearGame
+# --------------------------------------------------------------------------
+
+#: The nonlinear game's solves (the play's and the fits' model plays): IPOPT's tolerance well
+#: below the recovery target, the same for both so that the fits see no solver gap.
+GENERAL = {"backend": "casadi", "tol": 1e-10}
+
+
+def pendulum_game(model):
+    """A damped pendulum pushed by both players; the follower tracks an angle (w, goal)."""
+    ca = pytest.importorskip("casadi")
+
+    def dynamics(x, uL, uF, t):
+        return ca.vertcat(x[0] + 0.2 * x[1],
+                          x[1] + 0.2 * (-1.5 * ca.sin(x[0]) - 0.1 * x[1] + uL[0] + uF[0]))
+
+    leader = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x) + ca.sumsqr(uL),
+                            lambda x: 2 * ca.sumsqr(x))
+    return so.NonlinearGame(dynamics, 2, 1, 1, leader, model, horizon=8)
+
+
+def tracker(w, goal):
+    ca = pytest.importorskip("casadi")
+    return so.PlayerModel(
+        lambda x, uL, uF, t, p: p["w"] * (x[0] - p["goal"]) ** 2 + ca.sumsqr(uF),
+        lambda x, p: p["w"] * (x[0] - p["goal"]) ** 2, parameters={"w": w, "goal": goal})
+
+
+@pytest.mark.casadi
+def test_estimate_converges_to_the_truth_on_a_nonlinear_game():
+    """Open loop, re-planning every 3 steps: the refits find the TRUE (w, goal) to 1e-6."""
+    game = pendulum_game(tracker(3.0, 0.4))
+    x0 = np.array([0.8, -0.3])
+    est = so.ContinuousEstimator(tracker(2.0, 0.2), ["follower.w", "follower.goal"],
+                                 tol=GENERAL["tol"])
+    sim = so.simulate_periodic(game, x0, "open_loop", 3, est, **GENERAL)
+    assert sim.status is so.Status.OPTIMAL
+    assert len(est.fits) == len(sim.update_times) - 1 == 2
+    assert all(f.status is so.Status.OPTIMAL and not f.unidentifiable for f in est.fits)
+    tol = ONLINE["recovery"]
+    for estimate in est.estimates[1:]:  # each refit, the first after 3 steps already
+        assert isinstance(estimate, so.PlayerModel)
+        assert abs(float(estimate.parameters["w"]) - 3.0) <= tol * 3.0
+        assert abs(float(estimate.parameters["goal"]) - 0.4) <= tol
+    # with the truth known at the last update, the play from there is the oracle's
+    t = int(sim.update_times[-1])
+    oracle = so.solve(game.remaining(t), sim.x[t], **GENERAL)
+    np.testing.assert_allclose(sim.x[t:], oracle.x, atol=1e-6)
+    assert est.settings()["options"] == {"tol": GENERAL["tol"]}
+
+
+@pytest.mark.casadi
+def test_estimate_converges_under_feedback_on_a_nonlinear_game():
+    """Feedback (backend ilq), re-planning every 3 steps: the TRUE (w, goal) to 1e-6."""
+    from stackopt.sensitivity import DIFFERENTIATORS
+
+    if "ilq" not in DIFFERENTIATORS:
+        pytest.skip("no differentiator of the ilq backend's feedback results yet")
+    game = pendulum_game(tracker(3.0, 0.4))
+    est = so.ContinuousEstimator(tracker(2.0, 0.2), ["follower.w", "follower.goal"])
+    sim = so.simulate_periodic(game, np.array([0.8, -0.3]), "feedback", 3, est, backend="ilq")
+    assert sim.status is so.Status.OPTIMAL
+    assert all(f.status is so.Status.OPTIMAL and not f.unidentifiable for f in est.fits)
+    tol = ONLINE["recovery"]
+    last = est.estimates[-1]
+    assert abs(float(last.parameters["w"]) - 3.0) <= tol * 3.0
+    assert abs(float(last.parameters["goal"]) - 0.4) <= tol
+
+
+@pytest.mark.casadi
+def test_general_games_bad_input_names_the_argument(monkeypatch):
+    ca = pytest.importorskip("casadi")
+    from stackopt.sensitivity import DIFFERENTIATORS
+
+    game = pendulum_game(tracker(3.0, 0.4))
+    x0 = np.array([0.8, -0.3])
+    plain = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(uF))
+    with pytest.raises(so.GameError, match="model .* is a PlayerModel without parameters"):
+        so.ContinuousEstimator(plain, "follower.w")
+    with pytest.raises(so.GameError, match="did you mean 'follower.goal'"):
+        so.ContinuousEstimator(tracker(2.0, 0.2), "follower.gaol")
+    lq, _ = random_game(9, 2, 4, 1.0)
+    with pytest.raises(so.GameError, match="must be a QuadraticCost for a LQGame, got "
+                                           "PlayerModel"):
+        so.simulate_periodic(lq, np.ones(2), "open_loop", 2,
+                             so.ContinuousEstimator(tracker(2.0, 0.2), "follower.w"))
+    monkeypatch.delitem(DIFFERENTIATORS, "ilq", raising=False)
+    with pytest.raises(so.GameError, match="feedback derivatives of general games are not "
+                                           "available"):
+        so.simulate_periodic(game, x0, "feedback", 3,
+                             so.ContinuousEstimator(tracker(2.0, 0.2), "follower.w"))
