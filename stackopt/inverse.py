@@ -6,10 +6,10 @@ plays by (weighted) least squares, with the exact derivatives of
 ``scipy.optimize.least_squares``.  One code path for every game that
 :func:`stackopt.sensitivity` differentiates; what differs between the game
 types is only how a candidate game is built from parameter values and which
-backend solves it (:func:`fit_backend`):
+backend solves it (:func:`~stackopt.inverse.fit_backend`):
 
 * an :class:`~stackopt.LQGame` (names of
-  :func:`stackopt.sensitivity.parameters.lq_parameters`: ``"follower.Q"``,
+  ``stackopt.sensitivity.parameters.lq_parameters``: ``"follower.Q"``,
   ``"A"``, ...), solved by the ``lq`` backend, open loop and feedback;
 * a :class:`~stackopt.ConvexGame` or :class:`~stackopt.NonlinearGame` (the
   ``parameters=`` its models and dynamics declare: ``"follower.<name>"``,
@@ -17,7 +17,7 @@ backend solves it (:func:`fit_backend`):
   ``"belief.<name>"``), rebuilt with
   :meth:`~stackopt.PlayerModel.with_parameters` and solved by ``casadi``
   under open-loop information; under feedback by the backend whose results
-  :data:`stackopt.sensitivity.DIFFERENTIATORS` differentiates (``ilq``), and
+  ``stackopt.sensitivity.DIFFERENTIATORS`` differentiates (``ilq``), and
   refused while there is none.
 
 The model of an observation: the realized play of :func:`stackopt.solve`
@@ -163,7 +163,7 @@ def fit_follower(game: Any, observations: Sequence[Any], wrt: str | Sequence[str
         \text{else } \hat\sigma^2 = \|r\|^2 / (N - p)
 
     (N residuals, p fitted entries, :math:`\sigma_k = 1` where not given).
-    A direction :math:`v` with :math:`\|J v\| \le` :data:`RANK_RTOL`
+    A direction :math:`v` with :math:`\|J v\| \le` :data:`~stackopt.inverse.RANK_RTOL`
     :math:`\cdot \|J\|_2` is not determined by the plays (a parameter that
     does not enter them, or two that enter only through their product): its
     entries are named in ``unidentifiable`` and their covariance is NaN.
@@ -176,7 +176,7 @@ def fit_follower(game: Any, observations: Sequence[Any], wrt: str | Sequence[str
         parameters its models and dynamics declare (``parameters=`` of
         :class:`~stackopt.PlayerModel` and of the NonlinearGame), solved by
         the ``casadi`` backend under open-loop information; see
-        :func:`fit_backend` for feedback.
+        :func:`~stackopt.inverse.fit_backend` for feedback.
     observations : sequence
         Each an ``(x0, x)`` pair, ``x`` the observed states of shape (T+1, n)
         (``x[0]`` is not fitted: the play starts from the given ``x0``),
@@ -191,7 +191,7 @@ def fit_follower(game: Any, observations: Sequence[Any], wrt: str | Sequence[str
         model the leader planned this play against (default: the ``belief``
         argument), as for a piece of a play with re-planning.
     wrt : str or list of str
-        The parameter names to fit (:mod:`stackopt.sensitivity.parameters`),
+        The parameter names to fit (``stackopt.sensitivity.parameters``),
         e.g. ``"follower.Q"`` (LQ), ``"follower.w"`` or ``"follower[1].w"``
         (general); ``"x0"`` is each observation's own and not fitted.
     info : {"open_loop", "feedback"}
@@ -205,7 +205,7 @@ def fit_follower(game: Any, observations: Sequence[Any], wrt: str | Sequence[str
         The least-squares solver's evaluation limit.
     **options
         Passed unchanged to every model solve (:func:`stackopt.solve`), e.g.
-        ``tol``; the backend is :func:`fit_backend`'s.
+        ``tol``; the backend is :func:`~stackopt.inverse.fit_backend`'s.
 
     Returns
     -------
@@ -223,22 +223,29 @@ def fit_follower(game: Any, observations: Sequence[Any], wrt: str | Sequence[str
         or name (with a "did you mean"), or a malformed observation (naming
         it and its key).
 
+    Notes
+    -----
+    The fit is local, as any Gauss-Newton method: from a start far from the
+    truth it can end in another local minimum of the residual (``optimal``
+    then means converged there; ``residual`` shows the misfit).  A start in
+    the region where the follower's problem is convex keeps the model solves
+    meaningful.
+
     Examples
     --------
-    >>> import casadi as ca
-    >>> import numpy as np
+    The follower's control weight from one noiseless play (a ConvexGame or
+    NonlinearGame is fitted the same way in the names of its ``parameters=``;
+    see the user guide's page on sensitivity):
+
     >>> import stackopt as so
-    >>> def follower_model(w):
-    ...     return so.PlayerModel(lambda x, uL, uF, t, p: p["w"] * x[0] ** 4 + ca.sumsqr(uF),
-    ...                           parameters={"w": w})
-    >>> leader = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x) + ca.sumsqr(uL))
-    >>> game = so.ConvexGame(1.1 * np.eye(1), [[1.0]], [[0.5]], leader, follower_model(2.0),
-    ...                      horizon=4)
-    >>> x = so.solve(game, x0=[1.0], backend="casadi", tol=1e-10).x
-    >>> guess = game.with_follower(follower_model(1.0))
-    >>> fit = so.fit_follower(guess, [([1.0], x)], "follower.w", tol=1e-10)
-    >>> round(float(fit.estimate["follower.w"]), 6)
-    2.0
+    >>> game = so.LQGame(A=1.2, B_leader=1.0, B_follower=0.5,
+    ...                  leader=so.QuadraticCost(1, 1), follower=so.QuadraticCost(2, 1),
+    ...                  horizon=6)
+    >>> x = so.solve(game, x0=1.0).x
+    >>> guess = so.LQGame(1.2, 1.0, 0.5, so.QuadraticCost(1, 1), so.QuadraticCost(2, 3), 6)
+    >>> fit = so.fit_follower(guess, [(1.0, x)], "follower.R")
+    >>> round(float(fit.estimate["follower.R"][0, 0]), 6), fit.status.value
+    (1.0, 'optimal')
     """
     backend = fit_backend(game, info)
     obs = _observations(game, observations, belief)
@@ -292,8 +299,18 @@ def fit_backend(game: Any, info: str) -> str:
     """The backend that solves ``game``'s model plays under ``info`` in a fit.
 
     ``lq`` for an LQGame; for a ConvexGame or NonlinearGame ``casadi`` under
-    open-loop information and :data:`FEEDBACK_BACKEND` under feedback, once
-    :data:`stackopt.sensitivity.DIFFERENTIATORS` differentiates its results.
+    open-loop information and :data:`~stackopt.inverse.FEEDBACK_BACKEND` under feedback, once
+    ``stackopt.sensitivity.DIFFERENTIATORS`` differentiates its results.
+
+    Parameters
+    ----------
+    game : LQGame, ConvexGame or NonlinearGame
+    info : {"open_loop", "feedback"}
+
+    Returns
+    -------
+    str
+        The backend's registry name.
 
     Raises
     ------
@@ -311,7 +328,7 @@ def fit_backend(game: Any, info: str) -> str:
                         f"{type(game).__name__}")
     if info == "open_loop":
         return "casadi"
-    if FEEDBACK_BACKEND in DIFFERENTIATORS and isinstance(game, GAMES[FEEDBACK_BACKEND]):
+    if FEEDBACK_BACKEND in DIFFERENTIATORS and isinstance(game, GAMES.get(FEEDBACK_BACKEND, ())):
         return FEEDBACK_BACKEND
     raise GameError(f"fit_follower: feedback derivatives of general games are not available: "
                     f"stackopt.sensitivity differentiates no {FEEDBACK_BACKEND!r} (feedback) "
@@ -329,7 +346,7 @@ def parameters_of(game: Any, x0: Any, belief: Any) -> dict[str, Any]:
 def candidate(game: Any, x0: Any, belief: Any, values: dict[str, Any]) -> tuple[Any, Any, Any]:
     """``(game, x0, belief)`` with the named parameters set to ``values`` (validated anew).
 
-    An LQ game through :func:`stackopt.sensitivity.parameters.with_values`; a
+    An LQ game through ``stackopt.sensitivity.parameters.with_values``; a
     general one by :meth:`~stackopt.PlayerModel.with_parameters` of its
     models (and :meth:`~stackopt.NonlinearGame.with_parameters` of its
     dynamics), with the names' meaning of :func:`stackopt.sensitivity`:
@@ -579,4 +596,5 @@ def _array(value: Any, name: str, shape: tuple[int, ...], what: str) -> FloatArr
     return a
 
 
-__all__ = ["FollowerFit", "fit_follower"]
+__all__ = ["FEEDBACK_BACKEND", "RANK_RTOL", "REFUSED", "FollowerFit", "fit_backend",
+           "fit_follower"]

@@ -656,8 +656,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         update; an :class:`~stackopt.estimation.MMAE`: it is reset to its
         prior and drives the belief (its ``history`` then holds this run);
         ``"adaptive"``: a new MMAE over ``models``; a
-        :class:`~stackopt.online.ContinuousEstimator` (an LQGame with one
-        follower): it is started on the game and its estimate, refitted on
+        :class:`~stackopt.online.ContinuousEstimator` (one follower; an LQGame,
+        or a ConvexGame or NonlinearGame with the follower's ``parameters=``):
+        it is started on the game and its estimate, refitted on
         the play so far at every update, is the belief (``belief_names``
         ``"estimate"``; its ``estimates`` and ``fits`` then hold this run).
         Default None.  With a
@@ -702,8 +703,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         ``policy="adaptive"`` lacks ``models``, an estimator is used with a
         general game under open-loop information and no installed backend
         gives the follower's open-loop response on it, a
-        ContinuousEstimator is used on a game it cannot fit (not an LQGame
-        with one follower), or a segment solve rejects its arguments.  With
+        ContinuousEstimator is used on a game it cannot fit
+        (:meth:`~stackopt.ContinuousEstimator.start`), or a segment solve
+        rejects its arguments.  With
         k followers: ``policy`` is an MMAE that
         is not a JointMMAE over k followers (or a JointMMAE on a
         single-follower game), or ``models`` is not one mapping per follower.

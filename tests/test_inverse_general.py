@@ -137,6 +137,7 @@ def test_two_followers_on_a_convex_game():
 # Noisy play: within the reported covariance
 # --------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_noisy_fits_lie_within_their_covariance():
     r"""Over 20 noisy plays the summed Mahalanobis distances are chi-square(20 p).
 
