@@ -105,7 +105,9 @@ class FollowerFit:
         The weighted residuals at the estimate.
     unidentifiable : list of str
         Entries with a share in a direction the plays do not determine
-        (a singular information matrix by SVD), each named once.
+        (a singular information matrix by SVD), each named once.  Along
+        such a direction the estimate is arbitrary (the trust-region steps
+        may move it anywhere the play does not see).
     message : str
         The least-squares solver's message.
     """

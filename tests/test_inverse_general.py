@@ -197,6 +197,31 @@ def test_two_parameters_seen_only_as_their_product_are_reported():
     assert abs(product - 3.0) <= ONLINE["recovery"] * 3.0
 
 
+def test_a_general_matrix_parameter_is_fitted_entry_by_entry():
+    """A matrix named Q of a general model is not an LQ weight: no symmetric convention.
+
+    In :math:`x^\top W x` the plays see :math:`W + W^\top` only, so the
+    antisymmetric direction (W[0,1] against W[1,0]) is the one reported.
+    """
+    def model(W: Any) -> so.PlayerModel:
+        return so.PlayerModel(lambda x, uL, uF, t, p: ca.bilin(p["Q"], x, x) + uF[0] ** 2,
+                              parameters={"Q": W})
+
+    W = np.array([[2.0, 0.4], [0.4, 1.0]])
+    x = play(convex_game(model(W), horizon=3), X0).x
+    start = np.array([[1.5, 0.2], [0.3, 1.2]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", so.StackoptWarning)
+        fit = so.fit_follower(convex_game(model(start), horizon=3), [(X0, x)], "follower.Q",
+                              **OPTIONS)
+    assert fit.entries == ["follower.Q[0,0]", "follower.Q[0,1]", "follower.Q[1,0]",
+                           "follower.Q[1,1]"]
+    assert fit.unidentifiable == ["follower.Q[0,1]", "follower.Q[1,0]"]
+    Q, tol = fit.estimate["follower.Q"], ONLINE["recovery"]
+    # the symmetric part is determined, and is the truth's (the skew part is arbitrary)
+    np.testing.assert_allclose((Q + Q.T) / 2, W, atol=tol)
+
+
 # --------------------------------------------------------------------------
 # Feedback, and bad input
 # --------------------------------------------------------------------------
