@@ -53,7 +53,7 @@ from .games.convex import ConvexGame
 from .games.lqgame import LQGame
 from .games.nonlinear import NonlinearGame
 from .result import Status
-from .sensitivity import DIFFERENTIATORS, GAMES, sensitivity
+from .sensitivity import sensitivity
 from .sensitivity.parameters import (
     SYMMETRIC,
     belief_given,
@@ -301,8 +301,8 @@ def fit_backend(game: Any, info: str) -> str:
     """The backend that solves ``game``'s model plays under ``info`` in a fit.
 
     ``lq`` for an LQGame; for a ConvexGame or NonlinearGame ``casadi`` under
-    open-loop information and :data:`~stackopt.inverse.FEEDBACK_BACKEND` under feedback, once
-    ``stackopt.sensitivity.DIFFERENTIATORS`` differentiates its results.
+    open-loop information and :data:`~stackopt.inverse.FEEDBACK_BACKEND` under
+    feedback (the backends :func:`stackopt.sensitivity` differentiates).
 
     Parameters
     ----------
@@ -317,9 +317,7 @@ def fit_backend(game: Any, info: str) -> str:
     Raises
     ------
     GameError
-        For another kind of game, an unknown ``info``, or feedback on a
-        general game while its feedback derivatives are not available (never
-        a fit on derivatives that do not exist).
+        For another kind of game or an unknown ``info``.
     """
     if info not in INFOS:
         raise GameError(f"info must be one of {INFOS}, got {info!r}")
@@ -330,12 +328,7 @@ def fit_backend(game: Any, info: str) -> str:
                         f"{type(game).__name__}")
     if info == "open_loop":
         return "casadi"
-    if FEEDBACK_BACKEND in DIFFERENTIATORS and isinstance(game, GAMES.get(FEEDBACK_BACKEND, ())):
-        return FEEDBACK_BACKEND
-    raise GameError(f"fit_follower: feedback derivatives of general games are not available: "
-                    f"stackopt.sensitivity differentiates no {FEEDBACK_BACKEND!r} (feedback) "
-                    f"result of a {type(game).__name__} yet (differentiators: "
-                    f"{', '.join(DIFFERENTIATORS)}); fit it under info='open_loop'")
+    return FEEDBACK_BACKEND
 
 
 def parameters_of(game: Any, x0: Any, belief: Any) -> dict[str, Any]:

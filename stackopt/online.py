@@ -66,10 +66,10 @@ backend.
 
 The fit is that of :func:`~stackopt.fit_follower`, so the estimator works for
 the games it fits, with one follower: an :class:`~stackopt.LQGame` (open loop
-and feedback), a ConvexGame or NonlinearGame under open-loop information,
-and under feedback once :mod:`stackopt.sensitivity` differentiates their
-feedback results (:func:`stackopt.inverse.fit_backend`; until then
-:meth:`~stackopt.ContinuousEstimator.start` refuses with a GameError).
+and feedback), a ConvexGame or NonlinearGame under open-loop information
+(``casadi``) and, without constraints, under feedback (``ilq``, whose fixed
+point :mod:`stackopt.sensitivity.ilq` differentiates;
+:func:`stackopt.inverse.fit_backend`).
 """
 
 from __future__ import annotations

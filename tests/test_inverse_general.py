@@ -18,7 +18,6 @@ import pytest
 from tolerances import ONLINE
 
 import stackopt as so
-from stackopt.sensitivity import DIFFERENTIATORS
 
 ca = pytest.importorskip("casadi")
 pytestmark = pytest.mark.casadi
@@ -226,8 +225,6 @@ def test_a_general_matrix_parameter_is_fitted_entry_by_entry():
 # Feedback, and bad input
 # --------------------------------------------------------------------------
 
-@pytest.mark.skipif("ilq" not in DIFFERENTIATORS,
-                    reason="no differentiator of the ilq backend's feedback results yet")
 def test_feedback_plays_of_general_games():
     """Under feedback (backend ilq): the pendulum's and the log-cosh follower's parameters."""
     tol = ONLINE["recovery"]
@@ -244,15 +241,6 @@ def test_feedback_plays_of_general_games():
     assert fit.status is so.Status.OPTIMAL and not fit.unidentifiable
     assert abs(float(fit.estimate["follower.w"]) - 2.0) <= tol * 2.0
     np.testing.assert_allclose(fit.estimate["follower.goal"], [0.5, -0.2], atol=tol)
-
-
-def test_feedback_on_a_general_game_is_refused_without_its_differentiator(monkeypatch):
-    monkeypatch.delitem(DIFFERENTIATORS, "ilq", raising=False)
-    game = pendulum(3.0, 0.4)
-    x = np.zeros((9, 2))
-    with pytest.raises(so.GameError, match="feedback derivatives of general games are not "
-                                           "available"):
-        so.fit_follower(game, [(PENDULUM_X0, x)], "follower.w", "feedback")
 
 
 def test_bad_input_names_the_argument():

@@ -325,10 +325,6 @@ def test_estimate_converges_to_the_truth_on_a_nonlinear_game():
 @pytest.mark.casadi
 def test_estimate_converges_under_feedback_on_a_nonlinear_game():
     """Feedback (backend ilq), re-planning every 3 steps: the TRUE (w, goal) to 1e-6."""
-    from stackopt.sensitivity import DIFFERENTIATORS
-
-    if "ilq" not in DIFFERENTIATORS:
-        pytest.skip("no differentiator of the ilq backend's feedback results yet")
     game = pendulum_game(tracker(3.0, 0.4))
     est = so.ContinuousEstimator(tracker(2.0, 0.2), ["follower.w", "follower.goal"])
     sim = so.simulate_periodic(game, np.array([0.8, -0.3]), "feedback", 3, est, backend="ilq")
@@ -341,12 +337,8 @@ def test_estimate_converges_under_feedback_on_a_nonlinear_game():
 
 
 @pytest.mark.casadi
-def test_general_games_bad_input_names_the_argument(monkeypatch):
+def test_general_games_bad_input_names_the_argument():
     ca = pytest.importorskip("casadi")
-    from stackopt.sensitivity import DIFFERENTIATORS
-
-    game = pendulum_game(tracker(3.0, 0.4))
-    x0 = np.array([0.8, -0.3])
     plain = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(uF))
     with pytest.raises(so.GameError, match="model .* is a PlayerModel without parameters"):
         so.ContinuousEstimator(plain, "follower.w")
@@ -357,8 +349,4 @@ def test_general_games_bad_input_names_the_argument(monkeypatch):
                                            "PlayerModel"):
         so.simulate_periodic(lq, np.ones(2), "open_loop", 2,
                              so.ContinuousEstimator(tracker(2.0, 0.2), "follower.w"))
-    monkeypatch.delitem(DIFFERENTIATORS, "ilq", raising=False)
-    with pytest.raises(so.GameError, match="feedback derivatives of general games are not "
-                                           "available"):
-        so.simulate_periodic(game, x0, "feedback", 3,
-                             so.ContinuousEstimator(tracker(2.0, 0.2), "follower.w"))
+
