@@ -10,7 +10,7 @@ np.matmul / np.linalg.solve on stacks whose last two axes hold ONE run's
 matrices (columns: that run's (truth, tau) trajectories), so each run's
 numbers come out of the same per-item kernel calls whatever the chunk holds.
 Sums over rows and models run one term at a time in a fixed order
-(``_colsum``, :func:`stackopt.estimation.log_normalize`), never through a
+(``_colsum``, ``_mmae_step`` as :func:`stackopt.estimation.log_normalize`), never through a
 shape-dependent reduction.
 """
 
@@ -23,16 +23,18 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .estimation import (
-    bayes_update,
-)
 from .games.quadratic import QuadraticCost
 from .lq.fse import follower_feedback_sweep, fse_sweep
-from .lq.ops import Weights, control_input
+from .lq.ops import Weights
 from .lq.response import follower_feedforward, follower_riccati
 from .lq.tpbvp import olse_sweep
 
 FloatArray = NDArray[np.float64]
+
+#: Constant input matrices with at most this many nonzeros are applied as sums over
+#: them (:class:`SparseInput`), as :func:`stackopt.lq.ops.control_input` does below
+#: the same bound: the forward passes then form the same numbers as it would.
+SPARSE_TERMS = 16
 
 
 @dataclass
@@ -89,17 +91,90 @@ def replan_masks(taus: Sequence[int], T: int) -> NDArray[np.bool_]:
 def _colsum(a: FloatArray) -> FloatArray:
     """Sum over axis -2, row by row in a fixed order (no shape-dependent reduction)."""
     total = a[..., 0, :]
-    for i in range(1, a.shape[-2]):
-        total = total + a[..., i, :]
+    if a.shape[-2] > 1:
+        total = total + a[..., 1, :]   # a new array: the rest is added in place
+        for i in range(2, a.shape[-2]):
+            np.add(total, a[..., i, :], out=total)
     return total
 
 
-def _stage_cost(leader: Any, x: FloatArray, uL: FloatArray) -> FloatArray:
+class SparseInput(NamedTuple):
+    r"""A constant input matrix :math:`B` (n, m) with few nonzeros, analysed once.
+
+    :func:`stackopt.lq.ops.control_input` forms :math:`B U` for a stack ``U`` as
+    sums over the nonzero entries of each row of :math:`B` (in column order);
+    it finds them at every call, which in the forward passes (thousands of
+    calls on small stacks) costs more than the products.  This holds them:
+    ``rows[i] = (row, ((column, B[row, column]), ...))`` for each nonzero row,
+    or None when :math:`B` has more nonzeros than that function takes as sums
+    (then :func:`apply_input` multiplies, as it does).
+    """
+
+    B: FloatArray
+    rows: tuple[tuple[int, tuple[tuple[int, float], ...]], ...] | None
+
+
+def sparse_input(B: FloatArray) -> SparseInput:
+    """The :class:`SparseInput` of ``B`` (the bound of :func:`~stackopt.lq.ops.control_input`)."""
+    B = np.asarray(B, dtype=float)
+    if np.count_nonzero(B) > SPARSE_TERMS:
+        return SparseInput(B, None)
+    return SparseInput(B, tuple((int(i), tuple((int(c), B[i, c]) for c in np.flatnonzero(B[i])))
+                                for i in np.flatnonzero(np.any(B != 0, axis=1))))
+
+
+def _row_term(terms: tuple[tuple[int, float], ...], U: FloatArray) -> FloatArray:
+    r""":math:`\sum_c B_{ic} U_c` of one row, the terms added in column order."""
+    acc = None
+    for c, coef in terms:
+        term = coef * U[..., c, :]
+        acc = term if acc is None else acc + term
+    assert acc is not None
+    return acc
+
+
+def apply_input(S: SparseInput, U: FloatArray) -> FloatArray:
+    """:math:`B U` for a stack ``U`` (..., m, k): the numbers of ``control_input(B, U)``."""
+    if S.rows is None:
+        return np.asarray(np.matmul(S.B, U))
+    out = np.zeros(U.shape[:-2] + (S.B.shape[0], U.shape[-1]))
+    for i, terms in S.rows:
+        out[..., i, :] = _row_term(terms, U)
+    return out
+
+
+def add_input(target: FloatArray, S: SparseInput, U: FloatArray) -> FloatArray:
+    r"""``target + B U`` in place (``target`` a new array the caller owns); returns it.
+
+    Only the nonzero rows of :math:`B` are added (the others would add zeros:
+    the same numbers, but for the sign of an exact zero).
+    """
+    if S.rows is None:
+        target += np.matmul(S.B, U)
+        return target
+    for i, terms in S.rows:
+        target[..., i, :] += _row_term(terms, U)
+    return target
+
+
+class _Leader(NamedTuple):
+    """The leader's weights as the stage costs use them."""
+
+    Q: FloatArray
+    Q_terminal: FloatArray
+    R: SparseInput
+
+
+def _leader(leader: Any) -> _Leader:
+    return _Leader(leader.Q, leader.Q_terminal, sparse_input(leader.R))
+
+
+def _stage_cost(leader: _Leader, x: FloatArray, uL: FloatArray) -> FloatArray:
     r"""Column-wise :math:`x^\top Q^L x + u^{L\top} R^L u^L`, x (..., n, k), uL (..., mL, k)."""
-    return _colsum(x * np.matmul(leader.Q, x)) + _colsum(uL * control_input(leader.R, uL))
+    return _colsum(x * np.matmul(leader.Q, x)) + _colsum(uL * apply_input(leader.R, uL))
 
 
-def _terminal_cost(leader: Any, x: FloatArray) -> FloatArray:
+def _terminal_cost(leader: _Leader, x: FloatArray) -> FloatArray:
     return _colsum(x * np.matmul(leader.Q_terminal, x))
 
 
@@ -111,7 +186,8 @@ def _terminal_cost(leader: Any, x: FloatArray) -> FloatArray:
 # Where the products of a run under its models or beliefs share a factor of
 # n or more rows (the dynamics A; the beliefs' F against one plan state),
 # they are one product per run: the shared left factor times the models'
-# columns side by side (_per_run), or the beliefs' F stacked as rows against
+# columns side by side (the models' trajectories of ol_adaptive are stored so,
+# (R, n, M, k)), or the beliefs' F stacked as rows against
 # the shared right factor.  The gemm forms each entry as the same sum in the
 # same order either way, which the study's byte-identical runs.csv checks;
 # products with a row per input (the gains) stay per item, since BLAS takes
@@ -141,11 +217,9 @@ def _layout(maps: Maps, masks: NDArray[np.bool_]) -> _Layout:
                    cols=np.arange(nb * NT))
 
 
-def _per_run(M: FloatArray, X: FloatArray) -> FloatArray:
-    """``M X`` for M (R, p, n) or (p, n) and X (R, B, n, k): one product per run, B k columns."""
-    R, B, n, k = X.shape
-    side = np.ascontiguousarray(np.swapaxes(X, 1, 2)).reshape(R, n, B * k)
-    return np.swapaxes(np.matmul(M, side).reshape(R, -1, B, k), 1, 2)
+def _resets(masks: NDArray[np.bool_], k_col: NDArray[np.int_]) -> list[NDArray[np.intp]]:
+    """The columns re-planned at each step t (the update times of their tau)."""
+    return [np.flatnonzero(row[k_col]) for row in masks]
 
 
 def _choose(stack: FloatArray, belief: NDArray[np.int64]) -> FloatArray:
@@ -168,22 +242,23 @@ def ol_fixed(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader:
     """
     T, R, nb, NT, n, mF, c_col, k_col, cols = _layout(maps, masks)
     A = maps.A[:, None]
+    SL, SF, lead = sparse_input(BL), sparse_input(BF), _leader(leader)
     x = np.ascontiguousarray(np.broadcast_to(x0[:, None, :, None], (R, nb, n, cols.size)))
     z = np.zeros((R, nb, 2 * n, cols.size))
     cost = np.zeros((R, nb, cols.size))
     rows = (c_col[:, None] * mF + np.arange(mF)[None, :]).T              # (mF, k)
-    for t in range(T):
-        reset = np.flatnonzero(masks[t][k_col])
-        z[..., :n, reset] = x[..., reset]
-        z[..., n:, reset] = 0.0
+    for t, reset in enumerate(_resets(masks, k_col)):
+        if reset.size:
+            z[..., :n, reset] = x[..., reset]
+            z[..., n:, reset] = 0.0
         uL = np.matmul(maps.ell[t], z)                                    # (R, B, mL, k)
         Kx = np.matmul(maps.K[t].reshape(R, 1, nb * mF, n), x)            # rows (c', f)
         kz = np.matmul(maps.kappa[t].reshape(R, nb, nb * mF, 2 * n), z)
         uF = -(Kx[..., rows, cols] + kz[..., rows, cols])                 # (R, B, mF, k)
-        cost = cost + _stage_cost(leader, x, uL)
-        x = np.matmul(A, x) + control_input(BL, uL) + control_input(BF, uF)
+        cost += _stage_cost(lead, x, uL)
+        x = add_input(add_input(np.matmul(A, x), SL, uL), SF, uF)
         z = np.matmul(maps.F[t], z)
-    cost = cost + _terminal_cost(leader, x)
+    cost = cost + _terminal_cost(lead, x)
     return cost.reshape(R, nb, nb, NT)
 
 
@@ -197,7 +272,7 @@ def _adaptive_start(x0: FloatArray, lay: _Layout
     R, n = x0.shape
     ncol = lay.cols.size
     x = np.ascontiguousarray(np.broadcast_to(x0[:, :, None], (R, n, ncol)))
-    log_p = np.full((R, ncol, lay.nb), np.log(1.0 / lay.nb))
+    log_p = np.full((R, lay.nb, ncol), np.log(1.0 / lay.nb))              # (R, M, k)
     belief: NDArray[np.int64] = np.zeros((R, ncol), dtype=np.int64)
     return x, log_p, belief, np.zeros((R, ncol))
 
@@ -209,10 +284,26 @@ def _choose_pairs(stack: FloatArray, belief: NDArray[np.int64], nb: int) -> Floa
 
 def _mmae_step(log_p: FloatArray, x_next: FloatArray, pred: FloatArray,
                temperature: float) -> FloatArray:
-    """Bayes update from each model's residual ``x_next - pred[:, m]`` (R, M, n, k)."""
+    r"""Bayes update of ``log_p`` (R, M, k) from each model's residual ``x_next - pred[:, m]``.
+
+    The operations of :func:`stackopt.estimation.bayes_update` (and its
+    ``log_normalize``), element by element in the same order, on the models
+    along axis 1 instead of the last one (the columns stay contiguous):
+    :math:`\ell_m = \log P_m - \|e_m\| / \theta`, then
+    :math:`\ell_m - (\max_\beta \ell_\beta + \log \sum_\beta \exp(\ell_\beta - \max))`,
+    the sum taken model by model.
+    """
     e = x_next[:, None] - pred
     norms = np.sqrt(_colsum(e * e))                                     # (R, M, k)
-    return bayes_update(log_p, np.ascontiguousarray(np.swapaxes(norms, 1, 2)), temperature)
+    lp = log_p - norms / temperature
+    top = lp[:, 0]
+    for m in range(1, lp.shape[1]):
+        top = np.maximum(top, lp[:, m])          # np.max's value: exact, NaN propagated
+    shifted = np.exp(lp - top[:, None])
+    total = shifted[:, 0]
+    for m in range(1, shifted.shape[1]):
+        total = total + shifted[:, m]
+    return np.asarray(lp - (top + np.log(total))[:, None])
 
 
 def ol_adaptive(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
@@ -229,15 +320,19 @@ def ol_adaptive(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, lead
     lay = _layout(maps, masks)
     T, R, nb, NT, n, mF, c_col, k_col, cols = lay
     A = maps.A
+    SL, SF, lead = sparse_input(BL), sparse_input(BF), _leader(leader)
     x, log_p, belief, cost = _adaptive_start(x0, lay)
-    xm = np.ascontiguousarray(np.broadcast_to(x[:, None], (R, nb, n, cols.size)))
+    # The models' trajectories are kept as (R, n, M, k): one product per run with A
+    # advances all of them (its M k columns side by side); ``xm`` views them (R, M, n, k).
+    xm_runs = np.ascontiguousarray(np.broadcast_to(x[:, :, None], (R, n, nb, cols.size)))
     z = np.zeros((R, 2 * n, cols.size))
-    for t in range(T):
-        reset = np.flatnonzero(masks[t][k_col])
-        belief[:, reset] = np.argmax(log_p[:, reset], axis=-1)
-        z[:, :n, reset] = x[:, :, reset]
-        z[:, n:, reset] = 0.0
-        xm[..., reset] = x[:, None, :, reset]
+    for t, reset in enumerate(_resets(masks, k_col)):
+        if reset.size:
+            belief[:, reset] = np.argmax(log_p[..., reset], axis=1)
+            z[:, :n, reset] = x[:, :, reset]
+            z[:, n:, reset] = 0.0
+            xm_runs[..., reset] = x[:, :, None, reset]
+        xm = xm_runs.transpose(0, 2, 1, 3)
         uL = _choose(np.matmul(maps.ell[t], z[:, None]), belief)                # (R, mL, k)
         kz = np.matmul(maps.kappa[t].reshape(R, nb * nb, mF, 2 * n), z[:, None])
         kz_m = _choose_pairs(kz, belief, nb)
@@ -246,18 +341,18 @@ def ol_adaptive(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, lead
         Kx = np.matmul(maps.K[t], x[:, None])                           # (R, M, mF, k)
         uF = -(Kx[:, c_col, :, cols] + kz_m[:, c_col, :, cols])         # (k, R, mF)
         uF = np.ascontiguousarray(np.moveaxis(uF, 0, -1))               # (R, mF, k)
-        cost = cost + _stage_cost(leader, x, uL)
-        leader_drive = control_input(BL, uL)
-        drive = np.matmul(A, x) + leader_drive
-        x_next = drive + control_input(BF, uF)
-        follower_drive = control_input(BF, u_model)
-        pred = drive[:, None] + follower_drive                                   # (R, M, n, k)
-        xm = _per_run(A, xm) + leader_drive[:, None] + follower_drive
+        cost += _stage_cost(lead, x, uL)
+        drive = add_input(np.matmul(A, x), SL, uL)
+        x_next = add_input(drive.copy(), SF, uF)
+        pred = add_input(np.repeat(drive[:, None], nb, axis=1), SF, u_model)   # (R, M, n, k)
+        xm_runs = np.matmul(A, xm_runs.reshape(R, n, nb * cols.size)).reshape(xm_runs.shape)
+        xm = xm_runs.transpose(0, 2, 1, 3)
+        add_input(add_input(xm, SL, uL[:, None]), SF, u_model)
         log_p = _mmae_step(log_p, x_next, pred, temperature)
         Fz = np.matmul(maps.F[t].reshape(R, nb * 2 * n, 2 * n), z)      # beliefs' F as rows
         z = np.ascontiguousarray(_choose(Fz.reshape(R, nb, 2 * n, cols.size), belief))
         x = x_next
-    cost = cost + _terminal_cost(leader, x)
+    cost = cost + _terminal_cost(lead, x)
     return cost.reshape(R, nb, NT)
 
 
@@ -273,6 +368,7 @@ def fb_fixed(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray,
     T, R, nb = maps.KL.shape[:3]
     n = maps.A.shape[1]
     mF = maps.KF.shape[-2]
+    SL, SF, lead = sparse_input(BL), sparse_input(BF), _leader(leader)
     cols = np.arange(nb)
     rows = (cols[:, None] * mF + np.arange(mF)[None, :]).T              # (mF, C)
     A = maps.A[:, None]
@@ -280,12 +376,12 @@ def fb_fixed(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray,
     cost = np.zeros((R, nb, nb))
     for t in range(T):
         uL = -np.matmul(maps.KL[t], x)                                  # (R, B, mL, C)
-        pre = np.matmul(A, x) + control_input(BL, uL)
+        pre = add_input(np.matmul(A, x), SL, uL)
         KFp = np.matmul(maps.KF[t].reshape(R, nb, nb * mF, n), pre)     # rows (c', f)
         uF = -KFp[..., rows, cols]                                      # (R, B, mF, C)
-        cost = cost + _stage_cost(leader, x, uL)
-        x = pre + control_input(BF, uF)
-    return cost + _terminal_cost(leader, x)
+        cost += _stage_cost(lead, x, uL)
+        x = add_input(pre, SF, uF)
+    return cost + _terminal_cost(lead, x)
 
 
 def fb_adaptive(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,
@@ -299,20 +395,21 @@ def fb_adaptive(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, lead
     lay = _layout(maps, masks)
     T, R, nb, NT, n, mF, c_col, k_col, cols = lay
     A = maps.A
+    SL, SF, lead = sparse_input(BL), sparse_input(BF), _leader(leader)
     x, log_p, belief, cost = _adaptive_start(x0, lay)
-    for t in range(T):
-        reset = np.flatnonzero(masks[t][k_col])
-        belief[:, reset] = np.argmax(log_p[:, reset], axis=-1)
+    for t, reset in enumerate(_resets(masks, k_col)):
+        if reset.size:
+            belief[:, reset] = np.argmax(log_p[..., reset], axis=1)
         uL = -_choose(np.matmul(maps.KL[t], x[:, None]), belief)
-        cost = cost + _stage_cost(leader, x, uL)
-        pre = np.matmul(A, x) + control_input(BL, uL)                             # (R, n, k)
+        cost += _stage_cost(lead, x, uL)
+        pre = add_input(np.matmul(A, x), SL, uL)                                  # (R, n, k)
         KFp = np.matmul(maps.KF[t].reshape(R, nb * nb, mF, n), pre[:, None])
         u_model = -_choose_pairs(KFp, belief, nb)
-        pred = pre[:, None] + control_input(BF, u_model)                          # (R, M, n, k)
+        pred = add_input(np.repeat(pre[:, None], nb, axis=1), SF, u_model)        # (R, M, n, k)
         x_next = np.ascontiguousarray(np.moveaxis(pred[:, c_col, :, cols], 0, -1))
         log_p = _mmae_step(log_p, x_next, pred, temperature)
         x = x_next
-    cost = cost + _terminal_cost(leader, x)
+    cost = cost + _terminal_cost(lead, x)
     return cost.reshape(R, nb, NT)
 
 
