@@ -65,7 +65,8 @@ def build_maps(A: FloatArray, BL: FloatArray, BF: FloatArray, leader: QuadraticC
     drive, linear in :math:`z` (:func:`~stackopt.lq.response.follower_feedforward`
     with the plan's generator).  FB: the FSE gains under each belief
     (:func:`~stackopt.lq.fse.fse_sweep`) and every model's FB best response to
-    them (:func:`~stackopt.lq.fse.follower_feedback_sweep`).
+    them (:func:`~stackopt.lq.fse.follower_feedback_sweep` for the models other than
+    the belief; the believed model's is the FSE's own follower gains).
     """
     models_w = Weights(np.array([m.Q for m in models]), np.array([m.R for m in models]),
                        np.array([m.Q_terminal for m in models]))
@@ -77,8 +78,17 @@ def build_maps(A: FloatArray, BL: FloatArray, BF: FloatArray, leader: QuadraticC
     kappa, _ = follower_feedforward(ric, BL, BF, ell[:, :, :, None],
                                     generator=sweep.F[:, :, :, None])  # batch (R, B, M)
     fse = fse_sweep(A_rb, BL, BF, leader, models_w, T, history=False)  # batch (R, B)
-    KF, _ = follower_feedback_sweep(A[:, None, None], BL, BF, fse.K_leader[:, :, :, None],
-                                    models_w, history=False)           # batch (R, B, M)
+    # Model m's FB response to belief b's gains: for m = b it is the believed follower's
+    # gains of the FSE itself (the same recursion on the same numbers, item by item), so
+    # only the pairs b != m are swept (batch (R, pairs)).
+    nb = len(models)
+    b_idx, m_idx = np.nonzero(~np.eye(nb, dtype=bool))
+    pairs = Weights(models_w.Q[m_idx], models_w.R[m_idx], models_w.Q_terminal[m_idx])
+    KF_pairs, _ = follower_feedback_sweep(A_rb, BL, BF, fse.K_leader[:, :, b_idx], pairs,
+                                          history=False)
+    KF = np.empty(fse.K_leader.shape[:2] + (nb, nb) + KF_pairs.shape[-2:])
+    KF[:, :, b_idx, m_idx] = KF_pairs
+    KF[:, :, np.arange(nb), np.arange(nb)] = fse.K_follower
     return Maps(A=A, F=sweep.F, ell=ell, K=ric.K[:, :, 0], kappa=kappa, KL=fse.K_leader,
                  KF=KF)
 
