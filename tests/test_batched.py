@@ -1,4 +1,4 @@
-"""The Monte Carlo kernel's input helpers (stackopt.batched): the numbers of lq.ops.control_input."""
+"""The Monte Carlo kernel's input helpers (stackopt.batched): lq.ops.control_input's numbers."""
 
 from __future__ import annotations
 
