@@ -325,6 +325,10 @@ def _labels(summary: dict[str, Any]) -> tuple[list[str], list[str], list[str]]:
     return truths, list(block["lowest_cost_share"][truths[0]]), list(block["update_time"])
 
 
+#: Where the study figures' panel titles sit (axes fraction, the pad above it): where
+#: matplotlib's automatic placement puts them over axes without ticks at the top and
+#: without an offset text, given so that it is not searched at every layout pass.
+_TITLE_Y = 1.0
 #: Font size of a matrix cell's number (points).
 _CELL_SIZE = 11.0
 
@@ -345,11 +349,13 @@ def _matrix_figure(panels: int, cell: float, policies: list[str], truths: list[s
 def _annotated_matrix(ax: Axes, values: np.ndarray, truths: list[str], policies: list[str],
                       color: np.ndarray, vmax: float, fmt: str, cmap: str) -> Any:
     image = ax.imshow(color, cmap=cmap, vmin=0.0, vmax=vmax, aspect="auto")
+    image.set_in_layout(False)  # fills the axes: nothing for the layout to measure
     for i in range(values.shape[0]):
         for j in range(values.shape[1]):
             dark = color[i, j] > 0.6 * vmax
+            # inside its cell: the layout need not measure it (a third of its text work)
             ax.text(j, i, fmt.format(values[i, j]), ha="center", va="center",
-                    fontsize=_CELL_SIZE, color="white" if dark else "black")
+                    fontsize=_CELL_SIZE, color="white" if dark else "black", in_layout=False)
     ax.set_xticks(range(len(policies)), policies)
     ax.set_yticks(range(len(truths)), [_NAMES.get(t, t) for t in truths])
     ax.set_xlabel("leader's BR belief (policy)")
@@ -403,7 +409,7 @@ def lowest_cost_matrix(summary: dict[str, Any], info: str) -> Figure:
     image = _annotated_matrix(ax, values, truths, policies, values, 100.0, "{:.1f} %", "Blues")
     fig.colorbar(image, ax=ax, label="% of runs with the lowest cost")
     ax.set_title(f"{_TITLES[info]}: % of runs with the lowest cost, "
-                 f"τ = {summary['reference_tau']} (N = {summary['runs']})")
+                 f"τ = {summary['reference_tau']} (N = {summary['runs']})", y=_TITLE_Y)
     _tie_caption(fig, summary, info, truths, [str(summary["reference_tau"])], "a row")
     return fig
 
@@ -430,13 +436,17 @@ def _bars(ax: Axes, update: dict[str, Any], truth: str, policies: list[str],
         heights = [update[k][truth][p] for k in taus]
         bars = ax.bar(x + (j - (len(policies) - 1) / 2) * width, heights, width,
                       label=_NAMES.get(p, p), color=_COLORS.get(p))
+        for patch in bars:  # clipped to the axes: nothing for the layout to measure
+            patch.set_in_layout(False)
         if every == 1:  # labels that would overlap are left out: the y axis reads them
-            ax.bar_label(bars, fmt=_pct_label, fontsize=_BAR_SIZE, padding=1,
-                         rotation=0 if level else 90)
+            labels = ax.bar_label(bars, fmt=_pct_label, fontsize=_BAR_SIZE, padding=1,
+                                  rotation=0 if level else 90)
+            for label in labels:  # below the top of the axes (the y limits leave room):
+                label.set_in_layout(False)  # the layout need not measure them
     ax.set_xticks(x, [f"τ = {k}" for k in taus])
     ax.set_ylim(0, 112 if level or every > 1 else 125)
     ax.set_ylabel("% of runs with the lowest cost")
-    ax.set_title(f"true BR: {_NAMES.get(truth, truth)}")
+    ax.set_title(f"true BR: {_NAMES.get(truth, truth)}", y=_TITLE_Y)
     ax.grid(axis="y", alpha=0.3)
 
 
@@ -502,7 +512,7 @@ def excess_cost_matrices(summary: dict[str, Any]) -> Figure:
     for ax, info, val in zip(axes, infos, values):
         images.append(_annotated_matrix(ax, val, truths, policies, np.log10(1.0 + val), vmax,
                                         "{:.3f} %", "Oranges"))
-        ax.set_title(f"{_TITLES[info]}: mean % above the run's minimum cost")
+        ax.set_title(f"{_TITLES[info]}: mean % above the run's minimum cost", y=_TITLE_Y)
     fig.colorbar(images[0], ax=list(axes), label="log10(1 + excess %)")
     fig.suptitle(f"Cost excess, τ = {summary['reference_tau']} (N = {summary['runs']})")
     return fig
