@@ -112,12 +112,18 @@ class SparseInput(NamedTuple):
     r"""A constant input matrix :math:`B` (n, m) with few nonzeros, analysed once.
 
     :func:`stackopt.lq.ops.control_input` forms :math:`B U` for a stack ``U`` as
-    sums over the nonzero entries of each row of :math:`B` (in column order);
-    it finds them at every call, which in the forward passes (thousands of
-    calls on small stacks) costs more than the products.  This holds them:
-    ``rows[i] = (row, ((column, B[row, column]), ...))`` for each nonzero row,
-    or None when :math:`B` has more nonzeros than that function takes as sums
-    (then :func:`apply_input` multiplies, as it does).
+    sums over the nonzero entries of each row of :math:`B` (in column order),
+    :math:`(B U)_i = \sum_{c:\, B_{ic} \ne 0} B_{ic} U_c`; it finds them at every
+    call, which in the forward passes (thousands of calls on small stacks)
+    costs more than the products.  This holds them once.
+
+    Attributes
+    ----------
+    B : ndarray, shape (n, m)
+    rows : tuple or None
+        ``(row, ((column, B[row, column]), ...))`` for each nonzero row, in
+        order; None when :math:`B` has more than :data:`SPARSE_TERMS` nonzeros
+        (then :func:`apply_input` multiplies, as that function does).
     """
 
     B: FloatArray
@@ -125,7 +131,18 @@ class SparseInput(NamedTuple):
 
 
 def sparse_input(B: FloatArray) -> SparseInput:
-    """The :class:`SparseInput` of ``B`` (the bound of :func:`~stackopt.lq.ops.control_input`)."""
+    """The :class:`SparseInput` of a constant input matrix.
+
+    Parameters
+    ----------
+    B : array_like, shape (n, m)
+
+    Returns
+    -------
+    SparseInput
+        Its nonzero rows, or none (a product) above :data:`SPARSE_TERMS` nonzeros:
+        the bound of :func:`~stackopt.lq.ops.control_input`.
+    """
     B = np.asarray(B, dtype=float)
     if np.count_nonzero(B) > SPARSE_TERMS:
         return SparseInput(B, None)
@@ -144,7 +161,20 @@ def _row_term(terms: tuple[tuple[int, float], ...], U: FloatArray) -> FloatArray
 
 
 def apply_input(S: SparseInput, U: FloatArray) -> FloatArray:
-    """:math:`B U` for a stack ``U`` (..., m, k): the numbers of ``control_input(B, U)``."""
+    """:math:`B U` for a stack: the numbers of ``control_input(B, U)``, bit for bit.
+
+    Parameters
+    ----------
+    S : SparseInput
+        :math:`B`, (n, m).
+    U : ndarray, shape (..., m, k)
+        A stack (at least three axes, as the forward passes have).
+
+    Returns
+    -------
+    ndarray, shape (..., n, k)
+        Zero in the rows where :math:`B` is.
+    """
     if S.rows is None:
         return np.asarray(np.matmul(S.B, U))
     out = np.zeros(U.shape[:-2] + (S.B.shape[0], U.shape[-1]))
@@ -154,10 +184,24 @@ def apply_input(S: SparseInput, U: FloatArray) -> FloatArray:
 
 
 def add_input(target: FloatArray, S: SparseInput, U: FloatArray) -> FloatArray:
-    r"""``target + B U`` in place (``target`` a new array the caller owns); returns it.
+    r"""``target + B U`` in place; the same numbers as ``target + control_input(B, U)``.
 
-    Only the nonzero rows of :math:`B` are added (the others would add zeros:
-    the same numbers, but for the sign of an exact zero).
+    Only the nonzero rows of :math:`B` are added: the others would add zeros,
+    which changes nothing but the sign of an exact zero in ``target``.
+
+    Parameters
+    ----------
+    target : ndarray, shape (..., n, k)
+        A new array the caller owns (overwritten).
+    S : SparseInput
+        :math:`B`, (n, m).
+    U : ndarray, shape (..., m, k)
+        Broadcast against ``target`` (a stack, as for :func:`apply_input`).
+
+    Returns
+    -------
+    ndarray
+        ``target`` itself.
     """
     if S.rows is None:
         target += np.matmul(S.B, U)
@@ -423,5 +467,5 @@ def fb_adaptive(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, lead
     return cost.reshape(R, nb, NT)
 
 
-__all__ = ["Maps", "build_maps", "fb_adaptive", "fb_fixed", "ol_adaptive", "ol_fixed",
-           "replan_masks"]
+__all__ = ["SPARSE_TERMS", "Maps", "SparseInput", "add_input", "apply_input", "build_maps",
+           "fb_adaptive", "fb_fixed", "ol_adaptive", "ol_fixed", "replan_masks", "sparse_input"]
