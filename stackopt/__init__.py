@@ -52,16 +52,15 @@ LAZY = {"FollowerFit": "stackopt.inverse", "fit_follower": "stackopt.inverse",
 
 
 def __getattr__(name: str) -> Any:
-    """A name of :data:`LAZY`, imported now and kept as an attribute of the package."""
+    """A name of :data:`LAZY`, from its module (imported at the first access)."""
     module = LAZY.get(name)
     if module is None:
         raise AttributeError(f"module 'stackopt' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+    return getattr(importlib.import_module(module), name)
 
 
 def __dir__() -> list[str]:
+    """The package's names, the lazy ones included."""
     return sorted(set(globals()) | set(LAZY))
 
 
