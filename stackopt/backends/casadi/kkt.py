@@ -135,7 +135,6 @@ from .followers import FollowersProblem
 from .homotopy import HOMOTOPY_COLUMNS, Homotopy, homotopy
 from .nlp import (
     OLGame,
-    as_open_loop,
     bounded_followers_game,
     bounds_only,
     follower_duals,
@@ -190,6 +189,7 @@ class CasadiKKTBackend(LeaderStarts):
         """Forget every built NLP, and the solving layer's follower checks kept here."""
         self._leader_cache.clear()
         self._response_cache.clear()
+        self._game_cache.clear()
         checks = getattr(self, "follower_checks", None)
         if checks is not None:
             checks.clear_cache()
@@ -418,7 +418,7 @@ class CasadiKKTBackend(LeaderStarts):
                             f"feedback information is solved in closed form for LQGame: "
                             f"backend='lq'")
         truth_given = belief is None
-        cgame, bmodel = as_open_loop(game, belief)
+        cgame, bmodel = self.open_loop(game, belief)
         truth = truth_given or bmodel is cgame.follower
         name = "follower" if truth else "belief"
         x0v = cgame.check_x0(x0)

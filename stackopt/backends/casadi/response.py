@@ -49,6 +49,7 @@ from numpy.typing import ArrayLike
 
 from ...cache import LRUCache
 from ...exceptions import GameError
+from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
 from ...games.player import PlayerModel
 from ...residuals import of_cost
@@ -61,6 +62,7 @@ from .nlp import (
     Layout,
     OLGame,
     Symbols,
+    as_open_loop,
     bounded_followers_game,
     bounds_only,
     follower_system,
@@ -371,6 +373,21 @@ class FollowerResponses:
     def __init__(self) -> None:
         self._leader_cache: LRUCache[Any] = LRUCache(CACHE_SIZE)
         self._response_cache: LRUCache[OwnProblem] = LRUCache(CACHE_SIZE)
+        self._game_cache: LRUCache[tuple[Any, Any, tuple[OLGame, PlayerModel]]] = \
+            LRUCache(CACHE_SIZE)
+
+    def open_loop(self, game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
+        """:func:`~stackopt.backends.casadi.nlp.as_open_loop`, kept for an LQGame.
+
+        An LQGame's exact ConvexGame (its models validated and bound, a
+        fifth of a small re-solve) is built once per game and belief; the
+        entry holds both, so their ids, its key, stay theirs.
+        """
+        if not isinstance(game, LQGame):
+            return as_open_loop(game, belief)
+        entry, _ = self._game_cache.get_or_build(
+            (id(game), id(belief)), lambda: (game, belief, as_open_loop(game, belief)))
+        return entry[2]
 
     def response_problem(self, game: OLGame, follower: PlayerModel,
                          check_convexity: bool = True,

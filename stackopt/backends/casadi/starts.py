@@ -26,7 +26,7 @@ from ...games.nonlinear import NonlinearGame
 from ...games.validation import check_int
 from ...result import Result
 from ..base import check_max_iter, check_warm_start, lq_followers_game, sample_start
-from .nlp import Layout, OLGame, as_open_loop
+from .nlp import Layout, OLGame
 from .response import FollowerResponses
 from .solver import OPEN_LOOP, FloatArray
 
@@ -181,12 +181,11 @@ class LeaderStarts(FollowerResponses):
                                      opts, responding, warm_start=None)])
         return rounds
 
-    @staticmethod
-    def believed(game: Any, belief: Any) -> tuple[OLGame, Any]:
+    def believed(self, game: Any, belief: Any) -> tuple[OLGame, Any]:
         """The open-loop game and the believed followers: one model, or k of them (checked)."""
         if getattr(game, "has_follower_sequence", False):
             return game, tuple(game.check_beliefs(belief))
-        return as_open_loop(game, belief)
+        return self.open_loop(game, belief)
 
     def believed_response(self, game: OLGame, models: Any, x0: FloatArray, u_leader: FloatArray,
                           opts: dict[str, Any], **options: Any) -> Start | None:
