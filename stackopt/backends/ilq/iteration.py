@@ -61,7 +61,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ...lq.affine import AffineFSE, LQApproximation, NotConvexError, fse_affine
+from ...lq.affine import (
+    AffineFSE,
+    LQApproximation,
+    NotConvexError,
+    fse_affine,
+    one_follower_fse,
+)
 from ...residuals import relative
 from ...residuals.general import AffinePolicies
 from ...result import Status
@@ -115,8 +121,19 @@ class IterationReport:
 
 def _solve_lq(approx: LQApproximation, leader: tuple[FloatArray, FloatArray] | None,
               reg: float) -> tuple[AffineFSE, float]:
-    """:func:`fse_affine`, raising the regularization until the stage problems are convex."""
+    """:func:`fse_affine`, raising the regularization until the stage problems are convex.
+
+    One follower: :func:`~stackopt.lq.affine.one_follower_fse` (the same recursion in
+    fewer array operations), :func:`fse_affine` only where a stage fails (it raises
+    the error of the first stage that does).
+    """
+    one = len(approx.follower_models) == 1
     while True:
+        if one:
+            fast = one_follower_fse(approx, None if leader is None else leader[0],
+                                    None if leader is None else leader[1], reg)
+            if fast is not None:
+                return fast, reg
         try:
             if leader is None:
                 return fse_affine(approx, regularization=reg), reg
