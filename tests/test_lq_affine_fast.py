@@ -1,6 +1,6 @@
 """The iterated-LQ step's one-follower recursion against the library's reference FSE loop.
 
-:func:`stackopt.lq.affine.one_follower_fse` is :func:`stackopt.lq.affine.fse_affine`'s
+:func:`stackopt.lq.affine_step.one_follower_fse` is :func:`stackopt.lq.affine.fse_affine`'s
 recursion in fewer array operations (the follower's reaction solved in one piece, its
 split after the loop, the values as one block form); the second code path here is
 :func:`~stackopt.lq.affine.fse_affine` itself, whose numbers these tests do not touch.
@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from stackopt.lq import affine as lqaffine
+from stackopt.lq.affine_step import one_follower_fse
 
 FIELDS = ("K_leader", "k_leader", "K_follower", "D_state", "D_leader", "k_follower",
           "S_leader", "s_leader", "S_follower", "s_follower", "P_state", "P_leader")
@@ -64,7 +65,7 @@ def test_one_follower_recursion_is_the_reference_fse(case: tuple[Any, ...],
     the leader optimizing and the follower's response to a given leader policy."""
     approx = approximation(*case)
     ref = lqaffine.fse_affine(approx, regularization=regularization)
-    fast = lqaffine.one_follower_fse(approx, None, None, regularization)
+    fast = one_follower_fse(approx, None, None, regularization)
     assert fast is not None
     for name in FIELDS:
         assert rel(getattr(fast, name), getattr(ref, name)) <= AGREE, name
@@ -72,7 +73,7 @@ def test_one_follower_recursion_is_the_reference_fse(case: tuple[Any, ...],
     K = ref.K_leader + 0.1 * rng.standard_normal(ref.K_leader.shape)
     k = rng.standard_normal(ref.k_leader.shape)
     ref = lqaffine.fse_affine(approx, K_leader=K, k_leader=k, regularization=regularization)
-    fast = lqaffine.one_follower_fse(approx, K, k, regularization)
+    fast = one_follower_fse(approx, K, k, regularization)
     assert fast is not None
     for name in FIELDS:
         assert rel(getattr(fast, name), getattr(ref, name)) <= AGREE, name
@@ -90,7 +91,7 @@ def test_one_follower_recursion_refuses_what_the_reference_refuses() -> None:
                                    lqaffine.QuadraticModel(H, approx.follower.g,
                                                            approx.follower.H_terminal,
                                                            approx.follower.g_terminal))
-    assert lqaffine.one_follower_fse(bad, None, None, 0.0) is None
+    assert one_follower_fse(bad, None, None, 0.0) is None
     with pytest.raises(lqaffine.NotConvexError) as err:
         lqaffine.fse_affine(bad)
     assert (err.value.who, err.value.t) == ("follower", 5)
@@ -98,6 +99,7 @@ def test_one_follower_recursion_refuses_what_the_reference_refuses() -> None:
     c[3, 0] = np.inf
     inf = lqaffine.LQApproximation(approx.A, approx.B_leader, approx.B_follower, c,
                                    approx.leader, approx.follower)
-    assert lqaffine.one_follower_fse(inf, None, None, 0.0) is None
-    with pytest.raises(lqaffine.NotConvexError):
-        lqaffine.fse_affine(inf)
+    with np.errstate(all="ignore"):
+        assert one_follower_fse(inf, None, None, 0.0) is None
+        with pytest.raises(lqaffine.NotConvexError):
+            lqaffine.fse_affine(inf)
