@@ -60,6 +60,7 @@ from .starts import (
     replay_warm_start,
     stacked_rows,
     warm_multipliers,
+    warm_secants,
 )
 
 FloatArray = NDArray[np.float64]
@@ -330,6 +331,7 @@ class ILQBackend:
             problem, stacked, x0v, warmed, tol=tol, max_iter=int(max_iter),
             multipliers=None if warmed is None or warm is None
             else warm_multipliers(warm, problem),
+            secants=None if warmed is None or warm is None else warm_secants(warm),
             log=IterationLog("ilq: the leader's policy against the belief", LOG_COLUMNS,
                              verbose))
         _refuse_if_not_unique(report, "believed")
@@ -338,7 +340,7 @@ class ILQBackend:
                             iterations=report.iterations)
         stats.extra.update(measure=it.measure, history=report.history, iteration_starts=tried,
                            violation=report.violation, regularization=it.regularization,
-                           multipliers=report.multipliers,
+                           multipliers=report.multipliers, secants=report.secants,
                            anticipated={"x": it.x, "u_leader": it.u_leader,
                                         "u_follower": it.u_follower})
         strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader,

@@ -123,6 +123,7 @@ class PlayerDerivatives:
         self.quad_fn: BufferedFunction | None = None
         self.cons_fn: BufferedFunction | None = None
         if self.quadratic is not None:  # quadratized in closed form, nothing to build
+            self.closed = self._closed_form(self.quadratic)
             return
         X = ca.SX.sym("X", n, T + 1)
         UL = ca.SX.sym("UL", mL, T)
@@ -178,32 +179,44 @@ class PlayerDerivatives:
                                         [ca.horzcat(*G) if G else ca.SX(0, T),
                                          ca.horzcat(*Hc) if Hc else ca.SX(0, T)])
 
+    def _closed_form(self, c: Any) -> tuple[Any, ...]:
+        r"""The constant Hessians of a quadratic cost (built once: they do not move).
+
+        :math:`H = 2 [[Q, S], [S^\top, R]]` on the state and the player's own
+        control (symmetrized), its stages as one read-only broadcast, the
+        terminal :math:`Q_T + Q_T^\top`, and the linear terms :math:`2 (q, r)`,
+        :math:`2 q_T` (None for a cost without cross or linear terms).
+        """
+        n, mL, mF, T = self.sizes
+        N = n + mL + mF
+        own = self.own
+        H = np.zeros((N, N))
+        H[:n, :n] = c.Q + c.Q.T
+        H[own, own] = c.R + c.R.T
+        HT = c.Q_terminal + c.Q_terminal.T
+        lin = linT = None
+        if not c.is_plain:  # the cost's cross and linear terms (2x'Su + 2q'x + 2r'u)
+            H[:n, own], H[own, :n] = 2.0 * c.S, 2.0 * c.S.T
+            lin = np.zeros(N)
+            lin[:n], lin[own] = 2.0 * c.q, 2.0 * c.r
+            linT = 2.0 * c.q_terminal
+        return H, np.broadcast_to(H, (T, N, N)), HT, lin, linT
+
     def quadratize(self, x: FloatArray, uL: FloatArray, uF: FloatArray,
                    mult: Multipliers) -> QuadraticModel:
         """The quadratic model at a trajectory (z-gradient and Hessian at every stage)."""
         n, mL, mF, T = self.sizes
         N = n + mL + mF
         if self.quadratic is not None:  # exact and cheap: no CasADi call
-            c = self.quadratic
-            own = self.own
-            H = np.zeros((N, N))
-            H[:n, :n] = c.Q + c.Q.T
-            H[own, own] = c.R + c.R.T
+            H, Hs, HT, lin, linT = self.closed
             z = np.concatenate([x[:-1], uL, uF], axis=1)
-            HT = c.Q_terminal + c.Q_terminal.T
-            if not c.is_plain:  # the cost's cross and linear terms (2x'Su + 2q'x + 2r'u)
-                H[:n, own], H[own, :n] = 2.0 * c.S, 2.0 * c.S.T
-                lin = np.zeros(N)
-                lin[:n], lin[own] = 2.0 * c.q, 2.0 * c.r
-                gq, gTq = z @ H.T, HT @ x[-1]
-                value = (0.5 * (float(np.sum(gq * z)) + float(gTq @ x[-1]))
-                         + float(np.sum(z @ lin)) + 2.0 * float(c.q_terminal @ x[-1]))
-                return QuadraticModel(np.broadcast_to(H, (T, N, N)), gq + lin, HT,
-                                      gTq + 2.0 * c.q_terminal, value)
-            g = z @ H.T
-            gT = HT @ x[-1]
-            return QuadraticModel(np.broadcast_to(H, (T, N, N)), g, HT, gT,
-                                  0.5 * (float(np.sum(g * z)) + float(gT @ x[-1])))
+            g, gT = z @ H.T, HT @ x[-1]
+            value = 0.5 * (float(np.sum(g * z)) + float(gT @ x[-1]))
+            if lin is None:
+                return QuadraticModel(Hs, g, HT, gT, value)
+            # the cost's linear terms (2q'x + 2r'u, 2q_T'x_T)
+            value = value + float(np.sum(z @ lin)) + float(linT @ x[-1])
+            return QuadraticModel(Hs, g + lin, HT, gT + linT, value)
         assert self.quad_fn is not None
         H, g, HT, gT, total = self.quad_fn(x.T, uL.T, uF.T, mult.lam, mult.nu, mult.rho,
                                            mult.eps, mult.clamp_mask)

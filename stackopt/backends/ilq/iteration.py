@@ -111,6 +111,8 @@ class IterationReport:
     multipliers: dict[str, Multipliers] = field(default_factory=dict)
     violation: float = 0.0
     history: list[float] = field(default_factory=list)
+    #: The mixing's last secant pairs at convergence (``Secants``; None otherwise).
+    secants: Secants | None = None
 
 
 
@@ -242,6 +244,7 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
             roles: tuple[str, ...] = ("leader", "follower"),
             merit: str = "costs",
             multipliers: dict[str, Multipliers] | None = None,
+            secants: Secants | None = None,
             log: IterationLog | None = None) -> IterationReport:
     """Iterated LQ to the fixed point, inside an augmented-Lagrangian loop on the constraints.
 
@@ -267,6 +270,10 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
     multipliers : dict, optional
         The augmented-Lagrangian state to start from (a warm start's: its
         multipliers and penalty); default none and the initial penalty.
+    secants : Secants, optional
+        A warm start's secant pairs (:attr:`IterationReport.secants` of the solve
+        it came from, on the same trajectory shapes): the Anderson mixing starts
+        with them until the first line-search step or multiplier update.
     log : IterationLog, optional
         Gets a line per iteration (``LOG_COLUMNS``: the LQ solves so far,
         the fixed-point measure, the line search's steps merit, the step taken
@@ -299,7 +306,7 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
     it.consistent = bool(np.array_equal(x[0], x0)) and \
         relative(it.approx.c, x) <= CONSISTENT
     violation = 0.0
-    mixing = _Anderson()
+    mixing = _Anderson(secants)
     merits = [_merit(it)]
     while True:
         # inner loop: the fixed point of the current (augmented) game
@@ -380,7 +387,7 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
                 log(count, it.measure, merits[-1], alpha if accepted is not None else "best",
                     it.regularization)
         if not active:
-            return IterationReport(it, outcome, count, mults, 0.0, history)
+            return IterationReport(it, outcome, count, mults, 0.0, history, mixing.secants())
         violation = max(problem.violation(it.x, it.u_leader, it.u_follower, r) for r in active)
         slack = max(problem.complementarity(it.x, it.u_leader, it.u_follower, r, mults[r])
                     for r in active)
@@ -388,7 +395,8 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
                     float(np.max(np.abs(it.u_leader), initial=0.0)),
                     float(np.max(np.abs(it.u_follower), initial=0.0)))
         if violation / scale <= target and slack <= target:
-            return IterationReport(it, "converged", count, mults, violation, history)
+            return IterationReport(it, "converged", count, mults, violation, history,
+                                   mixing.secants())
         if log is not None:
             log.note(f"multipliers updated: violation {violation:.3e}, "
                      f"complementarity {slack:.3e}")
@@ -429,6 +437,22 @@ def _clamped(problem: Problem, it: Iterate, role: str, mult: Multipliers) -> Mul
     return replace(mult, clamp=held, lam=np.maximum(mult.lam, 0.0))
 
 
+@dataclass(frozen=True)
+class Secants:
+    r"""Secant pairs of the fixed-point map: differences of iterates and of their images.
+
+    Columns :math:`\Delta r_i = r_{i+1} - r_i` of the residuals
+    :math:`r = \Phi(\tau) - \tau` and :math:`\Delta g_i` of the images
+    :math:`\Phi(\tau)`, on the packed trajectories (``_pack``).  A converged
+    solve's pairs describe the map near its fixed point; a re-solve from a
+    moved initial state has nearly the same map (the state enters its
+    rollouts only), so its mixing can start from them.
+    """
+
+    dF: FloatArray
+    dG: FloatArray
+
+
 class _Anderson:
     r"""Anderson mixing of the fixed-point map :math:`\tau \mapsto \Phi(\tau)` on trajectories.
 
@@ -437,21 +461,31 @@ class _Anderson:
     games; mixing the last few rollouts removes the slow modes.  The mixed
     trajectory need not satisfy the dynamics: :func:`_accelerated_step` plays
     it through them (a rollout around it), as only rollouts are returned as
-    converged.
+    converged.  ``seed``: a previous solve's secant pairs, used (oldest
+    first dropped) alongside the new ones until the first :meth:`reset`.
     """
 
     #: Pairs kept: 10 took fewer LQ solves than 5 or 3 on warm re-solves of the
     #: collision problem (the lstsq over the history costs little at these sizes).
     depth = 10
 
-    def __init__(self) -> None:
+    def __init__(self, seed: Secants | None = None) -> None:
         self.values: list[FloatArray] = []
         self.residuals: list[FloatArray] = []
+        self.seed = seed
 
     def reset(self) -> None:
         """Forget the history (after a line-search step or a multiplier update)."""
         self.values.clear()
         self.residuals.clear()
+        self.seed = None
+
+    def secants(self) -> Secants | None:
+        """The current history's secant pairs (None with fewer than two points)."""
+        if len(self.values) < 2:
+            return None
+        return Secants(np.diff(np.array(self.residuals), axis=0).T,
+                       np.diff(np.array(self.values), axis=0).T)
 
     def mix(self, tau: FloatArray, image: FloatArray) -> FloatArray | None:
         r"""Record :math:`\Phi(\tau)`; the mixed next point, or None without history."""
@@ -460,10 +494,20 @@ class _Anderson:
         if len(self.values) > self.depth + 1:
             self.values.pop(0)
             self.residuals.pop(0)
-        if len(self.values) < 2:
+        seed = self.seed
+        if seed is not None and seed.dF.shape[0] != tau.size:
+            seed = self.seed = None
+        if len(self.values) < 2 and seed is None:
             return None
         dF = np.diff(np.array(self.residuals), axis=0).T
         dG = np.diff(np.array(self.values), axis=0).T
+        if seed is not None:
+            keep = max(0, self.depth - dF.shape[1])
+            if keep == 0:
+                self.seed = None
+            else:
+                dF = np.hstack([seed.dF[:, -keep:], dF])
+                dG = np.hstack([seed.dG[:, -keep:], dG])
         gamma = np.linalg.lstsq(dF, self.residuals[-1], rcond=None)[0]
         mixed = image - dG @ gamma
         return mixed if np.all(np.isfinite(mixed)) else None
@@ -591,5 +635,5 @@ def policies_at(it: Iterate) -> AffinePolicies:
                           A=it.approx.A, B_leader=it.approx.B_leader)
 
 
-__all__ = ["DEFAULT_MAX_ITER", "STATUS_MAP", "Iterate", "IterationReport", "deviation_leader",
-           "iterate", "policies_at", "response_play"]
+__all__ = ["DEFAULT_MAX_ITER", "STATUS_MAP", "Iterate", "IterationReport", "Secants",
+           "deviation_leader", "iterate", "policies_at", "response_play"]

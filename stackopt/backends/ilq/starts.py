@@ -21,7 +21,7 @@ from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result
 from ..base import IterationLog, check_max_iter, check_options
 from .derivatives import Multipliers, Problem, StackedGame
-from .iteration import DEFAULT_MAX_ITER, IterationReport, iterate
+from .iteration import DEFAULT_MAX_ITER, IterationReport, Secants, iterate
 
 FloatArray = NDArray[np.float64]
 
@@ -30,6 +30,7 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
                         warm: tuple[FloatArray, FloatArray, FloatArray] | None, *,
                         tol: float, max_iter: int,
                         multipliers: dict[str, Multipliers] | None = None,
+                        secants: Secants | None = None,
                         log: IterationLog | None = None
                         ) -> tuple[IterationReport, list[str]]:
     """:func:`~.iteration.iterate` from each start in turn until one converges, within one budget.
@@ -40,7 +41,8 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
     fixed point an iteration reaches depends on where it starts).  ``game``'s
     follower controls stack the followers' (``m_follower`` their total).
     ``multipliers`` (a warm start's augmented-Lagrangian state) start the
-    iteration from ``warm``; the other starts begin with none.  ``log`` gets a
+    iteration from ``warm``, as do ``secants`` (its solve's secant pairs, which
+    start the mixing); the other starts begin with none.  ``log`` gets a
     note at each start and the lines of its iterations
     (:func:`~stackopt.backends.ilq.iteration.iterate`).
 
@@ -69,7 +71,7 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
     if warm is not None:
         starts.insert(0, (lambda w=warm: w, "costs", multipliers, "the warm start"))
     spent, tried = 0, []
-    for build, merit, previous, what in starts:
+    for number, (build, merit, previous, what) in enumerate(starts):
         begin = build()
         if begin is None:
             continue
@@ -78,6 +80,7 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
             log.note(f"start from {what}, merit {merit!r}")
         report = iterate(problem, game, x0, x, uL, uF, tol=tol,
                          max_iter=max_iter - spent, merit=merit, multipliers=previous,
+                         secants=secants if warm is not None and number == 0 else None,
                          log=log)
         spent += report.iterations
         tried.append(report.outcome)
@@ -183,6 +186,16 @@ def warm_multipliers(warm: Result, problem: Problem) -> dict[str, Multipliers] |
     return out
 
 
+def warm_secants(warm: Result) -> Secants | None:
+    """A warm start's secant pairs (``stats.extra["secants"]`` of an ilq solve), if any.
+
+    Only a solve of the same horizon has pairs of the right size; others are
+    dropped by the mixing (:class:`~stackopt.backends.ilq.iteration.Secants`).
+    """
+    secants = warm.stats.extra.get("secants")
+    return secants if isinstance(secants, Secants) else None
+
+
 def checked_options(backend: str, options: dict[str, Any]) -> tuple[float, int]:
     """``tol`` and ``max_iter`` of a solve (defaults filled in); unknown options refused.
 
@@ -231,4 +244,4 @@ def guessed_start(game: StackedGame, x0: FloatArray, initial_guess: Any
 
 
 __all__ = ["checked_options", "guessed_start", "iterate_from_starts", "replay_warm_start",
-           "stacked_rows", "warm_multipliers"]
+           "stacked_rows", "warm_multipliers", "warm_secants"]
