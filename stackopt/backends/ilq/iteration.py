@@ -84,8 +84,11 @@ STALL_ITERATIONS = 25
 DEFAULT_MAX_ITER = 200
 #: The columns of an iteration's log line (:func:`iterate`).
 LOG_COLUMNS = ("iter", "measure", "merit", "step", "regularization")
-#: Step halvings of the line search before the smallest step is taken anyway.
-LINE_SEARCH_STEPS = 12
+#: Trial steps of the line search (1, 1/2, ..., 1/32) before the trial of the smallest
+#: measure is taken anyway: each trial costs an LQ solve, and on cold solves of the
+#: collision problem (n = 12, 100 states at T = 20) twelve took a quarter more LQ solves
+#: than six, with as many successes.
+LINE_SEARCH_STEPS = 6
 
 @dataclass
 class Iterate:
@@ -153,7 +156,9 @@ def _measure(sol: AffineFSE, uL: FloatArray, uF: FloatArray, leader_fixed: bool)
 
 
 #: Below this fixed-point measure the line search asks for a decrease of the measure
-#: itself; above, for a decrease of the players' summed costs.
+#: itself; above, for a decrease of the players' summed costs.  (3e-2 took a third fewer
+#: LQ solves on cold solves of the collision problem, but stalled the TRUE followers'
+#: response on the three-unicycle game of the tests.)
 LOCAL_MEASURE = 1e-2
 #: Relative defect below which a starting trajectory counts as a rollout of the dynamics.
 CONSISTENT = 1e-13
