@@ -14,6 +14,7 @@ independently.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -331,7 +332,7 @@ class ILQBackend:
             problem, stacked, x0v, warmed, tol=tol, max_iter=int(max_iter),
             multipliers=None if warmed is None or warm is None
             else warm_multipliers(warm, problem),
-            secants=None if warmed is None or warm is None else warm_secants(warm),
+            secants=None if warmed is None or warm is None else warm_secants(warm, stacked),
             log=IterationLog("ilq: the leader's policy against the belief", LOG_COLUMNS,
                              verbose))
         _refuse_if_not_unique(report, "believed")
@@ -340,7 +341,9 @@ class ILQBackend:
                             iterations=report.iterations)
         stats.extra.update(measure=it.measure, history=report.history, iteration_starts=tried,
                            violation=report.violation, regularization=it.regularization,
-                           multipliers=report.multipliers, secants=report.secants,
+                           multipliers=report.multipliers,
+                           secants=None if report.secants is None else replace(
+                               report.secants, u_leader=it.u_leader),
                            anticipated={"x": it.x, "u_leader": it.u_leader,
                                         "u_follower": it.u_follower})
         strategy = Strategy(FEEDBACK, stats, x=it.x, u_leader=it.u_leader,

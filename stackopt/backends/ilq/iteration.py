@@ -451,11 +451,14 @@ class Secants:
     :math:`\Phi(\tau)`, on the packed trajectories (``_pack``).  A converged
     solve's pairs describe the map near its fixed point; a re-solve from a
     moved initial state has nearly the same map (the state enters its
-    rollouts only), so its mixing can start from them.
+    rollouts only), so its mixing can start from them.  ``u_leader``: the
+    leader's controls of the play they were taken around, by which a warm
+    start is matched to them (:func:`~stackopt.backends.ilq.starts.warm_secants`).
     """
 
     dF: FloatArray
     dG: FloatArray
+    u_leader: FloatArray | None = None
 
 
 class _Anderson:

@@ -186,14 +186,35 @@ def warm_multipliers(warm: Result, problem: Problem) -> dict[str, Multipliers] |
     return out
 
 
-def warm_secants(warm: Result) -> Secants | None:
-    """A warm start's secant pairs (``stats.extra["secants"]`` of an ilq solve), if any.
+def warm_secants(warm: Result, game: StackedGame) -> Secants | None:
+    r"""A warm start's secant pairs (``stats.extra["secants"]`` of an ilq solve), if they fit.
 
-    Only a solve of the same horizon has pairs of the right size; others are
-    dropped by the mixing (:class:`~stackopt.backends.ilq.iteration.Secants`).
+    The pairs are used only for the play they were taken around: the warm
+    start's leader controls must be those they record (a result of a wrong
+    belief, whose realized play is the TRUE followers', or a plan moved on by
+    :func:`stackopt.receding.shifted`, has other controls: no pairs), or
+    their last T stages for a :meth:`~stackopt.Result.tail` of the plan on a
+    remaining game of horizon T.  The pairs of a tail keep their rows of those
+    stages (of each block of the packed trajectory :math:`(x_{1..T}, u^L, u^F)`).
     """
     secants = warm.stats.extra.get("secants")
-    return secants if isinstance(secants, Secants) else None
+    if not isinstance(secants, Secants) or secants.u_leader is None:
+        return None
+    T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
+    full = secants.u_leader.shape[0]
+    k = full - T
+    uL = warm.u_leader
+    if k < 0 or uL is None or uL.shape != (T, mL) \
+            or not np.array_equal(uL, secants.u_leader[k:]):
+        return None
+    if k == 0:
+        return secants
+    if secants.dF.shape[0] != full * (n + mL + mF):
+        return None
+    rows = np.concatenate([np.arange(k * n, full * n),
+                           full * n + np.arange(k * mL, full * mL),
+                           full * (n + mL) + np.arange(k * mF, full * mF)])
+    return Secants(secants.dF[rows], secants.dG[rows], uL)
 
 
 def checked_options(backend: str, options: dict[str, Any]) -> tuple[float, int]:
