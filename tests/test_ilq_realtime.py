@@ -60,7 +60,7 @@ def test_warm_resolve_from_secants_reaches_the_cold_fixed_point(seed):
     assert isinstance(secants, Secants)
     size = T * (cu.N + 2 + 2)   # x_1..x_T, u^L, u^F packed
     assert secants.dF.shape == secants.dG.shape
-    assert secants.dF.shape[0] == size and 1 <= secants.dF.shape[1] <= 10
+    assert secants.dF.shape[0] == size and 1 <= secants.dF.shape[1] <= 15
     moved = x0 + 1e-2 * rng.standard_normal(x0.shape)
     cold = _solve(game, moved, backend)
     warm = _solve(game, moved, backend, warm_start=first)

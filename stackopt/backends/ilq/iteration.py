@@ -276,7 +276,7 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
         The augmented-Lagrangian state to start from (a warm start's: its
         multipliers and penalty); default none and the initial penalty.
     secants : Secants, optional
-        A warm start's secant pairs (:attr:`IterationReport.secants` of the solve
+        A warm start's secant pairs (the report's ``secants`` of the solve
         it came from, on the same trajectory shapes): the Anderson mixing starts
         with them until the first line-search step or multiplier update.
     log : IterationLog, optional
@@ -474,8 +474,9 @@ class _Anderson:
     """
 
     #: Pairs kept: 10 took fewer LQ solves than 5 or 3 on warm re-solves of the
-    #: collision problem (the lstsq over the history costs little at these sizes).
-    depth = 10
+    #: collision problem (the lstsq over the history costs little at these sizes);
+    #: with a warm start's secant pairs, 15 took a seventh fewer than 10 at T = 50.
+    depth = 15
 
     def __init__(self, seed: Secants | None = None) -> None:
         self.values: list[FloatArray] = []
