@@ -11,7 +11,8 @@ this script being the same in all of them:
   state moved by 1e-2 with a generator seeded 1).  Per row the median and the
   p90 of the wall time and of the process's CPU time per solve (the machine
   is shared: CPU time leaves out the time other processes take the core),
-  and the LQ solves (iterations) of the median solve.  Targets (T = 20):
+  and the median iterations (``stats.iterations``: the line search's trial LQ
+  solves are not counted).  Targets (T = 20):
   warm 10 ms median and 25 ms p90, cold 40 ms median, success >= 99 %; T = 50:
   warm 25 ms median.
 * the lq backend's feedback solve of the game of ``bench_followers`` (two
@@ -146,7 +147,7 @@ def main() -> None:
           "CPU time)")
     print("| T | solve | before median / p90 (wall) | now median / p90 (wall) | "
           "before median / p90 (cpu) | now median / p90 (cpu) | now / before (cpu median) "
-          "| LQ solves before / now | success before / now |")
+          "| iterations before / now | success before / now |")
     print("|---|---|---|---|---|---|---|---|---|")
     b, a = times["before"], times["now"]
     for T in HORIZONS:
