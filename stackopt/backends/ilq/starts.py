@@ -21,7 +21,7 @@ from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result
 from ..base import IterationLog, check_max_iter, check_options
 from .derivatives import Multipliers, Problem, StackedGame
-from .iteration import DEFAULT_MAX_ITER, IterationReport, iterate
+from .iteration import DEFAULT_MAX_ITER, IterationReport, Secants, iterate
 
 FloatArray = NDArray[np.float64]
 
@@ -30,6 +30,7 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
                         warm: tuple[FloatArray, FloatArray, FloatArray] | None, *,
                         tol: float, max_iter: int,
                         multipliers: dict[str, Multipliers] | None = None,
+                        secants: Secants | None = None,
                         log: IterationLog | None = None
                         ) -> tuple[IterationReport, list[str]]:
     """:func:`~.iteration.iterate` from each start in turn until one converges, within one budget.
@@ -40,7 +41,8 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
     fixed point an iteration reaches depends on where it starts).  ``game``'s
     follower controls stack the followers' (``m_follower`` their total).
     ``multipliers`` (a warm start's augmented-Lagrangian state) start the
-    iteration from ``warm``; the other starts begin with none.  ``log`` gets a
+    iteration from ``warm``, as do ``secants`` (its solve's secant pairs, which
+    start the mixing); the other starts begin with none.  ``log`` gets a
     note at each start and the lines of its iterations
     (:func:`~stackopt.backends.ilq.iteration.iterate`).
 
@@ -69,7 +71,7 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
     if warm is not None:
         starts.insert(0, (lambda w=warm: w, "costs", multipliers, "the warm start"))
     spent, tried = 0, []
-    for build, merit, previous, what in starts:
+    for number, (build, merit, previous, what) in enumerate(starts):
         begin = build()
         if begin is None:
             continue
@@ -78,6 +80,7 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
             log.note(f"start from {what}, merit {merit!r}")
         report = iterate(problem, game, x0, x, uL, uF, tol=tol,
                          max_iter=max_iter - spent, merit=merit, multipliers=previous,
+                         secants=secants if warm is not None and number == 0 else None,
                          log=log)
         spent += report.iterations
         tried.append(report.outcome)
@@ -183,6 +186,37 @@ def warm_multipliers(warm: Result, problem: Problem) -> dict[str, Multipliers] |
     return out
 
 
+def warm_secants(warm: Result, game: StackedGame) -> Secants | None:
+    r"""A warm start's secant pairs (``stats.extra["secants"]`` of an ilq solve), if they fit.
+
+    The pairs are used only for the play they were taken around: the warm
+    start's leader controls must be those they record (a result of a wrong
+    belief, whose realized play is the TRUE followers', or a plan moved on by
+    :func:`stackopt.receding.shifted`, has other controls: no pairs), or
+    their last T stages for a :meth:`~stackopt.Result.tail` of the plan on a
+    remaining game of horizon T.  The pairs of a tail keep their rows of those
+    stages (of each block of the packed trajectory :math:`(x_{1..T}, u^L, u^F)`).
+    """
+    secants = warm.stats.extra.get("secants")
+    if not isinstance(secants, Secants) or secants.u_leader is None:
+        return None
+    T, n, mL, mF = game.horizon, game.n, game.m_leader, game.m_follower
+    full = secants.u_leader.shape[0]
+    k = full - T
+    uL = warm.u_leader
+    if k < 0 or uL is None or uL.shape != (T, mL) \
+            or not np.array_equal(uL, secants.u_leader[k:]):
+        return None
+    if k == 0:
+        return secants
+    if secants.dF.shape[0] != full * (n + mL + mF):
+        return None
+    rows = np.concatenate([np.arange(k * n, full * n),
+                           full * n + np.arange(k * mL, full * mL),
+                           full * (n + mL) + np.arange(k * mF, full * mF)])
+    return Secants(secants.dF[rows], secants.dG[rows], uL)
+
+
 def checked_options(backend: str, options: dict[str, Any]) -> tuple[float, int]:
     """``tol`` and ``max_iter`` of a solve (defaults filled in); unknown options refused.
 
@@ -231,4 +265,4 @@ def guessed_start(game: StackedGame, x0: FloatArray, initial_guess: Any
 
 
 __all__ = ["checked_options", "guessed_start", "iterate_from_starts", "replay_warm_start",
-           "stacked_rows", "warm_multipliers"]
+           "stacked_rows", "warm_multipliers", "warm_secants"]
