@@ -192,18 +192,22 @@ MARKER = "filterfalse_next"
 COUNTED = 10
 
 
-def count_child(calls: int) -> None:
+def count_child(calls: int, pattern: str) -> None:
     """Under callgrind: each row's workload ``calls`` times inside one :data:`MARKER` call.
 
+    Only the rows whose name matches the regular expression ``pattern``.
     Prints the row keys in the order of their dumps (JSON).
     """
     import itertools
     import json
+    import re
 
     warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
     keys = []
     for rows in ROWS:
-        for key, (fn, _, _) in rows().items():
+        for key, (fn, _, _) in rows(lambda k: re.search(pattern, k) is not None).items():
+            if not re.search(pattern, key):
+                continue
             fn(), fn()
             n = 1 if key.startswith("bilevel") else calls
             list(itertools.filterfalse(lambda _: (fn(), True)[1], range(n)))
@@ -212,7 +216,7 @@ def count_child(calls: int) -> None:
     print(json.dumps(keys))
 
 
-def instructions(src: Path, calls: int, where: Path) -> dict[str, float]:
+def instructions(src: Path, calls: int, where: Path, pattern: str) -> dict[str, float]:
     """Instructions per call of every row on the tree ``src``, counted by callgrind."""
     import json
     import subprocess
@@ -222,7 +226,7 @@ def instructions(src: Path, calls: int, where: Path) -> dict[str, float]:
     run = subprocess.run(
         ["valgrind", "--tool=callgrind", "--collect-atstart=no",
          f"--toggle-collect={MARKER}", f"--dump-after={MARKER}",
-         f"--callgrind-out-file={out}", sys.executable, __file__, "--count", str(calls)],
+         f"--callgrind-out-file={out}", sys.executable, __file__, "--count", str(calls), pattern],
         check=True, capture_output=True, text=True, env=env, cwd="/")
     keys = json.loads(run.stdout.strip().splitlines()[-1])
     totals = []
@@ -244,7 +248,7 @@ def timings() -> dict[str, float]:
     return out
 
 
-def counted_rows(before: Path, here: Path) -> None:
+def counted_rows(before: Path, here: Path, pattern: str) -> None:
     """Both trees' instruction counts (``--instructions``): one child per tree, every row."""
     import concurrent.futures
     import tempfile
@@ -255,7 +259,7 @@ def counted_rows(before: Path, here: Path) -> None:
             d.mkdir()
         # the two trees' children run side by side (a count does not depend on the load)
         before_counts, now_counts = pool.map(instructions, (before, here), (COUNTED,) * 2,
-                                             dirs)
+                                             dirs, (pattern,) * 2)
     lines = ["## Before and after the one seam, in instructions "
              "(`benchmarks/bench_seam.py --instructions`)", "",
              f"Instructions per call counted by callgrind ({COUNTED} calls after two "
@@ -287,10 +291,12 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=ROUNDS, help="interleaved rounds")
     parser.add_argument("--instructions", action="store_true",
                         help="count instructions with callgrind instead of timing")
+    parser.add_argument("--rows", default="", metavar="REGEX",
+                        help="with --instructions: only the rows whose name matches")
     args = parser.parse_args()
     here = Path(__file__).resolve().parents[1]
     if args.instructions:
-        counted_rows(args.before, here)
+        counted_rows(args.before, here, args.rows)
         return
     best: dict[str, dict[str, float]] = {"before": {}, "after": {}}
     ratios: dict[str, list[float]] = {}
@@ -331,7 +337,7 @@ def main() -> None:
     print(md)
 
 
-if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--count":
-    count_child(int(sys.argv[2]))
+if __name__ == "__main__" and len(sys.argv) == 4 and sys.argv[1] == "--count":
+    count_child(int(sys.argv[2]), sys.argv[3])
 elif __name__ == "__main__" and not _common.answer_as_child(timings):
     main()

@@ -190,6 +190,17 @@ _BAR: ContextVar[Any] = ContextVar("stackopt_progress_bar", default=None)
 PROGRESS_DELAY = 2.0
 
 
+def bar_wanted(progress: bool | None) -> bool:
+    """Whether :func:`progress_bar` may show a bar: ``progress`` True, or None on a terminal.
+
+    tqdm's ``disable=None`` (no bar off a terminal), decided before building
+    one: a solve in a script or a loop pays nothing for its bar.
+    """
+    if progress is None:
+        return hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+    return bool(progress)
+
+
 @contextmanager
 def progress_bar(total: int, description: str, progress: bool | None) -> Iterator[Any]:
     """A tqdm bar over ``total`` units (a solve's starts), or None.
@@ -204,11 +215,7 @@ def progress_bar(total: int, description: str, progress: bool | None) -> Iterato
         from tqdm import tqdm
     except ImportError:  # the optional "progress" extra
         tqdm = None
-    # tqdm's disable=None (no bar off a terminal), decided before building one: a
-    # solve in a script or a loop pays nothing for its bar
-    off_terminal = progress is None and not (hasattr(sys.stderr, "isatty")
-                                             and sys.stderr.isatty())
-    if progress is False or tqdm is None or off_terminal:
+    if tqdm is None or not bar_wanted(progress):
         yield None
         return
     bar = tqdm(total=total, desc=description, unit="start", leave=False,

@@ -30,7 +30,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from ..backends.base import progress_bar, spawn_pool
+from ..backends.base import bar_wanted, progress_bar, spawn_pool
 from ..exceptions import GameError
 from ..result import Result, Status
 from ..strategy import warn
@@ -147,6 +147,8 @@ def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, 
     rounds_of = getattr(backend, "start_rounds", None)
     rounds: list[list[Start]] | None = None if rounds_of is None else rounds_of(
         game, x0, info=info, belief=belief, starts=starts, seed=seed, **options)
+    if rounds is None and not bar_wanted(progress):
+        return realize(backend.plan(game, x0, info=info, belief=belief, **options), tol)
     name = getattr(backend, "name", type(backend).__name__)
     with progress_bar(1 if rounds is None else len(rounds[0]), f"{name} solve", progress) as bar:
         if rounds is None:

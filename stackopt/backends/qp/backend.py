@@ -511,14 +511,18 @@ def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, .
     BF = np.hstack(game.B_followers)
     A, BL, BFt = (np.broadcast_to(M, (T, *M.shape)) for M in (game.A, game.B_leader, BF))
     dyn = Dynamics(A, BL, BFt, time_varying=False)
-    leader = PlayerModel.from_quadratic(game.leader, "leader")
-    models = tuple(PlayerModel.from_quadratic(b, "follower") for b in beliefs)
-    key = data_key("followers", dyn.A, dyn.B_leader, dyn.B_follower,
-                    *(M for c in (game.leader, *beliefs) for M in (c.Q, c.R, c.Q_terminal)))
+    # the time-invariant matrices and T identify the stage-wise ones
+    key = data_key("followers", T, game.A, game.B_leader, BF,
+                   *(M for c in (game.leader, *beliefs) for M in (c.Q, c.R, c.Q_terminal)))
+
+    def build() -> Any:
+        leader = PlayerModel.from_quadratic(game.leader, "leader")
+        models = tuple(PlayerModel.from_quadratic(b, "follower") for b in beliefs)
+        return leader_system(dyn, leader, models, x0)
+
     caches = _registry_caches() if caches is None else caches
     with caches.lock:
-        system, cached = caches.systems.get_or_build(
-            key, lambda: leader_system(dyn, leader, models, x0))
+        system, cached = caches.systems.get_or_build(key, build)
         system = system.with_x0(x0)
         solved = equality_solve(system)
     if solved is None:
@@ -624,7 +628,7 @@ class QPBackend:
             return self._plan_bilevel(game, x0, belief, options)
         if not self.accepts(game, info):
             raise GameError(self._refused(game, info))
-        settings = _clarabel_settings()
+        settings = self.clarabel_settings
         check_options(self.name, options, ("polish", *settings))
         # Clarabel has no warm start; max_iter and verbose are Clarabel settings too.
         check_warm_start(options.pop("warm_start", None), game, info)
@@ -635,6 +639,13 @@ class QPBackend:
             raise GameError(f"x0 must be numeric, got None (the initial state is required "
                             f"to solve a {type(game).__name__})")
         return plan_qp(game, x0, belief=belief, caches=self.caches, **options)
+
+    @functools.cached_property
+    def clarabel_settings(self) -> tuple[str, ...]:
+        """The names of Clarabel's settings (passed through as options), read once."""
+        import clarabel
+
+        return tuple(k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_"))
 
     @staticmethod
     def _refused(game: Any, info: str) -> str:
@@ -655,7 +666,7 @@ class QPBackend:
 
         if x0 is not None or belief is not None:
             raise GameError("a Bilevel problem has no x0 and no belief")
-        settings = _clarabel_settings()
+        settings = self.clarabel_settings
         known = ("initial_guess", *settings)
         check_options(self.name, options, known)
         tol = check_tol(options.pop("tol", DEFAULT_TOL))
@@ -667,13 +678,6 @@ class QPBackend:
             clarabel_opts["verbose"] = True
         return qp_bilevel.plan_bilevel_qp(problem, self._bilevel_structure(problem), tol,
                                           clarabel_opts)
-
-
-def _clarabel_settings() -> tuple[str, ...]:
-    """The names of Clarabel's settings (passed through as options)."""
-    import clarabel
-
-    return tuple(k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_"))
 
 
 __all__ = ["QPBackend", "cached_response_map", "clear_cache", "follower_response_qp",
