@@ -21,6 +21,13 @@ own process, the two interleaved for :data:`ROUNDS` rounds; each row keeps
 its fastest round (CPU time of the process: the machine is shared).  BLAS
 threads pinned to 1.  Target: no row more than 5 % slower.
 Run: ``python benchmarks/bench_seam.py --before /tmp/before`` (about 15 min).
+
+``--instructions`` counts instead of timing: every row's calls under
+callgrind (``valgrind --tool=callgrind``), the two trees' children side by
+side, the count of each row bracketed by :data:`MARKER` and dumped after it.
+A count does not move with the machine's load, so one run decides; it weighs
+every instruction alike (no cache misses).  ``--rows REGEX`` keeps the rows
+whose name matches (the bilevel rows take most of an hour under callgrind).
 """
 
 from __future__ import annotations

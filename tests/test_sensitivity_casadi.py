@@ -16,57 +16,24 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import central_differences
 import numpy as np
 import pytest
+from central_differences import as_list, convex_values
 
 import stackopt as so
 
 ca = pytest.importorskip("casadi")
 
-#: Agreement with the central differences: |fd - d| <= RTOL * max(1, |d|) per output
-#: (infinity norms over the output's entries and the parameter's).
-RTOL = 1e-6
 OPTIONS = {"backend": "casadi", "tol": 1e-9, "schedule": (1e-1, 1e-2, 1e-4, 1e-6, 1e-8,
                                                           1e-10, 1e-12)}
 OUTPUTS = ("x", "u_leader", "u_follower", "leader_cost", "follower_cost")
 
 
-def moved(values: dict[str, Any], name: str, i: int, h: float) -> dict[str, Any]:
-    """``values`` with entry i (C order) of parameter ``name`` moved by h."""
-    out = {key: np.array(value, dtype=float) for key, value in values.items()}
-    flat = out[name].reshape(-1)
-    flat[i] += h
-    return out
-
-
-def as_list(value: Any) -> list[np.ndarray]:
-    return [np.asarray(v, dtype=float) for v in value] if isinstance(value, list) \
-        else [np.asarray(value, dtype=float)]
-
-
 def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt: list[str],
              outputs: tuple[str, ...] = OUTPUTS) -> float:
-    """The worst relative gap of ``sensitivity`` to central differences; asserts RTOL."""
-    result = solve(values)
-    assert result.status is so.Status.OPTIMAL, result.status
-    d = so.sensitivity(result, wrt)
-    worst = 0.0
-    for name in wrt:
-        value = np.asarray(values[name], dtype=float)
-        for i in range(max(value.size, 1)):
-            h = 1e-5 * (1.0 + abs(float(value.reshape(-1)[i])))
-            plus, minus = solve(moved(values, name, i, h)), solve(moved(values, name, i, -h))
-            assert plus.status is so.Status.OPTIMAL and minus.status is so.Status.OPTIMAL
-            for key in outputs:
-                for a, b, mine in zip(as_list(getattr(plus, key)), as_list(getattr(minus, key)),
-                                      as_list(d[name][key])):
-                    fd = (a - b) / (2 * h)
-                    got = mine.reshape(fd.shape + (-1,))[..., i] if value.ndim else mine
-                    gap = float(np.max(np.abs(fd - got), initial=0.0))
-                    size = max(1.0, float(np.max(np.abs(got), initial=0.0)))
-                    worst = max(worst, gap / size)
-                    assert gap <= RTOL * size, (name, i, key, gap, size)
-    return worst
+    """:func:`central_differences.check_fd` on the open-loop outputs."""
+    return central_differences.check_fd(solve, values, wrt, outputs)
 
 
 # --------------------------------------------------------------------------
@@ -88,22 +55,6 @@ def stage_follower(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> An
 
 def terminal_follower(x: Any, p: Any) -> Any:
     return ca.bilin(p["W"], x, x)
-
-
-def convex_values(rng: np.random.Generator, n: int, ms: list[int], belief: bool
-                  ) -> dict[str, Any]:
-    values: dict[str, Any] = {"x0": rng.standard_normal(n), "leader.goal": rng.standard_normal(n),
-                              "leader.r": 0.5 + rng.random(), "leader.qT": 1.0 + rng.random()}
-    k = len(ms)
-    roles = ["follower"] if k == 1 else [f"follower[{j}]" for j in range(k)]
-    kinds = roles + ([r.replace("follower", "belief") for r in roles] if belief else [])
-    for who in kinds:
-        j = kinds.index(who) % k
-        M = rng.standard_normal((n, n))
-        values[f"{who}.W"] = M @ M.T / n + np.eye(n)
-        values[f"{who}.r"] = 0.5 + rng.random()
-        values[f"{who}.c"] = rng.standard_normal(ms[j])
-    return values
 
 
 def convex_game(rng: np.random.Generator, n: int, ms: list[int], T: int, radius: float,
@@ -334,6 +285,8 @@ def test_unknown_names_and_unsupported_results() -> None:
     result = bilevel_solve(BILEVEL)
     with pytest.raises(so.GameError, match="did you mean 'follower.cap'"):
         so.sensitivity(result, "follower.cup")
+    # an LQGame solved by casadi is differentiated by its LQ conditions, as by lq
     lq = so.LQGame(1.2, 1.0, 0.5, so.QuadraticCost(1, 1), so.QuadraticCost(2, 1), horizon=2)
-    with pytest.raises(so.GameError, match="needs ConvexGame or NonlinearGame or Bilevel"):
-        so.sensitivity(so.solve(lq, 1.0, backend="casadi"), "x0")
+    by_casadi = so.sensitivity(so.solve(lq, 1.0, backend="casadi"), "follower.R")
+    by_lq = so.sensitivity(so.solve(lq, 1.0, backend="lq"), "follower.R")
+    np.testing.assert_allclose(by_casadi["u_leader"], by_lq["u_leader"], rtol=1e-6, atol=1e-9)

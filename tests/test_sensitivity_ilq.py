@@ -20,64 +20,25 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+import central_differences
 import numpy as np
 import pytest
+from central_differences import RTOL, convex_values
 
 import stackopt as so
 
 ca = pytest.importorskip("casadi")
 pytestmark = pytest.mark.casadi
 
-#: Agreement with the central differences: |fd - d| <= RTOL * max(1, |d|) per output
-#: (infinity norms over the output's entries).
-RTOL = 1e-6
 OPTIONS = {"info": "feedback", "backend": "ilq", "tol": 1e-12}
 OUTPUTS = ("x", "u_leader", "u_follower", "leader_cost", "follower_cost", "K_leader",
            "K_follower")
 
 
-def moved(values: dict[str, Any], name: str, i: int, h: float) -> dict[str, Any]:
-    """``values`` with entry i (C order) of parameter ``name`` moved by h."""
-    out = {key: np.array(value, dtype=float) for key, value in values.items()}
-    flat = out[name].reshape(-1)
-    flat[i] += h
-    return out
-
-
-def as_list(value: Any) -> list[np.ndarray]:
-    return [np.asarray(v, dtype=float) for v in value] if isinstance(value, list) \
-        else [np.asarray(value, dtype=float)]
-
-
 def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt: list[str],
              names: dict[str, str] | None = None) -> float:
-    """The worst relative gap of ``sensitivity`` to central differences; asserts RTOL.
-
-    ``names`` maps a key of ``values`` to its parameter name when they differ
-    (a belief displacement, see ``params``).
-    """
-    names = names or {}
-    result = solve(values)
-    assert result.status is so.Status.OPTIMAL, result.status
-    d = so.sensitivity(result, [names.get(w, w) for w in wrt])
-    worst = 0.0
-    for key_ in wrt:
-        name = names.get(key_, key_)
-        value = np.asarray(values[key_], dtype=float)
-        for i in range(max(value.size, 1)):
-            h = 1e-5 * (1.0 + abs(float(value.reshape(-1)[i])))
-            plus, minus = solve(moved(values, key_, i, h)), solve(moved(values, key_, i, -h))
-            assert plus.status is so.Status.OPTIMAL and minus.status is so.Status.OPTIMAL
-            for key in OUTPUTS:
-                for a, b, mine in zip(as_list(getattr(plus, key)), as_list(getattr(minus, key)),
-                                      as_list(d[name][key])):
-                    fd = (a - b) / (2 * h)
-                    got = mine.reshape(fd.shape + (-1,))[..., i] if value.ndim else mine
-                    gap = float(np.max(np.abs(fd - got), initial=0.0))
-                    size = max(1.0, float(np.max(np.abs(got), initial=0.0)))
-                    worst = max(worst, gap / size)
-                    assert gap <= RTOL * size, (name, i, key, gap, size)
-    return worst
+    """:func:`central_differences.check_fd` on the feedback outputs."""
+    return central_differences.check_fd(solve, values, wrt, OUTPUTS, names)
 
 
 # --------------------------------------------------------------------------
@@ -107,22 +68,6 @@ def terminal_follower(x: Any, p: Any) -> Any:
 def params(values: dict[str, Any], who: str) -> dict[str, Any]:
     return {key.split(".", 1)[1]: v for key, v in values.items()
             if key.split(".", 1)[0] == who}
-
-
-def convex_values(rng: np.random.Generator, n: int, ms: list[int], belief: bool
-                  ) -> dict[str, Any]:
-    values: dict[str, Any] = {"x0": rng.standard_normal(n), "leader.goal": rng.standard_normal(n),
-                              "leader.r": 0.5 + rng.random(), "leader.qT": 1.0 + rng.random()}
-    k = len(ms)
-    roles = ["follower"] if k == 1 else [f"follower[{j}]" for j in range(k)]
-    kinds = roles + ([r.replace("follower", "belief") for r in roles] if belief else [])
-    for who in kinds:
-        j = kinds.index(who) % k
-        M = rng.standard_normal((n, n))
-        values[f"{who}.W"] = M @ M.T / n + np.eye(n)
-        values[f"{who}.r"] = 0.5 + rng.random()
-        values[f"{who}.c"] = rng.standard_normal(ms[j])
-    return values
 
 
 def convex_game(rng: np.random.Generator, n: int, ms: list[int], T: int, radius: float
@@ -367,12 +312,15 @@ def test_refusals() -> None:
     assert capped.status is not so.Status.OPTIMAL
     with pytest.raises(so.GameError, match="only an optimal result is differentiated"):
         so.sensitivity(capped, "x0")
-    lq = so.solve(so.LQGame(A, BL, BF, so.QuadraticCost(np.eye(2), 1.0),
-                            so.QuadraticCost(np.eye(2), 1.0), horizon=4),
-                  [1.0, -1.0], info="feedback", backend="ilq")
-    assert lq.status is so.Status.OPTIMAL
-    with pytest.raises(so.GameError, match="backend 'ilq' needs ConvexGame or NonlinearGame"):
-        so.sensitivity(lq, "x0")
+    # an LQGame solved by ilq is differentiated by its LQ conditions, as by lq
+    lq_game = so.LQGame(A, BL, BF, so.QuadraticCost(np.eye(2), 1.0),
+                        so.QuadraticCost(np.eye(2), 1.0), horizon=4)
+    by_ilq = so.solve(lq_game, [1.0, -1.0], info="feedback", backend="ilq")
+    assert by_ilq.status is so.Status.OPTIMAL
+    np.testing.assert_allclose(
+        so.sensitivity(by_ilq, "follower.R")["K_leader"],
+        so.sensitivity(so.solve(lq_game, [1.0, -1.0], info="feedback", backend="lq"),
+                       "follower.R")["K_leader"], rtol=1e-6, atol=1e-9)
     # a result whose play is not its game's fixed point (moved by 1e-3): Newton's method
     # finds the fixed point, which differs from the recorded play
     plain = so.solve(free, [1.0, -1.0], **OPTIONS)

@@ -130,6 +130,35 @@ def test_every_parameter_against_finite_differences(case, info):
         assert worst < 1e-6, (name, worst)
 
 
+#: Backends that solve the open-loop LQ games of CASES, besides lq (qp: a sequence of
+#: followers too; casadi); feedback: ilq (one follower).
+OTHER_BACKENDS = {"open_loop": ("casadi", "qp"), "feedback": ("ilq",)}
+
+
+@pytest.mark.parametrize("info", ["open_loop", "feedback"])
+@pytest.mark.parametrize("case", [CASES[0], CASES[1], CASES[4]])
+def test_every_backend_s_result_has_the_same_derivative(case, info):
+    """The derivative is the equilibrium's: another backend's result of it gives the same one."""
+    game, belief, x0 = make_game(*case)
+    reference = so.solve(game, x0, info, backend="lq", belief=belief)
+    names = so.parameter_names(reference)
+    expected = so.sensitivity(reference, names)
+    for backend in OTHER_BACKENDS[info]:
+        if backend not in so.available_backends() or not so.backends.get_backend(
+                backend).accepts(game, info):
+            continue
+        other = so.solve(game, x0, info, backend=backend, belief=belief, tol=1e-10)
+        assert other.status is so.Status.OPTIMAL, (backend, other.status)
+        got = so.sensitivity(other, names)
+        for name in names:
+            for key, value in expected[name].items():
+                for a, b in zip(*(v if isinstance(v, list) else [v]
+                                  for v in (got[name][key], value))):
+                    scale = max(1.0, float(np.max(np.abs(b), initial=0.0)))
+                    assert np.max(np.abs(a - b), initial=0.0) <= 1e-6 * scale, \
+                        (backend, name, key)
+
+
 def test_shapes_and_symmetric_entries():
     game, belief, x0 = make_game(7, 3, None, 4, 1.2, False)
     r = so.solve(game, x0, "feedback", backend="lq", belief=belief)
@@ -160,15 +189,12 @@ def test_refusals_are_one_line_game_errors():
     bare = dataclasses.replace(r, problem=None)
     with pytest.raises(so.GameError, match="no problem record"):
         so.sensitivity(bare, "A")
-    other = dataclasses.replace(r, problem=dataclasses.replace(r.problem, backend="qp"))
-    with pytest.raises(so.GameError, match="not available yet for results of backend 'qp'"):
+    other = dataclasses.replace(r, problem=dataclasses.replace(r.problem, game="not a game"))
+    with pytest.raises(so.GameError, match="sensitivity differentiates results of an LQGame"):
         so.sensitivity(other, "A")
-    other = dataclasses.replace(r, problem=dataclasses.replace(r.problem, backend="ilq"))
-    with pytest.raises(so.GameError, match="backend 'ilq' needs ConvexGame or NonlinearGame"):
-        so.sensitivity(other, "A")
-    other = dataclasses.replace(r, problem=dataclasses.replace(r.problem, backend="casadi"))
-    with pytest.raises(so.GameError, match="backend 'casadi' needs ConvexGame"):
-        so.sensitivity(other, "A")
+    moved = dataclasses.replace(r, u_leader=r.u_leader + 1e-3)
+    with pytest.raises(so.GameError, match="differs from the result in u_leader"):
+        so.sensitivity(moved, "A")
     failed = dataclasses.replace(r, status=so.Status.OPTIMAL_INACCURATE)
     with pytest.raises(so.GameError, match="optimal_inaccurate"):
         so.sensitivity(failed, "A")

@@ -7,19 +7,21 @@ leader's strategy from its data and its belief, then the true followers'
 response.  The parameter names are those of
 :mod:`stackopt.sensitivity.parameters`.
 
-One differentiator per backend (:data:`DIFFERENTIATORS`), like the
-pipeline's realizers: ``"lq"`` (:mod:`stackopt.sensitivity.lq`, an
-:class:`~stackopt.LQGame`: open loop and feedback, beliefs, one or k
-followers, costs with linear and cross terms) and ``"casadi"``
-(:mod:`stackopt.sensitivity.casadi`: the open-loop KKT system with its active
-set, of a :class:`~stackopt.ConvexGame`, a :class:`~stackopt.NonlinearGame`
-or a static :class:`~stackopt.Bilevel` problem, beliefs, one or k
-followers) and ``"ilq"`` (:mod:`stackopt.sensitivity.ilq`: the feedback
-equilibria of a ConvexGame or a NonlinearGame, the iterated-LQ fixed points
-of the leader's plan against its belief and of the TRUE followers' response,
-beliefs, one or k followers; games with constraints are refused).  The
-results of the ``qp`` backend (and of any other) are refused with a
-GameError naming the backend, never differentiated wrongly.
+One differentiator per kind of conditions (:data:`DIFFERENTIATORS`, chosen
+by :func:`differentiator_of` from the game and the information structure,
+not from the backend that solved it: every backend's optimal result is
+graded on the same conditions, and each differentiator re-solves them from
+the result's play and refuses when its point differs from the result's):
+``"lq"`` (:mod:`stackopt.sensitivity.lq`, an :class:`~stackopt.LQGame`: open
+loop and feedback, beliefs, one or k followers, costs with linear and cross
+terms), ``"casadi"`` (:mod:`stackopt.sensitivity.casadi`: the open-loop KKT
+system with its active set, of a :class:`~stackopt.ConvexGame`, a
+:class:`~stackopt.NonlinearGame` or a static :class:`~stackopt.Bilevel`
+problem, beliefs, one or k followers) and ``"ilq"``
+(:mod:`stackopt.sensitivity.ilq`: the feedback equilibria of a ConvexGame or
+a NonlinearGame, the iterated-LQ fixed points of the leader's plan against
+its belief and of the TRUE followers' response, beliefs, one or k
+followers; games with constraints are refused).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from ..result import Outcome, Status
 from . import casadi, ilq, lq
 from .parameters import check_names, general_parameters, lq_parameters
 
-#: The differentiators, by backend name: ``(result, wrt) -> (play, directions)`` where
+#: The differentiators, by name: ``(result, wrt) -> (play, directions)`` where
 #: ``play`` maps each output to a :class:`~stackopt.sensitivity.tangent.Tangent`
 #: (a list of them per follower) and ``directions`` each name to its slice of
 #: the tangent directions.
@@ -91,12 +93,13 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
         ``"B_follower[j]"``, ``"follower[j].Q"``, ``"belief[j].Q"``.  Without a
         belief (the leader knows the follower) ``"follower.F"`` moves the
         truth and the leader's model together, ``"belief.F"`` the model alone.
-        A ConvexGame or NonlinearGame (backend ``casadi``, open loop) has
+        A ConvexGame or NonlinearGame (open loop or feedback) has
         ``"x0"``, ``"dynamics.<name>"``, ``"leader.<name>"``,
         ``"follower.<name>"`` (``"follower[j].<name>"``) and
         ``"belief.<name>"`` for the ``parameters=`` of its models and
-        dynamics, and so has one solved with backend ``ilq`` (feedback); a
-        Bilevel problem ``"leader.<name>"`` and ``"follower.<name>"``.
+        dynamics; a Bilevel problem ``"leader.<name>"`` and
+        ``"follower.<name>"``.  The result may come from any backend
+        (:func:`differentiator_of`).
 
     Returns
     -------
@@ -135,9 +138,10 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
     Raises
     ------
     GameError
-        For a result without its problem, one the backend cannot
-        differentiate yet (naming the backend), a non-optimal or non-unique
-        result, or an unknown name (with a "did you mean").
+        For a result without its problem, of a game no differentiator takes,
+        a non-optimal or non-unique result, a point the differentiator's
+        re-solve does not reproduce, or an unknown name (with a "did you
+        mean").
 
     Examples
     --------
@@ -152,7 +156,7 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
     problem = _problem(result)
     known = _parameters(problem)
     names = check_names(wrt, list(known))
-    play, where = DIFFERENTIATORS[problem.backend](result, names)
+    play, where = DIFFERENTIATORS[differentiator_of(problem)](result, names)
     shapes = {name: np.shape(value) for name, value in known.items()}
     out = {name: {key: _derivative(value, where[name], shapes[name], result, key)
                   for key, value in play.items()} for name in names}
@@ -172,6 +176,29 @@ def _derivative(value: Any, directions: slice, shape: tuple[int, ...], result: O
                        tuple(range(-len(shape), 0))) if shape else dot.reshape(value.shape)
 
 
+def differentiator_of(problem: Any) -> str:
+    """The differentiator of a result's conditions: by its game and information structure.
+
+    ``"lq"`` for an LQGame, ``"ilq"`` for the feedback equilibrium of a
+    ConvexGame or NonlinearGame, ``"casadi"`` for their open-loop equilibria
+    and a Bilevel problem.
+
+    Raises
+    ------
+    GameError
+        For a game none of them takes.
+    """
+    game = problem.game
+    if isinstance(game, LQGame):
+        return "lq"
+    if isinstance(game, (ConvexGame, NonlinearGame)):
+        return "ilq" if problem.info == "feedback" else "casadi"
+    if isinstance(game, Bilevel):
+        return "casadi"
+    raise GameError(f"sensitivity differentiates results of an LQGame, ConvexGame, "
+                    f"NonlinearGame or Bilevel problem, got {type(game).__name__}")
+
+
 def _problem(result: Any) -> Any:
     """The result's problem if it can be differentiated, or a one-line GameError."""
     if not isinstance(result, Outcome) or not hasattr(result, "problem"):
@@ -180,15 +207,7 @@ def _problem(result: Any) -> Any:
     if problem is None:
         raise GameError("result has no problem record (result.problem is None): differentiate "
                         "a result returned by stackopt.solve")
-    if problem.backend not in DIFFERENTIATORS:
-        raise GameError(f"sensitivity is not available yet for results of backend "
-                        f"{problem.backend!r} (available: {', '.join(DIFFERENTIATORS)}); "
-                        f"solve with backend={' or '.join(map(repr, DIFFERENTIATORS))}")
-    games = GAMES[problem.backend]
-    if not isinstance(problem.game, games):
-        raise GameError(f"sensitivity of backend {problem.backend!r} needs "
-                        f"{' or '.join(g.__name__ for g in games)}, got "
-                        f"{type(problem.game).__name__}")
+    differentiator_of(problem)  # a game no differentiator takes: refused here, by name
     if result.status is not Status.OPTIMAL:
         raise GameError(f"the derivative does not exist for a result with status "
                         f"{result.status.value!r} (only an optimal result is differentiated)")
@@ -198,5 +217,6 @@ def _problem(result: Any) -> Any:
     return problem
 
 
-__all__ = ["BILEVEL_OUTPUTS", "DIFFERENTIATORS", "GAMES", "OUTPUTS", "parameter_names",
+__all__ = ["BILEVEL_OUTPUTS", "DIFFERENTIATORS", "GAMES", "OUTPUTS", "differentiator_of",
+           "parameter_names",
            "sensitivity"]

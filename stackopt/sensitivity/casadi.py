@@ -76,15 +76,13 @@ from ..games.convex import ConvexGame
 from ..games.nonlinear import NonlinearGame
 from ..games.parametric import Bound
 from .parameters import belief_given, general_parameters, role
-from .tangent import Tangent
+from .tangent import AGREEMENT, Tangent, disagreement
 
 FloatArray = NDArray[np.float64]
 
 #: A row whose slack (relative to 1 + the size of the point) and multiplier (relative to
 #: the size of the cost's gradient) are both below this is weakly active: refused.
 WEAK = 1e-6
-#: The agreement of the polished point with the result (relative, per output).
-AGREEMENT = 1e-6
 #: Beyond this condition number of :math:`F_w` no derivative is returned.
 MAX_CONDITION = 1e12
 
@@ -518,14 +516,12 @@ class Equilibrium:
         return out
 
     def _check_agreement(self, play: dict[str, Any]) -> None:
-        """Raise unless the polished point's outputs are the result's, to AGREEMENT."""
+        """Raise unless the polished point's outputs are the result's (to ``AGREEMENT``)."""
         for key, entries in play.items():
             reported = getattr(self.result, key)
             theirs = reported if isinstance(reported, list) else [reported]
             for (value, _), b in zip(entries, theirs):
-                b = np.ravel(np.asarray(b, dtype=float))
-                gap = float(np.max(np.abs(value - b), initial=0.0))
-                size = max(1.0, float(np.max(np.abs(b), initial=0.0)))
+                gap, size = disagreement(value, b)
                 if not gap <= AGREEMENT * size:
                     raise GameError(f"sensitivity: the equilibrium solved for its derivatives "
                                     f"differs from the result in {key} by {gap:.2g} (relative "
@@ -555,5 +551,5 @@ def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str
     return eq.differentiate(), eq.params.where()
 
 
-__all__ = ["AGREEMENT", "MAX_CONDITION", "WEAK", "Equilibrium", "Parameters", "belief_values",
+__all__ = ["MAX_CONDITION", "WEAK", "Equilibrium", "Parameters", "belief_values",
            "differentiate", "traced"]

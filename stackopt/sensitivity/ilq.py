@@ -53,8 +53,8 @@ together (``"follower.<name>"``; ``"belief.<name>"`` the model alone), as in
 
 The point.  The result holds its fixed points to its tolerance; they are
 polished by Newton's method on :math:`G` (the same Jacobian) and must agree
-with the result to :data:`AGREEMENT` (relative), else no derivative is
-returned.
+with the result to :data:`~stackopt.sensitivity.tangent.AGREEMENT` (relative),
+else no derivative is returned.
 
 Refusals (GameError naming the cause): a game with constraints (the
 iteration's augmented Lagrangian with smoothed multipliers is not a
@@ -85,12 +85,10 @@ from ..lq.algebra import factor_with_rcond
 from ..symbolic import call_on_symbols, column, scalar
 from .casadi import Parameters, belief_values, traced
 from .parameters import belief_given, general_parameters, role
-from .tangent import Tangent, concat, solve, stack
+from .tangent import AGREEMENT, Tangent, concat, disagreement, solve, stack
 
 FloatArray = NDArray[np.float64]
 
-#: The agreement of the polished fixed points with the result (relative, per output).
-AGREEMENT = 1e-6
 #: Beyond this condition number of :math:`G_w` no derivative is returned.
 MAX_CONDITION = 1e12
 #: Newton steps polishing the result's fixed points before differentiating.
@@ -637,15 +635,13 @@ class FixedPoints:
                                for a, b in zip(cuts[:-1], cuts[1:])]}
 
     def _check_agreement(self, outputs: dict[str, Any]) -> None:
-        """Raise unless the polished play's outputs are the result's, to AGREEMENT."""
+        """Raise unless the polished play's outputs are the result's (to ``AGREEMENT``)."""
         for key, value in outputs.items():
             reported = getattr(self.result, key)
             mine = value if isinstance(value, list) else [value]
             theirs = reported if isinstance(reported, list) else [reported]
             for a, b in zip(mine, theirs):
-                b = np.asarray(b, dtype=float).reshape(a.shape)
-                gap = float(np.max(np.abs(a.val - b), initial=0.0))
-                size = max(1.0, float(np.max(np.abs(b), initial=0.0)))
+                gap, size = disagreement(a.val, b)
                 if not gap <= AGREEMENT * size:
                     raise GameError(f"sensitivity: the fixed point polished for its "
                                     f"derivatives differs from the result in {key} by "
@@ -659,6 +655,6 @@ def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str
     return points.differentiate(), points.params.where()
 
 
-__all__ = ["AGREEMENT", "MAX_CONDITION", "NEWTON_STEPS", "DynamicsFunctions", "FixedPoints",
+__all__ = ["MAX_CONDITION", "NEWTON_STEPS", "DynamicsFunctions", "FixedPoints",
            "Layout", "ModelFunctions", "Recursion", "StageData", "differentiate",
            "fse_tangent", "pad"]

@@ -67,7 +67,7 @@ import numpy as np
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from .parameters import COST_FIELDS, SYMMETRIC, belief_given, beliefs, lq_parameters, role
-from .tangent import Tangent, concat, seeded, solve, stack
+from .tangent import AGREEMENT, Tangent, concat, disagreement, seeded, solve, stack
 
 
 class Cost(NamedTuple):
@@ -379,16 +379,14 @@ def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str
 
 
 def check_agreement(result: Any, play: dict[str, Any]) -> None:
-    """Raise unless the recomputed play is the result's, to 1e-6 relative (per output)."""
+    """Raise unless the recomputed play is the result's (to ``AGREEMENT``, per output)."""
     for name, value in play.items():
         reported = getattr(result, name)
         mine = value if isinstance(value, list) else [value]
         theirs = reported if isinstance(reported, list) else [reported]
         for a, b in zip(mine, theirs):
-            b = np.asarray(b, dtype=float)
-            gap = float(np.max(np.abs(a.val - b), initial=0.0))
-            scale = max(1.0, float(np.max(np.abs(b), initial=0.0)))
-            if not gap <= 1e-6 * scale:
+            gap, scale = disagreement(a.val, b)
+            if not gap <= AGREEMENT * scale:
                 raise GameError(f"sensitivity: the equilibrium recomputed for its derivatives "
                                 f"differs from the result in {name} by {gap:.2g} (relative "
                                 f"{gap / scale:.2g}): the conditions are too ill-conditioned "

@@ -20,6 +20,10 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
+#: The agreement a differentiator's re-solved point must have with the result it
+#: differentiates (relative, per output), else no derivative is returned.
+AGREEMENT = 1e-6
+
 
 class Tangent:
     """A value ``val`` with its derivatives ``dot`` (shape ``(p,) + val.shape``, or None)."""
@@ -160,3 +164,15 @@ def _grow(dot: FloatArray | None, other: FloatArray) -> FloatArray | None:
         return None
     shape = np.broadcast_shapes(dot.shape[1:], other.shape)
     return dot if dot.shape[1:] == shape else np.broadcast_to(dot, dot.shape[:1] + shape)
+
+
+def disagreement(value: FloatArray, reported: Any) -> tuple[float, float]:
+    r"""A re-solved output's gap to the result's and its scale.
+
+    The gap :math:`\max|v - r|` and the scale :math:`\max(1, \max|r|)`, with
+    ``reported`` read in ``value``'s shape; a differentiator refuses when the
+    gap exceeds :data:`AGREEMENT` times the scale.
+    """
+    b = np.asarray(reported, dtype=float).reshape(np.shape(value))
+    return (float(np.max(np.abs(value - b), initial=0.0)),
+            max(1.0, float(np.max(np.abs(b), initial=0.0))))

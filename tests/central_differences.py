@@ -1,0 +1,87 @@
+"""Derivatives of solved plays against central differences of ``solve`` (the tests' second path).
+
+``check_fd`` re-solves the game at each parameter entry moved by +-h and
+compares :func:`stackopt.sensitivity` with the central difference of every
+output; it shares no numerics with the differentiators.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+import stackopt as so
+
+#: Agreement with the central differences: |fd - d| <= RTOL * max(1, |d|) per output
+#: (infinity norms over the output's entries).
+RTOL = 1e-6
+
+
+def moved(values: dict[str, Any], name: str, i: int, h: float) -> dict[str, Any]:
+    """``values`` with entry i (C order) of parameter ``name`` moved by h."""
+    out = {key: np.array(value, dtype=float) for key, value in values.items()}
+    flat = out[name].reshape(-1)
+    flat[i] += h
+    return out
+
+
+def as_list(value: Any) -> list[np.ndarray]:
+    """An output as a list of arrays (one per follower for the k-follower outputs)."""
+    return [np.asarray(v, dtype=float) for v in value] if isinstance(value, list) \
+        else [np.asarray(value, dtype=float)]
+
+
+def convex_values(rng: np.random.Generator, n: int, ms: list[int], belief: bool
+                  ) -> dict[str, Any]:
+    """Random parameter values of the tests' parametric convex games (k = len(ms) followers).
+
+    The leader's goal, control weight and terminal weight, each follower's (and,
+    with ``belief``, each belief's) state weight W (positive definite), control
+    weight r and offset c.
+    """
+    values: dict[str, Any] = {"x0": rng.standard_normal(n), "leader.goal": rng.standard_normal(n),
+                              "leader.r": 0.5 + rng.random(), "leader.qT": 1.0 + rng.random()}
+    k = len(ms)
+    roles = ["follower"] if k == 1 else [f"follower[{j}]" for j in range(k)]
+    kinds = roles + ([r.replace("follower", "belief") for r in roles] if belief else [])
+    for who in kinds:
+        j = kinds.index(who) % k
+        M = rng.standard_normal((n, n))
+        values[f"{who}.W"] = M @ M.T / n + np.eye(n)
+        values[f"{who}.r"] = 0.5 + rng.random()
+        values[f"{who}.c"] = rng.standard_normal(ms[j])
+    return values
+
+
+def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt: list[str],
+             outputs: tuple[str, ...], names: dict[str, str] | None = None) -> float:
+    """The worst relative gap of ``sensitivity`` to central differences; asserts :data:`RTOL`.
+
+    ``solve(values)`` solves the game built from ``values`` (parameter name ->
+    value); ``names`` maps a key of ``values`` to its parameter name where they
+    differ (e.g. a belief's displacement).
+    """
+    names = names or {}
+    result = solve(values)
+    assert result.status is so.Status.OPTIMAL, result.status
+    d = so.sensitivity(result, [names.get(w, w) for w in wrt])
+    worst = 0.0
+    for key_ in wrt:
+        name = names.get(key_, key_)
+        value = np.asarray(values[key_], dtype=float)
+        for i in range(max(value.size, 1)):
+            h = 1e-5 * (1.0 + abs(float(value.reshape(-1)[i])))
+            plus, minus = solve(moved(values, key_, i, h)), solve(moved(values, key_, i, -h))
+            assert plus.status is so.Status.OPTIMAL and minus.status is so.Status.OPTIMAL
+            for key in outputs:
+                for a, b, mine in zip(as_list(getattr(plus, key)), as_list(getattr(minus, key)),
+                                      as_list(d[name][key])):
+                    fd = (a - b) / (2 * h)
+                    got = mine.reshape(fd.shape + (-1,))[..., i] if value.ndim else mine
+                    gap = float(np.max(np.abs(fd - got), initial=0.0))
+                    size = max(1.0, float(np.max(np.abs(got), initial=0.0)))
+                    worst = max(worst, gap / size)
+                    assert gap <= RTOL * size, (name, i, key, gap, size)
+    return worst
