@@ -7,14 +7,15 @@ for a growing number of parameter entries p (``"follower.R"``: 1,
 ``"follower.Q"``: 16, ``["A", "follower.Q"]``: 32, ``["A", "B_leader",
 "follower.Q", "leader.Q"]``: 52) and their ratio, and of one
 ``fit_follower`` iteration (one residual and one Jacobian evaluation of one
-observed play: ``max_nfev=1``) for the same names.  Then the ilq rows: the
-same random dynamics as a ConvexGame with smooth non-quadratic costs (weights
-``"leader.Q"``, ``"follower.Q"``, ``"follower.R"`` as parameters), feedback,
-``solve(..., backend="ilq")`` against ``sensitivity`` of its result (the
-implicit function theorem on the two iterated-LQ fixed points, O(T^2): its
-Jacobian in the trajectories is dense); no fit column (``-``).  It prints the
-rows; it does not write RESULTS.md.
-Run: ``python benchmarks/bench_sensitivity.py [--repeat K]``.
+observed play: ``max_nfev=1``) for the same names.  Then the general rows:
+the same random dynamics as a ConvexGame with smooth non-quadratic costs
+(weights ``"leader.Q"``, ``"follower.Q"``, ``"follower.R"`` as parameters),
+open loop by ``casadi`` (the KKT system with its active set) and feedback by
+``ilq`` (the implicit function theorem on the two iterated-LQ fixed points,
+O(T^2): its Jacobian in the trajectories is dense), each ``solve`` against
+``sensitivity`` of its result and one ``fit_follower`` iteration (T = 200:
+one call each).  It prints the rows; it does not write RESULTS.md.
+Run: ``python benchmarks/bench_sensitivity.py [--repeat K] [--general]``.
 """
 
 from __future__ import annotations
@@ -73,19 +74,31 @@ def convex_game(T: int) -> tuple[so.ConvexGame, np.ndarray]:
     return so.ConvexGame(lq.A, lq.B_leader, lq.B_follower, lead, foll, horizon=T), x0
 
 
-def ilq_rows(repeat: int) -> None:
+def general_rows(repeat: int, info: str, backend: str) -> None:
+    """The rows of :func:`convex_game` solved by ``backend`` under ``info``."""
+    label = f"{'ol' if info == 'open_loop' else 'fb'} ({backend})"
     for T in HORIZONS:
         g, x0 = convex_game(T)
-        res = so.solve(g, x0, "feedback", backend="ilq")
+        res = so.solve(g, x0, info, backend=backend)
         assert res.status is so.Status.OPTIMAL
-        t_solve = _common.median_time(lambda: so.solve(g, x0, "feedback", backend="ilq"),
-                                      repeat=repeat)
+        reps = repeat if T < 100 else 1
+        t_solve = _common.median_time(lambda: so.solve(g, x0, info, backend=backend),
+                                      repeat=reps)
+        obs = [{"x0": x0, "x": res.x}]
+        wrong = dataclasses.replace(g, follower=g.follower.with_parameters(R=2.0))
         for names in ILQ_NAMES:
             t_sens = _common.median_time(lambda: so.sensitivity(res, list(names)),
-                                         repeat=repeat if T < 100 else 1)
-            print(f"{'fb (ilq)':<10} {T:>4} {', '.join(names):<38} {entries(res, names):>3} "
+                                         repeat=reps)
+
+            def one_iteration() -> None:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    so.fit_follower(wrong, obs, list(names), info, max_nfev=1)
+
+            t_fit = _common.median_time(one_iteration, repeat=reps)
+            print(f"{label:<10} {T:>4} {', '.join(names):<38} {entries(res, names):>3} "
                   f"{1e3 * t_solve:>9.2f} {1e3 * t_sens:>9.2f} {t_sens / t_solve:>10.1f} "
-                  f"{'-':>11}", flush=True)
+                  f"{1e3 * t_fit:>11.2f}", flush=True)
 
 
 def entries(res: so.Result, names: tuple[str, ...]) -> int:
@@ -96,11 +109,13 @@ def entries(res: so.Result, names: tuple[str, ...]) -> int:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--general", action="store_true",
+                        help="only the rows of the general game (casadi and ilq)")
     args = parser.parse_args()
     print(_common.machine())
     print(f"{'info':<10} {'T':>4} {'wrt':<38} {'p':>3} {'solve ms':>9} {'sens ms':>9} "
           f"{'sens/solve':>10} {'fit iter ms':>11}")
-    for info in ("open_loop", "feedback"):
+    for info in () if args.general else ("open_loop", "feedback"):
         for T in HORIZONS:
             g, x0 = game(T)
             res = so.solve(g, x0, info, backend="lq")
@@ -123,7 +138,8 @@ def main() -> None:
                 print(f"{info:<10} {T:>4} {', '.join(names):<38} {entries(res, names):>3} "
                       f"{1e3 * t_solve:>9.2f} {1e3 * t_sens:>9.2f} {t_sens / t_solve:>10.1f} "
                       f"{1e3 * t_fit:>11.2f}", flush=True)
-    ilq_rows(args.repeat)
+    general_rows(args.repeat, "open_loop", "casadi")
+    general_rows(args.repeat, "feedback", "ilq")
 
 
 if __name__ == "__main__":

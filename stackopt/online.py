@@ -68,7 +68,7 @@ The fit is that of :func:`~stackopt.fit_follower`, so the estimator works for
 the games it fits, with one follower: an :class:`~stackopt.LQGame` (open loop
 and feedback), a ConvexGame or NonlinearGame under open-loop information
 (``casadi``) and, without constraints, under feedback (``ilq``, whose fixed
-point :mod:`stackopt.sensitivity.ilq` differentiates;
+point ``stackopt.sensitivity.ilq`` differentiates;
 :func:`stackopt.inverse.fit_backend`).
 """
 

@@ -19,7 +19,9 @@ from .solving import INFOS
 
 @dataclass(repr=False)
 class PeriodicSimulationResult(SimulationResult):
-    r"""A :class:`SimulationResult` of :func:`simulate_periodic`, with the estimator's record.
+    r"""A :class:`~stackopt.SimulationResult` of :func:`~stackopt.simulate_periodic`, and more.
+
+    The estimator's record beside the play.
 
     Attributes
     ----------
@@ -55,7 +57,7 @@ def model_responses(game: Any, info: str, seg: Result, x_start: np.ndarray,
     """Each model's response to the announced remainder: OL sequences or FB gains, stacked.
 
     What an estimator's one-step predictions are made of
-    (:func:`model_predictions`), shared by :func:`simulate_periodic` and
+    (:func:`model_predictions`), shared by :func:`~stackopt.simulate_periodic` and
     :class:`~stackopt.RecedingHorizon`.
 
     Parameters

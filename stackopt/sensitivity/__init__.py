@@ -99,7 +99,7 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
         ``"belief.<name>"`` for the ``parameters=`` of its models and
         dynamics; a Bilevel problem ``"leader.<name>"`` and
         ``"follower.<name>"``.  The result may come from any backend
-        (:func:`differentiator_of`).
+        (``stackopt.sensitivity.differentiator_of``).
 
     Returns
     -------

@@ -6,7 +6,7 @@ it along a schedule of relaxations :math:`\lambda_i g_i \ge -\varepsilon`
 (:func:`homotopy`).  The limit point is checked for B-stationarity at its
 bi-active pairs and left along a descending branch (:func:`escape`).  The
 problem is a :class:`~stackopt.backends.casadi.followers.FollowersProblem`
-(its solvers, bounds, rows and :meth:`linearization`).
+(its solvers, bounds, rows and ``linearization``).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from .stationarity import Verdict, branch_bounds, verdict
 #: At most this many escapes along a descent branch of the MPCC (:func:`escape`).
 ESCAPES = 3
 #: The escape's start: this far along the descent direction (box-normalized), relative
-#: to max(1, |w|).
+#: to max(1, \|w\|).
 STEP = 1e-3
 
 
@@ -78,7 +78,7 @@ def homotopy(problem: Any, pval: FloatArray, schedule: Sequence[float],
     For each :math:`\varepsilon` of ``schedule`` (one solve at 0 without
     follower inequalities) the rows :math:`\lambda_i g_i \ge -\varepsilon`,
     each step warm-started from the previous solution and its multipliers
-    (:attr:`warm_solver`), then each of ``refine`` while the last step
+    (the problem's ``warm_solver``), then each of ``refine`` while the last step
     moved the solution by more than ``tol`` (relative to
     :math:`\max(1, |w|)`: not yet converged in :math:`\varepsilon`).  A
     step that fails ends the homotopy at the
