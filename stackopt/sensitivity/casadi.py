@@ -76,7 +76,7 @@ from ..games.convex import ConvexGame
 from ..games.nonlinear import NonlinearGame
 from ..games.parametric import Bound
 from .parameters import belief_given, general_parameters, role
-from .tangent import AGREEMENT, Tangent, disagreement
+from .tangent import Tangent, check_agreement
 
 FloatArray = NDArray[np.float64]
 
@@ -500,7 +500,11 @@ class Equilibrium:
             dO = np.asarray(vals[3 + q + i], dtype=float) @ dw \
                 + np.asarray(vals[3 + 2 * q + i], dtype=float)
             play.setdefault(key, []).append((value, dO))
-        self._check_agreement(play)
+        check_agreement(self.result, {key: [value for value, _ in entries]
+                                      for key, entries in play.items()},
+                        "equilibrium solved for its derivatives",
+                        "the result is not the solution of its conditions with this active set, "
+                        "no derivative")
         return self._shaped(play)
 
     def _outputs(self) -> list[tuple[str, Any]]:
@@ -514,19 +518,6 @@ class Equilibrium:
         out += [("leader_cost", self.JL_realized)]
         out += [("follower_cost", c) for c in r.costs]
         return out
-
-    def _check_agreement(self, play: dict[str, Any]) -> None:
-        """Raise unless the polished point's outputs are the result's (to ``AGREEMENT``)."""
-        for key, entries in play.items():
-            reported = getattr(self.result, key)
-            theirs = reported if isinstance(reported, list) else [reported]
-            for (value, _), b in zip(entries, theirs):
-                gap, size = disagreement(value, b)
-                if not gap <= AGREEMENT * size:
-                    raise GameError(f"sensitivity: the equilibrium solved for its derivatives "
-                                    f"differs from the result in {key} by {gap:.2g} (relative "
-                                    f"{gap / size:.2g}): the result is not the solution of "
-                                    "its conditions with this active set, no derivative")
 
     def _shaped(self, play: dict[str, Any]) -> dict[str, Any]:
         """Tangents in the result's shapes (lists for a sequence of followers)."""

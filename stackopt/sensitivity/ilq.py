@@ -85,7 +85,7 @@ from ..lq.algebra import factor_with_rcond
 from ..symbolic import call_on_symbols, column, scalar
 from .casadi import Parameters, belief_values, traced
 from .parameters import belief_given, general_parameters, role
-from .tangent import AGREEMENT, Tangent, concat, disagreement, solve, stack
+from .tangent import Tangent, check_agreement, concat, solve, stack
 
 FloatArray = NDArray[np.float64]
 
@@ -595,7 +595,8 @@ class FixedPoints:
                             "locally unique, no derivative")
         dw = np.asarray(-lu.solve(Jt), dtype=float) if Jt.size else np.zeros((Jw.shape[0], 0))
         outputs = self._outputs(play)
-        self._check_agreement(outputs)
+        check_agreement(self.result, outputs, "fixed point polished for its derivatives",
+                        "no derivative (backend ilq)")
         nt = self.layout.ntheta
         out: dict[str, Any] = {}
         for key, value in outputs.items():
@@ -633,20 +634,6 @@ class FixedPoints:
                 "K_leader": stack(play["plan"].K_leader),
                 "K_follower": [stack([play["response"].K_follower[t][a:b] for t in range(T)])
                                for a, b in zip(cuts[:-1], cuts[1:])]}
-
-    def _check_agreement(self, outputs: dict[str, Any]) -> None:
-        """Raise unless the polished play's outputs are the result's (to ``AGREEMENT``)."""
-        for key, value in outputs.items():
-            reported = getattr(self.result, key)
-            mine = value if isinstance(value, list) else [value]
-            theirs = reported if isinstance(reported, list) else [reported]
-            for a, b in zip(mine, theirs):
-                gap, size = disagreement(a.val, b)
-                if not gap <= AGREEMENT * size:
-                    raise GameError(f"sensitivity: the fixed point polished for its "
-                                    f"derivatives differs from the result in {key} by "
-                                    f"{gap:.2g} (relative {gap / size:.2g}): no derivative "
-                                    "(backend ilq)")
 
 
 def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str, slice]]:

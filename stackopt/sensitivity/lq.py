@@ -6,7 +6,7 @@ parameter directions (forward mode, the implicit function theorem applied to
 each linear solve: :math:`d(M^{-1}b) = M^{-1}(db - dM\,M^{-1}b)`).  Both stages
 of a result are followed: the leader's strategy from the leader's data and its
 BELIEF, then the TRUE followers' response to it and the realized play.  The
-recomputed values must agree with the result (:func:`check_agreement`),
+recomputed values must agree with the result (``tangent.check_agreement``),
 otherwise no derivative is returned.
 
 Open loop.  Stacked over the horizon, :math:`x = \Phi x_0 + G^L u^L + \sum_j G^j u^j`
@@ -67,7 +67,7 @@ import numpy as np
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from .parameters import COST_FIELDS, SYMMETRIC, belief_given, beliefs, lq_parameters, role
-from .tangent import AGREEMENT, Tangent, concat, disagreement, seeded, solve, stack
+from .tangent import Tangent, check_agreement, concat, seeded, solve, stack
 
 
 class Cost(NamedTuple):
@@ -374,20 +374,7 @@ def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str
     problem = result.problem
     data, where = seed(problem.game, problem.x0, problem.belief, wrt)
     play = open_loop(data) if problem.info == "open_loop" else feedback(data)
-    check_agreement(result, play)
+    check_agreement(result, play, "equilibrium recomputed for its derivatives",
+                    "the conditions are too ill-conditioned to differentiate here (backend lq)")
     return play, where
 
-
-def check_agreement(result: Any, play: dict[str, Any]) -> None:
-    """Raise unless the recomputed play is the result's (to ``AGREEMENT``, per output)."""
-    for name, value in play.items():
-        reported = getattr(result, name)
-        mine = value if isinstance(value, list) else [value]
-        theirs = reported if isinstance(reported, list) else [reported]
-        for a, b in zip(mine, theirs):
-            gap, scale = disagreement(a.val, b)
-            if not gap <= AGREEMENT * scale:
-                raise GameError(f"sensitivity: the equilibrium recomputed for its derivatives "
-                                f"differs from the result in {name} by {gap:.2g} (relative "
-                                f"{gap / scale:.2g}): the conditions are too ill-conditioned "
-                                "to differentiate here (backend lq)")

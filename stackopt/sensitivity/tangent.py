@@ -18,6 +18,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
+from ..exceptions import GameError
+
 FloatArray = NDArray[np.float64]
 
 #: The agreement a differentiator's re-solved point must have with the result it
@@ -166,13 +168,35 @@ def _grow(dot: FloatArray | None, other: FloatArray) -> FloatArray | None:
     return dot if dot.shape[1:] == shape else np.broadcast_to(dot, dot.shape[:1] + shape)
 
 
-def disagreement(value: FloatArray, reported: Any) -> tuple[float, float]:
-    r"""A re-solved output's gap to the result's and its scale.
+def check_agreement(result: Any, outputs: dict[str, Any], what: str, why: str) -> None:
+    r"""Raise unless a differentiator's re-solved outputs are the result's, to :data:`AGREEMENT`.
 
-    The gap :math:`\max|v - r|` and the scale :math:`\max(1, \max|r|)`, with
-    ``reported`` read in ``value``'s shape; a differentiator refuses when the
-    gap exceeds :data:`AGREEMENT` times the scale.
+    Per output, :math:`\max|v - r| \le` ``AGREEMENT`` :math:`\max(1, \max|r|)`,
+    with the result's ``r`` read in the shape of ``v``.
+
+    Parameters
+    ----------
+    result : Result or BilevelResult
+    outputs : dict
+        Output name -> its value (an array or a :class:`Tangent`), or a list of
+        them (one per follower).
+    what, why : str
+        The re-solved point and the cause of a refusal, for the message.
+
+    Raises
+    ------
+    GameError
+        Naming the first output that differs, by how much.
     """
-    b = np.asarray(reported, dtype=float).reshape(np.shape(value))
-    return (float(np.max(np.abs(value - b), initial=0.0)),
-            max(1.0, float(np.max(np.abs(b), initial=0.0))))
+    for key, value in outputs.items():
+        reported = getattr(result, key)
+        mine = value if isinstance(value, list) else [value]
+        theirs = reported if isinstance(reported, list) else [reported]
+        for a, b in zip(mine, theirs):
+            v = a.val if isinstance(a, Tangent) else np.asarray(a, dtype=float)
+            r = np.asarray(b, dtype=float).reshape(v.shape)
+            gap = float(np.max(np.abs(v - r), initial=0.0))
+            size = max(1.0, float(np.max(np.abs(r), initial=0.0)))
+            if not gap <= AGREEMENT * size:
+                raise GameError(f"sensitivity: the {what} differs from the result in {key} by "
+                                f"{gap:.2g} (relative {gap / size:.2g}): {why}")
