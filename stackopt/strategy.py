@@ -183,12 +183,17 @@ def warn(message: str, category: type[Warning] = InaccurateSolutionWarning) -> N
     warnings.warn(message, category, stacklevel=level)
 
 
-
-
 #: ``respond(u_leader, x0, initial_guess) -> (x, u_follower, status, residuals, report)``:
 #: a backend's convex solve of the TRUE follower's problem at a fixed plan.
 Responder = Callable[[FloatArray, FloatArray, "FloatArray | None"],
                      tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]]
+
+
+#: ``best(j, u_leader, controls, x0) -> (cost, status)``: follower j's optimal cost given
+#: the plan and the others' controls, from its own problem (not the followers' joint
+#: solve), re-solved from several starts where its convexity is not certified.
+BestResponseCost = Callable[[int, FloatArray, list[FloatArray], FloatArray],
+                            tuple[float, Status]]
 
 
 #: Extra starts of the TRUE follower's solve that check a non-quadratic follower's
@@ -215,5 +220,31 @@ def verification_starts(u_follower: FloatArray, lower: FloatArray, upper: FloatA
     return starts
 
 
-__all__ = ["FEEDBACK", "OPEN_LOOP", "Realization", "Responder", "Strategy", "VERIFY_STARTS",
-           "verification_starts", "warn"]
+def best_from_starts(game: Any, respond: Responder) -> BestResponseCost:
+    r"""One follower's best cost from re-solves of its own problem (the global check).
+
+    With one follower the response ``respond`` solves is the follower's own
+    problem: it is re-solved from the :data:`VERIFY_STARTS` seeded starts of
+    :func:`verification_starts` (spread over scales :math:`10^{0..3}
+    \max(1, |u^F|)` around the response, inside finite bounds); the best is
+    the least TRUE cost of the starts that solved (infinite if none did:
+    nothing better was found).  The default ``best`` of
+    :func:`~stackopt.pipeline.realize_convex.realize_convex` with one
+    follower; a backend passes its own with a ``respond`` that skips what only
+    a played response needs.
+    """
+    def best(j: int, u_leader: FloatArray, controls: list[FloatArray],
+             x0: FloatArray) -> tuple[float, Status]:
+        lo, hi = game.follower.bounds_over(game.m_follower, game.horizon, game.time_offset)
+        optimal = float("inf")
+        for guess in verification_starts(controls[j], lo, hi):
+            xk, uk, status, _, _ = respond(u_leader, x0, guess)
+            if status.ok:
+                optimal = min(optimal, float(game.follower_cost(xk, u_leader, uk)))
+        return optimal, Status.OPTIMAL
+
+    return best
+
+
+__all__ = ["FEEDBACK", "OPEN_LOOP", "VERIFY_STARTS", "BestResponseCost", "Realization",
+           "Responder", "Strategy", "best_from_starts", "verification_starts", "warn"]

@@ -97,6 +97,65 @@ def check_affine(ca: Any, t: Any, v: Any, variables: Any, what: str, whose: str)
                             f"level)")
 
 
+def polynomial_degrees(expressions: Any, decisions: Any) -> list[float]:
+    r"""Each entry's degree as a polynomial in ``decisions`` (inf where it is not one).
+
+    Read off the expression graph, not the derivatives: a step written with
+    ``if_else``, ``floor`` or ``fabs`` has zero (or constant) symbolic second
+    derivatives, and CasADi's ``is_quadratic`` calls it quadratic, but it is
+    not a polynomial and gets degree inf here.  Only sums, differences,
+    products, squares, negations and divisions by what does not depend on
+    ``decisions`` keep a degree; any other operation of a decision-dependent
+    value makes it inf, while operations on the other symbols alone (weights,
+    parameters, fixed states) are constants of degree 0.  An expression of
+    degree at most 2 has constant Hessians in ``decisions``: convexity checked
+    at one point holds everywhere.
+
+    Parameters
+    ----------
+    expressions : casadi.SX
+        The entries to grade (any shape; column-major order in the result).
+    decisions : casadi.SX
+        The symbols the degree is counted in (any others are constants).
+
+    Returns
+    -------
+    list of float
+        One degree per entry of ``expressions``.
+    """
+    import casadi as ca
+
+    expr = ca.densify(ca.vec(ca.SX(expressions)))
+    mine = {ca.vec(decisions)[i].element_hash() for i in range(int(decisions.numel()))}
+    others = [v for v in ca.symvar(expr) if v.element_hash() not in mine]
+    f = ca.Function("polynomial_degrees", [ca.vec(decisions), ca.vertcat(*others)], [expr])
+    same = {ca.OP_ADD, ca.OP_SUB, ca.OP_NEG, ca.OP_TWICE}  # the highest argument's degree
+    work: dict[int, float] = {}
+    out = [0.0] * int(expr.numel())
+    for k in range(f.n_instructions()):
+        op, ins, outs = f.instruction_id(k), f.instruction_input(k), f.instruction_output(k)
+        if op == ca.OP_INPUT:
+            work[outs[0]] = 1.0 if ins[0] == 0 else 0.0
+        elif op == ca.OP_OUTPUT:
+            out[outs[1]] = work[ins[0]]
+        elif op == ca.OP_CONST:
+            work[outs[0]] = 0.0
+        else:
+            args = [work[i] for i in ins]
+            if op in same:
+                degree = max(args)
+            elif op == ca.OP_MUL:
+                degree = args[0] + args[1]
+            elif op == ca.OP_SQ:
+                degree = 2.0 * args[0]
+            elif op == ca.OP_DIV and args[1] == 0.0:
+                degree = args[0]
+            else:
+                degree = 0.0 if max(args, default=0.0) == 0.0 else float("inf")
+            work[outs[0]] = degree
+    return out
+
+
 def next_state(game: Any, x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
     r""":math:`x_{t+1}` in symbols: the game's own dynamics, or its matrices.
 
@@ -124,4 +183,4 @@ def short(v: Any) -> str:
 
 
 __all__ = ["as_sx", "call_on_symbols", "check_affine", "column", "cone_pair", "next_state",
-           "scalar", "short"]
+           "polynomial_degrees", "scalar", "short"]

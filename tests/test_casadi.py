@@ -25,6 +25,7 @@ from stackopt.lq.response import nash_open_loop
 ca = pytest.importorskip("casadi")
 pytestmark = pytest.mark.casadi
 
+from stackopt.backends.casadi.homotopy import remaining  # noqa: E402
 from stackopt.backends.casadi.kkt import CasadiKKTBackend  # noqa: E402
 from stackopt.backends.casadi.solver import (  # noqa: E402
     DEFAULT_SCHEDULE,
@@ -379,6 +380,15 @@ def test_homotopy_schedule_is_an_option() -> None:
     # (an LQ-like smooth problem is an equality QP: one exact KKT solve)
     assert smooth.stats.method in ("kkt_nlp", "kkt_equality_qp")
     assert len(smooth.stats.extra["homotopy"]) == 1
+
+
+def test_refinement_predicts_the_rest_of_the_way() -> None:
+    # steps shrinking by r: the rest is the geometric tail m r / (1 - r) (by hand)
+    assert remaining(1e-6, 1e-4) == pytest.approx(1e-6 * 0.01 / 0.99, rel=1e-12)
+    assert remaining(1e-5, 1e-4) == pytest.approx(1e-5 * 0.1 / 0.9, rel=1e-12)  # sqrt(eps)
+    assert remaining(3e-6, 4e-6) == 3e-6  # barely shrinking: no more than the last step
+    assert remaining(2e-6, 1e-6) == 2e-6  # growing
+    assert remaining(2e-6, float("inf")) == 2e-6  # one step measured
 
 
 @pytest.mark.parametrize("seed", range(2))

@@ -13,7 +13,6 @@ re-solves from several starts (the global check).  Graded by
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -31,10 +30,11 @@ from ..residuals.lq import dynamics_residual, follower_open_loop_residuals
 from ..result import Result, Status
 from ..strategy import (
     OPEN_LOOP,
+    BestResponseCost,
     FloatArray,
     Responder,
     Strategy,
-    verification_starts,
+    best_from_starts,
 )
 from .grading import (
     failed,
@@ -59,36 +59,6 @@ def lq_reducible(game: Any, beliefs: tuple[Any, ...]) -> bool:
     return (len(beliefs) == 1 and not game.time_varying and game.leader.quadratic is not None
             and not game.leader.has_constraints and beliefs[0].quadratic is not None
             and not beliefs[0].has_constraints)
-
-
-#: ``best(j, u_leader, controls, x0) -> (cost, status)``: follower j's optimal cost given
-#: the plan and the others' controls, from its own problem (not the followers' joint
-#: solve), re-solved from several starts where its convexity is not certified.
-BestResponseCost = Callable[[int, FloatArray, list[FloatArray], FloatArray],
-                            tuple[float, Status]]
-
-
-def _own_best(game: Any, respond: Responder) -> BestResponseCost:
-    r"""One follower's best cost from re-solves of its own problem (the global check).
-
-    With one follower the response ``respond`` solves is the follower's own
-    problem: it is re-solved from the :data:`~stackopt.strategy.VERIFY_STARTS`
-    seeded starts of :func:`~stackopt.strategy.verification_starts` (spread
-    over scales :math:`10^{0..3} \max(1, |u^F|)` around the response, inside
-    finite bounds); the best is the least TRUE cost of the starts that
-    solved (infinite if none did: nothing better was found).
-    """
-    def best(j: int, u_leader: FloatArray, controls: list[FloatArray],
-             x0: FloatArray) -> tuple[float, Status]:
-        lo, hi = game.follower.bounds_over(game.m_follower, game.horizon, game.time_offset)
-        optimal = float("inf")
-        for guess in verification_starts(controls[j], lo, hi):
-            xk, uk, status, _, _ = respond(u_leader, x0, guess)
-            if status.ok:
-                optimal = min(optimal, float(game.follower_cost(xk, u_leader, uk)))
-        return optimal, Status.OPTIMAL
-
-    return best
 
 
 def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tuple[Any, ...],
@@ -144,9 +114,12 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
     - the global check of a non-quadratic follower of a convex game, whose
       convexity is only sampled: with one follower ``follower_global_gap``
       :math:`(J^F - \min_k J^F_k)^+ / \max(|J^F|, 1)` over re-solves from
-      several starts (``_own_best``; a convex follower has gap 0 up to
-      the solver's accuracy, a local minimum a positive one), with k >= 2
-      inside ``best`` (from the same starts);
+      several starts (:func:`~stackopt.strategy.best_from_starts`; a convex
+      follower has gap 0 up to the solver's accuracy, a local minimum a positive one), with k >= 2
+      inside ``best`` (from the same starts); none where the responder
+      checked the convexity exactly (its report's ``"convexity"`` is
+      ``"exact"``: functions of degree two at most in the follower's
+      variables, whose Hessians are constant);
     - ``follower_feasibility``: :func:`violation` on the play (a responder's
       own constraint rows are its ``follower_kkt_feasibility``);
     - a :class:`~stackopt.Bilevel` leader of the follower's multipliers
@@ -187,7 +160,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
         stacked, status, residuals, report)``.
     best : BestResponseCost, optional
         Follower j's best response cost; required with k >= 2 (with one
-        follower its own problem is ``respond``'s: ``_own_best``).
+        follower its own problem is ``respond``'s: :func:`~stackopt.strategy.best_from_starts`).
     tol : float
 
     Returns
@@ -220,7 +193,7 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
         if joint:
             raise GameError("realize_convex needs the followers' best responses (best) "
                             "with several followers")
-        best = _own_best(game, respond)
+        best = best_from_starts(game, respond)
     residuals = dict(strategy.leader_residuals)
     unique: bool | None = True
     xa, ua = strategy.x, strategy.u_follower
@@ -277,7 +250,8 @@ def realize_convex(game: Any, x0: FloatArray, strategy: Strategy, *, beliefs: tu
             # played.  Otherwise the anticipated play is played when it is optimal too.
             strict = not joint and truths[0].quadratic is not None and not local
             unique = True if strict else None
-            if not joint and truths[0].quadratic is None and not local:
+            if not joint and truths[0].quadratic is None and not local \
+                    and report.get("convexity") != "exact":
                 # the global check, on the solved response (its convexity is only sampled)
                 own = float(game.follower_cost(x, uL, uF))
                 optimal, _ = best(0, uL, us, x0)
@@ -379,5 +353,5 @@ def projected_gradient(A: FloatArray, B: FloatArray, model: Any, x: FloatArray,
 BOUND_RTOL = 1e-9
 
 
-__all__ = ["BOUND_RTOL", "BestResponseCost", "lq_reducible",
+__all__ = ["BOUND_RTOL", "lq_reducible",
            "projected_gradient", "realize_convex", "violation"]

@@ -18,7 +18,7 @@ import numpy as np
 from ...exceptions import GameError
 from ...games.convex import ConvexGame
 from ...games.player import PlayerModel
-from ...symbolic import short
+from ...symbolic import polynomial_degrees, short
 from .solver import FloatArray
 
 if TYPE_CHECKING:
@@ -150,7 +150,9 @@ class Convexity:
     the dependence on the leader's control.  The Hessians are evaluated at the
     solution and at :data:`CONVEXITY_SAMPLES` seeded points around it (within
     the bounds where both are finite), since convexity is a property of the
-    functions, not of one point.
+    functions, not of one point; where the functions are polynomials of degree
+    two at most (:attr:`exact`) the Hessians are constant and the solution's
+    check is exact.
     """
 
     def __init__(self, ca: Any, game: ConvexGame, model: PlayerModel, name: str,
@@ -185,6 +187,12 @@ class Convexity:
                         outputs.append(ca.densify(ca.hessian(mat[i, t], blocks[t])[0]))
                         self.rows.append((src[i], t, i, equality))
         self.ranges = [_range_basis(M) for M in self.maps]
+        decisions = ca.vertcat(ca.vec(sym.X), ca.vec(UF))
+        #: whether the cost and rows are polynomials in the follower's variables of
+        #: degree 2 at most (affine equalities): their Hessians are constant, so the
+        #: check at one point is exact and nothing is sampled
+        self.exact = (max(polynomial_degrees(ca.vertcat(cost, ca.vec(g)), decisions)) <= 2
+                      and max(polynomial_degrees(ca.vertcat(0, ca.vec(h)), decisions)) <= 1)
         self.fn = ca.Function("follower_convexity", [sym.x0, ca.vec(sym.X), ca.vec(sym.UL),
                                                      ca.vec(UF), params],
                               outputs)
@@ -195,9 +203,11 @@ class Convexity:
         """Raise a GameError naming the function and the point where convexity fails.
 
         ``X``, ``UL``, ``UF`` are the solution, (T, .) arrays.  The first check of a
-        built problem samples around it; later ones check the solution only.
+        built problem samples around it; later ones check the solution only, and
+        so does every check of an :attr:`exact` one.
         """
-        count = (0 if self.sampled else CONVEXITY_SAMPLES) if samples is None else samples
+        count = (0 if self.sampled or self.exact else CONVEXITY_SAMPLES) if samples is None \
+            else samples
         self.sampled = True
         rng = np.random.default_rng(0)
         points = [(X, UL, UF)]

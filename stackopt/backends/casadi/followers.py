@@ -443,6 +443,16 @@ class FollowersProblem:
         return (build_nlpsol(ca, "stackopt_kkt_warm", self._nlp, self.options, warm=True)
                 if self.mpcc else None)
 
+    @property
+    def primal(self) -> slice:
+        """The play's part of the decision vector: the states and every player's controls.
+
+        The multipliers follow it; at a degenerate solution they are not
+        unique, so the homotopy measures its convergence on this part only.
+        """
+        return slice(0, sum(rows * cols for key, (rows, cols) in self.layout.sizes.items()
+                            if key == "X" or key.startswith("U")))
+
     def linearization(self, w: FloatArray, pval: FloatArray) -> tuple[FloatArray, Any, float]:
         """The leader's gradient, the rows' (sparse) Jacobian and its cost at ``w``.
 

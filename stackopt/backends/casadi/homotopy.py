@@ -78,9 +78,12 @@ def homotopy(problem: Any, pval: FloatArray, schedule: Sequence[float],
     For each :math:`\varepsilon` of ``schedule`` (one solve at 0 without
     follower inequalities) the rows :math:`\lambda_i g_i \ge -\varepsilon`,
     each step warm-started from the previous solution and its multipliers
-    (the problem's ``warm_solver``), then each of ``refine`` while the last step
-    moved the solution by more than ``tol`` (relative to
-    :math:`\max(1, |w|)`: not yet converged in :math:`\varepsilon`).  A
+    (the problem's ``warm_solver``), then each of ``refine`` while the solution
+    is not yet converged in :math:`\varepsilon`: while the last step moved its
+    play (``problem.primal``: states and controls, not the multipliers, which
+    need not be unique) by more than ``tol`` (relative to
+    :math:`\max(1, |w|)`) and so does the rest of the way its last two steps
+    predict (:func:`remaining`).  A
     step that fails ends the homotopy at the
     previous one (kept: the checks grade it); a failed first step leaves
     nothing solved.  ``log`` gets a line per step (``HOMOTOPY_COLUMNS``).
@@ -93,9 +96,9 @@ def homotopy(problem: Any, pval: FloatArray, schedule: Sequence[float],
     lbg, ubg = problem.lbg.copy(), problem.ubg.copy()
     out = Homotopy(w, lam_g, lam_x)
     steps, more = list(schedule if problem.mpcc else (0.0,)), list(refine if problem.mpcc else ())
-    moved = float("inf")  # the last step's change of the solution, relative
+    moved = before = float("inf")  # the last two steps' changes of the solution, relative
     k = -1
-    while k + 1 < len(steps) or (more and out.solved and moved > tol):
+    while k + 1 < len(steps) or (more and out.solved and remaining(moved, before) > tol):
         k += 1
         if k == len(steps):
             steps.append(more.pop(0))
@@ -130,7 +133,8 @@ def homotopy(problem: Any, pval: FloatArray, schedule: Sequence[float],
         lam_x = np.asarray(step["lam_x"], dtype=float).ravel()
         lam_g = np.asarray(step["lam_g"], dtype=float).ravel()
         if out.solved:
-            moved = max_abs(w - out.w) / max(1.0, max_abs(w))
+            play = w[problem.primal]
+            moved, before = max_abs(play - out.w[problem.primal]) / max(1.0, max_abs(play)), moved
         out.w, out.lam_g, out.lam_x = w, lam_g, lam_x
         out.status, out.raw, out.solved = map_status(step_raw), step_raw, True
     if problem.mpcc and out.solved and map_status(out.raw.split(";")[0]).ok:
@@ -140,6 +144,26 @@ def homotopy(problem: Any, pval: FloatArray, schedule: Sequence[float],
         if cones.size and (out.stationarity is None or out.stationarity.stationary):
             out.stationarity = Verdict("cone", cones, 1.0, test="bi-active cone pairs")
     return out
+
+def remaining(moved: float, before: float) -> float:
+    r"""How far the solution still is from its :math:`\varepsilon \to 0` limit, predicted.
+
+    The last step moved it by ``moved``, the one before by ``before`` (both
+    relative, over equal ratios of :math:`\varepsilon`): the rest of the way
+    is the geometric tail :math:`m\, r / (1 - r)`, :math:`r = m / m_{-1}`,
+    bounded by ``moved`` itself (the steps left are no longer than the last
+    while they shrink at all).  Scholtes' relaxation converges like
+    :math:`\varepsilon` at a strictly complementary row and like
+    :math:`\sqrt{\varepsilon}` at a degenerate one, so the steps of a
+    schedule with a fixed ratio shrink geometrically and the two measured
+    steps give the rate.  ``moved`` itself while only one step was measured
+    or when the steps do not shrink.
+    """
+    if not moved < before < float("inf"):
+        return moved
+    rate = moved / before
+    return min(moved, moved * rate / (1.0 - rate))
+
 
 def escape(problem: Any, pval: FloatArray, out: Homotopy, lbg: FloatArray, tol: float) -> None:
     r"""Check ``out`` for B-stationarity; leave it along a descent branch (in place).
@@ -197,4 +221,4 @@ def escape(problem: Any, pval: FloatArray, out: Homotopy, lbg: FloatArray, tol: 
     out.stationarity = v
 
 
-__all__ = ["ESCAPES", "HOMOTOPY_COLUMNS", "STEP", "Homotopy", "escape", "homotopy"]
+__all__ = ["ESCAPES", "HOMOTOPY_COLUMNS", "STEP", "Homotopy", "escape", "homotopy", "remaining"]

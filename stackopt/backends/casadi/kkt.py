@@ -120,7 +120,7 @@ from ...games.pricing import pricing_of
 from ...games.validation import check_int
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result, SolverStats, Status
-from ...strategy import Strategy, verification_starts, warn
+from ...strategy import Strategy, best_from_starts, verification_starts, warn
 from ..base import (
     IterationLog,
     check_max_iter,
@@ -484,8 +484,10 @@ class CasadiKKTBackend(LeaderStarts):
                 return again
             extra["second_order_restarts"] = restarts
         stats.solve_time = time.perf_counter() - start
+        cheap = self.responder(cgame, check_convexity, opts, cost_only=True)
         return strategy.realized_by("convex", cgame, x0v, beliefs=(bmodel,),
-                                    respond=self.responder(cgame, check_convexity, opts))
+                                    respond=self.responder(cgame, check_convexity, opts),
+                                    best=best_from_starts(cgame, cheap))
 
     def _second_order_restart(self, game: Any, x0: ArrayLike, cgame: OLGame,
                               bmodel: PlayerModel, strategy: Strategy, restarts: int,

@@ -406,13 +406,17 @@ class FollowerResponses:
     def response_solution(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
                           solver_options: dict[str, Any] | None = None,
-                          initial_guess: ArrayLike | None = None
+                          initial_guess: ArrayLike | None = None, cost_only: bool = False
                           ) -> tuple[OwnProblem, FloatArray, FloatArray, FloatArray,
                                      FloatArray, Status]:
         r"""The follower's NLP at a fixed plan, solved: the one solve of every response.
 
         :meth:`follower_response` and the sensitivities
-        (:mod:`stackopt.backends.casadi.sensitivity`) both call it.
+        (:mod:`stackopt.backends.casadi.sensitivity`) both call it.  A solve
+        read for its cost only (``cost_only``, a re-solve of the global check)
+        is neither polished (:meth:`OwnProblem.polish` moves the cost by far
+        less than the tolerance) nor checked for convexity at its point (the
+        played response is).
 
         Returns
         -------
@@ -451,7 +455,7 @@ class FollowerResponses:
                          "cached": cached, "solve_time": time.perf_counter() - start}
         status = map_status(prob.last_run["raw_status"])
         w, lam_g = np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
-        if status.ok:
+        if status.ok and not cost_only:
             w, lam_g = prob.polish(w, pval, lam_g)
             prob.check_convexity(w, pval)
         return prob, w, pval, lam_g, np.asarray(sol["lam_x"]).ravel(), status
@@ -459,7 +463,7 @@ class FollowerResponses:
     def follower_response(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
                           solver_options: dict[str, Any] | None = None,
-                          initial_guess: ArrayLike | None = None
+                          initial_guess: ArrayLike | None = None, cost_only: bool = False
                           ) -> tuple[FloatArray, Status, dict[str, Any]]:
         r"""The follower's best response to a whole leader plan (its own convex NLP).
 
@@ -481,6 +485,9 @@ class FollowerResponses:
             IPOPT options.
         initial_guess : array_like, shape (T, m_F), optional
             Where IPOPT starts (its states rolled out from it); default zeros.
+        cost_only : bool
+            A response read for its cost only (see :meth:`response_solution`);
+            default False.
 
         Returns
         -------
@@ -513,7 +520,8 @@ class FollowerResponses:
         if model.follower_cones:
             return self._conic_response(game, u_leader, x0, model)
         uF, status, report = self._response_once(game, u_leader, x0, follower,
-                                                 check_convexity, solver_options, initial_guess)
+                                                 check_convexity, solver_options, initial_guess,
+                                                 cost_only)
         escapes = 0
         while status.ok and report.get("follower_second_order", 0.0) > SADDLE \
                 and escapes < ESCAPES:
@@ -552,12 +560,12 @@ class FollowerResponses:
     def _response_once(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                        follower: PlayerModel | None, check_convexity: bool,
                        solver_options: dict[str, Any] | None,
-                       initial_guess: ArrayLike | None
+                       initial_guess: ArrayLike | None, cost_only: bool = False
                        ) -> tuple[FloatArray, Status, dict[str, Any]]:
         """One solve of :meth:`follower_response` from ``initial_guess``."""
         prob, w, pval, mult, _, status = self.response_solution(
             game, u_leader, x0, follower, check_convexity=check_convexity,
-            solver_options=solver_options, initial_guess=initial_guess)
+            solver_options=solver_options, initial_guess=initial_guess, cost_only=cost_only)
         T, mF = game.horizon, game.m_follower
         report: dict[str, Any] = dict(prob.last_run)
         if not status.ok:
@@ -576,23 +584,29 @@ class FollowerResponses:
         # The multipliers of the dynamics, inequality and equality rows: the costates
         # p_1..p_T, lambda and nu of the follower's Lagrangian (time-major).
         report["multipliers"] = mult
+        if prob.convexity is not None and prob.convexity.exact and not cost_only:
+            # checked on constant Hessians: the response is the follower's global minimum
+            report["convexity"] = "exact"
         if prob.curvature is not None:
             # evaluated (a Hessian) only where the response's uniqueness decides the play
             report["unique"] = partial(prob.unique, w, pval, mult)
         return blocks["UF"], status, report
 
     def responder(self, game: OLGame, check_convexity: bool,
-                  solver_options: dict[str, Any]) -> Responder:
+                  solver_options: dict[str, Any], cost_only: bool = False) -> Responder:
         r"""The TRUE follower's convex solve for :func:`~.realize_convex.realize_convex`.
 
         Its KKT residuals are those of :data:`KKT_RESIDUALS`, each in its
-        scaling of the schema (:meth:`follower_response`).
+        scaling of the schema (:meth:`follower_response`).  ``cost_only``: the
+        re-solves of the global check (:func:`~stackopt.strategy.best_from_starts`), read
+        for their costs: not polished, not checked at their points and not
+        retried (a failed start is left out of the minimum).
         """
         def solve(u_leader: FloatArray, x0: FloatArray, guess: FloatArray | None
                   ) -> tuple[FloatArray, Status, dict[str, Any], dict[str, float]]:
             uF, status, report = self.follower_response(
                 game, u_leader, x0, check_convexity=check_convexity,
-                solver_options=solver_options, initial_guess=guess)
+                solver_options=solver_options, initial_guess=guess, cost_only=cost_only)
             checked = {k: float(report[k]) for k in KKT_RESIDUALS} if status.ok else {}
             if "follower_second_order" in report:  # relative already (SecondOrder)
                 checked["follower_second_order"] = float(report["follower_second_order"])
@@ -602,7 +616,8 @@ class FollowerResponses:
                     ) -> tuple[FloatArray, FloatArray, Status, dict[str, float], dict[str, Any]]:
             uF, status, report, checked = solve(u_leader, x0, guess)
             worst = max(checked.values(), default=0.0)
-            if guess is not None and (not status.ok or worst > RETRY_RESIDUAL):
+            if guess is not None and not cost_only and (not status.ok or
+                                                        worst > RETRY_RESIDUAL):
                 # From the anticipated play IPOPT can fail or end with diverging multipliers
                 # (an exact degenerate vertex: its restoration phase stalls, or redundant
                 # active rows); its default start is tried, the smaller worst residual kept.

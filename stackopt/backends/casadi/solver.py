@@ -63,12 +63,12 @@ STATUS_MAP: dict[str, Status] = {
 #: the solution still moves.
 DEFAULT_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8)
 
-#: The default schedule's continuation, step by step while the last step moved the
-#: solution by more than tol (``homotopy.homotopy``): a row active at a small
-#: multiplier leaves the response off by about eps / multiplier (3e-6 in the variables at
-#: eps = 1e-8 on a 40-variable box QP follower; 1e-5 relative at n = 3, T = 8 with two
-#: followers), and every further step costs IPOPT iterations (1.65x over the published
-#: bilevel problems if always taken).
+#: The default schedule's continuation, step by step while the solution is more than tol
+#: from its limit by the last two steps (``homotopy.homotopy``, ``homotopy.remaining``):
+#: a row active at a small multiplier leaves the response off by about eps / multiplier
+#: (3e-6 in the variables at eps = 1e-8 on a 40-variable box QP follower; 1e-5 relative
+#: at n = 3, T = 8 with two followers), and every further step costs IPOPT iterations
+#: (1.65x over the published bilevel problems if always taken).
 REFINE_SCHEDULE: tuple[float, ...] = (1e-10, 1e-12)
 
 #: IPOPT defaults: silent, and tight enough for 1e-6 agreement with the closed form and
