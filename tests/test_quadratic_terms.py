@@ -267,7 +267,7 @@ def test_a_wrong_affine_play_is_not_optimal() -> None:
     from stackopt.backends.lq import lq_strategy
     from stackopt.residuals.lq import follower_open_loop_residuals
 
-    strategy = lq_strategy(game, x0, "open_loop", game.follower)
+    strategy, _ = lq_strategy(game, x0, "open_loop", (game.follower,))
     assert strategy.u_follower is not None
     strategy.u_follower = strategy.u_follower + 1e-3  # not the best response
     res = follower_open_loop_residuals(game.A, game.B_follower, game.follower, strategy.x,

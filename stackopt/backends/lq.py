@@ -16,7 +16,7 @@ from ..cache import LRUCache
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
-from ..lq.fse import feedback_sweep, fse, fse_sweep
+from ..lq.fse import feedback_sweep, fse
 from ..lq.olse import olse, olse_controls, olse_plan
 from ..lq.ops import FEEDBACK, INFOS, OL_METHODS, OPEN_LOOP, is_affine
 from ..lq.response import NashRiccati, followers_riccati
@@ -40,111 +40,59 @@ FloatArray = NDArray[np.float64]
 CACHE_SIZE = 32
 
 
-def lq_strategy(game: LQGame, x0: FloatArray, info: str, belief: QuadraticCost,
-                method: str = "recursion") -> Strategy:
-    """The leader's closed-form strategy under ``belief``, with what it anticipated.
+def lq_strategy(game: LQGame, x0: FloatArray, info: str, beliefs: tuple[QuadraticCost, ...],
+                method: str = "recursion", cache: LRUCache[Any] | None = None
+                ) -> tuple[Strategy, NashRiccati | None]:
+    r"""The leader's closed-form strategy against the believed followers, and its anticipation.
 
-    OL: the OLSE plan of :func:`~stackopt.lq.olse.olse_controls`; the
-    anticipated play is the TPBVP solution itself (states of its stable
-    forward map, the belief-follower's controls and costates), and the
-    leader's condition is the relative TPBVP residual ``tpbvp``.  For
-    ``method="batch"`` there is no TPBVP solution: nothing is anticipated, and
-    the leader's check ``leader_plan`` is the plan's relative distance to the
-    TPBVP's (``_batch_leader_residual``).  FB: the FSE gains of
-    :func:`~stackopt.lq.fse.fse` with the believed follower's gains and value
-    matrices and the leader's values (``Strategy.V_leader``): the pipeline
-    checks the leader's conditions (:func:`~stackopt.residuals.lq.leader_feedback_residuals`)
-    in one pass with the follower's.  Costs with linear or cross terms: the
-    affine FSE, its policies in ``Strategy.affine``, checked by
-    :func:`~stackopt.residuals.lq.leader_feedback_residuals_affine`.
+    One builder for k followers; one follower is k = 1 (the paper's game).
+    The follower fields of the strategy stack the followers (see
+    :func:`~stackopt.pipeline.realize.realize_lq`).
 
-    Parameters
-    ----------
-    game : LQGame
-    x0 : ndarray, shape (n,)
-    info : {"open_loop", "feedback"}
-    belief : QuadraticCost
-        The (checked) follower model the leader optimizes against.
-    method : {"recursion", "sparse", "batch"}
-        OL only, see :func:`~stackopt.lq.olse.olse_maps`.
+    OL: the OLSE plan, the anticipated play the TPBVP solution itself
+    (states of its stable forward map, the believed followers' controls and
+    costates), the leader's condition its relative TPBVP residual
+    ``tpbvp``: :func:`~stackopt.lq.olse.olse_controls` for one follower
+    (with linear and cross terms; for ``method="batch"`` there is no TPBVP
+    solution: nothing is anticipated, and the leader's check ``leader_plan``
+    is the plan's relative distance to the TPBVP's,
+    ``_batch_leader_residual``), :func:`~stackopt.lq.olse.olse` for k in
+    Nash (with ``stats.extra["nash_rcond"]``, the believed followers'
+    smallest pivot condition, and their sweep returned).
 
-    Returns
-    -------
-    Strategy
-    """
-    start = time.perf_counter()
-    with np.errstate(all="ignore"):
-        if info == OPEN_LOOP:
-            uL, maps = olse_plan(game, x0, belief, method)
-            stats = SolverStats("lq", method=maps.method, raw_status="closed_form")
-            if maps.z is None or maps.q is None:
-                res = {"leader_plan": _batch_leader_residual(game, belief, x0, uL)}
-                strategy = Strategy(OPEN_LOOP, stats, u_leader=uL, leader_residuals=res)
-            else:
-                n = game.n
-                strategy = Strategy(OPEN_LOOP, stats, u_leader=uL, x=maps.z[:, :n, 0],
-                                    u_follower=maps.F[:, :, 0], costate=maps.q[:, n:, 0],
-                                    leader_residuals={"tpbvp": maps.residual})
-        elif sol_affine := (fse(game, belief) if is_affine(game.leader, belief) else None):
-            stats = SolverStats("lq", method="fse_affine", raw_status="closed_form")
-            strategy = Strategy(FEEDBACK, stats, K_leader=sol_affine.K_leader,
-                                K_follower=sol_affine.K_follower,
-                                V_follower=sol_affine.V_follower, affine=sol_affine,
-                                leader_residuals=leader_feedback_residuals_affine(
-                                    game, sol_affine))
-        else:
-            # the belief is checked and plain here: the sweep itself, without fse's checks
-            sol = fse_sweep(game.A, game.B_leader, game.B_follower, game.leader, belief,
-                            game.horizon)
-            stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
-            loop = closed_loop(game.A, game.B_leader, game.B_follower, sol.K_leader,
-                               sol.K_follower)
-            # the leader's anticipated cost is its value at x0: J^L = x0' V^L_0 x0
-            x0v = np.asarray(x0, dtype=float).ravel()
-            strategy = Strategy(FEEDBACK, stats, K_leader=sol.K_leader,
-                                K_follower=sol.K_follower, V_follower=sol.V_follower,
-                                closed_loop=loop, V_leader=sol.V_leader,
-                                planned_leader_cost=float(x0v @ sol.V_leader[0] @ x0v))
-    stats.solve_time = time.perf_counter() - start
-    return strategy
-
-
-def followers_strategy(game: LQGame, x0: FloatArray, info: str,
-                       beliefs: tuple[QuadraticCost, ...], method: str = "recursion",
-                       cache: LRUCache[Any] | None = None
-                       ) -> tuple[Strategy, NashRiccati | None]:
-    """The leader's closed-form strategy against k believed followers in Nash.
-
-    OL: the OLSE of :func:`~stackopt.lq.olse.olse`, anticipating the
-    believed followers' Nash play (states, stacked controls and costates),
-    checked by its relative TPBVP residual ``tpbvp``.  FB: the FSE of
-    :func:`~stackopt.lq.fse.feedback_sweep`, the believed followers'
-    stacked gains and value matrices, the leader checked by
-    :func:`~stackopt.residuals.lq.leader_feedback_residuals` with the stacked inputs.
+    FB: the FSE of :func:`~stackopt.lq.fse.feedback_sweep` (k = 1: its fast
+    path on the paper's costs), the believed followers' gains and value
+    matrices and the leader's anticipated cost :math:`x_0^\top V^L_0 x_0`.
+    One follower: the leader's values in ``Strategy.V_leader``, checked by
+    the pipeline in one pass with the follower's
+    (:func:`~stackopt.residuals.lq.leader_feedback_residuals`); costs with
+    linear or cross terms: the affine FSE of :func:`~stackopt.lq.fse.fse`,
+    its policies in ``Strategy.affine``, checked by
+    :func:`~stackopt.residuals.lq.leader_feedback_residuals_affine`.  k
+    followers: the leader checked here with the stacked inputs,
+    ``stats.extra["nash_rcond"]`` the stage systems' reciprocal condition and
+    ``stats.extra["plan_tangent"]`` the sweep's ``(sensitivity, dK_leader)``
+    for :func:`~stackopt.pipeline.realize.realize_lq`.
 
     Parameters
     ----------
     game : LQGame
-        With a sequence of followers.
     x0 : ndarray, shape (n,)
     info : {"open_loop", "feedback"}
     beliefs : tuple of QuadraticCost
-        One (checked) model per follower.
-    method : {"recursion", "sparse"}
-        OL only.
+        The (checked) follower models the leader optimizes against, one per follower.
+    method : {"recursion", "sparse", "batch"}
+        OL only, see :func:`~stackopt.lq.olse.olse_maps` (``"batch"``: one follower).
     cache : LRUCache, optional
-        Where the x0-independent pieces are kept (:class:`LQBackend`'s; default: none).
+        Where the x0-independent pieces of the k-follower OLSE are kept
+        (:class:`LQBackend`'s; default: none).
 
     Returns
     -------
     Strategy
-        Follower fields stacked (see :func:`~stackopt.pipeline.realize.realize_lq`);
-        ``stats.extra["nash_rcond"]`` the believed followers' smallest pivot
-        (OL) or stage-system (FB) reciprocal condition; FB also
-        ``stats.extra["plan_tangent"]``, the sweep's ``(sensitivity,
-        dK_leader)`` for :func:`~stackopt.pipeline.realize.realize_lq`.
     NashRiccati or None
-        OL: the believed followers' sweep (the TRUE one when they are the truth).
+        OL with k followers: the believed followers' sweep (the TRUE one when
+        they are the truth).
 
     Raises
     ------
@@ -153,8 +101,9 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
     """
     start = time.perf_counter()
     riccati = None
+    sequence = game.has_follower_sequence
     with np.errstate(all="ignore"):
-        if info == OPEN_LOOP:
+        if info == OPEN_LOOP and sequence:
             sol = olse(game, x0, beliefs, method=method, cache=cache)
             stats = SolverStats("lq", method=sol.method, raw_status="closed_form")
             strategy = Strategy(OPEN_LOOP, stats, u_leader=sol.u_leader, x=sol.x,
@@ -162,23 +111,50 @@ def followers_strategy(game: LQGame, x0: FloatArray, info: str,
                                 leader_residuals={"tpbvp": sol.residual})
             stats.extra["nash_rcond"] = sol.riccati.rcond
             riccati = sol.riccati
+        elif info == OPEN_LOOP:
+            uL, maps = olse_plan(game, x0, beliefs[0], method)
+            stats = SolverStats("lq", method=maps.method, raw_status="closed_form")
+            if maps.z is None or maps.q is None:
+                res = {"leader_plan": _batch_leader_residual(game, beliefs[0], x0, uL)}
+                strategy = Strategy(OPEN_LOOP, stats, u_leader=uL, leader_residuals=res)
+            else:
+                n = game.n
+                strategy = Strategy(OPEN_LOOP, stats, u_leader=uL, x=maps.z[:, :n, 0],
+                                    u_follower=maps.F[:, :, 0], costate=maps.q[:, n:, 0],
+                                    leader_residuals={"tpbvp": maps.residual})
+        elif not sequence and is_affine(game.leader, beliefs[0]):
+            sol_affine = fse(game, beliefs[0])
+            stats = SolverStats("lq", method="fse_affine", raw_status="closed_form")
+            strategy = Strategy(FEEDBACK, stats, K_leader=sol_affine.K_leader,
+                                K_follower=sol_affine.K_follower,
+                                V_follower=sol_affine.V_follower, affine=sol_affine,
+                                leader_residuals=leader_feedback_residuals_affine(
+                                    game, sol_affine))
         else:
-            Bs = game.B_followers
-            fb = feedback_sweep(game.A, game.B_leader, Bs, game.leader, beliefs, game.horizon,
-                                tangent=True)
+            # the beliefs are checked here: the sweep itself, without fse's checks
+            fb = feedback_sweep(game.A, game.B_leader, game.B_followers, game.leader, beliefs,
+                                game.horizon, tangent=sequence)
             assert fb.V_leader is not None
             stats = SolverStats("lq", method="fse_recursion", raw_status="closed_form")
-            BF = np.hstack(Bs)
+            BF = np.hstack(game.B_followers) if sequence else game.B_follower
             loop = closed_loop(game.A, game.B_leader, BF, fb.K_leader, fb.K_followers)
-            strategy = Strategy(FEEDBACK, stats, K_leader=fb.K_leader,
-                                K_follower=fb.K_followers, V_follower=fb.V_followers,
-                                closed_loop=loop,
-                                leader_residuals=leader_feedback_residuals(
-                                    game, fb.K_leader, fb.K_followers, fb.V_leader, loop,
-                                    B_follower=BF))
-            stats.extra["nash_rcond"] = fb.rcond
-            assert fb.sensitivity is not None and fb.dK_leader is not None
-            stats.extra["plan_tangent"] = (fb.sensitivity, fb.dK_leader)
+            # the leader's anticipated cost is its value at x0: J^L = x0' V^L_0 x0
+            planned = float(x0 @ fb.V_leader[0] @ x0)
+            if sequence:
+                strategy = Strategy(FEEDBACK, stats, K_leader=fb.K_leader,
+                                    K_follower=fb.K_followers, V_follower=fb.V_followers,
+                                    closed_loop=loop, planned_leader_cost=planned,
+                                    leader_residuals=leader_feedback_residuals(
+                                        game, fb.K_leader, fb.K_followers, fb.V_leader, loop,
+                                        B_follower=BF))
+                assert fb.sensitivity is not None and fb.dK_leader is not None
+                stats.extra["nash_rcond"] = fb.rcond
+                stats.extra["plan_tangent"] = (fb.sensitivity, fb.dK_leader)
+            else:
+                strategy = Strategy(FEEDBACK, stats, K_leader=fb.K_leader,
+                                    K_follower=fb.K_followers, V_follower=fb.V_followers[:, 0],
+                                    closed_loop=loop, V_leader=fb.V_leader,
+                                    planned_leader_cost=planned)
     stats.solve_time = time.perf_counter() - start
     return strategy, riccati
 
@@ -201,8 +177,7 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
             cache: LRUCache[Any] | None = None) -> Strategy:
     """The leader's closed-form strategy on an LQ game, to be realized by the pipeline.
 
-    The strategy is :func:`lq_strategy` (:func:`followers_strategy` with a
-    sequence of followers); :func:`stackopt.solve` realizes it against the
+    The strategy is :func:`lq_strategy`; :func:`stackopt.solve` realizes it against the
     TRUE follower(s) (:func:`stackopt.pipeline.realize.realize_lq`,
     :func:`~stackopt.pipeline.realize.realize_lq`), checks and grades it.
 
@@ -265,24 +240,14 @@ def plan_lq(game: LQGame, x0: ArrayLike, *, info: str = OPEN_LOOP,
     if method not in OL_METHODS:
         raise GameError(f"method must be one of {OL_METHODS}, got {method!r}")
     x0v = game.check_x0(x0)
-    if game.has_follower_sequence:
-        return _plan_followers(game, x0v, info, belief, method, cache)
-    given = belief
-    belief = game.check_belief(belief)
-    strategy = lq_strategy(game, x0v, info, belief, method)
-    truth = given is None or given is game.follower
-    return strategy.realized_by("lq", game, x0v, belief_is_truth=truth)
-
-
-def _plan_followers(game: LQGame, x0v: FloatArray, info: str, belief: Any,
-                    method: str, cache: LRUCache[Any] | None) -> Strategy:
-    """:func:`plan_lq` for a game with a sequence of followers (one per entry of ``belief``)."""
     beliefs = game.check_beliefs(belief)
-    if method == "batch":
+    if method == "batch" and game.has_follower_sequence:
         raise GameError("method 'batch' (the paper's formula) is for one follower; with "
                         f"{game.n_followers} followers use 'recursion' or 'sparse'")
-    strategy, riccati = followers_strategy(game, x0v, info, beliefs, method, cache)
+    strategy, riccati = lq_strategy(game, x0v, info, beliefs, method, cache)
     truth = all(b is t for b, t in zip(beliefs, game.followers))
+    if not game.has_follower_sequence:
+        return strategy.realized_by("lq", game, x0v, belief_is_truth=truth)
     # the TRUE followers' sweep for the realization, kept in the same cache
     true_riccati = riccati if truth or riccati is None else followers_riccati(
         game, game.followers, cache)

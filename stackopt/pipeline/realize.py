@@ -444,7 +444,9 @@ def realize(strategy: Strategy, tol: float) -> Result:
     -------
     Result
         The realized play; ``planned_leader_cost`` the leader's cost on the
-        play it anticipated (:func:`planned_leader_cost`).
+        play it anticipated (:func:`planned_leader_cost`; on an LQ game
+        planned against the TRUE followers, whose response is unique and is
+        what the leader anticipated, the realized cost).
     """
     how = strategy.realization
     if how is None:
@@ -455,9 +457,13 @@ def realize(strategy: Strategy, tol: float) -> Result:
     if result.status.ok:
         anticipated = (strategy.x, strategy.u_leader, strategy.u_follower)
         played = (result.x, result.u_leader, result.u_follower)
-        if all(isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
-               for a, b in zip(anticipated, played)):
-            # the play the leader anticipated is the one realized (the truth as belief)
+        if math.isfinite(strategy.planned_leader_cost):
+            result.planned_leader_cost = strategy.planned_leader_cost
+        elif (how.kind == "lq" and how.arguments["belief_is_truth"]) or all(
+                isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+                for a, b in zip(anticipated, played)):
+            # the play the leader anticipated is the one realized: the TRUE followers' unique
+            # response of an LQ game, graded against the anticipated one when it was not kept
             result.planned_leader_cost = result.leader_cost
         else:
             result.planned_leader_cost = planned_leader_cost(how.game, how.x0, strategy)
