@@ -29,6 +29,7 @@ MOVED: dict[str, tuple[str, ...]] = {
     "stackopt.lqfollowers": ("stackopt.lq.response", "stackopt.lq.olse", "stackopt.lq.fse",
                              "stackopt.lq.ops", "stackopt.lq.algebra"),
     "stackopt.lqaffine": ("stackopt.lq.affine",),
+    "stackopt.lq.affine_step": ("stackopt.lq.affine",),
     "stackopt.lqreference": ("stackopt.lq.reference",),
     "stackopt.play": ("stackopt.pipeline.realize", "stackopt.pipeline.realize_convex",
                       "stackopt.pipeline.realize_feedback", "stackopt.pipeline.grading",

@@ -1,6 +1,6 @@
 """The iterated-LQ step's one-follower recursion against the library's reference FSE loop.
 
-:func:`stackopt.lq.affine_step.one_follower_fse` is :func:`stackopt.lq.affine.fse_affine`'s
+:func:`stackopt.lq.affine.one_follower_fse` is :func:`stackopt.lq.affine.fse_affine`'s
 recursion in fewer array operations (the follower's reaction solved in one piece, its
 split after the loop, the values as one block form); the second code path here is
 :func:`~stackopt.lq.affine.fse_affine` itself, whose numbers these tests do not touch.
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from stackopt.lq import affine as lqaffine
-from stackopt.lq.affine_step import one_follower_fse
+from stackopt.lq.affine import one_follower_fse
 
 FIELDS = ("K_leader", "k_leader", "K_follower", "D_state", "D_leader", "k_follower",
           "S_leader", "s_leader", "S_follower", "s_follower", "P_state", "P_leader")

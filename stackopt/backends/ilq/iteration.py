@@ -61,8 +61,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ...lq.affine import AffineFSE, LQApproximation, NotConvexError, fse_affine
-from ...lq.affine_step import one_follower_fse
+from ...lq.affine import (
+    AffineFSE,
+    LQApproximation,
+    NotConvexError,
+    fse_affine,
+    one_follower_fse,
+)
 from ...residuals import relative
 from ...residuals.general import AffinePolicies
 from ...result import Status
@@ -123,7 +128,7 @@ def _solve_lq(approx: LQApproximation, leader: tuple[FloatArray, FloatArray] | N
               reg: float) -> tuple[AffineFSE, float]:
     """:func:`fse_affine`, raising the regularization until the stage problems are convex.
 
-    One follower: :func:`~stackopt.lq.affine_step.one_follower_fse` (the same recursion in
+    One follower: :func:`~stackopt.lq.affine.one_follower_fse` (the same recursion in
     fewer array operations), :func:`fse_affine` only where a stage fails (it raises
     the error of the first stage that does).
     """
