@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 
 from ..games.lqgame import LQGame
-from ..lq.fse import affine_feedback_rollout, fse
+from ..lq.fse import affine_feedback_rollout, feedback_sweep, fse
+from ..lq.ops import is_affine
 from ..lq.rollout import closed_loop, feedback_rollout
 from ..residuals import follower_keys, relative, worst
 from ..residuals.general import (
@@ -54,28 +55,25 @@ def _feedback_plan_gap(game: Any, beliefs: tuple[Any, ...], x0: FloatArray,
 
     :math:`\max(\mathrm{rel}(K^L - K^{L\star}), \mathrm{rel}(u^L - u^{L\star}))`
     with the FSE against the believed followers and its anticipated play from
-    ``x0`` (the offsets enter through the play): :func:`stackopt.lq.fse.fse`
-    for one follower (it has the affine terms), the k-follower recursion
-    :func:`stackopt.lq.fse.feedback_sweep` for a sequence.
+    ``x0`` (the offsets enter through the play): the k-follower recursion
+    :func:`stackopt.lq.fse.feedback_sweep` (one follower is k = 1), or, where a
+    cost has linear or cross terms (one follower: k followers' costs have
+    none), :func:`stackopt.lq.fse.fse` with its offsets.
     """
-    from ..lq.fse import feedback_sweep
-
     A, BL, BF = game.linear
-    if not game.has_follower_sequence:
-        lqg = LQGame(A, BL, BF, game.leader.quadratic, beliefs[0].quadratic, game.horizon)
+    Bs = tuple(np.split(BF, np.cumsum(game.m_followers)[:-1], axis=1))
+    leader, costs = game.leader.quadratic, tuple(b.quadratic for b in beliefs)
+    sequence = game.has_follower_sequence
+    # sequences where the annotations say one follower
+    inputs: Any = list(Bs) if sequence else BF
+    followers: Any = list(costs) if sequence else costs[0]
+    lqg = LQGame(A, BL, inputs, leader, followers, game.horizon)
+    if is_affine(leader, *costs):
         sol = fse(lqg)
-        if sol.k_leader is None:
-            _, uL, _ = feedback_rollout(lqg, x0, sol.K_leader, sol.K_follower)
-        else:
-            _, uL, _ = affine_feedback_rollout(lqg, x0, sol)
+        _, uL, _ = affine_feedback_rollout(lqg, x0, sol)
         K_leader = sol.K_leader
     else:
-        Bs = tuple(np.split(BF, np.cumsum(game.m_followers)[:-1], axis=1))
-        costs = tuple(b.quadratic for b in beliefs)
-        swept = feedback_sweep(A, BL, Bs, game.leader.quadratic, costs, game.horizon)
-        followers: Any = list(costs)  # sequences where the annotations say one follower
-        lqg = LQGame(A, BL, list(Bs), game.leader.quadratic, followers,  # type: ignore[arg-type]
-                     game.horizon)
+        swept = feedback_sweep(A, BL, Bs, leader, costs, game.horizon)
         _, uL, _ = feedback_rollout(
             lqg, x0, swept.K_leader, swept.K_followers,
             closed_loop(A, BL, BF, swept.K_leader, swept.K_followers))
