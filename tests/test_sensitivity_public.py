@@ -130,6 +130,31 @@ def test_every_parameter_against_finite_differences(case, info):
         assert worst < 1e-6, (name, worst)
 
 
+#: Long unstable open-loop horizons: the stage-wise sparse conditions form no power of A.
+LONG_CASES = [  # (seed, n, k, T, radius, affine)
+    (7, 2, None, 20, 3.5, False),
+    (8, 3, None, 30, 2.0, True),
+    (10, 2, None, 60, 1.2, True),
+    (11, 3, 2, 40, 1.5, False),
+    (12, 2, None, 40, 3.5, True),
+]
+
+
+@pytest.mark.parametrize("case", LONG_CASES)
+def test_long_unstable_open_loop_against_finite_differences(case):
+    game, belief, x0 = make_game(*case)
+    result = so.solve(game, x0, "open_loop", backend="lq", belief=belief)
+    assert result.status is so.Status.OPTIMAL
+    names = ["A", "x0", "leader.Q"] + [name for name in so.parameter_names(result)
+                                       if name.startswith(("B_follower", "belief.Q",
+                                                           "belief[1].Q"))]
+    derivative = so.sensitivity(result, names)
+    values = lq_parameters(game, x0, belief)
+    for name in names:
+        worst = compare(result, derivative[name], game, x0, belief, name, values[name])
+        assert worst < 1e-6, (name, worst)
+
+
 #: Backends that solve the open-loop LQ games of CASES, besides lq (qp: a sequence of
 #: followers too; casadi); feedback: ilq (one follower).
 OTHER_BACKENDS = {"open_loop": ("casadi", "qp"), "feedback": ("ilq",)}

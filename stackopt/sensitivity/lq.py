@@ -9,30 +9,12 @@ BELIEF, then the TRUE followers' response to it and the realized play.  The
 recomputed values must agree with the result (``tangent.check_agreement``),
 otherwise no derivative is returned.
 
-Open loop.  Stacked over the horizon, :math:`x = \Phi x_0 + G^L u^L + \sum_j G^j u^j`
-(:math:`x` of length (T+1)n); a player's cost is
-:math:`x^\top \bar Q x + u^\top \bar R u + 2 x^\top \bar S u + 2 \bar q^\top x
-+ 2 \bar r^\top u` with block-diagonal :math:`\bar Q = \mathrm{diag}(Q, \dots,
-Q, Q_T)`, :math:`\bar R`, :math:`\bar S` (zero last block row) and stacked
-:math:`\bar q = (q, \dots, q, q_T)`, :math:`\bar r`.  A player whose own control
-:math:`u` enters the states through :math:`\tilde G` is stationary iff
-
-.. math::
-
-    \tfrac12 \nabla_u J = (\tilde G^\top \bar Q + \bar S^\top)\, x
-        + (\tilde G^\top \bar S + \bar R)\, u + \tilde G^\top \bar q + \bar r = 0.
-
-The followers' Nash response to :math:`u^L` solves their stacked conditions
-(:math:`\tilde G = G^j`): :math:`u^F = P u^L + p`; the leader's plan solves its
-condition with :math:`\tilde G = G^L + G^F P` and :math:`x = \Phi x_0 + G^F p +
-\tilde G u^L`: the open-loop Stackelberg equilibrium, whose conditions are the
-TPBVP of :mod:`stackopt.lq.olse` in condensed form (the same solution, the
-leader's reduced problem being a strictly convex QP).  The realized play is the
-TRUE followers' :math:`P, p` applied to the plan.  Cost: dense, O((T m)^3)
-once and O(T^2) per direction.  The condensed matrices hold :math:`A^t`, so
-on long unstable horizons they lose precision (condition about
-:math:`\rho(A)^{2T}`): beyond a condition of 1e14 the derivative is refused
-(a GameError), never returned inaccurate.
+Open loop: the leader's KKT system against its believed followers and the
+TRUE followers' conditions at the plan, stage by stage, each one sparse
+linear system whose blocks are the game's data
+(:mod:`stackopt.sensitivity.stagewise`): one sparse LU factorization and p
+right-hand sides, O(T), no power of :math:`A` formed, so long unstable
+horizons keep the accuracy of the sparse TPBVP solve.
 
 Feedback.  The state is augmented with a constant, :math:`z = (x, 1)`, so that
 the linear terms become quadratic ones: :math:`\hat A = \mathrm{diag}(A, 1)`,
@@ -67,6 +49,7 @@ import numpy as np
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from .parameters import COST_FIELDS, SYMMETRIC, belief_given, beliefs, lq_parameters, role
+from .stagewise import cost, open_loop
 from .tangent import Tangent, check_agreement, concat, seeded, solve, stack
 
 
@@ -132,133 +115,12 @@ def seed(game: LQGame, x0: Any, belief: Any, wrt: list[str]) -> tuple[Data, dict
                 game.horizon), where
 
 
-# --------------------------------------------------------------------------
-# Open loop: the condensed stationarity conditions
-# --------------------------------------------------------------------------
-
-def _blocks(M: Tangent, W: Tangent, count: int) -> Tangent:
-    """``W`` applied to each of the first ``count`` row blocks of ``M`` (stacked)."""
-    b, c = W.shape[1], M.shape[1]
-    X = M[:count * b].reshape(count, b, c).moveaxis(0, 1).reshape(b, count * c)
-    return (W @ X).reshape(W.shape[0], count, c).moveaxis(1, 0).reshape(count * W.shape[0], c)
-
-
-class Stacked:
-    """One player's stacked cost over the horizon: the operators of the module docstring."""
-
-    def __init__(self, cost: Cost, T: int) -> None:
-        self.cost, self.T = cost, T
-        self.q = concat([cost.q.reshape(-1, 1)] * T + [cost.q_terminal.reshape(-1, 1)], 0)
-        self.r = concat([cost.r.reshape(-1, 1)] * T, 0)
-
-    def Q(self, M: Tangent) -> Tangent:
-        r""":math:`\bar Q M` for M of (T+1)n rows."""
-        n = self.cost.Q.shape[0]
-        return concat([_blocks(M, self.cost.Q, self.T),
-                       self.cost.Q_terminal @ M[self.T * n:]], 0)
-
-    def S(self, M: Tangent) -> Tangent:
-        r""":math:`\bar S M` for M of Tm rows (zero on the last state block)."""
-        n = self.cost.Q.shape[0]
-        return concat([_blocks(M, self.cost.S, self.T), Tangent(np.zeros((n, M.shape[1])))], 0)
-
-    def St(self, M: Tangent) -> Tangent:
-        r""":math:`\bar S^\top M` for M of (T+1)n rows."""
-        return _blocks(M, self.cost.S.T, self.T)
-
-    def R(self, M: Tangent) -> Tangent:
-        r""":math:`\bar R M` for M of Tm rows."""
-        return _blocks(M, self.cost.R, self.T)
-
-    def grad_x(self, G: Tangent, M: Tangent) -> Tangent:
-        r""":math:`(\tilde G^\top \bar Q + \bar S^\top) M`: the condition's state part."""
-        return G.T @ self.Q(M) + self.St(M)
-
-    def grad_u(self, G: Tangent, M: Tangent) -> Tangent:
-        r""":math:`(\tilde G^\top \bar S + \bar R) M`: the condition's own-control part."""
-        return G.T @ self.S(M) + self.R(M)
-
-    def linear(self, G: Tangent) -> Tangent:
-        r""":math:`\tilde G^\top \bar q + \bar r`: the condition's constant part."""
-        return G.T @ self.q + self.r
-
-    def total(self, x: Tangent, u: Tangent) -> Tangent:
-        """The total cost of the stacked states ``x`` and controls ``u`` (columns)."""
-        return (x.T @ self.Q(x) + u.T @ self.R(u) + 2.0 * (x.T @ self.S(u))
-                + 2.0 * (self.q.T @ x + self.r.T @ u))[0, 0]
-
-
-def _inputs(A: Tangent, B: Tangent, T: int) -> Tangent:
-    r""":math:`G` of one input: block row t+1 is :math:`A\,(\text{row } t) + B` at column t."""
-    n, m = B.shape
-    rows = [Tangent(np.zeros((n, T * m)))]
-    for t in range(T):
-        place = np.zeros((m, T * m))
-        place[:, t * m:(t + 1) * m] = np.eye(m)
-        rows.append(A @ rows[-1] + B @ place)
-    return concat(rows, 0)
-
-
-def _free(A: Tangent, x0: Tangent, T: int) -> Tangent:
-    r""":math:`\Phi x_0`: the states without controls, stacked as a column."""
-    x = [x0.reshape(-1, 1)]
-    for _ in range(T):
-        x.append(A @ x[-1])
-    return concat(x, 0)
-
-
-def _response(costs: list[Stacked], G: list[Tangent], G_L: Tangent, c: Tangent
-              ) -> tuple[Tangent, Tangent]:
-    """The followers' Nash response :math:`u^F = P u^L + p` (stacked), or a GameError."""
-    rows, lead, const = [], [], []
-    for j, (cj, Gj) in enumerate(zip(costs, G)):
-        blocks = [cj.grad_x(Gj, Gi) for Gi in G]
-        blocks[j] = blocks[j] + cj.grad_u(Gj, Tangent(np.eye(Gj.shape[1])))
-        rows.append(concat(blocks, 1))
-        lead.append(cj.grad_x(Gj, G_L))
-        const.append(cj.grad_x(Gj, c) + cj.linear(Gj))
-    H = concat(rows, 0)
-    _require_nonsingular(H.val, "the followers' response (their stacked stationarity system)")
-    return solve(H, -concat(lead, 0)), solve(H, -concat(const, 0))
-
-
 def _require_nonsingular(M: np.ndarray, what: str) -> None:
     if np.linalg.cond(M) > 1e14:
         raise GameError(f"sensitivity: {what} is singular or too ill-conditioned to "
                         f"differentiate (condition {np.linalg.cond(M):.2g}); no derivative is "
                         "returned (backend lq)")
 
-
-def _split(u: Tangent, sizes: list[int], T: int) -> list[Tangent]:
-    out, first = [], 0
-    for m in sizes:
-        out.append(u[first:first + T * m].reshape(T, m))
-        first += T * m
-    return out
-
-
-def open_loop(data: Data) -> dict[str, Any]:
-    """The realized open-loop play as tangents: states, controls (followers' a list), costs."""
-    T = data.T
-    c = _free(data.A, data.x0, T)
-    G_L = _inputs(data.A, data.B_leader, T)
-    G = [_inputs(data.A, B, T) for B in data.B_followers]
-    G_F = concat(G, 1)
-    P, p = _response([Stacked(b, T) for b in data.beliefs], G, G_L, c)
-    leader = Stacked(data.leader, T)
-    Gt, ct = G_L + G_F @ P, c + G_F @ p
-    H = leader.grad_x(Gt, Gt) + leader.grad_u(Gt, Tangent(np.eye(Gt.shape[1])))
-    _require_nonsingular(H.val, "the leader's reduced problem")
-    u_L = solve(H, -(leader.grad_x(Gt, ct) + leader.linear(Gt)))
-    truths = [Stacked(f, T) for f in data.truths]
-    P, p = _response(truths, G, G_L, c)
-    u_F = P @ u_L + p
-    x = c + G_L @ u_L + G_F @ u_F
-    sizes = [B.shape[1] for B in data.B_followers]
-    us = _split(u_F, sizes, T)
-    return {"x": x.reshape(T + 1, -1), "u_leader": u_L.reshape(T, -1), "u_follower": us,
-            "leader_cost": leader.total(x, u_L),
-            "follower_cost": [f.total(x, u.reshape(-1, 1)) for f, u in zip(truths, us)]}
 
 
 # --------------------------------------------------------------------------
@@ -359,12 +221,9 @@ def feedback(data: Data) -> dict[str, Any]:
     x = stack([zt[:n, 0] for zt in z])
     u_L = stack([-(KL[t] @ z[t])[:, 0] for t in range(T)])
     us = [stack([-(U[t][j] @ z[t])[:, 0] for t in range(T)]) for j in range(len(BF))]
-    xs, uL = x.reshape(-1, 1), u_L.reshape(-1, 1)
-    lead = Stacked(data.leader, T)
-    truths = [Stacked(f, T) for f in data.truths]
     return {"x": x, "u_leader": u_L, "u_follower": us,
-            "leader_cost": lead.total(xs, uL),
-            "follower_cost": [f.total(xs, u.reshape(-1, 1)) for f, u in zip(truths, us)],
+            "leader_cost": cost(data.leader, x, u_L),
+            "follower_cost": [cost(f, x, u) for f, u in zip(data.truths, us)],
             "K_leader": stack([K[:, :n] for K in KL]),
             "K_follower": [stack([KF[t][j][:, :n] for t in range(T)]) for j in range(len(BF))]}
 
