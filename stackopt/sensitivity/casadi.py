@@ -42,6 +42,13 @@ at the point; the system is then solved by Newton's method from there (the
 result holds to its tolerance, the derivative needs the point to round-off),
 and the polished point must agree with the result to 1e-6 relative.
 
+The algebra is sparse (:mod:`stackopt.sensitivity.sparse`): a few dozen
+nonzeros per row of :math:`F_w` whatever the horizon, so the multipliers'
+least squares, each Newton step and the derivative are sparse solves, and
+:math:`F_w` is factored once (a sparse LU, its rows equilibrated) for its
+condition estimate and every parameter column; no dense matrix of the size
+of the system is formed.
+
 The active set.  A row is active when its multiplier dominates its slack,
 inactive when the slack dominates (the strict-complementarity test
 :func:`stackopt.backends.casadi.sensitivity.classify` of the backend's own
@@ -60,6 +67,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.sparse
 from numpy.typing import NDArray
 
 from ..backends.casadi.nlp import (
@@ -76,6 +84,7 @@ from ..games.convex import ConvexGame
 from ..games.nonlinear import NonlinearGame
 from ..games.parametric import Bound
 from .parameters import belief_given, general_parameters, role
+from .sparse import SparseFactor, csc, lstsq
 from .tangent import Tangent, check_agreement
 
 FloatArray = NDArray[np.float64]
@@ -83,7 +92,9 @@ FloatArray = NDArray[np.float64]
 #: A row whose slack (relative to 1 + the size of the point) and multiplier (relative to
 #: the size of the cost's gradient) are both below this is weakly active: refused.
 WEAK = 1e-6
-#: Beyond this condition number of :math:`F_w` no derivative is returned.
+#: Beyond this condition number of :math:`F_w` (its rows equilibrated, the 1-norm
+#: estimate of its sparse LU: :class:`~stackopt.sensitivity.sparse.SparseFactor`) no
+#: derivative is returned.
 MAX_CONDITION = 1e12
 
 
@@ -213,13 +224,6 @@ def _num(value: Any) -> FloatArray:
     return np.asarray(value, dtype=float).ravel()
 
 
-def _lstsq(A: FloatArray, b: FloatArray) -> FloatArray:
-    """The least-squares (minimum-norm) solution of A v = b (an empty v when A has no column)."""
-    if A.shape[1] == 0:
-        return np.zeros(0)
-    return np.asarray(np.linalg.lstsq(A, b, rcond=None)[0], dtype=float)
-
-
 class Equilibrium:
     """The equilibrium system of a result (see the module docstring), built and solved."""
 
@@ -299,9 +303,9 @@ class Equilibrium:
                                                eps], [F, ca.jacobian(F, a.unknowns)])
         v = np.concatenate([realized, np.zeros(int(a.unknowns.numel()) - realized.size)])
 
-        def residual(point: FloatArray, e: float) -> tuple[FloatArray, FloatArray]:
+        def residual(point: FloatArray, e: float) -> tuple[FloatArray, Any]:
             f, J = fn(point, ul, self.params.theta_value, e)
-            return _num(f), np.asarray(J, dtype=float)
+            return _num(f), J
 
         for e in (1e-2, 1e-4, 1e-6, 1e-8, 0.0):
             for _ in range(50):
@@ -309,7 +313,8 @@ class Equilibrium:
                 norm = float(np.linalg.norm(f))
                 if norm <= 1e-13 * (1.0 + float(np.max(np.abs(v), initial=0.0))):
                     break
-                step = np.linalg.lstsq(J, f, rcond=None)[0]
+                lu = SparseFactor(J)
+                step = lu.solve(f) if lu.rcond * MAX_CONDITION >= 1.0 else lstsq(J, f)
                 t = 1.0
                 while t > 1e-8 and not np.linalg.norm(residual(v - t * step, e)[0]) < \
                         (1 - 1e-4 * t) * norm:
@@ -355,8 +360,8 @@ class Equilibrium:
         F = ca.vertcat(fa, fr)
         stat = ca.Function("stat", [self.z, self.params.theta],
                          [ca.gradient(self.JL, self.z), ca.jacobian(C, self.z)])
-        g0, JC = (np.asarray(v, dtype=float) for v in stat(za, theta))
-        mu_v = _lstsq(JC.T, -g0.ravel())
+        g0, JC = stat(za, theta)
+        mu_v = lstsq(csc(JC).T, -_num(g0))
         w0 = np.concatenate([za, mu_v, primal_r, mult_r])
         return F, self._polish(F, w, w0), w
 
@@ -373,8 +378,8 @@ class Equilibrium:
             fn = ca.Function("mult", [ca.vec(self.UL), prim, mult, self.params.theta],
                            [grad, ca.jacobian(grad, mult), g])
             zero = np.zeros(int(mult.numel()))
-            r0, Jm, gv = (np.asarray(v, dtype=float) for v in fn(ul, primal, zero, theta))
-            r0, gv = r0.ravel(), gv.ravel()
+            r0, Jm, gv = fn(ul, primal, zero, theta)
+            r0, Jm, gv = _num(r0), csc(Jm), _num(gv)
             scale = 1.0 + float(np.max(np.abs(primal), initial=0.0))
             slack = np.maximum(-gv, 0.0)
             nl = int(lam.numel())
@@ -383,7 +388,7 @@ class Equilibrium:
             keep[start:start + nl] = False
             keep[start + cand] = True
             m = np.zeros(int(mult.numel()))
-            m[keep] = _lstsq(Jm[:, keep], -r0)
+            m[keep] = lstsq(Jm[:, np.flatnonzero(keep)], -r0)
             lam_v = m[start:start + nl]
             mscale = max(1.0, float(np.max(np.abs(r0), initial=0.0)))
             k = len(block.g) if self.game.has_follower_sequence else None
@@ -434,13 +439,13 @@ class Equilibrium:
         fn = ca.Function("leader", [self.z, self.params.theta],
                        [ca.gradient(self.JL, self.z), ca.jacobian(C, self.z),
                         ca.jacobian(self.GL, self.z), self.GL])
-        g0, JC, JG, G = (np.asarray(v, dtype=float) for v in fn(za, theta))
-        G = G.ravel()
+        g0, JC, JG, G = fn(za, theta)
+        g0, JC, JG, G = _num(g0), csc(JC), csc(JG), _num(G)
         primal = int(self.UL.numel() + self.a.X.numel() + self.a.UF.numel())
         scale = 1.0 + float(np.max(np.abs(za[:primal]), initial=0.0))  # the slacks' scale
         cand = np.flatnonzero(np.maximum(-G, 0.0) <= np.sqrt(WEAK) * scale)
-        A = np.hstack([JC.T, JG[cand].T])
-        v = _lstsq(A, -g0.ravel())
+        A = scipy.sparse.hstack([JC.T, JG[cand].T], format="csc")
+        v = lstsq(A, -g0)
         lam = np.zeros(G.size)
         lam[cand] = v[JC.shape[0]:]
         mscale = max(1.0, float(np.max(np.abs(g0), initial=0.0)))
@@ -449,20 +454,21 @@ class Equilibrium:
     def _polish(self, F: Any, w: Any, w0: FloatArray) -> FloatArray:
         """Newton's method on F(w) = 0 from ``w0``; the point must stay the result's."""
         ca = self.ca
-        fn = ca.Function("newton", [w, self.params.theta], [F, ca.jacobian(F, w)])
+        self.Fw = ca.jacobian(F, w)  # once: the derivative's system is the last Newton matrix
+        fn = ca.Function("newton", [w, self.params.theta], [F, self.Fw])
         theta = self.params.theta_value
         v = w0.copy()
         for _ in range(20):
-            f, J = (np.asarray(a, dtype=float) for a in fn(v, theta))
-            f = f.ravel()
+            f, J = fn(v, theta)
+            f = _num(f)
             if not np.all(np.isfinite(f)):
                 break
             if np.max(np.abs(f), initial=0.0) <= 1e-13 * (1.0 + np.max(np.abs(v))):
                 break
-            try:
-                step = np.linalg.solve(J, f)
-            except np.linalg.LinAlgError:
+            lu = SparseFactor(J, condition=False)
+            if lu.lu is None:  # exactly singular (refused below, by its condition)
                 break
+            step = lu.solve(f)
             v -= step
             if np.max(np.abs(step), initial=0.0) <= 1e-15 * (1.0 + np.max(np.abs(v))):
                 break
@@ -477,28 +483,29 @@ class Equilibrium:
         theta = self.params.theta
         outputs = self._outputs()
         fn = ca.Function("ift", [w, theta],
-                       [F, ca.jacobian(F, w), ca.jacobian(F, theta)]
+                       [F, self.Fw, ca.jacobian(F, theta)]
                        + [o for _, o in outputs] + [ca.jacobian(o, w) for _, o in outputs]
                        + [ca.jacobian(o, theta) for _, o in outputs])
         vals = fn(w_value, self.params.theta_value)
-        f, Fw, Ft = (np.asarray(v, dtype=float) for v in vals[:3])
+        f, Fw, Ft = _num(vals[0]), vals[1], np.asarray(vals[2], dtype=float)
         scale = 1.0 + float(np.max(np.abs(w_value), initial=0.0))
         if not np.max(np.abs(f), initial=0.0) <= 1e-8 * scale:
             raise GameError(f"sensitivity: the equilibrium conditions do not hold at the result "
                             f"(residual {np.max(np.abs(f)):.2g}): the result is no solution of "
                             "its KKT system with this active set, no derivative")
-        cond = np.linalg.cond(Fw) if Fw.size else 1.0
-        if not cond <= MAX_CONDITION:
+        # one sparse LU (rows equilibrated) for the condition and every parameter column
+        lu = SparseFactor(Fw)
+        if not lu.rcond * MAX_CONDITION >= 1.0:
+            cond = 1.0 / lu.rcond if lu.rcond > 0 else np.inf
             raise GameError(f"sensitivity: the equilibrium's KKT matrix is singular (condition "
                             f"{cond:.2g}): a non-unique response, or LICQ or second-order "
                             "sufficiency fails at the result; no derivative")
-        dw = -np.linalg.solve(Fw, Ft) if Ft.size else np.zeros((Fw.shape[0], 0))
+        dw = -lu.solve(Ft) if Ft.size else np.zeros((Fw.size1(), 0))
         q = len(outputs)
         play: dict[str, Any] = {}
         for i, (key, _) in enumerate(outputs):
             value = _num(vals[3 + i])
-            dO = np.asarray(vals[3 + q + i], dtype=float) @ dw \
-                + np.asarray(vals[3 + 2 * q + i], dtype=float)
+            dO = csc(vals[3 + q + i]) @ dw + np.asarray(vals[3 + 2 * q + i], dtype=float)
             play.setdefault(key, []).append((value, dO))
         check_agreement(self.result, {key: [value for value, _ in entries]
                                       for key, entries in play.items()},
