@@ -14,8 +14,11 @@ backend solves it (:func:`~stackopt.inverse.fit_backend`):
 * a :class:`~stackopt.ConvexGame` or :class:`~stackopt.NonlinearGame` (the
   ``parameters=`` its models and dynamics declare: ``"follower.<name>"``,
   ``"follower[j].<name>"``, ``"dynamics.<name>"``, ``"leader.<name>"``,
-  ``"belief.<name>"``), rebuilt with
-  :meth:`~stackopt.PlayerModel.with_parameters` and solved by ``casadi``
+  ``"belief.<name>"``) and, of a ConvexGame, its dynamics matrices
+  (``"A"``, ``"B_leader"``, ``"B_follower"``, ``"B_follower[j]"``: e.g. a
+  follower's unknown input matrix), rebuilt with
+  :meth:`~stackopt.PlayerModel.with_parameters` (and
+  ``dataclasses.replace`` of the matrices) and solved by ``casadi``
   under open-loop information; under feedback by the backend whose results
   ``stackopt.sensitivity.DIFFERENTIATORS`` differentiates (``ilq``), and
   refused while there is none.
@@ -61,6 +64,7 @@ from .sensitivity.parameters import (
     general_parameters,
     lq_parameters,
     role,
+    with_matrices,
     with_values,
 )
 from .solving import INFOS, solve
@@ -176,7 +180,10 @@ def fit_follower(game: Any, observations: Sequence[Any], wrt: str | Sequence[str
         The game; its current values are the starting point (except those
         in ``initial``).  A ConvexGame or NonlinearGame is fitted in the
         parameters its models and dynamics declare (``parameters=`` of
-        :class:`~stackopt.PlayerModel` and of the NonlinearGame), solved by
+        :class:`~stackopt.PlayerModel` and of the NonlinearGame) and a
+        ConvexGame also in its matrices ``"A"``, ``"B_leader"``,
+        ``"B_follower"`` (a time-varying one of shape (T, n, m) as a
+        whole, also from plays with ``start``), solved by
         the ``casadi`` backend under open-loop information; see
         :func:`~stackopt.inverse.fit_backend` for feedback.
     observations : sequence
@@ -344,7 +351,8 @@ def candidate(game: Any, x0: Any, belief: Any, values: dict[str, Any]) -> tuple[
     An LQ game through ``stackopt.sensitivity.parameters.with_values``; a
     general one by :meth:`~stackopt.PlayerModel.with_parameters` of its
     models (and :meth:`~stackopt.NonlinearGame.with_parameters` of its
-    dynamics), with the names' meaning of :func:`stackopt.sensitivity`:
+    dynamics, ``stackopt.sensitivity.parameters.with_matrices`` of a
+    ConvexGame's matrices), with the names' meaning of :func:`stackopt.sensitivity`:
     without a belief of its own ``"follower.<name>"`` moves the truth and the
     leader's model together, and a ``"belief.<name>"`` makes the leader's
     model its own (the follower's model with that parameter moved).
@@ -369,6 +377,8 @@ def candidate(game: Any, x0: Any, belief: Any, values: dict[str, Any]) -> tuple[
                 if name.startswith("dynamics.")}
     if dynamics:
         game = game.with_parameters(**dynamics)
+    if isinstance(game, ConvexGame):
+        game = with_matrices(game, values)
     new_game = dataclasses.replace(game, leader=moved(game.leader, "leader"),
                                    follower=truths[0] if k is None else truths)
     x0 = values.get("x0", x0)
@@ -447,8 +457,10 @@ class _Model:
         try:
             results = []
             for o in self.obs:
-                played = self.game.remaining(o.start) if o.start else self.game
-                g, x0, b = candidate(played, o.x0, o.belief, values)
+                # the candidate first, then its remaining game: a time-varying matrix's
+                # value is the whole horizon's
+                g, x0, b = candidate(self.game, o.x0, o.belief, values)
+                g = g.remaining(o.start) if o.start else g
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", StackoptWarning)
                     results.append(solve(g, x0, self.info, backend=self.backend, belief=b,
@@ -483,6 +495,8 @@ class _Model:
         for o, r in zip(self.obs, results):
             w, s = 1.0 if o.noise is None else 1.0 / o.noise, o.steps
             d = sensitivity(r, self.layout.names)
+            if o.start:
+                d = {n: self._whole(d[n], n, o.start) for n in self.layout.names}
             blocks.append(w * self.layout.columns(
                 {n: d[n]["x"][1:s + 1] for n in self.layout.names}, o.x[1:].size))
             if o.u_leader is not None:
@@ -493,6 +507,27 @@ class _Model:
                     {n: _listed(d[n]["u_follower"])[j][:s] for n in self.layout.names},
                     seen.size))
         return np.concatenate(blocks, axis=0)
+
+
+    def _whole(self, d: dict[str, Any], name: str, start: int) -> dict[str, Any]:
+        """A remaining game's derivatives along a time-varying matrix, on the whole horizon.
+
+        The remaining game's matrix is the whole one's stages ``start..T-1``:
+        the stages before ``start`` do not move its play (zero derivatives).
+        """
+        shape = self.layout.shapes[name]
+        if len(shape) != 3 or not name.startswith(("A", "B_")):
+            return d
+
+        def pad(v: Any) -> Any:
+            if isinstance(v, list):
+                return [pad(e) for e in v]
+            v = np.asarray(v)
+            width = [(0, 0)] * v.ndim
+            width[v.ndim - 3] = (start, 0)
+            return np.pad(v, width)
+
+        return {key: pad(value) for key, value in d.items()}
 
 
 def _listed(value: Any) -> list[Any]:

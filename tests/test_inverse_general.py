@@ -252,7 +252,13 @@ def test_bad_input_names_the_argument():
     with pytest.raises(so.GameError, match="wrt: 'x0' is not a parameter"):
         so.fit_follower(game, [(X0, x)], "x0")
     plain = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x) + ca.sumsqr(uF))
-    with pytest.raises(so.GameError, match="the ConvexGame has no parameters to fit"):
+    bare = so.NonlinearGame(lambda x, uL, uF, t: 0.9 * x + uL + uF, 2, 2, 2, plain, plain,
+                            horizon=3)
+    with pytest.raises(so.GameError, match="the NonlinearGame has no parameters to fit"):
+        so.fit_follower(bare, [(X0, x)], "follower.w")
+    # a ConvexGame always has its dynamics matrices
+    with pytest.raises(so.GameError, match="'follower.w' is not a parameter of this game; "
+                                           "did you mean 'B_follower'"):
         so.fit_follower(convex_game(plain, 3), [(X0, x)], "follower.w")
     with pytest.raises(so.GameError, match=r"initial\['follower.goal'\] must be numeric of "
                                            r"shape \(2,\)"):

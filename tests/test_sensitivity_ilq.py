@@ -120,7 +120,8 @@ def test_convex_feedback_one_follower(seed: int, radius: float, T: int) -> None:
     values = convex_values(rng, 2, [1], belief=False)
     values["shift.r"] = 0.0  # "belief.r": the leader's model moved away from the truth
     result = solve(values)
-    assert so.parameter_names(result) == [k for k in values if not k.startswith("shift")] + [
+    assert so.parameter_names(result) == ["x0", "A", "B_leader", "B_follower"] + [
+        k for k in values if k != "x0" and not k.startswith("shift")] + [
         "belief.W", "belief.r", "belief.c"]
     worst = check_fd(solve, values, list(values), {"shift.r": "belief.r"})
     assert worst <= RTOL

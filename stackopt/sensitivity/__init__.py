@@ -94,7 +94,9 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
         belief (the leader knows the follower) ``"follower.F"`` moves the
         truth and the leader's model together, ``"belief.F"`` the model alone.
         A ConvexGame or NonlinearGame (open loop or feedback) has
-        ``"x0"``, ``"dynamics.<name>"``, ``"leader.<name>"``,
+        ``"x0"``, a ConvexGame's matrices ``"A"``, ``"B_leader"``,
+        ``"B_follower"`` (``"B_follower[j]"``; a time-varying matrix of
+        shape (T, n, n) keeps its shape), ``"dynamics.<name>"``, ``"leader.<name>"``,
         ``"follower.<name>"`` (``"follower[j].<name>"``) and
         ``"belief.<name>"`` for the ``parameters=`` of its models and
         dynamics; a Bilevel problem ``"leader.<name>"`` and

@@ -26,6 +26,10 @@ differentiates it.  With the followers' models under the leader's belief
 * the TRUE followers' KKT conditions and the dynamics at the leader's
   :math:`u^L` (the realized play :math:`y`).
 
+A ConvexGame differentiated along its matrices (``"A"``, ``"B_leader"``,
+``"B_follower"``) is its exact NonlinearGame whose dynamics
+(:func:`linear_dynamics`) hold those matrices as symbols.
+
 Together :math:`F(w, \theta) = 0` with :math:`w = (z, \mu, y)` and the
 parameters :math:`\theta`, so :math:`\partial w / \partial \theta = -F_w^{-1}
 F_\theta`, every block by CasADi's symbolic Jacobians of the user's functions
@@ -64,7 +68,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 import scipy.sparse
@@ -81,7 +85,7 @@ from ..backends.casadi.sensitivity import classify
 from ..exceptions import GameError
 from ..games.bilevel import Bilevel
 from ..games.convex import ConvexGame
-from ..games.nonlinear import NonlinearGame
+from ..games.nonlinear import NonlinearGame, to_nonlinear
 from ..games.parametric import Bound
 from .parameters import belief_given, general_parameters, role
 from .sparse import SparseFactor, csc, lstsq
@@ -103,9 +107,17 @@ MAX_CONDITION = 1e12
 # --------------------------------------------------------------------------
 
 def _symbol(ca: Any, name: str, value: FloatArray) -> tuple[Any, Any]:
-    """A symbol shaped as ``value`` and its entries as one column, in C order."""
+    """A symbol shaped as ``value`` and its entries as one column, in C order.
+
+    A matrix of shape (r, c) is one SX matrix; a stack of shape (T, r, c)
+    (a time-varying dynamics matrix) the list of its T matrices.
+    """
     shape = np.shape(value)
     flat = ca.SX.sym(name, max(int(np.prod(shape, dtype=int)), 1))
+    if len(shape) == 3:
+        size = shape[1] * shape[2]
+        return [ca.reshape(flat[t * size:(t + 1) * size], shape[2], shape[1]).T
+                for t in range(shape[0])], flat
     return (ca.reshape(flat, shape[1], shape[0]).T if len(shape) == 2 else flat), flat
 
 
@@ -134,6 +146,45 @@ class Parameters:
             out[name] = slice(at, at + size)
             at += size
         return out
+
+
+def linear_dynamics(game: ConvexGame, params: Parameters) -> Any:
+    r"""A ConvexGame's dynamics :math:`A_t x + B^L_t u^L + \sum_j B^j_t u^j` on its symbols.
+
+    The function ``(x, u_leader, u_follower, t)`` of a NonlinearGame (``t``
+    absolute; with k followers ``u_follower`` is the list of their
+    controls), in which each matrix named in ``params.wrt`` (``"A"``,
+    ``"B_leader"``, ``"B_follower"``, ``"B_follower[j]"``) is its symbol and
+    the others their values.
+    """
+    import casadi as ca
+
+    k = game.n_followers if game.has_follower_sequence else None
+    names = ["B_follower" if k is None else f"B_follower[{j}]"
+             for j in range(len(game.B_followers))]
+    offset = game.time_offset
+
+    def matrix(name: str, value: FloatArray, t: int) -> Any:
+        symbol = params.shaped.get(name)
+        if symbol is None:
+            return ca.DM(value[t] if value.ndim == 3 else value)
+        return symbol[t] if value.ndim == 3 else symbol
+
+    def dynamics(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
+        s = t - offset
+        controls = u_follower if k is not None else [u_follower]
+        out = ca.mtimes(matrix("A", game.A, s), x) \
+            + ca.mtimes(matrix("B_leader", game.B_leader, s), u_leader)
+        for name, B, u in zip(names, game.B_followers, controls):
+            out += ca.mtimes(matrix(name, B, s), u)
+        return out
+
+    return dynamics
+
+
+def moves_matrices(game: Any, wrt: list[str]) -> TypeGuard[ConvexGame]:
+    """Whether ``wrt`` names a dynamics matrix of ``game`` (a ConvexGame)."""
+    return isinstance(game, ConvexGame) and any(n == "A" or n.startswith("B_") for n in wrt)
 
 
 def traced(model: Any, values: dict[str, Any]) -> Any:
@@ -258,7 +309,11 @@ class Equilibrium:
                          else belief_values(params, j, k, b))
                   for j, b in enumerate(planned)]
         dynamics = None
-        if isinstance(game, NonlinearGame):
+        if moves_matrices(game, wrt):
+            # the exact NonlinearGame of the ConvexGame, its matrices symbols where named
+            dynamics = linear_dynamics(game, params)
+            game = to_nonlinear(game)
+        elif isinstance(game, NonlinearGame):
             dynamics = game.dynamics
             if isinstance(dynamics, Bound):
                 dynamics = Bound(dynamics.raw, params.of("dynamics", game.parameters))
@@ -550,4 +605,4 @@ def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str
 
 
 __all__ = ["MAX_CONDITION", "WEAK", "Equilibrium", "Parameters", "belief_values",
-           "differentiate", "traced"]
+           "differentiate", "linear_dynamics", "moves_matrices", "traced"]

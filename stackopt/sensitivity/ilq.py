@@ -43,7 +43,9 @@ Jacobians :math:`G_w, G_\theta` are carried exactly by forward mode through
 the recursion (every direction of :math:`w` and :math:`\theta` seeded at
 once), the stage data's own derivatives (the dynamics' second derivatives,
 the costs' third) from CasADi functions of the models traced on the
-parameter symbols (:func:`stackopt.sensitivity.casadi.traced`), and
+parameter symbols (:func:`stackopt.sensitivity.casadi.traced`; a
+ConvexGame's matrices, when differentiated, as symbols of its dynamics:
+:func:`stackopt.sensitivity.casadi.linear_dynamics`), and
 :math:`\partial w / \partial \theta = -G_w^{-1} G_\theta`.  The outputs
 (realized states and controls, TRUE costs of the realized play, the leader's
 gains :math:`K^L(\tau^a)` and the TRUE followers' :math:`K^F(\tau^r)`) move by
@@ -83,7 +85,7 @@ from ..games.nonlinear import NonlinearGame, to_nonlinear
 from ..games.parametric import Bound
 from ..lq.algebra import factor_with_rcond
 from ..symbolic import call_on_symbols, column, scalar
-from .casadi import Parameters, belief_values, traced
+from .casadi import Parameters, belief_values, linear_dynamics, moves_matrices, traced
 from .parameters import belief_given, general_parameters, role
 from .tangent import Tangent, check_agreement, concat, solve, stack
 
@@ -456,7 +458,9 @@ class FixedPoints:
                          else belief_values(params, j, k, b))
                   for j, b in enumerate(planned)]
         dynamics = nl.dynamics
-        if isinstance(dynamics, Bound):
+        if moves_matrices(game, wrt):  # the ConvexGame's matrices as symbols where named
+            dynamics = linear_dynamics(game, params)
+        elif isinstance(dynamics, Bound):
             dynamics = Bound(dynamics.raw, params.of("dynamics", nl.parameters))
         self.cuts = [int(c) for c in np.cumsum((0, *nl.m_followers))]
         owns = [slice(a, b) for a, b in zip(self.cuts[:-1], self.cuts[1:])] \

@@ -18,8 +18,10 @@ field is its own parameter: ``"follower.Q"`` does not move ``Q_terminal``
 
 A :class:`~stackopt.ConvexGame` or :class:`~stackopt.NonlinearGame` has the
 parameters its models and dynamics declare (``parameters={name: value}``,
-:mod:`stackopt.games.parametric`): ``"x0"``, ``"dynamics.<name>"`` (a
-NonlinearGame's), ``"leader.<name>"``, ``"follower.<name>"``
+:mod:`stackopt.games.parametric`): ``"x0"``, a ConvexGame's dynamics
+matrices ``"A"``, ``"B_leader"``, ``"B_follower"`` (``"B_follower[j]"``, each
+of the shape it was given: (n, n) or, time-varying, (T, n, n)),
+``"dynamics.<name>"`` (a NonlinearGame's), ``"leader.<name>"``, ``"follower.<name>"``
 (``"follower[j].<name>"``) and ``"belief.<name>"`` (``"belief[j].<name>"``:
 the parameters of the model the leader plans against, its follower's when it
 has no belief of its own, with the same meaning as above).  A
@@ -38,16 +40,50 @@ import numpy as np
 
 from ..exceptions import GameError
 from ..games.bilevel import Bilevel
+from ..games.convex import ConvexGame
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
 
 COST_FIELDS = ("Q", "R", "Q_terminal", "S", "q", "r", "q_terminal")
+#: The dynamics matrices of an LQGame or a ConvexGame that are parameters (with k
+#: followers ``"B_follower[j]"``).
+MATRICES = ("A", "B_leader", "B_follower")
 SYMMETRIC = ("Q", "R", "Q_terminal")
 
 
 def role(kind: str, j: int, k: int | None) -> str:
     """``"follower"`` / ``"belief"`` with one follower, ``"follower[j]"`` with a sequence."""
     return kind if k is None else f"{kind}[{j}]"
+
+
+def matrix_parameters(game: Any) -> dict[str, np.ndarray]:
+    """The dynamics matrices of an LQGame or ConvexGame by parameter name (:data:`MATRICES`)."""
+    k = game.n_followers if game.has_follower_sequence else None
+    values: dict[str, np.ndarray] = {"A": game.A, "B_leader": game.B_leader}
+    for j, B in enumerate(game.B_followers):
+        values["B_follower" if k is None else f"B_follower[{j}]"] = B
+    return values
+
+
+def with_matrices(game: Any, values: dict[str, Any]) -> Any:
+    """``game`` (LQGame or ConvexGame) with the dynamics matrices named in ``values``.
+
+    Other names in ``values`` are ignored; the game is validated anew (a
+    matrix of another shape is a GameError naming it).
+    """
+    k = game.n_followers if game.has_follower_sequence else None
+    new: dict[str, Any] = {f: values[f] for f in ("A", "B_leader") if f in values}
+    BF = list(game.B_followers)
+    for j in range(len(BF)):
+        BF[j] = values.get("B_follower" if k is None else f"B_follower[{j}]", BF[j])
+    if any(n.startswith("B_follower") for n in values):
+        new["B_follower"] = BF[0] if k is None else BF
+    current = matrix_parameters(game)
+    for name, value in values.items():
+        if name in current and np.shape(value) != np.shape(current[name]):
+            raise GameError(f"{name} must keep its shape {np.shape(current[name])}, got "
+                            f"{np.shape(value)}")
+    return dataclasses.replace(game, **new) if new else game
 
 
 def lq_parameters(game: LQGame, x0: Any, belief: Any) -> dict[str, np.ndarray]:
@@ -66,10 +102,7 @@ def lq_parameters(game: LQGame, x0: Any, belief: Any) -> dict[str, np.ndarray]:
         belief's values are its follower's).
     """
     k = game.n_followers if game.has_follower_sequence else None
-    values: dict[str, np.ndarray] = {"x0": game.check_x0(x0), "A": game.A,
-                                     "B_leader": game.B_leader}
-    for j, B in enumerate(game.B_followers):
-        values["B_follower" if k is None else f"B_follower[{j}]"] = B
+    values: dict[str, np.ndarray] = {"x0": game.check_x0(x0), **matrix_parameters(game)}
     costs = [("leader", game.leader)]
     costs += [(role("follower", j, k), c) for j, c in enumerate(game.followers)]
     costs += [(role("belief", j, k), c) for j, c in enumerate(beliefs(game, belief))]
@@ -92,13 +125,16 @@ def general_parameters(game: Any, x0: Any, belief: Any) -> dict[str, np.ndarray]
     Returns
     -------
     dict of str to ndarray
-        In a fixed order: ``x0``, dynamics, leader, followers, beliefs.
+        In a fixed order: ``x0``, dynamics (a ConvexGame's matrices, a
+        NonlinearGame's ``parameters=``), leader, followers, beliefs.
     """
     if isinstance(game, Bilevel):
         return {f"{side}.{name}": value for side in ("leader", "follower")
                 for name, value in (getattr(game, f"{side}_parameters") or {}).items()}
     k = game.n_followers if game.has_follower_sequence else None
     values: dict[str, np.ndarray] = {"x0": game.check_x0(x0)}
+    if isinstance(game, ConvexGame):
+        values.update(matrix_parameters(game))
     values.update({f"dynamics.{name}": value for name, value in
                    (getattr(game, "parameters", None) or {}).items()})
     models = [("leader", game.leader)]
@@ -155,10 +191,6 @@ def with_values(game: LQGame, x0: Any, belief: Any, values: dict[str, Any]
     known = lq_parameters(game, x0, belief)
     check_names(list(values), list(known), "parameters")
     x0 = values.get("x0", x0)
-    dyn = {f: values[f] for f in ("A", "B_leader") if f in values}
-    BF = list(game.B_followers)
-    for j in range(len(BF)):
-        BF[j] = values.get("B_follower" if k is None else f"B_follower[{j}]", BF[j])
 
     def changed(cost: QuadraticCost, name: str) -> QuadraticCost:
         new = {f: values[f"{name}.{f}"] for f in COST_FIELDS if f"{name}.{f}" in values}
@@ -171,9 +203,8 @@ def with_values(game: LQGame, x0: Any, belief: Any, values: dict[str, Any]
         moved = any(f"{name}.{f}" in values for f in COST_FIELDS)
         models.append(changed(model, name) if belief_given(game, belief, j) or moved else None)
     follower: Any = truths[0] if k is None else truths
-    inputs: Any = BF[0] if k is None else BF
-    new_game = dataclasses.replace(game, leader=changed(game.leader, "leader"),
-                                   follower=follower, B_follower=inputs, **dyn)
+    new_game = dataclasses.replace(with_matrices(game, values),
+                                   leader=changed(game.leader, "leader"), follower=follower)
     if k is None:
         return new_game, x0, models[0]
     return new_game, x0, None if all(m is None for m in models) else models
