@@ -15,7 +15,7 @@ open loop by ``casadi`` (the KKT system with its active set) and feedback by
 O(T^2): its Jacobian in the trajectories is dense), each ``solve`` against
 ``sensitivity`` of its result and one ``fit_follower`` iteration (T = 200:
 one call each).  It prints the rows; it does not write RESULTS.md.
-Run: ``python benchmarks/bench_sensitivity.py [--repeat K] [--general]``.
+Run: ``python benchmarks/bench_sensitivity.py [--repeat K] [--general [--only casadi|ilq]]``.
 """
 
 from __future__ import annotations
@@ -111,6 +111,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--general", action="store_true",
                         help="only the rows of the general game (casadi and ilq)")
+    parser.add_argument("--only", choices=("casadi", "ilq"),
+                        help="of the general rows, only this differentiator's")
     args = parser.parse_args()
     print(_common.machine())
     print(f"{'info':<10} {'T':>4} {'wrt':<38} {'p':>3} {'solve ms':>9} {'sens ms':>9} "
@@ -138,8 +140,10 @@ def main() -> None:
                 print(f"{info:<10} {T:>4} {', '.join(names):<38} {entries(res, names):>3} "
                       f"{1e3 * t_solve:>9.2f} {1e3 * t_sens:>9.2f} {t_sens / t_solve:>10.1f} "
                       f"{1e3 * t_fit:>11.2f}", flush=True)
-    general_rows(args.repeat, "open_loop", "casadi")
-    general_rows(args.repeat, "feedback", "ilq")
+    if args.only != "ilq":
+        general_rows(args.repeat, "open_loop", "casadi")
+    if args.only != "casadi":
+        general_rows(args.repeat, "feedback", "ilq")
 
 
 if __name__ == "__main__":
