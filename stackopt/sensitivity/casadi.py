@@ -26,6 +26,10 @@ differentiates it.  With the followers' models under the leader's belief
 * the TRUE followers' KKT conditions and the dynamics at the leader's
   :math:`u^L` (the realized play :math:`y`).
 
+A ConvexGame differentiated along its matrices (``"A"``, ``"B_leader"``,
+``"B_follower"``) is its exact NonlinearGame whose dynamics
+(:func:`linear_dynamics`) hold those matrices as symbols.
+
 Together :math:`F(w, \theta) = 0` with :math:`w = (z, \mu, y)` and the
 parameters :math:`\theta`, so :math:`\partial w / \partial \theta = -F_w^{-1}
 F_\theta`, every block by CasADi's symbolic Jacobians of the user's functions
@@ -42,6 +46,13 @@ at the point; the system is then solved by Newton's method from there (the
 result holds to its tolerance, the derivative needs the point to round-off),
 and the polished point must agree with the result to 1e-6 relative.
 
+The algebra is sparse (:mod:`stackopt.sensitivity.sparse`): a few dozen
+nonzeros per row of :math:`F_w` whatever the horizon, so the multipliers'
+least squares, each Newton step and the derivative are sparse solves, and
+:math:`F_w` is factored once (a sparse LU, its rows equilibrated) for its
+condition estimate and every parameter column; no dense matrix of the size
+of the system is formed.
+
 The active set.  A row is active when its multiplier dominates its slack,
 inactive when the slack dominates (the strict-complementarity test
 :func:`stackopt.backends.casadi.sensitivity.classify` of the backend's own
@@ -57,9 +68,10 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
+import scipy.sparse
 from numpy.typing import NDArray
 
 from ..backends.casadi.nlp import (
@@ -73,9 +85,10 @@ from ..backends.casadi.sensitivity import classify
 from ..exceptions import GameError
 from ..games.bilevel import Bilevel
 from ..games.convex import ConvexGame
-from ..games.nonlinear import NonlinearGame
+from ..games.nonlinear import NonlinearGame, to_nonlinear
 from ..games.parametric import Bound
 from .parameters import belief_given, general_parameters, role
+from .sparse import SparseFactor, csc, lstsq
 from .tangent import Tangent, check_agreement
 
 FloatArray = NDArray[np.float64]
@@ -83,7 +96,9 @@ FloatArray = NDArray[np.float64]
 #: A row whose slack (relative to 1 + the size of the point) and multiplier (relative to
 #: the size of the cost's gradient) are both below this is weakly active: refused.
 WEAK = 1e-6
-#: Beyond this condition number of :math:`F_w` no derivative is returned.
+#: Beyond this condition number of :math:`F_w` (its rows equilibrated, the 1-norm
+#: estimate of its sparse LU: :class:`~stackopt.sensitivity.sparse.SparseFactor`) no
+#: derivative is returned.
 MAX_CONDITION = 1e12
 
 
@@ -92,9 +107,17 @@ MAX_CONDITION = 1e12
 # --------------------------------------------------------------------------
 
 def _symbol(ca: Any, name: str, value: FloatArray) -> tuple[Any, Any]:
-    """A symbol shaped as ``value`` and its entries as one column, in C order."""
+    """A symbol shaped as ``value`` and its entries as one column, in C order.
+
+    A matrix of shape (r, c) is one SX matrix; a stack of shape (T, r, c)
+    (a time-varying dynamics matrix) the list of its T matrices.
+    """
     shape = np.shape(value)
     flat = ca.SX.sym(name, max(int(np.prod(shape, dtype=int)), 1))
+    if len(shape) == 3:
+        size = shape[1] * shape[2]
+        return [ca.reshape(flat[t * size:(t + 1) * size], shape[2], shape[1]).T
+                for t in range(shape[0])], flat
     return (ca.reshape(flat, shape[1], shape[0]).T if len(shape) == 2 else flat), flat
 
 
@@ -123,6 +146,45 @@ class Parameters:
             out[name] = slice(at, at + size)
             at += size
         return out
+
+
+def linear_dynamics(game: ConvexGame, params: Parameters) -> Any:
+    r"""A ConvexGame's dynamics :math:`A_t x + B^L_t u^L + \sum_j B^j_t u^j` on its symbols.
+
+    The function ``(x, u_leader, u_follower, t)`` of a NonlinearGame (``t``
+    absolute; with k followers ``u_follower`` is the list of their
+    controls), in which each matrix named in ``params.wrt`` (``"A"``,
+    ``"B_leader"``, ``"B_follower"``, ``"B_follower[j]"``) is its symbol and
+    the others their values.
+    """
+    import casadi as ca
+
+    k = game.n_followers if game.has_follower_sequence else None
+    names = ["B_follower" if k is None else f"B_follower[{j}]"
+             for j in range(len(game.B_followers))]
+    offset = game.time_offset
+
+    def matrix(name: str, value: FloatArray, t: int) -> Any:
+        symbol = params.shaped.get(name)
+        if symbol is None:
+            return ca.DM(value[t] if value.ndim == 3 else value)
+        return symbol[t] if value.ndim == 3 else symbol
+
+    def dynamics(x: Any, u_leader: Any, u_follower: Any, t: int) -> Any:
+        s = t - offset
+        controls = u_follower if k is not None else [u_follower]
+        out = ca.mtimes(matrix("A", game.A, s), x) \
+            + ca.mtimes(matrix("B_leader", game.B_leader, s), u_leader)
+        for name, B, u in zip(names, game.B_followers, controls):
+            out += ca.mtimes(matrix(name, B, s), u)
+        return out
+
+    return dynamics
+
+
+def moves_matrices(game: Any, wrt: list[str]) -> TypeGuard[ConvexGame]:
+    """Whether ``wrt`` names a dynamics matrix of ``game`` (a ConvexGame)."""
+    return isinstance(game, ConvexGame) and any(n == "A" or n.startswith("B_") for n in wrt)
 
 
 def traced(model: Any, values: dict[str, Any]) -> Any:
@@ -213,13 +275,6 @@ def _num(value: Any) -> FloatArray:
     return np.asarray(value, dtype=float).ravel()
 
 
-def _lstsq(A: FloatArray, b: FloatArray) -> FloatArray:
-    """The least-squares (minimum-norm) solution of A v = b (an empty v when A has no column)."""
-    if A.shape[1] == 0:
-        return np.zeros(0)
-    return np.asarray(np.linalg.lstsq(A, b, rcond=None)[0], dtype=float)
-
-
 class Equilibrium:
     """The equilibrium system of a result (see the module docstring), built and solved."""
 
@@ -254,7 +309,11 @@ class Equilibrium:
                          else belief_values(params, j, k, b))
                   for j, b in enumerate(planned)]
         dynamics = None
-        if isinstance(game, NonlinearGame):
+        if moves_matrices(game, wrt):
+            # the exact NonlinearGame of the ConvexGame, its matrices symbols where named
+            dynamics = linear_dynamics(game, params)
+            game = to_nonlinear(game)
+        elif isinstance(game, NonlinearGame):
             dynamics = game.dynamics
             if isinstance(dynamics, Bound):
                 dynamics = Bound(dynamics.raw, params.of("dynamics", game.parameters))
@@ -299,9 +358,9 @@ class Equilibrium:
                                                eps], [F, ca.jacobian(F, a.unknowns)])
         v = np.concatenate([realized, np.zeros(int(a.unknowns.numel()) - realized.size)])
 
-        def residual(point: FloatArray, e: float) -> tuple[FloatArray, FloatArray]:
+        def residual(point: FloatArray, e: float) -> tuple[FloatArray, Any]:
             f, J = fn(point, ul, self.params.theta_value, e)
-            return _num(f), np.asarray(J, dtype=float)
+            return _num(f), J
 
         for e in (1e-2, 1e-4, 1e-6, 1e-8, 0.0):
             for _ in range(50):
@@ -309,7 +368,8 @@ class Equilibrium:
                 norm = float(np.linalg.norm(f))
                 if norm <= 1e-13 * (1.0 + float(np.max(np.abs(v), initial=0.0))):
                     break
-                step = np.linalg.lstsq(J, f, rcond=None)[0]
+                lu = SparseFactor(J)
+                step = lu.solve(f) if lu.rcond * MAX_CONDITION >= 1.0 else lstsq(J, f)
                 t = 1.0
                 while t > 1e-8 and not np.linalg.norm(residual(v - t * step, e)[0]) < \
                         (1 - 1e-4 * t) * norm:
@@ -355,8 +415,8 @@ class Equilibrium:
         F = ca.vertcat(fa, fr)
         stat = ca.Function("stat", [self.z, self.params.theta],
                          [ca.gradient(self.JL, self.z), ca.jacobian(C, self.z)])
-        g0, JC = (np.asarray(v, dtype=float) for v in stat(za, theta))
-        mu_v = _lstsq(JC.T, -g0.ravel())
+        g0, JC = stat(za, theta)
+        mu_v = lstsq(csc(JC).T, -_num(g0))
         w0 = np.concatenate([za, mu_v, primal_r, mult_r])
         return F, self._polish(F, w, w0), w
 
@@ -373,8 +433,8 @@ class Equilibrium:
             fn = ca.Function("mult", [ca.vec(self.UL), prim, mult, self.params.theta],
                            [grad, ca.jacobian(grad, mult), g])
             zero = np.zeros(int(mult.numel()))
-            r0, Jm, gv = (np.asarray(v, dtype=float) for v in fn(ul, primal, zero, theta))
-            r0, gv = r0.ravel(), gv.ravel()
+            r0, Jm, gv = fn(ul, primal, zero, theta)
+            r0, Jm, gv = _num(r0), csc(Jm), _num(gv)
             scale = 1.0 + float(np.max(np.abs(primal), initial=0.0))
             slack = np.maximum(-gv, 0.0)
             nl = int(lam.numel())
@@ -383,7 +443,7 @@ class Equilibrium:
             keep[start:start + nl] = False
             keep[start + cand] = True
             m = np.zeros(int(mult.numel()))
-            m[keep] = _lstsq(Jm[:, keep], -r0)
+            m[keep] = lstsq(Jm[:, np.flatnonzero(keep)], -r0)
             lam_v = m[start:start + nl]
             mscale = max(1.0, float(np.max(np.abs(r0), initial=0.0)))
             k = len(block.g) if self.game.has_follower_sequence else None
@@ -434,13 +494,13 @@ class Equilibrium:
         fn = ca.Function("leader", [self.z, self.params.theta],
                        [ca.gradient(self.JL, self.z), ca.jacobian(C, self.z),
                         ca.jacobian(self.GL, self.z), self.GL])
-        g0, JC, JG, G = (np.asarray(v, dtype=float) for v in fn(za, theta))
-        G = G.ravel()
+        g0, JC, JG, G = fn(za, theta)
+        g0, JC, JG, G = _num(g0), csc(JC), csc(JG), _num(G)
         primal = int(self.UL.numel() + self.a.X.numel() + self.a.UF.numel())
         scale = 1.0 + float(np.max(np.abs(za[:primal]), initial=0.0))  # the slacks' scale
         cand = np.flatnonzero(np.maximum(-G, 0.0) <= np.sqrt(WEAK) * scale)
-        A = np.hstack([JC.T, JG[cand].T])
-        v = _lstsq(A, -g0.ravel())
+        A = scipy.sparse.hstack([JC.T, JG[cand].T], format="csc")
+        v = lstsq(A, -g0)
         lam = np.zeros(G.size)
         lam[cand] = v[JC.shape[0]:]
         mscale = max(1.0, float(np.max(np.abs(g0), initial=0.0)))
@@ -449,20 +509,21 @@ class Equilibrium:
     def _polish(self, F: Any, w: Any, w0: FloatArray) -> FloatArray:
         """Newton's method on F(w) = 0 from ``w0``; the point must stay the result's."""
         ca = self.ca
-        fn = ca.Function("newton", [w, self.params.theta], [F, ca.jacobian(F, w)])
+        self.Fw = ca.jacobian(F, w)  # once: the derivative's system is the last Newton matrix
+        fn = ca.Function("newton", [w, self.params.theta], [F, self.Fw])
         theta = self.params.theta_value
         v = w0.copy()
         for _ in range(20):
-            f, J = (np.asarray(a, dtype=float) for a in fn(v, theta))
-            f = f.ravel()
+            f, J = fn(v, theta)
+            f = _num(f)
             if not np.all(np.isfinite(f)):
                 break
             if np.max(np.abs(f), initial=0.0) <= 1e-13 * (1.0 + np.max(np.abs(v))):
                 break
-            try:
-                step = np.linalg.solve(J, f)
-            except np.linalg.LinAlgError:
+            lu = SparseFactor(J, condition=False)
+            if lu.lu is None:  # exactly singular (refused below, by its condition)
                 break
+            step = lu.solve(f)
             v -= step
             if np.max(np.abs(step), initial=0.0) <= 1e-15 * (1.0 + np.max(np.abs(v))):
                 break
@@ -477,28 +538,29 @@ class Equilibrium:
         theta = self.params.theta
         outputs = self._outputs()
         fn = ca.Function("ift", [w, theta],
-                       [F, ca.jacobian(F, w), ca.jacobian(F, theta)]
+                       [F, self.Fw, ca.jacobian(F, theta)]
                        + [o for _, o in outputs] + [ca.jacobian(o, w) for _, o in outputs]
                        + [ca.jacobian(o, theta) for _, o in outputs])
         vals = fn(w_value, self.params.theta_value)
-        f, Fw, Ft = (np.asarray(v, dtype=float) for v in vals[:3])
+        f, Fw, Ft = _num(vals[0]), vals[1], np.asarray(vals[2], dtype=float)
         scale = 1.0 + float(np.max(np.abs(w_value), initial=0.0))
         if not np.max(np.abs(f), initial=0.0) <= 1e-8 * scale:
             raise GameError(f"sensitivity: the equilibrium conditions do not hold at the result "
                             f"(residual {np.max(np.abs(f)):.2g}): the result is no solution of "
                             "its KKT system with this active set, no derivative")
-        cond = np.linalg.cond(Fw) if Fw.size else 1.0
-        if not cond <= MAX_CONDITION:
+        # one sparse LU (rows equilibrated) for the condition and every parameter column
+        lu = SparseFactor(Fw)
+        if not lu.rcond * MAX_CONDITION >= 1.0:
+            cond = 1.0 / lu.rcond if lu.rcond > 0 else np.inf
             raise GameError(f"sensitivity: the equilibrium's KKT matrix is singular (condition "
                             f"{cond:.2g}): a non-unique response, or LICQ or second-order "
                             "sufficiency fails at the result; no derivative")
-        dw = -np.linalg.solve(Fw, Ft) if Ft.size else np.zeros((Fw.shape[0], 0))
+        dw = -lu.solve(Ft) if Ft.size else np.zeros((Fw.size1(), 0))
         q = len(outputs)
         play: dict[str, Any] = {}
         for i, (key, _) in enumerate(outputs):
             value = _num(vals[3 + i])
-            dO = np.asarray(vals[3 + q + i], dtype=float) @ dw \
-                + np.asarray(vals[3 + 2 * q + i], dtype=float)
+            dO = csc(vals[3 + q + i]) @ dw + np.asarray(vals[3 + 2 * q + i], dtype=float)
             play.setdefault(key, []).append((value, dO))
         check_agreement(self.result, {key: [value for value, _ in entries]
                                       for key, entries in play.items()},
@@ -543,4 +605,4 @@ def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str
 
 
 __all__ = ["MAX_CONDITION", "WEAK", "Equilibrium", "Parameters", "belief_values",
-           "differentiate", "traced"]
+           "differentiate", "linear_dynamics", "moves_matrices", "traced"]
