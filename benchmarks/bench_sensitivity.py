@@ -30,8 +30,7 @@ import numpy as np
 import stackopt as so
 
 N = 4
-#: Stable: at T = 200 an unstable A makes the open-loop response system singular to
-#: working precision (1.2 ** 200 ~ 1e16), which sensitivity refuses.
+#: The random dynamics' spectral radius (stable, so that T = 200 rows compare like with like).
 RADIUS = 0.95
 HORIZONS = (20, 200)
 NAMES: tuple[tuple[str, ...], ...] = (("follower.R",), ("follower.Q",), ("A", "follower.Q"),
