@@ -34,35 +34,25 @@ from ..backends.base import bar_wanted, progress_bar, spawn_pool
 from ..exceptions import GameError
 from ..result import Result, Status
 from ..strategy import warn
-from .realize import planned_leader_cost, realize
+from .realize import realize
+from .screen import (
+    Refined,
+    Screen,
+    StartRun,
+    Summary,
+    refine,
+    screen,
+    summary,
+)
 
 #: A start: the option overrides of one plan (e.g. ``{"initial_guess": point}``),
 #: computed only when its round is reached.
 Start = Callable[[], dict[str, Any]]
 
 
-def _planned(plan: Any) -> float:
-    """The leader's anticipated cost of a converged plan (inf for one that is not)."""
-    if plan.failure is not None or not plan.status.ok:
-        return math.inf
-    how = plan.realization
-    cost = planned_leader_cost(how.game, how.x0, plan)
-    return cost if math.isfinite(cost) else math.inf
-
-
 def _replay(caught: Sequence[warnings.WarningMessage]) -> None:
     for w in caught:
         warn(str(w.message), w.category)
-
-
-#: What the ranking reads of a plan: (not converged, anticipated cost, status value).
-Summary = tuple[bool, float, str]
-
-
-def _summary(plan: Any) -> Summary:
-    failed = plan.failure is not None or not plan.status.ok
-    status = plan.status.value if plan.failure is None else Status.SOLVER_ERROR.value
-    return failed, _planned(plan), status
 
 
 def _plan_start(backend: Any, game: Any, x0: Any, info: str, belief: Any,
@@ -85,8 +75,27 @@ def _worker_summaries(payload: bytes, number: int, ks: Sequence[int]) -> list[Su
     out = []
     for k in ks:
         plan, _ = _plan_start(backend, game, x0, info, belief, options, rounds[number][k])
-        out.append(_summary(plan))
+        out.append(summary(plan))
     return out
+
+
+def _worker_screens(payload: bytes, number: int, ks: Sequence[int]) -> list[Screen]:
+    """In a worker: the screens (first steps) of starts ``ks`` of round ``number``."""
+    from ..backends import get_backend
+
+    name, game, x0, info, belief, starts, seed, options = pickle.loads(payload)
+    backend: Any = get_backend(name)  # one with start_rounds and plan_steps
+    rounds = backend.start_rounds(game, x0, info=info, belief=belief, starts=starts,
+                                  seed=seed, **options)
+    return [screen(_run(backend, game, x0, info, belief, options, rounds[number][k]))
+            for k in ks]
+
+
+def _run(backend: Any, game: Any, x0: Any, info: str, belief: Any, options: dict[str, Any],
+         start: Start) -> StartRun:
+    """One start's plan, step by step (:class:`~stackopt.pipeline.screen.StartRun`)."""
+    return StartRun(lambda: backend.plan_steps(game, x0, info=info, belief=belief,
+                                               **{**options, **start()}))
 
 
 def _dumps(value: Any) -> bytes:
@@ -162,21 +171,106 @@ def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, 
                             bar, name, remote)
 
 
-def _summaries_on(remote: tuple[tuple[Any, ...], int], number: int, count: int,
-                  bar: Any) -> list[Summary]:
-    """The summaries of round ``number``'s ``count`` starts, planned on ``remote``'s workers."""
+def _on_workers(remote: tuple[tuple[Any, ...], int], number: int, count: int, bar: Any,
+                work: Callable[[bytes, int, Sequence[int]], list[Any]]) -> list[Any]:
+    """``work`` (a worker's summaries or screens) of round ``number``'s ``count`` starts."""
     arguments, workers = remote
     payload = _dumps(arguments)
     parts = [list(range(count))[w::workers] for w in range(min(workers, count))]
-    out: list[Summary | None] = [None] * count
+    out: list[Any] = [None] * count
     with spawn_pool(len(parts)) as pool:
-        futures = [pool.submit(_worker_summaries, payload, number, ks) for ks in parts]
+        futures = [pool.submit(work, payload, number, ks) for ks in parts]
         for ks, fut in zip(parts, futures):
             for k, got in zip(ks, fut.result()):
                 out[k] = got
             if bar is not None:
                 bar.update(len(ks))
-    return [s for s in out if s is not None]
+    return out
+
+
+class _Round:
+    """One round's plans: planned whole (a backend without ``plan_steps``) or step by step.
+
+    Step by step (several starts, :mod:`stackopt.pipeline.screen`): screened
+    (here or on ``remote``'s workers), refined, and a start that was stopped
+    is planned whole only when the walk down the ranking reaches it.
+    """
+
+    def __init__(self, backend: Any, game: Any, x0: Any, info: str, belief: Any,
+                 options: dict[str, Any], starts: list[Start], number: int, tol: float,
+                 bar: Any, remote: tuple[tuple[Any, ...], int] | None) -> None:
+        self.args = (backend, game, x0, info, belief, options)
+        self.starts = starts
+        self.plans: dict[int, tuple[Any, list[Any]]] = {}
+        self.runs: dict[int, StartRun] = {}
+        self.refined: Refined | None = None
+        count = len(starts)
+        if count > 1 and hasattr(backend, "plan_steps"):
+            if remote is not None:
+                screens = _on_workers(remote, number, count, bar, _worker_screens)
+            else:
+                screens = []
+                for k in range(count):
+                    self.runs[k] = _run(*self.args, starts[k])
+                    screens.append(screen(self.runs[k]))
+                    if bar is not None:
+                        bar.update(1)
+            self.refined = refine(screens, self.run_of, tol)
+            self.summaries = list(self.refined.summaries)
+        elif remote is not None and count > 1:
+            self.summaries = _on_workers(remote, number, count, bar, _worker_summaries)
+        else:
+            for k, start in enumerate(starts):
+                self.plans[k] = _plan_start(*self.args, start)
+                if bar is not None:
+                    bar.update(1)
+            self.summaries = [summary(self.plans[k][0]) for k in range(count)]
+
+    def run_of(self, k: int) -> StartRun:
+        """Start k's run, past its first step (planned again after a remote screen)."""
+        if k not in self.runs:
+            self.runs[k] = _run(*self.args, self.starts[k])
+            self.runs[k].advance()
+        return self.runs[k]
+
+    def plan(self, k: int) -> tuple[Any, list[Any]]:
+        """Start k's whole plan and its warnings (its run finished: the same solves)."""
+        if k not in self.plans:
+            if self.refined is not None:
+                self.plans[k] = self.run_of(k).finish()
+                self.summaries[k] = summary(self.plans[k][0])
+            else:  # planned by a worker: the same plan, from the same start
+                self.plans[k] = _plan_start(*self.args, self.starts[k])
+        return self.plans[k]
+
+    def order(self, done: set[int]) -> list[int]:
+        """The starts not yet realized, converged first, by anticipated cost.
+
+        The order of the starts breaks ties, after a start whose plan is
+        another's (that one first: it was planned).
+        """
+        same = self.refined.same if self.refined is not None else {}
+        return sorted((k for k in range(len(self.summaries)) if k not in done),
+                      key=lambda k: (self.summaries[k][0], self.summaries[k][1], k in same, k))
+
+    def stopped(self) -> list[int]:
+        """The starts stopped by the refinement and not planned whole since."""
+        if self.refined is None:
+            return []
+        return [k for k in (*self.refined.pruned, *self.refined.same) if k not in self.plans]
+
+    def report(self, best: int, optimal: int, seed: int) -> dict[str, Any]:
+        """``stats.extra["starts"]`` (see :func:`solve_from_starts`)."""
+        costs = [cost for _, cost, _ in self.summaries]
+        out: dict[str, Any] = {
+            "tried": len(costs), "succeeded": sum(math.isfinite(c) for c in costs),
+            "optimal": optimal, "best": best, "seed": seed, "planned_leader_costs": costs,
+            "statuses": [status for _, _, status in self.summaries]}
+        if self.refined is not None:
+            out["pruned"] = [k for k in self.refined.pruned if k not in self.plans]
+            out["same_plan"] = {k: j for k, j in self.refined.same.items()
+                                if k not in self.plans}
+        return out
 
 
 def _from_rounds(backend: Any, game: Any, x0: Any, info: str, belief: Any, tol: float,
@@ -196,43 +290,37 @@ def _from_rounds(backend: Any, game: Any, x0: Any, info: str, belief: Any, tol: 
         if bar is not None and number > 0:  # a fallback round: the bar counts its starts
             bar.reset(total=len(starts_of_round))
             bar.set_description(f"{name} solve: fallback {number}")
-        plans: dict[int, tuple[Any, list[Any]]] = {}
-        if remote is not None and len(starts_of_round) > 1:
-            summaries = _summaries_on(remote, number, len(starts_of_round), bar)
-        else:
-            for k, start in enumerate(starts_of_round):
-                plans[k] = _plan_start(backend, game, x0, info, belief, options, start)
-                if bar is not None:
-                    bar.update(1)
-            summaries = [_summary(plans[k][0]) for k in range(len(starts_of_round))]
-        costs = [cost for _, cost, _ in summaries]
-        # converged plans first, by anticipated cost; the order of the starts breaks ties
-        order = sorted(range(len(summaries)), key=lambda k: (summaries[k][0], costs[k]))
+        plans = _Round(backend, game, x0, info, belief, options, starts_of_round, number, tol,
+                       bar, remote)
         chosen: tuple[int, Result, list[warnings.WarningMessage]] | None = None
         optimal = 0
-        for k in order:
-            if chosen is not None and chosen[1].status.ok and math.isinf(costs[k]):
-                break  # only plans that did not converge are left
-            if k not in plans:  # planned by a worker: the same plan, from the same start
-                plans[k] = _plan_start(backend, game, x0, info, belief, options,
-                                       starts_of_round[k])
-            with warnings.catch_warnings(record=True) as seen:
-                warnings.simplefilter("always")
-                realized = realize(plans[k][0], tol)
-            if realized.status is Status.OPTIMAL:
-                optimal += 1
-                chosen = (k, realized, plans[k][1] + list(seen))
+        done: set[int] = set()
+        while True:
+            for k in plans.order(done):
+                if chosen is not None and chosen[1].status.ok and \
+                        math.isinf(plans.summaries[k][1]):
+                    break  # only plans that did not converge are left
+                done.add(k)
+                plan, seen_before = plans.plan(k)
+                with warnings.catch_warnings(record=True) as seen:
+                    warnings.simplefilter("always")
+                    realized = realize(plan, tol)
+                if realized.status is Status.OPTIMAL:
+                    optimal += 1
+                    chosen = (k, realized, seen_before + list(seen))
+                    break
+                if chosen is None or (realized.status.ok and not chosen[1].status.ok):
+                    chosen = (k, realized, seen_before + list(seen))
+            stopped = plans.stopped()
+            if optimal or not stopped:
                 break
-            if chosen is None or (realized.status.ok and not chosen[1].status.ok):
-                chosen = (k, realized, plans[k][1] + list(seen))
+            # no plan graded optimal: the stopped starts are planned whole and ranked too
+            for k in stopped:
+                plans.plan(k)
         assert chosen is not None
         best, result, caught = chosen
-        if len(summaries) > 1:
-            result.stats.extra["starts"] = {
-                "tried": len(summaries), "succeeded": sum(math.isfinite(c) for c in costs),
-                "optimal": optimal, "best": best, "seed": seed,
-                "planned_leader_costs": costs,
-                "statuses": [status for _, _, status in summaries]}
+        if len(plans.summaries) > 1:
+            result.stats.extra["starts"] = plans.report(best, optimal, seed)
         if result.status.ok:
             break
         failed_before.append(result.status.value)

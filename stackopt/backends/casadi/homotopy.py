@@ -11,9 +11,9 @@ problem is a :class:`~stackopt.backends.casadi.followers.FollowersProblem`
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -24,6 +24,8 @@ from ..base import IterationLog
 from .cones import biactive_cones
 from .solver import FloatArray, map_status, max_abs, run_solver
 from .stationarity import Verdict, branch_bounds, verdict
+
+Done = TypeVar("Done")
 
 #: At most this many escapes along a descent branch of the MPCC (:func:`escape`).
 ESCAPES = 3
@@ -70,9 +72,40 @@ class Homotopy:
             warn(v.message("casadi"))
 
 
+@dataclass
+class Iterate:
+    """A solved homotopy step, as a multistart reads it (:func:`homotopy_steps`).
+
+    ``cost`` is the leader NLP's objective there (the leader's anticipated
+    cost of the relaxed problem's solution), ``play`` its states and
+    controls (``problem.primal``), ``step`` its index in the schedule.
+    """
+
+    step: int
+    cost: float
+    play: FloatArray
+
+
 def homotopy(problem: Any, pval: FloatArray, schedule: Sequence[float],
              w0: FloatArray | None = None, log: IterationLog | None = None,
              tol: float = DEFAULT_TOL, refine: Sequence[float] = ()) -> Homotopy:
+    """:func:`homotopy_steps` run to its end: the homotopy's result."""
+    return run_to_end(homotopy_steps(problem, pval, schedule, w0, log, tol, refine))
+
+
+def run_to_end(steps: Generator[Any, None, Done]) -> Done:
+    """What a generator of steps returns, its steps run (and their yields dropped)."""
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+def homotopy_steps(problem: Any, pval: FloatArray, schedule: Sequence[float],
+                   w0: FloatArray | None = None, log: IterationLog | None = None,
+                   tol: float = DEFAULT_TOL, refine: Sequence[float] = ()
+                   ) -> Generator[Iterate, None, Homotopy]:
     r"""IPOPT on the leader's NLP from ``w0`` (default 0); Scholtes' homotopy if an MPCC.
 
     For each :math:`\varepsilon` of ``schedule`` (one solve at 0 without
@@ -90,6 +123,12 @@ def homotopy(problem: Any, pval: FloatArray, schedule: Sequence[float],
     An MPCC's solution is then checked for B-stationarity at its
     bi-active pairs and left along a descent branch (:func:`escape`,
     ``tol`` on the descent).
+
+    A generator: it yields an :class:`Iterate` after each solved step (a
+    multistart stops a start there that cannot win,
+    :func:`stackopt.pipeline.starts.solve_from_starts`) and returns the
+    :class:`Homotopy`; run to its end it is the same sequence of solves
+    whether or not it was paused.
     """
     w = np.zeros(problem.nw) if w0 is None else w0
     lam_g, lam_x = np.zeros(problem.ncon), np.zeros(problem.nw)
@@ -137,6 +176,7 @@ def homotopy(problem: Any, pval: FloatArray, schedule: Sequence[float],
             moved, before = max_abs(play - out.w[problem.primal]) / max(1.0, max_abs(play)), moved
         out.w, out.lam_g, out.lam_x = w, lam_g, lam_x
         out.status, out.raw, out.solved = map_status(step_raw), step_raw, True
+        yield Iterate(k, float(step["f"]), w[problem.primal])
     if problem.mpcc and out.solved and map_status(out.raw.split(";")[0]).ok:
         escape(problem, pval, out, lbg, tol)
         cones = (biactive_cones(problem, out.w, pval) if problem.cone_comp.stop
@@ -221,4 +261,5 @@ def escape(problem: Any, pval: FloatArray, out: Homotopy, lbg: FloatArray, tol: 
     out.stationarity = v
 
 
-__all__ = ["ESCAPES", "HOMOTOPY_COLUMNS", "STEP", "Homotopy", "escape", "homotopy", "remaining"]
+__all__ = ["ESCAPES", "HOMOTOPY_COLUMNS", "STEP", "Homotopy", "Iterate", "escape", "homotopy",
+           "homotopy_steps", "remaining", "run_to_end"]

@@ -103,7 +103,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from typing import Any
 
 import numpy as np
@@ -132,7 +132,7 @@ from ..base import (
 )
 from .checks import exact_convexity
 from .followers import FollowersProblem
-from .homotopy import HOMOTOPY_COLUMNS, Homotopy, homotopy
+from .homotopy import HOMOTOPY_COLUMNS, Homotopy, Iterate, homotopy_steps, run_to_end
 from .nlp import (
     OLGame,
     bounded_followers_game,
@@ -388,6 +388,27 @@ class CasadiKKTBackend(LeaderStarts):
             ``build_time``, ``cached``, the homotopy log and the
             follower-response report.
         """
+        return run_to_end(self.plan_steps(
+            game, x0, info=info, belief=belief, tol=tol, max_iter=max_iter, verbose=verbose,
+            warm_start=warm_start, check_convexity=check_convexity, schedule=schedule,
+            solver_options=solver_options, initial_guess=initial_guess,
+            second_order_restarts=second_order_restarts, **options))
+
+    def plan_steps(self, game: Any, x0: ArrayLike, *, info: str = OPEN_LOOP,
+                   belief: Any = None, tol: float = DEFAULT_TOL, max_iter: int | None = None,
+                   verbose: bool = False, warm_start: Result | None = None,
+                   check_convexity: bool = True, schedule: Sequence[float] | None = None,
+                   solver_options: dict[str, Any] | None = None, initial_guess: Any = None,
+                   second_order_restarts: int = 2, **options: Any
+                   ) -> Generator[Iterate, None, Strategy]:
+        """:meth:`plan` step by step: yields each solved homotopy step, returns the plan.
+
+        The :class:`~stackopt.backends.casadi.homotopy.Iterate` of each step of
+        the leader's homotopy (none for a plan without one: an equality QP, k
+        followers); run to its end it is :meth:`plan`, the same solves.  The
+        multistart of :func:`stackopt.pipeline.starts.solve_from_starts` stops
+        a start between steps when it cannot win.
+        """
         check_options(self.name, {**options, "tol": tol, "max_iter": max_iter,
                                   "verbose": verbose},
                       ("check_convexity", "schedule", "solver_options", "initial_guess",
@@ -436,7 +457,7 @@ class CasadiKKTBackend(LeaderStarts):
                            "equality_qp_kkt_solve", True,
                            [{"eps": 0.0, "raw_status": "equality_qp_kkt_solve", "iterations": 1}])
         else:
-            run = homotopy(prob, pval, eps_list,
+            run = yield from homotopy_steps(prob, pval, eps_list,
                            self.initial_point(prob.layout, cgame, x0v, warm, initial_guess),
                            IterationLog("casadi: the leader's KKT problem, by homotopy step",
                                         HOMOTOPY_COLUMNS, verbose), tol,

@@ -140,12 +140,13 @@ class LeaderStarts(FollowerResponses):
             plans(cgame, guess)  # a malformed guess is named before any solve
         opts = self.ipopt_options(options.get("max_iter"), bool(options.get("verbose")),
                                    options.get("solver_options"))
-        # k followers' Nash response is not checked convex, and the flag keys the built
-        # problem it shares with the plan; one follower's response at a seeded plan is
-        # not checked convex there (its cold and warm responses are).
+        # The flag keys the built response problem: k followers' Nash response shares
+        # the plan's; one follower's seeded responses share the realization's (the same
+        # NLP: built once a solve, not once for the starts and once for the play).
         keyed = {"check_convexity": bool(options.get("check_convexity", True))} \
             if several else {}
-        responding = keyed or {"check_convexity": False}
+        responding = {"check_convexity": bool(options.get("check_convexity", True)),
+                      "checked": False}
         cold: list[Any] = []
 
         def cold_start() -> Any:
@@ -188,7 +189,8 @@ class LeaderStarts(FollowerResponses):
         return self.open_loop(game, belief)
 
     def believed_response(self, game: OLGame, models: Any, x0: FloatArray, u_leader: FloatArray,
-                          opts: dict[str, Any], **options: Any) -> Start | None:
+                          opts: dict[str, Any], *, checked: bool = True,
+                          **options: Any) -> Start | None:
         """The believed followers' response to a plan, with its multipliers (None: failed).
 
         One follower: its best response
@@ -196,8 +198,25 @@ class LeaderStarts(FollowerResponses):
         saddle escapes); k followers: their Nash response at the plan
         (:meth:`~stackopt.backends.casadi.nash.NashResponse.respond`).
         The multipliers are the leader NLP's entries after the controls (see
-        :meth:`initial_point`).
+        :meth:`initial_point`).  A response not ``checked`` at its point (a
+        seeded start's) of one follower whose response problem has no
+        second-order check (it is checked convex: no saddle to escape) is
+        the same solve and polish, without the report a start does not read
+        (its KKT residuals, its convexity there).
         """
+        if not checked and not isinstance(models, tuple) and not models.follower_cones:
+            check = bool(options.get("check_convexity", True))
+            prob, _ = self.response_problem(game, models, check, opts)
+            if prob.second_order is None:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    prob, w, pval, mult, _, status = self.response_solution(
+                        game, u_leader, x0, models, check_convexity=check, solver_options=opts,
+                        initial_guess=options.get("initial_guess"), cost_only=True)
+                    if not status.ok:
+                        return None
+                    w, mult = prob.polish(w, pval, mult)  # as follower_response's solve
+                return Start(u_leader, prob.layout.unpack(w)["UF"], mult)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             uF, status, report = self.follower_response(game, u_leader, x0, models,
