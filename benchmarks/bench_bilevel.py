@@ -25,7 +25,9 @@
    problem, alternating, the cold solve with 1 start, with ``starts=8`` and
    with ``starts=8, workers=2`` (the starts on two spawned processes, the
    same result: checked here too); the median over the problems of the
-   ratio starts=8 / 1 start (target 2.5) and the medians.  Printed only.
+   ratio starts=8 / 1 start (target 2.5) and the medians; then the LQ games
+   of part 3 (T = 5, 10, 20) with 1 start and starts=8.  Printed, and with
+   ``--record`` written to RESULTS.md's ``multistart`` section.
 
 Every timed call is a whole ``stackopt.solve``.  BLAS threads pinned to 1.
 Run: ``python benchmarks/bench_bilevel.py --before /tmp/stackopt-a698957``
@@ -276,7 +278,37 @@ def multistart_rows(rounds: int) -> str:
         p90 = values[min(len(values) - 1, round(0.9 * (len(values) - 1)))]
         lines.append(f"| {mode} | {statistics.median(values) * 1e3:.1f} | {p90 * 1e3:.1f} | "
                      f"{ratio[mode]:.2f} | {'2.5' if mode == 'starts=8' else ''} |")
-    lines += ["", f"workers=2 gives the serial result on every problem: {same}"]
+    lines += ["", f"workers=2 gives the serial result on every problem: {same}", "",
+              dynamic_multistart_rows(rounds)]
+    return "\n".join(lines)
+
+
+#: The horizons of the dynamic games of the multistart rows (``bounded_game``).
+MULTISTART_HORIZONS = (5, 10, 20)
+
+
+def dynamic_multistart_rows(rounds: int) -> str:
+    """Part 4 on the open-loop LQ games of part 3: 1 start and starts=8, cold, alternating."""
+    backend = so.backends.get_backend("casadi")
+    lines = [f"Open-loop LQ games of part 3 (n = 2, |u_follower| <= 0.3), cold solves, median "
+             f"of {rounds} alternating rounds:", "",
+             "| T | 1 start (ms) | starts=8 (ms) | ratio | starts pruned | starts same plan |",
+             "|---:|---:|---:|---:|---:|---:|"]
+    for T in MULTISTART_HORIZONS:
+        game, x0 = bounded_game(T)
+        times: dict[int, list[float]] = {1: [], 8: []}
+        report: dict[str, Any] = {}
+        for _ in range(rounds):
+            for starts in (1, 8):
+                backend.clear_cache()  # type: ignore[attr-defined]
+                start = time.perf_counter()
+                res = so.solve(game, x0, backend="casadi", starts=starts)
+                times[starts].append(time.perf_counter() - start)
+                if starts == 8:
+                    report = res.stats.extra["starts"]
+        one, eight = (statistics.median(times[s]) for s in (1, 8))
+        lines.append(f"| {T} | {one * 1e3:.1f} | {eight * 1e3:.1f} | {eight / one:.2f} | "
+                     f"{len(report.get('pruned', []))} | {len(report.get('same_plan', {}))} |")
     return "\n".join(lines)
 
 
@@ -288,11 +320,18 @@ def main() -> None:
                         help="only the global backend's rows (part 3)")
     parser.add_argument("--multistart", type=int, metavar="ROUNDS", default=0,
                         help="only the multistart rows (part 4), printed, over ROUNDS rounds")
+    parser.add_argument("--record", action="store_true",
+                        help="with --multistart: also write its section of RESULTS.md")
     args = parser.parse_args()
     if args.multistart:
         warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
         bench_backends.warm_up(["casadi"])
-        print(multistart_rows(args.multistart))
+        md = "\n".join(["## The multistart (`benchmarks/bench_bilevel.py --multistart`)", "",
+                        f"Measured: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
+                        multistart_rows(args.multistart)])
+        if args.record:
+            _common.write_section("multistart", md)
+        print(md)
         return
     if args.global_only or args.before is None:
         if not args.global_only:

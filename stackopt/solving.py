@@ -85,7 +85,9 @@ def solve(game: Any, x0: ArrayLike | None = None, info: str = "open_loop",
         are ranked by the leader's ANTICIPATED cost (its cost against its
         belief, ``result.planned_leader_cost``; never by the realized play)
         and realized in that order until one is graded ``optimal``
-        (:func:`stackopt.pipeline.starts.solve_from_starts`).  ``workers``
+        (:func:`stackopt.pipeline.starts.solve_from_starts`; the casadi
+        backend's starts that cannot win are stopped after a homotopy step,
+        :mod:`stackopt.pipeline.screen`).  ``workers``
         (default 1) plans the starts on that many spawned processes, with
         the same result: each worker imports stackopt and builds the
         problem anew (about a second), so it pays for solves whose starts

@@ -11,19 +11,22 @@ phases:
 1. **Screen** (:func:`screen`): every start's first step (from a start on
    the believed follower's response, the one step all starts need).  Starts
    whose first iterates are the same play (:func:`same_play`, to the grading
-   ``tol``) are one group: the rest of a homotopy is a function of its
-   iterate, so they end at the same plan (on the 28 published problems
-   within :math:`10^{-9}` relative of each other; the multipliers, which
-   need not be unique, can differ).
+   ``tol``) are one group: the rest of a homotopy continues from its
+   iterate (and its multipliers, which need not be unique), so they end at
+   the same plan (on the 28 published problems within :math:`10^{-9}`
+   relative of each other).
 2. **Refine** (:func:`refine`): the groups' first starts, in the order of
    their first iterates' costs, each continued step by step while
-   :math:`c_k \le c^\star + m \max(1, |c^\star|)`, :math:`c^\star` the final
-   cost of the best plan refined so far and :math:`m` :data:`PRUNE_MARGIN`,
-   and while its iterate is not the play of a refined start at the same
-   step.  A start stopped so is ``pruned`` (it cannot win: the relaxation
+   :math:`c_k \le c^\star + m \max(1, |c^\star|)` at its first step and
+   :math:`c_k < c^\star` at the later ones, :math:`c^\star` the final cost of
+   the best plan refined so far and :math:`m` :data:`PRUNE_MARGIN`, and while
+   its iterate is not the play of a refined start at the same step.  A
+   start stopped so is ``pruned`` (it cannot win: the relaxation
    only enlarges the feasible set, so along a path of local solutions the
-   cost rises as :math:`\varepsilon \to 0`; the margin leaves room for a path
-   that does not) or ``same`` (its plan is that start's).
+   cost rises as :math:`\varepsilon \to 0`: a later step's iterate no
+   cheaper than :math:`c^\star` ends no cheaper; the first step, a cold solve,
+   can land in another basin than its path's end, hence the margin) or
+   ``same`` (its plan is that start's).
 
 A refined start is the same sequence of solves as its whole plan, so its
 numbers are those of a plan from that start.  Both phases are deterministic
@@ -182,11 +185,13 @@ def refine(screens: Sequence[Screen], run_of: Callable[[int], StartRun], tol: fl
             if j is not None:
                 same[k] = j
                 break
-            last = cost
             if not run.advance():
-                out[k] = summary(run.plan)
-                if not out[k][0]:  # type: ignore[index]
-                    best = min(best, float(run.last.cost) if run.last is not None else last)
+                done = out[k] = summary(run.plan)
+                if not done[0]:
+                    # the larger of its last iterate's cost and its plan's: a plan moved
+                    # after its last step (an escape lowers the cost, a second-order
+                    # restart may raise it) prunes no start by a cost it does not have
+                    best = min(best, max(float(run.last.cost), done[1]))
                     refined.append((k, run.path))
                 break
     pruned_all = set(pruned)

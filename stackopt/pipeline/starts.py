@@ -12,6 +12,14 @@ enters only through the grade: the play of a plan the leader prefers that is
 then found inaccurate is not reported, but no plan is preferred for how it
 does against the truth.
 
+A backend that plans step by step (``plan_steps``: the casadi backend's
+homotopy) has a round of several starts screened and refined instead
+(:mod:`stackopt.pipeline.screen`): each start's first step, then only the
+starts that can still win continued, the others stopped (``pruned``, or
+``same_plan`` as a start already planned) and planned whole only when the
+walk down the ranking reaches them (every stopped start is, when no plan
+is graded ``optimal``).
+
 With ``workers > 1`` a round's starts are planned on that many spawned
 processes (:func:`~stackopt.backends.base.spawn_pool`), each worker
 re-creating the backend's rounds (they are seeded, so the same starts) and
@@ -19,7 +27,9 @@ returning per start only what the ranking reads: whether it converged, its
 anticipated cost and its status.  The plans are then realized in the same
 order, each re-planned here from its start (a plan is a deterministic
 function of its start), so the result is the one of ``workers=1``; what
-the workers save is the plans that are not realized.
+the workers save is the plans that are not realized.  A screened round's
+workers return each start's first step (:func:`~stackopt.pipeline.screen.screen`),
+and the refinement runs here, re-planning the starts it continues.
 """
 
 from __future__ import annotations
@@ -149,7 +159,10 @@ def solve_from_starts(backend: Any, game: Any, x0: Any, info: str, belief: Any, 
         The chosen plan's realized play; with several starts
         ``stats.extra["starts"]`` reports them (``tried``, ``succeeded``,
         ``optimal``: the realized ones graded optimal, ``best``: the index
-        returned, ``seed``, ``planned_leader_costs``, ``statuses``), and after
+        returned, ``seed``, ``planned_leader_costs``, ``statuses``; screened
+        starts also ``pruned``, the starts stopped because they cannot win,
+        reported with cost inf and status ``"pruned"``, and ``same_plan``,
+        ``{start: the start whose plan it is}``), and after
         fallbacks ``stats.extra["fallbacks"]`` the statuses of the rounds
         before.
     """

@@ -25,6 +25,7 @@ from .cones import biactive_cones
 from .solver import FloatArray, map_status, max_abs, run_solver
 from .stationarity import Verdict, branch_bounds, verdict
 
+#: What a generator of steps returns (:func:`run_to_end`).
 Done = TypeVar("Done")
 
 #: At most this many escapes along a descent branch of the MPCC (:func:`escape`).

@@ -358,7 +358,8 @@ class CasadiKKTBackend(LeaderStarts):
             elsewhere), each on the believed followers' response to its plan,
             and keep the ``optimal`` result of lowest anticipated leader cost
             (or the best ``ok`` one when none is optimal); for 1 and k
-            followers.
+            followers.  A start that cannot win is stopped after a homotopy
+            step (:meth:`plan_steps`, :mod:`stackopt.pipeline.screen`).
             ``stats.extra["starts"]`` says how many succeeded.
         seed : int
             Seed of the multistart points.
