@@ -30,6 +30,7 @@ from stackopt.pipeline.screen import PRUNED, refine, same_play, summary
 pytest.importorskip("casadi")
 
 from test_casadi import limited_game  # noqa: E402
+from test_nonlinear_open_loop import well_game  # noqa: E402
 
 
 def _quiet(fn: Any, *args: Any, **kwargs: Any) -> Any:
@@ -100,6 +101,16 @@ def test_limited_follower_games_multistart_is_the_exhaustive_one(seed: int,
     model = game.follower.with_quadratic(belief)
     result = _quiet(so.solve, game, x0, backend="casadi", belief=model, starts=6, seed=seed)
     plans = _exhaustive(casadi, game, x0, model, 6, seed, {"check_convexity": True})
+    _check_against_exhaustive(result, plans)
+
+
+@pytest.mark.parametrize("x0", [[0.5], [-1.0]])
+def test_a_nonlinear_game_multistart_is_the_exhaustive_one(x0: list[float],
+                                                           casadi: Any) -> None:
+    # a double-well follower (not convex: local certificates), its second-order restarts
+    game = well_game()
+    result = _quiet(so.solve, game, x0, check_convexity=False, starts=6, seed=1)
+    plans = _exhaustive(casadi, game, x0, None, 6, 1, {"check_convexity": False})
     _check_against_exhaustive(result, plans)
 
 
