@@ -458,11 +458,13 @@ class CasadiKKTBackend(LeaderStarts):
                            "equality_qp_kkt_solve", True,
                            [{"eps": 0.0, "raw_status": "equality_qp_kkt_solve", "iterations": 1}])
         else:
-            run = yield from homotopy_steps(prob, pval, eps_list,
-                           self.initial_point(prob.layout, cgame, x0v, warm, initial_guess),
-                           IterationLog("casadi: the leader's KKT problem, by homotopy step",
-                                        HOMOTOPY_COLUMNS, verbose), tol,
-                           refine=REFINE_SCHEDULE if schedule is None else ())
+            # step by step: a multistart stops a start between steps (plan_steps)
+            run = yield from homotopy_steps(
+                prob, pval, eps_list,
+                self.initial_point(prob.layout, cgame, x0v, warm, initial_guess),
+                IterationLog("casadi: the leader's KKT problem, by homotopy step",
+                             HOMOTOPY_COLUMNS, verbose), tol,
+                refine=REFINE_SCHEDULE if schedule is None else ())
         method = ("kkt_mpcc_scholtes" if prob.mpcc else
                   "kkt_equality_qp" if exact is not None else "kkt_nlp")
         extra: dict[str, Any] = {"build_time": prob.build_time, "cached": cached,
