@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, MutableMapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,7 +13,7 @@ from .backends import Backend
 from .exceptions import GameError
 from .lq.fse import follower_feedback_affine
 from .result import Result, SimulationResult
-from .segments import as_model, play_segments
+from .segments import as_model, play_segments, shared_entry
 from .solving import INFOS
 
 
@@ -271,6 +271,7 @@ def model_predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.n
 def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any = None, *,
                       models: Any = None, temperature: float | None = None,
                       backend: str | Backend | None = None,
+                      first_solves: MutableMapping[Any, Any] | None = None,
                       **options: Any) -> PeriodicSimulationResult:
     r"""Play the game with re-planning every ``tau`` steps under a belief policy (Sec. V).
 
@@ -328,6 +329,19 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         Passed to :func:`stackopt.solve`; default None (the first installed
         backend that accepts the game; the estimator needs the LQ model
         responses, so it requires an :class:`~stackopt.LQGame`).
+    first_solves : mutable mapping, optional
+        A mapping of the caller's (e.g. one per chunk of a study, empty at
+        first) in which the first update's solve is kept, and reused by
+        another call on the same game object, ``x0``, ``info``, backend,
+        option values (the same objects) and first belief (the same model
+        object; an MMAE's at its prior), with its estimator's model responses
+        to it: the plays that differ only in ``tau`` start with the same
+        solve, which is then made once (a pure function of those inputs, so
+        every number is the same).  Not with a
+        :class:`~stackopt.online.ContinuousEstimator` (its first belief is
+        fitted).  The results then share that segment's
+        :class:`~stackopt.Result` (``segments[0]``).  Default None: every
+        solve is made.
     **options
         Passed to the backend unchanged (e.g. ``method="batch"``).  Each
         re-plan is warm-started from the tail of the previous one
@@ -429,15 +443,23 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         if online is not None:
             online.observe(start, x[start:stop + 1], uL[start:stop], belief)
         if estimator is not None:
-            responses = model_responses(remaining, info, seg, x[start],
-                                         list(estimator.models.values()))
+            listed = list(estimator.models.values())
+            responses = shared_entry(
+                first_solves if start == 0 else None, (game, seg, *listed),
+                ("model_responses", info, x[start].tobytes()),
+                lambda: model_responses(remaining, info, seg, x[start], listed))
             stepper = game if isinstance(game, LQGame) else remaining
             for t in range(start, stop):
                 estimator.update(x[t + 1], model_predictions(stepper, info, responses,
                                                              t - start, x[t], uL[t]))
 
+    first: Any = None
+    if first_solves is not None and online is None:
+        # the first belief: the estimator's at its prior (reset above), or the fixed one
+        initial = estimator.belief_model if estimator is not None else policy
+        first = (first_solves, (initial, *options.values()), tuple(options))
     play = play_segments(game, game.check_x0(x0), info, bounds, belief_at, backend, options,
-                         warm=True, observe=observe)
+                         warm=True, observe=observe, first=first)
     return PeriodicSimulationResult(
         **play.fields(), beliefs=play.beliefs, update_times=times, info=info,
         belief_names=names,

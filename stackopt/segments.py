@@ -11,7 +11,7 @@ observations through its ``observe`` hook).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, MutableMapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -133,10 +133,49 @@ class Play:
 Observer = Callable[[Any, Result, Any, int, int, np.ndarray, np.ndarray], None]
 
 
+def shared_entry(shared: MutableMapping[Any, Any] | None, anchors: tuple[Any, ...],
+                 values: tuple[Hashable, ...], compute: Callable[[], Any]) -> Any:
+    """``compute()``, kept in ``shared`` and returned again for the same inputs.
+
+    The entry is keyed by the identities of ``anchors`` (objects the result
+    depends on: a game, a belief, a backend, a solve) and by ``values``
+    (hashable data: a state's bytes, the information structure), and holds
+    the anchors themselves, so that a key is never matched by other objects
+    that reuse a freed object's id.  No mapping (None): ``compute()``.
+
+    Parameters
+    ----------
+    shared : mutable mapping or None
+        The caller's mapping (e.g. one per chunk of a study); never a module's.
+    anchors : tuple
+        The objects the result depends on, compared by identity.
+    values : tuple of hashable
+        The rest of what it depends on, compared by equality.
+    compute : callable
+        Computes the result (a pure function of the anchors and values).
+
+    Returns
+    -------
+    Any
+        The result of ``compute()`` for these inputs.
+    """
+    if shared is None:
+        return compute()
+    key = (tuple(map(id, anchors)), values)
+    entry = shared.get(key)
+    if entry is not None and all(a is b for a, b in zip(entry[0], anchors)):
+        return entry[1]
+    result = compute()
+    shared[key] = (anchors, result)
+    return result
+
+
 def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
                   belief_at: Callable[[int], Any], backend: str | Backend | None,
                   options: dict[str, Any], *, warm: bool = False,
-                  observe: Observer | None = None) -> Play:
+                  observe: Observer | None = None,
+                  first: tuple[MutableMapping[Any, Any], tuple[Any, ...],
+                               tuple[Hashable, ...]] | None = None) -> Play:
     r"""Solve and play each segment :math:`[t_k, t_{k+1})` of ``bounds`` in turn.
 
     Segment k is :func:`stackopt.solve` of ``game.remaining(t_k)`` from the
@@ -164,6 +203,12 @@ def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
         Warm-start from the previous segment's tail; default False.
     observe : callable, optional
         Called after each segment that was ok (:data:`Observer`).
+    first : (mapping, anchors, values), optional
+        The first segment's solve shared between plays (:func:`shared_entry`
+        of the mapping, with ``anchors`` and ``values`` saying everything
+        that solve depends on besides the game, ``x0``, ``info`` and
+        ``backend``, which are added here): the plays of a study that differ
+        only after their first update (their re-planning period) solve it once.
 
     Returns
     -------
@@ -181,6 +226,13 @@ def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
         if warm and segments and "warm_start" not in options:
             seg = solve(remaining, x_now, info=info, backend=backend, belief=belief,
                         warm_start=segments[-1].tail(start - previous), **options)
+        elif k == 0 and first is not None:
+            shared, anchors, values = first
+            seg = shared_entry(shared, (game, backend, *anchors),
+                               (np.asarray(x0, dtype=float).tobytes(), np.shape(x0), info,
+                                *values),
+                               lambda: solve(remaining, x_now, info=info, backend=backend,
+                                             belief=belief, **options))
         else:
             seg = solve(remaining, x_now, info=info, backend=backend, belief=belief, **options)
         previous = start
@@ -211,4 +263,5 @@ def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
     return Play(x, uL, uF, KL, KF, segments, beliefs, status, seg_costs, follower_cost)
 
 
-__all__ = ["STATUS_RANK", "Observer", "Play", "as_model", "empty_play", "play_segments"]
+__all__ = ["STATUS_RANK", "Observer", "Play", "as_model", "empty_play", "play_segments",
+           "shared_entry"]

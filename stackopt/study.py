@@ -288,6 +288,10 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int],
     for r in range(idx.size):
         for c, truth in enumerate(TRUTHS):
             for i, info in enumerate(problem.infos):
+                # the cells of one (run, truth, info) that differ in tau alone, and the
+                # MMAE at its prior and the fixed belief it picks, start with the same
+                # solve: made once (simulate_periodic's first_solves)
+                first: dict[Any, Any] = {}
                 for k, tau in enumerate(config.taus):
                     for p, name in enumerate(POLICIES):
                         policy: Any = (MMAE(models, config.temperature) if name == "Ad"
@@ -296,7 +300,7 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int],
                             # a failed cell is recorded as NaN and counted in the summary
                             warnings.simplefilter("ignore", InaccurateSolutionWarning)
                             res = simulate_periodic(games[truth], x0[r], info, tau, policy,
-                                                    **problem.options)
+                                                    first_solves=first, **problem.options)
                         out[r, i, k, c, p] = res.leader_cost if res.status.ok else np.nan
     return ChunkResult(run=idx, sigma=np.full(idx.size, np.nan), x0=x0, leader_cost=out)
 
