@@ -13,7 +13,7 @@ from .backends import Backend
 from .exceptions import GameError
 from .lq.fse import follower_feedback_affine
 from .result import Result, SimulationResult
-from .segments import as_model, play_segments, shared_entry
+from .segments import SharedSegments, as_model, play_segments, shared_entry
 from .solving import INFOS
 
 
@@ -330,18 +330,22 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         backend that accepts the game; the estimator needs the LQ model
         responses, so it requires an :class:`~stackopt.LQGame`).
     first_solves : mutable mapping, optional
-        A mapping of the caller's (e.g. one per chunk of a study, empty at
-        first) in which the first update's solve is kept, and reused by
-        another call on the same game object, ``x0``, ``info``, backend,
-        option values (the same objects) and first belief (the same model
-        object; an MMAE's at its prior), with its estimator's model responses
-        to it: the plays that differ only in ``tau`` start with the same
-        solve, which is then made once (a pure function of those inputs, so
-        every number is the same).  Not with a
-        :class:`~stackopt.online.ContinuousEstimator` (its first belief is
-        fitted).  The results then share that segment's
-        :class:`~stackopt.Result` (``segments[0]``).  Default None: every
-        solve is made.
+        A mapping of the caller's (e.g. one per run of a study, empty at
+        first) in which the segment solves are kept, and reused by another
+        call on the same game object, ``x0``, ``info``, backend and option
+        values (the same objects) whose update times and beliefs (the same
+        model objects: a fixed policy's, or an MMAE's ``belief_model``)
+        agree with this one's up to that segment
+        (:class:`~stackopt.segments.SharedSegments`), with its estimator's
+        model responses to them: the plays that differ only in ``tau`` start
+        with the same solve, and an MMAE whose belief is still a fixed
+        policy's plays that policy's segments; each is then solved once (a
+        pure function of those inputs, so every number is the same, but the
+        warnings of a shared solve are raised only the first time).  Not
+        with a :class:`~stackopt.online.ContinuousEstimator` (its beliefs
+        are fitted anew).  The results then share those segments'
+        :class:`~stackopt.Result` objects (``segments``).  Default None:
+        every solve is made.
     **options
         Passed to the backend unchanged (e.g. ``method="batch"``).  Each
         re-plan is warm-started from the tail of the previous one
@@ -427,13 +431,16 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     times = np.arange(0, T, tau)
     bounds = [*times.tolist(), T]
     names: list[str] = []
+    raw: list[Any] = []  # the belief objects before as_model (first_solves' keys)
 
     def belief_at(k: int) -> Any:
         if estimator is not None:
-            belief, label = as_model(game, estimator.belief_model), estimator.belief
+            raw.append(estimator.belief_model)
+            belief, label = as_model(game, raw[-1]), estimator.belief
         elif online is not None:
             belief, label = online.next_belief(), "estimate"
         else:
+            raw.append(policy)
             belief, label = as_model(game, policy), ("truth" if policy is None else "fixed")
         names.append(label)
         return belief
@@ -444,8 +451,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
             online.observe(start, x[start:stop + 1], uL[start:stop], belief)
         if estimator is not None:
             listed = list(estimator.models.values())
+            # a pure function of the (shared) segment: shared with it
             responses = shared_entry(
-                first_solves if start == 0 else None, (game, seg, *listed),
+                None if shared is None else shared.store, (remaining, seg, *listed),
                 ("model_responses", info, x[start].tobytes()),
                 lambda: model_responses(remaining, info, seg, x[start], listed))
             stepper = game if isinstance(game, LQGame) else remaining
@@ -453,13 +461,11 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
                 estimator.update(x[t + 1], model_predictions(stepper, info, responses,
                                                              t - start, x[t], uL[t]))
 
-    first: Any = None
-    if first_solves is not None and online is None:
-        # the first belief: the estimator's at its prior (reset above), or the fixed one
-        initial = estimator.belief_model if estimator is not None else policy
-        first = (first_solves, (initial, *options.values()), tuple(options))
+    shared = (None if first_solves is None or online is not None else
+              SharedSegments(first_solves, tuple(options.values()), tuple(options),
+                             raw.__getitem__))
     play = play_segments(game, game.check_x0(x0), info, bounds, belief_at, backend, options,
-                         warm=True, observe=observe, first=first)
+                         warm=True, observe=observe, shared=shared)
     return PeriodicSimulationResult(
         **play.fields(), beliefs=play.beliefs, update_times=times, info=info,
         belief_names=names,

@@ -170,12 +170,37 @@ def shared_entry(shared: MutableMapping[Any, Any] | None, anchors: tuple[Any, ..
     return result
 
 
+@dataclass
+class SharedSegments:
+    """What :func:`play_segments` needs to share segment solves between plays.
+
+    Attributes
+    ----------
+    store : mutable mapping
+        The caller's mapping (e.g. one per run of a study; never a module's).
+    anchors : tuple
+        Objects the solves depend on besides the game, backend and beliefs
+        (the option values), compared by identity.
+    values : tuple of hashable
+        Data they depend on besides ``x0``, ``info`` and the update times (the
+        option names), compared by equality.
+    belief_key : callable
+        ``belief_key(k)``: the object segment k's belief was made from
+        (before :func:`as_model`), called just after ``belief_at(k)``;
+        compared by identity.
+    """
+
+    store: MutableMapping[Any, Any]
+    anchors: tuple[Any, ...]
+    values: tuple[Hashable, ...]
+    belief_key: Callable[[int], Any]
+
+
 def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
                   belief_at: Callable[[int], Any], backend: str | Backend | None,
                   options: dict[str, Any], *, warm: bool = False,
                   observe: Observer | None = None,
-                  first: tuple[MutableMapping[Any, Any], tuple[Any, ...],
-                               tuple[Hashable, ...]] | None = None) -> Play:
+                  shared: SharedSegments | None = None) -> Play:
     r"""Solve and play each segment :math:`[t_k, t_{k+1})` of ``bounds`` in turn.
 
     Segment k is :func:`stackopt.solve` of ``game.remaining(t_k)`` from the
@@ -203,12 +228,17 @@ def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
         Warm-start from the previous segment's tail; default False.
     observe : callable, optional
         Called after each segment that was ok (:data:`Observer`).
-    first : (mapping, anchors, values), optional
-        The first segment's solve shared between plays (:func:`shared_entry`
-        of the mapping, with ``anchors`` and ``values`` saying everything
-        that solve depends on besides the game, ``x0``, ``info`` and
-        ``backend``, which are added here): the plays of a study that differ
-        only after their first update (their re-planning period) solve it once.
+    shared : SharedSegments, optional
+        Segment solves shared between plays: segment k's solve is looked up
+        (:func:`shared_entry`) by the game, ``x0``, ``info``, ``backend``,
+        ``warm``, the update times up to its own, the belief objects of
+        segments 0..k (:attr:`SharedSegments.belief_key`) and
+        ``shared.anchors`` / ``shared.values``: everything it depends on, so
+        that two plays whose updates and beliefs agree so far (the plays of
+        a study that differ in their re-planning period, before the second
+        update; an estimator whose beliefs were a fixed policy's) solve it
+        once.  The remaining games (:meth:`~stackopt.NonlinearGame.remaining`)
+        are kept in ``shared.store`` too.  Default None: every solve is made.
 
     Returns
     -------
@@ -219,22 +249,31 @@ def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
     beliefs: list[Any] = []
     status = Status.OPTIMAL
     x_now, previous = x0, 0
+    chosen: list[Any] = []  # the belief objects so far (shared's keys)
     for k, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
         belief = belief_at(k)
         beliefs.append(belief)
-        remaining = game.remaining(start)
-        if warm and segments and "warm_start" not in options:
-            seg = solve(remaining, x_now, info=info, backend=backend, belief=belief,
-                        warm_start=segments[-1].tail(start - previous), **options)
-        elif k == 0 and first is not None:
-            shared, anchors, values = first
-            seg = shared_entry(shared, (game, backend, *anchors),
-                               (np.asarray(x0, dtype=float).tobytes(), np.shape(x0), info,
-                                *values),
-                               lambda: solve(remaining, x_now, info=info, backend=backend,
-                                             belief=belief, **options))
+        # a pure function of the game and start, validated anew at every call (its
+        # dynamics traced): shared between the plays of ``shared`` too
+        remaining = (game.remaining(start) if shared is None else
+                     shared_entry(shared.store, (game,), ("remaining", start),
+                                  lambda: game.remaining(start)))
+        warm_now = warm and bool(segments) and "warm_start" not in options
+
+        def segment_solve() -> Result:
+            if warm_now:
+                return solve(remaining, x_now, info=info, backend=backend, belief=belief,
+                             warm_start=segments[-1].tail(start - previous), **options)
+            return solve(remaining, x_now, info=info, backend=backend, belief=belief,
+                         **options)
+
+        if shared is None:
+            seg = segment_solve()
         else:
-            seg = solve(remaining, x_now, info=info, backend=backend, belief=belief, **options)
+            chosen.append(shared.belief_key(k))
+            seg = shared_entry(shared.store, (game, backend, *shared.anchors, *chosen),
+                               (np.asarray(x0, dtype=float).tobytes(), np.shape(x0), info,
+                                warm, tuple(bounds[:k + 1]), *shared.values), segment_solve)
         previous = start
         segments.append(seg)
         status = max(status, seg.status, key=STATUS_RANK.__getitem__)
@@ -263,5 +302,5 @@ def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
     return Play(x, uL, uF, KL, KF, segments, beliefs, status, seg_costs, follower_cost)
 
 
-__all__ = ["STATUS_RANK", "Observer", "Play", "as_model", "empty_play", "play_segments",
-           "shared_entry"]
+__all__ = ["STATUS_RANK", "Observer", "Play", "SharedSegments", "as_model", "empty_play",
+           "play_segments", "shared_entry"]

@@ -286,12 +286,12 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int],
     out = np.empty((idx.size, len(problem.infos), len(config.taus), len(TRUTHS),
                     len(POLICIES)))
     for r in range(idx.size):
+        # the cells of a run that differ in tau alone start with the same solve, and
+        # the MMAE's play is a fixed belief's while it picks that belief: each solve
+        # made once (simulate_periodic's first_solves), kept for the run
+        first: dict[Any, Any] = {}
         for c, truth in enumerate(TRUTHS):
             for i, info in enumerate(problem.infos):
-                # the cells of one (run, truth, info) that differ in tau alone, and the
-                # MMAE at its prior and the fixed belief it picks, start with the same
-                # solve: made once (simulate_periodic's first_solves)
-                first: dict[Any, Any] = {}
                 for k, tau in enumerate(config.taus):
                     for p, name in enumerate(POLICIES):
                         policy: Any = (MMAE(models, config.temperature) if name == "Ad"

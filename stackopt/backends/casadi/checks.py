@@ -17,6 +17,7 @@ import numpy as np
 
 from ...exceptions import GameError
 from ...games.convex import ConvexGame
+from ...games.nonlinear import BufferedFunction
 from ...games.player import PlayerModel
 from ...symbolic import polynomial_degrees, short
 from .solver import FloatArray
@@ -66,7 +67,7 @@ class SecondOrder:
 
     @property
     def fn(self) -> Any:
-        """The Hessian and Jacobians as one CasADi Function, built on first use.
+        """The Hessian and Jacobians as one buffered CasADi Function, built on first use.
 
         Built lazily: a convex follower's check (``FollowerSystem.curvature``)
         is evaluated only where a response's uniqueness decides what is played.
@@ -74,12 +75,15 @@ class SecondOrder:
         if self._fn is None:
             ca, sym, params, fs, own = self._symbols
             eq = ca.vertcat(ca.vec(fs.dyn), ca.vec(fs.h))
-            self._fn = ca.Function(
+            # evaluated through its buffer: its results are dense matrices of
+            # (n + m_F)^2 T^2 entries, which ``Function.__call__`` would convert to
+            # numpy element by element (most of a check's time at n = 12, T = 10)
+            self._fn = BufferedFunction(
                 "follower_second_order",
                 [sym.x0, ca.vec(sym.X), ca.vec(sym.UL), ca.vec(sym.UF), params,
                  ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU)],
-                [ca.densify(ca.jacobian(fs.grad, own)), ca.densify(ca.jacobian(eq, own)),
-                 ca.densify(ca.jacobian(ca.vec(fs.g), own))])
+                [ca.jacobian(fs.grad, own), ca.jacobian(eq, own),
+                 ca.jacobian(ca.vec(fs.g), own)])
         return self._fn
 
     def spectrum(self, x0: FloatArray, X: FloatArray, UL: FloatArray, UF: FloatArray,
@@ -91,7 +95,8 @@ class SecondOrder:
         """
         import scipy.linalg as sla
 
-        H, Je, Jg = (np.asarray(v, dtype=float) for v in
+        # C order, as ``DM.full()`` gives them: the products below see the same layout
+        H, Je, Jg = (np.ascontiguousarray(v) for v in
                      self.fn(x0, X, UL, UF, params, P, LAM, NU))
         lam = np.asarray(LAM, dtype=float).ravel()
         active = lam > ACTIVE_MULTIPLIER * max(1.0, float(np.max(np.abs(lam), initial=0.0)))
