@@ -26,7 +26,11 @@ Reproducibility: run ``r`` draws its initial state from
 ``np.random.default_rng([seed, r])`` through the problem's sampler, and its
 cells depend on nothing else (no state is shared between runs but the
 backends' caches of derivative functions, which do not change a number), so
-a run's costs do not depend on the chunk that holds it.
+a run's costs do not depend on the chunk that holds it.  Within a run, the
+plays share the segment solves they have in common (the first update's of
+every tau under a belief, and an MMAE's while it picks a fixed policy's
+belief: :func:`stackopt.simulate_periodic`'s ``first_solves``), each a pure
+function of its inputs, made once.
 """
 
 from __future__ import annotations

@@ -1,0 +1,96 @@
+"""Segment solves shared between plays (simulate_periodic's ``first_solves``).
+
+Independent check: every play with sharing is the play without it (each
+solve made anew, the second code path), exactly; and the sharing is real
+(the plays that differ in tau alone hold the same first solve, an MMAE at its
+prior plays the fixed belief it picks) and keyed by identity, never by an
+equal-looking object.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+import pytest
+from stackopt.problems import collision_unicycle as cu
+
+import stackopt as so
+from stackopt.estimation import MMAE
+from stackopt.segments import shared_entry
+
+pytestmark = pytest.mark.casadi
+
+T = 3
+TAUS = (1, T)
+
+
+def _plays(info: str, first: dict[Any, Any] | None) -> dict[tuple[str, int], Any]:
+    game = cu.game("T", T)
+    x0 = cu.random_x0(np.random.default_rng(3))
+    models = cu.follower_models()
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for tau in TAUS:
+            for name in ("T", "I", "Ad"):
+                policy: Any = MMAE(models) if name == "Ad" else models[name]
+                out[name, tau] = so.simulate_periodic(game, x0, info, tau, policy,
+                                                      first_solves=first)
+    return out
+
+
+@pytest.mark.parametrize("info", ["open_loop", "feedback"])
+def test_plays_that_share_solves_are_the_plays_without(info: str) -> None:
+    alone, shared = _plays(info, None), _plays(info, {})
+    for key, res in alone.items():
+        other = shared[key]
+        assert other.status == res.status
+        for a, b in ((res.x, other.x), (res.u_leader, other.u_leader),
+                     (res.u_follower, other.u_follower)):
+            assert np.array_equal(a, b, equal_nan=True), key
+        assert np.array_equal(res.leader_cost, other.leader_cost, equal_nan=True), key
+        assert other.belief_names == res.belief_names
+    # what is shared: the first update's solve of every tau under a belief, and the
+    # MMAE's while it picks the tracking model at its (uniform) prior, as T does
+    assert MMAE(cu.follower_models()).belief == "T"
+    for name in ("T", "I", "Ad"):
+        assert shared[name, 1].segments[0] is shared[name, T].segments[0]
+        assert alone[name, 1].segments[0] is not alone[name, T].segments[0]
+    assert shared["Ad", T].segments[0] is shared["T", T].segments[0]
+    assert shared["I", T].segments[0] is not shared["T", T].segments[0]
+
+
+def test_a_belief_equal_to_another_but_not_it_is_solved_anew() -> None:
+    game = cu.game("A", T)
+    x0 = cu.random_x0(np.random.default_rng(4))
+    first: dict[Any, Any] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a = so.simulate_periodic(game, x0, "feedback", T, cu.follower_cost("I"),
+                                 first_solves=first)
+        b = so.simulate_periodic(game, x0, "feedback", T, cu.follower_cost("I"),
+                                 first_solves=first)
+        c = so.simulate_periodic(game, x0 + 1e-3, "feedback", T, cu.follower_cost("I"),
+                                 first_solves=first)
+    assert a.segments[0] is not b.segments[0]
+    assert np.array_equal(a.x, b.x)   # the same numbers, solved twice
+    assert not np.allclose(a.x[1:], c.x[1:], rtol=0, atol=1e-9)
+
+
+def test_shared_entry_is_keyed_by_identity_and_values() -> None:
+    calls: list[int] = []
+
+    def compute() -> int:
+        calls.append(1)
+        return len(calls)
+
+    store: dict[Any, Any] = {}
+    one, same_content = [1.0], [1.0]
+    assert shared_entry(store, (one,), ("v",), compute) == 1
+    assert shared_entry(store, (one,), ("v",), compute) == 1          # kept
+    assert shared_entry(store, (same_content,), ("v",), compute) == 2  # equal, not it
+    assert shared_entry(store, (one,), ("w",), compute) == 3           # other values
+    assert shared_entry(None, (one,), ("v",), compute) == 4            # no mapping
+    assert len(calls) == 4
