@@ -94,3 +94,47 @@ def test_shared_entry_is_keyed_by_identity_and_values() -> None:
     assert shared_entry(store, (one,), ("w",), compute) == 3           # other values
     assert shared_entry(None, (one,), ("v",), compute) == 4            # no mapping
     assert len(calls) == 4
+
+
+def test_a_remembered_ipopt_run_is_the_run_itself() -> None:
+    import casadi as ca
+
+    from stackopt.backends.casadi.solver import (
+        IPOPT_DEFAULTS,
+        RememberedSolver,
+        build_nlpsol,
+    )
+
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p")
+    nlp = {"x": x, "p": p, "g": x[0] + x[1],
+           "f": (x[0] - p) ** 2 + (x[0] * x[1] - 1) ** 2 + x[1] ** 4}
+    solver = build_nlpsol(ca, "remembered", nlp, {}, warm=False)
+    assert isinstance(solver, RememberedSolver)
+
+    class Counting:  # the IPOPT runs the remembered solver makes
+        def __init__(self, inner: Any) -> None:
+            self.inner, self.runs = inner, 0
+
+        def __call__(self, **args: Any) -> Any:
+            self.runs += 1
+            return self.inner(**args)
+
+        def stats(self) -> Any:
+            return self.inner.stats()
+
+    counting = solver.solver = Counting(solver.solver)
+    fresh = ca.nlpsol("fresh", "ipopt", nlp, {"ipopt": dict(IPOPT_DEFAULTS),
+                                              "print_time": False})
+    args = {"x0": [0.5, 0.5], "p": 2.0, "lbg": -1.0, "ubg": 1.0}
+    first = solver(**args)
+    first_stats = dict(solver.stats())
+    solver(**{**args, "p": 3.0})                  # another run in between
+    again = solver(**args)
+    assert counting.runs == 2                     # the repeated run was not made
+    reference = fresh(**args)                     # an IPOPT of its own
+    for out in (first, again):
+        for name in ("x", "f", "lam_g", "lam_x"):
+            assert np.array_equal(np.asarray(out[name]), np.asarray(reference[name]))
+    assert solver.stats()["iter_count"] == fresh.stats()["iter_count"] \
+        == first_stats["iter_count"] > 0
+    assert solver.stats()["return_status"] == "Solve_Succeeded"

@@ -2,7 +2,8 @@ r"""IPOPT and what surrounds its solves in the casadi backend.
 
 The status map and the options of every IPOPT instance the backend builds
 (:func:`build_nlpsol`, :func:`run_solver`: casadi's exceptions as
-:class:`~stackopt.BackendError`), the equality-QP fast path
+:class:`~stackopt.BackendError`; :class:`RememberedSolver`: a repeated run
+answered from the solver's last runs), the equality-QP fast path
 (:class:`EqualityQP`: the leader's NLP solved by one sparse LU when it is an
 equality-constrained QP), the KKT residuals of a solution (the leader's,
 :func:`leader_kkt_residuals`, one scaling for 1 and k followers; a follower's,
@@ -79,6 +80,9 @@ IPOPT_DEFAULTS: dict[str, Any] = {"print_level": 0, "sb": "yes", "tol": 1e-12,
 
 CACHE_SIZE = 32
 
+#: The IPOPT runs a solver remembers (:class:`RememberedSolver`, its last ones).
+REMEMBERED_RUNS = 32
+
 
 def map_status(raw: str) -> Status:
     """IPOPT's ``return_status`` through :data:`STATUS_MAP` (solver_error fallback)."""
@@ -87,7 +91,10 @@ def map_status(raw: str) -> Status:
 
 def build_nlpsol(ca: Any, name: str, nlp: dict[str, Any], solver_options: dict[str, Any],
                  warm: bool) -> Any:
-    """IPOPT on ``nlp`` with the defaults, ``solver_options``, and a warm start's settings."""
+    """IPOPT on ``nlp`` with the defaults, ``solver_options``, and a warm start's settings.
+
+    A :class:`RememberedSolver`: a repeated run is answered from its last runs.
+    """
     ipopt = dict(IPOPT_DEFAULTS)
     if warm:
         # A warm start from the previous homotopy solution: keep its multipliers and
@@ -98,15 +105,63 @@ def build_nlpsol(ca: Any, name: str, nlp: dict[str, Any], solver_options: dict[s
     try:
         # Evaluation errors (log of 0 at a start, say) are IPOPT's to handle by
         # backtracking; casadi's per-evaluation warnings would only be noise.
-        return ca.nlpsol(name, "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
-                                              "error_on_fail": False,
-                                              "show_eval_warnings": False})
+        solver = ca.nlpsol(name, "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
+                                                "error_on_fail": False,
+                                                "show_eval_warnings": False})
     except Exception as exc:  # casadi reports bad options as RuntimeError/TypeError/...
         raise BackendError(
             f"casadi could not create the IPOPT solver {name!r} with solver_options="
             f"{solver_options!r}: {type(exc).__name__}: {first_lines(exc)}. solver_options "
             f"are IPOPT options under their IPOPT names and types (e.g. {{'max_iter': 100, "
             f"'tol': 1e-10}}, no 'ipopt.' prefix)") from exc
+    # with IPOPT's log asked for, every run is made (and logged)
+    return RememberedSolver(solver) if not ipopt.get("print_level") else solver
+
+
+class RememberedSolver:
+    r"""A casadi ``nlpsol`` that gives its last runs' outputs again for the same inputs.
+
+    IPOPT is deterministic: the same inputs (start, parameters, bounds,
+    multipliers' start) give the same outputs and statistics, bit for bit.
+    A study's plays make the same run more than once (the leader's first plan
+    against a belief under each TRUE follower, the believed follower's
+    response it starts from, an estimator's model responses to it), so the
+    last :data:`REMEMBERED_RUNS` runs are kept with their ``stats()``, keyed
+    by every input's bytes and shape, and a repeated run is answered from
+    them.  ``stats()`` is that of the run last asked for; every other
+    attribute is the solver's.
+    """
+
+    def __init__(self, solver: Any) -> None:
+        self.solver = solver
+        self._runs: OrderedDict[tuple[Any, ...], tuple[dict[str, Any], dict[str, Any]]] = \
+            OrderedDict()
+        self._stats: dict[str, Any] | None = None
+
+    def __call__(self, **args: Any) -> dict[str, Any]:
+        """The solver's outputs at ``args`` (IPOPT's inputs by name), run or remembered."""
+        key = tuple((name, np.shape(value), np.asarray(value, dtype=float).tobytes())
+                    for name, value in sorted(args.items()))
+        run = self._runs.get(key)
+        if run is None:
+            out = self.solver(**args)
+            run = (dict(out), self.solver.stats())
+            self._runs[key] = run
+            if len(self._runs) > REMEMBERED_RUNS:
+                self._runs.popitem(last=False)
+        else:
+            self._runs.move_to_end(key)
+        self._stats = run[1]
+        return dict(run[0])
+
+    def stats(self) -> dict[str, Any]:
+        """The statistics of the run last asked for (IPOPT's ``return_status``, ...)."""
+        return self.solver.stats() if self._stats is None else self._stats
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "solver":  # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.solver, name)
 
 
 def first_lines(exc: BaseException, lines: int = 3) -> str:
