@@ -232,7 +232,7 @@ def play_segments(game: Any, x0: np.ndarray, info: str, bounds: Sequence[int],
         Segment solves shared between plays: segment k's solve is looked up
         (:func:`shared_entry`) by the game, ``x0``, ``info``, ``backend``,
         ``warm``, the update times up to its own, the belief objects of
-        segments 0..k (:attr:`SharedSegments.belief_key`) and
+        segments 0..k (``shared.belief_key``) and
         ``shared.anchors`` / ``shared.values``: everything it depends on, so
         that two plays whose updates and beliefs agree so far (the plays of
         a study that differ in their re-planning period, before the second

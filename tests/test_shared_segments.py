@@ -138,3 +138,34 @@ def test_a_remembered_ipopt_run_is_the_run_itself() -> None:
     assert solver.stats()["iter_count"] == fresh.stats()["iter_count"] \
         == first_stats["iter_count"] > 0
     assert solver.stats()["return_status"] == "Solve_Succeeded"
+
+
+def test_the_dynamics_null_space_is_the_svds_up_to_a_rotation() -> None:
+    import scipy.linalg as sla
+
+    from stackopt.backends.casadi.checks import dynamics_null_space
+
+    rng = np.random.default_rng(7)
+    n, steps, m = 3, 5, 2
+    Jx = -np.eye(n * steps)   # rows f_t(x_t, u_t) - x_{t+1}, columns x_1..x_T
+    Ju = np.zeros((n * steps, m * steps))
+    for t in range(steps):
+        Ju[t * n:(t + 1) * n, t * m:(t + 1) * m] = rng.normal(size=(n, m))
+        if t:
+            Jx[t * n:(t + 1) * n, (t - 1) * n:t * n] = 3.0 * rng.normal(size=(n, n))
+    J = np.hstack([Ju, Jx])
+    Z = dynamics_null_space(J, m * steps)
+    assert Z is not None and Z.shape == (J.shape[1], m * steps)
+    assert np.max(np.abs(J @ Z)) < 1e-12 * np.max(np.abs(J))
+    assert np.max(np.abs(Z.T @ Z - np.eye(m * steps))) < 1e-13
+    H = rng.normal(size=(J.shape[1], J.shape[1]))
+    H = H + H.T
+    svd = sla.null_space(J)   # LAPACK's SVD: another basis of the same space
+    ours, theirs = np.linalg.eigvalsh(Z.T @ H @ Z), np.linalg.eigvalsh(svd.T @ H @ svd)
+    assert np.max(np.abs(ours - theirs)) < 1e-12 * np.max(np.abs(theirs))
+    # not the dynamics alone (an active row more), or not triangular: the SVD's
+    assert dynamics_null_space(np.vstack([J, rng.normal(size=(1, J.shape[1]))]),
+                               m * steps) is None
+    upper = J.copy()
+    upper[0, m * steps + n] = 1.0
+    assert dynamics_null_space(upper, m * steps) is None

@@ -101,7 +101,9 @@ class SecondOrder:
         lam = np.asarray(LAM, dtype=float).ravel()
         active = lam > ACTIVE_MULTIPLIER * max(1.0, float(np.max(np.abs(lam), initial=0.0)))
         J = np.vstack([Je, Jg[active]]) if lam.size else Je
-        Z = sla.null_space(J) if J.shape[0] else np.eye(H.shape[0])
+        Z = dynamics_null_space(J, self.n_controls)
+        if Z is None:
+            Z = sla.null_space(J) if J.shape[0] else np.eye(H.shape[0])
         if Z.shape[1] == 0:
             return np.zeros(0), np.zeros((0, 0)), Z
         eig, vec = np.linalg.eigh(Z.T @ (0.5 * (H + H.T)) @ Z)
@@ -137,6 +139,50 @@ class SecondOrder:
             return True
         return bool(np.all(np.isfinite(eig))
                     and eig[0] > CONVEXITY_RTOL * float(np.max(np.abs(eig))))
+
+
+def dynamics_null_space(J: FloatArray, n_controls: int) -> FloatArray | None:
+    r"""An orthonormal basis of the null space of the dynamics' Jacobian, or None.
+
+    The follower's variables are :math:`w = (u^F, x_{1..T})` and, without
+    equality rows or active inequalities, the rows of ``J`` are those of its
+    dynamics :math:`f_t(x_t, u_t) - x_{t+1} = 0`: :math:`J = [J_u, J_x]` with
+    :math:`J_x` lower (block bidiagonal) triangular with :math:`-1` on its
+    diagonal, so the states follow the controls,
+
+    .. math::
+
+        J_u\, du + J_x\, dx = 0 \iff dx = S\, du, \quad S = -J_x^{-1} J_u,
+        \qquad \ker J = \operatorname{range} \begin{bmatrix} I \\ S \end{bmatrix},
+
+    one triangular solve and a thin QR of :math:`[I; S]` (a tenth of the full
+    SVD of ``J`` at n = 12, T = 10).  Any orthonormal basis :math:`Z` gives
+    :math:`Z^\top H Z` the same eigenvalues (the bases differ by an orthogonal
+    rotation), to rounding.  None when ``J`` has another shape or
+    :math:`J_x` is not triangular with a nonzero diagonal: the caller then
+    takes the SVD's basis.
+
+    Parameters
+    ----------
+    J : ndarray, shape (rows, n_controls + states)
+    n_controls : int
+        The follower's controls, leading the columns.
+
+    Returns
+    -------
+    ndarray, shape (n_controls + states, n_controls), or None
+    """
+    from scipy.linalg import solve_triangular
+
+    rows, cols = J.shape
+    if rows != cols - n_controls or not rows or not n_controls:
+        return None
+    Ju, Jx = J[:, :n_controls], J[:, n_controls:]
+    if np.any(np.diagonal(Jx) == 0) or np.any(np.triu(Jx, 1)) \
+            or not np.all(np.isfinite(J)):
+        return None
+    basis = np.vstack([np.eye(n_controls), -solve_triangular(Jx, Ju, lower=True)])
+    return np.linalg.qr(basis)[0]
 
 
 class Convexity:
