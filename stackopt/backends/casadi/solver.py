@@ -12,6 +12,7 @@ equality-constrained QP), the KKT residuals of a solution (the leader's,
 
 from __future__ import annotations
 
+import hashlib
 from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
@@ -80,8 +81,10 @@ IPOPT_DEFAULTS: dict[str, Any] = {"print_level": 0, "sb": "yes", "tol": 1e-12,
 
 CACHE_SIZE = 32
 
-#: The IPOPT runs a solver remembers (:class:`RememberedSolver`, its last ones).
-REMEMBERED_RUNS = 32
+#: The IPOPT runs a solver remembers (:class:`RememberedSolver`, its last ones): enough
+#: for the unicycle study's repeats (a first plan's runs under the next truth come some
+#: ten runs of that solver later), few enough to keep a large NLP's outputs small.
+REMEMBERED_RUNS = 16
 
 
 def map_status(raw: str) -> Status:
@@ -127,21 +130,25 @@ class RememberedSolver:
     against a belief under each TRUE follower, the believed follower's
     response it starts from, an estimator's model responses to it), so the
     last :data:`REMEMBERED_RUNS` runs are kept with their ``stats()``, keyed
-    by every input's bytes and shape, and a repeated run is answered from
-    them.  ``stats()`` is that of the run last asked for; every other
-    attribute is the solver's.
+    by a 128-bit BLAKE2 digest of every input's name, shape and bytes (no key
+    grows with the NLP), and a repeated run is answered from them.
+    ``stats()`` is that of the run last asked for; every other attribute is
+    the solver's.
     """
 
     def __init__(self, solver: Any) -> None:
         self.solver = solver
-        self._runs: OrderedDict[tuple[Any, ...], tuple[dict[str, Any], dict[str, Any]]] = \
-            OrderedDict()
+        self._runs: OrderedDict[bytes, tuple[dict[str, Any], dict[str, Any]]] = OrderedDict()
         self._stats: dict[str, Any] | None = None
 
     def __call__(self, **args: Any) -> dict[str, Any]:
         """The solver's outputs at ``args`` (IPOPT's inputs by name), run or remembered."""
-        key = tuple((name, np.shape(value), np.asarray(value, dtype=float).tobytes())
-                    for name, value in sorted(args.items()))
+        digest = hashlib.blake2b(digest_size=16)
+        for name, value in sorted(args.items()):
+            array = np.ascontiguousarray(value, dtype=float)
+            digest.update(f"{name}{array.shape}".encode())
+            digest.update(array.tobytes())
+        key = digest.digest()
         run = self._runs.get(key)
         if run is None:
             out = self.solver(**args)
