@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, MutableMapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,7 +13,7 @@ from .backends import Backend
 from .exceptions import GameError
 from .lq.fse import follower_feedback_affine
 from .result import Result, SimulationResult
-from .segments import as_model, play_segments
+from .segments import SharedSegments, as_model, play_segments, shared_entry
 from .solving import INFOS
 
 
@@ -271,6 +271,7 @@ def model_predictions(game: Any, info: str, responses: Any, k: int, x_prev: np.n
 def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any = None, *,
                       models: Any = None, temperature: float | None = None,
                       backend: str | Backend | None = None,
+                      first_solves: MutableMapping[Any, Any] | None = None,
                       **options: Any) -> PeriodicSimulationResult:
     r"""Play the game with re-planning every ``tau`` steps under a belief policy (Sec. V).
 
@@ -328,6 +329,23 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         Passed to :func:`stackopt.solve`; default None (the first installed
         backend that accepts the game; the estimator needs the LQ model
         responses, so it requires an :class:`~stackopt.LQGame`).
+    first_solves : mutable mapping, optional
+        A mapping of the caller's (e.g. one per run of a study, empty at
+        first) in which the segment solves are kept, and reused by another
+        call on the same game object, ``x0``, ``info``, backend and option
+        values (the same objects) whose update times and beliefs (the same
+        model objects: a fixed policy's, or an MMAE's ``belief_model``)
+        agree with this one's up to that segment
+        (:class:`~stackopt.segments.SharedSegments`), with its estimator's
+        model responses to them: the plays that differ only in ``tau`` start
+        with the same solve, and an MMAE whose belief is still a fixed
+        policy's plays that policy's segments; each is then solved once (a
+        pure function of those inputs, so every number is the same, but the
+        warnings of a shared solve are raised only the first time).  Not
+        with a :class:`~stackopt.online.ContinuousEstimator` (its beliefs
+        are fitted anew).  The results then share those segments'
+        :class:`~stackopt.Result` objects (``segments``).  Default None:
+        every solve is made.
     **options
         Passed to the backend unchanged (e.g. ``method="batch"``).  Each
         re-plan is warm-started from the tail of the previous one
@@ -413,13 +431,16 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     times = np.arange(0, T, tau)
     bounds = [*times.tolist(), T]
     names: list[str] = []
+    raw: list[Any] = []  # the belief objects before as_model (first_solves' keys)
 
     def belief_at(k: int) -> Any:
         if estimator is not None:
-            belief, label = as_model(game, estimator.belief_model), estimator.belief
+            raw.append(estimator.belief_model)
+            belief, label = as_model(game, raw[-1]), estimator.belief
         elif online is not None:
             belief, label = online.next_belief(), "estimate"
         else:
+            raw.append(policy)
             belief, label = as_model(game, policy), ("truth" if policy is None else "fixed")
         names.append(label)
         return belief
@@ -429,15 +450,22 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         if online is not None:
             online.observe(start, x[start:stop + 1], uL[start:stop], belief)
         if estimator is not None:
-            responses = model_responses(remaining, info, seg, x[start],
-                                         list(estimator.models.values()))
+            listed = list(estimator.models.values())
+            # a pure function of the (shared) segment: shared with it
+            responses = shared_entry(
+                None if shared is None else shared.store, (remaining, seg, *listed),
+                ("model_responses", info, x[start].tobytes()),
+                lambda: model_responses(remaining, info, seg, x[start], listed))
             stepper = game if isinstance(game, LQGame) else remaining
             for t in range(start, stop):
                 estimator.update(x[t + 1], model_predictions(stepper, info, responses,
                                                              t - start, x[t], uL[t]))
 
+    shared = (None if first_solves is None or online is not None else
+              SharedSegments(first_solves, tuple(options.values()), tuple(options),
+                             raw.__getitem__))
     play = play_segments(game, game.check_x0(x0), info, bounds, belief_at, backend, options,
-                         warm=True, observe=observe)
+                         warm=True, observe=observe, shared=shared)
     return PeriodicSimulationResult(
         **play.fields(), beliefs=play.beliefs, update_times=times, info=info,
         belief_names=names,

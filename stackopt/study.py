@@ -26,7 +26,11 @@ Reproducibility: run ``r`` draws its initial state from
 ``np.random.default_rng([seed, r])`` through the problem's sampler, and its
 cells depend on nothing else (no state is shared between runs but the
 backends' caches of derivative functions, which do not change a number), so
-a run's costs do not depend on the chunk that holds it.
+a run's costs do not depend on the chunk that holds it.  Within a run, the
+plays share the segment solves they have in common (the first update's of
+every tau under a belief, and an MMAE's while it picks a fixed policy's
+belief: :func:`stackopt.simulate_periodic`'s ``first_solves``), each a pure
+function of its inputs, made once.
 """
 
 from __future__ import annotations
@@ -286,6 +290,10 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int],
     out = np.empty((idx.size, len(problem.infos), len(config.taus), len(TRUTHS),
                     len(POLICIES)))
     for r in range(idx.size):
+        # the cells of a run that differ in tau alone start with the same solve, and
+        # the MMAE's play is a fixed belief's while it picks that belief: each solve
+        # made once (simulate_periodic's first_solves), kept for the run
+        first: dict[Any, Any] = {}
         for c, truth in enumerate(TRUTHS):
             for i, info in enumerate(problem.infos):
                 for k, tau in enumerate(config.taus):
@@ -296,7 +304,7 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int],
                             # a failed cell is recorded as NaN and counted in the summary
                             warnings.simplefilter("ignore", InaccurateSolutionWarning)
                             res = simulate_periodic(games[truth], x0[r], info, tau, policy,
-                                                    **problem.options)
+                                                    first_solves=first, **problem.options)
                         out[r, i, k, c, p] = res.leader_cost if res.status.ok else np.nan
     return ChunkResult(run=idx, sigma=np.full(idx.size, np.nan), x0=x0, leader_cost=out)
 
