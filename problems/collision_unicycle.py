@@ -133,10 +133,9 @@ def random_x0(rng: np.random.Generator) -> FloatArray:
 
 
 #: The study's defaults (``stackopt reproduce --problem collision_unicycle``): each cell is
-#: a simulation with T / tau solves, open loop (casadi) and feedback (ilq); 1 to 2 minutes
-#: of CPU a run at T = 10 (the 2 default runs: 1.7 minutes serially on a quiet machine;
-#: 4 runs: 13 minutes with 2 processes on 2 cores loaded by other work), so a shorter
-#: horizon and far fewer runs than the LQ study.
+#: a simulation with T / tau solves, open loop (casadi) and feedback (ilq); 5 to 10 s of
+#: CPU a run at T = 10 (the first run of a process builds the solvers, about 3 s), so a
+#: shorter horizon and far fewer runs than the LQ study.
 STUDY_RUNS = 2
 STUDY_HORIZON = 10
 STUDY_TAUS = (1, 2, 5, 10)

@@ -61,7 +61,8 @@ FloatArray = NDArray[np.float64]
 
 #: The library modules whose source determines a general study's numbers (besides the
 #: problem's own module and the modules of the backends that solve it).
-CODE_MODULES = ("stackopt.study", "stackopt.simulate", "stackopt.estimation",
+CODE_MODULES = ("stackopt.study", "stackopt.simulate", "stackopt.segments",
+                "stackopt.periodic", "stackopt.estimation",
                 "stackopt.pipeline.realize", "stackopt.lq.ops", "stackopt.lq.rollout",
                 "stackopt.lq.response", "stackopt.lq.tpbvp", "stackopt.lq.olse",
                 "stackopt.lq.fse", "stackopt.lq.affine",

@@ -99,8 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--problem collision_unicycle runs the same study on the nonlinear unicycle game "
         "(each cell a simulation, open loop through the casadi backend and feedback "
         "through the ilq backend): its defaults, 2 runs at T = 10 with taus 1 2 5 10, "
-        "take 1 to 2 minutes of CPU a run (see the user guide for the measured wall "
-        "clock); larger runs belong on --executor dask.")
+        "take 5 to 10 seconds of CPU a run (see the user guide); larger runs belong on "
+        "--executor dask.")
     rep.add_argument("--out", required=True, metavar="DIR",
                      help="output folder, created if missing (required)")
     rep.add_argument("--problem", default=None, metavar="NAME",
