@@ -73,7 +73,7 @@ def planned(plan: Any) -> float:
 
 
 def summary(plan: Any) -> Summary:
-    """A plan as the ranking reads it (:data:`Summary`)."""
+    """A plan as the ranking reads it (a ``Summary``)."""
     failed = plan.failure is not None or not plan.status.ok
     status = plan.status.value if plan.failure is None else Status.SOLVER_ERROR.value
     return failed, planned(plan), status
