@@ -7,7 +7,7 @@ Carlo kernel's, batched).  This script justifies keeping that fast path: on
 one random game (n = 8, scalar controls, spectral radius 1.02) for T in
 {20, 250} it times, in alternation in this one process (CPU time, medians
 of paired batches), ``fse_sweep`` and ``fse_affine`` on the same game (its
-:func:`~stackopt.lq.affine.quadratic_lq_approximation` built once, outside
+:func:`~stackopt.lq.fse.quadratic_lq_approximation` built once, outside
 the timing), and reports the ratio and the largest relative difference of
 their gains.  With two followers it times ``fse_affine`` with and without
 the tangent (the sensitivity the pipeline grades).
@@ -49,8 +49,8 @@ def _terms(c: so.QuadraticCost) -> tuple[np.ndarray, ...]:
 
 def main() -> None:
     # internal modules imported here: the workloads are the recursions themselves
-    from stackopt.lq.affine import fse_affine, quadratic_lq_approximation
-    from stackopt.lq.fse import fse_sweep
+    from stackopt.lq.affine import fse_affine
+    from stackopt.lq.fse import fse_sweep, quadratic_lq_approximation
 
     print(f"Machine: {_common.machine()}")
     print("| workload | T | fast path (ms) | fse_affine (ms) | fse_affine / fast path "

@@ -28,7 +28,7 @@ MOVED: dict[str, tuple[str, ...]] = {
                         "stackopt.lq.tpbvp", "stackopt.lq.olse", "stackopt.lq.fse"),
     "stackopt.lqfollowers": ("stackopt.lq.response", "stackopt.lq.olse", "stackopt.lq.fse",
                              "stackopt.lq.ops", "stackopt.lq.algebra"),
-    "stackopt.lqaffine": ("stackopt.lq.affine",),
+    "stackopt.lqaffine": ("stackopt.lq.affine", "stackopt.lq.fse"),
     "stackopt.lq.affine_step": ("stackopt.lq.affine",),
     "stackopt.lqreference": ("stackopt.lq.reference",),
     "stackopt.play": ("stackopt.pipeline.realize", "stackopt.pipeline.realize_convex",

@@ -55,6 +55,36 @@ def convex_values(rng: np.random.Generator, n: int, ms: list[int], belief: bool
     return values
 
 
+def stage_leader(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
+    """The tests' smooth non-quadratic leader: a goal tracked with a log-cosh term."""
+    import casadi as ca
+
+    e = x - p["goal"]
+    return ca.sumsqr(e) + 0.3 * ca.sum1(ca.log(ca.cosh(e))) + p["r"] * ca.sumsqr(u_leader) \
+        + 0.1 * ca.sumsqr(u_follower)
+
+
+def terminal_leader(x: Any, p: Any) -> Any:
+    """The tests' leader's terminal cost, its goal weighted by ``qT``."""
+    import casadi as ca
+
+    return p["qT"] * ca.sumsqr(x - p["goal"])
+
+
+def solve_convex(A: Any, B_leader: Any, B_followers: list[Any], leader: Any, truths: list[Any],
+                 beliefs: list[Any], T: int, x0: Any, options: dict[str, Any]) -> Any:
+    """``solve`` of the ConvexGame of k followers (one: the two-player game), with beliefs.
+
+    ``beliefs``: one per follower, None for the truth (all None: no belief).
+    """
+    if len(truths) == 1:
+        game = so.ConvexGame(A, B_leader, B_followers[0], leader, truths[0], horizon=T)
+        return so.solve(game, x0, belief=beliefs[0], **options)
+    game = so.ConvexGame(A, B_leader, B_followers, leader, truths, horizon=T)
+    return so.solve(game, x0, belief=None if all(b is None for b in beliefs) else beliefs,
+                    **options)
+
+
 def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt: list[str],
              outputs: tuple[str, ...], names: dict[str, str] | None = None) -> float:
     """The worst relative gap of ``sensitivity`` to central differences; asserts :data:`RTOL`.

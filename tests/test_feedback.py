@@ -21,6 +21,7 @@ from stackopt.games.convex import ConvexGame
 from stackopt.games.nonlinear import NonlinearGame
 from stackopt.games.player import PlayerModel
 from stackopt.lq import affine as lqaffine
+from stackopt.lq import fse as lqfse
 from stackopt.lq.fse import follower_feedback, fse
 from stackopt.residuals import DEFAULT_TOL
 
@@ -42,7 +43,7 @@ def test_affine_recursion_is_lqcore_fse_on_lq_data(case: tuple) -> None:
     game, belief, _ = random_game(*case)
     for b in (game.follower, belief):
         ref = fse(game, b)
-        approx = lqaffine.quadratic_lq_approximation(
+        approx = lqfse.quadratic_lq_approximation(
             game.A, game.B_leader, game.B_follower,
             (game.leader.Q, game.leader.R, game.leader.Q_terminal), (b.Q, b.R, b.Q_terminal),
             game.horizon)
@@ -65,7 +66,7 @@ def test_a_stage_hessian_that_is_not_positive_definite_is_refused(bad: str) -> N
     game, _, _ = random_game(0, 2, 1, 1, 5, 1.5)
     R = {"indefinite": -1.0, "semidefinite": 0.0, "nan": np.nan, "inf": np.inf}[bad]
     follower = (game.follower.Q, np.array([[R]]), game.follower.Q_terminal)
-    approx = lqaffine.quadratic_lq_approximation(
+    approx = lqfse.quadratic_lq_approximation(
         game.A, game.B_leader, np.zeros_like(game.B_follower),  # M_t = R exactly
         (game.leader.Q, game.leader.R, game.leader.Q_terminal), follower, game.horizon)
     with pytest.raises(lqaffine.NotConvexError):

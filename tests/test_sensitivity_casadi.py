@@ -19,7 +19,7 @@ from typing import Any
 import central_differences
 import numpy as np
 import pytest
-from central_differences import as_list, convex_values
+from central_differences import as_list, convex_values, solve_convex, terminal_leader
 
 import stackopt as so
 
@@ -42,10 +42,6 @@ def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt
 
 def stage_leader(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
     return ca.sumsqr(x - p["goal"]) + p["r"] * ca.sumsqr(u_leader) + 0.1 * ca.sumsqr(u_follower)
-
-
-def terminal_leader(x: Any, p: Any) -> Any:
-    return p["qT"] * ca.sumsqr(x - p["goal"])
 
 
 def stage_follower(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
@@ -83,12 +79,7 @@ def convex_game(rng: np.random.Generator, n: int, ms: list[int], T: int, radius:
         beliefs = [follower(values, who.replace("follower", "belief"), m)
                    if f"{who.replace('follower', 'belief')}.W" in values else None
                    for who, m in zip(roles, ms)]
-        if k == 1:
-            game = so.ConvexGame(A, BL, BF[0], leader, truths[0], horizon=T)
-            return so.solve(game, values["x0"], belief=beliefs[0], **OPTIONS)
-        game = so.ConvexGame(A, BL, BF, leader, truths, horizon=T)
-        return so.solve(game, values["x0"],
-                        belief=None if all(b is None for b in beliefs) else beliefs, **OPTIONS)
+        return solve_convex(A, BL, BF, leader, truths, beliefs, T, values["x0"], OPTIONS)
 
     return solve
 

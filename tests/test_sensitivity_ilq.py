@@ -23,7 +23,13 @@ from typing import Any
 import central_differences
 import numpy as np
 import pytest
-from central_differences import RTOL, convex_values
+from central_differences import (
+    RTOL,
+    convex_values,
+    solve_convex,
+    stage_leader,
+    terminal_leader,
+)
 
 import stackopt as so
 
@@ -44,16 +50,6 @@ def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt
 # --------------------------------------------------------------------------
 # Random convex games with non-quadratic costs
 # --------------------------------------------------------------------------
-
-def stage_leader(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
-    e = x - p["goal"]
-    return ca.sumsqr(e) + 0.3 * ca.sum1(ca.log(ca.cosh(e))) + p["r"] * ca.sumsqr(u_leader) \
-        + 0.1 * ca.sumsqr(u_follower)
-
-
-def terminal_leader(x: Any, p: Any) -> Any:
-    return p["qT"] * ca.sumsqr(x - p["goal"])
-
 
 def stage_follower(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
     return ca.bilin(p["W"], x, x) + p["r"] * ca.sumsqr(u_follower) \
@@ -103,12 +99,7 @@ def convex_game(rng: np.random.Generator, n: int, ms: list[int], T: int, radius:
                                 parameters=params(values, "leader"))
         truths = [follower(params(values, who)) for who in roles]
         beliefs = [model(values, who) for who in roles]
-        if k == 1:
-            game = so.ConvexGame(A, BL, BF[0], leader, truths[0], horizon=T)
-            return so.solve(game, values["x0"], belief=beliefs[0], **OPTIONS)
-        game = so.ConvexGame(A, BL, BF, leader, truths, horizon=T)
-        return so.solve(game, values["x0"],
-                        belief=None if all(b is None for b in beliefs) else beliefs, **OPTIONS)
+        return solve_convex(A, BL, BF, leader, truths, beliefs, T, values["x0"], OPTIONS)
 
     return solve
 

@@ -21,7 +21,7 @@ from typing import Any
 import central_differences
 import numpy as np
 import pytest
-from central_differences import convex_values
+from central_differences import convex_values, solve_convex, stage_leader, terminal_leader
 
 import stackopt as so
 
@@ -34,16 +34,6 @@ FB = {"info": "feedback", "backend": "ilq", "tol": 1e-12}
 OUTPUTS = {"open_loop": ("x", "u_leader", "u_follower", "leader_cost", "follower_cost"),
            "feedback": ("x", "u_leader", "u_follower", "leader_cost", "follower_cost",
                         "K_leader", "K_follower")}
-
-
-def stage_leader(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
-    e = x - p["goal"]
-    return ca.sumsqr(e) + 0.3 * ca.sum1(ca.log(ca.cosh(e))) + p["r"] * ca.sumsqr(u_leader) \
-        + 0.1 * ca.sumsqr(u_follower)
-
-
-def terminal_leader(x: Any, p: Any) -> Any:
-    return p["qT"] * ca.sumsqr(x - p["goal"])
 
 
 def stage_follower(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
@@ -93,12 +83,10 @@ def solver(ms: list[int], T: int, options: dict[str, Any], bound: float | None
         beliefs = [follower(values, who.replace("follower", "belief"))
                    if f"{who.replace('follower', 'belief')}.W" in values else None
                    for who in roles]
-        BF = values["B_follower"] if k == 1 else [values[f"B_follower[{j}]"] for j in range(k)]
-        game = so.ConvexGame(values["A"], values["B_leader"], BF, leader,
-                             truths[0] if k == 1 else truths, horizon=T)
-        belief: Any = beliefs[0] if k == 1 else (
-            None if all(b is None for b in beliefs) else beliefs)
-        return so.solve(game, values["x0"], belief=belief, **options)
+        BF = [values["B_follower"]] if k == 1 else [values[f"B_follower[{j}]"]
+                                                     for j in range(k)]
+        return solve_convex(values["A"], values["B_leader"], BF, leader, truths, beliefs, T,
+                            values["x0"], options)
 
     return solve
 

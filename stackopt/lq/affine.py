@@ -277,8 +277,8 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
     The one FSE recursion of the library (module docstring): one follower or
     k followers in a stage-wise Nash, the paper's LQ games being the case
     :math:`c = 0`, :math:`g = 0`, no cross terms
-    (:func:`quadratic_lq_approximation`).  The one-follower games without
-    linear or cross terms also have the batched fast path
+    (:func:`stackopt.lq.fse.quadratic_lq_approximation`).  The one-follower
+    games without linear or cross terms also have the batched fast path
     :func:`stackopt.lq.fse.fse_sweep` (the Monte Carlo kernel's), its k = 1
     case written in the paper's variables.
 
@@ -589,68 +589,6 @@ def _nash_stage(M: FloatArray, rhs: FloatArray, rows: list[slice], t: int
     return lu, lu.solve(rhs)
 
 
-def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray,
-                               B_follower: FloatArray | tuple[FloatArray, ...],
-                               leader: tuple[FloatArray, ...],
-                               follower: tuple[Any, ...],
-                               horizon: int) -> LQApproximation:
-    r"""The paper's LQ game as an :class:`LQApproximation` around zero.
-
-    Costs :math:`x^\top Q x + u^\top R u + 2 x^\top S u + 2 q^\top x + 2 r^\top u`
-    of the own control are :math:`\tfrac12 z^\top H z + g^\top z` with
-    :math:`H = 2 [[Q, S], [S^\top, R]]` on the player's blocks and
-    :math:`g = 2 (q, r)`; the value matrices (and linear terms) are then twice
-    the paper's.
-
-    Parameters
-    ----------
-    A, B_leader : ndarray
-        Time-invariant dynamics.
-    B_follower : ndarray or tuple of ndarray
-        The follower's input matrix, or a tuple of the k followers' (then
-        ``follower`` is a tuple of their cost terms, in the same order).
-    leader, follower : tuple of ndarray
-        ``(Q, R, Q_terminal)`` of each player, optionally followed by
-        ``(S, q, r, q_terminal)`` (:class:`~stackopt.QuadraticCost`'s terms).
-    horizon : int
-
-    Returns
-    -------
-    LQApproximation
-        With k followers, their models in
-        :math:`z = (x, u^L, u^1, \dots, u^k)` and ``B_follower`` stacked.
-    """
-    several = isinstance(B_follower, tuple)
-    Bs = B_follower if isinstance(B_follower, tuple) else (B_follower,)
-    costs = follower if several else (follower,)
-    T, n = horizon, A.shape[0]
-    sizes = tuple(int(B.shape[1]) for B in Bs)
-    mL, mF = B_leader.shape[1], sum(sizes)
-    N = n + mL + mF
-    cuts = np.cumsum((n + mL, *sizes))
-
-    def model(cost: tuple[FloatArray, ...], own: slice) -> QuadraticModel:
-        Q, R, QT = cost[:3]
-        H = np.zeros((N, N))
-        H[:n, :n] = 2 * Q
-        H[own, own] = 2 * R
-        g, gT = np.zeros(N), np.zeros(n)
-        if len(cost) > 3:
-            S, q, r, qT = cost[3:]
-            H[:n, own], H[own, :n] = 2 * S, 2 * np.transpose(S)
-            g[:n], g[own], gT = 2 * q, 2 * r, 2 * qT
-        return QuadraticModel(np.broadcast_to(H, (T, N, N)), np.broadcast_to(g, (T, N)),
-                              2 * QT, gT)
-
-    models = tuple(model(cost, slice(int(cuts[j]), int(cuts[j + 1])))
-                   for j, cost in enumerate(costs))
-    BF = Bs[0] if len(Bs) == 1 else np.hstack(Bs)
-    return LQApproximation(np.broadcast_to(A, (T, n, n)), np.broadcast_to(B_leader, (T, n, mL)),
-                           np.broadcast_to(BF, (T, n, mF)), np.zeros((T, n)),
-                           model(leader, slice(n, n + mL)), models[0],
-                           models if several else (), sizes if several else ())
-
-
 # --------------------------------------------------------------------------
 # One follower in fewer array operations: the iterated-LQ step's fast path
 # --------------------------------------------------------------------------
@@ -811,4 +749,4 @@ def one_follower_fse(approx: LQApproximation, K_leader: FloatArray | None,
 
 __all__ = ["AffineFSE", "LQApproximation", "NashSingularError", "NotConvexError",
            "QuadraticModel", "fse_affine", "one_follower_fse", "probe_direction",
-           "quadratic_lq_approximation", "relative_change"]
+           "relative_change"]

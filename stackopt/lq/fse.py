@@ -67,7 +67,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from itertools import accumulate
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -75,7 +75,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..exceptions import GameError
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
-from .affine import NotConvexError, fse_affine, quadratic_lq_approximation
+from .affine import LQApproximation, NotConvexError, QuadraticModel, fse_affine
 from .ops import (
     Cost,
     Steps,
@@ -362,6 +362,68 @@ class FSESolution:
     s_follower: FloatArray | None = None
 
 
+def quadratic_lq_approximation(A: FloatArray, B_leader: FloatArray,
+                               B_follower: FloatArray | tuple[FloatArray, ...],
+                               leader: tuple[FloatArray, ...],
+                               follower: tuple[Any, ...],
+                               horizon: int) -> LQApproximation:
+    r"""The paper's LQ game as an :class:`~stackopt.lq.affine.LQApproximation` around zero.
+
+    Costs :math:`x^\top Q x + u^\top R u + 2 x^\top S u + 2 q^\top x + 2 r^\top u`
+    of the own control are :math:`\tfrac12 z^\top H z + g^\top z` with
+    :math:`H = 2 [[Q, S], [S^\top, R]]` on the player's blocks and
+    :math:`g = 2 (q, r)`; the value matrices (and linear terms) are then twice
+    the paper's.
+
+    Parameters
+    ----------
+    A, B_leader : ndarray
+        Time-invariant dynamics.
+    B_follower : ndarray or tuple of ndarray
+        The follower's input matrix, or a tuple of the k followers' (then
+        ``follower`` is a tuple of their cost terms, in the same order).
+    leader, follower : tuple of ndarray
+        ``(Q, R, Q_terminal)`` of each player, optionally followed by
+        ``(S, q, r, q_terminal)`` (:class:`~stackopt.QuadraticCost`'s terms).
+    horizon : int
+
+    Returns
+    -------
+    LQApproximation
+        With k followers, their models in
+        :math:`z = (x, u^L, u^1, \dots, u^k)` and ``B_follower`` stacked.
+    """
+    several = isinstance(B_follower, tuple)
+    Bs = B_follower if isinstance(B_follower, tuple) else (B_follower,)
+    costs = follower if several else (follower,)
+    T, n = horizon, A.shape[0]
+    sizes = tuple(int(B.shape[1]) for B in Bs)
+    mL, mF = B_leader.shape[1], sum(sizes)
+    N = n + mL + mF
+    cuts = np.cumsum((n + mL, *sizes))
+
+    def model(cost: tuple[FloatArray, ...], own: slice) -> QuadraticModel:
+        Q, R, QT = cost[:3]
+        H = np.zeros((N, N))
+        H[:n, :n] = 2 * Q
+        H[own, own] = 2 * R
+        g, gT = np.zeros(N), np.zeros(n)
+        if len(cost) > 3:
+            S, q, r, qT = cost[3:]
+            H[:n, own], H[own, :n] = 2 * S, 2 * np.transpose(S)
+            g[:n], g[own], gT = 2 * q, 2 * r, 2 * qT
+        return QuadraticModel(np.broadcast_to(H, (T, N, N)), np.broadcast_to(g, (T, N)),
+                              2 * QT, gT)
+
+    models = tuple(model(cost, slice(int(cuts[j]), int(cuts[j + 1])))
+                   for j, cost in enumerate(costs))
+    BF = Bs[0] if len(Bs) == 1 else np.hstack(Bs)
+    return LQApproximation(np.broadcast_to(A, (T, n, n)), np.broadcast_to(B_leader, (T, n, mL)),
+                           np.broadcast_to(BF, (T, n, mF)), np.zeros((T, n)),
+                           model(leader, slice(n, n + mL)), models[0],
+                           models if several else (), sizes if several else ())
+
+
 def _cost_terms(cost: QuadraticCost) -> tuple[FloatArray, ...]:
     return (cost.Q, cost.R, cost.Q_terminal, cost.S, cost.q, cost.r, cost.q_terminal)
 
@@ -527,7 +589,7 @@ def feedback_sweep(A: FloatArray, B_leader: FloatArray, Bs: tuple[FloatArray, ..
     The recursion of the module docstring is
     :func:`stackopt.lq.affine.fse_affine` on the game written as an
     :class:`~stackopt.lq.affine.LQApproximation` around zero
-    (:func:`~stackopt.lq.affine.quadratic_lq_approximation`, values twice the
+    (:func:`quadratic_lq_approximation`, values twice the
     paper's, halved here); with ``K_leader`` given the leader's step is
     skipped and its gains are the announced ones.  One follower on the
     paper's costs without ``tangent`` takes the module's fast path
