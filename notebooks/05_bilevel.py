@@ -76,9 +76,16 @@ print(f"F = {res.leader_cost:.6f} at x = {res.u_leader}, y = {res.u_follower}")
 assert abs(res.leader_cost - 225.0) < 1e-4
 
 # %% [markdown]
-# ## A convex nonlinear lower level: Dempe (1992), F* = 31.25 at (1, 1)
+# ## A convex nonlinear lower level: Dempe (1992)
 #
-# The follower's feasible set $y^2 \le x$ is convex in y for each x.
+# The follower's feasible set $y^2 \le x$ is convex in y for each x. The
+# published solution is $(1, 1)$ with $F = 31.25$, and that is where the KKT
+# formulation stops (graded `optimal`: a B-stationary point). It is not the
+# optimum: the response is $y = \sqrt{x}$, and
+# $F(x) = (x - 3.5)^2 + (\sqrt{x} + 4)^2$ has zero slope and zero curvature at
+# $x = 1$ but keeps falling towards $x = 0$, where $F = 28.25$. At $(0, 0)$ the
+# follower's row has no multiplier, so no method built on the follower's KKT
+# conditions reaches it (*What `optimal` promises*, in the backends guide).
 
 # %%
 dempe = so.Bilevel(
@@ -90,6 +97,8 @@ dempe = so.Bilevel(
 res = so.solve(dempe, starts=4)
 print(f"F = {res.leader_cost:.6f} at x = {res.u_leader}, y = {res.u_follower}")
 assert abs(res.leader_cost - 31.25) < 1e-4
+x = np.linspace(0.0, 1.0, 5)
+print("F(x, sqrt(x)) on [0, 1]:", np.round((x - 3.5) ** 2 + (np.sqrt(x) + 4) ** 2, 4))
 
 # %% [markdown]
 # ## Both backends on an equality-constrained QP lower level

@@ -221,12 +221,16 @@ def _nlp_problems() -> list[Published]:
             1, 1, lambda x, y: 0.5 * (1 - x[0]) + x[0] * y[0], lambda x, y: (x[0] - 1) * y[0],
             leader_bounds=([0], [1]), follower_bounds=([0], [1])), 0.0),
         # Dempe (1992), Optimization 25, 341-354: a convex nonlinear follower
-        # constraint y^2 <= x; optimum (1, 1), F* = 31.25.
+        # constraint y^2 <= x.  The recorded (1, 1), F = 31.25 (BOLIB) is the best KKT
+        # point, not the optimum: the response is y = min(sqrt(x), 3), and on (0, 9]
+        # F(x) = (x - 3.5)^2 + (sqrt(x) + 4)^2 has F' = 2x - 6 + 4/sqrt(x) >= 0, zero only
+        # at x = 1 (where F'' = 0 too), so F falls towards x = 0: F* = 28.25 at (0, 0),
+        # where y^2 <= x has no multiplier (no KKT point reaches it).
         Published("d_1992_01", "NLP", "Dempe 1992", lambda: so.Bilevel(
             1, 1, lambda x, y: (x[0] - 3.5) ** 2 + (y[0] + 4) ** 2,
             lambda x, y: (y[0] - 3) ** 2,
             follower_constraints=lambda x, y: y[0] ** 2 - x[0],
-            leader_bounds=([0], [10])), 31.25),
+            leader_bounds=([0], [10])), 28.25),
     ]
 
 

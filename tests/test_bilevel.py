@@ -127,6 +127,32 @@ def test_no_result_is_optimal_unless_bilevel_feasible(
     assert starts["tried"] == 8 and 0 <= starts["succeeded"] <= 8
 
 
+def test_dempe_1992_value_is_the_optimum_not_the_kkt_point() -> None:
+    # The recorded F* of d_1992_01, checked by brute force with no KKT conditions: the
+    # follower's problem min (y - 3)^2 s.t. y^2 <= x solved by a bounded scalar search
+    # on a grid of x; its optimum (x = 0, F = 28.25) lies where the follower's row has
+    # no multiplier, so the casadi backend's KKT point (x = 1, the published 31.25)
+    # is above it.
+    from scipy.optimize import minimize_scalar
+
+    p = by_name("d_1992_01")
+
+    def leader_value(x: float) -> float:
+        r = np.sqrt(x)
+        y = minimize_scalar(lambda y: (y - 3) ** 2, bounds=(-r, r), method="bounded",
+                            options={"xatol": 1e-12}).x if r > 0 else 0.0
+        return (x - 3.5) ** 2 + (y + 4) ** 2
+
+    grid = np.linspace(0.0, 10.0, 2001)
+    values = np.array([leader_value(x) for x in grid])
+    assert grid[np.argmin(values)] == 0.0
+    assert values.min() == pytest.approx(p.best, abs=1e-9)
+    assert leader_value(1.0) == pytest.approx(31.25, abs=1e-6)
+    res = solve_quietly(p.build())
+    assert res.status.ok and res.leader_cost >= p.best
+    assert res.leader_cost == pytest.approx(31.25, rel=1e-6)
+
+
 def test_multistart_keeps_the_best_optimal_start() -> None:
     problem = by_name("cw_1990_02").build()
     one = solve_quietly(problem)
