@@ -11,6 +11,7 @@ from numpy.typing import ArrayLike
 
 from .backends import Backend
 from .exceptions import GameError
+from .games.validation import check_flag
 from .lq.fse import follower_feedback_affine
 from .result import Result, SimulationResult
 from .segments import SharedSegments, as_model, play_segments, shared_entry
@@ -272,6 +273,7 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
                       models: Any = None, temperature: float | None = None,
                       backend: str | Backend | None = None,
                       first_solves: MutableMapping[Any, Any] | None = None,
+                      observe_last: bool = True,
                       **options: Any) -> PeriodicSimulationResult:
     r"""Play the game with re-planning every ``tau`` steps under a belief policy (Sec. V).
 
@@ -346,6 +348,13 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         are fitted anew).  The results then share those segments'
         :class:`~stackopt.Result` objects (``segments``).  Default None:
         every solve is made.
+    observe_last : bool
+        Whether an estimator observes the steps after the last update
+        (default True: its history covers :math:`x_1, \dots, x_T`).  No
+        belief the play uses depends on them; False leaves out their model
+        responses (for a caller that reads the play only, as the study's
+        kernel does), and ``probabilities`` and ``residuals`` then end at the
+        last update (``probabilities`` has :math:`t_K + 1` rows).
     **options
         Passed to the backend unchanged (e.g. ``method="batch"``).  Each
         re-plan is warm-started from the tail of the previous one
@@ -425,6 +434,8 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
     elif policy is not None and not isinstance(policy, (QuadraticCost, PlayerModel)):
         raise GameError(f"policy must be None, a QuadraticCost, a PlayerModel, an MMAE or "
                         f"'adaptive', got {type(policy).__name__}")
+    observe_last = check_flag(observe_last, "observe_last",
+                              "whether an estimator observes the steps after the last update")
     if not isinstance(policy, str) and (models is not None or temperature is not None):
         raise GameError("models and temperature apply only to policy='adaptive' (an MMAE "
                         "instance carries its own)")
@@ -447,6 +458,8 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
 
     def observe(remaining: Any, seg: Result, belief: Any, start: int, stop: int,
                 x: np.ndarray, uL: np.ndarray) -> None:
+        if stop == T and not observe_last:
+            return  # after the last update: no belief of the play depends on these steps
         if online is not None:
             online.observe(start, x[start:stop + 1], uL[start:stop], belief)
         if estimator is not None:

@@ -30,7 +30,9 @@ a run's costs do not depend on the chunk that holds it.  Within a run, the
 plays share the segment solves they have in common (the first update's of
 every tau under a belief, and an MMAE's while it picks a fixed policy's
 belief: :func:`stackopt.simulate_periodic`'s ``first_solves``), each a pure
-function of its inputs, made once.
+function of its inputs, made once; an MMAE observes no step after its last
+update (``observe_last=False``: no belief of the play depends on them, and a
+cell's cost is all the kernel keeps).
 """
 
 from __future__ import annotations
@@ -305,7 +307,8 @@ def compute_chunk(config: StudyConfig, runs: Sequence[int],
                             # a failed cell is recorded as NaN and counted in the summary
                             warnings.simplefilter("ignore", InaccurateSolutionWarning)
                             res = simulate_periodic(games[truth], x0[r], info, tau, policy,
-                                                    first_solves=first, **problem.options)
+                                                    first_solves=first, observe_last=False,
+                                                    **problem.options)
                         out[r, i, k, c, p] = res.leader_cost if res.status.ok else np.nan
     return ChunkResult(run=idx, sigma=np.full(idx.size, np.nan), x0=x0, leader_cost=out)
 

@@ -62,6 +62,62 @@ def test_plays_that_share_solves_are_the_plays_without(info: str) -> None:
     assert shared["I", T].segments[0] is not shared["T", T].segments[0]
 
 
+@pytest.mark.parametrize("info", ["open_loop", "feedback"])
+def test_an_estimator_that_stops_at_the_last_update_plays_the_same(info: str) -> None:
+    game = cu.game("I", T)
+    x0 = cu.random_x0(np.random.default_rng(5))
+    models = cu.follower_models()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        full = so.simulate_periodic(game, x0, info, 1, MMAE(models))
+        short = so.simulate_periodic(game, x0, info, 1, MMAE(models), observe_last=False)
+    assert full.status.ok and short.status.ok
+    for a, b in ((full.x, short.x), (full.u_leader, short.u_leader),
+                 (full.u_follower, short.u_follower)):
+        assert np.array_equal(a, b)
+    assert full.leader_cost == short.leader_cost
+    assert short.belief_names == full.belief_names
+    # the history ends at the last update t_K = T - 1: the prior and x_1..x_{T-1}
+    assert full.probabilities is not None and short.probabilities is not None
+    assert short.probabilities.shape == (T, len(models))
+    assert np.array_equal(short.probabilities, full.probabilities[:T])
+    with pytest.raises(so.GameError, match="observe_last"):
+        so.simulate_periodic(game, x0, info, 1, MMAE(models), observe_last="no")
+
+
+def test_a_cold_ilq_plan_is_the_same_under_every_truth() -> None:
+    from stackopt.backends.ilq.backend import ILQBackend
+
+    x0 = cu.random_x0(np.random.default_rng(6))
+    belief = so.PlayerModel.from_quadratic(cu.follower_cost("I"), "follower")
+    remembering = ILQBackend()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for truth in ("T", "A"):
+            game = cu.game(truth, T)   # its own leader and follower objects
+            got = so.solve(game, x0, info="feedback", backend=remembering, belief=belief)
+            # a backend of its own: every iteration made
+            alone = so.solve(game, x0, info="feedback", backend=ILQBackend(), belief=belief)
+            assert got.status == alone.status
+            for a, b in ((got.x, alone.x), (got.u_leader, alone.u_leader),
+                         (got.u_follower, alone.u_follower), (got.K_leader, alone.K_leader)):
+                assert np.array_equal(a, b), truth
+            assert got.stats.iterations == alone.stats.iterations
+    assert len(remembering.cold_plans) == 1   # one plan, realized against both truths
+    # a warm start, another state or another belief is iterated anew
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        so.solve(cu.game("T", T), x0 + 1e-3, info="feedback", backend=remembering,
+                 belief=belief)
+        so.solve(cu.game("T", T), x0, info="feedback", backend=remembering,
+                 belief=so.PlayerModel.from_quadratic(cu.follower_cost("A"), "follower"))
+        so.solve(cu.game("T", T), x0, info="feedback", backend=remembering, belief=belief,
+                 warm_start=got)
+    assert len(remembering.cold_plans) == 3
+    remembering.clear_cache()
+    assert len(remembering.cold_plans) == 0
+
+
 def test_a_belief_equal_to_another_but_not_it_is_solved_anew() -> None:
     game = cu.game("A", T)
     x0 = cu.random_x0(np.random.default_rng(4))

@@ -13,7 +13,10 @@ independently.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import time
+from collections.abc import Hashable
 from dataclasses import replace
 from typing import Any
 
@@ -27,6 +30,7 @@ from ...games.convex import ConvexGame
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame, as_nonlinear, to_nonlinear
 from ...games.player import PlayerModel
+from ...games.quadratic import QuadraticCost
 from ...lq.affine import LQApproximation, NashSingularError, NotConvexError, fse_affine
 from ...lq.response import not_unique
 from ...residuals import DEFAULT_TOL
@@ -68,6 +72,10 @@ FloatArray = NDArray[np.float64]
 
 #: Built CasADi functions kept per backend instance (least recently used dropped).
 CACHE_SIZE = 32
+
+#: The cold iterations a backend instance remembers (:func:`cold_key`, its last ones):
+#: the unicycle study's first plans against a belief repeat once under each TRUE follower.
+REMEMBERED_PLANS = 16
 
 
 def follower_models(game: Any, belief: Any,
@@ -118,6 +126,47 @@ def _refuse_if_not_unique(report: IterationReport, who: str,
         return
 
 
+def _quadratic_digest(d: PlayerDerivatives, cost: QuadraticCost) -> bytes:
+    """A 128-bit BLAKE2 digest of a closed-form player's cost and its rows of the game."""
+    digest = hashlib.blake2b(digest_size=16)
+    digest.update(repr((d.own, d.sizes)).encode())
+    for f in dataclasses.fields(cost):
+        array = np.ascontiguousarray(getattr(cost, f.name), dtype=float)
+        digest.update(f"{f.name}{array.shape}".encode())
+        digest.update(array.tobytes())
+    return digest.digest()
+
+
+def cold_key(problem: Problem, game: StackedGame, x0: FloatArray, tol: float,
+             max_iter: int) -> tuple[Hashable, tuple[Any, ...]] | None:
+    r"""The key of a cold iteration of ``problem`` from ``x0``, and the objects it names.
+
+    A cold iteration (no warm start, no guess) is a deterministic function of
+    the dynamics' derivatives, the leader's and believed followers' models,
+    ``x0``, ``tol`` and ``max_iter``: nothing of the TRUE followers enters
+    it.  Compiled derivatives (kept in the backend's cache) are named by
+    identity, and returned so that the entry holds them (no other object
+    takes their ids); closed-form players (nothing compiled, rebuilt at every
+    call) by the digests of their quadratic costs.  None when the dynamics
+    are linear (read from the game at every call, not kept).
+    """
+    if game.linear is not None:
+        return None
+    anchors: list[Any] = [problem.dyn]
+    key: list[Hashable] = [id(problem.dyn)]
+    whole: PlayerDerivatives | FollowersDerivatives
+    for whole, parts in ((problem.leader, [problem.leader]),
+                         (problem.followers, problem.followers.parts)):
+        costs = [p.quadratic for p in parts]
+        if all(c is not None for c in costs):
+            key.append(tuple(_quadratic_digest(p, c) for p, c in zip(parts, costs)
+                             if c is not None))
+        else:  # compiled: the cached object itself
+            anchors.append(whole)
+            key.append(id(whole))
+    return (*key, x0.tobytes(), x0.shape, float(tol), int(max_iter)), tuple(anchors)
+
+
 class ILQBackend:
     """Iterated LQ feedback Stackelberg solver for ConvexGame and NonlinearGame."""
 
@@ -128,10 +177,13 @@ class ILQBackend:
     def __init__(self) -> None:
         #: The CasADi functions built for the games solved (dynamics and player derivatives).
         self.functions: LRUCache[Any] = LRUCache(CACHE_SIZE)
+        #: The last cold iterations of :meth:`plan` by :func:`cold_key`, with its objects.
+        self.cold_plans: LRUCache[Any] = LRUCache(REMEMBERED_PLANS)
 
     def clear_cache(self) -> None:
-        """Forget the CasADi functions built for previous games, and the follower checks."""
+        """Forget the CasADi functions built for previous games, the cold plans, the checks."""
         self.functions.clear()
+        self.cold_plans.clear()
         checks = getattr(self, "follower_checks", None)
         if checks is not None:
             checks.clear_cache()
@@ -305,6 +357,13 @@ class ILQBackend:
             trajectory the leader's policy is the LQ equilibrium around, the
             followers' controls stacked).
 
+        Notes
+        -----
+        A cold plan (no ``warm_start``, no ``initial_guess``, no log) is
+        remembered by the backend instance (its last :data:`REMEMBERED_PLANS`,
+        :func:`cold_key`): the same iteration asked again, e.g. under another
+        TRUE follower, is answered with the same report and only realized anew.
+
         Raises
         ------
         NashNotUnique
@@ -328,13 +387,25 @@ class ILQBackend:
         if warmed is None and options.get("initial_guess") is not None:
             warmed = guessed_start(stacked, x0v, options["initial_guess"])
         verbose = bool(options.get("verbose"))
-        report, tried = iterate_from_starts(
-            problem, stacked, x0v, warmed, tol=tol, max_iter=int(max_iter),
-            multipliers=None if warmed is None or warm is None
-            else warm_multipliers(warm, problem),
-            secants=None if warmed is None or warm is None else warm_secants(warm, stacked),
-            log=IterationLog("ilq: the leader's policy against the belief", LOG_COLUMNS,
-                             verbose))
+
+        def leader_iteration() -> tuple[IterationReport, list[str]]:
+            return iterate_from_starts(
+                problem, stacked, x0v, warmed, tol=tol, max_iter=int(max_iter),
+                multipliers=None if warmed is None or warm is None
+                else warm_multipliers(warm, problem),
+                secants=None if warmed is None or warm is None else warm_secants(warm, stacked),
+                log=IterationLog("ilq: the leader's policy against the belief", LOG_COLUMNS,
+                                 verbose))
+
+        # a cold iteration depends on no TRUE follower: the same plan under another truth
+        # (the study's first plans) is the one remembered; a logged one is always run
+        cold = None if warmed is not None or verbose else \
+            cold_key(problem, stacked, x0v, tol, int(max_iter))
+        if cold is None:
+            report, tried = leader_iteration()
+        else:
+            (_, (report, tried)), _ = self.cold_plans.get_or_build(
+                cold[0], lambda: (cold[1], leader_iteration()))
         _refuse_if_not_unique(report, "believed")
         it = report.last
         stats = SolverStats(self.name, method="iterated_lq", raw_status=report.outcome,
@@ -388,4 +459,4 @@ class ILQBackend:
                                     belief_is_truth=truth)
 
 
-__all__ = ["CACHE_SIZE", "ILQBackend"]
+__all__ = ["CACHE_SIZE", "REMEMBERED_PLANS", "ILQBackend", "cold_key"]
