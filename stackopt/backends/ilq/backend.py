@@ -74,8 +74,9 @@ FloatArray = NDArray[np.float64]
 CACHE_SIZE = 32
 
 #: The cold iterations a backend instance remembers (:func:`cold_key`, its last ones):
-#: the unicycle study's first plans against a belief repeat once under each TRUE follower.
-REMEMBERED_PLANS = 16
+#: the unicycle study's first plans against its three beliefs repeat under each TRUE
+#: follower; few, as each holds its last iterate's LQ approximation (T (n + m)^2 entries).
+REMEMBERED_PLANS = 4
 
 
 def follower_models(game: Any, belief: Any,
