@@ -113,7 +113,14 @@ def test_a_cold_ilq_plan_is_the_same_under_every_truth() -> None:
                  belief=so.PlayerModel.from_quadratic(cu.follower_cost("A"), "follower"))
         so.solve(cu.game("T", T), x0, info="feedback", backend=remembering, belief=belief,
                  warm_start=got)
-    assert len(remembering.cold_plans) == 3
+        # another leader on the same dynamics: its own plan
+        cost = cu.leader_cost()
+        other = so.NonlinearGame(cu.dynamics, cu.N, 2, 2, so.PlayerModel.from_quadratic(
+            so.QuadraticCost(2.0 * cost.Q, cost.R, Q_terminal=cost.Q_terminal), "leader"),
+            so.PlayerModel.from_quadratic(cu.follower_cost("T"), "follower"), T)
+        moved = so.solve(other, x0, info="feedback", backend=remembering, belief=belief)
+    assert len(remembering.cold_plans) == 4
+    assert not np.array_equal(moved.u_leader, got.u_leader)
     remembering.clear_cache()
     assert len(remembering.cold_plans) == 0
 

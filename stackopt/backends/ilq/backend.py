@@ -178,7 +178,8 @@ class ILQBackend:
     def __init__(self) -> None:
         #: The CasADi functions built for the games solved (dynamics and player derivatives).
         self.functions: LRUCache[Any] = LRUCache(CACHE_SIZE)
-        #: The last cold iterations of :meth:`plan` by :func:`cold_key`, with its objects.
+        #: The last cold iterations of :meth:`plan`, by
+        #: :func:`~stackopt.backends.ilq.backend.cold_key`, with the objects it names.
         self.cold_plans: LRUCache[Any] = LRUCache(REMEMBERED_PLANS)
 
     def clear_cache(self) -> None:
@@ -361,9 +362,11 @@ class ILQBackend:
         Notes
         -----
         A cold plan (no ``warm_start``, no ``initial_guess``, no log) is
-        remembered by the backend instance (its last :data:`REMEMBERED_PLANS`,
-        :func:`cold_key`): the same iteration asked again, e.g. under another
-        TRUE follower, is answered with the same report and only realized anew.
+        remembered by the backend instance (its last
+        :data:`~stackopt.backends.ilq.backend.REMEMBERED_PLANS`,
+        :func:`~stackopt.backends.ilq.backend.cold_key`): the same iteration
+        asked again, e.g. under another TRUE follower, is answered with the same
+        report and only realized anew.
 
         Raises
         ------
