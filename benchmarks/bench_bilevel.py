@@ -25,9 +25,10 @@
    problem, alternating, the cold solve with 1 start, with ``starts=8`` and
    with ``starts=8, workers=2`` (the starts on two spawned processes, the
    same result: checked here too); the median over the problems of the
-   ratio starts=8 / 1 start (target 2.5) and the medians; then the LQ games
-   of part 3 (T = 5, 10, 20) with 1 start and starts=8.  Printed, and with
-   ``--record`` written to RESULTS.md's ``multistart`` section.
+   ratio starts=8 / 1 start (target 2.5) and the medians, in CPU time (the
+   solve on workers in wall time); then the LQ games of part 3 (T = 5, 10,
+   20) with 1 start and starts=8.  Printed, and with ``--record`` written to
+   RESULTS.md's ``multistart`` section.
 
 Every timed call is a whole ``stackopt.solve``.  BLAS threads pinned to 1.
 Run: ``python benchmarks/bench_bilevel.py --before /tmp/stackopt-a698957``
@@ -247,10 +248,17 @@ def dynamic_rows(before: Path) -> list[dict[str, Any]]:
 
 
 def multistart_rows(rounds: int) -> str:
-    """Part 4: 1 start, starts=8 and starts=8 on 2 workers, per problem, as a markdown table."""
+    """Part 4: 1 start, starts=8 and starts=8 on 2 workers, per problem, as a markdown table.
+
+    The serial solves are timed in CPU time (``time.process_time``: what other
+    processes take of the shared cores is left out), the solve on workers in
+    wall time (its planning runs in other processes).
+    """
     backend = so.backends.get_backend("casadi")
     modes = {"1 start": {}, "starts=8": {"starts": 8}, "starts=8, workers=2": {"starts": 8,
                                                                              "workers": 2}}
+    clocks = {mode: time.perf_counter if "workers" in options else time.process_time
+              for mode, options in modes.items()}
     times: dict[str, dict[str, list[float]]] = {m: {p.name: [] for p in PROBLEMS} for m in modes}
     same = True
     for _ in range(rounds):
@@ -259,28 +267,37 @@ def multistart_rows(rounds: int) -> str:
             for mode, options in modes.items():
                 backend.clear_cache()  # type: ignore[attr-defined]
                 problem = p.build()
-                start = time.perf_counter()
+                clock = clocks[mode]
+                start = clock()
                 got[mode] = so.solve(problem, **options)
-                times[mode][p.name].append(time.perf_counter() - start)
+                times[mode][p.name].append(clock() - start)
             a, b = got["starts=8"], got["starts=8, workers=2"]
             same &= bool(a.leader_cost == b.leader_cost and (a.x == b.x).all()
                          and a.stats.extra["starts"] == b.stats.extra["starts"])
     med = {m: {name: statistics.median(v) for name, v in t.items()} for m, t in times.items()}
-    ratio = {m: statistics.median(med[m][p.name] / med["1 start"][p.name] for p in PROBLEMS)
-             for m in modes}
+    ratios = {m: sorted(med[m][p.name] / med["1 start"][p.name] for p in PROBLEMS)
+              for m in modes}
     lines = [f"Multistart, {len(PROBLEMS)} published problems, cold solves (cache cleared), "
-             f"median of {rounds} alternating rounds per problem; machine: {_common.machine()}; "
-             f"load average {os.getloadavg()[0]:.1f}", "",
-             "| solve | median time (ms) | p90 (ms) | median ratio to 1 start | target |",
-             "|:---|---:|---:|---:|---:|"]
+             f"median of {rounds} alternating rounds per problem; CPU time (wall time for "
+             f"workers=2); machine: {_common.machine()}; load average "
+             f"{os.getloadavg()[0]:.1f}", "",
+             "| solve | median time (ms) | p90 (ms) | median ratio to 1 start | "
+             "ratio quartiles | target |", "|:---|---:|---:|---:|---:|---:|"]
     for mode in modes:
         values = sorted(med[mode].values())
-        p90 = values[min(len(values) - 1, round(0.9 * (len(values) - 1)))]
-        lines.append(f"| {mode} | {statistics.median(values) * 1e3:.1f} | {p90 * 1e3:.1f} | "
-                     f"{ratio[mode]:.2f} | {'2.5' if mode == 'starts=8' else ''} |")
+        r = ratios[mode]
+        lines.append(f"| {mode} | {statistics.median(values) * 1e3:.1f} | "
+                     f"{percentile(values, 0.9) * 1e3:.1f} | {statistics.median(r):.2f} | "
+                     f"{percentile(r, 0.25):.2f} - {percentile(r, 0.75):.2f} | "
+                     f"{'2.5' if mode == 'starts=8' else ''} |")
     lines += ["", f"workers=2 gives the serial result on every problem: {same}", "",
               dynamic_multistart_rows(rounds)]
     return "\n".join(lines)
+
+
+def percentile(values: list[float], q: float) -> float:
+    """The ``q`` quantile of sorted ``values`` (the nearest rank)."""
+    return values[min(len(values) - 1, round(q * (len(values) - 1)))]
 
 
 #: The horizons of the dynamic games of the multistart rows (``bounded_game``).
@@ -290,8 +307,8 @@ MULTISTART_HORIZONS = (5, 10, 20)
 def dynamic_multistart_rows(rounds: int) -> str:
     """Part 4 on the open-loop LQ games of part 3: 1 start and starts=8, cold, alternating."""
     backend = so.backends.get_backend("casadi")
-    lines = [f"Open-loop LQ games of part 3 (n = 2, |u_follower| <= 0.3), cold solves, median "
-             f"of {rounds} alternating rounds:", "",
+    lines = [f"Open-loop LQ games of part 3 (n = 2, |u_follower| <= 0.3), cold solves, CPU "
+             f"time, median of {rounds} alternating rounds:", "",
              "| T | 1 start (ms) | starts=8 (ms) | ratio | starts pruned | starts same plan |",
              "|---:|---:|---:|---:|---:|---:|"]
     for T in MULTISTART_HORIZONS:
@@ -301,9 +318,9 @@ def dynamic_multistart_rows(rounds: int) -> str:
         for _ in range(rounds):
             for starts in (1, 8):
                 backend.clear_cache()  # type: ignore[attr-defined]
-                start = time.perf_counter()
+                start = time.process_time()
                 res = so.solve(game, x0, backend="casadi", starts=starts)
-                times[starts].append(time.perf_counter() - start)
+                times[starts].append(time.process_time() - start)
                 if starts == 8:
                     report = res.stats.extra["starts"]
         one, eight = (statistics.median(times[s]) for s in (1, 8))
