@@ -30,6 +30,12 @@
    20) with 1 start and starts=8.  Printed, and with ``--record`` written to
    RESULTS.md's ``multistart`` section.
 
+5. The multistart in instructions (``--instructions``): part 4's serial
+   solves (1 start, starts=8) of every published problem, one each, in one
+   process under callgrind, which counts each solve's instructions apart
+   (:func:`instruction_rows`); the median over the problems of the ratio.
+   Deterministic, so one round and no load in the numbers (about 10 min).
+
 Every timed call is a whole ``stackopt.solve``.  BLAS threads pinned to 1.
 Run: ``python benchmarks/bench_bilevel.py --before /tmp/stackopt-a698957``
 (about 3 min), or ``--global`` for part 3 alone (about 3 min).
@@ -329,6 +335,81 @@ def dynamic_multistart_rows(rounds: int) -> str:
     return "\n".join(lines)
 
 
+#: The flag of the process that callgrind runs (:func:`instruction_rows`).
+INSTRUCTIONS_CHILD = "--instructions-child"
+
+
+def mark() -> None:
+    """A dump point of the callgrind run: it dumps its counts before each ``nanosleep``."""
+    time.sleep(1e-4)
+
+
+def instruction_child() -> None:
+    """Under callgrind: each problem's 1-start and 8-start cold solves between two marks.
+
+    Prints the solves' labels, in order, as the last line (JSON).
+    """
+    import json
+
+    warnings.simplefilter("ignore")
+    backend = so.backends.get_backend("casadi")
+    for starts in (1, 8):  # imports and first-call costs before the first mark
+        so.solve(PROBLEMS[0].build(), starts=starts)
+    labels = []
+    for p in PROBLEMS:
+        for starts in (1, 8):
+            backend.clear_cache()  # type: ignore[attr-defined]
+            problem = p.build()
+            mark()
+            so.solve(problem, starts=starts)
+            mark()
+            labels.append([p.name, starts])
+    print(json.dumps(labels))
+
+
+def instruction_rows() -> str:
+    """Part 5: the instructions of each solve (callgrind), and the median ratio.
+
+    Callgrind dumps its counters before every ``nanosleep`` (:func:`mark`):
+    dump ``k`` holds what ran since dump ``k - 1``, so the solve between the
+    marks ``2i + 1`` and ``2i + 2`` is dump ``2i + 2`` (dump 1: the imports
+    and the warm-up).
+    """
+    import json
+    import re
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run(
+            ["valgrind", "--tool=callgrind", "--dump-before=*nanosleep*",
+             f"--callgrind-out-file={tmp}/cg.out", sys.executable, __file__,
+             INSTRUCTIONS_CHILD], check=True, capture_output=True, text=True).stdout
+        labels = json.loads(out.strip().splitlines()[-1])
+        counts = {}
+        for f in Path(tmp).glob("cg.out.*"):
+            found = re.search(r"^summary: (\d+)", f.read_text(errors="replace"), re.M)
+            counts[int(f.suffix[1:])] = int(found.group(1)) if found else 0
+    assert len(counts) == 2 * len(labels), (len(counts), len(labels))  # one dump a mark
+    by: dict[str, dict[int, int]] = {}
+    for i, (name, starts) in enumerate(labels):
+        by.setdefault(name, {})[starts] = counts[2 * i + 2]
+    ratios = sorted(v[8] / v[1] for v in by.values())
+    lines = [f"Multistart in instructions (callgrind), {len(by)} published problems, one "
+             f"cold solve each (cache cleared); Python {sys.version.split()[0]}", "",
+             "| solve | median instructions (M) | median ratio to 1 start | ratio quartiles | "
+             "target |", "|:---|---:|---:|---:|---:|",
+             f"| 1 start | {statistics.median(v[1] for v in by.values()) / 1e6:.0f} | 1.00 | "
+             f"1.00 - 1.00 |  |",
+             f"| starts=8 | {statistics.median(v[8] for v in by.values()) / 1e6:.0f} | "
+             f"{statistics.median(ratios):.2f} | {percentile(ratios, 0.25):.2f} - "
+             f"{percentile(ratios, 0.75):.2f} | 2.5 |", "",
+             "| problem | 1 start (M) | starts=8 (M) | ratio |", "|:---|---:|---:|---:|"]
+    lines += [f"| {name} | {v[1] / 1e6:.0f} | {v[8] / 1e6:.0f} | {v[8] / v[1]:.2f} |"
+              for name, v in by.items()]
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--before", type=Path,
@@ -339,7 +420,12 @@ def main() -> None:
                         help="only the multistart rows (part 4), printed, over ROUNDS rounds")
     parser.add_argument("--record", action="store_true",
                         help="with --multistart: also write its section of RESULTS.md")
+    parser.add_argument("--instructions", action="store_true",
+                        help="only the multistart in instructions (part 5, callgrind)")
     args = parser.parse_args()
+    if args.instructions:
+        print(instruction_rows())
+        return
     if args.multistart:
         warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
         bench_backends.warm_up(["casadi"])
@@ -399,5 +485,7 @@ def main() -> None:
     print(md)
 
 
-if __name__ == "__main__" and not _common.answer_as_child(dynamic_times):
+if __name__ == "__main__" and sys.argv[1:] == [INSTRUCTIONS_CHILD]:
+    instruction_child()
+elif __name__ == "__main__" and not _common.answer_as_child(dynamic_times):
     main()
