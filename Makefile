@@ -44,6 +44,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_pipeline.py
 	$(BIN)/python benchmarks/bench_feedback.py
 	@echo "bench_bilevel compares with an earlier tree: python benchmarks/bench_bilevel.py --before DIR"
+	@echo "bench_blvpy times one start against BLVPY in a Python >= 3.12 venv it makes: python benchmarks/bench_blvpy.py"
 
 clean:
 	rm -rf $(VENV) results .pytest_cache .mypy_cache .ruff_cache docs/_build docs/generated \
