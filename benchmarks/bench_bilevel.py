@@ -25,9 +25,16 @@
    problem, alternating, the cold solve with 1 start, with ``starts=8`` and
    with ``starts=8, workers=2`` (the starts on two spawned processes, the
    same result: checked here too); the median over the problems of the
-   ratio starts=8 / 1 start (target 2.5) and the medians; then the LQ games
-   of part 3 (T = 5, 10, 20) with 1 start and starts=8.  Printed, and with
-   ``--record`` written to RESULTS.md's ``multistart`` section.
+   ratio starts=8 / 1 start (target 2.5) and the medians, in CPU time (the
+   solve on workers in wall time); then the LQ games of part 3 (T = 5, 10,
+   20) with 1 start and starts=8.  Printed, and with ``--record`` written to
+   RESULTS.md's ``multistart`` section.
+
+5. The multistart in instructions (``--instructions``): part 4's serial
+   solves (1 start, starts=8) of every published problem, one each, in one
+   process under callgrind, which counts each solve's instructions apart
+   (:func:`instruction_rows`); the median over the problems of the ratio.
+   Deterministic, so one round and no load in the numbers (about 10 min).
 
 Every timed call is a whole ``stackopt.solve``.  BLAS threads pinned to 1.
 Run: ``python benchmarks/bench_bilevel.py --before /tmp/stackopt-a698957``
@@ -247,10 +254,17 @@ def dynamic_rows(before: Path) -> list[dict[str, Any]]:
 
 
 def multistart_rows(rounds: int) -> str:
-    """Part 4: 1 start, starts=8 and starts=8 on 2 workers, per problem, as a markdown table."""
+    """Part 4: 1 start, starts=8 and starts=8 on 2 workers, per problem, as a markdown table.
+
+    The serial solves are timed in CPU time (``time.process_time``: what other
+    processes take of the shared cores is left out), the solve on workers in
+    wall time (its planning runs in other processes).
+    """
     backend = so.backends.get_backend("casadi")
     modes = {"1 start": {}, "starts=8": {"starts": 8}, "starts=8, workers=2": {"starts": 8,
                                                                              "workers": 2}}
+    clocks = {mode: time.perf_counter if "workers" in options else time.process_time
+              for mode, options in modes.items()}
     times: dict[str, dict[str, list[float]]] = {m: {p.name: [] for p in PROBLEMS} for m in modes}
     same = True
     for _ in range(rounds):
@@ -259,28 +273,37 @@ def multistart_rows(rounds: int) -> str:
             for mode, options in modes.items():
                 backend.clear_cache()  # type: ignore[attr-defined]
                 problem = p.build()
-                start = time.perf_counter()
+                clock = clocks[mode]
+                start = clock()
                 got[mode] = so.solve(problem, **options)
-                times[mode][p.name].append(time.perf_counter() - start)
+                times[mode][p.name].append(clock() - start)
             a, b = got["starts=8"], got["starts=8, workers=2"]
             same &= bool(a.leader_cost == b.leader_cost and (a.x == b.x).all()
                          and a.stats.extra["starts"] == b.stats.extra["starts"])
     med = {m: {name: statistics.median(v) for name, v in t.items()} for m, t in times.items()}
-    ratio = {m: statistics.median(med[m][p.name] / med["1 start"][p.name] for p in PROBLEMS)
-             for m in modes}
+    ratios = {m: sorted(med[m][p.name] / med["1 start"][p.name] for p in PROBLEMS)
+              for m in modes}
     lines = [f"Multistart, {len(PROBLEMS)} published problems, cold solves (cache cleared), "
-             f"median of {rounds} alternating rounds per problem; machine: {_common.machine()}; "
-             f"load average {os.getloadavg()[0]:.1f}", "",
-             "| solve | median time (ms) | p90 (ms) | median ratio to 1 start | target |",
-             "|:---|---:|---:|---:|---:|"]
+             f"median of {rounds} alternating rounds per problem; CPU time (wall time for "
+             f"workers=2); machine: {_common.machine()}; load average "
+             f"{os.getloadavg()[0]:.1f}", "",
+             "| solve | median time (ms) | p90 (ms) | median ratio to 1 start | "
+             "ratio quartiles | target |", "|:---|---:|---:|---:|---:|---:|"]
     for mode in modes:
         values = sorted(med[mode].values())
-        p90 = values[min(len(values) - 1, round(0.9 * (len(values) - 1)))]
-        lines.append(f"| {mode} | {statistics.median(values) * 1e3:.1f} | {p90 * 1e3:.1f} | "
-                     f"{ratio[mode]:.2f} | {'2.5' if mode == 'starts=8' else ''} |")
+        r = ratios[mode]
+        lines.append(f"| {mode} | {statistics.median(values) * 1e3:.1f} | "
+                     f"{percentile(values, 0.9) * 1e3:.1f} | {statistics.median(r):.2f} | "
+                     f"{percentile(r, 0.25):.2f} - {percentile(r, 0.75):.2f} | "
+                     f"{'2.5' if mode == 'starts=8' else ''} |")
     lines += ["", f"workers=2 gives the serial result on every problem: {same}", "",
               dynamic_multistart_rows(rounds)]
     return "\n".join(lines)
+
+
+def percentile(values: list[float], q: float) -> float:
+    """The ``q`` quantile of sorted ``values`` (the nearest rank)."""
+    return values[min(len(values) - 1, round(q * (len(values) - 1)))]
 
 
 #: The horizons of the dynamic games of the multistart rows (``bounded_game``).
@@ -290,8 +313,8 @@ MULTISTART_HORIZONS = (5, 10, 20)
 def dynamic_multistart_rows(rounds: int) -> str:
     """Part 4 on the open-loop LQ games of part 3: 1 start and starts=8, cold, alternating."""
     backend = so.backends.get_backend("casadi")
-    lines = [f"Open-loop LQ games of part 3 (n = 2, |u_follower| <= 0.3), cold solves, median "
-             f"of {rounds} alternating rounds:", "",
+    lines = [f"Open-loop LQ games of part 3 (n = 2, |u_follower| <= 0.3), cold solves, CPU "
+             f"time, median of {rounds} alternating rounds:", "",
              "| T | 1 start (ms) | starts=8 (ms) | ratio | starts pruned | starts same plan |",
              "|---:|---:|---:|---:|---:|---:|"]
     for T in MULTISTART_HORIZONS:
@@ -301,14 +324,89 @@ def dynamic_multistart_rows(rounds: int) -> str:
         for _ in range(rounds):
             for starts in (1, 8):
                 backend.clear_cache()  # type: ignore[attr-defined]
-                start = time.perf_counter()
+                start = time.process_time()
                 res = so.solve(game, x0, backend="casadi", starts=starts)
-                times[starts].append(time.perf_counter() - start)
+                times[starts].append(time.process_time() - start)
                 if starts == 8:
                     report = res.stats.extra["starts"]
         one, eight = (statistics.median(times[s]) for s in (1, 8))
         lines.append(f"| {T} | {one * 1e3:.1f} | {eight * 1e3:.1f} | {eight / one:.2f} | "
                      f"{len(report.get('pruned', []))} | {len(report.get('same_plan', {}))} |")
+    return "\n".join(lines)
+
+
+#: The flag of the process that callgrind runs (:func:`instruction_rows`).
+INSTRUCTIONS_CHILD = "--instructions-child"
+
+
+def mark() -> None:
+    """A dump point of the callgrind run: it dumps its counts before each ``nanosleep``."""
+    time.sleep(1e-4)
+
+
+def instruction_child() -> None:
+    """Under callgrind: each problem's 1-start and 8-start cold solves between two marks.
+
+    Prints the solves' labels, in order, as the last line (JSON).
+    """
+    import json
+
+    warnings.simplefilter("ignore")
+    backend = so.backends.get_backend("casadi")
+    for starts in (1, 8):  # imports and first-call costs before the first mark
+        so.solve(PROBLEMS[0].build(), starts=starts)
+    labels = []
+    for p in PROBLEMS:
+        for starts in (1, 8):
+            backend.clear_cache()  # type: ignore[attr-defined]
+            problem = p.build()
+            mark()
+            so.solve(problem, starts=starts)
+            mark()
+            labels.append([p.name, starts])
+    print(json.dumps(labels))
+
+
+def instruction_rows() -> str:
+    """Part 5: the instructions of each solve (callgrind), and the median ratio.
+
+    Callgrind dumps its counters before every ``nanosleep`` (:func:`mark`):
+    dump ``k`` holds what ran since dump ``k - 1``, so the solve between the
+    marks ``2i + 1`` and ``2i + 2`` is dump ``2i + 2`` (dump 1: the imports
+    and the warm-up).
+    """
+    import json
+    import re
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run(
+            ["valgrind", "--tool=callgrind", "--dump-before=*nanosleep*",
+             f"--callgrind-out-file={tmp}/cg.out", sys.executable, __file__,
+             INSTRUCTIONS_CHILD], check=True, capture_output=True, text=True).stdout
+        labels = json.loads(out.strip().splitlines()[-1])
+        counts = {}
+        for f in Path(tmp).glob("cg.out.*"):
+            found = re.search(r"^summary: (\d+)", f.read_text(errors="replace"), re.M)
+            counts[int(f.suffix[1:])] = int(found.group(1)) if found else 0
+    assert len(counts) == 2 * len(labels), (len(counts), len(labels))  # one dump a mark
+    by: dict[str, dict[int, int]] = {}
+    for i, (name, starts) in enumerate(labels):
+        by.setdefault(name, {})[starts] = counts[2 * i + 2]
+    ratios = sorted(v[8] / v[1] for v in by.values())
+    lines = [f"Multistart in instructions (callgrind), {len(by)} published problems, one "
+             f"cold solve each (cache cleared); Python {sys.version.split()[0]}", "",
+             "| solve | median instructions (M) | median ratio to 1 start | ratio quartiles | "
+             "target |", "|:---|---:|---:|---:|---:|",
+             f"| 1 start | {statistics.median(v[1] for v in by.values()) / 1e6:.0f} | 1.00 | "
+             f"1.00 - 1.00 |  |",
+             f"| starts=8 | {statistics.median(v[8] for v in by.values()) / 1e6:.0f} | "
+             f"{statistics.median(ratios):.2f} | {percentile(ratios, 0.25):.2f} - "
+             f"{percentile(ratios, 0.75):.2f} | 2.5 |", "",
+             "| problem | 1 start (M) | starts=8 (M) | ratio |", "|:---|---:|---:|---:|"]
+    lines += [f"| {name} | {v[1] / 1e6:.0f} | {v[8] / 1e6:.0f} | {v[8] / v[1]:.2f} |"
+              for name, v in by.items()]
     return "\n".join(lines)
 
 
@@ -322,7 +420,12 @@ def main() -> None:
                         help="only the multistart rows (part 4), printed, over ROUNDS rounds")
     parser.add_argument("--record", action="store_true",
                         help="with --multistart: also write its section of RESULTS.md")
+    parser.add_argument("--instructions", action="store_true",
+                        help="only the multistart in instructions (part 5, callgrind)")
     args = parser.parse_args()
+    if args.instructions:
+        print(instruction_rows())
+        return
     if args.multistart:
         warnings.simplefilter("ignore", so.InaccurateSolutionWarning)
         bench_backends.warm_up(["casadi"])
@@ -382,5 +485,7 @@ def main() -> None:
     print(md)
 
 
-if __name__ == "__main__" and not _common.answer_as_child(dynamic_times):
+if __name__ == "__main__" and sys.argv[1:] == [INSTRUCTIONS_CHILD]:
+    instruction_child()
+elif __name__ == "__main__" and not _common.answer_as_child(dynamic_times):
     main()
