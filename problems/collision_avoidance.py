@@ -136,8 +136,12 @@ def dynamics(sigma: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         If ``sigma`` is not a finite number in (0, 1].
     """
     s = check_sigma(sigma)
-    A = _blocks([[_D, _Z, _Z, _Z], [_Z, _D, _Z, _Z], [_Z, _Z, s * _I2, _Z],
-                 [_Z, _Z, _Z, s * _I2]])
+    # blkdiag(D, D, s I, s I) filled in place: the study calls this once a run, and
+    # np.block's generality costs ten times the fill.
+    A = np.zeros((8, 8))
+    A[0:2, 0:2] = _D
+    A[2:4, 2:4] = _D
+    A[[4, 5, 6, 7], [4, 5, 6, 7]] = s
     BL = np.array([[0.5], [1.0], [0], [0], [0], [0], [0], [0]])
     BF = np.array([[0], [0], [0.5], [1.0], [0], [0], [0], [0]])
     return A, BL, BF
