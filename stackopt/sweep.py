@@ -40,6 +40,7 @@ One sweep writes to a folder at a time.
 from __future__ import annotations
 
 import json
+import operator
 import os
 import sys
 import time
@@ -534,14 +535,16 @@ def runs_csv(config: StudyConfig, res: ChunkResult, infos: Sequence[str] = INFOS
     header = ",".join([*head, "info", "tau", "truth", "policy", "leader_cost"])
     labels = [f"{info},{tau},{truth},{policy}," for info in infos for tau in config.taus
               for truth in TRUTHS for policy in POLICIES]
-    lines = [header]
+    parts = [header]
     sigma, x0 = res.sigma.tolist(), res.x0.tolist()
     costs = res.leader_cost.reshape(len(res.run), -1).tolist()
     for r, run in enumerate(res.run.tolist()):
         first = [str(run), *([repr(sigma[r])] if parameter else [])]
         prefix = ",".join([*first, *map(repr, x0[r])]) + ","
-        lines.extend(prefix + lab + repr(c) for lab, c in zip(labels, costs[r]))
-    return "\n".join(lines) + "\n"
+        # a run's rows in one join (map, no per-row Python frame: 120,000 rows a study)
+        parts.append("\n".join(map(operator.add, [prefix + lab for lab in labels],
+                                    map(repr, costs[r]))))
+    return "\n".join(parts) + "\n"
 
 
 def __getattr__(name: str) -> object:

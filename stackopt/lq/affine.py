@@ -94,17 +94,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import lapack
 
-from .algebra import NASH_RCOND, LUFactor, factor_with_rcond
+from .algebra import NASH_RCOND, LUFactor, factor_with_rcond, lapack
 
 FloatArray = NDArray[np.float64]
-
-
-_POSV = lapack.dposv
-_POTRS = lapack.dpotrs
-_POCON = lapack.dpocon
-_POTRF = lapack.dpotrf
 
 
 class NotConvexError(ValueError):
@@ -257,7 +250,7 @@ def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int
     """
     if not math.isfinite(float(M.sum())):  # inf - inf is nan: one reduction catches both
         raise NotConvexError(who, t)
-    factor, sol, info = _POSV(M, rhs, lower=False, overwrite_a=False, overwrite_b=False)
+    factor, sol, info = lapack("posv")(M, rhs, lower=False, overwrite_a=False, overwrite_b=False)
     if info != 0:
         raise NotConvexError(who, t)
     return factor, np.asarray(sol, dtype=float)
@@ -265,7 +258,7 @@ def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int
 
 def _cholesky_solve(factor: FloatArray, rhs: FloatArray) -> FloatArray:
     """``M^{-1} rhs`` from the upper Cholesky factor of :func:`_solve_pd`."""
-    sol, _ = _POTRS(factor, rhs, lower=False)
+    sol, _ = lapack("potrs")(factor, rhs, lower=False)
     return np.asarray(sol, dtype=float)
 
 
@@ -543,7 +536,7 @@ def fse_affine(approx: LQApproximation, *, K_leader: FloatArray | None = None,
 
 def _cholesky_rcond(factor: FloatArray, M: FloatArray) -> float:
     """The reciprocal condition (1-norm) of ``M`` from its Cholesky factor."""
-    rc, _ = _POCON(factor, float(np.abs(M).sum(axis=0).max()), uplo="U")
+    rc, _ = lapack("pocon")(factor, float(np.abs(M).sum(axis=0).max()), uplo="U")
     return float(rc)
 
 
@@ -581,7 +574,7 @@ def _nash_stage(M: FloatArray, rhs: FloatArray, rows: list[slice], t: int
         # follower j's own stage problem must be strictly convex (its block PD)
         block = M[own, own]
         block = 0.5 * (block + block.T)
-        if not math.isfinite(float(block.sum())) or _POTRF(block, lower=False)[1] != 0:
+        if not math.isfinite(float(block.sum())) or lapack("potrf")(block, lower=False)[1] != 0:
             raise NotConvexError(f"follower[{j}]", t)
     lu = factor_with_rcond(M, equilibrate=True)
     if not lu.rcond >= NASH_RCOND:
@@ -689,7 +682,7 @@ def one_follower_fse(approx: LQApproximation, K_leader: FloatArray | None,
     stages = list(zip(Fh, FhTF, FhTLF, Hh[:, 0], Hh[:, 1], H0LF, H1F, Ms, GLLs, KL, kL,
                       Vflat[1:], V[1:], V[:-1]))
     HC0, HC1, VP0, VP1 = BX[0, :Np], BX[1, :Np], BX[0, Np:], BX[1, Np:]
-    posv, dot = lapack.dposv, np.dot
+    posv, dot = lapack("posv"), np.dot
     for t in range(T - 1, -1, -1):
         (Ft, FTFt, FTLFt, H0t, H1t, H0LFt, H1Ft, Mt, GLt, KLt, kLt, Vn, Vn3,
          Vt) = stages[t]

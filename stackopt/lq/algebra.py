@@ -9,10 +9,10 @@ one LU each, and refused as singular (their Nash response not unique) below
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from functools import cache
+from typing import Any, NamedTuple
 
 import numpy as np
-import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -23,8 +23,26 @@ FloatArray = NDArray[np.float64]
 #: response is then not unique (or does not exist), and a solve refuses it.
 NASH_RCOND = 1e-11
 
-_getrf, _getrs, _gecon = scipy.linalg.lapack.get_lapack_funcs(
-    ("getrf", "getrs", "gecon"), dtype=np.float64)
+
+@cache
+def lapack(name: str) -> Any:
+    """The float64 LAPACK routine ``name`` of scipy (e.g. ``"gesv"``), imported at first use.
+
+    Importing scipy.linalg costs about a fifth of a second, and the batched
+    recursions (the Monte Carlo study's kernel) call no LAPACK routine: the LQ
+    modules ask for the routines where they solve single systems.
+    """
+    import scipy.linalg.lapack
+
+    return scipy.linalg.lapack.get_lapack_funcs(name, dtype=np.float64)
+
+
+@cache
+def blas(name: str) -> Any:
+    """The float64 BLAS routine ``name`` of scipy (e.g. ``"gemm"``), imported as :func:`lapack`."""
+    import scipy.linalg.blas
+
+    return scipy.linalg.blas.get_blas_funcs(name, dtype=np.float64)
 
 
 class LUFactor(NamedTuple):
@@ -38,7 +56,7 @@ class LUFactor(NamedTuple):
     def solve(self, Y: FloatArray) -> FloatArray:
         """The solution of ``M X = Y``."""
         rhs = Y if self.scale is None else self.scale[:, None] * Y
-        x, _ = _getrs(self.lu, self.piv, rhs)
+        x, _ = lapack("getrs")(self.lu, self.piv, rhs)
         return np.asarray(x)
 
 
@@ -55,11 +73,11 @@ def factor_with_rcond(M: FloatArray, *, equilibrate: bool = False) -> LUFactor:
         rows = np.abs(M).max(axis=1)
         scale = 1.0 / np.where(rows > 0, rows, 1.0)
         M = scale[:, None] * M
-    lu, piv, info = _getrf(M)
+    lu, piv, info = lapack("getrf")(M)
     if info != 0:
         return LUFactor(lu, piv, scale, 0.0)
-    rcond, _ = _gecon(lu, float(np.abs(M).sum(axis=0).max()), norm="1")
+    rcond, _ = lapack("gecon")(lu, float(np.abs(M).sum(axis=0).max()), norm="1")
     return LUFactor(lu, piv, scale, float(rcond) if np.isfinite(rcond) else 0.0)
 
 
-__all__ = ["NASH_RCOND", "LUFactor", "factor_with_rcond"]
+__all__ = ["NASH_RCOND", "LUFactor", "blas", "factor_with_rcond", "lapack"]

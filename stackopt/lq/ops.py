@@ -43,20 +43,18 @@ from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
-import scipy.linalg
-import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 from ..cache import LRUCache
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
+from .algebra import lapack
 
 FloatArray = NDArray[np.float64]
 
 #: Products with a constant input matrix of at most this many nonzeros are
 #: taken as sums over its nonzero entries when the other factor is a stack.
 _SPARSE_TERMS = 16
-_gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
 
 
 OPEN_LOOP = "open_loop"
@@ -323,7 +321,7 @@ def solve_stack(M: FloatArray, Y: FloatArray, *, adjugate: bool = False) -> Floa
                + M[..., 0, 2] * adj[..., 2, 0])
         return np.asarray(np.matmul(adj, Y) / det[..., None, None])
     if M.ndim == 2 and Y.ndim == 2:
-        _, _, x, info = _gesv(M, Y)
+        _, _, x, info = lapack("gesv")(M, Y)
         if info > 0:
             raise np.linalg.LinAlgError("Singular matrix")
         return np.asarray(x)
@@ -436,6 +434,8 @@ def block_diagonal(blocks: Sequence[FloatArray]) -> FloatArray:
 
 def stacked_weights(cost: QuadraticCost, T: int) -> tuple[FloatArray, FloatArray]:
     r""":math:`\bar Q = \mathrm{blkdiag}(Q, ..., Q, Q_T)` and :math:`\bar R`."""
+    import scipy.linalg
+
     Qbar = scipy.linalg.block_diag(*([cost.Q] * T + [cost.Q_terminal]))
     Rbar = scipy.linalg.block_diag(*([cost.R] * T))
     return Qbar, Rbar

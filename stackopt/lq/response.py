@@ -53,16 +53,13 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-import scipy.linalg
-import scipy.linalg.blas
-import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 from ..cache import LRUCache
 from ..exceptions import NashNotUnique
 from ..games.lqgame import LQGame
 from ..games.quadratic import QuadraticCost
-from .algebra import NASH_RCOND
+from .algebra import NASH_RCOND, blas, lapack
 from .ops import (
     Cost,
     Steps,
@@ -85,8 +82,6 @@ from .rollout import prediction_matrices
 
 FloatArray = NDArray[np.float64]
 
-_gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
-_gemm = scipy.linalg.blas.get_blas_funcs("gemm", dtype=np.float64)
 _MAX = np.maximum.reduce
 
 
@@ -483,7 +478,7 @@ def nash_riccati(A: FloatArray, Bs: tuple[FloatArray, ...], costs: tuple[NashCos
     Pis: list[FloatArray] = [nb.Q_terminal] * (T + 1)
     Ms, Cs, sols = list(rhss), list(rhss), list(rhss)
     singular = []
-    eye, gemm, gesv = np.asfortranarray(np.eye(n)), _gemm, _gesv
+    eye, gemm, gesv = np.asfortranarray(np.eye(n)), blas("gemm"), lapack("gesv")
     with np.errstate(all="ignore"):
         for t in range(T - 1, -1, -1):
             P_next = Pis[t + 1]
@@ -659,7 +654,7 @@ def _swept_play(ric: NashRiccati, B_leader: FloatArray, u_leader: FloatArray,
     X0 = x0 if columns else x0[:, None]
     c = U.shape[-1]
     nb = ric.blocks
-    matmul, gemm, sols = np.matmul, _gemm, ric.solutions
+    matmul, gemm, sols = np.matmul, blas("gemm"), ric.solutions
     with np.errstate(all="ignore"):
         # Plans as rows, (T, c, .), so that every stage's operand is a Fortran-ordered
         # view for BLAS gemm (one call a stage): w_t, g_t, s_t, x_t stored transposed.

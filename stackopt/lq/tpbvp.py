@@ -25,11 +25,9 @@ from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
-import scipy.linalg.lapack
-import scipy.sparse
-import scipy.sparse.linalg
 from numpy.typing import NDArray
 
+from .algebra import lapack
 from .ops import (
     ConditioningWarning,
     Cost,
@@ -47,7 +45,6 @@ from .ops import (
 
 FloatArray = NDArray[np.float64]
 
-_gesv = scipy.linalg.lapack.get_lapack_funcs("gesv", dtype=np.float64)
 _maximum = np.maximum.reduce
 
 
@@ -279,7 +276,7 @@ def _low_rank_step(Ac: FloatArray, G: FloatArray, Hinv: FloatArray) -> _Step:
     system gives NaN, which the TPBVP residual check catches.
     """
     GT = np.ascontiguousarray(G.T)
-    dot, gesv = np.dot, _gesv
+    dot, gesv = np.dot, lapack("gesv")
 
     def solve(P_next: FloatArray, t: int, out: FloatArray) -> None:
         GtP = dot(GT, P_next)
@@ -314,12 +311,13 @@ def _sweep(step: _Step, Ac: FloatArray, Qc: FloatArray, PT: FloatArray, T: int,
         raw[...] = np.ascontiguousarray(mT(Ac))
         F = np.swapaxes(raw, -1, -2)
         eye, MT = np.eye(shape[-1]), np.empty(shape)
+        gesv = lapack("gesv")
     else:
         F = np.empty((T,) + shape)
     buf = np.empty(shape)
     # np.dot: the same BLAS gemm as np.matmul on single matrices, at half the call overhead.
     matmul = np.dot if Sc is not None or len(shape) == 2 else np.matmul
-    add, gesv = np.add, _gesv
+    add = np.add
     n = shape[-1] // 2
     ell = Steps(T) if lam_gain is not None else None
     # Views made once: at n = 8 the per-step indexing is a visible share of the work.
@@ -379,6 +377,9 @@ def tpbvp_sparse(blocks: tuple[FloatArray, ...], T: int,
     z, q : ndarray, shape (T+1, 2n, k)
         Augmented states and costates (``q[0]`` zero, unused).
     """
+    import scipy.sparse
+    import scipy.sparse.linalg
+
     Ac, Sc, Qc, PT = blocks
     d = Ac.shape[0]
     eye = scipy.sparse.identity(d, format="csr")
