@@ -72,9 +72,10 @@ _FORMAT = 1
 
 
 #: SHA-256 of each fingerprinted module's source file, taken once per process: for the
-#: library modules when this module is imported (they are loaded by then), for a problem's
-#: module at its first sweep. So the fingerprint describes the code this process RUNS,
-#: even if a file is edited afterwards (an interactive session that has not reloaded it).
+#: library modules loaded when this module is imported, then; for the others (the general
+#: study's, which the LQ study never loads) and a problem's module at their first sweep,
+#: which imports them. So the fingerprint describes the code this process RUNS, even if a
+#: file is edited afterwards (an interactive session that has not reloaded it).
 _DIGESTS: dict[str, str] = {}
 
 
@@ -92,7 +93,8 @@ def _source_digest(name: str) -> str:
 
 
 for _name in (*CODE_MODULES, *GENERAL_CODE_MODULES):
-    _source_digest(_name)
+    if _name in sys.modules:
+        _source_digest(_name)
 
 
 def code_version(problem: AnyProblem) -> dict[str, Any]:
