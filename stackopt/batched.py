@@ -278,8 +278,11 @@ def _resets(masks: NDArray[np.bool_], k_col: NDArray[np.int_]) -> list[NDArray[n
 
 def _choose(stack: FloatArray, belief: NDArray[np.int64]) -> FloatArray:
     """``stack[r, belief[r, j], ..., j]``: each column's item of its own belief, (R, ..., k)."""
-    sel = belief.reshape(belief.shape[:1] + (1,) * (stack.ndim - 2) + belief.shape[1:])
-    return np.take_along_axis(stack, sel, axis=1)[:, 0]
+    sel = belief.reshape(belief.shape[:1] + (1,) * (stack.ndim - 3) + belief.shape[1:])
+    out = stack[:, -1]
+    for b in range(stack.shape[1] - 2, -1, -1):
+        out = np.where(sel == b, stack[:, b], out)
+    return out
 
 
 def ol_fixed(maps: Maps, x0: FloatArray, BL: FloatArray, BF: FloatArray, leader: Any,

@@ -427,22 +427,36 @@ _MAX_BARS_WIDTH = 16.0
 
 def _bars(ax: Axes, update: dict[str, Any], truth: str, policies: list[str],
           taus: list[str], bar: float) -> None:
-    """One panel of grouped bars; ``bar`` is the inches a bar has, for its label."""
+    """One panel of grouped bars; ``bar`` is the inches a bar has, for its label.
+
+    Each policy's bars are one polygon collection (one artist, not a patch a bar:
+    the figures are drawn in a fraction of the time), labelled as ``bar_label`` does.
+    """
+    from matplotlib.collections import PolyCollection
+
     width = 0.8 / len(policies)
     x = np.arange(len(taus))
     texts = [_pct_label(update[k][truth][p]) for k in taus for p in policies]
     level, every = _fits(texts, _BAR_SIZE, bar)
+    cycled = 0  # a policy without a colour of its own takes the next of the cycle
     for j, p in enumerate(policies):
         heights = [update[k][truth][p] for k in taus]
-        bars = ax.bar(x + (j - (len(policies) - 1) / 2) * width, heights, width,
-                      label=_NAMES.get(p, p), color=_COLORS.get(p))
-        for patch in bars:  # clipped to the axes: nothing for the layout to measure
-            patch.set_in_layout(False)
+        centers = x + (j - (len(policies) - 1) / 2) * width
+        color = _COLORS.get(p)
+        if color is None:
+            color, cycled = f"C{cycled % 10}", cycled + 1
+        bars = PolyCollection([[(c - width / 2, 0.0), (c - width / 2, h), (c + width / 2, h),
+                                (c + width / 2, 0.0)] for c, h in zip(centers, heights)],
+                              facecolors=color, edgecolors="none", linewidths=0.0,
+                              label=_NAMES.get(p, p))
+        bars.set_in_layout(False)  # clipped to the axes: nothing for the layout to measure
+        ax.add_collection(bars)
         if every == 1:  # labels that would overlap are left out: the y axis reads them
-            labels = ax.bar_label(bars, fmt=_pct_label, fontsize=_BAR_SIZE, padding=1,
-                                  rotation=0 if level else 90)
-            for label in labels:  # below the top of the axes (the y limits leave room):
-                label.set_in_layout(False)  # the layout need not measure them
+            for c, h in zip(centers, heights):
+                # below the top of the axes (the y limits leave room): out of the layout
+                ax.annotate(_pct_label(h), (c, h), xytext=(0.0, 1.0), textcoords="offset points",
+                            ha="center", va="bottom", fontsize=_BAR_SIZE,
+                            rotation=0 if level else 90, in_layout=False)
     ax.set_xticks(x, [f"τ = {k}" for k in taus])
     ax.set_ylim(0, 112 if level or every > 1 else 125)
     ax.set_ylabel("% of runs with the lowest cost")

@@ -81,13 +81,13 @@ from .ops import (
     Steps,
     Xb,
     at,
+    control_input,
     is_affine,
     mm,
     mm_fold,
     mT,
     mul,
     solve_stack,
-    subtract_input,
     tB,
 )
 from .response import not_unique, split_columns
@@ -157,7 +157,7 @@ def follower_feedback_sweep(A: FloatArray, B_leader: FloatArray, B_follower: Flo
     for t in range(T - 1, -1, -1):
         BF = at(B_follower, t, time_varying)
         KF_t, BtV = follower_gain(BF, cost.R, VF_next)
-        Acl = subtract_input(at(A, t, time_varying), at(B_leader, t, time_varying), K_leader[t])
+        Acl = at(A, t, time_varying) - control_input(at(B_leader, t, time_varying), K_leader[t])
         VF_next = VF.put_sym(t, follower_value(cost.Q, VF_next, BtV, KF_t, Acl))
         KF[t] = KF_t
     return (KF.array(empty=(0,) + K_leader.shape[1:-2] + (B_follower.shape[-1],
@@ -273,12 +273,12 @@ def fse_sweep(A: FloatArray, B_leader: FloatArray, B_follower: FloatArray, leade
         A_t = at(A, t, time_varying)
         BL, BF = at(B_leader, t, time_varying), at(B_follower, t, time_varying)
         KF_t, BtV = follower_gain(BF, belief.R, VF_next)
-        EB = subtract_input(BL, BF, Xb(KF_t, BL))                        # E_t B^L
+        EB = BL - control_input(BF, Xb(KF_t, BL))                        # E_t B^L
         VE = VL_next - mm(Xb(VL_next, BF), KF_t)              # V^L_{t+1} E_t
         W = mul(mT(EB), VE)
         KL_t = solve_stack(Xb(W, BL) + leader.R, mul(W, A_t))
-        Acl = subtract_input(A_t, BL, KL_t)
-        P = subtract_input(Acl, BF, mul(KF_t, Acl))                 # (I - B^F K^F_t) Acl
+        Acl = A_t - control_input(BL, KL_t)
+        P = Acl - control_input(BF, mul(KF_t, Acl))                 # (I - B^F K^F_t) Acl
         PVP = mul(mT(P), mul(VL_next, P))
         VL_next = VL.put_sym(t, leader.Q + PVP + mm(mT(KL_t), mm(leader.R, KL_t)))
         VF_next = VF.put_sym(t, follower_value(belief.Q, VF_next, BtV, KF_t, Acl))

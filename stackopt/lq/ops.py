@@ -117,141 +117,42 @@ def at(M: FloatArray, t: int, time_varying: bool) -> FloatArray:
     return M[t] if time_varying else M
 
 
-class _Terms(NamedTuple):
-    r"""Sums :math:`y_a = \sum_j b_{a j} x_{i_{a j}}` with the same number of terms for each a.
-
-    ``picks[j]`` holds the :math:`i_{a j}` and ``coefs[j]`` the :math:`b_{a j}` (a column,
-    to broadcast over the rows of a stack), for every a at once: term j of all the sums
-    is one gather and one product, and the terms are added in order, as one sum at a
-    time would add them.
-    """
-
-    picks: tuple[NDArray[np.intp], ...]
-    coefs: tuple[FloatArray, ...]
-
-
-class _Nonzeros(NamedTuple):
-    r"""The nonzero entries of a constant input matrix B, for the sums over them.
-
-    ``columns`` gives :math:`B^\top X` (for each column of B, its nonzero rows in
-    order), ``rows`` and ``targets`` give :math:`B U` (the nonzero rows of B, each
-    with its nonzero columns in order); a sum layout is None when the counts of
-    terms differ between its sums (then one sum at a time).
-    """
-
-    by_column: tuple[tuple[tuple[int, float], ...], ...]
-    by_row: tuple[tuple[int, tuple[tuple[int, float], ...]], ...]
-    columns: _Terms | None
-    targets: NDArray[np.intp]
-    rows: _Terms | None
-
-
-#: The structures found by ``_nonzeros``, by input matrix (its dtype, shape and bytes).
-_NONZEROS: dict[tuple[str, tuple[int, ...], bytes], _Nonzeros | None] = {}
-
-
-def _gathered(sums: Sequence[tuple[tuple[int, float], ...]]) -> _Terms | None:
-    """The :class:`_Terms` of sums with equally many terms (at least one), else None."""
-    counts = {len(terms) for terms in sums}
-    if len(counts) != 1 or 0 in counts:
-        return None
-    k = counts.pop()
-    return _Terms(tuple(np.array([terms[j][0] for terms in sums], dtype=np.intp)
-                        for j in range(k)),
-                  tuple(np.array([[terms[j][1]] for terms in sums]) for j in range(k)))
-
-
-def _nonzeros(B: FloatArray, X: FloatArray) -> _Nonzeros | None:
-    """B's nonzero structure when its products with the stack X go as sums over it, else None.
-
-    Kept by B's shape and bytes: the recursions pass the same few input matrices at
-    every step, and finding their nonzeros anew costs more than the sums at these sizes.
-    """
-    if B.ndim != 2 or X.ndim <= 2:
-        return None
-    key = (B.dtype.str, B.shape, B.tobytes())
-    if key not in _NONZEROS:
-        if len(_NONZEROS) > 256:   # many different matrices: keep the memory bounded
-            _NONZEROS.clear()
-        if np.count_nonzero(B) > _SPARSE_TERMS:
-            _NONZEROS[key] = None
-        else:
-            by_column = tuple(tuple((int(i), float(B[i, c])) for i in np.flatnonzero(B[:, c]))
-                              for c in range(B.shape[1]))
-            by_row = tuple((int(i), tuple((int(c), float(B[i, c]))
-                                          for c in np.flatnonzero(B[i])))
-                           for i in np.flatnonzero(np.any(B != 0, axis=1)))
-            _NONZEROS[key] = _Nonzeros(
-                by_column, by_row, _gathered(by_column),
-                np.array([i for i, _ in by_row], dtype=np.intp),
-                _gathered([terms for _, terms in by_row]) if by_row else None)
-    return _NONZEROS[key]
-
-
-def _terms(terms: tuple[tuple[int, float], ...], X: FloatArray) -> FloatArray | None:
-    r""":math:`\sum_j b_j X_j` over ``terms`` ((j, b_j), ...), rows j of X, added in order."""
-    acc = None
-    for j, coef in terms:
-        term = coef * X[..., j, :]
-        acc = term if acc is None else acc + term
-    return acc
-
-
-def _gather_terms(terms: _Terms, X: FloatArray) -> FloatArray:
-    """Every sum of ``terms`` over the rows of X at once: (..., len(sums), k)."""
-    acc = terms.coefs[0] * X[..., terms.picks[0], :]
-    for picks, coefs in zip(terms.picks[1:], terms.coefs[1:]):
-        acc = acc + coefs * X[..., picks, :]
-    return acc
+def _sparse_terms(B: FloatArray, X: FloatArray) -> bool:
+    return bool(B.ndim == 2 and X.ndim > 2 and np.count_nonzero(B) <= _SPARSE_TERMS)
 
 
 def tB(B: FloatArray, X: FloatArray) -> FloatArray:
     """``B^T X`` for an (n, m) B and X (..., n, k)."""
-    nz = _nonzeros(B, X)
-    if nz is None:
+    if not _sparse_terms(B, X):
         return mul(mT(B), X)
-    if nz.columns is not None:
-        return _gather_terms(nz.columns, X)
-    sums = [_terms(terms, X) for terms in nz.by_column]
-    rows = [np.zeros(X.shape[:-2] + X.shape[-1:]) if r is None else r for r in sums]
+    rows = []
+    for c in range(B.shape[1]):
+        acc = None
+        for i in np.flatnonzero(B[:, c]):
+            term = B[i, c] * X[..., i, :]
+            acc = term if acc is None else acc + term
+        rows.append(np.zeros(X.shape[:-2] + X.shape[-1:]) if acc is None else acc)
     return rows[0][..., None, :] if len(rows) == 1 else np.stack(rows, axis=-2)
 
 
 def Xb(X: FloatArray, B: FloatArray) -> FloatArray:
     """``X B`` for X (..., p, n) and an (n, m) B."""
-    if _nonzeros(B, X) is None:
+    if not _sparse_terms(B, X):
         return mul(X, B)
     return mT(tB(B, mT(X)))
 
 
 def control_input(B: FloatArray, U: FloatArray) -> FloatArray:
     """``B U`` for an (n, m) B and U (..., m, k): only B's nonzero rows."""
-    nz = _nonzeros(B, U)
-    if nz is None:
+    if not _sparse_terms(B, U):
         return mul(B, U)
     out = np.zeros(U.shape[:-2] + (B.shape[0], U.shape[-1]))
-    if nz.rows is not None:
-        out[..., nz.targets, :] = _gather_terms(nz.rows, U)
-        return out
-    for i, terms in nz.by_row:
-        out[..., i, :] = _terms(terms, U)
-    return out
-
-
-def subtract_input(X: FloatArray, B: FloatArray, U: FloatArray,
-                   out: FloatArray | None = None) -> FloatArray:
-    """``X - B U``: the numbers of ``X - control_input(B, U)``, X broadcast against ``B U``.
-
-    Only B's nonzero rows are subtracted (``x - 0.0`` is ``x``, bit for bit), without
-    forming the mostly zero ``B U``; into ``out`` if given (of the broadcast shape).
-    """
-    nz = _nonzeros(B, U)
-    if nz is None or nz.rows is None:
-        return np.subtract(X, control_input(B, U), out=out)
-    if out is None:
-        out = np.empty(np.broadcast_shapes(X.shape, U.shape[:-2] + (B.shape[0], U.shape[-1])))
-    out[...] = X
-    out[..., nz.targets, :] = X[..., nz.targets, :] - _gather_terms(nz.rows, U)
+    for i in np.flatnonzero(np.any(B != 0, axis=1)):
+        acc = None
+        for c in np.flatnonzero(B[i]):
+            term = B[i, c] * U[..., c, :]
+            acc = term if acc is None else acc + term
+        out[..., i, :] = acc
     return out
 
 
@@ -279,23 +180,6 @@ def mm_fold(X: FloatArray, Y: FloatArray) -> FloatArray:
     return out.reshape(lead + (M, p, Y.shape[-1]))
 
 
-def _cofactor_indices() -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp],
-                                 NDArray[np.intp], FloatArray]:
-    """Rows, columns and signs of the 3x3 adjugate: entry (i, j) is cofactor (j, i)."""
-    r0, r1, c0, c1 = (np.empty((3, 3), dtype=np.intp) for _ in range(4))
-    sign = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            r0[i, j], r1[i, j] = [r for r in range(3) if r != j]
-            c0[i, j], c1[i, j] = [c for c in range(3) if c != i]
-            sign[i, j] = 1.0 if (i + j) % 2 == 0 else -1.0
-    return r0, r1, c0, c1, sign
-
-
-#: Index arrays (and signs) that form the adjugate of 3x3 stacks in one pass.
-_COFACTORS = _cofactor_indices()
-
-
 def solve_stack(M: FloatArray, Y: FloatArray, *, adjugate: bool = False) -> FloatArray:
     r"""``M^{-1} Y``: a division (1x1), the 3x3 adjugate (stacks, with ``adjugate``), else LU.
 
@@ -314,11 +198,15 @@ def solve_stack(M: FloatArray, Y: FloatArray, *, adjugate: bool = False) -> Floa
     if k == 1:
         return np.asarray(Y / M)
     if M.ndim > 2 and k == 3 and adjugate:
-        # the nine cofactors at once, each as sign * (M[r0, c0] M[r1, c1] - M[r0, c1] M[r1, c0])
-        r0, r1, c0, c1, sign = _COFACTORS
-        adj = sign * (M[..., r0, c0] * M[..., r1, c1] - M[..., r0, c1] * M[..., r1, c0])
-        det = (M[..., 0, 0] * adj[..., 0, 0] + M[..., 0, 1] * adj[..., 1, 0]
-               + M[..., 0, 2] * adj[..., 2, 0])
+        m = [[M[..., i, j] for j in range(3)] for i in range(3)]
+        adj = np.empty(M.shape)
+        for i in range(3):
+            for j in range(3):
+                r0, r1 = [r for r in range(3) if r != j]
+                c0, c1 = [c for c in range(3) if c != i]
+                sign = 1.0 if (i + j) % 2 == 0 else -1.0
+                adj[..., i, j] = sign * (m[r0][c0] * m[r1][c1] - m[r0][c1] * m[r1][c0])
+        det = m[0][0] * adj[..., 0, 0] + m[0][1] * adj[..., 1, 0] + m[0][2] * adj[..., 2, 0]
         return np.asarray(np.matmul(adj, Y) / det[..., None, None])
     if M.ndim == 2 and Y.ndim == 2:
         _, _, x, info = lapack("gesv")(M, Y)

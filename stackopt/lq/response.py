@@ -66,6 +66,7 @@ from .ops import (
     Xb,
     at,
     block_diagonal,
+    control_input,
     derived,
     lift_cost,
     lift_dynamics,
@@ -75,7 +76,6 @@ from .ops import (
     mul,
     solve_stack,
     stacked_weights,
-    subtract_input,
     tB,
 )
 from .rollout import prediction_matrices
@@ -148,7 +148,7 @@ def follower_riccati(A: FloatArray, B_follower: FloatArray, cost: Cost, T: int, 
         BtP = tB(B_t, P_next)
         M_t = cost.R + Xb(BtP, B_t)
         K_t = solve_stack(M_t, mul(BtP, A_t))
-        Acl_t = subtract_input(A_t, B_t, K_t)
+        Acl_t = A_t - control_input(B_t, K_t)
         P_next = P.put_sym(t, cost.Q + mul(mul(mT(A_t), P_next), Acl_t))
         K[t], M[t], Acl[t] = K_t, M_t, Acl_t
     m, n = B_follower.shape[-1], P_T.shape[-1]

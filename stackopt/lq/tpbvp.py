@@ -36,10 +36,10 @@ from .ops import (
     arrow,
     at,
     block_diagonal,
+    control_input,
     inv_R_Bt,
     mT,
     solve_stack,
-    subtract_input,
     tB,
 )
 
@@ -258,7 +258,7 @@ def _woodbury_step(Ac: FloatArray, B_leader: FloatArray, B_follower: FloatArray,
         GtP = tB(G_t, P_next)
         inner = Hinv + Xb(GtP, G_t)
         correction = solve_stack(inner, np.matmul(GtP, Ac_t), adjugate=True)
-        subtract_input(Ac_t, G_t, correction, out=out)
+        np.subtract(Ac_t, control_input(G_t, correction), out=out)
 
     d = Ac.shape[-1]
     step_lead = Ac.shape[1 if time_varying else 0:-2]
