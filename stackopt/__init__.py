@@ -1,8 +1,9 @@
 """stackopt: dynamic Stackelberg games under follower-intention (belief) updates."""
 
-import sys
-import types
-from typing import TYPE_CHECKING, Any
+import sys as _sys
+import types as _types
+from typing import TYPE_CHECKING
+from typing import Any as _Any
 
 from . import _moved
 
@@ -38,45 +39,45 @@ __version__ = "0.1.0"
 
 #: Where each public name lives: imported by ``__getattr__`` when first used.
 _EXPORTS: dict[str, str] = {
-    'available_backends': '.backends',
-    'MMAE': '.estimation',
-    'JointMMAE': '.estimation',
-    'BackendError': '.exceptions',
-    'BackendNotFound': '.exceptions',
-    'GameError': '.exceptions',
-    'InaccurateSolutionWarning': '.exceptions',
-    'NashNotUnique': '.exceptions',
-    'ReplanFailed': '.exceptions',
-    'StackoptError': '.exceptions',
-    'StackoptWarning': '.exceptions',
-    'Bilevel': '.games.bilevel',
-    'ConvexGame': '.games.convex',
-    'LQGame': '.games.lqgame',
-    'NonlinearGame': '.games.nonlinear',
-    'LinearConstraint': '.games.player',
-    'PlayerModel': '.games.player',
-    'QuadraticCost': '.games.quadratic',
-    'FollowerFit': '.inverse',
-    'fit_follower': '.inverse',
-    'ContinuousEstimator': '.online',
-    'RecedingHorizon': '.receding',
-    'Problem': '.result',
-    'Result': '.result',
-    'SimulationResult': '.result',
-    'SolverStats': '.result',
-    'Status': '.result',
-    'parameter_names': '.sensitivity',
-    'sensitivity': '.sensitivity',
-    'simulate': '.simulate',
-    'simulate_belief_update': '.simulate',
-    'simulate_periodic': '.simulate',
-    'solve': '.solving',
+    "available_backends": ".backends",
+    "MMAE": ".estimation",
+    "JointMMAE": ".estimation",
+    "BackendError": ".exceptions",
+    "BackendNotFound": ".exceptions",
+    "GameError": ".exceptions",
+    "InaccurateSolutionWarning": ".exceptions",
+    "NashNotUnique": ".exceptions",
+    "ReplanFailed": ".exceptions",
+    "StackoptError": ".exceptions",
+    "StackoptWarning": ".exceptions",
+    "Bilevel": ".games.bilevel",
+    "ConvexGame": ".games.convex",
+    "LQGame": ".games.lqgame",
+    "NonlinearGame": ".games.nonlinear",
+    "LinearConstraint": ".games.player",
+    "PlayerModel": ".games.player",
+    "QuadraticCost": ".games.quadratic",
+    "FollowerFit": ".inverse",
+    "fit_follower": ".inverse",
+    "ContinuousEstimator": ".online",
+    "RecedingHorizon": ".receding",
+    "Problem": ".result",
+    "Result": ".result",
+    "SimulationResult": ".result",
+    "SolverStats": ".result",
+    "Status": ".result",
+    "parameter_names": ".sensitivity",
+    "sensitivity": ".sensitivity",
+    "simulate": ".simulate",
+    "simulate_belief_update": ".simulate",
+    "simulate_periodic": ".simulate",
+    "solve": ".solving",
 }
 
 _moved.install()
 
 
-class _Package(types.ModuleType):
+class _Package(_types.ModuleType):
     """The package module: a public function keeps its name over a submodule of that name.
 
     Importing ``stackopt.simulate`` (the module) would bind the package attribute
@@ -84,16 +85,16 @@ class _Package(types.ModuleType):
     ``sensitivity`` likewise), as the eager imports used to leave it.
     """
 
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name in _EXPORTS and isinstance(value, types.ModuleType):
+    def __setattr__(self, name: str, value: _Any) -> None:
+        if name in _EXPORTS and isinstance(value, _types.ModuleType):
             return
         super().__setattr__(name, value)
 
 
-sys.modules[__name__].__class__ = _Package
+_sys.modules[__name__].__class__ = _Package
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> _Any:
     """A public name (or a submodule) of the package, imported when first used."""
     import importlib
 
@@ -111,6 +112,7 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
+    """The public names with the ones already loaded."""
     return sorted(set(globals()) | set(__all__))
 
 
