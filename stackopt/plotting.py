@@ -429,8 +429,8 @@ def _bars(ax: Axes, update: dict[str, Any], truth: str, policies: list[str],
           taus: list[str], bar: float) -> None:
     """One panel of grouped bars; ``bar`` is the inches a bar has, for its label.
 
-    Each policy's bars are one polygon collection (one artist, not a patch a bar:
-    the figures are drawn in a fraction of the time), labelled as ``bar_label`` does.
+    Each policy's bars are one polygon collection (one artist to create and draw,
+    not a patch a bar), labelled where ``bar_label`` would put the labels.
     """
     from matplotlib.collections import PolyCollection
 
