@@ -40,6 +40,7 @@ One sweep writes to a folder at a time.
 from __future__ import annotations
 
 import json
+import operator
 import os
 import sys
 import time
@@ -71,9 +72,10 @@ _FORMAT = 1
 
 
 #: SHA-256 of each fingerprinted module's source file, taken once per process: for the
-#: library modules when this module is imported (they are loaded by then), for a problem's
-#: module at its first sweep. So the fingerprint describes the code this process RUNS,
-#: even if a file is edited afterwards (an interactive session that has not reloaded it).
+#: library modules loaded when this module is imported, then; for the others (the general
+#: study's, which the LQ study never loads) and a problem's module at their first sweep,
+#: which imports them. So the fingerprint describes the code this process RUNS, even if a
+#: file is edited afterwards (an interactive session that has not reloaded it).
 _DIGESTS: dict[str, str] = {}
 
 
@@ -91,7 +93,8 @@ def _source_digest(name: str) -> str:
 
 
 for _name in (*CODE_MODULES, *GENERAL_CODE_MODULES):
-    _source_digest(_name)
+    if _name in sys.modules:
+        _source_digest(_name)
 
 
 def code_version(problem: AnyProblem) -> dict[str, Any]:
@@ -534,14 +537,16 @@ def runs_csv(config: StudyConfig, res: ChunkResult, infos: Sequence[str] = INFOS
     header = ",".join([*head, "info", "tau", "truth", "policy", "leader_cost"])
     labels = [f"{info},{tau},{truth},{policy}," for info in infos for tau in config.taus
               for truth in TRUTHS for policy in POLICIES]
-    lines = [header]
+    parts = [header]
     sigma, x0 = res.sigma.tolist(), res.x0.tolist()
     costs = res.leader_cost.reshape(len(res.run), -1).tolist()
     for r, run in enumerate(res.run.tolist()):
         first = [str(run), *([repr(sigma[r])] if parameter else [])]
         prefix = ",".join([*first, *map(repr, x0[r])]) + ","
-        lines.extend(prefix + lab + repr(c) for lab, c in zip(labels, costs[r]))
-    return "\n".join(lines) + "\n"
+        # a run's rows in one join (map, no per-row Python frame: 120,000 rows a study)
+        parts.append("\n".join(map(operator.add, [prefix + lab for lab in labels],
+                                    map(repr, costs[r]))))
+    return "\n".join(parts) + "\n"
 
 
 def __getattr__(name: str) -> object:
