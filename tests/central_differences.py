@@ -85,13 +85,27 @@ def solve_convex(A: Any, B_leader: Any, B_followers: list[Any], leader: Any, tru
                     **options)
 
 
+def central(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], key_: str, i: int,
+            h: float, outputs: tuple[str, ...]) -> dict[str, list[np.ndarray]]:
+    """The central differences of every output along entry i of ``values[key_]``, step h."""
+    plus, minus = solve(moved(values, key_, i, h)), solve(moved(values, key_, i, -h))
+    assert plus.status is so.Status.OPTIMAL and minus.status is so.Status.OPTIMAL
+    return {key: [(a - b) / (2 * h) for a, b in zip(as_list(getattr(plus, key)),
+                                                   as_list(getattr(minus, key)))]
+            for key in outputs}
+
+
 def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt: list[str],
-             outputs: tuple[str, ...], names: dict[str, str] | None = None) -> float:
+             outputs: tuple[str, ...], names: dict[str, str] | None = None,
+             step: float = 1e-5, richardson: bool = False) -> float:
     """The worst relative gap of ``sensitivity`` to central differences; asserts :data:`RTOL`.
 
     ``solve(values)`` solves the game built from ``values`` (parameter name ->
     value); ``names`` maps a key of ``values`` to its parameter name where they
-    differ (e.g. a belief's displacement).
+    differ (e.g. a belief's displacement).  The step is ``step (1 + |value|)``;
+    with ``richardson`` the differences at h and h/2 are extrapolated,
+    :math:`(4 D(h/2) - D(h)) / 3` (error :math:`O(h^4)`: a larger step for a
+    solve whose answer carries rounding noise).
     """
     names = names or {}
     result = solve(values)
@@ -102,13 +116,14 @@ def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt
         name = names.get(key_, key_)
         value = np.asarray(values[key_], dtype=float)
         for i in range(max(value.size, 1)):
-            h = 1e-5 * (1.0 + abs(float(value.reshape(-1)[i])))
-            plus, minus = solve(moved(values, key_, i, h)), solve(moved(values, key_, i, -h))
-            assert plus.status is so.Status.OPTIMAL and minus.status is so.Status.OPTIMAL
+            h = step * (1.0 + abs(float(value.reshape(-1)[i])))
+            diffs = central(solve, values, key_, i, h, outputs)
+            if richardson:
+                half = central(solve, values, key_, i, h / 2, outputs)
+                diffs = {key: [(4 * b - a) / 3 for a, b in zip(diffs[key], half[key])]
+                         for key in outputs}
             for key in outputs:
-                for a, b, mine in zip(as_list(getattr(plus, key)), as_list(getattr(minus, key)),
-                                      as_list(d[name][key])):
-                    fd = (a - b) / (2 * h)
+                for fd, mine in zip(diffs[key], as_list(d[name][key])):
                     got = mine.reshape(fd.shape + (-1,))[..., i] if value.ndim else mine
                     gap = float(np.max(np.abs(fd - got), initial=0.0))
                     size = max(1.0, float(np.max(np.abs(got), initial=0.0)))

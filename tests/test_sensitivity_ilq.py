@@ -287,14 +287,6 @@ def test_refusals() -> None:
     rng = np.random.default_rng(3)
     A, BL, BF = 0.9 * np.eye(2), rng.standard_normal((2, 1)), rng.standard_normal((2, 1))
     leader = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x) + ca.sumsqr(uL))
-    follower = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x - 1) + ca.sumsqr(uF),
-                              u_lower=[-0.2], u_upper=[0.2])
-    game = so.ConvexGame(A, BL, BF, leader, follower, horizon=4)
-    result = so.solve(game, [1.0, -1.0], **OPTIONS)
-    assert result.status is so.Status.OPTIMAL
-    with pytest.raises(so.GameError, match="does not differentiate constrained games "
-                                           r"\(follower has constraints"):
-        so.sensitivity(result, "x0")
     # two LQ solves do not reach the fixed point of a non-quadratic game
     bent = so.PlayerModel(lambda x, uL, uF, t: ca.sumsqr(x - 1) + ca.sumsqr(uF)
                           + ca.sum1(ca.exp(uF)))

@@ -21,7 +21,8 @@ problem, beliefs, one or k followers) and ``"ilq"``
 (:mod:`stackopt.sensitivity.ilq`: the feedback equilibria of a ConvexGame or
 a NonlinearGame, the iterated-LQ fixed points of the leader's plan against
 its belief and of the TRUE followers' response, beliefs, one or k
-followers; games with constraints are refused).
+followers; with constraints, the limit of the iteration's penalty, each
+strictly active row an exact equality).
 """
 
 from __future__ import annotations
@@ -133,9 +134,12 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
     a GameError naming the cause.  Backend ``ilq`` differentiates the fixed
     point the result was graded on (the LQ approximation's affine FSE about
     the play it produces: the dynamics linearized to first order, the costs'
-    full Hessians), refuses a singular fixed-point Jacobian and, for now,
-    every game with constraints (its augmented Lagrangian is not a
-    differentiable KKT system).
+    full Hessians) and refuses a singular fixed-point Jacobian; with
+    constraints it differentiates the limit of the iteration's penalty (each
+    strictly active row an equality of its player's stage problem, its
+    multiplier an unknown), refuses a weakly active row or an ambiguous
+    active set, and a result whose penalized gains are farther than
+    :data:`~stackopt.sensitivity.tangent.AGREEMENT` from that limit.
 
     Raises
     ------

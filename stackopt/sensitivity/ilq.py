@@ -53,21 +53,57 @@ their chain rule.  Without a belief the truth and the leader's model move
 together (``"follower.<name>"``; ``"belief.<name>"`` the model alone), as in
 :mod:`stackopt.sensitivity.casadi`.
 
+Constraints.  The iteration enters each player's constraints (input
+bounds, affine and convex stage rows, :math:`r^i_t(x_t, u^i_t) \le 0` and
+equalities) into its cost as an augmented Lagrangian at a finite penalty
+:math:`\rho`, whose fixed point's gains are :math:`O(1/\rho)` from those of
+its limit; its multipliers move with :math:`\theta`.  The equilibrium
+differentiated here is that limit: at every stage each player's strictly
+active rows (those of the result's play within :data:`ACTIVE_GAP` of their
+bounds; equalities always) are exact equalities of its stage problem,
+linearized, :math:`C^i_t \delta z_t + r^i_t = 0`, with their multipliers
+:math:`\mu^i_t` unknowns, and the inactive rows dropped.  Each cost's model
+is its Lagrangian's, :math:`\ell^i_t + \mu^{i\top}_t r^i_t` (gradient and
+Hessian in :math:`z_t`, the rows' curvature included); the followers' stage
+Nash is the KKT system of their constrained stage problems, and the
+leader's stage problem anticipates that constrained response under its own
+rows (:func:`fse_tangent`).  The multiplier steps' feedforwards
+:math:`k^\mu_t` join :math:`G`:
+
+.. math::
+
+    G^a = (c_t,\ k^L_t,\ k^F_t,\ k^{\mu}_t) = 0, \qquad
+    G^r = (c_t,\ \kappa_t,\ k^F_t,\ k^{\mu,F}_t) = 0,
+
+the unknowns :math:`w` the plays and the active rows' multipliers (the
+planners' rows, the leader's and the believed followers', in the
+anticipated play; the TRUE followers' in the realized one; the leader's
+rows are not enforced there, its policy being given).  As
+:math:`\rho \to \infty` the iteration's fixed point tends to this one (the
+gap of the result's gains falls as :math:`1/\rho`: 4e-6 at
+:math:`\rho = 10^8`, 4e-9 at :math:`10^{11}` on a test game), so the result
+must agree with it to :data:`~stackopt.sensitivity.tangent.AGREEMENT` like
+any polished point; a result solved at a small final penalty is refused.
+The derivative does not exist where a held row's multiplier vanishes (a
+weakly active row, :data:`WEAK`), and the active set is ambiguous where a
+held row's multiplier is negative or a dropped row is violated at the
+polished point: refused, naming the player, the row and the stage.
+
 The point.  The result holds its fixed points to its tolerance; they are
 polished by Newton's method on :math:`G` (the same Jacobian) and must agree
 with the result to :data:`~stackopt.sensitivity.tangent.AGREEMENT` (relative),
 else no derivative is returned.
 
-Refusals (GameError naming the cause): a game with constraints (the
-iteration's augmented Lagrangian with smoothed multipliers is not a
-differentiable KKT system: constrained ilq games are not differentiated),
-a singular :math:`G_w` (reciprocal condition below 1 / :data:`MAX_CONDITION`:
-a fixed point that is not locally unique), a singular stage system (the
-followers' stage Nash or the leader's stage problem) and a polished point
-away from the result.
+Refusals (GameError naming the cause): a weakly active row or an
+ambiguous active set (above), a singular :math:`G_w` (reciprocal condition
+below 1 / :data:`MAX_CONDITION`: a fixed point that is not locally unique),
+a singular stage system (the followers' stage Nash or the leader's stage
+problem, their KKT systems with active rows) and a polished point away from
+the result.
 
 Cost.  Every stage's feedforward depends on the data of all later stages, so
 :math:`G_w` is dense: the recursion carries :math:`2T(n + m_L + m_F)` directions
+(and one per active row)
 (the anticipated block half of them), O(T^2) in all, and one dense solve.
 """
 
@@ -79,6 +115,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..backends.ilq.derivatives import constraint_rows
 from ..exceptions import GameError
 from ..games.convex import ConvexGame
 from ..games.nonlinear import NonlinearGame, to_nonlinear
@@ -106,33 +143,56 @@ def _sizes(game: NonlinearGame) -> tuple[int, int, int, int]:
 
 
 class Layout:
-    r"""Where each variable lives among the directions :math:`(\theta, \tau^a, \tau^r)`.
+    r"""Where each variable lives among the directions :math:`(\theta, w^a, w^r)`.
 
     A block's unknowns are :math:`x_1, \dots, x_T` (rows of n), then
-    :math:`u^L_0, \dots`, then :math:`u^F_0, \dots`; :math:`x_0` is the
-    parameter ``"x0"`` (when differentiated) or a constant.
+    :math:`u^L_0, \dots`, then :math:`u^F_0, \dots`, then the multipliers of
+    the strictly active constraint rows (stage by stage, the players in the
+    order of ``active``); :math:`x_0` is the parameter ``"x0"`` (when
+    differentiated) or a constant.  ``active[which][key]``: the (rows, T)
+    mask of player ``key``'s active rows in block ``which`` (0 anticipated,
+    1 realized).
     """
 
-    def __init__(self, game: NonlinearGame, params: Parameters) -> None:
+    def __init__(self, game: NonlinearGame, params: Parameters,
+                 active: tuple[dict[Any, NDArray[np.bool_]], ...] = ({}, {})) -> None:
         self.n, self.mL, self.mF, self.T = _sizes(game)
-        self.block = self.T * (self.n + self.mL + self.mF)
+        self.play = self.T * (self.n + self.mL + self.mF)
         self.ntheta = int(params.theta_value.size)
-        self.p = self.ntheta + 2 * self.block
-        where = params.where()
-        self.x0 = np.arange(where["x0"].start, where["x0"].stop) if "x0" in where \
-            else np.full(self.n, -1)
+        self.multipliers: list[dict[Any, NDArray[np.int_]]] = []
+        blocks = []
+        for masks in active:
+            count = self.play
+            where = {key: np.full(mask.shape, -1) for key, mask in masks.items()}
+            for t in range(self.T):
+                for key, mask in masks.items():
+                    rows = np.flatnonzero(mask[:, t])
+                    where[key][rows, t] = count + np.arange(rows.size)
+                    count += rows.size
+            self.multipliers.append(where)
+            blocks.append(count)
+        self.blocks = blocks
+        self.p = self.ntheta + sum(blocks)
+        where_theta = params.where()
+        self.x0 = np.arange(where_theta["x0"].start, where_theta["x0"].stop) \
+            if "x0" in where_theta else np.full(self.n, -1)
 
     def directions(self, which: int) -> int:
         r"""The directions a block's quantities carry: θ and the blocks up to ``which``.
 
         The anticipated play does not depend on the realized one, so its
-        tangents carry only :math:`(\theta, \tau^a)` (:func:`pad` lifts them).
+        tangents carry only :math:`(\theta, w^a)` (:func:`pad` lifts them).
         """
-        return self.ntheta + (which + 1) * self.block
+        return self.ntheta + sum(self.blocks[:which + 1])
 
     def offset(self, which: int) -> int:
         """The first direction of block 0 (anticipated) or 1 (realized)."""
-        return self.ntheta + which * self.block
+        return self.ntheta + sum(self.blocks[:which])
+
+    def multiplier(self, which: int, key: Any) -> NDArray[np.int_]:
+        """The directions of player ``key``'s multipliers (rows, T) (-1: an inactive row)."""
+        rel = self.multipliers[which][key]
+        return np.where(rel >= 0, self.offset(which) + rel, -1)
 
     def stage(self, which: int, t: int) -> NDArray[np.int_]:
         """The directions of :math:`z_t = (x_t, u^L_t, u^F_t)` (-1: a constant)."""
@@ -177,29 +237,42 @@ class StageData:
 class ModelFunctions:
     r"""A cost's value, gradient, Hessian and their derivatives at every stage (one call).
 
-    Per stage, in :math:`z_t` and :math:`\theta`: :math:`\ell`, :math:`g = \nabla\ell`,
-    :math:`H = \nabla^2\ell`, :math:`\partial\,\mathrm{vec} H/\partial z`,
-    :math:`\partial\,\mathrm{vec} H/\partial\theta`, :math:`\partial g/\partial\theta`,
-    :math:`\partial\ell/\partial\theta`; the same of the terminal cost in :math:`x_T`.
+    Per stage, in :math:`z_t`, the multipliers :math:`\mu_t` of the player's
+    constraint rows :math:`r_t` (``rows``) and :math:`\theta`: :math:`\ell`,
+    :math:`\nabla\ell`, the Lagrangian's :math:`g = \nabla_z L` and
+    :math:`H = \nabla^2_z L`, :math:`L = \ell + \mu_t^\top r_t` (the cost
+    itself without rows), :math:`\partial\,\mathrm{vec} H/\partial(z, \mu)`,
+    :math:`\partial\,\mathrm{vec} H/\partial\theta`,
+    :math:`\partial g/\partial(z, \mu)`, :math:`\partial g/\partial\theta`,
+    :math:`\partial\ell/\partial\theta`; the same of the terminal cost in
+    :math:`x_T` (no rows).
     """
 
     def __init__(self, ca: Any, game: NonlinearGame, model: Any, who: str, own: slice | None,
-                 theta: Any) -> None:
+                 theta: Any, rows: Rows | None = None) -> None:
         n, mL, mF, T = _sizes(game)
         N = n + mL + mF
         self.sizes = (n, N, T)
+        r = 0 if rows is None else rows.count
+        self.rows = r
         Z = ca.SX.sym("z", N, T)
+        MU = ca.SX.sym("mu", r, T)
         xT = ca.SX.sym("xT", n)
-        outs: list[list[Any]] = [[] for _ in range(7)]
+        outs: list[list[Any]] = [[] for _ in range(9)]
         for t in range(T):
             z = Z[:, t]
             x, uL, uF = z[:n], z[n:n + mL], z[n + mL:]
             u_own = uF if own is None else uF[own]
             cost = scalar(call_on_symbols(model.stage_cost, f"{who}.stage_cost", x, uL, u_own,
                                           t + game.time_offset), f"{who}.stage_cost")
-            H, g = ca.hessian(cost, z)
-            for out, e in zip(outs, (cost, g, ca.vec(H), ca.jacobian(ca.vec(H), z),
-                                     ca.jacobian(ca.vec(H), theta), ca.jacobian(g, theta),
+            lagrangian = cost
+            if rows is not None and r:
+                lagrangian = cost + ca.dot(MU[:, t], rows.of(x, uL, uF, t + game.time_offset))
+            zm = ca.vertcat(z, MU[:, t])
+            H, g = ca.hessian(lagrangian, z)
+            for out, e in zip(outs, (cost, ca.gradient(cost, z), g, ca.vec(H),
+                                     ca.jacobian(ca.vec(H), zm), ca.jacobian(ca.vec(H), theta),
+                                     ca.jacobian(g, zm), ca.jacobian(g, theta),
                                      ca.jacobian(cost, theta))):
                 out.append(ca.vec(e))
         phi = scalar(call_on_symbols(model.terminal_cost, f"{who}.terminal_cost", xT),
@@ -209,28 +282,37 @@ class ModelFunctions:
                     ca.jacobian(ca.vec(HT), theta), ca.jacobian(gT, theta),
                     ca.jacobian(phi, theta)]
         name = "".join(ch if ch.isalnum() else "_" for ch in who).strip("_")
-        self.fn = ca.Function(f"ilq_sensitivity_{name}", [Z, xT, theta],
+        self.fn = ca.Function(f"ilq_sensitivity_{name}", [Z, xT, theta, MU],
                               [ca.horzcat(*o) if o else ca.SX(0, T) for o in outs]
                               + [ca.vec(e) for e in terminal])
 
     def at(self, z: FloatArray, xT: FloatArray, theta: FloatArray, layout: Layout,
-           which: int) -> tuple[list[StageData], StageData]:
-        """The stage models (and the terminal one) at the stage points ``z`` (T, N)."""
+           which: int, mu: FloatArray | None = None,
+           mu_idx: NDArray[np.int_] | None = None) -> tuple[list[StageData], StageData]:
+        """The stage models (and the terminal one) at the stage points ``z`` (T, N).
+
+        ``mu`` (rows, T): the multipliers of the player's rows, ``mu_idx`` their
+        directions (-1: a constant; default none moves and all are zero).
+        """
         n, N, T = self.sizes
         nt = layout.ntheta
-        out = [np.asarray(v, dtype=float) for v in self.fn(z.T, xT, theta)]
+        r = self.rows
+        mu = np.zeros((r, T)) if mu is None else mu
+        mu_idx = np.full((r, T), -1) if mu_idx is None else mu_idx
+        out = [np.asarray(v, dtype=float) for v in self.fn(z.T, xT, theta, mu)]
         stages = []
         for t in range(T):
             idx = layout.stage(which, t)
-            cost, g, H, dH, dHt, dgt, dct = (o[:, t] for o in out[:7])
-            g_t = _tangent(g, H.reshape(N, N, order="F"), idx, dgt.reshape(N, nt, order="F"),
+            both = np.concatenate([idx, mu_idx[:, t]]).astype(int)
+            cost, grad, g, H, dH, dHt, dg, dgt, dct = (o[:, t] for o in out[:9])
+            g_t = _tangent(g, dg.reshape(N, N + r, order="F"), both,
+                           dgt.reshape(N, nt, order="F"), layout, which)
+            H_t = _tangent(H.reshape(N, N, order="F"), dH.reshape(N * N, N + r, order="F"),
+                           both, dHt.reshape(N * N, nt, order="F"), layout, which, vec=True)
+            c_t = _tangent(cost.reshape(()), grad.reshape(1, N), idx, dct.reshape(1, nt),
                            layout, which)
-            H_t = _tangent(H.reshape(N, N, order="F"), dH.reshape(N * N, N, order="F"), idx,
-                           dHt.reshape(N * N, nt, order="F"), layout, which, vec=True)
-            c_t = _tangent(cost.reshape(()), g.reshape(1, N), idx, dct.reshape(1, nt), layout,
-                           which)
             stages.append(StageData(g_t, H_t, c_t))
-        phi, gT, HT, dHT, dHTt, dgTt, dphit = (o.ravel() for o in out[7:])
+        phi, gT, HT, dHT, dHTt, dgTt, dphit = (o.ravel() for o in out[9:])
         idx = layout.terminal(which)
         HTm = HT.reshape(n, n, order="F")
         term = StageData(_tangent(gT, HTm, idx, dgTt.reshape(n, nt, order="F"), layout, which),
@@ -241,33 +323,75 @@ class ModelFunctions:
         return stages, term
 
 
-class DynamicsFunctions:
-    """The dynamics, their Jacobian and its derivatives at every stage (one call)."""
+class Rows:
+    """A player's stage constraint rows, inequalities (``g <= 0``) then equalities, and names.
 
-    def __init__(self, ca: Any, game: NonlinearGame, dynamics: Any, theta: Any) -> None:
+    ``of(x, u_leader, u_follower, t)`` the rows as one CasADi column
+    (:func:`~stackopt.backends.ilq.derivatives.constraint_rows` on the
+    player's own controls: the leader's, or the rows ``own`` of the stacked
+    followers'; the iteration's own rows in its order); ``count`` rows, the
+    first ``inequalities`` of them inequalities; ``labels`` name them for the
+    refusals.
+    """
+
+    def __init__(self, ca: Any, model: Any, who: str, n: int, m: int, leader: bool,
+                 own: slice | None) -> None:
+        self.model, self.who, self.m = model, who, m
+        self.leader, self.own = leader, own
+        ineq, eq = constraint_rows(model, who, ca.SX.sym("x", n), ca.SX.sym("u", m), 0, m)
+        self.inequalities, self.count = len(ineq), len(ineq) + len(eq)
+        labels = [f"u_{side}[{i}]" for i in range(m)
+                  for side, b in (("lower", model.lower(m)), ("upper", model.upper(m)))
+                  if np.isfinite(b[i])]
+        eq_labels: list[str] = []
+        for k, con in enumerate(model.linear_constraints):
+            names = [f"linear_constraints[{k}] row {r}" for r in range(con.C_u.shape[0])]
+            (eq_labels if con.equality else labels).extend(names)
+        labels += [f"inequalities row {r}" for r in range(len(ineq) - len(labels))]
+        eq_labels += [f"equalities row {r}" for r in range(len(eq) - len(eq_labels))]
+        self.labels = labels + eq_labels
+
+    def of(self, x: Any, uL: Any, uF: Any, t: int) -> Any:
+        """The rows at a stage, as one column."""
+        import casadi as ca
+
+        u = uL if self.leader else (uF if self.own is None else uF[self.own])
+        ineq, eq = constraint_rows(self.model, self.who, x, u, t, self.m)
+        return ca.vertcat(*ineq, *eq)
+
+
+class RowFunctions:
+    r"""A vector function of the stage point (the dynamics, or a player's constraint rows).
+
+    Per stage: its value, its Jacobian in :math:`z_t` and their derivatives
+    in :math:`z_t` and :math:`\theta` (one call).  ``of(x, u_leader, u_follower, t)``
+    gives the rows on symbols (the followers' controls stacked).
+    """
+
+    def __init__(self, ca: Any, game: NonlinearGame, of: Any, theta: Any, name: str) -> None:
         n, mL, mF, T = _sizes(game)
         N = n + mL + mF
-        self.sizes = (n, N, T)
         Z = ca.SX.sym("z", N, T)
-        cuts = np.cumsum((0, *game.m_followers))
-        sequence = game.has_follower_sequence
         outs: list[list[Any]] = [[] for _ in range(4)]
+        size = 0
         for t in range(T):
             z = Z[:, t]
-            x, uL, uF = z[:n], z[n:n + mL], z[n + mL:]
-            controls = [uF[int(a):int(b)] for a, b in zip(cuts[:-1], cuts[1:])] \
-                if sequence else uF
-            f = column(call_on_symbols(dynamics, "dynamics", x, uL, controls,
-                                       t + game.time_offset), "dynamics")
+            f = of(z[:n], z[n:n + mL], z[n + mL:], t + game.time_offset)
+            size = f.shape[0]
             J = ca.jacobian(f, z)
             by_theta = ca.vertcat(ca.jacobian(f, theta), ca.jacobian(ca.vec(J), theta))
             for out, e in zip(outs, (f, J, ca.jacobian(ca.vec(J), z), by_theta)):
                 out.append(ca.vec(e))
-        self.fn = ca.Function("ilq_sens_dynamics", [Z, theta], [ca.horzcat(*o) for o in outs])
+        self.sizes = (size, N, T)
+        self.fn = ca.Function(f"ilq_sens_{name}", [Z, theta], [ca.horzcat(*o) for o in outs])
+
+    def values(self, z: FloatArray, theta: FloatArray) -> FloatArray:
+        """The rows' values at the stage points ``z`` (T, N), as (rows, T)."""
+        return np.asarray(self.fn(z.T, theta)[0], dtype=float).reshape(self.sizes[0], -1)
 
     def at(self, z: FloatArray, theta: FloatArray, layout: Layout,
            which: int) -> list[StageData]:
-        """The linearized dynamics at the stage points ``z`` (T, N): Jacobian and f."""
+        """The rows linearized at the stage points ``z`` (T, N): Jacobian and value."""
         n, N, T = self.sizes
         nt = layout.ntheta
         f, J, dJ, dth = (np.asarray(v, dtype=float) for v in self.fn(z.T, theta))
@@ -283,6 +407,27 @@ class DynamicsFunctions:
         return out
 
 
+def dynamics_functions(ca: Any, game: NonlinearGame, dynamics: Any, theta: Any
+                       ) -> RowFunctions:
+    """The dynamics as :class:`RowFunctions` (the followers' controls split for a sequence)."""
+    cuts = np.cumsum((0, *game.m_followers))
+    sequence = game.has_follower_sequence
+
+    def of(x: Any, uL: Any, uF: Any, t: int) -> Any:
+        controls = [uF[int(a):int(b)] for a, b in zip(cuts[:-1], cuts[1:])] \
+            if sequence else uF
+        return column(call_on_symbols(dynamics, "dynamics", x, uL, controls, t), "dynamics")
+
+    return RowFunctions(ca, game, of, theta, "dynamics")
+
+
+def constraint_functions(ca: Any, game: NonlinearGame, rows: Rows, theta: Any
+                         ) -> RowFunctions:
+    """A player's constraint rows as :class:`RowFunctions`."""
+    return RowFunctions(ca, game, rows.of, theta, "".join(
+        ch if ch.isalnum() else "_" for ch in rows.who).strip("_"))
+
+
 # --------------------------------------------------------------------------
 # The affine FSE recursion on tangents (stackopt.lq.affine's module docstring)
 # --------------------------------------------------------------------------
@@ -295,6 +440,9 @@ class Recursion:
     k_leader: list[Tangent]
     K_follower: list[Tangent]
     k_follower: list[Tangent]
+    #: The feedforward of the active rows' multiplier steps, per stage (the leader's
+    #: rows, then the followers'; empty without active rows).
+    k_multiplier: list[Tangent]
 
 
 def pad(v: Tangent, p: int) -> Tangent:
@@ -313,10 +461,35 @@ def _zeros(*shape: int) -> Tangent:
     return Tangent(np.zeros(shape))
 
 
+#: A player's active constraint rows at one stage, linearized: their Jacobian in
+#: :math:`z_t` (a, N) and their values (a,); None without active rows there.
+ActiveRows = tuple[Tangent, Tangent] | None
+
+
 def fse_tangent(dyn: list[StageData], x_next: list[Tangent], leader: tuple[Any, Any] | None,
                 followers: list[tuple[Any, Any]], cuts: list[int], n: int, mL: int,
-                given: tuple[list[Tangent], list[Tangent]] | None = None) -> Recursion:
+                given: tuple[list[Tangent], list[Tangent]] | None = None,
+                leader_rows: list[ActiveRows] | None = None,
+                follower_rows: list[list[ActiveRows]] | None = None) -> Recursion:
     r"""The affine FSE of the LQ approximation (or the followers' response to a given policy).
+
+    With active constraint rows (``leader_rows`` per stage, ``follower_rows``
+    per follower and stage) each player's stage problem holds its rows as
+    linearized equalities :math:`C_t \delta z_t + r_t = 0`, its multiplier step
+    :math:`\nu_t` an unknown of the stage KKT system: the followers'
+
+    .. math::
+
+        \begin{bmatrix} M & E^\top \\ E & 0 \end{bmatrix}
+        \begin{bmatrix} \delta u^F \\ \nu^F \end{bmatrix} =
+        \begin{bmatrix} \text{(the Nash rows' right-hand side)} \\
+        -C_w w - r \end{bmatrix}, \qquad E = C_{u^F},\ w = (\delta x, \delta u^L),
+
+    and the leader's, against that constrained response,
+    :math:`[[G_{LL}, C_{u^L}^\top], [C_{u^L}, 0]]\,(\delta u^L, \nu^L) =
+    -(G_{Lx} \delta x + h_L,\ C_x \delta x + r)`.  The costs' models are the
+    Lagrangians' (:class:`ModelFunctions`), so at the fixed point the
+    multiplier steps' feedforwards vanish.
 
     Parameters
     ----------
@@ -352,7 +525,9 @@ def fse_tangent(dyn: list[StageData], x_next: list[Tangent], leader: tuple[Any, 
     kLs: list[Any] = [None] * T
     KFs: list[Any] = [None] * T
     kFs: list[Any] = [None] * T
+    kMs: list[Any] = [None] * T
     first = 1 if leader is not None else 0
+    mF = cuts[-1]
     for t in range(T - 1, -1, -1):
         J = dyn[t].first
         BF = J[:, nw:]
@@ -369,8 +544,18 @@ def fse_tangent(dyn: list[StageData], x_next: list[Tangent], leader: tuple[Any, 
             rhs.append(concat([BtS, H[own, :nw],
                                -(g[own].reshape(-1, 1) + BtS @ c + Bj.T @ sj)], 1))
         M = concat(rows, 0)
+        held: list[tuple[Tangent, Tangent]] = [
+            at for at in (rows_j[t] for rows_j in follower_rows or []) if at is not None]
+        if held:  # the followers' active rows: E du^F = -C_w w - r
+            E = concat([C[:, nw:N] for C, _ in held], 0)
+            a = E.shape[0]
+            M = concat([concat([M, E.T], 1), concat([E, _zeros(a, a)], 1)], 0)
+            rhs += [concat([_zeros(C.shape[0], n), C[:, :nw], -r.reshape(-1, 1)], 1)
+                    for C, r in held]
         _require_nonsingular(M.val, t)
         sol = solve(M, concat(rhs, 0))
+        steps = [sol[mF:, n + nw:].reshape(-1)] if held else []
+        sol = sol[:mF]
         KF, D, kF = sol[:, :n], sol[:, n:n + nw], sol[:, n + nw:]
         AB = J[:, :nw]
         P = KF @ AB + D  # [P^x, P^L]
@@ -387,9 +572,21 @@ def fse_tangent(dyn: list[StageData], x_next: list[Tangent], leader: tuple[Any, 
             GL = ZL.T @ (HL @ Z) + YL.T @ (SL @ Y)
             hL = ZL.T @ (HL @ z0 + gL) + YL.T @ (SL @ y0 + sL)
             GLL = GL[:, n:nw]
-            _require_nonsingular(GLL.val, t)
-            KL = solve(GLL, GL[:, :n])
-            kL = -solve(GLL, hL)
+            mine = None if leader_rows is None else leader_rows[t]
+            if mine is None:
+                _require_nonsingular(GLL.val, t)
+                KL = solve(GLL, GL[:, :n])
+                kL = -solve(GLL, hL)
+            else:  # the leader's active rows: C_x dx + C_u du^L + r = 0
+                CL, rL = mine
+                a = CL.shape[0]
+                KKT = concat([concat([GLL, CL[:, n:nw].T], 1),
+                              concat([CL[:, n:nw], _zeros(a, a)], 1)], 0)
+                _require_nonsingular(KKT.val, t)
+                sol = solve(KKT, concat([concat([GL[:, :n], -hL], 1),
+                                         concat([CL[:, :n], -rL.reshape(-1, 1)], 1)], 0))
+                KL, kL = sol[:mL, :n], sol[:mL, n:]
+                steps.insert(0, sol[mL:, n:].reshape(-1))
         else:
             KL, kL = given[0][t], given[1][t].reshape(-1, 1)
         W = concat([_eye(n), -KL], 0)
@@ -402,7 +599,8 @@ def fse_tangent(dyn: list[StageData], x_next: list[Tangent], leader: tuple[Any, 
             S[i] = (C.T @ H @ C + Pc.T @ Si @ Pc).sym()
             s[i] = (C.T @ (H @ c0 + g) + Pc.T @ (Si @ p0 + si)).reshape(-1)
         KLs[t], kLs[t], KFs[t], kFs[t] = KL, kL.reshape(-1), KF, kF.reshape(-1)
-    return Recursion(KLs, kLs, KFs, kFs)
+        kMs[t] = concat(steps, 0) if steps else Tangent(np.zeros(0))
+    return Recursion(KLs, kLs, KFs, kFs, kMs)
 
 
 def _require_nonsingular(M: FloatArray, t: int) -> None:
@@ -416,18 +614,44 @@ def _require_nonsingular(M: FloatArray, t: int) -> None:
 # The fixed points and their derivatives
 # --------------------------------------------------------------------------
 
-def _refuse_constraints(game: NonlinearGame, models: list[Any]) -> None:
-    k = game.n_followers if game.has_follower_sequence else None
-    named = [("leader", game.leader)] + [(role("follower", j, k), f)
-                                         for j, f in enumerate(game.followers)]
-    named += [(role("belief", j, k), b) for j, b in enumerate(models)]
-    for who, model in named:
-        if model.has_constraints:
-            raise GameError(f"sensitivity of backend 'ilq' does not differentiate constrained "
-                            f"games ({who} has constraints: the iteration's augmented "
-                            "Lagrangian is no differentiable KKT system); solve with "
-                            "backend='casadi' (open loop) for the derivatives of a "
-                            "constrained game")
+#: A player: its key among the multipliers (``"leader"``, ``("belief", j)``,
+#: ``("follower", j)``), its name, its cost's functions, its constraint rows (None
+#: without constraints) and their functions.
+Player = tuple[Any, str, ModelFunctions, Rows | None, RowFunctions | None]
+
+#: An inequality row within this of its bound in the result's play (relative to
+#: :math:`\max(1, |x|, |u|)`) is held as an equality; the others are dropped.
+ACTIVE_GAP = 1e-6
+#: A held inequality row whose multiplier is below this (relative to the largest
+#: multiplier, floor 1) is weakly active: no derivative.
+WEAK = 1e-6
+
+
+def _starting_multipliers(mults: dict[str, Any], players: list[Player],
+                          values: dict[Any, FloatArray]) -> dict[Any, FloatArray]:
+    """The augmented Lagrangian's multiplier estimates per player (rows, T), where it has some.
+
+    ``mults``: the iteration's state by role (the followers' rows stacked in
+    follower order, inequalities and equalities apart); ``values``: each
+    constrained player's rows at the play.
+    """
+    out: dict[Any, FloatArray] = {}
+    followers = [(key, rows) for key, _, _, rows, _ in players
+                 if key != "leader" and rows is not None]
+    if "leader" in values and mults.get("leader") is not None:
+        rows = players[0][3]
+        assert rows is not None
+        m, g = mults["leader"], values["leader"]
+        out["leader"] = np.vstack([m.estimate(g[:rows.inequalities]), m.nu])
+    if followers and mults.get("follower") is not None:
+        m = mults["follower"]
+        lam = m.estimate(np.vstack([values[key][:rows.inequalities] for key, rows in followers]))
+        p = q = 0
+        for key, rows in followers:
+            a, b = rows.inequalities, rows.count - rows.inequalities
+            out[key] = np.vstack([lam[p:p + a], m.nu[q:q + b]])
+            p, q = p + a, q + b
+    return out
 
 
 class FixedPoints:
@@ -448,7 +672,6 @@ class FixedPoints:
         k = game.n_followers if game.has_follower_sequence else None
         belief = problem.belief
         planned = list(game.check_beliefs(belief))
-        _refuse_constraints(nl, planned)
         given = [belief_given(game, belief, j) for j in range(len(planned))]
         theta = params.theta
         leader = traced(nl.leader, params.of("leader", nl.leader.parameters))
@@ -465,28 +688,142 @@ class FixedPoints:
         self.cuts = [int(c) for c in np.cumsum((0, *nl.m_followers))]
         owns = [slice(a, b) for a, b in zip(self.cuts[:-1], self.cuts[1:])] \
             if game.has_follower_sequence else [None]
-        self.dyn = DynamicsFunctions(ca, nl, dynamics, theta)
-        self.leader = ModelFunctions(ca, nl, leader, "leader", None, theta)
-        self.beliefs = [ModelFunctions(ca, nl, m, role("belief", j, k), own, theta)
+        self.dyn = dynamics_functions(ca, nl, dynamics, theta)
+
+        def player(key: Any, model: Any, who: str, own: slice | None, m: int) -> Player:
+            rows = Rows(ca, model, who, nl.n, m, key == "leader", own) \
+                if model.has_constraints else None
+            return (key, who, ModelFunctions(ca, nl, model, who, own, theta, rows), rows,
+                    None if rows is None else constraint_functions(ca, nl, rows, theta))
+
+        self.leader = player("leader", leader, "leader", None, nl.m_leader)
+        self.beliefs = [player(("belief", j), m, role("belief", j, k), own, nl.m_followers[j])
                         for j, (m, own) in enumerate(zip(models, owns))]
-        self.truths = [ModelFunctions(ca, nl, m, role("follower", j, k), own, theta)
+        self.truths = [player(("follower", j), m, role("follower", j, k), own,
+                              nl.m_followers[j])
                        for j, (m, own) in enumerate(zip(truths, owns))]
-        self.layout = Layout(nl, params)
         self.x0 = np.asarray(values["x0"], dtype=float)
+        self.constrained = any(p[3] is not None for p in (self.leader, *self.beliefs,
+                                                          *self.truths))
+        self.layout = Layout(nl, params)
+        self.mu: list[dict[Any, FloatArray]] = [{}, {}]
+        if self.constrained:
+            self._active_set()
 
-    # -- the residual and its Jacobian ----------------------------------------------
+    # -- the active set ----------------------------------------------------------------
 
-    def _seeded(self, w: FloatArray) -> tuple[list[Tangent], list[Tangent]]:
-        """Each block's unknowns as seeded tangents: (x_0..x_T, u^L, u^F) per block."""
+    def _blocks(self) -> tuple[list[Player], list[Player]]:
+        """The players whose rows hold in each block: the planners', the TRUE followers'."""
+        return [self.leader, *self.beliefs], list(self.truths)
+
+    def _active_set(self) -> None:
+        r"""The rows held as equalities, and their multipliers to start Newton's method from.
+
+        Equalities always; an inequality when the result's play has it within
+        :data:`ACTIVE_GAP` of its bound (relative to :math:`\max(1, |x|, |u|)`).
+        The starting multipliers: the augmented Lagrangian's own estimates
+        (``result.stats.extra["multipliers"]``, the TRUE followers' in their
+        response's report), zero where there are none.
+        """
+        res = self.result
+        extra = res.stats.extra
+        plays = self.plays(self.start())
+        planned = extra.get("multipliers") or {}
+        response = (extra.get("follower_response") or {}).get("multipliers") or planned
+        masks: tuple[dict[Any, NDArray[np.bool_]], ...] = ({}, {})
+        for which, (players, mults) in enumerate(zip(self._blocks(), (planned, response))):
+            X, UL, UF = plays[which]
+            z = np.hstack([X[:-1], UL, UF])
+            scale = max(1.0, float(np.max(np.abs(z), initial=0.0)),
+                        float(np.max(np.abs(X), initial=0.0)))
+            values = {key: fns.values(z, self.params.theta_value)
+                      for key, _, _, _, fns in players if fns is not None}
+            start = _starting_multipliers(mults, players, values)
+            for key, _, _, rows, _ in players:
+                if rows is None:
+                    continue
+                g = values[key]
+                mask = np.ones(g.shape, dtype=bool)
+                mask[:rows.inequalities] = g[:rows.inequalities] >= -ACTIVE_GAP * scale
+                masks[which][key] = mask
+                self.mu[which][key] = np.where(mask, start.get(key, np.zeros(g.shape)), 0.0)
+        self.layout = Layout(self.game, self.params, masks)
+
+    def plays(self, w: FloatArray) -> list[tuple[FloatArray, FloatArray, FloatArray]]:
+        """Each block's play ``(X (T+1, n), UL, UF)`` in the unknowns ``w``."""
         lay = self.layout
         n, mL, mF, T = lay.n, lay.mL, lay.mF, lay.T
         out = []
         for which in (0, 1):
-            o = which * lay.block
-            v = w[o:o + lay.block]
+            v = w[lay.offset(which) - lay.ntheta:][:lay.play]
+            out.append((np.vstack([self.x0.reshape(1, n), v[:T * n].reshape(T, n)]),
+                        v[T * n:T * (n + mL)].reshape(T, mL), v[T * (n + mL):].reshape(T, mF)))
+        return out
+
+    def multipliers(self, w: FloatArray, which: int) -> dict[Any, FloatArray]:
+        """The multipliers (rows, T) of each constrained player of a block (0: inactive rows)."""
+        lay = self.layout
+        out = {}
+        for key, where in lay.multipliers[which].items():
+            rel = lay.multiplier(which, key) - lay.ntheta
+            out[key] = np.where(where >= 0, w[np.maximum(rel, 0)], 0.0)
+        return out
+
+    def check_active_set(self, w: FloatArray) -> None:
+        """Refuse a weakly active row, a held row pulling the wrong way, a dropped row violated.
+
+        Raises
+        ------
+        GameError
+            Naming the player, the row and the stage.
+        """
+        held = [self.multipliers(w, which) for which in (0, 1)]
+        size = max([1.0] + [float(np.max(np.abs(m), initial=0.0)) for h in held
+                            for m in h.values()])
+        plays = self.plays(w)
+        for which, players in enumerate(self._blocks()):
+            X, UL, UF = plays[which]
+            z = np.hstack([X[:-1], UL, UF])
+            scale = max(1.0, float(np.max(np.abs(z), initial=0.0)))
+            for key, who, _, rows, fns in players:
+                if rows is None or fns is None:
+                    continue
+                g = fns.values(z, self.params.theta_value)
+                mask = self.layout.multipliers[which][key] >= 0
+                mu = held[which][key]
+                play = "anticipated" if which == 0 else "realized"
+                for r, t in zip(*np.nonzero(mask[:rows.inequalities])):
+                    where = f"{who}'s {rows.labels[r]} at t = {t} (the {play} play)"
+                    if abs(mu[r, t]) <= WEAK * size:
+                        raise GameError(f"sensitivity: {where} is weakly active (at its bound, "
+                                        f"multiplier {mu[r, t]:.2g}): the equilibrium is not "
+                                        "differentiable there, no derivative (backend ilq)")
+                    if mu[r, t] < 0:
+                        raise GameError(f"sensitivity: {where} is at its bound with a negative "
+                                        f"multiplier ({mu[r, t]:.2g}): the active set is "
+                                        "ambiguous, no derivative (backend ilq)")
+                free = ~mask[:rows.inequalities]
+                if np.any(g[:rows.inequalities][free] >= 0):
+                    r, t = np.argwhere(free & (g[:rows.inequalities] >= 0))[0]
+                    raise GameError(f"sensitivity: {who}'s {rows.labels[r]} at t = {t} (the "
+                                    f"{play} play) is off its bound in the result but not "
+                                    f"at the polished point (value {g[r, t]:.2g}, scale "
+                                    f"{scale:.2g}): the active set is ambiguous, no "
+                                    "derivative (backend ilq)")
+
+    # -- the residual and its Jacobian ----------------------------------------------
+
+    def _seeded(self, w: FloatArray) -> tuple[list[Tangent], list[Tangent]]:
+        """Each block's play as seeded tangents: (x_0..x_T, u^L, u^F) per block."""
+        lay = self.layout
+        n, mL, mF, T = lay.n, lay.mL, lay.mF, lay.T
+        out = []
+        for which in (0, 1):
+            o = lay.offset(which)
+            v = w[o - lay.ntheta:][:lay.play]
             p = lay.directions(which)
-            dot = np.zeros((p, lay.block))
-            dot[lay.offset(which) + np.arange(lay.block), np.arange(lay.block)] = 1.0
+            dot = np.zeros((p, lay.play))
+            dot[o + np.arange(lay.play), np.arange(lay.play)] = 1.0
             x0dot = np.zeros((p, n))
             keep = lay.x0 >= 0
             x0dot[lay.x0[keep], np.arange(n)[keep]] = 1.0
@@ -500,36 +837,63 @@ class FixedPoints:
             out.append([X, UL, UF])
         return out[0], out[1]
 
-    def _data(self, X: Tangent, UL: Tangent, UF: Tangent, which: int,
-              costs: list[ModelFunctions]) -> tuple[list[StageData], list[Any]]:
+    def _data(self, X: Tangent, UL: Tangent, UF: Tangent, which: int, players: list[Player],
+              mu: dict[Any, FloatArray]) -> tuple[list[StageData], list[Any], list[Any]]:
+        """The dynamics', the players' cost models and their active rows around a play.
+
+        The rows per player and stage (:data:`ActiveRows`); a player's multipliers
+        and rows enter only in the block where it holds them (``mu``).
+        """
         z = np.hstack([X.val[:-1], UL.val, UF.val])
         theta = self.params.theta_value
-        dyn = self.dyn.at(z, theta, self.layout, which)
-        return dyn, [m.at(z, X.val[-1], theta, self.layout, which) for m in costs]
+        lay = self.layout
+        dyn = self.dyn.at(z, theta, lay, which)
+        costs: list[Any] = []
+        active: list[list[ActiveRows]] = []
+        for key, _, fns, _, rows in players:
+            held = key in mu
+            costs.append(fns.at(z, X.val[-1], theta, lay, which,
+                                mu[key] if held else None,
+                                lay.multiplier(which, key) if held else None))
+            if not held or rows is None:
+                active.append([None] * lay.T)
+                continue
+            mask = lay.multipliers[which][key] >= 0
+            lin = rows.at(z, theta, lay, which)
+            active.append([(lin[t].first[mask[:, t]], lin[t].value[mask[:, t]])
+                           if np.any(mask[:, t]) else None for t in range(lay.T)])
+        return dyn, costs, active
 
     def residual(self, w: FloatArray) -> tuple[Tangent, dict[str, Any]]:
         r""":math:`G(w, \theta)` as one tangent (all directions), and the play's pieces."""
         lay = self.layout
         n, mL, T = lay.n, lay.mL, lay.T
         (Xa, ULa, UFa), (Xr, ULr, UFr) = self._seeded(w)
-        dyn_a, (lead_a, *fol_a) = self._data(Xa, ULa, UFa, 0, [self.leader, *self.beliefs])
+        planners, truths = self._blocks()
+        leader_only = [self.leader]
+        dyn_a, (lead_a, *fol_a), (rows_La, *rows_Fa) = self._data(
+            Xa, ULa, UFa, 0, planners, self.multipliers(w, 0))
         nexts_a = [Xa[t + 1] for t in range(T)]
-        plan = fse_tangent(dyn_a, nexts_a, lead_a, fol_a, self.cuts, n, mL)
+        plan = fse_tangent(dyn_a, nexts_a, lead_a, fol_a, self.cuts, n, mL,
+                           leader_rows=rows_La, follower_rows=rows_Fa)
         p = lay.p
         plan = Recursion(*([pad(q, p) for q in field] for field in
-                           (plan.K_leader, plan.k_leader, plan.K_follower, plan.k_follower)))
+                           (plan.K_leader, plan.k_leader, plan.K_follower, plan.k_follower,
+                            plan.k_multiplier)))
         Xa, ULa = pad(Xa, p), pad(ULa, p)
         # the announced policy u = kbar - K x, kbar = u^a + K x^a; in deviations around
         # the realized play its offset is kappa = kbar - K x^r - u^r
         kappa = [(ULa[t] - ULr[t]).reshape(-1, 1)
                  + plan.K_leader[t] @ (Xa[t] - Xr[t]).reshape(-1, 1) for t in range(T)]
-        dyn_r, (lead_r, *fol_r) = self._data(Xr, ULr, UFr, 1, [self.leader, *self.truths])
+        dyn_r, (lead_r, *fol_r), (_, *rows_Fr) = self._data(
+            Xr, ULr, UFr, 1, leader_only + truths, self.multipliers(w, 1))
         nexts_r = [Xr[t + 1] for t in range(T)]
         resp = fse_tangent(dyn_r, nexts_r, None, fol_r, self.cuts, n, mL,
-                           given=(plan.K_leader, kappa))
+                           given=(plan.K_leader, kappa), follower_rows=rows_Fr)
         parts = [pad(dyn_a[t].value - nexts_a[t], p) for t in range(T)] + plan.k_leader \
-            + plan.k_follower + [dyn_r[t].value - nexts_r[t] for t in range(T)] + kappa \
-            + resp.k_follower
+            + plan.k_follower + plan.k_multiplier \
+            + [dyn_r[t].value - nexts_r[t] for t in range(T)] + kappa \
+            + resp.k_follower + resp.k_multiplier
         G = concat([q.reshape(-1) for q in parts], 0)
         play = {"X": Xr, "UL": ULr, "UF": UFr, "plan": plan, "response": resp,
                 "costs": (lead_r, fol_r)}
@@ -543,8 +907,21 @@ class FixedPoints:
 
     # -- the point ---------------------------------------------------------------------
 
+    def initial(self) -> FloatArray:
+        """The unknowns w at the result: its two plays, each with its starting multipliers."""
+        plays = np.split(self.start(), 2)
+        lay = self.layout
+        w = np.zeros(lay.p - lay.ntheta)
+        for which in (0, 1):
+            o = lay.offset(which) - lay.ntheta
+            w[o:o + lay.play] = plays[which]
+            for key, where in lay.multipliers[which].items():
+                held = where >= 0
+                w[o + where[held]] = self.mu[which][key][held]
+        return w
+
     def start(self) -> FloatArray:
-        """The result's fixed points as the unknowns w (anticipated, realized)."""
+        """The result's two plays, anticipated then realized (no multipliers)."""
         res = self.result
         T = self.layout.T
         anticipated = res.stats.extra.get("anticipated")
@@ -563,7 +940,7 @@ class FixedPoints:
 
     def polish(self) -> tuple[FloatArray, Tangent, dict[str, Any]]:
         """Newton's method on G from the result's point; the point, G and the play there."""
-        w = self.start()
+        w = self.initial()
         scale = 1.0 + float(np.max(np.abs(w), initial=0.0))
         G, play = self.residual(w)
         for _ in range(NEWTON_STEPS):
@@ -591,6 +968,8 @@ class FixedPoints:
             raise GameError(f"sensitivity: the ilq fixed-point conditions do not hold at the "
                             f"result (residual {np.max(np.abs(f)):.2g} after Newton steps): no "
                             "derivative")
+        if self.constrained:
+            self.check_active_set(w)
         # the rows equilibrated (each equation in its own units), the 1-norm estimate
         lu = factor_with_rcond(Jw, equilibrate=True)
         if not lu.rcond * MAX_CONDITION >= 1.0:
@@ -599,8 +978,12 @@ class FixedPoints:
                             "locally unique, no derivative")
         dw = np.asarray(-lu.solve(Jt), dtype=float) if Jt.size else np.zeros((Jw.shape[0], 0))
         outputs = self._outputs(play)
-        check_agreement(self.result, outputs, "fixed point polished for its derivatives",
-                        "no derivative (backend ilq)")
+        why = "no derivative (backend ilq)"
+        if self.constrained:
+            why += ("; the derivatives of a constrained game are those of the penalty's limit, "
+                    "which a result solved at a looser tol (a smaller final penalty) is "
+                    "farther from: solve with tol=1e-12")
+        check_agreement(self.result, outputs, "fixed point polished for its derivatives", why)
         nt = self.layout.ntheta
         out: dict[str, Any] = {}
         for key, value in outputs.items():
@@ -646,6 +1029,6 @@ def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str
     return points.differentiate(), points.params.where()
 
 
-__all__ = ["MAX_CONDITION", "NEWTON_STEPS", "DynamicsFunctions", "FixedPoints",
-           "Layout", "ModelFunctions", "Recursion", "StageData", "differentiate",
-           "fse_tangent", "pad"]
+__all__ = ["MAX_CONDITION", "NEWTON_STEPS", "FixedPoints",
+           "Layout", "ModelFunctions", "Recursion", "RowFunctions", "Rows", "StageData",
+           "constraint_functions", "differentiate", "dynamics_functions", "fse_tangent", "pad"]

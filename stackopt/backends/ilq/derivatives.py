@@ -64,8 +64,8 @@ class StackedGame:
         return self.game.dynamics(x, u_leader, self.game._controls(u_follower), t)
 
 
-def _constraint_rows(model: PlayerModel, role: str, x: Any, u: Any, t: int,
-                     m: int) -> tuple[list[Any], list[Any]]:
+def constraint_rows(model: PlayerModel, role: str, x: Any, u: Any, t: int,
+                    m: int) -> tuple[list[Any], list[Any]]:
     """The player's stage constraints as CasADi rows ``g <= 0`` and ``h == 0``."""
     import casadi as ca
 
@@ -135,7 +135,7 @@ class PlayerDerivatives:
         rows = []
         for t in range(T):
             u = UL[:, t] if role == "leader" else UF_own[:, t]
-            rows.append(_constraint_rows(model, role, X[:, t], u, t + game.time_offset, m))
+            rows.append(constraint_rows(model, role, X[:, t], u, t + game.time_offset, m))
         self.p = len(rows[0][0]) if rows else 0
         self.q = len(rows[0][1]) if rows else 0
         if any(len(g) != self.p or len(h) != self.q for g, h in rows):
@@ -430,4 +430,4 @@ class Problem:
 
 
 __all__ = ["DynamicsDerivatives", "FollowersDerivatives", "Multipliers", "PlayerDerivatives",
-           "Problem", "StackedGame", "closed_form"]
+           "Problem", "StackedGame", "closed_form", "constraint_rows"]

@@ -621,13 +621,16 @@ def _empty_iterate(x: FloatArray, uL: FloatArray, uF: FloatArray) -> Iterate:
 def response_play(rep: IterationReport) -> tuple[Any, ...]:
     """A best-response iteration as a ``FeedbackResponder``'s answer.
 
-    ``(x, u_leader, u_follower, policies or None, status, report)``.
+    ``(x, u_leader, u_follower, policies or None, status, report)``; the report's
+    ``multipliers`` the augmented-Lagrangian state the response ended with (its
+    constraints' multipliers, read by :mod:`stackopt.sensitivity.ilq`).
     """
     last = rep.last
     return (last.x, last.u_leader, last.u_follower,
             policies_at(last) if last.approx is not None else None,
             STATUS_MAP.get(rep.outcome, Status.SOLVER_ERROR),
-            {"raw_status": rep.outcome, "iterations": rep.iterations, "measure": last.measure})
+            {"raw_status": rep.outcome, "iterations": rep.iterations, "measure": last.measure,
+             "multipliers": rep.multipliers})
 
 
 def policies_at(it: Iterate) -> AffinePolicies:

@@ -1,0 +1,163 @@
+"""stackopt.sensitivity of constrained ilq feedback equilibria, against central differences.
+
+The results differentiated are feedback equilibria of backend ``ilq`` with
+constraints: input bounds of the leader and the followers and an affine
+state-input constraint of each follower, strictly active at some stages
+and inactive at others (asserted), on random ConvexGames (spectral radius
+up to 3.5, one and two followers, with and without a belief) and a
+pendulum-like NonlinearGame.  :mod:`stackopt.sensitivity.ilq` differentiates
+the limit of the iteration's penalty (each strictly active row an exact
+equality of its player's stage problem); ``solve`` returns the fixed point
+of the augmented Lagrangian at its final penalty, whose gains are
+:math:`O(1/\\rho)` from that limit.  So the second code path is ``solve`` at a
+much larger penalty than its default (the cap raised from 1e8 to 1e12,
+``TIGHT``; ``STARTING`` also starts it higher where the TRUE followers'
+response would stop at a small one): central differences of it with each
+parameter entry moved by ``h = 1e-5 (1 + |value|)`` at ``tol=1e-12``.
+Also the refusal at a weakly active row (a bound the unconstrained
+equilibrium already sits on).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import central_differences
+import numpy as np
+import pytest
+from central_differences import RTOL, convex_values, solve_convex, stage_leader, terminal_leader
+
+import stackopt as so
+from stackopt.backends.ilq import derivatives
+
+ca = pytest.importorskip("casadi")
+pytestmark = pytest.mark.casadi
+
+OPTIONS = {"info": "feedback", "backend": "ilq", "tol": 1e-12}
+OUTPUTS = ("x", "u_leader", "u_follower", "leader_cost", "follower_cost", "K_leader",
+           "K_follower")
+#: The augmented Lagrangian's penalty of the second code path: initial, growth, cap.
+TIGHT = (10.0, 10.0, 1e12)
+#: The same, started higher (the TRUE followers' response with a belief).
+STARTING = (1e5, 10.0, 1e12)
+
+
+@pytest.fixture
+def tight(monkeypatch: pytest.MonkeyPatch) -> Callable[[tuple[float, float, float]], None]:
+    """Set the ilq penalty schedule for the test (``derivatives.PENALTY``)."""
+    def use(schedule: tuple[float, float, float]) -> None:
+        monkeypatch.setattr(derivatives, "PENALTY", schedule)
+
+    return use
+
+
+def held_rows(result: Any) -> dict[Any, np.ndarray]:
+    """The rows the differentiator holds as equalities, per block and player (rows, T)."""
+    from stackopt.sensitivity.ilq import FixedPoints
+
+    points = FixedPoints(result, ["x0"])
+    return {(which, key): mask >= 0 for which in (0, 1)
+            for key, mask in points.layout.multipliers[which].items()}
+
+
+# --------------------------------------------------------------------------
+# Random convex games
+# --------------------------------------------------------------------------
+
+def stage_follower(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
+    return ca.bilin(p["W"], x, x) + p["r"] * ca.sumsqr(u_follower) \
+        + ca.dot(p["c"], u_follower) + 0.2 * ca.sum1(ca.exp(0.5 * u_follower))
+
+
+def terminal_follower(x: Any, p: Any) -> Any:
+    return ca.bilin(p["W"], x, x)
+
+
+def params(values: dict[str, Any], who: str) -> dict[str, Any]:
+    return {key.split(".", 1)[1]: v for key, v in values.items()
+            if key.split(".", 1)[0] == who}
+
+
+def convex_game(rng: np.random.Generator, n: int, ms: list[int], T: int, radius: float
+                ) -> Callable[[dict[str, Any]], Any]:
+    """A solve of a random constrained game from its parameter values.
+
+    The leader's input within [-1, 1]; each follower's within [-0.6, 0.6] and
+    :math:`\\sum u_j + 0.3\\,c^\\top x \\le 0.4` (an affine state-input row).
+    Keys ``"belief[...]"`` give the leader a belief (with the truth's constraints).
+    """
+    A = rng.standard_normal((n, n))
+    A *= radius / np.max(np.abs(np.linalg.eigvals(A)))
+    BL = rng.standard_normal((n, 1))
+    BF = [rng.standard_normal((n, m)) for m in ms]
+    Cx = 0.3 * rng.standard_normal((1, n))
+    roles = ["follower"] if len(ms) == 1 else [f"follower[{j}]" for j in range(len(ms))]
+
+    def follower(p: dict[str, Any], m: int) -> so.PlayerModel:
+        row = so.LinearConstraint(C_u=np.ones((1, m)), d=[0.4], C_x=Cx)
+        return so.PlayerModel(stage_follower, terminal_follower, parameters=p,
+                              u_lower=[-0.6] * m, u_upper=[0.6] * m, linear_constraints=[row])
+
+    def solve(values: dict[str, Any]) -> Any:
+        leader = so.PlayerModel(stage_leader, terminal_leader,
+                                parameters=params(values, "leader"), u_lower=[-1.0],
+                                u_upper=[1.0])
+        truths = [follower(params(values, who), m) for who, m in zip(roles, ms)]
+        beliefs = [follower(params(values, who.replace("follower", "belief")), m)
+                   if f"{who.replace('follower', 'belief')}.W" in values else None
+                   for who, m in zip(roles, ms)]
+        return solve_convex(A, BL, BF, leader, truths, beliefs, T, values["x0"], OPTIONS)
+
+    return solve
+
+
+def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any],
+             wrt: list[str], richardson: bool = False) -> float:
+    """:func:`central_differences.check_fd` on the feedback outputs.
+
+    ``richardson``: extrapolated differences at the steps 4e-3 and 2e-3 (a
+    large penalty leaves rounding noise of about 1e-9 in the gains of
+    ``solve``, which steps of 1e-5 would amplify past the tolerance).
+    """
+    if richardson:
+        return central_differences.check_fd(solve, values, wrt, OUTPUTS, step=4e-3,
+                                            richardson=True)
+    return central_differences.check_fd(solve, values, wrt, OUTPUTS)
+
+
+def assert_strictly_active_somewhere(result: Any) -> None:
+    """Each constrained follower holds a bound row and its affine row at some stage, not all."""
+    held = held_rows(result)
+    followers = [mask for (which, key), mask in held.items() if which == 1]
+    assert any(mask[:2].any() and not mask[:2].all() for mask in followers)  # a bound
+    assert any(mask[2].any() for mask in followers)  # the affine state-input row
+
+
+@pytest.mark.parametrize("seed, ms, radius, T", [(1, [1], 3.5, 3), (0, [1], 2.0, 4),
+                                                 (2, [1, 1], 3.5, 3)])
+def test_constrained_convex_feedback(tight: Any, seed: int, ms: list[int], radius: float,
+                                     T: int) -> None:
+    tight(TIGHT)
+    rng = np.random.default_rng(seed)
+    solve = convex_game(rng, 2, ms, T, radius)
+    values = convex_values(rng, 2, ms, belief=False)
+    result = solve(values)
+    assert result.status is so.Status.OPTIMAL
+    assert_strictly_active_somewhere(result)
+    wrt = list(values) if len(ms) == 1 else ["x0", "leader.goal", "follower[0].r",
+                                             "follower[1].c"]
+    assert check_fd(solve, values, wrt) <= RTOL
+
+
+def test_constrained_convex_feedback_with_a_belief(tight: Any) -> None:
+    tight(STARTING)
+    rng = np.random.default_rng(15)
+    solve = convex_game(rng, 2, [1], 4, 2.0)
+    values = convex_values(rng, 2, [1], belief=True)
+    result = solve(values)
+    assert result.status is so.Status.OPTIMAL
+    anticipated = result.stats.extra["anticipated"]["x"]
+    assert np.max(np.abs(anticipated - result.x)) > 1e-2
+    assert_strictly_active_somewhere(result)
+    assert check_fd(solve, values, list(values), richardson=True) <= RTOL
