@@ -71,6 +71,41 @@ def terminal_leader(x: Any, p: Any) -> Any:
     return p["qT"] * ca.sumsqr(x - p["goal"])
 
 
+def pendulum_solve(values: dict[str, Any], options: dict[str, Any],
+                   leader_bounds: dict[str, Any] | None = None,
+                   follower_constraints: dict[str, Any] | None = None) -> Any:
+    """``solve`` of a damped pendulum on a cart (n = 3), a NonlinearGame with parameters.
+
+    Of its dynamics (``"dynamics.g"``, ``"dynamics.b"``), the leader's goal
+    and the follower's weight ``"follower.w"`` (and ``"belief.w"``, a belief);
+    ``leader_bounds`` and ``follower_constraints``: the players' constraint
+    arguments of :class:`~stackopt.PlayerModel`.
+    """
+    import casadi as ca
+
+    def dynamics(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
+        return ca.vertcat(x[0] + 0.2 * x[1],
+                          x[1] + 0.2 * (-p["g"] * ca.sin(x[0]) - 0.3 * x[1]
+                                        + p["b"] * u_leader[0] + ca.cos(x[0]) * x[2]),
+                          0.9 * x[2] + 0.5 * u_follower[0])
+
+    leader = so.PlayerModel(lambda x, uL, uF, t, p: ca.sumsqr(x[:2] - p["goal"]) + ca.sumsqr(uL),
+                            lambda x, p: 2 * ca.sumsqr(x[:2] - p["goal"]),
+                            parameters={"goal": values["leader.goal"]}, **(leader_bounds or {}))
+
+    def follower(w: Any) -> so.PlayerModel:
+        return so.PlayerModel(lambda x, uL, uF, t, p: p["w"] * (1 - ca.cos(x[0]))
+                              + 0.5 * x[2] ** 2 + ca.sumsqr(uF),
+                              lambda x, p: p["w"] * x[0] ** 2, parameters={"w": w},
+                              **(follower_constraints or {}))
+
+    game = so.NonlinearGame(dynamics, 3, 1, 1, leader, follower(values["follower.w"]),
+                            horizon=6,
+                            parameters={"g": values["dynamics.g"], "b": values["dynamics.b"]})
+    belief = None if "belief.w" not in values else follower(values["belief.w"])
+    return so.solve(game, values["x0"], belief=belief, **options)
+
+
 def solve_convex(A: Any, B_leader: Any, B_followers: list[Any], leader: Any, truths: list[Any],
                  beliefs: list[Any], T: int, x0: Any, options: dict[str, Any]) -> Any:
     """``solve`` of the ConvexGame of k followers (one: the two-player game), with beliefs.

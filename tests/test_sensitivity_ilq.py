@@ -162,27 +162,8 @@ def test_convex_feedback_two_followers_one_belief() -> None:
 # --------------------------------------------------------------------------
 
 def nonlinear_solve(values: dict[str, Any]) -> Any:
-    """A damped pendulum on a cart, n = 3, with parameters of its dynamics and both players."""
-    def dynamics(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
-        return ca.vertcat(x[0] + 0.2 * x[1],
-                          x[1] + 0.2 * (-p["g"] * ca.sin(x[0]) - 0.3 * x[1]
-                                        + p["b"] * u_leader[0] + ca.cos(x[0]) * x[2]),
-                          0.9 * x[2] + 0.5 * u_follower[0])
-
-    leader = so.PlayerModel(lambda x, uL, uF, t, p: ca.sumsqr(x[:2] - p["goal"]) + ca.sumsqr(uL),
-                            lambda x, p: 2 * ca.sumsqr(x[:2] - p["goal"]),
-                            parameters={"goal": values["leader.goal"]})
-
-    def follower(w: Any) -> so.PlayerModel:
-        return so.PlayerModel(lambda x, uL, uF, t, p: p["w"] * (1 - ca.cos(x[0]))
-                              + 0.5 * x[2] ** 2 + ca.sumsqr(uF),
-                              lambda x, p: p["w"] * x[0] ** 2, parameters={"w": w})
-
-    game = so.NonlinearGame(dynamics, 3, 1, 1, leader, follower(values["follower.w"]),
-                            horizon=6,
-                            parameters={"g": values["dynamics.g"], "b": values["dynamics.b"]})
-    belief = None if "belief.w" not in values else follower(values["belief.w"])
-    return so.solve(game, values["x0"], belief=belief, **OPTIONS)
+    """The pendulum of :func:`central_differences.pendulum_solve`, unconstrained."""
+    return central_differences.pendulum_solve(values, OPTIONS)
 
 
 @pytest.mark.parametrize("belief", [False, True])

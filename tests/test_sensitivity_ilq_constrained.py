@@ -13,7 +13,10 @@ of the augmented Lagrangian at its final penalty, whose gains are
 much larger penalty than its default (the cap raised from 1e8 to 1e12,
 ``TIGHT``; ``STARTING`` also starts it higher where the TRUE followers'
 response would stop at a small one): central differences of it with each
-parameter entry moved by ``h = 1e-5 (1 + |value|)`` at ``tol=1e-12``.
+parameter entry moved by ``h = 1e-5 (1 + |value|)`` at ``tol=1e-12``, and with
+a belief (where the large penalty's rounding noise in the gains, about 1e-9,
+would dominate such a step) Richardson-extrapolated differences at a step of
+1e-3 or 4e-3.
 Also the refusal at a weakly active row (a bound the unconstrained
 equilibrium already sits on).
 """
@@ -113,15 +116,15 @@ def convex_game(rng: np.random.Generator, n: int, ms: list[int], T: int, radius:
 
 
 def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any],
-             wrt: list[str], richardson: bool = False) -> float:
+             wrt: list[str], richardson: float | None = None) -> float:
     """:func:`central_differences.check_fd` on the feedback outputs.
 
-    ``richardson``: extrapolated differences at the steps 4e-3 and 2e-3 (a
+    ``richardson``: the step h of differences extrapolated from h and h/2 (a
     large penalty leaves rounding noise of about 1e-9 in the gains of
     ``solve``, which steps of 1e-5 would amplify past the tolerance).
     """
-    if richardson:
-        return central_differences.check_fd(solve, values, wrt, OUTPUTS, step=4e-3,
+    if richardson is not None:
+        return central_differences.check_fd(solve, values, wrt, OUTPUTS, step=richardson,
                                             richardson=True)
     return central_differences.check_fd(solve, values, wrt, OUTPUTS)
 
@@ -160,4 +163,112 @@ def test_constrained_convex_feedback_with_a_belief(tight: Any) -> None:
     anticipated = result.stats.extra["anticipated"]["x"]
     assert np.max(np.abs(anticipated - result.x)) > 1e-2
     assert_strictly_active_somewhere(result)
-    assert check_fd(solve, values, list(values), richardson=True) <= RTOL
+    assert check_fd(solve, values, list(values), richardson=4e-3) <= RTOL
+
+
+def test_constrained_convex_feedback_two_followers_with_beliefs(tight: Any) -> None:
+    tight(STARTING)
+    rng = np.random.default_rng(13)
+    solve = convex_game(rng, 2, [1, 1], 3, 3.5)
+    values = convex_values(rng, 2, [1, 1], belief=True)
+    result = solve(values)
+    assert result.status is so.Status.OPTIMAL
+    anticipated = result.stats.extra["anticipated"]["x"]
+    assert np.max(np.abs(anticipated - result.x)) > 1e-2
+    assert_strictly_active_somewhere(result)
+    wrt = ["x0", "leader.goal", "follower[0].r", "follower[1].c", "belief[1].r", "belief[0].W"]
+    assert check_fd(solve, values, wrt, richardson=4e-3) <= RTOL
+
+
+# --------------------------------------------------------------------------
+# A nonlinear game
+# --------------------------------------------------------------------------
+
+def nonlinear_solve(values: dict[str, Any]) -> Any:
+    r"""The pendulum of :func:`central_differences.pendulum_solve` with constraints.
+
+    The leader's input within [-0.5, 0.5] (without a belief: with one the
+    leader's gains at a finite penalty would move its realized controls off a
+    held bound), the follower's within [-0.1, 0.1] and :math:`u^F + x_2/2
+    \le 0.002` (an affine state-input row).
+    """
+    bound = 10.0 if "belief.w" in values else 0.5
+    row = so.LinearConstraint(C_u=[[1.0]], d=[0.002], C_x=[[0.0, 0.0, 0.5]])
+    return central_differences.pendulum_solve(
+        values, OPTIONS, {"u_lower": [-bound], "u_upper": [bound]},
+        {"u_lower": [-0.1], "u_upper": [0.1], "linear_constraints": [row]})
+
+
+@pytest.mark.parametrize("belief", [False, True])
+def test_constrained_nonlinear_feedback(tight: Any, belief: bool) -> None:
+    tight(STARTING if belief else TIGHT)
+    values = {"x0": np.array([0.8, -0.3, 0.2]), "dynamics.g": 2.0, "dynamics.b": 1.5,
+              "leader.goal": np.array([0.2, 0.0]), "follower.w": 3.0}
+    if belief:
+        values["belief.w"] = 1.0
+    result = nonlinear_solve(values)
+    assert result.status is so.Status.OPTIMAL
+    assert_strictly_active_somewhere(result)
+    if not belief:  # the leader's bound held at some stages
+        leader = held_rows(result)[(0, "leader")]
+        assert leader.any() and not leader.all()
+    assert check_fd(nonlinear_solve, values, list(values),
+                    richardson=1e-3 if belief else None) <= RTOL
+
+
+# --------------------------------------------------------------------------
+# Refusals at a weakly active row
+# --------------------------------------------------------------------------
+
+def weak_game(leader_bound: bool) -> tuple[Any, Any]:
+    """A game whose bound is the peak of the unconstrained equilibrium's controls.
+
+    ``leader_bound``: the leader's upper bound at its peak (held, its multiplier
+    vanishes); else the follower's at its peak (the leader then places the
+    follower at the switch of its response: a kink).
+    """
+    rng = np.random.default_rng(5)
+    n, T = 2, 4
+    A = rng.standard_normal((n, n))
+    A *= 2.0 / np.max(np.abs(np.linalg.eigvals(A)))
+    BL, BF = rng.standard_normal((n, 1)), rng.standard_normal((n, 1))
+    values = convex_values(rng, n, [1], belief=False)
+
+    def models(**bounds: Any) -> tuple[so.PlayerModel, so.PlayerModel]:
+        lead = bounds.pop("leader", {})
+        return (so.PlayerModel(stage_leader, terminal_leader,
+                               parameters=params(values, "leader"), **lead),
+                so.PlayerModel(stage_follower, terminal_follower,
+                               parameters=params(values, "follower"), **bounds))
+
+    free = so.solve(so.ConvexGame(A, BL, BF, *models(), horizon=T), values["x0"], **OPTIONS)
+    assert free.status is so.Status.OPTIMAL
+    if leader_bound:
+        bound = models(leader={"u_upper": [float(np.max(free.u_leader))]})
+    else:
+        bound = models(u_upper=[float(np.max(free.u_follower))])
+    return so.ConvexGame(A, BL, BF, *bound, horizon=T), values["x0"]
+
+
+def test_refusal_at_a_weakly_active_leader_bound() -> None:
+    game, x0 = weak_game(leader_bound=True)
+    result = so.solve(game, x0, **OPTIONS)
+    assert result.status is so.Status.OPTIMAL
+    with pytest.raises(so.GameError, match=r"leader's u_upper\[0\] at t = 0 \(the anticipated "
+                                           r"play\) is weakly active"):
+        so.sensitivity(result, ["x0"])
+
+
+def test_refusal_at_a_follower_bound_on_the_switch_of_its_response() -> None:
+    game, x0 = weak_game(leader_bound=False)
+    result = so.solve(game, x0, **OPTIONS)
+    assert result.status is so.Status.OPTIMAL
+    # the follower sits on its bound with a vanishing multiplier in the result
+    g = np.asarray(result.u_follower).ravel() - game.follower.upper(1)[0]
+    t = int(np.argmax(g))
+    assert abs(g[t]) < 1e-6
+    assert result.stats.extra["multipliers"]["follower"].lam[0, t] < 1e-4
+    with pytest.raises(so.GameError, match=rf"follower's u_upper\[0\] at t = {t} \(the "
+                                           "anticipated play\\) is at its bound, but held there "
+                                           "its multiplier is negative"):
+        so.sensitivity(result, ["x0"])

@@ -606,8 +606,9 @@ def fse_tangent(dyn: list[StageData], x_next: list[Tangent], leader: tuple[Any, 
 def _require_nonsingular(M: FloatArray, t: int) -> None:
     if not np.all(np.isfinite(M)) or np.linalg.cond(M) > MAX_CONDITION:
         raise GameError(f"sensitivity: the LQ approximation's stage system at t = {t} is "
-                        "singular (a stage problem not strictly convex, or the followers' "
-                        "stage Nash not unique); no derivative (backend ilq)")
+                        "singular (a stage problem not strictly convex, the followers' "
+                        "stage Nash not unique, or active constraint rows linearly dependent); "
+                        "no derivative (backend ilq)")
 
 
 # --------------------------------------------------------------------------
@@ -697,7 +698,9 @@ class FixedPoints:
                     None if rows is None else constraint_functions(ca, nl, rows, theta))
 
         self.leader = player("leader", leader, "leader", None, nl.m_leader)
-        self.beliefs = [player(("belief", j), m, role("belief", j, k), own, nl.m_followers[j])
+        # without a belief of its own the leader plans with the truth: named as the follower
+        self.beliefs = [player(("belief", j), m, role("belief" if given[j] else "follower", j, k),
+                               own, nl.m_followers[j])
                         for j, (m, own) in enumerate(zip(models, owns))]
         self.truths = [player(("follower", j), m, role("follower", j, k), own,
                               nl.m_followers[j])
@@ -799,9 +802,10 @@ class FixedPoints:
                                         f"multiplier {mu[r, t]:.2g}): the equilibrium is not "
                                         "differentiable there, no derivative (backend ilq)")
                     if mu[r, t] < 0:
-                        raise GameError(f"sensitivity: {where} is at its bound with a negative "
-                                        f"multiplier ({mu[r, t]:.2g}): the active set is "
-                                        "ambiguous, no derivative (backend ilq)")
+                        raise GameError(f"sensitivity: {where} is at its bound, but held there "
+                                        f"its multiplier is negative ({mu[r, t]:.2g}): weakly "
+                                        "active or an ambiguous active set (the equilibrium on "
+                                        "a kink of a response), no derivative (backend ilq)")
                 free = ~mask[:rows.inequalities]
                 if np.any(g[:rows.inequalities][free] >= 0):
                     r, t = np.argwhere(free & (g[:rows.inequalities] >= 0))[0]
