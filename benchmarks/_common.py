@@ -25,19 +25,23 @@ import numpy as np  # noqa: E402
 RESULTS = Path(__file__).with_name("RESULTS.md")
 
 
-def median_time(fn: Callable[[], object], *, repeat: int = 7, min_time: float = 0.05) -> float:
-    """Median seconds per call of ``fn`` over ``repeat`` batches of >= ``min_time`` s each."""
+def median_time(fn: Callable[[], object], *, repeat: int = 7, min_time: float = 0.05,
+                clock: Callable[[], float] = time.perf_counter) -> float:
+    """Median seconds per call of ``fn`` over ``repeat`` batches of >= ``min_time`` s each.
+
+    ``clock``: wall time by default; ``time.process_time`` for CPU time (a shared machine).
+    """
     fn()  # warm-up: imports, caches
-    start = time.perf_counter()
+    start = clock()
     fn()
-    once = max(time.perf_counter() - start, 1e-7)
+    once = max(clock() - start, 1e-7)
     number = max(1, int(min_time / once))
     samples = []
     for _ in range(repeat):
-        start = time.perf_counter()
+        start = clock()
         for _ in range(number):
             fn()
-        samples.append((time.perf_counter() - start) / number)
+        samples.append((clock() - start) / number)
     return statistics.median(samples)
 
 

@@ -14,14 +14,21 @@ open loop by ``casadi`` (the KKT system with its active set) and feedback by
 ``ilq`` (the implicit function theorem on the two iterated-LQ fixed points,
 O(T^2): its Jacobian in the trajectories is dense), each ``solve`` against
 ``sensitivity`` of its result and one ``fit_follower`` iteration (T = 200:
-one call each).  It prints the rows; it does not write RESULTS.md.
-Run: ``python benchmarks/bench_sensitivity.py [--repeat K] [--general [--only casadi|ilq]]``.
+one call each).  ``--only constrained``: the feedback rows of the same game
+with constraints (the follower's input within half its unconstrained peak and
+an affine state-input row, the leader's input within 0.8 of its peak), solved
+by ``ilq`` at ``tol=1e-12`` (what the derivatives of the penalty's limit need
+to agree with the result), in CPU time (``time.process_time``).  It prints the
+rows; it does not write RESULTS.md.
+Run: ``python benchmarks/bench_sensitivity.py [--repeat K] [--general
+[--only casadi|ilq|constrained]]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
 import warnings
 
 import _common
@@ -100,6 +107,42 @@ def general_rows(repeat: int, info: str, backend: str) -> None:
                   f"{1e3 * t_fit:>11.2f}", flush=True)
 
 
+def constrained_game(T: int) -> tuple[so.ConvexGame, np.ndarray]:
+    """:func:`convex_game` with bounds at fractions of its play's peaks and an affine row."""
+    g, x0 = convex_game(T)
+    free = so.solve(g, x0, "feedback", backend="ilq", tol=1e-12)
+    top_F = 0.5 * float(np.max(np.abs(free.u_follower)))
+    top_L = 0.8 * float(np.max(np.abs(free.u_leader)))
+    row = so.LinearConstraint(C_u=[[1.0]], d=[0.5 * top_F], C_x=0.1 * np.ones((1, N)))
+    follower = dataclasses.replace(g.follower, u_lower=[-top_F], u_upper=[top_F],
+                                   linear_constraints=(row,))
+    leader = dataclasses.replace(g.leader, u_lower=[-top_L], u_upper=[top_L])
+    return dataclasses.replace(g, leader=leader, follower=follower), x0
+
+
+def constrained_rows(repeat: int) -> None:
+    """The rows of :func:`constrained_game` (feedback, ilq at ``tol=1e-12``), CPU times."""
+    cpu = time.process_time
+    for T in HORIZONS:
+        g, x0 = constrained_game(T)
+        res = so.solve(g, x0, "feedback", backend="ilq", tol=1e-12)
+        assert res.status is so.Status.OPTIMAL
+        reps = repeat if T < 100 else 1
+        t_solve = _common.median_time(
+            lambda: so.solve(g, x0, "feedback", backend="ilq", tol=1e-12), repeat=reps,
+            clock=cpu)
+        for names in ILQ_NAMES:
+            try:
+                t_sens = _common.median_time(lambda: so.sensitivity(res, list(names)),
+                                             repeat=reps, clock=cpu)
+            except so.GameError as exc:
+                print(f"fb (ilq, constrained) {T:>4} {', '.join(names)}: refused: {exc}")
+                continue
+            print(f"{'fb (ilq, c)':<10} {T:>4} {', '.join(names):<38} {entries(res, names):>3} "
+                  f"{1e3 * t_solve:>9.2f} {1e3 * t_sens:>9.2f} {t_sens / t_solve:>10.1f}",
+                  flush=True)
+
+
 def entries(res: so.Result, names: tuple[str, ...]) -> int:
     d = so.sensitivity(res, list(names))
     return sum(int(np.prod(np.shape(d[n]["leader_cost"]))) for n in names)
@@ -110,7 +153,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--general", action="store_true",
                         help="only the rows of the general game (casadi and ilq)")
-    parser.add_argument("--only", choices=("casadi", "ilq"),
+    parser.add_argument("--only", choices=("casadi", "ilq", "constrained"),
                         help="of the general rows, only this differentiator's")
     args = parser.parse_args()
     print(_common.machine())
@@ -139,6 +182,9 @@ def main() -> None:
                 print(f"{info:<10} {T:>4} {', '.join(names):<38} {entries(res, names):>3} "
                       f"{1e3 * t_solve:>9.2f} {1e3 * t_sens:>9.2f} {t_sens / t_solve:>10.1f} "
                       f"{1e3 * t_fit:>11.2f}", flush=True)
+    if args.only == "constrained":
+        constrained_rows(args.repeat)
+        return
     if args.only != "ilq":
         general_rows(args.repeat, "open_loop", "casadi")
     if args.only != "casadi":

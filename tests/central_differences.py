@@ -132,7 +132,7 @@ def central(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], key_
 
 def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt: list[str],
              outputs: tuple[str, ...], names: dict[str, str] | None = None,
-             step: float = 1e-5, richardson: bool = False) -> float:
+             step: float = 1e-5, richardson: bool = False, result: Any = None) -> float:
     """The worst relative gap of ``sensitivity`` to central differences; asserts :data:`RTOL`.
 
     ``solve(values)`` solves the game built from ``values`` (parameter name ->
@@ -140,10 +140,12 @@ def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt
     differ (e.g. a belief's displacement).  The step is ``step (1 + |value|)``;
     with ``richardson`` the differences at h and h/2 are extrapolated,
     :math:`(4 D(h/2) - D(h)) / 3` (error :math:`O(h^4)`: a larger step for a
-    solve whose answer carries rounding noise).
+    solve whose answer carries rounding noise).  ``result``: the result to
+    differentiate, when it is not ``solve(values)`` (a ``solve`` that
+    extrapolates several results).
     """
     names = names or {}
-    result = solve(values)
+    result = solve(values) if result is None else result
     assert result.status is so.Status.OPTIMAL, result.status
     d = so.sensitivity(result, [names.get(w, w) for w in wrt])
     worst = 0.0

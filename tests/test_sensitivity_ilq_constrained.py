@@ -16,7 +16,9 @@ response would stop at a small one): central differences of it with each
 parameter entry moved by ``h = 1e-5 (1 + |value|)`` at ``tol=1e-12``, and with
 a belief (where the large penalty's rounding noise in the gains, about 1e-9,
 would dominate such a step) Richardson-extrapolated differences at a step of
-1e-3 or 4e-3.
+1e-3 or 4e-3.  A curved (convex) row's derivatives are farther from the
+limit at a finite penalty: there the second path is Richardson in the
+penalty, solves at two final penalties extrapolated to :math:`1/\rho = 0`.
 Also the refusal at a weakly active row (a bound the unconstrained
 equilibrium already sits on).
 """
@@ -24,6 +26,7 @@ equilibrium already sits on).
 from __future__ import annotations
 
 from collections.abc import Callable
+from types import SimpleNamespace
 from typing import Any
 
 import central_differences
@@ -272,3 +275,57 @@ def test_refusal_at_a_follower_bound_on_the_switch_of_its_response() -> None:
                                            "anticipated play\\) is at its bound, but held there "
                                            "its multiplier is negative"):
         so.sensitivity(result, ["x0"])
+
+
+# --------------------------------------------------------------------------
+# A convex (curved) stage constraint: Richardson in the penalty
+# --------------------------------------------------------------------------
+
+#: Two penalty schedules ending at 1e8 and at 1e9 (asserted), for the extrapolation.
+SCHEDULES = (((10.0, 10.0, 1e8), 1e8), ((1e5, 10.0, 1e12), 1e9))
+
+
+def curved_solve(values: dict[str, Any]) -> Any:
+    """The pendulum with the follower's row :math:`u_F^2 + x_2^2/4 \\le 0.012` (curved)."""
+    return central_differences.pendulum_solve(
+        values, OPTIONS, None,
+        {"inequalities": lambda x, u, t: u[0] ** 2 + 0.25 * x[2] ** 2 - 0.012})
+
+
+def extrapolated(monkeypatch: pytest.MonkeyPatch) -> Callable[[dict[str, Any]], Any]:
+    r"""``curved_solve`` extrapolated in the penalty: :math:`(10\,o(10^9) - o(10^8)) / 9`.
+
+    The gains of the iteration's fixed point, and their derivatives, are
+    :math:`O(1/\rho)` from the penalty's limit (the gap of the central
+    differences falls tenfold per decade of :math:`\rho` on this game: 1.5e-3,
+    1.5e-4, 1.4e-5 at 1e7, 1e8, 1e9), so one Richardson step in
+    :math:`1/\rho` removes the first order.
+    """
+    def solve(values: dict[str, Any]) -> Any:
+        outs = []
+        for schedule, final in SCHEDULES:
+            monkeypatch.setattr(derivatives, "PENALTY", schedule)
+            result = curved_solve(values)
+            assert result.status is so.Status.OPTIMAL
+            assert result.stats.extra["multipliers"]["follower"].rho == final
+            outs.append(result)
+        coarse, fine = outs
+        return SimpleNamespace(status=fine.status, **{
+            key: (10 * np.asarray(getattr(fine, key)) - np.asarray(getattr(coarse, key))) / 9
+            for key in OUTPUTS})
+
+    return solve
+
+
+def test_constrained_nonlinear_feedback_with_a_curved_row(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    values = {"x0": np.array([0.8, -0.3, 0.2]), "dynamics.g": 2.0, "dynamics.b": 1.5,
+              "leader.goal": np.array([0.2, 0.0]), "follower.w": 3.0}
+    monkeypatch.setattr(derivatives, "PENALTY", SCHEDULES[1][0])
+    result = curved_solve(values)
+    assert result.status is so.Status.OPTIMAL
+    held = held_rows(result)[(1, ("follower", 0))]
+    assert held.any() and not held.all()
+    worst = central_differences.check_fd(extrapolated(monkeypatch), values, list(values),
+                                         OUTPUTS, result=result)
+    assert worst <= RTOL
