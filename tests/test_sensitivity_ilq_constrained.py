@@ -16,7 +16,7 @@ response would stop at a small one): central differences of it with each
 parameter entry moved by ``h = 1e-5 (1 + |value|)`` at ``tol=1e-12``, and with
 a belief (where the large penalty's rounding noise in the gains, about 1e-9,
 would dominate such a step) Richardson-extrapolated differences at a step of
-1e-3 or 4e-3.  A curved (convex) row's derivatives are farther from the
+1e-3 to 6e-3.  A curved (convex) row's derivatives are farther from the
 limit at a finite penalty: there the second path is Richardson in the
 penalty, solves at two final penalties extrapolated to :math:`1/\rho = 0`.
 Also the refusal at a weakly active row (a bound the unconstrained
@@ -166,7 +166,7 @@ def test_constrained_convex_feedback_with_a_belief(tight: Any) -> None:
     anticipated = result.stats.extra["anticipated"]["x"]
     assert np.max(np.abs(anticipated - result.x)) > 1e-2
     assert_strictly_active_somewhere(result)
-    assert check_fd(solve, values, list(values), richardson=4e-3) <= RTOL
+    assert check_fd(solve, values, list(values), richardson=6e-3) <= RTOL
 
 
 def test_constrained_convex_feedback_two_followers_with_beliefs(tight: Any) -> None:
