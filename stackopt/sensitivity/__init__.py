@@ -139,7 +139,7 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
     strictly active row an equality of its player's stage problem, its
     multiplier an unknown), refuses a weakly active row or an ambiguous
     active set, and a result whose penalized gains are farther than
-    :data:`~stackopt.sensitivity.tangent.AGREEMENT` from that limit.
+    1e-6 from that limit (relative).
 
     Raises
     ------

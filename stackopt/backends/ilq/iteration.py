@@ -623,7 +623,7 @@ def response_play(rep: IterationReport) -> tuple[Any, ...]:
 
     ``(x, u_leader, u_follower, policies or None, status, report)``; the report's
     ``multipliers`` the augmented-Lagrangian state the response ended with (its
-    constraints' multipliers, read by :mod:`stackopt.sensitivity.ilq`).
+    constraints' multipliers, read by ``stackopt.sensitivity.ilq``).
     """
     last = rep.last
     return (last.x, last.u_leader, last.u_follower,
