@@ -17,8 +17,9 @@ O(T^2): its Jacobian in the trajectories is dense), each ``solve`` against
 one call each).  ``--only constrained``: the feedback rows of the same game
 with constraints (the follower's input within half its unconstrained peak and
 an affine state-input row, the leader's input within 0.8 of its peak), solved
-by ``ilq`` at ``tol=1e-12`` (what the derivatives of the penalty's limit need
-to agree with the result), in CPU time (``time.process_time``).  It prints the
+by ``ilq`` with ``penalty=SENSITIVITY_PENALTY`` (the final penalty the
+derivatives of the penalty's limit need to agree with the result), in CPU
+time (``time.process_time``).  It prints the
 rows; it does not write RESULTS.md.
 Run: ``python benchmarks/bench_sensitivity.py [--repeat K] [--general
 [--only casadi|ilq|constrained]]``.
@@ -35,6 +36,7 @@ import _common
 import numpy as np
 
 import stackopt as so
+from stackopt.backends.ilq.derivatives import SENSITIVITY_PENALTY
 
 N = 4
 #: The random dynamics' spectral radius (stable, so that T = 200 rows compare like with like).
@@ -121,16 +123,16 @@ def constrained_game(T: int) -> tuple[so.ConvexGame, np.ndarray]:
 
 
 def constrained_rows(repeat: int) -> None:
-    """The rows of :func:`constrained_game` (feedback, ilq at ``tol=1e-12``), CPU times."""
+    """The rows of :func:`constrained_game` (feedback, ilq, ``SENSITIVITY_PENALTY``), CPU times."""
     cpu = time.process_time
     for T in HORIZONS:
         g, x0 = constrained_game(T)
-        res = so.solve(g, x0, "feedback", backend="ilq", tol=1e-12)
+        res = so.solve(g, x0, "feedback", backend="ilq", penalty=SENSITIVITY_PENALTY)
         assert res.status is so.Status.OPTIMAL
         reps = repeat if T < 100 else 1
         t_solve = _common.median_time(
-            lambda: so.solve(g, x0, "feedback", backend="ilq", tol=1e-12), repeat=reps,
-            clock=cpu)
+            lambda: so.solve(g, x0, "feedback", backend="ilq", penalty=SENSITIVITY_PENALTY),
+            repeat=reps, clock=cpu)
         for names in ILQ_NAMES:
             try:
                 t_sens = _common.median_time(lambda: so.sensitivity(res, list(names)),

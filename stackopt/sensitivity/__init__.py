@@ -139,7 +139,10 @@ def sensitivity(result: Outcome, wrt: str | Sequence[str]) -> dict[str, Any]:
     strictly active row an equality of its player's stage problem, its
     multiplier an unknown), refuses a weakly active row or an ambiguous
     active set, and a result whose penalized gains are farther than
-    1e-6 from that limit (relative).
+    1e-6 from that limit (relative): solve such a result with the ilq option
+    ``penalty=(1e9, 10, 1e12)``
+    (:data:`~stackopt.backends.ilq.derivatives.SENSITIVITY_PENALTY`; the default's
+    final penalty leaves gaps up to 1e-4, :mod:`stackopt.backends.ilq.backend`).
 
     Raises
     ------

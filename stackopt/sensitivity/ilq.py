@@ -83,7 +83,10 @@ rows are not enforced there, its policy being given).  As
 gap of the result's gains falls as :math:`1/\rho`: 4e-6 at
 :math:`\rho = 10^8`, 4e-9 at :math:`10^{11}` on a test game), so the result
 must agree with it to :data:`~stackopt.sensitivity.tangent.AGREEMENT` like
-any polished point; a result solved at a small final penalty is refused.
+any polished point; a result solved at a small final penalty is refused,
+the message naming the backend's ``penalty`` option with
+:data:`~stackopt.backends.ilq.derivatives.SENSITIVITY_PENALTY`, whose final
+penalty is at least 1e9.
 The derivative does not exist where a held row's multiplier vanishes (a
 weakly active row, :data:`WEAK`), and the active set is ambiguous where a
 held row's multiplier is negative or a dropped row is violated at the
@@ -115,6 +118,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..backends.ilq.derivatives import SENSITIVITY_PENALTY
 from ..exceptions import GameError
 from ..games.convex import ConvexGame
 from ..games.nonlinear import NonlinearGame, to_nonlinear
@@ -139,6 +143,11 @@ FloatArray = NDArray[np.float64]
 MAX_CONDITION = 1e12
 #: Newton steps polishing the result's fixed points before differentiating.
 NEWTON_STEPS = 8
+
+
+def _schedule(penalty: tuple[float, float, float]) -> str:
+    """A penalty schedule as a user writes it: ``(1e9, 10, 1e12)``."""
+    return "(" + ", ".join(f"{v:g}".replace("e+0", "e").replace("e+", "e") for v in penalty) + ")"
 
 
 # --------------------------------------------------------------------------
@@ -698,8 +707,9 @@ class FixedPoints:
         why = "no derivative (backend ilq)"
         if self.constrained:
             why += ("; the derivatives of a constrained game are those of the penalty's limit, "
-                    "which a result solved at a looser tol (a smaller final penalty) is "
-                    "farther from: solve with tol=1e-12")
+                    f"from which the result's gains are O(1/rho) at its final penalty rho = "
+                    f"{self.final_penalty():.0e}: solve with the ilq option "
+                    f"penalty={_schedule(SENSITIVITY_PENALTY)} (initial, growth, largest)")
         check_agreement(self.result, outputs, "fixed point polished for its derivatives", why)
         nt = self.layout.ntheta
         out: dict[str, Any] = {}
@@ -708,6 +718,14 @@ class FixedPoints:
             done = [self._total(v, dw, nt) for v in items]
             out[key] = done if isinstance(value, list) else done[0]
         return out
+
+    def final_penalty(self) -> float:
+        """The smallest final penalty of the result's constrained players (plan and response)."""
+        extra = self.result.stats.extra
+        blocks = (extra.get("multipliers") or {},
+                  (extra.get("follower_response") or {}).get("multipliers") or {})
+        return min((m.rho for block in blocks for m in block.values()
+                    if m.lam.size or m.nu.size), default=float("nan"))
 
     @staticmethod
     def _total(v: Tangent, dw: FloatArray, nt: int) -> Tangent:

@@ -9,6 +9,37 @@ controls stacked (the two-player game is k = 1).  The shared pipeline
 response to the announced policy -- their own iterated-LQ feedback (Nash)
 response to the announced leader policy -- and checks the fixed points
 independently.
+
+The penalty.  Constraints enter each player's stage costs as an augmented
+Lagrangian (PHR, :class:`~stackopt.backends.ilq.derivatives.Multipliers`)
+whose penalty follows the ``penalty`` option's schedule
+:math:`(\rho_0, \gamma, \rho_{\max})`, default
+:data:`~stackopt.backends.ilq.derivatives.PENALTY` ``= (10, 10, 1e8)``: it
+starts at :math:`\rho_0` and at each multiplier update becomes
+:math:`\min(\gamma \rho, \rho_{\max})`, the outer loop stopping as soon as
+the violation and complementarity are below ``tol / 10`` (so the final
+:math:`\rho`, ``stats.extra["multipliers"][role].rho``, is at most
+:math:`\rho_{\max}`).  The plan, the TRUE followers' response of the
+realization and :meth:`ILQBackend.response` follow the same schedule; a warm
+start's penalty is reused, kept within :math:`[\rho_0, \rho_{\max}]`.  At a
+strictly active row :math:`r(z_t) \le 0` the augmented term is
+:math:`\lambda r + \frac\rho2 r^2`, so the multiplier estimate puts the
+play on the row (to the tolerance) but the stage problem sees it as a spring of
+stiffness :math:`\rho`: its Hessian is :math:`H + \rho C^\top C`
+(:math:`C = \partial r / \partial z_t`), whose response to a deviation differs
+from that of the exact equality (the KKT system of :math:`H` and :math:`C`) by
+:math:`O(1/\rho)`.  The fixed point's gains are therefore :math:`O(1/\rho)`
+from the constrained equilibrium's, :math:`O(1/\rho_{\max})` at best.
+:func:`stackopt.sensitivity` differentiates that constrained equilibrium (the
+limit :math:`\rho \to \infty`) and refuses a result farther from it than
+1e-6 (relative): the
+default's final penalties are 1e4 to 1e8 (the loop stops early) and its gaps
+up to 1e-4 on small random games, so a result meant for ``sensitivity`` is
+solved with
+:data:`~stackopt.backends.ilq.derivatives.SENSITIVITY_PENALTY`,
+``penalty=(1e9, 10, 1e12)``: started high, as the outer loop ends once the
+violation is small, its final penalty is at least 1e9 and the gaps about
+1e-8 (the rounding of the stiff stage problems stays below that).
 """
 
 from __future__ import annotations
@@ -35,6 +66,7 @@ from ...result import Result, SolverStats, Status
 from ...strategy import FEEDBACK, Strategy
 from ..base import IterationLog, check_warm_start, sample_start
 from .derivatives import (
+    PENALTY,
     DynamicsDerivatives,
     FollowersDerivatives,
     Multipliers,
@@ -55,6 +87,7 @@ from .iteration import (
     response_play,
 )
 from .starts import (
+    check_penalty,
     checked_options,
     guessed_start,
     iterate_from_starts,
@@ -189,8 +222,8 @@ class ILQBackend:
         return Problem(dyn, lead, foll)
 
     def response(self, game: Any, x0: ArrayLike, result: Result, model: Any, *,
-                 tol: float = DEFAULT_TOL,
-                 max_iter: int = DEFAULT_MAX_ITER) -> AffinePolicies | None:
+                 tol: float = DEFAULT_TOL, max_iter: int = DEFAULT_MAX_ITER,
+                 penalty: tuple[float, float, float] = PENALTY) -> AffinePolicies | None:
         """Follower models' feedback (Nash) response to the leader policy of a result.
 
         The iteration of :meth:`plan` with the leader's announced affine
@@ -208,7 +241,7 @@ class ILQBackend:
             The follower model that responds; with a sequence of followers,
             one model per follower (None: that TRUE follower), and the
             response is their feedback Nash response (stacked policies).
-        tol, max_iter
+        tol, max_iter, penalty
             As for :meth:`plan`.
 
         Returns
@@ -221,7 +254,9 @@ class ILQBackend:
         Raises
         ------
         GameError
-            If ``result`` is not an ok feedback result or ``model`` does not fit.
+            If ``result`` is not an ok feedback result, ``model`` does not fit
+            or ``penalty`` is not a schedule
+            (:func:`~stackopt.backends.ilq.starts.check_penalty`).
         """
         if game.has_follower_sequence:
             model = list(model)
@@ -234,7 +269,8 @@ class ILQBackend:
         problem = self.problem(stacked, models)
         rep = iterate(problem, stacked, x0v, result.x, result.u_leader,
                       stacked_rows(result.u_follower), tol=tol, max_iter=int(max_iter),
-                      leader=(result.K_leader, kL), roles=("follower",))
+                      leader=(result.K_leader, kL), roles=("follower",),
+                      penalty=check_penalty(penalty))
         return policies_at(rep.last) if rep.last.approx is not None else None
 
     def start_rounds(self, game: Any, x0: ArrayLike, *, info: str = FEEDBACK,
@@ -290,7 +326,11 @@ class ILQBackend:
             from ``x0`` are the first nominal, and its multipliers and
             penalty start the constraints' outer loop), ``initial_guess``
             (a leader plan (T, m_L): its rollout with the followers' controls
-            at zero is the first nominal, :func:`~stackopt.backends.ilq.starts.guessed_start`).
+            at zero is the first nominal, :func:`~stackopt.backends.ilq.starts.guessed_start`),
+            ``penalty`` (the augmented Lagrangian's schedule ``(initial, growth,
+            largest)`` for the constraints, default
+            :data:`~stackopt.backends.ilq.derivatives.PENALTY`; the module
+            docstring: ``penalty=(1e9, 10, 1e12)`` for a result to differentiate).
 
         Returns
         -------
@@ -316,7 +356,7 @@ class ILQBackend:
             raise GameError(f"the ilq backend solves feedback information on LQGame, "
                             f"ConvexGame or NonlinearGame, got {type(game).__name__} with "
                             f"info={info!r}")
-        tol, max_iter = checked_options(self.name, options)
+        tol, max_iter, penalty = checked_options(self.name, options)
         nl, beliefs = follower_models(game, belief)
         x0v = nl.check_x0(x0)
         warm = check_warm_start(options.get("warm_start"), nl, info)
@@ -331,7 +371,7 @@ class ILQBackend:
         report, tried = iterate_from_starts(
             problem, stacked, x0v, warmed, tol=tol, max_iter=int(max_iter),
             multipliers=None if warmed is None or warm is None
-            else warm_multipliers(warm, problem),
+            else warm_multipliers(warm, problem, penalty), penalty=penalty,
             secants=None if warmed is None or warm is None else warm_secants(warm, stacked),
             log=IterationLog("ilq: the leader's policy against the belief", LOG_COLUMNS,
                              verbose))
@@ -375,6 +415,7 @@ class ILQBackend:
             rep = iterate(true_problem, stacked, x0v, it.x, it.u_leader, it.u_follower,
                           tol=tol, max_iter=int(max_iter),
                           leader=(pol.K_leader, pol.k_leader), roles=("follower",),
+                          penalty=penalty,
                           log=IterationLog("ilq: the TRUE followers' response", LOG_COLUMNS,
                                            verbose))
             true_mults[0] = rep.multipliers

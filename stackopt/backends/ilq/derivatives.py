@@ -15,7 +15,7 @@ each player's cost as an augmented Lagrangian (PHR) with the state of
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -29,8 +29,14 @@ from ...symbolic import call_on_symbols, column, scalar
 
 FloatArray = NDArray[np.float64]
 
-#: Augmented-Lagrangian penalty: initial value, growth, largest value.
+#: Augmented-Lagrangian penalty schedule, the default of the backend's ``penalty``
+#: option: initial value, growth at each multiplier update, largest value.
 PENALTY = (10.0, 10.0, 1e8)
+#: A schedule whose constrained results :func:`stackopt.sensitivity` accepts: the final
+#: penalty at least 1e9, so the gains are within about 1e-7 of the penalty's limit
+#: (the backend's module docstring).
+SENSITIVITY_PENALTY = (1e9, 10.0, 1e12)
+#: The smooth max's initial smoothing (divided by the growth at each multiplier update).
 SMOOTHING = 1.0
 
 
@@ -240,6 +246,8 @@ class Multipliers:
 
     ``clamp`` (p, T), when set, marks the inequality rows held as equalities
     (the active-set step of :func:`~stackopt.backends.ilq.iteration.iterate`).
+    ``schedule``: the penalty's (initial, growth, largest), :data:`PENALTY`
+    by default (the backend's ``penalty`` option).
     """
 
     lam: FloatArray
@@ -247,6 +255,7 @@ class Multipliers:
     rho: float
     eps: float = 1.0
     clamp: NDArray[np.bool_] | None = None
+    schedule: tuple[float, float, float] = PENALTY
 
     @property
     def clamp_mask(self) -> FloatArray:
@@ -261,16 +270,19 @@ class Multipliers:
         return np.where(self.clamp, self.lam + self.rho * g, free)
 
     @classmethod
-    def zero(cls, d: PlayerDerivatives | FollowersDerivatives) -> Multipliers:
-        """No multipliers yet, the initial penalty and smoothing."""
+    def zero(cls, d: PlayerDerivatives | FollowersDerivatives,
+             schedule: tuple[float, float, float] = PENALTY) -> Multipliers:
+        """No multipliers yet, the schedule's initial penalty and the initial smoothing."""
         T = d.sizes[3]
-        return cls(np.zeros((d.p, T)), np.zeros((d.q, T)), PENALTY[0], SMOOTHING)
+        return cls(np.zeros((d.p, T)), np.zeros((d.q, T)), schedule[0], SMOOTHING,
+                   schedule=schedule)
 
     def update(self, g: FloatArray, h: FloatArray) -> Multipliers:
         """The PHR multiplier step; the penalty grows and the smoothing shrinks with it."""
+        _, growth, largest = self.schedule
         return Multipliers(self.estimate(g), self.nu + self.rho * h,
-                           min(self.rho * PENALTY[1], PENALTY[2]),
-                           max(self.eps / PENALTY[1], 1e-14), self.clamp)
+                           min(self.rho * growth, largest),
+                           max(self.eps / growth, 1e-14), self.clamp, self.schedule)
 
 
 class DynamicsDerivatives:
@@ -369,8 +381,8 @@ class FollowersDerivatives:
         """Follower j's rows of the stacked multipliers (one penalty for all)."""
         g, h = self._rows
         rows = slice(int(g[j]), int(g[j + 1]))
-        return Multipliers(mult.lam[rows], mult.nu[int(h[j]):int(h[j + 1])], mult.rho,
-                           mult.eps, None if mult.clamp is None else mult.clamp[rows])
+        return replace(mult, lam=mult.lam[rows], nu=mult.nu[int(h[j]):int(h[j + 1])],
+                       clamp=None if mult.clamp is None else mult.clamp[rows])
 
     def quadratize(self, x: FloatArray, uL: FloatArray, uF: FloatArray,
                    mult: Multipliers) -> tuple[QuadraticModel, ...]:

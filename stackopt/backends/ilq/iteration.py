@@ -72,7 +72,7 @@ from ...residuals import relative
 from ...residuals.general import AffinePolicies
 from ...result import Status
 from ..base import IterationLog
-from .derivatives import Multipliers, Problem, StackedGame
+from .derivatives import PENALTY, Multipliers, Problem, StackedGame
 
 FloatArray = NDArray[np.float64]
 
@@ -254,6 +254,7 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
             roles: tuple[str, ...] = ("leader", "follower"),
             merit: str = "costs",
             multipliers: dict[str, Multipliers] | None = None,
+            penalty: tuple[float, float, float] = PENALTY,
             secants: Secants | None = None,
             log: IterationLog | None = None) -> IterationReport:
     """Iterated LQ to the fixed point, inside an augmented-Lagrangian loop on the constraints.
@@ -280,6 +281,10 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
     multipliers : dict, optional
         The augmented-Lagrangian state to start from (a warm start's: its
         multipliers and penalty); default none and the initial penalty.
+    penalty : tuple of float
+        The penalty's schedule (initial, growth, largest) of the multipliers
+        started here (the backend's ``penalty`` option; ``multipliers`` carry
+        their own).
     secants : Secants, optional
         A warm start's secant pairs (the report's ``secants`` of the solve
         it came from, on the same trajectory shapes): the Anderson mixing starts
@@ -295,7 +300,7 @@ def iterate(problem: Problem, game: StackedGame, x0: FloatArray, x: FloatArray,
     IterationReport
     """
     target = tol / 10
-    mults = {r: Multipliers.zero(problem.players[r]) for r in ("leader", "follower")}
+    mults = {r: Multipliers.zero(problem.players[r], penalty) for r in ("leader", "follower")}
     mults.update(multipliers or {})
     active = [r for r in roles if problem.players[r].p or problem.players[r].q]
     count, reg, clamps = 0, 0.0, 0

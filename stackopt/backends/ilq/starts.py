@@ -20,7 +20,7 @@ from ...exceptions import GameError
 from ...residuals import DEFAULT_TOL, check_tol
 from ...result import Result
 from ..base import IterationLog, check_max_iter, check_options
-from .derivatives import Multipliers, Problem, StackedGame
+from .derivatives import PENALTY, Multipliers, Problem, StackedGame
 from .iteration import DEFAULT_MAX_ITER, IterationReport, Secants, iterate
 
 FloatArray = NDArray[np.float64]
@@ -30,6 +30,7 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
                         warm: tuple[FloatArray, FloatArray, FloatArray] | None, *,
                         tol: float, max_iter: int,
                         multipliers: dict[str, Multipliers] | None = None,
+                        penalty: tuple[float, float, float] = PENALTY,
                         secants: Secants | None = None,
                         log: IterationLog | None = None
                         ) -> tuple[IterationReport, list[str]]:
@@ -42,7 +43,8 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
     follower controls stack the followers' (``m_follower`` their total).
     ``multipliers`` (a warm start's augmented-Lagrangian state) start the
     iteration from ``warm``, as do ``secants`` (its solve's secant pairs, which
-    start the mixing); the other starts begin with none.  ``log`` gets a
+    start the mixing); the other starts begin with none, at the initial
+    penalty of ``penalty`` (the schedule of every start).  ``log`` gets a
     note at each start and the lines of its iterations
     (:func:`~stackopt.backends.ilq.iteration.iterate`).
 
@@ -80,6 +82,7 @@ def iterate_from_starts(problem: Problem, game: StackedGame, x0: FloatArray,
             log.note(f"start from {what}, merit {merit!r}")
         report = iterate(problem, game, x0, x, uL, uF, tol=tol,
                          max_iter=max_iter - spent, merit=merit, multipliers=previous,
+                         penalty=penalty,
                          secants=secants if warm is not None and number == 0 else None,
                          log=log)
         spent += report.iterations
@@ -161,13 +164,17 @@ def _replay_rolled(warm: Result, x0: FloatArray, uFb: FloatArray,
     return np.asarray(X).T, np.asarray(UL).T, np.asarray(UF).T
 
 
-def warm_multipliers(warm: Result, problem: Problem) -> dict[str, Multipliers] | None:
+def warm_multipliers(warm: Result, problem: Problem,
+                     penalty: tuple[float, float, float] = PENALTY
+                     ) -> dict[str, Multipliers] | None:
     """A warm start's augmented-Lagrangian state, when it fits ``problem``.
 
     The last ``T`` stages of its multipliers (a :meth:`~stackopt.Result.tail`
-    keeps the full plan's solver report), its penalty and smoothing; the rows
-    held as equalities are not kept (they were the previous stall's).  None
-    when the warm start has no multipliers of these shapes.
+    keeps the full plan's solver report), its penalty (within the new solve's
+    ``penalty`` schedule: at least its initial value, at most its largest)
+    and smoothing, and the new schedule; the rows held as equalities are not
+    kept (they were the previous stall's).  None when the warm start has no
+    multipliers of these shapes.
     """
     previous = warm.stats.extra.get("multipliers")
     if not isinstance(previous, dict):
@@ -182,7 +189,8 @@ def warm_multipliers(warm: Result, problem: Problem) -> dict[str, Multipliers] |
             return None
         if d.p or d.q:
             out[role] = Multipliers(mult.lam[:, -T:].copy(), mult.nu[:, -T:].copy(),
-                                    mult.rho, mult.eps)
+                                    min(max(mult.rho, penalty[0]), penalty[2]), mult.eps,
+                                    schedule=penalty)
     return out
 
 
@@ -217,19 +225,50 @@ def warm_secants(warm: Result, game: StackedGame) -> Secants | None:
     return Secants(secants.dF[rows], secants.dG[rows], uL)
 
 
-def checked_options(backend: str, options: dict[str, Any]) -> tuple[float, int]:
-    """``tol`` and ``max_iter`` of a solve (defaults filled in); unknown options refused.
+def checked_options(backend: str, options: dict[str, Any]
+                    ) -> tuple[float, int, tuple[float, float, float]]:
+    """``tol``, ``max_iter`` and ``penalty`` of a solve (defaults filled in); unknown refused.
 
     Raises
     ------
     GameError
-        For an option the backend does not know, a bad ``tol``, or a
-        ``max_iter`` that is not a non-negative integer.
+        For an option the backend does not know, a bad ``tol``, a
+        ``max_iter`` that is not a non-negative integer, or a bad ``penalty``
+        (:func:`check_penalty`).
     """
-    check_options(backend, options, ("initial_guess",))
+    check_options(backend, options, ("initial_guess", "penalty"))
     max_iter = check_max_iter(options.get("max_iter"))
     return check_tol(options.get("tol", DEFAULT_TOL)), \
-        DEFAULT_MAX_ITER if max_iter is None else max_iter
+        DEFAULT_MAX_ITER if max_iter is None else max_iter, \
+        check_penalty(options.get("penalty"))
+
+
+def check_penalty(value: Any) -> tuple[float, float, float]:
+    """The ``penalty`` option: (initial, growth, largest), default :data:`~.derivatives.PENALTY`.
+
+    Raises
+    ------
+    GameError
+        Unless ``value`` is None or three finite numbers with
+        ``0 < initial <= largest`` and ``growth > 1``.
+    """
+    if value is None:
+        return PENALTY
+    what = ("penalty (the augmented Lagrangian's schedule: initial, growth, largest; "
+            f"default {PENALTY})")
+    try:
+        schedule = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise GameError(f"{what} must be three numbers, got {value!r}") from None
+    if schedule.shape != (3,) or not np.all(np.isfinite(schedule)):
+        raise GameError(f"{what} must be three finite numbers, got {value!r}")
+    initial, growth, largest = map(float, schedule)
+    if not 0.0 < initial <= largest:
+        raise GameError(f"{what} must have 0 < initial <= largest, got {value!r}")
+    if not growth > 1.0:
+        raise GameError(f"{what} must have growth > 1 (the penalty grows and the "
+                        f"smoothing shrinks with it), got {value!r}")
+    return initial, growth, largest
 
 
 def guessed_start(game: StackedGame, x0: FloatArray, initial_guess: Any
@@ -264,5 +303,5 @@ def guessed_start(game: StackedGame, x0: FloatArray, initial_guess: Any
     return x, uL, uF
 
 
-__all__ = ["checked_options", "guessed_start", "iterate_from_starts", "replay_warm_start",
-           "stacked_rows", "warm_multipliers", "warm_secants"]
+__all__ = ["check_penalty", "checked_options", "guessed_start", "iterate_from_starts",
+           "replay_warm_start", "stacked_rows", "warm_multipliers", "warm_secants"]
