@@ -20,7 +20,7 @@ starts at :math:`\rho_0` and at each multiplier update becomes
 the violation and complementarity are below ``tol / 10`` (so the final
 :math:`\rho`, ``stats.extra["multipliers"][role].rho``, is at most
 :math:`\rho_{\max}`).  The plan, the TRUE followers' response of the
-realization and :meth:`ILQBackend.response` follow the same schedule; a warm
+realization and ``ILQBackend.response`` follow the same schedule; a warm
 start's penalty is reused, kept within :math:`[\rho_0, \rho_{\max}]`.  At a
 strictly active row :math:`r(z_t) \le 0` the augmented term is
 :math:`\lambda r + \frac\rho2 r^2`, so the multiplier estimate puts the

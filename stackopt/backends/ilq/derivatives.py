@@ -441,5 +441,6 @@ class Problem:
         return max(float(np.max(g, initial=0.0)), float(np.max(np.abs(h), initial=0.0)))
 
 
-__all__ = ["DynamicsDerivatives", "FollowersDerivatives", "Multipliers", "PlayerDerivatives",
-           "Problem", "StackedGame", "closed_form", "constraint_rows"]
+__all__ = ["PENALTY", "SENSITIVITY_PENALTY", "SMOOTHING", "DynamicsDerivatives",
+           "FollowersDerivatives", "Multipliers", "PlayerDerivatives", "Problem", "StackedGame",
+           "closed_form", "constraint_rows"]

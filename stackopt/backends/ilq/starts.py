@@ -244,7 +244,9 @@ def checked_options(backend: str, options: dict[str, Any]
 
 
 def check_penalty(value: Any) -> tuple[float, float, float]:
-    """The ``penalty`` option: (initial, growth, largest), default :data:`~.derivatives.PENALTY`.
+    """The ``penalty`` option (initial, growth, largest); None: the default schedule.
+
+    The default is :data:`~stackopt.backends.ilq.derivatives.PENALTY`.
 
     Raises
     ------
