@@ -71,6 +71,41 @@ def terminal_leader(x: Any, p: Any) -> Any:
     return p["qT"] * ca.sumsqr(x - p["goal"])
 
 
+def pendulum_solve(values: dict[str, Any], options: dict[str, Any],
+                   leader_bounds: dict[str, Any] | None = None,
+                   follower_constraints: dict[str, Any] | None = None) -> Any:
+    """``solve`` of a damped pendulum on a cart (n = 3), a NonlinearGame with parameters.
+
+    Of its dynamics (``"dynamics.g"``, ``"dynamics.b"``), the leader's goal
+    and the follower's weight ``"follower.w"`` (and ``"belief.w"``, a belief);
+    ``leader_bounds`` and ``follower_constraints``: the players' constraint
+    arguments of :class:`~stackopt.PlayerModel`.
+    """
+    import casadi as ca
+
+    def dynamics(x: Any, u_leader: Any, u_follower: Any, t: int, p: Any) -> Any:
+        return ca.vertcat(x[0] + 0.2 * x[1],
+                          x[1] + 0.2 * (-p["g"] * ca.sin(x[0]) - 0.3 * x[1]
+                                        + p["b"] * u_leader[0] + ca.cos(x[0]) * x[2]),
+                          0.9 * x[2] + 0.5 * u_follower[0])
+
+    leader = so.PlayerModel(lambda x, uL, uF, t, p: ca.sumsqr(x[:2] - p["goal"]) + ca.sumsqr(uL),
+                            lambda x, p: 2 * ca.sumsqr(x[:2] - p["goal"]),
+                            parameters={"goal": values["leader.goal"]}, **(leader_bounds or {}))
+
+    def follower(w: Any) -> so.PlayerModel:
+        return so.PlayerModel(lambda x, uL, uF, t, p: p["w"] * (1 - ca.cos(x[0]))
+                              + 0.5 * x[2] ** 2 + ca.sumsqr(uF),
+                              lambda x, p: p["w"] * x[0] ** 2, parameters={"w": w},
+                              **(follower_constraints or {}))
+
+    game = so.NonlinearGame(dynamics, 3, 1, 1, leader, follower(values["follower.w"]),
+                            horizon=6,
+                            parameters={"g": values["dynamics.g"], "b": values["dynamics.b"]})
+    belief = None if "belief.w" not in values else follower(values["belief.w"])
+    return so.solve(game, values["x0"], belief=belief, **options)
+
+
 def solve_convex(A: Any, B_leader: Any, B_followers: list[Any], leader: Any, truths: list[Any],
                  beliefs: list[Any], T: int, x0: Any, options: dict[str, Any]) -> Any:
     """``solve`` of the ConvexGame of k followers (one: the two-player game), with beliefs.
@@ -85,16 +120,32 @@ def solve_convex(A: Any, B_leader: Any, B_followers: list[Any], leader: Any, tru
                     **options)
 
 
+def central(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], key_: str, i: int,
+            h: float, outputs: tuple[str, ...]) -> dict[str, list[np.ndarray]]:
+    """The central differences of every output along entry i of ``values[key_]``, step h."""
+    plus, minus = solve(moved(values, key_, i, h)), solve(moved(values, key_, i, -h))
+    assert plus.status is so.Status.OPTIMAL and minus.status is so.Status.OPTIMAL
+    return {key: [(a - b) / (2 * h) for a, b in zip(as_list(getattr(plus, key)),
+                                                   as_list(getattr(minus, key)))]
+            for key in outputs}
+
+
 def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt: list[str],
-             outputs: tuple[str, ...], names: dict[str, str] | None = None) -> float:
+             outputs: tuple[str, ...], names: dict[str, str] | None = None,
+             step: float = 1e-5, richardson: bool = False, result: Any = None) -> float:
     """The worst relative gap of ``sensitivity`` to central differences; asserts :data:`RTOL`.
 
     ``solve(values)`` solves the game built from ``values`` (parameter name ->
     value); ``names`` maps a key of ``values`` to its parameter name where they
-    differ (e.g. a belief's displacement).
+    differ (e.g. a belief's displacement).  The step is ``step (1 + |value|)``;
+    with ``richardson`` the differences at h and h/2 are extrapolated,
+    :math:`(4 D(h/2) - D(h)) / 3` (error :math:`O(h^4)`: a larger step for a
+    solve whose answer carries rounding noise).  ``result``: the result to
+    differentiate, when it is not ``solve(values)`` (a ``solve`` that
+    extrapolates several results).
     """
     names = names or {}
-    result = solve(values)
+    result = solve(values) if result is None else result
     assert result.status is so.Status.OPTIMAL, result.status
     d = so.sensitivity(result, [names.get(w, w) for w in wrt])
     worst = 0.0
@@ -102,13 +153,14 @@ def check_fd(solve: Callable[[dict[str, Any]], Any], values: dict[str, Any], wrt
         name = names.get(key_, key_)
         value = np.asarray(values[key_], dtype=float)
         for i in range(max(value.size, 1)):
-            h = 1e-5 * (1.0 + abs(float(value.reshape(-1)[i])))
-            plus, minus = solve(moved(values, key_, i, h)), solve(moved(values, key_, i, -h))
-            assert plus.status is so.Status.OPTIMAL and minus.status is so.Status.OPTIMAL
+            h = step * (1.0 + abs(float(value.reshape(-1)[i])))
+            diffs = central(solve, values, key_, i, h, outputs)
+            if richardson:
+                half = central(solve, values, key_, i, h / 2, outputs)
+                diffs = {key: [(4 * b - a) / 3 for a, b in zip(diffs[key], half[key])]
+                         for key in outputs}
             for key in outputs:
-                for a, b, mine in zip(as_list(getattr(plus, key)), as_list(getattr(minus, key)),
-                                      as_list(d[name][key])):
-                    fd = (a - b) / (2 * h)
+                for fd, mine in zip(diffs[key], as_list(d[name][key])):
                     got = mine.reshape(fd.shape + (-1,))[..., i] if value.ndim else mine
                     gap = float(np.max(np.abs(fd - got), initial=0.0))
                     size = max(1.0, float(np.max(np.abs(got), initial=0.0)))

@@ -123,6 +123,14 @@ def test_a_cold_ilq_plan_is_the_same_under_every_truth() -> None:
     assert not np.array_equal(moved.u_leader, got.u_leader)
     remembering.clear_cache()
     assert len(remembering.cold_plans) == 0
+    # another penalty schedule (the ilq option) is another iteration
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for penalty in (None, (1e9, 10.0, 1e12)):
+            options = {} if penalty is None else {"penalty": penalty}
+            so.solve(cu.game("T", T), x0, info="feedback", backend=remembering,
+                     belief=belief, **options)
+    assert len(remembering.cold_plans) == 2
 
 
 def test_a_belief_equal_to_another_but_not_it_is_solved_anew() -> None:
