@@ -236,14 +236,20 @@ def test_buffered_evaluation_is_casadis_own() -> None:
     fn = BufferedFunction("f", [X, u, a], outs)
     ref = ca.Function("g", [X, u, a], outs)
     rng = np.random.default_rng(0)
+    kept = []
     for args in [(rng.standard_normal((3, 4)), rng.standard_normal(2), 0.7),
                  (rng.standard_normal((4, 3)).T, [1.0, -2.0], np.array(3.0))]:  # a view, a list
         got = fn(*args)
         want = [np.asarray(v, dtype=float) for v in ref(*args)]
         assert [g.shape for g in got] == [w.shape for w in want]
         assert all(np.array_equal(g, w) for g, w in zip(got, want))
+        kept.append((got, want))
+    # each call's results are its own: a later evaluation leaves them as they were
+    assert all(np.array_equal(g, w) for got, want in kept for g, w in zip(got, want))
     with pytest.raises(ValueError, match="argument 1"):
         fn(np.ones((3, 4)), np.ones(3), 1.0)
+    with pytest.raises(ValueError, match="argument 0"):  # a scalar does not fill X
+        fn(1.0, np.ones(2), 1.0)
 
 
 # --------------------------------------------------------------------------

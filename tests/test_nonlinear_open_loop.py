@@ -219,3 +219,28 @@ def test_a_warm_started_unicycle_re_plan_that_fails_is_solved_cold() -> None:
     if "warm_start_failed" in res.stats.extra:  # the fallback ran: it says why
         assert res.stats.extra["warm_start_failed"] in {s.value for s in so.Status
                                                         if not s.ok}
+
+
+def test_the_second_order_check_s_remembered_spectrum_is_its_computed_one() -> None:
+    # SecondOrder.spectrum answers a repeat of its last point from memory: at two responses
+    # A, B asked A, A, B, A, the repeat is the first answer and the last (computed again
+    # after B) is the same to the bit
+    from stackopt.backends.casadi.kkt import CasadiKKTBackend
+
+    game, backend = well_game(), CasadiKKTBackend()
+    points = []
+    for guess in (np.full((4, 1), 0.9), np.full((4, 1), -0.9)):  # the two wells
+        prob, w, pval, mult, _, status = backend.response_solution(
+            game, np.zeros((4, 1)), [0.5], check_convexity=False, initial_guess=guess)
+        assert status.ok
+        points.append(prob._curvature_args(w, pval, mult))
+    check = prob.second_order
+    assert check is not None
+    a, b = points
+    first = check.spectrum(*a)
+    answers = [check.spectrum(*a), check.spectrum(*b), check.spectrum(*a)]
+    assert all(x is y for x, y in zip(answers[0], first))  # remembered
+    assert not np.array_equal(answers[1][0], first[0])  # another point, another spectrum
+    assert answers[2][0] is not first[0]  # computed again
+    assert all(np.array_equal(x, y) for x, y in zip(answers[2], first))
+    assert first[0][0] > 0  # a well: a strict local minimum

@@ -76,17 +76,22 @@ class BufferedFunction:
         """Evaluate at ``args`` (numpy arrays in the inputs' CasADi shapes)."""
         buffer = getattr(self.local, "buffer", None)
         if buffer is None:
-            buffer = self.local.buffer = self.fn.buffer()
-        buf, evaluate = buffer
-        # CasADi is column-major: a matrix's memory is its transpose's C order.  The
-        # buffer keeps raw pointers: ``flat`` holds the arrays until the evaluation.
-        flat = [np.ascontiguousarray(np.ravel(np.asarray(a, dtype=float), order="F"))
-                for a in args]
-        for i, (a, size) in enumerate(zip(flat, self.sizes)):
-            if a.size != size:  # the buffer would read past the array
-                raise ValueError(f"argument {i} of {self.fn.name()} has {a.size} entries, "
-                                 f"expected {size}")
-            buf.set_arg(i, a.data)
+            buf, evaluate = self.fn.buffer()
+            # the arguments are copied into arrays the buffer points at from the start:
+            # a copy costs less than ``set_arg``'s conversion at every call
+            ins = [np.empty(size) for size in self.sizes]
+            for i, a in enumerate(ins):
+                buf.set_arg(i, a.data)
+            buffer = self.local.buffer = (buf, evaluate, ins)
+        buf, evaluate, ins = buffer
+        # CasADi is column-major: a matrix's memory is its transpose's C order
+        for i, (a, into) in enumerate(zip(args, ins)):
+            flat = np.asarray(a, dtype=float).ravel(order="F")
+            if flat.size != into.size:  # a scalar would fill the whole argument
+                raise ValueError(f"argument {i} of {self.fn.name()} has {flat.size} entries, "
+                                 f"expected {into.size}")
+            into[:] = flat
+        # fresh results: a caller keeps them
         outs = [np.empty(r * c) for r, c in self.shapes]
         for i, o in enumerate(outs):
             buf.set_res(i, o.data)

@@ -20,7 +20,7 @@ from ...games.convex import ConvexGame
 from ...games.nonlinear import BufferedFunction
 from ...games.player import PlayerModel
 from ...symbolic import polynomial_degrees, short
-from .solver import FloatArray
+from .solver import FloatArray, inputs_digest
 
 if TYPE_CHECKING:
     from .nlp import FollowerSystem, Symbols
@@ -64,6 +64,9 @@ class SecondOrder:
         self.n_controls = n_controls  # the follower's own controls lead ``own``
         self._symbols = (ca, sym, params, fs, own)
         self._fn: Any = None
+        # the last point's spectrum, keyed by its arguments' digest: a played response's
+        # uniqueness is asked at the point its residual was just evaluated at
+        self._last: tuple[bytes, tuple[FloatArray, FloatArray, FloatArray]] | None = None
 
     @property
     def fn(self) -> Any:
@@ -92,9 +95,14 @@ class SecondOrder:
         r"""The eigenvalues and eigenvectors of :math:`Z^\top H Z`, and :math:`Z` (vec'ed args).
 
         No eigenvalues when :math:`Z` is empty (the active rows fix the response).
+        The last point's answer is given again for the same arguments (bit for bit).
         """
         import scipy.linalg as sla
 
+        key = inputs_digest(zip("x0 X UL UF params P LAM NU".split(),
+                                (x0, X, UL, UF, params, P, LAM, NU)))
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
         # C order, as ``DM.full()`` gives them: the products below see the same layout
         H, Je, Jg = (np.ascontiguousarray(v) for v in
                      self.fn(x0, X, UL, UF, params, P, LAM, NU))
@@ -105,8 +113,10 @@ class SecondOrder:
         if Z is None:
             Z = sla.null_space(J) if J.shape[0] else np.eye(H.shape[0])
         if Z.shape[1] == 0:
-            return np.zeros(0), np.zeros((0, 0)), Z
-        eig, vec = np.linalg.eigh(Z.T @ (0.5 * (H + H.T)) @ Z)
+            eig, vec = np.zeros(0), np.zeros((0, 0))
+        else:
+            eig, vec = np.linalg.eigh(Z.T @ (0.5 * (H + H.T)) @ Z)
+        self._last = (key, (eig, vec, Z))
         return eig, vec, Z
 
     def evaluate(self, *args: FloatArray) -> tuple[float, float, FloatArray]:

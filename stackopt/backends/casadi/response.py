@@ -50,7 +50,7 @@ from numpy.typing import ArrayLike
 from ...cache import LRUCache
 from ...exceptions import GameError
 from ...games.lqgame import LQGame
-from ...games.nonlinear import NonlinearGame
+from ...games.nonlinear import BufferedFunction, NonlinearGame
 from ...games.player import PlayerModel
 from ...residuals import of_cost
 from ...result import Status
@@ -169,9 +169,11 @@ class OwnProblem:
                                                                  "g": g_all},
                                    solver_options, warm=False)
         mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
-        self.kkt = ca.Function("follower_kkt", [w, p, mult], [fs.grad, ca.vec(fs.g),
-                                                               ca.vec(fs.h), *fs.terms(ca)])
-        self.cost_function = ca.Function("follower_cost", [w, p], [fs.cost])
+        # buffered: read after every response, where ``Function.__call__``'s conversions
+        # cost more than the evaluations
+        self.kkt = BufferedFunction("follower_kkt", [w, p, mult],
+                                    [fs.grad, ca.vec(fs.g), ca.vec(fs.h), *fs.terms(ca)])
+        self.cost_function = BufferedFunction("follower_cost", [w, p], [fs.cost])
         self.last_run: dict[str, Any] = {}
         self.convexity = fs.convexity
         self.second_order = fs.second_order
@@ -573,7 +575,7 @@ class FollowerResponses:
         stat, g, h, *terms = (np.asarray(v, dtype=float).ravel()
                               for v in prob.kkt(w, pval, mult))
         lam = mult[prob.nd:prob.nd + prob.ng * T]
-        cost = float(np.asarray(prob.cost_function(w, pval)).reshape(()))
+        cost = float(prob.cost_function(w, pval)[0].reshape(()))
         report.update(follower_kkt_residuals(stat, terms, g, h, cost))
         report["complementarity"] = of_cost(max_abs(lam * g), cost)
         report["dual_feasibility"] = of_cost(float(np.max(-lam, initial=0.0)), cost)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -143,12 +143,7 @@ class RememberedSolver:
 
     def __call__(self, **args: Any) -> dict[str, Any]:
         """The solver's outputs at ``args`` (IPOPT's inputs by name), run or remembered."""
-        digest = hashlib.blake2b(digest_size=16)
-        for name, value in sorted(args.items()):
-            array = np.ascontiguousarray(value, dtype=float)
-            digest.update(f"{name}{array.shape}".encode())
-            digest.update(array.tobytes())
-        key = digest.digest()
+        key = inputs_digest(sorted(args.items()))
         run = self._runs.get(key)
         if run is None:
             out = self.solver(**args)
@@ -169,6 +164,16 @@ class RememberedSolver:
         if name == "solver":  # not set yet (unpickling): no recursion
             raise AttributeError(name)
         return getattr(self.solver, name)
+
+
+def inputs_digest(inputs: Iterable[tuple[str, Any]]) -> bytes:
+    """A 128-bit BLAKE2 digest of named arrays: each name, shape and bytes (as floats)."""
+    digest = hashlib.blake2b(digest_size=16)
+    for name, value in inputs:
+        array = np.ascontiguousarray(value, dtype=float)
+        digest.update(f"{name}{array.shape}".encode())
+        digest.update(array.tobytes())
+    return digest.digest()
 
 
 def first_lines(exc: BaseException, lines: int = 3) -> str:
