@@ -50,7 +50,8 @@ class BufferedFunction:
     entries) and most of a one-step evaluation; the buffer interface reads
     and writes numpy memory directly.  Called like the function (arguments in
     CasADi's shapes); returns dense numpy arrays in the results' shapes.  One
-    buffer per thread: a buffer holds the pointers of one evaluation.
+    buffer per thread, with the input arrays it points at (each call copies its
+    arguments there): a buffer holds the pointers of one evaluation.
     """
 
     def __init__(self, name: str, inputs: list[Any], outputs: list[Any]) -> None:

@@ -3,7 +3,7 @@ r"""IPOPT and what surrounds its solves in the casadi backend.
 The status map and the options of every IPOPT instance the backend builds
 (:func:`build_nlpsol`, :func:`run_solver`: casadi's exceptions as
 :class:`~stackopt.BackendError`; :class:`RememberedSolver`: a repeated run
-answered from the solver's last runs), the equality-QP fast path
+answered from the solver's last runs, keyed by :func:`inputs_digest`), the equality-QP fast path
 (:class:`EqualityQP`: the leader's NLP solved by one sparse LU when it is an
 equality-constrained QP), the KKT residuals of a solution (the leader's,
 :func:`leader_kkt_residuals`, one scaling for 1 and k followers; a follower's,
