@@ -1,5 +1,7 @@
 """The one cache idiom: a bounded, thread-safe mapping that a backend instance owns.
 
+Where the data decide a key, it is their :func:`digest`.
+
 Built solver objects (compiled problems, factorized systems, CasADi functions)
 are kept per backend instance, so that ``backend.clear_cache()`` forgets them
 and two instances never share state; never in a module or on a game object.
@@ -7,10 +9,13 @@ and two instances never share state; never in a module or on a game object.
 
 from __future__ import annotations
 
+import hashlib
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterator
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
+
+import numpy as np
 
 V = TypeVar("V")
 
@@ -61,4 +66,20 @@ class LRUCache(Generic[V]):
         return iter(list(self._data.values()))
 
 
-__all__ = ["LRUCache"]
+def digest(*parts: Any) -> bytes:
+    """A 128-bit BLAKE2 digest that keys a cache by data: arrays and hashable structure.
+
+    An array enters by its shape, dtype and bytes (no key grows with the data);
+    anything else by its ``repr`` (names, sizes, flags, None).
+    """
+    h = hashlib.blake2b(digest_size=16)
+    for part in parts:
+        if isinstance(part, np.ndarray):
+            h.update(repr((part.shape, part.dtype.str)).encode())
+            h.update(np.ascontiguousarray(part).tobytes())
+        else:
+            h.update(repr(part).encode())
+    return h.digest()
+
+
+__all__ = ["LRUCache", "digest"]

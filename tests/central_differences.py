@@ -71,6 +71,15 @@ def terminal_leader(x: Any, p: Any) -> Any:
     return p["qT"] * ca.sumsqr(x - p["goal"])
 
 
+def pendulum_values(belief: bool = False) -> dict[str, Any]:
+    """The parameters of :func:`pendulum_solve` at the tests' point (``"belief.w"`` too)."""
+    values = {"x0": np.array([0.8, -0.3, 0.2]), "dynamics.g": 2.0, "dynamics.b": 1.5,
+              "leader.goal": np.array([0.2, 0.0]), "follower.w": 3.0}
+    if belief:
+        values["belief.w"] = 1.0
+    return values
+
+
 def pendulum_solve(values: dict[str, Any], options: dict[str, Any],
                    leader_bounds: dict[str, Any] | None = None,
                    follower_constraints: dict[str, Any] | None = None) -> Any:

@@ -168,10 +168,7 @@ def nonlinear_solve(values: dict[str, Any]) -> Any:
 
 @pytest.mark.parametrize("belief", [False, True])
 def test_nonlinear_feedback_dynamics_parameters(belief: bool) -> None:
-    values = {"x0": np.array([0.8, -0.3, 0.2]), "dynamics.g": 2.0, "dynamics.b": 1.5,
-              "leader.goal": np.array([0.2, 0.0]), "follower.w": 3.0}
-    if belief:
-        values["belief.w"] = 1.0
+    values = central_differences.pendulum_values(belief)
     result = nonlinear_solve(values)
     assert so.parameter_names(result) == list(values) + ([] if belief else ["belief.w"])
     check_fd(nonlinear_solve, values, list(values))

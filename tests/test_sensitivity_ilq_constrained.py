@@ -200,10 +200,7 @@ def nonlinear_solve(values: dict[str, Any]) -> Any:
 
 @pytest.mark.parametrize("belief", [False, True])
 def test_constrained_nonlinear_feedback(belief: bool) -> None:
-    values = {"x0": np.array([0.8, -0.3, 0.2]), "dynamics.g": 2.0, "dynamics.b": 1.5,
-              "leader.goal": np.array([0.2, 0.0]), "follower.w": 3.0}
-    if belief:
-        values["belief.w"] = 1.0
+    values = central_differences.pendulum_values(belief)
     result = nonlinear_solve(values)
     assert result.status is so.Status.OPTIMAL
     assert_strictly_active_somewhere(result)
@@ -309,8 +306,7 @@ def extrapolated(values: dict[str, Any]) -> Any:
 
 
 def test_constrained_nonlinear_feedback_with_a_curved_row() -> None:
-    values = {"x0": np.array([0.8, -0.3, 0.2]), "dynamics.g": 2.0, "dynamics.b": 1.5,
-              "leader.goal": np.array([0.2, 0.0]), "follower.w": 3.0}
+    values = central_differences.pendulum_values()
     result = curved_solve(values, SCHEDULES[1][0])
     assert result.status is so.Status.OPTIMAL
     held = held_rows(result)[(1, ("follower", 0))]

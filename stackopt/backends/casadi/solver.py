@@ -12,7 +12,6 @@ equality-constrained QP), the KKT residuals of a solution (the leader's,
 
 from __future__ import annotations
 
-import hashlib
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -20,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ...cache import digest
 from ...exceptions import BackendError
 from ...games.lqgame import LQGame
 from ...games.nonlinear import NonlinearGame
@@ -167,13 +167,9 @@ class RememberedSolver:
 
 
 def inputs_digest(inputs: Iterable[tuple[str, Any]]) -> bytes:
-    """A 128-bit BLAKE2 digest of named arrays: each name, shape and bytes (as floats)."""
-    digest = hashlib.blake2b(digest_size=16)
-    for name, value in inputs:
-        array = np.ascontiguousarray(value, dtype=float)
-        digest.update(f"{name}{array.shape}".encode())
-        digest.update(array.tobytes())
-    return digest.digest()
+    """The :func:`~stackopt.cache.digest` of named inputs (CasADi matrices as float arrays)."""
+    return digest(*(part for name, value in inputs
+                    for part in (name, np.asarray(value, dtype=float))))
 
 
 def first_lines(exc: BaseException, lines: int = 3) -> str:

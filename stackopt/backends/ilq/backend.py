@@ -45,7 +45,6 @@ violation is small, its final penalty is at least 1e9 and the gaps about
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import time
 from collections.abc import Hashable
 from dataclasses import replace
@@ -54,7 +53,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ...cache import LRUCache
+from ...cache import LRUCache, digest
 from ...exceptions import GameError
 from ...games.cones import cone_refusal
 from ...games.convex import ConvexGame
@@ -161,14 +160,9 @@ def _refuse_if_not_unique(report: IterationReport, who: str,
 
 
 def _quadratic_digest(d: PlayerDerivatives, cost: QuadraticCost) -> bytes:
-    """A 128-bit BLAKE2 digest of a closed-form player's cost and its rows of the game."""
-    digest = hashlib.blake2b(digest_size=16)
-    digest.update(repr((d.own, d.sizes)).encode())
-    for f in dataclasses.fields(cost):
-        array = np.ascontiguousarray(getattr(cost, f.name), dtype=float)
-        digest.update(f"{f.name}{array.shape}".encode())
-        digest.update(array.tobytes())
-    return digest.digest()
+    """The :func:`~stackopt.cache.digest` of a closed-form player's cost and its game rows."""
+    return digest(d.own, d.sizes, *(part for f in dataclasses.fields(cost)
+                                    for part in (f.name, getattr(cost, f.name))))
 
 
 def cold_key(problem: Problem, game: StackedGame, x0: FloatArray, tol: float,

@@ -100,6 +100,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ...cache import digest
 from ...exceptions import GameError
 from ...games.bilevel import Bilevel
 from ...games.cones import cone_refusal
@@ -138,7 +139,6 @@ from .system import (
     QPCaches,
     cached_leader_system,
     check_substitutable,
-    data_key,
     follower_stationarity,
     follower_system,
     leader_system,
@@ -328,7 +328,7 @@ def response_map(dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
 
 def cached_response_map(caches: QPCaches, dyn: Dynamics, cost: QuadraticCost) -> FloatArray:
     """:func:`response_map`, reused while the dynamics and the cost are unchanged."""
-    key = data_key(dyn.A, dyn.B_leader, dyn.B_follower, cost.Q, cost.R, cost.Q_terminal)
+    key = digest(dyn.A, dyn.B_leader, dyn.B_follower, cost.Q, cost.R, cost.Q_terminal)
     M, _ = caches.response_maps.get_or_build(key, lambda: response_map(dyn, cost))
     return M
 
@@ -512,7 +512,7 @@ def followers_plan(game: LQGame, x0: FloatArray, beliefs: tuple[QuadraticCost, .
     A, BL, BFt = (np.broadcast_to(M, (T, *M.shape)) for M in (game.A, game.B_leader, BF))
     dyn = Dynamics(A, BL, BFt, time_varying=False)
     # the time-invariant matrices and T identify the stage-wise ones
-    key = data_key("followers", T, game.A, game.B_leader, BF,
+    key = digest("followers", T, game.A, game.B_leader, BF,
                    *(M for c in (game.leader, *beliefs) for M in (c.Q, c.R, c.Q_terminal)))
 
     def build() -> Any:

@@ -11,7 +11,6 @@ cvxpy here.
 from __future__ import annotations
 
 import functools
-import hashlib
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -21,7 +20,7 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import NDArray
 
-from ...cache import LRUCache
+from ...cache import LRUCache, digest
 from ...exceptions import GameError
 from ...games.convex import ConvexGame
 from ...games.player import PlayerModel
@@ -510,16 +509,6 @@ class QPCaches:
                 cache.clear()
 
 
-def data_key(*parts: Any) -> bytes:
-    """A digest of arrays (and hashable structure) that identifies a system's data."""
-    h = hashlib.blake2b(digest_size=20)
-    for part in parts:
-        if isinstance(part, np.ndarray):
-            h.update(repr((part.shape, part.dtype.str)).encode())
-            h.update(np.ascontiguousarray(part).tobytes())
-        else:
-            h.update(repr(part).encode())
-    return h.digest()
 
 
 def _model_data(model: PlayerModel) -> list[Any]:
@@ -533,7 +522,7 @@ def _model_data(model: PlayerModel) -> list[Any]:
 def cached_leader_system(caches: QPCaches, dyn: Dynamics, leader: PlayerModel,
                          belief: PlayerModel, x0: FloatArray) -> QPSystem:
     """:func:`leader_system`, reused (with its LU factors) while the data are unchanged."""
-    key = data_key(dyn.A, dyn.B_leader, dyn.B_follower, *_model_data(leader),
+    key = digest(dyn.A, dyn.B_leader, dyn.B_follower, *_model_data(leader),
                     *_model_data(belief))
     with caches.lock:
         system, _ = caches.systems.get_or_build(
@@ -543,5 +532,5 @@ def cached_leader_system(caches: QPCaches, dyn: Dynamics, leader: PlayerModel,
 
 __all__ = ["ACTIVE_RTOL", "COMPILED_CACHE_SIZE", "Dynamics", "QPCaches", "QPSystem",
            "SYSTEM_CACHE_SIZE", "StageRows", "cached_leader_system", "check_substitutable",
-           "data_key", "follower_stationarity", "follower_system", "leader_system",
+           "follower_stationarity", "follower_system", "leader_system",
            "psd_sqrt", "quadratic_of"]
