@@ -138,6 +138,7 @@ def shifted(result: Result, game: Any, steps: int = 1) -> Result:
                   K_follower=_shift_rows(result.K_follower, steps),
                   stats=result.stats, follower_unique=result.follower_unique, tol=result.tol,
                   follower_optimality=result.follower_optimality,
+                  leader_optimality=result.leader_optimality,
                   k_leader=_shift_rows(result.k_leader, steps),
                   k_follower=_shift_rows(result.k_follower, steps), policy_dynamics=dynamics,
                   follower_cross=None if result.follower_cross is None else (

@@ -208,6 +208,15 @@ class Result(Outcome):
         its problem is convex (or the response was verified against an
         independent global solve), ``"local"`` when only first- and
         second-order conditions hold; None for a failed solve.
+    leader_optimality : {"global", "stationary"} or None
+        How far the leader's strategy is certified against its belief:
+        ``"global"`` when no strategy is better against that belief (the
+        leader's problem is convex for the backend: ``lq`` and ``qp``; or
+        the ``global`` backend proved it to its gap, or ``certify=True``
+        certified it), ``"stationary"`` when only the leader's first-order
+        conditions are checked (``casadi``: KKT, at an MPCC B-stationarity;
+        ``ilq``: the stagewise fixed point), which for a non-convex leader
+        problem need not be a minimum; None for a failed solve.
     problem : Problem or None
         What the result was solved from (game, x0, info, belief, backend,
         options), set by :func:`stackopt.solve`; None for a result built
@@ -247,6 +256,7 @@ class Result(Outcome):
     follower_cross: tuple[FloatArray, FloatArray] | None = None
     planned_leader_cost: float = float("nan")
     follower_optimality: str | None = None
+    leader_optimality: str | None = None
     lower_bound: float = float("nan")
     certified: bool | None = None
     problem: Problem | None = None
@@ -444,6 +454,7 @@ class Result(Outcome):
                       K_leader=cut(self.K_leader), K_follower=cut(self.K_follower),
                       stats=self.stats, follower_unique=self.follower_unique, tol=self.tol,
                       follower_optimality=self.follower_optimality,
+                      leader_optimality=self.leader_optimality,
                       k_leader=cut(self.k_leader), k_follower=cut(self.k_follower),
                       policy_dynamics=dynamics,
                       follower_cross=None if self.follower_cross is None else (
@@ -463,6 +474,7 @@ class Result(Outcome):
             "leader_cost": self.leader_cost, "follower_cost": self.follower_cost,
             "planned_leader_cost": self.planned_leader_cost,
             "follower_optimality": self.follower_optimality,
+            "leader_optimality": self.leader_optimality,
             "lower_bound": self.lower_bound, "certified": self.certified,
             "x": self.x, "u_leader": self.u_leader, "u_follower": self.u_follower,
             "K_leader": self.K_leader, "K_follower": self.K_follower,
@@ -490,7 +502,9 @@ class Result(Outcome):
                     if self.status.value != "optimal" else ""),
                  f"  horizon, states T = {T}, n = {n}",
                  f"  leader cost     {self.leader_cost:.10g}",
-                 f"  planned cost    {self.planned_leader_cost:.10g} (against the belief)",
+                 f"  planned cost    {self.planned_leader_cost:.10g} (against the belief"
+                 + ("" if self.leader_optimality is None
+                    else f"; {self.leader_optimality} plan") + ")",
                  *_bound_lines(self),
                  f"  follower cost   {_format_costs(self.follower_cost, '.10g')}",
                  f"  follower BR     {unique[self.follower_unique]}"

@@ -380,11 +380,14 @@ def _plan_and_realize(impl: Backend, game: Any, x0: Any, info: str, belief: Any,
                                    progress, workers)
     if result.status.ok:
         result.follower_optimality = FollowerChecks.optimality(planned, bool(check))
+        result.leader_optimality = getattr(impl, "leader_optimality", "stationary")
     if result.follower_optimality == "local" and result.follower_unique:
         result.follower_unique = None  # a merely local response is never certified unique
     result.lower_bound = float(result.stats.extra.get("lower_bound", np.nan))
     if certify:
         _certify(result, game, given_x0, info, belief, tol, bool(check))
+        if result.certified:
+            result.leader_optimality = "global"
     out: Result | BilevelResult = result
     result.problem = Problem(game, None if problem is not None else x0, info, belief,
                              impl.name, given)

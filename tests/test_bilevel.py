@@ -151,6 +151,7 @@ def test_dempe_1992_value_is_the_optimum_not_the_kkt_point() -> None:
     res = solve_quietly(p.build())
     assert res.status.ok and res.leader_cost >= p.best
     assert res.leader_cost == pytest.approx(31.25, rel=1e-6)
+    assert res.leader_optimality == "stationary"  # B-stationary, not the minimum: said so
 
 
 def test_multistart_keeps_the_best_optimal_start() -> None:

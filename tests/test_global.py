@@ -75,22 +75,25 @@ def test_a_local_optimum_is_refuted_and_the_global_one_certified() -> None:
     local = _quiet(mersha_dempe())  # casadi from its default start
     assert local.status.value == "optimal"
     assert abs(local.leader_cost + 15.0) <= _slack(15.0)  # the region x in [1, 3]
+    assert local.leader_optimality == "stationary"  # a local optimum, and it says no more
     best = so.solve(mersha_dempe(), backend="global")
     assert best.status.value == "optimal"
     assert abs(best.leader_cost + 20.0) <= _slack(20.0)
+    assert best.leader_optimality == "global"
     assert abs(float(best.u_leader[0]) - 8.0) <= GLOBAL["vs_published_rel"] * 8.0
     assert abs(float(best.u_follower[0]) - 6.0) <= GLOBAL["vs_published_rel"] * 6.0
     assert -20.0 - _slack(20.0) <= best.lower_bound <= -20.0 + _slack(20.0)
     with pytest.warns(UserWarning, match="found a better plan"):
         refuted = so.solve(mersha_dempe(), certify=True)
-    assert refuted.certified is False
+    assert refuted.certified is False and refuted.leader_optimality == "stationary"
     assert refuted.lower_bound <= -20.0 + _slack(20.0)
     assert refuted.stats.extra["certificate"]["planned_leader_cost"] <= -20.0 + _slack(20.0)
     certified = _quiet(mersha_dempe(), starts=8, certify=True)
-    assert certified.certified is True
+    assert certified.certified is True and certified.leader_optimality == "global"
     assert abs(certified.leader_cost + 20.0) <= _slack(20.0)
     data = certified.to_dict()
-    assert data["certified"] is True and data["lower_bound"] <= -20.0 + _slack(20.0)
+    assert data["certified"] is True and data["leader_optimality"] == "global"
+    assert data["lower_bound"] <= -20.0 + _slack(20.0)
 
 
 @pytest.mark.qp  # the enumeration's convex pieces are solved by cvxpy/Clarabel

@@ -34,6 +34,12 @@ class Backend(Protocol):
         Importable modules the backend needs (checked with ``find_spec``).
     extra : str
         The pip extra that installs them (``pip install stackopt[extra]``).
+
+    A backend may also set ``leader_optimality``: ``"global"`` when every
+    ``ok`` plan it returns is proved optimal against its belief (a convex
+    leader problem, or a global solver's bound), else ``"stationary"`` (the
+    default: the leader's first-order conditions), the result's
+    :attr:`~stackopt.Result.leader_optimality`.
     """
 
     name: str

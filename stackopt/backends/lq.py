@@ -264,6 +264,9 @@ class LQBackend:
     name = "lq"
     required_modules: tuple[str, ...] = ()
     extra = ""
+    #: The leader's problem against an unconstrained LQ belief is a convex QP (its cost
+    #: convex, the response affine in its plan; each stage's under feedback).
+    leader_optimality = "global"
 
     def __init__(self) -> None:
         #: What the closed forms derive from a game and its (believed) followers

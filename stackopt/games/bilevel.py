@@ -512,6 +512,11 @@ class BilevelResult(Outcome):
         when it is not, ``y`` is the one the leader planned for.
     follower_optimality : {"global", "local"} or None
         How far ``y`` is certified (see ``stackopt.Result.follower_optimality``).
+    leader_optimality : {"global", "stationary"} or None
+        How far ``x`` is certified (see ``stackopt.Result.leader_optimality``):
+        ``"stationary"`` (``casadi``: a B-stationary point of the MPCC, which
+        for a non-convex leader problem need not be a minimum) unless the
+        leader's problem is convex (``qp``) or a global solve proved it.
     planned_leader_cost : float
         :math:`F` on the response the leader planned for (equal to
         ``leader_cost`` up to the optimistic convention).
@@ -551,6 +556,7 @@ class BilevelResult(Outcome):
     tol: float = float("nan")
     follower_unique: bool | None = True
     follower_optimality: str | None = None
+    leader_optimality: str | None = None
     planned_leader_cost: float = float("nan")
     lower_bound: float = float("nan")
     certified: bool | None = None
@@ -575,7 +581,8 @@ class BilevelResult(Outcome):
         dict
             ``status``, ``success``, ``message``, ``x``, ``y``, both objectives,
             the residuals, ``tol``, the follower's uniqueness and
-            optimality, ``lower_bound``, ``certified``, ``follower_duals`` and ``stats`` (its
+            optimality, the leader's optimality, ``lower_bound``,
+            ``certified``, ``follower_duals`` and ``stats`` (its
             JSON-serializable ``extra`` entries only).
         """
         return jsonable({
@@ -585,6 +592,7 @@ class BilevelResult(Outcome):
             "residuals": self.residuals, "tol": self.tol,
             "follower_unique": self.follower_unique,
             "follower_optimality": self.follower_optimality,
+            "leader_optimality": self.leader_optimality,
             "lower_bound": self.lower_bound, "certified": self.certified,
             "follower_duals": self.follower_duals, "stats": stats_dict(self.stats)})
 
@@ -595,7 +603,9 @@ class BilevelResult(Outcome):
                  f"  status          {self.message}",
                  f"  x (leader)      {_short(self.x)}",
                  f"  y (follower)    {_short(self.y)}",
-                 f"  F (leader)      {self.leader_cost:.10g}",
+                 f"  F (leader)      {self.leader_cost:.10g}"
+                 + ("" if self.leader_optimality is None
+                    else f" ({self.leader_optimality} plan)"),
                  f"  f (follower)    {self.follower_cost:.10g}"]
         if np.isfinite(self.lower_bound):
             lines.append(f"  lower bound     {self.lower_bound:.10g} (proved, F)")
@@ -632,6 +642,7 @@ def bilevel_result(result: Result) -> BilevelResult:
         residuals={k: v for k, v in result.residuals.items() if k not in STATIC_OMITTED},
         stats=result.stats, tol=result.tol, follower_unique=result.follower_unique,
         follower_optimality=result.follower_optimality,
+        leader_optimality=result.leader_optimality,
         planned_leader_cost=result.planned_leader_cost, lower_bound=result.lower_bound,
         certified=result.certified, problem=result.problem,
         follower_duals=_played_duals(result))

@@ -168,6 +168,9 @@ class CasadiKKTBackend(LeaderStarts):
     name = "casadi"
     required_modules: tuple[str, ...] = ("casadi",)
     extra = "casadi"
+    #: IPOPT's KKT point of the leader's NLP (an MPCC's checked B-stationary): for a
+    #: non-convex leader problem not necessarily a minimum.
+    leader_optimality = "stationary"
     #: Takes ``check_convexity`` itself: it also checks the open-loop problem's whole
     #: Hessian around its solution (:class:`~stackopt.backends.casadi.checks.Convexity`).
     checks_convexity = True

@@ -203,6 +203,8 @@ class ILQBackend:
     name = "ilq"
     required_modules: tuple[str, ...] = ("casadi",)
     extra = "casadi"
+    #: A fixed point of the stagewise conditions, each stage's from a local expansion.
+    leader_optimality = "stationary"
 
     def __init__(self) -> None:
         #: The CasADi functions built for the games solved (dynamics and player derivatives).

@@ -124,6 +124,8 @@ class GlobalBackend:
     name = "global"
     required_modules: tuple[str, ...] = ("pyscipopt", "casadi")
     extra = "global"
+    #: An ``ok`` plan is SCIP's, its dual bound within the gaps of ``SCIP_DEFAULTS``.
+    leader_optimality = "global"
 
     def __init__(self) -> None:
         from ..casadi.response import FollowerResponses

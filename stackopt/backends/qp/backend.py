@@ -544,6 +544,8 @@ class QPBackend:
     name = "qp"
     required_modules: tuple[str, ...] = ("cvxpy", "clarabel")
     extra = "qp"
+    #: The leader's problem with the belief's affine response substituted is a convex QP.
+    leader_optimality = "global"
 
     def accepts(self, game: Any, info: str) -> bool:
         """Open loop; an LQGame, or a ConvexGame of quadratic players with linear constraints.
