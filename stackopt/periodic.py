@@ -149,13 +149,18 @@ def _general_responses(game: Any, seg: Result, x_start: np.ndarray,
     """Each model's feedback best response to the announced policy of a general game.
 
     Each model's iterated-LQ best response
-    (:meth:`~stackopt.backends.ilq.backend.ILQBackend.response`); a model without
-    any response predicts no motion of the state (it then explains little).
+    (:meth:`~stackopt.backends.ilq.backend.ILQBackend.response`), with the
+    segment's own ``tol``, ``max_iter`` and ``penalty`` when ``ilq`` solved it
+    (the models answer as the leader's plan was made); a model without any
+    response predicts no motion of the state (it then explains little).
     """
     from .backends import get_backend
 
     ilq: Any = get_backend("ilq")
-    return [ilq.response(game, x_start, seg, as_model(game, m)) for m in models]
+    given = seg.problem.options if seg.problem is not None and seg.problem.backend == "ilq" \
+        else {}
+    options = {k: given[k] for k in ("tol", "max_iter", "penalty") if k in given}
+    return [ilq.response(game, x_start, seg, as_model(game, m), **options) for m in models]
 
 
 def _open_loop_responder(game: Any, seg: Result) -> Any:
@@ -359,7 +364,9 @@ def simulate_periodic(game: Any, x0: ArrayLike, info: str, tau: int, policy: Any
         Passed to the backend unchanged (e.g. ``method="batch"``).  Each
         re-plan is warm-started from the tail of the previous one
         (``warm_start``, see :meth:`~stackopt.Result.tail`) unless
-        ``warm_start`` is given.
+        ``warm_start`` is given.  An estimator's feedback model responses on
+        a general game take the ``ilq`` options ``tol``, ``max_iter`` and
+        ``penalty`` from them too.
 
     Returns
     -------

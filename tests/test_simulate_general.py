@@ -99,3 +99,27 @@ def test_open_loop_on_a_nonlinear_game_is_solved_or_clearly_refused() -> None:
                                match="no installed backend can solve this NonlinearGame with "
                                      "info='open_loop'"):
                 call()
+
+
+def test_feedback_estimator_predicts_with_the_segment_options(monkeypatch: pytest.MonkeyPatch
+                                                              ) -> None:
+    """The MMAE's model responses on a general feedback game use the segment's ilq tol,
+    max_iter and penalty (the leader's plan was made with them), not the defaults."""
+    lq, belief, x0 = random_game(5, 3, 1, 1, 6, 1.3)
+    game = ConvexGame.from_lq(lq)
+    ilq = get_backend("ilq")
+    seen: list[dict[str, object]] = []
+    respond = type(ilq).response
+
+    def spy(self: object, *args: object, **kwargs: object) -> object:
+        seen.append(kwargs)
+        return respond(self, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(type(ilq), "response", spy)
+    options = {"tol": 1e-8, "max_iter": 60, "penalty": (100.0, 10.0, 1e9)}
+    models = {"truth": lq.follower, "other": belief}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = so.simulate_periodic(game, x0, "feedback", 2, MMAE(models, 0.5), **options)
+    assert res.status.ok and seen
+    assert all(kw == options for kw in seen)
