@@ -16,27 +16,17 @@ linear system whose blocks are the game's data
 right-hand sides, O(T), no power of :math:`A` formed, so long unstable
 horizons keep the accuracy of the sparse TPBVP solve.
 
-Feedback.  The state is augmented with a constant, :math:`z = (x, 1)`, so that
-the linear terms become quadratic ones: :math:`\hat A = \mathrm{diag}(A, 1)`,
-:math:`\hat B = (B; 0)`, :math:`\hat Q = [[Q, q], [q^\top, 0]]`,
-:math:`\hat S = (S; r^\top)`, :math:`\hat Q_T = [[Q_T, q_T], [q_T^\top, 0]]`.
-At each stage, from the value matrices :math:`V_{t+1}`, the followers see
-:math:`y = \hat A z + \hat B^L u^L` and solve
-:math:`\sum_i (\delta_{ji} R^j + B^{j\top} V^j B^i) u^i = -(B^{j\top} V^j y + \hat S^{j\top} z)`,
-i.e. :math:`u^F = -K^F y - D z`; with :math:`E = I - B^F K^F` the leader's gain is
-:math:`K^L = (R^L + \tilde B^\top V^L \tilde B)^{-1}(\hat S^{L\top} + \tilde B^\top V^L
-(E \hat A - B^F D))`, :math:`\tilde B = E \hat B^L`; the closed loop
-:math:`\Pi = E(\hat A - \hat B^L K^L) - B^F D`, the follower actions
-:math:`u^j = -U^j z`, :math:`U^j = K^j (\hat A - \hat B^L K^L) + D^j`, and
-
-.. math::
-
-    V_t = \hat Q + K^\top R K - \hat S K - K^\top \hat S^\top + \Pi^\top V_{t+1} \Pi
-
-for each player (its own gain K: :math:`K^L` or :math:`U^j`), :math:`V_T = \hat Q_T`:
-the FSE recursion of :mod:`stackopt.lq.fse` (and of :mod:`stackopt.lq.affine`
-with linear and cross terms).  The realization runs the same stage with the
-announced :math:`K^L` fixed and the TRUE followers' costs.  O(T) per direction.
+Feedback.  The affine FSE recursion of :mod:`stackopt.lq.affine` (the
+feedback Stackelberg recursion of :mod:`stackopt.lq.fse` with linear and
+cross terms), on tangents, is the one of the iterated LQ's derivatives
+(:func:`~stackopt.sensitivity.fse.fse_tangent`), here around the zero play:
+an LQ game is its own quadratic model there, each cost's Hessian
+:math:`2[[Q, S], [S^\top, R]]` and gradient :math:`2(q, r)` in
+:math:`z_t = (x_t, u^L_t, u^F_t)`, the dynamics' Jacobian :math:`[A, B^L, B^F]`
+and no defect, so the recursion's deviations are the play.  The leader's
+policies :math:`u^L_t = k^L_t - K^L_t x_t` are planned against the beliefs;
+the TRUE followers' response to them is the same recursion with those
+policies given; the play is rolled out from :math:`x_0`.  O(T) per direction.
 """
 
 from __future__ import annotations
@@ -46,11 +36,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..exceptions import GameError
 from ..games.lqgame import LQGame
+from .fse import fse_tangent
 from .parameters import COST_FIELDS, SYMMETRIC, belief_given, beliefs, lq_parameters, role
 from .stagewise import cost, open_loop
-from .tangent import Tangent, check_agreement, concat, seeded, solve, stack
+from .tangent import Tangent, check_agreement, concat, seeded, stack
 
 
 class Cost(NamedTuple):
@@ -115,117 +105,104 @@ def seed(game: LQGame, x0: Any, belief: Any, wrt: list[str]) -> tuple[Data, dict
                 game.horizon), where
 
 
-def _require_nonsingular(M: np.ndarray, what: str) -> None:
-    if np.linalg.cond(M) > 1e14:
-        raise GameError(f"sensitivity: {what} is singular or too ill-conditioned to "
-                        f"differentiate (condition {np.linalg.cond(M):.2g}); no derivative is "
-                        "returned (backend lq)")
+#: A stage system of a larger condition number is refused (the closed forms' own
+#: limit: long unstable horizons keep well-posed stages well below it).
+CONDITION = 1e14
 
 
 
 # --------------------------------------------------------------------------
-# Feedback: the stage recursion on the augmented state
+# Feedback: the affine FSE recursion around the zero play
 # --------------------------------------------------------------------------
 
-class Augmented(NamedTuple):
-    r"""A cost on the augmented state :math:`z = (x, 1)`: :math:`\hat Q, R, \hat S, \hat Q_T`."""
+class _Model(NamedTuple):
+    """A quadratic's exact second-order model at 0: its Hessian and gradient."""
 
-    Q: Tangent
-    R: Tangent
-    S: Tangent
-    Q_terminal: Tangent
+    second: Tangent
+    first: Tangent
 
 
-def _augment(cost: Cost) -> Augmented:
-    def square(M: Tangent, v: Tangent) -> Tangent:
-        col = v.reshape(-1, 1)
-        return concat([concat([M, col], 1), concat([col.T, Tangent(np.zeros((1, 1)))], 1)], 0)
+class _Linear(NamedTuple):
+    """The dynamics' Jacobian :math:`[A, B^L, B^F]` and their value at the zero play."""
 
-    return Augmented(square(cost.Q, cost.q), cost.R,
-                     concat([cost.S, cost.r.reshape(1, -1)], 0),
-                     square(cost.Q_terminal, cost.q_terminal))
+    first: Tangent
+    value: Tangent
 
 
-def _stage(A: Tangent, BL: Tangent, BF: list[Tangent], followers: list[Augmented],
-           V: list[Tangent], leader: Augmented | None, VL: Tangent | None,
-           KL: Tangent | None) -> tuple[Tangent, list[Tangent], list[Tangent], list[Tangent]]:
-    """One stage: the leader's gain (given ``KL`` or planned), the followers' K, U; new values.
+def _cost_model(c: Cost, n: int, sizes: list[int], own: int, T: int
+                ) -> tuple[list[_Model], _Model]:
+    r"""A cost's stage and terminal models in :math:`z = (x, u^L, u^F_1, \ldots)`.
 
-    Returns ``(K_L, K_F list, U list, the closed loop)`` packed as ``(KL, KF, U, [Pi])``.
+    ``sizes`` are the controls' sizes in that order, ``own`` the player's
+    among them; the stage cost
+    :math:`x^\top Q x + u^\top R u + 2 x^\top S u + 2 q^\top x + 2 r^\top u`
+    has Hessian :math:`2[[Q, S], [S^\top, R]]` on (x, its own u) and gradient
+    :math:`2(q, r)` at 0.
     """
-    H = concat([concat([(fj.R if i == j else Tangent(np.zeros((Bj.shape[1], Bi.shape[1]))))
-                        + Bj.T @ V[j] @ Bi for i, Bi in enumerate(BF)], 1)
-                for j, (fj, Bj) in enumerate(zip(followers, BF))], 0)
-    _require_nonsingular(H.val, "a stage of the followers' feedback Nash response")
-    BtV = concat([Bj.T @ V[j] for j, Bj in enumerate(BF)], 0)
-    KD = solve(H, concat([BtV, concat([fj.S.T for fj in followers], 0)], 1))
-    size = A.shape[0]
-    KF_all, D_all = KD[:, :size], KD[:, size:]
-    B_F = concat(BF, 1)
-    E = Tangent(np.eye(size)) - B_F @ KF_all
-    if KL is None:
-        assert leader is not None and VL is not None
-        Bt = E @ BL
-        M = leader.R + Bt.T @ VL @ Bt
-        _require_nonsingular(M.val, "a stage of the leader's feedback problem")
-        KL = solve(M, leader.S.T + Bt.T @ VL @ (E @ A - B_F @ D_all))
-    Acl = A - BL @ KL
-    Pi = E @ Acl - B_F @ D_all
-    sizes = np.cumsum([0] + [B.shape[1] for B in BF])
-    KF = [KF_all[int(a):int(b)] for a, b in zip(sizes, sizes[1:])]
-    U = [KF[j] @ Acl + D_all[int(a):int(b)] for j, (a, b) in enumerate(zip(sizes, sizes[1:]))]
-    return KL, KF, U, [Pi]
+    dims = [n, *sizes]
+    mine = own + 1
 
+    def block(i: int, j: int) -> Any:
+        if (i, j) == (0, 0):
+            return 2.0 * c.Q
+        if (i, j) == (0, mine):
+            return 2.0 * c.S
+        if (i, j) == (mine, 0):
+            return 2.0 * c.S.T
+        if i == j == mine:
+            return 2.0 * c.R
+        return Tangent(np.zeros((dims[i], dims[j])))
 
-def _value(cost: Augmented, K: Tangent, Pi: Tangent, V: Tangent) -> Tangent:
-    return (cost.Q + K.T @ cost.R @ K - cost.S @ K - K.T @ cost.S.T + Pi.T @ V @ Pi).sym()
-
-
-def _sweep(A: Tangent, BL: Tangent, BF: list[Tangent], followers: list[Augmented], T: int,
-           leader: Augmented | None = None, KL_given: list[Tangent] | None = None
-           ) -> tuple[list[Tangent], list[list[Tangent]], list[list[Tangent]], list[Tangent]]:
-    """The backward recursion: planned (``leader``) or against announced gains (``KL_given``)."""
-    V = [f.Q_terminal for f in followers]
-    VL = None if leader is None else leader.Q_terminal
-    KLs: list[Any] = [None] * T
-    KFs: list[Any] = [None] * T
-    Us: list[Any] = [None] * T
-    Pis: list[Any] = [None] * T
-    for t in range(T - 1, -1, -1):
-        KL, KF, U, (Pi,) = _stage(A, BL, BF, followers, V, leader, VL,
-                                  None if KL_given is None else KL_given[t])
-        if leader is not None and VL is not None:
-            VL = _value(leader, KL, Pi, VL)
-        V = [_value(f, Uj, Pi, Vj) for f, Uj, Vj in zip(followers, U, V)]
-        KLs[t], KFs[t], Us[t], Pis[t] = KL, KF, U, Pi
-    return KLs, KFs, Us, Pis
+    H = concat([concat([block(i, j) for j in range(len(dims))], 1) for i in range(len(dims))], 0)
+    g = concat([2.0 * c.q if i == 0 else 2.0 * c.r if i == mine else Tangent(np.zeros(d))
+                for i, d in enumerate(dims)], 0)
+    return [_Model(H, g)] * T, _Model(2.0 * c.Q_terminal, 2.0 * c.q_terminal)
 
 
 def feedback(data: Data) -> dict[str, Any]:
-    """The realized feedback play as tangents, with the gains ``K_leader``, ``K_follower``."""
+    r"""The realized feedback play as tangents, with the gains ``K_leader``, ``K_follower``.
+
+    The affine FSE of :func:`~stackopt.sensitivity.fse.fse_tangent` around
+    the zero play (its deviations are the play): the leader's policies
+    against the beliefs, then the TRUE followers' response to them, rolled
+    out from :math:`x_0`.
+    """
     T, n = data.T, data.A.shape[0]
-    zero_col, zero_row = Tangent(np.zeros((n, 1))), Tangent(np.zeros((1, n)))
-    A = concat([concat([data.A, zero_col], 1), concat([zero_row, Tangent(np.ones((1, 1)))], 1)],
-               0)
+    mL = data.B_leader.shape[1]
+    sizes = [B.shape[1] for B in data.B_followers]
+    cuts = [int(c) for c in np.cumsum([0, *sizes])]
+    dyn = [_Linear(concat([data.A, data.B_leader, *data.B_followers], 1),
+                   Tangent(np.zeros(n)))] * T
+    zero = [Tangent(np.zeros(n))] * T
+    every = [mL, *sizes]
 
-    def tall(B: Tangent) -> Tangent:
-        return concat([B, Tangent(np.zeros((1, B.shape[1])))], 0)
+    def models(costs: list[Cost]) -> list[tuple[list[_Model], _Model]]:
+        return [_cost_model(c, n, every, j + 1, T) for j, c in enumerate(costs)]
 
-    BL, BF = tall(data.B_leader), [tall(B) for B in data.B_followers]
-    leader = _augment(data.leader)
-    KL, _, _, _ = _sweep(A, BL, BF, [_augment(b) for b in data.beliefs], T, leader)
-    _, KF, U, Pi = _sweep(A, BL, BF, [_augment(f) for f in data.truths], T, KL_given=KL)
-    z = [concat([data.x0.reshape(-1, 1), Tangent(np.ones((1, 1)))], 0)]
+    plan = fse_tangent(dyn, zero, _cost_model(data.leader, n, every, 0, T),
+                       models(data.beliefs), cuts, n, mL, condition=CONDITION, backend="lq")
+    resp = fse_tangent(dyn, zero, None, models(data.truths), cuts, n, mL,
+                       given=(plan.K_leader, plan.k_leader), condition=CONDITION,
+                       backend="lq")
+    AB = concat([data.A, data.B_leader], 1)
+    BF = concat(data.B_followers, 1)
+    x, uL, uF = [data.x0.reshape(-1, 1)], [], []  # columns
     for t in range(T):
-        z.append(Pi[t] @ z[-1])
-    x = stack([zt[:n, 0] for zt in z])
-    u_L = stack([-(KL[t] @ z[t])[:, 0] for t in range(T)])
-    us = [stack([-(U[t][j] @ z[t])[:, 0] for t in range(T)]) for j in range(len(BF))]
-    return {"x": x, "u_leader": u_L, "u_follower": us,
-            "leader_cost": cost(data.leader, x, u_L),
-            "follower_cost": [cost(f, x, u) for f, u in zip(data.truths, us)],
-            "K_leader": stack([K[:, :n] for K in KL]),
-            "K_follower": [stack([KF[t][j][:, :n] for t in range(T)]) for j in range(len(BF))]}
+        u = plan.k_leader[t].reshape(-1, 1) - plan.K_leader[t] @ x[t]
+        w = concat([x[t], u], 0)
+        v = (resp.k_follower[t].reshape(-1, 1)
+             - (resp.K_follower[t] @ AB + resp.D_follower[t]) @ w)
+        uL.append(u[:, 0])
+        uF.append(v[:, 0])
+        x.append(data.A @ x[t] + data.B_leader @ u + BF @ v)
+    X, UL, UF = stack([xt[:, 0] for xt in x]), stack(uL), stack(uF)
+    us = [UF[:, a:b] for a, b in zip(cuts, cuts[1:])]
+    return {"x": X, "u_leader": UL, "u_follower": us,
+            "leader_cost": cost(data.leader, X, UL),
+            "follower_cost": [cost(f, X, u) for f, u in zip(data.truths, us)],
+            "K_leader": stack(plan.K_leader),
+            "K_follower": [stack([K[a:b] for K in resp.K_follower])
+                           for a, b in zip(cuts, cuts[1:])]}
 
 
 def differentiate(result: Any, wrt: list[str]) -> tuple[dict[str, Any], dict[str, slice]]:
