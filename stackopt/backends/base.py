@@ -39,7 +39,7 @@ class Backend(Protocol):
     ``ok`` plan it returns is proved optimal against its belief (a convex
     leader problem, or a global solver's bound), else ``"stationary"`` (the
     default: the leader's first-order conditions), the result's
-    :attr:`~stackopt.Result.leader_optimality`.
+    ``stackopt.Result.leader_optimality``.
     """
 
     name: str
