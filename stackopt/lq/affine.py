@@ -250,7 +250,9 @@ def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int
     """
     if not math.isfinite(float(M.sum())):  # inf - inf is nan: one reduction catches both
         raise NotConvexError(who, t)
-    factor, sol, info = lapack("posv")(M, rhs, lower=False, overwrite_a=False, overwrite_b=False)
+    # the wrapper's defaults (upper triangle, no overwrite): f2py parses keywords at
+    # every call, a measurable part of a stage at these sizes
+    factor, sol, info = lapack("posv")(M, rhs)
     if info != 0:
         raise NotConvexError(who, t)
     return factor, np.asarray(sol, dtype=float)
@@ -258,7 +260,7 @@ def _solve_pd(M: FloatArray, rhs: FloatArray, who: str, t: int
 
 def _cholesky_solve(factor: FloatArray, rhs: FloatArray) -> FloatArray:
     """``M^{-1} rhs`` from the upper Cholesky factor of :func:`_solve_pd`."""
-    sol, _ = lapack("potrs")(factor, rhs, lower=False)
+    sol, _ = lapack("potrs")(factor, rhs)     # upper, the default
     return np.asarray(sol, dtype=float)
 
 
@@ -574,7 +576,7 @@ def _nash_stage(M: FloatArray, rhs: FloatArray, rows: list[slice], t: int
         # follower j's own stage problem must be strictly convex (its block PD)
         block = M[own, own]
         block = 0.5 * (block + block.T)
-        if not math.isfinite(float(block.sum())) or lapack("potrf")(block, lower=False)[1] != 0:
+        if not math.isfinite(float(block.sum())) or lapack("potrf")(block)[1] != 0:
             raise NotConvexError(f"follower[{j}]", t)
     lu = factor_with_rcond(M, equilibrate=True)
     if not lu.rcond >= NASH_RCOND:
@@ -694,7 +696,7 @@ def one_follower_fse(approx: LQApproximation, K_leader: FloatArray | None,
         else:
             np.add(QF[:, iF], reg_F, out=Mt)
         # [P^x, P^L, (M^-1 M), -k^F]: the total reaction and the feedforward at once
-        sol, info = posv(Mt, QF, lower=False, overwrite_a=False, overwrite_b=False)[1:]
+        sol, info = posv(Mt, QF)[1:]    # upper triangle, no overwrite: the defaults
         if info:
             return None
         reactions[t] = sol
@@ -708,7 +710,7 @@ def one_follower_fse(approx: LQApproximation, K_leader: FloatArray | None,
                 GLt[...] = GLa[:, n:nw]
             else:
                 np.add(GLa[:, n:nw], reg_L, out=GLt)
-            sol, info = posv(GLt, GLa, lower=False, overwrite_a=False, overwrite_b=False)[1:]
+            sol, info = posv(GLt, GLa)[1:]
             if info:
                 return None
             KLt[...] = sol[:, :n]
