@@ -541,6 +541,7 @@ def test_a_converged_point_ipopt_stopped_at_is_kept_when_its_checks_hold(
 
     monkeypatch.setattr(prob, "solver", TooSmall(prob.solver))
     monkeypatch.setattr(prob, "warm_solver", TooSmall(prob.warm_solver))
+    monkeypatch.setattr(prob, "adaptive_solver", TooSmall(prob.adaptive_solver))
     res = so.solve(limited, x0, backend=backend)
     assert res.status is Status.OPTIMAL  # the point passes every check: kept, not thrown away
     assert "Search_Direction_Becomes_Too_Small" in res.stats.raw_status

@@ -11,6 +11,7 @@ built by :func:`~stackopt.backends.casadi.nlp.follower_system`, per follower.
 
 from __future__ import annotations
 
+import copy
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -258,6 +259,12 @@ class Convexity:
                                                      ca.vec(UF), params],
                               outputs)
         self.sampled = False
+
+    def named(self, name: str) -> Convexity:
+        """The same check, its messages naming the model ``name`` (its functions shared)."""
+        other = copy.copy(self)
+        other.name = name
+        return other
 
     def check(self, x0: FloatArray, X: FloatArray, UL: FloatArray, UF: FloatArray,
               params: FloatArray, samples: int | None = None) -> None:

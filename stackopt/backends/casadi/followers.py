@@ -99,8 +99,17 @@ from .checks import exact_convexity
 from .cones import cone_complementarity, conic_pieces
 from .homotopy import homotopy
 from .nash import NashResponse
-from .nlp import Layout, Symbols, follower_duals, follower_system, leader_rows, plain_quadratic
+from .nlp import (
+    FollowerSystem,
+    Layout,
+    Symbols,
+    follower_duals,
+    follower_system,
+    leader_rows,
+    plain_quadratic,
+)
 from .solver import (
+    ADAPTIVE_ABOVE,
     DEFAULT_SCHEDULE,
     OPEN_LOOP,
     REFINE_SCHEDULE,
@@ -224,7 +233,8 @@ class FollowersProblem:
 
     @classmethod
     def general(cls, game: Any, models: Any, names: Any, solver_options: dict[str, Any],
-                check_convexity: bool = True, parametric: Any = ()) -> FollowersProblem:
+                check_convexity: bool = True, parametric: Any = (),
+                built: tuple[Symbols, FollowerSystem] | None = None) -> FollowersProblem:
         r"""The leader's NLP against k general followers' stacked KKT systems, built once.
 
         The one formulation of the KKT substitution for 1 and k followers (the
@@ -266,6 +276,11 @@ class FollowersProblem:
             (:func:`~stackopt.backends.casadi.nlp.parametric`: one built NLP
             serves every such model; see :meth:`parameters`); default none, the
             models are constants of the NLP (built per model objects).
+        built : (Symbols, FollowerSystem), optional
+            One follower's symbols and system, as they are built here (its
+            ``parametric`` flag, ``check_convexity``), already built
+            (:meth:`~stackopt.backends.casadi.response.FollowerResponses.follower_system_of`:
+            shared with its response problem).
         """
         import casadi as ca
 
@@ -273,7 +288,7 @@ class FollowersProblem:
         self = cls.__new__(cls)
         T, n, mL = game.horizon, game.n, game.m_leader
         flags = tuple(parametric) + (False,) * (len(models) - len(parametric))
-        sym = Symbols.of(ca, game, flags)
+        sym = Symbols.of(ca, game, flags) if built is None else built[0]
         X, UL, Us = sym.X, sym.UL, sym.controls
 
         def own_input(B: FloatArray) -> Any:
@@ -285,7 +300,8 @@ class FollowersProblem:
                                    own=j, own_input=own_input(B) if linear else None)
                    for j, (model, name, B) in enumerate(zip(models, names,
                                                             game.B_followers if linear
-                                                            else Us))]
+                                                            else Us))
+                   ] if built is None else [built[1].named(names[0])]
         xs, UF = sym.xs, sym.UF
         pricing = pricing_of(game)
         leader = None if pricing is None else pricing.bind(game.leader, follower_duals(
@@ -425,7 +441,8 @@ class FollowersProblem:
     def build_solvers(self) -> None:
         """Build the leader NLP's IPOPT instances now (their options are checked here)."""
         start = time.perf_counter()
-        self.built_solvers = (self.solver, self.warm_solver)
+        # the monotone warm solver is built when a refinement first needs it
+        self.built_solvers = (self.solver, self.adaptive_solver)
         self.build_time += time.perf_counter() - start
 
     @functools.cached_property
@@ -442,6 +459,22 @@ class FollowersProblem:
 
         return (build_nlpsol(ca, "stackopt_kkt_warm", self._nlp, self.options, warm=True)
                 if self.mpcc else None)
+
+    @functools.cached_property
+    def adaptive_solver(self) -> Any:
+        """The warm solver with IPOPT's adaptive barrier rule (an MPCC only, else None).
+
+        The homotopy's steps above :data:`~stackopt.backends.casadi.solver.ADAPTIVE_ABOVE`
+        (:meth:`warm_solver_at`).
+        """
+        import casadi as ca
+
+        return (build_nlpsol(ca, "stackopt_kkt_adaptive", self._nlp, self.options, warm=True,
+                             adaptive=True) if self.mpcc else None)
+
+    def warm_solver_at(self, eps: float) -> Any:
+        """The warm solver of a homotopy step at ``eps``: adaptive above ``ADAPTIVE_ABOVE``."""
+        return self.adaptive_solver if eps > ADAPTIVE_ABOVE else self.warm_solver
 
     @property
     def primal(self) -> slice:

@@ -112,7 +112,7 @@ def homotopy_steps(problem: Any, pval: FloatArray, schedule: Sequence[float],
     For each :math:`\varepsilon` of ``schedule`` (one solve at 0 without
     follower inequalities) the rows :math:`\lambda_i g_i \ge -\varepsilon`,
     each step warm-started from the previous solution and its multipliers
-    (the problem's ``warm_solver``), then each of ``refine`` while the solution
+    (the problem's ``warm_solver_at(eps)``), then each of ``refine`` while the solution
     is not yet converged in :math:`\varepsilon`: while the last step moved its
     play (``problem.primal``: states and controls, not the multipliers, which
     need not be unique) by more than ``tol`` (relative to
@@ -145,7 +145,7 @@ def homotopy_steps(problem: Any, pval: FloatArray, schedule: Sequence[float],
         eps = steps[k]
         lbg[problem.comp] = -eps
         ubg[problem.cone_comp] = eps  # the cones' mu0 t + mu'v <= eps (casadi.cones)
-        solver = problem.solver if k == 0 or problem.warm_solver is None else problem.warm_solver
+        solver = problem.solver if k == 0 else problem.warm_solver_at(eps)
         step = run_solver(solver, f"the leader problem (eps={eps:g})", x0=w, p=pval,
                           lbx=problem.lbx, ubx=problem.ubx, lbg=lbg, ubg=ubg,
                           lam_x0=lam_x, lam_g0=lam_g)
@@ -242,7 +242,7 @@ def escape(problem: Any, pval: FloatArray, out: Homotopy, lbg: FloatArray, tol: 
             # linearization's at a point within tol of a B-stationary one
             v = v.within_tol()
             break
-        solver = problem.warm_solver
+        solver = problem.warm_solver_at(float(-lbg[problem.comp][0]))
         step = run_solver(solver, "the leader problem after an MPCC branch",
                           x0=branch["x"], p=pval, lbx=problem.lbx, ubx=problem.ubx, lbg=lbg,
                           ubg=problem.ubg, lam_x0=branch["lam_x"], lam_g0=branch["lam_g"])

@@ -190,6 +190,7 @@ class CasadiKKTBackend(LeaderStarts):
         self._leader_cache.clear()
         self._response_cache.clear()
         self._game_cache.clear()
+        self._system_cache.clear()
         checks = getattr(self, "follower_checks", None)
         if checks is not None:
             checks.clear_cache()
@@ -219,8 +220,9 @@ class CasadiKKTBackend(LeaderStarts):
                model_key(belief, weights),
                check_hessian, options_key(opts))
         def build() -> FollowersProblem:
-            prob = FollowersProblem.general(game, (belief,), (name,), opts, check_convexity,
-                                            (weights,))
+            prob = FollowersProblem.general(
+                game, (belief,), (name,), opts, check_convexity, (weights,),
+                self.follower_system_of(game, belief, name, check_hessian))
             prob.build_solvers()
             return prob
 

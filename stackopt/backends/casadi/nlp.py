@@ -12,7 +12,7 @@ leader's rows (:func:`leader_rows`) and the two-player leader NLP
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -152,6 +152,12 @@ class FollowerSystem:
     #: the same conditions, built on first use: a response's uniqueness
     curvature: SecondOrder | None = None
     cones: ConeBlock | None = None  # its second-order cones and their duals
+
+    def named(self, name: str) -> FollowerSystem:
+        """The same system, its convexity check's messages naming the model ``name``."""
+        if self.convexity is None or self.convexity.name == name:
+            return self
+        return replace(self, convexity=self.convexity.named(name))
 
     @property
     def ng(self) -> int:

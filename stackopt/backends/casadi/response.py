@@ -59,6 +59,7 @@ from .checks import exact_convexity
 from .conic_response import ConicResponse
 from .followers import FollowersProblem
 from .nlp import (
+    FollowerSystem,
     Layout,
     OLGame,
     Symbols,
@@ -147,17 +148,25 @@ class OwnProblem:
         Build its convexity check (:class:`~stackopt.backends.casadi.checks.Convexity`).
     solver_options : dict
         IPOPT options.
+    built : (Symbols, FollowerSystem), optional
+        With one follower, its symbols and system already built with these
+        ``parametric`` and ``check_hessian``
+        (:meth:`FollowerResponses.follower_system_of`).
     """
 
     def __init__(self, game: OLGame, j: int, model: PlayerModel, name: str, parametric: bool,
-                 check_hessian: bool, solver_options: dict[str, Any]) -> None:
+                 check_hessian: bool, solver_options: dict[str, Any],
+                 built: tuple[Symbols, FollowerSystem] | None = None) -> None:
         import casadi as ca
 
         start = time.perf_counter()
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
         self.models = (model,)
-        sym = Symbols.of(ca, game, [parametric and i == j for i in range(len(ms))])
-        fs = follower_system(ca, game, model, name, sym, check_hessian, own=j)
+        if built is None:
+            sym = Symbols.of(ca, game, [parametric and i == j for i in range(len(ms))])
+            fs = follower_system(ca, game, model, name, sym, check_hessian, own=j)
+        else:
+            sym, fs = built[0], built[1].named(name)
         self.ng, self.nh = fs.ng, fs.nh
         self.layout = Layout({"X": (n, T), "UF": (ms[j], T)})
         w = ca.vertcat(ca.vec(sym.X), ca.vec(sym.controls[j]))
@@ -377,6 +386,33 @@ class FollowerResponses:
         self._response_cache: LRUCache[OwnProblem] = LRUCache(CACHE_SIZE)
         self._game_cache: LRUCache[tuple[Any, Any, tuple[OLGame, PlayerModel]]] = \
             LRUCache(CACHE_SIZE)
+        self._system_cache: LRUCache[tuple[Any, Symbols, FollowerSystem]] = \
+            LRUCache(CACHE_SIZE)
+
+    def follower_system_of(self, game: OLGame, model: PlayerModel, name: str,
+                           hessians: bool) -> tuple[Symbols, FollowerSystem]:
+        """One follower's symbols and system, built once for its leader NLP and its response.
+
+        :func:`~stackopt.backends.casadi.nlp.follower_system` of ``model`` in
+        ``game`` (one follower; its weights parameters where
+        :func:`~stackopt.backends.casadi.nlp.parametric`; its convexity check
+        built where ``hessians``), kept by what it depends on: the leader's NLP
+        against a belief and the response problem of the TRUE follower that
+        is that very model share one symbolic build.  Its convexity check's
+        messages name ``name``.
+        """
+        import casadi as ca
+
+        weights = parametric(model)
+        key = (game_key(game, game.leader, model), model_key(game.leader, False),
+               model_key(model, weights), hessians)
+
+        def build() -> tuple[Any, Symbols, FollowerSystem]:
+            sym = Symbols.of(ca, game, (weights,))
+            return (model, sym, follower_system(ca, game, model, name, sym, hessians))
+
+        (_, sym, fs), _ = self._system_cache.get_or_build(key, build)
+        return sym, fs.named(name)
 
     def open_loop(self, game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
         """:func:`~stackopt.backends.casadi.nlp.as_open_loop`, kept for an LQGame.
@@ -403,7 +439,8 @@ class FollowerResponses:
         key = (game_key(game, follower), model_key(follower, weights), check_hessian,
                options_key(opts))
         return self._response_cache.get_or_build(key, lambda: OwnProblem(
-            game, 0, follower, "follower", weights, check_hessian, opts))
+            game, 0, follower, "follower", weights, check_hessian, opts,
+            self.follower_system_of(game, follower, "follower", check_hessian)))
 
     def response_solution(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,

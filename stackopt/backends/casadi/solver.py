@@ -73,6 +73,17 @@ DEFAULT_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8)
 #: (1.65x over the published bilevel problems if always taken).
 REFINE_SCHEDULE: tuple[float, ...] = (1e-10, 1e-12)
 
+#: A warm homotopy step at an eps above this runs IPOPT's adaptive barrier rule, the
+#: refinements below it (:data:`REFINE_SCHEDULE`) the monotone one
+#: (``FollowersProblem.warm_solver_at``).  A warm step starts where the new eps violates
+#: the relaxed rows by the previous eps; the monotone rule from mu_init took 9-90 IPOPT
+#: iterations a step on the published bilevel problems, the adaptive one 2-8, to the
+#: same solutions (leader costs within 2e-9, relative).  The refinements stay monotone
+#: (its barrier parameter ends at tol / 10): with the adaptive rule at eps = 1e-12 a
+#: bounded follower's control ended 3e-11 inside its active bound and a degenerate
+#: plan's follower residuals graded it solver_error.
+ADAPTIVE_ABOVE = 1e-9
+
 #: IPOPT defaults: silent, and tight enough for 1e-6 agreement with the closed form and
 #: the QP backend.  IPOPT relaxes every bound by ``bound_relax_factor`` (1e-8) by default,
 #: which leaves active constraints violated at that level: switched off.
@@ -93,10 +104,13 @@ def map_status(raw: str) -> Status:
 
 
 def build_nlpsol(ca: Any, name: str, nlp: dict[str, Any], solver_options: dict[str, Any],
-                 warm: bool) -> Any:
+                 warm: bool, adaptive: bool = False) -> Any:
     """IPOPT on ``nlp`` with the defaults, ``solver_options``, and a warm start's settings.
 
-    A :class:`RememberedSolver`: a repeated run is answered from its last runs.
+    ``adaptive``: a warm start with IPOPT's adaptive barrier rule
+    (``mu_strategy="adaptive"``, capped at the warm ``mu_init``), for the
+    homotopy's steps above :data:`ADAPTIVE_ABOVE`.  A :class:`RememberedSolver`:
+    a repeated run is answered from its last runs.
     """
     ipopt = dict(IPOPT_DEFAULTS)
     if warm:
@@ -104,6 +118,10 @@ def build_nlpsol(ca: Any, name: str, nlp: dict[str, Any], solver_options: dict[s
         # start with a small barrier parameter so IPOPT does not walk away from it.
         ipopt.update(warm_start_init_point="yes", mu_init=1e-4, warm_start_bound_push=1e-9,
                      warm_start_mult_bound_push=1e-9, warm_start_slack_bound_push=1e-9)
+        if adaptive:
+            # never above mu_init: a larger barrier parameter would let a step leave the
+            # path of local solutions it follows (the multistart's screen relies on it)
+            ipopt.update(mu_strategy="adaptive", mu_max=1e-4)
     ipopt.update(solver_options)
     try:
         # Evaluation errors (log of 0 at a start, say) are IPOPT's to handle by
