@@ -114,6 +114,41 @@ def test_a_nonlinear_game_multistart_is_the_exhaustive_one(x0: list[float],
     _check_against_exhaustive(result, plans)
 
 
+def _lp_verdicts(p: Any, casadi: Any, count: int = 12) -> list[tuple[bool, bool]]:
+    """At ``count`` plans sampled in the leader's box: (the LP check's, IPOPT's) feasibility."""
+    from stackopt.backends.casadi.starts import feasible
+
+    problem = p.build()
+    game, model = casadi.believed(problem.game, None)
+    x0 = game.check_x0(problem.x0)
+    prob, _ = casadi.response_problem(game, model)
+    lower, upper = game.leader.bounds_over(game.m_leader, game.horizon, game.time_offset)
+    rng = np.random.default_rng(0)
+    verdicts = []
+    for _ in range(count):
+        plan = so.backends.base.sample_start(rng, np.zeros_like(lower), lower, upper)
+        pval = prob.parameters(x0, plan, model)
+        assert prob.infeasibility(pval) is not None  # the rows are affine: the LP decides
+        status = _quiet(casadi.response_solution, game, plan, x0, model, cost_only=True)[-1]
+        verdicts.append((feasible(prob, pval, {}), status.ok))
+    return verdicts
+
+
+@pytest.mark.parametrize("p", [p for p in PROBLEMS if p.kind == "LP"], ids=lambda p: p.name)
+def test_a_response_the_lp_finds_infeasible_is_one_ipopt_rejects(p: Any, casadi: Any) -> None:
+    # the seeded starts skip IPOPT where the LP's least violation exceeds IPOPT's
+    # loosest tolerance: at such plans IPOPT's own solve of the response ends non-ok
+    # (the start's fallback is the same), and at the others the LP finds them feasible
+    verdicts = _lp_verdicts(p, casadi)
+    assert all(lp == ipopt for lp, ipopt in verdicts), verdicts
+
+
+def test_the_lp_check_finds_some_seeded_responses_infeasible(casadi: Any) -> None:
+    # not vacuous: on cw_1988_01 some sampled plans leave the follower no feasible point
+    found = {lp for lp, _ in _lp_verdicts(PROBLEMS[0], casadi)}
+    assert found == {True, False}
+
+
 def test_starts_share_the_compiled_problems(casadi: Any) -> None:
     # the seeded starts' follower responses and the realization use one built response
     # problem, and every start the one leader NLP: nothing is built per start

@@ -178,6 +178,8 @@ class OwnProblem:
                                                                  "g": g_all},
                                    solver_options, warm=False)
         mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
+        self._rows = (w, p, g_all)
+        self._affine: Any = None
         # buffered: read after every response, where ``Function.__call__``'s conversions
         # cost more than the evaluations
         self.kkt = BufferedFunction("follower_kkt", [w, p, mult],
@@ -195,6 +197,48 @@ class OwnProblem:
         #: where the model's weights start in the parameters (after x0, the plan, the others)
         self.weights_at = n + T * (mL + sum(ms) - ms[j])
         self.build_time = time.perf_counter() - start
+
+    def infeasibility(self, pval: FloatArray) -> float | None:
+        r"""The least violation of the rows at ``pval``, by an LP; None where not affine.
+
+        Where the rows :math:`r(w) = A w + b` (dynamics, :math:`g \le 0`,
+        :math:`h = 0`, bounds :math:`\ell \le r \le u`) are affine in the
+        problem's variables :math:`w` (states and the follower's controls), the LP
+
+        .. math::
+
+            t^\star = \min_{w,\ t \ge 0}\ t \quad\text{s.t.}\quad
+            \ell - t \le A w + b \le u + t
+
+        (HiGHS, exact up to its tolerances) is the least largest violation
+        of any play at these parameters: 0 exactly when the response problem
+        is feasible.  None where the rows are not affine (the test and the
+        function of :math:`(A, b)` are built when first asked for) or the LP
+        fails.
+        """
+        import casadi as ca
+        from scipy.optimize import linprog
+
+        if self._affine is None:
+            w, p, g = self._rows
+            self._affine = ca.Function(
+                "follower_rows_affine", [p],
+                [ca.densify(ca.jacobian(g, w)), ca.substitute(g, w, ca.DM.zeros(w.shape))]) \
+                if ca.is_linear(g, w) else False
+        if self._affine is False:
+            return None
+        # dense: assembling a small LP so costs a fraction of the sparse form's indexing
+        A, b = (np.asarray(v, dtype=float) for v in self._affine(pval))
+        b = b.ravel()
+        up, lo = np.isfinite(self.ubg), np.isfinite(self.lbg)
+        rows = np.block([[A[up], -np.ones((int(up.sum()), 1))],
+                         [-A[lo], -np.ones((int(lo.sum()), 1))]])
+        rhs = np.concatenate([self.ubg[up] - b[up], b[lo] - self.lbg[lo]])
+        cost = np.zeros(A.shape[1] + 1)
+        cost[-1] = 1.0
+        lp = linprog(cost, A_ub=rows, b_ub=rhs, method="highs",
+                     bounds=[(None, None)] * A.shape[1] + [(0.0, None)])
+        return float(lp.x[-1]) if lp.status == 0 else None
 
     def polish(self, w: FloatArray, pval: FloatArray, lam_g: FloatArray
                ) -> tuple[FloatArray, FloatArray]:

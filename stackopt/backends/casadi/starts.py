@@ -27,8 +27,12 @@ from ...games.validation import check_int
 from ...result import Result
 from ..base import check_max_iter, check_warm_start, lq_followers_game, sample_start
 from .nlp import Layout, OLGame
-from .response import FollowerResponses
+from .response import FollowerResponses, OwnProblem
 from .solver import OPEN_LOOP, FloatArray
+
+#: IPOPT's default ``acceptable_constr_viol_tol``: no ``ok`` status at a larger violation
+#: of a row (:func:`feasible`).
+ACCEPTABLE_VIOLATION = 1e-2
 
 #: NonlinearGame: the multistart (seeded, see ``CasadiKKTBackend.solve``) a solve falls
 #: back to when its warm and cold starts both end non-ok.
@@ -78,6 +82,24 @@ def plans(game: OLGame | LQGame, guess: Any) -> tuple[FloatArray, FloatArray | N
         raise GameError(f"initial_guess (u_follower) must be {T * mF} finite numbers (shape "
                         f"({T}, {mF})), got shape {b.shape}")
     return a.reshape(T, mL), None if b is None else b.reshape(T, mF)
+
+
+def feasible(problem: OwnProblem, pval: FloatArray, opts: dict[str, Any]) -> bool:
+    r"""False when the follower's response problem at ``pval`` has no point IPOPT could accept.
+
+    Its rows' least violation :math:`t^\star`
+    (:meth:`~stackopt.backends.casadi.response.OwnProblem.infeasibility`, an LP
+    where they are affine) above IPOPT's loosest constraint tolerance of an
+    ``ok`` status (``acceptable_constr_viol_tol``, default
+    :data:`ACCEPTABLE_VIOLATION`, and ``constr_viol_tol``, absolute): every point
+    violates a row by more than that, so IPOPT's solve of the problem ends non-ok
+    (``Infeasible_Problem_Detected``, after a restoration phase) and the start
+    falls back as it would.  True where it cannot be decided so (rows not affine).
+    """
+    t = problem.infeasibility(pval)
+    limit = max(ACCEPTABLE_VIOLATION, float(opts.get("acceptable_constr_viol_tol", 0.0)),
+                float(opts.get("constr_viol_tol", 0.0)))
+    return t is None or not t > limit
 
 
 class LeaderStarts(FollowerResponses):
@@ -208,6 +230,8 @@ class LeaderStarts(FollowerResponses):
             check = bool(options.get("check_convexity", True))
             prob, _ = self.response_problem(game, models, check, opts)
             if prob.second_order is None:
+                if not feasible(prob, prob.parameters(x0, u_leader, models), opts):
+                    return None  # IPOPT's answer, without its restoration phase
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     prob, w, pval, mult, _, status = self.response_solution(
@@ -342,4 +366,4 @@ class LeaderStarts(FollowerResponses):
         return w0
 
 
-__all__ = ["FALLBACK_STARTS", "LeaderStarts", "Start", "plans"]
+__all__ = ["ACCEPTABLE_VIOLATION", "FALLBACK_STARTS", "LeaderStarts", "Start", "feasible", "plans"]
