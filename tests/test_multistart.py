@@ -116,22 +116,19 @@ def test_a_nonlinear_game_multistart_is_the_exhaustive_one(x0: list[float],
 
 def _lp_verdicts(p: Any, casadi: Any, count: int = 12) -> list[tuple[bool, bool]]:
     """At ``count`` plans sampled in the leader's box: (the LP check's, IPOPT's) feasibility."""
-    from stackopt.backends.casadi.starts import feasible
-
     problem = p.build()
     game, model = casadi.believed(problem.game, None)
     x0 = game.check_x0(problem.x0)
-    prob, _ = casadi.response_problem(game, model)
     lower, upper = game.leader.bounds_over(game.m_leader, game.horizon, game.time_offset)
     rng = np.random.default_rng(0)
-    verdicts = []
-    for _ in range(count):
-        plan = so.backends.base.sample_start(rng, np.zeros_like(lower), lower, upper)
-        pval = prob.parameters(x0, plan, model)
-        assert prob.infeasibility(pval) is not None  # the rows are affine: the LP decides
-        status = _quiet(casadi.response_solution, game, plan, x0, model, cost_only=True)[-1]
-        verdicts.append((feasible(prob, pval, {}), status.ok))
-    return verdicts
+    plans = [so.backends.base.sample_start(rng, np.zeros_like(lower), lower, upper)
+             for _ in range(count)]
+    prob, _ = casadi.response_problem(game, model)
+    # the rows are affine: the LP decides
+    assert prob.infeasibility([prob.parameters(x0, plan, model) for plan in plans]) is not None
+    skipped = casadi.infeasible_plans(game, model, x0, plans, {}, checked=False)
+    return [(not skip, _quiet(casadi.response_solution, game, plan, x0, model,
+                              cost_only=True)[-1].ok) for plan, skip in zip(plans, skipped)]
 
 
 @pytest.mark.parametrize("p", [p for p in PROBLEMS if p.kind == "LP"], ids=lambda p: p.name)

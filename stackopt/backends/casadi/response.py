@@ -198,25 +198,29 @@ class OwnProblem:
         self.weights_at = n + T * (mL + sum(ms) - ms[j])
         self.build_time = time.perf_counter() - start
 
-    def infeasibility(self, pval: FloatArray) -> float | None:
-        r"""The least violation of the rows at ``pval``, by an LP; None where not affine.
+    def infeasibility(self, pvals: list[FloatArray]) -> list[float] | None:
+        r"""The least violation of the rows at each of ``pvals``, by one LP; None where not affine.
 
-        Where the rows :math:`r(w) = A w + b` (dynamics, :math:`g \le 0`,
-        :math:`h = 0`, bounds :math:`\ell \le r \le u`) are affine in the
-        problem's variables :math:`w` (states and the follower's controls), the LP
+        Where the rows :math:`r(w) = A_k w + b_k` at parameters :math:`p_k`
+        (dynamics, :math:`g \le 0`, :math:`h = 0`, bounds
+        :math:`\ell \le r \le u`) are affine in the problem's variables
+        :math:`w` (states and the follower's controls), the LP
 
         .. math::
 
-            t^\star = \min_{w,\ t \ge 0}\ t \quad\text{s.t.}\quad
-            \ell - t \le A w + b \le u + t
+            \min_{w_k,\ t_k \ge 0}\ \sum_k t_k \quad\text{s.t.}\quad
+            \ell - t_k \le A_k w_k + b_k \le u + t_k
 
-        (HiGHS, exact up to its tolerances) is the least largest violation
-        of any play at these parameters: 0 exactly when the response problem
-        is feasible.  None where the rows are not affine (the test and the
-        function of :math:`(A, b)` are built when first asked for) or the LP
-        fails.
+        (HiGHS, exact up to its tolerances; its blocks are independent, so
+        each :math:`t_k^\star` is that block's own minimum) gives the least
+        largest violation of any play at each :math:`p_k`: 0 exactly when the
+        response problem there is feasible.  One LP for all: its setup costs
+        more than its solve at this size.  None where the rows are not affine
+        (the test and the function of :math:`(A, b)` are built when first asked
+        for) or the LP fails.
         """
         import casadi as ca
+        from scipy.linalg import block_diag
         from scipy.optimize import linprog
 
         if self._affine is None:
@@ -227,18 +231,21 @@ class OwnProblem:
                 if ca.is_linear(g, w) else False
         if self._affine is False:
             return None
-        # dense: assembling a small LP so costs a fraction of the sparse form's indexing
-        A, b = (np.asarray(v, dtype=float) for v in self._affine(pval))
-        b = b.ravel()
         up, lo = np.isfinite(self.ubg), np.isfinite(self.lbg)
-        rows = np.block([[A[up], -np.ones((int(up.sum()), 1))],
-                         [-A[lo], -np.ones((int(lo.sum()), 1))]])
-        rhs = np.concatenate([self.ubg[up] - b[up], b[lo] - self.lbg[lo]])
-        cost = np.zeros(A.shape[1] + 1)
-        cost[-1] = 1.0
-        lp = linprog(cost, A_ub=rows, b_ub=rhs, method="highs",
-                     bounds=[(None, None)] * A.shape[1] + [(0.0, None)])
-        return float(lp.x[-1]) if lp.status == 0 else None
+        blocks, rhs = [], []
+        for pval in pvals:
+            A, b = (np.asarray(v, dtype=float) for v in self._affine(pval))
+            b = b.ravel()
+            # [w_k, t_k]: A w - t <= u - b on the finite upper bounds, -A w - t <= b - l
+            blocks.append(np.block([[A[up], -np.ones((int(up.sum()), 1))],
+                                    [-A[lo], -np.ones((int(lo.sum()), 1))]]))
+            rhs.append(np.concatenate([self.ubg[up] - b[up], b[lo] - self.lbg[lo]]))
+        nw = blocks[0].shape[1]
+        cost = np.tile(np.r_[np.zeros(nw - 1), 1.0], len(pvals))
+        bounds = ([(None, None)] * (nw - 1) + [(0.0, None)]) * len(pvals)
+        lp = linprog(cost, A_ub=block_diag(*blocks), b_ub=np.concatenate(rhs), bounds=bounds,
+                     method="highs")
+        return [float(t) for t in lp.x[nw - 1::nw]] if lp.status == 0 else None
 
     def polish(self, w: FloatArray, pval: FloatArray, lam_g: FloatArray
                ) -> tuple[FloatArray, FloatArray]:

@@ -31,7 +31,7 @@ from .response import FollowerResponses, OwnProblem
 from .solver import OPEN_LOOP, FloatArray
 
 #: IPOPT's default ``acceptable_constr_viol_tol``: no ``ok`` status at a larger violation
-#: of a row (:func:`feasible`).
+#: of a row (``LeaderStarts.infeasible_plans``).
 ACCEPTABLE_VIOLATION = 1e-2
 
 #: NonlinearGame: the multistart (seeded, see ``CasadiKKTBackend.solve``) a solve falls
@@ -82,24 +82,6 @@ def plans(game: OLGame | LQGame, guess: Any) -> tuple[FloatArray, FloatArray | N
         raise GameError(f"initial_guess (u_follower) must be {T * mF} finite numbers (shape "
                         f"({T}, {mF})), got shape {b.shape}")
     return a.reshape(T, mL), None if b is None else b.reshape(T, mF)
-
-
-def feasible(problem: OwnProblem, pval: FloatArray, opts: dict[str, Any]) -> bool:
-    r"""False when the follower's response problem at ``pval`` has no point IPOPT could accept.
-
-    Its rows' least violation :math:`t^\star`
-    (:meth:`~stackopt.backends.casadi.response.OwnProblem.infeasibility`, an LP
-    where they are affine) above IPOPT's loosest constraint tolerance of an
-    ``ok`` status (``acceptable_constr_viol_tol``, default
-    :data:`ACCEPTABLE_VIOLATION`, and ``constr_viol_tol``, absolute): every point
-    violates a row by more than that, so IPOPT's solve of the problem ends non-ok
-    (``Infeasible_Problem_Detected``, after a restoration phase) and the start
-    falls back as it would.  True where it cannot be decided so (rows not affine).
-    """
-    t = problem.infeasibility(pval)
-    limit = max(ACCEPTABLE_VIOLATION, float(opts.get("acceptable_constr_viol_tol", 0.0)),
-                float(opts.get("constr_viol_tol", 0.0)))
-    return t is None or not t > limit
 
 
 class LeaderStarts(FollowerResponses):
@@ -226,26 +208,62 @@ class LeaderStarts(FollowerResponses):
         the same solve and polish, without the report a start does not read
         (its KKT residuals, its convexity there).
         """
-        if not checked and not isinstance(models, tuple) and not models.follower_cones:
-            check = bool(options.get("check_convexity", True))
-            prob, _ = self.response_problem(game, models, check, opts)
-            if prob.second_order is None:
-                if not feasible(prob, prob.parameters(x0, u_leader, models), opts):
-                    return None  # IPOPT's answer, without its restoration phase
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    prob, w, pval, mult, _, status = self.response_solution(
-                        game, u_leader, x0, models, check_convexity=check, solver_options=opts,
-                        initial_guess=options.get("initial_guess"), cost_only=True)
-                    if not status.ok:
-                        return None
-                    w, mult = prob.polish(w, pval, mult)  # as follower_response's solve
-                return Start(u_leader, prob.layout.unpack(w)["UF"], mult)
+        prob = self.unchecked_problem(game, models, opts, checked, **options)
+        if prob is not None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                prob, w, pval, mult, _, status = self.response_solution(
+                    game, u_leader, x0, models,
+                    check_convexity=bool(options.get("check_convexity", True)),
+                    solver_options=opts, initial_guess=options.get("initial_guess"),
+                    cost_only=True)
+            if not status.ok:
+                return None
+            w, mult = prob.polish(w, pval, mult)  # as follower_response's solve
+            return Start(u_leader, prob.layout.unpack(w)["UF"], mult)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             uF, status, report = self.follower_response(game, u_leader, x0, models,
                                                         solver_options=opts, **options)
         return Start(u_leader, uF, report["multipliers"]) if status.ok else None
+
+    def unchecked_problem(self, game: OLGame, models: Any, opts: dict[str, Any],
+                          checked: bool, **options: Any) -> OwnProblem | None:
+        """The response problem of a response not ``checked`` (:meth:`believed_response`), or None.
+
+        One follower without cones whose response problem has no
+        second-order check; None where the response is the full one.
+        """
+        if checked or isinstance(models, tuple) or models.follower_cones:
+            return None
+        check = bool(options.get("check_convexity", True))
+        prob, _ = self.response_problem(game, models, check, opts)
+        return prob if prob.second_order is None else None
+
+    def infeasible_plans(self, game: OLGame, models: Any, x0: FloatArray,
+                         plans: list[FloatArray], opts: dict[str, Any], *,
+                         checked: bool = True, **options: Any) -> list[bool]:
+        r"""Per plan, whether its believed response is one IPOPT cannot accept (not solved then).
+
+        Where the response is not ``checked`` (:meth:`unchecked_problem`) and
+        its rows are affine, one LP for all the plans
+        (:meth:`~stackopt.backends.casadi.response.OwnProblem.infeasibility`)
+        gives each one's least violation :math:`t^\star`; above IPOPT's
+        loosest constraint tolerance of an ``ok`` status
+        (``acceptable_constr_viol_tol``, default :data:`ACCEPTABLE_VIOLATION`,
+        and ``constr_viol_tol``, absolute) every point violates a row by more
+        than that, so IPOPT's solve ends non-ok (``Infeasible_Problem_Detected``,
+        after a restoration phase) and the start falls back as it would.
+        False where it cannot be decided so.
+        """
+        prob = self.unchecked_problem(game, models, opts, checked, **options)
+        least = None if prob is None or not plans else prob.infeasibility(
+            [prob.parameters(x0, plan, models) for plan in plans])
+        if least is None:
+            return [False] * len(plans)
+        limit = max(ACCEPTABLE_VIOLATION, float(opts.get("acceptable_constr_viol_tol", 0.0)),
+                    float(opts.get("constr_viol_tol", 0.0)))
+        return [t > limit for t in least]
 
     def _seeded(self, cgame: OLGame, models: Any, x0v: FloatArray, count: int,
                 seed: int, center: Callable[[], Any], opts: dict[str, Any],
@@ -273,12 +291,15 @@ class LeaderStarts(FollowerResponses):
                                  for model, m in zip(believed, cgame.m_followers)))
             boxes = ((uL0, *cgame.leader.bounds_over(cgame.m_leader, T, off)),
                      (uF_center, np.hstack(lower), np.hstack(upper)))
-            for _ in range(count):
-                uL, uF = (sample_start(rng, *box) for box in boxes)
+            samples = [[sample_start(rng, *box) for box in boxes] for _ in range(count)]
+            skip = self.infeasible_plans(cgame, models, x0v, [uL for uL, _ in samples],
+                                         opts, **responding)
+            for (uL, uF), infeasible in zip(samples, skip):
                 # Start on the believed followers' response to the sampled plan: a
                 # point the leader's problem can move from (random followers' controls
                 # mostly land in the basin of the same local solution, whatever the plan).
-                point = self.believed_response(cgame, models, x0v, uL, opts, **responding)
+                point = None if infeasible else self.believed_response(
+                    cgame, models, x0v, uL, opts, **responding)
                 drawn.append({"initial_guess": (uL, uF) if point is None else point,
                               **extra})
 
@@ -366,4 +387,4 @@ class LeaderStarts(FollowerResponses):
         return w0
 
 
-__all__ = ["ACCEPTABLE_VIOLATION", "FALLBACK_STARTS", "LeaderStarts", "Start", "feasible", "plans"]
+__all__ = ["ACCEPTABLE_VIOLATION", "FALLBACK_STARTS", "LeaderStarts", "Start", "plans"]
