@@ -74,15 +74,15 @@ DEFAULT_SCHEDULE: tuple[float, ...] = (1e-1, 1e-2, 1e-4, 1e-6, 1e-8)
 REFINE_SCHEDULE: tuple[float, ...] = (1e-10, 1e-12)
 
 #: A warm homotopy step at an eps above this runs IPOPT's adaptive barrier rule, the
-#: refinements below it (:data:`REFINE_SCHEDULE`) the monotone one
+#: last refinement (:data:`REFINE_SCHEDULE`'s 1e-12) the monotone one
 #: (``FollowersProblem.warm_solver_at``).  A warm step starts where the new eps violates
 #: the relaxed rows by the previous eps; the monotone rule from mu_init took 9-90 IPOPT
 #: iterations a step on the published bilevel problems, the adaptive one 2-8, to the
-#: same solutions (leader costs within 2e-9, relative).  The refinements stay monotone
-#: (its barrier parameter ends at tol / 10): with the adaptive rule at eps = 1e-12 a
+#: same solutions (leader costs within 2e-9, relative).  The last refinement stays
+#: monotone (its barrier parameter ends at tol / 10): with the adaptive rule there a
 #: bounded follower's control ended 3e-11 inside its active bound and a degenerate
 #: plan's follower residuals graded it solver_error.
-ADAPTIVE_ABOVE = 1e-9
+ADAPTIVE_ABOVE = 1e-11
 
 #: IPOPT defaults: silent, and tight enough for 1e-6 agreement with the closed form and
 #: the QP backend.  IPOPT relaxes every bound by ``bound_relax_factor`` (1e-8) by default,
