@@ -437,7 +437,7 @@ class FollowerResponses:
         self._response_cache: LRUCache[OwnProblem] = LRUCache(CACHE_SIZE)
         self._game_cache: LRUCache[tuple[Any, Any, tuple[OLGame, PlayerModel]]] = \
             LRUCache(CACHE_SIZE)
-        self._system_cache: LRUCache[tuple[Any, Symbols, FollowerSystem]] = \
+        self._system_cache: LRUCache[tuple[Any, Any, Symbols, FollowerSystem]] = \
             LRUCache(CACHE_SIZE)
 
     def follower_system_of(self, game: OLGame, model: PlayerModel, name: str,
@@ -458,11 +458,12 @@ class FollowerResponses:
         key = (game_key(game, game.leader, model), model_key(game.leader, False),
                model_key(model, weights), hessians)
 
-        def build() -> tuple[Any, Symbols, FollowerSystem]:
+        def build() -> tuple[Any, Any, Symbols, FollowerSystem]:
             sym = Symbols.of(ca, game, (weights,))
-            return (model, sym, follower_system(ca, game, model, name, sym, hessians))
+            # the model and the game held: the ids in the key stay theirs
+            return (model, game, sym, follower_system(ca, game, model, name, sym, hessians))
 
-        (_, sym, fs), _ = self._system_cache.get_or_build(key, build)
+        (_, _, sym, fs), _ = self._system_cache.get_or_build(key, build)
         return sym, fs.named(name)
 
     def open_loop(self, game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
