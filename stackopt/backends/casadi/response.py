@@ -59,6 +59,7 @@ from .checks import exact_convexity
 from .conic_response import ConicResponse
 from .followers import FollowersProblem
 from .nlp import (
+    FollowerSystem,
     Layout,
     OLGame,
     Symbols,
@@ -147,17 +148,25 @@ class OwnProblem:
         Build its convexity check (:class:`~stackopt.backends.casadi.checks.Convexity`).
     solver_options : dict
         IPOPT options.
+    built : (Symbols, FollowerSystem), optional
+        With one follower, its symbols and system already built with these
+        ``parametric`` and ``check_hessian``
+        (:meth:`FollowerResponses.follower_system_of`).
     """
 
     def __init__(self, game: OLGame, j: int, model: PlayerModel, name: str, parametric: bool,
-                 check_hessian: bool, solver_options: dict[str, Any]) -> None:
+                 check_hessian: bool, solver_options: dict[str, Any],
+                 built: tuple[Symbols, FollowerSystem] | None = None) -> None:
         import casadi as ca
 
         start = time.perf_counter()
         T, n, mL, ms = game.horizon, game.n, game.m_leader, game.m_followers
         self.models = (model,)
-        sym = Symbols.of(ca, game, [parametric and i == j for i in range(len(ms))])
-        fs = follower_system(ca, game, model, name, sym, check_hessian, own=j)
+        if built is None:
+            sym = Symbols.of(ca, game, [parametric and i == j for i in range(len(ms))])
+            fs = follower_system(ca, game, model, name, sym, check_hessian, own=j)
+        else:
+            sym, fs = built[0], built[1].named(name)
         self.ng, self.nh = fs.ng, fs.nh
         self.layout = Layout({"X": (n, T), "UF": (ms[j], T)})
         w = ca.vertcat(ca.vec(sym.X), ca.vec(sym.controls[j]))
@@ -169,6 +178,8 @@ class OwnProblem:
                                                                  "g": g_all},
                                    solver_options, warm=False)
         mult = ca.vertcat(ca.vec(fs.P), ca.vec(fs.LAM), ca.vec(fs.NU))
+        self._rows = (w, p, g_all)
+        self._affine: Any = None
         # buffered: read after every response, where ``Function.__call__``'s conversions
         # cost more than the evaluations
         self.kkt = BufferedFunction("follower_kkt", [w, p, mult],
@@ -186,6 +197,55 @@ class OwnProblem:
         #: where the model's weights start in the parameters (after x0, the plan, the others)
         self.weights_at = n + T * (mL + sum(ms) - ms[j])
         self.build_time = time.perf_counter() - start
+
+    def infeasibility(self, pvals: list[FloatArray]) -> list[float] | None:
+        r"""The least violation of the rows at each of ``pvals``, by one LP; None where not affine.
+
+        Where the rows :math:`r(w) = A_k w + b_k` at parameters :math:`p_k`
+        (dynamics, :math:`g \le 0`, :math:`h = 0`, bounds
+        :math:`\ell \le r \le u`) are affine in the problem's variables
+        :math:`w` (states and the follower's controls), the LP
+
+        .. math::
+
+            \min_{w_k,\ t_k \ge 0}\ \sum_k t_k \quad\text{s.t.}\quad
+            \ell - t_k \le A_k w_k + b_k \le u + t_k
+
+        (HiGHS, exact up to its tolerances; its blocks are independent, so
+        each :math:`t_k^\star` is that block's own minimum) gives the least
+        largest violation of any play at each :math:`p_k`: 0 exactly when the
+        response problem there is feasible.  One LP for all: its setup costs
+        more than its solve at this size.  None where the rows are not affine
+        (the test and the function of :math:`(A, b)` are built when first asked
+        for) or the LP fails.
+        """
+        import casadi as ca
+        from scipy.linalg import block_diag
+        from scipy.optimize import linprog
+
+        if self._affine is None:
+            w, p, g = self._rows
+            self._affine = ca.Function(
+                "follower_rows_affine", [p],
+                [ca.densify(ca.jacobian(g, w)), ca.substitute(g, w, ca.DM.zeros(w.shape))]) \
+                if ca.is_linear(g, w) else False
+        if self._affine is False:
+            return None
+        up, lo = np.isfinite(self.ubg), np.isfinite(self.lbg)
+        blocks, rhs = [], []
+        for pval in pvals:
+            A, b = (np.asarray(v, dtype=float) for v in self._affine(pval))
+            b = b.ravel()
+            # [w_k, t_k]: A w - t <= u - b on the finite upper bounds, -A w - t <= b - l
+            blocks.append(np.block([[A[up], -np.ones((int(up.sum()), 1))],
+                                    [-A[lo], -np.ones((int(lo.sum()), 1))]]))
+            rhs.append(np.concatenate([self.ubg[up] - b[up], b[lo] - self.lbg[lo]]))
+        nw = blocks[0].shape[1]
+        cost = np.tile(np.r_[np.zeros(nw - 1), 1.0], len(pvals))
+        bounds = ([(None, None)] * (nw - 1) + [(0.0, None)]) * len(pvals)
+        lp = linprog(cost, A_ub=block_diag(*blocks), b_ub=np.concatenate(rhs), bounds=bounds,
+                     method="highs")
+        return [float(t) for t in lp.x[nw - 1::nw]] if lp.status == 0 else None
 
     def polish(self, w: FloatArray, pval: FloatArray, lam_g: FloatArray
                ) -> tuple[FloatArray, FloatArray]:
@@ -377,6 +437,34 @@ class FollowerResponses:
         self._response_cache: LRUCache[OwnProblem] = LRUCache(CACHE_SIZE)
         self._game_cache: LRUCache[tuple[Any, Any, tuple[OLGame, PlayerModel]]] = \
             LRUCache(CACHE_SIZE)
+        self._system_cache: LRUCache[tuple[Any, Any, Symbols, FollowerSystem]] = \
+            LRUCache(CACHE_SIZE)
+
+    def follower_system_of(self, game: OLGame, model: PlayerModel, name: str,
+                           hessians: bool) -> tuple[Symbols, FollowerSystem]:
+        """One follower's symbols and system, built once for its leader NLP and its response.
+
+        :func:`~stackopt.backends.casadi.nlp.follower_system` of ``model`` in
+        ``game`` (one follower; its weights parameters where
+        :func:`~stackopt.backends.casadi.nlp.parametric`; its convexity check
+        built where ``hessians``), kept by what it depends on: the leader's NLP
+        against a belief and the response problem of the TRUE follower that
+        is that very model share one symbolic build.  Its convexity check's
+        messages name ``name``.
+        """
+        import casadi as ca
+
+        weights = parametric(model)
+        key = (game_key(game, game.leader, model), model_key(game.leader, False),
+               model_key(model, weights), hessians)
+
+        def build() -> tuple[Any, Any, Symbols, FollowerSystem]:
+            sym = Symbols.of(ca, game, (weights,))
+            # the model and the game held: the ids in the key stay theirs
+            return (model, game, sym, follower_system(ca, game, model, name, sym, hessians))
+
+        (_, _, sym, fs), _ = self._system_cache.get_or_build(key, build)
+        return sym, fs.named(name)
 
     def open_loop(self, game: Any, belief: Any) -> tuple[OLGame, PlayerModel]:
         """:func:`~stackopt.backends.casadi.nlp.as_open_loop`, kept for an LQGame.
@@ -403,7 +491,8 @@ class FollowerResponses:
         key = (game_key(game, follower), model_key(follower, weights), check_hessian,
                options_key(opts))
         return self._response_cache.get_or_build(key, lambda: OwnProblem(
-            game, 0, follower, "follower", weights, check_hessian, opts))
+            game, 0, follower, "follower", weights, check_hessian, opts,
+            self.follower_system_of(game, follower, "follower", check_hessian)))
 
     def response_solution(self, game: OLGame, u_leader: ArrayLike, x0: ArrayLike,
                           follower: PlayerModel | None = None, *, check_convexity: bool = True,
