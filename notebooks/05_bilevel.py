@@ -80,12 +80,15 @@ assert abs(res.leader_cost - 225.0) < 1e-4
 #
 # The follower's feasible set $y^2 \le x$ is convex in y for each x. The
 # published solution is $(1, 1)$ with $F = 31.25$, and that is where the KKT
-# formulation stops (graded `optimal`: a B-stationary point). It is not the
+# formulation stops from its default start (graded `optimal`, and
+# `leader_optimality == "stationary"`: a B-stationary point). It is not the
 # optimum: the response is $y = \sqrt{x}$, and
 # $F(x) = (x - 3.5)^2 + (\sqrt{x} + 4)^2$ has zero slope and zero curvature at
 # $x = 1$ but keeps falling towards $x = 0$, where $F = 28.25$. At $(0, 0)$ the
-# follower's row has no multiplier, so no method built on the follower's KKT
-# conditions reaches it (*What `optimal` promises*, in the backends guide).
+# follower's row has no multiplier, so no KKT point is there; relaxed KKT
+# points approach it with a multiplier $(3 - y)/(2y)$ that grows without
+# bound, and a multistart ends within `tol` of it (*What `optimal` promises*,
+# in the backends guide).
 
 # %%
 dempe = so.Bilevel(
@@ -94,9 +97,11 @@ dempe = so.Bilevel(
     follower_objective=lambda x, y: (y[0] - 3) ** 2,
     follower_constraints=lambda x, y: y[0] ** 2 - x[0],
     leader_bounds=([0], [10]))
-res = so.solve(dempe, starts=4)
-print(f"F = {res.leader_cost:.6f} at x = {res.u_leader}, y = {res.u_follower}")
-assert abs(res.leader_cost - 31.25) < 1e-4
+for starts in (1, 4):
+    res = so.solve(dempe, starts=starts)
+    print(f"starts={starts}: F = {res.leader_cost:.8f} at x = {res.u_leader}, "
+          f"y = {res.u_follower} ({res.status.value}, {res.leader_optimality} plan)")
+    assert abs(res.leader_cost - (31.25 if starts == 1 else 28.25)) < 1e-4
 x = np.linspace(0.0, 1.0, 5)
 print("F(x, sqrt(x)) on [0, 1]:", np.round((x - 3.5) ** 2 + (np.sqrt(x) + 4) ** 2, 4))
 
