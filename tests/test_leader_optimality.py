@@ -18,7 +18,6 @@ import pytest
 from strategies import random_game
 
 import stackopt as so
-from stackopt.backends import available_backends
 
 
 def dense_reduced_leader(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarray
@@ -56,28 +55,42 @@ def dense_reduced_leader(game: so.LQGame, belief: so.QuadraticCost, x0: np.ndarr
     return M.T @ QL @ M + RL, M.T @ QL @ c
 
 
-@pytest.mark.parametrize("seed, radius", [(0, 0.9), (1, 2.0), (2, 3.5)])
-def test_an_lq_plan_claimed_global_minimizes_the_dense_reduced_problem(seed: int,
-                                                                       radius: float) -> None:
+RANDOM_GAMES = [(0, 0.9), (1, 2.0), (2, 3.5)]
+
+
+def _plan_minimizes_the_dense_problem(backend: str, seed: int, radius: float) -> None:
     game, belief, x0 = random_game(seed, 3, 1, 2, 6, radius)
     H, g = dense_reduced_leader(game, belief, x0)
     assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > 0.0  # convex: stationary is global
     best = -np.linalg.solve(H, g)
-    backends = ["lq"] + (["qp"] if "qp" in available_backends() else [])
-    for backend in backends:
-        res = so.solve(game, x0, "open_loop", backend=backend, belief=belief)
-        assert res.status.value == "optimal" and res.leader_optimality == "global", backend
-        u = np.asarray(res.u_leader).ravel()
-        scale = max(1.0, float(np.max(np.abs(best))))
-        assert np.max(np.abs(u - best)) <= 1e-6 * scale, backend
+    res = so.solve(game, x0, "open_loop", backend=backend, belief=belief)
+    assert res.status.value == "optimal" and res.leader_optimality == "global"
+    u = np.asarray(res.u_leader).ravel()
+    assert np.max(np.abs(u - best)) <= 1e-6 * max(1.0, float(np.max(np.abs(best))))
 
 
-def test_feedback_lq_plan_is_global_and_casadi_claims_only_stationary() -> None:
+@pytest.mark.parametrize("seed, radius", RANDOM_GAMES)
+def test_an_lq_plan_claimed_global_minimizes_the_dense_reduced_problem(seed: int,
+                                                                       radius: float) -> None:
+    _plan_minimizes_the_dense_problem("lq", seed, radius)
+
+
+@pytest.mark.qp
+@pytest.mark.parametrize("seed, radius", RANDOM_GAMES)
+def test_a_qp_plan_claimed_global_minimizes_the_dense_reduced_problem(seed: int,
+                                                                      radius: float) -> None:
+    _plan_minimizes_the_dense_problem("qp", seed, radius)
+
+
+def test_a_feedback_lq_plan_is_global() -> None:
     game, belief, x0 = random_game(3, 3, 1, 1, 5, 1.5)
     fb = so.solve(game, x0, "feedback", backend="lq", belief=belief)
     assert fb.status.value == "optimal" and fb.leader_optimality == "global"
-    if "casadi" not in available_backends():
-        pytest.skip("casadi is not installed")
+
+
+@pytest.mark.casadi
+def test_casadi_claims_only_stationary_even_on_a_convex_game() -> None:
+    game, belief, x0 = random_game(3, 3, 1, 1, 5, 1.5)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ol = so.solve(game, x0, "open_loop", backend="casadi", belief=belief)
@@ -87,9 +100,8 @@ def test_feedback_lq_plan_is_global_and_casadi_claims_only_stationary() -> None:
     assert "stationary plan" in ol.summary()
 
 
+@pytest.mark.casadi
 def test_a_failed_solve_claims_nothing() -> None:
-    if "casadi" not in available_backends():
-        pytest.skip("casadi is not installed")
     from bilevel_problems import by_name
 
     with warnings.catch_warnings():

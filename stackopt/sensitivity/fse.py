@@ -30,6 +30,15 @@ MAX_CONDITION = 1e12
 
 
 @dataclass
+class StageData:
+    """One stage's quadratic model of a cost, or linearization of the dynamics, as tangents."""
+
+    first: Tangent   # g (cost) or the Jacobian [A, B^L, B^F] (dynamics)
+    second: Tangent  # H (cost) or f (dynamics)
+    value: Tangent   # the cost (a scalar) or f (dynamics)
+
+
+@dataclass
 class Recursion:
     """Policies of the recursion, per stage, as tangents."""
 
@@ -58,8 +67,10 @@ def _zeros(*shape: int) -> Tangent:
 ActiveRows = tuple[Tangent, Tangent] | None
 
 
-def fse_tangent(dyn: Sequence[Any], x_next: Sequence[Tangent], leader: tuple[Any, Any] | None,
-                followers: Sequence[tuple[Any, Any]], cuts: Sequence[int], n: int, mL: int,
+def fse_tangent(dyn: Sequence[StageData], x_next: Sequence[Tangent],
+                leader: tuple[Sequence[StageData], StageData] | None,
+                followers: Sequence[tuple[Sequence[StageData], StageData]],
+                cuts: Sequence[int], n: int, mL: int,
                 given: tuple[list[Tangent], list[Tangent]] | None = None,
                 leader_rows: list[ActiveRows] | None = None,
                 follower_rows: list[list[ActiveRows]] | None = None, *,
@@ -86,7 +97,7 @@ def fse_tangent(dyn: Sequence[Any], x_next: Sequence[Tangent], leader: tuple[Any
 
     Parameters
     ----------
-    dyn : sequence
+    dyn : sequence of StageData
         The linearized dynamics per stage (``first`` the Jacobian
         :math:`[A, B^L, B^F]`, ``value`` f).
     x_next : list of Tangent
@@ -215,4 +226,4 @@ def _require_nonsingular(M: FloatArray, t: int, condition: float, backend: str) 
                         f"rows linearly dependent); no derivative (backend {backend})")
 
 
-__all__ = ["MAX_CONDITION", "ActiveRows", "Recursion", "fse_tangent"]
+__all__ = ["MAX_CONDITION", "ActiveRows", "Recursion", "StageData", "fse_tangent"]

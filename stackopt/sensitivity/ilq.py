@@ -125,13 +125,12 @@ from ..games.nonlinear import NonlinearGame, to_nonlinear
 from ..games.parametric import Bound
 from ..lq.algebra import factor_with_rcond
 from .casadi import Parameters, belief_values, linear_dynamics, moves_matrices, traced
-from .fse import MAX_CONDITION, ActiveRows, Recursion, fse_tangent
+from .fse import MAX_CONDITION, ActiveRows, Recursion, StageData, fse_tangent
 from .ilq_stages import (
     Layout,
     ModelFunctions,
     RowFunctions,
     Rows,
-    StageData,
     constraint_functions,
     dynamics_functions,
 )

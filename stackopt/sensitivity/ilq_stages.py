@@ -11,7 +11,6 @@ unknowns (:mod:`stackopt.sensitivity.ilq`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -21,6 +20,7 @@ from ..backends.ilq.derivatives import constraint_rows
 from ..games.nonlinear import NonlinearGame
 from ..symbolic import call_on_symbols, column, scalar
 from .casadi import Parameters
+from .fse import StageData
 from .tangent import Tangent
 
 FloatArray = NDArray[np.float64]
@@ -111,15 +111,6 @@ def _tangent(value: FloatArray, local: FloatArray, idx: NDArray[np.int_],
     if vec and value.ndim == 2:
         return Tangent(value, np.swapaxes(dot.reshape((p,) + value.shape[::-1]), -1, -2))
     return Tangent(value, dot.reshape((p,) + value.shape))
-
-
-@dataclass
-class StageData:
-    """One stage's quadratic model of a cost, or linearization of the dynamics, as tangents."""
-
-    first: Tangent   # g (cost) or the Jacobian [A, B^L, B^F] (dynamics)
-    second: Tangent  # H (cost) or f (dynamics)
-    value: Tangent   # the cost (a scalar) or f (dynamics)
 
 
 class ModelFunctions:
@@ -316,5 +307,5 @@ def constraint_functions(ca: Any, game: NonlinearGame, rows: Rows, theta: Any
         ch if ch.isalnum() else "_" for ch in rows.who).strip("_"))
 
 
-__all__ = ["Layout", "ModelFunctions", "RowFunctions", "Rows", "StageData",
+__all__ = ["Layout", "ModelFunctions", "RowFunctions", "Rows",
            "constraint_functions", "dynamics_functions"]

@@ -37,7 +37,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..games.lqgame import LQGame
-from .fse import fse_tangent
+from .fse import StageData, fse_tangent
 from .parameters import COST_FIELDS, SYMMETRIC, belief_given, beliefs, lq_parameters, role
 from .stagewise import cost, open_loop
 from .tangent import Tangent, check_agreement, concat, seeded, stack
@@ -115,29 +115,15 @@ CONDITION = 1e14
 # Feedback: the affine FSE recursion around the zero play
 # --------------------------------------------------------------------------
 
-class _Model(NamedTuple):
-    """A quadratic's exact second-order model at 0: its Hessian and gradient."""
-
-    second: Tangent
-    first: Tangent
-
-
-class _Linear(NamedTuple):
-    """The dynamics' Jacobian :math:`[A, B^L, B^F]` and their value at the zero play."""
-
-    first: Tangent
-    value: Tangent
-
-
 def _cost_model(c: Cost, n: int, sizes: list[int], own: int, T: int
-                ) -> tuple[list[_Model], _Model]:
+                ) -> tuple[list[StageData], StageData]:
     r"""A cost's stage and terminal models in :math:`z = (x, u^L, u^F_1, \ldots)`.
 
     ``sizes`` are the controls' sizes in that order, ``own`` the player's
     among them; the stage cost
     :math:`x^\top Q x + u^\top R u + 2 x^\top S u + 2 q^\top x + 2 r^\top u`
-    has Hessian :math:`2[[Q, S], [S^\top, R]]` on (x, its own u) and gradient
-    :math:`2(q, r)` at 0.
+    has Hessian :math:`2[[Q, S], [S^\top, R]]` on (x, its own u), gradient
+    :math:`2(q, r)` and value 0 at 0.
     """
     dims = [n, *sizes]
     mine = own + 1
@@ -156,7 +142,8 @@ def _cost_model(c: Cost, n: int, sizes: list[int], own: int, T: int
     H = concat([concat([block(i, j) for j in range(len(dims))], 1) for i in range(len(dims))], 0)
     g = concat([2.0 * c.q if i == 0 else 2.0 * c.r if i == mine else Tangent(np.zeros(d))
                 for i, d in enumerate(dims)], 0)
-    return [_Model(H, g)] * T, _Model(2.0 * c.Q_terminal, 2.0 * c.q_terminal)
+    zero = Tangent(np.zeros(()))
+    return [StageData(g, H, zero)] * T, StageData(2.0 * c.q_terminal, 2.0 * c.Q_terminal, zero)
 
 
 def feedback(data: Data) -> dict[str, Any]:
@@ -171,12 +158,12 @@ def feedback(data: Data) -> dict[str, Any]:
     mL = data.B_leader.shape[1]
     sizes = [B.shape[1] for B in data.B_followers]
     cuts = [int(c) for c in np.cumsum([0, *sizes])]
-    dyn = [_Linear(concat([data.A, data.B_leader, *data.B_followers], 1),
-                   Tangent(np.zeros(n)))] * T
-    zero = [Tangent(np.zeros(n))] * T
+    zero = [Tangent(np.zeros(n))] * T  # the play's states and the dynamics there
+    dyn = [StageData(concat([data.A, data.B_leader, *data.B_followers], 1), zero[0],
+                     zero[0])] * T
     every = [mL, *sizes]
 
-    def models(costs: list[Cost]) -> list[tuple[list[_Model], _Model]]:
+    def models(costs: list[Cost]) -> list[tuple[list[StageData], StageData]]:
         return [_cost_model(c, n, every, j + 1, T) for j, c in enumerate(costs)]
 
     plan = fse_tangent(dyn, zero, _cost_model(data.leader, n, every, 0, T),
